@@ -1,0 +1,51 @@
+# core/: algorithms on Eigen, OpenCV, PCL and GeographicLib. No gRPC or protobuf here.
+# One library target per module; each module's test sits beside it.
+
+add_library(rc_types INTERFACE)
+target_include_directories(rc_types INTERFACE ${PROJECT_SOURCE_DIR})
+target_link_libraries(rc_types INTERFACE Eigen3::Eigen absl::status absl::statusor absl::strings)
+
+add_library(rc_camera camera.cc)
+target_link_libraries(rc_camera PUBLIC rc_types PRIVATE ${OpenCV_LIBS})
+
+add_library(rc_intrinsics intrinsics.cc)
+target_link_libraries(rc_intrinsics PUBLIC rc_types PRIVATE rc_camera ${OpenCV_LIBS})
+
+add_library(rc_extrinsics extrinsics.cc)
+target_link_libraries(rc_extrinsics PUBLIC rc_types PRIVATE rc_camera ${OpenCV_LIBS})
+
+add_library(rc_geodesy geodesy.cc)
+target_link_libraries(rc_geodesy PUBLIC rc_types PRIVATE ${GeographicLib_LIBRARIES})
+target_include_directories(rc_geodesy PRIVATE ${GeographicLib_INCLUDE_DIRS})
+
+add_library(rc_georeference georeference.cc)
+target_link_libraries(rc_georeference PUBLIC rc_types rc_geodesy)
+
+# PCL stays inside this one .cc (its headers are heavy).
+add_library(rc_pointcloud_io pointcloud_io.cc)
+target_link_libraries(rc_pointcloud_io PUBLIC rc_types PRIVATE ${PCL_LIBRARIES})
+target_include_directories(rc_pointcloud_io SYSTEM PRIVATE ${PCL_INCLUDE_DIRS})
+target_compile_definitions(rc_pointcloud_io PRIVATE ${PCL_DEFINITIONS})
+
+add_library(rc_road road.cc)
+target_link_libraries(rc_road PUBLIC rc_types)
+
+add_library(rc_mapper mapper.cc)
+target_link_libraries(rc_mapper PUBLIC rc_types rc_road PRIVATE rc_camera ${OpenCV_LIBS})
+
+add_library(rc_simulator simulator.cc)
+target_link_libraries(rc_simulator PUBLIC rc_types
+  PRIVATE rc_camera rc_geodesy rc_pointcloud_io ${OpenCV_LIBS})
+
+add_executable(roadcalib-sim simulator_main.cc)
+target_link_libraries(roadcalib-sim PRIVATE rc_simulator absl::flags absl::flags_parse)
+
+roadcalib_add_test(camera_test SOURCES camera_test.cc LIBS rc_camera ${OpenCV_LIBS})
+roadcalib_add_test(intrinsics_test SOURCES intrinsics_test.cc LIBS rc_intrinsics ${OpenCV_LIBS})
+roadcalib_add_test(extrinsics_test SOURCES extrinsics_test.cc LIBS rc_extrinsics rc_camera ${OpenCV_LIBS})
+roadcalib_add_test(geodesy_test SOURCES geodesy_test.cc LIBS rc_geodesy ${GeographicLib_LIBRARIES})
+roadcalib_add_test(georeference_test SOURCES georeference_test.cc LIBS rc_georeference)
+roadcalib_add_test(pointcloud_io_test SOURCES pointcloud_io_test.cc LIBS rc_pointcloud_io)
+roadcalib_add_test(road_test SOURCES road_test.cc LIBS rc_road rc_pointcloud_io)
+roadcalib_add_test(mapper_test SOURCES mapper_test.cc LIBS rc_mapper rc_camera rc_road)
+roadcalib_add_test(simulator_test SOURCES simulator_test.cc LIBS rc_simulator rc_pointcloud_io rc_camera)

@@ -1,0 +1,57 @@
+#pragma once
+// Camera model: projection of camera-frame points to raw pixels and back, with OpenCV's
+// distortion model, done so that it is safe on wide lenses.
+//
+// Contract:
+// - Project() rejects points behind the camera and points whose undistorted radius lies beyond
+//   the radius where the radial distortion polynomial stops increasing (such points would fold
+//   back into the image).
+// - Undistort() iterates to convergence (not OpenCV's fixed 5 iterations) and verifies the result
+//   by re-projecting it; it returns nullopt when the pixel does not converge.
+// Units: camera frame in metres, pixels, normalized image coordinates (x/z, y/z).
+#include <optional>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "core/types.h"
+
+namespace roadcalib {
+
+// Checks image size > 0, finite K with fx, fy > 0, a supported distortion length, finite values.
+absl::Status ValidateIntrinsics(const CameraIntrinsics& intrinsics);
+
+class CameraModel {
+ public:
+  static absl::StatusOr<CameraModel> Create(const CameraIntrinsics& intrinsics);
+
+  // Raw pixel of a camera-frame point, or nullopt (behind the camera, or past the distortion's
+  // monotonic radius). The pixel may lie outside the image: check with InImage().
+  std::optional<Eigen::Vector2d> Project(const Eigen::Vector3d& p_camera_m) const;
+
+  // Normalized undistorted coordinates (x/z, y/z) of a raw pixel, or nullopt if the iteration does
+  // not converge to within `tolerance_px` (re-projection error) or lands past the monotonic radius.
+  std::optional<Eigen::Vector2d> Undistort(const Eigen::Vector2d& pixel_px,
+                                           double tolerance_px = 1e-3) const;
+
+  // Unit ray direction in the camera frame through a raw pixel (z > 0), or nullopt.
+  std::optional<Eigen::Vector3d> Ray(const Eigen::Vector2d& pixel_px) const;
+
+  // Inside [-0.5, width - 0.5) x [-0.5, height - 0.5).
+  bool InImage(const Eigen::Vector2d& pixel_px) const;
+
+  // Largest undistorted normalized radius up to which the radial distortion is monotonic
+  // (infinity when it never stops increasing).
+  double max_undistorted_radius() const { return max_radius_; }
+
+  const CameraIntrinsics& intrinsics() const { return intrinsics_; }
+
+ private:
+  CameraModel() = default;
+  Eigen::Vector2d Distort(const Eigen::Vector2d& xy_normalized) const;
+
+  CameraIntrinsics intrinsics_;
+  double coeffs_[14] = {};
+  double max_radius_ = 0;
+};
+
+}  // namespace roadcalib

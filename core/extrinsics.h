@@ -1,0 +1,64 @@
+#pragma once
+// LiDAR -> camera extrinsics from calibrator points seen by both sensors (PnP).
+//
+// Input: intrinsics and >= 6 correspondences (LiDAR-frame points in metres, raw pixels).
+// Output: T_camera_lidar (maps LiDAR points into the camera frame), reprojection errors in pixels,
+// per-point residuals and inlier flags, and the pose's uncertainty from the Jacobian.
+// Methods: the paper's EPnP alone (kEpnpOnly), or the robust default: RANSAC with a noise-aware
+// threshold, EPnP and SQPnP/IPPE candidates, Levenberg-Marquardt refinement of the reprojection
+// error. Calibrators on a road are nearly coplanar; the result says when the layout is degenerate.
+#include <string>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "core/types.h"
+
+namespace roadcalib {
+
+enum class PnpMethod {
+  kRobust,    // project default
+  kEpnpOnly,  // paper: EPnP on all points, no refinement
+};
+
+struct ExtrinsicsOptions {
+  PnpMethod method = PnpMethod::kRobust;
+  // RANSAC inlier threshold: a residual is an outlier when it exceeds
+  // max(ransac_threshold_px, k * projected LiDAR noise) so that near points are not rejected.
+  double ransac_threshold_px = 4.0;
+  double lidar_noise_m = 0.03;  // expected 3-D noise of a calibrator point, metres
+  int ransac_iterations = 500;
+  uint64_t seed = 1;
+};
+absl::Status ValidateExtrinsicsOptions(const ExtrinsicsOptions& options);
+
+struct PointResidual {
+  std::string id;
+  double residual_px = 0;  // reprojection error of this point with the final pose
+  bool inlier = true;
+};
+
+struct ExtrinsicsResult {
+  Eigen::Isometry3d T_camera_lidar = Eigen::Isometry3d::Identity();
+  std::string solver;  // e.g. "epnp", "ransac+epnp+lm", "sqpnp+lm"
+  // Over inliers, pixels.
+  double mean_reprojection_error_px = 0;
+  double median_reprojection_error_px = 0;
+  double max_reprojection_error_px = 0;
+  int num_inliers = 0;
+  std::vector<PointResidual> residuals;  // one per input point, in input order
+  // 1-sigma uncertainties from (J^T J)^-1 scaled by the residual variance.
+  double rotation_sigma_deg = 0;
+  double translation_sigma_m = 0;
+  Eigen::Matrix<double, 6, 6> covariance = Eigen::Matrix<double, 6, 6>::Zero();  // [rvec rad, t m]
+  // Layout degeneracy: ratio of the smallest to the largest singular value of the centred points.
+  double planarity_ratio = 0;
+  bool near_degenerate = false;
+  std::string degeneracy_note;  // human-readable, empty when fine
+};
+
+absl::StatusOr<ExtrinsicsResult> SolveExtrinsics(const CameraIntrinsics& intrinsics,
+                                                 const std::vector<ConeObservation>& cones,
+                                                 const ExtrinsicsOptions& options);
+
+}  // namespace roadcalib

@@ -1,0 +1,35 @@
+#pragma once
+// ENU <-> WGS84 about a site origin.
+//
+// kEllipsoid uses GeographicLib::LocalCartesian (exact). kSphere is the paper's formula (13): a
+// sphere of radius 6371 km, kept for comparison; it drifts by ~3 mm per metre from the origin at
+// 30 degrees latitude. ENU in metres (east, north, up); WGS84 in degrees, ellipsoidal height in m.
+#include "absl/status/statusor.h"
+#include "core/types.h"
+
+namespace roadcalib {
+
+enum class EnuModel { kEllipsoid, kSphere };
+
+class EnuConverter {
+ public:
+  // INVALID_ARGUMENT for a non-finite origin or |lat| > 90.
+  static absl::StatusOr<EnuConverter> Create(const GeodeticPoint& origin, EnuModel model);
+
+  Eigen::Vector3d ToEnu(const GeodeticPoint& p) const;
+  GeodeticPoint ToWgs84(const Eigen::Vector3d& p_enu_m) const;
+
+  const GeodeticPoint& origin() const { return origin_; }
+  EnuModel model() const { return model_; }
+
+ private:
+  EnuConverter() = default;
+  GeodeticPoint origin_;
+  EnuModel model_ = EnuModel::kEllipsoid;
+  // Cached LocalCartesian rotation (ECEF <-> ENU) and origin, so that the class is copyable and
+  // thread-safe to use concurrently.
+  Eigen::Matrix3d R_enu_ecef_ = Eigen::Matrix3d::Identity();
+  Eigen::Vector3d origin_ecef_m_ = Eigen::Vector3d::Zero();
+};
+
+}  // namespace roadcalib

@@ -1,0 +1,68 @@
+#pragma once
+// LiDAR -> ENU -> WGS84 from surveyed control points.
+//
+// kRigid (default): weighted Umeyama/Kabsch rotation + translation, weights 1/sigma^2 from the
+// survey sigmas when given. kAffine12: the paper's 12-parameter linear least squares (a general
+// 3x4 affine map). Residuals (ENU metres) per control point.
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "core/geodesy.h"
+#include "core/types.h"
+
+namespace roadcalib {
+
+enum class GeoreferenceMethod { kRigid, kAffine12 };
+
+struct GeoreferenceOptions {
+  GeoreferenceMethod method = GeoreferenceMethod::kRigid;
+  bool use_survey_sigmas = true;
+  EnuModel enu_model = EnuModel::kEllipsoid;
+};
+absl::Status ValidateGeoreferenceOptions(const GeoreferenceOptions& options);
+
+struct ControlResidual {
+  std::string id;
+  Eigen::Vector3d residual_enu_m = Eigen::Vector3d::Zero();  // fitted minus surveyed
+  double horizontal_m = 0;
+  double vertical_m = 0;
+};
+
+struct GeoreferenceResult {
+  GeodeticPoint origin;  // ENU origin
+  EnuModel enu_model = EnuModel::kEllipsoid;
+  GeoreferenceMethod method = GeoreferenceMethod::kRigid;
+  // p_enu = A * p_lidar + b. For kRigid, A is a rotation.
+  Eigen::Matrix<double, 3, 4> T_enu_lidar = Eigen::Matrix<double, 3, 4>::Zero();
+  std::vector<ControlResidual> residuals;
+  double rms_horizontal_m = 0;
+  double rms_vertical_m = 0;
+  double max_horizontal_m = 0;
+};
+
+// >= 4 non-collinear points (kAffine12 needs 4 non-coplanar). Origin default: the mean of the
+// control points' WGS84 coordinates.
+absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>& points,
+                                                const std::optional<GeodeticPoint>& origin,
+                                                const GeoreferenceOptions& options);
+
+// Applies a georeference: LiDAR frame <-> WGS84. Thread-safe, cheap to copy.
+class LidarGeoreference {
+ public:
+  static absl::StatusOr<LidarGeoreference> Create(const GeoreferenceResult& result);
+  GeodeticPoint ToWgs84(const Eigen::Vector3d& p_lidar_m) const;
+  Eigen::Vector3d ToEnu(const Eigen::Vector3d& p_lidar_m) const;
+  Eigen::Vector3d ToLidar(const GeodeticPoint& p) const;  // inverse (A must be invertible)
+
+ private:
+  LidarGeoreference(EnuConverter enu, Eigen::Matrix<double, 3, 4> T, Eigen::Matrix3d A_inv)
+      : enu_(enu), T_enu_lidar_(T), A_inv_(A_inv) {}
+  EnuConverter enu_;
+  Eigen::Matrix<double, 3, 4> T_enu_lidar_;
+  Eigen::Matrix3d A_inv_;
+};
+
+}  // namespace roadcalib

@@ -1,0 +1,59 @@
+#pragma once
+// Camera intrinsics by Zhang's method (OpenCV calibrateCamera) from checkerboard views.
+//
+// Inputs: the board geometry, and either encoded images (corners are detected and refined to
+// sub-pixel) or corners already detected per view. Outputs: K, distortion, the RMS reprojection
+// error over all corners and the per-view RMS errors, in pixels. Views whose board is not found
+// are skipped and named. The board's square size (metres) only scales the per-view poses.
+#include <string>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "core/types.h"
+
+namespace roadcalib {
+
+struct CheckerboardSpec {
+  int inner_corners_cols = 0;  // inner corners per row
+  int inner_corners_rows = 0;  // inner corners per column
+  double square_size_m = 0;
+};
+
+struct IntrinsicsOptions {
+  // Number of distortion coefficients to estimate: 4, 5, 8 (rational), 12 or 14.
+  int num_distortion_coeffs = 5;
+  // Extra OpenCV calibration flags (cv::CALIB_*), OR-ed with those implied by the model size.
+  // 14 = CALIB_FIX_ASPECT_RATIO | CALIB_FIX_PRINCIPAL_POINT | CALIB_ZERO_TANGENT_DIST.
+  int opencv_flags = 0;
+  // With CALIB_FIX_ASPECT_RATIO: the fx/fy ratio to keep.
+  double fixed_aspect_ratio = 1.0;
+  int min_views = 3;
+};
+absl::Status ValidateIntrinsicsOptions(const IntrinsicsOptions& options);
+
+struct CornerView {
+  std::string name;
+  std::vector<Eigen::Vector2f> corners_px;  // row-major board order, raw image pixels
+};
+
+struct IntrinsicsResult {
+  CameraIntrinsics intrinsics;
+  double rms_reprojection_error_px = 0;  // over all corners of all used views
+  std::vector<std::string> used_views;
+  std::vector<double> per_view_rms_error_px;  // parallel to used_views
+  std::vector<std::string> skipped_views;     // board not found, or wrong corner count
+  std::vector<std::string> skipped_reasons;   // parallel to skipped_views
+};
+
+absl::StatusOr<IntrinsicsResult> CalibrateFromCorners(const CheckerboardSpec& board,
+                                                      int image_width_px, int image_height_px,
+                                                      const std::vector<CornerView>& views,
+                                                      const IntrinsicsOptions& options);
+
+// All images must have the same size; a view of a different size is an INVALID_ARGUMENT.
+absl::StatusOr<IntrinsicsResult> CalibrateFromImages(const CheckerboardSpec& board,
+                                                     const std::vector<EncodedImage>& images,
+                                                     const IntrinsicsOptions& options);
+
+}  // namespace roadcalib

@@ -1,0 +1,104 @@
+#pragma once
+// Road surface from a raw roadside LiDAR scan (the paper's step 4).
+//
+// FitRoad finds the road in a scan that also holds vehicles, poles, kerbs and vegetation, defines
+// a road frame (the LiDAR frame rotated so that z is the dominant ground normal), partitions the
+// road into near-planar regions (user polygons, as the paper does by hand, or automatic tiles),
+// removes noise per region and fits a least-squares plane per region. The result is a grid over
+// the road frame's xy plane: each cell knows its region and whether the LiDAR observed road there
+// or the cell is a filled hole (extrapolated from its neighbours).
+// RoadSurface answers height queries and intersects rays with the surface, exactly, by walking the
+// grid cells the ray crosses. Up-sampling (paper: 1 cm) streams points, never materialising them.
+// Units: metres. Input cloud in the LiDAR frame.
+#include <functional>
+#include <optional>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "core/types.h"
+
+namespace roadcalib {
+
+struct RoadFitOptions {
+  double max_range_m = 200;        // points farther from the LiDAR are ignored
+  double ground_cell_m = 1.0;      // cell of the local-ground-height map used to find the road
+  double max_ground_offset_m = 0.08;  // a point within this of the local ground is road
+  double max_cell_slope = 0.15;    // rejects cells whose ground is a step from neighbours (rise/run)
+  double tile_size_m = 5.0;        // automatic partition: square tiles in the road frame
+  int min_points_per_region = 30;  // fewer: the tile merges into its neighbours' surface
+  double outlier_mad_k = 3.5;      // per-region noise removal: drop |r| > k * 1.4826 * MAD
+  double grid_cell_m = 0.25;       // resolution of the road mask and of the surface grid
+  double hole_fill_m = 4.0;        // unobserved cells within this of observed road are filled
+  // Paper mode: regions given by hand, as polygons in the LiDAR frame's x, y (metres; a vertical
+  // prism along the LiDAR z). Empty: automatic partition.
+  std::vector<std::vector<Eigen::Vector2d>> user_regions_xy_lidar_m;
+};
+absl::Status ValidateRoadFitOptions(const RoadFitOptions& options);
+
+struct RoadRegion {
+  std::vector<Eigen::Vector2d> polygon_xy_road_m;  // road frame
+  // Plane z = a x + b y + c in the road frame (coefficients a, b, c).
+  Eigen::Vector3d plane_abc_road = Eigen::Vector3d::Zero();
+  double rms_residual_m = 0;
+  int64_t point_count = 0;
+  double area_m2 = 0;
+};
+
+enum class CellState : uint8_t { kNone = 0, kObserved = 1, kFilled = 2 };
+
+struct RoadModel {
+  Eigen::Isometry3d T_road_lidar = Eigen::Isometry3d::Identity();
+  Eigen::Vector2d grid_origin_xy_road_m = Eigen::Vector2d::Zero();  // corner of cell (0, 0)
+  double cell_size_m = 0.25;
+  int grid_cols = 0;  // along road-frame x
+  int grid_rows = 0;  // along road-frame y
+  std::vector<int32_t> cell_region;  // row-major, region index or -1
+  std::vector<uint8_t> cell_state;   // row-major, CellState
+  std::vector<RoadRegion> regions;
+  // Metrics.
+  int64_t input_points = 0;
+  int64_t road_points = 0;       // points accepted as road surface (after noise removal)
+  double rms_residual_m = 0;     // over all road points
+  double observed_area_m2 = 0;
+  double filled_area_m2 = 0;
+  double coverage = 0;           // observed / (observed + filled)
+};
+
+absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOptions& options);
+
+// Checks sizes and finiteness of a model (e.g. one read back from storage).
+absl::Status ValidateRoadModel(const RoadModel& model);
+
+enum class RayHitStatus { kHit, kAboveHorizon, kMiss };
+
+struct RayHit {
+  RayHitStatus status = RayHitStatus::kMiss;
+  Eigen::Vector3d p_lidar_m = Eigen::Vector3d::Zero();
+  bool extrapolated = false;  // the hit lies in a filled hole
+};
+
+class RoadSurface {
+ public:
+  static absl::StatusOr<RoadSurface> Create(const RoadModel& model);
+
+  // Surface height (road frame z) at road-frame x, y; nullopt off the road.
+  std::optional<double> HeightAt(double x_road_m, double y_road_m) const;
+
+  // First intersection of the ray origin + t * direction (t > 0, LiDAR frame) with the surface,
+  // walking the cells the ray crosses. kAboveHorizon when the ray never descends in the road frame.
+  RayHit Intersect(const Eigen::Vector3d& origin_lidar_m, const Eigen::Vector3d& direction_lidar,
+                   double max_range_m = 500) const;
+
+  // Streams points of the surface on a regular road-frame grid of `spacing_m` (LiDAR frame).
+  void ForEachUpsampledPoint(double spacing_m,
+                             const std::function<void(const Eigen::Vector3d& p_lidar_m)>& fn) const;
+
+  const RoadModel& model() const { return model_; }
+
+ private:
+  RoadSurface() = default;
+  RoadModel model_;
+};
+
+}  // namespace roadcalib
