@@ -32,6 +32,7 @@ if(NOT ROADCALIB_CORE_ONLY)
 endif()
 find_package(yaml-cpp REQUIRED)
 find_package(GTest REQUIRED)
+find_package(OpenSSL REQUIRED)
 
 enable_testing()
 

@@ -5,14 +5,20 @@ add_library(rc_types INTERFACE)
 target_include_directories(rc_types INTERFACE ${PROJECT_SOURCE_DIR})
 target_link_libraries(rc_types INTERFACE Eigen3::Eigen absl::status absl::statusor absl::strings)
 
+add_library(rc_image image.cc)
+target_link_libraries(rc_image PUBLIC rc_types PRIVATE ${OpenCV_LIBS})
+
 add_library(rc_camera camera.cc)
 target_link_libraries(rc_camera PUBLIC rc_types PRIVATE ${OpenCV_LIBS})
 
 add_library(rc_intrinsics intrinsics.cc)
 target_link_libraries(rc_intrinsics PUBLIC rc_types PRIVATE rc_camera ${OpenCV_LIBS})
 
+add_library(rc_calib_io calib_io.cc)
+target_link_libraries(rc_calib_io PUBLIC rc_types PRIVATE rc_camera ${OpenCV_LIBS})
+
 add_library(rc_extrinsics extrinsics.cc)
-target_link_libraries(rc_extrinsics PUBLIC rc_types PRIVATE rc_camera ${OpenCV_LIBS})
+target_link_libraries(rc_extrinsics PUBLIC rc_types PRIVATE rc_camera absl::str_format ${OpenCV_LIBS})
 
 add_library(rc_geodesy geodesy.cc)
 target_link_libraries(rc_geodesy PUBLIC rc_types PRIVATE ${GeographicLib_LIBRARIES})
@@ -33,19 +39,24 @@ target_link_libraries(rc_road PUBLIC rc_types)
 add_library(rc_mapper mapper.cc)
 target_link_libraries(rc_mapper PUBLIC rc_types rc_road PRIVATE rc_camera ${OpenCV_LIBS})
 
+# The simulator computes its ground truth with OpenCV's model, GeographicLib and its own PCD writer,
+# independently of the modules it is used to test.
 add_library(rc_simulator simulator.cc)
 target_link_libraries(rc_simulator PUBLIC rc_types
-  PRIVATE rc_camera rc_geodesy rc_pointcloud_io ${OpenCV_LIBS})
+  PRIVATE absl::str_format ${OpenCV_LIBS} ${GeographicLib_LIBRARIES})
+target_include_directories(rc_simulator PRIVATE ${GeographicLib_INCLUDE_DIRS})
 
 add_executable(roadcalib-sim simulator_main.cc)
-target_link_libraries(roadcalib-sim PRIVATE rc_simulator absl::flags absl::flags_parse)
+target_link_libraries(roadcalib-sim PRIVATE rc_simulator absl::flags absl::flags_parse
+  absl::flags_usage absl::str_format)
 
 roadcalib_add_test(camera_test SOURCES camera_test.cc LIBS rc_camera ${OpenCV_LIBS})
 roadcalib_add_test(intrinsics_test SOURCES intrinsics_test.cc LIBS rc_intrinsics ${OpenCV_LIBS})
 roadcalib_add_test(extrinsics_test SOURCES extrinsics_test.cc LIBS rc_extrinsics rc_camera ${OpenCV_LIBS})
-roadcalib_add_test(geodesy_test SOURCES geodesy_test.cc LIBS rc_geodesy ${GeographicLib_LIBRARIES})
-roadcalib_add_test(georeference_test SOURCES georeference_test.cc LIBS rc_georeference)
+roadcalib_add_test(geodesy_test SOURCES geodesy_test.cc LIBS rc_geodesy ${GeographicLib_LIBRARIES} yaml-cpp)
+roadcalib_add_test(georeference_test SOURCES georeference_test.cc LIBS rc_georeference ${GeographicLib_LIBRARIES} yaml-cpp)
 roadcalib_add_test(pointcloud_io_test SOURCES pointcloud_io_test.cc LIBS rc_pointcloud_io)
 roadcalib_add_test(road_test SOURCES road_test.cc LIBS rc_road rc_pointcloud_io)
 roadcalib_add_test(mapper_test SOURCES mapper_test.cc LIBS rc_mapper rc_camera rc_road)
-roadcalib_add_test(simulator_test SOURCES simulator_test.cc LIBS rc_simulator rc_pointcloud_io rc_camera)
+roadcalib_add_test(simulator_test SOURCES simulator_test.cc LIBS rc_simulator rc_pointcloud_io
+  ${OpenCV_LIBS} ${GeographicLib_LIBRARIES} yaml-cpp)

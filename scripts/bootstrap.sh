@@ -8,7 +8,7 @@ PACKAGES=(
   protobuf-compiler protobuf-compiler-grpc libprotobuf-dev libgrpc++-dev libgrpc-dev
   libabsl-dev libeigen3-dev libopencv-dev libpcl-dev libgeographiclib-dev
   libyaml-cpp-dev libgtest-dev libgmock-dev libbenchmark-dev
-  openssl
+  openssl libssl-dev
   python3 python3-grpcio python3-protobuf python3-numpy python3-pytest
 )
 

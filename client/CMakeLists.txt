@@ -1,0 +1,19 @@
+# client/: the C++ client library, the site-bundle reader, the `roadcalib` CLI and (under
+# python/) the Python package whose stubs proto/ generates at build time.
+add_library(rc_client client.cc)
+target_link_libraries(rc_client PUBLIC rc_proto gRPC::grpc++ absl::status absl::statusor
+  absl::strings absl::str_format)
+target_include_directories(rc_client PUBLIC ${PROJECT_SOURCE_DIR})
+
+add_library(rc_bundle bundle.cc csv.cc)
+target_link_libraries(rc_bundle PUBLIC rc_proto absl::status absl::statusor absl::strings
+  PRIVATE rc_calib_io rc_pointcloud_io yaml-cpp)
+target_include_directories(rc_bundle PUBLIC ${PROJECT_SOURCE_DIR})
+
+add_library(rc_cli cli.cc)
+target_link_libraries(rc_cli PUBLIC rc_client rc_bundle PRIVATE rc_geodesy absl::str_format)
+
+add_executable(roadcalib main.cc)
+target_link_libraries(roadcalib PRIVATE rc_cli)
+
+roadcalib_add_test(bundle_test SOURCES bundle_test.cc LIBS rc_bundle)

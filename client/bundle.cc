@@ -1,0 +1,312 @@
+#include "client/bundle.h"
+
+#include <sys/stat.h>
+#include <yaml-cpp/yaml.h>
+
+#include <algorithm>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+
+#include "absl/strings/ascii.h"
+#include "absl/strings/str_cat.h"
+#include "client/csv.h"
+#include "core/calib_io.h"
+#include "core/pointcloud_io.h"
+
+namespace roadcalib::client {
+namespace {
+
+namespace fs = std::filesystem;
+
+bool IsFile(const std::string& p) {
+  std::error_code ec;
+  return fs::is_regular_file(p, ec);
+}
+
+absl::StatusOr<std::string> Slurp(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  std::stringstream ss;
+  ss << in.rdbuf();
+  return ss.str();
+}
+
+absl::StatusOr<YAML::Node> LoadYaml(const std::string& path) {
+  if (!IsFile(path)) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  try {
+    return YAML::LoadFile(path);
+  } catch (const YAML::Exception& e) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": ", e.what()));
+  }
+}
+
+template <typename T>
+absl::StatusOr<T> YamlGet(const YAML::Node& node, const std::string& key, const std::string& path) {
+  try {
+    if (!node[key]) return absl::InvalidArgumentError(absl::StrCat(path, ": missing key '", key, "'"));
+    return node[key].as<T>();
+  } catch (const YAML::Exception& e) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": key '", key, "': ", e.what()));
+  }
+}
+
+v1::CameraIntrinsics ToProto(const CameraIntrinsics& in) {
+  v1::CameraIntrinsics out;
+  out.set_image_width_px(static_cast<uint32_t>(in.image_width_px));
+  out.set_image_height_px(static_cast<uint32_t>(in.image_height_px));
+  out.set_fx_px(in.K(0, 0));
+  out.set_fy_px(in.K(1, 1));
+  out.set_cx_px(in.K(0, 2));
+  out.set_cy_px(in.K(1, 2));
+  out.set_skew(in.K(0, 1));
+  for (double d : in.distortion) out.add_distortion(d);
+  return out;
+}
+
+absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(const std::string& dir) {
+  const std::string board_path = dir + "/board.yaml";
+  absl::StatusOr<YAML::Node> board = LoadYaml(board_path);
+  if (!board.ok()) return board.status();
+  v1::CalibrateIntrinsicsRequest req;
+  try {
+    const YAML::Node corners = (*board)["inner_corners"];
+    if (!corners || !corners.IsSequence() || corners.size() != 2) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(board_path, ": inner_corners must be [cols, rows]"));
+    }
+    req.mutable_board()->set_inner_corners_cols(corners[0].as<uint32_t>());
+    req.mutable_board()->set_inner_corners_rows(corners[1].as<uint32_t>());
+  } catch (const YAML::Exception& e) {
+    return absl::InvalidArgumentError(absl::StrCat(board_path, ": inner_corners: ", e.what()));
+  }
+  absl::StatusOr<double> square = YamlGet<double>(*board, "square_size_m", board_path);
+  if (!square.ok()) return square.status();
+  req.mutable_board()->set_square_size_m(*square);
+
+  const std::string corners_path = dir + "/corners.yaml";
+  if (IsFile(corners_path)) {
+    absl::StatusOr<CornerFile> cf = ReadCornersYaml(corners_path);
+    if (!cf.ok()) return cf.status();
+    v1::CornerSet* set = req.mutable_corners();
+    set->set_image_width_px(static_cast<uint32_t>(cf->image_width_px));
+    set->set_image_height_px(static_cast<uint32_t>(cf->image_height_px));
+    for (const CornerView& v : cf->views) {
+      v1::CornerView* o = set->add_views();
+      o->set_name(v.name);
+      for (const Eigen::Vector2f& p : v.corners_px) {
+        o->add_corners_uv_px(p.x());
+        o->add_corners_uv_px(p.y());
+      }
+    }
+    return req;
+  }
+  std::vector<std::string> images;
+  std::error_code ec;
+  for (const auto& e : fs::directory_iterator(dir, ec)) {
+    const std::string ext = absl::AsciiStrToLower(e.path().extension().string());
+    if (e.is_regular_file() && (ext == ".png" || ext == ".jpg" || ext == ".jpeg")) {
+      images.push_back(e.path().string());
+    }
+  }
+  std::sort(images.begin(), images.end());
+  if (images.empty()) {
+    return absl::NotFoundError(
+        absl::StrCat(dir, ": neither corners.yaml nor *.png/*.jpg checkerboard images"));
+  }
+  for (const std::string& p : images) {
+    absl::StatusOr<std::string> data = Slurp(p);
+    if (!data.ok()) return data.status();
+    v1::EncodedImage* im = req.mutable_images()->add_images();
+    im->set_name(fs::path(p).filename().string());
+    im->set_data(std::move(*data));
+  }
+  return req;
+}
+
+absl::StatusOr<std::vector<v1::Correspondence>> ReadCones(const std::string& path) {
+  absl::StatusOr<CsvTable> t = CsvTable::Read(path);
+  if (!t.ok()) return t.status();
+  if (absl::Status s = t->Require({"id", "x", "y", "z", "u", "v"}); !s.ok()) return s;
+  std::vector<v1::Correspondence> out;
+  for (size_t r = 0; r < t->rows(); ++r) {
+    v1::Correspondence c;
+    absl::StatusOr<std::string> id = t->Str(r, "id");
+    if (!id.ok()) return id.status();
+    c.set_id(*id);
+    double vals[5];
+    const char* cols[] = {"x", "y", "z", "u", "v"};
+    for (int i = 0; i < 5; ++i) {
+      absl::StatusOr<double> v = t->Num(r, cols[i]);
+      if (!v.ok()) return v.status();
+      vals[i] = *v;
+    }
+    c.mutable_point_lidar()->set_x_m(vals[0]);
+    c.mutable_point_lidar()->set_y_m(vals[1]);
+    c.mutable_point_lidar()->set_z_m(vals[2]);
+    c.set_u_px(vals[3]);
+    c.set_v_px(vals[4]);
+    out.push_back(std::move(c));
+  }
+  return out;
+}
+
+absl::StatusOr<std::vector<v1::ControlPoint>> ReadControlPoints(const std::string& path) {
+  absl::StatusOr<CsvTable> t = CsvTable::Read(path);
+  if (!t.ok()) return t.status();
+  if (absl::Status s = t->Require({"id", "x", "y", "z", "lat", "lon", "alt"}); !s.ok()) return s;
+  std::vector<v1::ControlPoint> out;
+  for (size_t r = 0; r < t->rows(); ++r) {
+    v1::ControlPoint c;
+    absl::StatusOr<std::string> id = t->Str(r, "id");
+    if (!id.ok()) return id.status();
+    c.set_id(*id);
+    const char* cols[] = {"x", "y", "z", "lat", "lon", "alt"};
+    double vals[6];
+    for (int i = 0; i < 6; ++i) {
+      absl::StatusOr<double> v = t->Num(r, cols[i]);
+      if (!v.ok()) return v.status();
+      vals[i] = *v;
+    }
+    c.mutable_point_lidar()->set_x_m(vals[0]);
+    c.mutable_point_lidar()->set_y_m(vals[1]);
+    c.mutable_point_lidar()->set_z_m(vals[2]);
+    c.mutable_wgs84()->set_lat_deg(vals[3]);
+    c.mutable_wgs84()->set_lon_deg(vals[4]);
+    c.mutable_wgs84()->set_alt_m(vals[5]);
+    if (t->Has("sigma_h")) {
+      absl::StatusOr<double> v = t->Num(r, "sigma_h");
+      if (!v.ok()) return v.status();
+      c.set_sigma_h_m(*v);
+    }
+    if (t->Has("sigma_v")) {
+      absl::StatusOr<double> v = t->Num(r, "sigma_v");
+      if (!v.ok()) return v.status();
+      c.set_sigma_v_m(*v);
+    }
+    out.push_back(std::move(c));
+  }
+  return out;
+}
+
+}  // namespace
+
+absl::StatusOr<std::vector<QueryPixel>> ReadQueries(const std::string& path) {
+  absl::StatusOr<CsvTable> t = CsvTable::Read(path);
+  if (!t.ok()) return t.status();
+  if (absl::Status s = t->Require({"id", "u", "v"}); !s.ok()) return s;
+  std::vector<QueryPixel> out;
+  for (size_t r = 0; r < t->rows(); ++r) {
+    QueryPixel q;
+    absl::StatusOr<std::string> id = t->Str(r, "id");
+    absl::StatusOr<double> u = t->Num(r, "u");
+    absl::StatusOr<double> v = t->Num(r, "v");
+    if (!id.ok()) return id.status();
+    if (!u.ok()) return u.status();
+    if (!v.ok()) return v.status();
+    out.push_back({*id, *u, *v});
+  }
+  return out;
+}
+
+absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
+  Bundle b;
+  b.dir = dir;
+  const std::string site_path = dir + "/site.yaml";
+  absl::StatusOr<YAML::Node> site = LoadYaml(site_path);
+  if (!site.ok()) return site.status();
+  absl::StatusOr<int> format = YamlGet<int>(*site, "format", site_path);
+  if (!format.ok()) return format.status();
+  if (*format != 1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(site_path, ": format ", *format, " is not supported (this client reads 1)"));
+  }
+  absl::StatusOr<std::string> site_id = YamlGet<std::string>(*site, "site_id", site_path);
+  if (!site_id.ok()) return site_id.status();
+  b.site.set_site_id(*site_id);
+  try {
+    if ((*site)["name"]) b.site.set_name((*site)["name"].as<std::string>());
+    if (const YAML::Node o = (*site)["origin"]) {
+      b.site.mutable_origin()->set_lat_deg(o["lat"].as<double>());
+      b.site.mutable_origin()->set_lon_deg(o["lon"].as<double>());
+      b.site.mutable_origin()->set_alt_m(o["h"].as<double>());
+    }
+    const YAML::Node lidars = (*site)["lidars"];
+    if (!lidars || !lidars.IsSequence() || lidars.size() == 0) {
+      return absl::InvalidArgumentError(absl::StrCat(site_path, ": 'lidars' must list >= 1"));
+    }
+    for (const YAML::Node& l : lidars) b.site.add_lidars()->set_id(l["id"].as<std::string>());
+    const YAML::Node cameras = (*site)["cameras"];
+    if (!cameras || !cameras.IsSequence() || cameras.size() == 0) {
+      return absl::InvalidArgumentError(absl::StrCat(site_path, ": 'cameras' must list >= 1"));
+    }
+    for (const YAML::Node& c : cameras) {
+      v1::CameraConfig* cc = b.site.add_cameras();
+      cc->set_id(c["id"].as<std::string>());
+      cc->set_lidar_id(c["lidar"].as<std::string>());
+    }
+  } catch (const YAML::Exception& e) {
+    return absl::InvalidArgumentError(absl::StrCat(site_path, ": ", e.what()));
+  }
+
+  for (const v1::LidarConfig& l : b.site.lidars()) {
+    BundleLidar lidar;
+    lidar.id = l.id();
+    const std::string base = absl::StrCat(dir, "/lidars/", l.id());
+    if (IsFile(base + "/road.pcd")) {
+      lidar.cloud_path = base + "/road.pcd";
+    } else if (IsFile(base + "/road.xyzi")) {
+      lidar.cloud_path = base + "/road.xyzi";
+    } else {
+      return absl::NotFoundError(absl::StrCat(base, "/road.pcd: no such file (nor road.xyzi)"));
+    }
+    absl::StatusOr<std::vector<v1::ControlPoint>> cps =
+        ReadControlPoints(base + "/control_points.csv");
+    if (!cps.ok()) return cps.status();
+    lidar.control_points = std::move(*cps);
+    b.lidars.push_back(std::move(lidar));
+  }
+  for (const v1::CameraConfig& c : b.site.cameras()) {
+    BundleCamera cam;
+    cam.id = c.id();
+    cam.lidar_id = c.lidar_id();
+    const std::string base = absl::StrCat(dir, "/cameras/", c.id());
+    const std::string intr_path = base + "/intrinsics.yaml";
+    if (IsFile(intr_path)) {
+      absl::StatusOr<CameraIntrinsics> intr = ReadOpenCvIntrinsics(intr_path);
+      if (!intr.ok()) return intr.status();
+      cam.intrinsics = ToProto(*intr);
+    } else if (IsFile(base + "/checkerboard/board.yaml")) {
+      absl::StatusOr<v1::CalibrateIntrinsicsRequest> req = ReadCheckerboard(base + "/checkerboard");
+      if (!req.ok()) return req.status();
+      cam.checkerboard = std::move(*req);
+    } else {
+      return absl::NotFoundError(absl::StrCat(
+          intr_path, ": no such file (nor ", base, "/checkerboard/board.yaml)"));
+    }
+    absl::StatusOr<std::vector<v1::Correspondence>> cones =
+        ReadCones(absl::StrCat(dir, "/pairs/", c.id(), "__", c.lidar_id(), "/cones.csv"));
+    if (!cones.ok()) return cones.status();
+    cam.cones = std::move(*cones);
+    cam.queries_path = absl::StrCat(dir, "/queries/", c.id(), ".csv");
+    if (IsFile(cam.queries_path)) {
+      absl::StatusOr<std::vector<QueryPixel>> q = ReadQueries(cam.queries_path);
+      if (!q.ok()) return q.status();
+      cam.queries = std::move(*q);
+    } else {
+      cam.queries_path.clear();
+    }
+    b.cameras.push_back(std::move(cam));
+  }
+  return b;
+}
+
+absl::StatusOr<std::string> ReadLidarCloud(const BundleLidar& lidar, uint64_t* points) {
+  ReadCloudStats stats;
+  absl::StatusOr<PointCloud> cloud = ReadCloud(lidar.cloud_path, &stats);
+  if (!cloud.ok()) return cloud.status();
+  if (points != nullptr) *points = cloud->size();
+  return PackXyzi(*cloud);
+}
+
+}  // namespace roadcalib::client

@@ -1,0 +1,52 @@
+#pragma once
+// Reads a site bundle (../shared/docs/site-bundle.md, format 1) into the requests the service
+// takes. The service never reads paths: the client parses the bundle and sends its contents.
+// Every error names the file (and line or key) at fault. Point clouds are read on demand
+// (ReadLidarCloud), since they are large.
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "roadcalib/v1/calibration.pb.h"
+
+namespace roadcalib::client {
+
+struct QueryPixel {
+  std::string id;
+  double u_px = 0;
+  double v_px = 0;
+};
+
+struct BundleCamera {
+  std::string id;
+  std::string lidar_id;
+  // Exactly one of these is set.
+  std::optional<v1::CameraIntrinsics> intrinsics;          // intrinsics.yaml
+  std::optional<v1::CalibrateIntrinsicsRequest> checkerboard;  // checkerboard/ (no site id set)
+  std::vector<v1::Correspondence> cones;                   // pairs/<camera>__<lidar>/cones.csv
+  std::vector<QueryPixel> queries;                         // queries/<camera>.csv, optional
+  std::string queries_path;
+};
+
+struct BundleLidar {
+  std::string id;
+  std::string cloud_path;  // road.pcd or road.xyzi
+  std::vector<v1::ControlPoint> control_points;
+};
+
+struct Bundle {
+  std::string dir;
+  v1::SiteConfig site;
+  std::vector<BundleCamera> cameras;
+  std::vector<BundleLidar> lidars;
+};
+
+absl::StatusOr<Bundle> ReadBundle(const std::string& dir);
+
+// The LiDAR's scan as packed float32 x, y, z, intensity (the FitRoad wire format).
+absl::StatusOr<std::string> ReadLidarCloud(const BundleLidar& lidar, uint64_t* points = nullptr);
+
+absl::StatusOr<std::vector<QueryPixel>> ReadQueries(const std::string& path);
+
+}  // namespace roadcalib::client

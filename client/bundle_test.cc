@@ -1,0 +1,123 @@
+// The site-bundle reader against ../shared/docs/site-bundle.md: column order, comments, extra
+// columns, optional files, and errors that name the file at fault.
+#include "client/bundle.h"
+
+#include <filesystem>
+#include <fstream>
+
+#include "client/csv.h"
+#include "gtest/gtest.h"
+
+namespace roadcalib::client {
+namespace {
+
+namespace fs = std::filesystem;
+
+void Write(const fs::path& p, const std::string& text) {
+  fs::create_directories(p.parent_path());
+  std::ofstream(p) << text;
+}
+
+class BundleTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    char tmpl[] = "/tmp/rc_bundle_test_XXXXXX";
+    dir_ = mkdtemp(tmpl);
+    Write(dir_ / "site.yaml",
+          "format: 1\n"
+          "site_id: jiading-0042            # a comment\n"
+          "name: Boyuan Rd / Moyu Rd\n"
+          "origin: {lat: 31.2840, lon: 121.2110, h: 4.5}\n"
+          "cameras:\n"
+          "  - {id: cam-north, lidar: lidar-1}\n"
+          "lidars:\n"
+          "  - {id: lidar-1}\n");
+    Write(dir_ / "cameras/cam-north/intrinsics.yaml",
+          "%YAML:1.0\n---\nimage_width: 1920\nimage_height: 1080\n"
+          "camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n"
+          "   data: [ 1000., 0., 960., 0., 1000., 540., 0., 0., 1. ]\n"
+          "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n"
+          "   data: [ -0.3, 0.1, 0.0001, -0.0002, -0.02 ]\n");
+    Write(dir_ / "lidars/lidar-1/road.pcd",
+          "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\n"
+          "COUNT 1 1 1 1\nWIDTH 3\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3\nDATA ascii\n"
+          "1 2 -5 10\n3 4 -5 11\n5 6 -5 12\n");
+    Write(dir_ / "lidars/lidar-1/control_points.csv",
+          "# RTK survey\nid,lat,lon,alt,x,y,z,sigma_h,note\n"
+          "cp1,31.2841,121.2111,4.4,10.0,2.0,-5.0,0.01,kerb\n"
+          "cp2,31.2842,121.2112,4.4,20.0,3.0,-5.0,0.01,\n");
+    Write(dir_ / "pairs/cam-north__lidar-1/cones.csv",
+          "u,v,id,x,y,z\n100.5,200.25,c1,1,2,3\n# skipped\n300,400,c2,4,5,6\n");
+  }
+  void TearDown() override { fs::remove_all(dir_); }
+  fs::path dir_;
+};
+
+TEST_F(BundleTest, ReadsTheSpecExample) {
+  auto b = ReadBundle(dir_.string());
+  ASSERT_TRUE(b.ok()) << b.status();
+  EXPECT_EQ(b->site.site_id(), "jiading-0042");
+  EXPECT_EQ(b->site.name(), "Boyuan Rd / Moyu Rd");
+  ASSERT_TRUE(b->site.has_origin());
+  EXPECT_DOUBLE_EQ(b->site.origin().alt_m(), 4.5);
+  ASSERT_EQ(b->cameras.size(), 1u);
+  const BundleCamera& cam = b->cameras[0];
+  EXPECT_EQ(cam.lidar_id, "lidar-1");
+  ASSERT_TRUE(cam.intrinsics.has_value());
+  EXPECT_EQ(cam.intrinsics->image_height_px(), 1080u);
+  EXPECT_EQ(cam.intrinsics->distortion_size(), 5);
+  EXPECT_DOUBLE_EQ(cam.intrinsics->distortion(4), -0.02);
+  ASSERT_EQ(cam.cones.size(), 2u);  // comment line skipped, columns in another order
+  EXPECT_EQ(cam.cones[0].id(), "c1");
+  EXPECT_DOUBLE_EQ(cam.cones[0].u_px(), 100.5);
+  EXPECT_DOUBLE_EQ(cam.cones[1].point_lidar().z_m(), 6);
+  EXPECT_TRUE(cam.queries.empty());  // optional
+  ASSERT_EQ(b->lidars.size(), 1u);
+  ASSERT_EQ(b->lidars[0].control_points.size(), 2u);
+  EXPECT_DOUBLE_EQ(b->lidars[0].control_points[1].wgs84().lon_deg(), 121.2112);
+  EXPECT_DOUBLE_EQ(b->lidars[0].control_points[0].sigma_h_m(), 0.01);
+  EXPECT_DOUBLE_EQ(b->lidars[0].control_points[0].sigma_v_m(), 0);  // column absent
+  uint64_t n = 0;
+  auto packed = ReadLidarCloud(b->lidars[0], &n);
+  ASSERT_TRUE(packed.ok()) << packed.status();
+  EXPECT_EQ(n, 3u);
+  EXPECT_EQ(packed->size(), 48u);
+}
+
+TEST_F(BundleTest, ErrorsNameTheFile) {
+  fs::remove(dir_ / "pairs/cam-north__lidar-1/cones.csv");
+  auto b = ReadBundle(dir_.string());
+  ASSERT_FALSE(b.ok());
+  EXPECT_NE(b.status().message().find("pairs/cam-north__lidar-1/cones.csv"), std::string::npos)
+      << b.status();
+
+  Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", "id,x,y,z,u\nc1,1,2,3,4\n");
+  b = ReadBundle(dir_.string());
+  ASSERT_FALSE(b.ok());
+  EXPECT_NE(b.status().message().find("missing column(s) v"), std::string::npos) << b.status();
+
+  Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", "id,x,y,z,u,v\nc1,1,2,abc,4,5\n");
+  b = ReadBundle(dir_.string());
+  ASSERT_FALSE(b.ok());
+  EXPECT_NE(b.status().message().find("cones.csv:2"), std::string::npos) << b.status();
+
+  Write(dir_ / "site.yaml", "format: 2\nsite_id: x\n");
+  b = ReadBundle(dir_.string());
+  ASSERT_FALSE(b.ok());
+  EXPECT_NE(b.status().message().find("site.yaml"), std::string::npos) << b.status();
+}
+
+TEST(CsvTest, ParsesAsTheSpecSays) {
+  auto t = CsvTable::Parse("# c\n ID , U,v,extra\n a, 1.5 ,2e2,zz\n\n#x\nb,-3,4,\n", "q.csv");
+  ASSERT_TRUE(t.ok()) << t.status();
+  EXPECT_EQ(t->rows(), 2u);
+  EXPECT_EQ(*t->Str(0, "id"), "a");
+  EXPECT_DOUBLE_EQ(*t->Num(0, "u"), 1.5);
+  EXPECT_DOUBLE_EQ(*t->Num(0, "v"), 200);
+  EXPECT_DOUBLE_EQ(*t->Num(1, "u"), -3);
+  EXPECT_FALSE(CsvTable::Parse("a,b\n1,2,3\n", "x.csv").ok());
+  EXPECT_FALSE(CsvTable::Parse("", "x.csv").ok());
+}
+
+}  // namespace
+}  // namespace roadcalib::client

@@ -1,0 +1,546 @@
+#include "client/cli.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdlib>
+#include <fstream>
+#include <iostream>
+#include <map>
+#include <set>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
+#include "client/csv.h"
+#include "core/geodesy.h"
+
+namespace roadcalib::client {
+namespace {
+
+struct Command {
+  const char* name;
+  const char* usage;
+  std::set<std::string> flags;  // accepted --flags (all take a value)
+};
+
+const Command kCommands[] = {
+    {"calibrate",
+     "roadcalib calibrate --server ADDR --bundle DIR [--mapper METHOD] [--mode best|paper]\n"
+     "  Runs the whole chain for the site in bundle DIR (site-bundle format 1): site\n"
+     "  configuration, intrinsics, georeference, road fit, extrinsics, mapper; prints each step's\n"
+     "  figures. METHOD: raycast (default), random_forest, decision_tree.\n"
+     "  --deadline_s S   deadline of each calibration call (default 900)\n",
+     {"server", "bundle", "mapper", "mode", "deadline_s"}},
+    {"locate",
+     "roadcalib locate --server ADDR --site ID --camera ID --pixels FILE.csv [--out FILE.csv]\n"
+     "  Locates the pixels of FILE.csv (columns id,u,v) and writes\n"
+     "  id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated to --out (or\n"
+     "  stdout). Rows whose status is not ok leave the position columns empty.\n",
+     {"server", "site", "camera", "pixels", "out", "deadline_s"}},
+    {"sites",
+     "roadcalib sites --server ADDR [--page_size N]\n"
+     "  Lists the registry's sites (all pages).\n",
+     {"server", "page_size"}},
+    {"show",
+     "roadcalib show --server ADDR --site ID\n"
+     "  Describes a site: its sensors and the current version of each artifact, with stale flags.\n",
+     {"server", "site"}},
+    {"compare",
+     "roadcalib compare --answers FILE.csv --truth FILE.csv\n"
+     "  Horizontal error of located answers (roadcalib locate output) against ground truth\n"
+     "  (columns id,lat,lon,range_m), overall and by range band, in metres.\n",
+     {"answers", "truth"}},
+};
+
+constexpr char kTopUsage[] =
+    "roadcalib: client of the roadcalib calibration service\n"
+    "usage: roadcalib COMMAND [--flag value ...]; roadcalib COMMAND --help\n"
+    "commands: calibrate, locate, sites, show, compare\n"
+    "--server defaults to $ROADCALIB_SERVER, else 127.0.0.1:50051.\n";
+
+using Flags = std::map<std::string, std::string>;
+
+absl::StatusOr<Flags> ParseFlags(const Command& cmd, int argc, char** argv) {
+  Flags flags;
+  for (int i = 2; i < argc; ++i) {
+    std::string arg = argv[i];
+    if (arg.rfind("--", 0) != 0) {
+      return absl::InvalidArgumentError(absl::StrCat("unexpected argument '", arg, "'"));
+    }
+    arg = arg.substr(2);
+    std::string value;
+    if (size_t eq = arg.find('='); eq != std::string::npos) {
+      value = arg.substr(eq + 1);
+      arg = arg.substr(0, eq);
+    } else {
+      if (i + 1 >= argc) return absl::InvalidArgumentError(absl::StrCat("--", arg, " needs a value"));
+      value = argv[++i];
+    }
+    if (!cmd.flags.count(arg)) {
+      return absl::InvalidArgumentError(absl::StrCat("unknown flag --", arg, " for ", cmd.name));
+    }
+    flags[arg] = value;
+  }
+  return flags;
+}
+
+absl::StatusOr<std::string> Need(const Flags& f, const std::string& name) {
+  auto it = f.find(name);
+  if (it == f.end() || it->second.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat("--", name, " is required"));
+  }
+  return it->second;
+}
+
+std::string ServerOf(const Flags& f) {
+  if (auto it = f.find("server"); it != f.end()) return it->second;
+  if (const char* env = std::getenv("ROADCALIB_SERVER")) return env;
+  return "127.0.0.1:50051";
+}
+
+absl::StatusOr<std::unique_ptr<Client>> ConnectFrom(const Flags& f) {
+  ClientOptions o;
+  o.target = ServerOf(f);
+  if (auto it = f.find("deadline_s"); it != f.end()) {
+    o.calibrate_deadline_s = std::atof(it->second.c_str());
+    o.locate_deadline_s = std::max(o.locate_deadline_s, o.calibrate_deadline_s);
+  }
+  absl::StatusOr<std::unique_ptr<Client>> c = Client::Connect(o);
+  if (!c.ok()) return c.status();
+  if (absl::Status s = (*c)->WaitForReady(10); !s.ok()) return s;
+  return c;
+}
+
+std::string VersionOf(const v1::ArtifactMetadata& m) {
+  return absl::StrCat(m.ref().sensor_id().empty() ? "" : m.ref().sensor_id() + " ", "v",
+                      m.ref().version());
+}
+
+std::string Prefixed(const absl::Status& s, absl::string_view step) {
+  return absl::StrCat(step, ": ", absl::StatusCodeToString(s.code()), ": ", s.message());
+}
+
+}  // namespace
+
+std::string LocationStatusName(v1::LocationStatus s) {
+  switch (s) {
+    case v1::LOCATION_STATUS_OK: return "ok";
+    case v1::LOCATION_STATUS_INVALID_PIXEL: return "invalid_pixel";
+    case v1::LOCATION_STATUS_OUTSIDE_IMAGE: return "outside_image";
+    case v1::LOCATION_STATUS_UNDISTORT_FAILED: return "undistort_failed";
+    case v1::LOCATION_STATUS_ABOVE_HORIZON: return "above_horizon";
+    case v1::LOCATION_STATUS_OFF_ROAD: return "off_road";
+    default: return "unknown";
+  }
+}
+
+absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOptions& opt,
+                             std::ostream& out) {
+  const std::string& site = b.site.site_id();
+  v1::PutSiteRequest put;
+  *put.mutable_site() = b.site;
+  absl::StatusOr<v1::PutSiteResponse> ps = client.PutSite(put);
+  if (!ps.ok()) return absl::Status(ps.status().code(), Prefixed(ps.status(), "PutSite"));
+  out << absl::StrFormat("site %s: %d camera(s), %d lidar(s), configuration %s\n", site,
+                         b.site.cameras_size(), b.site.lidars_size(),
+                         VersionOf(ps->metadata()));
+
+  for (const BundleCamera& cam : b.cameras) {
+    if (cam.intrinsics) {
+      v1::PutIntrinsicsRequest req;
+      req.set_site_id(site);
+      req.set_camera_id(cam.id);
+      *req.mutable_intrinsics() = *cam.intrinsics;
+      absl::StatusOr<v1::PutIntrinsicsResponse> r = client.PutIntrinsics(req);
+      if (!r.ok()) return absl::Status(r.status().code(), Prefixed(r.status(), "PutIntrinsics"));
+      out << absl::StrFormat("[intrinsics] %s: from intrinsics.yaml, %ux%u px, fx %.2f fy %.2f (%s)\n",
+                             cam.id, cam.intrinsics->image_width_px(),
+                             cam.intrinsics->image_height_px(), cam.intrinsics->fx_px(),
+                             cam.intrinsics->fy_px(), VersionOf(r->metadata()));
+    } else {
+      v1::CalibrateIntrinsicsRequest req = *cam.checkerboard;
+      req.set_site_id(site);
+      req.set_camera_id(cam.id);
+      absl::StatusOr<v1::CalibrateIntrinsicsResponse> r = client.CalibrateIntrinsics(req);
+      if (!r.ok()) {
+        return absl::Status(r.status().code(), Prefixed(r.status(), "CalibrateIntrinsics"));
+      }
+      out << absl::StrFormat(
+          "[intrinsics] %s: Zhang, %d view(s) used, %d skipped, RMS reprojection %.4f px, fx %.2f "
+          "fy %.2f cx %.2f cy %.2f (%s)\n",
+          cam.id, r->used_views_size(), r->skipped_views_size(), r->rms_reprojection_error_px(),
+          r->intrinsics().fx_px(), r->intrinsics().fy_px(), r->intrinsics().cx_px(),
+          r->intrinsics().cy_px(), VersionOf(r->metadata()));
+      for (int i = 0; i < r->skipped_views_size(); ++i) {
+        out << "             skipped " << r->skipped_views(i) << ": " << r->skipped_reasons(i)
+            << "\n";
+      }
+    }
+  }
+
+  for (const BundleLidar& lidar : b.lidars) {
+    v1::GeoreferenceRequest greq;
+    greq.set_site_id(site);
+    greq.set_lidar_id(lidar.id);
+    greq.set_mode(opt.mode);
+    for (const v1::ControlPoint& cp : lidar.control_points) *greq.add_control_points() = cp;
+    absl::StatusOr<v1::GeoreferenceResponse> g = client.Georeference(greq);
+    if (!g.ok()) return absl::Status(g.status().code(), Prefixed(g.status(), "Georeference"));
+    out << absl::StrFormat(
+        "[georeference] %s: %d control points, %s/%s, RMS horizontal %.4f m, vertical %.4f m, "
+        "max horizontal %.4f m (%s)\n",
+        lidar.id, lidar.control_points.size(), v1::GeoreferenceMethod_Name(g->method()),
+        v1::EnuModel_Name(g->enu_model()), g->rms_horizontal_m(), g->rms_vertical_m(),
+        g->max_horizontal_m(), VersionOf(g->metadata()));
+
+    uint64_t points = 0;
+    absl::StatusOr<std::string> packed = ReadLidarCloud(lidar, &points);
+    if (!packed.ok()) return packed.status();
+    v1::FitRoadRequest freq;
+    freq.set_site_id(site);
+    freq.set_lidar_id(lidar.id);
+    freq.set_mode(opt.mode);
+    freq.set_points_xyzi(std::move(*packed));
+    absl::StatusOr<v1::FitRoadResponse> f = client.FitRoad(freq);
+    if (!f.ok()) return absl::Status(f.status().code(), Prefixed(f.status(), "FitRoad"));
+    out << absl::StrFormat(
+        "[road] %s: %u points in, %u road points, %d regions, RMS residual %.4f m, observed "
+        "%.0f m2, filled %.0f m2, coverage %.3f (%s)\n",
+        lidar.id, f->input_points(), f->road_points(), f->regions_size(), f->rms_residual_m(),
+        f->observed_area_m2(), f->filled_area_m2(), f->coverage(), VersionOf(f->metadata()));
+  }
+
+  for (const BundleCamera& cam : b.cameras) {
+    v1::SolveExtrinsicsRequest ereq;
+    ereq.set_site_id(site);
+    ereq.set_camera_id(cam.id);
+    ereq.set_lidar_id(cam.lidar_id);
+    ereq.set_mode(opt.mode);
+    for (const v1::Correspondence& c : cam.cones) *ereq.add_correspondences() = c;
+    absl::StatusOr<v1::SolveExtrinsicsResponse> e = client.SolveExtrinsics(ereq);
+    if (!e.ok()) return absl::Status(e.status().code(), Prefixed(e.status(), "SolveExtrinsics"));
+    std::vector<std::string> outliers;
+    for (const v1::PointResidual& r : e->residuals()) {
+      if (!r.inlier()) outliers.push_back(absl::StrFormat("%s (%.1f px)", r.id(), r.residual_px()));
+    }
+    out << absl::StrFormat(
+        "[extrinsics] %s <- %s: %s, %u/%d inliers, reprojection mean %.3f px, median %.3f px, "
+        "max %.3f px, rotation sigma %.4f deg, translation sigma %.4f m (%s)\n",
+        cam.id, cam.lidar_id, e->solver(), e->num_inliers(), e->residuals_size(),
+        e->mean_reprojection_error_px(), e->median_reprojection_error_px(),
+        e->max_reprojection_error_px(), e->rotation_sigma_deg(), e->translation_sigma_m(),
+        VersionOf(e->metadata()));
+    if (!outliers.empty()) {
+      out << "             outliers: " << absl::StrJoin(outliers, ", ") << "\n";
+    }
+    if (e->near_degenerate()) out << "             warning: " << e->degeneracy_note() << "\n";
+
+    v1::TrainMapperRequest mreq;
+    mreq.set_site_id(site);
+    mreq.set_camera_id(cam.id);
+    mreq.set_method(opt.mapper);
+    mreq.set_mode(opt.mode);
+    absl::StatusOr<v1::TrainMapperResponse> m = client.TrainMapper(mreq);
+    if (!m.ok()) return absl::Status(m.status().code(), Prefixed(m.status(), "TrainMapper"));
+    out << absl::StrFormat("[mapper] %s: %s", cam.id, v1::MapperMethod_Name(m->method()));
+    if (m->method() != v1::MAPPER_METHOD_RAYCAST) {
+      out << absl::StrFormat(
+          ", %u pairs (%u train, %u hold-out), hold-out error mean %.3f m, p95 %.3f m, max "
+          "%.3f m; rejected %u behind camera, %u past the distortion radius",
+          m->pairs(), m->train_pairs(), m->holdout_pairs(), m->holdout_mean_error_m(),
+          m->holdout_p95_error_m(), m->holdout_max_error_m(), m->rejected_behind_camera(),
+          m->rejected_past_distortion_radius());
+    }
+    out << " (" << VersionOf(m->metadata()) << ")\n";
+
+    if (!cam.queries.empty()) {
+      absl::StatusOr<std::vector<LocatedRow>> rows =
+          LocatePixels(client, site, cam.id, cam.queries);
+      if (!rows.ok()) return absl::Status(rows.status().code(), Prefixed(rows.status(), "PixelToWGS84"));
+      std::map<std::string, int> counts;
+      for (const LocatedRow& r : *rows) ++counts[LocationStatusName(r.location.status())];
+      std::vector<std::string> parts;
+      for (const auto& [k, v] : counts) parts.push_back(absl::StrCat(k, " ", v));
+      out << absl::StrFormat("[locate] %s: %d query pixels: %s\n", cam.id, rows->size(),
+                             absl::StrJoin(parts, ", "));
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::string& site_id,
+                                                     const std::string& camera_id,
+                                                     const std::vector<QueryPixel>& pixels,
+                                                     size_t batch_size) {
+  std::vector<LocatedRow> rows;
+  rows.reserve(pixels.size());
+  for (size_t start = 0; start < pixels.size(); start += batch_size) {
+    const size_t end = std::min(pixels.size(), start + batch_size);
+    v1::PixelToWGS84Request req;
+    req.set_site_id(site_id);
+    req.set_camera_id(camera_id);
+    for (size_t i = start; i < end; ++i) {
+      v1::Pixel* p = req.add_pixels();
+      p->set_u_px(pixels[i].u_px);
+      p->set_v_px(pixels[i].v_px);
+    }
+    absl::StatusOr<v1::PixelToWGS84Response> resp = client.PixelToWGS84(req);
+    if (!resp.ok()) return resp.status();
+    if (static_cast<size_t>(resp->locations_size()) != end - start) {
+      return absl::InternalError("PixelToWGS84 answered a different number of pixels");
+    }
+    for (size_t i = start; i < end; ++i) {
+      rows.push_back({pixels[i], resp->locations(static_cast<int>(i - start))});
+    }
+  }
+  return rows;
+}
+
+std::string FormatLocateCsv(const std::vector<LocatedRow>& rows) {
+  std::string out = "id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated\n";
+  for (const LocatedRow& r : rows) {
+    const v1::Location& l = r.location;
+    absl::StrAppendFormat(&out, "%s,%.3f,%.3f,", r.query.id, r.query.u_px, r.query.v_px);
+    if (l.status() == v1::LOCATION_STATUS_OK) {
+      absl::StrAppendFormat(&out, "%.10f,%.10f,%.4f,%.4f,%.4f,%.4f,ok,%.3f,%d\n",
+                            l.wgs84().lat_deg(), l.wgs84().lon_deg(), l.wgs84().alt_m(),
+                            l.point_lidar().x_m(), l.point_lidar().y_m(), l.point_lidar().z_m(),
+                            l.range_m(), l.extrapolated() ? 1 : 0);
+    } else {
+      absl::StrAppend(&out, ",,,,,,", LocationStatusName(l.status()), ",,\n");
+    }
+  }
+  return out;
+}
+
+absl::StatusOr<ErrorTable> CompareToTruth(const std::string& answers_path,
+                                          const std::string& truth_path) {
+  absl::StatusOr<CsvTable> ans = CsvTable::Read(answers_path);
+  if (!ans.ok()) return ans.status();
+  absl::StatusOr<CsvTable> truth = CsvTable::Read(truth_path);
+  if (!truth.ok()) return truth.status();
+  if (absl::Status s = ans->Require({"id", "status", "lat", "lon"}); !s.ok()) return s;
+  if (absl::Status s = truth->Require({"id", "lat", "lon", "range_m"}); !s.ok()) return s;
+  std::map<std::string, size_t> answer_row;
+  for (size_t r = 0; r < ans->rows(); ++r) answer_row[*ans->Str(r, "id")] = r;
+
+  const double edges[] = {0, 20, 40, 60, 80, 1e9};
+  std::vector<std::vector<double>> errors(6);
+  std::vector<int> totals(6, 0);
+  for (size_t r = 0; r < truth->rows(); ++r) {
+    const std::string id = *truth->Str(r, "id");
+    absl::StatusOr<double> range = truth->Num(r, "range_m");
+    absl::StatusOr<double> tlat = truth->Num(r, "lat");
+    absl::StatusOr<double> tlon = truth->Num(r, "lon");
+    if (!range.ok()) return range.status();
+    if (!tlat.ok()) return tlat.status();
+    if (!tlon.ok()) return tlon.status();
+    int band = 1;
+    while (band < 5 && *range >= edges[band]) ++band;
+    ++totals[0];
+    ++totals[band];
+    auto it = answer_row.find(id);
+    if (it == answer_row.end() || *ans->Str(it->second, "status") != "ok") continue;
+    absl::StatusOr<double> lat = ans->Num(it->second, "lat");
+    absl::StatusOr<double> lon = ans->Num(it->second, "lon");
+    if (!lat.ok()) return lat.status();
+    if (!lon.ok()) return lon.status();
+    absl::StatusOr<EnuConverter> enu =
+        EnuConverter::Create({*tlat, *tlon, 0}, EnuModel::kEllipsoid);
+    if (!enu.ok()) return enu.status();
+    const Eigen::Vector3d d = enu->ToEnu({*lat, *lon, 0});
+    const double h = std::hypot(d.x(), d.y());
+    errors[0].push_back(h);
+    errors[band].push_back(h);
+  }
+  const char* labels[] = {"all", "0-20 m", "20-40 m", "40-60 m", "60-80 m", "80+ m"};
+  ErrorTable table;
+  for (int b = 0; b < 6; ++b) {
+    ErrorBand band;
+    band.label = labels[b];
+    band.total = totals[b];
+    std::vector<double>& e = errors[b];
+    band.located = static_cast<int>(e.size());
+    if (!e.empty()) {
+      std::sort(e.begin(), e.end());
+      double sum = 0, sq = 0;
+      for (double v : e) sum += v;
+      band.mean_m = sum / e.size();
+      for (double v : e) sq += (v - band.mean_m) * (v - band.mean_m);
+      band.std_m = std::sqrt(sq / e.size());
+      band.median_m = e[e.size() / 2];
+      band.p95_m = e[std::min(e.size() - 1, static_cast<size_t>(std::ceil(0.95 * e.size())) - 1)];
+      band.max_m = e.back();
+      band.min_m = e.front();
+    }
+    table.bands.push_back(band);
+  }
+  return table;
+}
+
+std::string FormatErrorTable(const ErrorTable& t) {
+  std::string out = absl::StrFormat("%-9s %9s %8s %8s %8s %8s %8s %8s\n", "range", "located",
+                                    "mean_m", "median_m", "p95_m", "max_m", "min_m", "std_m");
+  for (const ErrorBand& b : t.bands) {
+    if (b.total == 0) continue;
+    absl::StrAppendFormat(&out, "%-9s %4d/%-4d %8.3f %8.3f %8.3f %8.3f %8.3f %8.3f\n", b.label,
+                          b.located, b.total, b.mean_m, b.median_m, b.p95_m, b.max_m, b.min_m,
+                          b.std_m);
+  }
+  return out;
+}
+
+int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
+  if (argc < 2 || std::string(argv[1]) == "--help" || std::string(argv[1]) == "-h" ||
+      std::string(argv[1]) == "help") {
+    (argc < 2 ? err : out) << kTopUsage;
+    return argc < 2 ? 2 : 0;
+  }
+  const std::string name = argv[1];
+  const Command* cmd = nullptr;
+  for (const Command& c : kCommands) {
+    if (name == c.name) cmd = &c;
+  }
+  if (cmd == nullptr) {
+    err << "roadcalib: unknown command '" << name << "'\n" << kTopUsage;
+    return 2;
+  }
+  for (int i = 2; i < argc; ++i) {
+    if (std::string(argv[i]) == "--help" || std::string(argv[i]) == "-h") {
+      out << cmd->usage;
+      return 0;
+    }
+  }
+  absl::StatusOr<Flags> flags = ParseFlags(*cmd, argc, argv);
+  if (!flags.ok()) {
+    err << "roadcalib " << name << ": " << flags.status().message() << "\n" << cmd->usage;
+    return 2;
+  }
+  auto fail = [&](const absl::Status& s, int code = 1) {
+    err << "roadcalib " << name << ": " << s.message() << "\n";
+    return code;
+  };
+
+  if (name == "compare") {
+    absl::StatusOr<std::string> a = Need(*flags, "answers");
+    absl::StatusOr<std::string> t = Need(*flags, "truth");
+    if (!a.ok()) return fail(a.status(), 2);
+    if (!t.ok()) return fail(t.status(), 2);
+    absl::StatusOr<ErrorTable> table = CompareToTruth(*a, *t);
+    if (!table.ok()) return fail(table.status());
+    out << "horizontal error against ground truth (metres; range from the LiDAR)\n"
+        << FormatErrorTable(*table);
+    return 0;
+  }
+
+  if (name == "calibrate") {
+    absl::StatusOr<std::string> dir = Need(*flags, "bundle");
+    if (!dir.ok()) return fail(dir.status(), 2);
+    CalibrateOptions opt;
+    if (auto it = flags->find("mapper"); it != flags->end()) {
+      const std::string& m = it->second;
+      if (m == "raycast") opt.mapper = v1::MAPPER_METHOD_RAYCAST;
+      else if (m == "random_forest" || m == "rf") opt.mapper = v1::MAPPER_METHOD_RANDOM_FOREST;
+      else if (m == "decision_tree" || m == "dt") opt.mapper = v1::MAPPER_METHOD_DECISION_TREE;
+      else return fail(absl::InvalidArgumentError("--mapper: raycast, random_forest or decision_tree"), 2);
+    }
+    if (auto it = flags->find("mode"); it != flags->end()) {
+      if (it->second == "paper") opt.mode = v1::MODE_PAPER;
+      else if (it->second == "best") opt.mode = v1::MODE_BEST;
+      else return fail(absl::InvalidArgumentError("--mode: best or paper"), 2);
+    }
+    absl::StatusOr<Bundle> bundle = ReadBundle(*dir);
+    if (!bundle.ok()) return fail(bundle.status(), 2);
+    absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
+    if (!client.ok()) return fail(client.status());
+    if (absl::Status s = CalibrateBundle(**client, *bundle, opt, out); !s.ok()) return fail(s);
+    return 0;
+  }
+
+  if (name == "locate") {
+    absl::StatusOr<std::string> site = Need(*flags, "site");
+    absl::StatusOr<std::string> camera = Need(*flags, "camera");
+    absl::StatusOr<std::string> pixels = Need(*flags, "pixels");
+    for (const auto* s : {&site, &camera, &pixels}) {
+      if (!s->ok()) return fail(s->status(), 2);
+    }
+    absl::StatusOr<std::vector<QueryPixel>> queries = ReadQueries(*pixels);
+    if (!queries.ok()) return fail(queries.status(), 2);
+    absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
+    if (!client.ok()) return fail(client.status());
+    absl::StatusOr<std::vector<LocatedRow>> rows = LocatePixels(**client, *site, *camera, *queries);
+    if (!rows.ok()) return fail(rows.status());
+    const std::string csv = FormatLocateCsv(*rows);
+    if (auto it = flags->find("out"); it != flags->end()) {
+      std::ofstream f(it->second, std::ios::binary);
+      f << csv;
+      if (!f) return fail(absl::InternalError(absl::StrCat(it->second, ": cannot write")));
+      int ok = 0;
+      for (const LocatedRow& r : *rows) ok += r.location.status() == v1::LOCATION_STATUS_OK;
+      err << absl::StrFormat("located %d of %d pixels -> %s\n", ok, rows->size(), it->second);
+    } else {
+      out << csv;
+    }
+    return 0;
+  }
+
+  absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
+  if (!client.ok()) return fail(client.status());
+
+  if (name == "sites") {
+    v1::ListSitesRequest req;
+    if (auto it = flags->find("page_size"); it != flags->end()) {
+      req.set_page_size(static_cast<uint32_t>(std::atoi(it->second.c_str())));
+    }
+    out << absl::StrFormat("%-32s %7s %6s  %s\n", "site", "cameras", "lidars", "name");
+    do {
+      absl::StatusOr<v1::ListSitesResponse> r = (*client)->ListSites(req);
+      if (!r.ok()) return fail(r.status());
+      for (const v1::SiteSummary& s : r->sites()) {
+        out << absl::StrFormat("%-32s %7u %6u  %s\n", s.site_id(), s.cameras(), s.lidars(),
+                               s.name());
+      }
+      req.set_page_token(r->next_page_token());
+    } while (!req.page_token().empty());
+    return 0;
+  }
+
+  if (name == "show") {
+    absl::StatusOr<std::string> site = Need(*flags, "site");
+    if (!site.ok()) return fail(site.status(), 2);
+    v1::GetSiteRequest req;
+    req.set_site_id(*site);
+    absl::StatusOr<v1::GetSiteResponse> r = (*client)->GetSite(req);
+    if (!r.ok()) return fail(r.status());
+    const v1::SiteConfig& s = r->site();
+    out << "site " << s.site_id() << (s.name().empty() ? "" : " (" + s.name() + ")") << "\n";
+    if (s.has_origin()) {
+      out << absl::StrFormat("  origin: lat %.9f lon %.9f h %.3f m\n", s.origin().lat_deg(),
+                             s.origin().lon_deg(), s.origin().alt_m());
+    }
+    for (const v1::CameraConfig& c : s.cameras()) {
+      out << "  camera " << c.id() << " -> lidar " << c.lidar_id() << "\n";
+    }
+    for (const v1::LidarConfig& l : s.lidars()) out << "  lidar " << l.id() << "\n";
+    out << absl::StrFormat("  %-13s %-12s %8s %9s  %s\n", "artifact", "sensor", "current",
+                           "versions", "metrics");
+    for (const v1::CurrentArtifact& a : r->artifacts()) {
+      const v1::ArtifactMetadata& m = a.metadata();
+      std::vector<std::string> metrics;
+      for (const auto& [k, v] : std::map<std::string, double>(m.metrics().begin(), m.metrics().end())) {
+        metrics.push_back(absl::StrFormat("%s=%.4g", k, v));
+      }
+      std::string kind = v1::ArtifactKind_Name(m.ref().kind()).substr(14);
+      std::transform(kind.begin(), kind.end(), kind.begin(), ::tolower);
+      out << absl::StrFormat("  %-13s %-12s %8s %9u  %s\n", kind,
+                             m.ref().sensor_id().empty() ? "-" : m.ref().sensor_id(),
+                             absl::StrCat("v", m.ref().version()), a.version_count(),
+                             absl::StrJoin(metrics, " "));
+      if (a.stale()) out << "                STALE: " << a.stale_reason() << "\n";
+    }
+    return 0;
+  }
+  return fail(absl::InternalError("unhandled command"), 2);
+}
+
+}  // namespace roadcalib::client

@@ -1,0 +1,54 @@
+#pragma once
+// The `roadcalib` command line: calibrate a site from its bundle, locate pixels, list and show
+// sites, and compare located positions against ground truth. Commands are functions so that
+// tests can drive them in process; main.cc only dispatches.
+#include <iosfwd>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "client/bundle.h"
+#include "client/client.h"
+
+namespace roadcalib::client {
+
+struct CalibrateOptions {
+  v1::MapperMethod mapper = v1::MAPPER_METHOD_UNSPECIFIED;
+  v1::Mode mode = v1::MODE_UNSPECIFIED;
+};
+
+// Runs the whole chain for every sensor of the bundle, printing each step's figures to `out`.
+absl::Status CalibrateBundle(Client& client, const Bundle& bundle,
+                             const CalibrateOptions& options, std::ostream& out);
+
+struct LocatedRow {
+  QueryPixel query;
+  v1::Location location;
+};
+absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::string& site_id,
+                                                     const std::string& camera_id,
+                                                     const std::vector<QueryPixel>& pixels,
+                                                     size_t batch_size = 10000);
+// id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated (bundle spec columns
+// first; lat/lon with 10 decimals, heights and LiDAR coordinates with 4).
+std::string FormatLocateCsv(const std::vector<LocatedRow>& rows);
+std::string LocationStatusName(v1::LocationStatus status);
+
+// Horizontal error of located answers against a ground-truth CSV (id, lat, lon, alt, range_m).
+struct ErrorBand {
+  std::string label;
+  int located = 0;
+  int total = 0;
+  double mean_m = 0, median_m = 0, p95_m = 0, max_m = 0, min_m = 0, std_m = 0;
+};
+struct ErrorTable {
+  std::vector<ErrorBand> bands;  // all, then 0-20, 20-40, 40-60, 60-80, 80+ m (range from LiDAR)
+};
+absl::StatusOr<ErrorTable> CompareToTruth(const std::string& answers_csv_path,
+                                          const std::string& truth_csv_path);
+std::string FormatErrorTable(const ErrorTable& table);
+
+// Entry point of the binary: argv[1] is the command. Returns the process exit code.
+int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err);
+
+}  // namespace roadcalib::client

@@ -1,0 +1,89 @@
+#include "client/client.h"
+
+#include <grpcpp/create_channel.h>
+#include <grpcpp/grpcpp.h>
+
+#include <chrono>
+#include <random>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+
+namespace roadcalib::client {
+namespace {
+
+template <typename Req, typename Resp, typename Method>
+absl::StatusOr<Resp> Call(v1::CalibrationService::Stub* stub, Method method, const Req& req,
+                          double deadline_s) {
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() +
+                   std::chrono::milliseconds(static_cast<int64_t>(deadline_s * 1000)));
+  thread_local std::mt19937_64 rng(std::random_device{}());
+  ctx.AddMetadata("x-request-id", absl::StrFormat("c%015x", rng() >> 4));
+  Resp resp;
+  const grpc::Status status = (stub->*method)(&ctx, req, &resp);
+  if (!status.ok()) {
+    return absl::Status(static_cast<absl::StatusCode>(status.error_code()),
+                        status.error_message());
+  }
+  return resp;
+}
+
+}  // namespace
+
+absl::Status ValidateClientOptions(const ClientOptions& o) {
+  if (o.target.empty()) return absl::InvalidArgumentError("target: must not be empty");
+  if (o.read_deadline_s <= 0 || o.locate_deadline_s <= 0 || o.calibrate_deadline_s <= 0) {
+    return absl::InvalidArgumentError("deadlines: must be positive");
+  }
+  if (o.max_message_mb < 4 || o.max_message_mb > 2047) {
+    return absl::InvalidArgumentError("max_message_mb: must be in 4..2047");
+  }
+  return absl::OkStatus();
+}
+
+Client::Client(ClientOptions options, std::shared_ptr<grpc::Channel> channel)
+    : options_(std::move(options)),
+      channel_(std::move(channel)),
+      stub_(v1::CalibrationService::NewStub(channel_)) {}
+
+absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const ClientOptions& options) {
+  if (absl::Status s = ValidateClientOptions(options); !s.ok()) return s;
+  grpc::ChannelArguments args;
+  args.SetMaxReceiveMessageSize(options.max_message_mb * 1024 * 1024);
+  args.SetMaxSendMessageSize(options.max_message_mb * 1024 * 1024);
+  auto channel =
+      grpc::CreateCustomChannel(options.target, grpc::InsecureChannelCredentials(), args);
+  if (!channel) return absl::InternalError("cannot create a channel to " + options.target);
+  return std::unique_ptr<Client>(new Client(options, std::move(channel)));
+}
+
+absl::Status Client::WaitForReady(double seconds) {
+  const auto deadline = std::chrono::system_clock::now() +
+                        std::chrono::milliseconds(static_cast<int64_t>(seconds * 1000));
+  if (channel_->WaitForConnected(deadline)) return absl::OkStatus();
+  return absl::UnavailableError(
+      absl::StrCat("cannot connect to ", options_.target, " within ", seconds, " s"));
+}
+
+#define RC_CLIENT_CALL(Name, Deadline)                                                 \
+  absl::StatusOr<v1::Name##Response> Client::Name(const v1::Name##Request& req) {     \
+    return Call<v1::Name##Request, v1::Name##Response>(                                \
+        stub_.get(), &v1::CalibrationService::Stub::Name, req, options_.Deadline);     \
+  }
+
+RC_CLIENT_CALL(PutSite, read_deadline_s)
+RC_CLIENT_CALL(CalibrateIntrinsics, calibrate_deadline_s)
+RC_CLIENT_CALL(PutIntrinsics, read_deadline_s)
+RC_CLIENT_CALL(SolveExtrinsics, calibrate_deadline_s)
+RC_CLIENT_CALL(Georeference, calibrate_deadline_s)
+RC_CLIENT_CALL(FitRoad, calibrate_deadline_s)
+RC_CLIENT_CALL(TrainMapper, calibrate_deadline_s)
+RC_CLIENT_CALL(PixelToWGS84, locate_deadline_s)
+RC_CLIENT_CALL(GetSite, read_deadline_s)
+RC_CLIENT_CALL(ListSites, read_deadline_s)
+RC_CLIENT_CALL(ListVersions, read_deadline_s)
+RC_CLIENT_CALL(RestoreVersion, read_deadline_s)
+#undef RC_CLIENT_CALL
+
+}  // namespace roadcalib::client

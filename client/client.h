@@ -1,0 +1,58 @@
+#pragma once
+// Thin, typed C++ client of roadcalib.v1.CalibrationService.
+//
+// One method per RPC, taking and returning the proto messages; every call carries a deadline
+// (calibration steps get a longer one than reads and locates) and an x-request-id. gRPC errors
+// come back as absl::Status with the same code and message. Message size limits match the
+// server's (point clouds travel in one message).
+#include <memory>
+#include <string>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "roadcalib/v1/calibration.grpc.pb.h"
+
+namespace roadcalib::client {
+
+struct ClientOptions {
+  std::string target = "127.0.0.1:50051";  // host:port
+  double read_deadline_s = 30;             // GetSite, ListSites, ListVersions, PutSite, ...
+  double locate_deadline_s = 30;           // PixelToWGS84
+  double calibrate_deadline_s = 900;       // CalibrateIntrinsics, SolveExtrinsics, FitRoad, ...
+  int max_message_mb = 1024;
+};
+absl::Status ValidateClientOptions(const ClientOptions& options);
+
+class Client {
+ public:
+  static absl::StatusOr<std::unique_ptr<Client>> Connect(const ClientOptions& options);
+
+  // Waits until the channel is connected, or fails with UNAVAILABLE after `seconds`.
+  absl::Status WaitForReady(double seconds);
+
+  absl::StatusOr<v1::PutSiteResponse> PutSite(const v1::PutSiteRequest& req);
+  absl::StatusOr<v1::CalibrateIntrinsicsResponse> CalibrateIntrinsics(
+      const v1::CalibrateIntrinsicsRequest& req);
+  absl::StatusOr<v1::PutIntrinsicsResponse> PutIntrinsics(const v1::PutIntrinsicsRequest& req);
+  absl::StatusOr<v1::SolveExtrinsicsResponse> SolveExtrinsics(
+      const v1::SolveExtrinsicsRequest& req);
+  absl::StatusOr<v1::GeoreferenceResponse> Georeference(const v1::GeoreferenceRequest& req);
+  absl::StatusOr<v1::FitRoadResponse> FitRoad(const v1::FitRoadRequest& req);
+  absl::StatusOr<v1::TrainMapperResponse> TrainMapper(const v1::TrainMapperRequest& req);
+  absl::StatusOr<v1::PixelToWGS84Response> PixelToWGS84(const v1::PixelToWGS84Request& req);
+  absl::StatusOr<v1::GetSiteResponse> GetSite(const v1::GetSiteRequest& req);
+  absl::StatusOr<v1::ListSitesResponse> ListSites(const v1::ListSitesRequest& req);
+  absl::StatusOr<v1::ListVersionsResponse> ListVersions(const v1::ListVersionsRequest& req);
+  absl::StatusOr<v1::RestoreVersionResponse> RestoreVersion(const v1::RestoreVersionRequest& req);
+
+  const ClientOptions& options() const { return options_; }
+
+ private:
+  Client(ClientOptions options, std::shared_ptr<grpc::Channel> channel);
+
+  ClientOptions options_;
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<v1::CalibrationService::Stub> stub_;
+};
+
+}  // namespace roadcalib::client

@@ -1,0 +1,168 @@
+"""A thin wrapper over the generated roadcalib.v1 stubs.
+
+Every call carries a deadline; gRPC errors surface as ``RpcError`` with the status code name and
+the server's message. Frames and units follow the proto: pixels of the raw image, WGS84 degrees
+with ellipsoidal heights in metres, LiDAR-frame metres.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import uuid
+from typing import Iterable, Iterator, List, Optional, Sequence, Tuple
+
+import grpc
+
+from roadcalib.v1 import calibration_pb2 as pb
+from roadcalib.v1 import calibration_pb2_grpc as pb_grpc
+
+STATUS_NAMES = {
+    pb.LOCATION_STATUS_OK: "ok",
+    pb.LOCATION_STATUS_INVALID_PIXEL: "invalid_pixel",
+    pb.LOCATION_STATUS_OUTSIDE_IMAGE: "outside_image",
+    pb.LOCATION_STATUS_UNDISTORT_FAILED: "undistort_failed",
+    pb.LOCATION_STATUS_ABOVE_HORIZON: "above_horizon",
+    pb.LOCATION_STATUS_OFF_ROAD: "off_road",
+}
+
+
+class RpcError(Exception):
+    """A failed call: ``code`` is the gRPC status code name (e.g. ``NOT_FOUND``)."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+@dataclasses.dataclass(frozen=True)
+class Location:
+    """One located pixel. Position fields are None unless ``status == "ok"``."""
+
+    status: str
+    lat_deg: Optional[float] = None
+    lon_deg: Optional[float] = None
+    alt_m: Optional[float] = None  # ellipsoidal height
+    x_lidar_m: Optional[float] = None
+    y_lidar_m: Optional[float] = None
+    z_lidar_m: Optional[float] = None
+    range_m: Optional[float] = None  # distance from the LiDAR
+    extrapolated: bool = False
+
+
+class Client:
+    """Client of roadcalib.v1.CalibrationService at ``target`` (host:port)."""
+
+    def __init__(
+        self,
+        target: str,
+        deadline_s: float = 30.0,
+        calibrate_deadline_s: float = 900.0,
+        max_message_mb: int = 1024,
+    ):
+        limit = max_message_mb * 1024 * 1024
+        self._channel = grpc.insecure_channel(
+            target,
+            options=[
+                ("grpc.max_send_message_length", limit),
+                ("grpc.max_receive_message_length", limit),
+            ],
+        )
+        self.stub = pb_grpc.CalibrationServiceStub(self._channel)
+        self.deadline_s = deadline_s
+        self.calibrate_deadline_s = calibrate_deadline_s
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def wait_ready(self, timeout_s: float = 10.0) -> None:
+        grpc.channel_ready_future(self._channel).result(timeout=timeout_s)
+
+    def _call(self, method, request, deadline_s: Optional[float] = None):
+        try:
+            return method(
+                request,
+                timeout=deadline_s or self.deadline_s,
+                metadata=(("x-request-id", "py" + uuid.uuid4().hex[:14]),),
+            )
+        except grpc.RpcError as e:  # grpc.Call carries code() and details()
+            raise RpcError(e.code().name, e.details() or "") from None
+
+    # --- reads -------------------------------------------------------------------------------
+    def get_site(self, site_id: str) -> pb.GetSiteResponse:
+        return self._call(self.stub.GetSite, pb.GetSiteRequest(site_id=site_id))
+
+    def list_sites(self, page_size: int = 100) -> Iterator[pb.SiteSummary]:
+        token = ""
+        while True:
+            resp = self._call(
+                self.stub.ListSites, pb.ListSitesRequest(page_size=page_size, page_token=token)
+            )
+            yield from resp.sites
+            token = resp.next_page_token
+            if not token:
+                return
+
+    def list_versions(self, site_id: str, kind: int, sensor_id: str = "") -> List[pb.ArtifactMetadata]:
+        out: List[pb.ArtifactMetadata] = []
+        token = ""
+        while True:
+            resp = self._call(
+                self.stub.ListVersions,
+                pb.ListVersionsRequest(
+                    site_id=site_id, kind=kind, sensor_id=sensor_id, page_token=token
+                ),
+            )
+            out.extend(resp.versions)
+            token = resp.next_page_token
+            if not token:
+                return out
+
+    # --- calibration steps (requests are the proto messages) ---------------------------------
+    def put_site(self, site: pb.SiteConfig) -> pb.PutSiteResponse:
+        return self._call(self.stub.PutSite, pb.PutSiteRequest(site=site))
+
+    def calibrate(self, method_name: str, request):
+        """Runs a calibration RPC by name (e.g. "FitRoad") with the long deadline."""
+        return self._call(getattr(self.stub, method_name), request, self.calibrate_deadline_s)
+
+    # --- locate --------------------------------------------------------------------------------
+    def pixel_to_wgs84_raw(
+        self, site_id: str, camera_id: str, pixels: Iterable[Tuple[float, float]]
+    ) -> pb.PixelToWGS84Response:
+        req = pb.PixelToWGS84Request(site_id=site_id, camera_id=camera_id)
+        for u, v in pixels:
+            req.pixels.add(u_px=float(u), v_px=float(v))
+        return self._call(self.stub.PixelToWGS84, req)
+
+    def pixel_to_wgs84(
+        self, site_id: str, camera_id: str, pixels: Sequence[Tuple[float, float]]
+    ) -> List[Location]:
+        """Locates raw pixels (u, v); one Location per pixel, in order."""
+        resp = self.pixel_to_wgs84_raw(site_id, camera_id, pixels)
+        out: List[Location] = []
+        for loc in resp.locations:
+            status = STATUS_NAMES.get(loc.status, "unknown")
+            if status != "ok":
+                out.append(Location(status=status))
+                continue
+            out.append(
+                Location(
+                    status=status,
+                    lat_deg=loc.wgs84.lat_deg,
+                    lon_deg=loc.wgs84.lon_deg,
+                    alt_m=loc.wgs84.alt_m,
+                    x_lidar_m=loc.point_lidar.x_m,
+                    y_lidar_m=loc.point_lidar.y_m,
+                    z_lidar_m=loc.point_lidar.z_m,
+                    range_m=loc.range_m,
+                    extrapolated=loc.extrapolated,
+                )
+            )
+        return out

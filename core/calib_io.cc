@@ -1,0 +1,118 @@
+#include "core/calib_io.h"
+
+#include <sys/stat.h>
+
+#include <opencv2/core.hpp>
+
+#include "absl/strings/str_cat.h"
+#include "core/camera.h"
+
+namespace roadcalib {
+namespace {
+
+bool Exists(const std::string& path) {
+  struct stat st;
+  return ::stat(path.c_str(), &st) == 0;
+}
+
+cv::FileNode FirstOf(const cv::FileStorage& fs, std::initializer_list<const char*> keys) {
+  for (const char* k : keys) {
+    cv::FileNode n = fs[k];
+    if (!n.empty()) return n;
+  }
+  return cv::FileNode();
+}
+
+}  // namespace
+
+absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path) {
+  if (!Exists(path)) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  try {
+    cv::FileStorage fs(path, cv::FileStorage::READ);
+    if (!fs.isOpened()) return absl::DataLossError(absl::StrCat(path, ": not a readable YAML"));
+    CameraIntrinsics out;
+    cv::FileNode w = FirstOf(fs, {"image_width", "image_Width"});
+    cv::FileNode h = FirstOf(fs, {"image_height", "image_Height"});
+    if (w.empty() || h.empty()) {
+      return absl::DataLossError(absl::StrCat(path, ": missing image_width or image_height"));
+    }
+    out.image_width_px = static_cast<int>(w);
+    out.image_height_px = static_cast<int>(h);
+    cv::Mat K, D;
+    FirstOf(fs, {"camera_matrix", "Camera_Matrix"}) >> K;
+    FirstOf(fs, {"distortion_coefficients", "Distortion_Coefficients"}) >> D;
+    if (K.empty() || K.rows != 3 || K.cols != 3) {
+      return absl::DataLossError(absl::StrCat(path, ": camera_matrix missing or not 3x3"));
+    }
+    K.convertTo(K, CV_64F);
+    for (int r = 0; r < 3; ++r) {
+      for (int c = 0; c < 3; ++c) out.K(r, c) = K.at<double>(r, c);
+    }
+    if (!D.empty()) {
+      D.convertTo(D, CV_64F);
+      D = D.reshape(1, 1);
+      for (int i = 0; i < D.cols; ++i) out.distortion.push_back(D.at<double>(0, i));
+    }
+    if (absl::Status s = ValidateIntrinsics(out); !s.ok()) {
+      return absl::InvalidArgumentError(absl::StrCat(path, ": ", s.message()));
+    }
+    return out;
+  } catch (const cv::Exception& e) {
+    return absl::DataLossError(absl::StrCat(path, ": ", e.what()));
+  }
+}
+
+absl::Status WriteOpenCvIntrinsics(const std::string& path, const CameraIntrinsics& in) {
+  try {
+    cv::FileStorage fs(path, cv::FileStorage::WRITE);
+    if (!fs.isOpened()) return absl::InternalError(absl::StrCat(path, ": cannot write"));
+    fs << "image_width" << in.image_width_px << "image_height" << in.image_height_px;
+    cv::Mat K(3, 3, CV_64F);
+    for (int r = 0; r < 3; ++r) {
+      for (int c = 0; c < 3; ++c) K.at<double>(r, c) = in.K(r, c);
+    }
+    cv::Mat D(1, static_cast<int>(in.distortion.size()), CV_64F);
+    for (size_t i = 0; i < in.distortion.size(); ++i) D.at<double>(0, static_cast<int>(i)) = in.distortion[i];
+    fs << "camera_matrix" << K << "distortion_coefficients" << D;
+    return absl::OkStatus();
+  } catch (const cv::Exception& e) {
+    return absl::InternalError(absl::StrCat(path, ": ", e.what()));
+  }
+}
+
+absl::StatusOr<CornerFile> ReadCornersYaml(const std::string& path) {
+  if (!Exists(path)) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  try {
+    cv::FileStorage fs(path, cv::FileStorage::READ);
+    if (!fs.isOpened()) return absl::DataLossError(absl::StrCat(path, ": not a readable YAML"));
+    CornerFile out;
+    cv::FileNode w = FirstOf(fs, {"image_width", "image_Width"});
+    cv::FileNode h = FirstOf(fs, {"image_height", "image_Height"});
+    if (w.empty() || h.empty()) {
+      return absl::DataLossError(absl::StrCat(path, ": missing image_width or image_height"));
+    }
+    out.image_width_px = static_cast<int>(w);
+    out.image_height_px = static_cast<int>(h);
+    cv::Mat pts;
+    FirstOf(fs, {"image_points", "Image_points"}) >> pts;
+    if (pts.empty() || pts.channels() != 2) {
+      return absl::DataLossError(
+          absl::StrCat(path, ": image_points missing or not a 2-channel views x corners matrix"));
+    }
+    pts.convertTo(pts, CV_32FC2);
+    for (int v = 0; v < pts.rows; ++v) {
+      CornerView view;
+      view.name = absl::StrCat("view", v);
+      for (int c = 0; c < pts.cols; ++c) {
+        const cv::Vec2f p = pts.at<cv::Vec2f>(v, c);
+        view.corners_px.emplace_back(p[0], p[1]);
+      }
+      out.views.push_back(std::move(view));
+    }
+    return out;
+  } catch (const cv::Exception& e) {
+    return absl::DataLossError(absl::StrCat(path, ": ", e.what()));
+  }
+}
+
+}  // namespace roadcalib

@@ -1,0 +1,29 @@
+#pragma once
+// Calibration files in OpenCV's cv::FileStorage YAML, as OpenCV's calibration samples write them:
+// intrinsics (image_width, image_height, camera_matrix, distortion_coefficients) and detected
+// checkerboard corners (image_width, image_height, image_points: views x corners, 2-channel).
+// Errors: NOT_FOUND for a missing file, DATA_LOSS naming the file and the key for a file that
+// does not parse or lacks a key, INVALID_ARGUMENT for values that fail validation.
+#include <string>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "core/intrinsics.h"
+#include "core/types.h"
+
+namespace roadcalib {
+
+absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path);
+absl::Status WriteOpenCvIntrinsics(const std::string& path, const CameraIntrinsics& intrinsics);
+
+struct CornerFile {
+  int image_width_px = 0;
+  int image_height_px = 0;
+  std::vector<CornerView> views;
+};
+// Accepts the bundle's key names (image_width, image_height, image_points) and those of OpenCV's
+// tutorial output (image_Width, image_Height, Image_points).
+absl::StatusOr<CornerFile> ReadCornersYaml(const std::string& path);
+
+}  // namespace roadcalib

@@ -1,0 +1,344 @@
+#include "server/convert.h"
+
+#include <cmath>
+#include <cstring>
+
+#include "absl/strings/str_cat.h"
+
+namespace roadcalib::server {
+namespace {
+
+template <typename T>
+std::string PackLe(const std::vector<T>& v) {
+  // x86-64 and aarch64 are little-endian; the format says little-endian explicitly.
+  std::string out(v.size() * sizeof(T), '\0');
+  if (!v.empty()) std::memcpy(out.data(), v.data(), out.size());
+  return out;
+}
+
+template <typename T>
+absl::StatusOr<std::vector<T>> UnpackLe(const std::string& bytes, size_t expected,
+                                        const std::string& field) {
+  if (bytes.size() != expected * sizeof(T)) {
+    return absl::DataLossError(absl::StrCat(field, ": ", bytes.size(), " bytes, expected ",
+                                            expected * sizeof(T)));
+  }
+  std::vector<T> v(expected);
+  if (expected > 0) std::memcpy(v.data(), bytes.data(), bytes.size());
+  return v;
+}
+
+}  // namespace
+
+v1::CameraIntrinsics ToProto(const CameraIntrinsics& in) {
+  v1::CameraIntrinsics out;
+  out.set_image_width_px(static_cast<uint32_t>(in.image_width_px));
+  out.set_image_height_px(static_cast<uint32_t>(in.image_height_px));
+  out.set_fx_px(in.K(0, 0));
+  out.set_fy_px(in.K(1, 1));
+  out.set_cx_px(in.K(0, 2));
+  out.set_cy_px(in.K(1, 2));
+  out.set_skew(in.K(0, 1));
+  for (double d : in.distortion) out.add_distortion(d);
+  return out;
+}
+
+absl::StatusOr<CameraIntrinsics> FromProto(const v1::CameraIntrinsics& in,
+                                           const std::string& field) {
+  CameraIntrinsics out;
+  if (in.image_width_px() == 0 || in.image_height_px() == 0 || in.image_width_px() > 100000 ||
+      in.image_height_px() > 100000) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(field, ".image_width_px/image_height_px: must be in 1..100000, got ",
+                     in.image_width_px(), "x", in.image_height_px()));
+  }
+  const double values[] = {in.fx_px(), in.fy_px(), in.cx_px(), in.cy_px(), in.skew()};
+  const char* names[] = {"fx_px", "fy_px", "cx_px", "cy_px", "skew"};
+  for (int i = 0; i < 5; ++i) {
+    if (!std::isfinite(values[i])) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".", names[i], ": not finite"));
+    }
+  }
+  if (in.fx_px() <= 0 || in.fy_px() <= 0) {
+    return absl::InvalidArgumentError(absl::StrCat(field, ".fx_px/fy_px: must be positive"));
+  }
+  out.image_width_px = static_cast<int>(in.image_width_px());
+  out.image_height_px = static_cast<int>(in.image_height_px());
+  out.K << in.fx_px(), in.skew(), in.cx_px(), 0, in.fy_px(), in.cy_px(), 0, 0, 1;
+  for (int i = 0; i < in.distortion_size(); ++i) {
+    if (!std::isfinite(in.distortion(i))) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".distortion[", i, "]: not finite"));
+    }
+    out.distortion.push_back(in.distortion(i));
+  }
+  const size_t n = out.distortion.size();
+  if (n != 0 && n != 4 && n != 5 && n != 8 && n != 12 && n != 14) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(field, ".distortion: ", n, " coefficients; expected 0, 4, 5, 8, 12 or 14"));
+  }
+  return out;
+}
+
+void MatrixToRowMajor(const Eigen::Matrix4d& m, google::protobuf::RepeatedField<double>* out) {
+  out->Clear();
+  for (int r = 0; r < 4; ++r) {
+    for (int c = 0; c < 4; ++c) out->Add(m(r, c));
+  }
+}
+
+v1::RigidTransform ToProto(const Eigen::Isometry3d& T) {
+  v1::RigidTransform out;
+  MatrixToRowMajor(T.matrix(), out.mutable_matrix_row_major());
+  const Eigen::Quaterniond q(T.rotation());
+  out.set_qw(q.w());
+  out.set_qx(q.x());
+  out.set_qy(q.y());
+  out.set_qz(q.z());
+  // R = Rz(yaw) Ry(pitch) Rx(roll).
+  const Eigen::Matrix3d R = T.rotation();
+  const double pitch = std::asin(std::clamp(-R(2, 0), -1.0, 1.0));
+  const double roll = std::atan2(R(2, 1), R(2, 2));
+  const double yaw = std::atan2(R(1, 0), R(0, 0));
+  constexpr double kDeg = 180.0 / M_PI;
+  out.set_roll_deg(roll * kDeg);
+  out.set_pitch_deg(pitch * kDeg);
+  out.set_yaw_deg(yaw * kDeg);
+  out.mutable_translation()->set_x_m(T.translation().x());
+  out.mutable_translation()->set_y_m(T.translation().y());
+  out.mutable_translation()->set_z_m(T.translation().z());
+  return out;
+}
+
+absl::StatusOr<Eigen::Isometry3d> IsometryFromRowMajor(
+    const google::protobuf::RepeatedField<double>& v, const std::string& field) {
+  if (v.size() != 16) {
+    return absl::DataLossError(absl::StrCat(field, ": ", v.size(), " values, expected 16"));
+  }
+  Eigen::Matrix4d m;
+  for (int r = 0; r < 4; ++r) {
+    for (int c = 0; c < 4; ++c) {
+      m(r, c) = v.Get(r * 4 + c);
+      if (!std::isfinite(m(r, c))) return absl::DataLossError(absl::StrCat(field, ": not finite"));
+    }
+  }
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.linear() = m.block<3, 3>(0, 0);
+  T.translation() = m.block<3, 1>(0, 3);
+  return T;
+}
+
+v1::StoredRoadModel ToProto(const RoadModel& in) {
+  v1::StoredRoadModel out;
+  MatrixToRowMajor(in.T_road_lidar.matrix(), out.mutable_t_road_lidar_row_major());
+  out.set_grid_origin_x_road_m(in.grid_origin_xy_road_m.x());
+  out.set_grid_origin_y_road_m(in.grid_origin_xy_road_m.y());
+  out.set_cell_size_m(in.cell_size_m);
+  out.set_grid_cols(static_cast<uint32_t>(in.grid_cols));
+  out.set_grid_rows(static_cast<uint32_t>(in.grid_rows));
+  out.set_cell_region_i32le(PackLe(in.cell_region));
+  out.set_cell_state_u8(PackLe(in.cell_state));
+  for (const RoadRegion& r : in.regions) {
+    v1::StoredRoadRegion* o = out.add_regions();
+    for (const Eigen::Vector2d& p : r.polygon_xy_road_m) {
+      o->add_polygon_xy_road_m(p.x());
+      o->add_polygon_xy_road_m(p.y());
+    }
+    o->set_plane_a(r.plane_abc_road.x());
+    o->set_plane_b(r.plane_abc_road.y());
+    o->set_plane_c(r.plane_abc_road.z());
+    o->set_rms_residual_m(r.rms_residual_m);
+    o->set_point_count(static_cast<uint64_t>(r.point_count));
+    o->set_area_m2(r.area_m2);
+  }
+  v1::FitRoadResponse* s = out.mutable_summary();
+  s->set_input_points(static_cast<uint64_t>(in.input_points));
+  s->set_road_points(static_cast<uint64_t>(in.road_points));
+  s->set_rms_residual_m(in.rms_residual_m);
+  s->set_observed_area_m2(in.observed_area_m2);
+  s->set_filled_area_m2(in.filled_area_m2);
+  s->set_coverage(in.coverage);
+  return out;
+}
+
+absl::StatusOr<RoadModel> FromProto(const v1::StoredRoadModel& in) {
+  RoadModel out;
+  absl::StatusOr<Eigen::Isometry3d> T =
+      IsometryFromRowMajor(in.t_road_lidar_row_major(), "road_model.T_road_lidar");
+  if (!T.ok()) return T.status();
+  out.T_road_lidar = *T;
+  out.grid_origin_xy_road_m = {in.grid_origin_x_road_m(), in.grid_origin_y_road_m()};
+  out.cell_size_m = in.cell_size_m();
+  out.grid_cols = static_cast<int>(in.grid_cols());
+  out.grid_rows = static_cast<int>(in.grid_rows());
+  const size_t cells = static_cast<size_t>(in.grid_cols()) * in.grid_rows();
+  absl::StatusOr<std::vector<int32_t>> region =
+      UnpackLe<int32_t>(in.cell_region_i32le(), cells, "road_model.cell_region");
+  if (!region.ok()) return region.status();
+  absl::StatusOr<std::vector<uint8_t>> state =
+      UnpackLe<uint8_t>(in.cell_state_u8(), cells, "road_model.cell_state");
+  if (!state.ok()) return state.status();
+  out.cell_region = std::move(*region);
+  out.cell_state = std::move(*state);
+  for (const v1::StoredRoadRegion& r : in.regions()) {
+    RoadRegion o;
+    for (int i = 0; i + 1 < r.polygon_xy_road_m_size(); i += 2) {
+      o.polygon_xy_road_m.emplace_back(r.polygon_xy_road_m(i), r.polygon_xy_road_m(i + 1));
+    }
+    o.plane_abc_road = {r.plane_a(), r.plane_b(), r.plane_c()};
+    o.rms_residual_m = r.rms_residual_m();
+    o.point_count = static_cast<int64_t>(r.point_count());
+    o.area_m2 = r.area_m2();
+    out.regions.push_back(std::move(o));
+  }
+  const v1::FitRoadResponse& s = in.summary();
+  out.input_points = static_cast<int64_t>(s.input_points());
+  out.road_points = static_cast<int64_t>(s.road_points());
+  out.rms_residual_m = s.rms_residual_m();
+  out.observed_area_m2 = s.observed_area_m2();
+  out.filled_area_m2 = s.filled_area_m2();
+  out.coverage = s.coverage();
+  if (absl::Status st = ValidateRoadModel(out); !st.ok()) {
+    return absl::DataLossError(absl::StrCat("stored road model: ", st.message()));
+  }
+  return out;
+}
+
+v1::MapperMethod ToProto(MapperMethod m) {
+  switch (m) {
+    case MapperMethod::kRayCast: return v1::MAPPER_METHOD_RAYCAST;
+    case MapperMethod::kRandomForest: return v1::MAPPER_METHOD_RANDOM_FOREST;
+    case MapperMethod::kDecisionTree: return v1::MAPPER_METHOD_DECISION_TREE;
+  }
+  return v1::MAPPER_METHOD_UNSPECIFIED;
+}
+
+v1::StoredMapper ToProto(const MapperModel& in) {
+  v1::StoredMapper out;
+  out.set_method(ToProto(in.method));
+  *out.mutable_intrinsics() = ToProto(in.intrinsics);
+  MatrixToRowMajor(in.T_camera_lidar.matrix(), out.mutable_t_camera_lidar_row_major());
+  *out.mutable_road() = ToProto(in.road);
+  for (const std::string& m : in.ml_models) out.add_ml_models(m);
+  out.set_coverage_block_px(static_cast<uint32_t>(in.coverage_block_px));
+  out.set_coverage_cols(static_cast<uint32_t>(in.coverage_cols));
+  out.set_coverage_rows(static_cast<uint32_t>(in.coverage_rows));
+  out.set_coverage_u8(PackLe(in.coverage));
+  v1::TrainMapperResponse* r = out.mutable_report();
+  r->set_method(out.method());
+  r->set_pairs(static_cast<uint64_t>(in.report.pairs));
+  r->set_train_pairs(static_cast<uint64_t>(in.report.train_pairs));
+  r->set_holdout_pairs(static_cast<uint64_t>(in.report.holdout_pairs));
+  r->set_rejected_behind_camera(static_cast<uint64_t>(in.report.rejected_behind_camera));
+  r->set_rejected_past_distortion_radius(
+      static_cast<uint64_t>(in.report.rejected_past_distortion_radius));
+  r->set_holdout_mean_error_m(in.report.holdout_mean_error_m);
+  r->set_holdout_p95_error_m(in.report.holdout_p95_error_m);
+  r->set_holdout_max_error_m(in.report.holdout_max_error_m);
+  return out;
+}
+
+absl::StatusOr<MapperModel> FromProto(const v1::StoredMapper& in) {
+  MapperModel out;
+  switch (in.method()) {
+    case v1::MAPPER_METHOD_RAYCAST: out.method = MapperMethod::kRayCast; break;
+    case v1::MAPPER_METHOD_RANDOM_FOREST: out.method = MapperMethod::kRandomForest; break;
+    case v1::MAPPER_METHOD_DECISION_TREE: out.method = MapperMethod::kDecisionTree; break;
+    default: return absl::DataLossError("stored mapper: unknown method");
+  }
+  absl::StatusOr<CameraIntrinsics> intr = FromProto(in.intrinsics(), "mapper.intrinsics");
+  if (!intr.ok()) return absl::DataLossError(intr.status().message());
+  out.intrinsics = *intr;
+  absl::StatusOr<Eigen::Isometry3d> T =
+      IsometryFromRowMajor(in.t_camera_lidar_row_major(), "mapper.T_camera_lidar");
+  if (!T.ok()) return T.status();
+  out.T_camera_lidar = *T;
+  absl::StatusOr<RoadModel> road = FromProto(in.road());
+  if (!road.ok()) return road.status();
+  out.road = std::move(*road);
+  out.ml_models.assign(in.ml_models().begin(), in.ml_models().end());
+  out.coverage_block_px = static_cast<int>(in.coverage_block_px());
+  out.coverage_cols = static_cast<int>(in.coverage_cols());
+  out.coverage_rows = static_cast<int>(in.coverage_rows());
+  absl::StatusOr<std::vector<uint8_t>> cov = UnpackLe<uint8_t>(
+      in.coverage_u8(), static_cast<size_t>(in.coverage_cols()) * in.coverage_rows(),
+      "mapper.coverage");
+  if (!cov.ok()) return cov.status();
+  out.coverage = std::move(*cov);
+  const v1::TrainMapperResponse& r = in.report();
+  out.report.pairs = static_cast<int64_t>(r.pairs());
+  out.report.train_pairs = static_cast<int64_t>(r.train_pairs());
+  out.report.holdout_pairs = static_cast<int64_t>(r.holdout_pairs());
+  out.report.rejected_behind_camera = static_cast<int64_t>(r.rejected_behind_camera());
+  out.report.rejected_past_distortion_radius =
+      static_cast<int64_t>(r.rejected_past_distortion_radius());
+  out.report.holdout_mean_error_m = r.holdout_mean_error_m();
+  out.report.holdout_p95_error_m = r.holdout_p95_error_m();
+  out.report.holdout_max_error_m = r.holdout_max_error_m();
+  return out;
+}
+
+v1::GeoreferenceResponse ToProto(const GeoreferenceResult& in) {
+  v1::GeoreferenceResponse out;
+  out.mutable_origin()->set_lat_deg(in.origin.lat_deg);
+  out.mutable_origin()->set_lon_deg(in.origin.lon_deg);
+  out.mutable_origin()->set_alt_m(in.origin.alt_m);
+  for (int r = 0; r < 3; ++r) {
+    for (int c = 0; c < 4; ++c) out.add_t_enu_lidar_3x4(in.T_enu_lidar(r, c));
+  }
+  out.set_method(in.method == GeoreferenceMethod::kRigid ? v1::GEOREFERENCE_METHOD_RIGID
+                                                         : v1::GEOREFERENCE_METHOD_AFFINE12);
+  out.set_enu_model(in.enu_model == EnuModel::kEllipsoid ? v1::ENU_MODEL_ELLIPSOID
+                                                         : v1::ENU_MODEL_SPHERE);
+  if (in.method == GeoreferenceMethod::kRigid) {
+    Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+    T.linear() = in.T_enu_lidar.block<3, 3>(0, 0);
+    T.translation() = in.T_enu_lidar.col(3);
+    *out.mutable_t_enu_lidar() = ToProto(T);
+  }
+  for (const ControlResidual& r : in.residuals) {
+    v1::ControlResidual* o = out.add_residuals();
+    o->set_id(r.id);
+    o->mutable_residual_enu()->set_x_m(r.residual_enu_m.x());
+    o->mutable_residual_enu()->set_y_m(r.residual_enu_m.y());
+    o->mutable_residual_enu()->set_z_m(r.residual_enu_m.z());
+    o->set_horizontal_m(r.horizontal_m);
+    o->set_vertical_m(r.vertical_m);
+  }
+  out.set_rms_horizontal_m(in.rms_horizontal_m);
+  out.set_rms_vertical_m(in.rms_vertical_m);
+  out.set_max_horizontal_m(in.max_horizontal_m);
+  return out;
+}
+
+absl::StatusOr<GeoreferenceResult> FromProto(const v1::GeoreferenceResponse& in) {
+  GeoreferenceResult out;
+  out.origin = {in.origin().lat_deg(), in.origin().lon_deg(), in.origin().alt_m()};
+  if (in.t_enu_lidar_3x4_size() != 12) {
+    return absl::DataLossError("stored georeference: T_enu_lidar needs 12 values");
+  }
+  for (int r = 0; r < 3; ++r) {
+    for (int c = 0; c < 4; ++c) out.T_enu_lidar(r, c) = in.t_enu_lidar_3x4(r * 4 + c);
+  }
+  out.method = in.method() == v1::GEOREFERENCE_METHOD_AFFINE12 ? GeoreferenceMethod::kAffine12
+                                                               : GeoreferenceMethod::kRigid;
+  out.enu_model = in.enu_model() == v1::ENU_MODEL_SPHERE ? EnuModel::kSphere
+                                                         : EnuModel::kEllipsoid;
+  out.rms_horizontal_m = in.rms_horizontal_m();
+  out.rms_vertical_m = in.rms_vertical_m();
+  out.max_horizontal_m = in.max_horizontal_m();
+  return out;
+}
+
+v1::LocationStatus ToProto(LocateStatus s) {
+  switch (s) {
+    case LocateStatus::kOk: return v1::LOCATION_STATUS_OK;
+    case LocateStatus::kInvalidPixel: return v1::LOCATION_STATUS_INVALID_PIXEL;
+    case LocateStatus::kOutsideImage: return v1::LOCATION_STATUS_OUTSIDE_IMAGE;
+    case LocateStatus::kUndistortFailed: return v1::LOCATION_STATUS_UNDISTORT_FAILED;
+    case LocateStatus::kAboveHorizon: return v1::LOCATION_STATUS_ABOVE_HORIZON;
+    case LocateStatus::kOffRoad: return v1::LOCATION_STATUS_OFF_ROAD;
+  }
+  return v1::LOCATION_STATUS_UNSPECIFIED;
+}
+
+}  // namespace roadcalib::server

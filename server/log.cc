@@ -1,0 +1,91 @@
+#include "server/log.h"
+
+#include <unistd.h>
+
+#include <random>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/time/clock.h"
+#include "absl/time/time.h"
+
+namespace roadcalib::server {
+namespace {
+
+std::string JsonEscape(absl::string_view s) {
+  std::string out;
+  out.reserve(s.size() + 2);
+  for (char c : s) {
+    switch (c) {
+      case '"': out += "\\\""; break;
+      case '\\': out += "\\\\"; break;
+      case '\n': out += "\\n"; break;
+      case '\r': out += "\\r"; break;
+      case '\t': out += "\\t"; break;
+      default:
+        if (static_cast<unsigned char>(c) < 0x20) {
+          out += absl::StrFormat("\\u%04x", static_cast<unsigned char>(c));
+        } else {
+          out += c;
+        }
+    }
+  }
+  return out;
+}
+
+std::string Timestamp() {
+  return absl::FormatTime("%Y-%m-%dT%H:%M:%E3SZ", absl::Now(), absl::UTCTimeZone());
+}
+
+void WriteLine(const std::string& line) {
+  // One write(2) per line so that lines of concurrent calls never interleave.
+  ssize_t unused = ::write(STDERR_FILENO, line.data(), line.size());
+  (void)unused;
+}
+
+}  // namespace
+
+std::string StatusCodeName(int code) {
+  static const char* kNames[] = {"OK",
+                                 "CANCELLED",
+                                 "UNKNOWN",
+                                 "INVALID_ARGUMENT",
+                                 "DEADLINE_EXCEEDED",
+                                 "NOT_FOUND",
+                                 "ALREADY_EXISTS",
+                                 "PERMISSION_DENIED",
+                                 "RESOURCE_EXHAUSTED",
+                                 "FAILED_PRECONDITION",
+                                 "ABORTED",
+                                 "OUT_OF_RANGE",
+                                 "UNIMPLEMENTED",
+                                 "INTERNAL",
+                                 "UNAVAILABLE",
+                                 "DATA_LOSS",
+                                 "UNAUTHENTICATED"};
+  if (code >= 0 && code < 17) return kNames[code];
+  return absl::StrCat("CODE_", code);
+}
+
+void LogRpc(const RpcLogEntry& e) {
+  std::string line = absl::StrFormat(
+      "{\"ts\":\"%s\",\"level\":\"%s\",\"event\":\"rpc\",\"request_id\":\"%s\",\"rpc\":\"%s\","
+      "\"site\":\"%s\",\"code\":\"%s\",\"duration_ms\":%.3f,\"peer\":\"%s\"",
+      Timestamp(), e.code == 0 ? "info" : "warn", JsonEscape(e.request_id), JsonEscape(e.rpc),
+      JsonEscape(e.site_id), StatusCodeName(e.code), e.duration_ms, JsonEscape(e.peer));
+  if (!e.message.empty()) absl::StrAppend(&line, ",\"message\":\"", JsonEscape(e.message), "\"");
+  line += "}\n";
+  WriteLine(line);
+}
+
+void LogEvent(absl::string_view level, absl::string_view message) {
+  WriteLine(absl::StrFormat("{\"ts\":\"%s\",\"level\":\"%s\",\"event\":\"server\",\"message\":\"%s\"}\n",
+                            Timestamp(), JsonEscape(level), JsonEscape(message)));
+}
+
+std::string NewRequestId() {
+  thread_local std::mt19937_64 rng(std::random_device{}());
+  return absl::StrFormat("%016x", rng());
+}
+
+}  // namespace roadcalib::server

@@ -1,0 +1,26 @@
+#pragma once
+// Structured one-line JSON logs on stderr: one line per RPC (request id, RPC, site, status code,
+// duration) and one per server event. Thread-safe; a line is written with a single write(2).
+#include <string>
+
+#include "absl/strings/string_view.h"
+
+namespace roadcalib::server {
+
+struct RpcLogEntry {
+  std::string request_id;
+  std::string rpc;
+  std::string site_id;
+  std::string peer;
+  int code = 0;  // grpc::StatusCode
+  double duration_ms = 0;
+  std::string message;  // the error message for a failed call
+};
+
+void LogRpc(const RpcLogEntry& entry);
+void LogEvent(absl::string_view level, absl::string_view message);
+
+std::string NewRequestId();
+std::string StatusCodeName(int code);  // "OK", "INVALID_ARGUMENT", ...
+
+}  // namespace roadcalib::server

@@ -1,0 +1,168 @@
+// roadcalib-server: the roadcalib.v1.CalibrationService over gRPC.
+#include <grpcpp/ext/proto_server_reflection_plugin.h>
+#include <grpcpp/grpcpp.h>
+#include <grpcpp/health_check_service_interface.h>
+#include <signal.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <chrono>
+#include <cstdlib>
+#include <fstream>
+#include <thread>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "absl/strings/str_cat.h"
+#include "server/log.h"
+#include "server/registry.h"
+#include "server/service.h"
+
+ABSL_FLAG(std::string, listen, "127.0.0.1:50051",
+          "Address to serve on, host:port (port 0 picks a free port). Env: ROADCALIB_LISTEN.");
+ABSL_FLAG(std::string, registry, "",
+          "Registry directory (shared by replicas). Env: ROADCALIB_REGISTRY.");
+ABSL_FLAG(bool, create_registry, true,
+          "Initialise the registry directory if it holds none. Env: ROADCALIB_CREATE_REGISTRY.");
+ABSL_FLAG(bool, reflection, false, "Enable gRPC server reflection. Env: ROADCALIB_REFLECTION.");
+ABSL_FLAG(double, drain_seconds, 20,
+          "On SIGTERM/SIGINT, how long in-flight calls may take to finish before they are "
+          "cancelled. Env: ROADCALIB_DRAIN_SECONDS.");
+ABSL_FLAG(int, max_message_mb, 1024,
+          "Largest request/response message in MiB (point clouds travel in one message: 16 bytes "
+          "a point). Env: ROADCALIB_MAX_MESSAGE_MB.");
+ABSL_FLAG(int, worker_threads, 2,
+          "Threads for the heavy calibration steps. Env: ROADCALIB_WORKER_THREADS.");
+ABSL_FLAG(std::string, port_file, "",
+          "Write the bound port to this file once serving (for tests and supervisors). Env: "
+          "ROADCALIB_PORT_FILE.");
+
+namespace {
+
+std::atomic<int> g_signal{0};
+int g_signal_pipe[2] = {-1, -1};
+
+void OnSignal(int sig) {
+  g_signal.store(sig);
+  char c = 1;
+  ssize_t unused = ::write(g_signal_pipe[1], &c, 1);
+  (void)unused;
+}
+
+// Flags not given on the command line take their environment variable, if set.
+void ApplyEnvironment(int argc, char** argv) {
+  auto given = [&](const char* name) {
+    const std::string a = absl::StrCat("--", name);
+    for (int i = 1; i < argc; ++i) {
+      const std::string arg = argv[i];
+      if (arg == a || arg.rfind(a + "=", 0) == 0 || arg == "--no" + std::string(name)) return true;
+    }
+    return false;
+  };
+  auto env = [](const char* name) -> const char* { return std::getenv(name); };
+  if (const char* v = env("ROADCALIB_LISTEN"); v && !given("listen")) absl::SetFlag(&FLAGS_listen, v);
+  if (const char* v = env("ROADCALIB_REGISTRY"); v && !given("registry")) {
+    absl::SetFlag(&FLAGS_registry, v);
+  }
+  if (const char* v = env("ROADCALIB_CREATE_REGISTRY"); v && !given("create_registry")) {
+    absl::SetFlag(&FLAGS_create_registry, std::string(v) == "1" || std::string(v) == "true");
+  }
+  if (const char* v = env("ROADCALIB_REFLECTION"); v && !given("reflection")) {
+    absl::SetFlag(&FLAGS_reflection, std::string(v) == "1" || std::string(v) == "true");
+  }
+  if (const char* v = env("ROADCALIB_DRAIN_SECONDS"); v && !given("drain_seconds")) {
+    absl::SetFlag(&FLAGS_drain_seconds, std::atof(v));
+  }
+  if (const char* v = env("ROADCALIB_MAX_MESSAGE_MB"); v && !given("max_message_mb")) {
+    absl::SetFlag(&FLAGS_max_message_mb, std::atoi(v));
+  }
+  if (const char* v = env("ROADCALIB_WORKER_THREADS"); v && !given("worker_threads")) {
+    absl::SetFlag(&FLAGS_worker_threads, std::atoi(v));
+  }
+  if (const char* v = env("ROADCALIB_PORT_FILE"); v && !given("port_file")) {
+    absl::SetFlag(&FLAGS_port_file, v);
+  }
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  using roadcalib::server::LogEvent;
+  absl::SetProgramUsageMessage(
+      "roadcalib-server --listen HOST:PORT --registry DIR [flags]\n"
+      "Serves roadcalib.v1.CalibrationService, grpc.health.v1.Health and (with --reflection)\n"
+      "server reflection. Every flag has an environment variable (ROADCALIB_<FLAG>).");
+  ApplyEnvironment(argc, argv);
+  absl::ParseCommandLine(argc, argv);
+
+  const std::string registry_dir = absl::GetFlag(FLAGS_registry);
+  if (registry_dir.empty()) {
+    LogEvent("error", "--registry (or ROADCALIB_REGISTRY) is required");
+    return 2;
+  }
+  const int max_mb = absl::GetFlag(FLAGS_max_message_mb);
+  if (max_mb < 4 || max_mb > 2047) {
+    LogEvent("error", "--max_message_mb must be in 4..2047");
+    return 2;
+  }
+  auto registry =
+      roadcalib::server::Registry::Open(registry_dir, absl::GetFlag(FLAGS_create_registry));
+  if (!registry.ok()) {
+    LogEvent("error", registry.status().ToString());
+    return 1;
+  }
+  roadcalib::server::ServiceOptions options;
+  options.worker_threads = absl::GetFlag(FLAGS_worker_threads);
+  if (auto s = roadcalib::server::ValidateServiceOptions(options); !s.ok()) {
+    LogEvent("error", s.ToString());
+    return 2;
+  }
+  roadcalib::server::CalibrationService service(registry->get(), options);
+
+  grpc::EnableDefaultHealthCheckService(true);
+  if (absl::GetFlag(FLAGS_reflection)) grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  grpc::ServerBuilder builder;
+  int port = 0;
+  builder.AddListeningPort(absl::GetFlag(FLAGS_listen), grpc::InsecureServerCredentials(), &port);
+  builder.SetMaxReceiveMessageSize(max_mb * 1024 * 1024);
+  builder.SetMaxSendMessageSize(max_mb * 1024 * 1024);
+  builder.RegisterService(&service);
+  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  if (!server || port == 0) {
+    LogEvent("error", absl::StrCat("cannot listen on ", absl::GetFlag(FLAGS_listen)));
+    return 1;
+  }
+  server->GetHealthCheckService()->SetServingStatus(true);
+
+  if (::pipe(g_signal_pipe) != 0) return 1;
+  struct sigaction sa = {};
+  sa.sa_handler = OnSignal;
+  sigemptyset(&sa.sa_mask);
+  ::sigaction(SIGTERM, &sa, nullptr);
+  ::sigaction(SIGINT, &sa, nullptr);
+
+  if (const std::string pf = absl::GetFlag(FLAGS_port_file); !pf.empty()) {
+    const std::string tmp = pf + ".tmp";
+    std::ofstream(tmp) << port << "\n";
+    std::rename(tmp.c_str(), pf.c_str());
+  }
+  LogEvent("info", absl::StrCat("serving on ", absl::GetFlag(FLAGS_listen), " (port ", port,
+                                "), registry ", registry_dir));
+
+  char c;
+  while (::read(g_signal_pipe[0], &c, 1) < 0 && errno == EINTR) {
+  }
+  const double drain = absl::GetFlag(FLAGS_drain_seconds);
+  LogEvent("info", absl::StrCat("signal ", g_signal.load(), ": draining in-flight calls (up to ",
+                                drain, " s)"));
+  // Report NOT_SERVING first so that load balancers stop sending new calls during the drain.
+  server->GetHealthCheckService()->SetServingStatus(false);
+  const auto deadline =
+      std::chrono::system_clock::now() +
+      std::chrono::milliseconds(static_cast<int64_t>(drain * 1000));
+  server->Shutdown(deadline);
+  server->Wait();
+  LogEvent("info", "stopped");
+  return 0;
+}

@@ -1,0 +1,383 @@
+#include "server/registry.h"
+
+#include <dirent.h>
+#include <fcntl.h>
+#include <openssl/sha.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cerrno>
+#include <cstring>
+#include <random>
+
+#include "absl/strings/ascii.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/time/clock.h"
+#include "absl/time/time.h"
+
+namespace roadcalib::server {
+namespace {
+
+constexpr char kMagic[4] = {'R', 'C', 'A', 'L'};
+constexpr size_t kHeaderSize = 4 + 4 + 8 + 32;
+constexpr char kSiteSensor[] = "_";
+
+absl::Status ErrnoStatus(absl::string_view what, const std::string& path) {
+  const int err = errno;
+  const std::string msg = absl::StrCat(what, " ", path, ": ", std::strerror(err));
+  if (err == ENOENT) return absl::NotFoundError(msg);
+  if (err == ENOSPC || err == EDQUOT) return absl::ResourceExhaustedError(msg);
+  if (err == EACCES || err == EPERM) return absl::PermissionDeniedError(msg);
+  return absl::InternalError(msg);
+}
+
+void PutLe(std::string* out, uint64_t value, int bytes) {
+  for (int i = 0; i < bytes; ++i) out->push_back(static_cast<char>((value >> (8 * i)) & 0xff));
+}
+uint64_t GetLe(absl::string_view in, size_t offset, int bytes) {
+  uint64_t v = 0;
+  for (int i = 0; i < bytes; ++i) {
+    v |= static_cast<uint64_t>(static_cast<unsigned char>(in[offset + i])) << (8 * i);
+  }
+  return v;
+}
+
+std::string Sha256(absl::string_view data) {
+  unsigned char digest[SHA256_DIGEST_LENGTH];
+  SHA256(reinterpret_cast<const unsigned char*>(data.data()), data.size(), digest);
+  return std::string(reinterpret_cast<char*>(digest), sizeof(digest));
+}
+
+absl::Status MkdirP(const std::string& path) {
+  std::string partial;
+  for (size_t i = 0; i <= path.size(); ++i) {
+    if (i == path.size() || path[i] == '/') {
+      partial = path.substr(0, i);
+      if (partial.empty()) continue;
+      if (::mkdir(partial.c_str(), 0755) != 0 && errno != EEXIST) {
+        return ErrnoStatus("cannot create directory", partial);
+      }
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::Status FsyncPath(const std::string& path, bool directory) {
+  const int fd = ::open(path.c_str(), directory ? (O_RDONLY | O_DIRECTORY) : O_RDONLY);
+  if (fd < 0) return ErrnoStatus("cannot open", path);
+  const int rc = ::fsync(fd);
+  ::close(fd);
+  if (rc != 0) return ErrnoStatus("fsync failed on", path);
+  return absl::OkStatus();
+}
+
+absl::Status WriteFileSynced(const std::string& path, absl::string_view data) {
+  const int fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0644);
+  if (fd < 0) return ErrnoStatus("cannot create", path);
+  size_t written = 0;
+  while (written < data.size()) {
+    const ssize_t n = ::write(fd, data.data() + written, data.size() - written);
+    if (n < 0) {
+      if (errno == EINTR) continue;
+      absl::Status s = ErrnoStatus("write failed on", path);
+      ::close(fd);
+      ::unlink(path.c_str());
+      return s;
+    }
+    written += static_cast<size_t>(n);
+  }
+  if (::fsync(fd) != 0) {
+    absl::Status s = ErrnoStatus("fsync failed on", path);
+    ::close(fd);
+    ::unlink(path.c_str());
+    return s;
+  }
+  ::close(fd);
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::string> ReadFile(const std::string& path) {
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) return ErrnoStatus("cannot open", path);
+  std::string data;
+  char buf[1 << 16];
+  while (true) {
+    const ssize_t n = ::read(fd, buf, sizeof(buf));
+    if (n < 0) {
+      if (errno == EINTR) continue;
+      absl::Status s = ErrnoStatus("read failed on", path);
+      ::close(fd);
+      return s;
+    }
+    if (n == 0) break;
+    data.append(buf, static_cast<size_t>(n));
+  }
+  ::close(fd);
+  return data;
+}
+
+// Directory entries (names only), NOT_FOUND-free: a missing directory is empty.
+absl::StatusOr<std::vector<std::string>> ListDir(const std::string& path) {
+  std::vector<std::string> names;
+  DIR* dir = ::opendir(path.c_str());
+  if (dir == nullptr) {
+    if (errno == ENOENT) return names;
+    return ErrnoStatus("cannot list", path);
+  }
+  while (dirent* e = ::readdir(dir)) {
+    if (e->d_name[0] == '.') continue;
+    names.emplace_back(e->d_name);
+  }
+  ::closedir(dir);
+  return names;
+}
+
+std::string VersionFileName(uint64_t version) { return absl::StrFormat("v%020u.rca", version); }
+
+std::optional<uint64_t> ParseVersionFileName(const std::string& name) {
+  if (name.size() != 25 || name[0] != 'v' || name.substr(21) != ".rca") return std::nullopt;
+  uint64_t v = 0;
+  for (int i = 1; i < 21; ++i) {
+    if (name[i] < '0' || name[i] > '9') return std::nullopt;
+    v = v * 10 + static_cast<uint64_t>(name[i] - '0');
+  }
+  return v;
+}
+
+}  // namespace
+
+absl::Status ValidateId(absl::string_view id, absl::string_view field) {
+  if (id.empty()) return absl::InvalidArgumentError(absl::StrCat(field, ": must not be empty"));
+  if (id.size() > 63) {
+    return absl::InvalidArgumentError(absl::StrCat(field, ": longer than 63 characters"));
+  }
+  auto ok_first = [](char c) { return (c >= 'a' && c <= 'z') || (c >= '0' && c <= '9'); };
+  auto ok_rest = [&](char c) { return ok_first(c) || c == '_' || c == '-'; };
+  if (!ok_first(id[0]) || !std::all_of(id.begin() + 1, id.end(), ok_rest)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        field, ": '", id.substr(0, 64), "' is not a valid id ([a-z0-9][a-z0-9_-]{0,62})"));
+  }
+  return absl::OkStatus();
+}
+
+absl::string_view ArtifactKindName(v1::ArtifactKind kind) {
+  switch (kind) {
+    case v1::ARTIFACT_KIND_SITE: return "site";
+    case v1::ARTIFACT_KIND_INTRINSICS: return "intrinsics";
+    case v1::ARTIFACT_KIND_EXTRINSICS: return "extrinsics";
+    case v1::ARTIFACT_KIND_GEOREFERENCE: return "georeference";
+    case v1::ARTIFACT_KIND_ROAD_MODEL: return "road_model";
+    case v1::ARTIFACT_KIND_MAPPER: return "mapper";
+    default: return "";
+  }
+}
+
+absl::StatusOr<std::unique_ptr<Registry>> Registry::Open(const std::string& root, bool create) {
+  if (root.empty()) return absl::InvalidArgumentError("registry root must not be empty");
+  const std::string format_path = root + "/FORMAT";
+  const std::string expected = absl::StrCat("roadcalib-registry ", kRegistryFormat, "\n");
+  absl::StatusOr<std::string> format = ReadFile(format_path);
+  if (!format.ok()) {
+    if (!absl::IsNotFound(format.status()) || !create) {
+      return absl::FailedPreconditionError(
+          absl::StrCat("no registry at ", root, " (", format.status().message(), ")"));
+    }
+    if (absl::Status s = MkdirP(root + "/sites"); !s.ok()) return s;
+    // Written via a temp name so that a racing replica never reads a half-written FORMAT.
+    const std::string tmp = absl::StrCat(root, "/.FORMAT.tmp-", ::getpid());
+    ::unlink(tmp.c_str());
+    if (absl::Status s = WriteFileSynced(tmp, expected); !s.ok()) return s;
+    if (::rename(tmp.c_str(), format_path.c_str()) != 0) {
+      return ErrnoStatus("cannot rename", tmp);
+    }
+    if (absl::Status s = FsyncPath(root, true); !s.ok()) return s;
+    format = expected;
+  }
+  if (*format != expected) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "registry at ", root, " has format '", absl::StripAsciiWhitespace(*format),
+        "', this server reads '", absl::StripAsciiWhitespace(expected), "'"));
+  }
+  return std::unique_ptr<Registry>(new Registry(root));
+}
+
+std::string Registry::SensorDir(const std::string& site_id, v1::ArtifactKind kind,
+                                const std::string& sensor_id) const {
+  return absl::StrCat(root_, "/sites/", site_id, "/", ArtifactKindName(kind), "/",
+                      sensor_id.empty() ? kSiteSensor : sensor_id);
+}
+
+std::string Registry::Encode(const v1::StoredArtifact& artifact) {
+  std::string payload;
+  artifact.SerializeToString(&payload);
+  std::string out;
+  out.reserve(kHeaderSize + payload.size());
+  out.append(kMagic, 4);
+  PutLe(&out, kRegistryFormat, 4);
+  PutLe(&out, payload.size(), 8);
+  out += Sha256(payload);
+  out += payload;
+  return out;
+}
+
+absl::StatusOr<v1::StoredArtifact> Registry::Decode(absl::string_view bytes,
+                                                    absl::string_view name) {
+  if (bytes.size() < kHeaderSize || std::memcmp(bytes.data(), kMagic, 4) != 0) {
+    return absl::DataLossError(absl::StrCat(name, ": not a roadcalib artifact (bad header)"));
+  }
+  const uint64_t format = GetLe(bytes, 4, 4);
+  if (format != kRegistryFormat) {
+    return absl::DataLossError(absl::StrCat(name, ": artifact format ", format,
+                                            ", this server reads ", kRegistryFormat));
+  }
+  const uint64_t length = GetLe(bytes, 8, 8);
+  if (length != bytes.size() - kHeaderSize) {
+    return absl::DataLossError(absl::StrCat(name, ": truncated (header says ", length,
+                                            " payload bytes, file has ",
+                                            bytes.size() - kHeaderSize, ")"));
+  }
+  const absl::string_view payload = bytes.substr(kHeaderSize);
+  if (Sha256(payload) != bytes.substr(16, 32)) {
+    return absl::DataLossError(absl::StrCat(name, ": checksum mismatch (corrupt artifact)"));
+  }
+  v1::StoredArtifact artifact;
+  if (!artifact.ParseFromArray(payload.data(), static_cast<int>(payload.size()))) {
+    return absl::DataLossError(absl::StrCat(name, ": payload does not parse"));
+  }
+  return artifact;
+}
+
+absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_id,
+                                                       v1::ArtifactKind kind,
+                                                       const std::string& sensor_id,
+                                                       v1::StoredArtifact artifact) {
+  if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
+  if (!sensor_id.empty()) {
+    if (absl::Status s = ValidateId(sensor_id, "sensor_id"); !s.ok()) return s;
+  }
+  if (ArtifactKindName(kind).empty()) return absl::InvalidArgumentError("unknown artifact kind");
+  const std::string dir = SensorDir(site_id, kind, sensor_id);
+  if (absl::Status s = MkdirP(dir); !s.ok()) return s;
+
+  absl::StatusOr<uint64_t> latest = LatestVersion(site_id, kind, sensor_id);
+  if (!latest.ok()) return latest.status();
+
+  thread_local std::mt19937_64 rng(std::random_device{}());
+  const std::string tmp = absl::StrFormat("%s/.tmp-%d-%016x", dir, ::getpid(), rng());
+  v1::ArtifactMetadata* meta = artifact.mutable_metadata();
+  meta->set_site_id(site_id);
+  meta->mutable_ref()->set_kind(kind);
+  meta->mutable_ref()->set_sensor_id(sensor_id);
+  const absl::Time now = absl::Now();
+  meta->mutable_created_at()->set_seconds(absl::ToUnixSeconds(now));
+  meta->mutable_created_at()->set_nanos(
+      static_cast<int32_t>(absl::ToInt64Nanoseconds(now - absl::FromUnixSeconds(absl::ToUnixSeconds(now)))));
+
+  // Another replica may take the number we computed: link() then fails with EEXIST and we take
+  // the next one. The version number is part of the payload, so the file is re-encoded each try.
+  uint64_t version = *latest + 1;
+  for (int attempt = 0; attempt < 1000; ++attempt, ++version) {
+    meta->mutable_ref()->set_version(version);
+    if (absl::Status s = WriteFileSynced(tmp, Encode(artifact)); !s.ok()) return s;
+    const std::string final_path = dir + "/" + VersionFileName(version);
+    const int rc = ::link(tmp.c_str(), final_path.c_str());
+    const int link_errno = errno;
+    ::unlink(tmp.c_str());
+    if (rc == 0) {
+      if (absl::Status s = FsyncPath(dir, true); !s.ok()) return s;
+      return *meta;
+    }
+    if (link_errno != EEXIST) {
+      errno = link_errno;
+      return ErrnoStatus("cannot publish", final_path);
+    }
+  }
+  return absl::AbortedError(absl::StrCat("could not allocate a version in ", dir));
+}
+
+absl::StatusOr<v1::StoredArtifact> Registry::Read(const std::string& site_id,
+                                                  v1::ArtifactKind kind,
+                                                  const std::string& sensor_id,
+                                                  uint64_t version) const {
+  const std::string rel = absl::StrCat("sites/", site_id, "/", ArtifactKindName(kind), "/",
+                                       sensor_id.empty() ? kSiteSensor : sensor_id, "/",
+                                       VersionFileName(version));
+  absl::StatusOr<std::string> bytes = ReadFile(root_ + "/" + rel);
+  if (!bytes.ok()) {
+    if (absl::IsNotFound(bytes.status())) {
+      return absl::NotFoundError(absl::StrCat(ArtifactKindName(kind), " version ", version,
+                                              sensor_id.empty() ? "" : " of '" + sensor_id + "'",
+                                              " not found in site '", site_id, "'"));
+    }
+    return bytes.status();
+  }
+  absl::StatusOr<v1::StoredArtifact> artifact =
+      Decode(*bytes, absl::StrCat("artifact ", rel));
+  if (!artifact.ok()) return artifact.status();
+  const v1::ArtifactRef& ref = artifact->metadata().ref();
+  if (ref.kind() != kind || ref.version() != version || artifact->metadata().site_id() != site_id) {
+    return absl::DataLossError(
+        absl::StrCat("artifact ", rel, ": its metadata names another artifact"));
+  }
+  return artifact;
+}
+
+absl::StatusOr<std::vector<uint64_t>> Registry::ListVersions(const std::string& site_id,
+                                                             v1::ArtifactKind kind,
+                                                             const std::string& sensor_id) const {
+  absl::StatusOr<std::vector<std::string>> names = ListDir(SensorDir(site_id, kind, sensor_id));
+  if (!names.ok()) return names.status();
+  std::vector<uint64_t> versions;
+  for (const std::string& name : *names) {
+    if (std::optional<uint64_t> v = ParseVersionFileName(name)) versions.push_back(*v);
+  }
+  std::sort(versions.begin(), versions.end());
+  return versions;
+}
+
+absl::StatusOr<uint64_t> Registry::LatestVersion(const std::string& site_id,
+                                                 v1::ArtifactKind kind,
+                                                 const std::string& sensor_id) const {
+  absl::StatusOr<std::vector<uint64_t>> versions = ListVersions(site_id, kind, sensor_id);
+  if (!versions.ok()) return versions.status();
+  return versions->empty() ? 0 : versions->back();
+}
+
+absl::StatusOr<v1::StoredArtifact> Registry::ReadLatest(const std::string& site_id,
+                                                        v1::ArtifactKind kind,
+                                                        const std::string& sensor_id) const {
+  absl::StatusOr<uint64_t> latest = LatestVersion(site_id, kind, sensor_id);
+  if (!latest.ok()) return latest.status();
+  if (*latest == 0) {
+    return absl::NotFoundError(absl::StrCat("no ", ArtifactKindName(kind),
+                                            sensor_id.empty() ? "" : " for '" + sensor_id + "'",
+                                            " in site '", site_id, "'"));
+  }
+  return Read(site_id, kind, sensor_id, *latest);
+}
+
+absl::StatusOr<std::vector<std::string>> Registry::ListSensors(const std::string& site_id,
+                                                               v1::ArtifactKind kind) const {
+  absl::StatusOr<std::vector<std::string>> names =
+      ListDir(absl::StrCat(root_, "/sites/", site_id, "/", ArtifactKindName(kind)));
+  if (!names.ok()) return names.status();
+  std::sort(names->begin(), names->end());
+  return names;
+}
+
+absl::StatusOr<std::vector<std::string>> Registry::ListSites(const std::string& after,
+                                                             size_t limit) const {
+  absl::StatusOr<std::vector<std::string>> names = ListDir(root_ + "/sites");
+  if (!names.ok()) return names.status();
+  std::vector<std::string> out;
+  for (std::string& n : *names) {
+    if (n > after && ValidateId(n, "site").ok()) out.push_back(std::move(n));
+  }
+  std::sort(out.begin(), out.end());
+  if (out.size() > limit) out.resize(limit);
+  return out;
+}
+
+}  // namespace roadcalib::server

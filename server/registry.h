@@ -1,0 +1,85 @@
+#pragma once
+// File-backed registry of per-site artifact versions, shared by any number of server replicas.
+//
+// Layout under the root:
+//   FORMAT                                     "roadcalib-registry <format>"
+//   sites/<site_id>/<kind>/<sensor>/v<20 digits>.rca   one immutable version
+// (<sensor> is "_" for the site configuration.) A version file is an envelope:
+//   "RCAL" | u32 format | u64 payload length | 32-byte SHA-256 of the payload | payload
+// with the payload a serialized roadcalib.v1.StoredArtifact. Both are little-endian.
+//
+// Publishing writes a temp file, fsyncs it, link()s it to the next free version name (link fails
+// if another writer took that number: the writer then takes the next one, so no version is ever
+// overwritten), removes the temp name and fsyncs the directory. The current version of an
+// artifact is its highest version; RestoreVersion republishes an old payload as the newest.
+// Every read verifies the magic, the format and the checksum: DATA_LOSS names the file.
+// Nothing is cached here: the registry on disk is the only state.
+#include <cstdint>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
+#include "roadcalib/v1/storage.pb.h"
+
+namespace roadcalib::server {
+
+inline constexpr uint32_t kRegistryFormat = 1;
+
+// Ids of sites and sensors: [a-z0-9][a-z0-9_-]{0,62}. INVALID_ARGUMENT naming `field` otherwise,
+// so no request can name a path outside the registry.
+absl::Status ValidateId(absl::string_view id, absl::string_view field);
+
+absl::string_view ArtifactKindName(v1::ArtifactKind kind);  // "intrinsics", "mapper", ...
+
+class Registry {
+ public:
+  // Opens (and with create, initialises) a registry root. FAILED_PRECONDITION if the root holds a
+  // registry of another format.
+  static absl::StatusOr<std::unique_ptr<Registry>> Open(const std::string& root, bool create);
+
+  // Publishes `artifact` as the next version of (site, kind, sensor); sets metadata.site_id,
+  // ref and created_at, and returns the stored metadata.
+  absl::StatusOr<v1::ArtifactMetadata> Publish(const std::string& site_id, v1::ArtifactKind kind,
+                                               const std::string& sensor_id,
+                                               v1::StoredArtifact artifact);
+
+  // NOT_FOUND when absent; DATA_LOSS when the file is corrupt.
+  absl::StatusOr<v1::StoredArtifact> Read(const std::string& site_id, v1::ArtifactKind kind,
+                                          const std::string& sensor_id, uint64_t version) const;
+
+  // Versions in ascending order (empty when none).
+  absl::StatusOr<std::vector<uint64_t>> ListVersions(const std::string& site_id,
+                                                     v1::ArtifactKind kind,
+                                                     const std::string& sensor_id) const;
+  // 0 when there is no version.
+  absl::StatusOr<uint64_t> LatestVersion(const std::string& site_id, v1::ArtifactKind kind,
+                                         const std::string& sensor_id) const;
+  // The highest version, NOT_FOUND when none.
+  absl::StatusOr<v1::StoredArtifact> ReadLatest(const std::string& site_id, v1::ArtifactKind kind,
+                                                const std::string& sensor_id) const;
+
+  // Sensors with at least one version of `kind`, sorted.
+  absl::StatusOr<std::vector<std::string>> ListSensors(const std::string& site_id,
+                                                       v1::ArtifactKind kind) const;
+  // Site ids greater than `after`, sorted, at most `limit`.
+  absl::StatusOr<std::vector<std::string>> ListSites(const std::string& after, size_t limit) const;
+
+  const std::string& root() const { return root_; }
+
+  // The envelope codec, exposed for tests and tools.
+  static std::string Encode(const v1::StoredArtifact& artifact);
+  static absl::StatusOr<v1::StoredArtifact> Decode(absl::string_view bytes, absl::string_view name);
+
+ private:
+  explicit Registry(std::string root) : root_(std::move(root)) {}
+  std::string SensorDir(const std::string& site_id, v1::ArtifactKind kind,
+                        const std::string& sensor_id) const;
+
+  std::string root_;
+};
+
+}  // namespace roadcalib::server

@@ -1,0 +1,179 @@
+#include "server/registry.h"
+
+#include <fcntl.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <set>
+#include <thread>
+
+#include "gtest/gtest.h"
+
+namespace roadcalib::server {
+namespace {
+
+namespace fs = std::filesystem;
+
+class RegistryTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    char tmpl[] = "/tmp/rc_registry_test_XXXXXX";
+    root_ = mkdtemp(tmpl);
+  }
+  void TearDown() override { fs::remove_all(root_); }
+
+  v1::StoredArtifact SiteArtifact(const std::string& name) {
+    v1::StoredArtifact a;
+    a.mutable_site()->set_site_id("site-1");
+    a.mutable_site()->set_name(name);
+    return a;
+  }
+
+  std::string root_;
+};
+
+TEST_F(RegistryTest, PublishesImmutableIncreasingVersions) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok()) << reg.status();
+  for (int i = 1; i <= 3; ++i) {
+    auto meta = (*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "",
+                                SiteArtifact("n" + std::to_string(i)));
+    ASSERT_TRUE(meta.ok()) << meta.status();
+    EXPECT_EQ(meta->ref().version(), static_cast<uint64_t>(i));
+    EXPECT_GT(meta->created_at().seconds(), 1700000000);
+  }
+  auto latest = (*reg)->ReadLatest("site-1", v1::ARTIFACT_KIND_SITE, "");
+  ASSERT_TRUE(latest.ok());
+  EXPECT_EQ(latest->site().name(), "n3");
+  auto v1 = (*reg)->Read("site-1", v1::ARTIFACT_KIND_SITE, "", 1);
+  ASSERT_TRUE(v1.ok());
+  EXPECT_EQ(v1->site().name(), "n1");
+  auto versions = (*reg)->ListVersions("site-1", v1::ARTIFACT_KIND_SITE, "");
+  ASSERT_TRUE(versions.ok());
+  EXPECT_EQ(*versions, (std::vector<uint64_t>{1, 2, 3}));
+  // No temp files are left behind.
+  for (const auto& e : fs::recursive_directory_iterator(root_)) {
+    EXPECT_EQ(e.path().filename().string().find(".tmp"), std::string::npos) << e.path();
+  }
+}
+
+TEST_F(RegistryTest, MissingAndUnknown) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok());
+  EXPECT_TRUE(absl::IsNotFound((*reg)->ReadLatest("nope", v1::ARTIFACT_KIND_SITE, "").status()));
+  EXPECT_TRUE(absl::IsNotFound((*reg)->Read("nope", v1::ARTIFACT_KIND_MAPPER, "cam", 4).status()));
+  auto latest = (*reg)->LatestVersion("nope", v1::ARTIFACT_KIND_MAPPER, "cam");
+  ASSERT_TRUE(latest.ok());
+  EXPECT_EQ(*latest, 0u);
+}
+
+TEST_F(RegistryTest, RejectsIdsThatEscapeTheRoot) {
+  for (const char* bad : {"", "../etc", "a/b", "A", "-x", ".", "x y",
+                          "aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa"}) {
+    EXPECT_TRUE(absl::IsInvalidArgument(ValidateId(bad, "site_id"))) << bad;
+  }
+  EXPECT_TRUE(ValidateId("jiading-0042", "site_id").ok());
+  EXPECT_TRUE(ValidateId("cam_north", "camera_id").ok());
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok());
+  EXPECT_TRUE(absl::IsInvalidArgument(
+      (*reg)->Publish("../x", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("x")).status()));
+}
+
+TEST_F(RegistryTest, DetectsCorruptionAndNamesTheArtifact) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok());
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("ok")).ok());
+  const std::string path = root_ + "/sites/site-1/site/_/v00000000000000000001.rca";
+  ASSERT_TRUE(fs::exists(path));
+  {
+    std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
+    f.seekp(static_cast<std::streamoff>(fs::file_size(path) - 2));
+    char c;
+    f.read(&c, 1);
+    f.seekp(static_cast<std::streamoff>(fs::file_size(path) - 2));
+    c ^= 0x20;
+    f.write(&c, 1);
+  }
+  auto r = (*reg)->Read("site-1", v1::ARTIFACT_KIND_SITE, "", 1);
+  ASSERT_TRUE(absl::IsDataLoss(r.status())) << r.status();
+  EXPECT_NE(r.status().message().find("sites/site-1/site/_/v00000000000000000001.rca"),
+            std::string::npos);
+  EXPECT_NE(r.status().message().find("checksum"), std::string::npos);
+
+  // Truncation and a foreign file.
+  fs::resize_file(path, 30);
+  EXPECT_TRUE(absl::IsDataLoss((*reg)->Read("site-1", v1::ARTIFACT_KIND_SITE, "", 1).status()));
+  EXPECT_TRUE(absl::IsDataLoss(Registry::Decode("hello world", "x").status()));
+}
+
+TEST_F(RegistryTest, FormatIsCheckedOnOpen) {
+  EXPECT_TRUE(absl::IsFailedPrecondition(Registry::Open(root_, false).status()));
+  ASSERT_TRUE(Registry::Open(root_, true).ok());
+  ASSERT_TRUE(Registry::Open(root_, false).ok());
+  std::ofstream(root_ + "/FORMAT") << "roadcalib-registry 99\n";
+  auto r = Registry::Open(root_, true);
+  EXPECT_TRUE(absl::IsFailedPrecondition(r.status()));
+  EXPECT_NE(r.status().message().find("99"), std::string::npos);
+}
+
+// Writers in several processes never lose or overwrite a version.
+TEST_F(RegistryTest, ConcurrentWritersGetUniqueVersions) {
+  ASSERT_TRUE(Registry::Open(root_, true).ok());
+  constexpr int kProcs = 4, kEach = 25;
+  std::vector<pid_t> pids;
+  for (int p = 0; p < kProcs; ++p) {
+    pid_t pid = fork();
+    ASSERT_GE(pid, 0);
+    if (pid == 0) {
+      auto reg = Registry::Open(root_, false);
+      if (!reg.ok()) _exit(3);
+      for (int i = 0; i < kEach; ++i) {
+        v1::StoredArtifact a = SiteArtifact("p" + std::to_string(p) + "-" + std::to_string(i));
+        if (!(*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", a).ok()) _exit(4);
+      }
+      _exit(0);
+    }
+    pids.push_back(pid);
+  }
+  for (pid_t pid : pids) {
+    int st = 0;
+    waitpid(pid, &st, 0);
+    ASSERT_TRUE(WIFEXITED(st) && WEXITSTATUS(st) == 0);
+  }
+  auto reg = Registry::Open(root_, false);
+  ASSERT_TRUE(reg.ok());
+  auto versions = (*reg)->ListVersions("site-1", v1::ARTIFACT_KIND_SITE, "");
+  ASSERT_TRUE(versions.ok());
+  ASSERT_EQ(versions->size(), static_cast<size_t>(kProcs * kEach));
+  std::set<std::string> names;
+  for (uint64_t v : *versions) {
+    auto a = (*reg)->Read("site-1", v1::ARTIFACT_KIND_SITE, "", v);
+    ASSERT_TRUE(a.ok()) << a.status();
+    names.insert(a->site().name());
+  }
+  EXPECT_EQ(names.size(), static_cast<size_t>(kProcs * kEach));  // every publish survived
+  EXPECT_EQ(versions->back(), static_cast<uint64_t>(kProcs * kEach));
+}
+
+TEST_F(RegistryTest, ListSitesPagesInOrder) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok());
+  for (const char* s : {"c-site", "a-site", "b-site"}) {
+    v1::StoredArtifact a;
+    a.mutable_site()->set_site_id(s);
+    ASSERT_TRUE((*reg)->Publish(s, v1::ARTIFACT_KIND_SITE, "", a).ok());
+  }
+  auto first = (*reg)->ListSites("", 2);
+  ASSERT_TRUE(first.ok());
+  EXPECT_EQ(*first, (std::vector<std::string>{"a-site", "b-site"}));
+  auto rest = (*reg)->ListSites("b-site", 2);
+  ASSERT_TRUE(rest.ok());
+  EXPECT_EQ(*rest, (std::vector<std::string>{"c-site"}));
+}
+
+}  // namespace
+}  // namespace roadcalib::server

@@ -1,0 +1,1004 @@
+#include "server/service.h"
+
+#include <google/protobuf/util/json_util.h>
+#include <openssl/sha.h>
+
+#include <chrono>
+#include <cmath>
+#include <set>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
+#include "core/camera.h"
+#include "core/extrinsics.h"
+#include "core/image.h"
+#include "core/intrinsics.h"
+#include "core/pointcloud_io.h"
+#include "core/road.h"
+#include "server/convert.h"
+#include "server/log.h"
+
+namespace roadcalib::server {
+namespace {
+
+constexpr char kServerVersion[] = "roadcalib 0.1.0";
+
+std::string HexSha256(const google::protobuf::Message& m) {
+  std::string bytes;
+  {
+    google::protobuf::io::StringOutputStream sos(&bytes);
+    google::protobuf::io::CodedOutputStream cos(&sos);
+    cos.SetSerializationDeterministic(true);
+    m.SerializeToCodedStream(&cos);
+  }
+  unsigned char d[SHA256_DIGEST_LENGTH];
+  SHA256(reinterpret_cast<const unsigned char*>(bytes.data()), bytes.size(), d);
+  std::string hex;
+  for (unsigned char c : d) absl::StrAppendFormat(&hex, "%02x", c);
+  return hex;
+}
+
+std::string Json(const google::protobuf::Message& m) {
+  std::string out;
+  google::protobuf::util::JsonPrintOptions opts;
+  opts.always_print_primitive_fields = true;
+  (void)google::protobuf::util::MessageToJsonString(m, &out, opts);
+  return out;
+}
+
+v1::ArtifactRef Ref(v1::ArtifactKind kind, const std::string& sensor, uint64_t version) {
+  v1::ArtifactRef r;
+  r.set_kind(kind);
+  r.set_sensor_id(sensor);
+  r.set_version(version);
+  return r;
+}
+
+bool Finite(const v1::Vector3& v) {
+  return std::isfinite(v.x_m()) && std::isfinite(v.y_m()) && std::isfinite(v.z_m());
+}
+
+const v1::CameraConfig* FindCamera(const v1::SiteConfig& site, const std::string& id) {
+  for (const v1::CameraConfig& c : site.cameras()) {
+    if (c.id() == id) return &c;
+  }
+  return nullptr;
+}
+
+bool HasLidar(const v1::SiteConfig& site, const std::string& id) {
+  for (const v1::LidarConfig& l : site.lidars()) {
+    if (l.id() == id) return true;
+  }
+  return false;
+}
+
+absl::StatusOr<const v1::CameraConfig*> RequireCamera(const v1::SiteConfig& site,
+                                                      const std::string& camera_id) {
+  if (absl::Status s = ValidateId(camera_id, "camera_id"); !s.ok()) return s;
+  const v1::CameraConfig* cam = FindCamera(site, camera_id);
+  if (cam == nullptr) {
+    return absl::NotFoundError(absl::StrCat("camera '", camera_id, "' is not in site '",
+                                            site.site_id(), "' (see GetSite)"));
+  }
+  return cam;
+}
+
+absl::Status RequireLidar(const v1::SiteConfig& site, const std::string& lidar_id) {
+  if (absl::Status s = ValidateId(lidar_id, "lidar_id"); !s.ok()) return s;
+  if (!HasLidar(site, lidar_id)) {
+    return absl::NotFoundError(absl::StrCat("lidar '", lidar_id, "' is not in site '",
+                                            site.site_id(), "' (see GetSite)"));
+  }
+  return absl::OkStatus();
+}
+
+bool PaperMode(const v1::SiteConfig& site, v1::Mode mode) {
+  if (mode == v1::MODE_PAPER) return true;
+  if (mode == v1::MODE_BEST) return false;
+  return site.paper_mode();
+}
+
+// Reads the current artifact, turning NOT_FOUND into FAILED_PRECONDITION naming the step to run.
+absl::StatusOr<v1::StoredArtifact> RequireCurrent(const Registry& reg, const std::string& site,
+                                                  v1::ArtifactKind kind,
+                                                  const std::string& sensor,
+                                                  absl::string_view step_hint) {
+  absl::StatusOr<v1::StoredArtifact> a = reg.ReadLatest(site, kind, sensor);
+  if (absl::IsNotFound(a.status())) {
+    return absl::FailedPreconditionError(absl::StrCat("'", sensor, "' in site '", site,
+                                                      "' has no ", ArtifactKindName(kind),
+                                                      ": run ", step_hint, " first"));
+  }
+  return a;
+}
+
+}  // namespace
+
+absl::Status ValidateServiceOptions(const ServiceOptions& o) {
+  if (o.worker_threads < 1 || o.worker_threads > 256) {
+    return absl::InvalidArgumentError("worker_threads: must be in 1..256");
+  }
+  if (o.locator_cache_entries < 1) {
+    return absl::InvalidArgumentError("locator_cache_entries: must be >= 1");
+  }
+  if (o.max_pixels_per_request < 1) {
+    return absl::InvalidArgumentError("max_pixels_per_request: must be >= 1");
+  }
+  return absl::OkStatus();
+}
+
+WorkerPool::WorkerPool(int threads) {
+  for (int i = 0; i < threads; ++i) {
+    threads_.emplace_back([this] {
+      while (true) {
+        std::function<void()> task;
+        {
+          std::unique_lock<std::mutex> lock(mu_);
+          cv_.wait(lock, [this] { return stop_ || !tasks_.empty(); });
+          if (tasks_.empty()) return;
+          task = std::move(tasks_.front());
+          tasks_.pop_front();
+        }
+        task();
+      }
+    });
+  }
+}
+
+WorkerPool::~WorkerPool() {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    stop_ = true;
+  }
+  cv_.notify_all();
+  for (std::thread& t : threads_) t.join();
+}
+
+void WorkerPool::Post(std::function<void()> task) {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    tasks_.push_back(std::move(task));
+  }
+  cv_.notify_one();
+}
+
+CalibrationService::CalibrationService(Registry* registry, ServiceOptions options)
+    : registry_(registry),
+      options_(options),
+      pool_(std::make_unique<WorkerPool>(options.worker_threads)) {}
+
+CalibrationService::~CalibrationService() = default;
+
+grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* ctx,
+                                                  const char* rpc, const std::string& site_id,
+                                                  bool heavy, std::function<absl::Status()> fn) {
+  grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
+  std::string request_id;
+  const auto& md = ctx->client_metadata();
+  if (auto it = md.find("x-request-id"); it != md.end()) {
+    request_id.assign(it->second.data(), std::min<size_t>(it->second.size(), 64));
+  } else {
+    request_id = NewRequestId();
+  }
+  ctx->AddInitialMetadata("x-request-id", request_id);
+  const auto start = std::chrono::steady_clock::now();
+  auto body = [=, fn = std::move(fn)]() {
+    absl::Status status;
+    if (ctx->IsCancelled()) {
+      status = absl::CancelledError("cancelled by the client before it started");
+    } else {
+      status = fn();
+    }
+    RpcLogEntry e;
+    e.request_id = request_id;
+    e.rpc = rpc;
+    e.site_id = site_id;
+    e.peer = ctx->peer();
+    e.code = static_cast<int>(status.code());
+    e.duration_ms =
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
+            .count();
+    e.message = std::string(status.message());
+    LogRpc(e);
+    reactor->Finish(grpc::Status(static_cast<grpc::StatusCode>(status.code()),
+                                 std::string(status.message())));
+  };
+  if (heavy) {
+    pool_->Post(std::move(body));
+  } else {
+    body();
+  }
+  return reactor;
+}
+
+#define RC_RPC(Name, Heavy, SiteExpr)                                                      \
+  grpc::ServerUnaryReactor* CalibrationService::Name(                                      \
+      grpc::CallbackServerContext* ctx, const v1::Name##Request* req,                      \
+      v1::Name##Response* resp) {                                                          \
+    return Run(ctx, #Name, SiteExpr, Heavy, [this, req, resp] { return Do##Name(*req, resp); }); \
+  }
+
+RC_RPC(PutSite, false, req->site().site_id())
+RC_RPC(CalibrateIntrinsics, true, req->site_id())
+RC_RPC(PutIntrinsics, false, req->site_id())
+RC_RPC(SolveExtrinsics, true, req->site_id())
+RC_RPC(Georeference, false, req->site_id())
+RC_RPC(FitRoad, true, req->site_id())
+RC_RPC(TrainMapper, true, req->site_id())
+RC_RPC(PixelToWGS84, false, req->site_id())
+RC_RPC(GetSite, false, req->site_id())
+RC_RPC(ListSites, false, "")
+RC_RPC(ListVersions, false, req->site_id())
+RC_RPC(RestoreVersion, false, req->site_id())
+#undef RC_RPC
+
+absl::StatusOr<v1::SiteConfig> CalibrationService::LoadSite(const std::string& site_id) const {
+  if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
+  absl::StatusOr<v1::StoredArtifact> a = registry_->ReadLatest(site_id, v1::ARTIFACT_KIND_SITE, "");
+  if (absl::IsNotFound(a.status())) {
+    return absl::NotFoundError(
+        absl::StrCat("site '", site_id, "' not found (create it with PutSite)"));
+  }
+  if (!a.ok()) return a.status();
+  v1::SiteConfig site = a->site();
+  return site;
+}
+
+// ---------------------------------------------------------------------------------------------
+
+absl::Status CalibrationService::DoPutSite(const v1::PutSiteRequest& req,
+                                           v1::PutSiteResponse* resp) {
+  const v1::SiteConfig& site = req.site();
+  if (absl::Status s = ValidateId(site.site_id(), "site.site_id"); !s.ok()) return s;
+  if (site.name().size() > 1024) {
+    return absl::InvalidArgumentError("site.name: longer than 1024 characters");
+  }
+  std::set<std::string> lidars;
+  for (int i = 0; i < site.lidars_size(); ++i) {
+    const std::string field = absl::StrCat("site.lidars[", i, "].id");
+    if (absl::Status s = ValidateId(site.lidars(i).id(), field); !s.ok()) return s;
+    if (!lidars.insert(site.lidars(i).id()).second) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ": duplicate id"));
+    }
+  }
+  std::set<std::string> cameras;
+  for (int i = 0; i < site.cameras_size(); ++i) {
+    const std::string field = absl::StrCat("site.cameras[", i, "]");
+    if (absl::Status s = ValidateId(site.cameras(i).id(), field + ".id"); !s.ok()) return s;
+    if (!cameras.insert(site.cameras(i).id()).second) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".id: duplicate id"));
+    }
+    if (!lidars.count(site.cameras(i).lidar_id())) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".lidar_id: '",
+                                                     site.cameras(i).lidar_id(),
+                                                     "' is not one of the site's lidars"));
+    }
+  }
+  if (site.has_origin()) {
+    const v1::GeodeticPoint& o = site.origin();
+    if (!std::isfinite(o.lat_deg()) || std::abs(o.lat_deg()) > 90) {
+      return absl::InvalidArgumentError("site.origin.lat_deg: must be finite, in [-90, 90]");
+    }
+    if (!std::isfinite(o.lon_deg()) || std::abs(o.lon_deg()) > 180) {
+      return absl::InvalidArgumentError("site.origin.lon_deg: must be finite, in [-180, 180]");
+    }
+    if (!std::isfinite(o.alt_m())) return absl::InvalidArgumentError("site.origin.alt_m: not finite");
+  }
+  v1::StoredArtifact art;
+  *art.mutable_site() = site;
+  art.mutable_metadata()->set_inputs_sha256(HexSha256(site));
+  art.mutable_metadata()->set_server_version(kServerVersion);
+  absl::StatusOr<v1::ArtifactMetadata> meta =
+      registry_->Publish(site.site_id(), v1::ARTIFACT_KIND_SITE, "", std::move(art));
+  if (!meta.ok()) return meta.status();
+  *resp->mutable_metadata() = *meta;
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrinsicsRequest& req,
+                                                       v1::CalibrateIntrinsicsResponse* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  if (absl::StatusOr<const v1::CameraConfig*> c = RequireCamera(*site, req.camera_id()); !c.ok()) {
+    return c.status();
+  }
+  CheckerboardSpec board;
+  board.inner_corners_cols = static_cast<int>(req.board().inner_corners_cols());
+  board.inner_corners_rows = static_cast<int>(req.board().inner_corners_rows());
+  board.square_size_m = req.board().square_size_m();
+  if (board.inner_corners_cols < 2 || board.inner_corners_rows < 2 || board.inner_corners_cols > 100 ||
+      board.inner_corners_rows > 100) {
+    return absl::InvalidArgumentError("board.inner_corners_cols/rows: must be in 2..100");
+  }
+  if (!std::isfinite(board.square_size_m) || board.square_size_m <= 0) {
+    return absl::InvalidArgumentError("board.square_size_m: must be positive and finite");
+  }
+  IntrinsicsOptions opts;
+  if (req.options().num_distortion_coeffs() != 0) {
+    opts.num_distortion_coeffs = static_cast<int>(req.options().num_distortion_coeffs());
+  }
+  opts.opencv_flags = req.options().opencv_flags();
+  if (req.options().fixed_aspect_ratio() != 0) {
+    opts.fixed_aspect_ratio = req.options().fixed_aspect_ratio();
+  }
+  if (absl::Status s = ValidateIntrinsicsOptions(opts); !s.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
+  }
+  absl::StatusOr<IntrinsicsResult> result;
+  if (req.has_images()) {
+    std::vector<EncodedImage> images;
+    for (const v1::EncodedImage& im : req.images().images()) {
+      images.push_back({im.name(), im.data()});
+    }
+    result = CalibrateFromImages(board, images, opts);
+  } else if (req.has_corners()) {
+    std::vector<CornerView> views;
+    const int expected = 2 * board.inner_corners_cols * board.inner_corners_rows;
+    for (int i = 0; i < req.corners().views_size(); ++i) {
+      const v1::CornerView& v = req.corners().views(i);
+      if (v.corners_uv_px_size() != expected) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "corners.views[", i, "].corners_uv_px: ", v.corners_uv_px_size(),
+            " values, the board needs ", expected));
+      }
+      CornerView cv;
+      cv.name = v.name().empty() ? absl::StrCat("view", i) : v.name();
+      for (int k = 0; k < expected; k += 2) {
+        if (!std::isfinite(v.corners_uv_px(k)) || !std::isfinite(v.corners_uv_px(k + 1))) {
+          return absl::InvalidArgumentError(
+              absl::StrCat("corners.views[", i, "].corners_uv_px[", k, "]: not finite"));
+        }
+        cv.corners_px.emplace_back(v.corners_uv_px(k), v.corners_uv_px(k + 1));
+      }
+      views.push_back(std::move(cv));
+    }
+    result = CalibrateFromCorners(board, static_cast<int>(req.corners().image_width_px()),
+                                  static_cast<int>(req.corners().image_height_px()), views, opts);
+  } else {
+    return absl::InvalidArgumentError("views: give either images or corners");
+  }
+  if (!result.ok()) return result.status();
+
+  *resp->mutable_intrinsics() = ToProto(result->intrinsics);
+  resp->set_rms_reprojection_error_px(result->rms_reprojection_error_px);
+  for (const std::string& v : result->used_views) resp->add_used_views(v);
+  for (double e : result->per_view_rms_error_px) resp->add_per_view_rms_error_px(e);
+  for (const std::string& v : result->skipped_views) resp->add_skipped_views(v);
+  for (const std::string& v : result->skipped_reasons) resp->add_skipped_reasons(v);
+
+  v1::StoredArtifact art;
+  *art.mutable_intrinsics() = resp->intrinsics();
+  v1::ArtifactMetadata* m = art.mutable_metadata();
+  m->set_inputs_sha256(HexSha256(req));
+  m->set_parameters_json(Json(req.options()));
+  m->set_server_version(kServerVersion);
+  (*m->mutable_metrics())["rms_reprojection_error_px"] = result->rms_reprojection_error_px;
+  (*m->mutable_metrics())["views_used"] = static_cast<double>(result->used_views.size());
+  (*m->mutable_metrics())["views_skipped"] = static_cast<double>(result->skipped_views.size());
+  absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
+      req.site_id(), v1::ARTIFACT_KIND_INTRINSICS, req.camera_id(), std::move(art));
+  if (!meta.ok()) return meta.status();
+  *resp->mutable_metadata() = *meta;
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoPutIntrinsics(const v1::PutIntrinsicsRequest& req,
+                                                 v1::PutIntrinsicsResponse* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  if (absl::StatusOr<const v1::CameraConfig*> c = RequireCamera(*site, req.camera_id()); !c.ok()) {
+    return c.status();
+  }
+  absl::StatusOr<CameraIntrinsics> intr = FromProto(req.intrinsics(), "intrinsics");
+  if (!intr.ok()) return intr.status();
+  if (absl::Status s = ValidateIntrinsics(*intr); !s.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat("intrinsics: ", s.message()));
+  }
+  if (!req.reference_image().data().empty()) {
+    absl::StatusOr<ImageSize> size = DecodeImageSize(
+        req.reference_image().data(),
+        absl::StrCat("reference_image '", req.reference_image().name(), "'"));
+    if (!size.ok()) return size.status();
+    if (size->width_px != intr->image_width_px || size->height_px != intr->image_height_px) {
+      return absl::InvalidArgumentError(absl::StrFormat(
+          "reference_image '%s' is %dx%d px but intrinsics.image_width_px x image_height_px is "
+          "%dx%d: the intrinsics were calibrated for another image size",
+          req.reference_image().name(), size->width_px, size->height_px, intr->image_width_px,
+          intr->image_height_px));
+    }
+  }
+  v1::StoredArtifact art;
+  *art.mutable_intrinsics() = ToProto(*intr);
+  v1::ArtifactMetadata* m = art.mutable_metadata();
+  m->set_inputs_sha256(HexSha256(req.intrinsics()));
+  m->set_parameters_json("{\"source\":\"PutIntrinsics\"}");
+  m->set_server_version(kServerVersion);
+  absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
+      req.site_id(), v1::ARTIFACT_KIND_INTRINSICS, req.camera_id(), std::move(art));
+  if (!meta.ok()) return meta.status();
+  *resp->mutable_metadata() = *meta;
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequest& req,
+                                                   v1::SolveExtrinsicsResponse* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(*site, req.camera_id());
+  if (!cam.ok()) return cam.status();
+  const std::string lidar_id = req.lidar_id().empty() ? (*cam)->lidar_id() : req.lidar_id();
+  if (lidar_id != (*cam)->lidar_id()) {
+    return absl::InvalidArgumentError(absl::StrCat("lidar_id: camera '", req.camera_id(),
+                                                   "' is calibrated against lidar '",
+                                                   (*cam)->lidar_id(), "', not '", lidar_id, "'"));
+  }
+  std::vector<ConeObservation> cones;
+  for (int i = 0; i < req.correspondences_size(); ++i) {
+    const v1::Correspondence& c = req.correspondences(i);
+    if (!Finite(c.point_lidar())) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("correspondences[", i, "].point_lidar: not finite"));
+    }
+    if (!std::isfinite(c.u_px()) || !std::isfinite(c.v_px())) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("correspondences[", i, "].u_px/v_px: not finite"));
+    }
+    cones.push_back({c.id().empty() ? absl::StrCat(i) : c.id(),
+                     {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
+                     {c.u_px(), c.v_px()}});
+  }
+  absl::StatusOr<v1::StoredArtifact> intr_art =
+      RequireCurrent(*registry_, req.site_id(), v1::ARTIFACT_KIND_INTRINSICS, req.camera_id(),
+                     "CalibrateIntrinsics or PutIntrinsics");
+  if (!intr_art.ok()) return intr_art.status();
+  absl::StatusOr<CameraIntrinsics> intr = FromProto(intr_art->intrinsics(), "stored intrinsics");
+  if (!intr.ok()) return absl::DataLossError(intr.status().message());
+
+  ExtrinsicsOptions opts;
+  const bool paper = PaperMode(*site, req.mode());
+  v1::PnpMethod method = req.options().method();
+  if (method == v1::PNP_METHOD_UNSPECIFIED) {
+    method = paper ? v1::PNP_METHOD_EPNP_ONLY : v1::PNP_METHOD_ROBUST;
+  }
+  opts.method = method == v1::PNP_METHOD_EPNP_ONLY ? PnpMethod::kEpnpOnly : PnpMethod::kRobust;
+  if (req.options().ransac_threshold_px() != 0) {
+    opts.ransac_threshold_px = req.options().ransac_threshold_px();
+  }
+  if (req.options().lidar_noise_m() != 0) opts.lidar_noise_m = req.options().lidar_noise_m();
+  if (absl::Status s = ValidateExtrinsicsOptions(opts); !s.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
+  }
+  absl::StatusOr<ExtrinsicsResult> r = roadcalib::SolveExtrinsics(*intr, cones, opts);
+  if (!r.ok()) return r.status();
+
+  *resp->mutable_t_camera_lidar() = ToProto(r->T_camera_lidar);
+  resp->set_solver(r->solver);
+  resp->set_mean_reprojection_error_px(r->mean_reprojection_error_px);
+  resp->set_median_reprojection_error_px(r->median_reprojection_error_px);
+  resp->set_max_reprojection_error_px(r->max_reprojection_error_px);
+  resp->set_num_inliers(static_cast<uint32_t>(r->num_inliers));
+  for (const PointResidual& p : r->residuals) {
+    v1::PointResidual* o = resp->add_residuals();
+    o->set_id(p.id);
+    o->set_residual_px(p.residual_px);
+    o->set_inlier(p.inlier);
+  }
+  resp->set_rotation_sigma_deg(r->rotation_sigma_deg);
+  resp->set_translation_sigma_m(r->translation_sigma_m);
+  resp->set_planarity_ratio(r->planarity_ratio);
+  resp->set_near_degenerate(r->near_degenerate);
+  resp->set_degeneracy_note(r->degeneracy_note);
+
+  v1::StoredArtifact art;
+  v1::StoredExtrinsics* ext = art.mutable_extrinsics();
+  ext->set_lidar_id(lidar_id);
+  *ext->mutable_result() = *resp;
+  for (int i = 0; i < 6; ++i) {
+    for (int j = 0; j < 6; ++j) ext->add_covariance_6x6(r->covariance(i, j));
+  }
+  v1::ArtifactMetadata* m = art.mutable_metadata();
+  m->set_inputs_sha256(HexSha256(req));
+  v1::ExtrinsicsOptions used = req.options();
+  used.set_method(method);
+  used.set_ransac_threshold_px(opts.ransac_threshold_px);
+  used.set_lidar_noise_m(opts.lidar_noise_m);
+  m->set_parameters_json(Json(used));
+  m->set_server_version(kServerVersion);
+  (*m->mutable_metrics())["mean_reprojection_error_px"] = r->mean_reprojection_error_px;
+  (*m->mutable_metrics())["max_reprojection_error_px"] = r->max_reprojection_error_px;
+  (*m->mutable_metrics())["inliers"] = r->num_inliers;
+  (*m->mutable_metrics())["points"] = static_cast<double>(cones.size());
+  (*m->mutable_metrics())["rotation_sigma_deg"] = r->rotation_sigma_deg;
+  *m->add_derived_from() = intr_art->metadata().ref();
+  absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
+      req.site_id(), v1::ARTIFACT_KIND_EXTRINSICS, req.camera_id(), std::move(art));
+  if (!meta.ok()) return meta.status();
+  *resp->mutable_metadata() = *meta;
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& req,
+                                                v1::GeoreferenceResponse* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  if (absl::Status s = RequireLidar(*site, req.lidar_id()); !s.ok()) return s;
+  std::vector<ControlPoint> points;
+  for (int i = 0; i < req.control_points_size(); ++i) {
+    const v1::ControlPoint& c = req.control_points(i);
+    const std::string field = absl::StrCat("control_points[", i, "]");
+    if (!Finite(c.point_lidar())) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".point_lidar: not finite"));
+    }
+    if (!std::isfinite(c.wgs84().lat_deg()) || std::abs(c.wgs84().lat_deg()) > 90) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lat_deg: not in [-90, 90]"));
+    }
+    if (!std::isfinite(c.wgs84().lon_deg()) || std::abs(c.wgs84().lon_deg()) > 180) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(field, ".wgs84.lon_deg: not in [-180, 180]"));
+    }
+    if (!std::isfinite(c.wgs84().alt_m())) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.alt_m: not finite"));
+    }
+    if (!std::isfinite(c.sigma_h_m()) || !std::isfinite(c.sigma_v_m()) || c.sigma_h_m() < 0 ||
+        c.sigma_v_m() < 0) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(field, ".sigma_h_m/sigma_v_m: must be finite and >= 0"));
+    }
+    ControlPoint p;
+    p.id = c.id().empty() ? absl::StrCat(i) : c.id();
+    p.p_lidar_m = {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()};
+    p.wgs84 = {c.wgs84().lat_deg(), c.wgs84().lon_deg(), c.wgs84().alt_m()};
+    p.sigma_h_m = c.sigma_h_m();
+    p.sigma_v_m = c.sigma_v_m();
+    points.push_back(p);
+  }
+  const bool paper = PaperMode(*site, req.mode());
+  GeoreferenceOptions opts;
+  v1::GeoreferenceMethod method = req.method();
+  if (method == v1::GEOREFERENCE_METHOD_UNSPECIFIED) {
+    method = paper ? v1::GEOREFERENCE_METHOD_AFFINE12 : v1::GEOREFERENCE_METHOD_RIGID;
+  }
+  opts.method = method == v1::GEOREFERENCE_METHOD_AFFINE12 ? GeoreferenceMethod::kAffine12
+                                                           : GeoreferenceMethod::kRigid;
+  v1::EnuModel enu = req.enu_model();
+  if (enu == v1::ENU_MODEL_UNSPECIFIED) enu = paper ? v1::ENU_MODEL_SPHERE : v1::ENU_MODEL_ELLIPSOID;
+  opts.enu_model = enu == v1::ENU_MODEL_SPHERE ? EnuModel::kSphere : EnuModel::kEllipsoid;
+  opts.use_survey_sigmas = !req.ignore_survey_sigmas();
+  std::optional<GeodeticPoint> origin;
+  if (site->has_origin()) {
+    origin = GeodeticPoint{site->origin().lat_deg(), site->origin().lon_deg(),
+                           site->origin().alt_m()};
+  }
+  absl::StatusOr<GeoreferenceResult> r = roadcalib::Georeference(points, origin, opts);
+  if (!r.ok()) return r.status();
+  *resp = ToProto(*r);
+
+  v1::StoredArtifact art;
+  *art.mutable_georeference()->mutable_result() = *resp;
+  v1::ArtifactMetadata* m = art.mutable_metadata();
+  m->set_inputs_sha256(HexSha256(req));
+  m->set_parameters_json(absl::StrFormat(
+      "{\"method\":\"%s\",\"enu_model\":\"%s\",\"use_survey_sigmas\":%s}",
+      v1::GeoreferenceMethod_Name(method), v1::EnuModel_Name(enu),
+      opts.use_survey_sigmas ? "true" : "false"));
+  m->set_server_version(kServerVersion);
+  (*m->mutable_metrics())["rms_horizontal_m"] = r->rms_horizontal_m;
+  (*m->mutable_metrics())["rms_vertical_m"] = r->rms_vertical_m;
+  (*m->mutable_metrics())["max_horizontal_m"] = r->max_horizontal_m;
+  (*m->mutable_metrics())["control_points"] = static_cast<double>(points.size());
+  absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
+      req.site_id(), v1::ARTIFACT_KIND_GEOREFERENCE, req.lidar_id(), std::move(art));
+  if (!meta.ok()) return meta.status();
+  *resp->mutable_metadata() = *meta;
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
+                                           v1::FitRoadResponse* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  if (absl::Status s = RequireLidar(*site, req.lidar_id()); !s.ok()) return s;
+  absl::StatusOr<PointCloud> cloud = UnpackXyzi(req.points_xyzi());
+  if (!cloud.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat("points_xyzi: ", cloud.status().message()));
+  }
+  RoadFitOptions opts;
+  const v1::RoadFitOptions& o = req.options();
+  if (o.max_range_m() != 0) opts.max_range_m = o.max_range_m();
+  if (o.tile_size_m() != 0) opts.tile_size_m = o.tile_size_m();
+  if (o.grid_cell_m() != 0) opts.grid_cell_m = o.grid_cell_m();
+  if (o.max_ground_offset_m() != 0) opts.max_ground_offset_m = o.max_ground_offset_m();
+  if (o.hole_fill_m() != 0) opts.hole_fill_m = o.hole_fill_m();
+  if (o.min_points_per_region() != 0) {
+    opts.min_points_per_region = static_cast<int>(o.min_points_per_region());
+  }
+  for (int i = 0; i < req.regions_xy_lidar_size(); ++i) {
+    const v1::Polygon2& poly = req.regions_xy_lidar(i);
+    if (poly.xy_m_size() < 6 || poly.xy_m_size() % 2 != 0) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "regions_xy_lidar[", i, "].xy_m: needs an even count of >= 6 values (3+ vertices)"));
+    }
+    std::vector<Eigen::Vector2d> vertices;
+    for (int k = 0; k < poly.xy_m_size(); k += 2) {
+      if (!std::isfinite(poly.xy_m(k)) || !std::isfinite(poly.xy_m(k + 1))) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("regions_xy_lidar[", i, "].xy_m[", k, "]: not finite"));
+      }
+      vertices.emplace_back(poly.xy_m(k), poly.xy_m(k + 1));
+    }
+    opts.user_regions_xy_lidar_m.push_back(std::move(vertices));
+  }
+  if (absl::Status s = ValidateRoadFitOptions(opts); !s.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
+  }
+  absl::StatusOr<RoadModel> model = roadcalib::FitRoad(*cloud, opts);
+  if (!model.ok()) return model.status();
+
+  v1::StoredArtifact art;
+  v1::StoredRoadModel* stored = art.mutable_road_model();
+  *stored = ToProto(*model);
+  *stored->mutable_summary()->mutable_t_road_lidar() = ToProto(model->T_road_lidar);
+  for (size_t i = 0; i < model->regions.size(); ++i) {
+    const RoadRegion& r = model->regions[i];
+    v1::RoadRegionSummary* s = stored->mutable_summary()->add_regions();
+    s->set_index(static_cast<uint32_t>(i));
+    s->set_rms_residual_m(r.rms_residual_m);
+    s->set_point_count(static_cast<uint64_t>(r.point_count));
+    s->set_area_m2(r.area_m2);
+    const Eigen::Vector3d n(-r.plane_abc_road.x(), -r.plane_abc_road.y(), 1.0);
+    s->set_normal_tilt_deg(std::acos(1.0 / n.norm()) * 180.0 / M_PI);
+  }
+  *resp = stored->summary();
+  v1::ArtifactMetadata* m = art.mutable_metadata();
+  m->set_inputs_sha256(HexSha256(req));
+  m->set_parameters_json(Json(req.options()));
+  m->set_server_version(kServerVersion);
+  (*m->mutable_metrics())["input_points"] = static_cast<double>(model->input_points);
+  (*m->mutable_metrics())["road_points"] = static_cast<double>(model->road_points);
+  (*m->mutable_metrics())["rms_residual_m"] = model->rms_residual_m;
+  (*m->mutable_metrics())["regions"] = static_cast<double>(model->regions.size());
+  (*m->mutable_metrics())["coverage"] = model->coverage;
+  absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
+      req.site_id(), v1::ARTIFACT_KIND_ROAD_MODEL, req.lidar_id(), std::move(art));
+  if (!meta.ok()) return meta.status();
+  *resp->mutable_metadata() = *meta;
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req,
+                                               v1::TrainMapperResponse* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(*site, req.camera_id());
+  if (!cam.ok()) return cam.status();
+  const std::string lidar_id = (*cam)->lidar_id();
+
+  absl::StatusOr<v1::StoredArtifact> intr_art =
+      RequireCurrent(*registry_, req.site_id(), v1::ARTIFACT_KIND_INTRINSICS, req.camera_id(),
+                     "CalibrateIntrinsics or PutIntrinsics");
+  if (!intr_art.ok()) return intr_art.status();
+  absl::StatusOr<v1::StoredArtifact> ext_art = RequireCurrent(
+      *registry_, req.site_id(), v1::ARTIFACT_KIND_EXTRINSICS, req.camera_id(), "SolveExtrinsics");
+  if (!ext_art.ok()) return ext_art.status();
+  absl::StatusOr<v1::StoredArtifact> road_art = RequireCurrent(
+      *registry_, req.site_id(), v1::ARTIFACT_KIND_ROAD_MODEL, lidar_id, "FitRoad");
+  if (!road_art.ok()) return road_art.status();
+
+  absl::StatusOr<CameraIntrinsics> intr = FromProto(intr_art->intrinsics(), "stored intrinsics");
+  if (!intr.ok()) return absl::DataLossError(intr.status().message());
+  absl::StatusOr<Eigen::Isometry3d> T = IsometryFromRowMajor(
+      ext_art->extrinsics().result().t_camera_lidar().matrix_row_major(),
+      "stored extrinsics.T_camera_lidar");
+  if (!T.ok()) return T.status();
+  absl::StatusOr<RoadModel> road = FromProto(road_art->road_model());
+  if (!road.ok()) return road.status();
+
+  const bool paper = PaperMode(*site, req.mode());
+  v1::MapperMethod method = req.method();
+  if (method == v1::MAPPER_METHOD_UNSPECIFIED) {
+    method = paper ? v1::MAPPER_METHOD_RANDOM_FOREST : v1::MAPPER_METHOD_RAYCAST;
+  }
+  MapperOptions opts;
+  switch (method) {
+    case v1::MAPPER_METHOD_RAYCAST: opts.method = MapperMethod::kRayCast; break;
+    case v1::MAPPER_METHOD_RANDOM_FOREST: opts.method = MapperMethod::kRandomForest; break;
+    case v1::MAPPER_METHOD_DECISION_TREE: opts.method = MapperMethod::kDecisionTree; break;
+    default: return absl::InvalidArgumentError("method: unknown mapper method");
+  }
+  const v1::MapperOptions& o = req.options();
+  if (o.upsample_spacing_m() != 0) opts.upsample_spacing_m = o.upsample_spacing_m();
+  if (o.max_training_pairs() != 0) {
+    opts.max_training_pairs = static_cast<int64_t>(o.max_training_pairs());
+  }
+  if (o.holdout_fraction() != 0) opts.holdout_fraction = o.holdout_fraction();
+  if (o.forest_trees() != 0) opts.forest_trees = static_cast<int>(o.forest_trees());
+  if (o.max_depth() != 0) opts.max_depth = static_cast<int>(o.max_depth());
+  if (absl::Status s = ValidateMapperOptions(opts); !s.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
+  }
+  absl::StatusOr<MapperModel> model = roadcalib::TrainMapper(*intr, *T, *road, opts);
+  if (!model.ok()) return model.status();
+
+  v1::StoredArtifact art;
+  v1::StoredMapper* stored = art.mutable_mapper();
+  *stored = ToProto(*model);
+  stored->set_lidar_id(lidar_id);
+  *resp = stored->report();
+  v1::ArtifactMetadata* m = art.mutable_metadata();
+  m->set_inputs_sha256(HexSha256(req));
+  v1::MapperOptions used;
+  used.set_upsample_spacing_m(opts.upsample_spacing_m);
+  used.set_max_training_pairs(static_cast<uint64_t>(opts.max_training_pairs));
+  used.set_holdout_fraction(opts.holdout_fraction);
+  used.set_forest_trees(static_cast<uint32_t>(opts.forest_trees));
+  used.set_max_depth(static_cast<uint32_t>(opts.max_depth));
+  m->set_parameters_json(
+      absl::StrCat("{\"method\":\"", v1::MapperMethod_Name(method), "\",\"options\":", Json(used),
+                   "}"));
+  m->set_server_version(kServerVersion);
+  (*m->mutable_metrics())["pairs"] = static_cast<double>(model->report.pairs);
+  (*m->mutable_metrics())["holdout_mean_error_m"] = model->report.holdout_mean_error_m;
+  (*m->mutable_metrics())["holdout_p95_error_m"] = model->report.holdout_p95_error_m;
+  *m->add_derived_from() = intr_art->metadata().ref();
+  *m->add_derived_from() = ext_art->metadata().ref();
+  *m->add_derived_from() = road_art->metadata().ref();
+  absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
+      req.site_id(), v1::ARTIFACT_KIND_MAPPER, req.camera_id(), std::move(art));
+  if (!meta.ok()) return meta.status();
+  *resp->mutable_metadata() = *meta;
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::shared_ptr<const CalibrationService::LocatorEntry>>
+CalibrationService::GetLocator(const std::string& site_id, const std::string& camera_id,
+                               uint64_t mapper_version, const std::string& lidar_id,
+                               uint64_t georeference_version) {
+  const std::string key = absl::StrCat(site_id, "/", camera_id, "@", mapper_version, "/",
+                                       lidar_id, "@", georeference_version);
+  {
+    std::lock_guard<std::mutex> lock(cache_mu_);
+    if (auto it = cache_.find(key); it != cache_.end()) {
+      cache_lru_.splice(cache_lru_.begin(), cache_lru_, it->second.second);
+      return it->second.first;
+    }
+  }
+  absl::StatusOr<v1::StoredArtifact> mapper_art =
+      registry_->Read(site_id, v1::ARTIFACT_KIND_MAPPER, camera_id, mapper_version);
+  if (!mapper_art.ok()) return mapper_art.status();
+  absl::StatusOr<v1::StoredArtifact> geo_art =
+      registry_->Read(site_id, v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id, georeference_version);
+  if (!geo_art.ok()) return geo_art.status();
+  absl::StatusOr<MapperModel> model = FromProto(mapper_art->mapper());
+  if (!model.ok()) return model.status();
+  absl::StatusOr<GeoreferenceResult> geo = FromProto(geo_art->georeference().result());
+  if (!geo.ok()) return geo.status();
+  auto entry = std::make_shared<LocatorEntry>();
+  absl::StatusOr<std::unique_ptr<PixelLocator>> locator = PixelLocator::Create(*model);
+  if (!locator.ok()) {
+    return absl::DataLossError(absl::StrCat("mapper version ", mapper_version, " of '",
+                                            camera_id, "': ", locator.status().message()));
+  }
+  entry->locator = std::move(*locator);
+  entry->mapper_derived_from.assign(mapper_art->metadata().derived_from().begin(),
+                                    mapper_art->metadata().derived_from().end());
+  absl::StatusOr<LidarGeoreference> lg = LidarGeoreference::Create(*geo);
+  if (!lg.ok()) {
+    return absl::DataLossError(absl::StrCat("georeference version ", georeference_version,
+                                            " of '", lidar_id, "': ", lg.status().message()));
+  }
+  entry->georeference = std::make_unique<LidarGeoreference>(*lg);
+
+  std::lock_guard<std::mutex> lock(cache_mu_);
+  if (auto it = cache_.find(key); it != cache_.end()) return it->second.first;
+  cache_lru_.push_front(key);
+  cache_[key] = {entry, cache_lru_.begin()};
+  while (cache_.size() > options_.locator_cache_entries) {
+    cache_.erase(cache_lru_.back());
+    cache_lru_.pop_back();
+  }
+  return std::shared_ptr<const LocatorEntry>(entry);
+}
+
+absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& req,
+                                                v1::PixelToWGS84Response* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(*site, req.camera_id());
+  if (!cam.ok()) return cam.status();
+  const std::string lidar_id = (*cam)->lidar_id();
+  if (static_cast<size_t>(req.pixels_size()) > options_.max_pixels_per_request) {
+    return absl::ResourceExhaustedError(absl::StrCat("pixels: ", req.pixels_size(),
+                                                     " pixels exceed the limit of ",
+                                                     options_.max_pixels_per_request,
+                                                     " per request (max_pixels_per_request)"));
+  }
+  for (int i = 0; i < req.pixels_size(); ++i) {
+    if (!std::isfinite(req.pixels(i).u_px())) {
+      return absl::InvalidArgumentError(absl::StrCat("pixels[", i, "].u_px: not finite"));
+    }
+    if (!std::isfinite(req.pixels(i).v_px())) {
+      return absl::InvalidArgumentError(absl::StrCat("pixels[", i, "].v_px: not finite"));
+    }
+  }
+  absl::StatusOr<uint64_t> mapper_v =
+      registry_->LatestVersion(req.site_id(), v1::ARTIFACT_KIND_MAPPER, req.camera_id());
+  if (!mapper_v.ok()) return mapper_v.status();
+  if (*mapper_v == 0) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "camera '", req.camera_id(), "' in site '", req.site_id(),
+        "' has no mapper: run TrainMapper first (after SolveExtrinsics and FitRoad)"));
+  }
+  absl::StatusOr<uint64_t> geo_v =
+      registry_->LatestVersion(req.site_id(), v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id);
+  if (!geo_v.ok()) return geo_v.status();
+  if (*geo_v == 0) {
+    return absl::FailedPreconditionError(absl::StrCat("lidar '", lidar_id, "' in site '",
+                                                      req.site_id(),
+                                                      "' has no georeference: run Georeference "
+                                                      "first"));
+  }
+  absl::StatusOr<std::shared_ptr<const LocatorEntry>> entry =
+      GetLocator(req.site_id(), req.camera_id(), *mapper_v, lidar_id, *geo_v);
+  if (!entry.ok()) return entry.status();
+  resp->set_mapper_version(*mapper_v);
+  resp->set_georeference_version(*geo_v);
+  for (const v1::ArtifactRef& ref : (*entry)->mapper_derived_from) {
+    absl::StatusOr<uint64_t> latest =
+        registry_->LatestVersion(req.site_id(), ref.kind(), ref.sensor_id());
+    if (latest.ok() && *latest > ref.version()) resp->set_mapper_stale(true);
+  }
+  resp->mutable_locations()->Reserve(req.pixels_size());
+  for (const v1::Pixel& px : req.pixels()) {
+    const PixelLocation loc = (*entry)->locator->Locate({px.u_px(), px.v_px()});
+    v1::Location* out = resp->add_locations();
+    out->set_status(ToProto(loc.status));
+    if (loc.status != LocateStatus::kOk) continue;
+    const GeodeticPoint g = (*entry)->georeference->ToWgs84(loc.p_lidar_m);
+    out->mutable_wgs84()->set_lat_deg(g.lat_deg);
+    out->mutable_wgs84()->set_lon_deg(g.lon_deg);
+    out->mutable_wgs84()->set_alt_m(g.alt_m);
+    out->mutable_point_lidar()->set_x_m(loc.p_lidar_m.x());
+    out->mutable_point_lidar()->set_y_m(loc.p_lidar_m.y());
+    out->mutable_point_lidar()->set_z_m(loc.p_lidar_m.z());
+    out->set_range_m(loc.range_m);
+    out->set_extrapolated(loc.extrapolated);
+  }
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
+                                           v1::GetSiteResponse* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  *resp->mutable_site() = *site;
+  const v1::ArtifactKind kinds[] = {v1::ARTIFACT_KIND_SITE,         v1::ARTIFACT_KIND_INTRINSICS,
+                                    v1::ARTIFACT_KIND_EXTRINSICS,   v1::ARTIFACT_KIND_GEOREFERENCE,
+                                    v1::ARTIFACT_KIND_ROAD_MODEL,   v1::ARTIFACT_KIND_MAPPER};
+  for (v1::ArtifactKind kind : kinds) {
+    absl::StatusOr<std::vector<std::string>> sensors =
+        kind == v1::ARTIFACT_KIND_SITE ? std::vector<std::string>{""}
+                                       : registry_->ListSensors(req.site_id(), kind);
+    if (!sensors.ok()) return sensors.status();
+    for (const std::string& raw_sensor : *sensors) {
+      const std::string sensor = raw_sensor == "_" ? "" : raw_sensor;
+      absl::StatusOr<std::vector<uint64_t>> versions =
+          registry_->ListVersions(req.site_id(), kind, sensor);
+      if (!versions.ok()) return versions.status();
+      if (versions->empty()) continue;
+      absl::StatusOr<v1::StoredArtifact> art =
+          registry_->Read(req.site_id(), kind, sensor, versions->back());
+      if (!art.ok()) return art.status();
+      v1::CurrentArtifact* cur = resp->add_artifacts();
+      *cur->mutable_metadata() = art->metadata();
+      cur->set_version_count(versions->size());
+      if (kind != v1::ARTIFACT_KIND_MAPPER) continue;
+      std::vector<std::string> reasons;
+      for (const v1::ArtifactRef& ref : art->metadata().derived_from()) {
+        if (ref.kind() != v1::ARTIFACT_KIND_EXTRINSICS && ref.kind() != v1::ARTIFACT_KIND_ROAD_MODEL &&
+            ref.kind() != v1::ARTIFACT_KIND_INTRINSICS) {
+          continue;
+        }
+        absl::StatusOr<uint64_t> latest =
+            registry_->LatestVersion(req.site_id(), ref.kind(), ref.sensor_id());
+        if (!latest.ok()) return latest.status();
+        if (*latest > ref.version()) {
+          reasons.push_back(absl::StrCat(ArtifactKindName(ref.kind()), " of '", ref.sensor_id(),
+                                         "' is at version ", *latest, ", mapper built from ",
+                                         ref.version()));
+        }
+      }
+      if (!reasons.empty()) {
+        cur->set_stale(true);
+        cur->set_stale_reason(absl::StrJoin(reasons, "; ") + ": run TrainMapper again");
+      }
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoListSites(const v1::ListSitesRequest& req,
+                                             v1::ListSitesResponse* resp) {
+  size_t page = req.page_size() == 0 ? 100 : req.page_size();
+  if (page > 1000) return absl::InvalidArgumentError("page_size: at most 1000");
+  if (!req.page_token().empty()) {
+    if (absl::Status s = ValidateId(req.page_token(), "page_token"); !s.ok()) return s;
+  }
+  absl::StatusOr<std::vector<std::string>> ids = registry_->ListSites(req.page_token(), page + 1);
+  if (!ids.ok()) return ids.status();
+  const bool more = ids->size() > page;
+  if (more) ids->resize(page);
+  for (const std::string& id : *ids) {
+    v1::SiteSummary* s = resp->add_sites();
+    s->set_site_id(id);
+    absl::StatusOr<v1::SiteConfig> site = LoadSite(id);
+    if (site.ok()) {
+      s->set_name(site->name());
+      s->set_cameras(static_cast<uint32_t>(site->cameras_size()));
+      s->set_lidars(static_cast<uint32_t>(site->lidars_size()));
+    }
+  }
+  if (more && !ids->empty()) resp->set_next_page_token(ids->back());
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoListVersions(const v1::ListVersionsRequest& req,
+                                                v1::ListVersionsResponse* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  if (ArtifactKindName(req.kind()).empty()) {
+    return absl::InvalidArgumentError("kind: must name an artifact kind");
+  }
+  if (req.kind() != v1::ARTIFACT_KIND_SITE) {
+    if (absl::Status s = ValidateId(req.sensor_id(), "sensor_id"); !s.ok()) return s;
+  }
+  const std::string sensor = req.kind() == v1::ARTIFACT_KIND_SITE ? "" : req.sensor_id();
+  size_t page = req.page_size() == 0 ? 100 : req.page_size();
+  if (page > 1000) return absl::InvalidArgumentError("page_size: at most 1000");
+  uint64_t before = UINT64_MAX;
+  if (!req.page_token().empty() && !absl::SimpleAtoi(req.page_token(), &before)) {
+    return absl::InvalidArgumentError("page_token: not a token from ListVersions");
+  }
+  absl::StatusOr<std::vector<uint64_t>> versions =
+      registry_->ListVersions(req.site_id(), req.kind(), sensor);
+  if (!versions.ok()) return versions.status();
+  size_t added = 0;
+  for (auto it = versions->rbegin(); it != versions->rend(); ++it) {
+    if (*it >= before) continue;
+    if (added == page) {
+      resp->set_next_page_token(absl::StrCat(*(it - 1)));
+      break;
+    }
+    absl::StatusOr<v1::StoredArtifact> art =
+        registry_->Read(req.site_id(), req.kind(), sensor, *it);
+    if (!art.ok()) return art.status();
+    *resp->add_versions() = art->metadata();
+    ++added;
+  }
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoRestoreVersion(const v1::RestoreVersionRequest& req,
+                                                  v1::RestoreVersionResponse* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  if (ArtifactKindName(req.kind()).empty()) {
+    return absl::InvalidArgumentError("kind: must name an artifact kind");
+  }
+  const std::string sensor = req.kind() == v1::ARTIFACT_KIND_SITE ? "" : req.sensor_id();
+  if (!sensor.empty()) {
+    if (absl::Status s = ValidateId(sensor, "sensor_id"); !s.ok()) return s;
+  }
+  absl::StatusOr<v1::StoredArtifact> old =
+      registry_->Read(req.site_id(), req.kind(), sensor, req.version());
+  if (!old.ok()) return old.status();
+  v1::StoredArtifact copy = *old;
+  copy.mutable_metadata()->set_restored_from_version(req.version());
+  absl::StatusOr<v1::ArtifactMetadata> meta =
+      registry_->Publish(req.site_id(), req.kind(), sensor, std::move(copy));
+  if (!meta.ok()) return meta.status();
+  *resp->mutable_metadata() = *meta;
+  return absl::OkStatus();
+}
+
+}  // namespace roadcalib::server

@@ -1,0 +1,141 @@
+#pragma once
+// roadcalib.v1.CalibrationService on gRPC's callback API.
+//
+// Stateless: every call reads what it needs from the Registry and publishes what it computes
+// there. The only cache holds PixelLocators keyed by the (immutable) mapper and georeference
+// versions they were built from, so replicas sharing one registry always agree.
+// Heavy steps (intrinsics, extrinsics, road fit, mapper training) run on a worker pool so that
+// gRPC's callback threads stay free for locate and read calls. core/ errors (absl::Status) map to
+// gRPC codes one to one.
+#include <condition_variable>
+#include <deque>
+#include <functional>
+#include <list>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <unordered_map>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "core/georeference.h"
+#include "core/mapper.h"
+#include "roadcalib/v1/calibration.grpc.pb.h"
+#include "server/registry.h"
+
+namespace roadcalib::server {
+
+struct ServiceOptions {
+  int worker_threads = 2;           // for the heavy calibration steps
+  size_t locator_cache_entries = 64;  // mappers kept ready to locate
+  size_t max_pixels_per_request = 1000000;
+};
+absl::Status ValidateServiceOptions(const ServiceOptions& options);
+
+// A small fixed pool for calibration steps.
+class WorkerPool {
+ public:
+  explicit WorkerPool(int threads);
+  ~WorkerPool();
+  void Post(std::function<void()> task);
+
+ private:
+  std::mutex mu_;
+  std::condition_variable cv_;
+  std::deque<std::function<void()>> tasks_;
+  bool stop_ = false;
+  std::vector<std::thread> threads_;
+};
+
+class CalibrationService final : public v1::CalibrationService::CallbackService {
+ public:
+  CalibrationService(Registry* registry, ServiceOptions options);
+  ~CalibrationService() override;
+
+  // Transport-free implementations, also used directly by tests.
+  absl::Status DoPutSite(const v1::PutSiteRequest& req, v1::PutSiteResponse* resp);
+  absl::Status DoCalibrateIntrinsics(const v1::CalibrateIntrinsicsRequest& req,
+                                     v1::CalibrateIntrinsicsResponse* resp);
+  absl::Status DoPutIntrinsics(const v1::PutIntrinsicsRequest& req,
+                               v1::PutIntrinsicsResponse* resp);
+  absl::Status DoSolveExtrinsics(const v1::SolveExtrinsicsRequest& req,
+                                 v1::SolveExtrinsicsResponse* resp);
+  absl::Status DoGeoreference(const v1::GeoreferenceRequest& req, v1::GeoreferenceResponse* resp);
+  absl::Status DoFitRoad(const v1::FitRoadRequest& req, v1::FitRoadResponse* resp);
+  absl::Status DoTrainMapper(const v1::TrainMapperRequest& req, v1::TrainMapperResponse* resp);
+  absl::Status DoPixelToWGS84(const v1::PixelToWGS84Request& req, v1::PixelToWGS84Response* resp);
+  absl::Status DoGetSite(const v1::GetSiteRequest& req, v1::GetSiteResponse* resp);
+  absl::Status DoListSites(const v1::ListSitesRequest& req, v1::ListSitesResponse* resp);
+  absl::Status DoListVersions(const v1::ListVersionsRequest& req,
+                              v1::ListVersionsResponse* resp);
+  absl::Status DoRestoreVersion(const v1::RestoreVersionRequest& req,
+                                v1::RestoreVersionResponse* resp);
+
+  // gRPC entry points.
+  grpc::ServerUnaryReactor* PutSite(grpc::CallbackServerContext* ctx,
+                                    const v1::PutSiteRequest* req,
+                                    v1::PutSiteResponse* resp) override;
+  grpc::ServerUnaryReactor* CalibrateIntrinsics(grpc::CallbackServerContext* ctx,
+                                                const v1::CalibrateIntrinsicsRequest* req,
+                                                v1::CalibrateIntrinsicsResponse* resp) override;
+  grpc::ServerUnaryReactor* PutIntrinsics(grpc::CallbackServerContext* ctx,
+                                          const v1::PutIntrinsicsRequest* req,
+                                          v1::PutIntrinsicsResponse* resp) override;
+  grpc::ServerUnaryReactor* SolveExtrinsics(grpc::CallbackServerContext* ctx,
+                                            const v1::SolveExtrinsicsRequest* req,
+                                            v1::SolveExtrinsicsResponse* resp) override;
+  grpc::ServerUnaryReactor* Georeference(grpc::CallbackServerContext* ctx,
+                                         const v1::GeoreferenceRequest* req,
+                                         v1::GeoreferenceResponse* resp) override;
+  grpc::ServerUnaryReactor* FitRoad(grpc::CallbackServerContext* ctx,
+                                    const v1::FitRoadRequest* req,
+                                    v1::FitRoadResponse* resp) override;
+  grpc::ServerUnaryReactor* TrainMapper(grpc::CallbackServerContext* ctx,
+                                        const v1::TrainMapperRequest* req,
+                                        v1::TrainMapperResponse* resp) override;
+  grpc::ServerUnaryReactor* PixelToWGS84(grpc::CallbackServerContext* ctx,
+                                         const v1::PixelToWGS84Request* req,
+                                         v1::PixelToWGS84Response* resp) override;
+  grpc::ServerUnaryReactor* GetSite(grpc::CallbackServerContext* ctx,
+                                    const v1::GetSiteRequest* req,
+                                    v1::GetSiteResponse* resp) override;
+  grpc::ServerUnaryReactor* ListSites(grpc::CallbackServerContext* ctx,
+                                      const v1::ListSitesRequest* req,
+                                      v1::ListSitesResponse* resp) override;
+  grpc::ServerUnaryReactor* ListVersions(grpc::CallbackServerContext* ctx,
+                                         const v1::ListVersionsRequest* req,
+                                         v1::ListVersionsResponse* resp) override;
+  grpc::ServerUnaryReactor* RestoreVersion(grpc::CallbackServerContext* ctx,
+                                           const v1::RestoreVersionRequest* req,
+                                           v1::RestoreVersionResponse* resp) override;
+
+ private:
+  struct LocatorEntry {
+    std::unique_ptr<PixelLocator> locator;
+    std::unique_ptr<LidarGeoreference> georeference;
+    std::vector<v1::ArtifactRef> mapper_derived_from;
+  };
+
+  // Runs `fn` inline or on the worker pool, finishes the call, logs one line.
+  grpc::ServerUnaryReactor* Run(grpc::CallbackServerContext* ctx, const char* rpc,
+                                const std::string& site_id, bool heavy,
+                                std::function<absl::Status()> fn);
+
+  absl::StatusOr<v1::SiteConfig> LoadSite(const std::string& site_id) const;
+  absl::StatusOr<std::shared_ptr<const LocatorEntry>> GetLocator(
+      const std::string& site_id, const std::string& camera_id, uint64_t mapper_version,
+      const std::string& lidar_id, uint64_t georeference_version);
+
+  Registry* registry_;
+  ServiceOptions options_;
+  std::unique_ptr<WorkerPool> pool_;
+
+  std::mutex cache_mu_;
+  std::list<std::string> cache_lru_;  // most recent first
+  std::unordered_map<std::string, std::pair<std::shared_ptr<const LocatorEntry>,
+                                            std::list<std::string>::iterator>>
+      cache_;
+};
+
+}  // namespace roadcalib::server

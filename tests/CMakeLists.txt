@@ -1,0 +1,11 @@
+# tests/: end-to-end tests that start the real server binary, and the Python client test.
+roadcalib_add_test(e2e_test SOURCES integration/e2e_test.cc integration/server_process.cc
+  LIBS rc_cli rc_client rc_bundle rc_simulator rc_geodesy TIMEOUT 600)
+add_dependencies(e2e_test roadcalib-server roadcalib roadcalib-sim)
+
+find_program(DEBIAN_PYTHON3 python3 PATHS /usr/bin NO_DEFAULT_PATH)
+add_test(NAME python_client_test
+  COMMAND ${DEBIAN_PYTHON3} -m pytest -q -p no:cacheprovider ${CMAKE_CURRENT_SOURCE_DIR}/integration/test_python_client.py
+  WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+set_tests_properties(python_client_test PROPERTIES TIMEOUT 600
+  ENVIRONMENT "PYTHONPATH=${CMAKE_BINARY_DIR}/python;ROADCALIB_BINARY_DIR=${CMAKE_BINARY_DIR};ROADCALIB_SOURCE_DIR=${PROJECT_SOURCE_DIR}")

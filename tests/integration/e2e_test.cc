@@ -1,0 +1,253 @@
+// End to end: the real roadcalib-server binary on a free loopback port with a temporary
+// registry; a simulated site bundle (with ground truth) driven through the C++ client and the
+// roadcalib CLI; located positions checked against the simulator's truth.
+#include <sys/stat.h>
+
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <sstream>
+
+#include "absl/strings/str_cat.h"
+#include "client/bundle.h"
+#include "client/cli.h"
+#include "client/client.h"
+#include "client/csv.h"
+#include "core/geodesy.h"
+#include "core/simulator.h"
+#include "gtest/gtest.h"
+#include "tests/integration/server_process.h"
+
+namespace roadcalib::testing {
+namespace {
+
+namespace fs = std::filesystem;
+using client::Client;
+
+class EndToEndTest : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    dir_ = new std::string(MakeTempDir("rc_e2e"));
+    SimulatorOptions sim;
+    sim.seed = 7;
+    sim.site_id = "e2e-site";
+    ASSERT_TRUE(WriteSimulatedSite(sim, *dir_ + "/bundle").ok());
+    server_ = new ServerProcess();
+    ASSERT_TRUE(server_->Start(*dir_ + "/registry")) << server_->log();
+  }
+  static void TearDownTestSuite() {
+    delete server_;
+    fs::remove_all(*dir_);
+    delete dir_;
+  }
+  std::unique_ptr<Client> Connect() {
+    client::ClientOptions o;
+    o.target = server_->address();
+    auto c = Client::Connect(o);
+    EXPECT_TRUE(c.ok());
+    EXPECT_TRUE((*c)->WaitForReady(10).ok());
+    return std::move(*c);
+  }
+  static std::string* dir_;
+  static ServerProcess* server_;
+};
+std::string* EndToEndTest::dir_ = nullptr;
+ServerProcess* EndToEndTest::server_ = nullptr;
+
+// Horizontal distance between two WGS84 points, metres (exact, via a local ENU frame).
+double HorizontalError(double lat1, double lon1, double lat2, double lon2) {
+  auto enu = EnuConverter::Create({lat1, lon1, 0}, EnuModel::kEllipsoid);
+  const Eigen::Vector3d d = enu->ToEnu({lat2, lon2, 0});
+  return std::hypot(d.x(), d.y());
+}
+
+TEST_F(EndToEndTest, ErrorPathsBeforeCalibration) {
+  auto c = Connect();
+  v1::GetSiteRequest get;
+  get.set_site_id("no-such-site");
+  EXPECT_EQ(c->GetSite(get).status().code(), absl::StatusCode::kNotFound);
+
+  v1::PixelToWGS84Request loc;
+  loc.set_site_id("no-such-site");
+  loc.set_camera_id("cam-1");
+  loc.add_pixels()->set_u_px(10);
+  EXPECT_EQ(c->PixelToWGS84(loc).status().code(), absl::StatusCode::kNotFound);
+
+  // A site without a mapper: FAILED_PRECONDITION naming the step to run first.
+  v1::PutSiteRequest put;
+  put.mutable_site()->set_site_id("bare-site");
+  put.mutable_site()->add_lidars()->set_id("lidar-1");
+  auto* cam = put.mutable_site()->add_cameras();
+  cam->set_id("cam-1");
+  cam->set_lidar_id("lidar-1");
+  ASSERT_TRUE(c->PutSite(put).ok());
+  loc.set_site_id("bare-site");
+  auto r = c->PixelToWGS84(loc);
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_NE(r.status().message().find("TrainMapper"), std::string::npos) << r.status();
+
+  v1::TrainMapperRequest train;
+  train.set_site_id("bare-site");
+  train.set_camera_id("cam-1");
+  auto t = c->TrainMapper(train);
+  EXPECT_EQ(t.status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_NE(t.status().message().find("PutIntrinsics"), std::string::npos) << t.status();
+
+  // Invalid ids never reach the file system.
+  get.set_site_id("../../etc");
+  EXPECT_EQ(c->GetSite(get).status().code(), absl::StatusCode::kInvalidArgument);
+}
+
+TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
+  auto c = Connect();
+  auto bundle = client::ReadBundle(*dir_ + "/bundle");
+  ASSERT_TRUE(bundle.ok()) << bundle.status();
+  std::ostringstream log;
+  absl::Status s = client::CalibrateBundle(*c, *bundle, {}, log);
+  std::cout << log.str();
+  ASSERT_TRUE(s.ok()) << s << "\n" << server_->log();
+
+  // The site now shows every artifact, none stale.
+  v1::GetSiteRequest get;
+  get.set_site_id("e2e-site");
+  auto site = c->GetSite(get);
+  ASSERT_TRUE(site.ok()) << site.status();
+  std::set<v1::ArtifactKind> kinds;
+  for (const auto& a : site->artifacts()) {
+    kinds.insert(a.metadata().ref().kind());
+    EXPECT_FALSE(a.stale()) << a.stale_reason();
+    EXPECT_EQ(a.metadata().inputs_sha256().size(), 64u);
+  }
+  EXPECT_EQ(kinds.size(), 6u);
+
+  // Locate the ground-truth queries through the C++ client.
+  auto truth = client::CsvTable::Read(*dir_ + "/bundle/ground_truth/queries_truth.csv");
+  ASSERT_TRUE(truth.ok()) << truth.status();
+  std::vector<client::QueryPixel> queries;
+  for (size_t r = 0; r < truth->rows(); ++r) {
+    queries.push_back({*truth->Str(r, "id"), *truth->Num(r, "u"), *truth->Num(r, "v")});
+  }
+  ASSERT_GE(queries.size(), 100u);
+  auto rows = client::LocatePixels(*c, "e2e-site", "cam-1", queries);
+  ASSERT_TRUE(rows.ok()) << rows.status();
+  std::vector<double> errors;
+  for (size_t r = 0; r < rows->size(); ++r) {
+    const v1::Location& l = (*rows)[r].location;
+    if (l.status() != v1::LOCATION_STATUS_OK) continue;
+    errors.push_back(
+        HorizontalError(*truth->Num(r, "lat"), *truth->Num(r, "lon"), l.wgs84().lat_deg(),
+                        l.wgs84().lon_deg()));
+  }
+  const double located = static_cast<double>(errors.size()) / rows->size();
+  std::sort(errors.begin(), errors.end());
+  double mean = 0;
+  for (double e : errors) mean += e;
+  mean /= std::max<size_t>(1, errors.size());
+  const double p95 = errors[static_cast<size_t>(0.95 * (errors.size() - 1))];
+  std::cout << "located " << errors.size() << "/" << rows->size() << ", mean " << mean
+            << " m, p95 " << p95 << " m, max " << errors.back() << " m\n";
+  EXPECT_GE(located, 0.95);
+  EXPECT_LT(mean, 0.30);
+  EXPECT_LT(p95, 1.0);
+
+  // A NaN coordinate is an INVALID_ARGUMENT naming the field.
+  v1::PixelToWGS84Request bad;
+  bad.set_site_id("e2e-site");
+  bad.set_camera_id("cam-1");
+  bad.add_pixels()->set_u_px(100);
+  bad.add_pixels()->set_u_px(std::nan(""));
+  auto b = c->PixelToWGS84(bad);
+  EXPECT_EQ(b.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(b.status().message().find("pixels[1].u_px"), std::string::npos) << b.status();
+
+  // Pixels outside the image get a per-pixel status, not an error.
+  v1::PixelToWGS84Request outside;
+  outside.set_site_id("e2e-site");
+  outside.set_camera_id("cam-1");
+  outside.add_pixels()->set_u_px(-50);
+  outside.add_pixels()->set_u_px(5000);
+  auto o = c->PixelToWGS84(outside);
+  ASSERT_TRUE(o.ok());
+  EXPECT_EQ(o->locations(0).status(), v1::LOCATION_STATUS_OUTSIDE_IMAGE);
+  EXPECT_EQ(o->locations(1).status(), v1::LOCATION_STATUS_OUTSIDE_IMAGE);
+
+  // The CLI: locate writes the bundle spec's columns; compare reads them against the truth.
+  const std::string answers = *dir_ + "/answers.csv";
+  CommandResult cli = RunCommand({BinDir() + "/roadcalib", "locate", "--server",
+                                  server_->address(), "--site", "e2e-site", "--camera", "cam-1",
+                                  "--pixels", *dir_ + "/bundle/queries/cam-1.csv", "--out",
+                                  answers});
+  ASSERT_EQ(cli.exit_code, 0) << cli.err;
+  std::ifstream in(answers);
+  std::string header;
+  std::getline(in, header);
+  EXPECT_EQ(header.rfind("id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status", 0), 0u) << header;
+  CommandResult cmp = RunCommand({BinDir() + "/roadcalib", "compare", "--answers", answers,
+                                  "--truth", *dir_ + "/bundle/ground_truth/queries_truth.csv"});
+  ASSERT_EQ(cmp.exit_code, 0) << cmp.err;
+  std::cout << cmp.out;
+  EXPECT_NE(cmp.out.find("all"), std::string::npos);
+
+  CommandResult show =
+      RunCommand({BinDir() + "/roadcalib", "show", "--server", server_->address(), "--site",
+                  "e2e-site"});
+  ASSERT_EQ(show.exit_code, 0) << show.err;
+  EXPECT_NE(show.out.find("mapper"), std::string::npos);
+  CommandResult sites = RunCommand({BinDir() + "/roadcalib", "sites", "--server",
+                                    server_->address()});
+  ASSERT_EQ(sites.exit_code, 0) << sites.err;
+  EXPECT_NE(sites.out.find("e2e-site"), std::string::npos);
+
+  // A newer extrinsics version makes the mapper stale.
+  v1::SolveExtrinsicsRequest ext;
+  ext.set_site_id("e2e-site");
+  ext.set_camera_id("cam-1");
+  for (const auto& cone : bundle->cameras[0].cones) *ext.add_correspondences() = cone;
+  ASSERT_TRUE(c->SolveExtrinsics(ext).ok());
+  site = c->GetSite(get);
+  ASSERT_TRUE(site.ok());
+  bool stale = false;
+  for (const auto& a : site->artifacts()) {
+    if (a.metadata().ref().kind() == v1::ARTIFACT_KIND_MAPPER) stale = a.stale();
+  }
+  EXPECT_TRUE(stale);
+  v1::PixelToWGS84Request one;
+  one.set_site_id("e2e-site");
+  one.set_camera_id("cam-1");
+  one.add_pixels()->set_u_px(queries[0].u_px);
+  auto st = c->PixelToWGS84(one);
+  ASSERT_TRUE(st.ok());
+  EXPECT_TRUE(st->mapper_stale());
+}
+
+TEST_F(EndToEndTest, CliNamesTheMissingFile) {
+  const std::string copy = *dir_ + "/broken";
+  fs::copy(*dir_ + "/bundle", copy, fs::copy_options::recursive);
+  const std::string cones = copy + "/pairs/cam-1__lidar-1/cones.csv";
+  ASSERT_TRUE(fs::remove(cones));
+  CommandResult r = RunCommand({BinDir() + "/roadcalib", "calibrate", "--server",
+                                server_->address(), "--bundle", copy});
+  EXPECT_NE(r.exit_code, 0);
+  EXPECT_NE(r.err.find("cones.csv"), std::string::npos) << r.err;
+
+  CommandResult help = RunCommand({BinDir() + "/roadcalib", "calibrate", "--help"});
+  EXPECT_EQ(help.exit_code, 0);
+  EXPECT_NE(help.out.find("--bundle"), std::string::npos);
+}
+
+TEST_F(EndToEndTest, LogsOneLinePerRpcAndStopsGracefully) {
+  auto c = Connect();
+  v1::ListSitesRequest list;
+  ASSERT_TRUE(c->ListSites(list).ok());
+  const std::string log = server_->log();
+  EXPECT_NE(log.find("\"rpc\":\"ListSites\""), std::string::npos);
+  EXPECT_NE(log.find("\"request_id\":"), std::string::npos);
+  EXPECT_NE(log.find("\"code\":\"NOT_FOUND\""), std::string::npos);
+  EXPECT_NE(log.find("\"duration_ms\":"), std::string::npos);
+  EXPECT_EQ(server_->Stop(), 0);
+  EXPECT_NE(server_->log().find("stopped"), std::string::npos);
+}
+
+}  // namespace
+}  // namespace roadcalib::testing

@@ -1,0 +1,108 @@
+"""The Python package against a live server: a simulated site calibrated through the CLI, then
+located through roadcalib.Client and checked against the simulator's ground truth."""
+
+import csv
+import math
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+
+import pytest
+
+import roadcalib
+from roadcalib.v1 import calibration_pb2 as pb
+
+BIN = pathlib.Path(os.environ.get("ROADCALIB_BINARY_DIR", "build")) / "bin"
+
+
+def horizontal_error_m(lat1, lon1, lat2, lon2):
+    # Local flat-earth on the WGS84 ellipsoid radii of curvature: exact to well below 1 mm over
+    # the sub-metre distances compared here.
+    a, f = 6378137.0, 1 / 298.257223563
+    e2 = f * (2 - f)
+    phi = math.radians(lat1)
+    s = math.sin(phi)
+    n = a / math.sqrt(1 - e2 * s * s)
+    m = a * (1 - e2) / (1 - e2 * s * s) ** 1.5
+    dn = math.radians(lat2 - lat1) * m
+    de = math.radians(lon2 - lon1) * n * math.cos(phi)
+    return math.hypot(dn, de)
+
+
+@pytest.fixture(scope="module")
+def live():
+    work = pathlib.Path(tempfile.mkdtemp(prefix="rc_py_"))
+    bundle = work / "bundle"
+    subprocess.run(
+        [str(BIN / "roadcalib-sim"), "--seed", "11", "--site_id", "py-site", "--out", str(bundle)],
+        check=True,
+        capture_output=True,
+    )
+    port_file = work / "port"
+    server = subprocess.Popen(
+        [
+            str(BIN / "roadcalib-server"),
+            "--listen", "127.0.0.1:0",
+            "--registry", str(work / "registry"),
+            "--port_file", str(port_file),
+        ],
+        stderr=open(work / "server.log", "w"),
+    )
+    for _ in range(200):
+        if port_file.exists() and port_file.read_text().strip():
+            break
+        time.sleep(0.05)
+    address = f"127.0.0.1:{port_file.read_text().strip()}"
+    calib = subprocess.run(
+        [str(BIN / "roadcalib"), "calibrate", "--server", address, "--bundle", str(bundle)],
+        capture_output=True,
+        text=True,
+    )
+    assert calib.returncode == 0, calib.stderr
+    yield address, bundle
+    server.send_signal(signal.SIGTERM)
+    assert server.wait(timeout=30) == 0
+    shutil.rmtree(work)
+
+
+def test_locates_ground_truth(live):
+    address, bundle = live
+    with open(bundle / "ground_truth" / "queries_truth.csv") as f:
+        truth = [r for r in csv.DictReader(row for row in f if not row.startswith("#"))]
+    assert len(truth) >= 100
+    with roadcalib.Client(address) as client:
+        client.wait_ready(10)
+        locs = client.pixel_to_wgs84(
+            "py-site", "cam-1", [(float(r["u"]), float(r["v"])) for r in truth]
+        )
+    assert len(locs) == len(truth)
+    errors = [
+        horizontal_error_m(float(t["lat"]), float(t["lon"]), l.lat_deg, l.lon_deg)
+        for t, l in zip(truth, locs)
+        if l.status == "ok"
+    ]
+    assert len(errors) >= 0.95 * len(truth)
+    mean = sum(errors) / len(errors)
+    print(f"python client: located {len(errors)}/{len(truth)}, mean {mean:.3f} m")
+    assert mean < 0.30
+
+
+def test_error_codes(live):
+    address, _ = live
+    with roadcalib.Client(address) as client:
+        with pytest.raises(roadcalib.RpcError) as e:
+            client.get_site("unknown-site")
+        assert e.value.code == "NOT_FOUND"
+        with pytest.raises(roadcalib.RpcError) as e:
+            client.pixel_to_wgs84("py-site", "cam-1", [(float("nan"), 3.0)])
+        assert e.value.code == "INVALID_ARGUMENT"
+        assert "pixels[0].u_px" in e.value.message
+        sites = [s.site_id for s in client.list_sites(page_size=1)]
+        assert "py-site" in sites
+        site = client.get_site("py-site")
+        kinds = {a.metadata.ref.kind for a in site.artifacts}
+        assert pb.ARTIFACT_KIND_MAPPER in kinds
