@@ -48,10 +48,16 @@ class CameraModel {
  private:
   CameraModel() = default;
   Eigen::Vector2d Distort(const Eigen::Vector2d& xy_normalized) const;
+  // Raw pixel of normalized undistorted coordinates and, if `jacobian` is non-null, d pixel / d xy.
+  // False when the rational denominator or the tilt makes the model undefined there.
+  bool DistortWithJacobian(const Eigen::Vector2d& xy, Eigen::Vector2d* pixel,
+                           Eigen::Matrix2d* jacobian) const;
 
   CameraIntrinsics intrinsics_;
   double coeffs_[14] = {};
   double max_radius_ = 0;
+  bool tilted_ = false;                                 // tx or ty non-zero
+  Eigen::Matrix3d tilt_ = Eigen::Matrix3d::Identity();  // OpenCV's tilt projection matrix
 };
 
 }  // namespace roadcalib

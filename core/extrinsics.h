@@ -50,6 +50,9 @@ struct ExtrinsicsResult {
   // 1-sigma uncertainties from (J^T J)^-1 scaled by the residual variance.
   double rotation_sigma_deg = 0;
   double translation_sigma_m = 0;
+  // The rvec block is a small rotation vector applied on the left of the rotation of
+  // T_camera_lidar (camera frame); the t block is its translation. Weighted by each point's
+  // expected pixel noise (max(ransac_threshold_px, 3 * projected lidar_noise_m) / 3).
   Eigen::Matrix<double, 6, 6> covariance = Eigen::Matrix<double, 6, 6>::Zero();  // [rvec rad, t m]
   // Layout degeneracy: ratio of the smallest to the largest singular value of the centred points.
   double planarity_ratio = 0;
