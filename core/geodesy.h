@@ -13,9 +13,12 @@ enum class EnuModel { kEllipsoid, kSphere };
 
 class EnuConverter {
  public:
-  // INVALID_ARGUMENT for a non-finite origin or |lat| > 90.
+  // INVALID_ARGUMENT for a non-finite origin or |lat| > 90, and for kSphere with |lat| > 89
+  // (its formula divides by cos(lat0)). Any finite longitude is accepted.
   static absl::StatusOr<EnuConverter> Create(const GeodeticPoint& origin, EnuModel model);
 
+  // Never throw; non-finite input gives non-finite output. ToWgs84 returns longitudes in
+  // [-180, 180]. kEllipsoid round-trips to well below a micrometre.
   Eigen::Vector3d ToEnu(const GeodeticPoint& p) const;
   GeodeticPoint ToWgs84(const Eigen::Vector3d& p_enu_m) const;
 

@@ -4,6 +4,11 @@
 // kRigid (default): weighted Umeyama/Kabsch rotation + translation, weights 1/sigma^2 from the
 // survey sigmas when given. kAffine12: the paper's 12-parameter linear least squares (a general
 // 3x4 affine map). Residuals (ENU metres) per control point.
+//
+// Weights (use_survey_sigmas): kRigid weighs each point by 1/sigma_h^2 (one scalar a point, which
+// the closed form needs); kAffine12 weighs the east and north rows by 1/sigma_h^2 and the up row
+// by 1/sigma_v^2. A sigma of 0 (unknown) counts as the median of the known sigmas of that kind;
+// with none known, or use_survey_sigmas off, all weights are equal.
 #include <optional>
 #include <string>
 #include <vector>
@@ -27,8 +32,8 @@ absl::Status ValidateGeoreferenceOptions(const GeoreferenceOptions& options);
 struct ControlResidual {
   std::string id;
   Eigen::Vector3d residual_enu_m = Eigen::Vector3d::Zero();  // fitted minus surveyed
-  double horizontal_m = 0;
-  double vertical_m = 0;
+  double horizontal_m = 0;                                   // |east, north| of residual_enu_m
+  double vertical_m = 0;                                     // up of residual_enu_m, signed
 };
 
 struct GeoreferenceResult {
@@ -44,7 +49,9 @@ struct GeoreferenceResult {
 };
 
 // >= 4 non-collinear points (kAffine12 needs 4 non-coplanar). Origin default: the mean of the
-// control points' WGS84 coordinates.
+// control points' WGS84 coordinates. INVALID_ARGUMENT names the field ("points[2].wgs84.lat_deg:
+// not finite"). Collinear / coplanar means an RMS spread across the line / off the plane below
+// 0.5 m (or below 1e-3 of the largest spread), in the LiDAR or in the surveyed points.
 absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>& points,
                                                 const std::optional<GeodeticPoint>& origin,
                                                 const GeoreferenceOptions& options);

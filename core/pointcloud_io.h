@@ -13,24 +13,34 @@
 namespace roadcalib {
 
 struct ReadCloudStats {
-  int64_t points_read = 0;
-  int64_t non_finite_dropped = 0;
-  bool has_intensity = false;
+  int64_t points_read = 0;         // points in the file, including the dropped ones
+  int64_t non_finite_dropped = 0;  // points with a non-finite x, y, z or intensity
+  bool has_intensity = false;      // false: intensities are 0
 };
 
 // NOT_FOUND when the file is missing; DATA_LOSS when it is corrupt or truncated;
-// INVALID_ARGUMENT when it lacks x, y or z.
+// INVALID_ARGUMENT when it lacks x, y or z. PCD fields may have any PCD numeric type (they are
+// converted to float); an `intensity` field is optional and other fields are ignored. A point is
+// dropped (and counted) when x, y, z or intensity is not finite. PCL's ASCII parser reads an
+// unparsable number as 0 rather than failing; that is not detected.
 absl::StatusOr<PointCloud> ReadPcd(const std::string& path, ReadCloudStats* stats = nullptr);
 absl::StatusOr<PointCloud> ReadXyzi(const std::string& path, ReadCloudStats* stats = nullptr);
 // Dispatches on the extension: .pcd or .xyzi.
 absl::StatusOr<PointCloud> ReadCloud(const std::string& path, ReadCloudStats* stats = nullptr);
 
+// Writes fields x y z intensity (float32). The file appears under `path` only when complete
+// (written to a temporary sibling, then renamed). Non-finite points are written as they are.
 absl::Status WritePcdBinary(const std::string& path, const PointCloud& cloud);
+
+enum class PcdEncoding { kAscii, kBinary, kBinaryCompressed };
+// As WritePcdBinary, in any PCD encoding. kAscii prints 9 significant digits, enough for float32
+// to read back bit-exact.
+absl::Status WritePcd(const std::string& path, const PointCloud& cloud, PcdEncoding encoding);
 
 // Packed little-endian float32 x,y,z,intensity, 16 bytes a point.
 std::string PackXyzi(const PointCloud& cloud);
-// INVALID_ARGUMENT when the size is not a multiple of 16 or a coordinate is not finite
-// (the message names the index of the first bad point).
+// INVALID_ARGUMENT when the size is not a multiple of 16 or a value (x, y, z or intensity) is not
+// finite (the message names the index of the first bad point).
 absl::StatusOr<PointCloud> UnpackXyzi(const std::string& bytes);
 
 }  // namespace roadcalib

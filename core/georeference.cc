@@ -1,0 +1,300 @@
+#include "core/georeference.h"
+
+#include <Eigen/Dense>
+#include <algorithm>
+#include <cmath>
+#include <string>
+#include <vector>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+
+namespace roadcalib {
+namespace {
+
+constexpr int kMinPoints = 4;
+// A point set is degenerate along a principal axis when its RMS extent there is below both an
+// absolute floor and a fraction of its largest extent. 0.5 m: with centimetre survey noise a
+// narrower set leaves the rotation about its long axis uncertain by tens of milliradians, which is
+// metres at the ranges a roadside sensor serves.
+constexpr double kMinSpreadM = 0.5;
+constexpr double kMinSpreadRatio = 1e-3;
+// Tolerances for LidarGeoreference::Create on a result that may come from storage.
+constexpr double kMinConditionInverse = 1e-9;
+constexpr double kRotationTolerance = 1e-6;
+
+const char* MethodName(GeoreferenceMethod m) {
+  return m == GeoreferenceMethod::kRigid ? "kRigid" : "kAffine12";
+}
+
+// RMS extents of a point set along its principal axes, largest first.
+Eigen::Vector3d PrincipalSpreads(const std::vector<Eigen::Vector3d>& pts) {
+  Eigen::Vector3d mean = Eigen::Vector3d::Zero();
+  for (const Eigen::Vector3d& p : pts) mean += p;
+  mean /= static_cast<double>(pts.size());
+  Eigen::MatrixXd centred(pts.size(), 3);
+  for (size_t i = 0; i < pts.size(); ++i) centred.row(i) = (pts[i] - mean).transpose();
+  const Eigen::JacobiSVD<Eigen::MatrixXd> svd(centred);
+  return svd.singularValues() / std::sqrt(static_cast<double>(pts.size()));
+}
+
+bool Degenerate(double spread_m, double largest_m) {
+  return spread_m < kMinSpreadM || spread_m < kMinSpreadRatio * largest_m;
+}
+
+absl::Status CheckGeometry(const std::vector<Eigen::Vector3d>& pts, const std::string& what,
+                           GeoreferenceMethod method) {
+  const Eigen::Vector3d s = PrincipalSpreads(pts);
+  if (Degenerate(s[1], s[0])) {
+    return absl::InvalidArgumentError(absl::StrFormat(
+        "points: the %s are (nearly) collinear: RMS spread across their line %.3g m, need >= "
+        "%.3g m; a rotation about that line is undetermined, add control points off the line",
+        what, s[1], std::max(kMinSpreadM, kMinSpreadRatio * s[0])));
+  }
+  if (method == GeoreferenceMethod::kAffine12 && Degenerate(s[2], s[0])) {
+    return absl::InvalidArgumentError(absl::StrFormat(
+        "points: the %s are (nearly) coplanar: RMS thickness %.3g m, need >= %.3g m for "
+        "kAffine12, whose 12 parameters are undetermined off that plane; use kRigid, or survey "
+        "points at clearly different heights",
+        what, s[2], std::max(kMinSpreadM, kMinSpreadRatio * s[0])));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status ValidatePoint(const ControlPoint& cp, size_t i) {
+  const std::string f = absl::StrCat("points[", i, "]");
+  if (!cp.p_lidar_m.allFinite()) {
+    return absl::InvalidArgumentError(absl::StrCat(f, ".p_lidar_m: not finite"));
+  }
+  const std::pair<const char*, double> values[] = {{"wgs84.lat_deg", cp.wgs84.lat_deg},
+                                                   {"wgs84.lon_deg", cp.wgs84.lon_deg},
+                                                   {"wgs84.alt_m", cp.wgs84.alt_m},
+                                                   {"sigma_h_m", cp.sigma_h_m},
+                                                   {"sigma_v_m", cp.sigma_v_m}};
+  for (const auto& [name, v] : values) {
+    if (!std::isfinite(v))
+      return absl::InvalidArgumentError(absl::StrCat(f, ".", name, ": not finite"));
+  }
+  if (std::abs(cp.wgs84.lat_deg) > 90) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(f, ".wgs84.lat_deg: ", cp.wgs84.lat_deg, " outside [-90, 90]"));
+  }
+  if (cp.sigma_h_m < 0) {
+    return absl::InvalidArgumentError(absl::StrCat(f, ".sigma_h_m: ", cp.sigma_h_m, " < 0"));
+  }
+  if (cp.sigma_v_m < 0) {
+    return absl::InvalidArgumentError(absl::StrCat(f, ".sigma_v_m: ", cp.sigma_v_m, " < 0"));
+  }
+  return absl::OkStatus();
+}
+
+// Weights 1/sigma^2. A point with an unknown sigma (0) gets the weight of the median known
+// sigma, so that "unknown" means "typical" rather than "1 m" (which next to centimetre sigmas
+// would silently discard it). All unknown, or use_survey_sigmas off: unit weights.
+std::vector<double> Weights(const std::vector<double>& sigmas, bool use) {
+  std::vector<double> known;
+  for (double s : sigmas) {
+    if (s > 0) known.push_back(s);
+  }
+  std::vector<double> w(sigmas.size(), 1.0);
+  if (!use || known.empty()) return w;
+  std::nth_element(known.begin(), known.begin() + known.size() / 2, known.end());
+  const double typical = known[known.size() / 2];
+  for (size_t i = 0; i < sigmas.size(); ++i) {
+    const double s = sigmas[i] > 0 ? sigmas[i] : typical;
+    w[i] = 1.0 / (s * s);
+  }
+  return w;
+}
+
+// Weighted Umeyama/Kabsch without scale: the rotation R (det +1) and t minimising
+// sum w_i |R p_i + t - q_i|^2.
+Eigen::Matrix<double, 3, 4> FitRigid(const std::vector<Eigen::Vector3d>& p,
+                                     const std::vector<Eigen::Vector3d>& q,
+                                     const std::vector<double>& w) {
+  double w_sum = 0;
+  Eigen::Vector3d mp = Eigen::Vector3d::Zero(), mq = Eigen::Vector3d::Zero();
+  for (size_t i = 0; i < p.size(); ++i) {
+    w_sum += w[i];
+    mp += w[i] * p[i];
+    mq += w[i] * q[i];
+  }
+  mp /= w_sum;
+  mq /= w_sum;
+  Eigen::Matrix3d h = Eigen::Matrix3d::Zero();
+  for (size_t i = 0; i < p.size(); ++i) h += w[i] * (q[i] - mq) * (p[i] - mp).transpose();
+  const Eigen::JacobiSVD<Eigen::Matrix3d> svd(h, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  // The sign flip turns the best orthogonal matrix into the best proper rotation when the best
+  // fit would be a reflection (mirrored frames, or noise on a nearly planar set).
+  Eigen::Vector3d d(1, 1, (svd.matrixU() * svd.matrixV().transpose()).determinant() < 0 ? -1 : 1);
+  const Eigen::Matrix3d r = svd.matrixU() * d.asDiagonal() * svd.matrixV().transpose();
+  Eigen::Matrix<double, 3, 4> t;
+  t.leftCols<3>() = r;
+  t.col(3) = mq - r * mp;
+  return t;
+}
+
+// The 12-parameter map by weighted linear least squares. The rows of [A | b] decouple, so each
+// ENU axis is its own 4-parameter problem with that axis's weights (horizontal or vertical sigma).
+Eigen::Matrix<double, 3, 4> FitAffine(const std::vector<Eigen::Vector3d>& p,
+                                      const std::vector<Eigen::Vector3d>& q,
+                                      const std::vector<double>& w_h,
+                                      const std::vector<double>& w_v) {
+  // Centring the design matrix keeps it well conditioned when the points sit far from the
+  // LiDAR's origin.
+  Eigen::Vector3d mp = Eigen::Vector3d::Zero();
+  for (const Eigen::Vector3d& x : p) mp += x;
+  mp /= static_cast<double>(p.size());
+  Eigen::Matrix<double, 3, 4> t;
+  for (int axis = 0; axis < 3; ++axis) {
+    const std::vector<double>& w = axis < 2 ? w_h : w_v;
+    Eigen::MatrixXd m(p.size(), 4);
+    Eigen::VectorXd y(p.size());
+    for (size_t i = 0; i < p.size(); ++i) {
+      const double sw = std::sqrt(w[i]);
+      m.row(i) << sw * (p[i] - mp).transpose(), sw;
+      y[i] = sw * q[i][axis];
+    }
+    const Eigen::Vector4d x = m.colPivHouseholderQr().solve(y);
+    t.row(axis).head<3>() = x.head<3>().transpose();
+    t(axis, 3) = x[3] - x.head<3>().dot(mp);
+  }
+  return t;
+}
+
+GeodeticPoint MeanOrigin(const std::vector<ControlPoint>& points) {
+  // Longitudes are averaged as offsets from the first point so that a site on the antimeridian
+  // does not average to the other side of the Earth.
+  const double lon_ref = points[0].wgs84.lon_deg;
+  double lat = 0, dlon = 0, alt = 0;
+  for (const ControlPoint& cp : points) {
+    lat += cp.wgs84.lat_deg;
+    dlon += std::remainder(cp.wgs84.lon_deg - lon_ref, 360.0);
+    alt += cp.wgs84.alt_m;
+  }
+  const double n = static_cast<double>(points.size());
+  return {lat / n, std::remainder(lon_ref + dlon / n, 360.0), alt / n};
+}
+
+}  // namespace
+
+absl::Status ValidateGeoreferenceOptions(const GeoreferenceOptions& options) {
+  if (options.method != GeoreferenceMethod::kRigid &&
+      options.method != GeoreferenceMethod::kAffine12) {
+    return absl::InvalidArgumentError(absl::StrCat("method: unknown GeoreferenceMethod value ",
+                                                   static_cast<int>(options.method)));
+  }
+  if (options.enu_model != EnuModel::kEllipsoid && options.enu_model != EnuModel::kSphere) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("enu_model: unknown EnuModel value ", static_cast<int>(options.enu_model)));
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>& points,
+                                                const std::optional<GeodeticPoint>& origin,
+                                                const GeoreferenceOptions& options) {
+  if (absl::Status s = ValidateGeoreferenceOptions(options); !s.ok()) return s;
+  if (points.size() < kMinPoints) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "points: ", points.size(), " control points given, need at least ", kMinPoints));
+  }
+  for (size_t i = 0; i < points.size(); ++i) {
+    if (absl::Status s = ValidatePoint(points[i], i); !s.ok()) return s;
+  }
+
+  GeoreferenceResult result;
+  result.origin = origin.has_value() ? *origin : MeanOrigin(points);
+  result.enu_model = options.enu_model;
+  result.method = options.method;
+  absl::StatusOr<EnuConverter> enu = EnuConverter::Create(result.origin, options.enu_model);
+  if (!enu.ok()) return enu.status();
+
+  std::vector<Eigen::Vector3d> p_lidar, q_enu;
+  std::vector<double> sigma_h, sigma_v;
+  for (const ControlPoint& cp : points) {
+    p_lidar.push_back(cp.p_lidar_m);
+    q_enu.push_back(enu->ToEnu(cp.wgs84));
+    sigma_h.push_back(cp.sigma_h_m);
+    sigma_v.push_back(cp.sigma_v_m);
+  }
+  if (absl::Status s = CheckGeometry(p_lidar, "LiDAR points", options.method); !s.ok()) return s;
+  if (absl::Status s = CheckGeometry(q_enu, "surveyed points", options.method); !s.ok()) return s;
+
+  const std::vector<double> w_h = Weights(sigma_h, options.use_survey_sigmas);
+  if (options.method == GeoreferenceMethod::kRigid) {
+    // One scalar weight a point (the horizontal sigma): the closed form needs isotropic weights,
+    // and the horizontal position is what the georeference is mostly used for.
+    result.T_enu_lidar = FitRigid(p_lidar, q_enu, w_h);
+  } else {
+    result.T_enu_lidar =
+        FitAffine(p_lidar, q_enu, w_h, Weights(sigma_v, options.use_survey_sigmas));
+  }
+  if (!result.T_enu_lidar.allFinite()) {
+    return absl::InternalError(absl::StrCat("Georeference: ", MethodName(options.method),
+                                            " fit produced a non-finite transform"));
+  }
+
+  double sum_h2 = 0, sum_v2 = 0;
+  for (size_t i = 0; i < points.size(); ++i) {
+    ControlResidual r;
+    r.id = points[i].id;
+    r.residual_enu_m =
+        result.T_enu_lidar.leftCols<3>() * p_lidar[i] + result.T_enu_lidar.col(3) - q_enu[i];
+    r.horizontal_m = r.residual_enu_m.head<2>().norm();
+    r.vertical_m = r.residual_enu_m.z();
+    sum_h2 += r.horizontal_m * r.horizontal_m;
+    sum_v2 += r.vertical_m * r.vertical_m;
+    result.max_horizontal_m = std::max(result.max_horizontal_m, r.horizontal_m);
+    result.residuals.push_back(std::move(r));
+  }
+  const double n = static_cast<double>(points.size());
+  result.rms_horizontal_m = std::sqrt(sum_h2 / n);
+  result.rms_vertical_m = std::sqrt(sum_v2 / n);
+  return result;
+}
+
+absl::StatusOr<LidarGeoreference> LidarGeoreference::Create(const GeoreferenceResult& result) {
+  if (result.method != GeoreferenceMethod::kRigid &&
+      result.method != GeoreferenceMethod::kAffine12) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("method: unknown GeoreferenceMethod value ", static_cast<int>(result.method)));
+  }
+  absl::StatusOr<EnuConverter> enu = EnuConverter::Create(result.origin, result.enu_model);
+  if (!enu.ok()) return enu.status();
+  if (!result.T_enu_lidar.allFinite()) {
+    return absl::InvalidArgumentError("T_enu_lidar: not finite");
+  }
+  const Eigen::Matrix3d a = result.T_enu_lidar.leftCols<3>();
+  const Eigen::Vector3d sv = Eigen::JacobiSVD<Eigen::Matrix3d>(a).singularValues();
+  if (!(sv[2] > kMinConditionInverse * sv[0])) {
+    return absl::InvalidArgumentError(absl::StrFormat(
+        "T_enu_lidar: the 3x3 part is singular (singular values %.3g, %.3g, %.3g); it cannot map "
+        "WGS84 back to the LiDAR frame",
+        sv[0], sv[1], sv[2]));
+  }
+  if (result.method == GeoreferenceMethod::kRigid) {
+    const double ortho_err = (a.transpose() * a - Eigen::Matrix3d::Identity()).norm();
+    if (ortho_err > kRotationTolerance || a.determinant() < 0) {
+      return absl::InvalidArgumentError(absl::StrFormat(
+          "T_enu_lidar: method is kRigid but the 3x3 part is not a rotation (|A^T A - I| = %.3g, "
+          "det = %.6f)",
+          ortho_err, a.determinant()));
+    }
+  }
+  return LidarGeoreference(*enu, result.T_enu_lidar, a.inverse());
+}
+
+Eigen::Vector3d LidarGeoreference::ToEnu(const Eigen::Vector3d& p_lidar_m) const {
+  return T_enu_lidar_.leftCols<3>() * p_lidar_m + T_enu_lidar_.col(3);
+}
+
+GeodeticPoint LidarGeoreference::ToWgs84(const Eigen::Vector3d& p_lidar_m) const {
+  return enu_.ToWgs84(ToEnu(p_lidar_m));
+}
+
+Eigen::Vector3d LidarGeoreference::ToLidar(const GeodeticPoint& p) const {
+  return A_inv_ * (enu_.ToEnu(p) - T_enu_lidar_.col(3));
+}
+
+}  // namespace roadcalib
