@@ -33,16 +33,31 @@ struct RoadFitOptions {
   // Paper mode: regions given by hand, as polygons in the LiDAR frame's x, y (metres; a vertical
   // prism along the LiDAR z). Empty: automatic partition.
   std::vector<std::vector<Eigen::Vector2d>> user_regions_xy_lidar_m;
+  // Ground filter: half-width of the window of its morphological opening. An object narrower
+  // than this (seen from at least one side) cannot pass as ground: 3 m covers cars, buses, trucks.
+  double object_window_m = 3.0;
+  // Automatic partition: a tile first yields up to three planes in turn (the dominant one, then
+  // one in what it rejected: a sidewalk beyond a kerb, a step), each a region. A tile whose planes
+  // still miss the median residual of one of its ninths by more than this is not near-planar (a
+  // crest, a sag) and is split in four, down to min_tile_size_m and only while each quarter holds
+  // min_points_per_region. Above the sensor noise's effect on a median, below a kerb's step.
+  double planarity_tolerance_m = 0.02;
+  double min_tile_size_m = 1.0;
 };
 absl::Status ValidateRoadFitOptions(const RoadFitOptions& options);
 
 struct RoadRegion {
-  std::vector<Eigen::Vector2d> polygon_xy_road_m;  // road frame
+  // Road frame. Automatic mode: the tile's square, shared by the regions (planes) of one tile;
+  // which cells each plane covers is in RoadModel::cell_region. User mode: the user's polygon.
+  std::vector<Eigen::Vector2d> polygon_xy_road_m;
   // Plane z = a x + b y + c in the road frame (coefficients a, b, c).
   Eigen::Vector3d plane_abc_road = Eigen::Vector3d::Zero();
   double rms_residual_m = 0;
   int64_t point_count = 0;
-  double area_m2 = 0;
+  double area_m2 = 0;  // area of the grid cells whose height this region's plane defines
+  // False for a user region with too few road points: it has no plane and no cell refers to it
+  // (automatic tiles without a plane are simply not listed).
+  bool has_plane = true;
 };
 
 enum class CellState : uint8_t { kNone = 0, kObserved = 1, kFilled = 2 };
@@ -94,11 +109,27 @@ class RoadSurface {
   void ForEachUpsampledPoint(double spacing_m,
                              const std::function<void(const Eigen::Vector3d& p_lidar_m)>& fn) const;
 
+  // One grid cell as seen by the cell-filtered ForEachUpsampledPoint below.
+  struct UpsampleCell {
+    int col = 0;
+    int row = 0;
+    CellState state = CellState::kNone;
+    Eigen::Vector3d corners_lidar_m[4];  // the cell's corners on its plane, LiDAR frame
+    int64_t point_count = 0;             // lattice points of this cell
+  };
+  // The same lattice, visited cell by cell: `keep_cell` sees each cell with state != kNone first
+  // and returns false to skip its points (e.g. a consumer culls cells out of its view cheaply).
+  void ForEachUpsampledPoint(double spacing_m,
+                             const std::function<bool(const UpsampleCell& cell)>& keep_cell,
+                             const std::function<void(const Eigen::Vector3d& p_lidar_m)>& fn) const;
+
   const RoadModel& model() const { return model_; }
 
  private:
   RoadSurface() = default;
   RoadModel model_;
+  Eigen::Isometry3d T_lidar_road_ = Eigen::Isometry3d::Identity();
+  double min_surface_z_m_ = 0;  // lowest surface height over all cells (road frame)
 };
 
 }  // namespace roadcalib

@@ -1,0 +1,708 @@
+#include "core/mapper.h"
+
+#include <algorithm>
+#include <array>
+#include <chrono>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <numeric>
+#include <opencv2/core.hpp>
+#include <opencv2/ml.hpp>
+#include <optional>
+#include <random>
+#include <utility>
+
+#include "absl/strings/ascii.h"
+#include "absl/strings/str_cat.h"
+#include "core/camera.h"
+
+namespace roadcalib {
+namespace {
+
+constexpr double kInf = std::numeric_limits<double>::infinity();
+
+// Points nearer the camera plane than this are "behind" it (the same bound CameraModel uses).
+constexpr double kMinDepthM = 1e-9;
+// Cell culling treats corners within this many pixels of the image as possibly inside: a cell's
+// edges bow slightly under distortion.
+constexpr double kCullMarginPx = 2.0;
+// Learned methods refuse an up-sampling that would stream more surface points than this (about
+// two minutes of projection): the spacing is then too fine for the road's extent.
+constexpr double kMaxUpsampledPoints = 2e9;
+// Trees stop splitting a node whose points agree to within this (metres): finer is noise.
+constexpr float kRegressionAccuracyM = 0.01f;
+constexpr int64_t kMaxTrainingPairsLimit = 50'000'000;
+
+absl::Status ValidatePose(const Eigen::Isometry3d& T, const char* field) {
+  if (!T.matrix().allFinite()) {
+    return absl::InvalidArgumentError(absl::StrCat(field, ": not finite"));
+  }
+  const Eigen::Matrix3d r = T.linear();
+  if ((r.transpose() * r - Eigen::Matrix3d::Identity()).norm() > 1e-6 || r.determinant() < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(field, ": rotation is not orthonormal and proper"));
+  }
+  return absl::OkStatus();
+}
+
+enum class Outcome { kOk, kNonFinite, kBehind, kPastRadius, kOutside, kBeyondRange };
+
+// The rejection rules shared by training and ProjectToPixels.
+class Projector {
+ public:
+  Projector(const CameraModel* camera, const Eigen::Isometry3d& T_camera_lidar, double max_range_m)
+      : camera_(camera),
+        r_(T_camera_lidar.linear()),
+        t_(T_camera_lidar.translation()),
+        max_range_(max_range_m) {}
+
+  Outcome Project(const Eigen::Vector3d& p_lidar, Eigen::Vector2d* pixel, double* range) const {
+    if (!p_lidar.allFinite()) return Outcome::kNonFinite;
+    const Eigen::Vector3d pc = r_ * p_lidar + t_;
+    if (!(pc.z() > kMinDepthM)) return Outcome::kBehind;
+    const std::optional<Eigen::Vector2d> px = camera_->Project(pc);
+    if (!px) return Outcome::kPastRadius;
+    if (!camera_->InImage(*px)) return Outcome::kOutside;
+    *range = pc.norm();
+    if (*range > max_range_) return Outcome::kBeyondRange;
+    *pixel = *px;
+    return Outcome::kOk;
+  }
+
+  Eigen::Vector3d ToCamera(const Eigen::Vector3d& p_lidar) const { return r_ * p_lidar + t_; }
+  const CameraModel& camera() const { return *camera_; }
+  double max_range() const { return max_range_; }
+
+ private:
+  const CameraModel* camera_;
+  Eigen::Matrix3d r_;
+  Eigen::Vector3d t_;
+  double max_range_;
+};
+
+void Count(Outcome o, ProjectionCounts* c) {
+  switch (o) {
+    case Outcome::kOk:
+      break;
+    case Outcome::kNonFinite:
+      ++c->non_finite;
+      break;
+    case Outcome::kBehind:
+      ++c->behind_camera;
+      break;
+    case Outcome::kPastRadius:
+      ++c->past_distortion_radius;
+      break;
+    case Outcome::kOutside:
+      ++c->outside_image;
+      break;
+    case Outcome::kBeyondRange:
+      ++c->beyond_range;
+      break;
+  }
+}
+
+// Nearest point per pixel. Floats keep a 1920 x 1080 buffer at ~50 MB; LiDAR-frame coordinates
+// within a few hundred metres keep sub-millimetre precision in them.
+class ZBuffer {
+ public:
+  ZBuffer(int width, int height)
+      : width_(width),
+        height_(height),
+        range_(static_cast<size_t>(width) * height, std::numeric_limits<float>::infinity()),
+        pixel_(range_.size()),
+        point_(range_.size()) {}
+
+  void Insert(const Eigen::Vector2d& px, double range, const Eigen::Vector3d& p_lidar) {
+    // InImage() guarantees u in [-0.5, width - 0.5): the nearest pixel centre is in range.
+    const int u = std::clamp(static_cast<int>(std::floor(px.x() + 0.5)), 0, width_ - 1);
+    const int v = std::clamp(static_cast<int>(std::floor(px.y() + 0.5)), 0, height_ - 1);
+    const size_t k = static_cast<size_t>(v) * width_ + u;
+    if (!(range < range_[k])) return;
+    range_[k] = static_cast<float>(range);
+    pixel_[k] = px.cast<float>();
+    point_[k] = p_lidar.cast<float>();
+  }
+
+  template <typename Fn>
+  void ForEach(Fn fn) const {
+    for (size_t k = 0; k < range_.size(); ++k) {
+      if (std::isfinite(range_[k])) fn(pixel_[k], point_[k]);
+    }
+  }
+
+ private:
+  int width_, height_;
+  std::vector<float> range_;
+  std::vector<Eigen::Vector2f> pixel_;
+  std::vector<Eigen::Vector3f> point_;
+};
+
+struct Pair {
+  Eigen::Vector2f pixel;
+  Eigen::Vector3f point;
+};
+
+cv::Ptr<cv::ml::DTrees> MakeModel(const MapperOptions& o) {
+  cv::Ptr<cv::ml::DTrees> model;
+  if (o.method == MapperMethod::kRandomForest) {
+    cv::Ptr<cv::ml::RTrees> rf = cv::ml::RTrees::create();
+    rf->setCalculateVarImportance(false);
+    // Both inputs at every split: with two features the default (sqrt) would pick one at random,
+    // which only deepens the trees; the bootstrap samples still decorrelate them.
+    rf->setActiveVarCount(2);
+    rf->setTermCriteria(cv::TermCriteria(cv::TermCriteria::MAX_ITER, o.forest_trees, 0));
+    model = rf;
+  } else {
+    model = cv::ml::DTrees::create();
+  }
+  model->setMaxDepth(o.max_depth);
+  model->setMinSampleCount(o.min_sample_count);
+  model->setRegressionAccuracy(kRegressionAccuracyM);
+  model->setUseSurrogates(false);
+  // No cross-validation pruning: OpenCV's DTrees with CVFolds > 1 crashes or prunes regression
+  // trees to stumps.
+  model->setCVFolds(0);
+  model->setUse1SERule(false);
+  model->setTruncatePrunedTree(false);
+  return model;
+}
+
+absl::StatusOr<std::string> Serialize(const cv::Ptr<cv::ml::DTrees>& model) {
+  cv::FileStorage fs(".yml", cv::FileStorage::WRITE | cv::FileStorage::MEMORY);
+  // A named top-level map, as cv::Algorithm::save writes, so that loading finds the model as the
+  // first top-level node.
+  fs << model->getDefaultName() << "{";
+  model->write(fs);
+  fs << "}";
+  return fs.releaseAndGetString();
+}
+
+absl::StatusOr<cv::Ptr<cv::ml::DTrees>> Deserialize(const std::string& text, MapperMethod method,
+                                                    size_t index) {
+  const std::string field = absl::StrCat("ml_models[", index, "]");
+  if (text.empty()) return absl::InvalidArgumentError(absl::StrCat(field, ": empty"));
+  try {
+    cv::FileStorage fs(text, cv::FileStorage::READ | cv::FileStorage::MEMORY);
+    if (!fs.isOpened()) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ": not OpenCV FileStorage text"));
+    }
+    const cv::FileNode node = fs.getFirstTopLevelNode();
+    cv::Ptr<cv::ml::DTrees> model;
+    if (method == MapperMethod::kRandomForest) {
+      model = cv::ml::RTrees::create();
+    } else {
+      model = cv::ml::DTrees::create();
+    }
+    if (node.empty() || !node.isMap()) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ": no model map in the text"));
+    }
+    model->read(node);
+    if (!model->isTrained() || model->getVarCount() != 2) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ": not a trained ",
+                                                     std::string(MapperMethodName(method)),
+                                                     " model with 2 inputs (u, v)"));
+    }
+    return model;
+  } catch (const cv::Exception& e) {
+    return absl::InvalidArgumentError(absl::StrCat(field, ": unreadable (", e.what(), ")"));
+  }
+}
+
+// Road-frame cell state at a LiDAR-frame point (kNone off the grid).
+CellState CellStateAt(const RoadModel& road, const Eigen::Vector3d& p_lidar) {
+  const Eigen::Vector3d q = road.T_road_lidar * p_lidar;
+  const double fx = std::floor((q.x() - road.grid_origin_xy_road_m.x()) / road.cell_size_m);
+  const double fy = std::floor((q.y() - road.grid_origin_xy_road_m.y()) / road.cell_size_m);
+  if (!(fx >= 0 && fy >= 0 && fx < road.grid_cols && fy < road.grid_rows)) return CellState::kNone;
+  return static_cast<CellState>(
+      road.cell_state[static_cast<size_t>(fy) * road.grid_cols + static_cast<size_t>(fx)]);
+}
+
+PixelLocation StatusOnly(LocateStatus s) {
+  PixelLocation loc;
+  loc.status = s;
+  return loc;
+}
+
+class RayCastLocator final : public PixelLocator {
+ public:
+  RayCastLocator(CameraModel camera, const Eigen::Isometry3d& T_camera_lidar, RoadSurface surface)
+      : camera_(std::move(camera)),
+        T_lidar_camera_(T_camera_lidar.inverse()),
+        surface_(std::move(surface)) {}
+
+  PixelLocation Locate(const Eigen::Vector2d& pixel_px) const override {
+    if (!pixel_px.allFinite()) return StatusOnly(LocateStatus::kInvalidPixel);
+    if (!camera_.InImage(pixel_px)) return StatusOnly(LocateStatus::kOutsideImage);
+    const std::optional<Eigen::Vector3d> ray = camera_.Ray(pixel_px);
+    if (!ray) return StatusOnly(LocateStatus::kUndistortFailed);
+    // The camera centre in the LiDAR frame, and the ray turned into it.
+    const RayHit hit =
+        surface_.Intersect(T_lidar_camera_.translation(), T_lidar_camera_.linear() * *ray);
+    switch (hit.status) {
+      case RayHitStatus::kAboveHorizon:
+        return StatusOnly(LocateStatus::kAboveHorizon);
+      case RayHitStatus::kMiss:
+        return StatusOnly(LocateStatus::kOffRoad);
+      case RayHitStatus::kHit:
+        break;
+    }
+    PixelLocation loc;
+    loc.status = LocateStatus::kOk;
+    loc.p_lidar_m = hit.p_lidar_m;
+    loc.range_m = hit.p_lidar_m.norm();
+    loc.extrapolated = hit.extrapolated;
+    return loc;
+  }
+
+ private:
+  CameraModel camera_;
+  Eigen::Isometry3d T_lidar_camera_;
+  RoadSurface surface_;
+};
+
+class LearnedLocator final : public PixelLocator {
+ public:
+  LearnedLocator(CameraModel camera, std::array<cv::Ptr<cv::ml::DTrees>, 3> models,
+                 const MapperModel& model)
+      : camera_(std::move(camera)),
+        models_(std::move(models)),
+        block_(model.coverage_block_px),
+        cols_(model.coverage_cols),
+        coverage_(model.coverage),
+        road_(model.road) {}
+
+  PixelLocation Locate(const Eigen::Vector2d& pixel_px) const override {
+    if (!pixel_px.allFinite()) return StatusOnly(LocateStatus::kInvalidPixel);
+    if (!camera_.InImage(pixel_px)) return StatusOnly(LocateStatus::kOutsideImage);
+    const int bx = static_cast<int>(std::floor((pixel_px.x() + 0.5) / block_));
+    const int by = static_cast<int>(std::floor((pixel_px.y() + 0.5) / block_));
+    if (!coverage_[static_cast<size_t>(by) * cols_ + bx]) {
+      return StatusOnly(LocateStatus::kOffRoad);  // no training pair near this pixel
+    }
+    PixelLocation loc;
+    try {
+      const cv::Mat sample = (cv::Mat_<float>(1, 2) << static_cast<float>(pixel_px.x()),
+                              static_cast<float>(pixel_px.y()));
+      for (int a = 0; a < 3; ++a) loc.p_lidar_m[a] = models_[a]->predict(sample);
+    } catch (const cv::Exception&) {
+      return StatusOnly(LocateStatus::kOffRoad);
+    }
+    if (!loc.p_lidar_m.allFinite()) return StatusOnly(LocateStatus::kOffRoad);
+    loc.status = LocateStatus::kOk;
+    loc.range_m = loc.p_lidar_m.norm();
+    loc.extrapolated = CellStateAt(road_, loc.p_lidar_m) == CellState::kFilled;
+    return loc;
+  }
+
+ private:
+  CameraModel camera_;
+  std::array<cv::Ptr<cv::ml::DTrees>, 3> models_;
+  int block_;
+  int cols_;
+  std::vector<uint8_t> coverage_;
+  RoadModel road_;
+};
+
+absl::Status CheckCommon(const CameraIntrinsics& intrinsics,
+                         const Eigen::Isometry3d& T_camera_lidar, const RoadModel& road) {
+  if (absl::Status s = ValidatePose(T_camera_lidar, "T_camera_lidar"); !s.ok()) return s;
+  if (absl::Status s = ValidateRoadModel(road); !s.ok()) {
+    return absl::Status(s.code(), absl::StrCat("road.", s.message()));
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<MapperModel> TrainLearned(const CameraModel& camera,
+                                         const Eigen::Isometry3d& T_camera_lidar,
+                                         const RoadSurface& surface, const MapperOptions& options,
+                                         MapperModel model) {
+  const CameraIntrinsics& intr = camera.intrinsics();
+  const RoadModel& road = surface.model();
+  {
+    int64_t road_cells = 0;
+    for (uint8_t s : road.cell_state) road_cells += s != static_cast<uint8_t>(CellState::kNone);
+    const double points = static_cast<double>(road_cells) * road.cell_size_m * road.cell_size_m /
+                          (options.upsample_spacing_m * options.upsample_spacing_m);
+    if (points > kMaxUpsampledPoints) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "upsample_spacing_m: ", options.upsample_spacing_m, " m over ", road_cells,
+          " road cells would stream ", points, " points (limit ", kMaxUpsampledPoints, ")"));
+    }
+  }
+  MapperReport& rep = model.report;
+  const Projector projector(&camera, T_camera_lidar, options.max_range_m);
+  ZBuffer zbuffer(intr.image_width_px, intr.image_height_px);
+  ProjectionCounts counts;
+  const Eigen::Vector3d cam_centre_lidar = T_camera_lidar.inverse().translation();
+  const double w = intr.image_width_px, h = intr.image_height_px;
+
+  // Stream the up-sampled surface into the z-buffer, one cell at a time: whole cells behind the
+  // camera, beyond range or off one side of the image are counted and skipped unprojected.
+  auto keep_cell = [&](const RoadSurface::UpsampleCell& cell) {
+    rep.upsampled_points += cell.point_count;
+    bool all_behind = true;
+    int left = 0, right = 0, top = 0, bottom = 0, projected = 0;
+    Eigen::Vector3d centre = Eigen::Vector3d::Zero();
+    for (const Eigen::Vector3d& c : cell.corners_lidar_m) {
+      centre += c / 4;
+      const Eigen::Vector3d pc = projector.ToCamera(c);
+      if (pc.z() > kMinDepthM) all_behind = false;
+      const std::optional<Eigen::Vector2d> px =
+          pc.z() > kMinDepthM ? camera.Project(pc) : std::nullopt;
+      if (!px) continue;
+      ++projected;
+      left += px->x() < -0.5 - kCullMarginPx;
+      right += px->x() > w - 0.5 + kCullMarginPx;
+      top += px->y() < -0.5 - kCullMarginPx;
+      bottom += px->y() > h - 0.5 + kCullMarginPx;
+    }
+    if (all_behind) {
+      counts.behind_camera += cell.point_count;
+      return false;
+    }
+    double half_diag = 0;
+    for (const Eigen::Vector3d& c : cell.corners_lidar_m)
+      half_diag = std::max(half_diag, (c - centre).norm());
+    if ((centre - cam_centre_lidar).norm() - half_diag > options.max_range_m) {
+      counts.beyond_range += cell.point_count;
+      return false;
+    }
+    if (projected == 4 && (left == 4 || right == 4 || top == 4 || bottom == 4)) {
+      counts.outside_image += cell.point_count;
+      return false;
+    }
+    return true;
+  };
+  auto on_point = [&](const Eigen::Vector3d& p) {
+    Eigen::Vector2d px;
+    double range;
+    const Outcome o = projector.Project(p, &px, &range);
+    if (o != Outcome::kOk) {
+      Count(o, &counts);
+      return;
+    }
+    zbuffer.Insert(px, range, p);
+  };
+  surface.ForEachUpsampledPoint(options.upsample_spacing_m, keep_cell, on_point);
+  rep.rejected_behind_camera = counts.behind_camera;
+  rep.rejected_past_distortion_radius = counts.past_distortion_radius;
+  rep.rejected_outside_image = counts.outside_image;
+  rep.rejected_beyond_range = counts.beyond_range;
+
+  std::vector<Pair> pairs;
+  zbuffer.ForEach([&](const Eigen::Vector2f& px, const Eigen::Vector3f& p) {
+    pairs.push_back({px, p});
+  });
+  rep.pairs = static_cast<int64_t>(pairs.size());
+  if (pairs.size() < 10) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "no road in view: ", pairs.size(), " pixel-point pairs from ", rep.upsampled_points,
+        " surface points (behind the camera ", rep.rejected_behind_camera,
+        ", past the distortion radius ", rep.rejected_past_distortion_radius,
+        ", outside the image ", rep.rejected_outside_image, ", beyond max_range_m ",
+        rep.rejected_beyond_range, ")"));
+  }
+
+  // Coverage from all pairs, before subsampling.
+  const int block = model.coverage_block_px;
+  model.coverage_cols = (intr.image_width_px + block - 1) / block;
+  model.coverage_rows = (intr.image_height_px + block - 1) / block;
+  model.coverage.assign(static_cast<size_t>(model.coverage_cols) * model.coverage_rows, 0);
+  for (const Pair& p : pairs) {
+    const int bx = std::clamp(static_cast<int>(std::floor((p.pixel.x() + 0.5) / block)), 0,
+                              model.coverage_cols - 1);
+    const int by = std::clamp(static_cast<int>(std::floor((p.pixel.y() + 0.5) / block)), 0,
+                              model.coverage_rows - 1);
+    model.coverage[static_cast<size_t>(by) * model.coverage_cols + bx] = 1;
+  }
+
+  // Deterministic subsample and hold-out split.
+  std::mt19937_64 rng(options.seed);
+  std::shuffle(pairs.begin(), pairs.end(), rng);
+  if (static_cast<int64_t>(pairs.size()) > options.max_training_pairs) {
+    pairs.resize(options.max_training_pairs);
+  }
+  const int64_t n = static_cast<int64_t>(pairs.size());
+  rep.holdout_pairs = std::min<int64_t>(n - 1, std::llround(options.holdout_fraction * n));
+  rep.train_pairs = n - rep.holdout_pairs;
+
+  cv::Mat samples(static_cast<int>(rep.train_pairs), 2, CV_32F);
+  std::array<cv::Mat, 3> responses;
+  for (cv::Mat& r : responses) r.create(static_cast<int>(rep.train_pairs), 1, CV_32F);
+  for (int64_t i = 0; i < rep.train_pairs; ++i) {
+    const Pair& p = pairs[rep.holdout_pairs + i];
+    samples.at<float>(static_cast<int>(i), 0) = p.pixel.x();
+    samples.at<float>(static_cast<int>(i), 1) = p.pixel.y();
+    for (int a = 0; a < 3; ++a) responses[a].at<float>(static_cast<int>(i), 0) = p.point[a];
+  }
+  std::array<cv::Ptr<cv::ml::DTrees>, 3> models;
+  const auto t0 = std::chrono::steady_clock::now();
+  for (int a = 0; a < 3; ++a) {
+    models[a] = MakeModel(options);
+    const cv::Ptr<cv::ml::TrainData> data =
+        cv::ml::TrainData::create(samples, cv::ml::ROW_SAMPLE, responses[a]);
+    if (!models[a]->train(data)) {
+      return absl::InternalError(
+          absl::StrCat("training the ", std::string(1, "xyz"[a]), " model failed"));
+    }
+  }
+  rep.train_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+
+  if (rep.holdout_pairs > 0) {
+    cv::Mat hold(static_cast<int>(rep.holdout_pairs), 2, CV_32F);
+    for (int64_t i = 0; i < rep.holdout_pairs; ++i) {
+      hold.at<float>(static_cast<int>(i), 0) = pairs[i].pixel.x();
+      hold.at<float>(static_cast<int>(i), 1) = pairs[i].pixel.y();
+    }
+    std::array<cv::Mat, 3> pred;
+    for (int a = 0; a < 3; ++a) models[a]->predict(hold, pred[a]);
+    std::vector<double> err(rep.holdout_pairs);
+    for (int64_t i = 0; i < rep.holdout_pairs; ++i) {
+      Eigen::Vector3d d;
+      for (int a = 0; a < 3; ++a) {
+        d[a] = pred[a].at<float>(static_cast<int>(i), 0) - pairs[i].point[a];
+      }
+      err[i] = d.norm();
+    }
+    rep.holdout_mean_error_m = std::accumulate(err.begin(), err.end(), 0.0) / err.size();
+    std::sort(err.begin(), err.end());
+    rep.holdout_p95_error_m = err[static_cast<size_t>(0.95 * (err.size() - 1))];
+    rep.holdout_max_error_m = err.back();
+  }
+  model.ml_models.clear();
+  for (int a = 0; a < 3; ++a) {
+    absl::StatusOr<std::string> text = Serialize(models[a]);
+    if (!text.ok()) return text.status();
+    model.ml_models.push_back(*std::move(text));
+  }
+  return model;
+}
+
+}  // namespace
+
+std::string_view MapperMethodName(MapperMethod method) {
+  switch (method) {
+    case MapperMethod::kRayCast:
+      return "raycast";
+    case MapperMethod::kRandomForest:
+      return "random_forest";
+    case MapperMethod::kDecisionTree:
+      return "decision_tree";
+  }
+  return "unknown";
+}
+
+absl::StatusOr<MapperMethod> ParseMapperMethod(std::string_view name) {
+  // absl::string_view is not std::string_view in every Abseil build: go through std::string.
+  const std::string given(name);
+  const std::string lower = absl::AsciiStrToLower(given);
+  for (MapperMethod m :
+       {MapperMethod::kRayCast, MapperMethod::kRandomForest, MapperMethod::kDecisionTree}) {
+    if (lower == MapperMethodName(m)) return m;
+  }
+  return absl::InvalidArgumentError(
+      absl::StrCat("method: unknown mapper method '", given,
+                   "' (expected raycast, random_forest or decision_tree)"));
+}
+
+std::string_view LocateStatusName(LocateStatus status) {
+  switch (status) {
+    case LocateStatus::kOk:
+      return "ok";
+    case LocateStatus::kInvalidPixel:
+      return "invalid_pixel";
+    case LocateStatus::kOutsideImage:
+      return "outside_image";
+    case LocateStatus::kUndistortFailed:
+      return "undistort_failed";
+    case LocateStatus::kAboveHorizon:
+      return "above_horizon";
+    case LocateStatus::kOffRoad:
+      return "off_road";
+  }
+  return "unknown";
+}
+
+absl::Status ValidateMapperOptions(const MapperOptions& o) {
+  if (o.method != MapperMethod::kRayCast && o.method != MapperMethod::kRandomForest &&
+      o.method != MapperMethod::kDecisionTree) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("method: unknown MapperMethod value ", static_cast<int>(o.method)));
+  }
+  if (!std::isfinite(o.upsample_spacing_m) || !(o.upsample_spacing_m > 0)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("upsample_spacing_m: must be finite and > 0, got ", o.upsample_spacing_m));
+  }
+  if (o.max_training_pairs < 10 || o.max_training_pairs > kMaxTrainingPairsLimit) {
+    return absl::InvalidArgumentError(absl::StrCat("max_training_pairs: must be in [10, ",
+                                                   kMaxTrainingPairsLimit, "], got ",
+                                                   o.max_training_pairs));
+  }
+  if (!(o.holdout_fraction >= 0 && o.holdout_fraction <= 0.5)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("holdout_fraction: must be in [0, 0.5], got ", o.holdout_fraction));
+  }
+  if (o.forest_trees < 1 || o.forest_trees > 1000) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("forest_trees: must be in [1, 1000], got ", o.forest_trees));
+  }
+  if (o.max_depth < 1 || o.max_depth > 64) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_depth: must be in [1, 64], got ", o.max_depth));
+  }
+  if (o.min_sample_count < 1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("min_sample_count: must be >= 1, got ", o.min_sample_count));
+  }
+  if (!std::isfinite(o.max_range_m) || !(o.max_range_m > 0)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_range_m: must be finite and > 0, got ", o.max_range_m));
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
+                                        const Eigen::Isometry3d& T_camera_lidar,
+                                        const RoadModel& road, const MapperOptions& options) {
+  if (absl::Status s = ValidateMapperOptions(options); !s.ok()) return s;
+  absl::StatusOr<CameraModel> camera = CameraModel::Create(intrinsics);
+  if (!camera.ok()) {
+    return absl::Status(camera.status().code(),
+                        absl::StrCat("intrinsics.", camera.status().message()));
+  }
+  if (absl::Status s = CheckCommon(intrinsics, T_camera_lidar, road); !s.ok()) return s;
+  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(road);
+  if (!surface.ok()) return surface.status();
+
+  MapperModel model;
+  model.method = options.method;
+  model.intrinsics = intrinsics;
+  model.T_camera_lidar = T_camera_lidar;
+  model.road = road;
+  if (options.method == MapperMethod::kRayCast) return model;
+  try {
+    return TrainLearned(*camera, T_camera_lidar, *surface, options, std::move(model));
+  } catch (const cv::Exception& e) {
+    return absl::InternalError(absl::StrCat("OpenCV failed training the ",
+                                            std::string(MapperMethodName(options.method)),
+                                            " mapper: ", e.what()));
+  } catch (const std::bad_alloc&) {
+    return absl::ResourceExhaustedError(
+        "out of memory training the mapper; lower max_training_pairs or raise upsample_spacing_m");
+  }
+}
+
+absl::StatusOr<std::unique_ptr<PixelLocator>> PixelLocator::Create(const MapperModel& model) {
+  absl::StatusOr<CameraModel> camera = CameraModel::Create(model.intrinsics);
+  if (!camera.ok()) {
+    return absl::Status(camera.status().code(),
+                        absl::StrCat("intrinsics.", camera.status().message()));
+  }
+  if (absl::Status s = CheckCommon(model.intrinsics, model.T_camera_lidar, model.road); !s.ok()) {
+    return s;
+  }
+  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(model.road);
+  if (!surface.ok()) return surface.status();
+  switch (model.method) {
+    case MapperMethod::kRayCast:
+      return std::unique_ptr<PixelLocator>(
+          new RayCastLocator(*std::move(camera), model.T_camera_lidar, *std::move(surface)));
+    case MapperMethod::kRandomForest:
+    case MapperMethod::kDecisionTree:
+      break;
+    default:
+      return absl::InvalidArgumentError(
+          absl::StrCat("method: unknown MapperMethod value ", static_cast<int>(model.method)));
+  }
+  if (model.ml_models.size() != 3) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "ml_models: a learned mapper needs 3 models (x, y, z), got ", model.ml_models.size()));
+  }
+  if (model.coverage_block_px < 1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("coverage_block_px: must be >= 1, got ", model.coverage_block_px));
+  }
+  const int block = model.coverage_block_px;
+  const int cols = (model.intrinsics.image_width_px + block - 1) / block;
+  const int rows = (model.intrinsics.image_height_px + block - 1) / block;
+  if (model.coverage_cols != cols || model.coverage_rows != rows ||
+      model.coverage.size() != static_cast<size_t>(cols) * rows) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "coverage: expected ", cols, " x ", rows, " blocks of ", block, " px for a ",
+        model.intrinsics.image_width_px, " x ", model.intrinsics.image_height_px, " image, got ",
+        model.coverage_cols, " x ", model.coverage_rows, " (", model.coverage.size(), " entries)"));
+  }
+  std::array<cv::Ptr<cv::ml::DTrees>, 3> models;
+  for (size_t a = 0; a < 3; ++a) {
+    absl::StatusOr<cv::Ptr<cv::ml::DTrees>> m = Deserialize(model.ml_models[a], model.method, a);
+    if (!m.ok()) return m.status();
+    models[a] = *m;
+  }
+  return std::unique_ptr<PixelLocator>(new LearnedLocator(*std::move(camera), models, model));
+}
+
+absl::StatusOr<std::vector<std::pair<Eigen::Vector2d, Eigen::Vector3d>>> ProjectToPixels(
+    const CameraIntrinsics& intrinsics, const Eigen::Isometry3d& T_camera_lidar,
+    const std::vector<Eigen::Vector3d>& points_lidar_m, bool keep_nearest_per_pixel,
+    double max_range_m, ProjectionCounts* counts) {
+  absl::StatusOr<CameraModel> camera = CameraModel::Create(intrinsics);
+  if (!camera.ok()) {
+    return absl::Status(camera.status().code(),
+                        absl::StrCat("intrinsics.", camera.status().message()));
+  }
+  if (absl::Status s = ValidatePose(T_camera_lidar, "T_camera_lidar"); !s.ok()) return s;
+  if (std::isnan(max_range_m) || !(max_range_m > 0)) {
+    return absl::InvalidArgumentError(absl::StrCat("max_range_m: must be > 0, got ", max_range_m));
+  }
+  ProjectionCounts local;
+  ProjectionCounts* c = counts != nullptr ? counts : &local;
+  *c = ProjectionCounts{};
+  const Projector projector(&*camera, T_camera_lidar, max_range_m);
+  std::vector<std::pair<Eigen::Vector2d, Eigen::Vector3d>> out;
+  if (!keep_nearest_per_pixel) {
+    for (const Eigen::Vector3d& p : points_lidar_m) {
+      Eigen::Vector2d px;
+      double range;
+      const Outcome o = projector.Project(p, &px, &range);
+      if (o == Outcome::kOk) {
+        out.emplace_back(px, p);
+      } else {
+        Count(o, c);
+      }
+    }
+    return out;
+  }
+  // Exact z-buffer (doubles, point indices) for this public helper: inputs are bounded by the
+  // caller, unlike the training's streamed surface.
+  const size_t w = static_cast<size_t>(intrinsics.image_width_px);
+  std::vector<double> best(w * intrinsics.image_height_px, kInf);
+  std::vector<int64_t> owner(best.size(), -1);
+  std::vector<Eigen::Vector2d> pixel(points_lidar_m.size());
+  for (size_t i = 0; i < points_lidar_m.size(); ++i) {
+    double range;
+    const Outcome o = projector.Project(points_lidar_m[i], &pixel[i], &range);
+    if (o != Outcome::kOk) {
+      Count(o, c);
+      continue;
+    }
+    const size_t u = std::clamp<int64_t>(std::llround(std::floor(pixel[i].x() + 0.5)), 0,
+                                         intrinsics.image_width_px - 1);
+    const size_t v = std::clamp<int64_t>(std::llround(std::floor(pixel[i].y() + 0.5)), 0,
+                                         intrinsics.image_height_px - 1);
+    const size_t k = v * w + u;
+    if (owner[k] >= 0) ++c->occluded;
+    if (range < best[k]) {
+      best[k] = range;
+      owner[k] = static_cast<int64_t>(i);
+    }
+  }
+  for (size_t k = 0; k < owner.size(); ++k) {
+    if (owner[k] >= 0) out.emplace_back(pixel[owner[k]], points_lidar_m[owner[k]]);
+  }
+  return out;
+}
+
+}  // namespace roadcalib

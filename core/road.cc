@@ -1,0 +1,1376 @@
+#include "core/road.h"
+
+#include <Eigen/Eigenvalues>
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <cstdint>
+#include <deque>
+#include <limits>
+#include <numeric>
+#include <random>
+#include <utility>
+
+#include "absl/strings/str_cat.h"
+
+namespace roadcalib {
+namespace {
+
+constexpr double kInf = std::numeric_limits<double>::infinity();
+constexpr double kDegToRad = M_PI / 180.0;
+
+// LiDAR drivers report "no return" as (0, 0, 0); nothing real lies this close to the sensor.
+constexpr double kMinPointRangeM = 0.05;
+
+// Dominant ground plane: RANSAC on a deterministic subsample (the plane only defines the road
+// frame, so a few tens of thousands of points pin it far better than needed).
+constexpr int kRansacSubsample = 30000;
+constexpr int kRansacIterations = 500;
+constexpr uint64_t kRansacSeed = 0x5eedf00d;
+// A road normal within 30 degrees of the LiDAR's +z is preferred; failing that (a strongly
+// pitched mount), any plane up to 75 degrees that lies below the sensor.
+constexpr double kPreferredTiltRad = 30 * kDegToRad;
+constexpr double kMaxTiltRad = 75 * kDegToRad;
+// A "plane" through the sensor itself is no ground.
+constexpr double kMinSensorHeightM = 0.2;
+
+// Local ground height of a cell: the lowest level where a cluster of points lies within
+// max_ground_offset_m (this many points, or this share of the cell's, whichever is more), so that
+// a few multipath points below the ground do not pull it down and a wall or vehicle flank, however
+// many points it gives the cell, does not lift it; then the median of that cluster's band.
+constexpr int kGroundClusterMinPoints = 3;
+constexpr double kGroundClusterShare = 0.02;
+
+// Region fit: LMedS start (robust to up to half the points off the plane, e.g. a sidewalk behind
+// a kerb), then MAD-trimmed least squares.
+constexpr int kLmedsSamples = 64;
+constexpr int kLmedsEvalPoints = 512;
+constexpr int kMadIterations = 6;
+// Scale floor so that noise-free input does not reject points on rounding error.
+constexpr double kMinSigmaM = 1e-3;
+// Slopes are regularised towards the road frame's (the dominant plane's) as if every region held
+// points spread by this share of its size more than it does: a far tile seen along one scan ring
+// only would otherwise tilt freely across the ring (on noise, or on a wall's base) and its plane
+// shoot off towards the tile's corners. The bias on a well-spread tile is ~3 % of its slope.
+constexpr double kSlopePriorShare = 0.05;
+// Automatic tiles: at most this many planes (road, sidewalk beyond a kerb, a step) per tile. A
+// plane after the first needs its points spread (minor-axis standard deviation) by this many grid
+// cells.
+constexpr int kMaxPlanesPerTile = 3;
+constexpr double kMinSecondarySpreadCells = 0.5;
+// The dominant plane's inliers must spread this much (minor axis, standard deviation) in the
+// plane: a band across a wall is no ground.
+constexpr double kMinGroundSpreadM = 1.0;
+// Planarity test: medians of sub-blocks with fewer points are too noisy to judge.
+constexpr int kMinBlockPoints = 10;
+
+// Ground filter windows wider than this many ground cells are refused: their cost grows with the
+// square, and cells that small hold too few points for a ground estimate anyway.
+constexpr double kMaxWindowCells = 32;
+// Grids bigger than this are refused rather than exhausting memory.
+constexpr int64_t kMaxGridCells = 16'000'000;
+
+// Ray walk: give up once the ray is this far below the lowest surface cell.
+constexpr double kBelowSurfaceMarginM = 1.0;
+
+// Plane n . p = d with unit normal n.
+struct Plane {
+  Eigen::Vector3d n = Eigen::Vector3d::UnitZ();
+  double d = 0;
+};
+
+bool FiniteVec(const Eigen::Vector2d& v) { return std::isfinite(v.x()) && std::isfinite(v.y()); }
+
+absl::Status CheckPositive(double v, const char* name) {
+  if (!std::isfinite(v) || !(v > 0)) {
+    return absl::InvalidArgumentError(absl::StrCat(name, ": must be finite and > 0, got ", v));
+  }
+  return absl::OkStatus();
+}
+
+// Even-odd rule.
+bool InPolygon(const std::vector<Eigen::Vector2d>& poly, double x, double y) {
+  bool inside = false;
+  for (size_t i = 0, j = poly.size() - 1; i < poly.size(); j = i++) {
+    const Eigen::Vector2d& a = poly[i];
+    const Eigen::Vector2d& b = poly[j];
+    if ((a.y() > y) != (b.y() > y)) {
+      const double xc = a.x() + (y - a.y()) * (b.x() - a.x()) / (b.y() - a.y());
+      if (x < xc) inside = !inside;
+    }
+  }
+  return inside;
+}
+
+double PolygonArea(const std::vector<Eigen::Vector2d>& poly) {
+  double a = 0;
+  for (size_t i = 0, j = poly.size() - 1; i < poly.size(); j = i++) {
+    a += poly[j].x() * poly[i].y() - poly[i].x() * poly[j].y();
+  }
+  return 0.5 * std::abs(a);
+}
+
+double Median(std::vector<double>* v) {
+  if (v->empty()) return 0;
+  const size_t mid = v->size() / 2;
+  std::nth_element(v->begin(), v->begin() + mid, v->end());
+  return (*v)[mid];
+}
+
+// Orients a plane so that the sensor (LiDAR origin) lies on the side its normal points to.
+void OrientTowardsOrigin(Plane* plane) {
+  if (plane->d > 0) {  // signed distance of the origin is -d
+    plane->n = -plane->n;
+    plane->d = -plane->d;
+  }
+}
+
+// Total-least-squares plane through points (smallest principal axis).
+bool FitPlanePca(const std::vector<Eigen::Vector3d>& pts, const std::vector<int>& idx,
+                 Plane* plane) {
+  if (idx.size() < 3) return false;
+  Eigen::Vector3d mean = Eigen::Vector3d::Zero();
+  for (int i : idx) mean += pts[i];
+  mean /= static_cast<double>(idx.size());
+  Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
+  for (int i : idx) {
+    const Eigen::Vector3d q = pts[i] - mean;
+    cov += q * q.transpose();
+  }
+  const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(cov);
+  if (eig.info() != Eigen::Success) return false;
+  plane->n = eig.eigenvectors().col(0).normalized();
+  plane->d = plane->n.dot(mean);
+  OrientTowardsOrigin(plane);
+  return true;
+}
+
+struct GroundPlaneResult {
+  bool found = false;
+  Plane plane;
+  int inliers = 0;
+  int sample_size = 0;
+  double minor_spread_m = 0;
+};
+
+GroundPlaneResult FindGroundPlane(const std::vector<Eigen::Vector3f>& points, double threshold_m,
+                                  int min_inliers) {
+  GroundPlaneResult result;
+  std::mt19937_64 rng(kRansacSeed);
+  std::vector<Eigen::Vector3d> sample;
+  const int64_t n = static_cast<int64_t>(points.size());
+  if (n <= kRansacSubsample) {
+    sample.reserve(n);
+    for (const auto& p : points) sample.push_back(p.cast<double>());
+  } else {
+    std::uniform_int_distribution<int64_t> pick(0, n - 1);
+    sample.reserve(kRansacSubsample);
+    for (int i = 0; i < kRansacSubsample; ++i) sample.push_back(points[pick(rng)].cast<double>());
+  }
+  result.sample_size = static_cast<int>(sample.size());
+  if (sample.size() < 3) return result;
+
+  auto count_inliers = [&](const Plane& pl) {
+    int c = 0;
+    for (const auto& p : sample) c += std::abs(pl.n.dot(p) - pl.d) <= threshold_m;
+    return c;
+  };
+  auto acceptable = [](const Plane& pl, double max_tilt) {
+    return -pl.d >= kMinSensorHeightM && std::acos(std::clamp(pl.n.z(), -1.0, 1.0)) <= max_tilt;
+  };
+
+  std::uniform_int_distribution<int> pick(0, static_cast<int>(sample.size()) - 1);
+  Plane best_preferred, best_any;
+  int best_preferred_count = -1, best_any_count = -1;
+  for (int it = 0; it < kRansacIterations; ++it) {
+    const int i0 = pick(rng), i1 = pick(rng), i2 = pick(rng);
+    if (i0 == i1 || i1 == i2 || i0 == i2) continue;
+    const Eigen::Vector3d cr = (sample[i1] - sample[i0]).cross(sample[i2] - sample[i0]);
+    const double norm = cr.norm();
+    if (!(norm > 1e-6)) continue;  // (near) collinear sample
+    Plane pl;
+    pl.n = cr / norm;
+    pl.d = pl.n.dot(sample[i0]);
+    OrientTowardsOrigin(&pl);
+    if (!acceptable(pl, kMaxTiltRad)) continue;
+    const int c = count_inliers(pl);
+    if (c > best_any_count) {
+      best_any_count = c;
+      best_any = pl;
+    }
+    if (acceptable(pl, kPreferredTiltRad) && c > best_preferred_count) {
+      best_preferred_count = c;
+      best_preferred = pl;
+    }
+  }
+  Plane plane = best_preferred_count >= 0 ? best_preferred : best_any;
+  int count = best_preferred_count >= 0 ? best_preferred_count : best_any_count;
+  if (count < std::max(3, min_inliers)) {
+    result.inliers = std::max(count, 0);
+    return result;
+  }
+  // Refine: total least squares on the inliers, re-selected each round.
+  std::vector<int> idx;
+  for (int round = 0; round < 3; ++round) {
+    idx.clear();
+    for (int i = 0; i < static_cast<int>(sample.size()); ++i) {
+      if (std::abs(plane.n.dot(sample[i]) - plane.d) <= threshold_m) idx.push_back(i);
+    }
+    Plane refined;
+    if (!FitPlanePca(sample, idx, &refined) || !acceptable(refined, kMaxTiltRad)) break;
+    plane = refined;
+  }
+  result.inliers = count_inliers(plane);
+  {
+    idx.clear();
+    for (int i = 0; i < static_cast<int>(sample.size()); ++i) {
+      if (std::abs(plane.n.dot(sample[i]) - plane.d) <= threshold_m) idx.push_back(i);
+    }
+    Eigen::Vector3d mean = Eigen::Vector3d::Zero();
+    for (int i : idx) mean += sample[i];
+    mean /= std::max<double>(1, idx.size());
+    Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
+    for (int i : idx) cov += (sample[i] - mean) * (sample[i] - mean).transpose();
+    cov /= std::max<double>(1, idx.size());
+    // Eigenvalues ascending: [0] is the normal, [1] the minor in-plane axis.
+    result.minor_spread_m = std::sqrt(
+        std::max(0.0, Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d>(cov).eigenvalues()(1)));
+    if (result.minor_spread_m < kMinGroundSpreadM) return result;
+  }
+  result.found = true;
+  result.plane = plane;
+  return result;
+}
+
+// A regular grid over a bounding box, refusing absurd sizes.
+struct GridSpec {
+  double x0 = 0, y0 = 0, cell = 1;
+  int cols = 0, rows = 0;
+  int64_t size() const { return static_cast<int64_t>(cols) * rows; }
+  int Col(double x) const { return static_cast<int>(std::floor((x - x0) / cell)); }
+  int Row(double y) const { return static_cast<int>(std::floor((y - y0) / cell)); }
+  double CenterX(int c) const { return x0 + (c + 0.5) * cell; }
+  double CenterY(int r) const { return y0 + (r + 0.5) * cell; }
+};
+
+absl::StatusOr<GridSpec> MakeGrid(double min_x, double min_y, double max_x, double max_y,
+                                  double cell, const char* field) {
+  GridSpec g;
+  g.cell = cell;
+  // Aligned to multiples of the cell so that grids (and tiles) of different fits line up.
+  g.x0 = std::floor(min_x / cell) * cell;
+  g.y0 = std::floor(min_y / cell) * cell;
+  const double cols = std::floor((max_x - g.x0) / cell) + 1;
+  const double rows = std::floor((max_y - g.y0) / cell) + 1;
+  if (!(cols * rows <= static_cast<double>(kMaxGridCells))) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        field, ": ", cell, " m gives a grid of ", cols, " x ", rows, " cells over the scan (limit ",
+        kMaxGridCells, " cells); use a coarser cell or a smaller max_range_m"));
+  }
+  g.cols = static_cast<int>(cols);
+  g.rows = static_cast<int>(rows);
+  return g;
+}
+
+// Separable min (or max) filter over a (2r+1)^2 square, in place. Empty cells hold +inf (min) or
+// -inf (max) and so never win.
+void SquareFilter(std::vector<double>* v, int cols, int rows, int r, bool take_min) {
+  std::vector<double> line;
+  std::vector<double> tmp(v->size());
+  auto better = [take_min](double a, double b) {
+    return take_min ? std::min(a, b) : std::max(a, b);
+  };
+  const double empty = take_min ? kInf : -kInf;
+  for (int y = 0; y < rows; ++y) {
+    for (int x = 0; x < cols; ++x) {
+      double m = empty;
+      for (int k = std::max(0, x - r); k <= std::min(cols - 1, x + r); ++k) {
+        m = better(m, (*v)[static_cast<int64_t>(y) * cols + k]);
+      }
+      tmp[static_cast<int64_t>(y) * cols + x] = m;
+    }
+  }
+  for (int y = 0; y < rows; ++y) {
+    for (int x = 0; x < cols; ++x) {
+      double m = empty;
+      for (int k = std::max(0, y - r); k <= std::min(rows - 1, y + r); ++k) {
+        m = better(m, tmp[static_cast<int64_t>(k) * cols + x]);
+      }
+      (*v)[static_cast<int64_t>(y) * cols + x] = m;
+    }
+  }
+}
+
+// 1-D squared distance transform with the nearest site (Felzenszwalb & Huttenlocher): for each q,
+// min over p of (q - p)^2 + f[p]. f is +inf where there is no site.
+void Edt1d(const std::vector<double>& f, std::vector<double>* d, std::vector<int>* arg,
+           std::vector<int>* v, std::vector<double>* z) {
+  const int n = static_cast<int>(f.size());
+  int k = -1;
+  for (int q = 0; q < n; ++q) {
+    if (!std::isfinite(f[q])) continue;
+    if (k < 0) {
+      k = 0;
+      (*v)[0] = q;
+      (*z)[0] = -kInf;
+      (*z)[1] = kInf;
+      continue;
+    }
+    double s;
+    while (true) {
+      const int p = (*v)[k];
+      s = ((f[q] + static_cast<double>(q) * q) - (f[p] + static_cast<double>(p) * p)) /
+          (2.0 * (q - p));
+      if (s <= (*z)[k] && k > 0) {
+        --k;
+      } else {
+        break;
+      }
+    }
+    if (s <= (*z)[k]) {  // k == 0 and the new parabola dominates everywhere
+      (*v)[0] = q;
+      (*z)[0] = -kInf;
+      (*z)[1] = kInf;
+      continue;
+    }
+    ++k;
+    (*v)[k] = q;
+    (*z)[k] = s;
+    (*z)[k + 1] = kInf;
+  }
+  if (k < 0) {
+    std::fill(d->begin(), d->end(), kInf);
+    std::fill(arg->begin(), arg->end(), -1);
+    return;
+  }
+  int j = 0;
+  for (int q = 0; q < n; ++q) {
+    while ((*z)[j + 1] < q) ++j;
+    const double dq = q - (*v)[j];
+    (*d)[q] = dq * dq + f[(*v)[j]];
+    (*arg)[q] = (*v)[j];
+  }
+}
+
+// Exact Euclidean feature transform on a grid: squared distance (in cells) to the nearest site
+// and that site's index, -1 where there is none.
+void FeatureTransform(const std::vector<uint8_t>& site, int cols, int rows,
+                      std::vector<double>* dist2, std::vector<int32_t>* nearest) {
+  const int64_t n = static_cast<int64_t>(cols) * rows;
+  std::vector<double> col_d(n);
+  std::vector<int> col_arg(n);
+  {
+    std::vector<double> f(rows), d(rows), z(rows + 1);
+    std::vector<int> arg(rows), v(rows);
+    for (int x = 0; x < cols; ++x) {
+      for (int y = 0; y < rows; ++y) f[y] = site[static_cast<int64_t>(y) * cols + x] ? 0 : kInf;
+      Edt1d(f, &d, &arg, &v, &z);
+      for (int y = 0; y < rows; ++y) {
+        col_d[static_cast<int64_t>(y) * cols + x] = d[y];
+        col_arg[static_cast<int64_t>(y) * cols + x] = arg[y];
+      }
+    }
+  }
+  dist2->assign(n, kInf);
+  nearest->assign(n, -1);
+  std::vector<double> f(cols), d(cols), z(cols + 1);
+  std::vector<int> arg(cols), v(cols);
+  for (int y = 0; y < rows; ++y) {
+    const int64_t row = static_cast<int64_t>(y) * cols;
+    for (int x = 0; x < cols; ++x) f[x] = col_d[row + x];
+    Edt1d(f, &d, &arg, &v, &z);
+    for (int x = 0; x < cols; ++x) {
+      if (arg[x] < 0 || !std::isfinite(d[x])) continue;
+      (*dist2)[row + x] = d[x];
+      (*nearest)[row + x] = static_cast<int32_t>(col_arg[row + arg[x]]) * cols + arg[x];
+    }
+  }
+}
+
+// Groups indices 0..n-1 by key (counting sort): returns offsets (keys + 1 entries) and the order.
+void GroupByKey(const std::vector<int32_t>& key, int64_t keys, std::vector<int64_t>* offsets,
+                std::vector<int32_t>* order) {
+  offsets->assign(keys + 1, 0);
+  for (int32_t k : key) {
+    if (k >= 0) ++(*offsets)[k + 1];
+  }
+  for (int64_t k = 0; k < keys; ++k) (*offsets)[k + 1] += (*offsets)[k];
+  order->assign((*offsets)[keys], 0);
+  std::vector<int64_t> fill(offsets->begin(), offsets->end() - 1);
+  for (int32_t i = 0; i < static_cast<int32_t>(key.size()); ++i) {
+    if (key[i] >= 0) (*order)[fill[key[i]]++] = i;
+  }
+}
+
+// Road-frame points and the per-point road flag shared by the region fits.
+struct FitContext {
+  const std::vector<Eigen::Vector3f>* pts = nullptr;
+  const RoadFitOptions* options = nullptr;
+  std::vector<int32_t>* point_region = nullptr;  // per point, -1 = not road
+  std::mt19937_64 rng{kRansacSeed + 1};
+};
+
+struct PlaneFit {
+  bool ok = false;
+  Eigen::Vector3d abc = Eigen::Vector3d::Zero();
+  double rms = 0;
+  int64_t inliers = 0;
+};
+
+// Least squares z = a x + b y + c over the flagged points, centred on (cx, cy) for conditioning
+// and with the slope prior (see kSlopePriorM).
+bool SolvePlane(const FitContext& ctx, const int32_t* idx, int64_t n, const uint8_t* use, double cx,
+                double cy, double size, Eigen::Vector3d* abc) {
+  Eigen::Matrix3d a = Eigen::Matrix3d::Zero();
+  Eigen::Vector3d b = Eigen::Vector3d::Zero();
+  int64_t m = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    if (use != nullptr && !use[i]) continue;
+    const Eigen::Vector3f& p = (*ctx.pts)[idx[i]];
+    const Eigen::Vector3d q(p.x() - cx, p.y() - cy, 1.0);
+    a += q * q.transpose();
+    b += q * static_cast<double>(p.z());
+    ++m;
+  }
+  if (m < 3) return false;
+  const double prior = static_cast<double>(m) * std::pow(kSlopePriorShare * size, 2);
+  a(0, 0) += prior;
+  a(1, 1) += prior;
+  const Eigen::LDLT<Eigen::Matrix3d> ldlt(a);
+  if (ldlt.info() != Eigen::Success) return false;
+  const Eigen::Vector3d s = ldlt.solve(b);
+  if (!s.allFinite()) return false;
+  *abc = Eigen::Vector3d(s.x(), s.y(), s.z() - s.x() * cx - s.y() * cy);
+  return true;
+}
+
+// Standard deviation of points' x, y along their minor principal axis.
+double MinorSpread(const std::vector<Eigen::Vector3f>& pts, const std::vector<int32_t>& idx) {
+  if (idx.size() < 3) return 0;
+  Eigen::Vector2d mean = Eigen::Vector2d::Zero();
+  for (int32_t i : idx) mean += pts[i].head<2>().cast<double>();
+  mean /= static_cast<double>(idx.size());
+  Eigen::Matrix2d cov = Eigen::Matrix2d::Zero();
+  for (int32_t i : idx) {
+    const Eigen::Vector2d q = pts[i].head<2>().cast<double>() - mean;
+    cov += q * q.transpose();
+  }
+  cov /= static_cast<double>(idx.size());
+  return std::sqrt(
+      std::max(0.0, Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d>(cov).eigenvalues()(0)));
+}
+
+double Residual(const Eigen::Vector3d& abc, const Eigen::Vector3f& p) {
+  return p.z() - (abc.x() * p.x() + abc.y() * p.y() + abc.z());
+}
+
+// Robust plane of one region: LMedS start, then MAD-trimmed least squares. Marks the inliers
+// in *inlier (parallel to idx).
+PlaneFit RobustPlaneFit(FitContext* ctx, const int32_t* idx, int64_t n, double cx, double cy,
+                        double size, std::vector<uint8_t>* inlier) {
+  PlaneFit fit;
+  const RoadFitOptions& opt = *ctx->options;
+  inlier->assign(n, 1);
+  if (n < std::max<int64_t>(3, opt.min_points_per_region)) return fit;
+  const std::vector<Eigen::Vector3f>& pts = *ctx->pts;
+
+  // LMedS over candidate planes, the plain least-squares one included (best on clean data).
+  std::vector<int64_t> eval;
+  if (n <= kLmedsEvalPoints) {
+    eval.resize(n);
+    std::iota(eval.begin(), eval.end(), 0);
+  } else {
+    std::uniform_int_distribution<int64_t> pick(0, n - 1);
+    for (int i = 0; i < kLmedsEvalPoints; ++i) eval.push_back(pick(ctx->rng));
+  }
+  std::vector<double> r2(eval.size());
+  auto median_r2 = [&](const Eigen::Vector3d& abc) {
+    for (size_t i = 0; i < eval.size(); ++i) {
+      const double r = Residual(abc, pts[idx[eval[i]]]);
+      r2[i] = r * r;
+    }
+    return Median(&r2);
+  };
+  Eigen::Vector3d best;
+  if (!SolvePlane(*ctx, idx, n, nullptr, cx, cy, size, &best)) return fit;
+  double best_med = median_r2(best);
+  std::uniform_int_distribution<int64_t> pick(0, n - 1);
+  for (int s = 0; s < kLmedsSamples; ++s) {
+    const Eigen::Vector3f& p0 = pts[idx[pick(ctx->rng)]];
+    const Eigen::Vector3f& p1 = pts[idx[pick(ctx->rng)]];
+    const Eigen::Vector3f& p2 = pts[idx[pick(ctx->rng)]];
+    Eigen::Matrix3d m;
+    m << p0.x() - cx, p0.y() - cy, 1, p1.x() - cx, p1.y() - cy, 1, p2.x() - cx, p2.y() - cy, 1;
+    if (!(std::abs(m.determinant()) > 1e-6)) continue;
+    const Eigen::Vector3d s3 = m.inverse() * Eigen::Vector3d(p0.z(), p1.z(), p2.z());
+    const Eigen::Vector3d abc(s3.x(), s3.y(), s3.z() - s3.x() * cx - s3.y() * cy);
+    // A sample plane steeper than any road cannot be this region's.
+    if (std::hypot(abc.x(), abc.y()) > 1.0) continue;
+    const double med = median_r2(abc);
+    if (med < best_med) {
+      best_med = med;
+      best = abc;
+    }
+  }
+  // Rousseeuw's LMedS scale; inliers within 2.5 of it start the trimmed fit.
+  const double s0 =
+      std::max(kMinSigmaM, 1.4826 * (1 + 5.0 / std::max<int64_t>(1, n - 3)) * std::sqrt(best_med));
+  std::vector<double> res(n);
+  for (int64_t i = 0; i < n; ++i) {
+    res[i] = Residual(best, pts[idx[i]]);
+    (*inlier)[i] = std::abs(res[i]) <= 2.5 * s0;
+  }
+  Eigen::Vector3d abc = best;
+  std::vector<double> tmp;
+  for (int it = 0; it < kMadIterations; ++it) {
+    Eigen::Vector3d next;
+    if (!SolvePlane(*ctx, idx, n, inlier->data(), cx, cy, size, &next)) break;
+    abc = next;
+    tmp.clear();
+    for (int64_t i = 0; i < n; ++i) {
+      res[i] = Residual(abc, pts[idx[i]]);
+      if ((*inlier)[i]) tmp.push_back(res[i]);
+    }
+    const double med = Median(&tmp);
+    for (double& t : tmp) t = std::abs(t - med);
+    const double sigma = std::max(kMinSigmaM, 1.4826 * Median(&tmp));
+    bool changed = false;
+    for (int64_t i = 0; i < n; ++i) {
+      const uint8_t in = std::abs(res[i] - med) <= opt.outlier_mad_k * sigma;
+      changed |= in != (*inlier)[i];
+      (*inlier)[i] = in;
+    }
+    if (!changed) break;
+  }
+  double ss = 0;
+  int64_t m = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    if (!(*inlier)[i]) continue;
+    const double r = Residual(abc, pts[idx[i]]);
+    ss += r * r;
+    ++m;
+  }
+  if (m < std::max<int64_t>(3, opt.min_points_per_region)) return fit;
+  fit.ok = true;
+  fit.abc = abc;
+  fit.inliers = m;
+  fit.rms = std::sqrt(ss / m);
+  return fit;
+}
+
+struct FitTotals {
+  int64_t road_points = 0;
+  double sum_sq = 0;
+};
+
+void FitRegionToResult(const PlaneFit& fit, const int32_t* idx, int64_t n,
+                       const std::vector<uint8_t>& inlier, int32_t region_index, FitContext* ctx,
+                       RoadRegion* region, FitTotals* totals) {
+  region->has_plane = fit.ok;
+  region->point_count = fit.ok ? fit.inliers : 0;
+  if (!fit.ok) return;
+  region->plane_abc_road = fit.abc;
+  region->rms_residual_m = fit.rms;
+  for (int64_t i = 0; i < n; ++i) {
+    if (inlier[i]) (*ctx->point_region)[idx[i]] = region_index;
+  }
+  totals->road_points += fit.inliers;
+  totals->sum_sq += fit.rms * fit.rms * static_cast<double>(fit.inliers);
+}
+
+// Automatic partition of one tile. Planes are extracted in turn (the dominant one, then one in
+// what it rejected, ...): a kerb or a step across the tile becomes two regions sharing the tile's
+// square, and each cell later takes the plane most of its points fit. A tile that is still not
+// near-planar (some ninth of it sits off its plane: a crest, a sag) is split in four, as long as
+// the quarters stay above min_tile_size_m and each can hold its own plane. idx[0, n) is
+// reordered in place by the split.
+void FitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo,
+             const Eigen::Vector2d& hi, std::vector<RoadRegion>* regions, FitTotals* totals) {
+  const RoadFitOptions& opt = *ctx->options;
+  const std::vector<Eigen::Vector3f>& pts = *ctx->pts;
+  const int64_t min_points = std::max<int64_t>(3, opt.min_points_per_region);
+  if (n < min_points) return;
+  const Eigen::Vector2d mid = 0.5 * (lo + hi);
+
+  struct Extracted {
+    PlaneFit fit;
+    std::vector<int32_t> idx;
+  };
+  std::vector<Extracted> planes;
+  std::vector<int32_t> remaining(idx, idx + n), rest;
+  std::vector<uint8_t> inlier;
+  while (static_cast<int64_t>(remaining.size()) >= min_points &&
+         planes.size() < static_cast<size_t>(kMaxPlanesPerTile)) {
+    const PlaneFit fit =
+        RobustPlaneFit(ctx, remaining.data(), static_cast<int64_t>(remaining.size()), mid.x(),
+                       mid.y(), hi.x() - lo.x(), &inlier);
+    // Steeper than the ground filter allows: not road (e.g. kerb faces, vehicle flanks).
+    if (!fit.ok || std::hypot(fit.abc.x(), fit.abc.y()) > opt.max_cell_slope) break;
+    Extracted e;
+    e.fit = fit;
+    rest.clear();
+    for (size_t i = 0; i < remaining.size(); ++i) {
+      (inlier[i] ? e.idx : rest).push_back(remaining[i]);
+    }
+    // A further plane must cover an area: the base of a wall or a vehicle flank, the points of
+    // which pass the ground filter, lines up along one direction only.
+    if (!planes.empty() && MinorSpread(pts, e.idx) < kMinSecondarySpreadCells * opt.grid_cell_m) {
+      break;
+    }
+    planes.push_back(std::move(e));
+    remaining.swap(rest);
+  }
+  if (planes.empty()) return;
+
+  bool split = false;
+  if (0.5 * (hi.x() - lo.x()) >= opt.min_tile_size_m - 1e-9) {
+    std::array<int64_t, 4> quarter{};
+    for (int64_t i = 0; i < n; ++i) {
+      const Eigen::Vector3f& p = pts[idx[i]];
+      ++quarter[(p.x() >= mid.x()) + 2 * (p.y() >= mid.y())];
+    }
+    const bool quarters_fit = std::all_of(quarter.begin(), quarter.end(),
+                                          [&](int64_t q) { return q == 0 || q >= min_points; });
+    if (quarters_fit) {
+      // Medians of the residuals, each point against its own plane, over a 3 x 3 subdivision.
+      std::array<std::vector<double>, 9> blocks;
+      const Eigen::Vector2d size = hi - lo;
+      for (const Extracted& e : planes) {
+        for (int32_t i : e.idx) {
+          const Eigen::Vector3f& p = pts[i];
+          const int bx = std::clamp(static_cast<int>(3 * (p.x() - lo.x()) / size.x()), 0, 2);
+          const int by = std::clamp(static_cast<int>(3 * (p.y() - lo.y()) / size.y()), 0, 2);
+          blocks[by * 3 + bx].push_back(Residual(e.fit.abc, p));
+        }
+      }
+      for (auto& b : blocks) {
+        if (static_cast<int>(b.size()) >= kMinBlockPoints &&
+            std::abs(Median(&b)) > opt.planarity_tolerance_m) {
+          split = true;
+          break;
+        }
+      }
+    }
+  }
+  if (!split) {
+    for (const Extracted& e : planes) {
+      RoadRegion region;
+      region.polygon_xy_road_m = {lo, {hi.x(), lo.y()}, hi, {lo.x(), hi.y()}};
+      const std::vector<uint8_t> all(e.idx.size(), 1);
+      FitRegionToResult(e.fit, e.idx.data(), static_cast<int64_t>(e.idx.size()), all,
+                        static_cast<int32_t>(regions->size()), ctx, &region, totals);
+      regions->push_back(std::move(region));
+    }
+    return;
+  }
+  // Split in place: first by x, then each half by y.
+  int32_t* end = idx + n;
+  int32_t* mx = std::partition(idx, end, [&](int32_t i) { return pts[i].x() < mid.x(); });
+  int32_t* my0 = std::partition(idx, mx, [&](int32_t i) { return pts[i].y() < mid.y(); });
+  int32_t* my1 = std::partition(mx, end, [&](int32_t i) { return pts[i].y() < mid.y(); });
+  FitTile(ctx, idx, my0 - idx, lo, mid, regions, totals);
+  FitTile(ctx, my0, mx - my0, {lo.x(), mid.y()}, {mid.x(), hi.y()}, regions, totals);
+  FitTile(ctx, mx, my1 - mx, {mid.x(), lo.y()}, {hi.x(), mid.y()}, regions, totals);
+  FitTile(ctx, my1, end - my1, mid, hi, regions, totals);
+}
+
+absl::Status NoRoad(const std::string& why) {
+  return absl::FailedPreconditionError(absl::StrCat("no road surface found: ", why));
+}
+
+}  // namespace
+
+absl::Status ValidateRoadFitOptions(const RoadFitOptions& o) {
+  for (const auto& [v, name] : std::initializer_list<std::pair<double, const char*>>{
+           {o.max_range_m, "max_range_m"},
+           {o.ground_cell_m, "ground_cell_m"},
+           {o.max_ground_offset_m, "max_ground_offset_m"},
+           {o.max_cell_slope, "max_cell_slope"},
+           {o.tile_size_m, "tile_size_m"},
+           {o.outlier_mad_k, "outlier_mad_k"},
+           {o.grid_cell_m, "grid_cell_m"},
+           {o.object_window_m, "object_window_m"},
+           {o.planarity_tolerance_m, "planarity_tolerance_m"},
+           {o.min_tile_size_m, "min_tile_size_m"}}) {
+    if (absl::Status s = CheckPositive(v, name); !s.ok()) return s;
+  }
+  if (!std::isfinite(o.hole_fill_m) || o.hole_fill_m < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("hole_fill_m: must be finite and >= 0, got ", o.hole_fill_m));
+  }
+  if (o.min_points_per_region < 3) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "min_points_per_region: a plane needs at least 3 points, got ", o.min_points_per_region));
+  }
+  if (o.min_tile_size_m > o.tile_size_m) {
+    return absl::InvalidArgumentError(absl::StrCat("min_tile_size_m: ", o.min_tile_size_m,
+                                                   " exceeds tile_size_m ", o.tile_size_m));
+  }
+  // The ground filter's window and links span (window / cell)^2 cells per cell.
+  if (const double ratio = std::max(o.object_window_m, o.hole_fill_m) / o.ground_cell_m;
+      ratio > kMaxWindowCells) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("ground_cell_m: ", o.ground_cell_m, " m is too fine for object_window_m ",
+                     o.object_window_m, " m and hole_fill_m ", o.hole_fill_m, " m (", ratio,
+                     " cells, limit ", kMaxWindowCells, ")"));
+  }
+  if (o.max_cell_slope > 10) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_cell_slope: ", o.max_cell_slope, " (rise/run) accepts walls as ground"));
+  }
+  for (size_t i = 0; i < o.user_regions_xy_lidar_m.size(); ++i) {
+    const auto& poly = o.user_regions_xy_lidar_m[i];
+    const std::string field = absl::StrCat("user_regions_xy_lidar_m[", i, "]");
+    if (poly.size() < 3) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(field, ": a polygon needs at least 3 vertices, got ", poly.size()));
+    }
+    for (const auto& v : poly) {
+      if (!FiniteVec(v))
+        return absl::InvalidArgumentError(absl::StrCat(field, ": vertex not finite"));
+    }
+    if (!(PolygonArea(poly) > 1e-6)) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ": polygon has no area"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOptions& options) {
+  if (absl::Status s = ValidateRoadFitOptions(options); !s.ok()) return s;
+  const RoadFitOptions& opt = options;
+  if (scan_lidar.empty()) return absl::InvalidArgumentError("scan_lidar: empty point cloud");
+
+  // (a) Finite points within range. They are rewritten in the road frame below, in place, so that
+  // a 5 M point scan costs one float copy plus a few index arrays.
+  std::vector<Eigen::Vector3f> pts;
+  pts.reserve(scan_lidar.size());
+  const double max_r2 = opt.max_range_m * opt.max_range_m;
+  for (const PointXYZI& p : scan_lidar) {
+    if (!std::isfinite(p.x) || !std::isfinite(p.y) || !std::isfinite(p.z)) continue;
+    const double r2 = static_cast<double>(p.x) * p.x + static_cast<double>(p.y) * p.y +
+                      static_cast<double>(p.z) * p.z;
+    if (r2 > max_r2 || r2 < kMinPointRangeM * kMinPointRangeM) continue;
+    pts.emplace_back(p.x, p.y, p.z);
+  }
+  if (pts.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat("scan_lidar: none of the ", scan_lidar.size(),
+                                                   " points is finite and within max_range_m ",
+                                                   opt.max_range_m, " m"));
+  }
+  if (pts.size() > static_cast<size_t>(std::numeric_limits<int32_t>::max())) {
+    return absl::InvalidArgumentError("scan_lidar: more than 2^31 points");
+  }
+  const int64_t n = static_cast<int64_t>(pts.size());
+
+  // (b) Dominant ground plane -> road frame.
+  const GroundPlaneResult ground =
+      FindGroundPlane(pts, opt.max_ground_offset_m, opt.min_points_per_region);
+  if (!ground.found) {
+    return NoRoad(absl::StrCat(
+        "no plane within ", kMaxTiltRad / kDegToRad, " degrees of the LiDAR's +z and at least ",
+        kMinSensorHeightM, " m below it holds ", std::max(3, opt.min_points_per_region),
+        " points within max_ground_offset_m over an area at least ", kMinGroundSpreadM,
+        " m across (best: ", ground.inliers, " of ", ground.sample_size, " sampled points, spread ",
+        ground.minor_spread_m, " m)"));
+  }
+  RoadModel model;
+  model.input_points = static_cast<int64_t>(scan_lidar.size());
+  {
+    const Eigen::Matrix3d r =
+        Eigen::Quaterniond::FromTwoVectors(ground.plane.n, Eigen::Vector3d::UnitZ())
+            .toRotationMatrix();
+    model.T_road_lidar.linear() = r;
+    // Road frame z = n . p - d: the dominant plane is z = 0 and the sensor sits at z = -d > 0.
+    model.T_road_lidar.translation() = Eigen::Vector3d(0, 0, -ground.plane.d);
+  }
+  const Eigen::Matrix3f r_road_lidar = model.T_road_lidar.linear().cast<float>();
+  const Eigen::Vector3f t_road_lidar = model.T_road_lidar.translation().cast<float>();
+  double min_x = kInf, min_y = kInf, max_x = -kInf, max_y = -kInf;
+  for (Eigen::Vector3f& p : pts) {
+    p = r_road_lidar * p + t_road_lidar;
+    min_x = std::min<double>(min_x, p.x());
+    max_x = std::max<double>(max_x, p.x());
+    min_y = std::min<double>(min_y, p.y());
+    max_y = std::max<double>(max_y, p.y());
+  }
+
+  // (c) Ground segmentation on the local-ground-height map.
+  std::vector<int32_t> candidates;  // indices of points near the local ground
+  {
+    absl::StatusOr<GridSpec> gs =
+        MakeGrid(min_x, min_y, max_x, max_y, opt.ground_cell_m, "ground_cell_m");
+    if (!gs.ok()) return gs.status();
+    const GridSpec& g = *gs;
+    std::vector<int64_t> offsets;
+    std::vector<int32_t> order;
+    {
+      std::vector<int32_t> cell_of(n);
+      for (int64_t i = 0; i < n; ++i) {
+        const int c = std::clamp(g.Col(pts[i].x()), 0, g.cols - 1);
+        const int r = std::clamp(g.Row(pts[i].y()), 0, g.rows - 1);
+        cell_of[i] = static_cast<int32_t>(static_cast<int64_t>(r) * g.cols + c);
+      }
+      GroupByKey(cell_of, g.size(), &offsets, &order);
+    }
+    std::vector<double> height(g.size(), kInf);  // local ground, +inf = no points
+    std::vector<double> zs;
+    for (int64_t c = 0; c < g.size(); ++c) {
+      const int64_t b = offsets[c], e = offsets[c + 1];
+      if (b == e) continue;
+      zs.clear();
+      for (int64_t k = b; k < e; ++k) zs.push_back(pts[order[k]].z());
+      std::sort(zs.begin(), zs.end());
+      const size_t m = zs.size();
+      const size_t k =
+          std::min(m, std::max<size_t>(kGroundClusterMinPoints,
+                                       static_cast<size_t>(std::ceil(kGroundClusterShare * m))));
+      size_t lo = 0;
+      while (lo + k <= m && zs[lo + k - 1] - zs[lo] > opt.max_ground_offset_m) ++lo;
+      if (lo + k > m) lo = 0;  // no cluster: the cell's lowest point stands for its ground
+      size_t hi = lo;
+      while (hi < m && zs[hi] - zs[lo] <= opt.max_ground_offset_m) ++hi;
+      height[c] = zs[lo + (hi - lo) / 2];
+    }
+    // Morphological opening (erosion then dilation over observed cells only): removes anything
+    // narrower than the window that stands above its surroundings (vehicles, shelters, bushes)
+    // while leaving planes, slopes and depressions (ditches) intact. A cell is ground if it stands
+    // at most the allowed rise over one cell above the opened surface.
+    const int win = std::max(1, static_cast<int>(std::ceil(opt.object_window_m / g.cell)));
+    std::vector<double> opened = height;
+    SquareFilter(&opened, g.cols, g.rows, win, /*take_min=*/true);
+    for (int64_t c = 0; c < g.size(); ++c) {
+      if (!std::isfinite(height[c])) opened[c] = -kInf;
+    }
+    SquareFilter(&opened, g.cols, g.rows, win, /*take_min=*/false);
+    const double step_m = opt.max_ground_offset_m + opt.max_cell_slope * g.cell;
+    std::vector<uint8_t> ground_cell(g.size(), 0);
+    for (int64_t c = 0; c < g.size(); ++c) {
+      ground_cell[c] = std::isfinite(height[c]) && height[c] - opened[c] <= step_m;
+    }
+    // Plateaus wider than the window (a kiosk roof) survive the opening; keep only ground that
+    // links, by steps the slope allows, to cells on the dominant plane. The link reaches over
+    // empty cells (gaps between far scan rings) up to the window or hole-filling distance.
+    {
+      const int link = std::max(
+          win,
+          static_cast<int>(std::ceil(std::max(opt.object_window_m, opt.hole_fill_m) / g.cell)));
+      std::vector<uint8_t> reached(g.size(), 0);
+      std::deque<int64_t> queue;
+      for (int64_t c = 0; c < g.size(); ++c) {
+        if (ground_cell[c] && std::abs(height[c]) <= step_m) {
+          reached[c] = 1;
+          queue.push_back(c);
+        }
+      }
+      while (!queue.empty()) {
+        const int64_t c = queue.front();
+        queue.pop_front();
+        const int cx = static_cast<int>(c % g.cols), cy = static_cast<int>(c / g.cols);
+        for (int y = std::max(0, cy - link); y <= std::min(g.rows - 1, cy + link); ++y) {
+          for (int x = std::max(0, cx - link); x <= std::min(g.cols - 1, cx + link); ++x) {
+            const int64_t k = static_cast<int64_t>(y) * g.cols + x;
+            if (reached[k] || !ground_cell[k]) continue;
+            const double run = g.cell * std::hypot(x - cx, y - cy);
+            if (std::abs(height[k] - height[c]) <= step_m + opt.max_cell_slope * run) {
+              reached[k] = 1;
+              queue.push_back(k);
+            }
+          }
+        }
+      }
+      ground_cell.swap(reached);
+    }
+    // Local ground per point: the cell's height plus its slope from ground neighbours (central
+    // differences, clipped to the allowed slope), so that graded roads keep a tight band.
+    const double max_slope = opt.max_cell_slope;
+    for (int64_t c = 0; c < g.size(); ++c) {
+      if (!ground_cell[c]) continue;
+      const int cx = static_cast<int>(c % g.cols), cy = static_cast<int>(c / g.cols);
+      auto neighbour = [&](int x, int y) -> double {
+        if (x < 0 || y < 0 || x >= g.cols || y >= g.rows) return kInf;
+        const int64_t k = static_cast<int64_t>(y) * g.cols + x;
+        return ground_cell[k] ? height[k] : kInf;
+      };
+      auto slope = [&](double lo, double hi) {
+        double s = 0;
+        if (std::isfinite(lo) && std::isfinite(hi)) {
+          s = (hi - lo) / (2 * g.cell);
+        } else if (std::isfinite(hi)) {
+          s = (hi - height[c]) / g.cell;
+        } else if (std::isfinite(lo)) {
+          s = (height[c] - lo) / g.cell;
+        }
+        return std::clamp(s, -max_slope, max_slope);
+      };
+      const double sx = slope(neighbour(cx - 1, cy), neighbour(cx + 1, cy));
+      const double sy = slope(neighbour(cx, cy - 1), neighbour(cx, cy + 1));
+      const double mx = g.CenterX(cx), my = g.CenterY(cy);
+      for (int64_t k = offsets[c]; k < offsets[c + 1]; ++k) {
+        const Eigen::Vector3f& p = pts[order[k]];
+        const double local = height[c] + sx * (p.x() - mx) + sy * (p.y() - my);
+        if (std::abs(p.z() - local) <= opt.max_ground_offset_m) candidates.push_back(order[k]);
+      }
+    }
+  }
+  if (static_cast<int64_t>(candidates.size()) < opt.min_points_per_region) {
+    return NoRoad(absl::StrCat(candidates.size(), " of ", n, " points within max_range_m ",
+                               opt.max_range_m, " m lie within max_ground_offset_m ",
+                               opt.max_ground_offset_m, " m of a local ground (need ",
+                               opt.min_points_per_region, ")"));
+  }
+
+  // (d) Partition and per-region planes.
+  std::vector<int32_t> point_region(n, -1);
+  FitContext ctx;
+  ctx.pts = &pts;
+  ctx.options = &opt;
+  ctx.point_region = &point_region;
+  FitTotals totals;
+  const bool user_mode = !opt.user_regions_xy_lidar_m.empty();
+  const Eigen::Isometry3d T_lidar_road = model.T_road_lidar.inverse();
+  if (user_mode) {
+    // Polygon vertices in the road frame: where the vertical (LiDAR z) prism edge meets the
+    // dominant plane.
+    const Eigen::Vector3d& nrm = ground.plane.n;
+    for (const auto& poly : opt.user_regions_xy_lidar_m) {
+      RoadRegion region;
+      for (const Eigen::Vector2d& v : poly) {
+        const double z = (ground.plane.d - nrm.x() * v.x() - nrm.y() * v.y()) / nrm.z();
+        region.polygon_xy_road_m.push_back(
+            (model.T_road_lidar * Eigen::Vector3d(v.x(), v.y(), z)).head<2>());
+      }
+      model.regions.push_back(std::move(region));
+    }
+    std::vector<int32_t> region_of(candidates.size(), -1);
+    const Eigen::Matrix3f r_lr = T_lidar_road.linear().cast<float>();
+    const Eigen::Vector3f t_lr = T_lidar_road.translation().cast<float>();
+    std::vector<Eigen::Vector4d> bbox;  // min x, min y, max x, max y (LiDAR frame)
+    for (const auto& poly : opt.user_regions_xy_lidar_m) {
+      Eigen::Vector4d b(kInf, kInf, -kInf, -kInf);
+      for (const auto& v : poly) {
+        b = Eigen::Vector4d(std::min(b[0], v.x()), std::min(b[1], v.y()), std::max(b[2], v.x()),
+                            std::max(b[3], v.y()));
+      }
+      bbox.push_back(b);
+    }
+    for (size_t i = 0; i < candidates.size(); ++i) {
+      const Eigen::Vector3f q = r_lr * pts[candidates[i]] + t_lr;
+      for (size_t k = 0; k < bbox.size(); ++k) {
+        if (q.x() < bbox[k][0] || q.y() < bbox[k][1] || q.x() > bbox[k][2] || q.y() > bbox[k][3]) {
+          continue;
+        }
+        if (InPolygon(opt.user_regions_xy_lidar_m[k], q.x(), q.y())) {
+          region_of[i] = static_cast<int32_t>(k);
+          break;
+        }
+      }
+    }
+    std::vector<int64_t> offsets;
+    std::vector<int32_t> order;
+    GroupByKey(region_of, static_cast<int64_t>(model.regions.size()), &offsets, &order);
+    std::vector<int32_t> idx;
+    std::vector<uint8_t> inlier;
+    for (size_t k = 0; k < model.regions.size(); ++k) {
+      idx.clear();
+      for (int64_t j = offsets[k]; j < offsets[k + 1]; ++j) idx.push_back(candidates[order[j]]);
+      Eigen::Vector2d centre = Eigen::Vector2d::Zero();
+      for (const auto& v : model.regions[k].polygon_xy_road_m) centre += v;
+      centre /= static_cast<double>(model.regions[k].polygon_xy_road_m.size());
+      const double size = std::sqrt(PolygonArea(model.regions[k].polygon_xy_road_m));
+      const PlaneFit fit = RobustPlaneFit(&ctx, idx.data(), static_cast<int64_t>(idx.size()),
+                                          centre.x(), centre.y(), size, &inlier);
+      FitRegionToResult(fit, idx.data(), static_cast<int64_t>(idx.size()), inlier,
+                        static_cast<int32_t>(k), &ctx, &model.regions[k], &totals);
+    }
+  } else {
+    double cmin_x = kInf, cmin_y = kInf, cmax_x = -kInf, cmax_y = -kInf;
+    for (int32_t i : candidates) {
+      cmin_x = std::min<double>(cmin_x, pts[i].x());
+      cmax_x = std::max<double>(cmax_x, pts[i].x());
+      cmin_y = std::min<double>(cmin_y, pts[i].y());
+      cmax_y = std::max<double>(cmax_y, pts[i].y());
+    }
+    absl::StatusOr<GridSpec> ts =
+        MakeGrid(cmin_x, cmin_y, cmax_x, cmax_y, opt.tile_size_m, "tile_size_m");
+    if (!ts.ok()) return ts.status();
+    const GridSpec& t = *ts;
+    std::vector<int32_t> tile_of(candidates.size());
+    for (size_t i = 0; i < candidates.size(); ++i) {
+      const Eigen::Vector3f& p = pts[candidates[i]];
+      const int c = std::clamp(t.Col(p.x()), 0, t.cols - 1);
+      const int r = std::clamp(t.Row(p.y()), 0, t.rows - 1);
+      tile_of[i] = static_cast<int32_t>(static_cast<int64_t>(r) * t.cols + c);
+    }
+    std::vector<int64_t> offsets;
+    std::vector<int32_t> order;
+    GroupByKey(tile_of, t.size(), &offsets, &order);
+    for (int32_t& o : order) o = candidates[o];  // point indices, grouped by tile
+    std::vector<int32_t>().swap(tile_of);
+    std::vector<int32_t>().swap(candidates);
+    for (int64_t k = 0; k < t.size(); ++k) {
+      if (offsets[k] == offsets[k + 1]) continue;
+      const int c = static_cast<int>(k % t.cols), r = static_cast<int>(k / t.cols);
+      const Eigen::Vector2d lo(t.x0 + c * t.cell, t.y0 + r * t.cell);
+      FitTile(&ctx, order.data() + offsets[k], offsets[k + 1] - offsets[k], lo,
+              lo + Eigen::Vector2d(t.cell, t.cell), &model.regions, &totals);
+    }
+  }
+  if (totals.road_points == 0) {
+    return NoRoad(absl::StrCat("no ", user_mode ? "user region" : "tile",
+                               " holds min_points_per_region (", opt.min_points_per_region,
+                               ") ground points that fit a plane"));
+  }
+  model.road_points = totals.road_points;
+  model.rms_residual_m = std::sqrt(totals.sum_sq / static_cast<double>(totals.road_points));
+
+  // (e) The surface grid over the road footprint, padded by the hole-filling distance.
+  double rmin_x = kInf, rmin_y = kInf, rmax_x = -kInf, rmax_y = -kInf;
+  for (int64_t i = 0; i < n; ++i) {
+    if (point_region[i] < 0) continue;
+    rmin_x = std::min<double>(rmin_x, pts[i].x());
+    rmax_x = std::max<double>(rmax_x, pts[i].x());
+    rmin_y = std::min<double>(rmin_y, pts[i].y());
+    rmax_y = std::max<double>(rmax_y, pts[i].y());
+  }
+  const double pad = opt.hole_fill_m + opt.grid_cell_m;
+  absl::StatusOr<GridSpec> gs = MakeGrid(rmin_x - pad, rmin_y - pad, rmax_x + pad, rmax_y + pad,
+                                         opt.grid_cell_m, "grid_cell_m");
+  if (!gs.ok()) return gs.status();
+  const GridSpec& g = *gs;
+  const int64_t cells = g.size();
+  // Each observed cell takes the region most of its road points belong to.
+  std::vector<int32_t> cell_vote(cells, -1);
+  {
+    std::vector<std::pair<int32_t, int32_t>> votes;  // (cell, region) per road point
+    votes.reserve(totals.road_points);
+    for (int64_t i = 0; i < n; ++i) {
+      if (point_region[i] < 0) continue;
+      const int c = std::clamp(g.Col(pts[i].x()), 0, g.cols - 1);
+      const int r = std::clamp(g.Row(pts[i].y()), 0, g.rows - 1);
+      votes.emplace_back(static_cast<int32_t>(static_cast<int64_t>(r) * g.cols + c),
+                         point_region[i]);
+    }
+    std::vector<int32_t>().swap(point_region);
+    std::vector<Eigen::Vector3f>().swap(pts);
+    std::sort(votes.begin(), votes.end());
+    for (size_t i = 0; i < votes.size();) {
+      const int32_t cell = votes[i].first;
+      int32_t best = -1;
+      size_t best_count = 0;
+      while (i < votes.size() && votes[i].first == cell) {
+        size_t j = i;
+        while (j < votes.size() && votes[j] == votes[i]) ++j;
+        if (j - i > best_count) {
+          best_count = j - i;
+          best = votes[i].second;
+        }
+        i = j;
+      }
+      cell_vote[cell] = best;
+    }
+  }
+  std::vector<uint8_t> observed(cells, 0);
+  for (int64_t c = 0; c < cells; ++c) observed[c] = cell_vote[c] >= 0;
+
+  // User mode: holes are filled inside the user's polygons only.
+  std::vector<uint8_t> in_user_region(cells, user_mode ? 0 : 1);
+  if (user_mode) {
+    for (const RoadRegion& region : model.regions) {
+      const auto& poly = region.polygon_xy_road_m;
+      double bx0 = kInf, by0 = kInf, bx1 = -kInf, by1 = -kInf;
+      for (const auto& v : poly) {
+        bx0 = std::min(bx0, v.x());
+        by0 = std::min(by0, v.y());
+        bx1 = std::max(bx1, v.x());
+        by1 = std::max(by1, v.y());
+      }
+      const int c0 = std::max(0, g.Col(bx0)), c1 = std::min(g.cols - 1, g.Col(bx1));
+      const int r0 = std::max(0, g.Row(by0)), r1 = std::min(g.rows - 1, g.Row(by1));
+      for (int r = r0; r <= r1; ++r) {
+        for (int c = c0; c <= c1; ++c) {
+          const int64_t k = static_cast<int64_t>(r) * g.cols + c;
+          if (!in_user_region[k] && InPolygon(poly, g.CenterX(c), g.CenterY(r))) {
+            in_user_region[k] = 1;
+          }
+        }
+      }
+    }
+  }
+  // Unobserved cells near observed road take the region of the nearest observed cell.
+  std::vector<double> dist2;
+  std::vector<int32_t> nearest;
+  FeatureTransform(observed, g.cols, g.rows, &dist2, &nearest);
+
+  model.grid_origin_xy_road_m = Eigen::Vector2d(g.x0, g.y0);
+  model.cell_size_m = g.cell;
+  model.grid_cols = g.cols;
+  model.grid_rows = g.rows;
+  model.cell_region.assign(cells, -1);
+  model.cell_state.assign(cells, static_cast<uint8_t>(CellState::kNone));
+  const double fill_cells = opt.hole_fill_m / g.cell;
+  const double fill2 = fill_cells * fill_cells + 1e-9;
+  int64_t n_observed = 0, n_filled = 0;
+  for (int64_t c = 0; c < cells; ++c) {
+    CellState state = CellState::kNone;
+    int32_t region = -1;
+    if (observed[c]) {
+      state = CellState::kObserved;
+      region = cell_vote[c];
+    } else if (in_user_region[c] && dist2[c] <= fill2 && nearest[c] >= 0) {
+      state = CellState::kFilled;
+      region = cell_vote[nearest[c]];
+    }
+    if (state == CellState::kNone) continue;
+    model.cell_state[c] = static_cast<uint8_t>(state);
+    model.cell_region[c] = region;
+    model.regions[region].area_m2 += g.cell * g.cell;
+    (state == CellState::kObserved ? n_observed : n_filled) += 1;
+  }
+  model.observed_area_m2 = static_cast<double>(n_observed) * g.cell * g.cell;
+  model.filled_area_m2 = static_cast<double>(n_filled) * g.cell * g.cell;
+  model.coverage = n_observed + n_filled > 0 ? static_cast<double>(n_observed) /
+                                                   static_cast<double>(n_observed + n_filled)
+                                             : 0;
+  return model;
+}
+
+absl::Status ValidateRoadModel(const RoadModel& m) {
+  if (!m.T_road_lidar.matrix().allFinite()) {
+    return absl::InvalidArgumentError("T_road_lidar: not finite");
+  }
+  const Eigen::Matrix3d r = m.T_road_lidar.linear();
+  if ((r.transpose() * r - Eigen::Matrix3d::Identity()).norm() > 1e-6 || r.determinant() < 0) {
+    return absl::InvalidArgumentError("T_road_lidar: rotation is not orthonormal and proper");
+  }
+  if (!FiniteVec(m.grid_origin_xy_road_m)) {
+    return absl::InvalidArgumentError("grid_origin_xy_road_m: not finite");
+  }
+  if (absl::Status s = CheckPositive(m.cell_size_m, "cell_size_m"); !s.ok()) return s;
+  if (m.grid_cols < 0 || m.grid_rows < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("grid_cols, grid_rows: negative (", m.grid_cols, " x ", m.grid_rows, ")"));
+  }
+  const int64_t cells = static_cast<int64_t>(m.grid_cols) * m.grid_rows;
+  if (cells > kMaxGridCells) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("grid_cols, grid_rows: ", cells, " cells exceed the limit ", kMaxGridCells));
+  }
+  if (static_cast<int64_t>(m.cell_region.size()) != cells) {
+    return absl::InvalidArgumentError(absl::StrCat("cell_region: ", m.cell_region.size(),
+                                                   " entries for a grid of ", cells, " cells"));
+  }
+  if (static_cast<int64_t>(m.cell_state.size()) != cells) {
+    return absl::InvalidArgumentError(absl::StrCat("cell_state: ", m.cell_state.size(),
+                                                   " entries for a grid of ", cells, " cells"));
+  }
+  for (size_t k = 0; k < m.regions.size(); ++k) {
+    if (m.regions[k].has_plane && !m.regions[k].plane_abc_road.allFinite()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("regions[", k, "].plane_abc_road: not finite"));
+    }
+  }
+  const int64_t nreg = static_cast<int64_t>(m.regions.size());
+  for (int64_t c = 0; c < cells; ++c) {
+    const uint8_t s = m.cell_state[c];
+    if (s > static_cast<uint8_t>(CellState::kFilled)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("cell_state[", c, "]: unknown state ", static_cast<int>(s)));
+    }
+    const int32_t reg = m.cell_region[c];
+    if (reg < -1 || reg >= nreg) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("cell_region[", c, "]: ", reg, " is not a region index (", nreg, ")"));
+    }
+    if (s != static_cast<uint8_t>(CellState::kNone) && (reg < 0 || !m.regions[reg].has_plane)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("cell_region[", c, "]: a road cell needs a region with a plane"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
+  if (absl::Status s = ValidateRoadModel(model); !s.ok()) return s;
+  RoadSurface surface;
+  surface.model_ = model;
+  surface.T_lidar_road_ = model.T_road_lidar.inverse();
+  double zmin = kInf;
+  const RoadModel& m = surface.model_;
+  for (int r = 0; r < m.grid_rows; ++r) {
+    for (int c = 0; c < m.grid_cols; ++c) {
+      const int64_t k = static_cast<int64_t>(r) * m.grid_cols + c;
+      if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
+      const Eigen::Vector3d& abc = m.regions[m.cell_region[k]].plane_abc_road;
+      for (int dy = 0; dy <= 1; ++dy) {
+        for (int dx = 0; dx <= 1; ++dx) {
+          const double x = m.grid_origin_xy_road_m.x() + (c + dx) * m.cell_size_m;
+          const double y = m.grid_origin_xy_road_m.y() + (r + dy) * m.cell_size_m;
+          zmin = std::min(zmin, abc.x() * x + abc.y() * y + abc.z());
+        }
+      }
+    }
+  }
+  surface.min_surface_z_m_ = std::isfinite(zmin) ? zmin : 0;
+  return surface;
+}
+
+std::optional<double> RoadSurface::HeightAt(double x_road_m, double y_road_m) const {
+  const RoadModel& m = model_;
+  if (!std::isfinite(x_road_m) || !std::isfinite(y_road_m)) return std::nullopt;
+  const double fx = std::floor((x_road_m - m.grid_origin_xy_road_m.x()) / m.cell_size_m);
+  const double fy = std::floor((y_road_m - m.grid_origin_xy_road_m.y()) / m.cell_size_m);
+  if (fx < 0 || fy < 0 || fx >= m.grid_cols || fy >= m.grid_rows) return std::nullopt;
+  const int64_t k = static_cast<int64_t>(fy) * m.grid_cols + static_cast<int64_t>(fx);
+  if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) return std::nullopt;
+  const Eigen::Vector3d& abc = m.regions[m.cell_region[k]].plane_abc_road;
+  return abc.x() * x_road_m + abc.y() * y_road_m + abc.z();
+}
+
+RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
+                              const Eigen::Vector3d& direction_lidar, double max_range_m) const {
+  RayHit hit;
+  const RoadModel& m = model_;
+  const double dnorm = direction_lidar.norm();
+  if (!origin_lidar_m.allFinite() || !direction_lidar.allFinite() || !(dnorm > 0) ||
+      !(max_range_m > 0)) {
+    return hit;
+  }
+  // Road frame; t is a distance in metres along the ray.
+  const Eigen::Vector3d o = m.T_road_lidar * origin_lidar_m;
+  const Eigen::Vector3d d = m.T_road_lidar.linear() * (direction_lidar / dnorm);
+  if (!(d.z() < 0)) {
+    hit.status = RayHitStatus::kAboveHorizon;
+    return hit;
+  }
+  if (m.grid_cols == 0 || m.grid_rows == 0) return hit;
+  double t_end = max_range_m;
+  // Below the lowest cell there is nothing left to hit.
+  t_end = std::min(t_end, (min_surface_z_m_ - kBelowSurfaceMarginM - o.z()) / d.z());
+  if (!(t_end > 0)) return hit;
+
+  // Grid units for x, y (cells), t stays in metres.
+  const double cs = m.cell_size_m;
+  const double gx = (o.x() - m.grid_origin_xy_road_m.x()) / cs;
+  const double gy = (o.y() - m.grid_origin_xy_road_m.y()) / cs;
+  const double dgx = d.x() / cs, dgy = d.y() / cs;
+  double t0 = 0, t1 = t_end;
+  auto clip = [&](double g0, double dg, int n) {
+    if (std::abs(dg) < 1e-15) return g0 >= 0 && g0 < n;
+    double a = (0 - g0) / dg, b = (n - g0) / dg;
+    if (a > b) std::swap(a, b);
+    t0 = std::max(t0, a);
+    t1 = std::min(t1, b);
+    return true;
+  };
+  if (!clip(gx, dgx, m.grid_cols) || !clip(gy, dgy, m.grid_rows) || !(t0 < t1)) return hit;
+
+  int cx = std::clamp(static_cast<int>(std::floor(gx + t0 * dgx)), 0, m.grid_cols - 1);
+  int cy = std::clamp(static_cast<int>(std::floor(gy + t0 * dgy)), 0, m.grid_rows - 1);
+  const int step_x = dgx > 0 ? 1 : (dgx < 0 ? -1 : 0);
+  const int step_y = dgy > 0 ? 1 : (dgy < 0 ? -1 : 0);
+  double t_max_x = step_x > 0 ? (cx + 1 - gx) / dgx : (step_x < 0 ? (cx - gx) / dgx : kInf);
+  double t_max_y = step_y > 0 ? (cy + 1 - gy) / dgy : (step_y < 0 ? (cy - gy) / dgy : kInf);
+  const double t_delta_x = step_x != 0 ? std::abs(1 / dgx) : kInf;
+  const double t_delta_y = step_y != 0 ? std::abs(1 / dgy) : kInf;
+
+  double t_cur = t0;
+  bool prev_surface = false;
+  while (t_cur < t1) {
+    const double t_next = std::min({t_max_x, t_max_y, t1});
+    const int64_t k = static_cast<int64_t>(cy) * m.grid_cols + cx;
+    const uint8_t state = m.cell_state[k];
+    if (state != static_cast<uint8_t>(CellState::kNone)) {
+      const Eigen::Vector3d& abc = m.regions[m.cell_region[k]].plane_abc_road;
+      const Eigen::Vector3d p_in = o + t_cur * d;
+      const double below_in = abc.x() * p_in.x() + abc.y() * p_in.y() + abc.z() - p_in.z();
+      double t_hit = -1;
+      if (prev_surface && t_cur > 0 && below_in > 0) {
+        // The ray enters this cell under its plane: it meets the step between the previous cell's
+        // plane and this one (a kerb face), at the cell boundary.
+        t_hit = t_cur;
+      } else {
+        const double den = d.z() - abc.x() * d.x() - abc.y() * d.y();
+        if (den < 0) {
+          const double t = (abc.x() * o.x() + abc.y() * o.y() + abc.z() - o.z()) / den;
+          const double eps = 1e-9 * (1 + std::abs(t));
+          if (t >= 0 && t >= t_cur - eps && t <= t_next + eps) t_hit = std::max(t, 0.0);
+        }
+      }
+      if (t_hit >= 0 && t_hit <= max_range_m) {
+        hit.status = RayHitStatus::kHit;
+        hit.p_lidar_m = T_lidar_road_ * (o + t_hit * d);
+        hit.extrapolated = state == static_cast<uint8_t>(CellState::kFilled);
+        return hit;
+      }
+      prev_surface = true;
+    } else {
+      prev_surface = false;
+    }
+    if (t_next >= t1) break;
+    if (t_max_x < t_max_y) {
+      cx += step_x;
+      t_cur = t_max_x;
+      t_max_x += t_delta_x;
+    } else {
+      cy += step_y;
+      t_cur = t_max_y;
+      t_max_y += t_delta_y;
+    }
+    if (cx < 0 || cy < 0 || cx >= m.grid_cols || cy >= m.grid_rows) break;
+  }
+  return hit;
+}
+
+void RoadSurface::ForEachUpsampledPoint(
+    double spacing_m, const std::function<void(const Eigen::Vector3d& p_lidar_m)>& fn) const {
+  ForEachUpsampledPoint(
+      spacing_m, [](const UpsampleCell&) { return true; }, fn);
+}
+
+void RoadSurface::ForEachUpsampledPoint(
+    double spacing_m, const std::function<bool(const UpsampleCell& cell)>& keep_cell,
+    const std::function<void(const Eigen::Vector3d& p_lidar_m)>& fn) const {
+  if (!std::isfinite(spacing_m) || !(spacing_m > 0)) return;
+  const RoadModel& m = model_;
+  const double cs = m.cell_size_m;
+  const double s = spacing_m;
+  // One global lattice x_i = x0 + (i + 0.5) s; a cell takes the i whose x_i lies in
+  // [x0 + c cs, x0 + (c + 1) cs). Both bounds use the same expression, so neighbouring cells
+  // neither share nor drop a lattice line.
+  auto first = [&](int c) { return static_cast<int64_t>(std::ceil(c * cs / s - 0.5)); };
+  const Eigen::Matrix3d r_lr = T_lidar_road_.linear();
+  const Eigen::Vector3d t_lr = T_lidar_road_.translation();
+  const double x0 = m.grid_origin_xy_road_m.x(), y0 = m.grid_origin_xy_road_m.y();
+  UpsampleCell cell;
+  for (int r = 0; r < m.grid_rows; ++r) {
+    const int64_t j0 = first(r), j1 = first(r + 1);
+    if (j1 <= j0) continue;
+    for (int c = 0; c < m.grid_cols; ++c) {
+      const int64_t k = static_cast<int64_t>(r) * m.grid_cols + c;
+      if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
+      const int64_t i0 = first(c), i1 = first(c + 1);
+      if (i1 <= i0) continue;
+      const Eigen::Vector3d& abc = m.regions[m.cell_region[k]].plane_abc_road;
+      cell.col = c;
+      cell.row = r;
+      cell.state = static_cast<CellState>(m.cell_state[k]);
+      cell.point_count = (i1 - i0) * (j1 - j0);
+      for (int q = 0; q < 4; ++q) {
+        const double x = x0 + (c + (q & 1)) * cs, y = y0 + (r + (q >> 1)) * cs;
+        cell.corners_lidar_m[q] =
+            T_lidar_road_ * Eigen::Vector3d(x, y, abc.x() * x + abc.y() * y + abc.z());
+      }
+      if (!keep_cell(cell)) continue;
+      for (int64_t j = j0; j < j1; ++j) {
+        const double y = y0 + (j + 0.5) * s;
+        for (int64_t i = i0; i < i1; ++i) {
+          const double x = x0 + (i + 0.5) * s;
+          fn(r_lr * Eigen::Vector3d(x, y, abc.x() * x + abc.y() * y + abc.z()) + t_lr);
+        }
+      }
+    }
+  }
+}
+
+}  // namespace roadcalib

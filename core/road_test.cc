@@ -1,0 +1,705 @@
+#include "core/road.h"
+
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <limits>
+#include <optional>
+#include <random>
+#include <vector>
+
+namespace roadcalib {
+namespace {
+
+constexpr double kNan = std::numeric_limits<double>::quiet_NaN();
+constexpr double kDeg = M_PI / 180.0;
+
+// ---------------------------------------------------------------------------------------------
+// Synthetic roadside site, in a world frame W (x along the road, z up). Ground truth is analytic.
+//
+// Carriageway y in [-9.5, -2.5]: crowned (2 % cross fall from the centre line y = -6) and graded
+// (3 % along x). Kerbs of 0.15 m at both edges, sidewalks (1 % cross slope) up to facade walls at
+// y = 3 and y = -12.5. A car and a truck on the carriageway, a lamp pole and a bush on the near
+// sidewalk. The LiDAR stands 5 m above the crown at (0, 0.5), tilted and yawed, and samples the
+// scene as 64 rings of beams with 2 cm isotropic noise; beams without a return give NaN points.
+// ---------------------------------------------------------------------------------------------
+constexpr double kCentreY = -6.0;
+constexpr double kNearKerbY = -2.5;
+constexpr double kFarKerbY = -9.5;
+constexpr double kNearWallY = 5.0;
+constexpr double kFarWallY = -12.5;
+constexpr double kRoadHalfLength = 60.0;
+constexpr double kGrade = 0.03;
+constexpr double kCrossFall = 0.02;
+constexpr double kKerb = 0.15;
+
+double CarriagewayZ(double x, double y) { return kGrade * x - kCrossFall * std::abs(y - kCentreY); }
+
+// True ground height (carriageway, kerbs, sidewalks).
+double GroundZ(double x, double y) {
+  const double edge = kGrade * x - kCrossFall * (kNearKerbY - kCentreY);
+  if (y > kNearKerbY) return edge + kKerb + 0.01 * (y - kNearKerbY);
+  if (y < kFarKerbY) return edge + kKerb + 0.01 * (kFarKerbY - y);
+  return CarriagewayZ(x, y);
+}
+
+bool OnCarriageway(double y, double margin) {
+  return y > kFarKerbY + margin && y < kNearKerbY - margin;
+}
+
+struct Box {
+  Eigen::Vector3d lo, hi;
+};
+// Vehicles: bodies above a ground clearance, flat bottoms (the LiDAR sees some ground under them).
+Box CarBox() {
+  const double g = CarriagewayZ(12.25, -4.5);
+  return {{10.0, -5.4, g + 0.25}, {14.5, -3.6, g + 1.5}};
+}
+Box TruckBox() {
+  const double g = CarriagewayZ(-20.0, -7.55);
+  return {{-25.0, -8.8, g + 0.4}, {-15.0, -6.3, g + 3.5}};
+}
+const Eigen::Vector2d kPoleXY(18.0, 1.5);
+constexpr double kPoleRadius = 0.12;
+const Eigen::Vector3d kBushCentre(30.0, 1.8, 0.0);  // z set from the ground below
+constexpr double kBushRadius = 0.9;
+
+enum class Label { kGround, kVehicle, kPole, kBush, kWall };
+
+struct Scan {
+  PointCloud cloud;
+  std::vector<Label> labels;  // per point (NaN points: kGround, never used)
+  Eigen::Isometry3d T_world_lidar = Eigen::Isometry3d::Identity();
+};
+
+std::optional<double> RayBox(const Eigen::Vector3d& o, const Eigen::Vector3d& d, const Box& b) {
+  double t0 = 0, t1 = 1e9;
+  for (int a = 0; a < 3; ++a) {
+    if (std::abs(d[a]) < 1e-12) {
+      if (o[a] < b.lo[a] || o[a] > b.hi[a]) return std::nullopt;
+      continue;
+    }
+    double ta = (b.lo[a] - o[a]) / d[a], tb = (b.hi[a] - o[a]) / d[a];
+    if (ta > tb) std::swap(ta, tb);
+    t0 = std::max(t0, ta);
+    t1 = std::min(t1, tb);
+  }
+  if (t0 > t1 || t0 <= 0) return std::nullopt;
+  return t0;
+}
+
+std::optional<double> RayGround(const Eigen::Vector3d& o, const Eigen::Vector3d& d, double t_max) {
+  // March then bisect; the kerb steps make the crossing land on the kerb face, as a real beam.
+  const double dt = 0.05;
+  double t = 0;
+  if (d.z() < 0) t = std::max(0.0, (o.z() - 2.5) / -d.z() - dt);  // the ground stays below 2.5 m
+  auto above = [&](double tt) {
+    const Eigen::Vector3d p = o + tt * d;
+    return p.z() > GroundZ(p.x(), p.y());
+  };
+  if (!above(t)) return std::nullopt;
+  for (; t < t_max; t += dt) {
+    const Eigen::Vector3d p = o + (t + dt) * d;
+    if (std::abs(p.x()) > kRoadHalfLength || p.y() > kNearWallY || p.y() < kFarWallY) {
+      return std::nullopt;
+    }
+    if (!above(t + dt)) {
+      double lo = t, hi = t + dt;
+      for (int i = 0; i < 40; ++i) {
+        const double mid = 0.5 * (lo + hi);
+        (above(mid) ? lo : hi) = mid;
+      }
+      return 0.5 * (lo + hi);
+    }
+  }
+  return std::nullopt;
+}
+
+Scan MakeScan(int rings = 64, double azimuth_step_deg = 0.2, double noise_m = 0.02,
+              uint64_t seed = 7, double yaw_deg = 25, double pitch_deg = 3) {
+  Scan scan;
+  scan.T_world_lidar.linear() = (Eigen::AngleAxisd(yaw_deg * kDeg, Eigen::Vector3d::UnitZ()) *
+                                 Eigen::AngleAxisd(pitch_deg * kDeg, Eigen::Vector3d::UnitY()) *
+                                 Eigen::AngleAxisd(-2 * kDeg, Eigen::Vector3d::UnitX()))
+                                    .toRotationMatrix();
+  scan.T_world_lidar.translation() = Eigen::Vector3d(0, 0.5, CarriagewayZ(0, kCentreY) + 5.0);
+  const Eigen::Isometry3d T_lidar_world = scan.T_world_lidar.inverse();
+  const Eigen::Vector3d o = scan.T_world_lidar.translation();
+  std::mt19937_64 rng(seed);
+  std::normal_distribution<double> noise(0, noise_m);
+  const Box car = CarBox(), truck = TruckBox();
+  const Eigen::Vector3d bush(kBushCentre.x(), kBushCentre.y(),
+                             GroundZ(kBushCentre.x(), kBushCentre.y()) + 0.6);
+  const double max_range = 90;
+  const int azimuths = static_cast<int>(std::round(360 / azimuth_step_deg));
+  for (int ring = 0; ring < rings; ++ring) {
+    // Rings denser towards the horizon, as on roadside LiDARs; -40 degrees at the bottom.
+    const double u = static_cast<double>(ring) / (rings - 1);
+    const double elev = (3.0 - 43.0 * std::pow(1 - u, 1.6)) * kDeg;
+    for (int a = 0; a < azimuths; ++a) {
+      const double az = a * azimuth_step_deg * kDeg;
+      const Eigen::Vector3d d_lidar(std::cos(elev) * std::cos(az), std::cos(elev) * std::sin(az),
+                                    std::sin(elev));
+      const Eigen::Vector3d d = scan.T_world_lidar.linear() * d_lidar;
+      double best = max_range;
+      Label label = Label::kGround;
+      bool any = false;
+      auto take = [&](std::optional<double> t, Label l) {
+        if (t && *t > 0 && *t < best) {
+          best = *t;
+          label = l;
+          any = true;
+        }
+      };
+      take(RayGround(o, d, best), Label::kGround);
+      take(RayBox(o, d, car), Label::kVehicle);
+      take(RayBox(o, d, truck), Label::kVehicle);
+      // Walls (3 m high fences / low facades along the road).
+      for (double wy : {kNearWallY, kFarWallY}) {
+        if (std::abs(d.y()) < 1e-12) continue;
+        const double t = (wy - o.y()) / d.y();
+        const Eigen::Vector3d p = o + t * d;
+        if (t > 0 && std::abs(p.x()) <= kRoadHalfLength && p.z() < GroundZ(p.x(), wy) + 3 &&
+            p.z() > GroundZ(p.x(), wy)) {
+          take(t, Label::kWall);
+        }
+      }
+      {  // Pole: vertical cylinder, 7 m tall.
+        const Eigen::Vector2d oc = o.head<2>() - kPoleXY, dc = d.head<2>();
+        const double qa = dc.squaredNorm(), qb = 2 * oc.dot(dc),
+                     qc = oc.squaredNorm() - kPoleRadius * kPoleRadius;
+        const double disc = qb * qb - 4 * qa * qc;
+        if (qa > 1e-12 && disc >= 0) {
+          const double t = (-qb - std::sqrt(disc)) / (2 * qa);
+          const double z = o.z() + t * d.z();
+          const double g = GroundZ(kPoleXY.x(), kPoleXY.y());
+          if (z >= g && z <= g + 7) take(t, Label::kPole);
+        }
+      }
+      {  // Bush: sphere.
+        const Eigen::Vector3d oc = o - bush;
+        const double b = oc.dot(d), c = oc.squaredNorm() - kBushRadius * kBushRadius;
+        const double disc = b * b - c;
+        if (disc >= 0) take(-b - std::sqrt(disc), Label::kBush);
+      }
+      if (!any) {
+        // No return: drivers report NaN (or zeros, which FitRoad must also ignore).
+        PointXYZI p;
+        if (a % 2 == 0) p.x = p.y = p.z = static_cast<float>(kNan);
+        scan.cloud.push_back(p);
+        scan.labels.push_back(Label::kGround);
+        continue;
+      }
+      Eigen::Vector3d p_w = o + best * d;
+      p_w += Eigen::Vector3d(noise(rng), noise(rng), noise(rng));
+      const Eigen::Vector3d p_l = T_lidar_world * p_w;
+      scan.cloud.push_back({static_cast<float>(p_l.x()), static_cast<float>(p_l.y()),
+                            static_cast<float>(p_l.z()), 1.0f});
+      scan.labels.push_back(label);
+    }
+  }
+  return scan;
+}
+
+const Scan& SharedScan() {
+  static const Scan* scan = new Scan(MakeScan());
+  return *scan;
+}
+
+const RoadModel& SharedModel() {
+  static const RoadModel* model = [] {
+    const auto t0 = std::chrono::steady_clock::now();
+    absl::StatusOr<RoadModel> m = FitRoad(SharedScan().cloud, RoadFitOptions{});
+    const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    EXPECT_TRUE(m.ok()) << m.status();
+    if (m.ok()) {
+      std::printf(
+          "FitRoad: %zu points in %.2f s, %lld road points, %zu regions, rms %.4f m, "
+          "observed %.0f m2, filled %.0f m2, coverage %.3f\n",
+          SharedScan().cloud.size(), s, static_cast<long long>(m->road_points), m->regions.size(),
+          m->rms_residual_m, m->observed_area_m2, m->filled_area_m2, m->coverage);
+    }
+    return new RoadModel(m.ok() ? *m : RoadModel{});
+  }();
+  return *model;
+}
+
+// Fitted height minus true height, along the road frame's z, at a world point on the true ground.
+std::optional<double> HeightError(const RoadSurface& surface,
+                                  const Eigen::Isometry3d& T_world_lidar,
+                                  const Eigen::Vector3d& p_world) {
+  const Eigen::Vector3d q = surface.model().T_road_lidar * (T_world_lidar.inverse() * p_world);
+  const std::optional<double> h = surface.HeightAt(q.x(), q.y());
+  if (!h) return std::nullopt;
+  return *h - q.z();
+}
+
+struct ErrorStats {
+  double rms = 0;
+  double p95_abs = 0;
+  double max_abs = 0;
+  double covered = 0;  // fraction of samples with a surface
+  int samples = 0;
+};
+
+ErrorStats CarriagewayErrors(const RoadSurface& surface, const Eigen::Isometry3d& T_world_lidar,
+                             double half_length, double kerb_margin) {
+  ErrorStats st;
+  double ss = 0;
+  int have = 0;
+  std::vector<double> abs_errors;
+  for (double x = -half_length; x <= half_length; x += 0.37) {
+    for (double y = kFarKerbY; y <= kNearKerbY; y += 0.23) {
+      if (!OnCarriageway(y, kerb_margin)) continue;
+      ++st.samples;
+      const std::optional<double> e =
+          HeightError(surface, T_world_lidar, Eigen::Vector3d(x, y, GroundZ(x, y)));
+      if (!e) continue;
+      ++have;
+      ss += *e * *e;
+      abs_errors.push_back(std::abs(*e));
+      st.max_abs = std::max(st.max_abs, std::abs(*e));
+    }
+  }
+  st.rms = have > 0 ? std::sqrt(ss / have) : kNan;
+  if (!abs_errors.empty()) {
+    std::sort(abs_errors.begin(), abs_errors.end());
+    st.p95_abs = abs_errors[static_cast<size_t>(0.95 * (abs_errors.size() - 1))];
+  }
+  st.covered = st.samples > 0 ? static_cast<double>(have) / st.samples : 0;
+  return st;
+}
+
+TEST(FitRoadTest, SurfaceMatchesTruthOnCarriageway) {
+  const RoadModel& model = SharedModel();
+  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(model);
+  ASSERT_TRUE(surface.ok()) << surface.status();
+  ASSERT_TRUE(ValidateRoadModel(model).ok());
+  // The road frame's z is the true up direction to within the grade (3 % = 1.7 degrees).
+  const Eigen::Vector3d up_lidar =
+      SharedScan().T_world_lidar.linear().transpose() * Eigen::Vector3d::UnitZ();
+  const Eigen::Vector3d road_z_lidar = model.T_road_lidar.linear().transpose().col(2);
+  EXPECT_LT(std::acos(up_lidar.dot(road_z_lidar)) / kDeg, 2.5);
+
+  const ErrorStats near = CarriagewayErrors(*surface, SharedScan().T_world_lidar, 35, 0.5);
+  std::printf(
+      "carriageway |x| <= 35 m (0.5 m from kerbs): rms %.4f m, p95 %.4f m, max %.4f m, "
+      "covered %.3f\n",
+      near.rms, near.p95_abs, near.max_abs, near.covered);
+  EXPECT_LT(near.rms, 0.03);
+  // The tail is the far lane behind and under the truck, extrapolated from the near lane across
+  // the crown (2 x 2 % cross fall over up to 3.5 m).
+  EXPECT_LT(near.p95_abs, 0.06);
+  EXPECT_LT(near.max_abs, 0.2);
+  EXPECT_GT(near.covered, 0.97);
+  const ErrorStats full = CarriagewayErrors(*surface, SharedScan().T_world_lidar, 35, 0.0);
+  std::printf("carriageway |x| <= 35 m (kerb to kerb): rms %.4f m, max %.4f m\n", full.rms,
+              full.max_abs);
+  EXPECT_LT(full.rms, 0.05);
+
+  EXPECT_EQ(model.input_points, static_cast<int64_t>(SharedScan().cloud.size()));
+  EXPECT_GT(model.road_points, 10000);
+  EXPECT_LT(model.rms_residual_m, 0.03);  // 2 cm noise
+  // A 0.25 m cell is observed when a road point falls in it: the rings leave most cells filled.
+  EXPECT_GT(model.coverage, 0.1);
+  EXPECT_LE(model.coverage, 1.0);
+  EXPECT_NEAR(model.coverage,
+              model.observed_area_m2 / (model.observed_area_m2 + model.filled_area_m2), 1e-12);
+}
+
+TEST(FitRoadTest, VehiclesPoleAndBushAreNotRoad) {
+  const RoadModel& model = SharedModel();
+  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(model);
+  ASSERT_TRUE(surface.ok()) << surface.status();
+  const Eigen::Isometry3d& T_wl = SharedScan().T_world_lidar;
+  const Eigen::Isometry3d T_road_world = model.T_road_lidar * T_wl.inverse();
+  auto cell_state_at = [&](const Eigen::Vector3d& p_world) {
+    const Eigen::Vector3d q = T_road_world * p_world;
+    const int c =
+        static_cast<int>(std::floor((q.x() - model.grid_origin_xy_road_m.x()) / model.cell_size_m));
+    const int r =
+        static_cast<int>(std::floor((q.y() - model.grid_origin_xy_road_m.y()) / model.cell_size_m));
+    return static_cast<CellState>(model.cell_state[static_cast<size_t>(r) * model.grid_cols + c]);
+  };
+  // Under the vehicles the LiDAR saw their roofs only: the surface there is filled at ground
+  // height, not at roof height.
+  for (const Box& b : {CarBox(), TruckBox()}) {
+    const Eigen::Vector2d c = 0.5 * (b.lo + b.hi).head<2>();
+    const Eigen::Vector3d ground(c.x(), c.y(), GroundZ(c.x(), c.y()));
+    const std::optional<double> e = HeightError(*surface, T_wl, ground);
+    ASSERT_TRUE(e.has_value()) << "no surface under the vehicle at x " << c.x();
+    // Roofs are 1.5 and 3.5 m up; the truck's centre lies 1.55 m across the crown from the lane
+    // the fill comes from (6 cm of cross fall).
+    EXPECT_LT(std::abs(*e), 0.08) << "vehicle at x " << c.x();
+    EXPECT_EQ(cell_state_at(ground), CellState::kFilled) << "vehicle at x " << c.x();
+  }
+  // No object point above 0.2 m of the true ground lies on the fitted surface.
+  int64_t on_surface = 0, objects = 0;
+  for (size_t i = 0; i < SharedScan().cloud.size(); ++i) {
+    if (SharedScan().labels[i] == Label::kGround) continue;
+    const PointXYZI& p = SharedScan().cloud[i];
+    const Eigen::Vector3d p_w = T_wl * Eigen::Vector3d(p.x, p.y, p.z);
+    if (p_w.z() < GroundZ(p_w.x(), p_w.y()) + 0.2) continue;
+    ++objects;
+    const Eigen::Vector3d q = model.T_road_lidar * Eigen::Vector3d(p.x, p.y, p.z);
+    const std::optional<double> h = surface->HeightAt(q.x(), q.y());
+    if (h && std::abs(q.z() - *h) < 0.1) ++on_surface;
+  }
+  EXPECT_GT(objects, 1000);
+  EXPECT_EQ(on_surface, 0);
+  // The pole's and the bush's footprints: surface (if any) at the sidewalk's height.
+  for (const Eigen::Vector2d& xy : {kPoleXY, kBushCentre.head<2>().eval()}) {
+    const std::optional<double> e =
+        HeightError(*surface, T_wl, Eigen::Vector3d(xy.x(), xy.y(), GroundZ(xy.x(), xy.y())));
+    if (e) {
+      EXPECT_LT(std::abs(*e), 0.1) << "at " << xy.transpose();
+    }
+  }
+}
+
+TEST(FitRoadTest, RayIntersectionMatchesAnalyticHit) {
+  const RoadModel& model = SharedModel();
+  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(model);
+  ASSERT_TRUE(surface.ok()) << surface.status();
+  const Eigen::Isometry3d& T_wl = SharedScan().T_world_lidar;
+  const Eigen::Isometry3d T_lw = T_wl.inverse();
+  // A camera 7.5 m above the road looking at points of the true carriageway: the analytic hit is
+  // the target. Height errors grow along the ray by 1 / sin(grazing angle); compare those.
+  const Eigen::Vector3d cam_w(3.0, 1.0, CarriagewayZ(3, kCentreY) + 7.5);
+  double ss = 0, worst = 0;
+  int n = 0;
+  for (double x = -35; x <= 35; x += 1.3) {
+    for (double y = kFarKerbY + 0.5; y <= kNearKerbY - 0.5; y += 0.7) {
+      const Eigen::Vector3d target(x, y, GroundZ(x, y));
+      const Eigen::Vector3d dir_w = (target - cam_w).normalized();
+      const RayHit hit = surface->Intersect(T_lw * cam_w, T_lw.linear() * dir_w);
+      ASSERT_EQ(hit.status, RayHitStatus::kHit) << "target " << target.transpose();
+      const Eigen::Vector3d err = T_wl * hit.p_lidar_m - target;
+      // The hit lies on the ray (to rounding).
+      EXPECT_LT(err.cross(dir_w).norm(), 1e-6);
+      const double normal_err = err.norm() * std::abs(dir_w.z());
+      ss += normal_err * normal_err;
+      worst = std::max(worst, err.norm());
+      ++n;
+    }
+  }
+  const double rms = std::sqrt(ss / n);
+  std::printf(
+      "ray hits vs analytic (%d rays, |x| <= 35 m): height-equivalent rms %.4f m, "
+      "worst 3-D %.3f m\n",
+      n, rms, worst);
+  EXPECT_LT(rms, 0.03);
+  // Upward ray: above the horizon; ray away from the road grid: miss.
+  EXPECT_EQ(surface->Intersect(T_lw * cam_w, T_lw.linear() * Eigen::Vector3d(1, 0, 0.1)).status,
+            RayHitStatus::kAboveHorizon);
+  EXPECT_EQ(surface->Intersect(T_lw * cam_w, T_lw.linear() * Eigen::Vector3d(0, 1, -0.01)).status,
+            RayHitStatus::kMiss);
+  EXPECT_EQ(surface->Intersect(T_lw * cam_w, Eigen::Vector3d(kNan, 0, -1)).status,
+            RayHitStatus::kMiss);
+}
+
+TEST(FitRoadTest, UserPolygonsPerLane) {
+  const Scan& scan = SharedScan();
+  const Eigen::Isometry3d T_lw = scan.T_world_lidar.inverse();
+  // The paper's mode: near-planar regions drawn by hand, here one per lane (the crown splits them)
+  // and per 30 m, given in the LiDAR frame's x, y.
+  RoadFitOptions options;
+  auto lidar_xy = [&](double x, double y) {
+    return (T_lw * Eigen::Vector3d(x, y, GroundZ(x, y))).head<2>().eval();
+  };
+  for (double x0 = -45; x0 < 45; x0 += 30) {
+    for (const auto& [y0, y1] : {std::pair(kFarKerbY, kCentreY), std::pair(kCentreY, kNearKerbY)}) {
+      options.user_regions_xy_lidar_m.push_back(
+          {lidar_xy(x0, y0), lidar_xy(x0 + 30, y0), lidar_xy(x0 + 30, y1), lidar_xy(x0, y1)});
+    }
+  }
+  absl::StatusOr<RoadModel> model = FitRoad(scan.cloud, options);
+  ASSERT_TRUE(model.ok()) << model.status();
+  ASSERT_EQ(model->regions.size(), options.user_regions_xy_lidar_m.size());
+  for (const RoadRegion& r : model->regions) {
+    EXPECT_TRUE(r.has_plane);
+    EXPECT_GT(r.point_count, 100);
+    EXPECT_EQ(r.polygon_xy_road_m.size(), 4u);
+  }
+  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*model);
+  ASSERT_TRUE(surface.ok()) << surface.status();
+  // Lanes are exactly planar in truth: the per-lane planes fit them closely.
+  const ErrorStats st = CarriagewayErrors(*surface, scan.T_world_lidar, 35, 0.3);
+  std::printf("user polygons: %zu regions, carriageway rms %.4f m, max %.4f m, covered %.3f\n",
+              model->regions.size(), st.rms, st.max_abs, st.covered);
+  EXPECT_LT(st.rms, 0.02);
+  EXPECT_GT(st.covered, 0.97);
+  // Outside the polygons (the sidewalks) there is no surface.
+  for (double x = -30; x <= 30; x += 5) {
+    const Eigen::Vector3d q = model->T_road_lidar * (T_lw * Eigen::Vector3d(x, 1.0, GroundZ(x, 1)));
+    EXPECT_FALSE(surface->HeightAt(q.x(), q.y()).has_value()) << "sidewalk at x " << x;
+  }
+  // Regions are the polygons in order: region k holds the polygon-k lane point.
+  for (size_t k = 0; k < options.user_regions_xy_lidar_m.size(); ++k) {
+    Eigen::Vector2d c = Eigen::Vector2d::Zero();
+    for (const auto& v : options.user_regions_xy_lidar_m[k]) c += v / 4;
+    const Eigen::Vector3d p_w = scan.T_world_lidar * Eigen::Vector3d(c.x(), c.y(), 0);
+    const Eigen::Vector3d q =
+        model->T_road_lidar * (T_lw * Eigen::Vector3d(p_w.x(), p_w.y(), GroundZ(p_w.x(), p_w.y())));
+    const int col =
+        static_cast<int>((q.x() - model->grid_origin_xy_road_m.x()) / model->cell_size_m);
+    const int row =
+        static_cast<int>((q.y() - model->grid_origin_xy_road_m.y()) / model->cell_size_m);
+    EXPECT_EQ(model->cell_region[static_cast<size_t>(row) * model->grid_cols + col],
+              static_cast<int>(k));
+  }
+}
+
+// Other mounts and noise levels: nothing above is tuned to one pose.
+TEST(FitRoadTest, OtherMountsAndNoise) {
+  struct Variant {
+    uint64_t seed;
+    double yaw_deg, pitch_deg, noise_m;
+  };
+  for (const Variant& v :
+       {Variant{1, 0, 0, 0.02}, Variant{2, 60, 8, 0.02}, Variant{4, 90, -5, 0.01}}) {
+    const Scan scan = MakeScan(64, 0.2, v.noise_m, v.seed, v.yaw_deg, v.pitch_deg);
+    absl::StatusOr<RoadModel> m = FitRoad(scan.cloud, RoadFitOptions{});
+    ASSERT_TRUE(m.ok()) << m.status();
+    absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*m);
+    ASSERT_TRUE(surface.ok()) << surface.status();
+    const ErrorStats st = CarriagewayErrors(*surface, scan.T_world_lidar, 35, 0.5);
+    std::printf(
+        "yaw %.0f pitch %.0f noise %.2f: carriageway rms %.4f m, p95 %.4f m, covered %.3f\n",
+        v.yaw_deg, v.pitch_deg, v.noise_m, st.rms, st.p95_abs, st.covered);
+    EXPECT_LT(st.rms, 0.03) << "yaw " << v.yaw_deg;
+    EXPECT_LT(st.p95_abs, 0.06) << "yaw " << v.yaw_deg;
+    EXPECT_GT(st.covered, 0.97) << "yaw " << v.yaw_deg;
+  }
+}
+
+// Manual benchmark: a 5 M point scan (the shared scan, repeated with fresh noise).
+TEST(FitRoadTest, DISABLED_FiveMillionPoints) {
+  PointCloud big;
+  big.reserve(5'000'000);
+  std::mt19937 rng(3);
+  std::normal_distribution<float> noise(0, 0.02f);
+  while (big.size() < 5'000'000) {
+    for (const PointXYZI& p : SharedScan().cloud) {
+      big.push_back({p.x + noise(rng), p.y + noise(rng), p.z + noise(rng), p.intensity});
+    }
+  }
+  const auto t0 = std::chrono::steady_clock::now();
+  absl::StatusOr<RoadModel> m = FitRoad(big, RoadFitOptions{});
+  const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  ASSERT_TRUE(m.ok()) << m.status();
+  std::printf("5 M points: %.2f s, %lld road points, %zu regions\n", s,
+              static_cast<long long>(m->road_points), m->regions.size());
+}
+
+TEST(FitRoadTest, Deterministic) {
+  const Scan small = MakeScan(24, 0.5, 0.02, 3);
+  absl::StatusOr<RoadModel> a = FitRoad(small.cloud, RoadFitOptions{});
+  absl::StatusOr<RoadModel> b = FitRoad(small.cloud, RoadFitOptions{});
+  ASSERT_TRUE(a.ok()) << a.status();
+  ASSERT_TRUE(b.ok()) << b.status();
+  EXPECT_TRUE(a->T_road_lidar.isApprox(b->T_road_lidar, 0));
+  EXPECT_EQ(a->cell_state, b->cell_state);
+  EXPECT_EQ(a->cell_region, b->cell_region);
+  ASSERT_EQ(a->regions.size(), b->regions.size());
+  for (size_t i = 0; i < a->regions.size(); ++i) {
+    EXPECT_EQ(a->regions[i].plane_abc_road, b->regions[i].plane_abc_road);
+  }
+}
+
+TEST(FitRoadTest, Errors) {
+  RoadFitOptions options;
+  absl::StatusOr<RoadModel> m = FitRoad({}, options);
+  EXPECT_EQ(m.status().code(), absl::StatusCode::kInvalidArgument);
+
+  PointCloud nans(1000);
+  for (auto& p : nans) p.x = p.y = p.z = static_cast<float>(kNan);
+  m = FitRoad(nans, options);
+  EXPECT_EQ(m.status().code(), absl::StatusCode::kInvalidArgument) << m.status();
+
+  // Everything beyond max_range_m.
+  PointCloud far(1000, PointXYZI{500, 0, -5, 0});
+  m = FitRoad(far, options);
+  EXPECT_EQ(m.status().code(), absl::StatusCode::kInvalidArgument) << m.status();
+
+  // No ground below the sensor: a wall only (any plane near +z meets it in a band), or a
+  // ceiling only (its normal towards the sensor points down).
+  std::mt19937 rng(1);
+  std::uniform_real_distribution<float> u(-10, 10);
+  PointCloud wall, ceiling;
+  for (int i = 0; i < 10000; ++i) {
+    wall.push_back({5.0f, u(rng), u(rng), 0});
+    ceiling.push_back({u(rng), u(rng), 3.0f, 0});
+  }
+  for (const PointCloud* cloud : {&wall, &ceiling}) {
+    m = FitRoad(*cloud, options);
+    EXPECT_EQ(m.status().code(), absl::StatusCode::kFailedPrecondition) << m.status();
+    EXPECT_NE(m.status().message().find("no road surface found"), std::string::npos) << m.status();
+  }
+
+  // Too few ground points.
+  PointCloud few;
+  for (int i = 0; i < 10; ++i)
+    few.push_back({static_cast<float>(i), static_cast<float>(i % 3), -5, 0});
+  m = FitRoad(few, options);
+  EXPECT_EQ(m.status().code(), absl::StatusCode::kFailedPrecondition) << m.status();
+
+  // Options name the field.
+  struct Case {
+    void (*set)(RoadFitOptions*);
+    const char* field;
+  };
+  for (const Case& c : std::vector<Case>{
+           {[](RoadFitOptions* o) { o->max_range_m = -1; }, "max_range_m"},
+           {[](RoadFitOptions* o) { o->ground_cell_m = kNan; }, "ground_cell_m"},
+           {[](RoadFitOptions* o) { o->grid_cell_m = 0; }, "grid_cell_m"},
+           {[](RoadFitOptions* o) { o->hole_fill_m = -1; }, "hole_fill_m"},
+           {[](RoadFitOptions* o) { o->min_points_per_region = 2; }, "min_points_per_region"},
+           {[](RoadFitOptions* o) { o->min_tile_size_m = 10; }, "min_tile_size_m"},
+           {[](RoadFitOptions* o) { o->ground_cell_m = 0.01; }, "ground_cell_m"},
+           {[](RoadFitOptions* o) {
+              o->user_regions_xy_lidar_m = {{{0, 0}, {1, 1}}};
+            },
+            "user_regions_xy_lidar_m[0]"},
+       }) {
+    RoadFitOptions o;
+    c.set(&o);
+    const absl::Status s = ValidateRoadFitOptions(o);
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << c.field;
+    EXPECT_NE(s.message().find(c.field), std::string::npos) << s;
+  }
+  // A grid too fine for the scan's extent is refused, not allocated.
+  RoadFitOptions fine;
+  fine.grid_cell_m = 0.001;
+  m = FitRoad(SharedScan().cloud, fine);
+  EXPECT_EQ(m.status().code(), absl::StatusCode::kInvalidArgument) << m.status();
+  EXPECT_NE(m.status().message().find("grid_cell_m"), std::string::npos);
+}
+
+// A hand-built model with exactly known planes: exactness of Intersect, HeightAt and up-sampling.
+RoadModel StepModel() {
+  RoadModel m;
+  m.T_road_lidar.linear() =
+      Eigen::AngleAxisd(0.1, Eigen::Vector3d(0.3, -0.2, 1).normalized()).toRotationMatrix();
+  m.T_road_lidar.translation() = Eigen::Vector3d(0.5, -1, 4);
+  m.grid_origin_xy_road_m = Eigen::Vector2d(-10, -5);
+  m.cell_size_m = 0.5;
+  m.grid_cols = 80;  // x in [-10, 30)
+  m.grid_rows = 20;  // y in [-5, 5)
+  RoadRegion low, high;
+  low.plane_abc_road = Eigen::Vector3d(0.02, -0.01, 0.0);
+  high.plane_abc_road = Eigen::Vector3d(0.02, -0.01, 0.15);  // a kerb along y = 0
+  m.regions = {low, high};
+  m.cell_region.resize(80 * 20);
+  m.cell_state.resize(80 * 20);
+  for (int r = 0; r < 20; ++r) {
+    for (int c = 0; c < 80; ++c) {
+      m.cell_region[r * 80 + c] = r < 10 ? 0 : 1;
+      m.cell_state[r * 80 + c] = static_cast<uint8_t>(
+          c >= 40 && c < 44 ? CellState::kFilled
+                            : (c >= 70 ? CellState::kNone : CellState::kObserved));
+    }
+  }
+  return m;
+}
+
+TEST(RoadSurfaceTest, ExactIntersectionOnKnownPlanes) {
+  const RoadModel m = StepModel();
+  absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
+  ASSERT_TRUE(s.ok()) << s.status();
+  const Eigen::Isometry3d T_lr = m.T_road_lidar.inverse();
+  const Eigen::Vector3d o_road(-2, -3, 6);
+  std::mt19937 rng(5);
+  std::uniform_real_distribution<double> ux(-9.9, 24.9), uy(-4.9, -0.1);
+  for (int i = 0; i < 500; ++i) {
+    const double x = ux(rng), y = uy(rng);
+    const Eigen::Vector3d target(x, y, 0.02 * x - 0.01 * y);
+    const RayHit hit = s->Intersect(T_lr * o_road, T_lr.linear() * (target - o_road));
+    ASSERT_EQ(hit.status, RayHitStatus::kHit);
+    EXPECT_LT((m.T_road_lidar * hit.p_lidar_m - target).norm(), 1e-9);
+    EXPECT_EQ(hit.extrapolated, x >= 10 && x < 12);
+  }
+  // Across the kerb from the low side: a ray aimed under the high plane's edge meets the kerb
+  // face at y = 0.
+  const Eigen::Vector3d face_target(5, 0.0, 0.07 + 0.02 * 5);  // between the planes at y = 0
+  const Eigen::Vector3d o2(5, -6, 1.0);
+  const RayHit face = s->Intersect(T_lr * o2, T_lr.linear() * (face_target - o2));
+  ASSERT_EQ(face.status, RayHitStatus::kHit);
+  EXPECT_LT((m.T_road_lidar * face.p_lidar_m - face_target).norm(), 1e-9);
+  // Beyond the grid's last road column (kNone) there is nothing to hit.
+  const Eigen::Vector3d off_target(27, -2, 0.02 * 27 + 0.02);
+  EXPECT_EQ(s->Intersect(T_lr * o_road, T_lr.linear() * (off_target - o_road)).status,
+            RayHitStatus::kMiss);
+  // Straight down, and from outside the grid.
+  const RayHit down =
+      s->Intersect(T_lr * Eigen::Vector3d(1, 2, 3), T_lr.linear() * Eigen::Vector3d(0, 0, -1));
+  ASSERT_EQ(down.status, RayHitStatus::kHit);
+  EXPECT_LT((m.T_road_lidar * down.p_lidar_m - Eigen::Vector3d(1, 2, 0.02 - 0.02 + 0.15)).norm(),
+            1e-9);
+  const Eigen::Vector3d outside(-30, 0, 10), tgt(0, 3, 0.02 * 0 - 0.03 + 0.15);
+  const RayHit from_out = s->Intersect(T_lr * outside, T_lr.linear() * (tgt - outside));
+  ASSERT_EQ(from_out.status, RayHitStatus::kHit);
+  EXPECT_LT((m.T_road_lidar * from_out.p_lidar_m - tgt).norm(), 1e-9);
+  // max_range_m cuts the walk.
+  EXPECT_EQ(s->Intersect(T_lr * outside, T_lr.linear() * (tgt - outside), 10).status,
+            RayHitStatus::kMiss);
+  // Height queries.
+  EXPECT_NEAR(*s->HeightAt(3, -2), 0.06 + 0.02, 1e-12);
+  EXPECT_NEAR(*s->HeightAt(3, 2), 0.06 - 0.02 + 0.15, 1e-12);
+  EXPECT_FALSE(s->HeightAt(28, 0).has_value());
+  EXPECT_FALSE(s->HeightAt(-11, 0).has_value());
+}
+
+TEST(RoadSurfaceTest, UpsamplingStreamsTheLattice) {
+  const RoadModel m = StepModel();
+  absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
+  ASSERT_TRUE(s.ok());
+  int64_t count = 0;
+  double worst = 0;
+  const double spacing = 0.1;
+  s->ForEachUpsampledPoint(spacing, [&](const Eigen::Vector3d& p) {
+    ++count;
+    const Eigen::Vector3d q = m.T_road_lidar * p;
+    const std::optional<double> h = s->HeightAt(q.x(), q.y());
+    worst = std::max(worst, h ? std::abs(*h - q.z()) : 1e9);
+  });
+  // 70 road columns of 0.5 m over 10 m: 35 m x 10 m at 0.1 m.
+  EXPECT_EQ(count, 350 * 100);
+  EXPECT_LT(worst, 1e-9);
+  // The cell-filtered form visits cells and can skip them.
+  int64_t kept = 0, cells = 0, announced = 0;
+  s->ForEachUpsampledPoint(
+      spacing,
+      [&](const RoadSurface::UpsampleCell& c) {
+        ++cells;
+        announced += c.point_count;
+        return c.state == CellState::kFilled;
+      },
+      [&](const Eigen::Vector3d&) { ++kept; });
+  EXPECT_EQ(cells, 70 * 20);
+  EXPECT_EQ(announced, 350 * 100);
+  EXPECT_EQ(kept, 4 * 20 * 25);
+}
+
+TEST(RoadSurfaceTest, RejectsInconsistentModels) {
+  RoadModel m = StepModel();
+  m.cell_state.pop_back();
+  EXPECT_EQ(RoadSurface::Create(m).status().code(), absl::StatusCode::kInvalidArgument);
+  m = StepModel();
+  m.cell_region[5] = 7;
+  EXPECT_EQ(ValidateRoadModel(m).code(), absl::StatusCode::kInvalidArgument);
+  m = StepModel();
+  m.regions[1].plane_abc_road.x() = kNan;
+  EXPECT_EQ(ValidateRoadModel(m).code(), absl::StatusCode::kInvalidArgument);
+  m = StepModel();
+  m.T_road_lidar.linear()(0, 0) = 2;
+  EXPECT_EQ(ValidateRoadModel(m).code(), absl::StatusCode::kInvalidArgument);
+  m = StepModel();
+  m.cell_state[0] = 9;
+  EXPECT_EQ(ValidateRoadModel(m).code(), absl::StatusCode::kInvalidArgument);
+}
+
+}  // namespace
+}  // namespace roadcalib
