@@ -32,6 +32,7 @@ endforeach()
 add_library(rc_proto ${RC_PROTO_SRCS})
 target_include_directories(rc_proto SYSTEM PUBLIC ${RC_PROTO_OUT})
 target_link_libraries(rc_proto PUBLIC protobuf::libprotobuf gRPC::grpc++)
+target_include_directories(rc_proto PUBLIC ${PROJECT_SOURCE_DIR})
 target_compile_options(rc_proto PRIVATE -w)
 
 # Python package: the hand-written wrapper from client/python plus stubs generated here.

@@ -1,5 +1,6 @@
 # server/: the gRPC service, the file-backed registry and the server binary.
 add_library(rc_registry registry.cc)
+target_include_directories(rc_registry PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(rc_registry PUBLIC rc_proto absl::status absl::statusor absl::strings
   absl::str_format absl::time PRIVATE OpenSSL::Crypto)
 

@@ -149,6 +149,7 @@ v1::StoredRoadModel ToProto(const RoadModel& in) {
     o->set_rms_residual_m(r.rms_residual_m);
     o->set_point_count(static_cast<uint64_t>(r.point_count));
     o->set_area_m2(r.area_m2);
+    o->set_has_plane(r.has_plane);
   }
   v1::FitRoadResponse* s = out.mutable_summary();
   s->set_input_points(static_cast<uint64_t>(in.input_points));
@@ -188,6 +189,7 @@ absl::StatusOr<RoadModel> FromProto(const v1::StoredRoadModel& in) {
     o.rms_residual_m = r.rms_residual_m();
     o.point_count = static_cast<int64_t>(r.point_count());
     o.area_m2 = r.area_m2();
+    o.has_plane = r.has_plane();
     out.regions.push_back(std::move(o));
   }
   const v1::FitRoadResponse& s = in.summary();

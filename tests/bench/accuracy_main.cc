@@ -1,0 +1,323 @@
+// The accuracy benchmark (issue: digital twin): runs the service's whole chain on simulated sites
+// for each mapper method and for paper mode, and prints the paper's Table 1 columns (mean, max,
+// min, std of the horizontal pixel -> WGS84 error), the reprojection error, the error by range
+// band, and writes a plot of error against distance from the LiDAR (the paper's Fig. 7) as SVG.
+//
+// The chain runs through the real gRPC service (in process, on a loopback port) and the same
+// client code as the CLI. One site (--holdout_seeds) is kept aside: no parameter was tuned on it,
+// and it is reported separately.
+#include <grpcpp/grpcpp.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <map>
+#include <sstream>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
+#include "absl/strings/str_split.h"
+#include "client/bundle.h"
+#include "client/cli.h"
+#include "client/client.h"
+#include "client/csv.h"
+#include "core/geodesy.h"
+#include "core/simulator.h"
+#include "server/registry.h"
+#include "server/service.h"
+
+ABSL_FLAG(std::string, seeds, "1,2,3", "Simulated sites (seeds) of the main table.");
+ABSL_FLAG(std::string, holdout_seeds, "101", "Sites kept aside (no tuning), reported separately.");
+ABSL_FLAG(std::string, configs, "raycast,random_forest,decision_tree,paper_rf,paper_dt",
+          "Configurations: raycast, random_forest, decision_tree (project mode), paper_rf, "
+          "paper_dt (the paper's chain: EPnP, 12-parameter fit, spherical ENU, RF/DT).");
+ABSL_FLAG(std::string, svg, "", "Write the error-vs-distance plot here (SVG).");
+ABSL_FLAG(std::string, markdown, "", "Also write the tables as Markdown here.");
+ABSL_FLAG(int, queries, 400, "Query pixels per site.");
+
+namespace {
+
+using namespace roadcalib;  // NOLINT: a tool, not a library
+
+struct Config {
+  std::string name;
+  v1::MapperMethod mapper;
+  v1::Mode mode;
+};
+
+struct Sample {
+  double range_m;
+  double error_m;
+};
+
+struct Result {
+  std::vector<Sample> samples;
+  int total = 0;
+  std::vector<double> reproj_px;
+  double seconds = 0;
+};
+
+double HorizontalError(double lat1, double lon1, double lat2, double lon2) {
+  auto enu = EnuConverter::Create({lat1, lon1, 0}, EnuModel::kEllipsoid);
+  const Eigen::Vector3d d = enu->ToEnu({lat2, lon2, 0});
+  return std::hypot(d.x(), d.y());
+}
+
+struct Stats {
+  int n = 0;
+  double mean = 0, max = 0, min = 0, std = 0, p95 = 0, median = 0;
+};
+Stats Summarize(std::vector<double> e) {
+  Stats s;
+  s.n = static_cast<int>(e.size());
+  if (e.empty()) return s;
+  std::sort(e.begin(), e.end());
+  for (double v : e) s.mean += v;
+  s.mean /= e.size();
+  for (double v : e) s.std += (v - s.mean) * (v - s.mean);
+  s.std = std::sqrt(s.std / e.size());
+  s.min = e.front();
+  s.max = e.back();
+  s.median = e[e.size() / 2];
+  s.p95 = e[std::min(e.size() - 1, static_cast<size_t>(std::ceil(0.95 * e.size())) - 1)];
+  return s;
+}
+
+absl::Status RunSite(client::Client& client, const std::string& bundle_dir, const Config& cfg,
+                     const std::string& site_id, Result* out) {
+  absl::StatusOr<client::Bundle> bundle = client::ReadBundle(bundle_dir);
+  if (!bundle.ok()) return bundle.status();
+  bundle->site.set_site_id(site_id);
+  client::CalibrateOptions opt;
+  opt.mapper = cfg.mapper;
+  opt.mode = cfg.mode;
+  std::ostringstream log;
+  const auto t0 = std::chrono::steady_clock::now();
+  if (absl::Status s = client::CalibrateBundle(client, *bundle, opt, log); !s.ok()) return s;
+  out->seconds += std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+
+  v1::GetSiteRequest get;
+  get.set_site_id(site_id);
+  absl::StatusOr<v1::GetSiteResponse> site = client.GetSite(get);
+  if (!site.ok()) return site.status();
+  for (const v1::CurrentArtifact& a : site->artifacts()) {
+    if (a.metadata().ref().kind() == v1::ARTIFACT_KIND_EXTRINSICS) {
+      out->reproj_px.push_back(a.metadata().metrics().at("mean_reprojection_error_px"));
+    }
+  }
+  absl::StatusOr<client::CsvTable> truth =
+      client::CsvTable::Read(bundle_dir + "/ground_truth/queries_truth.csv");
+  if (!truth.ok()) return truth.status();
+  std::vector<client::QueryPixel> queries;
+  for (size_t r = 0; r < truth->rows(); ++r) {
+    queries.push_back({*truth->Str(r, "id"), *truth->Num(r, "u"), *truth->Num(r, "v")});
+  }
+  absl::StatusOr<std::vector<client::LocatedRow>> rows =
+      client::LocatePixels(client, site_id, bundle->cameras[0].id, queries);
+  if (!rows.ok()) return rows.status();
+  for (size_t r = 0; r < rows->size(); ++r) {
+    ++out->total;
+    const v1::Location& l = (*rows)[r].location;
+    if (l.status() != v1::LOCATION_STATUS_OK) continue;
+    out->samples.push_back({*truth->Num(r, "range_m"),
+                            HorizontalError(*truth->Num(r, "lat"), *truth->Num(r, "lon"),
+                                            l.wgs84().lat_deg(), l.wgs84().lon_deg())});
+  }
+  return absl::OkStatus();
+}
+
+std::string Tables(const std::vector<Config>& configs, const std::map<std::string, Result>& res,
+                   const std::string& title) {
+  std::string out = absl::StrFormat("### %s\n\n", title);
+  out += "| config | located | mean m | max m | min m | std m | median m | p95 m | reproj px | "
+         "chain s |\n|---|---|---|---|---|---|---|---|---|---|\n";
+  for (const Config& c : configs) {
+    const Result& r = res.at(c.name);
+    std::vector<double> e;
+    for (const Sample& s : r.samples) e.push_back(s.error_m);
+    const Stats st = Summarize(e);
+    double reproj = 0;
+    for (double v : r.reproj_px) reproj += v / r.reproj_px.size();
+    absl::StrAppendFormat(&out, "| %s | %d/%d | %.3f | %.3f | %.3f | %.3f | %.3f | %.3f | %.2f | %.1f |\n",
+                          c.name, st.n, r.total, st.mean, st.max, st.min, st.std, st.median,
+                          st.p95, reproj, r.seconds);
+  }
+  out += "\nMean (p95) horizontal error by range from the LiDAR, metres:\n\n| config |";
+  const double edges[] = {0, 20, 40, 60, 80, 1e9};
+  const char* labels[] = {"0-20", "20-40", "40-60", "60-80", "80+"};
+  for (const char* l : labels) absl::StrAppend(&out, " ", l, " m |");
+  out += "\n|---|---|---|---|---|---|\n";
+  for (const Config& c : configs) {
+    const Result& r = res.at(c.name);
+    absl::StrAppend(&out, "| ", c.name, " |");
+    for (int b = 0; b < 5; ++b) {
+      std::vector<double> e;
+      for (const Sample& s : r.samples) {
+        if (s.range_m >= edges[b] && s.range_m < edges[b + 1]) e.push_back(s.error_m);
+      }
+      const Stats st = Summarize(e);
+      if (st.n == 0) {
+        out += " - |";
+      } else {
+        absl::StrAppendFormat(&out, " %.3f (%.3f) n=%d |", st.mean, st.p95, st.n);
+      }
+    }
+    out += "\n";
+  }
+  return out + "\n";
+}
+
+std::string Svg(const std::vector<Config>& configs, const std::map<std::string, Result>& res) {
+  const double W = 900, H = 500, L = 70, R = 170, T = 30, B = 50;
+  double max_range = 100, max_err = 0.1;
+  for (const auto& [name, r] : res) {
+    for (const Sample& s : r.samples) {
+      max_range = std::max(max_range, s.range_m);
+      max_err = std::max(max_err, s.error_m);
+    }
+  }
+  max_err = std::min(max_err, 2.0);
+  const char* colors[] = {"#1f77b4", "#2ca02c", "#9467bd", "#d62728", "#ff7f0e", "#8c564b"};
+  auto X = [&](double r) { return L + (W - L - R) * r / max_range; };
+  auto Y = [&](double e) { return H - B - (H - T - B) * std::min(e, max_err) / max_err; };
+  std::string s = absl::StrFormat(
+      "<svg xmlns='http://www.w3.org/2000/svg' width='%.0f' height='%.0f' font-family='sans-serif' "
+      "font-size='12'>\n<rect width='100%%' height='100%%' fill='white'/>\n",
+      W, H);
+  absl::StrAppendFormat(&s, "<line x1='%.0f' y1='%.0f' x2='%.0f' y2='%.0f' stroke='black'/>\n", L,
+                        H - B, W - R, H - B);
+  absl::StrAppendFormat(&s, "<line x1='%.0f' y1='%.0f' x2='%.0f' y2='%.0f' stroke='black'/>\n", L,
+                        T, L, H - B);
+  for (int i = 0; i <= 5; ++i) {
+    const double r = max_range * i / 5, e = max_err * i / 5;
+    absl::StrAppendFormat(&s, "<text x='%.1f' y='%.0f' text-anchor='middle'>%.0f</text>\n", X(r),
+                          H - B + 18, r);
+    absl::StrAppendFormat(&s, "<text x='%.0f' y='%.1f' text-anchor='end'>%.2f</text>\n", L - 6,
+                          Y(e) + 4, e);
+    absl::StrAppendFormat(&s, "<line x1='%.0f' y1='%.1f' x2='%.0f' y2='%.1f' stroke='#ddd'/>\n", L,
+                          Y(e), W - R, Y(e));
+  }
+  absl::StrAppendFormat(&s,
+                        "<text x='%.0f' y='%.0f' text-anchor='middle'>distance from the LiDAR "
+                        "(m)</text>\n<text x='16' y='%.0f' transform='rotate(-90 16 %.0f)' "
+                        "text-anchor='middle'>horizontal error (m)</text>\n",
+                        (L + W - R) / 2, H - 10, (T + H - B) / 2, (T + H - B) / 2);
+  for (size_t c = 0; c < configs.size(); ++c) {
+    const char* col = colors[c % 6];
+    for (const Sample& p : res.at(configs[c].name).samples) {
+      absl::StrAppendFormat(&s, "<circle cx='%.1f' cy='%.1f' r='1.6' fill='%s' opacity='0.55'/>\n",
+                            X(p.range_m), Y(p.error_m), col);
+    }
+    absl::StrAppendFormat(&s, "<rect x='%.0f' y='%.0f' width='10' height='10' fill='%s'/>\n",
+                          W - R + 15, T + 20.0 * c, col);
+    absl::StrAppendFormat(&s, "<text x='%.0f' y='%.0f'>%s</text>\n", W - R + 30,
+                          T + 20.0 * c + 10, configs[c].name);
+  }
+  return s + "</svg>\n";
+}
+
+std::vector<uint64_t> ParseSeeds(const std::string& s) {
+  std::vector<uint64_t> out;
+  for (absl::string_view p : absl::StrSplit(s, ',', absl::SkipEmpty())) {
+    uint64_t v;
+    if (absl::SimpleAtoi(p, &v)) out.push_back(v);
+  }
+  return out;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage("accuracy benchmark: the paper's Table 1 on simulated sites");
+  absl::ParseCommandLine(argc, argv);
+  std::vector<Config> configs;
+  for (absl::string_view name : absl::StrSplit(absl::GetFlag(FLAGS_configs), ',')) {
+    if (name == "raycast") configs.push_back({"raycast", v1::MAPPER_METHOD_RAYCAST, v1::MODE_BEST});
+    else if (name == "random_forest") configs.push_back({"random_forest", v1::MAPPER_METHOD_RANDOM_FOREST, v1::MODE_BEST});
+    else if (name == "decision_tree") configs.push_back({"decision_tree", v1::MAPPER_METHOD_DECISION_TREE, v1::MODE_BEST});
+    else if (name == "paper_rf") configs.push_back({"paper_rf", v1::MAPPER_METHOD_RANDOM_FOREST, v1::MODE_PAPER});
+    else if (name == "paper_dt") configs.push_back({"paper_dt", v1::MAPPER_METHOD_DECISION_TREE, v1::MODE_PAPER});
+    else {
+      std::cerr << "unknown config " << name << "\n";
+      return 2;
+    }
+  }
+  const std::string work = std::filesystem::temp_directory_path() / absl::StrCat("rc_accuracy_", getpid());
+  std::filesystem::create_directories(work);
+  auto registry = server::Registry::Open(work + "/registry", true);
+  if (!registry.ok()) {
+    std::cerr << registry.status() << "\n";
+    return 1;
+  }
+  server::ServiceOptions sopt;
+  sopt.worker_threads = 2;
+  server::CalibrationService service(registry->get(), sopt);
+  grpc::ServerBuilder builder;
+  int port = 0;
+  builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+  builder.SetMaxReceiveMessageSize(1 << 30);
+  builder.SetMaxSendMessageSize(1 << 30);
+  builder.RegisterService(&service);
+  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  client::ClientOptions copt;
+  copt.target = absl::StrCat("127.0.0.1:", port);
+  auto client = client::Client::Connect(copt);
+  if (!client.ok() || !(*client)->WaitForReady(10).ok()) return 1;
+
+  std::string markdown;
+  const auto t_start = std::chrono::steady_clock::now();
+  std::map<std::string, Result> all_main;
+  for (int part = 0; part < 2; ++part) {
+    const std::vector<uint64_t> seeds =
+        ParseSeeds(part == 0 ? absl::GetFlag(FLAGS_seeds) : absl::GetFlag(FLAGS_holdout_seeds));
+    if (seeds.empty()) continue;
+    std::map<std::string, Result> results;
+    for (const Config& c : configs) results[c.name] = {};
+    for (uint64_t seed : seeds) {
+      SimulatorOptions sim;
+      sim.seed = seed;
+      sim.site_id = absl::StrCat("sim-", seed);
+      sim.num_queries = absl::GetFlag(FLAGS_queries);
+      const std::string dir = absl::StrCat(work, "/site-", seed);
+      if (absl::Status s = WriteSimulatedSite(sim, dir); !s.ok()) {
+        std::cerr << "seed " << seed << ": " << s << "\n";
+        return 1;
+      }
+      for (const Config& c : configs) {
+        const std::string site_id = absl::StrCat("sim-", seed, "-", c.name);
+        if (absl::Status s = RunSite(**client, dir, c, site_id, &results[c.name]); !s.ok()) {
+          std::cerr << "seed " << seed << " " << c.name << ": " << s << "\n";
+          return 1;
+        }
+        std::cerr << "seed " << seed << " " << c.name << " done\n";
+      }
+    }
+    const std::string title =
+        part == 0 ? absl::StrCat("Sites ", absl::GetFlag(FLAGS_seeds))
+                  : absl::StrCat("Held-out site(s) ", absl::GetFlag(FLAGS_holdout_seeds),
+                                 " (no parameter tuned on them)");
+    markdown += Tables(configs, results, title);
+    if (part == 0) all_main = results;
+  }
+  std::cout << markdown;
+  const double total =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - t_start).count();
+  std::cout << absl::StrFormat("benchmark wall time %.1f s\n", total);
+  if (const std::string svg = absl::GetFlag(FLAGS_svg); !svg.empty()) {
+    std::ofstream(svg) << Svg(configs, all_main);
+  }
+  if (const std::string md = absl::GetFlag(FLAGS_markdown); !md.empty()) {
+    std::ofstream(md) << markdown;
+  }
+  server->Shutdown();
+  std::filesystem::remove_all(work);
+  return 0;
+}
