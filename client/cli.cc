@@ -192,6 +192,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
         lidar.id, lidar.control_points.size(), v1::GeoreferenceMethod_Name(g->method()),
         v1::EnuModel_Name(g->enu_model()), g->rms_horizontal_m(), g->rms_vertical_m(),
         g->max_horizontal_m(), VersionOf(g->metadata()));
+    if (!g->note().empty()) out << "             note: " << g->note() << "\n";
 
     uint64_t points = 0;
     absl::StatusOr<std::string> packed = ReadLidarCloud(lidar, &points);

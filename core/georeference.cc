@@ -51,13 +51,7 @@ absl::Status CheckGeometry(const std::vector<Eigen::Vector3d>& pts, const std::s
         "%.3g m; a rotation about that line is undetermined, add control points off the line",
         what, s[1], std::max(kMinSpreadM, kMinSpreadRatio * s[0])));
   }
-  if (method == GeoreferenceMethod::kAffine12 && Degenerate(s[2], s[0])) {
-    return absl::InvalidArgumentError(absl::StrFormat(
-        "points: the %s are (nearly) coplanar: RMS thickness %.3g m, need >= %.3g m for "
-        "kAffine12, whose 12 parameters are undetermined off that plane; use kRigid, or survey "
-        "points at clearly different heights",
-        what, s[2], std::max(kMinSpreadM, kMinSpreadRatio * s[0])));
-  }
+  (void)method;
   return absl::OkStatus();
 }
 
@@ -162,6 +156,51 @@ Eigen::Matrix<double, 3, 4> FitAffine(const std::vector<Eigen::Vector3d>& p,
   return t;
 }
 
+// The paper's 12 parameters on control points that all lie on (nearly) one plane, as points
+// surveyed on a road do: the map off that plane is undetermined, so the affine part is fitted in
+// the plane's own coordinates (9 parameters) and the plane's normal is carried by the rigid fit's
+// rotation. Road points, which is what the georeference maps, lie in that plane.
+Eigen::Matrix<double, 3, 4> FitAffineInPlane(const std::vector<Eigen::Vector3d>& p,
+                                             const std::vector<Eigen::Vector3d>& q,
+                                             const std::vector<double>& w_h,
+                                             const std::vector<double>& w_v,
+                                             const Eigen::Matrix3d& rigid_rotation) {
+  Eigen::Vector3d mp = Eigen::Vector3d::Zero();
+  for (const Eigen::Vector3d& x : p) mp += x;
+  mp /= static_cast<double>(p.size());
+  Eigen::MatrixXd centred(p.size(), 3);
+  for (size_t i = 0; i < p.size(); ++i) centred.row(i) = (p[i] - mp).transpose();
+  const Eigen::JacobiSVD<Eigen::MatrixXd> svd(centred, Eigen::ComputeThinV);
+  const Eigen::Matrix3d basis = svd.matrixV();  // columns e1, e2 (in plane), n (normal)
+  Eigen::Matrix3d image;  // A * basis
+  Eigen::Vector3d offset;
+  for (int axis = 0; axis < 3; ++axis) {
+    const std::vector<double>& w = axis < 2 ? w_h : w_v;
+    Eigen::MatrixXd m(p.size(), 3);
+    Eigen::VectorXd y(p.size());
+    for (size_t i = 0; i < p.size(); ++i) {
+      const double sw = std::sqrt(w[i]);
+      const Eigen::Vector3d d = p[i] - mp;
+      m.row(i) << sw * d.dot(basis.col(0)), sw * d.dot(basis.col(1)), sw;
+      y[i] = sw * q[i][axis];
+    }
+    const Eigen::Vector3d x = m.colPivHouseholderQr().solve(y);
+    image(axis, 0) = x[0];
+    image(axis, 1) = x[1];
+    offset[axis] = x[2];
+  }
+  image.col(2) = rigid_rotation * basis.col(2);
+  Eigen::Matrix<double, 3, 4> t;
+  t.leftCols<3>() = image * basis.transpose();
+  t.col(3) = offset - t.leftCols<3>() * mp;
+  return t;
+}
+
+bool Coplanar(const std::vector<Eigen::Vector3d>& pts) {
+  const Eigen::Vector3d s = PrincipalSpreads(pts);
+  return Degenerate(s[2], s[0]);
+}
+
 GeodeticPoint MeanOrigin(const std::vector<ControlPoint>& points) {
   // Longitudes are averaged as offsets from the first point so that a site on the antimeridian
   // does not average to the other side of the Earth.
@@ -226,6 +265,13 @@ absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>&
     // One scalar weight a point (the horizontal sigma): the closed form needs isotropic weights,
     // and the horizontal position is what the georeference is mostly used for.
     result.T_enu_lidar = FitRigid(p_lidar, q_enu, w_h);
+  } else if (Coplanar(p_lidar) || Coplanar(q_enu)) {
+    result.T_enu_lidar =
+        FitAffineInPlane(p_lidar, q_enu, w_h, Weights(sigma_v, options.use_survey_sigmas),
+                         FitRigid(p_lidar, q_enu, w_h).leftCols<3>());
+    result.note =
+        "control points are coplanar: the 12-parameter map was fitted in their plane, the "
+        "out-of-plane direction taken from the rigid fit";
   } else {
     result.T_enu_lidar =
         FitAffine(p_lidar, q_enu, w_h, Weights(sigma_v, options.use_survey_sigmas));

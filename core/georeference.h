@@ -46,6 +46,7 @@ struct GeoreferenceResult {
   double rms_horizontal_m = 0;
   double rms_vertical_m = 0;
   double max_horizontal_m = 0;
+  std::string note;  // how a degenerate layout was handled; empty when fine
 };
 
 // >= 4 non-collinear points (kAffine12 needs 4 non-coplanar). Origin default: the mean of the

@@ -309,6 +309,7 @@ v1::GeoreferenceResponse ToProto(const GeoreferenceResult& in) {
   out.set_rms_horizontal_m(in.rms_horizontal_m);
   out.set_rms_vertical_m(in.rms_vertical_m);
   out.set_max_horizontal_m(in.max_horizontal_m);
+  out.set_note(in.note);
   return out;
 }
 
