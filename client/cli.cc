@@ -45,6 +45,11 @@ const Command kCommands[] = {
      "roadcalib show --server ADDR --site ID\n"
      "  Describes a site: its sensors and the current version of each artifact, with stale flags.\n",
      {"server", "site"}},
+    {"health",
+     "roadcalib health --server ADDR [--timeout_s S]\n"
+     "  grpc.health.v1 check of the server: prints SERVING / NOT_SERVING; exit 0 only when\n"
+     "  serving (for container and orchestrator health checks).\n",
+     {"server", "timeout_s"}},
     {"compare",
      "roadcalib compare --answers FILE.csv --truth FILE.csv\n"
      "  Horizontal error of located answers (roadcalib locate output) against ground truth\n"
@@ -55,7 +60,7 @@ const Command kCommands[] = {
 constexpr char kTopUsage[] =
     "roadcalib: client of the roadcalib calibration service\n"
     "usage: roadcalib COMMAND [--flag value ...]; roadcalib COMMAND --help\n"
-    "commands: calibrate, locate, sites, show, compare\n"
+    "commands: calibrate, locate, sites, show, health, compare\n"
     "--server defaults to $ROADCALIB_SERVER, else 127.0.0.1:50051.\n";
 
 using Flags = std::map<std::string, std::string>;
@@ -483,6 +488,20 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       out << csv;
     }
     return 0;
+  }
+
+  if (name == "health") {
+    ClientOptions o;
+    o.target = ServerOf(*flags);
+    if (auto it = flags->find("timeout_s"); it != flags->end()) {
+      o.read_deadline_s = std::atof(it->second.c_str());
+    }
+    absl::StatusOr<std::unique_ptr<Client>> c = Client::Connect(o);
+    if (!c.ok()) return fail(c.status());
+    absl::StatusOr<bool> healthy = (*c)->Healthy();
+    if (!healthy.ok()) return fail(healthy.status());
+    out << (*healthy ? "SERVING" : "NOT_SERVING") << "\n";
+    return *healthy ? 0 : 1;
   }
 
   absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);

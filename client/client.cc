@@ -8,6 +8,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "grpc/health/v1/health.grpc.pb.h"
 
 namespace roadcalib::client {
 namespace {
@@ -64,6 +65,21 @@ absl::Status Client::WaitForReady(double seconds) {
   if (channel_->WaitForConnected(deadline)) return absl::OkStatus();
   return absl::UnavailableError(
       absl::StrCat("cannot connect to ", options_.target, " within ", seconds, " s"));
+}
+
+absl::StatusOr<bool> Client::Healthy(const std::string& service) {
+  auto stub = grpc::health::v1::Health::NewStub(channel_);
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() +
+                   std::chrono::milliseconds(static_cast<int64_t>(options_.read_deadline_s * 1000)));
+  grpc::health::v1::HealthCheckRequest req;
+  req.set_service(service);
+  grpc::health::v1::HealthCheckResponse resp;
+  const grpc::Status status = stub->Check(&ctx, req, &resp);
+  if (!status.ok()) {
+    return absl::Status(static_cast<absl::StatusCode>(status.error_code()), status.error_message());
+  }
+  return resp.status() == grpc::health::v1::HealthCheckResponse::SERVING;
 }
 
 #define RC_CLIENT_CALL(Name, Deadline)                                                 \

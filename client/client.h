@@ -45,6 +45,9 @@ class Client {
   absl::StatusOr<v1::ListVersionsResponse> ListVersions(const v1::ListVersionsRequest& req);
   absl::StatusOr<v1::RestoreVersionResponse> RestoreVersion(const v1::RestoreVersionRequest& req);
 
+  // grpc.health.v1 Check of `service` ("" = the whole server): true when SERVING.
+  absl::StatusOr<bool> Healthy(const std::string& service = "");
+
   const ClientOptions& options() const { return options_; }
 
  private:

@@ -42,6 +42,9 @@ ABSL_FLAG(std::string, configs, "raycast,random_forest,decision_tree,paper_rf,pa
 ABSL_FLAG(std::string, svg, "", "Write the error-vs-distance plot here (SVG).");
 ABSL_FLAG(std::string, markdown, "", "Also write the tables as Markdown here.");
 ABSL_FLAG(int, queries, 400, "Query pixels per site.");
+ABSL_FLAG(int, wrong_associations, 0,
+          "Wrong cone associations per site. The paper's data was hand-cleaned, so the table that "
+          "compares with it uses 0; the robust chain also copes with more.");
 
 namespace {
 
@@ -286,6 +289,7 @@ int main(int argc, char** argv) {
       sim.seed = seed;
       sim.site_id = absl::StrCat("sim-", seed);
       sim.num_queries = absl::GetFlag(FLAGS_queries);
+      sim.wrong_associations = absl::GetFlag(FLAGS_wrong_associations);
       const std::string dir = absl::StrCat(work, "/site-", seed);
       if (absl::Status s = WriteSimulatedSite(sim, dir); !s.ok()) {
         std::cerr << "seed " << seed << ": " << s << "\n";

@@ -8,6 +8,7 @@
 #include <fstream>
 #include <iostream>
 #include <sstream>
+#include <thread>
 
 #include "absl/strings/str_cat.h"
 #include "client/bundle.h"
@@ -236,17 +237,93 @@ TEST_F(EndToEndTest, CliNamesTheMissingFile) {
   EXPECT_NE(help.out.find("--bundle"), std::string::npos);
 }
 
+// Paper mode runs the chain as published (EPnP only, 12-parameter georeference, the spherical
+// ENU formula, random forest on the up-sampled planes) on clean data, as the paper had.
+TEST_F(EndToEndTest, PaperModeRunsThePublishedChain) {
+  SimulatorOptions sim;
+  sim.seed = 7;
+  sim.site_id = "e2e-paper";
+  sim.wrong_associations = 0;
+  const std::string dir = *dir_ + "/paper-bundle";
+  ASSERT_TRUE(WriteSimulatedSite(sim, dir).ok());
+  auto c = Connect();
+  auto bundle = client::ReadBundle(dir);
+  ASSERT_TRUE(bundle.ok()) << bundle.status();
+  client::CalibrateOptions opt;
+  opt.mode = v1::MODE_PAPER;
+  opt.mapper = v1::MAPPER_METHOD_DECISION_TREE;  // the faster of the paper's two learners
+  std::ostringstream log;
+  absl::Status s = client::CalibrateBundle(*c, *bundle, opt, log);
+  std::cout << log.str();
+  ASSERT_TRUE(s.ok()) << s;
+  EXPECT_NE(log.str().find("GEOREFERENCE_METHOD_AFFINE12/ENU_MODEL_SPHERE"), std::string::npos);
+  EXPECT_NE(log.str().find("] cam-1 <- lidar-1: epnp,"), std::string::npos) << log.str();
+  EXPECT_NE(log.str().find("MAPPER_METHOD_DECISION_TREE"), std::string::npos);
+
+  auto truth = client::CsvTable::Read(dir + "/ground_truth/queries_truth.csv");
+  ASSERT_TRUE(truth.ok());
+  std::vector<client::QueryPixel> queries;
+  for (size_t r = 0; r < truth->rows(); ++r) {
+    queries.push_back({*truth->Str(r, "id"), *truth->Num(r, "u"), *truth->Num(r, "v")});
+  }
+  auto rows = client::LocatePixels(*c, "e2e-paper", "cam-1", queries);
+  ASSERT_TRUE(rows.ok()) << rows.status();
+  std::vector<double> near_errors;  // within 40 m of the LiDAR, where the paper measured
+  for (size_t r = 0; r < rows->size(); ++r) {
+    const v1::Location& l = (*rows)[r].location;
+    if (l.status() != v1::LOCATION_STATUS_OK || *truth->Num(r, "range_m") > 40) continue;
+    near_errors.push_back(HorizontalError(*truth->Num(r, "lat"), *truth->Num(r, "lon"),
+                                          l.wgs84().lat_deg(), l.wgs84().lon_deg()));
+  }
+  ASSERT_GE(near_errors.size(), 50u);
+  double mean = 0;
+  for (double e : near_errors) mean += e / near_errors.size();
+  std::cout << "paper mode within 40 m: " << near_errors.size() << " located, mean " << mean
+            << " m\n";
+  EXPECT_LT(mean, 1.0);
+}
+
 TEST_F(EndToEndTest, LogsOneLinePerRpcAndStopsGracefully) {
   auto c = Connect();
+  auto healthy = c->Healthy();
+  ASSERT_TRUE(healthy.ok()) << healthy.status();
+  EXPECT_TRUE(*healthy);
+  CommandResult health =
+      RunCommand({BinDir() + "/roadcalib", "health", "--server", server_->address()});
+  EXPECT_EQ(health.exit_code, 0) << health.err;
+  EXPECT_EQ(health.out, "SERVING\n");
   v1::ListSitesRequest list;
   ASSERT_TRUE(c->ListSites(list).ok());
+  v1::GetSiteRequest unknown;
+  unknown.set_site_id("unknown-site");
+  EXPECT_FALSE(c->GetSite(unknown).ok());
   const std::string log = server_->log();
   EXPECT_NE(log.find("\"rpc\":\"ListSites\""), std::string::npos);
   EXPECT_NE(log.find("\"request_id\":"), std::string::npos);
   EXPECT_NE(log.find("\"code\":\"NOT_FOUND\""), std::string::npos);
   EXPECT_NE(log.find("\"duration_ms\":"), std::string::npos);
+}
+
+// SIGTERM while a calibration step runs: the server drains it (the call completes) and exits 0.
+TEST_F(EndToEndTest, DrainsInFlightCallsOnSigterm) {
+  auto c = Connect();
+  v1::TrainMapperRequest train;
+  train.set_site_id("e2e-site");
+  train.set_camera_id("cam-1");
+  train.set_method(v1::MAPPER_METHOD_RANDOM_FOREST);  // several seconds of work
+  absl::StatusOr<v1::TrainMapperResponse> result;
+  std::thread call([&] { result = c->TrainMapper(train); });
+  // Training takes seconds: half a second in, the call is running on the server.
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  const auto t0 = std::chrono::steady_clock::now();
   EXPECT_EQ(server_->Stop(), 0);
+  call.join();
+  EXPECT_TRUE(result.ok()) << result.status();
+  EXPECT_NE(server_->log().find("draining"), std::string::npos);
   EXPECT_NE(server_->log().find("stopped"), std::string::npos);
+  std::cout << "drained in "
+            << std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count()
+            << " s\n";
 }
 
 }  // namespace
