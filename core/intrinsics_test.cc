@@ -1,0 +1,406 @@
+#include "core/intrinsics.h"
+
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdlib>
+#include <opencv2/calib3d.hpp>
+#include <opencv2/core.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <string>
+#include <vector>
+
+namespace roadcalib {
+namespace {
+
+std::string SourceDir() {
+  const char* dir = std::getenv("ROADCALIB_SOURCE_DIR");
+  return dir != nullptr ? dir : ".";
+}
+
+// The published result of OpenCV's calibration tutorial, with the corners it was computed from.
+struct Tutorial {
+  CheckerboardSpec board;
+  int width = 0, height = 0;
+  std::vector<CornerView> views;
+  double fx = 0, fy = 0, cx = 0, cy = 0;
+  double avg_error = 0;
+  std::vector<double> per_view_error;
+};
+
+Tutorial LoadTutorial() {
+  Tutorial t;
+  cv::FileStorage fs(SourceDir() + "/tests/data/opencv-tutorial-calib/out_camera_data.yml",
+                     cv::FileStorage::READ);
+  EXPECT_TRUE(fs.isOpened());
+  if (!fs.isOpened()) return t;
+  t.width = static_cast<int>(fs["image_Width"]);
+  t.height = static_cast<int>(fs["image_Height"]);
+  t.board.inner_corners_cols = static_cast<int>(fs["board_Width"]);
+  t.board.inner_corners_rows = static_cast<int>(fs["board_Height"]);
+  t.board.square_size_m = static_cast<double>(fs["square_Size"]) / 1000;  // file is in mm
+  cv::Mat k, per_view, points;
+  fs["Camera_Matrix"] >> k;
+  fs["Per_View_Reprojection_Errors"] >> per_view;
+  fs["Image_points"] >> points;
+  t.avg_error = static_cast<double>(fs["Avg_Reprojection_Error"]);
+  t.fx = k.at<double>(0, 0);
+  t.fy = k.at<double>(1, 1);
+  t.cx = k.at<double>(0, 2);
+  t.cy = k.at<double>(1, 2);
+  for (int i = 0; i < per_view.rows; ++i) t.per_view_error.push_back(per_view.at<float>(i));
+  EXPECT_EQ(points.type(), CV_32FC2);
+  for (int v = 0; v < points.rows; ++v) {
+    CornerView view;
+    view.name = "view" + std::to_string(v);
+    for (int i = 0; i < points.cols; ++i) {
+      const cv::Vec2f p = points.at<cv::Vec2f>(v, i);
+      view.corners_px.emplace_back(p[0], p[1]);
+    }
+    t.views.push_back(view);
+  }
+  return t;
+}
+
+TEST(IntrinsicsTest, ReproducesOpenCvTutorialResult) {
+  const Tutorial t = LoadTutorial();
+  ASSERT_EQ(t.views.size(), 8u);
+  ASSERT_EQ(t.board.inner_corners_cols, 9);
+  ASSERT_EQ(t.board.inner_corners_rows, 6);
+  ASSERT_NEAR(t.fx, 657.46697810243404, 1e-9);
+  ASSERT_NEAR(t.avg_error, 0.38441346462381665, 1e-12);
+  IntrinsicsOptions options;
+  options.num_distortion_coeffs = 5;
+  options.opencv_flags = 14;  // FIX_ASPECT_RATIO | FIX_PRINCIPAL_POINT | ZERO_TANGENT_DIST
+  options.fixed_aspect_ratio = 1.0;
+  absl::StatusOr<IntrinsicsResult> r =
+      CalibrateFromCorners(t.board, t.width, t.height, t.views, options);
+  ASSERT_TRUE(r.ok()) << r.status();
+  const Eigen::Matrix3d& k = r->intrinsics.K;
+  EXPECT_NEAR(k(0, 0), t.fx, 0.01);
+  EXPECT_NEAR(k(1, 1), t.fy, 0.01);
+  EXPECT_NEAR(k(0, 0) / k(1, 1), 1.0, 1e-12);  // aspect ratio fixed
+  // CALIB_FIX_PRINCIPAL_POINT keeps ((w - 1) / 2, (h - 1) / 2), as published.
+  EXPECT_DOUBLE_EQ(k(0, 2), (t.width - 1) / 2.0);
+  EXPECT_DOUBLE_EQ(k(1, 2), (t.height - 1) / 2.0);
+  EXPECT_DOUBLE_EQ(k(0, 2), t.cx);
+  EXPECT_DOUBLE_EQ(k(1, 2), t.cy);
+  ASSERT_EQ(r->intrinsics.distortion.size(), 5u);
+  EXPECT_NEAR(r->intrinsics.distortion[0], -4.1802327018241026e-01, 1e-3);
+  EXPECT_NEAR(r->intrinsics.distortion[1], 5.0715243805833121e-01, 1e-2);
+  EXPECT_EQ(r->intrinsics.distortion[2], 0);  // zero tangential distortion
+  EXPECT_EQ(r->intrinsics.distortion[3], 0);
+  EXPECT_NEAR(r->rms_reprojection_error_px, t.avg_error, 0.001);
+  ASSERT_EQ(r->per_view_rms_error_px.size(), t.per_view_error.size());
+  for (size_t v = 0; v < t.per_view_error.size(); ++v) {
+    EXPECT_NEAR(r->per_view_rms_error_px[v], t.per_view_error[v], 0.001) << "view " << v;
+  }
+  EXPECT_EQ(r->used_views.size(), 8u);
+  EXPECT_TRUE(r->skipped_views.empty());
+  double worst_view = 0;
+  for (size_t v = 0; v < t.per_view_error.size(); ++v) {
+    worst_view = std::max(worst_view, std::abs(r->per_view_rms_error_px[v] - t.per_view_error[v]));
+  }
+  RecordProperty("fx", std::to_string(k(0, 0)));
+  RecordProperty("rms_px", std::to_string(r->rms_reprojection_error_px));
+  RecordProperty("worst_per_view_diff_px", testing::PrintToString(worst_view));
+}
+
+// Synthetic views of a board under a known camera, projected by OpenCV (noise-free).
+std::vector<CornerView> ProjectedViews(const CheckerboardSpec& board, const cv::Mat& k,
+                                       const cv::Mat& dist, int count) {
+  std::vector<cv::Point3f> obj;
+  for (int r = 0; r < board.inner_corners_rows; ++r) {
+    for (int c = 0; c < board.inner_corners_cols; ++c) {
+      obj.emplace_back(static_cast<float>(c * board.square_size_m),
+                       static_cast<float>(r * board.square_size_m), 0.0f);
+    }
+  }
+  const double w = (board.inner_corners_cols - 1) * board.square_size_m;
+  const double h = (board.inner_corners_rows - 1) * board.square_size_m;
+  std::vector<CornerView> views;
+  for (int v = 0; v < count; ++v) {
+    const double a = 2 * M_PI * v / count;
+    const cv::Vec3d rvec(0.45 * std::cos(a), 0.45 * std::sin(a), 0.2 * std::sin(2 * a));
+    cv::Mat rot;
+    cv::Rodrigues(rvec, rot);
+    // Board centre on the optical axis-ish, at 0.5-0.8 m, offset towards the image corners.
+    const cv::Vec3d centre(0.12 * std::cos(a + 0.5), 0.08 * std::sin(a + 0.5), 0.5 + 0.05 * v);
+    const cv::Mat c = rot * cv::Mat(cv::Vec3d(w / 2, h / 2, 0));
+    const cv::Vec3d tvec = centre - cv::Vec3d(c.at<double>(0), c.at<double>(1), c.at<double>(2));
+    std::vector<cv::Point2f> img;
+    cv::projectPoints(obj, rvec, tvec, k, dist, img);
+    CornerView view;
+    view.name = "synthetic" + std::to_string(v);
+    for (const auto& p : img) view.corners_px.emplace_back(p.x, p.y);
+    views.push_back(view);
+  }
+  return views;
+}
+
+TEST(IntrinsicsTest, ModelSizesSelectTheDistortionModel) {
+  const CheckerboardSpec board{9, 6, 0.04};
+  const cv::Mat k = (cv::Mat_<double>(3, 3) << 820, 0, 645, 0, 815, 362, 0, 0, 1);
+  struct Case {
+    int n;
+    std::vector<double> truth;
+  };
+  const std::vector<Case> cases = {
+      {4, {-0.25, 0.08, 0.001, -0.0008}},
+      {5, {-0.25, 0.08, 0.001, -0.0008, -0.01}},
+      {8, {0.1, -0.05, 0.001, 0.0005, 0.01, 0.35, -0.03, 0.02}},
+      {12, {0.1, -0.05, 0.001, 0.0005, 0.01, 0.35, -0.03, 0.02, 0.002, -0.001, 0.001, 0.0005}},
+      {14,
+       {0.1, -0.05, 0.001, 0.0005, 0.01, 0.35, -0.03, 0.02, 0.002, -0.001, 0.001, 0.0005, 0.01,
+        -0.008}},
+  };
+  for (const Case& c : cases) {
+    SCOPED_TRACE(testing::Message() << c.n << " coefficients");
+    const std::vector<CornerView> views = ProjectedViews(board, k, cv::Mat(c.truth), 12);
+    IntrinsicsOptions options;
+    options.num_distortion_coeffs = c.n;
+    absl::StatusOr<IntrinsicsResult> r = CalibrateFromCorners(board, 1280, 720, views, options);
+    ASSERT_TRUE(r.ok()) << r.status();
+    ASSERT_EQ(r->intrinsics.distortion.size(), static_cast<size_t>(c.n));
+    EXPECT_NEAR(r->intrinsics.K(0, 0), 820, 0.5);
+    EXPECT_NEAR(r->intrinsics.K(1, 1), 815, 0.5);
+    EXPECT_LT(r->rms_reprojection_error_px, 0.01);  // corners are float-rounded only
+    // The sensor tilt trades off against the principal point (the fit above stays exact), so
+    // the 14-coefficient model is checked for its focal lengths and fit only.
+    if (c.n == 14) continue;
+    EXPECT_NEAR(r->intrinsics.K(0, 2), 645, 0.5);
+    EXPECT_NEAR(r->intrinsics.K(1, 2), 362, 0.5);
+    if (c.n < 8) {
+      EXPECT_NEAR(r->intrinsics.distortion[0], c.truth[0], 0.002);
+    }
+    // The rational model's coefficients trade off against each other; the mapping they define
+    // must match the truth over the field the boards covered.
+    std::vector<cv::Point3d> rays;
+    for (double x = -0.55; x <= 0.55; x += 0.05) {
+      for (double y = -0.3; y <= 0.3; y += 0.05) rays.emplace_back(x, y, 1);
+    }
+    std::vector<cv::Point2d> truth_px, est_px;
+    cv::Mat est_k(3, 3, CV_64F);
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) est_k.at<double>(i, j) = r->intrinsics.K(i, j);
+    cv::projectPoints(rays, cv::Vec3d(0, 0, 0), cv::Vec3d(0, 0, 0), k, cv::Mat(c.truth), truth_px);
+    cv::projectPoints(rays, cv::Vec3d(0, 0, 0), cv::Vec3d(0, 0, 0), est_k,
+                      cv::Mat(r->intrinsics.distortion), est_px);
+    double worst = 0;
+    for (size_t i = 0; i < rays.size(); ++i)
+      worst = std::max(worst, cv::norm(truth_px[i] - est_px[i]));
+    EXPECT_LT(worst, 0.05);
+    RecordProperty("worst_mapping_px_" + std::to_string(c.n), testing::PrintToString(worst));
+  }
+}
+
+// Renders distorted views of a checkerboard (with a white margin) through a known camera: each
+// output pixel is undistorted by OpenCV (iterated to convergence), its ray intersected with the
+// board plane and the board texture sampled there; rendered at 2x and area-averaged to 1x to
+// anti-alias the edges.
+class BoardRenderer {
+ public:
+  BoardRenderer(const CheckerboardSpec& board, const cv::Mat& k, const cv::Mat& dist, cv::Size size)
+      : board_(board), size_(size), big_(size.width * 2, size.height * 2) {
+    const int squares_x = board.inner_corners_cols + 1, squares_y = board.inner_corners_rows + 1;
+    texture_ =
+        cv::Mat((squares_y + 2) * kTexels, (squares_x + 2) * kTexels, CV_8U, cv::Scalar(235));
+    for (int y = 0; y < squares_y; ++y) {
+      for (int x = 0; x < squares_x; ++x) {
+        if ((x + y) % 2 == 0) {
+          texture_(cv::Rect((x + 1) * kTexels, (y + 1) * kTexels, kTexels, kTexels)).setTo(25);
+        }
+      }
+    }
+    std::vector<cv::Point2f> pixels;
+    pixels.reserve(big_.area());
+    for (int v = 0; v < big_.height; ++v) {
+      for (int u = 0; u < big_.width; ++u) {
+        pixels.emplace_back((u + 0.5f) / 2 - 0.5f, (v + 0.5f) / 2 - 0.5f);
+      }
+    }
+    cv::undistortPoints(
+        pixels, normalized_, k, dist, cv::noArray(), cv::noArray(),
+        cv::TermCriteria(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 50, 1e-10));
+  }
+
+  std::string RenderPng(const cv::Vec3d& rvec, const cv::Vec3d& tvec) const {
+    cv::Mat rot;
+    cv::Rodrigues(rvec, rot);
+    const cv::Matx33d r(rot);
+    const cv::Vec3d n(r(0, 2), r(1, 2), r(2, 2));  // board normal in the camera frame
+    cv::Mat map_x(big_, CV_32F), map_y(big_, CV_32F);
+    // Inner corner (0, 0) sits two squares in from the texture's corner (margin + first square).
+    const double origin = 2.0 * kTexels;
+    const double scale = kTexels / board_.square_size_m;
+    for (int i = 0; i < big_.area(); ++i) {
+      const cv::Vec3d d(normalized_[i].x, normalized_[i].y, 1);
+      const double lambda = n.dot(tvec) / n.dot(d);
+      const cv::Vec3d p = r.t() * (lambda * d - tvec);  // board frame
+      const bool hit = lambda > 0;
+      map_x.at<float>(i / big_.width, i % big_.width) =
+          hit ? static_cast<float>(origin + p[0] * scale - 0.5) : -1e4f;
+      map_y.at<float>(i / big_.width, i % big_.width) =
+          hit ? static_cast<float>(origin + p[1] * scale - 0.5) : -1e4f;
+    }
+    cv::Mat rendered, out;
+    cv::remap(texture_, rendered, map_x, map_y, cv::INTER_LINEAR, cv::BORDER_CONSTANT,
+              cv::Scalar(128));
+    cv::resize(rendered, out, size_, 0, 0, cv::INTER_AREA);
+    std::vector<uchar> png;
+    cv::imencode(".png", out, png);
+    return std::string(png.begin(), png.end());
+  }
+
+ private:
+  static constexpr int kTexels = 40;  // texture pixels per square
+  CheckerboardSpec board_;
+  cv::Size size_, big_;
+  cv::Mat texture_;
+  std::vector<cv::Point2f> normalized_;
+};
+
+TEST(IntrinsicsTest, CalibratesFromRenderedImagesAndNamesTheSkippedOne) {
+  const CheckerboardSpec board{9, 6, 0.03};
+  const cv::Size size(960, 720);
+  const cv::Mat k = (cv::Mat_<double>(3, 3) << 700, 0, 483.2, 0, 700, 355.7, 0, 0, 1);
+  const cv::Mat dist = (cv::Mat_<double>(1, 5) << -0.2, 0.1, 0.001, -0.0005, 0);
+  const double w = 8 * board.square_size_m, h = 5 * board.square_size_m;
+  const BoardRenderer renderer(board, k, dist, size);
+  std::vector<EncodedImage> images;
+  const int views = 8;
+  for (int v = 0; v < views; ++v) {
+    const double a = 2 * M_PI * v / views;
+    const cv::Vec3d rvec(0.4 * std::cos(a), 0.4 * std::sin(a), 0.1 * v);
+    cv::Mat rot;
+    cv::Rodrigues(rvec, rot);
+    const cv::Vec3d centre(0.07 * std::cos(a + 0.7), 0.05 * std::sin(a + 0.7), 0.45 + 0.02 * v);
+    const cv::Mat c = rot * cv::Mat(cv::Vec3d(w / 2, h / 2, 0));
+    const cv::Vec3d tvec = centre - cv::Vec3d(c.at<double>(0), c.at<double>(1), c.at<double>(2));
+    images.push_back({"view" + std::to_string(v) + ".png", renderer.RenderPng(rvec, tvec)});
+    if (v == 3) {
+      std::vector<uchar> png;
+      cv::imencode(".png", cv::Mat(size, CV_8U, cv::Scalar(200)), png);
+      images.push_back({"blank.png", std::string(png.begin(), png.end())});
+    }
+  }
+  IntrinsicsOptions options;
+  options.num_distortion_coeffs = 5;
+  absl::StatusOr<IntrinsicsResult> r = CalibrateFromImages(board, images, options);
+  ASSERT_TRUE(r.ok()) << r.status();
+  ASSERT_EQ(r->skipped_views.size(), 1u);
+  EXPECT_EQ(r->skipped_views[0], "blank.png");
+  ASSERT_EQ(r->skipped_reasons.size(), 1u);
+  EXPECT_NE(r->skipped_reasons[0].find("not found"), std::string::npos) << r->skipped_reasons[0];
+  EXPECT_EQ(r->used_views.size(), static_cast<size_t>(views));
+  EXPECT_EQ(r->per_view_rms_error_px.size(), static_cast<size_t>(views));
+  const CameraIntrinsics& in = r->intrinsics;
+  EXPECT_EQ(in.image_width_px, 960);
+  EXPECT_EQ(in.image_height_px, 720);
+  EXPECT_NEAR(in.K(0, 0), 700, 1.5);
+  EXPECT_NEAR(in.K(1, 1), 700, 1.5);
+  EXPECT_NEAR(in.K(0, 2), 483.2, 2.0);
+  EXPECT_NEAR(in.K(1, 2), 355.7, 2.0);
+  EXPECT_NEAR(in.distortion[0], -0.2, 0.02);
+  EXPECT_LT(r->rms_reprojection_error_px, 0.15);
+  RecordProperty("fx", testing::PrintToString(in.K(0, 0)));
+  RecordProperty("fy", testing::PrintToString(in.K(1, 1)));
+  RecordProperty("cx", testing::PrintToString(in.K(0, 2)));
+  RecordProperty("cy", testing::PrintToString(in.K(1, 2)));
+  RecordProperty("k1", testing::PrintToString(in.distortion[0]));
+  RecordProperty("rms_px", testing::PrintToString(r->rms_reprojection_error_px));
+}
+
+TEST(IntrinsicsTest, ImageErrors) {
+  const CheckerboardSpec board{9, 6, 0.03};
+  std::vector<uchar> a, b;
+  cv::imencode(".png", cv::Mat(480, 640, CV_8U, cv::Scalar(200)), a);
+  cv::imencode(".png", cv::Mat(240, 320, CV_8U, cv::Scalar(200)), b);
+  const EncodedImage first{"a.png", std::string(a.begin(), a.end())};
+  {
+    const absl::Status s =
+        CalibrateFromImages(board, {first, {"b.png", std::string(b.begin(), b.end())}}, {})
+            .status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_NE(s.message().find("images[1] (b.png): size 320x240"), std::string::npos) << s;
+  }
+  {
+    const absl::Status s =
+        CalibrateFromImages(board, {first, {"junk.jpg", "not an image"}}, {}).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_NE(s.message().find("images[1] (junk.jpg)"), std::string::npos) << s;
+  }
+  {
+    // No board anywhere: too few views, and the message names the skipped ones.
+    const absl::Status s = CalibrateFromImages(board, {first}, {}).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition);
+    EXPECT_NE(s.message().find("a.png (chessboard"), std::string::npos) << s;
+  }
+}
+
+TEST(IntrinsicsTest, CornerViewErrors) {
+  const Tutorial t = LoadTutorial();
+  ASSERT_EQ(t.views.size(), 8u);
+  IntrinsicsOptions options;
+  options.opencv_flags = 14;
+  {
+    std::vector<CornerView> views = t.views;
+    views[2].corners_px.pop_back();
+    absl::StatusOr<IntrinsicsResult> r =
+        CalibrateFromCorners(t.board, t.width, t.height, views, options);
+    ASSERT_TRUE(r.ok()) << r.status();
+    ASSERT_EQ(r->skipped_views.size(), 1u);
+    EXPECT_EQ(r->skipped_views[0], "view2");
+    EXPECT_EQ(r->skipped_reasons[0], "expected 54 corners, got 53");
+    EXPECT_EQ(r->used_views.size(), 7u);
+  }
+  {
+    std::vector<CornerView> views = t.views;
+    views[1].corners_px[7].x() = NAN;
+    const absl::Status s =
+        CalibrateFromCorners(t.board, t.width, t.height, views, options).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_NE(s.message().find("views[1].corners_px[7]: not finite"), std::string::npos) << s;
+  }
+  {
+    const std::vector<CornerView> two(t.views.begin(), t.views.begin() + 2);
+    const absl::Status s = CalibrateFromCorners(t.board, t.width, t.height, two, options).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition);
+  }
+  {
+    CheckerboardSpec bad = t.board;
+    bad.square_size_m = 0;
+    EXPECT_EQ(CalibrateFromCorners(bad, t.width, t.height, t.views, options).status().code(),
+              absl::StatusCode::kInvalidArgument);
+    EXPECT_EQ(CalibrateFromCorners(t.board, 0, t.height, t.views, options).status().code(),
+              absl::StatusCode::kInvalidArgument);
+  }
+}
+
+TEST(IntrinsicsTest, ValidateOptions) {
+  EXPECT_TRUE(ValidateIntrinsicsOptions({}).ok());
+  IntrinsicsOptions o;
+  o.num_distortion_coeffs = 6;
+  EXPECT_NE(ValidateIntrinsicsOptions(o).message().find("num_distortion_coeffs"),
+            std::string::npos);
+  o = {};
+  o.fixed_aspect_ratio = 0;
+  EXPECT_NE(ValidateIntrinsicsOptions(o).message().find("fixed_aspect_ratio"), std::string::npos);
+  o = {};
+  o.min_views = 0;
+  EXPECT_NE(ValidateIntrinsicsOptions(o).message().find("min_views"), std::string::npos);
+  o = {};
+  o.opencv_flags = cv::CALIB_USE_INTRINSIC_GUESS;
+  EXPECT_EQ(ValidateIntrinsicsOptions(o).code(), absl::StatusCode::kInvalidArgument);
+  o = {};
+  o.opencv_flags = cv::CALIB_RATIONAL_MODEL;  // contradicts the 5-coefficient default
+  EXPECT_NE(ValidateIntrinsicsOptions(o).message().find("num_distortion_coeffs = 5"),
+            std::string::npos);
+  o.num_distortion_coeffs = 8;  // consistent
+  EXPECT_TRUE(ValidateIntrinsicsOptions(o).ok());
+}
+
+}  // namespace
+}  // namespace roadcalib
