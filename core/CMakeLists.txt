@@ -58,5 +58,8 @@ roadcalib_add_test(georeference_test SOURCES georeference_test.cc LIBS rc_georef
 roadcalib_add_test(pointcloud_io_test SOURCES pointcloud_io_test.cc LIBS rc_pointcloud_io)
 roadcalib_add_test(road_test SOURCES road_test.cc LIBS rc_road rc_pointcloud_io)
 roadcalib_add_test(mapper_test SOURCES mapper_test.cc LIBS rc_mapper rc_camera rc_road)
+roadcalib_add_test(real_data_test SOURCES real_data_test.cc LIBS rc_mapper rc_road rc_camera rc_pointcloud_io yaml-cpp)
 roadcalib_add_test(simulator_test SOURCES simulator_test.cc LIBS rc_simulator rc_pointcloud_io
   ${OpenCV_LIBS} ${GeographicLib_LIBRARIES} yaml-cpp)
+roadcalib_add_test(calib_io_test SOURCES calib_io_test.cc LIBS rc_calib_io)
+roadcalib_add_test(image_test SOURCES image_test.cc LIBS rc_image ${OpenCV_LIBS})
