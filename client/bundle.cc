@@ -4,6 +4,8 @@
 #include <yaml-cpp/yaml.h>
 
 #include <algorithm>
+#include <cmath>
+#include <regex>
 #include <filesystem>
 #include <fstream>
 #include <sstream>
@@ -189,6 +191,16 @@ absl::StatusOr<std::vector<v1::ControlPoint>> ReadControlPoints(const std::strin
   return out;
 }
 
+// Ids become path components of the bundle: the spec's pattern keeps them inside it.
+absl::Status CheckId(const std::string& id, const std::string& where) {
+  static const std::regex kId("[a-z0-9][a-z0-9_-]{0,62}");
+  if (!std::regex_match(id, kId)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(where, ": '", id, "' is not a valid id ([a-z0-9][a-z0-9_-]{0,62})"));
+  }
+  return absl::OkStatus();
+}
+
 }  // namespace
 
 absl::StatusOr<std::vector<QueryPixel>> ReadQueries(const std::string& path) {
@@ -204,6 +216,10 @@ absl::StatusOr<std::vector<QueryPixel>> ReadQueries(const std::string& path) {
     if (!id.ok()) return id.status();
     if (!u.ok()) return u.status();
     if (!v.ok()) return v.status();
+    if (!std::isfinite(*u) || !std::isfinite(*v)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(path, ": row ", r + 1, " (id ", *id, "): u/v not finite"));
+    }
     out.push_back({*id, *u, *v});
   }
   return out;
@@ -223,6 +239,7 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
   }
   absl::StatusOr<std::string> site_id = YamlGet<std::string>(*site, "site_id", site_path);
   if (!site_id.ok()) return site_id.status();
+  if (absl::Status st = CheckId(*site_id, site_path + ": site_id"); !st.ok()) return st;
   b.site.set_site_id(*site_id);
   try {
     if ((*site)["name"]) b.site.set_name((*site)["name"].as<std::string>());
@@ -235,15 +252,33 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     if (!lidars || !lidars.IsSequence() || lidars.size() == 0) {
       return absl::InvalidArgumentError(absl::StrCat(site_path, ": 'lidars' must list >= 1"));
     }
-    for (const YAML::Node& l : lidars) b.site.add_lidars()->set_id(l["id"].as<std::string>());
+    for (size_t i = 0; i < lidars.size(); ++i) {
+      const std::string where = absl::StrCat(site_path, ": lidars[", i, "].id");
+      if (!lidars[i]["id"]) return absl::InvalidArgumentError(where + ": missing");
+      const std::string id = lidars[i]["id"].as<std::string>();
+      if (absl::Status st = CheckId(id, where); !st.ok()) return st;
+      b.site.add_lidars()->set_id(id);
+    }
     const YAML::Node cameras = (*site)["cameras"];
     if (!cameras || !cameras.IsSequence() || cameras.size() == 0) {
       return absl::InvalidArgumentError(absl::StrCat(site_path, ": 'cameras' must list >= 1"));
     }
-    for (const YAML::Node& c : cameras) {
+    for (size_t i = 0; i < cameras.size(); ++i) {
+      const std::string where = absl::StrCat(site_path, ": cameras[", i, "]");
+      if (!cameras[i]["id"]) return absl::InvalidArgumentError(where + ".id: missing");
+      if (!cameras[i]["lidar"]) return absl::InvalidArgumentError(where + ".lidar: missing");
+      const std::string id = cameras[i]["id"].as<std::string>();
+      const std::string lidar = cameras[i]["lidar"].as<std::string>();
+      if (absl::Status st = CheckId(id, where + ".id"); !st.ok()) return st;
+      bool known = false;
+      for (const v1::LidarConfig& l : b.site.lidars()) known |= l.id() == lidar;
+      if (!known) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(where, ".lidar: '", lidar, "' is not one of the lidars listed"));
+      }
       v1::CameraConfig* cc = b.site.add_cameras();
-      cc->set_id(c["id"].as<std::string>());
-      cc->set_lidar_id(c["lidar"].as<std::string>());
+      cc->set_id(id);
+      cc->set_lidar_id(lidar);
     }
   } catch (const YAML::Exception& e) {
     return absl::InvalidArgumentError(absl::StrCat(site_path, ": ", e.what()));

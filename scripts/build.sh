@@ -10,7 +10,7 @@ if [ ! -f "$BUILD_DIR/CMakeCache.txt" ]; then
 fi
 # The full log goes to a file; the terminal gets errors only, so that a demo stays readable.
 if ! cmake --build "$BUILD_DIR" -j"${JOBS:-2}" >"$BUILD_DIR/build.log" 2>&1; then
-  grep -E -B2 -A6 "error|Error" "$BUILD_DIR/build.log" | head -200
+  { grep -E -B2 -A6 "error|Error" "$BUILD_DIR/build.log" || tail -50 "$BUILD_DIR/build.log"; } | head -200 || true
   echo "build failed: see $BUILD_DIR/build.log" >&2
   exit 1
 fi

@@ -31,11 +31,17 @@ stop_server() {
     wait "$SERVER_PID" || true
   fi
 }
-trap 'stop_server' ERR INT
+trap 'stop_server' EXIT
+trap 'exit 130' INT TERM
 for _ in $(seq 1 200); do
   [ -s "$RUN/port" ] && break
   sleep 0.05
 done
+if [ ! -s "$RUN/port" ]; then
+  echo "the server did not start; its log:" >&2
+  tail -20 "$RUN/server.log" >&2
+  exit 1
+fi
 ADDR="127.0.0.1:$(cat "$RUN/port")"
 echo "   serving on $ADDR (pid $SERVER_PID)"
 
@@ -55,7 +61,7 @@ echo "== roadcalib show --site demo-site"
 "$BIN/roadcalib" show --server "$ADDR" --site demo-site
 
 if [ "$KEEP" = 1 ]; then
-  trap - ERR INT
+  trap - EXIT
   cat <<TXT
 == the server keeps running on $ADDR (pid $SERVER_PID, log $RUN/server.log). Query it with:
    $BIN/roadcalib locate --server $ADDR --site demo-site --camera cam-1 --pixels FILE.csv

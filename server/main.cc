@@ -14,6 +14,8 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
+#include "absl/flags/usage_config.h"
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "server/log.h"
 #include "server/registry.h"
@@ -89,6 +91,13 @@ void ApplyEnvironment(int argc, char** argv) {
 
 int main(int argc, char** argv) {
   using roadcalib::server::LogEvent;
+  // abseil's --help lists the flags of files named after the binary; ours live in main.cc.
+  absl::FlagsUsageConfig usage;
+  usage.contains_help_flags = [](absl::string_view file) {
+    return absl::EndsWith(file, "server/main.cc");
+  };
+  usage.contains_helpshort_flags = usage.contains_help_flags;
+  absl::SetFlagsUsageConfig(usage);
   absl::SetProgramUsageMessage(
       "roadcalib-server --listen HOST:PORT --registry DIR [flags]\n"
       "Serves roadcalib.v1.CalibrationService, grpc.health.v1.Health and (with --reflection)\n"
@@ -158,6 +167,23 @@ int main(int argc, char** argv) {
                                 drain, " s)"));
   // Report NOT_SERVING first so that load balancers stop sending new calls during the drain.
   server->GetHealthCheckService()->SetServingStatus(false);
+  // Shutdown() waits for running steps even past the deadline (a callback holds the server until
+  // it finishes); a watchdog ends the process a little after the deadline, and a second signal
+  // ends it at once. Both are safe: publishing is atomic, so nothing half-written is ever visible.
+  std::thread([drain] {
+    char c2;
+    std::this_thread::sleep_for(std::chrono::milliseconds(static_cast<int64_t>(drain * 1000) + 2000));
+    LogEvent("warn", "drain deadline passed with steps still running: exiting");
+    (void)c2;
+    std::_Exit(3);
+  }).detach();
+  std::thread([] {
+    char c2;
+    while (::read(g_signal_pipe[0], &c2, 1) < 0 && errno == EINTR) {
+    }
+    LogEvent("warn", "second signal: exiting without waiting for running steps");
+    std::_Exit(3);
+  }).detach();
   const auto deadline =
       std::chrono::system_clock::now() +
       std::chrono::milliseconds(static_cast<int64_t>(drain * 1000));

@@ -26,10 +26,16 @@ constexpr char kSiteSensor[] = "_";
 
 absl::Status ErrnoStatus(absl::string_view what, const std::string& path) {
   const int err = errno;
-  const std::string msg = absl::StrCat(what, " ", path, ": ", std::strerror(err));
+  const std::string msg = absl::StrCat("registry: ", what, " ", path, ": ", std::strerror(err));
+  // These are the server's own storage failures, never the caller's: NOT_FOUND is kept for
+  // "no such file" (which Read/ListDir turn into their own messages), everything else is the
+  // server's problem (a full disk is RESOURCE_EXHAUSTED, an unmounted or unreadable registry is
+  // UNAVAILABLE, so that clients retry elsewhere).
   if (err == ENOENT) return absl::NotFoundError(msg);
   if (err == ENOSPC || err == EDQUOT) return absl::ResourceExhaustedError(msg);
-  if (err == EACCES || err == EPERM) return absl::PermissionDeniedError(msg);
+  if (err == EACCES || err == EPERM || err == EIO || err == ESTALE || err == EROFS) {
+    return absl::UnavailableError(msg);
+  }
   return absl::InternalError(msg);
 }
 
@@ -50,13 +56,19 @@ std::string Sha256(absl::string_view data) {
   return std::string(reinterpret_cast<char*>(digest), sizeof(digest));
 }
 
+absl::Status FsyncPath(const std::string& path, bool directory);
+
 absl::Status MkdirP(const std::string& path) {
   std::string partial;
   for (size_t i = 0; i <= path.size(); ++i) {
     if (i == path.size() || path[i] == '/') {
       partial = path.substr(0, i);
       if (partial.empty()) continue;
-      if (::mkdir(partial.c_str(), 0755) != 0 && errno != EEXIST) {
+      if (::mkdir(partial.c_str(), 0755) == 0) {
+        // A new directory entry is durable only once its parent is synced.
+        const std::string parent = partial.substr(0, partial.find_last_of('/'));
+        if (absl::Status s = FsyncPath(parent.empty() ? "/" : parent, true); !s.ok()) return s;
+      } else if (errno != EEXIST) {
         return ErrnoStatus("cannot create directory", partial);
       }
     }
@@ -134,6 +146,27 @@ absl::StatusOr<std::vector<std::string>> ListDir(const std::string& path) {
   return names;
 }
 
+// Removes temp files a crashed writer left behind (older than an hour, so that a publish in
+// progress on another replica is never touched). Best effort.
+void SweepTempFiles(const std::string& dir, int depth = 0) {
+  DIR* d = ::opendir(dir.c_str());
+  if (d == nullptr) return;
+  const time_t cutoff = ::time(nullptr) - 3600;
+  while (dirent* e = ::readdir(d)) {
+    const std::string name = e->d_name;
+    if (name == "." || name == "..") continue;
+    const std::string path = dir + "/" + name;
+    struct stat st;
+    if (::lstat(path.c_str(), &st) != 0) continue;
+    if (S_ISDIR(st.st_mode) && depth < 3) {
+      SweepTempFiles(path, depth + 1);
+    } else if (S_ISREG(st.st_mode) && name.rfind(".tmp-", 0) == 0 && st.st_mtime < cutoff) {
+      ::unlink(path.c_str());
+    }
+  }
+  ::closedir(d);
+}
+
 std::string VersionFileName(uint64_t version) { return absl::StrFormat("v%020u.rca", version); }
 
 std::optional<uint64_t> ParseVersionFileName(const std::string& name) {
@@ -186,14 +219,20 @@ absl::StatusOr<std::unique_ptr<Registry>> Registry::Open(const std::string& root
     }
     if (absl::Status s = MkdirP(root + "/sites"); !s.ok()) return s;
     // Written via a temp name so that a racing replica never reads a half-written FORMAT.
-    const std::string tmp = absl::StrCat(root, "/.FORMAT.tmp-", ::getpid());
-    ::unlink(tmp.c_str());
+    // A random suffix: replicas in containers all run as pid 1.
+    std::mt19937_64 rng(std::random_device{}());
+    const std::string tmp = absl::StrFormat("%s/.FORMAT.tmp-%016x", root, rng());
     if (absl::Status s = WriteFileSynced(tmp, expected); !s.ok()) return s;
     if (::rename(tmp.c_str(), format_path.c_str()) != 0) {
       return ErrnoStatus("cannot rename", tmp);
     }
     if (absl::Status s = FsyncPath(root, true); !s.ok()) return s;
     format = expected;
+  }
+  if (*format != expected) {
+    // fallthrough to the error below
+  } else {
+    SweepTempFiles(root + "/sites");
   }
   if (*format != expected) {
     return absl::FailedPreconditionError(absl::StrCat(

@@ -10,6 +10,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
+#include "absl/strings/match.h"
 #include "core/camera.h"
 #include "core/extrinsics.h"
 #include "core/image.h"
@@ -113,6 +114,13 @@ absl::StatusOr<v1::StoredArtifact> RequireCurrent(const Registry& reg, const std
   return a;
 }
 
+// Core validators name their fields with or without the "options." prefix; the API's field is
+// always under options.
+absl::Status OptionsError(const absl::Status& s) {
+  if (absl::StartsWith(s.message(), "options.")) return absl::InvalidArgumentError(s.message());
+  return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
+}
+
 }  // namespace
 
 absl::Status ValidateServiceOptions(const ServiceOptions& o) {
@@ -155,12 +163,14 @@ WorkerPool::~WorkerPool() {
   for (std::thread& t : threads_) t.join();
 }
 
-void WorkerPool::Post(std::function<void()> task) {
+bool WorkerPool::TryPost(std::function<void()> task, size_t max_queued) {
   {
     std::lock_guard<std::mutex> lock(mu_);
+    if (tasks_.size() >= max_queued) return false;
     tasks_.push_back(std::move(task));
   }
   cv_.notify_one();
+  return true;
 }
 
 CalibrationService::CalibrationService(Registry* registry, ServiceOptions options)
@@ -188,7 +198,14 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
     if (ctx->IsCancelled()) {
       status = absl::CancelledError("cancelled by the client before it started");
     } else {
-      status = fn();
+      // Nothing may escape a callback or worker thread: it would take the whole replica down.
+      try {
+        status = fn();
+      } catch (const std::bad_alloc&) {
+        status = absl::ResourceExhaustedError(absl::StrCat(rpc, ": out of memory"));
+      } catch (const std::exception& e) {
+        status = absl::InternalError(absl::StrCat(rpc, ": unexpected error: ", e.what()));
+      }
     }
     RpcLogEntry e;
     e.request_id = request_id;
@@ -205,7 +222,20 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
                                  std::string(status.message())));
   };
   if (heavy) {
-    pool_->Post(std::move(body));
+    if (!pool_->TryPost(body, options_.max_queued_steps)) {
+      const absl::Status busy = absl::UnavailableError(absl::StrCat(
+          "server busy: ", options_.max_queued_steps,
+          " calibration steps already queued (max_queued_steps); retry later"));
+      RpcLogEntry e;
+      e.request_id = request_id;
+      e.rpc = rpc;
+      e.site_id = site_id;
+      e.peer = ctx->peer();
+      e.code = static_cast<int>(busy.code());
+      e.message = std::string(busy.message());
+      LogRpc(e);
+      reactor->Finish(grpc::Status(grpc::StatusCode::UNAVAILABLE, std::string(busy.message())));
+    }
   } else {
     body();
   }
@@ -323,7 +353,7 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
     opts.fixed_aspect_ratio = req.options().fixed_aspect_ratio();
   }
   if (absl::Status s = ValidateIntrinsicsOptions(opts); !s.ok()) {
-    return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
+    return OptionsError(s);
   }
   absl::StatusOr<IntrinsicsResult> result;
   if (req.has_images()) {
@@ -467,7 +497,7 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   }
   if (req.options().lidar_noise_m() != 0) opts.lidar_noise_m = req.options().lidar_noise_m();
   if (absl::Status s = ValidateExtrinsicsOptions(opts); !s.ok()) {
-    return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
+    return OptionsError(s);
   }
   absl::StatusOr<ExtrinsicsResult> r = roadcalib::SolveExtrinsics(*intr, cones, opts);
   if (!r.ok()) return r.status();
@@ -630,7 +660,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
     opts.user_regions_xy_lidar_m.push_back(std::move(vertices));
   }
   if (absl::Status s = ValidateRoadFitOptions(opts); !s.ok()) {
-    return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
+    return OptionsError(s);
   }
   absl::StatusOr<RoadModel> model = roadcalib::FitRoad(*cloud, opts);
   if (!model.ok()) return model.status();
@@ -685,6 +715,22 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
       *registry_, req.site_id(), v1::ARTIFACT_KIND_ROAD_MODEL, lidar_id, "FitRoad");
   if (!road_art.ok()) return road_art.status();
 
+  // The pose only holds for the camera model and the LiDAR it was solved with.
+  if (ext_art->extrinsics().lidar_id() != lidar_id) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "the extrinsics of camera '", req.camera_id(), "' were solved against lidar '",
+        ext_art->extrinsics().lidar_id(), "', the site now pairs it with '", lidar_id,
+        "': run SolveExtrinsics first"));
+  }
+  for (const v1::ArtifactRef& ref : ext_art->metadata().derived_from()) {
+    if (ref.kind() == v1::ARTIFACT_KIND_INTRINSICS &&
+        ref.version() != intr_art->metadata().ref().version()) {
+      return absl::FailedPreconditionError(absl::StrCat(
+          "the extrinsics of camera '", req.camera_id(), "' were solved with intrinsics version ",
+          ref.version(), ", the current intrinsics are version ",
+          intr_art->metadata().ref().version(), ": run SolveExtrinsics first"));
+    }
+  }
   absl::StatusOr<CameraIntrinsics> intr = FromProto(intr_art->intrinsics(), "stored intrinsics");
   if (!intr.ok()) return absl::DataLossError(intr.status().message());
   absl::StatusOr<Eigen::Isometry3d> T = IsometryFromRowMajor(
@@ -715,7 +761,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   if (o.forest_trees() != 0) opts.forest_trees = static_cast<int>(o.forest_trees());
   if (o.max_depth() != 0) opts.max_depth = static_cast<int>(o.max_depth());
   if (absl::Status s = ValidateMapperOptions(opts); !s.ok()) {
-    return absl::InvalidArgumentError(absl::StrCat("options.", s.message()));
+    return OptionsError(s);
   }
   absl::StatusOr<MapperModel> model = roadcalib::TrainMapper(*intr, *T, *road, opts);
   if (!model.ok()) return model.status();
@@ -782,6 +828,7 @@ CalibrationService::GetLocator(const std::string& site_id, const std::string& ca
   entry->locator = std::move(*locator);
   entry->mapper_derived_from.assign(mapper_art->metadata().derived_from().begin(),
                                     mapper_art->metadata().derived_from().end());
+  entry->mapper_lidar_id = mapper_art->mapper().lidar_id();
   absl::StatusOr<LidarGeoreference> lg = LidarGeoreference::Create(*geo);
   if (!lg.ok()) {
     return absl::DataLossError(absl::StrCat("georeference version ", georeference_version,
@@ -841,6 +888,12 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
   absl::StatusOr<std::shared_ptr<const LocatorEntry>> entry =
       GetLocator(req.site_id(), req.camera_id(), *mapper_v, lidar_id, *geo_v);
   if (!entry.ok()) return entry.status();
+  if ((*entry)->mapper_lidar_id != lidar_id) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "the mapper of camera '", req.camera_id(), "' was built on lidar '",
+        (*entry)->mapper_lidar_id, "', the site now pairs the camera with '", lidar_id,
+        "': run SolveExtrinsics and TrainMapper first"));
+  }
   resp->set_mapper_version(*mapper_v);
   resp->set_georeference_version(*geo_v);
   for (const v1::ArtifactRef& ref : (*entry)->mapper_derived_from) {
@@ -892,7 +945,8 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
       v1::CurrentArtifact* cur = resp->add_artifacts();
       *cur->mutable_metadata() = art->metadata();
       cur->set_version_count(versions->size());
-      if (kind != v1::ARTIFACT_KIND_MAPPER) continue;
+      // Any artifact computed from others (extrinsics from intrinsics; a mapper from intrinsics,
+      // extrinsics and a road model) is stale once a newer version of an input exists.
       std::vector<std::string> reasons;
       for (const v1::ArtifactRef& ref : art->metadata().derived_from()) {
         if (ref.kind() != v1::ARTIFACT_KIND_EXTRINSICS && ref.kind() != v1::ARTIFACT_KIND_ROAD_MODEL &&
@@ -904,13 +958,15 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
         if (!latest.ok()) return latest.status();
         if (*latest > ref.version()) {
           reasons.push_back(absl::StrCat(ArtifactKindName(ref.kind()), " of '", ref.sensor_id(),
-                                         "' is at version ", *latest, ", mapper built from ",
+                                         "' is at version ", *latest, ", this was built from ",
                                          ref.version()));
         }
       }
       if (!reasons.empty()) {
         cur->set_stale(true);
-        cur->set_stale_reason(absl::StrJoin(reasons, "; ") + ": run TrainMapper again");
+        cur->set_stale_reason(absl::StrJoin(reasons, "; ") +
+                              (kind == v1::ARTIFACT_KIND_MAPPER ? ": run TrainMapper again"
+                                                                : ": run SolveExtrinsics again"));
       }
     }
   }

@@ -30,6 +30,9 @@ struct ServiceOptions {
   int worker_threads = 2;           // for the heavy calibration steps
   size_t locator_cache_entries = 64;  // mappers kept ready to locate
   size_t max_pixels_per_request = 1000000;
+  // Calibration steps waiting for a worker; more are refused with UNAVAILABLE, since each holds
+  // its (possibly huge) request in memory.
+  size_t max_queued_steps = 16;
 };
 absl::Status ValidateServiceOptions(const ServiceOptions& options);
 
@@ -38,7 +41,8 @@ class WorkerPool {
  public:
   explicit WorkerPool(int threads);
   ~WorkerPool();
-  void Post(std::function<void()> task);
+  // Queues `task` unless `max_queued` tasks are already waiting.
+  bool TryPost(std::function<void()> task, size_t max_queued);
 
  private:
   std::mutex mu_;
@@ -115,6 +119,7 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
     std::unique_ptr<PixelLocator> locator;
     std::unique_ptr<LidarGeoreference> georeference;
     std::vector<v1::ArtifactRef> mapper_derived_from;
+    std::string mapper_lidar_id;
   };
 
   // Runs `fn` inline or on the worker pool, finishes the call, logs one line.

@@ -247,6 +247,7 @@ int main(int argc, char** argv) {
     else if (name == "random_forest") configs.push_back({"random_forest", v1::MAPPER_METHOD_RANDOM_FOREST, v1::MODE_BEST});
     else if (name == "decision_tree") configs.push_back({"decision_tree", v1::MAPPER_METHOD_DECISION_TREE, v1::MODE_BEST});
     else if (name == "paper_rf") configs.push_back({"paper_rf", v1::MAPPER_METHOD_RANDOM_FOREST, v1::MODE_PAPER});
+    else if (name == "paper_raycast") configs.push_back({"paper_raycast", v1::MAPPER_METHOD_RAYCAST, v1::MODE_PAPER});
     else if (name == "paper_dt") configs.push_back({"paper_dt", v1::MAPPER_METHOD_DECISION_TREE, v1::MODE_PAPER});
     else {
       std::cerr << "unknown config " << name << "\n";

@@ -35,7 +35,7 @@ class EndToEndTest : public ::testing::Test {
     sim.site_id = "e2e-site";
     ASSERT_TRUE(WriteSimulatedSite(sim, *dir_ + "/bundle").ok());
     server_ = new ServerProcess();
-    ASSERT_TRUE(server_->Start(*dir_ + "/registry")) << server_->log();
+    ASSERT_TRUE(server_->Start(*dir_ + "/registry", {"--drain_seconds", "120"})) << server_->log();
   }
   static void TearDownTestSuite() {
     delete server_;

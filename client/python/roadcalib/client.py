@@ -71,6 +71,7 @@ class Client:
         self.stub = pb_grpc.CalibrationServiceStub(self._channel)
         self.deadline_s = deadline_s
         self.calibrate_deadline_s = calibrate_deadline_s
+        self.last_mapper_stale = False
 
     def close(self) -> None:
         self._channel.close()
@@ -82,7 +83,10 @@ class Client:
         self.close()
 
     def wait_ready(self, timeout_s: float = 10.0) -> None:
-        grpc.channel_ready_future(self._channel).result(timeout=timeout_s)
+        try:
+            grpc.channel_ready_future(self._channel).result(timeout=timeout_s)
+        except grpc.FutureTimeoutError:
+            raise RpcError("UNAVAILABLE", f"not connected within {timeout_s} s") from None
 
     def _call(self, method, request, deadline_s: Optional[float] = None):
         try:
@@ -142,10 +146,27 @@ class Client:
         return self._call(self.stub.PixelToWGS84, req)
 
     def pixel_to_wgs84(
-        self, site_id: str, camera_id: str, pixels: Sequence[Tuple[float, float]]
+        self,
+        site_id: str,
+        camera_id: str,
+        pixels: Sequence[Tuple[float, float]],
+        batch_size: int = 10000,
     ) -> List[Location]:
-        """Locates raw pixels (u, v); one Location per pixel, in order."""
-        resp = self.pixel_to_wgs84_raw(site_id, camera_id, pixels)
+        """Locates raw pixels (u, v); one Location per pixel, in order.
+
+        Sent in batches of ``batch_size`` pixels. ``self.last_mapper_stale`` tells whether the
+        mapper that answered was built from older extrinsics or road model than the current ones.
+        """
+        out: List[Location] = []
+        self.last_mapper_stale = False
+        for start in range(0, len(pixels), batch_size):
+            resp = self.pixel_to_wgs84_raw(site_id, camera_id, pixels[start : start + batch_size])
+            self.last_mapper_stale = self.last_mapper_stale or resp.mapper_stale
+            out.extend(self._locations(resp))
+        return out
+
+    @staticmethod
+    def _locations(resp: pb.PixelToWGS84Response) -> List[Location]:
         out: List[Location] = []
         for loc in resp.locations:
             status = STATUS_NAMES.get(loc.status, "unknown")
