@@ -9,4 +9,5 @@ add_test(NAME python_client_test
   WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
 set_tests_properties(python_client_test PROPERTIES TIMEOUT 600
   ENVIRONMENT "PYTHONPATH=${CMAKE_BINARY_DIR}/python;ROADCALIB_BINARY_DIR=${CMAKE_BINARY_DIR};ROADCALIB_SOURCE_DIR=${PROJECT_SOURCE_DIR}")
+add_test(NAME deploy_manifests_test COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/deploy/check_manifests.sh ${CMAKE_BINARY_DIR} WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
 add_subdirectory(bench)

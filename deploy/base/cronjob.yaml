@@ -1,0 +1,76 @@
+# Nightly recalibration of every site listed in /bundles/list.txt through the service.
+# `roadcalib batch` is PLANNED (issue 8, part 3): until it ships this job fails with
+# "unknown command"; keep it suspended (spec.suspend: true) where that matters.
+# It is resumable: a site already calibrated from the same inputs is skipped.
+apiVersion: batch/v1
+kind: CronJob
+metadata:
+  name: roadcalib-batch
+  labels:
+    app.kubernetes.io/name: roadcalib
+    app.kubernetes.io/component: batch
+spec:
+  # Suspended until `roadcalib batch` ships (issue: deployment and tools); unsuspend then.
+  suspend: true
+  schedule: "30 2 * * *"
+  concurrencyPolicy: Forbid
+  startingDeadlineSeconds: 3600
+  successfulJobsHistoryLimit: 3
+  failedJobsHistoryLimit: 5
+  jobTemplate:
+    spec:
+      backoffLimit: 1
+      activeDeadlineSeconds: 21600
+      template:
+        metadata:
+          labels:
+            app.kubernetes.io/name: roadcalib
+            app.kubernetes.io/component: batch
+        spec:
+          restartPolicy: Never
+          automountServiceAccountToken: false
+          securityContext:
+            runAsNonRoot: true
+            runAsUser: 10001
+            runAsGroup: 10001
+            seccompProfile:
+              type: RuntimeDefault
+          containers:
+            - name: batch
+              image: roadcalib:0.1.0
+              imagePullPolicy: IfNotPresent
+              command:
+                - roadcalib
+                - batch
+                - --server
+                - roadcalib:50051
+                - --bundles
+                - /bundles/list.txt
+                - --parallel
+                - "2"
+              resources:
+                requests:
+                  cpu: 100m
+                  memory: 256Mi
+                limits:
+                  cpu: "1"
+                  memory: 2Gi
+              securityContext:
+                allowPrivilegeEscalation: false
+                readOnlyRootFilesystem: true
+                capabilities:
+                  drop: ["ALL"]
+              volumeMounts:
+                - name: bundles
+                  mountPath: /bundles
+                  readOnly: true
+                - name: tmp
+                  mountPath: /tmp
+          volumes:
+            - name: bundles
+              persistentVolumeClaim:
+                claimName: roadcalib-bundles
+                readOnly: true
+            - name: tmp
+              emptyDir:
+                sizeLimit: 256Mi

@@ -1,0 +1,138 @@
+# roadcalib-server: stateless replicas sharing one registry (the ReadWriteMany PVC).
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: roadcalib
+  labels:
+    app.kubernetes.io/name: roadcalib
+    app.kubernetes.io/component: server
+spec:
+  replicas: 2
+  revisionHistoryLimit: 5
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: roadcalib
+      app.kubernetes.io/component: server
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      maxSurge: 1
+      maxUnavailable: 0
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: roadcalib
+        app.kubernetes.io/component: server
+    spec:
+      # Longer than the whole shutdown: preStop (5 s) + drain (ROADCALIB_DRAIN_SECONDS, 20 s)
+      # + the server's watchdog (2 s); the kubelet sends SIGKILL only after this.
+      terminationGracePeriodSeconds: 45
+      automountServiceAccountToken: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        # Makes the registry volume group-writable for 10001 on volume types that honour it
+        # (many NFS provisioners do not: there, export the share owned by 10001).
+        fsGroup: 10001
+        # Without it the kubelet chowns the whole registry at every mount.
+        fsGroupChangePolicy: OnRootMismatch
+        seccompProfile:
+          type: RuntimeDefault
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: roadcalib
+              app.kubernetes.io/component: server
+      containers:
+        - name: server
+          image: roadcalib:0.1.0
+          imagePullPolicy: IfNotPresent
+          ports:
+            - name: grpc
+              containerPort: 50051
+              protocol: TCP
+          env:
+            - name: ROADCALIB_LISTEN
+              value: "0.0.0.0:50051"
+            - name: ROADCALIB_REGISTRY
+              value: /var/lib/roadcalib
+            - name: ROADCALIB_DRAIN_SECONDS
+              value: "20"
+            - name: ROADCALIB_WORKER_THREADS
+              value: "2"
+            - name: ROADCALIB_MAX_MESSAGE_MB
+              value: "1024"
+          # Probes through grpc.health.v1 (NOT_SERVING during a drain, so readiness drops first).
+          # Native grpc probes need Kubernetes >= 1.24 (GA in 1.27). On an older cluster use the
+          # CLI in the image instead, for each probe:
+          #   exec:
+          #     command: ["roadcalib", "health", "--server", "127.0.0.1:50051", "--timeout_s", "3"]
+          startupProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 2
+            failureThreshold: 30
+          readinessProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 5
+            timeoutSeconds: 3
+            failureThreshold: 2
+          livenessProbe:
+            grpc:
+              port: 50051
+            periodSeconds: 10
+            timeoutSeconds: 5
+            failureThreshold: 3
+          lifecycle:
+            # Lets the endpoint controllers take the pod out of the Service before SIGTERM stops
+            # the listener (the drain then only finishes calls already running).
+            preStop:
+              exec:
+                command: ["sleep", "5"]
+          # A point cloud travels in one message (16 bytes a point, up to ROADCALIB_MAX_MESSAGE_MB):
+          # the memory limit must hold a few of them.
+          resources:
+            requests:
+              cpu: 500m
+              memory: 1Gi
+            limits:
+              cpu: "2"
+              memory: 4Gi
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: registry
+              mountPath: /var/lib/roadcalib
+            - name: tmp
+              mountPath: /tmp
+            # Mounted for the planned TLS and token authentication: the server serves plaintext
+            # gRPC today (terminate TLS in a mesh or gateway meanwhile) and does not read them yet.
+            - name: tls
+              mountPath: /etc/roadcalib/tls
+              readOnly: true
+            - name: tokens
+              mountPath: /etc/roadcalib/tokens
+              readOnly: true
+      volumes:
+        - name: registry
+          persistentVolumeClaim:
+            claimName: roadcalib-registry
+        - name: tmp
+          emptyDir:
+            sizeLimit: 256Mi
+        - name: tls
+          secret:
+            secretName: roadcalib-tls
+            defaultMode: 0440
+        - name: tokens
+          secret:
+            secretName: roadcalib-tokens
+            defaultMode: 0440

@@ -1,0 +1,8 @@
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata:
+  name: roadcalib-registry
+spec:
+  resources:
+    requests:
+      storage: 200Gi
