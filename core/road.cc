@@ -7,6 +7,7 @@
 #include <cstdint>
 #include <deque>
 #include <limits>
+#include <map>
 #include <numeric>
 #include <random>
 #include <utility>
@@ -41,8 +42,9 @@ constexpr double kMinSensorHeightM = 0.2;
 constexpr int kGroundClusterMinPoints = 3;
 constexpr double kGroundClusterShare = 0.02;
 
-// Region fit: LMedS start (robust to up to half the points off the plane, e.g. a sidewalk behind
-// a kerb), then MAD-trimmed least squares.
+// Region fit: consensus start (MSAC over sampled planes, residuals capped at the planarity
+// tolerance: the largest level wins, e.g. over a sidewalk behind a kerb), then MAD-trimmed least
+// squares.
 constexpr int kLmedsSamples = 64;
 constexpr int kLmedsEvalPoints = 512;
 constexpr int kMadIterations = 6;
@@ -63,6 +65,41 @@ constexpr double kMinSecondarySpreadCells = 0.5;
 constexpr double kMinGroundSpreadM = 1.0;
 // Planarity test: medians of sub-blocks with fewer points are too noisy to judge.
 constexpr int kMinBlockPoints = 10;
+// A tile whose planes leave more than this share of its ground points unassigned is split too.
+constexpr double kMaxUnassignedShare = 0.1;
+
+// Conditioning of a region's plane: its points must spread in 2-D, by at least this share of the
+// region's size along their minor principal axis (standard deviation; a square filled uniformly
+// gives 0.29). A far tile seen by one scan ring holds a line of points (a few cm across), which
+// pins the plane along the line only: its tilt across the line is then taken from the
+// neighbourhood (the next rings), grown until the joint scatter is 2-D.
+constexpr double kMinSpreadShare = 0.1;
+constexpr double kMinSpreadRatio = 0.25;
+// Neighbourhood growth: radius from kSupportStartShare of the region's size, times kSupportGrowth
+// per step, up to kSupportMaxShare of the tile size (a bound on cost: far rings of a roadside
+// LiDAR lie a few metres apart, the blind disc under it ~10-25 m across).
+constexpr double kSupportStartShare = 0.5;
+constexpr double kSupportGrowth = 1.5;
+constexpr double kSupportMaxShare = 8.0;
+// At most this many neighbourhood points take part in one fit (a deterministic subsample).
+constexpr int kMaxSupportPoints = 4096;
+constexpr int64_t kMaxSupportPointsPerTile = 1024;
+
+// Cell states from the scan's own sampling, in a polar frame about the LiDAR's nadir: along each
+// bearing (bins of kBearingBinDeg) road returns come in rings; a cell between two rings that lie no
+// farther apart than kRegularGapFactor times the typical ring gap there (the median over bearings
+// within kGapWindowDeg, on a range lattice of kGapLatticeCells grid cells) was sampled at the
+// scan's resolution: observed. A larger gap is a hole (a shadow behind an object), as is the disc
+// under the sensor that its lowest beam cannot see.
+constexpr double kBearingBinDeg = 0.5;
+constexpr double kGapWindowDeg = 10;
+constexpr int kGapLatticeCells = 2;
+constexpr double kRegularGapFactor = 1.5;
+// A plane holding at least this share of a cell's road returns may define it (see the votes).
+constexpr double kMixedCellShare = 0.25;
+// A cell between two rings may take the plane of a leaf up to this many tiles away (see the
+// region assignment).
+constexpr int kNeighbourLeaves = 1;
 
 // Ground filter windows wider than this many ground cells are refused: their cost grows with the
 // square, and cells that small hold too few points for a ground estimate anyway.
@@ -402,11 +439,21 @@ void GroupByKey(const std::vector<int32_t>& key, int64_t keys, std::vector<int64
   }
 }
 
+// Candidate road points grouped by the automatic partition's top-level tiles, so that a region's
+// neighbourhood can be gathered.
+struct TileIndex {
+  GridSpec grid;
+  std::vector<int64_t> offsets;
+  std::vector<int32_t> order;  // point indices, grouped by tile
+};
+
 // Road-frame points and the per-point road flag shared by the region fits.
 struct FitContext {
   const std::vector<Eigen::Vector3f>* pts = nullptr;
   const RoadFitOptions* options = nullptr;
   std::vector<int32_t>* point_region = nullptr;  // per point, -1 = not road
+  const TileIndex* tiles = nullptr;              // automatic partition only
+  std::vector<uint8_t> scratch_mark;             // per point, all 0 between uses
   std::mt19937_64 rng{kRansacSeed + 1};
 };
 
@@ -417,23 +464,30 @@ struct PlaneFit {
   int64_t inliers = 0;
 };
 
-// Least squares z = a x + b y + c over the flagged points, centred on (cx, cy) for conditioning
-// and with the slope prior (see kSlopePriorM).
-bool SolvePlane(const FitContext& ctx, const int32_t* idx, int64_t n, const uint8_t* use, double cx,
-                double cy, double size, Eigen::Vector3d* abc) {
+double PlaneZ(const Eigen::Vector3d& abc, double x, double y) {
+  return abc.x() * x + abc.y() * y + abc.z();
+}
+
+// Weighted least squares z = a x + b y + c over the flagged points, centred on (cx, cy) for
+// conditioning and with the slope prior (see kSlopePriorShare). weight may be null (all 1).
+bool SolvePlane(const FitContext& ctx, const int32_t* idx, int64_t n, const uint8_t* use,
+                const float* weight, double cx, double cy, double size, Eigen::Vector3d* abc) {
   Eigen::Matrix3d a = Eigen::Matrix3d::Zero();
   Eigen::Vector3d b = Eigen::Vector3d::Zero();
   int64_t m = 0;
+  double wsum = 0;
   for (int64_t i = 0; i < n; ++i) {
     if (use != nullptr && !use[i]) continue;
     const Eigen::Vector3f& p = (*ctx.pts)[idx[i]];
+    const double w = weight != nullptr ? weight[i] : 1.0;
     const Eigen::Vector3d q(p.x() - cx, p.y() - cy, 1.0);
-    a += q * q.transpose();
-    b += q * static_cast<double>(p.z());
+    a += w * q * q.transpose();
+    b += w * q * static_cast<double>(p.z());
+    wsum += w;
     ++m;
   }
-  if (m < 3) return false;
-  const double prior = static_cast<double>(m) * std::pow(kSlopePriorShare * size, 2);
+  if (m < 3 || !(wsum > 0)) return false;
+  const double prior = wsum * std::pow(kSlopePriorShare * size, 2);
   a(0, 0) += prior;
   a(1, 1) += prior;
   const Eigen::LDLT<Eigen::Matrix3d> ldlt(a);
@@ -444,37 +498,87 @@ bool SolvePlane(const FitContext& ctx, const int32_t* idx, int64_t n, const uint
   return true;
 }
 
+// Principal axes of points' x, y: mean, unit major axis, variances along the major and minor axes.
+struct Axes {
+  Eigen::Vector2d mean = Eigen::Vector2d::Zero();
+  Eigen::Vector2d major = Eigen::Vector2d::UnitX();
+  double var_major = 0, var_minor = 0;
+};
+
+Axes PrincipalAxes(const std::vector<Eigen::Vector3f>& pts, const int32_t* idx, int64_t n) {
+  Axes ax;
+  if (n < 2) {
+    if (n == 1) ax.mean = pts[idx[0]].head<2>().cast<double>();
+    return ax;
+  }
+  for (int64_t i = 0; i < n; ++i) ax.mean += pts[idx[i]].head<2>().cast<double>();
+  ax.mean /= static_cast<double>(n);
+  Eigen::Matrix2d cov = Eigen::Matrix2d::Zero();
+  for (int64_t i = 0; i < n; ++i) {
+    const Eigen::Vector2d q = pts[idx[i]].head<2>().cast<double>() - ax.mean;
+    cov += q * q.transpose();
+  }
+  cov /= static_cast<double>(n);
+  const Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d> eig(cov);
+  ax.var_minor = std::max(0.0, eig.eigenvalues()(0));
+  ax.var_major = std::max(0.0, eig.eigenvalues()(1));
+  ax.major = eig.eigenvectors().col(1).normalized();
+  return ax;
+}
+
 // Standard deviation of points' x, y along their minor principal axis.
 double MinorSpread(const std::vector<Eigen::Vector3f>& pts, const std::vector<int32_t>& idx) {
   if (idx.size() < 3) return 0;
-  Eigen::Vector2d mean = Eigen::Vector2d::Zero();
-  for (int32_t i : idx) mean += pts[i].head<2>().cast<double>();
-  mean /= static_cast<double>(idx.size());
-  Eigen::Matrix2d cov = Eigen::Matrix2d::Zero();
-  for (int32_t i : idx) {
-    const Eigen::Vector2d q = pts[i].head<2>().cast<double>() - mean;
-    cov += q * q.transpose();
+  return std::sqrt(PrincipalAxes(pts, idx.data(), static_cast<int64_t>(idx.size())).var_minor);
+}
+
+// Whether points' x, y spread in 2-D, for a region of the given size: the standard deviation of
+// their offsets from the best quadratic curve along their major axis must reach kMinSpreadShare of
+// the size and kMinSpreadRatio of their spread along that axis. A scan ring, however a kerb or a
+// crown bends it (at grazing incidence a few cm of height move it by metres), lies on such a curve
+// to a few cm; two rings do not.
+bool Spread2D(const std::vector<Eigen::Vector3f>& pts, const int32_t* idx, int64_t n, double size) {
+  if (n < 4) return false;
+  const Axes ax = PrincipalAxes(pts, idx, n);
+  const double along = std::sqrt(ax.var_major);
+  if (!(along > 0)) return false;
+  const Eigen::Vector2d minor(-ax.major.y(), ax.major.x());
+  Eigen::Matrix3d a = Eigen::Matrix3d::Zero();
+  Eigen::Vector3d b = Eigen::Vector3d::Zero();
+  double tt = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    const Eigen::Vector2d q = pts[idx[i]].head<2>().cast<double>() - ax.mean;
+    const double s = q.dot(ax.major) / along, t = q.dot(minor);
+    const Eigen::Vector3d f(1, s, s * s);
+    a += f * f.transpose();
+    b += f * t;
+    tt += t * t;
   }
-  cov /= static_cast<double>(idx.size());
-  return std::sqrt(
-      std::max(0.0, Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d>(cov).eigenvalues()(0)));
+  const Eigen::Vector3d coef = a.ldlt().solve(b);
+  // Residual sum of squares of the least-squares curve: t't - coef' b.
+  const double across = std::sqrt(std::max(0.0, (tt - coef.dot(b)) / static_cast<double>(n)));
+  return across >= kMinSpreadShare * size && across >= kMinSpreadRatio * along;
 }
 
 double Residual(const Eigen::Vector3d& abc, const Eigen::Vector3f& p) {
-  return p.z() - (abc.x() * p.x() + abc.y() * p.y() + abc.z());
+  return p.z() - PlaneZ(abc, p.x(), p.y());
 }
 
-// Robust plane of one region: LMedS start, then MAD-trimmed least squares. Marks the inliers
-// in *inlier (parallel to idx).
-PlaneFit RobustPlaneFit(FitContext* ctx, const int32_t* idx, int64_t n, double cx, double cy,
-                        double size, std::vector<uint8_t>* inlier) {
+// Robust plane of one region: consensus start, then MAD-trimmed (weighted) least squares. Marks the
+// inliers in *inlier (parallel to idx). weight may be null (all 1).
+PlaneFit RobustPlaneFit(FitContext* ctx, const int32_t* idx, int64_t n, const float* weight,
+                        double cx, double cy, double size, std::vector<uint8_t>* inlier) {
   PlaneFit fit;
   const RoadFitOptions& opt = *ctx->options;
   inlier->assign(n, 1);
   if (n < std::max<int64_t>(3, opt.min_points_per_region)) return fit;
   const std::vector<Eigen::Vector3f>& pts = *ctx->pts;
 
-  // LMedS over candidate planes, the plain least-squares one included (best on clean data).
+  // Consensus (MSAC: residuals capped at the band) over candidate planes, the plain least-squares
+  // one included (best on clean data). Where no level holds half the points (carriageway, kerb,
+  // sidewalk and verge in one tile), the plane of the largest level wins, where a median-based
+  // score would pick a tilted compromise across levels.
+  const double band = opt.planarity_tolerance_m;
   std::vector<int64_t> eval;
   if (n <= kLmedsEvalPoints) {
     eval.resize(n);
@@ -483,17 +587,17 @@ PlaneFit RobustPlaneFit(FitContext* ctx, const int32_t* idx, int64_t n, double c
     std::uniform_int_distribution<int64_t> pick(0, n - 1);
     for (int i = 0; i < kLmedsEvalPoints; ++i) eval.push_back(pick(ctx->rng));
   }
-  std::vector<double> r2(eval.size());
-  auto median_r2 = [&](const Eigen::Vector3d& abc) {
-    for (size_t i = 0; i < eval.size(); ++i) {
-      const double r = Residual(abc, pts[idx[eval[i]]]);
-      r2[i] = r * r;
+  auto cost = [&](const Eigen::Vector3d& abc) {
+    double c = 0;
+    for (int64_t e : eval) {
+      const double r = Residual(abc, pts[idx[e]]);
+      c += std::min(r * r, band * band);
     }
-    return Median(&r2);
+    return c;
   };
   Eigen::Vector3d best;
-  if (!SolvePlane(*ctx, idx, n, nullptr, cx, cy, size, &best)) return fit;
-  double best_med = median_r2(best);
+  if (!SolvePlane(*ctx, idx, n, nullptr, weight, cx, cy, size, &best)) return fit;
+  double best_cost = cost(best);
   std::uniform_int_distribution<int64_t> pick(0, n - 1);
   for (int s = 0; s < kLmedsSamples; ++s) {
     const Eigen::Vector3f& p0 = pts[idx[pick(ctx->rng)]];
@@ -506,25 +610,26 @@ PlaneFit RobustPlaneFit(FitContext* ctx, const int32_t* idx, int64_t n, double c
     const Eigen::Vector3d abc(s3.x(), s3.y(), s3.z() - s3.x() * cx - s3.y() * cy);
     // A sample plane steeper than any road cannot be this region's.
     if (std::hypot(abc.x(), abc.y()) > 1.0) continue;
-    const double med = median_r2(abc);
-    if (med < best_med) {
-      best_med = med;
+    const double c = cost(abc);
+    if (c < best_cost) {
+      best_cost = c;
       best = abc;
     }
   }
-  // Rousseeuw's LMedS scale; inliers within 2.5 of it start the trimmed fit.
-  const double s0 =
-      std::max(kMinSigmaM, 1.4826 * (1 + 5.0 / std::max<int64_t>(1, n - 3)) * std::sqrt(best_med));
+  // The band's points start the trimmed fit.
   std::vector<double> res(n);
+  int64_t in_band = 0;
   for (int64_t i = 0; i < n; ++i) {
     res[i] = Residual(best, pts[idx[i]]);
-    (*inlier)[i] = std::abs(res[i]) <= 2.5 * s0;
+    (*inlier)[i] = std::abs(res[i]) <= band;
+    in_band += (*inlier)[i];
   }
+  if (in_band < 3) return fit;
   Eigen::Vector3d abc = best;
   std::vector<double> tmp;
   for (int it = 0; it < kMadIterations; ++it) {
     Eigen::Vector3d next;
-    if (!SolvePlane(*ctx, idx, n, inlier->data(), cx, cy, size, &next)) break;
+    if (!SolvePlane(*ctx, idx, n, inlier->data(), weight, cx, cy, size, &next)) break;
     abc = next;
     tmp.clear();
     for (int64_t i = 0; i < n; ++i) {
@@ -578,39 +683,43 @@ void FitRegionToResult(const PlaneFit& fit, const int32_t* idx, int64_t n,
   totals->sum_sq += fit.rms * fit.rms * static_cast<double>(fit.inliers);
 }
 
-// Automatic partition of one tile. Planes are extracted in turn (the dominant one, then one in
-// what it rejected, ...): a kerb or a step across the tile becomes two regions sharing the tile's
-// square, and each cell later takes the plane most of its points fit. A tile that is still not
-// near-planar (some ninth of it sits off its plane: a crest, a sag) is split in four, as long as
-// the quarters stay above min_tile_size_m and each can hold its own plane. idx[0, n) is
-// reordered in place by the split.
-void FitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo,
-             const Eigen::Vector2d& hi, std::vector<RoadRegion>* regions, FitTotals* totals) {
+// One plane taken out of a point set, with its inliers (point indices).
+struct Extracted {
+  PlaneFit fit;
+  std::vector<int32_t> idx;
+};
+
+// Planes extracted in turn (the dominant one, then one in what it rejected, ...), at most
+// kMaxPlanesPerTile: a kerb or a step across a region gives a plane per level. weight (parallel
+// to idx) may be empty (all 1).
+std::vector<Extracted> ExtractPlanes(FitContext* ctx, std::vector<int32_t> remaining,
+                                     std::vector<float> weight, const Eigen::Vector2d& mid,
+                                     double size) {
   const RoadFitOptions& opt = *ctx->options;
   const std::vector<Eigen::Vector3f>& pts = *ctx->pts;
   const int64_t min_points = std::max<int64_t>(3, opt.min_points_per_region);
-  if (n < min_points) return;
-  const Eigen::Vector2d mid = 0.5 * (lo + hi);
-
-  struct Extracted {
-    PlaneFit fit;
-    std::vector<int32_t> idx;
-  };
   std::vector<Extracted> planes;
-  std::vector<int32_t> remaining(idx, idx + n), rest;
+  std::vector<int32_t> rest;
+  std::vector<float> rest_weight;
   std::vector<uint8_t> inlier;
   while (static_cast<int64_t>(remaining.size()) >= min_points &&
          planes.size() < static_cast<size_t>(kMaxPlanesPerTile)) {
     const PlaneFit fit =
-        RobustPlaneFit(ctx, remaining.data(), static_cast<int64_t>(remaining.size()), mid.x(),
-                       mid.y(), hi.x() - lo.x(), &inlier);
+        RobustPlaneFit(ctx, remaining.data(), static_cast<int64_t>(remaining.size()),
+                       weight.empty() ? nullptr : weight.data(), mid.x(), mid.y(), size, &inlier);
     // Steeper than the ground filter allows: not road (e.g. kerb faces, vehicle flanks).
     if (!fit.ok || std::hypot(fit.abc.x(), fit.abc.y()) > opt.max_cell_slope) break;
     Extracted e;
     e.fit = fit;
     rest.clear();
+    rest_weight.clear();
     for (size_t i = 0; i < remaining.size(); ++i) {
-      (inlier[i] ? e.idx : rest).push_back(remaining[i]);
+      if (inlier[i]) {
+        e.idx.push_back(remaining[i]);
+      } else {
+        rest.push_back(remaining[i]);
+        if (!weight.empty()) rest_weight.push_back(weight[i]);
+      }
     }
     // A further plane must cover an area: the base of a wall or a vehicle flank, the points of
     // which pass the ground filter, lines up along one direction only.
@@ -619,11 +728,261 @@ void FitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo
     }
     planes.push_back(std::move(e));
     remaining.swap(rest);
+    weight.swap(rest_weight);
   }
-  if (planes.empty()) return;
+  return planes;
+}
+
+// A leaf of the automatic partition: a square whose cells take one of its regions' planes
+// (regions [first_region, first_region + num_regions) of the model). A leaf without regions holds
+// too few road points for a plane; its cells, if any are road, get a plane from the
+// neighbourhood later.
+struct Leaf {
+  Eigen::Vector2d lo, hi;
+  int32_t first_region = 0;
+  int32_t num_regions = 0;
+};
+
+// Where a region's neighbourhood is gathered: a disc about `centre`, or (for a line of points: a
+// scan ring) a strip across the line over the line's own extent [s0, s1] along `u`, so that the
+// neighbouring rings contribute the same stretch of ground (same side of a crown or a kerb).
+struct SupportShape {
+  bool strip = false;
+  Eigen::Vector2d centre = Eigen::Vector2d::Zero();
+  Eigen::Vector2d u = Eigen::Vector2d::UnitX(), v = Eigen::Vector2d::UnitY();
+  double s0 = 0, s1 = 0;
+};
+
+// Candidate points within `radius` of the shape and outside the box [lo, hi) (the region's own
+// points), weighted by 1 / (1 + (d / size)^2) with d their distance from the box.
+void GatherSupport(const FitContext& ctx, const SupportShape& shape, double radius,
+                   const Eigen::Vector2d& lo, const Eigen::Vector2d& hi, double size,
+                   std::vector<int32_t>* idx, std::vector<float>* weight) {
+  idx->clear();
+  weight->clear();
+  const TileIndex& t = *ctx.tiles;
+  const std::vector<Eigen::Vector3f>& pts = *ctx.pts;
+  Eigen::Vector2d b0, b1;
+  if (shape.strip) {
+    b0 = b1 = shape.centre + shape.s0 * shape.u + radius * shape.v;
+    for (double s : {shape.s0, shape.s1}) {
+      for (double r : {-radius, radius}) {
+        const Eigen::Vector2d c = shape.centre + s * shape.u + r * shape.v;
+        b0 = b0.cwiseMin(c);
+        b1 = b1.cwiseMax(c);
+      }
+    }
+  } else {
+    b0 = shape.centre - Eigen::Vector2d(radius, radius);
+    b1 = shape.centre + Eigen::Vector2d(radius, radius);
+  }
+  const int c0 = std::max(0, t.grid.Col(b0.x())),
+            c1 = std::min(t.grid.cols - 1, t.grid.Col(b1.x()));
+  const int r0 = std::max(0, t.grid.Row(b0.y())),
+            r1 = std::min(t.grid.rows - 1, t.grid.Row(b1.y()));
+  const double r2 = radius * radius;
+  for (int r = r0; r <= r1; ++r) {
+    for (int c = c0; c <= c1; ++c) {
+      const int64_t k = static_cast<int64_t>(r) * t.grid.cols + c;
+      // Dense tiles contribute an even subsample: the cost stays bounded on huge scans.
+      const int64_t step =
+          std::max<int64_t>(1, (t.offsets[k + 1] - t.offsets[k]) / kMaxSupportPointsPerTile);
+      for (int64_t j = t.offsets[k]; j < t.offsets[k + 1]; j += step) {
+        const int32_t i = t.order[j];
+        const Eigen::Vector2d p = pts[i].head<2>().cast<double>();
+        if (p.x() >= lo.x() && p.x() < hi.x() && p.y() >= lo.y() && p.y() < hi.y()) continue;
+        const Eigen::Vector2d q = p - shape.centre;
+        if (shape.strip) {
+          const double s = q.dot(shape.u);
+          if (s < shape.s0 || s > shape.s1 || std::abs(q.dot(shape.v)) > radius) continue;
+        } else if (q.squaredNorm() > r2) {
+          continue;
+        }
+        const double dx = std::max({lo.x() - p.x(), 0.0, p.x() - hi.x()});
+        const double dy = std::max({lo.y() - p.y(), 0.0, p.y() - hi.y()});
+        idx->push_back(i);
+        weight->push_back(static_cast<float>(1.0 / (1.0 + (dx * dx + dy * dy) / (size * size))));
+      }
+    }
+  }
+  if (idx->size() > static_cast<size_t>(kMaxSupportPoints)) {
+    const double stride = static_cast<double>(idx->size()) / kMaxSupportPoints;
+    for (int k = 0; k < kMaxSupportPoints; ++k) {
+      const size_t j = static_cast<size_t>(k * stride);
+      (*idx)[k] = (*idx)[j];
+      (*weight)[k] = (*weight)[j];
+    }
+    idx->resize(kMaxSupportPoints);
+    weight->resize(kMaxSupportPoints);
+  }
+}
+
+// Planes for the box [lo, hi) from its own points (idx[0, n), possibly none) and a neighbourhood
+// grown until the joint scatter, and the dominant plane's inliers, spread in 2-D. The
+// neighbourhood is a strip across the own points when they lie along a line (a scan ring: the
+// next rings give the tilt across it); else a strip along the bearing from the LiDAR's nadir,
+// when it finds ground on both sides (the box lies between rings, or in a shadow); else a disc
+// (the blind disc under the sensor, beyond the last ring). Empty when nothing up to the size limit
+// qualifies.
+std::vector<Extracted> NeighbourhoodPlanes(FitContext* ctx, const int32_t* idx, int64_t n,
+                                           const Eigen::Vector2d& lo, const Eigen::Vector2d& hi) {
+  const RoadFitOptions& opt = *ctx->options;
+  const std::vector<Eigen::Vector3f>& pts = *ctx->pts;
+  const double size = hi.x() - lo.x();
+  const Eigen::Vector2d mid = 0.5 * (lo + hi);
+  const double max_radius = kSupportMaxShare * opt.tile_size_m;
+  // Along the bearing over the box's (or its own points') extent across it, reaching ground on both
+  // sides (the box lies between rings, or in a shadow); else a disc (the blind disc under the
+  // sensor, beyond the last ring).
+  SupportShape bearing;
+  bearing.strip = true;
+  bearing.centre = mid;
+  bearing.v = mid.norm() > 1e-6 ? mid.normalized() : Eigen::Vector2d::UnitX();
+  bearing.u = Eigen::Vector2d(-bearing.v.y(), bearing.v.x());
+  const double half = 0.5 * size * (std::abs(bearing.u.x()) + std::abs(bearing.u.y()));
+  bearing.s0 = -half;
+  bearing.s1 = half;
+  if (n >= 3) {
+    bearing.s0 = kInf;
+    bearing.s1 = -kInf;
+    for (int64_t i = 0; i < n; ++i) {
+      const double s = (pts[idx[i]].head<2>().cast<double>() - mid).dot(bearing.u);
+      bearing.s0 = std::min(bearing.s0, s);
+      bearing.s1 = std::max(bearing.s1, s);
+    }
+  }
+  SupportShape disc;
+  disc.centre = mid;
+  const std::vector<std::pair<SupportShape, bool>> shapes = {{bearing, true}, {disc, false}};
+  std::vector<int32_t> support, all;
+  std::vector<float> support_w, all_w;
+  for (const auto& [shape, two_sided] : shapes) {
+    for (double radius = kSupportStartShare * size; radius <= max_radius * (1 + 1e-9);
+         radius *= kSupportGrowth) {
+      GatherSupport(*ctx, shape, radius, lo, hi, size, &support, &support_w);
+      if (support.empty()) continue;
+      if (two_sided) {
+        bool nearer = false, farther = false;
+        const double t_lo = -0.5 * size, t_hi = 0.5 * size;
+        for (int32_t i : support) {
+          const double t = (pts[i].head<2>().cast<double>() - shape.centre).dot(shape.v);
+          nearer |= t < t_lo;
+          farther |= t > t_hi;
+        }
+        if (!nearer || !farther) continue;
+      }
+      all.assign(idx, idx + n);
+      all_w.assign(n, 1.0f);
+      all.insert(all.end(), support.begin(), support.end());
+      all_w.insert(all_w.end(), support_w.begin(), support_w.end());
+      if (static_cast<int64_t>(all.size()) < std::max(3, opt.min_points_per_region) ||
+          !Spread2D(pts, all.data(), static_cast<int64_t>(all.size()), size)) {
+        continue;
+      }
+      std::vector<Extracted> planes = ExtractPlanes(ctx, all, all_w, mid, size);
+      // A neighbourhood plane steeper than half the ground filter's slope is a fit across levels
+      // (a kerb face and the rings beyond it), not a road.
+      planes.erase(std::remove_if(planes.begin(), planes.end(),
+                                  [&](const Extracted& e) {
+                                    return std::hypot(e.fit.abc.x(), e.fit.abc.y()) >
+                                           0.5 * opt.max_cell_slope;
+                                  }),
+                   planes.end());
+      if (planes.empty() ||
+          !Spread2D(pts, planes[0].idx.data(), static_cast<int64_t>(planes[0].idx.size()), size)) {
+        continue;
+      }
+      return planes;
+    }
+  }
+  return {};
+}
+
+// Emits the planes that claim some of the box's own points (idx[0, n)) as regions of the box.
+void EmitNeighbourhoodRegions(FitContext* ctx, const int32_t* idx, int64_t n,
+                              const std::vector<Extracted>& planes, const Eigen::Vector2d& lo,
+                              const Eigen::Vector2d& hi, std::vector<RoadRegion>* regions,
+                              FitTotals* totals) {
+  const std::vector<Eigen::Vector3f>& pts = *ctx->pts;
+  std::vector<uint8_t>& own = ctx->scratch_mark;
+  for (int64_t i = 0; i < n; ++i) own[idx[i]] = 1;
+  for (const Extracted& e : planes) {
+    int64_t claimed = 0;
+    double ss = 0;
+    for (int32_t i : e.idx) {
+      if (own[i] != 1) continue;
+      own[i] = 2;  // claimed by this plane (an earlier plane's inliers are not in e.idx)
+      ++claimed;
+      const double r = Residual(e.fit.abc, pts[i]);
+      ss += r * r;
+    }
+    if (claimed == 0) continue;
+    const int32_t region_index = static_cast<int32_t>(regions->size());
+    for (int32_t i : e.idx) {
+      if (own[i] == 2) {
+        (*ctx->point_region)[i] = region_index;
+        own[i] = 3;
+      }
+    }
+    RoadRegion region;
+    region.polygon_xy_road_m = {lo, {hi.x(), lo.y()}, hi, {lo.x(), hi.y()}};
+    region.plane_abc_road = e.fit.abc;
+    region.rms_residual_m = e.fit.rms;
+    region.point_count = e.fit.inliers;
+    regions->push_back(std::move(region));
+    totals->road_points += claimed;
+    totals->sum_sq += ss;
+  }
+  for (int64_t i = 0; i < n; ++i) own[idx[i]] = 0;
+}
+
+void SplitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo,
+               const Eigen::Vector2d& hi, std::vector<RoadRegion>* regions, FitTotals* totals,
+               std::vector<Leaf>* leaves);
+
+// Automatic partition of one tile. Planes are extracted in turn (the dominant one, then one in
+// what it rejected, ...): a kerb or a step across the tile becomes two regions sharing the tile's
+// square, and each cell later takes the plane most of its points fit. A tile that is still not
+// near-planar (some ninth of it sits off its plane: a crest, a sag) is split in four, as long as
+// the quarters stay above min_tile_size_m and each can hold its own plane. A tile whose points do
+// not spread in 2-D (a far scan ring, a sliver at the edge of a hole) or are too few for a plane of
+// their own takes its planes from its neighbourhood (NeighbourhoodPlanes). idx[0, n) is reordered
+// in place by the split. Every call records its leaves.
+void FitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo,
+             const Eigen::Vector2d& hi, std::vector<RoadRegion>* regions, FitTotals* totals,
+             std::vector<Leaf>* leaves) {
+  const RoadFitOptions& opt = *ctx->options;
+  const std::vector<Eigen::Vector3f>& pts = *ctx->pts;
+  const int64_t min_points = std::max<int64_t>(3, opt.min_points_per_region);
+  const Eigen::Vector2d mid = 0.5 * (lo + hi);
+  const double size = hi.x() - lo.x();
+  Leaf leaf{lo, hi, static_cast<int32_t>(regions->size()), 0};
+  auto finish_leaf = [&] {
+    leaf.num_regions = static_cast<int32_t>(regions->size()) - leaf.first_region;
+    leaves->push_back(leaf);
+  };
+  if (n == 0) {
+    finish_leaf();
+    return;
+  }
+  const bool spread_2d = n >= min_points && Spread2D(pts, idx, n, size);
+  if (!spread_2d && ctx->tiles != nullptr) {
+    const std::vector<Extracted> planes = NeighbourhoodPlanes(ctx, idx, n, lo, hi);
+    if (!planes.empty() || n < min_points) {
+      EmitNeighbourhoodRegions(ctx, idx, n, planes, lo, hi, regions, totals);
+      finish_leaf();
+      return;
+    }
+  }
+  std::vector<Extracted> planes =
+      ExtractPlanes(ctx, std::vector<int32_t>(idx, idx + n), {}, mid, size);
+  if (planes.empty()) {
+    finish_leaf();
+    return;
+  }
 
   bool split = false;
-  if (0.5 * (hi.x() - lo.x()) >= opt.min_tile_size_m - 1e-9) {
+  if (0.5 * size >= opt.min_tile_size_m - 1e-9) {
     std::array<int64_t, 4> quarter{};
     for (int64_t i = 0; i < n; ++i) {
       const Eigen::Vector3f& p = pts[idx[i]];
@@ -631,15 +990,20 @@ void FitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo
     }
     const bool quarters_fit = std::all_of(quarter.begin(), quarter.end(),
                                           [&](int64_t q) { return q == 0 || q >= min_points; });
-    if (quarters_fit) {
+    int64_t assigned = 0;
+    for (const Extracted& e : planes) assigned += static_cast<int64_t>(e.idx.size());
+    // Ground that none of the tile's planes takes (a fourth level, a crown the planes cut) makes
+    // the tile not near-planar either.
+    split = quarters_fit &&
+            static_cast<double>(assigned) < (1 - kMaxUnassignedShare) * static_cast<double>(n);
+    if (quarters_fit && !split) {
       // Medians of the residuals, each point against its own plane, over a 3 x 3 subdivision.
       std::array<std::vector<double>, 9> blocks;
-      const Eigen::Vector2d size = hi - lo;
       for (const Extracted& e : planes) {
         for (int32_t i : e.idx) {
           const Eigen::Vector3f& p = pts[i];
-          const int bx = std::clamp(static_cast<int>(3 * (p.x() - lo.x()) / size.x()), 0, 2);
-          const int by = std::clamp(static_cast<int>(3 * (p.y() - lo.y()) / size.y()), 0, 2);
+          const int bx = std::clamp(static_cast<int>(3 * (p.x() - lo.x()) / size), 0, 2);
+          const int by = std::clamp(static_cast<int>(3 * (p.y() - lo.y()) / size), 0, 2);
           blocks[by * 3 + bx].push_back(Residual(e.fit.abc, p));
         }
       }
@@ -661,17 +1025,26 @@ void FitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo
                         static_cast<int32_t>(regions->size()), ctx, &region, totals);
       regions->push_back(std::move(region));
     }
+    finish_leaf();
     return;
   }
-  // Split in place: first by x, then each half by y.
+  SplitTile(ctx, idx, n, lo, hi, regions, totals, leaves);
+}
+
+// Fits the four quarters of a tile, splitting idx[0, n) in place: first by x, then each half by y.
+void SplitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo,
+               const Eigen::Vector2d& hi, std::vector<RoadRegion>* regions, FitTotals* totals,
+               std::vector<Leaf>* leaves) {
+  const std::vector<Eigen::Vector3f>& pts = *ctx->pts;
+  const Eigen::Vector2d mid = 0.5 * (lo + hi);
   int32_t* end = idx + n;
   int32_t* mx = std::partition(idx, end, [&](int32_t i) { return pts[i].x() < mid.x(); });
   int32_t* my0 = std::partition(idx, mx, [&](int32_t i) { return pts[i].y() < mid.y(); });
   int32_t* my1 = std::partition(mx, end, [&](int32_t i) { return pts[i].y() < mid.y(); });
-  FitTile(ctx, idx, my0 - idx, lo, mid, regions, totals);
-  FitTile(ctx, my0, mx - my0, {lo.x(), mid.y()}, {mid.x(), hi.y()}, regions, totals);
-  FitTile(ctx, mx, my1 - mx, {mid.x(), lo.y()}, {hi.x(), mid.y()}, regions, totals);
-  FitTile(ctx, my1, end - my1, mid, hi, regions, totals);
+  FitTile(ctx, idx, my0 - idx, lo, mid, regions, totals, leaves);
+  FitTile(ctx, my0, mx - my0, {lo.x(), mid.y()}, {mid.x(), hi.y()}, regions, totals, leaves);
+  FitTile(ctx, mx, my1 - mx, {mid.x(), lo.y()}, {hi.x(), mid.y()}, regions, totals, leaves);
+  FitTile(ctx, my1, end - my1, mid, hi, regions, totals, leaves);
 }
 
 absl::Status NoRoad(const std::string& why) {
@@ -928,6 +1301,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   ctx.point_region = &point_region;
   FitTotals totals;
   const bool user_mode = !opt.user_regions_xy_lidar_m.empty();
+  TileIndex tiles;
+  std::vector<Leaf> leaves;
   const Eigen::Isometry3d T_lidar_road = model.T_road_lidar.inverse();
   if (user_mode) {
     // Polygon vertices in the road frame: where the vertical (LiDAR z) prism edge meets the
@@ -979,7 +1354,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       centre /= static_cast<double>(model.regions[k].polygon_xy_road_m.size());
       const double size = std::sqrt(PolygonArea(model.regions[k].polygon_xy_road_m));
       const PlaneFit fit = RobustPlaneFit(&ctx, idx.data(), static_cast<int64_t>(idx.size()),
-                                          centre.x(), centre.y(), size, &inlier);
+                                          nullptr, centre.x(), centre.y(), size, &inlier);
       FitRegionToResult(fit, idx.data(), static_cast<int64_t>(idx.size()), inlier,
                         static_cast<int32_t>(k), &ctx, &model.regions[k], &totals);
     }
@@ -994,7 +1369,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     absl::StatusOr<GridSpec> ts =
         MakeGrid(cmin_x, cmin_y, cmax_x, cmax_y, opt.tile_size_m, "tile_size_m");
     if (!ts.ok()) return ts.status();
-    const GridSpec& t = *ts;
+    tiles.grid = *ts;
+    const GridSpec& t = tiles.grid;
     std::vector<int32_t> tile_of(candidates.size());
     for (size_t i = 0; i < candidates.size(); ++i) {
       const Eigen::Vector3f& p = pts[candidates[i]];
@@ -1002,18 +1378,18 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       const int r = std::clamp(t.Row(p.y()), 0, t.rows - 1);
       tile_of[i] = static_cast<int32_t>(static_cast<int64_t>(r) * t.cols + c);
     }
-    std::vector<int64_t> offsets;
-    std::vector<int32_t> order;
-    GroupByKey(tile_of, t.size(), &offsets, &order);
-    for (int32_t& o : order) o = candidates[o];  // point indices, grouped by tile
+    GroupByKey(tile_of, t.size(), &tiles.offsets, &tiles.order);
+    for (int32_t& o : tiles.order) o = candidates[o];  // point indices, grouped by tile
     std::vector<int32_t>().swap(tile_of);
     std::vector<int32_t>().swap(candidates);
+    ctx.tiles = &tiles;
+    ctx.scratch_mark.assign(n, 0);
     for (int64_t k = 0; k < t.size(); ++k) {
-      if (offsets[k] == offsets[k + 1]) continue;
+      if (tiles.offsets[k] == tiles.offsets[k + 1]) continue;
       const int c = static_cast<int>(k % t.cols), r = static_cast<int>(k / t.cols);
       const Eigen::Vector2d lo(t.x0 + c * t.cell, t.y0 + r * t.cell);
-      FitTile(&ctx, order.data() + offsets[k], offsets[k + 1] - offsets[k], lo,
-              lo + Eigen::Vector2d(t.cell, t.cell), &model.regions, &totals);
+      FitTile(&ctx, tiles.order.data() + tiles.offsets[k], tiles.offsets[k + 1] - tiles.offsets[k],
+              lo, lo + Eigen::Vector2d(t.cell, t.cell), &model.regions, &totals, &leaves);
     }
   }
   if (totals.road_points == 0) {
@@ -1039,7 +1415,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   if (!gs.ok()) return gs.status();
   const GridSpec& g = *gs;
   const int64_t cells = g.size();
-  // Each observed cell takes the region most of its road points belong to.
+  // Each cell holding road points takes the region most of them belong to.
   std::vector<int32_t> cell_vote(cells, -1);
   {
     std::vector<std::pair<int32_t, int32_t>> votes;  // (cell, region) per road point
@@ -1051,33 +1427,47 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       votes.emplace_back(static_cast<int32_t>(static_cast<int64_t>(r) * g.cols + c),
                          point_region[i]);
     }
-    std::vector<int32_t>().swap(point_region);
-    std::vector<Eigen::Vector3f>().swap(pts);
     std::sort(votes.begin(), votes.end());
+    // A cell holding returns of several planes (a kerb, a step inside it) takes the lowest plane
+    // (at its centre) that holds a fair share of them: the face of the step then stands at the
+    // cell's far edge, and rays grazing along the foot of a kerb are not caught by its top.
+    std::vector<std::pair<int32_t, size_t>> found;
     for (size_t i = 0; i < votes.size();) {
       const int32_t cell = votes[i].first;
-      int32_t best = -1;
-      size_t best_count = 0;
+      found.clear();
+      size_t total = 0;
       while (i < votes.size() && votes[i].first == cell) {
         size_t j = i;
         while (j < votes.size() && votes[j] == votes[i]) ++j;
-        if (j - i > best_count) {
-          best_count = j - i;
-          best = votes[i].second;
-        }
+        found.emplace_back(votes[i].second, j - i);
+        total += j - i;
         i = j;
+      }
+      const double x = g.CenterX(cell % g.cols), y = g.CenterY(cell / g.cols);
+      int32_t best = -1;
+      double best_z = kInf;
+      for (const auto& [region, count] : found) {
+        if (static_cast<double>(count) < kMixedCellShare * static_cast<double>(total)) continue;
+        const double z = PlaneZ(model.regions[region].plane_abc_road, x, y);
+        if (z < best_z) {
+          best_z = z;
+          best = region;
+        }
       }
       cell_vote[cell] = best;
     }
   }
-  std::vector<uint8_t> observed(cells, 0);
-  for (int64_t c = 0; c < cells; ++c) observed[c] = cell_vote[c] >= 0;
+  std::vector<uint8_t> has_points(cells, 0);
+  for (int64_t c = 0; c < cells; ++c) has_points[c] = cell_vote[c] >= 0;
 
-  // User mode: holes are filled inside the user's polygons only.
+  // User mode: surface between returns and over holes lies inside the user's polygons only;
+  // such a cell takes the (first) polygon holding its centre.
   std::vector<uint8_t> in_user_region(cells, user_mode ? 0 : 1);
+  std::vector<int32_t> user_region_of;
   if (user_mode) {
-    for (const RoadRegion& region : model.regions) {
-      const auto& poly = region.polygon_xy_road_m;
+    user_region_of.assign(cells, -1);
+    for (size_t k = 0; k < model.regions.size(); ++k) {
+      const auto& poly = model.regions[k].polygon_xy_road_m;
       double bx0 = kInf, by0 = kInf, bx1 = -kInf, by1 = -kInf;
       for (const auto& v : poly) {
         bx0 = std::min(bx0, v.x());
@@ -1089,18 +1479,148 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       const int r0 = std::max(0, g.Row(by0)), r1 = std::min(g.rows - 1, g.Row(by1));
       for (int r = r0; r <= r1; ++r) {
         for (int c = c0; c <= c1; ++c) {
-          const int64_t k = static_cast<int64_t>(r) * g.cols + c;
-          if (!in_user_region[k] && InPolygon(poly, g.CenterX(c), g.CenterY(r))) {
-            in_user_region[k] = 1;
+          const int64_t k2 = static_cast<int64_t>(r) * g.cols + c;
+          if (!in_user_region[k2] && InPolygon(poly, g.CenterX(c), g.CenterY(r))) {
+            in_user_region[k2] = 1;
+            user_region_of[k2] = static_cast<int32_t>(k);
           }
         }
       }
     }
   }
-  // Unobserved cells near observed road take the region of the nearest observed cell.
-  std::vector<double> dist2;
-  std::vector<int32_t> nearest;
-  FeatureTransform(observed, g.cols, g.rows, &dist2, &nearest);
+
+  // The scan's sampling, about the LiDAR's nadir (the road frame's origin in x, y; the sensor
+  // stands sensor_h above the dominant plane).
+  const double sensor_h = model.T_road_lidar.translation().z();
+  const int bins = static_cast<int>(std::lround(360.0 / kBearingBinDeg));
+  auto bin_of = [bins](double x, double y) {
+    const int b = static_cast<int>(std::floor((std::atan2(y, x) + M_PI) / (2 * M_PI) * bins));
+    return std::clamp(b, 0, bins - 1);
+  };
+  // Road returns' ranges per bearing bin, sorted.
+  std::vector<int64_t> bin_offsets;
+  std::vector<float> bin_ranges, bin_z;  // bin_z: the returns' heights, in the same order
+  {
+    std::vector<int32_t> key(n, -1);
+    for (int64_t i = 0; i < n; ++i) {
+      if (point_region[i] >= 0) key[i] = bin_of(pts[i].x(), pts[i].y());
+    }
+    std::vector<int32_t> order;
+    GroupByKey(key, bins, &bin_offsets, &order);
+    std::vector<std::pair<float, float>> rz(order.size());
+    for (size_t j = 0; j < order.size(); ++j) {
+      rz[j] = {std::hypot(pts[order[j]].x(), pts[order[j]].y()), pts[order[j]].z()};
+    }
+    for (int b = 0; b < bins; ++b) {
+      std::sort(rz.begin() + bin_offsets[b], rz.begin() + bin_offsets[b + 1]);
+    }
+    bin_ranges.resize(rz.size());
+    bin_z.resize(rz.size());
+    for (size_t j = 0; j < rz.size(); ++j) {
+      bin_ranges[j] = rz[j].first;
+      bin_z[j] = rz[j].second;
+    }
+  }
+  // The disc under the sensor that its lowest beam cannot see, per bearing: where the steepest
+  // return of the bin (on whatever it hit) would have met the dominant plane.
+  std::vector<double> blind_range(bins, 0);
+  if (sensor_h > 0) {
+    std::vector<double> max_depression(bins, -kInf);
+    for (int64_t i = 0; i < n; ++i) {
+      const double rho = std::hypot(pts[i].x(), pts[i].y());
+      if (rho < kMinPointRangeM) continue;
+      const int b = bin_of(pts[i].x(), pts[i].y());
+      max_depression[b] = std::max(max_depression[b], std::atan2(sensor_h - pts[i].z(), rho));
+    }
+    for (int b = 0; b < bins; ++b) {
+      if (max_depression[b] > 0 && max_depression[b] < M_PI / 2) {
+        blind_range[b] = sensor_h / std::tan(max_depression[b]);
+      }
+    }
+  }
+  // Gaps between successive road returns along each bearing, on a range lattice, and the typical
+  // gap there: the median over neighbouring bearings (a shadow covers only some of them).
+  const double lattice = kGapLatticeCells * g.cell;
+  double max_rho = 0;
+  for (double x : {g.x0, g.x0 + g.cols * g.cell}) {
+    for (double y : {g.y0, g.y0 + g.rows * g.cell}) max_rho = std::max(max_rho, std::hypot(x, y));
+  }
+  const int lat_n = static_cast<int>(std::ceil(max_rho / lattice)) + 1;
+  std::vector<float> typical_gap(static_cast<size_t>(bins) * lat_n,
+                                 std::numeric_limits<float>::infinity());
+  {
+    std::vector<float> gap(static_cast<size_t>(bins) * lat_n,
+                           std::numeric_limits<float>::infinity());
+    for (int b = 0; b < bins; ++b) {
+      const float* r0 = bin_ranges.data() + bin_offsets[b];
+      const float* r1 = bin_ranges.data() + bin_offsets[b + 1];
+      const float* it = r0;
+      for (int k = 0; k < lat_n && r1 > r0; ++k) {
+        const double rho = k * lattice;
+        while (it < r1 && *it < rho) ++it;
+        if (it == r0 || it == r1) continue;
+        gap[static_cast<size_t>(b) * lat_n + k] = *it - *(it - 1);
+      }
+    }
+    const int half = static_cast<int>(std::lround(kGapWindowDeg / kBearingBinDeg));
+    std::vector<float> window;
+    for (int b = 0; b < bins; ++b) {
+      for (int k = 0; k < lat_n; ++k) {
+        window.clear();
+        for (int d = -half; d <= half; ++d) {
+          const float v = gap[static_cast<size_t>((b + d + bins) % bins) * lat_n + k];
+          if (std::isfinite(v)) window.push_back(v);
+        }
+        // Rings on most of the window's bearings, or no typical gap.
+        if (static_cast<int>(window.size()) <= half) continue;
+        const size_t mid = window.size() / 2;
+        std::nth_element(window.begin(), window.begin() + mid, window.end());
+        typical_gap[static_cast<size_t>(b) * lat_n + k] = window[mid];
+      }
+    }
+  }
+  // Observed: holds road returns, or lies between two returns of its bearing no farther apart than
+  // the scan's regular ring gap there. A hole: a larger gap (a shadow; filled up to twice the
+  // hole-filling distance plus a ring gap), or the blind disc under the sensor.
+  std::vector<uint8_t> observed(cells, 0), hole(cells, 0);
+  // Between two returns of its bearing: their heights interpolated at the cell, which picks the
+  // level (of a kerb, a step) among a leaf's planes.
+  std::vector<float> between_z(cells, std::numeric_limits<float>::quiet_NaN());
+  for (int r = 0; r < g.rows; ++r) {
+    for (int c = 0; c < g.cols; ++c) {
+      const int64_t k = static_cast<int64_t>(r) * g.cols + c;
+      if (has_points[k]) {
+        observed[k] = 1;
+        continue;
+      }
+      if (!in_user_region[k]) continue;
+      const double x = g.CenterX(c), y = g.CenterY(r);
+      const double rho = std::hypot(x, y);
+      const int b = bin_of(x, y);
+      const float* r0 = bin_ranges.data() + bin_offsets[b];
+      const float* r1 = bin_ranges.data() + bin_offsets[b + 1];
+      const float* it = std::lower_bound(r0, r1, static_cast<float>(rho));
+      if (it != r0 && it != r1) {
+        const double gap = *it - *(it - 1);
+        const size_t j = static_cast<size_t>(it - bin_ranges.data());
+        const double w = gap > 0 ? (rho - *(it - 1)) / gap : 0.5;
+        between_z[k] = static_cast<float>((1 - w) * bin_z[j - 1] + w * bin_z[j]);
+        const double typical =
+            typical_gap[static_cast<size_t>(b) * lat_n +
+                        std::min(lat_n - 1, static_cast<int>(std::lround(rho / lattice)))];
+        if (gap <= kRegularGapFactor * typical) {
+          observed[k] = 1;
+        } else if (gap <= 2 * (opt.hole_fill_m + typical)) {
+          hole[k] = 1;
+        }
+      } else if (it == r0 && it != r1 && rho <= blind_range[b] + g.cell) {
+        hole[k] = 1;
+      }
+    }
+  }
+  std::vector<int32_t>().swap(point_region);
+  std::vector<float>().swap(bin_ranges);
+  std::vector<float>().swap(bin_z);
 
   model.grid_origin_xy_road_m = Eigen::Vector2d(g.x0, g.y0);
   model.cell_size_m = g.cell;
@@ -1108,24 +1628,190 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   model.grid_rows = g.rows;
   model.cell_region.assign(cells, -1);
   model.cell_state.assign(cells, static_cast<uint8_t>(CellState::kNone));
-  const double fill_cells = opt.hole_fill_m / g.cell;
-  const double fill2 = fill_cells * fill_cells + 1e-9;
+  {
+    std::vector<double> dist2;
+    std::vector<int32_t> nearest;
+    FeatureTransform(observed, g.cols, g.rows, &dist2, &nearest);
+    const double fill_cells = opt.hole_fill_m / g.cell;
+    const double fill2 = fill_cells * fill_cells + 1e-9;
+    for (int64_t c = 0; c < cells; ++c) {
+      if (observed[c]) {
+        model.cell_state[c] = static_cast<uint8_t>(CellState::kObserved);
+      } else if (in_user_region[c] && (hole[c] || dist2[c] <= fill2)) {
+        model.cell_state[c] = static_cast<uint8_t>(CellState::kFilled);
+      }
+    }
+  }
+  std::vector<uint8_t>().swap(observed);
+  std::vector<uint8_t>().swap(hole);
+
+  // Regions. A cell with road returns takes its vote. Any other road cell takes a plane of its
+  // leaf (user mode: its polygon); where the leaf has several (a kerb, a step), the one that
+  // agrees best with the returns that bracket it along its bearing (interpolated at the cell), or
+  // else with the nearest cell holding returns (at that cell). A leaf without planes (no
+  // returns of its own: the blind disc, a shadow, between far rings) gets them from its
+  // neighbourhood, grown until it spreads in 2-D: a smooth, low-order fit to the surrounding
+  // ground, never a plane of a few points extrapolated metres away.
+  std::vector<double> dist2;
+  std::vector<int32_t> nearest_point_cell;
+  FeatureTransform(has_points, g.cols, g.rows, &dist2, &nearest_point_cell);
+  std::vector<double>().swap(dist2);
+  std::vector<int32_t> leaf_of;
+  std::map<std::pair<int64_t, int64_t>, int32_t> tile_leaf;  // leaves for tiles without points
+  const double fill_leaf_m = opt.tile_size_m;
+  if (!user_mode) {
+    leaf_of.assign(cells, -1);
+    for (size_t l = 0; l < leaves.size(); ++l) {
+      const int c0 = std::max(0, static_cast<int>(std::lround((leaves[l].lo.x() - g.x0) / g.cell)));
+      const int c1 =
+          std::min(g.cols, static_cast<int>(std::lround((leaves[l].hi.x() - g.x0) / g.cell)));
+      const int r0 = std::max(0, static_cast<int>(std::lround((leaves[l].lo.y() - g.y0) / g.cell)));
+      const int r1 =
+          std::min(g.rows, static_cast<int>(std::lround((leaves[l].hi.y() - g.y0) / g.cell)));
+      for (int r = r0; r < r1; ++r) {
+        for (int c = c0; c < c1; ++c)
+          leaf_of[static_cast<int64_t>(r) * g.cols + c] = static_cast<int32_t>(l);
+      }
+    }
+  }
+  // Planes from the neighbourhood, per leaf without its own: candidates, and their region
+  // indices once a cell uses them.
+  std::vector<std::vector<Extracted>> leaf_planes(leaves.size());
+  std::vector<std::vector<int32_t>> leaf_plane_region(leaves.size());
+  std::vector<uint8_t> leaf_planes_done(leaves.size(), 0);
+  std::vector<Eigen::Vector3d> candidates_abc;
+  for (int r = 0; r < g.rows; ++r) {
+    for (int c = 0; c < g.cols; ++c) {
+      const int64_t k = static_cast<int64_t>(r) * g.cols + c;
+      if (model.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
+      if (has_points[k]) {
+        model.cell_region[k] = cell_vote[k];
+        continue;
+      }
+      const int32_t np = nearest_point_cell[k];
+      if (user_mode) {
+        const int32_t own = user_region_of[k];
+        model.cell_region[k] =
+            own >= 0 && model.regions[own].has_plane ? own : (np >= 0 ? cell_vote[np] : -1);
+        if (model.cell_region[k] < 0) {
+          model.cell_state[k] = static_cast<uint8_t>(CellState::kNone);
+        }
+        continue;
+      }
+      int32_t l = leaf_of[k];
+      if (l < 0) {
+        // A tile without candidate points: a leaf of its own.
+        const GridSpec& t = tiles.grid;
+        const int64_t tx = static_cast<int64_t>(std::floor((g.CenterX(c) - t.x0) / fill_leaf_m));
+        const int64_t ty = static_cast<int64_t>(std::floor((g.CenterY(r) - t.y0) / fill_leaf_m));
+        auto [pos, inserted] = tile_leaf.try_emplace({tx, ty}, static_cast<int32_t>(leaves.size()));
+        if (inserted) {
+          const Eigen::Vector2d lo(t.x0 + tx * fill_leaf_m, t.y0 + ty * fill_leaf_m);
+          leaves.push_back({lo, lo + Eigen::Vector2d(fill_leaf_m, fill_leaf_m),
+                            static_cast<int32_t>(model.regions.size()), 0});
+          leaf_planes.emplace_back();
+          leaf_plane_region.emplace_back();
+          leaf_planes_done.push_back(0);
+        }
+        l = pos->second;
+      }
+      const Leaf& leaf = leaves[l];
+      candidates_abc.clear();
+      const bool own_planes = leaf.num_regions > 0;
+      if (own_planes) {
+        for (int32_t q = 0; q < leaf.num_regions; ++q) {
+          candidates_abc.push_back(model.regions[leaf.first_region + q].plane_abc_road);
+        }
+      } else {
+        if (!leaf_planes_done[l]) {
+          leaf_planes_done[l] = 1;
+          leaf_planes[l] = NeighbourhoodPlanes(&ctx, nullptr, 0, leaf.lo, leaf.hi);
+          leaf_plane_region[l].assign(leaf_planes[l].size(), -1);
+        }
+        for (const Extracted& e : leaf_planes[l]) candidates_abc.push_back(e.fit.abc);
+      }
+      if (candidates_abc.empty()) {
+        model.cell_state[k] = static_cast<uint8_t>(CellState::kNone);
+        continue;
+      }
+      size_t pick = 0;
+      if (candidates_abc.size() > 1 && std::isfinite(between_z[k])) {
+        const double x = g.CenterX(c), y = g.CenterY(r);
+        double best = kInf;
+        for (size_t q = 0; q < candidates_abc.size(); ++q) {
+          const double d = std::abs(PlaneZ(candidates_abc[q], x, y) - between_z[k]);
+          if (d < best) {
+            best = d;
+            pick = q;
+          }
+        }
+      } else if (candidates_abc.size() > 1 && np >= 0) {
+        const double xp = g.CenterX(np % g.cols), yp = g.CenterY(np / g.cols);
+        const double z_ref = PlaneZ(model.regions[cell_vote[np]].plane_abc_road, xp, yp);
+        double best = kInf;
+        for (size_t q = 0; q < candidates_abc.size(); ++q) {
+          const double d = std::abs(PlaneZ(candidates_abc[q], xp, yp) - z_ref);
+          if (d < best) {
+            best = d;
+            pick = q;
+          }
+        }
+      }
+      // Between two rings, the planes of the neighbouring leaves compete too: the one closest to
+      // the interpolated returns follows the cross profile (a crown seen by far rings) best.
+      if (std::isfinite(between_z[k])) {
+        const double x = g.CenterX(c), y = g.CenterY(r);
+        double best = std::abs(PlaneZ(candidates_abc[pick], x, y) - between_z[k]);
+        int32_t best_region = -1;
+        const int reach = static_cast<int>(std::lround(opt.tile_size_m / g.cell));
+        for (int dy = -kNeighbourLeaves; dy <= kNeighbourLeaves; ++dy) {
+          for (int dx = -kNeighbourLeaves; dx <= kNeighbourLeaves; ++dx) {
+            const int cc = c + dx * reach, rr = r + dy * reach;
+            if ((dx == 0 && dy == 0) || cc < 0 || rr < 0 || cc >= g.cols || rr >= g.rows) continue;
+            const int32_t nl = leaf_of[static_cast<int64_t>(rr) * g.cols + cc];
+            if (nl < 0 || nl == l) continue;
+            for (int32_t q = 0; q < leaves[nl].num_regions; ++q) {
+              const int32_t reg = leaves[nl].first_region + q;
+              const double d =
+                  std::abs(PlaneZ(model.regions[reg].plane_abc_road, x, y) - between_z[k]);
+              if (d < best) {
+                best = d;
+                best_region = reg;
+              }
+            }
+          }
+        }
+        if (best_region >= 0) {
+          model.cell_region[k] = best_region;
+          continue;
+        }
+      }
+      if (own_planes) {
+        model.cell_region[k] = leaf.first_region + static_cast<int32_t>(pick);
+        continue;
+      }
+      int32_t& region = leaf_plane_region[l][pick];
+      if (region < 0) {
+        const Extracted& e = leaf_planes[l][pick];
+        RoadRegion rr;
+        rr.polygon_xy_road_m = {
+            leaf.lo, {leaf.hi.x(), leaf.lo.y()}, leaf.hi, {leaf.lo.x(), leaf.hi.y()}};
+        rr.plane_abc_road = e.fit.abc;
+        rr.rms_residual_m = e.fit.rms;
+        rr.point_count = e.fit.inliers;
+        region = static_cast<int32_t>(model.regions.size());
+        model.regions.push_back(std::move(rr));
+      }
+      model.cell_region[k] = region;
+    }
+  }
+
   int64_t n_observed = 0, n_filled = 0;
   for (int64_t c = 0; c < cells; ++c) {
-    CellState state = CellState::kNone;
-    int32_t region = -1;
-    if (observed[c]) {
-      state = CellState::kObserved;
-      region = cell_vote[c];
-    } else if (in_user_region[c] && dist2[c] <= fill2 && nearest[c] >= 0) {
-      state = CellState::kFilled;
-      region = cell_vote[nearest[c]];
-    }
-    if (state == CellState::kNone) continue;
-    model.cell_state[c] = static_cast<uint8_t>(state);
-    model.cell_region[c] = region;
-    model.regions[region].area_m2 += g.cell * g.cell;
-    (state == CellState::kObserved ? n_observed : n_filled) += 1;
+    const uint8_t state = model.cell_state[c];
+    if (state == static_cast<uint8_t>(CellState::kNone)) continue;
+    model.regions[model.cell_region[c]].area_m2 += g.cell * g.cell;
+    (state == static_cast<uint8_t>(CellState::kObserved) ? n_observed : n_filled) += 1;
   }
   model.observed_area_m2 = static_cast<double>(n_observed) * g.cell * g.cell;
   model.filled_area_m2 = static_cast<double>(n_filled) * g.cell * g.cell;

@@ -4,9 +4,15 @@
 // FitRoad finds the road in a scan that also holds vehicles, poles, kerbs and vegetation, defines
 // a road frame (the LiDAR frame rotated so that z is the dominant ground normal), partitions the
 // road into near-planar regions (user polygons, as the paper does by hand, or automatic tiles),
-// removes noise per region and fits a least-squares plane per region. The result is a grid over
-// the road frame's xy plane: each cell knows its region and whether the LiDAR observed road there
-// or the cell is a filled hole (extrapolated from its neighbours).
+// removes noise per region and fits a least-squares plane per region. A region whose points do
+// not spread in 2-D (a far tile seen by one scan ring, a sliver at the edge of a hole) or are too
+// few takes its plane jointly with its neighbourhood, grown until the joint scatter is 2-D. The
+// result is a grid over the road frame's xy plane: each cell knows its region and whether the
+// LiDAR sampled road there at its own resolution (the cell holds road returns, or lies between two
+// rings of road returns along its bearing that are no farther apart than the scan's typical ring
+// gap there: observed) or the cell is a real hole: the blind disc under the sensor, a shadow
+// behind an object, the ground beyond the last ring (filled, from a low-order fit to the
+// surrounding ground).
 // RoadSurface answers height queries and intersects rays with the surface, exactly, by walking the
 // grid cells the ray crosses. Up-sampling (paper: 1 cm) streams points, never materialising them.
 // Units: metres. Input cloud in the LiDAR frame.
@@ -21,15 +27,18 @@
 namespace roadcalib {
 
 struct RoadFitOptions {
-  double max_range_m = 200;        // points farther from the LiDAR are ignored
-  double ground_cell_m = 1.0;      // cell of the local-ground-height map used to find the road
+  double max_range_m = 200;           // points farther from the LiDAR are ignored
+  double ground_cell_m = 1.0;         // cell of the local-ground-height map used to find the road
   double max_ground_offset_m = 0.08;  // a point within this of the local ground is road
-  double max_cell_slope = 0.15;    // rejects cells whose ground is a step from neighbours (rise/run)
-  double tile_size_m = 5.0;        // automatic partition: square tiles in the road frame
+  double max_cell_slope = 0.15;  // rejects cells whose ground is a step from neighbours (rise/run)
+  double tile_size_m = 5.0;      // automatic partition: square tiles in the road frame
   int min_points_per_region = 30;  // fewer: the tile merges into its neighbours' surface
   double outlier_mad_k = 3.5;      // per-region noise removal: drop |r| > k * 1.4826 * MAD
   double grid_cell_m = 0.25;       // resolution of the road mask and of the surface grid
-  double hole_fill_m = 4.0;        // unobserved cells within this of observed road are filled
+  // Unobserved cells within this of observed road are filled; so are shadows between two rings
+  // along a bearing up to twice this plus the typical ring gap, and the blind disc under the
+  // sensor.
+  double hole_fill_m = 4.0;
   // Paper mode: regions given by hand, as polygons in the LiDAR frame's x, y (metres; a vertical
   // prism along the LiDAR z). Empty: automatic partition.
   std::vector<std::vector<Eigen::Vector2d>> user_regions_xy_lidar_m;
@@ -40,7 +49,9 @@ struct RoadFitOptions {
   // one in what it rejected: a sidewalk beyond a kerb, a step), each a region. A tile whose planes
   // still miss the median residual of one of its ninths by more than this is not near-planar (a
   // crest, a sag) and is split in four, down to min_tile_size_m and only while each quarter holds
-  // min_points_per_region. Above the sensor noise's effect on a median, below a kerb's step.
+  // min_points_per_region (or leaves more than a tenth of its ground in no plane). Above the
+  // sensor noise's effect on a median, below a kerb's step. Also the consensus band of each plane
+  // (the plane holding most points within it wins: the largest level of a tile).
   double planarity_tolerance_m = 0.02;
   double min_tile_size_m = 1.0;
 };
@@ -60,24 +71,26 @@ struct RoadRegion {
   bool has_plane = true;
 };
 
+// kObserved: sampled by the scan at its own resolution (see above); kFilled: a hole whose surface
+// is extrapolated from the surrounding ground.
 enum class CellState : uint8_t { kNone = 0, kObserved = 1, kFilled = 2 };
 
 struct RoadModel {
   Eigen::Isometry3d T_road_lidar = Eigen::Isometry3d::Identity();
   Eigen::Vector2d grid_origin_xy_road_m = Eigen::Vector2d::Zero();  // corner of cell (0, 0)
   double cell_size_m = 0.25;
-  int grid_cols = 0;  // along road-frame x
-  int grid_rows = 0;  // along road-frame y
+  int grid_cols = 0;                 // along road-frame x
+  int grid_rows = 0;                 // along road-frame y
   std::vector<int32_t> cell_region;  // row-major, region index or -1
   std::vector<uint8_t> cell_state;   // row-major, CellState
   std::vector<RoadRegion> regions;
   // Metrics.
   int64_t input_points = 0;
-  int64_t road_points = 0;       // points accepted as road surface (after noise removal)
-  double rms_residual_m = 0;     // over all road points
+  int64_t road_points = 0;    // points accepted as road surface (after noise removal)
+  double rms_residual_m = 0;  // over all road points
   double observed_area_m2 = 0;
   double filled_area_m2 = 0;
-  double coverage = 0;           // observed / (observed + filled)
+  double coverage = 0;  // observed / (observed + filled)
 };
 
 absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOptions& options);

@@ -302,8 +302,10 @@ TEST(FitRoadTest, SurfaceMatchesTruthOnCarriageway) {
   EXPECT_EQ(model.input_points, static_cast<int64_t>(SharedScan().cloud.size()));
   EXPECT_GT(model.road_points, 10000);
   EXPECT_LT(model.rms_residual_m, 0.03);  // 2 cm noise
-  // A 0.25 m cell is observed when a road point falls in it: the rings leave most cells filled.
-  EXPECT_GT(model.coverage, 0.1);
+  // Observed: sampled at the scan's own resolution (returns in the cell, or between two rings at
+  // the regular ring gap); filled: real holes (under the sensor, behind vehicles, beyond the last
+  // ring), a large share of this small scene.
+  EXPECT_GT(model.coverage, 0.3);
   EXPECT_LE(model.coverage, 1.0);
   EXPECT_NEAR(model.coverage,
               model.observed_area_m2 / (model.observed_area_m2 + model.filled_area_m2), 1e-12);
@@ -356,6 +358,66 @@ TEST(FitRoadTest, VehiclesPoleAndBushAreNotRoad) {
     if (e) {
       EXPECT_LT(std::abs(*e), 0.1) << "at " << xy.transpose();
     }
+  }
+}
+
+TEST(FitRoadTest, ObservedMeansSampledAtTheScansResolution) {
+  const RoadModel& model = SharedModel();
+  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(model);
+  ASSERT_TRUE(surface.ok()) << surface.status();
+  const Eigen::Isometry3d& T_wl = SharedScan().T_world_lidar;
+  const Eigen::Isometry3d T_road_world = model.T_road_lidar * T_wl.inverse();
+  auto state_at = [&](double x, double y) {
+    const Eigen::Vector3d q = T_road_world * Eigen::Vector3d(x, y, GroundZ(x, y));
+    const int c =
+        static_cast<int>(std::floor((q.x() - model.grid_origin_xy_road_m.x()) / model.cell_size_m));
+    const int r =
+        static_cast<int>(std::floor((q.y() - model.grid_origin_xy_road_m.y()) / model.cell_size_m));
+    if (c < 0 || r < 0 || c >= model.grid_cols || r >= model.grid_rows) return CellState::kNone;
+    return static_cast<CellState>(model.cell_state[static_cast<size_t>(r) * model.grid_cols + c]);
+  };
+  // Clear carriageway beyond the blind disc, away from the vehicles and their shadows: the rings
+  // (up to ~2 m apart at 35 m) sample it, so it is observed although most 0.25 m cells hold no
+  // return.
+  int samples = 0, observed = 0, with_returns = 0;
+  std::vector<uint8_t> has_return(model.cell_state.size(), 0);
+  for (const PointXYZI& p : SharedScan().cloud) {
+    if (!std::isfinite(p.x)) continue;
+    const Eigen::Vector3d q = model.T_road_lidar * Eigen::Vector3d(p.x, p.y, p.z);
+    const int c =
+        static_cast<int>(std::floor((q.x() - model.grid_origin_xy_road_m.x()) / model.cell_size_m));
+    const int r =
+        static_cast<int>(std::floor((q.y() - model.grid_origin_xy_road_m.y()) / model.cell_size_m));
+    if (c >= 0 && r >= 0 && c < model.grid_cols && r < model.grid_rows) {
+      has_return[static_cast<size_t>(r) * model.grid_cols + c] = 1;
+    }
+  }
+  for (double x = -35; x <= 35; x += 0.37) {
+    if (std::abs(x) < 10 || (x > 5 && x < 20) || (x > -30 && x < -10)) continue;
+    for (double y = kFarKerbY + 0.5; y <= kNearKerbY - 0.5; y += 0.23) {
+      ++samples;
+      observed += state_at(x, y) == CellState::kObserved;
+      const Eigen::Vector3d q = T_road_world * Eigen::Vector3d(x, y, GroundZ(x, y));
+      const int c = static_cast<int>(
+          std::floor((q.x() - model.grid_origin_xy_road_m.x()) / model.cell_size_m));
+      const int r = static_cast<int>(
+          std::floor((q.y() - model.grid_origin_xy_road_m.y()) / model.cell_size_m));
+      with_returns += has_return[static_cast<size_t>(r) * model.grid_cols + c];
+    }
+  }
+  std::printf("clear carriageway: %d samples, observed %.3f, cells with returns %.3f\n", samples,
+              static_cast<double>(observed) / samples, static_cast<double>(with_returns) / samples);
+  EXPECT_GT(observed, 0.9 * samples);
+  EXPECT_LT(with_returns, 0.7 * samples);  // the test means something: most cells hold no return
+  // Under the sensor its lowest beam (-40 degrees at 5 m) sees nothing: a filled hole, at the
+  // surrounding ground's height (the near sidewalk and lane, a kerb apart).
+  for (const Eigen::Vector2d& xy :
+       {Eigen::Vector2d(0, 0.5), Eigen::Vector2d(2, -1), Eigen::Vector2d(-2, -4)}) {
+    EXPECT_EQ(state_at(xy.x(), xy.y()), CellState::kFilled) << xy.transpose();
+    const std::optional<double> e =
+        HeightError(*surface, T_wl, Eigen::Vector3d(xy.x(), xy.y(), GroundZ(xy.x(), xy.y())));
+    ASSERT_TRUE(e.has_value()) << xy.transpose();
+    EXPECT_LT(std::abs(*e), 0.1) << xy.transpose();
   }
 }
 
