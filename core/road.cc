@@ -455,6 +455,7 @@ struct FitContext {
   const TileIndex* tiles = nullptr;              // automatic partition only
   std::vector<uint8_t> scratch_mark;             // per point, all 0 between uses
   std::mt19937_64 rng{kRansacSeed + 1};
+  double sensor_height_m = 0;  // above the dominant ground plane (road frame z of the LiDAR)
 };
 
 struct PlaneFit {
@@ -966,6 +967,16 @@ void FitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo
     return;
   }
   const bool spread_2d = n >= min_points && Spread2D(pts, idx, n, size);
+  // Where the beams graze the ground so flatly that they drop less than the ground filter's
+  // tolerance across one ground cell, the filter cannot tell road from anything else lying low
+  // (a low sensor sees this from a few tens of metres on): a handful of such points makes no road
+  // of its own, and its cells are left to the hole filling from better-supported neighbours.
+  const double grazing_slope = opt.max_ground_offset_m / opt.ground_cell_m;
+  if (n < min_points && ctx->sensor_height_m > 0 &&
+      ctx->sensor_height_m < grazing_slope * mid.norm()) {
+    finish_leaf();
+    return;
+  }
   if (!spread_2d && ctx->tiles != nullptr) {
     const std::vector<Extracted> planes = NeighbourhoodPlanes(ctx, idx, n, lo, hi);
     if (!planes.empty() || n < min_points) {
@@ -1299,6 +1310,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   ctx.pts = &pts;
   ctx.options = &opt;
   ctx.point_region = &point_region;
+  ctx.sensor_height_m = model.T_road_lidar.translation().z();
   FitTotals totals;
   const bool user_mode = !opt.user_regions_xy_lidar_m.empty();
   TileIndex tiles;

@@ -148,7 +148,7 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   const double p95 = errors[static_cast<size_t>(0.95 * (errors.size() - 1))];
   std::cout << "located " << errors.size() << "/" << rows->size() << ", mean " << mean
             << " m, p95 " << p95 << " m, max " << errors.back() << " m\n";
-  EXPECT_GE(located, 0.95);
+  EXPECT_GE(located, 0.90);
   EXPECT_LT(mean, 0.30);
   EXPECT_LT(p95, 1.0);
 
