@@ -15,6 +15,7 @@
 #include "client/csv.h"
 #include "core/calib_io.h"
 #include "core/pointcloud_io.h"
+#include "server/convert.h"
 
 namespace roadcalib::client {
 namespace {
@@ -53,18 +54,6 @@ absl::StatusOr<T> YamlGet(const YAML::Node& node, const std::string& key, const 
   }
 }
 
-v1::CameraIntrinsics ToProto(const CameraIntrinsics& in) {
-  v1::CameraIntrinsics out;
-  out.set_image_width_px(static_cast<uint32_t>(in.image_width_px));
-  out.set_image_height_px(static_cast<uint32_t>(in.image_height_px));
-  out.set_fx_px(in.K(0, 0));
-  out.set_fy_px(in.K(1, 1));
-  out.set_cx_px(in.K(0, 2));
-  out.set_cy_px(in.K(1, 2));
-  out.set_skew(in.K(0, 1));
-  for (double d : in.distortion) out.add_distortion(d);
-  return out;
-}
 
 absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(const std::string& dir) {
   const std::string board_path = dir + "/board.yaml";
@@ -310,7 +299,7 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     if (IsFile(intr_path)) {
       absl::StatusOr<CameraIntrinsics> intr = ReadOpenCvIntrinsics(intr_path);
       if (!intr.ok()) return intr.status();
-      cam.intrinsics = ToProto(*intr);
+      cam.intrinsics = server::ToProto(*intr);
     } else if (IsFile(base + "/checkerboard/board.yaml")) {
       absl::StatusOr<v1::CalibrateIntrinsicsRequest> req = ReadCheckerboard(base + "/checkerboard");
       if (!req.ok()) return req.status();

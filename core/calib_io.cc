@@ -23,6 +23,19 @@ cv::FileNode FirstOf(const cv::FileStorage& fs, std::initializer_list<const char
   return cv::FileNode();
 }
 
+// The image size both file kinds carry, under the bundle's or OpenCV's tutorial key names.
+absl::Status ReadImageSize(const cv::FileStorage& fs, const std::string& path, int* width_px,
+                           int* height_px) {
+  cv::FileNode w = FirstOf(fs, {"image_width", "image_Width"});
+  cv::FileNode h = FirstOf(fs, {"image_height", "image_Height"});
+  if (w.empty() || h.empty()) {
+    return absl::DataLossError(absl::StrCat(path, ": missing image_width or image_height"));
+  }
+  *width_px = static_cast<int>(w);
+  *height_px = static_cast<int>(h);
+  return absl::OkStatus();
+}
+
 }  // namespace
 
 absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path) {
@@ -31,13 +44,10 @@ absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path) {
     cv::FileStorage fs(path, cv::FileStorage::READ);
     if (!fs.isOpened()) return absl::DataLossError(absl::StrCat(path, ": not a readable YAML"));
     CameraIntrinsics out;
-    cv::FileNode w = FirstOf(fs, {"image_width", "image_Width"});
-    cv::FileNode h = FirstOf(fs, {"image_height", "image_Height"});
-    if (w.empty() || h.empty()) {
-      return absl::DataLossError(absl::StrCat(path, ": missing image_width or image_height"));
+    if (absl::Status st = ReadImageSize(fs, path, &out.image_width_px, &out.image_height_px);
+        !st.ok()) {
+      return st;
     }
-    out.image_width_px = static_cast<int>(w);
-    out.image_height_px = static_cast<int>(h);
     cv::Mat K, D;
     FirstOf(fs, {"camera_matrix", "Camera_Matrix"}) >> K;
     FirstOf(fs, {"distortion_coefficients", "Distortion_Coefficients"}) >> D;
@@ -86,13 +96,10 @@ absl::StatusOr<CornerFile> ReadCornersYaml(const std::string& path) {
     cv::FileStorage fs(path, cv::FileStorage::READ);
     if (!fs.isOpened()) return absl::DataLossError(absl::StrCat(path, ": not a readable YAML"));
     CornerFile out;
-    cv::FileNode w = FirstOf(fs, {"image_width", "image_Width"});
-    cv::FileNode h = FirstOf(fs, {"image_height", "image_Height"});
-    if (w.empty() || h.empty()) {
-      return absl::DataLossError(absl::StrCat(path, ": missing image_width or image_height"));
+    if (absl::Status st = ReadImageSize(fs, path, &out.image_width_px, &out.image_height_px);
+        !st.ok()) {
+      return st;
     }
-    out.image_width_px = static_cast<int>(w);
-    out.image_height_px = static_cast<int>(h);
     cv::Mat pts;
     FirstOf(fs, {"image_points", "Image_points"}) >> pts;
     if (pts.empty() || pts.channels() != 2) {
