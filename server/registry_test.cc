@@ -8,7 +8,10 @@
 #include <filesystem>
 #include <fstream>
 #include <set>
+#include <chrono>
+#include <random>
 #include <thread>
+#include <csignal>
 
 #include "gtest/gtest.h"
 
@@ -157,6 +160,50 @@ TEST_F(RegistryTest, ConcurrentWritersGetUniqueVersions) {
   }
   EXPECT_EQ(names.size(), static_cast<size_t>(kProcs * kEach));  // every publish survived
   EXPECT_EQ(versions->back(), static_cast<uint64_t>(kProcs * kEach));
+}
+
+// A writer killed (SIGKILL) at random moments while it publishes: every listed version is
+// complete and its checksum holds, nothing half-written is visible, and the newest version reads.
+TEST_F(RegistryTest, SurvivesWritersKilledMidPublish) {
+  ASSERT_TRUE(Registry::Open(root_, true).ok());
+  std::mt19937 rng(12345);
+  uint64_t seen = 0;
+  constexpr int kKills = 25;
+  for (int k = 0; k < kKills; ++k) {
+    pid_t pid = fork();
+    ASSERT_GE(pid, 0);
+    if (pid == 0) {
+      auto reg = Registry::Open(root_, false);
+      if (!reg.ok()) _exit(3);
+      // Large payloads so that a kill often lands inside a write.
+      v1::StoredArtifact a = SiteArtifact(std::string(256 * 1024, 'x'));
+      for (int i = 0;; ++i) {
+        a.mutable_site()->set_name(std::to_string(i) + std::string(256 * 1024, 'x'));
+        if (!(*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", a).ok()) _exit(4);
+      }
+    }
+    std::this_thread::sleep_for(std::chrono::microseconds(2000 + rng() % 20000));
+    ::kill(pid, SIGKILL);
+    int st = 0;
+    waitpid(pid, &st, 0);
+    ASSERT_TRUE(WIFSIGNALED(st)) << "the writer stopped by itself: " << st;
+    auto reg = Registry::Open(root_, false);
+    ASSERT_TRUE(reg.ok()) << reg.status();
+    auto versions = (*reg)->ListVersions("site-1", v1::ARTIFACT_KIND_SITE, "");
+    ASSERT_TRUE(versions.ok());
+    ASSERT_GE(versions->size(), seen);
+    for (size_t i = 0; i < versions->size(); ++i) {
+      ASSERT_EQ((*versions)[i], i + 1) << "versions are contiguous";
+    }
+    for (uint64_t v = seen + 1; v <= versions->size(); ++v) {
+      auto a = (*reg)->Read("site-1", v1::ARTIFACT_KIND_SITE, "", v);
+      ASSERT_TRUE(a.ok()) << "version " << v << ": " << a.status();
+    }
+    seen = versions->size();
+  }
+  EXPECT_GT(seen, static_cast<uint64_t>(kKills));  // the writers did publish between kills
+  std::printf("%d kills, %llu versions published, all complete\n", kKills,
+              static_cast<unsigned long long>(seen));
 }
 
 TEST_F(RegistryTest, ListSitesPagesInOrder) {
