@@ -125,13 +125,9 @@ absl::StatusOr<std::vector<v1::Correspondence>> ReadCones(const std::string& pat
     absl::StatusOr<std::string> id = t->Str(r, "id");
     if (!id.ok()) return id.status();
     c.set_id(*id);
-    double vals[5];
-    const char* cols[] = {"x", "y", "z", "u", "v"};
-    for (int i = 0; i < 5; ++i) {
-      absl::StatusOr<double> v = t->Num(r, cols[i]);
-      if (!v.ok()) return v.status();
-      vals[i] = *v;
-    }
+    absl::StatusOr<std::vector<double>> nums = t->Nums(r, {"x", "y", "z", "u", "v"});
+    if (!nums.ok()) return nums.status();
+    const std::vector<double>& vals = *nums;
     c.mutable_point_lidar()->set_x_m(vals[0]);
     c.mutable_point_lidar()->set_y_m(vals[1]);
     c.mutable_point_lidar()->set_z_m(vals[2]);
@@ -152,13 +148,9 @@ absl::StatusOr<std::vector<v1::ControlPoint>> ReadControlPoints(const std::strin
     absl::StatusOr<std::string> id = t->Str(r, "id");
     if (!id.ok()) return id.status();
     c.set_id(*id);
-    const char* cols[] = {"x", "y", "z", "lat", "lon", "alt"};
-    double vals[6];
-    for (int i = 0; i < 6; ++i) {
-      absl::StatusOr<double> v = t->Num(r, cols[i]);
-      if (!v.ok()) return v.status();
-      vals[i] = *v;
-    }
+    absl::StatusOr<std::vector<double>> nums = t->Nums(r, {"x", "y", "z", "lat", "lon", "alt"});
+    if (!nums.ok()) return nums.status();
+    const std::vector<double>& vals = *nums;
     c.mutable_point_lidar()->set_x_m(vals[0]);
     c.mutable_point_lidar()->set_y_m(vals[1]);
     c.mutable_point_lidar()->set_z_m(vals[2]);

@@ -102,4 +102,16 @@ absl::StatusOr<double> CsvTable::Num(size_t row, const std::string& column) cons
   return v;
 }
 
+absl::StatusOr<std::vector<double>> CsvTable::Nums(size_t row,
+                                                   const std::vector<std::string>& columns) const {
+  std::vector<double> out;
+  out.reserve(columns.size());
+  for (const std::string& c : columns) {
+    absl::StatusOr<double> v = Num(row, c);
+    if (!v.ok()) return v.status();
+    out.push_back(*v);
+  }
+  return out;
+}
+
 }  // namespace roadcalib::client

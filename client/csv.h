@@ -22,6 +22,9 @@ class CsvTable {
   // INVALID_ARGUMENT when missing or not a number; NaN/Inf are returned as parsed (callers and
   // the server decide).
   absl::StatusOr<double> Num(size_t row, const std::string& column) const;
+  // The numbers of several columns of one row, in the order asked.
+  absl::StatusOr<std::vector<double>> Nums(size_t row,
+                                           const std::vector<std::string>& columns) const;
   absl::Status Require(const std::vector<std::string>& columns) const;
 
  private:
