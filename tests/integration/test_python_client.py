@@ -49,6 +49,7 @@ def live():
             "--listen", "127.0.0.1:0",
             "--registry", str(work / "registry"),
             "--port_file", str(port_file),
+            "--reflection",
         ],
         stderr=open(work / "server.log", "w"),
     )
@@ -107,3 +108,21 @@ def test_error_codes(live):
         site = client.get_site("py-site")
         kinds = {a.metadata.ref.kind for a in site.artifacts}
         assert pb.ARTIFACT_KIND_MAPPER in kinds
+
+
+def test_server_reflection_lists_the_service(live):
+    # grpc.reflection.v1alpha, spoken with hand-encoded protobuf so that the test needs no
+    # reflection package: ServerReflectionRequest{list_services: ""} is field 7, length 0.
+    address, _ = live
+    import grpc
+
+    with grpc.insecure_channel(address) as channel:
+        call = channel.stream_stream(
+            "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+            request_serializer=lambda b: b,
+            response_deserializer=lambda b: b,
+        )
+        responses = list(call(iter([b"\x3a\x00"]), timeout=10))
+    assert responses, "no reflection response"
+    assert b"roadcalib.v1.CalibrationService" in responses[0]
+    assert b"grpc.health.v1.Health" in responses[0]
