@@ -30,7 +30,7 @@ LABEL org.opencontainers.image.title="roadcalib" \
 # then dpkg -S of each; tests/deploy/check_manifests.sh checks this list against the build tree):
 #   libabsl_*.so.20220623 -> libabsl20220623       libGeographicLib.so.23 -> libgeographiclib23
 #   libgrpc++{,_reflection}.so.1.51 -> libgrpc++1.51   libgpr.so.29 -> libgrpc29
-#   libopencv_{core,imgproc,imgcodecs,calib3d,ml}.so.406 -> libopencv-*406
+#   libopencv_{core,imgproc,imgcodecs,calib3d}.so.406 -> libopencv-*406
 #   libpcl_{common,io}.so.1.13 -> libpcl-{common,io}1.13   libprotobuf.so.32 -> libprotobuf32
 #   libcrypto.so.3 -> libssl3   libyaml-cpp.so.0.7 -> libyaml-cpp0.7   libstdc++.so.6 -> libstdc++6
 # (libc6 and libgcc-s1 are in the base image). apt pulls their own dependencies (VTK, through
@@ -47,7 +47,6 @@ RUN apt-get update \
       libopencv-core406 \
       libopencv-imgcodecs406 \
       libopencv-imgproc406 \
-      libopencv-ml406 \
       libpcl-common1.13 \
       libpcl-io1.13 \
       libprotobuf32 \

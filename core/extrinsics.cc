@@ -419,12 +419,20 @@ absl::StatusOr<ExtrinsicsResult> Solve(const CameraIntrinsics& intrinsics,
   }
 
   if (!robust) {
-    // The paper's method: EPnP on all points, nothing else.
+    // The paper's method: EPnP on all points (kEpnpLm: then plain LM on all points, every pixel
+    // weighted alike, no outlier rejection).
     const std::vector<Pose> poses = CvSolve(pb.points, pb.normalized, cv::SOLVEPNP_EPNP);
     if (poses.empty()) return absl::FailedPreconditionError("EPnP found no pose");
-    const Evaluation ev = Evaluate(pb, poses[0]);
+    Pose pose = poses[0];
     result.solver = "epnp";
-    if (absl::Status s = Report(pb, cones, poses[0], ev, std::vector<bool>(n, true), &result);
+    if (options.method == PnpMethod::kEpnpLm) {
+      std::vector<int> all(n);
+      for (int i = 0; i < n; ++i) all[i] = i;
+      pose = RefineLm(pb, pose, all, std::vector<double>(n, 1.0));
+      result.solver = "epnp+lm";
+    }
+    const Evaluation ev = Evaluate(pb, pose);
+    if (absl::Status s = Report(pb, cones, pose, ev, std::vector<bool>(n, true), &result);
         !s.ok()) {
       return s;
     }
@@ -528,7 +536,8 @@ absl::StatusOr<ExtrinsicsResult> Solve(const CameraIntrinsics& intrinsics,
 }  // namespace
 
 absl::Status ValidateExtrinsicsOptions(const ExtrinsicsOptions& options) {
-  if (options.method != PnpMethod::kRobust && options.method != PnpMethod::kEpnpOnly) {
+  if (options.method != PnpMethod::kRobust && options.method != PnpMethod::kEpnpOnly &&
+      options.method != PnpMethod::kEpnpLm) {
     return absl::InvalidArgumentError("options.method: unknown PnP method");
   }
   if (!std::isfinite(options.ransac_threshold_px) || !(options.ransac_threshold_px > 0)) {

@@ -4,9 +4,11 @@
 // Input: intrinsics and >= 6 correspondences (LiDAR-frame points in metres, raw pixels).
 // Output: T_camera_lidar (maps LiDAR points into the camera frame), reprojection errors in pixels,
 // per-point residuals and inlier flags, and the pose's uncertainty from the Jacobian.
-// Methods: the paper's EPnP alone (kEpnpOnly), or the robust default: RANSAC with a noise-aware
-// threshold, EPnP and SQPnP/IPPE candidates, Levenberg-Marquardt refinement of the reprojection
-// error. Calibrators on a road are nearly coplanar; the result says when the layout is degenerate.
+// Methods: the paper's EPnP alone (kEpnpOnly); EPnP on all points refined by Levenberg-Marquardt on
+// the unweighted reprojection error (kEpnpLm, paper mode's default: the paper's 1.45-1.71 px are at
+// the noise floor, which EPnP alone reaches on nearly coplanar road layouts only by chance); or the
+// robust default: RANSAC with a noise-aware threshold, EPnP and SQPnP/IPPE candidates,
+// Levenberg-Marquardt refinement of the noise-weighted reprojection error. Calibrators on a road are nearly coplanar; the result says when the layout is degenerate.
 #include <string>
 #include <vector>
 
@@ -19,6 +21,7 @@ namespace roadcalib {
 enum class PnpMethod {
   kRobust,    // project default
   kEpnpOnly,  // paper: EPnP on all points, no refinement
+  kEpnpLm,    // paper mode: EPnP on all points, then LM on the unweighted reprojection error
 };
 
 struct ExtrinsicsOptions {

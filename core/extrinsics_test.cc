@@ -178,6 +178,31 @@ TEST(ExtrinsicsTest, EpnpOnlyRunsAndIsWorseOnTheSameData) {
   RecordProperty("epnp_mean_error_px", testing::PrintToString(e->mean_reprojection_error_px));
 }
 
+TEST(ExtrinsicsTest, EpnpLmReachesTheNoiseFloorOnCleanCones) {
+  // Paper mode's solver on hand-cleaned associations (the paper's data): EPnP alone is far off on
+  // the near-coplanar layout, the unweighted LM refinement brings it to the robust solver's level.
+  const Scene scene = MakeScene(11);
+  ExtrinsicsOptions epnp = RobustOptions();
+  epnp.method = PnpMethod::kEpnpOnly;
+  ExtrinsicsOptions epnp_lm = RobustOptions();
+  epnp_lm.method = PnpMethod::kEpnpLm;
+  absl::StatusOr<ExtrinsicsResult> e = SolveExtrinsics(Intrinsics(), scene.cones, epnp);
+  absl::StatusOr<ExtrinsicsResult> l = SolveExtrinsics(Intrinsics(), scene.cones, epnp_lm);
+  absl::StatusOr<ExtrinsicsResult> r = SolveExtrinsics(Intrinsics(), scene.cones, RobustOptions());
+  ASSERT_TRUE(e.ok() && l.ok() && r.ok());
+  EXPECT_EQ(l->solver, "epnp+lm");
+  EXPECT_EQ(l->num_inliers, 24);
+  const Eigen::Isometry3d truth = TrueCameraFromLidar();
+  const double l_rot = RotationErrorDeg(l->T_camera_lidar, truth);
+  EXPECT_LT(l_rot, 0.1);
+  EXPECT_LT(TranslationErrorM(l->T_camera_lidar, truth), 0.1);
+  EXPECT_LT(l->mean_reprojection_error_px, e->mean_reprojection_error_px);
+  EXPECT_LT(l->mean_reprojection_error_px, 2.0);  // 0.9 px noise plus 2.5 cm of LiDAR noise
+  RecordProperty("epnp_lm_rotation_error_deg", testing::PrintToString(l_rot));
+  RecordProperty("epnp_lm_mean_error_px", testing::PrintToString(l->mean_reprojection_error_px));
+  RecordProperty("epnp_mean_error_px", testing::PrintToString(e->mean_reprojection_error_px));
+}
+
 TEST(ExtrinsicsTest, NoiseAwareThresholdKeepsGoodNearPoints) {
   // Clean associations: every cone is an inlier, including near ones whose 2.5 cm LiDAR noise
   // projects to several pixels.

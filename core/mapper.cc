@@ -7,8 +7,6 @@
 #include <cstdint>
 #include <limits>
 #include <numeric>
-#include <opencv2/core.hpp>
-#include <opencv2/ml.hpp>
 #include <optional>
 #include <random>
 #include <utility>
@@ -16,6 +14,7 @@
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 #include "core/camera.h"
+#include "core/forest.h"
 
 namespace roadcalib {
 namespace {
@@ -30,8 +29,6 @@ constexpr double kCullMarginPx = 2.0;
 // Learned methods refuse an up-sampling that would stream more surface points than this (about
 // two minutes of projection): the spacing is then too fine for the road's extent.
 constexpr double kMaxUpsampledPoints = 2e9;
-// Trees stop splitting a node whose points agree to within this (metres): finer is noise.
-constexpr float kRegressionAccuracyM = 0.01f;
 constexpr int64_t kMaxTrainingPairsLimit = 50'000'000;
 
 absl::Status ValidatePose(const Eigen::Isometry3d& T, const char* field) {
@@ -144,70 +141,19 @@ struct Pair {
   Eigen::Vector3f point;
 };
 
-cv::Ptr<cv::ml::DTrees> MakeModel(const MapperOptions& o) {
-  cv::Ptr<cv::ml::DTrees> model;
+ForestOptions LearnerOptions(const MapperOptions& o) {
+  ForestOptions f;
   if (o.method == MapperMethod::kRandomForest) {
-    cv::Ptr<cv::ml::RTrees> rf = cv::ml::RTrees::create();
-    rf->setCalculateVarImportance(false);
-    // Both inputs at every split: with two features the default (sqrt) would pick one at random,
-    // which only deepens the trees; the bootstrap samples still decorrelate them.
-    rf->setActiveVarCount(2);
-    rf->setTermCriteria(cv::TermCriteria(cv::TermCriteria::MAX_ITER, o.forest_trees, 0));
-    model = rf;
+    f.trees = o.forest_trees;
+    f.bootstrap = true;
   } else {
-    model = cv::ml::DTrees::create();
+    f.trees = 1;
+    f.bootstrap = false;
   }
-  model->setMaxDepth(o.max_depth);
-  model->setMinSampleCount(o.min_sample_count);
-  model->setRegressionAccuracy(kRegressionAccuracyM);
-  model->setUseSurrogates(false);
-  // No cross-validation pruning: OpenCV's DTrees with CVFolds > 1 crashes or prunes regression
-  // trees to stumps.
-  model->setCVFolds(0);
-  model->setUse1SERule(false);
-  model->setTruncatePrunedTree(false);
-  return model;
-}
-
-absl::StatusOr<std::string> Serialize(const cv::Ptr<cv::ml::DTrees>& model) {
-  cv::FileStorage fs(".yml", cv::FileStorage::WRITE | cv::FileStorage::MEMORY);
-  // A named top-level map, as cv::Algorithm::save writes, so that loading finds the model as the
-  // first top-level node.
-  fs << model->getDefaultName() << "{";
-  model->write(fs);
-  fs << "}";
-  return fs.releaseAndGetString();
-}
-
-absl::StatusOr<cv::Ptr<cv::ml::DTrees>> Deserialize(const std::string& text, MapperMethod method,
-                                                    size_t index) {
-  const std::string field = absl::StrCat("ml_models[", index, "]");
-  if (text.empty()) return absl::InvalidArgumentError(absl::StrCat(field, ": empty"));
-  try {
-    cv::FileStorage fs(text, cv::FileStorage::READ | cv::FileStorage::MEMORY);
-    if (!fs.isOpened()) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ": not OpenCV FileStorage text"));
-    }
-    const cv::FileNode node = fs.getFirstTopLevelNode();
-    cv::Ptr<cv::ml::DTrees> model;
-    if (method == MapperMethod::kRandomForest) {
-      model = cv::ml::RTrees::create();
-    } else {
-      model = cv::ml::DTrees::create();
-    }
-    if (node.empty() || !node.isMap()) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ": no model map in the text"));
-    }
-    model->read(node);
-    if (!model->isTrained() || model->getVarCount() != 2) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ": not a trained ",
-                                                     std::string(MapperMethodName(method)),
-                                                     " model with 2 inputs (u, v)"));
-    }
-    return model;
-  } catch (const cv::Exception& e) {
-    return absl::InvalidArgumentError(absl::StrCat(field, ": unreadable (", e.what(), ")"));
-  }
+  f.max_depth = o.max_depth;
+  f.min_samples_leaf = o.min_samples_leaf;
+  f.seed = o.seed;
+  return f;
 }
 
 // Road-frame cell state at a LiDAR-frame point (kNone off the grid).
@@ -265,10 +211,9 @@ class RayCastLocator final : public PixelLocator {
 
 class LearnedLocator final : public PixelLocator {
  public:
-  LearnedLocator(CameraModel camera, std::array<cv::Ptr<cv::ml::DTrees>, 3> models,
-                 const MapperModel& model)
+  LearnedLocator(CameraModel camera, RegressionForest forest, const MapperModel& model)
       : camera_(std::move(camera)),
-        models_(std::move(models)),
+        forest_(std::move(forest)),
         block_(model.coverage_block_px),
         cols_(model.coverage_cols),
         coverage_(model.coverage),
@@ -283,13 +228,7 @@ class LearnedLocator final : public PixelLocator {
       return StatusOnly(LocateStatus::kOffRoad);  // no training pair near this pixel
     }
     PixelLocation loc;
-    try {
-      const cv::Mat sample = (cv::Mat_<float>(1, 2) << static_cast<float>(pixel_px.x()),
-                              static_cast<float>(pixel_px.y()));
-      for (int a = 0; a < 3; ++a) loc.p_lidar_m[a] = models_[a]->predict(sample);
-    } catch (const cv::Exception&) {
-      return StatusOnly(LocateStatus::kOffRoad);
-    }
+    loc.p_lidar_m = forest_.Predict(pixel_px.cast<float>()).cast<double>();
     if (!loc.p_lidar_m.allFinite()) return StatusOnly(LocateStatus::kOffRoad);
     loc.status = LocateStatus::kOk;
     loc.range_m = loc.p_lidar_m.norm();
@@ -299,7 +238,7 @@ class LearnedLocator final : public PixelLocator {
 
  private:
   CameraModel camera_;
-  std::array<cv::Ptr<cv::ml::DTrees>, 3> models_;
+  RegressionForest forest_;
   int block_;
   int cols_;
   std::vector<uint8_t> coverage_;
@@ -341,18 +280,55 @@ absl::StatusOr<MapperModel> TrainLearned(const CameraModel& camera,
 
   // Stream the up-sampled surface into the z-buffer, one cell at a time: whole cells behind the
   // camera, beyond range or off one side of the image are counted and skipped unprojected.
+  // The learned model's domain, one byte a pixel: every pixel a surface cell projects over (the
+  // points alone leave gaps near the camera, where 1 cm spans pixels), plus every pair's pixel.
+  const int block = model.coverage_block_px;
+  model.coverage_cols = (intr.image_width_px + block - 1) / block;
+  model.coverage_rows = (intr.image_height_px + block - 1) / block;
+  model.coverage.assign(static_cast<size_t>(model.coverage_cols) * model.coverage_rows, 0);
+  auto mark_quad = [&](const std::array<Eigen::Vector2d, 4>& quad) {
+    Eigen::Vector2d lo = quad[0], hi = quad[0];
+    for (const Eigen::Vector2d& q : quad) {
+      lo = lo.cwiseMin(q);
+      hi = hi.cwiseMax(q);
+    }
+    const int c0 = std::max(0, static_cast<int>(std::floor((lo.x() + 0.5) / block)));
+    const int r0 = std::max(0, static_cast<int>(std::floor((lo.y() + 0.5) / block)));
+    const int c1 =
+        std::min(model.coverage_cols - 1, static_cast<int>(std::floor((hi.x() + 0.5) / block)));
+    const int r1 =
+        std::min(model.coverage_rows - 1, static_cast<int>(std::floor((hi.y() + 0.5) / block)));
+    for (int r = r0; r <= r1; ++r) {
+      for (int c = c0; c <= c1; ++c) {
+        const Eigen::Vector2d p((c + 0.5) * block - 0.5, (r + 0.5) * block - 0.5);
+        int pos = 0, neg = 0;
+        for (int k = 0; k < 4; ++k) {
+          const Eigen::Vector2d e = quad[(k + 1) % 4] - quad[k], d = p - quad[k];
+          const double cross = e.x() * d.y() - e.y() * d.x();
+          pos += cross >= 0;
+          neg += cross <= 0;
+        }
+        if (pos == 4 || neg == 4)
+          model.coverage[static_cast<size_t>(r) * model.coverage_cols + c] = 1;
+      }
+    }
+  };
   auto keep_cell = [&](const RoadSurface::UpsampleCell& cell) {
     rep.upsampled_points += cell.point_count;
     bool all_behind = true;
     int left = 0, right = 0, top = 0, bottom = 0, projected = 0;
     Eigen::Vector3d centre = Eigen::Vector3d::Zero();
-    for (const Eigen::Vector3d& c : cell.corners_lidar_m) {
+    std::array<Eigen::Vector2d, 4> corners_px;
+    for (int q = 0; q < 4; ++q) {
+      const Eigen::Vector3d& c = cell.corners_lidar_m[q];
       centre += c / 4;
       const Eigen::Vector3d pc = projector.ToCamera(c);
       if (pc.z() > kMinDepthM) all_behind = false;
       const std::optional<Eigen::Vector2d> px =
           pc.z() > kMinDepthM ? camera.Project(pc) : std::nullopt;
       if (!px) continue;
+      // Corners 0, 1, 3, 2 go round the cell.
+      corners_px[q == 2 ? 3 : q == 3 ? 2 : q] = *px;
       ++projected;
       left += px->x() < -0.5 - kCullMarginPx;
       right += px->x() > w - 0.5 + kCullMarginPx;
@@ -374,6 +350,7 @@ absl::StatusOr<MapperModel> TrainLearned(const CameraModel& camera,
       counts.outside_image += cell.point_count;
       return false;
     }
+    if (projected == 4) mark_quad(corners_px);
     return true;
   };
   auto on_point = [&](const Eigen::Vector3d& p) {
@@ -406,11 +383,7 @@ absl::StatusOr<MapperModel> TrainLearned(const CameraModel& camera,
         rep.rejected_beyond_range, ")"));
   }
 
-  // Coverage from all pairs, before subsampling.
-  const int block = model.coverage_block_px;
-  model.coverage_cols = (intr.image_width_px + block - 1) / block;
-  model.coverage_rows = (intr.image_height_px + block - 1) / block;
-  model.coverage.assign(static_cast<size_t>(model.coverage_cols) * model.coverage_rows, 0);
+  // Coverage also from all pairs, before subsampling.
   for (const Pair& p : pairs) {
     const int bx = std::clamp(static_cast<int>(std::floor((p.pixel.x() + 0.5) / block)), 0,
                               model.coverage_cols - 1);
@@ -429,55 +402,30 @@ absl::StatusOr<MapperModel> TrainLearned(const CameraModel& camera,
   rep.holdout_pairs = std::min<int64_t>(n - 1, std::llround(options.holdout_fraction * n));
   rep.train_pairs = n - rep.holdout_pairs;
 
-  cv::Mat samples(static_cast<int>(rep.train_pairs), 2, CV_32F);
-  std::array<cv::Mat, 3> responses;
-  for (cv::Mat& r : responses) r.create(static_cast<int>(rep.train_pairs), 1, CV_32F);
+  std::vector<Eigen::Vector2f> train_x(rep.train_pairs);
+  std::vector<Eigen::Vector3f> train_y(rep.train_pairs);
   for (int64_t i = 0; i < rep.train_pairs; ++i) {
-    const Pair& p = pairs[rep.holdout_pairs + i];
-    samples.at<float>(static_cast<int>(i), 0) = p.pixel.x();
-    samples.at<float>(static_cast<int>(i), 1) = p.pixel.y();
-    for (int a = 0; a < 3; ++a) responses[a].at<float>(static_cast<int>(i), 0) = p.point[a];
+    train_x[i] = pairs[rep.holdout_pairs + i].pixel;
+    train_y[i] = pairs[rep.holdout_pairs + i].point;
   }
-  std::array<cv::Ptr<cv::ml::DTrees>, 3> models;
   const auto t0 = std::chrono::steady_clock::now();
-  for (int a = 0; a < 3; ++a) {
-    models[a] = MakeModel(options);
-    const cv::Ptr<cv::ml::TrainData> data =
-        cv::ml::TrainData::create(samples, cv::ml::ROW_SAMPLE, responses[a]);
-    if (!models[a]->train(data)) {
-      return absl::InternalError(
-          absl::StrCat("training the ", std::string(1, "xyz"[a]), " model failed"));
-    }
-  }
+  absl::StatusOr<RegressionForest> forest =
+      RegressionForest::Train(train_x, train_y, LearnerOptions(options));
+  if (!forest.ok()) return forest.status();
   rep.train_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  rep.forest_nodes = forest->num_nodes();
 
   if (rep.holdout_pairs > 0) {
-    cv::Mat hold(static_cast<int>(rep.holdout_pairs), 2, CV_32F);
-    for (int64_t i = 0; i < rep.holdout_pairs; ++i) {
-      hold.at<float>(static_cast<int>(i), 0) = pairs[i].pixel.x();
-      hold.at<float>(static_cast<int>(i), 1) = pairs[i].pixel.y();
-    }
-    std::array<cv::Mat, 3> pred;
-    for (int a = 0; a < 3; ++a) models[a]->predict(hold, pred[a]);
     std::vector<double> err(rep.holdout_pairs);
     for (int64_t i = 0; i < rep.holdout_pairs; ++i) {
-      Eigen::Vector3d d;
-      for (int a = 0; a < 3; ++a) {
-        d[a] = pred[a].at<float>(static_cast<int>(i), 0) - pairs[i].point[a];
-      }
-      err[i] = d.norm();
+      err[i] = (forest->Predict(pairs[i].pixel) - pairs[i].point).norm();
     }
     rep.holdout_mean_error_m = std::accumulate(err.begin(), err.end(), 0.0) / err.size();
     std::sort(err.begin(), err.end());
     rep.holdout_p95_error_m = err[static_cast<size_t>(0.95 * (err.size() - 1))];
     rep.holdout_max_error_m = err.back();
   }
-  model.ml_models.clear();
-  for (int a = 0; a < 3; ++a) {
-    absl::StatusOr<std::string> text = Serialize(models[a]);
-    if (!text.ok()) return text.status();
-    model.ml_models.push_back(*std::move(text));
-  }
+  model.forest_model = forest->Serialize();
   return model;
 }
 
@@ -553,9 +501,9 @@ absl::Status ValidateMapperOptions(const MapperOptions& o) {
     return absl::InvalidArgumentError(
         absl::StrCat("max_depth: must be in [1, 64], got ", o.max_depth));
   }
-  if (o.min_sample_count < 1) {
+  if (o.min_samples_leaf < 1) {
     return absl::InvalidArgumentError(
-        absl::StrCat("min_sample_count: must be >= 1, got ", o.min_sample_count));
+        absl::StrCat("min_samples_leaf: must be >= 1, got ", o.min_samples_leaf));
   }
   if (!std::isfinite(o.max_range_m) || !(o.max_range_m > 0)) {
     return absl::InvalidArgumentError(
@@ -585,10 +533,6 @@ absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
   if (options.method == MapperMethod::kRayCast) return model;
   try {
     return TrainLearned(*camera, T_camera_lidar, *surface, options, std::move(model));
-  } catch (const cv::Exception& e) {
-    return absl::InternalError(absl::StrCat("OpenCV failed training the ",
-                                            std::string(MapperMethodName(options.method)),
-                                            " mapper: ", e.what()));
   } catch (const std::bad_alloc&) {
     return absl::ResourceExhaustedError(
         "out of memory training the mapper; lower max_training_pairs or raise upsample_spacing_m");
@@ -617,9 +561,8 @@ absl::StatusOr<std::unique_ptr<PixelLocator>> PixelLocator::Create(const MapperM
       return absl::InvalidArgumentError(
           absl::StrCat("method: unknown MapperMethod value ", static_cast<int>(model.method)));
   }
-  if (model.ml_models.size() != 3) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "ml_models: a learned mapper needs 3 models (x, y, z), got ", model.ml_models.size()));
+  if (model.forest_model.empty()) {
+    return absl::InvalidArgumentError("forest_model: a learned mapper needs its trained model");
   }
   if (model.coverage_block_px < 1) {
     return absl::InvalidArgumentError(
@@ -635,13 +578,10 @@ absl::StatusOr<std::unique_ptr<PixelLocator>> PixelLocator::Create(const MapperM
         model.intrinsics.image_width_px, " x ", model.intrinsics.image_height_px, " image, got ",
         model.coverage_cols, " x ", model.coverage_rows, " (", model.coverage.size(), " entries)"));
   }
-  std::array<cv::Ptr<cv::ml::DTrees>, 3> models;
-  for (size_t a = 0; a < 3; ++a) {
-    absl::StatusOr<cv::Ptr<cv::ml::DTrees>> m = Deserialize(model.ml_models[a], model.method, a);
-    if (!m.ok()) return m.status();
-    models[a] = *m;
-  }
-  return std::unique_ptr<PixelLocator>(new LearnedLocator(*std::move(camera), models, model));
+  absl::StatusOr<RegressionForest> forest = RegressionForest::Deserialize(model.forest_model);
+  if (!forest.ok()) return forest.status();
+  return std::unique_ptr<PixelLocator>(
+      new LearnedLocator(*std::move(camera), *std::move(forest), model));
 }
 
 absl::StatusOr<std::vector<std::pair<Eigen::Vector2d, Eigen::Vector3d>>> ProjectToPixels(

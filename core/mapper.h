@@ -5,8 +5,10 @@
 // intersect it with the fitted road surface. kRandomForest / kDecisionTree (paper): up-sample the
 // road surface, project it into the image (points behind the camera or past the distortion's
 // monotonic radius are rejected, a z-buffer keeps the nearest point per pixel) to get pixel-point
-// pairs, and learn (u, v) -> (x, y, z) with OpenCV ml, one model per output axis. A share of the
-// pairs is held out and the hold-out error reported.
+// pairs, and learn (u, v) -> (x, y, z) with a multi-output CART forest or tree (core/forest.h,
+// scikit-learn's algorithm). A share of the pairs is held out and the hold-out error reported. A
+// learned model answers only pixels that received a training pair (its domain, the projected
+// road): elsewhere kOffRoad.
 // A MapperModel is self-contained: it holds copies of the intrinsics, extrinsics and road model it
 // was built from. Units: pixels in, LiDAR-frame metres out.
 #include <limits>
@@ -29,18 +31,16 @@ absl::StatusOr<MapperMethod> ParseMapperMethod(std::string_view name);
 
 struct MapperOptions {
   MapperMethod method = MapperMethod::kRayCast;
-  // Learned methods: surface up-sampling spacing (paper: 1 cm) and training size.
-  // Defaults keep a random forest for a 1920 x 1080 camera at ~5 s of training on one core and
-  // ~50 MB of model text (three models of 10 trees), at a few centimetres of mean error within
-  // 40 m: time grows with pairs x trees and the text with the leaves, i.e. with
-  // pairs / min_sample_count x trees. More pairs, trees or smaller leaves buy little accuracy on a
-  // smooth pixel -> ground mapping; the ray cast is exact anyway.
+  // Learned methods: surface up-sampling spacing (paper: 1 cm) and training size. The z-buffer
+  // keeps one pair per pixel, so a 1920 x 1080 camera gives up to ~1 M pairs. Near the horizon
+  // one pixel row spans metres of road, so the learners need fine leaves there; model size grows
+  // as pairs / min_samples_leaf x trees x 20 bytes.
   double upsample_spacing_m = 0.01;
-  int64_t max_training_pairs = 100000;
+  int64_t max_training_pairs = 400000;
   double holdout_fraction = 0.1;
   int forest_trees = 10;
-  int max_depth = 20;
-  int min_sample_count = 20;
+  int max_depth = 40;
+  int min_samples_leaf = 2;
   uint64_t seed = 1;
   double max_range_m = 200;  // road points farther from the camera give no pairs
 };
@@ -55,7 +55,8 @@ struct MapperReport {
   int64_t upsampled_points = 0;        // surface points generated (culled cells included)
   int64_t rejected_outside_image = 0;  // projected outside the image
   int64_t rejected_beyond_range = 0;   // farther than max_range_m from the camera
-  double train_seconds = 0;            // fitting the three ml models
+  double train_seconds = 0;            // fitting the forest or tree
+  int64_t forest_nodes = 0;            // nodes of all trees
   // Distance between the prediction and the held-out pair's point, metres (3-D).
   double holdout_mean_error_m = 0;
   double holdout_p95_error_m = 0;
@@ -67,10 +68,10 @@ struct MapperModel {
   CameraIntrinsics intrinsics;
   Eigen::Isometry3d T_camera_lidar = Eigen::Isometry3d::Identity();
   RoadModel road;
-  // Learned methods: OpenCV ml models as FileStorage YAML text, for the x, y and z outputs.
-  std::vector<std::string> ml_models;
+  // Learned methods: RegressionForest::Serialize() bytes (one tree for the decision tree).
+  std::string forest_model;
   // Learned methods: which blocks of coverage_block_px x coverage_block_px pixels held pairs.
-  int coverage_block_px = 8;
+  int coverage_block_px = 1;
   int coverage_cols = 0;
   int coverage_rows = 0;
   std::vector<uint8_t> coverage;  // row-major, 1 = pairs seen
@@ -83,7 +84,7 @@ absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
 
 enum class LocateStatus {
   kOk,
-  kInvalidPixel,     // NaN or Inf
+  kInvalidPixel,  // NaN or Inf
   kOutsideImage,
   kUndistortFailed,  // the distortion model does not invert there
   kAboveHorizon,     // the ray never reaches the ground
@@ -94,8 +95,8 @@ std::string_view LocateStatusName(LocateStatus status);  // "ok", "outside_image
 struct PixelLocation {
   LocateStatus status = LocateStatus::kOffRoad;
   Eigen::Vector3d p_lidar_m = Eigen::Vector3d::Zero();
-  double range_m = 0;          // distance from the LiDAR origin
-  bool extrapolated = false;   // the answer lies over a filled hole of the road model
+  double range_m = 0;         // distance from the LiDAR origin
+  bool extrapolated = false;  // the answer lies over a filled hole of the road model
 };
 
 // Thread-safe: Locate() may be called concurrently.

@@ -261,8 +261,7 @@ void CheckLearned(MapperMethod method) {
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   ASSERT_TRUE(model.ok()) << model.status();
   const MapperReport& r = model->report;
-  size_t bytes = 0;
-  for (const std::string& s : model->ml_models) bytes += s.size();
+  const size_t bytes = model->forest_model.size();
   std::printf(
       "%s: %.1f s total (%.1f s training), %lld surface points, %lld pairs (%lld train, "
       "%lld held out), behind %lld, past radius %lld, outside %lld, beyond range %lld; "
@@ -275,7 +274,7 @@ void CheckLearned(MapperMethod method) {
       static_cast<long long>(r.rejected_outside_image),
       static_cast<long long>(r.rejected_beyond_range), r.holdout_mean_error_m,
       r.holdout_p95_error_m, r.holdout_max_error_m, bytes / 1e6);
-  ASSERT_EQ(model->ml_models.size(), 3u);
+  ASSERT_FALSE(model->forest_model.empty());
   EXPECT_EQ(model->method, method);
   EXPECT_GT(r.pairs, 10000);
   EXPECT_EQ(r.train_pairs + r.holdout_pairs, std::min(r.pairs, options.max_training_pairs));
@@ -286,7 +285,7 @@ void CheckLearned(MapperMethod method) {
   EXPECT_EQ(model->coverage.size(),
             static_cast<size_t>(model->coverage_cols) * model->coverage_rows);
 
-  // Round trip: the locator reloads the models from their YAML text.
+  // Round trip: the locator reloads the model from its bytes.
   absl::StatusOr<std::unique_ptr<PixelLocator>> locator = PixelLocator::Create(*model);
   ASSERT_TRUE(locator.ok()) << locator.status();
   const LearnedErrors e = EvaluateLocator(rig, **locator, 40);
@@ -449,7 +448,7 @@ TEST(MapperTest, OptionsAndNames) {
            {[](MapperOptions* o) { o->holdout_fraction = kNan; }, "holdout_fraction"},
            {[](MapperOptions* o) { o->forest_trees = 0; }, "forest_trees"},
            {[](MapperOptions* o) { o->max_depth = 0; }, "max_depth"},
-           {[](MapperOptions* o) { o->min_sample_count = 0; }, "min_sample_count"},
+           {[](MapperOptions* o) { o->min_samples_leaf = 0; }, "min_samples_leaf"},
            {[](MapperOptions* o) { o->max_range_m = -1; }, "max_range_m"},
            {[](MapperOptions* o) { o->method = static_cast<MapperMethod>(7); }, "method"},
        }) {
@@ -504,16 +503,18 @@ TEST(MapperTest, Errors) {
 
   // Locator creation checks the learned parts.
   const MapperModel& good = SharedTreeModel();
-  ASSERT_EQ(good.ml_models.size(), 3u);
-  MapperModel two = good;
-  two.ml_models.pop_back();
-  EXPECT_EQ(PixelLocator::Create(two).status().code(), absl::StatusCode::kInvalidArgument);
-  MapperModel corrupt = good;
-  corrupt.ml_models[1] = "%YAML:1.0\n---\nnot_a_model: 3\n";
-  absl::StatusOr<std::unique_ptr<PixelLocator>> l = PixelLocator::Create(corrupt);
+  ASSERT_FALSE(good.forest_model.empty());
+  MapperModel none = good;
+  none.forest_model.clear();
+  absl::StatusOr<std::unique_ptr<PixelLocator>> l = PixelLocator::Create(none);
   EXPECT_EQ(l.status().code(), absl::StatusCode::kInvalidArgument);
-  EXPECT_NE(l.status().message().find("ml_models[1]"), std::string::npos) << l.status();
-  corrupt.ml_models[1] = "garbage {{{";
+  EXPECT_NE(l.status().message().find("forest_model"), std::string::npos) << l.status();
+  MapperModel corrupt = good;
+  corrupt.forest_model.resize(corrupt.forest_model.size() - 3);
+  l = PixelLocator::Create(corrupt);
+  EXPECT_EQ(l.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(l.status().message().find("forest model"), std::string::npos) << l.status();
+  corrupt.forest_model = "garbage {{{";
   EXPECT_EQ(PixelLocator::Create(corrupt).status().code(), absl::StatusCode::kInvalidArgument);
   MapperModel no_cov = good;
   no_cov.coverage.resize(10);

@@ -10,7 +10,7 @@ PACKAGES=(
   libyaml-cpp-dev libgtest-dev libgmock-dev libbenchmark-dev
   openssl libssl-dev
   python3 python3-grpcio python3-protobuf python3-numpy python3-pytest
-  python3-yaml yamllint
+  python3-yaml yamllint python3-sklearn
 )
 # `kubectl kustomize` for the deploy manifests' test: Debian's kubernetes-client, unless a kubectl
 # from elsewhere is already installed (Google's `kubectl` package owns /usr/bin/kubectl too).

@@ -20,8 +20,8 @@ template <typename T>
 absl::StatusOr<std::vector<T>> UnpackLe(const std::string& bytes, size_t expected,
                                         const std::string& field) {
   if (bytes.size() != expected * sizeof(T)) {
-    return absl::DataLossError(absl::StrCat(field, ": ", bytes.size(), " bytes, expected ",
-                                            expected * sizeof(T)));
+    return absl::DataLossError(
+        absl::StrCat(field, ": ", bytes.size(), " bytes, expected ", expected * sizeof(T)));
   }
   std::vector<T> v(expected);
   if (expected > 0) std::memcpy(v.data(), bytes.data(), bytes.size());
@@ -207,9 +207,12 @@ absl::StatusOr<RoadModel> FromProto(const v1::StoredRoadModel& in) {
 
 v1::MapperMethod ToProto(MapperMethod m) {
   switch (m) {
-    case MapperMethod::kRayCast: return v1::MAPPER_METHOD_RAYCAST;
-    case MapperMethod::kRandomForest: return v1::MAPPER_METHOD_RANDOM_FOREST;
-    case MapperMethod::kDecisionTree: return v1::MAPPER_METHOD_DECISION_TREE;
+    case MapperMethod::kRayCast:
+      return v1::MAPPER_METHOD_RAYCAST;
+    case MapperMethod::kRandomForest:
+      return v1::MAPPER_METHOD_RANDOM_FOREST;
+    case MapperMethod::kDecisionTree:
+      return v1::MAPPER_METHOD_DECISION_TREE;
   }
   return v1::MAPPER_METHOD_UNSPECIFIED;
 }
@@ -220,7 +223,7 @@ v1::StoredMapper ToProto(const MapperModel& in) {
   *out.mutable_intrinsics() = ToProto(in.intrinsics);
   MatrixToRowMajor(in.T_camera_lidar.matrix(), out.mutable_t_camera_lidar_row_major());
   *out.mutable_road() = ToProto(in.road);
-  for (const std::string& m : in.ml_models) out.add_ml_models(m);
+  out.set_forest_model(in.forest_model);
   out.set_coverage_block_px(static_cast<uint32_t>(in.coverage_block_px));
   out.set_coverage_cols(static_cast<uint32_t>(in.coverage_cols));
   out.set_coverage_rows(static_cast<uint32_t>(in.coverage_rows));
@@ -236,16 +239,25 @@ v1::StoredMapper ToProto(const MapperModel& in) {
   r->set_holdout_mean_error_m(in.report.holdout_mean_error_m);
   r->set_holdout_p95_error_m(in.report.holdout_p95_error_m);
   r->set_holdout_max_error_m(in.report.holdout_max_error_m);
+  r->set_train_seconds(in.report.train_seconds);
+  r->set_model_bytes(in.forest_model.size());
   return out;
 }
 
 absl::StatusOr<MapperModel> FromProto(const v1::StoredMapper& in) {
   MapperModel out;
   switch (in.method()) {
-    case v1::MAPPER_METHOD_RAYCAST: out.method = MapperMethod::kRayCast; break;
-    case v1::MAPPER_METHOD_RANDOM_FOREST: out.method = MapperMethod::kRandomForest; break;
-    case v1::MAPPER_METHOD_DECISION_TREE: out.method = MapperMethod::kDecisionTree; break;
-    default: return absl::DataLossError("stored mapper: unknown method");
+    case v1::MAPPER_METHOD_RAYCAST:
+      out.method = MapperMethod::kRayCast;
+      break;
+    case v1::MAPPER_METHOD_RANDOM_FOREST:
+      out.method = MapperMethod::kRandomForest;
+      break;
+    case v1::MAPPER_METHOD_DECISION_TREE:
+      out.method = MapperMethod::kDecisionTree;
+      break;
+    default:
+      return absl::DataLossError("stored mapper: unknown method");
   }
   absl::StatusOr<CameraIntrinsics> intr = FromProto(in.intrinsics(), "mapper.intrinsics");
   if (!intr.ok()) return absl::DataLossError(intr.status().message());
@@ -257,7 +269,11 @@ absl::StatusOr<MapperModel> FromProto(const v1::StoredMapper& in) {
   absl::StatusOr<RoadModel> road = FromProto(in.road());
   if (!road.ok()) return road.status();
   out.road = std::move(*road);
-  out.ml_models.assign(in.ml_models().begin(), in.ml_models().end());
+  if (in.legacy_ml_models_size() > 0) {
+    return absl::FailedPreconditionError(
+        "mapper: stored in the retired OpenCV ml format; run TrainMapper again");
+  }
+  out.forest_model = in.forest_model();
   out.coverage_block_px = static_cast<int>(in.coverage_block_px());
   out.coverage_cols = static_cast<int>(in.coverage_cols());
   out.coverage_rows = static_cast<int>(in.coverage_rows());
@@ -276,6 +292,7 @@ absl::StatusOr<MapperModel> FromProto(const v1::StoredMapper& in) {
   out.report.holdout_mean_error_m = r.holdout_mean_error_m();
   out.report.holdout_p95_error_m = r.holdout_p95_error_m();
   out.report.holdout_max_error_m = r.holdout_max_error_m();
+  out.report.train_seconds = r.train_seconds();
   return out;
 }
 
@@ -324,8 +341,7 @@ absl::StatusOr<GeoreferenceResult> FromProto(const v1::GeoreferenceResponse& in)
   }
   out.method = in.method() == v1::GEOREFERENCE_METHOD_AFFINE12 ? GeoreferenceMethod::kAffine12
                                                                : GeoreferenceMethod::kRigid;
-  out.enu_model = in.enu_model() == v1::ENU_MODEL_SPHERE ? EnuModel::kSphere
-                                                         : EnuModel::kEllipsoid;
+  out.enu_model = in.enu_model() == v1::ENU_MODEL_SPHERE ? EnuModel::kSphere : EnuModel::kEllipsoid;
   out.rms_horizontal_m = in.rms_horizontal_m();
   out.rms_vertical_m = in.rms_vertical_m();
   out.max_horizontal_m = in.max_horizontal_m();
@@ -334,12 +350,18 @@ absl::StatusOr<GeoreferenceResult> FromProto(const v1::GeoreferenceResponse& in)
 
 v1::LocationStatus ToProto(LocateStatus s) {
   switch (s) {
-    case LocateStatus::kOk: return v1::LOCATION_STATUS_OK;
-    case LocateStatus::kInvalidPixel: return v1::LOCATION_STATUS_INVALID_PIXEL;
-    case LocateStatus::kOutsideImage: return v1::LOCATION_STATUS_OUTSIDE_IMAGE;
-    case LocateStatus::kUndistortFailed: return v1::LOCATION_STATUS_UNDISTORT_FAILED;
-    case LocateStatus::kAboveHorizon: return v1::LOCATION_STATUS_ABOVE_HORIZON;
-    case LocateStatus::kOffRoad: return v1::LOCATION_STATUS_OFF_ROAD;
+    case LocateStatus::kOk:
+      return v1::LOCATION_STATUS_OK;
+    case LocateStatus::kInvalidPixel:
+      return v1::LOCATION_STATUS_INVALID_PIXEL;
+    case LocateStatus::kOutsideImage:
+      return v1::LOCATION_STATUS_OUTSIDE_IMAGE;
+    case LocateStatus::kUndistortFailed:
+      return v1::LOCATION_STATUS_UNDISTORT_FAILED;
+    case LocateStatus::kAboveHorizon:
+      return v1::LOCATION_STATUS_ABOVE_HORIZON;
+    case LocateStatus::kOffRoad:
+      return v1::LOCATION_STATUS_OFF_ROAD;
   }
   return v1::LOCATION_STATUS_UNSPECIFIED;
 }

@@ -7,10 +7,10 @@
 #include <cmath>
 #include <set>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
-#include "absl/strings/match.h"
 #include "core/camera.h"
 #include "core/extrinsics.h"
 #include "core/image.h"
@@ -88,8 +88,8 @@ absl::StatusOr<const v1::CameraConfig*> RequireCamera(const v1::SiteConfig& site
 absl::Status RequireLidar(const v1::SiteConfig& site, const std::string& lidar_id) {
   if (absl::Status s = ValidateId(lidar_id, "lidar_id"); !s.ok()) return s;
   if (!HasLidar(site, lidar_id)) {
-    return absl::NotFoundError(absl::StrCat("lidar '", lidar_id, "' is not in site '",
-                                            site.site_id(), "' (see GetSite)"));
+    return absl::NotFoundError(
+        absl::StrCat("lidar '", lidar_id, "' is not in site '", site.site_id(), "' (see GetSite)"));
   }
   return absl::OkStatus();
 }
@@ -102,14 +102,13 @@ bool PaperMode(const v1::SiteConfig& site, v1::Mode mode) {
 
 // Reads the current artifact, turning NOT_FOUND into FAILED_PRECONDITION naming the step to run.
 absl::StatusOr<v1::StoredArtifact> RequireCurrent(const Registry& reg, const std::string& site,
-                                                  v1::ArtifactKind kind,
-                                                  const std::string& sensor,
+                                                  v1::ArtifactKind kind, const std::string& sensor,
                                                   absl::string_view step_hint) {
   absl::StatusOr<v1::StoredArtifact> a = reg.ReadLatest(site, kind, sensor);
   if (absl::IsNotFound(a.status())) {
-    return absl::FailedPreconditionError(absl::StrCat("'", sensor, "' in site '", site,
-                                                      "' has no ", ArtifactKindName(kind),
-                                                      ": run ", step_hint, " first"));
+    return absl::FailedPreconditionError(absl::StrCat("'", sensor, "' in site '", site, "' has no ",
+                                                      ArtifactKindName(kind), ": run ", step_hint,
+                                                      " first"));
   }
   return a;
 }
@@ -180,9 +179,9 @@ CalibrationService::CalibrationService(Registry* registry, ServiceOptions option
 
 CalibrationService::~CalibrationService() = default;
 
-grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* ctx,
-                                                  const char* rpc, const std::string& site_id,
-                                                  bool heavy, std::function<absl::Status()> fn) {
+grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* ctx, const char* rpc,
+                                                  const std::string& site_id, bool heavy,
+                                                  std::function<absl::Status()> fn) {
   grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
   std::string request_id;
   const auto& md = ctx->client_metadata();
@@ -214,18 +213,17 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
     e.peer = ctx->peer();
     e.code = static_cast<int>(status.code());
     e.duration_ms =
-        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
-            .count();
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
     e.message = std::string(status.message());
     LogRpc(e);
-    reactor->Finish(grpc::Status(static_cast<grpc::StatusCode>(status.code()),
-                                 std::string(status.message())));
+    reactor->Finish(
+        grpc::Status(static_cast<grpc::StatusCode>(status.code()), std::string(status.message())));
   };
   if (heavy) {
     if (!pool_->TryPost(body, options_.max_queued_steps)) {
-      const absl::Status busy = absl::UnavailableError(absl::StrCat(
-          "server busy: ", options_.max_queued_steps,
-          " calibration steps already queued (max_queued_steps); retry later"));
+      const absl::Status busy = absl::UnavailableError(
+          absl::StrCat("server busy: ", options_.max_queued_steps,
+                       " calibration steps already queued (max_queued_steps); retry later"));
       RpcLogEntry e;
       e.request_id = request_id;
       e.rpc = rpc;
@@ -242,11 +240,10 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
   return reactor;
 }
 
-#define RC_RPC(Name, Heavy, SiteExpr)                                                      \
-  grpc::ServerUnaryReactor* CalibrationService::Name(                                      \
-      grpc::CallbackServerContext* ctx, const v1::Name##Request* req,                      \
-      v1::Name##Response* resp) {                                                          \
-    return Run(ctx, #Name, SiteExpr, Heavy, [this, req, resp] { return Do##Name(*req, resp); }); \
+#define RC_RPC(Name, Heavy, SiteExpr)                                                             \
+  grpc::ServerUnaryReactor* CalibrationService::Name(                                             \
+      grpc::CallbackServerContext* ctx, const v1::Name##Request* req, v1::Name##Response* resp) { \
+    return Run(ctx, #Name, SiteExpr, Heavy, [this, req, resp] { return Do##Name(*req, resp); });  \
   }
 
 RC_RPC(PutSite, false, req->site().site_id())
@@ -300,9 +297,8 @@ absl::Status CalibrationService::DoPutSite(const v1::PutSiteRequest& req,
       return absl::InvalidArgumentError(absl::StrCat(field, ".id: duplicate id"));
     }
     if (!lidars.count(site.cameras(i).lidar_id())) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ".lidar_id: '",
-                                                     site.cameras(i).lidar_id(),
-                                                     "' is not one of the site's lidars"));
+      return absl::InvalidArgumentError(absl::StrCat(
+          field, ".lidar_id: '", site.cameras(i).lidar_id(), "' is not one of the site's lidars"));
     }
   }
   if (site.has_origin()) {
@@ -313,7 +309,8 @@ absl::Status CalibrationService::DoPutSite(const v1::PutSiteRequest& req,
     if (!std::isfinite(o.lon_deg()) || std::abs(o.lon_deg()) > 180) {
       return absl::InvalidArgumentError("site.origin.lon_deg: must be finite, in [-180, 180]");
     }
-    if (!std::isfinite(o.alt_m())) return absl::InvalidArgumentError("site.origin.alt_m: not finite");
+    if (!std::isfinite(o.alt_m()))
+      return absl::InvalidArgumentError("site.origin.alt_m: not finite");
   }
   v1::StoredArtifact art;
   *art.mutable_site() = site;
@@ -337,8 +334,8 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
   board.inner_corners_cols = static_cast<int>(req.board().inner_corners_cols());
   board.inner_corners_rows = static_cast<int>(req.board().inner_corners_rows());
   board.square_size_m = req.board().square_size_m();
-  if (board.inner_corners_cols < 2 || board.inner_corners_rows < 2 || board.inner_corners_cols > 100 ||
-      board.inner_corners_rows > 100) {
+  if (board.inner_corners_cols < 2 || board.inner_corners_rows < 2 ||
+      board.inner_corners_cols > 100 || board.inner_corners_rows > 100) {
     return absl::InvalidArgumentError("board.inner_corners_cols/rows: must be in 2..100");
   }
   if (!std::isfinite(board.square_size_m) || board.square_size_m <= 0) {
@@ -368,9 +365,9 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
     for (int i = 0; i < req.corners().views_size(); ++i) {
       const v1::CornerView& v = req.corners().views(i);
       if (v.corners_uv_px_size() != expected) {
-        return absl::InvalidArgumentError(absl::StrCat(
-            "corners.views[", i, "].corners_uv_px: ", v.corners_uv_px_size(),
-            " values, the board needs ", expected));
+        return absl::InvalidArgumentError(absl::StrCat("corners.views[", i,
+                                                       "].corners_uv_px: ", v.corners_uv_px_size(),
+                                                       " values, the board needs ", expected));
       }
       CornerView cv;
       cv.name = v.name().empty() ? absl::StrCat("view", i) : v.name();
@@ -426,9 +423,9 @@ absl::Status CalibrationService::DoPutIntrinsics(const v1::PutIntrinsicsRequest&
     return absl::InvalidArgumentError(absl::StrCat("intrinsics: ", s.message()));
   }
   if (!req.reference_image().data().empty()) {
-    absl::StatusOr<ImageSize> size = DecodeImageSize(
-        req.reference_image().data(),
-        absl::StrCat("reference_image '", req.reference_image().name(), "'"));
+    absl::StatusOr<ImageSize> size =
+        DecodeImageSize(req.reference_image().data(),
+                        absl::StrCat("reference_image '", req.reference_image().name(), "'"));
     if (!size.ok()) return size.status();
     if (size->width_px != intr->image_width_px || size->height_px != intr->image_height_px) {
       return absl::InvalidArgumentError(absl::StrFormat(
@@ -489,9 +486,22 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   const bool paper = PaperMode(*site, req.mode());
   v1::PnpMethod method = req.options().method();
   if (method == v1::PNP_METHOD_UNSPECIFIED) {
-    method = paper ? v1::PNP_METHOD_EPNP_ONLY : v1::PNP_METHOD_ROBUST;
+    method = paper ? v1::PNP_METHOD_EPNP_LM : v1::PNP_METHOD_ROBUST;
   }
-  opts.method = method == v1::PNP_METHOD_EPNP_ONLY ? PnpMethod::kEpnpOnly : PnpMethod::kRobust;
+  switch (method) {
+    case v1::PNP_METHOD_ROBUST:
+      opts.method = PnpMethod::kRobust;
+      break;
+    case v1::PNP_METHOD_EPNP_ONLY:
+      opts.method = PnpMethod::kEpnpOnly;
+      break;
+    case v1::PNP_METHOD_EPNP_LM:
+      opts.method = PnpMethod::kEpnpLm;
+      break;
+    default:
+      return absl::InvalidArgumentError(
+          absl::StrCat("options.method: unknown PnP method ", static_cast<int>(method)));
+  }
   if (req.options().ransac_threshold_px() != 0) {
     opts.ransac_threshold_px = req.options().ransac_threshold_px();
   }
@@ -564,8 +574,7 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
       return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lat_deg: not in [-90, 90]"));
     }
     if (!std::isfinite(c.wgs84().lon_deg()) || std::abs(c.wgs84().lon_deg()) > 180) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(field, ".wgs84.lon_deg: not in [-180, 180]"));
+      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lon_deg: not in [-180, 180]"));
     }
     if (!std::isfinite(c.wgs84().alt_m())) {
       return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.alt_m: not finite"));
@@ -592,13 +601,14 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
   opts.method = method == v1::GEOREFERENCE_METHOD_AFFINE12 ? GeoreferenceMethod::kAffine12
                                                            : GeoreferenceMethod::kRigid;
   v1::EnuModel enu = req.enu_model();
-  if (enu == v1::ENU_MODEL_UNSPECIFIED) enu = paper ? v1::ENU_MODEL_SPHERE : v1::ENU_MODEL_ELLIPSOID;
+  if (enu == v1::ENU_MODEL_UNSPECIFIED)
+    enu = paper ? v1::ENU_MODEL_SPHERE : v1::ENU_MODEL_ELLIPSOID;
   opts.enu_model = enu == v1::ENU_MODEL_SPHERE ? EnuModel::kSphere : EnuModel::kEllipsoid;
   opts.use_survey_sigmas = !req.ignore_survey_sigmas();
   std::optional<GeodeticPoint> origin;
   if (site->has_origin()) {
-    origin = GeodeticPoint{site->origin().lat_deg(), site->origin().lon_deg(),
-                           site->origin().alt_m()};
+    origin =
+        GeodeticPoint{site->origin().lat_deg(), site->origin().lon_deg(), site->origin().alt_m()};
   }
   absl::StatusOr<GeoreferenceResult> r = roadcalib::Georeference(points, origin, opts);
   if (!r.ok()) return r.status();
@@ -608,10 +618,10 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
   *art.mutable_georeference()->mutable_result() = *resp;
   v1::ArtifactMetadata* m = art.mutable_metadata();
   m->set_inputs_sha256(HexSha256(req));
-  m->set_parameters_json(absl::StrFormat(
-      "{\"method\":\"%s\",\"enu_model\":\"%s\",\"use_survey_sigmas\":%s}",
-      v1::GeoreferenceMethod_Name(method), v1::EnuModel_Name(enu),
-      opts.use_survey_sigmas ? "true" : "false"));
+  m->set_parameters_json(
+      absl::StrFormat("{\"method\":\"%s\",\"enu_model\":\"%s\",\"use_survey_sigmas\":%s}",
+                      v1::GeoreferenceMethod_Name(method), v1::EnuModel_Name(enu),
+                      opts.use_survey_sigmas ? "true" : "false"));
   m->set_server_version(kServerVersion);
   (*m->mutable_metrics())["rms_horizontal_m"] = r->rms_horizontal_m;
   (*m->mutable_metrics())["rms_vertical_m"] = r->rms_vertical_m;
@@ -711,16 +721,16 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   absl::StatusOr<v1::StoredArtifact> ext_art = RequireCurrent(
       *registry_, req.site_id(), v1::ARTIFACT_KIND_EXTRINSICS, req.camera_id(), "SolveExtrinsics");
   if (!ext_art.ok()) return ext_art.status();
-  absl::StatusOr<v1::StoredArtifact> road_art = RequireCurrent(
-      *registry_, req.site_id(), v1::ARTIFACT_KIND_ROAD_MODEL, lidar_id, "FitRoad");
+  absl::StatusOr<v1::StoredArtifact> road_art =
+      RequireCurrent(*registry_, req.site_id(), v1::ARTIFACT_KIND_ROAD_MODEL, lidar_id, "FitRoad");
   if (!road_art.ok()) return road_art.status();
 
   // The pose only holds for the camera model and the LiDAR it was solved with.
   if (ext_art->extrinsics().lidar_id() != lidar_id) {
-    return absl::FailedPreconditionError(absl::StrCat(
-        "the extrinsics of camera '", req.camera_id(), "' were solved against lidar '",
-        ext_art->extrinsics().lidar_id(), "', the site now pairs it with '", lidar_id,
-        "': run SolveExtrinsics first"));
+    return absl::FailedPreconditionError(
+        absl::StrCat("the extrinsics of camera '", req.camera_id(), "' were solved against lidar '",
+                     ext_art->extrinsics().lidar_id(), "', the site now pairs it with '", lidar_id,
+                     "': run SolveExtrinsics first"));
   }
   for (const v1::ArtifactRef& ref : ext_art->metadata().derived_from()) {
     if (ref.kind() == v1::ARTIFACT_KIND_INTRINSICS &&
@@ -733,9 +743,9 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   }
   absl::StatusOr<CameraIntrinsics> intr = FromProto(intr_art->intrinsics(), "stored intrinsics");
   if (!intr.ok()) return absl::DataLossError(intr.status().message());
-  absl::StatusOr<Eigen::Isometry3d> T = IsometryFromRowMajor(
-      ext_art->extrinsics().result().t_camera_lidar().matrix_row_major(),
-      "stored extrinsics.T_camera_lidar");
+  absl::StatusOr<Eigen::Isometry3d> T =
+      IsometryFromRowMajor(ext_art->extrinsics().result().t_camera_lidar().matrix_row_major(),
+                           "stored extrinsics.T_camera_lidar");
   if (!T.ok()) return T.status();
   absl::StatusOr<RoadModel> road = FromProto(road_art->road_model());
   if (!road.ok()) return road.status();
@@ -747,10 +757,17 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   }
   MapperOptions opts;
   switch (method) {
-    case v1::MAPPER_METHOD_RAYCAST: opts.method = MapperMethod::kRayCast; break;
-    case v1::MAPPER_METHOD_RANDOM_FOREST: opts.method = MapperMethod::kRandomForest; break;
-    case v1::MAPPER_METHOD_DECISION_TREE: opts.method = MapperMethod::kDecisionTree; break;
-    default: return absl::InvalidArgumentError("method: unknown mapper method");
+    case v1::MAPPER_METHOD_RAYCAST:
+      opts.method = MapperMethod::kRayCast;
+      break;
+    case v1::MAPPER_METHOD_RANDOM_FOREST:
+      opts.method = MapperMethod::kRandomForest;
+      break;
+    case v1::MAPPER_METHOD_DECISION_TREE:
+      opts.method = MapperMethod::kDecisionTree;
+      break;
+    default:
+      return absl::InvalidArgumentError("method: unknown mapper method");
   }
   const v1::MapperOptions& o = req.options();
   if (o.upsample_spacing_m() != 0) opts.upsample_spacing_m = o.upsample_spacing_m();
@@ -760,6 +777,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   if (o.holdout_fraction() != 0) opts.holdout_fraction = o.holdout_fraction();
   if (o.forest_trees() != 0) opts.forest_trees = static_cast<int>(o.forest_trees());
   if (o.max_depth() != 0) opts.max_depth = static_cast<int>(o.max_depth());
+  if (o.min_samples_leaf() != 0) opts.min_samples_leaf = static_cast<int>(o.min_samples_leaf());
   if (absl::Status s = ValidateMapperOptions(opts); !s.ok()) {
     return OptionsError(s);
   }
@@ -779,9 +797,9 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   used.set_holdout_fraction(opts.holdout_fraction);
   used.set_forest_trees(static_cast<uint32_t>(opts.forest_trees));
   used.set_max_depth(static_cast<uint32_t>(opts.max_depth));
-  m->set_parameters_json(
-      absl::StrCat("{\"method\":\"", v1::MapperMethod_Name(method), "\",\"options\":", Json(used),
-                   "}"));
+  used.set_min_samples_leaf(static_cast<uint32_t>(opts.min_samples_leaf));
+  m->set_parameters_json(absl::StrCat("{\"method\":\"", v1::MapperMethod_Name(method),
+                                      "\",\"options\":", Json(used), "}"));
   m->set_server_version(kServerVersion);
   (*m->mutable_metrics())["pairs"] = static_cast<double>(model->report.pairs);
   (*m->mutable_metrics())["holdout_mean_error_m"] = model->report.holdout_mean_error_m;
@@ -789,8 +807,8 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   *m->add_derived_from() = intr_art->metadata().ref();
   *m->add_derived_from() = ext_art->metadata().ref();
   *m->add_derived_from() = road_art->metadata().ref();
-  absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
-      req.site_id(), v1::ARTIFACT_KIND_MAPPER, req.camera_id(), std::move(art));
+  absl::StatusOr<v1::ArtifactMetadata> meta =
+      registry_->Publish(req.site_id(), v1::ARTIFACT_KIND_MAPPER, req.camera_id(), std::move(art));
   if (!meta.ok()) return meta.status();
   *resp->mutable_metadata() = *meta;
   return absl::OkStatus();
@@ -800,8 +818,8 @@ absl::StatusOr<std::shared_ptr<const CalibrationService::LocatorEntry>>
 CalibrationService::GetLocator(const std::string& site_id, const std::string& camera_id,
                                uint64_t mapper_version, const std::string& lidar_id,
                                uint64_t georeference_version) {
-  const std::string key = absl::StrCat(site_id, "/", camera_id, "@", mapper_version, "/",
-                                       lidar_id, "@", georeference_version);
+  const std::string key = absl::StrCat(site_id, "/", camera_id, "@", mapper_version, "/", lidar_id,
+                                       "@", georeference_version);
   {
     std::lock_guard<std::mutex> lock(cache_mu_);
     if (auto it = cache_.find(key); it != cache_.end()) {
@@ -822,8 +840,8 @@ CalibrationService::GetLocator(const std::string& site_id, const std::string& ca
   auto entry = std::make_shared<LocatorEntry>();
   absl::StatusOr<std::unique_ptr<PixelLocator>> locator = PixelLocator::Create(*model);
   if (!locator.ok()) {
-    return absl::DataLossError(absl::StrCat("mapper version ", mapper_version, " of '",
-                                            camera_id, "': ", locator.status().message()));
+    return absl::DataLossError(absl::StrCat("mapper version ", mapper_version, " of '", camera_id,
+                                            "': ", locator.status().message()));
   }
   entry->locator = std::move(*locator);
   entry->mapper_derived_from.assign(mapper_art->metadata().derived_from().begin(),
@@ -831,8 +849,8 @@ CalibrationService::GetLocator(const std::string& site_id, const std::string& ca
   entry->mapper_lidar_id = mapper_art->mapper().lidar_id();
   absl::StatusOr<LidarGeoreference> lg = LidarGeoreference::Create(*geo);
   if (!lg.ok()) {
-    return absl::DataLossError(absl::StrCat("georeference version ", georeference_version,
-                                            " of '", lidar_id, "': ", lg.status().message()));
+    return absl::DataLossError(absl::StrCat("georeference version ", georeference_version, " of '",
+                                            lidar_id, "': ", lg.status().message()));
   }
   entry->georeference = std::make_unique<LidarGeoreference>(*lg);
 
@@ -855,10 +873,9 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
   if (!cam.ok()) return cam.status();
   const std::string lidar_id = (*cam)->lidar_id();
   if (static_cast<size_t>(req.pixels_size()) > options_.max_pixels_per_request) {
-    return absl::ResourceExhaustedError(absl::StrCat("pixels: ", req.pixels_size(),
-                                                     " pixels exceed the limit of ",
-                                                     options_.max_pixels_per_request,
-                                                     " per request (max_pixels_per_request)"));
+    return absl::ResourceExhaustedError(
+        absl::StrCat("pixels: ", req.pixels_size(), " pixels exceed the limit of ",
+                     options_.max_pixels_per_request, " per request (max_pixels_per_request)"));
   }
   for (int i = 0; i < req.pixels_size(); ++i) {
     if (!std::isfinite(req.pixels(i).u_px())) {
@@ -872,9 +889,9 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
       registry_->LatestVersion(req.site_id(), v1::ARTIFACT_KIND_MAPPER, req.camera_id());
   if (!mapper_v.ok()) return mapper_v.status();
   if (*mapper_v == 0) {
-    return absl::FailedPreconditionError(absl::StrCat(
-        "camera '", req.camera_id(), "' in site '", req.site_id(),
-        "' has no mapper: run TrainMapper first (after SolveExtrinsics and FitRoad)"));
+    return absl::FailedPreconditionError(
+        absl::StrCat("camera '", req.camera_id(), "' in site '", req.site_id(),
+                     "' has no mapper: run TrainMapper first (after SolveExtrinsics and FitRoad)"));
   }
   absl::StatusOr<uint64_t> geo_v =
       registry_->LatestVersion(req.site_id(), v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id);
@@ -889,10 +906,10 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
       GetLocator(req.site_id(), req.camera_id(), *mapper_v, lidar_id, *geo_v);
   if (!entry.ok()) return entry.status();
   if ((*entry)->mapper_lidar_id != lidar_id) {
-    return absl::FailedPreconditionError(absl::StrCat(
-        "the mapper of camera '", req.camera_id(), "' was built on lidar '",
-        (*entry)->mapper_lidar_id, "', the site now pairs the camera with '", lidar_id,
-        "': run SolveExtrinsics and TrainMapper first"));
+    return absl::FailedPreconditionError(
+        absl::StrCat("the mapper of camera '", req.camera_id(), "' was built on lidar '",
+                     (*entry)->mapper_lidar_id, "', the site now pairs the camera with '", lidar_id,
+                     "': run SolveExtrinsics and TrainMapper first"));
   }
   resp->set_mapper_version(*mapper_v);
   resp->set_georeference_version(*geo_v);
@@ -925,9 +942,9 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
   absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
   if (!site.ok()) return site.status();
   *resp->mutable_site() = *site;
-  const v1::ArtifactKind kinds[] = {v1::ARTIFACT_KIND_SITE,         v1::ARTIFACT_KIND_INTRINSICS,
-                                    v1::ARTIFACT_KIND_EXTRINSICS,   v1::ARTIFACT_KIND_GEOREFERENCE,
-                                    v1::ARTIFACT_KIND_ROAD_MODEL,   v1::ARTIFACT_KIND_MAPPER};
+  const v1::ArtifactKind kinds[] = {v1::ARTIFACT_KIND_SITE,       v1::ARTIFACT_KIND_INTRINSICS,
+                                    v1::ARTIFACT_KIND_EXTRINSICS, v1::ARTIFACT_KIND_GEOREFERENCE,
+                                    v1::ARTIFACT_KIND_ROAD_MODEL, v1::ARTIFACT_KIND_MAPPER};
   for (v1::ArtifactKind kind : kinds) {
     absl::StatusOr<std::vector<std::string>> sensors =
         kind == v1::ARTIFACT_KIND_SITE ? std::vector<std::string>{""}
@@ -949,7 +966,8 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
       // extrinsics and a road model) is stale once a newer version of an input exists.
       std::vector<std::string> reasons;
       for (const v1::ArtifactRef& ref : art->metadata().derived_from()) {
-        if (ref.kind() != v1::ARTIFACT_KIND_EXTRINSICS && ref.kind() != v1::ARTIFACT_KIND_ROAD_MODEL &&
+        if (ref.kind() != v1::ARTIFACT_KIND_EXTRINSICS &&
+            ref.kind() != v1::ARTIFACT_KIND_ROAD_MODEL &&
             ref.kind() != v1::ARTIFACT_KIND_INTRINSICS) {
           continue;
         }
@@ -964,9 +982,9 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
       }
       if (!reasons.empty()) {
         cur->set_stale(true);
-        cur->set_stale_reason(absl::StrJoin(reasons, "; ") +
-                              (kind == v1::ARTIFACT_KIND_MAPPER ? ": run TrainMapper again"
-                                                                : ": run SolveExtrinsics again"));
+        cur->set_stale_reason(absl::StrJoin(reasons, "; ") + (kind == v1::ARTIFACT_KIND_MAPPER
+                                                                  ? ": run TrainMapper again"
+                                                                  : ": run SolveExtrinsics again"));
       }
     }
   }

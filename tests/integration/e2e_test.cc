@@ -237,8 +237,9 @@ TEST_F(EndToEndTest, CliNamesTheMissingFile) {
   EXPECT_NE(help.out.find("--bundle"), std::string::npos);
 }
 
-// Paper mode runs the chain as published (EPnP only, 12-parameter georeference, the spherical
-// ENU formula, random forest on the up-sampled planes) on clean data, as the paper had.
+// Paper mode runs the chain as published (EPnP on all points with LM, 12-parameter georeference,
+// the spherical ENU formula, a learner on the up-sampled planes) on clean data, as the paper had,
+// and lands in the paper's regime (0.13-0.19 m mean).
 TEST_F(EndToEndTest, PaperModeRunsThePublishedChain) {
   SimulatorOptions sim;
   sim.seed = 7;
@@ -257,7 +258,7 @@ TEST_F(EndToEndTest, PaperModeRunsThePublishedChain) {
   std::cout << log.str();
   ASSERT_TRUE(s.ok()) << s;
   EXPECT_NE(log.str().find("GEOREFERENCE_METHOD_AFFINE12/ENU_MODEL_SPHERE"), std::string::npos);
-  EXPECT_NE(log.str().find("] cam-1 <- lidar-1: epnp,"), std::string::npos) << log.str();
+  EXPECT_NE(log.str().find("] cam-1 <- lidar-1: epnp+lm,"), std::string::npos) << log.str();
   EXPECT_NE(log.str().find("MAPPER_METHOD_DECISION_TREE"), std::string::npos);
 
   auto truth = client::CsvTable::Read(dir + "/ground_truth/queries_truth.csv");
@@ -280,7 +281,7 @@ TEST_F(EndToEndTest, PaperModeRunsThePublishedChain) {
   for (double e : near_errors) mean += e / near_errors.size();
   std::cout << "paper mode within 40 m: " << near_errors.size() << " located, mean " << mean
             << " m\n";
-  EXPECT_LT(mean, 1.0);
+  EXPECT_LT(mean, 0.25);  // measured 0.131 m (seed 7)
 }
 
 TEST_F(EndToEndTest, LogsOneLinePerRpcAndStopsGracefully) {
