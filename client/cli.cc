@@ -222,6 +222,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     ereq.set_camera_id(cam.id);
     ereq.set_lidar_id(cam.lidar_id);
     ereq.set_mode(opt.mode);
+    if (opt.pnp != v1::PNP_METHOD_UNSPECIFIED) ereq.mutable_options()->set_method(opt.pnp);
     for (const v1::Correspondence& c : cam.cones) *ereq.add_correspondences() = c;
     absl::StatusOr<v1::SolveExtrinsicsResponse> e = client.SolveExtrinsics(ereq);
     if (!e.ok()) return absl::Status(e.status().code(), Prefixed(e.status(), "SolveExtrinsics"));

@@ -15,6 +15,7 @@ namespace roadcalib::client {
 struct CalibrateOptions {
   v1::MapperMethod mapper = v1::MAPPER_METHOD_UNSPECIFIED;
   v1::Mode mode = v1::MODE_UNSPECIFIED;
+  v1::PnpMethod pnp = v1::PNP_METHOD_UNSPECIFIED;  // unspecified: from the mode
 };
 
 // Runs the whole chain for every sensor of the bundle, printing each step's figures to `out`.

@@ -36,11 +36,15 @@
 
 ABSL_FLAG(std::string, seeds, "1,2,3", "Simulated sites (seeds) of the main table.");
 ABSL_FLAG(std::string, holdout_seeds, "101", "Sites kept aside (no tuning), reported separately.");
-ABSL_FLAG(std::string, configs, "raycast,random_forest,decision_tree,paper_rf,paper_dt",
-          "Configurations: raycast, random_forest, decision_tree (project mode), paper_rf, "
-          "paper_dt (the paper's chain: EPnP, 12-parameter fit, spherical ENU, RF/DT).");
+ABSL_FLAG(std::string, configs,
+          "raycast,random_forest,decision_tree,paper_rf,paper_dt,paper_raycast,paper_rf_epnp",
+          "Configurations: raycast, random_forest, decision_tree (project mode); paper_rf, "
+          "paper_dt (the paper's chain: EPnP+LM, 12-parameter fit, spherical ENU, RF/DT); "
+          "paper_raycast (paper mode with the exact mapper); paper_rf_epnp (paper_rf with EPnP "
+          "unrefined).");
 ABSL_FLAG(std::string, svg, "", "Write the error-vs-distance plot here (SVG).");
 ABSL_FLAG(std::string, markdown, "", "Also write the tables as Markdown here.");
+ABSL_FLAG(std::string, samples_csv, "", "Also write one CSV line per query and config here.");
 ABSL_FLAG(int, queries, 400, "Query pixels per site.");
 ABSL_FLAG(int, wrong_associations, 0,
           "Wrong cone associations per site. The paper's data was hand-cleaned, so the table that "
@@ -54,12 +58,16 @@ struct Config {
   std::string name;
   v1::MapperMethod mapper;
   v1::Mode mode;
+  v1::PnpMethod pnp = v1::PNP_METHOD_UNSPECIFIED;  // unspecified: from the mode
 };
 
 struct Sample {
   double range_m;
   double error_m;
 };
+
+// One line per query and config, for diagnosis (--samples_csv).
+std::string* samples_csv = nullptr;
 
 struct Result {
   std::vector<Sample> samples;
@@ -102,6 +110,7 @@ absl::Status RunSite(client::Client& client, const std::string& bundle_dir, cons
   client::CalibrateOptions opt;
   opt.mapper = cfg.mapper;
   opt.mode = cfg.mode;
+  opt.pnp = cfg.pnp;
   std::ostringstream log;
   const auto t0 = std::chrono::steady_clock::now();
   if (absl::Status s = client::CalibrateBundle(client, *bundle, opt, log); !s.ok()) return s;
@@ -129,10 +138,23 @@ absl::Status RunSite(client::Client& client, const std::string& bundle_dir, cons
   for (size_t r = 0; r < rows->size(); ++r) {
     ++out->total;
     const v1::Location& l = (*rows)[r].location;
-    if (l.status() != v1::LOCATION_STATUS_OK) continue;
-    out->samples.push_back({*truth->Num(r, "range_m"),
-                            HorizontalError(*truth->Num(r, "lat"), *truth->Num(r, "lon"),
-                                            l.wgs84().lat_deg(), l.wgs84().lon_deg())});
+    const bool ok = l.status() == v1::LOCATION_STATUS_OK;
+    const double err = ok ? HorizontalError(*truth->Num(r, "lat"), *truth->Num(r, "lon"),
+                                            l.wgs84().lat_deg(), l.wgs84().lon_deg())
+                          : 0;
+    if (samples_csv != nullptr) {
+      const Eigen::Vector3d truth_lidar(*truth->Num(r, "x_lidar"), *truth->Num(r, "y_lidar"),
+                                        *truth->Num(r, "z_lidar"));
+      const Eigen::Vector3d got(l.point_lidar().x_m(), l.point_lidar().y_m(), l.point_lidar().z_m());
+      absl::StrAppendFormat(samples_csv, "%s,%s,%s,%.3f,%s,%s,%s,%d,%.4f,%.4f,%.4f\n", cfg.name,
+                            site_id, *truth->Str(r, "id"), *truth->Num(r, "range_m"),
+                            *truth->Str(r, "surface"), *truth->Str(r, "lidar_points_1m"),
+                            v1::LocationStatus_Name(l.status()), l.extrapolated() ? 1 : 0, err,
+                            ok ? (got - truth_lidar).norm() : 0.0,
+                            ok ? got.z() - truth_lidar.z() : 0.0);
+    }
+    if (!ok) continue;
+    out->samples.push_back({*truth->Num(r, "range_m"), err});
   }
   return absl::OkStatus();
 }
@@ -249,6 +271,7 @@ int main(int argc, char** argv) {
     else if (name == "paper_rf") configs.push_back({"paper_rf", v1::MAPPER_METHOD_RANDOM_FOREST, v1::MODE_PAPER});
     else if (name == "paper_raycast") configs.push_back({"paper_raycast", v1::MAPPER_METHOD_RAYCAST, v1::MODE_PAPER});
     else if (name == "paper_dt") configs.push_back({"paper_dt", v1::MAPPER_METHOD_DECISION_TREE, v1::MODE_PAPER});
+    else if (name == "paper_rf_epnp") configs.push_back({"paper_rf_epnp", v1::MAPPER_METHOD_RANDOM_FOREST, v1::MODE_PAPER, v1::PNP_METHOD_EPNP_ONLY});
     else {
       std::cerr << "unknown config " << name << "\n";
       return 2;
@@ -276,6 +299,12 @@ int main(int argc, char** argv) {
   auto client = client::Client::Connect(copt);
   if (!client.ok() || !(*client)->WaitForReady(10).ok()) return 1;
 
+  std::string samples;
+  if (!absl::GetFlag(FLAGS_samples_csv).empty()) {
+    samples = "config,site,id,range_m,surface,lidar_points_1m,status,extrapolated,error_m,"
+              "lidar_error_m,dz_lidar_m\n";
+    samples_csv = &samples;
+  }
   std::string markdown;
   const auto t_start = std::chrono::steady_clock::now();
   std::map<std::string, Result> all_main;
@@ -318,6 +347,9 @@ int main(int argc, char** argv) {
   std::cout << absl::StrFormat("benchmark wall time %.1f s\n", total);
   if (const std::string svg = absl::GetFlag(FLAGS_svg); !svg.empty()) {
     std::ofstream(svg) << Svg(configs, all_main);
+  }
+  if (const std::string path = absl::GetFlag(FLAGS_samples_csv); !path.empty()) {
+    std::ofstream(path) << samples;
   }
   if (const std::string md = absl::GetFlag(FLAGS_markdown); !md.empty()) {
     std::ofstream(md) << markdown;
