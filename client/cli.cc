@@ -34,7 +34,8 @@ const Command kCommands[] = {
     {"locate",
      "roadcalib locate --server ADDR --site ID --camera ID --pixels FILE.csv [--out FILE.csv]\n"
      "  Locates the pixels of FILE.csv (columns id,u,v) and writes\n"
-     "  id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated to --out (or\n"
+     "  id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated,\n"
+     "  horizontal_error_95_m to --out (or\n"
      "  stdout). Rows whose status is not ok leave the position columns empty.\n",
      {"server", "site", "camera", "pixels", "out", "deadline_s"}},
     {"sites",
@@ -43,7 +44,8 @@ const Command kCommands[] = {
      {"server", "page_size"}},
     {"show",
      "roadcalib show --server ADDR --site ID\n"
-     "  Describes a site: its sensors and the current version of each artifact, with stale flags.\n",
+     "  Describes a site: its sensors and the current version of each artifact, with stale "
+     "flags.\n",
      {"server", "site"}},
     {"health",
      "roadcalib health --server ADDR [--timeout_s S]\n"
@@ -78,7 +80,8 @@ absl::StatusOr<Flags> ParseFlags(const Command& cmd, int argc, char** argv) {
       value = arg.substr(eq + 1);
       arg = arg.substr(0, eq);
     } else {
-      if (i + 1 >= argc) return absl::InvalidArgumentError(absl::StrCat("--", arg, " needs a value"));
+      if (i + 1 >= argc)
+        return absl::InvalidArgumentError(absl::StrCat("--", arg, " needs a value"));
       value = argv[++i];
     }
     if (!cmd.flags.count(arg)) {
@@ -129,13 +132,20 @@ std::string Prefixed(const absl::Status& s, absl::string_view step) {
 
 std::string LocationStatusName(v1::LocationStatus s) {
   switch (s) {
-    case v1::LOCATION_STATUS_OK: return "ok";
-    case v1::LOCATION_STATUS_INVALID_PIXEL: return "invalid_pixel";
-    case v1::LOCATION_STATUS_OUTSIDE_IMAGE: return "outside_image";
-    case v1::LOCATION_STATUS_UNDISTORT_FAILED: return "undistort_failed";
-    case v1::LOCATION_STATUS_ABOVE_HORIZON: return "above_horizon";
-    case v1::LOCATION_STATUS_OFF_ROAD: return "off_road";
-    default: return "unknown";
+    case v1::LOCATION_STATUS_OK:
+      return "ok";
+    case v1::LOCATION_STATUS_INVALID_PIXEL:
+      return "invalid_pixel";
+    case v1::LOCATION_STATUS_OUTSIDE_IMAGE:
+      return "outside_image";
+    case v1::LOCATION_STATUS_UNDISTORT_FAILED:
+      return "undistort_failed";
+    case v1::LOCATION_STATUS_ABOVE_HORIZON:
+      return "above_horizon";
+    case v1::LOCATION_STATUS_OFF_ROAD:
+      return "off_road";
+    default:
+      return "unknown";
   }
 }
 
@@ -147,8 +157,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
   absl::StatusOr<v1::PutSiteResponse> ps = client.PutSite(put);
   if (!ps.ok()) return absl::Status(ps.status().code(), Prefixed(ps.status(), "PutSite"));
   out << absl::StrFormat("site %s: %d camera(s), %d lidar(s), configuration %s\n", site,
-                         b.site.cameras_size(), b.site.lidars_size(),
-                         VersionOf(ps->metadata()));
+                         b.site.cameras_size(), b.site.lidars_size(), VersionOf(ps->metadata()));
 
   for (const BundleCamera& cam : b.cameras) {
     if (cam.intrinsics) {
@@ -158,10 +167,10 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
       *req.mutable_intrinsics() = *cam.intrinsics;
       absl::StatusOr<v1::PutIntrinsicsResponse> r = client.PutIntrinsics(req);
       if (!r.ok()) return absl::Status(r.status().code(), Prefixed(r.status(), "PutIntrinsics"));
-      out << absl::StrFormat("[intrinsics] %s: from intrinsics.yaml, %ux%u px, fx %.2f fy %.2f (%s)\n",
-                             cam.id, cam.intrinsics->image_width_px(),
-                             cam.intrinsics->image_height_px(), cam.intrinsics->fx_px(),
-                             cam.intrinsics->fy_px(), VersionOf(r->metadata()));
+      out << absl::StrFormat(
+          "[intrinsics] %s: from intrinsics.yaml, %ux%u px, fx %.2f fy %.2f (%s)\n", cam.id,
+          cam.intrinsics->image_width_px(), cam.intrinsics->image_height_px(),
+          cam.intrinsics->fx_px(), cam.intrinsics->fy_px(), VersionOf(r->metadata()));
     } else {
       v1::CalibrateIntrinsicsRequest req = *cam.checkerboard;
       req.set_site_id(site);
@@ -263,7 +272,8 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     if (!cam.queries.empty()) {
       absl::StatusOr<std::vector<LocatedRow>> rows =
           LocatePixels(client, site, cam.id, cam.queries);
-      if (!rows.ok()) return absl::Status(rows.status().code(), Prefixed(rows.status(), "PixelToWGS84"));
+      if (!rows.ok())
+        return absl::Status(rows.status().code(), Prefixed(rows.status(), "PixelToWGS84"));
       std::map<std::string, int> counts;
       for (const LocatedRow& r : *rows) ++counts[LocationStatusName(r.location.status())];
       std::vector<std::string> parts;
@@ -304,17 +314,19 @@ absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::
 }
 
 std::string FormatLocateCsv(const std::vector<LocatedRow>& rows) {
-  std::string out = "id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated\n";
+  std::string out =
+      "id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated,"
+      "horizontal_error_95_m\n";
   for (const LocatedRow& r : rows) {
     const v1::Location& l = r.location;
     absl::StrAppendFormat(&out, "%s,%.3f,%.3f,", r.query.id, r.query.u_px, r.query.v_px);
     if (l.status() == v1::LOCATION_STATUS_OK) {
-      absl::StrAppendFormat(&out, "%.10f,%.10f,%.4f,%.4f,%.4f,%.4f,ok,%.3f,%d\n",
+      absl::StrAppendFormat(&out, "%.10f,%.10f,%.4f,%.4f,%.4f,%.4f,ok,%.3f,%d,%.3f\n",
                             l.wgs84().lat_deg(), l.wgs84().lon_deg(), l.wgs84().alt_m(),
                             l.point_lidar().x_m(), l.point_lidar().y_m(), l.point_lidar().z_m(),
-                            l.range_m(), l.extrapolated() ? 1 : 0);
+                            l.range_m(), l.extrapolated() ? 1 : 0, l.horizontal_error_95_m());
     } else {
-      absl::StrAppend(&out, ",,,,,,", LocationStatusName(l.status()), ",,\n");
+      absl::StrAppend(&out, ",,,,,,", LocationStatusName(l.status()), ",,,\n");
     }
   }
   return out;
@@ -446,15 +458,23 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     CalibrateOptions opt;
     if (auto it = flags->find("mapper"); it != flags->end()) {
       const std::string& m = it->second;
-      if (m == "raycast") opt.mapper = v1::MAPPER_METHOD_RAYCAST;
-      else if (m == "random_forest" || m == "rf") opt.mapper = v1::MAPPER_METHOD_RANDOM_FOREST;
-      else if (m == "decision_tree" || m == "dt") opt.mapper = v1::MAPPER_METHOD_DECISION_TREE;
-      else return fail(absl::InvalidArgumentError("--mapper: raycast, random_forest or decision_tree"), 2);
+      if (m == "raycast")
+        opt.mapper = v1::MAPPER_METHOD_RAYCAST;
+      else if (m == "random_forest" || m == "rf")
+        opt.mapper = v1::MAPPER_METHOD_RANDOM_FOREST;
+      else if (m == "decision_tree" || m == "dt")
+        opt.mapper = v1::MAPPER_METHOD_DECISION_TREE;
+      else
+        return fail(absl::InvalidArgumentError("--mapper: raycast, random_forest or decision_tree"),
+                    2);
     }
     if (auto it = flags->find("mode"); it != flags->end()) {
-      if (it->second == "paper") opt.mode = v1::MODE_PAPER;
-      else if (it->second == "best") opt.mode = v1::MODE_BEST;
-      else return fail(absl::InvalidArgumentError("--mode: best or paper"), 2);
+      if (it->second == "paper")
+        opt.mode = v1::MODE_PAPER;
+      else if (it->second == "best")
+        opt.mode = v1::MODE_BEST;
+      else
+        return fail(absl::InvalidArgumentError("--mode: best or paper"), 2);
     }
     absl::StatusOr<Bundle> bundle = ReadBundle(*dir);
     if (!bundle.ok()) return fail(bundle.status(), 2);
@@ -548,7 +568,8 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     for (const v1::CurrentArtifact& a : r->artifacts()) {
       const v1::ArtifactMetadata& m = a.metadata();
       std::vector<std::string> metrics;
-      for (const auto& [k, v] : std::map<std::string, double>(m.metrics().begin(), m.metrics().end())) {
+      for (const auto& [k, v] :
+           std::map<std::string, double>(m.metrics().begin(), m.metrics().end())) {
         metrics.push_back(absl::StrFormat("%s=%.4g", k, v));
       }
       std::string kind = v1::ArtifactKind_Name(m.ref().kind()).substr(14);

@@ -3,6 +3,7 @@
 #include <Eigen/Dense>
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <string>
 #include <vector>
 
@@ -172,7 +173,7 @@ Eigen::Matrix<double, 3, 4> FitAffineInPlane(const std::vector<Eigen::Vector3d>&
   for (size_t i = 0; i < p.size(); ++i) centred.row(i) = (p[i] - mp).transpose();
   const Eigen::JacobiSVD<Eigen::MatrixXd> svd(centred, Eigen::ComputeThinV);
   const Eigen::Matrix3d basis = svd.matrixV();  // columns e1, e2 (in plane), n (normal)
-  Eigen::Matrix3d image;  // A * basis
+  Eigen::Matrix3d image;                        // A * basis
   Eigen::Vector3d offset;
   for (int axis = 0; axis < 3; ++axis) {
     const std::vector<double>& w = axis < 2 ? w_h : w_v;
@@ -328,7 +329,19 @@ absl::StatusOr<LidarGeoreference> LidarGeoreference::Create(const GeoreferenceRe
           ortho_err, a.determinant()));
     }
   }
-  return LidarGeoreference(*enu, result.T_enu_lidar, a.inverse());
+  if (!std::isfinite(result.rms_horizontal_m) || result.rms_horizontal_m < 0) {
+    return absl::InvalidArgumentError("rms_horizontal_m: must be finite and >= 0");
+  }
+  return LidarGeoreference(*enu, result.T_enu_lidar, a.inverse(), result.rms_horizontal_m);
+}
+
+double LidarGeoreference::HorizontalBound95M(const Eigen::Matrix3d& cov_lidar_m2) const {
+  if (!cov_lidar_m2.allFinite()) return std::numeric_limits<double>::infinity();
+  const Eigen::Matrix3d a = T_enu_lidar_.leftCols<3>();
+  Eigen::Matrix2d h = (a * cov_lidar_m2 * a.transpose()).topLeftCorner<2, 2>();
+  h.diagonal().array() += rms_horizontal_m_ * rms_horizontal_m_;
+  const double largest = Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d>(h).eigenvalues()[1];
+  return std::sqrt(5.991 * std::max(largest, 0.0));
 }
 
 Eigen::Vector3d LidarGeoreference::ToEnu(const Eigen::Vector3d& p_lidar_m) const {

@@ -65,12 +65,21 @@ class LidarGeoreference {
   Eigen::Vector3d ToEnu(const Eigen::Vector3d& p_lidar_m) const;
   Eigen::Vector3d ToLidar(const GeodeticPoint& p) const;  // inverse (A must be invertible)
 
+  // 95% bound (metres) of the horizontal error of a located point whose LiDAR-frame covariance is
+  // cov_lidar_m2: mapped into ENU by T_enu_lidar's 3x3 part, plus the fit's horizontal residual
+  // RMS as a per-axis sigma (residuals at the control points understate the error between them),
+  // then sqrt(chi2_2(0.95) = 5.991 x the largest eigenvalue): conservative for a long ellipse.
+  // Infinite when the covariance is.
+  double HorizontalBound95M(const Eigen::Matrix3d& cov_lidar_m2) const;
+
  private:
-  LidarGeoreference(EnuConverter enu, Eigen::Matrix<double, 3, 4> T, Eigen::Matrix3d A_inv)
-      : enu_(enu), T_enu_lidar_(T), A_inv_(A_inv) {}
+  LidarGeoreference(EnuConverter enu, Eigen::Matrix<double, 3, 4> T, Eigen::Matrix3d A_inv,
+                    double rms_horizontal_m)
+      : enu_(enu), T_enu_lidar_(T), A_inv_(A_inv), rms_horizontal_m_(rms_horizontal_m) {}
   EnuConverter enu_;
   Eigen::Matrix<double, 3, 4> T_enu_lidar_;
   Eigen::Matrix3d A_inv_;
+  double rms_horizontal_m_ = 0;
 };
 
 }  // namespace roadcalib

@@ -174,10 +174,15 @@ PixelLocation StatusOnly(LocateStatus s) {
 
 class RayCastLocator final : public PixelLocator {
  public:
-  RayCastLocator(CameraModel camera, const Eigen::Isometry3d& T_camera_lidar, RoadSurface surface)
+  RayCastLocator(CameraModel camera, const Eigen::Isometry3d& T_camera_lidar, RoadSurface surface,
+                 const Eigen::Matrix<double, 6, 6>& cov_pose, double filled_sigma_m)
       : camera_(std::move(camera)),
         T_lidar_camera_(T_camera_lidar.inverse()),
-        surface_(std::move(surface)) {}
+        R_camera_lidar_(T_camera_lidar.linear()),
+        t_camera_lidar_(T_camera_lidar.translation()),
+        surface_(std::move(surface)),
+        cov_pose_(cov_pose),
+        filled_sigma_m_(filled_sigma_m) {}
 
   PixelLocation Locate(const Eigen::Vector2d& pixel_px) const override {
     if (!pixel_px.allFinite()) return StatusOnly(LocateStatus::kInvalidPixel);
@@ -200,13 +205,57 @@ class RayCastLocator final : public PixelLocator {
     loc.p_lidar_m = hit.p_lidar_m;
     loc.range_m = hit.p_lidar_m.norm();
     loc.extrapolated = hit.extrapolated;
+    loc.covariance_lidar_m2 = Covariance(*ray, hit);
     return loc;
   }
 
  private:
+  // First-order propagation on the plane hit: the pose by central differences of the ray-plane
+  // intersection (no cell walk, so no jumps at cell borders), the height along dp_dheight.
+  Eigen::Matrix3d Covariance(const Eigen::Vector3d& ray_camera, const RayHit& hit) const {
+    Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
+    if (!cov_pose_.isZero(0)) {
+      const Eigen::Vector3d& n = hit.normal_lidar;
+      auto intersect = [&](const Eigen::Matrix<double, 6, 1>& delta) -> Eigen::Vector3d {
+        const Eigen::Vector3d w = delta.head<3>();
+        const double angle = w.norm();
+        const Eigen::Matrix3d r_left = angle > 0
+                                           ? Eigen::AngleAxisd(angle, w / angle).toRotationMatrix()
+                                           : Eigen::Matrix3d::Identity();
+        const Eigen::Matrix3d R = r_left * R_camera_lidar_;
+        const Eigen::Vector3d t = t_camera_lidar_ + delta.tail<3>();
+        const Eigen::Vector3d o = -R.transpose() * t, dir = R.transpose() * ray_camera;
+        const double nd = n.dot(dir);
+        if (!(nd < -1e-9)) return Eigen::Vector3d::Constant(kInvalid);
+        return o + dir * (n.dot(hit.p_lidar_m - o) / nd);
+      };
+      Eigen::Matrix<double, 3, 6> jac;
+      for (int i = 0; i < 6; ++i) {
+        Eigen::Matrix<double, 6, 1> step = Eigen::Matrix<double, 6, 1>::Zero();
+        step[i] = i < 3 ? 1e-5 : 1e-4;  // rad, m
+        jac.col(i) = (intersect(step) - intersect(-step)) / (2 * step[i]);
+      }
+      if (!jac.allFinite() || jac.cwiseAbs().maxCoeff() > 1e8) {
+        return Eigen::Matrix3d::Constant(kInvalid);  // grazing: the estimate is unbounded
+      }
+      cov += jac * cov_pose_ * jac.transpose();
+    }
+    if (hit.region >= 0 && hit.region < static_cast<int32_t>(surface_.model().regions.size())) {
+      double sigma = surface_.model().regions[hit.region].rms_residual_m;
+      if (hit.extrapolated) sigma = std::max(sigma, filled_sigma_m_);
+      cov += sigma * sigma * hit.dp_dheight_lidar * hit.dp_dheight_lidar.transpose();
+    }
+    return cov;
+  }
+
+  static constexpr double kInvalid = std::numeric_limits<double>::infinity();
   CameraModel camera_;
   Eigen::Isometry3d T_lidar_camera_;
+  Eigen::Matrix3d R_camera_lidar_;
+  Eigen::Vector3d t_camera_lidar_;
   RoadSurface surface_;
+  Eigen::Matrix<double, 6, 6> cov_pose_;
+  double filled_sigma_m_;
 };
 
 class LearnedLocator final : public PixelLocator {
@@ -509,6 +558,10 @@ absl::Status ValidateMapperOptions(const MapperOptions& o) {
     return absl::InvalidArgumentError(
         absl::StrCat("max_range_m: must be finite and > 0, got ", o.max_range_m));
   }
+  if (!std::isfinite(o.filled_surface_sigma_m) || o.filled_surface_sigma_m < 0) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "filled_surface_sigma_m: must be finite and >= 0, got ", o.filled_surface_sigma_m));
+  }
   return absl::OkStatus();
 }
 
@@ -530,6 +583,7 @@ absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
   model.intrinsics = intrinsics;
   model.T_camera_lidar = T_camera_lidar;
   model.road = road;
+  model.filled_surface_sigma_m = options.filled_surface_sigma_m;
   if (options.method == MapperMethod::kRayCast) return model;
   try {
     return TrainLearned(*camera, T_camera_lidar, *surface, options, std::move(model));
@@ -550,10 +604,20 @@ absl::StatusOr<std::unique_ptr<PixelLocator>> PixelLocator::Create(const MapperM
   }
   absl::StatusOr<RoadSurface> surface = RoadSurface::Create(model.road);
   if (!surface.ok()) return surface.status();
+  const Eigen::Matrix<double, 6, 6>& cov = model.extrinsics_covariance;
+  if (!cov.allFinite() || (cov - cov.transpose()).cwiseAbs().maxCoeff() > 1e-9 * (1 + cov.norm()) ||
+      cov.diagonal().minCoeff() < 0) {
+    return absl::InvalidArgumentError(
+        "extrinsics_covariance: must be finite and symmetric with a non-negative diagonal");
+  }
+  if (!std::isfinite(model.filled_surface_sigma_m) || model.filled_surface_sigma_m < 0) {
+    return absl::InvalidArgumentError("filled_surface_sigma_m: must be finite and >= 0");
+  }
   switch (model.method) {
     case MapperMethod::kRayCast:
       return std::unique_ptr<PixelLocator>(
-          new RayCastLocator(*std::move(camera), model.T_camera_lidar, *std::move(surface)));
+          new RayCastLocator(*std::move(camera), model.T_camera_lidar, *std::move(surface),
+                             model.extrinsics_covariance, model.filled_surface_sigma_m));
     case MapperMethod::kRandomForest:
     case MapperMethod::kDecisionTree:
       break;

@@ -43,6 +43,9 @@ struct MapperOptions {
   int min_samples_leaf = 2;
   uint64_t seed = 1;
   double max_range_m = 200;  // road points farther from the camera give no pairs
+  // Uncertainty: 1-sigma height error assumed over a filled hole (the fit has no returns there to
+  // measure it), metres; observed cells use their plane's residual RMS.
+  double filled_surface_sigma_m = 0.05;
 };
 absl::Status ValidateMapperOptions(const MapperOptions& options);
 
@@ -68,6 +71,10 @@ struct MapperModel {
   CameraIntrinsics intrinsics;
   Eigen::Isometry3d T_camera_lidar = Eigen::Isometry3d::Identity();
   RoadModel road;
+  // Covariance of T_camera_lidar (ExtrinsicsResult::covariance: [left rotation vector rad, t m]),
+  // set by the caller; zero: unknown, and the pose adds nothing to the uncertainty.
+  Eigen::Matrix<double, 6, 6> extrinsics_covariance = Eigen::Matrix<double, 6, 6>::Zero();
+  double filled_surface_sigma_m = 0.05;  // MapperOptions::filled_surface_sigma_m
   // Learned methods: RegressionForest::Serialize() bytes (one tree for the decision tree).
   std::string forest_model;
   // Learned methods: which blocks of coverage_block_px x coverage_block_px pixels held pairs.
@@ -97,6 +104,10 @@ struct PixelLocation {
   Eigen::Vector3d p_lidar_m = Eigen::Vector3d::Zero();
   double range_m = 0;         // distance from the LiDAR origin
   bool extrapolated = false;  // the answer lies over a filled hole of the road model
+  // Ray cast: covariance of p_lidar_m (LiDAR frame, m^2) from the extrinsics' covariance and the
+  // surface's height uncertainty, propagated through the ray-plane intersection; infinite where
+  // the ray grazes the surface. Zero for the learned methods (not estimated).
+  Eigen::Matrix3d covariance_lidar_m2 = Eigen::Matrix3d::Zero();
 };
 
 // Thread-safe: Locate() may be called concurrently.

@@ -7,6 +7,7 @@
 #include <cmath>
 #include <limits>
 #include <optional>
+#include <random>
 #include <thread>
 #include <vector>
 
@@ -180,6 +181,83 @@ TEST(MapperTest, RayCastLocatesProjectedRoadPoints) {
   std::printf("raycast: %d projected road points, worst 3-D error %.2e m\n", n, worst);
   EXPECT_GT(n, 2000);
   EXPECT_GT(extrapolated, 10);
+}
+
+// The covariance of a hit against Monte Carlo (an independent estimate): draw poses from the
+// extrinsics' covariance (left rotation vector, translation), or lift the planes by the surface's
+// sigma, ray-cast each sample and compare the scatter with the propagated covariance.
+TEST(MapperTest, RayCastCovarianceMatchesMonteCarlo) {
+  const Rig rig = MakeRig();
+  RoadModel road = KnownRoad(rig.T_world_lidar);
+  absl::StatusOr<MapperModel> base = TrainMapper(rig.intrinsics, rig.T_camera_lidar(), road, {});
+  ASSERT_TRUE(base.ok());
+  Eigen::Matrix<double, 6, 1> sigma;
+  sigma << 0.05, 0.03, 0.04, 0, 0, 0;  // degrees, converted below
+  sigma.head<3>() *= M_PI / 180;
+  sigma.tail<3>() << 0.02, 0.01, 0.03;  // metres
+  MapperModel with_pose = *base;
+  with_pose.extrinsics_covariance = sigma.array().square().matrix().asDiagonal();
+  MapperModel with_surface = *base;
+  for (RoadRegion& r : with_surface.road.regions) r.rms_residual_m = 0.02;
+  auto pose_locator = PixelLocator::Create(with_pose);
+  auto surface_locator = PixelLocator::Create(with_surface);
+  ASSERT_TRUE(pose_locator.ok() && surface_locator.ok());
+
+  absl::StatusOr<CameraModel> camera = CameraModel::Create(rig.intrinsics);
+  const Eigen::Isometry3d T_cw = rig.T_world_camera.inverse();
+  std::mt19937 rng(4);
+  std::normal_distribution<double> g(0, 1);
+  int checked = 0;
+  for (double x : {8.0, 20.0, 35.0, 50.0, 70.0}) {
+    for (double y : {-5.0, -2.0, 2.0}) {
+      const std::optional<Eigen::Vector2d> px =
+          camera->Project(T_cw * Eigen::Vector3d(x, y, TrueZ(x, y)));
+      if (!px || !camera->InImage(*px)) continue;
+      const PixelLocation lp = (*pose_locator)->Locate(*px);
+      const PixelLocation ls = (*surface_locator)->Locate(*px);
+      if (lp.status != LocateStatus::kOk || ls.status != LocateStatus::kOk || lp.extrapolated)
+        continue;
+      for (int kind = 0; kind < 2; ++kind) {
+        Eigen::Matrix3d scatter = Eigen::Matrix3d::Zero();
+        const int draws = 400;
+        int used = 0;
+        for (int k = 0; k < draws; ++k) {
+          MapperModel m = *base;
+          if (kind == 0) {
+            Eigen::Vector3d w, dt;
+            for (int i = 0; i < 3; ++i) w[i] = sigma[i] * g(rng);
+            for (int i = 0; i < 3; ++i) dt[i] = sigma[3 + i] * g(rng);
+            Eigen::Isometry3d T = m.T_camera_lidar;
+            T.linear() =
+                Eigen::AngleAxisd(w.norm(), w.normalized()).toRotationMatrix() * T.linear();
+            T.translation() += dt;
+            m.T_camera_lidar = T;
+          } else {
+            const double lift = 0.02 * g(rng);
+            for (RoadRegion& r : m.road.regions) r.plane_abc_road.z() += lift;
+          }
+          auto loc = PixelLocator::Create(m);
+          ASSERT_TRUE(loc.ok());
+          const PixelLocation l = (*loc)->Locate(*px);
+          if (l.status != LocateStatus::kOk) continue;
+          const Eigen::Vector3d d = l.p_lidar_m - (kind == 0 ? lp.p_lidar_m : ls.p_lidar_m);
+          scatter += d * d.transpose();
+          ++used;
+        }
+        ASSERT_GT(used, draws * 0.9);
+        scatter /= used;
+        const Eigen::Matrix3d predicted =
+            kind == 0 ? lp.covariance_lidar_m2 : ls.covariance_lidar_m2;
+        const double ratio = std::sqrt(scatter.trace() / predicted.trace());
+        EXPECT_NEAR(ratio, 1.0, 0.15)
+            << (kind == 0 ? "pose" : "surface") << " at x=" << x << " y=" << y
+            << ": Monte Carlo rms " << std::sqrt(scatter.trace()) << " m, predicted "
+            << std::sqrt(predicted.trace()) << " m";
+        ++checked;
+      }
+    }
+  }
+  EXPECT_GE(checked, 16);
 }
 
 TEST(MapperTest, RayCastStatuses) {

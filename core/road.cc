@@ -1983,22 +1983,27 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
       const Eigen::Vector3d p_in = o + t_cur * d;
       const double below_in = abc.x() * p_in.x() + abc.y() * p_in.y() + abc.z() - p_in.z();
       double t_hit = -1;
+      bool face = false;
+      const double den = d.z() - abc.x() * d.x() - abc.y() * d.y();
       if (prev_surface && t_cur > 0 && below_in > 0) {
         // The ray enters this cell under its plane: it meets the step between the previous cell's
         // plane and this one (a kerb face), at the cell boundary.
         t_hit = t_cur;
-      } else {
-        const double den = d.z() - abc.x() * d.x() - abc.y() * d.y();
-        if (den < 0) {
-          const double t = (abc.x() * o.x() + abc.y() * o.y() + abc.z() - o.z()) / den;
-          const double eps = 1e-9 * (1 + std::abs(t));
-          if (t >= 0 && t >= t_cur - eps && t <= t_next + eps) t_hit = std::max(t, 0.0);
-        }
+        face = true;
+      } else if (den < 0) {
+        const double t = (abc.x() * o.x() + abc.y() * o.y() + abc.z() - o.z()) / den;
+        const double eps = 1e-9 * (1 + std::abs(t));
+        if (t >= 0 && t >= t_cur - eps && t <= t_next + eps) t_hit = std::max(t, 0.0);
       }
       if (t_hit >= 0 && t_hit <= max_range_m) {
         hit.status = RayHitStatus::kHit;
         hit.p_lidar_m = T_lidar_road_ * (o + t_hit * d);
         hit.extrapolated = state == static_cast<uint8_t>(CellState::kFilled);
+        hit.region = m.cell_region[k];
+        hit.normal_lidar =
+            T_lidar_road_.linear() * Eigen::Vector3d(-abc.x(), -abc.y(), 1).normalized();
+        // Raising the plane by h meets the ray at t + h / den (den < 0: nearer).
+        if (!face && den < 0) hit.dp_dheight_lidar = T_lidar_road_.linear() * (d / den);
         return hit;
       }
       prev_surface = true;

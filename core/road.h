@@ -104,6 +104,11 @@ struct RayHit {
   RayHitStatus status = RayHitStatus::kMiss;
   Eigen::Vector3d p_lidar_m = Eigen::Vector3d::Zero();
   bool extrapolated = false;  // the hit lies in a filled hole
+  int32_t region = -1;        // RoadModel::regions index of the plane hit
+  // Unit normal of that plane (LiDAR frame, pointing up), and how far the hit moves (LiDAR frame,
+  // metres) per metre the surface rises along the road frame's z: zero on a kerb's face.
+  Eigen::Vector3d normal_lidar = Eigen::Vector3d::UnitZ();
+  Eigen::Vector3d dp_dheight_lidar = Eigen::Vector3d::Zero();
 };
 
 class RoadSurface {

@@ -224,6 +224,12 @@ v1::StoredMapper ToProto(const MapperModel& in) {
   MatrixToRowMajor(in.T_camera_lidar.matrix(), out.mutable_t_camera_lidar_row_major());
   *out.mutable_road() = ToProto(in.road);
   out.set_forest_model(in.forest_model);
+  if (!in.extrinsics_covariance.isZero(0)) {
+    for (int i = 0; i < 6; ++i) {
+      for (int j = 0; j < 6; ++j) out.add_extrinsics_covariance_6x6(in.extrinsics_covariance(i, j));
+    }
+  }
+  out.set_filled_surface_sigma_m(in.filled_surface_sigma_m);
   out.set_coverage_block_px(static_cast<uint32_t>(in.coverage_block_px));
   out.set_coverage_cols(static_cast<uint32_t>(in.coverage_cols));
   out.set_coverage_rows(static_cast<uint32_t>(in.coverage_rows));
@@ -274,6 +280,15 @@ absl::StatusOr<MapperModel> FromProto(const v1::StoredMapper& in) {
         "mapper: stored in the retired OpenCV ml format; run TrainMapper again");
   }
   out.forest_model = in.forest_model();
+  if (in.extrinsics_covariance_6x6_size() == 36) {
+    for (int i = 0; i < 36; ++i)
+      out.extrinsics_covariance(i / 6, i % 6) = in.extrinsics_covariance_6x6(i);
+  } else if (in.extrinsics_covariance_6x6_size() != 0) {
+    return absl::DataLossError(
+        absl::StrCat("mapper.extrinsics_covariance_6x6: expected 36 values, got ",
+                     in.extrinsics_covariance_6x6_size()));
+  }
+  out.filled_surface_sigma_m = in.filled_surface_sigma_m();
   out.coverage_block_px = static_cast<int>(in.coverage_block_px());
   out.coverage_cols = static_cast<int>(in.coverage_cols());
   out.coverage_rows = static_cast<int>(in.coverage_rows());

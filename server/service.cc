@@ -783,6 +783,9 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   }
   absl::StatusOr<MapperModel> model = roadcalib::TrainMapper(*intr, *T, *road, opts);
   if (!model.ok()) return model.status();
+  if (const auto& cov = ext_art->extrinsics().covariance_6x6(); cov.size() == 36) {
+    for (int i = 0; i < 36; ++i) model->extrinsics_covariance(i / 6, i % 6) = cov[i];
+  }
 
   v1::StoredArtifact art;
   v1::StoredMapper* stored = art.mutable_mapper();
@@ -933,6 +936,10 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
     out->mutable_point_lidar()->set_z_m(loc.p_lidar_m.z());
     out->set_range_m(loc.range_m);
     out->set_extrapolated(loc.extrapolated);
+    if (!loc.covariance_lidar_m2.isZero(0)) {
+      out->set_horizontal_error_95_m(
+          (*entry)->georeference->HorizontalBound95M(loc.covariance_lidar_m2));
+    }
   }
   return absl::OkStatus();
 }

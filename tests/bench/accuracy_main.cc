@@ -64,6 +64,7 @@ struct Config {
 struct Sample {
   double range_m;
   double error_m;
+  double bound95_m;  // the service's 95% horizontal bound; 0: not estimated
 };
 
 // One line per query and config, for diagnosis (--samples_csv).
@@ -146,15 +147,15 @@ absl::Status RunSite(client::Client& client, const std::string& bundle_dir, cons
       const Eigen::Vector3d truth_lidar(*truth->Num(r, "x_lidar"), *truth->Num(r, "y_lidar"),
                                         *truth->Num(r, "z_lidar"));
       const Eigen::Vector3d got(l.point_lidar().x_m(), l.point_lidar().y_m(), l.point_lidar().z_m());
-      absl::StrAppendFormat(samples_csv, "%s,%s,%s,%.3f,%s,%s,%s,%d,%.4f,%.4f,%.4f\n", cfg.name,
+      absl::StrAppendFormat(samples_csv, "%s,%s,%s,%.3f,%s,%s,%s,%d,%.4f,%.4f,%.4f,%.4f\n", cfg.name,
                             site_id, *truth->Str(r, "id"), *truth->Num(r, "range_m"),
                             *truth->Str(r, "surface"), *truth->Str(r, "lidar_points_1m"),
                             v1::LocationStatus_Name(l.status()), l.extrapolated() ? 1 : 0, err,
                             ok ? (got - truth_lidar).norm() : 0.0,
-                            ok ? got.z() - truth_lidar.z() : 0.0);
+                            ok ? got.z() - truth_lidar.z() : 0.0, l.horizontal_error_95_m());
     }
     if (!ok) continue;
-    out->samples.push_back({*truth->Num(r, "range_m"), err});
+    out->samples.push_back({*truth->Num(r, "range_m"), err, l.horizontal_error_95_m()});
   }
   return absl::OkStatus();
 }
@@ -174,6 +175,32 @@ std::string Tables(const std::vector<Config>& configs, const std::map<std::strin
     absl::StrAppendFormat(&out, "| %s | %d/%d | %.3f | %.3f | %.3f | %.3f | %.3f | %.3f | %.2f | %.1f |\n",
                           c.name, st.n, r.total, st.mean, st.max, st.min, st.std, st.median,
                           st.p95, reproj, r.seconds);
+  }
+  // The uncertainty's check: the share of located pixels within their 95% bound, and the
+  // positions more than 1 m off that no bound covers.
+  out += "\n95% horizontal bound (where the mapper estimates one): share of located pixels whose "
+         "error is within it, median bound, and the located pixels more than 1 m off that their "
+         "bound does not cover:\n\n| config | within bound | median bound m | > 1 m, uncovered |\n"
+         "|---|---|---|---|\n";
+  for (const Config& c : configs) {
+    const Result& r = res.at(c.name);
+    int with = 0, within = 0, uncovered = 0;
+    std::vector<double> bounds;
+    for (const Sample& s : r.samples) {
+      if (s.bound95_m > 0) {
+        ++with;
+        within += s.error_m <= s.bound95_m;
+        bounds.push_back(s.bound95_m);
+      }
+      uncovered += s.error_m > 1.0 && !(s.error_m <= s.bound95_m);
+    }
+    if (with == 0) {
+      absl::StrAppendFormat(&out, "| %s | not estimated | - | %d |\n", c.name, uncovered);
+    } else {
+      absl::StrAppendFormat(&out, "| %s | %.1f%% (%d/%d) | %.3f | %d |\n", c.name,
+                            100.0 * within / with, within, with, Summarize(bounds).median,
+                            uncovered);
+    }
   }
   out += "\nMean (p95) horizontal error by range from the LiDAR, metres:\n\n| config |";
   const double edges[] = {0, 20, 40, 60, 80, 1e9};
@@ -302,7 +329,7 @@ int main(int argc, char** argv) {
   std::string samples;
   if (!absl::GetFlag(FLAGS_samples_csv).empty()) {
     samples = "config,site,id,range_m,surface,lidar_points_1m,status,extrapolated,error_m,"
-              "lidar_error_m,dz_lidar_m\n";
+              "lidar_error_m,dz_lidar_m,bound95_m\n";
     samples_csv = &samples;
   }
   std::string markdown;

@@ -133,21 +133,28 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   auto rows = client::LocatePixels(*c, "e2e-site", "cam-1", queries);
   ASSERT_TRUE(rows.ok()) << rows.status();
   std::vector<double> errors;
+  int within_bound = 0;
   for (size_t r = 0; r < rows->size(); ++r) {
     const v1::Location& l = (*rows)[r].location;
     if (l.status() != v1::LOCATION_STATUS_OK) continue;
-    errors.push_back(
-        HorizontalError(*truth->Num(r, "lat"), *truth->Num(r, "lon"), l.wgs84().lat_deg(),
-                        l.wgs84().lon_deg()));
+    errors.push_back(HorizontalError(*truth->Num(r, "lat"), *truth->Num(r, "lon"),
+                                     l.wgs84().lat_deg(), l.wgs84().lon_deg()));
+    EXPECT_GT(l.horizontal_error_95_m(), 0) << "row " << r;
+    within_bound += errors.back() <= l.horizontal_error_95_m();
   }
+  // The 95% bound holds for about 95% of the pixels (the bench: 98% over four sites).
+  const double coverage = static_cast<double>(within_bound) / std::max<size_t>(1, errors.size());
+  std::cout << "within the 95% bound: " << within_bound << "/" << errors.size() << "\n";
+  EXPECT_GE(coverage, 0.90);
+  EXPECT_LE(coverage, 0.999);  // a bound that covers everything says nothing
   const double located = static_cast<double>(errors.size()) / rows->size();
   std::sort(errors.begin(), errors.end());
   double mean = 0;
   for (double e : errors) mean += e;
   mean /= std::max<size_t>(1, errors.size());
   const double p95 = errors[static_cast<size_t>(0.95 * (errors.size() - 1))];
-  std::cout << "located " << errors.size() << "/" << rows->size() << ", mean " << mean
-            << " m, p95 " << p95 << " m, max " << errors.back() << " m\n";
+  std::cout << "located " << errors.size() << "/" << rows->size() << ", mean " << mean << " m, p95 "
+            << p95 << " m, max " << errors.back() << " m\n";
   EXPECT_GE(located, 0.90);
   EXPECT_LT(mean, 0.30);
   EXPECT_LT(p95, 1.0);
@@ -175,10 +182,9 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
 
   // The CLI: locate writes the bundle spec's columns; compare reads them against the truth.
   const std::string answers = *dir_ + "/answers.csv";
-  CommandResult cli = RunCommand({BinDir() + "/roadcalib", "locate", "--server",
-                                  server_->address(), "--site", "e2e-site", "--camera", "cam-1",
-                                  "--pixels", *dir_ + "/bundle/queries/cam-1.csv", "--out",
-                                  answers});
+  CommandResult cli = RunCommand({BinDir() + "/roadcalib", "locate", "--server", server_->address(),
+                                  "--site", "e2e-site", "--camera", "cam-1", "--pixels",
+                                  *dir_ + "/bundle/queries/cam-1.csv", "--out", answers});
   ASSERT_EQ(cli.exit_code, 0) << cli.err;
   std::ifstream in(answers);
   std::string header;
@@ -190,13 +196,12 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   std::cout << cmp.out;
   EXPECT_NE(cmp.out.find("all"), std::string::npos);
 
-  CommandResult show =
-      RunCommand({BinDir() + "/roadcalib", "show", "--server", server_->address(), "--site",
-                  "e2e-site"});
+  CommandResult show = RunCommand(
+      {BinDir() + "/roadcalib", "show", "--server", server_->address(), "--site", "e2e-site"});
   ASSERT_EQ(show.exit_code, 0) << show.err;
   EXPECT_NE(show.out.find("mapper"), std::string::npos);
-  CommandResult sites = RunCommand({BinDir() + "/roadcalib", "sites", "--server",
-                                    server_->address()});
+  CommandResult sites =
+      RunCommand({BinDir() + "/roadcalib", "sites", "--server", server_->address()});
   ASSERT_EQ(sites.exit_code, 0) << sites.err;
   EXPECT_NE(sites.out.find("e2e-site"), std::string::npos);
 
@@ -227,8 +232,8 @@ TEST_F(EndToEndTest, CliNamesTheMissingFile) {
   fs::copy(*dir_ + "/bundle", copy, fs::copy_options::recursive);
   const std::string cones = copy + "/pairs/cam-1__lidar-1/cones.csv";
   ASSERT_TRUE(fs::remove(cones));
-  CommandResult r = RunCommand({BinDir() + "/roadcalib", "calibrate", "--server",
-                                server_->address(), "--bundle", copy});
+  CommandResult r = RunCommand(
+      {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", copy});
   EXPECT_NE(r.exit_code, 0);
   EXPECT_NE(r.err.find("cones.csv"), std::string::npos) << r.err;
 

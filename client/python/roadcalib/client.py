@@ -48,6 +48,8 @@ class Location:
     z_lidar_m: Optional[float] = None
     range_m: Optional[float] = None  # distance from the LiDAR
     extrapolated: bool = False
+    # 95% bound of the horizontal error, metres (0: not estimated, learned mappers)
+    horizontal_error_95_m: Optional[float] = None
 
 
 class Client:
@@ -184,6 +186,7 @@ class Client:
                     z_lidar_m=loc.point_lidar.z_m,
                     range_m=loc.range_m,
                     extrapolated=loc.extrapolated,
+                    horizontal_error_95_m=loc.horizontal_error_95_m,
                 )
             )
         return out
