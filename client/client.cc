@@ -24,8 +24,7 @@ absl::StatusOr<Resp> Call(v1::CalibrationService::Stub* stub, Method method, con
   Resp resp;
   const grpc::Status status = (stub->*method)(&ctx, req, &resp);
   if (!status.ok()) {
-    return absl::Status(static_cast<absl::StatusCode>(status.error_code()),
-                        status.error_message());
+    return absl::Status(static_cast<absl::StatusCode>(status.error_code()), status.error_message());
   }
   return resp;
 }
@@ -70,8 +69,9 @@ absl::Status Client::WaitForReady(double seconds) {
 absl::StatusOr<bool> Client::Healthy(const std::string& service) {
   auto stub = grpc::health::v1::Health::NewStub(channel_);
   grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() +
-                   std::chrono::milliseconds(static_cast<int64_t>(options_.read_deadline_s * 1000)));
+  ctx.set_deadline(
+      std::chrono::system_clock::now() +
+      std::chrono::milliseconds(static_cast<int64_t>(options_.read_deadline_s * 1000)));
   grpc::health::v1::HealthCheckRequest req;
   req.set_service(service);
   grpc::health::v1::HealthCheckResponse resp;
@@ -82,10 +82,10 @@ absl::StatusOr<bool> Client::Healthy(const std::string& service) {
   return resp.status() == grpc::health::v1::HealthCheckResponse::SERVING;
 }
 
-#define RC_CLIENT_CALL(Name, Deadline)                                                 \
-  absl::StatusOr<v1::Name##Response> Client::Name(const v1::Name##Request& req) {     \
-    return Call<v1::Name##Request, v1::Name##Response>(                                \
-        stub_.get(), &v1::CalibrationService::Stub::Name, req, options_.Deadline);     \
+#define RC_CLIENT_CALL(Name, Deadline)                                             \
+  absl::StatusOr<v1::Name##Response> Client::Name(const v1::Name##Request& req) {  \
+    return Call<v1::Name##Request, v1::Name##Response>(                            \
+        stub_.get(), &v1::CalibrationService::Stub::Name, req, options_.Deadline); \
   }
 
 RC_CLIENT_CALL(PutSite, read_deadline_s)
@@ -96,6 +96,7 @@ RC_CLIENT_CALL(Georeference, calibrate_deadline_s)
 RC_CLIENT_CALL(FitRoad, calibrate_deadline_s)
 RC_CLIENT_CALL(TrainMapper, calibrate_deadline_s)
 RC_CLIENT_CALL(PixelToWGS84, locate_deadline_s)
+RC_CLIENT_CALL(WGS84ToPixel, locate_deadline_s)
 RC_CLIENT_CALL(GetSite, read_deadline_s)
 RC_CLIENT_CALL(ListSites, read_deadline_s)
 RC_CLIENT_CALL(ListVersions, read_deadline_s)

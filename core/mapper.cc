@@ -176,7 +176,8 @@ class RayCastLocator final : public PixelLocator {
  public:
   RayCastLocator(CameraModel camera, const Eigen::Isometry3d& T_camera_lidar, RoadSurface surface,
                  const Eigen::Matrix<double, 6, 6>& cov_pose, double filled_sigma_m)
-      : camera_(std::move(camera)),
+      : PixelLocator(&camera_, T_camera_lidar),
+        camera_(std::move(camera)),
         T_lidar_camera_(T_camera_lidar.inverse()),
         R_camera_lidar_(T_camera_lidar.linear()),
         t_camera_lidar_(T_camera_lidar.translation()),
@@ -261,7 +262,8 @@ class RayCastLocator final : public PixelLocator {
 class LearnedLocator final : public PixelLocator {
  public:
   LearnedLocator(CameraModel camera, RegressionForest forest, const MapperModel& model)
-      : camera_(std::move(camera)),
+      : PixelLocator(&camera_, model.T_camera_lidar),
+        camera_(std::move(camera)),
         forest_(std::move(forest)),
         block_(model.coverage_block_px),
         cols_(model.coverage_cols),
@@ -591,6 +593,41 @@ absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
     return absl::ResourceExhaustedError(
         "out of memory training the mapper; lower max_training_pairs or raise upsample_spacing_m");
   }
+}
+
+std::string_view ProjectStatusName(ProjectStatus status) {
+  switch (status) {
+    case ProjectStatus::kOk:
+      return "ok";
+    case ProjectStatus::kInvalidPoint:
+      return "invalid_point";
+    case ProjectStatus::kBehindCamera:
+      return "behind_camera";
+    case ProjectStatus::kPastDistortionRadius:
+      return "past_distortion_radius";
+    case ProjectStatus::kOutsideImage:
+      return "outside_image";
+  }
+  return "unknown";
+}
+
+PointProjection PixelLocator::Project(const Eigen::Vector3d& p_lidar_m) const {
+  PointProjection out;
+  if (!p_lidar_m.allFinite()) return out;
+  const Eigen::Vector3d pc = T_camera_lidar_ * p_lidar_m;
+  out.depth_m = pc.z();
+  if (!(pc.z() > kMinDepthM)) {
+    out.status = ProjectStatus::kBehindCamera;
+    return out;
+  }
+  const std::optional<Eigen::Vector2d> px = projection_camera_->Project(pc);
+  if (!px) {
+    out.status = ProjectStatus::kPastDistortionRadius;
+    return out;
+  }
+  out.pixel_px = *px;
+  out.status = projection_camera_->InImage(*px) ? ProjectStatus::kOk : ProjectStatus::kOutsideImage;
+  return out;
 }
 
 absl::StatusOr<std::unique_ptr<PixelLocator>> PixelLocator::Create(const MapperModel& model) {

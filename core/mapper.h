@@ -25,6 +25,8 @@
 
 namespace roadcalib {
 
+class CameraModel;  // core/camera.h
+
 enum class MapperMethod { kRayCast, kRandomForest, kDecisionTree };
 std::string_view MapperMethodName(MapperMethod method);  // "raycast", "random_forest", ...
 absl::StatusOr<MapperMethod> ParseMapperMethod(std::string_view name);
@@ -110,12 +112,40 @@ struct PixelLocation {
   Eigen::Matrix3d covariance_lidar_m2 = Eigen::Matrix3d::Zero();
 };
 
-// Thread-safe: Locate() may be called concurrently.
+enum class ProjectStatus {
+  kOk,
+  kInvalidPoint,
+  kBehindCamera,
+  kPastDistortionRadius,
+  kOutsideImage
+};
+std::string_view ProjectStatusName(ProjectStatus status);  // "ok", "behind_camera", ...
+
+struct PointProjection {
+  ProjectStatus status = ProjectStatus::kInvalidPoint;
+  Eigen::Vector2d pixel_px = Eigen::Vector2d::Zero();  // raw image
+  double depth_m = 0;                                  // camera-frame z
+};
+
+// Thread-safe: Locate() and Project() may be called concurrently.
 class PixelLocator {
  public:
   virtual ~PixelLocator() = default;
   static absl::StatusOr<std::unique_ptr<PixelLocator>> Create(const MapperModel& model);
   virtual PixelLocation Locate(const Eigen::Vector2d& pixel_px) const = 0;
+  // The inverse, through the same intrinsics and T_camera_lidar: a LiDAR-frame point to its raw
+  // pixel (points past the lens model's monotonic radius are refused, as in training).
+  PointProjection Project(const Eigen::Vector3d& p_lidar_m) const;
+  PixelLocator(const PixelLocator&) = delete;
+  PixelLocator& operator=(const PixelLocator&) = delete;
+
+ protected:
+  PixelLocator(const CameraModel* camera, const Eigen::Isometry3d& T_camera_lidar)
+      : projection_camera_(camera), T_camera_lidar_(T_camera_lidar) {}
+
+ private:
+  const CameraModel* projection_camera_;  // owned by the subclass
+  Eigen::Isometry3d T_camera_lidar_;
 };
 
 // Why ProjectToPixels dropped points.

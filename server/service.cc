@@ -254,6 +254,7 @@ RC_RPC(Georeference, false, req->site_id())
 RC_RPC(FitRoad, true, req->site_id())
 RC_RPC(TrainMapper, true, req->site_id())
 RC_RPC(PixelToWGS84, false, req->site_id())
+RC_RPC(WGS84ToPixel, false, req->site_id())
 RC_RPC(GetSite, false, req->site_id())
 RC_RPC(ListSites, false, "")
 RC_RPC(ListVersions, false, req->site_id())
@@ -868,13 +869,106 @@ CalibrationService::GetLocator(const std::string& site_id, const std::string& ca
   return std::shared_ptr<const LocatorEntry>(entry);
 }
 
-absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& req,
-                                                v1::PixelToWGS84Response* resp) {
-  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+absl::StatusOr<CalibrationService::Resolved> CalibrationService::ResolveLocator(
+    const std::string& site_id, const std::string& camera_id) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(site_id);
   if (!site.ok()) return site.status();
-  absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(*site, req.camera_id());
+  absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(*site, camera_id);
   if (!cam.ok()) return cam.status();
   const std::string lidar_id = (*cam)->lidar_id();
+  Resolved out;
+  absl::StatusOr<uint64_t> mapper_v =
+      registry_->LatestVersion(site_id, v1::ARTIFACT_KIND_MAPPER, camera_id);
+  if (!mapper_v.ok()) return mapper_v.status();
+  if (*mapper_v == 0) {
+    return absl::FailedPreconditionError(
+        absl::StrCat("camera '", camera_id, "' in site '", site_id,
+                     "' has no mapper: run TrainMapper first (after SolveExtrinsics and FitRoad)"));
+  }
+  absl::StatusOr<uint64_t> geo_v =
+      registry_->LatestVersion(site_id, v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id);
+  if (!geo_v.ok()) return geo_v.status();
+  if (*geo_v == 0) {
+    return absl::FailedPreconditionError(absl::StrCat("lidar '", lidar_id, "' in site '", site_id,
+                                                      "' has no georeference: run Georeference "
+                                                      "first"));
+  }
+  absl::StatusOr<std::shared_ptr<const LocatorEntry>> entry =
+      GetLocator(site_id, camera_id, *mapper_v, lidar_id, *geo_v);
+  if (!entry.ok()) return entry.status();
+  if ((*entry)->mapper_lidar_id != lidar_id) {
+    return absl::FailedPreconditionError(
+        absl::StrCat("the mapper of camera '", camera_id, "' was built on lidar '",
+                     (*entry)->mapper_lidar_id, "', the site now pairs the camera with '", lidar_id,
+                     "': run SolveExtrinsics and TrainMapper first"));
+  }
+  out.entry = *entry;
+  out.mapper_version = *mapper_v;
+  out.georeference_version = *geo_v;
+  for (const v1::ArtifactRef& ref : out.entry->mapper_derived_from) {
+    absl::StatusOr<uint64_t> latest =
+        registry_->LatestVersion(site_id, ref.kind(), ref.sensor_id());
+    if (latest.ok() && *latest > ref.version()) out.mapper_stale = true;
+  }
+  return out;
+}
+
+absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& req,
+                                                v1::WGS84ToPixelResponse* resp) {
+  if (static_cast<size_t>(req.points_size()) > options_.max_pixels_per_request) {
+    return absl::ResourceExhaustedError(
+        absl::StrCat("points: ", req.points_size(), " points exceed the limit of ",
+                     options_.max_pixels_per_request, " per request (max_pixels_per_request)"));
+  }
+  for (int i = 0; i < req.points_size(); ++i) {
+    const v1::GeodeticPoint& p = req.points(i);
+    for (const auto& [value, name] :
+         {std::pair{p.lat_deg(), "lat_deg"}, std::pair{p.lon_deg(), "lon_deg"},
+          std::pair{p.alt_m(), "alt_m"}}) {
+      if (!std::isfinite(value)) {
+        return absl::InvalidArgumentError(absl::StrCat("points[", i, "].", name, ": not finite"));
+      }
+    }
+    if (std::abs(p.lat_deg()) > 90) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("points[", i, "].lat_deg: ", p.lat_deg(), " is outside [-90, 90]"));
+    }
+  }
+  absl::StatusOr<Resolved> r = ResolveLocator(req.site_id(), req.camera_id());
+  if (!r.ok()) return r.status();
+  resp->set_mapper_version(r->mapper_version);
+  resp->set_georeference_version(r->georeference_version);
+  resp->mutable_projections()->Reserve(req.points_size());
+  for (const v1::GeodeticPoint& p : req.points()) {
+    const Eigen::Vector3d p_lidar =
+        r->entry->georeference->ToLidar({p.lat_deg(), p.lon_deg(), p.alt_m()});
+    const PointProjection proj = r->entry->locator->Project(p_lidar);
+    v1::Projection* out = resp->add_projections();
+    out->set_depth_m(proj.depth_m);
+    switch (proj.status) {
+      case ProjectStatus::kOk:
+        out->set_status(v1::PROJECTION_STATUS_OK);
+        out->set_u_px(proj.pixel_px.x());
+        out->set_v_px(proj.pixel_px.y());
+        break;
+      case ProjectStatus::kBehindCamera:
+        out->set_status(v1::PROJECTION_STATUS_BEHIND_CAMERA);
+        break;
+      case ProjectStatus::kPastDistortionRadius:
+        out->set_status(v1::PROJECTION_STATUS_PAST_DISTORTION_RADIUS);
+        break;
+      case ProjectStatus::kOutsideImage:
+        out->set_status(v1::PROJECTION_STATUS_OUTSIDE_IMAGE);
+        break;
+      case ProjectStatus::kInvalidPoint:
+        return absl::InternalError("a validated point did not project");
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& req,
+                                                v1::PixelToWGS84Response* resp) {
   if (static_cast<size_t>(req.pixels_size()) > options_.max_pixels_per_request) {
     return absl::ResourceExhaustedError(
         absl::StrCat("pixels: ", req.pixels_size(), " pixels exceed the limit of ",
@@ -888,39 +982,12 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
       return absl::InvalidArgumentError(absl::StrCat("pixels[", i, "].v_px: not finite"));
     }
   }
-  absl::StatusOr<uint64_t> mapper_v =
-      registry_->LatestVersion(req.site_id(), v1::ARTIFACT_KIND_MAPPER, req.camera_id());
-  if (!mapper_v.ok()) return mapper_v.status();
-  if (*mapper_v == 0) {
-    return absl::FailedPreconditionError(
-        absl::StrCat("camera '", req.camera_id(), "' in site '", req.site_id(),
-                     "' has no mapper: run TrainMapper first (after SolveExtrinsics and FitRoad)"));
-  }
-  absl::StatusOr<uint64_t> geo_v =
-      registry_->LatestVersion(req.site_id(), v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id);
-  if (!geo_v.ok()) return geo_v.status();
-  if (*geo_v == 0) {
-    return absl::FailedPreconditionError(absl::StrCat("lidar '", lidar_id, "' in site '",
-                                                      req.site_id(),
-                                                      "' has no georeference: run Georeference "
-                                                      "first"));
-  }
-  absl::StatusOr<std::shared_ptr<const LocatorEntry>> entry =
-      GetLocator(req.site_id(), req.camera_id(), *mapper_v, lidar_id, *geo_v);
-  if (!entry.ok()) return entry.status();
-  if ((*entry)->mapper_lidar_id != lidar_id) {
-    return absl::FailedPreconditionError(
-        absl::StrCat("the mapper of camera '", req.camera_id(), "' was built on lidar '",
-                     (*entry)->mapper_lidar_id, "', the site now pairs the camera with '", lidar_id,
-                     "': run SolveExtrinsics and TrainMapper first"));
-  }
-  resp->set_mapper_version(*mapper_v);
-  resp->set_georeference_version(*geo_v);
-  for (const v1::ArtifactRef& ref : (*entry)->mapper_derived_from) {
-    absl::StatusOr<uint64_t> latest =
-        registry_->LatestVersion(req.site_id(), ref.kind(), ref.sensor_id());
-    if (latest.ok() && *latest > ref.version()) resp->set_mapper_stale(true);
-  }
+  absl::StatusOr<Resolved> resolved = ResolveLocator(req.site_id(), req.camera_id());
+  if (!resolved.ok()) return resolved.status();
+  const std::shared_ptr<const LocatorEntry>* entry = &resolved->entry;
+  resp->set_mapper_version(resolved->mapper_version);
+  resp->set_georeference_version(resolved->georeference_version);
+  resp->set_mapper_stale(resolved->mapper_stale);
   resp->mutable_locations()->Reserve(req.pixels_size());
   for (const v1::Pixel& px : req.pixels()) {
     const PixelLocation loc = (*entry)->locator->Locate({px.u_px(), px.v_px()});

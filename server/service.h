@@ -27,7 +27,7 @@
 namespace roadcalib::server {
 
 struct ServiceOptions {
-  int worker_threads = 2;           // for the heavy calibration steps
+  int worker_threads = 2;             // for the heavy calibration steps
   size_t locator_cache_entries = 64;  // mappers kept ready to locate
   size_t max_pixels_per_request = 1000000;
   // Calibration steps waiting for a worker; more are refused with UNAVAILABLE, since each holds
@@ -69,16 +69,15 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   absl::Status DoFitRoad(const v1::FitRoadRequest& req, v1::FitRoadResponse* resp);
   absl::Status DoTrainMapper(const v1::TrainMapperRequest& req, v1::TrainMapperResponse* resp);
   absl::Status DoPixelToWGS84(const v1::PixelToWGS84Request& req, v1::PixelToWGS84Response* resp);
+  absl::Status DoWGS84ToPixel(const v1::WGS84ToPixelRequest& req, v1::WGS84ToPixelResponse* resp);
   absl::Status DoGetSite(const v1::GetSiteRequest& req, v1::GetSiteResponse* resp);
   absl::Status DoListSites(const v1::ListSitesRequest& req, v1::ListSitesResponse* resp);
-  absl::Status DoListVersions(const v1::ListVersionsRequest& req,
-                              v1::ListVersionsResponse* resp);
+  absl::Status DoListVersions(const v1::ListVersionsRequest& req, v1::ListVersionsResponse* resp);
   absl::Status DoRestoreVersion(const v1::RestoreVersionRequest& req,
                                 v1::RestoreVersionResponse* resp);
 
   // gRPC entry points.
-  grpc::ServerUnaryReactor* PutSite(grpc::CallbackServerContext* ctx,
-                                    const v1::PutSiteRequest* req,
+  grpc::ServerUnaryReactor* PutSite(grpc::CallbackServerContext* ctx, const v1::PutSiteRequest* req,
                                     v1::PutSiteResponse* resp) override;
   grpc::ServerUnaryReactor* CalibrateIntrinsics(grpc::CallbackServerContext* ctx,
                                                 const v1::CalibrateIntrinsicsRequest* req,
@@ -92,8 +91,7 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   grpc::ServerUnaryReactor* Georeference(grpc::CallbackServerContext* ctx,
                                          const v1::GeoreferenceRequest* req,
                                          v1::GeoreferenceResponse* resp) override;
-  grpc::ServerUnaryReactor* FitRoad(grpc::CallbackServerContext* ctx,
-                                    const v1::FitRoadRequest* req,
+  grpc::ServerUnaryReactor* FitRoad(grpc::CallbackServerContext* ctx, const v1::FitRoadRequest* req,
                                     v1::FitRoadResponse* resp) override;
   grpc::ServerUnaryReactor* TrainMapper(grpc::CallbackServerContext* ctx,
                                         const v1::TrainMapperRequest* req,
@@ -101,8 +99,10 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   grpc::ServerUnaryReactor* PixelToWGS84(grpc::CallbackServerContext* ctx,
                                          const v1::PixelToWGS84Request* req,
                                          v1::PixelToWGS84Response* resp) override;
-  grpc::ServerUnaryReactor* GetSite(grpc::CallbackServerContext* ctx,
-                                    const v1::GetSiteRequest* req,
+  grpc::ServerUnaryReactor* WGS84ToPixel(grpc::CallbackServerContext* ctx,
+                                         const v1::WGS84ToPixelRequest* req,
+                                         v1::WGS84ToPixelResponse* resp) override;
+  grpc::ServerUnaryReactor* GetSite(grpc::CallbackServerContext* ctx, const v1::GetSiteRequest* req,
                                     v1::GetSiteResponse* resp) override;
   grpc::ServerUnaryReactor* ListSites(grpc::CallbackServerContext* ctx,
                                       const v1::ListSitesRequest* req,
@@ -128,9 +128,19 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
                                 std::function<absl::Status()> fn);
 
   absl::StatusOr<v1::SiteConfig> LoadSite(const std::string& site_id) const;
-  absl::StatusOr<std::shared_ptr<const LocatorEntry>> GetLocator(
-      const std::string& site_id, const std::string& camera_id, uint64_t mapper_version,
-      const std::string& lidar_id, uint64_t georeference_version);
+  absl::StatusOr<std::shared_ptr<const LocatorEntry>> GetLocator(const std::string& site_id,
+                                                                 const std::string& camera_id,
+                                                                 uint64_t mapper_version,
+                                                                 const std::string& lidar_id,
+                                                                 uint64_t georeference_version);
+  // The current mapper and georference of a camera, with the checks both directions need.
+  struct Resolved {
+    std::shared_ptr<const LocatorEntry> entry;
+    uint64_t mapper_version = 0;
+    uint64_t georeference_version = 0;
+    bool mapper_stale = false;
+  };
+  absl::StatusOr<Resolved> ResolveLocator(const std::string& site_id, const std::string& camera_id);
 
   Registry* registry_;
   ServiceOptions options_;
@@ -138,8 +148,8 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
 
   std::mutex cache_mu_;
   std::list<std::string> cache_lru_;  // most recent first
-  std::unordered_map<std::string, std::pair<std::shared_ptr<const LocatorEntry>,
-                                            std::list<std::string>::iterator>>
+  std::unordered_map<
+      std::string, std::pair<std::shared_ptr<const LocatorEntry>, std::list<std::string>::iterator>>
       cache_;
 };
 

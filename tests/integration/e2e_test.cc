@@ -159,6 +159,63 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   EXPECT_LT(mean, 0.30);
   EXPECT_LT(p95, 1.0);
 
+  // WGS84ToPixel: every located position projects back onto its pixel, and the true position
+  // of a query projects near the query pixel (the calibration's own error).
+  v1::WGS84ToPixelRequest back;
+  back.set_site_id("e2e-site");
+  back.set_camera_id("cam-1");
+  std::vector<size_t> back_rows;
+  for (size_t r = 0; r < rows->size(); ++r) {
+    if ((*rows)[r].location.status() != v1::LOCATION_STATUS_OK) continue;
+    *back.add_points() = (*rows)[r].location.wgs84();
+    back_rows.push_back(r);
+  }
+  for (size_t r = 0; r < truth->rows(); ++r) {
+    v1::GeodeticPoint* p = back.add_points();
+    p->set_lat_deg(*truth->Num(r, "lat"));
+    p->set_lon_deg(*truth->Num(r, "lon"));
+    p->set_alt_m(*truth->Num(r, "alt"));
+  }
+  auto projected = c->WGS84ToPixel(back);
+  ASSERT_TRUE(projected.ok()) << projected.status();
+  ASSERT_EQ(projected->projections_size(), back.points_size());
+  double worst_round_trip_px = 0;
+  for (size_t i = 0; i < back_rows.size(); ++i) {
+    const v1::Projection& p = projected->projections(static_cast<int>(i));
+    ASSERT_EQ(p.status(), v1::PROJECTION_STATUS_OK) << i;
+    const client::QueryPixel& q = (*rows)[back_rows[i]].query;
+    worst_round_trip_px =
+        std::max(worst_round_trip_px, std::hypot(p.u_px() - q.u_px, p.v_px() - q.v_px));
+    EXPECT_GT(p.depth_m(), 0);
+  }
+  EXPECT_LT(worst_round_trip_px, 0.05);
+  std::vector<double> truth_px;
+  for (size_t r = 0; r < truth->rows(); ++r) {
+    const v1::Projection& p = projected->projections(static_cast<int>(back_rows.size() + r));
+    if (p.status() != v1::PROJECTION_STATUS_OK) continue;
+    truth_px.push_back(std::hypot(p.u_px() - *truth->Num(r, "u"), p.v_px() - *truth->Num(r, "v")));
+  }
+  ASSERT_GE(truth_px.size(), truth->rows() * 9 / 10);
+  std::sort(truth_px.begin(), truth_px.end());
+  std::cout << "WGS84ToPixel: round trip worst " << worst_round_trip_px << " px; true positions "
+            << "median " << truth_px[truth_px.size() / 2] << " px from their pixels\n";
+  EXPECT_LT(truth_px[truth_px.size() / 2], 2.0);  // measured 0.64 px
+  // A point behind the camera (the antipode of the first query) and a NaN height.
+  v1::WGS84ToPixelRequest odd = back;
+  odd.clear_points();
+  v1::GeodeticPoint* anti = odd.add_points();
+  anti->set_lat_deg(-*truth->Num(0, "lat"));
+  anti->set_lon_deg(*truth->Num(0, "lon") - 180);
+  anti->set_alt_m(0);
+  auto odd_resp = c->WGS84ToPixel(odd);
+  ASSERT_TRUE(odd_resp.ok()) << odd_resp.status();
+  EXPECT_NE(odd_resp->projections(0).status(), v1::PROJECTION_STATUS_OK);
+  odd.mutable_points(0)->set_alt_m(std::nan(""));
+  auto nan_resp = c->WGS84ToPixel(odd);
+  EXPECT_EQ(nan_resp.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(nan_resp.status().message().find("points[0].alt_m"), std::string::npos)
+      << nan_resp.status();
+
   // A NaN coordinate is an INVALID_ARGUMENT naming the field.
   v1::PixelToWGS84Request bad;
   bad.set_site_id("e2e-site");

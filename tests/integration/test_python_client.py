@@ -91,6 +91,18 @@ def test_locates_ground_truth(live):
     mean = sum(errors) / len(errors)
     print(f"python client: located {len(errors)}/{len(truth)}, mean {mean:.3f} m")
     assert mean < 0.30
+    assert all(l.horizontal_error_95_m > 0 for l in locs if l.status == "ok")
+
+    # The inverse: located positions project back onto their pixels.
+    with roadcalib.Client(address) as client:
+        ok = [(t, l) for t, l in zip(truth, locs) if l.status == "ok"]
+        back = client.wgs84_to_pixel(
+            "py-site", "cam-1", [(l.lat_deg, l.lon_deg, l.alt_m) for _, l in ok]
+        )
+    assert len(back) == len(ok)
+    for (t, _), (status, u, v) in zip(ok, back):
+        assert status == "ok"
+        assert abs(u - float(t["u"])) < 0.05 and abs(v - float(t["v"])) < 0.05
 
 
 def test_error_codes(live):

@@ -167,6 +167,33 @@ class Client:
             out.extend(self._locations(resp))
         return out
 
+    def wgs84_to_pixel(
+        self,
+        site_id: str,
+        camera_id: str,
+        points: Sequence[Tuple[float, float, float]],
+    ) -> List[Tuple[str, Optional[float], Optional[float]]]:
+        """Projects (lat_deg, lon_deg, alt_m) points into the camera's raw image.
+
+        One (status, u_px, v_px) per point, in order; u and v are None unless status is "ok"
+        ("behind_camera", "past_distortion_radius", "outside_image" otherwise).
+        """
+        req = pb.WGS84ToPixelRequest(site_id=site_id, camera_id=camera_id)
+        for lat, lon, alt in points:
+            req.points.add(lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt))
+        resp = self._call(self.stub.WGS84ToPixel, req)
+        names = {
+            pb.PROJECTION_STATUS_OK: "ok",
+            pb.PROJECTION_STATUS_BEHIND_CAMERA: "behind_camera",
+            pb.PROJECTION_STATUS_PAST_DISTORTION_RADIUS: "past_distortion_radius",
+            pb.PROJECTION_STATUS_OUTSIDE_IMAGE: "outside_image",
+        }
+        out: List[Tuple[str, Optional[float], Optional[float]]] = []
+        for p in resp.projections:
+            status = names.get(p.status, "unknown")
+            out.append((status, p.u_px, p.v_px) if status == "ok" else (status, None, None))
+        return out
+
     @staticmethod
     def _locations(resp: pb.PixelToWGS84Response) -> List[Location]:
         out: List[Location] = []
