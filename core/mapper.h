@@ -135,17 +135,18 @@ class PixelLocator {
   virtual PixelLocation Locate(const Eigen::Vector2d& pixel_px) const = 0;
   // The inverse, through the same intrinsics and T_camera_lidar: a LiDAR-frame point to its raw
   // pixel (points past the lens model's monotonic radius are refused, as in training).
-  PointProjection Project(const Eigen::Vector3d& p_lidar_m) const;
+  virtual PointProjection Project(const Eigen::Vector3d& p_lidar_m) const;
   PixelLocator(const PixelLocator&) = delete;
   PixelLocator& operator=(const PixelLocator&) = delete;
 
  protected:
   PixelLocator(const CameraModel* camera, const Eigen::Isometry3d& T_camera_lidar)
       : projection_camera_(camera), T_camera_lidar_(T_camera_lidar) {}
+  PixelLocator() = default;  // a subclass that overrides Project()
 
  private:
-  const CameraModel* projection_camera_;  // owned by the subclass
-  Eigen::Isometry3d T_camera_lidar_;
+  const CameraModel* projection_camera_ = nullptr;  // owned by the subclass
+  Eigen::Isometry3d T_camera_lidar_ = Eigen::Isometry3d::Identity();
 };
 
 // Why ProjectToPixels dropped points.

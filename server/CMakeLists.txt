@@ -13,7 +13,7 @@ target_link_libraries(rc_convert PUBLIC rc_proto rc_types rc_road rc_mapper rc_g
 
 add_library(rc_service service.cc)
 target_link_libraries(rc_service PUBLIC rc_proto rc_registry rc_convert rc_server_log
-  rc_camera rc_image rc_intrinsics rc_extrinsics rc_georeference rc_pointcloud_io rc_road
+  rc_camera rc_image rc_intrinsics rc_extrinsics rc_georeference rc_pointcloud_io rc_road rc_pixel_table
   rc_mapper gRPC::grpc++ PRIVATE OpenSSL::Crypto)
 
 add_executable(roadcalib-server main.cc)

@@ -3,6 +3,7 @@
 #include <dirent.h>
 #include <fcntl.h>
 #include <openssl/sha.h>
+#include <sys/mman.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -197,13 +198,20 @@ absl::Status ValidateId(absl::string_view id, absl::string_view field) {
 
 absl::string_view ArtifactKindName(v1::ArtifactKind kind) {
   switch (kind) {
-    case v1::ARTIFACT_KIND_SITE: return "site";
-    case v1::ARTIFACT_KIND_INTRINSICS: return "intrinsics";
-    case v1::ARTIFACT_KIND_EXTRINSICS: return "extrinsics";
-    case v1::ARTIFACT_KIND_GEOREFERENCE: return "georeference";
-    case v1::ARTIFACT_KIND_ROAD_MODEL: return "road_model";
-    case v1::ARTIFACT_KIND_MAPPER: return "mapper";
-    default: return "";
+    case v1::ARTIFACT_KIND_SITE:
+      return "site";
+    case v1::ARTIFACT_KIND_INTRINSICS:
+      return "intrinsics";
+    case v1::ARTIFACT_KIND_EXTRINSICS:
+      return "extrinsics";
+    case v1::ARTIFACT_KIND_GEOREFERENCE:
+      return "georeference";
+    case v1::ARTIFACT_KIND_ROAD_MODEL:
+      return "road_model";
+    case v1::ARTIFACT_KIND_MAPPER:
+      return "mapper";
+    default:
+      return "";
   }
 }
 
@@ -235,9 +243,9 @@ absl::StatusOr<std::unique_ptr<Registry>> Registry::Open(const std::string& root
     SweepTempFiles(root + "/sites");
   }
   if (*format != expected) {
-    return absl::FailedPreconditionError(absl::StrCat(
-        "registry at ", root, " has format '", absl::StripAsciiWhitespace(*format),
-        "', this server reads '", absl::StripAsciiWhitespace(expected), "'"));
+    return absl::FailedPreconditionError(
+        absl::StrCat("registry at ", root, " has format '", absl::StripAsciiWhitespace(*format),
+                     "', this server reads '", absl::StripAsciiWhitespace(expected), "'"));
   }
   return std::unique_ptr<Registry>(new Registry(root));
 }
@@ -268,14 +276,14 @@ absl::StatusOr<v1::StoredArtifact> Registry::Decode(absl::string_view bytes,
   }
   const uint64_t format = GetLe(bytes, 4, 4);
   if (format != kRegistryFormat) {
-    return absl::DataLossError(absl::StrCat(name, ": artifact format ", format,
-                                            ", this server reads ", kRegistryFormat));
+    return absl::DataLossError(
+        absl::StrCat(name, ": artifact format ", format, ", this server reads ", kRegistryFormat));
   }
   const uint64_t length = GetLe(bytes, 8, 8);
   if (length != bytes.size() - kHeaderSize) {
     return absl::DataLossError(absl::StrCat(name, ": truncated (header says ", length,
-                                            " payload bytes, file has ",
-                                            bytes.size() - kHeaderSize, ")"));
+                                            " payload bytes, file has ", bytes.size() - kHeaderSize,
+                                            ")"));
   }
   const absl::string_view payload = bytes.substr(kHeaderSize);
   if (Sha256(payload) != bytes.substr(16, 32)) {
@@ -311,8 +319,8 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
   meta->mutable_ref()->set_sensor_id(sensor_id);
   const absl::Time now = absl::Now();
   meta->mutable_created_at()->set_seconds(absl::ToUnixSeconds(now));
-  meta->mutable_created_at()->set_nanos(
-      static_cast<int32_t>(absl::ToInt64Nanoseconds(now - absl::FromUnixSeconds(absl::ToUnixSeconds(now)))));
+  meta->mutable_created_at()->set_nanos(static_cast<int32_t>(
+      absl::ToInt64Nanoseconds(now - absl::FromUnixSeconds(absl::ToUnixSeconds(now)))));
 
   // Another replica may take the number we computed: link() then fails with EEXIST and we take
   // the next one. The version number is part of the payload, so the file is re-encoded each try.
@@ -336,13 +344,12 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
   return absl::AbortedError(absl::StrCat("could not allocate a version in ", dir));
 }
 
-absl::StatusOr<v1::StoredArtifact> Registry::Read(const std::string& site_id,
-                                                  v1::ArtifactKind kind,
+absl::StatusOr<v1::StoredArtifact> Registry::Read(const std::string& site_id, v1::ArtifactKind kind,
                                                   const std::string& sensor_id,
                                                   uint64_t version) const {
-  const std::string rel = absl::StrCat("sites/", site_id, "/", ArtifactKindName(kind), "/",
-                                       sensor_id.empty() ? kSiteSensor : sensor_id, "/",
-                                       VersionFileName(version));
+  const std::string rel =
+      absl::StrCat("sites/", site_id, "/", ArtifactKindName(kind), "/",
+                   sensor_id.empty() ? kSiteSensor : sensor_id, "/", VersionFileName(version));
   absl::StatusOr<std::string> bytes = ReadFile(root_ + "/" + rel);
   if (!bytes.ok()) {
     if (absl::IsNotFound(bytes.status())) {
@@ -352,8 +359,7 @@ absl::StatusOr<v1::StoredArtifact> Registry::Read(const std::string& site_id,
     }
     return bytes.status();
   }
-  absl::StatusOr<v1::StoredArtifact> artifact =
-      Decode(*bytes, absl::StrCat("artifact ", rel));
+  absl::StatusOr<v1::StoredArtifact> artifact = Decode(*bytes, absl::StrCat("artifact ", rel));
   if (!artifact.ok()) return artifact.status();
   const v1::ArtifactRef& ref = artifact->metadata().ref();
   if (ref.kind() != kind || ref.version() != version || artifact->metadata().site_id() != site_id) {
@@ -376,8 +382,7 @@ absl::StatusOr<std::vector<uint64_t>> Registry::ListVersions(const std::string& 
   return versions;
 }
 
-absl::StatusOr<uint64_t> Registry::LatestVersion(const std::string& site_id,
-                                                 v1::ArtifactKind kind,
+absl::StatusOr<uint64_t> Registry::LatestVersion(const std::string& site_id, v1::ArtifactKind kind,
                                                  const std::string& sensor_id) const {
   absl::StatusOr<std::vector<uint64_t>> versions = ListVersions(site_id, kind, sensor_id);
   if (!versions.ok()) return versions.status();
@@ -417,6 +422,85 @@ absl::StatusOr<std::vector<std::string>> Registry::ListSites(const std::string& 
   std::sort(out.begin(), out.end());
   if (out.size() > limit) out.resize(limit);
   return out;
+}
+
+namespace {
+
+std::string Hex(absl::string_view raw) {
+  static const char* kDigits = "0123456789abcdef";
+  std::string out;
+  for (unsigned char c : raw) {
+    out += kDigits[c >> 4];
+    out += kDigits[c & 15];
+  }
+  return out;
+}
+
+bool IsSha256Hex(const std::string& s) {
+  return s.size() == 64 && std::all_of(s.begin(), s.end(), [](char c) {
+           return (c >= '0' && c <= '9') || (c >= 'a' && c <= 'f');
+         });
+}
+
+}  // namespace
+
+Registry::MappedBlob::~MappedBlob() {
+  if (data != nullptr) ::munmap(const_cast<uint8_t*>(data), size);
+}
+
+absl::StatusOr<std::string> Registry::PutBlob(const std::string& site_id, absl::string_view bytes) {
+  if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
+  if (bytes.empty()) return absl::InvalidArgumentError("blob: empty");
+  const std::string sha = Hex(Sha256(bytes));
+  const std::string dir = root_ + "/sites/" + site_id + "/blobs";
+  if (absl::Status s = MkdirP(dir); !s.ok()) return s;
+  const std::string final_path = dir + "/" + sha + ".bin";
+  struct stat st;
+  if (::stat(final_path.c_str(), &st) == 0 && static_cast<size_t>(st.st_size) == bytes.size()) {
+    return sha;  // the same bytes (by their hash) are already there
+  }
+  thread_local std::mt19937_64 rng(std::random_device{}());
+  const std::string tmp = absl::StrFormat("%s/.tmp-%d-%016x", dir, ::getpid(), rng());
+  if (absl::Status s = WriteFileSynced(tmp, bytes); !s.ok()) return s;
+  const int rc = ::link(tmp.c_str(), final_path.c_str());
+  const int link_errno = errno;
+  ::unlink(tmp.c_str());
+  if (rc != 0 && link_errno != EEXIST) {
+    errno = link_errno;
+    return ErrnoStatus("cannot publish blob", final_path);
+  }
+  if (absl::Status s = FsyncPath(dir, true); !s.ok()) return s;
+  return sha;
+}
+
+absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> Registry::MapBlob(
+    const std::string& site_id, const std::string& sha256_hex) const {
+  if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
+  if (!IsSha256Hex(sha256_hex)) {
+    return absl::DataLossError(absl::StrCat("blob reference '", sha256_hex, "' is not a SHA-256"));
+  }
+  const std::string path = root_ + "/sites/" + site_id + "/blobs/" + sha256_hex + ".bin";
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) {
+    if (errno == ENOENT) return absl::DataLossError(absl::StrCat("missing blob ", path));
+    return ErrnoStatus("cannot open", path);
+  }
+  struct stat st;
+  if (::fstat(fd, &st) != 0 || st.st_size <= 0) {
+    ::close(fd);
+    return absl::DataLossError(absl::StrCat("empty or unreadable blob ", path));
+  }
+  void* addr = ::mmap(nullptr, static_cast<size_t>(st.st_size), PROT_READ, MAP_SHARED, fd, 0);
+  ::close(fd);
+  if (addr == MAP_FAILED) return ErrnoStatus("cannot map", path);
+  auto blob = std::make_shared<MappedBlob>();
+  blob->data = static_cast<const uint8_t*>(addr);
+  blob->size = static_cast<size_t>(st.st_size);
+  const absl::string_view view(reinterpret_cast<const char*>(blob->data), blob->size);
+  if (Hex(Sha256(view)) != sha256_hex) {
+    return absl::DataLossError(absl::StrCat("blob ", path, " does not match its checksum"));
+  }
+  return std::shared_ptr<const MappedBlob>(std::move(blob));
 }
 
 }  // namespace roadcalib::server

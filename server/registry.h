@@ -4,6 +4,7 @@
 // Layout under the root:
 //   FORMAT                                     "roadcalib-registry <format>"
 //   sites/<site_id>/<kind>/<sensor>/v<20 digits>.rca   one immutable version
+//   sites/<site_id>/blobs/<sha256 hex>.bin             a large immutable table (content-addressed)
 // (<sensor> is "_" for the site configuration.) A version file is an envelope:
 //   "RCAL" | u32 format | u64 payload length | 32-byte SHA-256 of the payload | payload
 // with the payload a serialized roadcalib.v1.StoredArtifact. Both are little-endian.
@@ -67,6 +68,21 @@ class Registry {
                                                        v1::ArtifactKind kind) const;
   // Site ids greater than `after`, sorted, at most `limit`.
   absl::StatusOr<std::vector<std::string>> ListSites(const std::string& after, size_t limit) const;
+
+  // Blobs: raw bytes that readers memory-map (a mapper's pixel table), named by their SHA-256 and
+  // referenced by the artifact that uses them. Written (temp file, fsync, link, directory fsync)
+  // before that artifact is published, so a listed version never names a missing blob; writing
+  // the same bytes twice is a no-op. Returns the hex SHA-256.
+  absl::StatusOr<std::string> PutBlob(const std::string& site_id, absl::string_view bytes);
+  // A read-only shared mapping of a blob (page-cache pages shared by every process mapping it),
+  // its checksum verified once here: DATA_LOSS naming the file when it does not match.
+  struct MappedBlob {
+    const uint8_t* data = nullptr;
+    size_t size = 0;
+    ~MappedBlob();
+  };
+  absl::StatusOr<std::shared_ptr<const MappedBlob>> MapBlob(const std::string& site_id,
+                                                            const std::string& sha256_hex) const;
 
   const std::string& root() const { return root_; }
 

@@ -4,14 +4,15 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <chrono>
+#include <csignal>
 #include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
-#include <set>
-#include <chrono>
 #include <random>
+#include <set>
 #include <thread>
-#include <csignal>
 
 #include "gtest/gtest.h"
 
@@ -111,6 +112,44 @@ TEST_F(RegistryTest, DetectsCorruptionAndNamesTheArtifact) {
   fs::resize_file(path, 30);
   EXPECT_TRUE(absl::IsDataLoss((*reg)->Read("site-1", v1::ARTIFACT_KIND_SITE, "", 1).status()));
   EXPECT_TRUE(absl::IsDataLoss(Registry::Decode("hello world", "x").status()));
+}
+
+TEST_F(RegistryTest, BlobsAreContentAddressedMappedAndChecked) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok());
+  std::string bytes(100000, '\0');
+  for (size_t i = 0; i < bytes.size(); ++i) bytes[i] = static_cast<char>(i * 7);
+  auto sha = (*reg)->PutBlob("site-1", bytes);
+  ASSERT_TRUE(sha.ok()) << sha.status();
+  EXPECT_EQ(sha->size(), 64u);
+  auto again = (*reg)->PutBlob("site-1", bytes);  // the same bytes: the same name, no new file
+  ASSERT_TRUE(again.ok());
+  EXPECT_EQ(*again, *sha);
+  const std::string path = root_ + "/sites/site-1/blobs/" + *sha + ".bin";
+  EXPECT_EQ(fs::file_size(path), bytes.size());
+  {
+    auto blob = (*reg)->MapBlob("site-1", *sha);
+    ASSERT_TRUE(blob.ok()) << blob.status();
+    ASSERT_EQ((*blob)->size, bytes.size());
+    EXPECT_EQ(std::memcmp((*blob)->data, bytes.data(), bytes.size()), 0);
+  }
+  // The site's artifacts do not see the blobs directory.
+  auto sensors = (*reg)->ListSensors("site-1", v1::ARTIFACT_KIND_MAPPER);
+  ASSERT_TRUE(sensors.ok());
+  EXPECT_TRUE(sensors->empty());
+  // A flipped byte, a missing file and a malformed reference are DATA_LOSS naming the blob.
+  {
+    std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
+    f.seekp(5000);
+    f.put('\x55' ^ bytes[5000]);
+  }
+  auto flipped = (*reg)->MapBlob("site-1", *sha);
+  ASSERT_TRUE(absl::IsDataLoss(flipped.status())) << flipped.status();
+  EXPECT_NE(flipped.status().message().find(*sha), std::string::npos);
+  fs::remove(path);
+  EXPECT_TRUE(absl::IsDataLoss((*reg)->MapBlob("site-1", *sha).status()));
+  EXPECT_TRUE(absl::IsDataLoss((*reg)->MapBlob("site-1", "../../etc/passwd").status()));
+  EXPECT_EQ((*reg)->PutBlob("../x", bytes).status().code(), absl::StatusCode::kInvalidArgument);
 }
 
 TEST_F(RegistryTest, FormatIsCheckedOnOpen) {

@@ -15,6 +15,7 @@
 #include "core/extrinsics.h"
 #include "core/image.h"
 #include "core/intrinsics.h"
+#include "core/pixel_table.h"
 #include "core/pointcloud_io.h"
 #include "core/road.h"
 #include "server/convert.h"
@@ -792,6 +793,29 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   v1::StoredMapper* stored = art.mutable_mapper();
   *stored = ToProto(*model);
   stored->set_lidar_id(lidar_id);
+  if (model->method == MapperMethod::kRayCast && !o.no_pixel_table()) {
+    // The table goes into the registry before the mapper that names it.
+    PixelTableOptions table_opts;
+    if (o.pixel_table_stride_px() != 0)
+      table_opts.stride_px = static_cast<int>(o.pixel_table_stride_px());
+    if (absl::Status s = ValidatePixelTableOptions(table_opts); !s.ok()) return OptionsError(s);
+    absl::StatusOr<std::unique_ptr<PixelLocator>> exact = PixelLocator::Create(*model);
+    if (!exact.ok()) return exact.status();
+    PixelTableReport table_report;
+    absl::StatusOr<std::string> table = BuildPixelTable(
+        **exact, intr->image_width_px, intr->image_height_px, table_opts, &table_report);
+    if (!table.ok()) return table.status();
+    absl::StatusOr<std::string> sha = registry_->PutBlob(req.site_id(), *table);
+    if (!sha.ok()) return sha.status();
+    stored->set_pixel_table_sha256(*sha);
+    v1::TrainMapperResponse* r = stored->mutable_report();
+    r->set_pixel_table_bytes(static_cast<uint64_t>(table_report.bytes));
+    r->set_pixel_table_stride_px(static_cast<uint32_t>(table_opts.stride_px));
+    r->set_pixel_table_interpolated_share(static_cast<double>(table_report.interpolated_cells) /
+                                          std::max<int64_t>(1, table_report.cells));
+    r->set_pixel_table_max_checked_error_m(table_report.max_checked_error_m);
+    r->set_pixel_table_seconds(table_report.build_seconds);
+  }
   *resp = stored->report();
   v1::ArtifactMetadata* m = art.mutable_metadata();
   m->set_inputs_sha256(HexSha256(req));
@@ -843,6 +867,18 @@ CalibrationService::GetLocator(const std::string& site_id, const std::string& ca
   if (!geo.ok()) return geo.status();
   auto entry = std::make_shared<LocatorEntry>();
   absl::StatusOr<std::unique_ptr<PixelLocator>> locator = PixelLocator::Create(*model);
+  if (locator.ok() && !mapper_art->mapper().pixel_table_sha256().empty()) {
+    absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> blob =
+        registry_->MapBlob(site_id, mapper_art->mapper().pixel_table_sha256());
+    if (!blob.ok()) {
+      return absl::Status(blob.status().code(),
+                          absl::StrCat("mapper version ", mapper_version, " of '", camera_id,
+                                       "': pixel table: ", blob.status().message()));
+    }
+    locator =
+        CreateTableLocator(*blob, (*blob)->data, (*blob)->size, *std::move(locator),
+                           model->intrinsics.image_width_px, model->intrinsics.image_height_px);
+  }
   if (!locator.ok()) {
     return absl::DataLossError(absl::StrCat("mapper version ", mapper_version, " of '", camera_id,
                                             "': ", locator.status().message()));

@@ -1,0 +1,269 @@
+#include "core/pixel_table.h"
+
+#include <algorithm>
+#include <bit>
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <limits>
+#include <vector>
+
+#include "absl/strings/str_cat.h"
+
+namespace roadcalib {
+namespace {
+
+static_assert(std::endian::native == std::endian::little, "the table is little-endian");
+constexpr char kMagic[4] = {'R', 'C', 'P', 'T'};
+constexpr uint32_t kFormat = 1;
+constexpr size_t kHeaderBytes = 64;
+constexpr double kSigmaTolerance = 0.05;
+
+struct Node {
+  float p[3];
+  float cov[6];  // xx xy xz yy yz zz
+  uint8_t status;
+  uint8_t hole;
+  uint8_t pad[2];
+};
+static_assert(sizeof(Node) == 40);
+
+struct Header {
+  char magic[4];
+  uint32_t format;
+  uint32_t width;
+  uint32_t height;
+  uint32_t stride;
+  uint32_t nodes_x;
+  uint32_t nodes_y;
+};
+
+Node ToNode(const PixelLocation& loc) {
+  Node n{};
+  n.status = static_cast<uint8_t>(loc.status);
+  if (loc.status != LocateStatus::kOk) return n;
+  for (int a = 0; a < 3; ++a) n.p[a] = static_cast<float>(loc.p_lidar_m[a]);
+  const Eigen::Matrix3d& c = loc.covariance_lidar_m2;
+  const double v[6] = {c(0, 0), c(0, 1), c(0, 2), c(1, 1), c(1, 2), c(2, 2)};
+  for (int k = 0; k < 6; ++k) {
+    n.cov[k] =
+        std::isfinite(v[k]) ? static_cast<float>(v[k]) : std::numeric_limits<float>::infinity();
+  }
+  n.hole = loc.extrapolated ? 1 : 0;
+  return n;
+}
+
+// Bilinear blend of four nodes (00, 10, 01, 11) at fractions (fx, fy).
+PixelLocation Blend(const Node* n00, const Node* n10, const Node* n01, const Node* n11, double fx,
+                    double fy) {
+  const double w[4] = {(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy};
+  const Node* n[4] = {n00, n10, n01, n11};
+  PixelLocation loc;
+  loc.status = LocateStatus::kOk;
+  double cov[6] = {0, 0, 0, 0, 0, 0};
+  for (int k = 0; k < 4; ++k) {
+    for (int a = 0; a < 3; ++a) loc.p_lidar_m[a] += w[k] * n[k]->p[a];
+    for (int c = 0; c < 6; ++c) cov[c] += w[k] * n[k]->cov[c];
+  }
+  loc.covariance_lidar_m2 << cov[0], cov[1], cov[2], cov[1], cov[3], cov[4], cov[2], cov[4], cov[5];
+  loc.range_m = loc.p_lidar_m.norm();
+  loc.extrapolated = n00->hole != 0;
+  return loc;
+}
+
+class TableLocator final : public PixelLocator {
+ public:
+  TableLocator(std::shared_ptr<const void> keepalive, const Header& h, const Node* nodes,
+               const uint8_t* cells, std::unique_ptr<PixelLocator> exact)
+      : keepalive_(std::move(keepalive)),
+        width_(h.width),
+        height_(h.height),
+        stride_(h.stride),
+        nodes_x_(h.nodes_x),
+        nodes_y_(h.nodes_y),
+        nodes_(nodes),
+        cells_(cells),
+        exact_(std::move(exact)) {}
+
+  PixelLocation Locate(const Eigen::Vector2d& px) const override {
+    if (!px.allFinite()) return exact_->Locate(px);
+    const double fu = px.x() / stride_, fv = px.y() / stride_;
+    if (!(fu >= 0 && fv >= 0 && fu < nodes_x_ - 1 && fv < nodes_y_ - 1)) return exact_->Locate(px);
+    if (!(px.x() >= -0.5 && px.y() >= -0.5 && px.x() <= width_ - 0.5 && px.y() <= height_ - 0.5)) {
+      return exact_->Locate(px);
+    }
+    const int i = static_cast<int>(fu), j = static_cast<int>(fv);
+    if (!cells_[static_cast<size_t>(j) * (nodes_x_ - 1) + i]) return exact_->Locate(px);
+    const Node* row0 = nodes_ + static_cast<size_t>(j) * nodes_x_ + i;
+    const Node* row1 = row0 + nodes_x_;
+    return Blend(row0, row0 + 1, row1, row1 + 1, fu - i, fv - j);
+  }
+
+  PointProjection Project(const Eigen::Vector3d& p_lidar_m) const override {
+    return exact_->Project(p_lidar_m);
+  }
+
+ private:
+  std::shared_ptr<const void> keepalive_;
+  int width_, height_, stride_, nodes_x_, nodes_y_;
+  const Node* nodes_;
+  const uint8_t* cells_;
+  std::unique_ptr<PixelLocator> exact_;
+};
+
+}  // namespace
+
+absl::Status ValidatePixelTableOptions(const PixelTableOptions& o) {
+  if (o.stride_px < 1 || o.stride_px > 64) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("pixel_table_stride_px: must be in [1, 64], got ", o.stride_px));
+  }
+  if (!std::isfinite(o.max_interpolation_error_m) || !(o.max_interpolation_error_m > 0)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "max_interpolation_error_m: must be finite and > 0, got ", o.max_interpolation_error_m));
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width, int height,
+                                            const PixelTableOptions& options,
+                                            PixelTableReport* report) {
+  if (absl::Status s = ValidatePixelTableOptions(options); !s.ok()) return s;
+  if (width < 2 || height < 2 || width > 65536 || height > 65536) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("image size: ", width, " x ", height, " is outside [2, 65536]"));
+  }
+  const auto t0 = std::chrono::steady_clock::now();
+  const int s = options.stride_px;
+  // Nodes reach the last pixel centre; beyond it a cell falls back.
+  const int nx = (width - 1 + s - 1) / s + 1, ny = (height - 1 + s - 1) / s + 1;
+  const size_t cells_x = nx - 1, cells_y = ny - 1;
+  std::string out(kHeaderBytes + sizeof(Node) * nx * ny + cells_x * cells_y, '\0');
+  Header h{{'R', 'C', 'P', 'T'},         kFormat,
+           static_cast<uint32_t>(width), static_cast<uint32_t>(height),
+           static_cast<uint32_t>(s),     static_cast<uint32_t>(nx),
+           static_cast<uint32_t>(ny)};
+  std::memcpy(out.data(), &h, sizeof(h));
+  Node* nodes = reinterpret_cast<Node*>(out.data() + kHeaderBytes);
+  uint8_t* cells = reinterpret_cast<uint8_t*>(out.data() + kHeaderBytes + sizeof(Node) * nx * ny);
+  for (int j = 0; j < ny; ++j) {
+    for (int i = 0; i < nx; ++i) {
+      nodes[static_cast<size_t>(j) * nx + i] = ToNode(
+          exact.Locate(Eigen::Vector2d(static_cast<double>(i) * s, static_cast<double>(j) * s)));
+    }
+  }
+  // Checks: each horizontal edge's midpoint, each vertical edge's, each cell's centre.
+  const double bound = options.max_interpolation_error_m;
+  auto agrees = [&](const Node* a, const Node* b, const Node* c, const Node* d, double fx,
+                    double fy, const Eigen::Vector2d& px, double* worst) {
+    const PixelLocation e = exact.Locate(px);
+    if (e.status != LocateStatus::kOk || e.extrapolated != (a->hole != 0)) return false;
+    const PixelLocation t = Blend(a, b, c, d, fx, fy);
+    const double err = (t.p_lidar_m - e.p_lidar_m).norm();
+    *worst = std::max(*worst, err);
+    // The uncertainty interpolates too: its scale within kSigmaTolerance of the exact one.
+    const double se = std::sqrt(e.covariance_lidar_m2.trace());
+    const double st = std::sqrt(t.covariance_lidar_m2.trace());
+    const bool sigma_ok = std::isfinite(se) ? std::abs(st - se) <= kSigmaTolerance * se : false;
+    return err <= bound && sigma_ok;
+  };
+  std::vector<uint8_t> h_ok(static_cast<size_t>(cells_x) * ny, 0),
+      v_ok(static_cast<size_t>(nx) * cells_y, 0);
+  std::vector<double> h_err(h_ok.size(), 0), v_err(v_ok.size(), 0);
+  auto ok_node = [&](const Node* n) {
+    return n->status == static_cast<uint8_t>(LocateStatus::kOk);
+  };
+  for (int j = 0; j < ny; ++j) {
+    for (int i = 0; i + 1 < nx; ++i) {
+      const Node* a = nodes + static_cast<size_t>(j) * nx + i;
+      if (!ok_node(a) || !ok_node(a + 1) || a->hole != a[1].hole) continue;
+      const size_t k = static_cast<size_t>(j) * cells_x + i;
+      h_ok[k] =
+          agrees(a, a + 1, a, a + 1, 0.5, 0, Eigen::Vector2d((i + 0.5) * s, j * s), &h_err[k]);
+    }
+  }
+  for (int j = 0; j + 1 < ny; ++j) {
+    for (int i = 0; i < nx; ++i) {
+      const Node* a = nodes + static_cast<size_t>(j) * nx + i;
+      const Node* b = a + nx;
+      if (!ok_node(a) || !ok_node(b) || a->hole != b->hole) continue;
+      const size_t k = static_cast<size_t>(j) * nx + i;
+      v_ok[k] = agrees(a, a, b, b, 0, 0.5, Eigen::Vector2d(i * s, (j + 0.5) * s), &v_err[k]);
+    }
+  }
+  PixelTableReport rep;
+  for (size_t j = 0; j < cells_y; ++j) {
+    for (size_t i = 0; i < cells_x; ++i) {
+      const bool edges = h_ok[j * cells_x + i] && h_ok[(j + 1) * cells_x + i] && v_ok[j * nx + i] &&
+                         v_ok[j * nx + i + 1];
+      if (!edges) continue;
+      const Node* a = nodes + j * nx + i;
+      double worst = std::max({h_err[j * cells_x + i], h_err[(j + 1) * cells_x + i],
+                               v_err[j * nx + i], v_err[j * nx + i + 1]});
+      if (!agrees(a, a + 1, a + nx, a + nx + 1, 0.5, 0.5,
+                  Eigen::Vector2d((i + 0.5) * s, (j + 0.5) * s), &worst)) {
+        continue;
+      }
+      cells[j * cells_x + i] = 1;
+      ++rep.interpolated_cells;
+      rep.max_checked_error_m = std::max(rep.max_checked_error_m, worst);
+    }
+  }
+  rep.nodes = static_cast<int64_t>(nx) * ny;
+  rep.cells = static_cast<int64_t>(cells_x * cells_y);
+  rep.bytes = static_cast<int64_t>(out.size());
+  rep.build_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  if (report != nullptr) *report = rep;
+  return out;
+}
+
+absl::StatusOr<std::unique_ptr<PixelLocator>> CreateTableLocator(
+    std::shared_ptr<const void> keepalive, const uint8_t* data, size_t size,
+    std::unique_ptr<PixelLocator> exact, int width, int height) {
+  auto bad = [](const std::string& why) {
+    return absl::InvalidArgumentError(absl::StrCat("pixel table: ", why));
+  };
+  if (exact == nullptr) return absl::InvalidArgumentError("pixel table: no exact locator");
+  if (data == nullptr || size < kHeaderBytes || std::memcmp(data, kMagic, 4) != 0) {
+    return bad("not a pixel table");
+  }
+  if (reinterpret_cast<uintptr_t>(data) % alignof(Node) != 0) return bad("misaligned bytes");
+  Header h;
+  std::memcpy(&h, data, sizeof(h));
+  if (h.format != kFormat) return bad(absl::StrCat("unknown format ", h.format));
+  if (static_cast<int>(h.width) != width || static_cast<int>(h.height) != height) {
+    return bad(absl::StrCat("built for ", h.width, " x ", h.height, ", the camera is ", width,
+                            " x ", height));
+  }
+  if (h.stride < 1 || h.stride > 64 || h.nodes_x != (h.width - 1 + h.stride - 1) / h.stride + 1 ||
+      h.nodes_y != (h.height - 1 + h.stride - 1) / h.stride + 1) {
+    return bad("node grid does not match the image size and stride");
+  }
+  const size_t nodes = static_cast<size_t>(h.nodes_x) * h.nodes_y;
+  const size_t cells = static_cast<size_t>(h.nodes_x - 1) * (h.nodes_y - 1);
+  if (size != kHeaderBytes + nodes * sizeof(Node) + cells) {
+    return bad(
+        absl::StrCat(size, " bytes, expected ", kHeaderBytes + nodes * sizeof(Node) + cells));
+  }
+  const Node* n = reinterpret_cast<const Node*>(data + kHeaderBytes);
+  const uint8_t* c = data + kHeaderBytes + nodes * sizeof(Node);
+  // An interpolated cell must rest on four finite ok nodes.
+  for (size_t j = 0; j + 1 < h.nodes_y; ++j) {
+    for (size_t i = 0; i + 1 < h.nodes_x; ++i) {
+      const uint8_t flag = c[j * (h.nodes_x - 1) + i];
+      if (flag > 1) return bad(absl::StrCat("cell ", i, ",", j, ": bad flag"));
+      if (!flag) continue;
+      for (const Node* q : {n + j * h.nodes_x + i, n + j * h.nodes_x + i + 1,
+                            n + (j + 1) * h.nodes_x + i, n + (j + 1) * h.nodes_x + i + 1}) {
+        bool finite = q->status == static_cast<uint8_t>(LocateStatus::kOk);
+        for (float v : q->p) finite = finite && std::isfinite(v);
+        for (float v : q->cov) finite = finite && !std::isnan(v);
+        if (!finite) return bad(absl::StrCat("cell ", i, ",", j, ": rests on a bad node"));
+      }
+    }
+  }
+  return std::unique_ptr<PixelLocator>(
+      new TableLocator(std::move(keepalive), h, n, c, std::move(exact)));
+}
+
+}  // namespace roadcalib

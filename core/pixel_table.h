@@ -1,0 +1,54 @@
+#pragma once
+// Per-pixel lookup table of a mapper: PixelToWGS84 in O(1) per pixel, from memory-mapped bytes.
+//
+// BuildPixelTable samples an exact locator (the ray cast) on a node grid of `stride_px` pixels
+// (node (i, j) at raw pixel (i * stride, j * stride)) and stores each node's LiDAR-frame point,
+// covariance, status and hole flag. A query interpolates its cell's four nodes bilinearly. A cell
+// is marked exact -- the query falls back to the exact locator -- unless its four nodes are ok with
+// the same hole flag and the interpolation agrees with the exact answer, at the cell's centre and
+// at its edges' midpoints, to within max_interpolation_error_m (3-D, metres): the stated bound
+// (and its uncertainty's scale to within 5%).
+// Status borders (road edges, the horizon) and the far rows, where depth changes fastest, fall
+// back; the rest answers from the table.
+//
+// Bytes (little-endian, 8-byte aligned): a 64-byte header ("RCPT", format, width, height, stride,
+// nodes_x, nodes_y), nodes_x * nodes_y nodes of 40 bytes (x, y, z, cov xx xy xz yy yz zz as
+// float32, status, hole flag, 2 pad), then one byte per cell (1 = interpolate). The table does not
+// copy them: the caller keeps them alive (e.g. an mmap of the registry's blob).
+#include <cstdint>
+#include <memory>
+#include <string>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "core/mapper.h"
+
+namespace roadcalib {
+
+struct PixelTableOptions {
+  int stride_px = 4;
+  double max_interpolation_error_m = 0.01;
+};
+absl::Status ValidatePixelTableOptions(const PixelTableOptions& options);
+
+struct PixelTableReport {
+  int64_t nodes = 0;
+  int64_t cells = 0;
+  int64_t interpolated_cells = 0;  // the others answer exactly
+  double max_checked_error_m = 0;  // largest interpolation error at the checked points it kept
+  double build_seconds = 0;
+  int64_t bytes = 0;
+};
+
+// `exact` answers for every pixel of a width x height image.
+absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width_px, int height_px,
+                                            const PixelTableOptions& options,
+                                            PixelTableReport* report = nullptr);
+
+// A locator over table bytes (validated here: INVALID_ARGUMENT naming the problem) that answers
+// flagged cells with `exact`. `keepalive` owns `data`; Project() is the exact locator's.
+absl::StatusOr<std::unique_ptr<PixelLocator>> CreateTableLocator(
+    std::shared_ptr<const void> keepalive, const uint8_t* data, size_t size,
+    std::unique_ptr<PixelLocator> exact, int width_px, int height_px);
+
+}  // namespace roadcalib

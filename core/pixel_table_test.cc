@@ -1,0 +1,180 @@
+#include "core/pixel_table.h"
+
+#include <gtest/gtest.h>
+
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <random>
+
+#include "core/mapper.h"
+
+namespace roadcalib {
+namespace {
+
+constexpr double kDeg = M_PI / 180;
+
+// A sloped carriageway, a 15 cm kerb up to a sidewalk at y >= 5 m, a filled hole, and a 1920 x 1080
+// wide-lens camera 7 m up looking down the road: status borders, a kerb step and the horizon.
+MapperModel Model() {
+  RoadModel m;
+  m.grid_origin_xy_road_m = Eigen::Vector2d(-10, -12);
+  m.cell_size_m = 0.25;
+  m.grid_cols = 480;
+  m.grid_rows = 96;
+  RoadRegion road, walk;
+  road.plane_abc_road = Eigen::Vector3d(0.01, -0.02, 0);
+  road.rms_residual_m = 0.01;
+  walk.plane_abc_road = Eigen::Vector3d(0.01, 0, 0.15);
+  walk.rms_residual_m = 0.01;
+  m.regions = {road, walk};
+  m.cell_region.assign(m.grid_cols * m.grid_rows, -1);
+  m.cell_state.assign(m.grid_cols * m.grid_rows, 0);
+  for (int r = 0; r < m.grid_rows; ++r) {
+    for (int c = 0; c < m.grid_cols; ++c) {
+      const double x = -10 + (c + 0.5) * 0.25, y = -12 + (r + 0.5) * 0.25;
+      if (y < -9) continue;  // off the road on the far side
+      m.cell_region[r * m.grid_cols + c] = y >= 5 ? 1 : 0;
+      const bool hole = x >= 20 && x < 25 && y >= -3 && y < 0;
+      m.cell_state[r * m.grid_cols + c] =
+          static_cast<uint8_t>(hole ? CellState::kFilled : CellState::kObserved);
+    }
+  }
+  MapperModel model;
+  model.intrinsics.image_width_px = 1920;
+  model.intrinsics.image_height_px = 1080;
+  model.intrinsics.K << 1000, 0, 960.5, 0, 1002, 541.2, 0, 0, 1;
+  model.intrinsics.distortion = {-0.3, 0.1, 0.0005, -0.0003, 0};
+  const Eigen::Matrix3d base = (Eigen::Matrix3d() << 0, 0, 1, -1, 0, 0, 0, -1, 0).finished();
+  Eigen::Isometry3d T_world_camera = Eigen::Isometry3d::Identity();
+  T_world_camera.linear() = (Eigen::AngleAxisd(3 * kDeg, Eigen::Vector3d::UnitZ()) *
+                             Eigen::AngleAxisd(12 * kDeg, Eigen::Vector3d::UnitY()))
+                                .toRotationMatrix() *
+                            base;
+  T_world_camera.translation() = Eigen::Vector3d(-2, 1.0, 7.0);
+  model.T_camera_lidar = T_world_camera.inverse();  // LiDAR frame = road frame = world
+  model.road = m;
+  Eigen::Matrix<double, 6, 1> sigma;
+  sigma << 0.03 * kDeg, 0.03 * kDeg, 0.03 * kDeg, 0.01, 0.01, 0.01;
+  model.extrinsics_covariance = sigma.array().square().matrix().asDiagonal();
+  return model;
+}
+
+struct Built {
+  std::unique_ptr<PixelLocator> exact;
+  std::shared_ptr<std::string> bytes;
+  std::unique_ptr<PixelLocator> table;
+  PixelTableReport report;
+};
+
+Built Build(const PixelTableOptions& options) {
+  Built b;
+  const MapperModel model = Model();
+  auto exact = PixelLocator::Create(model);
+  EXPECT_TRUE(exact.ok()) << exact.status();
+  b.exact = std::move(*exact);
+  absl::StatusOr<std::string> bytes = BuildPixelTable(*b.exact, 1920, 1080, options, &b.report);
+  EXPECT_TRUE(bytes.ok()) << bytes.status();
+  b.bytes = std::make_shared<std::string>(std::move(*bytes));
+  auto table = CreateTableLocator(b.bytes, reinterpret_cast<const uint8_t*>(b.bytes->data()),
+                                  b.bytes->size(), *PixelLocator::Create(model), 1920, 1080);
+  EXPECT_TRUE(table.ok()) << table.status();
+  b.table = std::move(*table);
+  return b;
+}
+
+TEST(PixelTableTest, AnswersLikeTheExactRayCastWithinTheStatedBound) {
+  for (int stride : {2, 4}) {
+    PixelTableOptions options;
+    options.stride_px = stride;
+    const Built b = Build(options);
+    ASSERT_NE(b.table, nullptr);
+    std::mt19937 rng(stride);
+    std::uniform_real_distribution<double> u(-0.5, 1919.5), v(-0.5, 1079.5);
+    int same_status = 0, ok = 0;
+    double worst = 0, worst_bound_ratio = 0;
+    const int n = 40000;
+    for (int k = 0; k < n; ++k) {
+      const Eigen::Vector2d px(u(rng), v(rng));
+      const PixelLocation e = b.exact->Locate(px), t = b.table->Locate(px);
+      same_status += e.status == t.status;
+      if (e.status != LocateStatus::kOk || t.status != LocateStatus::kOk) continue;
+      ++ok;
+      worst = std::max(worst, (e.p_lidar_m - t.p_lidar_m).norm());
+      EXPECT_EQ(e.extrapolated, t.extrapolated);
+      const double ce = std::sqrt(e.covariance_lidar_m2.trace());
+      const double ct = std::sqrt(t.covariance_lidar_m2.trace());
+      worst_bound_ratio = std::max(worst_bound_ratio, std::abs(ct / ce - 1));
+    }
+    std::printf(
+        "stride %d: %lld of %lld cells interpolated (%.1f%%), %.1f MB, built in %.2f s; "
+        "%d/%d same status, worst 3-D difference %.4f m, sigma within %.1f%%\n",
+        stride, static_cast<long long>(b.report.interpolated_cells),
+        static_cast<long long>(b.report.cells),
+        100.0 * b.report.interpolated_cells / b.report.cells, b.report.bytes / 1e6,
+        b.report.build_seconds, same_status, n, worst, 100 * worst_bound_ratio);
+    EXPECT_GE(same_status, n - n / 1000);
+    EXPECT_GT(ok, n / 3);
+    // Between its checked points an interpolated cell may exceed the bound slightly.
+    EXPECT_LT(worst, 2 * options.max_interpolation_error_m);
+    EXPECT_LE(b.report.max_checked_error_m, options.max_interpolation_error_m);
+    EXPECT_LT(worst_bound_ratio, 0.1);
+    EXPECT_GT(b.report.interpolated_cells, b.report.cells / 3);  // the table does the work
+  }
+}
+
+TEST(PixelTableTest, IsFasterThanTheRayCast) {
+  const Built b = Build({});
+  std::vector<Eigen::Vector2d> px;
+  std::mt19937 rng(1);
+  std::uniform_real_distribution<double> u(0, 1919), v(600, 1079);  // the road's rows
+  for (int k = 0; k < 200000; ++k) px.emplace_back(u(rng), v(rng));
+  auto time = [&](const PixelLocator& l) {
+    const auto t0 = std::chrono::steady_clock::now();
+    double sink = 0;
+    for (const Eigen::Vector2d& p : px) sink += l.Locate(p).p_lidar_m.x();
+    EXPECT_TRUE(std::isfinite(sink));
+    return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  };
+  const double exact_s = time(*b.exact), table_s = time(*b.table);
+  std::printf("200k road pixels: ray cast %.3f s, table %.3f s (%.1fx)\n", exact_s, table_s,
+              exact_s / table_s);
+  // Correctness of the fast path only; the speed figures belong to tests/bench.
+  EXPECT_GT(exact_s / table_s, 1.0);
+}
+
+TEST(PixelTableTest, RefusesDamagedOrMismatchedBytes) {
+  Built b = Build({});
+  const MapperModel model = Model();
+  const std::string& good = *b.bytes;
+  auto create = [&](const std::string& bytes, int w = 1920, int h = 1080) {
+    auto keep = std::make_shared<std::string>(bytes);
+    return CreateTableLocator(keep, reinterpret_cast<const uint8_t*>(keep->data()), keep->size(),
+                              *PixelLocator::Create(model), w, h);
+  };
+  EXPECT_TRUE(create(good).ok());
+  EXPECT_FALSE(create(good.substr(0, good.size() - 1)).ok());
+  EXPECT_FALSE(create("RCPT").ok());
+  std::string magic = good;
+  magic[1] = 'X';
+  EXPECT_FALSE(create(magic).ok());
+  absl::StatusOr<std::unique_ptr<PixelLocator>> size = create(good, 1280, 720);
+  EXPECT_EQ(size.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(size.status().message().find("1920 x 1080"), std::string::npos) << size.status();
+  // Every cell marked interpolated, including those over off-road or horizon nodes.
+  std::string all = good;
+  const size_t cells = static_cast<size_t>(b.report.cells);
+  std::memset(all.data() + all.size() - cells, 1, cells);
+  absl::StatusOr<std::unique_ptr<PixelLocator>> bad = create(all);
+  EXPECT_FALSE(bad.ok());
+  EXPECT_NE(bad.status().message().find("bad node"), std::string::npos) << bad.status();
+  PixelTableOptions o;
+  o.stride_px = 0;
+  EXPECT_FALSE(ValidatePixelTableOptions(o).ok());
+  o = PixelTableOptions();
+  o.max_interpolation_error_m = -1;
+  EXPECT_FALSE(ValidatePixelTableOptions(o).ok());
+}
+
+}  // namespace
+}  // namespace roadcalib
