@@ -2,3 +2,8 @@
 add_executable(accuracy_bench accuracy_main.cc)
 target_link_libraries(accuracy_bench PRIVATE rc_service rc_cli rc_client rc_bundle rc_simulator
   rc_geodesy absl::flags absl::flags_parse absl::flags_usage)
+
+# Where the ray cast's error comes from (extrinsics vs surface), on simulated sites.
+add_executable(error_budget error_budget_main.cc)
+target_link_libraries(error_budget PRIVATE rc_convert rc_bundle rc_simulator rc_extrinsics rc_mapper
+  rc_road rc_pointcloud_io absl::flags absl::flags_parse)

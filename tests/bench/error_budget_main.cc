@@ -1,0 +1,141 @@
+// Error budget of pixel -> ground on simulated sites: how much of the horizontal error comes from
+// the extrinsics, how much from the fitted surface. Runs the core steps directly (robust PnP,
+// FitRoad, the ray cast) and locates the ground-truth queries twice: with the estimated
+// T_camera_lidar, and with the simulator's true one on the same fitted surface (the surface's own
+// error). Errors are horizontal in ENU, in the LiDAR's frame (no georeference involved).
+//
+//   build/bin/error_budget --seeds 1,2,3,101
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <map>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
+#include "client/bundle.h"
+#include "client/csv.h"
+#include "core/extrinsics.h"
+#include "core/mapper.h"
+#include "core/pointcloud_io.h"
+#include "core/road.h"
+#include "core/simulator.h"
+#include "server/convert.h"
+
+ABSL_FLAG(std::string, seeds, "1,2,3,101", "Simulated sites (seeds).");
+
+namespace roadcalib {
+namespace {
+
+// The 4x4 matrix after `key:` in truth.yaml ([[a, b, c, d], ...]).
+std::optional<Eigen::Isometry3d> TruthMatrix(const std::string& yaml, const std::string& key) {
+  const size_t at = yaml.find("\n" + key + ":");
+  if (at == std::string::npos) return std::nullopt;
+  const size_t end = yaml.find('\n', at + 1);
+  std::string line = yaml.substr(at + key.size() + 2, end - at - key.size() - 2);
+  for (char& c : line) {
+    if (c == '[' || c == ']' || c == ',') c = ' ';
+  }
+  std::istringstream in(line);
+  Eigen::Matrix4d m;
+  for (int i = 0; i < 16; ++i) {
+    if (!(in >> m(i / 4, i % 4))) return std::nullopt;
+  }
+  Eigen::Isometry3d t;
+  t.matrix() = m;
+  return t;
+}
+
+struct Band {
+  double sum_est = 0, sum_true = 0;
+  int n = 0;
+};
+
+int Run() {
+  const std::string work =
+      std::filesystem::temp_directory_path() / absl::StrCat("rc_budget_", getpid());
+  std::map<int, Band> bands;  // by 20 m
+  for (absl::string_view part : absl::StrSplit(absl::GetFlag(FLAGS_seeds), ',')) {
+    uint64_t seed;
+    if (!absl::SimpleAtoi(part, &seed)) continue;
+    SimulatorOptions sim;
+    sim.seed = seed;
+    sim.site_id = absl::StrCat("sim-", seed);
+    sim.wrong_associations = 0;
+    const std::string dir = absl::StrCat(work, "/site-", seed);
+    if (absl::Status s = WriteSimulatedSite(sim, dir); !s.ok()) {
+      std::cerr << s << "\n";
+      return 1;
+    }
+    absl::StatusOr<client::Bundle> bundle = client::ReadBundle(dir);
+    if (!bundle.ok() || !bundle->cameras[0].intrinsics) return 1;
+    absl::StatusOr<CameraIntrinsics> intr =
+        server::FromProto(*bundle->cameras[0].intrinsics, "intrinsics");
+    std::vector<ConeObservation> cones;
+    for (const v1::Correspondence& c : bundle->cameras[0].cones) {
+      cones.push_back({c.id(),
+                       {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
+                       {c.u_px(), c.v_px()}});
+    }
+    absl::StatusOr<ExtrinsicsResult> ext = SolveExtrinsics(*intr, cones, ExtrinsicsOptions());
+    absl::StatusOr<PointCloud> cloud = ReadCloud(bundle->lidars[0].cloud_path);
+    if (!intr.ok() || !ext.ok() || !cloud.ok()) return 1;
+    absl::StatusOr<RoadModel> road = FitRoad(*cloud, RoadFitOptions());
+    if (!road.ok()) return 1;
+    std::ifstream f(dir + "/ground_truth/truth.yaml");
+    const std::string yaml((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+    const std::optional<Eigen::Isometry3d> T_true = TruthMatrix(yaml, "T_camera_lidar");
+    const std::optional<Eigen::Isometry3d> T_enu = TruthMatrix(yaml, "T_enu_lidar");
+    if (!T_true || !T_enu) return 1;
+    auto est = PixelLocator::Create(*TrainMapper(*intr, ext->T_camera_lidar, *road, {}));
+    auto tru = PixelLocator::Create(*TrainMapper(*intr, *T_true, *road, {}));
+    absl::StatusOr<client::CsvTable> truth =
+        client::CsvTable::Read(dir + "/ground_truth/queries_truth.csv");
+    if (!est.ok() || !tru.ok() || !truth.ok()) return 1;
+    for (size_t r = 0; r < truth->rows(); ++r) {
+      const Eigen::Vector2d px(*truth->Num(r, "u"), *truth->Num(r, "v"));
+      const Eigen::Vector3d p(*truth->Num(r, "x_lidar"), *truth->Num(r, "y_lidar"),
+                              *truth->Num(r, "z_lidar"));
+      const PixelLocation a = (*est)->Locate(px), b = (*tru)->Locate(px);
+      if (a.status != LocateStatus::kOk || b.status != LocateStatus::kOk) continue;
+      auto horizontal = [&](const Eigen::Vector3d& q) {
+        return (T_enu->linear() * (q - p)).head<2>().norm();
+      };
+      Band& band = bands[std::min(4, static_cast<int>(*truth->Num(r, "range_m") / 20))];
+      band.sum_est += horizontal(a.p_lidar_m);
+      band.sum_true += horizontal(b.p_lidar_m);
+      ++band.n;
+    }
+    std::printf(
+        "seed %llu: rotation error %.4f deg\n", static_cast<unsigned long long>(seed),
+        Eigen::AngleAxisd(ext->T_camera_lidar.linear() * T_true->linear().transpose()).angle() *
+            180 / M_PI);
+  }
+  std::filesystem::remove_all(work);
+  std::printf("\n| range | n | estimated extrinsics, m | true extrinsics (surface only), m |\n");
+  std::printf("|---|---|---|---|\n");
+  const char* labels[] = {"0-20", "20-40", "40-60", "60-80", "80+"};
+  Band all;
+  for (const auto& [k, b] : bands) {
+    std::printf("| %s m | %d | %.3f | %.3f |\n", labels[k], b.n, b.sum_est / b.n, b.sum_true / b.n);
+    all.sum_est += b.sum_est;
+    all.sum_true += b.sum_true;
+    all.n += b.n;
+  }
+  std::printf("| all | %d | %.3f | %.3f |\n", all.n, all.sum_est / all.n, all.sum_true / all.n);
+  return 0;
+}
+
+}  // namespace
+}  // namespace roadcalib
+
+int main(int argc, char** argv) {
+  absl::ParseCommandLine(argc, argv);
+  return roadcalib::Run();
+}
