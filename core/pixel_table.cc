@@ -17,7 +17,7 @@ static_assert(std::endian::native == std::endian::little, "the table is little-e
 constexpr char kMagic[4] = {'R', 'C', 'P', 'T'};
 constexpr uint32_t kFormat = 1;
 constexpr size_t kHeaderBytes = 64;
-constexpr double kSigmaTolerance = 0.05;
+constexpr double kSigmaTolerance = 0.2;
 
 struct Node {
   float p[3];
@@ -118,6 +118,12 @@ absl::Status ValidatePixelTableOptions(const PixelTableOptions& o) {
     return absl::InvalidArgumentError(
         absl::StrCat("pixel_table_stride_px: must be in [1, 64], got ", o.stride_px));
   }
+  if (!std::isfinite(o.max_interpolation_error_sigma_share) ||
+      o.max_interpolation_error_sigma_share < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_interpolation_error_sigma_share: must be finite and >= 0, got ",
+                     o.max_interpolation_error_sigma_share));
+  }
   if (!std::isfinite(o.max_interpolation_error_m) || !(o.max_interpolation_error_m > 0)) {
     return absl::InvalidArgumentError(absl::StrCat(
         "max_interpolation_error_m: must be finite and > 0, got ", o.max_interpolation_error_m));
@@ -165,7 +171,7 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
     const double se = std::sqrt(e.covariance_lidar_m2.trace());
     const double st = std::sqrt(t.covariance_lidar_m2.trace());
     const bool sigma_ok = std::isfinite(se) ? std::abs(st - se) <= kSigmaTolerance * se : false;
-    return err <= bound && sigma_ok;
+    return sigma_ok && err <= std::max(bound, options.max_interpolation_error_sigma_share * se);
   };
   std::vector<uint8_t> h_ok(static_cast<size_t>(cells_x) * ny, 0),
       v_ok(static_cast<size_t>(nx) * cells_y, 0);

@@ -6,8 +6,9 @@
 // covariance, status and hole flag. A query interpolates its cell's four nodes bilinearly. A cell
 // is marked exact -- the query falls back to the exact locator -- unless its four nodes are ok with
 // the same hole flag and the interpolation agrees with the exact answer, at the cell's centre and
-// at its edges' midpoints, to within max_interpolation_error_m (3-D, metres): the stated bound
-// (and its uncertainty's scale to within 5%).
+// at its edges' midpoints, to within the stated bound (options: 1 cm, or a fifth of the position's
+// own 1-sigma uncertainty where that is larger; 3-D, metres), and its uncertainty's scale to
+// within 20% (the surface's sigma steps between regions).
 // Status borders (road edges, the horizon) and the far rows, where depth changes fastest, fall
 // back; the rest answers from the table.
 //
@@ -27,7 +28,11 @@ namespace roadcalib {
 
 struct PixelTableOptions {
   int stride_px = 4;
+  // A cell interpolates where its error against the ray cast stays within
+  // max(max_interpolation_error_m, max_interpolation_error_sigma_share x the exact answer's
+  // 1-sigma uncertainty): at 0.2 sigma an independent error adds 2% to the total RMS.
   double max_interpolation_error_m = 0.01;
+  double max_interpolation_error_sigma_share = 0.2;
 };
 absl::Status ValidatePixelTableOptions(const PixelTableOptions& options);
 

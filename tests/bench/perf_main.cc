@@ -1,0 +1,377 @@
+// Performance of locating pixels, each figure next to a peer measured in the same run.
+//
+// 1. In process, one thread: pixels per second for the pixel table, the ray cast, the random
+//    forest and the decision tree on a simulated 1920 x 1080 site; peer: scikit-learn's
+//    RandomForestRegressor.predict on the same training pairs and query pixels (run by
+//    tests/bench/sklearn_peer.py with Debian's python3), and its training time against ours.
+// 2. Over gRPC on loopback against the real server binary: single-pixel unary PixelToWGS84
+//    latency (p50, p99) at 1 client and QPS at 1, 8 and 64 concurrent clients, batched calls of
+//    1k and 100k pixels; peer: the same server's empty RPC (grpc.health.v1 Check) in the same run.
+//
+//   tests/bench/perf.sh            (builds, then runs this with --markdown
+//   docs/performance-table.md)
+#include <grpcpp/grpcpp.h>
+#include <sys/resource.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <random>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "client/bundle.h"
+#include "client/cli.h"
+#include "client/client.h"
+#include "core/extrinsics.h"
+#include "core/forest.h"
+#include "core/mapper.h"
+#include "core/pixel_table.h"
+#include "core/pointcloud_io.h"
+#include "core/road.h"
+#include "core/simulator.h"
+#include "grpc/health/v1/health.grpc.pb.h"
+#include "roadcalib/v1/calibration.grpc.pb.h"
+#include "server/convert.h"
+#include "tests/integration/server_process.h"
+
+ABSL_FLAG(double, seconds, 3, "Duration of each gRPC load measurement.");
+ABSL_FLAG(std::string, python, "/usr/bin/python3", "Interpreter with scikit-learn for the peer.");
+ABSL_FLAG(std::string, markdown, "", "Also write the tables here.");
+ABSL_FLAG(int, train_pairs, 200000, "Training pairs for the forest-vs-scikit-learn comparison.");
+
+namespace roadcalib {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+double Seconds(Clock::time_point t0) {
+  return std::chrono::duration<double>(Clock::now() - t0).count();
+}
+
+std::string out_md;
+void Line(const std::string& s) {
+  std::cout << s << "\n";
+  out_md += s + "\n";
+}
+
+struct Site {
+  std::string dir;
+  CameraIntrinsics intrinsics;
+  MapperModel raycast;
+  std::vector<Eigen::Vector2d> road_pixels;  // pixels the ray cast locates
+  std::vector<Eigen::Vector3d> road_points;
+};
+
+absl::StatusOr<Site> MakeSite(const std::string& work) {
+  Site s;
+  s.dir = work + "/site";
+  SimulatorOptions sim;
+  sim.seed = 1;
+  sim.site_id = "perf";
+  sim.wrong_associations = 0;
+  if (absl::Status st = WriteSimulatedSite(sim, s.dir); !st.ok()) return st;
+  absl::StatusOr<client::Bundle> bundle = client::ReadBundle(s.dir);
+  if (!bundle.ok()) return bundle.status();
+  absl::StatusOr<CameraIntrinsics> intr =
+      server::FromProto(*bundle->cameras[0].intrinsics, "intrinsics");
+  if (!intr.ok()) return intr.status();
+  s.intrinsics = *intr;
+  std::vector<ConeObservation> cones;
+  for (const v1::Correspondence& c : bundle->cameras[0].cones) {
+    cones.push_back({c.id(),
+                     {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
+                     {c.u_px(), c.v_px()}});
+  }
+  absl::StatusOr<ExtrinsicsResult> ext = SolveExtrinsics(*intr, cones, ExtrinsicsOptions());
+  if (!ext.ok()) return ext.status();
+  absl::StatusOr<PointCloud> cloud = ReadCloud(bundle->lidars[0].cloud_path);
+  if (!cloud.ok()) return cloud.status();
+  absl::StatusOr<RoadModel> road = FitRoad(*cloud, RoadFitOptions());
+  if (!road.ok()) return road.status();
+  absl::StatusOr<MapperModel> m = TrainMapper(*intr, ext->T_camera_lidar, *road, {});
+  if (!m.ok()) return m.status();
+  m->extrinsics_covariance = ext->covariance;
+  s.raycast = *m;
+  absl::StatusOr<std::unique_ptr<PixelLocator>> exact = PixelLocator::Create(s.raycast);
+  if (!exact.ok()) return exact.status();
+  std::mt19937 rng(7);
+  std::uniform_real_distribution<double> u(0, intr->image_width_px - 1),
+      v(0, intr->image_height_px - 1);
+  while (s.road_pixels.size() < 400000) {
+    const Eigen::Vector2d px(u(rng), v(rng));
+    const PixelLocation l = (*exact)->Locate(px);
+    if (l.status != LocateStatus::kOk) continue;
+    s.road_pixels.push_back(px);
+    s.road_points.push_back(l.p_lidar_m);
+  }
+  return s;
+}
+
+// Pixels per second of one thread over `pixels`.
+double Throughput(const PixelLocator& l, const std::vector<Eigen::Vector2d>& pixels) {
+  const auto t0 = Clock::now();
+  double sink = 0;
+  for (const Eigen::Vector2d& p : pixels) sink += l.Locate(p).p_lidar_m.x();
+  const double s = Seconds(t0);
+  if (!std::isfinite(sink)) std::cerr << "non-finite sink\n";
+  return pixels.size() / s;
+}
+
+void WriteFloats(const std::string& path, const std::vector<float>& v) {
+  std::ofstream(path, std::ios::binary)
+      .write(reinterpret_cast<const char*>(v.data()), static_cast<std::streamsize>(v.size() * 4));
+}
+
+int InProcess(const Site& site, const std::string& work) {
+  const std::vector<Eigen::Vector2d> queries(site.road_pixels.begin() + 200000,
+                                             site.road_pixels.end());
+  absl::StatusOr<std::unique_ptr<PixelLocator>> exact = PixelLocator::Create(site.raycast);
+  PixelTableReport rep;
+  absl::StatusOr<std::string> bytes = BuildPixelTable(**exact, site.intrinsics.image_width_px,
+                                                      site.intrinsics.image_height_px, {}, &rep);
+  if (!bytes.ok()) return 1;
+  auto keep = std::make_shared<std::string>(*std::move(bytes));
+  absl::StatusOr<std::unique_ptr<PixelLocator>> table =
+      CreateTableLocator(keep, reinterpret_cast<const uint8_t*>(keep->data()), keep->size(),
+                         *PixelLocator::Create(site.raycast), site.intrinsics.image_width_px,
+                         site.intrinsics.image_height_px);
+  if (!table.ok()) return 1;
+  // Interpolated share of the query pixels: the table's own path.
+  std::vector<MapperModel> learned;
+  for (MapperMethod m : {MapperMethod::kRandomForest, MapperMethod::kDecisionTree}) {
+    MapperOptions o;
+    o.method = m;
+    absl::StatusOr<MapperModel> model =
+        TrainMapper(site.intrinsics, site.raycast.T_camera_lidar, site.raycast.road, o);
+    if (!model.ok()) return 1;
+    learned.push_back(*model);
+  }
+  auto rf = PixelLocator::Create(learned[0]);
+  auto dt = PixelLocator::Create(learned[1]);
+  if (!rf.ok() || !dt.ok()) return 1;
+
+  // The forest against scikit-learn on the same pairs: pixel -> ray-cast point.
+  const int n_train = absl::GetFlag(FLAGS_train_pairs);
+  std::vector<Eigen::Vector2f> x(n_train);
+  std::vector<Eigen::Vector3f> y(n_train);
+  std::vector<float> xy_flat, q_flat;
+  for (int i = 0; i < n_train; ++i) {
+    x[i] = site.road_pixels[i].cast<float>();
+    y[i] = site.road_points[i].cast<float>();
+    xy_flat.insert(xy_flat.end(), {x[i].x(), x[i].y(), y[i].x(), y[i].y(), y[i].z()});
+  }
+  for (const Eigen::Vector2d& q : queries) {
+    q_flat.push_back(static_cast<float>(q.x()));
+    q_flat.push_back(static_cast<float>(q.y()));
+  }
+  ForestOptions fo;  // the mapper's forest: 10 trees, leaves of >= 2, depth <= 40
+  fo.trees = 10;
+  fo.min_samples_leaf = 2;
+  const auto t_train = Clock::now();
+  absl::StatusOr<RegressionForest> forest = RegressionForest::Train(x, y, fo);
+  const double our_train_s = Seconds(t_train);
+  if (!forest.ok()) return 1;
+  const auto t_pred = Clock::now();
+  float sink = 0;
+  for (const Eigen::Vector2d& q : queries) sink += forest->Predict(q.cast<float>()).x();
+  const double our_forest_pps = queries.size() / Seconds(t_pred);
+  WriteFloats(work + "/pairs.f32", xy_flat);
+  WriteFloats(work + "/queries.f32", q_flat);
+  const std::string cmd = absl::StrCat(absl::GetFlag(FLAGS_python), " tests/bench/sklearn_peer.py ",
+                                       work, "/pairs.f32 ", work, "/queries.f32 ", fo.trees, " ",
+                                       fo.min_samples_leaf, " ", fo.max_depth);
+  double sk_train_s = 0, sk_pps = 0;
+  if (FILE* p = popen(cmd.c_str(), "r")) {
+    if (std::fscanf(p, "%lf %lf", &sk_train_s, &sk_pps) != 2) sk_train_s = sk_pps = 0;
+    pclose(p);
+  }
+
+  const double table_pps = Throughput(**table, queries);
+  const double exact_pps = Throughput(**exact, queries);
+  const double rf_pps = Throughput(**rf, queries);
+  const double dt_pps = Throughput(**dt, queries);
+  Line("### Locating pixels in process (one thread)\n");
+  Line(absl::StrFormat(
+      "Simulated site 1 (1920 x 1080), %zu random road pixels; pixel table every %d px: %.1f MB, "
+      "%.1f%% of its cells interpolated (the rest answer by the ray cast), built in %.2f s.\n",
+      queries.size(), PixelTableOptions().stride_px, rep.bytes / 1e6,
+      100.0 * rep.interpolated_cells / rep.cells, rep.build_seconds));
+  Line("| method | pixels/s/core | vs scikit-learn RF predict |");
+  Line("|---|---|---|");
+  auto row = [&](const char* name, double pps) {
+    Line(absl::StrFormat("| %s | %.3g | %s |", name, pps,
+                         sk_pps > 0 ? absl::StrFormat("%.1fx", pps / sk_pps) : "-"));
+  };
+  row("pixel table (default)", table_pps);
+  row("ray cast", exact_pps);
+  row("random forest (mapper)", rf_pps);
+  row("decision tree (mapper)", dt_pps);
+  row("core/forest on the peer's pairs", our_forest_pps);
+  row("scikit-learn RandomForestRegressor.predict", sk_pps);
+  Line(absl::StrFormat(
+      "\nForest training on the same %d pairs (10 trees, min_samples_leaf 2): core/forest %.2f s, "
+      "scikit-learn %.2f s (%s).\n",
+      n_train, our_train_s, sk_train_s,
+      sk_train_s > 0 ? absl::StrFormat("%.1fx faster", sk_train_s / our_train_s) : "peer missing"));
+  if (sink == 12345) std::cout << "";
+  return 0;
+}
+
+// ---------------------------------------------------------------------------------------------
+// gRPC load.
+
+struct Load {
+  double qps = 0;
+  double p50_ms = 0, p99_ms = 0;
+  int64_t errors = 0;
+};
+
+template <typename Call>
+Load RunLoad(int clients, double seconds, const std::vector<std::shared_ptr<grpc::Channel>>& chans,
+             Call call) {
+  std::vector<std::vector<double>> lat(clients);
+  std::atomic<int64_t> errors{0};
+  std::vector<std::thread> threads;
+  const auto t_end = Clock::now() + std::chrono::duration<double>(seconds);
+  for (int c = 0; c < clients; ++c) {
+    threads.emplace_back([&, c] {
+      auto& l = lat[c];
+      const auto& ch = chans[c % chans.size()];
+      while (Clock::now() < t_end) {
+        const auto t0 = Clock::now();
+        if (!call(ch)) ++errors;
+        l.push_back(Seconds(t0) * 1e3);
+      }
+    });
+  }
+  for (std::thread& t : threads) t.join();
+  std::vector<double> all;
+  for (auto& l : lat) all.insert(all.end(), l.begin(), l.end());
+  std::sort(all.begin(), all.end());
+  Load out;
+  out.qps = all.size() / seconds;
+  if (!all.empty()) {
+    out.p50_ms = all[all.size() / 2];
+    out.p99_ms = all[std::min(all.size() - 1, all.size() * 99 / 100)];
+  }
+  out.errors = errors;
+  return out;
+}
+
+int OverGrpc(const Site& site, const std::string& work) {
+  testing::ServerProcess server;
+  if (!server.Start(work + "/registry")) {
+    std::cerr << "server did not start: " << server.log() << "\n";
+    return 1;
+  }
+  client::ClientOptions copt;
+  copt.target = server.address();
+  auto c = client::Client::Connect(copt);
+  if (!c.ok() || !(*c)->WaitForReady(10).ok()) return 1;
+  absl::StatusOr<client::Bundle> bundle = client::ReadBundle(site.dir);
+  if (!bundle.ok()) return 1;
+  std::ostringstream log;
+  if (absl::Status s = client::CalibrateBundle(**c, *bundle, {}, log); !s.ok()) {
+    std::cerr << s << "\n" << log.str();
+    return 1;
+  }
+  const double seconds = absl::GetFlag(FLAGS_seconds);
+  std::vector<std::shared_ptr<grpc::Channel>> chans;
+  for (int i = 0; i < 4; ++i) {
+    grpc::ChannelArguments args;
+    args.SetInt("grpc.channel_id", i);  // distinct channels, not one shared subchannel
+    args.SetMaxReceiveMessageSize(1 << 30);
+    args.SetMaxSendMessageSize(1 << 30);
+    chans.push_back(
+        grpc::CreateCustomChannel(server.address(), grpc::InsecureChannelCredentials(), args));
+  }
+  const std::string site_id = bundle->site.site_id(), cam = bundle->cameras[0].id;
+  std::atomic<size_t> next{0};
+  auto health = [](const std::shared_ptr<grpc::Channel>& ch) {
+    thread_local std::unique_ptr<grpc::health::v1::Health::Stub> stub;
+    thread_local grpc::Channel* bound = nullptr;
+    if (bound != ch.get()) stub = grpc::health::v1::Health::NewStub(ch), bound = ch.get();
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
+    grpc::health::v1::HealthCheckRequest req;
+    grpc::health::v1::HealthCheckResponse resp;
+    return stub->Check(&ctx, req, &resp).ok();
+  };
+  auto locate_n = [&](size_t n) {
+    return [&, n](const std::shared_ptr<grpc::Channel>& ch) {
+      thread_local std::unique_ptr<v1::CalibrationService::Stub> stub;
+      thread_local grpc::Channel* bound = nullptr;
+      if (bound != ch.get()) stub = v1::CalibrationService::NewStub(ch), bound = ch.get();
+      v1::PixelToWGS84Request req;
+      req.set_site_id(site_id);
+      req.set_camera_id(cam);
+      for (size_t k = 0; k < n; ++k) {
+        const Eigen::Vector2d& p = site.road_pixels[next++ % site.road_pixels.size()];
+        v1::Pixel* px = req.add_pixels();
+        px->set_u_px(p.x());
+        px->set_v_px(p.y());
+      }
+      grpc::ClientContext ctx;
+      ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(30));
+      v1::PixelToWGS84Response resp;
+      const grpc::Status s = stub->PixelToWGS84(&ctx, req, &resp);
+      return s.ok() && resp.locations_size() == static_cast<int>(n) &&
+             resp.locations(0).status() == v1::LOCATION_STATUS_OK;
+    };
+  };
+  RunLoad(4, 0.5, chans, health);  // warm up: connections, the locator cache
+  RunLoad(4, 0.5, chans, locate_n(1));
+
+  Line("### Over gRPC on loopback (the server binary, 2 cores shared with the clients)\n");
+  Line(
+      "| clients | health Check QPS | PixelToWGS84 (1 pixel) QPS | ratio | Check p50 / p99 ms | "
+      "PixelToWGS84 p50 / p99 ms | errors |");
+  Line("|---|---|---|---|---|---|---|");
+  for (int clients : {1, 8, 64}) {
+    const Load h = RunLoad(clients, seconds, chans, health);
+    const Load l = RunLoad(clients, seconds, chans, locate_n(1));
+    Line(absl::StrFormat("| %d | %.0f | %.0f | %.0f%% | %.3f / %.3f | %.3f / %.3f | %d |", clients,
+                         h.qps, l.qps, 100 * l.qps / h.qps, h.p50_ms, h.p99_ms, l.p50_ms, l.p99_ms,
+                         h.errors + l.errors));
+  }
+  Line("\nBatched PixelToWGS84, one client:\n");
+  Line("| pixels per call | calls/s | pixels/s | p50 ms | errors |");
+  Line("|---|---|---|---|---|");
+  for (size_t n : {size_t{1000}, size_t{100000}}) {
+    const Load l = RunLoad(1, seconds, chans, locate_n(n));
+    Line(absl::StrFormat("| %zu | %.1f | %.3g | %.2f | %d |", n, l.qps, l.qps * n, l.p50_ms,
+                         l.errors));
+  }
+  Line("");
+  server.Stop();
+  return 0;
+}
+
+}  // namespace
+}  // namespace roadcalib
+
+int main(int argc, char** argv) {
+  absl::ParseCommandLine(argc, argv);
+  const std::string work = roadcalib::testing::MakeTempDir("rc_perf");
+  absl::StatusOr<roadcalib::Site> site = roadcalib::MakeSite(work);
+  if (!site.ok()) {
+    std::cerr << site.status() << "\n";
+    return 1;
+  }
+  int rc = roadcalib::InProcess(*site, work);
+  if (rc == 0) rc = roadcalib::OverGrpc(*site, work);
+  std::filesystem::remove_all(work);
+  if (const std::string md = absl::GetFlag(FLAGS_markdown); !md.empty() && rc == 0) {
+    std::ofstream(md) << roadcalib::out_md;
+  }
+  return rc;
+}
