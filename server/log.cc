@@ -17,11 +17,21 @@ std::string JsonEscape(absl::string_view s) {
   out.reserve(s.size() + 2);
   for (char c : s) {
     switch (c) {
-      case '"': out += "\\\""; break;
-      case '\\': out += "\\\\"; break;
-      case '\n': out += "\\n"; break;
-      case '\r': out += "\\r"; break;
-      case '\t': out += "\\t"; break;
+      case '"':
+        out += "\\\"";
+        break;
+      case '\\':
+        out += "\\\\";
+        break;
+      case '\n':
+        out += "\\n";
+        break;
+      case '\r':
+        out += "\\r";
+        break;
+      case '\t':
+        out += "\\t";
+        break;
       default:
         if (static_cast<unsigned char>(c) < 0x20) {
           out += absl::StrFormat("\\u%04x", static_cast<unsigned char>(c));
@@ -74,13 +84,15 @@ void LogRpc(const RpcLogEntry& e) {
       Timestamp(), e.code == 0 ? "info" : "warn", JsonEscape(e.request_id), JsonEscape(e.rpc),
       JsonEscape(e.site_id), StatusCodeName(e.code), e.duration_ms, JsonEscape(e.peer));
   if (!e.message.empty()) absl::StrAppend(&line, ",\"message\":\"", JsonEscape(e.message), "\"");
+  if (e.sampled_one_in > 1) absl::StrAppend(&line, ",\"sampled_one_in\":", e.sampled_one_in);
   line += "}\n";
   WriteLine(line);
 }
 
 void LogEvent(absl::string_view level, absl::string_view message) {
-  WriteLine(absl::StrFormat("{\"ts\":\"%s\",\"level\":\"%s\",\"event\":\"server\",\"message\":\"%s\"}\n",
-                            Timestamp(), JsonEscape(level), JsonEscape(message)));
+  WriteLine(
+      absl::StrFormat("{\"ts\":\"%s\",\"level\":\"%s\",\"event\":\"server\",\"message\":\"%s\"}\n",
+                      Timestamp(), JsonEscape(level), JsonEscape(message)));
 }
 
 std::string NewRequestId() {

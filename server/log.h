@@ -14,7 +14,8 @@ struct RpcLogEntry {
   std::string peer;
   int code = 0;  // grpc::StatusCode
   double duration_ms = 0;
-  std::string message;  // the error message for a failed call
+  std::string message;     // the error message for a failed call
+  int sampled_one_in = 1;  // this line stands for that many successful calls of its kind
 };
 
 void LogRpc(const RpcLogEntry& entry);

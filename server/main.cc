@@ -36,6 +36,9 @@ ABSL_FLAG(int, max_message_mb, 1024,
           "a point). Env: ROADCALIB_MAX_MESSAGE_MB.");
 ABSL_FLAG(int, worker_threads, 2,
           "Threads for the heavy calibration steps. Env: ROADCALIB_WORKER_THREADS.");
+ABSL_FLAG(int, log_one_in_ok_locates, 100,
+          "Log one in this many successful PixelToWGS84/WGS84ToPixel calls (errors and other RPCs "
+          "always). Env: ROADCALIB_LOG_ONE_IN_OK_LOCATES.");
 ABSL_FLAG(std::string, port_file, "",
           "Write the bound port to this file once serving (for tests and supervisors). Env: "
           "ROADCALIB_PORT_FILE.");
@@ -63,7 +66,8 @@ void ApplyEnvironment(int argc, char** argv) {
     return false;
   };
   auto env = [](const char* name) -> const char* { return std::getenv(name); };
-  if (const char* v = env("ROADCALIB_LISTEN"); v && !given("listen")) absl::SetFlag(&FLAGS_listen, v);
+  if (const char* v = env("ROADCALIB_LISTEN"); v && !given("listen"))
+    absl::SetFlag(&FLAGS_listen, v);
   if (const char* v = env("ROADCALIB_REGISTRY"); v && !given("registry")) {
     absl::SetFlag(&FLAGS_registry, v);
   }
@@ -81,6 +85,10 @@ void ApplyEnvironment(int argc, char** argv) {
   }
   if (const char* v = env("ROADCALIB_WORKER_THREADS"); v && !given("worker_threads")) {
     absl::SetFlag(&FLAGS_worker_threads, std::atoi(v));
+  }
+  if (const char* v = env("ROADCALIB_LOG_ONE_IN_OK_LOCATES");
+      v && !given("log_one_in_ok_locates")) {
+    absl::SetFlag(&FLAGS_log_one_in_ok_locates, std::atoi(v));
   }
   if (const char* v = env("ROADCALIB_PORT_FILE"); v && !given("port_file")) {
     absl::SetFlag(&FLAGS_port_file, v);
@@ -123,6 +131,7 @@ int main(int argc, char** argv) {
   }
   roadcalib::server::ServiceOptions options;
   options.worker_threads = absl::GetFlag(FLAGS_worker_threads);
+  options.log_one_in_ok_locates = absl::GetFlag(FLAGS_log_one_in_ok_locates);
   if (auto s = roadcalib::server::ValidateServiceOptions(options); !s.ok()) {
     LogEvent("error", s.ToString());
     return 2;
@@ -172,7 +181,8 @@ int main(int argc, char** argv) {
   // ends it at once. Both are safe: publishing is atomic, so nothing half-written is ever visible.
   std::thread([drain] {
     char c2;
-    std::this_thread::sleep_for(std::chrono::milliseconds(static_cast<int64_t>(drain * 1000) + 2000));
+    std::this_thread::sleep_for(
+        std::chrono::milliseconds(static_cast<int64_t>(drain * 1000) + 2000));
     LogEvent("warn", "drain deadline passed with steps still running: exiting");
     (void)c2;
     std::_Exit(3);
@@ -184,9 +194,8 @@ int main(int argc, char** argv) {
     LogEvent("warn", "second signal: exiting without waiting for running steps");
     std::_Exit(3);
   }).detach();
-  const auto deadline =
-      std::chrono::system_clock::now() +
-      std::chrono::milliseconds(static_cast<int64_t>(drain * 1000));
+  const auto deadline = std::chrono::system_clock::now() +
+                        std::chrono::milliseconds(static_cast<int64_t>(drain * 1000));
   server->Shutdown(deadline);
   server->Wait();
   LogEvent("info", "stopped");

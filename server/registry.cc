@@ -5,6 +5,7 @@
 #include <openssl/sha.h>
 #include <sys/mman.h>
 #include <sys/stat.h>
+#include <time.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -384,9 +385,29 @@ absl::StatusOr<std::vector<uint64_t>> Registry::ListVersions(const std::string& 
 
 absl::StatusOr<uint64_t> Registry::LatestVersion(const std::string& site_id, v1::ArtifactKind kind,
                                                  const std::string& sensor_id) const {
+  const std::string dir = SensorDir(site_id, kind, sensor_id);
+  struct stat st;
+  int64_t mtime_ns = -1;
+  if (::stat(dir.c_str(), &st) == 0) {
+    mtime_ns = static_cast<int64_t>(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec;
+    std::lock_guard<std::mutex> lock(latest_mu_);
+    if (auto it = latest_.find(dir); it != latest_.end() && it->second.mtime_ns == mtime_ns) {
+      return it->second.version;
+    }
+  }
   absl::StatusOr<std::vector<uint64_t>> versions = ListVersions(site_id, kind, sensor_id);
   if (!versions.ok()) return versions.status();
-  return versions->empty() ? 0 : versions->back();
+  const uint64_t latest = versions->empty() ? 0 : versions->back();
+  // Trusted only when the directory had not changed for a second before the listing.
+  timespec now;
+  ::clock_gettime(CLOCK_REALTIME, &now);
+  const int64_t now_ns = static_cast<int64_t>(now.tv_sec) * 1000000000 + now.tv_nsec;
+  if (mtime_ns >= 0 && now_ns - mtime_ns > 1000000000) {
+    std::lock_guard<std::mutex> lock(latest_mu_);
+    if (latest_.size() > 200000) latest_.clear();  // bounded: ~6 entries a site
+    latest_[dir] = {mtime_ns, latest};
+  }
+  return latest;
 }
 
 absl::StatusOr<v1::StoredArtifact> Registry::ReadLatest(const std::string& site_id,

@@ -14,11 +14,16 @@
 // overwritten), removes the temp name and fsyncs the directory. The current version of an
 // artifact is its highest version; RestoreVersion republishes an old payload as the newest.
 // Every read verifies the magic, the format and the checksum: DATA_LOSS names the file.
-// Nothing is cached here: the registry on disk is the only state.
+// The registry on disk is the only state. LatestVersion remembers each directory's answer with
+// its modification time and re-lists when the time differs (a publish links a new name, which
+// changes it) or lies within a second of the listing (a second publish in the same timestamp
+// tick would not change it), so a stat() replaces a listing on the hot path.
 #include <cstdint>
 #include <memory>
+#include <mutex>
 #include <optional>
 #include <string>
+#include <unordered_map>
 #include <vector>
 
 #include "absl/status/status.h"
@@ -92,6 +97,12 @@ class Registry {
 
  private:
   explicit Registry(std::string root) : root_(std::move(root)) {}
+  struct LatestEntry {
+    int64_t mtime_ns = 0;
+    uint64_t version = 0;
+  };
+  mutable std::mutex latest_mu_;
+  mutable std::unordered_map<std::string, LatestEntry> latest_;  // trusted listings, by directory
   std::string SensorDir(const std::string& site_id, v1::ArtifactKind kind,
                         const std::string& sensor_id) const;
 

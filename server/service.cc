@@ -5,6 +5,7 @@
 
 #include <chrono>
 #include <cmath>
+#include <cstring>
 #include <set>
 
 #include "absl/strings/match.h"
@@ -133,6 +134,9 @@ absl::Status ValidateServiceOptions(const ServiceOptions& o) {
   if (o.max_pixels_per_request < 1) {
     return absl::InvalidArgumentError("max_pixels_per_request: must be >= 1");
   }
+  if (o.log_one_in_ok_locates < 1) {
+    return absl::InvalidArgumentError("log_one_in_ok_locates: must be >= 1");
+  }
   return absl::OkStatus();
 }
 
@@ -207,16 +211,23 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
         status = absl::InternalError(absl::StrCat(rpc, ": unexpected error: ", e.what()));
       }
     }
-    RpcLogEntry e;
-    e.request_id = request_id;
-    e.rpc = rpc;
-    e.site_id = site_id;
-    e.peer = ctx->peer();
-    e.code = static_cast<int>(status.code());
-    e.duration_ms =
-        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
-    e.message = std::string(status.message());
-    LogRpc(e);
+    const bool locate =
+        std::strcmp(rpc, "PixelToWGS84") == 0 || std::strcmp(rpc, "WGS84ToPixel") == 0;
+    const int one_in = std::max(1, options_.log_one_in_ok_locates);
+    if (!(status.ok() && locate) || ok_locates_.fetch_add(1) % one_in == 0) {
+      RpcLogEntry e;
+      e.request_id = request_id;
+      e.rpc = rpc;
+      e.site_id = site_id;
+      e.peer = ctx->peer();
+      e.code = static_cast<int>(status.code());
+      e.duration_ms =
+          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
+              .count();
+      e.message = std::string(status.message());
+      e.sampled_one_in = status.ok() && locate ? one_in : 1;
+      LogRpc(e);
+    }
     reactor->Finish(
         grpc::Status(static_cast<grpc::StatusCode>(status.code()), std::string(status.message())));
   };
@@ -264,14 +275,26 @@ RC_RPC(RestoreVersion, false, req->site_id())
 
 absl::StatusOr<v1::SiteConfig> CalibrationService::LoadSite(const std::string& site_id) const {
   if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
-  absl::StatusOr<v1::StoredArtifact> a = registry_->ReadLatest(site_id, v1::ARTIFACT_KIND_SITE, "");
-  if (absl::IsNotFound(a.status())) {
+  absl::StatusOr<uint64_t> version = registry_->LatestVersion(site_id, v1::ARTIFACT_KIND_SITE, "");
+  if (!version.ok()) return version.status();
+  if (*version == 0) {
     return absl::NotFoundError(
         absl::StrCat("site '", site_id, "' not found (create it with PutSite)"));
   }
+  {
+    std::lock_guard<std::mutex> lock(site_cache_mu_);
+    if (auto it = site_cache_.find(site_id);
+        it != site_cache_.end() && it->second.first == *version) {
+      return it->second.second;
+    }
+  }
+  absl::StatusOr<v1::StoredArtifact> a =
+      registry_->Read(site_id, v1::ARTIFACT_KIND_SITE, "", *version);
   if (!a.ok()) return a.status();
-  v1::SiteConfig site = a->site();
-  return site;
+  std::lock_guard<std::mutex> lock(site_cache_mu_);
+  if (site_cache_.size() > 100000) site_cache_.clear();
+  site_cache_[site_id] = {*version, a->site()};
+  return a->site();
 }
 
 // ---------------------------------------------------------------------------------------------

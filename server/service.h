@@ -7,6 +7,7 @@
 // Heavy steps (intrinsics, extrinsics, road fit, mapper training) run on a worker pool so that
 // gRPC's callback threads stay free for locate and read calls. core/ errors (absl::Status) map to
 // gRPC codes one to one.
+#include <atomic>
 #include <condition_variable>
 #include <deque>
 #include <functional>
@@ -33,6 +34,10 @@ struct ServiceOptions {
   // Calibration steps waiting for a worker; more are refused with UNAVAILABLE, since each holds
   // its (possibly huge) request in memory.
   size_t max_queued_steps = 16;
+  // Successful PixelToWGS84 / WGS84ToPixel calls are logged one in this many (the line says so):
+  // a fusion client's stream of locate calls would otherwise cost a log write each. Errors and
+  // every other RPC are always logged.
+  int log_one_in_ok_locates = 100;
 };
 absl::Status ValidateServiceOptions(const ServiceOptions& options);
 
@@ -145,6 +150,12 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   Registry* registry_;
   ServiceOptions options_;
   std::unique_ptr<WorkerPool> pool_;
+
+  // Parsed site configurations by site, with the version they came from (LoadSite re-reads when
+  // the registry's latest version differs).
+  std::atomic<uint64_t> ok_locates_{0};
+  mutable std::mutex site_cache_mu_;
+  mutable std::unordered_map<std::string, std::pair<uint64_t, v1::SiteConfig>> site_cache_;
 
   std::mutex cache_mu_;
   std::list<std::string> cache_lru_;  // most recent first
