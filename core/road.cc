@@ -18,6 +18,9 @@ namespace roadcalib {
 namespace {
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
+// RoadSurface: plane heights that differ by more than this at a shared cell corner are a real step
+// (a kerb: 10-20 cm) and stay; smaller ones are seams between the fit's regions and are blended.
+constexpr double kBlendStepM = 0.05;
 constexpr double kDegToRad = M_PI / 180.0;
 
 // LiDAR drivers report "no return" as (0, 0, 0); nothing real lies this close to the sensor.
@@ -1895,17 +1898,39 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
   surface.T_lidar_road_ = model.T_road_lidar.inverse();
   double zmin = kInf;
   const RoadModel& m = surface.model_;
+  surface.corner_dz_.assign(m.cell_state.size(), {0, 0, 0, 0});
+  surface.cell_zmax_.assign(m.cell_state.size(), -std::numeric_limits<float>::infinity());
+  auto plane_z = [&](int64_t k, int corner_col, int corner_row) {
+    const Eigen::Vector3d& abc = m.regions[m.cell_region[k]].plane_abc_road;
+    const double x = m.grid_origin_xy_road_m.x() + corner_col * m.cell_size_m;
+    const double y = m.grid_origin_xy_road_m.y() + corner_row * m.cell_size_m;
+    return abc.x() * x + abc.y() * y + abc.z();
+  };
   for (int r = 0; r < m.grid_rows; ++r) {
     for (int c = 0; c < m.grid_cols; ++c) {
       const int64_t k = static_cast<int64_t>(r) * m.grid_cols + c;
       if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
-      const Eigen::Vector3d& abc = m.regions[m.cell_region[k]].plane_abc_road;
-      for (int dy = 0; dy <= 1; ++dy) {
-        for (int dx = 0; dx <= 1; ++dx) {
-          const double x = m.grid_origin_xy_road_m.x() + (c + dx) * m.cell_size_m;
-          const double y = m.grid_origin_xy_road_m.y() + (r + dy) * m.cell_size_m;
-          zmin = std::min(zmin, abc.x() * x + abc.y() * y + abc.z());
+      for (int q = 0; q < 4; ++q) {
+        const int cc = c + (q & 1), cr = r + (q >> 1);  // the corner, in grid lines
+        const double own = plane_z(k, cc, cr);
+        double sum = 0;
+        int n = 0;
+        for (int nr = cr - 1; nr <= cr; ++nr) {
+          for (int nc = cc - 1; nc <= cc; ++nc) {
+            if (nr < 0 || nc < 0 || nr >= m.grid_rows || nc >= m.grid_cols) continue;
+            const int64_t j = static_cast<int64_t>(nr) * m.grid_cols + nc;
+            if (m.cell_state[j] == static_cast<uint8_t>(CellState::kNone)) continue;
+            const double z = plane_z(j, cc, cr);
+            if (std::abs(z - own) <= kBlendStepM) {
+              sum += z;
+              ++n;
+            }
+          }
         }
+        const double z = sum / n;  // n >= 1: the cell itself
+        surface.corner_dz_[k][q] = static_cast<float>(z - own);
+        surface.cell_zmax_[k] = std::max(surface.cell_zmax_[k], static_cast<float>(z));
+        zmin = std::min(zmin, z);
       }
     }
   }
@@ -1921,8 +1946,26 @@ std::optional<double> RoadSurface::HeightAt(double x_road_m, double y_road_m) co
   if (fx < 0 || fy < 0 || fx >= m.grid_cols || fy >= m.grid_rows) return std::nullopt;
   const int64_t k = static_cast<int64_t>(fy) * m.grid_cols + static_cast<int64_t>(fx);
   if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) return std::nullopt;
+  return CellZ(k, (x_road_m - m.grid_origin_xy_road_m.x()) / m.cell_size_m - fx,
+               (y_road_m - m.grid_origin_xy_road_m.y()) / m.cell_size_m - fy);
+}
+
+std::array<double, 4> RoadSurface::CornerZ(int64_t k) const {
+  const RoadModel& m = model_;
   const Eigen::Vector3d& abc = m.regions[m.cell_region[k]].plane_abc_road;
-  return abc.x() * x_road_m + abc.y() * y_road_m + abc.z();
+  const int64_t c = k % m.grid_cols, r = k / m.grid_cols;
+  std::array<double, 4> h;
+  for (int q = 0; q < 4; ++q) {
+    const double x = m.grid_origin_xy_road_m.x() + (c + (q & 1)) * m.cell_size_m;
+    const double y = m.grid_origin_xy_road_m.y() + (r + (q >> 1)) * m.cell_size_m;
+    h[q] = abc.x() * x + abc.y() * y + abc.z() + corner_dz_[k][q];
+  }
+  return h;
+}
+
+double RoadSurface::CellZ(int64_t k, double a, double b) const {
+  const std::array<double, 4> h = CornerZ(k);
+  return h[0] + (h[1] - h[0]) * a + (h[2] - h[0]) * b + (h[3] - h[1] - h[2] + h[0]) * a * b;
 }
 
 RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
@@ -1978,31 +2021,65 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
     const double t_next = std::min({t_max_x, t_max_y, t1});
     const int64_t k = static_cast<int64_t>(cy) * m.grid_cols + cx;
     const uint8_t state = m.cell_state[k];
-    if (state != static_cast<uint8_t>(CellState::kNone)) {
-      const Eigen::Vector3d& abc = m.regions[m.cell_region[k]].plane_abc_road;
+    // The ray descends: above the patch's highest corner at the cell's far side, it misses the
+    // cell (the float bound is widened by a millimetre).
+    const bool above = o.z() + t_next * d.z() > cell_zmax_[k] + 1e-3;
+    if (state != static_cast<uint8_t>(CellState::kNone) && above) {
+      prev_surface = true;
+    } else if (state != static_cast<uint8_t>(CellState::kNone)) {
+      // The cell's bilinear patch along the ray, in tau = t - t_cur from the entry point (cell
+      // units for a, b): f(tau) = surface z - ray z = C + B tau + A tau^2.
       const Eigen::Vector3d p_in = o + t_cur * d;
-      const double below_in = abc.x() * p_in.x() + abc.y() * p_in.y() + abc.z() - p_in.z();
-      double t_hit = -1;
+      const double a0 = (p_in.x() - m.grid_origin_xy_road_m.x()) / cs - cx;
+      const double b0 = (p_in.y() - m.grid_origin_xy_road_m.y()) / cs - cy;
+      const std::array<double, 4> h = CornerZ(k);
+      const double e = h[1] - h[0], f = h[2] - h[0], g = h[3] - h[1] - h[2] + h[0];
+      const double C = h[0] + e * a0 + f * b0 + g * a0 * b0 - p_in.z();
+      const double B = e * dgx + f * dgy + g * (a0 * dgy + b0 * dgx) - d.z();
+      const double A = g * dgx * dgy;
+      const double len = t_next - t_cur;
+      double tau_hit = -1;
       bool face = false;
-      const double den = d.z() - abc.x() * d.x() - abc.y() * d.y();
-      if (prev_surface && t_cur > 0 && below_in > 0) {
-        // The ray enters this cell under its plane: it meets the step between the previous cell's
-        // plane and this one (a kerb face), at the cell boundary.
-        t_hit = t_cur;
+      if (prev_surface && t_cur > 0 && C > 0) {
+        // The ray enters this cell under its surface: it meets the step between the previous
+        // cell and this one (a kerb face), at the cell boundary.
+        tau_hit = 0;
         face = true;
-      } else if (den < 0) {
-        const double t = (abc.x() * o.x() + abc.y() * o.y() + abc.z() - o.z()) / den;
-        const double eps = 1e-9 * (1 + std::abs(t));
-        if (t >= 0 && t >= t_cur - eps && t <= t_next + eps) t_hit = std::max(t, 0.0);
+      } else {
+        const double eps = 1e-9 * (1 + len);
+        // Only a crossing from above (f rising through zero) is a hit.
+        auto consider = [&](double tau) {
+          if (tau >= -eps && tau <= len + eps && B + 2 * A * tau >= 0 &&
+              (tau_hit < 0 || tau < tau_hit)) {
+            tau_hit = std::max(tau, 0.0);
+          }
+        };
+        if (std::abs(A) < 1e-12 * (std::abs(B) + 1e-12)) {
+          if (B != 0) consider(-C / B);
+        } else {
+          const double disc = B * B - 4 * A * C;
+          if (disc >= 0) {
+            // Numerically stable roots.
+            const double qq = -0.5 * (B + std::copysign(std::sqrt(disc), B));
+            if (qq != 0) consider(C / qq);
+            consider(qq / A);
+          }
+        }
       }
+      const double t_hit = tau_hit >= 0 ? t_cur + tau_hit : -1;
       if (t_hit >= 0 && t_hit <= max_range_m) {
+        const Eigen::Vector3d p = o + t_hit * d;
+        const double a = std::clamp((p.x() - m.grid_origin_xy_road_m.x()) / cs - cx, 0.0, 1.0);
+        const double b = std::clamp((p.y() - m.grid_origin_xy_road_m.y()) / cs - cy, 0.0, 1.0);
+        // The patch's tangent plane at the hit: slopes in metres per metre.
+        const double zx = (e + g * b) / cs, zy = (f + g * a) / cs;
+        const double den = d.z() - zx * d.x() - zy * d.y();
         hit.status = RayHitStatus::kHit;
-        hit.p_lidar_m = T_lidar_road_ * (o + t_hit * d);
+        hit.p_lidar_m = T_lidar_road_ * p;
         hit.extrapolated = state == static_cast<uint8_t>(CellState::kFilled);
         hit.region = m.cell_region[k];
-        hit.normal_lidar =
-            T_lidar_road_.linear() * Eigen::Vector3d(-abc.x(), -abc.y(), 1).normalized();
-        // Raising the plane by h meets the ray at t + h / den (den < 0: nearer).
+        hit.normal_lidar = T_lidar_road_.linear() * Eigen::Vector3d(-zx, -zy, 1).normalized();
+        // Raising the surface by h meets the ray at t + h / den (den < 0: nearer).
         if (!face && den < 0) hit.dp_dheight_lidar = T_lidar_road_.linear() * (d / den);
         return hit;
       }

@@ -16,6 +16,7 @@
 // RoadSurface answers height queries and intersects rays with the surface, exactly, by walking the
 // grid cells the ray crosses. Up-sampling (paper: 1 cm) streams points, never materialising them.
 // Units: metres. Input cloud in the LiDAR frame.
+#include <array>
 #include <functional>
 #include <optional>
 #include <vector>
@@ -145,7 +146,18 @@ class RoadSurface {
 
  private:
   RoadSurface() = default;
+  // Corner heights of cell k's patch (00, 10, 01, 11; road frame z), and its height at
+  // cell-local (a, b) in [0, 1]^2.
+  std::array<double, 4> CornerZ(int64_t k) const;
+  double CellZ(int64_t k, double a, double b) const;
   RoadModel model_;
+  // The surface the ray cast and HeightAt use: per cell, a bilinear patch through its corners
+  // (00, 10, 01, 11). A corner's height is the mean of the planes of the cells sharing it that
+  // agree with this cell's plane there to within kBlendStepM: the fit's seams between regions
+  // close (continuous), a kerb's step stays. The up-sampling keeps the planes (the paper's).
+  // Stored as offsets from the cell's own plane (small, so float loses nothing that matters).
+  std::vector<std::array<float, 4>> corner_dz_;
+  std::vector<float> cell_zmax_;  // highest corner of each patch (a bilinear patch peaks there)
   Eigen::Isometry3d T_lidar_road_ = Eigen::Isometry3d::Identity();
   double min_surface_z_m_ = 0;  // lowest surface height over all cells (road frame)
 };

@@ -714,6 +714,38 @@ TEST(RoadSurfaceTest, ExactIntersectionOnKnownPlanes) {
   EXPECT_FALSE(s->HeightAt(-11, 0).has_value());
 }
 
+TEST(RoadSurfaceTest, SeamsBetweenRegionsCloseAndKerbsStay) {
+  // Three regions along x: 0 for x < 0, 1 (2 cm higher: a seam between two fits) for x >= 0,
+  // and a 15 cm kerb up to region 2 at y >= 0.
+  RoadModel m = StepModel();
+  RoadRegion seam = m.regions[0];
+  seam.plane_abc_road.z() += 0.02;
+  m.regions = {m.regions[0], seam, m.regions[1]};
+  for (int r = 0; r < 20; ++r) {
+    for (int c = 0; c < 80; ++c) m.cell_region[r * 80 + c] = r >= 10 ? 2 : (c < 20 ? 0 : 1);
+  }
+  absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
+  ASSERT_TRUE(s.ok()) << s.status();
+  // Across the seam at x = 0 the surface is continuous (it jumped 2 cm before).
+  for (double y : {-4.2, -2.6, -0.8}) {
+    EXPECT_NEAR(*s->HeightAt(-1e-9, y), *s->HeightAt(1e-9, y), 1e-6) << y;
+  }
+  // Away from the seam (more than one cell) each region keeps its own plane.
+  EXPECT_NEAR(*s->HeightAt(-3, -2), 0.02 * -3 + 0.02, 1e-6);
+  EXPECT_NEAR(*s->HeightAt(3, -2), 0.02 * 3 + 0.02 + 0.02, 1e-6);
+  // Across the kerb at y = 0 the step (15 cm above region 0, 13 cm above region 1) stays.
+  EXPECT_NEAR(*s->HeightAt(5, 1e-9) - *s->HeightAt(5, -1e-9), 0.13, 1e-6);
+  // Rays hit the continuous surface where HeightAt says.
+  const Eigen::Isometry3d T_lr = m.T_road_lidar.inverse();
+  const Eigen::Vector3d o(-6, -3, 6);
+  for (double x = -1.2; x <= 1.2; x += 0.1) {
+    const Eigen::Vector3d aim(x, -2.3, *s->HeightAt(x, -2.3));
+    const RayHit hit = s->Intersect(T_lr * o, T_lr.linear() * (aim - o));
+    ASSERT_EQ(hit.status, RayHitStatus::kHit);
+    EXPECT_LT((m.T_road_lidar * hit.p_lidar_m - aim).norm(), 1e-6) << x;
+  }
+}
+
 TEST(RoadSurfaceTest, UpsamplingStreamsTheLattice) {
   const RoadModel m = StepModel();
   absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
