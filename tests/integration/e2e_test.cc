@@ -7,6 +7,8 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <map>
+#include <set>
 #include <sstream>
 #include <thread>
 
@@ -302,6 +304,80 @@ TEST_F(EndToEndTest, CliNamesTheMissingFile) {
 // Paper mode runs the chain as published (EPnP on all points with LM, 12-parameter georeference,
 // the spherical ENU formula, a learner on the up-sampled planes) on clean data, as the paper had,
 // and lands in the paper's regime (0.13-0.19 m mean).
+// A site with two cameras and two LiDARs (two simulated rigs at the same site origin), each
+// camera calibrated against its own LiDAR, each LiDAR georeferenced: every camera locates its
+// own truth, and nothing of one pair leaks into the other.
+TEST_F(EndToEndTest, SiteWithTwoCamerasAndTwoLidars) {
+  const std::string a = *dir_ + "/multi-a", b = *dir_ + "/multi-b", both = *dir_ + "/multi";
+  SimulatorOptions sa, sb;
+  sa.seed = 21;
+  sb.seed = 22;
+  sa.site_id = sb.site_id = "e2e-multi";
+  sb.camera_id = "cam-2";
+  sb.lidar_id = "lidar-2";
+  ASSERT_TRUE(WriteSimulatedSite(sa, a).ok());
+  ASSERT_TRUE(WriteSimulatedSite(sb, b).ok());
+  for (const char* sub : {"cameras", "lidars", "pairs", "queries"}) {
+    fs::create_directories(both + "/" + sub);
+    for (const std::string& src : {a, b}) {
+      fs::copy(src + "/" + sub, both + "/" + sub, fs::copy_options::recursive);
+    }
+  }
+  std::ofstream(both + "/site.yaml")
+      << "format: 1\nsite_id: e2e-multi\nname: Two rigs\n"
+         "origin: {lat: 48.2378000000, lon: 11.6374000000, h: 540.0000}\n"
+         "cameras:\n  - {id: cam-1, lidar: lidar-1}\n  - {id: cam-2, lidar: lidar-2}\n"
+         "lidars:\n  - {id: lidar-1}\n  - {id: lidar-2}\n";
+  auto c = Connect();
+  auto bundle = client::ReadBundle(both);
+  ASSERT_TRUE(bundle.ok()) << bundle.status();
+  ASSERT_EQ(bundle->cameras.size(), 2u);
+  ASSERT_EQ(bundle->lidars.size(), 2u);
+  std::ostringstream log;
+  absl::Status s = client::CalibrateBundle(*c, *bundle, {}, log);
+  ASSERT_TRUE(s.ok()) << s << "\n" << log.str();
+  EXPECT_NE(log.str().find("cam-2 <- lidar-2"), std::string::npos) << log.str();
+
+  v1::GetSiteRequest get;
+  get.set_site_id("e2e-multi");
+  auto site = c->GetSite(get);
+  ASSERT_TRUE(site.ok()) << site.status();
+  std::map<v1::ArtifactKind, std::set<std::string>> sensors;
+  for (const auto& art : site->artifacts()) {
+    sensors[art.metadata().ref().kind()].insert(art.metadata().ref().sensor_id());
+    EXPECT_FALSE(art.stale()) << art.stale_reason();
+  }
+  EXPECT_EQ(sensors[v1::ARTIFACT_KIND_EXTRINSICS], (std::set<std::string>{"cam-1", "cam-2"}));
+  EXPECT_EQ(sensors[v1::ARTIFACT_KIND_MAPPER], (std::set<std::string>{"cam-1", "cam-2"}));
+  EXPECT_EQ(sensors[v1::ARTIFACT_KIND_GEOREFERENCE], (std::set<std::string>{"lidar-1", "lidar-2"}));
+  EXPECT_EQ(sensors[v1::ARTIFACT_KIND_ROAD_MODEL], (std::set<std::string>{"lidar-1", "lidar-2"}));
+
+  for (const auto& [cam, dir] :
+       {std::pair{std::string("cam-1"), a}, std::pair{std::string("cam-2"), b}}) {
+    auto truth = client::CsvTable::Read(dir + "/ground_truth/queries_truth.csv");
+    ASSERT_TRUE(truth.ok());
+    std::vector<client::QueryPixel> queries;
+    for (size_t r = 0; r < truth->rows(); ++r) {
+      queries.push_back({*truth->Str(r, "id"), *truth->Num(r, "u"), *truth->Num(r, "v")});
+    }
+    auto rows = client::LocatePixels(*c, "e2e-multi", cam, queries);
+    ASSERT_TRUE(rows.ok()) << rows.status();
+    std::vector<double> errors;
+    for (size_t r = 0; r < rows->size(); ++r) {
+      const v1::Location& l = (*rows)[r].location;
+      if (l.status() != v1::LOCATION_STATUS_OK) continue;
+      errors.push_back(HorizontalError(*truth->Num(r, "lat"), *truth->Num(r, "lon"),
+                                       l.wgs84().lat_deg(), l.wgs84().lon_deg()));
+    }
+    double mean = 0;
+    for (double e : errors) mean += e / errors.size();
+    std::cout << cam << ": located " << errors.size() << "/" << rows->size() << ", mean " << mean
+              << " m\n";
+    EXPECT_GE(errors.size(), rows->size() * 8 / 10) << cam;
+    EXPECT_LT(mean, 0.3) << cam;
+  }
+}
+
 TEST_F(EndToEndTest, PaperModeRunsThePublishedChain) {
   SimulatorOptions sim;
   sim.seed = 7;
