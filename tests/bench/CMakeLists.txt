@@ -11,5 +11,5 @@ target_link_libraries(error_budget PRIVATE rc_convert rc_bundle rc_simulator rc_
 # Locating pixels, in process and over gRPC, against peers (tests/bench/perf.sh).
 add_executable(perf_bench perf_main.cc ../integration/server_process.cc)
 target_link_libraries(perf_bench PRIVATE rc_convert rc_bundle rc_cli rc_client rc_simulator
-  rc_extrinsics rc_mapper rc_pixel_table rc_forest rc_road rc_pointcloud_io absl::flags
+  rc_extrinsics rc_intrinsics rc_mapper rc_pixel_table rc_forest rc_road rc_pointcloud_io absl::flags
   absl::flags_parse)

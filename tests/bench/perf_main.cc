@@ -12,6 +12,8 @@
 //   docs/performance-table.md)
 #include <grpcpp/grpcpp.h>
 #include <sys/resource.h>
+#include <sys/wait.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
@@ -19,6 +21,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <iostream>
 #include <random>
 #include <string>
@@ -34,6 +37,7 @@
 #include "client/client.h"
 #include "core/extrinsics.h"
 #include "core/forest.h"
+#include "core/intrinsics.h"
 #include "core/mapper.h"
 #include "core/pixel_table.h"
 #include "core/pointcloud_io.h"
@@ -48,6 +52,9 @@ ABSL_FLAG(double, seconds, 3, "Duration of each gRPC load measurement.");
 ABSL_FLAG(std::string, python, "/usr/bin/python3", "Interpreter with scikit-learn for the peer.");
 ABSL_FLAG(std::string, markdown, "", "Also write the tables here.");
 ABSL_FLAG(int, train_pairs, 200000, "Training pairs for the forest-vs-scikit-learn comparison.");
+ABSL_FLAG(std::string, sections, "locate,grpc,steps,scale", "Which parts to run.");
+ABSL_FLAG(int, hot_sites, 100, "Scale: calibrated sites queried to measure the server's RSS.");
+ABSL_FLAG(int, registry_sites, 10000, "Scale: sites in the registry for ListSites paging.");
 
 namespace roadcalib {
 namespace {
@@ -356,6 +363,261 @@ int OverGrpc(const Site& site, const std::string& work) {
   return 0;
 }
 
+// ---------------------------------------------------------------------------------------------
+// Calibration steps: wall time and peak RSS, each in a forked child (its own peak), minus the
+// peak of a child that does nothing (the pages it inherits).
+
+struct StepCost {
+  double seconds = 0;
+  double peak_rss_mb = 0;
+};
+
+StepCost InChild(const std::function<bool()>& step) {
+  const auto t0 = Clock::now();
+  const pid_t pid = fork();
+  if (pid == 0) _exit(step() ? 0 : 1);
+  int status = 0;
+  rusage ru{};
+  wait4(pid, &status, 0, &ru);
+  StepCost c;
+  c.seconds = Seconds(t0);
+  c.peak_rss_mb = (WIFEXITED(status) && WEXITSTATUS(status) == 0) ? ru.ru_maxrss / 1024.0 : -1;
+  return c;
+}
+
+int Steps(const Site& site, const std::string& work) {
+  absl::StatusOr<client::Bundle> bundle = client::ReadBundle(site.dir);
+  absl::StatusOr<PointCloud> cloud = ReadCloud(bundle->lidars[0].cloud_path);
+  if (!cloud.ok()) return 1;
+  // Denser scans: the simulated one replicated with 2 cm of jitter (more frames of one pose).
+  auto densify = [&](size_t n) {
+    PointCloud out;
+    out.reserve(n);
+    std::mt19937 rng(3);
+    std::normal_distribution<float> j(0, 0.02f);
+    while (out.size() < n) {
+      for (const PointXYZI& p : *cloud) {
+        if (out.size() == n) break;
+        out.push_back({p.x + j(rng), p.y + j(rng), p.z + j(rng), p.intensity});
+      }
+    }
+    return out;
+  };
+  const PointCloud m1 = densify(1000000), m5 = densify(5000000);
+  std::vector<ConeObservation> cones;
+  for (const v1::Correspondence& c : bundle->cameras[0].cones) {
+    cones.push_back({c.id(),
+                     {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
+                     {c.u_px(), c.v_px()}});
+  }
+  // A checkerboard camera of the same rig for Zhang's method.
+  SimulatorOptions sim;
+  sim.seed = 1;
+  sim.site_id = "perf-board";
+  sim.checkerboard_corners = true;
+  const std::string board_dir = work + "/board";
+  if (!WriteSimulatedSite(sim, board_dir).ok()) return 1;
+  absl::StatusOr<client::Bundle> board_bundle = client::ReadBundle(board_dir);
+  if (!board_bundle.ok() || !board_bundle->cameras[0].checkerboard) return 1;
+  const v1::CalibrateIntrinsicsRequest& creq = *board_bundle->cameras[0].checkerboard;
+  CheckerboardSpec board;
+  board.inner_corners_cols = static_cast<int>(creq.board().inner_corners_cols());
+  board.inner_corners_rows = static_cast<int>(creq.board().inner_corners_rows());
+  board.square_size_m = creq.board().square_size_m();
+  std::vector<CornerView> views;
+  for (const v1::CornerView& v : creq.corners().views()) {
+    CornerView cv;
+    cv.name = v.name();
+    for (int i = 0; i + 1 < v.corners_uv_px_size(); i += 2) {
+      cv.corners_px.emplace_back(v.corners_uv_px(i), v.corners_uv_px(i + 1));
+    }
+    views.push_back(cv);
+  }
+  const StepCost base = InChild([] { return true; });
+  struct Row {
+    std::string name, input;
+    StepCost cost;
+  };
+  std::vector<Row> rows;
+  rows.push_back(
+      {"CalibrateIntrinsics (Zhang, corners)", absl::StrCat(views.size(), " views"), InChild([&] {
+         return CalibrateFromCorners(board, site.intrinsics.image_width_px,
+                                     site.intrinsics.image_height_px, views, {})
+             .ok();
+       })});
+  rows.push_back({"SolveExtrinsics (robust)", absl::StrCat(cones.size(), " cones"), InChild([&] {
+                    return SolveExtrinsics(site.intrinsics, cones, ExtrinsicsOptions()).ok();
+                  })});
+  for (const PointCloud* c : std::vector<const PointCloud*>{&*cloud, &m1, &m5}) {
+    rows.push_back({"FitRoad", absl::StrCat(c->size(), " points"),
+                    InChild([&, c] { return FitRoad(*c, RoadFitOptions()).ok(); })});
+  }
+  const RoadModel road = site.raycast.road;
+  const Eigen::Isometry3d T = site.raycast.T_camera_lidar;
+  rows.push_back({"TrainMapper raycast + pixel table", "1920 x 1080", InChild([&] {
+                    absl::StatusOr<MapperModel> m = TrainMapper(site.intrinsics, T, road, {});
+                    if (!m.ok()) return false;
+                    auto l = PixelLocator::Create(*m);
+                    return l.ok() && BuildPixelTable(**l, site.intrinsics.image_width_px,
+                                                     site.intrinsics.image_height_px, {})
+                                         .ok();
+                  })});
+  for (MapperMethod method : {MapperMethod::kRandomForest, MapperMethod::kDecisionTree}) {
+    MapperOptions o;
+    o.method = method;
+    rows.push_back({absl::StrCat("TrainMapper ", std::string(MapperMethodName(method))),
+                    "1 cm up-sampling, 400k pairs",
+                    InChild([&, o] { return TrainMapper(site.intrinsics, T, road, o).ok(); })});
+  }
+  Line("### Calibration steps (core, one thread; peak RSS above the process's baseline)\n");
+  Line("| step | input | wall s | peak RSS MB |");
+  Line("|---|---|---|---|");
+  for (const Row& r : rows) {
+    Line(absl::StrFormat("| %s | %s | %.2f | %.0f |", r.name, r.input, r.cost.seconds,
+                         r.cost.peak_rss_mb < 0 ? -1.0 : r.cost.peak_rss_mb - base.peak_rss_mb));
+  }
+  Line("");
+  return 0;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Scale: a registry of many sites, cold and hot sites, image size.
+
+double RssMb(pid_t pid) {
+  std::ifstream f(absl::StrCat("/proc/", pid, "/status"));
+  std::string line;
+  while (std::getline(f, line)) {
+    if (line.rfind("VmRSS:", 0) == 0) return std::atof(line.c_str() + 6) / 1024.0;
+  }
+  return 0;
+}
+
+int Scale(const Site& site, const std::string& work) {
+  // tmpfs, so that the figures are the service's and not this disk's fsync latency.
+  const std::string root = testing::MakeTempDir("rc_scale");  // /tmp
+  const std::string shm = std::filesystem::exists("/dev/shm")
+                              ? "/dev/shm/rc_scale_" + std::to_string(getpid())
+                              : root + "/reg";
+  testing::ServerProcess server;
+  if (!server.Start(shm)) return 1;
+  client::ClientOptions copt;
+  copt.target = server.address();
+  auto c = client::Client::Connect(copt);
+  if (!c.ok() || !(*c)->WaitForReady(10).ok()) return 1;
+  Line("### Scale (registry on tmpfs)\n");
+  // ListSites paging as the registry grows.
+  Line(
+      "| sites in the registry | PutSite per site ms | ListSites, all pages of 100, ms | of 1000, "
+      "ms |");
+  Line("|---|---|---|---|");
+  const int total = absl::GetFlag(FLAGS_registry_sites);
+  int have = 0;
+  for (int target : {total / 10, total}) {
+    const auto t0 = Clock::now();
+    const int from = have;
+    for (; have < target; ++have) {
+      v1::PutSiteRequest put;
+      put.mutable_site()->set_site_id(absl::StrFormat("s%05d", have));
+      put.mutable_site()->set_name("scale");
+      put.mutable_site()->mutable_origin()->set_lat_deg(48.2);
+      put.mutable_site()->mutable_origin()->set_lon_deg(11.6);
+      if (!(*c)->PutSite(put).ok()) return 1;
+    }
+    const double put_ms = Seconds(t0) * 1e3 / std::max(1, target - from);
+    double page_ms[2];
+    int idx = 0;
+    for (int page : {100, 1000}) {
+      const auto t1 = Clock::now();
+      std::string token;
+      size_t seen = 0;
+      do {
+        v1::ListSitesRequest req;
+        req.set_page_size(page);
+        req.set_page_token(token);
+        auto resp = (*c)->ListSites(req);
+        if (!resp.ok()) return 1;
+        seen += resp->sites_size();
+        token = resp->next_page_token();
+      } while (!token.empty());
+      page_ms[idx++] = Seconds(t1) * 1e3;
+      if (seen < static_cast<size_t>(target)) return 1;
+    }
+    Line(absl::StrFormat("| %d | %.2f | %.0f | %.0f |", target, put_ms, page_ms[0], page_ms[1]));
+  }
+  // Hot sites: the same bundle calibrated under many site ids, then each queried once.
+  absl::StatusOr<client::Bundle> bundle = client::ReadBundle(site.dir);
+  if (!bundle.ok()) return 1;
+  const int hot = absl::GetFlag(FLAGS_hot_sites);
+  double calibrate_s = 0;
+  for (int i = 0; i < hot; ++i) {
+    client::Bundle b = *bundle;
+    b.site.set_site_id(absl::StrFormat("hot%03d", i));
+    b.cameras[0].queries.clear();  // no locate here: the sites stay cold
+    std::ostringstream log;
+    const auto t0 = Clock::now();
+    if (!client::CalibrateBundle(**c, b, {}, log).ok()) return 1;
+    calibrate_s += Seconds(t0);
+  }
+  // A fresh server process: every site is cold (the files are in the page cache).
+  server.Stop();
+  c->reset();
+  if (!server.Start(shm)) return 1;
+  copt.target = server.address();
+  c = client::Client::Connect(copt);
+  if (!c.ok() || !(*c)->WaitForReady(10).ok()) return 1;
+  const double rss_before = RssMb(server.pid());
+  std::vector<double> cold_ms, warm_ms;
+  for (int i = 0; i < hot; ++i) {
+    for (std::vector<double>* out : {&cold_ms, &warm_ms}) {
+      v1::PixelToWGS84Request req;
+      req.set_site_id(absl::StrFormat("hot%03d", i));
+      req.set_camera_id(bundle->cameras[0].id);
+      v1::Pixel* px = req.add_pixels();
+      px->set_u_px(site.road_pixels[i].x());
+      px->set_v_px(site.road_pixels[i].y());
+      const auto t1 = Clock::now();
+      if (!(*c)->PixelToWGS84(req).ok()) return 1;
+      out->push_back(Seconds(t1) * 1e3);
+    }
+  }
+  const double rss_hot = RssMb(server.pid());
+  std::sort(cold_ms.begin(), cold_ms.end());
+  std::sort(warm_ms.begin(), warm_ms.end());
+  Line(absl::StrFormat(
+      "\n%d calibrated sites (%.1f s each through the client): first query on a cold site p50 %.1f "
+      "ms (max %.1f: reads and checks the mapper, maps its table), the next one p50 %.2f ms. A "
+      "fresh server's RSS %.0f MB, %.0f MB after one query on each of the %d sites (the locator "
+      "cache keeps 64 by default): %.1f MB a cached site.\n",
+      hot, calibrate_s / hot, cold_ms[cold_ms.size() / 2], cold_ms.back(),
+      warm_ms[warm_ms.size() / 2], rss_before, rss_hot, hot,
+      (rss_hot - rss_before) / std::min(hot, 64)));
+  server.Stop();
+  std::filesystem::remove_all(shm);
+  std::filesystem::remove_all(root);
+
+  // Image size: the pixel table's build time and size.
+  Line("| image | pixel table MB | build s | interpolated cells |");
+  Line("|---|---|---|---|");
+  for (double scale : {2.0 / 3, 1.0, 2.0}) {
+    MapperModel m = site.raycast;
+    m.intrinsics.image_width_px = static_cast<int>(std::lround(1920 * scale));
+    m.intrinsics.image_height_px = static_cast<int>(std::lround(1080 * scale));
+    m.intrinsics.K.topRows<2>() *= scale;
+    auto l = PixelLocator::Create(m);
+    if (!l.ok()) return 1;
+    PixelTableReport rep;
+    if (!BuildPixelTable(**l, m.intrinsics.image_width_px, m.intrinsics.image_height_px, {}, &rep)
+             .ok()) {
+      return 1;
+    }
+    Line(absl::StrFormat("| %d x %d | %.1f | %.2f | %.1f%% |", m.intrinsics.image_width_px,
+                         m.intrinsics.image_height_px, rep.bytes / 1e6, rep.build_seconds,
+                         100.0 * rep.interpolated_cells / rep.cells));
+  }
+  Line("");
+  return 0;
+}
+
 }  // namespace
 }  // namespace roadcalib
 
@@ -367,8 +629,14 @@ int main(int argc, char** argv) {
     std::cerr << site.status() << "\n";
     return 1;
   }
-  int rc = roadcalib::InProcess(*site, work);
-  if (rc == 0) rc = roadcalib::OverGrpc(*site, work);
+  const std::string sections = absl::GetFlag(FLAGS_sections);
+  auto want = [&](const char* name) { return sections.find(name) != std::string::npos; };
+  int rc = 0;
+  if (rc == 0 && want("locate")) rc = roadcalib::InProcess(*site, work);
+  if (rc == 0 && want("grpc")) rc = roadcalib::OverGrpc(*site, work);
+  if (rc == 0 && want("steps")) rc = roadcalib::Steps(*site, work);
+  if (rc == 0 && want("scale")) rc = roadcalib::Scale(*site, work);
+  if (rc != 0) std::cerr << "perf_bench: a section failed\n";
   std::filesystem::remove_all(work);
   if (const std::string md = absl::GetFlag(FLAGS_markdown); !md.empty() && rc == 0) {
     std::ofstream(md) << roadcalib::out_md;
