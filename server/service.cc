@@ -852,9 +852,17 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   m->set_parameters_json(absl::StrCat("{\"method\":\"", v1::MapperMethod_Name(method),
                                       "\",\"options\":", Json(used), "}"));
   m->set_server_version(kServerVersion);
-  (*m->mutable_metrics())["pairs"] = static_cast<double>(model->report.pairs);
-  (*m->mutable_metrics())["holdout_mean_error_m"] = model->report.holdout_mean_error_m;
-  (*m->mutable_metrics())["holdout_p95_error_m"] = model->report.holdout_p95_error_m;
+  if (model->method == MapperMethod::kRayCast) {
+    if (resp->pixel_table_bytes() > 0) {
+      (*m->mutable_metrics())["pixel_table_mb"] = resp->pixel_table_bytes() / 1e6;
+      (*m->mutable_metrics())["pixel_table_interpolated_share"] =
+          resp->pixel_table_interpolated_share();
+    }
+  } else {
+    (*m->mutable_metrics())["pairs"] = static_cast<double>(model->report.pairs);
+    (*m->mutable_metrics())["holdout_mean_error_m"] = model->report.holdout_mean_error_m;
+    (*m->mutable_metrics())["holdout_p95_error_m"] = model->report.holdout_p95_error_m;
+  }
   *m->add_derived_from() = intr_art->metadata().ref();
   *m->add_derived_from() = ext_art->metadata().ref();
   *m->add_derived_from() = road_art->metadata().ref();
