@@ -10,8 +10,9 @@ target_link_libraries(rc_bundle PUBLIC rc_proto absl::status absl::statusor absl
   PRIVATE rc_calib_io rc_pointcloud_io rc_convert yaml-cpp)
 target_include_directories(rc_bundle PUBLIC ${PROJECT_SOURCE_DIR})
 
-add_library(rc_cli cli.cc)
-target_link_libraries(rc_cli PUBLIC rc_client rc_bundle PRIVATE rc_geodesy absl::str_format)
+add_library(rc_cli cli.cc batch.cc)
+target_link_libraries(rc_cli PUBLIC rc_client rc_bundle PRIVATE rc_geodesy absl::str_format
+  OpenSSL::Crypto)
 
 add_executable(roadcalib main.cc)
 target_link_libraries(roadcalib PRIVATE rc_cli)

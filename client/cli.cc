@@ -8,9 +8,11 @@
 #include <map>
 #include <set>
 
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
+#include "client/batch.h"
 #include "client/csv.h"
 #include "core/geodesy.h"
 
@@ -31,6 +33,16 @@ const Command kCommands[] = {
      "  figures. METHOD: raycast (default), random_forest, decision_tree.\n"
      "  --deadline_s S   deadline of each calibration call (default 900)\n",
      {"server", "bundle", "mapper", "mode", "deadline_s"}},
+    {"batch",
+     "roadcalib batch --server ADDR --bundles DIR|LIST [--parallel N] [--report FILE.json]\n"
+     "                [--mapper METHOD] [--mode best|paper] [--deadline_s S]\n"
+     "  Recalibrates many sites: DIR holds one bundle per subdirectory (or is one bundle), LIST\n"
+     "  is a file of bundle paths (one a line, # comments, relative to the file). N sites run at\n"
+     "  once (default 2). A site already calibrated from the same inputs (its configuration\n"
+     "  records their digest) with nothing stale is skipped, so a rerun resumes. Prints progress\n"
+     "  to stderr and a summary table; writes the JSON report (default batch-report.json).\n"
+     "  Exit 0 when no site failed, 1 otherwise (the reason per site is in both).\n",
+     {"server", "bundles", "parallel", "report", "mapper", "mode", "deadline_s"}},
     {"locate",
      "roadcalib locate --server ADDR --site ID --camera ID --pixels FILE.csv [--out FILE.csv]\n"
      "  Locates the pixels of FILE.csv (columns id,u,v) and writes\n"
@@ -62,7 +74,7 @@ const Command kCommands[] = {
 constexpr char kTopUsage[] =
     "roadcalib: client of the roadcalib calibration service\n"
     "usage: roadcalib COMMAND [--flag value ...]; roadcalib COMMAND --help\n"
-    "commands: calibrate, locate, sites, show, health, compare\n"
+    "commands: calibrate, batch, locate, sites, show, health, compare\n"
     "--server defaults to $ROADCALIB_SERVER, else 127.0.0.1:50051.\n";
 
 using Flags = std::map<std::string, std::string>;
@@ -452,9 +464,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     return 0;
   }
 
-  if (name == "calibrate") {
-    absl::StatusOr<std::string> dir = Need(*flags, "bundle");
-    if (!dir.ok()) return fail(dir.status(), 2);
+  if (name == "calibrate" || name == "batch") {
     CalibrateOptions opt;
     if (auto it = flags->find("mapper"); it != flags->end()) {
       const std::string& m = it->second;
@@ -476,6 +486,39 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       else
         return fail(absl::InvalidArgumentError("--mode: best or paper"), 2);
     }
+    if (name == "batch") {
+      absl::StatusOr<std::string> bundles = Need(*flags, "bundles");
+      if (!bundles.ok()) return fail(bundles.status(), 2);
+      BatchOptions bo;
+      bo.server = ServerOf(*flags);
+      bo.bundles = *bundles;
+      bo.calibrate = opt;
+      if (auto it = flags->find("parallel"); it != flags->end()) {
+        if (!absl::SimpleAtoi(it->second, &bo.parallel)) {
+          return fail(absl::InvalidArgumentError("--parallel: an integer"), 2);
+        }
+      }
+      if (auto it = flags->find("deadline_s"); it != flags->end()) {
+        bo.client.calibrate_deadline_s = std::atof(it->second.c_str());
+      }
+      absl::StatusOr<std::vector<BatchSite>> sites = RunBatch(bo, err);
+      if (!sites.ok()) {
+        return fail(sites.status(), absl::IsInvalidArgument(sites.status()) ? 2 : 1);
+      }
+      out << FormatBatchTable(*sites);
+      const std::string report =
+          flags->count("report") ? flags->at("report") : std::string("batch-report.json");
+      std::ofstream f(report, std::ios::binary);
+      f << BatchReportJson(*sites);
+      if (!f) return fail(absl::InternalError(absl::StrCat(report, ": cannot write")));
+      out << "report: " << report << "\n";
+      for (const BatchSite& s : *sites) {
+        if (s.status == "failed") return 1;
+      }
+      return 0;
+    }
+    absl::StatusOr<std::string> dir = Need(*flags, "bundle");
+    if (!dir.ok()) return fail(dir.status(), 2);
     absl::StatusOr<Bundle> bundle = ReadBundle(*dir);
     if (!bundle.ok()) return fail(bundle.status(), 2);
     absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);

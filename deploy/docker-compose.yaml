@@ -4,7 +4,7 @@
 #   docker compose -f deploy/docker-compose.yaml ps          # health: roadcalib health (grpc.health.v1)
 #   build/bin/roadcalib sites --server 127.0.0.1:50051
 #
-# Batch recalibration (`roadcalib batch` is planned, issue 8 part 3) over deploy/bundles/list.txt:
+# Batch recalibration (`roadcalib batch`, resumable) over deploy/bundles/list.txt:
 #   docker compose -f deploy/docker-compose.yaml --profile batch run --rm batch
 services:
   roadcalib:
@@ -48,7 +48,7 @@ services:
         condition: service_healthy
     entrypoint: ["roadcalib"]
     command: ["batch", "--server", "roadcalib:50051", "--bundles", "/bundles/list.txt",
-              "--parallel", "2"]
+              "--parallel", "2", "--report", "/tmp/batch-report.json"]
     volumes:
       - ./bundles:/bundles:ro
     user: "10001:10001"

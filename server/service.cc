@@ -306,6 +306,15 @@ absl::Status CalibrationService::DoPutSite(const v1::PutSiteRequest& req,
   if (site.name().size() > 1024) {
     return absl::InvalidArgumentError("site.name: longer than 1024 characters");
   }
+  if (site.labels_size() > 64) {
+    return absl::InvalidArgumentError("site.labels: more than 64 labels");
+  }
+  for (const auto& [key, value] : site.labels()) {
+    if (key.empty() || key.size() > 256 || value.size() > 256) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "site.labels['", key.substr(0, 64), "']: keys 1-256 bytes, values up to 256 bytes"));
+    }
+  }
   std::set<std::string> lidars;
   for (int i = 0; i < site.lidars_size(); ++i) {
     const std::string field = absl::StrCat("site.lidars[", i, "].id");

@@ -1,7 +1,7 @@
-# Nightly recalibration of every site listed in /bundles/list.txt through the service.
-# `roadcalib batch` is PLANNED (issue 8, part 3): until it ships this job fails with
-# "unknown command"; keep it suspended (spec.suspend: true) where that matters.
-# It is resumable: a site already calibrated from the same inputs is skipped.
+# Nightly recalibration of every site listed in /bundles/list.txt through the service
+# (`roadcalib batch`). It is resumable: a site already calibrated from the same inputs is
+# skipped. The job fails (non-zero exit) when any site failed; the log holds the table with the
+# reason per site, /tmp/batch-report.json the JSON report.
 apiVersion: batch/v1
 kind: CronJob
 metadata:
@@ -10,8 +10,7 @@ metadata:
     app.kubernetes.io/name: roadcalib
     app.kubernetes.io/component: batch
 spec:
-  # Suspended until `roadcalib batch` ships (issue: deployment and tools); unsuspend then.
-  suspend: true
+  suspend: false
   schedule: "30 2 * * *"
   concurrencyPolicy: Forbid
   startingDeadlineSeconds: 3600
@@ -48,6 +47,8 @@ spec:
                 - /bundles/list.txt
                 - --parallel
                 - "2"
+                - --report
+                - /tmp/batch-report.json
               resources:
                 requests:
                   cpu: 100m

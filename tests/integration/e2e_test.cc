@@ -301,9 +301,62 @@ TEST_F(EndToEndTest, CliNamesTheMissingFile) {
   EXPECT_NE(help.out.find("--bundle"), std::string::npos);
 }
 
-// Paper mode runs the chain as published (EPnP on all points with LM, 12-parameter georeference,
-// the spherical ENU formula, a learner on the up-sampled planes) on clean data, as the paper had,
-// and lands in the paper's regime (0.13-0.19 m mean).
+// roadcalib batch over three bundles, one broken: the others calibrate, the failure is named, the
+// exit code says so; a rerun skips what is up to date; once repaired, only that site runs.
+TEST_F(EndToEndTest, BatchCalibratesResumesAndReportsFailures) {
+  const std::string root = *dir_ + "/batch";
+  for (int seed : {31, 32, 33}) {
+    SimulatorOptions sim;
+    sim.seed = seed;
+    sim.site_id = absl::StrCat("batch-", seed);
+    ASSERT_TRUE(WriteSimulatedSite(sim, absl::StrCat(root, "/site-", seed)).ok());
+  }
+  const std::string cones = root + "/site-32/pairs/cam-1__lidar-1/cones.csv";
+  const std::string saved = root + "/cones.csv.saved";
+  fs::rename(cones, saved);
+  const std::string report = *dir_ + "/batch-report.json";
+  auto run = [&] {
+    return RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(),
+                       "--bundles", root, "--parallel", "2", "--report", report});
+  };
+  auto read_report = [&] {
+    std::ifstream f(report);
+    return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  };
+  CommandResult first = run();
+  EXPECT_EQ(first.exit_code, 1) << first.out << first.err;
+  std::string json = read_report();
+  EXPECT_NE(json.find("\"calibrated\":2,\"skipped\":0,\"failed\":1"), std::string::npos) << json;
+  EXPECT_NE(json.find("cones.csv"), std::string::npos) << json;  // the reason names the file
+  EXPECT_NE(first.out.find("batch-31"), std::string::npos) << first.out;
+  EXPECT_NE(first.err.find("3/3 sites, 1 failed"), std::string::npos) << first.err;
+
+  CommandResult second = run();
+  EXPECT_EQ(second.exit_code, 1);
+  json = read_report();
+  EXPECT_NE(json.find("\"calibrated\":0,\"skipped\":2,\"failed\":1"), std::string::npos) << json;
+
+  fs::rename(saved, cones);
+  CommandResult third = run();
+  EXPECT_EQ(third.exit_code, 0) << third.out << third.err;
+  json = read_report();
+  EXPECT_NE(json.find("\"calibrated\":1,\"skipped\":2,\"failed\":0"), std::string::npos) << json;
+  std::cout << third.out;
+
+  // A list file works too, and a bundle whose inputs changed is recalibrated.
+  std::ofstream(root + "/list.txt") << "# two of them\nsite-31\nsite-33\n";
+  std::ofstream(root + "/site-33/lidars/lidar-1/control_points.csv", std::ios::app) << "\n";
+  CommandResult listed =
+      RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(), "--bundles",
+                  root + "/list.txt", "--report", report});
+  EXPECT_EQ(listed.exit_code, 0) << listed.out << listed.err;
+  json = read_report();
+  EXPECT_NE(json.find("\"calibrated\":1,\"skipped\":1,\"failed\":0"), std::string::npos) << json;
+  CommandResult none = RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(),
+                                   "--bundles", *dir_ + "/nothing-here"});
+  EXPECT_EQ(none.exit_code, 2);
+}
+
 // A site with two cameras and two LiDARs (two simulated rigs at the same site origin), each
 // camera calibrated against its own LiDAR, each LiDAR georeferenced: every camera locates its
 // own truth, and nothing of one pair leaks into the other.
@@ -378,6 +431,9 @@ TEST_F(EndToEndTest, SiteWithTwoCamerasAndTwoLidars) {
   }
 }
 
+// Paper mode runs the chain as published (EPnP on all points with LM, 12-parameter georeference,
+// the spherical ENU formula, a learner on the up-sampled planes) on clean data, as the paper had,
+// and lands in the paper's regime (0.13-0.19 m mean).
 TEST_F(EndToEndTest, PaperModeRunsThePublishedChain) {
   SimulatorOptions sim;
   sim.seed = 7;

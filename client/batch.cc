@@ -1,0 +1,271 @@
+#include "client/batch.h"
+
+#include <openssl/sha.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+#include <mutex>
+#include <sstream>
+#include <thread>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/strip.h"
+#include "client/bundle.h"
+
+namespace roadcalib::client {
+namespace {
+
+namespace fs = std::filesystem;
+
+std::string JsonEscape(const std::string& s) {
+  std::string out;
+  for (char c : s) {
+    switch (c) {
+      case '"':
+        out += "\\\"";
+        break;
+      case '\\':
+        out += "\\\\";
+        break;
+      case '\n':
+        out += "\\n";
+        break;
+      default:
+        if (static_cast<unsigned char>(c) < 0x20) {
+          out += absl::StrFormat("\\u%04x", c);
+        } else {
+          out += c;
+        }
+    }
+  }
+  return out;
+}
+
+// The site is up to date: calibrated from the same digest, a mapper per camera, nothing stale.
+bool UpToDate(Client& client, const Bundle& b, const std::string& digest, double* reproj) {
+  v1::GetSiteRequest get;
+  get.set_site_id(b.site.site_id());
+  absl::StatusOr<v1::GetSiteResponse> site = client.GetSite(get);
+  if (!site.ok()) return false;
+  auto it = site->site().labels().find(kBatchDigestLabel);
+  if (it == site->site().labels().end() || it->second != digest) return false;
+  int mappers = 0;
+  for (const v1::CurrentArtifact& a : site->artifacts()) {
+    if (a.stale()) return false;
+    mappers += a.metadata().ref().kind() == v1::ARTIFACT_KIND_MAPPER;
+    if (a.metadata().ref().kind() == v1::ARTIFACT_KIND_EXTRINSICS && *reproj < 0) {
+      if (auto m = a.metadata().metrics().find("mean_reprojection_error_px");
+          m != a.metadata().metrics().end()) {
+        *reproj = m->second;
+      }
+    }
+  }
+  return mappers >= b.site.cameras_size();
+}
+
+BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& options) {
+  BatchSite out;
+  out.bundle = dir;
+  const auto t0 = std::chrono::steady_clock::now();
+  auto done = [&](std::string status, std::string reason) {
+    out.status = std::move(status);
+    out.reason = std::move(reason);
+    out.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    return out;
+  };
+  absl::StatusOr<Bundle> bundle = ReadBundle(dir);
+  if (!bundle.ok()) return done("failed", std::string(bundle.status().message()));
+  out.site_id = bundle->site.site_id();
+  absl::StatusOr<std::string> digest = BundleDigest(dir, options.calibrate);
+  if (!digest.ok()) return done("failed", std::string(digest.status().message()));
+  if (UpToDate(client, *bundle, *digest, &out.mean_reprojection_error_px)) {
+    return done("skipped", "already calibrated from the same inputs");
+  }
+  // The chain republishes the configuration without the label first, so an interrupted run
+  // is not mistaken for a finished one.
+  bundle->site.mutable_labels()->erase(kBatchDigestLabel);
+  std::ostringstream log;
+  if (absl::Status s = CalibrateBundle(client, *bundle, options.calibrate, log); !s.ok()) {
+    return done("failed", std::string(s.message()));
+  }
+  v1::PutSiteRequest put;
+  *put.mutable_site() = bundle->site;
+  (*put.mutable_site()->mutable_labels())[kBatchDigestLabel] = *digest;
+  if (absl::StatusOr<v1::PutSiteResponse> r = client.PutSite(put); !r.ok()) {
+    return done("failed", absl::StrCat("recording the inputs digest: ", r.status().message()));
+  }
+  double reproj = -1;
+  UpToDate(client, *bundle, *digest, &reproj);
+  out.mean_reprojection_error_px = reproj;
+  return done("ok", "");
+}
+
+}  // namespace
+
+absl::StatusOr<std::vector<std::string>> ListBundles(const std::string& bundles) {
+  std::vector<std::string> out;
+  std::error_code ec;
+  if (fs::is_directory(bundles, ec)) {
+    if (fs::exists(fs::path(bundles) / "site.yaml")) {
+      out.push_back(bundles);  // a single bundle
+    } else {
+      for (const fs::directory_entry& e : fs::directory_iterator(bundles, ec)) {
+        if (e.is_directory() && fs::exists(e.path() / "site.yaml")) out.push_back(e.path());
+      }
+    }
+  } else if (fs::is_regular_file(bundles, ec)) {
+    std::ifstream f(bundles);
+    const fs::path base = fs::path(bundles).parent_path();
+    std::string line;
+    while (std::getline(f, line)) {
+      const std::string path(absl::StripAsciiWhitespace(line));
+      if (path.empty() || path[0] == '#') continue;
+      const fs::path p = fs::path(path).is_absolute() ? fs::path(path) : base / path;
+      out.push_back(p.lexically_normal());
+    }
+  } else {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--bundles: '", bundles, "' is neither a directory nor a list file"));
+  }
+  std::sort(out.begin(), out.end());
+  if (out.empty()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--bundles: no bundle (a directory with site.yaml) in '", bundles, "'"));
+  }
+  return out;
+}
+
+absl::StatusOr<std::string> BundleDigest(const std::string& dir, const CalibrateOptions& options) {
+  std::vector<fs::path> files = {fs::path(dir) / "site.yaml"};
+  for (const char* sub : {"cameras", "lidars", "pairs"}) {
+    std::error_code ec;
+    const fs::path root = fs::path(dir) / sub;
+    if (!fs::exists(root)) continue;
+    for (const fs::directory_entry& e : fs::recursive_directory_iterator(root, ec)) {
+      if (e.is_regular_file()) files.push_back(e.path());
+    }
+    if (ec) return absl::InternalError(absl::StrCat(root.string(), ": ", ec.message()));
+  }
+  std::sort(files.begin(), files.end());
+  SHA256_CTX ctx;
+  SHA256_Init(&ctx);
+  const std::string opts =
+      absl::StrCat("mode=", options.mode, ";mapper=", options.mapper, ";pnp=", options.pnp, "\n");
+  SHA256_Update(&ctx, opts.data(), opts.size());
+  std::vector<char> buf(1 << 20);
+  for (const fs::path& f : files) {
+    const std::string rel = fs::relative(f, dir).string() + "\n";
+    SHA256_Update(&ctx, rel.data(), rel.size());
+    std::ifstream in(f, std::ios::binary);
+    if (!in) return absl::NotFoundError(absl::StrCat(f.string(), ": cannot read"));
+    while (in.read(buf.data(), static_cast<std::streamsize>(buf.size())) || in.gcount() > 0) {
+      SHA256_Update(&ctx, buf.data(), static_cast<size_t>(in.gcount()));
+    }
+  }
+  unsigned char d[SHA256_DIGEST_LENGTH];
+  SHA256_Final(d, &ctx);
+  std::string hex;
+  for (unsigned char c : d) hex += absl::StrFormat("%02x", c);
+  return hex;
+}
+
+absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
+                                                std::ostream& progress_out) {
+  if (options.parallel < 1 || options.parallel > 64) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--parallel: must be in [1, 64], got ", options.parallel));
+  }
+  absl::StatusOr<std::vector<std::string>> dirs = ListBundles(options.bundles);
+  if (!dirs.ok()) return dirs.status();
+  ClientOptions copt = options.client;
+  copt.target = options.server;
+  std::vector<BatchSite> results(dirs->size());
+  std::atomic<size_t> next{0};
+  std::mutex mu;
+  size_t finished = 0, failed = 0;
+  absl::Status connect_error;
+  auto worker = [&] {
+    absl::StatusOr<std::unique_ptr<Client>> client = Client::Connect(copt);
+    if (client.ok()) {
+      if (absl::Status s = (*client)->WaitForReady(10); !s.ok()) client = s;
+    }
+    if (!client.ok()) {
+      std::lock_guard<std::mutex> lock(mu);
+      connect_error = client.status();
+      return;
+    }
+    for (size_t i; (i = next++) < dirs->size();) {
+      results[i] = RunOne(**client, (*dirs)[i], options);
+      std::lock_guard<std::mutex> lock(mu);
+      ++finished;
+      failed += results[i].status == "failed";
+      if (options.progress) {
+        const int width = 30;
+        const int filled = static_cast<int>(width * finished / dirs->size());
+        progress_out << absl::StrFormat(
+            "[%s%s] %d/%d sites, %d failed: %s %s\n", std::string(filled, '#'),
+            std::string(width - filled, ' '), finished, dirs->size(), failed,
+            results[i].site_id.empty() ? results[i].bundle : results[i].site_id, results[i].status);
+      }
+    }
+  };
+  std::vector<std::thread> threads;
+  const int n = std::min<int>(options.parallel, static_cast<int>(dirs->size()));
+  for (int t = 0; t < n; ++t) threads.emplace_back(worker);
+  for (std::thread& t : threads) t.join();
+  if (!connect_error.ok() && finished == 0) {
+    return absl::UnavailableError(
+        absl::StrCat("cannot reach ", options.server, ": ", connect_error.message()));
+  }
+  return results;
+}
+
+std::string FormatBatchTable(const std::vector<BatchSite>& sites) {
+  std::string out = absl::StrFormat("%-24s %-8s %9s %10s  %s\n", "site", "status", "seconds",
+                                    "reproj_px", "reason");
+  int ok = 0, skipped = 0, failed = 0;
+  for (const BatchSite& s : sites) {
+    out += absl::StrFormat("%-24s %-8s %9.1f %10s  %s\n", s.site_id.empty() ? s.bundle : s.site_id,
+                           s.status, s.seconds,
+                           s.mean_reprojection_error_px >= 0
+                               ? absl::StrFormat("%.2f", s.mean_reprojection_error_px)
+                               : "-",
+                           s.reason);
+    ok += s.status == "ok";
+    skipped += s.status == "skipped";
+    failed += s.status == "failed";
+  }
+  out += absl::StrFormat("%d sites: %d calibrated, %d skipped (up to date), %d failed\n",
+                         sites.size(), ok, skipped, failed);
+  return out;
+}
+
+std::string BatchReportJson(const std::vector<BatchSite>& sites) {
+  std::string out = "{\"sites\":[";
+  int ok = 0, skipped = 0, failed = 0;
+  for (size_t i = 0; i < sites.size(); ++i) {
+    const BatchSite& s = sites[i];
+    absl::StrAppend(&out, i ? "," : "", "\n  {\"bundle\":\"", JsonEscape(s.bundle),
+                    "\",\"site_id\":\"", JsonEscape(s.site_id), "\",\"status\":\"", s.status,
+                    "\",\"seconds\":", absl::StrFormat("%.3f", s.seconds), ",\"reason\":\"",
+                    JsonEscape(s.reason), "\"");
+    if (s.mean_reprojection_error_px >= 0) {
+      absl::StrAppend(&out, ",\"mean_reprojection_error_px\":",
+                      absl::StrFormat("%.4f", s.mean_reprojection_error_px));
+    }
+    out += "}";
+    ok += s.status == "ok";
+    skipped += s.status == "skipped";
+    failed += s.status == "failed";
+  }
+  absl::StrAppend(&out, "\n],\"calibrated\":", ok, ",\"skipped\":", skipped, ",\"failed\":", failed,
+                  "}\n");
+  return out;
+}
+
+}  // namespace roadcalib::client

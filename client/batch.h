@@ -1,0 +1,55 @@
+#pragma once
+// Batch recalibration: `roadcalib batch` over many site bundles.
+//
+// Bundles come from a directory (each subdirectory holding a site.yaml is a bundle) or a list
+// file (one bundle path a line, # comments). Each site runs the whole chain (CalibrateBundle) on
+// one of `parallel` workers. Resumable: a bundle's inputs digest (SHA-256 over its site.yaml and
+// every file under cameras/, lidars/ and pairs/, with the calibration options) is recorded in the
+// site configuration's labels once its chain completes; a site whose current configuration carries
+// the same digest, with a mapper for every camera and nothing stale, is skipped. The report (one
+// entry per site: status ok / skipped / failed, seconds, the reason of a failure, the extrinsics'
+// reprojection error) is printed as a table and written as JSON.
+#include <ostream>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "client/cli.h"
+#include "client/client.h"
+
+namespace roadcalib::client {
+
+inline constexpr char kBatchDigestLabel[] = "roadcalib.batch/inputs-sha256";
+
+struct BatchOptions {
+  std::string server;
+  std::string bundles;  // a directory of bundles, or a file listing bundle paths
+  int parallel = 2;
+  CalibrateOptions calibrate;
+  ClientOptions client;  // target is set from `server`
+  bool progress = true;  // a progress line on `progress_out` as sites finish
+};
+
+struct BatchSite {
+  std::string bundle;
+  std::string site_id;
+  std::string status;  // "ok", "skipped", "failed"
+  double seconds = 0;
+  std::string reason;                      // why it failed, or why it was skipped
+  double mean_reprojection_error_px = -1;  // of the first camera, when known
+};
+
+// Bundle directories named by `bundles` (sorted), INVALID_ARGUMENT when none.
+absl::StatusOr<std::vector<std::string>> ListBundles(const std::string& bundles);
+
+// SHA-256 (hex) of the bundle's inputs and the options.
+absl::StatusOr<std::string> BundleDigest(const std::string& dir, const CalibrateOptions& options);
+
+// Runs every bundle; per-site failures are in the result, not the status.
+absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
+                                                std::ostream& progress_out);
+
+std::string FormatBatchTable(const std::vector<BatchSite>& sites);
+std::string BatchReportJson(const std::vector<BatchSite>& sites);
+
+}  // namespace roadcalib::client
