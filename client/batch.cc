@@ -1,6 +1,6 @@
 #include "client/batch.h"
 
-#include <openssl/sha.h>
+#include <openssl/evp.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -8,6 +8,7 @@
 #include <chrono>
 #include <filesystem>
 #include <fstream>
+#include <memory>
 #include <mutex>
 #include <sstream>
 #include <thread>
@@ -152,25 +153,28 @@ absl::StatusOr<std::string> BundleDigest(const std::string& dir, const Calibrate
     if (ec) return absl::InternalError(absl::StrCat(root.string(), ": ", ec.message()));
   }
   std::sort(files.begin(), files.end());
-  SHA256_CTX ctx;
-  SHA256_Init(&ctx);
+  std::unique_ptr<EVP_MD_CTX, decltype(&EVP_MD_CTX_free)> ctx(EVP_MD_CTX_new(), EVP_MD_CTX_free);
+  if (ctx == nullptr || EVP_DigestInit_ex(ctx.get(), EVP_sha256(), nullptr) != 1) {
+    return absl::InternalError("SHA-256 unavailable");
+  }
   const std::string opts =
       absl::StrCat("mode=", options.mode, ";mapper=", options.mapper, ";pnp=", options.pnp, "\n");
-  SHA256_Update(&ctx, opts.data(), opts.size());
+  EVP_DigestUpdate(ctx.get(), opts.data(), opts.size());
   std::vector<char> buf(1 << 20);
   for (const fs::path& f : files) {
     const std::string rel = fs::relative(f, dir).string() + "\n";
-    SHA256_Update(&ctx, rel.data(), rel.size());
+    EVP_DigestUpdate(ctx.get(), rel.data(), rel.size());
     std::ifstream in(f, std::ios::binary);
     if (!in) return absl::NotFoundError(absl::StrCat(f.string(), ": cannot read"));
     while (in.read(buf.data(), static_cast<std::streamsize>(buf.size())) || in.gcount() > 0) {
-      SHA256_Update(&ctx, buf.data(), static_cast<size_t>(in.gcount()));
+      EVP_DigestUpdate(ctx.get(), buf.data(), static_cast<size_t>(in.gcount()));
     }
   }
-  unsigned char d[SHA256_DIGEST_LENGTH];
-  SHA256_Final(d, &ctx);
+  unsigned char d[EVP_MAX_MD_SIZE];
+  unsigned int len = 0;
+  EVP_DigestFinal_ex(ctx.get(), d, &len);
   std::string hex;
-  for (unsigned char c : d) hex += absl::StrFormat("%02x", c);
+  for (unsigned int i = 0; i < len; ++i) hex += absl::StrFormat("%02x", d[i]);
   return hex;
 }
 
