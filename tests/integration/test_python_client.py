@@ -105,6 +105,34 @@ def test_locates_ground_truth(live):
         assert abs(u - float(t["u"])) < 0.05 and abs(v - float(t["v"])) < 0.05
 
 
+def test_numpy_arrays_in_and_out(live):
+    import numpy as np
+
+    address, bundle = live
+    with open(bundle / "ground_truth" / "queries_truth.csv") as f:
+        truth = [r for r in csv.DictReader(row for row in f if not row.startswith("#"))]
+    uv = np.array([(float(r["u"]), float(r["v"])) for r in truth])
+    with roadcalib.Client(address) as client:
+        got = client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=150)
+        scalar = client.pixel_to_wgs84("py-site", "cam-1", [tuple(p) for p in uv])
+        ok = got["status"] == pb.LOCATION_STATUS_OK
+        # The same answers as the per-pixel API, NaN where not located.
+        for i, loc in enumerate(scalar):
+            assert (loc.status == "ok") == bool(ok[i])
+            if loc.status == "ok":
+                assert got["lat_deg"][i] == loc.lat_deg and got["lon_deg"][i] == loc.lon_deg
+                assert got["horizontal_error_95_m"][i] == loc.horizontal_error_95_m
+        assert np.isnan(got["lat_deg"][~ok]).all()
+        assert got["xyz_lidar_m"].shape == (len(truth), 3)
+        # And back: located positions project onto their pixels.
+        lla = np.stack([got["lat_deg"][ok], got["lon_deg"][ok], got["alt_m"][ok]], axis=1)
+        back = client.wgs84_to_pixel_array("py-site", "cam-1", lla)
+        assert (back["status"] == pb.PROJECTION_STATUS_OK).all()
+        assert np.abs(back["uv_px"] - uv[ok]).max() < 0.05
+        with pytest.raises(ValueError):
+            client.pixel_to_wgs84_array("py-site", "cam-1", np.zeros((3, 3)))
+
+
 def test_error_codes(live):
     address, _ = live
     with roadcalib.Client(address) as client:

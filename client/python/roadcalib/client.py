@@ -13,6 +13,11 @@ from typing import Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import grpc
 
+try:  # numpy is optional: only the *_array methods need it
+    import numpy as np
+except ImportError:  # pragma: no cover
+    np = None
+
 from roadcalib.v1 import calibration_pb2 as pb
 from roadcalib.v1 import calibration_pb2_grpc as pb_grpc
 
@@ -193,6 +198,76 @@ class Client:
             status = names.get(p.status, "unknown")
             out.append((status, p.u_px, p.v_px) if status == "ok" else (status, None, None))
         return out
+
+    # --- numpy ----------------------------------------------------------------------------------
+    def pixel_to_wgs84_array(
+        self, site_id: str, camera_id: str, uv_px: "np.ndarray", batch_size: int = 100000
+    ) -> "dict[str, np.ndarray]":
+        """Locates an (N, 2) array of raw pixels (u, v).
+
+        Returns arrays of length N: ``status`` (int8 LocationStatus codes; ``STATUS_NAMES`` maps
+        them), ``lat_deg``, ``lon_deg``, ``alt_m``, ``xyz_lidar_m`` (N, 3), ``range_m``,
+        ``extrapolated`` (bool) and ``horizontal_error_95_m``. Positions are NaN where the status
+        is not ok. A non-finite pixel is an ``RpcError`` INVALID_ARGUMENT naming it.
+        """
+        if np is None:
+            raise ImportError("pixel_to_wgs84_array needs numpy")
+        uv = np.asarray(uv_px, dtype=np.float64)
+        if uv.ndim != 2 or uv.shape[1] != 2:
+            raise ValueError(f"uv_px: expected shape (N, 2), got {uv.shape}")
+        n = uv.shape[0]
+        out = {
+            "status": np.zeros(n, dtype=np.int8),
+            "lat_deg": np.full(n, np.nan),
+            "lon_deg": np.full(n, np.nan),
+            "alt_m": np.full(n, np.nan),
+            "xyz_lidar_m": np.full((n, 3), np.nan),
+            "range_m": np.full(n, np.nan),
+            "extrapolated": np.zeros(n, dtype=bool),
+            "horizontal_error_95_m": np.full(n, np.nan),
+        }
+        self.last_mapper_stale = False
+        for start in range(0, n, batch_size):
+            chunk = uv[start : start + batch_size]
+            resp = self.pixel_to_wgs84_raw(site_id, camera_id, chunk.tolist())
+            self.last_mapper_stale = self.last_mapper_stale or resp.mapper_stale
+            for k, loc in enumerate(resp.locations):
+                i = start + k
+                out["status"][i] = loc.status
+                if loc.status != pb.LOCATION_STATUS_OK:
+                    continue
+                out["lat_deg"][i] = loc.wgs84.lat_deg
+                out["lon_deg"][i] = loc.wgs84.lon_deg
+                out["alt_m"][i] = loc.wgs84.alt_m
+                out["xyz_lidar_m"][i] = (loc.point_lidar.x_m, loc.point_lidar.y_m, loc.point_lidar.z_m)
+                out["range_m"][i] = loc.range_m
+                out["extrapolated"][i] = loc.extrapolated
+                out["horizontal_error_95_m"][i] = loc.horizontal_error_95_m
+        return out
+
+    def wgs84_to_pixel_array(
+        self, site_id: str, camera_id: str, lat_lon_alt: "np.ndarray"
+    ) -> "dict[str, np.ndarray]":
+        """Projects an (N, 3) array of (lat_deg, lon_deg, alt_m) into the camera's raw image.
+
+        Returns ``status`` (int8 ProjectionStatus codes), ``uv_px`` (N, 2; NaN unless ok) and
+        ``depth_m`` (camera-frame z).
+        """
+        if np is None:
+            raise ImportError("wgs84_to_pixel_array needs numpy")
+        pts = np.asarray(lat_lon_alt, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"lat_lon_alt: expected shape (N, 3), got {pts.shape}")
+        req = pb.WGS84ToPixelRequest(site_id=site_id, camera_id=camera_id)
+        for lat, lon, alt in pts.tolist():
+            req.points.add(lat_deg=lat, lon_deg=lon, alt_m=alt)
+        resp = self._call(self.stub.WGS84ToPixel, req)
+        n = pts.shape[0]
+        status = np.array([p.status for p in resp.projections], dtype=np.int8).reshape(n)
+        uv = np.array([(p.u_px, p.v_px) for p in resp.projections], dtype=np.float64).reshape(n, 2)
+        uv[status != pb.PROJECTION_STATUS_OK] = np.nan
+        depth = np.array([p.depth_m for p in resp.projections], dtype=np.float64).reshape(n)
+        return {"status": status, "uv_px": uv, "depth_m": depth}
 
     @staticmethod
     def _locations(resp: pb.PixelToWGS84Response) -> List[Location]:
