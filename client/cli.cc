@@ -75,7 +75,10 @@ constexpr char kTopUsage[] =
     "roadcalib: client of the roadcalib calibration service\n"
     "usage: roadcalib COMMAND [--flag value ...]; roadcalib COMMAND --help\n"
     "commands: calibrate, batch, locate, sites, show, health, compare\n"
-    "--server defaults to $ROADCALIB_SERVER, else 127.0.0.1:50051.\n";
+    "--server defaults to $ROADCALIB_SERVER, else 127.0.0.1:50051. Commands that talk to a\n"
+    "server also take --tls_ca FILE (TLS), --tls_cert FILE --tls_key FILE (mTLS) and --token T\n"
+    "(or $ROADCALIB_TLS_CA_FILE, $ROADCALIB_TLS_CERT_FILE, $ROADCALIB_TLS_KEY_FILE,\n"
+    "$ROADCALIB_TOKEN).\n";
 
 using Flags = std::map<std::string, std::string>;
 
@@ -96,7 +99,9 @@ absl::StatusOr<Flags> ParseFlags(const Command& cmd, int argc, char** argv) {
         return absl::InvalidArgumentError(absl::StrCat("--", arg, " needs a value"));
       value = argv[++i];
     }
-    if (!cmd.flags.count(arg)) {
+    const bool security = cmd.flags.count("server") && (arg == "token" || arg == "tls_ca" ||
+                                                        arg == "tls_cert" || arg == "tls_key");
+    if (!cmd.flags.count(arg) && !security) {
       return absl::InvalidArgumentError(absl::StrCat("unknown flag --", arg, " for ", cmd.name));
     }
     flags[arg] = value;
@@ -118,9 +123,26 @@ std::string ServerOf(const Flags& f) {
   return "127.0.0.1:50051";
 }
 
+// TLS and token options: --tls_ca/--tls_cert/--tls_key/--token, else ROADCALIB_TLS_CA_FILE,
+// ROADCALIB_TLS_CERT_FILE, ROADCALIB_TLS_KEY_FILE, ROADCALIB_TOKEN.
+void ApplySecurity(const Flags& f, ClientOptions* o) {
+  auto pick = [&](const char* flag, const char* env, std::string* out) {
+    if (auto it = f.find(flag); it != f.end()) {
+      *out = it->second;
+    } else if (const char* v = std::getenv(env)) {
+      *out = v;
+    }
+  };
+  pick("tls_ca", "ROADCALIB_TLS_CA_FILE", &o->tls_ca_file);
+  pick("tls_cert", "ROADCALIB_TLS_CERT_FILE", &o->tls_cert_file);
+  pick("tls_key", "ROADCALIB_TLS_KEY_FILE", &o->tls_key_file);
+  pick("token", "ROADCALIB_TOKEN", &o->token);
+}
+
 absl::StatusOr<std::unique_ptr<Client>> ConnectFrom(const Flags& f) {
   ClientOptions o;
   o.target = ServerOf(f);
+  ApplySecurity(f, &o);
   if (auto it = f.find("deadline_s"); it != f.end()) {
     o.calibrate_deadline_s = std::atof(it->second.c_str());
     o.locate_deadline_s = std::max(o.locate_deadline_s, o.calibrate_deadline_s);
@@ -491,6 +513,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       if (!bundles.ok()) return fail(bundles.status(), 2);
       BatchOptions bo;
       bo.server = ServerOf(*flags);
+      ApplySecurity(*flags, &bo.client);
       bo.bundles = *bundles;
       bo.calibrate = opt;
       if (auto it = flags->find("parallel"); it != flags->end()) {
@@ -557,6 +580,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
   if (name == "health") {
     ClientOptions o;
     o.target = ServerOf(*flags);
+    ApplySecurity(*flags, &o);
     if (auto it = flags->find("timeout_s"); it != flags->end()) {
       o.read_deadline_s = std::atof(it->second.c_str());
     }

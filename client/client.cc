@@ -4,7 +4,9 @@
 #include <grpcpp/grpcpp.h>
 
 #include <chrono>
+#include <fstream>
 #include <random>
+#include <sstream>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -15,8 +17,9 @@ namespace {
 
 template <typename Req, typename Resp, typename Method>
 absl::StatusOr<Resp> Call(v1::CalibrationService::Stub* stub, Method method, const Req& req,
-                          double deadline_s) {
+                          double deadline_s, const std::string& token) {
   grpc::ClientContext ctx;
+  if (!token.empty()) ctx.AddMetadata("authorization", "Bearer " + token);
   ctx.set_deadline(std::chrono::system_clock::now() +
                    std::chrono::milliseconds(static_cast<int64_t>(deadline_s * 1000)));
   thread_local std::mt19937_64 rng(std::random_device{}());
@@ -52,8 +55,29 @@ absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const ClientOptions& opt
   grpc::ChannelArguments args;
   args.SetMaxReceiveMessageSize(options.max_message_mb * 1024 * 1024);
   args.SetMaxSendMessageSize(options.max_message_mb * 1024 * 1024);
-  auto channel =
-      grpc::CreateCustomChannel(options.target, grpc::InsecureChannelCredentials(), args);
+  std::shared_ptr<grpc::ChannelCredentials> creds = grpc::InsecureChannelCredentials();
+  if (!options.tls_ca_file.empty()) {
+    auto read = [](const std::string& path, std::string* out) {
+      std::ifstream f(path, std::ios::binary);
+      std::stringstream ss;
+      ss << f.rdbuf();
+      *out = ss.str();
+      return static_cast<bool>(f) && !out->empty();
+    };
+    grpc::SslCredentialsOptions ssl;
+    if (!read(options.tls_ca_file, &ssl.pem_root_certs)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("tls_ca_file ", options.tls_ca_file, ": cannot read"));
+    }
+    if (!options.tls_cert_file.empty() || !options.tls_key_file.empty()) {
+      if (!read(options.tls_cert_file, &ssl.pem_cert_chain) ||
+          !read(options.tls_key_file, &ssl.pem_private_key)) {
+        return absl::InvalidArgumentError("tls_cert_file / tls_key_file: cannot read both");
+      }
+    }
+    creds = grpc::SslCredentials(ssl);
+  }
+  auto channel = grpc::CreateCustomChannel(options.target, creds, args);
   if (!channel) return absl::InternalError("cannot create a channel to " + options.target);
   return std::unique_ptr<Client>(new Client(options, std::move(channel)));
 }
@@ -82,10 +106,10 @@ absl::StatusOr<bool> Client::Healthy(const std::string& service) {
   return resp.status() == grpc::health::v1::HealthCheckResponse::SERVING;
 }
 
-#define RC_CLIENT_CALL(Name, Deadline)                                             \
-  absl::StatusOr<v1::Name##Response> Client::Name(const v1::Name##Request& req) {  \
-    return Call<v1::Name##Request, v1::Name##Response>(                            \
-        stub_.get(), &v1::CalibrationService::Stub::Name, req, options_.Deadline); \
+#define RC_CLIENT_CALL(Name, Deadline)                                                             \
+  absl::StatusOr<v1::Name##Response> Client::Name(const v1::Name##Request& req) {                  \
+    return Call<v1::Name##Request, v1::Name##Response>(                                            \
+        stub_.get(), &v1::CalibrationService::Stub::Name, req, options_.Deadline, options_.token); \
   }
 
 RC_CLIENT_CALL(PutSite, read_deadline_s)

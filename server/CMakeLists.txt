@@ -11,8 +11,13 @@ target_include_directories(rc_server_log PUBLIC ${PROJECT_SOURCE_DIR})
 add_library(rc_convert convert.cc)
 target_link_libraries(rc_convert PUBLIC rc_proto rc_types rc_road rc_mapper rc_georeference)
 
+add_library(rc_auth auth.cc)
+target_include_directories(rc_auth PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(rc_auth PUBLIC absl::status absl::statusor absl::strings rc_registry
+  PRIVATE OpenSSL::Crypto)
+
 add_library(rc_service service.cc)
-target_link_libraries(rc_service PUBLIC rc_proto rc_registry rc_convert rc_server_log
+target_link_libraries(rc_service PUBLIC rc_proto rc_registry rc_auth rc_convert rc_server_log
   rc_camera rc_image rc_intrinsics rc_extrinsics rc_georeference rc_pointcloud_io rc_road rc_pixel_table
   rc_mapper gRPC::grpc++ PRIVATE OpenSSL::Crypto)
 
@@ -21,4 +26,5 @@ target_link_libraries(roadcalib-server PRIVATE rc_service gRPC::grpc++_reflectio
   absl::flags absl::flags_parse absl::flags_usage)
 
 roadcalib_add_test(registry_test SOURCES registry_test.cc LIBS rc_registry)
+roadcalib_add_test(auth_test SOURCES auth_test.cc LIBS rc_auth)
 roadcalib_add_test(service_test SOURCES service_test.cc LIBS rc_service ${OpenCV_LIBS})

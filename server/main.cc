@@ -9,7 +9,9 @@
 #include <chrono>
 #include <cstdlib>
 #include <fstream>
+#include <sstream>
 #include <thread>
+#include <tuple>
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
@@ -39,6 +41,17 @@ ABSL_FLAG(int, worker_threads, 2,
 ABSL_FLAG(int, log_one_in_ok_locates, 100,
           "Log one in this many successful PixelToWGS84/WGS84ToPixel calls (errors and other RPCs "
           "always). Env: ROADCALIB_LOG_ONE_IN_OK_LOCATES.");
+ABSL_FLAG(std::string, tls_cert_file, "",
+          "PEM certificate chain of the server: serve TLS (with --tls_key_file). Env: "
+          "ROADCALIB_TLS_CERT_FILE.");
+ABSL_FLAG(std::string, tls_key_file, "",
+          "PEM private key of the server. Env: ROADCALIB_TLS_KEY_FILE.");
+ABSL_FLAG(std::string, tls_client_ca_file, "",
+          "PEM roots of client certificates: require and verify one (mTLS). Env: "
+          "ROADCALIB_TLS_CLIENT_CA_FILE.");
+ABSL_FLAG(std::string, tokens_file, "",
+          "Tokens with scopes and sites (server/auth.h): every RPC but health needs one. Env: "
+          "ROADCALIB_TOKENS_FILE.");
 ABSL_FLAG(std::string, port_file, "",
           "Write the bound port to this file once serving (for tests and supervisors). Env: "
           "ROADCALIB_PORT_FILE.");
@@ -90,6 +103,13 @@ void ApplyEnvironment(int argc, char** argv) {
       v && !given("log_one_in_ok_locates")) {
     absl::SetFlag(&FLAGS_log_one_in_ok_locates, std::atoi(v));
   }
+  for (const auto& [name, var, flag] :
+       {std::tuple{"tls_cert_file", "ROADCALIB_TLS_CERT_FILE", &FLAGS_tls_cert_file},
+        std::tuple{"tls_key_file", "ROADCALIB_TLS_KEY_FILE", &FLAGS_tls_key_file},
+        std::tuple{"tls_client_ca_file", "ROADCALIB_TLS_CLIENT_CA_FILE", &FLAGS_tls_client_ca_file},
+        std::tuple{"tokens_file", "ROADCALIB_TOKENS_FILE", &FLAGS_tokens_file}}) {
+    if (const char* v = env(var); v && !given(name)) absl::SetFlag(flag, v);
+  }
   if (const char* v = env("ROADCALIB_PORT_FILE"); v && !given("port_file")) {
     absl::SetFlag(&FLAGS_port_file, v);
   }
@@ -132,6 +152,15 @@ int main(int argc, char** argv) {
   roadcalib::server::ServiceOptions options;
   options.worker_threads = absl::GetFlag(FLAGS_worker_threads);
   options.log_one_in_ok_locates = absl::GetFlag(FLAGS_log_one_in_ok_locates);
+  if (const std::string tf = absl::GetFlag(FLAGS_tokens_file); !tf.empty()) {
+    absl::StatusOr<std::shared_ptr<const roadcalib::server::TokenTable>> tokens =
+        roadcalib::server::TokenTable::Load(tf);
+    if (!tokens.ok()) {
+      LogEvent("error", tokens.status().ToString());
+      return 2;
+    }
+    options.tokens = *tokens;
+  }
   if (auto s = roadcalib::server::ValidateServiceOptions(options); !s.ok()) {
     LogEvent("error", s.ToString());
     return 2;
@@ -142,7 +171,34 @@ int main(int argc, char** argv) {
   if (absl::GetFlag(FLAGS_reflection)) grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
   int port = 0;
-  builder.AddListeningPort(absl::GetFlag(FLAGS_listen), grpc::InsecureServerCredentials(), &port);
+  std::shared_ptr<grpc::ServerCredentials> creds = grpc::InsecureServerCredentials();
+  const std::string cert_file = absl::GetFlag(FLAGS_tls_cert_file);
+  const std::string key_file = absl::GetFlag(FLAGS_tls_key_file);
+  const std::string client_ca_file = absl::GetFlag(FLAGS_tls_client_ca_file);
+  if (!cert_file.empty() || !key_file.empty() || !client_ca_file.empty()) {
+    auto read = [](const std::string& path, std::string* out) {
+      std::ifstream f(path, std::ios::binary);
+      std::stringstream ss;
+      ss << f.rdbuf();
+      *out = ss.str();
+      return static_cast<bool>(f) && !out->empty();
+    };
+    grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
+    if (!read(cert_file, &pair.cert_chain) || !read(key_file, &pair.private_key)) {
+      LogEvent("error", "--tls_cert_file and --tls_key_file: both must name readable PEM files");
+      return 2;
+    }
+    grpc::SslServerCredentialsOptions ssl(
+        client_ca_file.empty() ? GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE
+                               : GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY);
+    if (!client_ca_file.empty() && !read(client_ca_file, &ssl.pem_root_certs)) {
+      LogEvent("error", "--tls_client_ca_file: cannot read " + client_ca_file);
+      return 2;
+    }
+    ssl.pem_key_cert_pairs.push_back(pair);
+    creds = grpc::SslServerCredentials(ssl);
+  }
+  builder.AddListeningPort(absl::GetFlag(FLAGS_listen), creds, &port);
   builder.SetMaxReceiveMessageSize(max_mb * 1024 * 1024);
   builder.SetMaxSendMessageSize(max_mb * 1024 * 1024);
   builder.RegisterService(&service);

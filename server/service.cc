@@ -27,6 +27,9 @@ namespace {
 
 constexpr char kServerVersion[] = "roadcalib 0.1.0";
 
+// The caller of the RPC running on this thread (set around Do*), for per-site filtering.
+thread_local const Principal* current_principal = nullptr;
+
 std::string HexSha256(const google::protobuf::Message& m) {
   std::string bytes;
   {
@@ -197,6 +200,28 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
   }
   ctx->AddInitialMetadata("x-request-id", request_id);
   const auto start = std::chrono::steady_clock::now();
+  const Principal* principal = nullptr;
+  if (options_.tokens != nullptr) {
+    std::optional<absl::string_view> authorization;
+    if (auto it = md.find("authorization"); it != md.end()) {
+      authorization = absl::string_view(it->second.data(), it->second.size());
+    }
+    absl::StatusOr<const Principal*> who = options_.tokens->Authorize(authorization, rpc, site_id);
+    if (!who.ok()) {
+      RpcLogEntry e;
+      e.request_id = request_id;
+      e.rpc = rpc;
+      e.site_id = site_id;
+      e.peer = ctx->peer();
+      e.code = static_cast<int>(who.status().code());
+      e.message = std::string(who.status().message());
+      LogRpc(e);
+      reactor->Finish(grpc::Status(static_cast<grpc::StatusCode>(who.status().code()),
+                                   std::string(who.status().message())));
+      return reactor;
+    }
+    principal = *who;
+  }
   auto body = [=, fn = std::move(fn)]() {
     absl::Status status;
     if (ctx->IsCancelled()) {
@@ -204,7 +229,9 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
     } else {
       // Nothing may escape a callback or worker thread: it would take the whole replica down.
       try {
+        current_principal = principal;
         status = fn();
+        current_principal = nullptr;
       } catch (const std::bad_alloc&) {
         status = absl::ResourceExhaustedError(absl::StrCat(rpc, ": out of memory"));
       } catch (const std::exception& e) {
@@ -1150,6 +1177,24 @@ absl::Status CalibrationService::DoListSites(const v1::ListSitesRequest& req,
   }
   absl::StatusOr<std::vector<std::string>> ids = registry_->ListSites(req.page_token(), page + 1);
   if (!ids.ok()) return ids.status();
+  if (const Principal* who = current_principal; who != nullptr && !who->all_sites) {
+    // A site-restricted token lists only its sites (paging over what it may see).
+    std::vector<std::string> mine;
+    std::string after = req.page_token();
+    while (mine.size() <= page) {
+      if (ids->empty()) break;
+      after = ids->back();
+      const bool last_batch = ids->size() < page + 1;
+      for (const std::string& id : *ids) {
+        if (who->MaySee(id)) mine.push_back(id);
+      }
+      if (last_batch || mine.size() > page) break;
+      ids = registry_->ListSites(after, page + 1);
+      if (!ids.ok()) return ids.status();
+      if (ids->empty()) break;
+    }
+    *ids = std::move(mine);
+  }
   const bool more = ids->size() > page;
   if (more) ids->resize(page);
   for (const std::string& id : *ids) {

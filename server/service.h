@@ -23,6 +23,7 @@
 #include "core/georeference.h"
 #include "core/mapper.h"
 #include "roadcalib/v1/calibration.grpc.pb.h"
+#include "server/auth.h"
 #include "server/registry.h"
 
 namespace roadcalib::server {
@@ -38,6 +39,8 @@ struct ServiceOptions {
   // a fusion client's stream of locate calls would otherwise cost a log write each. Errors and
   // every other RPC are always logged.
   int log_one_in_ok_locates = 100;
+  // Token authentication and scopes (server/auth.h); null: every call is allowed.
+  std::shared_ptr<const TokenTable> tokens;
 };
 absl::Status ValidateServiceOptions(const ServiceOptions& options);
 

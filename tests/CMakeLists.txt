@@ -2,6 +2,9 @@
 roadcalib_add_test(e2e_test SOURCES integration/e2e_test.cc integration/server_process.cc
   LIBS rc_cli rc_client rc_bundle rc_simulator rc_geodesy TIMEOUT 600)
 add_dependencies(e2e_test roadcalib-server roadcalib roadcalib-sim)
+roadcalib_add_test(security_test SOURCES integration/security_test.cc integration/server_process.cc
+  LIBS rc_cli rc_client TIMEOUT 300)
+add_dependencies(security_test roadcalib-server roadcalib)
 
 find_program(DEBIAN_PYTHON3 python3 PATHS /usr/bin NO_DEFAULT_PATH)
 add_test(NAME python_client_test

@@ -166,3 +166,50 @@ def test_server_reflection_lists_the_service(live):
     assert responses, "no reflection response"
     assert b"roadcalib.v1.CalibrationService" in responses[0]
     assert b"grpc.health.v1.Health" in responses[0]
+
+
+def test_tls_and_token(tmp_path):
+    def openssl(*args):
+        subprocess.run(["/usr/bin/openssl", *args], check=True, capture_output=True)
+
+    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=ca",
+            "-keyout", str(tmp_path / "ca.key"), "-out", str(tmp_path / "ca.pem"))
+    (tmp_path / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
+    openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=server",
+            "-keyout", str(tmp_path / "server.key"), "-out", str(tmp_path / "server.csr"))
+    openssl("x509", "-req", "-in", str(tmp_path / "server.csr"), "-CA", str(tmp_path / "ca.pem"),
+            "-CAkey", str(tmp_path / "ca.key"), "-CAcreateserial", "-days", "2",
+            "-extfile", str(tmp_path / "san.ext"), "-out", str(tmp_path / "server.pem"))
+    (tmp_path / "tokens").write_text("py-admin-0123456789abcdef calibrate,query\n")
+    port_file = tmp_path / "port"
+    server = subprocess.Popen(
+        [
+            str(BIN / "roadcalib-server"),
+            "--listen", "127.0.0.1:0",
+            "--registry", str(tmp_path / "registry"),
+            "--port_file", str(port_file),
+            "--tls_cert_file", str(tmp_path / "server.pem"),
+            "--tls_key_file", str(tmp_path / "server.key"),
+            "--tokens_file", str(tmp_path / "tokens"),
+        ],
+        stderr=open(tmp_path / "server.log", "w"),
+    )
+    try:
+        for _ in range(200):
+            if port_file.exists() and port_file.read_text().strip():
+                break
+            time.sleep(0.05)
+        address = f"localhost:{port_file.read_text().strip()}"
+        ca = str(tmp_path / "ca.pem")
+        site = pb.SiteConfig(site_id="py-tls")
+        with roadcalib.Client(address, tls_ca_file=ca, token="py-admin-0123456789abcdef") as c:
+            c.wait_ready(10)
+            c.put_site(site)
+            assert [s.site_id for s in c.list_sites()] == ["py-tls"]
+        with roadcalib.Client(address, tls_ca_file=ca) as c:
+            with pytest.raises(roadcalib.RpcError) as e:
+                c.put_site(site)
+            assert e.value.code == "UNAUTHENTICATED"
+    finally:
+        server.send_signal(signal.SIGTERM)
+        assert server.wait(timeout=30) == 0

@@ -66,15 +66,36 @@ class Client:
         deadline_s: float = 30.0,
         calibrate_deadline_s: float = 900.0,
         max_message_mb: int = 1024,
+        token: Optional[str] = None,
+        tls_ca_file: Optional[str] = None,
+        tls_cert_file: Optional[str] = None,
+        tls_key_file: Optional[str] = None,
     ):
+        """``tls_ca_file``: PEM roots of the server's certificate (TLS); ``tls_cert_file`` and
+        ``tls_key_file``: this client's certificate (mTLS); ``token``: sent as
+        ``authorization: Bearer <token>`` on every call."""
         limit = max_message_mb * 1024 * 1024
-        self._channel = grpc.insecure_channel(
-            target,
-            options=[
-                ("grpc.max_send_message_length", limit),
-                ("grpc.max_receive_message_length", limit),
-            ],
-        )
+        options = [
+            ("grpc.max_send_message_length", limit),
+            ("grpc.max_receive_message_length", limit),
+        ]
+        if tls_ca_file:
+
+            def read(path: Optional[str]) -> Optional[bytes]:
+                if not path:
+                    return None
+                with open(path, "rb") as f:
+                    return f.read()
+
+            creds = grpc.ssl_channel_credentials(
+                root_certificates=read(tls_ca_file),
+                private_key=read(tls_key_file),
+                certificate_chain=read(tls_cert_file),
+            )
+            self._channel = grpc.secure_channel(target, creds, options=options)
+        else:
+            self._channel = grpc.insecure_channel(target, options=options)
+        self._token = token
         self.stub = pb_grpc.CalibrationServiceStub(self._channel)
         self.deadline_s = deadline_s
         self.calibrate_deadline_s = calibrate_deadline_s
@@ -95,12 +116,18 @@ class Client:
         except grpc.FutureTimeoutError:
             raise RpcError("UNAVAILABLE", f"not connected within {timeout_s} s") from None
 
+    def _metadata(self) -> Tuple[Tuple[str, str], ...]:
+        md: Tuple[Tuple[str, str], ...] = (("x-request-id", "py" + uuid.uuid4().hex[:14]),)
+        if self._token:
+            md += (("authorization", "Bearer " + self._token),)
+        return md
+
     def _call(self, method, request, deadline_s: Optional[float] = None):
         try:
             return method(
                 request,
                 timeout=deadline_s or self.deadline_s,
-                metadata=(("x-request-id", "py" + uuid.uuid4().hex[:14]),),
+                metadata=self._metadata(),
             )
         except grpc.RpcError as e:  # grpc.Call carries code() and details()
             raise RpcError(e.code().name, e.details() or "") from None

@@ -1,0 +1,131 @@
+#include "server/auth.h"
+
+#include <openssl/crypto.h>
+#include <openssl/sha.h>
+
+#include <fstream>
+#include <sstream>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
+#include "absl/strings/strip.h"
+#include "server/registry.h"
+
+namespace roadcalib::server {
+namespace {
+
+std::string Digest(absl::string_view s) {
+  unsigned char d[SHA256_DIGEST_LENGTH];
+  SHA256(reinterpret_cast<const unsigned char*>(s.data()), s.size(), d);
+  return std::string(reinterpret_cast<const char*>(d), sizeof(d));
+}
+
+}  // namespace
+
+absl::string_view RequiredScope(absl::string_view rpc) {
+  for (absl::string_view r : {"PutSite", "CalibrateIntrinsics", "PutIntrinsics", "SolveExtrinsics",
+                              "Georeference", "FitRoad", "TrainMapper", "RestoreVersion"}) {
+    if (rpc == r) return "calibrate";
+  }
+  for (absl::string_view r :
+       {"PixelToWGS84", "WGS84ToPixel", "GetSite", "ListSites", "ListVersions"}) {
+    if (rpc == r) return "query";
+  }
+  return "";
+}
+
+absl::StatusOr<std::shared_ptr<const TokenTable>> TokenTable::Load(const std::string& path) {
+  std::ifstream f(path);
+  if (!f) return absl::NotFoundError(absl::StrCat("tokens file ", path, ": cannot read"));
+  std::stringstream ss;
+  ss << f.rdbuf();
+  absl::StatusOr<std::shared_ptr<const TokenTable>> t = Parse(ss.str());
+  if (!t.ok()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("tokens file ", path, ": ", t.status().message()));
+  }
+  return t;
+}
+
+absl::StatusOr<std::shared_ptr<const TokenTable>> TokenTable::Parse(absl::string_view text) {
+  auto table = std::make_shared<TokenTable>();
+  int line_no = 0;
+  for (absl::string_view raw : absl::StrSplit(text, '\n')) {
+    ++line_no;
+    const absl::string_view line = absl::StripAsciiWhitespace(raw);
+    if (line.empty() || line[0] == '#') continue;
+    std::vector<absl::string_view> f = absl::StrSplit(line, ' ', absl::SkipWhitespace());
+    if (f.size() < 2 || f.size() > 3) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("line ", line_no, ": expected '<token> <scopes> [<sites>]'"));
+    }
+    if (f[0].size() < 16) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("line ", line_no, ": a token must have at least 16 characters"));
+    }
+    Entry e;
+    e.sha256 = Digest(f[0]);
+    e.principal.name = absl::StrCat("token#", line_no);
+    for (absl::string_view scope : absl::StrSplit(f[1], ',', absl::SkipEmpty())) {
+      if (scope == "calibrate") {
+        e.principal.calibrate = true;
+      } else if (scope == "query") {
+        e.principal.query = true;
+      } else {
+        return absl::InvalidArgumentError(
+            absl::StrCat("line ", line_no, ": unknown scope '", scope, "' (calibrate, query)"));
+      }
+    }
+    if (f.size() == 3 && f[2] != "*") {
+      e.principal.all_sites = false;
+      for (absl::string_view site : absl::StrSplit(f[2], ',', absl::SkipEmpty())) {
+        if (absl::Status s = ValidateId(site, "site"); !s.ok()) {
+          return absl::InvalidArgumentError(absl::StrCat("line ", line_no, ": ", s.message()));
+        }
+        e.principal.sites.insert(std::string(site));
+      }
+    }
+    for (const Entry& other : table->entries_) {
+      if (other.sha256 == e.sha256) {
+        return absl::InvalidArgumentError(absl::StrCat("line ", line_no, ": duplicate token"));
+      }
+    }
+    table->entries_.push_back(std::move(e));
+  }
+  if (table->entries_.empty()) return absl::InvalidArgumentError("no tokens");
+  return std::shared_ptr<const TokenTable>(std::move(table));
+}
+
+absl::StatusOr<const Principal*> TokenTable::Authorize(
+    const std::optional<absl::string_view>& authorization, absl::string_view rpc,
+    const std::string& site_id) const {
+  if (!authorization) {
+    return absl::UnauthenticatedError("no credentials: send 'authorization: Bearer <token>'");
+  }
+  absl::string_view value = *authorization;
+  if (!absl::ConsumePrefix(&value, "Bearer ")) {
+    return absl::UnauthenticatedError("authorization: expected 'Bearer <token>'");
+  }
+  const std::string digest = Digest(absl::StripAsciiWhitespace(value));
+  const Principal* who = nullptr;
+  for (const Entry& e : entries_) {
+    // Every entry is compared, in constant time, whatever matched before.
+    if (CRYPTO_memcmp(e.sha256.data(), digest.data(), digest.size()) == 0) who = &e.principal;
+  }
+  if (who == nullptr) return absl::UnauthenticatedError("unknown token");
+  const absl::string_view scope = RequiredScope(rpc);
+  if (scope.empty()) {
+    return absl::PermissionDeniedError(absl::StrCat(rpc, ": not an authorised method"));
+  }
+  if ((scope == "calibrate" && !who->calibrate) || (scope == "query" && !who->query)) {
+    return absl::PermissionDeniedError(
+        absl::StrCat(rpc, " needs the '", scope, "' scope, which ", who->name, " lacks"));
+  }
+  if (!site_id.empty() && !who->MaySee(site_id)) {
+    return absl::PermissionDeniedError(
+        absl::StrCat(who->name, " is not allowed site '", site_id, "'"));
+  }
+  return who;
+}
+
+}  // namespace roadcalib::server

@@ -1,0 +1,187 @@
+// TLS, mTLS and token scopes against the real server binary, with certificates generated here by
+// the openssl command (a CA, a server certificate for 127.0.0.1, a client certificate, and a
+// second CA nobody trusts).
+#include <filesystem>
+#include <fstream>
+#include <string>
+#include <vector>
+
+#include "client/cli.h"
+#include "client/client.h"
+#include "gtest/gtest.h"
+#include "tests/integration/server_process.h"
+
+namespace roadcalib::testing {
+namespace {
+
+namespace fs = std::filesystem;
+
+bool Openssl(const std::vector<std::string>& args) {
+  std::vector<std::string> argv = {"/usr/bin/openssl"};
+  argv.insert(argv.end(), args.begin(), args.end());
+  const CommandResult r = RunCommand(argv);
+  if (r.exit_code != 0) std::cerr << r.err;
+  return r.exit_code == 0;
+}
+
+// CA `name` (ca.pem, ca.key) in dir.
+bool MakeCa(const std::string& dir, const std::string& name) {
+  return Openssl({"req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj",
+                  "/CN=" + name, "-keyout", dir + "/" + name + ".key", "-out",
+                  dir + "/" + name + ".pem"});
+}
+
+// A certificate signed by CA `ca`, with subjectAltName `san` (may be empty).
+bool MakeCert(const std::string& dir, const std::string& ca, const std::string& name,
+              const std::string& san) {
+  const std::string ext = dir + "/" + name + ".ext";
+  std::ofstream(ext) << (san.empty() ? "basicConstraints=CA:FALSE\n"
+                                     : "subjectAltName=" + san + "\nbasicConstraints=CA:FALSE\n");
+  return Openssl({"req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=" + name, "-keyout",
+                  dir + "/" + name + ".key", "-out", dir + "/" + name + ".csr"}) &&
+         Openssl({"x509", "-req", "-in", dir + "/" + name + ".csr", "-CA", dir + "/" + ca + ".pem",
+                  "-CAkey", dir + "/" + ca + ".key", "-CAcreateserial", "-days", "2", "-extfile",
+                  ext, "-out", dir + "/" + name + ".pem"});
+}
+
+class SecurityTest : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    dir_ = new std::string(MakeTempDir("rc_security"));
+    const std::string& d = *dir_;
+    ok_ = MakeCa(d, "ca") && MakeCa(d, "rogue") &&
+          MakeCert(d, "ca", "server", "IP:127.0.0.1,DNS:localhost") &&
+          MakeCert(d, "ca", "client", "") && MakeCert(d, "rogue", "intruder", "");
+    std::ofstream(d + "/tokens") << "# token scopes sites\n"
+                                 << "admin-0123456789abcdef calibrate,query *\n"
+                                 << "reader-0123456789abcdef query\n"
+                                 << "site-a-0123456789abcdef calibrate,query site-a\n";
+  }
+  static void TearDownTestSuite() {
+    fs::remove_all(*dir_);
+    delete dir_;
+  }
+
+  static absl::StatusOr<std::unique_ptr<client::Client>> Connect(ServerProcess& s,
+                                                                 const std::string& token,
+                                                                 bool tls = true,
+                                                                 const std::string& cert = "") {
+    client::ClientOptions o;
+    o.target = "localhost:" + std::to_string(s.port());
+    if (tls) o.tls_ca_file = *dir_ + "/ca.pem";
+    if (!cert.empty()) {
+      o.tls_cert_file = *dir_ + "/" + cert + ".pem";
+      o.tls_key_file = *dir_ + "/" + cert + ".key";
+    }
+    o.token = token;
+    o.read_deadline_s = 5;
+    return client::Client::Connect(o);
+  }
+
+  static absl::StatusCode PutSite(client::Client& c, const std::string& site) {
+    v1::PutSiteRequest req;
+    req.mutable_site()->set_site_id(site);
+    return c.PutSite(req).status().code();
+  }
+
+  static std::string* dir_;
+  static bool ok_;
+};
+std::string* SecurityTest::dir_ = nullptr;
+bool SecurityTest::ok_ = false;
+
+TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
+  ASSERT_TRUE(ok_) << "certificate generation failed";
+  ServerProcess server;
+  const std::string& d = *dir_;
+  ASSERT_TRUE(
+      server.Start(d + "/registry-tls", {"--tls_cert_file", d + "/server.pem", "--tls_key_file",
+                                         d + "/server.key", "--tokens_file", d + "/tokens"}))
+      << server.log();
+  auto admin = Connect(server, "admin-0123456789abcdef");
+  ASSERT_TRUE(admin.ok());
+  ASSERT_TRUE((*admin)->WaitForReady(10).ok()) << server.log();
+  EXPECT_EQ(PutSite(**admin, "site-a"), absl::StatusCode::kOk);
+  EXPECT_EQ(PutSite(**admin, "site-b"), absl::StatusCode::kOk);
+
+  // No token, an unknown token: UNAUTHENTICATED. Health needs none (probes).
+  auto anonymous = Connect(server, "");
+  EXPECT_EQ(PutSite(**anonymous, "site-a"), absl::StatusCode::kUnauthenticated);
+  v1::GetSiteRequest get;
+  get.set_site_id("site-a");
+  EXPECT_EQ((*anonymous)->GetSite(get).status().code(), absl::StatusCode::kUnauthenticated);
+  auto healthy = (*anonymous)->Healthy();
+  ASSERT_TRUE(healthy.ok()) << healthy.status();
+  EXPECT_TRUE(*healthy);
+  auto stranger = Connect(server, "guess-0123456789abcdef");
+  EXPECT_EQ(PutSite(**stranger, "site-a"), absl::StatusCode::kUnauthenticated);
+
+  // The reader queries but cannot write: PERMISSION_DENIED naming the scope.
+  auto reader = Connect(server, "reader-0123456789abcdef");
+  EXPECT_TRUE((*reader)->GetSite(get).ok());
+  v1::PutSiteRequest put;
+  put.mutable_site()->set_site_id("site-a");
+  auto denied = (*reader)->PutSite(put);
+  EXPECT_EQ(denied.status().code(), absl::StatusCode::kPermissionDenied);
+  EXPECT_NE(denied.status().message().find("'calibrate' scope"), std::string::npos)
+      << denied.status();
+
+  // A site-restricted token: its site only, and ListSites shows only it.
+  auto site_a = Connect(server, "site-a-0123456789abcdef");
+  EXPECT_EQ(PutSite(**site_a, "site-a"), absl::StatusCode::kOk);
+  EXPECT_EQ(PutSite(**site_a, "site-b"), absl::StatusCode::kPermissionDenied);
+  get.set_site_id("site-b");
+  EXPECT_EQ((*site_a)->GetSite(get).status().code(), absl::StatusCode::kPermissionDenied);
+  auto listed = (*site_a)->ListSites(v1::ListSitesRequest());
+  ASSERT_TRUE(listed.ok()) << listed.status();
+  ASSERT_EQ(listed->sites_size(), 1);
+  EXPECT_EQ(listed->sites(0).site_id(), "site-a");
+  auto all = (*admin)->ListSites(v1::ListSitesRequest());
+  ASSERT_TRUE(all.ok());
+  EXPECT_EQ(all->sites_size(), 2);
+
+  // A plaintext client cannot talk to the TLS port; nor one that trusts another CA.
+  auto plain = Connect(server, "admin-0123456789abcdef", /*tls=*/false);
+  EXPECT_EQ(PutSite(**plain, "site-a"), absl::StatusCode::kUnavailable);
+  client::ClientOptions rogue;
+  rogue.target = "localhost:" + std::to_string(server.port());
+  rogue.tls_ca_file = d + "/rogue.pem";
+  rogue.token = "admin-0123456789abcdef";
+  rogue.read_deadline_s = 5;
+  auto wrong_ca = client::Client::Connect(rogue);
+  EXPECT_EQ(PutSite(**wrong_ca, "site-a"), absl::StatusCode::kUnavailable);
+
+  // The CLI takes the same credentials.
+  CommandResult cli = RunCommand({BinDir() + "/roadcalib", "sites", "--server",
+                                  "localhost:" + std::to_string(server.port()), "--tls_ca",
+                                  d + "/ca.pem", "--token", "reader-0123456789abcdef"});
+  EXPECT_EQ(cli.exit_code, 0) << cli.err;
+  EXPECT_NE(cli.out.find("site-b"), std::string::npos) << cli.out;
+  // A bad tokens file stops the server at start-up, naming the line.
+  std::ofstream(d + "/bad-tokens") << "short calibrate\n";
+  ServerProcess bad;
+  EXPECT_FALSE(bad.Start(d + "/registry-bad", {"--tokens_file", d + "/bad-tokens"}));
+  EXPECT_NE(bad.log().find("line 1"), std::string::npos) << bad.log();
+}
+
+TEST_F(SecurityTest, MutualTlsNeedsAClientCertificateFromTheTrustedCa) {
+  ASSERT_TRUE(ok_) << "certificate generation failed";
+  ServerProcess server;
+  const std::string& d = *dir_;
+  ASSERT_TRUE(server.Start(d + "/registry-mtls",
+                           {"--tls_cert_file", d + "/server.pem", "--tls_key_file",
+                            d + "/server.key", "--tls_client_ca_file", d + "/ca.pem"}))
+      << server.log();
+  auto with_cert = Connect(server, "", true, "client");
+  ASSERT_TRUE(with_cert.ok());
+  ASSERT_TRUE((*with_cert)->WaitForReady(10).ok()) << server.log();
+  EXPECT_EQ(PutSite(**with_cert, "site-m"), absl::StatusCode::kOk);
+  auto without = Connect(server, "", true);
+  EXPECT_EQ(PutSite(**without, "site-m"), absl::StatusCode::kUnavailable);
+  auto intruder =
+      Connect(server, "", true, "intruder");  // signed by a CA the server does not trust
+  EXPECT_EQ(PutSite(**intruder, "site-m"), absl::StatusCode::kUnavailable);
+}
+
+}  // namespace
+}  // namespace roadcalib::testing
