@@ -113,8 +113,11 @@ spec:
               mountPath: /var/lib/roadcalib
             - name: tmp
               mountPath: /tmp
-            # Mounted for the planned TLS and token authentication: the server serves plaintext
-            # gRPC today (terminate TLS in a mesh or gateway meanwhile) and does not read them yet.
+            # TLS and tokens: the server uses them once these env vars are set (with real Secrets):
+            # ROADCALIB_TLS_CERT_FILE=/etc/roadcalib/tls/tls.crt,
+            # ROADCALIB_TLS_KEY_FILE=/etc/roadcalib/tls/tls.key,
+            # ROADCALIB_TOKENS_FILE=/etc/roadcalib/tokens/tokens. The base serves plaintext so that
+            # the kubelet's gRPC probes (which do not speak TLS) work; with TLS, probe by exec.
             - name: tls
               mountPath: /etc/roadcalib/tls
               readOnly: true
