@@ -14,3 +14,7 @@ set_tests_properties(python_client_test PROPERTIES TIMEOUT 600
   ENVIRONMENT "PYTHONPATH=${CMAKE_BINARY_DIR}/python;ROADCALIB_BINARY_DIR=${CMAKE_BINARY_DIR};ROADCALIB_SOURCE_DIR=${PROJECT_SOURCE_DIR}")
 add_test(NAME deploy_manifests_test COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/deploy/check_manifests.sh ${CMAKE_BINARY_DIR} WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
 add_subdirectory(bench)
+
+# Bounded randomised fuzzing of the file readers and the registry decoder.
+roadcalib_add_test(readers_fuzz_test SOURCES fuzz/readers_fuzz_test.cc
+  LIBS rc_bundle rc_calib_io rc_pointcloud_io rc_simulator rc_registry TIMEOUT 600)
