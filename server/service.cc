@@ -700,6 +700,9 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
   if (!site.ok()) return site.status();
   if (absl::Status s = RequireLidar(*site, req.lidar_id()); !s.ok()) return s;
+  if (req.points_xyzi().empty()) {
+    return absl::InvalidArgumentError("points_xyzi: empty (no points to fit)");
+  }
   absl::StatusOr<PointCloud> cloud = UnpackXyzi(req.points_xyzi());
   if (!cloud.ok()) {
     return absl::InvalidArgumentError(absl::StrCat("points_xyzi: ", cloud.status().message()));

@@ -1,8 +1,12 @@
 // CalibrationService without the transport: validation, registry views, staleness, corruption.
 #include "server/service.h"
 
+#include <cmath>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <functional>
+#include <limits>
 #include <opencv2/imgcodecs.hpp>
 
 #include "gtest/gtest.h"
@@ -198,8 +202,7 @@ TEST_F(ServiceTest, VersionsRestoreAndCorruption) {
   EXPECT_EQ(cur->intrinsics().image_width_px(), 640u);
 
   // A flipped byte: DATA_LOSS naming the artifact; other artifacts keep serving.
-  const std::string path =
-      root_ + "/sites/s1/intrinsics/cam-1/v00000000000000000004.rca";
+  const std::string path = root_ + "/sites/s1/intrinsics/cam-1/v00000000000000000004.rca";
   {
     std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
     f.seekp(60);
@@ -210,8 +213,7 @@ TEST_F(ServiceTest, VersionsRestoreAndCorruption) {
   v1::GetSiteResponse gresp;
   absl::Status s = service_->DoGetSite(get, &gresp);
   EXPECT_TRUE(absl::IsDataLoss(s)) << s;
-  EXPECT_NE(s.message().find("intrinsics/cam-1/v00000000000000000004.rca"), std::string::npos)
-      << s;
+  EXPECT_NE(s.message().find("intrinsics/cam-1/v00000000000000000004.rca"), std::string::npos) << s;
   v1::ListSitesRequest ls;
   v1::ListSitesResponse lsr;
   EXPECT_TRUE(service_->DoListSites(ls, &lsr).ok());
@@ -219,6 +221,237 @@ TEST_F(ServiceTest, VersionsRestoreAndCorruption) {
   rr.set_version(3);
   ASSERT_TRUE(service_->DoRestoreVersion(rr, &rresp).ok());
   EXPECT_EQ(rresp.metadata().ref().version(), 5u);
+}
+
+// Bad requests for every RPC, each answered with its code and a message naming the problem,
+// while the service keeps serving (a good request after each).
+TEST_F(ServiceTest, BadRequestTable) {
+  PutSite("s1");
+  {
+    v1::PutIntrinsicsRequest req;
+    req.set_site_id("s1");
+    req.set_camera_id("cam-1");
+    *req.mutable_intrinsics() = Intrinsics(1920, 1080);
+    v1::PutIntrinsicsResponse resp;
+    ASSERT_TRUE(service_->DoPutIntrinsics(req, &resp).ok());
+  }
+  const double nan = std::nan(""), inf = std::numeric_limits<double>::infinity();
+  struct Case {
+    std::string name;
+    std::function<absl::Status()> call;
+    absl::StatusCode code;
+    std::string message;  // a substring the message must hold
+  };
+  auto put_site = [&](std::function<void(v1::PutSiteRequest*)> edit) {
+    return [this, edit] {
+      v1::PutSiteRequest req;
+      req.mutable_site()->set_site_id("s2");
+      req.mutable_site()->add_lidars()->set_id("lidar-1");
+      edit(&req);
+      v1::PutSiteResponse resp;
+      return service_->DoPutSite(req, &resp);
+    };
+  };
+  auto put_intr = [&](std::function<void(v1::PutIntrinsicsRequest*)> edit) {
+    return [this, edit] {
+      v1::PutIntrinsicsRequest req;
+      req.set_site_id("s1");
+      req.set_camera_id("cam-1");
+      *req.mutable_intrinsics() = Intrinsics(1920, 1080);
+      edit(&req);
+      v1::PutIntrinsicsResponse resp;
+      return service_->DoPutIntrinsics(req, &resp);
+    };
+  };
+  auto extr = [&](int n, std::function<void(v1::SolveExtrinsicsRequest*)> edit) {
+    return [this, n, edit] {
+      v1::SolveExtrinsicsRequest req;
+      req.set_site_id("s1");
+      req.set_camera_id("cam-1");
+      for (int i = 0; i < n; ++i) {
+        v1::Correspondence* c = req.add_correspondences();
+        c->set_id("c" + std::to_string(i));
+        c->mutable_point_lidar()->set_x_m(5 + i);
+        c->mutable_point_lidar()->set_y_m(i % 3);
+        c->mutable_point_lidar()->set_z_m(-2 + 0.1 * (i % 2));
+        c->set_u_px(100 + 50 * i);
+        c->set_v_px(600 + 10 * (i % 4));
+      }
+      edit(&req);
+      v1::SolveExtrinsicsResponse resp;
+      return service_->DoSolveExtrinsics(req, &resp);
+    };
+  };
+  auto geo = [&](int n, std::function<void(v1::GeoreferenceRequest*)> edit) {
+    return [this, n, edit] {
+      v1::GeoreferenceRequest req;
+      req.set_site_id("s1");
+      req.set_lidar_id("lidar-1");
+      for (int i = 0; i < n; ++i) {
+        v1::ControlPoint* p = req.add_control_points();
+        p->set_id("p" + std::to_string(i));
+        p->mutable_point_lidar()->set_x_m(10 * i);
+        p->mutable_point_lidar()->set_y_m(7 * (i % 3));
+        p->mutable_point_lidar()->set_z_m(0.5 * (i % 2));
+        p->mutable_wgs84()->set_lat_deg(48.2 + 1e-4 * i);
+        p->mutable_wgs84()->set_lon_deg(11.6 + 1e-4 * (i % 3));
+        p->mutable_wgs84()->set_alt_m(540);
+      }
+      edit(&req);
+      v1::GeoreferenceResponse resp;
+      return service_->DoGeoreference(req, &resp);
+    };
+  };
+  auto fit = [&](std::string bytes) {
+    return [this, bytes] {
+      v1::FitRoadRequest req;
+      req.set_site_id("s1");
+      req.set_lidar_id("lidar-1");
+      req.set_points_xyzi(bytes);
+      v1::FitRoadResponse resp;
+      return service_->DoFitRoad(req, &resp);
+    };
+  };
+  auto nan_cloud = [&] {
+    std::string b(16 * 1000, '\0');
+    const float v = std::nanf("");
+    for (size_t i = 0; i < b.size(); i += 4) std::memcpy(&b[i], &v, 4);
+    return b;
+  };
+  std::vector<Case> cases = {
+      {"PutSite empty id", put_site([](auto* r) { r->mutable_site()->set_site_id(""); }),
+       absl::StatusCode::kInvalidArgument, "site_id"},
+      {"PutSite path escape", put_site([](auto* r) { r->mutable_site()->set_site_id("../etc"); }),
+       absl::StatusCode::kInvalidArgument, "site_id"},
+      {"PutSite unknown lidar", put_site([](auto* r) {
+         auto* c = r->mutable_site()->add_cameras();
+         c->set_id("cam-1");
+         c->set_lidar_id("nope");
+       }),
+       absl::StatusCode::kInvalidArgument, "lidar_id"},
+      {"PutSite NaN origin",
+       put_site([nan](auto* r) { r->mutable_site()->mutable_origin()->set_lat_deg(nan); }),
+       absl::StatusCode::kInvalidArgument, "origin"},
+      {"PutSite huge label", put_site([](auto* r) {
+         (*r->mutable_site()->mutable_labels())["k"] = std::string(300, 'x');
+       }),
+       absl::StatusCode::kInvalidArgument, "labels"},
+      {"PutIntrinsics NaN fx",
+       put_intr([nan](auto* r) { r->mutable_intrinsics()->set_fx_px(nan); }),
+       absl::StatusCode::kInvalidArgument, "fx"},
+      {"PutIntrinsics zero width",
+       put_intr([](auto* r) { r->mutable_intrinsics()->set_image_width_px(0); }),
+       absl::StatusCode::kInvalidArgument, "width"},
+      {"PutIntrinsics unknown camera", put_intr([](auto* r) { r->set_camera_id("cam-9"); }),
+       absl::StatusCode::kNotFound, "cam-9"},
+      {"PutIntrinsics unknown site", put_intr([](auto* r) { r->set_site_id("nowhere"); }),
+       absl::StatusCode::kNotFound, "nowhere"},
+      {"CalibrateIntrinsics no views",
+       [this] {
+         v1::CalibrateIntrinsicsRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.mutable_board()->set_inner_corners_cols(9);
+         req.mutable_board()->set_inner_corners_rows(6);
+         req.mutable_board()->set_square_size_m(0.025);
+         v1::CalibrateIntrinsicsResponse resp;
+         return service_->DoCalibrateIntrinsics(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, ""},
+      {"SolveExtrinsics too few", extr(3, [](auto*) {}), absl::StatusCode::kInvalidArgument, ""},
+      {"SolveExtrinsics NaN point",
+       extr(10,
+            [nan](auto* r) { r->mutable_correspondences(2)->mutable_point_lidar()->set_y_m(nan); }),
+       absl::StatusCode::kInvalidArgument, "[2]"},
+      {"SolveExtrinsics Inf pixel",
+       extr(10, [inf](auto* r) { r->mutable_correspondences(4)->set_u_px(inf); }),
+       absl::StatusCode::kInvalidArgument, "[4]"},
+      {"Georeference too few", geo(2, [](auto*) {}), absl::StatusCode::kInvalidArgument, ""},
+      {"Georeference NaN latitude",
+       geo(6, [nan](auto* r) { r->mutable_control_points(1)->mutable_wgs84()->set_lat_deg(nan); }),
+       absl::StatusCode::kInvalidArgument, "[1]"},
+      {"FitRoad empty cloud", fit(""), absl::StatusCode::kInvalidArgument, "points"},
+      {"FitRoad ragged bytes", fit(std::string(17, 'x')), absl::StatusCode::kInvalidArgument, "16"},
+      {"FitRoad all NaN", fit(nan_cloud()), absl::StatusCode::kInvalidArgument, ""},
+      {"TrainMapper before SolveExtrinsics",
+       [this] {
+         v1::TrainMapperRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         v1::TrainMapperResponse resp;
+         return service_->DoTrainMapper(req, &resp);
+       },
+       absl::StatusCode::kFailedPrecondition, "SolveExtrinsics"},
+      {"PixelToWGS84 NaN",
+       [this, nan] {
+         v1::PixelToWGS84Request req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.add_pixels()->set_u_px(nan);
+         v1::PixelToWGS84Response resp;
+         return service_->DoPixelToWGS84(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "pixels[0].u_px"},
+      {"PixelToWGS84 before TrainMapper",
+       [this] {
+         v1::PixelToWGS84Request req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.add_pixels()->set_u_px(10);
+         v1::PixelToWGS84Response resp;
+         return service_->DoPixelToWGS84(req, &resp);
+       },
+       absl::StatusCode::kFailedPrecondition, "TrainMapper"},
+      {"WGS84ToPixel latitude 91",
+       [this] {
+         v1::WGS84ToPixelRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.add_points()->set_lat_deg(91);
+         v1::WGS84ToPixelResponse resp;
+         return service_->DoWGS84ToPixel(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "points[0].lat_deg"},
+      {"GetSite unknown",
+       [this] {
+         v1::GetSiteRequest req;
+         req.set_site_id("nowhere");
+         v1::GetSiteResponse resp;
+         return service_->DoGetSite(req, &resp);
+       },
+       absl::StatusCode::kNotFound, "nowhere"},
+      {"ListSites page too large",
+       [this] {
+         v1::ListSitesRequest req;
+         req.set_page_size(5000);
+         v1::ListSitesResponse resp;
+         return service_->DoListSites(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "page_size"},
+      {"RestoreVersion missing version",
+       [this] {
+         v1::RestoreVersionRequest req;
+         req.set_site_id("s1");
+         req.set_kind(v1::ARTIFACT_KIND_INTRINSICS);
+         req.set_sensor_id("cam-1");
+         req.set_version(42);
+         v1::RestoreVersionResponse resp;
+         return service_->DoRestoreVersion(req, &resp);
+       },
+       absl::StatusCode::kNotFound, ""},
+  };
+  for (const Case& c : cases) {
+    const absl::Status s = c.call();
+    EXPECT_EQ(s.code(), c.code) << c.name << ": " << s;
+    EXPECT_FALSE(s.message().empty()) << c.name;
+    EXPECT_NE(s.message().find(c.message), std::string::npos) << c.name << ": " << s;
+    // Still serving.
+    v1::GetSiteRequest get;
+    get.set_site_id("s1");
+    v1::GetSiteResponse resp;
+    ASSERT_TRUE(service_->DoGetSite(get, &resp).ok()) << "after " << c.name;
+  }
+  RecordProperty("bad_requests", static_cast<int>(cases.size()));
 }
 
 }  // namespace
