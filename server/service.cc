@@ -966,6 +966,17 @@ CalibrationService::GetLocator(const std::string& site_id, const std::string& ca
 
   std::lock_guard<std::mutex> lock(cache_mu_);
   if (auto it = cache_.find(key); it != cache_.end()) return it->second.first;
+  // Older versions of this camera's mapper or georeference are never asked for again (lookups
+  // take the latest): drop them now rather than when the LRU reaches them.
+  const std::string camera_prefix = absl::StrCat(site_id, "/", camera_id, "@");
+  for (auto it = cache_lru_.begin(); it != cache_lru_.end();) {
+    if (absl::StartsWith(*it, camera_prefix)) {
+      cache_.erase(*it);
+      it = cache_lru_.erase(it);
+    } else {
+      ++it;
+    }
+  }
   cache_lru_.push_front(key);
   cache_[key] = {entry, cache_lru_.begin()};
   while (cache_.size() > options_.locator_cache_entries) {

@@ -13,3 +13,8 @@ add_executable(perf_bench perf_main.cc ../integration/server_process.cc)
 target_link_libraries(perf_bench PRIVATE rc_convert rc_bundle rc_cli rc_client rc_simulator
   rc_extrinsics rc_intrinsics rc_mapper rc_pixel_table rc_forest rc_road rc_pointcloud_io absl::flags
   absl::flags_parse)
+
+# Bounded soak: mixed load on loopback, RSS samples, shutdown under load (tests/bench/soak.sh).
+add_executable(soak_bench soak_main.cc ../integration/server_process.cc)
+target_link_libraries(soak_bench PRIVATE rc_cli rc_client rc_bundle rc_simulator absl::flags
+  absl::flags_parse)
