@@ -41,6 +41,12 @@ ABSL_FLAG(int, worker_threads, 2,
 ABSL_FLAG(int, log_one_in_ok_locates, 100,
           "Log one in this many successful PixelToWGS84/WGS84ToPixel calls (errors and other RPCs "
           "always). Env: ROADCALIB_LOG_ONE_IN_OK_LOCATES.");
+ABSL_FLAG(int64_t, max_pixels_per_request, 1000000,
+          "PixelToWGS84 pixels / WGS84ToPixel points per call; more: RESOURCE_EXHAUSTED.");
+ABSL_FLAG(int64_t, max_points_per_request, 50000000, "FitRoad scan points per call.");
+ABSL_FLAG(int64_t, max_images_per_request, 500, "CalibrateIntrinsics views per call.");
+ABSL_FLAG(int64_t, max_correspondences_per_request, 100000,
+          "SolveExtrinsics cones / Georeference control points per call.");
 ABSL_FLAG(std::string, tls_cert_file, "",
           "PEM certificate chain of the server: serve TLS (with --tls_key_file). Env: "
           "ROADCALIB_TLS_CERT_FILE.");
@@ -152,6 +158,14 @@ int main(int argc, char** argv) {
   roadcalib::server::ServiceOptions options;
   options.worker_threads = absl::GetFlag(FLAGS_worker_threads);
   options.log_one_in_ok_locates = absl::GetFlag(FLAGS_log_one_in_ok_locates);
+  for (const auto& [flag, field] :
+       {std::pair{&FLAGS_max_pixels_per_request, &options.max_pixels_per_request},
+        std::pair{&FLAGS_max_points_per_request, &options.max_points_per_request},
+        std::pair{&FLAGS_max_images_per_request, &options.max_images_per_request},
+        std::pair{&FLAGS_max_correspondences_per_request,
+                  &options.max_correspondences_per_request}}) {
+    *field = static_cast<size_t>(std::max<int64_t>(0, absl::GetFlag(*flag)));
+  }
   if (const std::string tf = absl::GetFlag(FLAGS_tokens_file); !tf.empty()) {
     absl::StatusOr<std::shared_ptr<const roadcalib::server::TokenTable>> tokens =
         roadcalib::server::TokenTable::Load(tf);

@@ -137,6 +137,10 @@ absl::Status ValidateServiceOptions(const ServiceOptions& o) {
   if (o.max_pixels_per_request < 1) {
     return absl::InvalidArgumentError("max_pixels_per_request: must be >= 1");
   }
+  if (o.max_points_per_request < 1 || o.max_images_per_request < 1 ||
+      o.max_correspondences_per_request < 1) {
+    return absl::InvalidArgumentError("max_*_per_request: must be >= 1");
+  }
   if (o.log_one_in_ok_locates < 1) {
     return absl::InvalidArgumentError("log_one_in_ok_locates: must be >= 1");
   }
@@ -386,6 +390,12 @@ absl::Status CalibrationService::DoPutSite(const v1::PutSiteRequest& req,
 
 absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrinsicsRequest& req,
                                                        v1::CalibrateIntrinsicsResponse* resp) {
+  if (static_cast<size_t>(req.images().images_size() + req.corners().views_size()) >
+      options_.max_images_per_request) {
+    return absl::ResourceExhaustedError(absl::StrCat(
+        "views: ", req.images().images_size() + req.corners().views_size(), " exceed the limit of ",
+        options_.max_images_per_request, " per request (max_images_per_request)"));
+  }
   absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
   if (!site.ok()) return site.status();
   if (absl::StatusOr<const v1::CameraConfig*> c = RequireCamera(*site, req.camera_id()); !c.ok()) {
@@ -511,6 +521,12 @@ absl::Status CalibrationService::DoPutIntrinsics(const v1::PutIntrinsicsRequest&
 
 absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequest& req,
                                                    v1::SolveExtrinsicsResponse* resp) {
+  if (static_cast<size_t>(req.correspondences_size()) > options_.max_correspondences_per_request) {
+    return absl::ResourceExhaustedError(
+        absl::StrCat("correspondences: ", req.correspondences_size(), " exceed the limit of ",
+                     options_.max_correspondences_per_request,
+                     " per request (max_correspondences_per_request)"));
+  }
   absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
   if (!site.ok()) return site.status();
   absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(*site, req.camera_id());
@@ -621,6 +637,12 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
 
 absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& req,
                                                 v1::GeoreferenceResponse* resp) {
+  if (static_cast<size_t>(req.control_points_size()) > options_.max_correspondences_per_request) {
+    return absl::ResourceExhaustedError(
+        absl::StrCat("control_points: ", req.control_points_size(), " exceed the limit of ",
+                     options_.max_correspondences_per_request,
+                     " per request (max_correspondences_per_request)"));
+  }
   absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
   if (!site.ok()) return site.status();
   if (absl::Status s = RequireLidar(*site, req.lidar_id()); !s.ok()) return s;
@@ -700,6 +722,11 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
   if (!site.ok()) return site.status();
   if (absl::Status s = RequireLidar(*site, req.lidar_id()); !s.ok()) return s;
+  if (req.points_xyzi().size() / 16 > options_.max_points_per_request) {
+    return absl::ResourceExhaustedError(
+        absl::StrCat("points_xyzi: ", req.points_xyzi().size() / 16, " points exceed the limit of ",
+                     options_.max_points_per_request, " per request (max_points_per_request)"));
+  }
   if (req.points_xyzi().empty()) {
     return absl::InvalidArgumentError("points_xyzi: empty (no points to fit)");
   }

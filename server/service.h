@@ -29,9 +29,12 @@
 namespace roadcalib::server {
 
 struct ServiceOptions {
-  int worker_threads = 2;             // for the heavy calibration steps
-  size_t locator_cache_entries = 64;  // mappers kept ready to locate
-  size_t max_pixels_per_request = 1000000;
+  int worker_threads = 2;                    // for the heavy calibration steps
+  size_t locator_cache_entries = 64;         // mappers kept ready to locate
+  size_t max_pixels_per_request = 1000000;   // PixelToWGS84 pixels, WGS84ToPixel points
+  size_t max_points_per_request = 50000000;  // FitRoad scan points (16 bytes each)
+  size_t max_images_per_request = 500;       // CalibrateIntrinsics views (images or corner sets)
+  size_t max_correspondences_per_request = 100000;  // SolveExtrinsics cones, Georeference points
   // Calibration steps waiting for a worker; more are refused with UNAVAILABLE, since each holds
   // its (possibly huge) request in memory.
   size_t max_queued_steps = 16;

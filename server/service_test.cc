@@ -454,5 +454,53 @@ TEST_F(ServiceTest, BadRequestTable) {
   RecordProperty("bad_requests", static_cast<int>(cases.size()));
 }
 
+// Every per-request limit answers RESOURCE_EXHAUSTED naming itself.
+TEST_F(ServiceTest, LimitsNameThemselves) {
+  ServiceOptions small;
+  small.max_pixels_per_request = 2;
+  small.max_points_per_request = 10;
+  small.max_images_per_request = 1;
+  small.max_correspondences_per_request = 3;
+  CalibrationService limited(registry_.get(), small);
+  PutSite("s1");
+  v1::PixelToWGS84Request px;
+  px.set_site_id("s1");
+  px.set_camera_id("cam-1");
+  for (int i = 0; i < 3; ++i) px.add_pixels();
+  v1::PixelToWGS84Response pr;
+  v1::FitRoadRequest fit;
+  fit.set_site_id("s1");
+  fit.set_lidar_id("lidar-1");
+  fit.set_points_xyzi(std::string(16 * 11, '\0'));
+  v1::FitRoadResponse fr;
+  v1::CalibrateIntrinsicsRequest ci;
+  ci.set_site_id("s1");
+  ci.set_camera_id("cam-1");
+  ci.mutable_corners()->add_views();
+  ci.mutable_corners()->add_views();
+  v1::CalibrateIntrinsicsResponse cr;
+  v1::SolveExtrinsicsRequest se;
+  se.set_site_id("s1");
+  se.set_camera_id("cam-1");
+  for (int i = 0; i < 4; ++i) se.add_correspondences();
+  v1::SolveExtrinsicsResponse sr;
+  v1::GeoreferenceRequest ge;
+  ge.set_site_id("s1");
+  ge.set_lidar_id("lidar-1");
+  for (int i = 0; i < 4; ++i) ge.add_control_points();
+  v1::GeoreferenceResponse gr;
+  const std::pair<absl::Status, const char*> cases[] = {
+      {limited.DoPixelToWGS84(px, &pr), "max_pixels_per_request"},
+      {limited.DoFitRoad(fit, &fr), "max_points_per_request"},
+      {limited.DoCalibrateIntrinsics(ci, &cr), "max_images_per_request"},
+      {limited.DoSolveExtrinsics(se, &sr), "max_correspondences_per_request"},
+      {limited.DoGeoreference(ge, &gr), "max_correspondences_per_request"},
+  };
+  for (const auto& [status, limit] : cases) {
+    EXPECT_EQ(status.code(), absl::StatusCode::kResourceExhausted) << status;
+    EXPECT_NE(status.message().find(limit), std::string::npos) << status;
+  }
+}
+
 }  // namespace
 }  // namespace roadcalib::server
