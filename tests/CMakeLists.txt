@@ -5,6 +5,9 @@ add_dependencies(e2e_test roadcalib-server roadcalib roadcalib-sim)
 roadcalib_add_test(security_test SOURCES integration/security_test.cc integration/server_process.cc
   LIBS rc_cli rc_client TIMEOUT 300)
 add_dependencies(security_test roadcalib-server roadcalib)
+roadcalib_add_test(crash_test SOURCES integration/crash_test.cc integration/server_process.cc
+  LIBS rc_client rc_registry TIMEOUT 300)
+add_dependencies(crash_test roadcalib-server)
 
 find_program(DEBIAN_PYTHON3 python3 PATHS /usr/bin NO_DEFAULT_PATH)
 add_test(NAME python_client_test
