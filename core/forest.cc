@@ -185,6 +185,9 @@ absl::StatusOr<RegressionForest> RegressionForest::Train(const std::vector<Eigen
   RegressionForest forest;
   std::vector<uint32_t> weight(n);
   for (int t = 0; t < options.trees; ++t) {
+    if (options.cancelled && options.cancelled()) {
+      return absl::CancelledError("training cancelled by the client");
+    }
     if (options.bootstrap) {
       std::fill(weight.begin(), weight.end(), 0u);
       std::mt19937_64 rng(options.seed + 0x9e3779b97f4a7c15ull * static_cast<uint64_t>(t + 1));

@@ -11,6 +11,7 @@
 // blob (8 bytes a node, 12 a leaf) that Predict can also read in place. Units are the caller's.
 #include <Eigen/Core>
 #include <cstdint>
+#include <functional>
 #include <string>
 #include <string_view>
 #include <vector>
@@ -26,6 +27,7 @@ struct ForestOptions {
   int max_depth = 40;        // root at depth 0
   int min_samples_leaf = 1;  // counted with bootstrap multiplicity, as scikit-learn does
   uint64_t seed = 1;
+  std::function<bool()> cancelled;  // polled before each tree: true -> CANCELLED
 };
 absl::Status ValidateForestOptions(const ForestOptions& options);
 

@@ -202,6 +202,16 @@ TEST(ForestTest, BadInputsAndOptionsAreRefused) {
   absl::StatusOr<RegressionForest> nan = RegressionForest::Train(x, y, ForestOptions());
   EXPECT_EQ(nan.status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_NE(nan.status().message().find("[1]"), std::string::npos);
+  ForestOptions stop;
+  stop.cancelled = [] { return true; };
+  x.push_back({2, 2});
+  y.push_back({0, 0, 0});
+  y.back() = Eigen::Vector3f(1, 2, 3);
+  EXPECT_EQ(RegressionForest::Train(
+                x, std::vector<Eigen::Vector3f>(x.size(), Eigen::Vector3f::Zero()), stop)
+                .status()
+                .code(),
+            absl::StatusCode::kCancelled);
   ForestOptions o;
   o.min_samples_leaf = 0;
   EXPECT_FALSE(ValidateForestOptions(o).ok());

@@ -153,6 +153,7 @@ ForestOptions LearnerOptions(const MapperOptions& o) {
   f.max_depth = o.max_depth;
   f.min_samples_leaf = o.min_samples_leaf;
   f.seed = o.seed;
+  f.cancelled = o.cancelled;
   return f;
 }
 
@@ -364,7 +365,13 @@ absl::StatusOr<MapperModel> TrainLearned(const CameraModel& camera,
       }
     }
   };
+  bool cancelled = false;
+  int64_t cells_seen = 0;
   auto keep_cell = [&](const RoadSurface::UpsampleCell& cell) {
+    if (cancelled || (options.cancelled && ++cells_seen % 4096 == 0 && options.cancelled())) {
+      cancelled = true;
+      return false;
+    }
     rep.upsampled_points += cell.point_count;
     bool all_behind = true;
     int left = 0, right = 0, top = 0, bottom = 0, projected = 0;
@@ -415,6 +422,7 @@ absl::StatusOr<MapperModel> TrainLearned(const CameraModel& camera,
     zbuffer.Insert(px, range, p);
   };
   surface.ForEachUpsampledPoint(options.upsample_spacing_m, keep_cell, on_point);
+  if (cancelled) return absl::CancelledError("TrainMapper: cancelled by the client");
   rep.rejected_behind_camera = counts.behind_camera;
   rep.rejected_past_distortion_radius = counts.past_distortion_radius;
   rep.rejected_outside_image = counts.outside_image;

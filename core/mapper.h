@@ -11,6 +11,7 @@
 // road): elsewhere kOffRoad.
 // A MapperModel is self-contained: it holds copies of the intrinsics, extrinsics and road model it
 // was built from. Units: pixels in, LiDAR-frame metres out.
+#include <functional>
 #include <limits>
 #include <memory>
 #include <string>
@@ -48,6 +49,8 @@ struct MapperOptions {
   // Uncertainty: 1-sigma height error assumed over a filled hole (the fit has no returns there to
   // measure it), metres; observed cells use their plane's residual RMS.
   double filled_surface_sigma_m = 0.05;
+  // Polled while up-sampling and between trees: true stops training with CANCELLED.
+  std::function<bool()> cancelled;
 };
 absl::Status ValidateMapperOptions(const MapperOptions& options);
 

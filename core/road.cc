@@ -1150,6 +1150,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   }
   const int64_t n = static_cast<int64_t>(pts.size());
 
+  if (options.cancelled && options.cancelled()) {
+    return absl::CancelledError("FitRoad: cancelled by the client");
+  }
   // (b) Dominant ground plane -> road frame.
   const GroundPlaneResult ground =
       FindGroundPlane(pts, opt.max_ground_offset_m, opt.min_points_per_region);
@@ -1182,6 +1185,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     max_y = std::max<double>(max_y, p.y());
   }
 
+  if (options.cancelled && options.cancelled()) {
+    return absl::CancelledError("FitRoad: cancelled by the client");
+  }
   // (c) Ground segmentation on the local-ground-height map.
   std::vector<int32_t> candidates;  // indices of points near the local ground
   {
@@ -1307,6 +1313,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
                                opt.min_points_per_region, ")"));
   }
 
+  if (options.cancelled && options.cancelled()) {
+    return absl::CancelledError("FitRoad: cancelled by the client");
+  }
   // (d) Partition and per-region planes.
   std::vector<int32_t> point_region(n, -1);
   FitContext ctx;
@@ -1415,6 +1424,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   model.road_points = totals.road_points;
   model.rms_residual_m = std::sqrt(totals.sum_sq / static_cast<double>(totals.road_points));
 
+  if (options.cancelled && options.cancelled()) {
+    return absl::CancelledError("FitRoad: cancelled by the client");
+  }
   // (e) The surface grid over the road footprint, padded by the hole-filling distance.
   double rmin_x = kInf, rmin_y = kInf, rmax_x = -kInf, rmax_y = -kInf;
   for (int64_t i = 0; i < n; ++i) {

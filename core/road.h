@@ -55,6 +55,8 @@ struct RoadFitOptions {
   // (the plane holding most points within it wins: the largest level of a tile).
   double planarity_tolerance_m = 0.02;
   double min_tile_size_m = 1.0;
+  // Polled between the fit's stages: true stops it with CANCELLED (the caller went away).
+  std::function<bool()> cancelled;
 };
 absl::Status ValidateRoadFitOptions(const RoadFitOptions& options);
 

@@ -29,6 +29,14 @@ constexpr char kServerVersion[] = "roadcalib 0.1.0";
 
 // The caller of the RPC running on this thread (set around Do*), for per-site filtering.
 thread_local const Principal* current_principal = nullptr;
+// The call running on this thread, so that long steps can poll for its cancellation.
+thread_local grpc::CallbackServerContext* current_ctx = nullptr;
+
+std::function<bool()> CancelCheck() {
+  grpc::CallbackServerContext* ctx = current_ctx;
+  if (ctx == nullptr) return {};
+  return [ctx] { return ctx->IsCancelled(); };
+}
 
 std::string HexSha256(const google::protobuf::Message& m) {
   std::string bytes;
@@ -232,15 +240,17 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       status = absl::CancelledError("cancelled by the client before it started");
     } else {
       // Nothing may escape a callback or worker thread: it would take the whole replica down.
+      current_principal = principal;
+      current_ctx = ctx;
       try {
-        current_principal = principal;
         status = fn();
-        current_principal = nullptr;
       } catch (const std::bad_alloc&) {
         status = absl::ResourceExhaustedError(absl::StrCat(rpc, ": out of memory"));
       } catch (const std::exception& e) {
         status = absl::InternalError(absl::StrCat(rpc, ": unexpected error: ", e.what()));
       }
+      current_principal = nullptr;
+      current_ctx = nullptr;
     }
     const bool locate =
         std::strcmp(rpc, "PixelToWGS84") == 0 || std::strcmp(rpc, "WGS84ToPixel") == 0;
@@ -735,6 +745,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
     return absl::InvalidArgumentError(absl::StrCat("points_xyzi: ", cloud.status().message()));
   }
   RoadFitOptions opts;
+  opts.cancelled = CancelCheck();
   const v1::RoadFitOptions& o = req.options();
   if (o.max_range_m() != 0) opts.max_range_m = o.max_range_m();
   if (o.tile_size_m() != 0) opts.tile_size_m = o.tile_size_m();
@@ -847,6 +858,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
     method = paper ? v1::MAPPER_METHOD_RANDOM_FOREST : v1::MAPPER_METHOD_RAYCAST;
   }
   MapperOptions opts;
+  opts.cancelled = CancelCheck();
   switch (method) {
     case v1::MAPPER_METHOD_RAYCAST:
       opts.method = MapperMethod::kRayCast;

@@ -357,6 +357,52 @@ TEST_F(EndToEndTest, BatchCalibratesResumesAndReportsFailures) {
   EXPECT_EQ(none.exit_code, 2);
 }
 
+// A long fit whose client gives up stops at the fit's next stage: the log shows CANCELLED well
+// before the fit could have finished.
+TEST_F(EndToEndTest, AbandonedFitStopsEarly) {
+  auto bundle = client::ReadBundle(*dir_ + "/bundle");
+  ASSERT_TRUE(bundle.ok());
+  auto cloud = client::ReadLidarCloud(bundle->lidars[0]);
+  ASSERT_TRUE(cloud.ok());
+  std::string big;
+  while (big.size() < 16u * 3000000) big += *cloud;  // ~3M points: seconds of fitting
+  auto setup = Connect();
+  v1::PutSiteRequest put;
+  *put.mutable_site() = bundle->site;
+  put.mutable_site()->set_site_id("e2e-cancel");
+  ASSERT_TRUE(setup->PutSite(put).ok());
+  client::ClientOptions o;
+  o.target = server_->address();
+  o.calibrate_deadline_s = 1.5;  // the upload takes a fraction of it
+  auto impatient = Client::Connect(o);
+  ASSERT_TRUE(impatient.ok());
+  v1::FitRoadRequest fit;
+  fit.set_site_id("e2e-cancel");
+  fit.set_lidar_id(bundle->lidars[0].id);
+  fit.set_points_xyzi(big);
+  auto r = (*impatient)->FitRoad(fit);
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kDeadlineExceeded) << r.status();
+  // The server's line for it, once the step has noticed.
+  std::string line;
+  for (int i = 0; i < 100 && line.empty(); ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(100));
+    std::istringstream log(server_->log());
+    for (std::string l; std::getline(log, l);) {
+      if (l.find("\"rpc\":\"FitRoad\"") != std::string::npos &&
+          l.find("e2e-cancel") != std::string::npos) {
+        line = l;
+      }
+    }
+  }
+  ASSERT_FALSE(line.empty()) << server_->log();
+  EXPECT_NE(line.find("CANCELLED"), std::string::npos) << line;
+  const size_t at = line.find("\"duration_ms\":");
+  ASSERT_NE(at, std::string::npos);
+  const double ms = std::atof(line.c_str() + at + 14);
+  std::cout << "abandoned 3M-point FitRoad stopped after " << ms << " ms\n";
+  EXPECT_LT(ms, 4000);  // the whole fit takes several seconds
+}
+
 // A site with two cameras and two LiDARs (two simulated rigs at the same site origin), each
 // camera calibrated against its own LiDAR, each LiDAR georeferenced: every camera locates its
 // own truth, and nothing of one pair leaks into the other.
