@@ -1,6 +1,7 @@
-// The server binary SIGKILLed at random moments while clients publish, many times over, on one
-// registry: afterwards every listed version is complete and its checksum holds, versions are
-// contiguous, and a restarted server serves the latest.
+// Two server processes on one registry, SIGKILLed at random moments while clients publish to
+// the same site through both, many times over: afterwards every listed version is complete and
+// its checksum holds, versions are unique and contiguous (none lost or overwritten), and a
+// restarted server serves the latest.
 #include <signal.h>
 #include <sys/wait.h>
 
@@ -28,20 +29,20 @@ TEST(CrashTest, KilledServerLeavesOnlyCompleteVersions) {
   const int kills = 20;
   int64_t acknowledged = 0;
   for (int round = 0; round < kills; ++round) {
-    ServerProcess server;
-    ASSERT_TRUE(server.Start(registry)) << server.log();
-    client::ClientOptions o;
-    o.target = server.address();
-    o.read_deadline_s = 2;
+    ServerProcess servers[2];
+    for (ServerProcess& s : servers) ASSERT_TRUE(s.Start(registry)) << s.log();
     std::atomic<bool> stop{false};
     std::atomic<int64_t> ok{0};
     std::vector<std::thread> writers;
     for (int w = 0; w < 3; ++w) {
       writers.emplace_back([&, w] {
+        client::ClientOptions o;
+        o.target = servers[w % 2].address();  // writers 0 and 2 share site crash-0 across both
+        o.read_deadline_s = 2;
         auto c = client::Client::Connect(o);
         for (int i = 0; !stop; ++i) {
           v1::PutSiteRequest put;
-          put.mutable_site()->set_site_id("crash-" + std::to_string(w % 2));
+          put.mutable_site()->set_site_id(w == 1 ? "crash-1" : "crash-0");
           put.mutable_site()->set_name(std::string(500 + i % 500, 'n'));  // up to a kilobyte
           put.mutable_site()->add_lidars()->set_id("lidar-1");
           if ((*c)->PutSite(put).ok()) ++ok;
@@ -49,8 +50,10 @@ TEST(CrashTest, KilledServerLeavesOnlyCompleteVersions) {
       });
     }
     std::this_thread::sleep_for(std::chrono::milliseconds(50 + rng() % 250));
-    ASSERT_EQ(::kill(server.pid(), SIGKILL), 0);
-    ::waitpid(server.pid(), nullptr, 0);
+    for (ServerProcess& s : servers) {
+      ASSERT_EQ(::kill(s.pid(), SIGKILL), 0);
+      ::waitpid(s.pid(), nullptr, 0);
+    }
     stop = true;
     for (std::thread& t : writers) t.join();
     acknowledged += ok;
