@@ -17,35 +17,12 @@
 #include "absl/strings/str_format.h"
 #include "absl/strings/strip.h"
 #include "client/bundle.h"
+#include "core/json.h"
 
 namespace roadcalib::client {
 namespace {
 
 namespace fs = std::filesystem;
-
-std::string JsonEscape(const std::string& s) {
-  std::string out;
-  for (char c : s) {
-    switch (c) {
-      case '"':
-        out += "\\\"";
-        break;
-      case '\\':
-        out += "\\\\";
-        break;
-      case '\n':
-        out += "\\n";
-        break;
-      default:
-        if (static_cast<unsigned char>(c) < 0x20) {
-          out += absl::StrFormat("\\u%04x", c);
-        } else {
-          out += c;
-        }
-    }
-  }
-  return out;
-}
 
 // The site is up to date: calibrated from the same digest, a mapper per camera, nothing stale.
 bool UpToDate(Client& client, const Bundle& b, const std::string& digest, double* reproj) {

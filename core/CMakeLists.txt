@@ -5,6 +5,9 @@ add_library(rc_types INTERFACE)
 target_include_directories(rc_types INTERFACE ${PROJECT_SOURCE_DIR})
 target_link_libraries(rc_types INTERFACE Eigen3::Eigen absl::status absl::statusor absl::strings)
 
+add_library(rc_json json.cc)
+target_link_libraries(rc_json PUBLIC rc_types PRIVATE absl::str_format)
+
 add_library(rc_image image.cc)
 target_link_libraries(rc_image PUBLIC rc_types PRIVATE ${OpenCV_LIBS})
 
@@ -56,6 +59,7 @@ add_executable(roadcalib-sim simulator_main.cc)
 target_link_libraries(roadcalib-sim PRIVATE rc_simulator absl::flags absl::flags_parse
   absl::flags_usage absl::str_format)
 
+roadcalib_add_test(json_test SOURCES json_test.cc LIBS rc_json)
 roadcalib_add_test(camera_test SOURCES camera_test.cc LIBS rc_camera ${OpenCV_LIBS})
 roadcalib_add_test(intrinsics_test SOURCES intrinsics_test.cc LIBS rc_intrinsics ${OpenCV_LIBS})
 roadcalib_add_test(extrinsics_test SOURCES extrinsics_test.cc LIBS rc_extrinsics rc_camera ${OpenCV_LIBS})

@@ -5,7 +5,7 @@ target_link_libraries(rc_registry PUBLIC rc_proto absl::status absl::statusor ab
   absl::str_format absl::time PRIVATE OpenSSL::Crypto)
 
 add_library(rc_server_log log.cc)
-target_link_libraries(rc_server_log PUBLIC absl::strings absl::str_format absl::time)
+target_link_libraries(rc_server_log PUBLIC absl::strings absl::str_format absl::time PRIVATE rc_json)
 target_include_directories(rc_server_log PUBLIC ${PROJECT_SOURCE_DIR})
 
 add_library(rc_convert convert.cc)
@@ -19,7 +19,7 @@ target_link_libraries(rc_auth PUBLIC absl::status absl::statusor absl::strings r
 add_library(rc_service service.cc)
 target_link_libraries(rc_service PUBLIC rc_proto rc_registry rc_auth rc_convert rc_server_log
   rc_camera rc_image rc_intrinsics rc_extrinsics rc_georeference rc_pointcloud_io rc_road rc_pixel_table
-  rc_mapper gRPC::grpc++ PRIVATE OpenSSL::Crypto)
+  rc_mapper gRPC::grpc++ PRIVATE rc_json OpenSSL::Crypto)
 
 add_executable(roadcalib-server main.cc)
 target_link_libraries(roadcalib-server PRIVATE rc_service gRPC::grpc++_reflection
