@@ -1645,6 +1645,28 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       }
     }
   }
+  // The residual map: RMS of each cell's road points from the plane they were fitted to.
+  model.cell_residual_rms_mm.assign(cells, kNoResidualMm);
+  {
+    std::vector<double> sum_sq(cells, 0);
+    std::vector<int32_t> count(cells, 0);
+    for (int64_t i = 0; i < n; ++i) {
+      if (point_region[i] < 0) continue;
+      const int c = std::clamp(g.Col(pts[i].x()), 0, g.cols - 1);
+      const int r = std::clamp(g.Row(pts[i].y()), 0, g.rows - 1);
+      const int64_t k = static_cast<int64_t>(r) * g.cols + c;
+      const double d =
+          pts[i].z() - PlaneZ(model.regions[point_region[i]].plane_abc_road, pts[i].x(), pts[i].y());
+      sum_sq[k] += d * d;
+      ++count[k];
+    }
+    for (int64_t k = 0; k < cells; ++k) {
+      if (count[k] == 0) continue;
+      const double mm = 1000.0 * std::sqrt(sum_sq[k] / count[k]);
+      model.cell_residual_rms_mm[k] =
+          static_cast<uint16_t>(std::min<double>(std::lround(mm), kNoResidualMm - 1));
+    }
+  }
   std::vector<int32_t>().swap(point_region);
   std::vector<float>().swap(bin_ranges);
   std::vector<float>().swap(bin_z);
@@ -1872,6 +1894,12 @@ absl::Status ValidateRoadModel(const RoadModel& m) {
   if (static_cast<int64_t>(m.cell_region.size()) != cells) {
     return absl::InvalidArgumentError(absl::StrCat("cell_region: ", m.cell_region.size(),
                                                    " entries for a grid of ", cells, " cells"));
+  }
+  if (!m.cell_residual_rms_mm.empty() &&
+      static_cast<int64_t>(m.cell_residual_rms_mm.size()) != cells) {
+    return absl::InvalidArgumentError(absl::StrCat("cell_residual_rms_mm: ",
+                                                   m.cell_residual_rms_mm.size(), " values for ",
+                                                   cells, " cells (or none)"));
   }
   if (static_cast<int64_t>(m.cell_state.size()) != cells) {
     return absl::InvalidArgumentError(absl::StrCat("cell_state: ", m.cell_state.size(),

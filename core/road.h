@@ -78,6 +78,8 @@ struct RoadRegion {
 // is extrapolated from the surrounding ground.
 enum class CellState : uint8_t { kNone = 0, kObserved = 1, kFilled = 2 };
 
+inline constexpr uint16_t kNoResidualMm = 65535;
+
 struct RoadModel {
   Eigen::Isometry3d T_road_lidar = Eigen::Isometry3d::Identity();
   Eigen::Vector2d grid_origin_xy_road_m = Eigen::Vector2d::Zero();  // corner of cell (0, 0)
@@ -87,6 +89,10 @@ struct RoadModel {
   std::vector<int32_t> cell_region;  // row-major, region index or -1
   std::vector<uint8_t> cell_state;   // row-major, CellState
   std::vector<RoadRegion> regions;
+  // The residual map: per cell (row-major), the RMS in millimetres of its road points' distances
+  // (along road-frame z) from the plane they were fitted to; kNoResidualMm where the cell holds no
+  // road point. Empty in models stored before the map existed.
+  std::vector<uint16_t> cell_residual_rms_mm;
   // Metrics.
   int64_t input_points = 0;
   int64_t road_points = 0;    // points accepted as road surface (after noise removal)

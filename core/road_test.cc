@@ -795,5 +795,59 @@ TEST(RoadSurfaceTest, RejectsInconsistentModels) {
   EXPECT_EQ(ValidateRoadModel(m).code(), absl::StatusCode::kInvalidArgument);
 }
 
+// The residual map against the noise put into a flat scan: 1 cm vertical noise everywhere except
+// a 6 m x 6 m patch with 3 cm; each cell's RMS is that of its points from their plane.
+TEST(FitRoadTest, ResidualMapShowsTheNoiseWhereItIs) {
+  std::mt19937 rng(11);
+  std::uniform_real_distribution<float> xy(-15.f, 15.f);
+  std::normal_distribution<float> n1(0, 0.01f), n3(0, 0.03f);
+  PointCloud cloud;
+  auto in_patch = [](double x, double y) { return x > 4 && x < 10 && y > 4 && y < 10; };
+  for (int i = 0; i < 500'000; ++i) {
+    const float x = xy(rng), y = xy(rng);
+    if (std::hypot(x, y) < 2) continue;  // the sensor's own blind disc
+    cloud.push_back({x, y, -5.f + (in_patch(x, y) ? n3(rng) : n1(rng)), 1.f});
+  }
+  absl::StatusOr<RoadModel> m = FitRoad(cloud, RoadFitOptions{});
+  ASSERT_TRUE(m.ok()) << m.status();
+  ASSERT_EQ(m->cell_residual_rms_mm.size(), m->cell_state.size());
+  const Eigen::Isometry3d T_lidar_road = m->T_road_lidar.inverse();
+  std::vector<double> inside, outside;
+  for (int r = 0; r < m->grid_rows; ++r) {
+    for (int c = 0; c < m->grid_cols; ++c) {
+      const size_t k = static_cast<size_t>(r) * m->grid_cols + c;
+      if (m->cell_residual_rms_mm[k] == kNoResidualMm) continue;
+      const Eigen::Vector3d centre_road(m->grid_origin_xy_road_m.x() + (c + 0.5) * m->cell_size_m,
+                                        m->grid_origin_xy_road_m.y() + (r + 0.5) * m->cell_size_m,
+                                        -5);
+      const Eigen::Vector3d p = T_lidar_road * centre_road;
+      // Cells straddling the patch border mix both noises.
+      if (in_patch(p.x(), p.y()) && in_patch(p.x() - 0.5, p.y() - 0.5) &&
+          in_patch(p.x() + 0.5, p.y() + 0.5)) {
+        inside.push_back(m->cell_residual_rms_mm[k]);
+      } else if (!in_patch(p.x() - 0.5, p.y() - 0.5) && !in_patch(p.x() + 0.5, p.y() + 0.5) &&
+                 !in_patch(p.x() - 0.5, p.y() + 0.5) && !in_patch(p.x() + 0.5, p.y() - 0.5)) {
+        outside.push_back(m->cell_residual_rms_mm[k]);
+      }
+    }
+  }
+  ASSERT_GT(inside.size(), 300u);
+  ASSERT_GT(outside.size(), 5000u);
+  auto median = [](std::vector<double> v) {
+    std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+    return v[v.size() / 2];
+  };
+  const double in_mm = median(inside), out_mm = median(outside);
+  std::printf(
+      "residual map: median cell RMS %.1f mm in the 3 cm patch (%zu cells), %.1f mm "
+      "elsewhere (%zu cells)\n",
+      in_mm, inside.size(), out_mm, outside.size());
+  // Per-cell RMS of ~35 points: within 15% of the noise. In the patch, points beyond
+  // max_ground_offset_m (8 cm, 2.7 sigma) are not road: a Gaussian truncated there has an RMS of
+  // 0.93 sigma = 27.9 mm.
+  EXPECT_NEAR(out_mm, 10, 1.5);
+  EXPECT_NEAR(in_mm, 27.9, 3);
+}
+
 }  // namespace
 }  // namespace roadcalib
