@@ -43,12 +43,14 @@ class Client {
   absl::StatusOr<v1::PutIntrinsicsResponse> PutIntrinsics(const v1::PutIntrinsicsRequest& req);
   absl::StatusOr<v1::SolveExtrinsicsResponse> SolveExtrinsics(
       const v1::SolveExtrinsicsRequest& req);
+  absl::StatusOr<v1::PutExtrinsicsResponse> PutExtrinsics(const v1::PutExtrinsicsRequest& req);
   absl::StatusOr<v1::GeoreferenceResponse> Georeference(const v1::GeoreferenceRequest& req);
   absl::StatusOr<v1::FitRoadResponse> FitRoad(const v1::FitRoadRequest& req);
   absl::StatusOr<v1::TrainMapperResponse> TrainMapper(const v1::TrainMapperRequest& req);
   absl::StatusOr<v1::PixelToWGS84Response> PixelToWGS84(const v1::PixelToWGS84Request& req);
   absl::StatusOr<v1::WGS84ToPixelResponse> WGS84ToPixel(const v1::WGS84ToPixelRequest& req);
   absl::StatusOr<v1::GetSiteResponse> GetSite(const v1::GetSiteRequest& req);
+  absl::StatusOr<v1::GetCalibrationResponse> GetCalibration(const v1::GetCalibrationRequest& req);
   absl::StatusOr<v1::ListSitesResponse> ListSites(const v1::ListSitesRequest& req);
   absl::StatusOr<v1::ListVersionsResponse> ListVersions(const v1::ListVersionsRequest& req);
   absl::StatusOr<v1::RestoreVersionResponse> RestoreVersion(const v1::RestoreVersionRequest& req);

@@ -24,11 +24,12 @@ std::string Digest(absl::string_view s) {
 
 absl::string_view RequiredScope(absl::string_view rpc) {
   for (absl::string_view r : {"PutSite", "CalibrateIntrinsics", "PutIntrinsics", "SolveExtrinsics",
-                              "Georeference", "FitRoad", "TrainMapper", "RestoreVersion"}) {
+                              "PutExtrinsics", "Georeference", "FitRoad", "TrainMapper",
+                              "RestoreVersion"}) {
     if (rpc == r) return "calibrate";
   }
   for (absl::string_view r :
-       {"PixelToWGS84", "WGS84ToPixel", "GetSite", "ListSites", "ListVersions"}) {
+       {"PixelToWGS84", "WGS84ToPixel", "GetSite", "GetCalibration", "ListSites", "ListVersions"}) {
     if (rpc == r) return "query";
   }
   return "";

@@ -3,8 +3,8 @@
 //
 // A tokens file holds one token a line: `<token> <scopes> [<sites>]`, blank lines and # comments
 // ignored. <scopes> is a comma list of `calibrate` (the steps that write: PutSite, the calibration
-// RPCs, RestoreVersion) and `query` (PixelToWGS84, WGS84ToPixel, GetSite, ListSites,
-// ListVersions); `calibrate` does not imply `query`. <sites> is a comma list of site ids the
+// RPCs, PutExtrinsics, RestoreVersion) and `query` (PixelToWGS84, WGS84ToPixel, GetSite,
+// GetCalibration, ListSites, ListVersions); `calibrate` does not imply `query`. <sites> is a comma list of site ids the
 // token may touch, or `*` (the default) for all. Clients send `authorization: Bearer <token>`.
 // No or an unknown token: UNAUTHENTICATED; a token without the RPC's scope, or naming a site it
 // is not given: PERMISSION_DENIED. Tokens are compared by their SHA-256 in constant time.

@@ -137,6 +137,9 @@ v1::StoredRoadModel ToProto(const RoadModel& in) {
   out.set_grid_rows(static_cast<uint32_t>(in.grid_rows));
   out.set_cell_region_i32le(PackLe(in.cell_region));
   out.set_cell_state_u8(PackLe(in.cell_state));
+  if (!in.cell_residual_rms_mm.empty()) {
+    out.set_cell_residual_rms_mm_u16le(PackLe(in.cell_residual_rms_mm));
+  }
   for (const RoadRegion& r : in.regions) {
     v1::StoredRoadRegion* o = out.add_regions();
     for (const Eigen::Vector2d& p : r.polygon_xy_road_m) {
@@ -180,6 +183,12 @@ absl::StatusOr<RoadModel> FromProto(const v1::StoredRoadModel& in) {
   if (!state.ok()) return state.status();
   out.cell_region = std::move(*region);
   out.cell_state = std::move(*state);
+  if (!in.cell_residual_rms_mm_u16le().empty()) {
+    absl::StatusOr<std::vector<uint16_t>> residual = UnpackLe<uint16_t>(
+        in.cell_residual_rms_mm_u16le(), cells, "road_model.cell_residual_rms_mm");
+    if (!residual.ok()) return residual.status();
+    out.cell_residual_rms_mm = std::move(*residual);
+  }
   for (const v1::StoredRoadRegion& r : in.regions()) {
     RoadRegion o;
     for (int i = 0; i + 1 < r.polygon_xy_road_m_size(); i += 2) {

@@ -16,6 +16,7 @@
 #include "core/extrinsics.h"
 #include "core/image.h"
 #include "core/intrinsics.h"
+#include "core/json.h"
 #include "core/pixel_table.h"
 #include "core/pointcloud_io.h"
 #include "core/road.h"
@@ -303,12 +304,14 @@ RC_RPC(PutSite, false, req->site().site_id())
 RC_RPC(CalibrateIntrinsics, true, req->site_id())
 RC_RPC(PutIntrinsics, false, req->site_id())
 RC_RPC(SolveExtrinsics, true, req->site_id())
+RC_RPC(PutExtrinsics, false, req->site_id())
 RC_RPC(Georeference, false, req->site_id())
 RC_RPC(FitRoad, true, req->site_id())
 RC_RPC(TrainMapper, true, req->site_id())
 RC_RPC(PixelToWGS84, false, req->site_id())
 RC_RPC(WGS84ToPixel, false, req->site_id())
 RC_RPC(GetSite, false, req->site_id())
+RC_RPC(GetCalibration, false, req->site_id())
 RC_RPC(ListSites, false, "")
 RC_RPC(ListVersions, false, req->site_id())
 RC_RPC(RestoreVersion, false, req->site_id())
@@ -621,6 +624,7 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   v1::StoredExtrinsics* ext = art.mutable_extrinsics();
   ext->set_lidar_id(lidar_id);
   *ext->mutable_result() = *resp;
+  *ext->mutable_correspondences() = req.correspondences();
   for (int i = 0; i < 6; ++i) {
     for (int j = 0; j < 6; ++j) ext->add_covariance_6x6(r->covariance(i, j));
   }
@@ -637,6 +641,64 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   (*m->mutable_metrics())["inliers"] = r->num_inliers;
   (*m->mutable_metrics())["points"] = static_cast<double>(cones.size());
   (*m->mutable_metrics())["rotation_sigma_deg"] = r->rotation_sigma_deg;
+  *m->add_derived_from() = intr_art->metadata().ref();
+  absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
+      req.site_id(), v1::ARTIFACT_KIND_EXTRINSICS, req.camera_id(), std::move(art));
+  if (!meta.ok()) return meta.status();
+  *resp->mutable_metadata() = *meta;
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoPutExtrinsics(const v1::PutExtrinsicsRequest& req,
+                                                 v1::PutExtrinsicsResponse* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(*site, req.camera_id());
+  if (!cam.ok()) return cam.status();
+  const std::string lidar_id = req.lidar_id().empty() ? (*cam)->lidar_id() : req.lidar_id();
+  if (lidar_id != (*cam)->lidar_id()) {
+    return absl::InvalidArgumentError(absl::StrCat("lidar_id: camera '", req.camera_id(),
+                                                   "' is calibrated against lidar '",
+                                                   (*cam)->lidar_id(), "', not '", lidar_id, "'"));
+  }
+  if (req.source().size() > 1024) {
+    return absl::InvalidArgumentError("source: at most 1024 bytes");
+  }
+  absl::StatusOr<Eigen::Isometry3d> T =
+      IsometryFromRowMajor(req.t_camera_lidar().matrix_row_major(), "T_camera_lidar");
+  if (!T.ok()) return absl::InvalidArgumentError(T.status().message());
+  const auto& row_major = req.t_camera_lidar().matrix_row_major();
+  if (row_major[12] != 0 || row_major[13] != 0 || row_major[14] != 0 || row_major[15] != 1) {
+    return absl::InvalidArgumentError("T_camera_lidar: the last row must be 0 0 0 1");
+  }
+  // Files carry 6-8 significant digits: accept that much, store the nearest rotation.
+  const Eigen::Matrix3d R = T->linear();
+  const double orthonormality = (R.transpose() * R - Eigen::Matrix3d::Identity()).norm();
+  if (orthonormality > 1e-4 || R.determinant() < 0) {
+    return absl::InvalidArgumentError(absl::StrFormat(
+        "T_camera_lidar: the rotation is not orthonormal (|R^T R - I| = %.3g, det %.6f; at most "
+        "1e-4 and det > 0)",
+        orthonormality, R.determinant()));
+  }
+  Eigen::JacobiSVD<Eigen::Matrix3d> svd(R, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  T->linear() = svd.matrixU() * svd.matrixV().transpose();
+  absl::StatusOr<v1::StoredArtifact> intr_art =
+      RequireCurrent(*registry_, req.site_id(), v1::ARTIFACT_KIND_INTRINSICS, req.camera_id(),
+                     "CalibrateIntrinsics or PutIntrinsics");
+  if (!intr_art.ok()) return intr_art.status();
+
+  v1::StoredArtifact art;
+  v1::StoredExtrinsics* ext = art.mutable_extrinsics();
+  ext->set_lidar_id(lidar_id);
+  ext->set_source(req.source());
+  v1::SolveExtrinsicsResponse* result = ext->mutable_result();
+  *result->mutable_t_camera_lidar() = ToProto(*T);
+  result->set_solver("imported");
+  v1::ArtifactMetadata* m = art.mutable_metadata();
+  m->set_inputs_sha256(HexSha256(req));
+  m->set_parameters_json(
+      absl::StrCat("{\"source\":\"PutExtrinsics\",\"from\":\"", JsonEscape(req.source()), "\"}"));
+  m->set_server_version(kServerVersion);
   *m->add_derived_from() = intr_art->metadata().ref();
   absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
       req.site_id(), v1::ARTIFACT_KIND_EXTRINSICS, req.camera_id(), std::move(art));
@@ -820,8 +882,9 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
       RequireCurrent(*registry_, req.site_id(), v1::ARTIFACT_KIND_INTRINSICS, req.camera_id(),
                      "CalibrateIntrinsics or PutIntrinsics");
   if (!intr_art.ok()) return intr_art.status();
-  absl::StatusOr<v1::StoredArtifact> ext_art = RequireCurrent(
-      *registry_, req.site_id(), v1::ARTIFACT_KIND_EXTRINSICS, req.camera_id(), "SolveExtrinsics");
+  absl::StatusOr<v1::StoredArtifact> ext_art =
+      RequireCurrent(*registry_, req.site_id(), v1::ARTIFACT_KIND_EXTRINSICS, req.camera_id(),
+                     "SolveExtrinsics or PutExtrinsics");
   if (!ext_art.ok()) return ext_art.status();
   absl::StatusOr<v1::StoredArtifact> road_art =
       RequireCurrent(*registry_, req.site_id(), v1::ARTIFACT_KIND_ROAD_MODEL, lidar_id, "FitRoad");
@@ -893,6 +956,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   v1::StoredArtifact art;
   v1::StoredMapper* stored = art.mutable_mapper();
   *stored = ToProto(*model);
+  stored->mutable_road()->clear_cell_residual_rms_mm_u16le();  // for reports; the road model has it
   stored->set_lidar_id(lidar_id);
   if (model->method == MapperMethod::kRayCast && !o.no_pixel_table()) {
     // The table goes into the registry before the mapper that names it.
@@ -1217,6 +1281,73 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
                                                                   : ": run SolveExtrinsics again"));
       }
     }
+  }
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoGetCalibration(const v1::GetCalibrationRequest& req,
+                                                  v1::GetCalibrationResponse* resp) {
+  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
+  if (!site.ok()) return site.status();
+  absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(*site, req.camera_id());
+  if (!cam.ok()) return cam.status();
+  const std::string& lidar_id = (*cam)->lidar_id();
+  resp->set_site_id(req.site_id());
+  resp->set_camera_id(req.camera_id());
+  resp->set_lidar_id(lidar_id);
+  absl::StatusOr<v1::StoredArtifact> intr =
+      RequireCurrent(*registry_, req.site_id(), v1::ARTIFACT_KIND_INTRINSICS, req.camera_id(),
+                     "CalibrateIntrinsics or PutIntrinsics");
+  if (!intr.ok()) return intr.status();
+  *resp->mutable_intrinsics() = intr->intrinsics();
+  *resp->mutable_intrinsics_metadata() = intr->metadata();
+  // The later steps are optional here: a report shows what has run so far.
+  auto latest =
+      [&](v1::ArtifactKind kind,
+          const std::string& sensor) -> absl::StatusOr<std::optional<v1::StoredArtifact>> {
+    absl::StatusOr<v1::StoredArtifact> a = registry_->ReadLatest(req.site_id(), kind, sensor);
+    if (absl::IsNotFound(a.status())) return std::nullopt;
+    if (!a.ok()) return a.status();
+    return std::optional<v1::StoredArtifact>(*std::move(a));
+  };
+  absl::StatusOr<std::optional<v1::StoredArtifact>> ext =
+      latest(v1::ARTIFACT_KIND_EXTRINSICS, req.camera_id());
+  if (!ext.ok()) return ext.status();
+  if (*ext) {
+    *resp->mutable_extrinsics() = (*ext)->extrinsics().result();
+    *resp->mutable_extrinsics()->mutable_metadata() = (*ext)->metadata();
+    *resp->mutable_correspondences() = (*ext)->extrinsics().correspondences();
+  }
+  absl::StatusOr<std::optional<v1::StoredArtifact>> geo =
+      latest(v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id);
+  if (!geo.ok()) return geo.status();
+  if (*geo) {
+    *resp->mutable_georeference() = (*geo)->georeference().result();
+    *resp->mutable_georeference()->mutable_metadata() = (*geo)->metadata();
+  }
+  absl::StatusOr<std::optional<v1::StoredArtifact>> road =
+      latest(v1::ARTIFACT_KIND_ROAD_MODEL, lidar_id);
+  if (!road.ok()) return road.status();
+  if (*road) {
+    const v1::StoredRoadModel& r = (*road)->road_model();
+    *resp->mutable_road() = r.summary();
+    *resp->mutable_road()->mutable_metadata() = (*road)->metadata();
+    v1::RoadResidualMap* map = resp->mutable_road_residual_map();
+    *map->mutable_t_road_lidar() = r.summary().t_road_lidar();
+    map->set_grid_origin_x_road_m(r.grid_origin_x_road_m());
+    map->set_grid_origin_y_road_m(r.grid_origin_y_road_m());
+    map->set_cell_size_m(r.cell_size_m());
+    map->set_grid_cols(r.grid_cols());
+    map->set_grid_rows(r.grid_rows());
+    map->set_cell_state_u8(r.cell_state_u8());
+    map->set_cell_residual_rms_mm_u16le(r.cell_residual_rms_mm_u16le());
+  }
+  absl::StatusOr<std::optional<v1::StoredArtifact>> mapper =
+      latest(v1::ARTIFACT_KIND_MAPPER, req.camera_id());
+  if (!mapper.ok()) return mapper.status();
+  if (*mapper) {
+    *resp->mutable_mapper() = (*mapper)->mapper().report();
+    *resp->mutable_mapper()->mutable_metadata() = (*mapper)->metadata();
   }
   return absl::OkStatus();
 }

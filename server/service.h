@@ -76,12 +76,16 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
                                v1::PutIntrinsicsResponse* resp);
   absl::Status DoSolveExtrinsics(const v1::SolveExtrinsicsRequest& req,
                                  v1::SolveExtrinsicsResponse* resp);
+  absl::Status DoPutExtrinsics(const v1::PutExtrinsicsRequest& req,
+                               v1::PutExtrinsicsResponse* resp);
   absl::Status DoGeoreference(const v1::GeoreferenceRequest& req, v1::GeoreferenceResponse* resp);
   absl::Status DoFitRoad(const v1::FitRoadRequest& req, v1::FitRoadResponse* resp);
   absl::Status DoTrainMapper(const v1::TrainMapperRequest& req, v1::TrainMapperResponse* resp);
   absl::Status DoPixelToWGS84(const v1::PixelToWGS84Request& req, v1::PixelToWGS84Response* resp);
   absl::Status DoWGS84ToPixel(const v1::WGS84ToPixelRequest& req, v1::WGS84ToPixelResponse* resp);
   absl::Status DoGetSite(const v1::GetSiteRequest& req, v1::GetSiteResponse* resp);
+  absl::Status DoGetCalibration(const v1::GetCalibrationRequest& req,
+                                v1::GetCalibrationResponse* resp);
   absl::Status DoListSites(const v1::ListSitesRequest& req, v1::ListSitesResponse* resp);
   absl::Status DoListVersions(const v1::ListVersionsRequest& req, v1::ListVersionsResponse* resp);
   absl::Status DoRestoreVersion(const v1::RestoreVersionRequest& req,
@@ -99,6 +103,9 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   grpc::ServerUnaryReactor* SolveExtrinsics(grpc::CallbackServerContext* ctx,
                                             const v1::SolveExtrinsicsRequest* req,
                                             v1::SolveExtrinsicsResponse* resp) override;
+  grpc::ServerUnaryReactor* PutExtrinsics(grpc::CallbackServerContext* ctx,
+                                          const v1::PutExtrinsicsRequest* req,
+                                          v1::PutExtrinsicsResponse* resp) override;
   grpc::ServerUnaryReactor* Georeference(grpc::CallbackServerContext* ctx,
                                          const v1::GeoreferenceRequest* req,
                                          v1::GeoreferenceResponse* resp) override;
@@ -115,6 +122,9 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
                                          v1::WGS84ToPixelResponse* resp) override;
   grpc::ServerUnaryReactor* GetSite(grpc::CallbackServerContext* ctx, const v1::GetSiteRequest* req,
                                     v1::GetSiteResponse* resp) override;
+  grpc::ServerUnaryReactor* GetCalibration(grpc::CallbackServerContext* ctx,
+                                           const v1::GetCalibrationRequest* req,
+                                           v1::GetCalibrationResponse* resp) override;
   grpc::ServerUnaryReactor* ListSites(grpc::CallbackServerContext* ctx,
                                       const v1::ListSitesRequest* req,
                                       v1::ListSitesResponse* resp) override;

@@ -139,6 +139,53 @@ TEST_F(ServiceTest, StepsNameWhatToRunFirst) {
   EXPECT_NE(s.message().find("run TrainMapper first"), std::string::npos) << s;
 }
 
+TEST_F(ServiceTest, ImportedExtrinsicsComeBackFromGetCalibration) {
+  PutSite("s1");
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.linear() = Eigen::AngleAxisd(0.3, Eigen::Vector3d(1, 2, 3).normalized()).toRotationMatrix();
+  T.translation() = Eigen::Vector3d(0.5, -1.25, 2);
+  v1::PutExtrinsicsRequest put;
+  put.set_site_id("s1");
+  put.set_camera_id("cam-1");
+  put.set_source("kitti:calib.txt");
+  for (int r = 0; r < 4; ++r) {
+    for (int c = 0; c < 4; ++c)
+      put.mutable_t_camera_lidar()->add_matrix_row_major(T.matrix()(r, c));
+  }
+  v1::PutExtrinsicsResponse presp;
+  absl::Status s = service_->DoPutExtrinsics(put, &presp);
+  EXPECT_TRUE(absl::IsFailedPrecondition(s)) << s;
+  EXPECT_NE(s.message().find("PutIntrinsics"), std::string::npos) << s;
+  v1::GetCalibrationRequest get;
+  get.set_site_id("s1");
+  get.set_camera_id("cam-1");
+  v1::GetCalibrationResponse g;
+  s = service_->DoGetCalibration(get, &g);
+  EXPECT_TRUE(absl::IsFailedPrecondition(s)) << s;
+
+  v1::PutIntrinsicsRequest intr;
+  intr.set_site_id("s1");
+  intr.set_camera_id("cam-1");
+  *intr.mutable_intrinsics() = Intrinsics(1920, 1080);
+  v1::PutIntrinsicsResponse iresp;
+  ASSERT_TRUE(service_->DoPutIntrinsics(intr, &iresp).ok());
+  ASSERT_TRUE(service_->DoPutExtrinsics(put, &presp).ok());
+  EXPECT_EQ(presp.metadata().ref().version(), 1u);
+  ASSERT_TRUE(service_->DoGetCalibration(get, &g).ok());
+  EXPECT_EQ(g.lidar_id(), "lidar-1");
+  EXPECT_EQ(g.intrinsics().fx_px(), 1000);
+  ASSERT_TRUE(g.has_extrinsics());
+  EXPECT_EQ(g.extrinsics().solver(), "imported");
+  ASSERT_EQ(g.extrinsics().t_camera_lidar().matrix_row_major_size(), 16);
+  for (int i = 0; i < 16; ++i) {
+    EXPECT_DOUBLE_EQ(g.extrinsics().t_camera_lidar().matrix_row_major(i), T.matrix()(i / 4, i % 4));
+  }
+  EXPECT_NE(g.extrinsics().metadata().parameters_json().find("kitti:calib.txt"), std::string::npos);
+  EXPECT_EQ(g.correspondences_size(), 0);
+  EXPECT_FALSE(g.has_road());
+  EXPECT_FALSE(g.has_mapper());
+}
+
 TEST_F(ServiceTest, ListSitesPaginates) {
   for (int i = 0; i < 7; ++i) PutSite("site-" + std::to_string(i));
   v1::ListSitesRequest req;
@@ -412,6 +459,48 @@ TEST_F(ServiceTest, BadRequestTable) {
          return service_->DoWGS84ToPixel(req, &resp);
        },
        absl::StatusCode::kInvalidArgument, "points[0].lat_deg"},
+      {"PutExtrinsics not a rotation",
+       [this] {
+         v1::PutExtrinsicsRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         for (double v :
+              {1.0, 0.1, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0}) {
+           req.mutable_t_camera_lidar()->add_matrix_row_major(v);
+         }
+         v1::PutExtrinsicsResponse resp;
+         return service_->DoPutExtrinsics(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "T_camera_lidar"},
+      {"PutExtrinsics 12 values",
+       [this] {
+         v1::PutExtrinsicsRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         for (int i = 0; i < 12; ++i) req.mutable_t_camera_lidar()->add_matrix_row_major(0);
+         v1::PutExtrinsicsResponse resp;
+         return service_->DoPutExtrinsics(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "T_camera_lidar"},
+      {"PutExtrinsics wrong lidar",
+       [this] {
+         v1::PutExtrinsicsRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.set_lidar_id("lidar-7");
+         v1::PutExtrinsicsResponse resp;
+         return service_->DoPutExtrinsics(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "lidar_id"},
+      {"GetCalibration unknown camera",
+       [this] {
+         v1::GetCalibrationRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-9");
+         v1::GetCalibrationResponse resp;
+         return service_->DoGetCalibration(req, &resp);
+       },
+       absl::StatusCode::kNotFound, "cam-9"},
       {"GetSite unknown",
        [this] {
          v1::GetSiteRequest req;
