@@ -10,11 +10,17 @@ target_link_libraries(rc_bundle PUBLIC rc_proto absl::status absl::statusor absl
   PRIVATE rc_calib_io rc_pointcloud_io rc_convert yaml-cpp)
 target_include_directories(rc_bundle PUBLIC ${PROJECT_SOURCE_DIR})
 
+add_library(rc_report report.cc)
+target_link_libraries(rc_report PUBLIC rc_proto rc_types PRIVATE rc_camera rc_convert
+  absl::str_format ${OpenCV_LIBS})
+target_include_directories(rc_report PUBLIC ${PROJECT_SOURCE_DIR})
+
 add_library(rc_cli cli.cc batch.cc)
-target_link_libraries(rc_cli PUBLIC rc_client rc_bundle PRIVATE rc_geodesy absl::str_format
+target_link_libraries(rc_cli PUBLIC rc_client rc_bundle rc_report PRIVATE rc_geodesy rc_json absl::str_format
   OpenSSL::Crypto)
 
 add_executable(roadcalib main.cc)
 target_link_libraries(roadcalib PRIVATE rc_cli)
 
 roadcalib_add_test(bundle_test SOURCES bundle_test.cc LIBS rc_bundle)
+roadcalib_add_test(report_test SOURCES report_test.cc LIBS rc_report rc_convert ${OpenCV_LIBS})

@@ -3,9 +3,11 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
+#include <cstring>
 #include <fstream>
 #include <iostream>
 #include <map>
+#include <optional>
 #include <set>
 
 #include "absl/strings/numbers.h"
@@ -64,6 +66,16 @@ const Command kCommands[] = {
      "  grpc.health.v1 check of the server: prints SERVING / NOT_SERVING; exit 0 only when\n"
      "  serving (for container and orchestrator health checks).\n",
      {"server", "timeout_s"}},
+    {"report",
+     "roadcalib report --server ADDR --site ID --out DIR [--camera ID] [--bundle DIR]\n"
+     "                 [--image FILE] [--grid_px N]\n"
+     "  Writes a calibration report of the site (every camera, or --camera) into DIR: PNG\n"
+     "  figures (the LiDAR scan projected onto the image, cone reprojection arrows, the road's\n"
+     "  residual map, error against range) and index.html. --bundle DIR supplies the scans\n"
+     "  (lidars/<id>/road.pcd), --image FILE a scene image of the camera (PNG/JPEG; otherwise\n"
+     "  a dark canvas of the image's size). The server locates a grid of pixels every N px\n"
+     "  (default 40) for the error-against-range figure.\n",
+     {"server", "site", "camera", "out", "bundle", "image", "grid_px", "deadline_s"}},
     {"compare",
      "roadcalib compare --answers FILE.csv --truth FILE.csv\n"
      "  Horizontal error of located answers (roadcalib locate output) against ground truth\n"
@@ -74,7 +86,7 @@ const Command kCommands[] = {
 constexpr char kTopUsage[] =
     "roadcalib: client of the roadcalib calibration service\n"
     "usage: roadcalib COMMAND [--flag value ...]; roadcalib COMMAND --help\n"
-    "commands: calibrate, batch, locate, sites, show, health, compare\n"
+    "commands: calibrate, batch, locate, sites, show, report, health, compare\n"
     "--server defaults to $ROADCALIB_SERVER, else 127.0.0.1:50051. Commands that talk to a\n"
     "server also take --tls_ca FILE (TLS), --tls_cert FILE --tls_key FILE (mTLS) and --token T\n"
     "(or $ROADCALIB_TLS_CA_FILE, $ROADCALIB_TLS_CERT_FILE, $ROADCALIB_TLS_KEY_FILE,\n"
@@ -443,6 +455,77 @@ std::string FormatErrorTable(const ErrorTable& t) {
   return out;
 }
 
+absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest& r) {
+  if (r.grid_step_px < 4) return absl::InvalidArgumentError("grid_px: must be >= 4");
+  if (r.out_dir.empty()) return absl::InvalidArgumentError("out: is required");
+  v1::GetSiteRequest gs;
+  gs.set_site_id(r.site_id);
+  absl::StatusOr<v1::GetSiteResponse> site = client.GetSite(gs);
+  if (!site.ok()) return site.status();
+  std::vector<std::string> cameras;
+  for (const v1::CameraConfig& c : site->site().cameras()) {
+    if (r.camera_id.empty() || c.id() == r.camera_id) cameras.push_back(c.id());
+  }
+  if (cameras.empty()) {
+    return absl::NotFoundError(
+        absl::StrCat("camera '", r.camera_id, "' is not in site '", r.site_id, "'"));
+  }
+  if (!r.image_path.empty() && cameras.size() > 1) {
+    return absl::InvalidArgumentError("image: the site has several cameras: name one (--camera)");
+  }
+  std::optional<Bundle> bundle;
+  if (!r.bundle_dir.empty()) {
+    absl::StatusOr<Bundle> b = ReadBundle(r.bundle_dir);
+    if (!b.ok()) return b.status();
+    bundle = *std::move(b);
+  }
+  std::vector<CameraReportInputs> inputs;
+  for (const std::string& camera : cameras) {
+    CameraReportInputs in;
+    v1::GetCalibrationRequest gc;
+    gc.set_site_id(r.site_id);
+    gc.set_camera_id(camera);
+    absl::StatusOr<v1::GetCalibrationResponse> cal = client.GetCalibration(gc);
+    if (!cal.ok()) return cal.status();
+    in.calibration = *std::move(cal);
+    if (!r.image_path.empty()) {
+      std::ifstream f(r.image_path, std::ios::binary);
+      if (!f) return absl::NotFoundError(absl::StrCat(r.image_path, ": cannot read"));
+      in.image_bytes.assign(std::istreambuf_iterator<char>(f), {});
+      in.image_name = r.image_path;
+    }
+    if (bundle) {
+      for (const BundleLidar& l : bundle->lidars) {
+        if (l.id != in.calibration.lidar_id()) continue;
+        absl::StatusOr<std::string> packed = ReadLidarCloud(l);
+        if (!packed.ok()) return packed.status();
+        in.scan_lidar.resize(packed->size() / (4 * sizeof(float)));
+        for (size_t i = 0; i < in.scan_lidar.size(); ++i) {
+          float v[4];
+          std::memcpy(v, packed->data() + i * sizeof(v), sizeof(v));
+          in.scan_lidar[i] = {v[0], v[1], v[2], v[3]};
+        }
+      }
+    }
+    if (in.calibration.has_mapper()) {
+      std::vector<QueryPixel> grid;
+      const v1::CameraIntrinsics& k = in.calibration.intrinsics();
+      for (uint32_t v = r.grid_step_px / 2; v < k.image_height_px(); v += r.grid_step_px) {
+        for (uint32_t u = r.grid_step_px / 2; u < k.image_width_px(); u += r.grid_step_px) {
+          grid.push_back({absl::StrCat(u, "_", v), static_cast<double>(u), static_cast<double>(v)});
+        }
+      }
+      absl::StatusOr<std::vector<LocatedRow>> rows = LocatePixels(client, r.site_id, camera, grid);
+      if (!rows.ok()) return rows.status();
+      for (const LocatedRow& row : *rows) {
+        in.located.push_back({row.query.u_px, row.query.v_px, row.location});
+      }
+    }
+    inputs.push_back(std::move(in));
+  }
+  return WriteSiteReport(r.site_id, inputs, r.out_dir, r.options);
+}
+
 int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
   if (argc < 2 || std::string(argv[1]) == "--help" || std::string(argv[1]) == "-h" ||
       std::string(argv[1]) == "help") {
@@ -594,6 +677,43 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
 
   absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
   if (!client.ok()) return fail(client.status());
+
+  if (name == "report") {
+    SiteReportRequest req;
+    absl::StatusOr<std::string> site = Need(*flags, "site");
+    absl::StatusOr<std::string> dir = Need(*flags, "out");
+    if (!site.ok()) return fail(site.status(), 2);
+    if (!dir.ok()) return fail(dir.status(), 2);
+    req.site_id = *site;
+    req.out_dir = *dir;
+    if (auto it = flags->find("camera"); it != flags->end()) req.camera_id = it->second;
+    if (auto it = flags->find("bundle"); it != flags->end()) req.bundle_dir = it->second;
+    if (auto it = flags->find("image"); it != flags->end()) req.image_path = it->second;
+    if (auto it = flags->find("grid_px"); it != flags->end()) {
+      if (!absl::SimpleAtoi(it->second, &req.grid_step_px)) {
+        return fail(absl::InvalidArgumentError("--grid_px: an integer"), 2);
+      }
+    }
+    absl::StatusOr<ReportSummary> report = ReportSite(**client, req);
+    if (!report.ok()) return fail(report.status());
+    for (const CameraReportSummary& c : report->cameras) {
+      double sum = 0;
+      int n = 0;
+      for (const ConeResidual& k : c.cones) {
+        if (k.projected && k.inlier) {
+          sum += k.residual_px;
+          ++n;
+        }
+      }
+      out << absl::StrFormat(
+          "camera %s: %d figures, %d scan points on the image, %d cones "
+          "(inlier mean %.3f px), %d located grid pixels\n",
+          c.camera_id, c.figures.size(), c.scan_points_drawn, c.cones.size(), n ? sum / n : 0.0,
+          c.located_ok);
+    }
+    out << "report: " << report->html_path << "\n";
+    return 0;
+  }
 
   if (name == "sites") {
     v1::ListSitesRequest req;

@@ -9,6 +9,7 @@
 #include "absl/status/statusor.h"
 #include "client/bundle.h"
 #include "client/client.h"
+#include "client/report.h"
 
 namespace roadcalib::client {
 
@@ -19,8 +20,8 @@ struct CalibrateOptions {
 };
 
 // Runs the whole chain for every sensor of the bundle, printing each step's figures to `out`.
-absl::Status CalibrateBundle(Client& client, const Bundle& bundle,
-                             const CalibrateOptions& options, std::ostream& out);
+absl::Status CalibrateBundle(Client& client, const Bundle& bundle, const CalibrateOptions& options,
+                             std::ostream& out);
 
 struct LocatedRow {
   QueryPixel query;
@@ -48,6 +49,20 @@ struct ErrorTable {
 absl::StatusOr<ErrorTable> CompareToTruth(const std::string& answers_csv_path,
                                           const std::string& truth_csv_path);
 std::string FormatErrorTable(const ErrorTable& table);
+
+// `roadcalib report`: gathers each camera's GetCalibration answer, its LiDAR's scan from the
+// bundle (when given), the scene image (when given) and a grid of pixels located by the server,
+// and writes the report (client/report.h).
+struct SiteReportRequest {
+  std::string site_id;
+  std::string camera_id;   // empty: every camera of the site
+  std::string bundle_dir;  // optional: the scan of each camera's LiDAR
+  std::string image_path;  // optional: a scene image of camera_id (or of the only camera)
+  int grid_step_px = 40;   // the located grid's spacing
+  std::string out_dir;
+  ReportOptions options;
+};
+absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest& request);
 
 // Entry point of the binary: argv[1] is the command. Returns the process exit code.
 int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err);

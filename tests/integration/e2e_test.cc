@@ -286,6 +286,69 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   EXPECT_TRUE(st->mapper_stale());
 }
 
+// Runs after CalibratesTheBundleAndLocatesAgainstGroundTruth (same suite, same server).
+TEST_F(EndToEndTest, ReportOfTheCalibratedSite) {
+  const std::string out = *dir_ + "/report";
+  CommandResult r = RunCommand({BinDir() + "/roadcalib", "report", "--server", server_->address(),
+                                "--site", "e2e-site", "--bundle", *dir_ + "/bundle", "--out", out});
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  std::cout << r.out;
+  EXPECT_NE(r.out.find("camera cam-1: 4 figures"), std::string::npos) << r.out;
+  std::ifstream html(out + "/index.html");
+  std::stringstream page;
+  page << html.rdbuf();
+  for (const char* f : {"cam-1_lidar_on_image.png", "cam-1_reprojection.png",
+                        "cam-1_road_residuals.png", "cam-1_error_vs_range.png"}) {
+    EXPECT_NE(page.str().find(f), std::string::npos) << f;
+    EXPECT_GT(fs::file_size(out + "/" + f), 20000u) << f;
+  }
+
+  // The report's residuals, recomputed with core/camera from the stored calibration, agree with
+  // those the server's solver returned; the correspondences are the bundle's.
+  auto c = Connect();
+  client::SiteReportRequest req;
+  req.site_id = "e2e-site";
+  req.bundle_dir = *dir_ + "/bundle";
+  req.out_dir = out;
+  auto report = client::ReportSite(*c, req);
+  ASSERT_TRUE(report.ok()) << report.status();
+  ASSERT_EQ(report->cameras.size(), 1u);
+  const client::CameraReportSummary& cam = report->cameras[0];
+  v1::GetCalibrationRequest get;
+  get.set_site_id("e2e-site");
+  get.set_camera_id("cam-1");
+  auto cal = c->GetCalibration(get);
+  ASSERT_TRUE(cal.ok()) << cal.status();
+  auto bundle = client::ReadBundle(*dir_ + "/bundle");
+  ASSERT_TRUE(bundle.ok());
+  ASSERT_EQ(cam.cones.size(), bundle->cameras[0].cones.size());
+  ASSERT_EQ(cal->extrinsics().residuals_size(), static_cast<int>(cam.cones.size()));
+  double worst = 0;
+  for (size_t i = 0; i < cam.cones.size(); ++i) {
+    EXPECT_EQ(cam.cones[i].id, cal->extrinsics().residuals(i).id());
+    EXPECT_EQ(cam.cones[i].inlier, cal->extrinsics().residuals(i).inlier());
+    worst = std::max(
+        worst, std::abs(cam.cones[i].residual_px - cal->extrinsics().residuals(i).residual_px()));
+  }
+  std::printf(
+      "report: %lld scan points on the image, %lld located grid pixels, residuals within "
+      "%.2g px of the solver's\n",
+      static_cast<long long>(cam.scan_points_drawn), static_cast<long long>(cam.located_ok), worst);
+  EXPECT_LT(worst, 1e-6);
+  EXPECT_GT(cam.scan_points_drawn, 10000);
+  EXPECT_GT(cam.located_ok, 200);
+  // The road's residual map came with the calibration.
+  ASSERT_TRUE(cal->has_road_residual_map());
+  const auto& map = cal->road_residual_map();
+  EXPECT_EQ(map.cell_residual_rms_mm_u16le().size(),
+            2 * static_cast<size_t>(map.grid_cols()) * map.grid_rows());
+
+  CommandResult bad = RunCommand({BinDir() + "/roadcalib", "report", "--server", server_->address(),
+                                  "--site", "e2e-site", "--camera", "cam-9", "--out", out});
+  EXPECT_EQ(bad.exit_code, 1);
+  EXPECT_NE(bad.err.find("cam-9"), std::string::npos) << bad.err;
+}
+
 TEST_F(EndToEndTest, CliNamesTheMissingFile) {
   const std::string copy = *dir_ + "/broken";
   fs::copy(*dir_ + "/bundle", copy, fs::copy_options::recursive);
