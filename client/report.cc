@@ -222,11 +222,18 @@ absl::StatusOr<std::string> LidarOnImage(const Context& c, const ReportOptions& 
          {static_cast<int>(std::lround(px->x())), static_cast<int>(std::lround(px->y()))},
          range});
   }
+  // Colours span the ranges seen (98th percentile, rounded up), not the maximum drawn.
+  std::vector<double> ranges;
+  ranges.reserve(dots.size());
+  for (const Dot& d : dots) ranges.push_back(d.range);
+  const double p98 = std::max(5.0, Quantile(ranges, 0.98));
+  const double step = NiceStep(p98, 5);
+  const double colour_max_m = std::ceil(p98 / step) * step;
   // Far first, so that near returns stay on top.
   std::sort(dots.begin(), dots.end(), [](const Dot& a, const Dot& b) { return a.depth > b.depth; });
   const int radius = img.cols >= 1600 ? 2 : 1;
   for (const Dot& d : dots) {
-    cv::circle(img, d.px, radius, Turbo(d.range / o.max_range_m), cv::FILLED);
+    cv::circle(img, d.px, radius, Turbo(d.range / colour_max_m), cv::FILLED);
   }
   *drawn = static_cast<int64_t>(dots.size());
   for (const v1::Correspondence& k : c.in->calibration.correspondences()) {
@@ -238,7 +245,7 @@ absl::StatusOr<std::string> LidarOnImage(const Context& c, const ReportOptions& 
        absl::StrFormat("%s: LiDAR '%s' through T_camera_lidar (%d points, colour = range)",
                        c.in->calibration.camera_id(), c.in->calibration.lidar_id(), dots.size()),
        {20, 35}, 0.8);
-  ColourBar(img, {20, img.rows - 60, std::min(500, img.cols / 3), 18}, 0, o.max_range_m, "range m");
+  ColourBar(img, {20, img.rows - 60, std::min(500, img.cols / 3), 18}, 0, colour_max_m, "range m");
   if (absl::Status s = WritePng(path, img); !s.ok()) return s;
   return note;
 }
