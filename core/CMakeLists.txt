@@ -20,6 +20,10 @@ target_link_libraries(rc_intrinsics PUBLIC rc_types PRIVATE rc_camera ${OpenCV_L
 add_library(rc_calib_io calib_io.cc)
 target_link_libraries(rc_calib_io PUBLIC rc_types PRIVATE rc_camera ${OpenCV_LIBS})
 
+add_library(rc_calib_formats calib_formats.cc)
+target_link_libraries(rc_calib_formats PUBLIC rc_types
+  PRIVATE rc_calib_io rc_image rc_camera ${OpenCV_LIBS} yaml-cpp)
+
 add_library(rc_extrinsics extrinsics.cc)
 target_link_libraries(rc_extrinsics PUBLIC rc_types PRIVATE rc_camera absl::str_format ${OpenCV_LIBS})
 
@@ -75,3 +79,5 @@ roadcalib_add_test(simulator_test SOURCES simulator_test.cc LIBS rc_simulator rc
   ${OpenCV_LIBS} ${GeographicLib_LIBRARIES} yaml-cpp)
 roadcalib_add_test(calib_io_test SOURCES calib_io_test.cc LIBS rc_calib_io)
 roadcalib_add_test(image_test SOURCES image_test.cc LIBS rc_image ${OpenCV_LIBS})
+roadcalib_add_test(calib_formats_test SOURCES calib_formats_test.cc LIBS rc_calib_formats
+  ${OpenCV_LIBS} yaml-cpp)
