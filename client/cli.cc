@@ -14,9 +14,11 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
+#include "absl/strings/str_split.h"
 #include "client/batch.h"
 #include "client/csv.h"
 #include "core/geodesy.h"
+#include "server/convert.h"
 
 namespace roadcalib::client {
 namespace {
@@ -74,8 +76,34 @@ const Command kCommands[] = {
      "  residual map, error against range) and index.html. --bundle DIR supplies the scans\n"
      "  (lidars/<id>/road.pcd), --image FILE a scene image of the camera (PNG/JPEG; otherwise\n"
      "  a dark canvas of the image's size). The server locates a grid of pixels every N px\n"
-     "  (default 40) for the error-against-range figure.\n",
-     {"server", "site", "camera", "out", "bundle", "image", "grid_px", "deadline_s"}},
+     "  (default 40) for the error-against-range figure. --scan FILE (PCD or .xyzi) gives the\n"
+     "  camera's LiDAR scan without a bundle.\n",
+     {"server", "site", "camera", "out", "bundle", "scan", "image", "grid_px", "deadline_s"}},
+    {"import",
+     "roadcalib import --server ADDR --site ID --camera ID --format FMT --in FILE[,FILE2]\n"
+     "                 [--image FILE] [--lidar ID] [--camera_name N] [--lidar_name N]\n"
+     "                 [--width PX --height PX] [--tumtraf_camera file|projection]\n"
+     "  Publishes a calibration made elsewhere as the camera's intrinsics (PutIntrinsics) and,\n"
+     "  when the file(s) hold them, its extrinsics (PutExtrinsics). FMT: opencv, ros, kitti,\n"
+     "  opencalib (intrinsic JSON[,extrinsic JSON]), tumtraf (camera JSON[,LiDAR JSON]). The\n"
+     "  file is validated first: rotation orthonormal, projection matrices consistent with\n"
+     "  K[R|t], the image size that of --image. A site that does not exist is created with\n"
+     "  this camera and LiDAR --lidar (default lidar-1).\n",
+     {"server", "site", "camera", "format", "in", "image", "lidar", "camera_name", "lidar_name",
+      "width", "height", "tumtraf_camera"}},
+    {"export",
+     "roadcalib export --server ADDR --site ID --camera ID --format FMT --out DIR\n"
+     "                 [--drop_distortion true]\n"
+     "  Writes the camera's current calibration in FMT (opencv, ros, kitti, opencalib,\n"
+     "  tumtraf) into DIR. KITTI has no distortion model: refused unless --drop_distortion.\n",
+     {"server", "site", "camera", "format", "out", "drop_distortion"}},
+    {"convert",
+     "roadcalib convert --from FMT --in FILE[,FILE2] --to FMT --out DIR [--image FILE]\n"
+     "                  [--camera_name N] [--lidar_name N] [--width PX --height PX]\n"
+     "                  [--tumtraf_camera file|projection] [--drop_distortion true]\n"
+     "  Converts a calibration between formats without a server, validating it on the way.\n",
+     {"from", "in", "to", "out", "image", "camera_name", "lidar_name", "width", "height",
+      "tumtraf_camera", "drop_distortion"}},
     {"compare",
      "roadcalib compare --answers FILE.csv --truth FILE.csv\n"
      "  Horizontal error of located answers (roadcalib locate output) against ground truth\n"
@@ -86,7 +114,8 @@ const Command kCommands[] = {
 constexpr char kTopUsage[] =
     "roadcalib: client of the roadcalib calibration service\n"
     "usage: roadcalib COMMAND [--flag value ...]; roadcalib COMMAND --help\n"
-    "commands: calibrate, batch, locate, sites, show, report, health, compare\n"
+    "commands: calibrate, batch, locate, sites, show, report, import, export, convert, health,\n"
+    "compare\n"
     "--server defaults to $ROADCALIB_SERVER, else 127.0.0.1:50051. Commands that talk to a\n"
     "server also take --tls_ca FILE (TLS), --tls_cert FILE --tls_key FILE (mTLS) and --token T\n"
     "(or $ROADCALIB_TLS_CA_FILE, $ROADCALIB_TLS_CERT_FILE, $ROADCALIB_TLS_KEY_FILE,\n"
@@ -455,6 +484,153 @@ std::string FormatErrorTable(const ErrorTable& t) {
   return out;
 }
 
+namespace {
+
+absl::StatusOr<std::string> ReadFileBytes(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  if (!f) return absl::NotFoundError(absl::StrCat(path, ": cannot read"));
+  return std::string(std::istreambuf_iterator<char>(f), {});
+}
+
+// The import options common to `import` and `convert`.
+absl::StatusOr<ImportOptions> ImportOptionsFrom(const Flags& f) {
+  ImportOptions o;
+  if (auto it = f.find("image"); it != f.end()) {
+    absl::StatusOr<std::string> bytes = ReadFileBytes(it->second);
+    if (!bytes.ok()) return bytes.status();
+    o.image_bytes = *std::move(bytes);
+    o.image_name = it->second;
+  }
+  if (auto it = f.find("camera_name"); it != f.end()) o.camera_name = it->second;
+  if (auto it = f.find("lidar_name"); it != f.end()) o.lidar_name = it->second;
+  for (auto [flag, out] :
+       {std::pair<const char*, int*>{"width", &o.image_width_px}, {"height", &o.image_height_px}}) {
+    if (auto it = f.find(flag); it != f.end() && !absl::SimpleAtoi(it->second, out)) {
+      return absl::InvalidArgumentError(absl::StrCat("--", flag, ": an integer"));
+    }
+  }
+  if (auto it = f.find("tumtraf_camera"); it != f.end()) {
+    if (it->second == "file") {
+      o.tumtraf_camera = TumProjectionCamera::kCameraFile;
+    } else if (it->second == "projection") {
+      o.tumtraf_camera = TumProjectionCamera::kFromProjection;
+    } else {
+      return absl::InvalidArgumentError("--tumtraf_camera: file or projection");
+    }
+  }
+  if (absl::Status s = o.Validate(); !s.ok()) return s;
+  return o;
+}
+
+absl::StatusOr<ExportOptions> ExportOptionsFrom(const Flags& f) {
+  ExportOptions o;
+  if (auto it = f.find("drop_distortion"); it != f.end()) {
+    if (!absl::SimpleAtob(it->second, &o.drop_distortion)) {
+      return absl::InvalidArgumentError("--drop_distortion: true or false");
+    }
+  }
+  return o;
+}
+
+std::vector<std::string> SplitPaths(const std::string& s) {
+  std::vector<std::string> out;
+  for (absl::string_view p : absl::StrSplit(s, ',', absl::SkipEmpty())) out.emplace_back(p);
+  return out;
+}
+
+std::string DescribeCalibration(const CameraCalibration& c) {
+  const CameraIntrinsics& k = c.intrinsics;
+  std::string out = absl::StrFormat(
+      "camera %s: %dx%d px, fx %.3f fy %.3f cx %.3f cy %.3f, %d distortion coefficients",
+      c.camera_name.empty() ? "(unnamed)" : c.camera_name, k.image_width_px, k.image_height_px,
+      k.K(0, 0), k.K(1, 1), k.K(0, 2), k.K(1, 2), k.distortion.size());
+  if (c.has_extrinsics) {
+    const Eigen::Vector3d t = c.T_camera_lidar.translation();
+    absl::StrAppendFormat(&out, "; T_camera_lidar from %s: t = (%.4f, %.4f, %.4f) m",
+                          c.lidar_name.empty() ? "(unnamed LiDAR)" : c.lidar_name, t.x(), t.y(),
+                          t.z());
+  } else {
+    out += "; no extrinsics";
+  }
+  return out;
+}
+
+}  // namespace
+
+absl::Status ImportToServer(Client& client, const std::string& site_id,
+                            const std::string& camera_id, const std::string& lidar_id,
+                            CalibFormat format, const std::vector<std::string>& paths,
+                            const ImportOptions& options, std::ostream& out) {
+  absl::StatusOr<CameraCalibration> cal = ImportCalibration(format, paths, options);
+  if (!cal.ok()) return cal.status();
+  out << DescribeCalibration(*cal) << "\n";
+  v1::GetSiteRequest gs;
+  gs.set_site_id(site_id);
+  absl::StatusOr<v1::GetSiteResponse> site = client.GetSite(gs);
+  if (absl::IsNotFound(site.status())) {
+    v1::PutSiteRequest put;
+    put.mutable_site()->set_site_id(site_id);
+    const std::string lidar = lidar_id.empty() ? "lidar-1" : lidar_id;
+    put.mutable_site()->add_lidars()->set_id(lidar);
+    v1::CameraConfig* c = put.mutable_site()->add_cameras();
+    c->set_id(camera_id);
+    c->set_lidar_id(lidar);
+    absl::StatusOr<v1::PutSiteResponse> ps = client.PutSite(put);
+    if (!ps.ok()) return ps.status();
+    out << "created site " << site_id << " (camera " << camera_id << " -> lidar " << lidar << ")\n";
+  } else if (!site.ok()) {
+    return site.status();
+  }
+  const std::string source = absl::StrCat(CalibFormatName(format), ":", absl::StrJoin(paths, ","));
+  v1::PutIntrinsicsRequest pi;
+  pi.set_site_id(site_id);
+  pi.set_camera_id(camera_id);
+  *pi.mutable_intrinsics() = server::ToProto(cal->intrinsics);
+  if (!options.image_bytes.empty()) {
+    pi.mutable_reference_image()->set_name(options.image_name);
+    pi.mutable_reference_image()->set_data(options.image_bytes);
+  }
+  absl::StatusOr<v1::PutIntrinsicsResponse> ir = client.PutIntrinsics(pi);
+  if (!ir.ok()) return ir.status();
+  out << "intrinsics: " << VersionOf(ir->metadata()) << "\n";
+  if (cal->has_extrinsics) {
+    v1::PutExtrinsicsRequest pe;
+    pe.set_site_id(site_id);
+    pe.set_camera_id(camera_id);
+    pe.set_lidar_id(lidar_id);
+    *pe.mutable_t_camera_lidar() = server::ToProto(cal->T_camera_lidar);
+    pe.set_source(source);
+    absl::StatusOr<v1::PutExtrinsicsResponse> er = client.PutExtrinsics(pe);
+    if (!er.ok()) return er.status();
+    out << "extrinsics: " << VersionOf(er->metadata()) << "\n";
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::vector<std::string>> ExportFromServer(
+    Client& client, const std::string& site_id, const std::string& camera_id, CalibFormat format,
+    const std::string& out_dir, const ExportOptions& options) {
+  v1::GetCalibrationRequest req;
+  req.set_site_id(site_id);
+  req.set_camera_id(camera_id);
+  absl::StatusOr<v1::GetCalibrationResponse> g = client.GetCalibration(req);
+  if (!g.ok()) return g.status();
+  CameraCalibration cal;
+  cal.camera_name = camera_id;
+  cal.lidar_name = g->lidar_id();
+  absl::StatusOr<CameraIntrinsics> intr = server::FromProto(g->intrinsics(), "intrinsics");
+  if (!intr.ok()) return intr.status();
+  cal.intrinsics = *intr;
+  if (g->has_extrinsics()) {
+    absl::StatusOr<Eigen::Isometry3d> T = server::IsometryFromRowMajor(
+        g->extrinsics().t_camera_lidar().matrix_row_major(), "extrinsics.T_camera_lidar");
+    if (!T.ok()) return T.status();
+    cal.has_extrinsics = true;
+    cal.T_camera_lidar = *T;
+  }
+  return ExportCalibration(format, cal, out_dir, options);
+}
+
 absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest& r) {
   if (r.grid_step_px < 4) return absl::InvalidArgumentError("grid_px: must be >= 4");
   if (r.out_dir.empty()) return absl::InvalidArgumentError("out: is required");
@@ -470,8 +646,9 @@ absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest
     return absl::NotFoundError(
         absl::StrCat("camera '", r.camera_id, "' is not in site '", r.site_id, "'"));
   }
-  if (!r.image_path.empty() && cameras.size() > 1) {
-    return absl::InvalidArgumentError("image: the site has several cameras: name one (--camera)");
+  if ((!r.image_path.empty() || !r.scan_path.empty()) && cameras.size() > 1) {
+    return absl::InvalidArgumentError(
+        "image, scan: the site has several cameras: name one (--camera)");
   }
   std::optional<Bundle> bundle;
   if (!r.bundle_dir.empty()) {
@@ -494,8 +671,11 @@ absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest
       in.image_bytes.assign(std::istreambuf_iterator<char>(f), {});
       in.image_name = r.image_path;
     }
-    if (bundle) {
-      for (const BundleLidar& l : bundle->lidars) {
+    std::vector<BundleLidar> scans;
+    if (bundle) scans = bundle->lidars;
+    if (!r.scan_path.empty()) scans.push_back({in.calibration.lidar_id(), r.scan_path, {}});
+    {
+      for (const BundleLidar& l : scans) {
         if (l.id != in.calibration.lidar_id()) continue;
         absl::StatusOr<std::string> packed = ReadLidarCloud(l);
         if (!packed.ok()) return packed.status();
@@ -566,6 +746,31 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (!table.ok()) return fail(table.status());
     out << "horizontal error against ground truth (metres; range from the LiDAR)\n"
         << FormatErrorTable(*table);
+    return 0;
+  }
+
+  if (name == "convert") {
+    absl::StatusOr<std::string> from = Need(*flags, "from");
+    absl::StatusOr<std::string> to = Need(*flags, "to");
+    absl::StatusOr<std::string> in = Need(*flags, "in");
+    absl::StatusOr<std::string> dir = Need(*flags, "out");
+    for (const auto* s : {&from, &to, &in, &dir}) {
+      if (!s->ok()) return fail(s->status(), 2);
+    }
+    absl::StatusOr<CalibFormat> ff = CalibFormatFromName(*from);
+    absl::StatusOr<CalibFormat> tf = CalibFormatFromName(*to);
+    if (!ff.ok()) return fail(ff.status(), 2);
+    if (!tf.ok()) return fail(tf.status(), 2);
+    absl::StatusOr<ImportOptions> io = ImportOptionsFrom(*flags);
+    if (!io.ok()) return fail(io.status(), 2);
+    absl::StatusOr<ExportOptions> eo = ExportOptionsFrom(*flags);
+    if (!eo.ok()) return fail(eo.status(), 2);
+    absl::StatusOr<CameraCalibration> cal = ImportCalibration(*ff, SplitPaths(*in), *io);
+    if (!cal.ok()) return fail(cal.status());
+    out << DescribeCalibration(*cal) << "\n";
+    absl::StatusOr<std::vector<std::string>> files = ExportCalibration(*tf, *cal, *dir, *eo);
+    if (!files.ok()) return fail(files.status());
+    for (const std::string& f : *files) out << "wrote " << f << "\n";
     return 0;
   }
 
@@ -678,6 +883,36 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
   absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
   if (!client.ok()) return fail(client.status());
 
+  if (name == "import" || name == "export") {
+    absl::StatusOr<std::string> site = Need(*flags, "site");
+    absl::StatusOr<std::string> camera = Need(*flags, "camera");
+    absl::StatusOr<std::string> format = Need(*flags, "format");
+    absl::StatusOr<std::string> path = Need(*flags, name == "import" ? "in" : "out");
+    for (const auto* s : {&site, &camera, &format, &path}) {
+      if (!s->ok()) return fail(s->status(), 2);
+    }
+    absl::StatusOr<CalibFormat> fmt = CalibFormatFromName(*format);
+    if (!fmt.ok()) return fail(fmt.status(), 2);
+    if (name == "import") {
+      absl::StatusOr<ImportOptions> io = ImportOptionsFrom(*flags);
+      if (!io.ok()) return fail(io.status(), 2);
+      const std::string lidar = flags->count("lidar") ? flags->at("lidar") : "";
+      if (absl::Status s =
+              ImportToServer(**client, *site, *camera, lidar, *fmt, SplitPaths(*path), *io, out);
+          !s.ok()) {
+        return fail(s);
+      }
+      return 0;
+    }
+    absl::StatusOr<ExportOptions> eo = ExportOptionsFrom(*flags);
+    if (!eo.ok()) return fail(eo.status(), 2);
+    absl::StatusOr<std::vector<std::string>> files =
+        ExportFromServer(**client, *site, *camera, *fmt, *path, *eo);
+    if (!files.ok()) return fail(files.status());
+    for (const std::string& f : *files) out << "wrote " << f << "\n";
+    return 0;
+  }
+
   if (name == "report") {
     SiteReportRequest req;
     absl::StatusOr<std::string> site = Need(*flags, "site");
@@ -688,6 +923,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     req.out_dir = *dir;
     if (auto it = flags->find("camera"); it != flags->end()) req.camera_id = it->second;
     if (auto it = flags->find("bundle"); it != flags->end()) req.bundle_dir = it->second;
+    if (auto it = flags->find("scan"); it != flags->end()) req.scan_path = it->second;
     if (auto it = flags->find("image"); it != flags->end()) req.image_path = it->second;
     if (auto it = flags->find("grid_px"); it != flags->end()) {
       if (!absl::SimpleAtoi(it->second, &req.grid_step_px)) {

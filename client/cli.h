@@ -10,6 +10,7 @@
 #include "client/bundle.h"
 #include "client/client.h"
 #include "client/report.h"
+#include "core/calib_formats.h"
 
 namespace roadcalib::client {
 
@@ -57,12 +58,25 @@ struct SiteReportRequest {
   std::string site_id;
   std::string camera_id;   // empty: every camera of the site
   std::string bundle_dir;  // optional: the scan of each camera's LiDAR
+  std::string scan_path;   // optional: a scan (PCD or .xyzi) of camera_id's LiDAR
   std::string image_path;  // optional: a scene image of camera_id (or of the only camera)
   int grid_step_px = 40;   // the located grid's spacing
   std::string out_dir;
   ReportOptions options;
 };
 absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest& request);
+
+// `roadcalib import`: validates the file(s) (core/calib_formats.h), creates the site when it does
+// not exist (camera_id -> lidar_id, default lidar-1), then PutIntrinsics (with the image, when
+// given, so that the server checks its size too) and PutExtrinsics when the files hold them.
+absl::Status ImportToServer(Client& client, const std::string& site_id,
+                            const std::string& camera_id, const std::string& lidar_id,
+                            CalibFormat format, const std::vector<std::string>& paths,
+                            const ImportOptions& options, std::ostream& out);
+// `roadcalib export`: the camera's current calibration (GetCalibration) in `format`.
+absl::StatusOr<std::vector<std::string>> ExportFromServer(
+    Client& client, const std::string& site_id, const std::string& camera_id, CalibFormat format,
+    const std::string& out_dir, const ExportOptions& options);
 
 // Entry point of the binary: argv[1] is the command. Returns the process exit code.
 int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err);

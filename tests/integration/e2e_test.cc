@@ -17,6 +17,7 @@
 #include "client/cli.h"
 #include "client/client.h"
 #include "client/csv.h"
+#include "core/calib_formats.h"
 #include "core/geodesy.h"
 #include "core/simulator.h"
 #include "gtest/gtest.h"
@@ -347,6 +348,121 @@ TEST_F(EndToEndTest, ReportOfTheCalibratedSite) {
                                   "--site", "e2e-site", "--camera", "cam-9", "--out", out});
   EXPECT_EQ(bad.exit_code, 1);
   EXPECT_NE(bad.err.find("cam-9"), std::string::npos) << bad.err;
+}
+
+// A real calibration (OpenCalib's sample) imported through the CLI, exported in every format and
+// read back: each export holds the numbers of the file it came from.
+TEST_F(EndToEndTest, ImportsAndExportsRealCalibrations) {
+  const std::string data = "tests/data/opencalib-lidar2camera/";
+  const std::string in = data + "center_camera-intrinsic.json," + data +
+                         "top_center_lidar-to-center_camera-extrinsic.json";
+  CommandResult imp = RunCommand({BinDir() + "/roadcalib", "import", "--server", server_->address(),
+                                  "--site", "imported", "--camera", "center", "--lidar", "top",
+                                  "--format", "opencalib", "--in", in});
+  ASSERT_EQ(imp.exit_code, 0) << imp.err;
+  std::cout << imp.out;
+  EXPECT_NE(imp.out.find("created site imported"), std::string::npos);
+  EXPECT_NE(imp.out.find("extrinsics: center v1"), std::string::npos);
+
+  auto c = Connect();
+  v1::GetCalibrationRequest get;
+  get.set_site_id("imported");
+  get.set_camera_id("center");
+  auto cal = c->GetCalibration(get);
+  ASSERT_TRUE(cal.ok()) << cal.status();
+  // The file's own numbers (center_camera-intrinsic.json, ...-extrinsic.json).
+  EXPECT_DOUBLE_EQ(cal->intrinsics().fx_px(), 2109.75);
+  EXPECT_DOUBLE_EQ(cal->intrinsics().cy_px(), 576.237);
+  EXPECT_EQ(cal->intrinsics().image_height_px(), 1080u);
+  ASSERT_EQ(cal->intrinsics().distortion_size(), 4);
+  EXPECT_DOUBLE_EQ(cal->intrinsics().distortion(0), -0.10814499855041504);
+  const double file_T[12] = {0.0125908, -0.999895, -0.00713773, -0.0322306, 0.0119283, 0.00728786,
+                             -0.999902, -0.352079, 0.99985,     0.0125045,  0.0120187, -0.574468};
+  EXPECT_EQ(cal->extrinsics().solver(), "imported");
+  for (int i = 0; i < 12; ++i) {
+    // The stored rotation is the nearest to the file's 6-digit one.
+    EXPECT_NEAR(cal->extrinsics().t_camera_lidar().matrix_row_major(i), file_T[i], 2e-5) << i;
+  }
+
+  for (const char* format : {"opencv", "ros", "kitti", "opencalib", "tumtraf"}) {
+    const std::string out = *dir_ + "/export-" + format;
+    std::vector<std::string> argv = {BinDir() + "/roadcalib",
+                                     "export",
+                                     "--server",
+                                     server_->address(),
+                                     "--site",
+                                     "imported",
+                                     "--camera",
+                                     "center",
+                                     "--format",
+                                     format,
+                                     "--out",
+                                     out};
+    const bool kitti = std::string(format) == "kitti";
+    if (kitti) {
+      CommandResult refused = RunCommand(argv);
+      EXPECT_EQ(refused.exit_code, 1) << format;
+      EXPECT_NE(refused.err.find("drop_distortion"), std::string::npos) << refused.err;
+      argv.insert(argv.end(), {"--drop_distortion", "true"});
+    }
+    CommandResult exp = RunCommand(argv);
+    ASSERT_EQ(exp.exit_code, 0) << format << ": " << exp.err;
+    std::vector<std::string> files;
+    std::istringstream lines(exp.out);
+    for (std::string line; std::getline(lines, line);) {
+      if (line.rfind("wrote ", 0) == 0) files.push_back(line.substr(6));
+    }
+    ASSERT_FALSE(files.empty()) << format;
+    auto fmt = CalibFormatFromName(format);
+    ASSERT_TRUE(fmt.ok());
+    ImportOptions io;
+    if (kitti) {
+      io.image_width_px = 1920;  // calib.txt holds no image size
+      io.image_height_px = 1080;
+    }
+    auto back = ImportCalibration(*fmt, files, io);
+    ASSERT_TRUE(back.ok()) << format << ": " << back.status();
+    EXPECT_NEAR(back->intrinsics.K(0, 0), 2109.75, 1e-9) << format;
+    EXPECT_NEAR(back->intrinsics.K(1, 2), 576.237, 1e-9) << format;
+    EXPECT_EQ(back->intrinsics.image_height_px, 1080) << format;
+    if (!kitti) {
+      ASSERT_GE(back->intrinsics.distortion.size(), 4u) << format;
+      EXPECT_NEAR(back->intrinsics.distortion[0], -0.10814499855041504, 1e-15) << format;
+    }
+    if (std::string(format) == "ros") {
+      EXPECT_FALSE(back->has_extrinsics);
+      continue;
+    }
+    ASSERT_TRUE(back->has_extrinsics) << format;
+    for (int i = 0; i < 12; ++i) {
+      EXPECT_NEAR(back->T_camera_lidar.matrix()(i / 4, i % 4),
+                  cal->extrinsics().t_camera_lidar().matrix_row_major(i), 1e-9)
+          << format << " " << i;
+    }
+  }
+  // A rotation that is not one is refused before anything is published.
+  const std::string bad_dir = *dir_ + "/bad-extrinsic";
+  fs::create_directories(bad_dir);
+  {
+    std::ifstream src(data + "top_center_lidar-to-center_camera-extrinsic.json");
+    std::stringstream ss;
+    ss << src.rdbuf();
+    std::string text = ss.str();
+    const size_t at = text.find("0.0125908");
+    ASSERT_NE(at, std::string::npos);
+    text.replace(at, 9, "0.2125908");
+    std::ofstream(bad_dir + "/x-to-y-extrinsic.json") << text;
+  }
+  CommandResult bad =
+      RunCommand({BinDir() + "/roadcalib", "import", "--server", server_->address(), "--site",
+                  "imported", "--camera", "center", "--format", "opencalib", "--in",
+                  data + "center_camera-intrinsic.json," + bad_dir + "/x-to-y-extrinsic.json"});
+  EXPECT_EQ(bad.exit_code, 1);
+  EXPECT_NE(bad.err.find("orthonormal"), std::string::npos) << bad.err;
+  auto after = c->GetCalibration(get);
+  ASSERT_TRUE(after.ok());
+  EXPECT_EQ(after->extrinsics().metadata().ref().version(), 1u);
+  EXPECT_EQ(after->intrinsics_metadata().ref().version(), 1u);
 }
 
 TEST_F(EndToEndTest, CliNamesTheMissingFile) {
