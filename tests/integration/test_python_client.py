@@ -148,6 +148,11 @@ def test_error_codes(live):
         site = client.get_site("py-site")
         kinds = {a.metadata.ref.kind for a in site.artifacts}
         assert pb.ARTIFACT_KIND_MAPPER in kinds
+        cal = client.get_calibration("py-site", "cam-1")
+        assert cal.lidar_id == site.site.cameras[0].lidar_id
+        assert len(cal.extrinsics.T_camera_lidar.matrix_row_major) == 16
+        assert len(cal.correspondences) == len(cal.extrinsics.residuals) > 0
+        assert cal.mapper.method == pb.MAPPER_METHOD_RAYCAST
 
 
 def test_server_reflection_lists_the_service(live):

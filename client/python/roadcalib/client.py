@@ -136,6 +136,13 @@ class Client:
     def get_site(self, site_id: str) -> pb.GetSiteResponse:
         return self._call(self.stub.GetSite, pb.GetSiteRequest(site_id=site_id))
 
+    def get_calibration(self, site_id: str, camera_id: str) -> pb.GetCalibrationResponse:
+        """The camera's current intrinsics, extrinsics (with their cones), its LiDAR's
+        georeference and road residual map, and the mapper's report."""
+        return self._call(
+            self.stub.GetCalibration, pb.GetCalibrationRequest(site_id=site_id, camera_id=camera_id)
+        )
+
     def list_sites(self, page_size: int = 100) -> Iterator[pb.SiteSummary]:
         token = ""
         while True:
