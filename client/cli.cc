@@ -77,8 +77,9 @@ const Command kCommands[] = {
      "  (lidars/<id>/road.pcd), --image FILE a scene image of the camera (PNG/JPEG; otherwise\n"
      "  a dark canvas of the image's size). The server locates a grid of pixels every N px\n"
      "  (default 40) for the error-against-range figure. --scan FILE (PCD or .xyzi) gives the\n"
-     "  camera's LiDAR scan without a bundle.\n",
-     {"server", "site", "camera", "out", "bundle", "scan", "image", "grid_px", "deadline_s"}},
+     "  camera's LiDAR scan without a bundle. --max_figure_px N scales figures down.\n",
+     {"server", "site", "camera", "out", "bundle", "scan", "image", "grid_px", "max_figure_px",
+      "deadline_s"}},
     {"import",
      "roadcalib import --server ADDR --site ID --camera ID --format FMT --in FILE[,FILE2]\n"
      "                 [--image FILE] [--lidar ID] [--camera_name N] [--lidar_name N]\n"
@@ -928,6 +929,11 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (auto it = flags->find("grid_px"); it != flags->end()) {
       if (!absl::SimpleAtoi(it->second, &req.grid_step_px)) {
         return fail(absl::InvalidArgumentError("--grid_px: an integer"), 2);
+      }
+    }
+    if (auto it = flags->find("max_figure_px"); it != flags->end()) {
+      if (!absl::SimpleAtoi(it->second, &req.options.max_figure_px)) {
+        return fail(absl::InvalidArgumentError("--max_figure_px: an integer"), 2);
       }
     }
     absl::StatusOr<ReportSummary> report = ReportSite(**client, req);

@@ -143,8 +143,13 @@ absl::StatusOr<cv::Mat> BaseImage(const CameraReportInputs& in, int width, int h
   return image;
 }
 
-absl::Status WritePng(const std::string& path, const cv::Mat& img) {
+absl::Status WritePng(const std::string& path, const cv::Mat& full, int max_px) {
   try {
+    cv::Mat img = full;
+    if (max_px > 0 && std::max(full.cols, full.rows) > max_px) {
+      const double f = static_cast<double>(max_px) / std::max(full.cols, full.rows);
+      cv::resize(full, img, cv::Size(), f, f, cv::INTER_AREA);
+    }
     if (!cv::imwrite(path, img)) return absl::InternalError(absl::StrCat(path, ": cannot write"));
   } catch (const cv::Exception& e) {
     return absl::InternalError(absl::StrCat(path, ": ", e.what()));
@@ -246,7 +251,7 @@ absl::StatusOr<std::string> LidarOnImage(const Context& c, const ReportOptions& 
                        c.in->calibration.camera_id(), c.in->calibration.lidar_id(), dots.size()),
        {20, 35}, 0.8);
   ColourBar(img, {20, img.rows - 60, std::min(500, img.cols / 3), 18}, 0, colour_max_m, "range m");
-  if (absl::Status s = WritePng(path, img); !s.ok()) return s;
+  if (absl::Status s = WritePng(path, img, o.max_figure_px); !s.ok()) return s;
   return note;
 }
 
@@ -278,7 +283,7 @@ absl::Status Reprojection(const Context& c, const std::vector<ConeResidual>& con
                        "projected LiDAR points, x%.0f (outliers x1)",
                        c.in->calibration.camera_id(), o.arrow_scale),
        {20, 35}, 0.8);
-  return WritePng(path, img);
+  return WritePng(path, img, o.max_figure_px);
 }
 
 absl::StatusOr<std::string> RoadResiduals(const v1::RoadResidualMap& m, const ReportOptions& o,
@@ -359,12 +364,12 @@ absl::StatusOr<std::string> RoadResiduals(const v1::RoadResidualMap& m, const Re
   Text(img, absl::StrCat(title, " (road frame from above, x right, y up)"), {15, 25}, 0.65);
   Text(img, stats, {15, 50}, 0.55, kGrey);
   ColourBar(img, {250, img.rows - 45, 400, 16}, 0, o.max_residual_mm, "RMS residual mm");
-  if (absl::Status s = WritePng(path, img); !s.ok()) return s;
+  if (absl::Status s = WritePng(path, img, o.max_figure_px); !s.ok()) return s;
   return stats;
 }
 
 absl::Status ErrorVsRange(const Context& c, const std::vector<ConeResidual>& cones,
-                          const std::string& path) {
+                          const ReportOptions& o, const std::string& path) {
   cv::Mat img(940, 1300, CV_8UC3, kDark);
   // Panel A: the located grid's bound.
   std::vector<const LocatedSample*> ok;
@@ -414,7 +419,7 @@ absl::Status ErrorVsRange(const Context& c, const std::vector<ConeResidual>& con
          {b.area.x + 40, b.area.y + 120}, 0.6, kGrey);
   }
   Text(img, absl::StrCat(c.in->calibration.camera_id(), ": error against range"), {15, 30}, 0.75);
-  return WritePng(path, img);
+  return WritePng(path, img, o.max_figure_px);
 }
 
 std::string Matrix4(const google::protobuf::RepeatedField<double>& m) {
@@ -531,6 +536,9 @@ absl::Status ValidateReportOptions(const ReportOptions& o) {
   if (o.road_map_max_px < 100 || o.road_map_max_px > 8000) {
     return absl::InvalidArgumentError("road_map_max_px: must be in 100..8000");
   }
+  if (o.max_figure_px != 0 && (o.max_figure_px < 200 || o.max_figure_px > 20000)) {
+    return absl::InvalidArgumentError("max_figure_px: 0 (full size) or 200..20000");
+  }
   if (!(o.max_range_m > 0) || !std::isfinite(o.max_range_m)) {
     return absl::InvalidArgumentError("max_range_m: must be > 0");
   }
@@ -635,7 +643,8 @@ absl::StatusOr<ReportSummary> WriteSiteReport(const std::string& site_id,
     for (const LocatedSample& l : in.located) {
       s.located_ok += l.location.status() == v1::LOCATION_STATUS_OK;
     }
-    if (absl::Status st = ErrorVsRange(c, s.cones, prefix + "_error_vs_range.png"); !st.ok()) {
+    if (absl::Status st = ErrorVsRange(c, s.cones, options, prefix + "_error_vs_range.png");
+        !st.ok()) {
       return st;
     }
     s.figures.push_back(prefix + "_error_vs_range.png");

@@ -45,6 +45,7 @@ struct ReportOptions {
   double max_residual_mm = 50;   // top of the road residual colour scale
   int road_map_max_px = 1400;    // longer side of the road residual map
   double max_range_m = 120;      // scan points drawn up to this range
+  int max_figure_px = 0;         // figures scaled down to this longer side; 0: full size
 };
 absl::Status ValidateReportOptions(const ReportOptions& options);
 
