@@ -176,7 +176,8 @@ PixelLocation StatusOnly(LocateStatus s) {
 class RayCastLocator final : public PixelLocator {
  public:
   RayCastLocator(CameraModel camera, const Eigen::Isometry3d& T_camera_lidar, RoadSurface surface,
-                 const Eigen::Matrix<double, 6, 6>& cov_pose, double filled_sigma_m)
+                 const Eigen::Matrix<double, 6, 6>& cov_pose, double filled_sigma_m,
+                 double filled_slope_sigma)
       : PixelLocator(&camera_, T_camera_lidar),
         camera_(std::move(camera)),
         T_lidar_camera_(T_camera_lidar.inverse()),
@@ -184,7 +185,8 @@ class RayCastLocator final : public PixelLocator {
         t_camera_lidar_(T_camera_lidar.translation()),
         surface_(std::move(surface)),
         cov_pose_(cov_pose),
-        filled_sigma_m_(filled_sigma_m) {}
+        filled_sigma_m_(filled_sigma_m),
+        filled_slope_sigma_(filled_slope_sigma) {}
 
   PixelLocation Locate(const Eigen::Vector2d& pixel_px) const override {
     if (!pixel_px.allFinite()) return StatusOnly(LocateStatus::kInvalidPixel);
@@ -244,7 +246,10 @@ class RayCastLocator final : public PixelLocator {
     }
     if (hit.region >= 0 && hit.region < static_cast<int32_t>(surface_.model().regions.size())) {
       double sigma = surface_.model().regions[hit.region].rms_residual_m;
-      if (hit.extrapolated) sigma = std::max(sigma, filled_sigma_m_);
+      if (hit.extrapolated) {
+        sigma =
+            std::max(sigma, std::hypot(filled_sigma_m_, filled_slope_sigma_ * hit.fill_distance_m));
+      }
       cov += sigma * sigma * hit.dp_dheight_lidar * hit.dp_dheight_lidar.transpose();
     }
     return cov;
@@ -258,6 +263,7 @@ class RayCastLocator final : public PixelLocator {
   RoadSurface surface_;
   Eigen::Matrix<double, 6, 6> cov_pose_;
   double filled_sigma_m_;
+  double filled_slope_sigma_;
 };
 
 class LearnedLocator final : public PixelLocator {
@@ -572,6 +578,10 @@ absl::Status ValidateMapperOptions(const MapperOptions& o) {
     return absl::InvalidArgumentError(absl::StrCat(
         "filled_surface_sigma_m: must be finite and >= 0, got ", o.filled_surface_sigma_m));
   }
+  if (!std::isfinite(o.filled_slope_sigma) || o.filled_slope_sigma < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("filled_slope_sigma: must be finite and >= 0, got ", o.filled_slope_sigma));
+  }
   return absl::OkStatus();
 }
 
@@ -594,6 +604,7 @@ absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
   model.T_camera_lidar = T_camera_lidar;
   model.road = road;
   model.filled_surface_sigma_m = options.filled_surface_sigma_m;
+  model.filled_slope_sigma = options.filled_slope_sigma;
   if (options.method == MapperMethod::kRayCast) return model;
   try {
     return TrainLearned(*camera, T_camera_lidar, *surface, options, std::move(model));
@@ -658,11 +669,14 @@ absl::StatusOr<std::unique_ptr<PixelLocator>> PixelLocator::Create(const MapperM
   if (!std::isfinite(model.filled_surface_sigma_m) || model.filled_surface_sigma_m < 0) {
     return absl::InvalidArgumentError("filled_surface_sigma_m: must be finite and >= 0");
   }
+  if (!std::isfinite(model.filled_slope_sigma) || model.filled_slope_sigma < 0) {
+    return absl::InvalidArgumentError("filled_slope_sigma: must be finite and >= 0");
+  }
   switch (model.method) {
     case MapperMethod::kRayCast:
-      return std::unique_ptr<PixelLocator>(
-          new RayCastLocator(*std::move(camera), model.T_camera_lidar, *std::move(surface),
-                             model.extrinsics_covariance, model.filled_surface_sigma_m));
+      return std::unique_ptr<PixelLocator>(new RayCastLocator(
+          *std::move(camera), model.T_camera_lidar, *std::move(surface),
+          model.extrinsics_covariance, model.filled_surface_sigma_m, model.filled_slope_sigma));
     case MapperMethod::kRandomForest:
     case MapperMethod::kDecisionTree:
       break;

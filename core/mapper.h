@@ -49,6 +49,11 @@ struct MapperOptions {
   // Uncertainty: 1-sigma height error assumed over a filled hole (the fit has no returns there to
   // measure it), metres; observed cells use their plane's residual RMS.
   double filled_surface_sigma_m = 0.05;
+  // ... growing by this much per metre the hole's cell lies from the nearest observed cell: the
+  // slope a filled surface is extrapolated with is uncertain (a road's cross-fall and grade are
+  // a few percent and change at crowns, gutters and ramps), so the height error grows with the
+  // distance. sigma = hypot(filled_surface_sigma_m, filled_slope_sigma * distance).
+  double filled_slope_sigma = 0.01;
   // Polled while up-sampling and between trees: true stops training with CANCELLED.
   std::function<bool()> cancelled;
 };
@@ -80,6 +85,7 @@ struct MapperModel {
   // set by the caller; zero: unknown, and the pose adds nothing to the uncertainty.
   Eigen::Matrix<double, 6, 6> extrinsics_covariance = Eigen::Matrix<double, 6, 6>::Zero();
   double filled_surface_sigma_m = 0.05;  // MapperOptions::filled_surface_sigma_m
+  double filled_slope_sigma = 0;         // MapperOptions::filled_slope_sigma (0: none)
   // Learned methods: RegressionForest::Serialize() bytes (one tree for the decision tree).
   std::string forest_model;
   // Learned methods: which blocks of coverage_block_px x coverage_block_px pixels held pairs.

@@ -1655,8 +1655,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       const int c = std::clamp(g.Col(pts[i].x()), 0, g.cols - 1);
       const int r = std::clamp(g.Row(pts[i].y()), 0, g.rows - 1);
       const int64_t k = static_cast<int64_t>(r) * g.cols + c;
-      const double d =
-          pts[i].z() - PlaneZ(model.regions[point_region[i]].plane_abc_road, pts[i].x(), pts[i].y());
+      const double d = pts[i].z() - PlaneZ(model.regions[point_region[i]].plane_abc_road,
+                                           pts[i].x(), pts[i].y());
       sum_sq[k] += d * d;
       ++count[k];
     }
@@ -1897,9 +1897,9 @@ absl::Status ValidateRoadModel(const RoadModel& m) {
   }
   if (!m.cell_residual_rms_mm.empty() &&
       static_cast<int64_t>(m.cell_residual_rms_mm.size()) != cells) {
-    return absl::InvalidArgumentError(absl::StrCat("cell_residual_rms_mm: ",
-                                                   m.cell_residual_rms_mm.size(), " values for ",
-                                                   cells, " cells (or none)"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("cell_residual_rms_mm: ", m.cell_residual_rms_mm.size(), " values for ", cells,
+                     " cells (or none)"));
   }
   if (static_cast<int64_t>(m.cell_state.size()) != cells) {
     return absl::InvalidArgumentError(absl::StrCat("cell_state: ", m.cell_state.size(),
@@ -1975,6 +1975,23 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
     }
   }
   surface.min_surface_z_m_ = std::isfinite(zmin) ? zmin : 0;
+  // How far each filled cell is from the data: its surface is extrapolated over that distance.
+  {
+    std::vector<uint8_t> observed(m.cell_state.size());
+    for (size_t k = 0; k < observed.size(); ++k) {
+      observed[k] = m.cell_state[k] == static_cast<uint8_t>(CellState::kObserved);
+    }
+    std::vector<double> dist2;
+    std::vector<int32_t> nearest;
+    FeatureTransform(observed, m.grid_cols, m.grid_rows, &dist2, &nearest);
+    surface.fill_distance_dm_.assign(m.cell_state.size(), 0);
+    for (size_t k = 0; k < observed.size(); ++k) {
+      if (m.cell_state[k] != static_cast<uint8_t>(CellState::kFilled)) continue;
+      const double dm = 10 * m.cell_size_m * std::sqrt(dist2[k]);
+      surface.fill_distance_dm_[k] =
+          static_cast<uint16_t>(std::isfinite(dm) ? std::min(dm + 0.5, 65535.0) : 65535.0);
+    }
+  }
   return surface;
 }
 
@@ -2117,6 +2134,7 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
         hit.status = RayHitStatus::kHit;
         hit.p_lidar_m = T_lidar_road_ * p;
         hit.extrapolated = state == static_cast<uint8_t>(CellState::kFilled);
+        hit.fill_distance_m = 0.1 * fill_distance_dm_[k];
         hit.region = m.cell_region[k];
         hit.normal_lidar = T_lidar_road_.linear() * Eigen::Vector3d(-zx, -zy, 1).normalized();
         // Raising the surface by h meets the ray at t + h / den (den < 0: nearer).

@@ -112,8 +112,9 @@ enum class RayHitStatus { kHit, kAboveHorizon, kMiss };
 struct RayHit {
   RayHitStatus status = RayHitStatus::kMiss;
   Eigen::Vector3d p_lidar_m = Eigen::Vector3d::Zero();
-  bool extrapolated = false;  // the hit lies in a filled hole
-  int32_t region = -1;        // RoadModel::regions index of the plane hit
+  bool extrapolated = false;   // the hit lies in a filled hole
+  double fill_distance_m = 0;  // in a filled hole: distance to the nearest observed cell, metres
+  int32_t region = -1;         // RoadModel::regions index of the plane hit
   // Unit normal of that plane (LiDAR frame, pointing up), and how far the hit moves (LiDAR frame,
   // metres) per metre the surface rises along the road frame's z: zero on a kerb's face.
   Eigen::Vector3d normal_lidar = Eigen::Vector3d::UnitZ();
@@ -166,6 +167,8 @@ class RoadSurface {
   // Stored as offsets from the cell's own plane (small, so float loses nothing that matters).
   std::vector<std::array<float, 4>> corner_dz_;
   std::vector<float> cell_zmax_;  // highest corner of each patch (a bilinear patch peaks there)
+  // Filled cells: distance (centre to centre) to the nearest observed cell, decimetres, saturated.
+  std::vector<uint16_t> fill_distance_dm_;
   Eigen::Isometry3d T_lidar_road_ = Eigen::Isometry3d::Identity();
   double min_surface_z_m_ = 0;  // lowest surface height over all cells (road frame)
 };

@@ -667,6 +667,25 @@ RoadModel StepModel() {
   return m;
 }
 
+// The distance a filled cell's surface is extrapolated over: to the nearest observed cell's
+// centre (StepModel's filled band is columns 40-43, 0.5 m cells).
+TEST(RoadSurfaceTest, HitsInAFilledBandKnowTheirDistanceFromTheData) {
+  const RoadModel m = StepModel();
+  absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
+  ASSERT_TRUE(s.ok()) << s.status();
+  const Eigen::Isometry3d T_lidar_road = m.T_road_lidar.inverse();
+  for (int c : {38, 39, 40, 41, 42, 43, 44}) {
+    const double x = m.grid_origin_xy_road_m.x() + (c + 0.5) * m.cell_size_m;
+    const Eigen::Vector3d origin = T_lidar_road * Eigen::Vector3d(x, -2.25, 10);
+    const RayHit hit = s->Intersect(origin, T_lidar_road.linear() * Eigen::Vector3d(0, 0, -1));
+    ASSERT_EQ(hit.status, RayHitStatus::kHit) << c;
+    const bool filled = c >= 40 && c <= 43;
+    EXPECT_EQ(hit.extrapolated, filled) << c;
+    const double truth = filled ? m.cell_size_m * std::min(c - 39, 44 - c) : 0;
+    EXPECT_NEAR(hit.fill_distance_m, truth, 0.05 + 1e-9) << c;
+  }
+}
+
 TEST(RoadSurfaceTest, ExactIntersectionOnKnownPlanes) {
   const RoadModel m = StepModel();
   absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);

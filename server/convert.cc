@@ -239,6 +239,7 @@ v1::StoredMapper ToProto(const MapperModel& in) {
     }
   }
   out.set_filled_surface_sigma_m(in.filled_surface_sigma_m);
+  out.set_filled_slope_sigma(in.filled_slope_sigma);
   out.set_coverage_block_px(static_cast<uint32_t>(in.coverage_block_px));
   out.set_coverage_cols(static_cast<uint32_t>(in.coverage_cols));
   out.set_coverage_rows(static_cast<uint32_t>(in.coverage_rows));
@@ -298,6 +299,7 @@ absl::StatusOr<MapperModel> FromProto(const v1::StoredMapper& in) {
                      in.extrinsics_covariance_6x6_size()));
   }
   out.filled_surface_sigma_m = in.filled_surface_sigma_m();
+  out.filled_slope_sigma = in.filled_slope_sigma();
   out.coverage_block_px = static_cast<int>(in.coverage_block_px());
   out.coverage_cols = static_cast<int>(in.coverage_cols());
   out.coverage_rows = static_cast<int>(in.coverage_rows());
