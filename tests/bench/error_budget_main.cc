@@ -29,6 +29,9 @@
 #include "server/convert.h"
 
 ABSL_FLAG(std::string, seeds, "1,2,3,101", "Simulated sites (seeds).");
+ABSL_FLAG(std::string, samples_csv, "",
+          "Also write every query: seed, id, range, surface, the height error of the surface hit "
+          "and both horizontal errors (metres; empty: none).");
 
 namespace roadcalib {
 namespace {
@@ -61,6 +64,12 @@ int Run() {
   const std::string work =
       std::filesystem::temp_directory_path() / absl::StrCat("rc_budget_", getpid());
   std::map<int, Band> bands;  // by 20 m
+  std::ofstream samples;
+  if (!absl::GetFlag(FLAGS_samples_csv).empty()) {
+    samples.open(absl::GetFlag(FLAGS_samples_csv));
+    samples << "seed,id,range_m,surface,lidar_points_1m,extrapolated_true,dz_true_m,"
+               "horizontal_true_m,horizontal_est_m\n";
+  }
   for (absl::string_view part : absl::StrSplit(absl::GetFlag(FLAGS_seeds), ',')) {
     uint64_t seed;
     if (!absl::SimpleAtoi(part, &seed)) continue;
@@ -108,6 +117,12 @@ int Run() {
         return (T_enu->linear() * (q - p)).head<2>().norm();
       };
       Band& band = bands[std::min(4, static_cast<int>(*truth->Num(r, "range_m") / 20))];
+      if (samples.is_open()) {
+        samples << seed << "," << *truth->Str(r, "id") << "," << *truth->Num(r, "range_m") << ","
+                << *truth->Str(r, "surface") << "," << *truth->Num(r, "lidar_points_1m") << ","
+                << b.extrapolated << "," << (b.p_lidar_m.z() - p.z()) << ","
+                << horizontal(b.p_lidar_m) << "," << horizontal(a.p_lidar_m) << "\n";
+      }
       band.sum_est += horizontal(a.p_lidar_m);
       band.sum_true += horizontal(b.p_lidar_m);
       ++band.n;
