@@ -27,6 +27,7 @@
 #include "core/road.h"
 #include "core/simulator.h"
 #include "server/convert.h"
+#include "tests/bench/bench_util.h"
 
 ABSL_FLAG(std::string, seeds, "1,2,3,101", "Simulated sites (seeds).");
 ABSL_FLAG(std::string, samples_csv, "",
@@ -86,12 +87,7 @@ int Run() {
     if (!bundle.ok() || !bundle->cameras[0].intrinsics) return 1;
     absl::StatusOr<CameraIntrinsics> intr =
         server::FromProto(*bundle->cameras[0].intrinsics, "intrinsics");
-    std::vector<ConeObservation> cones;
-    for (const v1::Correspondence& c : bundle->cameras[0].cones) {
-      cones.push_back({c.id(),
-                       {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
-                       {c.u_px(), c.v_px()}});
-    }
+    const std::vector<ConeObservation> cones = bench::ConesOf(bundle->cameras[0]);
     absl::StatusOr<ExtrinsicsResult> ext = SolveExtrinsics(*intr, cones, ExtrinsicsOptions());
     absl::StatusOr<PointCloud> cloud = ReadCloud(bundle->lidars[0].cloud_path);
     if (!intr.ok() || !ext.ok() || !cloud.ok()) return 1;

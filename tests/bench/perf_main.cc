@@ -46,6 +46,7 @@
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "roadcalib/v1/calibration.grpc.pb.h"
 #include "server/convert.h"
+#include "tests/bench/bench_util.h"
 #include "tests/integration/server_process.h"
 
 ABSL_FLAG(double, seconds, 3, "Duration of each gRPC load measurement.");
@@ -92,12 +93,7 @@ absl::StatusOr<Site> MakeSite(const std::string& work) {
       server::FromProto(*bundle->cameras[0].intrinsics, "intrinsics");
   if (!intr.ok()) return intr.status();
   s.intrinsics = *intr;
-  std::vector<ConeObservation> cones;
-  for (const v1::Correspondence& c : bundle->cameras[0].cones) {
-    cones.push_back({c.id(),
-                     {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
-                     {c.u_px(), c.v_px()}});
-  }
+  const std::vector<ConeObservation> cones = bench::ConesOf(bundle->cameras[0]);
   absl::StatusOr<ExtrinsicsResult> ext = SolveExtrinsics(*intr, cones, ExtrinsicsOptions());
   if (!ext.ok()) return ext.status();
   absl::StatusOr<PointCloud> cloud = ReadCloud(bundle->lidars[0].cloud_path);
@@ -404,12 +400,7 @@ int Steps(const Site& site, const std::string& work) {
     return out;
   };
   const PointCloud m1 = densify(1000000), m5 = densify(5000000);
-  std::vector<ConeObservation> cones;
-  for (const v1::Correspondence& c : bundle->cameras[0].cones) {
-    cones.push_back({c.id(),
-                     {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
-                     {c.u_px(), c.v_px()}});
-  }
+  const std::vector<ConeObservation> cones = bench::ConesOf(bundle->cameras[0]);
   // A checkerboard camera of the same rig for Zhang's method.
   SimulatorOptions sim;
   sim.seed = 1;
@@ -482,15 +473,6 @@ int Steps(const Site& site, const std::string& work) {
 
 // ---------------------------------------------------------------------------------------------
 // Scale: a registry of many sites, cold and hot sites, image size.
-
-double RssMb(pid_t pid) {
-  std::ifstream f(absl::StrCat("/proc/", pid, "/status"));
-  std::string line;
-  while (std::getline(f, line)) {
-    if (line.rfind("VmRSS:", 0) == 0) return std::atof(line.c_str() + 6) / 1024.0;
-  }
-  return 0;
-}
 
 int Scale(const Site& site, const std::string& work) {
   // tmpfs, so that the figures are the service's and not this disk's fsync latency.
@@ -565,7 +547,7 @@ int Scale(const Site& site, const std::string& work) {
   copt.target = server.address();
   c = client::Client::Connect(copt);
   if (!c.ok() || !(*c)->WaitForReady(10).ok()) return 1;
-  const double rss_before = RssMb(server.pid());
+  const double rss_before = bench::RssMb(server.pid());
   std::vector<double> cold_ms, warm_ms;
   for (int i = 0; i < hot; ++i) {
     for (std::vector<double>* out : {&cold_ms, &warm_ms}) {
@@ -580,7 +562,7 @@ int Scale(const Site& site, const std::string& work) {
       out->push_back(Seconds(t1) * 1e3);
     }
   }
-  const double rss_hot = RssMb(server.pid());
+  const double rss_hot = bench::RssMb(server.pid());
   std::sort(cold_ms.begin(), cold_ms.end());
   std::sort(warm_ms.begin(), warm_ms.end());
   Line(absl::StrFormat(

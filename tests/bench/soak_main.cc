@@ -31,6 +31,7 @@
 #include "client/client.h"
 #include "client/csv.h"
 #include "core/simulator.h"
+#include "tests/bench/bench_util.h"
 #include "tests/integration/server_process.h"
 
 ABSL_FLAG(double, seconds, 60, "Load duration before the shutdown.");
@@ -40,15 +41,6 @@ namespace roadcalib {
 namespace {
 
 using Clock = std::chrono::steady_clock;
-
-double RssMb(pid_t pid) {
-  std::ifstream f(absl::StrCat("/proc/", pid, "/status"));
-  std::string line;
-  while (std::getline(f, line)) {
-    if (line.rfind("VmRSS:", 0) == 0) return std::atof(line.c_str() + 6) / 1024.0;
-  }
-  return 0;
-}
 
 int Run() {
   const std::string work = testing::MakeTempDir("rc_soak");
@@ -141,7 +133,7 @@ int Run() {
   const auto t0 = Clock::now();
   while (std::chrono::duration<double>(Clock::now() - t0).count() < seconds) {
     std::this_thread::sleep_for(std::chrono::seconds(5));
-    rss.push_back(RssMb(server.pid()));
+    rss.push_back(bench::RssMb(server.pid()));
     std::printf("t=%3.0f s  calls %lld  errors %lld  recalibrations %lld  server RSS %.0f MB\n",
                 std::chrono::duration<double>(Clock::now() - t0).count(),
                 static_cast<long long>(calls.load()), static_cast<long long>(errors.load()),
