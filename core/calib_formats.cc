@@ -584,6 +584,18 @@ absl::Status ExportOpenCv(const CameraCalibration& c, const std::string& path) {
   return absl::OkStatus();
 }
 
+// image_width and image_height, as the ROS and TUM Traffic files name them.
+absl::Status ReadYamlImageSize(const YAML::Node& root, const std::string& path,
+                               CameraIntrinsics* intrinsics) {
+  absl::StatusOr<int> w = YamlImageDimension(root, "image_width", path, "image_width");
+  if (!w.ok()) return w.status();
+  absl::StatusOr<int> h = YamlImageDimension(root, "image_height", path, "image_height");
+  if (!h.ok()) return h.status();
+  intrinsics->image_width_px = *w;
+  intrinsics->image_height_px = *h;
+  return absl::OkStatus();
+}
+
 // ---------------------------------------------------------------------------------------------
 // ROS camera_info YAML (camera_calibration_parsers).
 
@@ -592,12 +604,7 @@ absl::StatusOr<CameraCalibration> ImportRos(const std::string& path, const Impor
   if (!root_or.ok()) return root_or.status();
   const YAML::Node& root = *root_or;
   CameraCalibration out;
-  absl::StatusOr<int> w = YamlImageDimension(root, "image_width", path, "image_width");
-  if (!w.ok()) return w.status();
-  absl::StatusOr<int> h = YamlImageDimension(root, "image_height", path, "image_height");
-  if (!h.ok()) return h.status();
-  out.intrinsics.image_width_px = *w;
-  out.intrinsics.image_height_px = *h;
+  if (absl::Status st = ReadYamlImageSize(root, path, &out.intrinsics); !st.ok()) return st;
   if (root["camera_name"].IsDefined() && !root["camera_name"].IsNull()) {
     absl::StatusOr<std::string> name = YamlString(root["camera_name"], path + ": camera_name");
     if (!name.ok()) return name.status();
@@ -1136,12 +1143,7 @@ absl::StatusOr<CameraCalibration> ImportTum(const std::vector<std::string>& path
   if (!root_or.ok()) return root_or.status();
   const YAML::Node& root = *root_or;
   CameraCalibration out;
-  absl::StatusOr<int> w = YamlImageDimension(root, "image_width", path, "image_width");
-  if (!w.ok()) return w.status();
-  absl::StatusOr<int> h = YamlImageDimension(root, "image_height", path, "image_height");
-  if (!h.ok()) return h.status();
-  out.intrinsics.image_width_px = *w;
-  out.intrinsics.image_height_px = *h;
+  if (absl::Status st = ReadYamlImageSize(root, path, &out.intrinsics); !st.ok()) return st;
   absl::StatusOr<YAML::Node> kn =
       Child(root, "intrinsic_camera_matrix", path, "intrinsic_camera_matrix");
   if (!kn.ok()) return kn.status();

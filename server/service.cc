@@ -115,6 +115,19 @@ bool PaperMode(const v1::SiteConfig& site, v1::Mode mode) {
 }
 
 // Reads the current artifact, turning NOT_FOUND into FAILED_PRECONDITION naming the step to run.
+// Extrinsics requests may name the camera's LiDAR; it must be the one the site pairs it with.
+absl::StatusOr<std::string> CameraLidar(const v1::SiteConfig& site, const std::string& camera_id,
+                                        const std::string& lidar_id) {
+  absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(site, camera_id);
+  if (!cam.ok()) return cam.status();
+  if (!lidar_id.empty() && lidar_id != (*cam)->lidar_id()) {
+    return absl::InvalidArgumentError(absl::StrCat("lidar_id: camera '", camera_id,
+                                                   "' is calibrated against lidar '",
+                                                   (*cam)->lidar_id(), "', not '", lidar_id, "'"));
+  }
+  return (*cam)->lidar_id();
+}
+
 absl::StatusOr<v1::StoredArtifact> RequireCurrent(const Registry& reg, const std::string& site,
                                                   v1::ArtifactKind kind, const std::string& sensor,
                                                   absl::string_view step_hint) {
@@ -542,14 +555,9 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   }
   absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
   if (!site.ok()) return site.status();
-  absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(*site, req.camera_id());
-  if (!cam.ok()) return cam.status();
-  const std::string lidar_id = req.lidar_id().empty() ? (*cam)->lidar_id() : req.lidar_id();
-  if (lidar_id != (*cam)->lidar_id()) {
-    return absl::InvalidArgumentError(absl::StrCat("lidar_id: camera '", req.camera_id(),
-                                                   "' is calibrated against lidar '",
-                                                   (*cam)->lidar_id(), "', not '", lidar_id, "'"));
-  }
+  absl::StatusOr<std::string> lidar = CameraLidar(*site, req.camera_id(), req.lidar_id());
+  if (!lidar.ok()) return lidar.status();
+  const std::string& lidar_id = *lidar;
   std::vector<ConeObservation> cones;
   for (int i = 0; i < req.correspondences_size(); ++i) {
     const v1::Correspondence& c = req.correspondences(i);
@@ -653,14 +661,9 @@ absl::Status CalibrationService::DoPutExtrinsics(const v1::PutExtrinsicsRequest&
                                                  v1::PutExtrinsicsResponse* resp) {
   absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
   if (!site.ok()) return site.status();
-  absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(*site, req.camera_id());
-  if (!cam.ok()) return cam.status();
-  const std::string lidar_id = req.lidar_id().empty() ? (*cam)->lidar_id() : req.lidar_id();
-  if (lidar_id != (*cam)->lidar_id()) {
-    return absl::InvalidArgumentError(absl::StrCat("lidar_id: camera '", req.camera_id(),
-                                                   "' is calibrated against lidar '",
-                                                   (*cam)->lidar_id(), "', not '", lidar_id, "'"));
-  }
+  absl::StatusOr<std::string> lidar = CameraLidar(*site, req.camera_id(), req.lidar_id());
+  if (!lidar.ok()) return lidar.status();
+  const std::string& lidar_id = *lidar;
   if (req.source().size() > 1024) {
     return absl::InvalidArgumentError("source: at most 1024 bytes");
   }
