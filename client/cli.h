@@ -18,6 +18,7 @@ struct CalibrateOptions {
   v1::MapperMethod mapper = v1::MAPPER_METHOD_UNSPECIFIED;
   v1::Mode mode = v1::MODE_UNSPECIFIED;
   v1::PnpMethod pnp = v1::PNP_METHOD_UNSPECIFIED;  // unspecified: from the mode
+  bool quadric_patches = false;                    // FitRoad: RoadFitOptions.quadric_patches
 };
 
 // Runs the whole chain for every sensor of the bundle, printing each step's figures to `out`.

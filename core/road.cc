@@ -472,6 +472,15 @@ double PlaneZ(const Eigen::Vector3d& abc, double x, double y) {
   return abc.x() * x + abc.y() * y + abc.z();
 }
 
+// A quadric replaces a region's plane only when it explains clearly more than noise: at least
+// this many points, spread this much (minor-axis standard deviation, metres) so that the
+// curvature is pinned, an F statistic for the three extra terms above kQuadricMinF (p ~ 1e-6 for
+// hundreds of points), and an RMS at least kQuadricMinGain below the plane's.
+constexpr int kQuadricMinPoints = 60;
+constexpr double kQuadricMinSpreadM = 0.75;
+constexpr double kQuadricMinF = 20;
+constexpr double kQuadricMinGain = 0.1;
+
 // Weighted least squares z = a x + b y + c over the flagged points, centred on (cx, cy) for
 // conditioning and with the slope prior (see kSlopePriorShare). weight may be null (all 1).
 bool SolvePlane(const FitContext& ctx, const int32_t* idx, int64_t n, const uint8_t* use,
@@ -1123,6 +1132,69 @@ absl::Status ValidateRoadFitOptions(const RoadFitOptions& o) {
   return absl::OkStatus();
 }
 
+// Quadric patches for the regions whose points bend (see kQuadricMin*): least squares of
+// z = a x + b y + c + xx dx^2 + xy dx dy + yy dy^2 over each region's points (road frame).
+void FitQuadrics(const std::vector<Eigen::Vector3f>& pts, const std::vector<int32_t>& point_region,
+                 std::vector<RoadRegion>* regions) {
+  std::vector<std::vector<int32_t>> members(regions->size());
+  for (size_t i = 0; i < point_region.size(); ++i) {
+    if (point_region[i] >= 0) members[point_region[i]].push_back(static_cast<int32_t>(i));
+  }
+  for (size_t k = 0; k < regions->size(); ++k) {
+    RoadRegion& region = (*regions)[k];
+    const std::vector<int32_t>& idx = members[k];
+    const int n = static_cast<int>(idx.size());
+    if (!region.has_plane || n < kQuadricMinPoints) continue;
+    Eigen::Vector2d lo(kInf, kInf), hi(-kInf, -kInf), mean = Eigen::Vector2d::Zero();
+    for (int32_t i : idx) {
+      const Eigen::Vector2d p(pts[i].x(), pts[i].y());
+      lo = lo.cwiseMin(p);
+      hi = hi.cwiseMax(p);
+      mean += p;
+    }
+    mean /= n;
+    Eigen::Matrix2d cov = Eigen::Matrix2d::Zero();
+    for (int32_t i : idx) {
+      const Eigen::Vector2d d = Eigen::Vector2d(pts[i].x(), pts[i].y()) - mean;
+      cov += d * d.transpose();
+    }
+    cov /= n;
+    const Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d> eig(cov);
+    if (eig.info() != Eigen::Success ||
+        std::sqrt(std::max(0.0, eig.eigenvalues()(0))) < kQuadricMinSpreadM) {
+      continue;
+    }
+    const Eigen::Vector2d centre = 0.5 * (lo + hi), half = 0.5 * (hi - lo);
+    // Centred and scaled columns keep the normal equations well conditioned.
+    const double s = std::max({half.x(), half.y(), 1e-3});
+    Eigen::MatrixXd A(n, 6);
+    Eigen::VectorXd z(n);
+    double plane_ssr = 0;
+    for (int j = 0; j < n; ++j) {
+      const Eigen::Vector3f& p = pts[idx[j]];
+      const double u = (p.x() - centre.x()) / s, v = (p.y() - centre.y()) / s;
+      A.row(j) << u, v, 1, u * u, u * v, v * v;
+      z(j) = p.z();
+      const double r = p.z() - PlaneZ(region.plane_abc_road, p.x(), p.y());
+      plane_ssr += r * r;
+    }
+    const Eigen::VectorXd q = A.colPivHouseholderQr().solve(z);
+    if (!q.allFinite()) continue;
+    const double quad_ssr = (A * q - z).squaredNorm();
+    const double f = (plane_ssr - quad_ssr) / 3 / std::max(quad_ssr / (n - 6), 1e-12);
+    const double plane_rms = std::sqrt(plane_ssr / n), quad_rms = std::sqrt(quad_ssr / n);
+    if (!(f > kQuadricMinF) || !(quad_rms < (1 - kQuadricMinGain) * plane_rms)) continue;
+    // Back to road-frame coefficients: the plane part absolute, the bend about the centre.
+    region.plane_abc_road =
+        Eigen::Vector3d(q(0) / s, q(1) / s, q(2) - q(0) / s * centre.x() - q(1) / s * centre.y());
+    region.has_quadric = true;
+    region.quadric_xx_xy_yy = Eigen::Vector3d(q(3), q(4), q(5)) / (s * s);
+    region.quadric_centre_xy_road_m = centre;
+    region.quadric_half_extent_m = half;
+    region.rms_residual_m = quad_rms;
+  }
+}
+
 absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOptions& options) {
   if (absl::Status s = ValidateRoadFitOptions(options); !s.ok()) return s;
   const RoadFitOptions& opt = options;
@@ -1645,7 +1717,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       }
     }
   }
-  // The residual map: RMS of each cell's road points from the plane they were fitted to.
+  if (opt.quadric_patches) FitQuadrics(pts, point_region, &model.regions);
+  // The residual map: RMS of each cell's road points from the surface they were fitted to.
   model.cell_residual_rms_mm.assign(cells, kNoResidualMm);
   {
     std::vector<double> sum_sq(cells, 0);
@@ -1655,8 +1728,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       const int c = std::clamp(g.Col(pts[i].x()), 0, g.cols - 1);
       const int r = std::clamp(g.Row(pts[i].y()), 0, g.rows - 1);
       const int64_t k = static_cast<int64_t>(r) * g.cols + c;
-      const double d = pts[i].z() - PlaneZ(model.regions[point_region[i]].plane_abc_road,
-                                           pts[i].x(), pts[i].y());
+      const double d =
+          pts[i].z() - RegionHeight(model.regions[point_region[i]], pts[i].x(), pts[i].y());
       sum_sq[k] += d * d;
       ++count[k];
     }
@@ -1870,6 +1943,19 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   return model;
 }
 
+double RegionHeight(const RoadRegion& region, double x, double y) {
+  double z = PlaneZ(region.plane_abc_road, x, y);
+  if (region.has_quadric) {
+    const Eigen::Vector2d& c = region.quadric_centre_xy_road_m;
+    const Eigen::Vector2d& h = region.quadric_half_extent_m;
+    const double dx = std::clamp(x - c.x(), -h.x(), h.x());
+    const double dy = std::clamp(y - c.y(), -h.y(), h.y());
+    const Eigen::Vector3d& q = region.quadric_xx_xy_yy;
+    z += q.x() * dx * dx + q.y() * dx * dy + q.z() * dy * dy;
+  }
+  return z;
+}
+
 absl::Status ValidateRoadModel(const RoadModel& m) {
   if (!m.T_road_lidar.matrix().allFinite()) {
     return absl::InvalidArgumentError("T_road_lidar: not finite");
@@ -1910,6 +1996,13 @@ absl::Status ValidateRoadModel(const RoadModel& m) {
       return absl::InvalidArgumentError(
           absl::StrCat("regions[", k, "].plane_abc_road: not finite"));
     }
+    if (m.regions[k].has_quadric && (!m.regions[k].quadric_xx_xy_yy.allFinite() ||
+                                     !m.regions[k].quadric_centre_xy_road_m.allFinite() ||
+                                     !m.regions[k].quadric_half_extent_m.allFinite() ||
+                                     m.regions[k].quadric_half_extent_m.minCoeff() < 0)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("regions[", k, "].quadric: not finite, or a negative extent"));
+    }
   }
   const int64_t nreg = static_cast<int64_t>(m.regions.size());
   for (int64_t c = 0; c < cells; ++c) {
@@ -1941,10 +2034,9 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
   surface.corner_dz_.assign(m.cell_state.size(), {0, 0, 0, 0});
   surface.cell_zmax_.assign(m.cell_state.size(), -std::numeric_limits<float>::infinity());
   auto plane_z = [&](int64_t k, int corner_col, int corner_row) {
-    const Eigen::Vector3d& abc = m.regions[m.cell_region[k]].plane_abc_road;
     const double x = m.grid_origin_xy_road_m.x() + corner_col * m.cell_size_m;
     const double y = m.grid_origin_xy_road_m.y() + corner_row * m.cell_size_m;
-    return abc.x() * x + abc.y() * y + abc.z();
+    return RegionHeight(m.regions[m.cell_region[k]], x, y);
   };
   for (int r = 0; r < m.grid_rows; ++r) {
     for (int c = 0; c < m.grid_cols; ++c) {
@@ -2009,13 +2101,13 @@ std::optional<double> RoadSurface::HeightAt(double x_road_m, double y_road_m) co
 
 std::array<double, 4> RoadSurface::CornerZ(int64_t k) const {
   const RoadModel& m = model_;
-  const Eigen::Vector3d& abc = m.regions[m.cell_region[k]].plane_abc_road;
+  const RoadRegion& region = m.regions[m.cell_region[k]];
   const int64_t c = k % m.grid_cols, r = k / m.grid_cols;
   std::array<double, 4> h;
   for (int q = 0; q < 4; ++q) {
     const double x = m.grid_origin_xy_road_m.x() + (c + (q & 1)) * m.cell_size_m;
     const double y = m.grid_origin_xy_road_m.y() + (r + (q >> 1)) * m.cell_size_m;
-    h[q] = abc.x() * x + abc.y() * y + abc.z() + corner_dz_[k][q];
+    h[q] = RegionHeight(region, x, y) + corner_dz_[k][q];
   }
   return h;
 }
@@ -2189,22 +2281,21 @@ void RoadSurface::ForEachUpsampledPoint(
       if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
       const int64_t i0 = first(c), i1 = first(c + 1);
       if (i1 <= i0) continue;
-      const Eigen::Vector3d& abc = m.regions[m.cell_region[k]].plane_abc_road;
+      const RoadRegion& region = m.regions[m.cell_region[k]];
       cell.col = c;
       cell.row = r;
       cell.state = static_cast<CellState>(m.cell_state[k]);
       cell.point_count = (i1 - i0) * (j1 - j0);
       for (int q = 0; q < 4; ++q) {
         const double x = x0 + (c + (q & 1)) * cs, y = y0 + (r + (q >> 1)) * cs;
-        cell.corners_lidar_m[q] =
-            T_lidar_road_ * Eigen::Vector3d(x, y, abc.x() * x + abc.y() * y + abc.z());
+        cell.corners_lidar_m[q] = T_lidar_road_ * Eigen::Vector3d(x, y, RegionHeight(region, x, y));
       }
       if (!keep_cell(cell)) continue;
       for (int64_t j = j0; j < j1; ++j) {
         const double y = y0 + (j + 0.5) * s;
         for (int64_t i = i0; i < i1; ++i) {
           const double x = x0 + (i + 0.5) * s;
-          fn(r_lr * Eigen::Vector3d(x, y, abc.x() * x + abc.y() * y + abc.z()) + t_lr);
+          fn(r_lr * Eigen::Vector3d(x, y, RegionHeight(region, x, y)) + t_lr);
         }
       }
     }

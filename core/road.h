@@ -55,6 +55,12 @@ struct RoadFitOptions {
   // (the plane holding most points within it wins: the largest level of a tile).
   double planarity_tolerance_m = 0.02;
   double min_tile_size_m = 1.0;
+  // Quadric patches (the paper's future work): a region whose returns bend measurably (a crest or
+  // sag curve, a warped crossing, a long user polygon) takes a quadric height. Off by default: on
+  // roads that are planar between crowns and kerbs (the simulated intersections) the adaptive
+  // partition already fits them, and quadrics fitted to a far tile's two or three rings cost
+  // accuracy (docs/accuracy.md); large regions over curved roads gain (road_test).
+  bool quadric_patches = false;
   // Polled between the fit's stages: true stops it with CANCELLED (the caller went away).
   std::function<bool()> cancelled;
 };
@@ -72,7 +78,17 @@ struct RoadRegion {
   // False for a user region with too few road points: it has no plane and no cell refers to it
   // (automatic tiles without a plane are simply not listed).
   bool has_plane = true;
+  // Quadric patch: the height is the plane plus xx dx^2 + xy dx dy + yy dy^2 (1/m), with (dx, dy)
+  // from quadric_centre clamped to quadric_half_extent (the extent of the returns it was fitted
+  // to: beyond it the bend does not grow, so filled cells never extrapolate a parabola).
+  bool has_quadric = false;
+  Eigen::Vector3d quadric_xx_xy_yy = Eigen::Vector3d::Zero();
+  Eigen::Vector2d quadric_centre_xy_road_m = Eigen::Vector2d::Zero();
+  Eigen::Vector2d quadric_half_extent_m = Eigen::Vector2d::Zero();
 };
+
+// Height of a region's surface (road frame z) at road-frame x, y: its plane, plus its quadric.
+double RegionHeight(const RoadRegion& region, double x_road_m, double y_road_m);
 
 // kObserved: sampled by the scan at its own resolution (see above); kFilled: a hole whose surface
 // is extrapolated from the surrounding ground.

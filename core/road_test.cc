@@ -868,5 +868,56 @@ TEST(FitRoadTest, ResidualMapShowsTheNoiseWhereItIs) {
   EXPECT_NEAR(in_mm, 27.9, 3);
 }
 
+// Quadric patches on a curved road: a crest curve (radius 1000 m along x, 2% cross-fall) in two
+// user polygons of 30 m x 8 m. A plane per polygon misses the bend by up to L^2 / 8R ~ 11 cm; a
+// quadric follows it. Truth: the analytic surface.
+TEST(FitRoadTest, QuadricPatchesFollowACrestCurve) {
+  auto truth = [](double x, double y) { return -6.0 - x * x / 2000.0 + 0.02 * y; };
+  std::mt19937 rng(21);
+  std::uniform_real_distribution<double> ux(-30, 30), uy(-4, 4);
+  std::normal_distribution<double> noise(0, 0.01);
+  PointCloud cloud;
+  for (int i = 0; i < 200'000; ++i) {
+    const double x = ux(rng), y = uy(rng);
+    cloud.push_back({static_cast<float>(x), static_cast<float>(y),
+                     static_cast<float>(truth(x, y) + noise(rng)), 1.f});
+  }
+  RoadFitOptions options;
+  options.user_regions_xy_lidar_m = {{{-30, -4}, {0, -4}, {0, 4}, {-30, 4}},
+                                     {{0, -4}, {30, -4}, {30, 4}, {0, 4}}};
+  options.max_ground_offset_m = 0.3;  // the bend is ground, not an object on it
+  double rms[2];
+  int quadrics[2];
+  for (int quadric = 0; quadric < 2; ++quadric) {
+    options.quadric_patches = quadric == 1;
+    absl::StatusOr<RoadModel> m = FitRoad(cloud, options);
+    ASSERT_TRUE(m.ok()) << m.status();
+    absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*m);
+    ASSERT_TRUE(surface.ok()) << surface.status();
+    quadrics[quadric] = 0;
+    for (const RoadRegion& r : m->regions) quadrics[quadric] += r.has_quadric;
+    double sum_sq = 0;
+    int n = 0;
+    for (double x = -28; x <= 28; x += 0.5) {
+      for (double y = -3.5; y <= 3.5; y += 0.5) {
+        const Eigen::Vector3d q = m->T_road_lidar * Eigen::Vector3d(x, y, truth(x, y));
+        const std::optional<double> h = surface->HeightAt(q.x(), q.y());
+        ASSERT_TRUE(h.has_value()) << x << " " << y;
+        sum_sq += (*h - q.z()) * (*h - q.z());
+        ++n;
+      }
+    }
+    rms[quadric] = std::sqrt(sum_sq / n);
+  }
+  std::printf(
+      "crest curve: surface height RMS %.4f m with planes, %.4f m with quadric patches "
+      "(%d of 2 regions)\n",
+      rms[0], rms[1], quadrics[1]);
+  EXPECT_EQ(quadrics[0], 0);
+  EXPECT_EQ(quadrics[1], 2);
+  EXPECT_GT(rms[0], 0.02);
+  EXPECT_LT(rms[1], 0.003);
+}
+
 }  // namespace
 }  // namespace roadcalib

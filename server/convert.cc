@@ -153,6 +153,16 @@ v1::StoredRoadModel ToProto(const RoadModel& in) {
     o->set_point_count(static_cast<uint64_t>(r.point_count));
     o->set_area_m2(r.area_m2);
     o->set_has_plane(r.has_plane);
+    if (r.has_quadric) {
+      o->set_has_quadric(true);
+      o->set_quadric_xx(r.quadric_xx_xy_yy.x());
+      o->set_quadric_xy(r.quadric_xx_xy_yy.y());
+      o->set_quadric_yy(r.quadric_xx_xy_yy.z());
+      o->set_quadric_centre_x_road_m(r.quadric_centre_xy_road_m.x());
+      o->set_quadric_centre_y_road_m(r.quadric_centre_xy_road_m.y());
+      o->set_quadric_half_extent_x_m(r.quadric_half_extent_m.x());
+      o->set_quadric_half_extent_y_m(r.quadric_half_extent_m.y());
+    }
   }
   v1::FitRoadResponse* s = out.mutable_summary();
   s->set_input_points(static_cast<uint64_t>(in.input_points));
@@ -199,6 +209,10 @@ absl::StatusOr<RoadModel> FromProto(const v1::StoredRoadModel& in) {
     o.point_count = static_cast<int64_t>(r.point_count());
     o.area_m2 = r.area_m2();
     o.has_plane = r.has_plane();
+    o.has_quadric = r.has_quadric();
+    o.quadric_xx_xy_yy = {r.quadric_xx(), r.quadric_xy(), r.quadric_yy()};
+    o.quadric_centre_xy_road_m = {r.quadric_centre_x_road_m(), r.quadric_centre_y_road_m()};
+    o.quadric_half_extent_m = {r.quadric_half_extent_x_m(), r.quadric_half_extent_y_m()};
     out.regions.push_back(std::move(o));
   }
   const v1::FitRoadResponse& s = in.summary();

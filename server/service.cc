@@ -820,6 +820,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   if (o.min_points_per_region() != 0) {
     opts.min_points_per_region = static_cast<int>(o.min_points_per_region());
   }
+  opts.quadric_patches = o.quadric_patches() && !PaperMode(*site, req.mode());
   for (int i = 0; i < req.regions_xy_lidar_size(); ++i) {
     const v1::Polygon2& poly = req.regions_xy_lidar(i);
     if (poly.xy_m_size() < 6 || poly.xy_m_size() % 2 != 0) {
@@ -846,6 +847,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   v1::StoredRoadModel* stored = art.mutable_road_model();
   *stored = ToProto(*model);
   *stored->mutable_summary()->mutable_t_road_lidar() = ToProto(model->T_road_lidar);
+  uint32_t quadrics = 0;
   for (size_t i = 0; i < model->regions.size(); ++i) {
     const RoadRegion& r = model->regions[i];
     v1::RoadRegionSummary* s = stored->mutable_summary()->add_regions();
@@ -855,7 +857,10 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
     s->set_area_m2(r.area_m2);
     const Eigen::Vector3d n(-r.plane_abc_road.x(), -r.plane_abc_road.y(), 1.0);
     s->set_normal_tilt_deg(std::acos(1.0 / n.norm()) * 180.0 / M_PI);
+    s->set_quadric(r.has_quadric);
+    quadrics += r.has_quadric;
   }
+  stored->mutable_summary()->set_quadric_regions(quadrics);
   *resp = stored->summary();
   v1::ArtifactMetadata* m = art.mutable_metadata();
   m->set_inputs_sha256(HexSha256(req));
@@ -865,6 +870,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   (*m->mutable_metrics())["road_points"] = static_cast<double>(model->road_points);
   (*m->mutable_metrics())["rms_residual_m"] = model->rms_residual_m;
   (*m->mutable_metrics())["regions"] = static_cast<double>(model->regions.size());
+  (*m->mutable_metrics())["quadric_regions"] = quadrics;
   (*m->mutable_metrics())["coverage"] = model->coverage;
   absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
       req.site_id(), v1::ARTIFACT_KIND_ROAD_MODEL, req.lidar_id(), std::move(art));
