@@ -58,6 +58,7 @@ std::optional<Eigen::Isometry3d> TruthMatrix(const std::string& yaml, const std:
 
 struct Band {
   double sum_est = 0, sum_true = 0;
+  double sum_pose = 0;  // estimated vs true extrinsics on the same surface: the pose's share
   int n = 0;
 };
 
@@ -121,6 +122,7 @@ int Run() {
       }
       band.sum_est += horizontal(a.p_lidar_m);
       band.sum_true += horizontal(b.p_lidar_m);
+      band.sum_pose += (T_enu->linear() * (a.p_lidar_m - b.p_lidar_m)).head<2>().norm();
       ++band.n;
     }
     std::printf(
@@ -129,17 +131,22 @@ int Run() {
             180 / M_PI);
   }
   std::filesystem::remove_all(work);
-  std::printf("\n| range | n | estimated extrinsics, m | true extrinsics (surface only), m |\n");
-  std::printf("|---|---|---|---|\n");
+  std::printf(
+      "\n| range | n | estimated extrinsics, m | true extrinsics (surface only), m | "
+      "estimated vs true extrinsics on the same surface (pose only), m |\n");
+  std::printf("|---|---|---|---|---|\n");
   const char* labels[] = {"0-20", "20-40", "40-60", "60-80", "80+"};
   Band all;
   for (const auto& [k, b] : bands) {
-    std::printf("| %s m | %d | %.3f | %.3f |\n", labels[k], b.n, b.sum_est / b.n, b.sum_true / b.n);
+    std::printf("| %s m | %d | %.3f | %.3f | %.3f |\n", labels[k], b.n, b.sum_est / b.n,
+                b.sum_true / b.n, b.sum_pose / b.n);
     all.sum_est += b.sum_est;
     all.sum_true += b.sum_true;
+    all.sum_pose += b.sum_pose;
     all.n += b.n;
   }
-  std::printf("| all | %d | %.3f | %.3f |\n", all.n, all.sum_est / all.n, all.sum_true / all.n);
+  std::printf("| all | %d | %.3f | %.3f | %.3f |\n", all.n, all.sum_est / all.n,
+              all.sum_true / all.n, all.sum_pose / all.n);
   return 0;
 }
 
