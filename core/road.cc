@@ -1169,17 +1169,19 @@ void FitQuadrics(const std::vector<Eigen::Vector3f>& pts, const std::vector<int3
     const double s = std::max({half.x(), half.y(), 1e-3});
     Eigen::MatrixXd A(n, 6);
     Eigen::VectorXd z(n);
-    double plane_ssr = 0;
     for (int j = 0; j < n; ++j) {
       const Eigen::Vector3f& p = pts[idx[j]];
       const double u = (p.x() - centre.x()) / s, v = (p.y() - centre.y()) / s;
       A.row(j) << u, v, 1, u * u, u * v, v * v;
       z(j) = p.z();
-      const double r = p.z() - PlaneZ(region.plane_abc_road, p.x(), p.y());
-      plane_ssr += r * r;
     }
     const Eigen::VectorXd q = A.colPivHouseholderQr().solve(z);
     if (!q.allFinite()) continue;
+    // The F test compares nested least-squares fits on the same points: the region's own plane is
+    // robust and slope-regularised, and its bias alone would pass as bend.
+    const Eigen::MatrixXd A3 = A.leftCols(3);
+    const Eigen::VectorXd p3 = A3.colPivHouseholderQr().solve(z);
+    const double plane_ssr = (A3 * p3 - z).squaredNorm();
     const double quad_ssr = (A * q - z).squaredNorm();
     const double f = (plane_ssr - quad_ssr) / 3 / std::max(quad_ssr / (n - 6), 1e-12);
     const double plane_rms = std::sqrt(plane_ssr / n), quad_rms = std::sqrt(quad_ssr / n);
@@ -1717,7 +1719,10 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       }
     }
   }
-  if (opt.quadric_patches) FitQuadrics(pts, point_region, &model.regions);
+  // Quadrics are fitted while the points' regions are known, and take effect once every cell has
+  // its region (the assignment compares the regions' planes).
+  std::vector<RoadRegion> fitted_regions = model.regions;
+  if (opt.quadric_patches) FitQuadrics(pts, point_region, &fitted_regions);
   // The residual map: RMS of each cell's road points from the surface they were fitted to.
   model.cell_residual_rms_mm.assign(cells, kNoResidualMm);
   {
@@ -1729,7 +1734,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       const int r = std::clamp(g.Row(pts[i].y()), 0, g.rows - 1);
       const int64_t k = static_cast<int64_t>(r) * g.cols + c;
       const double d =
-          pts[i].z() - RegionHeight(model.regions[point_region[i]], pts[i].x(), pts[i].y());
+          pts[i].z() - RegionHeight(fitted_regions[point_region[i]], pts[i].x(), pts[i].y());
       sum_sq[k] += d * d;
       ++count[k];
     }
@@ -1927,6 +1932,18 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       model.cell_region[k] = region;
     }
   }
+
+  for (size_t k = 0; k < fitted_regions.size(); ++k) {
+    if (!fitted_regions[k].has_quadric) continue;
+    RoadRegion& r = model.regions[k];
+    r.plane_abc_road = fitted_regions[k].plane_abc_road;
+    r.rms_residual_m = fitted_regions[k].rms_residual_m;
+    r.has_quadric = true;
+    r.quadric_xx_xy_yy = fitted_regions[k].quadric_xx_xy_yy;
+    r.quadric_centre_xy_road_m = fitted_regions[k].quadric_centre_xy_road_m;
+    r.quadric_half_extent_m = fitted_regions[k].quadric_half_extent_m;
+  }
+  std::vector<RoadRegion>().swap(fitted_regions);
 
   int64_t n_observed = 0, n_filled = 0;
   for (int64_t c = 0; c < cells; ++c) {

@@ -56,10 +56,10 @@ struct RoadFitOptions {
   double planarity_tolerance_m = 0.02;
   double min_tile_size_m = 1.0;
   // Quadric patches (the paper's future work): a region whose returns bend measurably (a crest or
-  // sag curve, a warped crossing, a long user polygon) takes a quadric height. Off by default: on
-  // roads that are planar between crowns and kerbs (the simulated intersections) the adaptive
-  // partition already fits them, and quadrics fitted to a far tile's two or three rings cost
-  // accuracy (docs/accuracy.md); large regions over curved roads gain (road_test).
+  // sag curve, a warped crossing, a long user polygon) takes a quadric height. Opt-in: on roads
+  // that are planar between crowns and kerbs (the simulated intersections) the adaptive partition
+  // already fits them and quadrics change little; large regions over curved roads gain (road_test,
+  // docs/accuracy.md).
   bool quadric_patches = false;
   // Polled between the fit's stages: true stops it with CANCELLED (the caller went away).
   std::function<bool()> cancelled;
@@ -106,7 +106,7 @@ struct RoadModel {
   std::vector<uint8_t> cell_state;   // row-major, CellState
   std::vector<RoadRegion> regions;
   // The residual map: per cell (row-major), the RMS in millimetres of its road points' distances
-  // (along road-frame z) from the plane they were fitted to; kNoResidualMm where the cell holds no
+  // (along road-frame z) from the surface (plane, or quadric) of the region they were fitted to; kNoResidualMm where the cell holds no
   // road point. Empty in models stored before the map existed.
   std::vector<uint16_t> cell_residual_rms_mm;
   // Metrics.
