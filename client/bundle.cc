@@ -5,9 +5,9 @@
 
 #include <algorithm>
 #include <cmath>
-#include <regex>
 #include <filesystem>
 #include <fstream>
+#include <regex>
 #include <sstream>
 
 #include "absl/strings/ascii.h"
@@ -47,13 +47,13 @@ absl::StatusOr<YAML::Node> LoadYaml(const std::string& path) {
 template <typename T>
 absl::StatusOr<T> YamlGet(const YAML::Node& node, const std::string& key, const std::string& path) {
   try {
-    if (!node[key]) return absl::InvalidArgumentError(absl::StrCat(path, ": missing key '", key, "'"));
+    if (!node[key])
+      return absl::InvalidArgumentError(absl::StrCat(path, ": missing key '", key, "'"));
     return node[key].as<T>();
   } catch (const YAML::Exception& e) {
     return absl::InvalidArgumentError(absl::StrCat(path, ": key '", key, "': ", e.what()));
   }
 }
-
 
 absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(const std::string& dir) {
   const std::string board_path = dir + "/board.yaml";
@@ -297,8 +297,8 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
       if (!req.ok()) return req.status();
       cam.checkerboard = std::move(*req);
     } else {
-      return absl::NotFoundError(absl::StrCat(
-          intr_path, ": no such file (nor ", base, "/checkerboard/board.yaml)"));
+      return absl::NotFoundError(
+          absl::StrCat(intr_path, ": no such file (nor ", base, "/checkerboard/board.yaml)"));
     }
     absl::StatusOr<std::vector<v1::Correspondence>> cones =
         ReadCones(absl::StrCat(dir, "/pairs/", c.id(), "__", c.lidar_id(), "/cones.csv"));

@@ -22,10 +22,10 @@ struct BundleCamera {
   std::string id;
   std::string lidar_id;
   // Exactly one of these is set.
-  std::optional<v1::CameraIntrinsics> intrinsics;          // intrinsics.yaml
+  std::optional<v1::CameraIntrinsics> intrinsics;              // intrinsics.yaml
   std::optional<v1::CalibrateIntrinsicsRequest> checkerboard;  // checkerboard/ (no site id set)
-  std::vector<v1::Correspondence> cones;                   // pairs/<camera>__<lidar>/cones.csv
-  std::vector<QueryPixel> queries;                         // queries/<camera>.csv, optional
+  std::vector<v1::Correspondence> cones;                       // pairs/<camera>__<lidar>/cones.csv
+  std::vector<QueryPixel> queries;                             // queries/<camera>.csv, optional
   std::string queries_path;
 };
 

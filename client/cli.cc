@@ -580,7 +580,23 @@ absl::Status ImportToServer(Client& client, const std::string& site_id,
     absl::StatusOr<v1::PutSiteResponse> ps = client.PutSite(put);
     if (!ps.ok()) return ps.status();
     out << "created site " << site_id << " (camera " << camera_id << " -> lidar " << lidar << ")\n";
-  } else if (!site.ok()) {
+  } else if (site.ok()) {
+    // Refuse before publishing anything what PutExtrinsics would refuse after PutIntrinsics.
+    const v1::CameraConfig* cam = nullptr;
+    for (const v1::CameraConfig& c : site->site().cameras()) {
+      if (c.id() == camera_id) cam = &c;
+    }
+    if (cam == nullptr) {
+      return absl::NotFoundError(
+          absl::StrCat("camera '", camera_id, "' is not in site '", site_id, "'"));
+    }
+    if (cal->has_extrinsics && !lidar_id.empty() && lidar_id != cam->lidar_id()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("--lidar: camera '", camera_id, "' is paired with lidar '", cam->lidar_id(),
+                       "' in site '", site_id, "', not '", lidar_id, "'"));
+    }
+  } else if (!absl::IsPermissionDenied(site.status())) {
+    // A calibrate-only token may not read the site: the server still checks every step.
     return site.status();
   }
   const std::string source = absl::StrCat(CalibFormatName(format), ":", absl::StrJoin(paths, ","));
@@ -603,7 +619,12 @@ absl::Status ImportToServer(Client& client, const std::string& site_id,
     *pe.mutable_t_camera_lidar() = server::ToProto(cal->T_camera_lidar);
     pe.set_source(source);
     absl::StatusOr<v1::PutExtrinsicsResponse> er = client.PutExtrinsics(pe);
-    if (!er.ok()) return er.status();
+    if (!er.ok()) {
+      return absl::Status(
+          er.status().code(),
+          absl::StrCat("PutExtrinsics: ", er.status().message(), " (intrinsics ",
+                       VersionOf(ir->metadata()), " were published; the extrinsics were not)"));
+    }
     out << "extrinsics: " << VersionOf(er->metadata()) << "\n";
   }
   return absl::OkStatus();
@@ -624,6 +645,11 @@ absl::StatusOr<std::vector<std::string>> ExportFromServer(
   if (!intr.ok()) return intr.status();
   cal.intrinsics = *intr;
   if (g->has_extrinsics()) {
+    if (g->extrinsics_stale()) {
+      return absl::FailedPreconditionError(absl::StrCat(
+          "camera '", camera_id, "': the extrinsics do not pair with the current calibration: ",
+          g->extrinsics_stale_reason()));
+    }
     absl::StatusOr<Eigen::Isometry3d> T = server::IsometryFromRowMajor(
         g->extrinsics().t_camera_lidar().matrix_row_major(), "extrinsics.T_camera_lidar");
     if (!T.ok()) return T.status();
@@ -689,7 +715,10 @@ absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest
         }
       }
     }
-    if (in.calibration.has_mapper()) {
+    if (in.calibration.has_mapper() && !in.calibration.has_georeference()) {
+      in.notes.push_back(
+          "No georeference of the camera's LiDAR: no located grid (run Georeference).");
+    } else if (in.calibration.has_mapper()) {
       std::vector<QueryPixel> grid;
       const v1::CameraIntrinsics& k = in.calibration.intrinsics();
       for (uint32_t v = r.grid_step_px / 2; v < k.image_height_px(); v += r.grid_step_px) {
@@ -698,9 +727,14 @@ absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest
         }
       }
       absl::StatusOr<std::vector<LocatedRow>> rows = LocatePixels(client, r.site_id, camera, grid);
-      if (!rows.ok()) return rows.status();
-      for (const LocatedRow& row : *rows) {
-        in.located.push_back({row.query.u_px, row.query.v_px, row.location});
+      if (absl::IsFailedPrecondition(rows.status())) {
+        in.notes.push_back(absl::StrCat("No located grid: ", rows.status().message()));
+      } else if (!rows.ok()) {
+        return rows.status();
+      } else {
+        for (const LocatedRow& row : *rows) {
+          in.located.push_back({row.query.u_px, row.query.v_px, row.location});
+        }
       }
     }
     inputs.push_back(std::move(in));

@@ -449,18 +449,21 @@ std::string CameraSection(const CameraReportInputs& in, const CameraReportSummar
   if (g.has_extrinsics()) {
     const v1::SolveExtrinsicsResponse& e = g.extrinsics();
     const v1::RigidTransform& T = e.t_camera_lidar();
-    absl::StrAppend(&h, "<h3>Extrinsics T_camera_lidar (version ", e.metadata().ref().version(),
-                    ", solver ", Html(e.solver()), ")</h3>\n", Matrix4(T.matrix_row_major()),
-                    "<table>",
-                    Row({"roll deg", "pitch deg", "yaw deg", "mean px", "median px", "max px",
-                         "inliers", "rotation sigma deg", "translation sigma m"},
-                        true),
-                    Row({F(T.roll_deg(), 4), F(T.pitch_deg(), 4), F(T.yaw_deg(), 4),
-                         F(e.mean_reprojection_error_px()), F(e.median_reprojection_error_px()),
-                         F(e.max_reprojection_error_px()),
-                         absl::StrCat(e.num_inliers(), " / ", g.correspondences_size()),
-                         F(e.rotation_sigma_deg(), 4), F(e.translation_sigma_m(), 4)}),
-                    "</table>\n");
+    absl::StrAppend(
+        &h, "<h3>Extrinsics T_camera_lidar (version ", e.metadata().ref().version(), ", solver ",
+        Html(e.solver()), ")</h3>\n", Matrix4(T.matrix_row_major()), "<table>",
+        Row({"roll deg", "pitch deg", "yaw deg", "mean px", "median px", "max px", "inliers",
+             "rotation sigma deg", "translation sigma m"},
+            true),
+        e.solver() == "imported"
+            ? Row({F(T.roll_deg(), 4), F(T.pitch_deg(), 4), F(T.yaw_deg(), 4), "-", "-", "-", "-",
+                   "-", "-"})
+            : Row({F(T.roll_deg(), 4), F(T.pitch_deg(), 4), F(T.yaw_deg(), 4),
+                   F(e.mean_reprojection_error_px()), F(e.median_reprojection_error_px()),
+                   F(e.max_reprojection_error_px()),
+                   absl::StrCat(e.num_inliers(), " / ", g.correspondences_size()),
+                   F(e.rotation_sigma_deg(), 4), F(e.translation_sigma_m(), 4)}),
+        "</table>\n");
     if (!e.degeneracy_note().empty()) {
       absl::StrAppend(&h, "<p class=note>", Html(e.degeneracy_note()), "</p>\n");
     }
@@ -594,7 +597,15 @@ absl::StatusOr<ReportSummary> WriteSiteReport(const std::string& site_id,
   for (const CameraReportInputs& in : cameras) {
     CameraReportSummary s;
     s.camera_id = in.calibration.camera_id();
-    std::vector<std::string> notes;
+    std::vector<std::string> notes = in.notes;
+    if (in.calibration.extrinsics_stale()) {
+      notes.push_back(absl::StrCat("Stale extrinsics: ", in.calibration.extrinsics_stale_reason()));
+    }
+    if (in.calibration.extrinsics().solver() == "imported") {
+      notes.push_back(
+          "Imported extrinsics: no residuals or uncertainty are known for them, and the located "
+          "positions' 95% bounds carry no pose term.");
+    }
     Context c;
     c.in = &in;
     absl::StatusOr<CameraIntrinsics> intr =

@@ -37,6 +37,7 @@ struct CameraReportInputs {
   std::string image_name;
   PointCloud scan_lidar;               // the LiDAR's scan (LiDAR frame); empty: none
   std::vector<LocatedSample> located;  // pixels located by the server; empty: no mapper yet
+  std::vector<std::string> notes;      // shown at the top of the camera's section
 };
 
 struct ReportOptions {

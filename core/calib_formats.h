@@ -35,8 +35,9 @@
 // Stored rotations that pass are replaced by the nearest rotation (SVD). Nothing throws.
 //
 // Export writes the format's usual file name(s) into out_dir (created if missing), overwriting,
-// with 17 significant digits so that an export -> import round trip is exact to ~1e-15.
-// KITTI cannot hold distortion: FAILED_PRECONDITION unless ExportOptions::drop_distortion.
+// with 17 significant digits so that an export -> import round trip loses nothing that matters
+// (tests check 1e-9). KITTI cannot hold distortion: FAILED_PRECONDITION unless
+// ExportOptions::drop_distortion.
 #include <string>
 #include <vector>
 

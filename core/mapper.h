@@ -52,7 +52,8 @@ struct MapperOptions {
   // ... growing by this much per metre the hole's cell lies from the nearest observed cell: the
   // slope a filled surface is extrapolated with is uncertain (a road's cross-fall and grade are
   // a few percent and change at crowns, gutters and ramps), so the height error grows with the
-  // distance. sigma = hypot(filled_surface_sigma_m, filled_slope_sigma * distance).
+  // distance: sigma = max(region RMS, hypot(filled_surface_sigma_m, filled_slope_sigma *
+  // distance)).
   double filled_slope_sigma = 0.01;
   // Polled while up-sampling and between trees: true stops training with CANCELLED.
   std::function<bool()> cancelled;

@@ -114,7 +114,6 @@ bool PaperMode(const v1::SiteConfig& site, v1::Mode mode) {
   return site.paper_mode();
 }
 
-// Reads the current artifact, turning NOT_FOUND into FAILED_PRECONDITION naming the step to run.
 // Extrinsics requests may name the camera's LiDAR; it must be the one the site pairs it with.
 absl::StatusOr<std::string> CameraLidar(const v1::SiteConfig& site, const std::string& camera_id,
                                         const std::string& lidar_id) {
@@ -128,6 +127,7 @@ absl::StatusOr<std::string> CameraLidar(const v1::SiteConfig& site, const std::s
   return (*cam)->lidar_id();
 }
 
+// Reads the current artifact, turning NOT_FOUND into FAILED_PRECONDITION naming the step to run.
 absl::StatusOr<v1::StoredArtifact> RequireCurrent(const Registry& reg, const std::string& site,
                                                   v1::ArtifactKind kind, const std::string& sensor,
                                                   absl::string_view step_hint) {
@@ -864,7 +864,9 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   *resp = stored->summary();
   v1::ArtifactMetadata* m = art.mutable_metadata();
   m->set_inputs_sha256(HexSha256(req));
-  m->set_parameters_json(Json(req.options()));
+  v1::RoadFitOptions used = req.options();
+  used.set_quadric_patches(opts.quadric_patches);  // paper mode fits planes whatever was asked
+  m->set_parameters_json(Json(used));
   m->set_server_version(kServerVersion);
   (*m->mutable_metrics())["input_points"] = static_cast<double>(model->input_points);
   (*m->mutable_metrics())["road_points"] = static_cast<double>(model->road_points);
@@ -1326,6 +1328,25 @@ absl::Status CalibrationService::DoGetCalibration(const v1::GetCalibrationReques
     *resp->mutable_extrinsics() = (*ext)->extrinsics().result();
     *resp->mutable_extrinsics()->mutable_metadata() = (*ext)->metadata();
     *resp->mutable_correspondences() = (*ext)->extrinsics().correspondences();
+    // The same pairing rules as TrainMapper's.
+    std::vector<std::string> stale;
+    if ((*ext)->extrinsics().lidar_id() != lidar_id) {
+      stale.push_back(absl::StrCat("they were solved against lidar '",
+                                   (*ext)->extrinsics().lidar_id(),
+                                   "', the camera is paired with '", lidar_id, "'"));
+    }
+    for (const v1::ArtifactRef& ref : (*ext)->metadata().derived_from()) {
+      if (ref.kind() == v1::ARTIFACT_KIND_INTRINSICS &&
+          ref.version() != intr->metadata().ref().version()) {
+        stale.push_back(absl::StrCat("they were solved with intrinsics version ", ref.version(),
+                                     ", the current one is ", intr->metadata().ref().version()));
+      }
+    }
+    if (!stale.empty()) {
+      resp->set_extrinsics_stale(true);
+      resp->set_extrinsics_stale_reason(
+          absl::StrCat(absl::StrJoin(stale, "; "), ": run SolveExtrinsics (or PutExtrinsics)"));
+    }
   }
   absl::StatusOr<std::optional<v1::StoredArtifact>> geo =
       latest(v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id);

@@ -472,6 +472,32 @@ TEST_F(ServiceTest, BadRequestTable) {
          return service_->DoPutExtrinsics(req, &resp);
        },
        absl::StatusCode::kInvalidArgument, "T_camera_lidar"},
+      {"PutExtrinsics reflection",
+       [this] {
+         v1::PutExtrinsicsRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         for (double v :
+              {1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0}) {
+           req.mutable_t_camera_lidar()->add_matrix_row_major(v);
+         }
+         v1::PutExtrinsicsResponse resp;
+         return service_->DoPutExtrinsics(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "det"},
+      {"PutExtrinsics last row",
+       [this] {
+         v1::PutExtrinsicsRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         for (double v :
+              {1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0}) {
+           req.mutable_t_camera_lidar()->add_matrix_row_major(v);
+         }
+         v1::PutExtrinsicsResponse resp;
+         return service_->DoPutExtrinsics(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "last row"},
       {"PutExtrinsics 12 values",
        [this] {
          v1::PutExtrinsicsRequest req;

@@ -463,6 +463,35 @@ TEST_F(EndToEndTest, ImportsAndExportsRealCalibrations) {
   ASSERT_TRUE(after.ok());
   EXPECT_EQ(after->extrinsics().metadata().ref().version(), 1u);
   EXPECT_EQ(after->intrinsics_metadata().ref().version(), 1u);
+  EXPECT_FALSE(after->extrinsics_stale());
+
+  // A LiDAR other than the camera's is refused before the intrinsics are published.
+  CommandResult wrong_lidar = RunCommand(
+      {BinDir() + "/roadcalib", "import", "--server", server_->address(), "--site", "imported",
+       "--camera", "center", "--lidar", "other", "--format", "opencalib", "--in", in});
+  EXPECT_EQ(wrong_lidar.exit_code, 1);
+  EXPECT_NE(wrong_lidar.err.find("paired with lidar 'top'"), std::string::npos) << wrong_lidar.err;
+  after = c->GetCalibration(get);
+  ASSERT_TRUE(after.ok());
+  EXPECT_EQ(after->intrinsics_metadata().ref().version(), 1u);
+
+  // New intrinsics alone (a ROS file) leave the extrinsics solved with the old ones: stale, and
+  // export refuses to pair them.
+  CommandResult ros = RunCommand({BinDir() + "/roadcalib", "import", "--server", server_->address(),
+                                  "--site", "imported", "--camera", "center", "--format", "ros",
+                                  "--in", *dir_ + "/export-ros/center_camera_info.yaml"});
+  ASSERT_EQ(ros.exit_code, 0) << ros.err;
+  after = c->GetCalibration(get);
+  ASSERT_TRUE(after.ok());
+  EXPECT_EQ(after->intrinsics_metadata().ref().version(), 2u);
+  EXPECT_TRUE(after->extrinsics_stale());
+  EXPECT_NE(after->extrinsics_stale_reason().find("intrinsics version 1"), std::string::npos)
+      << after->extrinsics_stale_reason();
+  CommandResult stale = RunCommand({BinDir() + "/roadcalib", "export", "--server",
+                                    server_->address(), "--site", "imported", "--camera", "center",
+                                    "--format", "opencv", "--out", *dir_ + "/export-stale"});
+  EXPECT_EQ(stale.exit_code, 1);
+  EXPECT_NE(stale.err.find("do not pair"), std::string::npos) << stale.err;
 }
 
 TEST_F(EndToEndTest, CliNamesTheMissingFile) {
