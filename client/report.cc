@@ -137,7 +137,7 @@ absl::StatusOr<cv::Mat> BaseImage(const CameraReportInputs& in, int width, int h
   if (image.cols != width || image.rows != height) {
     *note = absl::StrFormat(
         "The image %s is %dx%d px but the intrinsics are for %dx%d: the overlay is drawn at the "
-        "intrinsics' pixel coordinates and does not line up.",
+        "intrinsics' pixel coordinates and may not line up.",
         in.image_name, image.cols, image.rows, width, height);
   }
   return image;
