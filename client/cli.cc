@@ -35,8 +35,9 @@ const Command kCommands[] = {
      "  Runs the whole chain for the site in bundle DIR (site-bundle format 1): site\n"
      "  configuration, intrinsics, georeference, road fit, extrinsics, mapper; prints each step's\n"
      "  figures. METHOD: raycast (default), random_forest, decision_tree.\n"
-     "  --deadline_s S   deadline of each calibration call (default 900)\n",
-     {"server", "bundle", "mapper", "mode", "deadline_s"}},
+     "  --deadline_s S   deadline of each calibration call (default 900)\n"
+     "  --quadric_patches true   fit quadric road patches where the returns bend\n",
+     {"server", "bundle", "mapper", "mode", "deadline_s", "quadric_patches"}},
     {"batch",
      "roadcalib batch --server ADDR --bundles DIR|LIST [--parallel N] [--report FILE.json]\n"
      "                [--mapper METHOD] [--mode best|paper] [--deadline_s S]\n"
@@ -46,7 +47,8 @@ const Command kCommands[] = {
      "  records their digest) with nothing stale is skipped, so a rerun resumes. Prints progress\n"
      "  to stderr and a summary table; writes the JSON report (default batch-report.json).\n"
      "  Exit 0 when no site failed, 1 otherwise (the reason per site is in both).\n",
-     {"server", "bundles", "parallel", "report", "mapper", "mode", "deadline_s"}},
+     {"server", "bundles", "parallel", "report", "mapper", "mode", "deadline_s",
+      "quadric_patches"}},
     {"locate",
      "roadcalib locate --server ADDR --site ID --camera ID --pixels FILE.csv [--out FILE.csv]\n"
      "  Locates the pixels of FILE.csv (columns id,u,v) and writes\n"
@@ -823,6 +825,11 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       else
         return fail(absl::InvalidArgumentError("--mapper: raycast, random_forest or decision_tree"),
                     2);
+    }
+    if (auto it = flags->find("quadric_patches"); it != flags->end()) {
+      if (!absl::SimpleAtob(it->second, &opt.quadric_patches)) {
+        return fail(absl::InvalidArgumentError("--quadric_patches: true or false"), 2);
+      }
     }
     if (auto it = flags->find("mode"); it != flags->end()) {
       if (it->second == "paper")

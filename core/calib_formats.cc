@@ -551,8 +551,10 @@ absl::StatusOr<CameraCalibration> ImportOpenCv(const std::string& path,
 absl::Status ExportOpenCv(const CameraCalibration& c, const std::string& path) {
   // One cv::FileStorage for all keys: calib_io's writer cannot be extended in place (APPEND
   // starts a second YAML document, which most YAML readers refuse).
+  // Written to memory, then to the file with WriteText: FileStorage's release() reports no error.
+  std::string text;
   try {
-    cv::FileStorage fs(path, cv::FileStorage::WRITE);
+    cv::FileStorage fs(".yaml", cv::FileStorage::WRITE | cv::FileStorage::MEMORY);
     if (!fs.isOpened()) return absl::InternalError(absl::StrCat(path, ": cannot write"));
     fs << "image_width" << c.intrinsics.image_width_px << "image_height"
        << c.intrinsics.image_height_px;
@@ -577,11 +579,11 @@ absl::Status ExportOpenCv(const CameraCalibration& c, const std::string& path) {
       }
       fs << "T_camera_lidar" << t;
     }
-    fs.release();
+    text = fs.releaseAndGetString();
   } catch (const cv::Exception& e) {
     return absl::InternalError(absl::StrCat(path, ": ", e.what()));
   }
-  return absl::OkStatus();
+  return WriteText(path, text);
 }
 
 // image_width and image_height, as the ROS and TUM Traffic files name them.
