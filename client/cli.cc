@@ -4,6 +4,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <iostream>
 #include <map>
@@ -601,7 +602,16 @@ absl::Status ImportToServer(Client& client, const std::string& site_id,
     // A calibrate-only token may not read the site: the server still checks every step.
     return site.status();
   }
-  const std::string source = absl::StrCat(CalibFormatName(format), ":", absl::StrJoin(paths, ","));
+  // The files' names (not their paths) fit the server's 1 KiB limit on the source.
+  std::vector<std::string> names;
+  for (const std::string& p : paths) names.push_back(std::filesystem::path(p).filename().string());
+  std::string source = absl::StrCat(CalibFormatName(format), ":", absl::StrJoin(names, ","));
+  if (source.size() > 1024) {
+    // Cut at a UTF-8 character boundary (proto3 strings must stay valid UTF-8).
+    size_t n = 1024;
+    while (n > 0 && (static_cast<unsigned char>(source[n]) & 0xC0) == 0x80) --n;
+    source.resize(n);
+  }
   v1::PutIntrinsicsRequest pi;
   pi.set_site_id(site_id);
   pi.set_camera_id(camera_id);
