@@ -287,8 +287,27 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   EXPECT_TRUE(st->mapper_stale());
 }
 
-// Runs after CalibratesTheBundleAndLocatesAgainstGroundTruth (same suite, same server).
 TEST_F(EndToEndTest, ReportOfTheCalibratedSite) {
+  auto c = Connect();
+  {
+    // Normally calibrated by CalibratesTheBundleAndLocatesAgainstGroundTruth; alone (a filter,
+    // shuffling), calibrate here.
+    v1::GetSiteRequest get;
+    get.set_site_id("e2e-site");
+    auto site = c->GetSite(get);
+    bool has_mapper = false;
+    if (site.ok()) {
+      for (const auto& a : site->artifacts()) {
+        has_mapper |= a.metadata().ref().kind() == v1::ARTIFACT_KIND_MAPPER;
+      }
+    }
+    if (!has_mapper) {
+      auto bundle = client::ReadBundle(*dir_ + "/bundle");
+      ASSERT_TRUE(bundle.ok()) << bundle.status();
+      std::ostringstream log;
+      ASSERT_TRUE(client::CalibrateBundle(*c, *bundle, {}, log).ok()) << log.str();
+    }
+  }
   const std::string out = *dir_ + "/report";
   CommandResult r = RunCommand({BinDir() + "/roadcalib", "report", "--server", server_->address(),
                                 "--site", "e2e-site", "--bundle", *dir_ + "/bundle", "--out", out});
@@ -306,7 +325,6 @@ TEST_F(EndToEndTest, ReportOfTheCalibratedSite) {
 
   // The report's residuals, recomputed with core/camera from the stored calibration, agree with
   // those the server's solver returned; the correspondences are the bundle's.
-  auto c = Connect();
   client::SiteReportRequest req;
   req.site_id = "e2e-site";
   req.bundle_dir = *dir_ + "/bundle";
