@@ -1145,24 +1145,12 @@ void FitQuadrics(const std::vector<Eigen::Vector3f>& pts, const std::vector<int3
     const std::vector<int32_t>& idx = members[k];
     const int n = static_cast<int>(idx.size());
     if (!region.has_plane || n < kQuadricMinPoints) continue;
-    Eigen::Vector2d lo(kInf, kInf), hi(-kInf, -kInf), mean = Eigen::Vector2d::Zero();
+    if (MinorSpread(pts, idx) < kQuadricMinSpreadM) continue;
+    Eigen::Vector2d lo(kInf, kInf), hi(-kInf, -kInf);
     for (int32_t i : idx) {
       const Eigen::Vector2d p(pts[i].x(), pts[i].y());
       lo = lo.cwiseMin(p);
       hi = hi.cwiseMax(p);
-      mean += p;
-    }
-    mean /= n;
-    Eigen::Matrix2d cov = Eigen::Matrix2d::Zero();
-    for (int32_t i : idx) {
-      const Eigen::Vector2d d = Eigen::Vector2d(pts[i].x(), pts[i].y()) - mean;
-      cov += d * d.transpose();
-    }
-    cov /= n;
-    const Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d> eig(cov);
-    if (eig.info() != Eigen::Success ||
-        std::sqrt(std::max(0.0, eig.eigenvalues()(0))) < kQuadricMinSpreadM) {
-      continue;
     }
     const Eigen::Vector2d centre = 0.5 * (lo + hi), half = 0.5 * (hi - lo);
     // Centred and scaled columns keep the normal equations well conditioned.
