@@ -127,6 +127,28 @@ absl::StatusOr<std::string> CameraLidar(const v1::SiteConfig& site, const std::s
   return (*cam)->lidar_id();
 }
 
+// A pose only holds for the camera model and the LiDAR it was solved with: why stored extrinsics
+// do not pair with the camera's current LiDAR and intrinsics (empty: they do).
+std::vector<std::string> UnpairedExtrinsics(const v1::StoredArtifact& extrinsics,
+                                            const std::string& lidar_id,
+                                            const v1::StoredArtifact& intrinsics) {
+  std::vector<std::string> reasons;
+  if (extrinsics.extrinsics().lidar_id() != lidar_id) {
+    reasons.push_back(absl::StrCat("were solved against lidar '",
+                                   extrinsics.extrinsics().lidar_id(),
+                                   "', the site now pairs it with '", lidar_id, "'"));
+  }
+  for (const v1::ArtifactRef& ref : extrinsics.metadata().derived_from()) {
+    if (ref.kind() == v1::ARTIFACT_KIND_INTRINSICS &&
+        ref.version() != intrinsics.metadata().ref().version()) {
+      reasons.push_back(absl::StrCat("were solved with intrinsics version ", ref.version(),
+                                     ", the current intrinsics are version ",
+                                     intrinsics.metadata().ref().version()));
+    }
+  }
+  return reasons;
+}
+
 // Reads the current artifact, turning NOT_FOUND into FAILED_PRECONDITION naming the step to run.
 absl::StatusOr<v1::StoredArtifact> RequireCurrent(const Registry& reg, const std::string& site,
                                                   v1::ArtifactKind kind, const std::string& sensor,
@@ -901,21 +923,11 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
       RequireCurrent(*registry_, req.site_id(), v1::ARTIFACT_KIND_ROAD_MODEL, lidar_id, "FitRoad");
   if (!road_art.ok()) return road_art.status();
 
-  // The pose only holds for the camera model and the LiDAR it was solved with.
-  if (ext_art->extrinsics().lidar_id() != lidar_id) {
-    return absl::FailedPreconditionError(
-        absl::StrCat("the extrinsics of camera '", req.camera_id(), "' were solved against lidar '",
-                     ext_art->extrinsics().lidar_id(), "', the site now pairs it with '", lidar_id,
-                     "': run SolveExtrinsics first"));
-  }
-  for (const v1::ArtifactRef& ref : ext_art->metadata().derived_from()) {
-    if (ref.kind() == v1::ARTIFACT_KIND_INTRINSICS &&
-        ref.version() != intr_art->metadata().ref().version()) {
-      return absl::FailedPreconditionError(absl::StrCat(
-          "the extrinsics of camera '", req.camera_id(), "' were solved with intrinsics version ",
-          ref.version(), ", the current intrinsics are version ",
-          intr_art->metadata().ref().version(), ": run SolveExtrinsics first"));
-    }
+  if (const std::vector<std::string> unpaired = UnpairedExtrinsics(*ext_art, lidar_id, *intr_art);
+      !unpaired.empty()) {
+    return absl::FailedPreconditionError(absl::StrCat("the extrinsics of camera '", req.camera_id(),
+                                                      "' ", unpaired[0],
+                                                      ": run SolveExtrinsics first"));
   }
   absl::StatusOr<CameraIntrinsics> intr = FromProto(intr_art->intrinsics(), "stored intrinsics");
   if (!intr.ok()) return absl::DataLossError(intr.status().message());
@@ -1328,24 +1340,13 @@ absl::Status CalibrationService::DoGetCalibration(const v1::GetCalibrationReques
     *resp->mutable_extrinsics() = (*ext)->extrinsics().result();
     *resp->mutable_extrinsics()->mutable_metadata() = (*ext)->metadata();
     *resp->mutable_correspondences() = (*ext)->extrinsics().correspondences();
-    // The same pairing rules as TrainMapper's.
-    std::vector<std::string> stale;
-    if ((*ext)->extrinsics().lidar_id() != lidar_id) {
-      stale.push_back(absl::StrCat("they were solved against lidar '",
-                                   (*ext)->extrinsics().lidar_id(),
-                                   "', the camera is paired with '", lidar_id, "'"));
-    }
-    for (const v1::ArtifactRef& ref : (*ext)->metadata().derived_from()) {
-      if (ref.kind() == v1::ARTIFACT_KIND_INTRINSICS &&
-          ref.version() != intr->metadata().ref().version()) {
-        stale.push_back(absl::StrCat("they were solved with intrinsics version ", ref.version(),
-                                     ", the current one is ", intr->metadata().ref().version()));
-      }
-    }
-    if (!stale.empty()) {
+    // What TrainMapper would refuse.
+    if (const std::vector<std::string> unpaired = UnpairedExtrinsics(**ext, lidar_id, *intr);
+        !unpaired.empty()) {
       resp->set_extrinsics_stale(true);
-      resp->set_extrinsics_stale_reason(
-          absl::StrCat(absl::StrJoin(stale, "; "), ": run SolveExtrinsics (or PutExtrinsics)"));
+      resp->set_extrinsics_stale_reason(absl::StrCat("the extrinsics ",
+                                                     absl::StrJoin(unpaired, "; "),
+                                                     ": run SolveExtrinsics (or PutExtrinsics)"));
     }
   }
   absl::StatusOr<std::optional<v1::StoredArtifact>> geo =
