@@ -16,7 +16,7 @@ target_link_libraries(rc_report PUBLIC rc_proto rc_types PRIVATE rc_camera rc_co
 target_include_directories(rc_report PUBLIC ${PROJECT_SOURCE_DIR})
 
 add_library(rc_cli cli.cc batch.cc)
-target_link_libraries(rc_cli PUBLIC rc_client rc_bundle rc_report rc_calib_formats PRIVATE rc_convert rc_geodesy rc_json absl::str_format
+target_link_libraries(rc_cli PUBLIC rc_client rc_bundle rc_report rc_calib_formats PRIVATE rc_convert rc_pointcloud_io rc_geodesy rc_json absl::str_format
   OpenSSL::Crypto)
 
 add_executable(roadcalib main.cc)

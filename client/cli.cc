@@ -3,7 +3,6 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
-#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
@@ -19,6 +18,7 @@
 #include "client/batch.h"
 #include "client/csv.h"
 #include "core/geodesy.h"
+#include "core/pointcloud_io.h"
 #include "server/convert.h"
 
 namespace roadcalib::client {
@@ -711,21 +711,17 @@ absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest
       in.image_bytes.assign(std::istreambuf_iterator<char>(f), {});
       in.image_name = r.image_path;
     }
-    std::vector<BundleLidar> scans;
-    if (bundle) scans = bundle->lidars;
-    if (!r.scan_path.empty()) scans.push_back({in.calibration.lidar_id(), r.scan_path, {}});
-    {
-      for (const BundleLidar& l : scans) {
-        if (l.id != in.calibration.lidar_id()) continue;
-        absl::StatusOr<std::string> packed = ReadLidarCloud(l);
-        if (!packed.ok()) return packed.status();
-        in.scan_lidar.resize(packed->size() / (4 * sizeof(float)));
-        for (size_t i = 0; i < in.scan_lidar.size(); ++i) {
-          float v[4];
-          std::memcpy(v, packed->data() + i * sizeof(v), sizeof(v));
-          in.scan_lidar[i] = {v[0], v[1], v[2], v[3]};
-        }
+    // --scan, else the bundle's scan of the camera's LiDAR.
+    std::string scan_path = r.scan_path;
+    if (scan_path.empty() && bundle) {
+      for (const BundleLidar& l : bundle->lidars) {
+        if (l.id == in.calibration.lidar_id()) scan_path = l.cloud_path;
       }
+    }
+    if (!scan_path.empty()) {
+      absl::StatusOr<PointCloud> cloud = ReadCloud(scan_path);
+      if (!cloud.ok()) return cloud.status();
+      in.scan_lidar = *std::move(cloud);
     }
     if (in.calibration.has_mapper() && !in.calibration.has_georeference()) {
       in.notes.push_back(

@@ -194,18 +194,13 @@ struct Context {
   const CameraReportInputs* in;
   CameraIntrinsics intrinsics;
   std::optional<CameraModel> camera;
-  bool has_extrinsics = false;
   Eigen::Isometry3d T_camera_lidar = Eigen::Isometry3d::Identity();
-  std::string image_note;
+  cv::Mat base;  // the scene image (decoded once), or a dark canvas of the image's size
 };
 
-absl::StatusOr<std::string> LidarOnImage(const Context& c, const ReportOptions& o,
-                                         const std::string& path, int64_t* drawn) {
-  std::string note;
-  absl::StatusOr<cv::Mat> base =
-      BaseImage(*c.in, c.intrinsics.image_width_px, c.intrinsics.image_height_px, &note);
-  if (!base.ok()) return base.status();
-  cv::Mat img = *base;
+absl::Status LidarOnImage(const Context& c, const ReportOptions& o, const std::string& path,
+                          int64_t* drawn) {
+  cv::Mat img = c.base.clone();
   const PointCloud& scan = c.in->scan_lidar;
   const size_t stride =
       std::max<size_t>(1, (scan.size() + o.max_scan_points - 1) / std::max(1, o.max_scan_points));
@@ -251,17 +246,12 @@ absl::StatusOr<std::string> LidarOnImage(const Context& c, const ReportOptions& 
                        c.in->calibration.camera_id(), c.in->calibration.lidar_id(), dots.size()),
        {20, 35}, 0.8);
   ColourBar(img, {20, img.rows - 60, std::min(500, img.cols / 3), 18}, 0, colour_max_m, "range m");
-  if (absl::Status s = WritePng(path, img, o.max_figure_px); !s.ok()) return s;
-  return note;
+  return WritePng(path, img, o.max_figure_px);
 }
 
 absl::Status Reprojection(const Context& c, const std::vector<ConeResidual>& cones,
                           const ReportOptions& o, const std::string& path) {
-  std::string note;
-  absl::StatusOr<cv::Mat> base =
-      BaseImage(*c.in, c.intrinsics.image_width_px, c.intrinsics.image_height_px, &note);
-  if (!base.ok()) return base.status();
-  cv::Mat img = *base * 0.5;
+  cv::Mat img = c.base * 0.5;
   for (const ConeResidual& k : cones) {
     const cv::Point obs(static_cast<int>(std::lround(k.u_px)),
                         static_cast<int>(std::lround(k.v_px)));
@@ -624,11 +614,18 @@ absl::StatusOr<ReportSummary> WriteSiteReport(const std::string& site_id,
           in.calibration.extrinsics().t_camera_lidar().matrix_row_major(), "T_camera_lidar");
       if (!T.ok()) return T.status();
       c.T_camera_lidar = *T;
+      std::string image_note;
+      absl::StatusOr<cv::Mat> base =
+          BaseImage(in, c.intrinsics.image_width_px, c.intrinsics.image_height_px, &image_note);
+      if (!base.ok()) return base.status();
+      c.base = *std::move(base);
+      if (!image_note.empty()) notes.push_back(image_note);
       if (!in.scan_lidar.empty()) {
-        absl::StatusOr<std::string> note =
-            LidarOnImage(c, options, prefix + "_lidar_on_image.png", &s.scan_points_drawn);
-        if (!note.ok()) return note.status();
-        if (!note->empty()) notes.push_back(*note);
+        if (absl::Status st =
+                LidarOnImage(c, options, prefix + "_lidar_on_image.png", &s.scan_points_drawn);
+            !st.ok()) {
+          return st;
+        }
         s.figures.push_back(prefix + "_lidar_on_image.png");
       } else {
         notes.push_back("No scan given (--bundle): no LiDAR overlay.");
