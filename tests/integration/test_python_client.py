@@ -33,6 +33,30 @@ def horizontal_error_m(lat1, lon1, lat2, lon2):
     return math.hypot(dn, de)
 
 
+def start_server(work, *extra_args):
+    """roadcalib-server on a free loopback port with its registry under `work`: (process, port)."""
+    port_file = work / "port"
+    server = subprocess.Popen(
+        [
+            str(BIN / "roadcalib-server"),
+            "--listen", "127.0.0.1:0",
+            "--registry", str(work / "registry"),
+            "--port_file", str(port_file),
+            *extra_args,
+        ],
+        stderr=open(work / "server.log", "w"),
+    )
+    try:
+        for _ in range(200):
+            if port_file.exists() and port_file.read_text().strip():
+                break
+            time.sleep(0.05)
+        return server, port_file.read_text().strip()
+    except BaseException:
+        server.kill()  # never leave a server behind a failed start
+        raise
+
+
 @pytest.fixture(scope="module")
 def live():
     work = pathlib.Path(tempfile.mkdtemp(prefix="rc_py_"))
@@ -42,22 +66,8 @@ def live():
         check=True,
         capture_output=True,
     )
-    port_file = work / "port"
-    server = subprocess.Popen(
-        [
-            str(BIN / "roadcalib-server"),
-            "--listen", "127.0.0.1:0",
-            "--registry", str(work / "registry"),
-            "--port_file", str(port_file),
-            "--reflection",
-        ],
-        stderr=open(work / "server.log", "w"),
-    )
-    for _ in range(200):
-        if port_file.exists() and port_file.read_text().strip():
-            break
-        time.sleep(0.05)
-    address = f"127.0.0.1:{port_file.read_text().strip()}"
+    server, port = start_server(work, "--reflection")
+    address = f"127.0.0.1:{port}"
     calib = subprocess.run(
         [str(BIN / "roadcalib"), "calibrate", "--server", address, "--bundle", str(bundle)],
         capture_output=True,
@@ -186,25 +196,14 @@ def test_tls_and_token(tmp_path):
             "-CAkey", str(tmp_path / "ca.key"), "-CAcreateserial", "-days", "2",
             "-extfile", str(tmp_path / "san.ext"), "-out", str(tmp_path / "server.pem"))
     (tmp_path / "tokens").write_text("py-admin-0123456789abcdef calibrate,query\n")
-    port_file = tmp_path / "port"
-    server = subprocess.Popen(
-        [
-            str(BIN / "roadcalib-server"),
-            "--listen", "127.0.0.1:0",
-            "--registry", str(tmp_path / "registry"),
-            "--port_file", str(port_file),
-            "--tls_cert_file", str(tmp_path / "server.pem"),
-            "--tls_key_file", str(tmp_path / "server.key"),
-            "--tokens_file", str(tmp_path / "tokens"),
-        ],
-        stderr=open(tmp_path / "server.log", "w"),
+    server, port = start_server(
+        tmp_path,
+        "--tls_cert_file", str(tmp_path / "server.pem"),
+        "--tls_key_file", str(tmp_path / "server.key"),
+        "--tokens_file", str(tmp_path / "tokens"),
     )
     try:
-        for _ in range(200):
-            if port_file.exists() and port_file.read_text().strip():
-                break
-            time.sleep(0.05)
-        address = f"localhost:{port_file.read_text().strip()}"
+        address = f"localhost:{port}"
         ca = str(tmp_path / "ca.pem")
         site = pb.SiteConfig(site_id="py-tls")
         with roadcalib.Client(address, tls_ca_file=ca, token="py-admin-0123456789abcdef") as c:
