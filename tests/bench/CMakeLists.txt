@@ -22,3 +22,8 @@ target_link_libraries(perf_bench PRIVATE rc_bench_util rc_convert rc_bundle rc_c
 add_executable(soak_bench soak_main.cc ../integration/server_process.cc)
 target_link_libraries(soak_bench PRIVATE rc_bench_util rc_cli rc_client rc_bundle rc_simulator absl::flags
   absl::flags_parse)
+# The pose's floor: the horizontal error the extrinsics alone cost, over many draws of the cones'
+# noise, for the project's solver, paper mode's and a maximum-likelihood reference.
+add_executable(pose_floor pose_floor_main.cc)
+target_link_libraries(pose_floor PRIVATE rc_bench_util rc_convert rc_bundle rc_simulator rc_extrinsics
+  rc_camera absl::flags absl::flags_parse)

@@ -2,6 +2,7 @@
 
 #include <cstdlib>
 #include <fstream>
+#include <sstream>
 #include <string>
 
 namespace roadcalib::bench {
@@ -23,6 +24,24 @@ std::vector<ConeObservation> ConesOf(const client::BundleCamera& camera) {
                      {c.u_px(), c.v_px()}});
   }
   return cones;
+}
+
+std::optional<Eigen::Isometry3d> TruthMatrix(const std::string& yaml, const std::string& key) {
+  const size_t at = yaml.find("\n" + key + ":");
+  if (at == std::string::npos) return std::nullopt;
+  const size_t end = yaml.find('\n', at + 1);
+  std::string line = yaml.substr(at + key.size() + 2, end - at - key.size() - 2);
+  for (char& c : line) {
+    if (c == '[' || c == ']' || c == ',') c = ' ';
+  }
+  std::istringstream in(line);
+  Eigen::Matrix4d m;
+  for (int i = 0; i < 16; ++i) {
+    if (!(in >> m(i / 4, i % 4))) return std::nullopt;
+  }
+  Eigen::Isometry3d t;
+  t.matrix() = m;
+  return t;
 }
 
 }  // namespace roadcalib::bench

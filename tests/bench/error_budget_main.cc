@@ -37,25 +37,6 @@ ABSL_FLAG(std::string, samples_csv, "",
 namespace roadcalib {
 namespace {
 
-// The 4x4 matrix after `key:` in truth.yaml ([[a, b, c, d], ...]).
-std::optional<Eigen::Isometry3d> TruthMatrix(const std::string& yaml, const std::string& key) {
-  const size_t at = yaml.find("\n" + key + ":");
-  if (at == std::string::npos) return std::nullopt;
-  const size_t end = yaml.find('\n', at + 1);
-  std::string line = yaml.substr(at + key.size() + 2, end - at - key.size() - 2);
-  for (char& c : line) {
-    if (c == '[' || c == ']' || c == ',') c = ' ';
-  }
-  std::istringstream in(line);
-  Eigen::Matrix4d m;
-  for (int i = 0; i < 16; ++i) {
-    if (!(in >> m(i / 4, i % 4))) return std::nullopt;
-  }
-  Eigen::Isometry3d t;
-  t.matrix() = m;
-  return t;
-}
-
 struct Band {
   double sum_est = 0, sum_true = 0;
   double sum_pose = 0;  // estimated vs true extrinsics on the same surface: the pose's share
@@ -96,8 +77,8 @@ int Run() {
     if (!road.ok()) return 1;
     std::ifstream f(dir + "/ground_truth/truth.yaml");
     const std::string yaml((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-    const std::optional<Eigen::Isometry3d> T_true = TruthMatrix(yaml, "T_camera_lidar");
-    const std::optional<Eigen::Isometry3d> T_enu = TruthMatrix(yaml, "T_enu_lidar");
+    const std::optional<Eigen::Isometry3d> T_true = bench::TruthMatrix(yaml, "T_camera_lidar");
+    const std::optional<Eigen::Isometry3d> T_enu = bench::TruthMatrix(yaml, "T_enu_lidar");
     if (!T_true || !T_enu) return 1;
     auto est = PixelLocator::Create(*TrainMapper(*intr, ext->T_camera_lidar, *road, {}));
     auto tru = PixelLocator::Create(*TrainMapper(*intr, *T_true, *road, {}));
@@ -126,9 +107,13 @@ int Run() {
       ++band.n;
     }
     std::printf(
-        "seed %llu: rotation error %.4f deg\n", static_cast<unsigned long long>(seed),
+        "seed %llu: rotation error %.4f deg (solver's 1-sigma %.4f deg), translation error %.4f m "
+        "(1-sigma %.4f m)\n",
+        static_cast<unsigned long long>(seed),
         Eigen::AngleAxisd(ext->T_camera_lidar.linear() * T_true->linear().transpose()).angle() *
-            180 / M_PI);
+            180 / M_PI,
+        ext->rotation_sigma_deg, (ext->T_camera_lidar.translation() - T_true->translation()).norm(),
+        ext->translation_sigma_m);
   }
   std::filesystem::remove_all(work);
   std::printf(

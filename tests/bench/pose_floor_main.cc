@@ -1,0 +1,291 @@
+// The pose's floor: the horizontal error that the extrinsics alone cost, in expectation over the
+// cones' noise, for the project's robust solver, for paper mode's (EPnP + unweighted LM), and for
+// an independent maximum-likelihood estimator written here (errors in variables: each cone's
+// pixel residual whitened by its full 2x2 covariance sigma_px^2 I + J Sigma_3d J^T, with the
+// simulator's true noise; Gauss-Newton/LM from the robust solver's pose).
+//
+// Each trial redraws the cones' noise around the simulator's exact points and pixels
+// (ground_truth/cones_truth.csv). A query's error is the horizontal (ENU) distance between its
+// true point and where its exact pixel's ray, cast from the estimated pose, meets the true
+// ground's tangent plane at that point. No surface is fitted, so the surface's own error is not
+// in these figures: they bound from below what any surface model can reach with these cones.
+//
+//   build/bin/pose_floor --seeds 1,2,3,101 --trials 40 [--num_cones 24]
+#include <algorithm>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <random>
+#include <string>
+#include <vector>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
+#include "client/bundle.h"
+#include "client/csv.h"
+#include "core/camera.h"
+#include "core/extrinsics.h"
+#include "core/simulator.h"
+#include "server/convert.h"
+#include "tests/bench/bench_util.h"
+
+ABSL_FLAG(std::string, seeds, "1,2,3,101", "Simulated sites (seeds).");
+ABSL_FLAG(int, trials, 40, "Noise draws per site.");
+ABSL_FLAG(int, num_cones, 24, "Cones per site.");
+ABSL_FLAG(double, cone_pixel_noise_px, 0.9, "Cone pixel noise sigma per axis, pixels.");
+ABSL_FLAG(double, cone_lidar_noise_m, 0.025, "Cone LiDAR noise sigma per axis, metres.");
+
+namespace roadcalib {
+namespace {
+
+struct Pose {
+  Eigen::Matrix3d R = Eigen::Matrix3d::Identity();  // camera <- LiDAR
+  Eigen::Vector3d t = Eigen::Vector3d::Zero();
+};
+
+// Left rotation perturbation (rad, camera frame) and translation (m).
+Pose Perturb(const Pose& p, const Eigen::Matrix<double, 6, 1>& d) {
+  Pose q = p;
+  const double a = d.head<3>().norm();
+  if (a > 0) q.R = Eigen::AngleAxisd(a, d.head<3>() / a).toRotationMatrix() * p.R;
+  q.t = p.t + d.tail<3>();
+  return q;
+}
+
+// Whitened residuals of every cone; false when one does not project.
+bool Whitened(const CameraModel& cam, const Pose& p, const std::vector<ConeObservation>& cones,
+              double sigma_px, double sigma_3d_m, Eigen::VectorXd* r) {
+  r->resize(2 * static_cast<int>(cones.size()));
+  for (size_t i = 0; i < cones.size(); ++i) {
+    const Eigen::Vector3d pc = p.R * cones[i].p_lidar_m + p.t;
+    const std::optional<Eigen::Vector2d> px = cam.Project(pc);
+    if (!px) return false;
+    Eigen::Matrix<double, 2, 3> J;  // pixel per LiDAR-frame metre of the cone's point
+    for (int k = 0; k < 3; ++k) {
+      const Eigen::Vector3d d = p.R.col(k) * 1e-4;
+      const std::optional<Eigen::Vector2d> a = cam.Project(pc + d), b = cam.Project(pc - d);
+      if (!a || !b) return false;
+      J.col(k) = (*a - *b) / 2e-4;
+    }
+    const Eigen::Matrix2d C = sigma_px * sigma_px * Eigen::Matrix2d::Identity() +
+                              sigma_3d_m * sigma_3d_m * J * J.transpose();
+    r->segment<2>(2 * static_cast<int>(i)) =
+        Eigen::LLT<Eigen::Matrix2d>(C).matrixL().solve(*px - cones[i].pixel_px);
+  }
+  return true;
+}
+
+Pose MaximumLikelihood(const CameraModel& cam, Pose p, const std::vector<ConeObservation>& cones,
+                       double sigma_px, double sigma_3d_m) {
+  Eigen::VectorXd r;
+  if (!Whitened(cam, p, cones, sigma_px, sigma_3d_m, &r)) return p;
+  double cost = r.squaredNorm(), lambda = 1e-3;
+  for (int it = 0; it < 50; ++it) {
+    Eigen::MatrixXd J(r.size(), 6);
+    for (int j = 0; j < 6; ++j) {
+      Eigen::Matrix<double, 6, 1> d = Eigen::Matrix<double, 6, 1>::Zero();
+      d[j] = 1e-6;
+      Eigen::VectorXd rp, rm;
+      if (!Whitened(cam, Perturb(p, d), cones, sigma_px, sigma_3d_m, &rp) ||
+          !Whitened(cam, Perturb(p, -d), cones, sigma_px, sigma_3d_m, &rm)) {
+        return p;
+      }
+      J.col(j) = (rp - rm) / 2e-6;
+    }
+    const Eigen::Matrix<double, 6, 6> H = J.transpose() * J;
+    const Eigen::Matrix<double, 6, 1> g = J.transpose() * r;
+    bool improved = false;
+    for (int k = 0; k < 10 && !improved; ++k) {
+      Eigen::Matrix<double, 6, 6> A = H;
+      A.diagonal() *= 1 + lambda;
+      const Pose q = Perturb(p, -A.ldlt().solve(g));
+      Eigen::VectorXd rq;
+      if (Whitened(cam, q, cones, sigma_px, sigma_3d_m, &rq) && rq.squaredNorm() < cost) {
+        improved = cost - rq.squaredNorm() > 1e-12 * cost;
+        p = q;
+        r = rq;
+        cost = rq.squaredNorm();
+        lambda *= 0.3;
+      } else {
+        lambda *= 10;
+      }
+    }
+    if (!improved) break;
+  }
+  return p;
+}
+
+struct Query {
+  Eigen::Vector2d pixel_px;
+  Eigen::Vector3d p_lidar_m;
+  Eigen::Vector3d normal_lidar;  // the true ground's unit normal there
+};
+
+// Mean horizontal error of the queries with pose p (ENU metres), and the errors themselves.
+double GroundError(const CameraModel& cam, const Pose& p, const std::vector<Query>& queries,
+                   const Eigen::Matrix3d& R_enu_lidar, std::vector<double>* all) {
+  const Eigen::Vector3d o = -p.R.transpose() * p.t;
+  double sum = 0;
+  int n = 0;
+  for (const Query& q : queries) {
+    const std::optional<Eigen::Vector3d> ray = cam.Ray(q.pixel_px);
+    if (!ray) continue;
+    const Eigen::Vector3d d = p.R.transpose() * *ray;
+    const double nd = q.normal_lidar.dot(d);
+    if (!(nd < -1e-6)) continue;  // the estimated ray misses the plane: not counted
+    const Eigen::Vector3d hit = o + d * (q.normal_lidar.dot(q.p_lidar_m - o) / nd);
+    const double e = (R_enu_lidar * (hit - q.p_lidar_m)).head<2>().norm();
+    sum += e;
+    all->push_back(e);
+    ++n;
+  }
+  return n > 0 ? sum / n : 0;
+}
+
+double RotationErrorDeg(const Pose& p, const Eigen::Isometry3d& T_true) {
+  return Eigen::AngleAxisd(p.R * T_true.linear().transpose()).angle() * 180 / M_PI;
+}
+
+double P95(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  return v[std::min(v.size() - 1, static_cast<size_t>(std::ceil(0.95 * v.size())) - 1)];
+}
+
+struct Totals {
+  double rot_deg = 0, mean_m = 0;
+  std::vector<double> errors;
+};
+
+int Run() {
+  const std::string work =
+      std::filesystem::temp_directory_path() / absl::StrCat("rc_pose_floor_", getpid());
+  const int trials = absl::GetFlag(FLAGS_trials);
+  const double sigma_px = absl::GetFlag(FLAGS_cone_pixel_noise_px);
+  const double sigma_3d = absl::GetFlag(FLAGS_cone_lidar_noise_m);
+  const char* names[] = {"robust (project)", "paper (EPnP+LM)", "maximum likelihood"};
+  std::printf(
+      "| site | cones | solver | rotation error, deg (mean) | horizontal error, m (mean) | "
+      "p95, m |\n|---|---|---|---|---|---|\n");
+  Totals all[3];
+  int sites = 0;
+  for (absl::string_view part : absl::StrSplit(absl::GetFlag(FLAGS_seeds), ',')) {
+    uint64_t seed;
+    if (!absl::SimpleAtoi(part, &seed)) continue;
+    SimulatorOptions sim;
+    sim.seed = seed;
+    sim.site_id = absl::StrCat("sim-", seed);
+    sim.wrong_associations = 0;
+    sim.num_cones = absl::GetFlag(FLAGS_num_cones);
+    sim.cone_pixel_noise_px = sigma_px;
+    sim.cone_lidar_noise_m = sigma_3d;
+    const std::string dir = absl::StrCat(work, "/site-", seed);
+    if (absl::Status s = WriteSimulatedSite(sim, dir); !s.ok()) {
+      std::cerr << s << "\n";
+      return 1;
+    }
+    absl::StatusOr<client::Bundle> bundle = client::ReadBundle(dir);
+    if (!bundle.ok() || !bundle->cameras[0].intrinsics) return 1;
+    absl::StatusOr<CameraIntrinsics> intr =
+        server::FromProto(*bundle->cameras[0].intrinsics, "intrinsics");
+    if (!intr.ok()) return 1;
+    absl::StatusOr<CameraModel> cam = CameraModel::Create(*intr);
+    std::ifstream f(dir + "/ground_truth/truth.yaml");
+    const std::string yaml((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+    const std::optional<Eigen::Isometry3d> T_true = bench::TruthMatrix(yaml, "T_camera_lidar");
+    const std::optional<Eigen::Isometry3d> T_enu = bench::TruthMatrix(yaml, "T_enu_lidar");
+    absl::StatusOr<client::CsvTable> cones_truth =
+        client::CsvTable::Read(dir + "/ground_truth/cones_truth.csv");
+    absl::StatusOr<client::CsvTable> queries_truth =
+        client::CsvTable::Read(dir + "/ground_truth/queries_truth.csv");
+    if (!cam.ok() || !T_true || !T_enu || !cones_truth.ok() || !queries_truth.ok()) return 1;
+    std::vector<ConeObservation> exact;
+    for (size_t r = 0; r < cones_truth->rows(); ++r) {
+      exact.push_back(
+          {*cones_truth->Str(r, "id"),
+           {*cones_truth->Num(r, "x"), *cones_truth->Num(r, "y"), *cones_truth->Num(r, "z")},
+           {*cones_truth->Num(r, "u"), *cones_truth->Num(r, "v")}});
+    }
+    // The true ground's normal at each query, from its heights 5 cm around the point.
+    std::vector<Query> queries;
+    std::vector<Eigen::Vector2d> probes;
+    constexpr double kProbeM = 0.05;
+    for (size_t r = 0; r < queries_truth->rows(); ++r) {
+      const Eigen::Vector2d en(*queries_truth->Num(r, "e"), *queries_truth->Num(r, "n"));
+      for (const Eigen::Vector2d& d : {Eigen::Vector2d(kProbeM, 0), Eigen::Vector2d(-kProbeM, 0),
+                                       Eigen::Vector2d(0, kProbeM), Eigen::Vector2d(0, -kProbeM)}) {
+        probes.push_back(en + d);
+      }
+    }
+    absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(sim, probes);
+    if (!ground.ok()) return 1;
+    for (size_t r = 0; r < queries_truth->rows(); ++r) {
+      const double gx = ((*ground)[4 * r].up_m - (*ground)[4 * r + 1].up_m) / (2 * kProbeM);
+      const double gy = ((*ground)[4 * r + 2].up_m - (*ground)[4 * r + 3].up_m) / (2 * kProbeM);
+      // Across a kerb's step the difference is no slope: take the level ground's normal there.
+      const Eigen::Vector3d n_enu = std::hypot(gx, gy) < 0.3
+                                        ? Eigen::Vector3d(-gx, -gy, 1).normalized()
+                                        : Eigen::Vector3d::UnitZ();
+      queries.push_back({{*queries_truth->Num(r, "u"), *queries_truth->Num(r, "v")},
+                         {*queries_truth->Num(r, "x_lidar"), *queries_truth->Num(r, "y_lidar"),
+                          *queries_truth->Num(r, "z_lidar")},
+                         T_enu->linear().transpose() * n_enu});
+    }
+    std::mt19937_64 rng(seed);
+    std::normal_distribution<double> normal;
+    Totals site[3];
+    for (int k = 0; k < trials; ++k) {
+      std::vector<ConeObservation> cones = exact;
+      for (ConeObservation& c : cones) {
+        c.p_lidar_m += sigma_3d * Eigen::Vector3d(normal(rng), normal(rng), normal(rng));
+        c.pixel_px += sigma_px * Eigen::Vector2d(normal(rng), normal(rng));
+      }
+      ExtrinsicsOptions paper;
+      paper.method = PnpMethod::kEpnpLm;
+      absl::StatusOr<ExtrinsicsResult> robust = SolveExtrinsics(*intr, cones, ExtrinsicsOptions());
+      absl::StatusOr<ExtrinsicsResult> epnp_lm = SolveExtrinsics(*intr, cones, paper);
+      if (!robust.ok() || !epnp_lm.ok()) {
+        std::cerr << "seed " << seed << ": " << robust.status() << " " << epnp_lm.status() << "\n";
+        return 1;
+      }
+      const Pose poses[3] = {
+          {robust->T_camera_lidar.linear(), robust->T_camera_lidar.translation()},
+          {epnp_lm->T_camera_lidar.linear(), epnp_lm->T_camera_lidar.translation()},
+          MaximumLikelihood(*cam,
+                            {robust->T_camera_lidar.linear(), robust->T_camera_lidar.translation()},
+                            cones, sigma_px, sigma_3d)};
+      for (int s = 0; s < 3; ++s) {
+        site[s].rot_deg += RotationErrorDeg(poses[s], *T_true) / trials;
+        site[s].mean_m +=
+            GroundError(*cam, poses[s], queries, T_enu->linear(), &site[s].errors) / trials;
+      }
+    }
+    for (int s = 0; s < 3; ++s) {
+      std::printf("| %llu | %zu | %s | %.4f | %.3f | %.3f |\n",
+                  static_cast<unsigned long long>(seed), exact.size(), names[s], site[s].rot_deg,
+                  site[s].mean_m, P95(site[s].errors));
+      all[s].rot_deg += site[s].rot_deg;
+      all[s].mean_m += site[s].mean_m;
+      all[s].errors.insert(all[s].errors.end(), site[s].errors.begin(), site[s].errors.end());
+    }
+    ++sites;
+  }
+  std::filesystem::remove_all(work);
+  for (int s = 0; s < 3 && sites > 0; ++s) {
+    std::printf("| all | %d | %s | %.4f | %.3f | %.3f |\n", absl::GetFlag(FLAGS_num_cones),
+                names[s], all[s].rot_deg / sites, all[s].mean_m / sites, P95(all[s].errors));
+  }
+  return 0;
+}
+
+}  // namespace
+}  // namespace roadcalib
+
+int main(int argc, char** argv) {
+  absl::ParseCommandLine(argc, argv);
+  return roadcalib::Run();
+}
