@@ -10,7 +10,7 @@
 // ground's tangent plane at that point. No surface is fitted, so the surface's own error is not
 // in these figures: they bound from below what any surface model can reach with these cones.
 //
-//   build/bin/pose_floor --seeds 1,2,3,101 --trials 40 [--num_cones 24]
+//   build/bin/pose_floor --seeds 1,2,3,101 --trials 100 [--num_cones 24] [--max_range_m 80]
 #include <algorithm>
 #include <cstdio>
 #include <filesystem>
@@ -38,6 +38,7 @@ ABSL_FLAG(int, trials, 40, "Noise draws per site.");
 ABSL_FLAG(int, num_cones, 24, "Cones per site.");
 ABSL_FLAG(double, cone_pixel_noise_px, 0.9, "Cone pixel noise sigma per axis, pixels.");
 ABSL_FLAG(double, cone_lidar_noise_m, 0.025, "Cone LiDAR noise sigma per axis, metres.");
+ABSL_FLAG(double, max_range_m, 0, "Only queries within this range of the LiDAR (0: all).");
 
 namespace roadcalib {
 namespace {
@@ -214,7 +215,12 @@ int Run() {
     std::vector<Query> queries;
     std::vector<Eigen::Vector2d> probes;
     constexpr double kProbeM = 0.05;
+    const double max_range = absl::GetFlag(FLAGS_max_range_m);
+    std::vector<size_t> rows;
     for (size_t r = 0; r < queries_truth->rows(); ++r) {
+      if (max_range <= 0 || *queries_truth->Num(r, "range_m") <= max_range) rows.push_back(r);
+    }
+    for (size_t r : rows) {
       const Eigen::Vector2d en(*queries_truth->Num(r, "e"), *queries_truth->Num(r, "n"));
       for (const Eigen::Vector2d& d : {Eigen::Vector2d(kProbeM, 0), Eigen::Vector2d(-kProbeM, 0),
                                        Eigen::Vector2d(0, kProbeM), Eigen::Vector2d(0, -kProbeM)}) {
@@ -223,9 +229,10 @@ int Run() {
     }
     absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(sim, probes);
     if (!ground.ok()) return 1;
-    for (size_t r = 0; r < queries_truth->rows(); ++r) {
-      const double gx = ((*ground)[4 * r].up_m - (*ground)[4 * r + 1].up_m) / (2 * kProbeM);
-      const double gy = ((*ground)[4 * r + 2].up_m - (*ground)[4 * r + 3].up_m) / (2 * kProbeM);
+    for (size_t j = 0; j < rows.size(); ++j) {
+      const size_t r = rows[j];
+      const double gx = ((*ground)[4 * j].up_m - (*ground)[4 * j + 1].up_m) / (2 * kProbeM);
+      const double gy = ((*ground)[4 * j + 2].up_m - (*ground)[4 * j + 3].up_m) / (2 * kProbeM);
       // Across a kerb's step the difference is no slope: take the level ground's normal there.
       const Eigen::Vector3d n_enu = std::hypot(gx, gy) < 0.3
                                         ? Eigen::Vector3d(-gx, -gy, 1).normalized()
