@@ -2,6 +2,7 @@
 
 #include <Eigen/Dense>
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <limits>
 #include <string>
@@ -335,13 +336,65 @@ absl::StatusOr<LidarGeoreference> LidarGeoreference::Create(const GeoreferenceRe
   return LidarGeoreference(*enu, result.T_enu_lidar, a.inverse(), result.rms_horizontal_m);
 }
 
+namespace {
+
+// P(X^2 + k Y^2 <= r^2) for independent standard normal X, Y and 0 < k <= 1: the integral over x
+// of P(|Y| <= sqrt((r^2 - x^2) / k)), by Simpson's rule on x in [0, r] (the integrand is even).
+double RadialCdf(double r, double k) {
+  constexpr int kSteps = 400;  // even
+  const double h = r / kSteps;
+  double sum = 0;
+  for (int i = 0; i <= kSteps; ++i) {
+    const double x = i * h;
+    const double y2 = std::max(0.0, r * r - x * x) / k;
+    const double f = std::exp(-0.5 * x * x) * std::erf(std::sqrt(0.5 * y2));
+    sum += f * (i == 0 || i == kSteps ? 1 : (i % 2 == 1 ? 4 : 2));
+  }
+  return 2 * sum * h / 3 / std::sqrt(2 * M_PI);
+}
+
+// 95% quantile of sqrt(X^2 + k Y^2) on a grid of k in [0, 1] (index i: k = i / kRatioSteps),
+// computed once: 1.95996 at k = 0 (one axis), 2.44775 at k = 1 (a circle).
+constexpr int kRatioSteps = 200;
+const std::array<double, kRatioSteps + 1>& Quantile95Table() {
+  static const std::array<double, kRatioSteps + 1> table = [] {
+    std::array<double, kRatioSteps + 1> t{};
+    t[0] = 1.959963984540054;  // the normal's two-sided 95% point
+    for (int i = 1; i <= kRatioSteps; ++i) {
+      const double k = static_cast<double>(i) / kRatioSteps;
+      double lo = 1.9, hi = 2.5;
+      for (int it = 0; it < 60; ++it) {
+        const double mid = 0.5 * (lo + hi);
+        (RadialCdf(mid, k) < 0.95 ? lo : hi) = mid;
+      }
+      t[i] = 0.5 * (lo + hi);
+    }
+    return t;
+  }();
+  return table;
+}
+
+}  // namespace
+
+double RadialError95(const Eigen::Matrix2d& cov_m2) {
+  if (!cov_m2.allFinite()) return std::numeric_limits<double>::infinity();
+  const Eigen::Vector2d ev =
+      Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d>(0.5 * (cov_m2 + cov_m2.transpose()))
+          .eigenvalues();
+  const double major = std::max(ev[1], 0.0), minor = std::clamp(ev[0], 0.0, major);
+  if (major == 0) return 0;
+  const double x = minor / major * kRatioSteps;
+  const int i = std::min(static_cast<int>(x), kRatioSteps - 1);
+  const std::array<double, kRatioSteps + 1>& t = Quantile95Table();
+  return std::sqrt(major) * (t[i] + (x - i) * (t[i + 1] - t[i]));
+}
+
 double LidarGeoreference::HorizontalBound95M(const Eigen::Matrix3d& cov_lidar_m2) const {
   if (!cov_lidar_m2.allFinite()) return std::numeric_limits<double>::infinity();
   const Eigen::Matrix3d a = T_enu_lidar_.leftCols<3>();
   Eigen::Matrix2d h = (a * cov_lidar_m2 * a.transpose()).topLeftCorner<2, 2>();
   h.diagonal().array() += rms_horizontal_m_ * rms_horizontal_m_;
-  const double largest = Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d>(h).eigenvalues()[1];
-  return std::sqrt(5.991 * std::max(largest, 0.0));
+  return RadialError95(h);
 }
 
 Eigen::Vector3d LidarGeoreference::ToEnu(const Eigen::Vector3d& p_lidar_m) const {

@@ -57,6 +57,12 @@ absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>&
                                                 const std::optional<GeodeticPoint>& origin,
                                                 const GeoreferenceOptions& options);
 
+// The radius (metres) that holds 95% of a zero-mean 2-D Gaussian error with covariance cov_m2
+// (m^2): from 1.960 sigma of its major axis for a line-like ellipse (a far ray's error lies along
+// the range) to 2.448 sigma for a circle, exact to ~1e-4 relative. Infinite for a non-finite
+// covariance.
+double RadialError95(const Eigen::Matrix2d& cov_m2);
+
 // Applies a georeference: LiDAR frame <-> WGS84. Thread-safe, cheap to copy.
 class LidarGeoreference {
  public:
@@ -68,8 +74,8 @@ class LidarGeoreference {
   // 95% bound (metres) of the horizontal error of a located point whose LiDAR-frame covariance is
   // cov_lidar_m2: mapped into ENU by T_enu_lidar's 3x3 part, plus the fit's horizontal residual
   // RMS as a per-axis sigma (residuals at the control points understate the error between them),
-  // then sqrt(chi2_2(0.95) = 5.991 x the largest eigenvalue): conservative for a long ellipse.
-  // Infinite when the covariance is.
+  // then the radius that holds 95% of that 2-D Gaussian (RadialError95). Infinite when the
+  // covariance is.
   double HorizontalBound95M(const Eigen::Matrix3d& cov_lidar_m2) const;
 
  private:

@@ -410,5 +410,31 @@ TEST(GeoreferenceTest, RecoversTumTrafS110LidarPose) {
   EXPECT_LT(e.worst_m, 0.05);
 }
 
+// The 95% radius against sampling: for ellipses from a line to a circle, in any orientation, 95%
+// of Gaussian draws fall within it (to the sampling's 0.1% standard error), and its ends are the
+// normal's 1.960 sigma and chi2_2's sqrt(5.991) sigma.
+TEST(RadialError95Test, HoldsNinetyFivePercentOfGaussianDraws) {
+  EXPECT_NEAR(RadialError95(Eigen::Vector2d(4, 0).asDiagonal()), 2 * 1.959964, 1e-4 * 2 * 1.96);
+  EXPECT_NEAR(RadialError95(Eigen::Vector2d(1, 1).asDiagonal()), std::sqrt(5.991465), 1e-4 * 2.45);
+  EXPECT_EQ(RadialError95(Eigen::Matrix2d::Zero()), 0);
+  EXPECT_TRUE(std::isinf(RadialError95(Eigen::Vector2d(1, NAN).asDiagonal())));
+  std::mt19937_64 rng(11);
+  std::normal_distribution<double> normal;
+  for (const double ratio : {0.0, 0.02, 0.1, 0.3, 0.6, 1.0}) {
+    const double angle = 0.7 + ratio;  // a rotated ellipse
+    const Eigen::Matrix2d rot = Eigen::Rotation2Dd(angle).toRotationMatrix();
+    const Eigen::Vector2d sigma(0.8, 0.8 * std::sqrt(ratio));
+    const Eigen::Matrix2d cov = rot * sigma.cwiseAbs2().asDiagonal() * rot.transpose();
+    const double r = RadialError95(cov);
+    constexpr int kDraws = 400000;
+    int within = 0;
+    for (int i = 0; i < kDraws; ++i) {
+      const Eigen::Vector2d e = rot * sigma.cwiseProduct(Eigen::Vector2d(normal(rng), normal(rng)));
+      within += e.norm() <= r;
+    }
+    EXPECT_NEAR(static_cast<double>(within) / kDraws, 0.95, 0.0015) << "minor/major " << ratio;
+  }
+}
+
 }  // namespace
 }  // namespace roadcalib
