@@ -246,9 +246,15 @@ class RayCastLocator final : public PixelLocator {
     }
     if (hit.region >= 0 && hit.region < static_cast<int32_t>(surface_.model().regions.size())) {
       double sigma = surface_.model().regions[hit.region].rms_residual_m;
+      // Away from the returns the world may leave the fitted plane: by filled_slope_sigma per
+      // metre to the nearest return (between far rings, inside a hole), on top of a hole's floor.
+      const double distance = hit.return_distance_m >= 0
+                                  ? std::max(hit.return_distance_m, hit.fill_distance_m)
+                                  : hit.fill_distance_m;
       if (hit.extrapolated) {
-        sigma =
-            std::max(sigma, std::hypot(filled_sigma_m_, filled_slope_sigma_ * hit.fill_distance_m));
+        sigma = std::max(sigma, std::hypot(filled_sigma_m_, filled_slope_sigma_ * distance));
+      } else {
+        sigma = std::max(sigma, filled_slope_sigma_ * distance);
       }
       cov += sigma * sigma * hit.dp_dheight_lidar * hit.dp_dheight_lidar.transpose();
     }

@@ -49,11 +49,14 @@ struct MapperOptions {
   // Uncertainty: 1-sigma height error assumed over a filled hole (the fit has no returns there to
   // measure it), metres; observed cells use their plane's residual RMS.
   double filled_surface_sigma_m = 0.05;
-  // ... growing by this much per metre the hole's cell lies from the nearest observed cell: the
-  // slope a filled surface is extrapolated with is uncertain (a road's cross-fall and grade are
-  // a few percent and change at crowns, gutters and ramps), so the height error grows with the
-  // distance: sigma = max(region RMS, hypot(filled_surface_sigma_m, filled_slope_sigma *
-  // distance)).
+  // ... growing by this much per metre the cell lies from the data: the slope a surface is
+  // carried with away from its returns is uncertain (a road's cross-fall and grade are a few
+  // percent and change at crowns, gutters and ramps), so the height error grows with the
+  // distance: in a hole sigma = max(region RMS, hypot(filled_surface_sigma_m, filled_slope_sigma *
+  // distance)), on an observed cell without returns of its own (between far rings) sigma =
+  // max(region RMS, filled_slope_sigma * distance). The distance is to the nearest cell holding
+  // road returns (RayHit::return_distance_m), or for a model without a residual map to the
+  // nearest observed cell.
   double filled_slope_sigma = 0.01;
   // Polled while up-sampling and between trees: true stops training with CANCELLED.
   std::function<bool()> cancelled;

@@ -260,6 +260,57 @@ TEST(MapperTest, RayCastCovarianceMatchesMonteCarlo) {
   EXPECT_GE(checked, 16);
 }
 
+// Between sparse rings the surface's height sigma grows by filled_slope_sigma per metre to the
+// nearest return: with returns only on rings 8 m apart, an observed hit 3.5 m from them carries the
+// covariance of a surface whose RMS is 0.01 x 3.5 m, and a hit on a ring keeps its plane's own.
+TEST(MapperTest, SurfaceSigmaGrowsWithTheDistanceToTheNearestReturn) {
+  const Rig rig = MakeRig();
+  RoadModel road = KnownRoad(rig.T_world_lidar);
+  road.cell_state.assign(road.cell_state.size(), 0);
+  for (size_t k = 0; k < road.cell_region.size(); ++k) {
+    if (road.cell_region[k] >= 0) road.cell_state[k] = static_cast<uint8_t>(CellState::kObserved);
+  }
+  road.cell_residual_rms_mm.assign(road.cell_state.size(), kNoResidualMm);
+  const auto column = [&](double x) {
+    return static_cast<int>((x - road.grid_origin_xy_road_m.x()) / road.cell_size_m);
+  };
+  for (int r = 0; r < road.grid_rows; ++r) {
+    for (double x : {20.0, 28.0, 36.0}) {
+      road.cell_residual_rms_mm[r * road.grid_cols + column(x)] = 2;
+    }
+  }
+  for (RoadRegion& region : road.regions) region.rms_residual_m = 0.002;
+  MapperOptions options;
+  absl::StatusOr<MapperModel> rings =
+      TrainMapper(rig.intrinsics, rig.T_camera_lidar(), road, options);
+  ASSERT_TRUE(rings.ok()) << rings.status();
+  absl::StatusOr<CameraModel> camera = CameraModel::Create(rig.intrinsics);
+  ASSERT_TRUE(camera.ok());
+  const Eigen::Isometry3d T_cw = rig.T_world_camera.inverse();
+  for (const auto& [x, distance_m] : std::vector<std::pair<double, double>>{
+           {20.125, 0.0}, {23.625, 3.5}, {25.125, 3.0}, {36.125, 0.0}}) {
+    const std::optional<Eigen::Vector2d> px =
+        camera->Project(T_cw * Eigen::Vector3d(x, -2.0, TrueZ(x, -2.0)));
+    ASSERT_TRUE(px && camera->InImage(*px)) << x;
+    MapperModel same_rms = *rings;  // no returns known: the plane's RMS alone
+    same_rms.road.cell_residual_rms_mm.clear();
+    for (RoadRegion& region : same_rms.road.regions) {
+      region.rms_residual_m = std::max(0.002, options.filled_slope_sigma * distance_m);
+    }
+    auto a = PixelLocator::Create(*rings);
+    auto b = PixelLocator::Create(same_rms);
+    ASSERT_TRUE(a.ok() && b.ok());
+    const PixelLocation la = (*a)->Locate(*px), lb = (*b)->Locate(*px);
+    ASSERT_EQ(la.status, LocateStatus::kOk) << x;
+    ASSERT_EQ(lb.status, LocateStatus::kOk) << x;
+    EXPECT_FALSE(la.extrapolated);
+    EXPECT_NEAR(std::sqrt(la.covariance_lidar_m2.trace()),
+                std::sqrt(lb.covariance_lidar_m2.trace()),
+                1e-3 * std::sqrt(lb.covariance_lidar_m2.trace()))
+        << "x " << x;
+  }
+}
+
 TEST(MapperTest, RayCastStatuses) {
   const Rig rig = MakeRig();
   absl::StatusOr<MapperModel> model =

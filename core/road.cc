@@ -2029,6 +2029,14 @@ absl::Status ValidateRoadModel(const RoadModel& m) {
   return absl::OkStatus();
 }
 
+namespace {
+// A distance in metres as saturated decimetres (infinity: no such cell at all).
+uint16_t Decimetres(double m) {
+  const double dm = 10 * m;
+  return static_cast<uint16_t>(std::isfinite(dm) ? std::min(dm + 0.5, 65535.0) : 65535.0);
+}
+}  // namespace
+
 absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
   if (absl::Status s = ValidateRoadModel(model); !s.ok()) return s;
   RoadSurface surface;
@@ -2084,9 +2092,23 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
     surface.fill_distance_dm_.assign(m.cell_state.size(), 0);
     for (size_t k = 0; k < observed.size(); ++k) {
       if (m.cell_state[k] != static_cast<uint8_t>(CellState::kFilled)) continue;
-      const double dm = 10 * m.cell_size_m * std::sqrt(dist2[k]);
-      surface.fill_distance_dm_[k] =
-          static_cast<uint16_t>(std::isfinite(dm) ? std::min(dm + 0.5, 65535.0) : 65535.0);
+      surface.fill_distance_dm_[k] = Decimetres(m.cell_size_m * std::sqrt(dist2[k]));
+    }
+  }
+  // How far each cell is from a road return: between far rings an observed cell can lie metres
+  // from the nearest measurement.
+  if (!m.cell_residual_rms_mm.empty()) {
+    std::vector<uint8_t> returns(m.cell_state.size());
+    for (size_t k = 0; k < returns.size(); ++k) {
+      returns[k] = m.cell_residual_rms_mm[k] != kNoResidualMm;
+    }
+    std::vector<double> dist2;
+    std::vector<int32_t> nearest;
+    FeatureTransform(returns, m.grid_cols, m.grid_rows, &dist2, &nearest);
+    surface.return_distance_dm_.assign(m.cell_state.size(), 0);
+    for (size_t k = 0; k < returns.size(); ++k) {
+      if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
+      surface.return_distance_dm_[k] = Decimetres(m.cell_size_m * std::sqrt(dist2[k]));
     }
   }
   return surface;
@@ -2232,6 +2254,7 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
         hit.p_lidar_m = T_lidar_road_ * p;
         hit.extrapolated = state == static_cast<uint8_t>(CellState::kFilled);
         hit.fill_distance_m = 0.1 * fill_distance_dm_[k];
+        if (!return_distance_dm_.empty()) hit.return_distance_m = 0.1 * return_distance_dm_[k];
         hit.region = m.cell_region[k];
         hit.normal_lidar = T_lidar_road_.linear() * Eigen::Vector3d(-zx, -zy, 1).normalized();
         // Raising the surface by h meets the ray at t + h / den (den < 0: nearer).

@@ -106,8 +106,9 @@ struct RoadModel {
   std::vector<uint8_t> cell_state;   // row-major, CellState
   std::vector<RoadRegion> regions;
   // The residual map: per cell (row-major), the RMS in millimetres of its road points' distances
-  // (along road-frame z) from the surface (plane, or quadric) of the region they were fitted to; kNoResidualMm where the cell holds no
-  // road point. Empty in models stored before the map existed.
+  // (along road-frame z) from the surface (plane, or quadric) of the region they were fitted to;
+  // kNoResidualMm where the cell holds no road point. Empty in models stored before the map
+  // existed.
   std::vector<uint16_t> cell_residual_rms_mm;
   // Metrics.
   int64_t input_points = 0;
@@ -130,7 +131,11 @@ struct RayHit {
   Eigen::Vector3d p_lidar_m = Eigen::Vector3d::Zero();
   bool extrapolated = false;   // the hit lies in a filled hole
   double fill_distance_m = 0;  // in a filled hole: distance to the nearest observed cell, metres
-  int32_t region = -1;         // RoadModel::regions index of the plane hit
+  // Distance (metres, centre to centre) from the hit's cell to the nearest cell holding road
+  // returns: 0 on a return, metres between far rings or inside a hole. -1 when unknown (a model
+  // stored without its residual map).
+  double return_distance_m = -1;
+  int32_t region = -1;  // RoadModel::regions index of the plane hit
   // Unit normal of that plane (LiDAR frame, pointing up), and how far the hit moves (LiDAR frame,
   // metres) per metre the surface rises along the road frame's z: zero on a kerb's face.
   Eigen::Vector3d normal_lidar = Eigen::Vector3d::UnitZ();
@@ -185,6 +190,9 @@ class RoadSurface {
   std::vector<float> cell_zmax_;  // highest corner of each patch (a bilinear patch peaks there)
   // Filled cells: distance (centre to centre) to the nearest observed cell, decimetres, saturated.
   std::vector<uint16_t> fill_distance_dm_;
+  // Every road cell: distance to the nearest cell holding road returns, decimetres, saturated;
+  // empty when the model has no residual map (which marks those cells).
+  std::vector<uint16_t> return_distance_dm_;
   Eigen::Isometry3d T_lidar_road_ = Eigen::Isometry3d::Identity();
   double min_surface_z_m_ = 0;  // lowest surface height over all cells (road frame)
 };

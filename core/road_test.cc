@@ -686,6 +686,41 @@ TEST(RoadSurfaceTest, HitsInAFilledBandKnowTheirDistanceFromTheData) {
   }
 }
 
+// Between far rings an observed cell can lie metres from any return: the hit says how far. Here
+// the returns are rings at columns 30 and 38 (0.5 m cells) and everything from column 44 on, so
+// the observed cells between the rings are up to 2 m from one, the filled band (40-43) 1-2.5 m.
+TEST(RoadSurfaceTest, HitsKnowTheirDistanceFromTheNearestReturn) {
+  RoadModel m = StepModel();
+  {
+    absl::StatusOr<RoadSurface> no_map = RoadSurface::Create(m);
+    ASSERT_TRUE(no_map.ok()) << no_map.status();
+    const Eigen::Isometry3d T = m.T_road_lidar.inverse();
+    const RayHit hit = no_map->Intersect(T * Eigen::Vector3d(0.25, -2.25, 10),
+                                         T.linear() * Eigen::Vector3d(0, 0, -1));
+    ASSERT_EQ(hit.status, RayHitStatus::kHit);
+    EXPECT_EQ(hit.return_distance_m, -1);  // no residual map: unknown
+  }
+  m.cell_residual_rms_mm.assign(m.cell_state.size(), kNoResidualMm);
+  for (int r = 0; r < m.grid_rows; ++r) {
+    for (int c = 0; c < m.grid_cols; ++c) {
+      if (c == 30 || c == 38 || (c >= 44 && c < 70))
+        m.cell_residual_rms_mm[r * m.grid_cols + c] = 5;
+    }
+  }
+  absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
+  ASSERT_TRUE(s.ok()) << s.status();
+  const Eigen::Isometry3d T_lidar_road = m.T_road_lidar.inverse();
+  for (int c = 28; c <= 45; ++c) {
+    const double x = m.grid_origin_xy_road_m.x() + (c + 0.5) * m.cell_size_m;
+    const RayHit hit = s->Intersect(T_lidar_road * Eigen::Vector3d(x, -2.25, 10),
+                                    T_lidar_road.linear() * Eigen::Vector3d(0, 0, -1));
+    ASSERT_EQ(hit.status, RayHitStatus::kHit) << c;
+    int cells = std::min(std::abs(c - 30), std::abs(c - 38));
+    if (c >= 38) cells = std::min(c - 38, std::max(0, 44 - c));
+    EXPECT_NEAR(hit.return_distance_m, m.cell_size_m * cells, 0.05 + 1e-9) << c;
+  }
+}
+
 TEST(RoadSurfaceTest, ExactIntersectionOnKnownPlanes) {
   const RoadModel m = StepModel();
   absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);

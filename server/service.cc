@@ -978,8 +978,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
 
   v1::StoredArtifact art;
   v1::StoredMapper* stored = art.mutable_mapper();
-  *stored = ToProto(*model);
-  stored->mutable_road()->clear_cell_residual_rms_mm_u16le();  // for reports; the road model has it
+  *stored = ToProto(*model);  // with the road's residual map: it marks the cells with returns
   stored->set_lidar_id(lidar_id);
   if (model->method == MapperMethod::kRayCast && !o.no_pixel_table()) {
     // The table goes into the registry before the mapper that names it.
