@@ -256,6 +256,9 @@ class RayCastLocator final : public PixelLocator {
       } else {
         sigma = std::max(sigma, filled_slope_sigma_ * distance);
       }
+      // Next to a step (a kerb), which side of it a point within the grid's resolution lies on is
+      // not known: either level, a sigma of half the step.
+      sigma = std::max(sigma, 0.5 * hit.step_m);
       cov += sigma * sigma * hit.dp_dheight_lidar * hit.dp_dheight_lidar.transpose();
     }
     return cov;

@@ -56,7 +56,8 @@ struct MapperOptions {
   // distance)), on an observed cell without returns of its own (between far rings) sigma =
   // max(region RMS, filled_slope_sigma * distance). The distance is to the nearest cell holding
   // road returns (RayHit::return_distance_m), or for a model without a residual map to the
-  // nearest observed cell.
+  // nearest observed cell. Next to a step (a kerb within two grid cells, RayHit::step_m) the sigma
+  // is at least half the step: which side a point lies on is not resolved at the grid's scale.
   double filled_slope_sigma = 0.01;
   // Polled while up-sampling and between trees: true stops training with CANCELLED.
   std::function<bool()> cancelled;

@@ -263,7 +263,9 @@ TEST(MapperTest, RayCastCovarianceMatchesMonteCarlo) {
 // Between sparse rings the surface's height sigma grows by filled_slope_sigma per metre to the
 // nearest return: with returns only on rings 8 m apart, an observed hit 3.5 m from them carries the
 // covariance of a surface whose RMS is 0.01 x 3.5 m, and a hit on a ring keeps its plane's own.
-TEST(MapperTest, SurfaceSigmaGrowsWithTheDistanceToTheNearestReturn) {
+// Next to the kerb (the near lane's edge at y = 0, 0.1475 m below the sidewalk there) the sigma is
+// half the kerb's height.
+TEST(MapperTest, SurfaceSigmaGrowsAwayFromTheReturnsAndNextToAKerb) {
   const Rig rig = MakeRig();
   RoadModel road = KnownRoad(rig.T_world_lidar);
   road.cell_state.assign(road.cell_state.size(), 0);
@@ -287,16 +289,21 @@ TEST(MapperTest, SurfaceSigmaGrowsWithTheDistanceToTheNearestReturn) {
   absl::StatusOr<CameraModel> camera = CameraModel::Create(rig.intrinsics);
   ASSERT_TRUE(camera.ok());
   const Eigen::Isometry3d T_cw = rig.T_world_camera.inverse();
-  for (const auto& [x, distance_m] : std::vector<std::pair<double, double>>{
-           {20.125, 0.0}, {23.625, 3.5}, {25.125, 3.0}, {36.125, 0.0}}) {
+  struct Case {
+    double x, y, sigma_m;  // sigma: max(plane RMS, 0.01 x distance to a return, half a step)
+  };
+  for (const Case& t : std::vector<Case>{{20.125, -2.0, 0.002},
+                                         {23.625, -2.0, 0.01 * 3.5},
+                                         {25.125, -2.0, 0.01 * 3.0},
+                                         {36.125, -2.0, 0.002},
+                                         {20.125, -0.125, 0.5 * 0.1475}}) {
+    const double x = t.x;
     const std::optional<Eigen::Vector2d> px =
-        camera->Project(T_cw * Eigen::Vector3d(x, -2.0, TrueZ(x, -2.0)));
+        camera->Project(T_cw * Eigen::Vector3d(x, t.y, TrueZ(x, t.y)));
     ASSERT_TRUE(px && camera->InImage(*px)) << x;
     MapperModel same_rms = *rings;  // no returns known: the plane's RMS alone
     same_rms.road.cell_residual_rms_mm.clear();
-    for (RoadRegion& region : same_rms.road.regions) {
-      region.rms_residual_m = std::max(0.002, options.filled_slope_sigma * distance_m);
-    }
+    for (RoadRegion& region : same_rms.road.regions) region.rms_residual_m = t.sigma_m;
     auto a = PixelLocator::Create(*rings);
     auto b = PixelLocator::Create(same_rms);
     ASSERT_TRUE(a.ok() && b.ok());

@@ -721,6 +721,23 @@ TEST(RoadSurfaceTest, HitsKnowTheirDistanceFromTheNearestReturn) {
   }
 }
 
+// StepModel's kerb along y = 0 (0.15 m): hits within two cells (1 m) of it know the step, the
+// others see none.
+TEST(RoadSurfaceTest, HitsNextToAKerbKnowItsHeight) {
+  const RoadModel m = StepModel();
+  absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
+  ASSERT_TRUE(s.ok()) << s.status();
+  const Eigen::Isometry3d T_lidar_road = m.T_road_lidar.inverse();
+  for (int r = 0; r < m.grid_rows; ++r) {
+    const double y = m.grid_origin_xy_road_m.y() + (r + 0.5) * m.cell_size_m;
+    const RayHit hit = s->Intersect(T_lidar_road * Eigen::Vector3d(5.25, y, 10),
+                                    T_lidar_road.linear() * Eigen::Vector3d(0, 0, -1));
+    ASSERT_EQ(hit.status, RayHitStatus::kHit) << r;
+    const bool near_kerb = r >= 10 - 2 && r < 10 + 2;  // rows 8-11: within two cells of y = 0
+    EXPECT_NEAR(hit.step_m, near_kerb ? 0.15 : 0.0, 0.006) << "row " << r;
+  }
+}
+
 TEST(RoadSurfaceTest, ExactIntersectionOnKnownPlanes) {
   const RoadModel m = StepModel();
   absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
