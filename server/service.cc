@@ -62,14 +62,6 @@ std::string Json(const google::protobuf::Message& m) {
   return out;
 }
 
-v1::ArtifactRef Ref(v1::ArtifactKind kind, const std::string& sensor, uint64_t version) {
-  v1::ArtifactRef r;
-  r.set_kind(kind);
-  r.set_sensor_id(sensor);
-  r.set_version(version);
-  return r;
-}
-
 bool Finite(const v1::Vector3& v) {
   return std::isfinite(v.x_m()) && std::isfinite(v.y_m()) && std::isfinite(v.z_m());
 }
@@ -270,7 +262,7 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
     }
     principal = *who;
   }
-  auto body = [=, fn = std::move(fn)]() {
+  auto body = [=, this, fn = std::move(fn)]() {
     absl::Status status;
     if (ctx->IsCancelled()) {
       status = absl::CancelledError("cancelled by the client before it started");
