@@ -303,6 +303,7 @@ absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>&
 }
 
 absl::StatusOr<LidarGeoreference> LidarGeoreference::Create(const GeoreferenceResult& result) {
+  (void)RadialError95(Eigen::Matrix2d::Identity());  // builds its table here, not in a request
   if (result.method != GeoreferenceMethod::kRigid &&
       result.method != GeoreferenceMethod::kAffine12) {
     return absl::InvalidArgumentError(
@@ -338,23 +339,26 @@ absl::StatusOr<LidarGeoreference> LidarGeoreference::Create(const GeoreferenceRe
 
 namespace {
 
-// P(X^2 + k Y^2 <= r^2) for independent standard normal X, Y and 0 < k <= 1: the integral over x
-// of P(|Y| <= sqrt((r^2 - x^2) / k)), by Simpson's rule on x in [0, r] (the integrand is even).
+// P(X^2 + k Y^2 <= r^2) for independent standard normal X, Y and 0 < k <= 1, in polar
+// coordinates: the density integrated over the radius in closed form leaves
+// 1 / (2 pi sqrt(k)) * integral over phi of (1 - exp(-r^2 a / 2)) / a, a = cos^2 + sin^2 / k,
+// a smooth periodic integrand, so the trapezoidal rule converges fast (its peak at phi = 0, pi
+// is sqrt(k) wide: 4096 nodes resolve it down to k = 1e-3 to ~1e-6).
 double RadialCdf(double r, double k) {
-  constexpr int kSteps = 400;  // even
-  const double h = r / kSteps;
+  constexpr int kNodes = 4096;
   double sum = 0;
-  for (int i = 0; i <= kSteps; ++i) {
-    const double x = i * h;
-    const double y2 = std::max(0.0, r * r - x * x) / k;
-    const double f = std::exp(-0.5 * x * x) * std::erf(std::sqrt(0.5 * y2));
-    sum += f * (i == 0 || i == kSteps ? 1 : (i % 2 == 1 ? 4 : 2));
+  for (int i = 0; i < kNodes; ++i) {
+    const double phi = 2 * M_PI * (i + 0.5) / kNodes;
+    const double c = std::cos(phi), s = std::sin(phi);
+    const double a = c * c + s * s / k;
+    sum += -std::expm1(-0.5 * r * r * a) / a;
   }
-  return 2 * sum * h / 3 / std::sqrt(2 * M_PI);
+  return sum / kNodes / std::sqrt(k);
 }
 
 // 95% quantile of sqrt(X^2 + k Y^2) on a grid of k in [0, 1] (index i: k = i / kRatioSteps),
-// computed once: 1.95996 at k = 0 (one axis), 2.44775 at k = 1 (a circle).
+// computed once (secant steps from the line between the ends): 1.95996 at k = 0 (one axis),
+// sqrt(5.99146) = 2.44775 at k = 1 (a circle).
 constexpr int kRatioSteps = 200;
 const std::array<double, kRatioSteps + 1>& Quantile95Table() {
   static const std::array<double, kRatioSteps + 1> table = [] {
@@ -362,12 +366,16 @@ const std::array<double, kRatioSteps + 1>& Quantile95Table() {
     t[0] = 1.959963984540054;  // the normal's two-sided 95% point
     for (int i = 1; i <= kRatioSteps; ++i) {
       const double k = static_cast<double>(i) / kRatioSteps;
-      double lo = 1.9, hi = 2.5;
-      for (int it = 0; it < 60; ++it) {
-        const double mid = 0.5 * (lo + hi);
-        (RadialCdf(mid, k) < 0.95 ? lo : hi) = mid;
+      double r0 = 1.96 + 0.49 * k, r1 = r0 + 0.01;
+      double f0 = RadialCdf(r0, k) - 0.95, f1 = RadialCdf(r1, k) - 0.95;
+      for (int it = 0; it < 20 && std::abs(f1) > 1e-12 && f1 != f0; ++it) {
+        const double r2 = r1 - f1 * (r1 - r0) / (f1 - f0);
+        r0 = r1;
+        f0 = f1;
+        r1 = r2;
+        f1 = RadialCdf(r1, k) - 0.95;
       }
-      t[i] = 0.5 * (lo + hi);
+      t[i] = r1;
     }
     return t;
   }();
@@ -381,6 +389,7 @@ double RadialError95(const Eigen::Matrix2d& cov_m2) {
   const Eigen::Vector2d ev =
       Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d>(0.5 * (cov_m2 + cov_m2.transpose()))
           .eigenvalues();
+  if (!ev.allFinite()) return std::numeric_limits<double>::infinity();  // overflowed
   const double major = std::max(ev[1], 0.0), minor = std::clamp(ev[0], 0.0, major);
   if (major == 0) return 0;
   const double x = minor / major * kRatioSteps;

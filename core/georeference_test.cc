@@ -410,23 +410,49 @@ TEST(GeoreferenceTest, RecoversTumTrafS110LidarPose) {
   EXPECT_LT(e.worst_m, 0.05);
 }
 
-// The 95% radius against sampling: for ellipses from a line to a circle, in any orientation, 95%
-// of Gaussian draws fall within it (to the sampling's 0.1% standard error), and its ends are the
-// normal's 1.960 sigma and chi2_2's sqrt(5.991) sigma.
-TEST(RadialError95Test, HoldsNinetyFivePercentOfGaussianDraws) {
+// P(X^2 + k Y^2 <= r^2) by another route than the implementation's: over x = r sin(theta), of
+// phi(x) P(|Y| <= sqrt((r^2 - x^2) / k)), Simpson's rule on a smooth integrand.
+double CartesianCdf(double r, double k) {
+  constexpr int kSteps = 20000;  // even
+  const double h = M_PI / kSteps;
+  double sum = 0;
+  for (int i = 0; i <= kSteps; ++i) {
+    const double t = -M_PI / 2 + i * h;
+    const double x = r * std::sin(t), w = r * std::cos(t);
+    const double f =
+        std::exp(-0.5 * x * x) / std::sqrt(2 * M_PI) * std::erf(w / std::sqrt(2 * k)) * w;
+    sum += f * (i == 0 || i == kSteps ? 1 : (i % 2 == 1 ? 4 : 2));
+  }
+  return sum * h / 3;
+}
+
+// The 95% radius: its ends are the normal's 1.960 sigma and chi2_2's sqrt(5.991) sigma; in
+// between it matches the second quadrature to 1e-4; and for ellipses from a line to a circle, in
+// any orientation, 95% of Gaussian draws fall within it.
+TEST(RadialError95Test, HoldsNinetyFivePercentOfAGaussian) {
   EXPECT_NEAR(RadialError95(Eigen::Vector2d(4, 0).asDiagonal()), 2 * 1.959964, 1e-4 * 2 * 1.96);
   EXPECT_NEAR(RadialError95(Eigen::Vector2d(1, 1).asDiagonal()), std::sqrt(5.991465), 1e-4 * 2.45);
   EXPECT_EQ(RadialError95(Eigen::Matrix2d::Zero()), 0);
   EXPECT_TRUE(std::isinf(RadialError95(Eigen::Vector2d(1, NAN).asDiagonal())));
+  EXPECT_TRUE(std::isinf(RadialError95(Eigen::Vector2d(1e308, 1e308).asDiagonal())));
+  for (const double k : {0.003, 0.01, 0.0237, 0.1, 0.3, 0.61, 0.9}) {
+    const double r = RadialError95(Eigen::Vector2d(1, k).asDiagonal());
+    EXPECT_NEAR(CartesianCdf(r, k), 0.95, 2e-5) << "k " << k << ", r " << r;
+    // The radius itself, to 1e-4 relative (the cdf's slope there is ~0.1-0.3 per sigma).
+    double lo = 1.9, hi = 2.5;
+    for (int it = 0; it < 50; ++it)
+      ((CartesianCdf(0.5 * (lo + hi), k) < 0.95) ? lo : hi) = 0.5 * (lo + hi);
+    EXPECT_NEAR(r, 0.5 * (lo + hi), 1e-4 * r) << "k " << k;
+  }
   std::mt19937_64 rng(11);
   std::normal_distribution<double> normal;
-  for (const double ratio : {0.0, 0.02, 0.1, 0.3, 0.6, 1.0}) {
+  for (const double ratio : {0.0, 0.02, 0.3, 1.0}) {
     const double angle = 0.7 + ratio;  // a rotated ellipse
     const Eigen::Matrix2d rot = Eigen::Rotation2Dd(angle).toRotationMatrix();
     const Eigen::Vector2d sigma(0.8, 0.8 * std::sqrt(ratio));
     const Eigen::Matrix2d cov = rot * sigma.cwiseAbs2().asDiagonal() * rot.transpose();
     const double r = RadialError95(cov);
-    constexpr int kDraws = 400000;
+    constexpr int kDraws = 400000;  // standard error of the share: 0.034%
     int within = 0;
     for (int i = 0; i < kDraws; ++i) {
       const Eigen::Vector2d e = rot * sigma.cwiseProduct(Eigen::Vector2d(normal(rng), normal(rng)));
