@@ -246,19 +246,25 @@ class RayCastLocator final : public PixelLocator {
     }
     if (hit.region >= 0 && hit.region < static_cast<int32_t>(surface_.model().regions.size())) {
       double sigma = surface_.model().regions[hit.region].rms_residual_m;
-      // Away from the returns the world may leave the fitted plane: by filled_slope_sigma per
-      // metre to the nearest return (between far rings, inside a hole), on top of a hole's floor.
-      const double distance = hit.return_distance_m >= 0
-                                  ? std::max(hit.return_distance_m, hit.fill_distance_m)
-                                  : hit.fill_distance_m;
-      if (hit.extrapolated) {
-        sigma = std::max(sigma, std::hypot(filled_sigma_m_, filled_slope_sigma_ * distance));
+      if (hit.return_distance_m < 0) {
+        // A mapper stored without the road's residual map (before the terms below): the sigma
+        // its pixel table was built with, so that table and fallback answers agree.
+        if (hit.extrapolated) {
+          sigma = std::max(sigma,
+                           std::hypot(filled_sigma_m_, filled_slope_sigma_ * hit.fill_distance_m));
+        }
       } else {
-        sigma = std::max(sigma, filled_slope_sigma_ * distance);
+        // Away from the returns the world may leave the fitted plane: by filled_slope_sigma per
+        // metre to the nearest return (between far rings, inside a hole), on top of a hole's
+        // floor.
+        const double distance = std::max(hit.return_distance_m, hit.fill_distance_m);
+        sigma = hit.extrapolated
+                    ? std::max(sigma, std::hypot(filled_sigma_m_, filled_slope_sigma_ * distance))
+                    : std::max(sigma, filled_slope_sigma_ * distance);
+        // Next to a step (a kerb), which side of it a point within the grid's resolution lies on
+        // is not known: either level, a sigma of half the step.
+        sigma = std::max(sigma, 0.5 * hit.step_m);
       }
-      // Next to a step (a kerb), which side of it a point within the grid's resolution lies on is
-      // not known: either level, a sigma of half the step.
-      sigma = std::max(sigma, 0.5 * hit.step_m);
       cov += sigma * sigma * hit.dp_dheight_lidar * hit.dp_dheight_lidar.transpose();
     }
     return cov;

@@ -263,15 +263,12 @@ TEST(MapperTest, RayCastCovarianceMatchesMonteCarlo) {
 // Between sparse rings the surface's height sigma grows by filled_slope_sigma per metre to the
 // nearest return: with returns only on rings 8 m apart, an observed hit 3.5 m from them carries the
 // covariance of a surface whose RMS is 0.01 x 3.5 m, and a hit on a ring keeps its plane's own.
-// Next to the kerb (the near lane's edge at y = 0, 0.1475 m below the sidewalk there) the sigma is
-// half the kerb's height.
+// Next to the kerb (the near lane's edge at y = 0, 0.15 m below the sidewalk) the sigma is half
+// the kerb's height; in the filled patch (x 30-34) it is hypot(0.05, 0.01 x 3 m to the ring at
+// x = 28), not the 1.25 m to the nearest observed cell.
 TEST(MapperTest, SurfaceSigmaGrowsAwayFromTheReturnsAndNextToAKerb) {
   const Rig rig = MakeRig();
   RoadModel road = KnownRoad(rig.T_world_lidar);
-  road.cell_state.assign(road.cell_state.size(), 0);
-  for (size_t k = 0; k < road.cell_region.size(); ++k) {
-    if (road.cell_region[k] >= 0) road.cell_state[k] = static_cast<uint8_t>(CellState::kObserved);
-  }
   road.cell_residual_rms_mm.assign(road.cell_state.size(), kNoResidualMm);
   const auto column = [&](double x) {
     return static_cast<int>((x - road.grid_origin_xy_road_m.x()) / road.cell_size_m);
@@ -296,7 +293,8 @@ TEST(MapperTest, SurfaceSigmaGrowsAwayFromTheReturnsAndNextToAKerb) {
                                          {23.625, -2.0, 0.01 * 3.5},
                                          {25.125, -2.0, 0.01 * 3.0},
                                          {36.125, -2.0, 0.002},
-                                         {20.125, -0.125, 0.5 * 0.1475}}) {
+                                         {20.125, -0.125, 0.5 * 0.15},
+                                         {31.125, -3.0, std::hypot(0.05, 0.01 * 3.0)}}) {
     const double x = t.x;
     const std::optional<Eigen::Vector2d> px =
         camera->Project(T_cw * Eigen::Vector3d(x, t.y, TrueZ(x, t.y)));
@@ -310,7 +308,7 @@ TEST(MapperTest, SurfaceSigmaGrowsAwayFromTheReturnsAndNextToAKerb) {
     const PixelLocation la = (*a)->Locate(*px), lb = (*b)->Locate(*px);
     ASSERT_EQ(la.status, LocateStatus::kOk) << x;
     ASSERT_EQ(lb.status, LocateStatus::kOk) << x;
-    EXPECT_FALSE(la.extrapolated);
+    EXPECT_EQ(la.extrapolated, InFilledPatch(t.x, t.y)) << x;
     EXPECT_NEAR(std::sqrt(la.covariance_lidar_m2.trace()),
                 std::sqrt(lb.covariance_lidar_m2.trace()),
                 1e-3 * std::sqrt(lb.covariance_lidar_m2.trace()))

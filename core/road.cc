@@ -21,9 +21,9 @@ constexpr double kInf = std::numeric_limits<double>::infinity();
 // RoadSurface: plane heights that differ by more than this at a shared cell corner are a real step
 // (a kerb: 10-20 cm) and stay; smaller ones are seams between the fit's regions and are blended.
 constexpr double kBlendStepM = 0.05;
-// RoadSurface: a cell with a step (a plane differing by more than kBlendStepM at its centre) within
-// this many cells: which side of the step a point within the grid's resolution lies on is not
-// known (RayHit::step_m).
+// RoadSurface: a step the patches keep (see kBlendStepM) at a corner of a cell within this many
+// cells: which side of it a point within the grid's resolution lies on is not known
+// (RayHit::step_m).
 constexpr int kStepReachCells = 2;
 constexpr double kDegToRad = M_PI / 180.0;
 
@@ -2055,6 +2055,8 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
     const double y = m.grid_origin_xy_road_m.y() + corner_row * m.cell_size_m;
     return RegionHeight(m.regions[m.cell_region[k]], x, y);
   };
+  // The largest step the patches keep at a corner of each cell (a kerb's height).
+  std::vector<float> corner_step(m.cell_state.size(), 0);
   for (int r = 0; r < m.grid_rows; ++r) {
     for (int c = 0; c < m.grid_cols; ++c) {
       const int64_t k = static_cast<int64_t>(r) * m.grid_cols + c;
@@ -2073,6 +2075,8 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
             if (std::abs(z - own) <= kBlendStepM) {
               sum += z;
               ++n;
+            } else {
+              corner_step[k] = std::max(corner_step[k], static_cast<float>(std::abs(z - own)));
             }
           }
         }
@@ -2099,30 +2103,21 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
       surface.fill_distance_dm_[k] = Decimetres(m.cell_size_m * std::sqrt(dist2[k]));
     }
   }
-  // The largest step near each cell (a kerb's height next to it).
-  surface.step_cm_.assign(m.cell_state.size(), 0);
+  // The largest step within kStepReachCells of each cell.
+  surface.step_mm_.assign(m.cell_state.size(), 0);
   for (int r = 0; r < m.grid_rows; ++r) {
     for (int c = 0; c < m.grid_cols; ++c) {
       const int64_t k = static_cast<int64_t>(r) * m.grid_cols + c;
       if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
-      const double x = m.grid_origin_xy_road_m.x() + (c + 0.5) * m.cell_size_m;
-      const double y = m.grid_origin_xy_road_m.y() + (r + 0.5) * m.cell_size_m;
-      const double own = RegionHeight(m.regions[m.cell_region[k]], x, y);
-      double step = 0;
-      for (int dr = -kStepReachCells; dr <= kStepReachCells; ++dr) {
-        for (int dc = -kStepReachCells; dc <= kStepReachCells; ++dc) {
-          const int rr = r + dr, cc = c + dc;
-          if (rr < 0 || cc < 0 || rr >= m.grid_rows || cc >= m.grid_cols) continue;
-          const int64_t kk = static_cast<int64_t>(rr) * m.grid_cols + cc;
-          if (m.cell_state[kk] == static_cast<uint8_t>(CellState::kNone) ||
-              m.cell_region[kk] == m.cell_region[k]) {
-            continue;
-          }
-          const double d = std::abs(RegionHeight(m.regions[m.cell_region[kk]], x, y) - own);
-          if (d > kBlendStepM) step = std::max(step, d);
+      float step = 0;
+      for (int rr = std::max(0, r - kStepReachCells);
+           rr <= std::min(m.grid_rows - 1, r + kStepReachCells); ++rr) {
+        for (int cc = std::max(0, c - kStepReachCells);
+             cc <= std::min(m.grid_cols - 1, c + kStepReachCells); ++cc) {
+          step = std::max(step, corner_step[static_cast<int64_t>(rr) * m.grid_cols + cc]);
         }
       }
-      surface.step_cm_[k] = static_cast<uint16_t>(std::min(100 * step + 0.5, 65535.0));
+      surface.step_mm_[k] = static_cast<uint16_t>(std::min(1000.0 * step + 0.5, 65535.0));
     }
   }
   // How far each cell is from a road return: between far rings an observed cell can lie metres
@@ -2285,7 +2280,7 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
         hit.extrapolated = state == static_cast<uint8_t>(CellState::kFilled);
         hit.fill_distance_m = 0.1 * fill_distance_dm_[k];
         if (!return_distance_dm_.empty()) hit.return_distance_m = 0.1 * return_distance_dm_[k];
-        hit.step_m = 0.01 * step_cm_[k];
+        hit.step_m = 0.001 * step_mm_[k];
         hit.region = m.cell_region[k];
         hit.normal_lidar = T_lidar_road_.linear() * Eigen::Vector3d(-zx, -zy, 1).normalized();
         // Raising the surface by h meets the ray at t + h / den (den < 0: nearer).

@@ -135,8 +135,8 @@ struct RayHit {
   // returns: 0 on a return, metres between far rings or inside a hole. -1 when unknown (a model
   // stored without its residual map).
   double return_distance_m = -1;
-  // The largest step (metres: a kerb's height) between the hit cell's plane and a plane within two
-  // cells, at the cell's centre; 0 when none exceeds the seams the surface blends (5 cm).
+  // The largest step (metres: a kerb's height) the surface keeps at a cell corner within two cells
+  // of the hit's; 0 when there is none (seams under 5 cm are blended, not steps).
   double step_m = 0;
   int32_t region = -1;  // RoadModel::regions index of the plane hit
   // Unit normal of that plane (LiDAR frame, pointing up), and how far the hit moves (LiDAR frame,
@@ -196,7 +196,7 @@ class RoadSurface {
   // Every road cell: distance to the nearest cell holding road returns, decimetres, saturated;
   // empty when the model has no residual map (which marks those cells).
   std::vector<uint16_t> return_distance_dm_;
-  std::vector<uint16_t> step_cm_;  // every road cell: RayHit::step_m, centimetres
+  std::vector<uint16_t> step_mm_;  // every road cell: RayHit::step_m, millimetres
   Eigen::Isometry3d T_lidar_road_ = Eigen::Isometry3d::Identity();
   double min_surface_z_m_ = 0;  // lowest surface height over all cells (road frame)
 };

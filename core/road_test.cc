@@ -688,7 +688,7 @@ TEST(RoadSurfaceTest, HitsInAFilledBandKnowTheirDistanceFromTheData) {
 
 // Between far rings an observed cell can lie metres from any return: the hit says how far. Here
 // the returns are rings at columns 30 and 38 (0.5 m cells) and everything from column 44 on, so
-// the observed cells between the rings are up to 2 m from one, the filled band (40-43) 1-2.5 m.
+// the observed cells between the rings are up to 2 m from one, the filled band (40-43) 0.5-1.5 m.
 TEST(RoadSurfaceTest, HitsKnowTheirDistanceFromTheNearestReturn) {
   RoadModel m = StepModel();
   {
@@ -721,8 +721,8 @@ TEST(RoadSurfaceTest, HitsKnowTheirDistanceFromTheNearestReturn) {
   }
 }
 
-// StepModel's kerb along y = 0 (0.15 m): hits within two cells (1 m) of it know the step, the
-// others see none.
+// StepModel's kerb along y = 0 (0.15 m) is a corner line of rows 9 and 10: hits in those rows and
+// two rows on either side (7-12, 0.5 m cells) know the step, the others see none.
 TEST(RoadSurfaceTest, HitsNextToAKerbKnowItsHeight) {
   const RoadModel m = StepModel();
   absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
@@ -733,8 +733,8 @@ TEST(RoadSurfaceTest, HitsNextToAKerbKnowItsHeight) {
     const RayHit hit = s->Intersect(T_lidar_road * Eigen::Vector3d(5.25, y, 10),
                                     T_lidar_road.linear() * Eigen::Vector3d(0, 0, -1));
     ASSERT_EQ(hit.status, RayHitStatus::kHit) << r;
-    const bool near_kerb = r >= 10 - 2 && r < 10 + 2;  // rows 8-11: within two cells of y = 0
-    EXPECT_NEAR(hit.step_m, near_kerb ? 0.15 : 0.0, 0.006) << "row " << r;
+    const bool near_kerb = r >= 7 && r <= 12;
+    EXPECT_NEAR(hit.step_m, near_kerb ? 0.15 : 0.0, 0.0005 + 1e-9) << "row " << r;
   }
 }
 
