@@ -8,14 +8,19 @@
 // (ground_truth/cones_truth.csv). A query's error is the horizontal (ENU) distance between its
 // true point and where its exact pixel's ray, cast from the estimated pose, meets the true
 // ground's tangent plane at that point. No surface is fitted, so the surface's own error is not
-// in these figures: they bound from below what any surface model can reach with these cones.
+// in these figures: they are what the pose alone costs, which a surface model's (independent)
+// errors add to rather than cancel.
 //
 //   build/bin/pose_floor --seeds 1,2,3,101 --trials 100 [--num_cones 24] [--max_range_m 80]
+#include <unistd.h>
+
 #include <algorithm>
+#include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <optional>
 #include <random>
 #include <string>
 #include <vector>
@@ -126,12 +131,11 @@ struct Query {
   Eigen::Vector3d normal_lidar;  // the true ground's unit normal there
 };
 
-// Mean horizontal error of the queries with pose p (ENU metres), and the errors themselves.
-double GroundError(const CameraModel& cam, const Pose& p, const std::vector<Query>& queries,
-                   const Eigen::Matrix3d& R_enu_lidar, std::vector<double>* all) {
+// Appends the horizontal error (ENU metres) of each query whose ray, cast with pose p, meets its
+// tangent plane.
+void GroundError(const CameraModel& cam, const Pose& p, const std::vector<Query>& queries,
+                 const Eigen::Matrix3d& R_enu_lidar, std::vector<double>* all) {
   const Eigen::Vector3d o = -p.R.transpose() * p.t;
-  double sum = 0;
-  int n = 0;
   for (const Query& q : queries) {
     const std::optional<Eigen::Vector3d> ray = cam.Ray(q.pixel_px);
     if (!ray) continue;
@@ -139,16 +143,18 @@ double GroundError(const CameraModel& cam, const Pose& p, const std::vector<Quer
     const double nd = q.normal_lidar.dot(d);
     if (!(nd < -1e-6)) continue;  // the estimated ray misses the plane: not counted
     const Eigen::Vector3d hit = o + d * (q.normal_lidar.dot(q.p_lidar_m - o) / nd);
-    const double e = (R_enu_lidar * (hit - q.p_lidar_m)).head<2>().norm();
-    sum += e;
-    all->push_back(e);
-    ++n;
+    all->push_back((R_enu_lidar * (hit - q.p_lidar_m)).head<2>().norm());
   }
-  return n > 0 ? sum / n : 0;
 }
 
 double RotationErrorDeg(const Pose& p, const Eigen::Isometry3d& T_true) {
   return Eigen::AngleAxisd(p.R * T_true.linear().transpose()).angle() * 180 / M_PI;
+}
+
+double Mean(const std::vector<double>& v) {
+  double sum = 0;
+  for (double e : v) sum += e;
+  return v.empty() ? 0 : sum / v.size();
 }
 
 double P95(std::vector<double> v) {
@@ -166,9 +172,13 @@ int Run() {
   const std::string work =
       std::filesystem::temp_directory_path() / absl::StrCat("rc_pose_floor_", getpid());
   const int trials = absl::GetFlag(FLAGS_trials);
+  if (trials < 1) {
+    std::cerr << "--trials must be >= 1\n";
+    return 2;
+  }
   const double sigma_px = absl::GetFlag(FLAGS_cone_pixel_noise_px);
   const double sigma_3d = absl::GetFlag(FLAGS_cone_lidar_noise_m);
-  const char* names[] = {"robust (project)", "paper (EPnP+LM)", "maximum likelihood"};
+  constexpr const char* kNames[] = {"robust (project)", "paper (EPnP+LM)", "maximum likelihood"};
   std::printf(
       "| site | cones | solver | rotation error, deg (mean) | horizontal error, m (mean) | "
       "p95, m |\n|---|---|---|---|---|---|\n");
@@ -267,13 +277,13 @@ int Run() {
                             cones, sigma_px, sigma_3d)};
       for (int s = 0; s < 3; ++s) {
         site[s].rot_deg += RotationErrorDeg(poses[s], *T_true) / trials;
-        site[s].mean_m +=
-            GroundError(*cam, poses[s], queries, T_enu->linear(), &site[s].errors) / trials;
+        GroundError(*cam, poses[s], queries, T_enu->linear(), &site[s].errors);
       }
     }
     for (int s = 0; s < 3; ++s) {
+      site[s].mean_m = Mean(site[s].errors);
       std::printf("| %llu | %zu | %s | %.4f | %.3f | %.3f |\n",
-                  static_cast<unsigned long long>(seed), exact.size(), names[s], site[s].rot_deg,
+                  static_cast<unsigned long long>(seed), exact.size(), kNames[s], site[s].rot_deg,
                   site[s].mean_m, P95(site[s].errors));
       all[s].rot_deg += site[s].rot_deg;
       all[s].mean_m += site[s].mean_m;
@@ -284,7 +294,7 @@ int Run() {
   std::filesystem::remove_all(work);
   for (int s = 0; s < 3 && sites > 0; ++s) {
     std::printf("| all | %d | %s | %.4f | %.3f | %.3f |\n", absl::GetFlag(FLAGS_num_cones),
-                names[s], all[s].rot_deg / sites, all[s].mean_m / sites, P95(all[s].errors));
+                kNames[s], all[s].rot_deg / sites, Mean(all[s].errors), P95(all[s].errors));
   }
   return 0;
 }
