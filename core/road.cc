@@ -2103,21 +2103,33 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
       surface.fill_distance_dm_[k] = Decimetres(m.cell_size_m * std::sqrt(dist2[k]));
     }
   }
-  // The largest step within kStepReachCells of each cell.
-  surface.step_mm_.assign(m.cell_state.size(), 0);
-  for (int r = 0; r < m.grid_rows; ++r) {
-    for (int c = 0; c < m.grid_cols; ++c) {
-      const int64_t k = static_cast<int64_t>(r) * m.grid_cols + c;
-      if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
-      float step = 0;
-      for (int rr = std::max(0, r - kStepReachCells);
-           rr <= std::min(m.grid_rows - 1, r + kStepReachCells); ++rr) {
+  // The largest step within kStepReachCells of each cell: a square max filter, by rows then by
+  // columns.
+  {
+    std::vector<float> by_row(corner_step.size(), 0);
+    for (int r = 0; r < m.grid_rows; ++r) {
+      const float* row = corner_step.data() + static_cast<int64_t>(r) * m.grid_cols;
+      for (int c = 0; c < m.grid_cols; ++c) {
+        float v = 0;
         for (int cc = std::max(0, c - kStepReachCells);
              cc <= std::min(m.grid_cols - 1, c + kStepReachCells); ++cc) {
-          step = std::max(step, corner_step[static_cast<int64_t>(rr) * m.grid_cols + cc]);
+          v = std::max(v, row[cc]);
         }
+        by_row[static_cast<int64_t>(r) * m.grid_cols + c] = v;
       }
-      surface.step_mm_[k] = static_cast<uint16_t>(std::min(1000.0 * step + 0.5, 65535.0));
+    }
+    surface.step_cm_.assign(m.cell_state.size(), 0);
+    for (int r = 0; r < m.grid_rows; ++r) {
+      for (int c = 0; c < m.grid_cols; ++c) {
+        const int64_t k = static_cast<int64_t>(r) * m.grid_cols + c;
+        if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
+        float step = 0;
+        for (int rr = std::max(0, r - kStepReachCells);
+             rr <= std::min(m.grid_rows - 1, r + kStepReachCells); ++rr) {
+          step = std::max(step, by_row[static_cast<int64_t>(rr) * m.grid_cols + c]);
+        }
+        surface.step_cm_[k] = static_cast<uint8_t>(std::min(100.0 * step + 0.5, 255.0));
+      }
     }
   }
   // How far each cell is from a road return: between far rings an observed cell can lie metres
@@ -2133,8 +2145,12 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
     surface.return_distance_dm_.assign(m.cell_state.size(), 0);
     for (size_t k = 0; k < returns.size(); ++k) {
       if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
-      surface.return_distance_dm_[k] = Decimetres(m.cell_size_m * std::sqrt(dist2[k]));
+      surface.return_distance_dm_[k] = static_cast<uint8_t>(
+          std::min<uint16_t>(Decimetres(m.cell_size_m * std::sqrt(dist2[k])), 255));
     }
+    // What the surface needs of the map is in return_distance_dm_: a cached locator need not
+    // carry the map too.
+    std::vector<uint16_t>().swap(surface.model_.cell_residual_rms_mm);
   }
   return surface;
 }
@@ -2280,7 +2296,7 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
         hit.extrapolated = state == static_cast<uint8_t>(CellState::kFilled);
         hit.fill_distance_m = 0.1 * fill_distance_dm_[k];
         if (!return_distance_dm_.empty()) hit.return_distance_m = 0.1 * return_distance_dm_[k];
-        hit.step_m = 0.001 * step_mm_[k];
+        hit.step_m = 0.01 * step_cm_[k];
         hit.region = m.cell_region[k];
         hit.normal_lidar = T_lidar_road_.linear() * Eigen::Vector3d(-zx, -zy, 1).normalized();
         // Raising the surface by h meets the ray at t + h / den (den < 0: nearer).

@@ -175,6 +175,7 @@ class RoadSurface {
                              const std::function<bool(const UpsampleCell& cell)>& keep_cell,
                              const std::function<void(const Eigen::Vector3d& p_lidar_m)>& fn) const;
 
+  // The model, without its residual map (the surface keeps what it needs of it).
   const RoadModel& model() const { return model_; }
 
  private:
@@ -193,10 +194,10 @@ class RoadSurface {
   std::vector<float> cell_zmax_;  // highest corner of each patch (a bilinear patch peaks there)
   // Filled cells: distance (centre to centre) to the nearest observed cell, decimetres, saturated.
   std::vector<uint16_t> fill_distance_dm_;
-  // Every road cell: distance to the nearest cell holding road returns, decimetres, saturated;
-  // empty when the model has no residual map (which marks those cells).
-  std::vector<uint16_t> return_distance_dm_;
-  std::vector<uint16_t> step_mm_;  // every road cell: RayHit::step_m, millimetres
+  // Every road cell: distance to the nearest cell holding road returns, decimetres; empty when
+  // the model has no residual map (which marks those cells).
+  std::vector<uint8_t> return_distance_dm_;  // saturated at 25.5 m
+  std::vector<uint8_t> step_cm_;             // every road cell: RayHit::step_m, centimetres
   Eigen::Isometry3d T_lidar_road_ = Eigen::Isometry3d::Identity();
   double min_surface_z_m_ = 0;  // lowest surface height over all cells (road frame)
 };

@@ -149,6 +149,12 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
                                 std::function<absl::Status()> fn);
 
   absl::StatusOr<v1::SiteConfig> LoadSite(const std::string& site_id) const;
+  // Reads and builds a locator entry (no cache).
+  absl::StatusOr<std::shared_ptr<LocatorEntry>> LoadLocator(const std::string& site_id,
+                                                            const std::string& camera_id,
+                                                            uint64_t mapper_version,
+                                                            const std::string& lidar_id,
+                                                            uint64_t georeference_version);
   absl::StatusOr<std::shared_ptr<const LocatorEntry>> GetLocator(const std::string& site_id,
                                                                  const std::string& camera_id,
                                                                  uint64_t mapper_version,
