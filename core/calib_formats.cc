@@ -43,19 +43,29 @@ std::string Num(double v) {
 
 std::string Stem(const std::string& path) { return std::filesystem::path(path).stem().string(); }
 
-bool Exists(const std::string& path) {
-  std::error_code ec;
-  return std::filesystem::exists(path, ec);
-}
-
 absl::Status NotFound(const std::string& path) {
   return absl::NotFoundError(absl::StrCat(path, ": no such file"));
 }
 
+// NOT_FOUND for a missing file, INVALID_ARGUMENT for a directory, PERMISSION_DENIED for one that
+// cannot be opened: the file's contents are not at fault (DATA_LOSS is for those).
+absl::Status CheckReadable(const std::string& path) {
+  std::error_code ec;
+  const std::filesystem::file_status st = std::filesystem::status(path, ec);
+  if (!std::filesystem::exists(st)) return NotFound(path);
+  if (std::filesystem::is_directory(st)) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": is a directory, not a file"));
+  }
+  if (!std::ifstream(path, std::ios::binary)) {
+    return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
+  }
+  return absl::OkStatus();
+}
+
 absl::StatusOr<std::string> ReadText(const std::string& path) {
-  if (!Exists(path)) return NotFound(path);
+  if (absl::Status s = CheckReadable(path); !s.ok()) return s;
   std::ifstream in(path, std::ios::binary);
-  if (!in) return absl::DataLossError(absl::StrCat(path, ": cannot be read"));
+  if (!in) return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
   std::ostringstream ss;
   ss << in.rdbuf();
   return ss.str();
@@ -268,7 +278,7 @@ std::string Quoted(const std::vector<std::string>& names) {
 // YAML / JSON (yaml-cpp parses JSON: it is YAML 1.2 flow style).
 
 absl::StatusOr<YAML::Node> LoadYamlMap(const std::string& path) {
-  if (!Exists(path)) return NotFound(path);
+  if (absl::Status s = CheckReadable(path); !s.ok()) return s;
   YAML::Node root;
   try {
     root = YAML::LoadFile(path);
@@ -485,7 +495,7 @@ absl::StatusOr<std::string> FsString(const cv::FileStorage& fs, const std::strin
 
 absl::StatusOr<CameraCalibration> ImportOpenCv(const std::string& path,
                                                const ImportOptions& options) {
-  if (!Exists(path)) return NotFound(path);
+  if (absl::Status s = CheckReadable(path); !s.ok()) return s;
   CameraCalibration out;
   cv::Mat t_camera_lidar;
   try {

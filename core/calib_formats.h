@@ -25,9 +25,10 @@
 // raw image, distortion in OpenCV's order. A 3x4 projection P maps homogeneous LiDAR points to
 // homogeneous pixels: P = K [R | t] with [R | t] = T_camera_lidar.
 //
-// Import validates what it reads. Errors: NOT_FOUND for a missing file; DATA_LOSS naming the file
-// and the key for a file that does not parse, lacks a key or holds a matrix of the wrong shape;
-// INVALID_ARGUMENT naming the file, the key and the measured figure for values that fail
+// Import validates what it reads. Errors: NOT_FOUND for a missing file, INVALID_ARGUMENT for a
+// directory in its place, PERMISSION_DENIED for a file that cannot be opened; DATA_LOSS naming the
+// file and the key for a file that does not parse, lacks a key or holds a matrix of the wrong
+// shape; INVALID_ARGUMENT naming the file, the key and the measured figure for values that fail
 // validation: NaN/Inf, a stored rotation that is not orthonormal (||R^T R - I||_F or |det R - 1|
 // above max_rotation_error), a stored P that disagrees with K [R | t] by more than
 // max_projection_error_px, two files that give different P for the same camera-LiDAR pair, an image

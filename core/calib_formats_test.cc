@@ -905,6 +905,14 @@ TEST(CalibFormatsTest, MissingFilesAreNotFoundAndGarbageNeverThrows) {
              {Data("opencalib-lidar2camera/center_camera-intrinsic.json"), missing})
           .status()));
   const std::string dir = FreshDir("garbage");
+  // A directory where a file should be: the path, not the contents, is wrong.
+  for (CalibFormat f :
+       {CalibFormat::kOpenCvYaml, CalibFormat::kRosCameraInfo, CalibFormat::kKittiCalib,
+        CalibFormat::kOpenCalibJson, CalibFormat::kTumTrafficJson}) {
+    const absl::Status s = Import(f, {dir}).status();
+    EXPECT_TRUE(absl::IsInvalidArgument(s)) << CalibFormatName(f) << ": " << s;
+    EXPECT_TRUE(Contains(s, "is a directory")) << s;
+  }
   const std::string garbage = dir + "/garbage";
   const char kGarbage[] = "\x01\x02\xff{[ \"a\": %YAML \x00 P2: x";
   WriteFile(garbage, std::string(kGarbage, sizeof(kGarbage) - 1));
