@@ -359,6 +359,18 @@ TEST_F(ServiceTest, BadRequestTable) {
       return service_->DoFitRoad(req, &resp);
     };
   };
+  // PutExtrinsics of cam-1 with these T_camera_lidar values (row-major) and LiDAR id.
+  auto put = [&](std::vector<double> matrix, std::string lidar_id = "") {
+    return [this, matrix, lidar_id] {
+      v1::PutExtrinsicsRequest req;
+      req.set_site_id("s1");
+      req.set_camera_id("cam-1");
+      if (!lidar_id.empty()) req.set_lidar_id(lidar_id);
+      for (double v : matrix) req.mutable_t_camera_lidar()->add_matrix_row_major(v);
+      v1::PutExtrinsicsResponse resp;
+      return service_->DoPutExtrinsics(req, &resp);
+    };
+  };
   auto nan_cloud = [&] {
     std::string b(16 * 1000, '\0');
     const float v = std::nanf("");
@@ -460,64 +472,18 @@ TEST_F(ServiceTest, BadRequestTable) {
        },
        absl::StatusCode::kInvalidArgument, "points[0].lat_deg"},
       {"PutExtrinsics not a rotation",
-       [this] {
-         v1::PutExtrinsicsRequest req;
-         req.set_site_id("s1");
-         req.set_camera_id("cam-1");
-         for (double v :
-              {1.0, 0.1, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0}) {
-           req.mutable_t_camera_lidar()->add_matrix_row_major(v);
-         }
-         v1::PutExtrinsicsResponse resp;
-         return service_->DoPutExtrinsics(req, &resp);
-       },
+       put({1.0, 0.1, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0}),
        absl::StatusCode::kInvalidArgument, "T_camera_lidar"},
       {"PutExtrinsics reflection",
-       [this] {
-         v1::PutExtrinsicsRequest req;
-         req.set_site_id("s1");
-         req.set_camera_id("cam-1");
-         for (double v :
-              {1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0}) {
-           req.mutable_t_camera_lidar()->add_matrix_row_major(v);
-         }
-         v1::PutExtrinsicsResponse resp;
-         return service_->DoPutExtrinsics(req, &resp);
-       },
+       put({1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0}),
        absl::StatusCode::kInvalidArgument, "det"},
       {"PutExtrinsics last row",
-       [this] {
-         v1::PutExtrinsicsRequest req;
-         req.set_site_id("s1");
-         req.set_camera_id("cam-1");
-         for (double v :
-              {1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0}) {
-           req.mutable_t_camera_lidar()->add_matrix_row_major(v);
-         }
-         v1::PutExtrinsicsResponse resp;
-         return service_->DoPutExtrinsics(req, &resp);
-       },
+       put({1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0}),
        absl::StatusCode::kInvalidArgument, "last row"},
-      {"PutExtrinsics 12 values",
-       [this] {
-         v1::PutExtrinsicsRequest req;
-         req.set_site_id("s1");
-         req.set_camera_id("cam-1");
-         for (int i = 0; i < 12; ++i) req.mutable_t_camera_lidar()->add_matrix_row_major(0);
-         v1::PutExtrinsicsResponse resp;
-         return service_->DoPutExtrinsics(req, &resp);
-       },
+      {"PutExtrinsics 12 values", put(std::vector<double>(12, 0.0)),
        absl::StatusCode::kInvalidArgument, "T_camera_lidar"},
-      {"PutExtrinsics wrong lidar",
-       [this] {
-         v1::PutExtrinsicsRequest req;
-         req.set_site_id("s1");
-         req.set_camera_id("cam-1");
-         req.set_lidar_id("lidar-7");
-         v1::PutExtrinsicsResponse resp;
-         return service_->DoPutExtrinsics(req, &resp);
-       },
-       absl::StatusCode::kInvalidArgument, "lidar_id"},
+      {"PutExtrinsics wrong lidar", put({}, "lidar-7"), absl::StatusCode::kInvalidArgument,
+       "lidar_id"},
       {"GetCalibration unknown camera",
        [this] {
          v1::GetCalibrationRequest req;
