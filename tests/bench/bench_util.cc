@@ -2,10 +2,36 @@
 
 #include <cstdlib>
 #include <fstream>
+#include <iterator>
 #include <sstream>
 #include <string>
 
+#include "server/convert.h"
+
 namespace roadcalib::bench {
+namespace {
+
+// The 4x4 matrix after `key:` in the text of a truth.yaml ([[a, b, c, d], ...]); nullopt when
+// missing or malformed.
+std::optional<Eigen::Isometry3d> TruthMatrix(const std::string& yaml, const std::string& key) {
+  const size_t at = yaml.find("\n" + key + ":");
+  if (at == std::string::npos) return std::nullopt;
+  const size_t end = yaml.find('\n', at + 1);
+  std::string line = yaml.substr(at + key.size() + 2, end - at - key.size() - 2);
+  for (char& c : line) {
+    if (c == '[' || c == ']' || c == ',') c = ' ';
+  }
+  std::istringstream in(line);
+  Eigen::Matrix4d m;
+  for (int i = 0; i < 16; ++i) {
+    if (!(in >> m(i / 4, i % 4))) return std::nullopt;
+  }
+  Eigen::Isometry3d t;
+  t.matrix() = m;
+  return t;
+}
+
+}  // namespace
 
 double RssMb(pid_t pid) {
   std::ifstream f("/proc/" + std::to_string(pid) + "/status");
@@ -26,22 +52,29 @@ std::vector<ConeObservation> ConesOf(const client::BundleCamera& camera) {
   return cones;
 }
 
-std::optional<Eigen::Isometry3d> TruthMatrix(const std::string& yaml, const std::string& key) {
-  const size_t at = yaml.find("\n" + key + ":");
-  if (at == std::string::npos) return std::nullopt;
-  const size_t end = yaml.find('\n', at + 1);
-  std::string line = yaml.substr(at + key.size() + 2, end - at - key.size() - 2);
-  for (char& c : line) {
-    if (c == '[' || c == ']' || c == ',') c = ' ';
+absl::StatusOr<SimulatedSite> WriteAndReadSite(const SimulatorOptions& options,
+                                               const std::string& dir) {
+  if (absl::Status s = WriteSimulatedSite(options, dir); !s.ok()) return s;
+  SimulatedSite site;
+  site.dir = dir;
+  absl::StatusOr<client::Bundle> bundle = client::ReadBundle(dir);
+  if (!bundle.ok()) return bundle.status();
+  if (bundle->cameras.empty() || !bundle->cameras[0].intrinsics) {
+    return absl::FailedPreconditionError(dir + ": the first camera has no intrinsics.yaml");
   }
-  std::istringstream in(line);
-  Eigen::Matrix4d m;
-  for (int i = 0; i < 16; ++i) {
-    if (!(in >> m(i / 4, i % 4))) return std::nullopt;
-  }
-  Eigen::Isometry3d t;
-  t.matrix() = m;
-  return t;
+  absl::StatusOr<CameraIntrinsics> intr =
+      server::FromProto(*bundle->cameras[0].intrinsics, "intrinsics");
+  if (!intr.ok()) return intr.status();
+  std::ifstream f(dir + "/ground_truth/truth.yaml");
+  const std::string yaml((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  const std::optional<Eigen::Isometry3d> T_true = TruthMatrix(yaml, "T_camera_lidar");
+  const std::optional<Eigen::Isometry3d> T_enu = TruthMatrix(yaml, "T_enu_lidar");
+  if (!T_true || !T_enu) return absl::DataLossError(dir + ": truth.yaml lacks a transform");
+  site.bundle = *std::move(bundle);
+  site.intrinsics = *intr;
+  site.T_camera_lidar_true = *T_true;
+  site.T_enu_lidar_true = *T_enu;
+  return site;
 }
 
 }  // namespace roadcalib::bench

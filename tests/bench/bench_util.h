@@ -1,6 +1,7 @@
 #pragma once
 // Helpers shared by the benchmark tools: a process's resident memory, a bundle camera's cones
-// as core/ observations (LiDAR frame metres, raw pixels), and the simulator's true transforms.
+// as core/ observations (LiDAR frame metres, raw pixels), and a simulated site written and read
+// back with its true transforms.
 #include <sys/types.h>
 
 #include <Eigen/Geometry>
@@ -8,7 +9,9 @@
 #include <string>
 #include <vector>
 
+#include "absl/status/statusor.h"
 #include "client/bundle.h"
+#include "core/simulator.h"
 #include "core/types.h"
 
 namespace roadcalib::bench {
@@ -18,8 +21,18 @@ double RssMb(pid_t pid);
 
 std::vector<ConeObservation> ConesOf(const client::BundleCamera& camera);
 
-// The 4x4 matrix after `key:` (e.g. T_camera_lidar) in the text of a simulated site's
-// ground_truth/truth.yaml ([[a, b, c, d], ...]); nullopt when missing or malformed.
-std::optional<Eigen::Isometry3d> TruthMatrix(const std::string& yaml, const std::string& key);
+// A simulated site as the tools use it: its bundle, its first camera's intrinsics, and the
+// simulator's true T_camera_lidar and T_enu_lidar (ground_truth/truth.yaml).
+struct SimulatedSite {
+  std::string dir;
+  client::Bundle bundle;
+  CameraIntrinsics intrinsics;
+  Eigen::Isometry3d T_camera_lidar_true = Eigen::Isometry3d::Identity();
+  Eigen::Isometry3d T_enu_lidar_true = Eigen::Isometry3d::Identity();
+};
+
+// Writes the site of `options` into dir and reads it back.
+absl::StatusOr<SimulatedSite> WriteAndReadSite(const SimulatorOptions& options,
+                                               const std::string& dir);
 
 }  // namespace roadcalib::bench

@@ -25,7 +25,6 @@
 #include "core/pointcloud_io.h"
 #include "core/road.h"
 #include "core/simulator.h"
-#include "server/convert.h"
 #include "tests/bench/bench_util.h"
 
 ABSL_FLAG(std::string, seeds, "1,2,3,101", "Simulated sites (seeds).");
@@ -59,28 +58,24 @@ int Run() {
     sim.seed = seed;
     sim.site_id = absl::StrCat("sim-", seed);
     sim.wrong_associations = 0;
-    const std::string dir = absl::StrCat(work, "/site-", seed);
-    if (absl::Status s = WriteSimulatedSite(sim, dir); !s.ok()) {
-      std::cerr << s << "\n";
+    absl::StatusOr<bench::SimulatedSite> site =
+        bench::WriteAndReadSite(sim, absl::StrCat(work, "/site-", seed));
+    if (!site.ok()) {
+      std::cerr << site.status() << "\n";
       return 1;
     }
-    absl::StatusOr<client::Bundle> bundle = client::ReadBundle(dir);
-    if (!bundle.ok() || !bundle->cameras[0].intrinsics) return 1;
-    absl::StatusOr<CameraIntrinsics> intr =
-        server::FromProto(*bundle->cameras[0].intrinsics, "intrinsics");
-    const std::vector<ConeObservation> cones = bench::ConesOf(bundle->cameras[0]);
-    absl::StatusOr<ExtrinsicsResult> ext = SolveExtrinsics(*intr, cones, ExtrinsicsOptions());
-    absl::StatusOr<PointCloud> cloud = ReadCloud(bundle->lidars[0].cloud_path);
-    if (!intr.ok() || !ext.ok() || !cloud.ok()) return 1;
+    const std::string& dir = site->dir;
+    const CameraIntrinsics& intr = site->intrinsics;
+    const std::vector<ConeObservation> cones = bench::ConesOf(site->bundle.cameras[0]);
+    absl::StatusOr<ExtrinsicsResult> ext = SolveExtrinsics(intr, cones, ExtrinsicsOptions());
+    absl::StatusOr<PointCloud> cloud = ReadCloud(site->bundle.lidars[0].cloud_path);
+    if (!ext.ok() || !cloud.ok()) return 1;
     absl::StatusOr<RoadModel> road = FitRoad(*cloud, RoadFitOptions());
     if (!road.ok()) return 1;
-    std::ifstream f(dir + "/ground_truth/truth.yaml");
-    const std::string yaml((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-    const std::optional<Eigen::Isometry3d> T_true = bench::TruthMatrix(yaml, "T_camera_lidar");
-    const std::optional<Eigen::Isometry3d> T_enu = bench::TruthMatrix(yaml, "T_enu_lidar");
-    if (!T_true || !T_enu) return 1;
-    auto est = PixelLocator::Create(*TrainMapper(*intr, ext->T_camera_lidar, *road, {}));
-    auto tru = PixelLocator::Create(*TrainMapper(*intr, *T_true, *road, {}));
+    const Eigen::Isometry3d& T_true = site->T_camera_lidar_true;
+    const Eigen::Isometry3d& T_enu = site->T_enu_lidar_true;
+    auto est = PixelLocator::Create(*TrainMapper(intr, ext->T_camera_lidar, *road, {}));
+    auto tru = PixelLocator::Create(*TrainMapper(intr, T_true, *road, {}));
     absl::StatusOr<client::CsvTable> truth =
         client::CsvTable::Read(dir + "/ground_truth/queries_truth.csv");
     if (!est.ok() || !tru.ok() || !truth.ok()) return 1;
@@ -91,7 +86,7 @@ int Run() {
       const PixelLocation a = (*est)->Locate(px), b = (*tru)->Locate(px);
       if (a.status != LocateStatus::kOk || b.status != LocateStatus::kOk) continue;
       auto horizontal = [&](const Eigen::Vector3d& q) {
-        return (T_enu->linear() * (q - p)).head<2>().norm();
+        return (T_enu.linear() * (q - p)).head<2>().norm();
       };
       Band& band = bands[std::min(4, static_cast<int>(*truth->Num(r, "range_m") / 20))];
       if (samples.is_open()) {
@@ -102,16 +97,16 @@ int Run() {
       }
       band.sum_est += horizontal(a.p_lidar_m);
       band.sum_true += horizontal(b.p_lidar_m);
-      band.sum_pose += (T_enu->linear() * (a.p_lidar_m - b.p_lidar_m)).head<2>().norm();
+      band.sum_pose += (T_enu.linear() * (a.p_lidar_m - b.p_lidar_m)).head<2>().norm();
       ++band.n;
     }
     std::printf(
         "seed %llu: rotation error %.4f deg (solver's 1-sigma %.4f deg), translation error %.4f m "
         "(1-sigma %.4f m)\n",
         static_cast<unsigned long long>(seed),
-        Eigen::AngleAxisd(ext->T_camera_lidar.linear() * T_true->linear().transpose()).angle() *
+        Eigen::AngleAxisd(ext->T_camera_lidar.linear() * T_true.linear().transpose()).angle() *
             180 / M_PI,
-        ext->rotation_sigma_deg, (ext->T_camera_lidar.translation() - T_true->translation()).norm(),
+        ext->rotation_sigma_deg, (ext->T_camera_lidar.translation() - T_true.translation()).norm(),
         ext->translation_sigma_m);
   }
   std::filesystem::remove_all(work);

@@ -18,7 +18,6 @@
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
-#include <fstream>
 #include <iostream>
 #include <optional>
 #include <random>
@@ -35,7 +34,6 @@
 #include "core/camera.h"
 #include "core/extrinsics.h"
 #include "core/simulator.h"
-#include "server/convert.h"
 #include "tests/bench/bench_util.h"
 
 ABSL_FLAG(std::string, seeds, "1,2,3,101", "Simulated sites (seeds).");
@@ -194,26 +192,22 @@ int Run() {
     sim.num_cones = absl::GetFlag(FLAGS_num_cones);
     sim.cone_pixel_noise_px = sigma_px;
     sim.cone_lidar_noise_m = sigma_3d;
-    const std::string dir = absl::StrCat(work, "/site-", seed);
-    if (absl::Status s = WriteSimulatedSite(sim, dir); !s.ok()) {
-      std::cerr << s << "\n";
+    absl::StatusOr<bench::SimulatedSite> simulated =
+        bench::WriteAndReadSite(sim, absl::StrCat(work, "/site-", seed));
+    if (!simulated.ok()) {
+      std::cerr << simulated.status() << "\n";
       return 1;
     }
-    absl::StatusOr<client::Bundle> bundle = client::ReadBundle(dir);
-    if (!bundle.ok() || !bundle->cameras[0].intrinsics) return 1;
-    absl::StatusOr<CameraIntrinsics> intr =
-        server::FromProto(*bundle->cameras[0].intrinsics, "intrinsics");
-    if (!intr.ok()) return 1;
-    absl::StatusOr<CameraModel> cam = CameraModel::Create(*intr);
-    std::ifstream f(dir + "/ground_truth/truth.yaml");
-    const std::string yaml((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-    const std::optional<Eigen::Isometry3d> T_true = bench::TruthMatrix(yaml, "T_camera_lidar");
-    const std::optional<Eigen::Isometry3d> T_enu = bench::TruthMatrix(yaml, "T_enu_lidar");
+    const std::string& dir = simulated->dir;
+    const CameraIntrinsics& intr = simulated->intrinsics;
+    const Eigen::Isometry3d& T_true = simulated->T_camera_lidar_true;
+    const Eigen::Isometry3d& T_enu = simulated->T_enu_lidar_true;
+    absl::StatusOr<CameraModel> cam = CameraModel::Create(intr);
     absl::StatusOr<client::CsvTable> cones_truth =
         client::CsvTable::Read(dir + "/ground_truth/cones_truth.csv");
     absl::StatusOr<client::CsvTable> queries_truth =
         client::CsvTable::Read(dir + "/ground_truth/queries_truth.csv");
-    if (!cam.ok() || !T_true || !T_enu || !cones_truth.ok() || !queries_truth.ok()) return 1;
+    if (!cam.ok() || !cones_truth.ok() || !queries_truth.ok()) return 1;
     std::vector<ConeObservation> exact;
     for (size_t r = 0; r < cones_truth->rows(); ++r) {
       exact.push_back(
@@ -250,7 +244,7 @@ int Run() {
       queries.push_back({{*queries_truth->Num(r, "u"), *queries_truth->Num(r, "v")},
                          {*queries_truth->Num(r, "x_lidar"), *queries_truth->Num(r, "y_lidar"),
                           *queries_truth->Num(r, "z_lidar")},
-                         T_enu->linear().transpose() * n_enu});
+                         T_enu.linear().transpose() * n_enu});
     }
     std::mt19937_64 rng(seed);
     std::normal_distribution<double> normal;
@@ -263,8 +257,8 @@ int Run() {
       }
       ExtrinsicsOptions paper;
       paper.method = PnpMethod::kEpnpLm;
-      absl::StatusOr<ExtrinsicsResult> robust = SolveExtrinsics(*intr, cones, ExtrinsicsOptions());
-      absl::StatusOr<ExtrinsicsResult> epnp_lm = SolveExtrinsics(*intr, cones, paper);
+      absl::StatusOr<ExtrinsicsResult> robust = SolveExtrinsics(intr, cones, ExtrinsicsOptions());
+      absl::StatusOr<ExtrinsicsResult> epnp_lm = SolveExtrinsics(intr, cones, paper);
       if (!robust.ok() || !epnp_lm.ok()) {
         std::cerr << "seed " << seed << ": " << robust.status() << " " << epnp_lm.status() << "\n";
         return 1;
@@ -276,8 +270,8 @@ int Run() {
                             {robust->T_camera_lidar.linear(), robust->T_camera_lidar.translation()},
                             cones, sigma_px, sigma_3d)};
       for (int s = 0; s < 3; ++s) {
-        site[s].rot_deg += RotationErrorDeg(poses[s], *T_true) / trials;
-        GroundError(*cam, poses[s], queries, T_enu->linear(), &site[s].errors);
+        site[s].rot_deg += RotationErrorDeg(poses[s], T_true) / trials;
+        GroundError(*cam, poses[s], queries, T_enu.linear(), &site[s].errors);
       }
     }
     for (int s = 0; s < 3; ++s) {
