@@ -261,11 +261,14 @@ class RayCastLocator final : public PixelLocator {
         sigma = hit.extrapolated
                     ? std::max(sigma, std::hypot(filled_sigma_m_, filled_slope_sigma_ * distance))
                     : std::max(sigma, filled_slope_sigma_ * distance);
-        // Next to a step (a kerb), which side of it a point within the grid's resolution lies on
-        // is not known: either level, a sigma of half the step.
-        sigma = std::max(sigma, 0.5 * hit.step_m);
       }
       cov += sigma * sigma * hit.dp_dheight_lidar * hit.dp_dheight_lidar.transpose();
+      if (hit.return_distance_m >= 0) {
+        // Near a step (a kerb), which side of it the point lies on is not known: either level, a
+        // sigma of half the step, along the ray (a hit on the kerb's face moves too).
+        const double step_sigma = 0.5 * hit.step_m;
+        cov += step_sigma * step_sigma * hit.dp_dlevel_lidar * hit.dp_dlevel_lidar.transpose();
+      }
     }
     return cov;
   }

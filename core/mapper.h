@@ -56,8 +56,9 @@ struct MapperOptions {
   // distance)), on an observed cell without returns of its own (between far rings) sigma =
   // max(region RMS, filled_slope_sigma * distance). The distance is to the nearest cell holding
   // road returns (RayHit::return_distance_m), or for a model without a residual map to the
-  // nearest observed cell. Next to a step (a kerb within two grid cells, RayHit::step_m) the sigma
-  // is at least half the step: which side a point lies on is not resolved at the grid's scale.
+  // nearest observed cell. Near a step (a kerb within two grid cells, or within the distance to the
+  // returns: RayHit::step_m) half the step is added in quadrature along the ray (on a kerb's face
+  // too, RayHit::dp_dlevel_lidar): which side of it a point lies on is not resolved there.
   double filled_slope_sigma = 0.01;
   // Polled while up-sampling and between trees: true stops training with CANCELLED.
   std::function<bool()> cancelled;

@@ -2103,35 +2103,6 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
       surface.fill_distance_dm_[k] = Decimetres(m.cell_size_m * std::sqrt(dist2[k]));
     }
   }
-  // The largest step within kStepReachCells of each cell: a square max filter, by rows then by
-  // columns.
-  {
-    std::vector<float> by_row(corner_step.size(), 0);
-    for (int r = 0; r < m.grid_rows; ++r) {
-      const float* row = corner_step.data() + static_cast<int64_t>(r) * m.grid_cols;
-      for (int c = 0; c < m.grid_cols; ++c) {
-        float v = 0;
-        for (int cc = std::max(0, c - kStepReachCells);
-             cc <= std::min(m.grid_cols - 1, c + kStepReachCells); ++cc) {
-          v = std::max(v, row[cc]);
-        }
-        by_row[static_cast<int64_t>(r) * m.grid_cols + c] = v;
-      }
-    }
-    surface.step_cm_.assign(m.cell_state.size(), 0);
-    for (int r = 0; r < m.grid_rows; ++r) {
-      for (int c = 0; c < m.grid_cols; ++c) {
-        const int64_t k = static_cast<int64_t>(r) * m.grid_cols + c;
-        if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
-        float step = 0;
-        for (int rr = std::max(0, r - kStepReachCells);
-             rr <= std::min(m.grid_rows - 1, r + kStepReachCells); ++rr) {
-          step = std::max(step, by_row[static_cast<int64_t>(rr) * m.grid_cols + c]);
-        }
-        surface.step_cm_[k] = static_cast<uint8_t>(std::min(100.0 * step + 0.5, 255.0));
-      }
-    }
-  }
   // How far each cell is from a road return: between far rings an observed cell can lie metres
   // from the nearest measurement.
   if (!m.cell_residual_rms_mm.empty()) {
@@ -2151,6 +2122,27 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
     // What the surface needs of the map is in return_distance_dm_: a cached locator need not
     // carry the map too.
     std::vector<uint16_t>().swap(surface.model_.cell_residual_rms_mm);
+  }
+  // The step a hit may be on the wrong side of: the nearest kept step, if it lies within
+  // kStepReachCells of the cell or, farther from the data, within the distance to the nearest
+  // road return (between far rings and in holes a kerb's line is known only that well).
+  {
+    std::vector<uint8_t> has_step(corner_step.size());
+    for (size_t k = 0; k < has_step.size(); ++k) has_step[k] = corner_step[k] > 0;
+    std::vector<double> dist2;
+    std::vector<int32_t> nearest;
+    FeatureTransform(has_step, m.grid_cols, m.grid_rows, &dist2, &nearest);
+    surface.step_cm_.assign(m.cell_state.size(), 0);
+    for (size_t k = 0; k < has_step.size(); ++k) {
+      if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone) || nearest[k] < 0) continue;
+      double reach_cells = kStepReachCells;
+      if (!surface.return_distance_dm_.empty()) {
+        reach_cells = std::max(reach_cells, 0.1 * surface.return_distance_dm_[k] / m.cell_size_m);
+      }
+      if (dist2[k] > reach_cells * reach_cells + 1e-9) continue;
+      surface.step_cm_[k] =
+          static_cast<uint8_t>(std::min(100.0 * corner_step[nearest[k]] + 0.5, 255.0));
+    }
   }
   return surface;
 }
@@ -2300,7 +2292,10 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
         hit.region = m.cell_region[k];
         hit.normal_lidar = T_lidar_road_.linear() * Eigen::Vector3d(-zx, -zy, 1).normalized();
         // Raising the surface by h meets the ray at t + h / den (den < 0: nearer).
-        if (!face && den < 0) hit.dp_dheight_lidar = T_lidar_road_.linear() * (d / den);
+        if (den < 0) {
+          hit.dp_dlevel_lidar = T_lidar_road_.linear() * (d / den);
+          if (!face) hit.dp_dheight_lidar = hit.dp_dlevel_lidar;
+        }
         return hit;
       }
       prev_surface = true;

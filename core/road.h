@@ -135,14 +135,19 @@ struct RayHit {
   // returns: 0 on a return, metres between far rings or inside a hole. -1 when unknown (a model
   // stored without its residual map).
   double return_distance_m = -1;
-  // The largest step (metres: a kerb's height) the surface keeps at a cell corner within two cells
-  // of the hit's; 0 when there is none (seams under 5 cm are blended, not steps).
+  // The step (metres: a kerb's height) the hit may lie on the wrong side of: the nearest step the
+  // surface keeps at a cell corner, if it lies within two cells of the hit's cell or within
+  // return_distance_m of it (far from the returns a kerb's line is known only that well); 0 when
+  // there is none (seams under 5 cm are blended, not steps).
   double step_m = 0;
   int32_t region = -1;  // RoadModel::regions index of the plane hit
   // Unit normal of that plane (LiDAR frame, pointing up), and how far the hit moves (LiDAR frame,
   // metres) per metre the surface rises along the road frame's z: zero on a kerb's face.
   Eigen::Vector3d normal_lidar = Eigen::Vector3d::UnitZ();
   Eigen::Vector3d dp_dheight_lidar = Eigen::Vector3d::Zero();
+  // How far the hit moves per metre the level under the ray changes (the ray meets the other side
+  // of a step): dp_dheight_lidar, and on a kerb's face that of the level the face rises from.
+  Eigen::Vector3d dp_dlevel_lidar = Eigen::Vector3d::Zero();
 };
 
 class RoadSurface {

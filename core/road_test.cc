@@ -738,6 +738,35 @@ TEST(RoadSurfaceTest, HitsNextToAKerbKnowItsHeight) {
   }
 }
 
+// Far from the returns a kerb's line is known only as well as the distance to them: with returns
+// only in column 5, a hit lies on an uncertain side of StepModel's kerb (rows 9 and 10) when the
+// kerb is within two cells or within the distance to column 5, whichever is larger.
+TEST(RoadSurfaceTest, AKerbsReachGrowsWithTheDistanceToTheReturns) {
+  RoadModel m = StepModel();
+  m.cell_residual_rms_mm.assign(m.cell_state.size(), kNoResidualMm);
+  for (int r = 0; r < m.grid_rows; ++r) m.cell_residual_rms_mm[r * m.grid_cols + 5] = 3;
+  absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
+  ASSERT_TRUE(s.ok()) << s.status();
+  const Eigen::Isometry3d T_lidar_road = m.T_road_lidar.inverse();
+  int near_kerb = 0, clear = 0;
+  for (int c : {5, 8, 12, 20}) {
+    for (int r = 0; r < m.grid_rows; ++r) {
+      const double x = m.grid_origin_xy_road_m.x() + (c + 0.5) * m.cell_size_m;
+      const double y = m.grid_origin_xy_road_m.y() + (r + 0.5) * m.cell_size_m;
+      const RayHit hit = s->Intersect(T_lidar_road * Eigen::Vector3d(x, y, 10),
+                                      T_lidar_road.linear() * Eigen::Vector3d(0, 0, -1));
+      ASSERT_EQ(hit.status, RayHitStatus::kHit);
+      const int rows_to_kerb = r < 10 ? 9 - r : r - 10;
+      const double reach_cells = std::max(2, std::abs(c - 5));
+      const bool within = rows_to_kerb <= reach_cells;
+      EXPECT_NEAR(hit.step_m, within ? 0.15 : 0.0, 0.0005 + 1e-9) << "row " << r << " col " << c;
+      (within ? near_kerb : clear) += 1;
+    }
+  }
+  EXPECT_GT(near_kerb, 30);
+  EXPECT_GT(clear, 10);
+}
+
 TEST(RoadSurfaceTest, ExactIntersectionOnKnownPlanes) {
   const RoadModel m = StepModel();
   absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
@@ -761,6 +790,14 @@ TEST(RoadSurfaceTest, ExactIntersectionOnKnownPlanes) {
   const RayHit face = s->Intersect(T_lr * o2, T_lr.linear() * (face_target - o2));
   ASSERT_EQ(face.status, RayHitStatus::kHit);
   EXPECT_LT((m.T_road_lidar * face.p_lidar_m - face_target).norm(), 1e-9);
+  // Raising the planes does not move a hit on the face, but the face's foot level does: without
+  // the kerb the ray would meet the low plane, h / den farther along it per metre h it sinks.
+  EXPECT_EQ(face.dp_dheight_lidar, Eigen::Vector3d::Zero());
+  {
+    const Eigen::Vector3d d = (face_target - o2).normalized();
+    const double den = d.z() - 0.02 * d.x() + 0.01 * d.y();
+    EXPECT_LT((m.T_road_lidar.linear() * face.dp_dlevel_lidar - d / den).norm(), 1e-9);
+  }
   // Beyond the grid's last road column (kNone) there is nothing to hit.
   const Eigen::Vector3d off_target(27, -2, 0.02 * 27 + 0.02);
   EXPECT_EQ(s->Intersect(T_lr * o_road, T_lr.linear() * (off_target - o_road)).status,
