@@ -28,6 +28,7 @@
 #include "absl/flags/parse.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "absl/strings/str_split.h"
 #include "client/bundle.h"
 #include "client/csv.h"
@@ -145,6 +146,8 @@ void GroundError(const CameraModel& cam, const Pose& p, const std::vector<Query>
   }
 }
 
+constexpr double kChi2_6_95 = 12.5916;  // 95% quantile of chi-square with 6 dof
+
 double RotationErrorDeg(const Pose& p, const Eigen::Isometry3d& T_true) {
   return Eigen::AngleAxisd(p.R * T_true.linear().transpose()).angle() * 180 / M_PI;
 }
@@ -166,6 +169,15 @@ struct Totals {
   std::vector<double> errors;
 };
 
+// The pose error's squared Mahalanobis distance under the solver's covariance (left rotation
+// vector, translation; ExtrinsicsResult::covariance): 6 on average when that is calibrated.
+double Mahalanobis2(const ExtrinsicsResult& r, const Eigen::Isometry3d& T_true) {
+  const Eigen::AngleAxisd w(T_true.linear() * r.T_camera_lidar.linear().transpose());
+  Eigen::Matrix<double, 6, 1> e;
+  e << w.angle() * w.axis(), T_true.translation() - r.T_camera_lidar.translation();
+  return e.dot(r.covariance.ldlt().solve(e));
+}
+
 int Run() {
   const std::string work =
       std::filesystem::temp_directory_path() / absl::StrCat("rc_pose_floor_", getpid());
@@ -182,6 +194,9 @@ int Run() {
       "p95, m |\n|---|---|---|---|---|---|\n");
   Totals all[3];
   int sites = 0;
+  std::string calibration;  // the robust solver's covariance against its errors, per site
+  double all_m2 = 0;
+  int all_within = 0, all_trials = 0;
   for (absl::string_view part : absl::StrSplit(absl::GetFlag(FLAGS_seeds), ',')) {
     uint64_t seed;
     if (!absl::SimpleAtoi(part, &seed)) continue;
@@ -249,6 +264,8 @@ int Run() {
     std::mt19937_64 rng(seed);
     std::normal_distribution<double> normal;
     Totals site[3];
+    double sum_m2 = 0;
+    int within = 0;
     for (int k = 0; k < trials; ++k) {
       std::vector<ConeObservation> cones = exact;
       for (ConeObservation& c : cones) {
@@ -269,6 +286,9 @@ int Run() {
           MaximumLikelihood(*cam,
                             {robust->T_camera_lidar.linear(), robust->T_camera_lidar.translation()},
                             cones, sigma_px, sigma_3d)};
+      const double m2 = Mahalanobis2(*robust, T_true);
+      sum_m2 += m2;
+      within += m2 <= kChi2_6_95;
       for (int s = 0; s < 3; ++s) {
         site[s].rot_deg += RotationErrorDeg(poses[s], T_true) / trials;
         GroundError(*cam, poses[s], queries, T_enu.linear(), &site[s].errors);
@@ -283,12 +303,26 @@ int Run() {
       all[s].mean_m += site[s].mean_m;
       all[s].errors.insert(all[s].errors.end(), site[s].errors.begin(), site[s].errors.end());
     }
+    absl::StrAppendFormat(&calibration, "| %llu | %.2f | %.1f%% |\n",
+                          static_cast<unsigned long long>(seed), sum_m2 / trials,
+                          100.0 * within / trials);
+    all_m2 += sum_m2;
+    all_within += within;
+    all_trials += trials;
     ++sites;
   }
   std::filesystem::remove_all(work);
   for (int s = 0; s < 3 && sites > 0; ++s) {
     std::printf("| all | %d | %s | %.4f | %.3f | %.3f |\n", absl::GetFlag(FLAGS_num_cones),
                 kNames[s], all[s].rot_deg / sites, Mean(all[s].errors), P95(all[s].errors));
+  }
+  std::printf(
+      "\nThe robust solver's covariance against its own errors: mean squared Mahalanobis distance "
+      "(6 when calibrated) and the share within the 95%% ellipsoid (chi-square, 6 dof):\n\n"
+      "| site | mean d^2 | within 95%% |\n|---|---|---|\n%s",
+      calibration.c_str());
+  if (all_trials > 0) {
+    std::printf("| all | %.2f | %.1f%% |\n", all_m2 / all_trials, 100.0 * all_within / all_trials);
   }
   return 0;
 }
