@@ -9,7 +9,8 @@
 // true point and where its exact pixel's ray, cast from the estimated pose, meets the true
 // ground's tangent plane at that point. No surface is fitted, so the surface's own error is not
 // in these figures: they are what the pose alone costs, which a surface model's (independent)
-// errors add to rather than cancel.
+// errors add to rather than cancel. Last, it checks the robust solver's covariance against its
+// errors over the draws (mean squared Mahalanobis distance: 6 when calibrated).
 //
 //   build/bin/pose_floor --seeds 1,2,3,101 --trials 100 [--num_cones 24] [--max_range_m 80]
 #include <unistd.h>
