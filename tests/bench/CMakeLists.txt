@@ -10,7 +10,7 @@ target_link_libraries(accuracy_bench PRIVATE rc_service rc_cli rc_client rc_bund
 # Where the ray cast's error comes from (extrinsics vs surface), on simulated sites.
 add_executable(error_budget error_budget_main.cc)
 target_link_libraries(error_budget PRIVATE rc_bench_util rc_convert rc_bundle rc_simulator rc_extrinsics rc_mapper
-  rc_road rc_pointcloud_io absl::flags absl::flags_parse)
+  rc_road rc_camera rc_pointcloud_io absl::flags absl::flags_parse)
 
 # Locating pixels, in process and over gRPC, against peers (tests/bench/perf.sh).
 add_executable(perf_bench perf_main.cc ../integration/server_process.cc)

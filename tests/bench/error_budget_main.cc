@@ -2,14 +2,19 @@
 // the extrinsics, how much from the fitted surface. Runs the core steps directly (robust PnP,
 // FitRoad, the ray cast) and locates the ground-truth queries twice: with the estimated
 // T_camera_lidar, and with the simulator's true one on the same fitted surface (the surface's own
-// error). Errors are horizontal in ENU, in the LiDAR's frame (no georeference involved).
+// error). Errors are horizontal in ENU, in the LiDAR's frame (no georeference involved). A second
+// table splits the surface's own error by how far the slope of the plane each ray meets is from
+// the true ground's at the true point.
 //
 //   build/bin/error_budget --seeds 1,2,3,101
+#include <algorithm>
+#include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
 #include <map>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -20,6 +25,7 @@
 #include "absl/strings/str_split.h"
 #include "client/bundle.h"
 #include "client/csv.h"
+#include "core/camera.h"
 #include "core/extrinsics.h"
 #include "core/mapper.h"
 #include "core/pointcloud_io.h"
@@ -41,10 +47,41 @@ struct Band {
   int n = 0;
 };
 
+// The surface's own error (true extrinsics) by how far the slope of the plane the ray meets is
+// from the true ground's there: a plane that is right at its returns and tilted carries its
+// error metres away (a crown it spans, a kerb's two levels seen by two rings).
+struct SlopeClass {
+  double sum = 0;
+  int n = 0, over_half_m = 0;
+};
+constexpr double kSlopeEdges[] = {0.01, 0.02, 0.03};  // rise over run
+const char* const kSlopeLabels[] = {"< 1%", "1-2%", "2-3%", ">= 3%"};
+
+// Angle (radians) between the normal of the region's plane and the true ground's at the true
+// point (ENU); -1 across a kerb's step, where the ground has no slope.
+double SlopeError(const SimulatorOptions& sim, const RoadModel& road, int32_t region,
+                  const Eigen::Isometry3d& T_enu_lidar, const Eigen::Vector3d& p_lidar) {
+  if (region < 0 || region >= static_cast<int32_t>(road.regions.size())) return -1;
+  constexpr double kProbeM = 0.05;
+  const Eigen::Vector2d en = (T_enu_lidar * p_lidar).head<2>();
+  absl::StatusOr<std::vector<SimulatedGroundPoint>> g =
+      SimulatedGround(sim, {en + Eigen::Vector2d(kProbeM, 0), en - Eigen::Vector2d(kProbeM, 0),
+                            en + Eigen::Vector2d(0, kProbeM), en - Eigen::Vector2d(0, kProbeM)});
+  if (!g.ok()) return -1;
+  const double gx = ((*g)[0].up_m - (*g)[1].up_m) / (2 * kProbeM);
+  const double gy = ((*g)[2].up_m - (*g)[3].up_m) / (2 * kProbeM);
+  if (std::hypot(gx, gy) > 0.3) return -1;
+  const Eigen::Vector3d& abc = road.regions[region].plane_abc_road;
+  const Eigen::Vector3d n_enu = T_enu_lidar.linear() * road.T_road_lidar.linear().transpose() *
+                                Eigen::Vector3d(-abc.x(), -abc.y(), 1).normalized();
+  return std::acos(std::clamp(n_enu.dot(Eigen::Vector3d(-gx, -gy, 1).normalized()), -1.0, 1.0));
+}
+
 int Run() {
   const std::string work =
       std::filesystem::temp_directory_path() / absl::StrCat("rc_budget_", getpid());
   std::map<int, Band> bands;  // by 20 m
+  SlopeClass slopes[4];
   std::ofstream samples;
   if (!absl::GetFlag(FLAGS_samples_csv).empty()) {
     samples.open(absl::GetFlag(FLAGS_samples_csv));
@@ -76,6 +113,10 @@ int Run() {
     const Eigen::Isometry3d& T_enu = site->T_enu_lidar_true;
     auto est = PixelLocator::Create(*TrainMapper(intr, ext->T_camera_lidar, *road, {}));
     auto tru = PixelLocator::Create(*TrainMapper(intr, T_true, *road, {}));
+    absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*road);
+    absl::StatusOr<CameraModel> camera = CameraModel::Create(intr);
+    if (!surface.ok() || !camera.ok()) return 1;
+    const Eigen::Isometry3d T_lidar_camera_true = T_true.inverse();
     absl::StatusOr<client::CsvTable> truth =
         client::CsvTable::Read(dir + "/ground_truth/queries_truth.csv");
     if (!est.ok() || !tru.ok() || !truth.ok()) return 1;
@@ -94,6 +135,20 @@ int Run() {
                 << *truth->Str(r, "surface") << "," << *truth->Num(r, "lidar_points_1m") << ","
                 << b.extrapolated << "," << (b.p_lidar_m.z() - p.z()) << ","
                 << horizontal(b.p_lidar_m) << "," << horizontal(a.p_lidar_m) << "\n";
+      }
+      if (const std::optional<Eigen::Vector3d> ray = camera->Ray(px)) {
+        const RayHit hit = surface->Intersect(T_lidar_camera_true.translation(),
+                                              T_lidar_camera_true.linear() * *ray);
+        const double slope = hit.status == RayHitStatus::kHit
+                                 ? SlopeError(sim, *road, hit.region, T_enu, p)
+                                 : -1;
+        if (slope >= 0) {
+          int c = 0;
+          while (c < 3 && std::tan(slope) >= kSlopeEdges[c]) ++c;
+          slopes[c].sum += horizontal(b.p_lidar_m);
+          slopes[c].over_half_m += horizontal(b.p_lidar_m) > 0.5;
+          ++slopes[c].n;
+        }
       }
       band.sum_est += horizontal(a.p_lidar_m);
       band.sum_true += horizontal(b.p_lidar_m);
@@ -126,6 +181,17 @@ int Run() {
   }
   std::printf("| all | %d | %.3f | %.3f | %.3f |\n", all.n, all.sum_est / all.n,
               all.sum_true / all.n, all.sum_pose / all.n);
+  double slope_sum = 0;
+  for (const SlopeClass& c : slopes) slope_sum += c.sum;
+  std::printf(
+      "\nThe surface's own error (true extrinsics) by the slope error of the plane the ray meets "
+      "(against the true ground's at the true point):\n\n| slope error | n | mean m | share of "
+      "the error | > 0.5 m |\n|---|---|---|---|---|\n");
+  for (int c = 0; c < 4; ++c) {
+    std::printf("| %s | %d | %.3f | %.0f%% | %d |\n", kSlopeLabels[c], slopes[c].n,
+                slopes[c].n > 0 ? slopes[c].sum / slopes[c].n : 0.0,
+                slope_sum > 0 ? 100 * slopes[c].sum / slope_sum : 0.0, slopes[c].over_half_m);
+  }
   return 0;
 }
 
