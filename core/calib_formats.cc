@@ -49,23 +49,32 @@ absl::Status NotFound(const std::string& path) {
 
 // NOT_FOUND for a missing file, INVALID_ARGUMENT for a directory, PERMISSION_DENIED for one that
 // cannot be opened: the file's contents are not at fault (DATA_LOSS is for those).
-absl::Status CheckReadable(const std::string& path) {
+absl::Status CheckIsFile(const std::string& path) {
   std::error_code ec;
   const std::filesystem::file_status st = std::filesystem::status(path, ec);
   if (!std::filesystem::exists(st)) return NotFound(path);
   if (std::filesystem::is_directory(st)) {
     return absl::InvalidArgumentError(absl::StrCat(path, ": is a directory, not a file"));
   }
-  if (!std::ifstream(path, std::ios::binary)) {
-    return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
-  }
+  return absl::OkStatus();
+}
+
+absl::Status CannotOpen(const std::string& path) {
+  return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
+}
+
+// For the readers that open the file themselves (yaml-cpp, cv::FileStorage): checks it first so
+// that their own failure can only mean bad contents.
+absl::Status CheckReadable(const std::string& path) {
+  if (absl::Status s = CheckIsFile(path); !s.ok()) return s;
+  if (!std::ifstream(path, std::ios::binary)) return CannotOpen(path);
   return absl::OkStatus();
 }
 
 absl::StatusOr<std::string> ReadText(const std::string& path) {
-  if (absl::Status s = CheckReadable(path); !s.ok()) return s;
+  if (absl::Status s = CheckIsFile(path); !s.ok()) return s;
   std::ifstream in(path, std::ios::binary);
-  if (!in) return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
+  if (!in) return CannotOpen(path);
   std::ostringstream ss;
   ss << in.rdbuf();
   return ss.str();
