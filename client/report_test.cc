@@ -139,7 +139,9 @@ TEST(ReportTest, WritesTheFiguresAndThePage) {
     c->set_u_px(px.x() + 1);
     c->set_v_px(px.y());
   }
-  // A 40 x 30 residual map: observed cells of 5..45 mm, a filled strip, an empty corner.
+  // A 40 x 30 residual map of 0.5 m cells (drawn in 1 m blocks of 2 x 2 cells): observed cells of
+  // 5..45 mm, a filled strip (columns 36-39), no road in the two rows of lowest road-frame y, and
+  // observed cells without returns in the corner of highest y and lowest x.
   v1::RoadResidualMap* m = in.calibration.mutable_road_residual_map();
   *m->mutable_t_road_lidar() = server::ToProto(Eigen::Isometry3d(Eigen::Translation3d(0, 0, 2)));
   m->set_grid_origin_x_road_m(-5);
@@ -149,9 +151,10 @@ TEST(ReportTest, WritesTheFiguresAndThePage) {
   m->set_grid_rows(30);
   std::string state(1200, '\1'), mm(2400, '\0');
   for (int k = 0; k < 1200; ++k) {
-    if (k % 40 >= 35) state[k] = 2;
-    if (k < 40) state[k] = 0;
-    const uint16_t v = static_cast<uint16_t>(5 + k % 41);
+    const int row = k / 40, col = k % 40;
+    if (col >= 36) state[k] = 2;
+    if (row < 2) state[k] = 0;
+    const uint16_t v = row >= 28 && col < 4 ? kNoResidualMm : static_cast<uint16_t>(5 + k % 41);
     std::memcpy(&mm[2 * k], &v, 2);
   }
   m->set_cell_state_u8(state);
@@ -183,6 +186,21 @@ TEST(ReportTest, WritesTheFiguresAndThePage) {
       EXPECT_EQ(img.cols, 1280) << f;
       EXPECT_EQ(img.rows, 720) << f;
     }
+  }
+  // The road map (1400 px across 20 blocks: 70 px a block, below a 60 px title): road-frame y
+  // grows up, so the empty rows are the bottom block row and the corner without returns is at
+  // the top left; filled blocks light grey, observed ones without returns dark grey.
+  {
+    const cv::Mat map = cv::imread(dir + "/cam_road_residuals.png");
+    ASSERT_EQ(map.cols, 1400);
+    const auto block = [&](int block_row_from_bottom, int block_col) {
+      return map.at<cv::Vec3b>(60 + (14 - block_row_from_bottom) * 70 + 35, block_col * 70 + 35);
+    };
+    EXPECT_EQ(block(0, 5), cv::Vec3b(25, 25, 25));      // no road
+    EXPECT_EQ(block(14, 0), cv::Vec3b(70, 70, 70));     // observed, no return
+    EXPECT_EQ(block(7, 19), cv::Vec3b(120, 120, 120));  // filled
+    const cv::Vec3b coloured = block(14, 10);
+    EXPECT_FALSE(coloured[0] == coloured[1] && coloured[1] == coloured[2]) << coloured;
   }
   std::ifstream html(r->html_path);
   std::stringstream ss;
