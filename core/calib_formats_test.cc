@@ -134,6 +134,33 @@ absl::StatusOr<CameraCalibration> Import(CalibFormat format, const std::vector<s
   return ImportCalibration(format, paths, options);
 }
 
+// Exports `in` as `format` into a fresh folder `name`, checks that it wrote exactly `files` (in
+// that order), and imports them back; the written paths go to *paths.
+absl::StatusOr<CameraCalibration> RoundTrip(CalibFormat format, const CameraCalibration& in,
+                                            const std::string& name,
+                                            const std::vector<std::string>& files,
+                                            std::vector<std::string>* paths) {
+  const std::string dir = FreshDir(name);
+  absl::StatusOr<std::vector<std::string>> written = ExportCalibration(format, in, dir, {});
+  if (!written.ok()) return written.status();
+  std::vector<std::string> expected;
+  for (const std::string& f : files) expected.push_back(dir + "/" + f);
+  EXPECT_EQ(*written, expected);
+  *paths = *written;
+  return Import(format, *written);
+}
+
+// What came back equals what went out: intrinsics, names, and the pose where the format has one.
+void ExpectSameCalibration(const CameraCalibration& out, const CameraCalibration& in,
+                           bool format_has_extrinsics) {
+  ExpectSameIntrinsics(out.intrinsics, in.intrinsics, 1e-9);
+  EXPECT_EQ(out.camera_name, in.camera_name);
+  ASSERT_EQ(out.has_extrinsics, format_has_extrinsics);
+  if (!format_has_extrinsics) return;
+  ExpectSamePose(out.T_camera_lidar, in.T_camera_lidar, 1e-9);
+  EXPECT_EQ(out.lidar_name, in.lidar_name);
+}
+
 std::string Png(int width, int height, const char* ext = ".png") {
   std::vector<uchar> buf;
   EXPECT_TRUE(cv::imencode(ext, cv::Mat(height, width, CV_8UC3, cv::Scalar(40, 80, 120)), buf));
@@ -175,40 +202,28 @@ TEST(CalibFormatsTest, FormatNamesRoundTripAndUnknownNamesAreListed) {
 TEST(CalibFormatsTest, OpenCvYamlRoundTripsWith5And8Coefficients) {
   for (int n : {5, 8}) {
     const CameraCalibration in = MakeCalibration(n);
-    const std::string dir = FreshDir(absl::StrCat("opencv", n));
-    absl::StatusOr<std::vector<std::string>> paths =
-        ExportCalibration(CalibFormat::kOpenCvYaml, in, dir, {});
-    ASSERT_TRUE(paths.ok()) << paths.status();
-    ASSERT_EQ(*paths, std::vector<std::string>{dir + "/cam_south.yaml"});
-    absl::StatusOr<CameraCalibration> out = Import(CalibFormat::kOpenCvYaml, *paths);
+    std::vector<std::string> paths;
+    absl::StatusOr<CameraCalibration> out = RoundTrip(
+        CalibFormat::kOpenCvYaml, in, absl::StrCat("opencv", n), {"cam_south.yaml"}, &paths);
     ASSERT_TRUE(out.ok()) << out.status();
-    ExpectSameIntrinsics(out->intrinsics, in.intrinsics, 1e-9);
-    ASSERT_TRUE(out->has_extrinsics);
-    ExpectSamePose(out->T_camera_lidar, in.T_camera_lidar, 1e-9);
-    EXPECT_EQ(out->camera_name, "cam_south");
-    EXPECT_EQ(out->lidar_name, "lidar_top");
+    ExpectSameCalibration(*out, in, /*format_has_extrinsics=*/true);
   }
 }
 
 TEST(CalibFormatsTest, RosCameraInfoRoundTripsWith5And8Coefficients) {
   for (int n : {5, 8}) {
     const CameraCalibration in = MakeCalibration(n);
-    const std::string dir = FreshDir(absl::StrCat("ros", n));
-    absl::StatusOr<std::vector<std::string>> paths =
-        ExportCalibration(CalibFormat::kRosCameraInfo, in, dir, {});
-    ASSERT_TRUE(paths.ok()) << paths.status();
-    ASSERT_EQ(*paths, std::vector<std::string>{dir + "/cam_south_camera_info.yaml"});
-    const std::string text = ReadFile((*paths)[0]);
+    std::vector<std::string> paths;
+    absl::StatusOr<CameraCalibration> out =
+        RoundTrip(CalibFormat::kRosCameraInfo, in, absl::StrCat("ros", n),
+                  {"cam_south_camera_info.yaml"}, &paths);
+    ASSERT_TRUE(out.ok()) << out.status();
+    const std::string text = ReadFile(paths[0]);
     EXPECT_NE(text.find(n == 5 ? "distortion_model: plumb_bob"
-                               : "distortion_model: "
-                                 "rational_polynomial"),
+                               : "distortion_model: rational_polynomial"),
               std::string::npos)
         << text;
-    absl::StatusOr<CameraCalibration> out = Import(CalibFormat::kRosCameraInfo, *paths);
-    ASSERT_TRUE(out.ok()) << out.status();
-    ExpectSameIntrinsics(out->intrinsics, in.intrinsics, 1e-9);
-    EXPECT_FALSE(out->has_extrinsics);  // camera_info holds none
-    EXPECT_EQ(out->camera_name, "cam_south");
+    ExpectSameCalibration(*out, in, /*format_has_extrinsics=*/false);  // camera_info holds none
   }
 }
 
@@ -271,29 +286,22 @@ TEST(CalibFormatsTest, KittiRoundTripsKAndPoseAndRefusesDistortionUnlessDropped)
 
 TEST(CalibFormatsTest, OpenCalibRoundTripsInOpenCalibsOwnStructure) {
   const CameraCalibration in = MakeCalibration(5);
-  const std::string dir = FreshDir("opencalib");
-  absl::StatusOr<std::vector<std::string>> paths =
-      ExportCalibration(CalibFormat::kOpenCalibJson, in, dir, {});
-  ASSERT_TRUE(paths.ok()) << paths.status();
-  ASSERT_EQ(*paths, (std::vector<std::string>{dir + "/cam_south-intrinsic.json",
-                                              dir + "/lidar_top-to-cam_south-extrinsic.json"}));
-  absl::StatusOr<CameraCalibration> out = Import(CalibFormat::kOpenCalibJson, *paths);
+  std::vector<std::string> paths;
+  absl::StatusOr<CameraCalibration> out =
+      RoundTrip(CalibFormat::kOpenCalibJson, in, "opencalib",
+                {"cam_south-intrinsic.json", "lidar_top-to-cam_south-extrinsic.json"}, &paths);
   ASSERT_TRUE(out.ok()) << out.status();
-  ExpectSameIntrinsics(out->intrinsics, in.intrinsics, 1e-9);
-  ASSERT_TRUE(out->has_extrinsics);
-  ExpectSamePose(out->T_camera_lidar, in.T_camera_lidar, 1e-9);
-  EXPECT_EQ(out->camera_name, "cam_south");
-  EXPECT_EQ(out->lidar_name, "lidar_top");
+  ExpectSameCalibration(*out, in, /*format_has_extrinsics=*/true);
 
   // Read back the way core/real_data_test.cc reads OpenCalib's own files.
-  const YAML::Node param = YAML::LoadFile((*paths)[0])["cam_south-intrinsic"]["param"];
+  const YAML::Node param = YAML::LoadFile(paths[0])["cam_south-intrinsic"]["param"];
   EXPECT_EQ(param["img_dist_w"].as<int>(), 1920);
   EXPECT_EQ(param["cam_K"]["type"].as<int>(), 6);
   EXPECT_TRUE(param["cam_K"]["continuous"].as<bool>());
   EXPECT_EQ(param["cam_K"]["data"][0][0].as<double>(), 1402.5);
   EXPECT_EQ(param["cam_dist"]["cols"].as<int>(), 5);
   EXPECT_EQ(param["cam_dist"]["data"][0][4].as<double>(), -0.031);
-  const YAML::Node ext = YAML::LoadFile((*paths)[1])["lidar_top-to-cam_south-extrinsic"];
+  const YAML::Node ext = YAML::LoadFile(paths[1])["lidar_top-to-cam_south-extrinsic"];
   EXPECT_EQ(ext["sensor_name"].as<std::string>(), "lidar_top");
   EXPECT_EQ(ext["target_sensor_name"].as<std::string>(), "cam_south");
   EXPECT_EQ(ext["param"]["sensor_calib"]["data"][3][3].as<double>(), 1.0);
@@ -302,25 +310,18 @@ TEST(CalibFormatsTest, OpenCalibRoundTripsInOpenCalibsOwnStructure) {
 
 TEST(CalibFormatsTest, TumTrafficRoundTripsThroughProjectionFromLidar) {
   const CameraCalibration in = MakeCalibration(5);
-  const std::string dir = FreshDir("tumtraf");
-  absl::StatusOr<std::vector<std::string>> paths =
-      ExportCalibration(CalibFormat::kTumTrafficJson, in, dir, {});
-  ASSERT_TRUE(paths.ok()) << paths.status();
-  ASSERT_EQ(*paths, std::vector<std::string>{dir + "/cam_south.json"});
-  absl::StatusOr<CameraCalibration> out = Import(CalibFormat::kTumTrafficJson, *paths);
+  std::vector<std::string> paths;
+  absl::StatusOr<CameraCalibration> out =
+      RoundTrip(CalibFormat::kTumTrafficJson, in, "tumtraf", {"cam_south.json"}, &paths);
   ASSERT_TRUE(out.ok()) << out.status();
-  ExpectSameIntrinsics(out->intrinsics, in.intrinsics, 1e-9);
-  ASSERT_TRUE(out->has_extrinsics);
-  ExpectSamePose(out->T_camera_lidar, in.T_camera_lidar, 1e-9);
-  EXPECT_EQ(out->camera_name, "cam_south");
-  EXPECT_EQ(out->lidar_name, "lidar_top");
+  ExpectSameCalibration(*out, in, /*format_has_extrinsics=*/true);
 
   // The keys the dev-kit reads: intrinsic_camera_matrix as 3x4 [K | 0], projection_from_<lidar>
   // = K [R | t] (checked here against K * T computed from the input).
-  const Eigen::MatrixXd k = TumMatrix((*paths)[0], "intrinsic_camera_matrix");
+  const Eigen::MatrixXd k = TumMatrix(paths[0], "intrinsic_camera_matrix");
   ASSERT_EQ(k.cols(), 4);
   EXPECT_EQ(k.col(3).cwiseAbs().maxCoeff(), 0.0);
-  const Eigen::MatrixXd p = TumMatrix((*paths)[0], "projection_from_lidar_top");
+  const Eigen::MatrixXd p = TumMatrix(paths[0], "projection_from_lidar_top");
   const Matrix34d expected = in.intrinsics.K * in.T_camera_lidar.matrix().topRows<3>();
   EXPECT_LE(MaxAbsDiff(p, expected), 1e-9);
 }
