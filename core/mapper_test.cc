@@ -266,7 +266,7 @@ TEST(MapperTest, RayCastCovarianceMatchesMonteCarlo) {
 // A kerb (the near lane's edge at y = 0, 0.15 m below the sidewalk) within two cells, or within
 // the distance to the returns, adds half its height in quadrature: which side of it the point lies
 // on is not known. In the filled patch (x 30-34) the sigma is hypot(0.05, 0.01 x 3 m to the ring
-// at x = 28), not the 1.25 m to the nearest observed cell, and the kerb 2.9 m away is within
+// at x = 28), not the 1.25 m to the nearest observed cell, and the kerb 2.75 m away is within
 // those 3 m.
 TEST(MapperTest, SurfaceSigmaGrowsAwayFromTheReturnsAndNextToAKerb) {
   const Rig rig = MakeRig();
@@ -291,14 +291,15 @@ TEST(MapperTest, SurfaceSigmaGrowsAwayFromTheReturnsAndNextToAKerb) {
   struct Case {
     double x, y, sigma_m;  // hypot(max(plane RMS, 0.01 x distance to a return), half a step)
   };
-  const double kerb = 0.5 * 0.15;
-  for (const Case& t : std::vector<Case>{{20.125, -2.0, 0.002},  // kerb 1.9 m off, reach 0.5 m
-                                         {22.125, -3.5, 0.01 * 2.0},  // kerbs 3.4 m off, reach 2 m
-                                         {23.625, -2.0, std::hypot(0.01 * 3.5, kerb)},
-                                         {25.125, -2.0, std::hypot(0.01 * 3.0, kerb)},
-                                         {36.125, -2.0, 0.002},
-                                         {20.125, -0.125, std::hypot(0.002, kerb)},
-                                         {31.125, -3.0, std::hypot(std::hypot(0.05, 0.01 * 3.0), kerb)}}) {
+  const double half_kerb = 0.5 * 0.15;
+  for (const Case& t :
+       std::vector<Case>{{20.125, -2.0, 0.002},       // kerb 1.75 m off, reach 0.5 m
+                         {22.125, -3.5, 0.01 * 2.0},  // kerbs 3.25 m off, reach 2 m
+                         {23.625, -2.0, std::hypot(0.01 * 3.5, half_kerb)},
+                         {25.125, -2.0, std::hypot(0.01 * 3.0, half_kerb)},
+                         {36.125, -2.0, 0.002},
+                         {20.125, -0.125, std::hypot(0.002, half_kerb)},
+                         {31.125, -3.0, std::hypot(std::hypot(0.05, 0.01 * 3.0), half_kerb)}}) {
     const double x = t.x;
     const std::optional<Eigen::Vector2d> px =
         camera->Project(T_cw * Eigen::Vector3d(x, t.y, TrueZ(x, t.y)));
@@ -320,7 +321,7 @@ TEST(MapperTest, SurfaceSigmaGrowsAwayFromTheReturnsAndNextToAKerb) {
   }
   // On the far kerb's face (y = -7) a raised or lowered plane does not move the hit, but the ray
   // may belong to the lane below it: half the kerb's height along the ray, h / den per metre h
-  // with den from the sidewalk's plane (z = 0.01 x + 0.08) that the face rises to.
+  // with den from the far lane's plane (z = 0.01 x + 0.02 y + 0.07) that the face rises from.
   const Eigen::Vector3d face(20.125, -7.0, 0.01 * 20.125 + 0.005);
   const std::optional<Eigen::Vector2d> px = camera->Project(T_cw * face);
   ASSERT_TRUE(px && camera->InImage(*px));
@@ -330,8 +331,8 @@ TEST(MapperTest, SurfaceSigmaGrowsAwayFromTheReturnsAndNextToAKerb) {
   ASSERT_EQ(on_face.status, LocateStatus::kOk);
   EXPECT_LT((rig.T_world_lidar * on_face.p_lidar_m - face).norm(), 1e-6);
   const Eigen::Vector3d d = (face - rig.T_world_camera.translation()).normalized();
-  const double den = d.z() - 0.01 * d.x();
-  EXPECT_NEAR(std::sqrt(on_face.covariance_lidar_m2.trace()), kerb / std::abs(den), 1e-3);
+  const double den = d.z() - 0.01 * d.x() - 0.02 * d.y();
+  EXPECT_NEAR(std::sqrt(on_face.covariance_lidar_m2.trace()), half_kerb / std::abs(den), 1e-3);
 }
 
 TEST(MapperTest, RayCastStatuses) {

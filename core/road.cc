@@ -2104,28 +2104,30 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
     }
   }
   // How far each cell is from a road return: between far rings an observed cell can lie metres
-  // from the nearest measurement.
+  // from the nearest measurement. (Squared, in cells; empty without a residual map.)
+  std::vector<double> return_dist2;
   if (!m.cell_residual_rms_mm.empty()) {
     std::vector<uint8_t> returns(m.cell_state.size());
     for (size_t k = 0; k < returns.size(); ++k) {
       returns[k] = m.cell_residual_rms_mm[k] != kNoResidualMm;
     }
-    std::vector<double> dist2;
     std::vector<int32_t> nearest;
-    FeatureTransform(returns, m.grid_cols, m.grid_rows, &dist2, &nearest);
+    FeatureTransform(returns, m.grid_cols, m.grid_rows, &return_dist2, &nearest);
     surface.return_distance_dm_.assign(m.cell_state.size(), 0);
     for (size_t k = 0; k < returns.size(); ++k) {
       if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
       surface.return_distance_dm_[k] = static_cast<uint8_t>(
-          std::min<uint16_t>(Decimetres(m.cell_size_m * std::sqrt(dist2[k])), 255));
+          std::min<uint16_t>(Decimetres(m.cell_size_m * std::sqrt(return_dist2[k])), 255));
     }
     // What the surface needs of the map is in return_distance_dm_: a cached locator need not
     // carry the map too.
     std::vector<uint16_t>().swap(surface.model_.cell_residual_rms_mm);
   }
-  // The step a hit may be on the wrong side of: the nearest kept step, if it lies within
-  // kStepReachCells of the cell or, farther from the data, within the distance to the nearest
-  // road return (between far rings and in holes a kerb's line is known only that well).
+  // The step a hit may be on the wrong side of: the nearest kept step (the one whose line the
+  // hit's level depends on; kept steps are kerbs and real steps, seams under kBlendStepM are
+  // blended), if it lies within kStepReachCells of the cell (Euclidean, centre to centre) or,
+  // farther from the data, within the distance to the nearest road return (between far rings
+  // and in holes a kerb's line is known only that well).
   {
     std::vector<uint8_t> has_step(corner_step.size());
     for (size_t k = 0; k < has_step.size(); ++k) has_step[k] = corner_step[k] > 0;
@@ -2133,13 +2135,12 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
     std::vector<int32_t> nearest;
     FeatureTransform(has_step, m.grid_cols, m.grid_rows, &dist2, &nearest);
     surface.step_cm_.assign(m.cell_state.size(), 0);
+    const double min_reach2 = static_cast<double>(kStepReachCells) * kStepReachCells;
     for (size_t k = 0; k < has_step.size(); ++k) {
       if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone) || nearest[k] < 0) continue;
-      double reach_cells = kStepReachCells;
-      if (!surface.return_distance_dm_.empty()) {
-        reach_cells = std::max(reach_cells, 0.1 * surface.return_distance_dm_[k] / m.cell_size_m);
-      }
-      if (dist2[k] > reach_cells * reach_cells + 1e-9) continue;
+      const double reach2 =
+          return_dist2.empty() ? min_reach2 : std::max(min_reach2, return_dist2[k]);
+      if (dist2[k] > reach2) continue;
       surface.step_cm_[k] =
           static_cast<uint8_t>(std::min(100.0 * corner_step[nearest[k]] + 0.5, 255.0));
     }
@@ -2226,6 +2227,7 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
 
   double t_cur = t0;
   bool prev_surface = false;
+  int prev_cx = cx, prev_cy = cy;  // the cell the ray left last (a face's foot, on a face hit)
   while (t_cur < t1) {
     const double t_next = std::min({t_max_x, t_max_y, t1});
     const int64_t k = static_cast<int64_t>(cy) * m.grid_cols + cx;
@@ -2292,9 +2294,22 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
         hit.region = m.cell_region[k];
         hit.normal_lidar = T_lidar_road_.linear() * Eigen::Vector3d(-zx, -zy, 1).normalized();
         // Raising the surface by h meets the ray at t + h / den (den < 0: nearer).
-        if (den < 0) {
-          hit.dp_dlevel_lidar = T_lidar_road_.linear() * (d / den);
-          if (!face) hit.dp_dheight_lidar = hit.dp_dlevel_lidar;
+        if (!face && den < 0) {
+          hit.dp_dheight_lidar = T_lidar_road_.linear() * (d / den);
+          hit.dp_dlevel_lidar = hit.dp_dheight_lidar;
+        } else if (face) {
+          // Without the step the ray would go on to the level at the face's foot: that cell's
+          // tangent plane where the ray left it.
+          const int64_t kp = static_cast<int64_t>(prev_cy) * m.grid_cols + prev_cx;
+          const std::array<double, 4> hp = CornerZ(kp);
+          const double ap =
+              std::clamp((p.x() - m.grid_origin_xy_road_m.x()) / cs - prev_cx, 0.0, 1.0);
+          const double bp =
+              std::clamp((p.y() - m.grid_origin_xy_road_m.y()) / cs - prev_cy, 0.0, 1.0);
+          const double gp = hp[3] - hp[1] - hp[2] + hp[0];
+          const double den_foot = d.z() - (hp[1] - hp[0] + gp * bp) / cs * d.x() -
+                                  (hp[2] - hp[0] + gp * ap) / cs * d.y();
+          if (den_foot < 0) hit.dp_dlevel_lidar = T_lidar_road_.linear() * (d / den_foot);
         }
         return hit;
       }
@@ -2303,6 +2318,8 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
       prev_surface = false;
     }
     if (t_next >= t1) break;
+    prev_cx = cx;
+    prev_cy = cy;
     if (t_max_x < t_max_y) {
       cx += step_x;
       t_cur = t_max_x;

@@ -146,7 +146,8 @@ struct RayHit {
   Eigen::Vector3d normal_lidar = Eigen::Vector3d::UnitZ();
   Eigen::Vector3d dp_dheight_lidar = Eigen::Vector3d::Zero();
   // How far the hit moves per metre the level under the ray changes (the ray meets the other side
-  // of a step): dp_dheight_lidar, and on a kerb's face that of the level the face rises from.
+  // of a step): dp_dheight_lidar, and on a kerb's face that of the level the face rises from (the
+  // cell before it along the ray, where the ray would go on to if the step were not there).
   Eigen::Vector3d dp_dlevel_lidar = Eigen::Vector3d::Zero();
 };
 

@@ -790,13 +790,24 @@ TEST(RoadSurfaceTest, ExactIntersectionOnKnownPlanes) {
   const RayHit face = s->Intersect(T_lr * o2, T_lr.linear() * (face_target - o2));
   ASSERT_EQ(face.status, RayHitStatus::kHit);
   EXPECT_LT((m.T_road_lidar * face.p_lidar_m - face_target).norm(), 1e-9);
-  // Raising the planes does not move a hit on the face, but the face's foot level does: without
-  // the kerb the ray would meet the low plane, h / den farther along it per metre h it sinks.
+  // Raising the planes does not move a hit on the face, but the level at the face's foot does:
+  // without the kerb the ray would go on to the low plane, h / den farther per metre h it sinks,
+  // with den from the low plane's slopes. (The high plane tilts across y here so that the two
+  // planes' den differ: the face's height at y = 0 is unchanged.)
   EXPECT_EQ(face.dp_dheight_lidar, Eigen::Vector3d::Zero());
   {
+    RoadModel tilted = m;
+    tilted.regions[1].plane_abc_road = Eigen::Vector3d(0.02, 0.04, 0.15);
+    absl::StatusOr<RoadSurface> st = RoadSurface::Create(tilted);
+    ASSERT_TRUE(st.ok()) << st.status();
+    const RayHit on_face = st->Intersect(T_lr * o2, T_lr.linear() * (face_target - o2));
+    ASSERT_EQ(on_face.status, RayHitStatus::kHit);
+    EXPECT_LT((m.T_road_lidar * on_face.p_lidar_m - face_target).norm(), 1e-9);
     const Eigen::Vector3d d = (face_target - o2).normalized();
-    const double den = d.z() - 0.02 * d.x() + 0.01 * d.y();
-    EXPECT_LT((m.T_road_lidar.linear() * face.dp_dlevel_lidar - d / den).norm(), 1e-9);
+    const double den_low = d.z() - 0.02 * d.x() + 0.01 * d.y();
+    const double den_high = d.z() - 0.02 * d.x() - 0.04 * d.y();
+    ASSERT_GT(std::abs(den_low - den_high), 0.2 * std::abs(den_low));  // the test can tell
+    EXPECT_LT((m.T_road_lidar.linear() * on_face.dp_dlevel_lidar - d / den_low).norm(), 1e-9);
   }
   // Beyond the grid's last road column (kNone) there is nothing to hit.
   const Eigen::Vector3d off_target(27, -2, 0.02 * 27 + 0.02);
