@@ -10,7 +10,7 @@
 // ground's tangent plane at that point. No surface is fitted, so the surface's own error is not
 // in these figures: they are what the pose alone costs, which a surface model's (independent)
 // errors add to rather than cancel. Last, it checks the robust solver's covariance against its
-// errors over the draws (mean squared Mahalanobis distance: 6 when calibrated).
+// errors over the draws (mean squared Mahalanobis distance against a calibrated covariance's).
 //
 //   build/bin/pose_floor --seeds 1,2,3,101 --trials 100 [--num_cones 24] [--max_range_m 80]
 #include <unistd.h>
@@ -20,6 +20,8 @@
 #include <cstdio>
 #include <filesystem>
 #include <iostream>
+#include <limits>
+#include <map>
 #include <optional>
 #include <random>
 #include <string>
@@ -147,8 +149,6 @@ void GroundError(const CameraModel& cam, const Pose& p, const std::vector<Query>
   }
 }
 
-constexpr double kChi2_6_95 = 12.5916;  // 95% quantile of chi-square with 6 dof
-
 double RotationErrorDeg(const Pose& p, const Eigen::Isometry3d& T_true) {
   return Eigen::AngleAxisd(p.R * T_true.linear().transpose()).angle() * 180 / M_PI;
 }
@@ -171,12 +171,39 @@ struct Totals {
 };
 
 // The pose error's squared Mahalanobis distance under the solver's covariance (left rotation
-// vector, translation; ExtrinsicsResult::covariance): 6 on average when that is calibrated.
-double Mahalanobis2(const ExtrinsicsResult& r, const Eigen::Isometry3d& T_true) {
+// vector, translation; ExtrinsicsResult::covariance), or nullopt when that is not finite.
+std::optional<double> Mahalanobis2(const ExtrinsicsResult& r, const Eigen::Isometry3d& T_true) {
+  if (!r.covariance.allFinite()) return std::nullopt;
   const Eigen::AngleAxisd w(T_true.linear() * r.T_camera_lidar.linear().transpose());
   Eigen::Matrix<double, 6, 1> e;
   e << w.angle() * w.axis(), T_true.translation() - r.T_camera_lidar.translation();
-  return e.dot(r.covariance.ldlt().solve(e));
+  const double d2 = e.dot(r.covariance.ldlt().solve(e));
+  return std::isfinite(d2) ? std::optional<double>(d2) : std::nullopt;
+}
+
+// What a calibrated covariance gives. It is scaled by the a-posteriori variance factor
+// SSR / nu (nu = 2 x inliers - 6), so d^2 follows 6 F(6, nu), not chi-square: mean
+// 6 nu / (nu - 2), and its 95% quantile, drawn here (400k Gaussian draws, seeded).
+struct ScaledF {
+  double mean = 0, q95 = 0;
+};
+ScaledF CalibratedReference(int nu) {
+  static std::map<int, ScaledF> cache;
+  if (auto it = cache.find(nu); it != cache.end()) return it->second;
+  std::mt19937_64 rng(7);
+  std::normal_distribution<double> normal;
+  std::vector<double> d2(400000);
+  for (double& v : d2) {
+    double num = 0, den = 0;
+    for (int i = 0; i < 6; ++i) num += std::pow(normal(rng), 2);
+    for (int i = 0; i < nu; ++i) den += std::pow(normal(rng), 2);
+    v = num / (den / nu);
+  }
+  std::nth_element(d2.begin(), d2.begin() + d2.size() * 95 / 100, d2.end());
+  const ScaledF f{nu > 2 ? 6.0 * nu / (nu - 2) : std::numeric_limits<double>::infinity(),
+                  d2[d2.size() * 95 / 100]};
+  cache[nu] = f;
+  return f;
 }
 
 int Run() {
@@ -196,7 +223,7 @@ int Run() {
   Totals all[3];
   int sites = 0;
   std::string calibration;  // the robust solver's covariance against its errors, per site
-  double all_m2 = 0;
+  double all_m2 = 0, all_ref = 0;
   int all_within = 0, all_trials = 0;
   for (absl::string_view part : absl::StrSplit(absl::GetFlag(FLAGS_seeds), ',')) {
     uint64_t seed;
@@ -265,8 +292,8 @@ int Run() {
     std::mt19937_64 rng(seed);
     std::normal_distribution<double> normal;
     Totals site[3];
-    double sum_m2 = 0;
-    int within = 0;
+    double sum_m2 = 0, sum_ref = 0;
+    int within = 0, finite = 0;
     for (int k = 0; k < trials; ++k) {
       std::vector<ConeObservation> cones = exact;
       for (ConeObservation& c : cones) {
@@ -287,9 +314,13 @@ int Run() {
           MaximumLikelihood(*cam,
                             {robust->T_camera_lidar.linear(), robust->T_camera_lidar.translation()},
                             cones, sigma_px, sigma_3d)};
-      const double m2 = Mahalanobis2(*robust, T_true);
-      sum_m2 += m2;
-      within += m2 <= kChi2_6_95;
+      if (const std::optional<double> m2 = Mahalanobis2(*robust, T_true)) {
+        const ScaledF ref = CalibratedReference(2 * robust->num_inliers - 6);
+        sum_m2 += *m2;
+        sum_ref += ref.mean;
+        within += *m2 <= ref.q95;
+        ++finite;
+      }
       for (int s = 0; s < 3; ++s) {
         site[s].rot_deg += RotationErrorDeg(poses[s], T_true) / trials;
         GroundError(*cam, poses[s], queries, T_enu.linear(), &site[s].errors);
@@ -304,12 +335,13 @@ int Run() {
       all[s].mean_m += site[s].mean_m;
       all[s].errors.insert(all[s].errors.end(), site[s].errors.begin(), site[s].errors.end());
     }
-    absl::StrAppendFormat(&calibration, "| %llu | %.2f | %.1f%% |\n",
-                          static_cast<unsigned long long>(seed), sum_m2 / trials,
-                          100.0 * within / trials);
+    absl::StrAppendFormat(&calibration, "| %llu | %d | %.2f | %.2f | %.1f%% |\n",
+                          static_cast<unsigned long long>(seed), finite, sum_m2 / finite,
+                          sum_ref / finite, 100.0 * within / finite);
     all_m2 += sum_m2;
+    all_ref += sum_ref;
     all_within += within;
-    all_trials += trials;
+    all_trials += finite;
     ++sites;
   }
   std::filesystem::remove_all(work);
@@ -318,12 +350,15 @@ int Run() {
                 kNames[s], all[s].rot_deg / sites, Mean(all[s].errors), P95(all[s].errors));
   }
   std::printf(
-      "\nThe robust solver's covariance against its own errors: mean squared Mahalanobis distance "
-      "(6 when calibrated) and the share within the 95%% ellipsoid (chi-square, 6 dof):\n\n"
-      "| site | mean d^2 | within 95%% |\n|---|---|---|\n%s",
+      "\nThe robust solver's covariance against its own errors (draws with a finite covariance): "
+      "mean squared Mahalanobis distance, what a calibrated covariance gives (6 F(6, nu), nu = 2 x "
+      "inliers - 6: the covariance carries the estimated variance factor), and the share within "
+      "that distribution's 95%% quantile:\n\n"
+      "| site | draws | mean d^2 | calibrated | within 95%% |\n|---|---|---|---|---|\n%s",
       calibration.c_str());
   if (all_trials > 0) {
-    std::printf("| all | %.2f | %.1f%% |\n", all_m2 / all_trials, 100.0 * all_within / all_trials);
+    std::printf("| all | %d | %.2f | %.2f | %.1f%% |\n", all_trials, all_m2 / all_trials,
+                all_ref / all_trials, 100.0 * all_within / all_trials);
   }
   return 0;
 }
