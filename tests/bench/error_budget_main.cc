@@ -13,6 +13,7 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <iterator>
 #include <map>
 #include <optional>
 #include <string>
@@ -47,7 +48,7 @@ struct Band {
   int n = 0;
 };
 
-// The surface's own error (true extrinsics) by how far the slope of the plane the ray meets is
+// The surface's own error (true extrinsics) by how far the slope of the surface the ray meets is
 // from the true ground's there: a plane that is right at its returns and tilted carries its
 // error metres away (a crown it spans, a kerb's two levels seen by two rings).
 struct SlopeClass {
@@ -57,11 +58,11 @@ struct SlopeClass {
 constexpr double kSlopeEdges[] = {0.01, 0.02, 0.03};  // rise over run
 const char* const kSlopeLabels[] = {"< 1%", "1-2%", "2-3%", ">= 3%"};
 
-// Angle (radians) between the normal of the region's plane and the true ground's at the true
-// point (ENU); -1 across a kerb's step, where the ground has no slope.
-double SlopeError(const SimulatorOptions& sim, const RoadModel& road, int32_t region,
+// Angle (radians) between the surface's normal where the ray met it (RayHit::normal_lidar: the
+// patch's tangent plane) and the true ground's at the true point (ENU); -1 across a kerb's step,
+// where the ground has no slope, or when the simulator cannot say.
+double SlopeError(const SimulatorOptions& sim, const Eigen::Vector3d& normal_lidar,
                   const Eigen::Isometry3d& T_enu_lidar, const Eigen::Vector3d& p_lidar) {
-  if (region < 0 || region >= static_cast<int32_t>(road.regions.size())) return -1;
   constexpr double kProbeM = 0.05;
   const Eigen::Vector2d en = (T_enu_lidar * p_lidar).head<2>();
   absl::StatusOr<std::vector<SimulatedGroundPoint>> g =
@@ -71,9 +72,7 @@ double SlopeError(const SimulatorOptions& sim, const RoadModel& road, int32_t re
   const double gx = ((*g)[0].up_m - (*g)[1].up_m) / (2 * kProbeM);
   const double gy = ((*g)[2].up_m - (*g)[3].up_m) / (2 * kProbeM);
   if (std::hypot(gx, gy) > 0.3) return -1;
-  const Eigen::Vector3d& abc = road.regions[region].plane_abc_road;
-  const Eigen::Vector3d n_enu = T_enu_lidar.linear() * road.T_road_lidar.linear().transpose() *
-                                Eigen::Vector3d(-abc.x(), -abc.y(), 1).normalized();
+  const Eigen::Vector3d n_enu = T_enu_lidar.linear() * normal_lidar;
   return std::acos(std::clamp(n_enu.dot(Eigen::Vector3d(-gx, -gy, 1).normalized()), -1.0, 1.0));
 }
 
@@ -81,7 +80,7 @@ int Run() {
   const std::string work =
       std::filesystem::temp_directory_path() / absl::StrCat("rc_budget_", getpid());
   std::map<int, Band> bands;  // by 20 m
-  SlopeClass slopes[4];
+  SlopeClass slopes[std::size(kSlopeLabels)];
   std::ofstream samples;
   if (!absl::GetFlag(FLAGS_samples_csv).empty()) {
     samples.open(absl::GetFlag(FLAGS_samples_csv));
@@ -139,12 +138,13 @@ int Run() {
       if (const std::optional<Eigen::Vector3d> ray = camera->Ray(px)) {
         const RayHit hit = surface->Intersect(T_lidar_camera_true.translation(),
                                               T_lidar_camera_true.linear() * *ray);
-        const double slope = hit.status == RayHitStatus::kHit
-                                 ? SlopeError(sim, *road, hit.region, T_enu, p)
-                                 : -1;
+        const double slope =
+            hit.status == RayHitStatus::kHit ? SlopeError(sim, hit.normal_lidar, T_enu, p) : -1;
         if (slope >= 0) {
           int c = 0;
-          while (c < 3 && std::tan(slope) >= kSlopeEdges[c]) ++c;
+          while (c < static_cast<int>(std::size(kSlopeEdges)) && std::tan(slope) >= kSlopeEdges[c]) {
+            ++c;
+          }
           slopes[c].sum += horizontal(b.p_lidar_m);
           slopes[c].over_half_m += horizontal(b.p_lidar_m) > 0.5;
           ++slopes[c].n;
@@ -187,7 +187,7 @@ int Run() {
       "\nThe surface's own error (true extrinsics) by the slope error of the plane the ray meets "
       "(against the true ground's at the true point):\n\n| slope error | n | mean m | share of "
       "the error | > 0.5 m |\n|---|---|---|---|---|\n");
-  for (int c = 0; c < 4; ++c) {
+  for (size_t c = 0; c < std::size(kSlopeLabels); ++c) {
     std::printf("| %s | %d | %.3f | %.0f%% | %d |\n", kSlopeLabels[c], slopes[c].n,
                 slopes[c].n > 0 ? slopes[c].sum / slopes[c].n : 0.0,
                 slope_sum > 0 ? 100 * slopes[c].sum / slope_sum : 0.0, slopes[c].over_half_m);
