@@ -187,14 +187,18 @@ TEST(ReportTest, WritesTheFiguresAndThePage) {
       EXPECT_EQ(img.rows, 720) << f;
     }
   }
-  // The road map (1400 px across 20 blocks: 70 px a block, below a 60 px title): road-frame y
-  // grows up, so the empty rows are the bottom block row and the corner without returns is at
-  // the top left; filled blocks light grey, observed ones without returns dark grey.
+  // The road map: 20 x 15 blocks across road_map_max_px, below the title's 60 px margin (as
+  // report.cc lays it out). Road-frame y grows up, so the empty rows are the bottom block row and
+  // the corner without returns is at the top left; filled blocks light grey, observed ones
+  // without returns dark grey.
   {
     const cv::Mat map = cv::imread(dir + "/cam_road_residuals.png");
-    ASSERT_EQ(map.cols, 1400);
+    const int block_px = ReportOptions{}.road_map_max_px / 20, top = 60;
+    ASSERT_EQ(map.cols, 20 * block_px);
+    ASSERT_GE(map.rows, top + 15 * block_px);
     const auto block = [&](int block_row_from_bottom, int block_col) {
-      return map.at<cv::Vec3b>(60 + (14 - block_row_from_bottom) * 70 + 35, block_col * 70 + 35);
+      return map.at<cv::Vec3b>(top + (14 - block_row_from_bottom) * block_px + block_px / 2,
+                               block_col * block_px + block_px / 2);
     };
     EXPECT_EQ(block(0, 5), cv::Vec3b(25, 25, 25));      // no road
     EXPECT_EQ(block(14, 0), cv::Vec3b(70, 70, 70));     // observed, no return

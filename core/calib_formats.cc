@@ -47,8 +47,9 @@ absl::Status NotFound(const std::string& path) {
   return absl::NotFoundError(absl::StrCat(path, ": no such file"));
 }
 
-// NOT_FOUND for a missing file, INVALID_ARGUMENT for a directory, PERMISSION_DENIED for one that
-// cannot be opened: the file's contents are not at fault (DATA_LOSS is for those).
+// NOT_FOUND for a missing file, INVALID_ARGUMENT for a directory (and, from the callers that open
+// it, PERMISSION_DENIED for one that cannot be opened): the file's contents are not at fault
+// (DATA_LOSS is for those).
 absl::Status CheckIsFile(const std::string& path) {
   std::error_code ec;
   const std::filesystem::file_status st = std::filesystem::status(path, ec);

@@ -25,6 +25,7 @@
 #include <vector>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
 
 namespace roadcalib {
 namespace {
@@ -145,7 +146,10 @@ absl::StatusOr<CameraCalibration> RoundTrip(CalibFormat format, const CameraCali
   if (!written.ok()) return written.status();
   std::vector<std::string> expected;
   for (const std::string& f : files) expected.push_back(dir + "/" + f);
-  EXPECT_EQ(*written, expected);
+  if (*written != expected) {
+    return absl::InternalError(absl::StrCat("wrote ", absl::StrJoin(*written, ", "),
+                                            "; expected ", absl::StrJoin(expected, ", ")));
+  }
   *paths = *written;
   return Import(format, *written);
 }
