@@ -3,8 +3,8 @@
 // FitRoad, the ray cast) and locates the ground-truth queries twice: with the estimated
 // T_camera_lidar, and with the simulator's true one on the same fitted surface (the surface's own
 // error). Errors are horizontal in ENU, in the LiDAR's frame (no georeference involved). A second
-// table splits the surface's own error by how far the slope of the plane each ray meets is from
-// the true ground's at the true point.
+// table splits the surface's own error by how far the surface's slope where each ray meets it is
+// from the true ground's at the true point.
 //
 //   build/bin/error_budget --seeds 1,2,3,101
 #include <algorithm>
@@ -184,9 +184,9 @@ int Run() {
   double slope_sum = 0;
   for (const SlopeClass& c : slopes) slope_sum += c.sum;
   std::printf(
-      "\nThe surface's own error (true extrinsics) by the slope error of the plane the ray meets "
-      "(against the true ground's at the true point):\n\n| slope error | n | mean m | share of "
-      "the error | > 0.5 m |\n|---|---|---|---|---|\n");
+      "\nThe surface's own error (true extrinsics) by the slope error of the surface where the ray "
+      "meets it (against the true ground's at the true point):\n\n| slope error | n | mean m | "
+      "share of the error | > 0.5 m |\n|---|---|---|---|---|\n");
   for (size_t c = 0; c < std::size(kSlopeLabels); ++c) {
     std::printf("| %s | %d | %.3f | %.0f%% | %d |\n", kSlopeLabels[c], slopes[c].n,
                 slopes[c].n > 0 ? slopes[c].sum / slopes[c].n : 0.0,
