@@ -23,7 +23,7 @@ constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr double kBlendStepM = 0.05;
 // RoadSurface: a step the patches keep (see kBlendStepM) at a corner of a cell within this many
 // cells: which side of it a point within the grid's resolution lies on is not known
-// (RayHit::step_m).
+// (RayHit::step_m). Farther from the returns the reach grows to the distance to them.
 constexpr int kStepReachCells = 2;
 constexpr double kDegToRad = M_PI / 180.0;
 
