@@ -11,6 +11,7 @@
 // road): elsewhere kOffRoad.
 // A MapperModel is self-contained: it holds copies of the intrinsics, extrinsics and road model it
 // was built from. Units: pixels in, LiDAR-frame metres out.
+#include <cstdint>
 #include <functional>
 #include <limits>
 #include <memory>
@@ -105,6 +106,12 @@ struct MapperModel {
 absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
                                         const Eigen::Isometry3d& T_camera_lidar,
                                         const RoadModel& road, const MapperOptions& options);
+
+// The rule by which the ray cast turns the extrinsics' covariance and the surface's uncertainty
+// into a position's covariance. A pixel table stores covariances computed by one rule; when the
+// rule changes, this number does, and tables of an older rule are not used. 2: a kerb's reach
+// grows with the distance to the returns and kerb faces carry the step (2026-12-13); 1: before.
+inline constexpr uint32_t kUncertaintyModel = 2;
 
 enum class LocateStatus {
   kOk,

@@ -988,6 +988,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
     absl::StatusOr<std::string> sha = registry_->PutBlob(req.site_id(), *table);
     if (!sha.ok()) return sha.status();
     stored->set_pixel_table_sha256(*sha);
+    stored->set_uncertainty_model(kUncertaintyModel);
     v1::TrainMapperResponse* r = stored->mutable_report();
     r->set_pixel_table_bytes(static_cast<uint64_t>(table_report.bytes));
     r->set_pixel_table_stride_px(static_cast<uint32_t>(table_opts.stride_px));
@@ -1045,7 +1046,18 @@ absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationSer
   if (!geo.ok()) return geo.status();
   auto entry = std::make_shared<LocatorEntry>();
   absl::StatusOr<std::unique_ptr<PixelLocator>> locator = PixelLocator::Create(*model);
-  if (locator.ok() && !mapper_art->mapper().pixel_table_sha256().empty()) {
+  const bool table_current = mapper_art->mapper().uncertainty_model() == kUncertaintyModel;
+  if (locator.ok() && !mapper_art->mapper().pixel_table_sha256().empty() && !table_current) {
+    // Its covariances follow an older rule than the ray cast's: answering from it would give
+    // two bounds for one pixel, depending on its cell. The ray cast answers instead (slower,
+    // the same positions to within the table's tolerance).
+    LogEvent("warning",
+             absl::StrCat("site '", site_id, "' camera '", camera_id, "' mapper version ",
+                          mapper_version, ": its pixel table predates uncertainty model ",
+                          kUncertaintyModel, " (has ", mapper_art->mapper().uncertainty_model(),
+                          "); answering by the ray cast until TrainMapper runs again"));
+  }
+  if (locator.ok() && !mapper_art->mapper().pixel_table_sha256().empty() && table_current) {
     absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> blob =
         registry_->MapBlob(site_id, mapper_art->mapper().pixel_table_sha256());
     if (!blob.ok()) {

@@ -19,8 +19,10 @@
 #include "client/csv.h"
 #include "core/calib_formats.h"
 #include "core/geodesy.h"
+#include "core/mapper.h"
 #include "core/simulator.h"
 #include "gtest/gtest.h"
+#include "server/registry.h"
 #include "tests/integration/server_process.h"
 
 namespace roadcalib::testing {
@@ -264,6 +266,48 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
       RunCommand({BinDir() + "/roadcalib", "sites", "--server", server_->address()});
   ASSERT_EQ(sites.exit_code, 0) << sites.err;
   EXPECT_NE(sites.out.find("e2e-site"), std::string::npos);
+
+  // A pixel table built by an older uncertainty rule is not used: republished with the old rule's
+  // number, the mapper answers as the same mapper without a table does (the ray cast), while
+  // the current table answers some pixels by interpolation, a little differently.
+  {
+    auto registry = server::Registry::Open(*dir_ + "/registry", false);
+    ASSERT_TRUE(registry.ok()) << registry.status();
+    auto mapper = (*registry)->ReadLatest("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1");
+    ASSERT_TRUE(mapper.ok()) << mapper.status();
+    ASSERT_EQ(mapper->mapper().uncertainty_model(), kUncertaintyModel);
+    ASSERT_FALSE(mapper->mapper().pixel_table_sha256().empty());
+    auto answers = [&](v1::StoredArtifact art) {
+      EXPECT_TRUE(
+          (*registry)->Publish("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1", std::move(art)).ok());
+      auto r = client::LocatePixels(*c, "e2e-site", "cam-1", queries);
+      EXPECT_TRUE(r.ok()) << r.status();
+      return r.ok() ? *r : std::vector<client::LocatedRow>{};
+    };
+    const std::vector<client::LocatedRow> with_table = answers(*mapper);
+    v1::StoredArtifact old_rule = *mapper;
+    old_rule.mutable_mapper()->set_uncertainty_model(kUncertaintyModel - 1);
+    const std::vector<client::LocatedRow> old_table = answers(old_rule);
+    v1::StoredArtifact no_table = *mapper;
+    no_table.mutable_mapper()->clear_pixel_table_sha256();
+    const std::vector<client::LocatedRow> exact = answers(no_table);
+    ASSERT_EQ(with_table.size(), queries.size());
+    ASSERT_EQ(old_table.size(), queries.size());
+    ASSERT_EQ(exact.size(), queries.size());
+    int differ = 0;
+    for (size_t r = 0; r < queries.size(); ++r) {
+      const v1::Location& a = old_table[r].location;
+      const v1::Location& b = exact[r].location;
+      EXPECT_EQ(a.status(), b.status()) << r;
+      EXPECT_EQ(a.wgs84().lat_deg(), b.wgs84().lat_deg()) << r;
+      EXPECT_EQ(a.wgs84().lon_deg(), b.wgs84().lon_deg()) << r;
+      EXPECT_EQ(a.horizontal_error_95_m(), b.horizontal_error_95_m()) << r;
+      differ += with_table[r].location.wgs84().lat_deg() != b.wgs84().lat_deg();
+    }
+    EXPECT_GT(differ, 0);  // the table was in use, so the comparison can tell
+    ASSERT_TRUE(
+        (*registry)->Publish("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1", *std::move(mapper)).ok());
+  }
 
   // A newer extrinsics version makes the mapper stale.
   v1::SolveExtrinsicsRequest ext;
