@@ -110,7 +110,8 @@ absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
 // The rule by which the ray cast turns the extrinsics' covariance and the surface's uncertainty
 // into a position's covariance. A pixel table stores covariances computed by one rule; when the
 // rule changes, this number does, and tables of an older rule are not used. 2: a kerb's reach
-// grows with the distance to the returns and kerb faces carry the step (2026-12-13); 1: before.
+// grows with the distance to the returns and kerb faces carry the step (2026-12-13); tables
+// stored before the number existed read as 0.
 inline constexpr uint32_t kUncertaintyModel = 2;
 
 enum class LocateStatus {
