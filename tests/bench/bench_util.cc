@@ -1,5 +1,6 @@
 #include "tests/bench/bench_util.h"
 
+#include <cmath>
 #include <cstdlib>
 #include <fstream>
 #include <iterator>
@@ -75,6 +76,31 @@ absl::StatusOr<SimulatedSite> WriteAndReadSite(const SimulatorOptions& options,
   site.T_camera_lidar_true = *T_true;
   site.T_enu_lidar_true = *T_enu;
   return site;
+}
+
+absl::StatusOr<std::vector<std::optional<Eigen::Vector3d>>> TrueGroundNormalsEnu(
+    const SimulatorOptions& options, const std::vector<Eigen::Vector2d>& east_north_m) {
+  constexpr double kProbeM = 0.05;
+  std::vector<Eigen::Vector2d> probes;
+  probes.reserve(4 * east_north_m.size());
+  for (const Eigen::Vector2d& en : east_north_m) {
+    for (const Eigen::Vector2d& d : {Eigen::Vector2d(kProbeM, 0), Eigen::Vector2d(-kProbeM, 0),
+                                     Eigen::Vector2d(0, kProbeM), Eigen::Vector2d(0, -kProbeM)}) {
+      probes.push_back(en + d);
+    }
+  }
+  absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(options, probes);
+  if (!ground.ok()) return ground.status();
+  std::vector<std::optional<Eigen::Vector3d>> out;
+  out.reserve(east_north_m.size());
+  for (size_t j = 0; j < east_north_m.size(); ++j) {
+    const double gx = ((*ground)[4 * j].up_m - (*ground)[4 * j + 1].up_m) / (2 * kProbeM);
+    const double gy = ((*ground)[4 * j + 2].up_m - (*ground)[4 * j + 3].up_m) / (2 * kProbeM);
+    out.push_back(std::hypot(gx, gy) < 0.3
+                      ? std::optional<Eigen::Vector3d>(Eigen::Vector3d(-gx, -gy, 1).normalized())
+                      : std::nullopt);
+  }
+  return out;
 }
 
 }  // namespace roadcalib::bench

@@ -35,4 +35,10 @@ struct SimulatedSite {
 absl::StatusOr<SimulatedSite> WriteAndReadSite(const SimulatorOptions& options,
                                                const std::string& dir);
 
+// The simulator's true ground normal (ENU, unit, pointing up) at each ENU (east, north) point,
+// from the ground's heights 5 cm around it; nullopt across a kerb's step, where the difference is
+// no slope. One build of the world for all the points.
+absl::StatusOr<std::vector<std::optional<Eigen::Vector3d>>> TrueGroundNormalsEnu(
+    const SimulatorOptions& options, const std::vector<Eigen::Vector2d>& east_north_m);
+
 }  // namespace roadcalib::bench

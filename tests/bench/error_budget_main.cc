@@ -58,24 +58,6 @@ struct SlopeClass {
 constexpr double kSlopeEdges[] = {0.01, 0.02, 0.03};  // rise over run
 const char* const kSlopeLabels[] = {"< 1%", "1-2%", "2-3%", ">= 3%"};
 
-// Angle (radians) between the surface's normal where the ray met it (RayHit::normal_lidar: the
-// patch's tangent plane) and the true ground's at the true point (ENU); -1 across a kerb's step,
-// where the ground has no slope, or when the simulator cannot say.
-double SlopeError(const SimulatorOptions& sim, const Eigen::Vector3d& normal_lidar,
-                  const Eigen::Isometry3d& T_enu_lidar, const Eigen::Vector3d& p_lidar) {
-  constexpr double kProbeM = 0.05;
-  const Eigen::Vector2d en = (T_enu_lidar * p_lidar).head<2>();
-  absl::StatusOr<std::vector<SimulatedGroundPoint>> g =
-      SimulatedGround(sim, {en + Eigen::Vector2d(kProbeM, 0), en - Eigen::Vector2d(kProbeM, 0),
-                            en + Eigen::Vector2d(0, kProbeM), en - Eigen::Vector2d(0, kProbeM)});
-  if (!g.ok()) return -1;
-  const double gx = ((*g)[0].up_m - (*g)[1].up_m) / (2 * kProbeM);
-  const double gy = ((*g)[2].up_m - (*g)[3].up_m) / (2 * kProbeM);
-  if (std::hypot(gx, gy) > 0.3) return -1;
-  const Eigen::Vector3d n_enu = T_enu_lidar.linear() * normal_lidar;
-  return std::acos(std::clamp(n_enu.dot(Eigen::Vector3d(-gx, -gy, 1).normalized()), -1.0, 1.0));
-}
-
 int Run() {
   const std::string work =
       std::filesystem::temp_directory_path() / absl::StrCat("rc_budget_", getpid());
@@ -119,6 +101,12 @@ int Run() {
     absl::StatusOr<client::CsvTable> truth =
         client::CsvTable::Read(dir + "/ground_truth/queries_truth.csv");
     if (!est.ok() || !tru.ok() || !truth.ok()) return 1;
+    struct SurfaceHit {
+      Eigen::Vector2d east_north_m;  // of the true point
+      Eigen::Vector3d normal_enu;    // of the surface where the ray (true extrinsics) met it
+      double error_m;                // the surface's own horizontal error
+    };
+    std::vector<SurfaceHit> hits;
     for (size_t r = 0; r < truth->rows(); ++r) {
       const Eigen::Vector2d px(*truth->Num(r, "u"), *truth->Num(r, "v"));
       const Eigen::Vector3d p(*truth->Num(r, "x_lidar"), *truth->Num(r, "y_lidar"),
@@ -138,22 +126,32 @@ int Run() {
       if (const std::optional<Eigen::Vector3d> ray = camera->Ray(px)) {
         const RayHit hit = surface->Intersect(T_lidar_camera_true.translation(),
                                               T_lidar_camera_true.linear() * *ray);
-        const double slope =
-            hit.status == RayHitStatus::kHit ? SlopeError(sim, hit.normal_lidar, T_enu, p) : -1;
-        if (slope >= 0) {
-          int c = 0;
-          while (c < static_cast<int>(std::size(kSlopeEdges)) && std::tan(slope) >= kSlopeEdges[c]) {
-            ++c;
-          }
-          slopes[c].sum += horizontal(b.p_lidar_m);
-          slopes[c].over_half_m += horizontal(b.p_lidar_m) > 0.5;
-          ++slopes[c].n;
+        if (hit.status == RayHitStatus::kHit) {
+          hits.push_back({(T_enu * p).head<2>(), T_enu.linear() * hit.normal_lidar,
+                          horizontal(b.p_lidar_m)});
         }
       }
       band.sum_est += horizontal(a.p_lidar_m);
       band.sum_true += horizontal(b.p_lidar_m);
       band.sum_pose += (T_enu.linear() * (a.p_lidar_m - b.p_lidar_m)).head<2>().norm();
       ++band.n;
+    }
+    std::vector<Eigen::Vector2d> east_north;
+    for (const SurfaceHit& h : hits) east_north.push_back(h.east_north_m);
+    absl::StatusOr<std::vector<std::optional<Eigen::Vector3d>>> normals =
+        bench::TrueGroundNormalsEnu(sim, east_north);
+    if (!normals.ok()) return 1;
+    for (size_t j = 0; j < hits.size(); ++j) {
+      if (!(*normals)[j]) continue;  // across a kerb's step the ground has no slope
+      const double slope =
+          std::acos(std::clamp(hits[j].normal_enu.dot(*(*normals)[j]), -1.0, 1.0));
+      int c = 0;
+      while (c < static_cast<int>(std::size(kSlopeEdges)) && std::tan(slope) >= kSlopeEdges[c]) {
+        ++c;
+      }
+      slopes[c].sum += hits[j].error_m;
+      slopes[c].over_half_m += hits[j].error_m > 0.5;
+      ++slopes[c].n;
     }
     std::printf(
         "seed %llu: rotation error %.4f deg (solver's 1-sigma %.4f deg), translation error %.4f m "

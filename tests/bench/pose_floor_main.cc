@@ -258,32 +258,23 @@ int Run() {
            {*cones_truth->Num(r, "x"), *cones_truth->Num(r, "y"), *cones_truth->Num(r, "z")},
            {*cones_truth->Num(r, "u"), *cones_truth->Num(r, "v")}});
     }
-    // The true ground's normal at each query, from its heights 5 cm around the point.
+    // The true ground's normal at each query.
     std::vector<Query> queries;
-    std::vector<Eigen::Vector2d> probes;
-    constexpr double kProbeM = 0.05;
     const double max_range = absl::GetFlag(FLAGS_max_range_m);
     std::vector<size_t> rows;
+    std::vector<Eigen::Vector2d> east_north;
     for (size_t r = 0; r < queries_truth->rows(); ++r) {
-      if (max_range <= 0 || *queries_truth->Num(r, "range_m") <= max_range) rows.push_back(r);
+      if (max_range > 0 && *queries_truth->Num(r, "range_m") > max_range) continue;
+      rows.push_back(r);
+      east_north.emplace_back(*queries_truth->Num(r, "e"), *queries_truth->Num(r, "n"));
     }
-    for (size_t r : rows) {
-      const Eigen::Vector2d en(*queries_truth->Num(r, "e"), *queries_truth->Num(r, "n"));
-      for (const Eigen::Vector2d& d : {Eigen::Vector2d(kProbeM, 0), Eigen::Vector2d(-kProbeM, 0),
-                                       Eigen::Vector2d(0, kProbeM), Eigen::Vector2d(0, -kProbeM)}) {
-        probes.push_back(en + d);
-      }
-    }
-    absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(sim, probes);
-    if (!ground.ok()) return 1;
+    absl::StatusOr<std::vector<std::optional<Eigen::Vector3d>>> normals =
+        bench::TrueGroundNormalsEnu(sim, east_north);
+    if (!normals.ok()) return 1;
     for (size_t j = 0; j < rows.size(); ++j) {
       const size_t r = rows[j];
-      const double gx = ((*ground)[4 * j].up_m - (*ground)[4 * j + 1].up_m) / (2 * kProbeM);
-      const double gy = ((*ground)[4 * j + 2].up_m - (*ground)[4 * j + 3].up_m) / (2 * kProbeM);
-      // Across a kerb's step the difference is no slope: take the level ground's normal there.
-      const Eigen::Vector3d n_enu = std::hypot(gx, gy) < 0.3
-                                        ? Eigen::Vector3d(-gx, -gy, 1).normalized()
-                                        : Eigen::Vector3d::UnitZ();
+      // Across a kerb's step: the level ground's normal.
+      const Eigen::Vector3d n_enu = (*normals)[j].value_or(Eigen::Vector3d::UnitZ());
       queries.push_back({{*queries_truth->Num(r, "u"), *queries_truth->Num(r, "v")},
                          {*queries_truth->Num(r, "x_lidar"), *queries_truth->Num(r, "y_lidar"),
                           *queries_truth->Num(r, "z_lidar")},
