@@ -2225,6 +2225,14 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
   const double t_delta_x = step_x != 0 ? std::abs(1 / dgx) : kInf;
   const double t_delta_y = step_y != 0 ? std::abs(1 / dgy) : kInf;
 
+  // Slopes (metres per metre, road frame) of the bilinear patch of cell (col, row) at q.
+  auto patch_slopes = [&](int col, int row, const Eigen::Vector3d& q) {
+    const std::array<double, 4> hz = CornerZ(static_cast<int64_t>(row) * m.grid_cols + col);
+    const double a = std::clamp((q.x() - m.grid_origin_xy_road_m.x()) / cs - col, 0.0, 1.0);
+    const double b = std::clamp((q.y() - m.grid_origin_xy_road_m.y()) / cs - row, 0.0, 1.0);
+    const double g = hz[3] - hz[1] - hz[2] + hz[0];
+    return Eigen::Vector2d((hz[1] - hz[0] + g * b) / cs, (hz[2] - hz[0] + g * a) / cs);
+  };
   double t_cur = t0;
   bool prev_surface = false;
   int prev_cx = cx, prev_cy = cy;  // the cell the ray left last (a face's foot, on a face hit)
@@ -2280,10 +2288,9 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
       const double t_hit = tau_hit >= 0 ? t_cur + tau_hit : -1;
       if (t_hit >= 0 && t_hit <= max_range_m) {
         const Eigen::Vector3d p = o + t_hit * d;
-        const double a = std::clamp((p.x() - m.grid_origin_xy_road_m.x()) / cs - cx, 0.0, 1.0);
-        const double b = std::clamp((p.y() - m.grid_origin_xy_road_m.y()) / cs - cy, 0.0, 1.0);
-        // The patch's tangent plane at the hit: slopes in metres per metre.
-        const double zx = (e + g * b) / cs, zy = (f + g * a) / cs;
+        // The patch's tangent plane at the hit.
+        const Eigen::Vector2d slopes = patch_slopes(cx, cy, p);
+        const double zx = slopes.x(), zy = slopes.y();
         const double den = d.z() - zx * d.x() - zy * d.y();
         hit.status = RayHitStatus::kHit;
         hit.p_lidar_m = T_lidar_road_ * p;
@@ -2300,15 +2307,8 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
         } else if (face) {
           // Without the step the ray would go on to the level at the face's foot: that cell's
           // tangent plane where the ray left it.
-          const int64_t kp = static_cast<int64_t>(prev_cy) * m.grid_cols + prev_cx;
-          const std::array<double, 4> hp = CornerZ(kp);
-          const double ap =
-              std::clamp((p.x() - m.grid_origin_xy_road_m.x()) / cs - prev_cx, 0.0, 1.0);
-          const double bp =
-              std::clamp((p.y() - m.grid_origin_xy_road_m.y()) / cs - prev_cy, 0.0, 1.0);
-          const double gp = hp[3] - hp[1] - hp[2] + hp[0];
-          const double den_foot = d.z() - (hp[1] - hp[0] + gp * bp) / cs * d.x() -
-                                  (hp[2] - hp[0] + gp * ap) / cs * d.y();
+          const Eigen::Vector2d foot = patch_slopes(prev_cx, prev_cy, p);
+          const double den_foot = d.z() - foot.x() * d.x() - foot.y() * d.y();
           if (den_foot < 0) hit.dp_dlevel_lidar = T_lidar_road_.linear() * (d / den_foot);
         }
         return hit;
