@@ -246,9 +246,10 @@ class RayCastLocator final : public PixelLocator {
     }
     if (hit.region >= 0 && hit.region < static_cast<int32_t>(surface_.model().regions.size())) {
       double sigma = surface_.model().regions[hit.region].rms_residual_m;
+      double step_sigma = 0;
       if (hit.return_distance_m < 0) {
-        // A mapper stored without the road's residual map (before the terms below): the sigma
-        // its pixel table was built with, so that table and fallback answers agree.
+        // A road stored without its residual map: the distance to the returns is not known, and
+        // only a hole has a term of its own (from the nearest observed cell).
         if (hit.extrapolated) {
           sigma = std::max(sigma,
                            std::hypot(filled_sigma_m_, filled_slope_sigma_ * hit.fill_distance_m));
@@ -261,14 +262,12 @@ class RayCastLocator final : public PixelLocator {
         sigma = hit.extrapolated
                     ? std::max(sigma, std::hypot(filled_sigma_m_, filled_slope_sigma_ * distance))
                     : std::max(sigma, filled_slope_sigma_ * distance);
-      }
-      cov += sigma * sigma * hit.dp_dheight_lidar * hit.dp_dheight_lidar.transpose();
-      if (hit.return_distance_m >= 0) {
         // Near a step (a kerb), which side of it the point lies on is not known: either level, a
         // sigma of half the step, along the ray (a hit on the kerb's face moves too).
-        const double step_sigma = 0.5 * hit.step_m;
-        cov += step_sigma * step_sigma * hit.dp_dlevel_lidar * hit.dp_dlevel_lidar.transpose();
+        step_sigma = 0.5 * hit.step_m;
       }
+      cov += sigma * sigma * hit.dp_dheight_lidar * hit.dp_dheight_lidar.transpose() +
+             step_sigma * step_sigma * hit.dp_dlevel_lidar * hit.dp_dlevel_lidar.transpose();
     }
     return cov;
   }
