@@ -1040,26 +1040,26 @@ absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationSer
   absl::StatusOr<v1::StoredArtifact> geo_art =
       registry_->Read(site_id, v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id, georeference_version);
   if (!geo_art.ok()) return geo_art.status();
-  absl::StatusOr<MapperModel> model = FromProto(mapper_art->mapper());
+  const v1::StoredMapper& stored = mapper_art->mapper();
+  absl::StatusOr<MapperModel> model = FromProto(stored);
   if (!model.ok()) return model.status();
   absl::StatusOr<GeoreferenceResult> geo = FromProto(geo_art->georeference().result());
   if (!geo.ok()) return geo.status();
   auto entry = std::make_shared<LocatorEntry>();
   absl::StatusOr<std::unique_ptr<PixelLocator>> locator = PixelLocator::Create(*model);
-  const bool table_current = mapper_art->mapper().uncertainty_model() == kUncertaintyModel;
-  if (locator.ok() && !mapper_art->mapper().pixel_table_sha256().empty() && !table_current) {
+  if (locator.ok() && !stored.pixel_table_sha256().empty() &&
+      stored.uncertainty_model() != kUncertaintyModel) {
     // Its covariances follow an older rule than the ray cast's: answering from it would give
     // two bounds for one pixel, depending on its cell. The ray cast answers instead (slower,
     // the same positions to within the table's tolerance).
     LogEvent("warning",
              absl::StrCat("site '", site_id, "' camera '", camera_id, "' mapper version ",
                           mapper_version, ": its pixel table predates uncertainty model ",
-                          kUncertaintyModel, " (has ", mapper_art->mapper().uncertainty_model(),
+                          kUncertaintyModel, " (has ", stored.uncertainty_model(),
                           "); answering by the ray cast until TrainMapper runs again"));
-  }
-  if (locator.ok() && !mapper_art->mapper().pixel_table_sha256().empty() && table_current) {
+  } else if (locator.ok() && !stored.pixel_table_sha256().empty()) {
     absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> blob =
-        registry_->MapBlob(site_id, mapper_art->mapper().pixel_table_sha256());
+        registry_->MapBlob(site_id, stored.pixel_table_sha256());
     if (!blob.ok()) {
       return absl::Status(blob.status().code(),
                           absl::StrCat("mapper version ", mapper_version, " of '", camera_id,
@@ -1076,7 +1076,7 @@ absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationSer
   entry->locator = std::move(*locator);
   entry->mapper_derived_from.assign(mapper_art->metadata().derived_from().begin(),
                                     mapper_art->metadata().derived_from().end());
-  entry->mapper_lidar_id = mapper_art->mapper().lidar_id();
+  entry->mapper_lidar_id = stored.lidar_id();
   absl::StatusOr<LidarGeoreference> lg = LidarGeoreference::Create(*geo);
   if (!lg.ok()) {
     return absl::DataLossError(absl::StrCat("georeference version ", georeference_version, " of '",
