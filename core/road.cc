@@ -25,6 +25,11 @@ constexpr double kBlendStepM = 0.05;
 // cells: which side of it a point within the grid's resolution lies on is not known
 // (RayHit::step_m). Farther from the returns the reach grows to the distance to them.
 constexpr int kStepReachCells = 2;
+// FitTile: point_region of a ground candidate in a grazing tile too sparse to make road.
+constexpr int32_t kGrazingGround = -2;
+// Ring interpolation: brackets further off their cell's surface than a tall kerb are not ground
+// the surface can follow.
+constexpr double kMaxRingOffsetM = 0.3;
 constexpr double kDegToRad = M_PI / 180.0;
 
 // LiDAR drivers report "no return" as (0, 0, 0); nothing real lies this close to the sensor.
@@ -990,6 +995,8 @@ void FitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo
   const double grazing_slope = opt.max_ground_offset_m / opt.ground_cell_m;
   if (n < min_points && ctx->sensor_height_m > 0 &&
       ctx->sensor_height_m < grazing_slope * mid.norm()) {
+    // Still ground candidates: the ring interpolation may use them between rings.
+    for (int64_t i = 0; i < n; ++i) (*ctx->point_region)[idx[i]] = kGrazingGround;
     finish_leaf();
     return;
   }
@@ -1590,30 +1597,44 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     const int b = static_cast<int>(std::floor((std::atan2(y, x) + M_PI) / (2 * M_PI) * bins));
     return std::clamp(b, 0, bins - 1);
   };
-  // Road returns' ranges per bearing bin, sorted.
-  std::vector<int64_t> bin_offsets;
-  std::vector<float> bin_ranges, bin_z;  // bin_z: the returns' heights, in the same order
-  {
+  // Returns per bearing bin, sorted by range, with their heights and positions: the road's, and
+  // for the ring interpolation also the ground of grazing tiles too sparse to make road (between
+  // far rings they are what there is).
+  struct BearingBins {
+    std::vector<int64_t> offsets;
+    std::vector<float> range, x, y, z;
+  };
+  auto make_bins = [&](bool with_grazing) {
+    BearingBins out;
     std::vector<int32_t> key(n, -1);
     for (int64_t i = 0; i < n; ++i) {
-      if (point_region[i] >= 0) key[i] = bin_of(pts[i].x(), pts[i].y());
+      if (point_region[i] >= 0 || (with_grazing && point_region[i] == kGrazingGround)) {
+        key[i] = bin_of(pts[i].x(), pts[i].y());
+      }
     }
     std::vector<int32_t> order;
-    GroupByKey(key, bins, &bin_offsets, &order);
-    std::vector<std::pair<float, float>> rz(order.size());
+    GroupByKey(key, bins, &out.offsets, &order);
+    std::vector<std::pair<float, int32_t>> ranged(order.size());
     for (size_t j = 0; j < order.size(); ++j) {
-      rz[j] = {std::hypot(pts[order[j]].x(), pts[order[j]].y()), pts[order[j]].z()};
+      ranged[j] = {std::hypot(pts[order[j]].x(), pts[order[j]].y()), order[j]};
     }
     for (int b = 0; b < bins; ++b) {
-      std::sort(rz.begin() + bin_offsets[b], rz.begin() + bin_offsets[b + 1]);
+      std::sort(ranged.begin() + out.offsets[b], ranged.begin() + out.offsets[b + 1]);
     }
-    bin_ranges.resize(rz.size());
-    bin_z.resize(rz.size());
-    for (size_t j = 0; j < rz.size(); ++j) {
-      bin_ranges[j] = rz[j].first;
-      bin_z[j] = rz[j].second;
+    for (const auto& [range, i] : ranged) {
+      out.range.push_back(range);
+      out.x.push_back(pts[i].x());
+      out.y.push_back(pts[i].y());
+      out.z.push_back(pts[i].z());
     }
-  }
+    return out;
+  };
+  BearingBins road_bins = make_bins(false);
+  BearingBins ring_bins;
+  if (opt.ring_interpolation) ring_bins = make_bins(true);
+  const std::vector<int64_t>& bin_offsets = road_bins.offsets;
+  const std::vector<float>& bin_ranges = road_bins.range;
+  const std::vector<float>& bin_z = road_bins.z;
   // The disc under the sensor that its lowest beam cannot see, per bearing: where the steepest
   // return of the bin (on whatever it hit) would have met the dominant plane.
   std::vector<double> blind_range(bins, 0);
@@ -1738,8 +1759,6 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     }
   }
   std::vector<int32_t>().swap(point_region);
-  std::vector<float>().swap(bin_ranges);
-  std::vector<float>().swap(bin_z);
 
   model.grid_origin_xy_road_m = Eigen::Vector2d(g.x0, g.y0);
   model.cell_size_m = g.cell;
@@ -1937,6 +1956,71 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   }
   std::vector<RoadRegion>().swap(fitted_regions);
 
+  // Ring interpolation: the residuals, from the cell's own surface, of the returns that bracket
+  // the cell along its bearing, interpolated at the cell.
+  if (opt.ring_interpolation) {
+    model.cell_offset_mm.assign(cells, 0);
+    const BearingBins& rb = ring_bins;
+    const RoadRegion* region = nullptr;  // the cell's
+    // Mean residual from the cell's region of one bracket: the returns of the cell's bearing bin
+    // and its two neighbours within a cell in range of the bracket's, on its side of the cell
+    // (range in [lo, hi]). Three bins and a cell of range average a few returns of the ring either
+    // side of the bearing, whose residuals vary linearly along it.
+    auto side_residual = [&](int b, double lo, double hi) {
+      double sum = 0;
+      int count = 0;
+      for (int d = -1; d <= 1; ++d) {
+        const int bb = (b + d + bins) % bins;
+        const auto begin = rb.range.begin() + rb.offsets[bb];
+        const auto end = rb.range.begin() + rb.offsets[bb + 1];
+        for (auto it = std::lower_bound(begin, end, static_cast<float>(lo)); it != end && *it <= hi;
+             ++it) {
+          const size_t i = static_cast<size_t>(it - rb.range.begin());
+          sum += rb.z[i] - RegionHeight(*region, rb.x[i], rb.y[i]);
+          ++count;
+        }
+      }
+      return sum / std::max(count, 1);
+    };
+    for (int r = 0; r < g.rows; ++r) {
+      for (int c = 0; c < g.cols; ++c) {
+        const int64_t k = static_cast<int64_t>(r) * g.cols + c;
+        if (has_points[k] || model.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) {
+          continue;
+        }
+        const double x = g.CenterX(c), y = g.CenterY(r);
+        const double rho = std::hypot(x, y);
+        const int b = bin_of(x, y);
+        const int64_t first = rb.offsets[b], last = rb.offsets[b + 1];
+        const int64_t j = std::lower_bound(rb.range.begin() + first, rb.range.begin() + last,
+                                           static_cast<float>(rho)) -
+                          rb.range.begin();
+        if (j == first || j == last) continue;
+        // Brackets no farther apart than a shadow the hole filling bridges.
+        const double gap = rb.range[j] - rb.range[j - 1];
+        const double typical =
+            typical_gap[static_cast<size_t>(b) * lat_n +
+                        std::min(lat_n - 1, static_cast<int>(std::lround(rho / lattice)))];
+        if (gap > 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0))) continue;
+        region = &model.regions[model.cell_region[k]];
+        const double below = side_residual(b, rb.range[j - 1] - g.cell,
+                                           std::min<double>(rb.range[j - 1] + g.cell, rho));
+        const double above =
+            side_residual(b, std::max<double>(rb.range[j] - g.cell, rho), rb.range[j] + g.cell);
+        // Both brackets on the cell's level (the plane is right there, or off by the same at both:
+        // a level or a height error), not a kerb between them; and no further off than a kerb.
+        const bool same_level = std::abs(below - above) <= kBlendStepM ||
+                                (std::abs(below) <= kBlendStepM && std::abs(above) <= kBlendStepM);
+        if (!same_level || std::max(std::abs(below), std::abs(above)) > kMaxRingOffsetM) continue;
+        const double w = gap > 0 ? std::clamp((rho - rb.range[j - 1]) / gap, 0.0, 1.0) : 0.5;
+        model.cell_offset_mm[k] =
+            static_cast<int16_t>(std::lround(1000 * ((1 - w) * below + w * above)));
+      }
+    }
+  }
+  road_bins = BearingBins();
+  ring_bins = BearingBins();
+
   int64_t n_observed = 0, n_filled = 0;
   for (int64_t c = 0; c < cells; ++c) {
     const uint8_t state = model.cell_state[c];
@@ -1995,6 +2079,19 @@ absl::Status ValidateRoadModel(const RoadModel& m) {
     return absl::InvalidArgumentError(
         absl::StrCat("cell_residual_rms_mm: ", m.cell_residual_rms_mm.size(), " values for ", cells,
                      " cells (or none)"));
+  }
+  if (!m.cell_offset_mm.empty()) {
+    if (static_cast<int64_t>(m.cell_offset_mm.size()) != cells) {
+      return absl::InvalidArgumentError(absl::StrCat("cell_offset_mm: ", m.cell_offset_mm.size(),
+                                                     " values for ", cells, " cells (or none)"));
+    }
+    // The fit writes at most the blend step; a metre is no interpolation between rings.
+    for (size_t k = 0; k < m.cell_offset_mm.size(); ++k) {
+      if (std::abs(m.cell_offset_mm[k]) > 1000) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("cell_offset_mm[", k, "]: ", m.cell_offset_mm[k], " mm exceeds 1 m"));
+      }
+    }
   }
   if (static_cast<int64_t>(m.cell_state.size()) != cells) {
     return absl::InvalidArgumentError(absl::StrCat("cell_state: ", m.cell_state.size(),
@@ -2055,6 +2152,11 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
     const double y = m.grid_origin_xy_road_m.y() + corner_row * m.cell_size_m;
     return RegionHeight(m.regions[m.cell_region[k]], x, y);
   };
+  // A cell's own height at a corner: its region's, plus the ring interpolation's offset.
+  auto cell_z = [&](int64_t k, int corner_col, int corner_row) {
+    const double offset = m.cell_offset_mm.empty() ? 0 : 0.001 * m.cell_offset_mm[k];
+    return plane_z(k, corner_col, corner_row) + offset;
+  };
   // The largest step the patches keep at a corner of each cell (a kerb's height).
   std::vector<float> corner_step(m.cell_state.size(), 0);
   for (int r = 0; r < m.grid_rows; ++r) {
@@ -2063,7 +2165,7 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
       if (m.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) continue;
       for (int q = 0; q < 4; ++q) {
         const int cc = c + (q & 1), cr = r + (q >> 1);  // the corner, in grid lines
-        const double own = plane_z(k, cc, cr);
+        const double own = cell_z(k, cc, cr);
         double sum = 0;
         int n = 0;
         for (int nr = cr - 1; nr <= cr; ++nr) {
@@ -2071,7 +2173,7 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
             if (nr < 0 || nc < 0 || nr >= m.grid_rows || nc >= m.grid_cols) continue;
             const int64_t j = static_cast<int64_t>(nr) * m.grid_cols + nc;
             if (m.cell_state[j] == static_cast<uint8_t>(CellState::kNone)) continue;
-            const double z = plane_z(j, cc, cr);
+            const double z = cell_z(j, cc, cr);
             if (std::abs(z - own) <= kBlendStepM) {
               sum += z;
               ++n;
@@ -2081,7 +2183,7 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
           }
         }
         const double z = sum / n;  // n >= 1: the cell itself
-        surface.corner_dz_[k][q] = static_cast<float>(z - own);
+        surface.corner_dz_[k][q] = static_cast<float>(z - plane_z(k, cc, cr));
         surface.cell_zmax_[k] = std::max(surface.cell_zmax_[k], static_cast<float>(z));
         zmin = std::min(zmin, z);
       }

@@ -12,7 +12,8 @@
 // rings of road returns along its bearing that are no farther apart than the scan's typical ring
 // gap there: observed) or the cell is a real hole: the blind disc under the sensor, a shadow
 // behind an object, the ground beyond the last ring (filled, from a low-order fit to the
-// surrounding ground).
+// surrounding ground). Between rings and across shadows the surface follows the returns that
+// bracket a cell along its bearing (ring interpolation: an offset per cell on its region's plane).
 // RoadSurface answers height queries and intersects rays with the surface, exactly, by walking the
 // grid cells the ray crosses. Up-sampling (paper: 1 cm) streams points, never materialising them.
 // Units: metres. Input cloud in the LiDAR frame.
@@ -61,6 +62,14 @@ struct RoadFitOptions {
   // already fits them and quadrics change little; large regions over curved roads gain (road_test,
   // docs/accuracy.md).
   bool quadric_patches = false;
+  // Between two rings of road returns along a bearing (far rings metres apart, a shadow behind a
+  // vehicle), the surface follows the returns that bracket the cell: its region's plane plus their
+  // residuals from that plane, interpolated along the bearing (RoadModel::cell_offset_mm). A plane
+  // fitted to far, one-ring tiles tilts by a few per cent between the rings, which at grazing
+  // incidence is most of the surface's error. Each bracket is the mean residual of its bearing's
+  // returns within a cell of it, and counts only on the cell's level (within the blend step of the
+  // plane: a return beyond a kerb says nothing of this side). Off in paper mode (planes only).
+  bool ring_interpolation = true;
   // Polled between the fit's stages: true stops it with CANCELLED (the caller went away).
   std::function<bool()> cancelled;
 };
@@ -110,6 +119,10 @@ struct RoadModel {
   // kNoResidualMm where the cell holds no road point. Empty in models stored before the map
   // existed.
   std::vector<uint16_t> cell_residual_rms_mm;
+  // Per cell (row-major), what the surface adds to its region's height (road-frame z,
+  // millimetres, at the cell's centre; RoadFitOptions::ring_interpolation): 0 where the cell holds
+  // returns or nothing brackets it. Empty: none (paper mode, models stored before it existed).
+  std::vector<int16_t> cell_offset_mm;
   // Metrics.
   int64_t input_points = 0;
   int64_t road_points = 0;    // points accepted as road surface (after noise removal)
@@ -192,9 +205,9 @@ class RoadSurface {
   double CellZ(int64_t k, double a, double b) const;
   RoadModel model_;
   // The surface the ray cast and HeightAt use: per cell, a bilinear patch through its corners
-  // (00, 10, 01, 11). A corner's height is the mean of the planes of the cells sharing it that
-  // agree with this cell's plane there to within kBlendStepM: the fit's seams between regions
-  // close (continuous), a kerb's step stays. The up-sampling keeps the planes (the paper's).
+  // (00, 10, 01, 11). A corner's height is the mean of the heights (plane plus ring offset) of
+  // the cells sharing it that agree with this cell's there to within kBlendStepM: the fit's seams
+  // between regions close (continuous), a kerb's step stays. The up-sampling keeps the planes (the paper's).
   // Stored as offsets from the cell's own plane (small, so float loses nothing that matters).
   std::vector<std::array<float, 4>> corner_dz_;
   std::vector<float> cell_zmax_;  // highest corner of each patch (a bilinear patch peaks there)

@@ -311,6 +311,62 @@ TEST(FitRoadTest, SurfaceMatchesTruthOnCarriageway) {
               model.observed_area_m2 / (model.observed_area_m2 + model.filled_area_m2), 1e-12);
 }
 
+// Far rings lie metres apart; a tile seen by one ring takes its plane from a neighbourhood that
+// may cross the crown or a kerb, and tilts. The ring interpolation makes the surface follow the
+// returns that bracket each cell along its bearing instead, which the truth measures: the same
+// scan fitted both ways.
+TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
+  const Scan& scan = SharedScan();
+  RoadFitOptions planes_only;
+  planes_only.ring_interpolation = false;
+  absl::StatusOr<RoadModel> off = FitRoad(scan.cloud, planes_only);
+  ASSERT_TRUE(off.ok()) << off.status();
+  const RoadModel& on = SharedModel();
+  EXPECT_TRUE(off->cell_offset_mm.empty());
+  ASSERT_EQ(on.cell_offset_mm.size(), on.cell_state.size());
+  // Cells holding returns keep their plane; only cells between returns move.
+  int moved = 0;
+  for (size_t k = 0; k < on.cell_offset_mm.size(); ++k) {
+    if (on.cell_residual_rms_mm[k] != kNoResidualMm) {
+      EXPECT_EQ(on.cell_offset_mm[k], 0) << k;
+    }
+    moved += on.cell_offset_mm[k] != 0;
+  }
+  EXPECT_GT(moved, 1000);
+  // Everything but the offsets is the same fit.
+  EXPECT_EQ(off->cell_region, on.cell_region);
+  EXPECT_EQ(off->cell_state, on.cell_state);
+  absl::StatusOr<RoadSurface> with = RoadSurface::Create(on);
+  absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
+  ASSERT_TRUE(with.ok() && without.ok());
+  // The carriageway 35-60 m out, where the rings are 2-5 m apart (half a metre from the kerbs).
+  auto far_errors = [&](const RoadSurface& surface) {
+    double ss = 0;
+    int n = 0;
+    for (double x : {-1.0, 1.0}) {
+      for (double d = 35; d <= 60; d += 0.37) {
+        for (double y = kFarKerbY + 0.5; y <= kNearKerbY - 0.5; y += 0.23) {
+          const std::optional<double> e = HeightError(surface, scan.T_world_lidar,
+                                                      Eigen::Vector3d(x * d, y, GroundZ(x * d, y)));
+          if (!e) continue;
+          ss += *e * *e;
+          ++n;
+        }
+      }
+    }
+    EXPECT_GT(n, 1000);
+    return std::sqrt(ss / std::max(n, 1));
+  };
+  const double rms_with = far_errors(*with), rms_without = far_errors(*without);
+  std::printf(
+      "carriageway 35-60 m: height rms %.4f m with the ring interpolation, %.4f m without\n",
+      rms_with, rms_without);
+  // 0.0236 against 0.0258 m here (2 cm isotropic noise on every return, which the brackets'
+  // means carry and the planes average out); on the simulated sites, with range noise, the gain is
+  // larger (docs/accuracy.md).
+  EXPECT_LT(rms_with, 0.95 * rms_without);
+}
+
 TEST(FitRoadTest, VehiclesPoleAndBushAreNotRoad) {
   const RoadModel& model = SharedModel();
   absl::StatusOr<RoadSurface> surface = RoadSurface::Create(model);
@@ -863,6 +919,37 @@ TEST(RoadSurfaceTest, SeamsBetweenRegionsCloseAndKerbsStay) {
     ASSERT_EQ(hit.status, RayHitStatus::kHit);
     EXPECT_LT((m.T_road_lidar * hit.p_lidar_m - aim).norm(), 1e-6) << x;
   }
+}
+
+// The ring interpolation's offsets move the surface: a block of cells 3 cm up is 3 cm up inside
+// (every corner's cells agree) and blends into its neighbours at its edge; rays hit it there.
+// Offsets of another size, or of more than a metre, are refused.
+TEST(RoadSurfaceTest, RingOffsetsMoveTheSurface) {
+  RoadModel m = StepModel();
+  m.cell_offset_mm.assign(m.cell_state.size(), 0);
+  for (int r = 2; r < 6; ++r) {
+    for (int c = 10; c < 16; ++c) m.cell_offset_mm[r * 80 + c] = 30;  // x in [-5, -2), y [-4, -2)
+  }
+  absl::StatusOr<RoadSurface> moved = RoadSurface::Create(m);
+  m.cell_offset_mm.clear();
+  absl::StatusOr<RoadSurface> plain = RoadSurface::Create(m);
+  ASSERT_TRUE(moved.ok() && plain.ok()) << moved.status();
+  EXPECT_NEAR(*moved->HeightAt(-3.6, -3.1) - *plain->HeightAt(-3.6, -3.1), 0.030, 1e-6);
+  EXPECT_NEAR(*moved->HeightAt(-6.2, -3.1) - *plain->HeightAt(-6.2, -3.1), 0.0, 1e-6);
+  // At the block's edge the corner is the mean of two cells in, two out.
+  EXPECT_NEAR(*moved->HeightAt(-5.0, -3.1) - *plain->HeightAt(-5.0, -3.1), 0.015, 1e-6);
+  const Eigen::Isometry3d T_lr = m.T_road_lidar.inverse();
+  const Eigen::Vector3d o(-3.6, -3.1, 6), aim(-3.6, -3.1, *moved->HeightAt(-3.6, -3.1));
+  const RayHit hit = moved->Intersect(T_lr * o, T_lr.linear() * (aim - o));
+  ASSERT_EQ(hit.status, RayHitStatus::kHit);
+  EXPECT_LT((m.T_road_lidar * hit.p_lidar_m - aim).norm(), 1e-6);
+  m.cell_offset_mm.assign(m.cell_state.size() - 1, 0);
+  EXPECT_EQ(RoadSurface::Create(m).status().code(), absl::StatusCode::kInvalidArgument);
+  m.cell_offset_mm.assign(m.cell_state.size(), 0);
+  m.cell_offset_mm[5] = -1001;
+  absl::Status big = ValidateRoadModel(m);
+  EXPECT_EQ(big.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(big.message().find("cell_offset_mm[5]"), std::string::npos) << big;
 }
 
 TEST(RoadSurfaceTest, UpsamplingStreamsTheLattice) {

@@ -140,6 +140,7 @@ v1::StoredRoadModel ToProto(const RoadModel& in) {
   if (!in.cell_residual_rms_mm.empty()) {
     out.set_cell_residual_rms_mm_u16le(PackLe(in.cell_residual_rms_mm));
   }
+  if (!in.cell_offset_mm.empty()) out.set_cell_offset_mm_i16le(PackLe(in.cell_offset_mm));
   for (const RoadRegion& r : in.regions) {
     v1::StoredRoadRegion* o = out.add_regions();
     for (const Eigen::Vector2d& p : r.polygon_xy_road_m) {
@@ -198,6 +199,12 @@ absl::StatusOr<RoadModel> FromProto(const v1::StoredRoadModel& in) {
         in.cell_residual_rms_mm_u16le(), cells, "road_model.cell_residual_rms_mm");
     if (!residual.ok()) return residual.status();
     out.cell_residual_rms_mm = std::move(*residual);
+  }
+  if (!in.cell_offset_mm_i16le().empty()) {
+    absl::StatusOr<std::vector<int16_t>> offset =
+        UnpackLe<int16_t>(in.cell_offset_mm_i16le(), cells, "road_model.cell_offset_mm");
+    if (!offset.ok()) return offset.status();
+    out.cell_offset_mm = std::move(*offset);
   }
   for (const v1::StoredRoadRegion& r : in.regions()) {
     RoadRegion o;

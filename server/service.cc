@@ -836,6 +836,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
     opts.min_points_per_region = static_cast<int>(o.min_points_per_region());
   }
   opts.quadric_patches = o.quadric_patches() && !PaperMode(*site, req.mode());
+  opts.ring_interpolation = !o.disable_ring_interpolation() && !PaperMode(*site, req.mode());
   for (int i = 0; i < req.regions_xy_lidar_size(); ++i) {
     const v1::Polygon2& poly = req.regions_xy_lidar(i);
     if (poly.xy_m_size() < 6 || poly.xy_m_size() % 2 != 0) {
@@ -880,7 +881,9 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   v1::ArtifactMetadata* m = art.mutable_metadata();
   m->set_inputs_sha256(HexSha256(req));
   v1::RoadFitOptions used = req.options();
-  used.set_quadric_patches(opts.quadric_patches);  // paper mode fits planes whatever was asked
+  // Paper mode fits planes whatever was asked.
+  used.set_quadric_patches(opts.quadric_patches);
+  used.set_disable_ring_interpolation(!opts.ring_interpolation);
   m->set_parameters_json(Json(used));
   m->set_server_version(kServerVersion);
   (*m->mutable_metrics())["input_points"] = static_cast<double>(model->input_points);

@@ -10,6 +10,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "gtest/gtest.h"
+#include "server/convert.h"
 
 namespace roadcalib::server {
 namespace {
@@ -581,6 +582,33 @@ TEST_F(ServiceTest, LimitsNameThemselves) {
     EXPECT_EQ(status.code(), absl::StatusCode::kResourceExhausted) << status;
     EXPECT_NE(status.message().find(limit), std::string::npos) << status;
   }
+}
+
+// A stored road model keeps the ring interpolation's offsets exactly; one without them reads back
+// without them; a truncated field is DATA_LOSS naming it.
+TEST(ConvertTest, RoadModelKeepsItsRingOffsets) {
+  RoadModel m;
+  m.cell_size_m = 0.25;
+  m.grid_cols = 3;
+  m.grid_rows = 2;
+  RoadRegion plane;
+  plane.plane_abc_road = Eigen::Vector3d(0.01, -0.02, -5);
+  m.regions = {plane};
+  m.cell_region.assign(6, 0);
+  m.cell_state.assign(6, static_cast<uint8_t>(CellState::kObserved));
+  m.cell_offset_mm = {0, 12, -7, 0, 300, -1000};
+  v1::StoredRoadModel stored = ToProto(m);
+  absl::StatusOr<RoadModel> back = FromProto(stored);
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_EQ(back->cell_offset_mm, m.cell_offset_mm);
+  m.cell_offset_mm.clear();
+  back = FromProto(ToProto(m));
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_TRUE(back->cell_offset_mm.empty());
+  stored.mutable_cell_offset_mm_i16le()->resize(11);
+  back = FromProto(stored);
+  EXPECT_EQ(back.status().code(), absl::StatusCode::kDataLoss);
+  EXPECT_NE(back.status().message().find("cell_offset_mm"), std::string::npos) << back.status();
 }
 
 }  // namespace

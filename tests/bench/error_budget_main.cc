@@ -37,7 +37,7 @@
 ABSL_FLAG(std::string, seeds, "1,2,3,101", "Simulated sites (seeds).");
 ABSL_FLAG(std::string, samples_csv, "",
           "Also write every query: seed, id, range, surface, the height error of the surface hit "
-          "and both horizontal errors (metres; empty: none).");
+          "and the horizontal errors: surface only, both, pose only (metres; empty: none).");
 
 namespace roadcalib {
 namespace {
@@ -67,7 +67,7 @@ int Run() {
   if (!absl::GetFlag(FLAGS_samples_csv).empty()) {
     samples.open(absl::GetFlag(FLAGS_samples_csv));
     samples << "seed,id,range_m,surface,lidar_points_1m,extrapolated_true,dz_true_m,"
-               "horizontal_true_m,horizontal_est_m\n";
+               "horizontal_true_m,horizontal_est_m,horizontal_pose_m\n";
   }
   for (absl::string_view part : absl::StrSplit(absl::GetFlag(FLAGS_seeds), ',')) {
     uint64_t seed;
@@ -121,7 +121,8 @@ int Run() {
         samples << seed << "," << *truth->Str(r, "id") << "," << *truth->Num(r, "range_m") << ","
                 << *truth->Str(r, "surface") << "," << *truth->Num(r, "lidar_points_1m") << ","
                 << b.extrapolated << "," << (b.p_lidar_m.z() - p.z()) << ","
-                << horizontal(b.p_lidar_m) << "," << horizontal(a.p_lidar_m) << "\n";
+                << horizontal(b.p_lidar_m) << "," << horizontal(a.p_lidar_m) << ","
+                << (T_enu.linear() * (a.p_lidar_m - b.p_lidar_m)).head<2>().norm() << "\n";
       }
       if (const std::optional<Eigen::Vector3d> ray = camera->Ray(px)) {
         const RayHit hit = surface->Intersect(T_lidar_camera_true.translation(),
