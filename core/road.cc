@@ -2085,7 +2085,7 @@ absl::Status ValidateRoadModel(const RoadModel& m) {
       return absl::InvalidArgumentError(absl::StrCat("cell_offset_mm: ", m.cell_offset_mm.size(),
                                                      " values for ", cells, " cells (or none)"));
     }
-    // The fit writes at most the blend step; a metre is no interpolation between rings.
+    // The fit writes at most kMaxRingOffsetM; a metre is no interpolation between rings.
     for (size_t k = 0; k < m.cell_offset_mm.size(); ++k) {
       if (std::abs(m.cell_offset_mm[k]) > 1000) {
         return absl::InvalidArgumentError(
