@@ -1597,12 +1597,13 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     const int b = static_cast<int>(std::floor((std::atan2(y, x) + M_PI) / (2 * M_PI) * bins));
     return std::clamp(b, 0, bins - 1);
   };
-  // Returns per bearing bin, sorted by range, with their heights and positions: the road's, and
-  // for the ring interpolation also the ground of grazing tiles too sparse to make road (between
-  // far rings they are what there is).
+  // Returns per bearing bin, sorted by range, with their heights: the road's, and for the ring
+  // interpolation also the ground of grazing tiles too sparse to make road (between far rings
+  // they are what there is), with their positions.
   struct BearingBins {
     std::vector<int64_t> offsets;
-    std::vector<float> range, x, y, z;
+    std::vector<float> range, z;
+    std::vector<float> x, y;  // ring interpolation only
   };
   auto make_bins = [&](bool with_grazing) {
     BearingBins out;
@@ -1623,9 +1624,11 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     }
     for (const auto& [range, i] : ranged) {
       out.range.push_back(range);
-      out.x.push_back(pts[i].x());
-      out.y.push_back(pts[i].y());
       out.z.push_back(pts[i].z());
+      if (with_grazing) {
+        out.x.push_back(pts[i].x());
+        out.y.push_back(pts[i].y());
+      }
     }
     return out;
   };
