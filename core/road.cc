@@ -30,6 +30,8 @@ constexpr int32_t kGrazingGround = -2;
 // Ring interpolation: brackets further off their cell's surface than a tall kerb are not ground
 // the surface can follow.
 constexpr double kMaxRingOffsetM = 0.3;
+// Ring interpolation: returns averaged per bearing bin and bracket side, at most.
+constexpr int kMaxBracketReturns = 16;
 constexpr double kDegToRad = M_PI / 180.0;
 
 // LiDAR drivers report "no return" as (0, 0, 0); nothing real lies this close to the sensor.
@@ -1597,13 +1599,12 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     const int b = static_cast<int>(std::floor((std::atan2(y, x) + M_PI) / (2 * M_PI) * bins));
     return std::clamp(b, 0, bins - 1);
   };
-  // Returns per bearing bin, sorted by range, with their heights: the road's, and for the ring
-  // interpolation also the ground of grazing tiles too sparse to make road (between far rings
-  // they are what there is), with their positions.
+  // Returns per bearing bin, sorted by range: the road's, and for the ring interpolation also the
+  // ground of grazing tiles too sparse to make road (between far rings they are what there is).
   struct BearingBins {
     std::vector<int64_t> offsets;
-    std::vector<float> range, z;
-    std::vector<float> x, y;  // ring interpolation only
+    std::vector<float> range;
+    std::vector<int32_t> point;  // index into pts, in the same order
   };
   auto make_bins = [&](bool with_grazing) {
     BearingBins out;
@@ -1622,22 +1623,18 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     for (int b = 0; b < bins; ++b) {
       std::sort(ranged.begin() + out.offsets[b], ranged.begin() + out.offsets[b + 1]);
     }
-    for (const auto& [range, i] : ranged) {
-      out.range.push_back(range);
-      out.z.push_back(pts[i].z());
-      if (with_grazing) {
-        out.x.push_back(pts[i].x());
-        out.y.push_back(pts[i].y());
-      }
+    out.range.resize(ranged.size());
+    out.point.resize(ranged.size());
+    for (size_t j = 0; j < ranged.size(); ++j) {
+      out.range[j] = ranged[j].first;
+      out.point[j] = ranged[j].second;
     }
     return out;
   };
   BearingBins road_bins = make_bins(false);
-  BearingBins ring_bins;
-  if (opt.ring_interpolation) ring_bins = make_bins(true);
   const std::vector<int64_t>& bin_offsets = road_bins.offsets;
   const std::vector<float>& bin_ranges = road_bins.range;
-  const std::vector<float>& bin_z = road_bins.z;
+  const std::vector<int32_t>& bin_point = road_bins.point;
   // The disc under the sensor that its lowest beam cannot see, per bearing: where the steepest
   // return of the bin (on whatever it hit) would have met the dominant plane.
   std::vector<double> blind_range(bins, 0);
@@ -1721,7 +1718,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         const double gap = *it - *(it - 1);
         const size_t j = static_cast<size_t>(it - bin_ranges.data());
         const double w = gap > 0 ? (rho - *(it - 1)) / gap : 0.5;
-        between_z[k] = static_cast<float>((1 - w) * bin_z[j - 1] + w * bin_z[j]);
+        between_z[k] =
+            static_cast<float>((1 - w) * pts[bin_point[j - 1]].z() + w * pts[bin_point[j]].z());
         const double typical =
             typical_gap[static_cast<size_t>(b) * lat_n +
                         std::min(lat_n - 1, static_cast<int>(std::lround(rho / lattice)))];
@@ -1735,6 +1733,11 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       }
     }
   }
+  // The road's bins have done their work; the ring interpolation's take their place (one set in
+  // memory at a time).
+  road_bins = BearingBins();
+  BearingBins ring_bins;
+  if (opt.ring_interpolation) ring_bins = make_bins(true);
   // Quadrics are fitted while the points' regions are known, and take effect once every cell has
   // its region (the assignment compares the regions' planes).
   std::vector<RoadRegion> fitted_regions = model.regions;
@@ -1976,10 +1979,11 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         const int bb = (b + d + bins) % bins;
         const auto begin = rb.range.begin() + rb.offsets[bb];
         const auto end = rb.range.begin() + rb.offsets[bb + 1];
-        for (auto it = std::lower_bound(begin, end, static_cast<float>(lo)); it != end && *it <= hi;
-             ++it) {
-          const size_t i = static_cast<size_t>(it - rb.range.begin());
-          sum += rb.z[i] - RegionHeight(*region, rb.x[i], rb.y[i]);
+        // A dense scan holds hundreds of returns in the window; the nearest few in range suffice.
+        for (auto it = std::lower_bound(begin, end, static_cast<float>(lo));
+             it != end && *it <= hi && count < kMaxBracketReturns; ++it) {
+          const Eigen::Vector3f& p = pts[rb.point[it - rb.range.begin()]];
+          sum += p.z() - RegionHeight(*region, p.x(), p.y());
           ++count;
         }
       }
@@ -2021,7 +2025,6 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       }
     }
   }
-  road_bins = BearingBins();
   ring_bins = BearingBins();
 
   int64_t n_observed = 0, n_filled = 0;
