@@ -2196,6 +2196,8 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
     }
   }
   surface.min_surface_z_m_ = std::isfinite(zmin) ? zmin : 0;
+  // The offsets live on in corner_dz_: a cached locator need not carry them twice.
+  std::vector<int16_t>().swap(surface.model_.cell_offset_mm);
   // How far each filled cell is from the data: its surface is extrapolated over that distance.
   {
     std::vector<uint8_t> observed(m.cell_state.size());

@@ -66,9 +66,12 @@ struct RoadFitOptions {
   // vehicle), the surface follows the returns that bracket the cell: its region's plane plus their
   // residuals from that plane, interpolated along the bearing (RoadModel::cell_offset_mm). A plane
   // fitted to far, one-ring tiles tilts by a few per cent between the rings, which at grazing
-  // incidence is most of the surface's error. Each bracket is the mean residual of its bearing's
-  // returns within a cell of it, and counts only on the cell's level (within the blend step of the
-  // plane: a return beyond a kerb says nothing of this side). Off in paper mode (planes only).
+  // incidence is most of the surface's error. Each bracket is the mean residual of the returns of
+  // its bearing (and the two next) within a cell of it, the ground of far tiles too sparse to make
+  // road included. The cell moves only when both brackets are off the plane by the same (to within
+  // the blend step: a height or level error of the plane) or both lie within it, and neither by
+  // more than a tall kerb; brackets that disagree may have a kerb between them, and the plane
+  // stays. Off in paper mode (planes only).
   bool ring_interpolation = true;
   // Polled between the fit's stages: true stops it with CANCELLED (the caller went away).
   std::function<bool()> cancelled;
@@ -194,7 +197,8 @@ class RoadSurface {
                              const std::function<bool(const UpsampleCell& cell)>& keep_cell,
                              const std::function<void(const Eigen::Vector3d& p_lidar_m)>& fn) const;
 
-  // The model, without its residual map (the surface keeps what it needs of it).
+  // The model, without its residual map and ring offsets (the surface keeps what it needs of
+  // them).
   const RoadModel& model() const { return model_; }
 
  private:
@@ -207,7 +211,8 @@ class RoadSurface {
   // The surface the ray cast and HeightAt use: per cell, a bilinear patch through its corners
   // (00, 10, 01, 11). A corner's height is the mean of the heights (plane plus ring offset) of
   // the cells sharing it that agree with this cell's there to within kBlendStepM: the fit's seams
-  // between regions close (continuous), a kerb's step stays. The up-sampling keeps the planes (the paper's).
+  // between regions close (continuous), a kerb's step stays. The up-sampling keeps the planes
+  // (the paper's).
   // Stored as offsets from the cell's own plane (small, so float loses nothing that matters).
   std::vector<std::array<float, 4>> corner_dz_;
   std::vector<float> cell_zmax_;  // highest corner of each patch (a bilinear patch peaks there)

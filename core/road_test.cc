@@ -362,8 +362,8 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
       "carriageway 35-60 m: height rms %.4f m with the ring interpolation, %.4f m without\n",
       rms_with, rms_without);
   // 0.0236 against 0.0258 m here (2 cm isotropic noise on every return, which the brackets'
-  // means carry and the planes average out); on the simulated sites, with range noise, the gain is
-  // larger (docs/accuracy.md).
+  // means carry and the planes average out). On the simulated sites (range noise) the surface's
+  // own horizontal error falls from 0.080 to 0.072 m (docs/accuracy.md).
   EXPECT_LT(rms_with, 0.95 * rms_without);
 }
 
