@@ -465,7 +465,8 @@ struct TileIndex {
 struct FitContext {
   const std::vector<Eigen::Vector3f>* pts = nullptr;
   const RoadFitOptions* options = nullptr;
-  std::vector<int32_t>* point_region = nullptr;  // per point, -1 = not road
+  // Per point: -1 not road, kGrazingGround ground of a grazing tile too sparse to make road.
+  std::vector<int32_t>* point_region = nullptr;
   const TileIndex* tiles = nullptr;              // automatic partition only
   std::vector<uint8_t> scratch_mark;             // per point, all 0 between uses
   std::mt19937_64 rng{kRansacSeed + 1};
@@ -1972,19 +1973,31 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     // and its two neighbours within a cell in range of the bracket's, on its side of the cell
     // (range in [lo, hi]). Three bins and a cell of range average a few returns of the ring either
     // side of the bearing, whose residuals vary linearly along it.
-    auto side_residual = [&](int b, double lo, double hi) {
+    // A dense scan holds hundreds of returns in a window: each bin gives the nearest
+    // kMaxBracketReturns to the cell (walking away from it: down in range below it, up above it).
+    auto side_residual = [&](int b, double lo, double hi, bool below_cell) {
       double sum = 0;
       int count = 0;
+      auto add = [&](std::vector<float>::const_iterator it) {
+        const Eigen::Vector3f& p = pts[rb.point[it - rb.range.begin()]];
+        sum += p.z() - RegionHeight(*region, p.x(), p.y());
+        ++count;
+      };
       for (int d = -1; d <= 1; ++d) {
         const int bb = (b + d + bins) % bins;
-        const auto begin = rb.range.begin() + rb.offsets[bb];
-        const auto end = rb.range.begin() + rb.offsets[bb + 1];
-        // A dense scan holds hundreds of returns in the window; the nearest few in range suffice.
-        for (auto it = std::lower_bound(begin, end, static_cast<float>(lo));
-             it != end && *it <= hi && count < kMaxBracketReturns; ++it) {
-          const Eigen::Vector3f& p = pts[rb.point[it - rb.range.begin()]];
-          sum += p.z() - RegionHeight(*region, p.x(), p.y());
-          ++count;
+        const auto begin = rb.range.cbegin() + rb.offsets[bb];
+        const auto end = rb.range.cbegin() + rb.offsets[bb + 1];
+        int taken = 0;
+        if (below_cell) {
+          for (auto it = std::upper_bound(begin, end, static_cast<float>(hi));
+               it != begin && *(it - 1) >= lo && taken < kMaxBracketReturns; --it, ++taken) {
+            add(it - 1);
+          }
+        } else {
+          for (auto it = std::lower_bound(begin, end, static_cast<float>(lo));
+               it != end && *it <= hi && taken < kMaxBracketReturns; ++it, ++taken) {
+            add(it);
+          }
         }
       }
       return sum / std::max(count, 1);
@@ -2010,10 +2023,10 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
                         std::min(lat_n - 1, static_cast<int>(std::lround(rho / lattice)))];
         if (gap > 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0))) continue;
         region = &model.regions[model.cell_region[k]];
-        const double below = side_residual(b, rb.range[j - 1] - g.cell,
-                                           std::min<double>(rb.range[j - 1] + g.cell, rho));
-        const double above =
-            side_residual(b, std::max<double>(rb.range[j] - g.cell, rho), rb.range[j] + g.cell);
+        const double below = side_residual(
+            b, rb.range[j - 1] - g.cell, std::min<double>(rb.range[j - 1] + g.cell, rho), true);
+        const double above = side_residual(
+            b, std::max<double>(rb.range[j] - g.cell, rho), rb.range[j] + g.cell, false);
         // Both brackets on the cell's level (the plane is right there, or off by the same at both:
         // a level or a height error), not a kerb between them; and no further off than a kerb.
         const bool same_level = std::abs(below - above) <= kBlendStepM ||

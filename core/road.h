@@ -67,8 +67,8 @@ struct RoadFitOptions {
   // residuals from that plane, interpolated along the bearing (RoadModel::cell_offset_mm). A plane
   // fitted to far, one-ring tiles tilts by a few per cent between the rings, which at grazing
   // incidence is most of the surface's error. Each bracket is the mean residual of the returns of
-  // its bearing (and the two next) within a cell of it, the ground of far tiles too sparse to make
-  // road included. The cell moves only when both brackets are off the plane by the same (to within
+  // its bearing (and the two next; the 16 nearest to the cell of each) within a cell of it, the
+  // ground of far tiles too sparse to make road included. The cell moves only when both brackets are off the plane by the same (to within
   // the blend step: a height or level error of the plane) or both lie within it, and neither by
   // more than a tall kerb; brackets that disagree may have a kerb between them, and the plane
   // stays. Off in paper mode (planes only).
@@ -122,9 +122,12 @@ struct RoadModel {
   // kNoResidualMm where the cell holds no road point. Empty in models stored before the map
   // existed.
   std::vector<uint16_t> cell_residual_rms_mm;
-  // Per cell (row-major), what the surface adds to its region's height (road-frame z,
-  // millimetres, at the cell's centre; RoadFitOptions::ring_interpolation): 0 where the cell holds
-  // returns or nothing brackets it. Empty: none (paper mode, models stored before it existed).
+  // Per cell (row-major), what the surface adds to its region's height over the whole cell
+  // (road-frame z, millimetres, interpolated at the range of the cell's centre;
+  // RoadFitOptions::ring_interpolation): 0 where the cell holds road returns, nothing brackets
+  // it, or its brackets disagree. Neighbouring offsets that differ by more than the blend step
+  // (5 cm) leave a step in the surface, as a kerb does. Empty: none (paper mode, models stored
+  // before it existed).
   std::vector<int16_t> cell_offset_mm;
   // Metrics.
   int64_t input_points = 0;

@@ -931,6 +931,8 @@ TEST(RoadSurfaceTest, RingOffsetsMoveTheSurface) {
     for (int c = 10; c < 16; ++c) m.cell_offset_mm[r * 80 + c] = 30;  // x in [-5, -2), y [-4, -2)
   }
   absl::StatusOr<RoadSurface> moved = RoadSurface::Create(m);
+  ASSERT_TRUE(moved.ok()) << moved.status();
+  EXPECT_TRUE(moved->model().cell_offset_mm.empty());  // folded into the corners, not kept twice
   m.cell_offset_mm.clear();
   absl::StatusOr<RoadSurface> plain = RoadSurface::Create(m);
   ASSERT_TRUE(moved.ok() && plain.ok()) << moved.status();
@@ -943,6 +945,16 @@ TEST(RoadSurfaceTest, RingOffsetsMoveTheSurface) {
   const RayHit hit = moved->Intersect(T_lr * o, T_lr.linear() * (aim - o));
   ASSERT_EQ(hit.status, RayHitStatus::kHit);
   EXPECT_LT((m.T_road_lidar * hit.p_lidar_m - aim).norm(), 1e-6);
+  // An offset beyond the blend step moves the block to another level: its edge stays a step.
+  m.cell_offset_mm.assign(m.cell_state.size(), 0);
+  for (int r = 2; r < 6; ++r) {
+    for (int c = 10; c < 16; ++c) m.cell_offset_mm[r * 80 + c] = 80;
+  }
+  absl::StatusOr<RoadSurface> level = RoadSurface::Create(m);
+  ASSERT_TRUE(level.ok()) << level.status();
+  EXPECT_NEAR(*level->HeightAt(-5.0 + 1e-9, -3.1) - *level->HeightAt(-5.0 - 1e-9, -3.1), 0.080,
+              1e-6);
+  EXPECT_NEAR(*level->HeightAt(-3.6, -3.1) - *plain->HeightAt(-3.6, -3.1), 0.080, 1e-6);
   m.cell_offset_mm.assign(m.cell_state.size() - 1, 0);
   EXPECT_EQ(RoadSurface::Create(m).status().code(), absl::StatusCode::kInvalidArgument);
   m.cell_offset_mm.assign(m.cell_state.size(), 0);

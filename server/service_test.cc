@@ -598,6 +598,9 @@ TEST(ConvertTest, RoadModelKeepsItsRingOffsets) {
   m.cell_state.assign(6, static_cast<uint8_t>(CellState::kObserved));
   m.cell_offset_mm = {0, 12, -7, 0, 300, -1000};
   v1::StoredRoadModel stored = ToProto(m);
+  // Little-endian int16, row-major: -7 mm is the third value.
+  EXPECT_EQ(stored.cell_offset_mm_i16le().size(), 12u);
+  EXPECT_EQ(stored.cell_offset_mm_i16le().substr(4, 2), std::string("\xF9\xFF", 2));
   absl::StatusOr<RoadModel> back = FromProto(stored);
   ASSERT_TRUE(back.ok()) << back.status();
   EXPECT_EQ(back->cell_offset_mm, m.cell_offset_mm);
