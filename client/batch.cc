@@ -134,11 +134,12 @@ absl::StatusOr<std::string> BundleDigest(const std::string& dir, const Calibrate
   if (ctx == nullptr || EVP_DigestInit_ex(ctx.get(), EVP_sha256(), nullptr) != 1) {
     return absl::InternalError("SHA-256 unavailable");
   }
-  // Options that change the result; quadric patches only when on, so that digests recorded
-  // before the option existed stay valid.
-  const std::string opts =
-      absl::StrCat("mode=", options.mode, ";mapper=", options.mapper, ";pnp=", options.pnp,
-                   options.quadric_patches ? ";quadric=1" : "", "\n");
+  // Options that change the result; quadric patches and planes only when on, so that digests
+  // recorded before the options existed stay valid.
+  const std::string opts = absl::StrCat(
+      "mode=", options.mode, ";mapper=", options.mapper, ";pnp=", options.pnp,
+      options.quadric_patches ? ";quadric=1" : "", options.disable_ring_interpolation ? ";planes=1" : "",
+      "\n");
   EVP_DigestUpdate(ctx.get(), opts.data(), opts.size());
   std::vector<char> buf(1 << 20);
   for (const fs::path& f : files) {
