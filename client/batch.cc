@@ -136,10 +136,10 @@ absl::StatusOr<std::string> BundleDigest(const std::string& dir, const Calibrate
   }
   // Options that change the result; quadric patches and planes only when on, so that digests
   // recorded before the options existed stay valid.
-  const std::string opts = absl::StrCat(
-      "mode=", options.mode, ";mapper=", options.mapper, ";pnp=", options.pnp,
-      options.quadric_patches ? ";quadric=1" : "", options.disable_ring_interpolation ? ";planes=1" : "",
-      "\n");
+  const std::string opts =
+      absl::StrCat("mode=", options.mode, ";mapper=", options.mapper, ";pnp=", options.pnp,
+                   options.quadric_patches ? ";quadric=1" : "",
+                   options.disable_ring_interpolation ? ";planes=1" : "", "\n");
   EVP_DigestUpdate(ctx.get(), opts.data(), opts.size());
   std::vector<char> buf(1 << 20);
   for (const fs::path& f : files) {

@@ -2023,10 +2023,10 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
                         std::min(lat_n - 1, static_cast<int>(std::lround(rho / lattice)))];
         if (gap > 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0))) continue;
         region = &model.regions[model.cell_region[k]];
-        const double below = side_residual(
-            b, rb.range[j - 1] - g.cell, std::min<double>(rb.range[j - 1] + g.cell, rho), true);
-        const double above = side_residual(
-            b, std::max<double>(rb.range[j] - g.cell, rho), rb.range[j] + g.cell, false);
+        const double below = side_residual(b, rb.range[j - 1] - g.cell,
+                                           std::min<double>(rb.range[j - 1] + g.cell, rho), true);
+        const double above = side_residual(b, std::max<double>(rb.range[j] - g.cell, rho),
+                                           rb.range[j] + g.cell, false);
         // Both brackets on the cell's level (the plane is right there, or off by the same at both:
         // a level or a height error), not a kerb between them; and no further off than a kerb.
         const bool same_level = std::abs(below - above) <= kBlendStepM ||

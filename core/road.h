@@ -68,10 +68,10 @@ struct RoadFitOptions {
   // fitted to far, one-ring tiles tilts by a few per cent between the rings, which at grazing
   // incidence is most of the surface's error. Each bracket is the mean residual of the returns of
   // its bearing (and the two next; the 16 nearest to the cell of each) within a cell of it, the
-  // ground of far tiles too sparse to make road included. The cell moves only when both brackets are off the plane by the same (to within
-  // the blend step: a height or level error of the plane) or both lie within it, and neither by
-  // more than a tall kerb; brackets that disagree may have a kerb between them, and the plane
-  // stays. Off in paper mode (planes only).
+  // ground of far tiles too sparse to make road included. The cell moves only when both brackets
+  // are off the plane by the same (to within the blend step: a height or level error of the plane)
+  // or both lie within it, and neither by more than a tall kerb; brackets that disagree may have a
+  // kerb between them, and the plane stays. Off in paper mode (planes only).
   bool ring_interpolation = true;
   // Polled between the fit's stages: true stops it with CANCELLED (the caller went away).
   std::function<bool()> cancelled;

@@ -36,13 +36,14 @@
 
 ABSL_FLAG(std::string, seeds, "1,2,3", "Simulated sites (seeds) of the main table.");
 ABSL_FLAG(std::string, holdout_seeds, "101", "Sites kept aside (no tuning), reported separately.");
-ABSL_FLAG(std::string, configs,
-          "raycast,random_forest,decision_tree,paper_rf,paper_dt,paper_raycast,paper_rf_epnp",
-          "Configurations: raycast, random_forest, decision_tree (project mode); paper_rf, "
-          "paper_dt (the paper's chain: EPnP+LM, 12-parameter fit, spherical ENU, RF/DT); "
-          "paper_raycast (paper mode with the exact mapper); paper_rf_epnp (paper_rf with EPnP "
-          "unrefined); raycast_quadric (raycast on quadric patches); raycast_planes (raycast with the "
-          "surface's planes only between rings: no ring interpolation).");
+ABSL_FLAG(
+    std::string, configs,
+    "raycast,random_forest,decision_tree,paper_rf,paper_dt,paper_raycast,paper_rf_epnp",
+    "Configurations: raycast, random_forest, decision_tree (project mode); paper_rf, "
+    "paper_dt (the paper's chain: EPnP+LM, 12-parameter fit, spherical ENU, RF/DT); "
+    "paper_raycast (paper mode with the exact mapper); paper_rf_epnp (paper_rf with EPnP "
+    "unrefined); raycast_quadric (raycast on quadric patches); raycast_planes (raycast with the "
+    "surface's planes only between rings: no ring interpolation).");
 ABSL_FLAG(std::string, svg, "", "Write the error-vs-distance plot here (SVG).");
 ABSL_FLAG(std::string, markdown, "", "Also write the tables as Markdown here.");
 ABSL_FLAG(std::string, samples_csv, "", "Also write one CSV line per query and config here.");
@@ -303,7 +304,9 @@ int main(int argc, char** argv) {
     else if (name == "paper_rf") configs.push_back({"paper_rf", v1::MAPPER_METHOD_RANDOM_FOREST, v1::MODE_PAPER});
     else if (name == "paper_raycast") configs.push_back({"paper_raycast", v1::MAPPER_METHOD_RAYCAST, v1::MODE_PAPER});
     else if (name == "paper_dt") configs.push_back({"paper_dt", v1::MAPPER_METHOD_DECISION_TREE, v1::MODE_PAPER});
-    else if (name == "raycast_planes") configs.push_back({"raycast_planes", v1::MAPPER_METHOD_RAYCAST, v1::MODE_BEST, v1::PNP_METHOD_UNSPECIFIED, false, true});
+    else if (name == "raycast_planes")
+      configs.push_back({"raycast_planes", v1::MAPPER_METHOD_RAYCAST, v1::MODE_BEST,
+                         v1::PNP_METHOD_UNSPECIFIED, false, true});
     else if (name == "raycast_quadric") configs.push_back({"raycast_quadric", v1::MAPPER_METHOD_RAYCAST, v1::MODE_BEST, v1::PNP_METHOD_UNSPECIFIED, true});
     else if (name == "paper_rf_epnp") configs.push_back({"paper_rf_epnp", v1::MAPPER_METHOD_RANDOM_FOREST, v1::MODE_PAPER, v1::PNP_METHOD_EPNP_ONLY});
     else {
