@@ -357,6 +357,34 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
     EXPECT_GT(n, 1000);
     return std::sqrt(ss / std::max(n, 1));
   };
+  // Next to the kerbs (the metre of carriageway and of sidewalk either side of each, 10-60 m
+  // out) the interpolation must do no harm. (Here few bearings cross a kerb between two rings:
+  // this does not prove that brackets on two levels are refused.)
+  auto kerb_errors = [&](const RoadSurface& surface) {
+    double ss = 0;
+    int n = 0;
+    for (double x : {-1.0, 1.0}) {
+      for (double d = 10; d <= 60; d += 0.37) {
+        for (double kerb : {kNearKerbY, kFarKerbY}) {
+          for (double dy = -1.0; dy <= 1.0; dy += 0.13) {
+            if (std::abs(dy) < 0.3) continue;  // the step itself: which side is the grid's call
+            const double y = kerb + dy;
+            const std::optional<double> e = HeightError(
+                surface, scan.T_world_lidar, Eigen::Vector3d(x * d, y, GroundZ(x * d, y)));
+            if (!e) continue;
+            ss += *e * *e;
+            ++n;
+          }
+        }
+      }
+    }
+    EXPECT_GT(n, 1000);
+    return std::sqrt(ss / std::max(n, 1));
+  };
+  const double kerb_with = kerb_errors(*with), kerb_without = kerb_errors(*without);
+  std::printf("kerb bands 10-60 m: height rms %.4f m with the ring interpolation, %.4f m without\n",
+              kerb_with, kerb_without);
+  EXPECT_LT(kerb_with, 1.02 * kerb_without);  // 0.0468 against 0.0474 m
   const double rms_with = far_errors(*with), rms_without = far_errors(*without);
   std::printf(
       "carriageway 35-60 m: height rms %.4f m with the ring interpolation, %.4f m without\n",
