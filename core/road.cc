@@ -1633,9 +1633,6 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     return out;
   };
   BearingBins road_bins = make_bins(false);
-  const std::vector<int64_t>& bin_offsets = road_bins.offsets;
-  const std::vector<float>& bin_ranges = road_bins.range;
-  const std::vector<int32_t>& bin_point = road_bins.point;
   // The disc under the sensor that its lowest beam cannot see, per bearing: where the steepest
   // return of the bin (on whatever it hit) would have met the dominant plane.
   std::vector<double> blind_range(bins, 0);
@@ -1667,8 +1664,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     std::vector<float> gap(static_cast<size_t>(bins) * lat_n,
                            std::numeric_limits<float>::infinity());
     for (int b = 0; b < bins; ++b) {
-      const float* r0 = bin_ranges.data() + bin_offsets[b];
-      const float* r1 = bin_ranges.data() + bin_offsets[b + 1];
+      const float* r0 = road_bins.range.data() + road_bins.offsets[b];
+      const float* r1 = road_bins.range.data() + road_bins.offsets[b + 1];
       const float* it = r0;
       for (int k = 0; k < lat_n && r1 > r0; ++k) {
         const double rho = k * lattice;
@@ -1694,6 +1691,11 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       }
     }
   }
+  // The typical ring gap of bearing bin b at range rho.
+  auto typical_gap_at = [&](int b, double rho) {
+    return typical_gap[static_cast<size_t>(b) * lat_n +
+                       std::min(lat_n - 1, static_cast<int>(std::lround(rho / lattice)))];
+  };
   // Observed: holds road returns, or lies between two returns of its bearing no farther apart than
   // the scan's regular ring gap there. A hole: a larger gap (a shadow; filled up to twice the
   // hole-filling distance plus a ring gap), or the blind disc under the sensor.
@@ -1712,18 +1714,16 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       const double x = g.CenterX(c), y = g.CenterY(r);
       const double rho = std::hypot(x, y);
       const int b = bin_of(x, y);
-      const float* r0 = bin_ranges.data() + bin_offsets[b];
-      const float* r1 = bin_ranges.data() + bin_offsets[b + 1];
+      const float* r0 = road_bins.range.data() + road_bins.offsets[b];
+      const float* r1 = road_bins.range.data() + road_bins.offsets[b + 1];
       const float* it = std::lower_bound(r0, r1, static_cast<float>(rho));
       if (it != r0 && it != r1) {
         const double gap = *it - *(it - 1);
-        const size_t j = static_cast<size_t>(it - bin_ranges.data());
+        const size_t j = static_cast<size_t>(it - road_bins.range.data());
         const double w = gap > 0 ? (rho - *(it - 1)) / gap : 0.5;
-        between_z[k] =
-            static_cast<float>((1 - w) * pts[bin_point[j - 1]].z() + w * pts[bin_point[j]].z());
-        const double typical =
-            typical_gap[static_cast<size_t>(b) * lat_n +
-                        std::min(lat_n - 1, static_cast<int>(std::lround(rho / lattice)))];
+        between_z[k] = static_cast<float>((1 - w) * pts[road_bins.point[j - 1]].z() +
+                                          w * pts[road_bins.point[j]].z());
+        const double typical = typical_gap_at(b, rho);
         if (gap <= kRegularGapFactor * typical) {
           observed[k] = 1;
         } else if (gap <= 2 * (opt.hole_fill_m + typical)) {
@@ -2018,9 +2018,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         if (j == first || j == last) continue;
         // Brackets no farther apart than a shadow the hole filling bridges.
         const double gap = rb.range[j] - rb.range[j - 1];
-        const double typical =
-            typical_gap[static_cast<size_t>(b) * lat_n +
-                        std::min(lat_n - 1, static_cast<int>(std::lround(rho / lattice)))];
+        const double typical = typical_gap_at(b, rho);
         if (gap > 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0))) continue;
         region = &model.regions[model.cell_region[k]];
         const double below = side_residual(b, rb.range[j - 1] - g.cell,
