@@ -70,7 +70,7 @@ roadcalib_add_test(extrinsics_test SOURCES extrinsics_test.cc LIBS rc_extrinsics
 roadcalib_add_test(geodesy_test SOURCES geodesy_test.cc LIBS rc_geodesy ${GeographicLib_LIBRARIES} yaml-cpp)
 roadcalib_add_test(georeference_test SOURCES georeference_test.cc LIBS rc_georeference ${GeographicLib_LIBRARIES} yaml-cpp)
 roadcalib_add_test(pointcloud_io_test SOURCES pointcloud_io_test.cc LIBS rc_pointcloud_io)
-roadcalib_add_test(road_test SOURCES road_test.cc LIBS rc_road rc_pointcloud_io)
+roadcalib_add_test(road_test SOURCES road_test.cc LIBS rc_road rc_pointcloud_io rc_simulator yaml-cpp)
 roadcalib_add_test(pixel_table_test SOURCES pixel_table_test.cc LIBS rc_pixel_table)
 roadcalib_add_test(forest_test SOURCES forest_test.cc LIBS rc_forest)
 roadcalib_add_test(mapper_test SOURCES mapper_test.cc LIBS rc_mapper rc_camera rc_road)

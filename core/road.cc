@@ -32,6 +32,12 @@ constexpr int32_t kGrazingGround = -2;
 constexpr double kMaxRingOffsetM = 0.3;
 // Ring interpolation: returns averaged per bearing bin and bracket side, at most.
 constexpr int kMaxBracketReturns = 16;
+// Chord fill of the blind disc: lines through a cell, evenly spaced over 180 degrees, and how
+// closely the two ends' planes must agree (at the other end and at the cell) for the chord to lie
+// on one facet. Tighter than the blend step: a chord that drops down a kerb and climbs a crown's
+// cross fall can end on two planes that nearly meet (a few cm over ten metres).
+constexpr int kChordLines = 32;
+constexpr double kChordFacetToleranceM = 0.02;
 constexpr double kDegToRad = M_PI / 180.0;
 
 // LiDAR drivers report "no return" as (0, 0, 0); nothing real lies this close to the sensor.
@@ -1700,6 +1706,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // the scan's regular ring gap there. A hole: a larger gap (a shadow; filled up to twice the
   // hole-filling distance plus a ring gap), or the blind disc under the sensor.
   std::vector<uint8_t> observed(cells, 0), hole(cells, 0);
+  // The blind disc's cells (no return of their bearing is nearer to the sensor): no ring brackets
+  // them, chords across the disc do (see the ring interpolation).
+  std::vector<uint8_t> blind(cells, 0);
   // Between two returns of its bearing: their heights interpolated at the cell, which picks the
   // level (of a kerb, a step) among a leaf's planes.
   std::vector<float> between_z(cells, std::numeric_limits<float>::quiet_NaN());
@@ -1731,6 +1740,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         }
       } else if (it == r0 && it != r1 && rho <= blind_range[b] + g.cell) {
         hole[k] = 1;
+        blind[k] = 1;
       }
     }
   }
@@ -1789,6 +1799,96 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   }
   std::vector<uint8_t>().swap(observed);
   std::vector<uint8_t>().swap(hole);
+
+  // Across the blind disc no ring brackets a cell along its bearing; a chord through the cell
+  // does. Of kChordLines lines through the cell, the shortest whose two ends (the first cells with
+  // road returns either way) lie on one facet: each end's surface, extended to the other end,
+  // meets it there. A kerb, a crown line or a fold between the ends fails that. The cell's height
+  // is the chord's, interpolated between its ends, on the nearer end's region (an offset, applied
+  // with the ring interpolation's). Where no chord lies on one facet, the median of the chords'
+  // heights picks the level among the cell's candidate planes, as the rings' brackets do
+  // (between_z). A disc crossed by a kerb is where the neighbourhood's planes, fitted across it,
+  // miss most (10-20 cm on simulated corners); so is a crowned road.
+  struct BlindChord {
+    int64_t cell = 0;
+    double z = 0;
+    int32_t region = -1;  // the nearer end's, when a chord lies on one facet
+  };
+  std::vector<BlindChord> blind_chords;
+  if (opt.ring_interpolation) {
+    double max_blind_m = 0;
+    for (double b_range : blind_range) max_blind_m = std::max(max_blind_m, b_range);
+    const int max_steps = static_cast<int>(std::ceil((2 * max_blind_m + 2 * g.cell) / g.cell));
+    std::array<Eigen::Vector2d, kChordLines> chord_dir;
+    for (int d = 0; d < kChordLines; ++d) {
+      const double theta = M_PI * d / kChordLines;
+      chord_dir[d] = Eigen::Vector2d(std::cos(theta), std::sin(theta));
+    }
+    // The first cell with road returns from (x, y) along dir, and its distance; -1 when the walk
+    // leaves the road or the reach first.
+    auto chord_end = [&](double x, double y, const Eigen::Vector2d& dir, double* dist) {
+      for (int step = 1; step <= max_steps; ++step) {
+        const double t = step * g.cell;
+        const int cc = g.Col(x + t * dir.x()), rr = g.Row(y + t * dir.y());
+        if (cc < 0 || rr < 0 || cc >= g.cols || rr >= g.rows) return int64_t{-1};
+        const int64_t kk = static_cast<int64_t>(rr) * g.cols + cc;
+        if (model.cell_state[kk] == static_cast<uint8_t>(CellState::kNone)) return int64_t{-1};
+        if (has_points[kk]) {
+          *dist = t;
+          return kk;
+        }
+      }
+      return int64_t{-1};
+    };
+    std::vector<double> heights;
+    for (int r = 0; r < g.rows; ++r) {
+      for (int c = 0; c < g.cols; ++c) {
+        const int64_t k = static_cast<int64_t>(r) * g.cols + c;
+        if (!blind[k] || has_points[k] ||
+            model.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) {
+          continue;
+        }
+        const double x = g.CenterX(c), y = g.CenterY(r);
+        double best_length = kInf;
+        BlindChord chord{k, 0, -1};
+        heights.clear();
+        for (const Eigen::Vector2d& dir : chord_dir) {
+          double da = 0, db = 0;
+          const int64_t a = chord_end(x, y, dir, &da);
+          if (a < 0) continue;
+          const int64_t b = chord_end(x, y, -dir, &db);
+          if (b < 0) continue;
+          const RoadRegion& ra = model.regions[cell_vote[a]];
+          const RoadRegion& rb = model.regions[cell_vote[b]];
+          const Eigen::Vector2d pa(g.CenterX(static_cast<int>(a % g.cols)),
+                                   g.CenterY(static_cast<int>(a / g.cols)));
+          const Eigen::Vector2d pb(g.CenterX(static_cast<int>(b % g.cols)),
+                                   g.CenterY(static_cast<int>(b / g.cols)));
+          const double za = RegionHeight(ra, pa.x(), pa.y());
+          const double zb = RegionHeight(rb, pb.x(), pb.y());
+          const double z = (db * za + da * zb) / (da + db);
+          heights.push_back(z);
+          if (da + db >= best_length ||
+              std::abs(RegionHeight(ra, pb.x(), pb.y()) - zb) > kChordFacetToleranceM ||
+              std::abs(RegionHeight(rb, pa.x(), pa.y()) - za) > kChordFacetToleranceM ||
+              std::abs(RegionHeight(ra, x, y) - RegionHeight(rb, x, y)) > kChordFacetToleranceM) {
+            continue;
+          }
+          best_length = da + db;
+          chord.z = z;
+          chord.region = cell_vote[da <= db ? a : b];
+        }
+        if (heights.empty()) continue;
+        if (chord.region < 0) {
+          std::nth_element(heights.begin(), heights.begin() + heights.size() / 2, heights.end());
+          chord.z = heights[heights.size() / 2];
+        }
+        between_z[k] = static_cast<float>(chord.z);
+        blind_chords.push_back(chord);
+      }
+    }
+  }
+  std::vector<uint8_t>().swap(blind);
 
   // Regions. A cell with road returns takes its vote. Any other road cell takes a plane of its
   // leaf (user mode: its polygon); where the leaf has several (a kerb, a step), the one that
@@ -2034,6 +2134,17 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         model.cell_offset_mm[k] =
             static_cast<int16_t>(std::lround(1000 * ((1 - w) * below + w * above)));
       }
+    }
+    // The blind disc's chords (see above), on the regions the cells now have.
+    for (const BlindChord& ch : blind_chords) {
+      if (ch.region < 0) continue;
+      const int64_t k = ch.cell;
+      const double x = g.CenterX(static_cast<int>(k % g.cols));
+      const double y = g.CenterY(static_cast<int>(k / g.cols));
+      const double offset = ch.z - RegionHeight(model.regions[ch.region], x, y);
+      if (std::abs(offset) > kMaxRingOffsetM) continue;
+      model.cell_region[k] = ch.region;
+      model.cell_offset_mm[k] = static_cast<int16_t>(std::lround(1000 * offset));
     }
   }
   ring_bins = BearingBins();

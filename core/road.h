@@ -13,7 +13,8 @@
 // gap there: observed) or the cell is a real hole: the blind disc under the sensor, a shadow
 // behind an object, the ground beyond the last ring (filled, from a low-order fit to the
 // surrounding ground). Between rings and across shadows the surface follows the returns that
-// bracket a cell along its bearing (ring interpolation: an offset per cell on its region's plane).
+// bracket a cell along its bearing (ring interpolation: an offset per cell on its region's plane),
+// and across the blind disc the chords through a cell whose two ends lie on one facet.
 // RoadSurface answers height queries and intersects rays with the surface, exactly, by walking the
 // grid cells the ray crosses. Up-sampling (paper: 1 cm) streams points, never materialising them.
 // Units: metres. Input cloud in the LiDAR frame.
@@ -71,7 +72,14 @@ struct RoadFitOptions {
   // ground of far tiles too sparse to make road included. The cell moves only when both brackets
   // are off the plane by the same (to within the blend step: a height or level error of the plane)
   // or both lie within it, and neither by more than a tall kerb; brackets that disagree may have a
-  // kerb between them, and the plane stays. Off in paper mode (planes only).
+  // kerb between them, and the plane stays.
+  // Across the blind disc under the sensor, where nothing brackets a cell along its bearing, chords
+  // do: of 32 lines through the cell, the shortest whose two ends (the first cells with road
+  // returns either way) lie on one facet (each end's plane, extended to the other end and to the
+  // cell, meets it within 2 cm: no kerb, crown line or fold between them) gives the cell its
+  // height, interpolated between the ends, on the nearer end's region. Where no chord lies on one
+  // facet, the median of the chords' heights picks the cell's level among its candidate planes, as
+  // the brackets do between rings. Off in paper mode (planes only).
   bool ring_interpolation = true;
   // Polled between the fit's stages: true stops it with CANCELLED (the caller went away).
   std::function<bool()> cancelled;
@@ -124,10 +132,10 @@ struct RoadModel {
   std::vector<uint16_t> cell_residual_rms_mm;
   // Per cell (row-major), what the surface adds to its region's height over the whole cell
   // (road-frame z, millimetres, interpolated at the range of the cell's centre;
-  // RoadFitOptions::ring_interpolation): 0 where the cell holds road returns, nothing brackets
-  // it, or its brackets disagree. Neighbouring offsets that differ by more than the blend step
-  // (5 cm) leave a step in the surface, as a kerb does. Empty: none (paper mode, models stored
-  // before it existed).
+  // RoadFitOptions::ring_interpolation; in the blind disc: the chord's height): 0 where the cell
+  // holds road returns, nothing brackets it, or its brackets disagree. Neighbouring offsets that
+  // differ by more than the blend step (5 cm) leave a step in the surface, as a kerb does. Empty:
+  // none (paper mode, models stored before it existed).
   std::vector<int16_t> cell_offset_mm;
   // Metrics.
   int64_t input_points = 0;

@@ -1,14 +1,20 @@
 #include "core/road.h"
 
 #include <gtest/gtest.h>
+#include <yaml-cpp/yaml.h>
 
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdlib>
+#include <filesystem>
 #include <limits>
 #include <optional>
 #include <random>
 #include <vector>
+
+#include "core/pointcloud_io.h"
+#include "core/simulator.h"
 
 namespace roadcalib {
 namespace {
@@ -333,9 +339,20 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
     moved += on.cell_offset_mm[k] != 0;
   }
   EXPECT_GT(moved, 1000);
-  // Everything but the offsets is the same fit.
-  EXPECT_EQ(off->cell_region, on.cell_region);
+  // Everything but the offsets is the same fit, outside the blind disc (6 m here), whose chords
+  // may also pick another region (BlindDiscChordsOnASimulatedCorner).
   EXPECT_EQ(off->cell_state, on.cell_state);
+  ASSERT_EQ(off->cell_region.size(), on.cell_region.size());
+  int region_differs = 0;
+  for (int r = 0; r < on.grid_rows; ++r) {
+    for (int c = 0; c < on.grid_cols; ++c) {
+      const size_t k = static_cast<size_t>(r) * on.grid_cols + c;
+      const double x = on.grid_origin_xy_road_m.x() + (c + 0.5) * on.cell_size_m;
+      const double y = on.grid_origin_xy_road_m.y() + (r + 0.5) * on.cell_size_m;
+      if (std::hypot(x, y) > 8) region_differs += off->cell_region[k] != on.cell_region[k];
+    }
+  }
+  EXPECT_EQ(region_differs, 0);
   absl::StatusOr<RoadSurface> with = RoadSurface::Create(on);
   absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
   ASSERT_TRUE(with.ok() && without.ok());
@@ -393,6 +410,140 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
   // means carry and the planes average out). On the simulated sites (range noise) the surface's
   // own horizontal error falls from 0.080 to 0.072 m (docs/accuracy.md).
   EXPECT_LT(rms_with, 0.95 * rms_without);
+}
+
+// The LiDAR stands on the near sidewalk; its blind disc (6 m) reaches across the near kerb onto
+// the carriageway's gutter, 3.5 m short of the crown. No ring brackets a cell there. Few chords
+// through the gutter lie on one facet (the kerb on one side, the crown's cross fall on the other),
+// so the chords must do no harm by the kerb and help elsewhere in the disc. (On a simulated corner,
+// BlindDiscChordsOnASimulatedCorner, they help by the kerbs too.)
+TEST(FitRoadTest, BlindDiscChordsDoNoHarmByAGutter) {
+  const Scan& scan = SharedScan();
+  RoadFitOptions planes_only;
+  planes_only.ring_interpolation = false;
+  absl::StatusOr<RoadModel> off = FitRoad(scan.cloud, planes_only);
+  ASSERT_TRUE(off.ok()) << off.status();
+  absl::StatusOr<RoadSurface> with = RoadSurface::Create(SharedModel());
+  absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
+  ASSERT_TRUE(with.ok() && without.ok());
+  const Eigen::Vector3d lidar = scan.T_world_lidar.translation();
+  // Within 5 m of the pole's foot, 0.3-1.5 m either side of the kerb, and the rest of the disc.
+  auto disc_errors = [&](const RoadSurface& surface, bool kerb_band) {
+    double ss = 0;
+    int n = 0;
+    for (double x = lidar.x() - 5; x <= lidar.x() + 5; x += 0.17) {
+      for (double y = lidar.y() - 5; y <= lidar.y() + 5; y += 0.13) {
+        if (std::hypot(x - lidar.x(), y - lidar.y()) > 5) continue;
+        const double from_kerb = std::abs(y - kNearKerbY);
+        if (from_kerb < 0.3 || (from_kerb <= 1.5) != kerb_band) continue;
+        const std::optional<double> e =
+            HeightError(surface, scan.T_world_lidar, Eigen::Vector3d(x, y, GroundZ(x, y)));
+        if (!e) continue;
+        ss += *e * *e;
+        ++n;
+      }
+    }
+    EXPECT_GT(n, 300);
+    return std::sqrt(ss / std::max(n, 1));
+  };
+  const double kerb_with = disc_errors(*with, true), kerb_without = disc_errors(*without, true);
+  const double rest_with = disc_errors(*with, false), rest_without = disc_errors(*without, false);
+  std::printf(
+      "blind disc: height rms %.4f m with chords, %.4f m without, by the kerb; %.4f and %.4f m "
+      "elsewhere\n",
+      kerb_with, kerb_without, rest_with, rest_without);
+  // 0.0562 against 0.0599 m by the kerb, 0.0089 against 0.0095 m elsewhere.
+  EXPECT_LT(kerb_with, kerb_without);
+  EXPECT_LT(rest_with, rest_without);
+}
+
+// A simulated corner (seed 2): the LiDAR's pole stands where two crowned roads meet, and its blind
+// disc (~15 m) holds both roads' kerbs, sidewalks and crown lines. Against the simulator's ground,
+// over the disc's filled cells, away from the kerbs' steps: 0.0473 against 0.0699 m.
+TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
+  const char* env = std::getenv("TEST_TMPDIR");
+  const std::filesystem::path dir =
+      (env != nullptr ? std::filesystem::path(env) : std::filesystem::temp_directory_path()) /
+      "roadcalib_road_test_corner";
+  std::filesystem::remove_all(dir);
+  SimulatorOptions sim;
+  sim.seed = 2;
+  sim.num_queries = 10;
+  ASSERT_TRUE(WriteSimulatedSite(sim, dir.string()).ok());
+  const YAML::Node truth = YAML::LoadFile((dir / "ground_truth/truth.yaml").string());
+  Eigen::Matrix4d T;
+  for (int r = 0; r < 4; ++r) {
+    for (int c = 0; c < 4; ++c) T(r, c) = truth["T_enu_lidar"][r][c].as<double>();
+  }
+  const Eigen::Isometry3d T_enu_lidar(T);
+  absl::StatusOr<PointCloud> cloud = ReadCloud((dir / "lidars/lidar-1/road.pcd").string());
+  ASSERT_TRUE(cloud.ok()) << cloud.status();
+  std::filesystem::remove_all(dir);
+  RoadFitOptions planes_only;
+  planes_only.ring_interpolation = false;
+  absl::StatusOr<RoadModel> on = FitRoad(*cloud, RoadFitOptions());
+  absl::StatusOr<RoadModel> off = FitRoad(*cloud, planes_only);
+  ASSERT_TRUE(on.ok() && off.ok());
+  absl::StatusOr<RoadSurface> with = RoadSurface::Create(*on);
+  absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
+  ASSERT_TRUE(with.ok() && without.ok());
+  // Sample points within 14 m of the pole's foot on filled cells, and the true ground there and
+  // 0.3 m around (a point whose neighbourhood spans two surface classes is on a kerb's step).
+  struct Sample {
+    Eigen::Vector2d xy_road, en;
+  };
+  std::vector<Sample> samples;
+  std::vector<Eigen::Vector2d> en;
+  const Eigen::Isometry3d T_enu_road = T_enu_lidar * on->T_road_lidar.inverse();
+  for (double x = -14; x <= 14; x += 0.37) {
+    for (double y = -14; y <= 14; y += 0.37) {
+      if (std::hypot(x, y) > 14) continue;
+      const int c =
+          static_cast<int>(std::floor((x - on->grid_origin_xy_road_m.x()) / on->cell_size_m));
+      const int r =
+          static_cast<int>(std::floor((y - on->grid_origin_xy_road_m.y()) / on->cell_size_m));
+      if (c < 0 || r < 0 || c >= on->grid_cols || r >= on->grid_rows ||
+          on->cell_state[static_cast<size_t>(r) * on->grid_cols + c] !=
+              static_cast<uint8_t>(CellState::kFilled)) {
+        continue;
+      }
+      const Eigen::Vector3d p = T_enu_road * Eigen::Vector3d(x, y, 0);
+      samples.push_back({{x, y}, p.head<2>()});
+      for (const Eigen::Vector2d& d :
+           {Eigen::Vector2d(0, 0), Eigen::Vector2d(0.3, 0), Eigen::Vector2d(-0.3, 0),
+            Eigen::Vector2d(0, 0.3), Eigen::Vector2d(0, -0.3)}) {
+        en.push_back(p.head<2>() + d);
+      }
+    }
+  }
+  absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(sim, en);
+  ASSERT_TRUE(ground.ok()) << ground.status();
+  auto rms = [&](const RoadSurface& surface) {
+    double ss = 0;
+    int n = 0;
+    for (size_t i = 0; i < samples.size(); ++i) {
+      const SimulatedGroundPoint* g = &(*ground)[5 * i];
+      bool step = false;
+      for (int j = 1; j < 5; ++j) step |= g[j].surface != g[0].surface;
+      if (step || g[0].surface == "off_road") continue;
+      const std::optional<double> h =
+          surface.HeightAt(samples[i].xy_road.x(), samples[i].xy_road.y());
+      if (!h) continue;
+      // The surface's point in ENU against the true ground below it (the road frame's z is
+      // within a few degrees of up, so the horizontal shift is negligible).
+      const Eigen::Vector3d p =
+          T_enu_road * Eigen::Vector3d(samples[i].xy_road.x(), samples[i].xy_road.y(), *h);
+      const double e = p.z() - g[0].up_m;
+      ss += e * e;
+      ++n;
+    }
+    EXPECT_GT(n, 1500);
+    return std::sqrt(ss / std::max(n, 1));
+  };
+  const double rms_with = rms(*with), rms_without = rms(*without);
+  std::printf("simulated corner, blind disc: height rms %.4f m with chords, %.4f m without\n",
+              rms_with, rms_without);
+  EXPECT_LT(rms_with, 0.8 * rms_without);
 }
 
 TEST(FitRoadTest, VehiclesPoleAndBushAreNotRoad) {
