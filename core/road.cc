@@ -1664,14 +1664,14 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     for (double y : {g.y0, g.y0 + g.rows * g.cell}) max_rho = std::max(max_rho, std::hypot(x, y));
   }
   const int lat_n = static_cast<int>(std::ceil(max_rho / lattice)) + 1;
-  std::vector<float> typical_gap(static_cast<size_t>(bins) * lat_n,
-                                 std::numeric_limits<float>::infinity());
-  {
+  auto typical_gaps = [&](const BearingBins& in) {
+    std::vector<float> typical_gap(static_cast<size_t>(bins) * lat_n,
+                                   std::numeric_limits<float>::infinity());
     std::vector<float> gap(static_cast<size_t>(bins) * lat_n,
                            std::numeric_limits<float>::infinity());
     for (int b = 0; b < bins; ++b) {
-      const float* r0 = road_bins.range.data() + road_bins.offsets[b];
-      const float* r1 = road_bins.range.data() + road_bins.offsets[b + 1];
+      const float* r0 = in.range.data() + in.offsets[b];
+      const float* r1 = in.range.data() + in.offsets[b + 1];
       const float* it = r0;
       for (int k = 0; k < lat_n && r1 > r0; ++k) {
         const double rho = k * lattice;
@@ -1696,11 +1696,13 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         typical_gap[static_cast<size_t>(b) * lat_n + k] = window[mid];
       }
     }
-  }
-  // The typical ring gap of bearing bin b at range rho.
-  auto typical_gap_at = [&](int b, double rho) {
-    return typical_gap[static_cast<size_t>(b) * lat_n +
-                       std::min(lat_n - 1, static_cast<int>(std::lround(rho / lattice)))];
+    return typical_gap;
+  };
+  const std::vector<float> typical_gap = typical_gaps(road_bins);
+  // The typical ring gap of bearing bin b at range rho (of the road's returns, or of `gaps`).
+  auto typical_gap_at = [&](int b, double rho, const std::vector<float>& gaps) {
+    return gaps[static_cast<size_t>(b) * lat_n +
+                std::min(lat_n - 1, static_cast<int>(std::lround(rho / lattice)))];
   };
   // Observed: holds road returns, or lies between two returns of its bearing no farther apart than
   // the scan's regular ring gap there. A hole: a larger gap (a shadow; filled up to twice the
@@ -1732,7 +1734,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         const double w = gap > 0 ? (rho - *(it - 1)) / gap : 0.5;
         between_z[k] = static_cast<float>((1 - w) * pts[road_bins.point[j - 1]].z() +
                                           w * pts[road_bins.point[j]].z());
-        const double typical = typical_gap_at(b, rho);
+        const double typical = typical_gap_at(b, rho, typical_gap);
         if (gap <= kRegularGapFactor * typical) {
           observed[k] = 1;
         } else if (gap <= 2 * (opt.hole_fill_m + typical)) {
@@ -1748,7 +1750,11 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // memory at a time).
   road_bins = BearingBins();
   BearingBins ring_bins;
-  if (opt.ring_interpolation) ring_bins = make_bins(true);
+  std::vector<float> ring_typical_gap;
+  if (opt.ring_interpolation) {
+    ring_bins = make_bins(true);
+    ring_typical_gap = typical_gaps(ring_bins);
+  }
   // Quadrics are fitted while the points' regions are known, and take effect once every cell has
   // its region (the assignment compares the regions' planes).
   std::vector<RoadRegion> fitted_regions = model.regions;
@@ -2116,9 +2122,11 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
                                            static_cast<float>(rho)) -
                           rb.range.begin();
         if (j == first || j == last) continue;
-        // Brackets no farther apart than a shadow the hole filling bridges.
+        // Brackets no farther apart than a shadow the hole filling bridges. Beyond the road's
+        // last rings, where only the grazing ground brackets a cell, its rings' typical gap.
         const double gap = rb.range[j] - rb.range[j - 1];
-        const double typical = typical_gap_at(b, rho);
+        double typical = typical_gap_at(b, rho, typical_gap);
+        if (!std::isfinite(typical)) typical = typical_gap_at(b, rho, ring_typical_gap);
         if (gap > 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0))) continue;
         region = &model.regions[model.cell_region[k]];
         const double below = side_residual(b, rb.range[j - 1] - g.cell,
@@ -2148,6 +2156,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     }
   }
   ring_bins = BearingBins();
+  std::vector<float>().swap(ring_typical_gap);
 
   int64_t n_observed = 0, n_filled = 0;
   for (int64_t c = 0; c < cells; ++c) {
