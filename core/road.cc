@@ -1712,7 +1712,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // them, chords across the disc do (see the ring interpolation).
   std::vector<uint8_t> blind(cells, 0);
   // Between two returns of its bearing: their heights interpolated at the cell, which picks the
-  // level (of a kerb, a step) among a leaf's planes.
+  // level (of a kerb, a step) among a leaf's planes (and its neighbours'). In the blind disc: the
+  // chords' height (below).
   std::vector<float> between_z(cells, std::numeric_limits<float>::quiet_NaN());
   for (int r = 0; r < g.rows; ++r) {
     for (int c = 0; c < g.cols; ++c) {
@@ -1808,32 +1809,39 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
 
   // Across the blind disc no ring brackets a cell along its bearing; a chord through the cell
   // does. Of kChordLines lines through the cell, the shortest whose two ends (the first cells with
-  // road returns either way) lie on one facet: each end's surface, extended to the other end,
-  // meets it there. A kerb, a crown line or a fold between the ends fails that. The cell's height
-  // is the chord's, interpolated between its ends, on the nearer end's region (an offset, applied
-  // with the ring interpolation's). Where no chord lies on one facet, the median of the chords'
-  // heights picks the level among the cell's candidate planes, as the rings' brackets do
-  // (between_z). A disc crossed by a kerb is where the neighbourhood's planes, fitted across it,
-  // miss most (10-20 cm on simulated corners); so is a crowned road.
+  // road returns either way) lie on one facet: each end's surface, extended to the other end and
+  // to the cell, meets the other's there. A kerb, a crown line or a fold between two ends on
+  // different regions fails that (two ends on one region pass: a chord along a kerb whose end
+  // cells voted for the other level is not caught). The cell takes the nearer end's region and
+  // the chord's height, interpolated between its ends (an offset of at most the tolerance, applied
+  // with the ring interpolation's): in effect the chord chooses the cell's plane. Where no chord
+  // lies on one facet, the median of the chords' heights picks the level among the cell's
+  // candidate planes, as the rings' brackets do (between_z). A disc crossed by a kerb is where the
+  // neighbourhood's planes, fitted across it, miss most (10-20 cm on simulated corners); so is a
+  // crowned road. The surfaces are the fitted ones (quadrics included). Not in user mode, where a
+  // cell keeps the polygon holding it.
   struct BlindChord {
     int64_t cell = 0;
     double z = 0;
     int32_t region = -1;  // the nearer end's, when a chord lies on one facet
   };
   std::vector<BlindChord> blind_chords;
-  if (opt.ring_interpolation) {
+  if (opt.ring_interpolation && !user_mode) {
     double max_blind_m = 0;
     for (double b_range : blind_range) max_blind_m = std::max(max_blind_m, b_range);
-    const int max_steps = static_cast<int>(std::ceil((2 * max_blind_m + 2 * g.cell) / g.cell));
+    const double max_reach_m =
+        std::min(2 * max_blind_m + 2 * g.cell, static_cast<double>(g.rows + g.cols) * g.cell);
     std::array<Eigen::Vector2d, kChordLines> chord_dir;
     for (int d = 0; d < kChordLines; ++d) {
       const double theta = M_PI * d / kChordLines;
       chord_dir[d] = Eigen::Vector2d(std::cos(theta), std::sin(theta));
     }
-    // The first cell with road returns from (x, y) along dir, and its distance; -1 when the walk
-    // leaves the road or the reach first.
-    auto chord_end = [&](double x, double y, const Eigen::Vector2d& dir, double* dist) {
-      for (int step = 1; step <= max_steps; ++step) {
+    // The first cell with road returns from (x, y) along dir, within reach_m, and its distance;
+    // -1 when the walk leaves the road or the reach first. Steps of a cell: a walk may cut the
+    // corner of a diagonal ring of cells and end one cell farther.
+    auto chord_end = [&](double x, double y, const Eigen::Vector2d& dir, double reach_m,
+                         double* dist) {
+      for (int step = 1; step * g.cell <= reach_m; ++step) {
         const double t = step * g.cell;
         const int cc = g.Col(x + t * dir.x()), rr = g.Row(y + t * dir.y());
         if (cc < 0 || rr < 0 || cc >= g.cols || rr >= g.rows) return int64_t{-1};
@@ -1859,13 +1867,15 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         BlindChord chord{k, 0, -1};
         heights.clear();
         for (const Eigen::Vector2d& dir : chord_dir) {
+          // Once a chord lies on one facet only shorter ones matter (the heights are for the
+          // median, which is then not needed).
           double da = 0, db = 0;
-          const int64_t a = chord_end(x, y, dir, &da);
+          const int64_t a = chord_end(x, y, dir, std::min(max_reach_m, best_length), &da);
           if (a < 0) continue;
-          const int64_t b = chord_end(x, y, -dir, &db);
+          const int64_t b = chord_end(x, y, -dir, std::min(max_reach_m, best_length - da), &db);
           if (b < 0) continue;
-          const RoadRegion& ra = model.regions[cell_vote[a]];
-          const RoadRegion& rb = model.regions[cell_vote[b]];
+          const RoadRegion& ra = fitted_regions[cell_vote[a]];
+          const RoadRegion& rb = fitted_regions[cell_vote[b]];
           const Eigen::Vector2d pa(g.CenterX(static_cast<int>(a % g.cols)),
                                    g.CenterY(static_cast<int>(a / g.cols)));
           const Eigen::Vector2d pb(g.CenterX(static_cast<int>(b % g.cols)),
@@ -2122,8 +2132,10 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
                                            static_cast<float>(rho)) -
                           rb.range.begin();
         if (j == first || j == last) continue;
-        // Brackets no farther apart than a shadow the hole filling bridges. Beyond the road's
-        // last rings, where only the grazing ground brackets a cell, its rings' typical gap.
+        // Brackets no farther apart than a shadow the hole filling bridges. Where the road's
+        // returns give no typical gap (beyond its last rings, where only the grazing ground
+        // brackets a cell; where few bearings of the window hold road rings), the interpolation's
+        // own bins' typical gap.
         const double gap = rb.range[j] - rb.range[j - 1];
         double typical = typical_gap_at(b, rho, typical_gap);
         if (!std::isfinite(typical)) typical = typical_gap_at(b, rho, ring_typical_gap);
@@ -2145,7 +2157,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     }
     // The blind disc's chords (see above), on the regions the cells now have.
     for (const BlindChord& ch : blind_chords) {
-      if (ch.region < 0) continue;
+      if (ch.region < 0 || model.cell_state[ch.cell] == static_cast<uint8_t>(CellState::kNone)) {
+        continue;
+      }
       const int64_t k = ch.cell;
       const double x = g.CenterX(static_cast<int>(k % g.cols));
       const double y = g.CenterY(static_cast<int>(k / g.cols));

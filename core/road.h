@@ -76,10 +76,12 @@ struct RoadFitOptions {
   // Across the blind disc under the sensor, where nothing brackets a cell along its bearing, chords
   // do: of 32 lines through the cell, the shortest whose two ends (the first cells with road
   // returns either way) lie on one facet (each end's plane, extended to the other end and to the
-  // cell, meets it within 2 cm: no kerb, crown line or fold between them) gives the cell its
-  // height, interpolated between the ends, on the nearer end's region. Where no chord lies on one
-  // facet, the median of the chords' heights picks the cell's level among its candidate planes, as
-  // the brackets do between rings. Off in paper mode (planes only).
+  // cell, meets it within 2 cm: no kerb, crown line or fold between two ends on different
+  // regions) gives the cell the nearer end's region and the chord's height (within 2 cm of that
+  // region's: in effect the chord chooses the plane). Where no chord lies on one facet, the median
+  // of the chords' heights picks the cell's level among its candidate planes, as the brackets do
+  // between rings. Not with user polygons (a cell keeps the polygon holding it). Off in paper
+  // mode (planes only).
   bool ring_interpolation = true;
   // Polled between the fit's stages: true stops it with CANCELLED (the caller went away).
   std::function<bool()> cancelled;

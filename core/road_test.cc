@@ -1,6 +1,7 @@
 #include "core/road.h"
 
 #include <gtest/gtest.h>
+#include <unistd.h>
 #include <yaml-cpp/yaml.h>
 
 #include <algorithm>
@@ -11,6 +12,7 @@
 #include <limits>
 #include <optional>
 #include <random>
+#include <string>
 #include <vector>
 
 #include "core/pointcloud_io.h"
@@ -464,7 +466,7 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
   const char* env = std::getenv("TEST_TMPDIR");
   const std::filesystem::path dir =
       (env != nullptr ? std::filesystem::path(env) : std::filesystem::temp_directory_path()) /
-      "roadcalib_road_test_corner";
+      ("roadcalib_road_test_corner_" + std::to_string(::getpid()));
   std::filesystem::remove_all(dir);
   SimulatorOptions sim;
   sim.seed = 2;
@@ -487,6 +489,18 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
   absl::StatusOr<RoadSurface> with = RoadSurface::Create(*on);
   absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
   ASSERT_TRUE(with.ok() && without.ok());
+  // The chords choose other planes in the disc (the ring interpolation alone never changes a
+  // cell's region: RingInterpolationFollowsTheReturnsBetweenFarRings).
+  int moved = 0;
+  for (int r = 0; r < on->grid_rows; ++r) {
+    for (int c = 0; c < on->grid_cols; ++c) {
+      const size_t k = static_cast<size_t>(r) * on->grid_cols + c;
+      const double x = on->grid_origin_xy_road_m.x() + (c + 0.5) * on->cell_size_m;
+      const double y = on->grid_origin_xy_road_m.y() + (r + 0.5) * on->cell_size_m;
+      if (std::hypot(x, y) <= 14 && on->cell_region[k] != off->cell_region[k]) ++moved;
+    }
+  }
+  EXPECT_GT(moved, 500);
   // Sample points within 14 m of the pole's foot on filled cells, and the true ground there and
   // 0.3 m around (a point whose neighbourhood spans two surface classes is on a kerb's step).
   struct Sample {
