@@ -500,13 +500,11 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
       if (std::hypot(x, y) <= 14 && on->cell_region[k] != off->cell_region[k]) ++moved;
     }
   }
-  EXPECT_GT(moved, 500);
+  std::printf("simulated corner: %d cells within 14 m on another region with the chords\n", moved);
+  EXPECT_GT(moved, 4000);  // 8548 here
   // Sample points within 14 m of the pole's foot on filled cells, and the true ground there and
   // 0.3 m around (a point whose neighbourhood spans two surface classes is on a kerb's step).
-  struct Sample {
-    Eigen::Vector2d xy_road, en;
-  };
-  std::vector<Sample> samples;
+  std::vector<Eigen::Vector2d> samples;  // road frame, metres
   std::vector<Eigen::Vector2d> en;
   const Eigen::Isometry3d T_enu_road = T_enu_lidar * on->T_road_lidar.inverse();
   for (double x = -14; x <= 14; x += 0.37) {
@@ -522,7 +520,7 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
         continue;
       }
       const Eigen::Vector3d p = T_enu_road * Eigen::Vector3d(x, y, 0);
-      samples.push_back({{x, y}, p.head<2>()});
+      samples.emplace_back(x, y);
       for (const Eigen::Vector2d& d :
            {Eigen::Vector2d(0, 0), Eigen::Vector2d(0.3, 0), Eigen::Vector2d(-0.3, 0),
             Eigen::Vector2d(0, 0.3), Eigen::Vector2d(0, -0.3)}) {
@@ -540,13 +538,11 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
       bool step = false;
       for (int j = 1; j < 5; ++j) step |= g[j].surface != g[0].surface;
       if (step || g[0].surface == "off_road") continue;
-      const std::optional<double> h =
-          surface.HeightAt(samples[i].xy_road.x(), samples[i].xy_road.y());
+      const std::optional<double> h = surface.HeightAt(samples[i].x(), samples[i].y());
       if (!h) continue;
       // The surface's point in ENU against the true ground below it (the road frame's z is
       // within a few degrees of up, so the horizontal shift is negligible).
-      const Eigen::Vector3d p =
-          T_enu_road * Eigen::Vector3d(samples[i].xy_road.x(), samples[i].xy_road.y(), *h);
+      const Eigen::Vector3d p = T_enu_road * Eigen::Vector3d(samples[i].x(), samples[i].y(), *h);
       const double e = p.z() - g[0].up_m;
       ss += e * e;
       ++n;
