@@ -308,6 +308,10 @@ struct GridSpec {
   int Row(double y) const { return static_cast<int>(std::floor((y - y0) / cell)); }
   double CenterX(int c) const { return x0 + (c + 0.5) * cell; }
   double CenterY(int r) const { return y0 + (r + 0.5) * cell; }
+  // The centre of cell k (row-major).
+  Eigen::Vector2d Center(int64_t k) const {
+    return {CenterX(static_cast<int>(k % cols)), CenterY(static_cast<int>(k / cols))};
+  }
 };
 
 absl::StatusOr<GridSpec> MakeGrid(double min_x, double min_y, double max_x, double max_y,
@@ -1552,7 +1556,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         total += j - i;
         i = j;
       }
-      const double x = g.CenterX(cell % g.cols), y = g.CenterY(cell / g.cols);
+      const Eigen::Vector2d centre = g.Center(cell);
+      const double x = centre.x(), y = centre.y();
       int32_t best = -1;
       double best_z = kInf;
       for (const auto& [region, count] : found) {
@@ -1876,10 +1881,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
           if (b < 0) continue;
           const RoadRegion& ra = fitted_regions[cell_vote[a]];
           const RoadRegion& rb = fitted_regions[cell_vote[b]];
-          const Eigen::Vector2d pa(g.CenterX(static_cast<int>(a % g.cols)),
-                                   g.CenterY(static_cast<int>(a / g.cols)));
-          const Eigen::Vector2d pb(g.CenterX(static_cast<int>(b % g.cols)),
-                                   g.CenterY(static_cast<int>(b / g.cols)));
+          const Eigen::Vector2d pa = g.Center(a), pb = g.Center(b);
           const double za = RegionHeight(ra, pa.x(), pa.y());
           const double zb = RegionHeight(rb, pb.x(), pb.y());
           const double z = (db * za + da * zb) / (da + db);
@@ -2007,7 +2009,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
           }
         }
       } else if (candidates_abc.size() > 1 && np >= 0) {
-        const double xp = g.CenterX(np % g.cols), yp = g.CenterY(np / g.cols);
+        const Eigen::Vector2d centre = g.Center(np);
+        const double xp = centre.x(), yp = centre.y();
         const double z_ref = PlaneZ(model.regions[cell_vote[np]].plane_abc_road, xp, yp);
         double best = kInf;
         for (size_t q = 0; q < candidates_abc.size(); ++q) {
@@ -2161,9 +2164,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         continue;
       }
       const int64_t k = ch.cell;
-      const double x = g.CenterX(static_cast<int>(k % g.cols));
-      const double y = g.CenterY(static_cast<int>(k / g.cols));
-      const double offset = ch.z - RegionHeight(model.regions[ch.region], x, y);
+      const Eigen::Vector2d centre = g.Center(k);
+      const double offset = ch.z - RegionHeight(model.regions[ch.region], centre.x(), centre.y());
       if (std::abs(offset) > kMaxRingOffsetM) continue;
       model.cell_region[k] = ch.region;
       model.cell_offset_mm[k] = static_cast<int16_t>(std::lround(1000 * offset));
