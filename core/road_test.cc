@@ -244,6 +244,23 @@ std::optional<double> HeightError(const RoadSurface& surface,
   return *h - q.z();
 }
 
+// Root mean square of height errors; at least min_samples of them are expected.
+class RmsOf {
+ public:
+  void Add(double e) {
+    ss_ += e * e;
+    ++n_;
+  }
+  double Value(int min_samples) const {
+    EXPECT_GT(n_, min_samples);
+    return std::sqrt(ss_ / std::max(n_, 1));
+  }
+
+ private:
+  double ss_ = 0;
+  int n_ = 0;
+};
+
 struct ErrorStats {
   double rms = 0;
   double p95_abs = 0;
@@ -360,28 +377,24 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
   ASSERT_TRUE(with.ok() && without.ok());
   // The carriageway 35-60 m out, where the rings are 2-5 m apart (half a metre from the kerbs).
   auto far_errors = [&](const RoadSurface& surface) {
-    double ss = 0;
-    int n = 0;
+    RmsOf rms;
     for (double x : {-1.0, 1.0}) {
       for (double d = 35; d <= 60; d += 0.37) {
         for (double y = kFarKerbY + 0.5; y <= kNearKerbY - 0.5; y += 0.23) {
           const std::optional<double> e = HeightError(surface, scan.T_world_lidar,
                                                       Eigen::Vector3d(x * d, y, GroundZ(x * d, y)));
           if (!e) continue;
-          ss += *e * *e;
-          ++n;
+          rms.Add(*e);
         }
       }
     }
-    EXPECT_GT(n, 1000);
-    return std::sqrt(ss / std::max(n, 1));
+    return rms.Value(1000);
   };
   // Next to the kerbs (the metre of carriageway and of sidewalk either side of each, 10-60 m
   // out) the interpolation must do no harm. (Here few bearings cross a kerb between two rings:
   // this does not prove that brackets on two levels are refused.)
   auto kerb_errors = [&](const RoadSurface& surface) {
-    double ss = 0;
-    int n = 0;
+    RmsOf rms;
     for (double x : {-1.0, 1.0}) {
       for (double d = 10; d <= 60; d += 0.37) {
         for (double kerb : {kNearKerbY, kFarKerbY}) {
@@ -391,14 +404,12 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
             const std::optional<double> e = HeightError(
                 surface, scan.T_world_lidar, Eigen::Vector3d(x * d, y, GroundZ(x * d, y)));
             if (!e) continue;
-            ss += *e * *e;
-            ++n;
+            rms.Add(*e);
           }
         }
       }
     }
-    EXPECT_GT(n, 1000);
-    return std::sqrt(ss / std::max(n, 1));
+    return rms.Value(1000);
   };
   const double kerb_with = kerb_errors(*with), kerb_without = kerb_errors(*without);
   std::printf("kerb bands 10-60 m: height rms %.4f m with the ring interpolation, %.4f m without\n",
@@ -431,8 +442,7 @@ TEST(FitRoadTest, BlindDiscChordsDoNoHarmByAGutter) {
   const Eigen::Vector3d lidar = scan.T_world_lidar.translation();
   // Within 5 m of the pole's foot, 0.3-1.5 m either side of the kerb, and the rest of the disc.
   auto disc_errors = [&](const RoadSurface& surface, bool kerb_band) {
-    double ss = 0;
-    int n = 0;
+    RmsOf rms;
     for (double x = lidar.x() - 5; x <= lidar.x() + 5; x += 0.17) {
       for (double y = lidar.y() - 5; y <= lidar.y() + 5; y += 0.13) {
         if (std::hypot(x - lidar.x(), y - lidar.y()) > 5) continue;
@@ -441,12 +451,10 @@ TEST(FitRoadTest, BlindDiscChordsDoNoHarmByAGutter) {
         const std::optional<double> e =
             HeightError(surface, scan.T_world_lidar, Eigen::Vector3d(x, y, GroundZ(x, y)));
         if (!e) continue;
-        ss += *e * *e;
-        ++n;
+        rms.Add(*e);
       }
     }
-    EXPECT_GT(n, 300);
-    return std::sqrt(ss / std::max(n, 1));
+    return rms.Value(300);
   };
   const double kerb_with = disc_errors(*with, true), kerb_without = disc_errors(*without, true);
   const double rest_with = disc_errors(*with, false), rest_without = disc_errors(*without, false);
@@ -530,9 +538,8 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
   }
   absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(sim, en);
   ASSERT_TRUE(ground.ok()) << ground.status();
-  auto rms = [&](const RoadSurface& surface) {
-    double ss = 0;
-    int n = 0;
+  auto height_rms = [&](const RoadSurface& surface) {
+    RmsOf rms;
     for (size_t i = 0; i < samples.size(); ++i) {
       const SimulatedGroundPoint* g = &(*ground)[5 * i];
       bool step = false;
@@ -544,13 +551,11 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
       // within a few degrees of up, so the horizontal shift is negligible).
       const Eigen::Vector3d p = T_enu_road * Eigen::Vector3d(samples[i].x(), samples[i].y(), *h);
       const double e = p.z() - g[0].up_m;
-      ss += e * e;
-      ++n;
+      rms.Add(e);
     }
-    EXPECT_GT(n, 1500);
-    return std::sqrt(ss / std::max(n, 1));
+    return rms.Value(1500);
   };
-  const double rms_with = rms(*with), rms_without = rms(*without);
+  const double rms_with = height_rms(*with), rms_without = height_rms(*without);
   std::printf("simulated corner, blind disc: height rms %.4f m with chords, %.4f m without\n",
               rms_with, rms_without);
   EXPECT_LT(rms_with, 0.8 * rms_without);
