@@ -1760,6 +1760,35 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   if (opt.ring_interpolation) {
     ring_bins = make_bins(true);
     ring_typical_gap = typical_gaps(ring_bins);
+    // Beyond the road's last ring of a bearing only the grazing ground brackets a cell: where its
+    // two returns lie on one level, their interpolation picks the level among the candidate
+    // planes, as the road's brackets do. Where they do not (a kerb between returns metres apart,
+    // which a blend would place half way), the nearest cell with returns picks, as before.
+    for (int r = 0; r < g.rows; ++r) {
+      for (int c = 0; c < g.cols; ++c) {
+        const int64_t k = static_cast<int64_t>(r) * g.cols + c;
+        if (has_points[k] || blind[k] || !in_user_region[k] || std::isfinite(between_z[k])) {
+          continue;
+        }
+        const double x = g.CenterX(c), y = g.CenterY(r);
+        const double rho = std::hypot(x, y);
+        const int b = bin_of(x, y);
+        const float* r0 = ring_bins.range.data() + ring_bins.offsets[b];
+        const float* r1 = ring_bins.range.data() + ring_bins.offsets[b + 1];
+        const float* it = std::lower_bound(r0, r1, static_cast<float>(rho));
+        if (it == r0 || it == r1) continue;
+        const double gap = *it - *(it - 1);
+        double typical = typical_gap_at(b, rho, typical_gap);
+        if (!std::isfinite(typical)) typical = typical_gap_at(b, rho, ring_typical_gap);
+        if (gap > 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0))) continue;
+        const size_t j = static_cast<size_t>(it - ring_bins.range.data());
+        const double z_below = pts[ring_bins.point[j - 1]].z();
+        const double z_above = pts[ring_bins.point[j]].z();
+        if (std::abs(z_above - z_below) > kBlendStepM) continue;
+        const double w = gap > 0 ? (rho - *(it - 1)) / gap : 0.5;
+        between_z[k] = static_cast<float>((1 - w) * z_below + w * z_above);
+      }
+    }
   }
   // Quadrics are fitted while the points' regions are known, and take effect once every cell has
   // its region (the assignment compares the regions' planes).

@@ -255,6 +255,7 @@ class RmsOf {
     EXPECT_GT(n_, min_samples);
     return std::sqrt(ss_ / std::max(n_, 1));
   }
+  int Count() const { return n_; }
 
  private:
   double ss_ = 0;
@@ -359,22 +360,39 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
   }
   EXPECT_GT(moved, 1000);
   // Everything but the offsets is the same fit, outside the blind disc (6 m here), whose chords
-  // may also pick another region (BlindDiscChordsOnASimulatedCorner).
+  // may also pick another region (BlindDiscChordsOnASimulatedCorner), and beyond the road's last
+  // ring of a bearing, where the grazing ground's brackets pick the level when they lie on one.
   EXPECT_EQ(off->cell_state, on.cell_state);
   ASSERT_EQ(off->cell_region.size(), on.cell_region.size());
-  int region_differs = 0;
+  absl::StatusOr<RoadSurface> with = RoadSurface::Create(on);
+  absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
+  ASSERT_TRUE(with.ok() && without.ok());
+  // The cells whose region the grazing brackets changed, against the truth at their centres.
+  RmsOf moved_with, moved_without;
+  const Eigen::Isometry3d T_world_road = scan.T_world_lidar * on.T_road_lidar.inverse();
   for (int r = 0; r < on.grid_rows; ++r) {
     for (int c = 0; c < on.grid_cols; ++c) {
       const size_t k = static_cast<size_t>(r) * on.grid_cols + c;
       const double x = on.grid_origin_xy_road_m.x() + (c + 0.5) * on.cell_size_m;
       const double y = on.grid_origin_xy_road_m.y() + (r + 0.5) * on.cell_size_m;
-      if (std::hypot(x, y) > 8) region_differs += off->cell_region[k] != on.cell_region[k];
+      if (std::hypot(x, y) <= 8 || off->cell_region[k] == on.cell_region[k]) continue;
+      const std::optional<double> z = with->HeightAt(x, y);
+      if (!z) continue;
+      const Eigen::Vector3d p = T_world_road * Eigen::Vector3d(x, y, *z);
+      const Eigen::Vector3d truth(p.x(), p.y(), GroundZ(p.x(), p.y()));
+      const std::optional<double> e_with = HeightError(*with, scan.T_world_lidar, truth);
+      const std::optional<double> e_without = HeightError(*without, scan.T_world_lidar, truth);
+      if (!e_with || !e_without) continue;
+      moved_with.Add(*e_with);
+      moved_without.Add(*e_without);
     }
   }
-  EXPECT_EQ(region_differs, 0);
-  absl::StatusOr<RoadSurface> with = RoadSurface::Create(on);
-  absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
-  ASSERT_TRUE(with.ok() && without.ok());
+  const double moved_rms_with = moved_with.Value(20), moved_rms_without = moved_without.Value(20);
+  std::printf("cells the grazing brackets moved: height rms %.4f m with, %.4f m without\n",
+              moved_rms_with, moved_rms_without);
+  // Here the levels they choose between lie within millimetres of each other (0.0055 against
+  // 0.0052 m): no harm. Where they help: GrazingBracketsPickTheLevelOnASimulatedSite.
+  EXPECT_LT(moved_rms_with, moved_rms_without + 0.002);
   // The carriageway 35-60 m out, where the rings are 2-5 m apart (half a metre from the kerbs).
   auto far_errors = [&](const RoadSurface& surface) {
     RmsOf rms;
@@ -559,6 +577,87 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
   std::printf("simulated corner, blind disc: height rms %.4f m with chords, %.4f m without\n",
               rms_with, rms_without);
   EXPECT_LT(rms_with, 0.8 * rms_without);
+}
+
+// Beyond the road's last ring of a bearing, far rings metres apart on the grazing ground bracket
+// the filled cells. Where both brackets lie on one level their interpolation picks the plane
+// (seed 3, 72-95 m out: a kerb running nearly along the bearings, where the nearest observed
+// cell's plane was a tilted compromise of carriageway and sidewalk, 7-28 cm off).
+TEST(FitRoadTest, GrazingBracketsPickTheLevelOnASimulatedSite) {
+  const char* env = std::getenv("TEST_TMPDIR");
+  const std::filesystem::path dir =
+      (env != nullptr ? std::filesystem::path(env) : std::filesystem::temp_directory_path()) /
+      ("roadcalib_road_test_grazing_" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  SimulatorOptions sim;
+  sim.seed = 3;
+  sim.num_queries = 10;
+  ASSERT_TRUE(WriteSimulatedSite(sim, dir.string()).ok());
+  const YAML::Node truth = YAML::LoadFile((dir / "ground_truth/truth.yaml").string());
+  Eigen::Matrix4d T;
+  for (int r = 0; r < 4; ++r) {
+    for (int c = 0; c < 4; ++c) T(r, c) = truth["T_enu_lidar"][r][c].as<double>();
+  }
+  const Eigen::Isometry3d T_enu_lidar(T);
+  absl::StatusOr<PointCloud> cloud = ReadCloud((dir / "lidars/lidar-1/road.pcd").string());
+  ASSERT_TRUE(cloud.ok()) << cloud.status();
+  std::filesystem::remove_all(dir);
+  absl::StatusOr<RoadModel> model = FitRoad(*cloud, RoadFitOptions());
+  ASSERT_TRUE(model.ok()) << model.status();
+  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*model);
+  ASSERT_TRUE(surface.ok()) << surface.status();
+  // Filled cells 72-95 m out at bearings 10-25 degrees (the kerb), away from the kerbs' steps (as
+  // in the corner test).
+  std::vector<Eigen::Vector2d> samples;  // road frame, metres
+  std::vector<Eigen::Vector2d> en;
+  const Eigen::Isometry3d T_enu_road = T_enu_lidar * model->T_road_lidar.inverse();
+  for (double x = -95; x <= 95; x += 0.37) {
+    for (double y = -95; y <= 95; y += 0.37) {
+      const double rho = std::hypot(x, y);
+      const double bearing_deg = std::atan2(y, x) * 180 / M_PI;
+      if (rho < 72 || rho > 95 || bearing_deg < 10 || bearing_deg > 25) continue;
+      const int c =
+          static_cast<int>(std::floor((x - model->grid_origin_xy_road_m.x()) / model->cell_size_m));
+      const int r =
+          static_cast<int>(std::floor((y - model->grid_origin_xy_road_m.y()) / model->cell_size_m));
+      if (c < 0 || r < 0 || c >= model->grid_cols || r >= model->grid_rows ||
+          model->cell_state[static_cast<size_t>(r) * model->grid_cols + c] !=
+              static_cast<uint8_t>(CellState::kFilled)) {
+        continue;
+      }
+      const Eigen::Vector3d p = T_enu_road * Eigen::Vector3d(x, y, 0);
+      samples.emplace_back(x, y);
+      for (const Eigen::Vector2d& d :
+           {Eigen::Vector2d(0, 0), Eigen::Vector2d(0.3, 0), Eigen::Vector2d(-0.3, 0),
+            Eigen::Vector2d(0, 0.3), Eigen::Vector2d(0, -0.3)}) {
+        en.push_back(p.head<2>() + d);
+      }
+    }
+  }
+  absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(sim, en);
+  ASSERT_TRUE(ground.ok()) << ground.status();
+  RmsOf rms;
+  int over_10cm = 0;
+  for (size_t i = 0; i < samples.size(); ++i) {
+    const SimulatedGroundPoint* g = &(*ground)[5 * i];
+    bool step = false;
+    for (int j = 1; j < 5; ++j) step |= g[j].surface != g[0].surface;
+    if (step || g[0].surface == "off_road") continue;
+    const std::optional<double> h = surface->HeightAt(samples[i].x(), samples[i].y());
+    if (!h) continue;
+    const Eigen::Vector3d p = T_enu_road * Eigen::Vector3d(samples[i].x(), samples[i].y(), *h);
+    const double e = p.z() - g[0].up_m;
+    rms.Add(e);
+    over_10cm += std::abs(e) > 0.1;
+  }
+  const double value = rms.Value(300);
+  std::printf(
+      "seed 3, filled cells 72-95 m out at bearings 10-25 deg: height rms %.4f m, %d of %d "
+      "samples more than 10 cm off\n",
+      value, over_10cm, rms.Count());
+  // Without the grazing brackets' pick: 0.0623 m, 92 samples.
+  EXPECT_LT(value, 0.055);   // 0.0475 m
+  EXPECT_LT(over_10cm, 75);  // 59
 }
 
 TEST(FitRoadTest, VehiclesPoleAndBushAreNotRoad) {
