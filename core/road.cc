@@ -1757,6 +1757,15 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   road_bins = BearingBins();
   BearingBins ring_bins;
   std::vector<float> ring_typical_gap;
+  // Ring interpolation: brackets no farther apart than a shadow the hole filling bridges. Where
+  // the road's returns give no typical gap (beyond its last rings, where only the grazing ground
+  // brackets a cell; where few bearings of the window hold road rings), the interpolation's own
+  // bins' typical gap.
+  auto within_reach = [&](int b, double rho, double gap) {
+    double typical = typical_gap_at(b, rho, typical_gap);
+    if (!std::isfinite(typical)) typical = typical_gap_at(b, rho, ring_typical_gap);
+    return gap <= 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0));
+  };
   if (opt.ring_interpolation) {
     ring_bins = make_bins(true);
     ring_typical_gap = typical_gaps(ring_bins);
@@ -1778,9 +1787,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         const float* it = std::lower_bound(r0, r1, static_cast<float>(rho));
         if (it == r0 || it == r1) continue;
         const double gap = *it - *(it - 1);
-        double typical = typical_gap_at(b, rho, typical_gap);
-        if (!std::isfinite(typical)) typical = typical_gap_at(b, rho, ring_typical_gap);
-        if (gap > 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0))) continue;
+        if (!within_reach(b, rho, gap)) continue;
         const size_t j = static_cast<size_t>(it - ring_bins.range.data());
         const double z_below = pts[ring_bins.point[j - 1]].z();
         const double z_above = pts[ring_bins.point[j]].z();
@@ -2164,14 +2171,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
                                            static_cast<float>(rho)) -
                           rb.range.begin();
         if (j == first || j == last) continue;
-        // Brackets no farther apart than a shadow the hole filling bridges. Where the road's
-        // returns give no typical gap (beyond its last rings, where only the grazing ground
-        // brackets a cell; where few bearings of the window hold road rings), the interpolation's
-        // own bins' typical gap.
         const double gap = rb.range[j] - rb.range[j - 1];
-        double typical = typical_gap_at(b, rho, typical_gap);
-        if (!std::isfinite(typical)) typical = typical_gap_at(b, rho, ring_typical_gap);
-        if (gap > 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0))) continue;
+        if (!within_reach(b, rho, gap)) continue;
         region = &model.regions[model.cell_region[k]];
         const double below = side_residual(b, rb.range[j - 1] - g.cell,
                                            std::min<double>(rb.range[j - 1] + g.cell, rho), true);
