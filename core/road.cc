@@ -1717,9 +1717,31 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // them, chords across the disc do (see the ring interpolation).
   std::vector<uint8_t> blind(cells, 0);
   // Between two returns of its bearing: their heights interpolated at the cell, which picks the
-  // level (of a kerb, a step) among a leaf's planes (and its neighbours'). In the blind disc: the
-  // chords' height (below).
+  // level (of a kerb, a step) among a leaf's planes and lets its neighbours' planes compete. The
+  // road's returns; where they do not bracket a cell (beyond the road's last ring, or a bearing
+  // without road), the grazing ground's when its two returns lie on one level (below). In the
+  // blind disc: the chords' height (below).
   std::vector<float> between_z(cells, std::numeric_limits<float>::quiet_NaN());
+  // Where range rho falls among bin b's returns: j is the first at or beyond it, in [first,
+  // last]; returns j - 1 and j bracket it when both exist, gap metres apart, rho at share w.
+  struct BinSlot {
+    int64_t first = 0, last = 0, j = 0;
+    double gap = 0, w = 0.5;
+    bool Bracketed() const { return j > first && j < last; }
+  };
+  auto slot_of = [](const BearingBins& bins, int b, double rho) {
+    BinSlot s;
+    s.first = bins.offsets[b];
+    s.last = bins.offsets[b + 1];
+    s.j = std::lower_bound(bins.range.begin() + s.first, bins.range.begin() + s.last,
+                           static_cast<float>(rho)) -
+          bins.range.begin();
+    if (s.Bracketed()) {
+      s.gap = bins.range[s.j] - bins.range[s.j - 1];
+      s.w = s.gap > 0 ? (rho - bins.range[s.j - 1]) / s.gap : 0.5;
+    }
+    return s;
+  };
   for (int r = 0; r < g.rows; ++r) {
     for (int c = 0; c < g.cols; ++c) {
       const int64_t k = static_cast<int64_t>(r) * g.cols + c;
@@ -1731,22 +1753,17 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       const double x = g.CenterX(c), y = g.CenterY(r);
       const double rho = std::hypot(x, y);
       const int b = bin_of(x, y);
-      const float* r0 = road_bins.range.data() + road_bins.offsets[b];
-      const float* r1 = road_bins.range.data() + road_bins.offsets[b + 1];
-      const float* it = std::lower_bound(r0, r1, static_cast<float>(rho));
-      if (it != r0 && it != r1) {
-        const double gap = *it - *(it - 1);
-        const size_t j = static_cast<size_t>(it - road_bins.range.data());
-        const double w = gap > 0 ? (rho - *(it - 1)) / gap : 0.5;
-        between_z[k] = static_cast<float>((1 - w) * pts[road_bins.point[j - 1]].z() +
-                                          w * pts[road_bins.point[j]].z());
+      const BinSlot s = slot_of(road_bins, b, rho);
+      if (s.Bracketed()) {
+        between_z[k] = static_cast<float>((1 - s.w) * pts[road_bins.point[s.j - 1]].z() +
+                                          s.w * pts[road_bins.point[s.j]].z());
         const double typical = typical_gap_at(b, rho, typical_gap);
-        if (gap <= kRegularGapFactor * typical) {
+        if (s.gap <= kRegularGapFactor * typical) {
           observed[k] = 1;
-        } else if (gap <= 2 * (opt.hole_fill_m + typical)) {
+        } else if (s.gap <= 2 * (opt.hole_fill_m + typical)) {
           hole[k] = 1;
         }
-      } else if (it == r0 && it != r1 && rho <= blind_range[b] + g.cell) {
+      } else if (s.j == s.first && s.j != s.last && rho <= blind_range[b] + g.cell) {
         hole[k] = 1;
         blind[k] = 1;
       }
@@ -1763,37 +1780,34 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // bins' typical gap.
   auto within_reach = [&](int b, double rho, double gap) {
     double typical = typical_gap_at(b, rho, typical_gap);
-    if (!std::isfinite(typical)) typical = typical_gap_at(b, rho, ring_typical_gap);
+    if (!std::isfinite(typical) && !ring_typical_gap.empty()) {
+      typical = typical_gap_at(b, rho, ring_typical_gap);
+    }
     return gap <= 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0));
   };
   if (opt.ring_interpolation) {
     ring_bins = make_bins(true);
     ring_typical_gap = typical_gaps(ring_bins);
-    // Beyond the road's last ring of a bearing only the grazing ground brackets a cell: where its
-    // two returns lie on one level, their interpolation picks the level among the candidate
-    // planes, as the road's brackets do. Where they do not (a kerb between returns metres apart,
-    // which a blend would place half way), the nearest cell with returns picks, as before.
-    for (int r = 0; r < g.rows; ++r) {
+    // Where the road's returns do not bracket a cell along its bearing (beyond the road's last
+    // ring, a bearing without road), the grazing ground may: where its two returns lie on one
+    // level, their interpolation picks the level among the candidate planes, as the road's
+    // brackets do. Where they do not (a kerb between returns metres apart, which a blend would
+    // place half way), the nearest cell with returns picks, as before. The level test compares
+    // raw heights (the road frame's z): a grade against the dominant plane across a long gap
+    // counts against it. User polygons keep their own regions.
+    for (int r = 0; r < g.rows && !user_mode; ++r) {
       for (int c = 0; c < g.cols; ++c) {
         const int64_t k = static_cast<int64_t>(r) * g.cols + c;
-        if (has_points[k] || blind[k] || !in_user_region[k] || std::isfinite(between_z[k])) {
-          continue;
-        }
+        if (has_points[k] || blind[k] || std::isfinite(between_z[k])) continue;
         const double x = g.CenterX(c), y = g.CenterY(r);
         const double rho = std::hypot(x, y);
         const int b = bin_of(x, y);
-        const float* r0 = ring_bins.range.data() + ring_bins.offsets[b];
-        const float* r1 = ring_bins.range.data() + ring_bins.offsets[b + 1];
-        const float* it = std::lower_bound(r0, r1, static_cast<float>(rho));
-        if (it == r0 || it == r1) continue;
-        const double gap = *it - *(it - 1);
-        if (!within_reach(b, rho, gap)) continue;
-        const size_t j = static_cast<size_t>(it - ring_bins.range.data());
-        const double z_below = pts[ring_bins.point[j - 1]].z();
-        const double z_above = pts[ring_bins.point[j]].z();
+        const BinSlot s = slot_of(ring_bins, b, rho);
+        if (!s.Bracketed() || !within_reach(b, rho, s.gap)) continue;
+        const double z_below = pts[ring_bins.point[s.j - 1]].z();
+        const double z_above = pts[ring_bins.point[s.j]].z();
         if (std::abs(z_above - z_below) > kBlendStepM) continue;
-        const double w = gap > 0 ? (rho - *(it - 1)) / gap : 0.5;
-        between_z[k] = static_cast<float>((1 - w) * z_below + w * z_above);
+        between_z[k] = static_cast<float>((1 - s.w) * z_below + s.w * z_above);
       }
     }
   }
@@ -2166,13 +2180,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         const double x = g.CenterX(c), y = g.CenterY(r);
         const double rho = std::hypot(x, y);
         const int b = bin_of(x, y);
-        const int64_t first = rb.offsets[b], last = rb.offsets[b + 1];
-        const int64_t j = std::lower_bound(rb.range.begin() + first, rb.range.begin() + last,
-                                           static_cast<float>(rho)) -
-                          rb.range.begin();
-        if (j == first || j == last) continue;
-        const double gap = rb.range[j] - rb.range[j - 1];
-        if (!within_reach(b, rho, gap)) continue;
+        const BinSlot s = slot_of(rb, b, rho);
+        if (!s.Bracketed() || !within_reach(b, rho, s.gap)) continue;
+        const int64_t j = s.j;
         region = &model.regions[model.cell_region[k]];
         const double below = side_residual(b, rb.range[j - 1] - g.cell,
                                            std::min<double>(rb.range[j - 1] + g.cell, rho), true);
@@ -2183,9 +2193,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         const bool same_level = std::abs(below - above) <= kBlendStepM ||
                                 (std::abs(below) <= kBlendStepM && std::abs(above) <= kBlendStepM);
         if (!same_level || std::max(std::abs(below), std::abs(above)) > kMaxRingOffsetM) continue;
-        const double w = gap > 0 ? std::clamp((rho - rb.range[j - 1]) / gap, 0.0, 1.0) : 0.5;
         model.cell_offset_mm[k] =
-            static_cast<int16_t>(std::lround(1000 * ((1 - w) * below + w * above)));
+            static_cast<int16_t>(std::lround(1000 * ((1 - s.w) * below + s.w * above)));
       }
     }
     // The blind disc's chords (see above), on the regions the cells now have.

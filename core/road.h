@@ -72,9 +72,10 @@ struct RoadFitOptions {
   // ground of far tiles too sparse to make road included. The cell moves only when both brackets
   // are off the plane by the same (to within the blend step: a height or level error of the plane)
   // or both lie within it, and neither by more than a tall kerb; brackets that disagree may have a
-  // kerb between them, and the plane stays. Beyond a bearing's last road ring, the grazing
-  // ground's two returns that bracket a cell pick its plane among the candidates (as the road's
-  // brackets do) where they lie on one level, within the blend step.
+  // kerb between them, and the plane stays. Where no road returns bracket a cell along its
+  // bearing (beyond the road's last ring), the grazing ground's two returns that do, where they
+  // lie on one level (within the blend step), pick its plane as the road's brackets do: among its
+  // leaf's candidates and its neighbouring leaves' planes. Not with user polygons.
   // Across the blind disc under the sensor, where nothing brackets a cell along its bearing, chords
   // do: of 32 lines through the cell, the shortest whose two ends (the first cells with road
   // returns either way) lie on one facet (each end's plane, extended to the other end and to the
