@@ -337,6 +337,14 @@ TEST(FitRoadTest, SurfaceMatchesTruthOnCarriageway) {
               model.observed_area_m2 / (model.observed_area_m2 + model.filled_area_m2), 1e-12);
 }
 
+// Whether cell k lies on the same plane in two fits of one scan (region indices are not
+// comparable: a fit numbers the neighbourhood planes it creates in the order it first uses them).
+bool SamePlane(const RoadModel& a, const RoadModel& b, size_t k) {
+  const int32_t ra = a.cell_region[k], rb = b.cell_region[k];
+  if (ra < 0 || rb < 0) return ra == rb;
+  return a.regions[ra].plane_abc_road == b.regions[rb].plane_abc_road;
+}
+
 // Far rings lie metres apart; a tile seen by one ring takes its plane from a neighbourhood that
 // may cross the crown or a kerb, and tilts. The ring interpolation makes the surface follow the
 // returns that bracket each cell along its bearing instead, which the truth measures: the same
@@ -375,7 +383,7 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
       const size_t k = static_cast<size_t>(r) * on.grid_cols + c;
       const double x = on.grid_origin_xy_road_m.x() + (c + 0.5) * on.cell_size_m;
       const double y = on.grid_origin_xy_road_m.y() + (r + 0.5) * on.cell_size_m;
-      if (std::hypot(x, y) <= 8 || off->cell_region[k] == on.cell_region[k]) continue;
+      if (std::hypot(x, y) <= 8 || SamePlane(*off, on, k)) continue;
       const std::optional<double> z = with->HeightAt(x, y);
       if (!z) continue;
       const Eigen::Vector3d p = T_world_road * Eigen::Vector3d(x, y, *z);
@@ -390,8 +398,8 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
   const double moved_rms_with = moved_with.Value(20), moved_rms_without = moved_without.Value(20);
   std::printf("cells the grazing brackets moved: height rms %.4f m with, %.4f m without\n",
               moved_rms_with, moved_rms_without);
-  // Here the levels they choose between lie within millimetres of each other (0.0055 against
-  // 0.0052 m): no harm. Where they help: GrazingBracketsPickTheLevelOnASimulatedSite.
+  // Here the moved cells' error is a few millimetres either way (0.0055 against 0.0052 m): no
+  // harm. Where they help: GrazingBracketsPickTheLevelOnASimulatedSite.
   EXPECT_LT(moved_rms_with, moved_rms_without + 0.002);
   // The carriageway 35-60 m out, where the rings are 2-5 m apart (half a metre from the kerbs).
   auto far_errors = [&](const RoadSurface& surface) {
@@ -485,63 +493,48 @@ TEST(FitRoadTest, BlindDiscChordsDoNoHarmByAGutter) {
   EXPECT_LT(rest_with, rest_without);
 }
 
-// A simulated corner (seed 2): the LiDAR's pole stands where two crowned roads meet, and its blind
-// disc (~15 m) holds both roads' kerbs, sidewalks and crown lines. Against the simulator's ground,
-// over the disc's filled cells, away from the kerbs' steps: 0.0473 against 0.0699 m.
-TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
+// A simulated site's LiDAR scan and its true pose, written to a per-process temp dir (removed).
+void ReadSimulatedScan(const SimulatorOptions& sim, const std::string& tag, PointCloud* cloud,
+                       Eigen::Isometry3d* T_enu_lidar) {
   const char* env = std::getenv("TEST_TMPDIR");
   const std::filesystem::path dir =
       (env != nullptr ? std::filesystem::path(env) : std::filesystem::temp_directory_path()) /
-      ("roadcalib_road_test_corner_" + std::to_string(::getpid()));
+      ("roadcalib_road_test_" + tag + "_" + std::to_string(::getpid()));
   std::filesystem::remove_all(dir);
-  SimulatorOptions sim;
-  sim.seed = 2;
-  sim.num_queries = 10;
   ASSERT_TRUE(WriteSimulatedSite(sim, dir.string()).ok());
   const YAML::Node truth = YAML::LoadFile((dir / "ground_truth/truth.yaml").string());
   Eigen::Matrix4d T;
   for (int r = 0; r < 4; ++r) {
     for (int c = 0; c < 4; ++c) T(r, c) = truth["T_enu_lidar"][r][c].as<double>();
   }
-  const Eigen::Isometry3d T_enu_lidar(T);
-  absl::StatusOr<PointCloud> cloud = ReadCloud((dir / "lidars/lidar-1/road.pcd").string());
-  ASSERT_TRUE(cloud.ok()) << cloud.status();
+  *T_enu_lidar = Eigen::Isometry3d(T);
+  absl::StatusOr<PointCloud> read = ReadCloud((dir / "lidars/lidar-1/road.pcd").string());
   std::filesystem::remove_all(dir);
-  RoadFitOptions planes_only;
-  planes_only.ring_interpolation = false;
-  absl::StatusOr<RoadModel> on = FitRoad(*cloud, RoadFitOptions());
-  absl::StatusOr<RoadModel> off = FitRoad(*cloud, planes_only);
-  ASSERT_TRUE(on.ok() && off.ok());
-  absl::StatusOr<RoadSurface> with = RoadSurface::Create(*on);
-  absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
-  ASSERT_TRUE(with.ok() && without.ok());
-  // The chords choose other planes in the disc (the ring interpolation alone never changes a
-  // cell's region: RingInterpolationFollowsTheReturnsBetweenFarRings).
-  int moved = 0;
-  for (int r = 0; r < on->grid_rows; ++r) {
-    for (int c = 0; c < on->grid_cols; ++c) {
-      const size_t k = static_cast<size_t>(r) * on->grid_cols + c;
-      const double x = on->grid_origin_xy_road_m.x() + (c + 0.5) * on->cell_size_m;
-      const double y = on->grid_origin_xy_road_m.y() + (r + 0.5) * on->cell_size_m;
-      if (std::hypot(x, y) <= 14 && on->cell_region[k] != off->cell_region[k]) ++moved;
-    }
-  }
-  std::printf("simulated corner: %d cells within 14 m on another region with the chords\n", moved);
-  EXPECT_GT(moved, 4000);  // 8548 here
-  // Sample points within 14 m of the pole's foot on filled cells, and the true ground there and
-  // 0.3 m around (a point whose neighbourhood spans two surface classes is on a kerb's step).
+  ASSERT_TRUE(read.ok()) << read.status();
+  *cloud = *std::move(read);
+}
+
+// Height errors (ENU up, metres) of each surface against the simulator's true ground, at points
+// every 0.37 m within half_extent_m of the LiDAR's nadir (road frame) that `keep` accepts and
+// that lie on cells `model` filled; away from the kerbs' steps (a point whose 0.3 m neighbourhood
+// spans two surface classes) and off-road ground. The road frame's z is within a few degrees of
+// up, so the surface's point and the ground below it share their horizontal position.
+template <typename Keep>
+std::vector<std::vector<double>> FilledCellHeightErrors(
+    const SimulatorOptions& sim, const Eigen::Isometry3d& T_enu_lidar, const RoadModel& model,
+    double half_extent_m, const Keep& keep, const std::vector<const RoadSurface*>& surfaces) {
   std::vector<Eigen::Vector2d> samples;  // road frame, metres
   std::vector<Eigen::Vector2d> en;
-  const Eigen::Isometry3d T_enu_road = T_enu_lidar * on->T_road_lidar.inverse();
-  for (double x = -14; x <= 14; x += 0.37) {
-    for (double y = -14; y <= 14; y += 0.37) {
-      if (std::hypot(x, y) > 14) continue;
+  const Eigen::Isometry3d T_enu_road = T_enu_lidar * model.T_road_lidar.inverse();
+  for (double x = -half_extent_m; x <= half_extent_m; x += 0.37) {
+    for (double y = -half_extent_m; y <= half_extent_m; y += 0.37) {
+      if (!keep(x, y)) continue;
       const int c =
-          static_cast<int>(std::floor((x - on->grid_origin_xy_road_m.x()) / on->cell_size_m));
+          static_cast<int>(std::floor((x - model.grid_origin_xy_road_m.x()) / model.cell_size_m));
       const int r =
-          static_cast<int>(std::floor((y - on->grid_origin_xy_road_m.y()) / on->cell_size_m));
-      if (c < 0 || r < 0 || c >= on->grid_cols || r >= on->grid_rows ||
-          on->cell_state[static_cast<size_t>(r) * on->grid_cols + c] !=
+          static_cast<int>(std::floor((y - model.grid_origin_xy_road_m.y()) / model.cell_size_m));
+      if (c < 0 || r < 0 || c >= model.grid_cols || r >= model.grid_rows ||
+          model.cell_state[static_cast<size_t>(r) * model.grid_cols + c] !=
               static_cast<uint8_t>(CellState::kFilled)) {
         continue;
       }
@@ -554,26 +547,67 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
       }
     }
   }
+  std::vector<std::vector<double>> errors(surfaces.size());
   absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(sim, en);
-  ASSERT_TRUE(ground.ok()) << ground.status();
-  auto height_rms = [&](const RoadSurface& surface) {
-    RmsOf rms;
-    for (size_t i = 0; i < samples.size(); ++i) {
-      const SimulatedGroundPoint* g = &(*ground)[5 * i];
-      bool step = false;
-      for (int j = 1; j < 5; ++j) step |= g[j].surface != g[0].surface;
-      if (step || g[0].surface == "off_road") continue;
-      const std::optional<double> h = surface.HeightAt(samples[i].x(), samples[i].y());
+  EXPECT_TRUE(ground.ok()) << ground.status();
+  if (!ground.ok()) return errors;
+  for (size_t i = 0; i < samples.size(); ++i) {
+    const SimulatedGroundPoint* g = &(*ground)[5 * i];
+    bool step = false;
+    for (int j = 1; j < 5; ++j) step |= g[j].surface != g[0].surface;
+    if (step || g[0].surface == "off_road") continue;
+    for (size_t q = 0; q < surfaces.size(); ++q) {
+      const std::optional<double> h = surfaces[q]->HeightAt(samples[i].x(), samples[i].y());
       if (!h) continue;
-      // The surface's point in ENU against the true ground below it (the road frame's z is
-      // within a few degrees of up, so the horizontal shift is negligible).
       const Eigen::Vector3d p = T_enu_road * Eigen::Vector3d(samples[i].x(), samples[i].y(), *h);
-      const double e = p.z() - g[0].up_m;
-      rms.Add(e);
+      errors[q].push_back(p.z() - g[0].up_m);
     }
+  }
+  return errors;
+}
+
+// A simulated corner (seed 2): the LiDAR's pole stands where two crowned roads meet, and its blind
+// disc (~15 m) holds both roads' kerbs, sidewalks and crown lines. Against the simulator's ground,
+// over the disc's filled cells, away from the kerbs' steps: 0.0473 against 0.0699 m.
+TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
+  SimulatorOptions sim;
+  sim.seed = 2;
+  sim.num_queries = 10;
+  PointCloud cloud;
+  Eigen::Isometry3d T_enu_lidar;
+  ASSERT_NO_FATAL_FAILURE(ReadSimulatedScan(sim, "corner", &cloud, &T_enu_lidar));
+  RoadFitOptions planes_only;
+  planes_only.ring_interpolation = false;
+  absl::StatusOr<RoadModel> on = FitRoad(cloud, RoadFitOptions());
+  absl::StatusOr<RoadModel> off = FitRoad(cloud, planes_only);
+  ASSERT_TRUE(on.ok() && off.ok());
+  absl::StatusOr<RoadSurface> with = RoadSurface::Create(*on);
+  absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
+  ASSERT_TRUE(with.ok() && without.ok());
+  // The chords choose other planes in the disc (outside it, only the grazing brackets change a
+  // cell's region, beyond the road's last rings:
+  // RingInterpolationFollowsTheReturnsBetweenFarRings).
+  int moved = 0;
+  for (int r = 0; r < on->grid_rows; ++r) {
+    for (int c = 0; c < on->grid_cols; ++c) {
+      const size_t k = static_cast<size_t>(r) * on->grid_cols + c;
+      const double x = on->grid_origin_xy_road_m.x() + (c + 0.5) * on->cell_size_m;
+      const double y = on->grid_origin_xy_road_m.y() + (r + 0.5) * on->cell_size_m;
+      if (std::hypot(x, y) <= 14 && !SamePlane(*on, *off, k)) ++moved;
+    }
+  }
+  std::printf("simulated corner: %d cells within 14 m on another region with the chords\n", moved);
+  EXPECT_GT(moved, 4000);  // 4692 here
+  // Points within 14 m of the pole's foot on filled cells, against the true ground there.
+  const std::vector<std::vector<double>> errors = FilledCellHeightErrors(
+      sim, T_enu_lidar, *on, 14, [](double x, double y) { return std::hypot(x, y) <= 14; },
+      {&*with, &*without});
+  auto height_rms = [](const std::vector<double>& e) {
+    RmsOf rms;
+    for (double v : e) rms.Add(v);
     return rms.Value(1500);
   };
-  const double rms_with = height_rms(*with), rms_without = height_rms(*without);
+  const double rms_with = height_rms(errors[0]), rms_without = height_rms(errors[1]);
   std::printf("simulated corner, blind disc: height rms %.4f m with chords, %.4f m without\n",
               rms_with, rms_without);
   EXPECT_LT(rms_with, 0.8 * rms_without);
@@ -584,69 +618,28 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
 // (seed 3, 72-95 m out: a kerb running nearly along the bearings, where the nearest observed
 // cell's plane was a tilted compromise of carriageway and sidewalk, 7-28 cm off).
 TEST(FitRoadTest, GrazingBracketsPickTheLevelOnASimulatedSite) {
-  const char* env = std::getenv("TEST_TMPDIR");
-  const std::filesystem::path dir =
-      (env != nullptr ? std::filesystem::path(env) : std::filesystem::temp_directory_path()) /
-      ("roadcalib_road_test_grazing_" + std::to_string(::getpid()));
-  std::filesystem::remove_all(dir);
   SimulatorOptions sim;
   sim.seed = 3;
   sim.num_queries = 10;
-  ASSERT_TRUE(WriteSimulatedSite(sim, dir.string()).ok());
-  const YAML::Node truth = YAML::LoadFile((dir / "ground_truth/truth.yaml").string());
-  Eigen::Matrix4d T;
-  for (int r = 0; r < 4; ++r) {
-    for (int c = 0; c < 4; ++c) T(r, c) = truth["T_enu_lidar"][r][c].as<double>();
-  }
-  const Eigen::Isometry3d T_enu_lidar(T);
-  absl::StatusOr<PointCloud> cloud = ReadCloud((dir / "lidars/lidar-1/road.pcd").string());
-  ASSERT_TRUE(cloud.ok()) << cloud.status();
-  std::filesystem::remove_all(dir);
-  absl::StatusOr<RoadModel> model = FitRoad(*cloud, RoadFitOptions());
+  PointCloud cloud;
+  Eigen::Isometry3d T_enu_lidar;
+  ASSERT_NO_FATAL_FAILURE(ReadSimulatedScan(sim, "grazing", &cloud, &T_enu_lidar));
+  absl::StatusOr<RoadModel> model = FitRoad(cloud, RoadFitOptions());
   ASSERT_TRUE(model.ok()) << model.status();
   absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*model);
   ASSERT_TRUE(surface.ok()) << surface.status();
-  // Filled cells 72-95 m out at bearings 10-25 degrees (the kerb), away from the kerbs' steps (as
-  // in the corner test).
-  std::vector<Eigen::Vector2d> samples;  // road frame, metres
-  std::vector<Eigen::Vector2d> en;
-  const Eigen::Isometry3d T_enu_road = T_enu_lidar * model->T_road_lidar.inverse();
-  for (double x = -95; x <= 95; x += 0.37) {
-    for (double y = -95; y <= 95; y += 0.37) {
-      const double rho = std::hypot(x, y);
-      const double bearing_deg = std::atan2(y, x) * 180 / M_PI;
-      if (rho < 72 || rho > 95 || bearing_deg < 10 || bearing_deg > 25) continue;
-      const int c =
-          static_cast<int>(std::floor((x - model->grid_origin_xy_road_m.x()) / model->cell_size_m));
-      const int r =
-          static_cast<int>(std::floor((y - model->grid_origin_xy_road_m.y()) / model->cell_size_m));
-      if (c < 0 || r < 0 || c >= model->grid_cols || r >= model->grid_rows ||
-          model->cell_state[static_cast<size_t>(r) * model->grid_cols + c] !=
-              static_cast<uint8_t>(CellState::kFilled)) {
-        continue;
-      }
-      const Eigen::Vector3d p = T_enu_road * Eigen::Vector3d(x, y, 0);
-      samples.emplace_back(x, y);
-      for (const Eigen::Vector2d& d :
-           {Eigen::Vector2d(0, 0), Eigen::Vector2d(0.3, 0), Eigen::Vector2d(-0.3, 0),
-            Eigen::Vector2d(0, 0.3), Eigen::Vector2d(0, -0.3)}) {
-        en.push_back(p.head<2>() + d);
-      }
-    }
-  }
-  absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(sim, en);
-  ASSERT_TRUE(ground.ok()) << ground.status();
+  // Filled cells 72-95 m out at bearings 10-25 degrees (the kerb).
+  const std::vector<std::vector<double>> errors = FilledCellHeightErrors(
+      sim, T_enu_lidar, *model, 95,
+      [](double x, double y) {
+        const double rho = std::hypot(x, y);
+        const double bearing_deg = std::atan2(y, x) * 180 / M_PI;
+        return rho >= 72 && rho <= 95 && bearing_deg >= 10 && bearing_deg <= 25;
+      },
+      {&*surface});
   RmsOf rms;
   int over_10cm = 0;
-  for (size_t i = 0; i < samples.size(); ++i) {
-    const SimulatedGroundPoint* g = &(*ground)[5 * i];
-    bool step = false;
-    for (int j = 1; j < 5; ++j) step |= g[j].surface != g[0].surface;
-    if (step || g[0].surface == "off_road") continue;
-    const std::optional<double> h = surface->HeightAt(samples[i].x(), samples[i].y());
-    if (!h) continue;
-    const Eigen::Vector3d p = T_enu_road * Eigen::Vector3d(samples[i].x(), samples[i].y(), *h);
-    const double e = p.z() - g[0].up_m;
+  for (double e : errors[0]) {
     rms.Add(e);
     over_10cm += std::abs(e) > 0.1;
   }
