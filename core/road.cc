@@ -9,7 +9,9 @@
 #include <limits>
 #include <map>
 #include <numeric>
+#include <optional>
 #include <random>
+#include <unordered_map>
 #include <utility>
 
 #include "absl/strings/str_cat.h"
@@ -32,6 +34,12 @@ constexpr int32_t kGrazingGround = -2;
 constexpr double kMaxRingOffsetM = 0.3;
 // Ring interpolation: returns averaged per bearing bin and bracket side, at most.
 constexpr int kMaxBracketReturns = 16;
+// Kerb lines between brackets on two levels: how far along each bracket's ring (bearing bins) the
+// step that puts the other level there is sought, and how many bins without returns a step may
+// span (a ring that drops off a kerb moves outwards, and a shadow hides it) before its place is
+// too poorly known to draw a line through.
+constexpr int kKerbSearchBins = 8;
+constexpr int kKerbMaxGapBins = 2;
 // Chord fill of the blind disc: lines through a cell, evenly spaced over 180 degrees, and how
 // closely the two ends' planes must agree (at the other end and at the cell) for the chord to lie
 // on one facet. Tighter than the blend step: a chord that drops down a kerb and climbs a crown's
@@ -1742,6 +1750,98 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     }
     return s;
   };
+  // Bin bb's ring at range rho_ring: the mean height and position of the returns within a cell
+  // (in range) of the one nearest to rho_ring, if that lies within tol. False: none.
+  struct RingSample {
+    double z = 0;
+    Eigen::Vector2d xy = Eigen::Vector2d::Zero();
+  };
+  auto ring_sample = [&](const BearingBins& in, int bb, double rho_ring, double tol,
+                         RingSample* out) {
+    bb = (bb % bins + bins) % bins;
+    const auto begin = in.range.cbegin() + in.offsets[bb];
+    const auto end = in.range.cbegin() + in.offsets[bb + 1];
+    auto it = std::lower_bound(begin, end, static_cast<float>(rho_ring));
+    if (it == end || (it != begin && rho_ring - *(it - 1) < *it - rho_ring)) {
+      if (it == begin) return false;
+      --it;
+    }
+    if (std::abs(*it - rho_ring) > tol) return false;
+    const float centre = *it;
+    double sum_z = 0;
+    Eigen::Vector2d sum_xy = Eigen::Vector2d::Zero();
+    int count = 0;
+    for (auto q = std::lower_bound(begin, end, centre - static_cast<float>(g.cell));
+         q != end && *q <= centre + g.cell && count < kMaxBracketReturns; ++q, ++count) {
+      const Eigen::Vector3f& p = pts[in.point[q - in.range.cbegin()]];
+      sum_z += p.z();
+      sum_xy += p.head<2>().cast<double>();
+    }
+    out->z = sum_z / count;
+    out->xy = sum_xy / count;
+    return true;
+  };
+  // A kerb between the two brackets of bin b (inner return p_in on one level, outer p_out on the
+  // other): the line it follows across the gap, through the places where it crosses the two
+  // brackets' rings. Along the inner ring, the nearest step towards the outer level; along the
+  // outer ring, the nearest towards the inner one, on the other side of the bearing (a kerb that
+  // crosses the bearing between the rings crosses the rings on opposite sides of it). Of the two
+  // sides, the pair nearer to the bearing. A step is a jump of half the brackets' difference
+  // between neighbouring bins: a cross fall drifts along a ring by far less. The ring on the
+  // other level lies farther out or nearer in by the step over the beam's slope, so the ring is
+  // sought within that of the bracket too. Empty: no such pair within kKerbSearchBins.
+  using KerbLine = std::pair<Eigen::Vector2d, Eigen::Vector2d>;
+  auto kerb_line = [&](const BearingBins& in, int b, double rho_in, double rho_out, double z_in,
+                       double z_out) -> std::optional<KerbLine> {
+    const double step = std::abs(z_out - z_in);
+    const double shift = sensor_h > 0 ? step * rho_out / sensor_h : 0;
+    const double tol = std::max(g.cell, 0.25 * (rho_out - rho_in)) + 1.5 * shift;
+    const double up = z_out > z_in ? 1 : -1;
+    // Where the ring at rho_ring steps by `sign` (towards the other level) walking along side
+    // dir: the midpoint of the samples either side, and how far away it lies (half bins); 0:
+    // nowhere within reach.
+    auto crossing = [&](double rho_ring, double sign, int dir, Eigen::Vector2d* at) -> int {
+      RingSample prev, next;
+      if (!ring_sample(in, b, rho_ring, tol, &prev)) return 0;
+      int d_prev = 0;
+      for (int d = 1; d <= kKerbSearchBins; ++d) {
+        if (!ring_sample(in, b + dir * d, rho_ring, tol, &next)) continue;
+        if (d - d_prev > kKerbMaxGapBins + 1) return 0;
+        if ((next.z - prev.z) * sign > 0.5 * step) {
+          *at = 0.5 * (prev.xy + next.xy);
+          return d + d_prev;
+        }
+        prev = next;
+        d_prev = d;
+      }
+      return 0;
+    };
+    std::optional<KerbLine> best;
+    double best_span = kInf;
+    for (int dir : {-1, 1}) {
+      Eigen::Vector2d at_in, at_out;
+      const int d_in = crossing(rho_in, up, dir, &at_in);
+      if (d_in == 0) continue;
+      const int d_out = crossing(rho_out, -up, -dir, &at_out);
+      if (d_out == 0) continue;
+      const double span = rho_in * d_in + rho_out * d_out;  // lateral, in half-bin units
+      if (span < best_span && (at_out - at_in).squaredNorm() > 1e-12) {
+        best_span = span;
+        best = KerbLine{at_in, at_out};
+      }
+    }
+    return best;
+  };
+  std::unordered_map<int64_t, std::optional<KerbLine>> kerb_lines;  // by the outer bracket's slot
+  // Whether a and b lie on the same side of the line.
+  auto same_side = [](const KerbLine& line, const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
+    const Eigen::Vector2d d = line.second - line.first;
+    auto side = [&](const Eigen::Vector2d& q) {
+      const Eigen::Vector2d v = q - line.first;
+      return d.x() * v.y() - d.y() * v.x() > 0;
+    };
+    return side(a) == side(b);
+  };
   for (int r = 0; r < g.rows; ++r) {
     for (int c = 0; c < g.cols; ++c) {
       const int64_t k = static_cast<int64_t>(r) * g.cols + c;
@@ -1755,8 +1855,25 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       const int b = bin_of(x, y);
       const BinSlot s = slot_of(road_bins, b, rho);
       if (s.Bracketed()) {
-        between_z[k] = static_cast<float>((1 - s.w) * pts[road_bins.point[s.j - 1]].z() +
-                                          s.w * pts[road_bins.point[s.j]].z());
+        const Eigen::Vector3f& p_in = pts[road_bins.point[s.j - 1]];
+        const Eigen::Vector3f& p_out = pts[road_bins.point[s.j]];
+        between_z[k] = static_cast<float>((1 - s.w) * p_in.z() + s.w * p_out.z());
+        // Brackets on two levels: a kerb crosses the bearing between them. Where its line is
+        // known, the cell takes its side's level; else the blend splits the gap half way.
+        if (opt.ring_interpolation && opt.kerb_lines && !user_mode &&
+            std::abs(p_out.z() - p_in.z()) > kBlendStepM) {
+          // One line per pair of brackets, shared by the cells between them.
+          auto [cached, fresh] = kerb_lines.try_emplace(s.j);
+          if (fresh) {
+            cached->second = kerb_line(road_bins, b, road_bins.range[s.j - 1], road_bins.range[s.j],
+                                       p_in.z(), p_out.z());
+          }
+          const std::optional<KerbLine>& line = cached->second;
+          if (line) {
+            between_z[k] =
+                same_side(*line, {x, y}, p_in.head<2>().cast<double>()) ? p_in.z() : p_out.z();
+          }
+        }
         const double typical = typical_gap_at(b, rho, typical_gap);
         if (s.gap <= kRegularGapFactor * typical) {
           observed[k] = 1;

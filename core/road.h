@@ -13,7 +13,8 @@
 // gap there: observed) or the cell is a real hole: the blind disc under the sensor, a shadow
 // behind an object, the ground beyond the last ring (filled, from a low-order fit to the
 // surrounding ground). Between rings and across shadows the surface follows the returns that
-// bracket a cell along its bearing (ring interpolation: an offset per cell on its region's plane),
+// bracket a cell along its bearing (ring interpolation: an offset per cell on its region's plane;
+// where the two lie on two levels, the kerb's line between their rings picks the cell's side),
 // and across the blind disc the chords through a cell whose two ends lie on one facet.
 // RoadSurface answers height queries and intersects rays with the surface, exactly, by walking the
 // grid cells the ray crosses. Up-sampling (paper: 1 cm) streams points, never materialising them.
@@ -86,6 +87,15 @@ struct RoadFitOptions {
   // between rings. Not with user polygons (a cell keeps the polygon holding it). Off in paper
   // mode (planes only).
   bool ring_interpolation = true;
+  // With ring_interpolation: where a bearing's two brackets of road returns lie on two levels (more
+  // than the blend step apart: a kerb crosses the bearing between them), the kerb's line across
+  // the gap picks the cell's level: the line through the places where it crosses the two
+  // brackets' rings (a step of half their difference between neighbouring bearing bins, within
+  // 4 degrees, on opposite sides of the bearing). The cell takes the level of the bracket on its
+  // side. Without it (or where no such line is found) the brackets' blend picks, which splits the
+  // gap half way: a kerb running at a few degrees to the bearings then puts a band of carriageway
+  // metres wide at sidewalk level (or the reverse). Off: for comparisons.
+  bool kerb_lines = true;
   // Polled between the fit's stages: true stops it with CANCELLED (the caller went away).
   std::function<bool()> cancelled;
 };

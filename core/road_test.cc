@@ -368,14 +368,16 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
   }
   EXPECT_GT(moved, 1000);
   // Everything but the offsets is the same fit, outside the blind disc (6 m here), whose chords
-  // may also pick another region (BlindDiscChordsOnASimulatedCorner), and beyond the road's last
-  // ring of a bearing, where the grazing ground's brackets pick the level when they lie on one.
+  // may also pick another region (BlindDiscChordsOnASimulatedCorner); beyond the road's last ring
+  // of a bearing, where the grazing ground's brackets pick the level when they lie on one; and
+  // where a bearing's two brackets lie on two levels, where the kerb's line picks it.
   EXPECT_EQ(off->cell_state, on.cell_state);
   ASSERT_EQ(off->cell_region.size(), on.cell_region.size());
   absl::StatusOr<RoadSurface> with = RoadSurface::Create(on);
   absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
   ASSERT_TRUE(with.ok() && without.ok());
-  // The cells whose region the grazing brackets changed, against the truth at their centres.
+  // The cells whose plane the grazing brackets or the kerb lines changed, against the truth at
+  // their centres.
   RmsOf moved_with, moved_without;
   const Eigen::Isometry3d T_world_road = scan.T_world_lidar * on.T_road_lidar.inverse();
   for (int r = 0; r < on.grid_rows; ++r) {
@@ -396,11 +398,12 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
     }
   }
   const double moved_rms_with = moved_with.Value(20), moved_rms_without = moved_without.Value(20);
-  std::printf("cells the grazing brackets moved: height rms %.4f m with, %.4f m without\n",
-              moved_rms_with, moved_rms_without);
-  // Here the moved cells' error is a few millimetres either way (0.0055 against 0.0052 m): no
-  // harm. Where they help: GrazingBracketsPickTheLevelOnASimulatedSite.
-  EXPECT_LT(moved_rms_with, moved_rms_without + 0.002);
+  std::printf("cells on another plane: height rms %.4f m with, %.4f m without\n", moved_rms_with,
+              moved_rms_without);
+  // 0.0458 against 0.0592 m: the kerbs run along the far bearings, and their lines put the cells
+  // between two rings on the right side (KerbLinesPickTheLevelBetweenFarRings). Before the kerb
+  // lines only the grazing brackets moved cells here: 0.0055 against 0.0052 m, no harm.
+  EXPECT_LT(moved_rms_with, 0.9 * moved_rms_without);
   // The carriageway 35-60 m out, where the rings are 2-5 m apart (half a metre from the kerbs).
   auto far_errors = [&](const RoadSurface& surface) {
     RmsOf rms;
@@ -417,8 +420,7 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
     return rms.Value(1000);
   };
   // Next to the kerbs (the metre of carriageway and of sidewalk either side of each, 10-60 m
-  // out) the interpolation must do no harm. (Here few bearings cross a kerb between two rings:
-  // this does not prove that brackets on two levels are refused.)
+  // out) the interpolation must do no harm.
   auto kerb_errors = [&](const RoadSurface& surface) {
     RmsOf rms;
     for (double x : {-1.0, 1.0}) {
@@ -440,12 +442,12 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
   const double kerb_with = kerb_errors(*with), kerb_without = kerb_errors(*without);
   std::printf("kerb bands 10-60 m: height rms %.4f m with the ring interpolation, %.4f m without\n",
               kerb_with, kerb_without);
-  EXPECT_LT(kerb_with, 1.02 * kerb_without);  // 0.0468 against 0.0474 m
+  EXPECT_LT(kerb_with, 1.02 * kerb_without);  // 0.0436 against 0.0474 m
   const double rms_with = far_errors(*with), rms_without = far_errors(*without);
   std::printf(
       "carriageway 35-60 m: height rms %.4f m with the ring interpolation, %.4f m without\n",
       rms_with, rms_without);
-  // 0.0236 against 0.0258 m here (2 cm isotropic noise on every return, which the brackets'
+  // 0.0231 against 0.0258 m here (2 cm isotropic noise on every return, which the brackets'
   // means carry and the planes average out). On the simulated sites (range noise) the surface's
   // own horizontal error falls from 0.080 to 0.072 m (docs/accuracy.md).
   EXPECT_LT(rms_with, 0.95 * rms_without);
@@ -515,27 +517,28 @@ void ReadSimulatedScan(const SimulatorOptions& sim, const std::string& tag, Poin
 }
 
 // Height errors (ENU up, metres) of each surface against the simulator's true ground, at points
-// every 0.37 m within half_extent_m of the LiDAR's nadir (road frame) that `keep` accepts and
-// that lie on cells `model` filled; away from the kerbs' steps (a point whose 0.3 m neighbourhood
-// spans two surface classes) and off-road ground. The road frame's z is within a few degrees of
-// up, so the surface's point and the ground below it share their horizontal position.
+// every 0.37 m within half_extent_m of the LiDAR's nadir (road frame) whose cell `keep` accepts
+// (keep(x, y, k): road frame metres, row-major cell index in `model`'s grid); away from the kerbs'
+// steps (a point whose 0.3 m neighbourhood spans two surface classes) and off-road ground. The
+// road frame's z is within a few degrees of up, so the surface's point and the ground below it
+// share their horizontal position.
 template <typename Keep>
-std::vector<std::vector<double>> FilledCellHeightErrors(
-    const SimulatorOptions& sim, const Eigen::Isometry3d& T_enu_lidar, const RoadModel& model,
-    double half_extent_m, const Keep& keep, const std::vector<const RoadSurface*>& surfaces) {
+std::vector<std::vector<double>> CellHeightErrors(const SimulatorOptions& sim,
+                                                  const Eigen::Isometry3d& T_enu_lidar,
+                                                  const RoadModel& model, double half_extent_m,
+                                                  const Keep& keep,
+                                                  const std::vector<const RoadSurface*>& surfaces) {
   std::vector<Eigen::Vector2d> samples;  // road frame, metres
   std::vector<Eigen::Vector2d> en;
   const Eigen::Isometry3d T_enu_road = T_enu_lidar * model.T_road_lidar.inverse();
   for (double x = -half_extent_m; x <= half_extent_m; x += 0.37) {
     for (double y = -half_extent_m; y <= half_extent_m; y += 0.37) {
-      if (!keep(x, y)) continue;
       const int c =
           static_cast<int>(std::floor((x - model.grid_origin_xy_road_m.x()) / model.cell_size_m));
       const int r =
           static_cast<int>(std::floor((y - model.grid_origin_xy_road_m.y()) / model.cell_size_m));
       if (c < 0 || r < 0 || c >= model.grid_cols || r >= model.grid_rows ||
-          model.cell_state[static_cast<size_t>(r) * model.grid_cols + c] !=
-              static_cast<uint8_t>(CellState::kFilled)) {
+          !keep(x, y, static_cast<size_t>(r) * model.grid_cols + c)) {
         continue;
       }
       const Eigen::Vector3d p = T_enu_road * Eigen::Vector3d(x, y, 0);
@@ -564,6 +567,10 @@ std::vector<std::vector<double>> FilledCellHeightErrors(
     }
   }
   return errors;
+}
+
+bool Filled(const RoadModel& model, size_t k) {
+  return model.cell_state[k] == static_cast<uint8_t>(CellState::kFilled);
 }
 
 // A simulated corner (seed 2): the LiDAR's pole stands where two crowned roads meet, and its blind
@@ -597,10 +604,11 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
     }
   }
   std::printf("simulated corner: %d cells within 14 m on another region with the chords\n", moved);
-  EXPECT_GT(moved, 4000);  // 4692 here
+  EXPECT_GT(moved, 4000);  // 4693 here
   // Points within 14 m of the pole's foot on filled cells, against the true ground there.
-  const std::vector<std::vector<double>> errors = FilledCellHeightErrors(
-      sim, T_enu_lidar, *on, 14, [](double x, double y) { return std::hypot(x, y) <= 14; },
+  const std::vector<std::vector<double>> errors = CellHeightErrors(
+      sim, T_enu_lidar, *on, 14,
+      [&](double x, double y, size_t k) { return Filled(*on, k) && std::hypot(x, y) <= 14; },
       {&*with, &*without});
   auto height_rms = [](const std::vector<double>& e) {
     RmsOf rms;
@@ -629,14 +637,15 @@ TEST(FitRoadTest, GrazingBracketsPickTheLevelOnASimulatedSite) {
   absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*model);
   ASSERT_TRUE(surface.ok()) << surface.status();
   // Filled cells 72-95 m out at bearings 10-25 degrees (the kerb).
-  const std::vector<std::vector<double>> errors = FilledCellHeightErrors(
-      sim, T_enu_lidar, *model, 95,
-      [](double x, double y) {
-        const double rho = std::hypot(x, y);
-        const double bearing_deg = std::atan2(y, x) * 180 / M_PI;
-        return rho >= 72 && rho <= 95 && bearing_deg >= 10 && bearing_deg <= 25;
-      },
-      {&*surface});
+  const std::vector<std::vector<double>> errors =
+      CellHeightErrors(sim, T_enu_lidar, *model, 95,
+                       [&](double x, double y, size_t k) {
+                         if (!Filled(*model, k)) return false;
+                         const double rho = std::hypot(x, y);
+                         const double bearing_deg = std::atan2(y, x) * 180 / M_PI;
+                         return rho >= 72 && rho <= 95 && bearing_deg >= 10 && bearing_deg <= 25;
+                       },
+                       {&*surface});
   RmsOf rms;
   int over_10cm = 0;
   for (double e : errors[0]) {
@@ -651,6 +660,53 @@ TEST(FitRoadTest, GrazingBracketsPickTheLevelOnASimulatedSite) {
   // Without the grazing brackets' pick: 0.0623 m, 92 samples.
   EXPECT_LT(value, 0.055);   // 0.0475 m
   EXPECT_LT(over_10cm, 75);  // 59
+}
+
+// Far out a kerb that runs at a few degrees to the bearings lies between the two rings that
+// bracket a cell along its bearing over metres of its length; blending the brackets splits the
+// gap half way and puts a band of carriageway at the sidewalk's level (or the reverse). The kerb's
+// line through the places where it crosses the two rings picks the side instead. Measured on the
+// cells whose plane the kerb lines change, against the simulator's ground, both fits of one scan
+// (seed 2; on seeds 1-4, 6, 7, 11 and 12 the share of samples more than 5 cm off falls 2.6-6 fold).
+TEST(FitRoadTest, KerbLinesPickTheLevelBetweenFarRings) {
+  SimulatorOptions sim;
+  sim.seed = 2;
+  sim.num_queries = 10;
+  PointCloud cloud;
+  Eigen::Isometry3d T_enu_lidar;
+  ASSERT_NO_FATAL_FAILURE(ReadSimulatedScan(sim, "kerb_lines", &cloud, &T_enu_lidar));
+  RoadFitOptions blend;
+  blend.kerb_lines = false;
+  absl::StatusOr<RoadModel> on = FitRoad(cloud, RoadFitOptions());
+  absl::StatusOr<RoadModel> off = FitRoad(cloud, blend);
+  ASSERT_TRUE(on.ok() && off.ok());
+  absl::StatusOr<RoadSurface> with = RoadSurface::Create(*on);
+  absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
+  ASSERT_TRUE(with.ok() && without.ok());
+  const auto road = [](const RoadModel& m, size_t k) {
+    return m.cell_state[k] != static_cast<uint8_t>(CellState::kNone);
+  };
+  const std::vector<std::vector<double>> errors =
+      CellHeightErrors(sim, T_enu_lidar, *on, 100,
+                       [&](double, double, size_t k) {
+                         return road(*on, k) && road(*off, k) && !SamePlane(*on, *off, k);
+                       },
+                       {&*with, &*without});
+  RmsOf rms[2];
+  int over_5cm[2] = {0, 0};
+  for (int q = 0; q < 2; ++q) {
+    for (double e : errors[q]) {
+      rms[q].Add(e);
+      over_5cm[q] += std::abs(e) > 0.05;
+    }
+  }
+  const double rms_with = rms[0].Value(800), rms_without = rms[1].Value(800);
+  std::printf(
+      "seed 2, %d samples on cells the kerb lines move: height rms %.4f m with, %.4f m without; "
+      "%d against %d more than 5 cm off\n",
+      rms[0].Count(), rms_with, rms_without, over_5cm[0], over_5cm[1]);
+  EXPECT_LT(rms_with, 0.75 * rms_without);    // 0.0337 against 0.0595 m
+  EXPECT_LT(over_5cm[0], 0.4 * over_5cm[1]);  // 81 against 465 of 1282
 }
 
 TEST(FitRoadTest, VehiclesPoleAndBushAreNotRoad) {
