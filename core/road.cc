@@ -1751,7 +1751,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     return s;
   };
   // Bin bb's ring at range rho_ring: the mean height and position of the returns within a cell
-  // (in range) of the one nearest to rho_ring, if that lies within tol. False: none.
+  // (in range) of the one nearest to rho_ring (the kMaxBracketReturns nearest to it), if that lies
+  // within tol. False: none.
   struct RingSample {
     double z = 0;
     Eigen::Vector2d xy = Eigen::Vector2d::Zero();
@@ -1771,11 +1772,24 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     double sum_z = 0;
     Eigen::Vector2d sum_xy = Eigen::Vector2d::Zero();
     int count = 0;
-    for (auto q = std::lower_bound(begin, end, centre - static_cast<float>(g.cell));
-         q != end && *q <= centre + g.cell && count < kMaxBracketReturns; ++q, ++count) {
+    auto add = [&](decltype(it) q) {
       const Eigen::Vector3f& p = pts[in.point[q - in.range.cbegin()]];
       sum_z += p.z();
       sum_xy += p.head<2>().cast<double>();
+      ++count;
+    };
+    // Outwards from the nearest, the closer side first.
+    auto lo = it, hi = it + 1;
+    add(it);
+    while (count < kMaxBracketReturns) {
+      const bool lo_ok = lo != begin && centre - *(lo - 1) <= g.cell;
+      const bool hi_ok = hi != end && *hi - centre <= g.cell;
+      if (!lo_ok && !hi_ok) break;
+      if (lo_ok && (!hi_ok || centre - *(lo - 1) <= *hi - centre)) {
+        add(--lo);
+      } else {
+        add(hi++);
+      }
     }
     out->z = sum_z / count;
     out->xy = sum_xy / count;
@@ -1786,28 +1800,51 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // brackets' rings. Along the inner ring, the nearest step towards the outer level; along the
   // outer ring, the nearest towards the inner one, on the other side of the bearing (a kerb that
   // crosses the bearing between the rings crosses the rings on opposite sides of it). Of the two
-  // sides, the pair nearer to the bearing. A step is a jump of half the brackets' difference
-  // between neighbouring bins: a cross fall drifts along a ring by far less. The ring on the
-  // other level lies farther out or nearer in by the step over the beam's slope, so the ring is
-  // sought within that of the bracket too. Empty: no such pair within kKerbSearchBins.
+  // sides, the pair nearer to the bearing. A step is a jump of half the rings' difference (at
+  // least half the blend step) between successive samples of a ring (at most kKerbMaxGapBins
+  // bins without returns between them): a cross fall drifts along a ring by far less. The ring on
+  // the other level lies farther out or nearer in by the step over the beam's slope, so the ring
+  // is sought within max(cell, gap / 4) plus 1.5 times that of the bracket's range. Empty: the
+  // rings do not differ by more than the blend step, no such pair within kKerbSearchBins, or a
+  // line that does not pass between the brackets.
   using KerbLine = std::pair<Eigen::Vector2d, Eigen::Vector2d>;
-  auto kerb_line = [&](const BearingBins& in, int b, double rho_in, double rho_out, double z_in,
-                       double z_out) -> std::optional<KerbLine> {
-    const double step = std::abs(z_out - z_in);
-    const double shift = sensor_h > 0 ? step * rho_out / sensor_h : 0;
-    const double tol = std::max(g.cell, 0.25 * (rho_out - rho_in)) + 1.5 * shift;
-    const double up = z_out > z_in ? 1 : -1;
+  // Whether a and b lie on the same side of the line.
+  auto same_side = [](const KerbLine& line, const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
+    const Eigen::Vector2d d = line.second - line.first;
+    auto side = [&](const Eigen::Vector2d& q) {
+      const Eigen::Vector2d v = q - line.first;
+      return d.x() * v.y() - d.y() * v.x() > 0;
+    };
+    return side(a) == side(b);
+  };
+  auto kerb_line = [&](const BearingBins& in, int b, const Eigen::Vector3f& p_in,
+                       const Eigen::Vector3f& p_out) -> std::optional<KerbLine> {
+    const double rho_in = std::hypot(p_in.x(), p_in.y()),
+                 rho_out = std::hypot(p_out.x(), p_out.y());
+    // The two levels from the brackets' rings (a few returns each), not one noisy return each.
+    RingSample ring_in, ring_out;
+    const double near = std::max(g.cell, 0.25 * (rho_out - rho_in));
+    if (!ring_sample(in, b, rho_in, near, &ring_in) ||
+        !ring_sample(in, b, rho_out, near, &ring_out) ||
+        std::abs(ring_out.z - ring_in.z) <= kBlendStepM) {
+      return std::nullopt;
+    }
+    const double step = std::abs(ring_out.z - ring_in.z);
+    const double jump = std::max(0.5 * step, 0.5 * kBlendStepM);
+    const double up = ring_out.z > ring_in.z ? 1 : -1;
     // Where the ring at rho_ring steps by `sign` (towards the other level) walking along side
     // dir: the midpoint of the samples either side, and how far away it lies (half bins); 0:
     // nowhere within reach.
     auto crossing = [&](double rho_ring, double sign, int dir, Eigen::Vector2d* at) -> int {
+      const double shift = sensor_h > 0 ? step * rho_ring / sensor_h : 0;
+      const double tol = near + 1.5 * shift;
       RingSample prev, next;
       if (!ring_sample(in, b, rho_ring, tol, &prev)) return 0;
       int d_prev = 0;
       for (int d = 1; d <= kKerbSearchBins; ++d) {
         if (!ring_sample(in, b + dir * d, rho_ring, tol, &next)) continue;
         if (d - d_prev > kKerbMaxGapBins + 1) return 0;
-        if ((next.z - prev.z) * sign > 0.5 * step) {
+        if ((next.z - prev.z) * sign > jump) {
           *at = 0.5 * (prev.xy + next.xy);
           return d + d_prev;
         }
@@ -1830,18 +1867,15 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         best = KerbLine{at_in, at_out};
       }
     }
+    // A line that leaves both brackets on one side does not cross the bearing between them (each
+    // crossing lies half a ring's shift off its ring): no line.
+    if (best && same_side(*best, p_in.head<2>().cast<double>(), p_out.head<2>().cast<double>())) {
+      return std::nullopt;
+    }
     return best;
   };
-  std::unordered_map<int64_t, std::optional<KerbLine>> kerb_lines;  // by the outer bracket's slot
-  // Whether a and b lie on the same side of the line.
-  auto same_side = [](const KerbLine& line, const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
-    const Eigen::Vector2d d = line.second - line.first;
-    auto side = [&](const Eigen::Vector2d& q) {
-      const Eigen::Vector2d v = q - line.first;
-      return d.x() * v.y() - d.y() * v.x() > 0;
-    };
-    return side(a) == side(b);
-  };
+  // By the outer bracket's index in road_bins (unique across bins).
+  std::unordered_map<int64_t, std::optional<KerbLine>> kerb_lines;
   for (int r = 0; r < g.rows; ++r) {
     for (int c = 0; c < g.cols; ++c) {
       const int64_t k = static_cast<int64_t>(r) * g.cols + c;
@@ -1865,8 +1899,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
           // One line per pair of brackets, shared by the cells between them.
           auto [cached, fresh] = kerb_lines.try_emplace(s.j);
           if (fresh) {
-            cached->second = kerb_line(road_bins, b, road_bins.range[s.j - 1], road_bins.range[s.j],
-                                       p_in.z(), p_out.z());
+            cached->second = kerb_line(road_bins, b, p_in, p_out);
           }
           const std::optional<KerbLine>& line = cached->second;
           if (line) {
@@ -1889,6 +1922,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // The road's bins have done their work; the ring interpolation's take their place (one set in
   // memory at a time).
   road_bins = BearingBins();
+  std::unordered_map<int64_t, std::optional<KerbLine>>().swap(kerb_lines);
   BearingBins ring_bins;
   std::vector<float> ring_typical_gap;
   // Ring interpolation: brackets no farther apart than a shadow the hole filling bridges. Where

@@ -87,14 +87,15 @@ struct RoadFitOptions {
   // between rings. Not with user polygons (a cell keeps the polygon holding it). Off in paper
   // mode (planes only).
   bool ring_interpolation = true;
-  // With ring_interpolation: where a bearing's two brackets of road returns lie on two levels (more
-  // than the blend step apart: a kerb crosses the bearing between them), the kerb's line across
-  // the gap picks the cell's level: the line through the places where it crosses the two
-  // brackets' rings (a step of half their difference between neighbouring bearing bins, within
-  // 4 degrees, on opposite sides of the bearing). The cell takes the level of the bracket on its
-  // side. Without it (or where no such line is found) the brackets' blend picks, which splits the
-  // gap half way: a kerb running at a few degrees to the bearings then puts a band of carriageway
-  // metres wide at sidewalk level (or the reverse). Off: for comparisons.
+  // With ring_interpolation: where a bearing's two brackets of road returns lie on two levels
+  // (their rings more than the blend step apart: a kerb crosses the bearing between them), the
+  // kerb's line across the gap picks the cell's level: the line through the places where it crosses
+  // the two brackets' rings (a jump of half their difference between successive samples along each
+  // ring, within 4 degrees, on opposite sides of the bearing), if it passes between the brackets.
+  // The cell takes the level of the bracket on its side. Without it (or where no such line is
+  // found) the brackets' blend picks, which splits the gap half way: a kerb running at a few
+  // degrees to the bearings then puts a band of carriageway metres wide at sidewalk level (or the
+  // reverse). Off: for comparisons.
   bool kerb_lines = true;
   // Polled between the fit's stages: true stops it with CANCELLED (the caller went away).
   std::function<bool()> cancelled;

@@ -400,7 +400,7 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
   const double moved_rms_with = moved_with.Value(20), moved_rms_without = moved_without.Value(20);
   std::printf("cells on another plane: height rms %.4f m with, %.4f m without\n", moved_rms_with,
               moved_rms_without);
-  // 0.0458 against 0.0592 m: the kerbs run along the far bearings, and their lines put the cells
+  // 0.0468 against 0.0615 m: the kerbs run along the far bearings, and their lines put the cells
   // between two rings on the right side (KerbLinesPickTheLevelBetweenFarRings). Before the kerb
   // lines only the grazing brackets moved cells here: 0.0055 against 0.0052 m, no harm.
   EXPECT_LT(moved_rms_with, 0.9 * moved_rms_without);
@@ -442,7 +442,7 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
   const double kerb_with = kerb_errors(*with), kerb_without = kerb_errors(*without);
   std::printf("kerb bands 10-60 m: height rms %.4f m with the ring interpolation, %.4f m without\n",
               kerb_with, kerb_without);
-  EXPECT_LT(kerb_with, 1.02 * kerb_without);  // 0.0436 against 0.0474 m
+  EXPECT_LT(kerb_with, 1.02 * kerb_without);  // 0.0439 against 0.0474 m
   const double rms_with = far_errors(*with), rms_without = far_errors(*without);
   std::printf(
       "carriageway 35-60 m: height rms %.4f m with the ring interpolation, %.4f m without\n",
@@ -667,7 +667,7 @@ TEST(FitRoadTest, GrazingBracketsPickTheLevelOnASimulatedSite) {
 // gap half way and puts a band of carriageway at the sidewalk's level (or the reverse). The kerb's
 // line through the places where it crosses the two rings picks the side instead. Measured on the
 // cells whose plane the kerb lines change, against the simulator's ground, both fits of one scan
-// (seed 2; on seeds 1-4, 6, 7, 11 and 12 the share of samples more than 5 cm off falls 2.6-6 fold).
+// (seed 2; on seeds 1, 3, 4, 6, 7, 11 and 12 the samples more than 5 cm off fall 1.7-8.5 fold).
 TEST(FitRoadTest, KerbLinesPickTheLevelBetweenFarRings) {
   SimulatorOptions sim;
   sim.seed = 2;
@@ -683,6 +683,7 @@ TEST(FitRoadTest, KerbLinesPickTheLevelBetweenFarRings) {
   absl::StatusOr<RoadSurface> with = RoadSurface::Create(*on);
   absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
   ASSERT_TRUE(with.ok() && without.ok());
+  ASSERT_EQ(on->cell_state.size(), off->cell_state.size());  // one grid: the same scan
   const auto road = [](const RoadModel& m, size_t k) {
     return m.cell_state[k] != static_cast<uint8_t>(CellState::kNone);
   };
@@ -705,8 +706,8 @@ TEST(FitRoadTest, KerbLinesPickTheLevelBetweenFarRings) {
       "seed 2, %d samples on cells the kerb lines move: height rms %.4f m with, %.4f m without; "
       "%d against %d more than 5 cm off\n",
       rms[0].Count(), rms_with, rms_without, over_5cm[0], over_5cm[1]);
-  EXPECT_LT(rms_with, 0.75 * rms_without);    // 0.0337 against 0.0595 m
-  EXPECT_LT(over_5cm[0], 0.4 * over_5cm[1]);  // 81 against 465 of 1282
+  EXPECT_LT(rms_with, 0.75 * rms_without);    // 0.0339 against 0.0590 m
+  EXPECT_LT(over_5cm[0], 0.4 * over_5cm[1]);  // 79 against 429 of 1210
 }
 
 TEST(FitRoadTest, VehiclesPoleAndBushAreNotRoad) {
