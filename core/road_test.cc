@@ -569,6 +569,30 @@ std::vector<std::vector<double>> CellHeightErrors(const SimulatorOptions& sim,
   return errors;
 }
 
+// One simulated site's scan fitted with the default options (on, with) and with `other` (off,
+// without): the same grid, so cells compare by index.
+struct FitsOfOneScan {
+  Eigen::Isometry3d T_enu_lidar = Eigen::Isometry3d::Identity();
+  std::optional<RoadModel> on, off;
+  std::optional<RoadSurface> with, without;
+};
+void FitBothWays(const SimulatorOptions& sim, const std::string& tag, const RoadFitOptions& other,
+                 FitsOfOneScan* out) {
+  PointCloud cloud;
+  ASSERT_NO_FATAL_FAILURE(ReadSimulatedScan(sim, tag, &cloud, &out->T_enu_lidar));
+  absl::StatusOr<RoadModel> on = FitRoad(cloud, RoadFitOptions());
+  absl::StatusOr<RoadModel> off = FitRoad(cloud, other);
+  ASSERT_TRUE(on.ok() && off.ok());
+  ASSERT_EQ(on->cell_state.size(), off->cell_state.size());
+  absl::StatusOr<RoadSurface> with = RoadSurface::Create(*on);
+  absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
+  ASSERT_TRUE(with.ok() && without.ok());
+  out->on = *std::move(on);
+  out->off = *std::move(off);
+  out->with = *std::move(with);
+  out->without = *std::move(without);
+}
+
 bool Filled(const RoadModel& model, size_t k) {
   return model.cell_state[k] == static_cast<uint8_t>(CellState::kFilled);
 }
@@ -580,19 +604,13 @@ TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
   SimulatorOptions sim;
   sim.seed = 2;
   sim.num_queries = 10;
-  PointCloud cloud;
-  Eigen::Isometry3d T_enu_lidar;
-  ASSERT_NO_FATAL_FAILURE(ReadSimulatedScan(sim, "corner", &cloud, &T_enu_lidar));
   RoadFitOptions planes_only;
   planes_only.ring_interpolation = false;
-  absl::StatusOr<RoadModel> on = FitRoad(cloud, RoadFitOptions());
-  absl::StatusOr<RoadModel> off = FitRoad(cloud, planes_only);
-  ASSERT_TRUE(on.ok() && off.ok());
-  absl::StatusOr<RoadSurface> with = RoadSurface::Create(*on);
-  absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
-  ASSERT_TRUE(with.ok() && without.ok());
-  // The chords choose other planes in the disc (outside it, only the grazing brackets change a
-  // cell's region, beyond the road's last rings:
+  FitsOfOneScan fits;
+  ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "corner", planes_only, &fits));
+  const auto& [T_enu_lidar, on, off, with, without] = fits;
+  // The chords choose other planes in the disc (outside it, the grazing brackets beyond the
+  // road's last rings and the kerb lines between far rings change cells' regions too:
   // RingInterpolationFollowsTheReturnsBetweenFarRings).
   int moved = 0;
   for (int r = 0; r < on->grid_rows; ++r) {
@@ -672,18 +690,11 @@ TEST(FitRoadTest, KerbLinesPickTheLevelBetweenFarRings) {
   SimulatorOptions sim;
   sim.seed = 2;
   sim.num_queries = 10;
-  PointCloud cloud;
-  Eigen::Isometry3d T_enu_lidar;
-  ASSERT_NO_FATAL_FAILURE(ReadSimulatedScan(sim, "kerb_lines", &cloud, &T_enu_lidar));
   RoadFitOptions blend;
   blend.kerb_lines = false;
-  absl::StatusOr<RoadModel> on = FitRoad(cloud, RoadFitOptions());
-  absl::StatusOr<RoadModel> off = FitRoad(cloud, blend);
-  ASSERT_TRUE(on.ok() && off.ok());
-  absl::StatusOr<RoadSurface> with = RoadSurface::Create(*on);
-  absl::StatusOr<RoadSurface> without = RoadSurface::Create(*off);
-  ASSERT_TRUE(with.ok() && without.ok());
-  ASSERT_EQ(on->cell_state.size(), off->cell_state.size());  // one grid: the same scan
+  FitsOfOneScan fits;
+  ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "kerb_lines", blend, &fits));
+  const auto& [T_enu_lidar, on, off, with, without] = fits;
   const auto road = [](const RoadModel& m, size_t k) {
     return m.cell_state[k] != static_cast<uint8_t>(CellState::kNone);
   };
