@@ -203,15 +203,20 @@ TEST_F(RegistryTest, ConcurrentWritersGetUniqueVersions) {
 
 // A writer killed (SIGKILL) at random moments while it publishes: every listed version is
 // complete and its checksum holds, nothing half-written is visible, and the newest version reads.
+// Each writer says when its first version is out, and the kill comes at a random moment after
+// that, so that the writers publish between kills however loaded the machine is.
 TEST_F(RegistryTest, SurvivesWritersKilledMidPublish) {
   ASSERT_TRUE(Registry::Open(root_, true).ok());
   std::mt19937 rng(12345);
   uint64_t seen = 0;
   constexpr int kKills = 25;
   for (int k = 0; k < kKills; ++k) {
+    int first_published[2];
+    ASSERT_EQ(pipe(first_published), 0);
     pid_t pid = fork();
     ASSERT_GE(pid, 0);
     if (pid == 0) {
+      close(first_published[0]);
       auto reg = Registry::Open(root_, false);
       if (!reg.ok()) _exit(3);
       // Large payloads so that a kill often lands inside a write.
@@ -219,9 +224,23 @@ TEST_F(RegistryTest, SurvivesWritersKilledMidPublish) {
       for (int i = 0;; ++i) {
         a.mutable_site()->set_name(std::to_string(i) + std::string(256 * 1024, 'x'));
         if (!(*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", a).ok()) _exit(4);
+        if (i == 0) {
+          const char byte = 1;
+          if (write(first_published[1], &byte, 1) != 1) _exit(5);
+          close(first_published[1]);
+        }
       }
     }
-    std::this_thread::sleep_for(std::chrono::microseconds(2000 + rng() % 20000));
+    close(first_published[1]);
+    char byte = 0;
+    const ssize_t got = read(first_published[0], &byte, 1);
+    close(first_published[0]);
+    if (got != 1) {
+      int st = 0;
+      waitpid(pid, &st, 0);
+      FAIL() << "the writer exited before its first publish: " << st;
+    }
+    std::this_thread::sleep_for(std::chrono::microseconds(rng() % 20000));
     ::kill(pid, SIGKILL);
     int st = 0;
     waitpid(pid, &st, 0);
@@ -240,7 +259,7 @@ TEST_F(RegistryTest, SurvivesWritersKilledMidPublish) {
     }
     seen = versions->size();
   }
-  EXPECT_GT(seen, static_cast<uint64_t>(kKills));  // the writers did publish between kills
+  EXPECT_GE(seen, static_cast<uint64_t>(kKills));  // each writer published before its kill
   std::printf("%d kills, %llu versions published, all complete\n", kKills,
               static_cast<unsigned long long>(seen));
 }
