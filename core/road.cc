@@ -1832,14 +1832,14 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     const double step = std::abs(ring_out.z - ring_in.z);
     const double jump = std::max(0.5 * step, 0.5 * kBlendStepM);
     const double up = ring_out.z > ring_in.z ? 1 : -1;
-    // Where the ring at rho_ring steps by `sign` (towards the other level) walking along side
-    // dir: the midpoint of the samples either side, and how far away it lies (half bins); 0:
-    // nowhere within reach.
-    auto crossing = [&](double rho_ring, double sign, int dir, Eigen::Vector2d* at) -> int {
+    // Where the ring at rho_ring (sampled at the bracket: start) steps by `sign` (towards the
+    // other level) walking along side dir: the midpoint of the samples either side, and how far
+    // away it lies (half bins); 0: nowhere within reach.
+    auto crossing = [&](const RingSample& start, double rho_ring, double sign, int dir,
+                        Eigen::Vector2d* at) -> int {
       const double shift = sensor_h > 0 ? step * rho_ring / sensor_h : 0;
       const double tol = near + 1.5 * shift;
-      RingSample prev, next;
-      if (!ring_sample(in, b, rho_ring, tol, &prev)) return 0;
+      RingSample prev = start, next;
       int d_prev = 0;
       for (int d = 1; d <= kKerbSearchBins; ++d) {
         if (!ring_sample(in, b + dir * d, rho_ring, tol, &next)) continue;
@@ -1857,9 +1857,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     double best_span = kInf;
     for (int dir : {-1, 1}) {
       Eigen::Vector2d at_in, at_out;
-      const int d_in = crossing(rho_in, up, dir, &at_in);
+      const int d_in = crossing(ring_in, rho_in, up, dir, &at_in);
       if (d_in == 0) continue;
-      const int d_out = crossing(rho_out, -up, -dir, &at_out);
+      const int d_out = crossing(ring_out, rho_out, -up, -dir, &at_out);
       if (d_out == 0) continue;
       const double span = rho_in * d_in + rho_out * d_out;  // lateral, in half-bin units
       if (span < best_span && (at_out - at_in).squaredNorm() > 1e-12) {
