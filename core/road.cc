@@ -88,6 +88,9 @@ constexpr double kSlopePriorShare = 0.05;
 // cells.
 constexpr int kMaxPlanesPerTile = 3;
 constexpr double kMinSecondarySpreadCells = 0.5;
+// Automatic partition: a tile's returns that none of its planes takes make a level of their own
+// (RoadFitOptions::minor_levels) from this many on: a short stretch of one far ring.
+constexpr int kMinLevelPoints = 5;
 // The dominant plane's inliers must spread this much (minor axis, standard deviation) in the
 // plane: a band across a wall is no ground.
 constexpr double kMinGroundSpreadM = 1.0;
@@ -983,6 +986,46 @@ void SplitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& 
                const Eigen::Vector2d& hi, std::vector<RoadRegion>* regions, FitTotals* totals,
                std::vector<Leaf>* leaves);
 
+// RoadFitOptions::minor_levels: the returns of the tile (idx[0, n)) that none of its planes took,
+// if a plane fitted to them and their neighbourhood lies off every one of the tile's planes by
+// more than the blend step (at their centre), become regions of their own. Only their own returns
+// vote for them (the leaf is finished first, so its other cells keep choosing among the tile's
+// planes); their cells and the ring interpolation's brackets then see that level. The fits draw
+// from a copy of the generator, so that the tiles' own fits keep their samples.
+void AddMinorLevels(FitContext* ctx, const int32_t* idx, int64_t n,
+                    const std::vector<Extracted>& planes, const Eigen::Vector2d& lo,
+                    const Eigen::Vector2d& hi, std::vector<RoadRegion>* regions,
+                    FitTotals* totals) {
+  const std::vector<Eigen::Vector3f>& pts = *ctx->pts;
+  std::vector<uint8_t>& taken = ctx->scratch_mark;
+  for (const Extracted& e : planes) {
+    for (int32_t i : e.idx) taken[i] = 1;
+  }
+  std::vector<int32_t> left;
+  for (int64_t i = 0; i < n; ++i) {
+    if (!taken[idx[i]]) left.push_back(idx[i]);
+  }
+  for (const Extracted& e : planes) {
+    for (int32_t i : e.idx) taken[i] = 0;
+  }
+  const int64_t m = static_cast<int64_t>(left.size());
+  if (m < kMinLevelPoints) return;
+  const std::mt19937_64 rng = ctx->rng;
+  std::vector<Extracted> levels = NeighbourhoodPlanes(ctx, left.data(), m, lo, hi);
+  ctx->rng = rng;
+  Eigen::Vector2d centre = Eigen::Vector2d::Zero();
+  for (int32_t i : left) centre += pts[i].head<2>().cast<double>();
+  centre /= static_cast<double>(m);
+  std::erase_if(levels, [&](const Extracted& level) {
+    return std::any_of(planes.begin(), planes.end(), [&](const Extracted& e) {
+      return std::abs(PlaneZ(level.fit.abc, centre.x(), centre.y()) -
+                      PlaneZ(e.fit.abc, centre.x(), centre.y())) <= kBlendStepM;
+    });
+  });
+  if (levels.empty()) return;
+  EmitNeighbourhoodRegions(ctx, left.data(), m, levels, lo, hi, regions, totals);
+}
+
 // Automatic partition of one tile. Planes are extracted in turn (the dominant one, then one in
 // what it rejected, ...): a kerb or a step across the tile becomes two regions sharing the tile's
 // square, and each cell later takes the plane most of its points fit. A tile that is still not
@@ -1081,6 +1124,11 @@ void FitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo
       regions->push_back(std::move(region));
     }
     finish_leaf();
+    // A tile that already has kMaxPlanesPerTile planes takes no more.
+    if (opt.minor_levels && ctx->tiles != nullptr &&
+        planes.size() < static_cast<size_t>(kMaxPlanesPerTile)) {
+      AddMinorLevels(ctx, idx, n, planes, lo, hi, regions, totals);
+    }
     return;
   }
   SplitTile(ctx, idx, n, lo, hi, regions, totals, leaves);

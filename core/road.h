@@ -58,6 +58,15 @@ struct RoadFitOptions {
   // (the plane holding most points within it wins: the largest level of a tile).
   double planarity_tolerance_m = 0.02;
   double min_tile_size_m = 1.0;
+  // Automatic partition: the returns of a tile that none of its planes takes (too few for a plane
+  // of their own: a stretch of one far ring along a gutter, a strip of sidewalk beyond a kerb)
+  // make a level of their own where a plane fitted to them and their neighbourhood lies off every
+  // plane of the tile by more than the blend step (5 cm). Only their own returns vote for it, and
+  // the ring interpolation's brackets and kerb lines see them. Without it, a far tile whose
+  // dominant plane leans across a kerb (a sidewalk and the crown beyond the gutter joined by a
+  // tilt) drops the gutter's returns as noise, and the carriageway along the kerb takes the
+  // sidewalk's level. Off in paper mode.
+  bool minor_levels = true;
   // Quadric patches (the paper's future work): a region whose returns bend measurably (a crest or
   // sag curve, a warped crossing, a long user polygon) takes a quadric height. Opt-in: on roads
   // that are planar between crowns and kerbs (the simulated intersections) the adaptive partition

@@ -721,6 +721,47 @@ TEST(FitRoadTest, KerbLinesPickTheLevelBetweenFarRings) {
   EXPECT_LT(over_5cm[0], 0.4 * over_5cm[1]);  // 79 against 429 of 1210
 }
 
+// Far out a tile holds a few rings; its dominant plane can lean across a kerb (the sidewalk and
+// the carriageway beyond the gutter joined by a tilt) and leave the gutter's ring, too few returns
+// for a plane of its own, as noise. The ring then brackets nothing and the carriageway along the
+// kerb takes the sidewalk's level. With the minor levels that ring is a level of its own. Measured
+// where the two fits' surfaces differ by more than 5 mm, against the simulator's ground, both fits
+// of one scan (seed 6: a band of carriageway along a kerb at 70-90 m). On seeds 9, 2 and 3 the
+// samples more than 5 cm off fall from 227 to 138, 127 to 101 and 112 to 61; on seed 1 from 31 to
+// 28, with the rms 0.0375 against 0.0404 m.
+TEST(FitRoadTest, MinorLevelsKeepTheGutterAlongAFarKerb) {
+  SimulatorOptions sim;
+  sim.seed = 6;
+  sim.num_queries = 10;
+  RoadFitOptions dominant_only;
+  dominant_only.minor_levels = false;
+  FitsOfOneScan fits;
+  ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "minor_levels", dominant_only, &fits));
+  const auto& [T_enu_lidar, on, off, with, without] = fits;
+  const std::vector<std::vector<double>> errors = CellHeightErrors(
+      sim, T_enu_lidar, *on, 100,
+      [&](double x, double y, size_t) {
+        const std::optional<double> a = with->HeightAt(x, y), b = without->HeightAt(x, y);
+        return a && b && std::abs(*a - *b) > 0.005;
+      },
+      {&*with, &*without});
+  RmsOf rms[2];
+  int over_5cm[2] = {0, 0};
+  for (int q = 0; q < 2; ++q) {
+    for (double e : errors[q]) {
+      rms[q].Add(e);
+      over_5cm[q] += std::abs(e) > 0.05;
+    }
+  }
+  const double rms_with = rms[0].Value(100), rms_without = rms[1].Value(100);
+  std::printf(
+      "seed %d, %d samples where the minor levels move the surface: height rms %.4f m with, "
+      "%.4f m without; %d against %d more than 5 cm off\n",
+      static_cast<int>(sim.seed), rms[0].Count(), rms_with, rms_without, over_5cm[0], over_5cm[1]);
+  EXPECT_LT(rms_with, 0.75 * rms_without);    // 0.0275 against 0.0439 m
+  EXPECT_LT(over_5cm[0], 0.5 * over_5cm[1]);  // 22 against 66 of 495
+}
+
 TEST(FitRoadTest, VehiclesPoleAndBushAreNotRoad) {
   const RoadModel& model = SharedModel();
   absl::StatusOr<RoadSurface> surface = RoadSurface::Create(model);
