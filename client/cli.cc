@@ -296,6 +296,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     freq.set_mode(opt.mode);
     freq.mutable_options()->set_quadric_patches(opt.quadric_patches);
     freq.mutable_options()->set_disable_ring_interpolation(opt.disable_ring_interpolation);
+    freq.mutable_options()->set_sampling_seed(opt.fit_sampling_seed);
     freq.set_points_xyzi(std::move(*packed));
     absl::StatusOr<v1::FitRoadResponse> f = client.FitRoad(freq);
     if (!f.ok()) return absl::Status(f.status().code(), Prefixed(f.status(), "FitRoad"));

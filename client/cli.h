@@ -20,6 +20,7 @@ struct CalibrateOptions {
   v1::PnpMethod pnp = v1::PNP_METHOD_UNSPECIFIED;  // unspecified: from the mode
   bool quadric_patches = false;                    // FitRoad: RoadFitOptions.quadric_patches
   bool disable_ring_interpolation = false;  // FitRoad: planes only between rings (comparisons)
+  uint64_t fit_sampling_seed = 0;           // FitRoad: RoadFitOptions.sampling_seed (0: default)
 };
 
 // Runs the whole chain for every sensor of the bundle, printing each step's figures to `out`.

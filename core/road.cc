@@ -1461,6 +1461,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // (d) Partition and per-region planes.
   std::vector<int32_t> point_region(n, -1);
   FitContext ctx;
+  ctx.rng.seed(kRansacSeed + 1 + opt.sampling_seed);
   ctx.pts = &pts;
   ctx.options = &opt;
   ctx.point_region = &point_region;

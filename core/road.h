@@ -20,6 +20,7 @@
 // grid cells the ray crosses. Up-sampling (paper: 1 cm) streams points, never materialising them.
 // Units: metres. Input cloud in the LiDAR frame.
 #include <array>
+#include <cstdint>
 #include <functional>
 #include <optional>
 #include <vector>
@@ -67,6 +68,10 @@ struct RoadFitOptions {
   // tilt) drops the gutter's returns as noise, and the carriageway along the kerb takes the
   // sidewalk's level. Off in paper mode.
   bool minor_levels = true;
+  // The plane fits' consensus samples (random triplets of returns) come from a generator seeded
+  // with this: a fit is deterministic for a seed. Other seeds show how much a fit depends on its
+  // samples (docs/accuracy.md: far tiles with two levels and few returns do).
+  uint64_t sampling_seed = 0;
   // Quadric patches (the paper's future work): a region whose returns bend measurably (a crest or
   // sag curve, a warped crossing, a long user polygon) takes a quadric height. Opt-in: on roads
   // that are planar between crowns and kerbs (the simulated intersections) the adaptive partition

@@ -1020,6 +1020,30 @@ TEST(FitRoadTest, Deterministic) {
   for (size_t i = 0; i < a->regions.size(); ++i) {
     EXPECT_EQ(a->regions[i].plane_abc_road, b->regions[i].plane_abc_road);
   }
+  // Another sampling seed draws other consensus samples. Most of the surface does not move; where
+  // a few returns of this 24-ring scan hold two levels or a far tile's tilt, the samples decide
+  // (p99 0.13 m, max 0.20 m at 25 m out).
+  RoadFitOptions reseeded;
+  reseeded.sampling_seed = 7;
+  absl::StatusOr<RoadModel> c = FitRoad(small.cloud, reseeded);
+  ASSERT_TRUE(c.ok()) << c.status();
+  absl::StatusOr<RoadSurface> sa = RoadSurface::Create(*a), sc = RoadSurface::Create(*c);
+  ASSERT_TRUE(sa.ok() && sc.ok());
+  std::vector<double> apart_m;
+  for (double x = -40; x <= 40; x += 0.5) {
+    for (double y = -40; y <= 40; y += 0.5) {
+      const std::optional<double> za = sa->HeightAt(x, y), zc = sc->HeightAt(x, y);
+      if (za && zc) apart_m.push_back(std::abs(*za - *zc));
+    }
+  }
+  ASSERT_GT(apart_m.size(), 1000u);
+  std::sort(apart_m.begin(), apart_m.end());
+  std::printf(
+      "sampling seed 7 against the default, %zu samples: median %.4f, p99 %.4f, max %.4f m\n",
+      apart_m.size(), apart_m[apart_m.size() / 2], apart_m[apart_m.size() * 99 / 100],
+      apart_m.back());
+  EXPECT_LT(apart_m[apart_m.size() / 2], 0.001);  // 0
+  EXPECT_GT(apart_m.back(), 0);                   // the seed takes effect (0.20 m)
 }
 
 TEST(FitRoadTest, Errors) {

@@ -838,6 +838,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   opts.quadric_patches = o.quadric_patches() && !PaperMode(*site, req.mode());
   opts.ring_interpolation = !o.disable_ring_interpolation() && !PaperMode(*site, req.mode());
   opts.minor_levels = !PaperMode(*site, req.mode());
+  opts.sampling_seed = o.sampling_seed();
   for (int i = 0; i < req.regions_xy_lidar_size(); ++i) {
     const v1::Polygon2& poly = req.regions_xy_lidar(i);
     if (poly.xy_m_size() < 6 || poly.xy_m_size() % 2 != 0) {

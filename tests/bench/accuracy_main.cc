@@ -48,6 +48,9 @@ ABSL_FLAG(std::string, svg, "", "Write the error-vs-distance plot here (SVG).");
 ABSL_FLAG(std::string, markdown, "", "Also write the tables as Markdown here.");
 ABSL_FLAG(std::string, samples_csv, "", "Also write one CSV line per query and config here.");
 ABSL_FLAG(int, queries, 400, "Query pixels per site.");
+ABSL_FLAG(uint64_t, fit_sampling_seed, 0,
+          "FitRoad's RoadFitOptions.sampling_seed (0: the default): how much the figures depend "
+          "on the plane fits' consensus samples.");
 ABSL_FLAG(int, wrong_associations, 0,
           "Wrong cone associations per site. The paper's data was hand-cleaned, so the table that "
           "compares with it uses 0; the robust chain also copes with more.");
@@ -118,6 +121,7 @@ absl::Status RunSite(client::Client& client, const std::string& bundle_dir, cons
   opt.pnp = cfg.pnp;
   opt.quadric_patches = cfg.quadric_patches;
   opt.disable_ring_interpolation = cfg.disable_ring_interpolation;
+  opt.fit_sampling_seed = absl::GetFlag(FLAGS_fit_sampling_seed);
   std::ostringstream log;
   const auto t0 = std::chrono::steady_clock::now();
   if (absl::Status s = client::CalibrateBundle(client, *bundle, opt, log); !s.ok()) return s;
