@@ -988,10 +988,11 @@ void SplitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& 
 
 // RoadFitOptions::minor_levels: the returns of the tile (idx[0, n)) that none of its planes took,
 // if a plane fitted to them and their neighbourhood lies off every one of the tile's planes by
-// more than the blend step (at their centre), become regions of their own. Only their own returns
-// vote for them (the leaf is finished first, so its other cells keep choosing among the tile's
-// planes); their cells and the ring interpolation's brackets then see that level. The fits draw
-// from a copy of the generator, so that the tiles' own fits keep their samples.
+// more than the blend step (at their centre) and takes kMinLevelPoints of them, become regions of
+// their own. Only their own returns vote for them (the leaf is finished first, so its other cells
+// keep choosing among the tile's planes); their cells and the ring interpolation's brackets then
+// see that level. The fits draw from a copy of the generator, so that the tiles' own fits keep
+// their samples.
 void AddMinorLevels(FitContext* ctx, const int32_t* idx, int64_t n,
                     const std::vector<Extracted>& planes, const Eigen::Vector2d& lo,
                     const Eigen::Vector2d& hi, std::vector<RoadRegion>* regions,
@@ -1022,8 +1023,23 @@ void AddMinorLevels(FitContext* ctx, const int32_t* idx, int64_t n,
                       PlaneZ(e.fit.abc, centre.x(), centre.y())) <= kBlendStepM;
     });
   });
-  if (levels.empty()) return;
-  EmitNeighbourhoodRegions(ctx, left.data(), m, levels, lo, hi, regions, totals);
+  // Each level claims (in turn, as EmitNeighbourhoodRegions does) kMinLevelPoints of the returns
+  // itself, and a tile holds at most kMaxPlanesPerTile levels, minor ones included.
+  for (int32_t i : left) taken[i] = 1;
+  std::vector<Extracted> kept;
+  for (Extracted& level : levels) {
+    if (planes.size() + kept.size() >= static_cast<size_t>(kMaxPlanesPerTile)) break;
+    int64_t claimed = 0;
+    for (int32_t i : level.idx) claimed += taken[i] == 1;
+    if (claimed < kMinLevelPoints) continue;
+    for (int32_t i : level.idx) {
+      if (taken[i] == 1) taken[i] = 2;
+    }
+    kept.push_back(std::move(level));
+  }
+  for (int32_t i : left) taken[i] = 0;
+  if (kept.empty()) return;
+  EmitNeighbourhoodRegions(ctx, left.data(), m, kept, lo, hi, regions, totals);
 }
 
 // Automatic partition of one tile. Planes are extracted in turn (the dominant one, then one in
@@ -1124,7 +1140,6 @@ void FitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo
       regions->push_back(std::move(region));
     }
     finish_leaf();
-    // A tile that already has kMaxPlanesPerTile planes takes no more.
     if (opt.minor_levels && ctx->tiles != nullptr &&
         planes.size() < static_cast<size_t>(kMaxPlanesPerTile)) {
       AddMinorLevels(ctx, idx, n, planes, lo, hi, regions, totals);

@@ -62,15 +62,17 @@ struct RoadFitOptions {
   // Automatic partition: the returns of a tile that none of its planes takes (too few for a plane
   // of their own: a stretch of one far ring along a gutter, a strip of sidewalk beyond a kerb)
   // make a level of their own where a plane fitted to them and their neighbourhood lies off every
-  // plane of the tile by more than the blend step (5 cm). Only their own returns vote for it, and
-  // the ring interpolation's brackets and kerb lines see them. Without it, a far tile whose
+  // plane of the tile by more than the blend step (5 cm) and holds 5 of them (at most three levels
+  // a tile, minor ones included). Only their own returns vote for it, and the ring
+  // interpolation's brackets and kerb lines see them. Without it, a far tile whose
   // dominant plane leans across a kerb (a sidewalk and the crown beyond the gutter joined by a
   // tilt) drops the gutter's returns as noise, and the carriageway along the kerb takes the
   // sidewalk's level. Off in paper mode.
   bool minor_levels = true;
-  // The plane fits' consensus samples (random triplets of returns) come from a generator seeded
-  // with this: a fit is deterministic for a seed. Other seeds show how much a fit depends on its
-  // samples (docs/accuracy.md: far tiles with two levels and few returns do).
+  // The regions' plane fits draw their consensus samples (random triplets of returns, and the
+  // returns that score them) from a generator seeded with this: a fit is deterministic for a seed.
+  // Other seeds show how much a fit depends on its samples (docs/accuracy.md: far tiles with two
+  // levels and few returns do). The dominant ground plane (the road frame) keeps its own seed.
   uint64_t sampling_seed = 0;
   // Quadric patches (the paper's future work): a region whose returns bend measurably (a crest or
   // sag curve, a warped crossing, a long user polygon) takes a quadric height. Opt-in: on roads

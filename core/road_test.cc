@@ -727,8 +727,8 @@ TEST(FitRoadTest, KerbLinesPickTheLevelBetweenFarRings) {
 // kerb takes the sidewalk's level. With the minor levels that ring is a level of its own. Measured
 // where the two fits' surfaces differ by more than 5 mm, against the simulator's ground, both fits
 // of one scan (seed 6: a band of carriageway along a kerb at 70-90 m). On seeds 9, 2 and 3 the
-// samples more than 5 cm off fall from 227 to 138, 127 to 101 and 112 to 61; on seed 1 from 31 to
-// 28, with the rms 0.0375 against 0.0404 m.
+// samples more than 5 cm off fall from 227 to 138, 126 to 101 and 109 to 59; on seed 1 they stay
+// at 31, with the rms 0.0404 m against 0.0368 m without.
 TEST(FitRoadTest, MinorLevelsKeepTheGutterAlongAFarKerb) {
   SimulatorOptions sim;
   sim.seed = 6;
@@ -758,8 +758,8 @@ TEST(FitRoadTest, MinorLevelsKeepTheGutterAlongAFarKerb) {
       "seed %d, %d samples where the minor levels move the surface: height rms %.4f m with, "
       "%.4f m without; %d against %d more than 5 cm off\n",
       static_cast<int>(sim.seed), rms[0].Count(), rms_with, rms_without, over_5cm[0], over_5cm[1]);
-  EXPECT_LT(rms_with, 0.75 * rms_without);    // 0.0275 against 0.0439 m
-  EXPECT_LT(over_5cm[0], 0.5 * over_5cm[1]);  // 22 against 66 of 495
+  EXPECT_LT(rms_with, 0.75 * rms_without);    // 0.0276 against 0.0444 m
+  EXPECT_LT(over_5cm[0], 0.5 * over_5cm[1]);  // 22 against 66 of 485
 }
 
 TEST(FitRoadTest, VehiclesPoleAndBushAreNotRoad) {
@@ -1026,7 +1026,9 @@ TEST(FitRoadTest, Deterministic) {
   RoadFitOptions reseeded;
   reseeded.sampling_seed = 7;
   absl::StatusOr<RoadModel> c = FitRoad(small.cloud, reseeded);
-  ASSERT_TRUE(c.ok()) << c.status();
+  absl::StatusOr<RoadModel> c_again = FitRoad(small.cloud, reseeded);
+  ASSERT_TRUE(c.ok() && c_again.ok()) << c.status();
+  EXPECT_EQ(c->cell_region, c_again->cell_region);  // deterministic for that seed too
   absl::StatusOr<RoadSurface> sa = RoadSurface::Create(*a), sc = RoadSurface::Create(*c);
   ASSERT_TRUE(sa.ok() && sc.ok());
   std::vector<double> apart_m;
