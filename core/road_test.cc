@@ -400,7 +400,7 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
   const double moved_rms_with = moved_with.Value(20), moved_rms_without = moved_without.Value(20);
   std::printf("cells on another plane: height rms %.4f m with, %.4f m without\n", moved_rms_with,
               moved_rms_without);
-  // 0.0468 against 0.0615 m: the kerbs run along the far bearings, and their lines put the cells
+  // 0.0467 against 0.0614 m: the kerbs run along the far bearings, and their lines put the cells
   // between two rings on the right side (KerbLinesPickTheLevelBetweenFarRings). Before the kerb
   // lines only the grazing brackets moved cells here: 0.0055 against 0.0052 m, no harm.
   EXPECT_LT(moved_rms_with, 0.9 * moved_rms_without);
@@ -442,7 +442,7 @@ TEST(FitRoadTest, RingInterpolationFollowsTheReturnsBetweenFarRings) {
   const double kerb_with = kerb_errors(*with), kerb_without = kerb_errors(*without);
   std::printf("kerb bands 10-60 m: height rms %.4f m with the ring interpolation, %.4f m without\n",
               kerb_with, kerb_without);
-  EXPECT_LT(kerb_with, 1.02 * kerb_without);  // 0.0439 against 0.0474 m
+  EXPECT_LT(kerb_with, 1.02 * kerb_without);  // 0.0427 against 0.0462 m
   const double rms_with = far_errors(*with), rms_without = far_errors(*without);
   std::printf(
       "carriageway 35-60 m: height rms %.4f m with the ring interpolation, %.4f m without\n",
@@ -593,6 +593,28 @@ void FitBothWays(const SimulatorOptions& sim, const std::string& tag, const Road
   out->without = *std::move(without);
 }
 
+// Height RMS and the count more than 5 cm off of the two fits' errors (CellHeightErrors with the
+// surfaces {with, without}); fails unless the first has more than min_samples.
+struct WithAndWithout {
+  int samples = 0;  // of the first fit
+  double rms_m[2] = {0, 0};
+  int over_5cm[2] = {0, 0};
+};
+WithAndWithout Summarize(const std::vector<std::vector<double>>& errors, int min_samples) {
+  WithAndWithout out;
+  RmsOf rms[2];
+  for (int q = 0; q < 2 && q < static_cast<int>(errors.size()); ++q) {
+    for (double e : errors[q]) {
+      rms[q].Add(e);
+      out.over_5cm[q] += std::abs(e) > 0.05;
+    }
+  }
+  out.samples = rms[0].Count();
+  out.rms_m[0] = rms[0].Value(min_samples);
+  out.rms_m[1] = rms[1].Value(min_samples);
+  return out;
+}
+
 bool Filled(const RoadModel& model, size_t k) {
   return model.cell_state[k] == static_cast<uint8_t>(CellState::kFilled);
 }
@@ -685,7 +707,8 @@ TEST(FitRoadTest, GrazingBracketsPickTheLevelOnASimulatedSite) {
 // gap half way and puts a band of carriageway at the sidewalk's level (or the reverse). The kerb's
 // line through the places where it crosses the two rings picks the side instead. Measured on the
 // cells whose plane the kerb lines change, against the simulator's ground, both fits of one scan
-// (seed 2; on seeds 1, 3, 4, 6, 7, 11 and 12 the samples more than 5 cm off fall 1.7-8.5 fold).
+// (seed 2; on seeds 1, 3, 4, 6, 7, 11 and 12 the samples more than 5 cm off fell 1.7-8.5 fold,
+// measured before the minor levels, which gave 0.0339 against 0.0590 m and 79 against 429 here).
 TEST(FitRoadTest, KerbLinesPickTheLevelBetweenFarRings) {
   SimulatorOptions sim;
   sim.seed = 2;
@@ -704,21 +727,13 @@ TEST(FitRoadTest, KerbLinesPickTheLevelBetweenFarRings) {
                          return road(*on, k) && road(*off, k) && !SamePlane(*on, *off, k);
                        },
                        {&*with, &*without});
-  RmsOf rms[2];
-  int over_5cm[2] = {0, 0};
-  for (int q = 0; q < 2; ++q) {
-    for (double e : errors[q]) {
-      rms[q].Add(e);
-      over_5cm[q] += std::abs(e) > 0.05;
-    }
-  }
-  const double rms_with = rms[0].Value(800), rms_without = rms[1].Value(800);
+  const WithAndWithout h = Summarize(errors, 800);
   std::printf(
       "seed 2, %d samples on cells the kerb lines move: height rms %.4f m with, %.4f m without; "
       "%d against %d more than 5 cm off\n",
-      rms[0].Count(), rms_with, rms_without, over_5cm[0], over_5cm[1]);
-  EXPECT_LT(rms_with, 0.75 * rms_without);    // 0.0339 against 0.0590 m
-  EXPECT_LT(over_5cm[0], 0.4 * over_5cm[1]);  // 79 against 429 of 1210
+      h.samples, h.rms_m[0], h.rms_m[1], h.over_5cm[0], h.over_5cm[1]);
+  EXPECT_LT(h.rms_m[0], 0.75 * h.rms_m[1]);       // 0.0407 against 0.0622 m
+  EXPECT_LT(h.over_5cm[0], 0.4 * h.over_5cm[1]);  // 101 against 445 of 1122
 }
 
 // Far out a tile holds a few rings; its dominant plane can lean across a kerb (the sidewalk and
@@ -745,21 +760,13 @@ TEST(FitRoadTest, MinorLevelsKeepTheGutterAlongAFarKerb) {
         return a && b && std::abs(*a - *b) > 0.005;
       },
       {&*with, &*without});
-  RmsOf rms[2];
-  int over_5cm[2] = {0, 0};
-  for (int q = 0; q < 2; ++q) {
-    for (double e : errors[q]) {
-      rms[q].Add(e);
-      over_5cm[q] += std::abs(e) > 0.05;
-    }
-  }
-  const double rms_with = rms[0].Value(100), rms_without = rms[1].Value(100);
+  const WithAndWithout h = Summarize(errors, 100);
   std::printf(
-      "seed %d, %d samples where the minor levels move the surface: height rms %.4f m with, "
+      "seed 6, %d samples where the minor levels move the surface: height rms %.4f m with, "
       "%.4f m without; %d against %d more than 5 cm off\n",
-      static_cast<int>(sim.seed), rms[0].Count(), rms_with, rms_without, over_5cm[0], over_5cm[1]);
-  EXPECT_LT(rms_with, 0.75 * rms_without);    // 0.0276 against 0.0444 m
-  EXPECT_LT(over_5cm[0], 0.5 * over_5cm[1]);  // 22 against 66 of 485
+      h.samples, h.rms_m[0], h.rms_m[1], h.over_5cm[0], h.over_5cm[1]);
+  EXPECT_LT(h.rms_m[0], 0.75 * h.rms_m[1]);       // 0.0276 against 0.0444 m
+  EXPECT_LT(h.over_5cm[0], 0.5 * h.over_5cm[1]);  // 22 against 66 of 485
 }
 
 TEST(FitRoadTest, VehiclesPoleAndBushAreNotRoad) {
