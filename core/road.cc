@@ -944,15 +944,19 @@ std::vector<Extracted> NeighbourhoodPlanes(FitContext* ctx, const int32_t* idx, 
   return {};
 }
 
-// Emits the planes that claim some of the box's own points (idx[0, n)) as regions of the box.
+// Emits the planes that claim some of the box's own points (idx[0, n)), in turn, as regions of
+// the box: those that claim at least min_claimed, at most max_regions of them.
 void EmitNeighbourhoodRegions(FitContext* ctx, const int32_t* idx, int64_t n,
                               const std::vector<Extracted>& planes, const Eigen::Vector2d& lo,
                               const Eigen::Vector2d& hi, std::vector<RoadRegion>* regions,
-                              FitTotals* totals) {
+                              FitTotals* totals, int64_t min_claimed = 1,
+                              int max_regions = std::numeric_limits<int>::max()) {
   const std::vector<Eigen::Vector3f>& pts = *ctx->pts;
   std::vector<uint8_t>& own = ctx->scratch_mark;
   for (int64_t i = 0; i < n; ++i) own[idx[i]] = 1;
+  int emitted = 0;
   for (const Extracted& e : planes) {
+    if (emitted == max_regions) break;
     int64_t claimed = 0;
     double ss = 0;
     for (int32_t i : e.idx) {
@@ -962,7 +966,13 @@ void EmitNeighbourhoodRegions(FitContext* ctx, const int32_t* idx, int64_t n,
       const double r = Residual(e.fit.abc, pts[i]);
       ss += r * r;
     }
-    if (claimed == 0) continue;
+    if (claimed < std::max<int64_t>(1, min_claimed)) {
+      for (int32_t i : e.idx) {
+        if (own[i] == 2) own[i] = 1;  // left to the planes after it
+      }
+      continue;
+    }
+    ++emitted;
     const int32_t region_index = static_cast<int32_t>(regions->size());
     for (int32_t i : e.idx) {
       if (own[i] == 2) {
@@ -998,16 +1008,10 @@ void AddMinorLevels(FitContext* ctx, const int32_t* idx, int64_t n,
                     const Eigen::Vector2d& hi, std::vector<RoadRegion>* regions,
                     FitTotals* totals) {
   const std::vector<Eigen::Vector3f>& pts = *ctx->pts;
-  std::vector<uint8_t>& taken = ctx->scratch_mark;
-  for (const Extracted& e : planes) {
-    for (int32_t i : e.idx) taken[i] = 1;
-  }
+  // The tile's planes have given their inliers a region.
   std::vector<int32_t> left;
   for (int64_t i = 0; i < n; ++i) {
-    if (!taken[idx[i]]) left.push_back(idx[i]);
-  }
-  for (const Extracted& e : planes) {
-    for (int32_t i : e.idx) taken[i] = 0;
+    if ((*ctx->point_region)[idx[i]] < 0) left.push_back(idx[i]);
   }
   const int64_t m = static_cast<int64_t>(left.size());
   if (m < kMinLevelPoints) return;
@@ -1023,23 +1027,10 @@ void AddMinorLevels(FitContext* ctx, const int32_t* idx, int64_t n,
                       PlaneZ(e.fit.abc, centre.x(), centre.y())) <= kBlendStepM;
     });
   });
-  // Each level claims (in turn, as EmitNeighbourhoodRegions does) kMinLevelPoints of the returns
-  // itself, and a tile holds at most kMaxPlanesPerTile levels, minor ones included.
-  for (int32_t i : left) taken[i] = 1;
-  std::vector<Extracted> kept;
-  for (Extracted& level : levels) {
-    if (planes.size() + kept.size() >= static_cast<size_t>(kMaxPlanesPerTile)) break;
-    int64_t claimed = 0;
-    for (int32_t i : level.idx) claimed += taken[i] == 1;
-    if (claimed < kMinLevelPoints) continue;
-    for (int32_t i : level.idx) {
-      if (taken[i] == 1) taken[i] = 2;
-    }
-    kept.push_back(std::move(level));
-  }
-  for (int32_t i : left) taken[i] = 0;
-  if (kept.empty()) return;
-  EmitNeighbourhoodRegions(ctx, left.data(), m, kept, lo, hi, regions, totals);
+  // Each level takes kMinLevelPoints of the returns itself, and a tile holds at most
+  // kMaxPlanesPerTile levels, minor ones included.
+  EmitNeighbourhoodRegions(ctx, left.data(), m, levels, lo, hi, regions, totals, kMinLevelPoints,
+                           kMaxPlanesPerTile - static_cast<int>(planes.size()));
 }
 
 // Automatic partition of one tile. Planes are extracted in turn (the dominant one, then one in
