@@ -262,9 +262,13 @@ class RayCastLocator final : public PixelLocator {
         sigma = hit.extrapolated
                     ? std::max(sigma, std::hypot(filled_sigma_m_, filled_slope_sigma_ * distance))
                     : std::max(sigma, filled_slope_sigma_ * distance);
-        // Near a step (a kerb), which side of it the point lies on is not known: either level, a
-        // sigma of half the step, along the ray (a hit on the kerb's face moves too).
-        step_sigma = 0.5 * hit.step_m;
+        // Near a step (a kerb), which side of it the point lies on is not known: either level.
+        // A sigma of the whole step, along the ray (a hit on the kerb's face moves too), so that
+        // the 95% bound reaches the other level with as much again for that level's own error
+        // (its height, where its kerb line runs). Half the step, the variance of "either level,
+        // evenly", reached only the other level itself (0.98 steps): on 25 simulated sites it
+        // left 32 positions more than 1 m off outside their bound, the whole step 10.
+        step_sigma = hit.step_m;
       }
       cov += sigma * sigma * hit.dp_dheight_lidar * hit.dp_dheight_lidar.transpose() +
              step_sigma * step_sigma * hit.dp_dlevel_lidar * hit.dp_dlevel_lidar.transpose();

@@ -58,8 +58,9 @@ struct MapperOptions {
   // max(region RMS, filled_slope_sigma * distance). The distance is to the nearest cell holding
   // road returns (RayHit::return_distance_m), or for a model without a residual map to the
   // nearest observed cell. Near a step (a kerb within two grid cells, or within the distance to the
-  // returns: RayHit::step_m) half the step is added in quadrature along the ray (on a kerb's face
-  // too, RayHit::dp_dlevel_lidar): which side of it a point lies on is not resolved there.
+  // returns: RayHit::step_m) a sigma of the whole step is added in quadrature along the ray (on a
+  // kerb's face too, RayHit::dp_dlevel_lidar): which side of it a point lies on is not resolved
+  // there, and the 95% bound must reach the other level and that level's own error.
   double filled_slope_sigma = 0.01;
   // Polled while up-sampling and between trees: true stops training with CANCELLED.
   std::function<bool()> cancelled;
@@ -110,9 +111,10 @@ absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
 // The rule by which the ray cast turns the extrinsics' covariance and the surface's uncertainty
 // into a position's covariance. A pixel table stores covariances computed by one rule; when the
 // rule changes, this number does, and tables of an older rule are not used. 2: a kerb's reach
-// grows with the distance to the returns and kerb faces carry the step (2026-12-13); tables
-// stored before the number existed read as 0.
-inline constexpr uint32_t kUncertaintyModel = 2;
+// grows with the distance to the returns and kerb faces carry the step (2026-12-13); 3: a step's
+// sigma is the whole step, not half (2026-12-13, later); tables stored before the number existed
+// read as 0.
+inline constexpr uint32_t kUncertaintyModel = 3;
 
 enum class LocateStatus {
   kOk,

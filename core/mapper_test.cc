@@ -264,7 +264,7 @@ TEST(MapperTest, RayCastCovarianceMatchesMonteCarlo) {
 // nearest return: with returns only on rings 8 m apart, an observed hit 3.5 m from them carries the
 // covariance of a surface whose RMS is 0.01 x 3.5 m, and a hit on a ring keeps its plane's own.
 // A kerb (the near lane's edge at y = 0, 0.15 m below the sidewalk) within two cells, or within
-// the distance to the returns, adds half its height in quadrature: which side of it the point lies
+// the distance to the returns, adds its height in quadrature: which side of it the point lies
 // on is not known. In the filled patch (x 30-34) the sigma is hypot(0.05, 0.01 x 3 m to the ring
 // at x = 28), not the 1.25 m to the nearest observed cell, and the kerb 2.75 m away is within
 // those 3 m.
@@ -289,17 +289,17 @@ TEST(MapperTest, SurfaceSigmaGrowsAwayFromTheReturnsAndNextToAKerb) {
   ASSERT_TRUE(camera.ok());
   const Eigen::Isometry3d T_cw = rig.T_world_camera.inverse();
   struct Case {
-    double x, y, sigma_m;  // hypot(max(plane RMS, 0.01 x distance to a return), half a step)
+    double x, y, sigma_m;  // hypot(max(plane RMS, 0.01 x distance to a return), the step)
   };
-  const double half_kerb = 0.5 * 0.15;
+  const double kerb_sigma = 0.15;  // the whole kerb's height
   for (const Case& t :
        std::vector<Case>{{20.125, -2.0, 0.002},       // kerb 1.75 m off, reach 0.5 m
                          {22.125, -3.5, 0.01 * 2.0},  // kerbs 3.25 m off, reach 2 m
-                         {23.625, -2.0, std::hypot(0.01 * 3.5, half_kerb)},
-                         {25.125, -2.0, std::hypot(0.01 * 3.0, half_kerb)},
+                         {23.625, -2.0, std::hypot(0.01 * 3.5, kerb_sigma)},
+                         {25.125, -2.0, std::hypot(0.01 * 3.0, kerb_sigma)},
                          {36.125, -2.0, 0.002},
-                         {20.125, -0.125, std::hypot(0.002, half_kerb)},
-                         {31.125, -3.0, std::hypot(std::hypot(0.05, 0.01 * 3.0), half_kerb)}}) {
+                         {20.125, -0.125, std::hypot(0.002, kerb_sigma)},
+                         {31.125, -3.0, std::hypot(std::hypot(0.05, 0.01 * 3.0), kerb_sigma)}}) {
     const double x = t.x;
     const std::optional<Eigen::Vector2d> px =
         camera->Project(T_cw * Eigen::Vector3d(x, t.y, TrueZ(x, t.y)));
@@ -320,7 +320,7 @@ TEST(MapperTest, SurfaceSigmaGrowsAwayFromTheReturnsAndNextToAKerb) {
         << "x " << x;
   }
   // On the far kerb's face (y = -7) a raised or lowered plane does not move the hit, but the ray
-  // may belong to the lane below it: half the kerb's height along the ray, h / den per metre h
+  // may belong to the lane below it: the kerb's height along the ray, h / den per metre h
   // with den from the far lane's plane (z = 0.01 x + 0.02 y + 0.07) that the face rises from.
   const Eigen::Vector3d face(20.125, -7.0, 0.01 * 20.125 + 0.005);
   const std::optional<Eigen::Vector2d> px = camera->Project(T_cw * face);
@@ -332,7 +332,7 @@ TEST(MapperTest, SurfaceSigmaGrowsAwayFromTheReturnsAndNextToAKerb) {
   EXPECT_LT((rig.T_world_lidar * on_face.p_lidar_m - face).norm(), 1e-6);
   const Eigen::Vector3d d = (face - rig.T_world_camera.translation()).normalized();
   const double den = d.z() - 0.01 * d.x() - 0.02 * d.y();
-  EXPECT_NEAR(std::sqrt(on_face.covariance_lidar_m2.trace()), half_kerb / std::abs(den), 1e-3);
+  EXPECT_NEAR(std::sqrt(on_face.covariance_lidar_m2.trace()), kerb_sigma / std::abs(den), 1e-3);
 }
 
 TEST(MapperTest, RayCastStatuses) {
