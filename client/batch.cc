@@ -134,15 +134,15 @@ absl::StatusOr<std::string> BundleDigest(const std::string& dir, const Calibrate
   if (ctx == nullptr || EVP_DigestInit_ex(ctx.get(), EVP_sha256(), nullptr) != 1) {
     return absl::InternalError("SHA-256 unavailable");
   }
-  // Options that change the result; quadric patches, planes only and a sampling seed only when
-  // set, so that digests recorded before the options existed stay valid.
+  // Options that change the result; quadric patches, planes only, a sampling seed and no minor
+  // levels only when set, so that digests recorded before the options existed stay valid.
   const std::string opts = absl::StrCat(
       "mode=", options.mode, ";mapper=", options.mapper, ";pnp=", options.pnp,
       options.quadric_patches ? ";quadric=1" : "",
       options.disable_ring_interpolation ? ";planes=1" : "",
       options.fit_sampling_seed != 0 ? absl::StrCat(";fit_seed=", options.fit_sampling_seed)
                                      : std::string(),
-      "\n");
+      options.disable_minor_levels ? ";no_minor=1" : "", "\n");
   EVP_DigestUpdate(ctx.get(), opts.data(), opts.size());
   std::vector<char> buf(1 << 20);
   for (const fs::path& f : files) {

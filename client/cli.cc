@@ -37,8 +37,10 @@ const Command kCommands[] = {
      "  configuration, intrinsics, georeference, road fit, extrinsics, mapper; prints each step's\n"
      "  figures. METHOD: raycast (default), random_forest, decision_tree.\n"
      "  --deadline_s S   deadline of each calibration call (default 900)\n"
-     "  --quadric_patches true   fit quadric road patches where the returns bend\n",
-     {"server", "bundle", "mapper", "mode", "deadline_s", "quadric_patches"}},
+     "  --quadric_patches true   fit quadric road patches where the returns bend\n"
+     "  --fit_sampling_seed N    seed of the road fit's plane sampling (default 0); another seed\n"
+     "                           shows how much a site's surface depends on its samples\n",
+     {"server", "bundle", "mapper", "mode", "deadline_s", "quadric_patches", "fit_sampling_seed"}},
     {"batch",
      "roadcalib batch --server ADDR --bundles DIR|LIST [--parallel N] [--report FILE.json]\n"
      "                [--mapper METHOD] [--mode best|paper] [--deadline_s S]\n"
@@ -47,9 +49,10 @@ const Command kCommands[] = {
      "  once (default 2). A site already calibrated from the same inputs (its configuration\n"
      "  records their digest) with nothing stale is skipped, so a rerun resumes. Prints progress\n"
      "  to stderr and a summary table; writes the JSON report (default batch-report.json).\n"
-     "  Exit 0 when no site failed, 1 otherwise (the reason per site is in both).\n",
-     {"server", "bundles", "parallel", "report", "mapper", "mode", "deadline_s",
-      "quadric_patches"}},
+     "  Exit 0 when no site failed, 1 otherwise (the reason per site is in both).\n"
+     "  --quadric_patches, --fit_sampling_seed: as for calibrate (part of the inputs' digest)\n",
+     {"server", "bundles", "parallel", "report", "mapper", "mode", "deadline_s", "quadric_patches",
+      "fit_sampling_seed"}},
     {"locate",
      "roadcalib locate --server ADDR --site ID --camera ID --pixels FILE.csv [--out FILE.csv]\n"
      "  Locates the pixels of FILE.csv (columns id,u,v) and writes\n"
@@ -297,6 +300,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     freq.mutable_options()->set_quadric_patches(opt.quadric_patches);
     freq.mutable_options()->set_disable_ring_interpolation(opt.disable_ring_interpolation);
     freq.mutable_options()->set_sampling_seed(opt.fit_sampling_seed);
+    freq.mutable_options()->set_disable_minor_levels(opt.disable_minor_levels);
     freq.set_points_xyzi(std::move(*packed));
     absl::StatusOr<v1::FitRoadResponse> f = client.FitRoad(freq);
     if (!f.ok()) return absl::Status(f.status().code(), Prefixed(f.status(), "FitRoad"));
@@ -837,6 +841,11 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (auto it = flags->find("quadric_patches"); it != flags->end()) {
       if (!absl::SimpleAtob(it->second, &opt.quadric_patches)) {
         return fail(absl::InvalidArgumentError("--quadric_patches: true or false"), 2);
+      }
+    }
+    if (auto it = flags->find("fit_sampling_seed"); it != flags->end()) {
+      if (!absl::SimpleAtoi(it->second, &opt.fit_sampling_seed)) {
+        return fail(absl::InvalidArgumentError("--fit_sampling_seed: a non-negative integer"), 2);
       }
     }
     if (auto it = flags->find("mode"); it != flags->end()) {

@@ -21,6 +21,7 @@ struct CalibrateOptions {
   bool quadric_patches = false;                    // FitRoad: RoadFitOptions.quadric_patches
   bool disable_ring_interpolation = false;  // FitRoad: planes only between rings (comparisons)
   uint64_t fit_sampling_seed = 0;           // FitRoad: RoadFitOptions.sampling_seed (0: default)
+  bool disable_minor_levels = false;        // FitRoad: no minor levels (comparisons)
 };
 
 // Runs the whole chain for every sensor of the bundle, printing each step's figures to `out`.

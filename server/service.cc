@@ -837,7 +837,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   }
   opts.quadric_patches = o.quadric_patches() && !PaperMode(*site, req.mode());
   opts.ring_interpolation = !o.disable_ring_interpolation() && !PaperMode(*site, req.mode());
-  opts.minor_levels = !PaperMode(*site, req.mode());
+  opts.minor_levels = !o.disable_minor_levels() && !PaperMode(*site, req.mode());
   opts.sampling_seed = o.sampling_seed();
   for (int i = 0; i < req.regions_xy_lidar_size(); ++i) {
     const v1::Polygon2& poly = req.regions_xy_lidar(i);
@@ -886,6 +886,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   // Paper mode fits planes whatever was asked.
   used.set_quadric_patches(opts.quadric_patches);
   used.set_disable_ring_interpolation(!opts.ring_interpolation);
+  used.set_disable_minor_levels(!opts.minor_levels);
   m->set_parameters_json(Json(used));
   m->set_server_version(kServerVersion);
   (*m->mutable_metrics())["input_points"] = static_cast<double>(model->input_points);

@@ -43,7 +43,8 @@ ABSL_FLAG(
     "paper_dt (the paper's chain: EPnP+LM, 12-parameter fit, spherical ENU, RF/DT); "
     "paper_raycast (paper mode with the exact mapper); paper_rf_epnp (paper_rf with EPnP "
     "unrefined); raycast_quadric (raycast on quadric patches); raycast_planes (raycast with the "
-    "surface's planes only between rings: no ring interpolation).");
+    "surface's planes only between rings: no ring interpolation); raycast_no_minor (raycast "
+    "without the minor levels).");
 ABSL_FLAG(std::string, svg, "", "Write the error-vs-distance plot here (SVG).");
 ABSL_FLAG(std::string, markdown, "", "Also write the tables as Markdown here.");
 ABSL_FLAG(std::string, samples_csv, "", "Also write one CSV line per query and config here.");
@@ -66,6 +67,7 @@ struct Config {
   v1::PnpMethod pnp = v1::PNP_METHOD_UNSPECIFIED;  // unspecified: from the mode
   bool quadric_patches = false;
   bool disable_ring_interpolation = false;
+  bool disable_minor_levels = false;
 };
 
 struct Sample {
@@ -121,6 +123,7 @@ absl::Status RunSite(client::Client& client, const std::string& bundle_dir, cons
   opt.pnp = cfg.pnp;
   opt.quadric_patches = cfg.quadric_patches;
   opt.disable_ring_interpolation = cfg.disable_ring_interpolation;
+  opt.disable_minor_levels = cfg.disable_minor_levels;
   opt.fit_sampling_seed = absl::GetFlag(FLAGS_fit_sampling_seed);
   std::ostringstream log;
   const auto t0 = std::chrono::steady_clock::now();
@@ -311,6 +314,9 @@ int main(int argc, char** argv) {
     else if (name == "raycast_planes")
       configs.push_back({"raycast_planes", v1::MAPPER_METHOD_RAYCAST, v1::MODE_BEST,
                          v1::PNP_METHOD_UNSPECIFIED, false, true});
+    else if (name == "raycast_no_minor")
+      configs.push_back({"raycast_no_minor", v1::MAPPER_METHOD_RAYCAST, v1::MODE_BEST,
+                         v1::PNP_METHOD_UNSPECIFIED, false, false, true});
     else if (name == "raycast_quadric") configs.push_back({"raycast_quadric", v1::MAPPER_METHOD_RAYCAST, v1::MODE_BEST, v1::PNP_METHOD_UNSPECIFIED, true});
     else if (name == "paper_rf_epnp") configs.push_back({"paper_rf_epnp", v1::MAPPER_METHOD_RANDOM_FOREST, v1::MODE_PAPER, v1::PNP_METHOD_EPNP_ONLY});
     else {

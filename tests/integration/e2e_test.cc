@@ -569,6 +569,12 @@ TEST_F(EndToEndTest, CliNamesTheMissingFile) {
   CommandResult help = RunCommand({BinDir() + "/roadcalib", "calibrate", "--help"});
   EXPECT_EQ(help.exit_code, 0);
   EXPECT_NE(help.out.find("--bundle"), std::string::npos);
+  EXPECT_NE(help.out.find("--fit_sampling_seed"), std::string::npos);
+  CommandResult seed =
+      RunCommand({BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle",
+                  copy, "--fit_sampling_seed", "-1"});
+  EXPECT_EQ(seed.exit_code, 2);
+  EXPECT_NE(seed.err.find("--fit_sampling_seed"), std::string::npos) << seed.err;
 }
 
 // roadcalib batch over three bundles, one broken: the others calibrate, the failure is named, the
@@ -770,6 +776,20 @@ TEST_F(EndToEndTest, PaperModeRunsThePublishedChain) {
   EXPECT_NE(log.str().find("GEOREFERENCE_METHOD_AFFINE12/ENU_MODEL_SPHERE"), std::string::npos);
   EXPECT_NE(log.str().find("] cam-1 <- lidar-1: epnp+lm,"), std::string::npos) << log.str();
   EXPECT_NE(log.str().find("MAPPER_METHOD_DECISION_TREE"), std::string::npos);
+  // The road artifact records what paper mode fitted: planes only, whatever was asked.
+  v1::GetSiteRequest get;
+  get.set_site_id("e2e-paper");
+  auto site = c->GetSite(get);
+  ASSERT_TRUE(site.ok()) << site.status();
+  int roads = 0;
+  for (const v1::CurrentArtifact& a : site->artifacts()) {
+    if (a.metadata().ref().kind() != v1::ARTIFACT_KIND_ROAD_MODEL) continue;
+    ++roads;
+    const std::string& params = a.metadata().parameters_json();
+    EXPECT_NE(params.find("\"disableRingInterpolation\":true"), std::string::npos) << params;
+    EXPECT_NE(params.find("\"disableMinorLevels\":true"), std::string::npos) << params;
+  }
+  EXPECT_EQ(roads, 1);
 
   auto truth = client::CsvTable::Read(dir + "/ground_truth/queries_truth.csv");
   ASSERT_TRUE(truth.ok());
