@@ -24,3 +24,4 @@ target_link_libraries(roadcalib PRIVATE rc_cli)
 
 roadcalib_add_test(bundle_test SOURCES bundle_test.cc LIBS rc_bundle)
 roadcalib_add_test(report_test SOURCES report_test.cc LIBS rc_report rc_convert ${OpenCV_LIBS})
+roadcalib_add_test(batch_test SOURCES batch_test.cc LIBS rc_cli)

@@ -1,0 +1,77 @@
+// BundleDigest, the key by which `roadcalib batch` skips a site already calibrated from the same
+// inputs: checked against coreutils' sha256sum of the byte stream it is defined over, so that
+// digests recorded before an option existed stay valid while the option is unset, and every
+// option that changes the result changes the digest.
+#include "client/batch.h"
+
+#include <stdio.h>
+
+#include <filesystem>
+#include <fstream>
+#include <set>
+#include <string>
+
+#include "gtest/gtest.h"
+
+namespace roadcalib::client {
+namespace {
+
+namespace fs = std::filesystem;
+
+std::string Sha256sum(const fs::path& file) {
+  FILE* p = popen(("sha256sum '" + file.string() + "'").c_str(), "r");
+  if (p == nullptr) return "";
+  char hex[65] = {};
+  const size_t n = fread(hex, 1, 64, p);
+  pclose(p);
+  return std::string(hex, n);
+}
+
+TEST(BundleDigestTest, DefaultsKeepTheOldStreamAndEveryOptionCounts) {
+  char tmpl[] = "/tmp/rc_batch_test_XXXXXX";
+  const fs::path dir = mkdtemp(tmpl);
+  std::ofstream(dir / "site.yaml") << "format: 1\nsite_id: s\n";
+  fs::create_directories(dir / "lidars/lidar-1");
+  std::ofstream(dir / "lidars/lidar-1/scan.pcd") << "not a real scan";
+
+  // The stream: the options' line, then each file's path relative to the bundle and its bytes,
+  // in path order.
+  const fs::path stream = dir.string() + ".stream";
+  std::ofstream(stream) << "mode=0;mapper=0;pnp=0\n"
+                        << "lidars/lidar-1/scan.pcd\nnot a real scan"
+                        << "site.yaml\nformat: 1\nsite_id: s\n";
+  const std::string expected = Sha256sum(stream);
+  ASSERT_EQ(expected.size(), 64u);
+  absl::StatusOr<std::string> plain = BundleDigest(dir.string(), CalibrateOptions());
+  ASSERT_TRUE(plain.ok()) << plain.status();
+  EXPECT_EQ(*plain, expected);
+
+  std::set<std::string> digests = {*plain};
+  auto with = [&](auto edit) {
+    CalibrateOptions o;
+    edit(&o);
+    absl::StatusOr<std::string> d = BundleDigest(dir.string(), o);
+    EXPECT_TRUE(d.ok()) << d.status();
+    return d.ok() ? *d : std::string();
+  };
+  for (const std::string& d :
+       {with([](CalibrateOptions* o) { o->mode = v1::MODE_PAPER; }),
+        with([](CalibrateOptions* o) { o->mapper = v1::MAPPER_METHOD_DECISION_TREE; }),
+        with([](CalibrateOptions* o) { o->quadric_patches = true; }),
+        with([](CalibrateOptions* o) { o->disable_ring_interpolation = true; }),
+        with([](CalibrateOptions* o) { o->fit_sampling_seed = 3; }),
+        with([](CalibrateOptions* o) { o->disable_minor_levels = true; })}) {
+    EXPECT_TRUE(digests.insert(d).second) << "an option left the digest unchanged";
+  }
+  EXPECT_EQ(with([](CalibrateOptions* o) { o->fit_sampling_seed = 0; }), *plain);
+
+  std::ofstream(dir / "site.yaml", std::ios::app) << "# edited\n";
+  absl::StatusOr<std::string> edited = BundleDigest(dir.string(), CalibrateOptions());
+  ASSERT_TRUE(edited.ok());
+  EXPECT_NE(*edited, *plain);
+  fs::remove_all(dir);
+  fs::remove(stream);
+}
+
+}  // namespace
+}  // namespace roadcalib::client
