@@ -1321,6 +1321,15 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
                                          ref.version()));
         }
       }
+      // A pixel table whose covariances follow an older uncertainty rule is not used (the ray
+      // cast answers, slower): rerunning TrainMapper rebuilds it, and `roadcalib batch` reruns
+      // a site only when something is stale.
+      if (kind == v1::ARTIFACT_KIND_MAPPER && !art->mapper().pixel_table_sha256().empty() &&
+          art->mapper().uncertainty_model() != kUncertaintyModel) {
+        reasons.push_back(absl::StrCat("its pixel table predates uncertainty model ",
+                                       kUncertaintyModel, " (has ",
+                                       art->mapper().uncertainty_model(), ")"));
+      }
       if (!reasons.empty()) {
         cur->set_stale(true);
         cur->set_stale_reason(absl::StrJoin(reasons, "; ") + (kind == v1::ARTIFACT_KIND_MAPPER

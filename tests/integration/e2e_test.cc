@@ -288,6 +288,20 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
     v1::StoredArtifact old_rule = *mapper;
     old_rule.mutable_mapper()->set_uncertainty_model(kUncertaintyModel - 1);
     const std::vector<client::LocatedRow> old_table = answers(old_rule);
+    // GetSite calls that mapper stale, so that a batch rerun rebuilds its table.
+    auto old_site = c->GetSite(get);
+    ASSERT_TRUE(old_site.ok()) << old_site.status();
+    int old_mappers = 0;
+    for (const v1::CurrentArtifact& a : old_site->artifacts()) {
+      if (a.metadata().ref().kind() != v1::ARTIFACT_KIND_MAPPER) continue;
+      ++old_mappers;
+      EXPECT_TRUE(a.stale());
+      EXPECT_NE(a.stale_reason().find("pixel table predates uncertainty model"), std::string::npos)
+          << a.stale_reason();
+      EXPECT_NE(a.stale_reason().find("run TrainMapper again"), std::string::npos)
+          << a.stale_reason();
+    }
+    EXPECT_EQ(old_mappers, 1);
     v1::StoredArtifact no_table = *mapper;
     no_table.mutable_mapper()->clear_pixel_table_sha256();
     const std::vector<client::LocatedRow> exact = answers(no_table);
