@@ -61,6 +61,16 @@ class EndToEndTest : public ::testing::Test {
 std::string* EndToEndTest::dir_ = nullptr;
 ServerProcess* EndToEndTest::server_ = nullptr;
 
+// The site's current artifacts of one kind (one per sensor).
+std::vector<v1::CurrentArtifact> ArtifactsOf(const v1::GetSiteResponse& site,
+                                             v1::ArtifactKind kind) {
+  std::vector<v1::CurrentArtifact> out;
+  for (const v1::CurrentArtifact& a : site.artifacts()) {
+    if (a.metadata().ref().kind() == kind) out.push_back(a);
+  }
+  return out;
+}
+
 // Horizontal distance between two WGS84 points, metres (exact, via a local ENU frame).
 double HorizontalError(double lat1, double lon1, double lat2, double lon2) {
   auto enu = EnuConverter::Create({lat1, lon1, 0}, EnuModel::kEllipsoid);
@@ -291,17 +301,16 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
     // GetSite calls that mapper stale, so that a batch rerun rebuilds its table.
     auto old_site = c->GetSite(get);
     ASSERT_TRUE(old_site.ok()) << old_site.status();
-    int old_mappers = 0;
-    for (const v1::CurrentArtifact& a : old_site->artifacts()) {
-      if (a.metadata().ref().kind() != v1::ARTIFACT_KIND_MAPPER) continue;
-      ++old_mappers;
+    const std::vector<v1::CurrentArtifact> old_mappers =
+        ArtifactsOf(*old_site, v1::ARTIFACT_KIND_MAPPER);
+    EXPECT_EQ(old_mappers.size(), 1u);
+    for (const v1::CurrentArtifact& a : old_mappers) {
       EXPECT_TRUE(a.stale());
       EXPECT_NE(a.stale_reason().find("pixel table predates uncertainty model"), std::string::npos)
           << a.stale_reason();
       EXPECT_NE(a.stale_reason().find("run TrainMapper again"), std::string::npos)
           << a.stale_reason();
     }
-    EXPECT_EQ(old_mappers, 1);
     v1::StoredArtifact no_table = *mapper;
     no_table.mutable_mapper()->clear_pixel_table_sha256();
     const std::vector<client::LocatedRow> exact = answers(no_table);
@@ -795,15 +804,13 @@ TEST_F(EndToEndTest, PaperModeRunsThePublishedChain) {
   get.set_site_id("e2e-paper");
   auto site = c->GetSite(get);
   ASSERT_TRUE(site.ok()) << site.status();
-  int roads = 0;
-  for (const v1::CurrentArtifact& a : site->artifacts()) {
-    if (a.metadata().ref().kind() != v1::ARTIFACT_KIND_ROAD_MODEL) continue;
-    ++roads;
+  const std::vector<v1::CurrentArtifact> roads = ArtifactsOf(*site, v1::ARTIFACT_KIND_ROAD_MODEL);
+  EXPECT_EQ(roads.size(), 1u);
+  for (const v1::CurrentArtifact& a : roads) {
     const std::string& params = a.metadata().parameters_json();
     EXPECT_NE(params.find("\"disableRingInterpolation\":true"), std::string::npos) << params;
     EXPECT_NE(params.find("\"disableMinorLevels\":true"), std::string::npos) << params;
   }
-  EXPECT_EQ(roads, 1);
 
   auto truth = client::CsvTable::Read(dir + "/ground_truth/queries_truth.csv");
   ASSERT_TRUE(truth.ok());
