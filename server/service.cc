@@ -63,6 +63,13 @@ std::string Json(const google::protobuf::Message& m) {
   return out;
 }
 
+// A pixel table whose covariances follow another uncertainty rule than the ray cast's: it is not
+// used (answering from it would give two bounds for one pixel, depending on its cell), and its
+// mapper is stale until TrainMapper runs again.
+bool TableOfAnotherRule(const v1::StoredMapper& mapper) {
+  return !mapper.pixel_table_sha256().empty() && mapper.uncertainty_model() != kUncertaintyModel;
+}
+
 bool Finite(const v1::Vector3& v) {
   return std::isfinite(v.x_m()) && std::isfinite(v.y_m()) && std::isfinite(v.z_m());
 }
@@ -1053,11 +1060,8 @@ absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationSer
   if (!geo.ok()) return geo.status();
   auto entry = std::make_shared<LocatorEntry>();
   absl::StatusOr<std::unique_ptr<PixelLocator>> locator = PixelLocator::Create(*model);
-  if (locator.ok() && !stored.pixel_table_sha256().empty() &&
-      stored.uncertainty_model() != kUncertaintyModel) {
-    // Its covariances follow an older rule than the ray cast's: answering from it would give
-    // two bounds for one pixel, depending on its cell. The ray cast answers instead (slower,
-    // the same positions to within the table's tolerance).
+  if (locator.ok() && TableOfAnotherRule(stored)) {
+    // The ray cast answers instead (slower, the same positions to within the table's tolerance).
     LogEvent("warning",
              absl::StrCat("site '", site_id, "' camera '", camera_id, "' mapper version ",
                           mapper_version, ": its pixel table predates uncertainty model ",
@@ -1321,11 +1325,8 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
                                          ref.version()));
         }
       }
-      // A pixel table whose covariances follow an older uncertainty rule is not used (the ray
-      // cast answers, slower): rerunning TrainMapper rebuilds it, and `roadcalib batch` reruns
-      // a site only when something is stale.
-      if (kind == v1::ARTIFACT_KIND_MAPPER && !art->mapper().pixel_table_sha256().empty() &&
-          art->mapper().uncertainty_model() != kUncertaintyModel) {
+      // `roadcalib batch` reruns a site only when something is stale.
+      if (kind == v1::ARTIFACT_KIND_MAPPER && TableOfAnotherRule(art->mapper())) {
         reasons.push_back(absl::StrCat("its pixel table predates uncertainty model ",
                                        kUncertaintyModel, " (has ",
                                        art->mapper().uncertainty_model(), ")"));
