@@ -43,6 +43,7 @@ enum Stream : uint64_t {
   kQueryStream = 5,
   kBoardStream = 6,
   kProbeStream = 7,
+  kConeNoiseStream = 8,
 };
 
 uint64_t SplitMix64(uint64_t x) {
@@ -969,8 +970,21 @@ absl::StatusOr<std::vector<Cone>> PlaceCones(const World& world, const Simulator
     c.measured =
         c.p_lidar + options.cone_lidar_noise_m * Vector3d(rng.Normal(), rng.Normal(), rng.Normal());
     c.clicked = c.pixel + options.cone_pixel_noise_px * Vector2d(rng.Normal(), rng.Normal());
-    c.written = c.clicked;
   }
+  // Another draw of the noise alone: from its own stream, mixed with the site's seed so that one
+  // cone_noise_seed gives every site its own draw. The default draw above is still taken, so the
+  // wrong associations below stay those of the site.
+  if (options.cone_noise_seed != 0) {
+    Rng noise_rng(SplitMix64(options.seed) ^ options.cone_noise_seed, kConeNoiseStream);
+    for (Cone& c : cones) {
+      c.measured =
+          c.p_lidar + options.cone_lidar_noise_m *
+                          Vector3d(noise_rng.Normal(), noise_rng.Normal(), noise_rng.Normal());
+      c.clicked =
+          c.pixel + options.cone_pixel_noise_px * Vector2d(noise_rng.Normal(), noise_rng.Normal());
+    }
+  }
+  for (Cone& c : cones) c.written = c.clicked;
   // Wrong associations: one row gets another cone's click; several rows trade clicks in a cycle
   // (two: a plain swap). The clicks must land well away from the true pixel to be a real error.
   const int k = options.wrong_associations;
@@ -1425,6 +1439,9 @@ absl::Status WriteSite(const SimulatorOptions& options, const std::string& out_d
     const Ground& g = world.ground;
     std::string s = "# Ground truth of a simulated site. T_a_b maps frame b into frame a.\n";
     absl::StrAppend(&s, "format: 1\nsite_id: ", options.site_id, "\nseed: ", options.seed, "\n");
+    if (options.cone_noise_seed != 0) {
+      absl::StrAppend(&s, "cone_noise_seed: ", options.cone_noise_seed, "\n");
+    }
     absl::StrAppend(&s, "origin: {lat: ", Num(options.origin.lat_deg, 10),
                     ", lon: ", Num(options.origin.lon_deg, 10),
                     ", h: ", Num(options.origin.alt_m, 4), "}\n");

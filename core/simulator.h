@@ -90,6 +90,11 @@ struct SimulatorOptions {
   double camera_height_m = 0;
   double camera_pitch_deg = 0;
   double lidar_height_m = 0;
+  // Seed of the cones' measurement noise alone (0: drawn from `seed`, with the rest of the
+  // cones). Another value redraws the cones' pixel and LiDAR noise of the same site, so that a
+  // benchmark can average over noise draws without changing the world, the cones' places, the
+  // wrong associations or the queries.
+  uint64_t cone_noise_seed = 0;
 };
 absl::Status ValidateSimulatorOptions(const SimulatorOptions& options);
 

@@ -51,6 +51,9 @@ ABSL_FLAG(double, cone_pixel_noise_px, kDefaults.cone_pixel_noise_px,
           "Cone pixel noise sigma per axis, pixels.");
 ABSL_FLAG(double, cone_lidar_noise_m, kDefaults.cone_lidar_noise_m,
           "Cone LiDAR noise sigma per axis, metres.");
+ABSL_FLAG(uint64_t, cone_noise_seed, kDefaults.cone_noise_seed,
+          "Seed of the cones' measurement noise alone (0: from --seed): the same site with "
+          "another draw of the cones' pixel and LiDAR noise.");
 ABSL_FLAG(int, wrong_associations, kDefaults.wrong_associations,
           "Cone rows carrying another cone's pixel.");
 ABSL_FLAG(int, num_control_points, kDefaults.num_control_points, "RTK control points (>= 4).");
@@ -117,6 +120,7 @@ int main(int argc, char** argv) {
   options.cone_pixel_noise_px = absl::GetFlag(FLAGS_cone_pixel_noise_px);
   options.cone_lidar_noise_m = absl::GetFlag(FLAGS_cone_lidar_noise_m);
   options.wrong_associations = absl::GetFlag(FLAGS_wrong_associations);
+  options.cone_noise_seed = absl::GetFlag(FLAGS_cone_noise_seed);
   options.num_control_points = absl::GetFlag(FLAGS_num_control_points);
   options.survey_noise_m = absl::GetFlag(FLAGS_survey_noise_m);
   options.control_point_lidar_noise_m = absl::GetFlag(FLAGS_control_point_lidar_noise_m);

@@ -517,6 +517,57 @@ TEST(SimulatorTest, CountsDoNotMoveTheWorld) {
   fs::remove_all(b);
 }
 
+TEST(SimulatorTest, ConeNoiseSeedRedrawsTheConesNoiseAlone) {
+  // Another draw of the cones' noise on the same site: the world, the cones' true places, the
+  // wrong associations and the queries stay; the measured cones move, by about their noise.
+  SimulatorOptions options;
+  options.lidar_beams = 16;
+  options.num_queries = 20;
+  const std::string a = TempDir("cone_noise_a"), b = TempDir("cone_noise_b");
+  ASSERT_TRUE(WriteSimulatedSite(options, a).ok());
+  options.cone_noise_seed = 5;
+  ASSERT_TRUE(WriteSimulatedSite(options, b).ok());
+  for (const char* f : {"lidars/lidar-1/road.pcd", "ground_truth/cones_truth.csv",
+                        "queries/cam-1.csv", "lidars/lidar-1/control_points.csv"}) {
+    EXPECT_EQ(ReadAll(fs::path(a) / f), ReadAll(fs::path(b) / f)) << f;
+  }
+  const Csv cones_a = ReadCsv(fs::path(a) / "pairs/cam-1__lidar-1/cones.csv");
+  const Csv cones_b = ReadCsv(fs::path(b) / "pairs/cam-1__lidar-1/cones.csv");
+  const Csv exact = ReadCsv(fs::path(a) / "ground_truth/cones_truth.csv");
+  ASSERT_EQ(cones_a.rows.size(), 24u);
+  ASSERT_EQ(cones_b.rows.size(), 24u);
+  ASSERT_EQ(exact.rows.size(), 24u);
+  // Per-axis spread of the new draw around the truth, against the options' sigmas; and how far
+  // the two draws lie apart (sqrt(2) sigma per axis for independent draws).
+  double sum_m2 = 0, sum_px2 = 0, apart_m2 = 0;
+  int rows = 0, wrong = 0;
+  for (size_t i = 0; i < exact.rows.size(); ++i) {
+    ASSERT_EQ(cones_b.rows[i].at("id"), exact.rows[i].at("id"));
+    // A wrong association stays: its row carries another cone's click in both draws.
+    if (exact.Num(i, "wrong") != 0) {
+      ++wrong;
+      continue;
+    }
+    ++rows;
+    for (const char* k : {"x", "y", "z"}) {
+      sum_m2 += std::pow(cones_b.Num(i, k) - exact.Num(i, k), 2);
+      apart_m2 += std::pow(cones_b.Num(i, k) - cones_a.Num(i, k), 2);
+    }
+    for (const char* k : {"u", "v"}) sum_px2 += std::pow(cones_b.Num(i, k) - exact.Num(i, k), 2);
+  }
+  EXPECT_EQ(wrong, options.wrong_associations);
+  const double sigma_m = std::sqrt(sum_m2 / (3 * rows)), sigma_px = std::sqrt(sum_px2 / (2 * rows));
+  const double apart_sigma_m = std::sqrt(apart_m2 / (3 * rows));
+  EXPECT_NEAR(sigma_m, options.cone_lidar_noise_m, 0.3 * options.cone_lidar_noise_m);
+  EXPECT_NEAR(sigma_px, options.cone_pixel_noise_px, 0.3 * options.cone_pixel_noise_px);
+  EXPECT_NEAR(apart_sigma_m, std::sqrt(2.0) * options.cone_lidar_noise_m,
+              0.3 * std::sqrt(2.0) * options.cone_lidar_noise_m);
+  EXPECT_NE(ReadAll(fs::path(a) / "ground_truth/truth.yaml"),
+            ReadAll(fs::path(b) / "ground_truth/truth.yaml"));
+  fs::remove_all(a);
+  fs::remove_all(b);
+}
+
 TEST(SimulatorTest, CheckerboardCornersCalibrateToTheTruth) {
   SimulatorOptions options;
   options.seed = 5;

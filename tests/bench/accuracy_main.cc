@@ -52,6 +52,9 @@ ABSL_FLAG(int, queries, 400, "Query pixels per site.");
 ABSL_FLAG(uint64_t, fit_sampling_seed, 0,
           "FitRoad's RoadFitOptions.sampling_seed (0: the default): how much the figures depend "
           "on the plane fits' consensus samples.");
+ABSL_FLAG(uint64_t, cone_noise_seed, 0,
+          "Simulator's cone_noise_seed (0: the default): the same sites with another draw of the "
+          "cones' noise, to average the figures over draws of the pose's error.");
 ABSL_FLAG(int, wrong_associations, 0,
           "Wrong cone associations per site. The paper's data was hand-cleaned, so the table that "
           "compares with it uses 0; the robust chain also copes with more.");
@@ -367,6 +370,7 @@ int main(int argc, char** argv) {
       sim.site_id = absl::StrCat("sim-", seed);
       sim.num_queries = absl::GetFlag(FLAGS_queries);
       sim.wrong_associations = absl::GetFlag(FLAGS_wrong_associations);
+      sim.cone_noise_seed = absl::GetFlag(FLAGS_cone_noise_seed);
       const std::string dir = absl::StrCat(work, "/site-", seed);
       if (absl::Status s = WriteSimulatedSite(sim, dir); !s.ok()) {
         std::cerr << "seed " << seed << ": " << s << "\n";

@@ -35,6 +35,9 @@
 #include "tests/bench/bench_util.h"
 
 ABSL_FLAG(std::string, seeds, "1,2,3,101", "Simulated sites (seeds).");
+ABSL_FLAG(uint64_t, cone_noise_seed, 0,
+          "Simulator's cone_noise_seed (0: the default): the same sites with another draw of the "
+          "cones' noise.");
 ABSL_FLAG(std::string, samples_csv, "",
           "Also write every query: seed, id, range, surface, the height error of the surface hit "
           "and the horizontal errors: surface only, both, pose only (metres; empty: none).");
@@ -76,6 +79,7 @@ int Run() {
     sim.seed = seed;
     sim.site_id = absl::StrCat("sim-", seed);
     sim.wrong_associations = 0;
+    sim.cone_noise_seed = absl::GetFlag(FLAGS_cone_noise_seed);
     absl::StatusOr<bench::SimulatedSite> site =
         bench::WriteAndReadSite(sim, absl::StrCat(work, "/site-", seed));
     if (!site.ok()) {
@@ -154,14 +158,18 @@ int Run() {
       slopes[c].over_half_m += hits[j].error_m > 0.5;
       ++slopes[c].n;
     }
+    // The pose's error in the covariance's own parameters (left rotation vector, translation),
+    // and its squared Mahalanobis distance under the solver's covariance.
+    Eigen::Matrix<double, 6, 1> pose_error;
+    const Eigen::AngleAxisd dR(ext->T_camera_lidar.linear() * T_true.linear().transpose());
+    pose_error << dR.angle() * dR.axis(), ext->T_camera_lidar.translation() - T_true.translation();
+    const double mahalanobis2 = pose_error.dot(ext->covariance.ldlt().solve(pose_error));
     std::printf(
         "seed %llu: rotation error %.4f deg (solver's 1-sigma %.4f deg), translation error %.4f m "
-        "(1-sigma %.4f m)\n",
-        static_cast<unsigned long long>(seed),
-        Eigen::AngleAxisd(ext->T_camera_lidar.linear() * T_true.linear().transpose()).angle() *
-            180 / M_PI,
-        ext->rotation_sigma_deg, (ext->T_camera_lidar.translation() - T_true.translation()).norm(),
-        ext->translation_sigma_m);
+        "(1-sigma %.4f m), squared Mahalanobis distance %.1f, %d of %zu cones inliers\n",
+        static_cast<unsigned long long>(seed), dR.angle() * 180 / M_PI, ext->rotation_sigma_deg,
+        pose_error.tail<3>().norm(), ext->translation_sigma_m, mahalanobis2, ext->num_inliers,
+        cones.size());
   }
   std::filesystem::remove_all(work);
   std::printf(
