@@ -400,10 +400,18 @@ double RadialError95(const Eigen::Matrix2d& cov_m2) {
 
 double LidarGeoreference::HorizontalBound95M(const Eigen::Matrix3d& cov_lidar_m2) const {
   if (!cov_lidar_m2.allFinite()) return std::numeric_limits<double>::infinity();
+  return RadialError95(HorizontalCovarianceEnuM2(cov_lidar_m2));
+}
+
+Eigen::Matrix2d LidarGeoreference::HorizontalCovarianceEnuM2(
+    const Eigen::Matrix3d& cov_lidar_m2) const {
+  if (!cov_lidar_m2.allFinite()) {
+    return Eigen::Matrix2d::Constant(std::numeric_limits<double>::infinity());
+  }
   const Eigen::Matrix3d a = T_enu_lidar_.leftCols<3>();
   Eigen::Matrix2d h = (a * cov_lidar_m2 * a.transpose()).topLeftCorner<2, 2>();
   h.diagonal().array() += rms_horizontal_m_ * rms_horizontal_m_;
-  return RadialError95(h);
+  return h;
 }
 
 Eigen::Vector3d LidarGeoreference::ToEnu(const Eigen::Vector3d& p_lidar_m) const {

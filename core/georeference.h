@@ -77,6 +77,10 @@ class LidarGeoreference {
   // then the radius that holds 95% of that 2-D Gaussian (RadialError95). Infinite when the
   // covariance is.
   double HorizontalBound95M(const Eigen::Matrix3d& cov_lidar_m2) const;
+  // The 2-D Gaussian that bound is taken from: the horizontal error's covariance (m^2) in ENU,
+  // rows and columns (east, north), for a fusion filter's measurement noise. Non-finite entries
+  // where cov_lidar_m2 has them.
+  Eigen::Matrix2d HorizontalCovarianceEnuM2(const Eigen::Matrix3d& cov_lidar_m2) const;
 
  private:
   LidarGeoreference(EnuConverter enu, Eigen::Matrix<double, 3, 4> T, Eigen::Matrix3d A_inv,

@@ -429,6 +429,46 @@ double CartesianCdf(double r, double k) {
 // The 95% radius: its ends are the normal's 1.960 sigma and chi2_2's sqrt(5.991) sigma; in
 // between it matches the second quadrature to 1e-4; and for ellipses from a line to a circle, in
 // any orientation, 95% of Gaussian draws fall within it.
+TEST(LidarGeoreferenceTest, HorizontalCovarianceIsTheLidarCovarianceTurnedIntoEnu) {
+  // LiDAR x points north, y west, and the LiDAR is rolled 30 degrees about its x axis: east =
+  // -(cos30 y - sin30 z) and north = x, so var(east) = cos^2 30 var(y) + sin^2 30 var(z).
+  GeoreferenceResult r;
+  r.origin = kSite;
+  r.rms_horizontal_m = 0.02;
+  const double c = std::cos(M_PI / 6), s = std::sin(M_PI / 6);
+  const Eigen::Matrix3d yaw = Eigen::AngleAxisd(M_PI / 2, Eigen::Vector3d::UnitZ()).matrix();
+  const Eigen::Matrix3d roll = Eigen::AngleAxisd(M_PI / 6, Eigen::Vector3d::UnitX()).matrix();
+  r.T_enu_lidar.leftCols<3>() = yaw * roll;
+  r.T_enu_lidar.col(3) = Eigen::Vector3d(5, -3, 1);
+  absl::StatusOr<LidarGeoreference> geo = LidarGeoreference::Create(r);
+  ASSERT_TRUE(geo.ok()) << geo.status();
+  const Eigen::Matrix3d cov_lidar = Eigen::Vector3d(4, 1, 9).asDiagonal();
+  const Eigen::Matrix2d h = geo->HorizontalCovarianceEnuM2(cov_lidar);
+  const double georef = 0.02 * 0.02;
+  EXPECT_NEAR(h(0, 0), c * c * 1 + s * s * 9 + georef, 1e-12);
+  EXPECT_NEAR(h(1, 1), 4 + georef, 1e-12);
+  EXPECT_NEAR(h(0, 1), 0, 1e-12);
+  EXPECT_NEAR(h(1, 0), 0, 1e-12);
+  EXPECT_DOUBLE_EQ(geo->HorizontalBound95M(cov_lidar), RadialError95(h));
+  // A correlated covariance: the map applied to samples' outer products agrees with the closed
+  // form on a second route (ToEnu of perturbed points).
+  Eigen::Matrix3d full;
+  full << 2, 0.5, -0.3, 0.5, 1, 0.2, -0.3, 0.2, 0.5;
+  const Eigen::Matrix3d l = full.llt().matrixL();
+  Eigen::Matrix2d from_points = Eigen::Matrix2d::Zero();
+  const Eigen::Vector3d p(40, -7, -6);
+  for (int k = 0; k < 3; ++k) {
+    const Eigen::Vector2d d = (geo->ToEnu(p + l.col(k)) - geo->ToEnu(p)).head<2>();
+    from_points += d * d.transpose();
+  }
+  from_points.diagonal().array() += georef;
+  EXPECT_LT((geo->HorizontalCovarianceEnuM2(full) - from_points).norm(), 1e-9);
+  Eigen::Matrix3d bad = cov_lidar;
+  bad(2, 2) = kNan;
+  EXPECT_FALSE(geo->HorizontalCovarianceEnuM2(bad).allFinite());
+  EXPECT_TRUE(std::isinf(geo->HorizontalBound95M(bad)));
+}
+
 TEST(RadialError95Test, HoldsNinetyFivePercentOfAGaussian) {
   EXPECT_NEAR(RadialError95(Eigen::Vector2d(4, 0).asDiagonal()), 2 * 1.959964, 1e-4 * 2 * 1.96);
   EXPECT_NEAR(RadialError95(Eigen::Vector2d(1, 1).asDiagonal()), std::sqrt(5.991465), 1e-4 * 2.45);

@@ -1275,8 +1275,16 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
     out->set_range_m(loc.range_m);
     out->set_extrapolated(loc.extrapolated);
     if (!loc.covariance_lidar_m2.isZero(0)) {
-      out->set_horizontal_error_95_m(
-          (*entry)->georeference->HorizontalBound95M(loc.covariance_lidar_m2));
+      const LidarGeoreference& geo = *(*entry)->georeference;
+      const double bound_m = geo.HorizontalBound95M(loc.covariance_lidar_m2);
+      out->set_horizontal_error_95_m(bound_m);
+      if (std::isfinite(bound_m)) {
+        const Eigen::Matrix2d h = geo.HorizontalCovarianceEnuM2(loc.covariance_lidar_m2);
+        v1::HorizontalCovariance* cov = out->mutable_horizontal_covariance_enu();
+        cov->set_east_east_m2(h(0, 0));
+        cov->set_east_north_m2(h(0, 1));
+        cov->set_north_north_m2(h(1, 1));
+      }
     }
   }
   return absl::OkStatus();

@@ -1,6 +1,6 @@
 # tests/: end-to-end tests that start the real server binary, and the Python client test.
 roadcalib_add_test(e2e_test SOURCES integration/e2e_test.cc integration/server_process.cc
-  LIBS rc_cli rc_client rc_bundle rc_simulator rc_geodesy rc_registry TIMEOUT 600)
+  LIBS rc_cli rc_client rc_bundle rc_simulator rc_geodesy rc_georeference rc_registry TIMEOUT 600)
 add_dependencies(e2e_test roadcalib-server roadcalib roadcalib-sim)
 roadcalib_add_test(security_test SOURCES integration/security_test.cc integration/server_process.cc
   LIBS rc_cli rc_client TIMEOUT 300)

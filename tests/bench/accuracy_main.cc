@@ -14,6 +14,7 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <limits>
 #include <map>
 #include <sstream>
 
@@ -77,6 +78,9 @@ struct Sample {
   double range_m;
   double error_m;
   double bound95_m;  // the service's 95% horizontal bound; 0: not estimated
+  // Squared Mahalanobis distance of the ENU error under the service's horizontal covariance;
+  // NaN where none is given.
+  double mahalanobis2 = std::numeric_limits<double>::quiet_NaN();
 };
 
 // One line per query and config, for diagnosis (--samples_csv).
@@ -89,11 +93,14 @@ struct Result {
   double seconds = 0;
 };
 
-double HorizontalError(double lat1, double lon1, double lat2, double lon2) {
+// East and north (metres) of the second point from the first, in the first's local ENU frame.
+Eigen::Vector2d HorizontalErrorEnu(double lat1, double lon1, double lat2, double lon2) {
   auto enu = EnuConverter::Create({lat1, lon1, 0}, EnuModel::kEllipsoid);
-  const Eigen::Vector3d d = enu->ToEnu({lat2, lon2, 0});
-  return std::hypot(d.x(), d.y());
+  return enu->ToEnu({lat2, lon2, 0}).head<2>();
 }
+
+// 95% quantile of the chi-square distribution with 2 degrees of freedom: -2 ln 0.05.
+constexpr double kChi2Two95 = 5.991464547107979;
 
 struct Stats {
   int n = 0;
@@ -156,22 +163,31 @@ absl::Status RunSite(client::Client& client, const std::string& bundle_dir, cons
     ++out->total;
     const v1::Location& l = (*rows)[r].location;
     const bool ok = l.status() == v1::LOCATION_STATUS_OK;
-    const double err = ok ? HorizontalError(*truth->Num(r, "lat"), *truth->Num(r, "lon"),
-                                            l.wgs84().lat_deg(), l.wgs84().lon_deg())
-                          : 0;
+    const Eigen::Vector2d err_enu =
+        ok ? HorizontalErrorEnu(*truth->Num(r, "lat"), *truth->Num(r, "lon"), l.wgs84().lat_deg(),
+                                l.wgs84().lon_deg())
+           : Eigen::Vector2d::Zero();
+    const double err = err_enu.norm();
+    Sample sample{*truth->Num(r, "range_m"), err, l.horizontal_error_95_m()};
+    if (ok && l.has_horizontal_covariance_enu()) {
+      const v1::HorizontalCovariance& c = l.horizontal_covariance_enu();
+      Eigen::Matrix2d cov;
+      cov << c.east_east_m2(), c.east_north_m2(), c.east_north_m2(), c.north_north_m2();
+      sample.mahalanobis2 = err_enu.dot(cov.ldlt().solve(err_enu));
+    }
     if (samples_csv != nullptr) {
       const Eigen::Vector3d truth_lidar(*truth->Num(r, "x_lidar"), *truth->Num(r, "y_lidar"),
                                         *truth->Num(r, "z_lidar"));
       const Eigen::Vector3d got(l.point_lidar().x_m(), l.point_lidar().y_m(), l.point_lidar().z_m());
-      absl::StrAppendFormat(samples_csv, "%s,%s,%s,%.3f,%s,%s,%s,%d,%.4f,%.4f,%.4f,%.4f\n", cfg.name,
-                            site_id, *truth->Str(r, "id"), *truth->Num(r, "range_m"),
-                            *truth->Str(r, "surface"), *truth->Str(r, "lidar_points_1m"),
-                            v1::LocationStatus_Name(l.status()), l.extrapolated() ? 1 : 0, err,
-                            ok ? (got - truth_lidar).norm() : 0.0,
-                            ok ? got.z() - truth_lidar.z() : 0.0, l.horizontal_error_95_m());
+      absl::StrAppendFormat(
+          samples_csv, "%s,%s,%s,%.3f,%s,%s,%s,%d,%.4f,%.4f,%.4f,%.4f,%.4f\n", cfg.name, site_id,
+          *truth->Str(r, "id"), *truth->Num(r, "range_m"), *truth->Str(r, "surface"),
+          *truth->Str(r, "lidar_points_1m"), v1::LocationStatus_Name(l.status()),
+          l.extrapolated() ? 1 : 0, err, ok ? (got - truth_lidar).norm() : 0.0,
+          ok ? got.z() - truth_lidar.z() : 0.0, l.horizontal_error_95_m(), sample.mahalanobis2);
     }
     if (!ok) continue;
-    out->samples.push_back({*truth->Num(r, "range_m"), err, l.horizontal_error_95_m()});
+    out->samples.push_back(sample);
   }
   return absl::OkStatus();
 }
@@ -193,14 +209,18 @@ std::string Tables(const std::vector<Config>& configs, const std::map<std::strin
                           st.p95, reproj, r.seconds);
   }
   // The uncertainty's check: the share of located pixels within their 95% bound, and the
-  // positions more than 1 m off that no bound covers.
-  out += "\n95% horizontal bound (where the mapper estimates one): share of located pixels whose "
-         "error is within it, median bound, and the located pixels more than 1 m off that their "
-         "bound does not cover:\n\n| config | within bound | median bound m | > 1 m, uncovered |\n"
-         "|---|---|---|---|\n";
+  // positions more than 1 m off that no bound covers; and the share within the 95% ellipse of
+  // the horizontal covariance the bound is taken from (the covariance's calibration, direction
+  // included).
+  out +=
+      "\n95% horizontal bound (where the mapper estimates one): share of located pixels whose "
+      "error is within it, median bound, the located pixels more than 1 m off that their "
+      "bound does not cover, and the share within the 95% ellipse of the returned horizontal "
+      "covariance:\n\n| config | within bound | median bound m | > 1 m, uncovered | within "
+      "95% ellipse |\n|---|---|---|---|---|\n";
   for (const Config& c : configs) {
     const Result& r = res.at(c.name);
-    int with = 0, within = 0, uncovered = 0;
+    int with = 0, within = 0, uncovered = 0, with_cov = 0, within_ellipse = 0;
     std::vector<double> bounds;
     for (const Sample& s : r.samples) {
       if (s.bound95_m > 0) {
@@ -209,13 +229,22 @@ std::string Tables(const std::vector<Config>& configs, const std::map<std::strin
         bounds.push_back(s.bound95_m);
       }
       uncovered += s.error_m > 1.0 && !(s.error_m <= s.bound95_m);
+      if (!std::isnan(s.mahalanobis2)) {
+        ++with_cov;
+        within_ellipse += s.mahalanobis2 <= kChi2Two95;
+      }
     }
+    const std::string ellipse =
+        with_cov == 0 ? std::string("-")
+                      : absl::StrFormat("%.1f%% (%d/%d)", 100.0 * within_ellipse / with_cov,
+                                        within_ellipse, with_cov);
     if (with == 0) {
-      absl::StrAppendFormat(&out, "| %s | not estimated | - | %d |\n", c.name, uncovered);
+      absl::StrAppendFormat(&out, "| %s | not estimated | - | %d | %s |\n", c.name, uncovered,
+                            ellipse);
     } else {
-      absl::StrAppendFormat(&out, "| %s | %.1f%% (%d/%d) | %.3f | %d |\n", c.name,
+      absl::StrAppendFormat(&out, "| %s | %.1f%% (%d/%d) | %.3f | %d | %s |\n", c.name,
                             100.0 * within / with, within, with, Summarize(bounds).median,
-                            uncovered);
+                            uncovered, ellipse);
     }
   }
   out += "\nMean (p95) horizontal error by range from the LiDAR, metres:\n\n| config |";
@@ -351,8 +380,9 @@ int main(int argc, char** argv) {
 
   std::string samples;
   if (!absl::GetFlag(FLAGS_samples_csv).empty()) {
-    samples = "config,site,id,range_m,surface,lidar_points_1m,status,extrapolated,error_m,"
-              "lidar_error_m,dz_lidar_m,bound95_m\n";
+    samples =
+        "config,site,id,range_m,surface,lidar_points_1m,status,extrapolated,error_m,"
+        "lidar_error_m,dz_lidar_m,bound95_m,mahalanobis2\n";
     samples_csv = &samples;
   }
   std::string markdown;

@@ -12,13 +12,16 @@
 #include <sstream>
 #include <thread>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
 #include "client/bundle.h"
 #include "client/cli.h"
 #include "client/client.h"
 #include "client/csv.h"
 #include "core/calib_formats.h"
 #include "core/geodesy.h"
+#include "core/georeference.h"
 #include "core/mapper.h"
 #include "core/simulator.h"
 #include "gtest/gtest.h"
@@ -71,11 +74,16 @@ std::vector<v1::CurrentArtifact> ArtifactsOf(const v1::GetSiteResponse& site,
   return out;
 }
 
-// Horizontal distance between two WGS84 points, metres (exact, via a local ENU frame).
-double HorizontalError(double lat1, double lon1, double lat2, double lon2) {
+// East and north (metres) of the second WGS84 point from the first, in the first's local ENU
+// frame (exact).
+Eigen::Vector2d HorizontalErrorEnu(double lat1, double lon1, double lat2, double lon2) {
   auto enu = EnuConverter::Create({lat1, lon1, 0}, EnuModel::kEllipsoid);
-  const Eigen::Vector3d d = enu->ToEnu({lat2, lon2, 0});
-  return std::hypot(d.x(), d.y());
+  return enu->ToEnu({lat2, lon2, 0}).head<2>();
+}
+
+// Horizontal distance between two WGS84 points, metres.
+double HorizontalError(double lat1, double lon1, double lat2, double lon2) {
+  return HorizontalErrorEnu(lat1, lon1, lat2, lon2).norm();
 }
 
 TEST_F(EndToEndTest, ErrorPathsBeforeCalibration) {
@@ -148,20 +156,35 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   auto rows = client::LocatePixels(*c, "e2e-site", "cam-1", queries);
   ASSERT_TRUE(rows.ok()) << rows.status();
   std::vector<double> errors;
-  int within_bound = 0;
+  int within_bound = 0, within_ellipse = 0;
   for (size_t r = 0; r < rows->size(); ++r) {
     const v1::Location& l = (*rows)[r].location;
     if (l.status() != v1::LOCATION_STATUS_OK) continue;
-    errors.push_back(HorizontalError(*truth->Num(r, "lat"), *truth->Num(r, "lon"),
-                                     l.wgs84().lat_deg(), l.wgs84().lon_deg()));
+    const Eigen::Vector2d error_enu = HorizontalErrorEnu(
+        *truth->Num(r, "lat"), *truth->Num(r, "lon"), l.wgs84().lat_deg(), l.wgs84().lon_deg());
+    errors.push_back(error_enu.norm());
     EXPECT_GT(l.horizontal_error_95_m(), 0) << "row " << r;
     within_bound += errors.back() <= l.horizontal_error_95_m();
+    // The covariance the bound is the 95% radius of, with its direction: the error lies within
+    // its 95% ellipse (chi-square, 2 degrees of freedom) about as often as within the radius.
+    ASSERT_TRUE(l.has_horizontal_covariance_enu()) << "row " << r;
+    const v1::HorizontalCovariance& hc = l.horizontal_covariance_enu();
+    Eigen::Matrix2d cov;
+    cov << hc.east_east_m2(), hc.east_north_m2(), hc.east_north_m2(), hc.north_north_m2();
+    ASSERT_GT(cov.determinant(), 0) << "row " << r;
+    EXPECT_NEAR(RadialError95(cov), l.horizontal_error_95_m(), 1e-9 * l.horizontal_error_95_m())
+        << "row " << r;
+    within_ellipse += error_enu.dot(cov.ldlt().solve(error_enu)) <= 5.991464547107979;
   }
   // The 95% bound holds for about 95% of the pixels (the bench: 98% over four sites).
   const double coverage = static_cast<double>(within_bound) / std::max<size_t>(1, errors.size());
   std::cout << "within the 95% bound: " << within_bound << "/" << errors.size() << "\n";
   EXPECT_GE(coverage, 0.90);
   EXPECT_LE(coverage, 0.999);  // a bound that covers everything says nothing
+  const double ellipse_coverage =
+      static_cast<double>(within_ellipse) / std::max<size_t>(1, errors.size());
+  std::cout << "within the 95% ellipse: " << within_ellipse << "/" << errors.size() << "\n";
+  EXPECT_GE(ellipse_coverage, 0.90);
   const double located = static_cast<double>(errors.size()) / rows->size();
   std::sort(errors.begin(), errors.end());
   double mean = 0;
@@ -262,6 +285,23 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   std::string header;
   std::getline(in, header);
   EXPECT_EQ(header.rfind("id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status", 0), 0u) << header;
+  EXPECT_TRUE(absl::EndsWith(header, ",horizontal_error_95_m,cov_ee_m2,cov_en_m2,cov_nn_m2"))
+      << header;
+  // An ok row carries its covariance; a row that is not ok leaves every column after status
+  // empty but keeps the header's count.
+  {
+    const size_t columns = std::vector<std::string>(absl::StrSplit(header, ',')).size();
+    int ok_rows = 0;
+    for (std::string line; std::getline(in, line);) {
+      const std::vector<std::string> f = absl::StrSplit(line, ',');
+      ASSERT_EQ(f.size(), columns) << line;
+      if (f[9] != "ok") continue;
+      ++ok_rows;
+      for (size_t k = columns - 3; k < columns; ++k) EXPECT_FALSE(f[k].empty()) << line;
+      EXPECT_GT(std::stod(f[columns - 3]), 0) << line;
+    }
+    EXPECT_GT(ok_rows, 100);
+  }
   CommandResult cmp = RunCommand({BinDir() + "/roadcalib", "compare", "--answers", answers,
                                   "--truth", *dir_ + "/bundle/ground_truth/queries_truth.csv"});
   ASSERT_EQ(cmp.exit_code, 0) << cmp.err;

@@ -102,6 +102,16 @@ def test_locates_ground_truth(live):
     print(f"python client: located {len(errors)}/{len(truth)}, mean {mean:.3f} m")
     assert mean < 0.30
     assert all(l.horizontal_error_95_m > 0 for l in locs if l.status == "ok")
+    # Each position's covariance is a proper 2x2 one (symmetric, positive definite, in m^2), and
+    # at least as wide along its major axis as the 95% radius's 1.96 sigma needs.
+    for l in locs:
+        if l.status != "ok":
+            assert l.horizontal_covariance_enu_m2 is None
+            continue
+        (ee, en), (ne, nn) = l.horizontal_covariance_enu_m2
+        assert en == ne and ee > 0 and nn > 0 and ee * nn - en * en > 0
+        major = 0.5 * (ee + nn) + ((0.5 * (ee - nn)) ** 2 + en * en) ** 0.5
+        assert 1.959 * major**0.5 <= l.horizontal_error_95_m <= 2.448 * major**0.5 * 1.001
 
     # The inverse: located positions project back onto their pixels.
     with roadcalib.Client(address) as client:
@@ -132,8 +142,12 @@ def test_numpy_arrays_in_and_out(live):
             if loc.status == "ok":
                 assert got["lat_deg"][i] == loc.lat_deg and got["lon_deg"][i] == loc.lon_deg
                 assert got["horizontal_error_95_m"][i] == loc.horizontal_error_95_m
+                cov = np.array(loc.horizontal_covariance_enu_m2)
+                assert (got["horizontal_covariance_enu_m2"][i] == cov).all()
         assert np.isnan(got["lat_deg"][~ok]).all()
         assert got["xyz_lidar_m"].shape == (len(truth), 3)
+        assert got["horizontal_covariance_enu_m2"].shape == (len(truth), 2, 2)
+        assert np.isnan(got["horizontal_covariance_enu_m2"][~ok]).all()
         # And back: located positions project onto their pixels.
         lla = np.stack([got["lat_deg"][ok], got["lon_deg"][ok], got["alt_m"][ok]], axis=1)
         back = client.wgs84_to_pixel_array("py-site", "cam-1", lla)

@@ -31,6 +31,11 @@ STATUS_NAMES = {
 }
 
 
+
+def _covariance(c: "pb.HorizontalCovariance") -> Tuple[Tuple[float, float], Tuple[float, float]]:
+    return ((c.east_east_m2, c.east_north_m2), (c.east_north_m2, c.north_north_m2))
+
+
 class RpcError(Exception):
     """A failed call: ``code`` is the gRPC status code name (e.g. ``NOT_FOUND``)."""
 
@@ -55,6 +60,10 @@ class Location:
     extrapolated: bool = False
     # 95% bound of the horizontal error, metres (0: not estimated, learned mappers)
     horizontal_error_95_m: Optional[float] = None
+    # The 2x2 covariance (m^2, rows and columns east, north) that bound is the 95% radius of, as
+    # ((ee, en), (en, nn)); None where not estimated. A camera's positions share its extrinsics'
+    # error: they are correlated, not independent.
+    horizontal_covariance_enu_m2: Optional[Tuple[Tuple[float, float], Tuple[float, float]]] = None
 
 
 class Client:
@@ -241,8 +250,9 @@ class Client:
 
         Returns arrays of length N: ``status`` (int8 LocationStatus codes; ``STATUS_NAMES`` maps
         them), ``lat_deg``, ``lon_deg``, ``alt_m``, ``xyz_lidar_m`` (N, 3), ``range_m``,
-        ``extrapolated`` (bool) and ``horizontal_error_95_m``. Positions are NaN where the status
-        is not ok. A non-finite pixel is an ``RpcError`` INVALID_ARGUMENT naming it.
+        ``extrapolated`` (bool), ``horizontal_error_95_m`` and ``horizontal_covariance_enu_m2``
+        (N, 2, 2; east, north; NaN where not estimated). Positions are NaN where the status is
+        not ok. A non-finite pixel is an ``RpcError`` INVALID_ARGUMENT naming it.
         """
         if np is None:
             raise ImportError("pixel_to_wgs84_array needs numpy")
@@ -259,6 +269,7 @@ class Client:
             "range_m": np.full(n, np.nan),
             "extrapolated": np.zeros(n, dtype=bool),
             "horizontal_error_95_m": np.full(n, np.nan),
+            "horizontal_covariance_enu_m2": np.full((n, 2, 2), np.nan),
         }
         self.last_mapper_stale = False
         for start in range(0, n, batch_size):
@@ -277,6 +288,9 @@ class Client:
                 out["range_m"][i] = loc.range_m
                 out["extrapolated"][i] = loc.extrapolated
                 out["horizontal_error_95_m"][i] = loc.horizontal_error_95_m
+                if loc.HasField("horizontal_covariance_enu"):
+                    cov = _covariance(loc.horizontal_covariance_enu)
+                    out["horizontal_covariance_enu_m2"][i] = cov
         return out
 
     def wgs84_to_pixel_array(
@@ -323,6 +337,11 @@ class Client:
                     range_m=loc.range_m,
                     extrapolated=loc.extrapolated,
                     horizontal_error_95_m=loc.horizontal_error_95_m,
+                    horizontal_covariance_enu_m2=(
+                        _covariance(loc.horizontal_covariance_enu)
+                        if loc.HasField("horizontal_covariance_enu")
+                        else None
+                    ),
                 )
             )
         return out
