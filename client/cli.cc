@@ -376,7 +376,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
 absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::string& site_id,
                                                      const std::string& camera_id,
                                                      const std::vector<QueryPixel>& pixels,
-                                                     size_t batch_size) {
+                                                     bool include_covariance, size_t batch_size) {
   std::vector<LocatedRow> rows;
   rows.reserve(pixels.size());
   for (size_t start = 0; start < pixels.size(); start += batch_size) {
@@ -384,6 +384,7 @@ absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::
     v1::PixelToWGS84Request req;
     req.set_site_id(site_id);
     req.set_camera_id(camera_id);
+    req.set_include_horizontal_covariance(include_covariance);
     for (size_t i = start; i < end; ++i) {
       v1::Pixel* p = req.add_pixels();
       p->set_u_px(pixels[i].u_px);
@@ -918,7 +919,8 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (!queries.ok()) return fail(queries.status(), 2);
     absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
     if (!client.ok()) return fail(client.status());
-    absl::StatusOr<std::vector<LocatedRow>> rows = LocatePixels(**client, *site, *camera, *queries);
+    absl::StatusOr<std::vector<LocatedRow>> rows =
+        LocatePixels(**client, *site, *camera, *queries, /*include_covariance=*/true);
     if (!rows.ok()) return fail(rows.status());
     const std::string csv = FormatLocateCsv(*rows);
     if (auto it = flags->find("out"); it != flags->end()) {

@@ -32,12 +32,17 @@ struct LocatedRow {
   QueryPixel query;
   v1::Location location;
 };
+// PixelToWGS84 in batches of batch_size pixels, one row per pixel in order; include_covariance asks
+// for each position's horizontal covariance too
+// (PixelToWGS84Request.include_horizontal_covariance).
 absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::string& site_id,
                                                      const std::string& camera_id,
                                                      const std::vector<QueryPixel>& pixels,
+                                                     bool include_covariance = false,
                                                      size_t batch_size = 10000);
-// id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated (bundle spec columns
-// first; lat/lon with 10 decimals, heights and LiDAR coordinates with 4).
+// id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated,horizontal_error_95_m,
+// cov_ee_m2,cov_en_m2,cov_nn_m2 (bundle spec columns first; lat/lon with 10 decimals, heights and
+// LiDAR coordinates with 4; the covariance empty where the rows carry none).
 std::string FormatLocateCsv(const std::vector<LocatedRow>& rows);
 std::string LocationStatusName(v1::LocationStatus status);
 

@@ -1278,7 +1278,7 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
       const LidarGeoreference& geo = *(*entry)->georeference;
       const double bound_m = geo.HorizontalBound95M(loc.covariance_lidar_m2);
       out->set_horizontal_error_95_m(bound_m);
-      if (std::isfinite(bound_m)) {
+      if (req.include_horizontal_covariance() && std::isfinite(bound_m)) {
         const Eigen::Matrix2d h = geo.HorizontalCovarianceEnuM2(loc.covariance_lidar_m2);
         v1::HorizontalCovariance* cov = out->mutable_horizontal_covariance_enu();
         cov->set_east_east_m2(h(0, 0));

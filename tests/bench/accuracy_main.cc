@@ -157,7 +157,8 @@ absl::Status RunSite(client::Client& client, const std::string& bundle_dir, cons
     queries.push_back({*truth->Str(r, "id"), *truth->Num(r, "u"), *truth->Num(r, "v")});
   }
   absl::StatusOr<std::vector<client::LocatedRow>> rows =
-      client::LocatePixels(client, site_id, bundle->cameras[0].id, queries);
+      client::LocatePixels(client, site_id, bundle->cameras[0].id, queries,
+                           /*include_covariance=*/true);
   if (!rows.ok()) return rows.status();
   for (size_t r = 0; r < rows->size(); ++r) {
     ++out->total;

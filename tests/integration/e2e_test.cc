@@ -153,7 +153,7 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
     queries.push_back({*truth->Str(r, "id"), *truth->Num(r, "u"), *truth->Num(r, "v")});
   }
   ASSERT_GE(queries.size(), 100u);
-  auto rows = client::LocatePixels(*c, "e2e-site", "cam-1", queries);
+  auto rows = client::LocatePixels(*c, "e2e-site", "cam-1", queries, /*include_covariance=*/true);
   ASSERT_TRUE(rows.ok()) << rows.status();
   std::vector<double> errors;
   int within_bound = 0, within_ellipse = 0;
@@ -185,6 +185,27 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
       static_cast<double>(within_ellipse) / std::max<size_t>(1, errors.size());
   std::cout << "within the 95% ellipse: " << within_ellipse << "/" << errors.size() << "\n";
   EXPECT_GE(ellipse_coverage, 0.90);
+  // The covariance is asked for: without include_horizontal_covariance the same answers leave it
+  // out (it adds about a third to a response).
+  {
+    auto plain = client::LocatePixels(*c, "e2e-site", "cam-1", queries);
+    ASSERT_TRUE(plain.ok()) << plain.status();
+    ASSERT_EQ(plain->size(), rows->size());
+    size_t bytes_with = 0, bytes_without = 0;
+    for (size_t r = 0; r < rows->size(); ++r) {
+      const v1::Location& with = (*rows)[r].location;
+      const v1::Location& without = (*plain)[r].location;
+      bytes_with += with.ByteSizeLong();
+      bytes_without += without.ByteSizeLong();
+      EXPECT_FALSE(without.has_horizontal_covariance_enu()) << "row " << r;
+      EXPECT_EQ(without.horizontal_error_95_m(), with.horizontal_error_95_m()) << "row " << r;
+      v1::Location stripped = with;
+      stripped.clear_horizontal_covariance_enu();
+      EXPECT_EQ(stripped.SerializeAsString(), without.SerializeAsString()) << "row " << r;
+    }
+    std::cout << "locations' bytes: " << bytes_without << " without the covariance, " << bytes_with
+              << " with it\n";
+  }
   const double located = static_cast<double>(errors.size()) / rows->size();
   std::sort(errors.begin(), errors.end());
   double mean = 0;

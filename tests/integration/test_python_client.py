@@ -88,7 +88,10 @@ def test_locates_ground_truth(live):
     with roadcalib.Client(address) as client:
         client.wait_ready(10)
         locs = client.pixel_to_wgs84(
-            "py-site", "cam-1", [(float(r["u"]), float(r["v"])) for r in truth]
+            "py-site",
+            "cam-1",
+            [(float(r["u"]), float(r["v"])) for r in truth],
+            include_covariance=True,
         )
     assert len(locs) == len(truth)
     errors = [
@@ -133,8 +136,16 @@ def test_numpy_arrays_in_and_out(live):
         truth = [r for r in csv.DictReader(row for row in f if not row.startswith("#"))]
     uv = np.array([(float(r["u"]), float(r["v"])) for r in truth])
     with roadcalib.Client(address) as client:
-        got = client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=150)
-        scalar = client.pixel_to_wgs84("py-site", "cam-1", [tuple(p) for p in uv])
+        got = client.pixel_to_wgs84_array(
+            "py-site", "cam-1", uv, batch_size=150, include_covariance=True
+        )
+        scalar = client.pixel_to_wgs84(
+            "py-site", "cam-1", [tuple(p) for p in uv], include_covariance=True
+        )
+        # Not asked for, the covariance stays out (NaN); the rest is the same.
+        plain = client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=150)
+        assert np.isnan(plain["horizontal_covariance_enu_m2"]).all()
+        assert np.array_equal(plain["lat_deg"], got["lat_deg"], equal_nan=True)
         ok = got["status"] == pb.LOCATION_STATUS_OK
         # The same answers as the per-pixel API, NaN where not located.
         for i, loc in enumerate(scalar):

@@ -188,9 +188,17 @@ class Client:
 
     # --- locate --------------------------------------------------------------------------------
     def pixel_to_wgs84_raw(
-        self, site_id: str, camera_id: str, pixels: Iterable[Tuple[float, float]]
+        self,
+        site_id: str,
+        camera_id: str,
+        pixels: Iterable[Tuple[float, float]],
+        include_covariance: bool = False,
     ) -> pb.PixelToWGS84Response:
-        req = pb.PixelToWGS84Request(site_id=site_id, camera_id=camera_id)
+        req = pb.PixelToWGS84Request(
+            site_id=site_id,
+            camera_id=camera_id,
+            include_horizontal_covariance=include_covariance,
+        )
         for u, v in pixels:
             req.pixels.add(u_px=float(u), v_px=float(v))
         return self._call(self.stub.PixelToWGS84, req)
@@ -201,16 +209,20 @@ class Client:
         camera_id: str,
         pixels: Sequence[Tuple[float, float]],
         batch_size: int = 10000,
+        include_covariance: bool = False,
     ) -> List[Location]:
         """Locates raw pixels (u, v); one Location per pixel, in order.
 
-        Sent in batches of ``batch_size`` pixels. ``self.last_mapper_stale`` tells whether the
+        Sent in batches of ``batch_size`` pixels. ``include_covariance`` also asks for each
+        position's ``horizontal_covariance_enu_m2`` (else None; it adds a third to a response). ``self.last_mapper_stale`` tells whether the
         mapper that answered was built from older extrinsics or road model than the current ones.
         """
         out: List[Location] = []
         self.last_mapper_stale = False
         for start in range(0, len(pixels), batch_size):
-            resp = self.pixel_to_wgs84_raw(site_id, camera_id, pixels[start : start + batch_size])
+            resp = self.pixel_to_wgs84_raw(
+                site_id, camera_id, pixels[start : start + batch_size], include_covariance
+            )
             self.last_mapper_stale = self.last_mapper_stale or resp.mapper_stale
             out.extend(self._locations(resp))
         return out
@@ -244,15 +256,20 @@ class Client:
 
     # --- numpy ----------------------------------------------------------------------------------
     def pixel_to_wgs84_array(
-        self, site_id: str, camera_id: str, uv_px: "np.ndarray", batch_size: int = 100000
+        self,
+        site_id: str,
+        camera_id: str,
+        uv_px: "np.ndarray",
+        batch_size: int = 100000,
+        include_covariance: bool = False,
     ) -> "dict[str, np.ndarray]":
         """Locates an (N, 2) array of raw pixels (u, v).
 
         Returns arrays of length N: ``status`` (int8 LocationStatus codes; ``STATUS_NAMES`` maps
         them), ``lat_deg``, ``lon_deg``, ``alt_m``, ``xyz_lidar_m`` (N, 3), ``range_m``,
         ``extrapolated`` (bool), ``horizontal_error_95_m`` and ``horizontal_covariance_enu_m2``
-        (N, 2, 2; east, north; NaN where not estimated). Positions are NaN where the status is
-        not ok. A non-finite pixel is an ``RpcError`` INVALID_ARGUMENT naming it.
+        (N, 2, 2; east, north; NaN where not estimated or not asked for with
+        ``include_covariance``). Positions are NaN where the status is not ok. A non-finite pixel is an ``RpcError`` INVALID_ARGUMENT naming it.
         """
         if np is None:
             raise ImportError("pixel_to_wgs84_array needs numpy")
@@ -274,7 +291,7 @@ class Client:
         self.last_mapper_stale = False
         for start in range(0, n, batch_size):
             chunk = uv[start : start + batch_size]
-            resp = self.pixel_to_wgs84_raw(site_id, camera_id, chunk.tolist())
+            resp = self.pixel_to_wgs84_raw(site_id, camera_id, chunk.tolist(), include_covariance)
             self.last_mapper_stale = self.last_mapper_stale or resp.mapper_stale
             for k, loc in enumerate(resp.locations):
                 i = start + k
