@@ -10,6 +10,7 @@
 #include <filesystem>
 #include <fstream>
 #include <functional>
+#include <initializer_list>
 #include <map>
 #include <sstream>
 #include <string>
@@ -43,6 +44,35 @@ std::string ReadAll(const fs::path& path) {
   std::stringstream ss;
   ss << in.rdbuf();
   return ss.str();
+}
+
+// Expects each of the files (paths relative to the two site folders) to be the same in both.
+void ExpectSameFiles(const std::string& a, const std::string& b,
+                     std::initializer_list<const char*> files) {
+  for (const char* f : files) EXPECT_EQ(ReadAll(fs::path(a) / f), ReadAll(fs::path(b) / f)) << f;
+}
+
+// A quick site (16 beams, 20 queries) written twice, the second time after `change` edited its
+// options: for checks that an option moves only what it should. options are the second's.
+struct SitePair {
+  std::string a, b;
+  SimulatorOptions options;
+  bool ok = false;
+};
+SitePair WriteQuickSitePair(const std::string& name,
+                            const std::function<void(SimulatorOptions*)>& change) {
+  SitePair p;
+  p.options.lidar_beams = 16;
+  p.options.num_queries = 20;
+  p.a = TempDir(name + "_a");
+  p.b = TempDir(name + "_b");
+  const absl::Status first = WriteSimulatedSite(p.options, p.a);
+  change(&p.options);
+  const absl::Status second = WriteSimulatedSite(p.options, p.b);
+  EXPECT_TRUE(first.ok()) << first;
+  EXPECT_TRUE(second.ok()) << second;
+  p.ok = first.ok() && second.ok();
+  return p;
 }
 
 // A CSV as a header and rows of named fields.
@@ -502,35 +532,27 @@ TEST(SimulatorTest, NoiseFreeScanHitsTheSurfaceToAMillimetre) {
 
 TEST(SimulatorTest, CountsDoNotMoveTheWorld) {
   // Separate random streams: more queries leave the world and the cones as they were.
-  SimulatorOptions options;
-  options.lidar_beams = 16;
-  options.num_queries = 20;
-  const std::string a = TempDir("streams_a"), b = TempDir("streams_b");
-  ASSERT_TRUE(WriteSimulatedSite(options, a).ok());
-  options.num_queries = 80;
-  ASSERT_TRUE(WriteSimulatedSite(options, b).ok());
-  for (const char* f : {"lidars/lidar-1/road.pcd", "pairs/cam-1__lidar-1/cones.csv",
-                        "lidars/lidar-1/control_points.csv"}) {
-    EXPECT_EQ(ReadAll(fs::path(a) / f), ReadAll(fs::path(b) / f)) << f;
-  }
-  fs::remove_all(a);
-  fs::remove_all(b);
+  const SitePair p =
+      WriteQuickSitePair("streams", [](SimulatorOptions* o) { o->num_queries = 80; });
+  ASSERT_TRUE(p.ok);
+  ExpectSameFiles(p.a, p.b,
+                  {"lidars/lidar-1/road.pcd", "pairs/cam-1__lidar-1/cones.csv",
+                   "lidars/lidar-1/control_points.csv"});
+  fs::remove_all(p.a);
+  fs::remove_all(p.b);
 }
 
 TEST(SimulatorTest, ConeNoiseSeedRedrawsTheConesNoiseAlone) {
   // Another draw of the cones' noise on the same site: the world, the cones' true places, the
   // wrong associations and the queries stay; the measured cones move, by about their noise.
-  SimulatorOptions options;
-  options.lidar_beams = 16;
-  options.num_queries = 20;
-  const std::string a = TempDir("cone_noise_a"), b = TempDir("cone_noise_b");
-  ASSERT_TRUE(WriteSimulatedSite(options, a).ok());
-  options.cone_noise_seed = 5;
-  ASSERT_TRUE(WriteSimulatedSite(options, b).ok());
-  for (const char* f : {"lidars/lidar-1/road.pcd", "ground_truth/cones_truth.csv",
-                        "queries/cam-1.csv", "lidars/lidar-1/control_points.csv"}) {
-    EXPECT_EQ(ReadAll(fs::path(a) / f), ReadAll(fs::path(b) / f)) << f;
-  }
+  const SitePair p =
+      WriteQuickSitePair("cone_noise", [](SimulatorOptions* o) { o->cone_noise_seed = 5; });
+  ASSERT_TRUE(p.ok);
+  const std::string &a = p.a, &b = p.b;
+  const SimulatorOptions& options = p.options;
+  ExpectSameFiles(a, b,
+                  {"lidars/lidar-1/road.pcd", "ground_truth/cones_truth.csv", "queries/cam-1.csv",
+                   "lidars/lidar-1/control_points.csv"});
   const Csv cones_a = ReadCsv(fs::path(a) / "pairs/cam-1__lidar-1/cones.csv");
   const Csv cones_b = ReadCsv(fs::path(b) / "pairs/cam-1__lidar-1/cones.csv");
   const Csv exact = ReadCsv(fs::path(a) / "ground_truth/cones_truth.csv");
