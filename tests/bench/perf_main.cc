@@ -309,14 +309,15 @@ int OverGrpc(const Site& site, const std::string& work) {
     grpc::health::v1::HealthCheckResponse resp;
     return stub->Check(&ctx, req, &resp).ok();
   };
-  auto locate_n = [&](size_t n) {
-    return [&, n](const std::shared_ptr<grpc::Channel>& ch) {
+  auto locate_n = [&](size_t n, bool with_covariance = false) {
+    return [&, n, with_covariance](const std::shared_ptr<grpc::Channel>& ch) {
       thread_local std::unique_ptr<v1::CalibrationService::Stub> stub;
       thread_local grpc::Channel* bound = nullptr;
       if (bound != ch.get()) stub = v1::CalibrationService::NewStub(ch), bound = ch.get();
       v1::PixelToWGS84Request req;
       req.set_site_id(site_id);
       req.set_camera_id(cam);
+      req.set_include_horizontal_covariance(with_covariance);
       for (size_t k = 0; k < n; ++k) {
         const Eigen::Vector2d& p = site.road_pixels[next++ % site.road_pixels.size()];
         v1::Pixel* px = req.add_pixels();
@@ -346,13 +347,24 @@ int OverGrpc(const Site& site, const std::string& work) {
                          h.qps, l.qps, 100 * l.qps / h.qps, h.p50_ms, h.p99_ms, l.p50_ms, l.p99_ms,
                          h.errors + l.errors));
   }
+  // With the horizontal covariance asked for, against the same calls without it: each measured
+  // twice, alternating, the better kept (the first large calls also warm the allocators).
   Line("\nBatched PixelToWGS84, one client:\n");
-  Line("| pixels per call | calls/s | pixels/s | p50 ms | errors |");
-  Line("|---|---|---|---|---|");
+  Line("| pixels per call | calls/s | pixels/s | p50 ms | with include_horizontal_covariance: "
+       "pixels/s | ratio | errors |");
+  Line("|---|---|---|---|---|---|---|");
   for (size_t n : {size_t{1000}, size_t{100000}}) {
-    const Load l = RunLoad(1, seconds, chans, locate_n(n));
-    Line(absl::StrFormat("| %zu | %.1f | %.3g | %.2f | %d |", n, l.qps, l.qps * n, l.p50_ms,
-                         l.errors));
+    Load l, c;
+    int64_t errors = 0;
+    for (int round = 0; round < 2; ++round) {
+      const Load a = RunLoad(1, seconds, chans, locate_n(n));
+      const Load b = RunLoad(1, seconds, chans, locate_n(n, true));
+      if (a.qps > l.qps) l = a;
+      if (b.qps > c.qps) c = b;
+      errors += a.errors + b.errors;
+    }
+    Line(absl::StrFormat("| %zu | %.1f | %.3g | %.2f | %.3g | %.0f%% | %d |", n, l.qps, l.qps * n,
+                         l.p50_ms, c.qps * n, 100 * c.qps / l.qps, errors));
   }
   Line("");
   server.Stop();

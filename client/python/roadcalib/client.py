@@ -31,7 +31,6 @@ STATUS_NAMES = {
 }
 
 
-
 def _covariance(c: "pb.HorizontalCovariance") -> Tuple[Tuple[float, float], Tuple[float, float]]:
     return ((c.east_east_m2, c.east_north_m2), (c.east_north_m2, c.north_north_m2))
 
@@ -61,8 +60,8 @@ class Location:
     # 95% bound of the horizontal error, metres (0: not estimated, learned mappers)
     horizontal_error_95_m: Optional[float] = None
     # The 2x2 covariance (m^2, rows and columns east, north) that bound is the 95% radius of, as
-    # ((ee, en), (en, nn)); None where not estimated. A camera's positions share its extrinsics'
-    # error: they are correlated, not independent.
+    # ((ee, en), (en, nn)); None where not estimated or not asked for (include_covariance). A
+    # camera's positions share its extrinsics' error: they are correlated, not independent.
     horizontal_covariance_enu_m2: Optional[Tuple[Tuple[float, float], Tuple[float, float]]] = None
 
 
@@ -214,8 +213,9 @@ class Client:
         """Locates raw pixels (u, v); one Location per pixel, in order.
 
         Sent in batches of ``batch_size`` pixels. ``include_covariance`` also asks for each
-        position's ``horizontal_covariance_enu_m2`` (else None; it adds a third to a response). ``self.last_mapper_stale`` tells whether the
-        mapper that answered was built from older extrinsics or road model than the current ones.
+        position's ``horizontal_covariance_enu_m2`` (else None; it adds a third to a response).
+        ``self.last_mapper_stale`` tells whether the mapper that answered was built from older
+        extrinsics or road model than the current ones.
         """
         out: List[Location] = []
         self.last_mapper_stale = False
@@ -269,7 +269,8 @@ class Client:
         them), ``lat_deg``, ``lon_deg``, ``alt_m``, ``xyz_lidar_m`` (N, 3), ``range_m``,
         ``extrapolated`` (bool), ``horizontal_error_95_m`` and ``horizontal_covariance_enu_m2``
         (N, 2, 2; east, north; NaN where not estimated or not asked for with
-        ``include_covariance``). Positions are NaN where the status is not ok. A non-finite pixel is an ``RpcError`` INVALID_ARGUMENT naming it.
+        ``include_covariance``). Positions are NaN where the status is not ok. A non-finite pixel
+        is an ``RpcError`` INVALID_ARGUMENT naming it.
         """
         if np is None:
             raise ImportError("pixel_to_wgs84_array needs numpy")
