@@ -399,8 +399,7 @@ double RadialError95(const Eigen::Matrix2d& cov_m2) {
 }
 
 double LidarGeoreference::HorizontalBound95M(const Eigen::Matrix3d& cov_lidar_m2) const {
-  if (!cov_lidar_m2.allFinite()) return std::numeric_limits<double>::infinity();
-  return RadialError95(HorizontalCovarianceEnuM2(cov_lidar_m2));
+  return RadialError95(HorizontalCovarianceEnuM2(cov_lidar_m2));  // infinite when it is
 }
 
 Eigen::Matrix2d LidarGeoreference::HorizontalCovarianceEnuM2(

@@ -1275,11 +1275,13 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
     out->set_range_m(loc.range_m);
     out->set_extrapolated(loc.extrapolated);
     if (!loc.covariance_lidar_m2.isZero(0)) {
-      const LidarGeoreference& geo = *(*entry)->georeference;
-      const double bound_m = geo.HorizontalBound95M(loc.covariance_lidar_m2);
+      // The bound is the 95% radius of this covariance (LidarGeoreference::HorizontalBound95M),
+      // taken from it here so that it is computed once.
+      const Eigen::Matrix2d h =
+          (*entry)->georeference->HorizontalCovarianceEnuM2(loc.covariance_lidar_m2);
+      const double bound_m = RadialError95(h);
       out->set_horizontal_error_95_m(bound_m);
       if (req.include_horizontal_covariance() && std::isfinite(bound_m)) {
-        const Eigen::Matrix2d h = geo.HorizontalCovarianceEnuM2(loc.covariance_lidar_m2);
         v1::HorizontalCovariance* cov = out->mutable_horizontal_covariance_enu();
         cov->set_east_east_m2(h(0, 0));
         cov->set_east_north_m2(h(0, 1));
