@@ -1785,6 +1785,11 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // without road), the grazing ground's when its two returns lie on one level (below). In the
   // blind disc: the chords' height (below).
   std::vector<float> between_z(cells, std::numeric_limits<float>::quiet_NaN());
+  // Cells whose brackets lie on two levels that no kerb line separates (see cell_level_doubt_cm).
+  std::vector<uint8_t> two_levels_cm(cells, 0);
+  auto level_gap_cm = [](double dz) {
+    return static_cast<uint8_t>(std::lround(100 * std::min(std::abs(dz), kMaxRingOffsetM)));
+  };
   // Where range rho falls among bin b's returns: j is the first at or beyond it, in [first,
   // last]; returns j - 1 and j bracket it when both exist, gap metres apart, rho at share w.
   struct BinSlot {
@@ -1929,6 +1934,17 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     }
     return best;
   };
+  // Whether two returns on different heights lie on one grade: each one's region's plane, extended
+  // across the gap, meets the other within the blend step. A kerb's two levels fail that however a
+  // plane fitted to both (a tilt joining two far rings) may lean; a grade both sides follow passes.
+  auto one_grade = [&](int64_t i, int64_t j) {
+    const int32_t ri = point_region[i], rj = point_region[j];
+    if (ri < 0 || rj < 0) return false;
+    return std::abs(RegionHeight(model.regions[ri], pts[j].x(), pts[j].y()) - pts[j].z()) <=
+               kBlendStepM &&
+           std::abs(RegionHeight(model.regions[rj], pts[i].x(), pts[i].y()) - pts[i].z()) <=
+               kBlendStepM;
+  };
   // By the outer bracket's index in road_bins (unique across bins).
   std::unordered_map<int64_t, std::optional<KerbLine>> kerb_lines;
   for (int r = 0; r < g.rows; ++r) {
@@ -1948,18 +1964,24 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         const Eigen::Vector3f& p_out = pts[road_bins.point[s.j]];
         between_z[k] = static_cast<float>((1 - s.w) * p_in.z() + s.w * p_out.z());
         // Brackets on two levels: a kerb crosses the bearing between them. Where its line is
-        // known, the cell takes its side's level; else the blend splits the gap half way.
-        if (opt.ring_interpolation && opt.kerb_lines && !user_mode &&
-            std::abs(p_out.z() - p_in.z()) > kBlendStepM) {
-          // One line per pair of brackets, shared by the cells between them.
-          auto [cached, fresh] = kerb_lines.try_emplace(s.j);
-          if (fresh) {
-            cached->second = kerb_line(road_bins, b, p_in, p_out);
+        // known, the cell takes its side's level; else the blend splits the gap half way, and
+        // the cell's level is in doubt.
+        if (std::abs(p_out.z() - p_in.z()) > kBlendStepM) {
+          if (!one_grade(road_bins.point[s.j - 1], road_bins.point[s.j])) {
+            two_levels_cm[k] = level_gap_cm(p_out.z() - p_in.z());
           }
-          const std::optional<KerbLine>& line = cached->second;
-          if (line) {
-            between_z[k] =
-                same_side(*line, {x, y}, p_in.head<2>().cast<double>()) ? p_in.z() : p_out.z();
+          if (opt.ring_interpolation && opt.kerb_lines && !user_mode) {
+            // One line per pair of brackets, shared by the cells between them.
+            auto [cached, fresh] = kerb_lines.try_emplace(s.j);
+            if (fresh) {
+              cached->second = kerb_line(road_bins, b, p_in, p_out);
+            }
+            const std::optional<KerbLine>& line = cached->second;
+            if (line) {
+              between_z[k] =
+                  same_side(*line, {x, y}, p_in.head<2>().cast<double>()) ? p_in.z() : p_out.z();
+              two_levels_cm[k] = 0;
+            }
           }
         }
         const double typical = typical_gap_at(b, rho, typical_gap);
@@ -2012,7 +2034,12 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         if (!s.Bracketed() || !within_reach(b, rho, s.gap)) continue;
         const double z_below = pts[ring_bins.point[s.j - 1]].z();
         const double z_above = pts[ring_bins.point[s.j]].z();
-        if (std::abs(z_above - z_below) > kBlendStepM) continue;
+        if (std::abs(z_above - z_below) > kBlendStepM) {
+          if (!one_grade(ring_bins.point[s.j - 1], ring_bins.point[s.j])) {
+            two_levels_cm[k] = level_gap_cm(z_above - z_below);
+          }
+          continue;
+        }
         between_z[k] = static_cast<float>((1 - s.w) * z_below + s.w * z_above);
       }
     }
@@ -2342,6 +2369,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // the cell along its bearing, interpolated at the cell.
   if (opt.ring_interpolation) {
     model.cell_offset_mm.assign(cells, 0);
+    model.cell_level_doubt_cm.assign(cells, 0);
     const BearingBins& rb = ring_bins;
     const RoadRegion* region = nullptr;  // the cell's
     // Mean residual from the cell's region of one bracket: the returns of the cell's bearing bin
@@ -2383,6 +2411,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         if (has_points[k] || model.cell_state[k] == static_cast<uint8_t>(CellState::kNone)) {
           continue;
         }
+        model.cell_level_doubt_cm[k] = two_levels_cm[k];
         const double x = g.CenterX(c), y = g.CenterY(r);
         const double rho = std::hypot(x, y);
         const int b = bin_of(x, y);
@@ -2398,7 +2427,12 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
         // a level or a height error), not a kerb between them; and no further off than a kerb.
         const bool same_level = std::abs(below - above) <= kBlendStepM ||
                                 (std::abs(below) <= kBlendStepM && std::abs(above) <= kBlendStepM);
-        if (!same_level || std::max(std::abs(below), std::abs(above)) > kMaxRingOffsetM) continue;
+        const double farther = std::max(std::abs(below), std::abs(above));
+        if (!same_level && two_levels_cm[k] > 0) {
+          model.cell_level_doubt_cm[k] =
+              std::max(model.cell_level_doubt_cm[k], level_gap_cm(farther));
+        }
+        if (!same_level || farther > kMaxRingOffsetM) continue;
         model.cell_offset_mm[k] =
             static_cast<int16_t>(std::lround(1000 * ((1 - s.w) * below + s.w * above)));
       }
@@ -2490,6 +2524,12 @@ absl::Status ValidateRoadModel(const RoadModel& m) {
             absl::StrCat("cell_offset_mm[", k, "]: ", m.cell_offset_mm[k], " mm exceeds 1 m"));
       }
     }
+  }
+  if (!m.cell_level_doubt_cm.empty() &&
+      static_cast<int64_t>(m.cell_level_doubt_cm.size()) != cells) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("cell_level_doubt_cm: ", m.cell_level_doubt_cm.size(), " values for ", cells,
+                     " cells (or none)"));
   }
   if (static_cast<int64_t>(m.cell_state.size()) != cells) {
     return absl::InvalidArgumentError(absl::StrCat("cell_state: ", m.cell_state.size(),
@@ -2646,6 +2686,12 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
       surface.step_cm_[k] =
           static_cast<uint8_t>(std::min(100.0 * corner_step[nearest[k]] + 0.5, 255.0));
     }
+    // A cell between two levels that no kerb line separates may lie on either, whatever steps
+    // the surface keeps near it.
+    for (size_t k = 0; k < m.cell_level_doubt_cm.size(); ++k) {
+      surface.step_cm_[k] = std::max(surface.step_cm_[k], m.cell_level_doubt_cm[k]);
+    }
+    std::vector<uint8_t>().swap(surface.model_.cell_level_doubt_cm);
   }
   return surface;
 }

@@ -111,7 +111,8 @@ struct RoadFitOptions {
   // The cell takes the level of the bracket on its side. Without it (or where no such line is
   // found) the brackets' blend picks, which splits the gap half way: a kerb running at a few
   // degrees to the bearings then puts a band of carriageway metres wide at sidewalk level (or the
-  // reverse). Off: for comparisons.
+  // reverse); such cells carry a level doubt (RoadModel::cell_level_doubt_cm). Off: for
+  // comparisons.
   bool kerb_lines = true;
   // Polled between the fit's stages: true stops it with CANCELLED (the caller went away).
   std::function<bool()> cancelled;
@@ -169,6 +170,13 @@ struct RoadModel {
   // differ by more than the blend step (5 cm) leave a step in the surface, as a kerb does. Empty:
   // none (paper mode, models stored before it existed).
   std::vector<int16_t> cell_offset_mm;
+  // Per cell (row-major), centimetres (saturated at 255): where the returns that bracket a cell
+  // without returns of its own along its bearing lie on two levels (off the cell's surface by
+  // more than the blend step apart) and no kerb line across their gap placed the cell, how far
+  // off its surface the farther of them lies: the ground there may be at either level, wherever
+  // the kerb crosses the gap (a kerb running along far rings metres apart). RayHit::step_m takes
+  // it. 0 elsewhere; empty: none (paper mode, models stored before it existed).
+  std::vector<uint8_t> cell_level_doubt_cm;
   // Metrics.
   int64_t input_points = 0;
   int64_t road_points = 0;    // points accepted as road surface (after noise removal)
@@ -196,8 +204,9 @@ struct RayHit {
   double return_distance_m = -1;
   // The step (metres: a kerb's height) the hit may lie on the wrong side of: the nearest step the
   // surface keeps at a cell corner, if it lies within two cells of the hit's cell or within
-  // return_distance_m of it (far from the returns a kerb's line is known only that well); 0 when
-  // there is none (seams under 5 cm are blended, not steps).
+  // return_distance_m of it (far from the returns a kerb's line is known only that well), or the
+  // cell's level doubt (RoadModel::cell_level_doubt_cm) if that is larger; 0 when there is none
+  // (seams under 5 cm are blended, not steps).
   double step_m = 0;
   int32_t region = -1;  // RoadModel::regions index of the plane hit
   // Unit normal of that plane (LiDAR frame, pointing up), and how far the hit moves (LiDAR frame,
@@ -240,8 +249,8 @@ class RoadSurface {
                              const std::function<bool(const UpsampleCell& cell)>& keep_cell,
                              const std::function<void(const Eigen::Vector3d& p_lidar_m)>& fn) const;
 
-  // The model, without its residual map and ring offsets (the surface keeps what it needs of
-  // them).
+  // The model, without its residual map, ring offsets and level doubts (the surface keeps what
+  // it needs of them).
   const RoadModel& model() const { return model_; }
 
  private:

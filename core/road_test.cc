@@ -769,6 +769,53 @@ TEST(FitRoadTest, MinorLevelsKeepTheGutterAlongAFarKerb) {
   EXPECT_LT(h.over_5cm[0], 0.5 * h.over_5cm[1]);  // 22 against 66 of 485
 }
 
+// Between far rings a kerb that runs along them leaves two rings on two levels with nothing to
+// say where it crosses the gap; a plane can join them by a tilt, and the cells between take one
+// level where the ground has the other. Those cells carry a level doubt (the hits' step_m, and so
+// the bound). Against the simulator's ground, on the cells without returns of their own (seed 23,
+// where such a plane puts 87-91 m of carriageway 8-13 cm high): 1464 of 4396 samples on doubted
+// cells are more than 5 cm off, 2077 of 27289 on the others (seeds 2 and 6: 580 of 1340 against
+// 1488 of 24834, 657 of 2208 against 1738 of 25991).
+TEST(FitRoadTest, LevelDoubtMarksCellsBetweenTwoLevels) {
+  SimulatorOptions sim;
+  sim.seed = 23;
+  sim.num_queries = 10;
+  PointCloud cloud;
+  Eigen::Isometry3d T_enu_lidar;
+  ASSERT_NO_FATAL_FAILURE(ReadSimulatedScan(sim, "level_doubt", &cloud, &T_enu_lidar));
+  absl::StatusOr<RoadModel> model = FitRoad(cloud, RoadFitOptions());
+  ASSERT_TRUE(model.ok()) << model.status();
+  ASSERT_EQ(model->cell_level_doubt_cm.size(), model->cell_state.size());
+  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*model);
+  ASSERT_TRUE(surface.ok()) << surface.status();
+  int n[2] = {0, 0}, off[2] = {0, 0};  // samples on cells without returns: [doubted]
+  for (int doubted = 0; doubted < 2; ++doubted) {
+    const std::vector<std::vector<double>> errors =
+        CellHeightErrors(sim, T_enu_lidar, *model, 100,
+                         [&](double, double, size_t k) {
+                           return model->cell_state[k] != static_cast<uint8_t>(CellState::kNone) &&
+                                  model->cell_residual_rms_mm[k] == kNoResidualMm &&
+                                  (model->cell_level_doubt_cm[k] > 0) == (doubted == 1);
+                         },
+                         {&*surface});
+    for (double e : errors[0]) {
+      ++n[doubted];
+      off[doubted] += std::abs(e) > 0.05;
+    }
+  }
+  std::printf(
+      "seed 23, samples on cells without returns: %d of %d on doubted cells more than 5 cm off, "
+      "%d of %d on the others\n",
+      off[1], n[1], off[0], n[0]);
+  ASSERT_GT(n[1], 1000);
+  ASSERT_GT(n[0], 10000);
+  // Doubted cells are a level off far more often than the others...
+  EXPECT_GT(static_cast<double>(off[1]) / n[1], 3.0 * off[0] / n[0]);
+  // ... hold a good share of such errors, and are a minority of the cells between rings.
+  EXPECT_GT(off[1], 0.3 * (off[0] + off[1]));
+  EXPECT_LT(n[1], 0.25 * (n[0] + n[1]));
+}
+
 TEST(FitRoadTest, VehiclesPoleAndBushAreNotRoad) {
   const RoadModel& model = SharedModel();
   absl::StatusOr<RoadSurface> surface = RoadSurface::Create(model);
@@ -1249,6 +1296,37 @@ TEST(RoadSurfaceTest, AKerbsReachGrowsWithTheDistanceToTheReturns) {
   }
   EXPECT_GT(near_kerb, 30);
   EXPECT_GT(clear, 10);
+}
+
+// A cell between two levels that no kerb line separates may lie on either: its level doubt is
+// the step its hits report, where it exceeds the kerb's own (StepModel's 0.15 m along y = 0).
+TEST(RoadSurfaceTest, ALevelDoubtIsTheStepAHitMayLieOnTheWrongSideOf) {
+  RoadModel m = StepModel();
+  m.cell_level_doubt_cm.assign(m.cell_state.size(), 0);
+  for (int r = 0; r < m.grid_rows; ++r) {
+    m.cell_level_doubt_cm[r * m.grid_cols + 25] = 9;   // under the kerb's own near it
+    m.cell_level_doubt_cm[r * m.grid_cols + 30] = 22;  // above it
+  }
+  absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
+  ASSERT_TRUE(s.ok()) << s.status();
+  EXPECT_TRUE(s->model().cell_level_doubt_cm.empty());  // folded into the steps
+  const Eigen::Isometry3d T_lidar_road = m.T_road_lidar.inverse();
+  for (int c : {20, 25, 30}) {
+    for (int r = 0; r < m.grid_rows; ++r) {
+      const double x = m.grid_origin_xy_road_m.x() + (c + 0.5) * m.cell_size_m;
+      const double y = m.grid_origin_xy_road_m.y() + (r + 0.5) * m.cell_size_m;
+      const RayHit hit = s->Intersect(T_lidar_road * Eigen::Vector3d(x, y, 10),
+                                      T_lidar_road.linear() * Eigen::Vector3d(0, 0, -1));
+      ASSERT_EQ(hit.status, RayHitStatus::kHit);
+      const double kerb = r >= 7 && r <= 12 ? 0.15 : 0.0;
+      const double doubt = c == 25 ? 0.09 : (c == 30 ? 0.22 : 0.0);
+      EXPECT_NEAR(hit.step_m, std::max(kerb, doubt), 0.0005 + 1e-9) << "row " << r << " col " << c;
+    }
+  }
+  m.cell_level_doubt_cm.pop_back();
+  const absl::Status bad = RoadSurface::Create(m).status();
+  EXPECT_EQ(bad.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(bad.message().find("cell_level_doubt_cm"), std::string::npos) << bad;
 }
 
 TEST(RoadSurfaceTest, ExactIntersectionOnKnownPlanes) {

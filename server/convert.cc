@@ -141,6 +141,9 @@ v1::StoredRoadModel ToProto(const RoadModel& in) {
     out.set_cell_residual_rms_mm_u16le(PackLe(in.cell_residual_rms_mm));
   }
   if (!in.cell_offset_mm.empty()) out.set_cell_offset_mm_i16le(PackLe(in.cell_offset_mm));
+  if (!in.cell_level_doubt_cm.empty()) {
+    out.set_cell_level_doubt_cm_u8(PackLe(in.cell_level_doubt_cm));
+  }
   for (const RoadRegion& r : in.regions) {
     v1::StoredRoadRegion* o = out.add_regions();
     for (const Eigen::Vector2d& p : r.polygon_xy_road_m) {
@@ -205,6 +208,12 @@ absl::StatusOr<RoadModel> FromProto(const v1::StoredRoadModel& in) {
         UnpackLe<int16_t>(in.cell_offset_mm_i16le(), cells, "road_model.cell_offset_mm");
     if (!offset.ok()) return offset.status();
     out.cell_offset_mm = std::move(*offset);
+  }
+  if (!in.cell_level_doubt_cm_u8().empty()) {
+    absl::StatusOr<std::vector<uint8_t>> doubt =
+        UnpackLe<uint8_t>(in.cell_level_doubt_cm_u8(), cells, "road_model.cell_level_doubt_cm");
+    if (!doubt.ok()) return doubt.status();
+    out.cell_level_doubt_cm = std::move(*doubt);
   }
   for (const v1::StoredRoadRegion& r : in.regions()) {
     RoadRegion o;

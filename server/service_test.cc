@@ -584,8 +584,8 @@ TEST_F(ServiceTest, LimitsNameThemselves) {
   }
 }
 
-// A stored road model keeps the ring interpolation's offsets exactly; one without them reads back
-// without them; a truncated field is DATA_LOSS naming it.
+// A stored road model keeps the ring interpolation's offsets and level doubts exactly; one without
+// them reads back without them; a truncated field is DATA_LOSS naming it.
 TEST(ConvertTest, RoadModelKeepsItsRingOffsets) {
   RoadModel m;
   m.cell_size_m = 0.25;
@@ -612,6 +612,22 @@ TEST(ConvertTest, RoadModelKeepsItsRingOffsets) {
   back = FromProto(stored);
   EXPECT_EQ(back.status().code(), absl::StatusCode::kDataLoss);
   EXPECT_NE(back.status().message().find("cell_offset_mm"), std::string::npos) << back.status();
+  // The level doubts: bytes, row-major; absent in older models.
+  m.cell_level_doubt_cm = {0, 0, 13, 0, 255, 4};
+  stored = ToProto(m);
+  EXPECT_EQ(stored.cell_level_doubt_cm_u8(), std::string("\0\0\x0D\0\xFF\x04", 6));
+  back = FromProto(stored);
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_EQ(back->cell_level_doubt_cm, m.cell_level_doubt_cm);
+  stored.clear_cell_level_doubt_cm_u8();
+  back = FromProto(stored);
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_TRUE(back->cell_level_doubt_cm.empty());
+  stored.set_cell_level_doubt_cm_u8(std::string(5, '\0'));
+  back = FromProto(stored);
+  EXPECT_EQ(back.status().code(), absl::StatusCode::kDataLoss);
+  EXPECT_NE(back.status().message().find("cell_level_doubt_cm"), std::string::npos)
+      << back.status();
 }
 
 }  // namespace
