@@ -57,10 +57,10 @@ const Command kCommands[] = {
      "roadcalib locate --server ADDR --site ID --camera ID --pixels FILE.csv [--out FILE.csv]\n"
      "  Locates the pixels of FILE.csv (columns id,u,v) and writes\n"
      "  id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated,\n"
-     "  horizontal_error_95_m,cov_ee_m2,cov_en_m2,cov_nn_m2 to --out (or stdout): the last\n"
-     "  three are the horizontal error's covariance in ENU, m^2 (east-east, east-north,\n"
-     "  north-north), empty where not estimated. Rows whose status is not ok leave the\n"
-     "  position columns empty.\n",
+     "  horizontal_error_95_m,cov_ee_m2,cov_en_m2,cov_nn_m2 to --out (or stdout): the 95%\n"
+     "  bound of the horizontal error (metres) and its covariance in ENU, m^2 (east-east,\n"
+     "  east-north, north-north), empty where not estimated (learned mappers). Rows whose\n"
+     "  status is not ok leave the position columns empty.\n",
      {"server", "site", "camera", "pixels", "out", "deadline_s"}},
     {"sites",
      "roadcalib sites --server ADDR [--page_size N]\n"
@@ -410,10 +410,15 @@ std::string FormatLocateCsv(const std::vector<LocatedRow>& rows) {
     const v1::Location& l = r.location;
     absl::StrAppendFormat(&out, "%s,%.3f,%.3f,", r.query.id, r.query.u_px, r.query.v_px);
     if (l.status() == v1::LOCATION_STATUS_OK) {
-      absl::StrAppendFormat(&out, "%.10f,%.10f,%.4f,%.4f,%.4f,%.4f,ok,%.3f,%d,%.3f,",
+      absl::StrAppendFormat(&out, "%.10f,%.10f,%.4f,%.4f,%.4f,%.4f,ok,%.3f,%d,",
                             l.wgs84().lat_deg(), l.wgs84().lon_deg(), l.wgs84().alt_m(),
                             l.point_lidar().x_m(), l.point_lidar().y_m(), l.point_lidar().z_m(),
-                            l.range_m(), l.extrapolated() ? 1 : 0, l.horizontal_error_95_m());
+                            l.range_m(), l.extrapolated() ? 1 : 0);
+      // 0 on the wire is "not estimated" (learned mappers): an empty field, not a zero error.
+      if (l.horizontal_error_95_m() != 0) {
+        absl::StrAppendFormat(&out, "%.3f", l.horizontal_error_95_m());
+      }
+      out += ",";
       if (l.has_horizontal_covariance_enu()) {
         const v1::HorizontalCovariance& c = l.horizontal_covariance_enu();
         absl::StrAppendFormat(&out, "%.6g,%.6g,%.6g\n", c.east_east_m2(), c.east_north_m2(),

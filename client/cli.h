@@ -42,7 +42,8 @@ absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::
                                                      size_t batch_size = 10000);
 // id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated,horizontal_error_95_m,
 // cov_ee_m2,cov_en_m2,cov_nn_m2 (bundle spec columns first; lat/lon with 10 decimals, heights and
-// LiDAR coordinates with 4; the covariance empty where the rows carry none).
+// LiDAR coordinates with 4; the bound empty where not estimated (0 on the wire: learned mappers),
+// the covariance empty where the rows carry none).
 std::string FormatLocateCsv(const std::vector<LocatedRow>& rows);
 std::string LocationStatusName(v1::LocationStatus status);
 

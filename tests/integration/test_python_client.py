@@ -128,6 +128,24 @@ def test_locates_ground_truth(live):
         assert abs(u - float(t["u"])) < 0.05 and abs(v - float(t["v"])) < 0.05
 
 
+def test_a_bound_not_estimated_is_none_not_zero():
+    # Learned mappers estimate no bound: the wire's 0 must reach a tracker as None / NaN, never as
+    # a zero error. No server: the client's mapping of a response it is given.
+    resp = pb.PixelToWGS84Response()
+    for bound in (0.0, 0.42, math.inf):
+        loc = resp.locations.add()
+        loc.status = pb.LOCATION_STATUS_OK
+        loc.wgs84.lat_deg, loc.wgs84.lon_deg = 48.1, 11.6
+        loc.horizontal_error_95_m = bound
+    with roadcalib.Client("127.0.0.1:1") as client:
+        client.pixel_to_wgs84_raw = lambda *args, **kwargs: resp
+        locs = client.pixel_to_wgs84("s", "c", [(1.0, 2.0)] * 3)
+        arrays = client.pixel_to_wgs84_array("s", "c", [[1.0, 2.0]] * 3)
+    assert [l.horizontal_error_95_m for l in locs] == [None, 0.42, math.inf]
+    got = arrays["horizontal_error_95_m"]
+    assert math.isnan(got[0]) and got[1] == 0.42 and got[2] == math.inf
+
+
 def test_numpy_arrays_in_and_out(live):
     import numpy as np
 

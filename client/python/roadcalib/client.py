@@ -31,6 +31,11 @@ STATUS_NAMES = {
 }
 
 
+def _bound(radius_m: float, not_estimated):
+    # The wire's 0 means "not estimated" (learned mappers): a tracker must not read it as no error.
+    return not_estimated if radius_m == 0 else radius_m
+
+
 def _covariance(c: "pb.HorizontalCovariance") -> Tuple[Tuple[float, float], Tuple[float, float]]:
     return ((c.east_east_m2, c.east_north_m2), (c.east_north_m2, c.north_north_m2))
 
@@ -57,7 +62,8 @@ class Location:
     z_lidar_m: Optional[float] = None
     range_m: Optional[float] = None  # distance from the LiDAR
     extrapolated: bool = False
-    # 95% bound of the horizontal error, metres (0: not estimated, learned mappers)
+    # 95% bound of the horizontal error, metres; None where not estimated (learned mappers), inf
+    # where the ray grazes the surface
     horizontal_error_95_m: Optional[float] = None
     # The 2x2 covariance (m^2, rows and columns east, north) that bound is the 95% radius of, as
     # ((ee, en), (en, nn)); None where not estimated or not asked for (include_covariance). A
@@ -267,10 +273,10 @@ class Client:
 
         Returns arrays of length N: ``status`` (int8 LocationStatus codes; ``STATUS_NAMES`` maps
         them), ``lat_deg``, ``lon_deg``, ``alt_m``, ``xyz_lidar_m`` (N, 3), ``range_m``,
-        ``extrapolated`` (bool), ``horizontal_error_95_m`` and ``horizontal_covariance_enu_m2``
-        (N, 2, 2; east, north; NaN where not estimated or not asked for with
-        ``include_covariance``). Positions are NaN where the status is not ok. A non-finite pixel
-        is an ``RpcError`` INVALID_ARGUMENT naming it.
+        ``extrapolated`` (bool), ``horizontal_error_95_m`` (NaN where not estimated: learned
+        mappers) and ``horizontal_covariance_enu_m2`` (N, 2, 2; east, north; NaN where not
+        estimated or not asked for with ``include_covariance``). Positions are NaN where the
+        status is not ok. A non-finite pixel is an ``RpcError`` INVALID_ARGUMENT naming it.
         """
         if np is None:
             raise ImportError("pixel_to_wgs84_array needs numpy")
@@ -305,7 +311,7 @@ class Client:
                 out["xyz_lidar_m"][i] = (loc.point_lidar.x_m, loc.point_lidar.y_m, loc.point_lidar.z_m)
                 out["range_m"][i] = loc.range_m
                 out["extrapolated"][i] = loc.extrapolated
-                out["horizontal_error_95_m"][i] = loc.horizontal_error_95_m
+                out["horizontal_error_95_m"][i] = _bound(loc.horizontal_error_95_m, np.nan)
                 if loc.HasField("horizontal_covariance_enu"):
                     cov = _covariance(loc.horizontal_covariance_enu)
                     out["horizontal_covariance_enu_m2"][i] = cov
@@ -354,7 +360,7 @@ class Client:
                     z_lidar_m=loc.point_lidar.z_m,
                     range_m=loc.range_m,
                     extrapolated=loc.extrapolated,
-                    horizontal_error_95_m=loc.horizontal_error_95_m,
+                    horizontal_error_95_m=_bound(loc.horizontal_error_95_m, None),
                     horizontal_covariance_enu_m2=(
                         _covariance(loc.horizontal_covariance_enu)
                         if loc.HasField("horizontal_covariance_enu")

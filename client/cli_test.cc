@@ -1,0 +1,57 @@
+#include "client/cli.h"
+
+#include <cmath>
+#include <limits>
+#include <string>
+#include <vector>
+
+#include "absl/strings/str_split.h"
+#include "gtest/gtest.h"
+
+namespace roadcalib::client {
+namespace {
+
+std::vector<std::string> Fields(const std::string& line) { return absl::StrSplit(line, ','); }
+
+// The locate CSV: the bundle spec's columns first, then the range, the flag, the bound and the
+// covariance. A bound of 0 on the wire means "not estimated" (learned mappers) and is written as
+// an empty field, never as a zero error a tracker would trust.
+TEST(FormatLocateCsvTest, BoundIsEmptyWhereNotEstimated) {
+  std::vector<LocatedRow> rows(4);
+  for (size_t i = 0; i < rows.size(); ++i) {
+    rows[i].query = {"q" + std::to_string(i), 10.0 + i, 20.0};
+    v1::Location& l = rows[i].location;
+    l.set_status(v1::LOCATION_STATUS_OK);
+    l.mutable_wgs84()->set_lat_deg(48.1);
+    l.mutable_wgs84()->set_lon_deg(11.6);
+    l.mutable_wgs84()->set_alt_m(520);
+    l.set_range_m(30);
+  }
+  rows[0].location.set_horizontal_error_95_m(0.25);
+  v1::HorizontalCovariance* c = rows[0].location.mutable_horizontal_covariance_enu();
+  c->set_east_east_m2(0.01);
+  c->set_east_north_m2(-0.002);
+  c->set_north_north_m2(0.004);
+  rows[1].location.set_horizontal_error_95_m(0);  // a learned mapper's answer
+  rows[2].location.set_horizontal_error_95_m(std::numeric_limits<double>::infinity());
+  rows[3].location.set_status(v1::LOCATION_STATUS_OFF_ROAD);
+
+  const std::vector<std::string> lines = absl::StrSplit(FormatLocateCsv(rows), '\n');
+  ASSERT_EQ(lines.size(), 6u);  // header, four rows, the empty string after the last newline
+  const std::vector<std::string> header = Fields(lines[0]);
+  const size_t bound = 12;
+  ASSERT_EQ(header[bound], "horizontal_error_95_m");
+  for (int r = 1; r <= 4; ++r) ASSERT_EQ(Fields(lines[r]).size(), header.size()) << lines[r];
+  EXPECT_EQ(Fields(lines[1])[bound], "0.250");
+  EXPECT_EQ(Fields(lines[1])[bound + 1], "0.01");
+  EXPECT_EQ(Fields(lines[1])[bound + 2], "-0.002");
+  EXPECT_EQ(Fields(lines[2])[9], "ok");
+  EXPECT_EQ(Fields(lines[2])[bound], "");
+  EXPECT_EQ(Fields(lines[2])[bound + 1], "");
+  EXPECT_EQ(Fields(lines[3])[bound], "inf");
+  EXPECT_EQ(Fields(lines[4])[9], "off_road");
+  EXPECT_EQ(Fields(lines[4])[bound], "");
+}
+
+}  // namespace
+}  // namespace roadcalib::client
