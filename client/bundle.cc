@@ -12,6 +12,7 @@
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "client/csv.h"
 #include "core/calib_io.h"
 #include "core/pointcloud_io.h"
@@ -199,7 +200,7 @@ absl::StatusOr<std::vector<QueryPixel>> ReadQueries(const std::string& path) {
     if (!v.ok()) return v.status();
     if (!std::isfinite(*u) || !std::isfinite(*v)) {
       return absl::InvalidArgumentError(
-          absl::StrCat(path, ": row ", r + 1, " (id ", *id, "): u/v not finite"));
+          absl::StrCat(path, ":", t->Line(r), " (id ", *id, "): u/v not finite"));
     }
     out.push_back({*id, *u, *v});
   }
@@ -315,6 +316,94 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     b.cameras.push_back(std::move(cam));
   }
   return b;
+}
+
+namespace {
+
+bool Finite(const v1::Vector3& p) {
+  return std::isfinite(p.x_m()) && std::isfinite(p.y_m()) && std::isfinite(p.z_m());
+}
+
+double Distance(const v1::Vector3& a, const v1::Vector3& b) {
+  return std::hypot(a.x_m() - b.x_m(), a.y_m() - b.y_m(), a.z_m() - b.z_m());
+}
+
+// Whether the points lie within 1 cm of one line (the two farthest apart span it).
+bool Collinear(const std::vector<const v1::Vector3*>& p) {
+  size_t a = 0, b = 0;
+  double span = 0;
+  for (size_t i = 0; i < p.size(); ++i) {
+    for (size_t j = i + 1; j < p.size(); ++j) {
+      if (const double d = Distance(*p[i], *p[j]); d > span) {
+        span = d;
+        a = i;
+        b = j;
+      }
+    }
+  }
+  if (span < 0.01) return true;
+  for (const v1::Vector3* q : p) {
+    // Distance from q to the line a-b: |(q - a) x (b - a)| / |b - a|.
+    const double ux = q->x_m() - p[a]->x_m(), uy = q->y_m() - p[a]->y_m(),
+                 uz = q->z_m() - p[a]->z_m();
+    const double vx = p[b]->x_m() - p[a]->x_m(), vy = p[b]->y_m() - p[a]->y_m(),
+                 vz = p[b]->z_m() - p[a]->z_m();
+    const double cross = std::hypot(uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx) / span;
+    if (cross >= 0.01) return false;
+  }
+  return true;
+}
+
+}  // namespace
+
+absl::Status CheckBundleForCalibration(const Bundle& b) {
+  constexpr size_t kMinCones = 6, kMinControlPoints = 4;
+  for (const BundleLidar& lidar : b.lidars) {
+    const std::string file = absl::StrCat("lidars/", lidar.id, "/control_points.csv");
+    if (lidar.control_points.size() < kMinControlPoints) {
+      return absl::InvalidArgumentError(absl::StrCat(file, ": ", lidar.control_points.size(),
+                                                     " point(s); the format needs at least ",
+                                                     kMinControlPoints));
+    }
+    std::vector<const v1::Vector3*> points;
+    for (const v1::ControlPoint& cp : lidar.control_points) {
+      const v1::GeodeticPoint& g = cp.wgs84();
+      if (!Finite(cp.point_lidar()) || !std::isfinite(g.lat_deg()) || !std::isfinite(g.lon_deg()) ||
+          !std::isfinite(g.alt_m()) || !std::isfinite(cp.sigma_h_m()) ||
+          !std::isfinite(cp.sigma_v_m())) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(file, ": point '", cp.id(), "': a value is not finite"));
+      }
+      points.push_back(&cp.point_lidar());
+    }
+    if (Collinear(points)) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          file, ": the points lie on one line (within 1 cm); the format needs them not collinear"));
+    }
+  }
+  for (const BundleCamera& cam : b.cameras) {
+    const std::string file = absl::StrCat("pairs/", cam.id, "__", cam.lidar_id, "/cones.csv");
+    if (cam.cones.size() < kMinCones) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          file, ": ", cam.cones.size(), " row(s); the format needs at least ", kMinCones));
+    }
+    for (const v1::Correspondence& c : cam.cones) {
+      if (!Finite(c.point_lidar()) || !std::isfinite(c.u_px()) || !std::isfinite(c.v_px())) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(file, ": cone '", c.id(), "': a value is not finite"));
+      }
+      if (!cam.intrinsics) continue;
+      // Pixel centres run from 0 to size - 1; a pixel's area reaches half a pixel beyond.
+      const double w = cam.intrinsics->image_width_px(), h = cam.intrinsics->image_height_px();
+      if (c.u_px() < -0.5 || c.v_px() < -0.5 || c.u_px() > w - 0.5 || c.v_px() > h - 0.5) {
+        return absl::InvalidArgumentError(
+            absl::StrFormat("%s: cone '%s': pixel (%.2f, %.2f) outside the %gx%g image of "
+                            "cameras/%s/intrinsics.yaml",
+                            file, c.id(), c.u_px(), c.v_px(), w, h, cam.id));
+      }
+    }
+  }
+  return absl::OkStatus();
 }
 
 absl::StatusOr<std::string> ReadLidarCloud(const BundleLidar& lidar, uint64_t* points) {

@@ -44,6 +44,14 @@ struct Bundle {
 
 absl::StatusOr<Bundle> ReadBundle(const std::string& dir);
 
+// What a calibration needs of a bundle beyond what reading it checks, as the format states it: at
+// least 6 cones per pair and 4 control points per LiDAR, not collinear, every number finite, and
+// the cones' pixels inside the image where intrinsics.yaml gives its size. INVALID_ARGUMENT naming
+// the file. `roadcalib calibrate` runs it (and reads every scan) before its first call, so that a
+// bundle the server would refuse half way publishes nothing: a site's earlier calibration stays
+// whole rather than left with new intrinsics and stale extrinsics.
+absl::Status CheckBundleForCalibration(const Bundle& bundle);
+
 // The LiDAR's scan as packed float32 x, y, z, intensity (the FitRoad wire format).
 absl::StatusOr<std::string> ReadLidarCloud(const BundleLidar& lidar, uint64_t* points = nullptr);
 

@@ -5,6 +5,7 @@
 #include <filesystem>
 #include <fstream>
 
+#include "absl/strings/str_cat.h"
 #include "client/csv.h"
 #include "gtest/gtest.h"
 
@@ -105,6 +106,52 @@ TEST_F(BundleTest, ErrorsNameTheFile) {
   b = ReadBundle(dir_.string());
   ASSERT_FALSE(b.ok());
   EXPECT_NE(b.status().message().find("site.yaml"), std::string::npos) << b.status();
+}
+
+// The spec example is readable but too small to calibrate (2 cones, 2 control points): the check
+// a calibration runs first names the file and the format's minimum, and then each other rule.
+TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
+  auto check = [&]() {
+    absl::StatusOr<Bundle> b = ReadBundle(dir_.string());
+    EXPECT_TRUE(b.ok()) << b.status();
+    return b.ok() ? CheckBundleForCalibration(*b) : b.status();
+  };
+  auto expect_error = [&](const std::string& needle) {
+    const absl::Status s = check();
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
+    EXPECT_NE(s.message().find(needle), std::string::npos) << s;
+  };
+  expect_error("lidars/lidar-1/control_points.csv: 2 point(s); the format needs at least 4");
+  const std::string header = "id,lat,lon,alt,x,y,z\n";
+  // Four points on one line (1 mm off it), then off it.
+  Write(dir_ / "lidars/lidar-1/control_points.csv",
+        header + "a,31.1,121.1,4,0,0,-5\nb,31.1,121.1,4,10,0,-5\nc,31.1,121.1,4,20,0.001,-5\n" +
+            "d,31.1,121.1,4,30,0,-5\n");
+  expect_error("the points lie on one line");
+  Write(dir_ / "lidars/lidar-1/control_points.csv",
+        header + "a,31.1,121.1,4,0,0,-5\nb,31.1,121.1,4,10,0,-5\nc,31.1,121.1,4,20,5,-5\n" +
+            "d,31.1,121.1,nan,30,0,-5\n");
+  expect_error("control_points.csv: point 'd': a value is not finite");
+  Write(dir_ / "lidars/lidar-1/control_points.csv",
+        header + "a,31.1,121.1,4,0,0,-5\nb,31.1,121.1,4,10,0,-5\nc,31.1,121.1,4,20,5,-5\n" +
+            "d,31.1,121.1,4,30,0,-5\n");
+  expect_error("pairs/cam-north__lidar-1/cones.csv: 2 row(s); the format needs at least 6");
+  std::string cones = "id,x,y,z,u,v\n";
+  for (int i = 0; i < 6; ++i) cones += absl::StrCat("c", i, ",", i, ",2,3,", 100 * i, ",500\n");
+  Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones);
+  EXPECT_TRUE(check().ok()) << check();
+  Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones + "c9,1,2,3,1919.6,500\n");
+  expect_error("cone 'c9': pixel (1919.60, 500.00) outside the 1920x1080 image");
+  Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones + "c9,1,inf,3,100,500\n");
+  expect_error("cone 'c9': a value is not finite");
+}
+
+// Excel's CSV starts with a byte-order mark; it must not glue itself to the first column's name.
+TEST(CsvTest, SkipsAByteOrderMark) {
+  auto t = CsvTable::Parse("\xEF\xBB\xBFid,u,v\na,1,2\n", "q.csv");
+  ASSERT_TRUE(t.ok()) << t.status();
+  EXPECT_TRUE(t->Require({"id", "u", "v"}).ok());
+  EXPECT_EQ(*t->Str(0, "id"), "a");
 }
 
 TEST(CsvTest, ParsesAsTheSpecSays) {

@@ -236,6 +236,15 @@ std::string LocationStatusName(v1::LocationStatus s) {
 absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOptions& opt,
                              std::ostream& out) {
   const std::string& site = b.site.site_id();
+  // Everything the client can check, and every scan, before the first call: a bundle the server
+  // would refuse half way must not leave the site with new intrinsics and stale extrinsics.
+  if (absl::Status s = CheckBundleForCalibration(b); !s.ok()) return s;
+  std::vector<std::string> clouds;
+  for (const BundleLidar& lidar : b.lidars) {
+    absl::StatusOr<std::string> packed = ReadLidarCloud(lidar);
+    if (!packed.ok()) return packed.status();
+    clouds.push_back(*std::move(packed));
+  }
   v1::PutSiteRequest put;
   *put.mutable_site() = b.site;
   absl::StatusOr<v1::PutSiteResponse> ps = client.PutSite(put);
@@ -276,7 +285,8 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     }
   }
 
-  for (const BundleLidar& lidar : b.lidars) {
+  for (size_t li = 0; li < b.lidars.size(); ++li) {
+    const BundleLidar& lidar = b.lidars[li];
     v1::GeoreferenceRequest greq;
     greq.set_site_id(site);
     greq.set_lidar_id(lidar.id);
@@ -292,9 +302,6 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
         g->max_horizontal_m(), VersionOf(g->metadata()));
     if (!g->note().empty()) out << "             note: " << g->note() << "\n";
 
-    uint64_t points = 0;
-    absl::StatusOr<std::string> packed = ReadLidarCloud(lidar, &points);
-    if (!packed.ok()) return packed.status();
     v1::FitRoadRequest freq;
     freq.set_site_id(site);
     freq.set_lidar_id(lidar.id);
@@ -303,7 +310,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     freq.mutable_options()->set_disable_ring_interpolation(opt.disable_ring_interpolation);
     freq.mutable_options()->set_sampling_seed(opt.fit_sampling_seed);
     freq.mutable_options()->set_disable_minor_levels(opt.disable_minor_levels);
-    freq.set_points_xyzi(std::move(*packed));
+    freq.set_points_xyzi(std::move(clouds[li]));
     absl::StatusOr<v1::FitRoadResponse> f = client.FitRoad(freq);
     if (!f.ok()) return absl::Status(f.status().code(), Prefixed(f.status(), "FitRoad"));
     out << absl::StrFormat(

@@ -8,6 +8,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
+#include "absl/strings/strip.h"
 
 namespace roadcalib::client {
 namespace {
@@ -38,7 +39,9 @@ absl::StatusOr<CsvTable> CsvTable::Parse(const std::string& text, const std::str
   bool have_header = false;
   int line_no = 0;
   size_t columns = 0;
-  for (absl::string_view raw : absl::StrSplit(text, '\n')) {
+  absl::string_view body = text;
+  absl::ConsumePrefix(&body, "\xEF\xBB\xBF");  // a BOM would glue itself to the first column
+  for (absl::string_view raw : absl::StrSplit(body, '\n')) {
     ++line_no;
     std::string line(absl::StripTrailingAsciiWhitespace(raw));
     const std::string stripped(absl::StripLeadingAsciiWhitespace(line));

@@ -1,6 +1,7 @@
 #pragma once
 // CSV as the site bundle defines it: a header row, columns in any order, extra columns ignored,
-// lines starting with '#' are comments, '.' is the decimal mark. Errors name file, line, column.
+// lines starting with '#' are comments, '.' is the decimal mark; a leading UTF-8 byte-order mark
+// (as spreadsheets write) is skipped. Errors name file, line, column.
 #include <map>
 #include <string>
 #include <vector>
@@ -26,6 +27,9 @@ class CsvTable {
   absl::StatusOr<std::vector<double>> Nums(size_t row,
                                            const std::vector<std::string>& columns) const;
   absl::Status Require(const std::vector<std::string>& columns) const;
+  // The file's line number (1-based) of a data row, for errors.
+  int Line(size_t row) const { return line_numbers_[row]; }
+  const std::string& name() const { return name_; }
 
  private:
   std::string name_;

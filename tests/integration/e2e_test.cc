@@ -650,6 +650,30 @@ TEST_F(EndToEndTest, CliNamesTheMissingFile) {
   EXPECT_NE(r.exit_code, 0);
   EXPECT_NE(r.err.find("cones.csv"), std::string::npos) << r.err;
 
+  // A bundle the server would refuse at its extrinsics (3 cones) publishes nothing at all: the
+  // site's earlier calibration, if any, stays whole, with nothing stale.
+  fs::remove_all(copy);
+  fs::copy(*dir_ + "/bundle", copy, fs::copy_options::recursive);
+  {
+    std::ifstream in(cones);
+    std::string text, line;
+    for (int n = 0; n < 4 && std::getline(in, line); ++n) text += line + "\n";  // header + 3
+    in.close();
+    std::ofstream(cones) << text;
+  }
+  auto c = Connect();
+  v1::GetSiteRequest get;
+  get.set_site_id("e2e-site");
+  const absl::StatusOr<v1::GetSiteResponse> before = c->GetSite(get);
+  CommandResult few = RunCommand(
+      {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", copy});
+  EXPECT_NE(few.exit_code, 0) << few.err;
+  EXPECT_NE(few.err.find("cones.csv: 3 row(s); the format needs at least 6"), std::string::npos)
+      << few.err;
+  const absl::StatusOr<v1::GetSiteResponse> after = c->GetSite(get);
+  ASSERT_EQ(before.ok(), after.ok()) << after.status();
+  if (before.ok()) EXPECT_EQ(before->DebugString(), after->DebugString());
+
   CommandResult help = RunCommand({BinDir() + "/roadcalib", "calibrate", "--help"});
   EXPECT_EQ(help.exit_code, 0);
   EXPECT_NE(help.out.find("--bundle"), std::string::npos);
