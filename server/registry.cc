@@ -476,19 +476,24 @@ absl::StatusOr<std::string> Registry::PutBlob(const std::string& site_id, absl::
   const std::string dir = root_ + "/sites/" + site_id + "/blobs";
   if (absl::Status s = MkdirP(dir); !s.ok()) return s;
   const std::string final_path = dir + "/" + sha + ".bin";
+  // A file under this name is trusted only once its content hashes to the name: one damaged on
+  // disk (a flipped byte, a truncation) would otherwise be kept forever, and every mapper naming
+  // it would fail with DATA_LOSS however often it is retrained.
   struct stat st;
   if (::stat(final_path.c_str(), &st) == 0 && static_cast<size_t>(st.st_size) == bytes.size()) {
-    return sha;  // the same bytes (by their hash) are already there
+    absl::StatusOr<std::string> existing = ReadFile(final_path);
+    if (existing.ok() && Hex(Sha256(*existing)) == sha) return sha;
   }
+  // Absent or damaged: rename() a synced temp file over the name. Never rewritten in place, since
+  // readers may have the old file mapped; they keep its inode. Replacing a good copy that another
+  // writer put there meanwhile is harmless: the bytes are the same.
   thread_local std::mt19937_64 rng(std::random_device{}());
   const std::string tmp = absl::StrFormat("%s/.tmp-%d-%016x", dir, ::getpid(), rng());
   if (absl::Status s = WriteFileSynced(tmp, bytes); !s.ok()) return s;
-  const int rc = ::link(tmp.c_str(), final_path.c_str());
-  const int link_errno = errno;
-  ::unlink(tmp.c_str());
-  if (rc != 0 && link_errno != EEXIST) {
-    errno = link_errno;
-    return ErrnoStatus("cannot publish blob", final_path);
+  if (::rename(tmp.c_str(), final_path.c_str()) != 0) {
+    absl::Status s = ErrnoStatus("cannot publish blob", final_path);
+    ::unlink(tmp.c_str());
+    return s;
   }
   if (absl::Status s = FsyncPath(dir, true); !s.ok()) return s;
   return sha;

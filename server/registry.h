@@ -75,9 +75,11 @@ class Registry {
   absl::StatusOr<std::vector<std::string>> ListSites(const std::string& after, size_t limit) const;
 
   // Blobs: raw bytes that readers memory-map (a mapper's pixel table), named by their SHA-256 and
-  // referenced by the artifact that uses them. Written (temp file, fsync, link, directory fsync)
-  // before that artifact is published, so a listed version never names a missing blob; writing
-  // the same bytes twice is a no-op. Returns the hex SHA-256.
+  // referenced by the artifact that uses them. Written (temp file, fsync, rename, directory
+  // fsync) before that artifact is published, so a listed version never names a missing blob;
+  // writing the same bytes twice is a no-op when the stored copy still hashes to its name, and
+  // replaces it (rename over, never in place: mappings keep the old file) when it does not.
+  // Returns the hex SHA-256.
   absl::StatusOr<std::string> PutBlob(const std::string& site_id, absl::string_view bytes);
   // A read-only shared mapping of a blob (page-cache pages shared by every process mapping it),
   // its checksum verified once here: DATA_LOSS naming the file when it does not match.

@@ -1,6 +1,7 @@
 #include "server/registry.h"
 
 #include <fcntl.h>
+#include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -150,6 +151,57 @@ TEST_F(RegistryTest, BlobsAreContentAddressedMappedAndChecked) {
   EXPECT_TRUE(absl::IsDataLoss((*reg)->MapBlob("site-1", *sha).status()));
   EXPECT_TRUE(absl::IsDataLoss((*reg)->MapBlob("site-1", "../../etc/passwd").status()));
   EXPECT_EQ((*reg)->PutBlob("../x", bytes).status().code(), absl::StatusCode::kInvalidArgument);
+}
+
+// A blob damaged on disk is replaced when the same bytes are put again, not kept because its
+// name and size match; a reader that mapped the damaged file keeps its own (old) inode.
+TEST_F(RegistryTest, PutBlobRepairsADamagedBlob) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok());
+  std::string bytes(100000, '\0');
+  for (size_t i = 0; i < bytes.size(); ++i) bytes[i] = static_cast<char>(i * 13 + 1);
+  auto sha = (*reg)->PutBlob("site-1", bytes);
+  ASSERT_TRUE(sha.ok()) << sha.status();
+  const std::string path = root_ + "/sites/site-1/blobs/" + *sha + ".bin";
+  auto expect_intact = [&] {
+    auto blob = (*reg)->MapBlob("site-1", *sha);
+    ASSERT_TRUE(blob.ok()) << blob.status();
+    ASSERT_EQ((*blob)->size, bytes.size());
+    EXPECT_EQ(std::memcmp((*blob)->data, bytes.data(), bytes.size()), 0);
+  };
+
+  // A flipped byte (the size still matches).
+  {
+    std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
+    f.seekp(777);
+    f.put(static_cast<char>(bytes[777] ^ 0x01));
+  }
+  ASSERT_TRUE(absl::IsDataLoss((*reg)->MapBlob("site-1", *sha).status()));
+  const auto inode_of = [&] {
+    struct stat st;
+    EXPECT_EQ(::stat(path.c_str(), &st), 0);
+    return st.st_ino;
+  };
+  const ino_t damaged_inode = inode_of();
+  auto repaired = (*reg)->PutBlob("site-1", bytes);
+  ASSERT_TRUE(repaired.ok()) << repaired.status();
+  EXPECT_EQ(*repaired, *sha);
+  expect_intact();
+  EXPECT_NE(inode_of(), damaged_inode);  // replaced by rename, not rewritten in place
+
+  // A truncation.
+  fs::resize_file(path, bytes.size() / 2);
+  ASSERT_TRUE(absl::IsDataLoss((*reg)->MapBlob("site-1", *sha).status()));
+  ASSERT_TRUE((*reg)->PutBlob("site-1", bytes).ok());
+  expect_intact();
+
+  // An intact blob is left alone (same inode), and no temp file is left behind.
+  const ino_t intact_inode = inode_of();
+  ASSERT_TRUE((*reg)->PutBlob("site-1", bytes).ok());
+  EXPECT_EQ(inode_of(), intact_inode);
+  for (const auto& e : fs::directory_iterator(root_ + "/sites/site-1/blobs")) {
+    EXPECT_NE(e.path().filename().string().rfind(".tmp-", 0), 0u) << e.path();
+  }
 }
 
 TEST_F(RegistryTest, FormatIsCheckedOnOpen) {
