@@ -12,9 +12,11 @@
 #include <sstream>
 #include <thread>
 #include <tuple>
+#include <vector>
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
+#include "absl/flags/reflection.h"
 #include "absl/flags/usage.h"
 #include "absl/flags/usage_config.h"
 #include "absl/strings/match.h"
@@ -121,6 +123,31 @@ void ApplyEnvironment(int argc, char** argv) {
   }
 }
 
+// The server takes no positional arguments, so any left after flag parsing is a mistake; most
+// often `--bool_flag false`, which abseil reads as `--bool_flag` (true) and a stray "false".
+std::string UnexpectedArgumentsMessage(int argc, char** argv, const std::vector<char*>& rest) {
+  std::string msg = "unexpected argument";
+  if (rest.size() > 2) msg += "s";
+  for (size_t i = 1; i < rest.size(); ++i) {
+    absl::StrAppend(&msg, i == 1 ? " '" : ", '", rest[i], "'");
+  }
+  msg += " (roadcalib-server takes flags only)";
+  // argv is unchanged by parsing: find each stray true/false right after a bool flag.
+  for (int i = 2; i < argc; ++i) {
+    const std::string value = argv[i];
+    const std::string prev = argv[i - 1];
+    if (value != "true" && value != "false" && value != "1" && value != "0") continue;
+    const size_t start = prev.find_first_not_of('-');
+    if (start == 0 || start == std::string::npos || prev.find('=') != std::string::npos) continue;
+    const std::string name = prev.substr(start);
+    const absl::CommandLineFlag* flag = absl::FindCommandLineFlag(name);
+    if (flag != nullptr && flag->IsOfType<bool>()) {
+      absl::StrAppend(&msg, "; a bool flag takes its value after '=': --", name, "=", value);
+    }
+  }
+  return msg;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -137,7 +164,11 @@ int main(int argc, char** argv) {
       "Serves roadcalib.v1.CalibrationService, grpc.health.v1.Health and (with --reflection)\n"
       "server reflection. Every flag has an environment variable (ROADCALIB_<FLAG>).");
   ApplyEnvironment(argc, argv);
-  absl::ParseCommandLine(argc, argv);
+  const std::vector<char*> positional = absl::ParseCommandLine(argc, argv);
+  if (positional.size() > 1) {
+    LogEvent("error", UnexpectedArgumentsMessage(argc, argv, positional));
+    return 2;
+  }
 
   const std::string registry_dir = absl::GetFlag(FLAGS_registry);
   if (registry_dir.empty()) {

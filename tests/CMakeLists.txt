@@ -8,6 +8,10 @@ add_dependencies(security_test roadcalib-server roadcalib)
 roadcalib_add_test(crash_test SOURCES integration/crash_test.cc integration/server_process.cc
   LIBS rc_client rc_registry TIMEOUT 300)
 add_dependencies(crash_test roadcalib-server)
+roadcalib_add_test(server_flags_test SOURCES integration/server_flags_test.cc
+  integration/server_process.cc TIMEOUT 120)
+target_include_directories(server_flags_test PRIVATE ${PROJECT_SOURCE_DIR})
+add_dependencies(server_flags_test roadcalib-server)
 
 find_program(DEBIAN_PYTHON3 python3 PATHS /usr/bin NO_DEFAULT_PATH)
 add_test(NAME python_client_test
