@@ -244,12 +244,16 @@ int main(int argc, char** argv) {
     creds = grpc::SslServerCredentials(ssl);
   }
   builder.AddListeningPort(absl::GetFlag(FLAGS_listen), creds, &port);
+  // gRPC sets SO_REUSEPORT by default, which lets a second server bind a port already in use and
+  // silently take part of its traffic (an old binary, another site's registry). Fail instead.
+  builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
   builder.SetMaxReceiveMessageSize(max_mb * 1024 * 1024);
   builder.SetMaxSendMessageSize(max_mb * 1024 * 1024);
   builder.RegisterService(&service);
   std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
   if (!server || port == 0) {
-    LogEvent("error", absl::StrCat("cannot listen on ", absl::GetFlag(FLAGS_listen)));
+    LogEvent("error", absl::StrCat("cannot listen on ", absl::GetFlag(FLAGS_listen),
+                                   " (address in use by another process, or not local?)"));
     return 1;
   }
   server->GetHealthCheckService()->SetServingStatus(true);

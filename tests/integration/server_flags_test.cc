@@ -39,5 +39,18 @@ TEST_F(ServerFlagsTest, RefusesPositionalArgumentsAndHintsAtBoolSyntax) {
   EXPECT_NE(ok.log().find("no registry at"), std::string::npos) << ok.log();
 }
 
+// A second server on a port in use fails to start rather than sharing the port's traffic
+// (gRPC's default SO_REUSEPORT would let it bind).
+TEST_F(ServerFlagsTest, SecondServerOnAPortInUseFailsToStart) {
+  ServerProcess first;
+  ASSERT_TRUE(first.Start(dir_ + "/registry")) << first.log();
+  ServerProcess second;  // a later --listen overrides the harness's port 0
+  EXPECT_FALSE(second.Start(dir_ + "/registry", {"--listen", first.address()}))
+      << "second server on " << first.address() << " started: " << second.log();
+  EXPECT_NE(second.log().find("cannot listen on " + first.address()), std::string::npos)
+      << second.log();
+  EXPECT_EQ(first.Stop(), 0) << first.log();
+}
+
 }  // namespace
 }  // namespace roadcalib::testing
