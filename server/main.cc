@@ -11,7 +11,7 @@
 #include <fstream>
 #include <sstream>
 #include <thread>
-#include <tuple>
+#include <utility>
 #include <vector>
 
 #include "absl/flags/flag.h"
@@ -19,6 +19,8 @@
 #include "absl/flags/reflection.h"
 #include "absl/flags/usage.h"
 #include "absl/flags/usage_config.h"
+#include "absl/status/status.h"
+#include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "server/log.h"
@@ -44,11 +46,15 @@ ABSL_FLAG(int, log_one_in_ok_locates, 100,
           "Log one in this many successful PixelToWGS84/WGS84ToPixel calls (errors and other RPCs "
           "always). Env: ROADCALIB_LOG_ONE_IN_OK_LOCATES.");
 ABSL_FLAG(int64_t, max_pixels_per_request, 1000000,
-          "PixelToWGS84 pixels / WGS84ToPixel points per call; more: RESOURCE_EXHAUSTED.");
-ABSL_FLAG(int64_t, max_points_per_request, 50000000, "FitRoad scan points per call.");
-ABSL_FLAG(int64_t, max_images_per_request, 500, "CalibrateIntrinsics views per call.");
+          "PixelToWGS84 pixels / WGS84ToPixel points per call; more: RESOURCE_EXHAUSTED. Env: "
+          "ROADCALIB_MAX_PIXELS_PER_REQUEST.");
+ABSL_FLAG(int64_t, max_points_per_request, 50000000,
+          "FitRoad scan points per call. Env: ROADCALIB_MAX_POINTS_PER_REQUEST.");
+ABSL_FLAG(int64_t, max_images_per_request, 500,
+          "CalibrateIntrinsics views per call. Env: ROADCALIB_MAX_IMAGES_PER_REQUEST.");
 ABSL_FLAG(int64_t, max_correspondences_per_request, 100000,
-          "SolveExtrinsics cones / Georeference control points per call.");
+          "SolveExtrinsics cones / Georeference control points per call. Env: "
+          "ROADCALIB_MAX_CORRESPONDENCES_PER_REQUEST.");
 ABSL_FLAG(std::string, tls_cert_file, "",
           "PEM certificate chain of the server: serve TLS (with --tls_key_file). Env: "
           "ROADCALIB_TLS_CERT_FILE.");
@@ -76,51 +82,24 @@ void OnSignal(int sig) {
   (void)unused;
 }
 
-// Flags not given on the command line take their environment variable, if set.
-void ApplyEnvironment(int argc, char** argv) {
-  auto given = [&](const char* name) {
-    const std::string a = absl::StrCat("--", name);
-    for (int i = 1; i < argc; ++i) {
-      const std::string arg = argv[i];
-      if (arg == a || arg.rfind(a + "=", 0) == 0 || arg == "--no" + std::string(name)) return true;
+bool IsServerFlagFile(absl::string_view file) { return absl::EndsWith(file, "server/main.cc"); }
+
+// Every flag of this file takes ROADCALIB_<FLAG> from the environment. The flags are walked from
+// abseil's registry rather than listed, so that a new flag cannot lack its variable. Applied
+// before the command line is parsed, which then overrides them. INVALID_ARGUMENT naming the
+// variable when its value does not parse as the flag's type.
+absl::Status ApplyEnvironment() {
+  for (const auto& [name, flag] : absl::GetAllFlags()) {
+    if (!IsServerFlagFile(flag->Filename())) continue;
+    const std::string var = absl::StrCat("ROADCALIB_", absl::AsciiStrToUpper(name));
+    const char* value = std::getenv(var.c_str());
+    if (value == nullptr) continue;
+    std::string error;
+    if (!flag->ParseFrom(value, &error)) {
+      return absl::InvalidArgumentError(absl::StrCat(var, "='", value, "': ", error));
     }
-    return false;
-  };
-  auto env = [](const char* name) -> const char* { return std::getenv(name); };
-  if (const char* v = env("ROADCALIB_LISTEN"); v && !given("listen"))
-    absl::SetFlag(&FLAGS_listen, v);
-  if (const char* v = env("ROADCALIB_REGISTRY"); v && !given("registry")) {
-    absl::SetFlag(&FLAGS_registry, v);
   }
-  if (const char* v = env("ROADCALIB_CREATE_REGISTRY"); v && !given("create_registry")) {
-    absl::SetFlag(&FLAGS_create_registry, std::string(v) == "1" || std::string(v) == "true");
-  }
-  if (const char* v = env("ROADCALIB_REFLECTION"); v && !given("reflection")) {
-    absl::SetFlag(&FLAGS_reflection, std::string(v) == "1" || std::string(v) == "true");
-  }
-  if (const char* v = env("ROADCALIB_DRAIN_SECONDS"); v && !given("drain_seconds")) {
-    absl::SetFlag(&FLAGS_drain_seconds, std::atof(v));
-  }
-  if (const char* v = env("ROADCALIB_MAX_MESSAGE_MB"); v && !given("max_message_mb")) {
-    absl::SetFlag(&FLAGS_max_message_mb, std::atoi(v));
-  }
-  if (const char* v = env("ROADCALIB_WORKER_THREADS"); v && !given("worker_threads")) {
-    absl::SetFlag(&FLAGS_worker_threads, std::atoi(v));
-  }
-  if (const char* v = env("ROADCALIB_LOG_ONE_IN_OK_LOCATES");
-      v && !given("log_one_in_ok_locates")) {
-    absl::SetFlag(&FLAGS_log_one_in_ok_locates, std::atoi(v));
-  }
-  for (const auto& [name, var, flag] :
-       {std::tuple{"tls_cert_file", "ROADCALIB_TLS_CERT_FILE", &FLAGS_tls_cert_file},
-        std::tuple{"tls_key_file", "ROADCALIB_TLS_KEY_FILE", &FLAGS_tls_key_file},
-        std::tuple{"tls_client_ca_file", "ROADCALIB_TLS_CLIENT_CA_FILE", &FLAGS_tls_client_ca_file},
-        std::tuple{"tokens_file", "ROADCALIB_TOKENS_FILE", &FLAGS_tokens_file}}) {
-    if (const char* v = env(var); v && !given(name)) absl::SetFlag(flag, v);
-  }
-  if (const char* v = env("ROADCALIB_PORT_FILE"); v && !given("port_file")) {
-    absl::SetFlag(&FLAGS_port_file, v);
-  }
+  return absl::OkStatus();
 }
 
 // The server takes no positional arguments, so any left after flag parsing is a mistake; most
@@ -154,16 +133,17 @@ int main(int argc, char** argv) {
   using roadcalib::server::LogEvent;
   // abseil's --help lists the flags of files named after the binary; ours live in main.cc.
   absl::FlagsUsageConfig usage;
-  usage.contains_help_flags = [](absl::string_view file) {
-    return absl::EndsWith(file, "server/main.cc");
-  };
+  usage.contains_help_flags = IsServerFlagFile;
   usage.contains_helpshort_flags = usage.contains_help_flags;
   absl::SetFlagsUsageConfig(usage);
   absl::SetProgramUsageMessage(
       "roadcalib-server --listen HOST:PORT --registry DIR [flags]\n"
       "Serves roadcalib.v1.CalibrationService, grpc.health.v1.Health and (with --reflection)\n"
       "server reflection. Every flag has an environment variable (ROADCALIB_<FLAG>).");
-  ApplyEnvironment(argc, argv);
+  if (absl::Status s = ApplyEnvironment(); !s.ok()) {
+    LogEvent("error", std::string(s.message()));
+    return 2;
+  }
   const std::vector<char*> positional = absl::ParseCommandLine(argc, argv);
   if (positional.size() > 1) {
     LogEvent("error", UnexpectedArgumentsMessage(argc, argv, positional));

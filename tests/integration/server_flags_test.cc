@@ -1,6 +1,11 @@
 // The roadcalib-server binary's command line: what it refuses to start with.
+#include <cctype>
+#include <cstdlib>
 #include <filesystem>
+#include <map>
+#include <sstream>
 #include <string>
+#include <vector>
 
 #include "gtest/gtest.h"
 #include "tests/integration/server_process.h"
@@ -9,6 +14,54 @@ namespace roadcalib::testing {
 namespace {
 
 namespace fs = std::filesystem;
+
+// Sets environment variables for the server processes this test starts; unsets them after.
+class ScopedEnv {
+ public:
+  void Set(const std::string& name, const std::string& value) {
+    ::setenv(name.c_str(), value.c_str(), 1);
+    names_.push_back(name);
+  }
+  ~ScopedEnv() {
+    for (const std::string& n : names_) ::unsetenv(n.c_str());
+  }
+
+ private:
+  std::vector<std::string> names_;
+};
+
+// The server's own flags as `--helpfull` prints them: name -> its entry on one line
+// ("(help text); default: ...; [currently: ...;]").
+std::map<std::string, std::string> ServerFlagsFromHelp() {
+  const CommandResult help = RunCommand({BinDir() + "/roadcalib-server", "--helpfull"});
+  std::map<std::string, std::string> flags;
+  std::istringstream in(help.out);
+  bool ours = false;
+  std::string current;
+  for (std::string line; std::getline(in, line);) {
+    if (line.find("Flags from ") != std::string::npos) {
+      ours = line.find("server/main.cc:") != std::string::npos;
+      current.clear();
+      continue;
+    }
+    if (!ours) continue;
+    const size_t text = line.find_first_not_of(' ');
+    if (text == std::string::npos) continue;
+    if (line.compare(text, 2, "--") == 0 && text == 4) {
+      const size_t end = line.find(' ', text);
+      current = line.substr(text + 2, end - text - 2);
+      flags[current] = line.substr(end + 1);
+    } else if (!current.empty()) {
+      flags[current] += " " + line.substr(text);  // a wrapped continuation line
+    }
+  }
+  return flags;
+}
+
+std::string Upper(std::string s) {
+  for (char& c : s) c = static_cast<char>(std::toupper(static_cast<unsigned char>(c)));
+  return s;
+}
 
 class ServerFlagsTest : public ::testing::Test {
  protected:
@@ -50,6 +103,66 @@ TEST_F(ServerFlagsTest, SecondServerOnAPortInUseFailsToStart) {
   EXPECT_NE(second.log().find("cannot listen on " + first.address()), std::string::npos)
       << second.log();
   EXPECT_EQ(first.Stop(), 0) << first.log();
+}
+
+// Every flag of the server reads ROADCALIB_<FLAG> (and its help says so): each set to a value
+// other than its default shows up as the flag's current value.
+TEST_F(ServerFlagsTest, EveryFlagHasItsEnvironmentVariable) {
+  const std::map<std::string, std::string> defaults = ServerFlagsFromHelp();
+  ASSERT_GE(defaults.size(), 17u);  // the flags of server/main.cc when this test was written
+  for (const char* name :
+       {"listen", "registry", "max_pixels_per_request", "max_points_per_request",
+        "max_images_per_request", "max_correspondences_per_request", "tokens_file", "port_file"}) {
+    EXPECT_EQ(defaults.count(name), 1u) << name;
+  }
+  ScopedEnv env;
+  std::map<std::string, std::string> expected;  // flag -> its "currently:" as --helpfull prints it
+  for (const auto& [name, entry] : defaults) {
+    const std::string var = "ROADCALIB_" + Upper(name);
+    EXPECT_NE(entry.find("Env: " + var), std::string::npos) << "--" << name << " " << entry;
+    const size_t at = entry.rfind("; default: ");
+    ASSERT_NE(at, std::string::npos) << entry;
+    const std::string dflt = entry.substr(at + 11, entry.find(';', at + 11) - at - 11);
+    std::string value, shown;
+    if (dflt == "true" || dflt == "false") {
+      value = shown = dflt == "true" ? "false" : "true";
+    } else if (!dflt.empty() && dflt[0] == '"') {
+      value = "from-env-" + name;
+      shown = "\"" + value + "\"";
+    } else {
+      value = shown = dflt == "7" ? "8" : "7";
+    }
+    env.Set(var, value);
+    expected[name] = shown;
+  }
+  const std::map<std::string, std::string> from_env = ServerFlagsFromHelp();
+  ASSERT_EQ(from_env.size(), defaults.size());
+  for (const auto& [name, shown] : expected) {
+    EXPECT_NE(from_env.at(name).find("currently: " + shown + ";"), std::string::npos)
+        << "ROADCALIB_" << Upper(name) << " did not set --" << name << ": " << from_env.at(name);
+  }
+}
+
+TEST_F(ServerFlagsTest, EnvironmentIsParsedAndTheCommandLineOverridesIt) {
+  const std::string registry = dir_ + "/registry";
+  {
+    ScopedEnv env;  // a value that is not the flag's type: refused, naming the variable
+    env.Set("ROADCALIB_MAX_PIXELS_PER_REQUEST", "lots");
+    ServerProcess server;
+    EXPECT_FALSE(server.Start(registry));
+    EXPECT_NE(server.log().find("ROADCALIB_MAX_PIXELS_PER_REQUEST='lots'"), std::string::npos)
+        << server.log();
+  }
+  {
+    ScopedEnv env;  // the variable applies when the flag is not given...
+    env.Set("ROADCALIB_CREATE_REGISTRY", "false");
+    ServerProcess server;
+    EXPECT_FALSE(server.Start(registry));
+    EXPECT_NE(server.log().find("no registry at"), std::string::npos) << server.log();
+    ServerProcess given;  // ...and the command line wins when it is
+    ASSERT_TRUE(given.Start(registry, {"--create_registry=true"})) << given.log();
+    EXPECT_EQ(given.Stop(), 0);
+  }
 }
 
 }  // namespace
