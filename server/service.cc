@@ -1499,8 +1499,18 @@ absl::Status CalibrationService::DoListVersions(const v1::ListVersionsRequest& r
     }
     absl::StatusOr<v1::StoredArtifact> art =
         registry_->Read(req.site_id(), req.kind(), sensor, *it);
-    if (!art.ok()) return art.status();
-    *resp->add_versions() = art->metadata();
+    if (absl::IsDataLoss(art.status())) {
+      // Reported, not fatal: the operator needs the intact versions to pick one to restore.
+      v1::DamagedVersion* d = resp->add_damaged_versions();
+      d->mutable_ref()->set_kind(req.kind());
+      d->mutable_ref()->set_sensor_id(sensor);
+      d->mutable_ref()->set_version(*it);
+      d->set_error(std::string(art.status().message()));
+    } else if (!art.ok()) {
+      return art.status();
+    } else {
+      *resp->add_versions() = art->metadata();
+    }
     ++added;
   }
   return absl::OkStatus();

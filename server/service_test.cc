@@ -265,6 +265,30 @@ TEST_F(ServiceTest, VersionsRestoreAndCorruption) {
   v1::ListSitesRequest ls;
   v1::ListSitesResponse lsr;
   EXPECT_TRUE(service_->DoListSites(ls, &lsr).ok());
+  // ListVersions still shows the intact history, and the damaged version apart with its reason,
+  // so the operator can pick one to restore. Pages count both.
+  lv.set_page_size(2);
+  lv.clear_page_token();
+  v1::ListVersionsResponse damaged;
+  ASSERT_TRUE(service_->DoListVersions(lv, &damaged).ok());
+  ASSERT_EQ(damaged.versions_size(), 1);
+  EXPECT_EQ(damaged.versions(0).ref().version(), 3u);
+  EXPECT_EQ(damaged.versions(0).ref().sensor_id(), "cam-1");
+  ASSERT_EQ(damaged.damaged_versions_size(), 1);
+  EXPECT_EQ(damaged.damaged_versions(0).ref().version(), 4u);
+  EXPECT_EQ(damaged.damaged_versions(0).ref().kind(), v1::ARTIFACT_KIND_INTRINSICS);
+  EXPECT_EQ(damaged.damaged_versions(0).ref().sensor_id(), "cam-1");
+  EXPECT_NE(damaged.damaged_versions(0).error().find("v00000000000000000004.rca"),
+            std::string::npos)
+      << damaged.damaged_versions(0).error();
+  lv.set_page_token(damaged.next_page_token());
+  v1::ListVersionsResponse rest;
+  ASSERT_TRUE(service_->DoListVersions(lv, &rest).ok());
+  ASSERT_EQ(rest.versions_size(), 2);
+  EXPECT_EQ(rest.versions(0).ref().version(), 2u);
+  EXPECT_EQ(rest.versions(1).ref().version(), 1u);
+  EXPECT_EQ(rest.damaged_versions_size(), 0);
+  EXPECT_TRUE(rest.next_page_token().empty());
   // The operator restores a good version; the site serves again.
   rr.set_version(3);
   ASSERT_TRUE(service_->DoRestoreVersion(rr, &rresp).ok());
