@@ -1160,6 +1160,16 @@ absl::StatusOr<CalibrationService::Resolved> CalibrationService::ResolveLocator(
       registry_->LatestVersion(site_id, v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id);
   if (!geo_v.ok()) return geo_v.status();
   if (*geo_v == 0) {
+    // A camera re-paired with a new LiDAR needs its pose and mapper again before the new LiDAR's
+    // georeference can help: say that first.
+    absl::StatusOr<v1::StoredArtifact> mapper =
+        registry_->Read(site_id, v1::ARTIFACT_KIND_MAPPER, camera_id, *mapper_v);
+    if (mapper.ok() && mapper->mapper().lidar_id() != lidar_id) {
+      return absl::FailedPreconditionError(absl::StrCat(
+          "the mapper of camera '", camera_id, "' was built on lidar '",
+          mapper->mapper().lidar_id(), "', the site now pairs the camera with '", lidar_id,
+          "': run Georeference (lidar '", lidar_id, "'), SolveExtrinsics and TrainMapper first"));
+    }
     return absl::FailedPreconditionError(absl::StrCat("lidar '", lidar_id, "' in site '", site_id,
                                                       "' has no georeference: run Georeference "
                                                       "first"));
@@ -1333,6 +1343,20 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
           reasons.push_back(absl::StrCat(ArtifactKindName(ref.kind()), " of '", ref.sensor_id(),
                                          "' is at version ", *latest, ", this was built from ",
                                          ref.version()));
+        }
+      }
+      // A pose, and a mapper built on it, hold only for the LiDAR they were made with: a camera
+      // the site now pairs with another is stale however recent its inputs.
+      if (kind == v1::ARTIFACT_KIND_EXTRINSICS || kind == v1::ARTIFACT_KIND_MAPPER) {
+        const std::string& made_with = kind == v1::ARTIFACT_KIND_EXTRINSICS
+                                           ? art->extrinsics().lidar_id()
+                                           : art->mapper().lidar_id();
+        for (const v1::CameraConfig& cam : site->cameras()) {
+          if (cam.id() == sensor && cam.lidar_id() != made_with) {
+            reasons.push_back(absl::StrCat("made with lidar '", made_with,
+                                           "', the site now pairs camera '", sensor, "' with '",
+                                           cam.lidar_id(), "'"));
+          }
         }
       }
       // `roadcalib batch` reruns a site only when something is stale.

@@ -859,6 +859,35 @@ TEST_F(EndToEndTest, SiteWithTwoCamerasAndTwoLidars) {
     EXPECT_GE(errors.size(), rows->size() * 8 / 10) << cam;
     EXPECT_LT(mean, 0.3) << cam;
   }
+
+  // Re-pairing cam-1 with a LiDAR it was never calibrated against (lidar-3, not georeferenced):
+  // GetSite calls its pose and mapper stale, and locating names the pairing before the missing
+  // georeference.
+  v1::PutSiteRequest repair;
+  *repair.mutable_site() = site->site();
+  repair.mutable_site()->add_lidars()->set_id("lidar-3");
+  repair.mutable_site()->mutable_cameras(0)->set_lidar_id("lidar-3");
+  ASSERT_TRUE(c->PutSite(repair).ok());
+  site = c->GetSite(get);
+  ASSERT_TRUE(site.ok()) << site.status();
+  int stale_of_cam1 = 0;
+  for (const auto& art : site->artifacts()) {
+    const v1::ArtifactRef& ref = art.metadata().ref();
+    if (ref.sensor_id() != "cam-1" ||
+        (ref.kind() != v1::ARTIFACT_KIND_EXTRINSICS && ref.kind() != v1::ARTIFACT_KIND_MAPPER)) {
+      EXPECT_FALSE(art.stale()) << art.stale_reason();
+      continue;
+    }
+    EXPECT_TRUE(art.stale());
+    EXPECT_NE(art.stale_reason().find("made with lidar 'lidar-1'"), std::string::npos)
+        << art.stale_reason();
+    ++stale_of_cam1;
+  }
+  EXPECT_EQ(stale_of_cam1, 2);
+  auto moved = client::LocatePixels(*c, "e2e-multi", "cam-1", {{"q", 960, 900}});
+  EXPECT_EQ(moved.status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_NE(moved.status().message().find("was built on lidar 'lidar-1'"), std::string::npos)
+      << moved.status();
 }
 
 // Paper mode runs the chain as published (EPnP on all points with LM, 12-parameter georeference,
