@@ -1044,10 +1044,14 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (auto it = flags->find("page_size"); it != flags->end()) {
       req.set_page_size(static_cast<uint32_t>(std::atoi(it->second.c_str())));
     }
-    out << absl::StrFormat("%-32s %7s %6s  %s\n", "site", "cameras", "lidars", "name");
+    bool header = false;  // after the first answer: a refused call prints the error alone
     do {
       absl::StatusOr<v1::ListSitesResponse> r = (*client)->ListSites(req);
       if (!r.ok()) return fail(r.status());
+      if (!header) {
+        out << absl::StrFormat("%-32s %7s %6s  %s\n", "site", "cameras", "lidars", "name");
+        header = true;
+      }
       for (const v1::SiteSummary& s : r->sites()) {
         out << absl::StrFormat("%-32s %7u %6u  %s\n", s.site_id(), s.cameras(), s.lidars(),
                                s.name());

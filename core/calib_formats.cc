@@ -1478,8 +1478,8 @@ absl::StatusOr<std::vector<std::string>> ExportCalibration(CalibFormat format,
       return absl::FailedPreconditionError(absl::StrCat(
           "KITTI calib.txt has no distortion model and the calibration has ",
           c.intrinsics.distortion.size(),
-          " distortion coefficients, not all zero; set ExportOptions::drop_distortion to write K "
-          "alone (valid for undistorted images only)"));
+          " distortion coefficients, not all zero; set drop_distortion (roadcalib export "
+          "--drop_distortion true) to write K alone (valid for undistorted images only)"));
     }
   }
   try {

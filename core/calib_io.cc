@@ -68,7 +68,8 @@ absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path) {
     }
     return out;
   } catch (const cv::Exception& e) {
-    return absl::DataLossError(absl::StrCat(path, ": ", e.what()));
+    // e.err is OpenCV's reason alone ("Input file is invalid"); what() adds its source lines.
+    return absl::DataLossError(absl::StrCat(path, ": not a valid OpenCV YAML file (", e.err, ")"));
   }
 }
 
@@ -118,7 +119,8 @@ absl::StatusOr<CornerFile> ReadCornersYaml(const std::string& path) {
     }
     return out;
   } catch (const cv::Exception& e) {
-    return absl::DataLossError(absl::StrCat(path, ": ", e.what()));
+    // e.err is OpenCV's reason alone ("Input file is invalid"); what() adds its source lines.
+    return absl::DataLossError(absl::StrCat(path, ": not a valid OpenCV YAML file (", e.err, ")"));
   }
 }
 

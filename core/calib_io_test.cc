@@ -56,7 +56,12 @@ TEST(CalibIoTest, ErrorsNameTheFile) {
   EXPECT_NE(r.status().message().find(path), std::string::npos) << r.status();
   EXPECT_NE(r.status().message().find("camera_matrix"), std::string::npos) << r.status();
   std::ofstream(path) << "\x01\x02 not yaml [[[";
-  EXPECT_FALSE(ReadOpenCvIntrinsics(path).ok());
+  r = ReadOpenCvIntrinsics(path);
+  EXPECT_TRUE(absl::IsDataLoss(r.status())) << r.status();
+  // OpenCV's reason, not its source file and line.
+  EXPECT_NE(r.status().message().find("not a valid OpenCV YAML file"), std::string::npos)
+      << r.status();
+  EXPECT_EQ(r.status().message().find("modules/core"), std::string::npos) << r.status();
   std::filesystem::remove(path);
 }
 

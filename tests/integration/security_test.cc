@@ -157,6 +157,13 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
                                   d + "/ca.pem", "--token", "reader-0123456789abcdef"});
   EXPECT_EQ(cli.exit_code, 0) << cli.err;
   EXPECT_NE(cli.out.find("site-b"), std::string::npos) << cli.out;
+  // Refused, it prints the error alone: no table header on stdout.
+  CommandResult refused = RunCommand({BinDir() + "/roadcalib", "sites", "--server",
+                                      "localhost:" + std::to_string(server.port()), "--tls_ca",
+                                      d + "/ca.pem", "--token", "wrong-0123456789abcdef"});
+  EXPECT_NE(refused.exit_code, 0);
+  EXPECT_EQ(refused.out, "");
+  EXPECT_NE(refused.err.find("unknown token"), std::string::npos) << refused.err;
   // A bad tokens file stops the server at start-up, naming the line.
   std::ofstream(d + "/bad-tokens") << "short calibrate\n";
   ServerProcess bad;
