@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <opencv2/calib3d.hpp>
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
@@ -9,6 +10,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
+#include "absl/strings/string_view.h"
 #include "core/camera.h"
 
 namespace roadcalib {
@@ -52,8 +54,82 @@ std::vector<cv::Point3f> BoardPoints(const CheckerboardSpec& board) {
   return pts;
 }
 
+// Views repeating a pose: every corner within this of the other view's. Re-detecting a still board
+// moves corners by a tenth of a pixel; a board moved on purpose moves them by many pixels.
+constexpr double kSamePosePx = 1.0;
+// Focal length is observable only through perspective: the depth differences across a tilted
+// board. A view is tilted when its farthest corner is this much farther than its nearest one.
+// Fronto-parallel views with 0.2 px noise solve to at most 0.3% (noisier ones read more tilt, and
+// are caught as one orientation below); a 20x telephoto's board tilted by 26 degrees spans only
+// 0.4-0.9% (its depth is large against its size), OpenCV's barely tilted tutorial views 1.4-7.5%.
+constexpr double kMinDepthSpread = 0.005;
+// Board normals closer than this are one orientation; repeated captures of one board orientation
+// solve to within 0.2 degrees of each other.
+constexpr double kSameOrientationDeg = 2.0;
+// Zhang's method needs three orientations in general (two with zero skew, which is fragile).
+constexpr int kMinOrientations = 3;
+// fx, fy as a multiple of the image width: 0.05 is a pinhole field of view of 169 degrees, past
+// any lens the pinhole-plus-distortion model can describe (fisheye-ish lenses are ~0.3); 50 is a
+// field of view of 1.1 degrees, 2.5 times past a long telephoto (~20).
+constexpr double kMinFocalPerWidth = 0.05;
+constexpr double kMaxFocalPerWidth = 50;
+// Decentred and cropped sensors put the principal point off-centre by a fraction of the image; a
+// point more than half an image beyond the edges means the fit traded it against the poses.
+constexpr double kMaxPrincipalPointOutside = 0.5;
+// Corner detectors reach 0.1-0.5 px (OpenCV's tutorial: 0.38 px). Past 2 px the fit has not
+// converged to the views (boards tilted about one axis only make a valley it wanders along).
+constexpr double kMaxRmsPx = 2.0;
+// OpenCV's tutorial calibration (barely tilted views) has fy uncertain by 4.4%; an fx uncertain by
+// more than 10% (1 sigma) scales every distance derived from it by as much: not a calibration.
+constexpr double kMaxFocalStdFraction = 0.10;
+
+// Indices as ranges: "0-4", "0, 2, 5-7".
+std::string IndexList(const std::vector<size_t>& indices) {
+  std::vector<std::string> parts;
+  for (size_t i = 0; i < indices.size();) {
+    size_t j = i;
+    while (j + 1 < indices.size() && indices[j + 1] == indices[j] + 1) ++j;
+    parts.push_back(j == i ? absl::StrCat(indices[i]) : absl::StrCat(indices[i], "-", indices[j]));
+    i = j + 1;
+  }
+  return absl::StrJoin(parts, ", ");
+}
+
+// Greedy groups of views, each view joining the first group whose first member is `same` as it.
+template <typename Same>
+std::vector<std::vector<size_t>> Group(size_t n, Same same) {
+  std::vector<std::vector<size_t>> groups;
+  for (size_t v = 0; v < n; ++v) {
+    auto it = std::find_if(groups.begin(), groups.end(),
+                           [&](const std::vector<size_t>& g) { return same(g[0], v); });
+    if (it != groups.end()) {
+      it->push_back(v);
+    } else {
+      groups.push_back({v});
+    }
+  }
+  return groups;
+}
+
+// "views 0-4 ...; views 5, 7 ..." for the groups of more than one view, in the caller's indices.
+std::string DescribeGroups(const std::vector<std::vector<size_t>>& groups,
+                           const std::vector<size_t>& input_index, absl::string_view label,
+                           absl::string_view what) {
+  std::vector<std::string> parts;
+  for (const std::vector<size_t>& g : groups) {
+    if (g.size() < 2) continue;
+    std::vector<size_t> in;
+    for (size_t v : g) in.push_back(input_index[v]);
+    parts.push_back(absl::StrCat(label, " ", IndexList(in), " ", what));
+  }
+  return absl::StrJoin(parts, "; ");
+}
+
+// input_index[v]: the caller's index of views[v] (corner views, or images), named `label`.
 absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int width, int height,
                                            const std::vector<CornerView>& views,
+                                           const std::vector<size_t>& input_index,
+                                           absl::string_view label,
                                            const IntrinsicsOptions& options,
                                            IntrinsicsResult result) {
   if (absl::Status s = ValidateIntrinsicsOptions(options); !s.ok()) return s;
@@ -66,6 +142,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
   const std::vector<cv::Point3f> board_pts = BoardPoints(board);
   std::vector<std::vector<cv::Point3f>> object_points;
   std::vector<std::vector<cv::Point2f>> image_points;
+  std::vector<size_t> used_index;  // caller's index of each used view
   for (size_t v = 0; v < views.size(); ++v) {
     const CornerView& view = views[v];
     if (view.corners_px.size() != expected) {
@@ -79,23 +156,47 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
       const Eigen::Vector2f& c = view.corners_px[i];
       if (!c.allFinite()) {
         return absl::InvalidArgumentError(
-            absl::StrCat("views[", v, "].corners_px[", i, "]: not finite"));
+            absl::StrCat(label, "[", input_index[v], "].corners_px[", i, "]: not finite"));
+      }
+      // Pixel centres are at integers, so the image covers [-0.5, w - 0.5] x [-0.5, h - 0.5].
+      if (c.x() < -0.5f || c.x() > width - 0.5f || c.y() < -0.5f || c.y() > height - 0.5f) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(label, "[", input_index[v], "].corners_px[", i, "]: (", c.x(), ", ", c.y(),
+                         ") px lies outside the ", width, "x", height, " image"));
       }
       pts.emplace_back(c.x(), c.y());
     }
     object_points.push_back(board_pts);
     image_points.push_back(std::move(pts));
+    used_index.push_back(input_index[v]);
     result.used_views.push_back(view.name);
   }
+  std::vector<std::string> skipped;
+  for (size_t i = 0; i < result.skipped_views.size(); ++i) {
+    skipped.push_back(absl::StrCat(result.skipped_views[i], " (", result.skipped_reasons[i], ")"));
+  }
+  const std::string skipped_note =
+      skipped.empty() ? "" : absl::StrCat("; skipped: ", absl::StrJoin(skipped, ", "));
   if (static_cast<int>(image_points.size()) < options.min_views) {
-    std::vector<std::string> skipped;
-    for (size_t i = 0; i < result.skipped_views.size(); ++i) {
-      skipped.push_back(
-          absl::StrCat(result.skipped_views[i], " (", result.skipped_reasons[i], ")"));
-    }
-    return absl::FailedPreconditionError(
-        absl::StrCat("only ", image_points.size(), " usable views, need ", options.min_views,
-                     skipped.empty() ? "" : "; skipped: ", absl::StrJoin(skipped, ", ")));
+    return absl::FailedPreconditionError(absl::StrCat(
+        "only ", image_points.size(), " usable views, need ", options.min_views, skipped_note));
+  }
+  // A repeated pose adds no constraint: OpenCV fits the repeats to an arbitrary focal length.
+  const std::vector<std::vector<size_t>> poses =
+      Group(image_points.size(), [&](size_t a, size_t b) {
+        for (size_t i = 0; i < expected; ++i) {
+          if (cv::norm(image_points[a][i] - image_points[b][i]) > kSamePosePx) return false;
+        }
+        return true;
+      });
+  if (static_cast<int>(poses.size()) < options.min_views) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        DescribeGroups(poses, used_index, label,
+                       absl::StrCat("show the board in the same pose (every corner within ",
+                                    kSamePosePx, " px)")),
+        ": ", poses.size(), " distinct poses, need ", options.min_views,
+        "; Zhang's method needs at least ", kMinOrientations,
+        " views at different tilts: tilt the board differently for each capture", skipped_note));
   }
 
   const int flags = ModelFlags(options.num_distortion_coeffs) | options.opencv_flags;
@@ -108,8 +209,9 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
   // OpenCV insists that the vector is no longer than the model the flags select.
   cv::Mat dist = cv::Mat::zeros(std::max(5, options.num_distortion_coeffs), 1, CV_64F);
   std::vector<cv::Mat> rvecs, tvecs;
+  cv::Mat std_intrinsics, std_extrinsics, per_view_errors;
   cv::calibrateCamera(object_points, image_points, cv::Size(width, height), camera_matrix, dist,
-                      rvecs, tvecs, flags);
+                      rvecs, tvecs, std_intrinsics, std_extrinsics, per_view_errors, flags);
 
   // Per-view and overall RMS as in OpenCV's calibration tutorial (Avg_Reprojection_Error).
   double total_sq = 0;
@@ -139,6 +241,89 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
   if (absl::Status s = ValidateIntrinsics(in); !s.ok()) {
     return absl::FailedPreconditionError(
         absl::StrCat("calibration produced unusable intrinsics: ", s.message()));
+  }
+  const double fx = in.K(0, 0), fy = in.K(1, 1), cx = in.K(0, 2), cy = in.K(1, 2);
+  // With a fixed aspect ratio OpenCV derives fx from fy and reports no deviation of its own.
+  result.fy_std_px = std_intrinsics.at<double>(1);
+  result.fx_std_px = (flags & cv::CALIB_FIX_ASPECT_RATIO) ? fx / fy * result.fy_std_px
+                                                          : std_intrinsics.at<double>(0);
+
+  if (!(result.rms_reprojection_error_px <= kMaxRmsPx)) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "calibration fits the corners with an RMS error of ", result.rms_reprojection_error_px,
+        " px, more than ", kMaxRmsPx,
+        " px: the fit did not converge to these views (as with boards tilted about one axis only) "
+        "or their corners are misplaced; tilt the board by 20-45 degrees about different axes"));
+  }
+  // The checks on the solved poses come first: where they fail, they name what to capture.
+  std::vector<cv::Vec3d> normals;  // board normals in the camera frame
+  double max_spread = 0;
+  size_t max_spread_view = 0;
+  for (size_t v = 0; v < rvecs.size(); ++v) {
+    cv::Matx33d rot;
+    cv::Rodrigues(rvecs[v], rot);
+    const cv::Vec3d t(tvecs[v].at<double>(0), tvecs[v].at<double>(1), tvecs[v].at<double>(2));
+    normals.emplace_back(rot(0, 2), rot(1, 2), rot(2, 2));
+    double near = std::numeric_limits<double>::infinity(), far = -near;
+    for (const cv::Point3f& p : object_points[v]) {
+      const double z = (rot * cv::Vec3d(p.x, p.y, p.z) + t)[2];
+      near = std::min(near, z);
+      far = std::max(far, z);
+    }
+    const double spread = (far - near) / near;
+    if (near > 0 && spread > max_spread) {
+      max_spread = spread;
+      max_spread_view = v;
+    }
+  }
+  if (!(max_spread >= kMinDepthSpread)) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "no view shows the board tilted (the most tilted, ", label, "[",
+        used_index[max_spread_view], "], has its farthest corner ", max_spread * 100,
+        "% farther than its nearest, need ", kMinDepthSpread * 100,
+        "%): with boards facing the camera squarely the focal length is unobservable; tilt the "
+        "board by 20-45 degrees, about different axes, in at least ",
+        kMinOrientations, " views"));
+  }
+  const double cos_same = std::cos(kSameOrientationDeg * M_PI / 180);
+  const std::vector<std::vector<size_t>> orientations =
+      Group(normals.size(),
+            [&](size_t a, size_t b) { return std::abs(normals[a].dot(normals[b])) >= cos_same; });
+  const int min_orientations = std::min(kMinOrientations, options.min_views);
+  if (static_cast<int>(orientations.size()) < min_orientations) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        DescribeGroups(orientations, used_index, label,
+                       absl::StrCat("show the board at one tilt (normals within ",
+                                    kSameOrientationDeg, " degrees)")),
+        ": ", orientations.size(), " distinct board orientations, need ", min_orientations,
+        "; Zhang's method needs at least ", min_orientations,
+        " views at different tilts: tilt the board by 20-45 degrees about different axes"));
+  }
+  for (const auto& [name, f] : {std::pair<const char*, double>{"fx", fx}, {"fy", fy}}) {
+    if (f < kMinFocalPerWidth * width || f > kMaxFocalPerWidth * width) {
+      return absl::FailedPreconditionError(absl::StrCat(
+          "calibration produced ", name, " = ", f, " px, ", f / width,
+          " times the image width, outside the ", kMinFocalPerWidth, "-", kMaxFocalPerWidth,
+          " of lenses this model describes: the views do not determine the focal length; capture "
+          "the board tilted by 20-45 degrees about different axes, filling much of the image"));
+    }
+  }
+  const double margin = kMaxPrincipalPointOutside;
+  if (cx < -margin * width || cx > (1 + margin) * width || cy < -margin * height ||
+      cy > (1 + margin) * height) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "calibration produced a principal point (", cx, ", ", cy,
+        ") px, more than half an image beyond the edges of the ", width, "x", height,
+        " image: the views do not determine it; capture the board in all parts of the image, "
+        "tilted about different axes"));
+  }
+  const double std_fraction = std::max(result.fx_std_px / fx, result.fy_std_px / fy);
+  if (!(std_fraction <= kMaxFocalStdFraction)) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "calibration produced fx = ", fx, " px uncertain by ", result.fx_std_px, " px and fy = ",
+        fy, " px by ", result.fy_std_px, " px (1 sigma), more than ", kMaxFocalStdFraction * 100,
+        "%: the views barely determine the focal length; add views with the board tilted by "
+        "20-45 degrees about different axes"));
   }
   return result;
 }
@@ -205,7 +390,10 @@ absl::StatusOr<IntrinsicsResult> CalibrateFromCorners(const CheckerboardSpec& bo
                                                       const std::vector<CornerView>& views,
                                                       const IntrinsicsOptions& options) {
   try {
-    return Calibrate(board, image_width_px, image_height_px, views, options, IntrinsicsResult{});
+    std::vector<size_t> index(views.size());
+    for (size_t i = 0; i < index.size(); ++i) index[i] = i;
+    return Calibrate(board, image_width_px, image_height_px, views, index, "views", options,
+                     IntrinsicsResult{});
   } catch (const cv::Exception& e) {
     return absl::InternalError(absl::StrCat("OpenCV calibration failed: ", e.what()));
   }
@@ -219,6 +407,7 @@ absl::StatusOr<IntrinsicsResult> CalibrateFromImages(const CheckerboardSpec& boa
   try {
     IntrinsicsResult result;
     std::vector<CornerView> views;
+    std::vector<size_t> index;  // of each view's image
     int width = 0, height = 0;
     for (size_t i = 0; i < images.size(); ++i) {
       const EncodedImage& image = images[i];
@@ -248,9 +437,10 @@ absl::StatusOr<IntrinsicsResult> CalibrateFromImages(const CheckerboardSpec& boa
       view.name = image.name;
       for (const cv::Point2f& c : corners) view.corners_px.emplace_back(c.x, c.y);
       views.push_back(std::move(view));
+      index.push_back(i);
     }
     if (width == 0) return absl::InvalidArgumentError("images: none given");
-    return Calibrate(board, width, height, views, options, std::move(result));
+    return Calibrate(board, width, height, views, index, "images", options, std::move(result));
   } catch (const cv::Exception& e) {
     return absl::InternalError(absl::StrCat("OpenCV calibration failed: ", e.what()));
   }

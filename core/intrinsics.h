@@ -5,6 +5,12 @@
 // sub-pixel) or corners already detected per view. Outputs: K, distortion, the RMS reprojection
 // error over all corners and the per-view RMS errors, in pixels. Views whose board is not found
 // are skipped and named. The board's square size (metres) only scales the per-view poses.
+//
+// Corners outside the image are an INVALID_ARGUMENT. Views that cannot determine the intrinsics
+// (the same pose repeated, boards never tilted, fewer than 3 distinct orientations) and results
+// that are not a lens (RMS over 2 px, focal length or principal point implausible, fx or fy
+// uncertain by more than 10%) are a FAILED_PRECONDITION saying what is missing: OpenCV returns
+// numbers for them anyway.
 #include <string>
 #include <vector>
 
@@ -28,6 +34,7 @@ struct IntrinsicsOptions {
   int opencv_flags = 0;
   // With CALIB_FIX_ASPECT_RATIO: the fx/fy ratio to keep.
   double fixed_aspect_ratio = 1.0;
+  // Fewest views in distinct poses (views repeating a pose count once).
   int min_views = 3;
 };
 absl::Status ValidateIntrinsicsOptions(const IntrinsicsOptions& options);
@@ -42,6 +49,9 @@ struct IntrinsicsResult {
   double rms_reprojection_error_px = 0;  // over all corners of all used views
   std::vector<std::string> used_views;
   std::vector<double> per_view_rms_error_px;  // parallel to used_views
+  // 1-sigma uncertainty of fx and fy from the fit's covariance (OpenCV's stdDeviationsIntrinsics).
+  double fx_std_px = 0;
+  double fy_std_px = 0;
   std::vector<std::string> skipped_views;     // board not found, or wrong corner count
   std::vector<std::string> skipped_reasons;   // parallel to skipped_views
 };

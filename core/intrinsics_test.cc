@@ -9,6 +9,7 @@
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <random>
 #include <string>
 #include <vector>
 
@@ -108,9 +109,17 @@ TEST(IntrinsicsTest, ReproducesOpenCvTutorialResult) {
   RecordProperty("worst_per_view_diff_px", testing::PrintToString(worst_view));
 }
 
-// Synthetic views of a board under a known camera, projected by OpenCV (noise-free).
+struct ViewSet {
+  double tilt_rad = 0.45;  // about an axis that turns once around the optical axis over the views
+  bool same_orientation = false;  // every view tilted about axis_rad, only translated
+  double axis_rad = 0;
+  double depth_scale = 1;  // board distances 0.5-0.85 m times this
+  double noise_px = 0;     // Gaussian, fixed seed
+};
+
+// Synthetic views of a board under a known camera, projected by OpenCV.
 std::vector<CornerView> ProjectedViews(const CheckerboardSpec& board, const cv::Mat& k,
-                                       const cv::Mat& dist, int count) {
+                                       const cv::Mat& dist, int count, const ViewSet& set = {}) {
   std::vector<cv::Point3f> obj;
   for (int r = 0; r < board.inner_corners_rows; ++r) {
     for (int c = 0; c < board.inner_corners_cols; ++c) {
@@ -120,21 +129,29 @@ std::vector<CornerView> ProjectedViews(const CheckerboardSpec& board, const cv::
   }
   const double w = (board.inner_corners_cols - 1) * board.square_size_m;
   const double h = (board.inner_corners_rows - 1) * board.square_size_m;
+  std::mt19937 rng(7);
+  std::normal_distribution<double> noise(0, set.noise_px > 0 ? set.noise_px : 1);
   std::vector<CornerView> views;
   for (int v = 0; v < count; ++v) {
     const double a = 2 * M_PI * v / count;
-    const cv::Vec3d rvec(0.45 * std::cos(a), 0.45 * std::sin(a), 0.2 * std::sin(2 * a));
+    const double ra = set.same_orientation ? set.axis_rad : a;
+    const cv::Vec3d rvec(set.tilt_rad * std::cos(ra), set.tilt_rad * std::sin(ra),
+                         0.2 * std::sin(2 * ra));
     cv::Mat rot;
     cv::Rodrigues(rvec, rot);
     // Board centre on the optical axis-ish, at 0.5-0.8 m, offset towards the image corners.
-    const cv::Vec3d centre(0.12 * std::cos(a + 0.5), 0.08 * std::sin(a + 0.5), 0.5 + 0.05 * v);
+    const cv::Vec3d centre(0.12 * std::cos(a + 0.5), 0.08 * std::sin(a + 0.5),
+                           (0.5 + 0.05 * v) * set.depth_scale);
     const cv::Mat c = rot * cv::Mat(cv::Vec3d(w / 2, h / 2, 0));
     const cv::Vec3d tvec = centre - cv::Vec3d(c.at<double>(0), c.at<double>(1), c.at<double>(2));
     std::vector<cv::Point2f> img;
     cv::projectPoints(obj, rvec, tvec, k, dist, img);
     CornerView view;
     view.name = "synthetic" + std::to_string(v);
-    for (const auto& p : img) view.corners_px.emplace_back(p.x, p.y);
+    for (const auto& p : img) {
+      const double du = set.noise_px > 0 ? noise(rng) : 0, dv = set.noise_px > 0 ? noise(rng) : 0;
+      view.corners_px.emplace_back(static_cast<float>(p.x + du), static_cast<float>(p.y + dv));
+    }
     views.push_back(view);
   }
   return views;
@@ -377,6 +394,257 @@ TEST(IntrinsicsTest, CornerViewErrors) {
     EXPECT_EQ(CalibrateFromCorners(t.board, 0, t.height, t.views, options).status().code(),
               absl::StatusCode::kInvalidArgument);
   }
+}
+
+bool Contains(const absl::Status& s, const std::string& text) {
+  return s.message().find(text) != std::string::npos;
+}
+
+TEST(IntrinsicsTest, RepeatedPoseIsAFailedPrecondition) {
+  const Tutorial t = LoadTutorial();
+  ASSERT_EQ(t.views.size(), 8u);
+  IntrinsicsOptions options;
+  {
+    // The user's report: five copies of one view. OpenCV fits them (here fx 235 px, RMS 0.24).
+    const std::vector<CornerView> same(5, t.views[0]);
+    const absl::Status s = CalibrateFromCorners(t.board, t.width, t.height, same, options).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_TRUE(Contains(s, "views 0-4 show the board in the same pose")) << s;
+    EXPECT_TRUE(Contains(s, "1 distinct poses, need 3")) << s;
+    EXPECT_TRUE(Contains(s, "at least 3 views at different tilts")) << s;
+  }
+  {
+    // Nearly the same: re-detections of a still board, corners jittered by up to 0.3 px.
+    std::vector<CornerView> jittered(5, t.views[0]);
+    for (size_t v = 0; v < jittered.size(); ++v) {
+      for (size_t i = 0; i < jittered[v].corners_px.size(); ++i) {
+        jittered[v].corners_px[i] +=
+            Eigen::Vector2f(0.3f * std::sin(v + i), 0.3f * std::cos(v * i));
+      }
+    }
+    const absl::Status s =
+        CalibrateFromCorners(t.board, t.width, t.height, jittered, options).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_TRUE(Contains(s, "views 0-4 show the board in the same pose")) << s;
+  }
+  {
+    // Two poses, alternating: the groups are named in the caller's indices.
+    const std::vector<CornerView> two = {t.views[0], t.views[1], t.views[0], t.views[1],
+                                         t.views[0]};
+    const absl::Status s = CalibrateFromCorners(t.board, t.width, t.height, two, options).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_TRUE(Contains(s, "views 0, 2, 4 show the board in the same pose")) << s;
+    EXPECT_TRUE(Contains(s, "views 1, 3 show the board in the same pose")) << s;
+    EXPECT_TRUE(Contains(s, "2 distinct poses, need 3")) << s;
+  }
+  {
+    // A repeat among enough distinct poses counts once and does not block the calibration.
+    std::vector<CornerView> views = t.views;
+    views.push_back(t.views[0]);
+    options.opencv_flags = 14;
+    absl::StatusOr<IntrinsicsResult> r =
+        CalibrateFromCorners(t.board, t.width, t.height, views, options);
+    ASSERT_TRUE(r.ok()) << r.status();
+    EXPECT_NEAR(r->intrinsics.K(0, 0), t.fx, 0.05 * t.fx);
+  }
+}
+
+TEST(IntrinsicsTest, CornersOutsideTheImageAreInvalid) {
+  const Tutorial t = LoadTutorial();
+  ASSERT_EQ(t.views.size(), 8u);
+  IntrinsicsOptions options;
+  options.opencv_flags = 14;
+  {
+    // The user's report: corners 5000 px outside the image (OpenCV returned fx = 1.48e7).
+    std::vector<CornerView> views = t.views;
+    for (CornerView& v : views) {
+      for (Eigen::Vector2f& c : v.corners_px) c.x() += 5000;
+    }
+    const absl::Status s =
+        CalibrateFromCorners(t.board, t.width, t.height, views, options).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
+    EXPECT_TRUE(Contains(s, "views[0].corners_px[0]: (")) << s;
+    EXPECT_TRUE(Contains(s, "lies outside the 640x480 image")) << s;
+  }
+  {
+    std::vector<CornerView> views = t.views;
+    views[3].corners_px[10].x() = t.width - 0.5f + 0.1f;  // just past the right edge
+    const absl::Status s =
+        CalibrateFromCorners(t.board, t.width, t.height, views, options).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
+    EXPECT_TRUE(Contains(s, "views[3].corners_px[10]")) << s;
+  }
+  {
+    std::vector<CornerView> views = t.views;
+    views[5].corners_px[53].y() = -0.6f;  // just past the top edge
+    const absl::Status s =
+        CalibrateFromCorners(t.board, t.width, t.height, views, options).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
+    EXPECT_TRUE(Contains(s, "views[5].corners_px[53]")) << s;
+  }
+  {
+    // The image's edge itself, half a pixel beyond the outermost pixel centres, is inside.
+    std::vector<CornerView> views = t.views;
+    views[5].corners_px[53].y() = -0.5f;
+    const absl::Status s =
+        CalibrateFromCorners(t.board, t.width, t.height, views, options).status();
+    EXPECT_NE(s.code(), absl::StatusCode::kInvalidArgument) << s;
+  }
+}
+
+TEST(IntrinsicsTest, RecoversFocalLengthFromNoisyTiltedViews) {
+  const CheckerboardSpec board{9, 6, 0.04};
+  const cv::Mat k = (cv::Mat_<double>(3, 3) << 1400, 0, 955, 0, 1400, 545, 0, 0, 1);
+  const cv::Mat dist = (cv::Mat_<double>(1, 5) << -0.12, 0.05, 0, 0, 0);
+  ViewSet set;
+  set.depth_scale = 1.3;
+  set.noise_px = 0.2;  // a typical corner detector's error
+  const std::vector<CornerView> views = ProjectedViews(board, k, dist, 10, set);
+  absl::StatusOr<IntrinsicsResult> r = CalibrateFromCorners(board, 1920, 1080, views, {});
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_NEAR(r->intrinsics.K(0, 0), 1400, 5);
+  EXPECT_NEAR(r->intrinsics.K(1, 1), 1400, 5);
+  EXPECT_NEAR(r->intrinsics.K(0, 2), 955, 5);
+  EXPECT_NEAR(r->intrinsics.K(1, 2), 545, 5);
+  EXPECT_NEAR(r->rms_reprojection_error_px, 0.2 * std::sqrt(2), 0.05);  // u and v errors
+  // The reported uncertainty covers the actual error, and is small.
+  EXPECT_GT(r->fx_std_px, 0);
+  EXPECT_LT(r->fx_std_px, 5);
+  EXPECT_LT(std::abs(r->intrinsics.K(0, 0) - 1400), 3 * r->fx_std_px);
+  RecordProperty("fx", testing::PrintToString(r->intrinsics.K(0, 0)));
+  RecordProperty("fx_std_px", testing::PrintToString(r->fx_std_px));
+}
+
+TEST(IntrinsicsTest, AcceptsWideAngleToTelephotoAndRejectsImplausibleFocalLengths) {
+  const CheckerboardSpec board{9, 6, 0.04};
+  const int width = 1280, height = 720;
+  for (double per_width : {0.04, 0.3, 1.0, 20.0}) {
+    SCOPED_TRACE(testing::Message() << "fx = " << per_width << " x width");
+    const double f = per_width * width;
+    const cv::Mat k = (cv::Mat_<double>(3, 3) << f, 0, 645, 0, f, 362, 0, 0, 1);
+    ViewSet set;
+    set.depth_scale = f / 820;  // the boards' image size as at fx = 820 px
+    // Closer than its own size to the lens: smaller in the image and less tilted, to stay in it.
+    if (per_width < 0.05) {
+      set.depth_scale *= 2;
+      set.tilt_rad = 0.1;
+    }
+    const std::vector<CornerView> views = ProjectedViews(board, k, cv::Mat(), 12, set);
+    absl::StatusOr<IntrinsicsResult> r = CalibrateFromCorners(board, width, height, views, {});
+    if (per_width < 0.05) {
+      // A pinhole field of view of 172 degrees: past any lens this model describes.
+      EXPECT_EQ(r.status().code(), absl::StatusCode::kFailedPrecondition) << r.status();
+      EXPECT_TRUE(Contains(r.status(), "times the image width, outside the 0.05-50")) << r.status();
+      continue;
+    }
+    ASSERT_TRUE(r.ok()) << r.status();
+    EXPECT_NEAR(r->intrinsics.K(0, 0), f, 1e-3 * f);
+  }
+}
+
+TEST(IntrinsicsTest, FrontoParallelViewsAreAFailedPrecondition) {
+  // Boards facing the camera squarely, only turned in their plane and moved: any focal length
+  // fits them at some distance (OpenCV returns 1.5e6 px without noise, 1e4 px with it).
+  const CheckerboardSpec board{9, 6, 0.04};
+  const cv::Mat k = (cv::Mat_<double>(3, 3) << 1400, 0, 955, 0, 1400, 545, 0, 0, 1);
+  struct Case {
+    const char* name;
+    cv::Mat dist;
+    double noise_px;
+    int flags;
+  };
+  const std::vector<Case> cases = {
+      {"noise-free", cv::Mat(), 0, 0},
+      {"noisy", cv::Mat(), 0.2, 0},
+      {"noisy, principal point fixed", cv::Mat(), 0.2, 14},
+      // Off-centre boards under barrel distortion look tilted to a homography, not to the fit.
+      {"noisy, distorted", (cv::Mat_<double>(1, 5) << -0.3, 0.1, 0, 0, 0), 0.2, 0},
+      {"noisier", cv::Mat(), 0.5, 0},
+      {"noisier, distorted", (cv::Mat_<double>(1, 5) << -0.3, 0.1, 0, 0, 0), 0.5, 0},
+      {"very noisy, distorted", (cv::Mat_<double>(1, 5) << -0.3, 0.1, 0, 0, 0), 1.0, 0},
+  };
+  for (const Case& c : cases) {
+    SCOPED_TRACE(c.name);
+    ViewSet set;
+    set.tilt_rad = 0;
+    set.depth_scale = 1.3;
+    set.noise_px = c.noise_px;
+    const std::vector<CornerView> views = ProjectedViews(board, k, c.dist, 8, set);
+    IntrinsicsOptions options;
+    options.opencv_flags = c.flags;
+    const absl::Status s = CalibrateFromCorners(board, 1920, 1080, views, options).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_TRUE(Contains(s, "tilt the board by 20-45 degrees")) << s;
+    // Noisier corners read as a slight tilt; then all views are found at one orientation.
+    if (c.noise_px <= 0.2) {
+      EXPECT_TRUE(Contains(s, "no view shows the board tilted")) << s;
+      EXPECT_TRUE(Contains(s, "focal length is unobservable")) << s;
+    }
+  }
+}
+
+TEST(IntrinsicsTest, TooFewBoardOrientationsAreAFailedPrecondition) {
+  const CheckerboardSpec board{9, 6, 0.04};
+  const cv::Mat k = (cv::Mat_<double>(3, 3) << 1400, 0, 955, 0, 1400, 545, 0, 0, 1);
+  ViewSet set;
+  set.same_orientation = true;
+  set.axis_rad = 0.6;  // about neither image axis, where OpenCV does not converge
+  set.depth_scale = 1.3;
+  set.noise_px = 0.2;
+  {
+    // One tilt, the board only moved between captures.
+    const std::vector<CornerView> views = ProjectedViews(board, k, cv::Mat(), 8, set);
+    const absl::Status s = CalibrateFromCorners(board, 1920, 1080, views, {}).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_TRUE(Contains(s, "views 0-7 show the board at one tilt")) << s;
+    EXPECT_TRUE(Contains(s, "1 distinct board orientations, need 3")) << s;
+  }
+  {
+    // Two tilts, about different axes.
+    std::vector<CornerView> views = ProjectedViews(board, k, cv::Mat(), 4, set);
+    set.axis_rad += M_PI / 2;
+    const std::vector<CornerView> other = ProjectedViews(board, k, cv::Mat(), 4, set);
+    views.insert(views.end(), other.begin(), other.end());
+    const absl::Status s = CalibrateFromCorners(board, 1920, 1080, views, {}).status();
+    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_TRUE(Contains(s, "views 0-3 show the board at one tilt")) << s;
+    EXPECT_TRUE(Contains(s, "views 4-7 show the board at one tilt")) << s;
+    EXPECT_TRUE(Contains(s, "2 distinct board orientations, need 3")) << s;
+  }
+}
+
+TEST(IntrinsicsTest, BoardsTiltedAboutOneAxisOnlyAreAFailedPrecondition) {
+  // Tilted forwards and backwards only: OpenCV does not converge (RMS 9.6 px for 0.2 px noise)
+  // and returned fx 12398 px for 1400.
+  const CheckerboardSpec board{9, 6, 0.04};
+  const cv::Mat k = (cv::Mat_<double>(3, 3) << 1400, 0, 955, 0, 1400, 545, 0, 0, 1);
+  ViewSet set;
+  set.same_orientation = true;
+  set.depth_scale = 1.3;
+  set.noise_px = 0.2;
+  std::vector<CornerView> views = ProjectedViews(board, k, cv::Mat(), 4, set);
+  set.tilt_rad = -set.tilt_rad;
+  const std::vector<CornerView> other = ProjectedViews(board, k, cv::Mat(), 4, set);
+  views.insert(views.end(), other.begin(), other.end());
+  const absl::Status s = CalibrateFromCorners(board, 1920, 1080, views, {}).status();
+  EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+  EXPECT_TRUE(Contains(s, "px, more than 2 px: the fit did not converge")) << s;
+}
+
+TEST(IntrinsicsTest, UncertainFocalLengthIsAFailedPrecondition) {
+  // Four of the tutorial's barely tilted views, principal point free: OpenCV returns fx 556 px
+  // (all eight give 657-702) with a standard deviation of 67 px.
+  const Tutorial t = LoadTutorial();
+  ASSERT_EQ(t.views.size(), 8u);
+  const std::vector<CornerView> four = {t.views[0], t.views[2], t.views[4], t.views[6]};
+  const absl::Status s = CalibrateFromCorners(t.board, t.width, t.height, four, {}).status();
+  EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+  EXPECT_TRUE(Contains(s, "(1 sigma), more than 10%")) << s;
+  // All eight determine it, to 3.2%.
+  absl::StatusOr<IntrinsicsResult> r =
+      CalibrateFromCorners(t.board, t.width, t.height, t.views, {});
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_LT(r->fx_std_px / r->intrinsics.K(0, 0), 0.05);
 }
 
 TEST(IntrinsicsTest, ValidateOptions) {
