@@ -28,6 +28,8 @@ namespace roadcalib::server {
 namespace {
 
 constexpr char kServerVersion[] = "roadcalib 0.1.0";
+// The image side limit of FromProto(CameraIntrinsics), for CornerSet image sizes too.
+constexpr uint32_t kMaxImageSidePx = 100000;
 
 // The caller of the RPC running on this thread (set around Do*), for per-site filtering.
 thread_local const Principal* current_principal = nullptr;
@@ -481,6 +483,12 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
   } else if (req.has_corners()) {
     std::vector<CornerView> views;
     const int expected = 2 * board.inner_corners_cols * board.inner_corners_rows;
+    const uint32_t width = req.corners().image_width_px(), height = req.corners().image_height_px();
+    if (width == 0 || height == 0 || width > kMaxImageSidePx || height > kMaxImageSidePx) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("corners.image_width_px/image_height_px: must be in 1..", kMaxImageSidePx,
+                       ", got ", width, "x", height));
+    }
     for (int i = 0; i < req.corners().views_size(); ++i) {
       const v1::CornerView& v = req.corners().views(i);
       if (v.corners_uv_px_size() != expected) {
@@ -495,12 +503,19 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
           return absl::InvalidArgumentError(
               absl::StrCat("corners.views[", i, "].corners_uv_px[", k, "]: not finite"));
         }
+        // Pixel centres are at integers, so the image covers [-0.5, w - 0.5] x [-0.5, h - 0.5].
+        const float u_px = v.corners_uv_px(k), v_px = v.corners_uv_px(k + 1);
+        if (u_px < -0.5f || u_px > width - 0.5f || v_px < -0.5f || v_px > height - 0.5f) {
+          return absl::InvalidArgumentError(absl::StrCat(
+              "corners.views[", i, "].corners_uv_px[", k, "]: corner ", k / 2, " at (", u_px, ", ",
+              v_px, ") px lies outside the ", width, "x", height, " image"));
+        }
         cv.corners_px.emplace_back(v.corners_uv_px(k), v.corners_uv_px(k + 1));
       }
       views.push_back(std::move(cv));
     }
-    result = CalibrateFromCorners(board, static_cast<int>(req.corners().image_width_px()),
-                                  static_cast<int>(req.corners().image_height_px()), views, opts);
+    result =
+        CalibrateFromCorners(board, static_cast<int>(width), static_cast<int>(height), views, opts);
   } else {
     return absl::InvalidArgumentError("views: give either images or corners");
   }
@@ -520,6 +535,8 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
   m->set_parameters_json(Json(req.options()));
   m->set_server_version(kServerVersion);
   (*m->mutable_metrics())["rms_reprojection_error_px"] = result->rms_reprojection_error_px;
+  (*m->mutable_metrics())["fx_std_px"] = result->fx_std_px;
+  (*m->mutable_metrics())["fy_std_px"] = result->fy_std_px;
   (*m->mutable_metrics())["views_used"] = static_cast<double>(result->used_views.size());
   (*m->mutable_metrics())["views_skipped"] = static_cast<double>(result->skipped_views.size());
   absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(

@@ -2,11 +2,13 @@
 #include "server/service.h"
 
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <functional>
 #include <limits>
+#include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 
 #include "gtest/gtest.h"
@@ -93,6 +95,95 @@ TEST_F(ServiceTest, UnknownSiteAndCamera) {
   absl::Status s = service_->DoPutIntrinsics(put, &presp);
   EXPECT_TRUE(absl::IsNotFound(s));
   EXPECT_NE(s.message().find("cam-9"), std::string::npos);
+}
+
+// OpenCV's calibration tutorial: a 9x6 board, 8 views of 640x480, corners as published.
+v1::CalibrateIntrinsicsRequest TutorialCalibration() {
+  const char* dir = std::getenv("ROADCALIB_SOURCE_DIR");
+  cv::FileStorage fs(std::string(dir != nullptr ? dir : ".") +
+                         "/tests/data/opencv-tutorial-calib/out_camera_data.yml",
+                     cv::FileStorage::READ);
+  EXPECT_TRUE(fs.isOpened());
+  v1::CalibrateIntrinsicsRequest req;
+  req.set_site_id("s1");
+  req.set_camera_id("cam-1");
+  req.mutable_board()->set_inner_corners_cols(9);
+  req.mutable_board()->set_inner_corners_rows(6);
+  req.mutable_board()->set_square_size_m(0.05);
+  req.mutable_options()->set_opencv_flags(14);  // as the tutorial
+  req.mutable_corners()->set_image_width_px(640);
+  req.mutable_corners()->set_image_height_px(480);
+  cv::Mat points;
+  fs["Image_points"] >> points;
+  for (int v = 0; v < points.rows; ++v) {
+    v1::CornerView* view = req.mutable_corners()->add_views();
+    for (int i = 0; i < points.cols; ++i) {
+      view->add_corners_uv_px(points.at<cv::Vec2f>(v, i)[0]);
+      view->add_corners_uv_px(points.at<cv::Vec2f>(v, i)[1]);
+    }
+  }
+  return req;
+}
+
+TEST_F(ServiceTest, CalibrateIntrinsicsPublishesOnlyWhatTheViewsDetermine) {
+  PutSite("s1");
+  const v1::CalibrateIntrinsicsRequest tutorial = TutorialCalibration();
+  ASSERT_EQ(tutorial.corners().views_size(), 8);
+  auto published = [&] {
+    return registry_->ReadLatest("s1", v1::ARTIFACT_KIND_INTRINSICS, "cam-1").status().code() !=
+           absl::StatusCode::kNotFound;
+  };
+  v1::CalibrateIntrinsicsResponse resp;
+  {
+    // The user's report: five identical views (OpenCV: fx 4.2e6 px, RMS 0).
+    v1::CalibrateIntrinsicsRequest req = tutorial;
+    req.mutable_corners()->clear_views();
+    for (int i = 0; i < 5; ++i) *req.mutable_corners()->add_views() = tutorial.corners().views(0);
+    const absl::Status s = service_->DoCalibrateIntrinsics(req, &resp);
+    EXPECT_TRUE(absl::IsFailedPrecondition(s)) << s;
+    EXPECT_NE(s.message().find("views 0-4 show the board in the same pose"), std::string::npos)
+        << s;
+    EXPECT_FALSE(published());
+  }
+  {
+    // The user's report: corners 5000 px outside a 1920x1080 image (OpenCV: fx 1.48e7 px).
+    v1::CalibrateIntrinsicsRequest req = tutorial;
+    req.mutable_corners()->set_image_width_px(1920);
+    req.mutable_corners()->set_image_height_px(1080);
+    auto* uv = req.mutable_corners()->mutable_views(2)->mutable_corners_uv_px();
+    for (int k = 0; k < uv->size(); k += 2) uv->Set(k, uv->Get(k) + 5000);
+    const absl::Status s = service_->DoCalibrateIntrinsics(req, &resp);
+    EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
+    EXPECT_NE(s.message().find("corners.views[2].corners_uv_px[0]: corner 0 at ("),
+              std::string::npos)
+        << s;
+    EXPECT_NE(s.message().find("outside the 1920x1080 image"), std::string::npos) << s;
+    EXPECT_FALSE(published());
+  }
+  {
+    v1::CalibrateIntrinsicsRequest req = tutorial;
+    req.mutable_corners()->mutable_views(4)->set_corners_uv_px(2 * 17 + 1, -0.6f);
+    const absl::Status s = service_->DoCalibrateIntrinsics(req, &resp);
+    EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
+    EXPECT_NE(s.message().find("corners.views[4].corners_uv_px[34]: corner 17"), std::string::npos)
+        << s;
+  }
+  {
+    v1::CalibrateIntrinsicsRequest req = tutorial;
+    req.mutable_corners()->set_image_width_px(0);
+    const absl::Status s = service_->DoCalibrateIntrinsics(req, &resp);
+    EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
+    EXPECT_NE(s.message().find("corners.image_width_px"), std::string::npos) << s;
+  }
+  EXPECT_FALSE(published());
+  // The tutorial's own views calibrate as published and are published, with fx's uncertainty.
+  const absl::Status s = service_->DoCalibrateIntrinsics(tutorial, &resp);
+  ASSERT_TRUE(s.ok()) << s;
+  EXPECT_NEAR(resp.intrinsics().fx_px(), 657.467, 0.01);
+  EXPECT_GT(resp.metadata().metrics().at("fx_std_px"), 0);
+  auto cur = registry_->ReadLatest("s1", v1::ARTIFACT_KIND_INTRINSICS, "cam-1");
+  ASSERT_TRUE(cur.ok()) << cur.status();
+  EXPECT_NEAR(cur->intrinsics().fx_px(), 657.467, 0.01);
 }
 
 TEST_F(ServiceTest, PutIntrinsicsNoticesAnImageOfAnotherSize) {
