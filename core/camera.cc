@@ -236,9 +236,10 @@ std::optional<Eigen::Vector3d> CameraModel::Ray(const Eigen::Vector2d& pixel_px)
   return Eigen::Vector3d(xy->x(), xy->y(), 1).normalized();
 }
 
-bool CameraModel::InImage(const Eigen::Vector2d& pixel_px) const {
-  return pixel_px.x() >= -0.5 && pixel_px.x() < intrinsics_.image_width_px - 0.5 &&
-         pixel_px.y() >= -0.5 && pixel_px.y() < intrinsics_.image_height_px - 0.5;
+bool CameraModel::InImage(const Eigen::Vector2d& pixel_px, double margin_px) const {
+  const double lo = -0.5 - margin_px;
+  return pixel_px.x() >= lo && pixel_px.x() < intrinsics_.image_width_px - 0.5 + margin_px &&
+         pixel_px.y() >= lo && pixel_px.y() < intrinsics_.image_height_px - 0.5 + margin_px;
 }
 
 }  // namespace roadcalib

@@ -36,8 +36,8 @@ class CameraModel {
   // Unit ray direction in the camera frame through a raw pixel (z > 0), or nullopt.
   std::optional<Eigen::Vector3d> Ray(const Eigen::Vector2d& pixel_px) const;
 
-  // Inside [-0.5, width - 0.5) x [-0.5, height - 0.5).
-  bool InImage(const Eigen::Vector2d& pixel_px) const;
+  // Inside [-0.5, width - 0.5) x [-0.5, height - 0.5), or within margin_px (>= 0) of it.
+  bool InImage(const Eigen::Vector2d& pixel_px, double margin_px = 0) const;
 
   // Largest undistorted normalized radius up to which the radial distortion is monotonic
   // (infinity when it never stops increasing).

@@ -211,6 +211,11 @@ TEST(CameraModelTest, InImageUsesPixelCentreConvention) {
   EXPECT_FALSE(cam->InImage({1919.5, 500}));
   EXPECT_FALSE(cam->InImage({500, 1079.5}));
   EXPECT_FALSE(cam->InImage({-0.51, 500}));
+  // With a margin the bounds widen by it on every side.
+  EXPECT_TRUE(cam->InImage({-0.59, 500}, 0.1));
+  EXPECT_TRUE(cam->InImage({1919.59, 1079.59}, 0.1));
+  EXPECT_FALSE(cam->InImage({-0.61, 500}, 0.1));
+  EXPECT_FALSE(cam->InImage({500, 1079.61}, 0.1));
 }
 
 TEST(CameraModelTest, ValidateIntrinsicsNamesTheBadField) {

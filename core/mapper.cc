@@ -26,6 +26,9 @@ constexpr double kMinDepthM = 1e-9;
 // Cell culling treats corners within this many pixels of the image as possibly inside: a cell's
 // edges bow slightly under distortion.
 constexpr double kCullMarginPx = 2.0;
+// Project(): how far outside the image a point may project and still be in it (see there). The
+// round trip of located pixels measures under 0.06 px (e2e, with the pixel table).
+constexpr double kEdgeRoundTripPx = 0.1;
 // Learned methods refuse an up-sampling that would stream more surface points than this (about
 // two minutes of projection): the spacing is then too fine for the road's extent.
 constexpr double kMaxUpsampledPoints = 2e9;
@@ -666,7 +669,11 @@ PointProjection PixelLocator::Project(const Eigen::Vector3d& p_lidar_m) const {
     return out;
   }
   out.pixel_px = *px;
-  out.status = projection_camera_->InImage(*px) ? ProjectStatus::kOk : ProjectStatus::kOutsideImage;
+  // A pixel on the image's edge that Locate() accepted must project back inside: the round trip
+  // (the pixel table's interpolation, the lens model's inversion) leaves it a few hundredths of a
+  // pixel off, outside when the pixel was on the edge.
+  out.status = projection_camera_->InImage(*px, kEdgeRoundTripPx) ? ProjectStatus::kOk
+                                                                  : ProjectStatus::kOutsideImage;
   return out;
 }
 

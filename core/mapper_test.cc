@@ -350,6 +350,23 @@ TEST(MapperTest, RayCastStatuses) {
   EXPECT_EQ(loc.Locate({kNan, 500}).status, LocateStatus::kInvalidPixel);
   EXPECT_EQ(loc.Locate({500, std::numeric_limits<double>::infinity()}).status,
             LocateStatus::kInvalidPixel);
+  // Pixels on the image's edges, located, project back inside (a hair off is still the edge).
+  std::vector<Eigen::Vector2d> edge_pixels;
+  for (double v = 500; v < 1080; v += 60) {
+    edge_pixels.push_back({-0.5, v});
+    edge_pixels.push_back({1919.4999, v});
+  }
+  for (double u = -0.5; u < 1920; u += 240) edge_pixels.push_back({u, 1079.4999});
+  int edges = 0;
+  for (const Eigen::Vector2d& edge : edge_pixels) {
+    const PixelLocation at = loc.Locate(edge);
+    if (at.status != LocateStatus::kOk) continue;
+    ++edges;
+    const PointProjection back = loc.Project(at.p_lidar_m);
+    EXPECT_EQ(back.status, ProjectStatus::kOk) << edge.transpose();
+    EXPECT_LT((back.pixel_px - edge).norm(), 1e-3) << edge.transpose();
+  }
+  EXPECT_GE(edges, 5);
   // Just below the horizon: the road model ends at x = 100 m, the ray meets no road.
   absl::StatusOr<CameraModel> camera = CameraModel::Create(rig.intrinsics);
   const std::optional<Eigen::Vector2d> far =

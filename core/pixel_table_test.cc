@@ -129,6 +129,37 @@ TEST(PixelTableTest, AnswersLikeTheExactRayCastWithinTheStatedBound) {
   }
 }
 
+// A pixel on the image's edge that the table locates projects back inside the image: the
+// interpolated position is a few hundredths of a pixel off, which must not turn the edge into
+// outside_image (WGS84ToPixel promises that a located pixel projects back onto itself).
+TEST(PixelTableTest, EdgePixelsProjectBackInside) {
+  PixelTableOptions options;
+  options.stride_px = 4;
+  const Built b = Build(options);
+  ASSERT_NE(b.table, nullptr);
+  std::vector<Eigen::Vector2d> edge;
+  for (double v = 540; v < 1080; v += 3.7) {
+    edge.push_back({-0.5, v});
+    edge.push_back({1919.4999, v});
+  }
+  for (double u = -0.5; u < 1920; u += 3.7) edge.push_back({u, 1079.4999});
+  int located = 0, inside = 0;
+  double worst_px = 0;
+  for (const Eigen::Vector2d& px : edge) {
+    const PixelLocation at = b.table->Locate(px);
+    if (at.status != LocateStatus::kOk) continue;
+    ++located;
+    const PointProjection back = b.table->Project(at.p_lidar_m);
+    inside += back.status == ProjectStatus::kOk;
+    worst_px = std::max(worst_px, (back.pixel_px - px).norm());
+  }
+  std::printf("%d edge pixels located, %d project back inside, worst %.4f px\n", located, inside,
+              worst_px);
+  EXPECT_GT(located, 300);
+  EXPECT_EQ(inside, located);
+  EXPECT_LT(worst_px, 0.1);
+}
+
 TEST(PixelTableTest, IsFasterThanTheRayCast) {
   const Built b = Build({});
   std::vector<Eigen::Vector2d> px;
