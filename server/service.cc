@@ -7,12 +7,15 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <map>
 #include <set>
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
+#include "absl/strings/str_replace.h"
+#include "absl/strings/strip.h"
 #include "core/camera.h"
 #include "core/extrinsics.h"
 #include "core/image.h"
@@ -149,6 +152,24 @@ std::vector<std::string> UnpairedExtrinsics(const v1::StoredArtifact& extrinsics
     }
   }
   return reasons;
+}
+
+// core names a request's inputs by its own types (cones[3].pixel_px, points: ...); a caller of the
+// API knows the proto's fields (correspondences[3].u_px/v_px, control_points: ...). Renames the
+// field path that leads an error message (up to its first ':'), the rest untouched.
+absl::Status InRequestTerms(
+    const absl::Status& s, absl::string_view core_list, absl::string_view request_list,
+    std::initializer_list<std::pair<absl::string_view, absl::string_view>> members) {
+  absl::string_view message = s.message();
+  if (s.ok() || !absl::ConsumePrefix(&message, core_list)) return s;
+  if (!message.empty() && message[0] != '[' && message[0] != ':') return s;
+  const size_t colon = message.find(':');
+  std::string path(message.substr(0, colon));
+  for (const auto& [from, to] : members) path = absl::StrReplaceAll(path, {{from, to}});
+  return absl::Status(
+      s.code(),
+      absl::StrCat(request_list, path,
+                   colon == absl::string_view::npos ? absl::string_view() : message.substr(colon)));
 }
 
 // Reads the current artifact, turning NOT_FOUND into FAILED_PRECONDITION naming the step to run.
@@ -598,8 +619,13 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   if (!lidar.ok()) return lidar.status();
   const std::string& lidar_id = *lidar;
   std::vector<ConeObservation> cones;
+  std::map<std::string, int> cone_ids;  // residuals and outliers are reported by id
   for (int i = 0; i < req.correspondences_size(); ++i) {
     const v1::Correspondence& c = req.correspondences(i);
+    if (auto [it, fresh] = cone_ids.emplace(c.id(), i); !fresh && !c.id().empty()) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "correspondences[", i, "].id: '", c.id(), "' repeats correspondences[", it->second, "]"));
+    }
     if (!Finite(c.point_lidar())) {
       return absl::InvalidArgumentError(
           absl::StrCat("correspondences[", i, "].point_lidar: not finite"));
@@ -647,7 +673,10 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
     return OptionsError(s);
   }
   absl::StatusOr<ExtrinsicsResult> r = roadcalib::SolveExtrinsics(*intr, cones, opts);
-  if (!r.ok()) return r.status();
+  if (!r.ok()) {
+    return InRequestTerms(r.status(), "cones", "correspondences",
+                          {{".pixel_px", ".u_px/v_px"}, {".p_lidar_m", ".point_lidar"}});
+  }
 
   *resp->mutable_t_camera_lidar() = ToProto(r->T_camera_lidar);
   resp->set_solver(r->solver);
@@ -761,9 +790,14 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
   if (!site.ok()) return site.status();
   if (absl::Status s = RequireLidar(*site, req.lidar_id()); !s.ok()) return s;
   std::vector<ControlPoint> points;
+  std::map<std::string, int> point_ids;  // residuals are reported by id
   for (int i = 0; i < req.control_points_size(); ++i) {
     const v1::ControlPoint& c = req.control_points(i);
     const std::string field = absl::StrCat("control_points[", i, "]");
+    if (auto [it, fresh] = point_ids.emplace(c.id(), i); !fresh && !c.id().empty()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(field, ".id: '", c.id(), "' repeats control_points[", it->second, "]"));
+    }
     if (!Finite(c.point_lidar())) {
       return absl::InvalidArgumentError(absl::StrCat(field, ".point_lidar: not finite"));
     }
@@ -808,7 +842,9 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
         GeodeticPoint{site->origin().lat_deg(), site->origin().lon_deg(), site->origin().alt_m()};
   }
   absl::StatusOr<GeoreferenceResult> r = roadcalib::Georeference(points, origin, opts);
-  if (!r.ok()) return r.status();
+  if (!r.ok()) {
+    return InRequestTerms(r.status(), "points", "control_points", {{".p_lidar_m", ".point_lidar"}});
+  }
   *resp = ToProto(*r);
 
   v1::StoredArtifact art;
