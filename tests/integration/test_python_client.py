@@ -226,6 +226,26 @@ def test_server_reflection_lists_the_service(live):
     assert b"grpc.health.v1.Health" in responses[0]
 
 
+def test_list_versions_reports_damaged_files(live):
+    # Runs after the tests that locate: a second intrinsics version makes the pose stale.
+    address, bundle = live
+    registry = bundle.parent / "registry"
+    with roadcalib.Client(address) as client:
+        cal = client.get_calibration("py-site", "cam-1")
+        client.calibrate(
+            "PutIntrinsics",
+            pb.PutIntrinsicsRequest(
+                site_id="py-site", camera_id="cam-1", intrinsics=cal.intrinsics
+            ),
+        )
+        (first,) = registry.glob("**/intrinsics/cam-1/v00000000000000000001.rca")
+        first.write_bytes(b"\x00damaged" + first.read_bytes()[9:])
+        versions = client.list_versions("py-site", pb.ARTIFACT_KIND_INTRINSICS, "cam-1")
+        assert [v.ref.version for v in versions] == [2]
+        (damaged,) = client.last_damaged_versions
+        assert damaged.ref.version == 1 and "v00000000000000000001.rca" in damaged.error
+
+
 def test_tls_and_token(tmp_path):
     def openssl(*args):
         subprocess.run(["/usr/bin/openssl", *args], check=True, capture_output=True)

@@ -168,8 +168,14 @@ class Client:
             if not token:
                 return
 
-    def list_versions(self, site_id: str, kind: int, sensor_id: str = "") -> List[pb.ArtifactMetadata]:
+    def list_versions(
+        self, site_id: str, kind: int, sensor_id: str = ""
+    ) -> List[pb.ArtifactMetadata]:
+        """Every readable version, newest first. Versions whose files are damaged are left out of
+        the list and kept in ``self.last_damaged_versions`` (``pb.DamagedVersion``: the version
+        and the reason), so that an operator can still pick an intact one to restore."""
         out: List[pb.ArtifactMetadata] = []
+        self.last_damaged_versions: List[pb.DamagedVersion] = []
         token = ""
         while True:
             resp = self._call(
@@ -179,6 +185,7 @@ class Client:
                 ),
             )
             out.extend(resp.versions)
+            self.last_damaged_versions.extend(resp.damaged_versions)
             token = resp.next_page_token
             if not token:
                 return out
