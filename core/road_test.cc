@@ -593,6 +593,23 @@ void FitBothWays(const SimulatorOptions& sim, const std::string& tag, const Road
   out->without = *std::move(without);
 }
 
+// One simulated site's scan fitted with the default options.
+struct FitOfOneScan {
+  Eigen::Isometry3d T_enu_lidar = Eigen::Isometry3d::Identity();
+  std::optional<RoadModel> model;
+  std::optional<RoadSurface> surface;
+};
+void FitOneScan(const SimulatorOptions& sim, const std::string& tag, FitOfOneScan* out) {
+  PointCloud cloud;
+  ASSERT_NO_FATAL_FAILURE(ReadSimulatedScan(sim, tag, &cloud, &out->T_enu_lidar));
+  absl::StatusOr<RoadModel> model = FitRoad(cloud, RoadFitOptions());
+  ASSERT_TRUE(model.ok()) << model.status();
+  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*model);
+  ASSERT_TRUE(surface.ok()) << surface.status();
+  out->model = *std::move(model);
+  out->surface = *std::move(surface);
+}
+
 // Height RMS and the count more than 5 cm off of the two fits' errors (CellHeightErrors with the
 // surfaces {with, without}); fails unless the first has more than min_samples.
 struct WithAndWithout {
@@ -669,13 +686,9 @@ TEST(FitRoadTest, GrazingBracketsPickTheLevelOnASimulatedSite) {
   SimulatorOptions sim;
   sim.seed = 3;
   sim.num_queries = 10;
-  PointCloud cloud;
-  Eigen::Isometry3d T_enu_lidar;
-  ASSERT_NO_FATAL_FAILURE(ReadSimulatedScan(sim, "grazing", &cloud, &T_enu_lidar));
-  absl::StatusOr<RoadModel> model = FitRoad(cloud, RoadFitOptions());
-  ASSERT_TRUE(model.ok()) << model.status();
-  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*model);
-  ASSERT_TRUE(surface.ok()) << surface.status();
+  FitOfOneScan fit;
+  ASSERT_NO_FATAL_FAILURE(FitOneScan(sim, "grazing", &fit));
+  const auto& [T_enu_lidar, model, surface] = fit;
   // Filled cells 72-95 m out at bearings 10-25 degrees (the kerb).
   const std::vector<std::vector<double>> errors =
       CellHeightErrors(sim, T_enu_lidar, *model, 95,
@@ -780,14 +793,10 @@ TEST(FitRoadTest, LevelDoubtMarksCellsBetweenTwoLevels) {
   SimulatorOptions sim;
   sim.seed = 23;
   sim.num_queries = 10;
-  PointCloud cloud;
-  Eigen::Isometry3d T_enu_lidar;
-  ASSERT_NO_FATAL_FAILURE(ReadSimulatedScan(sim, "level_doubt", &cloud, &T_enu_lidar));
-  absl::StatusOr<RoadModel> model = FitRoad(cloud, RoadFitOptions());
-  ASSERT_TRUE(model.ok()) << model.status();
+  FitOfOneScan fit;
+  ASSERT_NO_FATAL_FAILURE(FitOneScan(sim, "level_doubt", &fit));
+  const auto& [T_enu_lidar, model, surface] = fit;
   ASSERT_EQ(model->cell_level_doubt_cm.size(), model->cell_state.size());
-  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*model);
-  ASSERT_TRUE(surface.ok()) << surface.status();
   int n[2] = {0, 0}, off[2] = {0, 0};  // samples on cells without returns: [doubted]
   for (int doubted = 0; doubted < 2; ++doubted) {
     const std::vector<std::vector<double>> errors =
