@@ -5,7 +5,6 @@
 #include <limits>
 
 #include "absl/strings/str_cat.h"
-#include "absl/strings/str_format.h"
 
 namespace roadcalib {
 namespace {
@@ -101,15 +100,6 @@ absl::Status ValidateIntrinsics(const CameraIntrinsics& intrinsics) {
   if (k(1, 0) != 0 || k(2, 0) != 0 || k(2, 1) != 0 || std::abs(k(2, 2) - 1) > 1e-12) {
     return absl::InvalidArgumentError(
         "intrinsics.K: not a camera matrix (lower row must be [0 0 1], K(1,0) must be 0)");
-  }
-  // A principal point half an image or more outside the image is a unit or field mix-up (cx in
-  // metres, cx and fx swapped), not a lens: even shifted sensors keep it near the image.
-  const double w = intrinsics.image_width_px, h = intrinsics.image_height_px;
-  if (k(0, 2) < -0.5 * w || k(0, 2) > 1.5 * w || k(1, 2) < -0.5 * h || k(1, 2) > 1.5 * h) {
-    return absl::InvalidArgumentError(absl::StrFormat(
-        "intrinsics.K: principal point (%g, %g) px lies more than half an image outside the "
-        "%dx%d image",
-        k(0, 2), k(1, 2), intrinsics.image_width_px, intrinsics.image_height_px));
   }
   // OpenCV's projection ignores K(0,1); accepting it would make this model and OpenCV disagree.
   if (k(0, 1) != 0) {

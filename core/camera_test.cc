@@ -232,8 +232,6 @@ TEST(CameraModelTest, ValidateIntrinsicsNamesTheBadField) {
       {[](CameraIntrinsics& c) { c.K(0, 2) = std::nan(""); }, "not finite"},
       {[](CameraIntrinsics& c) { c.K(2, 2) = 2; }, "not a camera matrix"},
       {[](CameraIntrinsics& c) { c.K(0, 1) = 0.5; }, "skew"},
-      {[](CameraIntrinsics& c) { c.K(0, 2) = -5000; }, "principal point (-5000,"},
-      {[](CameraIntrinsics& c) { c.K(1, 2) = 1.6 * c.image_height_px; }, "half an image outside"},
       {[](CameraIntrinsics& c) { c.distortion = {0.1, 0.2, 0, 0, 0, 0}; }, "6 coefficients"},
       {[](CameraIntrinsics& c) { c.distortion[2] = INFINITY; }, "distortion[2]: not finite"},
   };

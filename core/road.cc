@@ -32,6 +32,10 @@ constexpr int32_t kGrazingGround = -2;
 // Ring interpolation: brackets further off their cell's surface than a tall kerb are not ground
 // the surface can follow.
 constexpr double kMaxRingOffsetM = 0.3;
+// Level doubt: how much a region's plane, extended across a gap between rings, may miss a return
+// on its own grade, per metre of the gap (a tilt known to about 0.1 degree), over the blend step.
+// 0.5% let a plane joining a carriageway ring and a sidewalk ring 15 m apart pass as one grade.
+constexpr double kGradeSlackPerM = 0.002;
 // Ring interpolation: returns averaged per bearing bin and bracket side, at most.
 constexpr int kMaxBracketReturns = 16;
 // Kerb lines between brackets on two levels: how far along each bracket's ring (bearing bins) the
@@ -1935,15 +1939,16 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     return best;
   };
   // Whether two returns on different heights lie on one grade: each one's region's plane, extended
-  // across the gap, meets the other within the blend step. A kerb's two levels fail that however a
-  // plane fitted to both (a tilt joining two far rings) may lean; a grade both sides follow passes.
+  // across the gap, meets the other within the blend step plus kGradeSlackPerM of the gap. A kerb's
+  // two levels fail that however a plane fitted to both (a tilt joining two far rings) may lean; a
+  // grade both sides follow passes. Grazing ground has no plane of its own to judge by: its pairs
+  // count as one grade (no doubt from them).
   auto one_grade = [&](int64_t i, int64_t j) {
     const int32_t ri = point_region[i], rj = point_region[j];
-    if (ri < 0 || rj < 0) return false;
-    return std::abs(RegionHeight(model.regions[ri], pts[j].x(), pts[j].y()) - pts[j].z()) <=
-               kBlendStepM &&
-           std::abs(RegionHeight(model.regions[rj], pts[i].x(), pts[i].y()) - pts[i].z()) <=
-               kBlendStepM;
+    if (ri < 0 || rj < 0) return true;
+    const double tol = kBlendStepM + kGradeSlackPerM * (pts[j].head<2>() - pts[i].head<2>()).norm();
+    return std::abs(RegionHeight(model.regions[ri], pts[j].x(), pts[j].y()) - pts[j].z()) <= tol &&
+           std::abs(RegionHeight(model.regions[rj], pts[i].x(), pts[i].y()) - pts[i].z()) <= tol;
   };
   // By the outer bracket's index in road_bins (unique across bins).
   std::unordered_map<int64_t, std::optional<KerbLine>> kerb_lines;

@@ -170,12 +170,13 @@ struct RoadModel {
   // differ by more than the blend step (5 cm) leave a step in the surface, as a kerb does. Empty:
   // none (paper mode, models stored before it existed).
   std::vector<int16_t> cell_offset_mm;
-  // Per cell (row-major), centimetres (saturated at 255): where the returns that bracket a cell
-  // without returns of its own along its bearing lie on two levels (off the cell's surface by
-  // more than the blend step apart) and no kerb line across their gap placed the cell, how far
-  // off its surface the farther of them lies: the ground there may be at either level, wherever
-  // the kerb crosses the gap (a kerb running along far rings metres apart). RayHit::step_m takes
-  // it. 0 elsewhere; empty: none (paper mode, models stored before it existed).
+  // Per cell (row-major), centimetres (at most 30): where the road returns that bracket a cell
+  // without returns of its own along its bearing lie on two levels (heights more than the blend
+  // step apart that no common grade explains: each one's region's plane, extended across the gap,
+  // misses the other) and no kerb line across their gap placed the cell, the larger of their
+  // height difference and the farther one's offset from the cell's surface: the ground there may
+  // be at either level, wherever the kerb crosses the gap (a kerb running along far rings metres
+  // apart). RayHit::step_m takes it. 0 elsewhere; empty: none (paper mode, older models).
   std::vector<uint8_t> cell_level_doubt_cm;
   // Metrics.
   int64_t input_points = 0;
