@@ -76,9 +76,12 @@ constexpr double kMaxFocalPerWidth = 50;
 // Decentred and cropped sensors put the principal point off-centre by a fraction of the image; a
 // point more than half an image beyond the edges means the fit traded it against the poses.
 constexpr double kMaxPrincipalPointOutside = 0.5;
-// Corner detectors reach 0.1-0.5 px (OpenCV's tutorial: 0.38 px). Past 2 px the fit has not
-// converged to the views (boards tilted about one axis only make a valley it wanders along).
-constexpr double kMaxRmsPx = 2.0;
+// Corner detectors reach 0.1-0.5 px (OpenCV's tutorial: 0.38 px). Past 2 px per 1000 px of the
+// image's diagonal (4.4 px at 1920x1080; never under 2 px) the fit has not converged to the views
+// (boards tilted about one axis only make a valley it wanders along: 9.6 px at 1920x1080). Scaled,
+// since a larger sensor's corners and lens-model residuals are as many more pixels.
+constexpr double kMaxRmsPxPerKilopixelDiagonal = 2.0;
+constexpr double kMinMaxRmsPx = 2.0;
 // OpenCV's tutorial calibration (barely tilted views) has fy uncertain by 4.4%; an fx uncertain by
 // more than 10% (1 sigma) scales every distance derived from it by as much: not a calibration.
 constexpr double kMaxFocalStdFraction = 0.10;
@@ -248,10 +251,12 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
   result.fx_std_px = (flags & cv::CALIB_FIX_ASPECT_RATIO) ? fx / fy * result.fy_std_px
                                                           : std_intrinsics.at<double>(0);
 
-  if (!(result.rms_reprojection_error_px <= kMaxRmsPx)) {
+  const double max_rms_px =
+      std::max(kMinMaxRmsPx, kMaxRmsPxPerKilopixelDiagonal * std::hypot(width, height) / 1000);
+  if (!(result.rms_reprojection_error_px <= max_rms_px)) {
     return absl::FailedPreconditionError(absl::StrCat(
         "calibration fits the corners with an RMS error of ", result.rms_reprojection_error_px,
-        " px, more than ", kMaxRmsPx,
+        " px, more than ", max_rms_px,
         " px: the fit did not converge to these views (as with boards tilted about one axis only) "
         "or their corners are misplaced; tilt the board by 20-45 degrees about different axes"));
   }

@@ -628,7 +628,7 @@ TEST(IntrinsicsTest, BoardsTiltedAboutOneAxisOnlyAreAFailedPrecondition) {
   views.insert(views.end(), other.begin(), other.end());
   const absl::Status s = CalibrateFromCorners(board, 1920, 1080, views, {}).status();
   EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
-  EXPECT_TRUE(Contains(s, "px, more than 2 px: the fit did not converge")) << s;
+  EXPECT_TRUE(Contains(s, "the fit did not converge")) << s;
 }
 
 TEST(IntrinsicsTest, UncertainFocalLengthIsAFailedPrecondition) {

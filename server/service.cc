@@ -521,15 +521,16 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
       cv.name = v.name().empty() ? absl::StrCat("view", i) : v.name();
       for (int k = 0; k < expected; k += 2) {
         if (!std::isfinite(v.corners_uv_px(k)) || !std::isfinite(v.corners_uv_px(k + 1))) {
+          const int bad = std::isfinite(v.corners_uv_px(k)) ? k + 1 : k;
           return absl::InvalidArgumentError(
-              absl::StrCat("corners.views[", i, "].corners_uv_px[", k, "]: not finite"));
+              absl::StrCat("corners.views[", i, "].corners_uv_px[", bad, "]: not finite"));
         }
         // Pixel centres are at integers, so the image covers [-0.5, w - 0.5] x [-0.5, h - 0.5].
         const float u_px = v.corners_uv_px(k), v_px = v.corners_uv_px(k + 1);
         if (u_px < -0.5f || u_px > width - 0.5f || v_px < -0.5f || v_px > height - 0.5f) {
           return absl::InvalidArgumentError(absl::StrCat(
-              "corners.views[", i, "].corners_uv_px[", k, "]: corner ", k / 2, " at (", u_px, ", ",
-              v_px, ") px lies outside the ", width, "x", height, " image"));
+              "corners.views[", i, "].corners_uv_px[", k, "], [", k + 1, "]: corner ", k / 2,
+              " at (", u_px, ", ", v_px, ") px lies outside the ", width, "x", height, " image"));
         }
         cv.corners_px.emplace_back(v.corners_uv_px(k), v.corners_uv_px(k + 1));
       }
@@ -579,6 +580,20 @@ absl::Status CalibrationService::DoPutIntrinsics(const v1::PutIntrinsicsRequest&
   if (absl::Status s = ValidateIntrinsics(*intr); !s.ok()) {
     return absl::InvalidArgumentError(absl::StrCat("intrinsics: ", s.message()));
   }
+  // A principal point half an image or more outside the image is a unit or field mix-up (cx in
+  // metres, cx and fx swapped), not a lens: CalibrateIntrinsics refuses to produce one. Checked
+  // here on input only: intrinsics stored before must keep loading.
+  {
+    const v1::CameraIntrinsics& k = req.intrinsics();
+    const double w = k.image_width_px(), h = k.image_height_px();
+    if (k.cx_px() < -0.5 * w || k.cx_px() > 1.5 * w || k.cy_px() < -0.5 * h ||
+        k.cy_px() > 1.5 * h) {
+      return absl::InvalidArgumentError(absl::StrFormat(
+          "intrinsics.cx_px/cy_px: (%g, %g) px lies more than half an image outside the %gx%g "
+          "image",
+          k.cx_px(), k.cy_px(), w, h));
+    }
+  }
   if (!req.reference_image().data().empty()) {
     absl::StatusOr<ImageSize> size =
         DecodeImageSize(req.reference_image().data(),
@@ -622,9 +637,10 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   std::map<std::string, int> cone_ids;  // residuals and outliers are reported by id
   for (int i = 0; i < req.correspondences_size(); ++i) {
     const v1::Correspondence& c = req.correspondences(i);
-    if (auto [it, fresh] = cone_ids.emplace(c.id(), i); !fresh && !c.id().empty()) {
+    const std::string id = c.id().empty() ? absl::StrCat(i) : c.id();  // as residuals name it
+    if (auto [it, fresh] = cone_ids.emplace(id, i); !fresh) {
       return absl::InvalidArgumentError(absl::StrCat(
-          "correspondences[", i, "].id: '", c.id(), "' repeats correspondences[", it->second, "]"));
+          "correspondences[", i, "].id: '", id, "' repeats correspondences[", it->second, "]"));
     }
     if (!Finite(c.point_lidar())) {
       return absl::InvalidArgumentError(
@@ -634,7 +650,7 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
       return absl::InvalidArgumentError(
           absl::StrCat("correspondences[", i, "].u_px/v_px: not finite"));
     }
-    cones.push_back({c.id().empty() ? absl::StrCat(i) : c.id(),
+    cones.push_back({id,
                      {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
                      {c.u_px(), c.v_px()}});
   }
@@ -794,9 +810,10 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
   for (int i = 0; i < req.control_points_size(); ++i) {
     const v1::ControlPoint& c = req.control_points(i);
     const std::string field = absl::StrCat("control_points[", i, "]");
-    if (auto [it, fresh] = point_ids.emplace(c.id(), i); !fresh && !c.id().empty()) {
+    const std::string id = c.id().empty() ? absl::StrCat(i) : c.id();  // as residuals name it
+    if (auto [it, fresh] = point_ids.emplace(id, i); !fresh) {
       return absl::InvalidArgumentError(
-          absl::StrCat(field, ".id: '", c.id(), "' repeats control_points[", it->second, "]"));
+          absl::StrCat(field, ".id: '", id, "' repeats control_points[", it->second, "]"));
     }
     if (!Finite(c.point_lidar())) {
       return absl::InvalidArgumentError(absl::StrCat(field, ".point_lidar: not finite"));
@@ -816,7 +833,7 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
           absl::StrCat(field, ".sigma_h_m/sigma_v_m: must be finite and >= 0"));
     }
     ControlPoint p;
-    p.id = c.id().empty() ? absl::StrCat(i) : c.id();
+    p.id = id;
     p.p_lidar_m = {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()};
     p.wgs84 = {c.wgs84().lat_deg(), c.wgs84().lon_deg(), c.wgs84().alt_m()};
     p.sigma_h_m = c.sigma_h_m();
@@ -1213,16 +1230,6 @@ absl::StatusOr<CalibrationService::Resolved> CalibrationService::ResolveLocator(
       registry_->LatestVersion(site_id, v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id);
   if (!geo_v.ok()) return geo_v.status();
   if (*geo_v == 0) {
-    // A camera re-paired with a new LiDAR needs its pose and mapper again before the new LiDAR's
-    // georeference can help: say that first.
-    absl::StatusOr<v1::StoredArtifact> mapper =
-        registry_->Read(site_id, v1::ARTIFACT_KIND_MAPPER, camera_id, *mapper_v);
-    if (mapper.ok() && mapper->mapper().lidar_id() != lidar_id) {
-      return absl::FailedPreconditionError(absl::StrCat(
-          "the mapper of camera '", camera_id, "' was built on lidar '",
-          mapper->mapper().lidar_id(), "', the site now pairs the camera with '", lidar_id,
-          "': run Georeference (lidar '", lidar_id, "'), SolveExtrinsics and TrainMapper first"));
-    }
     return absl::FailedPreconditionError(absl::StrCat("lidar '", lidar_id, "' in site '", site_id,
                                                       "' has no georeference: run Georeference "
                                                       "first"));

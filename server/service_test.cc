@@ -154,7 +154,7 @@ TEST_F(ServiceTest, CalibrateIntrinsicsPublishesOnlyWhatTheViewsDetermine) {
     for (int k = 0; k < uv->size(); k += 2) uv->Set(k, uv->Get(k) + 5000);
     const absl::Status s = service_->DoCalibrateIntrinsics(req, &resp);
     EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
-    EXPECT_NE(s.message().find("corners.views[2].corners_uv_px[0]: corner 0 at ("),
+    EXPECT_NE(s.message().find("corners.views[2].corners_uv_px[0], [1]: corner 0 at ("),
               std::string::npos)
         << s;
     EXPECT_NE(s.message().find("outside the 1920x1080 image"), std::string::npos) << s;
@@ -165,7 +165,8 @@ TEST_F(ServiceTest, CalibrateIntrinsicsPublishesOnlyWhatTheViewsDetermine) {
     req.mutable_corners()->mutable_views(4)->set_corners_uv_px(2 * 17 + 1, -0.6f);
     const absl::Status s = service_->DoCalibrateIntrinsics(req, &resp);
     EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
-    EXPECT_NE(s.message().find("corners.views[4].corners_uv_px[34]: corner 17"), std::string::npos)
+    EXPECT_NE(s.message().find("corners.views[4].corners_uv_px[34], [35]: corner 17"),
+              std::string::npos)
         << s;
   }
   {
@@ -514,6 +515,9 @@ TEST_F(ServiceTest, BadRequestTable) {
       {"PutIntrinsics NaN fx",
        put_intr([nan](auto* r) { r->mutable_intrinsics()->set_fx_px(nan); }),
        absl::StatusCode::kInvalidArgument, "fx"},
+      {"PutIntrinsics principal point far outside",
+       put_intr([](auto* r) { r->mutable_intrinsics()->set_cx_px(-5000); }),
+       absl::StatusCode::kInvalidArgument, "intrinsics.cx_px/cy_px: (-5000,"},
       {"PutIntrinsics zero width",
        put_intr([](auto* r) { r->mutable_intrinsics()->set_image_width_px(0); }),
        absl::StatusCode::kInvalidArgument, "width"},
