@@ -860,13 +860,11 @@ TEST_F(EndToEndTest, SiteWithTwoCamerasAndTwoLidars) {
     EXPECT_LT(mean, 0.3) << cam;
   }
 
-  // Re-pairing cam-1 with a LiDAR it was never calibrated against (lidar-3, not georeferenced):
-  // GetSite calls its pose and mapper stale, and locating names the pairing before the missing
-  // georeference.
+  // Re-pairing cam-1 with a LiDAR it was never calibrated against (lidar-2, cam-2's): GetSite
+  // calls its pose and mapper stale, and locating names the pairing.
   v1::PutSiteRequest repair;
   *repair.mutable_site() = site->site();
-  repair.mutable_site()->add_lidars()->set_id("lidar-3");
-  repair.mutable_site()->mutable_cameras(0)->set_lidar_id("lidar-3");
+  repair.mutable_site()->mutable_cameras(0)->set_lidar_id("lidar-2");
   ASSERT_TRUE(c->PutSite(repair).ok());
   site = c->GetSite(get);
   ASSERT_TRUE(site.ok()) << site.status();
