@@ -15,6 +15,7 @@
 #include "absl/strings/str_format.h"
 #include "client/csv.h"
 #include "core/calib_io.h"
+#include "core/georeference.h"
 #include "core/pointcloud_io.h"
 #include "server/convert.h"
 
@@ -324,36 +325,6 @@ bool Finite(const v1::Vector3& p) {
   return std::isfinite(p.x_m()) && std::isfinite(p.y_m()) && std::isfinite(p.z_m());
 }
 
-double Distance(const v1::Vector3& a, const v1::Vector3& b) {
-  return std::hypot(a.x_m() - b.x_m(), a.y_m() - b.y_m(), a.z_m() - b.z_m());
-}
-
-// Whether the points lie within 1 cm of one line (the two farthest apart span it).
-bool Collinear(const std::vector<const v1::Vector3*>& p) {
-  size_t a = 0, b = 0;
-  double span = 0;
-  for (size_t i = 0; i < p.size(); ++i) {
-    for (size_t j = i + 1; j < p.size(); ++j) {
-      if (const double d = Distance(*p[i], *p[j]); d > span) {
-        span = d;
-        a = i;
-        b = j;
-      }
-    }
-  }
-  if (span < 0.01) return true;
-  for (const v1::Vector3* q : p) {
-    // Distance from q to the line a-b: |(q - a) x (b - a)| / |b - a|.
-    const double ux = q->x_m() - p[a]->x_m(), uy = q->y_m() - p[a]->y_m(),
-                 uz = q->z_m() - p[a]->z_m();
-    const double vx = p[b]->x_m() - p[a]->x_m(), vy = p[b]->y_m() - p[a]->y_m(),
-                 vz = p[b]->z_m() - p[a]->z_m();
-    const double cross = std::hypot(uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx) / span;
-    if (cross >= 0.01) return false;
-  }
-  return true;
-}
-
 }  // namespace
 
 absl::Status CheckBundleForCalibration(const Bundle& b) {
@@ -365,7 +336,7 @@ absl::Status CheckBundleForCalibration(const Bundle& b) {
                                                      " point(s); the format needs at least ",
                                                      kMinControlPoints));
     }
-    std::vector<const v1::Vector3*> points;
+    std::vector<Eigen::Vector3d> points;
     for (const v1::ControlPoint& cp : lidar.control_points) {
       const v1::GeodeticPoint& g = cp.wgs84();
       if (!Finite(cp.point_lidar()) || !std::isfinite(g.lat_deg()) || !std::isfinite(g.lon_deg()) ||
@@ -374,11 +345,11 @@ absl::Status CheckBundleForCalibration(const Bundle& b) {
         return absl::InvalidArgumentError(
             absl::StrCat(file, ": point '", cp.id(), "': a value is not finite"));
       }
-      points.push_back(&cp.point_lidar());
+      points.emplace_back(cp.point_lidar().x_m(), cp.point_lidar().y_m(), cp.point_lidar().z_m());
     }
-    if (Collinear(points)) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          file, ": the points lie on one line (within 1 cm); the format needs them not collinear"));
+    // Georeference's own rule, on the LiDAR side (the survey's is the same points in ENU).
+    if (absl::Status s = CheckControlPointSpread(points, file + ": the LiDAR points"); !s.ok()) {
+      return s;
     }
   }
   for (const BundleCamera& cam : b.cameras) {

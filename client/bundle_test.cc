@@ -127,7 +127,12 @@ TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
   Write(dir_ / "lidars/lidar-1/control_points.csv",
         header + "a,31.1,121.1,4,0,0,-5\nb,31.1,121.1,4,10,0,-5\nc,31.1,121.1,4,20,0.001,-5\n" +
             "d,31.1,121.1,4,30,0,-5\n");
-  expect_error("the points lie on one line");
+  expect_error("control_points.csv: the LiDAR points are (nearly) collinear");
+  // 20 cm off the line is still a line to Georeference (it needs 0.5 m RMS across it).
+  Write(dir_ / "lidars/lidar-1/control_points.csv",
+        header + "a,31.1,121.1,4,0,0,-5\nb,31.1,121.1,4,10,0.2,-5\nc,31.1,121.1,4,20,0,-5\n" +
+            "d,31.1,121.1,4,30,0.2,-5\n");
+  expect_error("are (nearly) collinear");
   Write(dir_ / "lidars/lidar-1/control_points.csv",
         header + "a,31.1,121.1,4,0,0,-5\nb,31.1,121.1,4,10,0,-5\nc,31.1,121.1,4,20,5,-5\n" +
             "d,31.1,121.1,nan,30,0,-5\n");

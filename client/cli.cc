@@ -239,11 +239,12 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
   // Everything the client can check, and every scan, before the first call: a bundle the server
   // would refuse half way must not leave the site with new intrinsics and stale extrinsics.
   if (absl::Status s = CheckBundleForCalibration(b); !s.ok()) return s;
-  std::vector<std::string> clouds;
+  // Read and dropped: a site's scans together may not fit in memory; each is read again for its
+  // FitRoad.
   for (const BundleLidar& lidar : b.lidars) {
-    absl::StatusOr<std::string> packed = ReadLidarCloud(lidar);
-    if (!packed.ok()) return packed.status();
-    clouds.push_back(*std::move(packed));
+    if (absl::StatusOr<std::string> packed = ReadLidarCloud(lidar); !packed.ok()) {
+      return packed.status();
+    }
   }
   v1::PutSiteRequest put;
   *put.mutable_site() = b.site;
@@ -285,8 +286,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     }
   }
 
-  for (size_t li = 0; li < b.lidars.size(); ++li) {
-    const BundleLidar& lidar = b.lidars[li];
+  for (const BundleLidar& lidar : b.lidars) {
     v1::GeoreferenceRequest greq;
     greq.set_site_id(site);
     greq.set_lidar_id(lidar.id);
@@ -302,6 +302,8 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
         g->max_horizontal_m(), VersionOf(g->metadata()));
     if (!g->note().empty()) out << "             note: " << g->note() << "\n";
 
+    absl::StatusOr<std::string> packed = ReadLidarCloud(lidar);
+    if (!packed.ok()) return packed.status();
     v1::FitRoadRequest freq;
     freq.set_site_id(site);
     freq.set_lidar_id(lidar.id);
@@ -310,7 +312,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     freq.mutable_options()->set_disable_ring_interpolation(opt.disable_ring_interpolation);
     freq.mutable_options()->set_sampling_seed(opt.fit_sampling_seed);
     freq.mutable_options()->set_disable_minor_levels(opt.disable_minor_levels);
-    freq.set_points_xyzi(std::move(clouds[li]));
+    freq.set_points_xyzi(*std::move(packed));
     absl::StatusOr<v1::FitRoadResponse> f = client.FitRoad(freq);
     if (!f.ok()) return absl::Status(f.status().code(), Prefixed(f.status(), "FitRoad"));
     out << absl::StrFormat(
