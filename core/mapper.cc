@@ -668,12 +668,20 @@ PointProjection PixelLocator::Project(const Eigen::Vector3d& p_lidar_m) const {
     out.status = ProjectStatus::kPastDistortionRadius;
     return out;
   }
-  out.pixel_px = *px;
   // A pixel on the image's edge that Locate() accepted must project back inside: the round trip
   // (the pixel table's interpolation, the lens model's inversion) leaves it a few hundredths of a
-  // pixel off, outside when the pixel was on the edge.
-  out.status = projection_camera_->InImage(*px, kEdgeRoundTripPx) ? ProjectStatus::kOk
-                                                                  : ProjectStatus::kOutsideImage;
+  // pixel off, outside when the pixel was on the edge. Within that margin the pixel is clamped
+  // onto the image, so that a caller rounding it to an index stays in the image.
+  out.pixel_px = *px;
+  if (!projection_camera_->InImage(*px, kEdgeRoundTripPx)) {
+    out.status = ProjectStatus::kOutsideImage;
+    return out;
+  }
+  out.status = ProjectStatus::kOk;
+  const CameraIntrinsics& in = projection_camera_->intrinsics();
+  // The far edges are open: the last pixel's area ends just short of them.
+  out.pixel_px = {std::clamp(px->x(), -0.5, std::nextafter(in.image_width_px - 0.5, 0.0)),
+                  std::clamp(px->y(), -0.5, std::nextafter(in.image_height_px - 0.5, 0.0))};
   return out;
 }
 

@@ -152,6 +152,10 @@ TEST(PixelTableTest, EdgePixelsProjectBackInside) {
     const PointProjection back = b.table->Project(at.p_lidar_m);
     inside += back.status == ProjectStatus::kOk;
     worst_px = std::max(worst_px, (back.pixel_px - px).norm());
+    // Clamped onto the image: a caller rounding it to an index stays inside.
+    EXPECT_TRUE(back.pixel_px.x() >= -0.5 && back.pixel_px.x() < 1919.5 &&
+                back.pixel_px.y() >= -0.5 && back.pixel_px.y() < 1079.5)
+        << back.pixel_px.transpose();
   }
   std::printf("%d edge pixels located, %d project back inside, worst %.4f px\n", located, inside,
               worst_px);
