@@ -114,6 +114,9 @@ class Client:
         self.deadline_s = deadline_s
         self.calibrate_deadline_s = calibrate_deadline_s
         self.last_mapper_stale = False
+        # Per client, like last_mapper_stale: share a Client across threads only for calls that
+        # do not read them.
+        self.last_damaged_versions: List[pb.DamagedVersion] = []
 
     def close(self) -> None:
         self._channel.close()
@@ -175,7 +178,7 @@ class Client:
         the list and kept in ``self.last_damaged_versions`` (``pb.DamagedVersion``: the version
         and the reason), so that an operator can still pick an intact one to restore."""
         out: List[pb.ArtifactMetadata] = []
-        self.last_damaged_versions: List[pb.DamagedVersion] = []
+        self.last_damaged_versions = []
         token = ""
         while True:
             resp = self._call(
