@@ -364,9 +364,10 @@ absl::Status CheckBundleForCalibration(const Bundle& b) {
             absl::StrCat(file, ": cone '", c.id(), "': a value is not finite"));
       }
       if (!cam.intrinsics) continue;
-      // Pixel centres run from 0 to size - 1; a pixel's area reaches half a pixel beyond.
+      // As CameraModel::InImage, which the server's solver applies: pixel centres run from 0 to
+      // size - 1, the image covers [-0.5, size - 0.5).
       const double w = cam.intrinsics->image_width_px(), h = cam.intrinsics->image_height_px();
-      if (c.u_px() < -0.5 || c.v_px() < -0.5 || c.u_px() > w - 0.5 || c.v_px() > h - 0.5) {
+      if (c.u_px() < -0.5 || c.v_px() < -0.5 || c.u_px() >= w - 0.5 || c.v_px() >= h - 0.5) {
         return absl::InvalidArgumentError(
             absl::StrFormat("%s: cone '%s': pixel (%.2f, %.2f) outside the %gx%g image of "
                             "cameras/%s/intrinsics.yaml",

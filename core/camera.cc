@@ -236,6 +236,14 @@ std::optional<Eigen::Vector3d> CameraModel::Ray(const Eigen::Vector2d& pixel_px)
   return Eigen::Vector3d(xy->x(), xy->y(), 1).normalized();
 }
 
+bool PrincipalPointPlausible(const CameraIntrinsics& intrinsics) {
+  constexpr double kMaxOutside = 0.5;  // of the image's width or height
+  const double w = intrinsics.image_width_px, h = intrinsics.image_height_px;
+  const double cx = intrinsics.K(0, 2), cy = intrinsics.K(1, 2);
+  return cx >= -kMaxOutside * w && cx <= (1 + kMaxOutside) * w && cy >= -kMaxOutside * h &&
+         cy <= (1 + kMaxOutside) * h;
+}
+
 bool CameraModel::InImage(const Eigen::Vector2d& pixel_px, double margin_px) const {
   const double lo = -0.5 - margin_px;
   return pixel_px.x() >= lo && pixel_px.x() < intrinsics_.image_width_px - 0.5 + margin_px &&

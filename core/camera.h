@@ -20,6 +20,12 @@ namespace roadcalib {
 // Checks image size > 0, finite K with fx, fy > 0, a supported distortion length, finite values.
 absl::Status ValidateIntrinsics(const CameraIntrinsics& intrinsics);
 
+// Whether the principal point lies within half an image of the image. Decentred and cropped
+// sensors put it off-centre by a fraction of the image; farther out is a unit or field mix-up, or
+// a calibration that traded it against the board poses: not a lens. Not part of
+// ValidateIntrinsics, so that intrinsics stored before the rule keep loading.
+bool PrincipalPointPlausible(const CameraIntrinsics& intrinsics);
+
 class CameraModel {
  public:
   static absl::StatusOr<CameraModel> Create(const CameraIntrinsics& intrinsics);

@@ -73,9 +73,6 @@ constexpr int kMinOrientations = 3;
 // field of view of 1.1 degrees, 2.5 times past a long telephoto (~20).
 constexpr double kMinFocalPerWidth = 0.05;
 constexpr double kMaxFocalPerWidth = 50;
-// Decentred and cropped sensors put the principal point off-centre by a fraction of the image; a
-// point more than half an image beyond the edges means the fit traded it against the poses.
-constexpr double kMaxPrincipalPointOutside = 0.5;
 // Corner detectors reach 0.1-0.5 px (OpenCV's tutorial: 0.38 px). Past 2 px per 1000 px of the
 // image's diagonal (4.4 px at 1920x1080; never under 2 px) the fit has not converged to the views
 // (boards tilted about one axis only make a valley it wanders along: 9.6 px at 1920x1080). Scaled,
@@ -313,9 +310,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
           "the board tilted by 20-45 degrees about different axes, filling much of the image"));
     }
   }
-  const double margin = kMaxPrincipalPointOutside;
-  if (cx < -margin * width || cx > (1 + margin) * width || cy < -margin * height ||
-      cy > (1 + margin) * height) {
+  if (!PrincipalPointPlausible(in)) {
     return absl::FailedPreconditionError(absl::StrCat(
         "calibration produced a principal point (", cx, ", ", cy,
         ") px, more than half an image beyond the edges of the ", width, "x", height,

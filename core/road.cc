@@ -2457,6 +2457,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   }
   ring_bins = BearingBins();
   std::vector<float>().swap(ring_typical_gap);
+  std::vector<uint8_t>().swap(two_levels_cm);
 
   int64_t n_observed = 0, n_filled = 0;
   for (int64_t c = 0; c < cells; ++c) {

@@ -580,19 +580,13 @@ absl::Status CalibrationService::DoPutIntrinsics(const v1::PutIntrinsicsRequest&
   if (absl::Status s = ValidateIntrinsics(*intr); !s.ok()) {
     return absl::InvalidArgumentError(absl::StrCat("intrinsics: ", s.message()));
   }
-  // A principal point half an image or more outside the image is a unit or field mix-up (cx in
-  // metres, cx and fx swapped), not a lens: CalibrateIntrinsics refuses to produce one. Checked
-  // here on input only: intrinsics stored before must keep loading.
-  {
-    const v1::CameraIntrinsics& k = req.intrinsics();
-    const double w = k.image_width_px(), h = k.image_height_px();
-    if (k.cx_px() < -0.5 * w || k.cx_px() > 1.5 * w || k.cy_px() < -0.5 * h ||
-        k.cy_px() > 1.5 * h) {
-      return absl::InvalidArgumentError(absl::StrFormat(
-          "intrinsics.cx_px/cy_px: (%g, %g) px lies more than half an image outside the %gx%g "
-          "image",
-          k.cx_px(), k.cy_px(), w, h));
-    }
+  // On input only (CalibrateIntrinsics applies the same rule to its results): intrinsics stored
+  // before it must keep loading.
+  if (!PrincipalPointPlausible(*intr)) {
+    return absl::InvalidArgumentError(absl::StrFormat(
+        "intrinsics.cx_px/cy_px: (%g, %g) px lies more than half an image outside the %dx%d "
+        "image",
+        intr->K(0, 2), intr->K(1, 2), intr->image_width_px, intr->image_height_px));
   }
   if (!req.reference_image().data().empty()) {
     absl::StatusOr<ImageSize> size =
