@@ -18,6 +18,8 @@
 #include "absl/strings/str_format.h"
 #include "absl/time/clock.h"
 #include "absl/time/time.h"
+#include "google/protobuf/io/coded_stream.h"
+#include "google/protobuf/io/zero_copy_stream_impl_lite.h"
 
 namespace roadcalib::server {
 namespace {
@@ -56,6 +58,16 @@ std::string Sha256(absl::string_view data) {
   unsigned char digest[SHA256_DIGEST_LENGTH];
   SHA256(reinterpret_cast<const unsigned char*>(data.data()), data.size(), digest);
   return std::string(reinterpret_cast<char*>(digest), sizeof(digest));
+}
+
+std::string Hex(absl::string_view raw) {
+  static const char* kDigits = "0123456789abcdef";
+  std::string out;
+  for (unsigned char c : raw) {
+    out += kDigits[c >> 4];
+    out += kDigits[c & 15];
+  }
+  return out;
 }
 
 absl::Status FsyncPath(const std::string& path, bool directory);
@@ -323,6 +335,18 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
   meta->mutable_created_at()->set_nanos(static_cast<int32_t>(
       absl::ToInt64Nanoseconds(now - absl::FromUnixSeconds(absl::ToUnixSeconds(now)))));
 
+  {
+    v1::StoredArtifact payload_only = artifact;
+    payload_only.clear_metadata();
+    std::string payload;
+    google::protobuf::io::StringOutputStream raw(&payload);
+    google::protobuf::io::CodedOutputStream coded(&raw);
+    coded.SetSerializationDeterministic(true);
+    payload_only.SerializeToCodedStream(&coded);
+    coded.Trim();
+    meta->mutable_ref()->set_content_sha256(Hex(Sha256(payload)));
+  }
+
   // Another replica may take the number we computed: link() then fails with EEXIST and we take
   // the next one. The version number is part of the payload, so the file is re-encoded each try.
   uint64_t version = *latest + 1;
@@ -410,6 +434,38 @@ absl::StatusOr<uint64_t> Registry::LatestVersion(const std::string& site_id, v1:
   return latest;
 }
 
+absl::StatusOr<v1::ArtifactRef> Registry::LatestRef(const std::string& site_id,
+                                                    v1::ArtifactKind kind,
+                                                    const std::string& sensor_id) const {
+  absl::StatusOr<uint64_t> latest = LatestVersion(site_id, kind, sensor_id);
+  if (!latest.ok()) return latest.status();
+  v1::ArtifactRef ref;
+  ref.set_kind(kind);
+  ref.set_sensor_id(sensor_id);
+  if (*latest == 0) return ref;
+  const std::string path = SensorDir(site_id, kind, sensor_id) + "/" + VersionFileName(*latest);
+  // Keyed by the file's identity too: a site directory removed by hand and written again reuses
+  // the names.
+  struct stat st;
+  const bool identified = ::stat(path.c_str(), &st) == 0;
+  const std::string key = identified ? absl::StrCat(path, "|", st.st_ino, "|", st.st_mtim.tv_sec,
+                                                    ".", st.st_mtim.tv_nsec)
+                                     : std::string();
+  if (identified) {
+    std::lock_guard<std::mutex> lock(refs_mu_);
+    if (auto it = refs_.find(key); it != refs_.end()) return it->second;
+  }
+  absl::StatusOr<v1::StoredArtifact> art = Read(site_id, kind, sensor_id, *latest);
+  if (!art.ok()) return art.status();
+  if (identified) {
+    std::lock_guard<std::mutex> lock(refs_mu_);
+    // A bound on memory, not a policy: a ref is cheap to read again.
+    if (refs_.size() >= 100000) refs_.clear();
+    refs_[key] = art->metadata().ref();
+  }
+  return art->metadata().ref();
+}
+
 absl::StatusOr<v1::StoredArtifact> Registry::ReadLatest(const std::string& site_id,
                                                         v1::ArtifactKind kind,
                                                         const std::string& sensor_id) const {
@@ -447,16 +503,6 @@ absl::StatusOr<std::vector<std::string>> Registry::ListSites(const std::string& 
 
 namespace {
 
-std::string Hex(absl::string_view raw) {
-  static const char* kDigits = "0123456789abcdef";
-  std::string out;
-  for (unsigned char c : raw) {
-    out += kDigits[c >> 4];
-    out += kDigits[c & 15];
-  }
-  return out;
-}
-
 bool IsSha256Hex(const std::string& s) {
   return s.size() == 64 && std::all_of(s.begin(), s.end(), [](char c) {
            return (c >= '0' && c <= '9') || (c >= 'a' && c <= 'f');
@@ -479,10 +525,19 @@ absl::StatusOr<std::string> Registry::PutBlob(const std::string& site_id, absl::
   // A file under this name is trusted only once its content hashes to the name: one damaged on
   // disk (a flipped byte, a truncation) would otherwise be kept forever, and every mapper naming
   // it would fail with DATA_LOSS however often it is retrained.
-  struct stat st;
-  if (::stat(final_path.c_str(), &st) == 0 && static_cast<size_t>(st.st_size) == bytes.size()) {
-    absl::StatusOr<std::string> existing = ReadFile(final_path);
-    if (existing.ok() && Hex(Sha256(*existing)) == sha) return sha;
+  // Compared through a mapping, byte for byte: no copy of a table that may be 100 MB.
+  if (const int fd = ::open(final_path.c_str(), O_RDONLY | O_CLOEXEC); fd >= 0) {
+    struct stat st;
+    bool same = false;
+    if (::fstat(fd, &st) == 0 && static_cast<size_t>(st.st_size) == bytes.size()) {
+      void* map = ::mmap(nullptr, bytes.size(), PROT_READ, MAP_SHARED, fd, 0);
+      if (map != MAP_FAILED) {
+        same = std::memcmp(map, bytes.data(), bytes.size()) == 0;
+        ::munmap(map, bytes.size());
+      }
+    }
+    ::close(fd);
+    if (same) return sha;
   }
   // Absent or damaged: rename() a synced temp file over the name. Never rewritten in place, since
   // readers may have the old file mapped; they keep its inode. Replacing a good copy that another

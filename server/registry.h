@@ -48,7 +48,7 @@ class Registry {
   static absl::StatusOr<std::unique_ptr<Registry>> Open(const std::string& root, bool create);
 
   // Publishes `artifact` as the next version of (site, kind, sensor); sets metadata.site_id,
-  // ref and created_at, and returns the stored metadata.
+  // ref (with the payload's content digest) and created_at, and returns the stored metadata.
   absl::StatusOr<v1::ArtifactMetadata> Publish(const std::string& site_id, v1::ArtifactKind kind,
                                                const std::string& sensor_id,
                                                v1::StoredArtifact artifact);
@@ -64,6 +64,10 @@ class Registry {
   // 0 when there is no version.
   absl::StatusOr<uint64_t> LatestVersion(const std::string& site_id, v1::ArtifactKind kind,
                                          const std::string& sensor_id) const;
+  // The highest version's ref (kind, sensor, version and content digest); version 0 when none.
+  // Versions are immutable, so each version's ref is read once and remembered.
+  absl::StatusOr<v1::ArtifactRef> LatestRef(const std::string& site_id, v1::ArtifactKind kind,
+                                            const std::string& sensor_id) const;
   // The highest version, NOT_FOUND when none.
   absl::StatusOr<v1::StoredArtifact> ReadLatest(const std::string& site_id, v1::ArtifactKind kind,
                                                 const std::string& sensor_id) const;
@@ -77,7 +81,7 @@ class Registry {
   // Blobs: raw bytes that readers memory-map (a mapper's pixel table), named by their SHA-256 and
   // referenced by the artifact that uses them. Written (temp file, fsync, rename, directory
   // fsync) before that artifact is published, so a listed version never names a missing blob;
-  // writing the same bytes twice is a no-op when the stored copy still hashes to its name, and
+  // writing the same bytes twice is a no-op when the stored copy still holds them, and
   // replaces it (rename over, never in place: mappings keep the old file) when it does not.
   // Returns the hex SHA-256.
   absl::StatusOr<std::string> PutBlob(const std::string& site_id, absl::string_view bytes);
@@ -105,6 +109,8 @@ class Registry {
   };
   mutable std::mutex latest_mu_;
   mutable std::unordered_map<std::string, LatestEntry> latest_;  // trusted listings, by directory
+  mutable std::mutex refs_mu_;
+  mutable std::unordered_map<std::string, v1::ArtifactRef> refs_;  // by version file path
   std::string SensorDir(const std::string& site_id, v1::ArtifactKind kind,
                         const std::string& sensor_id) const;
 

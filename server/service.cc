@@ -134,6 +134,24 @@ absl::StatusOr<std::string> CameraLidar(const v1::SiteConfig& site, const std::s
 
 // A pose only holds for the camera model and the LiDAR it was solved with: why stored extrinsics
 // do not pair with the camera's current LiDAR and intrinsics (empty: they do).
+// A version request's sensor: none for the site configuration, a valid id for any other kind.
+absl::Status CheckSensorOfKind(v1::ArtifactKind kind, const std::string& sensor_id) {
+  if (kind == v1::ARTIFACT_KIND_SITE) {
+    if (sensor_id.empty()) return absl::OkStatus();
+    return absl::InvalidArgumentError(
+        "sensor_id: must be empty for ARTIFACT_KIND_SITE (the site configuration has no sensor)");
+  }
+  return ValidateId(sensor_id, "sensor_id");
+}
+
+// Whether an artifact built from `used` still holds for `current`, the input's latest version:
+// the same version, or another with the same content (re-published or restored). Versions stored
+// before content digests existed compare by number.
+bool SameInput(const v1::ArtifactRef& used, const v1::ArtifactRef& current) {
+  return used.version() == current.version() ||
+         (!used.content_sha256().empty() && used.content_sha256() == current.content_sha256());
+}
+
 std::vector<std::string> UnpairedExtrinsics(const v1::StoredArtifact& extrinsics,
                                             const std::string& lidar_id,
                                             const v1::StoredArtifact& intrinsics) {
@@ -145,10 +163,10 @@ std::vector<std::string> UnpairedExtrinsics(const v1::StoredArtifact& extrinsics
   }
   for (const v1::ArtifactRef& ref : extrinsics.metadata().derived_from()) {
     if (ref.kind() == v1::ARTIFACT_KIND_INTRINSICS &&
-        ref.version() != intrinsics.metadata().ref().version()) {
+        !SameInput(ref, intrinsics.metadata().ref())) {
       reasons.push_back(absl::StrCat("were solved with intrinsics version ", ref.version(),
                                      ", the current intrinsics are version ",
-                                     intrinsics.metadata().ref().version()));
+                                     intrinsics.metadata().ref().version(), " (other values)"));
     }
   }
   return reasons;
@@ -1241,9 +1259,13 @@ absl::StatusOr<CalibrationService::Resolved> CalibrationService::ResolveLocator(
   out.mapper_version = *mapper_v;
   out.georeference_version = *geo_v;
   for (const v1::ArtifactRef& ref : out.entry->mapper_derived_from) {
-    absl::StatusOr<uint64_t> latest =
+    // The directory's stat first: the version's ref is read only when a newer version exists.
+    absl::StatusOr<uint64_t> latest_version =
         registry_->LatestVersion(site_id, ref.kind(), ref.sensor_id());
-    if (latest.ok() && *latest > ref.version()) out.mapper_stale = true;
+    if (!latest_version.ok() || *latest_version <= ref.version()) continue;
+    absl::StatusOr<v1::ArtifactRef> latest =
+        registry_->LatestRef(site_id, ref.kind(), ref.sensor_id());
+    if (latest.ok() && !SameInput(ref, *latest)) out.mapper_stale = true;
   }
   return out;
 }
@@ -1390,13 +1412,13 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
             ref.kind() != v1::ARTIFACT_KIND_INTRINSICS) {
           continue;
         }
-        absl::StatusOr<uint64_t> latest =
-            registry_->LatestVersion(req.site_id(), ref.kind(), ref.sensor_id());
+        absl::StatusOr<v1::ArtifactRef> latest =
+            registry_->LatestRef(req.site_id(), ref.kind(), ref.sensor_id());
         if (!latest.ok()) return latest.status();
-        if (*latest > ref.version()) {
+        if (latest->version() > ref.version() && !SameInput(ref, *latest)) {
           reasons.push_back(absl::StrCat(ArtifactKindName(ref.kind()), " of '", ref.sensor_id(),
-                                         "' is at version ", *latest, ", this was built from ",
-                                         ref.version()));
+                                         "' is at version ", latest->version(),
+                                         " (other values), this was built from ", ref.version()));
         }
       }
       // A pose, and a mapper built on it, hold only for the LiDAR they were made with: a camera
@@ -1555,10 +1577,8 @@ absl::Status CalibrationService::DoListVersions(const v1::ListVersionsRequest& r
   if (ArtifactKindName(req.kind()).empty()) {
     return absl::InvalidArgumentError("kind: must name an artifact kind");
   }
-  if (req.kind() != v1::ARTIFACT_KIND_SITE) {
-    if (absl::Status s = ValidateId(req.sensor_id(), "sensor_id"); !s.ok()) return s;
-  }
-  const std::string sensor = req.kind() == v1::ARTIFACT_KIND_SITE ? "" : req.sensor_id();
+  if (absl::Status s = CheckSensorOfKind(req.kind(), req.sensor_id()); !s.ok()) return s;
+  const std::string& sensor = req.sensor_id();
   size_t page = req.page_size() == 0 ? 100 : req.page_size();
   if (page > 1000) return absl::InvalidArgumentError("page_size: at most 1000");
   uint64_t before = UINT64_MAX;
@@ -1601,10 +1621,8 @@ absl::Status CalibrationService::DoRestoreVersion(const v1::RestoreVersionReques
   if (ArtifactKindName(req.kind()).empty()) {
     return absl::InvalidArgumentError("kind: must name an artifact kind");
   }
-  const std::string sensor = req.kind() == v1::ARTIFACT_KIND_SITE ? "" : req.sensor_id();
-  if (!sensor.empty()) {
-    if (absl::Status s = ValidateId(sensor, "sensor_id"); !s.ok()) return s;
-  }
+  if (absl::Status s = CheckSensorOfKind(req.kind(), req.sensor_id()); !s.ok()) return s;
+  const std::string& sensor = req.sensor_id();
   absl::StatusOr<v1::StoredArtifact> old =
       registry_->Read(req.site_id(), req.kind(), sensor, req.version());
   if (!old.ok()) return old.status();

@@ -279,6 +279,85 @@ TEST_F(ServiceTest, ImportedExtrinsicsComeBackFromGetCalibration) {
   EXPECT_FALSE(g.has_mapper());
 }
 
+// What was built from an input stays current while the input's content does: a re-published or
+// restored identical version is not a change; other values are.
+TEST_F(ServiceTest, StalenessFollowsContentNotVersionNumbers) {
+  PutSite("s1");
+  v1::PutIntrinsicsRequest intr;
+  intr.set_site_id("s1");
+  intr.set_camera_id("cam-1");
+  *intr.mutable_intrinsics() = Intrinsics(1920, 1080);
+  v1::PutIntrinsicsResponse iresp;
+  ASSERT_TRUE(service_->DoPutIntrinsics(intr, &iresp).ok());
+  const std::string digest_v1 = iresp.metadata().ref().content_sha256();
+  EXPECT_EQ(digest_v1.size(), 64u);
+  v1::PutExtrinsicsRequest put;
+  put.set_site_id("s1");
+  put.set_camera_id("cam-1");
+  put.set_source("test");
+  for (int i = 0; i < 16; ++i) put.mutable_t_camera_lidar()->add_matrix_row_major(i % 5 == 0);
+  v1::PutExtrinsicsResponse presp;
+  ASSERT_TRUE(service_->DoPutExtrinsics(put, &presp).ok());
+
+  v1::GetCalibrationRequest get;
+  get.set_site_id("s1");
+  get.set_camera_id("cam-1");
+  v1::GetSiteRequest get_site;
+  get_site.set_site_id("s1");
+  auto extrinsics_stale = [&](std::string* reason) {
+    v1::GetCalibrationResponse g;
+    EXPECT_TRUE(service_->DoGetCalibration(get, &g).ok());
+    v1::GetSiteResponse site;
+    EXPECT_TRUE(service_->DoGetSite(get_site, &site).ok());
+    bool site_says = false;
+    for (const v1::CurrentArtifact& a : site.artifacts()) {
+      if (a.metadata().ref().kind() == v1::ARTIFACT_KIND_EXTRINSICS) site_says = a.stale();
+    }
+    EXPECT_EQ(site_says, g.extrinsics_stale()) << g.extrinsics_stale_reason();
+    *reason = g.extrinsics_stale_reason();
+    return g.extrinsics_stale();
+  };
+  std::string reason;
+  EXPECT_FALSE(extrinsics_stale(&reason)) << reason;
+
+  // The same values again (version 2): the same digest, nothing stale.
+  ASSERT_TRUE(service_->DoPutIntrinsics(intr, &iresp).ok());
+  EXPECT_EQ(iresp.metadata().ref().version(), 2u);
+  EXPECT_EQ(iresp.metadata().ref().content_sha256(), digest_v1);
+  EXPECT_FALSE(extrinsics_stale(&reason)) << reason;
+
+  // Other values (version 3): stale.
+  intr.mutable_intrinsics()->set_fx_px(1010);
+  ASSERT_TRUE(service_->DoPutIntrinsics(intr, &iresp).ok());
+  EXPECT_NE(iresp.metadata().ref().content_sha256(), digest_v1);
+  EXPECT_TRUE(extrinsics_stale(&reason));
+  EXPECT_NE(reason.find("intrinsics version 1, the current intrinsics are version 3"),
+            std::string::npos)
+      << reason;
+
+  // Version 1 restored as version 4: current again.
+  v1::RestoreVersionRequest rr;
+  rr.set_site_id("s1");
+  rr.set_kind(v1::ARTIFACT_KIND_INTRINSICS);
+  rr.set_sensor_id("cam-1");
+  rr.set_version(1);
+  v1::RestoreVersionResponse rresp;
+  ASSERT_TRUE(service_->DoRestoreVersion(rr, &rresp).ok());
+  EXPECT_EQ(rresp.metadata().ref().version(), 4u);
+  EXPECT_EQ(rresp.metadata().ref().content_sha256(), digest_v1);
+  EXPECT_FALSE(extrinsics_stale(&reason)) << reason;
+
+  // Extrinsics stored before digests existed name their input by number alone: stale.
+  absl::StatusOr<v1::StoredArtifact> old =
+      registry_->ReadLatest("s1", v1::ARTIFACT_KIND_EXTRINSICS, "cam-1");
+  ASSERT_TRUE(old.ok());
+  for (v1::ArtifactRef& ref : *old->mutable_metadata()->mutable_derived_from()) {
+    ref.clear_content_sha256();
+  }
+  ASSERT_TRUE(registry_->Publish("s1", v1::ARTIFACT_KIND_EXTRINSICS, "cam-1", *old).ok());
+  EXPECT_TRUE(extrinsics_stale(&reason));
+}
+
 TEST_F(ServiceTest, ListSitesPaginates) {
   for (int i = 0; i < 7; ++i) PutSite("site-" + std::to_string(i));
   v1::ListSitesRequest req;
@@ -652,6 +731,37 @@ TEST_F(ServiceTest, BadRequestTable) {
          return service_->DoRestoreVersion(req, &resp);
        },
        absl::StatusCode::kNotFound, ""},
+      {"RestoreVersion site configuration with a sensor",
+       [this] {
+         v1::RestoreVersionRequest req;
+         req.set_site_id("s1");
+         req.set_kind(v1::ARTIFACT_KIND_SITE);
+         req.set_sensor_id("cam-1");
+         req.set_version(1);
+         v1::RestoreVersionResponse resp;
+         return service_->DoRestoreVersion(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "sensor_id: must be empty for ARTIFACT_KIND_SITE"},
+      {"RestoreVersion intrinsics without a camera",
+       [this] {
+         v1::RestoreVersionRequest req;
+         req.set_site_id("s1");
+         req.set_kind(v1::ARTIFACT_KIND_INTRINSICS);
+         req.set_version(1);
+         v1::RestoreVersionResponse resp;
+         return service_->DoRestoreVersion(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "sensor_id"},
+      {"ListVersions site configuration with a sensor",
+       [this] {
+         v1::ListVersionsRequest req;
+         req.set_site_id("s1");
+         req.set_kind(v1::ARTIFACT_KIND_SITE);
+         req.set_sensor_id("lidar-1");
+         v1::ListVersionsResponse resp;
+         return service_->DoListVersions(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "sensor_id: must be empty"},
   };
   for (const Case& c : cases) {
     const absl::Status s = c.call();

@@ -393,19 +393,34 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
         (*registry)->Publish("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1", *std::move(mapper)).ok());
   }
 
-  // A newer extrinsics version makes the mapper stale.
+  // Solving again from the same cones gives the same pose: a new version, but not a change, so
+  // the mapper stays current. One cone fewer gives another pose: the mapper is stale.
+  auto mapper_stale = [&](std::string* reason) {
+    site = c->GetSite(get);
+    EXPECT_TRUE(site.ok());
+    bool stale = false;
+    for (const auto& a : site->artifacts()) {
+      if (a.metadata().ref().kind() == v1::ARTIFACT_KIND_MAPPER) {
+        stale = a.stale();
+        *reason = a.stale_reason();
+      }
+    }
+    return stale;
+  };
   v1::SolveExtrinsicsRequest ext;
   ext.set_site_id("e2e-site");
   ext.set_camera_id("cam-1");
   for (const auto& cone : bundle->cameras[0].cones) *ext.add_correspondences() = cone;
-  ASSERT_TRUE(c->SolveExtrinsics(ext).ok());
-  site = c->GetSite(get);
-  ASSERT_TRUE(site.ok());
-  bool stale = false;
-  for (const auto& a : site->artifacts()) {
-    if (a.metadata().ref().kind() == v1::ARTIFACT_KIND_MAPPER) stale = a.stale();
-  }
-  EXPECT_TRUE(stale);
+  auto same = c->SolveExtrinsics(ext);
+  ASSERT_TRUE(same.ok()) << same.status();
+  std::string reason;
+  EXPECT_FALSE(mapper_stale(&reason)) << reason;
+  ext.mutable_correspondences()->RemoveLast();
+  auto other = c->SolveExtrinsics(ext);
+  ASSERT_TRUE(other.ok()) << other.status();
+  EXPECT_NE(other->metadata().ref().content_sha256(), same->metadata().ref().content_sha256());
+  EXPECT_TRUE(mapper_stale(&reason));
+  EXPECT_NE(reason.find("(other values)"), std::string::npos) << reason;
   v1::PixelToWGS84Request one;
   one.set_site_id("e2e-site");
   one.set_camera_id("cam-1");
@@ -413,6 +428,18 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   auto st = c->PixelToWGS84(one);
   ASSERT_TRUE(st.ok());
   EXPECT_TRUE(st->mapper_stale());
+  // Restoring the pose from every cone makes the mapper current again (and leaves the site as
+  // the tests after this one expect it).
+  v1::RestoreVersionRequest restore;
+  restore.set_site_id("e2e-site");
+  restore.set_kind(v1::ARTIFACT_KIND_EXTRINSICS);
+  restore.set_sensor_id("cam-1");
+  restore.set_version(same->metadata().ref().version());
+  ASSERT_TRUE(c->RestoreVersion(restore).ok());
+  EXPECT_FALSE(mapper_stale(&reason)) << reason;
+  st = c->PixelToWGS84(one);
+  ASSERT_TRUE(st.ok());
+  EXPECT_FALSE(st->mapper_stale());
 }
 
 TEST_F(EndToEndTest, ReportOfTheCalibratedSite) {

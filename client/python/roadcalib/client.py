@@ -230,8 +230,8 @@ class Client:
 
         Sent in batches of ``batch_size`` pixels. ``include_covariance`` also asks for each
         position's ``horizontal_covariance_enu_m2`` (else None; it adds a third to a response).
-        ``self.last_mapper_stale`` tells whether the mapper that answered was built from older
-        extrinsics or road model than the current ones.
+        ``self.last_mapper_stale`` tells whether an input the answering mapper was built from
+        (intrinsics, extrinsics, road model) now has a newer version with other content.
         """
         out: List[Location] = []
         self.last_mapper_stale = False
