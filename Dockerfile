@@ -73,7 +73,9 @@ WORKDIR /var/lib/roadcalib
 EXPOSE 50051
 # grpc.health.v1 through the CLI: exit 0 only when SERVING (NOT_SERVING during a drain).
 # It assumes the default port: change it too when ROADCALIB_LISTEN names another one. --timeout_s
-# keeps the check's own deadline (30 s by default) inside docker's --timeout.
+# keeps the check's own deadline (30 s by default) inside docker's --timeout. With TLS, set
+# ROADCALIB_TLS_CA_FILE in the container to the CA of the server's certificate (whose SANs must
+# hold 127.0.0.1): the check then speaks TLS; the server's own ROADCALIB_TLS_* files are not used.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=30s --retries=3 \
   CMD ["roadcalib", "health", "--server", "127.0.0.1:50051", "--timeout_s", "3"]
 # The server is PID 1: it handles SIGTERM/SIGINT itself (drain, then exit).

@@ -126,9 +126,9 @@ constexpr char kTopUsage[] =
     "commands: calibrate, batch, locate, sites, show, report, import, export, convert, health,\n"
     "compare\n"
     "--server defaults to $ROADCALIB_SERVER, else 127.0.0.1:50051. Commands that talk to a\n"
-    "server also take --tls_ca FILE (TLS), --tls_cert FILE --tls_key FILE (mTLS) and --token T\n"
-    "(or $ROADCALIB_TLS_CA_FILE, $ROADCALIB_TLS_CERT_FILE, $ROADCALIB_TLS_KEY_FILE,\n"
-    "$ROADCALIB_TOKEN).\n";
+    "server also take --tls_ca FILE (TLS), --tls_cert FILE --tls_key FILE (mTLS, with --tls_ca)\n"
+    "and --token T (or $ROADCALIB_TLS_CA_FILE, $ROADCALIB_TLS_CLIENT_CERT_FILE,\n"
+    "$ROADCALIB_TLS_CLIENT_KEY_FILE, $ROADCALIB_TOKEN).\n";
 
 using Flags = std::map<std::string, std::string>;
 
@@ -174,7 +174,9 @@ std::string ServerOf(const Flags& f) {
 }
 
 // TLS and token options: --tls_ca/--tls_cert/--tls_key/--token, else ROADCALIB_TLS_CA_FILE,
-// ROADCALIB_TLS_CERT_FILE, ROADCALIB_TLS_KEY_FILE, ROADCALIB_TOKEN.
+// ROADCALIB_TLS_CLIENT_CERT_FILE, ROADCALIB_TLS_CLIENT_KEY_FILE, ROADCALIB_TOKEN. Not the
+// server's ROADCALIB_TLS_CERT_FILE / _KEY_FILE: a health probe run inside the server's container
+// would present the server's own certificate.
 void ApplySecurity(const Flags& f, ClientOptions* o) {
   auto pick = [&](const char* flag, const char* env, std::string* out) {
     if (auto it = f.find(flag); it != f.end()) {
@@ -184,8 +186,8 @@ void ApplySecurity(const Flags& f, ClientOptions* o) {
     }
   };
   pick("tls_ca", "ROADCALIB_TLS_CA_FILE", &o->tls_ca_file);
-  pick("tls_cert", "ROADCALIB_TLS_CERT_FILE", &o->tls_cert_file);
-  pick("tls_key", "ROADCALIB_TLS_KEY_FILE", &o->tls_key_file);
+  pick("tls_cert", "ROADCALIB_TLS_CLIENT_CERT_FILE", &o->tls_cert_file);
+  pick("tls_key", "ROADCALIB_TLS_CLIENT_KEY_FILE", &o->tls_key_file);
   pick("token", "ROADCALIB_TOKEN", &o->token);
 }
 

@@ -39,6 +39,12 @@ absl::Status ValidateClientOptions(const ClientOptions& o) {
   if (o.read_deadline_s <= 0 || o.locate_deadline_s <= 0 || o.calibrate_deadline_s <= 0) {
     return absl::InvalidArgumentError("deadlines: must be positive");
   }
+  if ((!o.tls_cert_file.empty() || !o.tls_key_file.empty()) && o.tls_ca_file.empty()) {
+    // Without a CA the channel would be plaintext, the certificate unused and the token exposed.
+    return absl::InvalidArgumentError(
+        "tls_cert_file / tls_key_file: a client certificate needs tls_ca_file too (the CA that "
+        "signed the server's certificate); without it the channel would be plaintext");
+  }
   if (o.max_message_mb < 4 || o.max_message_mb > 2047) {
     return absl::InvalidArgumentError("max_message_mb: must be in 4..2047");
   }

@@ -21,7 +21,8 @@ struct ClientOptions {
   double calibrate_deadline_s = 900;       // CalibrateIntrinsics, SolveExtrinsics, FitRoad, ...
   int max_message_mb = 1024;
   // Security (empty: off). tls_ca_file: PEM roots that sign the server's certificate (TLS);
-  // tls_cert_file + tls_key_file: this client's certificate (mTLS); token: sent as
+  // tls_cert_file + tls_key_file: this client's certificate (mTLS, with tls_ca_file:
+  // INVALID_ARGUMENT without it); token: sent as
   // `authorization: Bearer <token>` on every call.
   std::string tls_ca_file;
   std::string tls_cert_file;

@@ -117,7 +117,10 @@ spec:
             # ROADCALIB_TLS_CERT_FILE=/etc/roadcalib/tls/tls.crt,
             # ROADCALIB_TLS_KEY_FILE=/etc/roadcalib/tls/tls.key,
             # ROADCALIB_TOKENS_FILE=/etc/roadcalib/tokens/tokens. The base serves plaintext so that
-            # the kubelet's gRPC probes (which do not speak TLS) work; with TLS, probe by exec.
+            # the kubelet's gRPC probes (which do not speak TLS) work. With TLS, probe by exec
+            # (the command above) and set ROADCALIB_TLS_CA_FILE to the CA that signed tls.crt
+            # (cert-manager writes it as ca.crt), with 127.0.0.1 among the certificate's SANs (or
+            # --server naming one of its hosts).
             - name: tls
               mountPath: /etc/roadcalib/tls
               readOnly: true

@@ -188,6 +188,12 @@ TEST_F(SecurityTest, MutualTlsNeedsAClientCertificateFromTheTrustedCa) {
   auto intruder =
       Connect(server, "", true, "intruder");  // signed by a CA the server does not trust
   EXPECT_EQ(PutSite(**intruder, "site-m"), absl::StatusCode::kUnavailable);
+  // A certificate without a CA would leave the channel plaintext: refused before connecting.
+  auto plaintext_with_cert = Connect(server, "", false, "client");
+  ASSERT_FALSE(plaintext_with_cert.ok());
+  EXPECT_EQ(plaintext_with_cert.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(plaintext_with_cert.status().message().find("needs tls_ca_file"), std::string::npos)
+      << plaintext_with_cert.status();
 }
 
 }  // namespace

@@ -277,6 +277,10 @@ def test_tls_and_token(tmp_path):
             with pytest.raises(roadcalib.RpcError) as e:
                 c.put_site(site)
             assert e.value.code == "UNAUTHENTICATED"
+        # A client certificate without a CA would leave the channel plaintext: refused.
+        with pytest.raises(ValueError, match="needs tls_ca_file"):
+            roadcalib.Client(address, tls_cert_file=str(tmp_path / "server.pem"),
+                             tls_key_file=str(tmp_path / "server.key"))
     finally:
         server.send_signal(signal.SIGTERM)
         assert server.wait(timeout=30) == 0

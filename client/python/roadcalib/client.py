@@ -86,13 +86,19 @@ class Client:
         tls_key_file: Optional[str] = None,
     ):
         """``tls_ca_file``: PEM roots of the server's certificate (TLS); ``tls_cert_file`` and
-        ``tls_key_file``: this client's certificate (mTLS); ``token``: sent as
+        ``tls_key_file``: this client's certificate (mTLS; ValueError without ``tls_ca_file``);
+        ``token``: sent as
         ``authorization: Bearer <token>`` on every call."""
         limit = max_message_mb * 1024 * 1024
         options = [
             ("grpc.max_send_message_length", limit),
             ("grpc.max_receive_message_length", limit),
         ]
+        if (tls_cert_file or tls_key_file) and not tls_ca_file:
+            # Without a CA the channel would be plaintext, the certificate unused.
+            raise ValueError(
+                "tls_cert_file / tls_key_file: a client certificate needs tls_ca_file too"
+            )
         if tls_ca_file:
 
             def read(path: Optional[str]) -> Optional[bytes]:
