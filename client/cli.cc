@@ -1038,6 +1038,8 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
           "(inlier mean %.3f px), %d located grid pixels\n",
           c.camera_id, c.figures.size(), c.scan_points_drawn, c.cones.size(), n ? sum / n : 0.0,
           c.located_ok);
+      for (const std::string& note : c.notes)
+        err << "camera " << c.camera_id << ": " << note << "\n";
     }
     out << "report: " << report->html_path << "\n";
     return 0;

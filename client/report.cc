@@ -657,6 +657,7 @@ absl::StatusOr<ReportSummary> WriteSiteReport(const std::string& site_id,
     }
     s.figures.push_back(prefix + "_error_vs_range.png");
     absl::StrAppend(&body, CameraSection(in, s, notes));
+    s.notes = std::move(notes);
     summary.cameras.push_back(std::move(s));
   }
   summary.html_path = (fs::path(out_dir) / "index.html").string();

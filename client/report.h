@@ -66,6 +66,7 @@ struct CameraReportSummary {
   int64_t scan_points_drawn = 0;  // inside the image
   int64_t located_ok = 0;
   std::vector<std::string> figures;  // paths written
+  std::vector<std::string> notes;    // what the report could not show, and why (also in the HTML)
 };
 
 struct ReportSummary {

@@ -521,6 +521,13 @@ TEST_F(EndToEndTest, ReportOfTheCalibratedSite) {
                                   "--site", "e2e-site", "--camera", "cam-9", "--out", out});
   EXPECT_EQ(bad.exit_code, 1);
   EXPECT_NE(bad.err.find("cam-9"), std::string::npos) << bad.err;
+  // What a report could not show is said on stderr too, not only inside the HTML.
+  CommandResult no_scan =
+      RunCommand({BinDir() + "/roadcalib", "report", "--server", server_->address(), "--site",
+                  "e2e-site", "--out", *dir_ + "/report-no-scan"});
+  EXPECT_EQ(no_scan.exit_code, 0) << no_scan.err;
+  EXPECT_NE(no_scan.err.find("camera cam-1: No scan given (--bundle)"), std::string::npos)
+      << no_scan.err;
 }
 
 // A real calibration (OpenCalib's sample) imported through the CLI, exported in every format and
