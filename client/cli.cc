@@ -35,7 +35,8 @@ const Command kCommands[] = {
      "roadcalib calibrate --server ADDR --bundle DIR [--mapper METHOD] [--mode best|paper]\n"
      "  Runs the whole chain for the site in bundle DIR (site-bundle format 1): site\n"
      "  configuration, intrinsics, georeference, road fit, extrinsics, mapper; prints each step's\n"
-     "  figures. METHOD: raycast (default), random_forest, decision_tree.\n"
+     "  figures. METHOD: raycast (default; random_forest in paper mode), random_forest,\n"
+     "  decision_tree.\n"
      "  --deadline_s S   deadline of each calibration call (default 900)\n"
      "  --quadric_patches true   fit quadric road patches where the returns bend\n"
      "  --fit_sampling_seed N    seed of the road fit's plane sampling (default 0); another seed\n"
@@ -97,7 +98,8 @@ const Command kCommands[] = {
      "  opencalib (intrinsic JSON[,extrinsic JSON]), tumtraf (camera JSON[,LiDAR JSON]). The\n"
      "  file is validated first: rotation orthonormal, projection matrices consistent with\n"
      "  K[R|t], the image size that of --image. A site that does not exist is created with\n"
-     "  this camera and LiDAR --lidar (default lidar-1).\n",
+     "  this camera and LiDAR --lidar (default lidar-1); that needs a token with the query\n"
+     "  scope (a calibrate-only token cannot read the site to see it is missing).\n",
      {"server", "site", "camera", "format", "in", "image", "lidar", "camera_name", "lidar_name",
       "width", "height", "tumtraf_camera"}},
     {"export",
