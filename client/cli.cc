@@ -67,6 +67,12 @@ const Command kCommands[] = {
      "roadcalib sites --server ADDR [--page_size N]\n"
      "  Lists the registry's sites (all pages).\n",
      {"server", "page_size"}},
+    {"delete",
+     "roadcalib delete --server ADDR --site ID --confirm ID\n"
+     "  Takes a site out of service (DeleteSite; needs a token with the admin scope): its whole\n"
+     "  history moves to the registry's trash/ directory, whose entry is printed. --confirm\n"
+     "  repeats the site id.\n",
+     {"server", "site", "confirm"}},
     {"show",
      "roadcalib show --server ADDR --site ID\n"
      "  Describes a site: its sensors and the current version of each artifact, with stale "
@@ -125,8 +131,8 @@ const Command kCommands[] = {
 constexpr char kTopUsage[] =
     "roadcalib: client of the roadcalib calibration service\n"
     "usage: roadcalib COMMAND [--flag value ...]; roadcalib COMMAND --help\n"
-    "commands: calibrate, batch, locate, sites, show, report, import, export, convert, health,\n"
-    "compare\n"
+    "commands: calibrate, batch, locate, sites, show, delete, report, import, export, convert,\n"
+    "health, compare\n"
     "--server defaults to $ROADCALIB_SERVER, else 127.0.0.1:50051. Commands that talk to a\n"
     "server also take --tls_ca FILE (TLS), --tls_cert FILE --tls_key FILE (mTLS, with --tls_ca)\n"
     "and --token T (or $ROADCALIB_TLS_CA_FILE, $ROADCALIB_TLS_CLIENT_CERT_FILE,\n"
@@ -1066,6 +1072,21 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       }
       req.set_page_token(r->next_page_token());
     } while (!req.page_token().empty());
+    return 0;
+  }
+
+  if (name == "delete") {
+    absl::StatusOr<std::string> site = Need(*flags, "site");
+    absl::StatusOr<std::string> confirm = Need(*flags, "confirm");
+    if (!site.ok()) return fail(site.status(), 2);
+    if (!confirm.ok()) return fail(confirm.status(), 2);
+    v1::DeleteSiteRequest req;
+    req.set_site_id(*site);
+    req.set_confirm_site_id(*confirm);
+    absl::StatusOr<v1::DeleteSiteResponse> r = (*client)->DeleteSite(req);
+    if (!r.ok()) return fail(r.status());
+    out << "deleted site " << *site << ": its history is in the registry's trash/"
+        << r->trash_name() << "\n";
     return 0;
   }
 

@@ -133,6 +133,7 @@ RC_CLIENT_CALL(GetCalibration, read_deadline_s)
 RC_CLIENT_CALL(ListSites, read_deadline_s)
 RC_CLIENT_CALL(ListVersions, read_deadline_s)
 RC_CLIENT_CALL(RestoreVersion, read_deadline_s)
+RC_CLIENT_CALL(DeleteSite, read_deadline_s)
 #undef RC_CLIENT_CALL
 
 }  // namespace roadcalib::client

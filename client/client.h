@@ -55,6 +55,7 @@ class Client {
   absl::StatusOr<v1::ListSitesResponse> ListSites(const v1::ListSitesRequest& req);
   absl::StatusOr<v1::ListVersionsResponse> ListVersions(const v1::ListVersionsRequest& req);
   absl::StatusOr<v1::RestoreVersionResponse> RestoreVersion(const v1::RestoreVersionRequest& req);
+  absl::StatusOr<v1::DeleteSiteResponse> DeleteSite(const v1::DeleteSiteRequest& req);
 
   // grpc.health.v1 Check of `service` ("" = the whole server): true when SERVING.
   absl::StatusOr<bool> Healthy(const std::string& service = "");

@@ -32,6 +32,7 @@ absl::string_view RequiredScope(absl::string_view rpc) {
        {"PixelToWGS84", "WGS84ToPixel", "GetSite", "GetCalibration", "ListSites", "ListVersions"}) {
     if (rpc == r) return "query";
   }
+  if (rpc == "DeleteSite") return "admin";
   return "";
 }
 
@@ -72,9 +73,11 @@ absl::StatusOr<std::shared_ptr<const TokenTable>> TokenTable::Parse(absl::string
         e.principal.calibrate = true;
       } else if (scope == "query") {
         e.principal.query = true;
+      } else if (scope == "admin") {
+        e.principal.admin = true;
       } else {
-        return absl::InvalidArgumentError(
-            absl::StrCat("line ", line_no, ": unknown scope '", scope, "' (calibrate, query)"));
+        return absl::InvalidArgumentError(absl::StrCat("line ", line_no, ": unknown scope '", scope,
+                                                       "' (calibrate, query, admin)"));
       }
     }
     if (f.size() == 3 && f[2] != "*") {
@@ -118,7 +121,8 @@ absl::StatusOr<const Principal*> TokenTable::Authorize(
   if (scope.empty()) {
     return absl::PermissionDeniedError(absl::StrCat(rpc, ": not an authorised method"));
   }
-  if ((scope == "calibrate" && !who->calibrate) || (scope == "query" && !who->query)) {
+  if ((scope == "calibrate" && !who->calibrate) || (scope == "query" && !who->query) ||
+      (scope == "admin" && !who->admin)) {
     return absl::PermissionDeniedError(
         absl::StrCat(rpc, " needs the '", scope, "' scope, which ", who->name, " lacks"));
   }

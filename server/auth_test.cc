@@ -2,6 +2,8 @@
 
 #include <gtest/gtest.h>
 
+#include "roadcalib/v1/calibration.pb.h"
+
 namespace roadcalib::server {
 namespace {
 
@@ -30,6 +32,17 @@ TEST(AuthTest, ScopesSitesAndErrors) {
             absl::StatusCode::kUnauthenticated);
   EXPECT_EQ((*t)->Authorize("Bearer admin-0123456789abcdef", "Unknown", "a").status().code(),
             absl::StatusCode::kPermissionDenied);
+  // Deleting a site takes its own scope: calibrate and query together do not give it.
+  auto denied = (*t)->Authorize("Bearer admin-0123456789abcdef", "DeleteSite", "a");
+  EXPECT_EQ(denied.status().code(), absl::StatusCode::kPermissionDenied);
+  EXPECT_NE(denied.status().message().find("'admin' scope"), std::string::npos) << denied.status();
+  auto ops = TokenTable::Parse("ops-0123456789abcdefgh admin a-1\n");
+  ASSERT_TRUE(ops.ok()) << ops.status();
+  EXPECT_TRUE((*ops)->Authorize("Bearer ops-0123456789abcdefgh", "DeleteSite", "a-1").ok());
+  EXPECT_EQ((*ops)->Authorize("Bearer ops-0123456789abcdefgh", "DeleteSite", "b-2").status().code(),
+            absl::StatusCode::kPermissionDenied);
+  EXPECT_EQ((*ops)->Authorize("Bearer ops-0123456789abcdefgh", "GetSite", "a-1").status().code(),
+            absl::StatusCode::kPermissionDenied);
 
   for (const char* bad :
        {"", "# only a comment\n", "short query\n", "token-0123456789abcdef write\n",
@@ -38,6 +51,17 @@ TEST(AuthTest, ScopesSitesAndErrors) {
     EXPECT_FALSE(TokenTable::Parse(bad).ok()) << bad;
   }
   EXPECT_EQ(TokenTable::Load("/nonexistent/tokens").status().code(), absl::StatusCode::kNotFound);
+}
+
+// A method added to the service without a scope would be refused to every token.
+TEST(AuthTest, EveryMethodOfTheServiceHasAScope) {
+  const google::protobuf::ServiceDescriptor* service =
+      v1::PutSiteRequest::descriptor()->file()->FindServiceByName("CalibrationService");
+  ASSERT_NE(service, nullptr);
+  ASSERT_GE(service->method_count(), 16);
+  for (int i = 0; i < service->method_count(); ++i) {
+    EXPECT_FALSE(RequiredScope(service->method(i)->name()).empty()) << service->method(i)->name();
+  }
 }
 
 }  // namespace

@@ -501,6 +501,26 @@ absl::StatusOr<std::vector<std::string>> Registry::ListSites(const std::string& 
   return out;
 }
 
+absl::StatusOr<std::string> Registry::DeleteSite(const std::string& site_id) {
+  if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
+  const std::string trash = root_ + "/trash";
+  if (absl::Status s = MkdirP(trash); !s.ok()) return s;
+  thread_local std::mt19937_64 rng(std::random_device{}());
+  const std::string name = absl::StrCat(
+      site_id, ".", absl::FormatTime("%Y%m%dT%H%M%E6SZ", absl::Now(), absl::UTCTimeZone()), ".",
+      absl::StrFormat("%08x", static_cast<uint32_t>(rng())));
+  const std::string from = root_ + "/sites/" + site_id;
+  if (::rename(from.c_str(), (trash + "/" + name).c_str()) != 0) {
+    if (errno == ENOENT) {
+      return absl::NotFoundError(absl::StrCat("site '", site_id, "' not found"));
+    }
+    return ErrnoStatus("cannot move to the trash", from);
+  }
+  if (absl::Status s = FsyncPath(root_ + "/sites", true); !s.ok()) return s;
+  if (absl::Status s = FsyncPath(trash, true); !s.ok()) return s;
+  return name;
+}
+
 namespace {
 
 bool IsSha256Hex(const std::string& s) {

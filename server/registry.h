@@ -5,6 +5,7 @@
 //   FORMAT                                     "roadcalib-registry <format>"
 //   sites/<site_id>/<kind>/<sensor>/v<20 digits>.rca   one immutable version
 //   sites/<site_id>/blobs/<sha256 hex>.bin             a large immutable table (content-addressed)
+//   trash/<site_id>.<UTC time>.<random>/               a deleted site, as it was
 // (<sensor> is "_" for the site configuration.) A version file is an envelope:
 //   "RCAL" | u32 format | u64 payload length | 32-byte SHA-256 of the payload | payload
 // with the payload a serialized roadcalib.v1.StoredArtifact. Both are little-endian.
@@ -77,6 +78,12 @@ class Registry {
                                                        v1::ArtifactKind kind) const;
   // Site ids greater than `after`, sorted, at most `limit`.
   absl::StatusOr<std::vector<std::string>> ListSites(const std::string& after, size_t limit) const;
+
+  // Moves sites/<site_id> whole to trash/<site_id>.<UTC time>.<random> in one rename (then fsyncs
+  // both directories) and returns that name. NOT_FOUND when the site has no directory. Readers
+  // that hold its files open or mapped keep them. A publish racing the rename fails, or leaves
+  // a directory without a site configuration, which lists but does not serve.
+  absl::StatusOr<std::string> DeleteSite(const std::string& site_id);
 
   // Blobs: raw bytes that readers memory-map (a mapper's pixel table), named by their SHA-256 and
   // referenced by the artifact that uses them. Written (temp file, fsync, rename, directory

@@ -391,29 +391,32 @@ RC_RPC(GetCalibration, false, req->site_id())
 RC_RPC(ListSites, false, "")
 RC_RPC(ListVersions, false, req->site_id())
 RC_RPC(RestoreVersion, false, req->site_id())
+RC_RPC(DeleteSite, false, req->site_id())
 #undef RC_RPC
 
 absl::StatusOr<v1::SiteConfig> CalibrationService::LoadSite(const std::string& site_id) const {
   if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
-  absl::StatusOr<uint64_t> version = registry_->LatestVersion(site_id, v1::ARTIFACT_KIND_SITE, "");
-  if (!version.ok()) return version.status();
-  if (*version == 0) {
+  // Keyed by the version's content digest as well as its number: a site deleted and created
+  // again restarts at version 1.
+  absl::StatusOr<v1::ArtifactRef> ref = registry_->LatestRef(site_id, v1::ARTIFACT_KIND_SITE, "");
+  if (!ref.ok()) return ref.status();
+  if (ref->version() == 0) {
     return absl::NotFoundError(
         absl::StrCat("site '", site_id, "' not found (create it with PutSite)"));
   }
+  const std::string key = absl::StrCat(ref->version(), ":", ref->content_sha256());
   {
     std::lock_guard<std::mutex> lock(site_cache_mu_);
-    if (auto it = site_cache_.find(site_id);
-        it != site_cache_.end() && it->second.first == *version) {
+    if (auto it = site_cache_.find(site_id); it != site_cache_.end() && it->second.first == key) {
       return it->second.second;
     }
   }
   absl::StatusOr<v1::StoredArtifact> a =
-      registry_->Read(site_id, v1::ARTIFACT_KIND_SITE, "", *version);
+      registry_->Read(site_id, v1::ARTIFACT_KIND_SITE, "", ref->version());
   if (!a.ok()) return a.status();
   std::lock_guard<std::mutex> lock(site_cache_mu_);
   if (site_cache_.size() > 100000) site_cache_.clear();
-  site_cache_[site_id] = {*version, a->site()};
+  site_cache_[site_id] = {key, a->site()};
   return a->site();
 }
 
@@ -1127,14 +1130,23 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
 }
 
 absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationService::LoadLocator(
-    const std::string& site_id, const std::string& camera_id, uint64_t mapper_version,
-    const std::string& lidar_id, uint64_t georeference_version) {
+    const std::string& site_id, const std::string& camera_id, const v1::ArtifactRef& mapper_ref,
+    const std::string& lidar_id, const v1::ArtifactRef& georeference_ref) {
+  const uint64_t mapper_version = mapper_ref.version();
+  const uint64_t georeference_version = georeference_ref.version();
   absl::StatusOr<v1::StoredArtifact> mapper_art =
       registry_->Read(site_id, v1::ARTIFACT_KIND_MAPPER, camera_id, mapper_version);
   if (!mapper_art.ok()) return mapper_art.status();
   absl::StatusOr<v1::StoredArtifact> geo_art =
       registry_->Read(site_id, v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id, georeference_version);
   if (!geo_art.ok()) return geo_art.status();
+  // The cache keys this entry by the refs' digests: what was read must be what they name (it is
+  // not when the site was deleted and written again in between).
+  if (mapper_art->metadata().ref().content_sha256() != mapper_ref.content_sha256() ||
+      geo_art->metadata().ref().content_sha256() != georeference_ref.content_sha256()) {
+    return absl::AbortedError(
+        absl::StrCat("site '", site_id, "' changed while its mapper was being read: retry"));
+  }
   const v1::StoredMapper& stored = mapper_art->mapper();
   absl::StatusOr<MapperModel> model = FromProto(stored);
   if (!model.ok()) return model.status();
@@ -1180,10 +1192,13 @@ absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationSer
 
 absl::StatusOr<std::shared_ptr<const CalibrationService::LocatorEntry>>
 CalibrationService::GetLocator(const std::string& site_id, const std::string& camera_id,
-                               uint64_t mapper_version, const std::string& lidar_id,
-                               uint64_t georeference_version) {
-  const std::string key = absl::StrCat(site_id, "/", camera_id, "@", mapper_version, "/", lidar_id,
-                                       "@", georeference_version);
+                               const v1::ArtifactRef& mapper_ref, const std::string& lidar_id,
+                               const v1::ArtifactRef& georeference_ref) {
+  // Versions and their content digests: another incarnation of the site (deleted, created
+  // again) reuses the numbers.
+  const std::string key = absl::StrCat(
+      site_id, "/", camera_id, "@", mapper_ref.version(), ":", mapper_ref.content_sha256(), "/",
+      lidar_id, "@", georeference_ref.version(), ":", georeference_ref.content_sha256());
   {
     std::lock_guard<std::mutex> lock(cache_mu_);
     if (auto it = cache_.find(key); it != cache_.end()) {
@@ -1192,7 +1207,7 @@ CalibrationService::GetLocator(const std::string& site_id, const std::string& ca
     }
   }
   absl::StatusOr<std::shared_ptr<LocatorEntry>> loaded =
-      LoadLocator(site_id, camera_id, mapper_version, lidar_id, georeference_version);
+      LoadLocator(site_id, camera_id, mapper_ref, lidar_id, georeference_ref);
   // Loading parses the mapper and builds the surface through large transient buffers; glibc keeps
   // freed ones in its heap, which over many sites costs ~30% more RSS than the cached locators
   // hold (measured: 28 vs 22 MB a site). Give them back.
@@ -1230,24 +1245,24 @@ absl::StatusOr<CalibrationService::Resolved> CalibrationService::ResolveLocator(
   if (!cam.ok()) return cam.status();
   const std::string lidar_id = (*cam)->lidar_id();
   Resolved out;
-  absl::StatusOr<uint64_t> mapper_v =
-      registry_->LatestVersion(site_id, v1::ARTIFACT_KIND_MAPPER, camera_id);
-  if (!mapper_v.ok()) return mapper_v.status();
-  if (*mapper_v == 0) {
+  absl::StatusOr<v1::ArtifactRef> mapper_ref =
+      registry_->LatestRef(site_id, v1::ARTIFACT_KIND_MAPPER, camera_id);
+  if (!mapper_ref.ok()) return mapper_ref.status();
+  if (mapper_ref->version() == 0) {
     return absl::FailedPreconditionError(
         absl::StrCat("camera '", camera_id, "' in site '", site_id,
                      "' has no mapper: run TrainMapper first (after SolveExtrinsics and FitRoad)"));
   }
-  absl::StatusOr<uint64_t> geo_v =
-      registry_->LatestVersion(site_id, v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id);
-  if (!geo_v.ok()) return geo_v.status();
-  if (*geo_v == 0) {
+  absl::StatusOr<v1::ArtifactRef> geo_ref =
+      registry_->LatestRef(site_id, v1::ARTIFACT_KIND_GEOREFERENCE, lidar_id);
+  if (!geo_ref.ok()) return geo_ref.status();
+  if (geo_ref->version() == 0) {
     return absl::FailedPreconditionError(absl::StrCat("lidar '", lidar_id, "' in site '", site_id,
                                                       "' has no georeference: run Georeference "
                                                       "first"));
   }
   absl::StatusOr<std::shared_ptr<const LocatorEntry>> entry =
-      GetLocator(site_id, camera_id, *mapper_v, lidar_id, *geo_v);
+      GetLocator(site_id, camera_id, *mapper_ref, lidar_id, *geo_ref);
   if (!entry.ok()) return entry.status();
   if ((*entry)->mapper_lidar_id != lidar_id) {
     return absl::FailedPreconditionError(
@@ -1256,8 +1271,8 @@ absl::StatusOr<CalibrationService::Resolved> CalibrationService::ResolveLocator(
                      "': run SolveExtrinsics and TrainMapper first"));
   }
   out.entry = *entry;
-  out.mapper_version = *mapper_v;
-  out.georeference_version = *geo_v;
+  out.mapper_version = mapper_ref->version();
+  out.georeference_version = geo_ref->version();
   for (const v1::ArtifactRef& ref : out.entry->mapper_derived_from) {
     // The directory's stat first: the version's ref is read only when a newer version exists.
     absl::StatusOr<uint64_t> latest_version =
@@ -1632,6 +1647,35 @@ absl::Status CalibrationService::DoRestoreVersion(const v1::RestoreVersionReques
       registry_->Publish(req.site_id(), req.kind(), sensor, std::move(copy));
   if (!meta.ok()) return meta.status();
   *resp->mutable_metadata() = *meta;
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoDeleteSite(const v1::DeleteSiteRequest& req,
+                                              v1::DeleteSiteResponse* resp) {
+  if (absl::Status s = ValidateId(req.site_id(), "site_id"); !s.ok()) return s;
+  if (req.confirm_site_id() != req.site_id()) {
+    return absl::InvalidArgumentError(
+        "confirm_site_id: must repeat site_id (a guard against deleting the wrong site)");
+  }
+  // No LoadSite first: a site whose configuration is damaged or missing can be deleted too.
+  absl::StatusOr<std::string> trash = registry_->DeleteSite(req.site_id());
+  if (!trash.ok()) return trash.status();
+  resp->set_trash_name(*trash);
+  // This process's caches let go of the site now; other replicas' miss it by its digests.
+  {
+    std::lock_guard<std::mutex> lock(site_cache_mu_);
+    site_cache_.erase(req.site_id());
+  }
+  std::lock_guard<std::mutex> lock(cache_mu_);
+  const std::string prefix = req.site_id() + "/";
+  for (auto it = cache_lru_.begin(); it != cache_lru_.end();) {
+    if (absl::StartsWith(*it, prefix)) {
+      cache_.erase(*it);
+      it = cache_lru_.erase(it);
+    } else {
+      ++it;
+    }
+  }
   return absl::OkStatus();
 }
 

@@ -2,8 +2,9 @@
 // roadcalib.v1.CalibrationService on gRPC's callback API.
 //
 // Stateless: every call reads what it needs from the Registry and publishes what it computes
-// there. The only cache holds PixelLocators keyed by the (immutable) mapper and georeference
-// versions they were built from, so replicas sharing one registry always agree.
+// there. The caches (PixelLocators, site configurations) are keyed by the immutable versions they
+// were built from and those versions' content digests, so replicas sharing one registry always
+// agree, also about a site deleted and created again.
 // Heavy steps (intrinsics, extrinsics, road fit, mapper training) run on a worker pool so that
 // gRPC's callback threads stay free for locate and read calls. core/ errors (absl::Status) map to
 // gRPC codes one to one.
@@ -90,6 +91,7 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   absl::Status DoListVersions(const v1::ListVersionsRequest& req, v1::ListVersionsResponse* resp);
   absl::Status DoRestoreVersion(const v1::RestoreVersionRequest& req,
                                 v1::RestoreVersionResponse* resp);
+  absl::Status DoDeleteSite(const v1::DeleteSiteRequest& req, v1::DeleteSiteResponse* resp);
 
   // gRPC entry points.
   grpc::ServerUnaryReactor* PutSite(grpc::CallbackServerContext* ctx, const v1::PutSiteRequest* req,
@@ -134,6 +136,9 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   grpc::ServerUnaryReactor* RestoreVersion(grpc::CallbackServerContext* ctx,
                                            const v1::RestoreVersionRequest* req,
                                            v1::RestoreVersionResponse* resp) override;
+  grpc::ServerUnaryReactor* DeleteSite(grpc::CallbackServerContext* ctx,
+                                       const v1::DeleteSiteRequest* req,
+                                       v1::DeleteSiteResponse* resp) override;
 
  private:
   struct LocatorEntry {
@@ -150,16 +155,12 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
 
   absl::StatusOr<v1::SiteConfig> LoadSite(const std::string& site_id) const;
   // Reads and builds a locator entry (no cache).
-  absl::StatusOr<std::shared_ptr<LocatorEntry>> LoadLocator(const std::string& site_id,
-                                                            const std::string& camera_id,
-                                                            uint64_t mapper_version,
-                                                            const std::string& lidar_id,
-                                                            uint64_t georeference_version);
-  absl::StatusOr<std::shared_ptr<const LocatorEntry>> GetLocator(const std::string& site_id,
-                                                                 const std::string& camera_id,
-                                                                 uint64_t mapper_version,
-                                                                 const std::string& lidar_id,
-                                                                 uint64_t georeference_version);
+  absl::StatusOr<std::shared_ptr<LocatorEntry>> LoadLocator(
+      const std::string& site_id, const std::string& camera_id, const v1::ArtifactRef& mapper_ref,
+      const std::string& lidar_id, const v1::ArtifactRef& georeference_ref);
+  absl::StatusOr<std::shared_ptr<const LocatorEntry>> GetLocator(
+      const std::string& site_id, const std::string& camera_id, const v1::ArtifactRef& mapper_ref,
+      const std::string& lidar_id, const v1::ArtifactRef& georeference_ref);
   // The current mapper and georference of a camera, with the checks both directions need.
   struct Resolved {
     std::shared_ptr<const LocatorEntry> entry;
@@ -177,7 +178,8 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   // the registry's latest version differs).
   std::atomic<uint64_t> ok_locates_{0};
   mutable std::mutex site_cache_mu_;
-  mutable std::unordered_map<std::string, std::pair<uint64_t, v1::SiteConfig>> site_cache_;
+  // site id -> ("<version>:<content digest>", configuration)
+  mutable std::unordered_map<std::string, std::pair<std::string, v1::SiteConfig>> site_cache_;
 
   std::mutex cache_mu_;
   std::list<std::string> cache_lru_;  // most recent first

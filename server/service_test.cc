@@ -11,6 +11,7 @@
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 
+#include "absl/strings/match.h"
 #include "gtest/gtest.h"
 #include "server/convert.h"
 
@@ -356,6 +357,77 @@ TEST_F(ServiceTest, StalenessFollowsContentNotVersionNumbers) {
   }
   ASSERT_TRUE(registry_->Publish("s1", v1::ARTIFACT_KIND_EXTRINSICS, "cam-1", *old).ok());
   EXPECT_TRUE(extrinsics_stale(&reason));
+}
+
+// A deleted site's history goes to the trash whole; the id then names nothing, and a new site of
+// that id is served its own configuration, not the cached one of the same version number.
+TEST_F(ServiceTest, DeleteSiteMovesItsHistoryToTheTrash) {
+  PutSite("old");
+  PutSite("keep");
+  v1::PutIntrinsicsRequest intr;
+  intr.set_site_id("old");
+  intr.set_camera_id("cam-1");
+  *intr.mutable_intrinsics() = Intrinsics(1920, 1080);
+  v1::PutIntrinsicsResponse iresp;
+  ASSERT_TRUE(service_->DoPutIntrinsics(intr, &iresp).ok());
+  v1::GetSiteRequest get;
+  get.set_site_id("old");
+  v1::GetSiteResponse before;
+  ASSERT_TRUE(service_->DoGetSite(get, &before).ok());  // the configuration is now cached
+  EXPECT_EQ(before.site().name(), "Site old");
+  // Another replica, with its own registry handle and caches, has read it too.
+  std::unique_ptr<Registry> other_registry = *Registry::Open(root_, false);
+  CalibrationService replica(other_registry.get(), ServiceOptions{});
+  ASSERT_TRUE(replica.DoGetSite(get, &before).ok());
+
+  v1::DeleteSiteRequest del;
+  del.set_site_id("old");
+  del.set_confirm_site_id("keep");
+  v1::DeleteSiteResponse dresp;
+  absl::Status s = service_->DoDeleteSite(del, &dresp);
+  EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
+  EXPECT_NE(s.message().find("confirm_site_id"), std::string::npos) << s;
+  del.set_confirm_site_id("old");
+  ASSERT_TRUE(service_->DoDeleteSite(del, &dresp).ok());
+  EXPECT_TRUE(absl::StartsWith(dresp.trash_name(), "old.")) << dresp.trash_name();
+  const fs::path trashed = fs::path(root_) / "trash" / dresp.trash_name();
+  EXPECT_TRUE(fs::exists(trashed / "intrinsics/cam-1/v00000000000000000001.rca"));
+  EXPECT_TRUE(fs::exists(trashed / "site/_/v00000000000000000001.rca"));
+  EXPECT_FALSE(fs::exists(fs::path(root_) / "sites/old"));
+
+  v1::GetSiteResponse gone;
+  s = service_->DoGetSite(get, &gone);
+  EXPECT_TRUE(absl::IsNotFound(s)) << s;
+  v1::ListSitesRequest ls;
+  v1::ListSitesResponse lsr;
+  ASSERT_TRUE(service_->DoListSites(ls, &lsr).ok());
+  ASSERT_EQ(lsr.sites_size(), 1);
+  EXPECT_EQ(lsr.sites(0).site_id(), "keep");
+  s = service_->DoDeleteSite(del, &dresp);
+  EXPECT_TRUE(absl::IsNotFound(s)) << s;
+  v1::PutIntrinsicsResponse orphan;
+  EXPECT_TRUE(absl::IsNotFound(service_->DoPutIntrinsics(intr, &orphan)));
+
+  // A new site under the old id: version 1 again, with other content.
+  v1::PutSiteRequest again;
+  again.mutable_site()->set_site_id("old");
+  again.mutable_site()->set_name("Rebuilt");
+  again.mutable_site()->add_lidars()->set_id("lidar-9");
+  v1::PutSiteResponse aresp;
+  ASSERT_TRUE(service_->DoPutSite(again, &aresp).ok());
+  EXPECT_EQ(aresp.metadata().ref().version(), 1u);
+  v1::GetSiteResponse rebuilt;
+  ASSERT_TRUE(service_->DoGetSite(get, &rebuilt).ok());
+  EXPECT_EQ(rebuilt.site().name(), "Rebuilt");
+  ASSERT_EQ(rebuilt.site().lidars_size(), 1);
+  EXPECT_EQ(rebuilt.site().lidars(0).id(), "lidar-9");
+  for (const v1::CurrentArtifact& a : rebuilt.artifacts()) {
+    EXPECT_NE(a.metadata().ref().kind(), v1::ARTIFACT_KIND_INTRINSICS);  // none of the old ones
+  }
+  // The other replica, which did not see the delete, agrees.
+  v1::GetSiteResponse seen;
+  ASSERT_TRUE(replica.DoGetSite(get, &seen).ok());
+  EXPECT_EQ(seen.site().name(), "Rebuilt");
 }
 
 TEST_F(ServiceTest, ListSitesPaginates) {

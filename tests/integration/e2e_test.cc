@@ -14,6 +14,7 @@
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "absl/strings/str_split.h"
 #include "client/bundle.h"
 #include "client/cli.h"
@@ -979,6 +980,72 @@ TEST_F(EndToEndTest, PaperModeRunsThePublishedChain) {
   std::cout << "paper mode within 40 m: " << near_errors.size() << " located, mean " << mean
             << " m\n";
   EXPECT_LT(mean, 0.25);  // measured 0.131 m (seed 7)
+}
+
+// A site written again under the same id and version numbers (another replica deleted and
+// recreated it, or an operator put back another copy) is served its new content: the server's
+// caches go by the versions' content digests. Then DeleteSite through the CLI.
+TEST_F(EndToEndTest, ASiteWrittenAgainIsServedAfreshAndDeleteSiteRetiresIt) {
+  auto c = Connect();
+  v1::PixelToWGS84Request loc;
+  loc.set_site_id("e2e-paper");
+  loc.set_camera_id("cam-1");
+  for (double u : {800.0, 960.0, 1120.0}) {
+    auto* p = loc.add_pixels();
+    p->set_u_px(u);
+    p->set_v_px(900);
+  }
+  auto before = c->PixelToWGS84(loc);
+  ASSERT_TRUE(before.ok()) << before.status() << " (PaperModeRunsThePublishedChain made the site)";
+  const int64_t geo_version = static_cast<int64_t>(before->georeference_version());
+
+  // The same site with its georeference's origin 1e-4 degrees further north, swapped in whole.
+  const fs::path site_dir = fs::path(*dir_) / "registry/sites/e2e-paper";
+  const fs::path copy = fs::path(*dir_) / "e2e-paper-moved";
+  fs::copy(site_dir, copy, fs::copy_options::recursive);
+  const fs::path geo_file =
+      copy / "georeference/lidar-1" / absl::StrFormat("v%020d.rca", geo_version);
+  std::string bytes;
+  {
+    std::ifstream in(geo_file, std::ios::binary);
+    std::stringstream ss;
+    ss << in.rdbuf();
+    bytes = ss.str();
+  }
+  auto geo = server::Registry::Decode(bytes, geo_file.string());
+  ASSERT_TRUE(geo.ok()) << geo.status();
+  v1::GeodeticPoint* origin = geo->mutable_georeference()->mutable_result()->mutable_origin();
+  origin->set_lat_deg(origin->lat_deg() + 1e-4);
+  geo->mutable_metadata()->mutable_ref()->set_content_sha256(std::string(64, 'e'));
+  std::ofstream(geo_file, std::ios::binary | std::ios::trunc) << server::Registry::Encode(*geo);
+  fs::rename(site_dir, fs::path(*dir_) / "e2e-paper-old");
+  fs::rename(copy, site_dir);
+
+  auto after = c->PixelToWGS84(loc);
+  ASSERT_TRUE(after.ok()) << after.status();
+  EXPECT_EQ(after->georeference_version(), before->georeference_version());
+  for (int i = 0; i < loc.pixels_size(); ++i) {
+    ASSERT_EQ(before->locations(i).status(), v1::LOCATION_STATUS_OK) << i;
+    EXPECT_NEAR(after->locations(i).wgs84().lat_deg() - before->locations(i).wgs84().lat_deg(),
+                1e-4, 1e-6)
+        << i;
+  }
+
+  CommandResult wrong = RunCommand({BinDir() + "/roadcalib", "delete", "--server",
+                                    server_->address(), "--site", "e2e-paper", "--confirm", "e2e"});
+  EXPECT_EQ(wrong.exit_code, 1);
+  EXPECT_NE(wrong.err.find("confirm_site_id"), std::string::npos) << wrong.err;
+  CommandResult del = RunCommand({BinDir() + "/roadcalib", "delete", "--server", server_->address(),
+                                  "--site", "e2e-paper", "--confirm", "e2e-paper"});
+  ASSERT_EQ(del.exit_code, 0) << del.err;
+  EXPECT_NE(del.out.find("trash/e2e-paper."), std::string::npos) << del.out;
+  EXPECT_FALSE(fs::exists(site_dir));
+  auto gone = c->PixelToWGS84(loc);
+  EXPECT_EQ(gone.status().code(), absl::StatusCode::kNotFound) << gone.status();
+  v1::ListSitesRequest list;
+  auto sites = c->ListSites(list);
+  ASSERT_TRUE(sites.ok());
+  for (const v1::SiteSummary& s : sites->sites()) EXPECT_NE(s.site_id(), "e2e-paper");
 }
 
 TEST_F(EndToEndTest, LogsOneLinePerRpcAndStopsGracefully) {

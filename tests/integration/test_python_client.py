@@ -227,7 +227,7 @@ def test_server_reflection_lists_the_service(live):
 
 
 def test_list_versions_reports_damaged_files(live):
-    # Runs after the tests that locate: a second intrinsics version makes the pose stale.
+    # Runs after the tests that locate (it damages the site's first intrinsics version).
     address, bundle = live
     registry = bundle.parent / "registry"
     with roadcalib.Client(address) as client:
@@ -258,7 +258,9 @@ def test_tls_and_token(tmp_path):
     openssl("x509", "-req", "-in", str(tmp_path / "server.csr"), "-CA", str(tmp_path / "ca.pem"),
             "-CAkey", str(tmp_path / "ca.key"), "-CAcreateserial", "-days", "2",
             "-extfile", str(tmp_path / "san.ext"), "-out", str(tmp_path / "server.pem"))
-    (tmp_path / "tokens").write_text("py-admin-0123456789abcdef calibrate,query\n")
+    (tmp_path / "tokens").write_text(
+        "py-admin-0123456789abcdef calibrate,query\npy-ops-0123456789abcdef admin\n"
+    )
     server, port = start_server(
         tmp_path,
         "--tls_cert_file", str(tmp_path / "server.pem"),
@@ -277,6 +279,21 @@ def test_tls_and_token(tmp_path):
             with pytest.raises(roadcalib.RpcError) as e:
                 c.put_site(site)
             assert e.value.code == "UNAUTHENTICATED"
+        # Deleting takes the admin scope and the site's id twice.
+        with roadcalib.Client(address, tls_ca_file=ca, token="py-admin-0123456789abcdef") as c:
+            with pytest.raises(roadcalib.RpcError) as e:
+                c.delete_site("py-tls", "py-tls")
+            assert e.value.code == "PERMISSION_DENIED" and "'admin' scope" in e.value.message
+        with roadcalib.Client(address, tls_ca_file=ca, token="py-ops-0123456789abcdef") as ops:
+            with pytest.raises(roadcalib.RpcError) as e:
+                ops.delete_site("py-tls", "py-tl")
+            assert e.value.code == "INVALID_ARGUMENT" and "confirm_site_id" in e.value.message
+            trash = ops.delete_site("py-tls", "py-tls")
+            assert trash.startswith("py-tls.")
+            assert (tmp_path / "registry" / "trash" / trash / "site").is_dir()
+            with pytest.raises(roadcalib.RpcError) as e:
+                ops.delete_site("py-tls", "py-tls")
+            assert e.value.code == "NOT_FOUND"
         # A client certificate without a CA would leave the channel plaintext: refused.
         with pytest.raises(ValueError, match="needs tls_ca_file"):
             roadcalib.Client(address, tls_cert_file=str(tmp_path / "server.pem"),
