@@ -8,6 +8,7 @@
 #include <chrono>
 #include <filesystem>
 #include <fstream>
+#include <map>
 #include <memory>
 #include <mutex>
 #include <sstream>
@@ -15,6 +16,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
 #include "absl/strings/strip.h"
 #include "client/bundle.h"
 #include "core/json.h"
@@ -24,7 +26,34 @@ namespace {
 
 namespace fs = std::filesystem;
 
-// The site is up to date: calibrated from the same digest, a mapper per camera, nothing stale.
+std::string HexSha256Of(const std::string& text) {
+  unsigned char d[EVP_MAX_MD_SIZE];
+  unsigned int len = 0;
+  EVP_Digest(text.data(), text.size(), d, &len, EVP_sha256(), nullptr);
+  std::string hex;
+  for (unsigned int i = 0; i < len; ++i) hex += absl::StrFormat("%02x", d[i]);
+  return hex;
+}
+
+// What the site's calibration is now, by content: each current artifact's kind, sensor and
+// content digest (its version number where it predates digests). The configuration, which holds
+// the labels, is left out.
+std::string CalibrationFingerprint(const v1::GetSiteResponse& site) {
+  std::vector<std::string> lines;
+  for (const v1::CurrentArtifact& a : site.artifacts()) {
+    const v1::ArtifactRef& ref = a.metadata().ref();
+    if (ref.kind() == v1::ARTIFACT_KIND_SITE) continue;
+    lines.push_back(absl::StrCat(
+        ref.kind(), "/", ref.sensor_id(), "/",
+        ref.content_sha256().empty() ? absl::StrCat("v", ref.version()) : ref.content_sha256()));
+  }
+  std::sort(lines.begin(), lines.end());
+  return HexSha256Of(absl::StrJoin(lines, "\n"));
+}
+
+// The site is up to date: calibrated from the same digest, its artifacts those that calibration
+// left (a restored configuration or another bundle's run since would differ), a mapper per
+// camera, nothing stale.
 bool UpToDate(Client& client, const Bundle& b, const std::string& digest, double* reproj) {
   v1::GetSiteRequest get;
   get.set_site_id(b.site.site_id());
@@ -32,6 +61,10 @@ bool UpToDate(Client& client, const Bundle& b, const std::string& digest, double
   if (!site.ok()) return false;
   auto it = site->site().labels().find(kBatchDigestLabel);
   if (it == site->site().labels().end() || it->second != digest) return false;
+  auto fp = site->site().labels().find(kBatchCalibrationLabel);
+  if (fp == site->site().labels().end() || fp->second != CalibrationFingerprint(*site)) {
+    return false;
+  }
   int mappers = 0;
   for (const v1::CurrentArtifact& a : site->artifacts()) {
     if (a.stale()) return false;
@@ -64,16 +97,34 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
   if (UpToDate(client, *bundle, *digest, &out.mean_reprojection_error_px)) {
     return done("skipped", "already calibrated from the same inputs");
   }
-  // The chain republishes the configuration without the label first, so an interrupted run
-  // is not mistaken for a finished one.
-  bundle->site.mutable_labels()->erase(kBatchDigestLabel);
-  std::ostringstream log;
-  if (absl::Status s = CalibrateBundle(client, *bundle, options.calibrate, log); !s.ok()) {
-    return done("failed", std::string(s.message()));
+  // The chain republishes the configuration without the labels first (an empty value removes a
+  // kept label), so an interrupted run is not mistaken for a finished one.
+  (*bundle->site.mutable_labels())[kBatchDigestLabel] = "";
+  (*bundle->site.mutable_labels())[kBatchCalibrationLabel] = "";
+  for (int attempt = 0;; ++attempt) {
+    std::ostringstream log;
+    absl::Status s = CalibrateBundle(client, *bundle, options.calibrate, log);
+    if (s.ok()) break;
+    // A busy server (its queue of calibration steps full) is worth waiting for; nothing else is.
+    if (!absl::IsUnavailable(s) || attempt >= options.busy_retries) {
+      return done("failed", std::string(s.message()));
+    }
+    const double wait_s = std::min(60.0, options.busy_backoff_s * (1 << std::min(attempt, 5)));
+    std::this_thread::sleep_for(std::chrono::duration<double>(wait_s));
+  }
+  v1::GetSiteRequest get;
+  get.set_site_id(out.site_id);
+  absl::StatusOr<v1::GetSiteResponse> calibrated = client.GetSite(get);
+  if (!calibrated.ok()) {
+    return done("failed",
+                absl::StrCat("reading the calibrated site: ", calibrated.status().message()));
   }
   v1::PutSiteRequest put;
   *put.mutable_site() = bundle->site;
+  put.set_keep_labels_and_mode(true);
   (*put.mutable_site()->mutable_labels())[kBatchDigestLabel] = *digest;
+  (*put.mutable_site()->mutable_labels())[kBatchCalibrationLabel] =
+      CalibrationFingerprint(*calibrated);
   if (absl::StatusOr<v1::PutSiteResponse> r = client.PutSite(put); !r.ok()) {
     return done("failed", absl::StrCat("recording the inputs digest: ", r.status().message()));
   }
@@ -170,6 +221,25 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
   }
   absl::StatusOr<std::vector<std::string>> dirs = ListBundles(options.bundles);
   if (!dirs.ok()) return dirs.status();
+  // Bundles of one site: which would hold it depends on timing, and a later run would skip it
+  // as up to date from either. None of them runs.
+  std::map<std::string, std::vector<size_t>> by_site;
+  for (size_t i = 0; i < dirs->size(); ++i) {
+    if (absl::StatusOr<std::string> id = ReadBundleSiteId((*dirs)[i]); id.ok()) {
+      by_site[*id].push_back(i);
+    }
+  }
+  std::vector<std::string> shared_site(dirs->size());
+  for (const auto& [id, indices] : by_site) {
+    if (indices.size() < 2) continue;
+    std::vector<std::string> names;
+    for (size_t i : indices) names.push_back((*dirs)[i]);
+    for (size_t i : indices) {
+      shared_site[i] =
+          absl::StrCat("site '", id, "' is in ", indices.size(), " bundles of this run (",
+                       absl::StrJoin(names, ", "), "): one bundle per site");
+    }
+  }
   ClientOptions copt = options.client;
   copt.target = options.server;
   std::vector<BatchSite> results(dirs->size());
@@ -188,7 +258,15 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
       return;
     }
     for (size_t i; (i = next++) < dirs->size();) {
-      results[i] = RunOne(**client, (*dirs)[i], options);
+      if (!shared_site[i].empty()) {
+        results[i].bundle = (*dirs)[i];
+        absl::StatusOr<std::string> id = ReadBundleSiteId((*dirs)[i]);
+        results[i].site_id = id.ok() ? *id : "";
+        results[i].status = "failed";
+        results[i].reason = shared_site[i];
+      } else {
+        results[i] = RunOne(**client, (*dirs)[i], options);
+      }
       std::lock_guard<std::mutex> lock(mu);
       ++finished;
       failed += results[i].status == "failed";

@@ -5,8 +5,13 @@
 // file (one bundle path a line, # comments). Each site runs the whole chain (CalibrateBundle) on
 // one of `parallel` workers. Resumable: a bundle's inputs digest (SHA-256 over its site.yaml and
 // every file under cameras/, lidars/ and pairs/, with the calibration options) is recorded in the
-// site configuration's labels once its chain completes; a site whose current configuration carries
-// the same digest, with a mapper for every camera and nothing stale, is skipped. The report (one
+// site configuration's labels once its chain completes, with a fingerprint of what the chain left
+// (the current artifacts' content digests); a site whose current configuration carries the same
+// digest and whose artifacts still match the fingerprint, with a mapper for every camera and
+// nothing stale, is skipped. Bundles that share a site id fail without running (which one would
+// hold the site is a race). A site whose chain the server refuses as busy (UNAVAILABLE) is run
+// again after a back-off, up to `busy_retries` times. The site's other labels and its paper_mode
+// are kept (PutSiteRequest.keep_labels_and_mode). The report (one
 // entry per site: status ok / skipped / failed, seconds, the reason of a failure, the extrinsics'
 // reprojection error) is printed as a table and written as JSON.
 #include <ostream>
@@ -20,6 +25,7 @@
 namespace roadcalib::client {
 
 inline constexpr char kBatchDigestLabel[] = "roadcalib.batch/inputs-sha256";
+inline constexpr char kBatchCalibrationLabel[] = "roadcalib.batch/calibration-sha256";
 
 struct BatchOptions {
   std::string server;
@@ -28,6 +34,9 @@ struct BatchOptions {
   CalibrateOptions calibrate;
   ClientOptions client;  // target is set from `server`
   bool progress = true;  // a progress line on `progress_out` as sites finish
+  int busy_retries =
+      6;  // reruns of a site the server refused as busy, back-off 2 s doubling to 60 s
+  double busy_backoff_s = 2;
 };
 
 struct BatchSite {

@@ -208,6 +208,13 @@ absl::StatusOr<std::vector<QueryPixel>> ReadQueries(const std::string& path) {
   return out;
 }
 
+absl::StatusOr<std::string> ReadBundleSiteId(const std::string& dir) {
+  const std::string site_path = dir + "/site.yaml";
+  absl::StatusOr<YAML::Node> site = LoadYaml(site_path);
+  if (!site.ok()) return site.status();
+  return YamlGet<std::string>(*site, "site_id", site_path);
+}
+
 absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
   Bundle b;
   b.dir = dir;

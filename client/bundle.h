@@ -43,6 +43,8 @@ struct Bundle {
 };
 
 absl::StatusOr<Bundle> ReadBundle(const std::string& dir);
+// The site id of a bundle's site.yaml alone (for a batch to see which bundles share a site).
+absl::StatusOr<std::string> ReadBundleSiteId(const std::string& dir);
 
 // What a calibration needs of a bundle beyond what reading it checks, as the format states it: at
 // least 6 cones per pair and 4 control points per LiDAR, not collinear, every number finite, and

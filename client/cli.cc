@@ -258,6 +258,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
   }
   v1::PutSiteRequest put;
   *put.mutable_site() = b.site;
+  put.set_keep_labels_and_mode(true);  // the bundle carries neither
   absl::StatusOr<v1::PutSiteResponse> ps = client.PutSite(put);
   if (!ps.ok()) return absl::Status(ps.status().code(), Prefixed(ps.status(), "PutSite"));
   out << absl::StrFormat("site %s: %d camera(s), %d lidar(s), configuration %s\n", site,

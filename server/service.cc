@@ -471,7 +471,31 @@ absl::Status CalibrationService::DoPutSite(const v1::PutSiteRequest& req,
   }
   v1::StoredArtifact art;
   *art.mutable_site() = site;
-  art.mutable_metadata()->set_inputs_sha256(HexSha256(site));
+  if (req.keep_labels_and_mode()) {
+    v1::SiteConfig& merged = *art.mutable_site();
+    absl::StatusOr<v1::SiteConfig> current = LoadSite(site.site_id());
+    if (current.ok()) {
+      merged.set_paper_mode(current->paper_mode());
+      *merged.mutable_labels() = current->labels();
+    } else if (!absl::IsNotFound(current.status())) {
+      // A damaged current version cannot be merged with: PutSite without keep_labels_and_mode
+      // replaces it.
+      return current.status();
+    } else {
+      merged.mutable_labels()->clear();
+    }
+    for (const auto& [key, value] : site.labels()) {
+      if (value.empty()) {
+        merged.mutable_labels()->erase(key);
+      } else {
+        (*merged.mutable_labels())[key] = value;
+      }
+    }
+    if (merged.labels_size() > 64) {
+      return absl::InvalidArgumentError("site.labels: more than 64 labels with the kept ones");
+    }
+  }
+  art.mutable_metadata()->set_inputs_sha256(HexSha256(art.site()));
   art.mutable_metadata()->set_server_version(kServerVersion);
   absl::StatusOr<v1::ArtifactMetadata> meta =
       registry_->Publish(site.site_id(), v1::ARTIFACT_KIND_SITE, "", std::move(art));

@@ -430,6 +430,84 @@ TEST_F(ServiceTest, DeleteSiteMovesItsHistoryToTheTrash) {
   EXPECT_EQ(seen.site().name(), "Rebuilt");
 }
 
+// With its latest configuration damaged, a site still lists (with the reason), its history
+// still shows, and restoring an intact configuration brings it back.
+TEST_F(ServiceTest, ADamagedConfigurationCanBeSeenAndRestored) {
+  PutSite("s1");
+  PutSite("s1");
+  {
+    std::fstream f(root_ + "/sites/s1/site/_/v00000000000000000002.rca",
+                   std::ios::in | std::ios::out | std::ios::binary);
+    f.seekp(60);
+    f.put('\x7f');
+  }
+  v1::ListSitesRequest ls;
+  v1::ListSitesResponse lsr;
+  ASSERT_TRUE(service_->DoListSites(ls, &lsr).ok());
+  ASSERT_EQ(lsr.sites_size(), 1);
+  EXPECT_NE(lsr.sites(0).error().find("DATA_LOSS"), std::string::npos) << lsr.sites(0).error();
+  v1::ListVersionsRequest lv;
+  lv.set_site_id("s1");
+  lv.set_kind(v1::ARTIFACT_KIND_SITE);
+  v1::ListVersionsResponse versions;
+  ASSERT_TRUE(service_->DoListVersions(lv, &versions).ok());
+  ASSERT_EQ(versions.versions_size(), 1);
+  ASSERT_EQ(versions.damaged_versions_size(), 1);
+  EXPECT_EQ(versions.damaged_versions(0).ref().version(), 2u);
+  v1::RestoreVersionRequest rr;
+  rr.set_site_id("s1");
+  rr.set_kind(v1::ARTIFACT_KIND_SITE);
+  rr.set_version(0);
+  v1::RestoreVersionResponse rresp;
+  EXPECT_TRUE(absl::IsInvalidArgument(service_->DoRestoreVersion(rr, &rresp)));
+  rr.set_version(1);
+  ASSERT_TRUE(service_->DoRestoreVersion(rr, &rresp).ok());
+  v1::GetSiteRequest get;
+  get.set_site_id("s1");
+  v1::GetSiteResponse site;
+  ASSERT_TRUE(service_->DoGetSite(get, &site).ok());
+  EXPECT_EQ(site.site().name(), "Site s1");
+  lsr.Clear();
+  ASSERT_TRUE(service_->DoListSites(ls, &lsr).ok());
+  EXPECT_TRUE(lsr.sites(0).error().empty());
+  EXPECT_EQ(lsr.sites(0).cameras(), 1u);
+}
+
+// A bundle carries neither labels nor the mode: a recalibration keeps the platform's.
+TEST_F(ServiceTest, PutSiteCanKeepLabelsAndMode) {
+  v1::PutSiteRequest req;
+  req.mutable_site()->set_site_id("s1");
+  req.mutable_site()->add_lidars()->set_id("lidar-1");
+  req.mutable_site()->set_paper_mode(true);
+  (*req.mutable_site()->mutable_labels())["owner"] = "city";
+  (*req.mutable_site()->mutable_labels())["zone"] = "north";
+  v1::PutSiteResponse resp;
+  ASSERT_TRUE(service_->DoPutSite(req, &resp).ok());
+  v1::PutSiteRequest bundle;
+  bundle.mutable_site()->set_site_id("s1");
+  bundle.mutable_site()->set_name("from the bundle");
+  bundle.mutable_site()->add_lidars()->set_id("lidar-1");
+  (*bundle.mutable_site()->mutable_labels())["zone"] = "";  // removed
+  (*bundle.mutable_site()->mutable_labels())["run"] = "7";
+  bundle.set_keep_labels_and_mode(true);
+  ASSERT_TRUE(service_->DoPutSite(bundle, &resp).ok());
+  v1::GetSiteRequest get;
+  get.set_site_id("s1");
+  v1::GetSiteResponse site;
+  ASSERT_TRUE(service_->DoGetSite(get, &site).ok());
+  EXPECT_EQ(site.site().name(), "from the bundle");
+  EXPECT_TRUE(site.site().paper_mode());
+  ASSERT_EQ(site.site().labels_size(), 2);
+  EXPECT_EQ(site.site().labels().at("owner"), "city");
+  EXPECT_EQ(site.site().labels().at("run"), "7");
+  // Without the flag the request is the whole configuration.
+  bundle.set_keep_labels_and_mode(false);
+  ASSERT_TRUE(service_->DoPutSite(bundle, &resp).ok());
+  ASSERT_TRUE(service_->DoGetSite(get, &site).ok());
+  EXPECT_FALSE(site.site().paper_mode());
+  EXPECT_EQ(site.site().labels().count("owner"), 0u);
+}
+
 TEST_F(ServiceTest, ListSitesPaginates) {
   for (int i = 0; i < 7; ++i) PutSite("site-" + std::to_string(i));
   v1::ListSitesRequest req;

@@ -15,7 +15,9 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "absl/strings/str_replace.h"
 #include "absl/strings/str_split.h"
+#include "client/batch.h"
 #include "client/bundle.h"
 #include "client/cli.h"
 #include "client/client.h"
@@ -774,6 +776,65 @@ TEST_F(EndToEndTest, BatchCalibratesResumesAndReportsFailures) {
   CommandResult none = RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(),
                                    "--bundles", *dir_ + "/nothing-here"});
   EXPECT_EQ(none.exit_code, 2);
+
+  // The platform's labels and the site's mode survive a recalibration (the bundle has neither).
+  auto c = Connect();
+  v1::GetSiteRequest get;
+  get.set_site_id("batch-31");
+  auto site = c->GetSite(get);
+  ASSERT_TRUE(site.ok()) << site.status();
+  v1::PutSiteRequest labelled;
+  *labelled.mutable_site() = site->site();
+  (*labelled.mutable_site()->mutable_labels())["owner"] = "city-of-munich";
+  ASSERT_TRUE(c->PutSite(labelled).ok());
+  // Another pose solved since (from one cone fewer) and a mapper on it: the site no longer holds
+  // what the batch left, so it runs again, although its inputs are the same and nothing is stale.
+  v1::SolveExtrinsicsRequest fewer;
+  fewer.set_site_id("batch-31");
+  fewer.set_camera_id("cam-1");
+  auto bundle31 = client::ReadBundle(root + "/site-31");
+  ASSERT_TRUE(bundle31.ok()) << bundle31.status();
+  for (size_t i = 0; i + 1 < bundle31->cameras[0].cones.size(); ++i) {
+    *fewer.add_correspondences() = bundle31->cameras[0].cones[i];
+  }
+  ASSERT_TRUE(c->SolveExtrinsics(fewer).ok());
+  v1::TrainMapperRequest retrain;  // so that nothing is stale: only the fingerprint can tell
+  retrain.set_site_id("batch-31");
+  retrain.set_camera_id("cam-1");
+  ASSERT_TRUE(c->TrainMapper(retrain).ok());
+  CommandResult after_change =
+      RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(), "--bundles",
+                  root + "/site-31", "--report", report});
+  EXPECT_EQ(after_change.exit_code, 0) << after_change.out << after_change.err;
+  json = read_report();
+  EXPECT_NE(json.find("\"calibrated\":1,\"skipped\":0,\"failed\":0"), std::string::npos) << json;
+  site = c->GetSite(get);
+  ASSERT_TRUE(site.ok());
+  EXPECT_EQ(site->site().labels().at("owner"), "city-of-munich");
+  EXPECT_EQ(site->site().labels().count(client::kBatchDigestLabel), 1u);
+  CommandResult again =
+      RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(), "--bundles",
+                  root + "/site-31", "--report", report});
+  EXPECT_EQ(again.exit_code, 0) << again.out << again.err;
+  EXPECT_NE(read_report().find("\"calibrated\":0,\"skipped\":1"), std::string::npos);
+
+  // Two bundles of one site in one run: neither runs.
+  const std::string dup = *dir_ + "/batch-dup";
+  fs::create_directories(dup);
+  fs::copy(root + "/site-31", dup + "/a", fs::copy_options::recursive);
+  fs::copy(root + "/site-33", dup + "/b", fs::copy_options::recursive);
+  {
+    std::ifstream in(dup + "/b/site.yaml");
+    std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+    text = absl::StrReplaceAll(text, {{"batch-33", "batch-31"}});
+    std::ofstream(dup + "/b/site.yaml", std::ios::trunc) << text;
+  }
+  CommandResult shared = RunCommand({BinDir() + "/roadcalib", "batch", "--server",
+                                     server_->address(), "--bundles", dup, "--report", report});
+  EXPECT_EQ(shared.exit_code, 1);
+  json = read_report();
+  EXPECT_NE(json.find("\"calibrated\":0,\"skipped\":0,\"failed\":2"), std::string::npos) << json;
+  EXPECT_NE(json.find("is in 2 bundles of this run"), std::string::npos) << json;
 }
 
 // A long fit whose client gives up stops at the fit's next stage: the log shows CANCELLED well
