@@ -1057,7 +1057,11 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
   if (name == "sites") {
     v1::ListSitesRequest req;
     if (auto it = flags->find("page_size"); it != flags->end()) {
-      req.set_page_size(static_cast<uint32_t>(std::atoi(it->second.c_str())));
+      uint32_t page_size = 0;
+      if (!absl::SimpleAtoi(it->second, &page_size) || page_size < 1 || page_size > 1000) {
+        return fail(absl::InvalidArgumentError("--page_size: an integer in 1..1000"), 2);
+      }
+      req.set_page_size(page_size);
     }
     bool header = false;  // after the first answer: a refused call prints the error alone
     do {
@@ -1069,7 +1073,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       }
       for (const v1::SiteSummary& s : r->sites()) {
         out << absl::StrFormat("%-32s %7u %6u  %s\n", s.site_id(), s.cameras(), s.lidars(),
-                               s.name());
+                               s.error().empty() ? s.name() : "unreadable: " + s.error());
       }
       req.set_page_token(r->next_page_token());
     } while (!req.page_token().empty());

@@ -394,6 +394,17 @@ RC_RPC(RestoreVersion, false, req->site_id())
 RC_RPC(DeleteSite, false, req->site_id())
 #undef RC_RPC
 
+absl::Status CalibrationService::RequireSiteExists(const std::string& site_id) const {
+  if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
+  absl::StatusOr<uint64_t> version = registry_->LatestVersion(site_id, v1::ARTIFACT_KIND_SITE, "");
+  if (!version.ok()) return version.status();
+  if (*version == 0) {
+    return absl::NotFoundError(
+        absl::StrCat("site '", site_id, "' not found (create it with PutSite)"));
+  }
+  return absl::OkStatus();
+}
+
 absl::StatusOr<v1::SiteConfig> CalibrationService::LoadSite(const std::string& site_id) const {
   if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
   // Keyed by the version's content digest as well as its number: a site deleted and created
@@ -1603,6 +1614,10 @@ absl::Status CalibrationService::DoListSites(const v1::ListSitesRequest& req,
       s->set_name(site->name());
       s->set_cameras(static_cast<uint32_t>(site->cameras_size()));
       s->set_lidars(static_cast<uint32_t>(site->lidars_size()));
+      *s->mutable_labels() = site->labels();
+    } else {
+      s->set_error(absl::StrCat(absl::StatusCodeToString(site.status().code()), ": ",
+                                site.status().message()));
     }
   }
   if (more && !ids->empty()) resp->set_next_page_token(ids->back());
@@ -1611,8 +1626,9 @@ absl::Status CalibrationService::DoListSites(const v1::ListSitesRequest& req,
 
 absl::Status CalibrationService::DoListVersions(const v1::ListVersionsRequest& req,
                                                 v1::ListVersionsResponse* resp) {
-  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
-  if (!site.ok()) return site.status();
+  // Not LoadSite: with its latest configuration damaged, a site's history is what the operator
+  // needs to see.
+  if (absl::Status s = RequireSiteExists(req.site_id()); !s.ok()) return s;
   if (ArtifactKindName(req.kind()).empty()) {
     return absl::InvalidArgumentError("kind: must name an artifact kind");
   }
@@ -1655,8 +1671,9 @@ absl::Status CalibrationService::DoListVersions(const v1::ListVersionsRequest& r
 
 absl::Status CalibrationService::DoRestoreVersion(const v1::RestoreVersionRequest& req,
                                                   v1::RestoreVersionResponse* resp) {
-  absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
-  if (!site.ok()) return site.status();
+  // Not LoadSite: restoring an intact configuration over a damaged latest one is the way back.
+  if (absl::Status s = RequireSiteExists(req.site_id()); !s.ok()) return s;
+  if (req.version() == 0) return absl::InvalidArgumentError("version: must be >= 1");
   if (ArtifactKindName(req.kind()).empty()) {
     return absl::InvalidArgumentError("kind: must name an artifact kind");
   }
@@ -1665,6 +1682,18 @@ absl::Status CalibrationService::DoRestoreVersion(const v1::RestoreVersionReques
   absl::StatusOr<v1::StoredArtifact> old =
       registry_->Read(req.site_id(), req.kind(), sensor, req.version());
   if (!old.ok()) return old.status();
+  // A mapper answers from its pixel table: restoring one whose table is gone or damaged would
+  // publish a camera that cannot locate.
+  if (old->has_mapper() && !old->mapper().pixel_table_sha256().empty()) {
+    absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> table =
+        registry_->MapBlob(req.site_id(), old->mapper().pixel_table_sha256());
+    if (!table.ok()) {
+      return absl::Status(table.status().code(),
+                          absl::StrCat("mapper version ", req.version(), " of '", req.sensor_id(),
+                                       "' cannot be restored: its pixel table: ",
+                                       table.status().message(), " (run TrainMapper instead)"));
+    }
+  }
   v1::StoredArtifact copy = *old;
   copy.mutable_metadata()->set_restored_from_version(req.version());
   absl::StatusOr<v1::ArtifactMetadata> meta =

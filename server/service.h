@@ -154,6 +154,8 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
                                 std::function<absl::Status()> fn);
 
   absl::StatusOr<v1::SiteConfig> LoadSite(const std::string& site_id) const;
+  // NOT_FOUND unless the site has a configuration version (read nothing: it may be damaged).
+  absl::Status RequireSiteExists(const std::string& site_id) const;
   // Reads and builds a locator entry (no cache).
   absl::StatusOr<std::shared_ptr<LocatorEntry>> LoadLocator(
       const std::string& site_id, const std::string& camera_id, const v1::ArtifactRef& mapper_ref,

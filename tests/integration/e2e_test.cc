@@ -1043,6 +1043,34 @@ TEST_F(EndToEndTest, PaperModeRunsThePublishedChain) {
   EXPECT_LT(mean, 0.25);  // measured 0.131 m (seed 7)
 }
 
+// A mapper whose pixel table is gone cannot be restored: the camera would stop locating.
+TEST_F(EndToEndTest, RestoringAMapperNeedsItsPixelTable) {
+  auto registry = server::Registry::Open(*dir_ + "/registry", false);
+  ASSERT_TRUE(registry.ok()) << registry.status();
+  auto mapper = (*registry)->ReadLatest("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1");
+  ASSERT_TRUE(mapper.ok()) << mapper.status();
+  const std::string sha = mapper->mapper().pixel_table_sha256();
+  ASSERT_FALSE(sha.empty());
+  const fs::path blob = fs::path(*dir_) / "registry/sites/e2e-site/blobs" / (sha + ".bin");
+  const fs::path aside = fs::path(*dir_) / "blob-aside.bin";
+  fs::rename(blob, aside);
+  auto c = Connect();
+  v1::RestoreVersionRequest rr;
+  rr.set_site_id("e2e-site");
+  rr.set_kind(v1::ARTIFACT_KIND_MAPPER);
+  rr.set_sensor_id("cam-1");
+  rr.set_version(mapper->metadata().ref().version());
+  auto refused = c->RestoreVersion(rr);
+  fs::rename(aside, blob);
+  ASSERT_FALSE(refused.ok());
+  EXPECT_NE(refused.status().message().find("run TrainMapper instead"), std::string::npos)
+      << refused.status();
+  auto latest = (*registry)->LatestVersion("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1");
+  ASSERT_TRUE(latest.ok());
+  EXPECT_EQ(*latest, mapper->metadata().ref().version());  // nothing published
+  EXPECT_TRUE(c->RestoreVersion(rr).ok());                 // with its table back, it can be
+}
+
 // A site written again under the same id and version numbers (another replica deleted and
 // recreated it, or an operator put back another copy) is served its new content: the server's
 // caches go by the versions' content digests. Then DeleteSite through the CLI.
