@@ -71,7 +71,8 @@ VOLUME /var/lib/roadcalib
 USER 10001:10001
 WORKDIR /var/lib/roadcalib
 EXPOSE 50051
-# grpc.health.v1 through the CLI: exit 0 only when SERVING (NOT_SERVING during a drain).
+# grpc.health.v1 through the CLI: exit 0 only when SERVING (during a drain the listener is closed,
+# so the check fails).
 # It assumes the default port: change it too when ROADCALIB_LISTEN names another one. --timeout_s
 # keeps the check's own deadline (30 s by default) inside docker's --timeout. With TLS, set
 # ROADCALIB_TLS_CA_FILE in the container to the CA of the server's certificate (whose SANs must

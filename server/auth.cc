@@ -6,6 +6,7 @@
 #include <fstream>
 #include <sstream>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "absl/strings/strip.h"
@@ -107,9 +108,11 @@ absl::StatusOr<const Principal*> TokenTable::Authorize(
     return absl::UnauthenticatedError("no credentials: send 'authorization: Bearer <token>'");
   }
   absl::string_view value = *authorization;
-  if (!absl::ConsumePrefix(&value, "Bearer ")) {
+  // The scheme's name is case-insensitive (RFC 9110, 11.1).
+  if (value.size() < 7 || !absl::EqualsIgnoreCase(value.substr(0, 7), "Bearer ")) {
     return absl::UnauthenticatedError("authorization: expected 'Bearer <token>'");
   }
+  value.remove_prefix(7);
   const std::string digest = Digest(absl::StripAsciiWhitespace(value));
   const Principal* who = nullptr;
   for (const Entry& e : entries_) {

@@ -28,6 +28,10 @@ TEST(AuthTest, ScopesSitesAndErrors) {
             absl::StatusCode::kUnauthenticated);
   EXPECT_EQ((*t)->Authorize("admin-0123456789abcdef", "GetSite", "a").status().code(),
             absl::StatusCode::kUnauthenticated);  // no "Bearer "
+  EXPECT_TRUE((*t)->Authorize("bearer reader-0123456789abcdef", "GetSite", "a").ok());
+  EXPECT_TRUE((*t)->Authorize("BEARER reader-0123456789abcdef", "GetSite", "a").ok());
+  EXPECT_EQ((*t)->Authorize("Bearer", "GetSite", "a").status().code(),
+            absl::StatusCode::kUnauthenticated);
   EXPECT_EQ((*t)->Authorize("Bearer admin-0123456789abcdeX", "GetSite", "a").status().code(),
             absl::StatusCode::kUnauthenticated);
   EXPECT_EQ((*t)->Authorize("Bearer admin-0123456789abcdef", "Unknown", "a").status().code(),

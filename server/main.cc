@@ -7,6 +7,7 @@
 
 #include <atomic>
 #include <chrono>
+#include <cmath>
 #include <cstdlib>
 #include <fstream>
 #include <sstream>
@@ -42,6 +43,13 @@ ABSL_FLAG(int, max_message_mb, 1024,
           "a point). Env: ROADCALIB_MAX_MESSAGE_MB.");
 ABSL_FLAG(int, worker_threads, 2,
           "Threads for the heavy calibration steps. Env: ROADCALIB_WORKER_THREADS.");
+ABSL_FLAG(int64_t, locator_cache_entries, 64,
+          "Cameras kept ready to locate (LRU; ~20-30 MB each for a 1920x1080 ray-cast mapper, "
+          "more for larger images). A fusion deployment that locates on more cameras per replica "
+          "needs more, or its calls rebuild a mapper each. Env: ROADCALIB_LOCATOR_CACHE_ENTRIES.");
+ABSL_FLAG(int64_t, max_queued_steps, 16,
+          "Calibration steps waiting for a worker; more are refused with UNAVAILABLE (each holds "
+          "its request in memory). Env: ROADCALIB_MAX_QUEUED_STEPS.");
 ABSL_FLAG(int, log_one_in_ok_locates, 100,
           "Log one in this many successful PixelToWGS84/WGS84ToPixel calls (errors and other RPCs "
           "always). Env: ROADCALIB_LOG_ONE_IN_OK_LOCATES.");
@@ -155,6 +163,11 @@ int main(int argc, char** argv) {
     LogEvent("error", "--registry (or ROADCALIB_REGISTRY) is required");
     return 2;
   }
+  if (const double drain = absl::GetFlag(FLAGS_drain_seconds);
+      !std::isfinite(drain) || drain < 0 || drain > 3600) {
+    LogEvent("error", "--drain_seconds must be in 0..3600");
+    return 2;
+  }
   const int max_mb = absl::GetFlag(FLAGS_max_message_mb);
   if (max_mb < 4 || max_mb > 2047) {
     LogEvent("error", "--max_message_mb must be in 4..2047");
@@ -170,7 +183,9 @@ int main(int argc, char** argv) {
   options.worker_threads = absl::GetFlag(FLAGS_worker_threads);
   options.log_one_in_ok_locates = absl::GetFlag(FLAGS_log_one_in_ok_locates);
   for (const auto& [flag, field] :
-       {std::pair{&FLAGS_max_pixels_per_request, &options.max_pixels_per_request},
+       {std::pair{&FLAGS_locator_cache_entries, &options.locator_cache_entries},
+        std::pair{&FLAGS_max_queued_steps, &options.max_queued_steps},
+        std::pair{&FLAGS_max_pixels_per_request, &options.max_pixels_per_request},
         std::pair{&FLAGS_max_points_per_request, &options.max_points_per_request},
         std::pair{&FLAGS_max_images_per_request, &options.max_images_per_request},
         std::pair{&FLAGS_max_correspondences_per_request,
@@ -259,7 +274,8 @@ int main(int argc, char** argv) {
   const double drain = absl::GetFlag(FLAGS_drain_seconds);
   LogEvent("info", absl::StrCat("signal ", g_signal.load(), ": draining in-flight calls (up to ",
                                 drain, " s)"));
-  // Report NOT_SERVING first so that load balancers stop sending new calls during the drain.
+  // NOT_SERVING for health calls already in flight; Shutdown() below closes the listener, so new
+  // calls and probes fail to connect from here on (readiness drops) while running calls finish.
   server->GetHealthCheckService()->SetServingStatus(false);
   // Shutdown() waits for running steps even past the deadline (a callback holds the server until
   // it finishes); a watchdog ends the process a little after the deadline, and a second signal

@@ -387,7 +387,8 @@ absl::StatusOr<v1::StoredArtifact> Registry::Read(const std::string& site_id, v1
   absl::StatusOr<v1::StoredArtifact> artifact = Decode(*bytes, absl::StrCat("artifact ", rel));
   if (!artifact.ok()) return artifact.status();
   const v1::ArtifactRef& ref = artifact->metadata().ref();
-  if (ref.kind() != kind || ref.version() != version || artifact->metadata().site_id() != site_id) {
+  if (ref.kind() != kind || ref.version() != version || ref.sensor_id() != sensor_id ||
+      artifact->metadata().site_id() != site_id) {
     return absl::DataLossError(
         absl::StrCat("artifact ", rel, ": its metadata names another artifact"));
   }
@@ -481,11 +482,21 @@ absl::StatusOr<v1::StoredArtifact> Registry::ReadLatest(const std::string& site_
 
 absl::StatusOr<std::vector<std::string>> Registry::ListSensors(const std::string& site_id,
                                                                v1::ArtifactKind kind) const {
-  absl::StatusOr<std::vector<std::string>> names =
-      ListDir(absl::StrCat(root_, "/sites/", site_id, "/", ArtifactKindName(kind)));
+  const std::string dir = absl::StrCat(root_, "/sites/", site_id, "/", ArtifactKindName(kind));
+  absl::StatusOr<std::vector<std::string>> names = ListDir(dir);
   if (!names.ok()) return names.status();
-  std::sort(names->begin(), names->end());
-  return names;
+  // Only what Publish makes: a directory named by a valid id (or the site's "_"). A file or a
+  // backup copy an operator left there (cam-1.bak) is not a sensor.
+  std::vector<std::string> out;
+  for (std::string& n : *names) {
+    struct stat st;
+    if ((n == kSiteSensor || ValidateId(n, "sensor").ok()) &&
+        ::stat((dir + "/" + n).c_str(), &st) == 0 && S_ISDIR(st.st_mode)) {
+      out.push_back(std::move(n));
+    }
+  }
+  std::sort(out.begin(), out.end());
+  return out;
 }
 
 absl::StatusOr<std::vector<std::string>> Registry::ListSites(const std::string& after,

@@ -65,6 +65,25 @@ TEST_F(RegistryTest, PublishesImmutableIncreasingVersions) {
   }
 }
 
+// What an operator leaves in the registry (a note, a backup copy of a sensor's directory) is not
+// a sensor; and a version file copied into another sensor's directory is refused as such.
+TEST_F(RegistryTest, SensorsAreTheDirectoriesThatPublishMade) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok()) << reg.status();
+  v1::StoredArtifact intrinsics;
+  intrinsics.mutable_intrinsics()->set_fx_px(1000);
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_INTRINSICS, "cam-1", intrinsics).ok());
+  const fs::path kind_dir = fs::path(root_) / "sites/site-1/intrinsics";
+  std::ofstream(kind_dir / "README") << "notes\n";
+  fs::copy(kind_dir / "cam-1", kind_dir / "cam-1.bak", fs::copy_options::recursive);
+  fs::copy(kind_dir / "cam-1", kind_dir / "cam-2", fs::copy_options::recursive);
+  auto sensors = (*reg)->ListSensors("site-1", v1::ARTIFACT_KIND_INTRINSICS);
+  ASSERT_TRUE(sensors.ok()) << sensors.status();
+  EXPECT_EQ(*sensors, (std::vector<std::string>{"cam-1", "cam-2"}));
+  auto copied = (*reg)->Read("site-1", v1::ARTIFACT_KIND_INTRINSICS, "cam-2", 1);
+  EXPECT_TRUE(absl::IsDataLoss(copied.status())) << copied.status();
+}
+
 TEST_F(RegistryTest, MissingAndUnknown) {
   auto reg = Registry::Open(root_, true);
   ASSERT_TRUE(reg.ok());

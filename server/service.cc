@@ -219,6 +219,9 @@ absl::Status ValidateServiceOptions(const ServiceOptions& o) {
   if (o.locator_cache_entries < 1) {
     return absl::InvalidArgumentError("locator_cache_entries: must be >= 1");
   }
+  if (o.max_queued_steps < 1) {
+    return absl::InvalidArgumentError("max_queued_steps: must be >= 1");
+  }
   if (o.max_pixels_per_request < 1) {
     return absl::InvalidArgumentError("max_pixels_per_request: must be >= 1");
   }
@@ -1340,11 +1343,17 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
       return absl::InvalidArgumentError(
           absl::StrCat("points[", i, "].lat_deg: ", p.lat_deg(), " is outside [-90, 90]"));
     }
+    // A track with latitude and longitude swapped, or in another unit, must not project.
+    if (std::abs(p.lon_deg()) > 180) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("points[", i, "].lon_deg: ", p.lon_deg(), " is outside [-180, 180]"));
+    }
   }
   absl::StatusOr<Resolved> r = ResolveLocator(req.site_id(), req.camera_id());
   if (!r.ok()) return r.status();
   resp->set_mapper_version(r->mapper_version);
   resp->set_georeference_version(r->georeference_version);
+  resp->set_mapper_stale(r->mapper_stale);
   resp->mutable_projections()->Reserve(req.points_size());
   for (const v1::GeodeticPoint& p : req.points()) {
     const Eigen::Vector3d p_lidar =

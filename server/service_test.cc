@@ -832,6 +832,17 @@ TEST_F(ServiceTest, BadRequestTable) {
          return service_->DoWGS84ToPixel(req, &resp);
        },
        absl::StatusCode::kInvalidArgument, "points[0].lat_deg"},
+      {"WGS84ToPixel longitude 411 (swapped or unwrapped)",
+       [this] {
+         v1::WGS84ToPixelRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.add_points()->set_lat_deg(48.2);
+         req.add_points()->set_lon_deg(411.6);
+         v1::WGS84ToPixelResponse resp;
+         return service_->DoWGS84ToPixel(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "points[1].lon_deg: 411.6 is outside [-180, 180]"},
       {"PutExtrinsics not a rotation",
        put({1.0, 0.1, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0}),
        absl::StatusCode::kInvalidArgument, "T_camera_lidar"},

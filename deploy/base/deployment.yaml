@@ -66,7 +66,8 @@ spec:
               value: "2"
             - name: ROADCALIB_MAX_MESSAGE_MB
               value: "1024"
-          # Probes through grpc.health.v1 (NOT_SERVING during a drain, so readiness drops first).
+          # Probes through grpc.health.v1. On SIGTERM (after preStop) the listener closes at once,
+          # so probes fail and readiness drops while the calls already running drain.
           # Native grpc probes need Kubernetes >= 1.24 (GA in 1.27). On an older cluster use the
           # CLI in the image instead, for each probe:
           #   exec:

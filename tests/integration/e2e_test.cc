@@ -431,6 +431,13 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   auto st = c->PixelToWGS84(one);
   ASSERT_TRUE(st.ok());
   EXPECT_TRUE(st->mapper_stale());
+  v1::WGS84ToPixelRequest inverse;  // the inverse says so too
+  inverse.set_site_id("e2e-site");
+  inverse.set_camera_id("cam-1");
+  *inverse.add_points() = st->locations(0).wgs84();
+  auto inverse_answer = c->WGS84ToPixel(inverse);
+  ASSERT_TRUE(inverse_answer.ok()) << inverse_answer.status();
+  EXPECT_TRUE(inverse_answer->mapper_stale());
   // Restoring the pose from every cone makes the mapper current again (and leaves the site as
   // the tests after this one expect it).
   v1::RestoreVersionRequest restore;

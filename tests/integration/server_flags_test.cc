@@ -165,5 +165,21 @@ TEST_F(ServerFlagsTest, EnvironmentIsParsedAndTheCommandLineOverridesIt) {
   }
 }
 
+// Values of the right type but no meaning stop the server at once, rather than at its first
+// SIGTERM (a negative or infinite drain) or its first call (an empty cache).
+TEST_F(ServerFlagsTest, OutOfRangeValuesStopTheServer) {
+  const std::string registry = dir_ + "/registry";
+  for (const auto& [flag, message] : std::vector<std::pair<std::string, std::string>>{
+           {"--drain_seconds=-5", "--drain_seconds must be in 0..3600"},
+           {"--drain_seconds=inf", "--drain_seconds must be in 0..3600"},
+           {"--drain_seconds=nan", "--drain_seconds must be in 0..3600"},
+           {"--locator_cache_entries=0", "locator_cache_entries: must be >= 1"},
+           {"--max_queued_steps=0", "max_queued_steps: must be >= 1"}}) {
+    ServerProcess server;
+    EXPECT_FALSE(server.Start(registry, {flag})) << flag;
+    EXPECT_NE(server.log().find(message), std::string::npos) << flag << ": " << server.log();
+  }
+}
+
 }  // namespace
 }  // namespace roadcalib::testing
