@@ -50,6 +50,13 @@ ABSL_FLAG(int64_t, locator_cache_entries, 64,
 ABSL_FLAG(int64_t, max_queued_steps, 16,
           "Calibration steps waiting for a worker; more are refused with UNAVAILABLE (each holds "
           "its request in memory). Env: ROADCALIB_MAX_QUEUED_STEPS.");
+ABSL_FLAG(int64_t, inline_locate_pixels, 20000,
+          "PixelToWGS84/WGS84ToPixel calls of more pixels run on a pool of --worker_threads "
+          "threads instead of gRPC's, so that a few huge calls cannot hold every core. Env: "
+          "ROADCALIB_INLINE_LOCATE_PIXELS.");
+ABSL_FLAG(int64_t, max_queued_large_locates, 4,
+          "Such large calls waiting for that pool; more are refused with UNAVAILABLE. Env: "
+          "ROADCALIB_MAX_QUEUED_LARGE_LOCATES.");
 ABSL_FLAG(int, log_one_in_ok_locates, 100,
           "Log one in this many successful PixelToWGS84/WGS84ToPixel calls (errors and other RPCs "
           "always). Env: ROADCALIB_LOG_ONE_IN_OK_LOCATES.");
@@ -185,6 +192,8 @@ int main(int argc, char** argv) {
   for (const auto& [flag, field] :
        {std::pair{&FLAGS_locator_cache_entries, &options.locator_cache_entries},
         std::pair{&FLAGS_max_queued_steps, &options.max_queued_steps},
+        std::pair{&FLAGS_inline_locate_pixels, &options.inline_locate_pixels},
+        std::pair{&FLAGS_max_queued_large_locates, &options.max_queued_large_locates},
         std::pair{&FLAGS_max_pixels_per_request, &options.max_pixels_per_request},
         std::pair{&FLAGS_max_points_per_request, &options.max_points_per_request},
         std::pair{&FLAGS_max_images_per_request, &options.max_images_per_request},

@@ -222,6 +222,9 @@ absl::Status ValidateServiceOptions(const ServiceOptions& o) {
   if (o.max_queued_steps < 1) {
     return absl::InvalidArgumentError("max_queued_steps: must be >= 1");
   }
+  if (o.max_queued_large_locates < 1) {
+    return absl::InvalidArgumentError("max_queued_large_locates: must be >= 1");
+  }
   if (o.max_pixels_per_request < 1) {
     return absl::InvalidArgumentError("max_pixels_per_request: must be >= 1");
   }
@@ -275,12 +278,13 @@ bool WorkerPool::TryPost(std::function<void()> task, size_t max_queued) {
 CalibrationService::CalibrationService(Registry* registry, ServiceOptions options)
     : registry_(registry),
       options_(options),
-      pool_(std::make_unique<WorkerPool>(options.worker_threads)) {}
+      pool_(std::make_unique<WorkerPool>(options.worker_threads)),
+      locate_pool_(std::make_unique<WorkerPool>(options.worker_threads)) {}
 
 CalibrationService::~CalibrationService() = default;
 
 grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* ctx, const char* rpc,
-                                                  const std::string& site_id, bool heavy,
+                                                  const std::string& site_id, Lane lane,
                                                   std::function<absl::Status()> fn) {
   grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
   std::string request_id;
@@ -352,11 +356,19 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
     reactor->Finish(
         grpc::Status(static_cast<grpc::StatusCode>(status.code()), std::string(status.message())));
   };
-  if (heavy) {
-    if (!pool_->TryPost(body, options_.max_queued_steps)) {
+  if (lane != Lane::kInline) {
+    const bool calibration = lane == Lane::kCalibration;
+    WorkerPool& pool = calibration ? *pool_ : *locate_pool_;
+    const size_t max_queued =
+        calibration ? options_.max_queued_steps : options_.max_queued_large_locates;
+    if (!pool.TryPost(body, max_queued)) {
       const absl::Status busy = absl::UnavailableError(
-          absl::StrCat("server busy: ", options_.max_queued_steps,
-                       " calibration steps already queued (max_queued_steps); retry later"));
+          calibration
+              ? absl::StrCat("server busy: ", max_queued,
+                             " calibration steps already queued (max_queued_steps); retry later")
+              : absl::StrCat("server busy: ", max_queued, " calls of more than ",
+                             options_.inline_locate_pixels,
+                             " pixels already queued (max_queued_large_locates); retry later"));
       RpcLogEntry e;
       e.request_id = request_id;
       e.rpc = rpc;
@@ -373,28 +385,29 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
   return reactor;
 }
 
-#define RC_RPC(Name, Heavy, SiteExpr)                                                             \
+#define RC_RPC(Name, LaneExpr, SiteExpr)                                                          \
   grpc::ServerUnaryReactor* CalibrationService::Name(                                             \
       grpc::CallbackServerContext* ctx, const v1::Name##Request* req, v1::Name##Response* resp) { \
-    return Run(ctx, #Name, SiteExpr, Heavy, [this, req, resp] { return Do##Name(*req, resp); });  \
+    return Run(ctx, #Name, SiteExpr, LaneExpr,                                                    \
+               [this, req, resp] { return Do##Name(*req, resp); });                               \
   }
 
-RC_RPC(PutSite, false, req->site().site_id())
-RC_RPC(CalibrateIntrinsics, true, req->site_id())
-RC_RPC(PutIntrinsics, false, req->site_id())
-RC_RPC(SolveExtrinsics, true, req->site_id())
-RC_RPC(PutExtrinsics, false, req->site_id())
-RC_RPC(Georeference, false, req->site_id())
-RC_RPC(FitRoad, true, req->site_id())
-RC_RPC(TrainMapper, true, req->site_id())
-RC_RPC(PixelToWGS84, false, req->site_id())
-RC_RPC(WGS84ToPixel, false, req->site_id())
-RC_RPC(GetSite, false, req->site_id())
-RC_RPC(GetCalibration, false, req->site_id())
-RC_RPC(ListSites, false, "")
-RC_RPC(ListVersions, false, req->site_id())
-RC_RPC(RestoreVersion, false, req->site_id())
-RC_RPC(DeleteSite, false, req->site_id())
+RC_RPC(PutSite, Lane::kInline, req->site().site_id())
+RC_RPC(CalibrateIntrinsics, Lane::kCalibration, req->site_id())
+RC_RPC(PutIntrinsics, Lane::kInline, req->site_id())
+RC_RPC(SolveExtrinsics, Lane::kCalibration, req->site_id())
+RC_RPC(PutExtrinsics, Lane::kInline, req->site_id())
+RC_RPC(Georeference, Lane::kInline, req->site_id())
+RC_RPC(FitRoad, Lane::kCalibration, req->site_id())
+RC_RPC(TrainMapper, Lane::kCalibration, req->site_id())
+RC_RPC(PixelToWGS84, LocateLane(req->pixels_size()), req->site_id())
+RC_RPC(WGS84ToPixel, LocateLane(req->points_size()), req->site_id())
+RC_RPC(GetSite, Lane::kInline, req->site_id())
+RC_RPC(GetCalibration, Lane::kInline, req->site_id())
+RC_RPC(ListSites, Lane::kInline, "")
+RC_RPC(ListVersions, Lane::kInline, req->site_id())
+RC_RPC(RestoreVersion, Lane::kInline, req->site_id())
+RC_RPC(DeleteSite, Lane::kInline, req->site_id())
 #undef RC_RPC
 
 absl::Status CalibrationService::RequireSiteExists(const std::string& site_id) const {

@@ -39,6 +39,12 @@ struct ServiceOptions {
   // Calibration steps waiting for a worker; more are refused with UNAVAILABLE, since each holds
   // its (possibly huge) request in memory.
   size_t max_queued_steps = 16;
+  // PixelToWGS84 / WGS84ToPixel calls of more pixels than this run on their own pool of
+  // worker_threads threads, not on gRPC's callback threads: a few 1M-pixel calls at once would
+  // otherwise hold every core (health checks took 4 s) and their responses' memory together.
+  // At most max_queued_large_locates wait; more are refused with UNAVAILABLE.
+  size_t inline_locate_pixels = 20000;
+  size_t max_queued_large_locates = 4;
   // Successful PixelToWGS84 / WGS84ToPixel calls are logged one in this many (the line says so):
   // a fusion client's stream of locate calls would otherwise cost a log write each. Errors and
   // every other RPC are always logged.
@@ -148,9 +154,15 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
     std::string mapper_lidar_id;
   };
 
-  // Runs `fn` inline or on the worker pool, finishes the call, logs one line.
+  // Where a call runs: on gRPC's callback thread, the calibration pool or the large-locate pool.
+  enum class Lane { kInline, kCalibration, kLargeLocate };
+  Lane LocateLane(int pixels) const {
+    return static_cast<size_t>(pixels) > options_.inline_locate_pixels ? Lane::kLargeLocate
+                                                                       : Lane::kInline;
+  }
+  // Runs `fn` in its lane, finishes the call, logs one line.
   grpc::ServerUnaryReactor* Run(grpc::CallbackServerContext* ctx, const char* rpc,
-                                const std::string& site_id, bool heavy,
+                                const std::string& site_id, Lane lane,
                                 std::function<absl::Status()> fn);
 
   absl::StatusOr<v1::SiteConfig> LoadSite(const std::string& site_id) const;
@@ -175,6 +187,7 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   Registry* registry_;
   ServiceOptions options_;
   std::unique_ptr<WorkerPool> pool_;
+  std::unique_ptr<WorkerPool> locate_pool_;
 
   // Parsed site configurations by site, with the version they came from (LoadSite re-reads when
   // the registry's latest version differs).

@@ -1050,6 +1050,62 @@ TEST_F(EndToEndTest, PaperModeRunsThePublishedChain) {
   EXPECT_LT(mean, 0.25);  // measured 0.131 m (seed 7)
 }
 
+// Huge locate calls run on their own small pool with a bounded queue: a burst of them is partly
+// refused (UNAVAILABLE, retry later) instead of holding every core and its responses' memory, and
+// the replica keeps answering health checks. A second replica on the same registry serves them.
+TEST_F(EndToEndTest, ABurstOfHugeLocateCallsIsBounded) {
+  ServerProcess replica;
+  ASSERT_TRUE(replica.Start(
+      *dir_ + "/registry",
+      {"--worker_threads=1", "--inline_locate_pixels=1000", "--max_queued_large_locates=1"}))
+      << replica.log();
+  client::ClientOptions o;
+  o.target = replica.address();
+  auto c = client::Client::Connect(o);
+  ASSERT_TRUE(c.ok()) << c.status();
+  ASSERT_TRUE((*c)->WaitForReady(10).ok());
+  v1::PixelToWGS84Request big;
+  big.set_site_id("e2e-site");
+  big.set_camera_id("cam-1");
+  for (int i = 0; i < 400000; ++i) {
+    auto* p = big.add_pixels();
+    p->set_u_px(200 + (i % 1500));
+    p->set_v_px(600 + (i / 1500) % 450);
+  }
+  constexpr int kCalls = 8;
+  std::vector<absl::StatusCode> codes(kCalls);
+  std::vector<std::string> messages(kCalls);
+  std::vector<std::thread> calls;
+  for (int k = 0; k < kCalls; ++k) {
+    calls.emplace_back([&, k] {
+      auto r = (*c)->PixelToWGS84(big);
+      codes[k] = r.status().code();
+      messages[k] = std::string(r.status().message());
+    });
+  }
+  std::this_thread::sleep_for(std::chrono::milliseconds(200));
+  auto healthy = (*c)->Healthy();  // on a callback thread, not behind the burst
+  for (std::thread& t : calls) t.join();
+  ASSERT_TRUE(healthy.ok()) << healthy.status();
+  EXPECT_TRUE(*healthy);
+  int ok = 0, busy = 0;
+  for (int k = 0; k < kCalls; ++k) {
+    if (codes[k] == absl::StatusCode::kOk) ++ok;
+    if (codes[k] == absl::StatusCode::kUnavailable) {
+      ++busy;
+      EXPECT_NE(messages[k].find("max_queued_large_locates"), std::string::npos) << messages[k];
+    }
+  }
+  EXPECT_GE(ok, 1);
+  EXPECT_GE(busy, 1);
+  EXPECT_EQ(ok + busy, kCalls);
+  // A small call is answered inline as before.
+  v1::PixelToWGS84Request small = big;
+  small.mutable_pixels()->DeleteSubrange(10, small.pixels_size() - 10);
+  EXPECT_TRUE((*c)->PixelToWGS84(small).ok());
+  EXPECT_EQ(replica.Stop(), 0);
+}
+
 // A mapper whose pixel table is gone cannot be restored: the camera would stop locating.
 TEST_F(EndToEndTest, RestoringAMapperNeedsItsPixelTable) {
   auto registry = server::Registry::Open(*dir_ + "/registry", false);
