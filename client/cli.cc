@@ -735,6 +735,12 @@ absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest
   if (!r.bundle_dir.empty()) {
     absl::StatusOr<Bundle> b = ReadBundle(r.bundle_dir);
     if (!b.ok()) return b.status();
+    // Another site's scans drawn over this site's calibration would look like a bad pose.
+    if (b->site.site_id() != r.site_id) {
+      return absl::InvalidArgumentError(absl::StrCat("--bundle: ", r.bundle_dir, " holds site '",
+                                                     b->site.site_id(), "', not '", r.site_id,
+                                                     "'"));
+    }
     bundle = *std::move(b);
   }
   std::vector<CameraReportInputs> inputs;

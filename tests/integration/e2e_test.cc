@@ -531,6 +531,21 @@ TEST_F(EndToEndTest, ReportOfTheCalibratedSite) {
                                   "--site", "e2e-site", "--camera", "cam-9", "--out", out});
   EXPECT_EQ(bad.exit_code, 1);
   EXPECT_NE(bad.err.find("cam-9"), std::string::npos) << bad.err;
+  // Another site's bundle is refused: its scan over this calibration would look like a bad pose.
+  const std::string other = *dir_ + "/bundle-of-another-site";
+  fs::copy(*dir_ + "/bundle", other, fs::copy_options::recursive);
+  {
+    std::ifstream in(other + "/site.yaml");
+    std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+    std::ofstream(other + "/site.yaml", std::ios::trunc)
+        << absl::StrReplaceAll(text, {{"e2e-site", "other-site"}});
+  }
+  CommandResult other_site =
+      RunCommand({BinDir() + "/roadcalib", "report", "--server", server_->address(), "--site",
+                  "e2e-site", "--bundle", other, "--out", *dir_ + "/report-other"});
+  EXPECT_EQ(other_site.exit_code, 1);
+  EXPECT_NE(other_site.err.find("holds site 'other-site', not 'e2e-site'"), std::string::npos)
+      << other_site.err;
   // What a report could not show is said on stderr too, not only inside the HTML.
   CommandResult no_scan =
       RunCommand({BinDir() + "/roadcalib", "report", "--server", server_->address(), "--site",
