@@ -122,6 +122,7 @@ def test_locates_ground_truth(live):
         back = client.wgs84_to_pixel(
             "py-site", "cam-1", [(l.lat_deg, l.lon_deg, l.alt_m) for _, l in ok]
         )
+        assert client.last_mapper_stale is False
     assert len(back) == len(ok)
     for (t, _), (status, u, v) in zip(ok, back):
         assert status == "ok"
@@ -227,17 +228,22 @@ def test_server_reflection_lists_the_service(live):
 
 
 def test_list_versions_reports_damaged_files(live):
-    # Runs after the tests that locate (it damages the site's first intrinsics version).
+    # Runs after the tests that locate (it changes the intrinsics and damages their first version).
     address, bundle = live
     registry = bundle.parent / "registry"
     with roadcalib.Client(address) as client:
         cal = client.get_calibration("py-site", "cam-1")
+        (here,) = client.pixel_to_wgs84("py-site", "cam-1", [(960.0, 900.0)])
+        changed = pb.CameraIntrinsics()
+        changed.CopyFrom(cal.intrinsics)
+        changed.fx_px += 1.0
         client.calibrate(
             "PutIntrinsics",
-            pb.PutIntrinsicsRequest(
-                site_id="py-site", camera_id="cam-1", intrinsics=cal.intrinsics
-            ),
+            pb.PutIntrinsicsRequest(site_id="py-site", camera_id="cam-1", intrinsics=changed),
         )
+        # The mapper was built on the old intrinsics: both directions say so.
+        client.wgs84_to_pixel("py-site", "cam-1", [(here.lat_deg, here.lon_deg, here.alt_m)])
+        assert client.last_mapper_stale is True
         (first,) = registry.glob("**/intrinsics/cam-1/v00000000000000000001.rca")
         first.write_bytes(b"\x00damaged" + first.read_bytes()[9:])
         versions = client.list_versions("py-site", pb.ARTIFACT_KIND_INTRINSICS, "cam-1")

@@ -267,11 +267,13 @@ class Client:
 
         One (status, u_px, v_px) per point, in order; u and v are None unless status is "ok"
         ("behind_camera", "past_distortion_radius", "outside_image" otherwise).
+        ``self.last_mapper_stale`` as for pixel_to_wgs84.
         """
         req = pb.WGS84ToPixelRequest(site_id=site_id, camera_id=camera_id)
         for lat, lon, alt in points:
             req.points.add(lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt))
         resp = self._call(self.stub.WGS84ToPixel, req)
+        self.last_mapper_stale = resp.mapper_stale
         names = {
             pb.PROJECTION_STATUS_OK: "ok",
             pb.PROJECTION_STATUS_BEHIND_CAMERA: "behind_camera",
@@ -358,6 +360,7 @@ class Client:
         for lat, lon, alt in pts.tolist():
             req.points.add(lat_deg=lat, lon_deg=lon, alt_m=alt)
         resp = self._call(self.stub.WGS84ToPixel, req)
+        self.last_mapper_stale = resp.mapper_stale
         n = pts.shape[0]
         status = np.array([p.status for p in resp.projections], dtype=np.int8).reshape(n)
         uv = np.array([(p.u_px, p.v_px) for p in resp.projections], dtype=np.float64).reshape(n, 2)
