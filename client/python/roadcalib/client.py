@@ -179,7 +179,8 @@ class Client:
 
     def delete_site(self, site_id: str, confirm_site_id: str) -> str:
         """Takes a site out of service (needs the ``admin`` scope); ``confirm_site_id`` repeats
-        ``site_id``. Returns the entry under the registry's ``trash/`` that now holds its history."""
+        ``site_id``. Returns the entry under the registry's ``trash/`` that now holds its
+        history."""
         return self._call(
             self.stub.DeleteSite,
             pb.DeleteSiteRequest(site_id=site_id, confirm_site_id=confirm_site_id),
