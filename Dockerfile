@@ -77,6 +77,7 @@ EXPOSE 50051
 # keeps the check's own deadline (30 s by default) inside docker's --timeout. With TLS, set
 # ROADCALIB_TLS_CA_FILE in the container to the CA of the server's certificate (whose SANs must
 # hold 127.0.0.1): the check then speaks TLS; the server's own ROADCALIB_TLS_* files are not used.
+# With mTLS (--tls_client_ca_file) set ROADCALIB_TLS_CLIENT_CERT_FILE / _KEY_FILE too.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=30s --retries=3 \
   CMD ["roadcalib", "health", "--server", "127.0.0.1:50051", "--timeout_s", "3"]
 # The server is PID 1: it handles SIGTERM/SIGINT itself (drain, then exit).

@@ -11,15 +11,19 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <random>
 #include <sstream>
 #include <thread>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/strip.h"
 #include "client/bundle.h"
 #include "core/json.h"
+#include "google/protobuf/io/coded_stream.h"
+#include "google/protobuf/io/zero_copy_stream_impl_lite.h"
 
 namespace roadcalib::client {
 namespace {
@@ -35,11 +39,22 @@ std::string HexSha256Of(const std::string& text) {
   return hex;
 }
 
-// What the site's calibration is now, by content: each current artifact's kind, sensor and
-// content digest (its version number where it predates digests). The configuration, which holds
-// the labels, is left out.
+// What the site's calibration is now, by content: its configuration but for its name and labels
+// (a mode, origin or sensor changed since counts; a platform's label does not), and each current
+// artifact's kind, sensor and content digest (its version number where it predates digests).
 std::string CalibrationFingerprint(const v1::GetSiteResponse& site) {
   std::vector<std::string> lines;
+  v1::SiteConfig config = site.site();
+  config.clear_name();
+  config.mutable_labels()->clear();
+  std::string config_bytes;
+  {
+    google::protobuf::io::StringOutputStream raw(&config_bytes);
+    google::protobuf::io::CodedOutputStream coded(&raw);
+    coded.SetSerializationDeterministic(true);
+    config.SerializeToCodedStream(&coded);
+  }
+  lines.push_back("config/" + HexSha256Of(config_bytes));
   for (const v1::CurrentArtifact& a : site.artifacts()) {
     const v1::ArtifactRef& ref = a.metadata().ref();
     if (ref.kind() == v1::ARTIFACT_KIND_SITE) continue;
@@ -105,11 +120,17 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
     std::ostringstream log;
     absl::Status s = CalibrateBundle(client, *bundle, options.calibrate, log);
     if (s.ok()) break;
-    // A busy server (its queue of calibration steps full) is worth waiting for; nothing else is.
-    if (!absl::IsUnavailable(s) || attempt >= options.busy_retries) {
+    // A busy server (its queue of calibration steps full) is worth waiting for; nothing else is
+    // (an unreachable server or a registry error would cost minutes a site, each rerun from the
+    // start).
+    if (!absl::IsUnavailable(s) || !absl::StrContains(s.message(), "server busy") ||
+        attempt >= options.busy_retries) {
       return done("failed", std::string(s.message()));
     }
-    const double wait_s = std::min(60.0, options.busy_backoff_s * (1 << std::min(attempt, 5)));
+    // Jittered, so that sites refused together do not come back together.
+    thread_local std::mt19937_64 rng(std::random_device{}());
+    const double wait_s = std::min(60.0, options.busy_backoff_s * (1 << std::min(attempt, 5))) *
+                          std::uniform_real_distribution<double>(0.5, 1.0)(rng);
     std::this_thread::sleep_for(std::chrono::duration<double>(wait_s));
   }
   v1::GetSiteRequest get;

@@ -34,8 +34,9 @@ struct BatchOptions {
   CalibrateOptions calibrate;
   ClientOptions client;  // target is set from `server`
   bool progress = true;  // a progress line on `progress_out` as sites finish
-  int busy_retries =
-      6;  // reruns of a site the server refused as busy, back-off 2 s doubling to 60 s
+  // Reruns of a site the server refused as busy (UNAVAILABLE "server busy"), after a back-off of
+  // busy_backoff_s doubling to 60 s, each jittered down to as little as half.
+  int busy_retries = 6;
   double busy_backoff_s = 2;
 };
 

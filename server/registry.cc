@@ -318,6 +318,11 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
     if (absl::Status s = ValidateId(sensor_id, "sensor_id"); !s.ok()) return s;
   }
   if (ArtifactKindName(kind).empty()) return absl::InvalidArgumentError("unknown artifact kind");
+  // Only a site configuration creates a site: a step still running when its site was deleted
+  // must not write the site's directory back (a new site of that id would inherit its artifact).
+  if (kind != v1::ARTIFACT_KIND_SITE) {
+    if (absl::Status s = RequireSiteDirectory(site_id); !s.ok()) return s;
+  }
   const std::string dir = SensorDir(site_id, kind, sensor_id);
   if (absl::Status s = MkdirP(dir); !s.ok()) return s;
 
@@ -336,14 +341,20 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
       absl::ToInt64Nanoseconds(now - absl::FromUnixSeconds(absl::ToUnixSeconds(now)))));
 
   {
-    v1::StoredArtifact payload_only = artifact;
-    payload_only.clear_metadata();
+    // The payload without its metadata, taken out for the while rather than copying a mapper or
+    // road model whole.
+    v1::ArtifactMetadata saved;
+    saved.Swap(artifact.mutable_metadata());
+    artifact.clear_metadata();
     std::string payload;
-    google::protobuf::io::StringOutputStream raw(&payload);
-    google::protobuf::io::CodedOutputStream coded(&raw);
-    coded.SetSerializationDeterministic(true);
-    payload_only.SerializeToCodedStream(&coded);
-    coded.Trim();
+    {
+      google::protobuf::io::StringOutputStream raw(&payload);
+      google::protobuf::io::CodedOutputStream coded(&raw);
+      coded.SetSerializationDeterministic(true);
+      artifact.SerializeToCodedStream(&coded);
+    }
+    artifact.mutable_metadata()->Swap(&saved);
+    meta = artifact.mutable_metadata();
     meta->mutable_ref()->set_content_sha256(Hex(Sha256(payload)));
   }
 
@@ -512,6 +523,14 @@ absl::StatusOr<std::vector<std::string>> Registry::ListSites(const std::string& 
   return out;
 }
 
+absl::Status Registry::RequireSiteDirectory(const std::string& site_id) const {
+  struct stat st;
+  const std::string dir = SensorDir(site_id, v1::ARTIFACT_KIND_SITE, "");
+  if (::stat(dir.c_str(), &st) == 0 && S_ISDIR(st.st_mode)) return absl::OkStatus();
+  return absl::NotFoundError(absl::StrCat(
+      "site '", site_id, "' not found (deleted while this step ran, or never created)"));
+}
+
 absl::StatusOr<std::string> Registry::DeleteSite(const std::string& site_id) {
   if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
   const std::string trash = root_ + "/trash";
@@ -527,8 +546,10 @@ absl::StatusOr<std::string> Registry::DeleteSite(const std::string& site_id) {
     }
     return ErrnoStatus("cannot move to the trash", from);
   }
-  if (absl::Status s = FsyncPath(root_ + "/sites", true); !s.ok()) return s;
-  if (absl::Status s = FsyncPath(trash, true); !s.ok()) return s;
+  // The rename has happened: a failed fsync may lose it in a crash, but the site is gone now, so
+  // the caller is told it succeeded (a retry would only find NOT_FOUND).
+  (void)FsyncPath(root_ + "/sites", true);
+  (void)FsyncPath(trash, true);
   return name;
 }
 
@@ -550,22 +571,25 @@ absl::StatusOr<std::string> Registry::PutBlob(const std::string& site_id, absl::
   if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
   if (bytes.empty()) return absl::InvalidArgumentError("blob: empty");
   const std::string sha = Hex(Sha256(bytes));
+  if (absl::Status s = RequireSiteDirectory(site_id); !s.ok()) return s;
   const std::string dir = root_ + "/sites/" + site_id + "/blobs";
   if (absl::Status s = MkdirP(dir); !s.ok()) return s;
   const std::string final_path = dir + "/" + sha + ".bin";
   // A file under this name is trusted only once its content hashes to the name: one damaged on
   // disk (a flipped byte, a truncation) would otherwise be kept forever, and every mapper naming
   // it would fail with DATA_LOSS however often it is retrained.
-  // Compared through a mapping, byte for byte: no copy of a table that may be 100 MB.
+  // Compared byte for byte in chunks: no copy of a table that may be 100 MB, and a read error
+  // (a bad sector) is a damaged copy to replace, where a mapping would raise SIGBUS.
   if (const int fd = ::open(final_path.c_str(), O_RDONLY | O_CLOEXEC); fd >= 0) {
     struct stat st;
-    bool same = false;
-    if (::fstat(fd, &st) == 0 && static_cast<size_t>(st.st_size) == bytes.size()) {
-      void* map = ::mmap(nullptr, bytes.size(), PROT_READ, MAP_SHARED, fd, 0);
-      if (map != MAP_FAILED) {
-        same = std::memcmp(map, bytes.data(), bytes.size()) == 0;
-        ::munmap(map, bytes.size());
-      }
+    bool same = ::fstat(fd, &st) == 0 && static_cast<size_t>(st.st_size) == bytes.size();
+    std::vector<char> chunk(1 << 20);
+    for (size_t at = 0; same && at < bytes.size();) {
+      const ssize_t n = ::pread(fd, chunk.data(), std::min(chunk.size(), bytes.size() - at),
+                                static_cast<off_t>(at));
+      if (n < 0 && errno == EINTR) continue;
+      same = n > 0 && std::memcmp(chunk.data(), bytes.data() + at, static_cast<size_t>(n)) == 0;
+      at += n > 0 ? static_cast<size_t>(n) : 0;
     }
     ::close(fd);
     if (same) return sha;

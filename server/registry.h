@@ -81,8 +81,10 @@ class Registry {
 
   // Moves sites/<site_id> whole to trash/<site_id>.<UTC time>.<random> in one rename (then fsyncs
   // both directories) and returns that name. NOT_FOUND when the site has no directory. Readers
-  // that hold its files open or mapped keep them. A publish racing the rename fails, or leaves
-  // a directory without a site configuration, which lists but does not serve.
+  // that hold its files open or mapped keep them. Publish (but of a site configuration) and
+  // PutBlob refuse a site without its configuration directory, so a step still running when its
+  // site was deleted fails rather than writing the site back; one racing the rename itself may
+  // still leave a directory without a configuration, which lists (with an error) but never serves.
   absl::StatusOr<std::string> DeleteSite(const std::string& site_id);
 
   // Blobs: raw bytes that readers memory-map (a mapper's pixel table), named by their SHA-256 and
@@ -110,6 +112,8 @@ class Registry {
 
  private:
   explicit Registry(std::string root) : root_(std::move(root)) {}
+  // NOT_FOUND unless sites/<site_id>/site/_ exists.
+  absl::Status RequireSiteDirectory(const std::string& site_id) const;
   struct LatestEntry {
     int64_t mtime_ns = 0;
     uint64_t version = 0;

@@ -70,6 +70,7 @@ TEST_F(RegistryTest, PublishesImmutableIncreasingVersions) {
 TEST_F(RegistryTest, SensorsAreTheDirectoriesThatPublishMade) {
   auto reg = Registry::Open(root_, true);
   ASSERT_TRUE(reg.ok()) << reg.status();
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s")).ok());
   v1::StoredArtifact intrinsics;
   intrinsics.mutable_intrinsics()->set_fx_px(1000);
   ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_INTRINSICS, "cam-1", intrinsics).ok());
@@ -92,6 +93,14 @@ TEST_F(RegistryTest, MissingAndUnknown) {
   auto latest = (*reg)->LatestVersion("nope", v1::ARTIFACT_KIND_MAPPER, "cam");
   ASSERT_TRUE(latest.ok());
   EXPECT_EQ(*latest, 0u);
+  // Only a site configuration creates a site (a step outliving its deleted site must not write it
+  // back).
+  v1::StoredArtifact mapper;
+  mapper.mutable_mapper()->set_lidar_id("lidar-1");
+  EXPECT_TRUE(
+      absl::IsNotFound((*reg)->Publish("nope", v1::ARTIFACT_KIND_MAPPER, "cam", mapper).status()));
+  EXPECT_TRUE(absl::IsNotFound((*reg)->PutBlob("nope", "bytes").status()));
+  EXPECT_FALSE(fs::exists(fs::path(root_) / "sites/nope"));
 }
 
 TEST_F(RegistryTest, RejectsIdsThatEscapeTheRoot) {
@@ -137,6 +146,7 @@ TEST_F(RegistryTest, DetectsCorruptionAndNamesTheArtifact) {
 TEST_F(RegistryTest, BlobsAreContentAddressedMappedAndChecked) {
   auto reg = Registry::Open(root_, true);
   ASSERT_TRUE(reg.ok());
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s")).ok());
   std::string bytes(100000, '\0');
   for (size_t i = 0; i < bytes.size(); ++i) bytes[i] = static_cast<char>(i * 7);
   auto sha = (*reg)->PutBlob("site-1", bytes);
@@ -177,6 +187,7 @@ TEST_F(RegistryTest, BlobsAreContentAddressedMappedAndChecked) {
 TEST_F(RegistryTest, PutBlobRepairsADamagedBlob) {
   auto reg = Registry::Open(root_, true);
   ASSERT_TRUE(reg.ok());
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s")).ok());
   std::string bytes(100000, '\0');
   for (size_t i = 0; i < bytes.size(); ++i) bytes[i] = static_cast<char>(i * 13 + 1);
   auto sha = (*reg)->PutBlob("site-1", bytes);

@@ -145,11 +145,15 @@ absl::Status CheckSensorOfKind(v1::ArtifactKind kind, const std::string& sensor_
 }
 
 // Whether an artifact built from `used` still holds for `current`, the input's latest version:
-// the same version, or another with the same content (re-published or restored). Versions stored
-// before content digests existed compare by number.
+// another version with the same content (re-published or restored) counts as the same. Versions
+// stored before content digests existed compare by number.
 bool SameInput(const v1::ArtifactRef& used, const v1::ArtifactRef& current) {
-  return used.version() == current.version() ||
-         (!used.content_sha256().empty() && used.content_sha256() == current.content_sha256());
+  // Digests where both have one: a number may name other content in another incarnation of the
+  // site (deleted and created again).
+  if (!used.content_sha256().empty() && !current.content_sha256().empty()) {
+    return used.content_sha256() == current.content_sha256();
+  }
+  return used.version() == current.version();
 }
 
 std::vector<std::string> UnpairedExtrinsics(const v1::StoredArtifact& extrinsics,
@@ -441,6 +445,9 @@ absl::StatusOr<v1::SiteConfig> CalibrationService::LoadSite(const std::string& s
   absl::StatusOr<v1::StoredArtifact> a =
       registry_->Read(site_id, v1::ARTIFACT_KIND_SITE, "", ref->version());
   if (!a.ok()) return a.status();
+  // Cached under the key only when it is what the key names (the site may have been deleted and
+  // written again between the two reads).
+  if (a->metadata().ref().content_sha256() != ref->content_sha256()) return a->site();
   std::lock_guard<std::mutex> lock(site_cache_mu_);
   if (site_cache_.size() > 100000) site_cache_.clear();
   site_cache_[site_id] = {key, a->site()};
@@ -1331,7 +1338,8 @@ absl::StatusOr<CalibrationService::Resolved> CalibrationService::ResolveLocator(
     if (!latest_version.ok() || *latest_version <= ref.version()) continue;
     absl::StatusOr<v1::ArtifactRef> latest =
         registry_->LatestRef(site_id, ref.kind(), ref.sensor_id());
-    if (latest.ok() && !SameInput(ref, *latest)) out.mapper_stale = true;
+    // A newer version that cannot be read is not known to be the same.
+    if (!latest.ok() || !SameInput(ref, *latest)) out.mapper_stale = true;
   }
   return out;
 }

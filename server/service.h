@@ -157,8 +157,11 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   // Where a call runs: on gRPC's callback thread, the calibration pool or the large-locate pool.
   enum class Lane { kInline, kCalibration, kLargeLocate };
   Lane LocateLane(int pixels) const {
-    return static_cast<size_t>(pixels) > options_.inline_locate_pixels ? Lane::kLargeLocate
-                                                                       : Lane::kInline;
+    const size_t n = static_cast<size_t>(pixels);
+    // Over the request limit: inline, to fail at once with RESOURCE_EXHAUSTED, not queue.
+    return n > options_.inline_locate_pixels && n <= options_.max_pixels_per_request
+               ? Lane::kLargeLocate
+               : Lane::kInline;
   }
   // Runs `fn` in its lane, finishes the call, logs one line.
   grpc::ServerUnaryReactor* Run(grpc::CallbackServerContext* ctx, const char* rpc,

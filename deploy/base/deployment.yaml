@@ -121,7 +121,8 @@ spec:
             # the kubelet's gRPC probes (which do not speak TLS) work. With TLS, probe by exec
             # (the command above) and set ROADCALIB_TLS_CA_FILE to the CA that signed tls.crt
             # (cert-manager writes it as ca.crt), with 127.0.0.1 among the certificate's SANs (or
-            # --server naming one of its hosts).
+            # --server naming one of its hosts). With mTLS, ROADCALIB_TLS_CLIENT_CERT_FILE and
+            # ROADCALIB_TLS_CLIENT_KEY_FILE give the probe a client certificate.
             - name: tls
               mountPath: /etc/roadcalib/tls
               readOnly: true

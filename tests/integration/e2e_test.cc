@@ -3,6 +3,7 @@
 // roadcalib CLI; located positions checked against the simulator's truth.
 #include <sys/stat.h>
 
+#include <atomic>
 #include <cmath>
 #include <filesystem>
 #include <fstream>
@@ -839,6 +840,25 @@ TEST_F(EndToEndTest, BatchCalibratesResumesAndReportsFailures) {
                   root + "/site-31", "--report", report});
   EXPECT_EQ(again.exit_code, 0) << again.out << again.err;
   EXPECT_NE(read_report().find("\"calibrated\":0,\"skipped\":1"), std::string::npos);
+  // A platform's label changed: still up to date. The origin changed: not.
+  auto run31 = [&] {
+    CommandResult r = RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(),
+                                  "--bundles", root + "/site-31", "--report", report});
+    EXPECT_EQ(r.exit_code, 0) << r.out << r.err;
+    return read_report();
+  };
+  site = c->GetSite(get);
+  ASSERT_TRUE(site.ok());
+  *labelled.mutable_site() = site->site();
+  (*labelled.mutable_site()->mutable_labels())["owner"] = "city-of-munich, north";
+  ASSERT_TRUE(c->PutSite(labelled).ok());
+  EXPECT_NE(run31().find("\"calibrated\":0,\"skipped\":1"), std::string::npos);
+  site = c->GetSite(get);
+  ASSERT_TRUE(site.ok());
+  *labelled.mutable_site() = site->site();
+  labelled.mutable_site()->mutable_origin()->set_lat_deg(site->site().origin().lat_deg() + 1e-6);
+  ASSERT_TRUE(c->PutSite(labelled).ok());
+  EXPECT_NE(run31().find("\"calibrated\":1,\"skipped\":0"), std::string::npos);
 
   // Two bundles of one site in one run: neither runs.
   const std::string dup = *dir_ + "/batch-dup";
@@ -1090,19 +1110,27 @@ TEST_F(EndToEndTest, ABurstOfHugeLocateCallsIsBounded) {
   constexpr int kCalls = 8;
   std::vector<absl::StatusCode> codes(kCalls);
   std::vector<std::string> messages(kCalls);
+  std::atomic<int> finished{0}, refused{0};
   std::vector<std::thread> calls;
   for (int k = 0; k < kCalls; ++k) {
     calls.emplace_back([&, k] {
       auto r = (*c)->PixelToWGS84(big);
       codes[k] = r.status().code();
       messages[k] = std::string(r.status().message());
+      refused += absl::IsUnavailable(r.status());
+      ++finished;
     });
   }
-  std::this_thread::sleep_for(std::chrono::milliseconds(200));
-  auto healthy = (*c)->Healthy();  // on a callback thread, not behind the burst
+  // Once the burst is being refused, a call is still running: health is answered meanwhile.
+  for (int i = 0; i < 1000 && refused == 0; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  }
+  const int finished_before_health = finished;
+  auto healthy = (*c)->Healthy();
   for (std::thread& t : calls) t.join();
   ASSERT_TRUE(healthy.ok()) << healthy.status();
   EXPECT_TRUE(*healthy);
+  EXPECT_LT(finished_before_health, kCalls);
   int ok = 0, busy = 0;
   for (int k = 0; k < kCalls; ++k) {
     if (codes[k] == absl::StatusCode::kOk) ++ok;
