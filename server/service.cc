@@ -1248,6 +1248,17 @@ absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationSer
   return entry;
 }
 
+void CalibrationService::DropCachedLocatorsLocked(const std::string& key_prefix) {
+  for (auto it = cache_lru_.begin(); it != cache_lru_.end();) {
+    if (absl::StartsWith(*it, key_prefix)) {
+      cache_.erase(*it);
+      it = cache_lru_.erase(it);
+    } else {
+      ++it;
+    }
+  }
+}
+
 absl::StatusOr<std::shared_ptr<const CalibrationService::LocatorEntry>>
 CalibrationService::GetLocator(const std::string& site_id, const std::string& camera_id,
                                const v1::ArtifactRef& mapper_ref, const std::string& lidar_id,
@@ -1277,15 +1288,7 @@ CalibrationService::GetLocator(const std::string& site_id, const std::string& ca
   if (auto it = cache_.find(key); it != cache_.end()) return it->second.first;
   // Older versions of this camera's mapper or georeference are never asked for again (lookups
   // take the latest): drop them now rather than when the LRU reaches them.
-  const std::string camera_prefix = absl::StrCat(site_id, "/", camera_id, "@");
-  for (auto it = cache_lru_.begin(); it != cache_lru_.end();) {
-    if (absl::StartsWith(*it, camera_prefix)) {
-      cache_.erase(*it);
-      it = cache_lru_.erase(it);
-    } else {
-      ++it;
-    }
-  }
+  DropCachedLocatorsLocked(absl::StrCat(site_id, "/", camera_id, "@"));
   cache_lru_.push_front(key);
   cache_[key] = {entry, cache_lru_.begin()};
   while (cache_.size() > options_.locator_cache_entries) {
@@ -1750,15 +1753,7 @@ absl::Status CalibrationService::DoDeleteSite(const v1::DeleteSiteRequest& req,
     site_cache_.erase(req.site_id());
   }
   std::lock_guard<std::mutex> lock(cache_mu_);
-  const std::string prefix = req.site_id() + "/";
-  for (auto it = cache_lru_.begin(); it != cache_lru_.end();) {
-    if (absl::StartsWith(*it, prefix)) {
-      cache_.erase(*it);
-      it = cache_lru_.erase(it);
-    } else {
-      ++it;
-    }
-  }
+  DropCachedLocatorsLocked(req.site_id() + "/");
   return absl::OkStatus();
 }
 

@@ -175,6 +175,8 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   absl::StatusOr<std::shared_ptr<LocatorEntry>> LoadLocator(
       const std::string& site_id, const std::string& camera_id, const v1::ArtifactRef& mapper_ref,
       const std::string& lidar_id, const v1::ArtifactRef& georeference_ref);
+  // Drops the cached locators whose keys start with `key_prefix`; cache_mu_ held.
+  void DropCachedLocatorsLocked(const std::string& key_prefix);
   absl::StatusOr<std::shared_ptr<const LocatorEntry>> GetLocator(
       const std::string& site_id, const std::string& camera_id, const v1::ArtifactRef& mapper_ref,
       const std::string& lidar_id, const v1::ArtifactRef& georeference_ref);
