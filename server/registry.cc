@@ -312,7 +312,8 @@ absl::StatusOr<v1::StoredArtifact> Registry::Decode(absl::string_view bytes,
 absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_id,
                                                        v1::ArtifactKind kind,
                                                        const std::string& sensor_id,
-                                                       v1::StoredArtifact artifact) {
+                                                       v1::StoredArtifact artifact,
+                                                       std::optional<uint64_t> expected_latest) {
   if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
   if (!sensor_id.empty()) {
     if (absl::Status s = ValidateId(sensor_id, "sensor_id"); !s.ok()) return s;
@@ -328,6 +329,12 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
 
   absl::StatusOr<uint64_t> latest = LatestVersion(site_id, kind, sensor_id);
   if (!latest.ok()) return latest.status();
+  auto changed_meanwhile = [&] {
+    return absl::AbortedError(absl::StrCat(ArtifactKindName(kind), " of site '", site_id,
+                                           "' changed since version ", *expected_latest,
+                                           ": read it again and retry"));
+  };
+  if (expected_latest && *latest != *expected_latest) return changed_meanwhile();
 
   thread_local std::mt19937_64 rng(std::random_device{}());
   const std::string tmp = absl::StrFormat("%s/.tmp-%d-%016x", dir, ::getpid(), rng());
@@ -376,6 +383,7 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
       errno = link_errno;
       return ErrnoStatus("cannot publish", final_path);
     }
+    if (expected_latest) return changed_meanwhile();
   }
   return absl::AbortedError(absl::StrCat("could not allocate a version in ", dir));
 }

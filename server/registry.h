@@ -50,9 +50,12 @@ class Registry {
 
   // Publishes `artifact` as the next version of (site, kind, sensor); sets metadata.site_id,
   // ref (with the payload's content digest) and created_at, and returns the stored metadata.
+  // With `expected_latest` (0: none yet), only as the version after that one: ABORTED when
+  // another writer published since (link() of the name is the compare-and-swap).
   absl::StatusOr<v1::ArtifactMetadata> Publish(const std::string& site_id, v1::ArtifactKind kind,
                                                const std::string& sensor_id,
-                                               v1::StoredArtifact artifact);
+                                               v1::StoredArtifact artifact,
+                                               std::optional<uint64_t> expected_latest = {});
 
   // NOT_FOUND when absent; DATA_LOSS when the file is corrupt.
   absl::StatusOr<v1::StoredArtifact> Read(const std::string& site_id, v1::ArtifactKind kind,

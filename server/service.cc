@@ -503,39 +503,56 @@ absl::Status CalibrationService::DoPutSite(const v1::PutSiteRequest& req,
     if (!std::isfinite(o.alt_m()))
       return absl::InvalidArgumentError("site.origin.alt_m: not finite");
   }
-  v1::StoredArtifact art;
-  *art.mutable_site() = site;
-  if (req.keep_labels_and_mode()) {
-    v1::SiteConfig& merged = *art.mutable_site();
-    absl::StatusOr<v1::SiteConfig> current = LoadSite(site.site_id());
-    if (current.ok()) {
-      merged.set_paper_mode(current->paper_mode());
-      *merged.mutable_labels() = current->labels();
-    } else if (!absl::IsNotFound(current.status())) {
-      // A damaged current version cannot be merged with: PutSite without keep_labels_and_mode
-      // replaces it.
-      return current.status();
-    } else {
-      merged.mutable_labels()->clear();
-    }
-    for (const auto& [key, value] : site.labels()) {
-      if (value.empty()) {
-        merged.mutable_labels()->erase(key);
+  // A merge is published only over the version it merged with (Publish's compare-and-swap), and
+  // done again when another writer came first; a caller's expected_version is never retried.
+  const int attempts = req.keep_labels_and_mode() && !req.has_expected_version() ? 5 : 1;
+  absl::Status aborted;
+  for (int attempt = 0; attempt < attempts; ++attempt) {
+    v1::StoredArtifact art;
+    *art.mutable_site() = site;
+    std::optional<uint64_t> expected;
+    if (req.has_expected_version()) expected = req.expected_version();
+    if (req.keep_labels_and_mode()) {
+      v1::SiteConfig& merged = *art.mutable_site();
+      absl::StatusOr<uint64_t> merged_version =
+          registry_->LatestVersion(site.site_id(), v1::ARTIFACT_KIND_SITE, "");
+      if (!merged_version.ok()) return merged_version.status();
+      if (!expected) expected = *merged_version;
+      absl::StatusOr<v1::SiteConfig> current = LoadSite(site.site_id());
+      if (current.ok()) {
+        merged.set_paper_mode(current->paper_mode());
+        *merged.mutable_labels() = current->labels();
+      } else if (!absl::IsNotFound(current.status())) {
+        // A damaged current version cannot be merged with: PutSite without keep_labels_and_mode
+        // replaces it.
+        return current.status();
       } else {
-        (*merged.mutable_labels())[key] = value;
+        merged.mutable_labels()->clear();
+      }
+      for (const auto& [key, value] : site.labels()) {
+        if (value.empty()) {
+          merged.mutable_labels()->erase(key);
+        } else {
+          (*merged.mutable_labels())[key] = value;
+        }
+      }
+      if (merged.labels_size() > 64) {
+        return absl::InvalidArgumentError("site.labels: more than 64 labels with the kept ones");
       }
     }
-    if (merged.labels_size() > 64) {
-      return absl::InvalidArgumentError("site.labels: more than 64 labels with the kept ones");
+    art.mutable_metadata()->set_inputs_sha256(HexSha256(art.site()));
+    art.mutable_metadata()->set_server_version(kServerVersion);
+    absl::StatusOr<v1::ArtifactMetadata> meta =
+        registry_->Publish(site.site_id(), v1::ARTIFACT_KIND_SITE, "", std::move(art), expected);
+    if (absl::IsAborted(meta.status())) {
+      aborted = meta.status();
+      continue;
     }
+    if (!meta.ok()) return meta.status();
+    *resp->mutable_metadata() = *meta;
+    return absl::OkStatus();
   }
-  art.mutable_metadata()->set_inputs_sha256(HexSha256(art.site()));
-  art.mutable_metadata()->set_server_version(kServerVersion);
-  absl::StatusOr<v1::ArtifactMetadata> meta =
-      registry_->Publish(site.site_id(), v1::ARTIFACT_KIND_SITE, "", std::move(art));
-  if (!meta.ok()) return meta.status();
-  *resp->mutable_metadata() = *meta;
-  return absl::OkStatus();
+  return aborted;
 }
 
 absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrinsicsRequest& req,

@@ -473,6 +473,37 @@ TEST_F(ServiceTest, ADamagedConfigurationCanBeSeenAndRestored) {
   EXPECT_EQ(lsr.sites(0).cameras(), 1u);
 }
 
+// A read-modify-write of the configuration does not undo another writer's change.
+TEST_F(ServiceTest, PutSiteWithAnExpectedVersionIsACompareAndSwap) {
+  v1::PutSiteRequest req;
+  req.mutable_site()->set_site_id("s1");
+  req.mutable_site()->add_lidars()->set_id("lidar-1");
+  req.set_expected_version(0);  // create only
+  v1::PutSiteResponse resp;
+  ASSERT_TRUE(service_->DoPutSite(req, &resp).ok());
+  EXPECT_EQ(resp.metadata().ref().version(), 1u);
+  absl::Status s = service_->DoPutSite(req, &resp);
+  EXPECT_TRUE(absl::IsAborted(s)) << s;
+  EXPECT_NE(s.message().find("changed since version 0"), std::string::npos) << s;
+  (*req.mutable_site()->mutable_labels())["owner"] = "a";
+  req.set_expected_version(1);
+  ASSERT_TRUE(service_->DoPutSite(req, &resp).ok());
+  EXPECT_EQ(resp.metadata().ref().version(), 2u);
+  (*req.mutable_site()->mutable_labels())["owner"] = "b";  // a writer that read version 1 too
+  EXPECT_TRUE(absl::IsAborted(service_->DoPutSite(req, &resp)));
+  v1::GetSiteRequest get;
+  get.set_site_id("s1");
+  v1::GetSiteResponse site;
+  ASSERT_TRUE(service_->DoGetSite(get, &site).ok());
+  EXPECT_EQ(site.site().labels().at("owner"), "a");
+  // With keep_labels_and_mode and a stale expected version: refused, not merged over.
+  req.set_keep_labels_and_mode(true);
+  EXPECT_TRUE(absl::IsAborted(service_->DoPutSite(req, &resp)));
+  req.clear_expected_version();
+  ASSERT_TRUE(service_->DoPutSite(req, &resp).ok());
+  EXPECT_EQ(resp.metadata().ref().version(), 3u);
+}
+
 // A bundle carries neither labels nor the mode: a recalibration keeps the platform's.
 TEST_F(ServiceTest, PutSiteCanKeepLabelsAndMode) {
   v1::PutSiteRequest req;
