@@ -1135,7 +1135,15 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
                              absl::StrJoin(metrics, " "));
       if (a.stale()) out << "                STALE: " << a.stale_reason() << "\n";
     }
-    return 0;
+    for (const v1::DamagedVersion& d : r->damaged_artifacts()) {
+      std::string kind = v1::ArtifactKind_Name(d.ref().kind()).substr(14);
+      std::transform(kind.begin(), kind.end(), kind.begin(), ::tolower);
+      out << absl::StrFormat("  %-13s %-12s %8s  DAMAGED: %s (restore an intact version)\n", kind,
+                             d.ref().sensor_id().empty() ? "-" : d.ref().sensor_id(),
+                             absl::StrCat("v", d.ref().version()), d.error());
+    }
+    // A damaged artifact is a site that does not serve as it should: exit 1, like an error.
+    return r->damaged_artifacts_size() > 0 ? 1 : 0;
   }
   return fail(absl::InternalError("unhandled command"), 2);
 }

@@ -1499,6 +1499,15 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
       if (versions->empty()) continue;
       absl::StatusOr<v1::StoredArtifact> art =
           registry_->Read(req.site_id(), kind, sensor, versions->back());
+      // One damaged file is reported beside the rest of the site, not instead of it.
+      if (absl::IsDataLoss(art.status())) {
+        v1::DamagedVersion* d = resp->add_damaged_artifacts();
+        d->mutable_ref()->set_kind(kind);
+        d->mutable_ref()->set_sensor_id(sensor);
+        d->mutable_ref()->set_version(versions->back());
+        d->set_error(std::string(art.status().message()));
+        continue;
+      }
       if (!art.ok()) return art.status();
       v1::CurrentArtifact* cur = resp->add_artifacts();
       *cur->mutable_metadata() = art->metadata();
@@ -1514,6 +1523,11 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
         }
         absl::StatusOr<v1::ArtifactRef> latest =
             registry_->LatestRef(req.site_id(), ref.kind(), ref.sensor_id());
+        if (absl::IsDataLoss(latest.status())) {
+          reasons.push_back(absl::StrCat(ArtifactKindName(ref.kind()), " of '", ref.sensor_id(),
+                                         "' has a damaged latest version"));
+          continue;
+        }
         if (!latest.ok()) return latest.status();
         if (latest->version() > ref.version() && !SameInput(ref, *latest)) {
           reasons.push_back(absl::StrCat(ArtifactKindName(ref.kind()), " of '", ref.sensor_id(),

@@ -608,12 +608,27 @@ TEST_F(ServiceTest, VersionsRestoreAndCorruption) {
     f.seekp(60);
     f.put('\x7f');
   }
+  // GetSite shows the rest of the site, and the damaged version apart, naming the file.
   v1::GetSiteRequest get;
   get.set_site_id("s1");
   v1::GetSiteResponse gresp;
   absl::Status s = service_->DoGetSite(get, &gresp);
-  EXPECT_TRUE(absl::IsDataLoss(s)) << s;
-  EXPECT_NE(s.message().find("intrinsics/cam-1/v00000000000000000004.rca"), std::string::npos) << s;
+  ASSERT_TRUE(s.ok()) << s;
+  for (const v1::CurrentArtifact& a : gresp.artifacts()) {
+    EXPECT_NE(a.metadata().ref().kind(), v1::ARTIFACT_KIND_INTRINSICS);
+  }
+  ASSERT_EQ(gresp.damaged_artifacts_size(), 1);
+  EXPECT_EQ(gresp.damaged_artifacts(0).ref().kind(), v1::ARTIFACT_KIND_INTRINSICS);
+  EXPECT_EQ(gresp.damaged_artifacts(0).ref().version(), 4u);
+  EXPECT_NE(gresp.damaged_artifacts(0).error().find("intrinsics/cam-1/v00000000000000000004.rca"),
+            std::string::npos)
+      << gresp.damaged_artifacts(0).error();
+  // What needs the damaged version still says so.
+  v1::GetCalibrationRequest gc;
+  gc.set_site_id("s1");
+  gc.set_camera_id("cam-1");
+  v1::GetCalibrationResponse gcr;
+  EXPECT_TRUE(absl::IsDataLoss(service_->DoGetCalibration(gc, &gcr)));
   v1::ListSitesRequest ls;
   v1::ListSitesResponse lsr;
   EXPECT_TRUE(service_->DoListSites(ls, &lsr).ok());

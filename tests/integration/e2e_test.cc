@@ -1226,6 +1226,25 @@ TEST_F(EndToEndTest, ASiteWrittenAgainIsServedAfreshAndDeleteSiteRetiresIt) {
         << i;
   }
 
+  // A damaged road model: the site still shows, the damage apart, and `show` exits 1.
+  for (const auto& e : fs::directory_iterator(site_dir / "road_model/lidar-1")) {
+    std::fstream f(e.path(), std::ios::in | std::ios::out | std::ios::binary);
+    f.seekp(60);
+    f.put('\x7f');
+  }
+  v1::GetSiteRequest get;
+  get.set_site_id("e2e-paper");
+  auto damaged = c->GetSite(get);
+  ASSERT_TRUE(damaged.ok()) << damaged.status();
+  ASSERT_GE(damaged->damaged_artifacts_size(), 1);
+  EXPECT_EQ(damaged->damaged_artifacts(0).ref().kind(), v1::ARTIFACT_KIND_ROAD_MODEL);
+  EXPECT_GE(damaged->artifacts_size(), 4);  // site, intrinsics, extrinsics, georeference, mapper
+  CommandResult show = RunCommand(
+      {BinDir() + "/roadcalib", "show", "--server", server_->address(), "--site", "e2e-paper"});
+  EXPECT_EQ(show.exit_code, 1);
+  EXPECT_NE(show.out.find("DAMAGED: "), std::string::npos) << show.out;
+  EXPECT_NE(show.out.find("mapper"), std::string::npos) << show.out;
+
   CommandResult wrong = RunCommand({BinDir() + "/roadcalib", "delete", "--server",
                                     server_->address(), "--site", "e2e-paper", "--confirm", "e2e"});
   EXPECT_EQ(wrong.exit_code, 1);
