@@ -279,8 +279,27 @@ def test_tls_and_token(tmp_path):
         site = pb.SiteConfig(site_id="py-tls")
         with roadcalib.Client(address, tls_ca_file=ca, token="py-admin-0123456789abcdef") as c:
             c.wait_ready(10)
-            c.put_site(site)
+            c.put_site(site, expected_version=0)
             assert [s.site_id for s in c.list_sites()] == ["py-tls"]
+            # A read-modify-write that another writer overtook is refused, not merged over.
+            current = c.get_site("py-tls")
+            version = next(
+                a.metadata.ref.version
+                for a in current.artifacts
+                if a.metadata.ref.kind == pb.ARTIFACT_KIND_SITE
+            )
+            labelled = pb.SiteConfig()
+            labelled.CopyFrom(current.site)
+            labelled.labels["owner"] = "a"
+            c.put_site(labelled, expected_version=version)
+            labelled.labels["owner"] = "b"
+            with pytest.raises(roadcalib.RpcError) as e:
+                c.put_site(labelled, expected_version=version)
+            assert e.value.code == "ABORTED"
+            kept = pb.SiteConfig(site_id="py-tls")
+            kept.labels["zone"] = "north"
+            c.put_site(kept, keep_labels_and_mode=True)
+            assert dict(c.get_site("py-tls").site.labels) == {"owner": "a", "zone": "north"}
         with roadcalib.Client(address, tls_ca_file=ca) as c:
             with pytest.raises(roadcalib.RpcError) as e:
                 c.put_site(site)

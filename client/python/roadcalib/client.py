@@ -209,8 +209,20 @@ class Client:
                 return out
 
     # --- calibration steps (requests are the proto messages) ---------------------------------
-    def put_site(self, site: pb.SiteConfig) -> pb.PutSiteResponse:
-        return self._call(self.stub.PutSite, pb.PutSiteRequest(site=site))
+    def put_site(
+        self,
+        site: pb.SiteConfig,
+        expected_version: Optional[int] = None,
+        keep_labels_and_mode: bool = False,
+    ) -> pb.PutSiteResponse:
+        """Publishes the site's configuration. ``expected_version``: only over that version (0: a
+        new site), else RpcError ABORTED, for a read-modify-write of labels that must not undo
+        another writer's change. ``keep_labels_and_mode``: labels not named (and paper_mode) keep
+        their current values; a label set to "" is removed."""
+        req = pb.PutSiteRequest(site=site, keep_labels_and_mode=keep_labels_and_mode)
+        if expected_version is not None:
+            req.expected_version = expected_version
+        return self._call(self.stub.PutSite, req)
 
     def calibrate(self, method_name: str, request):
         """Runs a calibration RPC by name (e.g. "FitRoad") with the long deadline."""
