@@ -309,6 +309,17 @@ absl::StatusOr<v1::StoredArtifact> Registry::Decode(absl::string_view bytes,
   return artifact;
 }
 
+std::string DeterministicSha256Hex(const google::protobuf::Message& message) {
+  std::string bytes;
+  {
+    google::protobuf::io::StringOutputStream raw(&bytes);
+    google::protobuf::io::CodedOutputStream coded(&raw);
+    coded.SetSerializationDeterministic(true);
+    message.SerializeToCodedStream(&coded);
+  }
+  return Hex(Sha256(bytes));
+}
+
 absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_id,
                                                        v1::ArtifactKind kind,
                                                        const std::string& sensor_id,
@@ -353,16 +364,10 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
     v1::ArtifactMetadata saved;
     saved.Swap(artifact.mutable_metadata());
     artifact.clear_metadata();
-    std::string payload;
-    {
-      google::protobuf::io::StringOutputStream raw(&payload);
-      google::protobuf::io::CodedOutputStream coded(&raw);
-      coded.SetSerializationDeterministic(true);
-      artifact.SerializeToCodedStream(&coded);
-    }
+    const std::string digest = DeterministicSha256Hex(artifact);
     artifact.mutable_metadata()->Swap(&saved);
     meta = artifact.mutable_metadata();
-    meta->mutable_ref()->set_content_sha256(Hex(Sha256(payload)));
+    meta->mutable_ref()->set_content_sha256(digest);
   }
 
   // Another replica may take the number we computed: link() then fails with EEXIST and we take

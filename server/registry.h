@@ -42,6 +42,9 @@ absl::Status ValidateId(absl::string_view id, absl::string_view field);
 
 absl::string_view ArtifactKindName(v1::ArtifactKind kind);  // "intrinsics", "mapper", ...
 
+// Hex SHA-256 of a message's deterministic serialization (the same bytes for the same content).
+std::string DeterministicSha256Hex(const google::protobuf::Message& message);
+
 class Registry {
  public:
   // Opens (and with create, initialises) a registry root. FAILED_PRECONDITION if the root holds a

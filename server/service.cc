@@ -2,7 +2,6 @@
 
 #include <google/protobuf/util/json_util.h>
 #include <malloc.h>
-#include <openssl/sha.h>
 
 #include <chrono>
 #include <cmath>
@@ -43,21 +42,6 @@ std::function<bool()> CancelCheck() {
   grpc::CallbackServerContext* ctx = current_ctx;
   if (ctx == nullptr) return {};
   return [ctx] { return ctx->IsCancelled(); };
-}
-
-std::string HexSha256(const google::protobuf::Message& m) {
-  std::string bytes;
-  {
-    google::protobuf::io::StringOutputStream sos(&bytes);
-    google::protobuf::io::CodedOutputStream cos(&sos);
-    cos.SetSerializationDeterministic(true);
-    m.SerializeToCodedStream(&cos);
-  }
-  unsigned char d[SHA256_DIGEST_LENGTH];
-  SHA256(reinterpret_cast<const unsigned char*>(bytes.data()), bytes.size(), d);
-  std::string hex;
-  for (unsigned char c : d) absl::StrAppendFormat(&hex, "%02x", c);
-  return hex;
 }
 
 std::string Json(const google::protobuf::Message& m) {
@@ -132,8 +116,11 @@ absl::StatusOr<std::string> CameraLidar(const v1::SiteConfig& site, const std::s
   return (*cam)->lidar_id();
 }
 
-// A pose only holds for the camera model and the LiDAR it was solved with: why stored extrinsics
-// do not pair with the camera's current LiDAR and intrinsics (empty: they do).
+absl::Status SiteNotFound(const std::string& site_id) {
+  return absl::NotFoundError(
+      absl::StrCat("site '", site_id, "' not found (create it with PutSite)"));
+}
+
 // A version request's sensor: none for the site configuration, a valid id for any other kind.
 absl::Status CheckSensorOfKind(v1::ArtifactKind kind, const std::string& sensor_id) {
   if (kind == v1::ARTIFACT_KIND_SITE) {
@@ -156,6 +143,8 @@ bool SameInput(const v1::ArtifactRef& used, const v1::ArtifactRef& current) {
   return used.version() == current.version();
 }
 
+// A pose only holds for the camera model and the LiDAR it was solved with: why stored extrinsics
+// do not pair with the camera's current LiDAR and intrinsics (empty: they do).
 std::vector<std::string> UnpairedExtrinsics(const v1::StoredArtifact& extrinsics,
                                             const std::string& lidar_id,
                                             const v1::StoredArtifact& intrinsics) {
@@ -419,8 +408,7 @@ absl::Status CalibrationService::RequireSiteExists(const std::string& site_id) c
   absl::StatusOr<uint64_t> version = registry_->LatestVersion(site_id, v1::ARTIFACT_KIND_SITE, "");
   if (!version.ok()) return version.status();
   if (*version == 0) {
-    return absl::NotFoundError(
-        absl::StrCat("site '", site_id, "' not found (create it with PutSite)"));
+    return SiteNotFound(site_id);
   }
   return absl::OkStatus();
 }
@@ -432,8 +420,7 @@ absl::StatusOr<v1::SiteConfig> CalibrationService::LoadSite(const std::string& s
   absl::StatusOr<v1::ArtifactRef> ref = registry_->LatestRef(site_id, v1::ARTIFACT_KIND_SITE, "");
   if (!ref.ok()) return ref.status();
   if (ref->version() == 0) {
-    return absl::NotFoundError(
-        absl::StrCat("site '", site_id, "' not found (create it with PutSite)"));
+    return SiteNotFound(site_id);
   }
   const std::string key = absl::StrCat(ref->version(), ":", ref->content_sha256());
   {
@@ -540,7 +527,7 @@ absl::Status CalibrationService::DoPutSite(const v1::PutSiteRequest& req,
         return absl::InvalidArgumentError("site.labels: more than 64 labels with the kept ones");
       }
     }
-    art.mutable_metadata()->set_inputs_sha256(HexSha256(art.site()));
+    art.mutable_metadata()->set_inputs_sha256(DeterministicSha256Hex(art.site()));
     art.mutable_metadata()->set_server_version(kServerVersion);
     absl::StatusOr<v1::ArtifactMetadata> meta =
         registry_->Publish(site.site_id(), v1::ARTIFACT_KIND_SITE, "", std::move(art), expected);
@@ -649,7 +636,7 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
   v1::StoredArtifact art;
   *art.mutable_intrinsics() = resp->intrinsics();
   v1::ArtifactMetadata* m = art.mutable_metadata();
-  m->set_inputs_sha256(HexSha256(req));
+  m->set_inputs_sha256(DeterministicSha256Hex(req));
   m->set_parameters_json(Json(req.options()));
   m->set_server_version(kServerVersion);
   (*m->mutable_metrics())["rms_reprojection_error_px"] = result->rms_reprojection_error_px;
@@ -700,7 +687,7 @@ absl::Status CalibrationService::DoPutIntrinsics(const v1::PutIntrinsicsRequest&
   v1::StoredArtifact art;
   *art.mutable_intrinsics() = ToProto(*intr);
   v1::ArtifactMetadata* m = art.mutable_metadata();
-  m->set_inputs_sha256(HexSha256(req.intrinsics()));
+  m->set_inputs_sha256(DeterministicSha256Hex(req.intrinsics()));
   m->set_parameters_json("{\"source\":\"PutIntrinsics\"}");
   m->set_server_version(kServerVersion);
   absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
@@ -811,7 +798,7 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
     for (int j = 0; j < 6; ++j) ext->add_covariance_6x6(r->covariance(i, j));
   }
   v1::ArtifactMetadata* m = art.mutable_metadata();
-  m->set_inputs_sha256(HexSha256(req));
+  m->set_inputs_sha256(DeterministicSha256Hex(req));
   v1::ExtrinsicsOptions used = req.options();
   used.set_method(method);
   used.set_ransac_threshold_px(opts.ransac_threshold_px);
@@ -872,7 +859,7 @@ absl::Status CalibrationService::DoPutExtrinsics(const v1::PutExtrinsicsRequest&
   *result->mutable_t_camera_lidar() = ToProto(*T);
   result->set_solver("imported");
   v1::ArtifactMetadata* m = art.mutable_metadata();
-  m->set_inputs_sha256(HexSha256(req));
+  m->set_inputs_sha256(DeterministicSha256Hex(req));
   m->set_parameters_json(
       absl::StrCat("{\"source\":\"PutExtrinsics\",\"from\":\"", JsonEscape(req.source()), "\"}"));
   m->set_server_version(kServerVersion);
@@ -957,7 +944,7 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
   v1::StoredArtifact art;
   *art.mutable_georeference()->mutable_result() = *resp;
   v1::ArtifactMetadata* m = art.mutable_metadata();
-  m->set_inputs_sha256(HexSha256(req));
+  m->set_inputs_sha256(DeterministicSha256Hex(req));
   m->set_parameters_json(
       absl::StrFormat("{\"method\":\"%s\",\"enu_model\":\"%s\",\"use_survey_sigmas\":%s}",
                       v1::GeoreferenceMethod_Name(method), v1::EnuModel_Name(enu),
@@ -1048,7 +1035,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   stored->mutable_summary()->set_quadric_regions(quadrics);
   *resp = stored->summary();
   v1::ArtifactMetadata* m = art.mutable_metadata();
-  m->set_inputs_sha256(HexSha256(req));
+  m->set_inputs_sha256(DeterministicSha256Hex(req));
   v1::RoadFitOptions used = req.options();
   // Paper mode fits planes whatever was asked.
   used.set_quadric_patches(opts.quadric_patches);
@@ -1172,7 +1159,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   }
   *resp = stored->report();
   v1::ArtifactMetadata* m = art.mutable_metadata();
-  m->set_inputs_sha256(HexSha256(req));
+  m->set_inputs_sha256(DeterministicSha256Hex(req));
   v1::MapperOptions used;
   used.set_upsample_spacing_m(opts.upsample_spacing_m);
   used.set_max_training_pairs(static_cast<uint64_t>(opts.max_training_pairs));
