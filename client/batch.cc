@@ -30,13 +30,17 @@ namespace {
 
 namespace fs = std::filesystem;
 
+std::string HexOf(const unsigned char* digest, unsigned int len) {
+  std::string hex;
+  for (unsigned int i = 0; i < len; ++i) hex += absl::StrFormat("%02x", digest[i]);
+  return hex;
+}
+
 std::string HexSha256Of(const std::string& text) {
   unsigned char d[EVP_MAX_MD_SIZE];
   unsigned int len = 0;
   EVP_Digest(text.data(), text.size(), d, &len, EVP_sha256(), nullptr);
-  std::string hex;
-  for (unsigned int i = 0; i < len; ++i) hex += absl::StrFormat("%02x", d[i]);
-  return hex;
+  return HexOf(d, len);
 }
 
 // What the site's calibration is now, by content: its configuration but for its name and labels
@@ -229,9 +233,7 @@ absl::StatusOr<std::string> BundleDigest(const std::string& dir, const Calibrate
   unsigned char d[EVP_MAX_MD_SIZE];
   unsigned int len = 0;
   EVP_DigestFinal_ex(ctx.get(), d, &len);
-  std::string hex;
-  for (unsigned int i = 0; i < len; ++i) hex += absl::StrFormat("%02x", d[i]);
-  return hex;
+  return HexOf(d, len);
 }
 
 absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
@@ -244,9 +246,11 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
   if (!dirs.ok()) return dirs.status();
   // Bundles of one site: which would hold it depends on timing, and a later run would skip it
   // as up to date from either. None of them runs.
+  std::vector<std::string> site_ids(dirs->size());  // empty where site.yaml does not read
   std::map<std::string, std::vector<size_t>> by_site;
   for (size_t i = 0; i < dirs->size(); ++i) {
     if (absl::StatusOr<std::string> id = ReadBundleSiteId((*dirs)[i]); id.ok()) {
+      site_ids[i] = *id;
       by_site[*id].push_back(i);
     }
   }
@@ -281,8 +285,7 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
     for (size_t i; (i = next++) < dirs->size();) {
       if (!shared_site[i].empty()) {
         results[i].bundle = (*dirs)[i];
-        absl::StatusOr<std::string> id = ReadBundleSiteId((*dirs)[i]);
-        results[i].site_id = id.ok() ? *id : "";
+        results[i].site_id = site_ids[i];
         results[i].status = "failed";
         results[i].reason = shared_site[i];
       } else {

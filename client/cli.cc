@@ -1120,6 +1120,11 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     for (const v1::LidarConfig& l : s.lidars()) out << "  lidar " << l.id() << "\n";
     out << absl::StrFormat("  %-13s %-12s %8s %9s  %s\n", "artifact", "sensor", "current",
                            "versions", "metrics");
+    auto kind_name = [](v1::ArtifactKind kind) {  // "intrinsics", "road_model", ...
+      std::string name = v1::ArtifactKind_Name(kind).substr(14);
+      std::transform(name.begin(), name.end(), name.begin(), ::tolower);
+      return name;
+    };
     for (const v1::CurrentArtifact& a : r->artifacts()) {
       const v1::ArtifactMetadata& m = a.metadata();
       std::vector<std::string> metrics;
@@ -1127,18 +1132,15 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
            std::map<std::string, double>(m.metrics().begin(), m.metrics().end())) {
         metrics.push_back(absl::StrFormat("%s=%.4g", k, v));
       }
-      std::string kind = v1::ArtifactKind_Name(m.ref().kind()).substr(14);
-      std::transform(kind.begin(), kind.end(), kind.begin(), ::tolower);
-      out << absl::StrFormat("  %-13s %-12s %8s %9u  %s\n", kind,
+      out << absl::StrFormat("  %-13s %-12s %8s %9u  %s\n", kind_name(m.ref().kind()),
                              m.ref().sensor_id().empty() ? "-" : m.ref().sensor_id(),
                              absl::StrCat("v", m.ref().version()), a.version_count(),
                              absl::StrJoin(metrics, " "));
       if (a.stale()) out << "                STALE: " << a.stale_reason() << "\n";
     }
     for (const v1::DamagedVersion& d : r->damaged_artifacts()) {
-      std::string kind = v1::ArtifactKind_Name(d.ref().kind()).substr(14);
-      std::transform(kind.begin(), kind.end(), kind.begin(), ::tolower);
-      out << absl::StrFormat("  %-13s %-12s %8s  DAMAGED: %s (restore an intact version)\n", kind,
+      out << absl::StrFormat("  %-13s %-12s %8s  DAMAGED: %s (restore an intact version)\n",
+                             kind_name(d.ref().kind()),
                              d.ref().sensor_id().empty() ? "-" : d.ref().sensor_id(),
                              absl::StrCat("v", d.ref().version()), d.error());
     }
