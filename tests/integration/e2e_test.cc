@@ -86,6 +86,16 @@ Eigen::Vector2d HorizontalErrorEnu(double lat1, double lon1, double lat2, double
 }
 
 // Horizontal distance between two WGS84 points, metres.
+// A copy of bundle `from` at `to` whose site.yaml names site `new_id` instead of `old_id`.
+void CopyBundleAs(const std::string& from, const std::string& to, const std::string& old_id,
+                  const std::string& new_id) {
+  fs::copy(from, to, fs::copy_options::recursive);
+  std::ifstream in(to + "/site.yaml");
+  const std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  std::ofstream(to + "/site.yaml", std::ios::trunc)
+      << absl::StrReplaceAll(text, {{old_id, new_id}});
+}
+
 double HorizontalError(double lat1, double lon1, double lat2, double lon2) {
   return HorizontalErrorEnu(lat1, lon1, lat2, lon2).norm();
 }
@@ -534,13 +544,7 @@ TEST_F(EndToEndTest, ReportOfTheCalibratedSite) {
   EXPECT_NE(bad.err.find("cam-9"), std::string::npos) << bad.err;
   // Another site's bundle is refused: its scan over this calibration would look like a bad pose.
   const std::string other = *dir_ + "/bundle-of-another-site";
-  fs::copy(*dir_ + "/bundle", other, fs::copy_options::recursive);
-  {
-    std::ifstream in(other + "/site.yaml");
-    std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
-    std::ofstream(other + "/site.yaml", std::ios::trunc)
-        << absl::StrReplaceAll(text, {{"e2e-site", "other-site"}});
-  }
+  CopyBundleAs(*dir_ + "/bundle", other, "e2e-site", "other-site");
   CommandResult other_site =
       RunCommand({BinDir() + "/roadcalib", "report", "--server", server_->address(), "--site",
                   "e2e-site", "--bundle", other, "--out", *dir_ + "/report-other"});
@@ -825,28 +829,20 @@ TEST_F(EndToEndTest, BatchCalibratesResumesAndReportsFailures) {
   retrain.set_site_id("batch-31");
   retrain.set_camera_id("cam-1");
   ASSERT_TRUE(c->TrainMapper(retrain).ok());
-  CommandResult after_change =
-      RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(), "--bundles",
-                  root + "/site-31", "--report", report});
-  EXPECT_EQ(after_change.exit_code, 0) << after_change.out << after_change.err;
-  json = read_report();
-  EXPECT_NE(json.find("\"calibrated\":1,\"skipped\":0,\"failed\":0"), std::string::npos) << json;
-  site = c->GetSite(get);
-  ASSERT_TRUE(site.ok());
-  EXPECT_EQ(site->site().labels().at("owner"), "city-of-munich");
-  EXPECT_EQ(site->site().labels().count(client::kBatchDigestLabel), 1u);
-  CommandResult again =
-      RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(), "--bundles",
-                  root + "/site-31", "--report", report});
-  EXPECT_EQ(again.exit_code, 0) << again.out << again.err;
-  EXPECT_NE(read_report().find("\"calibrated\":0,\"skipped\":1"), std::string::npos);
-  // A platform's label changed: still up to date. The origin changed: not.
   auto run31 = [&] {
     CommandResult r = RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(),
                                   "--bundles", root + "/site-31", "--report", report});
     EXPECT_EQ(r.exit_code, 0) << r.out << r.err;
     return read_report();
   };
+  json = run31();
+  EXPECT_NE(json.find("\"calibrated\":1,\"skipped\":0,\"failed\":0"), std::string::npos) << json;
+  site = c->GetSite(get);
+  ASSERT_TRUE(site.ok());
+  EXPECT_EQ(site->site().labels().at("owner"), "city-of-munich");
+  EXPECT_EQ(site->site().labels().count(client::kBatchDigestLabel), 1u);
+  EXPECT_NE(run31().find("\"calibrated\":0,\"skipped\":1"), std::string::npos);
+  // A platform's label changed: still up to date. The origin changed: not.
   site = c->GetSite(get);
   ASSERT_TRUE(site.ok());
   *labelled.mutable_site() = site->site();
@@ -864,13 +860,7 @@ TEST_F(EndToEndTest, BatchCalibratesResumesAndReportsFailures) {
   const std::string dup = *dir_ + "/batch-dup";
   fs::create_directories(dup);
   fs::copy(root + "/site-31", dup + "/a", fs::copy_options::recursive);
-  fs::copy(root + "/site-33", dup + "/b", fs::copy_options::recursive);
-  {
-    std::ifstream in(dup + "/b/site.yaml");
-    std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
-    text = absl::StrReplaceAll(text, {{"batch-33", "batch-31"}});
-    std::ofstream(dup + "/b/site.yaml", std::ios::trunc) << text;
-  }
+  CopyBundleAs(root + "/site-33", dup + "/b", "batch-33", "batch-31");
   CommandResult shared = RunCommand({BinDir() + "/roadcalib", "batch", "--server",
                                      server_->address(), "--bundles", dup, "--report", report});
   EXPECT_EQ(shared.exit_code, 1);
