@@ -56,6 +56,19 @@ ABSL_FLAG(uint64_t, fit_sampling_seed, 0,
 ABSL_FLAG(uint64_t, cone_noise_seed, 0,
           "Simulator's cone_noise_seed (0: the default): the same sites with another draw of the "
           "cones' noise, to average the figures over draws of the pose's error.");
+// Sensors and setup other than the benchmark's default (the simulator's defaults), to check that
+// nothing in the chain is tuned to one camera, LiDAR or cone count.
+ABSL_FLAG(std::string, lens, "wide", "Simulator's lens preset: wide, tumtraf8mm, pinhole.");
+ABSL_FLAG(int, image_width_px, 1920, "Simulated image width, pixels.");
+ABSL_FLAG(int, image_height_px, 1080, "Simulated image height, pixels.");
+ABSL_FLAG(int, lidar_beams, 64, "Simulated LiDAR's beams.");
+ABSL_FLAG(int, lidar_frames, 2, "Simulated LiDAR frames merged into the road scan.");
+ABSL_FLAG(double, lidar_range_noise_m, 0.02, "Simulated LiDAR range noise (1 sigma), metres.");
+ABSL_FLAG(int, num_cones, 24, "Calibrator cones per site.");
+ABSL_FLAG(double, camera_height_m, 0,
+          "Camera height above the road, metres (0: drawn from the seed, 6-9 m).");
+ABSL_FLAG(double, camera_pitch_deg, 0,
+          "Camera pitch below the horizon, degrees (0: drawn from the seed, 8-20).");
 ABSL_FLAG(int, wrong_associations, 0,
           "Wrong cone associations per site. The paper's data was hand-cleaned, so the table that "
           "compares with it uses 0; the robust chain also copes with more.");
@@ -357,6 +370,28 @@ int main(int argc, char** argv) {
       return 2;
     }
   }
+  SimulatorOptions sim_base;
+  sim_base.num_queries = absl::GetFlag(FLAGS_queries);
+  sim_base.wrong_associations = absl::GetFlag(FLAGS_wrong_associations);
+  sim_base.cone_noise_seed = absl::GetFlag(FLAGS_cone_noise_seed);
+  sim_base.image_width_px = absl::GetFlag(FLAGS_image_width_px);
+  sim_base.image_height_px = absl::GetFlag(FLAGS_image_height_px);
+  sim_base.lidar_beams = absl::GetFlag(FLAGS_lidar_beams);
+  sim_base.lidar_frames = absl::GetFlag(FLAGS_lidar_frames);
+  sim_base.lidar_range_noise_m = absl::GetFlag(FLAGS_lidar_range_noise_m);
+  sim_base.num_cones = absl::GetFlag(FLAGS_num_cones);
+  sim_base.camera_height_m = absl::GetFlag(FLAGS_camera_height_m);
+  sim_base.camera_pitch_deg = absl::GetFlag(FLAGS_camera_pitch_deg);
+  const absl::StatusOr<LensPreset> lens = ParseLensPreset(absl::GetFlag(FLAGS_lens));
+  absl::Status valid = lens.status();
+  if (lens.ok()) {
+    sim_base.lens = *lens;
+    valid = ValidateSimulatorOptions(sim_base);
+  }
+  if (!valid.ok()) {
+    std::cerr << valid << "\n";
+    return 2;
+  }
   const std::string work = std::filesystem::temp_directory_path() / absl::StrCat("rc_accuracy_", getpid());
   std::filesystem::create_directories(work);
   auto registry = server::Registry::Open(work + "/registry", true);
@@ -396,12 +431,9 @@ int main(int argc, char** argv) {
     std::map<std::string, Result> results;
     for (const Config& c : configs) results[c.name] = {};
     for (uint64_t seed : seeds) {
-      SimulatorOptions sim;
+      SimulatorOptions sim = sim_base;
       sim.seed = seed;
       sim.site_id = absl::StrCat("sim-", seed);
-      sim.num_queries = absl::GetFlag(FLAGS_queries);
-      sim.wrong_associations = absl::GetFlag(FLAGS_wrong_associations);
-      sim.cone_noise_seed = absl::GetFlag(FLAGS_cone_noise_seed);
       const std::string dir = absl::StrCat(work, "/site-", seed);
       if (absl::Status s = WriteSimulatedSite(sim, dir); !s.ok()) {
         std::cerr << "seed " << seed << ": " << s << "\n";
