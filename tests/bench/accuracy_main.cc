@@ -69,6 +69,13 @@ ABSL_FLAG(double, camera_height_m, 0,
           "Camera height above the road, metres (0: drawn from the seed, 6-9 m).");
 ABSL_FLAG(double, camera_pitch_deg, 0,
           "Camera pitch below the horizon, degrees (0: drawn from the seed, 8-20).");
+ABSL_FLAG(bool, checkerboard_corners, false,
+          "Give each site checkerboard corners instead of its exact intrinsics, so that the chain "
+          "calibrates the camera by Zhang's method first.");
+ABSL_FLAG(std::string, summary_row, "",
+          "Also append one Markdown row named by this label to --summary_file: raycast against "
+          "paper_rf on the main and the held-out sites (both configs must run).");
+ABSL_FLAG(std::string, summary_file, "", "File that --summary_row appends to.");
 ABSL_FLAG(int, wrong_associations, 0,
           "Wrong cone associations per site. The paper's data was hand-cleaned, so the table that "
           "compares with it uses 0; the robust chain also copes with more.");
@@ -335,6 +342,27 @@ std::string Svg(const std::vector<Config>& configs, const std::map<std::string, 
   return s + "</svg>\n";
 }
 
+// "mean / p95 (ratio to paper_rf's) | within bound | > 1 m uncovered" of the ray cast, and
+// paper_rf's mean / p95, for one group of sites.
+std::string SummaryCells(const std::map<std::string, Result>& res) {
+  auto errors = [&](const std::string& name) {
+    std::vector<double> e;
+    for (const Sample& s : res.at(name).samples) e.push_back(s.error_m);
+    return Summarize(e);
+  };
+  const Stats ray = errors("raycast"), paper = errors("paper_rf");
+  int with = 0, within = 0, uncovered = 0;
+  for (const Sample& s : res.at("raycast").samples) {
+    with += s.bound95_m > 0;
+    within += s.bound95_m > 0 && s.error_m <= s.bound95_m;
+    uncovered += s.error_m > 1.0 && !(s.error_m <= s.bound95_m);
+  }
+  return absl::StrFormat("%.3f / %.3f | %.3f / %.3f | %.2fx / %.2fx | %.1f%% | %d", ray.mean,
+                         ray.p95, paper.mean, paper.p95, ray.mean / paper.mean,
+                         ray.p95 / paper.p95, with == 0 ? 0.0 : 100.0 * within / with,
+                         uncovered);
+}
+
 std::vector<uint64_t> ParseSeeds(const std::string& s) {
   std::vector<uint64_t> out;
   for (absl::string_view p : absl::StrSplit(s, ',', absl::SkipEmpty())) {
@@ -370,6 +398,16 @@ int main(int argc, char** argv) {
       return 2;
     }
   }
+  if (!absl::GetFlag(FLAGS_summary_row).empty()) {
+    const auto has = [&](const std::string& name) {
+      return std::any_of(configs.begin(), configs.end(),
+                         [&](const Config& c) { return c.name == name; });
+    };
+    if (!has("raycast") || !has("paper_rf")) {
+      std::cerr << "--summary_row needs --configs with raycast and paper_rf\n";
+      return 2;
+    }
+  }
   SimulatorOptions sim_base;
   sim_base.num_queries = absl::GetFlag(FLAGS_queries);
   sim_base.wrong_associations = absl::GetFlag(FLAGS_wrong_associations);
@@ -382,6 +420,7 @@ int main(int argc, char** argv) {
   sim_base.num_cones = absl::GetFlag(FLAGS_num_cones);
   sim_base.camera_height_m = absl::GetFlag(FLAGS_camera_height_m);
   sim_base.camera_pitch_deg = absl::GetFlag(FLAGS_camera_pitch_deg);
+  sim_base.checkerboard_corners = absl::GetFlag(FLAGS_checkerboard_corners);
   const absl::StatusOr<LensPreset> lens = ParseLensPreset(absl::GetFlag(FLAGS_lens));
   absl::Status valid = lens.status();
   if (lens.ok()) {
@@ -423,7 +462,7 @@ int main(int argc, char** argv) {
   }
   std::string markdown;
   const auto t_start = std::chrono::steady_clock::now();
-  std::map<std::string, Result> all_main;
+  std::map<std::string, Result> all_main, all_holdout;
   for (int part = 0; part < 2; ++part) {
     const std::vector<uint64_t> seeds =
         ParseSeeds(part == 0 ? absl::GetFlag(FLAGS_seeds) : absl::GetFlag(FLAGS_holdout_seeds));
@@ -453,7 +492,7 @@ int main(int argc, char** argv) {
                   : absl::StrCat("Held-out site(s) ", absl::GetFlag(FLAGS_holdout_seeds),
                                  " (no parameter tuned on them)");
     markdown += Tables(configs, results, title);
-    if (part == 0) all_main = results;
+    (part == 0 ? all_main : all_holdout) = results;
   }
   std::cout << markdown;
   const double total =
@@ -467,6 +506,16 @@ int main(int argc, char** argv) {
   }
   if (const std::string md = absl::GetFlag(FLAGS_markdown); !md.empty()) {
     std::ofstream(md) << markdown;
+  }
+  if (const std::string label = absl::GetFlag(FLAGS_summary_row);
+      !label.empty() && !all_main.empty()) {
+    std::string row = absl::StrCat("| ", label, " | ", SummaryCells(all_main));
+    if (!all_holdout.empty()) absl::StrAppend(&row, " | ", SummaryCells(all_holdout));
+    row += " |\n";
+    std::cout << row;
+    if (const std::string path = absl::GetFlag(FLAGS_summary_file); !path.empty()) {
+      std::ofstream(path, std::ios::app) << row;
+    }
   }
   server->Shutdown();
   std::filesystem::remove_all(work);

@@ -45,6 +45,8 @@ ABSL_FLAG(int, trials, 40, "Noise draws per site.");
 ABSL_FLAG(int, num_cones, 24, "Cones per site.");
 ABSL_FLAG(double, cone_pixel_noise_px, 0.9, "Cone pixel noise sigma per axis, pixels.");
 ABSL_FLAG(double, cone_lidar_noise_m, 0.025, "Cone LiDAR noise sigma per axis, metres.");
+ABSL_FLAG(int, image_width_px, 1920, "Simulated image width, pixels.");
+ABSL_FLAG(int, image_height_px, 1080, "Simulated image height, pixels.");
 ABSL_FLAG(double, max_range_m, 0, "Only queries within this range of the LiDAR (0: all).");
 
 namespace roadcalib {
@@ -233,6 +235,8 @@ int Run() {
     sim.site_id = absl::StrCat("sim-", seed);
     sim.wrong_associations = 0;
     sim.num_cones = absl::GetFlag(FLAGS_num_cones);
+    sim.image_width_px = absl::GetFlag(FLAGS_image_width_px);
+    sim.image_height_px = absl::GetFlag(FLAGS_image_height_px);
     sim.cone_pixel_noise_px = sigma_px;
     sim.cone_lidar_noise_m = sigma_3d;
     absl::StatusOr<bench::SimulatedSite> simulated =
