@@ -358,9 +358,8 @@ std::string SummaryCells(const std::map<std::string, Result>& res) {
     uncovered += s.error_m > 1.0 && !(s.error_m <= s.bound95_m);
   }
   return absl::StrFormat("%.3f / %.3f | %.3f / %.3f | %.2fx / %.2fx | %.1f%% | %d", ray.mean,
-                         ray.p95, paper.mean, paper.p95, ray.mean / paper.mean,
-                         ray.p95 / paper.p95, with == 0 ? 0.0 : 100.0 * within / with,
-                         uncovered);
+                         ray.p95, paper.mean, paper.p95, ray.mean / paper.mean, ray.p95 / paper.p95,
+                         with == 0 ? 0.0 : 100.0 * within / with, uncovered);
 }
 
 std::vector<uint64_t> ParseSeeds(const std::string& s) {
