@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Other sensors and setups: the ray cast against paper mode (paper_rf) on the benchmark's sites,
-# once per variant of the simulated camera, LiDAR, cones and intrinsics, so that a figure tuned to
-# the default sensors shows. Builds, runs two variants at a time, and writes
+# once per variant of the simulated camera, LiDAR, cones, traffic and intrinsics, so that a figure
+# tuned to the default sensors shows. Builds, runs two variants at a time, and writes
 # docs/sensors-table.md. Extra arguments go to every accuracy_bench run (e.g. --seeds 1,2,3,4).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -23,6 +23,8 @@ variants=(
   "12 cones|--num_cones 12"
   "48 cones|--num_cones 48"
   "camera 12 m high, 25 deg down|--camera_height_m 12 --camera_pitch_deg 25"
+  "20 parked vehicles|--num_vehicles 20"
+  "40 parked vehicles|--num_vehicles 40"
   "intrinsics from a checkerboard|--checkerboard_corners"
   "2 wrong cone associations|--wrong_associations 2"
 )
