@@ -255,9 +255,15 @@ struct Ground {
   double sidewalk_slope = 0;  // rising away from the kerb (drains to the gutter)
   double grass_drop_m = 0;    // grass settles a few centimetres below the sidewalk's outer edge
   std::array<Wave, 2> waves;  // gentle undulation of the off-road ground
+  double curve_radius_m = 0;  // vertical curve about curve_centre (0: none; < 0: a sag)
+  Vector2d curve_centre = Vector2d::Zero();
   double slope_bound = 0;
 
-  double BaseZ(const Vector2d& p) const { return z0 + grade.dot(p); }
+  double BaseZ(const Vector2d& p) const {
+    const double curve =
+        curve_radius_m == 0 ? 0 : (p - curve_centre).squaredNorm() / (2 * curve_radius_m);
+    return z0 + grade.dot(p) - curve;
+  }
 
   // Signed distance to the carriageway's edge (kerb line): negative on the carriageway.
   double EdgeDistance(const Vector2d& p) const {
@@ -570,9 +576,19 @@ absl::StatusOr<World> BuildWorld(const SimulatorOptions& options) {
     wave_slope += w.amplitude_m * w.k.norm();
     wave_amp += std::abs(w.amplitude_m);
   }
-  g.slope_bound = 1.1 * (g.grade.norm() + g.crown_slope + g.sidewalk_slope +
-                         1.5 / 2.0 * g.grass_drop_m + wave_slope + 1.5 / 15.0 * wave_amp) +
-                  0.01;
+  // A vertical curve's slope grows with the distance from its centre: bound it where a ray can
+  // reach (a sensor within an arm of the crossing, the LiDAR's range beyond it).
+  double curve_slope = 0;
+  if (options.vertical_curve_radius_m != 0) {
+    g.curve_radius_m = options.vertical_curve_radius_m;
+    g.curve_centre = centre;
+    curve_slope = (options.arm_length_m + options.lidar_max_range_m + 20) /
+                  std::abs(options.vertical_curve_radius_m);
+  }
+  g.slope_bound =
+      1.1 * (g.grade.norm() + g.crown_slope + g.sidewalk_slope + 1.5 / 2.0 * g.grass_drop_m +
+             wave_slope + 1.5 / 15.0 * wave_amp + curve_slope) +
+      0.01;
 
   const Road& road_a = g.roads[0];
   const Road& road_b = g.roads[1];
@@ -1488,6 +1504,9 @@ absl::Status WriteSite(const SimulatorOptions& options, const std::string& out_d
     absl::StrAppend(&s, absl::StrFormat("  arm_length_m: %g\n", options.arm_length_m));
     absl::StrAppend(&s, absl::StrFormat("  grade: [%.6f, %.6f]\n", g.grade.x(), g.grade.y()));
     absl::StrAppend(&s, absl::StrFormat("  crown_slope: %.6f\n", g.crown_slope));
+    if (g.curve_radius_m != 0) {
+      absl::StrAppend(&s, absl::StrFormat("  vertical_curve_radius_m: %g\n", g.curve_radius_m));
+    }
     absl::StrAppend(&s, absl::StrFormat("  kerb_height_m: %.4f\n", g.kerb_m));
     absl::StrAppend(&s, absl::StrFormat("  sidewalk_width_m: %.4f\n", g.sidewalk_m));
     absl::StrAppend(&s, absl::StrFormat("  camera_height_m: %.4f\n", world.camera_height_m));
@@ -1587,6 +1606,10 @@ absl::Status ValidateSimulatorOptions(const SimulatorOptions& o) {
   }
   if (!std::isfinite(o.arm_length_m) || o.arm_length_m < 40 || o.arm_length_m > 500) {
     return bad("arm_length_m must be 40..500");
+  }
+  if (!std::isfinite(o.vertical_curve_radius_m) ||
+      (o.vertical_curve_radius_m != 0 && std::abs(o.vertical_curve_radius_m) < 200)) {
+    return bad("vertical_curve_radius_m must be 0 or at least 200 in magnitude");
   }
   if (o.num_cones < 6 || o.num_cones > 200) return bad("num_cones must be 6..200");
   if (!noise_ok(o.cone_pixel_noise_px, 20)) return bad("cone_pixel_noise_px must be 0..20");

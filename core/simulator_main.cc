@@ -51,6 +51,9 @@ ABSL_FLAG(double, cone_pixel_noise_px, kDefaults.cone_pixel_noise_px,
           "Cone pixel noise sigma per axis, pixels.");
 ABSL_FLAG(double, cone_lidar_noise_m, kDefaults.cone_lidar_noise_m,
           "Cone LiDAR noise sigma per axis, metres.");
+ABSL_FLAG(double, vertical_curve_radius_m, kDefaults.vertical_curve_radius_m,
+          "Vertical curve through the crossing, metres: > 0 a crest, < 0 a sag of that radius "
+          "(0: none; |R| >= 200).");
 ABSL_FLAG(uint64_t, cone_noise_seed, kDefaults.cone_noise_seed,
           "Seed of the cones' measurement noise alone (0: from --seed): the same site with "
           "another draw of the cones' pixel and LiDAR noise.");
@@ -121,6 +124,7 @@ int main(int argc, char** argv) {
   options.cone_lidar_noise_m = absl::GetFlag(FLAGS_cone_lidar_noise_m);
   options.wrong_associations = absl::GetFlag(FLAGS_wrong_associations);
   options.cone_noise_seed = absl::GetFlag(FLAGS_cone_noise_seed);
+  options.vertical_curve_radius_m = absl::GetFlag(FLAGS_vertical_curve_radius_m);
   options.num_control_points = absl::GetFlag(FLAGS_num_control_points);
   options.survey_noise_m = absl::GetFlag(FLAGS_survey_noise_m);
   options.control_point_lidar_noise_m = absl::GetFlag(FLAGS_control_point_lidar_noise_m);

@@ -530,6 +530,61 @@ TEST(SimulatorTest, NoiseFreeScanHitsTheSurfaceToAMillimetre) {
   fs::remove_all(dir);
 }
 
+TEST(SimulatorTest, AVerticalCurveBendsTheGroundAndTheScanFollowsIt) {
+  // The ground of a crest (R > 0) or a sag (R < 0) is the planar world's minus |p - c|^2 / (2 R):
+  // its second difference along any step e is -|e|^2 / R everywhere, classes unchanged.
+  std::vector<Eigen::Vector2d> en;
+  const Eigen::Vector2d e(7, -4);
+  for (const Eigen::Vector2d& p : {Eigen::Vector2d(0, 0), Eigen::Vector2d(35, 12),
+                                   Eigen::Vector2d(-60, 48), Eigen::Vector2d(80, -75)}) {
+    for (double k : {-1.0, 0.0, 1.0}) en.push_back(p + k * e);
+  }
+  SimulatorOptions planar;
+  absl::StatusOr<std::vector<SimulatedGroundPoint>> flat = SimulatedGround(planar, en);
+  ASSERT_TRUE(flat.ok()) << flat.status();
+  for (double radius : {1500.0, -800.0}) {
+    SimulatorOptions curved;
+    curved.vertical_curve_radius_m = radius;
+    absl::StatusOr<std::vector<SimulatedGroundPoint>> bent = SimulatedGround(curved, en);
+    ASSERT_TRUE(bent.ok()) << bent.status();
+    for (size_t i = 0; i < en.size(); i += 3) {
+      double second = 0;
+      for (int k = 0; k < 3; ++k) {
+        const double d = (*bent)[i + k].up_m - (*flat)[i + k].up_m;
+        second += (k == 1 ? -2 : 1) * d;
+        EXPECT_EQ((*bent)[i + k].surface, (*flat)[i + k].surface);
+      }
+      EXPECT_NEAR(second, -e.squaredNorm() / radius, 1e-9) << "R " << radius << " at " << i;
+    }
+  }
+  // The simulator's ray caster keeps to the bent ground: a noise-free scan lies on it.
+  SimulatorOptions options;
+  options.vertical_curve_radius_m = -800;
+  options.lidar_beams = 16;
+  options.lidar_frames = 1;
+  options.lidar_range_noise_m = 0;
+  options.num_queries = 10;
+  const std::string dir = TempDir("sag");
+  ASSERT_TRUE(WriteSimulatedSite(options, dir).ok());
+  absl::StatusOr<PointCloud> cloud = ReadPcd(dir + "/lidars/lidar-1/road.pcd");
+  ASSERT_TRUE(cloud.ok()) << cloud.status();
+  const Truth truth = ReadTruth(dir);
+  std::vector<Eigen::Vector2d> hit_en;
+  std::vector<double> up;
+  for (const PointXYZI& p : *cloud) {
+    const Eigen::Vector3d q =
+        (truth.T_enu_lidar * Eigen::Vector3d(p.x, p.y, p.z).homogeneous()).head<3>();
+    hit_en.push_back(q.head<2>());
+    up.push_back(q.z());
+  }
+  absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(options, hit_en);
+  ASSERT_TRUE(ground.ok()) << ground.status();
+  int exact = 0;
+  for (size_t i = 0; i < hit_en.size(); ++i) exact += std::abs(up[i] - (*ground)[i].up_m) < 1e-3;
+  EXPECT_GT(exact, 0.85 * hit_en.size());
+  fs::remove_all(dir);
+}
+
 TEST(SimulatorTest, CountsDoNotMoveTheWorld) {
   // Separate random streams: more queries leave the world and the cones as they were.
   const SitePair p =
@@ -702,6 +757,9 @@ TEST(SimulatorTest, RejectsBadOptions) {
   EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.image_width_px = 0; }));
   EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.camera_id = o.lidar_id; }));
   EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.camera_pitch_deg = 80; }));
+  EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.vertical_curve_radius_m = 150; }));
+  EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.vertical_curve_radius_m = -150; }));
+  EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.vertical_curve_radius_m = NAN; }));
   const absl::Status s = WriteSimulatedSite(
       [] {
         SimulatorOptions o;

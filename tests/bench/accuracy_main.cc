@@ -70,6 +70,9 @@ ABSL_FLAG(double, camera_height_m, 0,
 ABSL_FLAG(double, camera_pitch_deg, 0,
           "Camera pitch below the horizon, degrees (0: drawn from the seed, 8-20).");
 ABSL_FLAG(int, num_vehicles, 6, "Parked vehicles per site (their shadows hide road and kerbs).");
+ABSL_FLAG(
+    double, vertical_curve_radius_m, 0,
+    "Vertical curve through the crossing, metres: > 0 a crest, < 0 a sag (0: planar grades).");
 ABSL_FLAG(bool, checkerboard_corners, false,
           "Give each site checkerboard corners instead of its exact intrinsics, so that the chain "
           "calibrates the camera by Zhang's method first.");
@@ -422,6 +425,7 @@ int main(int argc, char** argv) {
   sim_base.camera_pitch_deg = absl::GetFlag(FLAGS_camera_pitch_deg);
   sim_base.checkerboard_corners = absl::GetFlag(FLAGS_checkerboard_corners);
   sim_base.num_vehicles = absl::GetFlag(FLAGS_num_vehicles);
+  sim_base.vertical_curve_radius_m = absl::GetFlag(FLAGS_vertical_curve_radius_m);
   const absl::StatusOr<LensPreset> lens = ParseLensPreset(absl::GetFlag(FLAGS_lens));
   absl::Status valid = lens.status();
   if (lens.ok()) {

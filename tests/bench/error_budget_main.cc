@@ -38,6 +38,9 @@ ABSL_FLAG(std::string, seeds, "1,2,3,101", "Simulated sites (seeds).");
 ABSL_FLAG(uint64_t, cone_noise_seed, 0,
           "Simulator's cone_noise_seed (0: the default): the same sites with another draw of the "
           "cones' noise.");
+ABSL_FLAG(
+    double, vertical_curve_radius_m, 0,
+    "Vertical curve through the crossing, metres: > 0 a crest, < 0 a sag (0: planar grades).");
 ABSL_FLAG(std::string, samples_csv, "",
           "Also write every query: seed, id, range, surface, the height error of the surface hit "
           "and the horizontal errors: surface only, both, pose only (metres; empty: none).");
@@ -80,6 +83,7 @@ int Run() {
     sim.site_id = absl::StrCat("sim-", seed);
     sim.wrong_associations = 0;
     sim.cone_noise_seed = absl::GetFlag(FLAGS_cone_noise_seed);
+    sim.vertical_curve_radius_m = absl::GetFlag(FLAGS_vertical_curve_radius_m);
     absl::StatusOr<bench::SimulatedSite> site =
         bench::WriteAndReadSite(sim, absl::StrCat(work, "/site-", seed));
     if (!site.ok()) {

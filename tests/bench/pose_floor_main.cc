@@ -47,6 +47,9 @@ ABSL_FLAG(double, cone_pixel_noise_px, 0.9, "Cone pixel noise sigma per axis, pi
 ABSL_FLAG(double, cone_lidar_noise_m, 0.025, "Cone LiDAR noise sigma per axis, metres.");
 ABSL_FLAG(int, image_width_px, 1920, "Simulated image width, pixels.");
 ABSL_FLAG(int, image_height_px, 1080, "Simulated image height, pixels.");
+ABSL_FLAG(
+    double, vertical_curve_radius_m, 0,
+    "Vertical curve through the crossing, metres: > 0 a crest, < 0 a sag (0: planar grades).");
 ABSL_FLAG(double, max_range_m, 0, "Only queries within this range of the LiDAR (0: all).");
 
 namespace roadcalib {
@@ -237,6 +240,7 @@ int Run() {
     sim.num_cones = absl::GetFlag(FLAGS_num_cones);
     sim.image_width_px = absl::GetFlag(FLAGS_image_width_px);
     sim.image_height_px = absl::GetFlag(FLAGS_image_height_px);
+    sim.vertical_curve_radius_m = absl::GetFlag(FLAGS_vertical_curve_radius_m);
     sim.cone_pixel_noise_px = sigma_px;
     sim.cone_lidar_noise_m = sigma_3d;
     absl::StatusOr<bench::SimulatedSite> simulated =

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Other sensors and setups: the ray cast against paper mode (paper_rf) on the benchmark's sites,
-# once per variant of the simulated camera, LiDAR, cones, traffic and intrinsics, so that a figure
+# once per variant of the simulated camera, LiDAR, cones, traffic, road profile and intrinsics, so
+# that a figure
 # tuned to the default sensors shows. Builds, runs two variants at a time, and writes
 # docs/sensors-table.md. Extra arguments go to every accuracy_bench run (e.g. --seeds 1,2,3,4).
 set -euo pipefail
@@ -25,6 +26,8 @@ variants=(
   "camera 12 m high, 25 deg down|--camera_height_m 12 --camera_pitch_deg 25"
   "20 parked vehicles|--num_vehicles 20"
   "40 parked vehicles|--num_vehicles 40"
+  "crest through the crossing, R 1500 m|--vertical_curve_radius_m 1500"
+  "sag through the crossing, R 1500 m|--vertical_curve_radius_m -1500"
   "intrinsics from a checkerboard|--checkerboard_corners"
   "2 wrong cone associations|--wrong_associations 2"
 )
