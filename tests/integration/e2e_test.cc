@@ -736,7 +736,9 @@ TEST_F(EndToEndTest, CliNamesTheMissingFile) {
       << few.err;
   const absl::StatusOr<v1::GetSiteResponse> after = c->GetSite(get);
   ASSERT_EQ(before.ok(), after.ok()) << after.status();
-  if (before.ok()) EXPECT_EQ(before->DebugString(), after->DebugString());
+  if (before.ok()) {
+    EXPECT_EQ(before->DebugString(), after->DebugString());
+  }
 
   CommandResult help = RunCommand({BinDir() + "/roadcalib", "calibrate", "--help"});
   EXPECT_EQ(help.exit_code, 0);
