@@ -103,6 +103,44 @@ std::vector<double> Weights(const std::vector<double>& sigmas, bool use) {
   return w;
 }
 
+// The rigid fit with per-axis weights: R, t minimising sum_i r_i^T W_i r_i, r_i = R p_i + t - q_i,
+// W_i = diag(w_h_i, w_h_i, w_v_i) in ENU. No closed form: Gauss-Newton on a left rotation
+// perturbation from `start` (the isotropic fit, which is already close). The problem is nearly
+// linear, so a few steps converge to round-off.
+Eigen::Matrix<double, 3, 4> RefineRigidPerAxis(const std::vector<Eigen::Vector3d>& p,
+                                               const std::vector<Eigen::Vector3d>& q,
+                                               const std::vector<double>& w_h,
+                                               const std::vector<double>& w_v,
+                                               const Eigen::Matrix<double, 3, 4>& start) {
+  Eigen::Matrix3d r = start.leftCols<3>();
+  Eigen::Vector3d t = start.col(3);
+  for (int iteration = 0; iteration < 20; ++iteration) {
+    Eigen::Matrix<double, 6, 6> h = Eigen::Matrix<double, 6, 6>::Zero();
+    Eigen::Matrix<double, 6, 1> g = Eigen::Matrix<double, 6, 1>::Zero();
+    for (size_t i = 0; i < p.size(); ++i) {
+      const Eigen::Vector3d rp = r * p[i];
+      const Eigen::Vector3d res = rp + t - q[i];
+      Eigen::Matrix<double, 3, 6> jac;
+      // d(exp([w]x) R p + t) / dw at w = 0 is -[R p]x.
+      jac.leftCols<3>() << 0, rp.z(), -rp.y(), -rp.z(), 0, rp.x(), rp.y(), -rp.x(), 0;
+      jac.rightCols<3>().setIdentity();
+      const Eigen::Vector3d w(w_h[i], w_h[i], w_v[i]);
+      h += jac.transpose() * w.asDiagonal() * jac;
+      g += jac.transpose() * w.cwiseProduct(res);
+    }
+    const Eigen::Matrix<double, 6, 1> step = h.ldlt().solve(-g);
+    if (!step.allFinite()) break;  // not expected: CheckGeometry rejects collinear points
+    const double angle = step.head<3>().norm();
+    if (angle > 0) r = Eigen::AngleAxisd(angle, step.head<3>() / angle).toRotationMatrix() * r;
+    t += step.tail<3>();
+    if (angle < 1e-13 && step.tail<3>().norm() < 1e-11) break;
+  }
+  Eigen::Matrix<double, 3, 4> out;
+  out.leftCols<3>() = r;
+  out.col(3) = t;
+  return out;
+}
+
 // Weighted Umeyama/Kabsch without scale: the rotation R (det +1) and t minimising
 // sum w_i |R p_i + t - q_i|^2.
 Eigen::Matrix<double, 3, 4> FitRigid(const std::vector<Eigen::Vector3d>& p,
@@ -275,10 +313,20 @@ absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>&
   if (absl::Status s = CheckGeometry(q_enu, "surveyed points", options.method); !s.ok()) return s;
 
   const std::vector<double> w_h = Weights(sigma_h, options.use_survey_sigmas);
+  const auto any_known = [](const std::vector<double>& sigmas) {
+    return std::any_of(sigmas.begin(), sigmas.end(), [](double s) { return s > 0; });
+  };
   if (options.method == GeoreferenceMethod::kRigid) {
-    // One scalar weight a point (the horizontal sigma): the closed form needs isotropic weights,
-    // and the horizontal position is what the georeference is mostly used for.
-    result.T_enu_lidar = FitRigid(p_lidar, q_enu, w_h);
+    // The closed form takes one weight a point; with both kinds of sigma known, refine it with
+    // the vertical sigma weighting the up axis (an RTK height is often twice as uncertain as its
+    // position, and a bad height must not tilt the fit). With one kind only, that kind weighs
+    // the whole point (the horizontal one, or unit weights, when neither is known).
+    const bool both = options.use_survey_sigmas && any_known(sigma_h) && any_known(sigma_v);
+    const bool vertical_only =
+        options.use_survey_sigmas && !any_known(sigma_h) && any_known(sigma_v);
+    const std::vector<double> w_v = Weights(sigma_v, options.use_survey_sigmas);
+    result.T_enu_lidar = FitRigid(p_lidar, q_enu, vertical_only ? w_v : w_h);
+    if (both) result.T_enu_lidar = RefineRigidPerAxis(p_lidar, q_enu, w_h, w_v, result.T_enu_lidar);
   } else if (Coplanar(p_lidar) || Coplanar(q_enu)) {
     result.T_enu_lidar =
         FitAffineInPlane(p_lidar, q_enu, w_h, Weights(sigma_v, options.use_survey_sigmas),

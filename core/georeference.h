@@ -5,9 +5,10 @@
 // survey sigmas when given. kAffine12: the paper's 12-parameter linear least squares (a general
 // 3x4 affine map). Residuals (ENU metres) per control point.
 //
-// Weights (use_survey_sigmas): kRigid weighs each point by 1/sigma_h^2 (one scalar a point, which
-// the closed form needs); kAffine12 weighs the east and north rows by 1/sigma_h^2 and the up row
-// by 1/sigma_v^2. A sigma of 0 (unknown) counts as the median of the known sigmas of that kind;
+// Weights (use_survey_sigmas): both fits weigh a point's east and north residuals by 1/sigma_h^2
+// and its up residual by 1/sigma_v^2 (kRigid: the closed form with 1/sigma_h^2 a point, refined
+// by Gauss-Newton with the per-axis weights; with only one kind of sigma known, that kind weighs
+// the whole point). A sigma of 0 (unknown) counts as the median of the known sigmas of that kind;
 // with none known, or use_survey_sigmas off, all weights are equal.
 #include <optional>
 #include <string>

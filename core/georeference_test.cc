@@ -210,6 +210,49 @@ TEST(GeoreferenceTest, LargeSigmaDownWeightsABadPoint) {
   EXPECT_LT(unweighted.residuals[2].horizontal_m, weighted.residuals[2].horizontal_m - 0.05);
 }
 
+// The vertical sigma weighs the heights alone (site-bundle.md: sigma_h and sigma_v weight the fit):
+// a point whose height is 2 m off and says so (sigma_v 1000 m) leaves the fit where the others put
+// it, while its position still counts; with a centimetre sigma_v the same height tilts the fit.
+TEST(GeoreferenceTest, VerticalSigmaWeighsTheHeightsAlone) {
+  std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0, 1);
+  const GeographicLib::LocalCartesian lc(kSite.lat_deg, kSite.lon_deg, kSite.alt_m);
+  const Eigen::Vector3d high = Apply(kTruth, cps[2].p_lidar_m) + Eigen::Vector3d(0, 0, 2.0);
+  lc.Reverse(high.x(), high.y(), high.z(), cps[2].wgs84.lat_deg, cps[2].wgs84.lon_deg,
+             cps[2].wgs84.alt_m);
+  const GeoreferenceResult trusted = MustFit(cps, kSite, {});
+  cps[2].sigma_v_m = 1000;
+  const GeoreferenceResult doubted = MustFit(cps, kSite, {});
+  const double err_trusted = ErrorAt100m(trusted.T_enu_lidar, kTruth);
+  const double err_doubted = ErrorAt100m(doubted.T_enu_lidar, kTruth);
+  std::printf(
+      "a 2 m height blunder: error at 100 m %.1f mm with sigma_v 0.01 m, %.3f mm with 1000 m\n",
+      err_trusted * 1e3, err_doubted * 1e3);
+  EXPECT_GT(err_trusted, 0.5);
+  EXPECT_LT(err_doubted, 1e-3);
+  EXPECT_NEAR(doubted.residuals[2].residual_enu_m.z(), -2.0, 1e-3);
+  EXPECT_LT(doubted.residuals[2].horizontal_m, 1e-3);
+  EXPECT_NEAR(doubted.T_enu_lidar.leftCols<3>().determinant(), 1.0, 1e-12);
+  // Its horizontal position still counts: moved 0.5 m east as well, with sigma_h 0.01 m, it pulls
+  // the fit, where a doubted position (sigma_h 1000 m) would not.
+  const Eigen::Vector3d moved = high + Eigen::Vector3d(0.5, 0, 0);
+  lc.Reverse(moved.x(), moved.y(), moved.z(), cps[2].wgs84.lat_deg, cps[2].wgs84.lon_deg,
+             cps[2].wgs84.alt_m);
+  EXPECT_GT(ErrorAt100m(MustFit(cps, kSite, {}).T_enu_lidar, kTruth), 0.05);
+  cps[2].sigma_h_m = 1000;
+  EXPECT_LT(ErrorAt100m(MustFit(cps, kSite, {}).T_enu_lidar, kTruth), 1e-3);
+}
+
+// With one sigma for every axis of every point, the per-axis refinement has nothing to change:
+// the weighted fit is the unweighted closed form.
+TEST(GeoreferenceTest, EqualSigmasEverywhereGiveTheUnweightedFit) {
+  const std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0.02, 9, 0.03);
+  GeoreferenceOptions unweighted;
+  unweighted.use_survey_sigmas = false;
+  EXPECT_LT(
+      (MustFit(cps, kSite, {}).T_enu_lidar - MustFit(cps, kSite, unweighted).T_enu_lidar).norm(),
+      1e-9);
+}
+
 // An unknown sigma (0) among known ones counts as a typical point, not as a 1 m sigma.
 TEST(GeoreferenceTest, UnknownSigmaAmongKnownOnesCountsAsTypical) {
   std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0.01, 5);
