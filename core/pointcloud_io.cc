@@ -335,6 +335,14 @@ absl::StatusOr<PointCloud> ReadPcd(const std::string& path, ReadCloudStats* stat
           absl::StrCat(path, ": no field '", name, "'; a cloud needs x, y and z"));
     }
   }
+  if (header->data == "binary_compressed" && has("_")) {
+    // PCL's own writer drops padding fields from compressed files, and its reader misreads the
+    // ones other tools write (measured: half the points wrong, no error), so refuse them here.
+    return absl::InvalidArgumentError(absl::StrCat(
+        path,
+        ": binary_compressed with padding fields ('_') is not read correctly by PCL; save the scan "
+        "as binary or ascii, or compressed without padding"));
+  }
   if (header->points == 0) {
     // Nothing for PCL to do, and an empty body is one of the inputs it mishandles.
     if (stats != nullptr) *stats = {0, 0, has("intensity")};

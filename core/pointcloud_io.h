@@ -19,10 +19,11 @@ struct ReadCloudStats {
 };
 
 // NOT_FOUND when the file is missing; DATA_LOSS when it is corrupt or truncated;
-// INVALID_ARGUMENT when it lacks x, y or z. PCD fields may have any PCD numeric type (they are
-// converted to float); an `intensity` field is optional and other fields are ignored. A point is
-// dropped (and counted) when x, y, z or intensity is not finite. PCL's ASCII parser reads an
-// unparsable number as 0 rather than failing; that is not detected.
+// INVALID_ARGUMENT when it lacks x, y or z, or is binary_compressed with padding fields ('_':
+// PCL misreads those, and its own writer never makes them). PCD fields may have any PCD numeric
+// type (they are converted to float); an `intensity` field is optional and other fields are
+// ignored. A point is dropped (and counted) when x, y, z or intensity is not finite. PCL's ASCII
+// parser reads an unparsable number as 0 rather than failing; that is not detected.
 absl::StatusOr<PointCloud> ReadPcd(const std::string& path, ReadCloudStats* stats = nullptr);
 absl::StatusOr<PointCloud> ReadXyzi(const std::string& path, ReadCloudStats* stats = nullptr);
 // Dispatches on the extension: .pcd or .xyzi.

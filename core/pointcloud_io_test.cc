@@ -198,6 +198,30 @@ TEST_F(PointCloudIoTest, CloudWithoutZIsInvalidArgument) {
   EXPECT_TRUE(absl::StrContains(cloud.status().message(), "'z'")) << cloud.status();
 }
 
+// Padding fields are fine in binary (Ouster-style layouts), but PCL misreads them in a compressed
+// body, which its own writer never produces: refused with a reason instead of read wrong.
+TEST_F(PointCloudIoTest, CompressedWithPaddingFieldsIsRefused) {
+  const std::string header =
+      "VERSION 0.7\nFIELDS x y z _ intensity\nSIZE 4 4 4 1 4\nTYPE F F F U F\nCOUNT 1 1 1 4 1\n"
+      "WIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA ";
+  Spit(Path("pad_compressed.pcd"), header + "binary_compressed\n" + std::string(64, '\0'));
+  absl::StatusOr<PointCloud> cloud = ReadPcd(Path("pad_compressed.pcd"));
+  EXPECT_EQ(cloud.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_TRUE(absl::StrContains(cloud.status().message(), "padding")) << cloud.status();
+  // The same layout uncompressed reads, padding skipped.
+  std::string body;
+  for (float p : {1.f, 2.f, 3.f, 0.f, 7.f, 4.f, 5.f, 6.f, 0.f, 8.f}) {
+    body.append(reinterpret_cast<const char*>(&p), sizeof(p));
+  }
+  Spit(Path("pad_binary.pcd"), header + "binary\n" + body);
+  cloud = ReadPcd(Path("pad_binary.pcd"));
+  ASSERT_TRUE(cloud.ok()) << cloud.status();
+  ASSERT_EQ(cloud->size(), 2u);
+  EXPECT_EQ((*cloud)[1].x, 4.f);
+  EXPECT_EQ((*cloud)[1].z, 6.f);
+  EXPECT_EQ((*cloud)[1].intensity, 8.f);
+}
+
 TEST_F(PointCloudIoTest, TruncatedOrCorruptFilesAreDataLoss) {
   absl::StatusOr<PointCloud> cloud = ReadPcd(RealPcd());
   ASSERT_TRUE(cloud.ok());
