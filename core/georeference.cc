@@ -75,11 +75,14 @@ absl::Status ValidatePoint(const ControlPoint& cp, size_t i) {
     return absl::InvalidArgumentError(
         absl::StrCat(f, ".wgs84.lat_deg: ", cp.wgs84.lat_deg, " outside [-90, 90]"));
   }
-  if (cp.sigma_h_m < 0) {
-    return absl::InvalidArgumentError(absl::StrCat(f, ".sigma_h_m: ", cp.sigma_h_m, " < 0"));
-  }
-  if (cp.sigma_v_m < 0) {
-    return absl::InvalidArgumentError(absl::StrCat(f, ".sigma_v_m: ", cp.sigma_v_m, " < 0"));
+  // 0 is unknown; otherwise a sigma between a micrometre and 1000 km, so that its weight
+  // 1/sigma^2 stays a finite, normal number.
+  for (const auto& [name, v] :
+       {std::pair<const char*, double>{"sigma_h_m", cp.sigma_h_m}, {"sigma_v_m", cp.sigma_v_m}}) {
+    if (v != 0 && !(v >= 1e-6 && v <= 1e6)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(f, ".", name, ": ", v, " must be 0 (unknown) or within [1e-6, 1e6] m"));
+    }
   }
   return absl::OkStatus();
 }
@@ -112,8 +115,17 @@ Eigen::Matrix<double, 3, 4> RefineRigidPerAxis(const std::vector<Eigen::Vector3d
                                                const std::vector<double>& w_h,
                                                const std::vector<double>& w_v,
                                                const Eigen::Matrix<double, 3, 4>& start) {
+  const auto cost = [&](const Eigen::Matrix3d& r, const Eigen::Vector3d& t) {
+    double c = 0;
+    for (size_t i = 0; i < p.size(); ++i) {
+      const Eigen::Vector3d res = r * p[i] + t - q[i];
+      c += w_h[i] * res.head<2>().squaredNorm() + w_v[i] * res.z() * res.z();
+    }
+    return c;
+  };
   Eigen::Matrix3d r = start.leftCols<3>();
   Eigen::Vector3d t = start.col(3);
+  const double start_cost = cost(r, t);
   for (int iteration = 0; iteration < 20; ++iteration) {
     Eigen::Matrix<double, 6, 6> h = Eigen::Matrix<double, 6, 6>::Zero();
     Eigen::Matrix<double, 6, 1> g = Eigen::Matrix<double, 6, 1>::Zero();
@@ -129,12 +141,15 @@ Eigen::Matrix<double, 3, 4> RefineRigidPerAxis(const std::vector<Eigen::Vector3d
       g += jac.transpose() * w.cwiseProduct(res);
     }
     const Eigen::Matrix<double, 6, 1> step = h.ldlt().solve(-g);
-    if (!step.allFinite()) break;  // not expected: CheckGeometry rejects collinear points
+    if (!step.allFinite()) break;
     const double angle = step.head<3>().norm();
     if (angle > 0) r = Eigen::AngleAxisd(angle, step.head<3>() / angle).toRotationMatrix() * r;
     t += step.tail<3>();
     if (angle < 1e-13 && step.tail<3>().norm() < 1e-11) break;
   }
+  // The points CheckGeometry lets through span a plane, so the normal equations are well posed;
+  // should the steps still have gone astray, the closed form is the better answer.
+  if (!(cost(r, t) <= start_cost)) return start;
   Eigen::Matrix<double, 3, 4> out;
   out.leftCols<3>() = r;
   out.col(3) = t;
@@ -166,6 +181,38 @@ Eigen::Matrix<double, 3, 4> FitRigid(const std::vector<Eigen::Vector3d>& p,
   t.leftCols<3>() = r;
   t.col(3) = mq - r * mp;
   return t;
+}
+
+// Per-axis weights of the survey (1/sigma^2; east and north by sigma_h, up by sigma_v). A kind of
+// sigma that no point gives takes the other kind's typical value for every point, so that
+// "unknown" means "typical" across kinds too and a doubted height never drops its point's
+// position. Neither known, or use_survey_sigmas off: unit weights.
+struct AxisWeights {
+  std::vector<double> h, v;
+};
+double TypicalSigma(std::vector<double> sigmas) {
+  std::erase_if(sigmas, [](double s) { return !(s > 0); });
+  if (sigmas.empty()) return 0;
+  std::nth_element(sigmas.begin(), sigmas.begin() + sigmas.size() / 2, sigmas.end());
+  return sigmas[sigmas.size() / 2];
+}
+AxisWeights SurveyWeights(const std::vector<double>& sigma_h, const std::vector<double>& sigma_v,
+                          bool use) {
+  const double typical_h = TypicalSigma(sigma_h), typical_v = TypicalSigma(sigma_v);
+  const auto or_other = [](const std::vector<double>& sigmas, double own, double other) {
+    return own > 0 ? sigmas : std::vector<double>(sigmas.size(), other);
+  };
+  return {Weights(or_other(sigma_h, typical_h, typical_v), use),
+          Weights(or_other(sigma_v, typical_v, typical_h), use)};
+}
+
+// The rigid fit under per-axis weights: the closed form with the horizontal weights, refined where
+// the two kinds differ (with equal weights the closed form is already the optimum).
+Eigen::Matrix<double, 3, 4> FitRigidPerAxis(const std::vector<Eigen::Vector3d>& p,
+                                            const std::vector<Eigen::Vector3d>& q,
+                                            const AxisWeights& w) {
+  const Eigen::Matrix<double, 3, 4> closed = FitRigid(p, q, w.h);
+  return w.h == w.v ? closed : RefineRigidPerAxis(p, q, w.h, w.v, closed);
 }
 
 // The 12-parameter map by weighted linear least squares. The rows of [A | b] decouple, so each
@@ -312,31 +359,19 @@ absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>&
   if (absl::Status s = CheckGeometry(p_lidar, "LiDAR points", options.method); !s.ok()) return s;
   if (absl::Status s = CheckGeometry(q_enu, "surveyed points", options.method); !s.ok()) return s;
 
-  const std::vector<double> w_h = Weights(sigma_h, options.use_survey_sigmas);
-  const auto any_known = [](const std::vector<double>& sigmas) {
-    return std::any_of(sigmas.begin(), sigmas.end(), [](double s) { return s > 0; });
-  };
+  // An RTK height is often twice as uncertain as its position, and a bad height must not tilt
+  // the fit: both fits weigh the up residuals by the vertical sigma.
+  const AxisWeights w = SurveyWeights(sigma_h, sigma_v, options.use_survey_sigmas);
   if (options.method == GeoreferenceMethod::kRigid) {
-    // The closed form takes one weight a point; with both kinds of sigma known, refine it with
-    // the vertical sigma weighting the up axis (an RTK height is often twice as uncertain as its
-    // position, and a bad height must not tilt the fit). With one kind only, that kind weighs
-    // the whole point (the horizontal one, or unit weights, when neither is known).
-    const bool both = options.use_survey_sigmas && any_known(sigma_h) && any_known(sigma_v);
-    const bool vertical_only =
-        options.use_survey_sigmas && !any_known(sigma_h) && any_known(sigma_v);
-    const std::vector<double> w_v = Weights(sigma_v, options.use_survey_sigmas);
-    result.T_enu_lidar = FitRigid(p_lidar, q_enu, vertical_only ? w_v : w_h);
-    if (both) result.T_enu_lidar = RefineRigidPerAxis(p_lidar, q_enu, w_h, w_v, result.T_enu_lidar);
+    result.T_enu_lidar = FitRigidPerAxis(p_lidar, q_enu, w);
   } else if (Coplanar(p_lidar) || Coplanar(q_enu)) {
-    result.T_enu_lidar =
-        FitAffineInPlane(p_lidar, q_enu, w_h, Weights(sigma_v, options.use_survey_sigmas),
-                         FitRigid(p_lidar, q_enu, w_h).leftCols<3>());
+    result.T_enu_lidar = FitAffineInPlane(p_lidar, q_enu, w.h, w.v,
+                                          FitRigidPerAxis(p_lidar, q_enu, w).leftCols<3>());
     result.note =
         "control points are coplanar: the 12-parameter map was fitted in their plane, the "
         "out-of-plane direction taken from the rigid fit";
   } else {
-    result.T_enu_lidar =
-        FitAffine(p_lidar, q_enu, w_h, Weights(sigma_v, options.use_survey_sigmas));
+    result.T_enu_lidar = FitAffine(p_lidar, q_enu, w.h, w.v);
   }
   if (!result.T_enu_lidar.allFinite()) {
     return absl::InternalError(absl::StrCat("Georeference: ", MethodName(options.method),

@@ -7,9 +7,10 @@
 //
 // Weights (use_survey_sigmas): both fits weigh a point's east and north residuals by 1/sigma_h^2
 // and its up residual by 1/sigma_v^2 (kRigid: the closed form with 1/sigma_h^2 a point, refined
-// by Gauss-Newton with the per-axis weights; with only one kind of sigma known, that kind weighs
-// the whole point). A sigma of 0 (unknown) counts as the median of the known sigmas of that kind;
-// with none known, or use_survey_sigmas off, all weights are equal.
+// by Gauss-Newton with the per-axis weights; kAffine12 on coplanar points takes its out-of-plane
+// direction from that rigid fit). A sigma of 0 (unknown) counts as the median of the known sigmas
+// of that kind, or of the other kind when no point gives this one; with none known, or
+// use_survey_sigmas off, all weights are equal. A known sigma must lie within [1e-6, 1e6] m.
 #include <optional>
 #include <string>
 #include <vector>

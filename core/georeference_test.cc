@@ -242,6 +242,70 @@ TEST(GeoreferenceTest, VerticalSigmaWeighsTheHeightsAlone) {
   EXPECT_LT(ErrorAt100m(MustFit(cps, kSite, {}).T_enu_lidar, kTruth), 1e-3);
 }
 
+// With the vertical sigmas alone known (sigma_h 0 everywhere), the heights are still weighted by
+// them and the positions by their typical value: a doubted height drops out, its position stays.
+TEST(GeoreferenceTest, VerticalSigmasAloneWeighTheHeightsAndKeepThePositions) {
+  std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0, 1);
+  for (ControlPoint& cp : cps) cp.sigma_h_m = 0;
+  const GeographicLib::LocalCartesian lc(kSite.lat_deg, kSite.lon_deg, kSite.alt_m);
+  const Eigen::Vector3d high = Apply(kTruth, cps[4].p_lidar_m) + Eigen::Vector3d(0, 0, 2.0);
+  lc.Reverse(high.x(), high.y(), high.z(), cps[4].wgs84.lat_deg, cps[4].wgs84.lon_deg,
+             cps[4].wgs84.alt_m);
+  cps[4].sigma_v_m = 1000;
+  EXPECT_LT(ErrorAt100m(MustFit(cps, kSite, {}).T_enu_lidar, kTruth), 1e-3);
+  const Eigen::Vector3d moved = high + Eigen::Vector3d(0, 0.5, 0);
+  lc.Reverse(moved.x(), moved.y(), moved.z(), cps[4].wgs84.lat_deg, cps[4].wgs84.lon_deg,
+             cps[4].wgs84.alt_m);
+  EXPECT_GT(ErrorAt100m(MustFit(cps, kSite, {}).T_enu_lidar, kTruth), 0.05);
+}
+
+// A second check of the per-axis fit, by its definition: with every point's own horizontal and
+// vertical sigma, no small rotation or translation lowers the weighted cost it minimises.
+TEST(GeoreferenceTest, PerAxisRigidFitIsAMinimumOfItsWeightedCost) {
+  std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0.03, 4);
+  const double sigma_h[] = {0.01, 0.02, 0.01, 0.05, 0.015, 0.01};
+  const double sigma_v[] = {0.03, 0.01, 0.2, 0.02, 0.015, 0.06};
+  for (size_t i = 0; i < cps.size(); ++i) {
+    cps[i].sigma_h_m = sigma_h[i];
+    cps[i].sigma_v_m = sigma_v[i];
+  }
+  const GeoreferenceResult r = MustFit(cps, kSite, {});
+  const GeographicLib::LocalCartesian lc(kSite.lat_deg, kSite.lon_deg, kSite.alt_m);
+  std::vector<Eigen::Vector3d> q;
+  for (const ControlPoint& cp : cps) {
+    Eigen::Vector3d e;
+    lc.Forward(cp.wgs84.lat_deg, cp.wgs84.lon_deg, cp.wgs84.alt_m, e.x(), e.y(), e.z());
+    q.push_back(e);
+  }
+  const auto cost = [&](const Transform& t) {
+    double c = 0;
+    for (size_t i = 0; i < cps.size(); ++i) {
+      const Eigen::Vector3d res = Apply(t, cps[i].p_lidar_m) - q[i];
+      c += res.head<2>().squaredNorm() / (sigma_h[i] * sigma_h[i]) +
+           res.z() * res.z() / (sigma_v[i] * sigma_v[i]);
+    }
+    return c;
+  };
+  const double best = cost(r.T_enu_lidar);
+  for (int k = 0; k < 6; ++k) {
+    for (double sign : {-1.0, 1.0}) {
+      Transform t = r.T_enu_lidar;
+      if (k < 3) {
+        const double angle = sign * 1e-5;  // rad
+        t.leftCols<3>() = Eigen::AngleAxisd(angle, Eigen::Vector3d::Unit(k)).toRotationMatrix() *
+                          r.T_enu_lidar.leftCols<3>();
+      } else {
+        t(k - 3, 3) += sign * 1e-4;  // m
+      }
+      EXPECT_GE(cost(t), best * (1 - 1e-9)) << "direction " << k << " sign " << sign;
+    }
+  }
+  // The unweighted fit is not at that minimum: the weights matter.
+  GeoreferenceOptions unweighted;
+  unweighted.use_survey_sigmas = false;
+  EXPECT_GT(cost(MustFit(cps, kSite, unweighted).T_enu_lidar), best * 1.01);
+}
+
 // With one sigma for every axis of every point, the per-axis refinement has nothing to change:
 // the weighted fit is the unweighted closed form.
 TEST(GeoreferenceTest, EqualSigmasEverywhereGiveTheUnweightedFit) {
@@ -371,7 +435,13 @@ TEST(GeoreferenceTest, RejectsBadInputs) {
   expect_invalid(cps, kSite, {}, "points[1].wgs84.lat_deg: 91 outside");
   cps = good;
   cps[0].sigma_h_m = -0.01;
-  expect_invalid(cps, kSite, {}, "points[0].sigma_h_m: -0.01 < 0");
+  expect_invalid(cps, kSite, {}, "points[0].sigma_h_m: -0.01 must be 0 (unknown) or within");
+  cps = good;
+  cps[2].sigma_v_m = 1e-9;  // its weight 1e18 would swamp every other point
+  expect_invalid(cps, kSite, {}, "points[2].sigma_v_m: 1e-09 must be 0 (unknown) or within");
+  cps = good;
+  cps[3].sigma_h_m = 1e7;
+  expect_invalid(cps, kSite, {}, "points[3].sigma_h_m: 1e+07 must be");
 
   // Collinear: marks along one lane line, with centimetre jitter.
   const std::vector<ControlPoint> line = MakeControlPoints(

@@ -50,8 +50,9 @@ struct ControlPoint {
   std::string id;
   Eigen::Vector3d p_lidar_m = Eigen::Vector3d::Zero();  // LiDAR frame, metres
   GeodeticPoint wgs84;
-  double sigma_h_m = 0;  // horizontal survey sigma, metres; 0 = unknown (unit weight)
-  double sigma_v_m = 0;  // vertical survey sigma, metres; 0 = unknown (unit weight)
+  // Survey sigmas, metres; 0 = unknown (weighted as a typical point: core/georeference.h).
+  double sigma_h_m = 0;  // horizontal
+  double sigma_v_m = 0;  // vertical
 };
 
 // An encoded image (PNG or JPEG bytes) with a name used in messages.
