@@ -247,7 +247,7 @@ struct Wave {
 // Lipschitz with constant slope_bound; the ray caster relies on that bound.
 struct Ground {
   std::array<Road, 2> roads;
-  double z0 = 0;                      // road edge level at the ENU origin
+  double z0 = 0;  // road edge level at the ENU origin, before the vertical curve
   Vector2d grade = Vector2d::Zero();  // gradient of the base plane (longitudinal grades)
   double crown_slope = 0;             // carriageway cross-slope, falling from the crown to the kerb
   double kerb_m = 0;
@@ -577,7 +577,8 @@ absl::StatusOr<World> BuildWorld(const SimulatorOptions& options) {
     wave_amp += std::abs(w.amplitude_m);
   }
   // A vertical curve's slope grows with the distance from its centre: bound it where a ray can
-  // reach (a sensor within an arm of the crossing, the LiDAR's range beyond it).
+  // reach. The sensors stand near the crossing, within an arm's length of it at most, and a ray
+  // goes as far as the LiDAR's range; 20 m more for the ground a ray's march samples past its end.
   double curve_slope = 0;
   if (options.vertical_curve_radius_m != 0) {
     g.curve_radius_m = options.vertical_curve_radius_m;
@@ -1608,8 +1609,8 @@ absl::Status ValidateSimulatorOptions(const SimulatorOptions& o) {
     return bad("arm_length_m must be 40..500");
   }
   if (!std::isfinite(o.vertical_curve_radius_m) ||
-      (o.vertical_curve_radius_m != 0 && std::abs(o.vertical_curve_radius_m) < 200)) {
-    return bad("vertical_curve_radius_m must be 0 or at least 200 in magnitude");
+      (o.vertical_curve_radius_m != 0 && std::abs(o.vertical_curve_radius_m) < 1000)) {
+    return bad("vertical_curve_radius_m must be 0 or at least 1000 in magnitude");
   }
   if (o.num_cones < 6 || o.num_cones > 200) return bad("num_cones must be 6..200");
   if (!noise_ok(o.cone_pixel_noise_px, 20)) return bad("cone_pixel_noise_px must be 0..20");

@@ -95,9 +95,10 @@ struct SimulatorOptions {
   // benchmark can average over noise draws without changing the world, the cones' places, the
   // wrong associations or the queries.
   uint64_t cone_noise_seed = 0;
-  // Vertical curve through the crossing (0: none, the roads' base is a plane). > 0: the crossing
-  // sits on a crest of this radius, metres: the ground falls by d^2 / (2 R) at d metres from the
-  // crossing's centre; < 0: a sag of radius |R|. |R| >= 200.
+  // A vertical curve centred on the crossing, bending all the ground alike (0: none, the base is
+  // a plane). > 0: a dome (each road over a crest) of this radius, metres: the ground falls by
+  // d^2 / (2 R) at d metres from the crossing's centre; < 0: a bowl (a sag) of radius |R|.
+  // |R| >= 1000, so that the sensors see past the crest and no beam meets a bowl's rim in the sky.
   double vertical_curve_radius_m = 0;
 };
 absl::Status ValidateSimulatorOptions(const SimulatorOptions& options);

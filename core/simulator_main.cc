@@ -52,8 +52,8 @@ ABSL_FLAG(double, cone_pixel_noise_px, kDefaults.cone_pixel_noise_px,
 ABSL_FLAG(double, cone_lidar_noise_m, kDefaults.cone_lidar_noise_m,
           "Cone LiDAR noise sigma per axis, metres.");
 ABSL_FLAG(double, vertical_curve_radius_m, kDefaults.vertical_curve_radius_m,
-          "Vertical curve through the crossing, metres: > 0 a crest, < 0 a sag of that radius "
-          "(0: none; |R| >= 200).");
+          "Vertical curve centred on the crossing, metres: > 0 a dome (crests), < 0 a bowl "
+          "(sags) of that radius (0: none; |R| >= 1000).");
 ABSL_FLAG(uint64_t, cone_noise_seed, kDefaults.cone_noise_seed,
           "Seed of the cones' measurement noise alone (0: from --seed): the same site with "
           "another draw of the cones' pixel and LiDAR noise.");

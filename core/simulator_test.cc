@@ -542,7 +542,7 @@ TEST(SimulatorTest, AVerticalCurveBendsTheGroundAndTheScanFollowsIt) {
   SimulatorOptions planar;
   absl::StatusOr<std::vector<SimulatedGroundPoint>> flat = SimulatedGround(planar, en);
   ASSERT_TRUE(flat.ok()) << flat.status();
-  for (double radius : {1500.0, -800.0}) {
+  for (double radius : {1500.0, -1000.0}) {
     SimulatorOptions curved;
     curved.vertical_curve_radius_m = radius;
     absl::StatusOr<std::vector<SimulatedGroundPoint>> bent = SimulatedGround(curved, en);
@@ -557,9 +557,12 @@ TEST(SimulatorTest, AVerticalCurveBendsTheGroundAndTheScanFollowsIt) {
       EXPECT_NEAR(second, -e.squaredNorm() / radius, 1e-9) << "R " << radius << " at " << i;
     }
   }
-  // The simulator's ray caster keeps to the bent ground: a noise-free scan lies on it.
+  // The simulator's ray caster keeps to the bent ground: a noise-free scan of the steepest bowl
+  // allowed, out to the longest range, lies on it, and every ray's path to its hit stays above the
+  // ground (the hit is the ray's first crossing, not one beyond a stretch under the ground).
   SimulatorOptions options;
-  options.vertical_curve_radius_m = -800;
+  options.vertical_curve_radius_m = -1000;
+  options.lidar_max_range_m = 500;
   options.lidar_beams = 16;
   options.lidar_frames = 1;
   options.lidar_range_noise_m = 0;
@@ -582,6 +585,23 @@ TEST(SimulatorTest, AVerticalCurveBendsTheGroundAndTheScanFollowsIt) {
   int exact = 0;
   for (size_t i = 0; i < hit_en.size(); ++i) exact += std::abs(up[i] - (*ground)[i].up_m) < 1e-3;
   EXPECT_GT(exact, 0.85 * hit_en.size());
+  const Eigen::Vector3d origin = truth.T_enu_lidar.col(3).head<3>();
+  std::vector<Eigen::Vector2d> path_en;
+  std::vector<double> path_up;
+  for (size_t i = 0; i < hit_en.size(); i += 7) {
+    const Eigen::Vector3d hit(hit_en[i].x(), hit_en[i].y(), up[i]);
+    const double length = (hit - origin).norm();
+    for (double s = 0.5; s < length - 0.1; s += 0.5) {
+      const Eigen::Vector3d p = origin + (s / length) * (hit - origin);
+      path_en.push_back(p.head<2>());
+      path_up.push_back(p.z());
+    }
+  }
+  absl::StatusOr<std::vector<SimulatedGroundPoint>> below = SimulatedGround(options, path_en);
+  ASSERT_TRUE(below.ok()) << below.status();
+  int under = 0;
+  for (size_t i = 0; i < path_en.size(); ++i) under += path_up[i] < (*below)[i].up_m - 1e-3;
+  EXPECT_EQ(under, 0) << "of " << path_en.size() << " path samples";
   fs::remove_all(dir);
 }
 
@@ -757,8 +777,8 @@ TEST(SimulatorTest, RejectsBadOptions) {
   EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.image_width_px = 0; }));
   EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.camera_id = o.lidar_id; }));
   EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.camera_pitch_deg = 80; }));
-  EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.vertical_curve_radius_m = 150; }));
-  EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.vertical_curve_radius_m = -150; }));
+  EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.vertical_curve_radius_m = 999; }));
+  EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.vertical_curve_radius_m = -999; }));
   EXPECT_TRUE(rejects([](SimulatorOptions& o) { o.vertical_curve_radius_m = NAN; }));
   const absl::Status s = WriteSimulatedSite(
       [] {
