@@ -4,7 +4,7 @@ target_link_libraries(rc_bench_util PUBLIC rc_bundle rc_types rc_simulator PRIVA
 target_include_directories(rc_bench_util PUBLIC ${PROJECT_SOURCE_DIR})
 
 add_executable(accuracy_bench accuracy_main.cc)
-target_link_libraries(accuracy_bench PRIVATE rc_service rc_cli rc_client rc_bundle rc_simulator
+target_link_libraries(accuracy_bench PRIVATE rc_bench_util rc_service rc_cli rc_client rc_bundle rc_simulator
   rc_geodesy absl::flags absl::flags_parse absl::flags_usage)
 
 # Where the ray cast's error comes from (extrinsics vs surface), on simulated sites.

@@ -34,6 +34,7 @@
 #include "core/simulator.h"
 #include "server/registry.h"
 #include "server/service.h"
+#include "tests/bench/bench_util.h"
 
 ABSL_FLAG(std::string, seeds, "1,2,3", "Simulated sites (seeds) of the main table.");
 ABSL_FLAG(std::string, holdout_seeds, "101", "Sites kept aside (no tuning), reported separately.");
@@ -56,30 +57,34 @@ ABSL_FLAG(uint64_t, fit_sampling_seed, 0,
 ABSL_FLAG(uint64_t, cone_noise_seed, 0,
           "Simulator's cone_noise_seed (0: the default): the same sites with another draw of the "
           "cones' noise, to average the figures over draws of the pose's error.");
+const roadcalib::SimulatorOptions kSimDefaults;
+
 // Sensors and setup other than the benchmark's default (the simulator's defaults), to check that
 // nothing in the chain is tuned to one camera, LiDAR or cone count.
 ABSL_FLAG(std::string, lens, "wide", "Simulator's lens preset: wide, tumtraf8mm, pinhole.");
-ABSL_FLAG(int, image_width_px, 1920, "Simulated image width, pixels.");
-ABSL_FLAG(int, image_height_px, 1080, "Simulated image height, pixels.");
-ABSL_FLAG(int, lidar_beams, 64, "Simulated LiDAR's beams.");
-ABSL_FLAG(int, lidar_frames, 2, "Simulated LiDAR frames merged into the road scan.");
-ABSL_FLAG(double, lidar_range_noise_m, 0.02, "Simulated LiDAR range noise (1 sigma), metres.");
-ABSL_FLAG(int, num_cones, 24, "Calibrator cones per site.");
+ABSL_FLAG(int, image_width_px, kSimDefaults.image_width_px, "Simulated image width, pixels.");
+ABSL_FLAG(int, image_height_px, kSimDefaults.image_height_px, "Simulated image height, pixels.");
+ABSL_FLAG(int, lidar_beams, kSimDefaults.lidar_beams, "Simulated LiDAR's beams.");
+ABSL_FLAG(int, lidar_frames, kSimDefaults.lidar_frames, "Simulated LiDAR frames merged into the road scan.");
+ABSL_FLAG(double, lidar_range_noise_m, kSimDefaults.lidar_range_noise_m, "Simulated LiDAR range noise (1 sigma), metres.");
+ABSL_FLAG(int, num_cones, kSimDefaults.num_cones, "Calibrator cones per site.");
 ABSL_FLAG(double, camera_height_m, 0,
           "Camera height above the road, metres (0: drawn from the seed, 6-9 m).");
 ABSL_FLAG(double, camera_pitch_deg, 0,
           "Camera pitch below the horizon, degrees (0: drawn from the seed, 8-20).");
-ABSL_FLAG(int, num_vehicles, 6, "Parked vehicles per site (their shadows hide road and kerbs).");
+ABSL_FLAG(int, num_vehicles, kSimDefaults.num_vehicles, "Parked vehicles per site (their shadows hide road and kerbs).");
 ABSL_FLAG(
     double, vertical_curve_radius_m, 0,
-    "Vertical curve through the crossing, metres: > 0 a crest, < 0 a sag (0: planar grades).");
+    "Vertical curve centred on the crossing, metres: > 0 a dome (crests), < 0 a bowl (sags) "
+    "(0: planar grades; |R| >= 1000).");
 ABSL_FLAG(bool, checkerboard_corners, false,
           "Give each site checkerboard corners instead of its exact intrinsics, so that the chain "
           "calibrates the camera by Zhang's method first.");
 ABSL_FLAG(std::string, summary_row, "",
           "Also append one Markdown row named by this label to --summary_file: raycast against "
           "paper_rf on the main and the held-out sites (both configs must run).");
-ABSL_FLAG(std::string, summary_file, "", "File that --summary_row appends to.");
+ABSL_FLAG(std::string, summary_file, "",
+          "File that --summary_row appends to (with the table's header when it is new or empty).");
 ABSL_FLAG(int, wrong_associations, 0,
           "Wrong cone associations per site. The paper's data was hand-cleaned, so the table that "
           "compares with it uses 0; the robust chain also copes with more.");
@@ -346,8 +351,13 @@ std::string Svg(const std::vector<Config>& configs, const std::map<std::string, 
   return s + "</svg>\n";
 }
 
-// "mean / p95 (ratio to paper_rf's) | within bound | > 1 m uncovered" of the ray cast, and
-// paper_rf's mean / p95, for one group of sites.
+// The cells of one group of sites in a --summary_row: the ray cast's mean / p95, paper_rf's mean /
+// p95, their ratios, the share of the ray cast's positions within their 95% bound and those more
+// than 1 m off that it does not cover (kSummaryHeader).
+constexpr char kSummaryHeader[] =
+    "| variant | raycast mean / p95 m | paper_rf mean / p95 m | ratio | within bound | > 1 m "
+    "uncovered | held-out raycast | held-out paper_rf | ratio | within bound | > 1 m uncovered "
+    "|\n|---|---|---|---|---|---|---|---|---|---|---|\n";
 std::string SummaryCells(const std::map<std::string, Result>& res) {
   auto errors = [&](const std::string& name) {
     std::vector<double> e;
@@ -401,7 +411,15 @@ int main(int argc, char** argv) {
       return 2;
     }
   }
+  if (absl::GetFlag(FLAGS_summary_row).empty() != absl::GetFlag(FLAGS_summary_file).empty()) {
+    std::cerr << "--summary_row and --summary_file go together\n";
+    return 2;
+  }
   if (!absl::GetFlag(FLAGS_summary_row).empty()) {
+    if (ParseSeeds(absl::GetFlag(FLAGS_seeds)).empty()) {
+      std::cerr << "--summary_row needs --seeds\n";
+      return 2;
+    }
     const auto has = [&](const std::string& name) {
       return std::any_of(configs.begin(), configs.end(),
                          [&](const Config& c) { return c.name == name; });
@@ -438,6 +456,7 @@ int main(int argc, char** argv) {
   }
   const std::string work = std::filesystem::temp_directory_path() / absl::StrCat("rc_accuracy_", getpid());
   std::filesystem::create_directories(work);
+  const bench::RemoveOnExit remove_work(work);
   auto registry = server::Registry::Open(work + "/registry", true);
   if (!registry.ok()) {
     std::cerr << registry.status() << "\n";
@@ -512,17 +531,25 @@ int main(int argc, char** argv) {
   if (const std::string md = absl::GetFlag(FLAGS_markdown); !md.empty()) {
     std::ofstream(md) << markdown;
   }
-  if (const std::string label = absl::GetFlag(FLAGS_summary_row);
-      !label.empty() && !all_main.empty()) {
-    std::string row = absl::StrCat("| ", label, " | ", SummaryCells(all_main));
-    if (!all_holdout.empty()) absl::StrAppend(&row, " | ", SummaryCells(all_holdout));
-    row += " |\n";
+  if (const std::string label = absl::GetFlag(FLAGS_summary_row); !label.empty()) {
+    // One row a run; the file's first run writes the header (kSummaryHeader's columns).
+    std::string row = absl::StrCat(
+        "| ", label, " | ", SummaryCells(all_main), " | ",
+        all_holdout.empty() ? std::string("- | - | - | - | -") : SummaryCells(all_holdout),
+        " |\n");
     std::cout << row;
-    if (const std::string path = absl::GetFlag(FLAGS_summary_file); !path.empty()) {
-      std::ofstream(path, std::ios::app) << row;
+    const std::string path = absl::GetFlag(FLAGS_summary_file);
+    std::error_code ec;
+    if (!std::filesystem::exists(path, ec) || std::filesystem::file_size(path, ec) == 0) {
+      row = kSummaryHeader + row;
+    }
+    std::ofstream out(path, std::ios::app);
+    out << row;
+    if (!out.flush()) {
+      std::cerr << path << ": cannot append the summary row\n";
+      return 1;
     }
   }
   server->Shutdown();
-  std::filesystem::remove_all(work);
   return 0;
 }

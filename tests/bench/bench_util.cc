@@ -2,6 +2,7 @@
 
 #include <cmath>
 #include <cstdlib>
+#include <filesystem>
 #include <fstream>
 #include <iterator>
 #include <sstream>
@@ -10,6 +11,12 @@
 #include "server/convert.h"
 
 namespace roadcalib::bench {
+
+RemoveOnExit::~RemoveOnExit() {
+  std::error_code ec;
+  std::filesystem::remove_all(dir_, ec);
+}
+
 namespace {
 
 // The 4x4 matrix after `key:` in the text of a truth.yaml ([[a, b, c, d], ...]); nullopt when

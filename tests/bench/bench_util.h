@@ -16,6 +16,19 @@
 
 namespace roadcalib::bench {
 
+// Removes a tool's work directory when the tool returns, on its error exits too (the sites and
+// registry it holds run to hundreds of MB).
+class RemoveOnExit {
+ public:
+  explicit RemoveOnExit(std::string dir) : dir_(std::move(dir)) {}
+  ~RemoveOnExit();
+  RemoveOnExit(const RemoveOnExit&) = delete;
+  RemoveOnExit& operator=(const RemoveOnExit&) = delete;
+
+ private:
+  std::string dir_;
+};
+
 // VmRSS of the process in MiB (0 when /proc does not say).
 double RssMb(pid_t pid);
 

@@ -40,7 +40,8 @@ ABSL_FLAG(uint64_t, cone_noise_seed, 0,
           "cones' noise.");
 ABSL_FLAG(
     double, vertical_curve_radius_m, 0,
-    "Vertical curve through the crossing, metres: > 0 a crest, < 0 a sag (0: planar grades).");
+    "Vertical curve centred on the crossing, metres: > 0 a dome (crests), < 0 a bowl (sags) "
+    "(0: planar grades; |R| >= 1000).");
 ABSL_FLAG(std::string, samples_csv, "",
           "Also write every query: seed, id, range, surface, the height error of the surface hit "
           "and the horizontal errors: surface only, both, pose only (metres; empty: none).");
@@ -67,6 +68,7 @@ const char* const kSlopeLabels[] = {"< 1%", "1-2%", "2-3%", ">= 3%"};
 int Run() {
   const std::string work =
       std::filesystem::temp_directory_path() / absl::StrCat("rc_budget_", getpid());
+  const bench::RemoveOnExit remove_work(work);
   std::map<int, Band> bands;  // by 20 m
   SlopeClass slopes[std::size(kSlopeLabels)];
   std::ofstream samples;
@@ -175,7 +177,6 @@ int Run() {
         pose_error.tail<3>().norm(), ext->translation_sigma_m, mahalanobis2, ext->num_inliers,
         cones.size());
   }
-  std::filesystem::remove_all(work);
   std::printf(
       "\n| range | n | estimated extrinsics, m | true extrinsics (surface only), m | "
       "estimated vs true extrinsics on the same surface (pose only), m |\n");

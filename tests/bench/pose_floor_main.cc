@@ -49,7 +49,8 @@ ABSL_FLAG(int, image_width_px, 1920, "Simulated image width, pixels.");
 ABSL_FLAG(int, image_height_px, 1080, "Simulated image height, pixels.");
 ABSL_FLAG(
     double, vertical_curve_radius_m, 0,
-    "Vertical curve through the crossing, metres: > 0 a crest, < 0 a sag (0: planar grades).");
+    "Vertical curve centred on the crossing, metres: > 0 a dome (crests), < 0 a bowl (sags) "
+    "(0: planar grades; |R| >= 1000).");
 ABSL_FLAG(double, max_range_m, 0, "Only queries within this range of the LiDAR (0: all).");
 
 namespace roadcalib {
@@ -214,6 +215,7 @@ ScaledF CalibratedReference(int nu) {
 int Run() {
   const std::string work =
       std::filesystem::temp_directory_path() / absl::StrCat("rc_pose_floor_", getpid());
+  const bench::RemoveOnExit remove_work(work);
   const int trials = absl::GetFlag(FLAGS_trials);
   if (trials < 1) {
     std::cerr << "--trials must be >= 1\n";
@@ -343,7 +345,6 @@ int Run() {
     all_trials += finite;
     ++sites;
   }
-  std::filesystem::remove_all(work);
   for (int s = 0; s < 3 && sites > 0; ++s) {
     std::printf("| all | %d | %s | %.4f | %.3f | %.3f |\n", absl::GetFlag(FLAGS_num_cones),
                 kNames[s], all[s].rot_deg / sites, Mean(all[s].errors), P95(all[s].errors));
