@@ -70,7 +70,7 @@ done
     echo
     echo "## ${label}"
     echo
-    echo "\`accuracy_bench --configs raycast,paper_rf ${flags}\`"
+    echo "\`accuracy_bench --configs raycast,paper_rf${flags:+ ${flags}}\`"
     echo
     sed 's/^### /### '"${label//\//\\/}"': /' "$work/$i.md"
   done
