@@ -78,6 +78,13 @@ std::vector<ControlPoint> MakeControlPoints(const Transform& t_true,
   return out;
 }
 
+// Gives a control point the survey of an ENU position (metres, about kSite), through
+// GeographicLib::LocalCartesian directly, not the code under test.
+void SetSurveyedEnu(const Eigen::Vector3d& enu, ControlPoint* cp) {
+  const GeographicLib::LocalCartesian lc(kSite.lat_deg, kSite.lon_deg, kSite.alt_m);
+  lc.Reverse(enu.x(), enu.y(), enu.z(), cp->wgs84.lat_deg, cp->wgs84.lon_deg, cp->wgs84.alt_m);
+}
+
 // Road points 100 m from the LiDAR, every 10 degrees around it.
 std::vector<Eigen::Vector3d> RingAt100m(double ground_z) {
   std::vector<Eigen::Vector3d> ring;
@@ -171,10 +178,8 @@ TEST(GeoreferenceTest, RigidWithCentimetreNoiseIsWithinTwoCentimetresAt100m) {
 // a tiny weight) leaves a residual of -0.3 m north on it.
 TEST(GeoreferenceTest, ResidualSignIsFittedMinusSurveyed) {
   std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0, 1);
-  const GeographicLib::LocalCartesian lc(kSite.lat_deg, kSite.lon_deg, kSite.alt_m);
   const Eigen::Vector3d moved = Apply(kTruth, cps[2].p_lidar_m) + Eigen::Vector3d(0, 0.3, 0);
-  lc.Reverse(moved.x(), moved.y(), moved.z(), cps[2].wgs84.lat_deg, cps[2].wgs84.lon_deg,
-             cps[2].wgs84.alt_m);
+  SetSurveyedEnu(moved, &cps[2]);
   cps[2].sigma_h_m = 100;
   const GeoreferenceResult r = MustFit(cps, kSite, {});
   EXPECT_NEAR(r.residuals[2].residual_enu_m.y(), -0.3, 1e-4);
@@ -185,10 +190,8 @@ TEST(GeoreferenceTest, ResidualSignIsFittedMinusSurveyed) {
 TEST(GeoreferenceTest, LargeSigmaDownWeightsABadPoint) {
   std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0.01, 3);
   // Point 2 (65 m out) was surveyed badly: 0.5 m off, and the survey says so.
-  const GeographicLib::LocalCartesian lc(kSite.lat_deg, kSite.lon_deg, kSite.alt_m);
   const Eigen::Vector3d bad = Apply(kTruth, cps[2].p_lidar_m) + Eigen::Vector3d(0.3, -0.4, 0);
-  lc.Reverse(bad.x(), bad.y(), bad.z(), cps[2].wgs84.lat_deg, cps[2].wgs84.lon_deg,
-             cps[2].wgs84.alt_m);
+  SetSurveyedEnu(bad, &cps[2]);
   cps[2].sigma_h_m = 0.5;
   cps[2].sigma_v_m = 0.5;
 
@@ -215,10 +218,8 @@ TEST(GeoreferenceTest, LargeSigmaDownWeightsABadPoint) {
 // it, while its position still counts; with a centimetre sigma_v the same height tilts the fit.
 TEST(GeoreferenceTest, VerticalSigmaWeighsTheHeightsAlone) {
   std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0, 1);
-  const GeographicLib::LocalCartesian lc(kSite.lat_deg, kSite.lon_deg, kSite.alt_m);
   const Eigen::Vector3d high = Apply(kTruth, cps[2].p_lidar_m) + Eigen::Vector3d(0, 0, 2.0);
-  lc.Reverse(high.x(), high.y(), high.z(), cps[2].wgs84.lat_deg, cps[2].wgs84.lon_deg,
-             cps[2].wgs84.alt_m);
+  SetSurveyedEnu(high, &cps[2]);
   const GeoreferenceResult trusted = MustFit(cps, kSite, {});
   cps[2].sigma_v_m = 1000;
   const GeoreferenceResult doubted = MustFit(cps, kSite, {});
@@ -235,8 +236,7 @@ TEST(GeoreferenceTest, VerticalSigmaWeighsTheHeightsAlone) {
   // Its horizontal position still counts: moved 0.5 m east as well, with sigma_h 0.01 m, it pulls
   // the fit, where a doubted position (sigma_h 1000 m) would not.
   const Eigen::Vector3d moved = high + Eigen::Vector3d(0.5, 0, 0);
-  lc.Reverse(moved.x(), moved.y(), moved.z(), cps[2].wgs84.lat_deg, cps[2].wgs84.lon_deg,
-             cps[2].wgs84.alt_m);
+  SetSurveyedEnu(moved, &cps[2]);
   EXPECT_GT(ErrorAt100m(MustFit(cps, kSite, {}).T_enu_lidar, kTruth), 0.05);
   cps[2].sigma_h_m = 1000;
   EXPECT_LT(ErrorAt100m(MustFit(cps, kSite, {}).T_enu_lidar, kTruth), 1e-3);
@@ -247,15 +247,12 @@ TEST(GeoreferenceTest, VerticalSigmaWeighsTheHeightsAlone) {
 TEST(GeoreferenceTest, VerticalSigmasAloneWeighTheHeightsAndKeepThePositions) {
   std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0, 1);
   for (ControlPoint& cp : cps) cp.sigma_h_m = 0;
-  const GeographicLib::LocalCartesian lc(kSite.lat_deg, kSite.lon_deg, kSite.alt_m);
   const Eigen::Vector3d high = Apply(kTruth, cps[4].p_lidar_m) + Eigen::Vector3d(0, 0, 2.0);
-  lc.Reverse(high.x(), high.y(), high.z(), cps[4].wgs84.lat_deg, cps[4].wgs84.lon_deg,
-             cps[4].wgs84.alt_m);
+  SetSurveyedEnu(high, &cps[4]);
   cps[4].sigma_v_m = 1000;
   EXPECT_LT(ErrorAt100m(MustFit(cps, kSite, {}).T_enu_lidar, kTruth), 1e-3);
   const Eigen::Vector3d moved = high + Eigen::Vector3d(0, 0.5, 0);
-  lc.Reverse(moved.x(), moved.y(), moved.z(), cps[4].wgs84.lat_deg, cps[4].wgs84.lon_deg,
-             cps[4].wgs84.alt_m);
+  SetSurveyedEnu(moved, &cps[4]);
   EXPECT_GT(ErrorAt100m(MustFit(cps, kSite, {}).T_enu_lidar, kTruth), 0.05);
 }
 

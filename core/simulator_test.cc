@@ -502,31 +502,44 @@ TEST(SimulatorTest, SameSeedSameFilesOtherSeedOtherSite) {
   for (const std::string& d : {a, b, c}) fs::remove_all(d);
 }
 
-TEST(SimulatorTest, NoiseFreeScanHitsTheSurfaceToAMillimetre) {
-  SimulatorOptions options;
+// A noise-free scan of `options` (16 beams, one frame) in ENU: each return's east-north and its
+// height; and the share of them within a millimetre of the simulator's true ground (the rest hit
+// vehicles, poles, bushes and kerb faces). The site is written to `dir` and stays there.
+struct EnuScan {
+  std::vector<Eigen::Vector2d> en;
+  std::vector<double> up;
+  double on_ground = 0;
+  Truth truth;
+};
+void NoiseFreeScanInEnu(SimulatorOptions options, const std::string& dir, EnuScan* out) {
   options.lidar_beams = 16;
   options.lidar_frames = 1;
   options.lidar_range_noise_m = 0;
   options.num_queries = 10;
-  const std::string dir = TempDir("noise_free");
   ASSERT_TRUE(WriteSimulatedSite(options, dir).ok());
   absl::StatusOr<PointCloud> cloud = ReadPcd(dir + "/lidars/lidar-1/road.pcd");
   ASSERT_TRUE(cloud.ok()) << cloud.status();
-  const Truth truth = ReadTruth(dir);
-  std::vector<Eigen::Vector2d> en;
-  std::vector<double> up;
+  out->truth = ReadTruth(dir);
   for (const PointXYZI& p : *cloud) {
     const Eigen::Vector3d e =
-        (truth.T_enu_lidar * Eigen::Vector3d(p.x, p.y, p.z).homogeneous()).head<3>();
-    en.push_back(e.head<2>());
-    up.push_back(e.z());
+        (out->truth.T_enu_lidar * Eigen::Vector3d(p.x, p.y, p.z).homogeneous()).head<3>();
+    out->en.push_back(e.head<2>());
+    out->up.push_back(e.z());
   }
-  absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(options, en);
+  absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(options, out->en);
   ASSERT_TRUE(ground.ok()) << ground.status();
   int exact = 0;
-  for (size_t i = 0; i < en.size(); ++i) exact += std::abs(up[i] - (*ground)[i].up_m) < 1e-3;
-  // The rest are vehicles, poles, bushes and kerb faces.
-  EXPECT_GT(exact, 0.85 * en.size());
+  for (size_t i = 0; i < out->en.size(); ++i) {
+    exact += std::abs(out->up[i] - (*ground)[i].up_m) < 1e-3;
+  }
+  out->on_ground = static_cast<double>(exact) / std::max<size_t>(1, out->en.size());
+}
+
+TEST(SimulatorTest, NoiseFreeScanHitsTheSurfaceToAMillimetre) {
+  const std::string dir = TempDir("noise_free");
+  EnuScan scan;
+  ASSERT_NO_FATAL_FAILURE(NoiseFreeScanInEnu(SimulatorOptions(), dir, &scan));
+  EXPECT_GT(scan.on_ground, 0.85);
   fs::remove_all(dir);
 }
 
@@ -563,29 +576,13 @@ TEST(SimulatorTest, AVerticalCurveBendsTheGroundAndTheScanFollowsIt) {
   SimulatorOptions options;
   options.vertical_curve_radius_m = -1000;
   options.lidar_max_range_m = 500;
-  options.lidar_beams = 16;
-  options.lidar_frames = 1;
-  options.lidar_range_noise_m = 0;
-  options.num_queries = 10;
-  const std::string dir = TempDir("sag");
-  ASSERT_TRUE(WriteSimulatedSite(options, dir).ok());
-  absl::StatusOr<PointCloud> cloud = ReadPcd(dir + "/lidars/lidar-1/road.pcd");
-  ASSERT_TRUE(cloud.ok()) << cloud.status();
-  const Truth truth = ReadTruth(dir);
-  std::vector<Eigen::Vector2d> hit_en;
-  std::vector<double> up;
-  for (const PointXYZI& p : *cloud) {
-    const Eigen::Vector3d q =
-        (truth.T_enu_lidar * Eigen::Vector3d(p.x, p.y, p.z).homogeneous()).head<3>();
-    hit_en.push_back(q.head<2>());
-    up.push_back(q.z());
-  }
-  absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(options, hit_en);
-  ASSERT_TRUE(ground.ok()) << ground.status();
-  int exact = 0;
-  for (size_t i = 0; i < hit_en.size(); ++i) exact += std::abs(up[i] - (*ground)[i].up_m) < 1e-3;
-  EXPECT_GT(exact, 0.85 * hit_en.size());
-  const Eigen::Vector3d origin = truth.T_enu_lidar.col(3).head<3>();
+  const std::string dir = TempDir("bowl");
+  EnuScan scan;
+  ASSERT_NO_FATAL_FAILURE(NoiseFreeScanInEnu(options, dir, &scan));
+  EXPECT_GT(scan.on_ground, 0.85);
+  const std::vector<Eigen::Vector2d>& hit_en = scan.en;
+  const std::vector<double>& up = scan.up;
+  const Eigen::Vector3d origin = scan.truth.T_enu_lidar.col(3).head<3>();
   std::vector<Eigen::Vector2d> path_en;
   std::vector<double> path_up;
   for (size_t i = 0; i < hit_en.size(); i += 7) {
