@@ -87,18 +87,21 @@ absl::Status ValidatePoint(const ControlPoint& cp, size_t i) {
   return absl::OkStatus();
 }
 
+// The median of the known (positive) sigmas; 0 when none is known.
+double TypicalSigma(std::vector<double> sigmas) {
+  std::erase_if(sigmas, [](double s) { return !(s > 0); });
+  if (sigmas.empty()) return 0;
+  std::nth_element(sigmas.begin(), sigmas.begin() + sigmas.size() / 2, sigmas.end());
+  return sigmas[sigmas.size() / 2];
+}
+
 // Weights 1/sigma^2. A point with an unknown sigma (0) gets the weight of the median known
 // sigma, so that "unknown" means "typical" rather than "1 m" (which next to centimetre sigmas
 // would silently discard it). All unknown, or use_survey_sigmas off: unit weights.
 std::vector<double> Weights(const std::vector<double>& sigmas, bool use) {
-  std::vector<double> known;
-  for (double s : sigmas) {
-    if (s > 0) known.push_back(s);
-  }
   std::vector<double> w(sigmas.size(), 1.0);
-  if (!use || known.empty()) return w;
-  std::nth_element(known.begin(), known.begin() + known.size() / 2, known.end());
-  const double typical = known[known.size() / 2];
+  const double typical = TypicalSigma(sigmas);
+  if (!use || typical == 0) return w;
   for (size_t i = 0; i < sigmas.size(); ++i) {
     const double s = sigmas[i] > 0 ? sigmas[i] : typical;
     w[i] = 1.0 / (s * s);
@@ -190,12 +193,6 @@ Eigen::Matrix<double, 3, 4> FitRigid(const std::vector<Eigen::Vector3d>& p,
 struct AxisWeights {
   std::vector<double> h, v;
 };
-double TypicalSigma(std::vector<double> sigmas) {
-  std::erase_if(sigmas, [](double s) { return !(s > 0); });
-  if (sigmas.empty()) return 0;
-  std::nth_element(sigmas.begin(), sigmas.begin() + sigmas.size() / 2, sigmas.end());
-  return sigmas[sigmas.size() / 2];
-}
 AxisWeights SurveyWeights(const std::vector<double>& sigma_h, const std::vector<double>& sigma_v,
                           bool use) {
   const double typical_h = TypicalSigma(sigma_h), typical_v = TypicalSigma(sigma_v);
