@@ -65,18 +65,20 @@ ABSL_FLAG(std::string, lens, "wide", "Simulator's lens preset: wide, tumtraf8mm,
 ABSL_FLAG(int, image_width_px, kSimDefaults.image_width_px, "Simulated image width, pixels.");
 ABSL_FLAG(int, image_height_px, kSimDefaults.image_height_px, "Simulated image height, pixels.");
 ABSL_FLAG(int, lidar_beams, kSimDefaults.lidar_beams, "Simulated LiDAR's beams.");
-ABSL_FLAG(int, lidar_frames, kSimDefaults.lidar_frames, "Simulated LiDAR frames merged into the road scan.");
-ABSL_FLAG(double, lidar_range_noise_m, kSimDefaults.lidar_range_noise_m, "Simulated LiDAR range noise (1 sigma), metres.");
+ABSL_FLAG(int, lidar_frames, kSimDefaults.lidar_frames,
+          "Simulated LiDAR frames merged into the road scan.");
+ABSL_FLAG(double, lidar_range_noise_m, kSimDefaults.lidar_range_noise_m,
+          "Simulated LiDAR range noise (1 sigma), metres.");
 ABSL_FLAG(int, num_cones, kSimDefaults.num_cones, "Calibrator cones per site.");
 ABSL_FLAG(double, camera_height_m, 0,
           "Camera height above the road, metres (0: drawn from the seed, 6-9 m).");
 ABSL_FLAG(double, camera_pitch_deg, 0,
           "Camera pitch below the horizon, degrees (0: drawn from the seed, 8-20).");
-ABSL_FLAG(int, num_vehicles, kSimDefaults.num_vehicles, "Parked vehicles per site (their shadows hide road and kerbs).");
-ABSL_FLAG(
-    double, vertical_curve_radius_m, 0,
-    "Vertical curve centred on the crossing, metres: > 0 a dome (crests), < 0 a bowl (sags) "
-    "(0: planar grades; |R| >= 1000).");
+ABSL_FLAG(int, num_vehicles, kSimDefaults.num_vehicles,
+          "Parked vehicles per site (their shadows hide road and kerbs).");
+ABSL_FLAG(double, vertical_curve_radius_m, 0,
+          "Vertical curve centred on the crossing, metres: > 0 a dome (crests), < 0 a bowl (sags) "
+          "(0: planar grades; |R| >= 1000).");
 ABSL_FLAG(bool, checkerboard_corners, false,
           "Give each site checkerboard corners instead of its exact intrinsics, so that the chain "
           "calibrates the camera by Zhang's method first.");
@@ -222,6 +224,36 @@ absl::Status RunSite(client::Client& client, const std::string& bundle_dir, cons
   return absl::OkStatus();
 }
 
+// The located pixels' horizontal errors of one config.
+Stats ErrorStats(const Result& r) {
+  std::vector<double> e;
+  for (const Sample& s : r.samples) e.push_back(s.error_m);
+  return Summarize(e);
+}
+
+// The 95% bound's check: positions with a bound, within it, more than 1 m off and outside it
+// (no bound counts as outside), their bounds; with a covariance, within its 95% ellipse.
+struct BoundCounts {
+  int with = 0, within = 0, uncovered = 0, with_cov = 0, within_ellipse = 0;
+  std::vector<double> bounds;
+};
+BoundCounts CountBounds(const Result& r) {
+  BoundCounts b;
+  for (const Sample& s : r.samples) {
+    if (s.bound95_m > 0) {
+      ++b.with;
+      b.within += s.error_m <= s.bound95_m;
+      b.bounds.push_back(s.bound95_m);
+    }
+    b.uncovered += s.error_m > 1.0 && !(s.error_m <= s.bound95_m);
+    if (!std::isnan(s.mahalanobis2)) {
+      ++b.with_cov;
+      b.within_ellipse += s.mahalanobis2 <= kChi2Two95;
+    }
+  }
+  return b;
+}
+
 std::string Tables(const std::vector<Config>& configs, const std::map<std::string, Result>& res,
                    const std::string& title) {
   std::string out = absl::StrFormat("### %s\n\n", title);
@@ -229,9 +261,7 @@ std::string Tables(const std::vector<Config>& configs, const std::map<std::strin
          "chain s |\n|---|---|---|---|---|---|---|---|---|---|\n";
   for (const Config& c : configs) {
     const Result& r = res.at(c.name);
-    std::vector<double> e;
-    for (const Sample& s : r.samples) e.push_back(s.error_m);
-    const Stats st = Summarize(e);
+    const Stats st = ErrorStats(r);
     double reproj = 0;
     for (double v : r.reproj_px) reproj += v / r.reproj_px.size();
     absl::StrAppendFormat(&out, "| %s | %d/%d | %.3f | %.3f | %.3f | %.3f | %.3f | %.3f | %.2f | %.1f |\n",
@@ -249,32 +279,18 @@ std::string Tables(const std::vector<Config>& configs, const std::map<std::strin
       "covariance:\n\n| config | within bound | median bound m | > 1 m, uncovered | within "
       "95% ellipse |\n|---|---|---|---|---|\n";
   for (const Config& c : configs) {
-    const Result& r = res.at(c.name);
-    int with = 0, within = 0, uncovered = 0, with_cov = 0, within_ellipse = 0;
-    std::vector<double> bounds;
-    for (const Sample& s : r.samples) {
-      if (s.bound95_m > 0) {
-        ++with;
-        within += s.error_m <= s.bound95_m;
-        bounds.push_back(s.bound95_m);
-      }
-      uncovered += s.error_m > 1.0 && !(s.error_m <= s.bound95_m);
-      if (!std::isnan(s.mahalanobis2)) {
-        ++with_cov;
-        within_ellipse += s.mahalanobis2 <= kChi2Two95;
-      }
-    }
+    const BoundCounts b = CountBounds(res.at(c.name));
     const std::string ellipse =
-        with_cov == 0 ? std::string("-")
-                      : absl::StrFormat("%.1f%% (%d/%d)", 100.0 * within_ellipse / with_cov,
-                                        within_ellipse, with_cov);
-    if (with == 0) {
-      absl::StrAppendFormat(&out, "| %s | not estimated | - | %d | %s |\n", c.name, uncovered,
+        b.with_cov == 0 ? std::string("-")
+                        : absl::StrFormat("%.1f%% (%d/%d)", 100.0 * b.within_ellipse / b.with_cov,
+                                          b.within_ellipse, b.with_cov);
+    if (b.with == 0) {
+      absl::StrAppendFormat(&out, "| %s | not estimated | - | %d | %s |\n", c.name, b.uncovered,
                             ellipse);
     } else {
       absl::StrAppendFormat(&out, "| %s | %.1f%% (%d/%d) | %.3f | %d | %s |\n", c.name,
-                            100.0 * within / with, within, with, Summarize(bounds).median,
-                            uncovered, ellipse);
+                            100.0 * b.within / b.with, b.within, b.with, Summarize(b.bounds).median,
+                            b.uncovered, ellipse);
     }
   }
   out += "\nMean (p95) horizontal error by range from the LiDAR, metres:\n\n| config |";
@@ -359,21 +375,11 @@ constexpr char kSummaryHeader[] =
     "uncovered | held-out raycast | held-out paper_rf | ratio | within bound | > 1 m uncovered "
     "|\n|---|---|---|---|---|---|---|---|---|---|---|\n";
 std::string SummaryCells(const std::map<std::string, Result>& res) {
-  auto errors = [&](const std::string& name) {
-    std::vector<double> e;
-    for (const Sample& s : res.at(name).samples) e.push_back(s.error_m);
-    return Summarize(e);
-  };
-  const Stats ray = errors("raycast"), paper = errors("paper_rf");
-  int with = 0, within = 0, uncovered = 0;
-  for (const Sample& s : res.at("raycast").samples) {
-    with += s.bound95_m > 0;
-    within += s.bound95_m > 0 && s.error_m <= s.bound95_m;
-    uncovered += s.error_m > 1.0 && !(s.error_m <= s.bound95_m);
-  }
+  const Stats ray = ErrorStats(res.at("raycast")), paper = ErrorStats(res.at("paper_rf"));
+  const BoundCounts b = CountBounds(res.at("raycast"));
   return absl::StrFormat("%.3f / %.3f | %.3f / %.3f | %.2fx / %.2fx | %.1f%% | %d", ray.mean,
                          ray.p95, paper.mean, paper.p95, ray.mean / paper.mean, ray.p95 / paper.p95,
-                         with == 0 ? 0.0 : 100.0 * within / with, uncovered);
+                         b.with == 0 ? 0.0 : 100.0 * b.within / b.with, b.uncovered);
 }
 
 std::vector<uint64_t> ParseSeeds(const std::string& s) {
