@@ -1673,4 +1673,22 @@ absl::StatusOr<std::vector<SimulatedGroundPoint>> SimulatedGround(
   }
 }
 
+absl::StatusOr<SimulatedGroundBound> SimulatedGroundSlopeBound(const SimulatorOptions& options) {
+  if (absl::Status s = ValidateSimulatorOptions(options); !s.ok()) return s;
+  try {
+    absl::StatusOr<World> world = BuildWorld(options);
+    if (!world.ok()) return world.status();
+    SimulatedGroundBound out;
+    out.slope_bound = world->ground.slope_bound;
+    out.kerb_m = world->ground.kerb_m;
+    out.centre_en_m = world->ground.roads[0].centre;
+    // Where BuildWorld's bound holds: the sensors stand within an arm of the centre and a ray
+    // reaches as far as the LiDAR's range.
+    out.radius_m = options.arm_length_m + options.lidar_max_range_m;
+    return out;
+  } catch (const std::exception& e) {
+    return absl::InternalError(absl::StrCat("simulator: ", e.what()));
+  }
+}
+
 }  // namespace roadcalib

@@ -141,4 +141,16 @@ struct SimulatedGroundPoint {
 absl::StatusOr<std::vector<SimulatedGroundPoint>> SimulatedGround(
     const SimulatorOptions& options, const std::vector<Eigen::Vector2d>& east_north_m);
 
+// What the simulator's ray march assumes of that ground, so that a test can check it: over a
+// horizontal run of r metres within `radius_m` of the crossing's centre (ENU east, north), the
+// ground rises by at most slope_bound * r, plus kerb_m where the run crosses a kerb line. A bound
+// too small would let a step skip a crossing and lose a return. For tests.
+struct SimulatedGroundBound {
+  double slope_bound = 0;  // rise over run
+  double kerb_m = 0;
+  Eigen::Vector2d centre_en_m = Eigen::Vector2d::Zero();
+  double radius_m = 0;
+};
+absl::StatusOr<SimulatedGroundBound> SimulatedGroundSlopeBound(const SimulatorOptions& options);
+
 }  // namespace roadcalib

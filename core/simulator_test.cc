@@ -12,6 +12,7 @@
 #include <functional>
 #include <initializer_list>
 #include <map>
+#include <random>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -600,6 +601,50 @@ TEST(SimulatorTest, AVerticalCurveBendsTheGroundAndTheScanFollowsIt) {
   for (size_t i = 0; i < path_en.size(); ++i) under += path_up[i] < (*below)[i].up_m - 1e-3;
   EXPECT_EQ(under, 0) << "of " << path_en.size() << " path samples";
   fs::remove_all(dir);
+}
+
+TEST(SimulatorTest, TheGroundRisesNoFasterThanTheRayMarchAssumes) {
+  // The ray march steps by the slope bound; were the bound too small, a step could skip a crossing
+  // and lose a return, which the scan's checks above would not notice. So check the bound against
+  // the ground itself: close pairs of points all over where rays reach, on planar, crest and sag
+  // worlds of several seeds, must rise by no more than the bound times their run (plus the kerb's
+  // step where they lie on both sides of a kerb line). The steepest pair must come close to the
+  // bound, or the check would pass for any bound.
+  for (double radius : {0.0, 1000.0, -1000.0, 3000.0}) {
+    for (uint64_t seed : {1u, 2u, 3u, 7u, 101u}) {
+      SimulatorOptions options;
+      options.seed = seed;
+      options.vertical_curve_radius_m = radius;
+      absl::StatusOr<SimulatedGroundBound> bound = SimulatedGroundSlopeBound(options);
+      ASSERT_TRUE(bound.ok()) << bound.status();
+      ASSERT_GT(bound->slope_bound, 0);
+      std::mt19937_64 rng(seed);
+      std::uniform_real_distribution<double> unit(0, 1);
+      std::vector<Eigen::Vector2d> en;
+      for (int i = 0; i < 20000; ++i) {
+        const double r = bound->radius_m * std::sqrt(unit(rng)), a = 2 * M_PI * unit(rng);
+        const Eigen::Vector2d p =
+            bound->centre_en_m + r * Eigen::Vector2d(std::cos(a), std::sin(a));
+        const double run = 0.02 + 0.5 * unit(rng), b = 2 * M_PI * unit(rng);
+        en.push_back(p);
+        en.push_back(p + run * Eigen::Vector2d(std::cos(b), std::sin(b)));
+      }
+      absl::StatusOr<std::vector<SimulatedGroundPoint>> ground = SimulatedGround(options, en);
+      ASSERT_TRUE(ground.ok()) << ground.status();
+      double steepest = 0;
+      for (size_t i = 0; i < en.size(); i += 2) {
+        const SimulatedGroundPoint& g0 = (*ground)[i];
+        const SimulatedGroundPoint& g1 = (*ground)[i + 1];
+        const bool kerb = (g0.surface == "carriageway") != (g1.surface == "carriageway");
+        const double run = (en[i + 1] - en[i]).norm();
+        const double rise = std::abs(g1.up_m - g0.up_m) - (kerb ? bound->kerb_m : 0);
+        ASSERT_LE(rise, bound->slope_bound * run + 1e-9)
+            << "seed " << seed << " R " << radius << " at " << en[i].transpose() << " run " << run;
+        if (!kerb) steepest = std::max(steepest, rise / run);
+      }
+      EXPECT_GT(steepest, 0.25 * bound->slope_bound) << "seed " << seed << " R " << radius;
+    }
+  }
 }
 
 TEST(SimulatorTest, CountsDoNotMoveTheWorld) {
