@@ -37,15 +37,18 @@ Eigen::Vector3d PrincipalSpreads(const std::vector<Eigen::Vector3d>& pts) {
   Eigen::MatrixXd centred(pts.size(), 3);
   for (size_t i = 0; i < pts.size(); ++i) centred.row(i) = (pts[i] - mean).transpose();
   const Eigen::JacobiSVD<Eigen::MatrixXd> svd(centred);
-  return svd.singularValues() / std::sqrt(static_cast<double>(pts.size()));
+  // Fewer than 3 points have fewer than 3 singular values: the missing spreads are 0.
+  Eigen::Vector3d spreads = Eigen::Vector3d::Zero();
+  const Eigen::VectorXd& sv = svd.singularValues();
+  spreads.head(sv.size()) = sv / std::sqrt(static_cast<double>(pts.size()));
+  return spreads;
 }
 
 bool Degenerate(double spread_m, double largest_m) {
   return spread_m < kMinSpreadM || spread_m < kMinSpreadRatio * largest_m;
 }
 
-absl::Status CheckGeometry(const std::vector<Eigen::Vector3d>& pts, const std::string& what,
-                           GeoreferenceMethod method) {
+absl::Status CheckGeometry(const std::vector<Eigen::Vector3d>& pts, const std::string& what) {
   const Eigen::Vector3d s = PrincipalSpreads(pts);
   if (Degenerate(s[1], s[0])) {
     return absl::InvalidArgumentError(absl::StrFormat(
@@ -53,7 +56,6 @@ absl::Status CheckGeometry(const std::vector<Eigen::Vector3d>& pts, const std::s
         "%.3g m; a rotation about that line is undetermined, add control points off the line",
         what, s[1], std::max(kMinSpreadM, kMinSpreadRatio * s[0])));
   }
-  (void)method;
   return absl::OkStatus();
 }
 
@@ -353,8 +355,8 @@ absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>&
     sigma_h.push_back(cp.sigma_h_m);
     sigma_v.push_back(cp.sigma_v_m);
   }
-  if (absl::Status s = CheckGeometry(p_lidar, "LiDAR points", options.method); !s.ok()) return s;
-  if (absl::Status s = CheckGeometry(q_enu, "surveyed points", options.method); !s.ok()) return s;
+  if (absl::Status s = CheckGeometry(p_lidar, "LiDAR points"); !s.ok()) return s;
+  if (absl::Status s = CheckGeometry(q_enu, "surveyed points"); !s.ok()) return s;
 
   // An RTK height is often twice as uncertain as its position, and a bad height must not tilt
   // the fit: both fits weigh the up residuals by the vertical sigma.

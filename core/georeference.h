@@ -57,10 +57,12 @@ struct GeoreferenceResult {
 absl::Status CheckControlPointSpread(const std::vector<Eigen::Vector3d>& points_m,
                                      const std::string& what);
 
-// >= 4 non-collinear points (kAffine12 needs 4 non-coplanar). Origin default: the mean of the
-// control points' WGS84 coordinates. INVALID_ARGUMENT names the field ("points[2].wgs84.lat_deg:
-// not finite"). Collinear / coplanar means an RMS spread across the line / off the plane below
-// 0.5 m (or below 1e-3 of the largest spread), in the LiDAR or in the surveyed points.
+// >= 4 non-collinear points. Origin default: the mean of the control points' WGS84 coordinates.
+// INVALID_ARGUMENT names the field ("points[2].wgs84.lat_deg: not finite"). Collinear means an
+// RMS spread across the line below 0.5 m (or below 1e-3 of the largest spread), in the LiDAR or in
+// the surveyed points. Coplanar points (a flat site's usual survey) are fine for kRigid; kAffine12,
+// whose 12 parameters they leave undetermined off their plane, is fitted in the plane and
+// extended along the rigid fit's normal, and `note` says so.
 absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>& points,
                                                 const std::optional<GeodeticPoint>& origin,
                                                 const GeoreferenceOptions& options);
