@@ -1989,6 +1989,11 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
             }
           }
         }
+        // No typical gap (+inf: few bearings of the window hold road rings, as in the far field's
+        // sparse rings) makes every bracketed cell observed, on purpose: calling such cells holes
+        // (or observed only within 2 hole_fill_m) fills them from low-order fits and took the 25
+        // benchmark sites' mean beyond 80 m from 0.49 to 0.91 m. Their sigma still grows with the
+        // distance to the nearest return.
         const double typical = typical_gap_at(b, rho, typical_gap);
         if (s.gap <= kRegularGapFactor * typical) {
           observed[k] = 1;
