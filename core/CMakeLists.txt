@@ -71,7 +71,8 @@ roadcalib_add_test(geodesy_test SOURCES geodesy_test.cc LIBS rc_geodesy ${Geogra
 roadcalib_add_test(georeference_test SOURCES georeference_test.cc LIBS rc_georeference ${GeographicLib_LIBRARIES} yaml-cpp)
 roadcalib_add_test(pointcloud_io_test SOURCES pointcloud_io_test.cc LIBS rc_pointcloud_io)
 roadcalib_add_test(road_test SOURCES road_test.cc LIBS rc_road rc_pointcloud_io rc_simulator yaml-cpp)
-roadcalib_add_test(pixel_table_test SOURCES pixel_table_test.cc LIBS rc_pixel_table)
+roadcalib_add_test(pixel_table_test SOURCES pixel_table_test.cc LIBS rc_pixel_table rc_road
+  rc_pointcloud_io rc_calib_io rc_simulator yaml-cpp)
 roadcalib_add_test(forest_test SOURCES forest_test.cc LIBS rc_forest)
 roadcalib_add_test(mapper_test SOURCES mapper_test.cc LIBS rc_mapper rc_camera rc_road)
 roadcalib_add_test(real_data_test SOURCES real_data_test.cc LIBS rc_mapper rc_road rc_camera rc_pointcloud_io yaml-cpp)

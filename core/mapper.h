@@ -109,12 +109,14 @@ absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
                                         const RoadModel& road, const MapperOptions& options);
 
 // The rule by which the ray cast turns the extrinsics' covariance and the surface's uncertainty
-// into a position's covariance. A pixel table stores covariances computed by one rule; when the
-// rule changes, this number does, and tables of an older rule are not used. 2: a kerb's reach
-// grows with the distance to the returns and kerb faces carry the step (2026-12-13); 3: a step's
-// sigma is the whole step, not half (2026-12-13, later); tables stored before the number existed
+// into a position's covariance, and by which a pixel table decides where it may interpolate. A
+// pixel table stores covariances computed by one rule; when the rule changes, this number does,
+// and tables of an older rule are not used. 2: a kerb's reach grows with the distance to the
+// returns and kerb faces carry the step (2026-12-13); 3: a step's sigma is the whole step, not
+// half (2026-12-13, later); 4: a table interpolates a cell only where every whole pixel of it
+// agrees with the ray cast, not five points (2026-12-22); tables stored before the number existed
 // read as 0.
-inline constexpr uint32_t kUncertaintyModel = 3;
+inline constexpr uint32_t kUncertaintyModel = 4;
 
 enum class LocateStatus {
   kOk,

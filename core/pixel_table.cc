@@ -1,11 +1,15 @@
 #include "core/pixel_table.h"
 
 #include <algorithm>
+#include <atomic>
 #include <bit>
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <functional>
 #include <limits>
+#include <system_error>
+#include <thread>
 #include <vector>
 
 #include "absl/strings/str_cat.h"
@@ -18,6 +22,9 @@ constexpr char kMagic[4] = {'R', 'C', 'P', 'T'};
 constexpr uint32_t kFormat = 1;
 constexpr size_t kHeaderBytes = 64;
 constexpr double kSigmaTolerance = 0.2;
+// Largest relative change of the exact sigma between neighbouring whole pixels of a cell that
+// interpolates: more is a step in the sigma, which bilinear blending cannot follow.
+constexpr double kSigmaStepPerPixel = 0.1;
 
 struct Node {
   float p[3];
@@ -37,6 +44,24 @@ struct Header {
   uint32_t nodes_x;
   uint32_t nodes_y;
 };
+
+// fn(j) for every j in [0, n), rows split among up to `threads` threads (the exact locator is
+// thread-safe). Falls back to one thread if none can be started.
+void ForEachRow(int n, int threads, const std::function<void(int)>& fn) {
+  threads = std::clamp(threads, 1, std::max(1, n));
+  std::atomic<int> next{0};
+  auto work = [&] {
+    for (int j = next++; j < n; j = next++) fn(j);
+  };
+  std::vector<std::thread> pool;
+  try {
+    for (int t = 1; t < threads; ++t) pool.emplace_back(work);
+  } catch (const std::system_error&) {
+    // Fewer threads: the calling thread and those started share the rows.
+  }
+  work();
+  for (std::thread& t : pool) t.join();
+}
 
 Node ToNode(const PixelLocation& loc) {
   Node n{};
@@ -114,6 +139,10 @@ class TableLocator final : public PixelLocator {
 }  // namespace
 
 absl::Status ValidatePixelTableOptions(const PixelTableOptions& o) {
+  if (o.threads < 0 || o.threads > 256) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("pixel table threads: must be in [0, 256], got ", o.threads));
+  }
   if (o.stride_px < 1 || o.stride_px > 64) {
     return absl::InvalidArgumentError(
         absl::StrCat("pixel_table_stride_px: must be in [1, 64], got ", o.stride_px));
@@ -152,16 +181,21 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
   std::memcpy(out.data(), &h, sizeof(h));
   Node* nodes = reinterpret_cast<Node*>(out.data() + kHeaderBytes);
   uint8_t* cells = reinterpret_cast<uint8_t*>(out.data() + kHeaderBytes + sizeof(Node) * nx * ny);
-  for (int j = 0; j < ny; ++j) {
+  const int threads =
+      options.threads > 0
+          ? options.threads
+          : std::min(8, std::max(1, static_cast<int>(std::thread::hardware_concurrency())));
+  ForEachRow(ny, threads, [&](int j) {
     for (int i = 0; i < nx; ++i) {
       nodes[static_cast<size_t>(j) * nx + i] = ToNode(
           exact.Locate(Eigen::Vector2d(static_cast<double>(i) * s, static_cast<double>(j) * s)));
     }
-  }
+  });
   // Checks: each horizontal edge's midpoint, each vertical edge's, each cell's centre.
   const double bound = options.max_interpolation_error_m;
   auto agrees = [&](const Node* a, const Node* b, const Node* c, const Node* d, double fx,
-                    double fy, const Eigen::Vector2d& px, double* worst) {
+                    double fy, const Eigen::Vector2d& px, double* worst,
+                    double* sigma_exact = nullptr) {
     const PixelLocation e = exact.Locate(px);
     if (e.status != LocateStatus::kOk || e.extrapolated != (a->hole != 0)) return false;
     const PixelLocation t = Blend(a, b, c, d, fx, fy);
@@ -169,6 +203,7 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
     *worst = std::max(*worst, err);
     // The uncertainty interpolates too: its scale within kSigmaTolerance of the exact one.
     const double se = std::sqrt(e.covariance_lidar_m2.trace());
+    if (sigma_exact != nullptr) *sigma_exact = se;
     const double st = std::sqrt(t.covariance_lidar_m2.trace());
     const bool sigma_ok = std::isfinite(se) ? std::abs(st - se) <= kSigmaTolerance * se : false;
     return sigma_ok && err <= std::max(bound, options.max_interpolation_error_sigma_share * se);
@@ -179,7 +214,7 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
   auto ok_node = [&](const Node* n) {
     return n->status == static_cast<uint8_t>(LocateStatus::kOk);
   };
-  for (int j = 0; j < ny; ++j) {
+  ForEachRow(ny, threads, [&](int j) {
     for (int i = 0; i + 1 < nx; ++i) {
       const Node* a = nodes + static_cast<size_t>(j) * nx + i;
       if (!ok_node(a) || !ok_node(a + 1) || a->hole != a[1].hole) continue;
@@ -187,8 +222,8 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
       h_ok[k] =
           agrees(a, a + 1, a, a + 1, 0.5, 0, Eigen::Vector2d((i + 0.5) * s, j * s), &h_err[k]);
     }
-  }
-  for (int j = 0; j + 1 < ny; ++j) {
+  });
+  ForEachRow(ny - 1, threads, [&](int j) {
     for (int i = 0; i < nx; ++i) {
       const Node* a = nodes + static_cast<size_t>(j) * nx + i;
       const Node* b = a + nx;
@@ -196,9 +231,13 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
       const size_t k = static_cast<size_t>(j) * nx + i;
       v_ok[k] = agrees(a, a, b, b, 0, 0.5, Eigen::Vector2d(i * s, (j + 0.5) * s), &v_err[k]);
     }
-  }
+  });
   PixelTableReport rep;
-  for (size_t j = 0; j < cells_y; ++j) {
+  std::vector<int64_t> row_interpolated(cells_y, 0);
+  std::vector<double> row_worst(cells_y, 0);
+  ForEachRow(static_cast<int>(cells_y), threads, [&](int row) {
+    const size_t j = static_cast<size_t>(row);
+    std::vector<double> sigma_scratch;
     for (size_t i = 0; i < cells_x; ++i) {
       const bool edges = h_ok[j * cells_x + i] && h_ok[(j + 1) * cells_x + i] && v_ok[j * nx + i] &&
                          v_ok[j * nx + i + 1];
@@ -210,10 +249,45 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
                   Eigen::Vector2d((i + 0.5) * s, (j + 0.5) * s), &worst)) {
         continue;
       }
+      // Then every whole pixel of the cell: a kerb's step, a minor level or a step's sigma
+      // switching on can lie between the five points above, and the table would answer across it
+      // (0.7 m off, or a bound a tenth of the exact one, at 0.03-0.2% of a site's pixels). A jump
+      // of the position inside a cell shows at the whole pixels beside it, since bilinear blending
+      // spreads it over the cell; a jump of the sigma need not (it may lie between two whole
+      // pixels that each agree), so neighbouring whole pixels' exact sigmas must also be close. A
+      // smooth sigma changes by a few per cent a pixel at most (it grows as the range squared).
+      bool all = true;
+      std::vector<double>& sig = sigma_scratch;
+      sig.assign(static_cast<size_t>(s + 1) * (s + 1), 0);
+      for (int b = 0; b <= s && all; ++b) {
+        for (int c = 0; c <= s && all; ++c) {
+          double& se = sig[static_cast<size_t>(b) * (s + 1) + c];
+          if ((b == 0 || b == s) && (c == 0 || c == s)) {
+            const Node* n = a + (b == s ? nx : 0) + (c == s ? 1 : 0);
+            se = std::sqrt(static_cast<double>(n->cov[0]) + n->cov[3] + n->cov[5]);
+          } else {
+            all = agrees(
+                a, a + 1, a + nx, a + nx + 1, static_cast<double>(c) / s,
+                static_cast<double>(b) / s,
+                Eigen::Vector2d(static_cast<double>(i * s + c), static_cast<double>(j * s + b)),
+                &worst, &se);
+          }
+          auto close = [](double p, double q) {
+            return std::abs(p - q) <= kSigmaStepPerPixel * std::max(p, q);
+          };
+          if (all && c > 0) all = close(se, sig[static_cast<size_t>(b) * (s + 1) + c - 1]);
+          if (all && b > 0) all = close(se, sig[static_cast<size_t>(b - 1) * (s + 1) + c]);
+        }
+      }
+      if (!all) continue;
       cells[j * cells_x + i] = 1;
-      ++rep.interpolated_cells;
-      rep.max_checked_error_m = std::max(rep.max_checked_error_m, worst);
+      ++row_interpolated[j];
+      row_worst[j] = std::max(row_worst[j], worst);
     }
+  });
+  for (size_t j = 0; j < cells_y; ++j) {
+    rep.interpolated_cells += row_interpolated[j];
+    rep.max_checked_error_m = std::max(rep.max_checked_error_m, row_worst[j]);
   }
   rep.nodes = static_cast<int64_t>(nx) * ny;
   rep.cells = static_cast<int64_t>(cells_x * cells_y);

@@ -5,10 +5,12 @@
 // (node (i, j) at raw pixel (i * stride, j * stride)) and stores each node's LiDAR-frame point,
 // covariance, status and hole flag. A query interpolates its cell's four nodes bilinearly. A cell
 // is marked exact -- the query falls back to the exact locator -- unless its four nodes are ok with
-// the same hole flag and the interpolation agrees with the exact answer, at the cell's centre and
-// at its edges' midpoints, to within the stated bound (options: 1 cm, or a fifth of the position's
-// own 1-sigma uncertainty where that is larger; 3-D, metres), and its uncertainty's scale to
-// within 20% (the surface's sigma steps between regions).
+// the same hole flag and the interpolation agrees with the exact answer, at every whole pixel of
+// the cell (its centre and edges' midpoints first), to within the stated bound (options: 1 cm, or
+// a fifth of the position's own 1-sigma uncertainty where that is larger; 3-D, metres), and its
+// uncertainty's scale to within 20% (the surface's sigma steps between regions, and a step's term
+// switches on near a kerb). Between whole pixels a jump inside a cell (a kerb's step) can show up
+// to about twice what the whole pixels beside it show.
 // Status borders (road edges, the horizon) and the far rows, where depth changes fastest, fall
 // back; the rest answers from the table.
 //
@@ -33,6 +35,8 @@ struct PixelTableOptions {
   // 1-sigma uncertainty): at 0.2 sigma an independent error adds 2% to the total RMS.
   double max_interpolation_error_m = 0.01;
   double max_interpolation_error_sigma_share = 0.2;
+  // Threads sampling the exact locator (it is thread-safe); 0: one per core, at most 8.
+  int threads = 0;
 };
 absl::Status ValidatePixelTableOptions(const PixelTableOptions& options);
 

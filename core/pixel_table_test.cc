@@ -1,13 +1,21 @@
 #include "core/pixel_table.h"
 
 #include <gtest/gtest.h>
+#include <unistd.h>
+#include <yaml-cpp/yaml.h>
 
 #include <chrono>
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
+#include <filesystem>
 #include <random>
 
+#include "core/calib_io.h"
 #include "core/mapper.h"
+#include "core/pointcloud_io.h"
+#include "core/road.h"
+#include "core/simulator.h"
 
 namespace roadcalib {
 namespace {
@@ -126,6 +134,100 @@ TEST(PixelTableTest, AnswersLikeTheExactRayCastWithinTheStatedBound) {
     EXPECT_LT(worst_allowed_ratio, 2.0);
     EXPECT_LT(worst_bound_ratio, 0.25);
     EXPECT_GT(b.report.interpolated_cells, b.report.cells / 3);  // the table does the work
+  }
+}
+
+// On a road fitted to a simulated scan (seed 3, the true pose, a typical pose covariance), kerbs'
+// steps, minor levels and a step's sigma switch on and off inside a table's cells, which a check of
+// five points per cell missed (0.7 m off, or a bound a tenth of the exact one, at 0.03-0.2% of the
+// pixels). At every whole pixel the table holds its bound; between them it comes close. Threads
+// build the same bytes as one.
+TEST(PixelTableTest, HoldsItsBoundOnAFittedRoadAtEveryWholePixel) {
+  const char* env = std::getenv("TEST_TMPDIR");
+  const std::filesystem::path dir =
+      (env != nullptr ? std::filesystem::path(env) : std::filesystem::temp_directory_path()) /
+      ("roadcalib_pixel_table_test_" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  SimulatorOptions sim;
+  sim.seed = 3;
+  ASSERT_TRUE(WriteSimulatedSite(sim, dir.string()).ok());
+  absl::StatusOr<CameraIntrinsics> intrinsics =
+      ReadOpenCvIntrinsics((dir / "cameras/cam-1/intrinsics.yaml").string());
+  ASSERT_TRUE(intrinsics.ok()) << intrinsics.status();
+  absl::StatusOr<PointCloud> scan = ReadCloud((dir / "lidars/lidar-1/road.pcd").string());
+  ASSERT_TRUE(scan.ok()) << scan.status();
+  const YAML::Node truth = YAML::LoadFile((dir / "ground_truth/truth.yaml").string());
+  std::filesystem::remove_all(dir);
+  Eigen::Matrix4d T;
+  for (int r = 0; r < 4; ++r) {
+    for (int c = 0; c < 4; ++c) T(r, c) = truth["T_camera_lidar"][r][c].as<double>();
+  }
+  absl::StatusOr<RoadModel> road = FitRoad(*scan, RoadFitOptions());
+  ASSERT_TRUE(road.ok()) << road.status();
+  absl::StatusOr<MapperModel> model =
+      TrainMapper(*intrinsics, Eigen::Isometry3d(T), *road, MapperOptions());
+  ASSERT_TRUE(model.ok()) << model.status();
+  Eigen::Matrix<double, 6, 1> sigma;
+  sigma << 0.04 * kDeg, 0.04 * kDeg, 0.04 * kDeg, 0.02, 0.02, 0.02;
+  model->extrinsics_covariance = sigma.array().square().matrix().asDiagonal();
+  auto exact = PixelLocator::Create(*model);
+  ASSERT_TRUE(exact.ok()) << exact.status();
+  const int w = intrinsics->image_width_px, h = intrinsics->image_height_px;
+  PixelTableOptions options;
+  PixelTableReport report;
+  absl::StatusOr<std::string> bytes = BuildPixelTable(**exact, w, h, options, &report);
+  ASSERT_TRUE(bytes.ok()) << bytes.status();
+  options.threads = 1;
+  absl::StatusOr<std::string> one_thread = BuildPixelTable(**exact, w, h, options);
+  ASSERT_TRUE(one_thread.ok()) << one_thread.status();
+  EXPECT_TRUE(*bytes == *one_thread);
+  auto keep = std::make_shared<std::string>(std::move(*bytes));
+  auto table = CreateTableLocator(keep, reinterpret_cast<const uint8_t*>(keep->data()),
+                                  keep->size(), *PixelLocator::Create(*model), w, h);
+  ASSERT_TRUE(table.ok()) << table.status();
+  std::printf("%lld of %lld cells interpolated (%.1f%%), built in %.2f s\n",
+              static_cast<long long>(report.interpolated_cells),
+              static_cast<long long>(report.cells),
+              100.0 * report.interpolated_cells / report.cells, report.build_seconds);
+  EXPECT_GT(report.interpolated_cells, report.cells / 3);
+
+  std::mt19937 rng(3);
+  std::uniform_int_distribution<int> wu(0, w - 1), wv(0, h - 1);
+  std::uniform_real_distribution<double> su(-0.5, w - 0.5), sv(-0.5, h - 0.5);
+  for (const bool whole : {true, false}) {
+    int ok = 0, over = 0, sigma_off = 0;
+    double worst_ratio = 0, worst_sigma = 0;
+    const int n = 200000;
+    for (int k = 0; k < n; ++k) {
+      const Eigen::Vector2d px =
+          whole ? Eigen::Vector2d(wu(rng), wv(rng)) : Eigen::Vector2d(su(rng), sv(rng));
+      const PixelLocation e = (*exact)->Locate(px), t = (*table)->Locate(px);
+      ASSERT_EQ(e.status, t.status) << px.transpose();
+      if (e.status != LocateStatus::kOk) continue;
+      ++ok;
+      const double se = std::sqrt(e.covariance_lidar_m2.trace());
+      const double st = std::sqrt(t.covariance_lidar_m2.trace());
+      const double ratio = (e.p_lidar_m - t.p_lidar_m).norm() /
+                           std::max(options.max_interpolation_error_m,
+                                    options.max_interpolation_error_sigma_share * se);
+      worst_ratio = std::max(worst_ratio, ratio);
+      worst_sigma = std::max(worst_sigma, std::abs(st / se - 1));
+      over += ratio > 1;
+      sigma_off += std::abs(st / se - 1) > 0.2;
+    }
+    std::printf(
+        "%s pixels: %d located, %d over the bound (worst %.2f of it), %d with sigma off by "
+        "> 20%% (worst %.0f%%)\n",
+        whole ? "whole" : "sub-pixel", ok, over, worst_ratio, sigma_off, 100 * worst_sigma);
+    ASSERT_GT(ok, n / 4);
+    if (whole) {
+      EXPECT_EQ(over, 0);
+      EXPECT_EQ(sigma_off, 0);
+    } else {
+      EXPECT_LT(over, ok / 5000);
+      EXPECT_LT(sigma_off, ok / 5000);
+      EXPECT_LT(worst_ratio, 3.0);
+    }
   }
 }
 
