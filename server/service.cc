@@ -44,6 +44,24 @@ std::function<bool()> CancelCheck() {
   return [ctx] { return ctx->IsCancelled(); };
 }
 
+// What the client of a cancelled call was told: DEADLINE_EXCEEDED once its deadline passed,
+// CANCELLED otherwise (it hung up, or the server is shutting down). gRPC does not say which; the
+// deadline it reports is converted from another clock and can read a few milliseconds late, so
+// a cancellation within 100 ms of it counts as the deadline's.
+absl::Status AbandonedStatus(const grpc::CallbackServerContext& ctx, const char* rpc,
+                             const char* before = "the answer was ready") {
+  if (ctx.deadline() <= std::chrono::system_clock::now() + std::chrono::milliseconds(100)) {
+    return absl::DeadlineExceededError(
+        absl::StrCat(rpc, ": the client's deadline passed before ", before));
+  }
+  return absl::CancelledError(absl::StrCat(rpc, ": cancelled before ", before));
+}
+
+// Long loops over a request's items poll this every kCancelPollItems items: an answer nobody
+// waits for any more is not worth the rest of the work.
+constexpr int kCancelPollItems = 4096;
+bool CurrentCallCancelled() { return current_ctx != nullptr && current_ctx->IsCancelled(); }
+
 std::string Json(const google::protobuf::Message& m) {
   std::string out;
   google::protobuf::util::JsonPrintOptions opts;
@@ -314,7 +332,7 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
   auto body = [=, this, fn = std::move(fn)]() {
     absl::Status status;
     if (ctx->IsCancelled()) {
-      status = absl::CancelledError("cancelled by the client before it started");
+      status = AbandonedStatus(*ctx, rpc, "it started");
     } else {
       // Nothing may escape a callback or worker thread: it would take the whole replica down.
       current_principal = principal;
@@ -328,6 +346,9 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       }
       current_principal = nullptr;
       current_ctx = nullptr;
+      // The client has its DEADLINE_EXCEEDED or CANCELLED already; the log says what it got,
+      // not the OK of an answer no one received.
+      if (status.ok() && ctx->IsCancelled()) status = AbandonedStatus(*ctx, rpc);
     }
     const bool locate =
         std::strcmp(rpc, "PixelToWGS84") == 0 || std::strcmp(rpc, "WGS84ToPixel") == 0;
@@ -1383,7 +1404,12 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
   resp->set_georeference_version(r->georeference_version);
   resp->set_mapper_stale(r->mapper_stale);
   resp->mutable_projections()->Reserve(req.points_size());
+  int polled = 0;
   for (const v1::GeodeticPoint& p : req.points()) {
+    if (++polled == kCancelPollItems) {
+      polled = 0;
+      if (CurrentCallCancelled()) return AbandonedStatus(*current_ctx, "WGS84ToPixel");
+    }
     const Eigen::Vector3d p_lidar =
         r->entry->georeference->ToLidar({p.lat_deg(), p.lon_deg(), p.alt_m()});
     const PointProjection proj = r->entry->locator->Project(p_lidar);
@@ -1433,7 +1459,12 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
   resp->set_georeference_version(resolved->georeference_version);
   resp->set_mapper_stale(resolved->mapper_stale);
   resp->mutable_locations()->Reserve(req.pixels_size());
+  int polled = 0;
   for (const v1::Pixel& px : req.pixels()) {
+    if (++polled == kCancelPollItems) {
+      polled = 0;
+      if (CurrentCallCancelled()) return AbandonedStatus(*current_ctx, "PixelToWGS84");
+    }
     const PixelLocation loc = (*entry)->locator->Locate({px.u_px(), px.v_px()});
     v1::Location* out = resp->add_locations();
     out->set_status(ToProto(loc.status));

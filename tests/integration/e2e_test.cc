@@ -917,6 +917,70 @@ TEST_F(EndToEndTest, AbandonedFitStopsEarly) {
   EXPECT_LT(ms, 4000);  // the whole fit takes several seconds
 }
 
+// A locate call whose deadline passes while the server computes it: the client gets
+// DEADLINE_EXCEEDED, and the server's log says so (it had logged OK, sampled one in 100, for an
+// answer no one received) and stops the work well before the call would have finished.
+TEST_F(EndToEndTest, AbandonedLocateIsLoggedAsSuchAndStopsEarly) {
+  ServerProcess replica;
+  ASSERT_TRUE(replica.Start(*dir_ + "/registry")) << replica.log();
+  v1::PixelToWGS84Request big;
+  big.set_site_id("e2e-site");
+  big.set_camera_id("cam-1");
+  for (int i = 0; i < 1000000; ++i) {
+    auto* p = big.add_pixels();
+    p->set_u_px(200 + (i % 1500));
+    p->set_v_px(600 + (i / 1500) % 450);
+  }
+  // The server's duration of its last PixelToWGS84 call whose line holds `code`.
+  auto logged_ms = [&](const std::string& code) {
+    for (int i = 0; i < 300; ++i) {
+      std::istringstream log(replica.log());
+      std::string line;
+      for (std::string l; std::getline(log, l);) {
+        if (l.find("\"rpc\":\"PixelToWGS84\"") != std::string::npos &&
+            l.find(code) != std::string::npos) {
+          line = l;
+        }
+      }
+      if (const size_t at = line.find("\"duration_ms\":"); at != std::string::npos) {
+        if (code == "DEADLINE_EXCEEDED") {
+          EXPECT_NE(line.find("deadline passed before the answer was ready"), std::string::npos)
+              << line;
+        }
+        return std::atof(line.c_str() + at + 14);
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(100));
+    }
+    ADD_FAILURE() << "no " << code << " line for PixelToWGS84 in\n" << replica.log();
+    return -1.0;
+  };
+  client::ClientOptions o;
+  o.target = replica.address();
+  auto patient = client::Client::Connect(o);
+  ASSERT_TRUE(patient.ok()) << patient.status();
+  v1::PixelToWGS84Request small = big;
+  small.mutable_pixels()->DeleteSubrange(10, small.pixels_size() - 10);
+  {
+    auto first = (*patient)->PixelToWGS84(small);  // the first call maps the table
+    ASSERT_TRUE(first.ok()) << first.status();
+  }
+  // OK calls are sampled one in 100: time the full call from the client's side.
+  const auto t0 = std::chrono::steady_clock::now();
+  ASSERT_TRUE((*patient)->PixelToWGS84(big).ok());
+  const double full_ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  o.locate_deadline_s = full_ms / 1000 / 3;
+  auto impatient = client::Client::Connect(o);
+  ASSERT_TRUE(impatient.ok()) << impatient.status();
+  auto r = (*impatient)->PixelToWGS84(big);
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kDeadlineExceeded) << r.status();
+  const double ms = logged_ms("DEADLINE_EXCEEDED");
+  std::cout << "1M-pixel locate: " << full_ms << " ms in full, abandoned at a third of that: " << ms
+            << " ms\n";
+  EXPECT_LT(ms, 0.7 * full_ms);
+  EXPECT_EQ(replica.Stop(), 0);
+}
+
 // A site with two cameras and two LiDARs (two simulated rigs at the same site origin), each
 // camera calibrated against its own LiDAR, each LiDAR georeferenced: every camera locates its
 // own truth, and nothing of one pair leaks into the other.
