@@ -33,14 +33,15 @@ def horizontal_error_m(lat1, lon1, lat2, lon2):
     return math.hypot(dn, de)
 
 
-def start_server(work, *extra_args):
-    """roadcalib-server on a free loopback port with its registry under `work`: (process, port)."""
+def start_server(work, *extra_args, registry=None):
+    """roadcalib-server on a free loopback port with its registry under `work` (or `registry`, a
+    second replica over another server's): (process, port)."""
     port_file = work / "port"
     server = subprocess.Popen(
         [
             str(BIN / "roadcalib-server"),
             "--listen", "127.0.0.1:0",
-            "--registry", str(work / "registry"),
+            "--registry", str(registry or work / "registry"),
             "--port_file", str(port_file),
             *extra_args,
         ],
@@ -207,6 +208,292 @@ def test_error_codes(live):
         assert len(cal.extrinsics.T_camera_lidar.matrix_row_major) == 16
         assert len(cal.correspondences) == len(cal.extrinsics.residuals) > 0
         assert cal.mapper.method == pb.MAPPER_METHOD_RAYCAST
+
+
+def read_truth(bundle):
+    with open(bundle / "ground_truth" / "queries_truth.csv") as f:
+        return [r for r in csv.DictReader(row for row in f if not row.startswith("#"))]
+
+
+def test_a_failed_call_carries_its_request_id(live):
+    # The x-request-id the client sent (the server echoes it) is on the error and in its str(),
+    # and names the server's log line of the call.
+    address, bundle = live
+    with roadcalib.Client(address) as client:
+        with pytest.raises(roadcalib.RpcError) as e:
+            client.get_site("no-such-site")
+        assert e.value.code == "NOT_FOUND"
+        rid = e.value.request_id
+        assert rid and rid.startswith("py") and rid == client.last_request_id
+        assert f"request_id {rid}" in str(e.value)
+        # A locate call fails the same way (and a split one names the failing batch's id).
+        with pytest.raises(roadcalib.RpcError) as e:
+            client.wgs84_to_pixel("py-site", "cam-1", [(48.2, 11.6, 540.0), (91.0, 11.6, 0.0)])
+        assert e.value.code == "INVALID_ARGUMENT" and "points[1].lat_deg" in e.value.message
+        located_rid = e.value.request_id
+        assert located_rid.startswith("py") and located_rid != rid
+    log = bundle.parent / "server.log"
+    for _ in range(100):  # the line is written as the call finishes: it may trail the answer
+        lines = [l for l in log.read_text().splitlines() if '"event":"rpc"' in l]
+        if any(located_rid in l for l in lines):
+            break
+        time.sleep(0.05)
+    (line,) = [l for l in lines if f'"request_id":"{rid}"' in l]
+    assert '"rpc":"GetSite"' in line and '"code":"NOT_FOUND"' in line
+    (line,) = [l for l in lines if f'"request_id":"{located_rid}"' in l]
+    assert '"rpc":"WGS84ToPixel"' in line and '"code":"INVALID_ARGUMENT"' in line
+    # A call that never reached a server still names the id it sent.
+    with roadcalib.Client("127.0.0.1:1", deadline_s=2) as client:
+        with pytest.raises(roadcalib.RpcError) as e:
+            client.get_site("py-site")
+        assert e.value.code in ("UNAVAILABLE", "DEADLINE_EXCEEDED")
+        assert e.value.request_id == client.last_request_id
+        assert e.value.request_id in str(e.value)
+
+
+def test_channel_options_reach_the_channel(live, monkeypatch):
+    import grpc
+
+    address, _ = live
+    seen = []
+    real = grpc.insecure_channel
+
+    def spy(target, options=None, **kwargs):
+        seen.append(list(options or ()))
+        return real(target, options=options, **kwargs)
+
+    monkeypatch.setattr(grpc, "insecure_channel", spy)
+    fusion = [
+        ("grpc.initial_reconnect_backoff_ms", 100),
+        ("grpc.max_reconnect_backoff_ms", 1000),
+        ("grpc.keepalive_time_ms", 10000),
+    ]
+    with roadcalib.Client(address, options=fusion) as client:
+        client.wait_ready(10)
+        assert client.get_site("py-site").site.site_id == "py-site"
+    (options,) = seen
+    assert all(o in options for o in fusion)
+    assert ("grpc.max_receive_message_length", 1024 * 1024 * 1024) in options
+    # The caller's value of an option the client sets replaces it (once, not twice), and the
+    # channel does apply it: a 4 KiB receive limit refuses the calibration's larger answer.
+    with roadcalib.Client(address, options={"grpc.max_receive_message_length": 4096}) as client:
+        client.get_site("py-site")
+        with pytest.raises(roadcalib.RpcError) as e:
+            client.get_calibration("py-site", "cam-1")
+        assert e.value.code == "RESOURCE_EXHAUSTED"
+    receive = [o for o in seen[1] if o[0] == "grpc.max_receive_message_length"]
+    assert receive == [("grpc.max_receive_message_length", 4096)]
+    with pytest.raises(ValueError, match="options"):
+        roadcalib.Client(address, options=["grpc.keepalive_time_ms"])
+
+
+def test_large_calls_are_split_under_the_server_limit(live, tmp_path):
+    # A second replica over the same registry that takes at most 250 pixels / points per call:
+    # the ~400 queries exceed it in one RPC, and go through split into batches.
+    import numpy as np
+
+    address, bundle = live
+    uv = np.array([(float(r["u"]), float(r["v"])) for r in read_truth(bundle)])
+    assert len(uv) > 250
+    with roadcalib.Client(address) as client:
+        located = client.pixel_to_wgs84_array("py-site", "cam-1", uv)
+        ok = located["status"] == pb.LOCATION_STATUS_OK
+        lla = np.stack([located["lat_deg"], located["lon_deg"], located["alt_m"]], axis=1)[ok]
+        whole = client.wgs84_to_pixel_array("py-site", "cam-1", lla)
+        whole_list = client.wgs84_to_pixel("py-site", "cam-1", lla.tolist())
+    assert len(lla) > 250 and whole.versions == located.versions == whole_list.versions
+    server, port = start_server(
+        tmp_path, "--max_pixels_per_request", "250", registry=bundle.parent / "registry"
+    )
+    try:
+        with roadcalib.Client(f"127.0.0.1:{port}") as client:
+            client.wait_ready(10)
+            for raw, items in ((client.pixel_to_wgs84_raw, uv), (client.wgs84_to_pixel_raw, lla)):
+                with pytest.raises(roadcalib.RpcError) as e:
+                    raw("py-site", "cam-1", items.tolist())
+                assert e.value.code == "RESOURCE_EXHAUSTED"
+                assert "max_pixels_per_request" in e.value.message
+            calls = []
+            stub = client.stub
+            for name in ("PixelToWGS84", "WGS84ToPixel"):
+                method = getattr(stub, name)
+                setattr(stub, name, lambda req, _m=method, _n=name, **kw: (
+                    calls.append((_n, len(req.pixels) if _n == "PixelToWGS84" else len(req.points)))
+                    or _m(req, **kw)))
+            split = client.wgs84_to_pixel_array("py-site", "cam-1", lla, batch_size=250)
+            assert calls == [("WGS84ToPixel", 250), ("WGS84ToPixel", len(lla) - 250)]
+            split_list = client.wgs84_to_pixel("py-site", "cam-1", lla.tolist(), batch_size=100)
+            assert len(calls) == 2 + math.ceil(len(lla) / 100)
+            again = client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=250)
+            assert calls[-2:] == [("PixelToWGS84", 250), ("PixelToWGS84", len(uv) - 250)]
+    finally:
+        server.send_signal(signal.SIGTERM)
+        assert server.wait(timeout=30) == 0
+    # The same answers as one call to the unlimited server, from the same versions.
+    assert np.array_equal(split["status"], whole["status"])
+    assert np.array_equal(split["uv_px"], whole["uv_px"], equal_nan=True)
+    assert np.array_equal(split["depth_m"], whole["depth_m"])
+    assert list(split_list) == list(whole_list)
+    assert np.array_equal(again["lat_deg"], located["lat_deg"], equal_nan=True)
+    assert split.versions == split_list.versions == again.versions == located.versions
+
+
+def test_wgs84_to_pixel_array_splits_past_the_default_limit(live):
+    # 1.2 M points, over the server's default 1 M per call: the default batch size splits them.
+    import numpy as np
+
+    address, bundle = live
+    with roadcalib.Client(address) as client:
+        (here,) = client.pixel_to_wgs84("py-site", "cam-1", [(960.0, 900.0)])
+        assert here.status == "ok"
+        n = 1_200_000
+        lla = np.empty((n, 3))
+        lla[:] = (here.lat_deg, here.lon_deg, here.alt_m)
+        lla[:, 0] += np.linspace(-2e-5, 2e-5, n)  # +-2 m north and south of the pixel's point
+        got = client.wgs84_to_pixel_array("py-site", "cam-1", lla)
+    assert got["uv_px"].shape == (n, 2) and got.versions.mapper_version >= 1
+    assert (got["status"] == pb.PROJECTION_STATUS_OK).all()
+    assert np.abs(got["uv_px"][n // 2] - (960.0, 900.0)).max() < 0.05
+
+
+def shifted_georeference(bundle, north_m):
+    """A Georeference request from the bundle's control points, every surveyed position moved
+    north_m north: a re-survey that moves every located position by as much."""
+    req = pb.GeoreferenceRequest(site_id="py-site", lidar_id="lidar-1")
+    with open(bundle / "lidars" / "lidar-1" / "control_points.csv") as f:
+        for r in csv.DictReader(row for row in f if not row.startswith("#")):
+            cp = req.control_points.add(id=r["id"])
+            cp.point_lidar.x_m, cp.point_lidar.y_m, cp.point_lidar.z_m = (
+                float(r["x"]), float(r["y"]), float(r["z"]))
+            cp.wgs84.lat_deg = float(r["lat"]) + north_m / 111_200.0
+            cp.wgs84.lon_deg, cp.wgs84.alt_m = float(r["lon"]), float(r["alt"])
+            cp.sigma_h_m, cp.sigma_v_m = float(r["sigma_h"]), float(r["sigma_v"])
+    return req
+
+
+def test_a_recalibration_between_batches_is_not_mixed(live):
+    # The site is georeferenced again (0.5 m north) while a split call is between two batches:
+    # the call raises VersionMismatchError naming both versions, rather than return positions
+    # from two georeferences; called again, every answer comes from the new one.
+    import numpy as np
+
+    address, bundle = live
+    uv = np.array([(float(r["u"]), float(r["v"])) for r in read_truth(bundle)])
+    with roadcalib.Client(address) as client, roadcalib.Client(address) as operator:
+        before = client.pixel_to_wgs84_array("py-site", "cam-1", uv)
+        ok = before["status"] == pb.LOCATION_STATUS_OK
+        lla = np.stack([before["lat_deg"], before["lon_deg"], before["alt_m"]], axis=1)[ok]
+        north = [0.5]
+
+        def recalibrate_after_first_batch(name):
+            raw = getattr(client, name)
+            sent = []
+
+            def first_batch_then_recalibrate(*args, **kwargs):
+                resp = raw(*args, **kwargs)
+                sent.append(client.last_request_id)
+                if len(sent) == 1:
+                    operator.calibrate("Georeference", shifted_georeference(bundle, north[0]))
+                    north[0] = 0.5 - north[0]  # the next one moves it back
+                return resp
+
+            setattr(client, name, first_batch_then_recalibrate)
+            return sent
+
+        cases = [
+            ("pixel_to_wgs84_raw",
+             lambda: client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=100)),
+            ("pixel_to_wgs84_raw",
+             lambda: client.pixel_to_wgs84("py-site", "cam-1", uv.tolist(), batch_size=100)),
+            ("wgs84_to_pixel_raw",
+             lambda: client.wgs84_to_pixel_array("py-site", "cam-1", lla, batch_size=100)),
+            ("wgs84_to_pixel_raw",
+             lambda: client.wgs84_to_pixel("py-site", "cam-1", lla.tolist(), batch_size=100)),
+        ]
+        for name, call in cases:
+            versions = client.wgs84_to_pixel("py-site", "cam-1", lla[:1].tolist()).versions
+            sent = recalibrate_after_first_batch(name)
+            with pytest.raises(roadcalib.VersionMismatchError) as e:
+                call()
+            delattr(client, name)  # the class's method again
+            err = e.value
+            assert isinstance(err, roadcalib.RpcError) and err.code == "ABORTED"
+            assert err.first == versions
+            assert err.other == roadcalib.Versions(
+                versions.mapper_version, versions.georeference_version + 1
+            )
+            # The second batch was the one answered by the new georeference; no third was sent.
+            assert sent == [err.first_request_id, err.request_id]
+            assert "recalibrated during the call" in str(err) and err.request_id in str(err)
+            assert f"georeference v{versions.georeference_version + 1}" in str(err)
+            # Called again, one georeference answers it all.
+            again = call()
+            assert again.versions == err.other and again.mapper_stale is False
+            if name == "pixel_to_wgs84_raw" and isinstance(again, dict):
+                moved = [
+                    horizontal_error_m(a, b, c, d)
+                    for a, b, c, d in zip(before["lat_deg"][ok], before["lon_deg"][ok],
+                                          again["lat_deg"][ok], again["lon_deg"][ok])
+                ]
+                # Mixing would have put answers 0.5 m apart side by side.
+                assert min(moved) > 0.45 and max(moved) < 0.55
+
+
+def test_versions_with_every_result_and_no_mixing(monkeypatch):
+    # No server: the wrappers' version rule on responses they are given.
+    import numpy as np
+
+    def pixel_response(n, mapper, geo, stale=False):
+        resp = pb.PixelToWGS84Response(
+            mapper_version=mapper, georeference_version=geo, mapper_stale=stale
+        )
+        for _ in range(n):
+            resp.locations.add(status=pb.LOCATION_STATUS_OFF_ROAD)
+        return resp
+
+    def point_response(n, mapper, geo, stale=False):
+        resp = pb.WGS84ToPixelResponse(
+            mapper_version=mapper, georeference_version=geo, mapper_stale=stale
+        )
+        for _ in range(n):
+            resp.projections.add(status=pb.PROJECTION_STATUS_BEHIND_CAMERA, depth_m=-1.0)
+        return resp
+
+    with roadcalib.Client("127.0.0.1:1") as client:
+        for raw, make, call in (
+            ("pixel_to_wgs84_raw", pixel_response,
+             lambda b: client.pixel_to_wgs84("s", "c", [(1.0, 2.0)] * 5, batch_size=b)),
+            ("pixel_to_wgs84_raw", pixel_response,
+             lambda b: client.pixel_to_wgs84_array("s", "c", np.ones((5, 2)), batch_size=b)),
+            ("wgs84_to_pixel_raw", point_response,
+             lambda b: client.wgs84_to_pixel("s", "c", [(48.0, 11.0, 500.0)] * 5, batch_size=b)),
+            ("wgs84_to_pixel_raw", point_response,
+             lambda b: client.wgs84_to_pixel_array("s", "c", np.ones((5, 3)), batch_size=b)),
+        ):
+            # Same versions in every batch (one stale): the result names them.
+            answers = iter([(3, 7, False), (3, 7, True), (3, 7, False)])
+            monkeypatch.setattr(
+                client, raw, lambda s, c, items, *a: make(len(items), *next(answers))
+            )
+            got = call(2)
+            assert got.versions == roadcalib.Versions(3, 7)
+            assert (got.mapper_version, got.georeference_version) == (3, 7)
+            assert got.mapper_stale is True and client.last_mapper_stale is True
+            # A new mapper (a re-solved extrinsics, retrained) in the third batch: refused.
+            answers = iter([(3, 7, False), (3, 7, False), (4, 7, False)])
+            with pytest.raises(roadcalib.VersionMismatchError) as e:
+                call(2)
+            assert e.value.first == roadcalib.Versions(3, 7)
+            assert e.value.other == roadcalib.Versions(4, 7)
+            assert "items 0-1 were answered by mapper v3, georeference v7" in str(e.value)
+            assert "items 4-4 by mapper v4, georeference v7" in str(e.value)
+            with pytest.raises(ValueError, match="batch_size"):
+                call(0)
+            # Nothing to send: no RPC, no versions.
+            monkeypatch.setattr(client, raw, lambda *a: pytest.fail("an RPC for no items"))
+        assert client.pixel_to_wgs84("s", "c", []).versions is None
+        assert client.wgs84_to_pixel_array("s", "c", np.zeros((0, 3))).versions is None
+        assert client.wgs84_to_pixel_array("s", "c", np.zeros((0, 3)))["uv_px"].shape == (0, 2)
 
 
 def test_server_reflection_lists_the_service(live):

@@ -28,7 +28,9 @@ def main() -> None:
         uv = np.stack([us.ravel(), vs.ravel()], axis=1)
         loc = client.pixel_to_wgs84_array(args.site, args.camera, uv)
         ok = loc["status"] == roadcalib.client.pb.LOCATION_STATUS_OK
-        print(f"{ok.sum()} of {len(uv)} pixels located")
+        # Every answer of one call comes from one calibration (else VersionMismatchError).
+        print(f"{ok.sum()} of {len(uv)} pixels located by {loc.versions}"
+              + (" (mapper stale: retrain it)" if loc.mapper_stale else ""))
         if ok.any():
             bound = loc["horizontal_error_95_m"][ok]
             print(f"range {np.nanmin(loc['range_m']):.1f}-{np.nanmax(loc['range_m']):.1f} m, "

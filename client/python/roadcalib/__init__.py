@@ -4,6 +4,26 @@ The generated stubs live in ``roadcalib.v1`` (``calibration_pb2``, ``calibration
 ``roadcalib.Client`` is a small typed wrapper over them.
 """
 
-from roadcalib.client import Client, Location, RpcError, STATUS_NAMES
+from roadcalib.client import (
+    STATUS_NAMES,
+    ArrayResult,
+    Client,
+    Location,
+    Locations,
+    Projections,
+    RpcError,
+    VersionMismatchError,
+    Versions,
+)
 
-__all__ = ["Client", "Location", "RpcError", "STATUS_NAMES"]
+__all__ = [
+    "ArrayResult",
+    "Client",
+    "Location",
+    "Locations",
+    "Projections",
+    "RpcError",
+    "STATUS_NAMES",
+    "VersionMismatchError",
+    "Versions",
+]

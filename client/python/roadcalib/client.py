@@ -1,15 +1,22 @@
 """A thin wrapper over the generated roadcalib.v1 stubs.
 
-Every call carries a deadline; gRPC errors surface as ``RpcError`` with the status code name and
-the server's message. Frames and units follow the proto: pixels of the raw image, WGS84 degrees
-with ellipsoidal heights in metres, LiDAR-frame metres.
+Every call carries a deadline and an ``x-request-id`` (the server logs it); gRPC errors surface as
+``RpcError`` with the status code name, the server's message and that request id. Frames and units
+follow the proto: pixels of the raw image, WGS84 degrees with ellipsoidal heights in metres,
+LiDAR-frame metres.
+
+The locate wrappers split a large call into batches (the server refuses more than
+``--max_pixels_per_request``, default 1,000,000, pixels or points per RPC). Their results carry the
+mapper and georeference versions that answered (``result.versions``); if the site is recalibrated
+between two batches of one call they raise ``VersionMismatchError`` instead of returning answers of
+two calibrations (the API cannot pin a version, so the call is not retried: call again).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import uuid
-from typing import Iterable, Iterator, List, Optional, Sequence, Tuple
+from typing import Any, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import grpc
 
@@ -41,12 +48,138 @@ def _covariance(c: "pb.HorizontalCovariance") -> Tuple[Tuple[float, float], Tupl
 
 
 class RpcError(Exception):
-    """A failed call: ``code`` is the gRPC status code name (e.g. ``NOT_FOUND``)."""
+    """A failed call: ``code`` is the gRPC status code name (e.g. ``NOT_FOUND``), ``message`` the
+    server's, ``request_id`` the call's ``x-request-id`` (the ``request_id`` of the server's log
+    line for it; None when no call was made, e.g. ``wait_ready``). str() names all three."""
 
-    def __init__(self, code: str, message: str):
-        super().__init__(f"{code}: {message}")
+    def __init__(self, code: str, message: str, request_id: Optional[str] = None):
+        text = f"{code}: {message}"
+        if request_id:
+            text += f" (request_id {request_id})"
+        super().__init__(text)
         self.code = code
         self.message = message
+        self.request_id = request_id
+
+
+@dataclasses.dataclass(frozen=True)
+class Versions:
+    """The registry versions that answered a locate call (PixelToWGS84 / WGS84ToPixel): the
+    camera's mapper (built from its intrinsics, extrinsics and its LiDAR's road model, as its
+    metadata's ``derived_from`` says) and the LiDAR's georeference. Versions are immutable: the
+    same pair gives the same answers."""
+
+    mapper_version: int
+    georeference_version: int
+
+    def __str__(self) -> str:
+        return f"mapper v{self.mapper_version}, georeference v{self.georeference_version}"
+
+
+class VersionMismatchError(RpcError):
+    """Two batches of one split call were answered by different mapper / georeference versions:
+    the site was recalibrated during the call. Nothing is returned (the request cannot pin
+    versions, so the client does not retry on its own): call again. ``code`` is ``ABORTED``;
+    ``first`` and ``other`` are the two ``Versions``, ``first_request_id`` and ``request_id`` the
+    batches' request ids."""
+
+    def __init__(
+        self,
+        call: str,
+        first: Versions,
+        other: Versions,
+        first_items: Tuple[int, int],
+        other_items: Tuple[int, int],
+        first_request_id: Optional[str],
+        request_id: Optional[str],
+    ):
+        super().__init__(
+            "ABORTED",
+            f"{call}: the site was recalibrated during the call: items {first_items[0]}-"
+            f"{first_items[1] - 1} were answered by {first} (request_id {first_request_id}), "
+            f"items {other_items[0]}-{other_items[1] - 1} by {other}; nothing is returned, "
+            "call again",
+            request_id=request_id,
+        )
+        self.first = first
+        self.other = other
+        self.first_request_id = first_request_id
+
+
+class _Answered:
+    # What answered a locate call; None (and not stale) when no RPC was made (empty input).
+    versions: Optional[Versions] = None
+    mapper_stale: bool = False
+
+    @property
+    def mapper_version(self) -> Optional[int]:
+        return None if self.versions is None else self.versions.mapper_version
+
+    @property
+    def georeference_version(self) -> Optional[int]:
+        return None if self.versions is None else self.versions.georeference_version
+
+
+class Locations(_Answered, list):
+    """pixel_to_wgs84's list of Location, with ``versions`` (``Versions``: what answered every
+    pixel; also ``mapper_version``, ``georeference_version``) and ``mapper_stale``."""
+
+
+class Projections(_Answered, list):
+    """wgs84_to_pixel's list of (status, u_px, v_px), with ``versions`` and ``mapper_stale`` as
+    ``Locations``."""
+
+
+class ArrayResult(_Answered, dict):
+    """The *_array methods' dict of numpy arrays, with ``versions`` and ``mapper_stale`` as
+    attributes (not keys: every key is an array of length N)."""
+
+
+class _Batches:
+    """The version-consistency rule of one split call: every batch answered by one Versions."""
+
+    def __init__(self, client: "Client", call: str, n: int, batch_size: int):
+        if int(batch_size) < 1:
+            raise ValueError(f"batch_size: must be >= 1, got {batch_size}")
+        self._client = client
+        self._call = call
+        self.ranges = [(s, min(s + int(batch_size), n)) for s in range(0, n, int(batch_size))]
+        self.versions: Optional[Versions] = None
+        self.mapper_stale = False
+        self._first: Tuple[Tuple[int, int], Optional[str]] = ((0, 0), None)
+        client.last_mapper_stale = False
+
+    def answered(self, items: Tuple[int, int], resp) -> None:
+        got = Versions(resp.mapper_version, resp.georeference_version)
+        request_id = self._client.last_request_id
+        if self.versions is None:
+            self.versions, self._first = got, (items, request_id)
+        elif got != self.versions:
+            raise VersionMismatchError(
+                self._call, self.versions, got, self._first[0], items, self._first[1], request_id
+            )
+        self.mapper_stale = self.mapper_stale or resp.mapper_stale
+        self._client.last_mapper_stale = self.mapper_stale
+
+    def result(self, out: _Answered):
+        out.versions = self.versions
+        out.mapper_stale = self.mapper_stale
+        return out
+
+
+def _channel_options(limit: int, options: Optional[Iterable[Tuple[str, Any]]]):
+    # The caller's options win over the client's message size defaults (no duplicate keys).
+    extra = []
+    for item in options.items() if isinstance(options, dict) else (options or ()):
+        if not (isinstance(item, (tuple, list)) and len(item) == 2 and isinstance(item[0], str)):
+            raise ValueError(f"options: expected (name, value) pairs, got {item!r}")
+        extra.append((item[0], item[1]))
+    named = {k for k, _ in extra}
+    defaults = [
+        ("grpc.max_send_message_length", limit),
+        ("grpc.max_receive_message_length", limit),
+    ]
+    return [o for o in defaults if o[0] not in named] + extra
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,16 +217,19 @@ class Client:
         tls_ca_file: Optional[str] = None,
         tls_cert_file: Optional[str] = None,
         tls_key_file: Optional[str] = None,
+        options: Optional[Sequence[Tuple[str, Any]]] = None,
     ):
         """``tls_ca_file``: PEM roots of the server's certificate (TLS); ``tls_cert_file`` and
         ``tls_key_file``: this client's certificate (mTLS; ValueError without ``tls_ca_file``);
         ``token``: sent as
-        ``authorization: Bearer <token>`` on every call."""
+        ``authorization: Bearer <token>`` on every call.
+
+        ``options``: gRPC channel arguments, (name, value) pairs (or a dict) passed to the
+        channel constructor, e.g. ``[("grpc.initial_reconnect_backoff_ms", 200),
+        ("grpc.max_reconnect_backoff_ms", 2000), ("grpc.keepalive_time_ms", 10000)]``. They win
+        over the message size limits ``max_message_mb`` sets."""
         limit = max_message_mb * 1024 * 1024
-        options = [
-            ("grpc.max_send_message_length", limit),
-            ("grpc.max_receive_message_length", limit),
-        ]
+        options = _channel_options(limit, options)
         if (tls_cert_file or tls_key_file) and not tls_ca_file:
             # Without a CA the channel would be plaintext, the certificate unused.
             raise ValueError(
@@ -120,8 +256,10 @@ class Client:
         self.deadline_s = deadline_s
         self.calibrate_deadline_s = calibrate_deadline_s
         self.last_mapper_stale = False
-        # Per client, like last_mapper_stale: share a Client across threads only for calls that
-        # do not read them.
+        # The x-request-id of the latest call made (None before the first).
+        self.last_request_id: Optional[str] = None
+        # Per client, like last_mapper_stale and last_request_id: share a Client across threads
+        # only for calls that do not read them (results and errors carry their own).
         self.last_damaged_versions: List[pb.DamagedVersion] = []
 
     def close(self) -> None:
@@ -146,14 +284,19 @@ class Client:
         return md
 
     def _call(self, method, request, deadline_s: Optional[float] = None):
+        metadata = self._metadata()
+        request_id = metadata[0][1]
+        self.last_request_id = request_id
         try:
-            return method(
-                request,
-                timeout=deadline_s or self.deadline_s,
-                metadata=self._metadata(),
-            )
+            return method(request, timeout=deadline_s or self.deadline_s, metadata=metadata)
         except grpc.RpcError as e:  # grpc.Call carries code() and details()
-            raise RpcError(e.code().name, e.details() or "") from None
+            # The server echoes the id in its initial metadata (as it logged it); a call that
+            # never reached it has none: the id sent is the one to look for.
+            try:
+                echoed = dict(e.initial_metadata() or ()).get("x-request-id")
+            except Exception:  # pragma: no cover - not a grpc.Call
+                echoed = None
+            raise RpcError(e.code().name, e.details() or "", echoed or request_id) from None
 
     # --- reads -------------------------------------------------------------------------------
     def get_site(self, site_id: str) -> pb.GetSiteResponse:
@@ -229,6 +372,11 @@ class Client:
         return self._call(getattr(self.stub, method_name), request, self.calibrate_deadline_s)
 
     # --- locate --------------------------------------------------------------------------------
+    # The wrappers below split a call into batches of at most batch_size items (the server
+    # refuses more than --max_pixels_per_request, default 1,000,000, per RPC). Every batch's
+    # response names the mapper and georeference versions that answered it; a call whose batches
+    # were answered by different ones raises VersionMismatchError (the requests cannot pin a
+    # version) rather than return positions of two calibrations side by side.
     def pixel_to_wgs84_raw(
         self,
         site_id: str,
@@ -236,6 +384,8 @@ class Client:
         pixels: Iterable[Tuple[float, float]],
         include_covariance: bool = False,
     ) -> pb.PixelToWGS84Response:
+        """One PixelToWGS84 RPC, not split: the response carries ``mapper_version`` and
+        ``georeference_version``."""
         req = pb.PixelToWGS84Request(
             site_id=site_id,
             camera_id=camera_id,
@@ -245,6 +395,19 @@ class Client:
             req.pixels.add(u_px=float(u), v_px=float(v))
         return self._call(self.stub.PixelToWGS84, req)
 
+    def wgs84_to_pixel_raw(
+        self,
+        site_id: str,
+        camera_id: str,
+        points: Iterable[Tuple[float, float, float]],
+    ) -> pb.WGS84ToPixelResponse:
+        """One WGS84ToPixel RPC, not split: the response carries ``mapper_version`` and
+        ``georeference_version``."""
+        req = pb.WGS84ToPixelRequest(site_id=site_id, camera_id=camera_id)
+        for lat, lon, alt in points:
+            req.points.add(lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt))
+        return self._call(self.stub.WGS84ToPixel, req)
+
     def pixel_to_wgs84(
         self,
         site_id: str,
@@ -252,52 +415,58 @@ class Client:
         pixels: Sequence[Tuple[float, float]],
         batch_size: int = 10000,
         include_covariance: bool = False,
-    ) -> List[Location]:
+    ) -> Locations:
         """Locates raw pixels (u, v); one Location per pixel, in order.
 
         Sent in batches of ``batch_size`` pixels. ``include_covariance`` also asks for each
         position's ``horizontal_covariance_enu_m2`` (else None; it adds a third to a response).
-        ``self.last_mapper_stale`` tells whether an input the answering mapper was built from
-        (intrinsics, extrinsics, road model) now has a newer version with other content.
+        The returned list's ``versions`` (``Versions``) names the mapper and georeference
+        versions that answered every pixel; if the site was recalibrated between two batches,
+        ``VersionMismatchError`` (an ``RpcError``, ``ABORTED``) is raised instead and nothing is
+        returned: call again. No RPC is made for no pixels (``versions`` None).
+        ``mapper_stale`` (on the list, and ``self.last_mapper_stale``) tells whether an input the
+        answering mapper was built from (intrinsics, extrinsics, road model) now has a newer
+        version with other content.
         """
-        out: List[Location] = []
-        self.last_mapper_stale = False
-        for start in range(0, len(pixels), batch_size):
+        batches = _Batches(self, "pixel_to_wgs84", len(pixels), batch_size)
+        out = Locations()
+        for start, stop in batches.ranges:
             resp = self.pixel_to_wgs84_raw(
-                site_id, camera_id, pixels[start : start + batch_size], include_covariance
+                site_id, camera_id, pixels[start:stop], include_covariance
             )
-            self.last_mapper_stale = self.last_mapper_stale or resp.mapper_stale
+            batches.answered((start, stop), resp)
             out.extend(self._locations(resp))
-        return out
+        return batches.result(out)
 
     def wgs84_to_pixel(
         self,
         site_id: str,
         camera_id: str,
         points: Sequence[Tuple[float, float, float]],
-    ) -> List[Tuple[str, Optional[float], Optional[float]]]:
+        batch_size: int = 10000,
+    ) -> Projections:
         """Projects (lat_deg, lon_deg, alt_m) points into the camera's raw image.
 
         One (status, u_px, v_px) per point, in order; u and v are None unless status is "ok"
-        ("behind_camera", "past_distortion_radius", "outside_image" otherwise).
-        ``self.last_mapper_stale`` as for pixel_to_wgs84.
+        ("behind_camera", "past_distortion_radius", "outside_image" otherwise). Sent in batches
+        of ``batch_size`` points (no RPC for none), with ``versions``, ``mapper_stale`` and the
+        ``VersionMismatchError`` rule of pixel_to_wgs84.
         """
-        req = pb.WGS84ToPixelRequest(site_id=site_id, camera_id=camera_id)
-        for lat, lon, alt in points:
-            req.points.add(lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt))
-        resp = self._call(self.stub.WGS84ToPixel, req)
-        self.last_mapper_stale = resp.mapper_stale
         names = {
             pb.PROJECTION_STATUS_OK: "ok",
             pb.PROJECTION_STATUS_BEHIND_CAMERA: "behind_camera",
             pb.PROJECTION_STATUS_PAST_DISTORTION_RADIUS: "past_distortion_radius",
             pb.PROJECTION_STATUS_OUTSIDE_IMAGE: "outside_image",
         }
-        out: List[Tuple[str, Optional[float], Optional[float]]] = []
-        for p in resp.projections:
-            status = names.get(p.status, "unknown")
-            out.append((status, p.u_px, p.v_px) if status == "ok" else (status, None, None))
-        return out
+        batches = _Batches(self, "wgs84_to_pixel", len(points), batch_size)
+        out = Projections()
+        for start, stop in batches.ranges:
+            resp = self.wgs84_to_pixel_raw(site_id, camera_id, points[start:stop])
+            batches.answered((start, stop), resp)
+            for p in resp.projections:
+                status = names.get(p.status, "unknown")
+                out.append((status, p.u_px, p.v_px) if status == "ok" else (status, None, None))
+        return batches.result(out)
 
     # --- numpy ----------------------------------------------------------------------------------
     def pixel_to_wgs84_array(
@@ -307,7 +476,7 @@ class Client:
         uv_px: "np.ndarray",
         batch_size: int = 100000,
         include_covariance: bool = False,
-    ) -> "dict[str, np.ndarray]":
+    ) -> ArrayResult:
         """Locates an (N, 2) array of raw pixels (u, v).
 
         Returns arrays of length N: ``status`` (int8 LocationStatus codes; ``STATUS_NAMES`` maps
@@ -316,6 +485,8 @@ class Client:
         mappers) and ``horizontal_covariance_enu_m2`` (N, 2, 2; east, north; NaN where not
         estimated or not asked for with ``include_covariance``). Positions are NaN where the
         status is not ok. A non-finite pixel is an ``RpcError`` INVALID_ARGUMENT naming it.
+        Sent in batches of ``batch_size`` pixels; the dict's ``versions`` and ``mapper_stale``
+        attributes and the ``VersionMismatchError`` rule are pixel_to_wgs84's.
         """
         if np is None:
             raise ImportError("pixel_to_wgs84_array needs numpy")
@@ -323,22 +494,22 @@ class Client:
         if uv.ndim != 2 or uv.shape[1] != 2:
             raise ValueError(f"uv_px: expected shape (N, 2), got {uv.shape}")
         n = uv.shape[0]
-        out = {
-            "status": np.zeros(n, dtype=np.int8),
-            "lat_deg": np.full(n, np.nan),
-            "lon_deg": np.full(n, np.nan),
-            "alt_m": np.full(n, np.nan),
-            "xyz_lidar_m": np.full((n, 3), np.nan),
-            "range_m": np.full(n, np.nan),
-            "extrapolated": np.zeros(n, dtype=bool),
-            "horizontal_error_95_m": np.full(n, np.nan),
-            "horizontal_covariance_enu_m2": np.full((n, 2, 2), np.nan),
-        }
-        self.last_mapper_stale = False
-        for start in range(0, n, batch_size):
-            chunk = uv[start : start + batch_size]
+        out = ArrayResult(
+            status=np.zeros(n, dtype=np.int8),
+            lat_deg=np.full(n, np.nan),
+            lon_deg=np.full(n, np.nan),
+            alt_m=np.full(n, np.nan),
+            xyz_lidar_m=np.full((n, 3), np.nan),
+            range_m=np.full(n, np.nan),
+            extrapolated=np.zeros(n, dtype=bool),
+            horizontal_error_95_m=np.full(n, np.nan),
+            horizontal_covariance_enu_m2=np.full((n, 2, 2), np.nan),
+        )
+        batches = _Batches(self, "pixel_to_wgs84_array", n, batch_size)
+        for start, stop in batches.ranges:
+            chunk = uv[start:stop]
             resp = self.pixel_to_wgs84_raw(site_id, camera_id, chunk.tolist(), include_covariance)
-            self.last_mapper_stale = self.last_mapper_stale or resp.mapper_stale
+            batches.answered((start, stop), resp)
             for k, loc in enumerate(resp.locations):
                 i = start + k
                 out["status"][i] = loc.status
@@ -354,32 +525,47 @@ class Client:
                 if loc.HasField("horizontal_covariance_enu"):
                     cov = _covariance(loc.horizontal_covariance_enu)
                     out["horizontal_covariance_enu_m2"][i] = cov
-        return out
+        return batches.result(out)
 
     def wgs84_to_pixel_array(
-        self, site_id: str, camera_id: str, lat_lon_alt: "np.ndarray"
-    ) -> "dict[str, np.ndarray]":
+        self,
+        site_id: str,
+        camera_id: str,
+        lat_lon_alt: "np.ndarray",
+        batch_size: int = 100000,
+    ) -> ArrayResult:
         """Projects an (N, 3) array of (lat_deg, lon_deg, alt_m) into the camera's raw image.
 
         Returns ``status`` (int8 ProjectionStatus codes), ``uv_px`` (N, 2; NaN unless ok) and
-        ``depth_m`` (camera-frame z).
+        ``depth_m`` (camera-frame z). Sent in batches of ``batch_size`` points; the dict's
+        ``versions`` and ``mapper_stale`` attributes and the ``VersionMismatchError`` rule are
+        pixel_to_wgs84's.
         """
         if np is None:
             raise ImportError("wgs84_to_pixel_array needs numpy")
         pts = np.asarray(lat_lon_alt, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"lat_lon_alt: expected shape (N, 3), got {pts.shape}")
-        req = pb.WGS84ToPixelRequest(site_id=site_id, camera_id=camera_id)
-        for lat, lon, alt in pts.tolist():
-            req.points.add(lat_deg=lat, lon_deg=lon, alt_m=alt)
-        resp = self._call(self.stub.WGS84ToPixel, req)
-        self.last_mapper_stale = resp.mapper_stale
         n = pts.shape[0]
-        status = np.array([p.status for p in resp.projections], dtype=np.int8).reshape(n)
-        uv = np.array([(p.u_px, p.v_px) for p in resp.projections], dtype=np.float64).reshape(n, 2)
+        status = np.zeros(n, dtype=np.int8)
+        uv = np.full((n, 2), np.nan)
+        depth = np.full(n, np.nan)
+        batches = _Batches(self, "wgs84_to_pixel_array", n, batch_size)
+        for start, stop in batches.ranges:
+            resp = self.wgs84_to_pixel_raw(site_id, camera_id, pts[start:stop].tolist())
+            batches.answered((start, stop), resp)
+            got = resp.projections
+            if len(got) != stop - start:
+                raise RpcError(
+                    "INTERNAL",
+                    f"WGS84ToPixel answered {len(got)} projections for {stop - start} points",
+                    self.last_request_id,
+                )
+            status[start:stop] = [p.status for p in got]
+            uv[start:stop] = [(p.u_px, p.v_px) for p in got]
+            depth[start:stop] = [p.depth_m for p in got]
         uv[status != pb.PROJECTION_STATUS_OK] = np.nan
-        depth = np.array([p.depth_m for p in resp.projections], dtype=np.float64).reshape(n)
-        return {"status": status, "uv_px": uv, "depth_m": depth}
+        return batches.result(ArrayResult(status=status, uv_px=uv, depth_m=depth))
 
     @staticmethod
     def _locations(resp: pb.PixelToWGS84Response) -> List[Location]:
