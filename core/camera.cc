@@ -17,6 +17,14 @@ enum Coeff { kK1, kK2, kP1, kP2, kK3, kK4, kK5, kK6, kS1, kS2, kS3, kS4, kTx, kT
 constexpr double kRadiusScanMax = 10.0;
 constexpr double kRadiusScanStep = 1e-3;
 
+// The fold of a lens with tangential, thin-prism or tilt terms: sampled at this many bearings,
+// each searched outward in steps of kFoldScanStep (then bisected) when first needed. Between two
+// bearings the fold's radius is taken as the smaller one's, less kFoldMargin of it (it varies
+// smoothly with the bearing: this covers the dip between samples).
+constexpr int kFoldBearings = 360;
+constexpr double kFoldScanStep = 0.02;
+constexpr double kFoldMargin = 1e-3;
+
 constexpr double kMinDepthM = 1e-9;
 constexpr int kMaxUndistortIterations = 50;
 
@@ -126,7 +134,59 @@ absl::StatusOr<CameraModel> CameraModel::Create(const CameraIntrinsics& intrinsi
   model.max_radius_ = ComputeMaxRadius(model.coeffs_);
   model.tilted_ = model.coeffs_[kTx] != 0 || model.coeffs_[kTy] != 0;
   if (model.tilted_) model.tilt_ = TiltMatrix(model.coeffs_[kTx], model.coeffs_[kTy]);
+  const double* c = model.coeffs_;
+  const bool radial_only = c[kP1] == 0 && c[kP2] == 0 && c[kS1] == 0 && c[kS2] == 0 &&
+                           c[kS3] == 0 && c[kS4] == 0 && !model.tilted_;
+  if (!radial_only) {
+    model.fold_radius_ = std::make_shared<std::vector<std::atomic<double>>>(kFoldBearings);
+    for (std::atomic<double>& f : *model.fold_radius_) {
+      f.store(std::numeric_limits<double>::quiet_NaN());
+    }
+  }
   return model;
+}
+
+double CameraModel::FoldRadius(int b) const {
+  std::atomic<double>& cached = (*fold_radius_)[b];
+  if (const double f = cached.load(std::memory_order_relaxed); !std::isnan(f)) return f;
+  // The first radius along the bearing where det(d pixel / d xy) stops being positive (or the
+  // model stops being defined): beyond it the image folds back over itself. Two threads may both
+  // compute it; they find the same value.
+  const double t = 2 * M_PI * b / kFoldBearings, ct = std::cos(t), st = std::sin(t);
+  auto unfolded = [&](double r) {
+    Eigen::Vector2d px;
+    Eigen::Matrix2d j;
+    return DistortWithJacobian(Eigen::Vector2d(r * ct, r * st), &px, &j) && j.determinant() > 0;
+  };
+  double fold = max_radius_;
+  const double limit = std::min(max_radius_, kRadiusScanMax);
+  // The last step ends at the limit itself: a fold in the band before it is found too.
+  for (double prev = 0, r = std::min(kFoldScanStep, limit); prev < limit;
+       prev = r, r = std::min(r + kFoldScanStep, limit)) {
+    if (!unfolded(r)) {
+      double lo = prev, hi = r;
+      for (int i = 0; i < 40; ++i) {
+        const double mid = 0.5 * (lo + hi);
+        (unfolded(mid) ? lo : hi) = mid;
+      }
+      fold = lo;
+      break;
+    }
+  }
+  cached.store(fold, std::memory_order_relaxed);
+  return fold;
+}
+
+bool CameraModel::InsideFold(const Eigen::Vector2d& xy) const {
+  const double r = xy.norm();
+  if (!(r <= max_radius_)) return false;
+  if (fold_radius_ == nullptr) return true;
+  double t = std::atan2(xy.y(), xy.x());
+  if (t < 0) t += 2 * M_PI;
+  const double f = t / (2 * M_PI) * kFoldBearings;
+  const int b0 = std::clamp(static_cast<int>(f), 0, kFoldBearings - 1);
+  const int b1 = (b0 + 1) % kFoldBearings;
+  return r <= (1 - kFoldMargin) * std::min(FoldRadius(b0), FoldRadius(b1));
 }
 
 bool CameraModel::DistortWithJacobian(const Eigen::Vector2d& xy, Eigen::Vector2d* pixel,
@@ -176,7 +236,7 @@ Eigen::Vector2d CameraModel::Distort(const Eigen::Vector2d& xy_normalized) const
 std::optional<Eigen::Vector2d> CameraModel::Project(const Eigen::Vector3d& p_camera_m) const {
   if (!p_camera_m.allFinite() || !(p_camera_m.z() > kMinDepthM)) return std::nullopt;
   const Eigen::Vector2d xy = p_camera_m.head<2>() / p_camera_m.z();
-  if (!(xy.norm() <= max_radius_)) return std::nullopt;
+  if (!InsideFold(xy)) return std::nullopt;
   Eigen::Vector2d pixel;
   if (!DistortWithJacobian(xy, &pixel, nullptr)) return std::nullopt;
   return pixel;
@@ -191,8 +251,9 @@ std::optional<Eigen::Vector2d> CameraModel::Undistort(const Eigen::Vector2d& pix
   Eigen::Vector2d xy;
   xy.y() = (pixel_px.y() - k(1, 2)) / k(1, 1);
   xy.x() = (pixel_px.x() - k(0, 2) - k(0, 1) * xy.y()) / k(0, 0);
-  const double r_limit = max_radius_;
-  if (xy.norm() > r_limit) xy *= 0.5 * r_limit / xy.norm();
+  // Pulled inside the fold to start: halfway to the radial limit, then halved while past a fold.
+  if (xy.norm() > max_radius_) xy *= 0.5 * max_radius_ / xy.norm();
+  for (int i = 0; i < 60 && !InsideFold(xy); ++i) xy *= 0.5;
 
   Eigen::Vector2d projected;
   Eigen::Matrix2d jac;
@@ -204,15 +265,15 @@ std::optional<Eigen::Vector2d> CameraModel::Undistort(const Eigen::Vector2d& pix
     const Eigen::FullPivLU<Eigen::Matrix2d> lu(jac);
     if (!lu.isInvertible()) break;
     const Eigen::Vector2d step = lu.solve(pixel_px - projected);
-    // Damped step: halve until the residual drops and the iterate stays inside the monotonic
-    // radius, so Newton cannot jump onto the folded-back branch.
+    // Damped step: halve until the residual drops and the iterate stays inside the fold, so
+    // Newton cannot jump onto the folded-back branch.
     double scale = 1;
     bool improved = false;
     for (int ls = 0; ls < 30; ++ls, scale *= 0.5) {
       const Eigen::Vector2d cand = xy + scale * step;
       Eigen::Vector2d cand_px;
       Eigen::Matrix2d cand_jac;
-      if (!(cand.norm() <= r_limit)) continue;
+      if (!InsideFold(cand)) continue;
       if (!DistortWithJacobian(cand, &cand_px, &cand_jac)) continue;
       const double cand_err = (cand_px - pixel_px).norm();
       if (cand_err < err) {
@@ -226,7 +287,7 @@ std::optional<Eigen::Vector2d> CameraModel::Undistort(const Eigen::Vector2d& pix
     }
     if (!improved) break;
   }
-  if (!(err <= tolerance_px) || !(xy.norm() <= r_limit)) return std::nullopt;
+  if (!(err <= tolerance_px) || !InsideFold(xy)) return std::nullopt;
   return xy;
 }
 

@@ -3,13 +3,18 @@
 // distortion model, done so that it is safe on wide lenses.
 //
 // Contract:
-// - Project() rejects points behind the camera and points whose undistorted radius lies beyond
-//   the radius where the radial distortion polynomial stops increasing (such points would fold
-//   back into the image).
+// - Project() rejects points behind the camera and points past the fold of the distortion: beyond
+//   the radius where the radial distortion polynomial stops increasing, or, with tangential,
+//   thin-prism or tilt terms, beyond the radius along the point's bearing where the distortion's
+//   Jacobian first stops preserving orientation (which can come earlier). Such points would fold
+//   back into the image.
 // - Undistort() iterates to convergence (not OpenCV's fixed 5 iterations) and verifies the result
 //   by re-projecting it; it returns nullopt when the pixel does not converge.
 // Units: camera frame in metres, pixels, normalized image coordinates (x/z, y/z).
+#include <atomic>
+#include <memory>
 #include <optional>
+#include <vector>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
@@ -31,11 +36,11 @@ class CameraModel {
   static absl::StatusOr<CameraModel> Create(const CameraIntrinsics& intrinsics);
 
   // Raw pixel of a camera-frame point, or nullopt (behind the camera, or past the distortion's
-  // monotonic radius). The pixel may lie outside the image: check with InImage().
+  // fold). The pixel may lie outside the image: check with InImage().
   std::optional<Eigen::Vector2d> Project(const Eigen::Vector3d& p_camera_m) const;
 
   // Normalized undistorted coordinates (x/z, y/z) of a raw pixel, or nullopt if the iteration does
-  // not converge to within `tolerance_px` (re-projection error) or lands past the monotonic radius.
+  // not converge to within `tolerance_px` (re-projection error) or lands past the fold.
   std::optional<Eigen::Vector2d> Undistort(const Eigen::Vector2d& pixel_px,
                                            double tolerance_px = 1e-3) const;
 
@@ -46,8 +51,12 @@ class CameraModel {
   bool InImage(const Eigen::Vector2d& pixel_px, double margin_px = 0) const;
 
   // Largest undistorted normalized radius up to which the radial distortion is monotonic
-  // (infinity when it never stops increasing).
+  // (infinity when it never stops increasing). Tangential, thin-prism and tilt terms can fold the
+  // image earlier along some bearings: InsideFold() is the full test.
   double max_undistorted_radius() const { return max_radius_; }
+
+  // Whether normalized undistorted coordinates lie inside the fold (see Project()).
+  bool InsideFold(const Eigen::Vector2d& xy_normalized) const;
 
   const CameraIntrinsics& intrinsics() const { return intrinsics_; }
 
@@ -62,6 +71,12 @@ class CameraModel {
   CameraIntrinsics intrinsics_;
   double coeffs_[14] = {};
   double max_radius_ = 0;
+  // The fold's radius (at most max_radius_) along bearing b of kFoldBearings, evenly spaced from
+  // +x towards +y; found on first use.
+  double FoldRadius(int b) const;
+  // With tangential, thin-prism or tilt terms: FoldRadius's cache, NaN until found, shared by
+  // copies (the model is immutable); null for a radial model, whose fold is max_radius_.
+  std::shared_ptr<std::vector<std::atomic<double>>> fold_radius_;
   bool tilted_ = false;                                 // tx or ty non-zero
   Eigen::Matrix3d tilt_ = Eigen::Matrix3d::Identity();  // OpenCV's tilt projection matrix
 };

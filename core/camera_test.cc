@@ -126,6 +126,58 @@ TEST(CameraModelTest, PointPastFoldBackIsRejectedWhereOpenCvFoldsItIntoTheImage)
   EXPECT_TRUE(cam->Project(Eigen::Vector3d(0.999 * r_max, 0, 1)).has_value());
 }
 
+// A tangential term folds the image before the radial polynomial does, along some bearings (the
+// simulator's wide lens with p1 = 0.003 folds at 58.7 degrees off axis where the radial limit is
+// 58.8): such points used to project into the image and locate on the other branch, 0.1-0.9 m
+// away. Every point that projects now undistorts back onto itself, and points just past the
+// fold, with a Jacobian that reverses orientation, do not project. With no fold between,
+// different points give different pixels.
+TEST(CameraModelTest, TangentialFoldIsRejectedAndEveryProjectedPointRoundTrips) {
+  for (const std::vector<double>& d :
+       {std::vector<double>{-0.32, 0.12, 0.003, -9e-5, -0.02},
+        std::vector<double>{-0.32, 0.12, 0.01, 0.004, -0.02},
+        std::vector<double>{0.0, 0.0, 0.02, -0.01},
+        std::vector<double>{-0.3, 0.1, 0, 0, 0, 0, 0, 0, 0.01, -0.002, 0.005, 0.001}}) {
+    absl::StatusOr<CameraModel> cam = CameraModel::Create(MakeIntrinsics(d, 1180, 1178));
+    ASSERT_TRUE(cam.ok()) << cam.status();
+    const double r_max = std::min(cam->max_undistorted_radius(), 3.0);
+    std::mt19937 rng(7);
+    std::uniform_real_distribution<double> unit(0, 1);
+    int projected = 0, past_fold = 0;
+    double worst = 0;
+    for (int i = 0; i < 200000; ++i) {
+      const double r = r_max * std::sqrt(unit(rng)), t = 2 * M_PI * unit(rng);
+      const Eigen::Vector2d xy(r * std::cos(t), r * std::sin(t));
+      const std::optional<Eigen::Vector2d> px = cam->Project(Eigen::Vector3d(xy.x(), xy.y(), 1));
+      // The Jacobian of the pixel by xy, by central differences.
+      const double h = 1e-6;
+      const auto at = [&](double dx, double dy) {
+        return cam->Project(Eigen::Vector3d(xy.x() + dx, xy.y() + dy, 1));
+      };
+      if (!px) {
+        ++past_fold;
+        continue;
+      }
+      ++projected;
+      const std::optional<Eigen::Vector2d> back = cam->Undistort(*px, 1e-6);
+      ASSERT_TRUE(back.has_value()) << "d[2] " << d[2] << " xy " << xy.transpose();
+      worst = std::max(worst, (*back - xy).norm());
+      const auto xp = at(h, 0), xm = at(-h, 0), yp = at(0, h), ym = at(0, -h);
+      if (xp && xm && yp && ym) {
+        Eigen::Matrix2d j;
+        j.col(0) = (*xp - *xm) / (2 * h);
+        j.col(1) = (*yp - *ym) / (2 * h);
+        EXPECT_GT(j.determinant(), 0) << "xy " << xy.transpose();
+      }
+    }
+    EXPECT_LT(worst, 1e-6) << "d[2] " << d[2];
+    EXPECT_GT(projected, 1000);
+    if (d[2] >= 0.01 && std::isfinite(cam->max_undistorted_radius())) {
+      EXPECT_GT(past_fold, 0) << "d[2] " << d[2];
+    }
+  }
+}
+
 TEST(CameraModelTest, RejectsPointsBehindOrOnTheCameraPlane) {
   absl::StatusOr<CameraModel> cam = CameraModel::Create(MakeIntrinsics({}));
   ASSERT_TRUE(cam.ok());
