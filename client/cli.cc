@@ -396,9 +396,11 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
 absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::string& site_id,
                                                      const std::string& camera_id,
                                                      const std::vector<QueryPixel>& pixels,
-                                                     bool include_covariance, size_t batch_size) {
+                                                     bool include_covariance, size_t batch_size,
+                                                     LocateAnswer* answer) {
   std::vector<LocatedRow> rows;
   rows.reserve(pixels.size());
+  LocateAnswer got;
   for (size_t start = 0; start < pixels.size(); start += batch_size) {
     const size_t end = std::min(pixels.size(), start + batch_size);
     v1::PixelToWGS84Request req;
@@ -415,10 +417,24 @@ absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::
     if (static_cast<size_t>(resp->locations_size()) != end - start) {
       return absl::InternalError("PixelToWGS84 answered a different number of pixels");
     }
+    if (start == 0) {
+      got.mapper_version = resp->mapper_version();
+      got.georeference_version = resp->georeference_version();
+    } else if (resp->mapper_version() != got.mapper_version ||
+               resp->georeference_version() != got.georeference_version) {
+      return absl::AbortedError(absl::StrFormat(
+          "site '%s' camera '%s' was recalibrated during the call: pixels 0-%d were answered by "
+          "mapper v%d and georeference v%d, pixels from %d by mapper v%d and georeference v%d; "
+          "locate again",
+          site_id, camera_id, start - 1, got.mapper_version, got.georeference_version, start,
+          resp->mapper_version(), resp->georeference_version()));
+    }
+    got.mapper_stale = got.mapper_stale || resp->mapper_stale();
     for (size_t i = start; i < end; ++i) {
       rows.push_back({pixels[i], resp->locations(static_cast<int>(i - start))});
     }
   }
+  if (answer != nullptr) *answer = got;
   return rows;
 }
 
@@ -428,7 +444,11 @@ std::string FormatLocateCsv(const std::vector<LocatedRow>& rows) {
       "horizontal_error_95_m,cov_ee_m2,cov_en_m2,cov_nn_m2\n";
   for (const LocatedRow& r : rows) {
     const v1::Location& l = r.location;
-    absl::StrAppendFormat(&out, "%s,%.3f,%.3f,", r.query.id, r.query.u_px, r.query.v_px);
+    // A pixel far outside any image (a unit mix-up, 1e300) keeps a short field.
+    const auto coord = [](double x) {
+      return std::abs(x) < 1e9 ? absl::StrFormat("%.3f", x) : absl::StrFormat("%.6g", x);
+    };
+    absl::StrAppend(&out, r.query.id, ",", coord(r.query.u_px), ",", coord(r.query.v_px), ",");
     if (l.status() == v1::LOCATION_STATUS_OK) {
       absl::StrAppendFormat(&out, "%.10f,%.10f,%.4f,%.4f,%.4f,%.4f,ok,%.3f,%d,",
                             l.wgs84().lat_deg(), l.wgs84().lon_deg(), l.wgs84().alt_m(),
@@ -950,9 +970,17 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (!queries.ok()) return fail(queries.status(), 2);
     absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
     if (!client.ok()) return fail(client.status());
-    absl::StatusOr<std::vector<LocatedRow>> rows =
-        LocatePixels(**client, *site, *camera, *queries, /*include_covariance=*/true);
+    LocateAnswer answer;
+    absl::StatusOr<std::vector<LocatedRow>> rows = LocatePixels(
+        **client, *site, *camera, *queries, /*include_covariance=*/true, 10000, &answer);
     if (!rows.ok()) return fail(rows.status());
+    if (answer.mapper_stale) {
+      err << absl::StrFormat(
+          "warning: the mapper of site '%s' camera '%s' (v%d) is stale: an input it was built "
+          "from has changed since; `roadcalib show --site %s` says which, run TrainMapper again "
+          "(`roadcalib calibrate`)\n",
+          *site, *camera, answer.mapper_version, *site);
+    }
     const std::string csv = FormatLocateCsv(*rows);
     if (auto it = flags->find("out"); it != flags->end()) {
       std::ofstream f(it->second, std::ios::binary);

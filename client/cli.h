@@ -32,14 +32,23 @@ struct LocatedRow {
   QueryPixel query;
   v1::Location location;
 };
+// What answered a LocatePixels call: one mapper and georeference version for every batch.
+struct LocateAnswer {
+  uint64_t mapper_version = 0;  // 0: no batch was sent (no pixels)
+  uint64_t georeference_version = 0;
+  bool mapper_stale = false;  // some batch's PixelToWGS84Response.mapper_stale
+};
 // PixelToWGS84 in batches of batch_size pixels, one row per pixel in order; include_covariance asks
 // for each position's horizontal covariance too
-// (PixelToWGS84Request.include_horizontal_covariance).
+// (PixelToWGS84Request.include_horizontal_covariance). ABORTED when two batches were answered by
+// different versions (the site was recalibrated during the call: positions of two calibrations
+// are not returned side by side); `answer`, if given, says what answered.
 absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::string& site_id,
                                                      const std::string& camera_id,
                                                      const std::vector<QueryPixel>& pixels,
                                                      bool include_covariance = false,
-                                                     size_t batch_size = 10000);
+                                                     size_t batch_size = 10000,
+                                                     LocateAnswer* answer = nullptr);
 // id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated,horizontal_error_95_m,
 // cov_ee_m2,cov_en_m2,cov_nn_m2 (bundle spec columns first; lat/lon with 10 decimals, heights and
 // LiDAR coordinates with 4; the bound empty where not estimated (0 on the wire: learned mappers),

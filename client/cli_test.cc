@@ -53,5 +53,21 @@ TEST(FormatLocateCsvTest, BoundIsEmptyWhereNotEstimated) {
   EXPECT_EQ(Fields(lines[4])[bound], "");
 }
 
+// The pixel columns echo the query: 3 decimals, but a pixel far outside any image (1e300, a unit
+// mix-up) keeps a short field instead of 300 digits.
+TEST(FormatLocateCsvTest, HugePixelsStayShort) {
+  std::vector<LocatedRow> rows(2);
+  rows[0].query = {"a", 1e300, -2.5e12};
+  rows[1].query = {"b", 1919.25, 999999999.0};
+  for (LocatedRow& r : rows) r.location.set_status(v1::LOCATION_STATUS_OUTSIDE_IMAGE);
+  const std::vector<std::string> lines = absl::StrSplit(FormatLocateCsv(rows), '\n');
+  ASSERT_EQ(lines.size(), 4u);
+  EXPECT_EQ(Fields(lines[1])[1], "1e+300");
+  EXPECT_EQ(Fields(lines[1])[2], "-2.5e+12");
+  EXPECT_EQ(Fields(lines[2])[1], "1919.250");
+  EXPECT_EQ(Fields(lines[2])[2], "999999999.000");
+  EXPECT_EQ(Fields(lines[1])[9], "outside_image");
+}
+
 }  // namespace
 }  // namespace roadcalib::client

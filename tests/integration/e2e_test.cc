@@ -449,6 +449,15 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   auto inverse_answer = c->WGS84ToPixel(inverse);
   ASSERT_TRUE(inverse_answer.ok()) << inverse_answer.status();
   EXPECT_TRUE(inverse_answer->mapper_stale());
+  // The CLI's locate warns on stderr (its answers stand: the mapper is consistent in itself).
+  CommandResult stale_cli =
+      RunCommand({BinDir() + "/roadcalib", "locate", "--server", server_->address(), "--site",
+                  "e2e-site", "--camera", "cam-1", "--pixels", *dir_ + "/bundle/queries/cam-1.csv",
+                  "--out", *dir_ + "/stale-answers.csv"});
+  EXPECT_EQ(stale_cli.exit_code, 0) << stale_cli.err;
+  EXPECT_NE(stale_cli.err.find("warning: the mapper of site 'e2e-site' camera 'cam-1'"),
+            std::string::npos)
+      << stale_cli.err;
   // Restoring the pose from every cone makes the mapper current again (and leaves the site as
   // the tests after this one expect it).
   v1::RestoreVersionRequest restore;
@@ -461,6 +470,12 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
   st = c->PixelToWGS84(one);
   ASSERT_TRUE(st.ok());
   EXPECT_FALSE(st->mapper_stale());
+  CommandResult current_cli =
+      RunCommand({BinDir() + "/roadcalib", "locate", "--server", server_->address(), "--site",
+                  "e2e-site", "--camera", "cam-1", "--pixels", *dir_ + "/bundle/queries/cam-1.csv",
+                  "--out", *dir_ + "/stale-answers.csv"});
+  EXPECT_EQ(current_cli.exit_code, 0) << current_cli.err;
+  EXPECT_EQ(current_cli.err.find("warning"), std::string::npos) << current_cli.err;
 }
 
 TEST_F(EndToEndTest, ReportOfTheCalibratedSite) {
