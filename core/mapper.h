@@ -7,8 +7,9 @@
 // monotonic radius are rejected, a z-buffer keeps the nearest point per pixel) to get pixel-point
 // pairs, and learn (u, v) -> (x, y, z) with a multi-output CART forest or tree (core/forest.h,
 // scikit-learn's algorithm). A share of the pairs is held out and the hold-out error reported. A
-// learned model answers only pixels that received a training pair (its domain, the projected
-// road): elsewhere kOffRoad.
+// learned model answers only inside its domain, the projected road: blocks of pixels that received
+// a training pair or lie under a road cell's projected quad (a cell within max_range_m in part);
+// elsewhere kOffRoad (a sky pixel too: a learned model casts no ray to call it kAboveHorizon).
 // A MapperModel is self-contained: it holds copies of the intrinsics, extrinsics and road model it
 // was built from. Units: pixels in, LiDAR-frame metres out.
 #include <cstdint>
@@ -60,7 +61,9 @@ struct MapperOptions {
   // nearest observed cell. Near a step (a kerb within two grid cells, or within the distance to the
   // returns: RayHit::step_m) a sigma of the whole step is added in quadrature along the ray (on a
   // kerb's face too, RayHit::dp_dlevel_lidar): which side of it a point lies on is not resolved
-  // there, and the 95% bound must reach the other level and that level's own error.
+  // there, and the 95% bound must reach the other level and that level's own error. A road model
+  // stored without its residual map (older registries) has neither the distance to the returns
+  // nor the step term: only a hole's sigma grows, from the nearest observed cell.
   double filled_slope_sigma = 0.01;
   // Polled while up-sampling and between trees: true stops training with CANCELLED.
   std::function<bool()> cancelled;
@@ -93,7 +96,9 @@ struct MapperModel {
   // set by the caller; zero: unknown, and the pose adds nothing to the uncertainty.
   Eigen::Matrix<double, 6, 6> extrinsics_covariance = Eigen::Matrix<double, 6, 6>::Zero();
   double filled_surface_sigma_m = 0.05;  // MapperOptions::filled_surface_sigma_m
-  double filled_slope_sigma = 0;         // MapperOptions::filled_slope_sigma (0: none)
+  // MapperOptions::filled_slope_sigma; 0 (no growth) is what a model stored without the field
+  // reads as: TrainMapper sets it from the options.
+  double filled_slope_sigma = 0;
   // Learned methods: RegressionForest::Serialize() bytes (one tree for the decision tree).
   std::string forest_model;
   // Learned methods: which blocks of coverage_block_px x coverage_block_px pixels held pairs.

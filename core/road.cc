@@ -77,8 +77,8 @@ constexpr double kGroundClusterShare = 0.02;
 // Region fit: consensus start (MSAC over sampled planes, residuals capped at the planarity
 // tolerance: the largest level wins, e.g. over a sidewalk behind a kerb), then MAD-trimmed least
 // squares.
-constexpr int kLmedsSamples = 64;
-constexpr int kLmedsEvalPoints = 512;
+constexpr int kConsensusSamples = 64;
+constexpr int kConsensusEvalPoints = 512;
 constexpr int kMadIterations = 6;
 // Scale floor so that noise-free input does not reject points on rounding error.
 constexpr double kMinSigmaM = 1e-3;
@@ -130,6 +130,8 @@ constexpr double kBearingBinDeg = 0.5;
 constexpr double kGapWindowDeg = 10;
 constexpr int kGapLatticeCells = 2;
 constexpr double kRegularGapFactor = 1.5;
+// A user region's vertices lie within this of the LiDAR (x and y, metres).
+constexpr double kMaxUserVertexM = 10000;
 // A plane holding at least this share of a cell's road returns may define it (see the votes).
 constexpr double kMixedCellShare = 0.25;
 // A cell between two rings may take the plane of a leaf up to this many tiles away (see the
@@ -630,12 +632,12 @@ PlaneFit RobustPlaneFit(FitContext* ctx, const int32_t* idx, int64_t n, const fl
   // score would pick a tilted compromise across levels.
   const double band = opt.planarity_tolerance_m;
   std::vector<int64_t> eval;
-  if (n <= kLmedsEvalPoints) {
+  if (n <= kConsensusEvalPoints) {
     eval.resize(n);
     std::iota(eval.begin(), eval.end(), 0);
   } else {
     std::uniform_int_distribution<int64_t> pick(0, n - 1);
-    for (int i = 0; i < kLmedsEvalPoints; ++i) eval.push_back(pick(ctx->rng));
+    for (int i = 0; i < kConsensusEvalPoints; ++i) eval.push_back(pick(ctx->rng));
   }
   auto cost = [&](const Eigen::Vector3d& abc) {
     double c = 0;
@@ -649,7 +651,7 @@ PlaneFit RobustPlaneFit(FitContext* ctx, const int32_t* idx, int64_t n, const fl
   if (!SolvePlane(*ctx, idx, n, nullptr, weight, cx, cy, size, &best)) return fit;
   double best_cost = cost(best);
   std::uniform_int_distribution<int64_t> pick(0, n - 1);
-  for (int s = 0; s < kLmedsSamples; ++s) {
+  for (int s = 0; s < kConsensusSamples; ++s) {
     const Eigen::Vector3f& p0 = pts[idx[pick(ctx->rng)]];
     const Eigen::Vector3f& p1 = pts[idx[pick(ctx->rng)]];
     const Eigen::Vector3f& p2 = pts[idx[pick(ctx->rng)]];
@@ -1214,6 +1216,12 @@ absl::Status ValidateRoadFitOptions(const RoadFitOptions& o) {
     for (const auto& v : poly) {
       if (!FiniteVec(v))
         return absl::InvalidArgumentError(absl::StrCat(field, ": vertex not finite"));
+      // Beyond any LiDAR's reach (and the grid's int indexing): a unit or frame mix-up.
+      if (v.cwiseAbs().maxCoeff() > kMaxUserVertexM) {
+        return absl::InvalidArgumentError(absl::StrCat(field, ": vertex (", v.x(), ", ", v.y(),
+                                                       ") m is farther than ", kMaxUserVertexM,
+                                                       " m from the LiDAR"));
+      }
     }
     if (!(PolygonArea(poly) > 1e-6)) {
       return absl::InvalidArgumentError(absl::StrCat(field, ": polygon has no area"));
@@ -1777,8 +1785,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
                 std::min(lat_n - 1, static_cast<int>(std::lround(rho / lattice)))];
   };
   // Observed: holds road returns, or lies between two returns of its bearing no farther apart than
-  // the scan's regular ring gap there. A hole: a larger gap (a shadow; filled up to twice the
-  // hole-filling distance plus a ring gap), or the blind disc under the sensor.
+  // the scan's regular ring gap there. A hole: a larger gap (a shadow; filled up to twice the sum
+  // of the hole-filling distance and a ring gap), or the blind disc under the sensor.
   std::vector<uint8_t> observed(cells, 0), hole(cells, 0);
   // The blind disc's cells (no return of their bearing is nearer to the sensor): no ring brackets
   // them, chords across the disc do (see the ring interpolation).

@@ -9,9 +9,10 @@
 // few takes its plane jointly with its neighbourhood, grown until the joint scatter is 2-D. The
 // result is a grid over the road frame's xy plane: each cell knows its region and whether the
 // LiDAR sampled road there at its own resolution (the cell holds road returns, or lies between two
-// rings of road returns along its bearing that are no farther apart than the scan's typical ring
-// gap there: observed) or the cell is a real hole: the blind disc under the sensor, a shadow
-// behind an object, the ground beyond the last ring (filled, from a low-order fit to the
+// rings of road returns along its bearing that are no farther apart than 1.5 times the scan's
+// typical ring gap there, or anywhere apart where few bearings around hold rings to tell a typical
+// gap, as in the far field: observed) or the cell is a real hole: the blind disc under the sensor,
+// a shadow behind an object, the ground beyond the last ring (filled, from a low-order fit to the
 // surrounding ground). Between rings and across shadows the surface follows the returns that
 // bracket a cell along its bearing (ring interpolation: an offset per cell on its region's plane;
 // where the two lie on two levels, the kerb's line between their rings picks the cell's side),
@@ -41,7 +42,7 @@ struct RoadFitOptions {
   double outlier_mad_k = 3.5;      // per-region noise removal: drop |r| > k * 1.4826 * MAD
   double grid_cell_m = 0.25;       // resolution of the road mask and of the surface grid
   // Unobserved cells within this of observed road are filled; so are shadows between two rings
-  // along a bearing up to twice this plus the typical ring gap, and the blind disc under the
+  // along a bearing up to twice (this plus the typical ring gap), and the blind disc under the
   // sensor.
   double hole_fill_m = 4.0;
   // Paper mode: regions given by hand, as polygons in the LiDAR frame's x, y (metres; a vertical
@@ -232,7 +233,10 @@ class RoadSurface {
   RayHit Intersect(const Eigen::Vector3d& origin_lidar_m, const Eigen::Vector3d& direction_lidar,
                    double max_range_m = 500) const;
 
-  // Streams points of the surface on a regular road-frame grid of `spacing_m` (LiDAR frame).
+  // Streams points of each region's fitted plane (or quadric) on a regular road-frame grid of
+  // `spacing_m` (LiDAR frame): the paper's up-sampled planes, which the learned mappers learn. Not
+  // the surface HeightAt and Intersect use: that one also carries the ring interpolation's offsets
+  // and the corners blended across seams (up to 0.3 m apart, at far rings and kerbs).
   void ForEachUpsampledPoint(double spacing_m,
                              const std::function<void(const Eigen::Vector3d& p_lidar_m)>& fn) const;
 

@@ -1164,6 +1164,11 @@ TEST(FitRoadTest, Errors) {
               o->user_regions_xy_lidar_m = {{{0, 0}, {1, 1}}};
             },
             "user_regions_xy_lidar_m[0]"},
+           {[](RoadFitOptions* o) {
+              o->user_regions_xy_lidar_m = {{{0, 0}, {10, 0}, {10, 10}},
+                                            {{0, 0}, {1e12, 0}, {0, 10}}};
+            },
+            "user_regions_xy_lidar_m[1]: vertex (1e+12, 0) m is farther than"},
        }) {
     RoadFitOptions o;
     c.set(&o);
