@@ -24,7 +24,7 @@ constexpr size_t kHeaderBytes = 64;
 constexpr double kSigmaTolerance = 0.2;
 // Largest relative change of the exact sigma between neighbouring whole pixels of a cell that
 // interpolates: more is a step in the sigma, which bilinear blending cannot follow.
-constexpr double kSigmaStepPerPixel = 0.1;
+constexpr double kSigmaStepPerPixel = 0.2;
 
 struct Node {
   float p[3];
@@ -254,8 +254,10 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
       // (0.7 m off, or a bound a tenth of the exact one, at 0.03-0.2% of a site's pixels). A jump
       // of the position inside a cell shows at the whole pixels beside it, since bilinear blending
       // spreads it over the cell; a jump of the sigma need not (it may lie between two whole
-      // pixels that each agree), so neighbouring whole pixels' exact sigmas must also be close. A
-      // smooth sigma changes by a few per cent a pixel at most (it grows as the range squared).
+      // pixels that each agree), so neighbouring whole pixels' exact sigmas must also lie within
+      // kSigmaStepPerPixel of each other. A smooth sigma changes by a few per cent a pixel (it
+      // grows as the range squared); 10% instead of 20% left the worst sigma between whole pixels
+      // as it was (37% off on site 3) and cost 6 points of interpolated cells.
       bool all = true;
       std::vector<double>& sig = sigma_scratch;
       sig.assign(static_cast<size_t>(s + 1) * (s + 1), 0);
