@@ -348,7 +348,10 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       current_ctx = nullptr;
       // The client has its DEADLINE_EXCEEDED or CANCELLED already; the log says what it got,
       // not the OK of an answer no one received.
-      if (status.ok() && ctx->IsCancelled()) status = AbandonedStatus(*ctx, rpc);
+      if (status.ok() && ctx->IsCancelled()) {
+        status = AbandonedStatus(
+            *ctx, rpc, "it was answered (its work is done: what it published stays published)");
+      }
     }
     const bool locate =
         std::strcmp(rpc, "PixelToWGS84") == 0 || std::strcmp(rpc, "WGS84ToPixel") == 0;
