@@ -60,7 +60,13 @@ absl::Status AbandonedStatus(const grpc::CallbackServerContext& ctx, const char*
 // Long loops over a request's items poll this every kCancelPollItems items: an answer nobody
 // waits for any more is not worth the rest of the work.
 constexpr int kCancelPollItems = 4096;
-bool CurrentCallCancelled() { return current_ctx != nullptr && current_ctx->IsCancelled(); }
+// Counts an item in *polled; every kCancelPollItems-th, whether the call running on this thread
+// has been cancelled.
+bool CancelledAtPoll(int* polled) {
+  if (++*polled < kCancelPollItems) return false;
+  *polled = 0;
+  return current_ctx != nullptr && current_ctx->IsCancelled();
+}
 
 std::string Json(const google::protobuf::Message& m) {
   std::string out;
@@ -1409,10 +1415,7 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
   resp->mutable_projections()->Reserve(req.points_size());
   int polled = 0;
   for (const v1::GeodeticPoint& p : req.points()) {
-    if (++polled == kCancelPollItems) {
-      polled = 0;
-      if (CurrentCallCancelled()) return AbandonedStatus(*current_ctx, "WGS84ToPixel");
-    }
+    if (CancelledAtPoll(&polled)) return AbandonedStatus(*current_ctx, "WGS84ToPixel");
     const Eigen::Vector3d p_lidar =
         r->entry->georeference->ToLidar({p.lat_deg(), p.lon_deg(), p.alt_m()});
     const PointProjection proj = r->entry->locator->Project(p_lidar);
@@ -1464,10 +1467,7 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
   resp->mutable_locations()->Reserve(req.pixels_size());
   int polled = 0;
   for (const v1::Pixel& px : req.pixels()) {
-    if (++polled == kCancelPollItems) {
-      polled = 0;
-      if (CurrentCallCancelled()) return AbandonedStatus(*current_ctx, "PixelToWGS84");
-    }
+    if (CancelledAtPoll(&polled)) return AbandonedStatus(*current_ctx, "PixelToWGS84");
     const PixelLocation loc = (*entry)->locator->Locate({px.u_px(), px.v_px()});
     v1::Location* out = resp->add_locations();
     out->set_status(ToProto(loc.status));
