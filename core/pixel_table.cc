@@ -211,6 +211,9 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
   std::vector<uint8_t> h_ok(static_cast<size_t>(cells_x) * ny, 0),
       v_ok(static_cast<size_t>(nx) * cells_y, 0);
   std::vector<double> h_err(h_ok.size(), 0), v_err(v_ok.size(), 0);
+  // The exact sigmas at the edges' midpoints, kept for the whole-pixel pass below (they are whole
+  // pixels when the step is even, and need no second ray cast).
+  std::vector<double> h_sigma(h_ok.size(), 0), v_sigma(v_ok.size(), 0);
   auto ok_node = [&](const Node* n) {
     return n->status == static_cast<uint8_t>(LocateStatus::kOk);
   };
@@ -219,8 +222,8 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
       const Node* a = nodes + static_cast<size_t>(j) * nx + i;
       if (!ok_node(a) || !ok_node(a + 1) || a->hole != a[1].hole) continue;
       const size_t k = static_cast<size_t>(j) * cells_x + i;
-      h_ok[k] =
-          agrees(a, a + 1, a, a + 1, 0.5, 0, Eigen::Vector2d((i + 0.5) * s, j * s), &h_err[k]);
+      h_ok[k] = agrees(a, a + 1, a, a + 1, 0.5, 0, Eigen::Vector2d((i + 0.5) * s, j * s), &h_err[k],
+                       &h_sigma[k]);
     }
   });
   ForEachRow(ny - 1, threads, [&](int j) {
@@ -229,7 +232,8 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
       const Node* b = a + nx;
       if (!ok_node(a) || !ok_node(b) || a->hole != b->hole) continue;
       const size_t k = static_cast<size_t>(j) * nx + i;
-      v_ok[k] = agrees(a, a, b, b, 0, 0.5, Eigen::Vector2d(i * s, (j + 0.5) * s), &v_err[k]);
+      v_ok[k] =
+          agrees(a, a, b, b, 0, 0.5, Eigen::Vector2d(i * s, (j + 0.5) * s), &v_err[k], &v_sigma[k]);
     }
   });
   PixelTableReport rep;
@@ -245,8 +249,9 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
       const Node* a = nodes + j * nx + i;
       double worst = std::max({h_err[j * cells_x + i], h_err[(j + 1) * cells_x + i],
                                v_err[j * nx + i], v_err[j * nx + i + 1]});
+      double centre_sigma = 0;
       if (!agrees(a, a + 1, a + nx, a + nx + 1, 0.5, 0.5,
-                  Eigen::Vector2d((i + 0.5) * s, (j + 0.5) * s), &worst)) {
+                  Eigen::Vector2d((i + 0.5) * s, (j + 0.5) * s), &worst, &centre_sigma)) {
         continue;
       }
       // Then every whole pixel of the cell: a kerb's step, a minor level or a step's sigma
@@ -264,9 +269,16 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
       for (int b = 0; b <= s && all; ++b) {
         for (int c = 0; c <= s && all; ++c) {
           double& se = sig[static_cast<size_t>(b) * (s + 1) + c];
-          if ((b == 0 || b == s) && (c == 0 || c == s)) {
+          const bool edge_b = b == 0 || b == s, edge_c = c == 0 || c == s;
+          if (edge_b && edge_c) {
             const Node* n = a + (b == s ? nx : 0) + (c == s ? 1 : 0);
             se = std::sqrt(static_cast<double>(n->cov[0]) + n->cov[3] + n->cov[5]);
+          } else if (edge_b && 2 * c == s) {  // checked above, as a horizontal edge's midpoint
+            se = h_sigma[(j + (b == s ? 1 : 0)) * cells_x + i];
+          } else if (edge_c && 2 * b == s) {  // a vertical edge's midpoint
+            se = v_sigma[j * nx + i + (c == s ? 1 : 0)];
+          } else if (2 * b == s && 2 * c == s) {  // the centre
+            se = centre_sigma;
           } else {
             all = agrees(
                 a, a + 1, a + nx, a + nx + 1, static_cast<double>(c) / s,
