@@ -99,6 +99,14 @@ absl::Status ValidateIntrinsics(const CameraIntrinsics& intrinsics) {
                                                    intrinsics.image_width_px, "x",
                                                    intrinsics.image_height_px));
   }
+  // Per-pixel buffers (the training z-buffer, the pixel table) grow with the image's area.
+  if (intrinsics.image_width_px > kMaxImageSidePx || intrinsics.image_height_px > kMaxImageSidePx ||
+      static_cast<int64_t>(intrinsics.image_width_px) * intrinsics.image_height_px >
+          kMaxImagePixels) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "intrinsics.image_size: at most ", kMaxImageSidePx, " px a side and ", kMaxImagePixels,
+        " px in all, got ", intrinsics.image_width_px, "x", intrinsics.image_height_px));
+  }
   const Eigen::Matrix3d& k = intrinsics.K;
   if (!k.allFinite()) return absl::InvalidArgumentError("intrinsics.K: not finite");
   if (!(k(0, 0) > 0) || !(k(1, 1) > 0)) {

@@ -12,6 +12,7 @@
 //   by re-projecting it; it returns nullopt when the pixel does not converge.
 // Units: camera frame in metres, pixels, normalized image coordinates (x/z, y/z).
 #include <atomic>
+#include <cstdint>
 #include <memory>
 #include <optional>
 #include <vector>
@@ -22,7 +23,13 @@
 
 namespace roadcalib {
 
-// Checks image size > 0, finite K with fx, fy > 0, a supported distortion length, finite values.
+// The largest image: 65536 px a side and 2^27 px (134 MP, e.g. 16384 x 8192) in all. Per-pixel
+// buffers grow with the area (a training z-buffer holds 24 bytes a pixel).
+inline constexpr int kMaxImageSidePx = 65536;
+inline constexpr int64_t kMaxImagePixels = int64_t{1} << 27;
+
+// Checks image size in 1..kMaxImageSidePx a side and at most kMaxImagePixels, finite K with fx,
+// fy > 0, a supported distortion length, finite values.
 absl::Status ValidateIntrinsics(const CameraIntrinsics& intrinsics);
 
 // Whether the principal point lies within half an image of the image. Decentred and cropped

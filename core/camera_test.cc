@@ -279,6 +279,12 @@ TEST(CameraModelTest, ValidateIntrinsicsNamesTheBadField) {
   const std::vector<Case> cases = {
       {[](CameraIntrinsics& c) { c.image_width_px = 0; }, "image_size"},
       {[](CameraIntrinsics& c) { c.image_height_px = -3; }, "image_size"},
+      {[](CameraIntrinsics& c) { c.image_width_px = 70000; }, "65536 px a side"},
+      {[](CameraIntrinsics& c) {
+         c.image_width_px = 20000;
+         c.image_height_px = 20000;
+       },
+       "134217728 px in all"},
       {[](CameraIntrinsics& c) { c.K(0, 0) = -1; }, "fx and fy"},
       {[](CameraIntrinsics& c) { c.K(1, 1) = 0; }, "fx and fy"},
       {[](CameraIntrinsics& c) { c.K(0, 2) = std::nan(""); }, "not finite"},

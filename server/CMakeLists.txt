@@ -9,7 +9,7 @@ target_link_libraries(rc_server_log PUBLIC absl::strings absl::str_format absl::
 target_include_directories(rc_server_log PUBLIC ${PROJECT_SOURCE_DIR})
 
 add_library(rc_convert convert.cc)
-target_link_libraries(rc_convert PUBLIC rc_proto rc_types rc_road rc_mapper rc_georeference)
+target_link_libraries(rc_convert PUBLIC rc_proto rc_types rc_camera rc_road rc_mapper rc_georeference)
 
 add_library(rc_auth auth.cc)
 target_include_directories(rc_auth PUBLIC ${PROJECT_SOURCE_DIR})

@@ -4,6 +4,7 @@
 #include <cstring>
 
 #include "absl/strings/str_cat.h"
+#include "core/camera.h"
 
 namespace roadcalib::server {
 namespace {
@@ -46,11 +47,12 @@ v1::CameraIntrinsics ToProto(const CameraIntrinsics& in) {
 absl::StatusOr<CameraIntrinsics> FromProto(const v1::CameraIntrinsics& in,
                                            const std::string& field) {
   CameraIntrinsics out;
-  if (in.image_width_px() == 0 || in.image_height_px() == 0 || in.image_width_px() > 100000 ||
-      in.image_height_px() > 100000) {
-    return absl::InvalidArgumentError(
-        absl::StrCat(field, ".image_width_px/image_height_px: must be in 1..100000, got ",
-                     in.image_width_px(), "x", in.image_height_px()));
+  if (in.image_width_px() == 0 || in.image_height_px() == 0 ||
+      in.image_width_px() > kMaxImageSidePx || in.image_height_px() > kMaxImageSidePx ||
+      static_cast<int64_t>(in.image_width_px()) * in.image_height_px() > kMaxImagePixels) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        field, ".image_width_px/image_height_px: must be in 1..", kMaxImageSidePx, " and ",
+        kMaxImagePixels, " px in all, got ", in.image_width_px(), "x", in.image_height_px()));
   }
   const double values[] = {in.fx_px(), in.fy_px(), in.cx_px(), in.cy_px(), in.skew()};
   const char* names[] = {"fx_px", "fy_px", "cx_px", "cy_px", "skew"};

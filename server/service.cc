@@ -30,8 +30,6 @@ namespace roadcalib::server {
 namespace {
 
 constexpr char kServerVersion[] = "roadcalib 0.1.0";
-// The image side limit of FromProto(CameraIntrinsics), for CornerSet image sizes too.
-constexpr uint32_t kMaxImageSidePx = 100000;
 
 // The caller of the RPC running on this thread (set around Do*), for per-site filtering.
 thread_local const Principal* current_principal = nullptr;
@@ -618,10 +616,12 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
     std::vector<CornerView> views;
     const int expected = 2 * board.inner_corners_cols * board.inner_corners_rows;
     const uint32_t width = req.corners().image_width_px(), height = req.corners().image_height_px();
-    if (width == 0 || height == 0 || width > kMaxImageSidePx || height > kMaxImageSidePx) {
+    // The limits of ValidateIntrinsics, for the intrinsics this call produces.
+    if (width == 0 || height == 0 || width > kMaxImageSidePx || height > kMaxImageSidePx ||
+        static_cast<int64_t>(width) * height > kMaxImagePixels) {
       return absl::InvalidArgumentError(
           absl::StrCat("corners.image_width_px/image_height_px: must be in 1..", kMaxImageSidePx,
-                       ", got ", width, "x", height));
+                       " and ", kMaxImagePixels, " px in all, got ", width, "x", height));
     }
     for (int i = 0; i < req.corners().views_size(); ++i) {
       const v1::CornerView& v = req.corners().views(i);
