@@ -127,6 +127,9 @@ struct RoadRegion {
   // Plane z = a x + b y + c in the road frame (coefficients a, b, c).
   Eigen::Vector3d plane_abc_road = Eigen::Vector3d::Zero();
   double rms_residual_m = 0;
+  // The returns the plane was fitted to (its inliers). A sparse tile's plane, and a filled hole's,
+  // is fitted with support from the neighbouring tiles, whose returns it counts too: the counts of
+  // a model's regions can add up to more than its road returns.
   int64_t point_count = 0;
   double area_m2 = 0;  // area of the grid cells whose height this region's plane defines
   // False for a user region with too few road points: it has no plane and no cell refers to it
