@@ -394,22 +394,15 @@ void Edt1d(const std::vector<double>& f, std::vector<double>* d, std::vector<int
       (*z)[1] = kInf;
       continue;
     }
+    // z[0] is -inf and every f here is finite, so the intersection s is finite and the loop
+    // stops at k = 0 at the latest.
     double s;
     while (true) {
       const int p = (*v)[k];
       s = ((f[q] + static_cast<double>(q) * q) - (f[p] + static_cast<double>(p) * p)) /
           (2.0 * (q - p));
-      if (s <= (*z)[k] && k > 0) {
-        --k;
-      } else {
-        break;
-      }
-    }
-    if (s <= (*z)[k]) {  // k == 0 and the new parabola dominates everywhere
-      (*v)[0] = q;
-      (*z)[0] = -kInf;
-      (*z)[1] = kInf;
-      continue;
+      if (s > (*z)[k]) break;
+      --k;
     }
     ++k;
     (*v)[k] = q;
