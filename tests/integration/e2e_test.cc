@@ -3,10 +3,12 @@
 // roadcalib CLI; located positions checked against the simulator's truth.
 #include <sys/stat.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <iostream>
 #include <map>
 #include <set>
@@ -98,6 +100,31 @@ void CopyBundleAs(const std::string& from, const std::string& to, const std::str
 
 double HorizontalError(double lat1, double lon1, double lat2, double lon2) {
   return HorizontalErrorEnu(lat1, lon1, lat2, lon2).norm();
+}
+
+// The last line of a server's log that holds every one of `needles`, waited for up to
+// `timeout_ms` (a call's line is written once its step notices the call ended); empty if none.
+std::string AwaitLogLine(const std::function<std::string()>& log,
+                         const std::vector<std::string>& needles, int timeout_ms = 10000) {
+  for (int waited = 0;; waited += 100) {
+    std::istringstream in(log());
+    std::string line;
+    for (std::string l; std::getline(in, l);) {
+      if (std::all_of(needles.begin(), needles.end(),
+                      [&](const std::string& n) { return l.find(n) != std::string::npos; })) {
+        line = l;
+      }
+    }
+    if (!line.empty() || waited >= timeout_ms) return line;
+    std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  }
+}
+
+// A log line's duration_ms, or -1 if it has none.
+double LoggedDurationMs(const std::string& line) {
+  const std::string key = "\"duration_ms\":";
+  const size_t at = line.find(key);
+  return at == std::string::npos ? -1.0 : std::atof(line.c_str() + at + key.size());
 }
 
 TEST_F(EndToEndTest, ErrorPathsBeforeCalibration) {
@@ -912,22 +939,12 @@ TEST_F(EndToEndTest, AbandonedFitStopsEarly) {
   auto r = (*impatient)->FitRoad(fit);
   EXPECT_EQ(r.status().code(), absl::StatusCode::kDeadlineExceeded) << r.status();
   // The server's line for it, once the step has noticed.
-  std::string line;
-  for (int i = 0; i < 100 && line.empty(); ++i) {
-    std::this_thread::sleep_for(std::chrono::milliseconds(100));
-    std::istringstream log(server_->log());
-    for (std::string l; std::getline(log, l);) {
-      if (l.find("\"rpc\":\"FitRoad\"") != std::string::npos &&
-          l.find("e2e-cancel") != std::string::npos) {
-        line = l;
-      }
-    }
-  }
+  const std::string line =
+      AwaitLogLine([&] { return server_->log(); }, {"\"rpc\":\"FitRoad\"", "e2e-cancel"});
   ASSERT_FALSE(line.empty()) << server_->log();
   EXPECT_NE(line.find("CANCELLED"), std::string::npos) << line;
-  const size_t at = line.find("\"duration_ms\":");
-  ASSERT_NE(at, std::string::npos);
-  const double ms = std::atof(line.c_str() + at + 14);
+  const double ms = LoggedDurationMs(line);
+  ASSERT_GE(ms, 0) << line;
   std::cout << "abandoned 3M-point FitRoad stopped after " << ms << " ms\n";
   EXPECT_LT(ms, 4000);  // the whole fit takes several seconds
 }
@@ -946,29 +963,6 @@ TEST_F(EndToEndTest, AbandonedLocateIsLoggedAsSuchAndStopsEarly) {
     p->set_u_px(200 + (i % 1500));
     p->set_v_px(600 + (i / 1500) % 450);
   }
-  // The server's duration of its last PixelToWGS84 call whose line holds `code`.
-  auto logged_ms = [&](const std::string& code) {
-    for (int i = 0; i < 300; ++i) {
-      std::istringstream log(replica.log());
-      std::string line;
-      for (std::string l; std::getline(log, l);) {
-        if (l.find("\"rpc\":\"PixelToWGS84\"") != std::string::npos &&
-            l.find(code) != std::string::npos) {
-          line = l;
-        }
-      }
-      if (const size_t at = line.find("\"duration_ms\":"); at != std::string::npos) {
-        if (code == "DEADLINE_EXCEEDED") {
-          EXPECT_NE(line.find("deadline passed before the answer was ready"), std::string::npos)
-              << line;
-        }
-        return std::atof(line.c_str() + at + 14);
-      }
-      std::this_thread::sleep_for(std::chrono::milliseconds(100));
-    }
-    ADD_FAILURE() << "no " << code << " line for PixelToWGS84 in\n" << replica.log();
-    return -1.0;
-  };
   client::ClientOptions o;
   o.target = replica.address();
   auto patient = client::Client::Connect(o);
@@ -989,7 +983,12 @@ TEST_F(EndToEndTest, AbandonedLocateIsLoggedAsSuchAndStopsEarly) {
   ASSERT_TRUE(impatient.ok()) << impatient.status();
   auto r = (*impatient)->PixelToWGS84(big);
   EXPECT_EQ(r.status().code(), absl::StatusCode::kDeadlineExceeded) << r.status();
-  const double ms = logged_ms("DEADLINE_EXCEEDED");
+  const std::string line = AwaitLogLine([&] { return replica.log(); },
+                                        {"\"rpc\":\"PixelToWGS84\"", "DEADLINE_EXCEEDED"}, 30000);
+  ASSERT_FALSE(line.empty()) << "no DEADLINE_EXCEEDED line for PixelToWGS84 in\n" << replica.log();
+  EXPECT_NE(line.find("deadline passed before the answer was ready"), std::string::npos) << line;
+  const double ms = LoggedDurationMs(line);
+  ASSERT_GE(ms, 0) << line;
   std::cout << "1M-pixel locate: " << full_ms << " ms in full, abandoned at a third of that: " << ms
             << " ms\n";
   EXPECT_LT(ms, 0.7 * full_ms);
