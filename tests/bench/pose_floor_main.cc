@@ -37,6 +37,7 @@
 #include "client/csv.h"
 #include "core/camera.h"
 #include "core/extrinsics.h"
+#include "core/georeference.h"
 #include "core/simulator.h"
 #include "tests/bench/bench_util.h"
 
@@ -155,6 +156,64 @@ void GroundError(const CameraModel& cam, const Pose& p, const std::vector<Query>
   }
 }
 
+// The horizontal hit (ENU metres, relative to the true point) of a query's ray cast with pose p on
+// its tangent plane, or nullopt when the ray misses it.
+std::optional<Eigen::Vector2d> HorizontalOffset(const CameraModel& cam, const Pose& p,
+                                                const Query& q,
+                                                const Eigen::Matrix3d& R_enu_lidar) {
+  const std::optional<Eigen::Vector3d> ray = cam.Ray(q.pixel_px);
+  if (!ray) return std::nullopt;
+  const Eigen::Vector3d o = -p.R.transpose() * p.t, d = p.R.transpose() * *ray;
+  const double nd = q.normal_lidar.dot(d);
+  if (!(nd < -1e-6)) return std::nullopt;
+  const Eigen::Vector3d hit = o + d * (q.normal_lidar.dot(q.p_lidar_m - o) / nd);
+  return Eigen::Vector2d((R_enu_lidar * (hit - q.p_lidar_m)).head<2>());
+}
+
+// The pose's part of a position's bound, against the pose's error alone: per query, the solver's
+// covariance propagated to the horizontal hit (central differences, the mapper's perturbation:
+// left rotation in the camera frame, then translation), its 95% radius (RadialError95) and the
+// squared Mahalanobis distance of the hit's offset.
+struct Projected {
+  int n = 0, within = 0;
+  std::vector<double> ratio, m2;
+};
+void ProjectedCheck(const CameraModel& cam, const Pose& p, const Eigen::Matrix<double, 6, 6>& cov,
+                    const std::vector<Query>& queries, const Eigen::Matrix3d& R_enu_lidar,
+                    Projected* out) {
+  for (const Query& q : queries) {
+    const std::optional<Eigen::Vector2d> e = HorizontalOffset(cam, p, q, R_enu_lidar);
+    if (!e) continue;
+    Eigen::Matrix<double, 2, 6> J;
+    bool ok = true;
+    for (int i = 0; i < 6 && ok; ++i) {
+      Eigen::Matrix<double, 6, 1> step = Eigen::Matrix<double, 6, 1>::Zero();
+      step[i] = i < 3 ? 1e-5 : 1e-4;
+      const std::optional<Eigen::Vector2d> a =
+          HorizontalOffset(cam, Perturb(p, step), q, R_enu_lidar);
+      const std::optional<Eigen::Vector2d> b =
+          HorizontalOffset(cam, Perturb(p, -step), q, R_enu_lidar);
+      ok = a && b;
+      if (ok) J.col(i) = (*a - *b) / (2 * step[i]);
+    }
+    if (!ok) continue;
+    const Eigen::Matrix2d c = J * cov * J.transpose();
+    const double bound = RadialError95(c);
+    const double m2 = e->dot(c.ldlt().solve(*e));
+    if (!std::isfinite(bound) || !(bound > 0) || !std::isfinite(m2)) continue;
+    ++out->n;
+    out->within += e->norm() <= bound;
+    out->ratio.push_back(e->norm() / bound);
+    out->m2.push_back(m2);
+  }
+}
+
+double Median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+  return v[v.size() / 2];
+}
+
 double RotationErrorDeg(const Pose& p, const Eigen::Isometry3d& T_true) {
   return Eigen::AngleAxisd(p.R * T_true.linear().transpose()).angle() * 180 / M_PI;
 }
@@ -232,6 +291,8 @@ int Run() {
   std::string calibration;  // the robust solver's covariance against its errors, per site
   double all_m2 = 0, all_ref = 0;
   int all_within = 0, all_trials = 0;
+  std::string projected_rows;
+  Projected all_projected;
   for (absl::string_view part : absl::StrSplit(absl::GetFlag(FLAGS_seeds), ',')) {
     uint64_t seed;
     if (!absl::SimpleAtoi(part, &seed)) continue;
@@ -295,6 +356,7 @@ int Run() {
     Totals site[3];
     double sum_m2 = 0, sum_ref = 0;
     int within = 0, finite = 0;
+    Projected projected;
     for (int k = 0; k < trials; ++k) {
       std::vector<ConeObservation> cones = exact;
       for (ConeObservation& c : cones) {
@@ -321,6 +383,7 @@ int Run() {
         sum_ref += ref.mean;
         within += *m2 <= ref.q95;
         ++finite;
+        ProjectedCheck(*cam, poses[0], robust->covariance, queries, T_enu.linear(), &projected);
       }
       for (int s = 0; s < 3; ++s) {
         site[s].rot_deg += RotationErrorDeg(poses[s], T_true) / trials;
@@ -339,6 +402,15 @@ int Run() {
     absl::StrAppendFormat(&calibration, "| %llu | %d | %.2f | %.2f | %.1f%% |\n",
                           static_cast<unsigned long long>(seed), finite, sum_m2 / finite,
                           sum_ref / finite, 100.0 * within / finite);
+    absl::StrAppendFormat(&projected_rows, "| %llu | %d | %.1f%% | %.3f | %.2f |\n",
+                          static_cast<unsigned long long>(seed), projected.n,
+                          100.0 * projected.within / std::max(1, projected.n),
+                          Median(projected.ratio), Median(projected.m2));
+    all_projected.n += projected.n;
+    all_projected.within += projected.within;
+    all_projected.ratio.insert(all_projected.ratio.end(), projected.ratio.begin(),
+                               projected.ratio.end());
+    all_projected.m2.insert(all_projected.m2.end(), projected.m2.begin(), projected.m2.end());
     all_m2 += sum_m2;
     all_ref += sum_ref;
     all_within += within;
@@ -360,6 +432,18 @@ int Run() {
     std::printf("| all | %d | %.2f | %.2f | %.1f%% |\n", all_trials, all_m2 / all_trials,
                 all_ref / all_trials, 100.0 * all_within / all_trials);
   }
+  std::printf(
+      "\nThe robust solver's covariance propagated to each query's horizontal position (on the "
+      "true ground's tangent plane; the pose's part of the mapper's bound) against the pose's "
+      "error alone: share within its 95%% radius, median error / radius (0.34 for a line-like, "
+      "0.48 for a circular calibrated Gaussian) and median squared Mahalanobis distance (1.39 "
+      "for a calibrated 2-D Gaussian, a little more with the estimated variance factor):\n\n"
+      "| site | positions | within 95%% radius | median error / radius | median d^2 |\n"
+      "|---|---|---|---|---|\n%s",
+      projected_rows.c_str());
+  std::printf("| all | %d | %.1f%% | %.3f | %.2f |\n", all_projected.n,
+              100.0 * all_projected.within / std::max(1, all_projected.n),
+              Median(all_projected.ratio), Median(all_projected.m2));
   return 0;
 }
 
