@@ -1,4 +1,4 @@
-"""Peer for tests/bench/perf_main.cc: scikit-learn's RandomForestRegressor on the same pairs.
+"""Peer for tests/bench/perf_bench_main.cc: scikit-learn's RandomForestRegressor on the same pairs.
 
 Usage: sklearn_peer.py PAIRS.f32 QUERIES.f32 TREES MIN_SAMPLES_LEAF MAX_DEPTH
 PAIRS holds float32 rows (u, v, x, y, z); QUERIES float32 rows (u, v). Prints
