@@ -140,22 +140,6 @@ struct Query {
   Eigen::Vector3d normal_lidar;  // the true ground's unit normal there
 };
 
-// Appends the horizontal error (ENU metres) of each query whose ray, cast with pose p, meets its
-// tangent plane.
-void GroundError(const CameraModel& cam, const Pose& p, const std::vector<Query>& queries,
-                 const Eigen::Matrix3d& R_enu_lidar, std::vector<double>* all) {
-  const Eigen::Vector3d o = -p.R.transpose() * p.t;
-  for (const Query& q : queries) {
-    const std::optional<Eigen::Vector3d> ray = cam.Ray(q.pixel_px);
-    if (!ray) continue;
-    const Eigen::Vector3d d = p.R.transpose() * *ray;
-    const double nd = q.normal_lidar.dot(d);
-    if (!(nd < -1e-6)) continue;  // the estimated ray misses the plane: not counted
-    const Eigen::Vector3d hit = o + d * (q.normal_lidar.dot(q.p_lidar_m - o) / nd);
-    all->push_back((R_enu_lidar * (hit - q.p_lidar_m)).head<2>().norm());
-  }
-}
-
 // The horizontal hit (ENU metres, relative to the true point) of a query's ray cast with pose p on
 // its tangent plane, or nullopt when the ray misses it.
 std::optional<Eigen::Vector2d> HorizontalOffset(const CameraModel& cam, const Pose& p,
@@ -168,6 +152,18 @@ std::optional<Eigen::Vector2d> HorizontalOffset(const CameraModel& cam, const Po
   if (!(nd < -1e-6)) return std::nullopt;
   const Eigen::Vector3d hit = o + d * (q.normal_lidar.dot(q.p_lidar_m - o) / nd);
   return Eigen::Vector2d((R_enu_lidar * (hit - q.p_lidar_m)).head<2>());
+}
+
+// Appends the horizontal error (ENU metres) of each query whose ray, cast with pose p, meets its
+// tangent plane.
+void GroundError(const CameraModel& cam, const Pose& p, const std::vector<Query>& queries,
+                 const Eigen::Matrix3d& R_enu_lidar, std::vector<double>* all) {
+  for (const Query& q : queries) {
+    // A ray that misses the plane is not counted.
+    if (const std::optional<Eigen::Vector2d> e = HorizontalOffset(cam, p, q, R_enu_lidar)) {
+      all->push_back(e->norm());
+    }
+  }
 }
 
 // The pose's part of a position's bound, against the pose's error alone: per query, the solver's
