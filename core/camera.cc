@@ -93,19 +93,22 @@ bool AllFinite(const Eigen::Vector2d& v) { return std::isfinite(v.x()) && std::i
 
 }  // namespace
 
-absl::Status ValidateIntrinsics(const CameraIntrinsics& intrinsics) {
-  if (intrinsics.image_width_px <= 0 || intrinsics.image_height_px <= 0) {
-    return absl::InvalidArgumentError(absl::StrCat("intrinsics.image_size: must be positive, got ",
-                                                   intrinsics.image_width_px, "x",
-                                                   intrinsics.image_height_px));
-  }
+absl::Status ValidateImageSize(int64_t width_px, int64_t height_px, absl::string_view field) {
   // Per-pixel buffers (the training z-buffer, the pixel table) grow with the image's area.
-  if (intrinsics.image_width_px > kMaxImageSidePx || intrinsics.image_height_px > kMaxImageSidePx ||
-      static_cast<int64_t>(intrinsics.image_width_px) * intrinsics.image_height_px >
-          kMaxImagePixels) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "intrinsics.image_size: at most ", kMaxImageSidePx, " px a side and ", kMaxImagePixels,
-        " px in all, got ", intrinsics.image_width_px, "x", intrinsics.image_height_px));
+  if (width_px < 1 || height_px < 1 || width_px > kMaxImageSidePx || height_px > kMaxImageSidePx ||
+      width_px * height_px > kMaxImagePixels) {
+    return absl::InvalidArgumentError(absl::StrCat(field, ": must be 1..", kMaxImageSidePx,
+                                                   " px a side and at most ", kMaxImagePixels,
+                                                   " px in all, got ", width_px, "x", height_px));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status ValidateIntrinsics(const CameraIntrinsics& intrinsics) {
+  if (absl::Status s = ValidateImageSize(intrinsics.image_width_px, intrinsics.image_height_px,
+                                         "intrinsics.image_size");
+      !s.ok()) {
+    return s;
   }
   const Eigen::Matrix3d& k = intrinsics.K;
   if (!k.allFinite()) return absl::InvalidArgumentError("intrinsics.K: not finite");

@@ -19,6 +19,7 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 #include "core/types.h"
 
 namespace roadcalib {
@@ -28,8 +29,12 @@ namespace roadcalib {
 inline constexpr int kMaxImageSidePx = 65536;
 inline constexpr int64_t kMaxImagePixels = int64_t{1} << 27;
 
-// Checks image size in 1..kMaxImageSidePx a side and at most kMaxImagePixels, finite K with fx,
-// fy > 0, a supported distortion length, finite values.
+// INVALID_ARGUMENT naming `field` unless width and height lie in 1..kMaxImageSidePx and their
+// product within kMaxImagePixels (64-bit, so that a wire's uint32 is checked before narrowing).
+absl::Status ValidateImageSize(int64_t width_px, int64_t height_px, absl::string_view field);
+
+// Checks the image size (ValidateImageSize), finite K with fx, fy > 0, a supported distortion
+// length, finite values.
 absl::Status ValidateIntrinsics(const CameraIntrinsics& intrinsics);
 
 // Whether the principal point lies within half an image of the image. Decentred and cropped

@@ -47,12 +47,10 @@ v1::CameraIntrinsics ToProto(const CameraIntrinsics& in) {
 absl::StatusOr<CameraIntrinsics> FromProto(const v1::CameraIntrinsics& in,
                                            const std::string& field) {
   CameraIntrinsics out;
-  if (in.image_width_px() == 0 || in.image_height_px() == 0 ||
-      in.image_width_px() > kMaxImageSidePx || in.image_height_px() > kMaxImageSidePx ||
-      static_cast<int64_t>(in.image_width_px()) * in.image_height_px() > kMaxImagePixels) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        field, ".image_width_px/image_height_px: must be in 1..", kMaxImageSidePx, " and ",
-        kMaxImagePixels, " px in all, got ", in.image_width_px(), "x", in.image_height_px()));
+  if (absl::Status s = ValidateImageSize(in.image_width_px(), in.image_height_px(),
+                                         absl::StrCat(field, ".image_width_px/image_height_px"));
+      !s.ok()) {
+    return s;
   }
   const double values[] = {in.fx_px(), in.fy_px(), in.cx_px(), in.cy_px(), in.skew()};
   const char* names[] = {"fx_px", "fy_px", "cx_px", "cy_px", "skew"};

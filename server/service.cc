@@ -617,11 +617,9 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
     const int expected = 2 * board.inner_corners_cols * board.inner_corners_rows;
     const uint32_t width = req.corners().image_width_px(), height = req.corners().image_height_px();
     // The limits of ValidateIntrinsics, for the intrinsics this call produces.
-    if (width == 0 || height == 0 || width > kMaxImageSidePx || height > kMaxImageSidePx ||
-        static_cast<int64_t>(width) * height > kMaxImagePixels) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("corners.image_width_px/image_height_px: must be in 1..", kMaxImageSidePx,
-                       " and ", kMaxImagePixels, " px in all, got ", width, "x", height));
+    if (absl::Status s = ValidateImageSize(width, height, "corners.image_width_px/image_height_px");
+        !s.ok()) {
+      return s;
     }
     for (int i = 0; i < req.corners().views_size(); ++i) {
       const v1::CornerView& v = req.corners().views(i);
