@@ -19,12 +19,21 @@ namespace {
 
 static_assert(std::endian::native == std::endian::little, "the table is little-endian");
 constexpr char kMagic[4] = {'R', 'C', 'P', 'T'};
-constexpr uint32_t kFormat = 1;
+// Format 1: one byte per cell (0 exact, 1 interpolate). Format 2: a uint32 per cell (0 exact, 1
+// interpolate, k >= 2 the cell's fine block k - 2), then the fine blocks.
+constexpr uint32_t kFormatCellBytes = 1;
+constexpr uint32_t kFormat = 2;
 constexpr size_t kHeaderBytes = 64;
 constexpr double kSigmaTolerance = 0.2;
 // Largest relative change of the exact sigma between neighbouring whole pixels of a cell that
 // interpolates: more is a step in the sigma, which bilinear blending cannot follow.
 constexpr double kSigmaStepPerPixel = 0.2;
+// The same between the corners of a fine block's one-pixel sub-cell. Tighter: those cells lie
+// where the sigma steps (kerbs' bands, regions' borders), and a step between two whole pixels
+// shows in full at the sub-pixel points next to it; at 0.2 the share of sub-pixel queries whose
+// sigma is more than 20% off tripled (site 3: 32 of 127k, against 10 with one level), at 0.1 it
+// is 21, and the table answers 3.9 M px/s instead of 4.6 M (one level: 2.3 M).
+constexpr double kFineSigmaStep = 0.1;
 
 struct Node {
   float p[3];
@@ -43,7 +52,15 @@ struct Header {
   uint32_t stride;
   uint32_t nodes_x;
   uint32_t nodes_y;
+  uint32_t fine_blocks;  // format 2
 };
+
+// A fine block: a cell's whole pixels as nodes ((stride + 1)^2, its corners included, row-major),
+// then one flag per one-pixel sub-cell (1 = interpolate), padded to 8 bytes.
+size_t FineBlockBytes(int stride) {
+  const size_t flags = static_cast<size_t>(stride) * stride;
+  return sizeof(Node) * (stride + 1) * (stride + 1) + (flags + 7) / 8 * 8;
+}
 
 // fn(j) for every j in [0, n), rows split among up to `threads` threads (the exact locator is
 // thread-safe). Falls back to one thread if none can be started.
@@ -98,8 +115,10 @@ PixelLocation Blend(const Node* n00, const Node* n10, const Node* n01, const Nod
 
 class TableLocator final : public PixelLocator {
  public:
+  // `cells8` (format 1) or `cells32` (format 2) holds the cells' flags; `fine` the fine blocks.
   TableLocator(std::shared_ptr<const void> keepalive, const Header& h, const Node* nodes,
-               const uint8_t* cells, std::unique_ptr<PixelLocator> exact)
+               const uint8_t* cells8, const uint32_t* cells32, const uint8_t* fine,
+               std::unique_ptr<PixelLocator> exact)
       : keepalive_(std::move(keepalive)),
         width_(h.width),
         height_(h.height),
@@ -107,7 +126,10 @@ class TableLocator final : public PixelLocator {
         nodes_x_(h.nodes_x),
         nodes_y_(h.nodes_y),
         nodes_(nodes),
-        cells_(cells),
+        cells8_(cells8),
+        cells32_(cells32),
+        fine_(fine),
+        fine_bytes_(FineBlockBytes(stride_)),
         exact_(std::move(exact)) {}
 
   PixelLocation Locate(const Eigen::Vector2d& px) const override {
@@ -118,10 +140,25 @@ class TableLocator final : public PixelLocator {
       return exact_->Locate(px);
     }
     const int i = static_cast<int>(fu), j = static_cast<int>(fv);
-    if (!cells_[static_cast<size_t>(j) * (nodes_x_ - 1) + i]) return exact_->Locate(px);
-    const Node* row0 = nodes_ + static_cast<size_t>(j) * nodes_x_ + i;
-    const Node* row1 = row0 + nodes_x_;
-    return Blend(row0, row0 + 1, row1, row1 + 1, fu - i, fv - j);
+    const size_t cell = static_cast<size_t>(j) * (nodes_x_ - 1) + i;
+    const uint32_t flag = cells32_ != nullptr ? cells32_[cell] : cells8_[cell];
+    if (flag == 1) {
+      const Node* row0 = nodes_ + static_cast<size_t>(j) * nodes_x_ + i;
+      const Node* row1 = row0 + nodes_x_;
+      return Blend(row0, row0 + 1, row1, row1 + 1, fu - i, fv - j);
+    }
+    if (flag == 0) return exact_->Locate(px);
+    // The cell's one-pixel sub-cells.
+    const uint8_t* block = fine_ + (flag - 2) * fine_bytes_;
+    const double x = px.x() - static_cast<double>(i) * stride_,
+                 y = px.y() - static_cast<double>(j) * stride_;
+    const int c = std::min(static_cast<int>(x), stride_ - 1),
+              b = std::min(static_cast<int>(y), stride_ - 1);
+    const int side = stride_ + 1;
+    const uint8_t* flags = block + sizeof(Node) * side * side;
+    if (!flags[b * stride_ + c]) return exact_->Locate(px);
+    const Node* n = reinterpret_cast<const Node*>(block) + b * side + c;
+    return Blend(n, n + 1, n + side, n + side + 1, x - c, y - b);
   }
 
   PointProjection Project(const Eigen::Vector3d& p_lidar_m) const override {
@@ -132,7 +169,10 @@ class TableLocator final : public PixelLocator {
   std::shared_ptr<const void> keepalive_;
   int width_, height_, stride_, nodes_x_, nodes_y_;
   const Node* nodes_;
-  const uint8_t* cells_;
+  const uint8_t* cells8_;
+  const uint32_t* cells32_;
+  const uint8_t* fine_;
+  size_t fine_bytes_;
   std::unique_ptr<PixelLocator> exact_;
 };
 
@@ -173,14 +213,8 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
   // Nodes reach the last pixel centre; beyond it a cell falls back.
   const int nx = (width - 1 + s - 1) / s + 1, ny = (height - 1 + s - 1) / s + 1;
   const size_t cells_x = nx - 1, cells_y = ny - 1;
-  std::string out(kHeaderBytes + sizeof(Node) * nx * ny + cells_x * cells_y, '\0');
-  Header h{{'R', 'C', 'P', 'T'},         kFormat,
-           static_cast<uint32_t>(width), static_cast<uint32_t>(height),
-           static_cast<uint32_t>(s),     static_cast<uint32_t>(nx),
-           static_cast<uint32_t>(ny)};
-  std::memcpy(out.data(), &h, sizeof(h));
-  Node* nodes = reinterpret_cast<Node*>(out.data() + kHeaderBytes);
-  uint8_t* cells = reinterpret_cast<uint8_t*>(out.data() + kHeaderBytes + sizeof(Node) * nx * ny);
+  std::vector<Node> node_store(static_cast<size_t>(nx) * ny);
+  Node* nodes = node_store.data();
   const int threads =
       options.threads > 0
           ? options.threads
@@ -236,75 +270,190 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
           agrees(a, a, b, b, 0, 0.5, Eigen::Vector2d(i * s, (j + 0.5) * s), &v_err[k], &v_sigma[k]);
     }
   });
+  auto node_sigma = [](const Node& n) {
+    return std::sqrt(static_cast<double>(n.cov[0]) + n.cov[3] + n.cov[5]);
+  };
+  auto sigma_close = [](double p, double q) {
+    return std::abs(p - q) <= kSigmaStepPerPixel * std::max(p, q);
+  };
+  // Whether cell (i, j) interpolates from its four nodes: its edges' midpoints, its centre, then
+  // every whole pixel.
+  auto coarse_cell = [&](size_t i, size_t j, std::vector<double>& sig, double* worst) {
+    const bool edges = h_ok[j * cells_x + i] && h_ok[(j + 1) * cells_x + i] && v_ok[j * nx + i] &&
+                       v_ok[j * nx + i + 1];
+    if (!edges) return false;
+    const Node* a = nodes + j * nx + i;
+    *worst = std::max({h_err[j * cells_x + i], h_err[(j + 1) * cells_x + i], v_err[j * nx + i],
+                       v_err[j * nx + i + 1]});
+    double centre_sigma = 0;
+    if (!agrees(a, a + 1, a + nx, a + nx + 1, 0.5, 0.5,
+                Eigen::Vector2d((i + 0.5) * s, (j + 0.5) * s), worst, &centre_sigma)) {
+      return false;
+    }
+    // Then every whole pixel of the cell: a kerb's step, a minor level or a step's sigma
+    // switching on can lie between the five points above, and the table would answer across it
+    // (0.7 m off, or a bound a tenth of the exact one, at 0.03-0.2% of a site's pixels). A jump
+    // of the position inside a cell shows at the whole pixels beside it, since bilinear blending
+    // spreads it over the cell; a jump of the sigma need not (it may lie between two whole
+    // pixels that each agree), so neighbouring whole pixels' exact sigmas must also lie within
+    // kSigmaStepPerPixel of each other. A smooth sigma changes by a few per cent a pixel (it
+    // grows as the range squared); 10% instead of 20% left the worst sigma between whole pixels
+    // as it was (37% off on site 3) and cost 6 points of interpolated cells.
+    sig.assign(static_cast<size_t>(s + 1) * (s + 1), 0);
+    for (int b = 0; b <= s; ++b) {
+      for (int c = 0; c <= s; ++c) {
+        double& se = sig[static_cast<size_t>(b) * (s + 1) + c];
+        const bool edge_b = b == 0 || b == s, edge_c = c == 0 || c == s;
+        if (edge_b && edge_c) {
+          se = node_sigma(a[(b == s ? nx : 0) + (c == s ? 1 : 0)]);
+        } else if (edge_b && 2 * c == s) {  // checked above, as a horizontal edge's midpoint
+          se = h_sigma[(j + (b == s ? 1 : 0)) * cells_x + i];
+        } else if (edge_c && 2 * b == s) {  // a vertical edge's midpoint
+          se = v_sigma[j * nx + i + (c == s ? 1 : 0)];
+        } else if (2 * b == s && 2 * c == s) {  // the centre
+          se = centre_sigma;
+        } else if (!agrees(a, a + 1, a + nx, a + nx + 1, static_cast<double>(c) / s,
+                           static_cast<double>(b) / s,
+                           Eigen::Vector2d(static_cast<double>(i * s + c),
+                                           static_cast<double>(j * s + b)),
+                           worst, &se)) {
+          return false;
+        }
+        if (c > 0 && !sigma_close(se, sig[static_cast<size_t>(b) * (s + 1) + c - 1])) return false;
+        if (b > 0 && !sigma_close(se, sig[static_cast<size_t>(b - 1) * (s + 1) + c])) return false;
+      }
+    }
+    return true;
+  };
+  // A cell that does not interpolate gets a fine block when some of its one-pixel sub-cells do:
+  // the same checks one level down (four ok nodes with one hole flag, sigmas within
+  // kSigmaStepPerPixel along the sub-cell's edges, its centre within the bound). This answers the
+  // far rows and the ground beside a kerb's line from the table too; a sub-cell that a status
+  // border or a step crosses still falls back. Appends the block to `out`.
+  const int side = s + 1;
+  auto fine_block = [&](size_t i, size_t j, std::vector<Node>& fn, std::string* out,
+                        int64_t* subcells, double* worst) {
+    fn.assign(static_cast<size_t>(side) * side, Node{});
+    bool any_ok = false;
+    for (int b = 0; b <= s; ++b) {
+      for (int c = 0; c <= s; ++c) {
+        Node& n = fn[static_cast<size_t>(b) * side + c];
+        if ((b == 0 || b == s) && (c == 0 || c == s)) {
+          n = nodes[(j + (b == s ? 1 : 0)) * nx + i + (c == s ? 1 : 0)];
+        } else {
+          n = ToNode(exact.Locate(
+              Eigen::Vector2d(static_cast<double>(i * s + c), static_cast<double>(j * s + b))));
+        }
+        any_ok = any_ok || ok_node(&n);
+      }
+    }
+    if (!any_ok) return false;
+    std::string flags(FineBlockBytes(s) - sizeof(Node) * side * side, '\0');
+    int64_t count = 0;
+    double cell_worst = 0;
+    // Whether the sub-cells' horizontal (row b, column c: b * s + c) and vertical (b * side + c)
+    // edges' midpoints agree: -1 not yet checked.
+    std::vector<int8_t> h_memo(static_cast<size_t>(side) * s, -1), v_memo(h_memo.size(), -1);
+    for (int b = 0; b < s; ++b) {
+      for (int c = 0; c < s; ++c) {
+        const Node* n00 = &fn[static_cast<size_t>(b) * side + c];
+        const Node* q[4] = {n00, n00 + 1, n00 + side, n00 + side + 1};
+        bool ok = true;
+        for (const Node* n : q) ok = ok && ok_node(n) && n->hole == n00->hole;
+        if (!ok) continue;
+        const double sg[4] = {node_sigma(*q[0]), node_sigma(*q[1]), node_sigma(*q[2]),
+                              node_sigma(*q[3])};
+        auto close = [](double p, double q) {
+          return std::abs(p - q) <= kFineSigmaStep * std::max(p, q);
+        };
+        if (!close(sg[0], sg[1]) || !close(sg[2], sg[3]) || !close(sg[0], sg[2]) ||
+            !close(sg[1], sg[3])) {
+          continue;
+        }
+        if (!agrees(q[0], q[1], q[2], q[3], 0.5, 0.5,
+                    Eigen::Vector2d(i * s + c + 0.5, j * s + b + 0.5), &cell_worst)) {
+          continue;
+        }
+        // Then its edges' midpoints, each shared with the neighbouring sub-cell.
+        auto edge = [&](int8_t& memo, const Node* p0, const Node* p1, double fx, double fy,
+                        const Eigen::Vector2d& px) {
+          if (memo < 0) memo = agrees(p0, p1, p0, p1, fx, fy, px, &cell_worst) ? 1 : 0;
+          return memo == 1;
+        };
+        const double u0 = static_cast<double>(i * s + c), v0 = static_cast<double>(j * s + b);
+        if (!edge(h_memo[b * s + c], q[0], q[1], 0.5, 0, {u0 + 0.5, v0}) ||
+            !edge(h_memo[(b + 1) * s + c], q[2], q[3], 0.5, 0, {u0 + 0.5, v0 + 1}) ||
+            !edge(v_memo[b * side + c], q[0], q[2], 0.5, 0, {u0, v0 + 0.5}) ||
+            !edge(v_memo[b * side + c + 1], q[1], q[3], 0.5, 0, {u0 + 1, v0 + 0.5})) {
+          continue;
+        }
+        flags[static_cast<size_t>(b) * s + c] = 1;
+        ++count;
+      }
+    }
+    if (count == 0) return false;
+    out->append(reinterpret_cast<const char*>(fn.data()), sizeof(Node) * fn.size());
+    out->append(flags);
+    *subcells += count;
+    *worst = std::max(*worst, cell_worst);
+    return true;
+  };
   PixelTableReport rep;
-  std::vector<int64_t> row_interpolated(cells_y, 0);
+  std::vector<int64_t> row_interpolated(cells_y, 0), row_fine(cells_y, 0), row_subcells(cells_y, 0);
   std::vector<double> row_worst(cells_y, 0);
+  std::vector<std::string> row_blocks(cells_y);
+  std::vector<uint32_t> cell_flag(cells_x * cells_y, 0);
   ForEachRow(static_cast<int>(cells_y), threads, [&](int row) {
     const size_t j = static_cast<size_t>(row);
     std::vector<double> sigma_scratch;
+    std::vector<Node> fine_scratch;
     for (size_t i = 0; i < cells_x; ++i) {
-      const bool edges = h_ok[j * cells_x + i] && h_ok[(j + 1) * cells_x + i] && v_ok[j * nx + i] &&
-                         v_ok[j * nx + i + 1];
-      if (!edges) continue;
-      const Node* a = nodes + j * nx + i;
-      double worst = std::max({h_err[j * cells_x + i], h_err[(j + 1) * cells_x + i],
-                               v_err[j * nx + i], v_err[j * nx + i + 1]});
-      double centre_sigma = 0;
-      if (!agrees(a, a + 1, a + nx, a + nx + 1, 0.5, 0.5,
-                  Eigen::Vector2d((i + 0.5) * s, (j + 0.5) * s), &worst, &centre_sigma)) {
-        continue;
+      double worst = 0;
+      if (coarse_cell(i, j, sigma_scratch, &worst)) {
+        cell_flag[j * cells_x + i] = 1;
+        ++row_interpolated[j];
+        row_worst[j] = std::max(row_worst[j], worst);
+      } else if (s > 1 && options.fine_blocks &&
+                 fine_block(i, j, fine_scratch, &row_blocks[j], &row_subcells[j], &row_worst[j])) {
+        // Numbered within the row for now; offset by the rows above below.
+        cell_flag[j * cells_x + i] = static_cast<uint32_t>(2 + row_fine[j]++);
       }
-      // Then every whole pixel of the cell: a kerb's step, a minor level or a step's sigma
-      // switching on can lie between the five points above, and the table would answer across it
-      // (0.7 m off, or a bound a tenth of the exact one, at 0.03-0.2% of a site's pixels). A jump
-      // of the position inside a cell shows at the whole pixels beside it, since bilinear blending
-      // spreads it over the cell; a jump of the sigma need not (it may lie between two whole
-      // pixels that each agree), so neighbouring whole pixels' exact sigmas must also lie within
-      // kSigmaStepPerPixel of each other. A smooth sigma changes by a few per cent a pixel (it
-      // grows as the range squared); 10% instead of 20% left the worst sigma between whole pixels
-      // as it was (37% off on site 3) and cost 6 points of interpolated cells.
-      bool all = true;
-      std::vector<double>& sig = sigma_scratch;
-      sig.assign(static_cast<size_t>(s + 1) * (s + 1), 0);
-      for (int b = 0; b <= s && all; ++b) {
-        for (int c = 0; c <= s && all; ++c) {
-          double& se = sig[static_cast<size_t>(b) * (s + 1) + c];
-          const bool edge_b = b == 0 || b == s, edge_c = c == 0 || c == s;
-          if (edge_b && edge_c) {
-            const Node* n = a + (b == s ? nx : 0) + (c == s ? 1 : 0);
-            se = std::sqrt(static_cast<double>(n->cov[0]) + n->cov[3] + n->cov[5]);
-          } else if (edge_b && 2 * c == s) {  // checked above, as a horizontal edge's midpoint
-            se = h_sigma[(j + (b == s ? 1 : 0)) * cells_x + i];
-          } else if (edge_c && 2 * b == s) {  // a vertical edge's midpoint
-            se = v_sigma[j * nx + i + (c == s ? 1 : 0)];
-          } else if (2 * b == s && 2 * c == s) {  // the centre
-            se = centre_sigma;
-          } else {
-            all = agrees(
-                a, a + 1, a + nx, a + nx + 1, static_cast<double>(c) / s,
-                static_cast<double>(b) / s,
-                Eigen::Vector2d(static_cast<double>(i * s + c), static_cast<double>(j * s + b)),
-                &worst, &se);
-          }
-          auto close = [](double p, double q) {
-            return std::abs(p - q) <= kSigmaStepPerPixel * std::max(p, q);
-          };
-          if (all && c > 0) all = close(se, sig[static_cast<size_t>(b) * (s + 1) + c - 1]);
-          if (all && b > 0) all = close(se, sig[static_cast<size_t>(b - 1) * (s + 1) + c]);
-        }
-      }
-      if (!all) continue;
-      cells[j * cells_x + i] = 1;
-      ++row_interpolated[j];
-      row_worst[j] = std::max(row_worst[j], worst);
     }
   });
+  int64_t fine_blocks = 0, subcells = 0;
   for (size_t j = 0; j < cells_y; ++j) {
+    for (size_t i = 0; i < cells_x; ++i) {
+      if (cell_flag[j * cells_x + i] >= 2) cell_flag[j * cells_x + i] += fine_blocks;
+    }
+    fine_blocks += row_fine[j];
+    subcells += row_subcells[j];
     rep.interpolated_cells += row_interpolated[j];
     rep.max_checked_error_m = std::max(rep.max_checked_error_m, row_worst[j]);
   }
+  if (fine_blocks > std::numeric_limits<uint32_t>::max() - 2) {
+    return absl::ResourceExhaustedError("pixel table: too many fine blocks");
+  }
+  const size_t cell_bytes = (sizeof(uint32_t) * cell_flag.size() + 7) / 8 * 8;
+  std::string out;
+  out.reserve(kHeaderBytes + sizeof(Node) * node_store.size() + cell_bytes +
+              FineBlockBytes(s) * fine_blocks);
+  Header h{{'R', 'C', 'P', 'T'},         kFormat,
+           static_cast<uint32_t>(width), static_cast<uint32_t>(height),
+           static_cast<uint32_t>(s),     static_cast<uint32_t>(nx),
+           static_cast<uint32_t>(ny),    static_cast<uint32_t>(fine_blocks)};
+  out.assign(kHeaderBytes, '\0');
+  std::memcpy(out.data(), &h, sizeof(h));
+  out.append(reinterpret_cast<const char*>(node_store.data()), sizeof(Node) * node_store.size());
+  out.append(reinterpret_cast<const char*>(cell_flag.data()), sizeof(uint32_t) * cell_flag.size());
+  out.resize(kHeaderBytes + sizeof(Node) * node_store.size() + cell_bytes, '\0');
+  for (const std::string& b : row_blocks) out.append(b);
   rep.nodes = static_cast<int64_t>(nx) * ny;
   rep.cells = static_cast<int64_t>(cells_x * cells_y);
+  rep.fine_blocks = fine_blocks;
+  rep.interpolated_subcells = subcells;
+  rep.interpolated_area_share =
+      (static_cast<double>(rep.interpolated_cells) * s * s + static_cast<double>(subcells)) /
+      (static_cast<double>(rep.cells) * s * s);
   rep.bytes = static_cast<int64_t>(out.size());
   rep.build_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   if (report != nullptr) *report = rep;
@@ -324,7 +473,9 @@ absl::StatusOr<std::unique_ptr<PixelLocator>> CreateTableLocator(
   if (reinterpret_cast<uintptr_t>(data) % alignof(Node) != 0) return bad("misaligned bytes");
   Header h;
   std::memcpy(&h, data, sizeof(h));
-  if (h.format != kFormat) return bad(absl::StrCat("unknown format ", h.format));
+  if (h.format != kFormat && h.format != kFormatCellBytes) {
+    return bad(absl::StrCat("unknown format ", h.format));
+  }
   if (static_cast<int>(h.width) != width || static_cast<int>(h.height) != height) {
     return bad(absl::StrCat("built for ", h.width, " x ", h.height, ", the camera is ", width,
                             " x ", height));
@@ -333,31 +484,67 @@ absl::StatusOr<std::unique_ptr<PixelLocator>> CreateTableLocator(
       h.nodes_y != (h.height - 1 + h.stride - 1) / h.stride + 1) {
     return bad("node grid does not match the image size and stride");
   }
+  const bool wide = h.format == kFormat;
   const size_t nodes = static_cast<size_t>(h.nodes_x) * h.nodes_y;
   const size_t cells = static_cast<size_t>(h.nodes_x - 1) * (h.nodes_y - 1);
-  if (size != kHeaderBytes + nodes * sizeof(Node) + cells) {
-    return bad(
-        absl::StrCat(size, " bytes, expected ", kHeaderBytes + nodes * sizeof(Node) + cells));
-  }
+  const size_t cell_bytes = wide ? (sizeof(uint32_t) * cells + 7) / 8 * 8 : cells;
+  const size_t fine_blocks = wide ? h.fine_blocks : 0;
+  const size_t block_bytes = FineBlockBytes(static_cast<int>(h.stride));
+  const size_t expected =
+      kHeaderBytes + nodes * sizeof(Node) + cell_bytes + fine_blocks * block_bytes;
+  if (size != expected) return bad(absl::StrCat(size, " bytes, expected ", expected));
   const Node* n = reinterpret_cast<const Node*>(data + kHeaderBytes);
-  const uint8_t* c = data + kHeaderBytes + nodes * sizeof(Node);
-  // An interpolated cell must rest on four finite ok nodes.
+  const uint8_t* c8 = wide ? nullptr : data + kHeaderBytes + nodes * sizeof(Node);
+  const uint32_t* c32 =
+      wide ? reinterpret_cast<const uint32_t*>(data + kHeaderBytes + nodes * sizeof(Node))
+           : nullptr;
+  const uint8_t* fine = data + kHeaderBytes + nodes * sizeof(Node) + cell_bytes;
+  // An interpolated cell or sub-cell must rest on four finite ok nodes.
+  auto good_node = [](const Node* q) {
+    bool finite = q->status == static_cast<uint8_t>(LocateStatus::kOk);
+    for (float v : q->p) finite = finite && std::isfinite(v);
+    for (float v : q->cov) finite = finite && !std::isnan(v);
+    return finite;
+  };
+  const int side = static_cast<int>(h.stride) + 1;
+  std::vector<uint8_t> block_used(fine_blocks, 0);
   for (size_t j = 0; j + 1 < h.nodes_y; ++j) {
     for (size_t i = 0; i + 1 < h.nodes_x; ++i) {
-      const uint8_t flag = c[j * (h.nodes_x - 1) + i];
-      if (flag > 1) return bad(absl::StrCat("cell ", i, ",", j, ": bad flag"));
-      if (!flag) continue;
-      for (const Node* q : {n + j * h.nodes_x + i, n + j * h.nodes_x + i + 1,
-                            n + (j + 1) * h.nodes_x + i, n + (j + 1) * h.nodes_x + i + 1}) {
-        bool finite = q->status == static_cast<uint8_t>(LocateStatus::kOk);
-        for (float v : q->p) finite = finite && std::isfinite(v);
-        for (float v : q->cov) finite = finite && !std::isnan(v);
-        if (!finite) return bad(absl::StrCat("cell ", i, ",", j, ": rests on a bad node"));
+      const size_t k = j * (h.nodes_x - 1) + i;
+      const uint32_t flag = wide ? c32[k] : c8[k];
+      if (flag == 0) continue;
+      if (flag == 1) {
+        for (const Node* q : {n + j * h.nodes_x + i, n + j * h.nodes_x + i + 1,
+                              n + (j + 1) * h.nodes_x + i, n + (j + 1) * h.nodes_x + i + 1}) {
+          if (!good_node(q)) return bad(absl::StrCat("cell ", i, ",", j, ": rests on a bad node"));
+        }
+        continue;
+      }
+      if (!wide || flag - 2 >= fine_blocks || block_used[flag - 2]) {
+        return bad(absl::StrCat("cell ", i, ",", j, ": bad flag"));
+      }
+      block_used[flag - 2] = 1;
+      const uint8_t* block = fine + (flag - 2) * block_bytes;
+      const Node* fn = reinterpret_cast<const Node*>(block);
+      const uint8_t* sub = block + sizeof(Node) * side * side;
+      for (int b = 0; b + 1 < side; ++b) {
+        for (int a = 0; a + 1 < side; ++a) {
+          const uint8_t f = sub[b * (side - 1) + a];
+          if (f > 1) return bad(absl::StrCat("cell ", i, ",", j, ": bad sub-cell flag"));
+          if (!f) continue;
+          const Node* q = fn + b * side + a;
+          for (const Node* r : {q, q + 1, q + side, q + side + 1}) {
+            if (!good_node(r)) {
+              return bad(absl::StrCat("cell ", i, ",", j, " sub-cell ", a, ",", b,
+                                      ": rests on a bad node"));
+            }
+          }
+        }
       }
     }
   }
   return std::unique_ptr<PixelLocator>(
-      new TableLocator(std::move(keepalive), h, n, c, std::move(exact)));
+      new TableLocator(std::move(keepalive), h, n, c8, c32, fine, std::move(exact)));
 }
 
 }  // namespace roadcalib

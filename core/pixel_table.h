@@ -4,20 +4,24 @@
 // BuildPixelTable samples an exact locator (the ray cast) on a node grid of `stride_px` pixels
 // (node (i, j) at raw pixel (i * stride, j * stride)) and stores each node's LiDAR-frame point,
 // covariance, status and hole flag. A query interpolates its cell's four nodes bilinearly. A cell
-// is marked exact -- the query falls back to the exact locator -- unless its four nodes are ok with
-// the same hole flag and the interpolation agrees with the exact answer, at every whole pixel of
-// the cell (its centre and edges' midpoints first), to within the stated bound (options: 1 cm, or
-// a fifth of the position's own 1-sigma uncertainty where that is larger; 3-D, metres), and its
-// uncertainty's scale to within 20% (the surface's sigma steps between regions, and a step's term
-// switches on near a kerb). Between whole pixels a jump inside a cell (a kerb's step) can show up
-// to about twice what the whole pixels beside it show.
-// Status borders (road edges, the horizon) and the far rows, where depth changes fastest, fall
-// back; the rest answers from the table.
+// interpolates only if its four nodes are ok with the same hole flag and the interpolation agrees
+// with the exact answer, at every whole pixel of the cell (its centre and edges' midpoints first),
+// to within the stated bound (options: 1 cm, or a fifth of the position's own 1-sigma uncertainty
+// where that is larger; 3-D, metres), and its uncertainty's scale to within 20% (the surface's
+// sigma steps between regions, and a step's term switches on near a kerb). A cell that does not
+// gets a fine block: its whole pixels as nodes, and the same checks on each one-pixel sub-cell
+// (at its centre). What neither level passes -- a sub-cell that a status border (road edge,
+// horizon) or a kerb's step crosses -- falls back to the exact locator; the rest answers from the
+// table in O(1). Between checked points a jump inside a cell can show up to about twice what the
+// checked points beside it show.
 //
-// Bytes (little-endian, 8-byte aligned): a 64-byte header ("RCPT", format, width, height, stride,
-// nodes_x, nodes_y), nodes_x * nodes_y nodes of 40 bytes (x, y, z, cov xx xy xz yy yz zz as
-// float32, status, hole flag, 2 pad), then one byte per cell (1 = interpolate). The table does not
-// copy them: the caller keeps them alive (e.g. an mmap of the registry's blob).
+// Bytes (little-endian, 8-byte aligned): a 64-byte header ("RCPT", format 2, width, height,
+// stride, nodes_x, nodes_y, fine_blocks), nodes_x * nodes_y nodes of 40 bytes (x, y, z, cov xx xy
+// xz yy yz zz as float32, status, hole flag, 2 pad), one uint32 per cell (0 exact, 1 interpolate,
+// k >= 2 fine block k - 2) padded to 8 bytes, then the fine blocks: (stride + 1)^2 nodes
+// (row-major, the cell's corners included) and stride^2 sub-cell flags (1 = interpolate), padded to
+// 8 bytes. Format 1 (one byte per cell, no fine blocks) still loads. The table does not copy the
+// bytes: the caller keeps them alive (e.g. an mmap of the registry's blob).
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -35,6 +39,9 @@ struct PixelTableOptions {
   // 1-sigma uncertainty): at 0.2 sigma an independent error adds 2% to the total RMS.
   double max_interpolation_error_m = 0.01;
   double max_interpolation_error_sigma_share = 0.2;
+  // Give the cells that do not interpolate a fine block (their one-pixel sub-cells checked and
+  // interpolated in turn): about 4x the bytes at 1080p, 1.7x the pixels per second.
+  bool fine_blocks = true;
   // Threads sampling the exact locator (it is thread-safe); 0: one per core, at most 8.
   int threads = 0;
 };
@@ -43,7 +50,12 @@ absl::Status ValidatePixelTableOptions(const PixelTableOptions& options);
 struct PixelTableReport {
   int64_t nodes = 0;
   int64_t cells = 0;
-  int64_t interpolated_cells = 0;  // the others answer exactly
+  int64_t interpolated_cells = 0;     // from their four nodes
+  int64_t fine_blocks = 0;            // cells of the others with a fine block
+  int64_t interpolated_subcells = 0;  // one-pixel sub-cells of the fine blocks that interpolate
+  // Share of the cells' area that answers from the table (whole cells and fine sub-cells); the
+  // rest answers exactly.
+  double interpolated_area_share = 0;
   double max_checked_error_m = 0;  // largest interpolation error at the checked points it kept
   double build_seconds = 0;
   int64_t bytes = 0;

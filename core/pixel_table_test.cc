@@ -185,11 +185,17 @@ TEST(PixelTableTest, HoldsItsBoundOnAFittedRoadAtEveryWholePixel) {
   auto table = CreateTableLocator(keep, reinterpret_cast<const uint8_t*>(keep->data()),
                                   keep->size(), *PixelLocator::Create(*model), w, h);
   ASSERT_TRUE(table.ok()) << table.status();
-  std::printf("%lld of %lld cells interpolated (%.1f%%), built in %.2f s\n",
-              static_cast<long long>(report.interpolated_cells),
-              static_cast<long long>(report.cells),
-              100.0 * report.interpolated_cells / report.cells, report.build_seconds);
+  std::printf(
+      "%lld of %lld cells interpolated (%.1f%%), %lld fine blocks, %.1f%% of the area from the "
+      "table, %.1f MB, built in %.2f s\n",
+      static_cast<long long>(report.interpolated_cells), static_cast<long long>(report.cells),
+      100.0 * report.interpolated_cells / report.cells, static_cast<long long>(report.fine_blocks),
+      100 * report.interpolated_area_share, report.bytes / 1e6, report.build_seconds);
   EXPECT_GT(report.interpolated_cells, report.cells / 3);
+  // The fine blocks answer some of the rest from the table too.
+  EXPECT_GT(report.fine_blocks, 0);
+  EXPECT_GT(report.interpolated_area_share,
+            static_cast<double>(report.interpolated_cells) / report.cells + 0.02);
 
   std::mt19937 rng(3);
   std::uniform_int_distribution<int> wu(0, w - 1), wv(0, h - 1);
@@ -305,18 +311,85 @@ TEST(PixelTableTest, RefusesDamagedOrMismatchedBytes) {
   EXPECT_EQ(size.status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_NE(size.status().message().find("1920 x 1080"), std::string::npos) << size.status();
   // Every cell marked interpolated, including those over off-road or horizon nodes.
-  std::string all = good;
   const size_t cells = static_cast<size_t>(b.report.cells);
-  std::memset(all.data() + all.size() - cells, 1, cells);
+  const size_t cells_at = 64 + 40 * static_cast<size_t>(b.report.nodes);
+  std::string all = good;
+  for (size_t k = 0; k < cells; ++k) {
+    const uint32_t one = 1;
+    std::memcpy(all.data() + cells_at + 4 * k, &one, 4);
+  }
   absl::StatusOr<std::unique_ptr<PixelLocator>> bad = create(all);
   EXPECT_FALSE(bad.ok());
   EXPECT_NE(bad.status().message().find("bad node"), std::string::npos) << bad.status();
+  // A cell naming a fine block past the last, or one another cell names.
+  ASSERT_GT(b.report.fine_blocks, 1);
+  size_t first_fine = cells;
+  uint32_t flag = 0;
+  for (size_t k = 0; k < cells && first_fine == cells; ++k) {
+    std::memcpy(&flag, good.data() + cells_at + 4 * k, 4);
+    if (flag >= 2) first_fine = k;
+  }
+  ASSERT_LT(first_fine, cells);
+  for (const uint32_t wrong : {static_cast<uint32_t>(2 + b.report.fine_blocks), flag + 1}) {
+    std::string damaged = good;
+    std::memcpy(damaged.data() + cells_at + 4 * first_fine, &wrong, 4);
+    bad = create(damaged);
+    EXPECT_FALSE(bad.ok()) << wrong;
+    EXPECT_NE(bad.status().message().find("bad flag"), std::string::npos) << bad.status();
+  }
+  // Every sub-cell of every fine block marked interpolated: some rest on off-road whole pixels.
+  std::string subs = good;
+  const size_t blocks_at = cells_at + (4 * cells + 7) / 8 * 8, block_bytes = 40 * 25 + 16;
+  ASSERT_EQ(good.size(), blocks_at + block_bytes * b.report.fine_blocks);
+  for (int64_t k = 0; k < b.report.fine_blocks; ++k) {
+    std::memset(subs.data() + blocks_at + k * block_bytes + 40 * 25, 1, 16);
+  }
+  bad = create(subs);
+  EXPECT_FALSE(bad.ok());
+  EXPECT_NE(bad.status().message().find("sub-cell"), std::string::npos) << bad.status();
   PixelTableOptions o;
   o.stride_px = 0;
   EXPECT_FALSE(ValidatePixelTableOptions(o).ok());
   o = PixelTableOptions();
   o.max_interpolation_error_m = -1;
   EXPECT_FALSE(ValidatePixelTableOptions(o).ok());
+}
+
+// Tables stored before the fine blocks (format 1: one byte per cell) still load and answer as they
+// did: their interpolated cells from the table, the rest by the ray cast.
+TEST(PixelTableTest, LoadsFormatOneTables) {
+  PixelTableOptions options;
+  options.fine_blocks = false;
+  const Built b = Build(options);
+  const std::string& two = *b.bytes;
+  const size_t cells = static_cast<size_t>(b.report.cells);
+  const size_t cells_at = 64 + 40 * static_cast<size_t>(b.report.nodes);
+  ASSERT_EQ(two.size(), cells_at + (4 * cells + 7) / 8 * 8);  // no fine blocks
+  std::string one = two.substr(0, cells_at);
+  const uint32_t format = 1;
+  std::memcpy(one.data() + 4, &format, 4);
+  for (size_t k = 0; k < cells; ++k) {
+    uint32_t flag;
+    std::memcpy(&flag, two.data() + cells_at + 4 * k, 4);
+    ASSERT_LE(flag, 1u);
+    one.push_back(static_cast<char>(flag));
+  }
+  auto keep = std::make_shared<std::string>(one);
+  auto table = CreateTableLocator(keep, reinterpret_cast<const uint8_t*>(keep->data()),
+                                  keep->size(), *PixelLocator::Create(Model()), 1920, 1080);
+  ASSERT_TRUE(table.ok()) << table.status();
+  std::mt19937 rng(5);
+  std::uniform_real_distribution<double> u(-0.5, 1919.5), v(-0.5, 1079.5);
+  int ok = 0;
+  for (int k = 0; k < 20000; ++k) {
+    const Eigen::Vector2d px(u(rng), v(rng));
+    const PixelLocation a = b.table->Locate(px), c = (*table)->Locate(px);
+    ASSERT_EQ(a.status, c.status);
+    if (a.status != LocateStatus::kOk) continue;
+    ++ok;
+    EXPECT_EQ(a.p_lidar_m, c.p_lidar_m) << px.transpose();
+  }
+  EXPECT_GT(ok, 5000);
 }
 
 }  // namespace

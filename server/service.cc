@@ -1180,8 +1180,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
     v1::TrainMapperResponse* r = stored->mutable_report();
     r->set_pixel_table_bytes(static_cast<uint64_t>(table_report.bytes));
     r->set_pixel_table_stride_px(static_cast<uint32_t>(table_opts.stride_px));
-    r->set_pixel_table_interpolated_share(static_cast<double>(table_report.interpolated_cells) /
-                                          std::max<int64_t>(1, table_report.cells));
+    r->set_pixel_table_interpolated_share(table_report.interpolated_area_share);
     r->set_pixel_table_max_checked_error_m(table_report.max_checked_error_m);
     r->set_pixel_table_seconds(table_report.build_seconds);
   }

@@ -148,6 +148,19 @@ int InProcess(const Site& site, const std::string& work) {
                          *PixelLocator::Create(site.raycast), site.intrinsics.image_width_px,
                          site.intrinsics.image_height_px);
   if (!table.ok()) return 1;
+  // The same table without fine blocks: what the second level buys.
+  PixelTableOptions one_level;
+  one_level.fine_blocks = false;
+  PixelTableReport rep1;
+  absl::StatusOr<std::string> bytes1 = BuildPixelTable(
+      **exact, site.intrinsics.image_width_px, site.intrinsics.image_height_px, one_level, &rep1);
+  if (!bytes1.ok()) return 1;
+  auto keep1 = std::make_shared<std::string>(*std::move(bytes1));
+  absl::StatusOr<std::unique_ptr<PixelLocator>> table1 =
+      CreateTableLocator(keep1, reinterpret_cast<const uint8_t*>(keep1->data()), keep1->size(),
+                         *PixelLocator::Create(site.raycast), site.intrinsics.image_width_px,
+                         site.intrinsics.image_height_px);
+  if (!table1.ok()) return 1;
   // Interpolated share of the query pixels: the table's own path.
   std::vector<MapperModel> learned;
   for (MapperMethod m : {MapperMethod::kRandomForest, MapperMethod::kDecisionTree}) {
@@ -199,22 +212,28 @@ int InProcess(const Site& site, const std::string& work) {
   }
 
   const double table_pps = Throughput(**table, queries);
+  const double table1_pps = Throughput(**table1, queries);
   const double exact_pps = Throughput(**exact, queries);
   const double rf_pps = Throughput(**rf, queries);
   const double dt_pps = Throughput(**dt, queries);
   Line("### Locating pixels in process (one thread)\n");
   Line(absl::StrFormat(
       "Simulated site 1 (1920 x 1080), %zu random road pixels; pixel table every %d px: %.1f MB, "
-      "%.1f%% of its cells interpolated (the rest answer by the ray cast), built in %.2f s.\n",
+      "%.1f%% of its cells interpolated and %lld fine blocks, %.1f%% of the image's area from the "
+      "table (the rest answers by the ray cast), built in %.2f s. Without fine blocks: %.1f MB, "
+      "%.1f%% of the area, built in %.2f s.\n",
       queries.size(), PixelTableOptions().stride_px, rep.bytes / 1e6,
-      100.0 * rep.interpolated_cells / rep.cells, rep.build_seconds));
+      100.0 * rep.interpolated_cells / rep.cells, static_cast<long long>(rep.fine_blocks),
+      100 * rep.interpolated_area_share, rep.build_seconds, rep1.bytes / 1e6,
+      100 * rep1.interpolated_area_share, rep1.build_seconds));
   Line("| method | pixels/s/core | vs scikit-learn RF predict |");
   Line("|---|---|---|");
   auto row = [&](const char* name, double pps) {
     Line(absl::StrFormat("| %s | %.3g | %s |", name, pps,
                          sk_pps > 0 ? absl::StrFormat("%.1fx", pps / sk_pps) : "-"));
   };
-  row("pixel table (default)", table_pps);
+  row("pixel table (default: cells and fine blocks)", table_pps);
+  row("pixel table, cells only", table1_pps);
   row("ray cast", exact_pps);
   row("random forest (mapper)", rf_pps);
   row("decision tree (mapper)", dt_pps);
@@ -590,8 +609,8 @@ int Scale(const Site& site, const std::string& work) {
   std::filesystem::remove_all(root);
 
   // Image size: the pixel table's build time and size.
-  Line("| image | pixel table MB | build s | interpolated cells |");
-  Line("|---|---|---|---|");
+  Line("| image | pixel table MB | build s | interpolated cells | area from the table |");
+  Line("|---|---|---|---|---|");
   for (double scale : {2.0 / 3, 1.0, 2.0}) {
     MapperModel m = site.raycast;
     m.intrinsics.image_width_px = static_cast<int>(std::lround(1920 * scale));
@@ -604,9 +623,10 @@ int Scale(const Site& site, const std::string& work) {
              .ok()) {
       return 1;
     }
-    Line(absl::StrFormat("| %d x %d | %.1f | %.2f | %.1f%% |", m.intrinsics.image_width_px,
+    Line(absl::StrFormat("| %d x %d | %.1f | %.2f | %.1f%% | %.1f%% |", m.intrinsics.image_width_px,
                          m.intrinsics.image_height_px, rep.bytes / 1e6, rep.build_seconds,
-                         100.0 * rep.interpolated_cells / rep.cells));
+                         100.0 * rep.interpolated_cells / rep.cells,
+                         100 * rep.interpolated_area_share));
   }
   Line("");
   return 0;
