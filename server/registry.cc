@@ -576,6 +576,12 @@ bool IsSha256Hex(const std::string& s) {
 
 }  // namespace
 
+void Registry::MappedBlob::DropResidentPages() const {
+  // Harmless if it fails: the pages only stay counted. A read-only shared mapping of a file
+  // loses nothing (MADV_DONTNEED on it drops page-table entries, not the file's contents).
+  if (data != nullptr) ::madvise(const_cast<uint8_t*>(data), size, MADV_DONTNEED);
+}
+
 Registry::MappedBlob::~MappedBlob() {
   if (data != nullptr) ::munmap(const_cast<uint8_t*>(data), size);
 }

@@ -105,6 +105,9 @@ class Registry {
   struct MappedBlob {
     const uint8_t* data = nullptr;
     size_t size = 0;
+    // Unmaps the pages from this process's memory (its RSS) without changing the mapping: the
+    // next read of a page maps it again from the page cache, or from the file.
+    void DropResidentPages() const;
     ~MappedBlob();
   };
   absl::StatusOr<std::shared_ptr<const MappedBlob>> MapBlob(const std::string& site_id,

@@ -162,6 +162,9 @@ TEST_F(RegistryTest, BlobsAreContentAddressedMappedAndChecked) {
     ASSERT_TRUE(blob.ok()) << blob.status();
     ASSERT_EQ((*blob)->size, bytes.size());
     EXPECT_EQ(std::memcmp((*blob)->data, bytes.data(), bytes.size()), 0);
+    // Dropping the resident pages keeps the mapping: it reads the same bytes again.
+    (*blob)->DropResidentPages();
+    EXPECT_EQ(std::memcmp((*blob)->data, bytes.data(), bytes.size()), 0);
   }
   // The site's artifacts do not see the blobs directory.
   auto sensors = (*reg)->ListSensors("site-1", v1::ARTIFACT_KIND_MAPPER);
@@ -197,6 +200,9 @@ TEST_F(RegistryTest, PutBlobRepairsADamagedBlob) {
     auto blob = (*reg)->MapBlob("site-1", *sha);
     ASSERT_TRUE(blob.ok()) << blob.status();
     ASSERT_EQ((*blob)->size, bytes.size());
+    EXPECT_EQ(std::memcmp((*blob)->data, bytes.data(), bytes.size()), 0);
+    // Dropping the resident pages keeps the mapping: it reads the same bytes again.
+    (*blob)->DropResidentPages();
     EXPECT_EQ(std::memcmp((*blob)->data, bytes.data(), bytes.size()), 0);
   };
 

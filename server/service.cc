@@ -1166,6 +1166,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
     PixelTableOptions table_opts;
     if (o.pixel_table_stride_px() != 0)
       table_opts.stride_px = static_cast<int>(o.pixel_table_stride_px());
+    table_opts.fine_blocks = !o.pixel_table_cells_only();
     if (absl::Status s = ValidatePixelTableOptions(table_opts); !s.ok()) return OptionsError(s);
     absl::StatusOr<std::unique_ptr<PixelLocator>> exact = PixelLocator::Create(*model);
     if (!exact.ok()) return exact.status();
@@ -1261,6 +1262,8 @@ absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationSer
     locator =
         CreateTableLocator(*blob, (*blob)->data, (*blob)->size, *std::move(locator),
                            model->intrinsics.image_width_px, model->intrinsics.image_height_px);
+    // The checksum and the table's checks read every page; queries need few of them.
+    if (locator.ok()) (*blob)->DropResidentPages();
   }
   if (!locator.ok()) {
     return absl::DataLossError(absl::StrCat("mapper version ", mapper_version, " of '", camera_id,

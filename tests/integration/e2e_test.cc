@@ -430,6 +430,25 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
       differ += with_table[r].location.wgs84().lat_deg() != b.wgs84().lat_deg();
     }
     EXPECT_GT(differ, 0);  // the table was in use, so the comparison can tell
+    // Without fine blocks the table is smaller and answers less of the image itself; the same
+    // pixels locate.
+    v1::TrainMapperRequest cells_only;
+    cells_only.set_site_id("e2e-site");
+    cells_only.set_camera_id("cam-1");
+    cells_only.mutable_options()->set_pixel_table_cells_only(true);
+    absl::StatusOr<v1::TrainMapperResponse> coarse = c->TrainMapper(cells_only);
+    ASSERT_TRUE(coarse.ok()) << coarse.status();
+    const v1::TrainMapperResponse& fine = mapper->mapper().report();
+    EXPECT_GT(coarse->pixel_table_bytes(), 0u);
+    EXPECT_LT(coarse->pixel_table_bytes(), fine.pixel_table_bytes() / 2);
+    EXPECT_LT(coarse->pixel_table_interpolated_share() + 0.02,
+              fine.pixel_table_interpolated_share());
+    auto coarse_rows = client::LocatePixels(*c, "e2e-site", "cam-1", queries);
+    ASSERT_TRUE(coarse_rows.ok()) << coarse_rows.status();
+    ASSERT_EQ(coarse_rows->size(), queries.size());
+    for (size_t r = 0; r < queries.size(); ++r) {
+      EXPECT_EQ((*coarse_rows)[r].location.status(), with_table[r].location.status()) << r;
+    }
     ASSERT_TRUE(
         (*registry)->Publish("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1", *std::move(mapper)).ok());
   }
