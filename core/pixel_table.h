@@ -10,7 +10,8 @@
 // where that is larger; 3-D, metres), and its uncertainty's scale to within 20% (the surface's
 // sigma steps between regions, and a step's term switches on near a kerb). A cell that does not
 // gets a fine block: its whole pixels as nodes, and the same checks on each one-pixel sub-cell
-// (at its centre). What neither level passes -- a sub-cell that a status border (road edge,
+// (at its centre and its edges' midpoints; its corners' sigmas within 10% of each other). What
+// neither level passes -- a sub-cell that a status border (road edge,
 // horizon) or a kerb's step crosses -- falls back to the exact locator; the rest answers from the
 // table in O(1). Between checked points a jump inside a cell can show up to about twice what the
 // checked points beside it show.

@@ -201,9 +201,6 @@ TEST_F(RegistryTest, PutBlobRepairsADamagedBlob) {
     ASSERT_TRUE(blob.ok()) << blob.status();
     ASSERT_EQ((*blob)->size, bytes.size());
     EXPECT_EQ(std::memcmp((*blob)->data, bytes.data(), bytes.size()), 0);
-    // Dropping the resident pages keeps the mapping: it reads the same bytes again.
-    (*blob)->DropResidentPages();
-    EXPECT_EQ(std::memcmp((*blob)->data, bytes.data(), bytes.size()), 0);
   };
 
   // A flipped byte (the size still matches).

@@ -138,30 +138,25 @@ int InProcess(const Site& site, const std::string& work) {
   const std::vector<Eigen::Vector2d> queries(site.road_pixels.begin() + 200000,
                                              site.road_pixels.end());
   absl::StatusOr<std::unique_ptr<PixelLocator>> exact = PixelLocator::Create(site.raycast);
-  PixelTableReport rep;
-  absl::StatusOr<std::string> bytes = BuildPixelTable(**exact, site.intrinsics.image_width_px,
-                                                      site.intrinsics.image_height_px, {}, &rep);
-  if (!bytes.ok()) return 1;
-  auto keep = std::make_shared<std::string>(*std::move(bytes));
-  absl::StatusOr<std::unique_ptr<PixelLocator>> table =
-      CreateTableLocator(keep, reinterpret_cast<const uint8_t*>(keep->data()), keep->size(),
-                         *PixelLocator::Create(site.raycast), site.intrinsics.image_width_px,
-                         site.intrinsics.image_height_px);
-  if (!table.ok()) return 1;
+  if (!exact.ok()) return 1;
+  // A table over its own copy of the bytes.
+  auto make_table = [&](const PixelTableOptions& options,
+                        PixelTableReport* rep) -> absl::StatusOr<std::unique_ptr<PixelLocator>> {
+    absl::StatusOr<std::string> bytes = BuildPixelTable(
+        **exact, site.intrinsics.image_width_px, site.intrinsics.image_height_px, options, rep);
+    if (!bytes.ok()) return bytes.status();
+    auto keep = std::make_shared<std::string>(*std::move(bytes));
+    return CreateTableLocator(keep, reinterpret_cast<const uint8_t*>(keep->data()), keep->size(),
+                              *PixelLocator::Create(site.raycast), site.intrinsics.image_width_px,
+                              site.intrinsics.image_height_px);
+  };
+  PixelTableReport rep, rep1;
+  absl::StatusOr<std::unique_ptr<PixelLocator>> table = make_table({}, &rep);
   // The same table without fine blocks: what the second level buys.
   PixelTableOptions one_level;
   one_level.fine_blocks = false;
-  PixelTableReport rep1;
-  absl::StatusOr<std::string> bytes1 = BuildPixelTable(
-      **exact, site.intrinsics.image_width_px, site.intrinsics.image_height_px, one_level, &rep1);
-  if (!bytes1.ok()) return 1;
-  auto keep1 = std::make_shared<std::string>(*std::move(bytes1));
-  absl::StatusOr<std::unique_ptr<PixelLocator>> table1 =
-      CreateTableLocator(keep1, reinterpret_cast<const uint8_t*>(keep1->data()), keep1->size(),
-                         *PixelLocator::Create(site.raycast), site.intrinsics.image_width_px,
-                         site.intrinsics.image_height_px);
-  if (!table1.ok()) return 1;
-  // Interpolated share of the query pixels: the table's own path.
+  absl::StatusOr<std::unique_ptr<PixelLocator>> table1 = make_table(one_level, &rep1);
+  if (!table.ok() || !table1.ok()) return 1;
   std::vector<MapperModel> learned;
   for (MapperMethod m : {MapperMethod::kRandomForest, MapperMethod::kDecisionTree}) {
     MapperOptions o;
