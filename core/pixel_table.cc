@@ -28,11 +28,11 @@ constexpr double kSigmaTolerance = 0.2;
 // Largest relative change of the exact sigma between neighbouring whole pixels of a cell that
 // interpolates: more is a step in the sigma, which bilinear blending cannot follow.
 constexpr double kSigmaStepPerPixel = 0.2;
-// The same between the corners of a fine block's one-pixel sub-cell. Tighter: those cells lie
-// where the sigma steps (kerbs' bands, regions' borders), and a step between two whole pixels
+// The same between neighbouring corners of a fine block's one-pixel sub-cell. Tighter: those cells
+// lie where the sigma steps (kerbs' bands, regions' borders), and a step between two whole pixels
 // shows in full at the sub-pixel points next to it; at 0.2 the share of sub-pixel queries whose
 // sigma is more than 20% off tripled (site 3: 32 of 127k, against 10 with one level), at 0.1 it
-// is 21, and the table answers 3.9 M px/s instead of 4.6 M (one level: 2.3 M).
+// is 21, and the table answered 3.9 M px/s instead of 4.6 M in one run (one level: 2.3 M).
 constexpr double kFineSigmaStep = 0.1;
 
 struct Node {
@@ -326,8 +326,9 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
     return true;
   };
   // A cell that does not interpolate gets a fine block when some of its one-pixel sub-cells do:
-  // the same checks one level down (four ok nodes with one hole flag, the corners' sigmas within
-  // kFineSigmaStep of each other, its centre and its edges' midpoints within the bound). This
+  // the same checks one level down (four ok nodes with one hole flag, neighbouring corners'
+  // sigmas within kFineSigmaStep of each other, its centre and its edges' midpoints within the
+  // bound). This
   // answers the far rows and the ground beside a kerb's line from the table too; a sub-cell that
   // a status border or a step crosses still falls back. Appends the block to `out`.
   const int side = s + 1;
@@ -352,8 +353,12 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
     int64_t count = 0;
     double cell_worst = 0;
     // Whether the sub-cells' horizontal (row b, column c: b * s + c) and vertical (b * side + c)
-    // edges' midpoints agree: -1 not yet checked.
-    std::vector<int8_t> h_memo(static_cast<size_t>(side) * s, -1), v_memo(h_memo.size(), -1);
+    // edges' midpoints agree (-1: not yet checked), and their errors.
+    struct EdgeCheck {
+      int8_t ok = -1;
+      double err = 0;
+    };
+    std::vector<EdgeCheck> h_memo(static_cast<size_t>(side) * s), v_memo(h_memo.size());
     for (int b = 0; b < s; ++b) {
       for (int c = 0; c < s; ++c) {
         const Node* n00 = &fn[static_cast<size_t>(b) * side + c];
@@ -370,15 +375,18 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
             !close(sg[1], sg[3])) {
           continue;
         }
+        // Only the errors of the sub-cells kept count towards the report's worst.
+        double sub_worst = 0;
         if (!agrees(q[0], q[1], q[2], q[3], 0.5, 0.5,
-                    Eigen::Vector2d(i * s + c + 0.5, j * s + b + 0.5), &cell_worst)) {
+                    Eigen::Vector2d(i * s + c + 0.5, j * s + b + 0.5), &sub_worst)) {
           continue;
         }
         // Then its edges' midpoints, each shared with the neighbouring sub-cell.
-        auto edge = [&](int8_t& memo, const Node* p0, const Node* p1, double fx, double fy,
+        auto edge = [&](EdgeCheck& memo, const Node* p0, const Node* p1, double fx, double fy,
                         const Eigen::Vector2d& px) {
-          if (memo < 0) memo = agrees(p0, p1, p0, p1, fx, fy, px, &cell_worst) ? 1 : 0;
-          return memo == 1;
+          if (memo.ok < 0) memo.ok = agrees(p0, p1, p0, p1, fx, fy, px, &memo.err) ? 1 : 0;
+          sub_worst = std::max(sub_worst, memo.err);
+          return memo.ok == 1;
         };
         const double u0 = static_cast<double>(i * s + c), v0 = static_cast<double>(j * s + b);
         if (!edge(h_memo[b * s + c], q[0], q[1], 0.5, 0, {u0 + 0.5, v0}) ||
@@ -388,6 +396,7 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
           continue;
         }
         flags[static_cast<size_t>(b) * s + c] = 1;
+        cell_worst = std::max(cell_worst, sub_worst);
         ++count;
       }
     }
@@ -542,6 +551,9 @@ absl::StatusOr<std::unique_ptr<PixelLocator>> CreateTableLocator(
         }
       }
     }
+  }
+  if (std::count(block_used.begin(), block_used.end(), 1) != static_cast<ptrdiff_t>(fine_blocks)) {
+    return bad("a fine block no cell names");
   }
   return std::unique_ptr<PixelLocator>(
       new TableLocator(std::move(keepalive), h, n, c8, c32, fine, std::move(exact)));

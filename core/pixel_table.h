@@ -10,7 +10,7 @@
 // where that is larger; 3-D, metres), and its uncertainty's scale to within 20% (the surface's
 // sigma steps between regions, and a step's term switches on near a kerb). A cell that does not
 // gets a fine block: its whole pixels as nodes, and the same checks on each one-pixel sub-cell
-// (at its centre and its edges' midpoints; its corners' sigmas within 10% of each other). What
+// (at its centre and its edges' midpoints; neighbouring corners' sigmas within 10%). What
 // neither level passes -- a sub-cell that a status border (road edge,
 // horizon) or a kerb's step crosses -- falls back to the exact locator; the rest answers from the
 // table in O(1). Between checked points a jump inside a cell can show up to about twice what the
@@ -21,8 +21,9 @@
 // xz yy yz zz as float32, status, hole flag, 2 pad), one uint32 per cell (0 exact, 1 interpolate,
 // k >= 2 fine block k - 2) padded to 8 bytes, then the fine blocks: (stride + 1)^2 nodes
 // (row-major, the cell's corners included) and stride^2 sub-cell flags (1 = interpolate), padded to
-// 8 bytes. Format 1 (one byte per cell, no fine blocks) still loads. The table does not copy the
-// bytes: the caller keeps them alive (e.g. an mmap of the registry's blob).
+// 8 bytes, each block named by exactly one cell. Format 1 (one byte per cell, no fine blocks) still
+// loads. The table does not copy the bytes: the caller keeps them alive (e.g. an mmap of the
+// registry's blob).
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -41,7 +42,8 @@ struct PixelTableOptions {
   double max_interpolation_error_m = 0.01;
   double max_interpolation_error_sigma_share = 0.2;
   // Give the cells that do not interpolate a fine block (their one-pixel sub-cells checked and
-  // interpolated in turn): about 4x the bytes at 1080p, 1.7x the pixels per second.
+  // interpolated in turn): 2.7-4x the bytes at 1080p, 1.7x the pixels per second (simulated
+  // sites 3 and 1).
   bool fine_blocks = true;
   // Threads sampling the exact locator (it is thread-safe); 0: one per core, at most 8.
   int threads = 0;

@@ -192,16 +192,30 @@ TEST(PixelTableTest, HoldsItsBoundOnAFittedRoadAtEveryWholePixel) {
       100.0 * report.interpolated_cells / report.cells, static_cast<long long>(report.fine_blocks),
       100 * report.interpolated_area_share, report.bytes / 1e6, report.build_seconds);
   EXPECT_GT(report.interpolated_cells, report.cells / 3);
-  // The fine blocks answer some of the rest from the table too.
+  // The fine blocks answer some of the rest from the table too. The same table without them is the
+  // peer: where it answers by the ray cast (bit for bit), the fine blocks must often interpolate.
   EXPECT_GT(report.fine_blocks, 0);
   EXPECT_GT(report.interpolated_area_share,
             static_cast<double>(report.interpolated_cells) / report.cells + 0.02);
+  PixelTableOptions cells_only = options;
+  cells_only.fine_blocks = false;
+  PixelTableReport cells_report;
+  absl::StatusOr<std::string> coarse_bytes =
+      BuildPixelTable(**exact, w, h, cells_only, &cells_report);
+  ASSERT_TRUE(coarse_bytes.ok()) << coarse_bytes.status();
+  auto coarse_keep = std::make_shared<std::string>(std::move(*coarse_bytes));
+  auto coarse =
+      CreateTableLocator(coarse_keep, reinterpret_cast<const uint8_t*>(coarse_keep->data()),
+                         coarse_keep->size(), *PixelLocator::Create(*model), w, h);
+  ASSERT_TRUE(coarse.ok()) << coarse.status();
+  std::printf("largest checked error kept: %.3f m with fine blocks, %.3f m cells only\n",
+              report.max_checked_error_m, cells_report.max_checked_error_m);
 
   std::mt19937 rng(3);
   std::uniform_int_distribution<int> wu(0, w - 1), wv(0, h - 1);
   std::uniform_real_distribution<double> su(-0.5, w - 0.5), sv(-0.5, h - 0.5);
   for (const bool whole : {true, false}) {
-    int ok = 0, over = 0, sigma_off = 0;
+    int ok = 0, over = 0, sigma_off = 0, exact_in_cells_only = 0, fine_answers = 0;
     double worst_ratio = 0, worst_sigma = 0;
     const int n = 200000;
     for (int k = 0; k < n; ++k) {
@@ -211,6 +225,10 @@ TEST(PixelTableTest, HoldsItsBoundOnAFittedRoadAtEveryWholePixel) {
       ASSERT_EQ(e.status, t.status) << px.transpose();
       if (e.status != LocateStatus::kOk) continue;
       ++ok;
+      if ((*coarse)->Locate(px).p_lidar_m == e.p_lidar_m) {
+        ++exact_in_cells_only;
+        fine_answers += t.p_lidar_m != e.p_lidar_m;
+      }
       const double se = std::sqrt(e.covariance_lidar_m2.trace());
       const double st = std::sqrt(t.covariance_lidar_m2.trace());
       const double ratio = (e.p_lidar_m - t.p_lidar_m).norm() /
@@ -223,9 +241,12 @@ TEST(PixelTableTest, HoldsItsBoundOnAFittedRoadAtEveryWholePixel) {
     }
     std::printf(
         "%s pixels: %d located, %d over the bound (worst %.2f of it), %d with sigma off by "
-        "> 20%% (worst %.0f%%)\n",
-        whole ? "whole" : "sub-pixel", ok, over, worst_ratio, sigma_off, 100 * worst_sigma);
+        "> 20%% (worst %.0f%%); of the %d the cells-only table answers by the ray cast, %d from "
+        "fine blocks\n",
+        whole ? "whole" : "sub-pixel", ok, over, worst_ratio, sigma_off, 100 * worst_sigma,
+        exact_in_cells_only, fine_answers);
     ASSERT_GT(ok, n / 4);
+    if (!whole) EXPECT_GT(fine_answers, exact_in_cells_only / 4);
     if (whole) {
       EXPECT_EQ(over, 0);
       EXPECT_EQ(sigma_off, 0);
@@ -321,6 +342,7 @@ TEST(PixelTableTest, RefusesDamagedOrMismatchedBytes) {
   absl::StatusOr<std::unique_ptr<PixelLocator>> bad = create(all);
   EXPECT_FALSE(bad.ok());
   EXPECT_NE(bad.status().message().find("bad node"), std::string::npos) << bad.status();
+  const size_t block_bytes_of_4 = 40 * 25 + 16;
   // A cell naming a fine block past the last, or one another cell names.
   ASSERT_GT(b.report.fine_blocks, 1);
   size_t first_fine = cells;
@@ -337,6 +359,13 @@ TEST(PixelTableTest, RefusesDamagedOrMismatchedBytes) {
     EXPECT_FALSE(bad.ok()) << wrong;
     EXPECT_NE(bad.status().message().find("bad flag"), std::string::npos) << bad.status();
   }
+  // A block no cell names.
+  std::string extra = good + std::string(block_bytes_of_4, '\0');
+  const uint32_t more = static_cast<uint32_t>(b.report.fine_blocks + 1);
+  std::memcpy(extra.data() + 7 * 4, &more, 4);  // the header's fine_blocks
+  bad = create(extra);
+  EXPECT_FALSE(bad.ok());
+  EXPECT_NE(bad.status().message().find("no cell names"), std::string::npos) << bad.status();
   // Every sub-cell of every fine block marked interpolated: some rest on off-road whole pixels.
   std::string subs = good;
   const size_t blocks_at = cells_at + (4 * cells + 7) / 8 * 8, block_bytes = 40 * 25 + 16;

@@ -22,6 +22,24 @@ namespace {
 
 namespace fs = std::filesystem;
 
+// Resident kB of this process's mapping that holds `p` (/proc/self/smaps); -1 if none does.
+long ResidentKb(const void* p) {
+  std::ifstream smaps("/proc/self/smaps");
+  const auto at = reinterpret_cast<uintptr_t>(p);
+  std::string line;
+  bool inside = false;
+  while (std::getline(smaps, line)) {
+    unsigned long lo = 0, hi = 0;
+    long kb = 0;
+    if (std::sscanf(line.c_str(), "%lx-%lx ", &lo, &hi) == 2) {
+      inside = lo <= at && at < hi;
+    } else if (inside && std::sscanf(line.c_str(), "Rss: %ld kB", &kb) == 1) {
+      return kb;
+    }
+  }
+  return -1;
+}
+
 class RegistryTest : public ::testing::Test {
  protected:
   void SetUp() override {
@@ -162,9 +180,13 @@ TEST_F(RegistryTest, BlobsAreContentAddressedMappedAndChecked) {
     ASSERT_TRUE(blob.ok()) << blob.status();
     ASSERT_EQ((*blob)->size, bytes.size());
     EXPECT_EQ(std::memcmp((*blob)->data, bytes.data(), bytes.size()), 0);
-    // Dropping the resident pages keeps the mapping: it reads the same bytes again.
+    // Dropping the resident pages takes them out of the process's RSS and keeps the mapping: it
+    // reads the same bytes again.
+    EXPECT_GE(ResidentKb((*blob)->data), 90);  // the checksum and the memcmp read all 100 kB
     (*blob)->DropResidentPages();
+    EXPECT_EQ(ResidentKb((*blob)->data), 0);
     EXPECT_EQ(std::memcmp((*blob)->data, bytes.data(), bytes.size()), 0);
+    EXPECT_GE(ResidentKb((*blob)->data), 90);
   }
   // The site's artifacts do not see the blobs directory.
   auto sensors = (*reg)->ListSensors("site-1", v1::ARTIFACT_KIND_MAPPER);
