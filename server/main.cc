@@ -24,6 +24,7 @@
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/synchronization/mutex.h"
 #include "server/log.h"
 #include "server/registry.h"
 #include "server/service.h"
@@ -146,6 +147,11 @@ std::string UnexpectedArgumentsMessage(int argc, char** argv, const std::vector<
 
 int main(int argc, char** argv) {
   using roadcalib::server::LogEvent;
+  // Debian's abseil checks every absl::Mutex acquisition (gRPC's locks included) for lock-order
+  // cycles, a debugging aid: 5-9% of the server's CPU samples under single-pixel load (perf),
+  // though the QPS moved within run-to-run noise. The tests, which link the service without this
+  // main, keep the check.
+  absl::SetMutexDeadlockDetectionMode(absl::OnDeadlockCycle::kIgnore);
   // abseil's --help lists the flags of files named after the binary; ours live in main.cc.
   absl::FlagsUsageConfig usage;
   usage.contains_help_flags = IsServerFlagFile;
