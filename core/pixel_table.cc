@@ -328,9 +328,8 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
   // A cell that does not interpolate gets a fine block when some of its one-pixel sub-cells do:
   // the same checks one level down (four ok nodes with one hole flag, neighbouring corners'
   // sigmas within kFineSigmaStep of each other, its centre and its edges' midpoints within the
-  // bound). This
-  // answers the far rows and the ground beside a kerb's line from the table too; a sub-cell that
-  // a status border or a step crosses still falls back. Appends the block to `out`.
+  // bound). This answers the far rows and the ground beside a kerb's line from the table too; a
+  // sub-cell that a status border or a step crosses still falls back. Appends the block to `out`.
   const int side = s + 1;
   auto fine_block = [&](size_t i, size_t j, std::vector<Node>& fn, std::string* out,
                         int64_t* subcells, double* worst) {
