@@ -273,8 +273,8 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
   auto node_sigma = [](const Node& n) {
     return std::sqrt(static_cast<double>(n.cov[0]) + n.cov[3] + n.cov[5]);
   };
-  auto sigma_close = [](double p, double q) {
-    return std::abs(p - q) <= kSigmaStepPerPixel * std::max(p, q);
+  auto sigma_close = [](double p, double q, double step = kSigmaStepPerPixel) {
+    return std::abs(p - q) <= step * std::max(p, q);
   };
   // Whether cell (i, j) interpolates from its four nodes: its edges' midpoints, its centre, then
   // every whole pixel.
@@ -367,11 +367,10 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
         if (!ok) continue;
         const double sg[4] = {node_sigma(*q[0]), node_sigma(*q[1]), node_sigma(*q[2]),
                               node_sigma(*q[3])};
-        auto close = [](double p, double q) {
-          return std::abs(p - q) <= kFineSigmaStep * std::max(p, q);
-        };
-        if (!close(sg[0], sg[1]) || !close(sg[2], sg[3]) || !close(sg[0], sg[2]) ||
-            !close(sg[1], sg[3])) {
+        if (!sigma_close(sg[0], sg[1], kFineSigmaStep) ||
+            !sigma_close(sg[2], sg[3], kFineSigmaStep) ||
+            !sigma_close(sg[0], sg[2], kFineSigmaStep) ||
+            !sigma_close(sg[1], sg[3], kFineSigmaStep)) {
           continue;
         }
         // Only the errors of the sub-cells kept count towards the report's worst.

@@ -11,10 +11,10 @@
 // sigma steps between regions, and a step's term switches on near a kerb). A cell that does not
 // gets a fine block: its whole pixels as nodes, and the same checks on each one-pixel sub-cell
 // (at its centre and its edges' midpoints; neighbouring corners' sigmas within 10%). What
-// neither level passes -- a sub-cell that a status border (road edge,
-// horizon) or a kerb's step crosses -- falls back to the exact locator; the rest answers from the
-// table in O(1). Between checked points a jump inside a cell can show up to about twice what the
-// checked points beside it show.
+// neither level passes -- a sub-cell that a status border (road edge, horizon) or a kerb's step
+// crosses -- falls back to the exact locator; the rest answers from the table in O(1). Between
+// checked points a jump inside a cell can show up to about twice what the checked points beside it
+// show.
 //
 // Bytes (little-endian, 8-byte aligned): a 64-byte header ("RCPT", format 2, width, height,
 // stride, nodes_x, nodes_y, fine_blocks), nodes_x * nodes_y nodes of 40 bytes (x, y, z, cov xx xy

@@ -342,7 +342,7 @@ TEST(PixelTableTest, RefusesDamagedOrMismatchedBytes) {
   absl::StatusOr<std::unique_ptr<PixelLocator>> bad = create(all);
   EXPECT_FALSE(bad.ok());
   EXPECT_NE(bad.status().message().find("bad node"), std::string::npos) << bad.status();
-  const size_t block_bytes_of_4 = 40 * 25 + 16;
+  const size_t block_bytes = 40 * 25 + 16;  // stride 4: 25 nodes, 16 sub-cell flags
   // A cell naming a fine block past the last, or one another cell names.
   ASSERT_GT(b.report.fine_blocks, 1);
   size_t first_fine = cells;
@@ -360,7 +360,7 @@ TEST(PixelTableTest, RefusesDamagedOrMismatchedBytes) {
     EXPECT_NE(bad.status().message().find("bad flag"), std::string::npos) << bad.status();
   }
   // A block no cell names.
-  std::string extra = good + std::string(block_bytes_of_4, '\0');
+  std::string extra = good + std::string(block_bytes, '\0');
   const uint32_t more = static_cast<uint32_t>(b.report.fine_blocks + 1);
   std::memcpy(extra.data() + 7 * 4, &more, 4);  // the header's fine_blocks
   bad = create(extra);
@@ -368,7 +368,7 @@ TEST(PixelTableTest, RefusesDamagedOrMismatchedBytes) {
   EXPECT_NE(bad.status().message().find("no cell names"), std::string::npos) << bad.status();
   // Every sub-cell of every fine block marked interpolated: some rest on off-road whole pixels.
   std::string subs = good;
-  const size_t blocks_at = cells_at + (4 * cells + 7) / 8 * 8, block_bytes = 40 * 25 + 16;
+  const size_t blocks_at = cells_at + (4 * cells + 7) / 8 * 8;
   ASSERT_EQ(good.size(), blocks_at + block_bytes * b.report.fine_blocks);
   for (int64_t k = 0; k < b.report.fine_blocks; ++k) {
     std::memset(subs.data() + blocks_at + k * block_bytes + 40 * 25, 1, 16);
