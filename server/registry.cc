@@ -72,6 +72,20 @@ std::string Hex(absl::string_view raw) {
 
 absl::Status FsyncPath(const std::string& path, bool directory);
 
+int64_t MtimeNs(const struct stat& st) {
+  return static_cast<int64_t>(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec;
+}
+
+// A directory's modification time is settled when it lies more than a second in the past: a
+// change in the same timestamp tick as the last one would leave it where it is, a later one moves
+// it.
+bool Settled(int64_t mtime_ns) {
+  timespec now;
+  ::clock_gettime(CLOCK_REALTIME, &now);
+  const int64_t now_ns = static_cast<int64_t>(now.tv_sec) * 1000000000 + now.tv_nsec;
+  return now_ns - mtime_ns > 1000000000;
+}
+
 absl::Status MkdirP(const std::string& path) {
   std::string partial;
   for (size_t i = 0; i <= path.size(); ++i) {
@@ -382,6 +396,9 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
     ::unlink(tmp.c_str());
     if (rc == 0) {
       if (absl::Status s = FsyncPath(dir, true); !s.ok()) return s;
+      // Not an error when it fails: the version is published, and readers that cache the site by
+      // its stamp let their copies expire.
+      (void)::utimensat(AT_FDCWD, absl::StrCat(root_, "/sites/", site_id).c_str(), nullptr, 0);
       return *meta;
     }
     if (link_errno != EEXIST) {
@@ -438,7 +455,7 @@ absl::StatusOr<uint64_t> Registry::LatestVersion(const std::string& site_id, v1:
   struct stat st;
   int64_t mtime_ns = -1;
   if (::stat(dir.c_str(), &st) == 0) {
-    mtime_ns = static_cast<int64_t>(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec;
+    mtime_ns = MtimeNs(st);
     std::lock_guard<std::mutex> lock(latest_mu_);
     if (auto it = latest_.find(dir); it != latest_.end() && it->second.mtime_ns == mtime_ns) {
       return it->second.version;
@@ -448,15 +465,24 @@ absl::StatusOr<uint64_t> Registry::LatestVersion(const std::string& site_id, v1:
   if (!versions.ok()) return versions.status();
   const uint64_t latest = versions->empty() ? 0 : versions->back();
   // Trusted only when the directory had not changed for a second before the listing.
-  timespec now;
-  ::clock_gettime(CLOCK_REALTIME, &now);
-  const int64_t now_ns = static_cast<int64_t>(now.tv_sec) * 1000000000 + now.tv_nsec;
-  if (mtime_ns >= 0 && now_ns - mtime_ns > 1000000000) {
+  if (mtime_ns >= 0 && Settled(mtime_ns)) {
     std::lock_guard<std::mutex> lock(latest_mu_);
     if (latest_.size() > 200000) latest_.clear();  // bounded: ~6 entries a site
     latest_[dir] = {mtime_ns, latest};
   }
   return latest;
+}
+
+std::optional<Registry::SiteStamp> Registry::StampSite(const std::string& site_id) const {
+  if (!ValidateId(site_id, "site_id").ok()) return std::nullopt;
+  struct stat st;
+  if (::stat(absl::StrCat(root_, "/sites/", site_id).c_str(), &st) != 0) return std::nullopt;
+  SiteStamp stamp;
+  stamp.device = st.st_dev;
+  stamp.inode = st.st_ino;
+  stamp.mtime_ns = MtimeNs(st);
+  stamp.settled = Settled(stamp.mtime_ns);
+  return stamp;
 }
 
 absl::StatusOr<v1::ArtifactRef> Registry::LatestRef(const std::string& site_id,

@@ -19,6 +19,8 @@
 // its modification time and re-lists when the time differs (a publish links a new name, which
 // changes it) or lies within a second of the listing (a second publish in the same timestamp
 // tick would not change it), so a stat() replaces a listing on the hot path.
+// After linking a version, Publish also sets the site directory's modification time, so one stat()
+// of that directory (StampSite) tells a reader whether anything in the site was published since.
 #include <cstdint>
 #include <memory>
 #include <mutex>
@@ -112,6 +114,25 @@ class Registry {
   };
   absl::StatusOr<std::shared_ptr<const MappedBlob>> MapBlob(const std::string& site_id,
                                                             const std::string& sha256_hex) const;
+
+  // What one stat() of sites/<site_id> says about everything published in the site: Publish sets
+  // the directory's modification time after it links a version, and DeleteSite moves the
+  // directory away. Two equal stamps mean nothing was published between them when the first is
+  // `settled`: taken more than a second after that time, so that a second publish in the same
+  // timestamp tick could not leave it unchanged. nullopt when the id is not valid or the
+  // directory cannot be stat()ed. A version linked by hand, or by a writer that died between its
+  // link and the stamp, does not move it: readers that cache by it should also let their copies
+  // expire.
+  struct SiteStamp {
+    uint64_t device = 0;
+    uint64_t inode = 0;
+    int64_t mtime_ns = 0;
+    bool settled = false;
+    bool operator==(const SiteStamp& o) const {
+      return device == o.device && inode == o.inode && mtime_ns == o.mtime_ns;
+    }
+  };
+  std::optional<SiteStamp> StampSite(const std::string& site_id) const;
 
   const std::string& root() const { return root_; }
 

@@ -83,6 +83,38 @@ TEST_F(RegistryTest, PublishesImmutableIncreasingVersions) {
   }
 }
 
+// One stat() of a site's directory says whether anything in the site was published since: a new
+// version of an artifact whose directory already exists moves it too (Publish stamps the site).
+TEST_F(RegistryTest, TheSiteStampMovesWithEveryPublish) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok()) << reg.status();
+  EXPECT_FALSE((*reg)->StampSite("site-1").has_value());  // no such site
+  EXPECT_FALSE((*reg)->StampSite("../site-1").has_value());
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s")).ok());
+  v1::StoredArtifact intrinsics;
+  intrinsics.mutable_intrinsics()->set_fx_px(1000);
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_INTRINSICS, "cam-1", intrinsics).ok());
+  std::optional<Registry::SiteStamp> fresh = (*reg)->StampSite("site-1");
+  ASSERT_TRUE(fresh.has_value());
+  EXPECT_FALSE(fresh->settled);  // just written: a publish in the same tick would not move it
+  auto other = Registry::Open(root_, false);  // another replica
+  ASSERT_TRUE(other.ok()) << other.status();
+  for (int round = 0; round < 2; ++round) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(1100));
+    std::optional<Registry::SiteStamp> before = (*other)->StampSite("site-1");
+    ASSERT_TRUE(before.has_value());
+    EXPECT_TRUE(before->settled);
+    EXPECT_TRUE(*before == *(*reg)->StampSite("site-1"));  // nothing published: the same
+    intrinsics.mutable_intrinsics()->set_fx_px(1001 + round);
+    ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_INTRINSICS, "cam-1", intrinsics).ok());
+    std::optional<Registry::SiteStamp> after = (*other)->StampSite("site-1");
+    ASSERT_TRUE(after.has_value());
+    EXPECT_FALSE(*after == *before) << round << ": a publish did not move the site's stamp";
+  }
+  ASSERT_TRUE((*reg)->DeleteSite("site-1").ok());
+  EXPECT_FALSE((*other)->StampSite("site-1").has_value());
+}
+
 // What an operator leaves in the registry (a note, a backup copy of a sensor's directory) is not
 // a sensor; and a version file copied into another sensor's directory is refused as such.
 TEST_F(RegistryTest, SensorsAreTheDirectoriesThatPublishMade) {

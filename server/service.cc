@@ -1334,6 +1334,22 @@ CalibrationService::GetLocator(const std::string& site_id, const std::string& ca
 
 absl::StatusOr<CalibrationService::Resolved> CalibrationService::ResolveLocator(
     const std::string& site_id, const std::string& camera_id) {
+  // Taken before anything is read: a publish while this call reads moves the stamp, so what it
+  // read is not reused.
+  const std::optional<Registry::SiteStamp> stamp = registry_->StampSite(site_id);
+  const std::string snapshot_key = absl::StrCat(site_id, "/", camera_id);
+  const auto now = std::chrono::steady_clock::now();
+  if (stamp && stamp->settled) {
+    std::lock_guard<std::mutex> lock(cache_mu_);
+    if (auto it = resolved_.find(snapshot_key); it != resolved_.end() &&
+                                                it->second.stamp == *stamp &&
+                                                now - it->second.taken < kResolvedMaxAge) {
+      if (std::shared_ptr<const LocatorEntry> entry = it->second.entry.lock()) {
+        return Resolved{std::move(entry), it->second.mapper_version,
+                        it->second.georeference_version, it->second.mapper_stale};
+      }
+    }
+  }
   absl::StatusOr<v1::SiteConfig> site = LoadSite(site_id);
   if (!site.ok()) return site.status();
   absl::StatusOr<const v1::CameraConfig*> cam = RequireCamera(*site, camera_id);
@@ -1377,6 +1393,13 @@ absl::StatusOr<CalibrationService::Resolved> CalibrationService::ResolveLocator(
         registry_->LatestRef(site_id, ref.kind(), ref.sensor_id());
     // A newer version that cannot be read is not known to be the same.
     if (!latest.ok() || !SameInput(ref, *latest)) out.mapper_stale = true;
+  }
+  if (stamp && stamp->settled) {
+    std::lock_guard<std::mutex> lock(cache_mu_);
+    // A bound on memory, not a policy: a snapshot is cheap to take again.
+    if (resolved_.size() >= 100000) resolved_.clear();
+    resolved_[snapshot_key] = {
+        *stamp, now, out.mapper_version, out.georeference_version, out.mapper_stale, out.entry};
   }
   return out;
 }
@@ -1806,6 +1829,8 @@ absl::Status CalibrationService::DoDeleteSite(const v1::DeleteSiteRequest& req,
   }
   std::lock_guard<std::mutex> lock(cache_mu_);
   DropCachedLocatorsLocked(req.site_id() + "/");
+  std::erase_if(resolved_,
+                [&](const auto& kv) { return absl::StartsWith(kv.first, req.site_id() + "/"); });
   return absl::OkStatus();
 }
 

@@ -9,6 +9,7 @@
 // gRPC's callback threads stay free for locate and read calls. core/ errors (absl::Status) map to
 // gRPC codes one to one.
 #include <atomic>
+#include <chrono>
 #include <condition_variable>
 #include <deque>
 #include <functional>
@@ -188,6 +189,20 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
     bool mapper_stale = false;
   };
   absl::StatusOr<Resolved> ResolveLocator(const std::string& site_id, const std::string& camera_id);
+  // The last resolution of a camera, reused while its site's stamp stays the same and settled,
+  // for at most kResolvedMaxAge: one stat() a call instead of one for each of the six artifacts
+  // it reads. The entry is weak, so the locator cache alone decides what stays in memory.
+  struct ResolvedSnapshot {
+    Registry::SiteStamp stamp;
+    std::chrono::steady_clock::time_point taken;
+    uint64_t mapper_version = 0;
+    uint64_t georeference_version = 0;
+    bool mapper_stale = false;
+    std::weak_ptr<const LocatorEntry> entry;
+  };
+  // Bounds how long a version linked outside Publish (by hand, or by a writer that died before
+  // stamping the site) stays unseen.
+  static constexpr std::chrono::seconds kResolvedMaxAge{1};
 
   Registry* registry_;
   ServiceOptions options_;
@@ -206,6 +221,7 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   std::unordered_map<
       std::string, std::pair<std::shared_ptr<const LocatorEntry>, std::list<std::string>::iterator>>
       cache_;
+  std::unordered_map<std::string, ResolvedSnapshot> resolved_;  // "<site>/<camera>", cache_mu_
 };
 
 }  // namespace roadcalib::server

@@ -1017,6 +1017,103 @@ TEST_F(EndToEndTest, AbandonedLocateIsLoggedAsSuchAndStopsEarly) {
 // A site with two cameras and two LiDARs (two simulated rigs at the same site origin), each
 // camera calibrated against its own LiDAR, each LiDAR georeferenced: every camera locates its
 // own truth, and nothing of one pair leaks into the other.
+// A replica answers a locate call from one stat() of the site's directory while that stays as it
+// was more than a second ago (Registry::StampSite). Every publish moves it, so what another
+// replica publishes is seen by the very next call; a version linked by hand, outside Publish, is
+// seen once the replica's copy expires, within a second.
+TEST_F(EndToEndTest, AReplicaSeesEveryPublishAtOnceWhileItReusesASettledSite) {
+  ServerProcess replica;
+  ASSERT_TRUE(replica.Start(*dir_ + "/registry")) << replica.log();
+  client::ClientOptions o;
+  o.target = replica.address();
+  auto b = Client::Connect(o);
+  ASSERT_TRUE(b.ok()) << b.status();
+  auto a = Connect();
+  v1::ListVersionsRequest lv;
+  lv.set_site_id("e2e-site");
+  lv.set_kind(v1::ARTIFACT_KIND_EXTRINSICS);
+  lv.set_sensor_id("cam-1");
+  auto versions = a->ListVersions(lv);
+  ASSERT_TRUE(versions.ok()) << versions.status();
+  ASSERT_GE(versions->versions_size(), 2);
+  // The current pose, and one of other values (CalibratesTheBundle... solved one from a cone
+  // fewer).
+  const v1::ArtifactRef current = versions->versions(0).ref();
+  std::optional<v1::ArtifactRef> other;
+  for (const v1::ArtifactMetadata& m : versions->versions()) {
+    if (m.ref().content_sha256() != current.content_sha256()) other = m.ref();
+  }
+  ASSERT_TRUE(other.has_value()) << "no extrinsics version of other values";
+  v1::PixelToWGS84Request one;
+  one.set_site_id("e2e-site");
+  one.set_camera_id("cam-1");
+  one.add_pixels()->set_u_px(960);
+  one.mutable_pixels(0)->set_v_px(900);
+  auto stale_on_b = [&] {
+    auto r = (*b)->PixelToWGS84(one);
+    EXPECT_TRUE(r.ok()) << r.status();
+    return r.ok() && r->mapper_stale();
+  };
+  auto restore = [&](uint64_t version) {
+    v1::RestoreVersionRequest rr;
+    rr.set_site_id("e2e-site");
+    rr.set_kind(v1::ARTIFACT_KIND_EXTRINSICS);
+    rr.set_sensor_id("cam-1");
+    rr.set_version(version);
+    auto r = a->RestoreVersion(rr);
+    EXPECT_TRUE(r.ok()) << r.status();
+    return r.ok() ? r->metadata().ref().version() : 0;
+  };
+  for (int round = 0; round < 2; ++round) {
+    // Settled: nothing published for more than a second; the second call reuses the first's
+    // resolution.
+    std::this_thread::sleep_for(std::chrono::milliseconds(1200));
+    EXPECT_FALSE(stale_on_b()) << round;
+    EXPECT_FALSE(stale_on_b()) << round;
+    ASSERT_NE(restore(other->version()), 0u);
+    EXPECT_TRUE(stale_on_b()) << round << ": the replica missed a publish";
+    ASSERT_NE(restore(current.version()), 0u);
+    EXPECT_FALSE(stale_on_b()) << round << ": the replica missed a publish";
+  }
+
+  // By hand: the other pose's file written as the next version, the site directory untouched.
+  std::this_thread::sleep_for(std::chrono::milliseconds(1200));
+  EXPECT_FALSE(stale_on_b());
+  const fs::path sensor_dir = fs::path(*dir_) / "registry/sites/e2e-site/extrinsics/cam-1";
+  auto latest = a->ListVersions(lv);
+  ASSERT_TRUE(latest.ok()) << latest.status();
+  const uint64_t next = latest->versions(0).ref().version() + 1;
+  std::string bytes;
+  {
+    std::ifstream in(sensor_dir / absl::StrFormat("v%020d.rca", other->version()),
+                     std::ios::binary);
+    std::stringstream ss;
+    ss << in.rdbuf();
+    bytes = ss.str();
+  }
+  auto art = server::Registry::Decode(bytes, "extrinsics");
+  ASSERT_TRUE(art.ok()) << art.status();
+  art->mutable_metadata()->mutable_ref()->set_version(next);
+  const fs::path tmp = fs::path(*dir_) / "by-hand.rca";  // whole, then renamed in
+  std::ofstream(tmp, std::ios::binary) << server::Registry::Encode(*art);
+  fs::rename(tmp, sensor_dir / absl::StrFormat("v%020d.rca", next));
+  bool seen = false;
+  const auto t0 = std::chrono::steady_clock::now();
+  while (!seen && std::chrono::steady_clock::now() - t0 < std::chrono::seconds(3)) {
+    seen = stale_on_b();
+    if (!seen) std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  const double seen_after_s =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  EXPECT_TRUE(seen) << "a version linked by hand was not seen in 3 s";
+  EXPECT_LT(seen_after_s, 2.0);  // 1 s, with room for a loaded machine
+  std::cout << "a version linked by hand was seen by the replica after " << seen_after_s << " s\n";
+  // The site as the tests after this one expect it.
+  ASSERT_NE(restore(current.version()), 0u);
+  EXPECT_FALSE(stale_on_b());
+  EXPECT_EQ(replica.Stop(), 0);
+}
+
 TEST_F(EndToEndTest, SiteWithTwoCamerasAndTwoLidars) {
   const std::string a = *dir_ + "/multi-a", b = *dir_ + "/multi-b", both = *dir_ + "/multi";
   SimulatorOptions sa, sb;
