@@ -146,6 +146,12 @@ constexpr int64_t kMaxGridCells = 16'000'000;
 
 // Ray walk: give up once the ray is this far below the lowest surface cell.
 constexpr double kBelowSurfaceMarginM = 1.0;
+// The ray cast's blocks: 8 x 8 cells (2 m at the default 0.25 m cells) took a 50 m ray's walk from
+// ~200 cells to ~25 blocks and the cells next to its hit.
+constexpr int kIntersectBlockCells = 8;
+// A block is stepped over when the ray leaves it this far above its highest corner: more than
+// the cell test's own 1 mm, so every cell stepped over would have passed that test.
+constexpr double kBlockSkipMarginM = 2e-3;
 
 // Plane n . p = d with unit normal n.
 struct Plane {
@@ -2640,6 +2646,18 @@ absl::StatusOr<RoadSurface> RoadSurface::Create(const RoadModel& model) {
     }
   }
   surface.min_surface_z_m_ = std::isfinite(zmin) ? zmin : 0;
+  surface.block_cols_ = (m.grid_cols + kIntersectBlockCells - 1) / kIntersectBlockCells;
+  const int block_rows = (m.grid_rows + kIntersectBlockCells - 1) / kIntersectBlockCells;
+  surface.block_zmax_.assign(static_cast<size_t>(surface.block_cols_) * block_rows,
+                             -std::numeric_limits<float>::infinity());
+  for (int r = 0; r < m.grid_rows; ++r) {
+    for (int c = 0; c < m.grid_cols; ++c) {
+      float& b =
+          surface.block_zmax_[static_cast<size_t>(r / kIntersectBlockCells) * surface.block_cols_ +
+                              c / kIntersectBlockCells];
+      b = std::max(b, surface.cell_zmax_[static_cast<size_t>(r) * m.grid_cols + c]);
+    }
+  }
   // The offsets live on in corner_dz_: a cached locator need not carry them twice.
   std::vector<int16_t>().swap(surface.model_.cell_offset_mm);
   // How far each filled cell is from the data: its surface is extrapolated over that distance.
@@ -2797,6 +2815,46 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
   bool prev_surface = false;
   int prev_cx = cx, prev_cy = cy;  // the cell the ray left last (a face's foot, on a face hit)
   while (t_cur < t1) {
+    if (!walk_every_cell_) {
+      // Where the ray leaves this cell's block. It descends, so it is lowest there: above the
+      // block's highest corner, it passes over every cell of the block it crosses.
+      const int bx = cx / kIntersectBlockCells, by = cy / kIntersectBlockCells;
+      const double tbx = step_x > 0   ? ((bx + 1) * kIntersectBlockCells - gx) / dgx
+                         : step_x < 0 ? (bx * kIntersectBlockCells - gx) / dgx
+                                      : kInf;
+      const double tby = step_y > 0   ? ((by + 1) * kIntersectBlockCells - gy) / dgy
+                         : step_y < 0 ? (by * kIntersectBlockCells - gy) / dgy
+                                      : kInf;
+      const double t_exit = std::min({tbx, tby, t1});
+      if (t_exit > t_cur &&
+          o.z() + t_exit * d.z() >
+              block_zmax_[static_cast<size_t>(by) * block_cols_ + bx] + kBlockSkipMarginM) {
+        if (t_exit >= t1) break;
+        // Into the next block's first cell; the last cell of this one becomes the cell the ray
+        // left (a kerb face at the blocks' border is met as the cell walk would meet it).
+        const int row_lo = by * kIntersectBlockCells, col_lo = bx * kIntersectBlockCells;
+        if (tbx <= tby) {
+          cx = step_x > 0 ? col_lo + kIntersectBlockCells : col_lo - 1;
+          cy = std::clamp(static_cast<int>(std::floor(gy + t_exit * dgy)), row_lo,
+                          std::min(row_lo + kIntersectBlockCells, m.grid_rows) - 1);
+          prev_cx = cx - step_x;
+          prev_cy = cy;
+        } else {
+          cy = step_y > 0 ? row_lo + kIntersectBlockCells : row_lo - 1;
+          cx = std::clamp(static_cast<int>(std::floor(gx + t_exit * dgx)), col_lo,
+                          std::min(col_lo + kIntersectBlockCells, m.grid_cols) - 1);
+          prev_cx = cx;
+          prev_cy = cy - step_y;
+        }
+        if (cx < 0 || cy < 0 || cx >= m.grid_cols || cy >= m.grid_rows) break;
+        prev_surface = m.cell_state[static_cast<int64_t>(prev_cy) * m.grid_cols + prev_cx] !=
+                       static_cast<uint8_t>(CellState::kNone);
+        t_cur = t_exit;
+        t_max_x = step_x > 0 ? (cx + 1 - gx) / dgx : (step_x < 0 ? (cx - gx) / dgx : kInf);
+        t_max_y = step_y > 0 ? (cy + 1 - gy) / dgy : (step_y < 0 ? (cy - gy) / dgy : kInf);
+        continue;
+      }
+    }
     const double t_next = std::min({t_max_x, t_max_y, t1});
     const int64_t k = static_cast<int64_t>(cy) * m.grid_cols + cx;
     const uint8_t state = m.cell_state[k];

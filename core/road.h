@@ -233,8 +233,12 @@ class RoadSurface {
 
   // First intersection of the ray origin + t * direction (t > 0, LiDAR frame) with the surface,
   // walking the cells the ray crosses. kAboveHorizon when the ray never descends in the road frame.
+  // Blocks of cells whose highest corner lies below the ray where it leaves them are stepped over
+  // whole: the same hit as walking every cell (road_test compares the two).
   RayHit Intersect(const Eigen::Vector3d& origin_lidar_m, const Eigen::Vector3d& direction_lidar,
                    double max_range_m = 500) const;
+  // Makes Intersect walk every cell: the reference its block steps are tested against.
+  void WalkEveryCellForTesting() { walk_every_cell_ = true; }
 
   // Streams points of each region's fitted plane (or quadric) on a regular road-frame grid of
   // `spacing_m` (LiDAR frame): the paper's up-sampled planes, which the learned mappers learn. Not
@@ -276,6 +280,11 @@ class RoadSurface {
   // Stored as offsets from the cell's own plane (small, so float loses nothing that matters).
   std::vector<std::array<float, 4>> corner_dz_;
   std::vector<float> cell_zmax_;  // highest corner of each patch (a bilinear patch peaks there)
+  // cell_zmax_'s maximum over each block of kIntersectBlockCells x kIntersectBlockCells cells
+  // (-inf where none is road), row-major with block_cols_ blocks a row.
+  std::vector<float> block_zmax_;
+  int block_cols_ = 0;
+  bool walk_every_cell_ = false;
   // Filled cells: distance (centre to centre) to the nearest observed cell, decimetres, saturated.
   std::vector<uint16_t> fill_distance_dm_;
   // Every road cell: distance to the nearest cell holding road returns, decimetres; empty when

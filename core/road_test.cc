@@ -975,6 +975,56 @@ TEST(FitRoadTest, RayIntersectionMatchesAnalyticHit) {
             RayHitStatus::kMiss);
 }
 
+// The ray cast steps over blocks of cells the ray passes high above; walking every cell is the
+// reference. Rays from a mast over a fitted simulated site, at every bearing and from grazing to
+// steep, some upward: the same status, hit, cell and terms, kerb faces included.
+TEST(RoadSurfaceTest, BlockStepsGiveTheCellWalksHits) {
+  SimulatorOptions sim;
+  sim.seed = 2;
+  sim.num_queries = 10;
+  FitOfOneScan fit;
+  ASSERT_NO_FATAL_FAILURE(FitOneScan(sim, "blocks", &fit));
+  const RoadSurface& stepping = *fit.surface;
+  RoadSurface walking = stepping;
+  walking.WalkEveryCellForTesting();
+  const Eigen::Isometry3d T_lidar_road = fit.model->T_road_lidar.inverse();
+  std::mt19937 rng(5);
+  std::uniform_real_distribution<double> unit(0, 1);
+  int hits = 0, faces = 0, misses = 0, above = 0;
+  double worst_m = 0;
+  for (int i = 0; i < 20000; ++i) {
+    const Eigen::Vector3d origin_road(-3 + 6 * unit(rng), -3 + 6 * unit(rng), 4 + 4 * unit(rng));
+    const double bearing = 2 * M_PI * unit(rng);
+    // Mostly down, from 0.3 to 60 degrees; one ray in 20 upward.
+    const double elevation = i % 20 == 0 ? 0.05 : -(0.005 + 1.04 * std::pow(unit(rng), 2));
+    const Eigen::Vector3d dir_road(std::cos(bearing) * std::cos(elevation),
+                                   std::sin(bearing) * std::cos(elevation), std::sin(elevation));
+    const Eigen::Vector3d o = T_lidar_road * origin_road, d = T_lidar_road.linear() * dir_road;
+    const RayHit a = stepping.Intersect(o, d), b = walking.Intersect(o, d);
+    ASSERT_EQ(a.status, b.status) << i;
+    if (b.status == RayHitStatus::kMiss) ++misses;
+    if (b.status == RayHitStatus::kAboveHorizon) ++above;
+    if (b.status != RayHitStatus::kHit) continue;
+    ++hits;
+    const bool face = (b.dp_dlevel_lidar - b.dp_dheight_lidar).norm() > 1e-9;
+    faces += face;
+    worst_m = std::max(worst_m, (a.p_lidar_m - b.p_lidar_m).norm());
+    ASSERT_LT((a.p_lidar_m - b.p_lidar_m).norm(), 1e-7) << i;
+    ASSERT_EQ(a.region, b.region) << i;
+    ASSERT_EQ(a.extrapolated, b.extrapolated) << i;
+    ASSERT_EQ(a.step_m, b.step_m) << i;
+    ASSERT_EQ(a.return_distance_m, b.return_distance_m) << i;
+    ASSERT_LT((a.normal_lidar - b.normal_lidar).norm(), 1e-9) << i;
+    ASSERT_LT((a.dp_dlevel_lidar - b.dp_dlevel_lidar).norm(), 1e-6 * (1 + b.dp_dlevel_lidar.norm()))
+        << i;
+  }
+  std::printf("%d hits (%d on a kerb's face), %d misses, %d above the horizon; worst %.2g m\n",
+              hits, faces, misses, above, worst_m);
+  EXPECT_GT(hits, 10000);
+  EXPECT_GT(faces, 10);
+  EXPECT_GT(misses, 100);
+}
+
 TEST(FitRoadTest, UserPolygonsPerLane) {
   const Scan& scan = SharedScan();
   const Eigen::Isometry3d T_lw = scan.T_world_lidar.inverse();
