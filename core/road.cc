@@ -146,9 +146,10 @@ constexpr int64_t kMaxGridCells = 16'000'000;
 
 // Ray walk: give up once the ray is this far below the lowest surface cell.
 constexpr double kBelowSurfaceMarginM = 1.0;
-// The ray cast's blocks: 8 x 8 cells (2 m at the default 0.25 m cells) took a 50 m ray's walk from
-// ~200 cells to ~25 blocks and the cells next to its hit.
-constexpr int kIntersectBlockCells = 8;
+// The ray cast's blocks: 16 x 16 cells (4 m at the default 0.25 m cells). On site 1 at 1080p the
+// ray cast gave 0.82 M px/s walking every cell, 0.98 M with blocks of 8 cells and 1.11 M with 16
+// (perf_bench --sections locate; runs vary by 10%, 32 was no faster than 16).
+constexpr int kIntersectBlockCells = 16;
 // A block is stepped over when the ray leaves it this far above its highest corner: more than
 // the cell test's own 1 mm, so every cell stepped over would have passed that test.
 constexpr double kBlockSkipMarginM = 2e-3;
@@ -2814,11 +2815,13 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
   double t_cur = t0;
   bool prev_surface = false;
   int prev_cx = cx, prev_cy = cy;  // the cell the ray left last (a face's foot, on a face hit)
+  int64_t walked_block = -1;       // the block whose cells the walk is in
   while (t_cur < t1) {
-    if (!walk_every_cell_) {
+    const int bx = cx / kIntersectBlockCells, by = cy / kIntersectBlockCells;
+    const int64_t block = static_cast<int64_t>(by) * block_cols_ + bx;
+    if (!walk_every_cell_ && block != walked_block) {
       // Where the ray leaves this cell's block. It descends, so it is lowest there: above the
       // block's highest corner, it passes over every cell of the block it crosses.
-      const int bx = cx / kIntersectBlockCells, by = cy / kIntersectBlockCells;
       const double tbx = step_x > 0   ? ((bx + 1) * kIntersectBlockCells - gx) / dgx
                          : step_x < 0 ? (bx * kIntersectBlockCells - gx) / dgx
                                       : kInf;
@@ -2826,9 +2829,7 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
                          : step_y < 0 ? (by * kIntersectBlockCells - gy) / dgy
                                       : kInf;
       const double t_exit = std::min({tbx, tby, t1});
-      if (t_exit > t_cur &&
-          o.z() + t_exit * d.z() >
-              block_zmax_[static_cast<size_t>(by) * block_cols_ + bx] + kBlockSkipMarginM) {
+      if (t_exit > t_cur && o.z() + t_exit * d.z() > block_zmax_[block] + kBlockSkipMarginM) {
         if (t_exit >= t1) break;
         // Into the next block's first cell; the last cell of this one becomes the cell the ray
         // left (a kerb face at the blocks' border is met as the cell walk would meet it).
@@ -2854,6 +2855,7 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
         t_max_y = step_y > 0 ? (cy + 1 - gy) / dgy : (step_y < 0 ? (cy - gy) / dgy : kInf);
         continue;
       }
+      walked_block = block;  // its cells one by one, without asking again
     }
     const double t_next = std::min({t_max_x, t_max_y, t1});
     const int64_t k = static_cast<int64_t>(cy) * m.grid_cols + cx;
