@@ -149,7 +149,7 @@ absl::StatusOr<CameraModel> CameraModel::Create(const CameraIntrinsics& intrinsi
   const bool radial_only = c[kP1] == 0 && c[kP2] == 0 && c[kS1] == 0 && c[kS2] == 0 &&
                            c[kS3] == 0 && c[kS4] == 0 && !model.tilted_;
   if (!radial_only) {
-    model.fold_radius_ = std::make_shared<std::vector<std::atomic<double>>>(kFoldBearings);
+    model.fold_radius_ = std::make_shared<std::vector<std::atomic<double>>>(kFoldBearings + 1);
     for (std::atomic<double>& f : *model.fold_radius_) {
       f.store(std::numeric_limits<double>::quiet_NaN());
     }
@@ -188,10 +188,22 @@ double CameraModel::FoldRadius(int b) const {
   return fold;
 }
 
+double CameraModel::MinFoldRadius() const {
+  std::atomic<double>& cached = (*fold_radius_)[kFoldBearings];
+  if (const double f = cached.load(std::memory_order_relaxed); !std::isnan(f)) return f;
+  double smallest = max_radius_;
+  for (int b = 0; b < kFoldBearings; ++b) smallest = std::min(smallest, FoldRadius(b));
+  cached.store(smallest, std::memory_order_relaxed);
+  return smallest;
+}
+
 bool CameraModel::InsideFold(const Eigen::Vector2d& xy) const {
   const double r = xy.norm();
   if (!(r <= max_radius_)) return false;
   if (fold_radius_ == nullptr) return true;
+  // The same answer without the bearing's atan2, which the undistortion asks for at every Newton
+  // step: what lies inside every bearing's fold lies inside its own.
+  if (r <= (1 - kFoldMargin) * MinFoldRadius()) return true;
   double t = std::atan2(xy.y(), xy.x());
   if (t < 0) t += 2 * M_PI;
   const double f = t / (2 * M_PI) * kFoldBearings;

@@ -86,8 +86,11 @@ class CameraModel {
   // The fold's radius (at most max_radius_) along bearing b of kFoldBearings, evenly spaced from
   // +x towards +y; found on first use.
   double FoldRadius(int b) const;
-  // With tangential, thin-prism or tilt terms: FoldRadius's cache, NaN until found, shared by
-  // copies (the model is immutable); null for a radial model, whose fold is max_radius_.
+  // The smallest FoldRadius of all bearings: inside it no bearing need be looked up.
+  double MinFoldRadius() const;
+  // With tangential, thin-prism or tilt terms: FoldRadius's cache (then MinFoldRadius's), NaN
+  // until found, shared by copies (the model is immutable); null for a radial model, whose fold
+  // is max_radius_.
   std::shared_ptr<std::vector<std::atomic<double>>> fold_radius_;
   bool tilted_ = false;                                 // tx or ty non-zero
   Eigen::Matrix3d tilt_ = Eigen::Matrix3d::Identity();  // OpenCV's tilt projection matrix
