@@ -285,11 +285,11 @@ std::optional<Eigen::Vector2d> CameraModel::Undistort(const Eigen::Vector2d& pix
   // Iterate well below the tolerance: the extra Newton steps are nearly free.
   const double target = std::min(tolerance_px, 1e-9 * std::max(1.0, k(0, 0)));
   for (int it = 0; it < kMaxUndistortIterations && err > target; ++it) {
-    // Cramer's rule: a 2x2 LU costs more than the distortion itself. Singular as LU would judge
-    // it: the determinant below epsilon times the largest entry's square.
+    // Cramer's rule: a 2x2 LU costs more than the distortion itself. Singular as a full-pivot LU
+    // would judge it: the determinant below 2 epsilon times the largest entry's square.
     const double det = jac.determinant();
     const double largest = jac.cwiseAbs().maxCoeff();
-    if (!(std::abs(det) > 4 * std::numeric_limits<double>::epsilon() * largest * largest)) break;
+    if (!(std::abs(det) > 2 * std::numeric_limits<double>::epsilon() * largest * largest)) break;
     const Eigen::Vector2d r = pixel_px - projected;
     const Eigen::Vector2d step = Eigen::Vector2d(jac(1, 1) * r.x() - jac(0, 1) * r.y(),
                                                  jac(0, 0) * r.y() - jac(1, 0) * r.x()) /

@@ -2829,7 +2829,14 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
                          : step_y < 0 ? (by * kIntersectBlockCells - gy) / dgy
                                       : kInf;
       const double t_exit = std::min({tbx, tby, t1});
-      if (t_exit > t_cur && o.z() + t_exit * d.z() > block_zmax_[block] + kBlockSkipMarginM) {
+      // Where the ray leaves the block near a cell's corner, the cell it enters next is a tie
+      // that the walk's accumulated crossings break, and a cell computed here may break it the
+      // other way: walk such a block instead.
+      const double across = tbx <= tby ? gy + t_exit * dgy : gx + t_exit * dgx;
+      const bool clear_exit = std::abs(tbx - tby) > 1e-9 * (1 + t_exit) &&
+                              std::abs(across - std::round(across)) > 1e-9 * (1 + std::abs(across));
+      if (t_exit > t_cur && o.z() + t_exit * d.z() > block_zmax_[block] + kBlockSkipMarginM &&
+          (t_exit >= t1 || clear_exit)) {
         if (t_exit >= t1) break;
         // Into the next block's first cell; the last cell of this one becomes the cell the ray
         // left (a kerb face at the blocks' border is met as the cell walk would meet it).

@@ -1018,6 +1018,30 @@ TEST(RoadSurfaceTest, BlockStepsGiveTheCellWalksHits) {
     ASSERT_LT((a.dp_dlevel_lidar - b.dp_dlevel_lidar).norm(), 1e-6 * (1 + b.dp_dlevel_lidar.norm()))
         << i;
   }
+  // Near-ties: along the grid's axes, and at 45 degrees from a block's corner through the others'
+  // (the ray cast's blocks are 16 cells; the block step missed hits here by 0.35 m when it chose
+  // the cell after a corner itself).
+  const RoadModel& m = *fit.model;
+  const double block_m = 16 * m.cell_size_m;
+  for (int i = 0; i < 2000; ++i) {
+    const int bx = 1 + i % 7, by = 1 + (i / 7) % 7;
+    const Eigen::Vector3d corner_road(m.grid_origin_xy_road_m.x() + bx * block_m,
+                                      m.grid_origin_xy_road_m.y() + by * block_m, 3 + i % 5);
+    const double sx = (i / 49) % 2 ? 1 : -1, sy = (i / 98) % 2 ? 1 : -1;
+    const double down = 0.02 + 0.01 * (i % 13);
+    for (const Eigen::Vector3d& dir_road :
+         {Eigen::Vector3d(sx, sy, -down), Eigen::Vector3d(sx, 0, -down),
+          Eigen::Vector3d(0, sy, -down)}) {
+      const Eigen::Vector3d o = T_lidar_road * corner_road, d = T_lidar_road.linear() * dir_road;
+      const RayHit a = stepping.Intersect(o, d), b = walking.Intersect(o, d);
+      ASSERT_EQ(a.status, b.status) << i;
+      if (b.status != RayHitStatus::kHit) continue;
+      ++hits;
+      ASSERT_LT((a.p_lidar_m - b.p_lidar_m).norm(), 1e-7) << i;
+      ASSERT_EQ(a.region, b.region) << i;
+      ASSERT_EQ(a.step_m, b.step_m) << i;
+    }
+  }
   std::printf("%d hits (%d on a kerb's face), %d misses, %d above the horizon; worst %.2g m\n",
               hits, faces, misses, above, worst_m);
   EXPECT_GT(hits, 10000);

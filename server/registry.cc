@@ -395,10 +395,11 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
     const int link_errno = errno;
     ::unlink(tmp.c_str());
     if (rc == 0) {
-      if (absl::Status s = FsyncPath(dir, true); !s.ok()) return s;
-      // Not an error when it fails: the version is published, and readers that cache the site by
-      // its stamp let their copies expire.
+      // The stamp first: the version is visible from here on, whether the fsync below succeeds
+      // or not. Not an error when it fails (readers that cache the site by its stamp let their
+      // copies expire within a second).
       (void)::utimensat(AT_FDCWD, absl::StrCat(root_, "/sites/", site_id).c_str(), nullptr, 0);
+      if (absl::Status s = FsyncPath(dir, true); !s.ok()) return s;
       return *meta;
     }
     if (link_errno != EEXIST) {

@@ -120,9 +120,12 @@ class Registry {
   // directory away. Two equal stamps mean nothing was published between them when the first is
   // `settled`: taken more than a second after that time, so that a second publish in the same
   // timestamp tick could not leave it unchanged. nullopt when the id is not valid or the
-  // directory cannot be stat()ed. A version linked by hand, or by a writer that died between its
-  // link and the stamp, does not move it: readers that cache by it should also let their copies
-  // expire.
+  // directory cannot be stat()ed. What does not move it: a version linked by hand, by a writer
+  // that died between its link and the stamp, that may not set the directory's times (another
+  // owner) or that predates the stamp (a replica not yet upgraded); and a reader may not see it
+  // move at once where the filesystem caches attributes (NFS) or timestamps are coarser than a
+  // second, or where the writer's clock runs a second behind the reader's. Readers that cache by
+  // it should let their copies expire.
   struct SiteStamp {
     uint64_t device = 0;
     uint64_t inode = 0;
