@@ -190,9 +190,10 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   };
   absl::StatusOr<Resolved> ResolveLocator(const std::string& site_id, const std::string& camera_id);
   // The last resolution of a camera, reused while its site's stamp stays the same and settled,
-  // for at most kResolvedMaxAge: one stat() a call instead of one for each of the six artifacts
-  // it reads. The entry is weak, so the locator cache alone decides what stays in memory (its
-  // recency is refreshed by the full resolution, at least once a second for a camera in use).
+  // for at most kResolvedMaxAge: one stat() a call instead of nine (the six artifacts'
+  // directories and three version files). The entry is weak, so the locator cache alone decides
+  // what stays in memory (its recency is refreshed by the full resolution, at least once a second
+  // for a camera in use).
   struct ResolvedSnapshot {
     Registry::SiteStamp stamp;
     std::chrono::steady_clock::time_point taken;
