@@ -2799,8 +2799,12 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
   int cy = std::clamp(static_cast<int>(std::floor(gy + t0 * dgy)), 0, m.grid_rows - 1);
   const int step_x = dgx > 0 ? 1 : (dgx < 0 ? -1 : 0);
   const int step_y = dgy > 0 ? 1 : (dgy < 0 ? -1 : 0);
-  double t_max_x = step_x > 0 ? (cx + 1 - gx) / dgx : (step_x < 0 ? (cx - gx) / dgx : kInf);
-  double t_max_y = step_y > 0 ? (cy + 1 - gy) / dgy : (step_y < 0 ? (cy - gy) / dgy : kInf);
+  // Where the ray crosses the far side of cell c along one axis.
+  auto crossing = [](int c, double g, double dg, int step) {
+    return step > 0 ? (c + 1 - g) / dg : (step < 0 ? (c - g) / dg : kInf);
+  };
+  double t_max_x = crossing(cx, gx, dgx, step_x);
+  double t_max_y = crossing(cy, gy, dgy, step_y);
   const double t_delta_x = step_x != 0 ? std::abs(1 / dgx) : kInf;
   const double t_delta_y = step_y != 0 ? std::abs(1 / dgy) : kInf;
 
@@ -2858,8 +2862,8 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
         prev_surface = m.cell_state[static_cast<int64_t>(prev_cy) * m.grid_cols + prev_cx] !=
                        static_cast<uint8_t>(CellState::kNone);
         t_cur = t_exit;
-        t_max_x = step_x > 0 ? (cx + 1 - gx) / dgx : (step_x < 0 ? (cx - gx) / dgx : kInf);
-        t_max_y = step_y > 0 ? (cy + 1 - gy) / dgy : (step_y < 0 ? (cy - gy) / dgy : kInf);
+        t_max_x = crossing(cx, gx, dgx, step_x);
+        t_max_y = crossing(cy, gy, dgy, step_y);
         continue;
       }
       walked_block = block;  // its cells one by one, without asking again

@@ -279,7 +279,7 @@ absl::StatusOr<std::unique_ptr<Registry>> Registry::Open(const std::string& root
 
 std::string Registry::SensorDir(const std::string& site_id, v1::ArtifactKind kind,
                                 const std::string& sensor_id) const {
-  return absl::StrCat(root_, "/sites/", site_id, "/", ArtifactKindName(kind), "/",
+  return absl::StrCat(SiteDir(site_id), "/", ArtifactKindName(kind), "/",
                       sensor_id.empty() ? kSiteSensor : sensor_id);
 }
 
@@ -398,7 +398,7 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
       // The stamp first: the version is visible from here on, whether the fsync below succeeds
       // or not. Not an error when it fails (readers that cache the site by its stamp let their
       // copies expire within a second).
-      (void)::utimensat(AT_FDCWD, absl::StrCat(root_, "/sites/", site_id).c_str(), nullptr, 0);
+      (void)::utimensat(AT_FDCWD, SiteDir(site_id).c_str(), nullptr, 0);
       if (absl::Status s = FsyncPath(dir, true); !s.ok()) return s;
       return *meta;
     }
@@ -477,7 +477,7 @@ absl::StatusOr<uint64_t> Registry::LatestVersion(const std::string& site_id, v1:
 std::optional<Registry::SiteStamp> Registry::StampSite(const std::string& site_id) const {
   if (!ValidateId(site_id, "site_id").ok()) return std::nullopt;
   struct stat st;
-  if (::stat(absl::StrCat(root_, "/sites/", site_id).c_str(), &st) != 0) return std::nullopt;
+  if (::stat(SiteDir(site_id).c_str(), &st) != 0) return std::nullopt;
   SiteStamp stamp;
   stamp.device = st.st_dev;
   stamp.inode = st.st_ino;
@@ -533,7 +533,7 @@ absl::StatusOr<v1::StoredArtifact> Registry::ReadLatest(const std::string& site_
 
 absl::StatusOr<std::vector<std::string>> Registry::ListSensors(const std::string& site_id,
                                                                v1::ArtifactKind kind) const {
-  const std::string dir = absl::StrCat(root_, "/sites/", site_id, "/", ArtifactKindName(kind));
+  const std::string dir = absl::StrCat(SiteDir(site_id), "/", ArtifactKindName(kind));
   absl::StatusOr<std::vector<std::string>> names = ListDir(dir);
   if (!names.ok()) return names.status();
   // Only what Publish makes: a directory named by a valid id (or the site's "_"). A file or a
@@ -579,7 +579,7 @@ absl::StatusOr<std::string> Registry::DeleteSite(const std::string& site_id) {
   const std::string name = absl::StrCat(
       site_id, ".", absl::FormatTime("%Y%m%dT%H%M%E6SZ", absl::Now(), absl::UTCTimeZone()), ".",
       absl::StrFormat("%08x", static_cast<uint32_t>(rng())));
-  const std::string from = root_ + "/sites/" + site_id;
+  const std::string from = SiteDir(site_id);
   if (::rename(from.c_str(), (trash + "/" + name).c_str()) != 0) {
     if (errno == ENOENT) {
       return absl::NotFoundError(absl::StrCat("site '", site_id, "' not found"));
@@ -618,7 +618,7 @@ absl::StatusOr<std::string> Registry::PutBlob(const std::string& site_id, absl::
   if (bytes.empty()) return absl::InvalidArgumentError("blob: empty");
   const std::string sha = Hex(Sha256(bytes));
   if (absl::Status s = RequireSiteDirectory(site_id); !s.ok()) return s;
-  const std::string dir = root_ + "/sites/" + site_id + "/blobs";
+  const std::string dir = SiteDir(site_id) + "/blobs";
   if (absl::Status s = MkdirP(dir); !s.ok()) return s;
   const std::string final_path = dir + "/" + sha + ".bin";
   // A file under this name is trusted only once its content hashes to the name: one damaged on
@@ -661,7 +661,7 @@ absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> Registry::MapBlob(
   if (!IsSha256Hex(sha256_hex)) {
     return absl::DataLossError(absl::StrCat("blob reference '", sha256_hex, "' is not a SHA-256"));
   }
-  const std::string path = root_ + "/sites/" + site_id + "/blobs/" + sha256_hex + ".bin";
+  const std::string path = SiteDir(site_id) + "/blobs/" + sha256_hex + ".bin";
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
   if (fd < 0) {
     if (errno == ENOENT) return absl::DataLossError(absl::StrCat("missing blob ", path));

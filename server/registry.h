@@ -155,6 +155,7 @@ class Registry {
   mutable std::unordered_map<std::string, LatestEntry> latest_;  // trusted listings, by directory
   mutable std::mutex refs_mu_;
   mutable std::unordered_map<std::string, v1::ArtifactRef> refs_;  // by version file path
+  std::string SiteDir(const std::string& site_id) const { return root_ + "/sites/" + site_id; }
   std::string SensorDir(const std::string& site_id, v1::ArtifactKind kind,
                         const std::string& sensor_id) const;
 
