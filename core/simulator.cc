@@ -784,6 +784,67 @@ Scan SimulateScan(const World& world, const SimulatorOptions& options) {
   Scan scan;
   scan.cloud.reserve(static_cast<size_t>(options.lidar_frames) * num_azimuths * elevations.size() /
                      2);
+  // One ray: its return, if any, with range noise, dropout and intensity.
+  const auto cast = [&](const Vector3d& d_lidar) {
+    const Vector3d d = R * d_lidar;
+    const std::optional<Hit> hit = world.Cast(origin, d, max_range);
+    // Draw the noise for every ray, hit or not, so that one ray's outcome does not shift the
+    // noise of all the following rays.
+    const double noise = options.lidar_range_noise_m * rng.Normal();
+    const double intensity_noise = rng.Normal();
+    const double dropout = rng.Uniform();
+    if (!hit) return;
+    // Weak far returns drop out more often.
+    const double rel = hit->t / max_range;
+    if (dropout < 0.005 + 0.25 * rel * rel) return;
+    const Vector3d p_enu = origin + hit->t * d;
+    double reflectivity = 0, spread = 0.08;
+    if (hit->box >= 0) {
+      reflectivity = world.boxes[hit->box].reflectivity;
+    } else if (hit->cylinder >= 0) {
+      reflectivity = world.cylinders[hit->cylinder].reflectivity;
+    } else {
+      const Vector2d xy = p_enu.head<2>();
+      const double m = world.ground.EdgeDistance(xy);
+      if (std::abs(m) < 0.01) {
+        reflectivity = 40;  // the kerb's face
+      } else if (m < 0) {
+        const bool paint = world.ground.IsMarking(xy);
+        reflectivity = paint ? world.paint : world.asphalt;
+        spread = paint ? 0.1 : 0.15;
+      } else if (m <= world.ground.sidewalk_m) {
+        reflectivity = world.concrete;
+        spread = 0.1;
+      } else {
+        reflectivity = world.grass;
+        spread = 0.25;
+      }
+    }
+    const double range = hit->t + noise;
+    if (range <= 0.1) return;
+    const Vector3d p_lidar = range * d_lidar;
+    const double intensity = std::clamp(reflectivity * (1 + spread * intensity_noise), 0.0, 255.0);
+    scan.cloud.push_back(PointXYZI{static_cast<float>(p_lidar.x()), static_cast<float>(p_lidar.y()),
+                                   static_cast<float>(p_lidar.z()),
+                                   static_cast<float>(std::round(intensity))});
+    scan.points_enu.push_back(origin + range * d);
+  };
+  if (options.lidar_pattern == LidarPattern::kNonRepetitive) {
+    // The same rays a frame, each in its own direction: the elevation by inverting the beams'
+    // density (a fine table of it, interpolated), the azimuth uniform.
+    const std::vector<double> quantiles = BeamElevationsRad(4097);
+    const int64_t rays = static_cast<int64_t>(num_azimuths) * elevations.size();
+    for (int frame = 0; frame < options.lidar_frames; ++frame) {
+      for (int64_t r = 0; r < rays; ++r) {
+        const double q = rng.Uniform(0, quantiles.size() - 1);
+        const size_t i = std::min(static_cast<size_t>(q), quantiles.size() - 2);
+        const double el = quantiles[i] + (q - i) * (quantiles[i + 1] - quantiles[i]);
+        const double az = rng.Uniform(0, 2 * kPi);
+        cast(Vector3d(std::cos(el) * std::cos(az), std::cos(el) * std::sin(az), std::sin(el)));
+      }
+    }
+    return scan;
+  }
   for (int frame = 0; frame < options.lidar_frames; ++frame) {
     // Spinning LiDARs are not synchronised to frames: each frame samples other azimuths.
     const double az0 = rng.Uniform(0, kAzimuthStepDeg) * kDeg;
@@ -791,50 +852,7 @@ Scan SimulateScan(const World& world, const SimulatorOptions& options) {
       const double az = az0 + a * kAzimuthStepDeg * kDeg;
       const double ca = std::cos(az), sa = std::sin(az);
       for (size_t b = 0; b < elevations.size(); ++b) {
-        const Vector3d d_lidar(cos_el[b] * ca, cos_el[b] * sa, sin_el[b]);
-        const Vector3d d = R * d_lidar;
-        const std::optional<Hit> hit = world.Cast(origin, d, max_range);
-        // Draw the noise for every ray, hit or not, so that one ray's outcome does not shift the
-        // noise of all the following rays.
-        const double noise = options.lidar_range_noise_m * rng.Normal();
-        const double intensity_noise = rng.Normal();
-        const double dropout = rng.Uniform();
-        if (!hit) continue;
-        // Weak far returns drop out more often.
-        const double rel = hit->t / max_range;
-        if (dropout < 0.005 + 0.25 * rel * rel) continue;
-        const Vector3d p_enu = origin + hit->t * d;
-        double reflectivity = 0, spread = 0.08;
-        if (hit->box >= 0) {
-          reflectivity = world.boxes[hit->box].reflectivity;
-        } else if (hit->cylinder >= 0) {
-          reflectivity = world.cylinders[hit->cylinder].reflectivity;
-        } else {
-          const Vector2d xy = p_enu.head<2>();
-          const double m = world.ground.EdgeDistance(xy);
-          if (std::abs(m) < 0.01) {
-            reflectivity = 40;  // the kerb's face
-          } else if (m < 0) {
-            const bool paint = world.ground.IsMarking(xy);
-            reflectivity = paint ? world.paint : world.asphalt;
-            spread = paint ? 0.1 : 0.15;
-          } else if (m <= world.ground.sidewalk_m) {
-            reflectivity = world.concrete;
-            spread = 0.1;
-          } else {
-            reflectivity = world.grass;
-            spread = 0.25;
-          }
-        }
-        const double range = hit->t + noise;
-        if (range <= 0.1) continue;
-        const Vector3d p_lidar = range * d_lidar;
-        const double intensity =
-            std::clamp(reflectivity * (1 + spread * intensity_noise), 0.0, 255.0);
-        scan.cloud.push_back(
-            PointXYZI{static_cast<float>(p_lidar.x()), static_cast<float>(p_lidar.y()),
-                      static_cast<float>(p_lidar.z()), static_cast<float>(std::round(intensity))});
-        scan.points_enu.push_back(origin + range * d);
+        cast(Vector3d(cos_el[b] * ca, cos_el[b] * sa, sin_el[b]));
       }
     }
   }
@@ -1520,6 +1538,8 @@ absl::Status WriteSite(const SimulatorOptions& options, const std::string& out_d
                     "\n  bushes: ", world.boxes.size() - world.num_vehicles, "\n");
     absl::StrAppend(&s, "  lidar_points: ", scan.cloud.size(), "\n");
     absl::StrAppend(&s, "  queries: ", queries.size(), "\n");
+    absl::StrAppend(&s, "  lidar_pattern: ", std::string(LidarPatternName(options.lidar_pattern)),
+                    "\n");
     std::vector<std::string> el;
     for (double e : world.beam_elevations_rad) el.push_back(absl::StrFormat("%.4f", e / kDeg));
     absl::StrAppend(&s, "  lidar_beam_elevations_deg: [", absl::StrJoin(el, ", "), "]\n");
@@ -1564,6 +1584,18 @@ std::string_view LensPresetName(LensPreset lens) {
       return "pinhole";
   }
   return "wide";
+}
+
+std::string_view LidarPatternName(LidarPattern pattern) {
+  return pattern == LidarPattern::kNonRepetitive ? "non_repetitive" : "spinning";
+}
+
+absl::StatusOr<LidarPattern> ParseLidarPattern(std::string_view name) {
+  for (LidarPattern p : {LidarPattern::kSpinning, LidarPattern::kNonRepetitive}) {
+    if (name == LidarPatternName(p)) return p;
+  }
+  return absl::InvalidArgumentError(
+      absl::StrCat("unknown LiDAR pattern '", std::string(name), "' (spinning, non_repetitive)"));
 }
 
 absl::StatusOr<LensPreset> ParseLensPreset(std::string_view name) {

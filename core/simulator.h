@@ -52,6 +52,15 @@ enum class LensPreset { kWide, kTumTraf8mm, kPinhole };
 std::string_view LensPresetName(LensPreset lens);  // "wide", "tumtraf8mm", "pinhole"
 absl::StatusOr<LensPreset> ParseLensPreset(std::string_view name);
 
+// How the LiDAR's rays sweep the scene. kSpinning: a rotating multi-beam LiDAR, lidar_beams fixed
+// elevations, 0.2 degree azimuth steps, so its returns lie on rings. kNonRepetitive: a
+// prism-scanning or solid-state LiDAR (Livox-like) whose rays never repeat: every ray's azimuth
+// is drawn uniformly over 360 degrees and its elevation from the same density as the spinning
+// beams' (lidar_beams only sets the rays a frame), so the returns cover the road without rings.
+enum class LidarPattern { kSpinning, kNonRepetitive };
+std::string_view LidarPatternName(LidarPattern pattern);  // "spinning", "non_repetitive"
+absl::StatusOr<LidarPattern> ParseLidarPattern(std::string_view name);
+
 struct SimulatorOptions {
   uint64_t seed = 1;
   std::string site_id = "sim-0001";
@@ -78,6 +87,7 @@ struct SimulatorOptions {
   std::string lidar_id = "lidar-1";
   LensPreset lens = LensPreset::kWide;
   double lidar_max_range_m = 200;
+  LidarPattern lidar_pattern = LidarPattern::kSpinning;
   // Per-axis noise of the control points' LiDAR-frame coordinates (picked in the scan).
   double control_point_lidar_noise_m = 0.015;
   // Share of the queries placed on sidewalks (flagged surface=sidewalk in the truth).

@@ -34,6 +34,9 @@ ABSL_FLAG(int, image_height, kDefaults.image_height_px, "Image height, pixels.")
 ABSL_FLAG(std::string, lens, "wide", "Lens preset: wide, tumtraf8mm or pinhole.");
 ABSL_FLAG(int, lidar_beams, kDefaults.lidar_beams, "LiDAR beams (-25..+15 deg, denser at 0).");
 ABSL_FLAG(int, lidar_frames, kDefaults.lidar_frames, "Scan frames merged into road.pcd.");
+ABSL_FLAG(std::string, lidar_pattern, "spinning",
+          "LiDAR scan pattern: spinning (rings of fixed beams) or non_repetitive (Livox-like: "
+          "every ray in its own direction, the same rays a frame).");
 ABSL_FLAG(double, lidar_range_noise_m, kDefaults.lidar_range_noise_m,
           "LiDAR range noise sigma, metres.");
 ABSL_FLAG(double, lidar_max_range_m, kDefaults.lidar_max_range_m, "LiDAR max range, metres.");
@@ -111,6 +114,13 @@ int main(int argc, char** argv) {
   options.lens = *lens;
   options.lidar_beams = absl::GetFlag(FLAGS_lidar_beams);
   options.lidar_frames = absl::GetFlag(FLAGS_lidar_frames);
+  absl::StatusOr<roadcalib::LidarPattern> pattern =
+      roadcalib::ParseLidarPattern(absl::GetFlag(FLAGS_lidar_pattern));
+  if (!pattern.ok()) {
+    std::fprintf(stderr, "roadcalib-sim: %s\n", std::string(pattern.status().message()).c_str());
+    return 2;
+  }
+  options.lidar_pattern = *pattern;
   options.lidar_range_noise_m = absl::GetFlag(FLAGS_lidar_range_noise_m);
   options.lidar_max_range_m = absl::GetFlag(FLAGS_lidar_max_range_m);
   options.lidar_height_m = absl::GetFlag(FLAGS_lidar_height_m);

@@ -13,6 +13,7 @@
 #include <initializer_list>
 #include <map>
 #include <random>
+#include <set>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -542,6 +543,53 @@ TEST(SimulatorTest, NoiseFreeScanHitsTheSurfaceToAMillimetre) {
   ASSERT_NO_FATAL_FAILURE(NoiseFreeScanInEnu(SimulatorOptions(), dir, &scan));
   EXPECT_GT(scan.on_ground, 0.85);
   fs::remove_all(dir);
+}
+
+// A non-repetitive LiDAR: as many returns as the spinning one's, on the same ground and over the
+// same elevations, but no rings: its returns' elevations take thousands of values, not one a beam.
+TEST(SimulatorTest, ANonRepetitiveLidarScansTheSameGroundWithoutRings) {
+  SimulatorOptions options;
+  options.lidar_pattern = LidarPattern::kNonRepetitive;
+  const std::string dir = TempDir("non_repetitive");
+  EnuScan scan;
+  ASSERT_NO_FATAL_FAILURE(NoiseFreeScanInEnu(options, dir, &scan));
+  EXPECT_GT(scan.on_ground, 0.85);
+  EXPECT_NE(ReadAll(dir + "/ground_truth/truth.yaml").find("lidar_pattern: non_repetitive"),
+            std::string::npos);
+
+  const SitePair p = WriteQuickSitePair(
+      "pattern", [](SimulatorOptions* o) { o->lidar_pattern = LidarPattern::kNonRepetitive; });
+  ASSERT_TRUE(p.ok);
+  // The world, the cones and the control points do not depend on the scan pattern.
+  ExpectSameFiles(p.a, p.b,
+                  {"pairs/cam-1__lidar-1/cones.csv", "lidars/lidar-1/control_points.csv"});
+  absl::StatusOr<PointCloud> spinning = ReadPcd(p.a + "/lidars/lidar-1/road.pcd");
+  absl::StatusOr<PointCloud> scattered = ReadPcd(p.b + "/lidars/lidar-1/road.pcd");
+  ASSERT_TRUE(spinning.ok() && scattered.ok());
+  const auto elevations = [](const PointCloud& cloud, double* lo, double* hi) {
+    std::set<int64_t> bins;  // 0.01 degree bins
+    *lo = 90, *hi = -90;
+    for (const PointXYZI& q : cloud) {
+      const double el = std::atan2(q.z, std::hypot(q.x, q.y)) * 180 / M_PI;
+      *lo = std::min(*lo, el), *hi = std::max(*hi, el);
+      bins.insert(std::llround(el * 100));
+    }
+    return bins.size();
+  };
+  double lo_a, hi_a, lo_b, hi_b;
+  const size_t rings = elevations(*spinning, &lo_a, &hi_a);
+  const size_t bins = elevations(*scattered, &lo_b, &hi_b);
+  EXPECT_LE(rings, 2u * 16);  // float rounding may split a beam over two bins
+  EXPECT_GT(bins, 1000u);
+  // The beams span -25..+15 degrees; the lowest ones all meet the ground by the pole.
+  EXPECT_NEAR(lo_a, -25, 0.01);
+  EXPECT_GT(lo_b, -25.01);
+  EXPECT_LT(lo_b, -24.5);
+  EXPECT_LT(hi_b, 15.01);
+  EXPECT_NEAR(static_cast<double>(scattered->size()) / spinning->size(), 1.0, 0.15);
+  fs::remove_all(dir);
+  fs::remove_all(p.a);
+  fs::remove_all(p.b);
 }
 
 TEST(SimulatorTest, AVerticalCurveBendsTheGroundAndTheScanFollowsIt) {

@@ -65,6 +65,8 @@ ABSL_FLAG(std::string, lens, "wide", "Simulator's lens preset: wide, tumtraf8mm,
 ABSL_FLAG(int, image_width_px, kSimDefaults.image_width_px, "Simulated image width, pixels.");
 ABSL_FLAG(int, image_height_px, kSimDefaults.image_height_px, "Simulated image height, pixels.");
 ABSL_FLAG(int, lidar_beams, kSimDefaults.lidar_beams, "Simulated LiDAR's beams.");
+ABSL_FLAG(std::string, lidar_pattern, "spinning",
+          "Simulated LiDAR's scan pattern: spinning or non_repetitive (no rings).");
 ABSL_FLAG(int, lidar_frames, kSimDefaults.lidar_frames,
           "Simulated LiDAR frames merged into the road scan.");
 ABSL_FLAG(double, lidar_range_noise_m, kSimDefaults.lidar_range_noise_m,
@@ -451,9 +453,12 @@ int main(int argc, char** argv) {
   sim_base.num_vehicles = absl::GetFlag(FLAGS_num_vehicles);
   sim_base.vertical_curve_radius_m = absl::GetFlag(FLAGS_vertical_curve_radius_m);
   const absl::StatusOr<LensPreset> lens = ParseLensPreset(absl::GetFlag(FLAGS_lens));
-  absl::Status valid = lens.status();
-  if (lens.ok()) {
+  const absl::StatusOr<LidarPattern> pattern =
+      ParseLidarPattern(absl::GetFlag(FLAGS_lidar_pattern));
+  absl::Status valid = lens.ok() ? pattern.status() : lens.status();
+  if (valid.ok()) {
     sim_base.lens = *lens;
+    sim_base.lidar_pattern = *pattern;
     valid = ValidateSimulatorOptions(sim_base);
   }
   if (!valid.ok()) {

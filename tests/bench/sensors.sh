@@ -26,6 +26,7 @@ variants=(
   "1280x720 image|--image_width_px 1280 --image_height_px 720"
   "32-beam LiDAR|--lidar_beams 32"
   "128-beam LiDAR|--lidar_beams 128"
+  "non-repetitive LiDAR (no rings)|--lidar_pattern non_repetitive"
   "one LiDAR frame|--lidar_frames 1"
   "LiDAR range noise 3 cm|--lidar_range_noise_m 0.03"
   "12 cones|--num_cones 12"
