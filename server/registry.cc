@@ -3,14 +3,18 @@
 #include <dirent.h>
 #include <fcntl.h>
 #include <openssl/sha.h>
+#include <signal.h>
 #include <sys/mman.h>
 #include <sys/stat.h>
 #include <time.h>
 #include <unistd.h>
 
 #include <algorithm>
+#include <array>
+#include <atomic>
 #include <cerrno>
 #include <cstring>
+#include <mutex>
 #include <random>
 
 #include "absl/strings/ascii.h"
@@ -601,7 +605,79 @@ bool IsSha256Hex(const std::string& s) {
          });
 }
 
+// SIGBUS guard for mapped blobs (see MappedBlob). The handler reads only these atomics and
+// calls mmap, which is a plain system call: no locks, no allocation.
+constexpr uintptr_t kGuardReserved = 1;
+struct GuardSlot {
+  std::atomic<uintptr_t> begin{0};  // 0: free; kGuardReserved: being filled in
+  std::atomic<uintptr_t> end{0};
+  std::atomic<bool> damaged{false};
+};
+// Mappings guarded at once: a server holds one per cached table (its LRU is far smaller).
+constexpr int kGuardSlots = 4096;
+std::array<GuardSlot, kGuardSlots> guard_slots;
+struct sigaction previous_sigbus;
+std::once_flag sigbus_once;
+
+void OnSigbus(int sig, siginfo_t* info, void* context) {
+  const uintptr_t at = reinterpret_cast<uintptr_t>(info->si_addr);
+  if (info->si_code == BUS_ADRERR) {
+    for (GuardSlot& slot : guard_slots) {
+      const uintptr_t begin = slot.begin.load(std::memory_order_acquire);
+      if (begin <= kGuardReserved || at < begin || at >= slot.end.load(std::memory_order_acquire)) {
+        continue;
+      }
+      const uintptr_t page_size = static_cast<uintptr_t>(::sysconf(_SC_PAGESIZE));
+      void* page = reinterpret_cast<void*>(at & ~(page_size - 1));
+      // The read resumes on a zero page; the reader sees damaged() and drops what it read.
+      if (::mmap(page, page_size, PROT_READ, MAP_FIXED | MAP_PRIVATE | MAP_ANONYMOUS, -1, 0) !=
+          MAP_FAILED) {
+        slot.damaged.store(true, std::memory_order_release);
+        return;
+      }
+      break;
+    }
+  }
+  // Not a blob's page: what the process did before (by default, die with a core dump). Returning
+  // re-runs the faulting instruction under that disposition.
+  if ((previous_sigbus.sa_flags & SA_SIGINFO) != 0 && previous_sigbus.sa_sigaction != nullptr) {
+    previous_sigbus.sa_sigaction(sig, info, context);
+    return;
+  }
+  ::sigaction(SIGBUS, &previous_sigbus, nullptr);
+}
+
+int GuardMapping(const void* data, size_t size) {
+  std::call_once(sigbus_once, [] {
+    struct sigaction action = {};
+    action.sa_sigaction = OnSigbus;
+    action.sa_flags = SA_SIGINFO | SA_NODEFER;
+    sigemptyset(&action.sa_mask);
+    ::sigaction(SIGBUS, &action, &previous_sigbus);
+  });
+  const uintptr_t begin = reinterpret_cast<uintptr_t>(data);
+  for (int i = 0; i < kGuardSlots; ++i) {
+    GuardSlot& slot = guard_slots[i];
+    uintptr_t expected = 0;
+    // Claimed (kGuardReserved) before its range is written, so that the handler never pairs one
+    // mapping's begin with another's end.
+    if (slot.begin.load(std::memory_order_relaxed) != 0 ||
+        !slot.begin.compare_exchange_strong(expected, kGuardReserved, std::memory_order_acq_rel)) {
+      continue;
+    }
+    slot.damaged.store(false, std::memory_order_relaxed);
+    slot.end.store(begin + size, std::memory_order_relaxed);
+    slot.begin.store(begin, std::memory_order_release);
+    return i;
+  }
+  return -1;
+}
+
 }  // namespace
+
+bool Registry::MappedBlob::damaged() const {
+  return guard_slot >= 0 && guard_slots[guard_slot].damaged.load(std::memory_order_acquire);
+}
 
 void Registry::MappedBlob::DropResidentPages() const {
   // Harmless if it fails: the pages only stay counted. A read-only shared mapping of a file
@@ -610,6 +686,8 @@ void Registry::MappedBlob::DropResidentPages() const {
 }
 
 Registry::MappedBlob::~MappedBlob() {
+  // The slot goes first: once unmapped, the addresses may be another mapping's.
+  if (guard_slot >= 0) guard_slots[guard_slot].begin.store(0, std::memory_order_release);
   if (data != nullptr) ::munmap(const_cast<uint8_t*>(data), size);
 }
 
@@ -678,8 +756,10 @@ absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> Registry::MapBlob(
   auto blob = std::make_shared<MappedBlob>();
   blob->data = static_cast<const uint8_t*>(addr);
   blob->size = static_cast<size_t>(st.st_size);
+  blob->path = path;
+  blob->guard_slot = GuardMapping(addr, blob->size);
   const absl::string_view view(reinterpret_cast<const char*>(blob->data), blob->size);
-  if (Hex(Sha256(view)) != sha256_hex) {
+  if (Hex(Sha256(view)) != sha256_hex || blob->damaged()) {
     return absl::DataLossError(absl::StrCat("blob ", path, " does not match its checksum"));
   }
   return std::shared_ptr<const MappedBlob>(std::move(blob));

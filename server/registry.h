@@ -104,13 +104,24 @@ class Registry {
   absl::StatusOr<std::string> PutBlob(const std::string& site_id, absl::string_view bytes);
   // A read-only shared mapping of a blob (page-cache pages shared by every process mapping it),
   // its checksum verified once here: DATA_LOSS naming the file when it does not match.
+  // The registry never changes a blob's file, but a file truncated by hand while mapped would
+  // make every read past its new end raise SIGBUS and kill the whole server. The first mapping
+  // installs a SIGBUS handler that, for a read inside a mapped blob, maps a zero page there
+  // instead and marks the blob damaged (any other SIGBUS still ends the process as before).
+  // Whoever reads a blob checks damaged() after reading, and discards what it read if it is set.
+  // (A file rewritten in place without shrinking is not detected here; a new mapping's checksum
+  // is.)
   struct MappedBlob {
     const uint8_t* data = nullptr;
     size_t size = 0;
+    std::string path;
     // Unmaps the pages from this process's memory (its RSS) without changing the mapping: the
     // next read of a page maps it again from the page cache, or from the file.
     void DropResidentPages() const;
+    // True once a read hit a page the file no longer holds (it was truncated under the mapping).
+    bool damaged() const;
     ~MappedBlob();
+    int guard_slot = -1;  // the SIGBUS handler's slot for this mapping; -1: none free
   };
   absl::StatusOr<std::shared_ptr<const MappedBlob>> MapBlob(const std::string& site_id,
                                                             const std::string& sha256_hex) const;

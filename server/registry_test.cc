@@ -1,6 +1,7 @@
 #include "server/registry.h"
 
 #include <fcntl.h>
+#include <sys/mman.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -289,6 +290,53 @@ TEST_F(RegistryTest, PutBlobRepairsADamagedBlob) {
   for (const auto& e : fs::directory_iterator(root_ + "/sites/site-1/blobs")) {
     EXPECT_NE(e.path().filename().string().rfind(".tmp-", 0), 0u) << e.path();
   }
+}
+
+// A blob's file truncated under its mapping (by hand: the registry never does) would make reads
+// past its new end raise SIGBUS and kill the server. They read zeros instead and mark the blob
+// damaged, for the reader to discard what it read; a SIGBUS anywhere else still kills.
+TEST_F(RegistryTest, ABlobTruncatedUnderItsMappingIsMarkedDamagedNotFatal) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok());
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s")).ok());
+  std::string bytes(5 * 65536, '\0');
+  for (size_t i = 0; i < bytes.size(); ++i) bytes[i] = static_cast<char>(i * 7 + 3);
+  auto sha = (*reg)->PutBlob("site-1", bytes);
+  ASSERT_TRUE(sha.ok()) << sha.status();
+  const std::string path = root_ + "/sites/site-1/blobs/" + *sha + ".bin";
+  auto blob = (*reg)->MapBlob("site-1", *sha);
+  ASSERT_TRUE(blob.ok()) << blob.status();
+  auto other = (*reg)->MapBlob("site-1", *sha);  // a second mapping of the same file
+  ASSERT_TRUE(other.ok()) << other.status();
+  EXPECT_FALSE((*blob)->damaged());
+  EXPECT_EQ((*blob)->path, path);
+
+  fs::resize_file(path, 65536);
+  const volatile uint8_t* data = (*blob)->data;
+  EXPECT_EQ(data[100], static_cast<uint8_t>(bytes[100]));  // still in the file
+  EXPECT_FALSE((*blob)->damaged());
+  EXPECT_EQ(data[3 * 65536 + 5], 0);  // gone from the file: a zero page, no SIGBUS
+  EXPECT_TRUE((*blob)->damaged());
+  EXPECT_EQ(data[bytes.size() - 1], 0);
+  EXPECT_FALSE((*other)->damaged());  // its own pages were not read
+  EXPECT_EQ((*other)->data[4 * 65536], 0);
+  EXPECT_TRUE((*other)->damaged());
+  // Mapping the file again sees the truncation.
+  EXPECT_TRUE(absl::IsDataLoss((*reg)->MapBlob("site-1", *sha).status()));
+  blob->reset();
+  other->reset();
+
+  // A file truncated under a mapping that is not a blob's still ends the process with SIGBUS.
+  EXPECT_EXIT(
+      {
+        const std::string plain = root_ + "/plain.bin";
+        { std::ofstream(plain, std::ios::binary) << std::string(3 * 65536, 'x'); }
+        const int fd = ::open(plain.c_str(), O_RDONLY);
+        void* addr = ::mmap(nullptr, 3 * 65536, PROT_READ, MAP_SHARED, fd, 0);
+        fs::resize_file(plain, 100);
+        std::_Exit(static_cast<const volatile uint8_t*>(addr)[2 * 65536] == 0 ? 3 : 4);
+      },
+      testing::KilledBySignal(SIGBUS), "");
 }
 
 TEST_F(RegistryTest, FormatIsCheckedOnOpen) {

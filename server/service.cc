@@ -1264,6 +1264,7 @@ absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationSer
                            model->intrinsics.image_width_px, model->intrinsics.image_height_px);
     // The checksum and the table's checks read every page; queries need few of them.
     if (locator.ok()) (*blob)->DropResidentPages();
+    entry->table = *blob;
   }
   if (!locator.ok()) {
     return absl::DataLossError(absl::StrCat("mapper version ", mapper_version, " of '", camera_id,
@@ -1518,6 +1519,25 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
         cov->set_north_north_m2(h(1, 1));
       }
     }
+  }
+  if ((*entry)->table != nullptr && (*entry)->table->damaged()) {
+    // Some answers came from zero pages: none is sent. The next call maps the file again, and
+    // its checksum says whether it is still damaged.
+    resp->Clear();
+    {
+      std::lock_guard<std::mutex> lock(cache_mu_);
+      const std::string key = absl::StrCat(req.site_id(), "/", req.camera_id());
+      DropCachedLocatorsLocked(key + "@");
+      resolved_.erase(key);
+    }
+    LogEvent("error",
+             absl::StrCat("site '", req.site_id(), "' camera '", req.camera_id(), "': pixel table ",
+                          (*entry)->table->path, " shrank while mapped (truncated in place?)"));
+    return absl::DataLossError(
+        absl::StrCat("mapper version ", resolved->mapper_version, " of '", req.camera_id(),
+                     "': pixel table ", (*entry)->table->path,
+                     " shrank while this server read it (truncated in place): restore the file "
+                     "or run TrainMapper again"));
   }
   return absl::OkStatus();
 }

@@ -150,6 +150,9 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
  private:
   struct LocatorEntry {
     std::unique_ptr<PixelLocator> locator;
+    // The mapped pixel table the locator reads, if any: a call checks it after locating
+    // (Registry::MappedBlob::damaged).
+    std::shared_ptr<const Registry::MappedBlob> table;
     std::unique_ptr<LidarGeoreference> georeference;
     std::vector<v1::ArtifactRef> mapper_derived_from;
     std::string mapper_lidar_id;

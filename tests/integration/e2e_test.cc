@@ -1363,6 +1363,57 @@ TEST_F(EndToEndTest, RestoringAMapperNeedsItsPixelTable) {
   EXPECT_TRUE(c->RestoreVersion(rr).ok());                 // with its table back, it can be
 }
 
+// A pixel table truncated in place while the server has it mapped (by hand: the registry never
+// writes a blob in place) used to kill the server with SIGBUS. The call that reads past the new
+// end gets DATA_LOSS naming the file, the server stays up, and once the file is back the camera
+// locates again.
+TEST_F(EndToEndTest, APixelTableTruncatedWhileServedIsDataLossNotACrash) {
+  auto registry = server::Registry::Open(*dir_ + "/registry", false);
+  ASSERT_TRUE(registry.ok()) << registry.status();
+  auto mapper = (*registry)->ReadLatest("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1");
+  ASSERT_TRUE(mapper.ok()) << mapper.status();
+  const std::string sha = mapper->mapper().pixel_table_sha256();
+  ASSERT_FALSE(sha.empty());
+  const fs::path blob = fs::path(*dir_) / "registry/sites/e2e-site/blobs" / (sha + ".bin");
+  const fs::path copy = fs::path(*dir_) / "blob-copy.bin";
+  fs::copy_file(blob, copy, fs::copy_options::overwrite_existing);
+  auto c = Connect();
+  v1::PixelToWGS84Request loc;
+  loc.set_site_id("e2e-site");
+  loc.set_camera_id("cam-1");
+  for (double v = 300; v < 1080; v += 20) {
+    for (double u = 0; u < 1920; u += 40) {
+      auto* p = loc.add_pixels();
+      p->set_u_px(u + 0.37);
+      p->set_v_px(v + 0.61);
+    }
+  }
+  auto before = c->PixelToWGS84(loc);
+  ASSERT_TRUE(before.ok()) << before.status();
+
+  fs::resize_file(blob, 4096);
+  auto during = c->PixelToWGS84(loc);
+  ASSERT_FALSE(during.ok());
+  EXPECT_EQ(during.status().code(), absl::StatusCode::kDataLoss) << during.status();
+  EXPECT_NE(during.status().message().find(blob.filename().string()), std::string::npos)
+      << during.status();
+  auto healthy = c->Healthy();
+  EXPECT_TRUE(healthy.ok() && *healthy) << healthy.status();
+  // Mapped again, the file's checksum says it is damaged.
+  auto again = c->PixelToWGS84(loc);
+  EXPECT_EQ(again.status().code(), absl::StatusCode::kDataLoss) << again.status();
+
+  const fs::path tmp = blob.string() + ".restore";
+  fs::copy_file(copy, tmp, fs::copy_options::overwrite_existing);
+  fs::rename(tmp, blob);
+  auto after = c->PixelToWGS84(loc);
+  ASSERT_TRUE(after.ok()) << after.status();
+  ASSERT_EQ(after->locations_size(), before->locations_size());
+  for (int i = 0; i < after->locations_size(); ++i) {
+    EXPECT_EQ(after->locations(i).wgs84().lat_deg(), before->locations(i).wgs84().lat_deg()) << i;
+  }
+}
+
 // A site written again under the same id and version numbers (another replica deleted and
 // recreated it, or an operator put back another copy) is served its new content: the server's
 // caches go by the versions' content digests. Then DeleteSite through the CLI.
