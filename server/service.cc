@@ -1613,6 +1613,18 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
           }
         }
       }
+      if (kind == v1::ARTIFACT_KIND_MAPPER && req.verify_pixel_tables() &&
+          !art->mapper().pixel_table_sha256().empty()) {
+        absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> table =
+            registry_->MapBlob(req.site_id(), art->mapper().pixel_table_sha256());
+        if (!table.ok()) {
+          v1::DamagedVersion* d = resp->add_damaged_artifacts();
+          *d->mutable_ref() = art->metadata().ref();
+          d->set_error(absl::StrCat("pixel table: ", table.status().message()));
+          reasons.push_back(
+              absl::StrCat("its pixel table cannot be used (", table.status().message(), ")"));
+        }
+      }
       // `roadcalib batch` reruns a site only when something is stale.
       if (kind == v1::ARTIFACT_KIND_MAPPER && TableOfAnotherRule(art->mapper())) {
         reasons.push_back(absl::StrCat("its pixel table predates uncertainty model ",

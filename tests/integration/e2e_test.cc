@@ -1402,6 +1402,23 @@ TEST_F(EndToEndTest, APixelTableTruncatedWhileServedIsDataLossNotACrash) {
   // Mapped again, the file's checksum says it is damaged.
   auto again = c->PixelToWGS84(loc);
   EXPECT_EQ(again.status().code(), absl::StatusCode::kDataLoss) << again.status();
+  // GetSite sees it only when asked to read the tables (show and batch ask).
+  v1::GetSiteRequest get;
+  get.set_site_id("e2e-site");
+  auto quick = c->GetSite(get);
+  ASSERT_TRUE(quick.ok()) << quick.status();
+  EXPECT_EQ(quick->damaged_artifacts_size(), 0);
+  get.set_verify_pixel_tables(true);
+  auto verified = c->GetSite(get);
+  ASSERT_TRUE(verified.ok()) << verified.status();
+  ASSERT_EQ(verified->damaged_artifacts_size(), 1);
+  EXPECT_EQ(verified->damaged_artifacts(0).ref().kind(), v1::ARTIFACT_KIND_MAPPER);
+  EXPECT_NE(verified->damaged_artifacts(0).error().find("pixel table"), std::string::npos);
+  bool mapper_stale = false;
+  for (const auto& a : verified->artifacts()) {
+    if (a.metadata().ref().kind() == v1::ARTIFACT_KIND_MAPPER) mapper_stale = a.stale();
+  }
+  EXPECT_TRUE(mapper_stale);
 
   const fs::path tmp = blob.string() + ".restore";
   fs::copy_file(copy, tmp, fs::copy_options::overwrite_existing);
@@ -1412,6 +1429,9 @@ TEST_F(EndToEndTest, APixelTableTruncatedWhileServedIsDataLossNotACrash) {
   for (int i = 0; i < after->locations_size(); ++i) {
     EXPECT_EQ(after->locations(i).wgs84().lat_deg(), before->locations(i).wgs84().lat_deg()) << i;
   }
+  auto mended = c->GetSite(get);
+  ASSERT_TRUE(mended.ok()) << mended.status();
+  EXPECT_EQ(mended->damaged_artifacts_size(), 0);
 }
 
 // A site written again under the same id and version numbers (another replica deleted and
