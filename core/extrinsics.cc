@@ -556,6 +556,15 @@ absl::Status ValidateExtrinsicsOptions(const ExtrinsicsOptions& options) {
   return absl::OkStatus();
 }
 
+absl::Status ValidateExtrinsicsInputs(const CameraIntrinsics& intrinsics,
+                                      const std::vector<ConeObservation>& cones) {
+  // Solve's own order: the camera, then the cones.
+  absl::StatusOr<CameraModel> camera = CameraModel::Create(intrinsics);
+  if (!camera.ok()) return camera.status();
+  std::vector<Eigen::Vector2d> normalized;
+  return ValidateInputs(*camera, cones, &normalized);
+}
+
 absl::StatusOr<ExtrinsicsResult> SolveExtrinsics(const CameraIntrinsics& intrinsics,
                                                  const std::vector<ConeObservation>& cones,
                                                  const ExtrinsicsOptions& options) {

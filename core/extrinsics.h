@@ -66,5 +66,11 @@ struct ExtrinsicsResult {
 absl::StatusOr<ExtrinsicsResult> SolveExtrinsics(const CameraIntrinsics& intrinsics,
                                                  const std::vector<ConeObservation>& cones,
                                                  const ExtrinsicsOptions& options);
+// SolveExtrinsics's checks of its inputs, without the solve, with the same INVALID_ARGUMENT
+// ("cones[3].pixel_px: ... outside the 1920x1080 image"): for a client that checks a bundle before
+// it publishes any of it. Before a checkerboard's calibration gives the lens, intrinsics of the
+// image's size without distortion check all but whether each pixel is within the lens's field.
+absl::Status ValidateExtrinsicsInputs(const CameraIntrinsics& intrinsics,
+                                      const std::vector<ConeObservation>& cones);
 
 }  // namespace roadcalib

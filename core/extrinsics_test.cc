@@ -259,9 +259,11 @@ TEST(ExtrinsicsTest, DeterministicForASeed) {
 
 TEST(ExtrinsicsTest, ValidationNamesTheBadCone) {
   const Scene scene = MakeScene(5);
+  EXPECT_TRUE(ValidateExtrinsicsInputs(Intrinsics(), scene.cones).ok());
   {
     const std::vector<ConeObservation> five(scene.cones.begin(), scene.cones.begin() + 5);
     const absl::Status s = SolveExtrinsics(Intrinsics(), five, RobustOptions()).status();
+    EXPECT_EQ(ValidateExtrinsicsInputs(Intrinsics(), five), s);  // a client's check
     EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
     EXPECT_NE(s.message().find("at least 6"), std::string::npos) << s;
   }
@@ -269,6 +271,7 @@ TEST(ExtrinsicsTest, ValidationNamesTheBadCone) {
     std::vector<ConeObservation> c = scene.cones;
     c[2].p_lidar_m.y() = std::nan("");
     const absl::Status s = SolveExtrinsics(Intrinsics(), c, RobustOptions()).status();
+    EXPECT_EQ(ValidateExtrinsicsInputs(Intrinsics(), c), s);  // a client's check
     EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
     EXPECT_NE(s.message().find("cones[2].p_lidar_m: not finite"), std::string::npos) << s;
   }
@@ -276,6 +279,7 @@ TEST(ExtrinsicsTest, ValidationNamesTheBadCone) {
     std::vector<ConeObservation> c = scene.cones;
     c[3].pixel_px.x() = std::nan("");
     const absl::Status s = SolveExtrinsics(Intrinsics(), c, RobustOptions()).status();
+    EXPECT_EQ(ValidateExtrinsicsInputs(Intrinsics(), c), s);  // a client's check
     EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
     EXPECT_NE(s.message().find("cones[3].pixel_px: not finite"), std::string::npos) << s;
   }
@@ -283,6 +287,7 @@ TEST(ExtrinsicsTest, ValidationNamesTheBadCone) {
     std::vector<ConeObservation> c = scene.cones;
     c[4].pixel_px = Eigen::Vector2d(1920.0, 300);
     const absl::Status s = SolveExtrinsics(Intrinsics(), c, RobustOptions()).status();
+    EXPECT_EQ(ValidateExtrinsicsInputs(Intrinsics(), c), s);  // a client's check
     EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
     EXPECT_NE(s.message().find("cones[4].pixel_px"), std::string::npos) << s;
     EXPECT_NE(s.message().find("outside"), std::string::npos) << s;
@@ -292,6 +297,8 @@ TEST(ExtrinsicsTest, ValidationNamesTheBadCone) {
     in.K(0, 0) = -5;
     EXPECT_EQ(SolveExtrinsics(in, scene.cones, RobustOptions()).status().code(),
               absl::StatusCode::kInvalidArgument);
+    EXPECT_EQ(ValidateExtrinsicsInputs(in, scene.cones),
+              SolveExtrinsics(in, scene.cones, RobustOptions()).status());
   }
 }
 

@@ -301,6 +301,39 @@ GeodeticPoint MeanOrigin(const std::vector<ControlPoint>& points) {
   return {lat / n, std::remainder(lon_ref + dlon / n, 360.0), alt / n};
 }
 
+// The LiDAR and surveyed (ENU) points of valid inputs, with the ENU frame they are in.
+struct CheckedInputs {
+  GeodeticPoint origin;
+  std::vector<Eigen::Vector3d> p_lidar, q_enu;
+  std::vector<double> sigma_h, sigma_v;
+};
+
+absl::StatusOr<CheckedInputs> CheckInputs(const std::vector<ControlPoint>& points,
+                                          const std::optional<GeodeticPoint>& origin,
+                                          const GeoreferenceOptions& options) {
+  if (absl::Status s = ValidateGeoreferenceOptions(options); !s.ok()) return s;
+  if (points.size() < kMinPoints) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "points: ", points.size(), " control points given, need at least ", kMinPoints));
+  }
+  for (size_t i = 0; i < points.size(); ++i) {
+    if (absl::Status s = ValidatePoint(points[i], i); !s.ok()) return s;
+  }
+  CheckedInputs in;
+  in.origin = origin.has_value() ? *origin : MeanOrigin(points);
+  absl::StatusOr<EnuConverter> enu = EnuConverter::Create(in.origin, options.enu_model);
+  if (!enu.ok()) return enu.status();
+  for (const ControlPoint& cp : points) {
+    in.p_lidar.push_back(cp.p_lidar_m);
+    in.q_enu.push_back(enu->ToEnu(cp.wgs84));
+    in.sigma_h.push_back(cp.sigma_h_m);
+    in.sigma_v.push_back(cp.sigma_v_m);
+  }
+  if (absl::Status s = CheckGeometry(in.p_lidar, "LiDAR points"); !s.ok()) return s;
+  if (absl::Status s = CheckGeometry(in.q_enu, "surveyed points"); !s.ok()) return s;
+  return in;
+}
+
 }  // namespace
 
 absl::Status ValidateGeoreferenceOptions(const GeoreferenceOptions& options) {
@@ -328,35 +361,25 @@ absl::Status CheckControlPointSpread(const std::vector<Eigen::Vector3d>& points_
   return absl::OkStatus();
 }
 
+absl::Status ValidateGeoreferenceInputs(const std::vector<ControlPoint>& points,
+                                        const std::optional<GeodeticPoint>& origin,
+                                        const GeoreferenceOptions& options) {
+  return CheckInputs(points, origin, options).status();
+}
+
 absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>& points,
                                                 const std::optional<GeodeticPoint>& origin,
                                                 const GeoreferenceOptions& options) {
-  if (absl::Status s = ValidateGeoreferenceOptions(options); !s.ok()) return s;
-  if (points.size() < kMinPoints) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "points: ", points.size(), " control points given, need at least ", kMinPoints));
-  }
-  for (size_t i = 0; i < points.size(); ++i) {
-    if (absl::Status s = ValidatePoint(points[i], i); !s.ok()) return s;
-  }
-
+  absl::StatusOr<CheckedInputs> in = CheckInputs(points, origin, options);
+  if (!in.ok()) return in.status();
+  const std::vector<Eigen::Vector3d>& p_lidar = in->p_lidar;
+  const std::vector<Eigen::Vector3d>& q_enu = in->q_enu;
+  const std::vector<double>& sigma_h = in->sigma_h;
+  const std::vector<double>& sigma_v = in->sigma_v;
   GeoreferenceResult result;
-  result.origin = origin.has_value() ? *origin : MeanOrigin(points);
+  result.origin = in->origin;
   result.enu_model = options.enu_model;
   result.method = options.method;
-  absl::StatusOr<EnuConverter> enu = EnuConverter::Create(result.origin, options.enu_model);
-  if (!enu.ok()) return enu.status();
-
-  std::vector<Eigen::Vector3d> p_lidar, q_enu;
-  std::vector<double> sigma_h, sigma_v;
-  for (const ControlPoint& cp : points) {
-    p_lidar.push_back(cp.p_lidar_m);
-    q_enu.push_back(enu->ToEnu(cp.wgs84));
-    sigma_h.push_back(cp.sigma_h_m);
-    sigma_v.push_back(cp.sigma_v_m);
-  }
-  if (absl::Status s = CheckGeometry(p_lidar, "LiDAR points"); !s.ok()) return s;
-  if (absl::Status s = CheckGeometry(q_enu, "surveyed points"); !s.ok()) return s;
 
   // An RTK height is often twice as uncertain as its position, and a bad height must not tilt
   // the fit: both fits weigh the up residuals by the vertical sigma.

@@ -66,6 +66,11 @@ absl::Status CheckControlPointSpread(const std::vector<Eigen::Vector3d>& points_
 absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>& points,
                                                 const std::optional<GeodeticPoint>& origin,
                                                 const GeoreferenceOptions& options);
+// Georeference's checks of its inputs, without the fit, with the same INVALID_ARGUMENT: for a
+// client that checks a bundle before it publishes any of it.
+absl::Status ValidateGeoreferenceInputs(const std::vector<ControlPoint>& points,
+                                        const std::optional<GeodeticPoint>& origin,
+                                        const GeoreferenceOptions& options);
 
 // The radius (metres) that holds 95% of a zero-mean 2-D Gaussian error with covariance cov_m2
 // (m^2): from 1.960 sigma of its major axis for a line-like ellipse (a far ray's error lies along

@@ -418,7 +418,10 @@ TEST(GeoreferenceTest, RejectsBadInputs) {
     ASSERT_FALSE(r.ok()) << message;
     EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
     EXPECT_TRUE(absl::StrContains(r.status().message(), message)) << r.status();
+    // A client's check before it publishes anything says the same.
+    EXPECT_EQ(ValidateGeoreferenceInputs(cps, origin, options), r.status());
   };
+  EXPECT_TRUE(ValidateGeoreferenceInputs(good, kSite, {}).ok());
   expect_invalid({good.begin(), good.begin() + 3}, kSite, {}, "points: 3 control points");
 
   std::vector<ControlPoint> cps = good;
@@ -451,6 +454,19 @@ TEST(GeoreferenceTest, RejectsBadInputs) {
   expect_invalid(good, kSite, bad_options, "method:");
   EXPECT_FALSE(ValidateGeoreferenceOptions(bad_options).ok());
   EXPECT_TRUE(ValidateGeoreferenceOptions({}).ok());
+}
+
+// A LiDAR layout that is fine with a survey along one line: the surveyed side is checked too.
+TEST(GeoreferenceTest, InputCheckSeesACollinearSurvey) {
+  std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0, 1);
+  for (size_t i = 0; i < cps.size(); ++i) {
+    cps[i].wgs84 = {kSite.lat_deg + 1e-4 * static_cast<double>(i), kSite.lon_deg, kSite.alt_m};
+  }
+  const absl::Status s = ValidateGeoreferenceInputs(cps, kSite, {});
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_TRUE(absl::StrContains(s.message(), "points: the surveyed points are (nearly) collinear"))
+      << s;
+  EXPECT_EQ(Georeference(cps, kSite, {}).status(), s);
 }
 
 TEST(GeoreferenceTest, SpreadCheckTakesFewPointsAndNamesTheirLine) {
