@@ -7,14 +7,20 @@
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+#include <map>
+#include <optional>
 #include <regex>
 #include <sstream>
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "absl/strings/str_replace.h"
+#include "absl/strings/strip.h"
 #include "client/csv.h"
 #include "core/calib_io.h"
+#include "core/camera.h"
+#include "core/extrinsics.h"
 #include "core/georeference.h"
 #include "core/pointcloud_io.h"
 #include "server/convert.h"
@@ -332,54 +338,187 @@ bool Finite(const v1::Vector3& p) {
   return std::isfinite(p.x_m()) && std::isfinite(p.y_m()) && std::isfinite(p.z_m());
 }
 
+// What a step's RPC would answer, as `roadcalib calibrate` reports a failed step, after the file
+// it comes from.
+absl::Status Refused(const std::string& file, absl::string_view step, const absl::Status& s) {
+  return absl::InvalidArgumentError(
+      absl::StrCat(file, ": ", step, ": ", absl::StatusCodeToString(s.code()), ": ", s.message()));
+}
+
+// A core validator's error in the request's terms, as the service renames it (InRequestTerms in
+// server/service.cc): "points[2].p_lidar_m: ..." -> "control_points[2].point_lidar: ...".
+absl::Status InRequestTerms(
+    const absl::Status& s, absl::string_view core_list, absl::string_view request_list,
+    std::initializer_list<std::pair<absl::string_view, absl::string_view>> members) {
+  absl::string_view message = s.message();
+  if (s.ok() || !absl::ConsumePrefix(&message, core_list)) return s;
+  if (!message.empty() && message[0] != '[' && message[0] != ':') return s;
+  const size_t colon = message.find(':');
+  std::string path(message.substr(0, colon));
+  for (const auto& [from, to] : members) path = absl::StrReplaceAll(path, {{from, to}});
+  return absl::Status(
+      s.code(),
+      absl::StrCat(request_list, path,
+                   colon == absl::string_view::npos ? absl::string_view() : message.substr(colon)));
+}
+
+// PutIntrinsics' checks (ReadBundle has applied ValidateIntrinsics).
+absl::Status CheckIntrinsics(const BundleCamera& cam) {
+  absl::StatusOr<CameraIntrinsics> in = server::FromProto(*cam.intrinsics, "intrinsics");
+  if (!in.ok()) return in.status();
+  if (!PrincipalPointPlausible(*in)) {
+    // server/service.cc's wording of the rule.
+    return absl::InvalidArgumentError(absl::StrFormat(
+        "intrinsics.cx_px/cy_px: (%g, %g) px lies more than half an image outside the %dx%d "
+        "image",
+        in->K(0, 2), in->K(1, 2), in->image_width_px, in->image_height_px));
+  }
+  return absl::OkStatus();
+}
+
+// Georeference's checks: the service's own per point (server/service.cc, which has no core
+// function for them), then core Georeference's.
+absl::Status CheckControlPoints(const BundleLidar& lidar, const v1::SiteConfig& site) {
+  std::vector<ControlPoint> points;
+  std::map<std::string, int> ids;
+  for (int i = 0; i < static_cast<int>(lidar.control_points.size()); ++i) {
+    const v1::ControlPoint& c = lidar.control_points[i];
+    const std::string field = absl::StrCat("control_points[", i, "]");
+    const std::string id = c.id().empty() ? absl::StrCat(i) : c.id();
+    if (auto [it, fresh] = ids.emplace(id, i); !fresh) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(field, ".id: '", id, "' repeats control_points[", it->second, "]"));
+    }
+    if (!Finite(c.point_lidar())) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".point_lidar: not finite"));
+    }
+    if (!std::isfinite(c.wgs84().lat_deg()) || std::abs(c.wgs84().lat_deg()) > 90) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lat_deg: not in [-90, 90]"));
+    }
+    if (!std::isfinite(c.wgs84().lon_deg()) || std::abs(c.wgs84().lon_deg()) > 180) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lon_deg: not in [-180, 180]"));
+    }
+    if (!std::isfinite(c.wgs84().alt_m())) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.alt_m: not finite"));
+    }
+    if (!std::isfinite(c.sigma_h_m()) || !std::isfinite(c.sigma_v_m()) || c.sigma_h_m() < 0 ||
+        c.sigma_v_m() < 0) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(field, ".sigma_h_m/sigma_v_m: must be finite and >= 0"));
+    }
+    ControlPoint p;
+    p.id = id;
+    p.p_lidar_m = {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()};
+    p.wgs84 = {c.wgs84().lat_deg(), c.wgs84().lon_deg(), c.wgs84().alt_m()};
+    p.sigma_h_m = c.sigma_h_m();
+    p.sigma_v_m = c.sigma_v_m();
+    points.push_back(std::move(p));
+  }
+  std::optional<GeodeticPoint> origin;
+  if (site.has_origin()) {
+    origin = GeodeticPoint{site.origin().lat_deg(), site.origin().lon_deg(), site.origin().alt_m()};
+  }
+  // In the default (ellipsoid) ENU: the site's mode may pick the sphere, whose scale differs by
+  // under 1%, so only a survey within 1% of the collinearity threshold could be judged otherwise.
+  return InRequestTerms(ValidateGeoreferenceInputs(points, origin, GeoreferenceOptions{}), "points",
+                        "control_points", {{".p_lidar_m", ".point_lidar"}});
+}
+
+// SolveExtrinsics' checks: the service's own per cone, then core SolveExtrinsics' with the
+// camera's intrinsics, or for a checkerboard camera with corners.yaml its image size (what
+// CalibrateIntrinsics will give). A checkerboard of images alone has no size before the server
+// decodes them: only the service's checks apply.
+absl::Status CheckCones(const BundleCamera& cam) {
+  std::vector<ConeObservation> cones;
+  std::map<std::string, int> ids;
+  for (int i = 0; i < static_cast<int>(cam.cones.size()); ++i) {
+    const v1::Correspondence& c = cam.cones[i];
+    const std::string id = c.id().empty() ? absl::StrCat(i) : c.id();
+    if (auto [it, fresh] = ids.emplace(id, i); !fresh) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "correspondences[", i, "].id: '", id, "' repeats correspondences[", it->second, "]"));
+    }
+    if (!Finite(c.point_lidar())) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("correspondences[", i, "].point_lidar: not finite"));
+    }
+    if (!std::isfinite(c.u_px()) || !std::isfinite(c.v_px())) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("correspondences[", i, "].u_px/v_px: not finite"));
+    }
+    cones.push_back({id,
+                     {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
+                     {c.u_px(), c.v_px()}});
+  }
+  CameraIntrinsics in;
+  if (cam.intrinsics) {
+    absl::StatusOr<CameraIntrinsics> read = server::FromProto(*cam.intrinsics, "intrinsics");
+    if (!read.ok()) return read.status();
+    in = *read;
+  } else if (cam.checkerboard->has_corners()) {
+    const v1::CornerSet& corners = cam.checkerboard->corners();
+    if (absl::Status s = ValidateImageSize(corners.image_width_px(), corners.image_height_px(),
+                                           "corners.image_width_px/image_height_px");
+        !s.ok()) {
+      return s;
+    }
+    in.image_width_px = static_cast<int>(corners.image_width_px());
+    in.image_height_px = static_cast<int>(corners.image_height_px());
+    const double f = std::max(in.image_width_px, in.image_height_px);
+    in.K << f, 0, (in.image_width_px - 1) / 2.0, 0, f, (in.image_height_px - 1) / 2.0, 0, 0, 1;
+  } else {
+    return absl::OkStatus();
+  }
+  return InRequestTerms(ValidateExtrinsicsInputs(in, cones), "cones", "correspondences",
+                        {{".pixel_px", ".u_px/v_px"}, {".p_lidar_m", ".point_lidar"}});
+}
+
 }  // namespace
 
 absl::Status CheckBundleForCalibration(const Bundle& b) {
+  // The format's minimums first: they name the file's rows.
   constexpr size_t kMinCones = 6, kMinControlPoints = 4;
   for (const BundleLidar& lidar : b.lidars) {
-    const std::string file = absl::StrCat("lidars/", lidar.id, "/control_points.csv");
     if (lidar.control_points.size() < kMinControlPoints) {
-      return absl::InvalidArgumentError(absl::StrCat(file, ": ", lidar.control_points.size(),
-                                                     " point(s); the format needs at least ",
-                                                     kMinControlPoints));
-    }
-    std::vector<Eigen::Vector3d> points;
-    for (const v1::ControlPoint& cp : lidar.control_points) {
-      const v1::GeodeticPoint& g = cp.wgs84();
-      if (!Finite(cp.point_lidar()) || !std::isfinite(g.lat_deg()) || !std::isfinite(g.lon_deg()) ||
-          !std::isfinite(g.alt_m()) || !std::isfinite(cp.sigma_h_m()) ||
-          !std::isfinite(cp.sigma_v_m())) {
-        return absl::InvalidArgumentError(
-            absl::StrCat(file, ": point '", cp.id(), "': a value is not finite"));
-      }
-      points.emplace_back(cp.point_lidar().x_m(), cp.point_lidar().y_m(), cp.point_lidar().z_m());
-    }
-    // Georeference's own rule, on the LiDAR side (the survey's is the same points in ENU).
-    if (absl::Status s = CheckControlPointSpread(points, file + ": the LiDAR points"); !s.ok()) {
-      return s;
+      return absl::InvalidArgumentError(
+          absl::StrCat("lidars/", lidar.id, "/control_points.csv: ", lidar.control_points.size(),
+                       " point(s); the format needs at least ", kMinControlPoints));
     }
   }
   for (const BundleCamera& cam : b.cameras) {
-    const std::string file = absl::StrCat("pairs/", cam.id, "__", cam.lidar_id, "/cones.csv");
     if (cam.cones.size() < kMinCones) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          file, ": ", cam.cones.size(), " row(s); the format needs at least ", kMinCones));
+      return absl::InvalidArgumentError(
+          absl::StrCat("pairs/", cam.id, "__", cam.lidar_id, "/cones.csv: ", cam.cones.size(),
+                       " row(s); the format needs at least ", kMinCones));
     }
-    for (const v1::Correspondence& c : cam.cones) {
-      if (!Finite(c.point_lidar()) || !std::isfinite(c.u_px()) || !std::isfinite(c.v_px())) {
-        return absl::InvalidArgumentError(
-            absl::StrCat(file, ": cone '", c.id(), "': a value is not finite"));
-      }
-      if (!cam.intrinsics) continue;
-      // As CameraModel::InImage, which the server's solver applies: pixel centres run from 0 to
-      // size - 1, the image covers [-0.5, size - 0.5).
-      const double w = cam.intrinsics->image_width_px(), h = cam.intrinsics->image_height_px();
-      if (c.u_px() < -0.5 || c.v_px() < -0.5 || c.u_px() >= w - 0.5 || c.v_px() >= h - 0.5) {
-        return absl::InvalidArgumentError(
-            absl::StrFormat("%s: cone '%s': pixel (%.2f, %.2f) outside the %gx%g image of "
-                            "cameras/%s/intrinsics.yaml",
-                            file, c.id(), c.u_px(), c.v_px(), w, h, cam.id));
-      }
+  }
+  // Then what each step's RPC checks before it computes, in calibrate's order of calls. PutSite
+  // comes first: what it refuses publishes nothing.
+  for (const BundleCamera& cam : b.cameras) {
+    if (!cam.intrinsics) continue;
+    if (absl::Status s = CheckIntrinsics(cam); !s.ok()) {
+      return Refused(absl::StrCat("cameras/", cam.id, "/intrinsics.yaml"), "PutIntrinsics", s);
+    }
+  }
+  for (const BundleLidar& lidar : b.lidars) {
+    if (absl::Status s = CheckControlPoints(lidar, b.site); !s.ok()) {
+      return Refused(absl::StrCat("lidars/", lidar.id, "/control_points.csv"), "Georeference", s);
+    }
+    // Read and dropped: a site's scans together may not fit in memory.
+    uint64_t points = 0;
+    if (absl::StatusOr<std::string> packed = ReadLidarCloud(lidar, &points); !packed.ok()) {
+      return packed.status();
+    }
+    if (points == 0) {
+      return Refused(
+          absl::StrCat("lidars/", lidar.id, "/", fs::path(lidar.cloud_path).filename().string()),
+          "FitRoad", absl::InvalidArgumentError("points_xyzi: empty (no points to fit)"));
+    }
+  }
+  for (const BundleCamera& cam : b.cameras) {
+    if (absl::Status s = CheckCones(cam); !s.ok()) {
+      return Refused(absl::StrCat("pairs/", cam.id, "__", cam.lidar_id, "/cones.csv"),
+                     "SolveExtrinsics", s);
     }
   }
   return absl::OkStatus();

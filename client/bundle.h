@@ -46,12 +46,13 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir);
 // The site id of a bundle's site.yaml alone (for a batch to see which bundles share a site).
 absl::StatusOr<std::string> ReadBundleSiteId(const std::string& dir);
 
-// What a calibration needs of a bundle beyond what reading it checks, as the format states it: at
-// least 6 cones per pair and 4 control points per LiDAR, not collinear, every number finite, and
-// the cones' pixels inside the image where intrinsics.yaml gives its size. INVALID_ARGUMENT naming
-// the file. `roadcalib calibrate` runs it (and reads every scan) before its first call, so that a
-// bundle the server would refuse half way publishes nothing: a site's earlier calibration stays
-// whole rather than left with new intrinsics and stale extrinsics.
+// What a calibration needs of a bundle beyond what reading it checks: the format's minimums (6
+// cones per pair, 4 control points per LiDAR), then what each step's RPC checks of its request
+// before it computes, with the server's own message after the file and the step
+// ("lidars/lidar-1/control_points.csv: Georeference: INVALID_ARGUMENT: control_points[1].id: ...").
+// Reads every scan. `roadcalib calibrate` runs it before its first call, so that a bundle the
+// server would refuse half way publishes nothing: a site's earlier calibration stays whole rather
+// than left with new intrinsics and stale extrinsics.
 absl::Status CheckBundleForCalibration(const Bundle& bundle);
 
 // The LiDAR's scan as packed float32 x, y, z, intensity (the FitRoad wire format).

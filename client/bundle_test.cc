@@ -109,7 +109,8 @@ TEST_F(BundleTest, ErrorsNameTheFile) {
 }
 
 // The spec example is readable but too small to calibrate (2 cones, 2 control points): the check
-// a calibration runs first names the file and the format's minimum, and then each other rule.
+// a calibration runs first names the file and the format's minimum, and then what each step's RPC
+// would refuse, in the server's words after the file and the step.
 TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
   auto check = [&]() {
     absl::StatusOr<Bundle> b = ReadBundle(dir_.string());
@@ -123,32 +124,50 @@ TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
   };
   expect_error("lidars/lidar-1/control_points.csv: 2 point(s); the format needs at least 4");
   const std::string header = "id,lat,lon,alt,x,y,z\n";
-  // Four points on one line (1 mm off it), then off it.
-  Write(dir_ / "lidars/lidar-1/control_points.csv",
-        header + "a,31.1,121.1,4,0,0,-5\nb,31.1,121.1,4,10,0,-5\nc,31.1,121.1,4,20,0.001,-5\n" +
-            "d,31.1,121.1,4,30,0,-5\n");
-  expect_error("control_points.csv: the LiDAR points are (nearly) collinear");
-  // 20 cm off the line is still a line to Georeference (it needs 0.5 m RMS across it).
-  Write(dir_ / "lidars/lidar-1/control_points.csv",
-        header + "a,31.1,121.1,4,0,0,-5\nb,31.1,121.1,4,10,0.2,-5\nc,31.1,121.1,4,20,0,-5\n" +
-            "d,31.1,121.1,4,30,0.2,-5\n");
-  expect_error("are (nearly) collinear");
-  Write(dir_ / "lidars/lidar-1/control_points.csv",
-        header + "a,31.1,121.1,4,0,0,-5\nb,31.1,121.1,4,10,0,-5\nc,31.1,121.1,4,20,5,-5\n" +
-            "d,31.1,121.1,nan,30,0,-5\n");
-  expect_error("control_points.csv: point 'd': a value is not finite");
-  Write(dir_ / "lidars/lidar-1/control_points.csv",
-        header + "a,31.1,121.1,4,0,0,-5\nb,31.1,121.1,4,10,0,-5\nc,31.1,121.1,4,20,5,-5\n" +
-            "d,31.1,121.1,4,30,0,-5\n");
+  const std::string a = "a,31.2841,121.2111,4,", b = "b,31.2842,121.2111,4,",
+                    c = "c,31.2842,121.2113,4,", d = "d,31.2843,121.2111,4,";
+  const std::string good = header + a + "0,0,-5\n" + b + "10,0,-5\n" + c + "20,5,-5\n";
+  Write(dir_ / "lidars/lidar-1/control_points.csv", good + d + "30,0,-5\n");
   expect_error("pairs/cam-north__lidar-1/cones.csv: 2 row(s); the format needs at least 6");
   std::string cones = "id,x,y,z,u,v\n";
-  for (int i = 0; i < 6; ++i) cones += absl::StrCat("c", i, ",", i, ",2,3,", 100 * i, ",500\n");
+  for (int i = 0; i < 6; ++i)
+    cones += absl::StrCat("c", i, ",", i, ",2,3,", 600 + 100 * i, ",500\n");
   Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones);
   EXPECT_TRUE(check().ok()) << check();
+
+  // Four points on one line (1 mm off it).
+  Write(dir_ / "lidars/lidar-1/control_points.csv",
+        header + a + "0,0,-5\n" + b + "10,0,-5\n" + c + "20,0.001,-5\n" + d + "30,0,-5\n");
+  expect_error(
+      "lidars/lidar-1/control_points.csv: Georeference: INVALID_ARGUMENT: control_points: the "
+      "LiDAR points are (nearly) collinear");
+  // 20 cm off the line is still a line to Georeference (it needs 0.5 m RMS across it).
+  Write(dir_ / "lidars/lidar-1/control_points.csv",
+        header + a + "0,0,-5\n" + b + "10,0.2,-5\n" + c + "20,0,-5\n" + d + "30,0.2,-5\n");
+  expect_error("are (nearly) collinear");
+  Write(dir_ / "lidars/lidar-1/control_points.csv", good + "d,31.2843,121.2111,nan,30,0,-5\n");
+  expect_error("Georeference: INVALID_ARGUMENT: control_points[3].wgs84.alt_m: not finite");
+  Write(dir_ / "lidars/lidar-1/control_points.csv", good + "b,31.2843,121.2111,4,30,0,-5\n");
+  expect_error(
+      "Georeference: INVALID_ARGUMENT: control_points[3].id: 'b' repeats control_points[1]");
+  Write(dir_ / "lidars/lidar-1/control_points.csv", good + d + "30,0,-5\n");
+
   Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones + "c9,1,2,3,1919.6,500\n");
-  expect_error("cone 'c9': pixel (1919.60, 500.00) outside the 1920x1080 image");
+  expect_error(
+      "pairs/cam-north__lidar-1/cones.csv: SolveExtrinsics: INVALID_ARGUMENT: "
+      "correspondences[6].u_px/v_px: (1919.6, 500.0) is outside the 1920x1080 image");
   Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones + "c9,1,inf,3,100,500\n");
-  expect_error("cone 'c9': a value is not finite");
+  expect_error("SolveExtrinsics: INVALID_ARGUMENT: correspondences[6].point_lidar: not finite");
+  Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones + "c2,1,2,3,700,500\n");
+  expect_error("SolveExtrinsics: INVALID_ARGUMENT: correspondences[6].id: 'c2' repeats");
+  Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones);
+
+  // A scan of no points, where FitRoad would refuse it.
+  Write(dir_ / "lidars/lidar-1/road.pcd",
+        "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\n"
+        "COUNT 1 1 1 1\nWIDTH 0\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 0\nDATA ascii\n");
+  expect_error(
+      "lidars/lidar-1/road.pcd: FitRoad: INVALID_ARGUMENT: points_xyzi: empty (no points to fit)");
 }
 
 // Excel's CSV starts with a byte-order mark; it must not glue itself to the first column's name.

@@ -246,15 +246,10 @@ std::string LocationStatusName(v1::LocationStatus s) {
 absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOptions& opt,
                              std::ostream& out) {
   const std::string& site = b.site.site_id();
-  // Everything the client can check, and every scan, before the first call: a bundle the server
-  // would refuse half way must not leave the site with new intrinsics and stale extrinsics.
-  if (absl::Status s = CheckBundleForCalibration(b); !s.ok()) return s;
-  // Read and dropped: a site's scans together may not fit in memory; each is read again for its
-  // FitRoad.
-  for (const BundleLidar& lidar : b.lidars) {
-    if (absl::StatusOr<std::string> packed = ReadLidarCloud(lidar); !packed.ok()) {
-      return packed.status();
-    }
+  // What the server would refuse half way, refused before the first call: it must not leave the
+  // site with new intrinsics and stale extrinsics. Each scan is read again for its FitRoad.
+  if (absl::Status s = CheckBundleForCalibration(b); !s.ok()) {
+    return absl::Status(s.code(), absl::StrCat(s.message(), " (nothing was published)"));
   }
   v1::PutSiteRequest put;
   *put.mutable_site() = b.site;

@@ -349,18 +349,6 @@ absl::Status ValidateGeoreferenceOptions(const GeoreferenceOptions& options) {
   return absl::OkStatus();
 }
 
-absl::Status CheckControlPointSpread(const std::vector<Eigen::Vector3d>& points_m,
-                                     const std::string& what) {
-  if (points_m.size() < 2) return absl::InvalidArgumentError(what + ": fewer than 2 points");
-  const Eigen::Vector3d s = PrincipalSpreads(points_m);
-  if (Degenerate(s[1], s[0])) {
-    return absl::InvalidArgumentError(absl::StrFormat(
-        "%s are (nearly) collinear: RMS spread across their line %.3g m, need >= %.3g m", what,
-        s[1], std::max(kMinSpreadM, kMinSpreadRatio * s[0])));
-  }
-  return absl::OkStatus();
-}
-
 absl::Status ValidateGeoreferenceInputs(const std::vector<ControlPoint>& points,
                                         const std::optional<GeodeticPoint>& origin,
                                         const GeoreferenceOptions& options) {

@@ -51,12 +51,6 @@ struct GeoreferenceResult {
   std::string note;  // how a degenerate layout was handled; empty when fine
 };
 
-// The collinearity test Georeference applies to its points (metres, any frame): INVALID_ARGUMENT
-// naming `what` where their RMS spread across their line is below 0.5 m (or 1e-3 of the largest
-// spread). For a client that checks a bundle before publishing any of it.
-absl::Status CheckControlPointSpread(const std::vector<Eigen::Vector3d>& points_m,
-                                     const std::string& what);
-
 // >= 4 non-collinear points. Origin default: the mean of the control points' WGS84 coordinates.
 // INVALID_ARGUMENT names the field ("points[2].wgs84.lat_deg: not finite"). Collinear means an
 // RMS spread across the line below 0.5 m (or below 1e-3 of the largest spread), in the LiDAR or in

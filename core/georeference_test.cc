@@ -469,18 +469,6 @@ TEST(GeoreferenceTest, InputCheckSeesACollinearSurvey) {
   EXPECT_EQ(Georeference(cps, kSite, {}).status(), s);
 }
 
-TEST(GeoreferenceTest, SpreadCheckTakesFewPointsAndNamesTheirLine) {
-  // Two or three points: two have no spread across their line (and the SVD fewer values than 3).
-  const std::vector<Eigen::Vector3d> two = {{0, 0, 0}, {10, 0, 0}};
-  absl::Status s = CheckControlPointSpread(two, "two points");
-  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
-  EXPECT_NE(s.message().find("two points are (nearly) collinear"), std::string::npos) << s;
-  EXPECT_EQ(CheckControlPointSpread({{0, 0, 0}}, "one").code(), absl::StatusCode::kInvalidArgument);
-  EXPECT_TRUE(CheckControlPointSpread({{0, 0, 0}, {10, 0, 0}, {0, 10, 0}}, "three").ok());
-  EXPECT_EQ(CheckControlPointSpread({{0, 0, 0}, {10, 0, 0}, {20, 0.01, 0}}, "three").code(),
-            absl::StatusCode::kInvalidArgument);
-}
-
 TEST(LidarGeoreferenceTest, RoundTripsAndRejectsBadResults) {
   const GeoreferenceResult r =
       MustFit(MakeControlPoints(kTruth, RoadsideLayout(), 0.01, 2), kSite, {});

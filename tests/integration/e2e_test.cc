@@ -11,6 +11,7 @@
 #include <functional>
 #include <iostream>
 #include <map>
+#include <regex>
 #include <set>
 #include <sstream>
 #include <thread>
@@ -18,6 +19,7 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
 #include "absl/strings/str_replace.h"
 #include "absl/strings/str_split.h"
 #include "client/batch.h"
@@ -96,6 +98,30 @@ void CopyBundleAs(const std::string& from, const std::string& to, const std::str
   const std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
   std::ofstream(to + "/site.yaml", std::ios::trunc)
       << absl::StrReplaceAll(text, {{old_id, new_id}});
+}
+
+// Replaces the first match of `pattern` (ECMAScript) in a file.
+void EditFile(const std::string& path, const std::string& pattern, const std::string& replacement) {
+  std::ifstream in(path);
+  const std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  const std::string edited = std::regex_replace(text, std::regex(pattern), replacement,
+                                                std::regex_constants::format_first_only);
+  ASSERT_NE(edited, text) << path << " has no " << pattern;
+  std::ofstream(path, std::ios::trunc) << edited;
+}
+
+// Sets a cell of a CSV without comments: `row` 0 is the first after the header.
+void EditCsvCell(const std::string& path, size_t row, const std::string& column,
+                 const std::string& value) {
+  std::ifstream in(path);
+  std::vector<std::vector<std::string>> rows;
+  for (std::string line; std::getline(in, line);) rows.push_back(absl::StrSplit(line, ','));
+  ASSERT_GT(rows.size(), row + 1) << path;
+  const auto col = std::find(rows[0].begin(), rows[0].end(), column);
+  ASSERT_NE(col, rows[0].end()) << path << " has no column " << column;
+  rows[row + 1][col - rows[0].begin()] = value;
+  std::ofstream out(path, std::ios::trunc);
+  for (const auto& r : rows) out << absl::StrJoin(r, ",") << "\n";
 }
 
 double HorizontalError(double lat1, double lon1, double lat2, double lon2) {
@@ -810,6 +836,184 @@ TEST_F(EndToEndTest, CliNamesTheMissingFile) {
                   copy, "--fit_sampling_seed", "-1"});
   EXPECT_EQ(seed.exit_code, 2);
   EXPECT_NE(seed.err.find("--fit_sampling_seed"), std::string::npos) << seed.err;
+}
+
+// What the server answers when `step` gets the bundle's request, on a scratch site (with the
+// intrinsics SolveExtrinsics needs): "Georeference: INVALID_ARGUMENT: ...", as calibrate reports
+// it.
+std::string ServerAnswer(Client& c, client::Bundle b, const std::string& step,
+                         const std::string& scratch_site) {
+  b.site.set_site_id(scratch_site);
+  v1::PutSiteRequest put;
+  *put.mutable_site() = b.site;
+  EXPECT_TRUE(c.PutSite(put).ok());
+  const client::BundleCamera& cam = b.cameras.at(0);
+  const client::BundleLidar& lidar = b.lidars.at(0);
+  auto intrinsics = [&]() -> absl::Status {
+    if (cam.intrinsics) {
+      v1::PutIntrinsicsRequest r;
+      r.set_site_id(scratch_site);
+      r.set_camera_id(cam.id);
+      *r.mutable_intrinsics() = *cam.intrinsics;
+      return c.PutIntrinsics(r).status();
+    }
+    v1::CalibrateIntrinsicsRequest r = *cam.checkerboard;
+    r.set_site_id(scratch_site);
+    r.set_camera_id(cam.id);
+    return c.CalibrateIntrinsics(r).status();
+  };
+  absl::Status s;
+  if (step == "PutIntrinsics") {
+    s = intrinsics();
+  } else if (step == "Georeference") {
+    v1::GeoreferenceRequest r;
+    r.set_site_id(scratch_site);
+    r.set_lidar_id(lidar.id);
+    for (const v1::ControlPoint& cp : lidar.control_points) *r.add_control_points() = cp;
+    s = c.Georeference(r).status();
+  } else if (step == "FitRoad") {
+    v1::FitRoadRequest r;
+    r.set_site_id(scratch_site);
+    r.set_lidar_id(lidar.id);
+    r.set_points_xyzi(client::ReadLidarCloud(lidar).value());
+    s = c.FitRoad(r).status();
+  } else if (step == "SolveExtrinsics") {
+    EXPECT_TRUE(intrinsics().ok());
+    v1::SolveExtrinsicsRequest r;
+    r.set_site_id(scratch_site);
+    r.set_camera_id(cam.id);
+    for (const v1::Correspondence& cone : cam.cones) *r.add_correspondences() = cone;
+    s = c.SolveExtrinsics(r).status();
+  }
+  EXPECT_FALSE(s.ok()) << step << " takes the request";
+  return absl::StrCat(step, ": ", absl::StatusCodeToString(s.code()), ": ", s.message());
+}
+
+// A bundle the server would refuse at a later step than the first is refused before the first
+// call, with the server's own words for the field at fault: the registry holds not one new version
+// and the site's earlier calibration stays current, nothing stale.
+TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothing) {
+  auto c = Connect();
+  const std::string site = "e2e-refuse", base = *dir_ + "/refuse";
+  CopyBundleAs(*dir_ + "/bundle", base, "e2e-site", site);
+  {
+    auto bundle = client::ReadBundle(base);
+    ASSERT_TRUE(bundle.ok()) << bundle.status();
+    std::ostringstream log;
+    ASSERT_TRUE(client::CalibrateBundle(*c, *bundle, {}, log).ok()) << log.str();
+  }
+  auto registry_files = [&](const std::string& id) {
+    std::vector<std::string> out;
+    std::error_code ec;
+    for (auto it = fs::recursive_directory_iterator(*dir_ + "/registry/sites/" + id, ec);
+         !ec && it != fs::recursive_directory_iterator(); it.increment(ec)) {
+      if (it->is_regular_file()) out.push_back(it->path().filename().string());
+    }
+    std::sort(out.begin(), out.end());
+    return absl::StrJoin(out, " ");
+  };
+  // Each current artifact's version, and whether it is stale.
+  auto current = [&](const std::string& id) -> std::string {
+    v1::GetSiteRequest get;
+    get.set_site_id(id);
+    const absl::StatusOr<v1::GetSiteResponse> s = c->GetSite(get);
+    if (!s.ok()) return std::string(s.status().message());
+    std::string out;
+    for (const v1::CurrentArtifact& a : s->artifacts()) {
+      absl::StrAppend(&out, v1::ArtifactKind_Name(a.metadata().ref().kind()), " ",
+                      a.metadata().ref().sensor_id(), " v", a.metadata().ref().version(),
+                      a.stale() ? " stale: " + a.stale_reason() : "", "\n");
+    }
+    return out;
+  };
+  const std::string before = current(site), files_before = registry_files(site);
+  ASSERT_EQ(before.find("stale"), std::string::npos) << before;
+
+  const std::string cam = "/cameras/cam-1/intrinsics.yaml";
+  const std::string cps = "/lidars/lidar-1/control_points.csv";
+  const std::string cones = "/pairs/cam-1__lidar-1/cones.csv";
+  struct Case {
+    std::string name;
+    std::function<void(const std::string& dir)> edit;
+    std::string step, field;
+  };
+  const std::vector<Case> cases = {
+      {"recalibrate with a new fx and a repeated control point id",
+       [&](const std::string& d) {
+         EditFile(d + cam, R"(data: \[ [^,]+,)", "data: [ 1.19e+03,");
+         EditCsvCell(d + cps, 1, "id", "gcp-1");
+       },
+       "Georeference", "control_points[1].id: 'gcp-1' repeats control_points[0]"},
+      {"a repeated cone id", [&](const std::string& d) { EditCsvCell(d + cones, 1, "id", "c01"); },
+       "SolveExtrinsics", "correspondences[1].id: 'c01' repeats correspondences[0]"},
+      {"a survey along one line",
+       [&](const std::string& d) {
+         for (size_t i = 0; i < 6; ++i) {
+           EditCsvCell(d + cps, i, "lat", absl::StrCat(48.2370 + 1e-4 * i));
+           EditCsvCell(d + cps, i, "lon", "11.6374");
+           EditCsvCell(d + cps, i, "alt", "540");
+         }
+       },
+       "Georeference", "control_points: the surveyed points are (nearly) collinear"},
+      {"a latitude of 148.2",
+       [&](const std::string& d) { EditCsvCell(d + cps, 2, "lat", "148.2"); }, "Georeference",
+       "control_points[2].wgs84.lat_deg"},
+      {"a sigma_h of -1", [&](const std::string& d) { EditCsvCell(d + cps, 2, "sigma_h", "-1"); },
+       "Georeference", "control_points[2].sigma_h_m/sigma_v_m"},
+      {"a scan of no points",
+       [&](const std::string& d) {
+         std::ofstream(d + "/lidars/lidar-1/road.pcd", std::ios::trunc)
+             << "VERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n"
+                "WIDTH 0\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 0\nDATA binary\n";
+       },
+       "FitRoad", "points_xyzi: empty"},
+      {"cx = 96832",
+       [&](const std::string& d) {
+         EditFile(d + cam, R"((data: \[ [^,]+, [^,]+, )[^,]+,)", "$019.6832e+04,");
+       },
+       "PutIntrinsics", "intrinsics.cx_px/cy_px"},
+  };
+  int n = 0;
+  for (const Case& k : cases) {
+    SCOPED_TRACE(k.name);
+    const std::string dir = absl::StrCat(base, "-", n);
+    fs::copy(base, dir, fs::copy_options::recursive);
+    k.edit(dir);
+    auto bad = client::ReadBundle(dir);
+    ASSERT_TRUE(bad.ok()) << bad.status();
+    const std::string answer = ServerAnswer(*c, *bad, k.step, absl::StrCat("e2e-scratch-", n++));
+    EXPECT_NE(answer.find(k.field), std::string::npos) << answer;
+    CommandResult r = RunCommand(
+        {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", dir});
+    EXPECT_NE(r.exit_code, 0);
+    EXPECT_NE(r.err.find(answer), std::string::npos) << r.err << "\nthe server: " << answer;
+    EXPECT_NE(r.err.find("(nothing was published)"), std::string::npos) << r.err;
+    EXPECT_EQ(current(site), before);
+    EXPECT_EQ(registry_files(site), files_before);
+  }
+
+  // A checkerboard camera: its cones are checked against corners.yaml's image size, before the
+  // site exists.
+  SimulatorOptions sim;
+  sim.seed = 7;
+  sim.site_id = "e2e-refuse-cb";
+  sim.checkerboard_corners = true;
+  const std::string cb = *dir_ + "/refuse-cb";
+  ASSERT_TRUE(WriteSimulatedSite(sim, cb).ok());
+  EditCsvCell(cb + cones, 0, "v", "2000");
+  auto bad = client::ReadBundle(cb);
+  ASSERT_TRUE(bad.ok()) << bad.status();
+  ASSERT_TRUE(bad->cameras[0].checkerboard.has_value());
+  const std::string answer = ServerAnswer(*c, *bad, "SolveExtrinsics", "e2e-scratch-cb");
+  EXPECT_NE(answer.find("correspondences[0].u_px/v_px"), std::string::npos) << answer;
+  CommandResult r = RunCommand(
+      {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", cb});
+  EXPECT_NE(r.exit_code, 0);
+  EXPECT_NE(r.err.find(answer), std::string::npos) << r.err << "\nthe server: " << answer;
+  EXPECT_EQ(registry_files("e2e-refuse-cb"), "");
+  v1::GetSiteRequest get;
+  get.set_site_id("e2e-refuse-cb");
+  EXPECT_TRUE(absl::IsNotFound(c->GetSite(get).status()));
 }
 
 // roadcalib batch over three bundles, one broken: the others calibrate, the failure is named, the
