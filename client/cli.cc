@@ -10,11 +10,13 @@
 #include <optional>
 #include <set>
 
+#include "absl/strings/ascii.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
+#include "absl/strings/strip.h"
 #include "client/batch.h"
 #include "client/csv.h"
 #include "core/geodesy.h"
@@ -243,19 +245,18 @@ std::string LocationStatusName(v1::LocationStatus s) {
   }
 }
 
-absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOptions& opt,
-                             std::ostream& out) {
+namespace {
+
+// The chain of steps; what each publishes goes to `published`, in order.
+absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& opt,
+                      std::ostream& out, std::vector<v1::ArtifactRef>* published) {
   const std::string& site = b.site.site_id();
-  // What the server would refuse half way, refused before the first call: it must not leave the
-  // site with new intrinsics and stale extrinsics. Each scan is read again for its FitRoad.
-  if (absl::Status s = CheckBundleForCalibration(b); !s.ok()) {
-    return absl::Status(s.code(), absl::StrCat(s.message(), " (nothing was published)"));
-  }
   v1::PutSiteRequest put;
   *put.mutable_site() = b.site;
   put.set_keep_labels_and_mode(true);  // the bundle carries neither
   absl::StatusOr<v1::PutSiteResponse> ps = client.PutSite(put);
   if (!ps.ok()) return absl::Status(ps.status().code(), Prefixed(ps.status(), "PutSite"));
+  published->push_back(ps->metadata().ref());
   out << absl::StrFormat("site %s: %d camera(s), %d lidar(s), configuration %s\n", site,
                          b.site.cameras_size(), b.site.lidars_size(), VersionOf(ps->metadata()));
 
@@ -267,6 +268,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
       *req.mutable_intrinsics() = *cam.intrinsics;
       absl::StatusOr<v1::PutIntrinsicsResponse> r = client.PutIntrinsics(req);
       if (!r.ok()) return absl::Status(r.status().code(), Prefixed(r.status(), "PutIntrinsics"));
+      published->push_back(r->metadata().ref());
       out << absl::StrFormat(
           "[intrinsics] %s: from intrinsics.yaml, %ux%u px, fx %.2f fy %.2f (%s)\n", cam.id,
           cam.intrinsics->image_width_px(), cam.intrinsics->image_height_px(),
@@ -279,6 +281,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
       if (!r.ok()) {
         return absl::Status(r.status().code(), Prefixed(r.status(), "CalibrateIntrinsics"));
       }
+      published->push_back(r->metadata().ref());
       out << absl::StrFormat(
           "[intrinsics] %s: Zhang, %d view(s) used, %d skipped, RMS reprojection %.4f px, fx %.2f "
           "fy %.2f cx %.2f cy %.2f (%s)\n",
@@ -300,6 +303,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     for (const v1::ControlPoint& cp : lidar.control_points) *greq.add_control_points() = cp;
     absl::StatusOr<v1::GeoreferenceResponse> g = client.Georeference(greq);
     if (!g.ok()) return absl::Status(g.status().code(), Prefixed(g.status(), "Georeference"));
+    published->push_back(g->metadata().ref());
     out << absl::StrFormat(
         "[georeference] %s: %d control points, %s/%s, RMS horizontal %.4f m, vertical %.4f m, "
         "max horizontal %.4f m (%s)\n",
@@ -321,6 +325,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     freq.set_points_xyzi(*std::move(packed));
     absl::StatusOr<v1::FitRoadResponse> f = client.FitRoad(freq);
     if (!f.ok()) return absl::Status(f.status().code(), Prefixed(f.status(), "FitRoad"));
+    published->push_back(f->metadata().ref());
     out << absl::StrFormat(
         "[road] %s: %u points in, %u road points, %d regions, RMS residual %.4f m, observed "
         "%.0f m2, filled %.0f m2, coverage %.3f (%s)\n",
@@ -338,6 +343,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     for (const v1::Correspondence& c : cam.cones) *ereq.add_correspondences() = c;
     absl::StatusOr<v1::SolveExtrinsicsResponse> e = client.SolveExtrinsics(ereq);
     if (!e.ok()) return absl::Status(e.status().code(), Prefixed(e.status(), "SolveExtrinsics"));
+    published->push_back(e->metadata().ref());
     std::vector<std::string> outliers;
     for (const v1::PointResidual& r : e->residuals()) {
       if (!r.inlier()) outliers.push_back(absl::StrFormat("%s (%.1f px)", r.id(), r.residual_px()));
@@ -361,6 +367,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     mreq.set_mode(opt.mode);
     absl::StatusOr<v1::TrainMapperResponse> m = client.TrainMapper(mreq);
     if (!m.ok()) return absl::Status(m.status().code(), Prefixed(m.status(), "TrainMapper"));
+    published->push_back(m->metadata().ref());
     out << absl::StrFormat("[mapper] %s: %s", cam.id, v1::MapperMethod_Name(m->method()));
     if (m->method() != v1::MAPPER_METHOD_RAYCAST) {
       out << absl::StrFormat(
@@ -386,6 +393,74 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     }
   }
   return absl::OkStatus();
+}
+
+// "intrinsics cam-1", "site".
+std::string ArtifactName(const v1::ArtifactRef& ref) {
+  std::string kind(absl::StripPrefix(v1::ArtifactKind_Name(ref.kind()), "ARTIFACT_KIND_"));
+  return absl::StrCat(absl::AsciiStrToLower(kind),
+                      ref.sensor_id().empty() ? "" : " " + ref.sensor_id());
+}
+
+// Makes current again, newest first, the version before each one this run published: its
+// predecessor was current when the run published it (calibrate assumes no other writer of the
+// site meanwhile). A restored copy has the same content digest, so nothing built from it turns
+// stale. A first version has no predecessor and stays. Says what it did, for the error message.
+std::string RestoreEarlier(Client& client, const std::string& site,
+                           const std::vector<v1::ArtifactRef>& published, std::ostream& out) {
+  std::vector<std::string> kept, failed;
+  int restored = 0;
+  for (auto it = published.rbegin(); it != published.rend(); ++it) {
+    const std::string what = ArtifactName(*it);
+    if (it->version() <= 1) {
+      kept.push_back(absl::StrCat(what, " v1"));
+      continue;
+    }
+    v1::RestoreVersionRequest req;
+    req.set_site_id(site);
+    req.set_kind(it->kind());
+    req.set_sensor_id(it->sensor_id());
+    req.set_version(it->version() - 1);
+    absl::StatusOr<v1::RestoreVersionResponse> r = client.RestoreVersion(req);
+    if (!r.ok()) {
+      failed.push_back(absl::StrCat(what, " v", it->version() - 1, ": ", r.status().message()));
+      continue;
+    }
+    ++restored;
+    out << absl::StrFormat("[restore] %s: v%d current again (as v%d)\n", what, it->version() - 1,
+                           r->metadata().ref().version());
+  }
+  std::vector<std::string> said;
+  if (restored > 0) {
+    said.push_back(absl::StrCat(restored, " earlier version(s) made current again"));
+  }
+  if (!kept.empty()) {
+    said.push_back(absl::StrCat("kept, having no earlier version: ", absl::StrJoin(kept, ", ")));
+  }
+  if (!failed.empty()) {
+    said.push_back(absl::StrCat("could not restore ", absl::StrJoin(failed, "; "),
+                                " (`roadcalib show --site ", site, "` tells what is current)"));
+  }
+  return absl::StrJoin(said, "; ");
+}
+
+}  // namespace
+
+absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOptions& opt,
+                             std::ostream& out) {
+  // What the server would refuse half way, refused before the first call: it must not leave the
+  // site with new intrinsics and stale extrinsics. Each scan is read again for its FitRoad.
+  if (absl::Status s = CheckBundleForCalibration(b); !s.ok()) {
+    return absl::Status(s.code(), absl::StrCat(s.message(), " (nothing was published)"));
+  }
+  // What only a step's computation can refuse (no road found, no pose explains the cones), or a
+  // failed call, leaves the site as it was before the run: the earlier versions are restored.
+  std::vector<v1::ArtifactRef> published;
+  absl::Status s = RunChain(client, b, opt, out, &published);
+  if (s.ok() || published.empty()) return s;
+  return absl::Status(s.code(),
+                      absl::StrCat(s.message(), " (",
+                                   RestoreEarlier(client, b.site.site_id(), published, out), ")"));
 }
 
 absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::string& site_id,

@@ -1016,6 +1016,59 @@ TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothin
   EXPECT_TRUE(absl::IsNotFound(c->GetSite(get).status()));
 }
 
+// A bundle only a step's computation can refuse (cones whose pixels belong to other cones: no pose
+// explains them) fails after the first steps published new versions; calibrate then makes the
+// site's earlier versions current again, so its calibration is the one before the run, nothing
+// stale.
+TEST_F(EndToEndTest, CalibrateRestoresTheEarlierCalibrationWhenALaterStepFails) {
+  auto c = Connect();
+  const std::string site = "e2e-restore", base = *dir_ + "/restore";
+  CopyBundleAs(*dir_ + "/bundle", base, "e2e-site", site);
+  {
+    auto bundle = client::ReadBundle(base);
+    ASSERT_TRUE(bundle.ok()) << bundle.status();
+    std::ostringstream log;
+    ASSERT_TRUE(client::CalibrateBundle(*c, *bundle, {}, log).ok()) << log.str();
+  }
+  // Each current artifact's content digest, and whether it is stale.
+  auto current = [&]() {
+    v1::GetSiteRequest get;
+    get.set_site_id(site);
+    const absl::StatusOr<v1::GetSiteResponse> s = c->GetSite(get);
+    EXPECT_TRUE(s.ok()) << s.status();
+    std::string out;
+    for (const v1::CurrentArtifact& a : s->artifacts()) {
+      absl::StrAppend(&out, v1::ArtifactKind_Name(a.metadata().ref().kind()), " ",
+                      a.metadata().ref().sensor_id(), " ", a.metadata().ref().content_sha256(),
+                      a.stale() ? " stale: " + a.stale_reason() : "", "\n");
+    }
+    return out;
+  };
+  const std::string before = current();
+  ASSERT_EQ(before.find("stale"), std::string::npos) << before;
+
+  const std::string bad = *dir_ + "/restore-bad";
+  fs::copy(base, bad, fs::copy_options::recursive);
+  EditFile(bad + "/cameras/cam-1/intrinsics.yaml", R"(data: \[ [^,]+,)", "data: [ 1.19e+03,");
+  const std::string cones = bad + "/pairs/cam-1__lidar-1/cones.csv";
+  auto table = client::CsvTable::Read(cones);
+  ASSERT_TRUE(table.ok()) << table.status();
+  for (size_t r = 0; r < table->rows(); ++r) {
+    const size_t from = (r + 7) % table->rows();
+    EditCsvCell(cones, r, "u", absl::StrCat(*table->Num(from, "u")));
+    EditCsvCell(cones, r, "v", absl::StrCat(*table->Num(from, "v")));
+  }
+  CommandResult r = RunCommand(
+      {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", bad});
+  EXPECT_NE(r.exit_code, 0);
+  EXPECT_NE(r.err.find("SolveExtrinsics: FAILED_PRECONDITION: no pose explains"), std::string::npos)
+      << r.err;
+  EXPECT_NE(r.err.find("(4 earlier version(s) made current again)"), std::string::npos) << r.err;
+  EXPECT_NE(r.out.find("[restore] intrinsics cam-1: v1 current again (as v3)"), std::string::npos)
+      << r.out;
+  EXPECT_EQ(current(), before);
+}
+
 // roadcalib batch over three bundles, one broken: the others calibrate, the failure is named, the
 // exit code says so; a rerun skips what is up to date; once repaired, only that site runs.
 TEST_F(EndToEndTest, BatchCalibratesResumesAndReportsFailures) {
