@@ -334,10 +334,6 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
 
 namespace {
 
-bool Finite(const v1::Vector3& p) {
-  return std::isfinite(p.x_m()) && std::isfinite(p.y_m()) && std::isfinite(p.z_m());
-}
-
 // What a step's RPC would answer, as `roadcalib calibrate` reports a failed step, after the file
 // it comes from.
 absl::Status Refused(const std::string& file, absl::string_view step, const absl::Status& s) {
@@ -345,111 +341,37 @@ absl::Status Refused(const std::string& file, absl::string_view step, const absl
       absl::StrCat(file, ": ", step, ": ", absl::StatusCodeToString(s.code()), ": ", s.message()));
 }
 
-// A core validator's error in the request's terms, as the service renames it (InRequestTerms in
-// server/service.cc): "points[2].p_lidar_m: ..." -> "control_points[2].point_lidar: ...".
-absl::Status InRequestTerms(
-    const absl::Status& s, absl::string_view core_list, absl::string_view request_list,
-    std::initializer_list<std::pair<absl::string_view, absl::string_view>> members) {
-  absl::string_view message = s.message();
-  if (s.ok() || !absl::ConsumePrefix(&message, core_list)) return s;
-  if (!message.empty() && message[0] != '[' && message[0] != ':') return s;
-  const size_t colon = message.find(':');
-  std::string path(message.substr(0, colon));
-  for (const auto& [from, to] : members) path = absl::StrReplaceAll(path, {{from, to}});
-  return absl::Status(
-      s.code(),
-      absl::StrCat(request_list, path,
-                   colon == absl::string_view::npos ? absl::string_view() : message.substr(colon)));
-}
-
 // PutIntrinsics' checks (ReadBundle has applied ValidateIntrinsics).
 absl::Status CheckIntrinsics(const BundleCamera& cam) {
   absl::StatusOr<CameraIntrinsics> in = server::FromProto(*cam.intrinsics, "intrinsics");
   if (!in.ok()) return in.status();
-  if (!PrincipalPointPlausible(*in)) {
-    // server/service.cc's wording of the rule.
-    return absl::InvalidArgumentError(absl::StrFormat(
-        "intrinsics.cx_px/cy_px: (%g, %g) px lies more than half an image outside the %dx%d "
-        "image",
-        in->K(0, 2), in->K(1, 2), in->image_width_px, in->image_height_px));
-  }
-  return absl::OkStatus();
+  return server::CheckPrincipalPoint(*in);
 }
 
-// Georeference's checks: the service's own per point (server/service.cc, which has no core
-// function for them), then core Georeference's.
+// Georeference's checks: the service's per point, then core Georeference's.
 absl::Status CheckControlPoints(const BundleLidar& lidar, const v1::SiteConfig& site) {
-  std::vector<ControlPoint> points;
-  std::map<std::string, int> ids;
-  for (int i = 0; i < static_cast<int>(lidar.control_points.size()); ++i) {
-    const v1::ControlPoint& c = lidar.control_points[i];
-    const std::string field = absl::StrCat("control_points[", i, "]");
-    const std::string id = c.id().empty() ? absl::StrCat(i) : c.id();
-    if (auto [it, fresh] = ids.emplace(id, i); !fresh) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(field, ".id: '", id, "' repeats control_points[", it->second, "]"));
-    }
-    if (!Finite(c.point_lidar())) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ".point_lidar: not finite"));
-    }
-    if (!std::isfinite(c.wgs84().lat_deg()) || std::abs(c.wgs84().lat_deg()) > 90) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lat_deg: not in [-90, 90]"));
-    }
-    if (!std::isfinite(c.wgs84().lon_deg()) || std::abs(c.wgs84().lon_deg()) > 180) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lon_deg: not in [-180, 180]"));
-    }
-    if (!std::isfinite(c.wgs84().alt_m())) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.alt_m: not finite"));
-    }
-    if (!std::isfinite(c.sigma_h_m()) || !std::isfinite(c.sigma_v_m()) || c.sigma_h_m() < 0 ||
-        c.sigma_v_m() < 0) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(field, ".sigma_h_m/sigma_v_m: must be finite and >= 0"));
-    }
-    ControlPoint p;
-    p.id = id;
-    p.p_lidar_m = {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()};
-    p.wgs84 = {c.wgs84().lat_deg(), c.wgs84().lon_deg(), c.wgs84().alt_m()};
-    p.sigma_h_m = c.sigma_h_m();
-    p.sigma_v_m = c.sigma_v_m();
-    points.push_back(std::move(p));
-  }
+  absl::StatusOr<std::vector<ControlPoint>> points =
+      server::ControlPointsFromProto(google::protobuf::RepeatedPtrField<v1::ControlPoint>(
+          lidar.control_points.begin(), lidar.control_points.end()));
+  if (!points.ok()) return points.status();
   std::optional<GeodeticPoint> origin;
   if (site.has_origin()) {
     origin = GeodeticPoint{site.origin().lat_deg(), site.origin().lon_deg(), site.origin().alt_m()};
   }
   // In the default (ellipsoid) ENU: the site's mode may pick the sphere, whose scale differs by
   // under 1%, so only a survey within 1% of the collinearity threshold could be judged otherwise.
-  return InRequestTerms(ValidateGeoreferenceInputs(points, origin, GeoreferenceOptions{}), "points",
-                        "control_points", {{".p_lidar_m", ".point_lidar"}});
+  return server::InRequestTerms(ValidateGeoreferenceInputs(*points, origin, GeoreferenceOptions{}),
+                                "points", "control_points", {{".p_lidar_m", ".point_lidar"}});
 }
 
-// SolveExtrinsics' checks: the service's own per cone, then core SolveExtrinsics' with the
-// camera's intrinsics, or for a checkerboard camera with corners.yaml its image size (what
+// SolveExtrinsics' checks: the service's per cone, then core SolveExtrinsics' with the camera's
+// intrinsics, or for a checkerboard camera with corners.yaml its image size (what
 // CalibrateIntrinsics will give). A checkerboard of images alone has no size before the server
 // decodes them: only the service's checks apply.
 absl::Status CheckCones(const BundleCamera& cam) {
-  std::vector<ConeObservation> cones;
-  std::map<std::string, int> ids;
-  for (int i = 0; i < static_cast<int>(cam.cones.size()); ++i) {
-    const v1::Correspondence& c = cam.cones[i];
-    const std::string id = c.id().empty() ? absl::StrCat(i) : c.id();
-    if (auto [it, fresh] = ids.emplace(id, i); !fresh) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          "correspondences[", i, "].id: '", id, "' repeats correspondences[", it->second, "]"));
-    }
-    if (!Finite(c.point_lidar())) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("correspondences[", i, "].point_lidar: not finite"));
-    }
-    if (!std::isfinite(c.u_px()) || !std::isfinite(c.v_px())) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("correspondences[", i, "].u_px/v_px: not finite"));
-    }
-    cones.push_back({id,
-                     {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
-                     {c.u_px(), c.v_px()}});
-  }
+  absl::StatusOr<std::vector<ConeObservation>> cones = server::ConesFromProto(
+      google::protobuf::RepeatedPtrField<v1::Correspondence>(cam.cones.begin(), cam.cones.end()));
+  if (!cones.ok()) return cones.status();
   CameraIntrinsics in;
   if (cam.intrinsics) {
     absl::StatusOr<CameraIntrinsics> read = server::FromProto(*cam.intrinsics, "intrinsics");
@@ -469,8 +391,8 @@ absl::Status CheckCones(const BundleCamera& cam) {
   } else {
     return absl::OkStatus();
   }
-  return InRequestTerms(ValidateExtrinsicsInputs(in, cones), "cones", "correspondences",
-                        {{".pixel_px", ".u_px/v_px"}, {".p_lidar_m", ".point_lidar"}});
+  return server::InRequestTerms(ValidateExtrinsicsInputs(in, *cones), "cones", "correspondences",
+                                {{".pixel_px", ".u_px/v_px"}, {".p_lidar_m", ".point_lidar"}});
 }
 
 }  // namespace

@@ -2,8 +2,12 @@
 
 #include <cmath>
 #include <cstring>
+#include <map>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/str_replace.h"
+#include "absl/strings/strip.h"
 #include "core/camera.h"
 
 namespace roadcalib::server {
@@ -420,6 +424,100 @@ v1::LocationStatus ToProto(LocateStatus s) {
       return v1::LOCATION_STATUS_OFF_ROAD;
   }
   return v1::LOCATION_STATUS_UNSPECIFIED;
+}
+
+namespace {
+bool FiniteVector(const v1::Vector3& v) {
+  return std::isfinite(v.x_m()) && std::isfinite(v.y_m()) && std::isfinite(v.z_m());
+}
+}  // namespace
+
+absl::StatusOr<std::vector<ControlPoint>> ControlPointsFromProto(
+    const google::protobuf::RepeatedPtrField<v1::ControlPoint>& in) {
+  std::vector<ControlPoint> points;
+  std::map<std::string, int> ids;  // residuals are reported by id
+  for (int i = 0; i < in.size(); ++i) {
+    const v1::ControlPoint& c = in[i];
+    const std::string field = absl::StrCat("control_points[", i, "]");
+    const std::string id = c.id().empty() ? absl::StrCat(i) : c.id();  // as residuals name it
+    if (auto [it, fresh] = ids.emplace(id, i); !fresh) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(field, ".id: '", id, "' repeats control_points[", it->second, "]"));
+    }
+    if (!FiniteVector(c.point_lidar())) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".point_lidar: not finite"));
+    }
+    if (!std::isfinite(c.wgs84().lat_deg()) || std::abs(c.wgs84().lat_deg()) > 90) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lat_deg: not in [-90, 90]"));
+    }
+    if (!std::isfinite(c.wgs84().lon_deg()) || std::abs(c.wgs84().lon_deg()) > 180) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lon_deg: not in [-180, 180]"));
+    }
+    if (!std::isfinite(c.wgs84().alt_m())) {
+      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.alt_m: not finite"));
+    }
+    if (!std::isfinite(c.sigma_h_m()) || !std::isfinite(c.sigma_v_m()) || c.sigma_h_m() < 0 ||
+        c.sigma_v_m() < 0) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(field, ".sigma_h_m/sigma_v_m: must be finite and >= 0"));
+    }
+    ControlPoint p;
+    p.id = id;
+    p.p_lidar_m = {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()};
+    p.wgs84 = {c.wgs84().lat_deg(), c.wgs84().lon_deg(), c.wgs84().alt_m()};
+    p.sigma_h_m = c.sigma_h_m();
+    p.sigma_v_m = c.sigma_v_m();
+    points.push_back(std::move(p));
+  }
+  return points;
+}
+
+absl::StatusOr<std::vector<ConeObservation>> ConesFromProto(
+    const google::protobuf::RepeatedPtrField<v1::Correspondence>& in) {
+  std::vector<ConeObservation> cones;
+  std::map<std::string, int> ids;  // residuals and outliers are reported by id
+  for (int i = 0; i < in.size(); ++i) {
+    const v1::Correspondence& c = in[i];
+    const std::string id = c.id().empty() ? absl::StrCat(i) : c.id();  // as residuals name it
+    if (auto [it, fresh] = ids.emplace(id, i); !fresh) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "correspondences[", i, "].id: '", id, "' repeats correspondences[", it->second, "]"));
+    }
+    if (!FiniteVector(c.point_lidar())) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("correspondences[", i, "].point_lidar: not finite"));
+    }
+    if (!std::isfinite(c.u_px()) || !std::isfinite(c.v_px())) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("correspondences[", i, "].u_px/v_px: not finite"));
+    }
+    cones.push_back({id,
+                     {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
+                     {c.u_px(), c.v_px()}});
+  }
+  return cones;
+}
+
+absl::Status CheckPrincipalPoint(const CameraIntrinsics& in) {
+  if (PrincipalPointPlausible(in)) return absl::OkStatus();
+  return absl::InvalidArgumentError(absl::StrFormat(
+      "intrinsics.cx_px/cy_px: (%g, %g) px lies more than half an image outside the %dx%d image",
+      in.K(0, 2), in.K(1, 2), in.image_width_px, in.image_height_px));
+}
+
+absl::Status InRequestTerms(
+    const absl::Status& s, absl::string_view core_list, absl::string_view request_list,
+    std::initializer_list<std::pair<absl::string_view, absl::string_view>> members) {
+  absl::string_view message = s.message();
+  if (s.ok() || !absl::ConsumePrefix(&message, core_list)) return s;
+  if (!message.empty() && message[0] != '[' && message[0] != ':') return s;
+  const size_t colon = message.find(':');
+  std::string path(message.substr(0, colon));
+  for (const auto& [from, to] : members) path = absl::StrReplaceAll(path, {{from, to}});
+  return absl::Status(
+      s.code(),
+      absl::StrCat(request_list, path,
+                   colon == absl::string_view::npos ? absl::string_view() : message.substr(colon)));
 }
 
 }  // namespace roadcalib::server

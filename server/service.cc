@@ -81,10 +81,6 @@ bool TableOfAnotherRule(const v1::StoredMapper& mapper) {
   return !mapper.pixel_table_sha256().empty() && mapper.uncertainty_model() != kUncertaintyModel;
 }
 
-bool Finite(const v1::Vector3& v) {
-  return std::isfinite(v.x_m()) && std::isfinite(v.y_m()) && std::isfinite(v.z_m());
-}
-
 const v1::CameraConfig* FindCamera(const v1::SiteConfig& site, const std::string& id) {
   for (const v1::CameraConfig& c : site.cameras()) {
     if (c.id() == id) return &c;
@@ -185,24 +181,6 @@ std::vector<std::string> UnpairedExtrinsics(const v1::StoredArtifact& extrinsics
     }
   }
   return reasons;
-}
-
-// core names a request's inputs by its own types (cones[3].pixel_px, points: ...); a caller of the
-// API knows the proto's fields (correspondences[3].u_px/v_px, control_points: ...). Renames the
-// field path that leads an error message (up to its first ':'), the rest untouched.
-absl::Status InRequestTerms(
-    const absl::Status& s, absl::string_view core_list, absl::string_view request_list,
-    std::initializer_list<std::pair<absl::string_view, absl::string_view>> members) {
-  absl::string_view message = s.message();
-  if (s.ok() || !absl::ConsumePrefix(&message, core_list)) return s;
-  if (!message.empty() && message[0] != '[' && message[0] != ':') return s;
-  const size_t colon = message.find(':');
-  std::string path(message.substr(0, colon));
-  for (const auto& [from, to] : members) path = absl::StrReplaceAll(path, {{from, to}});
-  return absl::Status(
-      s.code(),
-      absl::StrCat(request_list, path,
-                   colon == absl::string_view::npos ? absl::string_view() : message.substr(colon)));
 }
 
 // Reads the current artifact, turning NOT_FOUND into FAILED_PRECONDITION naming the step to run.
@@ -693,12 +671,7 @@ absl::Status CalibrationService::DoPutIntrinsics(const v1::PutIntrinsicsRequest&
   }
   // On input only (CalibrateIntrinsics applies the same rule to its results): intrinsics stored
   // before it must keep loading.
-  if (!PrincipalPointPlausible(*intr)) {
-    return absl::InvalidArgumentError(absl::StrFormat(
-        "intrinsics.cx_px/cy_px: (%g, %g) px lies more than half an image outside the %dx%d "
-        "image",
-        intr->K(0, 2), intr->K(1, 2), intr->image_width_px, intr->image_height_px));
-  }
+  if (absl::Status s = CheckPrincipalPoint(*intr); !s.ok()) return s;
   if (!req.reference_image().data().empty()) {
     absl::StatusOr<ImageSize> size =
         DecodeImageSize(req.reference_image().data(),
@@ -738,27 +711,8 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   absl::StatusOr<std::string> lidar = CameraLidar(*site, req.camera_id(), req.lidar_id());
   if (!lidar.ok()) return lidar.status();
   const std::string& lidar_id = *lidar;
-  std::vector<ConeObservation> cones;
-  std::map<std::string, int> cone_ids;  // residuals and outliers are reported by id
-  for (int i = 0; i < req.correspondences_size(); ++i) {
-    const v1::Correspondence& c = req.correspondences(i);
-    const std::string id = c.id().empty() ? absl::StrCat(i) : c.id();  // as residuals name it
-    if (auto [it, fresh] = cone_ids.emplace(id, i); !fresh) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          "correspondences[", i, "].id: '", id, "' repeats correspondences[", it->second, "]"));
-    }
-    if (!Finite(c.point_lidar())) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("correspondences[", i, "].point_lidar: not finite"));
-    }
-    if (!std::isfinite(c.u_px()) || !std::isfinite(c.v_px())) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("correspondences[", i, "].u_px/v_px: not finite"));
-    }
-    cones.push_back({id,
-                     {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()},
-                     {c.u_px(), c.v_px()}});
-  }
+  absl::StatusOr<std::vector<ConeObservation>> cones = ConesFromProto(req.correspondences());
+  if (!cones.ok()) return cones.status();
   absl::StatusOr<v1::StoredArtifact> intr_art =
       RequireCurrent(*registry_, req.site_id(), v1::ARTIFACT_KIND_INTRINSICS, req.camera_id(),
                      "CalibrateIntrinsics or PutIntrinsics");
@@ -793,7 +747,7 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   if (absl::Status s = ValidateExtrinsicsOptions(opts); !s.ok()) {
     return OptionsError(s);
   }
-  absl::StatusOr<ExtrinsicsResult> r = roadcalib::SolveExtrinsics(*intr, cones, opts);
+  absl::StatusOr<ExtrinsicsResult> r = roadcalib::SolveExtrinsics(*intr, *cones, opts);
   if (!r.ok()) {
     return InRequestTerms(r.status(), "cones", "correspondences",
                           {{".pixel_px", ".u_px/v_px"}, {".p_lidar_m", ".point_lidar"}});
@@ -836,7 +790,7 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   (*m->mutable_metrics())["mean_reprojection_error_px"] = r->mean_reprojection_error_px;
   (*m->mutable_metrics())["max_reprojection_error_px"] = r->max_reprojection_error_px;
   (*m->mutable_metrics())["inliers"] = r->num_inliers;
-  (*m->mutable_metrics())["points"] = static_cast<double>(cones.size());
+  (*m->mutable_metrics())["points"] = static_cast<double>(cones->size());
   (*m->mutable_metrics())["rotation_sigma_deg"] = r->rotation_sigma_deg;
   *m->add_derived_from() = intr_art->metadata().ref();
   absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
@@ -910,41 +864,8 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
   absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
   if (!site.ok()) return site.status();
   if (absl::Status s = RequireLidar(*site, req.lidar_id()); !s.ok()) return s;
-  std::vector<ControlPoint> points;
-  std::map<std::string, int> point_ids;  // residuals are reported by id
-  for (int i = 0; i < req.control_points_size(); ++i) {
-    const v1::ControlPoint& c = req.control_points(i);
-    const std::string field = absl::StrCat("control_points[", i, "]");
-    const std::string id = c.id().empty() ? absl::StrCat(i) : c.id();  // as residuals name it
-    if (auto [it, fresh] = point_ids.emplace(id, i); !fresh) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(field, ".id: '", id, "' repeats control_points[", it->second, "]"));
-    }
-    if (!Finite(c.point_lidar())) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ".point_lidar: not finite"));
-    }
-    if (!std::isfinite(c.wgs84().lat_deg()) || std::abs(c.wgs84().lat_deg()) > 90) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lat_deg: not in [-90, 90]"));
-    }
-    if (!std::isfinite(c.wgs84().lon_deg()) || std::abs(c.wgs84().lon_deg()) > 180) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lon_deg: not in [-180, 180]"));
-    }
-    if (!std::isfinite(c.wgs84().alt_m())) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.alt_m: not finite"));
-    }
-    if (!std::isfinite(c.sigma_h_m()) || !std::isfinite(c.sigma_v_m()) || c.sigma_h_m() < 0 ||
-        c.sigma_v_m() < 0) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(field, ".sigma_h_m/sigma_v_m: must be finite and >= 0"));
-    }
-    ControlPoint p;
-    p.id = id;
-    p.p_lidar_m = {c.point_lidar().x_m(), c.point_lidar().y_m(), c.point_lidar().z_m()};
-    p.wgs84 = {c.wgs84().lat_deg(), c.wgs84().lon_deg(), c.wgs84().alt_m()};
-    p.sigma_h_m = c.sigma_h_m();
-    p.sigma_v_m = c.sigma_v_m();
-    points.push_back(p);
-  }
+  absl::StatusOr<std::vector<ControlPoint>> points = ControlPointsFromProto(req.control_points());
+  if (!points.ok()) return points.status();
   const bool paper = PaperMode(*site, req.mode());
   GeoreferenceOptions opts;
   v1::GeoreferenceMethod method = req.method();
@@ -963,7 +884,7 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
     origin =
         GeodeticPoint{site->origin().lat_deg(), site->origin().lon_deg(), site->origin().alt_m()};
   }
-  absl::StatusOr<GeoreferenceResult> r = roadcalib::Georeference(points, origin, opts);
+  absl::StatusOr<GeoreferenceResult> r = roadcalib::Georeference(*points, origin, opts);
   if (!r.ok()) {
     return InRequestTerms(r.status(), "points", "control_points", {{".p_lidar_m", ".point_lidar"}});
   }
@@ -981,7 +902,7 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
   (*m->mutable_metrics())["rms_horizontal_m"] = r->rms_horizontal_m;
   (*m->mutable_metrics())["rms_vertical_m"] = r->rms_vertical_m;
   (*m->mutable_metrics())["max_horizontal_m"] = r->max_horizontal_m;
-  (*m->mutable_metrics())["control_points"] = static_cast<double>(points.size());
+  (*m->mutable_metrics())["control_points"] = static_cast<double>(points->size());
   absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
       req.site_id(), v1::ARTIFACT_KIND_GEOREFERENCE, req.lidar_id(), std::move(art));
   if (!meta.ok()) return meta.status();
