@@ -617,6 +617,7 @@ struct GuardSlot {
 constexpr int kGuardSlots = 4096;
 std::array<GuardSlot, kGuardSlots> guard_slots;
 struct sigaction previous_sigbus;
+uintptr_t guard_page_size = 4096;  // set before the handler is installed
 std::once_flag sigbus_once;
 
 void OnSigbus(int sig, siginfo_t* info, void* context) {
@@ -627,7 +628,7 @@ void OnSigbus(int sig, siginfo_t* info, void* context) {
       if (begin <= kGuardReserved || at < begin || at >= slot.end.load(std::memory_order_acquire)) {
         continue;
       }
-      const uintptr_t page_size = static_cast<uintptr_t>(::sysconf(_SC_PAGESIZE));
+      const uintptr_t page_size = guard_page_size;
       void* page = reinterpret_cast<void*>(at & ~(page_size - 1));
       // The read resumes on a zero page; the reader sees damaged() and drops what it read.
       if (::mmap(page, page_size, PROT_READ, MAP_FIXED | MAP_PRIVATE | MAP_ANONYMOUS, -1, 0) !=
@@ -649,6 +650,7 @@ void OnSigbus(int sig, siginfo_t* info, void* context) {
 
 int GuardMapping(const void* data, size_t size) {
   std::call_once(sigbus_once, [] {
+    guard_page_size = static_cast<uintptr_t>(::sysconf(_SC_PAGESIZE));
     struct sigaction action = {};
     action.sa_sigaction = OnSigbus;
     action.sa_flags = SA_SIGINFO | SA_NODEFER;
