@@ -72,12 +72,14 @@ std::string CalibrationFingerprint(const v1::GetSiteResponse& site) {
 
 // The site is up to date: calibrated from the same digest, its artifacts those that calibration
 // left (a restored configuration or another bundle's run since would differ), a mapper per
-// camera, nothing stale.
+// camera, nothing stale or damaged. The pixel tables are read whole too: a damaged one is
+// otherwise seen only by the locate that maps it, and a skip would leave the camera broken.
 bool UpToDate(Client& client, const Bundle& b, const std::string& digest, double* reproj) {
   v1::GetSiteRequest get;
   get.set_site_id(b.site.site_id());
+  get.set_verify_pixel_tables(true);
   absl::StatusOr<v1::GetSiteResponse> site = client.GetSite(get);
-  if (!site.ok()) return false;
+  if (!site.ok() || site->damaged_artifacts_size() > 0) return false;
   auto it = site->site().labels().find(kBatchDigestLabel);
   if (it == site->site().labels().end() || it->second != digest) return false;
   auto fp = site->site().labels().find(kBatchCalibrationLabel);

@@ -8,11 +8,11 @@
 // site configuration's labels once its chain completes, with a fingerprint of what the chain left
 // (the current artifacts' content digests); a site whose current configuration carries the same
 // digest and whose artifacts still match the fingerprint, with a mapper for every camera and
-// nothing stale, is skipped. Bundles that share a site id fail without running (which one would
-// hold the site is a race). A site whose chain the server refuses as busy (UNAVAILABLE) is run
-// again after a back-off, up to `busy_retries` times. The site's other labels and its paper_mode
-// are kept (PutSiteRequest.keep_labels_and_mode). The report (one
-// entry per site: status ok / skipped / failed, seconds, the reason of a failure, the extrinsics'
+// nothing stale or damaged (pixel tables read whole), is skipped. Bundles that share a site id fail
+// without running (which one would hold the site is a race). A site whose chain the server refuses
+// as busy (UNAVAILABLE) is run again after a back-off, up to `busy_retries` times. The site's other
+// labels and its paper_mode are kept (PutSiteRequest.keep_labels_and_mode). The report (one entry
+// per site: status ok / skipped / failed, seconds, the reason of a failure, the extrinsics'
 // reprojection error) is printed as a table and written as JSON.
 #include <ostream>
 #include <string>

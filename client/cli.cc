@@ -77,8 +77,9 @@ const Command kCommands[] = {
      {"server", "site", "confirm"}},
     {"show",
      "roadcalib show --server ADDR --site ID\n"
-     "  Describes a site: its sensors and the current version of each artifact, with stale "
-     "flags.\n",
+     "  Describes a site: its sensors and the current version of each artifact, with stale\n"
+     "  flags, and what is damaged (version files; each mapper's pixel table, read whole). Exit\n"
+     "  1 when anything is damaged.\n",
      {"server", "site"}},
     {"health",
      "roadcalib health --server ADDR [--timeout_s S]\n"
@@ -1204,6 +1205,8 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (!site.ok()) return fail(site.status(), 2);
     v1::GetSiteRequest req;
     req.set_site_id(*site);
+    // Without it a flipped byte in a pixel table goes unseen until a locate maps the table.
+    req.set_verify_pixel_tables(true);
     absl::StatusOr<v1::GetSiteResponse> r = (*client)->GetSite(req);
     if (!r.ok()) return fail(r.status());
     const v1::SiteConfig& s = r->site();

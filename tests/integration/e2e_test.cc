@@ -1189,6 +1189,56 @@ TEST_F(EndToEndTest, BatchCalibratesResumesAndReportsFailures) {
   EXPECT_NE(json.find("is in 2 bundles of this run"), std::string::npos) << json;
 }
 
+// A flipped byte in a calibrated site's pixel table: GetSite sees it only when asked to read the
+// tables, as show and batch ask. show exits 1 naming it; batch recalibrates the site instead of
+// skipping it as up to date, which writes the table afresh.
+TEST_F(EndToEndTest, ShowAndBatchSeeADamagedPixelTable) {
+  const std::string site = "e2e-damaged-table", bundle = *dir_ + "/damaged-table";
+  SimulatorOptions sim;
+  sim.seed = 34;
+  sim.site_id = site;
+  ASSERT_TRUE(WriteSimulatedSite(sim, bundle).ok());
+  const std::string report = *dir_ + "/damaged-table-report.json";
+  auto batch = [&] {
+    CommandResult r = RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(),
+                                  "--bundles", bundle, "--report", report});
+    EXPECT_EQ(r.exit_code, 0) << r.out << r.err;
+    std::ifstream f(report);
+    return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  };
+  auto show = [&] {
+    return RunCommand(
+        {BinDir() + "/roadcalib", "show", "--server", server_->address(), "--site", site});
+  };
+  ASSERT_NE(batch().find("\"calibrated\":1,\"skipped\":0"), std::string::npos);
+  ASSERT_NE(batch().find("\"calibrated\":0,\"skipped\":1"), std::string::npos);
+  CommandResult intact = show();
+  EXPECT_EQ(intact.exit_code, 0) << intact.out << intact.err;
+
+  auto registry = server::Registry::Open(*dir_ + "/registry", false);
+  ASSERT_TRUE(registry.ok()) << registry.status();
+  auto mapper = (*registry)->ReadLatest(site, v1::ARTIFACT_KIND_MAPPER, "cam-1");
+  ASSERT_TRUE(mapper.ok()) << mapper.status();
+  const std::string name = mapper->mapper().pixel_table_sha256() + ".bin";
+  const fs::path blob = fs::path(*dir_) / "registry/sites" / site / "blobs" / name;
+  {
+    std::fstream f(blob, std::ios::in | std::ios::out | std::ios::binary);
+    ASSERT_TRUE(f) << blob;
+    f.seekg(static_cast<std::streamoff>(fs::file_size(blob) / 2));
+    const char byte = static_cast<char>(f.peek() ^ 0x01);
+    f.seekp(f.tellg());
+    f.put(byte);
+  }
+  CommandResult damaged = show();
+  EXPECT_EQ(damaged.exit_code, 1) << damaged.out << damaged.err;
+  EXPECT_NE(damaged.out.find("DAMAGED: pixel table: "), std::string::npos) << damaged.out;
+  EXPECT_NE(damaged.out.find(name), std::string::npos) << damaged.out;
+
+  EXPECT_NE(batch().find("\"calibrated\":1,\"skipped\":0"), std::string::npos);
+  CommandResult mended = show();
+  EXPECT_EQ(mended.exit_code, 0) << mended.out << mended.err;
+}
+
 // A long fit whose client gives up stops at the fit's next stage: the log shows CANCELLED well
 // before the fit could have finished.
 TEST_F(EndToEndTest, AbandonedFitStopsEarly) {

@@ -514,6 +514,42 @@ def test_server_reflection_lists_the_service(live):
     assert b"grpc.health.v1.Health" in responses[0]
 
 
+def test_get_site_can_verify_pixel_tables(live):
+    # A flipped byte in the mapper's pixel table is seen only when GetSite reads the tables.
+    address, bundle = live
+    registry = bundle.parent / "registry"
+    with roadcalib.Client(address) as client:
+        mapper = next(
+            a for a in client.get_site("py-site").artifacts
+            if a.metadata.ref.kind == pb.ARTIFACT_KIND_MAPPER
+        )
+        # Every blob (earlier tests may have left tables no mapper names): the current one is
+        # among them.
+        tables = sorted(registry.glob("sites/py-site/blobs/*.bin"))
+        assert tables
+
+        def flip():  # in place, so that flipping again restores what a mapping of it reads
+            for table in tables:
+                with open(table, "r+b") as f:
+                    middle = table.stat().st_size // 2
+                    f.seek(middle)
+                    byte = f.read(1)[0]
+                    f.seek(middle)
+                    f.write(bytes([byte ^ 1]))
+
+        flip()
+        try:
+            assert not client.get_site("py-site").damaged_artifacts
+            site = client.get_site("py-site", verify_pixel_tables=True)
+            (damaged,) = site.damaged_artifacts
+            assert damaged.ref == mapper.metadata.ref
+            assert damaged.error.startswith("pixel table: ")
+            assert any(t.name in damaged.error for t in tables)
+        finally:
+            flip()
+        assert not client.get_site("py-site", verify_pixel_tables=True).damaged_artifacts
+
+
 def test_list_versions_reports_damaged_files(live):
     # Runs after the tests that locate (it changes the intrinsics and damages their first version).
     address, bundle = live

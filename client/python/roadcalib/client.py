@@ -299,8 +299,15 @@ class Client:
             raise RpcError(e.code().name, e.details() or "", echoed or request_id) from None
 
     # --- reads -------------------------------------------------------------------------------
-    def get_site(self, site_id: str) -> pb.GetSiteResponse:
-        return self._call(self.stub.GetSite, pb.GetSiteRequest(site_id=site_id))
+    def get_site(self, site_id: str, verify_pixel_tables: bool = False) -> pb.GetSiteResponse:
+        """The site's configuration and current artifacts. ``verify_pixel_tables`` also reads
+        each current mapper's pixel table whole (tens of MB a camera) and checks its SHA-256: a
+        missing or damaged one is in ``damaged_artifacts`` (error "pixel table: ...") and its
+        mapper is reported stale."""
+        return self._call(
+            self.stub.GetSite,
+            pb.GetSiteRequest(site_id=site_id, verify_pixel_tables=verify_pixel_tables),
+        )
 
     def get_calibration(self, site_id: str, camera_id: str) -> pb.GetCalibrationResponse:
         """The camera's current intrinsics, extrinsics (with their cones), its LiDAR's
