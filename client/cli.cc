@@ -909,13 +909,20 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       return 0;
     }
   }
+  // Every error line is "roadcalib COMMAND: CODE: message": the code tells a script (or a person)
+  // a missing site from a missing step or a refused input without parsing the server's words.
+  // calibrate's message also quotes each step's answer with its code ("Georeference: ...").
+  auto error_line = [&](const absl::Status& s) {
+    return absl::StrCat("roadcalib ", name, ": ", absl::StatusCodeToString(s.code()), ": ",
+                        s.message(), "\n");
+  };
   absl::StatusOr<Flags> flags = ParseFlags(*cmd, argc, argv);
   if (!flags.ok()) {
-    err << "roadcalib " << name << ": " << flags.status().message() << "\n" << cmd->usage;
+    err << error_line(flags.status()) << cmd->usage;
     return 2;
   }
   auto fail = [&](const absl::Status& s, int code = 1) {
-    err << "roadcalib " << name << ": " << s.message() << "\n";
+    err << error_line(s);
     return code;
   };
 

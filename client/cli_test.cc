@@ -2,6 +2,7 @@
 
 #include <cmath>
 #include <limits>
+#include <sstream>
 #include <string>
 #include <vector>
 
@@ -67,6 +68,38 @@ TEST(FormatLocateCsvTest, HugePixelsStayShort) {
   EXPECT_EQ(Fields(lines[2])[1], "1919.250");
   EXPECT_EQ(Fields(lines[2])[2], "999999999.000");
   EXPECT_EQ(Fields(lines[1])[9], "outside_image");
+}
+
+struct CliResult {
+  int exit_code;
+  std::string out, err;
+};
+CliResult RunRoadcalib(std::vector<std::string> args) {
+  args.insert(args.begin(), "roadcalib");
+  std::vector<char*> argv;
+  for (std::string& a : args) argv.push_back(a.data());
+  std::ostringstream out, err;
+  const int code = RunCli(static_cast<int>(argv.size()), argv.data(), out, err);
+  return {code, out.str(), err.str()};
+}
+
+// Every error line names the status code after the command, so that a script can tell a missing
+// input from a refused one; usage errors exit 2, the others 1.
+TEST(RunCliTest, ErrorsNameTheirStatusCode) {
+  CliResult missing =
+      RunRoadcalib({"locate", "--server", "127.0.0.1:1", "--camera", "c", "--pixels", "p"});
+  EXPECT_EQ(missing.exit_code, 2);
+  EXPECT_EQ(missing.err, "roadcalib locate: INVALID_ARGUMENT: --site is required\n");
+  CliResult unknown = RunRoadcalib({"show", "--nosuch", "1"});
+  EXPECT_EQ(unknown.exit_code, 2);
+  EXPECT_EQ(
+      unknown.err.rfind("roadcalib show: INVALID_ARGUMENT: unknown flag --nosuch for show\n", 0),
+      0u)
+      << unknown.err;
+  CliResult absent =
+      RunRoadcalib({"compare", "--answers", "/nonexistent/a.csv", "--truth", "/nonexistent/t.csv"});
+  EXPECT_EQ(absent.exit_code, 1);
+  EXPECT_EQ(absent.err, "roadcalib compare: NOT_FOUND: /nonexistent/a.csv: no such file\n");
 }
 
 }  // namespace

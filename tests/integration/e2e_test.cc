@@ -188,6 +188,27 @@ TEST_F(EndToEndTest, ErrorPathsBeforeCalibration) {
   // Invalid ids never reach the file system.
   get.set_site_id("../../etc");
   EXPECT_EQ(c->GetSite(get).status().code(), absl::StatusCode::kInvalidArgument);
+
+  // The CLI names the status code before the server's message.
+  const std::string pixels = *dir_ + "/one-pixel.csv";
+  std::ofstream(pixels) << "id,u,v\nq1,10,20\n";
+  auto locate = [&](const std::string& site) {
+    return RunCommand({BinDir() + "/roadcalib", "locate", "--server", server_->address(), "--site",
+                       site, "--camera", "cam-1", "--pixels", pixels});
+  };
+  CommandResult nosuch = locate("nosuch");
+  EXPECT_EQ(nosuch.exit_code, 1);
+  EXPECT_EQ(nosuch.err,
+            "roadcalib locate: NOT_FOUND: site 'nosuch' not found (create it with PutSite)\n");
+  CommandResult bare = locate("bare-site");
+  EXPECT_EQ(bare.exit_code, 1);
+  EXPECT_EQ(bare.err.rfind("roadcalib locate: FAILED_PRECONDITION: ", 0), 0u) << bare.err;
+  EXPECT_NE(bare.err.find("has no mapper: run TrainMapper first"), std::string::npos) << bare.err;
+  CommandResult show = RunCommand(
+      {BinDir() + "/roadcalib", "show", "--server", server_->address(), "--site", "nosuch"});
+  EXPECT_EQ(show.exit_code, 1);
+  EXPECT_EQ(show.err,
+            "roadcalib show: NOT_FOUND: site 'nosuch' not found (create it with PutSite)\n");
 }
 
 TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
