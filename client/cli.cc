@@ -58,13 +58,18 @@ const Command kCommands[] = {
       "fit_sampling_seed"}},
     {"locate",
      "roadcalib locate --server ADDR --site ID --camera ID --pixels FILE.csv [--out FILE.csv]\n"
+     "                 [--batch_pixels N] [--deadline_s S]\n"
      "  Locates the pixels of FILE.csv (columns id,u,v) and writes\n"
      "  id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated,\n"
      "  horizontal_error_95_m,cov_ee_m2,cov_en_m2,cov_nn_m2 to --out (or stdout): the 95%\n"
      "  bound of the horizontal error (metres) and its covariance in ENU, m^2 (east-east,\n"
      "  east-north, north-north), empty where not estimated (learned mappers). Rows whose\n"
-     "  status is not ok leave the position columns empty.\n",
-     {"server", "site", "camera", "pixels", "out", "deadline_s"}},
+     "  status is not ok leave the position columns empty.\n"
+     "  --batch_pixels N  pixels per PixelToWGS84 call (default 10000); at most the server's\n"
+     "                    --max_pixels_per_request\n"
+     "  --deadline_s S    deadline of each of those calls, seconds (default 30; a smaller value\n"
+     "                    keeps 30)\n",
+     {"server", "site", "camera", "pixels", "out", "deadline_s", "batch_pixels"}},
     {"sites",
      "roadcalib sites --server ADDR [--page_size N]\n"
      "  Lists the registry's sites (all pages).\n",
@@ -1044,13 +1049,20 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     for (const auto* s : {&site, &camera, &pixels}) {
       if (!s->ok()) return fail(s->status(), 2);
     }
+    int64_t batch_pixels = 10000;
+    if (auto it = flags->find("batch_pixels"); it != flags->end()) {
+      if (!absl::SimpleAtoi(it->second, &batch_pixels) || batch_pixels < 1) {
+        return fail(absl::InvalidArgumentError("--batch_pixels: a positive integer"), 2);
+      }
+    }
     absl::StatusOr<std::vector<QueryPixel>> queries = ReadQueries(*pixels);
     if (!queries.ok()) return fail(queries.status(), 2);
     absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
     if (!client.ok()) return fail(client.status());
     LocateAnswer answer;
-    absl::StatusOr<std::vector<LocatedRow>> rows = LocatePixels(
-        **client, *site, *camera, *queries, /*include_covariance=*/true, 10000, &answer);
+    absl::StatusOr<std::vector<LocatedRow>> rows =
+        LocatePixels(**client, *site, *camera, *queries, /*include_covariance=*/true,
+                     static_cast<size_t>(batch_pixels), &answer);
     if (!rows.ok()) return fail(rows.status());
     if (answer.mapper_stale) {
       err << absl::StrFormat(

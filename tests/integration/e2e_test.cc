@@ -1663,6 +1663,56 @@ TEST_F(EndToEndTest, ABurstOfHugeLocateCallsIsBounded) {
   EXPECT_EQ(replica.Stop(), 0);
 }
 
+// locate's batches fit a server that takes fewer pixels a call than the default batch: 6,000 rows
+// against --max_pixels_per_request=5000 are refused in one batch, answered in two of 5,000.
+TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
+  ServerProcess replica;
+  ASSERT_TRUE(replica.Start(*dir_ + "/registry", {"--max_pixels_per_request=5000"}))
+      << replica.log();
+  const std::string pixels = *dir_ + "/6000-pixels.csv", answers = *dir_ + "/6000-answers.csv";
+  {
+    std::ofstream f(pixels);
+    f << "id,u,v\n";
+    for (int i = 0; i < 6000; ++i)
+      f << "p" << i << "," << 200 + i % 1500 << "," << 700 + i / 1500 << "\n";
+  }
+  auto locate = [&](const std::vector<std::string>& extra) {
+    std::vector<std::string> argv = {BinDir() + "/roadcalib",
+                                     "locate",
+                                     "--server",
+                                     replica.address(),
+                                     "--site",
+                                     "e2e-site",
+                                     "--camera",
+                                     "cam-1",
+                                     "--pixels",
+                                     pixels,
+                                     "--out",
+                                     answers};
+    argv.insert(argv.end(), extra.begin(), extra.end());
+    return RunCommand(argv);
+  };
+  CommandResult one = locate({});
+  EXPECT_EQ(one.exit_code, 1);
+  EXPECT_EQ(one.err.rfind("roadcalib locate: RESOURCE_EXHAUSTED: ", 0), 0u) << one.err;
+  CommandResult two = locate({"--batch_pixels", "5000"});
+  ASSERT_EQ(two.exit_code, 0) << two.err;
+  std::ifstream in(answers);
+  int rows = -1;  // the header
+  for (std::string line; std::getline(in, line);) ++rows;
+  EXPECT_EQ(rows, 6000);
+  for (const char* bad : {"0", "-5", "many"}) {
+    CommandResult refused = locate({"--batch_pixels", bad});
+    EXPECT_EQ(refused.exit_code, 2) << bad;
+    EXPECT_NE(refused.err.find("--batch_pixels: a positive integer"), std::string::npos)
+        << refused.err;
+  }
+  CommandResult help = RunCommand({BinDir() + "/roadcalib", "locate", "--help"});
+  EXPECT_NE(help.out.find("--batch_pixels N"), std::string::npos) << help.out;
+  EXPECT_NE(help.out.find("--deadline_s S"), std::string::npos) << help.out;
+  EXPECT_EQ(replica.Stop(), 0);
+}
+
 // A mapper whose pixel table is gone cannot be restored: the camera would stop locating.
 TEST_F(EndToEndTest, RestoringAMapperNeedsItsPixelTable) {
   auto registry = server::Registry::Open(*dir_ + "/registry", false);
