@@ -1265,8 +1265,9 @@ absl::StatusOr<CameraCalibration> ImportTum(const std::vector<std::string>& path
     if (options.tumtraf_camera == TumProjectionCamera::kFromProjection) {
       return absl::InvalidArgumentError(
           absl::StrCat(path,
-                       ": tumtraf_camera = kFromProjection needs a LiDAR -> camera projection; "
-                       "the file(s) hold none"));
+                       ": --tumtraf_camera projection (ImportOptions::tumtraf_camera = "
+                       "kFromProjection) needs a LiDAR -> camera projection; the file(s) hold "
+                       "none"));
     }
     return out;
   }
@@ -1301,7 +1302,8 @@ absl::StatusOr<CameraCalibration> ImportTum(const std::vector<std::string>& path
           rq->K(0, 0), ", fy ", rq->K(1, 1), ", cx ", rq->K(0, 2), ", cy ", rq->K(1, 2),
           " against ", out.intrinsics.K(0, 0), ", ", out.intrinsics.K(1, 1), ", ",
           out.intrinsics.K(0, 2), ", ", out.intrinsics.K(1, 2),
-          "; ImportOptions::tumtraf_camera = kFromProjection imports P's own pinhole camera"));
+          "; --tumtraf_camera projection (ImportOptions::tumtraf_camera = kFromProjection) "
+          "imports P's own pinhole camera"));
     }
     t.linear() = NearestRotation(r);
     t.translation() = m.col(3) / s;

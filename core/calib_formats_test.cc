@@ -452,7 +452,9 @@ TEST(CalibFormatsTest, RealTumS110ProjectionsWereNotMadeWithTheFilesCameraMatrix
   const absl::Status& s = c.status();
   EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
   EXPECT_TRUE(Contains(s, "projection_from_s110_lidar_ouster_south")) << s;
-  EXPECT_TRUE(Contains(s, "kFromProjection")) << s;
+  // What to set, for the CLI's users and for library callers.
+  EXPECT_TRUE(Contains(s, "--tumtraf_camera projection")) << s;
+  EXPECT_TRUE(Contains(s, "ImportOptions::tumtraf_camera = kFromProjection")) << s;
   const double reported = FigureAfter(s, "||R^T R - I|| = ");
   const double expected =
       ScaledOrthonormality(TumMatrix(Tum(kSouth1), "intrinsic_camera_matrix"),
