@@ -893,6 +893,63 @@ absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest
   return WriteSiteReport(r.site_id, inputs, r.out_dir, r.options);
 }
 
+std::string FormatSite(const v1::GetSiteResponse& r) {
+  const v1::SiteConfig& s = r.site();
+  std::string out =
+      absl::StrCat("site ", s.site_id(), s.name().empty() ? "" : " (" + s.name() + ")", "\n");
+  if (s.has_origin()) {
+    absl::StrAppendFormat(&out, "  origin: lat %.9f lon %.9f h %.3f m\n", s.origin().lat_deg(),
+                          s.origin().lon_deg(), s.origin().alt_m());
+  }
+  for (const v1::CameraConfig& c : s.cameras()) {
+    absl::StrAppend(&out, "  camera ", c.id(), " -> lidar ", c.lidar_id(), "\n");
+  }
+  for (const v1::LidarConfig& l : s.lidars()) absl::StrAppend(&out, "  lidar ", l.id(), "\n");
+  auto kind_name = [](v1::ArtifactKind kind) {  // "intrinsics", "road_model", ...
+    return absl::AsciiStrToLower(absl::StripPrefix(v1::ArtifactKind_Name(kind), "ARTIFACT_KIND_"));
+  };
+  auto sensor = [](const v1::ArtifactRef& ref) {
+    return ref.sensor_id().empty() ? std::string("-") : ref.sensor_id();
+  };
+  auto version = [](const v1::ArtifactRef& ref) { return absl::StrCat("v", ref.version()); };
+  // Each column as wide as its longest entry: sensor ids are the site's own (center_camera).
+  size_t kind_w = 8, sensor_w = 6, current_w = 7, count_w = 8;  // the headers' widths
+  auto widen = [&](const v1::ArtifactRef& ref) {
+    kind_w = std::max(kind_w, kind_name(ref.kind()).size());
+    sensor_w = std::max(sensor_w, sensor(ref).size());
+    current_w = std::max(current_w, version(ref).size());
+  };
+  for (const v1::CurrentArtifact& a : r.artifacts()) {
+    widen(a.metadata().ref());
+    count_w = std::max(count_w, absl::StrCat(a.version_count()).size());
+  }
+  for (const v1::DamagedVersion& d : r.damaged_artifacts()) widen(d.ref());
+  const int kw = static_cast<int>(kind_w), sw = static_cast<int>(sensor_w),
+            cw = static_cast<int>(current_w), nw = static_cast<int>(count_w);
+  absl::StrAppendFormat(&out, "  %-*s %-*s %*s %*s  %s\n", kw, "artifact", sw, "sensor", cw,
+                        "current", nw, "versions", "metrics");
+  const std::string under_sensor(2 + kind_w + 1, ' ');
+  for (const v1::CurrentArtifact& a : r.artifacts()) {
+    const v1::ArtifactMetadata& m = a.metadata();
+    std::vector<std::string> metrics;
+    for (const auto& [k, v] :
+         std::map<std::string, double>(m.metrics().begin(), m.metrics().end())) {
+      metrics.push_back(absl::StrFormat("%s=%.4g", k, v));
+    }
+    const std::string row = absl::StrFormat(
+        "  %-*s %-*s %*s %*u  %s", kw, kind_name(m.ref().kind()), sw, sensor(m.ref()), cw,
+        version(m.ref()), nw, a.version_count(), absl::StrJoin(metrics, " "));
+    absl::StrAppend(&out, absl::StripTrailingAsciiWhitespace(row), "\n");  // no metrics: no blanks
+    if (a.stale()) absl::StrAppend(&out, under_sensor, "STALE: ", a.stale_reason(), "\n");
+  }
+  for (const v1::DamagedVersion& d : r.damaged_artifacts()) {
+    absl::StrAppendFormat(&out, "  %-*s %-*s %*s  DAMAGED: %s (restore an intact version)\n", kw,
+                          kind_name(d.ref().kind()), sw, sensor(d.ref()), cw, version(d.ref()),
+                          d.error());
+  }
+  return out;
+}
+
 int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
   if (argc < 2 || std::string(argv[1]) == "--help" || std::string(argv[1]) == "-h" ||
       std::string(argv[1]) == "help") {
@@ -1228,42 +1285,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     req.set_verify_pixel_tables(true);
     absl::StatusOr<v1::GetSiteResponse> r = (*client)->GetSite(req);
     if (!r.ok()) return fail(r.status());
-    const v1::SiteConfig& s = r->site();
-    out << "site " << s.site_id() << (s.name().empty() ? "" : " (" + s.name() + ")") << "\n";
-    if (s.has_origin()) {
-      out << absl::StrFormat("  origin: lat %.9f lon %.9f h %.3f m\n", s.origin().lat_deg(),
-                             s.origin().lon_deg(), s.origin().alt_m());
-    }
-    for (const v1::CameraConfig& c : s.cameras()) {
-      out << "  camera " << c.id() << " -> lidar " << c.lidar_id() << "\n";
-    }
-    for (const v1::LidarConfig& l : s.lidars()) out << "  lidar " << l.id() << "\n";
-    out << absl::StrFormat("  %-13s %-12s %8s %9s  %s\n", "artifact", "sensor", "current",
-                           "versions", "metrics");
-    auto kind_name = [](v1::ArtifactKind kind) {  // "intrinsics", "road_model", ...
-      std::string name = v1::ArtifactKind_Name(kind).substr(14);
-      std::transform(name.begin(), name.end(), name.begin(), ::tolower);
-      return name;
-    };
-    for (const v1::CurrentArtifact& a : r->artifacts()) {
-      const v1::ArtifactMetadata& m = a.metadata();
-      std::vector<std::string> metrics;
-      for (const auto& [k, v] :
-           std::map<std::string, double>(m.metrics().begin(), m.metrics().end())) {
-        metrics.push_back(absl::StrFormat("%s=%.4g", k, v));
-      }
-      out << absl::StrFormat("  %-13s %-12s %8s %9u  %s\n", kind_name(m.ref().kind()),
-                             m.ref().sensor_id().empty() ? "-" : m.ref().sensor_id(),
-                             absl::StrCat("v", m.ref().version()), a.version_count(),
-                             absl::StrJoin(metrics, " "));
-      if (a.stale()) out << "                STALE: " << a.stale_reason() << "\n";
-    }
-    for (const v1::DamagedVersion& d : r->damaged_artifacts()) {
-      out << absl::StrFormat("  %-13s %-12s %8s  DAMAGED: %s (restore an intact version)\n",
-                             kind_name(d.ref().kind()),
-                             d.ref().sensor_id().empty() ? "-" : d.ref().sensor_id(),
-                             absl::StrCat("v", d.ref().version()), d.error());
-    }
+    out << FormatSite(*r);
     // A damaged artifact is a site that does not serve as it should: exit 1, like an error.
     return r->damaged_artifacts_size() > 0 ? 1 : 0;
   }

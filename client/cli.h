@@ -97,6 +97,10 @@ absl::StatusOr<std::vector<std::string>> ExportFromServer(
     Client& client, const std::string& site_id, const std::string& camera_id, CalibFormat format,
     const std::string& out_dir, const ExportOptions& options);
 
+// `roadcalib show`: the site's sensors, then a table of its current artifacts (stale ones with
+// the reason) and damaged ones, each column as wide as its longest entry.
+std::string FormatSite(const v1::GetSiteResponse& site);
+
 // Entry point of the binary: argv[1] is the command. Returns the process exit code.
 int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err);
 

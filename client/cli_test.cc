@@ -70,6 +70,63 @@ TEST(FormatLocateCsvTest, HugePixelsStayShort) {
   EXPECT_EQ(Fields(lines[1])[9], "outside_image");
 }
 
+// show's table: every column as wide as its longest entry, so that a 13-character sensor id
+// (center_camera) or a long version number does not push a row's later columns out of line.
+TEST(FormatSiteTest, ColumnsFitTheirLongestEntry) {
+  v1::GetSiteResponse site;
+  site.mutable_site()->set_site_id("s");
+  auto add = [&](v1::ArtifactKind kind, const std::string& sensor, uint64_t version,
+                 uint64_t count) {
+    v1::CurrentArtifact* a = site.add_artifacts();
+    a->mutable_metadata()->mutable_ref()->set_kind(kind);
+    a->mutable_metadata()->mutable_ref()->set_sensor_id(sensor);
+    a->mutable_metadata()->mutable_ref()->set_version(version);
+    (*a->mutable_metadata()->mutable_metrics())["m"] = 1;
+    a->set_version_count(count);
+    return a;
+  };
+  add(v1::ARTIFACT_KIND_SITE, "", 3, 3);
+  add(v1::ARTIFACT_KIND_INTRINSICS, "center_camera", 12, 12);
+  add(v1::ARTIFACT_KIND_GEOREFERENCE, "lidar-1", 1, 1);
+  add(v1::ARTIFACT_KIND_MAPPER, "center_camera", 1234567890, 1234567890)->set_stale(true);
+  v1::DamagedVersion* d = site.add_damaged_artifacts();
+  d->mutable_ref()->set_kind(v1::ARTIFACT_KIND_EXTRINSICS);
+  d->mutable_ref()->set_sensor_id("a_camera_with_a_long_name");
+  d->mutable_ref()->set_version(2);
+  d->set_error("bad");
+
+  const std::vector<std::string> lines = absl::StrSplit(FormatSite(site), '\n');
+  size_t header = 0;
+  while (header < lines.size() && lines[header].find("artifact") == std::string::npos) ++header;
+  ASSERT_LT(header, lines.size());
+  const std::string& h = lines[header];
+  // Left-aligned columns start, right-aligned ones end, where their header does.
+  const size_t sensor = h.find("sensor"), current_end = h.find("current") + 7,
+               count_end = h.find("versions") + 8, metrics = h.find("metrics");
+  int rows = 0, damaged = 0;
+  for (size_t i = header + 1; i < lines.size(); ++i) {
+    const std::string& l = lines[i];
+    if (l.empty()) continue;
+    if (l.find("STALE") != std::string::npos) {
+      EXPECT_EQ(l.find("STALE"), sensor) << l;
+      continue;
+    }
+    const std::vector<std::string> f = absl::StrSplit(l, ' ', absl::SkipEmpty());
+    ASSERT_GE(f.size(), 4u) << l;
+    EXPECT_EQ(l.find(" " + f[1] + " "), sensor - 1) << l;
+    EXPECT_EQ(l.find(" " + f[2] + " ") + 1 + f[2].size(), current_end) << l;
+    if (f[3] == "DAMAGED:") {
+      ++damaged;
+      continue;
+    }
+    ++rows;
+    EXPECT_EQ(l.find(" " + f[3] + " ") + 1 + f[3].size(), count_end) << l;
+    EXPECT_EQ(l.find("m=1"), metrics) << l;
+  }
+  EXPECT_EQ(rows, 4);
+  EXPECT_EQ(damaged, 1);
+}
+
 struct CliResult {
   int exit_code;
   std::string out, err;
