@@ -11,6 +11,7 @@
 #include <set>
 
 #include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -943,9 +944,14 @@ std::string FormatSite(const v1::GetSiteResponse& r) {
     if (a.stale()) absl::StrAppend(&out, under_sensor, "STALE: ", a.stale_reason(), "\n");
   }
   for (const v1::DamagedVersion& d : r.damaged_artifacts()) {
-    absl::StrAppendFormat(&out, "  %-*s %-*s %*s  DAMAGED: %s (restore an intact version)\n", kw,
+    // A damaged pixel table is mended by training the mapper again (the registry then writes the
+    // table afresh); a damaged version file by restoring an intact version.
+    const bool table = absl::StartsWith(d.error(), "pixel table: ");
+    absl::StrAppendFormat(&out, "  %-*s %-*s %*s  DAMAGED: %s (%s)\n", kw,
                           kind_name(d.ref().kind()), sw, sensor(d.ref()), cw, version(d.ref()),
-                          d.error());
+                          d.error(),
+                          table ? "run TrainMapper again: roadcalib calibrate or batch"
+                                : "restore an intact version");
   }
   return out;
 }

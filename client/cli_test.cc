@@ -127,6 +127,24 @@ TEST(FormatSiteTest, ColumnsFitTheirLongestEntry) {
   EXPECT_EQ(damaged, 1);
 }
 
+// What mends a damaged artifact: a pixel table is written afresh by training again; restoring the
+// same mapper version would name the same damaged table.
+TEST(FormatSiteTest, ADamagedPixelTableSaysToTrainAgain) {
+  v1::GetSiteResponse site;
+  for (const char* error :
+       {"pixel table: blob x.bin does not match its checksum", "bad envelope"}) {
+    v1::DamagedVersion* d = site.add_damaged_artifacts();
+    d->mutable_ref()->set_kind(v1::ARTIFACT_KIND_MAPPER);
+    d->mutable_ref()->set_sensor_id("cam-1");
+    d->mutable_ref()->set_version(1);
+    d->set_error(error);
+  }
+  const std::string text = FormatSite(site);
+  EXPECT_NE(text.find("does not match its checksum (run TrainMapper again"), std::string::npos)
+      << text;
+  EXPECT_NE(text.find("bad envelope (restore an intact version)"), std::string::npos) << text;
+}
+
 struct CliResult {
   int exit_code;
   std::string out, err;
