@@ -1678,6 +1678,11 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     }
   }
 
+  // The surface's stages below take most of a large scan's time: polled between them too, so
+  // that a client that gave up waits for one stage at most.
+  if (options.cancelled && options.cancelled()) {
+    return absl::CancelledError("FitRoad: cancelled by the client");
+  }
   // The scan's sampling, about the LiDAR's nadir (the road frame's origin in x, y; the sensor
   // stands sensor_h above the dominant plane).
   const double sensor_h = model.T_road_lidar.translation().z();
@@ -1958,6 +1963,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     return std::abs(RegionHeight(model.regions[ri], pts[j].x(), pts[j].y()) - pts[j].z()) <= tol &&
            std::abs(RegionHeight(model.regions[rj], pts[i].x(), pts[i].y()) - pts[i].z()) <= tol;
   };
+  if (options.cancelled && options.cancelled()) {
+    return absl::CancelledError("FitRoad: cancelled by the client");
+  }
   // By the outer bracket's index in road_bins (unique across bins).
   std::unordered_map<int64_t, std::optional<KerbLine>> kerb_lines;
   for (int r = 0; r < g.rows; ++r) {
@@ -2031,6 +2039,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     }
     return gap <= 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0));
   };
+  if (options.cancelled && options.cancelled()) {
+    return absl::CancelledError("FitRoad: cancelled by the client");
+  }
   if (opt.ring_interpolation) {
     ring_bins = make_bins(true);
     ring_typical_gap = typical_gaps(ring_bins);
@@ -2126,6 +2137,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // neighbourhood's planes, fitted across it, miss most (10-20 cm on simulated corners); so is a
   // crowned road. The surfaces are the fitted ones (quadrics included). Not in user mode, where a
   // cell keeps the polygon holding it.
+  if (options.cancelled && options.cancelled()) {
+    return absl::CancelledError("FitRoad: cancelled by the client");
+  }
   struct BlindChord {
     int64_t cell = 0;
     double z = 0;
@@ -2209,6 +2223,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   }
   std::vector<uint8_t>().swap(blind);
 
+  if (options.cancelled && options.cancelled()) {
+    return absl::CancelledError("FitRoad: cancelled by the client");
+  }
   // Regions. A cell with road returns takes its vote. Any other road cell takes a plane of its
   // leaf (user mode: its polygon); where the leaf has several (a kerb, a step), the one that
   // agrees best with the returns that bracket it along its bearing (interpolated at the cell), or

@@ -1261,7 +1261,8 @@ TEST_F(EndToEndTest, ShowAndBatchSeeADamagedPixelTable) {
 }
 
 // A long fit whose client gives up stops at the fit's next stage: the log shows CANCELLED well
-// before the fit could have finished.
+// before the fit could have finished (timed against the whole fit in the same run, so that a
+// loaded machine slows both: 1.5 against 4.3 s here).
 TEST_F(EndToEndTest, AbandonedFitStopsEarly) {
   auto bundle = client::ReadBundle(*dir_ + "/bundle");
   ASSERT_TRUE(bundle.ok());
@@ -1292,8 +1293,14 @@ TEST_F(EndToEndTest, AbandonedFitStopsEarly) {
   EXPECT_NE(line.find("CANCELLED"), std::string::npos) << line;
   const double ms = LoggedDurationMs(line);
   ASSERT_GE(ms, 0) << line;
-  std::cout << "abandoned 3M-point FitRoad stopped after " << ms << " ms\n";
-  EXPECT_LT(ms, 4000);  // the whole fit takes several seconds
+  const auto start = std::chrono::steady_clock::now();
+  auto whole = setup->FitRoad(fit);
+  ASSERT_TRUE(whole.ok()) << whole.status();
+  const double whole_ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
+  std::cout << "abandoned 3M-point FitRoad stopped after " << ms << " ms; the whole fit took "
+            << whole_ms << " ms\n";
+  EXPECT_LT(ms, 0.75 * whole_ms);
 }
 
 // A locate call whose deadline passes while the server computes it: the client gets
