@@ -100,6 +100,16 @@ void CopyBundleAs(const std::string& from, const std::string& to, const std::str
       << absl::StrReplaceAll(text, {{old_id, new_id}});
 }
 
+// A copy of a bundle under another site id, calibrated through the client library.
+void CalibrateCopyAs(Client& c, const std::string& from, const std::string& to,
+                     const std::string& old_id, const std::string& new_id) {
+  CopyBundleAs(from, to, old_id, new_id);
+  auto bundle = client::ReadBundle(to);
+  ASSERT_TRUE(bundle.ok()) << bundle.status();
+  std::ostringstream log;
+  ASSERT_TRUE(client::CalibrateBundle(c, *bundle, {}, log).ok()) << log.str();
+}
+
 // Replaces the first match of `pattern` (ECMAScript) in a file.
 void EditFile(const std::string& path, const std::string& pattern, const std::string& replacement) {
   std::ifstream in(path);
@@ -916,13 +926,7 @@ std::string ServerAnswer(Client& c, client::Bundle b, const std::string& step,
 TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothing) {
   auto c = Connect();
   const std::string site = "e2e-refuse", base = *dir_ + "/refuse";
-  CopyBundleAs(*dir_ + "/bundle", base, "e2e-site", site);
-  {
-    auto bundle = client::ReadBundle(base);
-    ASSERT_TRUE(bundle.ok()) << bundle.status();
-    std::ostringstream log;
-    ASSERT_TRUE(client::CalibrateBundle(*c, *bundle, {}, log).ok()) << log.str();
-  }
+  ASSERT_NO_FATAL_FAILURE(CalibrateCopyAs(*c, *dir_ + "/bundle", base, "e2e-site", site));
   auto registry_files = [&](const std::string& id) {
     std::vector<std::string> out;
     std::error_code ec;
@@ -1044,13 +1048,7 @@ TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothin
 TEST_F(EndToEndTest, CalibrateRestoresTheEarlierCalibrationWhenALaterStepFails) {
   auto c = Connect();
   const std::string site = "e2e-restore", base = *dir_ + "/restore";
-  CopyBundleAs(*dir_ + "/bundle", base, "e2e-site", site);
-  {
-    auto bundle = client::ReadBundle(base);
-    ASSERT_TRUE(bundle.ok()) << bundle.status();
-    std::ostringstream log;
-    ASSERT_TRUE(client::CalibrateBundle(*c, *bundle, {}, log).ok()) << log.str();
-  }
+  ASSERT_NO_FATAL_FAILURE(CalibrateCopyAs(*c, *dir_ + "/bundle", base, "e2e-site", site));
   // Each current artifact's content digest, and whether it is stale.
   auto current = [&]() {
     v1::GetSiteRequest get;
