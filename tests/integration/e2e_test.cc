@@ -66,6 +66,20 @@ class EndToEndTest : public ::testing::Test {
     EXPECT_TRUE((*c)->WaitForReady(10).ok());
     return std::move(*c);
   }
+  // The registry, e2e-site cam-1's current mapper and the path of its pixel table.
+  static void CurrentPixelTable(std::unique_ptr<server::Registry>* registry,
+                                v1::StoredArtifact* mapper, fs::path* blob) {
+    auto opened = server::Registry::Open(*dir_ + "/registry", false);
+    ASSERT_TRUE(opened.ok()) << opened.status();
+    *registry = *std::move(opened);
+    auto read = (*registry)->ReadLatest("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1");
+    ASSERT_TRUE(read.ok()) << read.status();
+    *mapper = *std::move(read);
+    const std::string sha = mapper->mapper().pixel_table_sha256();
+    ASSERT_FALSE(sha.empty());
+    *blob = fs::path(*dir_) / "registry/sites/e2e-site/blobs" / (sha + ".bin");
+  }
+
   static std::string* dir_;
   static ServerProcess* server_;
 };
@@ -1720,13 +1734,10 @@ TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
 
 // A mapper whose pixel table is gone cannot be restored: the camera would stop locating.
 TEST_F(EndToEndTest, RestoringAMapperNeedsItsPixelTable) {
-  auto registry = server::Registry::Open(*dir_ + "/registry", false);
-  ASSERT_TRUE(registry.ok()) << registry.status();
-  auto mapper = (*registry)->ReadLatest("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1");
-  ASSERT_TRUE(mapper.ok()) << mapper.status();
-  const std::string sha = mapper->mapper().pixel_table_sha256();
-  ASSERT_FALSE(sha.empty());
-  const fs::path blob = fs::path(*dir_) / "registry/sites/e2e-site/blobs" / (sha + ".bin");
+  std::unique_ptr<server::Registry> registry;
+  v1::StoredArtifact mapper;
+  fs::path blob;
+  ASSERT_NO_FATAL_FAILURE(CurrentPixelTable(&registry, &mapper, &blob));
   const fs::path aside = fs::path(*dir_) / "blob-aside.bin";
   fs::rename(blob, aside);
   auto c = Connect();
@@ -1734,15 +1745,15 @@ TEST_F(EndToEndTest, RestoringAMapperNeedsItsPixelTable) {
   rr.set_site_id("e2e-site");
   rr.set_kind(v1::ARTIFACT_KIND_MAPPER);
   rr.set_sensor_id("cam-1");
-  rr.set_version(mapper->metadata().ref().version());
+  rr.set_version(mapper.metadata().ref().version());
   auto refused = c->RestoreVersion(rr);
   fs::rename(aside, blob);
   ASSERT_FALSE(refused.ok());
   EXPECT_NE(refused.status().message().find("run TrainMapper instead"), std::string::npos)
       << refused.status();
-  auto latest = (*registry)->LatestVersion("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1");
+  auto latest = registry->LatestVersion("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1");
   ASSERT_TRUE(latest.ok());
-  EXPECT_EQ(*latest, mapper->metadata().ref().version());  // nothing published
+  EXPECT_EQ(*latest, mapper.metadata().ref().version());   // nothing published
   EXPECT_TRUE(c->RestoreVersion(rr).ok());                 // with its table back, it can be
 }
 
@@ -1751,13 +1762,10 @@ TEST_F(EndToEndTest, RestoringAMapperNeedsItsPixelTable) {
 // end gets DATA_LOSS naming the file, the server stays up, and once the file is back the camera
 // locates again.
 TEST_F(EndToEndTest, APixelTableTruncatedWhileServedIsDataLossNotACrash) {
-  auto registry = server::Registry::Open(*dir_ + "/registry", false);
-  ASSERT_TRUE(registry.ok()) << registry.status();
-  auto mapper = (*registry)->ReadLatest("e2e-site", v1::ARTIFACT_KIND_MAPPER, "cam-1");
-  ASSERT_TRUE(mapper.ok()) << mapper.status();
-  const std::string sha = mapper->mapper().pixel_table_sha256();
-  ASSERT_FALSE(sha.empty());
-  const fs::path blob = fs::path(*dir_) / "registry/sites/e2e-site/blobs" / (sha + ".bin");
+  std::unique_ptr<server::Registry> registry;
+  v1::StoredArtifact mapper;
+  fs::path blob;
+  ASSERT_NO_FATAL_FAILURE(CurrentPixelTable(&registry, &mapper, &blob));
   const fs::path copy = fs::path(*dir_) / "blob-copy.bin";
   fs::copy_file(blob, copy, fs::copy_options::overwrite_existing);
   auto c = Connect();
