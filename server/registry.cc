@@ -613,8 +613,10 @@ struct GuardSlot {
   std::atomic<uintptr_t> end{0};
   std::atomic<bool> damaged{false};
 };
-// Mappings guarded at once: a server holds one per cached table (its LRU is far smaller).
-constexpr int kGuardSlots = 4096;
+// Mappings guarded at once: a server holds one per cached table, and a few more while it loads
+// or verifies one. 24 bytes a slot, in pages untouched until used. A mapping beyond them is not
+// guarded (MappedBlob::guard_slot -1; the service logs it).
+constexpr int kGuardSlots = 65536;
 std::array<GuardSlot, kGuardSlots> guard_slots;
 struct sigaction previous_sigbus;
 uintptr_t guard_page_size = 4096;  // set before the handler is installed
@@ -625,15 +627,19 @@ void OnSigbus(int sig, siginfo_t* info, void* context) {
   if (info->si_code == BUS_ADRERR) {
     for (GuardSlot& slot : guard_slots) {
       const uintptr_t begin = slot.begin.load(std::memory_order_acquire);
-      if (begin <= kGuardReserved || at < begin || at >= slot.end.load(std::memory_order_acquire)) {
-        continue;
-      }
+      if (begin <= kGuardReserved || at < begin) continue;
+      const uintptr_t end = slot.end.load(std::memory_order_acquire);
+      // The slot may have been freed and claimed by another mapping between the two loads: its
+      // begin would then differ (a new end is written before its begin).
+      if (at >= end || slot.begin.load(std::memory_order_acquire) != begin) continue;
+      // Marked before the zero page appears: another thread may read that page without faulting,
+      // and must find the blob damaged when it checks.
+      slot.damaged.store(true, std::memory_order_seq_cst);
       const uintptr_t page_size = guard_page_size;
       void* page = reinterpret_cast<void*>(at & ~(page_size - 1));
       // The read resumes on a zero page; the reader sees damaged() and drops what it read.
       if (::mmap(page, page_size, PROT_READ, MAP_FIXED | MAP_PRIVATE | MAP_ANONYMOUS, -1, 0) !=
           MAP_FAILED) {
-        slot.damaged.store(true, std::memory_order_release);
         return;
       }
       break;

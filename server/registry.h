@@ -121,7 +121,9 @@ class Registry {
     // True once a read hit a page the file no longer holds (it was truncated under the mapping).
     bool damaged() const;
     ~MappedBlob();
-    int guard_slot = -1;  // the SIGBUS handler's slot for this mapping; -1: none free
+    // The SIGBUS handler's slot for this mapping; -1: none free (65536 mappings at once, above
+    // Linux's default vm.max_map_count), and the mapping is not guarded.
+    int guard_slot = -1;
   };
   absl::StatusOr<std::shared_ptr<const MappedBlob>> MapBlob(const std::string& site_id,
                                                             const std::string& sha256_hex) const;

@@ -1186,6 +1186,11 @@ absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationSer
     // The checksum and the table's checks read every page; queries need few of them.
     if (locator.ok()) (*blob)->DropResidentPages();
     entry->table = *blob;
+    if ((*blob)->guard_slot < 0) {
+      LogEvent("warning", absl::StrCat("pixel table ", (*blob)->path,
+                                       " is mapped without the SIGBUS guard (all slots in use): "
+                                       "truncating it while served would end this process"));
+    }
   }
   if (!locator.ok()) {
     return absl::DataLossError(absl::StrCat("mapper version ", mapper_version, " of '", camera_id,
@@ -1538,6 +1543,9 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
           !art->mapper().pixel_table_sha256().empty()) {
         absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> table =
             registry_->MapBlob(req.site_id(), art->mapper().pixel_table_sha256());
+        // Only a missing or damaged table is the site's damage; another failure (out of file
+        // descriptors, of address space) is this server's, and fails the call.
+        if (!table.ok() && !absl::IsDataLoss(table.status())) return table.status();
         if (!table.ok()) {
           v1::DamagedVersion* d = resp->add_damaged_artifacts();
           *d->mutable_ref() = art->metadata().ref();
