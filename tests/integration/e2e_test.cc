@@ -124,6 +124,26 @@ void CalibrateCopyAs(Client& c, const std::string& from, const std::string& to,
   ASSERT_TRUE(client::CalibrateBundle(c, *bundle, {}, log).ok()) << log.str();
 }
 
+// A site's current artifacts, one line each: kind, sensor, version (or with `digests` the
+// content digest) and the stale reason if any; "GetSite: CODE: message" when GetSite fails.
+std::string CurrentArtifacts(Client& c, const std::string& site, bool digests) {
+  v1::GetSiteRequest get;
+  get.set_site_id(site);
+  const absl::StatusOr<v1::GetSiteResponse> s = c.GetSite(get);
+  if (!s.ok()) {
+    return absl::StrCat("GetSite: ", absl::StatusCodeToString(s.status().code()), ": ",
+                        s.status().message());
+  }
+  std::string out;
+  for (const v1::CurrentArtifact& a : s->artifacts()) {
+    const v1::ArtifactRef& ref = a.metadata().ref();
+    absl::StrAppend(&out, v1::ArtifactKind_Name(ref.kind()), " ", ref.sensor_id(), " ",
+                    digests ? ref.content_sha256() : absl::StrCat("v", ref.version()),
+                    a.stale() ? " stale: " + a.stale_reason() : "", "\n");
+  }
+  return out;
+}
+
 // Replaces the first match of `pattern` (ECMAScript) in a file.
 void EditFile(const std::string& path, const std::string& pattern, const std::string& replacement) {
   std::ifstream in(path);
@@ -952,19 +972,7 @@ TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothin
     return absl::StrJoin(out, " ");
   };
   // Each current artifact's version, and whether it is stale.
-  auto current = [&](const std::string& id) -> std::string {
-    v1::GetSiteRequest get;
-    get.set_site_id(id);
-    const absl::StatusOr<v1::GetSiteResponse> s = c->GetSite(get);
-    if (!s.ok()) return std::string(s.status().message());
-    std::string out;
-    for (const v1::CurrentArtifact& a : s->artifacts()) {
-      absl::StrAppend(&out, v1::ArtifactKind_Name(a.metadata().ref().kind()), " ",
-                      a.metadata().ref().sensor_id(), " v", a.metadata().ref().version(),
-                      a.stale() ? " stale: " + a.stale_reason() : "", "\n");
-    }
-    return out;
-  };
+  auto current = [&](const std::string& id) { return CurrentArtifacts(*c, id, false); };
   const std::string before = current(site), files_before = registry_files(site);
   ASSERT_EQ(before.find("stale"), std::string::npos) << before;
 
@@ -1064,20 +1072,9 @@ TEST_F(EndToEndTest, CalibrateRestoresTheEarlierCalibrationWhenALaterStepFails) 
   const std::string site = "e2e-restore", base = *dir_ + "/restore";
   ASSERT_NO_FATAL_FAILURE(CalibrateCopyAs(*c, *dir_ + "/bundle", base, "e2e-site", site));
   // Each current artifact's content digest, and whether it is stale.
-  auto current = [&]() {
-    v1::GetSiteRequest get;
-    get.set_site_id(site);
-    const absl::StatusOr<v1::GetSiteResponse> s = c->GetSite(get);
-    EXPECT_TRUE(s.ok()) << s.status();
-    std::string out;
-    for (const v1::CurrentArtifact& a : s->artifacts()) {
-      absl::StrAppend(&out, v1::ArtifactKind_Name(a.metadata().ref().kind()), " ",
-                      a.metadata().ref().sensor_id(), " ", a.metadata().ref().content_sha256(),
-                      a.stale() ? " stale: " + a.stale_reason() : "", "\n");
-    }
-    return out;
-  };
+  auto current = [&]() { return CurrentArtifacts(*c, site, true); };
   const std::string before = current();
+  ASSERT_EQ(before.rfind("GetSite: ", 0), std::string::npos) << before;
   ASSERT_EQ(before.find("stale"), std::string::npos) << before;
 
   const std::string bad = *dir_ + "/restore-bad";
