@@ -70,6 +70,9 @@ struct RoadFitOptions {
   // tilt) drops the gutter's returns as noise, and the carriageway along the kerb takes the
   // sidewalk's level. Off in paper mode.
   bool minor_levels = true;
+  // The same for a tile too sparse for planes of its own, which takes its neighbourhood's (far
+  // tiles of a scan without rings). Takes effect only with minor_levels.
+  bool minor_levels_in_neighbourhood_tiles = true;
   // The regions' plane fits draw their consensus samples (random triplets of returns, and the
   // returns that score them) from a generator seeded with this: a fit is deterministic for a seed.
   // Other seeds show how much a fit depends on its samples (docs/accuracy.md: far tiles with two

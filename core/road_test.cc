@@ -569,18 +569,18 @@ std::vector<std::vector<double>> CellHeightErrors(const SimulatorOptions& sim,
   return errors;
 }
 
-// One simulated site's scan fitted with the default options (on, with) and with `other` (off,
-// without): the same grid, so cells compare by index.
+// One simulated site's scan fitted with `base` (on, with; the defaults unless given) and with
+// `other` (off, without): the same grid, so cells compare by index.
 struct FitsOfOneScan {
   Eigen::Isometry3d T_enu_lidar = Eigen::Isometry3d::Identity();
   std::optional<RoadModel> on, off;
   std::optional<RoadSurface> with, without;
 };
 void FitBothWays(const SimulatorOptions& sim, const std::string& tag, const RoadFitOptions& other,
-                 FitsOfOneScan* out) {
+                 FitsOfOneScan* out, const RoadFitOptions& base = RoadFitOptions()) {
   PointCloud cloud;
   ASSERT_NO_FATAL_FAILURE(ReadSimulatedScan(sim, tag, &cloud, &out->T_enu_lidar));
-  absl::StatusOr<RoadModel> on = FitRoad(cloud, RoadFitOptions());
+  absl::StatusOr<RoadModel> on = FitRoad(cloud, base);
   absl::StatusOr<RoadModel> off = FitRoad(cloud, other);
   ASSERT_TRUE(on.ok() && off.ok());
   ASSERT_EQ(on->cell_state.size(), off->cell_state.size());
@@ -763,8 +763,10 @@ TEST(FitRoadTest, MinorLevelsKeepTheGutterAlongAFarKerb) {
   sim.num_queries = 10;
   RoadFitOptions dominant_only;
   dominant_only.minor_levels = false;
+  RoadFitOptions own_tiles_only;  // the sparse tiles' minor levels have a test of their own
+  own_tiles_only.minor_levels_in_neighbourhood_tiles = false;
   FitsOfOneScan fits;
-  ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "minor_levels", dominant_only, &fits));
+  ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "minor_levels", dominant_only, &fits, own_tiles_only));
   const auto& [T_enu_lidar, on, off, with, without] = fits;
   const std::vector<std::vector<double>> errors = CellHeightErrors(
       sim, T_enu_lidar, *on, 100,
@@ -780,6 +782,42 @@ TEST(FitRoadTest, MinorLevelsKeepTheGutterAlongAFarKerb) {
       h.samples, h.rms_m[0], h.rms_m[1], h.over_5cm[0], h.over_5cm[1]);
   EXPECT_LT(h.rms_m[0], 0.75 * h.rms_m[1]);       // 0.0276 against 0.0444 m
   EXPECT_LT(h.over_5cm[0], 0.5 * h.over_5cm[1]);  // 22 against 66 of 485
+}
+
+// A scan without rings (a prism scanner) leaves far tiles a few dozen returns, too few for planes
+// of their own; such a tile takes the dominant planes of its neighbourhood, which by a kerb may be
+// mostly sidewalk, and drops the carriageway's returns along the kerb, so that a strip of lane
+// takes the sidewalk's level. With the minor levels in those tiles too, the dropped returns are a
+// level of their own. Measured where the two fits' surfaces differ by more than 5 mm, against the
+// simulator's ground, both fits of one scan (seed 4, non-repetitive). Over seeds 1-9 the samples
+// more than 5 cm off fall 1.6-5 fold (366 against 944 in all) and the rms falls on every seed;
+// on the spinning scans of the same seeds, where fewer tiles are that sparse, 212 against 427,
+// the rms lower on each of the eight seeds it moves (seeds 3 and 6: 20 against 13 and 86 against
+// 70 more than 5 cm off).
+TEST(FitRoadTest, MinorLevelsInSparseTilesOfAScanWithoutRings) {
+  SimulatorOptions sim;
+  sim.seed = 4;
+  sim.num_queries = 10;
+  sim.lidar_pattern = LidarPattern::kNonRepetitive;
+  RoadFitOptions own_tiles_only;
+  own_tiles_only.minor_levels_in_neighbourhood_tiles = false;
+  FitsOfOneScan fits;
+  ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "sparse_minor_levels", own_tiles_only, &fits));
+  const auto& [T_enu_lidar, on, off, with, without] = fits;
+  const std::vector<std::vector<double>> errors = CellHeightErrors(
+      sim, T_enu_lidar, *on, 100,
+      [&](double x, double y, size_t) {
+        const std::optional<double> a = with->HeightAt(x, y), b = without->HeightAt(x, y);
+        return a && b && std::abs(*a - *b) > 0.005;
+      },
+      {&*with, &*without});
+  const WithAndWithout h = Summarize(errors, 100);
+  std::printf(
+      "seed 4 without rings, %d samples where the sparse tiles' minor levels move the surface: "
+      "height rms %.4f m with, %.4f m without; %d against %d more than 5 cm off\n",
+      h.samples, h.rms_m[0], h.rms_m[1], h.over_5cm[0], h.over_5cm[1]);
+  EXPECT_LT(h.rms_m[0], 0.75 * h.rms_m[1]);       // 0.0359 against 0.0725 m
+  EXPECT_LT(h.over_5cm[0], 0.5 * h.over_5cm[1]);  // 28 against 112 of 406
 }
 
 // Between far rings a kerb that runs along them leaves two rings on two levels with nothing to
