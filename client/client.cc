@@ -7,6 +7,7 @@
 #include <fstream>
 #include <random>
 #include <sstream>
+#include <thread>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -15,21 +16,40 @@
 namespace roadcalib::client {
 namespace {
 
+// One call within deadline_s. A read (retry_s > 0) that meets UNAVAILABLE or CANCELLED (a server
+// restarting, a replica draining, its connection not yet back) is sent again after 50 ms, 100 ms,
+// ... (at most 1 s apart) for up to retry_s, within the same deadline and under the same request
+// id.
 template <typename Req, typename Resp, typename Method>
 absl::StatusOr<Resp> Call(v1::CalibrationService::Stub* stub, Method method, const Req& req,
-                          double deadline_s, const std::string& token) {
-  grpc::ClientContext ctx;
-  if (!token.empty()) ctx.AddMetadata("authorization", "Bearer " + token);
-  ctx.set_deadline(std::chrono::system_clock::now() +
-                   std::chrono::milliseconds(static_cast<int64_t>(deadline_s * 1000)));
+                          double deadline_s, const std::string& token, double retry_s = 0) {
+  const auto start = std::chrono::steady_clock::now();
+  const auto deadline = std::chrono::system_clock::now() +
+                        std::chrono::milliseconds(static_cast<int64_t>(deadline_s * 1000));
   thread_local std::mt19937_64 rng(std::random_device{}());
-  ctx.AddMetadata("x-request-id", absl::StrFormat("c%015x", rng() >> 4));
-  Resp resp;
-  const grpc::Status status = (stub->*method)(&ctx, req, &resp);
-  if (!status.ok()) {
-    return absl::Status(static_cast<absl::StatusCode>(status.error_code()), status.error_message());
+  const std::string request_id = absl::StrFormat("c%015x", rng() >> 4);
+  std::chrono::duration<double> backoff(0.05);
+  for (;;) {
+    grpc::ClientContext ctx;
+    if (!token.empty()) ctx.AddMetadata("authorization", "Bearer " + token);
+    ctx.set_deadline(deadline);
+    ctx.AddMetadata("x-request-id", request_id);
+    Resp resp;
+    const grpc::Status status = (stub->*method)(&ctx, req, &resp);
+    if (status.ok()) return resp;
+    const std::chrono::duration<double> waited = std::chrono::steady_clock::now() - start;
+    // This client never cancels its calls: CANCELLED is the server's (a drain cut the call, or
+    // gRPC refused it at the instant of the server's SIGTERM), as retryable as UNAVAILABLE.
+    if ((status.error_code() != grpc::StatusCode::UNAVAILABLE &&
+         status.error_code() != grpc::StatusCode::CANCELLED) ||
+        waited.count() + backoff.count() > retry_s ||
+        std::chrono::system_clock::now() + backoff >= deadline) {
+      return absl::Status(static_cast<absl::StatusCode>(status.error_code()),
+                          status.error_message());
+    }
+    std::this_thread::sleep_for(backoff);
+    backoff = std::min(2 * backoff, std::chrono::duration<double>(1.0));
   }
-  return resp;
 }
 
 }  // namespace
@@ -44,6 +64,9 @@ absl::Status ValidateClientOptions(const ClientOptions& o) {
     return absl::InvalidArgumentError(
         "tls_cert_file / tls_key_file: a client certificate needs tls_ca_file too (the CA that "
         "signed the server's certificate); without it the channel would be plaintext");
+  }
+  if (!(o.retry_unavailable_s >= 0 && o.retry_unavailable_s <= 3600)) {
+    return absl::InvalidArgumentError("retry_unavailable_s: must be in 0..3600");
   }
   if (o.max_message_mb < 4 || o.max_message_mb > 2047) {
     return absl::InvalidArgumentError("max_message_mb: must be in 4..2047");
@@ -61,6 +84,15 @@ absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const ClientOptions& opt
   grpc::ChannelArguments args;
   args.SetMaxReceiveMessageSize(options.max_message_mb * 1024 * 1024);
   args.SetMaxSendMessageSize(options.max_message_mb * 1024 * 1024);
+  // A dropped connection (a restart, a drained replica) is tried again within 0.1-1 s rather than
+  // gRPC's 1-120 s, so that the reads' retries find the server once it is back. After a failed
+  // connection the channel waits for a new name resolution, which gRPC spaces 30 s apart: a
+  // client that called during a restart of its server then failed for up to 30 s after the server
+  // was back (3 s and more with 0.15-1 s between resolutions; 0.2-0.4 s with 0.1 s). Resolutions
+  // are asked for only while connections fail.
+  args.SetInt(GRPC_ARG_INITIAL_RECONNECT_BACKOFF_MS, 100);
+  args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 1000);
+  args.SetInt(GRPC_ARG_DNS_MIN_TIME_BETWEEN_RESOLUTIONS_MS, 100);
   std::shared_ptr<grpc::ChannelCredentials> creds = grpc::InsecureChannelCredentials();
   if (!options.tls_ca_file.empty()) {
     auto read = [](const std::string& path, std::string* out) {
@@ -112,11 +144,17 @@ absl::StatusOr<bool> Client::Healthy(const std::string& service) {
   return resp.status() == grpc::health::v1::HealthCheckResponse::SERVING;
 }
 
-#define RC_CLIENT_CALL(Name, Deadline)                                                             \
-  absl::StatusOr<v1::Name##Response> Client::Name(const v1::Name##Request& req) {                  \
-    return Call<v1::Name##Request, v1::Name##Response>(                                            \
-        stub_.get(), &v1::CalibrationService::Stub::Name, req, options_.Deadline, options_.token); \
+#define RC_CLIENT_CALL_RETRY(Name, Deadline, Retry)                                               \
+  absl::StatusOr<v1::Name##Response> Client::Name(const v1::Name##Request& req) {                 \
+    return Call<v1::Name##Request, v1::Name##Response>(stub_.get(),                               \
+                                                       &v1::CalibrationService::Stub::Name, req,  \
+                                                       options_.Deadline, options_.token, Retry); \
   }
+// Writes are sent once: a step the server published before the connection dropped would be
+// published again.
+#define RC_CLIENT_CALL(Name, Deadline) RC_CLIENT_CALL_RETRY(Name, Deadline, 0)
+#define RC_CLIENT_READ(Name, Deadline) \
+  RC_CLIENT_CALL_RETRY(Name, Deadline, options_.retry_unavailable_s)
 
 RC_CLIENT_CALL(PutSite, read_deadline_s)
 RC_CLIENT_CALL(CalibrateIntrinsics, calibrate_deadline_s)
@@ -126,14 +164,16 @@ RC_CLIENT_CALL(PutExtrinsics, read_deadline_s)
 RC_CLIENT_CALL(Georeference, calibrate_deadline_s)
 RC_CLIENT_CALL(FitRoad, calibrate_deadline_s)
 RC_CLIENT_CALL(TrainMapper, calibrate_deadline_s)
-RC_CLIENT_CALL(PixelToWGS84, locate_deadline_s)
-RC_CLIENT_CALL(WGS84ToPixel, locate_deadline_s)
-RC_CLIENT_CALL(GetSite, read_deadline_s)
-RC_CLIENT_CALL(GetCalibration, read_deadline_s)
-RC_CLIENT_CALL(ListSites, read_deadline_s)
-RC_CLIENT_CALL(ListVersions, read_deadline_s)
+RC_CLIENT_READ(PixelToWGS84, locate_deadline_s)
+RC_CLIENT_READ(WGS84ToPixel, locate_deadline_s)
+RC_CLIENT_READ(GetSite, read_deadline_s)
+RC_CLIENT_READ(GetCalibration, read_deadline_s)
+RC_CLIENT_READ(ListSites, read_deadline_s)
+RC_CLIENT_READ(ListVersions, read_deadline_s)
 RC_CLIENT_CALL(RestoreVersion, read_deadline_s)
 RC_CLIENT_CALL(DeleteSite, read_deadline_s)
+#undef RC_CLIENT_READ
 #undef RC_CLIENT_CALL
+#undef RC_CLIENT_CALL_RETRY
 
 }  // namespace roadcalib::client

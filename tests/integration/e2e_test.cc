@@ -1928,6 +1928,71 @@ TEST_F(EndToEndTest, LogsOneLinePerRpcAndStopsGracefully) {
   EXPECT_NE(log.find("\"duration_ms\":"), std::string::npos);
 }
 
+// A fusion client's reads ride out a restart of its server (a rolling update, a replica drained):
+// PixelToWGS84 at a steady rate while a second replica on the same registry is stopped with
+// SIGTERM and started again on the same port. With the client's retries no call fails; without
+// them (retry_unavailable_s 0) the calls of the gap fail UNAVAILABLE.
+TEST_F(EndToEndTest, ReadsRideOutAServerRestart) {
+  const std::string registry = *dir_ + "/registry";
+  ServerProcess replica;
+  ASSERT_TRUE(replica.Start(registry)) << replica.log();
+  const int port = replica.port();
+  struct Tally {
+    int ok = 0, ok_after_restart = 0;
+    std::map<std::string, int> failed;  // code -> calls
+  };
+  std::atomic<bool> stop{false}, restarted{false};
+  const auto locate = [&](double retry_s, Tally* tally) {
+    client::ClientOptions o;
+    o.target = "127.0.0.1:" + std::to_string(port);
+    o.locate_deadline_s = 10;
+    o.retry_unavailable_s = retry_s;
+    absl::StatusOr<std::unique_ptr<Client>> c = Client::Connect(o);
+    ASSERT_TRUE(c.ok()) << c.status();
+    ASSERT_TRUE((*c)->WaitForReady(10).ok());
+    v1::PixelToWGS84Request req;
+    req.set_site_id("e2e-site");
+    req.set_camera_id("cam-1");
+    v1::Pixel* p = req.add_pixels();
+    p->set_u_px(960);
+    p->set_v_px(900);
+    while (!stop) {
+      const bool after = restarted;
+      absl::StatusOr<v1::PixelToWGS84Response> r = (*c)->PixelToWGS84(req);
+      if (r.ok()) {
+        ++tally->ok;
+        tally->ok_after_restart += after;
+      } else {
+        ++tally->failed[absl::StatusCodeToString(r.status().code())];
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(5));
+    }
+  };
+  Tally retried, once;
+  std::thread a(locate, 5.0, &retried), b(locate, 0.0, &once);
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  EXPECT_EQ(replica.Stop(), 0);
+  ServerProcess again;
+  ASSERT_TRUE(again.Start(registry, {}, port)) << again.log();
+  restarted = true;
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  stop = true;
+  a.join();
+  b.join();
+  const auto describe = [](const Tally& t) {
+    std::string failed;
+    for (const auto& [code, n] : t.failed) absl::StrAppend(&failed, " ", code, " x", n);
+    return absl::StrCat(t.ok, " ok (", t.ok_after_restart,
+                        " after the restart), failed:", failed.empty() ? " none" : failed);
+  };
+  std::cout << "with retries: " << describe(retried) << "\nwithout: " << describe(once) << "\n";
+  EXPECT_TRUE(retried.failed.empty()) << describe(retried);
+  EXPECT_GT(retried.ok_after_restart, 0);
+  // The test sees the gap: the same calls without retries fail in it.
+  EXPECT_GT(once.failed["UNAVAILABLE"], 0) << describe(once);
+  EXPECT_GT(once.ok_after_restart, 0);
+}
+
 // SIGTERM while a calibration step runs: the server drains it (the call completes) and exits 0.
 TEST_F(EndToEndTest, DrainsInFlightCallsOnSigterm) {
   auto c = Connect();

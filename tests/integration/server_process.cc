@@ -52,11 +52,16 @@ std::string MakeTempDir(const std::string& prefix) {
 }
 
 bool ServerProcess::Start(const std::string& registry_dir,
-                          const std::vector<std::string>& extra_args) {
+                          const std::vector<std::string>& extra_args, int port) {
   dir_ = MakeTempDir("rc_server");
   const std::string port_file = dir_ + "/port";
-  std::vector<std::string> argv = {BinDir() + "/roadcalib-server", "--listen", "127.0.0.1:0",
-                                   "--registry", registry_dir, "--port_file", port_file};
+  std::vector<std::string> argv = {BinDir() + "/roadcalib-server",
+                                   "--listen",
+                                   "127.0.0.1:" + std::to_string(port),
+                                   "--registry",
+                                   registry_dir,
+                                   "--port_file",
+                                   port_file};
   argv.insert(argv.end(), extra_args.begin(), extra_args.end());
   pid_ = Spawn(argv, dir_ + "/stdout", dir_ + "/stderr");
   for (int i = 0; i < 300; ++i) {

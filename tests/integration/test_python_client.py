@@ -33,14 +33,15 @@ def horizontal_error_m(lat1, lon1, lat2, lon2):
     return math.hypot(dn, de)
 
 
-def start_server(work, *extra_args, registry=None):
-    """roadcalib-server on a free loopback port with its registry under `work` (or `registry`, a
-    second replica over another server's): (process, port)."""
+def start_server(work, *extra_args, registry=None, port=0):
+    """roadcalib-server on loopback `port` (0: a free one) with its registry under `work` (or
+    `registry`, a second replica over another server's): (process, port)."""
     port_file = work / "port"
+    port_file.unlink(missing_ok=True)
     server = subprocess.Popen(
         [
             str(BIN / "roadcalib-server"),
-            "--listen", "127.0.0.1:0",
+            "--listen", f"127.0.0.1:{port}",
             "--registry", str(registry or work / "registry"),
             "--port_file", str(port_file),
             *extra_args,
@@ -285,6 +286,62 @@ def test_channel_options_reach_the_channel(live, monkeypatch):
     assert receive == [("grpc.max_receive_message_length", 4096)]
     with pytest.raises(ValueError, match="options"):
         roadcalib.Client(address, options=["grpc.keepalive_time_ms"])
+
+
+def test_reads_ride_out_a_server_restart(live, tmp_path):
+    """A replica over the live registry is stopped (SIGTERM) and started again on its port while
+    two clients locate a pixel in a loop: with retries none of the calls fails; without them
+    (retry_unavailable_s=0) the calls of the gap fail UNAVAILABLE."""
+    import threading
+
+    address, bundle = live
+    registry = bundle.parent / "registry"
+    server, port = start_server(tmp_path, registry=registry)
+    stop, restarted = threading.Event(), threading.Event()
+    tallies = {}
+
+    def loop(name, retry_s):
+        tally = tallies[name] = {"ok": 0, "ok_after": 0, "failed": {}}
+        with roadcalib.Client(f"127.0.0.1:{port}", deadline_s=10, retry_unavailable_s=retry_s) as c:
+            c.wait_ready(10)
+            while not stop.is_set():
+                after = restarted.is_set()
+                try:
+                    c.pixel_to_wgs84_raw("py-site", "cam-1", [(960.0, 900.0)])
+                    tally["ok"] += 1
+                    tally["ok_after"] += after
+                except roadcalib.RpcError as e:
+                    tally["failed"][e.code] = tally["failed"].get(e.code, 0) + 1
+                time.sleep(0.005)
+
+    threads = [
+        threading.Thread(target=loop, args=("retried", 5.0)),
+        threading.Thread(target=loop, args=("once", 0.0)),
+    ]
+    for t in threads:
+        t.start()
+    again = None
+    try:
+        time.sleep(0.5)
+        server.send_signal(signal.SIGTERM)
+        assert server.wait(timeout=30) == 0
+        again, _ = start_server(tmp_path, registry=registry, port=port)
+        restarted.set()
+        time.sleep(1.5)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
+        if again is not None:
+            again.send_signal(signal.SIGTERM)
+            again.wait(timeout=30)
+    print(tallies)
+    assert tallies["retried"]["failed"] == {}, tallies
+    assert tallies["retried"]["ok_after"] > 0
+    assert tallies["once"]["failed"].get("UNAVAILABLE", 0) > 0, tallies
+    assert tallies["once"]["ok_after"] > 0
+    with pytest.raises(ValueError, match="retry_unavailable_s"):
+        roadcalib.Client(address, retry_unavailable_s=-1)
 
 
 def test_large_calls_are_split_under_the_server_limit(live, tmp_path):

@@ -15,6 +15,7 @@ two calibrations (the API cannot pin a version, so the call is not retried: call
 from __future__ import annotations
 
 import dataclasses
+import time
 import uuid
 from typing import Any, Iterable, Iterator, List, Optional, Sequence, Tuple
 
@@ -178,6 +179,13 @@ def _channel_options(limit: int, options: Optional[Iterable[Tuple[str, Any]]]):
     defaults = [
         ("grpc.max_send_message_length", limit),
         ("grpc.max_receive_message_length", limit),
+        # A dropped connection (a restart, a drained replica) is tried again within 0.1-1 s
+        # rather than gRPC's 1-120 s, and the name resolution a failed connection waits for comes
+        # within 0.1 s rather than 30 s, so that the reads' retries find the server once it is
+        # back (client.cc says what was measured).
+        ("grpc.initial_reconnect_backoff_ms", 100),
+        ("grpc.max_reconnect_backoff_ms", 1000),
+        ("grpc.dns_min_time_between_resolutions_ms", 100),
     ]
     return [o for o in defaults if o[0] not in named] + extra
 
@@ -218,6 +226,7 @@ class Client:
         tls_cert_file: Optional[str] = None,
         tls_key_file: Optional[str] = None,
         options: Optional[Sequence[Tuple[str, Any]]] = None,
+        retry_unavailable_s: float = 5.0,
     ):
         """``tls_ca_file``: PEM roots of the server's certificate (TLS); ``tls_cert_file`` and
         ``tls_key_file``: this client's certificate (mTLS; ValueError without ``tls_ca_file``);
@@ -227,7 +236,15 @@ class Client:
         ``options``: gRPC channel arguments, (name, value) pairs (or a dict) passed to the
         channel constructor, e.g. ``[("grpc.initial_reconnect_backoff_ms", 200),
         ("grpc.max_reconnect_backoff_ms", 2000), ("grpc.keepalive_time_ms", 10000)]``. They win
-        over the message size limits ``max_message_mb`` sets."""
+        over the message size limits and reconnect backoff (0.1-1 s) the client sets.
+
+        ``retry_unavailable_s``: reads (get_site, get_calibration, list_sites, list_versions,
+        pixel_to_wgs84, wgs84_to_pixel and their raw forms) that meet UNAVAILABLE or the
+        server's CANCELLED (a server restarting, a replica draining) are sent again, 50 ms, 100 ms, ... (at most 1 s) apart,
+        for up to this long within their deadline; 0: never. Writes are sent once."""
+        if not (0 <= retry_unavailable_s <= 3600):
+            raise ValueError("retry_unavailable_s: must be in 0..3600")
+        self.retry_unavailable_s = retry_unavailable_s
         limit = max_message_mb * 1024 * 1024
         options = _channel_options(limit, options)
         if (tls_cert_file or tls_key_file) and not tls_ca_file:
@@ -283,12 +300,32 @@ class Client:
             md += (("authorization", "Bearer " + self._token),)
         return md
 
-    def _call(self, method, request, deadline_s: Optional[float] = None):
+    def _call(self, method, request, deadline_s: Optional[float] = None, read: bool = False):
         metadata = self._metadata()
         request_id = metadata[0][1]
         self.last_request_id = request_id
+        start = time.monotonic()
+        deadline = start + (deadline_s or self.deadline_s)
+        backoff_s = 0.05
         try:
-            return method(request, timeout=deadline_s or self.deadline_s, metadata=metadata)
+            while True:
+                try:
+                    return method(
+                        request, timeout=max(0.0, deadline - time.monotonic()), metadata=metadata
+                    )
+                except grpc.RpcError as e:
+                    now = time.monotonic()
+                    if (
+                        not read
+                        # The client never cancels its calls: CANCELLED is the server's (a
+                        # drain cut the call, or gRPC refused it at the server's SIGTERM).
+                        or e.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED)
+                        or now - start + backoff_s > self.retry_unavailable_s
+                        or now + backoff_s >= deadline
+                    ):
+                        raise
+                time.sleep(backoff_s)
+                backoff_s = min(2 * backoff_s, 1.0)
         except grpc.RpcError as e:  # grpc.Call carries code() and details()
             # The server echoes the id in its initial metadata (as it logged it); a call that
             # never reached it has none: the id sent is the one to look for.
@@ -307,20 +344,25 @@ class Client:
         return self._call(
             self.stub.GetSite,
             pb.GetSiteRequest(site_id=site_id, verify_pixel_tables=verify_pixel_tables),
+            read=True,
         )
 
     def get_calibration(self, site_id: str, camera_id: str) -> pb.GetCalibrationResponse:
         """The camera's current intrinsics, extrinsics (with their cones), its LiDAR's
         georeference and road residual map, and the mapper's report."""
         return self._call(
-            self.stub.GetCalibration, pb.GetCalibrationRequest(site_id=site_id, camera_id=camera_id)
+            self.stub.GetCalibration,
+            pb.GetCalibrationRequest(site_id=site_id, camera_id=camera_id),
+            read=True,
         )
 
     def list_sites(self, page_size: int = 100) -> Iterator[pb.SiteSummary]:
         token = ""
         while True:
             resp = self._call(
-                self.stub.ListSites, pb.ListSitesRequest(page_size=page_size, page_token=token)
+                self.stub.ListSites,
+                pb.ListSitesRequest(page_size=page_size, page_token=token),
+                read=True,
             )
             yield from resp.sites
             token = resp.next_page_token
@@ -351,6 +393,7 @@ class Client:
                 pb.ListVersionsRequest(
                     site_id=site_id, kind=kind, sensor_id=sensor_id, page_token=token
                 ),
+                read=True,
             )
             out.extend(resp.versions)
             self.last_damaged_versions.extend(resp.damaged_versions)
@@ -400,7 +443,7 @@ class Client:
         )
         for u, v in pixels:
             req.pixels.add(u_px=float(u), v_px=float(v))
-        return self._call(self.stub.PixelToWGS84, req)
+        return self._call(self.stub.PixelToWGS84, req, read=True)
 
     def wgs84_to_pixel_raw(
         self,
@@ -413,7 +456,7 @@ class Client:
         req = pb.WGS84ToPixelRequest(site_id=site_id, camera_id=camera_id)
         for lat, lon, alt in points:
             req.points.add(lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt))
-        return self._call(self.stub.WGS84ToPixel, req)
+        return self._call(self.stub.WGS84ToPixel, req, read=True)
 
     def pixel_to_wgs84(
         self,
