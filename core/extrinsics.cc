@@ -324,12 +324,12 @@ absl::Status Report(const Problem& pb, const std::vector<ConeObservation>& cones
     if (!inlier[i]) continue;
     const double depth = (pose.R * pb.points[i] + pose.t).z();
     if (!(depth > 0)) {
-      return absl::FailedPreconditionError(absl::StrFormat(
+      return absl::InvalidArgumentError(absl::StrFormat(
           "cones[%d] (%s) lies behind the camera with the solved pose (depth %.2f m)", i,
           cones[i].id, depth));
     }
     if (!std::isfinite(ev.residual_px[i])) {
-      return absl::FailedPreconditionError(absl::StrFormat(
+      return absl::InvalidArgumentError(absl::StrFormat(
           "cones[%d] (%s) projects past the lens model's valid field with the solved pose", i,
           cones[i].id));
     }
@@ -338,7 +338,7 @@ absl::Status Report(const Problem& pb, const std::vector<ConeObservation>& cones
   }
   out->num_inliers = static_cast<int>(idx.size());
   if (out->num_inliers < kMinPoints) {
-    return absl::FailedPreconditionError(absl::StrCat("only ", out->num_inliers, " of ", n,
+    return absl::InvalidArgumentError(absl::StrCat("only ", out->num_inliers, " of ", n,
                                                       " cones are inliers; need ", kMinPoints));
   }
   out->mean_reprojection_error_px =
@@ -399,7 +399,7 @@ absl::StatusOr<ExtrinsicsResult> Solve(const CameraIntrinsics& intrinsics,
   const Layout layout = AnalyzeLayout(pb.points);
   result.planarity_ratio = layout.planarity_ratio;
   if (layout.line_ratio < kCollinearFailRatio) {
-    return absl::FailedPreconditionError(absl::StrFormat(
+    return absl::InvalidArgumentError(absl::StrFormat(
         "cones: the calibrator points are collinear (width ratio %.2g); the rotation about their "
         "line is undetermined",
         layout.line_ratio));
@@ -422,7 +422,7 @@ absl::StatusOr<ExtrinsicsResult> Solve(const CameraIntrinsics& intrinsics,
     // The paper's method: EPnP on all points (kEpnpLm: then plain LM on all points, every pixel
     // weighted alike, no outlier rejection).
     const std::vector<Pose> poses = CvSolve(pb.points, pb.normalized, cv::SOLVEPNP_EPNP);
-    if (poses.empty()) return absl::FailedPreconditionError("EPnP found no pose");
+    if (poses.empty()) return absl::InvalidArgumentError("EPnP found no pose");
     Pose pose = poses[0];
     result.solver = "epnp";
     if (options.method == PnpMethod::kEpnpLm) {
@@ -519,7 +519,7 @@ absl::StatusOr<ExtrinsicsResult> Solve(const CameraIntrinsics& intrinsics,
     }
   }
   if (!best.valid) {
-    return absl::FailedPreconditionError(
+    return absl::InvalidArgumentError(
         absl::StrCat("no pose explains at least ", kMinPoints, " of the ", n,
                      " cones within the inlier threshold: check the associations"));
   }

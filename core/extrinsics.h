@@ -63,6 +63,8 @@ struct ExtrinsicsResult {
   std::string degeneracy_note;  // human-readable, empty when fine
 };
 
+// INVALID_ARGUMENT for cones that no pose explains: collinear, fewer than 6 inliers, a wrong
+// association too many, an inlier behind the camera or past the lens's field.
 absl::StatusOr<ExtrinsicsResult> SolveExtrinsics(const CameraIntrinsics& intrinsics,
                                                  const std::vector<ConeObservation>& cones,
                                                  const ExtrinsicsOptions& options);

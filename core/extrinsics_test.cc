@@ -315,7 +315,7 @@ TEST(ExtrinsicsTest, ValidateOptions) {
   EXPECT_EQ(ValidateExtrinsicsOptions(o).code(), absl::StatusCode::kInvalidArgument);
 }
 
-TEST(ExtrinsicsTest, CollinearCalibratorsAreAFailedPrecondition) {
+TEST(ExtrinsicsTest, CollinearCalibratorsAreInvalid) {
   const CameraModel cam = CameraModel::Create(Intrinsics()).value();
   const Eigen::Isometry3d t_cl = TrueCameraFromLidar();
   std::vector<ConeObservation> cones;
@@ -327,17 +327,17 @@ TEST(ExtrinsicsTest, CollinearCalibratorsAreAFailedPrecondition) {
     cones.push_back(c);
   }
   const absl::Status s = SolveExtrinsics(Intrinsics(), cones, RobustOptions()).status();
-  EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
   EXPECT_NE(s.message().find("collinear"), std::string::npos) << s;
 }
 
-TEST(ExtrinsicsTest, RandomAssociationsAreAFailedPrecondition) {
+TEST(ExtrinsicsTest, RandomAssociationsAreInvalid) {
   Scene scene = MakeScene(31, 14);
   std::mt19937_64 rng(4);
   std::uniform_real_distribution<double> u(0, 1919), v(0, 1079);
   for (ConeObservation& c : scene.cones) c.pixel_px = Eigen::Vector2d(u(rng), v(rng));
   const absl::Status s = SolveExtrinsics(Intrinsics(), scene.cones, RobustOptions()).status();
-  EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
 }
 
 }  // namespace

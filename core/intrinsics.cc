@@ -178,7 +178,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
   const std::string skipped_note =
       skipped.empty() ? "" : absl::StrCat("; skipped: ", absl::StrJoin(skipped, ", "));
   if (static_cast<int>(image_points.size()) < options.min_views) {
-    return absl::FailedPreconditionError(absl::StrCat(
+    return absl::InvalidArgumentError(absl::StrCat(
         "only ", image_points.size(), " usable views, need ", options.min_views, skipped_note));
   }
   // A repeated pose adds no constraint: OpenCV fits the repeats to an arbitrary focal length.
@@ -190,7 +190,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
         return true;
       });
   if (static_cast<int>(poses.size()) < options.min_views) {
-    return absl::FailedPreconditionError(absl::StrCat(
+    return absl::InvalidArgumentError(absl::StrCat(
         DescribeGroups(poses, used_index, label,
                        absl::StrCat("show the board in the same pose (every corner within ",
                                     kSamePosePx, " px)")),
@@ -239,7 +239,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
   in.distortion.resize(options.num_distortion_coeffs);
   for (int i = 0; i < options.num_distortion_coeffs; ++i) in.distortion[i] = dist.at<double>(i);
   if (absl::Status s = ValidateIntrinsics(in); !s.ok()) {
-    return absl::FailedPreconditionError(
+    return absl::InvalidArgumentError(
         absl::StrCat("calibration produced unusable intrinsics: ", s.message()));
   }
   const double fx = in.K(0, 0), fy = in.K(1, 1), cx = in.K(0, 2), cy = in.K(1, 2);
@@ -251,7 +251,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
   const double max_rms_px =
       std::max(kMinMaxRmsPx, kMaxRmsPxPerKilopixelDiagonal * std::hypot(width, height) / 1000);
   if (!(result.rms_reprojection_error_px <= max_rms_px)) {
-    return absl::FailedPreconditionError(absl::StrCat(
+    return absl::InvalidArgumentError(absl::StrCat(
         "calibration fits the corners with an RMS error of ", result.rms_reprojection_error_px,
         " px, more than ", max_rms_px,
         " px: the fit did not converge to these views (as with boards tilted about one axis only) "
@@ -279,7 +279,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
     }
   }
   if (!(max_spread >= kMinDepthSpread)) {
-    return absl::FailedPreconditionError(absl::StrCat(
+    return absl::InvalidArgumentError(absl::StrCat(
         "no view shows the board tilted (the most tilted, ", label, "[",
         used_index[max_spread_view], "], has its farthest corner ", max_spread * 100,
         "% farther than its nearest, need ", kMinDepthSpread * 100,
@@ -293,7 +293,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
             [&](size_t a, size_t b) { return std::abs(normals[a].dot(normals[b])) >= cos_same; });
   const int min_orientations = std::min(kMinOrientations, options.min_views);
   if (static_cast<int>(orientations.size()) < min_orientations) {
-    return absl::FailedPreconditionError(absl::StrCat(
+    return absl::InvalidArgumentError(absl::StrCat(
         DescribeGroups(orientations, used_index, label,
                        absl::StrCat("show the board at one tilt (normals within ",
                                     kSameOrientationDeg, " degrees)")),
@@ -303,7 +303,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
   }
   for (const auto& [name, f] : {std::pair<const char*, double>{"fx", fx}, {"fy", fy}}) {
     if (f < kMinFocalPerWidth * width || f > kMaxFocalPerWidth * width) {
-      return absl::FailedPreconditionError(absl::StrCat(
+      return absl::InvalidArgumentError(absl::StrCat(
           "calibration produced ", name, " = ", f, " px, ", f / width,
           " times the image width, outside the ", kMinFocalPerWidth, "-", kMaxFocalPerWidth,
           " of lenses this model describes: the views do not determine the focal length; capture "
@@ -311,7 +311,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
     }
   }
   if (!PrincipalPointPlausible(in)) {
-    return absl::FailedPreconditionError(absl::StrCat(
+    return absl::InvalidArgumentError(absl::StrCat(
         "calibration produced a principal point (", cx, ", ", cy,
         ") px, more than half an image beyond the edges of the ", width, "x", height,
         " image: the views do not determine it; capture the board in all parts of the image, "
@@ -319,7 +319,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
   }
   const double std_fraction = std::max(result.fx_std_px / fx, result.fy_std_px / fy);
   if (!(std_fraction <= kMaxFocalStdFraction)) {
-    return absl::FailedPreconditionError(absl::StrCat(
+    return absl::InvalidArgumentError(absl::StrCat(
         "calibration produced fx = ", fx, " px uncertain by ", result.fx_std_px, " px and fy = ",
         fy, " px by ", result.fy_std_px, " px (1 sigma), more than ", kMaxFocalStdFraction * 100,
         "%: the views barely determine the focal length; add views with the board tilted by "

@@ -6,11 +6,11 @@
 // error over all corners and the per-view RMS errors, in pixels. Views whose board is not found
 // are skipped and named. The board's square size (metres) only scales the per-view poses.
 //
-// Corners outside the image are an INVALID_ARGUMENT. Views that cannot determine the intrinsics
-// (the same pose repeated, boards never tilted, fewer than 3 distinct orientations) and results
-// that are not a lens (RMS over 2 px, focal length or principal point implausible, fx or fy
-// uncertain by more than 10%) are a FAILED_PRECONDITION saying what is missing: OpenCV returns
-// numbers for them anyway.
+// Corners outside the image are an INVALID_ARGUMENT. So are views that cannot determine the
+// intrinsics (the same pose repeated, boards never tilted, fewer than 3 distinct orientations)
+// and results that are not a lens (RMS over 2 px, focal length or principal point implausible,
+// fx or fy uncertain by more than 10%), with a message saying which views and what is missing:
+// OpenCV returns numbers for them anyway.
 #include <string>
 #include <vector>
 

@@ -352,7 +352,7 @@ TEST(IntrinsicsTest, ImageErrors) {
   {
     // No board anywhere: too few views, and the message names the skipped ones.
     const absl::Status s = CalibrateFromImages(board, {first}, {}).status();
-    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition);
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
     EXPECT_NE(s.message().find("a.png (chessboard"), std::string::npos) << s;
   }
 }
@@ -384,7 +384,7 @@ TEST(IntrinsicsTest, CornerViewErrors) {
   {
     const std::vector<CornerView> two(t.views.begin(), t.views.begin() + 2);
     const absl::Status s = CalibrateFromCorners(t.board, t.width, t.height, two, options).status();
-    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition);
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
   }
   {
     CheckerboardSpec bad = t.board;
@@ -400,7 +400,7 @@ bool Contains(const absl::Status& s, const std::string& text) {
   return s.message().find(text) != std::string::npos;
 }
 
-TEST(IntrinsicsTest, RepeatedPoseIsAFailedPrecondition) {
+TEST(IntrinsicsTest, RepeatedPoseIsInvalid) {
   const Tutorial t = LoadTutorial();
   ASSERT_EQ(t.views.size(), 8u);
   IntrinsicsOptions options;
@@ -408,7 +408,7 @@ TEST(IntrinsicsTest, RepeatedPoseIsAFailedPrecondition) {
     // The user's report: five copies of one view. OpenCV fits them (here fx 235 px, RMS 0.24).
     const std::vector<CornerView> same(5, t.views[0]);
     const absl::Status s = CalibrateFromCorners(t.board, t.width, t.height, same, options).status();
-    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
     EXPECT_TRUE(Contains(s, "views 0-4 show the board in the same pose")) << s;
     EXPECT_TRUE(Contains(s, "1 distinct poses, need 3")) << s;
     EXPECT_TRUE(Contains(s, "at least 3 views at different tilts")) << s;
@@ -424,7 +424,7 @@ TEST(IntrinsicsTest, RepeatedPoseIsAFailedPrecondition) {
     }
     const absl::Status s =
         CalibrateFromCorners(t.board, t.width, t.height, jittered, options).status();
-    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
     EXPECT_TRUE(Contains(s, "views 0-4 show the board in the same pose")) << s;
   }
   {
@@ -432,7 +432,7 @@ TEST(IntrinsicsTest, RepeatedPoseIsAFailedPrecondition) {
     const std::vector<CornerView> two = {t.views[0], t.views[1], t.views[0], t.views[1],
                                          t.views[0]};
     const absl::Status s = CalibrateFromCorners(t.board, t.width, t.height, two, options).status();
-    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
     EXPECT_TRUE(Contains(s, "views 0, 2, 4 show the board in the same pose")) << s;
     EXPECT_TRUE(Contains(s, "views 1, 3 show the board in the same pose")) << s;
     EXPECT_TRUE(Contains(s, "2 distinct poses, need 3")) << s;
@@ -488,7 +488,9 @@ TEST(IntrinsicsTest, CornersOutsideTheImageAreInvalid) {
     views[5].corners_px[53].y() = -0.5f;
     const absl::Status s =
         CalibrateFromCorners(t.board, t.width, t.height, views, options).status();
-    EXPECT_NE(s.code(), absl::StatusCode::kInvalidArgument) << s;
+    // (The moved corner may still spoil the fit, which is refused for its RMS, not its place.)
+    EXPECT_FALSE(Contains(s, "views[5].corners_px[53]")) << s;
+    EXPECT_FALSE(Contains(s, "outside")) << s;
   }
 }
 
@@ -533,7 +535,7 @@ TEST(IntrinsicsTest, AcceptsWideAngleToTelephotoAndRejectsImplausibleFocalLength
     absl::StatusOr<IntrinsicsResult> r = CalibrateFromCorners(board, width, height, views, {});
     if (per_width < 0.05) {
       // A pinhole field of view of 172 degrees: past any lens this model describes.
-      EXPECT_EQ(r.status().code(), absl::StatusCode::kFailedPrecondition) << r.status();
+      EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument) << r.status();
       EXPECT_TRUE(Contains(r.status(), "times the image width, outside the 0.05-50")) << r.status();
       continue;
     }
@@ -542,7 +544,7 @@ TEST(IntrinsicsTest, AcceptsWideAngleToTelephotoAndRejectsImplausibleFocalLength
   }
 }
 
-TEST(IntrinsicsTest, FrontoParallelViewsAreAFailedPrecondition) {
+TEST(IntrinsicsTest, FrontoParallelViewsAreInvalid) {
   // Boards facing the camera squarely, only turned in their plane and moved: any focal length
   // fits them at some distance (OpenCV returns 1.5e6 px without noise, 1e4 px with it).
   const CheckerboardSpec board{9, 6, 0.04};
@@ -573,7 +575,7 @@ TEST(IntrinsicsTest, FrontoParallelViewsAreAFailedPrecondition) {
     IntrinsicsOptions options;
     options.opencv_flags = c.flags;
     const absl::Status s = CalibrateFromCorners(board, 1920, 1080, views, options).status();
-    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
     EXPECT_TRUE(Contains(s, "tilt the board by 20-45 degrees")) << s;
     // Noisier corners read as a slight tilt; then all views are found at one orientation.
     if (c.noise_px <= 0.2) {
@@ -583,7 +585,7 @@ TEST(IntrinsicsTest, FrontoParallelViewsAreAFailedPrecondition) {
   }
 }
 
-TEST(IntrinsicsTest, TooFewBoardOrientationsAreAFailedPrecondition) {
+TEST(IntrinsicsTest, TooFewBoardOrientationsAreInvalid) {
   const CheckerboardSpec board{9, 6, 0.04};
   const cv::Mat k = (cv::Mat_<double>(3, 3) << 1400, 0, 955, 0, 1400, 545, 0, 0, 1);
   ViewSet set;
@@ -595,7 +597,7 @@ TEST(IntrinsicsTest, TooFewBoardOrientationsAreAFailedPrecondition) {
     // One tilt, the board only moved between captures.
     const std::vector<CornerView> views = ProjectedViews(board, k, cv::Mat(), 8, set);
     const absl::Status s = CalibrateFromCorners(board, 1920, 1080, views, {}).status();
-    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
     EXPECT_TRUE(Contains(s, "views 0-7 show the board at one tilt")) << s;
     EXPECT_TRUE(Contains(s, "1 distinct board orientations, need 3")) << s;
   }
@@ -606,14 +608,14 @@ TEST(IntrinsicsTest, TooFewBoardOrientationsAreAFailedPrecondition) {
     const std::vector<CornerView> other = ProjectedViews(board, k, cv::Mat(), 4, set);
     views.insert(views.end(), other.begin(), other.end());
     const absl::Status s = CalibrateFromCorners(board, 1920, 1080, views, {}).status();
-    EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
     EXPECT_TRUE(Contains(s, "views 0-3 show the board at one tilt")) << s;
     EXPECT_TRUE(Contains(s, "views 4-7 show the board at one tilt")) << s;
     EXPECT_TRUE(Contains(s, "2 distinct board orientations, need 3")) << s;
   }
 }
 
-TEST(IntrinsicsTest, BoardsTiltedAboutOneAxisOnlyAreAFailedPrecondition) {
+TEST(IntrinsicsTest, BoardsTiltedAboutOneAxisOnlyAreInvalid) {
   // Tilted forwards and backwards only: OpenCV does not converge (RMS 9.6 px for 0.2 px noise)
   // and returned fx 12398 px for 1400.
   const CheckerboardSpec board{9, 6, 0.04};
@@ -627,18 +629,18 @@ TEST(IntrinsicsTest, BoardsTiltedAboutOneAxisOnlyAreAFailedPrecondition) {
   const std::vector<CornerView> other = ProjectedViews(board, k, cv::Mat(), 4, set);
   views.insert(views.end(), other.begin(), other.end());
   const absl::Status s = CalibrateFromCorners(board, 1920, 1080, views, {}).status();
-  EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
   EXPECT_TRUE(Contains(s, "the fit did not converge")) << s;
 }
 
-TEST(IntrinsicsTest, UncertainFocalLengthIsAFailedPrecondition) {
+TEST(IntrinsicsTest, UncertainFocalLengthIsInvalid) {
   // Four of the tutorial's barely tilted views, principal point free: OpenCV returns fx 556 px
   // (all eight give 657-702) with a standard deviation of 67 px.
   const Tutorial t = LoadTutorial();
   ASSERT_EQ(t.views.size(), 8u);
   const std::vector<CornerView> four = {t.views[0], t.views[2], t.views[4], t.views[6]};
   const absl::Status s = CalibrateFromCorners(t.board, t.width, t.height, four, {}).status();
-  EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
   EXPECT_TRUE(Contains(s, "(1 sigma), more than 10%")) << s;
   // All eight determine it, to 3.2%.
   absl::StatusOr<IntrinsicsResult> r =

@@ -1169,8 +1169,10 @@ void SplitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& 
   FitTile(ctx, my1, end - my1, mid, hi, regions, totals, leaves);
 }
 
+// The scan's fault, not a step left out: INVALID_ARGUMENT (FAILED_PRECONDITION names a step to
+// run first).
 absl::Status NoRoad(const std::string& why) {
-  return absl::FailedPreconditionError(absl::StrCat("no road surface found: ", why));
+  return absl::InvalidArgumentError(absl::StrCat("no road surface found: ", why));
 }
 
 }  // namespace

@@ -194,6 +194,7 @@ struct RoadModel {
   double coverage = 0;  // observed / (observed + filled)
 };
 
+// INVALID_ARGUMENT "no road surface found: ..." for a scan in which no road is found.
 absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOptions& options);
 
 // Checks sizes and finiteness of a model (e.g. one read back from storage).

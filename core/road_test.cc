@@ -1248,7 +1248,7 @@ TEST(FitRoadTest, Errors) {
   }
   for (const PointCloud* cloud : {&wall, &ceiling}) {
     m = FitRoad(*cloud, options);
-    EXPECT_EQ(m.status().code(), absl::StatusCode::kFailedPrecondition) << m.status();
+    EXPECT_EQ(m.status().code(), absl::StatusCode::kInvalidArgument) << m.status();
     EXPECT_NE(m.status().message().find("no road surface found"), std::string::npos) << m.status();
   }
 
@@ -1257,7 +1257,7 @@ TEST(FitRoadTest, Errors) {
   for (int i = 0; i < 10; ++i)
     few.push_back({static_cast<float>(i), static_cast<float>(i % 3), -5, 0});
   m = FitRoad(few, options);
-  EXPECT_EQ(m.status().code(), absl::StatusCode::kFailedPrecondition) << m.status();
+  EXPECT_EQ(m.status().code(), absl::StatusCode::kInvalidArgument) << m.status();
 
   // Options name the field.
   struct Case {

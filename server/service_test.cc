@@ -141,7 +141,7 @@ TEST_F(ServiceTest, CalibrateIntrinsicsPublishesOnlyWhatTheViewsDetermine) {
     req.mutable_corners()->clear_views();
     for (int i = 0; i < 5; ++i) *req.mutable_corners()->add_views() = tutorial.corners().views(0);
     const absl::Status s = service_->DoCalibrateIntrinsics(req, &resp);
-    EXPECT_TRUE(absl::IsFailedPrecondition(s)) << s;
+    EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
     EXPECT_NE(s.message().find("views 0-4 show the board in the same pose"), std::string::npos)
         << s;
     EXPECT_FALSE(published());
