@@ -17,9 +17,9 @@ namespace roadcalib::client {
 namespace {
 
 // One call within deadline_s. A read (retry_s > 0) that meets UNAVAILABLE or CANCELLED (a server
-// restarting, a replica draining, its connection not yet back) is sent again after 50 ms, 100 ms,
-// ... (at most 1 s apart) for up to retry_s, within the same deadline and under the same request
-// id.
+// restarting or busy, a replica draining, its connection not yet back) is sent again after about
+// 50 ms, 100 ms, ... (at most 1 s apart, jittered) for up to retry_s, within the same deadline and
+// under the same request id.
 template <typename Req, typename Resp, typename Method>
 absl::StatusOr<Resp> Call(v1::CalibrationService::Stub* stub, Method method, const Req& req,
                           double deadline_s, const std::string& token, double retry_s = 0) {
@@ -47,7 +47,9 @@ absl::StatusOr<Resp> Call(v1::CalibrationService::Stub* stub, Method method, con
       return absl::Status(static_cast<absl::StatusCode>(status.error_code()),
                           status.error_message());
     }
-    std::this_thread::sleep_for(backoff);
+    // Jittered, so that the clients a busy or restarting server refused together do not all come
+    // back together.
+    std::this_thread::sleep_for(backoff * std::uniform_real_distribution<double>(0.5, 1.0)(rng));
     backoff = std::min(2 * backoff, std::chrono::duration<double>(1.0));
   }
 }

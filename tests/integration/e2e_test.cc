@@ -1091,7 +1091,7 @@ TEST_F(EndToEndTest, CalibrateRestoresTheEarlierCalibrationWhenALaterStepFails) 
   CommandResult r = RunCommand(
       {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", bad});
   EXPECT_NE(r.exit_code, 0);
-  EXPECT_NE(r.err.find("SolveExtrinsics: FAILED_PRECONDITION: no pose explains"), std::string::npos)
+  EXPECT_NE(r.err.find("SolveExtrinsics: INVALID_ARGUMENT: no pose explains"), std::string::npos)
       << r.err;
   EXPECT_NE(r.err.find("(4 earlier version(s) made current again)"), std::string::npos) << r.err;
   EXPECT_NE(r.out.find("[restore] intrinsics cam-1: v1 current again (as v3)"), std::string::npos)
@@ -1626,6 +1626,7 @@ TEST_F(EndToEndTest, ABurstOfHugeLocateCallsIsBounded) {
       << replica.log();
   client::ClientOptions o;
   o.target = replica.address();
+  o.retry_unavailable_s = 0;  // the server's refusals themselves are measured
   auto c = client::Client::Connect(o);
   ASSERT_TRUE(c.ok()) << c.status();
   ASSERT_TRUE((*c)->WaitForReady(10).ok());

@@ -15,6 +15,7 @@ two calibrations (the API cannot pin a version, so the call is not retried: call
 from __future__ import annotations
 
 import dataclasses
+import random
 import time
 import uuid
 from typing import Any, Iterable, Iterator, List, Optional, Sequence, Tuple
@@ -239,9 +240,10 @@ class Client:
         over the message size limits and reconnect backoff (0.1-1 s) the client sets.
 
         ``retry_unavailable_s``: reads (get_site, get_calibration, list_sites, list_versions,
-        pixel_to_wgs84, wgs84_to_pixel and their raw forms) that meet UNAVAILABLE or the
-        server's CANCELLED (a server restarting, a replica draining) are sent again, 50 ms, 100 ms, ... (at most 1 s) apart,
-        for up to this long within their deadline; 0: never. Writes are sent once."""
+        pixel_to_wgs84, wgs84_to_pixel and their raw forms) that meet UNAVAILABLE (a server
+        restarting or busy, a replica draining) or the server's CANCELLED are sent again, about
+        50 ms, 100 ms, ... (at most 1 s, jittered) apart, for up to this long within their
+        deadline; 0: never. Writes are sent once."""
         if not (0 <= retry_unavailable_s <= 3600):
             raise ValueError("retry_unavailable_s: must be in 0..3600")
         self.retry_unavailable_s = retry_unavailable_s
@@ -324,7 +326,8 @@ class Client:
                         or now + backoff_s >= deadline
                     ):
                         raise
-                time.sleep(backoff_s)
+                # Jittered, so that clients refused together do not all come back together.
+                time.sleep(backoff_s * random.uniform(0.5, 1.0))
                 backoff_s = min(2 * backoff_s, 1.0)
         except grpc.RpcError as e:  # grpc.Call carries code() and details()
             # The server echoes the id in its initial metadata (as it logged it); a call that
