@@ -339,7 +339,7 @@ absl::Status Report(const Problem& pb, const std::vector<ConeObservation>& cones
   out->num_inliers = static_cast<int>(idx.size());
   if (out->num_inliers < kMinPoints) {
     return absl::InvalidArgumentError(absl::StrCat("only ", out->num_inliers, " of ", n,
-                                                      " cones are inliers; need ", kMinPoints));
+                                                   " cones are inliers; need ", kMinPoints));
   }
   out->mean_reprojection_error_px =
       std::accumulate(inlier_res.begin(), inlier_res.end(), 0.0) / inlier_res.size();
