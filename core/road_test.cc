@@ -632,6 +632,20 @@ WithAndWithout Summarize(const std::vector<std::vector<double>>& errors, int min
   return out;
 }
 
+// Summarize's figures over the samples where the two fits' surfaces differ by more than 5 mm
+// (within 100 m; at least 100 samples expected).
+WithAndWithout WhereTheFitsDiffer(const SimulatorOptions& sim, const FitsOfOneScan& fits) {
+  const std::vector<std::vector<double>> errors =
+      CellHeightErrors(sim, fits.T_enu_lidar, *fits.on, 100,
+                       [&](double x, double y, size_t) {
+                         const std::optional<double> a = fits.with->HeightAt(x, y);
+                         const std::optional<double> b = fits.without->HeightAt(x, y);
+                         return a && b && std::abs(*a - *b) > 0.005;
+                       },
+                       {&*fits.with, &*fits.without});
+  return Summarize(errors, 100);
+}
+
 bool Filled(const RoadModel& model, size_t k) {
   return model.cell_state[k] == static_cast<uint8_t>(CellState::kFilled);
 }
@@ -767,15 +781,7 @@ TEST(FitRoadTest, MinorLevelsKeepTheGutterAlongAFarKerb) {
   own_tiles_only.minor_levels_in_neighbourhood_tiles = false;
   FitsOfOneScan fits;
   ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "minor_levels", dominant_only, &fits, own_tiles_only));
-  const auto& [T_enu_lidar, on, off, with, without] = fits;
-  const std::vector<std::vector<double>> errors = CellHeightErrors(
-      sim, T_enu_lidar, *on, 100,
-      [&](double x, double y, size_t) {
-        const std::optional<double> a = with->HeightAt(x, y), b = without->HeightAt(x, y);
-        return a && b && std::abs(*a - *b) > 0.005;
-      },
-      {&*with, &*without});
-  const WithAndWithout h = Summarize(errors, 100);
+  const WithAndWithout h = WhereTheFitsDiffer(sim, fits);
   std::printf(
       "seed 6, %d samples where the minor levels move the surface: height rms %.4f m with, "
       "%.4f m without; %d against %d more than 5 cm off\n",
@@ -803,15 +809,7 @@ TEST(FitRoadTest, MinorLevelsInSparseTilesOfAScanWithoutRings) {
   own_tiles_only.minor_levels_in_neighbourhood_tiles = false;
   FitsOfOneScan fits;
   ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "sparse_minor_levels", own_tiles_only, &fits));
-  const auto& [T_enu_lidar, on, off, with, without] = fits;
-  const std::vector<std::vector<double>> errors = CellHeightErrors(
-      sim, T_enu_lidar, *on, 100,
-      [&](double x, double y, size_t) {
-        const std::optional<double> a = with->HeightAt(x, y), b = without->HeightAt(x, y);
-        return a && b && std::abs(*a - *b) > 0.005;
-      },
-      {&*with, &*without});
-  const WithAndWithout h = Summarize(errors, 100);
+  const WithAndWithout h = WhereTheFitsDiffer(sim, fits);
   std::printf(
       "seed 4 without rings, %d samples where the sparse tiles' minor levels move the surface: "
       "height rms %.4f m with, %.4f m without; %d against %d more than 5 cm off\n",
