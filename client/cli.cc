@@ -1,8 +1,13 @@
 #include "client/cli.h"
 
+#include <unistd.h>
+
 #include <algorithm>
+#include <cerrno>
 #include <cmath>
+#include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
@@ -470,13 +475,11 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
                                    RestoreEarlier(client, b.site.site_id(), published, out), ")"));
 }
 
-absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::string& site_id,
-                                                     const std::string& camera_id,
-                                                     const std::vector<QueryPixel>& pixels,
-                                                     bool include_covariance, size_t batch_size,
-                                                     LocateAnswer* answer) {
-  std::vector<LocatedRow> rows;
-  rows.reserve(pixels.size());
+absl::Status LocatePixelsInBatches(Client& client, const std::string& site_id,
+                                   const std::string& camera_id,
+                                   const std::vector<QueryPixel>& pixels, bool include_covariance,
+                                   size_t batch_size, const LocatedBatchSink& sink,
+                                   LocateAnswer* answer) {
   LocateAnswer got;
   for (size_t start = 0; start < pixels.size(); start += batch_size) {
     const size_t end = std::min(pixels.size(), start + batch_size);
@@ -507,47 +510,66 @@ absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::
           resp->mapper_version(), resp->georeference_version()));
     }
     got.mapper_stale = got.mapper_stale || resp->mapper_stale();
-    for (size_t i = start; i < end; ++i) {
-      rows.push_back({pixels[i], resp->locations(static_cast<int>(i - start))});
-    }
+    if (absl::Status s = sink(start, *resp); !s.ok()) return s;
   }
   if (answer != nullptr) *answer = got;
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::string& site_id,
+                                                     const std::string& camera_id,
+                                                     const std::vector<QueryPixel>& pixels,
+                                                     bool include_covariance, size_t batch_size,
+                                                     LocateAnswer* answer) {
+  std::vector<LocatedRow> rows;
+  rows.reserve(pixels.size());
+  absl::Status s = LocatePixelsInBatches(
+      client, site_id, camera_id, pixels, include_covariance, batch_size,
+      [&](size_t start, const v1::PixelToWGS84Response& resp) {
+        for (int i = 0; i < resp.locations_size(); ++i) {
+          rows.push_back({pixels[start + i], resp.locations(i)});
+        }
+        return absl::OkStatus();
+      },
+      answer);
+  if (!s.ok()) return s;
   return rows;
 }
 
+const char kLocateCsvHeader[] =
+    "id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated,"
+    "horizontal_error_95_m,cov_ee_m2,cov_en_m2,cov_nn_m2\n";
+
 std::string FormatLocateCsv(const std::vector<LocatedRow>& rows) {
-  std::string out =
-      "id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated,"
-      "horizontal_error_95_m,cov_ee_m2,cov_en_m2,cov_nn_m2\n";
-  for (const LocatedRow& r : rows) {
-    const v1::Location& l = r.location;
-    // A pixel far outside any image (a unit mix-up, 1e300) keeps a short field.
-    const auto coord = [](double x) {
-      return std::abs(x) < 1e9 ? absl::StrFormat("%.3f", x) : absl::StrFormat("%.6g", x);
-    };
-    absl::StrAppend(&out, r.query.id, ",", coord(r.query.u_px), ",", coord(r.query.v_px), ",");
-    if (l.status() == v1::LOCATION_STATUS_OK) {
-      absl::StrAppendFormat(&out, "%.10f,%.10f,%.4f,%.4f,%.4f,%.4f,ok,%.3f,%d,",
-                            l.wgs84().lat_deg(), l.wgs84().lon_deg(), l.wgs84().alt_m(),
-                            l.point_lidar().x_m(), l.point_lidar().y_m(), l.point_lidar().z_m(),
-                            l.range_m(), l.extrapolated() ? 1 : 0);
-      // 0 on the wire is "not estimated" (learned mappers): an empty field, not a zero error.
-      if (l.horizontal_error_95_m() != 0) {
-        absl::StrAppendFormat(&out, "%.3f", l.horizontal_error_95_m());
-      }
-      out += ",";
-      if (l.has_horizontal_covariance_enu()) {
-        const v1::HorizontalCovariance& c = l.horizontal_covariance_enu();
-        absl::StrAppendFormat(&out, "%.6g,%.6g,%.6g\n", c.east_east_m2(), c.east_north_m2(),
-                              c.north_north_m2());
-      } else {
-        out += ",,\n";
-      }
-    } else {
-      absl::StrAppend(&out, ",,,,,,", LocationStatusName(l.status()), ",,,,,,\n");
-    }
-  }
+  std::string out = kLocateCsvHeader;
+  for (const LocatedRow& r : rows) AppendLocateCsvRow(r.query, r.location, &out);
   return out;
+}
+
+void AppendLocateCsvRow(const QueryPixel& query, const v1::Location& l, std::string* out) {
+  // A pixel far outside any image (a unit mix-up, 1e300) keeps a short field.
+  const auto coord = [](double x) {
+    return std::abs(x) < 1e9 ? absl::StrFormat("%.3f", x) : absl::StrFormat("%.6g", x);
+  };
+  absl::StrAppend(out, query.id, ",", coord(query.u_px), ",", coord(query.v_px), ",");
+  if (l.status() != v1::LOCATION_STATUS_OK) {
+    absl::StrAppend(out, ",,,,,,", LocationStatusName(l.status()), ",,,,,,\n");
+    return;
+  }
+  absl::StrAppendFormat(out, "%.10f,%.10f,%.4f,%.4f,%.4f,%.4f,ok,%.3f,%d,", l.wgs84().lat_deg(),
+                        l.wgs84().lon_deg(), l.wgs84().alt_m(), l.point_lidar().x_m(),
+                        l.point_lidar().y_m(), l.point_lidar().z_m(), l.range_m(),
+                        l.extrapolated() ? 1 : 0);
+  // 0 on the wire is "not estimated" (learned mappers): an empty field, not a zero error.
+  if (l.horizontal_error_95_m() != 0) absl::StrAppendFormat(out, "%.3f", l.horizontal_error_95_m());
+  *out += ",";
+  if (l.has_horizontal_covariance_enu()) {
+    const v1::HorizontalCovariance& c = l.horizontal_covariance_enu();
+    absl::StrAppendFormat(out, "%.6g,%.6g,%.6g\n", c.east_east_m2(), c.east_north_m2(),
+                          c.north_north_m2());
+  } else {
+    *out += ",,\n";
+  }
 }
 
 absl::StatusOr<ErrorTable> CompareToTruth(const std::string& answers_path,
@@ -1122,11 +1144,51 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (!queries.ok()) return fail(queries.status(), 2);
     absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
     if (!client.ok()) return fail(client.status());
+    // Rows are written as their batch arrives: millions of pixels need no more memory than their
+    // queries. --out goes to a temporary file renamed at the end, so that a failed call (a
+    // recalibration between batches, a lost server) leaves no half-written answer; stdout gets
+    // the rows of the batches before the failure.
+    std::string out_path, tmp_path;
+    std::ofstream file;
+    if (auto it = flags->find("out"); it != flags->end()) {
+      out_path = it->second;
+      tmp_path = absl::StrCat(out_path, ".tmp-", ::getpid());
+      file.open(tmp_path, std::ios::binary);
+      if (!file) return fail(absl::InternalError(absl::StrCat(tmp_path, ": cannot write")));
+    }
+    std::ostream& sink = out_path.empty() ? out : file;
+    bool header_written = false;  // with the first answered batch: an error alone prints nothing
+    int64_t located = 0;
+    std::string chunk;
     LocateAnswer answer;
-    absl::StatusOr<std::vector<LocatedRow>> rows =
-        LocatePixels(**client, *site, *camera, *queries, /*include_covariance=*/true,
-                     static_cast<size_t>(batch_pixels), &answer);
-    if (!rows.ok()) return fail(rows.status());
+    absl::Status s = LocatePixelsInBatches(
+        **client, *site, *camera, *queries, /*include_covariance=*/true,
+        static_cast<size_t>(batch_pixels),
+        [&](size_t start, const v1::PixelToWGS84Response& resp) {
+          chunk.clear();
+          if (!header_written) chunk = kLocateCsvHeader;
+          header_written = true;
+          for (int i = 0; i < resp.locations_size(); ++i) {
+            AppendLocateCsvRow((*queries)[start + i], resp.locations(i), &chunk);
+            located += resp.locations(i).status() == v1::LOCATION_STATUS_OK;
+          }
+          sink << chunk;
+          return sink ? absl::OkStatus()
+                      : absl::InternalError(
+                            absl::StrCat(out_path.empty() ? "stdout" : tmp_path, ": cannot write"));
+        },
+        &answer);
+    if (s.ok() && !header_written) sink << kLocateCsvHeader;  // no pixels
+    if (!out_path.empty()) {
+      file.close();
+      if (s.ok() && !file) s = absl::InternalError(absl::StrCat(tmp_path, ": cannot write"));
+      if (s.ok() && std::rename(tmp_path.c_str(), out_path.c_str()) != 0) {
+        s = absl::InternalError(
+            absl::StrCat(out_path, ": cannot rename ", tmp_path, " to it: ", std::strerror(errno)));
+      }
+      if (!s.ok()) std::remove(tmp_path.c_str());
+    }
+    if (!s.ok()) return fail(s);
     if (answer.mapper_stale) {
       err << absl::StrFormat(
           "warning: the mapper of site '%s' camera '%s' (v%d) is stale: an input it was built "
@@ -1134,16 +1196,8 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
           "(`roadcalib calibrate`)\n",
           *site, *camera, answer.mapper_version, *site);
     }
-    const std::string csv = FormatLocateCsv(*rows);
-    if (auto it = flags->find("out"); it != flags->end()) {
-      std::ofstream f(it->second, std::ios::binary);
-      f << csv;
-      if (!f) return fail(absl::InternalError(absl::StrCat(it->second, ": cannot write")));
-      int ok = 0;
-      for (const LocatedRow& r : *rows) ok += r.location.status() == v1::LOCATION_STATUS_OK;
-      err << absl::StrFormat("located %d of %d pixels -> %s\n", ok, rows->size(), it->second);
-    } else {
-      out << csv;
+    if (!out_path.empty()) {
+      err << absl::StrFormat("located %d of %d pixels -> %s\n", located, queries->size(), out_path);
     }
     return 0;
   }

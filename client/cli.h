@@ -2,6 +2,7 @@
 // The `roadcalib` command line: calibrate a site from its bundle, locate pixels, list and show
 // sites, and compare located positions against ground truth. Commands are functions so that
 // tests can drive them in process; main.cc only dispatches.
+#include <functional>
 #include <iosfwd>
 #include <string>
 #include <vector>
@@ -43,6 +44,16 @@ struct LocateAnswer {
 // (PixelToWGS84Request.include_horizontal_covariance). ABORTED when two batches were answered by
 // different versions (the site was recalibrated during the call: positions of two calibrations
 // are not returned side by side); `answer`, if given, says what answered.
+// The same batches, each response handed to `sink` as it arrives (start: the index in `pixels` of
+// its first location), so that a caller can write millions of rows without holding them; a sink's
+// error stops the call.
+using LocatedBatchSink =
+    std::function<absl::Status(size_t start, const v1::PixelToWGS84Response& response)>;
+absl::Status LocatePixelsInBatches(Client& client, const std::string& site_id,
+                                   const std::string& camera_id,
+                                   const std::vector<QueryPixel>& pixels, bool include_covariance,
+                                   size_t batch_size, const LocatedBatchSink& sink,
+                                   LocateAnswer* answer = nullptr);
 absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::string& site_id,
                                                      const std::string& camera_id,
                                                      const std::vector<QueryPixel>& pixels,
@@ -54,6 +65,9 @@ absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::
 // LiDAR coordinates with 4; the bound empty where not estimated (0 on the wire: learned mappers),
 // the covariance empty where the rows carry none).
 std::string FormatLocateCsv(const std::vector<LocatedRow>& rows);
+extern const char kLocateCsvHeader[];  // FormatLocateCsv's header line
+void AppendLocateCsvRow(const QueryPixel& query, const v1::Location& location,
+                        std::string* out);  // one of its rows
 std::string LocationStatusName(v1::LocationStatus status);
 
 // Horizontal error of located answers against a ground-truth CSV (id, lat, lon, alt, range_m).

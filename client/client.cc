@@ -43,7 +43,9 @@ absl::StatusOr<Resp> Call(v1::CalibrationService::Stub* stub, Method method, con
     if ((status.error_code() != grpc::StatusCode::UNAVAILABLE &&
          status.error_code() != grpc::StatusCode::CANCELLED) ||
         waited.count() + backoff.count() > retry_s ||
-        std::chrono::system_clock::now() + backoff >= deadline) {
+        // An attempt needs time to answer; else the caller would get DEADLINE_EXCEEDED in place
+        // of what the server said.
+        std::chrono::system_clock::now() + backoff + std::chrono::milliseconds(50) >= deadline) {
       return absl::Status(static_cast<absl::StatusCode>(status.error_code()),
                           status.error_message());
     }

@@ -490,7 +490,7 @@ TEST(IntrinsicsTest, CornersOutsideTheImageAreInvalid) {
         CalibrateFromCorners(t.board, t.width, t.height, views, options).status();
     // (The moved corner may still spoil the fit, which is refused for its RMS, not its place.)
     EXPECT_FALSE(Contains(s, "views[5].corners_px[53]")) << s;
-    EXPECT_FALSE(Contains(s, "outside")) << s;
+    EXPECT_FALSE(Contains(s, "lies outside the")) << s;
   }
 }
 

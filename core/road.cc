@@ -1082,9 +1082,10 @@ void FitTile(FitContext* ctx, int32_t* idx, int64_t n, const Eigen::Vector2d& lo
     if (!planes.empty() || n < min_points) {
       EmitNeighbourhoodRegions(ctx, idx, n, planes, lo, hi, regions, totals);
       finish_leaf();
-      // A sparse tile (a scan without rings: a few dozen returns a far tile) takes the dominant
-      // planes of a neighbourhood that may be mostly another level; the returns none of them
-      // takes are a level of their own as in a tile with planes of its own.
+      // A tile with too few returns, or returns along a line (a scan without rings leaves a few
+      // dozen a far tile; one far ring), takes the dominant planes of a neighbourhood that may be
+      // mostly another level; the returns none of them takes are a level of their own as in a
+      // tile with planes of its own.
       if (opt.minor_levels && opt.minor_levels_in_neighbourhood_tiles && !planes.empty() &&
           planes.size() < static_cast<size_t>(kMaxPlanesPerTile)) {
         AddMinorLevels(ctx, idx, n, planes, lo, hi, regions, totals);

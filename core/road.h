@@ -70,8 +70,9 @@ struct RoadFitOptions {
   // tilt) drops the gutter's returns as noise, and the carriageway along the kerb takes the
   // sidewalk's level. Off in paper mode.
   bool minor_levels = true;
-  // The same for a tile too sparse for planes of its own, which takes its neighbourhood's (far
-  // tiles of a scan without rings). Takes effect only with minor_levels.
+  // The same for a tile that takes its neighbourhood's planes, with too few returns for planes of
+  // its own or returns that do not spread in 2-D (far tiles of a scan without rings, slivers of
+  // one far ring). Takes effect only with minor_levels.
   bool minor_levels_in_neighbourhood_tiles = true;
   // The regions' plane fits draw their consensus samples (random triplets of returns, and the
   // returns that score them) from a generator seeded with this: a fit is deterministic for a seed.

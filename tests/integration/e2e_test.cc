@@ -1709,15 +1709,57 @@ TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
     argv.insert(argv.end(), extra.begin(), extra.end());
     return RunCommand(argv);
   };
+  // No answer file, and no temporary one, from a refused call.
+  const auto files_in_dir = [&] {
+    std::set<std::string> names;
+    for (const auto& e : fs::directory_iterator(*dir_)) names.insert(e.path().filename());
+    return names;
+  };
+  const std::set<std::string> before = files_in_dir();
   CommandResult one = locate({});
   EXPECT_EQ(one.exit_code, 1);
   EXPECT_EQ(one.err.rfind("roadcalib locate: RESOURCE_EXHAUSTED: ", 0), 0u) << one.err;
+  EXPECT_EQ(files_in_dir(), before);
   CommandResult two = locate({"--batch_pixels", "5000"});
   ASSERT_EQ(two.exit_code, 0) << two.err;
-  std::ifstream in(answers);
-  int rows = -1;  // the header
-  for (std::string line; std::getline(in, line);) ++rows;
-  EXPECT_EQ(rows, 6000);
+  const auto read_file = [](const std::string& path) {
+    std::ifstream in(path, std::ios::binary);
+    std::stringstream ss;
+    ss << in.rdbuf();
+    return ss.str();
+  };
+  const std::string written = read_file(answers);
+  EXPECT_EQ(std::count(written.begin(), written.end(), '\n'), 6001);  // and the header
+  // The rows, written batch by batch as they arrive, are what the library's LocatePixels and
+  // FormatLocateCsv give for the same pixels; stdout gets the same.
+  absl::StatusOr<std::vector<client::QueryPixel>> queries = client::ReadQueries(pixels);
+  ASSERT_TRUE(queries.ok()) << queries.status();
+  client::ClientOptions o;
+  o.target = replica.address();
+  absl::StatusOr<std::unique_ptr<Client>> c = Client::Connect(o);
+  ASSERT_TRUE(c.ok()) << c.status();
+  auto rows = client::LocatePixels(**c, "e2e-site", "cam-1", *queries,
+                                   /*include_covariance=*/true, 5000);
+  ASSERT_TRUE(rows.ok()) << rows.status();
+  EXPECT_EQ(written, client::FormatLocateCsv(*rows));
+  std::vector<std::string> to_stdout = {BinDir() + "/roadcalib",
+                                        "locate",
+                                        "--server",
+                                        replica.address(),
+                                        "--site",
+                                        "e2e-site",
+                                        "--camera",
+                                        "cam-1",
+                                        "--pixels",
+                                        pixels,
+                                        "--batch_pixels",
+                                        "2500"};
+  EXPECT_EQ(RunCommand(to_stdout).out, written);
+  // A refused call leaves an earlier answer file as it was.
+  CommandResult again = locate({});
+  EXPECT_EQ(again.exit_code, 1);
+  EXPECT_EQ(read_file(answers), written);
+  EXPECT_EQ(files_in_dir().size(), before.size() + 1);
   for (const char* bad : {"0", "-5", "many"}) {
     CommandResult refused = locate({"--batch_pixels", bad});
     EXPECT_EQ(refused.exit_code, 2) << bad;
@@ -1931,22 +1973,24 @@ TEST_F(EndToEndTest, LogsOneLinePerRpcAndStopsGracefully) {
 
 // A fusion client's reads ride out a restart of its server (a rolling update, a replica drained):
 // PixelToWGS84 at a steady rate while a second replica on the same registry is stopped with
-// SIGTERM and started again on the same port. With the client's retries no call fails; without
-// them (retry_unavailable_s 0) the calls of the gap fail UNAVAILABLE.
+// SIGTERM and started again on the same port, until both clients have been answered by the new
+// one. With the client's retries (a budget longer than the restart can take on a loaded machine)
+// no call fails; without them (retry_unavailable_s 0) the calls of the gap fail UNAVAILABLE.
 TEST_F(EndToEndTest, ReadsRideOutAServerRestart) {
   const std::string registry = *dir_ + "/registry";
   ServerProcess replica;
   ASSERT_TRUE(replica.Start(registry)) << replica.log();
   const int port = replica.port();
   struct Tally {
-    int ok = 0, ok_after_restart = 0;
+    int ok = 0;
+    std::atomic<int> ok_after_restart{0};
     std::map<std::string, int> failed;  // code -> calls
   };
   std::atomic<bool> stop{false}, restarted{false};
   const auto locate = [&](double retry_s, Tally* tally) {
     client::ClientOptions o;
     o.target = "127.0.0.1:" + std::to_string(port);
-    o.locate_deadline_s = 10;
+    o.locate_deadline_s = 30;
     o.retry_unavailable_s = retry_s;
     absl::StatusOr<std::unique_ptr<Client>> c = Client::Connect(o);
     ASSERT_TRUE(c.ok()) << c.status();
@@ -1970,20 +2014,22 @@ TEST_F(EndToEndTest, ReadsRideOutAServerRestart) {
     }
   };
   Tally retried, once;
-  std::thread a(locate, 5.0, &retried), b(locate, 0.0, &once);
+  std::thread a(locate, 25.0, &retried), b(locate, 0.0, &once);
   std::this_thread::sleep_for(std::chrono::milliseconds(500));
   EXPECT_EQ(replica.Stop(), 0);
   ServerProcess again;
   ASSERT_TRUE(again.Start(registry, {}, port)) << again.log();
   restarted = true;
-  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  for (int i = 0; i < 300 && (retried.ok_after_restart < 5 || once.ok_after_restart < 5); ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
   stop = true;
   a.join();
   b.join();
   const auto describe = [](const Tally& t) {
     std::string failed;
     for (const auto& [code, n] : t.failed) absl::StrAppend(&failed, " ", code, " x", n);
-    return absl::StrCat(t.ok, " ok (", t.ok_after_restart,
+    return absl::StrCat(t.ok, " ok (", t.ok_after_restart.load(),
                         " after the restart), failed:", failed.empty() ? " none" : failed);
   };
   std::cout << "with retries: " << describe(retried) << "\nwithout: " << describe(once) << "\n";

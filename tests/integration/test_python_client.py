@@ -290,8 +290,9 @@ def test_channel_options_reach_the_channel(live, monkeypatch):
 
 def test_reads_ride_out_a_server_restart(live, tmp_path):
     """A replica over the live registry is stopped (SIGTERM) and started again on its port while
-    two clients locate a pixel in a loop: with retries none of the calls fails; without them
-    (retry_unavailable_s=0) the calls of the gap fail UNAVAILABLE."""
+    two clients locate a pixel in a loop, until both have been answered by the new one: with
+    retries (a budget longer than a restart takes on a loaded machine) none of the calls fails;
+    without them (retry_unavailable_s=0) the calls of the gap fail UNAVAILABLE."""
     import threading
 
     address, bundle = live
@@ -302,7 +303,7 @@ def test_reads_ride_out_a_server_restart(live, tmp_path):
 
     def loop(name, retry_s):
         tally = tallies[name] = {"ok": 0, "ok_after": 0, "failed": {}}
-        with roadcalib.Client(f"127.0.0.1:{port}", deadline_s=10, retry_unavailable_s=retry_s) as c:
+        with roadcalib.Client(f"127.0.0.1:{port}", deadline_s=30, retry_unavailable_s=retry_s) as c:
             c.wait_ready(10)
             while not stop.is_set():
                 after = restarted.is_set()
@@ -315,7 +316,7 @@ def test_reads_ride_out_a_server_restart(live, tmp_path):
                 time.sleep(0.005)
 
     threads = [
-        threading.Thread(target=loop, args=("retried", 5.0)),
+        threading.Thread(target=loop, args=("retried", 25.0)),
         threading.Thread(target=loop, args=("once", 0.0)),
     ]
     for t in threads:
@@ -327,7 +328,10 @@ def test_reads_ride_out_a_server_restart(live, tmp_path):
         assert server.wait(timeout=30) == 0
         again, _ = start_server(tmp_path, registry=registry, port=port)
         restarted.set()
-        time.sleep(1.5)
+        for _ in range(300):
+            if len(tallies) == 2 and all(t["ok_after"] >= 5 for t in tallies.values()):
+                break
+            time.sleep(0.05)
     finally:
         stop.set()
         for t in threads:

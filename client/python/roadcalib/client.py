@@ -242,8 +242,8 @@ class Client:
         ``retry_unavailable_s``: reads (get_site, get_calibration, list_sites, list_versions,
         pixel_to_wgs84, wgs84_to_pixel and their raw forms) that meet UNAVAILABLE (a server
         restarting or busy, a replica draining) or the server's CANCELLED are sent again, about
-        50 ms, 100 ms, ... (at most 1 s, jittered) apart, for up to this long within their
-        deadline; 0: never. Writes are sent once."""
+        50 ms, 100 ms, ... (at most 1 s, jittered) apart, for up to this long from the first
+        send within their deadline; 0: never. Writes are sent once."""
         if not (0 <= retry_unavailable_s <= 3600):
             raise ValueError("retry_unavailable_s: must be in 0..3600")
         self.retry_unavailable_s = retry_unavailable_s
@@ -271,6 +271,7 @@ class Client:
         else:
             self._channel = grpc.insecure_channel(target, options=options)
         self._token = token
+        self._closed = False
         self.stub = pb_grpc.CalibrationServiceStub(self._channel)
         self.deadline_s = deadline_s
         self.calibrate_deadline_s = calibrate_deadline_s
@@ -282,6 +283,7 @@ class Client:
         self.last_damaged_versions: List[pb.DamagedVersion] = []
 
     def close(self) -> None:
+        self._closed = True
         self._channel.close()
 
     def __enter__(self) -> "Client":
@@ -323,7 +325,11 @@ class Client:
                         # drain cut the call, or gRPC refused it at the server's SIGTERM).
                         or e.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED)
                         or now - start + backoff_s > self.retry_unavailable_s
-                        or now + backoff_s >= deadline
+                        # An attempt needs time to answer (else DEADLINE_EXCEEDED would replace
+                        # what the server said).
+                        or now + backoff_s + 0.05 >= deadline
+                        # close() cancels the calls in flight: those are the caller's.
+                        or self._closed
                     ):
                         raise
                 # Jittered, so that clients refused together do not all come back together.
