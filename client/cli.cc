@@ -1,5 +1,6 @@
 #include "client/cli.h"
 
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -70,7 +71,8 @@ const Command kCommands[] = {
      "  horizontal_error_95_m,cov_ee_m2,cov_en_m2,cov_nn_m2 to --out (or stdout): the 95%\n"
      "  bound of the horizontal error (metres) and its covariance in ENU, m^2 (east-east,\n"
      "  east-north, north-north), empty where not estimated (learned mappers). Rows whose\n"
-     "  status is not ok leave the position columns empty.\n"
+     "  status is not ok leave the position columns empty. Rows are written as each call\n"
+     "  answers; a failed run leaves a file --out as it was (stdout: the rows before it).\n"
      "  --batch_pixels N  pixels per PixelToWGS84 call (default 10000); at most the server's\n"
      "                    --max_pixels_per_request\n"
      "  --deadline_s S    deadline of each of those calls, seconds (default 30; a smaller value\n"
@@ -1145,18 +1147,45 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
     if (!client.ok()) return fail(client.status());
     // Rows are written as their batch arrives: millions of pixels need no more memory than their
-    // queries. --out goes to a temporary file renamed at the end, so that a failed call (a
-    // recalibration between batches, a lost server) leaves no half-written answer; stdout gets
-    // the rows of the batches before the failure.
+    // queries. An --out that is a regular file (or new) is written to a temporary file beside it
+    // (mkstemp) renamed at the end, so that a failed call (a recalibration between batches, a
+    // lost server) leaves no half-written answer and an earlier one as it was; any other --out
+    // (/dev/stdout, a pipe, a symlink) is written in place, and stdout gets the rows of the
+    // batches before a failure.
     std::string out_path, tmp_path;
-    std::ofstream file;
+    FILE* file = nullptr;
     if (auto it = flags->find("out"); it != flags->end()) {
       out_path = it->second;
-      tmp_path = absl::StrCat(out_path, ".tmp-", ::getpid());
-      file.open(tmp_path, std::ios::binary);
-      if (!file) return fail(absl::InternalError(absl::StrCat(tmp_path, ": cannot write")));
+      if (out_path.empty()) return fail(absl::InvalidArgumentError("--out: an empty path"), 2);
+      std::error_code ec;
+      const std::filesystem::file_type type = std::filesystem::symlink_status(out_path, ec).type();
+      if (type == std::filesystem::file_type::not_found ||
+          type == std::filesystem::file_type::regular) {
+        tmp_path = out_path + ".XXXXXX";
+        const int fd = ::mkstemp(tmp_path.data());
+        if (fd < 0) {
+          return fail(absl::InternalError(
+              absl::StrCat(out_path, ": cannot write beside it: ", std::strerror(errno))));
+        }
+        const mode_t mask = ::umask(0);
+        ::umask(mask);
+        ::fchmod(fd, 0666 & ~mask);  // as a file the shell would create; mkstemp gives 0600
+        file = ::fdopen(fd, "wb");
+      } else {
+        file = std::fopen(out_path.c_str(), "wb");
+      }
+      if (file == nullptr) {
+        if (!tmp_path.empty()) std::remove(tmp_path.c_str());
+        return fail(absl::InternalError(absl::StrCat(out_path, ": cannot write")));
+      }
     }
-    std::ostream& sink = out_path.empty() ? out : file;
+    const auto write = [&](const std::string& text) {
+      if (file == nullptr) {
+        out << text;
+        return static_cast<bool>(out);
+      }
+      return std::fwrite(text.data(), 1, text.size(), file) == text.size();
+    };
     bool header_written = false;  // with the first answered batch: an error alone prints nothing
     int64_t located = 0;
     std::string chunk;
@@ -1172,21 +1201,26 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
             AppendLocateCsvRow((*queries)[start + i], resp.locations(i), &chunk);
             located += resp.locations(i).status() == v1::LOCATION_STATUS_OK;
           }
-          sink << chunk;
-          return sink ? absl::OkStatus()
-                      : absl::InternalError(
-                            absl::StrCat(out_path.empty() ? "stdout" : tmp_path, ": cannot write"));
+          return write(chunk) ? absl::OkStatus()
+                              : absl::InternalError(absl::StrCat(
+                                    out_path.empty() ? "stdout" : out_path, ": cannot write"));
         },
         &answer);
-    if (s.ok() && !header_written) sink << kLocateCsvHeader;  // no pixels
-    if (!out_path.empty()) {
-      file.close();
-      if (s.ok() && !file) s = absl::InternalError(absl::StrCat(tmp_path, ": cannot write"));
-      if (s.ok() && std::rename(tmp_path.c_str(), out_path.c_str()) != 0) {
-        s = absl::InternalError(
-            absl::StrCat(out_path, ": cannot rename ", tmp_path, " to it: ", std::strerror(errno)));
+    if (s.ok() && !header_written && !write(kLocateCsvHeader)) {  // no pixels
+      s = absl::InternalError(
+          absl::StrCat(out_path.empty() ? "stdout" : out_path, ": cannot write"));
+    }
+    if (file != nullptr) {
+      if (std::fclose(file) != 0 && s.ok()) {
+        s = absl::InternalError(absl::StrCat(out_path, ": cannot write"));
       }
-      if (!s.ok()) std::remove(tmp_path.c_str());
+      if (!tmp_path.empty()) {
+        if (s.ok() && std::rename(tmp_path.c_str(), out_path.c_str()) != 0) {
+          s = absl::InternalError(absl::StrCat(out_path, ": cannot rename ", tmp_path,
+                                               " to it: ", std::strerror(errno)));
+        }
+        if (!s.ok()) std::remove(tmp_path.c_str());
+      }
     }
     if (!s.ok()) return fail(s);
     if (answer.mapper_stale) {

@@ -1760,6 +1760,22 @@ TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
   EXPECT_EQ(again.exit_code, 1);
   EXPECT_EQ(read_file(answers), written);
   EXPECT_EQ(files_in_dir().size(), before.size() + 1);
+  // An --out that is no regular file is written in place; one that cannot take the rows fails.
+  const auto to = [&](const std::string& out) {
+    std::vector<std::string> argv = to_stdout;
+    argv.insert(argv.end(), {"--out", out});
+    return RunCommand(argv);
+  };
+  CommandResult dev = to("/dev/stdout");
+  EXPECT_EQ(dev.exit_code, 0) << dev.err;
+  EXPECT_EQ(dev.out, written);
+  CommandResult full = to("/dev/full");
+  EXPECT_EQ(full.exit_code, 1);
+  EXPECT_NE(full.err.find("/dev/full: cannot write"), std::string::npos) << full.err;
+  CommandResult empty = to("");
+  EXPECT_EQ(empty.exit_code, 2);
+  EXPECT_NE(empty.err.find("--out: an empty path"), std::string::npos) << empty.err;
+  EXPECT_EQ(files_in_dir().size(), before.size() + 1);
   for (const char* bad : {"0", "-5", "many"}) {
     CommandResult refused = locate({"--batch_pixels", bad});
     EXPECT_EQ(refused.exit_code, 2) << bad;

@@ -335,6 +335,8 @@ class Client:
                 # Jittered, so that clients refused together do not all come back together.
                 time.sleep(backoff_s * random.uniform(0.5, 1.0))
                 backoff_s = min(2 * backoff_s, 1.0)
+                if self._closed:  # closed during the wait: the channel is gone
+                    raise RpcError("CANCELLED", "the client was closed", request_id)
         except grpc.RpcError as e:  # grpc.Call carries code() and details()
             # The server echoes the id in its initial metadata (as it logged it); a call that
             # never reached it has none: the id sent is the one to look for.
