@@ -409,12 +409,87 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
   return absl::OkStatus();
 }
 
+// "intrinsics", "road_model", ...
+std::string KindName(v1::ArtifactKind kind) {
+  return absl::AsciiStrToLower(absl::StripPrefix(v1::ArtifactKind_Name(kind), "ARTIFACT_KIND_"));
+}
+
 // "intrinsics cam-1", "site".
 std::string ArtifactName(const v1::ArtifactRef& ref) {
-  std::string kind(absl::StripPrefix(v1::ArtifactKind_Name(ref.kind()), "ARTIFACT_KIND_"));
-  return absl::StrCat(absl::AsciiStrToLower(kind),
-                      ref.sensor_id().empty() ? "" : " " + ref.sensor_id());
+  return absl::StrCat(KindName(ref.kind()), ref.sensor_id().empty() ? "" : " " + ref.sensor_id());
 }
+
+// Where locate writes its rows: stdout, or --out. An --out that is a regular file (or new) is
+// written to a temporary file beside it (mkstemp) renamed by Finish, so that a failed call (a
+// recalibration between batches, a lost server) leaves no half-written answer and an earlier one
+// as it was; any other --out (/dev/stdout, a pipe, a symlink) is written in place, and stdout
+// keeps the rows written before a failure.
+class LocateOutput {
+ public:
+  explicit LocateOutput(std::ostream* stdout_stream) : stdout_(stdout_stream) {}
+  LocateOutput(const LocateOutput&) = delete;
+  LocateOutput& operator=(const LocateOutput&) = delete;
+  ~LocateOutput() {  // not finished: the temporary file goes
+    if (file_ != nullptr) std::fclose(file_);
+    if (!tmp_path_.empty()) std::remove(tmp_path_.c_str());
+  }
+
+  absl::Status Open(const std::string& path) {
+    path_ = path;
+    std::error_code ec;
+    const std::filesystem::file_type type = std::filesystem::symlink_status(path, ec).type();
+    if (type == std::filesystem::file_type::not_found ||
+        type == std::filesystem::file_type::regular) {
+      std::string tmp = path + ".XXXXXX";
+      const int fd = ::mkstemp(tmp.data());
+      if (fd < 0) {
+        return absl::InternalError(
+            absl::StrCat(path, ": cannot write beside it: ", std::strerror(errno)));
+      }
+      tmp_path_ = tmp;
+      const mode_t mask = ::umask(0);
+      ::umask(mask);
+      ::fchmod(fd, 0666 & ~mask);  // as a file the shell would create; mkstemp gives 0600
+      file_ = ::fdopen(fd, "wb");
+      if (file_ == nullptr) ::close(fd);
+    } else {
+      file_ = std::fopen(path.c_str(), "wb");
+    }
+    return file_ != nullptr ? absl::OkStatus() : CannotWrite();
+  }
+
+  absl::Status Write(const std::string& text) {
+    const bool ok = file_ == nullptr
+                        ? static_cast<bool>(*stdout_ << text)
+                        : std::fwrite(text.data(), 1, text.size(), file_) == text.size();
+    return ok ? absl::OkStatus() : CannotWrite();
+  }
+
+  // Closes the file and, for a temporary one, renames it onto --out.
+  absl::Status Finish() {
+    if (file_ == nullptr) return absl::OkStatus();
+    const bool closed = std::fclose(file_) == 0;
+    file_ = nullptr;
+    if (!closed) return CannotWrite();
+    if (tmp_path_.empty()) return absl::OkStatus();
+    if (std::rename(tmp_path_.c_str(), path_.c_str()) != 0) {
+      return absl::InternalError(
+          absl::StrCat(path_, ": cannot rename ", tmp_path_, " to it: ", std::strerror(errno)));
+    }
+    tmp_path_.clear();
+    return absl::OkStatus();
+  }
+
+ private:
+  absl::Status CannotWrite() const {
+    return absl::InternalError(absl::StrCat(path_.empty() ? "stdout" : path_, ": cannot write"));
+  }
+
+  std::ostream* stdout_;
+  std::string path_;      // empty: stdout
+  std::string tmp_path_;  // the temporary file until Finish renames it
+  FILE* file_ = nullptr;
+};
 
 // Makes current again, newest first, the version before each one this run published: its
 // predecessor was current when the run published it (calibrate assumes no other writer of the
@@ -930,9 +1005,6 @@ std::string FormatSite(const v1::GetSiteResponse& r) {
     absl::StrAppend(&out, "  camera ", c.id(), " -> lidar ", c.lidar_id(), "\n");
   }
   for (const v1::LidarConfig& l : s.lidars()) absl::StrAppend(&out, "  lidar ", l.id(), "\n");
-  auto kind_name = [](v1::ArtifactKind kind) {  // "intrinsics", "road_model", ...
-    return absl::AsciiStrToLower(absl::StripPrefix(v1::ArtifactKind_Name(kind), "ARTIFACT_KIND_"));
-  };
   auto sensor = [](const v1::ArtifactRef& ref) {
     return ref.sensor_id().empty() ? std::string("-") : ref.sensor_id();
   };
@@ -940,7 +1012,7 @@ std::string FormatSite(const v1::GetSiteResponse& r) {
   // Each column as wide as its longest entry: sensor ids are the site's own (center_camera).
   size_t kind_w = 8, sensor_w = 6, current_w = 7, count_w = 8;  // the headers' widths
   auto widen = [&](const v1::ArtifactRef& ref) {
-    kind_w = std::max(kind_w, kind_name(ref.kind()).size());
+    kind_w = std::max(kind_w, KindName(ref.kind()).size());
     sensor_w = std::max(sensor_w, sensor(ref).size());
     current_w = std::max(current_w, version(ref).size());
   };
@@ -961,9 +1033,9 @@ std::string FormatSite(const v1::GetSiteResponse& r) {
          std::map<std::string, double>(m.metrics().begin(), m.metrics().end())) {
       metrics.push_back(absl::StrFormat("%s=%.4g", k, v));
     }
-    const std::string row = absl::StrFormat(
-        "  %-*s %-*s %*s %*u  %s", kw, kind_name(m.ref().kind()), sw, sensor(m.ref()), cw,
-        version(m.ref()), nw, a.version_count(), absl::StrJoin(metrics, " "));
+    const std::string row = absl::StrFormat("  %-*s %-*s %*s %*u  %s", kw, KindName(m.ref().kind()),
+                                            sw, sensor(m.ref()), cw, version(m.ref()), nw,
+                                            a.version_count(), absl::StrJoin(metrics, " "));
     absl::StrAppend(&out, absl::StripTrailingAsciiWhitespace(row), "\n");  // no metrics: no blanks
     if (a.stale()) absl::StrAppend(&out, under_sensor, "STALE: ", a.stale_reason(), "\n");
   }
@@ -971,9 +1043,8 @@ std::string FormatSite(const v1::GetSiteResponse& r) {
     // A damaged pixel table is mended by training the mapper again (the registry then writes the
     // table afresh); a damaged version file by restoring an intact version.
     const bool table = absl::StartsWith(d.error(), "pixel table: ");
-    absl::StrAppendFormat(&out, "  %-*s %-*s %*s  DAMAGED: %s (%s)\n", kw,
-                          kind_name(d.ref().kind()), sw, sensor(d.ref()), cw, version(d.ref()),
-                          d.error(),
+    absl::StrAppendFormat(&out, "  %-*s %-*s %*s  DAMAGED: %s (%s)\n", kw, KindName(d.ref().kind()),
+                          sw, sensor(d.ref()), cw, version(d.ref()), d.error(),
                           table ? "run TrainMapper again: roadcalib calibrate or batch"
                                 : "restore an intact version");
   }
@@ -1147,45 +1218,14 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
     if (!client.ok()) return fail(client.status());
     // Rows are written as their batch arrives: millions of pixels need no more memory than their
-    // queries. An --out that is a regular file (or new) is written to a temporary file beside it
-    // (mkstemp) renamed at the end, so that a failed call (a recalibration between batches, a
-    // lost server) leaves no half-written answer and an earlier one as it was; any other --out
-    // (/dev/stdout, a pipe, a symlink) is written in place, and stdout gets the rows of the
-    // batches before a failure.
-    std::string out_path, tmp_path;
-    FILE* file = nullptr;
+    // queries.
+    LocateOutput output(&out);
+    std::string out_path;
     if (auto it = flags->find("out"); it != flags->end()) {
       out_path = it->second;
       if (out_path.empty()) return fail(absl::InvalidArgumentError("--out: an empty path"), 2);
-      std::error_code ec;
-      const std::filesystem::file_type type = std::filesystem::symlink_status(out_path, ec).type();
-      if (type == std::filesystem::file_type::not_found ||
-          type == std::filesystem::file_type::regular) {
-        tmp_path = out_path + ".XXXXXX";
-        const int fd = ::mkstemp(tmp_path.data());
-        if (fd < 0) {
-          return fail(absl::InternalError(
-              absl::StrCat(out_path, ": cannot write beside it: ", std::strerror(errno))));
-        }
-        const mode_t mask = ::umask(0);
-        ::umask(mask);
-        ::fchmod(fd, 0666 & ~mask);  // as a file the shell would create; mkstemp gives 0600
-        file = ::fdopen(fd, "wb");
-      } else {
-        file = std::fopen(out_path.c_str(), "wb");
-      }
-      if (file == nullptr) {
-        if (!tmp_path.empty()) std::remove(tmp_path.c_str());
-        return fail(absl::InternalError(absl::StrCat(out_path, ": cannot write")));
-      }
+      if (absl::Status s = output.Open(out_path); !s.ok()) return fail(s);
     }
-    const auto write = [&](const std::string& text) {
-      if (file == nullptr) {
-        out << text;
-        return static_cast<bool>(out);
-      }
-      return std::fwrite(text.data(), 1, text.size(), file) == text.size();
-    };
     bool header_written = false;  // with the first answered batch: an error alone prints nothing
     int64_t located = 0;
     std::string chunk;
@@ -1201,27 +1241,11 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
             AppendLocateCsvRow((*queries)[start + i], resp.locations(i), &chunk);
             located += resp.locations(i).status() == v1::LOCATION_STATUS_OK;
           }
-          return write(chunk) ? absl::OkStatus()
-                              : absl::InternalError(absl::StrCat(
-                                    out_path.empty() ? "stdout" : out_path, ": cannot write"));
+          return output.Write(chunk);
         },
         &answer);
-    if (s.ok() && !header_written && !write(kLocateCsvHeader)) {  // no pixels
-      s = absl::InternalError(
-          absl::StrCat(out_path.empty() ? "stdout" : out_path, ": cannot write"));
-    }
-    if (file != nullptr) {
-      if (std::fclose(file) != 0 && s.ok()) {
-        s = absl::InternalError(absl::StrCat(out_path, ": cannot write"));
-      }
-      if (!tmp_path.empty()) {
-        if (s.ok() && std::rename(tmp_path.c_str(), out_path.c_str()) != 0) {
-          s = absl::InternalError(absl::StrCat(out_path, ": cannot rename ", tmp_path,
-                                               " to it: ", std::strerror(errno)));
-        }
-        if (!s.ok()) std::remove(tmp_path.c_str());
-      }
-    }
+    if (s.ok() && !header_written) s = output.Write(kLocateCsvHeader);  // no pixels
+    if (s.ok()) s = output.Finish();
     if (!s.ok()) return fail(s);
     if (answer.mapper_stale) {
       err << absl::StrFormat(
