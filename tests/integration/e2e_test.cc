@@ -103,6 +103,14 @@ Eigen::Vector2d HorizontalErrorEnu(double lat1, double lon1, double lat2, double
   return enu->ToEnu({lat2, lon2, 0}).head<2>();
 }
 
+// The whole file, bytes as they are ("" when it cannot be read).
+std::string ReadWholeFile(const fs::path& path) {
+  std::ifstream in(path, std::ios::binary);
+  std::stringstream ss;
+  ss << in.rdbuf();
+  return ss.str();
+}
+
 // Horizontal distance between two WGS84 points, metres.
 // A copy of bundle `from` at `to` whose site.yaml names site `new_id` instead of `old_id`.
 void CopyBundleAs(const std::string& from, const std::string& to, const std::string& old_id,
@@ -642,12 +650,10 @@ TEST_F(EndToEndTest, ReportOfTheCalibratedSite) {
   ASSERT_EQ(r.exit_code, 0) << r.err;
   std::cout << r.out;
   EXPECT_NE(r.out.find("camera cam-1: 4 figures"), std::string::npos) << r.out;
-  std::ifstream html(out + "/index.html");
-  std::stringstream page;
-  page << html.rdbuf();
+  const std::string page = ReadWholeFile(out + "/index.html");
   for (const char* f : {"cam-1_lidar_on_image.png", "cam-1_reprojection.png",
                         "cam-1_road_residuals.png", "cam-1_error_vs_range.png"}) {
-    EXPECT_NE(page.str().find(f), std::string::npos) << f;
+    EXPECT_NE(page.find(f), std::string::npos) << f;
     EXPECT_GT(fs::file_size(out + "/" + f), 20000u) << f;
   }
 
@@ -806,10 +812,7 @@ TEST_F(EndToEndTest, ImportsAndExportsRealCalibrations) {
   const std::string bad_dir = *dir_ + "/bad-extrinsic";
   fs::create_directories(bad_dir);
   {
-    std::ifstream src(data + "top_center_lidar-to-center_camera-extrinsic.json");
-    std::stringstream ss;
-    ss << src.rdbuf();
-    std::string text = ss.str();
+    std::string text = ReadWholeFile(data + "top_center_lidar-to-center_camera-extrinsic.json");
     const size_t at = text.find("0.0125908");
     ASSERT_NE(at, std::string::npos);
     text.replace(at, 9, "0.2125908");
@@ -1427,14 +1430,8 @@ TEST_F(EndToEndTest, AReplicaSeesEveryPublishAtOnceWhileItReusesASettledSite) {
   auto latest = a->ListVersions(lv);
   ASSERT_TRUE(latest.ok()) << latest.status();
   const uint64_t next = latest->versions(0).ref().version() + 1;
-  std::string bytes;
-  {
-    std::ifstream in(sensor_dir / absl::StrFormat("v%020d.rca", other->version()),
-                     std::ios::binary);
-    std::stringstream ss;
-    ss << in.rdbuf();
-    bytes = ss.str();
-  }
+  const std::string bytes =
+      ReadWholeFile(sensor_dir / absl::StrFormat("v%020d.rca", other->version()));
   auto art = server::Registry::Decode(bytes, "extrinsics");
   ASSERT_TRUE(art.ok()) << art.status();
   art->mutable_metadata()->mutable_ref()->set_version(next);
@@ -1693,19 +1690,19 @@ TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
     for (int i = 0; i < 6000; ++i)
       f << "p" << i << "," << 200 + i % 1500 << "," << 700 + i / 1500 << "\n";
   }
+  const std::vector<std::string> locate_argv = {BinDir() + "/roadcalib",
+                                                "locate",
+                                                "--server",
+                                                replica.address(),
+                                                "--site",
+                                                "e2e-site",
+                                                "--camera",
+                                                "cam-1",
+                                                "--pixels",
+                                                pixels};
   auto locate = [&](const std::vector<std::string>& extra) {
-    std::vector<std::string> argv = {BinDir() + "/roadcalib",
-                                     "locate",
-                                     "--server",
-                                     replica.address(),
-                                     "--site",
-                                     "e2e-site",
-                                     "--camera",
-                                     "cam-1",
-                                     "--pixels",
-                                     pixels,
-                                     "--out",
-                                     answers};
+    std::vector<std::string> argv = locate_argv;
+    argv.insert(argv.end(), {"--out", answers});
     argv.insert(argv.end(), extra.begin(), extra.end());
     return RunCommand(argv);
   };
@@ -1722,13 +1719,7 @@ TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
   EXPECT_EQ(files_in_dir(), before);
   CommandResult two = locate({"--batch_pixels", "5000"});
   ASSERT_EQ(two.exit_code, 0) << two.err;
-  const auto read_file = [](const std::string& path) {
-    std::ifstream in(path, std::ios::binary);
-    std::stringstream ss;
-    ss << in.rdbuf();
-    return ss.str();
-  };
-  const std::string written = read_file(answers);
+  const std::string written = ReadWholeFile(answers);
   EXPECT_EQ(std::count(written.begin(), written.end(), '\n'), 6001);  // and the header
   // The rows, written batch by batch as they arrive, are what the library's LocatePixels and
   // FormatLocateCsv give for the same pixels; stdout gets the same.
@@ -1742,23 +1733,13 @@ TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
                                    /*include_covariance=*/true, 5000);
   ASSERT_TRUE(rows.ok()) << rows.status();
   EXPECT_EQ(written, client::FormatLocateCsv(*rows));
-  std::vector<std::string> to_stdout = {BinDir() + "/roadcalib",
-                                        "locate",
-                                        "--server",
-                                        replica.address(),
-                                        "--site",
-                                        "e2e-site",
-                                        "--camera",
-                                        "cam-1",
-                                        "--pixels",
-                                        pixels,
-                                        "--batch_pixels",
-                                        "2500"};
+  std::vector<std::string> to_stdout = locate_argv;
+  to_stdout.insert(to_stdout.end(), {"--batch_pixels", "2500"});
   EXPECT_EQ(RunCommand(to_stdout).out, written);
   // A refused call leaves an earlier answer file as it was.
   CommandResult again = locate({});
   EXPECT_EQ(again.exit_code, 1);
-  EXPECT_EQ(read_file(answers), written);
+  EXPECT_EQ(ReadWholeFile(answers), written);
   EXPECT_EQ(files_in_dir().size(), before.size() + 1);
   // An --out that is no regular file is written in place; one that cannot take the rows fails.
   const auto to = [&](const std::string& out) {
@@ -1904,13 +1885,7 @@ TEST_F(EndToEndTest, ASiteWrittenAgainIsServedAfreshAndDeleteSiteRetiresIt) {
   fs::copy(site_dir, copy, fs::copy_options::recursive);
   const fs::path geo_file =
       copy / "georeference/lidar-1" / absl::StrFormat("v%020d.rca", geo_version);
-  std::string bytes;
-  {
-    std::ifstream in(geo_file, std::ios::binary);
-    std::stringstream ss;
-    ss << in.rdbuf();
-    bytes = ss.str();
-  }
+  const std::string bytes = ReadWholeFile(geo_file);
   auto geo = server::Registry::Decode(bytes, geo_file.string());
   ASSERT_TRUE(geo.ok()) << geo.status();
   v1::GeodeticPoint* origin = geo->mutable_georeference()->mutable_result()->mutable_origin();
