@@ -72,9 +72,11 @@ std::string CalibrationFingerprint(const v1::GetSiteResponse& site) {
 
 // The site is up to date: calibrated from the same digest, its artifacts those that calibration
 // left (a restored configuration or another bundle's run since would differ), a mapper per
-// camera, nothing stale or damaged. The pixel tables are read whole too: a damaged one is
-// otherwise seen only by the locate that maps it, and a skip would leave the camera broken.
-bool UpToDate(Client& client, const Bundle& b, const std::string& digest, double* reproj) {
+// camera, nothing stale or damaged, and (unless keep_outdated) nothing the server's algorithms
+// would now compute differently. The pixel tables are read whole too: a damaged one is otherwise
+// seen only by the locate that maps it, and a skip would leave the camera broken.
+bool UpToDate(Client& client, const Bundle& b, const std::string& digest, bool keep_outdated,
+              double* reproj) {
   v1::GetSiteRequest get;
   get.set_site_id(b.site.site_id());
   get.set_verify_pixel_tables(true);
@@ -88,7 +90,7 @@ bool UpToDate(Client& client, const Bundle& b, const std::string& digest, double
   }
   int mappers = 0;
   for (const v1::CurrentArtifact& a : site->artifacts()) {
-    if (a.stale()) return false;
+    if (a.stale() || (a.outdated() && !keep_outdated)) return false;
     mappers += a.metadata().ref().kind() == v1::ARTIFACT_KIND_MAPPER;
     if (a.metadata().ref().kind() == v1::ARTIFACT_KIND_EXTRINSICS && *reproj < 0) {
       if (auto m = a.metadata().metrics().find("mean_reprojection_error_px");
@@ -115,7 +117,7 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
   out.site_id = bundle->site.site_id();
   absl::StatusOr<std::string> digest = BundleDigest(dir, options.calibrate);
   if (!digest.ok()) return done("failed", std::string(digest.status().message()));
-  if (UpToDate(client, *bundle, *digest, &out.mean_reprojection_error_px)) {
+  if (UpToDate(client, *bundle, *digest, options.keep_outdated, &out.mean_reprojection_error_px)) {
     return done("skipped", "already calibrated from the same inputs");
   }
   // The chain republishes the configuration without the labels first (an empty value removes a
@@ -156,7 +158,7 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
     return done("failed", absl::StrCat("recording the inputs digest: ", r.status().message()));
   }
   double reproj = -1;
-  UpToDate(client, *bundle, *digest, &reproj);
+  UpToDate(client, *bundle, *digest, /*keep_outdated=*/true, &reproj);  // for its figure
   out.mean_reprojection_error_px = reproj;
   return done("ok", "");
 }

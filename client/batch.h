@@ -8,7 +8,9 @@
 // site configuration's labels once its chain completes, with a fingerprint of what the chain left
 // (the current artifacts' content digests); a site whose current configuration carries the same
 // digest and whose artifacts still match the fingerprint, with a mapper for every camera and
-// nothing stale or damaged (pixel tables read whole), is skipped. Bundles that share a site id fail
+// nothing stale, damaged (pixel tables read whole) or outdated (computed by an older algorithm
+// than the server's: GetSite's CurrentArtifact.outdated) is skipped; keep_outdated skips outdated
+// sites too. Bundles that share a site id fail
 // without running (which one would hold the site is a race). A site whose chain the server refuses
 // as busy (UNAVAILABLE) is run again after a back-off, up to `busy_retries` times. The site's other
 // labels and its paper_mode are kept (PutSiteRequest.keep_labels_and_mode). The report (one entry
@@ -38,6 +40,9 @@ struct BatchOptions {
   // busy_backoff_s doubling to 60 s, each jittered down to as little as half.
   int busy_retries = 6;
   double busy_backoff_s = 2;
+  // Skip a site calibrated from the same inputs even when the server's algorithms would now
+  // compute some of it differently (after an upgrade, to recalibrate the fleet in stages).
+  bool keep_outdated = false;
 };
 
 struct BatchSite {

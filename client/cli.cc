@@ -54,15 +54,18 @@ const Command kCommands[] = {
     {"batch",
      "roadcalib batch --server ADDR --bundles DIR|LIST [--parallel N] [--report FILE.json]\n"
      "                [--mapper METHOD] [--mode best|paper] [--deadline_s S]\n"
+     "                [--keep_outdated true]\n"
      "  Recalibrates many sites: DIR holds one bundle per subdirectory (or is one bundle), LIST\n"
      "  is a file of bundle paths (one a line, # comments, relative to the file). N sites run at\n"
      "  once (default 2). A site already calibrated from the same inputs (its configuration\n"
      "  records their digest) with nothing stale is skipped, so a rerun resumes. Prints progress\n"
      "  to stderr and a summary table; writes the JSON report (default batch-report.json).\n"
      "  Exit 0 when no site failed, 1 otherwise (the reason per site is in both).\n"
-     "  --quadric_patches, --fit_sampling_seed: as for calibrate (part of the inputs' digest)\n",
+     "  --quadric_patches, --fit_sampling_seed: as for calibrate (part of the inputs' digest)\n"
+     "  --keep_outdated true: skip such a site even when the server's algorithms changed since\n"
+     "                        (show's OUTDATED); by default it is recalibrated\n",
      {"server", "bundles", "parallel", "report", "mapper", "mode", "deadline_s", "quadric_patches",
-      "fit_sampling_seed"}},
+      "fit_sampling_seed", "keep_outdated"}},
     {"locate",
      "roadcalib locate --server ADDR --site ID --camera ID --pixels FILE.csv [--out FILE.csv]\n"
      "                 [--batch_pixels N] [--deadline_s S]\n"
@@ -91,8 +94,10 @@ const Command kCommands[] = {
     {"show",
      "roadcalib show --server ADDR --site ID\n"
      "  Describes a site: its sensors and the current version of each artifact, with stale\n"
-     "  flags, and what is damaged (version files; each mapper's pixel table, read whole). Exit\n"
-     "  1 when anything is damaged.\n",
+     "  flags, outdated ones (the server's algorithm for that step changed since: still served,\n"
+     "  but the step would now give another result; batch recalibrates them), and what is\n"
+     "  damaged (version files; each mapper's pixel table, read whole). Exit 1 when anything is\n"
+     "  damaged.\n",
      {"server", "site"}},
     {"health",
      "roadcalib health --server ADDR [--timeout_s S]\n"
@@ -1038,6 +1043,9 @@ std::string FormatSite(const v1::GetSiteResponse& r) {
                                             a.version_count(), absl::StrJoin(metrics, " "));
     absl::StrAppend(&out, absl::StripTrailingAsciiWhitespace(row), "\n");  // no metrics: no blanks
     if (a.stale()) absl::StrAppend(&out, under_sensor, "STALE: ", a.stale_reason(), "\n");
+    if (a.outdated()) {
+      absl::StrAppend(&out, under_sensor, "OUTDATED: ", a.outdated_reason(), "\n");
+    }
   }
   for (const v1::DamagedVersion& d : r.damaged_artifacts()) {
     // A damaged pixel table is mended by training the mapper again (the registry then writes the
@@ -1173,6 +1181,11 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       }
       if (auto it = flags->find("deadline_s"); it != flags->end()) {
         bo.client.calibrate_deadline_s = std::atof(it->second.c_str());
+      }
+      if (auto it = flags->find("keep_outdated"); it != flags->end()) {
+        if (!absl::SimpleAtob(it->second, &bo.keep_outdated)) {
+          return fail(absl::InvalidArgumentError("--keep_outdated: true or false"), 2);
+        }
       }
       absl::StatusOr<std::vector<BatchSite>> sites = RunBatch(bo, err);
       if (!sites.ok()) {

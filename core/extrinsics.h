@@ -63,6 +63,12 @@ struct ExtrinsicsResult {
   std::string degeneracy_note;  // human-readable, empty when fine
 };
 
+// The version of SolveExtrinsics (its solvers, the outlier rejection and the covariance): bumped
+// whenever a change makes it give another result for the same inputs and options. An artifact
+// records the version that computed it; a server whose version is newer reports the artifact
+// `outdated`, and `roadcalib batch` computes it again.
+inline constexpr int kExtrinsicsAlgorithm = 1;
+
 // INVALID_ARGUMENT for cones that no pose explains: collinear, fewer than 6 inliers, a wrong
 // association too many, an inlier behind the camera or past the lens's field.
 absl::StatusOr<ExtrinsicsResult> SolveExtrinsics(const CameraIntrinsics& intrinsics,

@@ -51,6 +51,12 @@ struct GeoreferenceResult {
   std::string note;  // how a degenerate layout was handled; empty when fine
 };
 
+// The version of Georeference (its fits and weights): bumped whenever a change makes it give
+// another result for the same inputs and options. An artifact records the version that computed it;
+// a server whose version is newer reports the artifact `outdated`, and `roadcalib batch` computes
+// it again.
+inline constexpr int kGeoreferenceAlgorithm = 1;
+
 // >= 4 non-collinear points. Origin default: the mean of the control points' WGS84 coordinates.
 // INVALID_ARGUMENT names the field ("points[2].wgs84.lat_deg: not finite"). Collinear means an
 // RMS spread across the line below 0.5 m (or below 1e-3 of the largest spread), in the LiDAR or in

@@ -56,6 +56,12 @@ struct IntrinsicsResult {
   std::vector<std::string> skipped_reasons;   // parallel to skipped_views
 };
 
+// The version of CalibrateFromCorners and CalibrateFromImages (Zhang's method, the corner
+// refinement, the view selection): bumped whenever a change makes it give another result for the
+// same inputs and options. An artifact records the version that computed it; a server whose
+// version is newer reports the artifact `outdated`, and `roadcalib batch` computes it again.
+inline constexpr int kIntrinsicsAlgorithm = 1;
+
 absl::StatusOr<IntrinsicsResult> CalibrateFromCorners(const CheckerboardSpec& board,
                                                       int image_width_px, int image_height_px,
                                                       const std::vector<CornerView>& views,

@@ -109,6 +109,13 @@ struct MapperModel {
   MapperReport report;
 };
 
+// The version of TrainMapper (the learners' training, the pixel table's build): bumped whenever a
+// change makes it give another result for the same inputs and options. A mapper records the
+// version that computed it; a server whose version is newer reports it `outdated`, and
+// `roadcalib batch` trains it again. (A table of another uncertainty rule, kUncertaintyModel
+// below, is not used at all, and its mapper is stale.)
+inline constexpr int kMapperAlgorithm = 1;
+
 absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
                                         const Eigen::Isometry3d& T_camera_lidar,
                                         const RoadModel& road, const MapperOptions& options);

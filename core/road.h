@@ -195,6 +195,12 @@ struct RoadModel {
   double coverage = 0;  // observed / (observed + filled)
 };
 
+// The version of FitRoad (segmentation, plane fits, levels, interpolation, filling): bumped
+// whenever a change makes it give another result for the same inputs and options. An artifact
+// records the version that computed it; a server whose version is newer reports the artifact
+// `outdated`, and `roadcalib batch` computes it again.
+inline constexpr int kRoadFitAlgorithm = 1;
+
 // INVALID_ARGUMENT "no road surface found: ..." for a scan in which no road is found.
 absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOptions& options);
 

@@ -1220,6 +1220,43 @@ TEST(FitRoadTest, Deterministic) {
   EXPECT_GT(apart_m.back(), 0);                   // the seed takes effect (0.20 m)
 }
 
+// A change that moves FitRoad's result must bump kRoadFitAlgorithm, or servers keep calling road
+// models of the old algorithm current and `roadcalib batch` never refits them. The digest of a
+// fixed scan's surface (heights to the millimetre on a 0.5 m grid, and the cells' states) is
+// recorded with the version: when it changes, bump the version and record the new digest.
+TEST(FitRoadTest, ItsResultIsPinnedToItsAlgorithmVersion) {
+  const Scan small = MakeScan(24, 0.5, 0.02, 3);
+  absl::StatusOr<RoadModel> model = FitRoad(small.cloud, RoadFitOptions{});
+  ASSERT_TRUE(model.ok()) << model.status();
+  absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*model);
+  ASSERT_TRUE(surface.ok()) << surface.status();
+  uint64_t digest = 1469598103934665603ull;  // FNV-1a, 64 bits: the same on every platform
+  auto mix = [&digest](int64_t v) {
+    for (int i = 0; i < 8; ++i) {
+      digest = (digest ^ static_cast<uint8_t>(v >> (8 * i))) * 1099511628211ull;
+    }
+  };
+  int heights = 0;
+  for (double x = -40; x <= 40; x += 0.5) {
+    for (double y = -40; y <= 40; y += 0.5) {
+      const std::optional<double> z = surface->HeightAt(x, y);
+      mix(z ? std::llround(*z * 1000) : std::numeric_limits<int64_t>::min());
+      heights += z.has_value();
+    }
+  }
+  for (uint8_t s : model->cell_state) mix(s);
+  ASSERT_GT(heights, 1000);
+  char hex[17];
+  std::snprintf(hex, sizeof(hex), "%016llx", static_cast<unsigned long long>(digest));
+  std::printf("FitRoad/%d on the 24-ring scan: %d heights, digest %s\n", kRoadFitAlgorithm, heights,
+              hex);
+  EXPECT_EQ(kRoadFitAlgorithm, 1);
+  EXPECT_STREQ(hex, "ee887126d6470629")
+      << "FitRoad's result for the same scan and options changed: bump kRoadFitAlgorithm "
+         "(core/road.h), so that road models of the old algorithm are reported outdated, and "
+         "record the new version and digest here";
+}
+
 TEST(FitRoadTest, Errors) {
   RoadFitOptions options;
   absl::StatusOr<RoadModel> m = FitRoad({}, options);

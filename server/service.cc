@@ -10,6 +10,7 @@
 #include <set>
 
 #include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
@@ -17,9 +18,11 @@
 #include "absl/strings/strip.h"
 #include "core/camera.h"
 #include "core/extrinsics.h"
+#include "core/georeference.h"
 #include "core/image.h"
 #include "core/intrinsics.h"
 #include "core/json.h"
+#include "core/mapper.h"
 #include "core/pixel_table.h"
 #include "core/pointcloud_io.h"
 #include "core/road.h"
@@ -72,6 +75,49 @@ std::string Json(const google::protobuf::Message& m) {
   opts.always_print_primitive_fields = true;
   (void)google::protobuf::util::MessageToJsonString(m, &out, opts);
   return out;
+}
+
+// The step that computes an artifact of `kind` and the version of its algorithm this server runs
+// ("FitRoad/1"); empty for the site configuration, which a user writes.
+std::string AlgorithmOf(v1::ArtifactKind kind) {
+  switch (kind) {
+    case v1::ARTIFACT_KIND_INTRINSICS:
+      return absl::StrCat("CalibrateIntrinsics/", kIntrinsicsAlgorithm);
+    case v1::ARTIFACT_KIND_EXTRINSICS:
+      return absl::StrCat("SolveExtrinsics/", kExtrinsicsAlgorithm);
+    case v1::ARTIFACT_KIND_GEOREFERENCE:
+      return absl::StrCat("Georeference/", kGeoreferenceAlgorithm);
+    case v1::ARTIFACT_KIND_ROAD_MODEL:
+      return absl::StrCat("FitRoad/", kRoadFitAlgorithm);
+    case v1::ARTIFACT_KIND_MAPPER:
+      return absl::StrCat("TrainMapper/", kMapperAlgorithm);
+    default:
+      return "";
+  }
+}
+
+// Why an artifact is outdated (a step of this server would compute it differently), or empty.
+// A user's values (PutIntrinsics, PutExtrinsics: their parameters name the source) are never
+// outdated; an artifact computed before versions were recorded is. One computed by a newer
+// algorithm than this server's (a replica not yet upgraded, in a rolling update) is not: this
+// server cannot do better.
+std::string OutdatedReason(const v1::ArtifactMetadata& m) {
+  const std::string current = AlgorithmOf(m.ref().kind());
+  if (current.empty() || absl::StrContains(m.parameters_json(), "\"source\":\"Put")) return "";
+  const absl::string_view step = absl::string_view(current).substr(0, current.find('/'));
+  int current_version = 0, stored_version = 0;
+  (void)absl::SimpleAtoi(absl::string_view(current).substr(step.size() + 1), &current_version);
+  const absl::string_view stored = m.algorithm();
+  absl::string_view rest = stored;
+  if (absl::ConsumePrefix(&rest, step) && absl::ConsumePrefix(&rest, "/") &&
+      absl::SimpleAtoi(rest, &stored_version) && stored_version >= current_version) {
+    return "";
+  }
+  return absl::StrCat("computed by ",
+                      stored.empty()
+                          ? absl::StrCat("an older ", step, " (before versions were recorded)")
+                          : std::string(stored),
+                      ", this server runs ", current, ": run ", step, " again to take its changes");
 }
 
 // A pixel table whose covariances follow another uncertainty rule than the ray cast's: it is not
@@ -645,6 +691,7 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
   m->set_inputs_sha256(DeterministicSha256Hex(req));
   m->set_parameters_json(Json(req.options()));
   m->set_server_version(kServerVersion);
+  m->set_algorithm(AlgorithmOf(v1::ARTIFACT_KIND_INTRINSICS));
   (*m->mutable_metrics())["rms_reprojection_error_px"] = result->rms_reprojection_error_px;
   (*m->mutable_metrics())["fx_std_px"] = result->fx_std_px;
   (*m->mutable_metrics())["fy_std_px"] = result->fy_std_px;
@@ -787,6 +834,7 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   used.set_lidar_noise_m(opts.lidar_noise_m);
   m->set_parameters_json(Json(used));
   m->set_server_version(kServerVersion);
+  m->set_algorithm(AlgorithmOf(v1::ARTIFACT_KIND_EXTRINSICS));
   (*m->mutable_metrics())["mean_reprojection_error_px"] = r->mean_reprojection_error_px;
   (*m->mutable_metrics())["max_reprojection_error_px"] = r->max_reprojection_error_px;
   (*m->mutable_metrics())["inliers"] = r->num_inliers;
@@ -899,6 +947,7 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
                       v1::GeoreferenceMethod_Name(method), v1::EnuModel_Name(enu),
                       opts.use_survey_sigmas ? "true" : "false"));
   m->set_server_version(kServerVersion);
+  m->set_algorithm(AlgorithmOf(v1::ARTIFACT_KIND_GEOREFERENCE));
   (*m->mutable_metrics())["rms_horizontal_m"] = r->rms_horizontal_m;
   (*m->mutable_metrics())["rms_vertical_m"] = r->rms_vertical_m;
   (*m->mutable_metrics())["max_horizontal_m"] = r->max_horizontal_m;
@@ -992,6 +1041,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   used.set_disable_minor_levels(!opts.minor_levels);
   m->set_parameters_json(Json(used));
   m->set_server_version(kServerVersion);
+  m->set_algorithm(AlgorithmOf(v1::ARTIFACT_KIND_ROAD_MODEL));
   (*m->mutable_metrics())["input_points"] = static_cast<double>(model->input_points);
   (*m->mutable_metrics())["road_points"] = static_cast<double>(model->road_points);
   (*m->mutable_metrics())["rms_residual_m"] = model->rms_residual_m;
@@ -1119,6 +1169,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   m->set_parameters_json(absl::StrCat("{\"method\":\"", v1::MapperMethod_Name(method),
                                       "\",\"options\":", Json(used), "}"));
   m->set_server_version(kServerVersion);
+  m->set_algorithm(AlgorithmOf(v1::ARTIFACT_KIND_MAPPER));
   if (model->method == MapperMethod::kRayCast) {
     if (resp->pixel_table_bytes() > 0) {
       (*m->mutable_metrics())["pixel_table_mb"] = resp->pixel_table_bytes() / 1e6;
@@ -1559,6 +1610,10 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
         reasons.push_back(absl::StrCat("its pixel table predates uncertainty model ",
                                        kUncertaintyModel, " (has ",
                                        art->mapper().uncertainty_model(), ")"));
+      }
+      if (std::string outdated = OutdatedReason(art->metadata()); !outdated.empty()) {
+        cur->set_outdated(true);
+        cur->set_outdated_reason(std::move(outdated));
       }
       if (!reasons.empty()) {
         cur->set_stale(true);

@@ -12,6 +12,8 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
+#include "core/georeference.h"
 #include "gtest/gtest.h"
 #include "server/convert.h"
 
@@ -357,6 +359,75 @@ TEST_F(ServiceTest, StalenessFollowsContentNotVersionNumbers) {
   }
   ASSERT_TRUE(registry_->Publish("s1", v1::ARTIFACT_KIND_EXTRINSICS, "cam-1", *old).ok());
   EXPECT_TRUE(extrinsics_stale(&reason));
+}
+
+// What a step computed records the algorithm version it ran; GetSite calls an artifact of an older
+// version (or of none: computed before versions were recorded) outdated, and leaves a user's
+// values and a newer replica's work alone.
+TEST_F(ServiceTest, ArtifactsOfAnOlderAlgorithmAreOutdated) {
+  PutSite("s1");
+  v1::PutIntrinsicsRequest intr;
+  intr.set_site_id("s1");
+  intr.set_camera_id("cam-1");
+  *intr.mutable_intrinsics() = Intrinsics(1920, 1080);
+  v1::PutIntrinsicsResponse iresp;
+  ASSERT_TRUE(service_->DoPutIntrinsics(intr, &iresp).ok());
+  EXPECT_EQ(iresp.metadata().algorithm(), "");
+  v1::GeoreferenceRequest geo;
+  geo.set_site_id("s1");
+  geo.set_lidar_id("lidar-1");
+  for (int i = 0; i < 5; ++i) {
+    v1::ControlPoint* p = geo.add_control_points();
+    p->set_id("p" + std::to_string(i));
+    p->mutable_point_lidar()->set_x_m(10 * i);
+    p->mutable_point_lidar()->set_y_m(7 * (i % 3));
+    p->mutable_wgs84()->set_lat_deg(48.2 + 1e-4 * i);
+    p->mutable_wgs84()->set_lon_deg(11.6 + 1e-4 * (i % 3));
+    p->mutable_wgs84()->set_alt_m(540);
+  }
+  v1::GeoreferenceResponse gresp;
+  ASSERT_TRUE(service_->DoGeoreference(geo, &gresp).ok());
+  const std::string current = absl::StrCat("Georeference/", kGeoreferenceAlgorithm);
+  EXPECT_EQ(gresp.metadata().algorithm(), current);
+
+  // The georeference as GetSite sees it, after republishing it with `algorithm`.
+  auto outdated = [&](const std::string& algorithm, std::string* reason) {
+    absl::StatusOr<v1::StoredArtifact> art =
+        registry_->ReadLatest("s1", v1::ARTIFACT_KIND_GEOREFERENCE, "lidar-1");
+    EXPECT_TRUE(art.ok()) << art.status();
+    art->mutable_metadata()->set_algorithm(algorithm);
+    EXPECT_TRUE(registry_->Publish("s1", v1::ARTIFACT_KIND_GEOREFERENCE, "lidar-1", *art).ok());
+    v1::GetSiteRequest get;
+    get.set_site_id("s1");
+    v1::GetSiteResponse site;
+    EXPECT_TRUE(service_->DoGetSite(get, &site).ok());
+    bool geo_outdated = false;
+    for (const v1::CurrentArtifact& a : site.artifacts()) {
+      const v1::ArtifactKind kind = a.metadata().ref().kind();
+      if (kind == v1::ARTIFACT_KIND_GEOREFERENCE) {
+        geo_outdated = a.outdated();
+        *reason = a.outdated_reason();
+        EXPECT_EQ(a.outdated(), !a.outdated_reason().empty());
+        EXPECT_FALSE(a.stale());  // served as it is: nothing it was built from changed
+      } else {
+        EXPECT_FALSE(a.outdated()) << ArtifactKind_Name(kind) << ": " << a.outdated_reason();
+      }
+    }
+    return geo_outdated;
+  };
+  std::string reason;
+  EXPECT_FALSE(outdated(current, &reason)) << reason;
+  EXPECT_FALSE(outdated(absl::StrCat("Georeference/", kGeoreferenceAlgorithm + 1), &reason))
+      << reason;
+  EXPECT_TRUE(outdated(absl::StrCat("Georeference/", kGeoreferenceAlgorithm - 1), &reason));
+  EXPECT_EQ(reason, absl::StrCat("computed by Georeference/", kGeoreferenceAlgorithm - 1,
+                                 ", this server runs ", current,
+                                 ": run Georeference again to take its changes"));
+  EXPECT_TRUE(outdated("", &reason));
+  EXPECT_NE(reason.find("an older Georeference (before versions were recorded)"), std::string::npos)
+      << reason;
+  EXPECT_TRUE(outdated("FitRoad/99", &reason));  // another step's name is no version of this one
+  EXPECT_TRUE(outdated("Georeference/x", &reason));
 }
 
 // A deleted site's history goes to the trash whole; the id then names nothing, and a new site of

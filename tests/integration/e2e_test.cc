@@ -31,6 +31,7 @@
 #include "core/geodesy.h"
 #include "core/georeference.h"
 #include "core/mapper.h"
+#include "core/road.h"
 #include "core/simulator.h"
 #include "gtest/gtest.h"
 #include "server/registry.h"
@@ -1208,6 +1209,39 @@ TEST_F(EndToEndTest, BatchCalibratesResumesAndReportsFailures) {
   labelled.mutable_site()->mutable_origin()->set_lat_deg(site->site().origin().lat_deg() + 1e-6);
   ASSERT_TRUE(c->PutSite(labelled).ok());
   EXPECT_NE(run31().find("\"calibrated\":1,\"skipped\":0"), std::string::npos);
+
+  // A road model computed by an older FitRoad (here: before versions were recorded), the same
+  // content: show calls it outdated, batch recalibrates the site unless told to keep it.
+  {
+    auto registry = server::Registry::Open(*dir_ + "/registry", false);
+    ASSERT_TRUE(registry.ok()) << registry.status();
+    auto road = (*registry)->ReadLatest("batch-31", v1::ARTIFACT_KIND_ROAD_MODEL, "lidar-1");
+    ASSERT_TRUE(road.ok()) << road.status();
+    EXPECT_EQ(road->metadata().algorithm(), absl::StrCat("FitRoad/", kRoadFitAlgorithm));
+    road->mutable_metadata()->clear_algorithm();
+    ASSERT_TRUE(
+        (*registry)->Publish("batch-31", v1::ARTIFACT_KIND_ROAD_MODEL, "lidar-1", *road).ok());
+  }
+  CommandResult show = RunCommand(
+      {BinDir() + "/roadcalib", "show", "--server", server_->address(), "--site", "batch-31"});
+  EXPECT_EQ(show.exit_code, 0) << show.err;
+  EXPECT_NE(show.out.find("OUTDATED: computed by an older FitRoad (before versions were "
+                          "recorded), this server runs FitRoad/"),
+            std::string::npos)
+      << show.out;
+  EXPECT_EQ(show.out.find("STALE"), std::string::npos) << show.out;
+  CommandResult kept =
+      RunCommand({BinDir() + "/roadcalib", "batch", "--server", server_->address(), "--bundles",
+                  root + "/site-31", "--report", report, "--keep_outdated", "true"});
+  EXPECT_EQ(kept.exit_code, 0) << kept.out << kept.err;
+  EXPECT_NE(read_report().find("\"calibrated\":0,\"skipped\":1"), std::string::npos);
+  EXPECT_NE(run31().find("\"calibrated\":1,\"skipped\":0"), std::string::npos);
+  site = c->GetSite(get);
+  ASSERT_TRUE(site.ok());
+  for (const v1::CurrentArtifact& a : site->artifacts()) {
+    EXPECT_FALSE(a.outdated()) << a.outdated_reason();
+  }
+  EXPECT_NE(run31().find("\"calibrated\":0,\"skipped\":1"), std::string::npos);
 
   // Two bundles of one site in one run: neither runs.
   const std::string dup = *dir_ + "/batch-dup";
