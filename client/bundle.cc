@@ -335,10 +335,14 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
 namespace {
 
 // What a step's RPC would answer, as `roadcalib calibrate` reports a failed step, after the file
-// it comes from.
+// it comes from. The refusal is INVALID_ARGUMENT; a check of another code says its own.
 absl::Status Refused(const std::string& file, absl::string_view step, const absl::Status& s) {
   return absl::InvalidArgumentError(
-      absl::StrCat(file, ": ", step, ": ", absl::StatusCodeToString(s.code()), ": ", s.message()));
+      absl::StrCat(file, ": ", step, ": ",
+                   s.code() == absl::StatusCode::kInvalidArgument
+                       ? ""
+                       : absl::StrCat(absl::StatusCodeToString(s.code()), ": "),
+                   s.message()));
 }
 
 // PutIntrinsics' checks (ReadBundle has applied ValidateIntrinsics).

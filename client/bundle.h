@@ -49,7 +49,8 @@ absl::StatusOr<std::string> ReadBundleSiteId(const std::string& dir);
 // What a calibration needs of a bundle beyond what reading it checks: the format's minimums (6
 // cones per pair, 4 control points per LiDAR), then what each step's RPC checks of its request
 // before it computes, with the server's own message after the file and the step
-// ("lidars/lidar-1/control_points.csv: Georeference: INVALID_ARGUMENT: control_points[1].id: ...").
+// ("lidars/lidar-1/control_points.csv: Georeference: control_points[1].id: ..."; an answer of
+// another code than INVALID_ARGUMENT names it).
 // Reads every scan. `roadcalib calibrate` runs it before its first call, so that a bundle the
 // server would refuse half way publishes nothing: a site's earlier calibration stays whole rather
 // than left with new intrinsics and stale extrinsics.

@@ -139,35 +139,33 @@ TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
   Write(dir_ / "lidars/lidar-1/control_points.csv",
         header + a + "0,0,-5\n" + b + "10,0,-5\n" + c + "20,0.001,-5\n" + d + "30,0,-5\n");
   expect_error(
-      "lidars/lidar-1/control_points.csv: Georeference: INVALID_ARGUMENT: control_points: the "
+      "lidars/lidar-1/control_points.csv: Georeference: control_points: the "
       "LiDAR points are (nearly) collinear");
   // 20 cm off the line is still a line to Georeference (it needs 0.5 m RMS across it).
   Write(dir_ / "lidars/lidar-1/control_points.csv",
         header + a + "0,0,-5\n" + b + "10,0.2,-5\n" + c + "20,0,-5\n" + d + "30,0.2,-5\n");
   expect_error("are (nearly) collinear");
   Write(dir_ / "lidars/lidar-1/control_points.csv", good + "d,31.2843,121.2111,nan,30,0,-5\n");
-  expect_error("Georeference: INVALID_ARGUMENT: control_points[3].wgs84.alt_m: not finite");
+  expect_error("Georeference: control_points[3].wgs84.alt_m: not finite");
   Write(dir_ / "lidars/lidar-1/control_points.csv", good + "b,31.2843,121.2111,4,30,0,-5\n");
-  expect_error(
-      "Georeference: INVALID_ARGUMENT: control_points[3].id: 'b' repeats control_points[1]");
+  expect_error("Georeference: control_points[3].id: 'b' repeats control_points[1]");
   Write(dir_ / "lidars/lidar-1/control_points.csv", good + d + "30,0,-5\n");
 
   Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones + "c9,1,2,3,1919.6,500\n");
   expect_error(
-      "pairs/cam-north__lidar-1/cones.csv: SolveExtrinsics: INVALID_ARGUMENT: "
+      "pairs/cam-north__lidar-1/cones.csv: SolveExtrinsics: "
       "correspondences[6].u_px/v_px: (1919.6, 500.0) is outside the 1920x1080 image");
   Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones + "c9,1,inf,3,100,500\n");
-  expect_error("SolveExtrinsics: INVALID_ARGUMENT: correspondences[6].point_lidar: not finite");
+  expect_error("SolveExtrinsics: correspondences[6].point_lidar: not finite");
   Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones + "c2,1,2,3,700,500\n");
-  expect_error("SolveExtrinsics: INVALID_ARGUMENT: correspondences[6].id: 'c2' repeats");
+  expect_error("SolveExtrinsics: correspondences[6].id: 'c2' repeats");
   Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones);
 
   // A scan of no points, where FitRoad would refuse it.
   Write(dir_ / "lidars/lidar-1/road.pcd",
         "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\n"
         "COUNT 1 1 1 1\nWIDTH 0\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 0\nDATA ascii\n");
-  expect_error(
-      "lidars/lidar-1/road.pcd: FitRoad: INVALID_ARGUMENT: points_xyzi: empty (no points to fit)");
+  expect_error("lidars/lidar-1/road.pcd: FitRoad: points_xyzi: empty (no points to fit)");
 }
 
 // Excel's CSV starts with a byte-order mark; it must not glue itself to the first column's name.

@@ -239,8 +239,10 @@ std::string VersionOf(const v1::ArtifactMetadata& m) {
                       m.ref().version());
 }
 
+// The step's answer after its name. The status keeps the step's code, which the error line names
+// once ("roadcalib calibrate: INVALID_ARGUMENT: Georeference: control_points[1].id: ...").
 std::string Prefixed(const absl::Status& s, absl::string_view step) {
-  return absl::StrCat(step, ": ", absl::StatusCodeToString(s.code()), ": ", s.message());
+  return absl::StrCat(step, ": ", s.message());
 }
 
 }  // namespace

@@ -908,8 +908,8 @@ TEST_F(EndToEndTest, CliNamesTheMissingFile) {
 }
 
 // What the server answers when `step` gets the bundle's request, on a scratch site (with the
-// intrinsics SolveExtrinsics needs): "Georeference: INVALID_ARGUMENT: ...", as calibrate reports
-// it.
+// intrinsics SolveExtrinsics needs): "Georeference: control_points[1].id: ...", as calibrate
+// reports it after the code its error line names once.
 std::string ServerAnswer(Client& c, client::Bundle b, const std::string& step,
                          const std::string& scratch_site) {
   b.site.set_site_id(scratch_site);
@@ -955,7 +955,8 @@ std::string ServerAnswer(Client& c, client::Bundle b, const std::string& step,
     s = c.SolveExtrinsics(r).status();
   }
   EXPECT_FALSE(s.ok()) << step << " takes the request";
-  return absl::StrCat(step, ": ", absl::StatusCodeToString(s.code()), ": ", s.message());
+  EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
+  return absl::StrCat(step, ": ", s.message());
 }
 
 // A bundle the server would refuse at a later step than the first is refused before the first
@@ -1095,7 +1096,7 @@ TEST_F(EndToEndTest, CalibrateRestoresTheEarlierCalibrationWhenALaterStepFails) 
   CommandResult r = RunCommand(
       {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", bad});
   EXPECT_NE(r.exit_code, 0);
-  EXPECT_NE(r.err.find("SolveExtrinsics: INVALID_ARGUMENT: no pose explains"), std::string::npos)
+  EXPECT_NE(r.err.find("INVALID_ARGUMENT: SolveExtrinsics: no pose explains"), std::string::npos)
       << r.err;
   EXPECT_NE(r.err.find("(4 earlier version(s) made current again)"), std::string::npos) << r.err;
   EXPECT_NE(r.out.find("[restore] intrinsics cam-1: v1 current again (as v3)"), std::string::npos)
