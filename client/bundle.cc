@@ -7,6 +7,7 @@
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <map>
 #include <optional>
 #include <regex>
@@ -192,25 +193,39 @@ absl::Status CheckId(const std::string& id, const std::string& where) {
 
 }  // namespace
 
-absl::StatusOr<std::vector<QueryPixel>> ReadQueries(const std::string& path) {
-  absl::StatusOr<CsvTable> t = CsvTable::Read(path);
-  if (!t.ok()) return t.status();
-  if (absl::Status s = t->Require({"id", "u", "v"}); !s.ok()) return s;
-  std::vector<QueryPixel> out;
-  for (size_t r = 0; r < t->rows(); ++r) {
-    QueryPixel q;
-    absl::StatusOr<std::string> id = t->Str(r, "id");
-    absl::StatusOr<double> u = t->Num(r, "u");
-    absl::StatusOr<double> v = t->Num(r, "v");
+absl::StatusOr<QueryReader> QueryReader::Open(const std::string& path) {
+  absl::StatusOr<CsvReader> csv = CsvReader::Open(path);
+  if (!csv.ok()) return csv.status();
+  if (absl::Status s = csv->Require({"id", "u", "v"}); !s.ok()) return s;
+  return QueryReader(*std::move(csv));
+}
+
+absl::Status QueryReader::Next(size_t max_rows, std::vector<QueryPixel>* out) {
+  out->clear();
+  while (out->size() < max_rows) {
+    absl::StatusOr<bool> more = csv_.Next();
+    if (!more.ok()) return more.status();
+    if (!*more) break;
+    absl::StatusOr<std::string> id = csv_.Str("id");
+    absl::StatusOr<double> u = csv_.Num("u");
+    absl::StatusOr<double> v = csv_.Num("v");
     if (!id.ok()) return id.status();
     if (!u.ok()) return u.status();
     if (!v.ok()) return v.status();
     if (!std::isfinite(*u) || !std::isfinite(*v)) {
       return absl::InvalidArgumentError(
-          absl::StrCat(path, ":", t->Line(r), " (id ", *id, "): u/v not finite"));
+          absl::StrCat(csv_.name(), ":", csv_.line(), " (id ", *id, "): u/v not finite"));
     }
-    out.push_back({*id, *u, *v});
+    out->push_back({*std::move(id), *u, *v});
   }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::vector<QueryPixel>> ReadQueries(const std::string& path) {
+  absl::StatusOr<QueryReader> reader = QueryReader::Open(path);
+  if (!reader.ok()) return reader.status();
+  std::vector<QueryPixel> out;
+  if (absl::Status s = reader->Next(std::numeric_limits<size_t>::max(), &out); !s.ok()) return s;
   return out;
 }
 

@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "absl/status/statusor.h"
+#include "client/csv.h"
 #include "roadcalib/v1/calibration.pb.h"
 
 namespace roadcalib::client {
@@ -59,6 +60,23 @@ absl::Status CheckBundleForCalibration(const Bundle& bundle);
 // The LiDAR's scan as packed float32 x, y, z, intensity (the FitRoad wire format).
 absl::StatusOr<std::string> ReadLidarCloud(const BundleLidar& lidar, uint64_t* points = nullptr);
 
+// A queries CSV (columns id, u, v; the bundle's queries/<camera>.csv, or `roadcalib locate
+// --pixels`): INVALID_ARGUMENT naming file and line for a missing column, a malformed row or a
+// non-finite u/v.
 absl::StatusOr<std::vector<QueryPixel>> ReadQueries(const std::string& path);
+
+// The same file a batch at a time, with the same checks, so that millions of pixels need no
+// more memory than a batch: a malformed row is found when its batch is read.
+class QueryReader {
+ public:
+  static absl::StatusOr<QueryReader> Open(const std::string& path);
+  // The next up to max_rows queries, in the file's order, in *out (emptied first): empty at the
+  // end of the file.
+  absl::Status Next(size_t max_rows, std::vector<QueryPixel>* out);
+
+ private:
+  explicit QueryReader(CsvReader csv) : csv_(std::move(csv)) {}
+  CsvReader csv_;
+};
 
 }  // namespace roadcalib::client

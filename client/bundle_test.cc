@@ -2,6 +2,8 @@
 // columns, optional files, and errors that name the file at fault.
 #include "client/bundle.h"
 
+#include <unistd.h>
+
 #include <filesystem>
 #include <fstream>
 
@@ -186,6 +188,56 @@ TEST(CsvTest, ParsesAsTheSpecSays) {
   EXPECT_DOUBLE_EQ(*t->Num(1, "u"), -3);
   EXPECT_FALSE(CsvTable::Parse("a,b\n1,2,3\n", "x.csv").ok());
   EXPECT_FALSE(CsvTable::Parse("", "x.csv").ok());
+}
+
+// locate reads its queries a batch at a time: the batches hold what ReadQueries reads whole, in
+// order, and a bad row is refused with its line when its batch is read, not before.
+TEST(QueryReaderTest, ReadsInBatchesWhatReadQueriesReadsWhole) {
+  const fs::path path = fs::temp_directory_path() / ("rc_queries_" + std::to_string(getpid()));
+  std::string text = "\xEF\xBB\xBF# pixels\nid,v,u\n";
+  for (int i = 0; i < 25; ++i) {
+    text += absl::StrCat(i == 11 ? "\n# a gap\n" : "", "q", i, ",", 100 + i, ",", 0.5 * i, "\r\n");
+  }
+  std::ofstream(path) << text;
+  absl::StatusOr<std::vector<QueryPixel>> whole = ReadQueries(path.string());
+  ASSERT_TRUE(whole.ok()) << whole.status();
+  ASSERT_EQ(whole->size(), 25u);
+  EXPECT_EQ((*whole)[24].id, "q24");
+  EXPECT_DOUBLE_EQ((*whole)[24].u_px, 12);
+  EXPECT_DOUBLE_EQ((*whole)[24].v_px, 124);
+  absl::StatusOr<QueryReader> reader = QueryReader::Open(path.string());
+  ASSERT_TRUE(reader.ok()) << reader.status();
+  std::vector<QueryPixel> batch, all;
+  std::vector<size_t> sizes;
+  for (;;) {
+    ASSERT_TRUE(reader->Next(10, &batch).ok());
+    if (batch.empty()) break;
+    sizes.push_back(batch.size());
+    all.insert(all.end(), batch.begin(), batch.end());
+  }
+  EXPECT_EQ(sizes, (std::vector<size_t>{10, 10, 5}));
+  ASSERT_EQ(all.size(), whole->size());
+  for (size_t i = 0; i < all.size(); ++i) {
+    EXPECT_EQ(all[i].id, (*whole)[i].id);
+    EXPECT_EQ(all[i].u_px, (*whole)[i].u_px);
+    EXPECT_EQ(all[i].v_px, (*whole)[i].v_px);
+  }
+
+  std::ofstream(path) << "id,u,v\n"
+                      << "a,1,2\nb,3,4\nc,nan,6\n";
+  reader = QueryReader::Open(path.string());
+  ASSERT_TRUE(reader.ok()) << reader.status();
+  EXPECT_TRUE(reader->Next(2, &batch).ok());
+  EXPECT_EQ(batch.size(), 2u);
+  absl::Status bad = reader->Next(2, &batch);
+  EXPECT_EQ(bad.message(), absl::StrCat(path.string(), ":4 (id c): u/v not finite")) << bad;
+  EXPECT_EQ(ReadQueries(path.string()).status(), bad);
+  std::ofstream(path) << "id,u\n"
+                      << "a,1\n";
+  EXPECT_EQ(QueryReader::Open(path.string()).status().message(),
+            absl::StrCat(path.string(), ": missing column(s) v"));
+  fs::remove(path);
+  EXPECT_TRUE(absl::IsNotFound(QueryReader::Open(path.string()).status()));
 }
 
 }  // namespace

@@ -74,8 +74,9 @@ const Command kCommands[] = {
      "  horizontal_error_95_m,cov_ee_m2,cov_en_m2,cov_nn_m2 to --out (or stdout): the 95%\n"
      "  bound of the horizontal error (metres) and its covariance in ENU, m^2 (east-east,\n"
      "  east-north, north-north), empty where not estimated (learned mappers). Rows whose\n"
-     "  status is not ok leave the position columns empty. Rows are written as each call\n"
-     "  answers; a failed run leaves a file --out as it was (stdout: the rows before it).\n"
+     "  status is not ok leave the position columns empty. The pixels are read, and rows\n"
+     "  written, a batch at a time; a failed run (a malformed row: exit 2) leaves a file --out\n"
+     "  as it was (stdout: the rows before it).\n"
      "  --batch_pixels N  pixels per PixelToWGS84 call (default 10000); at most the server's\n"
      "                    --max_pixels_per_request\n"
      "  --deadline_s S    deadline of each of those calls, seconds (default 30; a smaller value\n"
@@ -560,25 +561,26 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
 }
 
 absl::Status LocatePixelsInBatches(Client& client, const std::string& site_id,
-                                   const std::string& camera_id,
-                                   const std::vector<QueryPixel>& pixels, bool include_covariance,
-                                   size_t batch_size, const LocatedBatchSink& sink,
-                                   LocateAnswer* answer) {
+                                   const std::string& camera_id, const QueryBatchSource& source,
+                                   bool include_covariance, size_t batch_size,
+                                   const LocatedBatchSink& sink, LocateAnswer* answer) {
   LocateAnswer got;
-  for (size_t start = 0; start < pixels.size(); start += batch_size) {
-    const size_t end = std::min(pixels.size(), start + batch_size);
+  std::vector<QueryPixel> batch;
+  for (size_t start = 0;; start += batch.size()) {
+    if (absl::Status s = source(batch_size, &batch); !s.ok()) return s;
+    if (batch.empty()) break;
     v1::PixelToWGS84Request req;
     req.set_site_id(site_id);
     req.set_camera_id(camera_id);
     req.set_include_horizontal_covariance(include_covariance);
-    for (size_t i = start; i < end; ++i) {
+    for (const QueryPixel& q : batch) {
       v1::Pixel* p = req.add_pixels();
-      p->set_u_px(pixels[i].u_px);
-      p->set_v_px(pixels[i].v_px);
+      p->set_u_px(q.u_px);
+      p->set_v_px(q.v_px);
     }
     absl::StatusOr<v1::PixelToWGS84Response> resp = client.PixelToWGS84(req);
     if (!resp.ok()) return resp.status();
-    if (static_cast<size_t>(resp->locations_size()) != end - start) {
+    if (static_cast<size_t>(resp->locations_size()) != batch.size()) {
       return absl::InternalError("PixelToWGS84 answered a different number of pixels");
     }
     if (start == 0) {
@@ -594,7 +596,7 @@ absl::Status LocatePixelsInBatches(Client& client, const std::string& site_id,
           resp->mapper_version(), resp->georeference_version()));
     }
     got.mapper_stale = got.mapper_stale || resp->mapper_stale();
-    if (absl::Status s = sink(start, *resp); !s.ok()) return s;
+    if (absl::Status s = sink(batch, *resp); !s.ok()) return s;
   }
   if (answer != nullptr) *answer = got;
   return absl::OkStatus();
@@ -607,12 +609,19 @@ absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::
                                                      LocateAnswer* answer) {
   std::vector<LocatedRow> rows;
   rows.reserve(pixels.size());
+  size_t next = 0;
   absl::Status s = LocatePixelsInBatches(
-      client, site_id, camera_id, pixels, include_covariance, batch_size,
-      [&](size_t start, const v1::PixelToWGS84Response& resp) {
-        for (int i = 0; i < resp.locations_size(); ++i) {
-          rows.push_back({pixels[start + i], resp.locations(i)});
-        }
+      client, site_id, camera_id,
+      [&](size_t max, std::vector<QueryPixel>* batch) {
+        const size_t end = next + std::min(max, pixels.size() - next);
+        batch->assign(pixels.begin() + next, pixels.begin() + end);
+        next = end;
+        return absl::OkStatus();
+      },
+      include_covariance, batch_size,
+      [&](const std::vector<QueryPixel>& batch, const v1::PixelToWGS84Response& resp) {
+        for (int i = 0; i < resp.locations_size(); ++i)
+          rows.push_back({batch[i], resp.locations(i)});
         return absl::OkStatus();
       },
       answer);
@@ -1228,12 +1237,13 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
         return fail(absl::InvalidArgumentError("--batch_pixels: a positive integer"), 2);
       }
     }
-    absl::StatusOr<std::vector<QueryPixel>> queries = ReadQueries(*pixels);
+    // The queries are read a batch at a time and each batch's rows written as it is answered:
+    // millions of pixels need no more memory than a batch. A malformed row is found when its
+    // batch is read: the call stops there (exit 2), as for a server's refusal of a batch.
+    absl::StatusOr<QueryReader> queries = QueryReader::Open(*pixels);
     if (!queries.ok()) return fail(queries.status(), 2);
     absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
     if (!client.ok()) return fail(client.status());
-    // Rows are written as their batch arrives: millions of pixels need no more memory than their
-    // queries.
     LocateOutput output(&out);
     std::string out_path;
     if (auto it = flags->find("out"); it != flags->end()) {
@@ -1242,18 +1252,25 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       if (absl::Status s = output.Open(out_path); !s.ok()) return fail(s);
     }
     bool header_written = false;  // with the first answered batch: an error alone prints nothing
-    int64_t located = 0;
+    int64_t located = 0, total = 0;
+    bool bad_query = false;  // the queries' file, not the call, failed: a usage error (exit 2)
     std::string chunk;
     LocateAnswer answer;
     absl::Status s = LocatePixelsInBatches(
-        **client, *site, *camera, *queries, /*include_covariance=*/true,
-        static_cast<size_t>(batch_pixels),
-        [&](size_t start, const v1::PixelToWGS84Response& resp) {
+        **client, *site, *camera,
+        [&](size_t max, std::vector<QueryPixel>* batch) {
+          absl::Status read = queries->Next(max, batch);
+          bad_query = !read.ok();
+          total += batch->size();
+          return read;
+        },
+        /*include_covariance=*/true, static_cast<size_t>(batch_pixels),
+        [&](const std::vector<QueryPixel>& batch, const v1::PixelToWGS84Response& resp) {
           chunk.clear();
           if (!header_written) chunk = kLocateCsvHeader;
           header_written = true;
           for (int i = 0; i < resp.locations_size(); ++i) {
-            AppendLocateCsvRow((*queries)[start + i], resp.locations(i), &chunk);
+            AppendLocateCsvRow(batch[i], resp.locations(i), &chunk);
             located += resp.locations(i).status() == v1::LOCATION_STATUS_OK;
           }
           return output.Write(chunk);
@@ -1261,7 +1278,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
         &answer);
     if (s.ok() && !header_written) s = output.Write(kLocateCsvHeader);  // no pixels
     if (s.ok()) s = output.Finish();
-    if (!s.ok()) return fail(s);
+    if (!s.ok()) return fail(s, bad_query ? 2 : 1);
     if (answer.mapper_stale) {
       err << absl::StrFormat(
           "warning: the mapper of site '%s' camera '%s' (v%d) is stale: an input it was built "
@@ -1270,7 +1287,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
           *site, *camera, answer.mapper_version, *site);
     }
     if (!out_path.empty()) {
-      err << absl::StrFormat("located %d of %d pixels -> %s\n", located, queries->size(), out_path);
+      err << absl::StrFormat("located %d of %d pixels -> %s\n", located, total, out_path);
     }
     return 0;
   }

@@ -44,16 +44,16 @@ struct LocateAnswer {
 // (PixelToWGS84Request.include_horizontal_covariance). ABORTED when two batches were answered by
 // different versions (the site was recalibrated during the call: positions of two calibrations
 // are not returned side by side); `answer`, if given, says what answered.
-// The same batches, each response handed to `sink` as it arrives (start: the index in `pixels` of
-// its first location), so that a caller can write millions of rows without holding them; a sink's
-// error stops the call.
-using LocatedBatchSink =
-    std::function<absl::Status(size_t start, const v1::PixelToWGS84Response& response)>;
+// The same batches, the pixels drawn from `source` a batch at a time and each response handed to
+// `sink` with its pixels as it arrives, so that a caller can locate millions of pixels without
+// holding them; an error of the source or the sink stops the call.
+using QueryBatchSource = std::function<absl::Status(size_t max, std::vector<QueryPixel>* batch)>;
+using LocatedBatchSink = std::function<absl::Status(const std::vector<QueryPixel>& batch,
+                                                    const v1::PixelToWGS84Response& response)>;
 absl::Status LocatePixelsInBatches(Client& client, const std::string& site_id,
-                                   const std::string& camera_id,
-                                   const std::vector<QueryPixel>& pixels, bool include_covariance,
-                                   size_t batch_size, const LocatedBatchSink& sink,
-                                   LocateAnswer* answer = nullptr);
+                                   const std::string& camera_id, const QueryBatchSource& source,
+                                   bool include_covariance, size_t batch_size,
+                                   const LocatedBatchSink& sink, LocateAnswer* answer = nullptr);
 absl::StatusOr<std::vector<LocatedRow>> LocatePixels(Client& client, const std::string& site_id,
                                                      const std::string& camera_id,
                                                      const std::vector<QueryPixel>& pixels,

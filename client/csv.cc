@@ -1,6 +1,7 @@
 #include "client/csv.h"
 
 #include <fstream>
+#include <limits>
 #include <sstream>
 
 #include "absl/strings/ascii.h"
@@ -13,7 +14,7 @@
 namespace roadcalib::client {
 namespace {
 
-std::vector<std::string> SplitLine(const std::string& line) {
+std::vector<std::string> SplitLine(absl::string_view line) {
   std::vector<std::string> out;
   for (absl::string_view f : absl::StrSplit(line, ',')) {
     std::string s(absl::StripAsciiWhitespace(f));
@@ -23,86 +24,149 @@ std::vector<std::string> SplitLine(const std::string& line) {
   return out;
 }
 
-}  // namespace
-
-absl::StatusOr<CsvTable> CsvTable::Read(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
-  std::stringstream ss;
-  ss << in.rdbuf();
-  return Parse(ss.str(), path);
-}
-
-absl::StatusOr<CsvTable> CsvTable::Parse(const std::string& text, const std::string& name) {
-  CsvTable t;
-  t.name_ = name;
-  bool have_header = false;
-  int line_no = 0;
-  size_t columns = 0;
-  absl::string_view body = text;
-  absl::ConsumePrefix(&body, "\xEF\xBB\xBF");  // a BOM would glue itself to the first column
-  for (absl::string_view raw : absl::StrSplit(body, '\n')) {
-    ++line_no;
-    std::string line(absl::StripTrailingAsciiWhitespace(raw));
-    const std::string stripped(absl::StripLeadingAsciiWhitespace(line));
-    if (stripped.empty() || stripped[0] == '#') continue;
-    std::vector<std::string> fields = SplitLine(line);
-    if (!have_header) {
-      for (size_t i = 0; i < fields.size(); ++i) {
-        const std::string col = absl::AsciiStrToLower(fields[i]);
-        if (col.empty()) {
-          return absl::InvalidArgumentError(
-              absl::StrCat(name, ":", line_no, ": empty column name in the header"));
-        }
-        if (!t.index_.emplace(col, i).second) {
-          return absl::InvalidArgumentError(
-              absl::StrCat(name, ":", line_no, ": duplicate column '", col, "'"));
-        }
-      }
-      columns = fields.size();
-      have_header = true;
-      continue;
-    }
-    if (fields.size() != columns) {
-      return absl::InvalidArgumentError(absl::StrCat(name, ":", line_no, ": ", fields.size(),
-                                                     " fields, the header has ", columns));
-    }
-    t.rows_.push_back(std::move(fields));
-    t.line_numbers_.push_back(line_no);
-  }
-  if (!have_header) return absl::InvalidArgumentError(absl::StrCat(name, ": no header row"));
-  return t;
-}
-
-absl::Status CsvTable::Require(const std::vector<std::string>& columns) const {
+absl::Status RequireColumns(const std::map<std::string, size_t>& index, const std::string& name,
+                            const std::vector<std::string>& columns) {
   std::vector<std::string> missing;
   for (const std::string& c : columns) {
-    if (!Has(c)) missing.push_back(c);
+    if (index.count(c) == 0) missing.push_back(c);
   }
   if (missing.empty()) return absl::OkStatus();
   return absl::InvalidArgumentError(
-      absl::StrCat(name_, ": missing column(s) ", absl::StrJoin(missing, ", ")));
+      absl::StrCat(name, ": missing column(s) ", absl::StrJoin(missing, ", ")));
+}
+
+absl::StatusOr<std::string> Cell(const std::map<std::string, size_t>& index,
+                                 const std::string& name, const std::vector<std::string>& row,
+                                 const std::string& column) {
+  auto it = index.find(column);
+  if (it == index.end()) {
+    return absl::InvalidArgumentError(absl::StrCat(name, ": missing column '", column, "'"));
+  }
+  return row[it->second];
+}
+
+absl::StatusOr<double> Number(const std::string& s, const std::string& name, int line,
+                              const std::string& column) {
+  double v = 0;
+  if (absl::AsciiStrToLower(s) == "nan") return std::numeric_limits<double>::quiet_NaN();
+  if (s.empty() || !absl::SimpleAtod(s, &v)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(name, ":", line, ": column '", column, "': '", s, "' is not a number"));
+  }
+  return v;
+}
+
+}  // namespace
+
+absl::StatusOr<CsvReader> CsvReader::Open(const std::string& path) {
+  auto in = std::make_unique<std::ifstream>(path, std::ios::binary);
+  if (!*in) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  return FromStream(std::move(in), path);
+}
+
+absl::StatusOr<CsvReader> CsvReader::FromStream(std::unique_ptr<std::istream> in,
+                                                const std::string& name) {
+  CsvReader r;
+  r.in_ = std::move(in);
+  r.name_ = name;
+  r.index_ = std::make_shared<std::map<std::string, size_t>>();
+  // The header is the first line that is neither blank nor a comment.
+  while (std::getline(*r.in_, r.raw_)) {
+    ++r.line_no_;
+    absl::string_view line = r.raw_;
+    if (r.line_no_ == 1) absl::ConsumePrefix(&line, "\xEF\xBB\xBF");  // else glued to column 1
+    line = absl::StripTrailingAsciiWhitespace(line);
+    const absl::string_view stripped = absl::StripLeadingAsciiWhitespace(line);
+    if (stripped.empty() || stripped[0] == '#') continue;
+    const std::vector<std::string> fields = SplitLine(line);
+    for (size_t i = 0; i < fields.size(); ++i) {
+      const std::string col = absl::AsciiStrToLower(fields[i]);
+      if (col.empty()) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(name, ":", r.line_no_, ": empty column name in the header"));
+      }
+      if (!r.index_->emplace(col, i).second) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(name, ":", r.line_no_, ": duplicate column '", col, "'"));
+      }
+    }
+    r.columns_ = fields.size();
+    return r;
+  }
+  if (r.in_->bad()) return absl::InvalidArgumentError(absl::StrCat(name, ": cannot be read"));
+  return absl::InvalidArgumentError(absl::StrCat(name, ": no header row"));
+}
+
+absl::StatusOr<bool> CsvReader::Next() {
+  while (std::getline(*in_, raw_)) {
+    ++line_no_;
+    const absl::string_view line = absl::StripTrailingAsciiWhitespace(raw_);
+    const absl::string_view stripped = absl::StripLeadingAsciiWhitespace(line);
+    if (stripped.empty() || stripped[0] == '#') continue;
+    fields_ = SplitLine(line);
+    if (fields_.size() != columns_) {
+      return absl::InvalidArgumentError(absl::StrCat(name_, ":", line_no_, ": ", fields_.size(),
+                                                     " fields, the header has ", columns_));
+    }
+    return true;
+  }
+  if (in_->bad()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(name_, ": cannot be read after line ", line_no_));
+  }
+  fields_.clear();
+  return false;
+}
+
+absl::Status CsvReader::Require(const std::vector<std::string>& columns) const {
+  return RequireColumns(*index_, name_, columns);
+}
+
+absl::StatusOr<std::string> CsvReader::Str(const std::string& column) const {
+  return Cell(*index_, name_, fields_, column);
+}
+
+absl::StatusOr<double> CsvReader::Num(const std::string& column) const {
+  absl::StatusOr<std::string> s = Str(column);
+  if (!s.ok()) return s.status();
+  return Number(*s, name_, line_no_, column);
+}
+
+absl::StatusOr<CsvTable> CsvTable::ReadAll(absl::StatusOr<CsvReader> reader) {
+  if (!reader.ok()) return reader.status();
+  CsvTable t;
+  t.name_ = reader->name();
+  t.index_ = reader->index_;
+  for (;;) {
+    absl::StatusOr<bool> more = reader->Next();
+    if (!more.ok()) return more.status();
+    if (!*more) break;
+    t.rows_.push_back(std::move(reader->fields_));
+    t.line_numbers_.push_back(reader->line());
+  }
+  return t;
+}
+
+absl::StatusOr<CsvTable> CsvTable::Read(const std::string& path) {
+  return ReadAll(CsvReader::Open(path));
+}
+
+absl::StatusOr<CsvTable> CsvTable::Parse(const std::string& text, const std::string& name) {
+  return ReadAll(CsvReader::FromStream(std::make_unique<std::istringstream>(text), name));
+}
+
+absl::Status CsvTable::Require(const std::vector<std::string>& columns) const {
+  return RequireColumns(*index_, name_, columns);
 }
 
 absl::StatusOr<std::string> CsvTable::Str(size_t row, const std::string& column) const {
-  auto it = index_.find(column);
-  if (it == index_.end()) {
-    return absl::InvalidArgumentError(absl::StrCat(name_, ": missing column '", column, "'"));
-  }
-  return rows_[row][it->second];
+  return Cell(*index_, name_, rows_[row], column);
 }
 
 absl::StatusOr<double> CsvTable::Num(size_t row, const std::string& column) const {
   absl::StatusOr<std::string> s = Str(row, column);
   if (!s.ok()) return s.status();
-  double v = 0;
-  const std::string lower = absl::AsciiStrToLower(*s);
-  if (lower == "nan") return std::numeric_limits<double>::quiet_NaN();
-  if (s->empty() || !absl::SimpleAtod(*s, &v)) {
-    return absl::InvalidArgumentError(absl::StrCat(name_, ":", line_numbers_[row], ": column '",
-                                                   column, "': '", *s, "' is not a number"));
-  }
-  return v;
+  return Number(*s, name_, line_numbers_[row], column);
 }
 
 absl::StatusOr<std::vector<double>> CsvTable::Nums(size_t row,

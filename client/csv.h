@@ -2,13 +2,53 @@
 // CSV as the site bundle defines it: a header row, columns in any order, extra columns ignored,
 // lines starting with '#' are comments, '.' is the decimal mark; a leading UTF-8 byte-order mark
 // (as spreadsheets write) is skipped. Errors name file, line, column.
+//
+// CsvTable holds a whole file; CsvReader reads one row at a time with the same rules and
+// messages, for files too large to hold (millions of query pixels).
+#include <istream>
 #include <map>
+#include <memory>
 #include <string>
 #include <vector>
 
 #include "absl/status/statusor.h"
 
 namespace roadcalib::client {
+
+class CsvReader {
+ public:
+  // NOT_FOUND for a missing file; INVALID_ARGUMENT (with file:line) for a malformed header or no
+  // header row.
+  static absl::StatusOr<CsvReader> Open(const std::string& path);
+  static absl::StatusOr<CsvReader> FromStream(std::unique_ptr<std::istream> in,
+                                              const std::string& name);
+
+  // Moves to the next data row: false at the end of the file, INVALID_ARGUMENT for a row whose
+  // field count is not the header's, or for a read error.
+  absl::StatusOr<bool> Next();
+  // The current row (after Next() returned true).
+  const std::vector<std::string>& fields() const { return fields_; }
+  int line() const { return line_no_; }  // its line number (1-based)
+
+  bool Has(const std::string& column) const { return index_->count(column) > 0; }
+  absl::Status Require(const std::vector<std::string>& columns) const;
+  // The current row's cell: INVALID_ARGUMENT when the column is missing (naming the file), or
+  // (Num) not a number; NaN/Inf are returned as parsed (callers and the server decide).
+  absl::StatusOr<std::string> Str(const std::string& column) const;
+  absl::StatusOr<double> Num(const std::string& column) const;
+  const std::string& name() const { return name_; }
+
+ private:
+  friend class CsvTable;
+  CsvReader() = default;
+  std::unique_ptr<std::istream> in_;
+  std::string name_;
+  std::shared_ptr<std::map<std::string, size_t>> index_;  // lower-case column -> position
+  size_t columns_ = 0;
+  int line_no_ = 0;
+  std::string raw_;
+  std::vector<std::string> fields_;
+};
 
 class CsvTable {
  public:
@@ -17,7 +57,7 @@ class CsvTable {
   static absl::StatusOr<CsvTable> Parse(const std::string& text, const std::string& name);
 
   size_t rows() const { return rows_.size(); }
-  bool Has(const std::string& column) const { return index_.count(column) > 0; }
+  bool Has(const std::string& column) const { return index_->count(column) > 0; }
   // INVALID_ARGUMENT when the column is missing (naming the file) or empty.
   absl::StatusOr<std::string> Str(size_t row, const std::string& column) const;
   // INVALID_ARGUMENT when missing or not a number; NaN/Inf are returned as parsed (callers and
@@ -32,8 +72,9 @@ class CsvTable {
   const std::string& name() const { return name_; }
 
  private:
+  static absl::StatusOr<CsvTable> ReadAll(absl::StatusOr<CsvReader> reader);
   std::string name_;
-  std::map<std::string, size_t> index_;
+  std::shared_ptr<const std::map<std::string, size_t>> index_;
   std::vector<std::vector<std::string>> rows_;
   std::vector<int> line_numbers_;
 };

@@ -1792,6 +1792,29 @@ TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
   EXPECT_EQ(empty.exit_code, 2);
   EXPECT_NE(empty.err.find("--out: an empty path"), std::string::npos) << empty.err;
   EXPECT_EQ(files_in_dir().size(), before.size() + 1);
+  // The queries are read a batch at a time: a malformed row in the second batch stops the call
+  // there as a usage error (exit 2) naming its line. --out is left as it was; stdout has the
+  // first batch's rows.
+  const std::string broken = *dir_ + "/broken-pixels.csv";
+  {
+    std::ifstream in(pixels);
+    std::ofstream f(broken);
+    std::string line;
+    for (int n = 0; std::getline(in, line); ++n) f << (n == 5500 ? "p5499,abc,700" : line) << "\n";
+  }
+  std::vector<std::string> from_broken = locate_argv;
+  from_broken.back() = broken;
+  from_broken.insert(from_broken.end(), {"--batch_pixels", "5000"});
+  CommandResult cut = RunCommand(from_broken);
+  EXPECT_EQ(cut.exit_code, 2);
+  EXPECT_EQ(cut.err, absl::StrCat("roadcalib locate: INVALID_ARGUMENT: ", broken,
+                                  ":5501: column 'u': 'abc' is not a number\n"));
+  EXPECT_EQ(cut.out, written.substr(0, written.find("\np5000,") + 1));
+  from_broken.insert(from_broken.end(), {"--out", answers});
+  cut = RunCommand(from_broken);
+  EXPECT_EQ(cut.exit_code, 2);
+  EXPECT_EQ(ReadWholeFile(answers), written);
+  EXPECT_EQ(files_in_dir().size(), before.size() + 2);  // and the broken queries
   for (const char* bad : {"0", "-5", "many"}) {
     CommandResult refused = locate({"--batch_pixels", bad});
     EXPECT_EQ(refused.exit_code, 2) << bad;
