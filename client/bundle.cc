@@ -255,9 +255,18 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
   try {
     if ((*site)["name"]) b.site.set_name((*site)["name"].as<std::string>());
     if (const YAML::Node o = (*site)["origin"]) {
-      b.site.mutable_origin()->set_lat_deg(o["lat"].as<double>());
-      b.site.mutable_origin()->set_lon_deg(o["lon"].as<double>());
-      b.site.mutable_origin()->set_alt_m(o["h"].as<double>());
+      // {lat, lon, h}: degrees, and the ellipsoidal height in metres, all three.
+      const std::string where = site_path + ": origin";
+      if (!o.IsMap()) return absl::InvalidArgumentError(where + ": must be {lat: , lon: , h: }");
+      absl::StatusOr<double> lat = YamlGet<double>(o, "lat", where);
+      absl::StatusOr<double> lon = YamlGet<double>(o, "lon", where);
+      absl::StatusOr<double> h = YamlGet<double>(o, "h", where);
+      for (const absl::StatusOr<double>* v : {&lat, &lon, &h}) {
+        if (!v->ok()) return v->status();
+      }
+      b.site.mutable_origin()->set_lat_deg(*lat);
+      b.site.mutable_origin()->set_lon_deg(*lon);
+      b.site.mutable_origin()->set_alt_m(*h);
     }
     const YAML::Node lidars = (*site)["lidars"];
     if (!lidars || !lidars.IsSequence() || lidars.size() == 0) {

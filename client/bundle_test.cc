@@ -104,6 +104,25 @@ TEST_F(BundleTest, ErrorsNameTheFile) {
   ASSERT_FALSE(b.ok());
   EXPECT_NE(b.status().message().find("cones.csv:2"), std::string::npos) << b.status();
 
+  // An origin without its height names the key, not yaml-cpp's "invalid node".
+  const fs::path site_yaml = dir_ / "site.yaml";
+  std::string site;
+  std::getline(std::ifstream(site_yaml), site, '\0');
+  const std::string with_h = "origin: {lat: 31.2840, lon: 121.2110, h: 4.5}";
+  ASSERT_NE(site.find(with_h), std::string::npos);
+  for (const auto& [origin, error] : std::vector<std::pair<std::string, std::string>>{
+           {"origin: {lat: 31.2840, lon: 121.2110}", "site.yaml: origin: missing key 'h'"},
+           {"origin: {lat: 31.2840, h: 4.5}", "site.yaml: origin: missing key 'lon'"},
+           {"origin: [31.2840, 121.2110, 4.5]", "site.yaml: origin: must be {lat: , lon: , h: }"},
+           {"origin: {lat: north, lon: 121.2110, h: 4.5}", "site.yaml: origin: key 'lat': "}}) {
+    std::string edited = site;
+    edited.replace(edited.find(with_h), with_h.size(), origin);
+    Write(site_yaml, edited);
+    b = ReadBundle(dir_.string());
+    ASSERT_FALSE(b.ok()) << origin;
+    EXPECT_NE(b.status().message().find(error), std::string::npos) << b.status();
+  }
+
   Write(dir_ / "site.yaml", "format: 2\nsite_id: x\n");
   b = ReadBundle(dir_.string());
   ASSERT_FALSE(b.ok());
