@@ -14,12 +14,15 @@
 #include <atomic>
 #include <cerrno>
 #include <cstring>
+#include <filesystem>
 #include <mutex>
 #include <random>
 
 #include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
 #include "absl/time/clock.h"
 #include "absl/time/time.h"
 #include "google/protobuf/io/coded_stream.h"
@@ -256,6 +259,28 @@ absl::StatusOr<std::unique_ptr<Registry>> Registry::Open(const std::string& root
       return absl::FailedPreconditionError(
           absl::StrCat("no registry at ", root, " (", format.status().message(), ")"));
     }
+    // A new registry only in an empty directory (or a fresh volume's lost+found, or what a
+    // replica starting beside this one has begun): a --registry that names some other directory
+    // (/var/lib for /var/lib/roadcalib) is refused rather than filled with a registry.
+    std::vector<std::string> foreign;
+    std::error_code ec;
+    for (const auto& e : std::filesystem::directory_iterator(root, ec)) {
+      const std::string name = e.path().filename().string();
+      if (name == "sites" || name == "lost+found" || absl::StartsWith(name, ".FORMAT.tmp-")) {
+        continue;
+      }
+      foreign.push_back(name);
+    }
+    if (!foreign.empty()) {
+      std::sort(foreign.begin(), foreign.end());
+      const size_t shown = std::min<size_t>(foreign.size(), 5);
+      return absl::FailedPreconditionError(absl::StrCat(
+          "no registry at ", root, ", and it is not empty (", foreign.size(),
+          " entries: ", absl::StrJoin(foreign.begin(), foreign.begin() + shown, ", "),
+          foreign.size() > shown ? ", ..." : "",
+          "): a new registry is made only in an empty directory; name the registry's own "
+          "directory, or an empty or new one"));
+    }
     if (absl::Status s = MkdirP(root + "/sites"); !s.ok()) return s;
     // Written via a temp name so that a racing replica never reads a half-written FORMAT.
     // A random suffix: replicas in containers all run as pid 1.
@@ -269,15 +294,11 @@ absl::StatusOr<std::unique_ptr<Registry>> Registry::Open(const std::string& root
     format = expected;
   }
   if (*format != expected) {
-    // fallthrough to the error below
-  } else {
-    SweepTempFiles(root + "/sites");
-  }
-  if (*format != expected) {
     return absl::FailedPreconditionError(
         absl::StrCat("registry at ", root, " has format '", absl::StripAsciiWhitespace(*format),
                      "', this server reads '", absl::StripAsciiWhitespace(expected), "'"));
   }
+  SweepTempFiles(root + "/sites");
   return std::unique_ptr<Registry>(new Registry(root));
 }
 

@@ -349,6 +349,29 @@ TEST_F(RegistryTest, FormatIsCheckedOnOpen) {
   EXPECT_NE(r.status().message().find("99"), std::string::npos);
 }
 
+// A new registry is made only in an empty directory: a --registry naming another directory with
+// files in it is refused, and nothing is written there. A fresh volume's lost+found is no obstacle.
+TEST_F(RegistryTest, ANewRegistryOnlyInAnEmptyDirectory) {
+  const std::string other = root_ + "/var-lib";
+  fs::create_directories(other + "/postgresql");
+  std::ofstream(other + "/notes.txt") << "not a registry\n";
+  auto r = Registry::Open(other, true);
+  EXPECT_TRUE(absl::IsFailedPrecondition(r.status())) << r.status();
+  EXPECT_EQ(r.status().message(),
+            absl::StrCat("no registry at ", other,
+                         ", and it is not empty (2 entries: notes.txt, postgresql): a new registry "
+                         "is made only in an empty directory; name the registry's own directory, "
+                         "or an empty or new one"));
+  std::set<std::string> left;
+  for (const auto& e : fs::directory_iterator(other)) left.insert(e.path().filename().string());
+  EXPECT_EQ(left, (std::set<std::string>{"notes.txt", "postgresql"}));
+  const std::string volume = root_ + "/volume";
+  fs::create_directories(volume + "/lost+found");
+  EXPECT_TRUE(Registry::Open(volume, true).ok());
+  EXPECT_TRUE(Registry::Open(root_ + "/new/deeper", true).ok());
+  EXPECT_TRUE(Registry::Open(volume, true).ok());  // a registry now: its own files are fine
+}
+
 // Writers in several processes never lose or overwrite a version.
 TEST_F(RegistryTest, ConcurrentWritersGetUniqueVersions) {
   ASSERT_TRUE(Registry::Open(root_, true).ok());
