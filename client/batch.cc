@@ -102,7 +102,9 @@ bool UpToDate(Client& client, const Bundle& b, const std::string& digest, bool k
   return mappers >= b.site.cameras_size();
 }
 
-BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& options) {
+// server_gone: shared by the run's workers, set once a server that went away did not come back.
+BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& options,
+                 std::atomic<bool>* server_gone) {
   BatchSite out;
   out.bundle = dir;
   const auto t0 = std::chrono::steady_clock::now();
@@ -124,17 +126,30 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
   // kept label), so an interrupted run is not mistaken for a finished one.
   (*bundle->site.mutable_labels())[kBatchDigestLabel] = "";
   (*bundle->site.mutable_labels())[kBatchCalibrationLabel] = "";
-  for (int attempt = 0;; ++attempt) {
+  for (int attempt = 0, restarts = 0;; ++attempt) {
     std::ostringstream log;
     absl::Status s = CalibrateBundle(client, *bundle, options.calibrate, log);
     if (s.ok()) break;
-    // A busy server (its queue of calibration steps full) is worth waiting for; nothing else is
-    // (an unreachable server or a registry error would cost minutes a site, each rerun from the
-    // start).
-    if (!absl::IsUnavailable(s) || !absl::StrContains(s.message(), "server busy") ||
-        attempt >= options.busy_retries) {
-      return done("failed", std::string(s.message()));
+    // A server that went away (a restart, a rolling update) cut the chain: once it answers again,
+    // the site runs again from the start, which is safe (each step publishes what the same inputs
+    // give). A registry error or a refused input would only fail again.
+    const bool busy = absl::IsUnavailable(s) && absl::StrContains(s.message(), "server busy");
+    if (!busy && (absl::IsUnavailable(s) || absl::IsCancelled(s))) {
+      if (restarts >= options.restart_retries || server_gone->load()) {
+        return done("failed", std::string(s.message()));
+      }
+      ++restarts;
+      if (absl::Status ready = client.WaitForReady(options.restart_wait_s); !ready.ok()) {
+        server_gone->store(true);
+        return done("failed", absl::StrFormat("%s (the server did not answer again within %g s)",
+                                              s.message(), options.restart_wait_s));
+      }
+      out.reruns.push_back(absl::StrCat("cut by ", absl::StatusCodeToString(s.code()), ": ",
+                                        s.message(), "; run again once the server answered"));
+      continue;
     }
+    // A busy server (its queue of calibration steps full) is worth waiting for, with a back-off.
+    if (!busy || attempt >= options.busy_retries) return done("failed", std::string(s.message()));
     // Jittered, so that sites refused together do not come back together.
     thread_local std::mt19937_64 rng(std::random_device{}());
     const double wait_s = std::min(60.0, options.busy_backoff_s * (1 << std::min(attempt, 5))) *
@@ -276,6 +291,7 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
   std::mutex mu;
   size_t finished = 0, failed = 0;
   absl::Status connect_error;
+  std::atomic<bool> server_gone{false};
   auto worker = [&] {
     absl::StatusOr<std::unique_ptr<Client>> client = Client::Connect(copt);
     if (client.ok()) {
@@ -293,7 +309,7 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
         results[i].status = "failed";
         results[i].reason = shared_site[i];
       } else {
-        results[i] = RunOne(**client, (*dirs)[i], options);
+        results[i] = RunOne(**client, (*dirs)[i], options, &server_gone);
       }
       std::lock_guard<std::mutex> lock(mu);
       ++finished;
@@ -302,9 +318,12 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
         const int width = 30;
         const int filled = static_cast<int>(width * finished / dirs->size());
         progress_out << absl::StrFormat(
-            "[%s%s] %d/%d sites, %d failed: %s %s\n", std::string(filled, '#'),
+            "[%s%s] %d/%d sites, %d failed: %s %s%s\n", std::string(filled, '#'),
             std::string(width - filled, ' '), finished, dirs->size(), failed,
-            results[i].site_id.empty() ? results[i].bundle : results[i].site_id, results[i].status);
+            results[i].site_id.empty() ? results[i].bundle : results[i].site_id, results[i].status,
+            results[i].reruns.empty() ? ""
+                                      : absl::StrCat(" (run again ", results[i].reruns.size(),
+                                                     " time(s): the server went away)"));
       }
     }
   };
@@ -351,6 +370,13 @@ std::string BatchReportJson(const std::vector<BatchSite>& sites) {
     if (s.mean_reprojection_error_px >= 0) {
       absl::StrAppend(&out, ",\"mean_reprojection_error_px\":",
                       absl::StrFormat("%.4f", s.mean_reprojection_error_px));
+    }
+    if (!s.reruns.empty()) {
+      out += ",\"reruns\":[";
+      for (size_t r = 0; r < s.reruns.size(); ++r) {
+        absl::StrAppend(&out, r ? "," : "", "\"", JsonEscape(s.reruns[r]), "\"");
+      }
+      out += "]";
     }
     out += "}";
     ok += s.status == "ok";

@@ -12,7 +12,8 @@
 // than the server's: GetSite's CurrentArtifact.outdated) is skipped; keep_outdated skips outdated
 // sites too. Bundles that share a site id fail
 // without running (which one would hold the site is a race). A site whose chain the server refuses
-// as busy (UNAVAILABLE) is run again after a back-off, up to `busy_retries` times. The site's other
+// as busy (UNAVAILABLE) is run again after a back-off, up to `busy_retries` times; one that a
+// server's restart cut is run again from the start once the server answers. The site's other
 // labels and its paper_mode are kept (PutSiteRequest.keep_labels_and_mode). The report (one entry
 // per site: status ok / skipped / failed, seconds, the reason of a failure, the extrinsics'
 // reprojection error) is printed as a table and written as JSON.
@@ -40,6 +41,11 @@ struct BatchOptions {
   // busy_backoff_s doubling to 60 s, each jittered down to as little as half.
   int busy_retries = 6;
   double busy_backoff_s = 2;
+  // Reruns of a site whose chain a server's restart cut (UNAVAILABLE other than busy, or CANCELLED
+  // by its drain), each once the server answers again within restart_wait_s. A server that does
+  // not is waited for once in the run: the sites after that fail at once.
+  int restart_retries = 2;
+  double restart_wait_s = 30;
   // Skip a site calibrated from the same inputs even when the server's algorithms would now
   // compute some of it differently (after an upgrade, to recalibrate the fleet in stages).
   bool keep_outdated = false;
@@ -52,6 +58,7 @@ struct BatchSite {
   double seconds = 0;
   std::string reason;                      // why it failed, or why it was skipped
   double mean_reprojection_error_px = -1;  // of the first camera, when known
+  std::vector<std::string> reruns;         // why the site's chain was run again, in order
 };
 
 // Bundle directories named by `bundles` (sorted), INVALID_ARGUMENT when none.

@@ -54,7 +54,7 @@ const Command kCommands[] = {
     {"batch",
      "roadcalib batch --server ADDR --bundles DIR|LIST [--parallel N] [--report FILE.json]\n"
      "                [--mapper METHOD] [--mode best|paper] [--deadline_s S]\n"
-     "                [--keep_outdated true]\n"
+     "                [--keep_outdated true] [--restart_wait_s S]\n"
      "  Recalibrates many sites: DIR holds one bundle per subdirectory (or is one bundle), LIST\n"
      "  is a file of bundle paths (one a line, # comments, relative to the file). N sites run at\n"
      "  once (default 2). A site already calibrated from the same inputs (its configuration\n"
@@ -63,9 +63,12 @@ const Command kCommands[] = {
      "  Exit 0 when no site failed, 1 otherwise (the reason per site is in both).\n"
      "  --quadric_patches, --fit_sampling_seed: as for calibrate (part of the inputs' digest)\n"
      "  --keep_outdated true: skip such a site even when the server's algorithms changed since\n"
-     "                        (show's OUTDATED); by default it is recalibrated\n",
+     "                        (show's OUTDATED); by default it is recalibrated\n"
+     "  A site whose chain a server's restart cut (UNAVAILABLE, or CANCELLED by its drain) runs\n"
+     "  again from the start once the server answers, waiting up to --restart_wait_s S (default\n"
+     "  30) once in the run: if it does not answer, that site and the rest fail.\n",
      {"server", "bundles", "parallel", "report", "mapper", "mode", "deadline_s", "quadric_patches",
-      "fit_sampling_seed", "keep_outdated"}},
+      "fit_sampling_seed", "keep_outdated", "restart_wait_s"}},
     {"locate",
      "roadcalib locate --server ADDR --site ID --camera ID --pixels FILE.csv [--out FILE.csv]\n"
      "                 [--batch_pixels N] [--deadline_s S]\n"
@@ -1192,6 +1195,12 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       }
       if (auto it = flags->find("deadline_s"); it != flags->end()) {
         bo.client.calibrate_deadline_s = std::atof(it->second.c_str());
+      }
+      if (auto it = flags->find("restart_wait_s"); it != flags->end()) {
+        if (!absl::SimpleAtod(it->second, &bo.restart_wait_s) || !(bo.restart_wait_s >= 0) ||
+            bo.restart_wait_s > 3600) {
+          return fail(absl::InvalidArgumentError("--restart_wait_s: seconds in [0, 3600]"), 2);
+        }
       }
       if (auto it = flags->find("keep_outdated"); it != flags->end()) {
         if (!absl::SimpleAtob(it->second, &bo.keep_outdated)) {

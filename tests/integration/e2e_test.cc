@@ -112,6 +112,12 @@ std::string ReadWholeFile(const fs::path& path) {
   return ss.str();
 }
 
+int CountOf(const std::string& text, const std::string& part) {
+  int n = 0;
+  for (size_t at = text.find(part); at != std::string::npos; at = text.find(part, at + 1)) ++n;
+  return n;
+}
+
 // Horizontal distance between two WGS84 points, metres.
 // A copy of bundle `from` at `to` whose site.yaml names site `new_id` instead of `old_id`.
 void CopyBundleAs(const std::string& from, const std::string& to, const std::string& old_id,
@@ -1255,6 +1261,66 @@ TEST_F(EndToEndTest, BatchCalibratesResumesAndReportsFailures) {
   json = read_report();
   EXPECT_NE(json.find("\"calibrated\":0,\"skipped\":0,\"failed\":2"), std::string::npos) << json;
   EXPECT_NE(json.find("is in 2 bundles of this run"), std::string::npos) << json;
+}
+
+// A server restarted while `batch` runs (a rolling update) cuts the chain of the site in flight:
+// batch runs that site again once the server answers, and every site ends calibrated. A server
+// that does not come back fails the site in flight after the wait, and the rest at once.
+TEST_F(EndToEndTest, BatchRidesOutAServerRestart) {
+  const std::string root = *dir_ + "/batch-restart", registry = *dir_ + "/restart-registry";
+  for (int seed : {41, 42, 43}) {
+    SimulatorOptions sim;
+    sim.seed = seed;
+    sim.site_id = absl::StrCat("restart-", seed);
+    ASSERT_TRUE(WriteSimulatedSite(sim, absl::StrCat(root, "/site-", seed)).ok());
+  }
+  ServerProcess replica;
+  ASSERT_TRUE(replica.Start(registry)) << replica.log();
+  const int port = replica.port();
+  const std::string report = *dir_ + "/restart-report.json";
+  CommandResult run;
+  std::thread batch([&] {
+    run = RunCommand({BinDir() + "/roadcalib", "batch", "--server", replica.address(), "--bundles",
+                      root, "--parallel", "1", "--report", report});
+  });
+  // Restart once the first site's chain has begun (its configuration is published first).
+  const auto t0 = std::chrono::steady_clock::now();
+  while (!fs::exists(registry + "/sites/restart-41") &&
+         std::chrono::steady_clock::now() - t0 < std::chrono::seconds(20)) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  EXPECT_EQ(replica.Stop(), 0);
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  ASSERT_TRUE(replica.Start(registry, {}, port)) << replica.log();
+  batch.join();
+  EXPECT_EQ(run.exit_code, 0) << run.out << run.err;
+  const std::string json = ReadWholeFile(report);
+  EXPECT_NE(json.find("\"calibrated\":3,\"skipped\":0,\"failed\":0"), std::string::npos) << json;
+  EXPECT_NE(json.find("\"reruns\":[\"cut by UNAVAILABLE: "), std::string::npos) << json;
+  EXPECT_NE(run.err.find("restart-41 ok (run again 1 time(s): the server went away)"),
+            std::string::npos)
+      << run.err;
+
+  // Gone for good: the site in flight fails after the wait, and the other two at once.
+  ASSERT_TRUE(fs::remove_all(registry + "/sites") > 0);
+  std::thread gone([&] {
+    run = RunCommand({BinDir() + "/roadcalib", "batch", "--server", replica.address(), "--bundles",
+                      root, "--parallel", "1", "--report", report, "--restart_wait_s", "2"});
+  });
+  const auto t1 = std::chrono::steady_clock::now();
+  while (!fs::exists(registry + "/sites/restart-41") &&
+         std::chrono::steady_clock::now() - t1 < std::chrono::seconds(20)) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+  EXPECT_EQ(replica.Stop(), 0);
+  gone.join();
+  EXPECT_EQ(run.exit_code, 1);
+  const std::string failed = ReadWholeFile(report);
+  EXPECT_NE(failed.find("\"calibrated\":0,\"skipped\":0,\"failed\":3"), std::string::npos)
+      << failed;
+  EXPECT_EQ(CountOf(failed, "(the server did not answer again within 2 s)"), 1) << failed;
+  std::cout << failed;
 }
 
 // A flipped byte in a calibrated site's pixel table: GetSite sees it only when asked to read the
