@@ -1297,7 +1297,8 @@ TEST_F(EndToEndTest, BatchRidesOutAServerRestart) {
   EXPECT_EQ(run.exit_code, 0) << run.out << run.err;
   const std::string json = ReadWholeFile(report);
   EXPECT_NE(json.find("\"calibrated\":3,\"skipped\":0,\"failed\":0"), std::string::npos) << json;
-  EXPECT_NE(json.find("\"reruns\":[\"cut by UNAVAILABLE: "), std::string::npos) << json;
+  // UNAVAILABLE once the server is gone, or CANCELLED for a step its drain cut.
+  EXPECT_NE(json.find("\"reruns\":[\"cut by "), std::string::npos) << json;
   EXPECT_NE(run.err.find("restart-41 ok (run again 1 time(s): the server went away)"),
             std::string::npos)
       << run.err;
