@@ -102,6 +102,23 @@ bool UpToDate(Client& client, const Bundle& b, const std::string& digest, bool k
   return mappers >= b.site.cameras_size();
 }
 
+// Until the server answers its health check SERVING (a connection alone may be a proxy's, or a
+// server's still starting or draining), or UNAVAILABLE after `seconds`.
+absl::Status WaitUntilServing(Client& client, double seconds) {
+  const auto deadline =
+      std::chrono::steady_clock::now() + std::chrono::duration<double>(std::max(seconds, 0.0));
+  for (;;) {
+    const double left =
+        std::chrono::duration<double>(deadline - std::chrono::steady_clock::now()).count();
+    if (left <= 0) return absl::UnavailableError("the server did not serve again");
+    if (client.WaitForReady(left).ok()) {
+      absl::StatusOr<bool> serving = client.Healthy();
+      if (serving.ok() && *serving) return absl::OkStatus();
+    }
+    std::this_thread::sleep_for(std::chrono::duration<double>(std::min(0.2, std::max(left, 0.0))));
+  }
+}
+
 // server_gone: shared by the run's workers, set once a server that went away did not come back.
 BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& options,
                  std::atomic<bool>* server_gone) {
@@ -126,34 +143,39 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
   // kept label), so an interrupted run is not mistaken for a finished one.
   (*bundle->site.mutable_labels())[kBatchDigestLabel] = "";
   (*bundle->site.mutable_labels())[kBatchCalibrationLabel] = "";
-  for (int attempt = 0, restarts = 0;; ++attempt) {
+  for (int busy_attempt = 0, restarts = 0;;) {
     std::ostringstream log;
     absl::Status s = CalibrateBundle(client, *bundle, options.calibrate, log);
     if (s.ok()) break;
-    // A server that went away (a restart, a rolling update) cut the chain: once it answers again,
+    const std::string reason = absl::StrCat(absl::StatusCodeToString(s.code()), ": ", s.message());
+    // A server that went away (a restart, a rolling update) cut the chain: once it serves again,
     // the site runs again from the start, which is safe (each step publishes what the same inputs
-    // give). A registry error or a refused input would only fail again.
+    // give). A refused input, or the registry's own storage error (UNAVAILABLE "registry: ...",
+    // from a server that is up), would only fail again.
     const bool busy = absl::IsUnavailable(s) && absl::StrContains(s.message(), "server busy");
-    if (!busy && (absl::IsUnavailable(s) || absl::IsCancelled(s))) {
+    const bool storage = absl::StrContains(s.message(), "registry: ");
+    if (!busy && !storage && (absl::IsUnavailable(s) || absl::IsCancelled(s))) {
       if (restarts >= options.restart_retries || server_gone->load()) {
-        return done("failed", std::string(s.message()));
+        return done("failed", reason);
       }
       ++restarts;
-      if (absl::Status ready = client.WaitForReady(options.restart_wait_s); !ready.ok()) {
+      if (absl::Status up = WaitUntilServing(client, options.restart_wait_s); !up.ok()) {
         server_gone->store(true);
-        return done("failed", absl::StrFormat("%s (the server did not answer again within %g s)",
-                                              s.message(), options.restart_wait_s));
+        return done("failed", absl::StrFormat("%s (the server did not serve again within %g s)",
+                                              reason, options.restart_wait_s));
       }
-      out.reruns.push_back(absl::StrCat("cut by ", absl::StatusCodeToString(s.code()), ": ",
-                                        s.message(), "; run again once the server answered"));
+      out.reruns.push_back(
+          absl::StrCat("cut by ", reason, "; run again once the server served again"));
       continue;
     }
     // A busy server (its queue of calibration steps full) is worth waiting for, with a back-off.
-    if (!busy || attempt >= options.busy_retries) return done("failed", std::string(s.message()));
+    if (!busy || busy_attempt >= options.busy_retries) return done("failed", reason);
     // Jittered, so that sites refused together do not come back together.
     thread_local std::mt19937_64 rng(std::random_device{}());
-    const double wait_s = std::min(60.0, options.busy_backoff_s * (1 << std::min(attempt, 5))) *
-                          std::uniform_real_distribution<double>(0.5, 1.0)(rng);
+    const double wait_s =
+        std::min(60.0, options.busy_backoff_s * (1 << std::min(busy_attempt, 5))) *
+        std::uniform_real_distribution<double>(0.5, 1.0)(rng);
+    ++busy_attempt;
     std::this_thread::sleep_for(std::chrono::duration<double>(wait_s));
   }
   v1::GetSiteRequest get;

@@ -13,7 +13,7 @@
 // sites too. Bundles that share a site id fail
 // without running (which one would hold the site is a race). A site whose chain the server refuses
 // as busy (UNAVAILABLE) is run again after a back-off, up to `busy_retries` times; one that a
-// server's restart cut is run again from the start once the server answers. The site's other
+// server's restart cut is run again from the start once the server serves again. The site's other
 // labels and its paper_mode are kept (PutSiteRequest.keep_labels_and_mode). The report (one entry
 // per site: status ok / skipped / failed, seconds, the reason of a failure, the extrinsics'
 // reprojection error) is printed as a table and written as JSON.
@@ -41,9 +41,10 @@ struct BatchOptions {
   // busy_backoff_s doubling to 60 s, each jittered down to as little as half.
   int busy_retries = 6;
   double busy_backoff_s = 2;
-  // Reruns of a site whose chain a server's restart cut (UNAVAILABLE other than busy, or CANCELLED
-  // by its drain), each once the server answers again within restart_wait_s. A server that does
-  // not is waited for once in the run: the sites after that fail at once.
+  // Reruns of a site whose chain a server's restart cut (UNAVAILABLE other than busy or the
+  // registry's storage errors, or CANCELLED by its drain), each once the server's health check
+  // says SERVING within restart_wait_s. A server that does not is waited for once in the run:
+  // later sites cut the same way fail without waiting.
   int restart_retries = 2;
   double restart_wait_s = 30;
   // Skip a site calibrated from the same inputs even when the server's algorithms would now

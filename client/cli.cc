@@ -65,8 +65,9 @@ const Command kCommands[] = {
      "  --keep_outdated true: skip such a site even when the server's algorithms changed since\n"
      "                        (show's OUTDATED); by default it is recalibrated\n"
      "  A site whose chain a server's restart cut (UNAVAILABLE, or CANCELLED by its drain) runs\n"
-     "  again from the start once the server answers, waiting up to --restart_wait_s S (default\n"
-     "  30) once in the run: if it does not answer, that site and the rest fail.\n",
+     "  again from the start once the server serves again, waiting up to --restart_wait_s S\n"
+     "  (default 30) once in the run: if it does not, that site fails, and later sites cut the\n"
+     "  same way fail without waiting.\n",
      {"server", "bundles", "parallel", "report", "mapper", "mode", "deadline_s", "quadric_patches",
       "fit_sampling_seed", "keep_outdated", "restart_wait_s"}},
     {"locate",
@@ -1096,7 +1097,8 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
   }
   // Every error line is "roadcalib COMMAND: CODE: message": the code tells a script (or a person)
   // a missing site from a missing step or a refused input without parsing the server's words.
-  // calibrate's message also quotes each step's answer with its code ("Georeference: ...").
+  // calibrate's message quotes the failed step's answer after its name ("Georeference: ..."): the
+  // code, the step's, is the line's.
   auto error_line = [&](const absl::Status& s) {
     return absl::StrCat("roadcalib ", name, ": ", absl::StatusCodeToString(s.code()), ": ",
                         s.message(), "\n");

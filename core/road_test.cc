@@ -1230,7 +1230,10 @@ TEST(FitRoadTest, ItsResultIsPinnedToItsAlgorithmVersion) {
   ASSERT_TRUE(model.ok()) << model.status();
   absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*model);
   ASSERT_TRUE(surface.ok()) << surface.status();
-  uint64_t digest = 1469598103934665603ull;  // FNV-1a, 64 bits: the same on every platform
+  // FNV-1a, 64 bits. Rounding to the millimetre keeps last-bit differences out, but a height within
+  // a hair of a half millimetre may round the other way on another compiler or CPU: there, record
+  // that platform's digest after checking that nothing else moved.
+  uint64_t digest = 1469598103934665603ull;
   auto mix = [&digest](int64_t v) {
     for (int i = 0; i < 8; ++i) {
       digest = (digest ^ static_cast<uint8_t>(v >> (8 * i))) * 1099511628211ull;

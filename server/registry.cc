@@ -260,13 +260,15 @@ absl::StatusOr<std::unique_ptr<Registry>> Registry::Open(const std::string& root
           absl::StrCat("no registry at ", root, " (", format.status().message(), ")"));
     }
     // A new registry only in an empty directory (or a fresh volume's lost+found, or what a
-    // replica starting beside this one has begun): a --registry that names some other directory
-    // (/var/lib for /var/lib/roadcalib) is refused rather than filled with a registry.
+    // replica starting beside this one has begun or finished): a --registry that names some other
+    // directory (/var/lib for /var/lib/roadcalib) is refused rather than filled with a registry.
     std::vector<std::string> foreign;
     std::error_code ec;
     for (const auto& e : std::filesystem::directory_iterator(root, ec)) {
       const std::string name = e.path().filename().string();
-      if (name == "sites" || name == "lost+found" || absl::StartsWith(name, ".FORMAT.tmp-")) {
+      // FORMAT: a replica beside this one finished meanwhile (and writes what this one would).
+      if (name == "sites" || name == "FORMAT" || name == "lost+found" ||
+          absl::StartsWith(name, ".FORMAT.tmp-")) {
         continue;
       }
       foreign.push_back(name);

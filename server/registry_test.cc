@@ -370,6 +370,12 @@ TEST_F(RegistryTest, ANewRegistryOnlyInAnEmptyDirectory) {
   EXPECT_TRUE(Registry::Open(volume, true).ok());
   EXPECT_TRUE(Registry::Open(root_ + "/new/deeper", true).ok());
   EXPECT_TRUE(Registry::Open(volume, true).ok());  // a registry now: its own files are fine
+  // A replica that read no FORMAT while the one beside it was finishing its registry lists that
+  // replica's files: they are no obstacle either.
+  const std::string raced = root_ + "/raced";
+  fs::create_directories(raced + "/sites");
+  std::ofstream(raced + "/.FORMAT.tmp-0123456789abcdef") << "roadcalib-registry 1\n";
+  EXPECT_TRUE(Registry::Open(raced, true).ok());
 }
 
 // Writers in several processes never lose or overwrite a version.

@@ -1611,7 +1611,15 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
                                        kUncertaintyModel, " (has ",
                                        art->mapper().uncertainty_model(), ")"));
       }
-      if (std::string outdated = OutdatedReason(art->metadata()); !outdated.empty()) {
+      // Only for the configuration's sensors: a camera or LiDAR since removed from the site keeps
+      // its history, but nothing would run its steps again.
+      const bool of_a_lidar =
+          kind == v1::ARTIFACT_KIND_GEOREFERENCE || kind == v1::ARTIFACT_KIND_ROAD_MODEL;
+      const bool configured =
+          kind == v1::ARTIFACT_KIND_SITE ||
+          (of_a_lidar ? HasLidar(*site, sensor) : FindCamera(*site, sensor) != nullptr);
+      if (std::string outdated = configured ? OutdatedReason(art->metadata()) : "";
+          !outdated.empty()) {
         cur->set_outdated(true);
         cur->set_outdated_reason(std::move(outdated));
       }

@@ -428,6 +428,19 @@ TEST_F(ServiceTest, ArtifactsOfAnOlderAlgorithmAreOutdated) {
       << reason;
   EXPECT_TRUE(outdated("FitRoad/99", &reason));  // another step's name is no version of this one
   EXPECT_TRUE(outdated("Georeference/x", &reason));
+  EXPECT_TRUE(outdated("Georeference/", &reason));
+
+  // A LiDAR since removed from the site keeps its history, but nothing would run its steps again:
+  // not outdated (`roadcalib batch` would otherwise recalibrate the site on every run).
+  v1::PutSiteRequest without;
+  without.mutable_site()->set_site_id("s1");
+  without.mutable_site()->add_lidars()->set_id("lidar-2");
+  v1::CameraConfig* cam = without.mutable_site()->add_cameras();
+  cam->set_id("cam-1");
+  cam->set_lidar_id("lidar-2");
+  v1::PutSiteResponse put;
+  ASSERT_TRUE(service_->DoPutSite(without, &put).ok());
+  EXPECT_FALSE(outdated("", &reason)) << reason;
 }
 
 // A deleted site's history goes to the trash whole; the id then names nothing, and a new site of

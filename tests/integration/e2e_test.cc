@@ -1320,7 +1320,7 @@ TEST_F(EndToEndTest, BatchRidesOutAServerRestart) {
   const std::string failed = ReadWholeFile(report);
   EXPECT_NE(failed.find("\"calibrated\":0,\"skipped\":0,\"failed\":3"), std::string::npos)
       << failed;
-  EXPECT_EQ(CountOf(failed, "(the server did not answer again within 2 s)"), 1) << failed;
+  EXPECT_EQ(CountOf(failed, "(the server did not serve again within 2 s)"), 1) << failed;
   std::cout << failed;
 }
 
