@@ -45,6 +45,14 @@ class ServiceTest : public ::testing::Test {
     v1::PutSiteResponse resp;
     ASSERT_TRUE(service_->DoPutSite(req, &resp).ok());
   }
+  // PutIntrinsics of cam-1 at 1920x1080.
+  v1::PutIntrinsicsRequest IntrinsicsOfCam1(const std::string& site) {
+    v1::PutIntrinsicsRequest req;
+    req.set_site_id(site);
+    req.set_camera_id("cam-1");
+    *req.mutable_intrinsics() = Intrinsics(1920, 1080);
+    return req;
+  }
   v1::CameraIntrinsics Intrinsics(uint32_t w, uint32_t h) {
     v1::CameraIntrinsics k;
     k.set_image_width_px(w);
@@ -259,10 +267,7 @@ TEST_F(ServiceTest, ImportedExtrinsicsComeBackFromGetCalibration) {
   s = service_->DoGetCalibration(get, &g);
   EXPECT_TRUE(absl::IsFailedPrecondition(s)) << s;
 
-  v1::PutIntrinsicsRequest intr;
-  intr.set_site_id("s1");
-  intr.set_camera_id("cam-1");
-  *intr.mutable_intrinsics() = Intrinsics(1920, 1080);
+  v1::PutIntrinsicsRequest intr = IntrinsicsOfCam1("s1");
   v1::PutIntrinsicsResponse iresp;
   ASSERT_TRUE(service_->DoPutIntrinsics(intr, &iresp).ok());
   ASSERT_TRUE(service_->DoPutExtrinsics(put, &presp).ok());
@@ -286,10 +291,7 @@ TEST_F(ServiceTest, ImportedExtrinsicsComeBackFromGetCalibration) {
 // restored identical version is not a change; other values are.
 TEST_F(ServiceTest, StalenessFollowsContentNotVersionNumbers) {
   PutSite("s1");
-  v1::PutIntrinsicsRequest intr;
-  intr.set_site_id("s1");
-  intr.set_camera_id("cam-1");
-  *intr.mutable_intrinsics() = Intrinsics(1920, 1080);
+  v1::PutIntrinsicsRequest intr = IntrinsicsOfCam1("s1");
   v1::PutIntrinsicsResponse iresp;
   ASSERT_TRUE(service_->DoPutIntrinsics(intr, &iresp).ok());
   const std::string digest_v1 = iresp.metadata().ref().content_sha256();
@@ -366,10 +368,7 @@ TEST_F(ServiceTest, StalenessFollowsContentNotVersionNumbers) {
 // values and a newer replica's work alone.
 TEST_F(ServiceTest, ArtifactsOfAnOlderAlgorithmAreOutdated) {
   PutSite("s1");
-  v1::PutIntrinsicsRequest intr;
-  intr.set_site_id("s1");
-  intr.set_camera_id("cam-1");
-  *intr.mutable_intrinsics() = Intrinsics(1920, 1080);
+  v1::PutIntrinsicsRequest intr = IntrinsicsOfCam1("s1");
   v1::PutIntrinsicsResponse iresp;
   ASSERT_TRUE(service_->DoPutIntrinsics(intr, &iresp).ok());
   EXPECT_EQ(iresp.metadata().algorithm(), "");
@@ -448,10 +447,7 @@ TEST_F(ServiceTest, ArtifactsOfAnOlderAlgorithmAreOutdated) {
 TEST_F(ServiceTest, DeleteSiteMovesItsHistoryToTheTrash) {
   PutSite("old");
   PutSite("keep");
-  v1::PutIntrinsicsRequest intr;
-  intr.set_site_id("old");
-  intr.set_camera_id("cam-1");
-  *intr.mutable_intrinsics() = Intrinsics(1920, 1080);
+  v1::PutIntrinsicsRequest intr = IntrinsicsOfCam1("old");
   v1::PutIntrinsicsResponse iresp;
   ASSERT_TRUE(service_->DoPutIntrinsics(intr, &iresp).ok());
   v1::GetSiteRequest get;
