@@ -67,6 +67,7 @@ struct ExtrinsicsResult {
 // whenever a change makes it give another result for the same inputs and options. An artifact
 // records the version that computed it; a server whose version is newer reports the artifact
 // `outdated`, and `roadcalib batch` computes it again.
+// extrinsics_test's ItsResultIsPinnedToItsAlgorithmVersion fails when the result moves.
 inline constexpr int kExtrinsicsAlgorithm = 1;
 
 // INVALID_ARGUMENT for cones that no pose explains: collinear, fewer than 6 inliers, a wrong

@@ -7,6 +7,7 @@
 #include <vector>
 
 #include "core/camera.h"
+#include "core/result_digest.h"
 
 namespace roadcalib {
 namespace {
@@ -255,6 +256,30 @@ TEST(ExtrinsicsTest, DeterministicForASeed) {
   const ExtrinsicsResult b = SolveExtrinsics(Intrinsics(), scene.cones, RobustOptions()).value();
   EXPECT_TRUE(a.T_camera_lidar.isApprox(b.T_camera_lidar, 0));
   EXPECT_EQ(a.solver, b.solver);
+}
+
+// A change that moves SolveExtrinsics' result must bump kExtrinsicsAlgorithm (see
+// ItsResultIsPinnedToItsAlgorithmVersion in road_test): the pose to 1e-7 (radians in the rotation
+// matrix, metres), which cones are inliers, and the covariance's diagonal to 1e-12.
+TEST(ExtrinsicsTest, ItsResultIsPinnedToItsAlgorithmVersion) {
+  Scene scene = MakeScene(11);
+  SwapFarApartPixels(&scene);
+  absl::StatusOr<ExtrinsicsResult> r = SolveExtrinsics(Intrinsics(), scene.cones, RobustOptions());
+  ASSERT_TRUE(r.ok()) << r.status();
+  ResultDigest digest;
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 4; ++j) digest.Add(r->T_camera_lidar.matrix()(i, j), 1e-7);
+  }
+  for (const PointResidual& p : r->residuals) digest.Add(int64_t{p.inlier});
+  for (int i = 0; i < 6; ++i) digest.Add(r->covariance(i, i), 1e-12);
+  std::printf("SolveExtrinsics/%d: solver %s, %d inliers, digest %s\n", kExtrinsicsAlgorithm,
+              r->solver.c_str(), r->num_inliers, digest.Hex().c_str());
+  EXPECT_EQ(kExtrinsicsAlgorithm, 1);
+  EXPECT_EQ(digest.Hex(), "60c8aff8869a219f")
+      << "the result for the same inputs and options changed: bump kExtrinsicsAlgorithm "
+         "(core/extrinsics.h), so that "
+         "artifacts of the old algorithm are reported outdated, and record the new version and "
+         "digest here";
 }
 
 TEST(ExtrinsicsTest, ValidationNamesTheBadCone) {

@@ -55,6 +55,7 @@ struct GeoreferenceResult {
 // another result for the same inputs and options. An artifact records the version that computed it;
 // a server whose version is newer reports the artifact `outdated`, and `roadcalib batch` computes
 // it again.
+// georeference_test's ItsResultIsPinnedToItsAlgorithmVersion fails when the result moves.
 inline constexpr int kGeoreferenceAlgorithm = 1;
 
 // >= 4 non-collinear points. Origin default: the mean of the control points' WGS84 coordinates.

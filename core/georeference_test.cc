@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "absl/strings/match.h"
+#include "core/result_digest.h"
 
 namespace roadcalib {
 namespace {
@@ -147,6 +148,31 @@ TEST(GeoreferenceTest, RigidRecoversExactTransformWithoutNoise) {
   EXPECT_LT(r.rms_vertical_m, 1e-7);
   ASSERT_EQ(r.residuals.size(), cps.size());
   EXPECT_EQ(r.residuals[3].id, "cp3");
+}
+
+// A change that moves Georeference's result must bump kGeoreferenceAlgorithm (see
+// ItsResultIsPinnedToItsAlgorithmVersion in road_test): both methods' transforms on a noisy survey,
+// to 1e-7 (rotation entries; metres), and their residual RMS.
+TEST(GeoreferenceTest, ItsResultIsPinnedToItsAlgorithmVersion) {
+  ResultDigest digest;
+  for (GeoreferenceMethod method : {GeoreferenceMethod::kRigid, GeoreferenceMethod::kAffine12}) {
+    GeoreferenceOptions options;
+    options.method = method;
+    const GeoreferenceResult r =
+        MustFit(MakeControlPoints(kTruth, RoadsideLayout(), 0.01, 3), kSite, options);
+    for (int i = 0; i < 3; ++i) {
+      for (int j = 0; j < 4; ++j) digest.Add(r.T_enu_lidar(i, j), 1e-7);
+    }
+    digest.Add(r.rms_horizontal_m, 1e-7);
+    digest.Add(r.rms_vertical_m, 1e-7);
+  }
+  std::printf("Georeference/%d: digest %s\n", kGeoreferenceAlgorithm, digest.Hex().c_str());
+  EXPECT_EQ(kGeoreferenceAlgorithm, 1);
+  EXPECT_EQ(digest.Hex(), "761ad56d1dd7aa26")
+      << "the result for the same inputs and options changed: bump kGeoreferenceAlgorithm "
+         "(core/georeference.h), so that "
+         "artifacts of the old algorithm are reported outdated, and record the new version and "
+         "digest here";
 }
 
 TEST(GeoreferenceTest, RigidWithCentimetreNoiseIsWithinTwoCentimetresAt100m) {

@@ -60,6 +60,7 @@ struct IntrinsicsResult {
 // refinement, the view selection): bumped whenever a change makes it give another result for the
 // same inputs and options. An artifact records the version that computed it; a server whose
 // version is newer reports the artifact `outdated`, and `roadcalib batch` computes it again.
+// intrinsics_test's ItsResultIsPinnedToItsAlgorithmVersion fails when the result moves.
 inline constexpr int kIntrinsicsAlgorithm = 1;
 
 absl::StatusOr<IntrinsicsResult> CalibrateFromCorners(const CheckerboardSpec& board,

@@ -13,6 +13,8 @@
 #include <string>
 #include <vector>
 
+#include "core/result_digest.h"
+
 namespace roadcalib {
 namespace {
 
@@ -515,6 +517,37 @@ TEST(IntrinsicsTest, RecoversFocalLengthFromNoisyTiltedViews) {
   EXPECT_LT(std::abs(r->intrinsics.K(0, 0) - 1400), 3 * r->fx_std_px);
   RecordProperty("fx", testing::PrintToString(r->intrinsics.K(0, 0)));
   RecordProperty("fx_std_px", testing::PrintToString(r->fx_std_px));
+}
+
+// A change that moves CalibrateFromCorners' result must bump kIntrinsicsAlgorithm (see
+// ItsResultIsPinnedToItsAlgorithmVersion in road_test): the camera matrix to 1e-4 px, the
+// distortion to 1e-7, and which views were used.
+TEST(IntrinsicsTest, ItsResultIsPinnedToItsAlgorithmVersion) {
+  const CheckerboardSpec board{9, 6, 0.04};
+  const cv::Mat k = (cv::Mat_<double>(3, 3) << 1400, 0, 955, 0, 1400, 545, 0, 0, 1);
+  const cv::Mat dist = (cv::Mat_<double>(1, 5) << -0.12, 0.05, 0, 0, 0);
+  ViewSet set;
+  set.depth_scale = 1.3;
+  set.noise_px = 0.2;
+  absl::StatusOr<IntrinsicsResult> r = CalibrateFromCorners(
+      board, 1920, 1080, ProjectedViews(board, k, dist, 10, set), IntrinsicsOptions{});
+  ASSERT_TRUE(r.ok()) << r.status();
+  ResultDigest digest;
+  for (int i = 0; i < 2; ++i) {
+    for (int j = 0; j < 3; ++j) digest.Add(r->intrinsics.K(i, j), 1e-4);
+  }
+  for (double d : r->intrinsics.distortion) digest.Add(d, 1e-7);
+  for (const std::string& v : r->used_views) {
+    for (char c : v) digest.Add(int64_t{c});
+  }
+  std::printf("CalibrateIntrinsics/%d: %zu views, digest %s\n", kIntrinsicsAlgorithm,
+              r->used_views.size(), digest.Hex().c_str());
+  EXPECT_EQ(kIntrinsicsAlgorithm, 1);
+  EXPECT_EQ(digest.Hex(), "7d7b63dab3ba76e8")
+      << "the result for the same inputs and options changed: bump kIntrinsicsAlgorithm "
+         "(core/intrinsics.h), so that "
+         "artifacts of the old algorithm are reported outdated, and record the new version and "
+         "digest here";
 }
 
 TEST(IntrinsicsTest, AcceptsWideAngleToTelephotoAndRejectsImplausibleFocalLengths) {

@@ -114,6 +114,7 @@ struct MapperModel {
 // version that computed it; a server whose version is newer reports it `outdated`, and
 // `roadcalib batch` trains it again. (A table of another uncertainty rule, kUncertaintyModel
 // below, is not used at all, and its mapper is stale.)
+// mapper_test's ItsResultIsPinnedToItsAlgorithmVersion fails when a decision tree's answers move.
 inline constexpr int kMapperAlgorithm = 1;
 
 absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,

@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "core/camera.h"
+#include "core/result_digest.h"
 
 namespace roadcalib {
 namespace {
@@ -473,6 +474,40 @@ void CheckLearned(MapperMethod method) {
 TEST(MapperTest, RandomForestLearnsTheSurface) { CheckLearned(MapperMethod::kRandomForest); }
 
 TEST(MapperTest, DecisionTreeLearnsTheSurface) { CheckLearned(MapperMethod::kDecisionTree); }
+
+// A change that moves TrainMapper's result must bump kMapperAlgorithm (see
+// ItsResultIsPinnedToItsAlgorithmVersion in road_test): a decision tree's answers on a 40 px grid,
+// to 0.1 mm, and their statuses. (A pixel table's rule has its own number, kUncertaintyModel.)
+TEST(MapperTest, ItsResultIsPinnedToItsAlgorithmVersion) {
+  const Rig rig = MakeRig();
+  MapperOptions options;
+  options.method = MapperMethod::kDecisionTree;
+  options.upsample_spacing_m = 0.05;
+  absl::StatusOr<MapperModel> model =
+      TrainMapper(rig.intrinsics, rig.T_camera_lidar(), KnownRoad(rig.T_world_lidar), options);
+  ASSERT_TRUE(model.ok()) << model.status();
+  absl::StatusOr<std::unique_ptr<PixelLocator>> locator = PixelLocator::Create(*model);
+  ASSERT_TRUE(locator.ok()) << locator.status();
+  ResultDigest digest;
+  int located = 0;
+  for (double v = 0; v < rig.intrinsics.image_height_px; v += 40) {
+    for (double u = 0; u < rig.intrinsics.image_width_px; u += 40) {
+      const PixelLocation loc = (*locator)->Locate({u, v});
+      digest.Add(static_cast<int64_t>(loc.status));
+      if (loc.status != LocateStatus::kOk) continue;
+      ++located;
+      for (int i = 0; i < 3; ++i) digest.Add(loc.p_lidar_m[i], 1e-4);
+    }
+  }
+  ASSERT_GT(located, 100);
+  std::printf("TrainMapper/%d: %d of the grid's pixels located, digest %s\n", kMapperAlgorithm,
+              located, digest.Hex().c_str());
+  EXPECT_EQ(kMapperAlgorithm, 1);
+  EXPECT_EQ(digest.Hex(), "5065958eb15957bc")
+      << "the result for the same inputs and options changed: bump kMapperAlgorithm "
+         "(core/mapper.h), so that mappers of the old algorithm are reported outdated, and "
+         "record the new version and digest here";
+}
 
 // A learned model trained once (coarse, decision tree) for the tests that need any model.
 const MapperModel& SharedTreeModel() {

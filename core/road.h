@@ -199,6 +199,7 @@ struct RoadModel {
 // whenever a change makes it give another result for the same inputs and options. An artifact
 // records the version that computed it; a server whose version is newer reports the artifact
 // `outdated`, and `roadcalib batch` computes it again.
+// road_test's ItsResultIsPinnedToItsAlgorithmVersion fails when the result moves.
 inline constexpr int kRoadFitAlgorithm = 1;
 
 // INVALID_ARGUMENT "no road surface found: ..." for a scan in which no road is found.

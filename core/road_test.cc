@@ -16,6 +16,7 @@
 #include <vector>
 
 #include "core/pointcloud_io.h"
+#include "core/result_digest.h"
 #include "core/simulator.h"
 
 namespace roadcalib {
@@ -1230,31 +1231,21 @@ TEST(FitRoadTest, ItsResultIsPinnedToItsAlgorithmVersion) {
   ASSERT_TRUE(model.ok()) << model.status();
   absl::StatusOr<RoadSurface> surface = RoadSurface::Create(*model);
   ASSERT_TRUE(surface.ok()) << surface.status();
-  // FNV-1a, 64 bits. Rounding to the millimetre keeps last-bit differences out, but a height within
-  // a hair of a half millimetre may round the other way on another compiler or CPU: there, record
-  // that platform's digest after checking that nothing else moved.
-  uint64_t digest = 1469598103934665603ull;
-  auto mix = [&digest](int64_t v) {
-    for (int i = 0; i < 8; ++i) {
-      digest = (digest ^ static_cast<uint8_t>(v >> (8 * i))) * 1099511628211ull;
-    }
-  };
+  ResultDigest digest;
   int heights = 0;
   for (double x = -40; x <= 40; x += 0.5) {
     for (double y = -40; y <= 40; y += 0.5) {
       const std::optional<double> z = surface->HeightAt(x, y);
-      mix(z ? std::llround(*z * 1000) : std::numeric_limits<int64_t>::min());
+      digest.Add(z ? *z : std::numeric_limits<double>::quiet_NaN(), 1e-3);
       heights += z.has_value();
     }
   }
-  for (uint8_t s : model->cell_state) mix(s);
+  for (uint8_t s : model->cell_state) digest.Add(int64_t{s});
   ASSERT_GT(heights, 1000);
-  char hex[17];
-  std::snprintf(hex, sizeof(hex), "%016llx", static_cast<unsigned long long>(digest));
   std::printf("FitRoad/%d on the 24-ring scan: %d heights, digest %s\n", kRoadFitAlgorithm, heights,
-              hex);
+              digest.Hex().c_str());
   EXPECT_EQ(kRoadFitAlgorithm, 1);
-  EXPECT_STREQ(hex, "ee887126d6470629")
+  EXPECT_EQ(digest.Hex(), "ee887126d6470629")
       << "FitRoad's result for the same scan and options changed: bump kRoadFitAlgorithm "
          "(core/road.h), so that road models of the old algorithm are reported outdated, and "
          "record the new version and digest here";
