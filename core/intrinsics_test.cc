@@ -496,15 +496,20 @@ TEST(IntrinsicsTest, CornersOutsideTheImageAreInvalid) {
   }
 }
 
-TEST(IntrinsicsTest, RecoversFocalLengthFromNoisyTiltedViews) {
+// A 9 x 6 board in 10 tilted views of a 1920 x 1080 camera (f 1400 px, principal point 955, 545,
+// k1 -0.12, k2 0.05), corners with 0.2 px of noise, calibrated.
+absl::StatusOr<IntrinsicsResult> CalibrateNoisyTiltedViews() {
   const CheckerboardSpec board{9, 6, 0.04};
   const cv::Mat k = (cv::Mat_<double>(3, 3) << 1400, 0, 955, 0, 1400, 545, 0, 0, 1);
   const cv::Mat dist = (cv::Mat_<double>(1, 5) << -0.12, 0.05, 0, 0, 0);
   ViewSet set;
   set.depth_scale = 1.3;
   set.noise_px = 0.2;  // a typical corner detector's error
-  const std::vector<CornerView> views = ProjectedViews(board, k, dist, 10, set);
-  absl::StatusOr<IntrinsicsResult> r = CalibrateFromCorners(board, 1920, 1080, views, {});
+  return CalibrateFromCorners(board, 1920, 1080, ProjectedViews(board, k, dist, 10, set), {});
+}
+
+TEST(IntrinsicsTest, RecoversFocalLengthFromNoisyTiltedViews) {
+  absl::StatusOr<IntrinsicsResult> r = CalibrateNoisyTiltedViews();
   ASSERT_TRUE(r.ok()) << r.status();
   EXPECT_NEAR(r->intrinsics.K(0, 0), 1400, 5);
   EXPECT_NEAR(r->intrinsics.K(1, 1), 1400, 5);
@@ -523,14 +528,7 @@ TEST(IntrinsicsTest, RecoversFocalLengthFromNoisyTiltedViews) {
 // ItsResultIsPinnedToItsAlgorithmVersion in road_test): the camera matrix to 1e-4 px, the
 // distortion to 1e-7, and which views were used.
 TEST(IntrinsicsTest, ItsResultIsPinnedToItsAlgorithmVersion) {
-  const CheckerboardSpec board{9, 6, 0.04};
-  const cv::Mat k = (cv::Mat_<double>(3, 3) << 1400, 0, 955, 0, 1400, 545, 0, 0, 1);
-  const cv::Mat dist = (cv::Mat_<double>(1, 5) << -0.12, 0.05, 0, 0, 0);
-  ViewSet set;
-  set.depth_scale = 1.3;
-  set.noise_px = 0.2;
-  absl::StatusOr<IntrinsicsResult> r = CalibrateFromCorners(
-      board, 1920, 1080, ProjectedViews(board, k, dist, 10, set), IntrinsicsOptions{});
+  absl::StatusOr<IntrinsicsResult> r = CalibrateNoisyTiltedViews();
   ASSERT_TRUE(r.ok()) << r.status();
   ResultDigest digest;
   for (int i = 0; i < 2; ++i) {

@@ -421,11 +421,17 @@ LearnedErrors EvaluateLocator(const Rig& rig, const PixelLocator& locator, doubl
   return out;
 }
 
-void CheckLearned(MapperMethod method) {
-  const Rig rig = MakeRig();
+// A learner's options in these tests: a coarse up-sampling, to keep them fast.
+MapperOptions LearnerOptions(MapperMethod method) {
   MapperOptions options;
   options.method = method;
-  options.upsample_spacing_m = 0.05;  // coarse, to keep the test fast
+  options.upsample_spacing_m = 0.05;
+  return options;
+}
+
+void CheckLearned(MapperMethod method) {
+  const Rig rig = MakeRig();
+  const MapperOptions options = LearnerOptions(method);
   const auto t0 = std::chrono::steady_clock::now();
   absl::StatusOr<MapperModel> model =
       TrainMapper(rig.intrinsics, rig.T_camera_lidar(), KnownRoad(rig.T_world_lidar), options);
@@ -480,11 +486,9 @@ TEST(MapperTest, DecisionTreeLearnsTheSurface) { CheckLearned(MapperMethod::kDec
 // to 0.1 mm, and their statuses. (A pixel table's rule has its own number, kUncertaintyModel.)
 TEST(MapperTest, ItsResultIsPinnedToItsAlgorithmVersion) {
   const Rig rig = MakeRig();
-  MapperOptions options;
-  options.method = MapperMethod::kDecisionTree;
-  options.upsample_spacing_m = 0.05;
   absl::StatusOr<MapperModel> model =
-      TrainMapper(rig.intrinsics, rig.T_camera_lidar(), KnownRoad(rig.T_world_lidar), options);
+      TrainMapper(rig.intrinsics, rig.T_camera_lidar(), KnownRoad(rig.T_world_lidar),
+                  LearnerOptions(MapperMethod::kDecisionTree));
   ASSERT_TRUE(model.ok()) << model.status();
   absl::StatusOr<std::unique_ptr<PixelLocator>> locator = PixelLocator::Create(*model);
   ASSERT_TRUE(locator.ok()) << locator.status();
