@@ -71,13 +71,7 @@ absl::StatusOr<CsvReader> CsvReader::FromStream(std::unique_ptr<std::istream> in
   r.name_ = name;
   r.index_ = std::make_shared<std::map<std::string, size_t>>();
   // The header is the first line that is neither blank nor a comment.
-  while (std::getline(*r.in_, r.raw_)) {
-    ++r.line_no_;
-    absl::string_view line = r.raw_;
-    if (r.line_no_ == 1) absl::ConsumePrefix(&line, "\xEF\xBB\xBF");  // else glued to column 1
-    line = absl::StripTrailingAsciiWhitespace(line);
-    const absl::string_view stripped = absl::StripLeadingAsciiWhitespace(line);
-    if (stripped.empty() || stripped[0] == '#') continue;
+  for (absl::string_view line; r.NextContentLine(&line);) {
     const std::vector<std::string> fields = SplitLine(line);
     for (size_t i = 0; i < fields.size(); ++i) {
       const std::string col = absl::AsciiStrToLower(fields[i]);
@@ -97,12 +91,20 @@ absl::StatusOr<CsvReader> CsvReader::FromStream(std::unique_ptr<std::istream> in
   return absl::InvalidArgumentError(absl::StrCat(name, ": no header row"));
 }
 
-absl::StatusOr<bool> CsvReader::Next() {
+bool CsvReader::NextContentLine(absl::string_view* line) {
   while (std::getline(*in_, raw_)) {
     ++line_no_;
-    const absl::string_view line = absl::StripTrailingAsciiWhitespace(raw_);
-    const absl::string_view stripped = absl::StripLeadingAsciiWhitespace(line);
-    if (stripped.empty() || stripped[0] == '#') continue;
+    *line = raw_;
+    if (line_no_ == 1) absl::ConsumePrefix(line, "\xEF\xBB\xBF");  // else glued to column 1
+    *line = absl::StripTrailingAsciiWhitespace(*line);
+    const absl::string_view stripped = absl::StripLeadingAsciiWhitespace(*line);
+    if (!stripped.empty() && stripped[0] != '#') return true;
+  }
+  return false;
+}
+
+absl::StatusOr<bool> CsvReader::Next() {
+  for (absl::string_view line; NextContentLine(&line);) {
     fields_ = SplitLine(line);
     if (fields_.size() != columns_) {
       return absl::InvalidArgumentError(absl::StrCat(name_, ":", line_no_, ": ", fields_.size(),

@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 
 namespace roadcalib::client {
 
@@ -41,6 +42,9 @@ class CsvReader {
  private:
   friend class CsvTable;
   CsvReader() = default;
+  // The next line that is neither blank nor a comment, without trailing whitespace (or a
+  // byte-order mark on line 1): false at the end of the stream or on a read error.
+  bool NextContentLine(absl::string_view* line);
   std::unique_ptr<std::istream> in_;
   std::string name_;
   std::shared_ptr<std::map<std::string, size_t>> index_;  // lower-case column -> position

@@ -77,23 +77,33 @@ std::string Json(const google::protobuf::Message& m) {
   return out;
 }
 
-// The step that computes an artifact of `kind` and the version of its algorithm this server runs
-// ("FitRoad/1"); empty for the site configuration, which a user writes.
-std::string AlgorithmOf(v1::ArtifactKind kind) {
+// The step that computes an artifact of a kind, and the version of its algorithm this server runs;
+// no step for the site configuration, which a user writes.
+struct StepAlgorithm {
+  absl::string_view step;  // empty: none
+  int version = 0;
+};
+StepAlgorithm StepAlgorithmOf(v1::ArtifactKind kind) {
   switch (kind) {
     case v1::ARTIFACT_KIND_INTRINSICS:
-      return absl::StrCat("CalibrateIntrinsics/", kIntrinsicsAlgorithm);
+      return {"CalibrateIntrinsics", kIntrinsicsAlgorithm};
     case v1::ARTIFACT_KIND_EXTRINSICS:
-      return absl::StrCat("SolveExtrinsics/", kExtrinsicsAlgorithm);
+      return {"SolveExtrinsics", kExtrinsicsAlgorithm};
     case v1::ARTIFACT_KIND_GEOREFERENCE:
-      return absl::StrCat("Georeference/", kGeoreferenceAlgorithm);
+      return {"Georeference", kGeoreferenceAlgorithm};
     case v1::ARTIFACT_KIND_ROAD_MODEL:
-      return absl::StrCat("FitRoad/", kRoadFitAlgorithm);
+      return {"FitRoad", kRoadFitAlgorithm};
     case v1::ARTIFACT_KIND_MAPPER:
-      return absl::StrCat("TrainMapper/", kMapperAlgorithm);
+      return {"TrainMapper", kMapperAlgorithm};
     default:
-      return "";
+      return {};
   }
+}
+
+// ArtifactMetadata.algorithm for an artifact of `kind` this server computes: "FitRoad/1".
+std::string AlgorithmOf(v1::ArtifactKind kind) {
+  const StepAlgorithm a = StepAlgorithmOf(kind);
+  return a.step.empty() ? "" : absl::StrCat(a.step, "/", a.version);
 }
 
 // Why an artifact is outdated (a step of this server would compute it differently), or empty.
@@ -102,22 +112,24 @@ std::string AlgorithmOf(v1::ArtifactKind kind) {
 // algorithm than this server's (a replica not yet upgraded, in a rolling update) is not: this
 // server cannot do better.
 std::string OutdatedReason(const v1::ArtifactMetadata& m) {
-  const std::string current = AlgorithmOf(m.ref().kind());
-  if (current.empty() || absl::StrContains(m.parameters_json(), "\"source\":\"Put")) return "";
-  const absl::string_view step = absl::string_view(current).substr(0, current.find('/'));
-  int current_version = 0, stored_version = 0;
-  (void)absl::SimpleAtoi(absl::string_view(current).substr(step.size() + 1), &current_version);
+  const StepAlgorithm current = StepAlgorithmOf(m.ref().kind());
+  if (current.step.empty() || absl::StrContains(m.parameters_json(), "\"source\":\"Put")) {
+    return "";
+  }
+  const absl::string_view step = current.step;
   const absl::string_view stored = m.algorithm();
   absl::string_view rest = stored;
+  int stored_version = 0;
   if (absl::ConsumePrefix(&rest, step) && absl::ConsumePrefix(&rest, "/") &&
-      absl::SimpleAtoi(rest, &stored_version) && stored_version >= current_version) {
+      absl::SimpleAtoi(rest, &stored_version) && stored_version >= current.version) {
     return "";
   }
   return absl::StrCat("computed by ",
                       stored.empty()
                           ? absl::StrCat("an older ", step, " (before versions were recorded)")
                           : std::string(stored),
-                      ", this server runs ", current, ": run ", step, " again to take its changes");
+                      ", this server runs ", step, "/", current.version, ": run ", step,
+                      " again to take its changes");
 }
 
 // A pixel table whose covariances follow another uncertainty rule than the ray cast's: it is not
