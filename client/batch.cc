@@ -15,7 +15,6 @@
 #include <sstream>
 #include <thread>
 
-#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
@@ -150,10 +149,11 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
     const std::string reason = absl::StrCat(absl::StatusCodeToString(s.code()), ": ", s.message());
     // A server that went away (a restart, a rolling update) cut the chain: once it serves again,
     // the site runs again from the start, which is safe (each step publishes what the same inputs
-    // give). A refused input, or the registry's own storage error (UNAVAILABLE "registry: ...",
-    // from a server that is up), would only fail again.
-    const bool busy = absl::IsUnavailable(s) && absl::StrContains(s.message(), "server busy");
-    const bool storage = absl::StrContains(s.message(), "registry: ");
+    // give). A refused input, or the registry's own storage error (from a server that is up),
+    // would only fail again.
+    const v1::ErrorKind kind = ErrorKindOf(s);
+    const bool busy = kind == v1::ERROR_KIND_SERVER_BUSY;
+    const bool storage = kind == v1::ERROR_KIND_REGISTRY_STORAGE;
     if (!busy && !storage && (absl::IsUnavailable(s) || absl::IsCancelled(s))) {
       if (restarts >= options.restart_retries || server_gone->load()) {
         return done("failed", reason);

@@ -37,8 +37,8 @@ struct BatchOptions {
   CalibrateOptions calibrate;
   ClientOptions client;  // target is set from `server`
   bool progress = true;  // a progress line on `progress_out` as sites finish
-  // Reruns of a site the server refused as busy (UNAVAILABLE "server busy"), after a back-off of
-  // busy_backoff_s doubling to 60 s, each jittered down to as little as half.
+  // Reruns of a site the server refused as busy (UNAVAILABLE, ERROR_KIND_SERVER_BUSY), after a
+  // back-off of busy_backoff_s doubling to 60 s, each jittered down to as little as half.
   int busy_retries = 6;
   double busy_backoff_s = 2;
   // Reruns of a site whose chain a server's restart cut (UNAVAILABLE other than busy or the

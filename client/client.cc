@@ -9,6 +9,7 @@
 #include <sstream>
 #include <thread>
 
+#include "absl/strings/cord.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "grpc/health/v1/health.grpc.pb.h"
@@ -46,8 +47,13 @@ absl::StatusOr<Resp> Call(v1::CalibrationService::Stub* stub, Method method, con
         // An attempt needs time to answer; else the caller would get DEADLINE_EXCEEDED in place
         // of what the server said.
         std::chrono::system_clock::now() + backoff + std::chrono::milliseconds(50) >= deadline) {
-      return absl::Status(static_cast<absl::StatusCode>(status.error_code()),
-                          status.error_message());
+      absl::Status out(static_cast<absl::StatusCode>(status.error_code()), status.error_message());
+      const auto& trailers = ctx.GetServerTrailingMetadata();
+      if (auto it = trailers.find(kErrorKindMetadata); it != trailers.end()) {
+        out.SetPayload(kErrorKindPayload,
+                       absl::Cord(absl::string_view(it->second.data(), it->second.size())));
+      }
+      return out;
     }
     // Jittered, so that the clients a busy or restarting server refused together do not all come
     // back together.
@@ -57,6 +63,16 @@ absl::StatusOr<Resp> Call(v1::CalibrationService::Stub* stub, Method method, con
 }
 
 }  // namespace
+
+v1::ErrorKind ErrorKindOf(const absl::Status& status) {
+  const auto name = status.GetPayload(kErrorKindPayload);
+  v1::ErrorKind kind = v1::ERROR_KIND_UNSPECIFIED;
+  // A name this client does not know (a newer server's) stays UNSPECIFIED.
+  if (name.has_value() && !v1::ErrorKind_Parse(std::string(*name), &kind)) {
+    kind = v1::ERROR_KIND_UNSPECIFIED;
+  }
+  return kind;
+}
 
 absl::Status ValidateClientOptions(const ClientOptions& o) {
   if (o.target.empty()) return absl::InvalidArgumentError("target: must not be empty");

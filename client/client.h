@@ -3,7 +3,8 @@
 //
 // One method per RPC, taking and returning the proto messages; every call carries a deadline
 // (calibration steps get a longer one than reads and locates) and an x-request-id. gRPC errors
-// come back as absl::Status with the same code and message. Message size limits match the
+// come back as absl::Status with the same code and message, and the server's ErrorKind as a
+// payload (ErrorKindOf). Message size limits match the
 // server's (point clouds travel in one message).
 #include <memory>
 #include <string>
@@ -35,6 +36,15 @@ struct ClientOptions {
   std::string token;
 };
 absl::Status ValidateClientOptions(const ClientOptions& options);
+
+// The trailing metadata in which the server names a failed call's v1::ErrorKind, and the payload
+// under which a failed call's absl::Status carries that name.
+inline constexpr char kErrorKindMetadata[] = "roadcalib-error-kind";
+inline constexpr char kErrorKindPayload[] = "type.roadcalib.dev/error-kind";
+
+// What the server said of a failed call beyond its code (calibration.proto, ErrorKind: a busy
+// server, a failed registry volume); ERROR_KIND_UNSPECIFIED when it said nothing.
+v1::ErrorKind ErrorKindOf(const absl::Status& status);
 
 class Client {
  public:

@@ -19,6 +19,7 @@
 #include <random>
 
 #include "absl/strings/ascii.h"
+#include "absl/strings/cord.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -42,12 +43,18 @@ absl::Status ErrnoStatus(absl::string_view what, const std::string& path) {
   // "no such file" (which Read/ListDir turn into their own messages), everything else is the
   // server's problem (a full disk is RESOURCE_EXHAUSTED, an unmounted or unreadable registry is
   // UNAVAILABLE, so that clients retry elsewhere).
-  if (err == ENOENT) return absl::NotFoundError(msg);
-  if (err == ENOSPC || err == EDQUOT) return absl::ResourceExhaustedError(msg);
-  if (err == EACCES || err == EPERM || err == EIO || err == ESTALE || err == EROFS) {
-    return absl::UnavailableError(msg);
+  absl::Status s;
+  if (err == ENOENT) {
+    s = absl::NotFoundError(msg);
+  } else if (err == ENOSPC || err == EDQUOT) {
+    s = absl::ResourceExhaustedError(msg);
+  } else if (err == EACCES || err == EPERM || err == EIO || err == ESTALE || err == EROFS) {
+    s = absl::UnavailableError(msg);
+  } else {
+    s = absl::InternalError(msg);
   }
-  return absl::InternalError(msg);
+  s.SetPayload(kStorageErrorPayload, absl::Cord(std::strerror(err)));
+  return s;
 }
 
 void PutLe(std::string* out, uint64_t value, int bytes) {

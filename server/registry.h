@@ -38,6 +38,11 @@ namespace roadcalib::server {
 
 inline constexpr uint32_t kRegistryFormat = 1;
 
+// Every error of the registry's own storage (a failed open, write, fsync or listing: the
+// server's problem, never the caller's) carries this payload, so that the service can tell a
+// client that the server is up but its storage is not, which no rerun against it mends.
+inline constexpr char kStorageErrorPayload[] = "type.roadcalib.dev/registry-storage-error";
+
 // Ids of sites and sensors: [a-z0-9][a-z0-9_-]{0,62}. INVALID_ARGUMENT naming `field` otherwise,
 // so no request can name a path outside the registry.
 absl::Status ValidateId(absl::string_view id, absl::string_view field);

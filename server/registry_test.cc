@@ -154,6 +154,41 @@ TEST_F(RegistryTest, MissingAndUnknown) {
   EXPECT_FALSE(fs::exists(fs::path(root_) / "sites/nope"));
 }
 
+// The storage's own failures carry kStorageErrorPayload, which the service sends on as
+// ERROR_KIND_REGISTRY_STORAGE; the caller's errors (an unknown site, a damaged file) do not.
+TEST_F(RegistryTest, StorageErrorsAreMarkedAsTheServersOwn) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok()) << reg.status();
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s")).ok());
+  // A file where the kind's directory belongs: listing and publishing there fail (ENOTDIR).
+  const fs::path kind_dir = fs::path(root_) / "sites/site-1/intrinsics";
+  std::ofstream(kind_dir) << "not a directory\n";
+  auto sensors = (*reg)->ListSensors("site-1", v1::ARTIFACT_KIND_INTRINSICS);
+  ASSERT_FALSE(sensors.ok());
+  EXPECT_TRUE(sensors.status().GetPayload(kStorageErrorPayload).has_value()) << sensors.status();
+  EXPECT_NE(sensors.status().message().find(kind_dir.string()), std::string::npos)
+      << sensors.status();
+  v1::StoredArtifact intrinsics;
+  intrinsics.mutable_intrinsics()->set_fx_px(1000);
+  auto published = (*reg)->Publish("site-1", v1::ARTIFACT_KIND_INTRINSICS, "cam-1", intrinsics);
+  ASSERT_FALSE(published.ok());
+  EXPECT_TRUE(published.status().GetPayload(kStorageErrorPayload).has_value())
+      << published.status();
+
+  EXPECT_FALSE((*reg)
+                   ->ReadLatest("nope", v1::ARTIFACT_KIND_SITE, "")
+                   .status()
+                   .GetPayload(kStorageErrorPayload)
+                   .has_value());
+  const fs::path site_dir = fs::path(root_) / "sites/site-1/site/_";
+  for (const fs::directory_entry& e : fs::directory_iterator(site_dir)) {
+    std::ofstream(e.path(), std::ios::binary | std::ios::trunc) << "RCAL";
+  }
+  auto damaged = (*reg)->ReadLatest("site-1", v1::ARTIFACT_KIND_SITE, "");
+  EXPECT_TRUE(absl::IsDataLoss(damaged.status())) << damaged.status();
+  EXPECT_FALSE(damaged.status().GetPayload(kStorageErrorPayload).has_value());
+}
+
 TEST_F(RegistryTest, RejectsIdsThatEscapeTheRoot) {
   for (const char* bad : {"", "../etc", "a/b", "A", "-x", ".", "x y",
                           "aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa"}) {

@@ -9,6 +9,7 @@
 #include <map>
 #include <set>
 
+#include "absl/strings/cord.h"
 #include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
@@ -56,6 +57,30 @@ absl::Status AbandonedStatus(const grpc::CallbackServerContext& ctx, const char*
         absl::StrCat(rpc, ": the client's deadline passed before ", before));
   }
   return absl::CancelledError(absl::StrCat(rpc, ": cancelled before ", before));
+}
+
+// The trailing metadata that carries a failed call's v1::ErrorKind (calibration.proto).
+constexpr char kErrorKindMetadata[] = "roadcalib-error-kind";
+
+// The gRPC status of `status`, with its kind in the trailing metadata where the code alone does
+// not tell a client whether to send the call again.
+grpc::Status FinishStatus(const absl::Status& status, v1::ErrorKind kind,
+                          grpc::CallbackServerContext* ctx) {
+  if (kind == v1::ERROR_KIND_UNSPECIFIED && status.GetPayload(kStorageErrorPayload).has_value()) {
+    kind = v1::ERROR_KIND_REGISTRY_STORAGE;
+  }
+  if (kind != v1::ERROR_KIND_UNSPECIFIED) {
+    ctx->AddTrailingMetadata(kErrorKindMetadata, v1::ErrorKind_Name(kind));
+  }
+  return grpc::Status(static_cast<grpc::StatusCode>(status.code()), std::string(status.message()));
+}
+
+// `status` with another message and the same code and payloads (a storage error stays one).
+absl::Status WithMessage(const absl::Status& status, absl::string_view message) {
+  absl::Status out(status.code(), message);
+  status.ForEachPayload(
+      [&out](absl::string_view url, const absl::Cord& payload) { out.SetPayload(url, payload); });
+  return out;
 }
 
 // Long loops over a request's items poll this every kCancelPollItems items: an answer nobody
@@ -410,8 +435,7 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       e.sampled_one_in = status.ok() && locate ? one_in : 1;
       LogRpc(e);
     }
-    reactor->Finish(
-        grpc::Status(static_cast<grpc::StatusCode>(status.code()), std::string(status.message())));
+    reactor->Finish(FinishStatus(status, v1::ERROR_KIND_UNSPECIFIED, ctx));
   };
   if (lane != Lane::kInline) {
     const bool calibration = lane == Lane::kCalibration;
@@ -434,7 +458,7 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       e.code = static_cast<int>(busy.code());
       e.message = std::string(busy.message());
       LogRpc(e);
-      reactor->Finish(grpc::Status(grpc::StatusCode::UNAVAILABLE, std::string(busy.message())));
+      reactor->Finish(FinishStatus(busy, v1::ERROR_KIND_SERVER_BUSY, ctx));
     }
   } else {
     body();
@@ -1239,9 +1263,9 @@ absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationSer
     absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> blob =
         registry_->MapBlob(site_id, stored.pixel_table_sha256());
     if (!blob.ok()) {
-      return absl::Status(blob.status().code(),
-                          absl::StrCat("mapper version ", mapper_version, " of '", camera_id,
-                                       "': pixel table: ", blob.status().message()));
+      return WithMessage(blob.status(),
+                         absl::StrCat("mapper version ", mapper_version, " of '", camera_id,
+                                      "': pixel table: ", blob.status().message()));
     }
     locator =
         CreateTableLocator(*blob, (*blob)->data, (*blob)->size, *std::move(locator),
@@ -1832,10 +1856,10 @@ absl::Status CalibrationService::DoRestoreVersion(const v1::RestoreVersionReques
     absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> table =
         registry_->MapBlob(req.site_id(), old->mapper().pixel_table_sha256());
     if (!table.ok()) {
-      return absl::Status(table.status().code(),
-                          absl::StrCat("mapper version ", req.version(), " of '", req.sensor_id(),
-                                       "' cannot be restored: its pixel table: ",
-                                       table.status().message(), " (run TrainMapper instead)"));
+      return WithMessage(table.status(),
+                         absl::StrCat("mapper version ", req.version(), " of '", req.sensor_id(),
+                                      "' cannot be restored: its pixel table: ",
+                                      table.status().message(), " (run TrainMapper instead)"));
     }
   }
   v1::StoredArtifact copy = *old;

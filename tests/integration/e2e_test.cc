@@ -1740,6 +1740,7 @@ TEST_F(EndToEndTest, ABurstOfHugeLocateCallsIsBounded) {
   constexpr int kCalls = 8;
   std::vector<absl::StatusCode> codes(kCalls);
   std::vector<std::string> messages(kCalls);
+  std::vector<v1::ErrorKind> kinds(kCalls);
   std::atomic<int> finished{0}, refused{0};
   std::vector<std::thread> calls;
   for (int k = 0; k < kCalls; ++k) {
@@ -1747,6 +1748,7 @@ TEST_F(EndToEndTest, ABurstOfHugeLocateCallsIsBounded) {
       auto r = (*c)->PixelToWGS84(big);
       codes[k] = r.status().code();
       messages[k] = std::string(r.status().message());
+      kinds[k] = client::ErrorKindOf(r.status());
       refused += absl::IsUnavailable(r.status());
       ++finished;
     });
@@ -1767,6 +1769,9 @@ TEST_F(EndToEndTest, ABurstOfHugeLocateCallsIsBounded) {
     if (codes[k] == absl::StatusCode::kUnavailable) {
       ++busy;
       EXPECT_NE(messages[k].find("max_queued_large_locates"), std::string::npos) << messages[k];
+      EXPECT_EQ(kinds[k], v1::ERROR_KIND_SERVER_BUSY) << messages[k];
+    } else {
+      EXPECT_EQ(kinds[k], v1::ERROR_KIND_UNSPECIFIED);
     }
   }
   EXPECT_GE(ok, 1);
@@ -1781,6 +1786,37 @@ TEST_F(EndToEndTest, ABurstOfHugeLocateCallsIsBounded) {
 
 // locate's batches fit a server that takes fewer pixels a call than the default batch: 6,000 rows
 // against --max_pixels_per_request=5000 are refused in one batch, answered in two of 5,000.
+// A registry volume that fails under a server that is up reaches the client as such
+// (ERROR_KIND_REGISTRY_STORAGE), which the caller's own errors are not.
+TEST_F(EndToEndTest, ARegistryStorageErrorIsMarkedAsTheServers) {
+  auto c = Connect();
+  v1::PutSiteRequest put;
+  put.mutable_site()->set_site_id("storage-site");
+  put.mutable_site()->add_lidars()->set_id("lidar-1");
+  ASSERT_TRUE(c->PutSite(put).ok());
+  v1::GetSiteRequest get;
+  get.set_site_id("storage-site");
+  ASSERT_TRUE(c->GetSite(get).ok());
+  // A file where a kind's directory belongs, as a broken volume can leave it: listing it fails.
+  const fs::path kind_dir = fs::path(*dir_) / "registry/sites/storage-site/intrinsics";
+  std::ofstream(kind_dir) << "not a directory\n";
+  auto broken = c->GetSite(get);
+  EXPECT_FALSE(broken.ok());
+  EXPECT_EQ(client::ErrorKindOf(broken.status()), v1::ERROR_KIND_REGISTRY_STORAGE)
+      << broken.status();
+  EXPECT_NE(broken.status().message().find("registry: cannot list"), std::string::npos)
+      << broken.status();
+  get.set_site_id("no-such-site");
+  auto unknown = c->GetSite(get);
+  EXPECT_TRUE(absl::IsNotFound(unknown.status())) << unknown.status();
+  EXPECT_EQ(client::ErrorKindOf(unknown.status()), v1::ERROR_KIND_UNSPECIFIED);
+  fs::remove(kind_dir);
+  v1::DeleteSiteRequest del;
+  del.set_site_id("storage-site");
+  del.set_confirm_site_id("storage-site");
+  EXPECT_TRUE(c->DeleteSite(del).ok());
+}
+
 TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
   ServerProcess replica;
   ASSERT_TRUE(replica.Start(*dir_ + "/registry", {"--max_pixels_per_request=5000"}))

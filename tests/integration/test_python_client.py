@@ -195,6 +195,7 @@ def test_error_codes(live):
         with pytest.raises(roadcalib.RpcError) as e:
             client.get_site("unknown-site")
         assert e.value.code == "NOT_FOUND"
+        assert e.value.error_kind is None  # the server said nothing beyond the code
         with pytest.raises(roadcalib.RpcError) as e:
             client.pixel_to_wgs84("py-site", "cam-1", [(float("nan"), 3.0)])
         assert e.value.code == "INVALID_ARGUMENT"

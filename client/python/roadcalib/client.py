@@ -52,9 +52,18 @@ def _covariance(c: "pb.HorizontalCovariance") -> Tuple[Tuple[float, float], Tupl
 class RpcError(Exception):
     """A failed call: ``code`` is the gRPC status code name (e.g. ``NOT_FOUND``), ``message`` the
     server's, ``request_id`` the call's ``x-request-id`` (the ``request_id`` of the server's log
-    line for it; None when no call was made, e.g. ``wait_ready``). str() names all three."""
+    line for it; None when no call was made, e.g. ``wait_ready``). str() names all three.
+    ``error_kind`` is what the server said beyond the code, the name of an ``ErrorKind``
+    (``ERROR_KIND_SERVER_BUSY``: send again after a back-off; ``ERROR_KIND_REGISTRY_STORAGE``: its
+    storage failed, the same call fails again until an operator mends it), or None."""
 
-    def __init__(self, code: str, message: str, request_id: Optional[str] = None):
+    def __init__(
+        self,
+        code: str,
+        message: str,
+        request_id: Optional[str] = None,
+        error_kind: Optional[str] = None,
+    ):
         text = f"{code}: {message}"
         if request_id:
             text += f" (request_id {request_id})"
@@ -62,6 +71,7 @@ class RpcError(Exception):
         self.code = code
         self.message = message
         self.request_id = request_id
+        self.error_kind = error_kind
 
 
 @dataclasses.dataclass(frozen=True)
@@ -342,9 +352,10 @@ class Client:
             # never reached it has none: the id sent is the one to look for.
             try:
                 echoed = dict(e.initial_metadata() or ()).get("x-request-id")
+                kind = dict(e.trailing_metadata() or ()).get("roadcalib-error-kind")
             except Exception:  # pragma: no cover - not a grpc.Call
-                echoed = None
-            raise RpcError(e.code().name, e.details() or "", echoed or request_id) from None
+                echoed = kind = None
+            raise RpcError(e.code().name, e.details() or "", echoed or request_id, kind) from None
 
     # --- reads -------------------------------------------------------------------------------
     def get_site(self, site_id: str, verify_pixel_tables: bool = False) -> pb.GetSiteResponse:
