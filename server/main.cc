@@ -5,6 +5,7 @@
 #include <signal.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cmath>
@@ -118,6 +119,57 @@ absl::Status ApplyEnvironment() {
   return absl::OkStatus();
 }
 
+// Levenshtein distance, for naming the variable a mistyped one meant.
+size_t EditDistance(absl::string_view a, absl::string_view b) {
+  std::vector<size_t> row(b.size() + 1);
+  for (size_t j = 0; j <= b.size(); ++j) row[j] = j;
+  for (size_t i = 1; i <= a.size(); ++i) {
+    size_t diagonal = row[0];
+    row[0] = i;
+    for (size_t j = 1; j <= b.size(); ++j) {
+      const size_t above = row[j];
+      row[j] = std::min({row[j] + 1, row[j - 1] + 1, diagonal + (a[i - 1] != b[j - 1])});
+      diagonal = above;
+    }
+  }
+  return row[b.size()];
+}
+
+// A ROADCALIB_* variable that is no flag's would be ignored, and a mistyped one can turn a
+// setting off unseen (ROADCALIB_TOKEN_FILE: a server without authentication). One within 3 edits
+// of a flag's variable stops the server, naming that one; others (a client's ROADCALIB_TOKEN in
+// a shared environment) are logged.
+absl::Status CheckUnknownVariables() {
+  std::vector<std::string> known;
+  for (const auto& [name, flag] : absl::GetAllFlags()) {
+    if (IsServerFlagFile(flag->Filename())) {
+      known.push_back(absl::StrCat("ROADCALIB_", absl::AsciiStrToUpper(name)));
+    }
+  }
+  for (char** e = environ; *e != nullptr; ++e) {
+    const absl::string_view entry(*e);
+    const absl::string_view var = entry.substr(0, entry.find('='));
+    if (!absl::StartsWith(var, "ROADCALIB_") ||
+        std::find(known.begin(), known.end(), var) != known.end()) {
+      continue;
+    }
+    std::string nearest;
+    size_t best = 4;
+    for (const std::string& k : known) {
+      if (const size_t d = EditDistance(var, k); d < best) best = d, nearest = k;
+    }
+    if (!nearest.empty()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(var, " is not a variable of roadcalib-server: did you mean ", nearest, "?"));
+    }
+    roadcalib::server::LogEvent("warning",
+                                absl::StrCat(var,
+                                             " is not a variable of roadcalib-server (ignored; its "
+                                             "variables are ROADCALIB_<FLAG>, see --help)"));
+  }
+  return absl::OkStatus();
+}
+
 // The server takes no positional arguments, so any left after flag parsing is a mistake; most
 // often `--bool_flag false`, which abseil reads as `--bool_flag` (true) and a stray "false".
 std::string UnexpectedArgumentsMessage(int argc, char** argv, const std::vector<char*>& rest) {
@@ -161,6 +213,10 @@ int main(int argc, char** argv) {
       "roadcalib-server --listen HOST:PORT --registry DIR [flags]\n"
       "Serves roadcalib.v1.CalibrationService, grpc.health.v1.Health and (with --reflection)\n"
       "server reflection. Every flag has an environment variable (ROADCALIB_<FLAG>).");
+  if (absl::Status s = CheckUnknownVariables(); !s.ok()) {
+    LogEvent("error", std::string(s.message()));
+    return 2;
+  }
   if (absl::Status s = ApplyEnvironment(); !s.ok()) {
     LogEvent("error", std::string(s.message()));
     return 2;
@@ -266,9 +322,30 @@ int main(int argc, char** argv) {
                                    " (address in use by another process, or not local?)"));
     return 1;
   }
-  server->GetHealthCheckService()->SetServingStatus(true);
-
   if (::pipe(g_signal_pipe) != 0) return 1;
+  grpc::HealthCheckServiceInterface* health = server->GetHealthCheckService();
+  // The service by name too: a probe that names it (grpc_health_probe -service) must not get
+  // NOT_FOUND.
+  health->SetServingStatus(roadcalib::v1::CalibrationService::service_full_name(), true);
+  health->SetServingStatus(true);
+  // Readiness follows the registry: a volume unmounted under the server (its FORMAT gone) makes it
+  // NOT_SERVING, as every call is UNAVAILABLE meanwhile, until the volume is back.
+  absl::Mutex health_mu;
+  bool draining = false;  // guarded by health_mu: once set, nothing makes the server SERVING
+  std::thread registry_watch([&] {
+    bool serving = true;
+    absl::MutexLock lock(&health_mu);
+    while (!health_mu.AwaitWithTimeout(absl::Condition(&draining), absl::Seconds(1))) {
+      const absl::Status root = (*registry)->CheckRoot();
+      if (root.ok() == serving) continue;
+      serving = root.ok();
+      health->SetServingStatus(serving);
+      LogEvent(serving ? "info" : "error",
+               serving ? std::string("registry back: serving again")
+                       : absl::StrCat(root.message(), ": NOT_SERVING until it is back"));
+    }
+  });
+
   struct sigaction sa = {};
   sa.sa_handler = OnSignal;
   sigemptyset(&sa.sa_mask);
@@ -291,7 +368,12 @@ int main(int argc, char** argv) {
                                 drain, " s)"));
   // NOT_SERVING for health calls already in flight; Shutdown() below closes the listener, so new
   // calls and probes fail to connect from here on (readiness drops) while running calls finish.
-  server->GetHealthCheckService()->SetServingStatus(false);
+  {
+    absl::MutexLock lock(&health_mu);
+    draining = true;
+    health->SetServingStatus(false);
+  }
+  registry_watch.join();
   // Shutdown() waits for running steps even past the deadline (a callback holds the server until
   // it finishes); a watchdog ends the process a little after the deadline, and a second signal
   // ends it at once. Both are safe: publishing is atomic, so nothing half-written is ever visible.

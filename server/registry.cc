@@ -18,6 +18,7 @@
 #include <mutex>
 #include <random>
 
+#include "absl/cleanup/cleanup.h"
 #include "absl/strings/ascii.h"
 #include "absl/strings/cord.h"
 #include "absl/strings/match.h"
@@ -378,12 +379,28 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
     if (absl::Status s = ValidateId(sensor_id, "sensor_id"); !s.ok()) return s;
   }
   if (ArtifactKindName(kind).empty()) return absl::InvalidArgumentError("unknown artifact kind");
+  if (absl::Status s = CheckRoot(); !s.ok()) return s;
   // Only a site configuration creates a site: a step still running when its site was deleted
   // must not write the site's directory back (a new site of that id would inherit its artifact).
+  struct stat site_st;
+  const bool new_site =
+      kind == v1::ARTIFACT_KIND_SITE && ::stat(SiteDir(site_id).c_str(), &site_st) != 0;
   if (kind != v1::ARTIFACT_KIND_SITE) {
     if (absl::Status s = RequireSiteDirectory(site_id); !s.ok()) return s;
   }
   const std::string dir = SensorDir(site_id, kind, sensor_id);
+  // A new site whose first configuration fails to publish (a full disk) leaves no directories
+  // behind, which would list as a site that cannot be read. rmdir() removes only empty ones: a
+  // replica creating the same site meanwhile keeps its own.
+  bool published = false;
+  absl::Cleanup remove_new_site = [&] {
+    if (!new_site || published) return;
+    for (const std::string& d :
+         {dir, SiteDir(site_id) + "/" + std::string(ArtifactKindName(v1::ARTIFACT_KIND_SITE)),
+          SiteDir(site_id)}) {
+      ::rmdir(d.c_str());
+    }
+  };
   if (absl::Status s = MkdirP(dir); !s.ok()) return s;
 
   absl::StatusOr<uint64_t> latest = LatestVersion(site_id, kind, sensor_id);
@@ -433,6 +450,7 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
       // or not. Not an error when it fails (readers that cache the site by its stamp let their
       // copies expire within a second).
       (void)::utimensat(AT_FDCWD, SiteDir(site_id).c_str(), nullptr, 0);
+      published = true;
       if (absl::Status s = FsyncPath(dir, true); !s.ok()) return s;
       return *meta;
     }
@@ -605,8 +623,21 @@ absl::Status Registry::RequireSiteDirectory(const std::string& site_id) const {
       "site '", site_id, "' not found (deleted while this step ran, or never created)"));
 }
 
+absl::Status Registry::CheckRoot() const {
+  struct stat st;
+  const std::string format = root_ + "/FORMAT";
+  if (::stat(format.c_str(), &st) == 0 && S_ISREG(st.st_mode)) return absl::OkStatus();
+  absl::Status s = absl::UnavailableError(
+      absl::StrCat("registry: ", format,
+                   " is gone: the registry's volume is no longer mounted there, or its "
+                   "directory moved (this server reads and writes nothing until it is back)"));
+  s.SetPayload(kStorageErrorPayload, absl::Cord("registry root gone"));
+  return s;
+}
+
 absl::StatusOr<std::string> Registry::DeleteSite(const std::string& site_id) {
   if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
+  if (absl::Status s = CheckRoot(); !s.ok()) return s;
   const std::string trash = root_ + "/trash";
   if (absl::Status s = MkdirP(trash); !s.ok()) return s;
   thread_local std::mt19937_64 rng(std::random_device{}());
@@ -733,6 +764,7 @@ absl::StatusOr<std::string> Registry::PutBlob(const std::string& site_id, absl::
   if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
   if (bytes.empty()) return absl::InvalidArgumentError("blob: empty");
   const std::string sha = Hex(Sha256(bytes));
+  if (absl::Status s = CheckRoot(); !s.ok()) return s;
   if (absl::Status s = RequireSiteDirectory(site_id); !s.ok()) return s;
   const std::string dir = SiteDir(site_id) + "/blobs";
   if (absl::Status s = MkdirP(dir); !s.ok()) return s;

@@ -100,6 +100,12 @@ class Registry {
   // still leave a directory without a configuration, which lists (with an error) but never serves.
   absl::StatusOr<std::string> DeleteSite(const std::string& site_id);
 
+  // UNAVAILABLE (a storage error) once the root no longer holds a registry: its FORMAT file is
+  // gone (the volume unmounted under the server, the directory moved). The writes check it before
+  // they create anything, so nothing is written to a bare mount point; the service checks it
+  // before every call, so that no read answers NOT_FOUND for a registry that is not there.
+  absl::Status CheckRoot() const;
+
   // Blobs: raw bytes that readers memory-map (a mapper's pixel table), named by their SHA-256 and
   // referenced by the artifact that uses them. Written (temp file, fsync, rename, directory
   // fsync) before that artifact is published, so a listed version never names a missing blob;

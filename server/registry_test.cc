@@ -2,6 +2,7 @@
 
 #include <fcntl.h>
 #include <sys/mman.h>
+#include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -187,6 +188,34 @@ TEST_F(RegistryTest, StorageErrorsAreMarkedAsTheServersOwn) {
   auto damaged = (*reg)->ReadLatest("site-1", v1::ARTIFACT_KIND_SITE, "");
   EXPECT_TRUE(absl::IsDataLoss(damaged.status())) << damaged.status();
   EXPECT_FALSE(damaged.status().GetPayload(kStorageErrorPayload).has_value());
+}
+
+// A new site whose first configuration cannot be written (a full disk; here a file size limit)
+// leaves nothing behind that would list as an unreadable site. An existing site keeps its own.
+TEST_F(RegistryTest, ANewSiteThatFailsToPublishLeavesNoDirectory) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok()) << reg.status();
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s")).ok());
+  struct rlimit saved;
+  ASSERT_EQ(::getrlimit(RLIMIT_FSIZE, &saved), 0);
+  void (*old_handler)(int) = std::signal(SIGXFSZ, SIG_IGN);  // write() fails with EFBIG instead
+  struct rlimit tiny = saved;
+  tiny.rlim_cur = 8;
+  ASSERT_EQ(::setrlimit(RLIMIT_FSIZE, &tiny), 0);
+  auto fresh = (*reg)->Publish("site-2", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("t"));
+  auto again = (*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s2"));
+  ::setrlimit(RLIMIT_FSIZE, &saved);
+  std::signal(SIGXFSZ, old_handler);
+  EXPECT_FALSE(fresh.ok());
+  EXPECT_TRUE(fresh.status().GetPayload(kStorageErrorPayload).has_value()) << fresh.status();
+  EXPECT_FALSE(fs::exists(fs::path(root_) / "sites/site-2"));
+  auto sites = (*reg)->ListSites("", 10);
+  ASSERT_TRUE(sites.ok()) << sites.status();
+  EXPECT_EQ(*sites, std::vector<std::string>{"site-1"});
+  EXPECT_FALSE(again.ok());
+  auto kept = (*reg)->ReadLatest("site-1", v1::ARTIFACT_KIND_SITE, "");
+  ASSERT_TRUE(kept.ok()) << kept.status();
+  EXPECT_EQ(kept->site().name(), "s");
 }
 
 TEST_F(RegistryTest, RejectsIdsThatEscapeTheRoot) {

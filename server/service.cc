@@ -403,7 +403,9 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       current_principal = principal;
       current_ctx = ctx;
       try {
-        status = fn();
+        // A registry whose volume went away would answer NOT_FOUND for every site.
+        status = registry_->CheckRoot();
+        if (status.ok()) status = fn();
       } catch (const std::bad_alloc&) {
         status = absl::ResourceExhaustedError(absl::StrCat(rpc, ": out of memory"));
       } catch (const std::exception& e) {

@@ -1817,6 +1817,62 @@ TEST_F(EndToEndTest, ARegistryStorageErrorIsMarkedAsTheServers) {
   EXPECT_TRUE(c->DeleteSite(del).ok());
 }
 
+// A registry whose directory goes away under a running server (a volume unmounted, the
+// directory moved): every call is UNAVAILABLE naming it, not NOT_FOUND for every site; health
+// says NOT_SERVING; nothing is written where it was. Once it is back, the server serves again.
+TEST_F(EndToEndTest, ARegistryThatGoesAwayIsUnavailableNotEmpty) {
+  const std::string registry = *dir_ + "/vanishing-registry", moved = registry + ".moved";
+  ServerProcess replica;
+  ASSERT_TRUE(replica.Start(registry)) << replica.log();
+  client::ClientOptions o;
+  o.target = replica.address();
+  o.retry_unavailable_s = 0;
+  auto c = client::Client::Connect(o);
+  ASSERT_TRUE(c.ok()) << c.status();
+  ASSERT_TRUE((*c)->WaitForReady(10).ok());
+  v1::PutSiteRequest put;
+  put.mutable_site()->set_site_id("vanishing");
+  put.mutable_site()->add_lidars()->set_id("lidar-1");
+  ASSERT_TRUE((*c)->PutSite(put).ok());
+  auto named = (*c)->Healthy(v1::CalibrationService::service_full_name());
+  ASSERT_TRUE(named.ok()) << named.status();  // not NOT_FOUND for the service's own name
+  EXPECT_TRUE(*named);
+
+  fs::rename(registry, moved);
+  v1::GetSiteRequest get;
+  get.set_site_id("vanishing");
+  auto gone = (*c)->GetSite(get);
+  EXPECT_TRUE(absl::IsUnavailable(gone.status())) << gone.status();
+  EXPECT_EQ(client::ErrorKindOf(gone.status()), v1::ERROR_KIND_REGISTRY_STORAGE);
+  EXPECT_NE(gone.status().message().find(registry + "/FORMAT is gone"), std::string::npos)
+      << gone.status();
+  auto listed = (*c)->ListSites(v1::ListSitesRequest());
+  EXPECT_TRUE(absl::IsUnavailable(listed.status())) << listed.status();
+  put.mutable_site()->set_site_id("written-nowhere");
+  EXPECT_TRUE(absl::IsUnavailable((*c)->PutSite(put).status()));
+  EXPECT_FALSE(fs::exists(registry));  // not created again, not written beside it
+  bool not_serving = false;
+  for (int i = 0; i < 50 && !not_serving; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(100));
+    auto h = (*c)->Healthy();
+    not_serving = h.ok() && !*h;
+  }
+  EXPECT_TRUE(not_serving);
+
+  fs::rename(moved, registry);
+  EXPECT_TRUE((*c)->GetSite(get).ok());
+  bool serving = false;
+  for (int i = 0; i < 50 && !serving; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(100));
+    auto h = (*c)->Healthy();
+    serving = h.ok() && *h;
+  }
+  EXPECT_TRUE(serving);
+  EXPECT_EQ(replica.Stop(), 0);
+  EXPECT_NE(replica.log().find("NOT_SERVING until it is back"), std::string::npos);
+  EXPECT_NE(replica.log().find("registry back: serving again"), std::string::npos);
+}
+
 TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
   ServerProcess replica;
   ASSERT_TRUE(replica.Start(*dir_ + "/registry", {"--max_pixels_per_request=5000"}))

@@ -154,6 +154,26 @@ TEST_F(ServerFlagsTest, EnvironmentIsParsedAndTheCommandLineOverridesIt) {
         << server.log();
   }
   {
+    ScopedEnv env;  // a mistyped variable would leave its setting off unseen: refused
+    env.Set("ROADCALIB_TOKEN_FILE", dir_ + "/tokens.yaml");
+    ServerProcess server;
+    EXPECT_FALSE(server.Start(registry));
+    EXPECT_NE(server.log().find("ROADCALIB_TOKEN_FILE is not a variable of roadcalib-server: did "
+                                "you mean ROADCALIB_TOKENS_FILE?"),
+              std::string::npos)
+        << server.log();
+  }
+  {
+    ScopedEnv env;  // one that is near no flag's (a client's, in a shared environment): logged
+    env.Set("ROADCALIB_TOKEN", "a-client-token-of-some-length");
+    ServerProcess server;
+    ASSERT_TRUE(server.Start(dir_ + "/another-registry")) << server.log();
+    EXPECT_EQ(server.Stop(), 0);
+    EXPECT_NE(server.log().find("ROADCALIB_TOKEN is not a variable of roadcalib-server (ignored"),
+              std::string::npos)
+        << server.log();
+  }
+  {
     ScopedEnv env;  // the variable applies when the flag is not given...
     env.Set("ROADCALIB_CREATE_REGISTRY", "false");
     ServerProcess server;
