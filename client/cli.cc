@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <cerrno>
+#include <charconv>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -223,6 +224,9 @@ void ApplySecurity(const Flags& f, ClientOptions* o) {
   pick("tls_cert", "ROADCALIB_TLS_CLIENT_CERT_FILE", &o->tls_cert_file);
   pick("tls_key", "ROADCALIB_TLS_CLIENT_KEY_FILE", &o->tls_key_file);
   pick("token", "ROADCALIB_TOKEN", &o->token);
+  // A token read from a file written on Windows ends in "\r", which gRPC refuses in a header (an
+  // assertion, not an error). The server trims its own tokens file the same way.
+  o->token = std::string(absl::StripAsciiWhitespace(o->token));
 }
 
 absl::StatusOr<std::unique_ptr<Client>> ConnectFrom(const Flags& f) {
@@ -644,9 +648,12 @@ std::string FormatLocateCsv(const std::vector<LocatedRow>& rows) {
 }
 
 void AppendLocateCsvRow(const QueryPixel& query, const v1::Location& l, std::string* out) {
-  // A pixel far outside any image (a unit mix-up, 1e300) keeps a short field.
+  // The query's own u, v, in the shortest form that reads back as the same double: a caller
+  // joins the answers to its queries on them (982.082415 must not come back as 982.082).
   const auto coord = [](double x) {
-    return std::abs(x) < 1e9 ? absl::StrFormat("%.3f", x) : absl::StrFormat("%.6g", x);
+    char buf[32];
+    const std::to_chars_result r = std::to_chars(buf, buf + sizeof(buf), x);
+    return std::string(buf, r.ptr);
   };
   absl::StrAppend(out, query.id, ",", coord(query.u_px), ",", coord(query.v_px), ",");
   if (l.status() != v1::LOCATION_STATUS_OK) {
@@ -1107,6 +1114,15 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
   if (!flags.ok()) {
     err << error_line(flags.status()) << cmd->usage;
     return 2;
+  }
+  if (auto it = flags->find("deadline_s"); it != flags->end()) {
+    double seconds = 0;
+    if (!absl::SimpleAtod(it->second, &seconds) || !(seconds > 0 && seconds <= 86400)) {
+      err << error_line(absl::InvalidArgumentError(absl::StrCat(
+                 "--deadline_s: '", it->second, "' is not a number of seconds in (0, 86400]")))
+          << cmd->usage;
+      return 2;
+    }
   }
   auto fail = [&](const absl::Status& s, int code = 1) {
     err << error_line(s);

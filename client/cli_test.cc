@@ -54,19 +54,23 @@ TEST(FormatLocateCsvTest, BoundIsEmptyWhereNotEstimated) {
   EXPECT_EQ(Fields(lines[4])[bound], "");
 }
 
-// The pixel columns echo the query: 3 decimals, but a pixel far outside any image (1e300, a unit
-// mix-up) keeps a short field instead of 300 digits.
-TEST(FormatLocateCsvTest, HugePixelsStayShort) {
-  std::vector<LocatedRow> rows(2);
+// The pixel columns echo the query exactly (the shortest text that reads back as the same
+// double), so that a caller can join answers to queries on u, v; a pixel far outside any image
+// (1e300, a unit mix-up) keeps a short field instead of 300 digits.
+TEST(FormatLocateCsvTest, PixelsEchoTheQueryExactlyAndShort) {
+  std::vector<LocatedRow> rows(3);
   rows[0].query = {"a", 1e300, -2.5e12};
   rows[1].query = {"b", 1919.25, 999999999.0};
+  rows[2].query = {"c", 982.082415, 0.1 + 0.2};
   for (LocatedRow& r : rows) r.location.set_status(v1::LOCATION_STATUS_OUTSIDE_IMAGE);
   const std::vector<std::string> lines = absl::StrSplit(FormatLocateCsv(rows), '\n');
-  ASSERT_EQ(lines.size(), 4u);
+  ASSERT_EQ(lines.size(), 5u);
   EXPECT_EQ(Fields(lines[1])[1], "1e+300");
   EXPECT_EQ(Fields(lines[1])[2], "-2.5e+12");
-  EXPECT_EQ(Fields(lines[2])[1], "1919.250");
-  EXPECT_EQ(Fields(lines[2])[2], "999999999.000");
+  EXPECT_EQ(Fields(lines[2])[1], "1919.25");
+  EXPECT_EQ(Fields(lines[2])[2], "999999999");
+  EXPECT_EQ(Fields(lines[3])[1], "982.082415");
+  EXPECT_EQ(std::stod(Fields(lines[3])[2]), 0.1 + 0.2);
   EXPECT_EQ(Fields(lines[1])[9], "outside_image");
 }
 
@@ -175,6 +179,17 @@ TEST(RunCliTest, ErrorsNameTheirStatusCode) {
       RunRoadcalib({"compare", "--answers", "/nonexistent/a.csv", "--truth", "/nonexistent/t.csv"});
   EXPECT_EQ(absent.exit_code, 1);
   EXPECT_EQ(absent.err, "roadcalib compare: NOT_FOUND: /nonexistent/a.csv: no such file\n");
+  // A malformed --deadline_s is a usage error naming the flag, before any connection is tried.
+  for (const char* bad : {"abc", "0", "-5", "nan", "1e9"}) {
+    CliResult deadline = RunRoadcalib({"locate", "--server", "127.0.0.1:1", "--site", "s",
+                                       "--camera", "c", "--pixels", "p", "--deadline_s", bad});
+    EXPECT_EQ(deadline.exit_code, 2) << bad;
+    EXPECT_EQ(deadline.err.rfind(absl::StrCat("roadcalib locate: INVALID_ARGUMENT: --deadline_s: '",
+                                              bad, "' is not a number of seconds in (0, 86400]\n"),
+                                 0),
+              0u)
+        << deadline.err;
+  }
 }
 
 }  // namespace

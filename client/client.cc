@@ -85,6 +85,16 @@ absl::Status ValidateClientOptions(const ClientOptions& o) {
         "tls_cert_file / tls_key_file: a client certificate needs tls_ca_file too (the CA that "
         "signed the server's certificate); without it the channel would be plaintext");
   }
+  for (size_t i = 0; i < o.token.size(); ++i) {
+    const unsigned char c = static_cast<unsigned char>(o.token[i]);
+    // Sent as an HTTP/2 header: gRPC would abort the process on anything else.
+    if (c < 0x21 || c > 0x7e) {
+      return absl::InvalidArgumentError(
+          absl::StrFormat("token: character %d is 0x%02x, not a printable ASCII character (it is "
+                          "sent as a header; a line end from the file it was read from?)",
+                          i + 1, c));
+    }
+  }
   if (!(o.retry_unavailable_s >= 0 && o.retry_unavailable_s <= 3600)) {
     return absl::InvalidArgumentError("retry_unavailable_s: must be in 0..3600");
   }

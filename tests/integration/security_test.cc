@@ -164,6 +164,21 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
   EXPECT_NE(refused.exit_code, 0);
   EXPECT_EQ(refused.out, "");
   EXPECT_NE(refused.err.find("unknown token"), std::string::npos) << refused.err;
+  // A token read from a file written on Windows ends in "\r": trimmed, as the server trims its
+  // own file (gRPC would abort the process on it in a header). One with a control character
+  // inside is refused before any call.
+  CommandResult crlf = RunCommand({BinDir() + "/roadcalib", "sites", "--server",
+                                   "localhost:" + std::to_string(server.port()), "--tls_ca",
+                                   d + "/ca.pem", "--token", "reader-0123456789abcdef\r\n"});
+  EXPECT_EQ(crlf.exit_code, 0) << crlf.err;
+  EXPECT_NE(crlf.out.find("site-b"), std::string::npos) << crlf.out;
+  CommandResult inner = RunCommand({BinDir() + "/roadcalib", "sites", "--server",
+                                    "localhost:" + std::to_string(server.port()), "--tls_ca",
+                                    d + "/ca.pem", "--token", "reader-0123\r456789abcdef"});
+  EXPECT_EQ(inner.exit_code, 1) << inner.err;
+  EXPECT_NE(inner.err.find("token: character 12 is 0x0d, not a printable ASCII character"),
+            std::string::npos)
+      << inner.err;
   // A bad tokens file stops the server at start-up, naming the line.
   std::ofstream(d + "/bad-tokens") << "short calibrate\n";
   ServerProcess bad;

@@ -131,6 +131,26 @@ def test_locates_ground_truth(live):
         assert abs(u - float(t["u"])) < 0.05 and abs(v - float(t["v"])) < 0.05
 
 
+def test_options_are_checked_before_any_call():
+    # Each would otherwise fail every call (a NaN deadline), or abort inside gRPC (a token with a
+    # line end in its header), or fail to connect with an obscure message (no port).
+    for kwargs, message in (
+        ({"deadline_s": -1.0}, "deadline_s: must be in (0, 86400]"),
+        ({"deadline_s": math.nan}, "deadline_s: must be in (0, 86400]"),
+        ({"calibrate_deadline_s": 0.0}, "calibrate_deadline_s: must be in (0, 86400]"),
+        ({"token": "abc\rdef-0123456789"}, "token: holds '\\r'"),
+    ):
+        with pytest.raises(ValueError) as e:
+            roadcalib.Client("127.0.0.1:1", **kwargs)
+        assert message in str(e.value), (kwargs, str(e.value))
+    with pytest.raises(ValueError) as e:
+        roadcalib.Client("127.0.0.1")
+    assert "has no port" in str(e.value)
+    # A trailing line end (a token file written on Windows) is trimmed, as the server trims its own.
+    with roadcalib.Client("127.0.0.1:1", token="reader-0123456789\r\n") as client:
+        assert client._token == "reader-0123456789"
+
+
 def test_a_bound_not_estimated_is_none_not_zero():
     # Learned mappers estimate no bound: the wire's 0 must reach a tracker as None / NaN, never as
     # a zero error. No server: the client's mapping of a response it is given.
@@ -200,6 +220,22 @@ def test_error_codes(live):
             client.pixel_to_wgs84("py-site", "cam-1", [(float("nan"), 3.0)])
         assert e.value.code == "INVALID_ARGUMENT"
         assert "pixels[0].u_px" in e.value.message
+        # In a call split into batches the error names the caller's index, not the batch's.
+        import numpy as np
+
+        uv = np.full((250, 2), [960.0, 900.0])
+        uv[230, 1] = float("inf")
+        for locate in (client.pixel_to_wgs84, client.pixel_to_wgs84_array):
+            with pytest.raises(roadcalib.RpcError) as e:
+                locate("py-site", "cam-1", uv.tolist(), batch_size=100)
+            assert e.value.code == "INVALID_ARGUMENT"
+            assert e.value.message.startswith("pixels[230].v_px"), e.value.message
+        points = [(48.0, 11.0, 500.0)] * 150
+        points[101] = (95.0, 11.0, 500.0)
+        for project in (client.wgs84_to_pixel, client.wgs84_to_pixel_array):
+            with pytest.raises(roadcalib.RpcError) as e:
+                project("py-site", "cam-1", points, batch_size=100)
+            assert e.value.message.startswith("points[101]."), e.value.message
         sites = [s.site_id for s in client.list_sites(page_size=1)]
         assert "py-site" in sites
         site = client.get_site("py-site")

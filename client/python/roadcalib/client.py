@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import random
+import re
 import time
 import uuid
 from typing import Any, Iterable, Iterator, List, Optional, Sequence, Tuple
@@ -147,6 +148,10 @@ class ArrayResult(_Answered, dict):
     attributes (not keys: every key is an array of length N)."""
 
 
+# The item a locate call's INVALID_ARGUMENT names first: "pixels[7].u_px: not finite".
+_ITEM_INDEX = re.compile(r"\b(pixels|points)\[(\d+)\]")
+
+
 class _Batches:
     """The version-consistency rule of one split call: every batch answered by one Versions."""
 
@@ -160,6 +165,17 @@ class _Batches:
         self.mapper_stale = False
         self._first: Tuple[Tuple[int, int], Optional[str]] = ((0, 0), None)
         client.last_mapper_stale = False
+
+    def send(self, start: int, call):
+        """call()'s response; an error that names an item of the batch (``pixels[7].u_px``)
+        names it by its index in the caller's sequence instead (``pixels[10007].u_px``)."""
+        try:
+            return call()
+        except RpcError as e:
+            if start == 0:
+                raise
+            shifted = _ITEM_INDEX.sub(lambda m: f"{m[1]}[{int(m[2]) + start}]", e.message, count=1)
+            raise RpcError(e.code, shifted, e.request_id, e.error_kind) from None
 
     def answered(self, items: Tuple[int, int], resp) -> None:
         got = Versions(resp.mapper_version, resp.georeference_version)
@@ -256,6 +272,21 @@ class Client:
         send within their deadline; 0: never. Writes are sent once."""
         if not (0 <= retry_unavailable_s <= 3600):
             raise ValueError("retry_unavailable_s: must be in 0..3600")
+        for name, value in (("deadline_s", deadline_s), ("calibrate_deadline_s", calibrate_deadline_s)):
+            if not (0 < value <= 86400):  # also NaN: every call would fail DEADLINE_EXCEEDED
+                raise ValueError(f"{name}: must be in (0, 86400] seconds, not {value!r}")
+        if ":" not in target:
+            raise ValueError(f"target: {target!r} has no port (host:port, e.g. '{target}:50051')")
+        if token is not None:
+            # A token read from a file written on Windows ends in "\r": sent as is, gRPC would
+            # refuse the header. The server trims its own tokens file the same way.
+            token = token.strip()
+            bad = next((c for c in token if not 0x21 <= ord(c) <= 0x7E), None)
+            if bad is not None:
+                raise ValueError(
+                    f"token: holds {bad!r}, not a printable ASCII character (it is sent as an "
+                    "HTTP/2 header)"
+                )
         self.retry_unavailable_s = retry_unavailable_s
         limit = max_message_mb * 1024 * 1024
         options = _channel_options(limit, options)
@@ -503,8 +534,11 @@ class Client:
         batches = _Batches(self, "pixel_to_wgs84", len(pixels), batch_size)
         out = Locations()
         for start, stop in batches.ranges:
-            resp = self.pixel_to_wgs84_raw(
-                site_id, camera_id, pixels[start:stop], include_covariance
+            resp = batches.send(
+                start,
+                lambda: self.pixel_to_wgs84_raw(
+                    site_id, camera_id, pixels[start:stop], include_covariance
+                ),
             )
             batches.answered((start, stop), resp)
             out.extend(self._locations(resp))
@@ -533,7 +567,9 @@ class Client:
         batches = _Batches(self, "wgs84_to_pixel", len(points), batch_size)
         out = Projections()
         for start, stop in batches.ranges:
-            resp = self.wgs84_to_pixel_raw(site_id, camera_id, points[start:stop])
+            resp = batches.send(
+                start, lambda: self.wgs84_to_pixel_raw(site_id, camera_id, points[start:stop])
+            )
             batches.answered((start, stop), resp)
             for p in resp.projections:
                 status = names.get(p.status, "unknown")
@@ -580,7 +616,12 @@ class Client:
         batches = _Batches(self, "pixel_to_wgs84_array", n, batch_size)
         for start, stop in batches.ranges:
             chunk = uv[start:stop]
-            resp = self.pixel_to_wgs84_raw(site_id, camera_id, chunk.tolist(), include_covariance)
+            resp = batches.send(
+                start,
+                lambda: self.pixel_to_wgs84_raw(
+                    site_id, camera_id, chunk.tolist(), include_covariance
+                ),
+            )
             batches.answered((start, stop), resp)
             for k, loc in enumerate(resp.locations):
                 i = start + k
@@ -624,7 +665,10 @@ class Client:
         depth = np.full(n, np.nan)
         batches = _Batches(self, "wgs84_to_pixel_array", n, batch_size)
         for start, stop in batches.ranges:
-            resp = self.wgs84_to_pixel_raw(site_id, camera_id, pts[start:stop].tolist())
+            resp = batches.send(
+                start,
+                lambda: self.wgs84_to_pixel_raw(site_id, camera_id, pts[start:stop].tolist()),
+            )
             batches.answered((start, stop), resp)
             got = resp.projections
             if len(got) != stop - start:
