@@ -186,7 +186,7 @@ absl::StatusOr<RegressionForest> RegressionForest::Train(const std::vector<Eigen
   std::vector<uint32_t> weight(n);
   for (int t = 0; t < options.trees; ++t) {
     if (options.cancelled && options.cancelled()) {
-      return absl::CancelledError("training cancelled by the client");
+      return absl::CancelledError("training cancelled");
     }
     if (options.bootstrap) {
       std::fill(weight.begin(), weight.end(), 0u);

@@ -455,7 +455,7 @@ absl::StatusOr<MapperModel> TrainLearned(const CameraModel& camera,
     zbuffer.Insert(px, range, p);
   };
   surface.ForEachUpsampledPoint(options.upsample_spacing_m, keep_cell, on_point);
-  if (cancelled) return absl::CancelledError("TrainMapper: cancelled by the client");
+  if (cancelled) return absl::CancelledError("TrainMapper: cancelled");
   rep.rejected_behind_camera = counts.behind_camera;
   rep.rejected_past_distortion_radius = counts.past_distortion_radius;
   rep.rejected_outside_image = counts.outside_image;

@@ -1321,7 +1321,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   const int64_t n = static_cast<int64_t>(pts.size());
 
   if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled by the client");
+    return absl::CancelledError("FitRoad: cancelled");
   }
   // (b) Dominant ground plane -> road frame.
   const GroundPlaneResult ground =
@@ -1356,7 +1356,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   }
 
   if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled by the client");
+    return absl::CancelledError("FitRoad: cancelled");
   }
   // (c) Ground segmentation on the local-ground-height map.
   std::vector<int32_t> candidates;  // indices of points near the local ground
@@ -1484,7 +1484,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   }
 
   if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled by the client");
+    return absl::CancelledError("FitRoad: cancelled");
   }
   // (d) Partition and per-region planes.
   std::vector<int32_t> point_region(n, -1);
@@ -1596,7 +1596,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   model.rms_residual_m = std::sqrt(totals.sum_sq / static_cast<double>(totals.road_points));
 
   if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled by the client");
+    return absl::CancelledError("FitRoad: cancelled");
   }
   // (e) The surface grid over the road footprint, padded by the hole-filling distance.
   double rmin_x = kInf, rmin_y = kInf, rmax_x = -kInf, rmax_y = -kInf;
@@ -1691,7 +1691,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // The surface's stages below take most of a large scan's time: polled between them too, so
   // that a client that gave up waits for one stage at most.
   if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled by the client");
+    return absl::CancelledError("FitRoad: cancelled");
   }
   // The scan's sampling, about the LiDAR's nadir (the road frame's origin in x, y; the sensor
   // stands sensor_h above the dominant plane).
@@ -1974,7 +1974,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
            std::abs(RegionHeight(model.regions[rj], pts[i].x(), pts[i].y()) - pts[i].z()) <= tol;
   };
   if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled by the client");
+    return absl::CancelledError("FitRoad: cancelled");
   }
   // By the outer bracket's index in road_bins (unique across bins).
   std::unordered_map<int64_t, std::optional<KerbLine>> kerb_lines;
@@ -2050,7 +2050,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     return gap <= 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0));
   };
   if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled by the client");
+    return absl::CancelledError("FitRoad: cancelled");
   }
   if (opt.ring_interpolation) {
     ring_bins = make_bins(true);
@@ -2148,7 +2148,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // crowned road. The surfaces are the fitted ones (quadrics included). Not in user mode, where a
   // cell keeps the polygon holding it.
   if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled by the client");
+    return absl::CancelledError("FitRoad: cancelled");
   }
   struct BlindChord {
     int64_t cell = 0;
@@ -2234,7 +2234,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   std::vector<uint8_t>().swap(blind);
 
   if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled by the client");
+    return absl::CancelledError("FitRoad: cancelled");
   }
   // Regions. A cell with road returns takes its vote. Any other road cell takes a plane of its
   // leaf (user mode: its polygon); where the leaf has several (a kerb, a step), the one that

@@ -53,6 +53,9 @@ void LogRpc(const RpcLogEntry& e) {
       "\"site\":\"%s\",\"code\":\"%s\",\"duration_ms\":%.3f,\"peer\":\"%s\"",
       Timestamp(), e.code == 0 ? "info" : "warn", JsonEscape(e.request_id), JsonEscape(e.rpc),
       JsonEscape(e.site_id), StatusCodeName(e.code), e.duration_ms, JsonEscape(e.peer));
+  if (!e.principal.empty()) {
+    absl::StrAppend(&line, ",\"principal\":\"", JsonEscape(e.principal), "\"");
+  }
   if (!e.message.empty()) absl::StrAppend(&line, ",\"message\":\"", JsonEscape(e.message), "\"");
   if (e.sampled_one_in > 1) absl::StrAppend(&line, ",\"sampled_one_in\":", e.sampled_one_in);
   line += "}\n";

@@ -12,6 +12,9 @@ struct RpcLogEntry {
   std::string rpc;
   std::string site_id;
   std::string peer;
+  // Who called (a token's Principal::name, "token#<line>"), for the audit of writes and deletes;
+  // empty without authentication.
+  std::string principal;
   int code = 0;  // grpc::StatusCode
   double duration_ms = 0;
   std::string message;     // the error message for a failed call

@@ -368,6 +368,7 @@ int main(int argc, char** argv) {
                                 drain, " s)"));
   // NOT_SERVING for health calls already in flight; Shutdown() below closes the listener, so new
   // calls and probes fail to connect from here on (readiness drops) while running calls finish.
+  service.BeginDrain();
   {
     absl::MutexLock lock(&health_mu);
     draining = true;

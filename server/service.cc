@@ -47,16 +47,19 @@ std::function<bool()> CancelCheck() {
 }
 
 // What the client of a cancelled call was told: DEADLINE_EXCEEDED once its deadline passed,
-// CANCELLED otherwise (it hung up, or the server is shutting down). gRPC does not say which; the
+// CANCELLED otherwise (it hung up, or the server is draining). gRPC does not say which; the
 // deadline it reports is converted from another clock and can read a few milliseconds late, so
-// a cancellation within 100 ms of it counts as the deadline's.
-absl::Status AbandonedStatus(const grpc::CallbackServerContext& ctx, const char* rpc,
+// a cancellation within 100 ms of it counts as the deadline's. `draining`: this server began its
+// drain (BeginDrain), which cancels the calls still running at its end.
+absl::Status AbandonedStatus(const grpc::CallbackServerContext& ctx, const char* rpc, bool draining,
                              const char* before = "the answer was ready") {
   if (ctx.deadline() <= std::chrono::system_clock::now() + std::chrono::milliseconds(100)) {
     return absl::DeadlineExceededError(
         absl::StrCat(rpc, ": the client's deadline passed before ", before));
   }
-  return absl::CancelledError(absl::StrCat(rpc, ": cancelled before ", before));
+  return absl::CancelledError(absl::StrCat(
+      rpc, ": cancelled before ", before,
+      draining ? " (the server is draining: a SIGTERM, a rolling update)" : " (by the client)"));
 }
 
 // The trailing metadata that carries a failed call's v1::ErrorKind (calibration.proto).
@@ -397,7 +400,7 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
   auto body = [=, this, fn = std::move(fn)]() {
     absl::Status status;
     if (ctx->IsCancelled()) {
-      status = AbandonedStatus(*ctx, rpc, "it started");
+      status = AbandonedStatus(*ctx, rpc, draining_.load(), "it started");
     } else {
       // Nothing may escape a callback or worker thread: it would take the whole replica down.
       current_principal = principal;
@@ -417,7 +420,11 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       // not the OK of an answer no one received.
       if (status.ok() && ctx->IsCancelled()) {
         status = AbandonedStatus(
-            *ctx, rpc, "it was answered (its work is done: what it published stays published)");
+            *ctx, rpc, draining_.load(),
+            "it was answered (its work is done: what it published stays published)");
+      } else if (absl::IsCancelled(status) && ctx->IsCancelled()) {
+        // A step that stopped for the cancellation: the log says why (core/ cannot tell).
+        status = AbandonedStatus(*ctx, rpc, draining_.load(), "it finished");
       }
     }
     const bool locate =
@@ -429,6 +436,7 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       e.rpc = rpc;
       e.site_id = site_id;
       e.peer = ctx->peer();
+      if (principal != nullptr) e.principal = principal->name;
       e.code = static_cast<int>(status.code());
       e.duration_ms =
           std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
@@ -457,6 +465,7 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       e.rpc = rpc;
       e.site_id = site_id;
       e.peer = ctx->peer();
+      if (principal != nullptr) e.principal = principal->name;
       e.code = static_cast<int>(busy.code());
       e.message = std::string(busy.message());
       LogRpc(e);
@@ -1454,7 +1463,8 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
   resp->mutable_projections()->Reserve(req.points_size());
   int polled = 0;
   for (const v1::GeodeticPoint& p : req.points()) {
-    if (CancelledAtPoll(&polled)) return AbandonedStatus(*current_ctx, "WGS84ToPixel");
+    if (CancelledAtPoll(&polled))
+      return AbandonedStatus(*current_ctx, "WGS84ToPixel", draining_.load());
     const Eigen::Vector3d p_lidar =
         r->entry->georeference->ToLidar({p.lat_deg(), p.lon_deg(), p.alt_m()});
     const PointProjection proj = r->entry->locator->Project(p_lidar);
@@ -1506,7 +1516,8 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
   resp->mutable_locations()->Reserve(req.pixels_size());
   int polled = 0;
   for (const v1::Pixel& px : req.pixels()) {
-    if (CancelledAtPoll(&polled)) return AbandonedStatus(*current_ctx, "PixelToWGS84");
+    if (CancelledAtPoll(&polled))
+      return AbandonedStatus(*current_ctx, "PixelToWGS84", draining_.load());
     const PixelLocation loc = (*entry)->locator->Locate({px.u_px(), px.v_px()});
     v1::Location* out = resp->add_locations();
     out->set_status(ToProto(loc.status));

@@ -76,6 +76,10 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   CalibrationService(Registry* registry, ServiceOptions options);
   ~CalibrationService() override;
 
+  // The server began to drain (SIGTERM): calls cancelled from here on are logged as the drain's,
+  // not their clients'.
+  void BeginDrain() { draining_.store(true); }
+
   // Transport-free implementations, also used directly by tests.
   absl::Status DoPutSite(const v1::PutSiteRequest& req, v1::PutSiteResponse* resp);
   absl::Status DoCalibrateIntrinsics(const v1::CalibrateIntrinsicsRequest& req,
@@ -217,6 +221,7 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   // Parsed site configurations by site, with the version they came from (LoadSite re-reads when
   // the registry's latest version differs).
   std::atomic<uint64_t> ok_locates_{0};
+  std::atomic<bool> draining_{false};
   mutable std::mutex site_cache_mu_;
   // site id -> ("<version>:<content digest>", configuration)
   mutable std::unordered_map<std::string, std::pair<std::string, v1::SiteConfig>> site_cache_;

@@ -1400,11 +1400,13 @@ TEST_F(EndToEndTest, AbandonedFitStopsEarly) {
   fit.set_points_xyzi(big);
   auto r = (*impatient)->FitRoad(fit);
   EXPECT_EQ(r.status().code(), absl::StatusCode::kDeadlineExceeded) << r.status();
-  // The server's line for it, once the step has noticed.
+  // The server's line for it, once the step has noticed: what the client got, and why.
   const std::string line =
       AwaitLogLine([&] { return server_->log(); }, {"\"rpc\":\"FitRoad\"", "e2e-cancel"});
   ASSERT_FALSE(line.empty()) << server_->log();
-  EXPECT_NE(line.find("CANCELLED"), std::string::npos) << line;
+  EXPECT_NE(line.find("\"code\":\"DEADLINE_EXCEEDED\""), std::string::npos) << line;
+  EXPECT_NE(line.find("the client's deadline passed before it finished"), std::string::npos)
+      << line;
   const double ms = LoggedDurationMs(line);
   ASSERT_GE(ms, 0) << line;
   const auto start = std::chrono::steady_clock::now();
@@ -2250,11 +2252,30 @@ TEST_F(EndToEndTest, ReadsRideOutAServerRestart) {
 
 // SIGTERM while a calibration step runs: the server drains it (the call completes) and exits 0.
 TEST_F(EndToEndTest, DrainsInFlightCallsOnSigterm) {
-  auto c = Connect();
   v1::TrainMapperRequest train;
   train.set_site_id("e2e-site");
   train.set_camera_id("cam-1");
   train.set_method(v1::MAPPER_METHOD_RANDOM_FOREST);  // several seconds of work
+  {
+    // A drain shorter than the step cuts it, and the log says it was the drain, not the client.
+    ServerProcess replica;
+    ASSERT_TRUE(replica.Start(*dir_ + "/registry", {"--drain_seconds=0.3"})) << replica.log();
+    client::ClientOptions o;
+    o.target = replica.address();
+    auto short_drain = client::Client::Connect(o);
+    ASSERT_TRUE(short_drain.ok()) << short_drain.status();
+    ASSERT_TRUE((*short_drain)->WaitForReady(10).ok());
+    absl::StatusOr<v1::TrainMapperResponse> cut;
+    std::thread call([&] { cut = (*short_drain)->TrainMapper(train); });
+    std::this_thread::sleep_for(std::chrono::milliseconds(500));
+    replica.Stop();
+    call.join();
+    EXPECT_FALSE(cut.ok());
+    const std::string line =
+        AwaitLogLine([&] { return replica.log(); }, {"\"rpc\":\"TrainMapper\""});
+    EXPECT_NE(line.find("the server is draining"), std::string::npos) << replica.log();
+  }
+  auto c = Connect();
   absl::StatusOr<v1::TrainMapperResponse> result;
   std::thread call([&] { result = c->TrainMapper(train); });
   // Training takes seconds: half a second in, the call is running on the server.

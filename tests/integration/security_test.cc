@@ -103,6 +103,12 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
   ASSERT_TRUE((*admin)->WaitForReady(10).ok()) << server.log();
   EXPECT_EQ(PutSite(**admin, "site-a"), absl::StatusCode::kOk);
   EXPECT_EQ(PutSite(**admin, "site-b"), absl::StatusCode::kOk);
+  // The log says who wrote (the token's line, never the secret), as an audit trail.
+  EXPECT_NE(server.log().find("\"rpc\":\"PutSite\",\"site\":\"site-b\",\"code\":\"OK\""),
+            std::string::npos)
+      << server.log();
+  EXPECT_NE(server.log().find("\"principal\":\"token#2\""), std::string::npos) << server.log();
+  EXPECT_EQ(server.log().find("admin-0123456789abcdef"), std::string::npos) << server.log();
 
   // No token, an unknown token: UNAUTHENTICATED. Health needs none (probes).
   auto anonymous = Connect(server, "");
