@@ -19,6 +19,8 @@ namespace roadcalib {
 namespace {
 
 constexpr int kMinPoints = 6;
+// Farther than any LiDAR sees a calibrator (long-range units reach 200-300 m).
+constexpr double kMaxConeRangeM = 1000;
 constexpr int kSampleSize = 6;        // EPnP is well conditioned from 6 points on
 constexpr double kNoiseSigmas = 3.0;  // inlier threshold: 3 sigma of the projected LiDAR noise
 constexpr double kCoplanarRatio = 0.05;
@@ -290,6 +292,14 @@ absl::Status ValidateInputs(const CameraModel& camera, const std::vector<ConeObs
     if (!c.pixel_px.allFinite()) {
       return absl::InvalidArgumentError(absl::StrCat("cones[", i, "].pixel_px: not finite"));
     }
+    // Beyond any LiDAR's range: the usual cause is a unit (millimetres), which would otherwise
+    // solve to a pose kilometres away and publish a mapper that locates nothing.
+    if (const double range_m = c.p_lidar_m.norm(); range_m > kMaxConeRangeM) {
+      return absl::InvalidArgumentError(absl::StrFormat(
+          "cones[%d].p_lidar_m (id '%s'): %.0f m from the LiDAR, beyond any LiDAR's range (%.0f "
+          "m): LiDAR coordinates in millimetres or centimetres?",
+          i, c.id, range_m, kMaxConeRangeM));
+    }
     if (!camera.InImage(c.pixel_px)) {
       return absl::InvalidArgumentError(
           absl::StrFormat("cones[%d].pixel_px: (%.1f, %.1f) is outside the %dx%d image", i,
@@ -530,6 +540,15 @@ absl::StatusOr<ExtrinsicsResult> Solve(const CameraIntrinsics& intrinsics,
   const Evaluation ev = Evaluate(pb, final_pose);
   result.solver = best.label + "+lm";
   if (absl::Status s = Report(pb, cones, final_pose, ev, ev.inlier, &result); !s.ok()) return s;
+  // Wrong associations are a few rows; a pose that only a minority agree with is a chance fit of
+  // a systematic fault, which the majority of rows would otherwise be written off as outliers of.
+  if (2 * result.num_inliers < n) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "only ", result.num_inliers, " of the ", n,
+        " cones agree with any one pose (at least half must): pixels clicked on an image of "
+        "another size, LiDAR points in other units or another LiDAR's frame, or another pair's "
+        "cones?"));
+  }
   return result;
 }
 

@@ -70,8 +70,10 @@ struct ExtrinsicsResult {
 // extrinsics_test's ItsResultIsPinnedToItsAlgorithmVersion fails when the result moves.
 inline constexpr int kExtrinsicsAlgorithm = 1;
 
-// INVALID_ARGUMENT for cones that no pose explains: collinear, fewer than 6 inliers, a wrong
-// association too many, an inlier behind the camera or past the lens's field.
+// INVALID_ARGUMENT for cones that no pose explains: collinear, fewer than 6 inliers, fewer
+// inliers than half the cones (kRobust: a systematic fault, such as pixels of an image of another
+// size, not a few wrong associations), a wrong association too many, an inlier behind the camera
+// or past the lens's field, a cone more than 1 km from the LiDAR (millimetres?).
 absl::StatusOr<ExtrinsicsResult> SolveExtrinsics(const CameraIntrinsics& intrinsics,
                                                  const std::vector<ConeObservation>& cones,
                                                  const ExtrinsicsOptions& options);

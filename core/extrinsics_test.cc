@@ -6,6 +6,7 @@
 #include <random>
 #include <vector>
 
+#include "absl/strings/match.h"
 #include "core/camera.h"
 #include "core/result_digest.h"
 
@@ -354,6 +355,34 @@ TEST(ExtrinsicsTest, CollinearCalibratorsAreInvalid) {
   const absl::Status s = SolveExtrinsics(Intrinsics(), cones, RobustOptions()).status();
   EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
   EXPECT_NE(s.message().find("collinear"), std::string::npos) << s;
+}
+
+// A systematic fault in the inputs is refused rather than solved around: pixels clicked on an
+// image of half the size leave only a chance minority consistent with one pose, and LiDAR
+// coordinates in millimetres put the cones kilometres away.
+TEST(ExtrinsicsTest, SystematicFaultsAreInvalid) {
+  Scene scene = MakeScene(5);
+  std::vector<ConeObservation> half = scene.cones;
+  for (ConeObservation& c : half) c.pixel_px *= 0.5;
+  const absl::Status s = SolveExtrinsics(Intrinsics(), half, RobustOptions()).status();
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
+  EXPECT_TRUE(
+      absl::StrContains(s.message(), "cones agree with any one pose (at least half must)") ||
+      absl::StrContains(s.message(), "no pose explains"))
+      << s;
+  std::vector<ConeObservation> mm = scene.cones;
+  for (ConeObservation& c : mm) c.p_lidar_m *= 1000;
+  const absl::Status m = SolveExtrinsics(Intrinsics(), mm, RobustOptions()).status();
+  EXPECT_EQ(ValidateExtrinsicsInputs(Intrinsics(), mm), m);  // a client's check
+  EXPECT_EQ(m.code(), absl::StatusCode::kInvalidArgument) << m;
+  EXPECT_TRUE(absl::StrContains(m.message(), "m from the LiDAR, beyond any LiDAR's range")) << m;
+  EXPECT_TRUE(absl::StrContains(m.message(), "(id 'c")) << m;
+  // A third of the rows swapped among themselves is still a minority: solved, and flagged.
+  std::vector<ConeObservation> some = scene.cones;
+  for (size_t i = 0; i + 1 < 8; i += 2) std::swap(some[i].pixel_px, some[i + 1].pixel_px);
+  absl::StatusOr<ExtrinsicsResult> r = SolveExtrinsics(Intrinsics(), some, RobustOptions());
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_GE(r->num_inliers, 12);
 }
 
 TEST(ExtrinsicsTest, RandomAssociationsAreInvalid) {

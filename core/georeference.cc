@@ -346,6 +346,10 @@ absl::Status ValidateGeoreferenceOptions(const GeoreferenceOptions& options) {
     return absl::InvalidArgumentError(
         absl::StrCat("enu_model: unknown EnuModel value ", static_cast<int>(options.enu_model)));
   }
+  if (!(options.max_residual_m > 0 && std::isfinite(options.max_residual_m))) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_residual_m: must be positive and finite, got ", options.max_residual_m));
+  }
   return absl::OkStatus();
 }
 
@@ -354,6 +358,39 @@ absl::Status ValidateGeoreferenceInputs(const std::vector<ControlPoint>& points,
                                         const GeoreferenceOptions& options) {
   return CheckInputs(points, origin, options).status();
 }
+
+namespace {
+
+// A fit no survey explains: a point off by more than its survey could be (a mislabelled or
+// mis-surveyed point, lat and lon swapped, millimetres), or a 12-parameter map that scales the
+// LiDAR's metres into something else. Such a georeference would locate every pixel metres or
+// kilometres off with a small bound.
+absl::Status CheckPlausible(const GeoreferenceResult& result, const std::vector<double>& sigma_h,
+                            const GeoreferenceOptions& options) {
+  for (size_t i = 0; i < result.residuals.size(); ++i) {
+    const ControlResidual& r = result.residuals[i];
+    const double allowed_m = std::max(options.max_residual_m, 5 * sigma_h[i]);
+    if (r.horizontal_m > allowed_m) {
+      return absl::InvalidArgumentError(absl::StrFormat(
+          "points[%d] (id '%s'): %.3g m off the fitted georeference horizontally, more than its "
+          "survey allows (%.3g m: max(%.3g m, 5 sigma_h)); the fit's RMS is %.3g m. A "
+          "mislabelled or mis-surveyed point (remove it, or give it the sigma_h it has), lat and "
+          "lon swapped, or coordinates in other units?",
+          i, r.id, r.horizontal_m, allowed_m, options.max_residual_m, result.rms_horizontal_m));
+    }
+  }
+  const Eigen::JacobiSVD<Eigen::Matrix3d> svd(result.T_enu_lidar.leftCols<3>());
+  const Eigen::Vector3d scale = svd.singularValues();
+  if (scale.maxCoeff() > 2 || scale.minCoeff() < 0.5) {
+    return absl::InvalidArgumentError(absl::StrFormat(
+        "the fitted map scales LiDAR coordinates by %.3g to %.3g (a LiDAR measures metres: 1): "
+        "LiDAR or surveyed coordinates in other units?",
+        scale.minCoeff(), scale.maxCoeff()));
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace
 
 absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>& points,
                                                 const std::optional<GeodeticPoint>& origin,
@@ -404,6 +441,7 @@ absl::StatusOr<GeoreferenceResult> Georeference(const std::vector<ControlPoint>&
   const double n = static_cast<double>(points.size());
   result.rms_horizontal_m = std::sqrt(sum_h2 / n);
   result.rms_vertical_m = std::sqrt(sum_v2 / n);
+  if (absl::Status s = CheckPlausible(result, sigma_h, options); !s.ok()) return s;
   return result;
 }
 

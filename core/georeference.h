@@ -28,6 +28,11 @@ struct GeoreferenceOptions {
   GeoreferenceMethod method = GeoreferenceMethod::kRigid;
   bool use_survey_sigmas = true;
   EnuModel enu_model = EnuModel::kEllipsoid;
+  // A control point whose horizontal residual exceeds max(max_residual_m, 5 sigma_h) is a gross
+  // error (mislabelled, mis-surveyed, lat/lon swapped, other units): INVALID_ARGUMENT naming it,
+  // rather than a georeference that puts every pixel metres off. A survey that is really that
+  // coarse says so in its sigma_h.
+  double max_residual_m = 1.0;
 };
 absl::Status ValidateGeoreferenceOptions(const GeoreferenceOptions& options);
 
@@ -59,6 +64,9 @@ struct GeoreferenceResult {
 inline constexpr int kGeoreferenceAlgorithm = 1;
 
 // >= 4 non-collinear points. Origin default: the mean of the control points' WGS84 coordinates.
+// INVALID_ARGUMENT too for a fit no survey explains: a point's horizontal residual beyond
+// max(options.max_residual_m, 5 sigma_h), or a map (kAffine12) that scales the LiDAR's metres by
+// less than 0.5 or more than 2 (other units).
 // INVALID_ARGUMENT names the field ("points[2].wgs84.lat_deg: not finite"). Collinear means an
 // RMS spread across the line below 0.5 m (or below 1e-3 of the largest spread), in the LiDAR or in
 // the surveyed points. Coplanar points (a flat site's usual survey) are fine for kRigid; kAffine12,

@@ -482,6 +482,43 @@ TEST(GeoreferenceTest, RejectsBadInputs) {
   EXPECT_TRUE(ValidateGeoreferenceOptions({}).ok());
 }
 
+// A fit that no survey explains is refused, naming the point and the likely cause: lat and lon
+// swapped, LiDAR coordinates in millimetres (the 12-parameter map would absorb the factor), a
+// mislabelled point. A point whose survey says it is that coarse is kept.
+TEST(GeoreferenceTest, RefusesAFitNoSurveyExplains) {
+  const std::vector<ControlPoint> good = MakeControlPoints(kTruth, RoadsideLayout(), 0.01, 1);
+  GeoreferenceOptions affine;
+  affine.method = GeoreferenceMethod::kAffine12;
+  auto expect_refused = [](const std::vector<ControlPoint>& cps,
+                           const std::optional<GeodeticPoint>& origin,
+                           const GeoreferenceOptions& options, const std::string& message) {
+    absl::StatusOr<GeoreferenceResult> r = Georeference(cps, origin, options);
+    ASSERT_FALSE(r.ok()) << message;
+    EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_TRUE(absl::StrContains(r.status().message(), message)) << r.status();
+  };
+  std::vector<ControlPoint> swapped = good;
+  for (ControlPoint& c : swapped) std::swap(c.wgs84.lat_deg, c.wgs84.lon_deg);
+  expect_refused(swapped, std::nullopt, {}, "m off the fitted georeference horizontally");
+  std::vector<ControlPoint> mm = good;
+  for (ControlPoint& c : mm) c.p_lidar_m *= 1000;
+  expect_refused(mm, kSite, {}, "more than its survey allows");
+  expect_refused(mm, kSite, affine, "the fitted map scales LiDAR coordinates by 0.001");
+  std::vector<ControlPoint> mislabelled = good;
+  std::swap(mislabelled[1].id, mislabelled[4].id);
+  std::swap(mislabelled[1].p_lidar_m, mislabelled[4].p_lidar_m);
+  expect_refused(mislabelled, kSite, {}, "A mislabelled or mis-surveyed point");
+  // The same fault, with the survey saying those two points are known to 100 m only: kept.
+  mislabelled[1].sigma_h_m = mislabelled[4].sigma_h_m = 100;
+  EXPECT_TRUE(Georeference(mislabelled, kSite, {}).ok())
+      << Georeference(mislabelled, kSite, {}).status();
+  GeoreferenceOptions lenient;
+  lenient.max_residual_m = 1e6;
+  EXPECT_TRUE(Georeference(swapped, std::nullopt, lenient).ok());
+  lenient.max_residual_m = 0;
+  EXPECT_FALSE(ValidateGeoreferenceOptions(lenient).ok());
+}
+
 // A LiDAR layout that is fine with a survey along one line: the surveyed side is checked too.
 TEST(GeoreferenceTest, InputCheckSeesACollinearSurvey) {
   std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0, 1);

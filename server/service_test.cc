@@ -378,8 +378,9 @@ TEST_F(ServiceTest, ArtifactsOfAnOlderAlgorithmAreOutdated) {
   for (int i = 0; i < 5; ++i) {
     v1::ControlPoint* p = geo.add_control_points();
     p->set_id("p" + std::to_string(i));
-    p->mutable_point_lidar()->set_x_m(10 * i);
-    p->mutable_point_lidar()->set_y_m(7 * (i % 3));
+    // The LiDAR's axes east and north: 1e-4 degrees are 7.42 m east and 11.12 m north here.
+    p->mutable_point_lidar()->set_x_m(7.42 * (i % 3));
+    p->mutable_point_lidar()->set_y_m(11.12 * i);
     p->mutable_wgs84()->set_lat_deg(48.2 + 1e-4 * i);
     p->mutable_wgs84()->set_lon_deg(11.6 + 1e-4 * (i % 3));
     p->mutable_wgs84()->set_alt_m(540);
