@@ -327,6 +327,13 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     cam.lidar_id = c.lidar_id();
     const std::string base = absl::StrCat(dir, "/cameras/", c.id());
     const std::string intr_path = base + "/intrinsics.yaml";
+    if (IsFile(intr_path) && IsFile(base + "/checkerboard/board.yaml")) {
+      // Which one the user meant is not ours to guess: one would silently replace the other.
+      return absl::InvalidArgumentError(absl::StrCat(
+          base,
+          ": both intrinsics.yaml and checkerboard/; the format takes one of them (remove "
+          "the one that should not be used)"));
+    }
     if (IsFile(intr_path)) {
       absl::StatusOr<CameraIntrinsics> intr = ReadOpenCvIntrinsics(intr_path);
       if (!intr.ok()) return intr.status();

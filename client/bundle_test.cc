@@ -123,6 +123,19 @@ TEST_F(BundleTest, ErrorsNameTheFile) {
     EXPECT_NE(b.status().message().find(error), std::string::npos) << b.status();
   }
 
+  // Intrinsics given twice (a file and a checkerboard): the format takes one, and which one was
+  // meant is not the reader's to guess.
+  Write(site_yaml, site);
+  Write(dir_ / "cameras/cam-north/checkerboard/board.yaml",
+        "{inner_corners: [9, 6], square_size_m: 0.05}\n");
+  b = ReadBundle(dir_.string());
+  ASSERT_FALSE(b.ok());
+  EXPECT_NE(b.status().message().find(
+                "cameras/cam-north: both intrinsics.yaml and checkerboard/; the format takes one"),
+            std::string::npos)
+      << b.status();
+  fs::remove_all(dir_ / "cameras/cam-north/checkerboard");
+
   Write(dir_ / "site.yaml", "format: 2\nsite_id: x\n");
   b = ReadBundle(dir_.string());
   ASSERT_FALSE(b.ok());

@@ -2,6 +2,7 @@
 
 #include <sys/stat.h>
 
+#include <algorithm>
 #include <opencv2/core.hpp>
 
 #include "absl/strings/str_cat.h"
@@ -58,11 +59,17 @@ absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path) {
     for (int r = 0; r < 3; ++r) {
       for (int c = 0; c < 3; ++c) out.K(r, c) = K.at<double>(r, c);
     }
-    if (!D.empty()) {
-      D.convertTo(D, CV_64F);
-      D = D.reshape(1, 1);
-      for (int i = 0; i < D.cols; ++i) out.distortion.push_back(D.at<double>(0, i));
+    // The format requires it: a file without it is more often a wrong or partial file than a
+    // pinhole lens (which writes four zeros), and zero distortion would then pass unseen.
+    if (D.empty()) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          path,
+          ": distortion_coefficients missing (1x4, 1x5, 1x8, 1x12 or 1x14; 0 0 0 0 for a "
+          "lens without distortion)"));
     }
+    D.convertTo(D, CV_64F);
+    D = D.reshape(1, 1);
+    for (int i = 0; i < D.cols; ++i) out.distortion.push_back(D.at<double>(0, i));
     if (absl::Status s = ValidateIntrinsics(out); !s.ok()) {
       return absl::InvalidArgumentError(absl::StrCat(path, ": ", s.message()));
     }
@@ -82,7 +89,8 @@ absl::Status WriteOpenCvIntrinsics(const std::string& path, const CameraIntrinsi
     for (int r = 0; r < 3; ++r) {
       for (int c = 0; c < 3; ++c) K.at<double>(r, c) = in.K(r, c);
     }
-    cv::Mat D(1, static_cast<int>(in.distortion.size()), CV_64F);
+    // No distortion is written as four zeros: the format needs 1x4 at least.
+    cv::Mat D = cv::Mat::zeros(1, std::max<int>(4, static_cast<int>(in.distortion.size())), CV_64F);
     for (size_t i = 0; i < in.distortion.size(); ++i) D.at<double>(0, static_cast<int>(i)) = in.distortion[i];
     fs << "camera_matrix" << K << "distortion_coefficients" << D;
     return absl::OkStatus();

@@ -55,6 +55,24 @@ TEST(CalibIoTest, ErrorsNameTheFile) {
   ASSERT_FALSE(r.ok());
   EXPECT_NE(r.status().message().find(path), std::string::npos) << r.status();
   EXPECT_NE(r.status().message().find("camera_matrix"), std::string::npos) << r.status();
+  // The format requires the distortion: a file without it is refused, not read as a pinhole.
+  std::ofstream(path) << "%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n"
+                      << "camera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n"
+                      << "  data: [500., 0., 320., 0., 500., 240., 0., 0., 1.]\n";
+  r = ReadOpenCvIntrinsics(path);
+  EXPECT_TRUE(absl::IsInvalidArgument(r.status())) << r.status();
+  EXPECT_NE(r.status().message().find(path + ": distortion_coefficients missing"),
+            std::string::npos)
+      << r.status();
+  // What the writer writes for a lens without distortion reads back.
+  CameraIntrinsics pinhole;
+  pinhole.image_width_px = 640;
+  pinhole.image_height_px = 480;
+  pinhole.K << 500, 0, 320, 0, 500, 240, 0, 0, 1;
+  ASSERT_TRUE(WriteOpenCvIntrinsics(path, pinhole).ok());
+  r = ReadOpenCvIntrinsics(path);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(r->distortion, std::vector<double>(4, 0.0));
   std::ofstream(path) << "\x01\x02 not yaml [[[";
   r = ReadOpenCvIntrinsics(path);
   EXPECT_TRUE(absl::IsDataLoss(r.status())) << r.status();

@@ -195,6 +195,8 @@ struct PcdHeader {
   uint64_t values_per_point = 0;
   uint64_t points = 0;
   std::string data;  // ascii, binary or binary_compressed
+  uint64_t data_offset = 0;  // the body's first byte
+  int data_line = 0;         // the DATA line's number (1-based)
 };
 
 // PCL 1.13 crashes (SIGSEGV) on some malformed headers, e.g. an empty file or one without FIELDS
@@ -261,6 +263,8 @@ absl::StatusOr<PcdHeader> ReadPcdHeader(const std::string& path) {
                                  "binary_compressed"));
       }
       h.data = args[0];
+      h.data_offset = consumed;
+      h.data_line = line_no;
     } else {
       return loss(
           absl::StrCat("line ", line_no, ": unknown header keyword '", key.substr(0, 40), "'"));
@@ -307,6 +311,45 @@ absl::StatusOr<PcdHeader> ReadPcdHeader(const std::string& path) {
   return h;
 }
 
+// PCL reads an ASCII body leniently: a row with too few or too many values, or a word where a
+// number belongs, is logged on stderr (by point index, not line) or read as 0, and the file
+// counts as read. Every row is checked here instead: the header's number of values, each a
+// number (nan and inf included), and as many rows as POINTS. DATA_LOSS names the line.
+absl::Status CheckPcdAsciiBody(const std::string& path, const PcdHeader& h) {
+  std::ifstream in(path, std::ios::binary);
+  in.seekg(static_cast<std::streamoff>(h.data_offset));
+  std::string line;
+  uint64_t rows = 0;
+  for (int line_no = h.data_line + 1; std::getline(in, line); ++line_no) {
+    const std::vector<absl::string_view> values =
+        absl::StrSplit(line, absl::ByAnyChar(" \t\r"), absl::SkipEmpty());
+    if (values.empty()) continue;
+    if (values.size() != h.values_per_point) {
+      return absl::DataLossError(absl::StrCat(path, ":", line_no, ": ", values.size(),
+                                              " value(s); the header's FIELDS need ",
+                                              h.values_per_point, " a point"));
+    }
+    for (absl::string_view v : values) {
+      double unused;
+      if (!absl::SimpleAtod(v, &unused)) {
+        return absl::DataLossError(
+            absl::StrCat(path, ":", line_no, ": '", v.substr(0, 40), "' is not a number"));
+      }
+    }
+    if (++rows > h.points) break;
+  }
+  if (rows > h.points) {
+    return absl::DataLossError(
+        absl::StrCat(path, ": more point rows than the header's POINTS ", h.points));
+  }
+  if (rows < h.points) {
+    return absl::DataLossError(absl::StrCat(path, ": ", rows,
+                                            " point row(s) where the header declares POINTS ",
+                                            h.points, " (truncated?)"));
+  }
+  return absl::OkStatus();
+}
+
 std::string Extension(const std::string& path) {
   std::string ext = std::filesystem::path(path).extension().string();
   std::transform(ext.begin(), ext.end(), ext.begin(),
@@ -347,6 +390,9 @@ absl::StatusOr<PointCloud> ReadPcd(const std::string& path, ReadCloudStats* stat
     // Nothing for PCL to do, and an empty body is one of the inputs it mishandles.
     if (stats != nullptr) *stats = {0, 0, has("intensity")};
     return PointCloud();
+  }
+  if (header->data == "ascii") {
+    if (absl::Status s = CheckPcdAsciiBody(path, *header); !s.ok()) return s;
   }
   pcl::PCLPointCloud2 cloud;
   try {

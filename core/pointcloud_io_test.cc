@@ -261,6 +261,37 @@ TEST_F(PointCloudIoTest, TruncatedOrCorruptFilesAreDataLoss) {
   }
 }
 
+// PCL reads malformed ASCII rows without an error (a word as 0, a short row logged by point
+// index): each is refused here, naming the file's line.
+TEST_F(PointCloudIoTest, MalformedAsciiRowsAreDataLossNamingTheLine) {
+  const std::string header =
+      "VERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n"
+      "WIDTH 3\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3\nDATA ascii\n";  // 10 lines
+  const std::string row = "1.000 2.000 3.000 4.000\n";  // long enough for the header's size check
+  const std::vector<std::pair<std::string, std::string>> bad = {
+      {row + "1.000 2.000 abc 4.000\n" + row, ":12: 'abc' is not a number"},
+      {row + "1.000000000 2.000000000\n" + row,
+       ":12: 2 value(s); the header's FIELDS need 4 a point"},
+      {row + "1.0 2.0 3.0 4.0 5.0 6.0\n" + row, ":12: 6 value(s)"},
+      {"1.000,2.000,3.000,4.000\n" + row + row, ":11: 1 value(s)"},
+      {row + row + "\n\n\n\n\n\n\n\n\n\n\n\n\n\n",
+       ": 2 point row(s) where the header declares POINTS 3 (truncated?)"},
+      {row + row + row + row, ": more point rows than the header's POINTS 3"},
+  };
+  for (const auto& [body, message] : bad) {
+    Spit(Path("rows.pcd"), header + body);
+    absl::StatusOr<PointCloud> r = ReadPcd(Path("rows.pcd"));
+    EXPECT_EQ(r.status().code(), absl::StatusCode::kDataLoss) << body << r.status();
+    EXPECT_TRUE(absl::StrContains(r.status().message(), Path("rows.pcd") + message))
+        << body << r.status();
+  }
+  // Blank lines, CRLF, tabs, nan and exponents are fine.
+  Spit(Path("rows.pcd"), header + "1 2 3 4\r\n\n nan\tnan nan 0\n-1e-3 2E2 3 4\n");
+  absl::StatusOr<PointCloud> ok = ReadPcd(Path("rows.pcd"));
+  ASSERT_TRUE(ok.ok()) << ok.status();
+  EXPECT_EQ(ok->size(), 2u);  // the non-finite point dropped
+}
+
 TEST_F(PointCloudIoTest, MissingFilesAndBadPaths) {
   EXPECT_EQ(ReadPcd(Path("nope.pcd")).status().code(), absl::StatusCode::kNotFound);
   EXPECT_EQ(ReadXyzi(Path("nope.xyzi")).status().code(), absl::StatusCode::kNotFound);
