@@ -82,8 +82,8 @@ const Command kCommands[] = {
      "  status is not ok leave the position columns empty. The pixels are read, and rows\n"
      "  written, a batch at a time; a failed run (a malformed row: exit 2) leaves a file --out\n"
      "  as it was (stdout: the rows before it).\n"
-     "  --batch_pixels N  pixels per PixelToWGS84 call (default 10000); at most the server's\n"
-     "                    --max_pixels_per_request\n"
+     "  --batch_pixels N  pixels per PixelToWGS84 call (default 10000); halved while the server\n"
+     "                    refuses a call as too large (its --max_pixels_per_request)\n"
      "  --deadline_s S    deadline of each of those calls, seconds (default 30; a smaller value\n"
      "                    keeps 30)\n",
      {"server", "site", "camera", "pixels", "out", "deadline_s", "batch_pixels"}},
@@ -573,38 +573,50 @@ absl::Status LocatePixelsInBatches(Client& client, const std::string& site_id,
                                    bool include_covariance, size_t batch_size,
                                    const LocatedBatchSink& sink, LocateAnswer* answer) {
   LocateAnswer got;
-  std::vector<QueryPixel> batch;
-  for (size_t start = 0;; start += batch.size()) {
-    if (absl::Status s = source(batch_size, &batch); !s.ok()) return s;
-    if (batch.empty()) break;
-    v1::PixelToWGS84Request req;
-    req.set_site_id(site_id);
-    req.set_camera_id(camera_id);
-    req.set_include_horizontal_covariance(include_covariance);
-    for (const QueryPixel& q : batch) {
-      v1::Pixel* p = req.add_pixels();
-      p->set_u_px(q.u_px);
-      p->set_v_px(q.v_px);
+  std::vector<QueryPixel> read, batch;
+  size_t start = 0;
+  for (;;) {
+    if (absl::Status s = source(batch_size, &read); !s.ok()) return s;
+    if (read.empty()) break;
+    for (size_t offset = 0; offset < read.size(); offset += batch.size(), start += batch.size()) {
+      batch.assign(read.begin() + offset,
+                   read.begin() + offset + std::min(batch_size, read.size() - offset));
+      v1::PixelToWGS84Request req;
+      req.set_site_id(site_id);
+      req.set_camera_id(camera_id);
+      req.set_include_horizontal_covariance(include_covariance);
+      for (const QueryPixel& q : batch) {
+        v1::Pixel* p = req.add_pixels();
+        p->set_u_px(q.u_px);
+        p->set_v_px(q.v_px);
+      }
+      absl::StatusOr<v1::PixelToWGS84Response> resp = client.PixelToWGS84(req);
+      // A server that takes fewer pixels a call (--max_pixels_per_request, --max_message_mb) says
+      // RESOURCE_EXHAUSTED: the same pixels go again in halves, and the rest in batches that size.
+      if (absl::IsResourceExhausted(resp.status()) && batch.size() > 1) {
+        batch_size = batch.size() / 2;
+        batch.clear();
+        continue;
+      }
+      if (!resp.ok()) return resp.status();
+      if (static_cast<size_t>(resp->locations_size()) != batch.size()) {
+        return absl::InternalError("PixelToWGS84 answered a different number of pixels");
+      }
+      if (start == 0) {
+        got.mapper_version = resp->mapper_version();
+        got.georeference_version = resp->georeference_version();
+      } else if (resp->mapper_version() != got.mapper_version ||
+                 resp->georeference_version() != got.georeference_version) {
+        return absl::AbortedError(absl::StrFormat(
+            "site '%s' camera '%s' was recalibrated during the call: pixels 0-%d were answered by "
+            "mapper v%d and georeference v%d, pixels from %d by mapper v%d and georeference v%d; "
+            "locate again",
+            site_id, camera_id, start - 1, got.mapper_version, got.georeference_version, start,
+            resp->mapper_version(), resp->georeference_version()));
+      }
+      got.mapper_stale = got.mapper_stale || resp->mapper_stale();
+      if (absl::Status s = sink(batch, *resp); !s.ok()) return s;
     }
-    absl::StatusOr<v1::PixelToWGS84Response> resp = client.PixelToWGS84(req);
-    if (!resp.ok()) return resp.status();
-    if (static_cast<size_t>(resp->locations_size()) != batch.size()) {
-      return absl::InternalError("PixelToWGS84 answered a different number of pixels");
-    }
-    if (start == 0) {
-      got.mapper_version = resp->mapper_version();
-      got.georeference_version = resp->georeference_version();
-    } else if (resp->mapper_version() != got.mapper_version ||
-               resp->georeference_version() != got.georeference_version) {
-      return absl::AbortedError(absl::StrFormat(
-          "site '%s' camera '%s' was recalibrated during the call: pixels 0-%d were answered by "
-          "mapper v%d and georeference v%d, pixels from %d by mapper v%d and georeference v%d; "
-          "locate again",
-          site_id, camera_id, start - 1, got.mapper_version, got.georeference_version, start,
-          resp->mapper_version(), resp->georeference_version()));
-    }
-    got.mapper_stale = got.mapper_stale || resp->mapper_stale();
-    if (absl::Status s = sink(batch, *resp); !s.ok()) return s;
   }
   if (answer != nullptr) *answer = got;
   return absl::OkStatus();

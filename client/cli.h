@@ -43,7 +43,9 @@ struct LocateAnswer {
 // for each position's horizontal covariance too
 // (PixelToWGS84Request.include_horizontal_covariance). ABORTED when two batches were answered by
 // different versions (the site was recalibrated during the call: positions of two calibrations
-// are not returned side by side); `answer`, if given, says what answered.
+// are not returned side by side); `answer`, if given, says what answered. A batch the server
+// refuses as too large (RESOURCE_EXHAUSTED: its --max_pixels_per_request or message limit) is
+// sent again in halves, and the rest in batches of the size it took.
 // The same batches, the pixels drawn from `source` a batch at a time and each response handed to
 // `sink` with its pixels as it arrives, so that a caller can locate millions of pixels without
 // holding them; an error of the source or the sink stops the call.

@@ -1786,8 +1786,6 @@ TEST_F(EndToEndTest, ABurstOfHugeLocateCallsIsBounded) {
   EXPECT_EQ(replica.Stop(), 0);
 }
 
-// locate's batches fit a server that takes fewer pixels a call than the default batch: 6,000 rows
-// against --max_pixels_per_request=5000 are refused in one batch, answered in two of 5,000.
 // A registry volume that fails under a server that is up reaches the client as such
 // (ERROR_KIND_REGISTRY_STORAGE), which the caller's own errors are not.
 TEST_F(EndToEndTest, ARegistryStorageErrorIsMarkedAsTheServers) {
@@ -1875,6 +1873,9 @@ TEST_F(EndToEndTest, ARegistryThatGoesAwayIsUnavailableNotEmpty) {
   EXPECT_NE(replica.log().find("registry back: serving again"), std::string::npos);
 }
 
+// locate's batches fit a server that takes fewer pixels a call than the default batch: 6,000 rows
+// against --max_pixels_per_request=5000 are refused in one call and answered in two halves, or in
+// two batches of 5,000 when told.
 TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
   ServerProcess replica;
   ASSERT_TRUE(replica.Start(*dir_ + "/registry", {"--max_pixels_per_request=5000"}))
@@ -1909,13 +1910,20 @@ TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
     return names;
   };
   const std::set<std::string> before = files_in_dir();
-  CommandResult one = locate({});
-  EXPECT_EQ(one.exit_code, 1);
-  EXPECT_EQ(one.err.rfind("roadcalib locate: RESOURCE_EXHAUSTED: ", 0), 0u) << one.err;
+  std::vector<std::string> unknown_camera = locate_argv;
+  unknown_camera[7] = "cam-9";
+  unknown_camera.insert(unknown_camera.end(), {"--out", answers});
+  CommandResult refused = RunCommand(unknown_camera);
+  EXPECT_EQ(refused.exit_code, 1);
+  EXPECT_EQ(refused.err.rfind("roadcalib locate: NOT_FOUND: ", 0), 0u) << refused.err;
   EXPECT_EQ(files_in_dir(), before);
+  CommandResult one = locate({});  // 6,000 in one call: RESOURCE_EXHAUSTED, then 3,000 twice
+  ASSERT_EQ(one.exit_code, 0) << one.err;
+  const std::string halved = ReadWholeFile(answers);
   CommandResult two = locate({"--batch_pixels", "5000"});
   ASSERT_EQ(two.exit_code, 0) << two.err;
   const std::string written = ReadWholeFile(answers);
+  EXPECT_EQ(halved, written);
   EXPECT_EQ(std::count(written.begin(), written.end(), '\n'), 6001);  // and the header
   // The rows, written batch by batch as they arrive, are what the library's LocatePixels and
   // FormatLocateCsv give for the same pixels; stdout gets the same.
@@ -1933,7 +1941,7 @@ TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
   to_stdout.insert(to_stdout.end(), {"--batch_pixels", "2500"});
   EXPECT_EQ(RunCommand(to_stdout).out, written);
   // A refused call leaves an earlier answer file as it was.
-  CommandResult again = locate({});
+  CommandResult again = RunCommand(unknown_camera);
   EXPECT_EQ(again.exit_code, 1);
   EXPECT_EQ(ReadWholeFile(answers), written);
   EXPECT_EQ(files_in_dir().size(), before.size() + 1);
