@@ -1605,6 +1605,9 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
       // Any artifact computed from others (extrinsics from intrinsics; a mapper from intrinsics,
       // extrinsics and a road model) is stale once a newer version of an input exists.
       std::vector<std::string> reasons;
+      // Whether running this artifact's own step again mends it: a damaged input is mended where
+      // it lies (its reason says how), and a step built on it would only read the damage.
+      bool rerun_mends = false;
       for (const v1::ArtifactRef& ref : art->metadata().derived_from()) {
         if (ref.kind() != v1::ARTIFACT_KIND_EXTRINSICS &&
             ref.kind() != v1::ARTIFACT_KIND_ROAD_MODEL &&
@@ -1614,12 +1617,19 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
         absl::StatusOr<v1::ArtifactRef> latest =
             registry_->LatestRef(req.site_id(), ref.kind(), ref.sensor_id());
         if (absl::IsDataLoss(latest.status())) {
+          const char* step = ref.kind() == v1::ARTIFACT_KIND_INTRINSICS
+                                 ? "CalibrateIntrinsics or PutIntrinsics"
+                             : ref.kind() == v1::ARTIFACT_KIND_EXTRINSICS ? "SolveExtrinsics"
+                                                                          : "FitRoad";
           reasons.push_back(absl::StrCat(ArtifactKindName(ref.kind()), " of '", ref.sensor_id(),
-                                         "' has a damaged latest version"));
+                                         "' has a damaged latest version (make an intact one "
+                                         "current with RestoreVersion, or run ",
+                                         step, " again)"));
           continue;
         }
         if (!latest.ok()) return latest.status();
         if (latest->version() > ref.version() && !SameInput(ref, *latest)) {
+          rerun_mends = true;
           reasons.push_back(absl::StrCat(ArtifactKindName(ref.kind()), " of '", ref.sensor_id(),
                                          "' is at version ", latest->version(),
                                          " (other values), this was built from ", ref.version()));
@@ -1633,6 +1643,7 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
                                            : art->mapper().lidar_id();
         for (const v1::CameraConfig& cam : site->cameras()) {
           if (cam.id() == sensor && cam.lidar_id() != made_with) {
+            rerun_mends = true;
             reasons.push_back(absl::StrCat("made with lidar '", made_with,
                                            "', the site now pairs camera '", sensor, "' with '",
                                            cam.lidar_id(), "'"));
@@ -1650,12 +1661,14 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
           v1::DamagedVersion* d = resp->add_damaged_artifacts();
           *d->mutable_ref() = art->metadata().ref();
           d->set_error(absl::StrCat("pixel table: ", table.status().message()));
+          rerun_mends = true;  // TrainMapper writes the table again
           reasons.push_back(
               absl::StrCat("its pixel table cannot be used (", table.status().message(), ")"));
         }
       }
       // `roadcalib batch` reruns a site only when something is stale.
       if (kind == v1::ARTIFACT_KIND_MAPPER && TableOfAnotherRule(art->mapper())) {
+        rerun_mends = true;
         reasons.push_back(absl::StrCat("its pixel table predates uncertainty model ",
                                        kUncertaintyModel, " (has ",
                                        art->mapper().uncertainty_model(), ")"));
@@ -1674,7 +1687,8 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
       }
       if (!reasons.empty()) {
         cur->set_stale(true);
-        cur->set_stale_reason(absl::StrJoin(reasons, "; ") + (kind == v1::ARTIFACT_KIND_MAPPER
+        cur->set_stale_reason(absl::StrJoin(reasons, "; ") + (!rerun_mends ? ""
+                                                              : kind == v1::ARTIFACT_KIND_MAPPER
                                                                   ? ": run TrainMapper again"
                                                                   : ": run SolveExtrinsics again"));
       }
@@ -1824,6 +1838,22 @@ absl::Status CalibrationService::DoListVersions(const v1::ListVersionsRequest& r
   absl::StatusOr<std::vector<uint64_t>> versions =
       registry_->ListVersions(req.site_id(), req.kind(), sensor);
   if (!versions.ok()) return versions.status();
+  // No history: an empty list for a sensor of the site, NOT_FOUND for a name it does not have (a
+  // typo would otherwise read as "never calibrated"). A sensor since removed keeps its history,
+  // and a site whose configuration does not read is not judged.
+  if (versions->empty() && req.kind() != v1::ARTIFACT_KIND_SITE) {
+    if (absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id()); site.ok()) {
+      const bool camera_kind = req.kind() == v1::ARTIFACT_KIND_INTRINSICS ||
+                               req.kind() == v1::ARTIFACT_KIND_EXTRINSICS ||
+                               req.kind() == v1::ARTIFACT_KIND_MAPPER;
+      if (camera_kind && FindCamera(*site, sensor) == nullptr) {
+        return RequireCamera(*site, sensor).status();
+      }
+      if (!camera_kind) {
+        if (absl::Status s = RequireLidar(*site, sensor); !s.ok()) return s;
+      }
+    }
+  }
   size_t added = 0;
   for (auto it = versions->rbegin(); it != versions->rend(); ++it) {
     if (*it >= before) continue;

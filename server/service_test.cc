@@ -361,6 +361,25 @@ TEST_F(ServiceTest, StalenessFollowsContentNotVersionNumbers) {
   }
   ASSERT_TRUE(registry_->Publish("s1", v1::ARTIFACT_KIND_EXTRINSICS, "cam-1", *old).ok());
   EXPECT_TRUE(extrinsics_stale(&reason));
+
+  // A damaged latest input: its reason names the remedy where the damage lies, and running the
+  // extrinsics' own step again (which would read the damage) is not offered.
+  ASSERT_TRUE(registry_
+                  ->Publish("s1", v1::ARTIFACT_KIND_EXTRINSICS, "cam-1",
+                            *registry_->Read("s1", v1::ARTIFACT_KIND_EXTRINSICS, "cam-1", 1))
+                  .ok());
+  std::ofstream(root_ + "/sites/s1/intrinsics/cam-1/v00000000000000000004.rca",
+                std::ios::binary | std::ios::trunc)
+      << "RCAL";
+  v1::GetSiteResponse site;
+  ASSERT_TRUE(service_->DoGetSite(get_site, &site).ok());
+  std::string site_reason;
+  for (const v1::CurrentArtifact& a : site.artifacts()) {
+    if (a.metadata().ref().kind() == v1::ARTIFACT_KIND_EXTRINSICS) site_reason = a.stale_reason();
+  }
+  EXPECT_EQ(site_reason,
+            "intrinsics of 'cam-1' has a damaged latest version (make an intact one current with "
+            "RestoreVersion, or run CalibrateIntrinsics or PutIntrinsics again)");
 }
 
 // What a step computed records the algorithm version it ran; GetSite calls an artifact of an older
@@ -661,6 +680,23 @@ TEST_F(ServiceTest, VersionsRestoreAndCorruption) {
   ASSERT_EQ(lresp.versions_size(), 2);
   EXPECT_EQ(lresp.versions(0).ref().version(), 3u);
   EXPECT_EQ(lresp.versions(1).ref().version(), 2u);
+  {
+    // A sensor the site does not have: NOT_FOUND, not an empty history; one it has, never
+    // calibrated: empty.
+    v1::ListVersionsRequest other = lv;
+    other.set_sensor_id("cam-9");
+    v1::ListVersionsResponse none;
+    const absl::Status unknown = service_->DoListVersions(other, &none);
+    EXPECT_TRUE(absl::IsNotFound(unknown)) << unknown;
+    EXPECT_NE(unknown.message().find("camera 'cam-9' is not in site 's1'"), std::string::npos)
+        << unknown;
+    other.set_kind(v1::ARTIFACT_KIND_ROAD_MODEL);
+    other.set_sensor_id("cam-1");  // a camera's id, for a LiDAR's kind
+    EXPECT_TRUE(absl::IsNotFound(service_->DoListVersions(other, &none)));
+    other.set_sensor_id("lidar-1");
+    ASSERT_TRUE(service_->DoListVersions(other, &none).ok());
+    EXPECT_EQ(none.versions_size(), 0);
+  }
   lv.set_page_token(lresp.next_page_token());
   v1::ListVersionsResponse lresp2;
   ASSERT_TRUE(service_->DoListVersions(lv, &lresp2).ok());
