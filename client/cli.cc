@@ -25,6 +25,8 @@
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
 #include "absl/strings/strip.h"
+#include "absl/time/clock.h"
+#include "absl/time/time.h"
 #include "client/batch.h"
 #include "client/csv.h"
 #include "core/geodesy.h"
@@ -97,6 +99,19 @@ const Command kCommands[] = {
      "  history moves to the registry's trash/ directory, whose entry is printed. --confirm\n"
      "  repeats the site id.\n",
      {"server", "site", "confirm"}},
+    {"versions",
+     "roadcalib versions --server ADDR --site ID --kind KIND [--sensor ID]\n"
+     "  Lists the versions of one artifact, newest first (ListVersions): when each was made, by\n"
+     "  which step's algorithm, its content digest, what it was restored from, and the versions\n"
+     "  whose file is damaged. KIND: site, intrinsics, extrinsics, mapper (--sensor a camera),\n"
+     "  georeference, road_model (--sensor a LiDAR). To pick a version for restore.\n",
+     {"server", "site", "kind", "sensor"}},
+    {"restore",
+     "roadcalib restore --server ADDR --site ID --kind KIND [--sensor ID] --version N\n"
+     "  Makes version N of an artifact current again (RestoreVersion: republished as the newest\n"
+     "  version, nothing deleted); KIND as for versions. What was built from the artifact is\n"
+     "  then stale (show says so) until its steps run again.\n",
+     {"server", "site", "kind", "sensor", "version"}},
     {"show",
      "roadcalib show --server ADDR --site ID\n"
      "  Describes a site: its sensors and the current version of each artifact, with stale\n"
@@ -1462,6 +1477,72 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (!r.ok()) return fail(r.status());
     out << "deleted site " << *site << ": its history is in the registry's trash/"
         << r->trash_name() << "\n";
+    return 0;
+  }
+
+  if (name == "versions" || name == "restore") {
+    absl::StatusOr<std::string> site = Need(*flags, "site");
+    absl::StatusOr<std::string> kind_name = Need(*flags, "kind");
+    if (!site.ok()) return fail(site.status(), 2);
+    if (!kind_name.ok()) return fail(kind_name.status(), 2);
+    v1::ArtifactKind kind = v1::ARTIFACT_KIND_UNSPECIFIED;
+    if (!v1::ArtifactKind_Parse("ARTIFACT_KIND_" + absl::AsciiStrToUpper(*kind_name), &kind) ||
+        kind == v1::ARTIFACT_KIND_UNSPECIFIED) {
+      return fail(absl::InvalidArgumentError(absl::StrCat(
+                      "--kind: '", *kind_name,
+                      "' is not one of site, intrinsics, extrinsics, georeference, road_model, "
+                      "mapper")),
+                  2);
+    }
+    const std::string sensor = flags->count("sensor") ? flags->at("sensor") : "";
+    if (name == "restore") {
+      absl::StatusOr<std::string> version = Need(*flags, "version");
+      if (!version.ok()) return fail(version.status(), 2);
+      v1::RestoreVersionRequest req;
+      uint64_t n = 0;
+      if (!absl::SimpleAtoi(*version, &n) || n == 0) {
+        return fail(absl::InvalidArgumentError("--version: a version number (1, 2, ...)"), 2);
+      }
+      req.set_site_id(*site);
+      req.set_kind(kind);
+      req.set_sensor_id(sensor);
+      req.set_version(n);
+      absl::StatusOr<v1::RestoreVersionResponse> r = (*client)->RestoreVersion(req);
+      if (!r.ok()) return fail(r.status());
+      out << absl::StrFormat("restored %s%s of site %s: v%d is current again, as v%d\n", *kind_name,
+                             sensor.empty() ? "" : " of '" + sensor + "'", *site, n,
+                             r->metadata().ref().version());
+      return 0;
+    }
+    v1::ListVersionsRequest req;
+    req.set_site_id(*site);
+    req.set_kind(kind);
+    req.set_sensor_id(sensor);
+    bool header = false;
+    do {
+      absl::StatusOr<v1::ListVersionsResponse> r = (*client)->ListVersions(req);
+      if (!r.ok()) return fail(r.status());
+      if (!header) {
+        out << absl::StrFormat("%-8s %-24s %-20s %-16s %s\n", "version", "created (UTC)",
+                               "algorithm", "content", "note");
+        header = true;
+      }
+      for (const v1::ArtifactMetadata& m : r->versions()) {
+        const absl::Time t = absl::FromUnixSeconds(m.created_at().seconds());
+        out << absl::StrFormat("%-8s %-24s %-20s %-16s %s\n", absl::StrCat("v", m.ref().version()),
+                               absl::FormatTime("%Y-%m-%d %H:%M:%S", t, absl::UTCTimeZone()),
+                               m.algorithm().empty() ? "-" : m.algorithm(),
+                               m.ref().content_sha256().substr(0, 16),
+                               m.restored_from_version() != 0
+                                   ? absl::StrCat("restored from v", m.restored_from_version())
+                                   : "");
+      }
+      for (const v1::DamagedVersion& d : r->damaged_versions()) {
+        out << absl::StrFormat("%-8s DAMAGED: %s\n", absl::StrCat("v", d.ref().version()),
+                               d.error());
+      }
+      req.set_page_token(r->next_page_token());
+    } while (!req.page_token().empty());
     return 0;
   }
 

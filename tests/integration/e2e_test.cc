@@ -1786,6 +1786,46 @@ TEST_F(EndToEndTest, ABurstOfHugeLocateCallsIsBounded) {
   EXPECT_EQ(replica.Stop(), 0);
 }
 
+// An operator's history and rollback from the CLI: versions lists them (newest first, with the
+// step's algorithm), restore republishes one as the newest; bad kinds and sensors are named.
+TEST_F(EndToEndTest, VersionsAndRestoreFromTheCli) {
+  const std::string cli = BinDir() + "/roadcalib";
+  auto run = [&](std::vector<std::string> args) {
+    args.insert(args.begin(), {cli});
+    args.insert(args.begin() + 2, {"--server", server_->address(), "--site", "e2e-site"});
+    return RunCommand(args);
+  };
+  CommandResult listed = run({"versions", "--kind", "road_model", "--sensor", "lidar-1"});
+  ASSERT_EQ(listed.exit_code, 0) << listed.err;
+  EXPECT_EQ(listed.out.rfind("version  created (UTC)", 0), 0u) << listed.out;
+  const size_t first = listed.out.find("\nv");
+  ASSERT_NE(first, std::string::npos) << listed.out;
+  const std::string newest = listed.out.substr(first + 1, listed.out.find(' ', first) - first - 1);
+  EXPECT_NE(listed.out.find(absl::StrCat("FitRoad/", kRoadFitAlgorithm)), std::string::npos)
+      << listed.out;
+  // Restoring the current version changes no content: nothing built on it goes stale.
+  CommandResult restored = run(
+      {"restore", "--kind", "road_model", "--sensor", "lidar-1", "--version", newest.substr(1)});
+  ASSERT_EQ(restored.exit_code, 0) << restored.err;
+  EXPECT_NE(restored.out.find("restored road_model of 'lidar-1' of site e2e-site: " + newest +
+                              " is current again, as v"),
+            std::string::npos)
+      << restored.out;
+  CommandResult after = run({"versions", "--kind", "road_model", "--sensor", "lidar-1"});
+  EXPECT_NE(after.out.find("restored from " + newest), std::string::npos) << after.out;
+  CommandResult show = run({"show"});
+  EXPECT_EQ(show.out.find("STALE"), std::string::npos) << show.out;
+
+  CommandResult bad_kind = run({"versions", "--kind", "lens"});
+  EXPECT_EQ(bad_kind.exit_code, 2);
+  EXPECT_NE(bad_kind.err.find("--kind: 'lens' is not one of site, intrinsics"), std::string::npos)
+      << bad_kind.err;
+  CommandResult typo = run({"versions", "--kind", "mapper", "--sensor", "cam-9"});
+  EXPECT_EQ(typo.exit_code, 1);
+  EXPECT_NE(typo.err.find("NOT_FOUND: camera 'cam-9' is not in site 'e2e-site'"), std::string::npos)
+      << typo.err;
+}
+
 // A registry volume that fails under a server that is up reaches the client as such
 // (ERROR_KIND_REGISTRY_STORAGE), which the caller's own errors are not.
 TEST_F(EndToEndTest, ARegistryStorageErrorIsMarkedAsTheServers) {

@@ -671,6 +671,12 @@ def test_list_versions_reports_damaged_files(live):
         assert [v.ref.version for v in versions] == [2]
         (damaged,) = client.last_damaged_versions
         assert damaged.ref.version == 1 and "v00000000000000000001.rca" in damaged.error
+        # A damaged version cannot be restored (DATA_LOSS); an intact one can, as the newest.
+        with pytest.raises(roadcalib.RpcError) as e:
+            client.restore_version("py-site", pb.ARTIFACT_KIND_INTRINSICS, "cam-1", 1)
+        assert e.value.code == "DATA_LOSS"
+        restored = client.restore_version("py-site", pb.ARTIFACT_KIND_INTRINSICS, "cam-1", 2)
+        assert restored.ref.version == 3 and restored.restored_from_version == 2
 
 
 def test_tls_and_token(tmp_path):

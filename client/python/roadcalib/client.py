@@ -454,6 +454,19 @@ class Client:
             if not token:
                 return out
 
+    def restore_version(
+        self, site_id: str, kind: int, sensor_id: str, version: int
+    ) -> pb.ArtifactMetadata:
+        """Makes ``version`` of an artifact current again (republished as the newest version,
+        nothing deleted) and returns the new version's metadata; ``sensor_id`` is "" for
+        ``pb.ARTIFACT_KIND_SITE``. Sent once (a write)."""
+        return self._call(
+            self.stub.RestoreVersion,
+            pb.RestoreVersionRequest(
+                site_id=site_id, kind=kind, sensor_id=sensor_id, version=version
+            ),
+        ).metadata
+
     # --- calibration steps (requests are the proto messages) ---------------------------------
     def put_site(
         self,
