@@ -130,11 +130,19 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
     out.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     return out;
   };
+  // Every reason names its status code, as the CLI's error lines do.
+  const auto reason_of = [](const absl::Status& s) {
+    return absl::StrCat(absl::StatusCodeToString(s.code()), ": ", s.message());
+  };
   absl::StatusOr<Bundle> bundle = ReadBundle(dir);
-  if (!bundle.ok()) return done("failed", std::string(bundle.status().message()));
+  if (!bundle.ok()) {
+    // The site, where site.yaml reads though another file does not.
+    if (absl::StatusOr<std::string> id = ReadBundleSiteId(dir); id.ok()) out.site_id = *id;
+    return done("failed", reason_of(bundle.status()));
+  }
   out.site_id = bundle->site.site_id();
   absl::StatusOr<std::string> digest = BundleDigest(dir, options.calibrate);
-  if (!digest.ok()) return done("failed", std::string(digest.status().message()));
+  if (!digest.ok()) return done("failed", reason_of(digest.status()));
   if (UpToDate(client, *bundle, *digest, options.keep_outdated, &out.mean_reprojection_error_px)) {
     return done("skipped", "already calibrated from the same inputs");
   }
@@ -146,7 +154,7 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
     std::ostringstream log;
     absl::Status s = CalibrateBundle(client, *bundle, options.calibrate, log);
     if (s.ok()) break;
-    const std::string reason = absl::StrCat(absl::StatusCodeToString(s.code()), ": ", s.message());
+    const std::string reason = reason_of(s);
     // A server that went away (a restart, a rolling update) cut the chain: once it serves again,
     // the site runs again from the start, which is safe (each step publishes what the same inputs
     // give). A refused input, or the registry's own storage error (from a server that is up),
@@ -183,7 +191,7 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
   absl::StatusOr<v1::GetSiteResponse> calibrated = client.GetSite(get);
   if (!calibrated.ok()) {
     return done("failed",
-                absl::StrCat("reading the calibrated site: ", calibrated.status().message()));
+                absl::StrCat("reading the calibrated site: ", reason_of(calibrated.status())));
   }
   v1::PutSiteRequest put;
   *put.mutable_site() = bundle->site;
@@ -192,7 +200,7 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
   (*put.mutable_site()->mutable_labels())[kBatchCalibrationLabel] =
       CalibrationFingerprint(*calibrated);
   if (absl::StatusOr<v1::PutSiteResponse> r = client.PutSite(put); !r.ok()) {
-    return done("failed", absl::StrCat("recording the inputs digest: ", r.status().message()));
+    return done("failed", absl::StrCat("recording the inputs digest: ", reason_of(r.status())));
   }
   double reproj = -1;
   UpToDate(client, *bundle, *digest, /*keep_outdated=*/true, &reproj);  // for its figure

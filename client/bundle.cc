@@ -16,6 +16,7 @@
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
 #include "absl/strings/str_replace.h"
 #include "absl/strings/strip.h"
 #include "client/csv.h"
@@ -53,6 +54,23 @@ absl::StatusOr<YAML::Node> LoadYaml(const std::string& path) {
   }
 }
 
+// A key the format does not have is refused, not ignored: a misspelt one (`orign:`) would
+// otherwise silently take the default (the control points' centroid as the origin).
+absl::Status OnlyKnownKeys(const YAML::Node& map, std::initializer_list<const char*> known,
+                           const std::string& where) {
+  if (!map.IsMap()) return absl::OkStatus();
+  for (const auto& entry : map) {
+    const std::string key = entry.first.as<std::string>();
+    if (std::find_if(known.begin(), known.end(), [&](const char* k) { return key == k; }) ==
+        known.end()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(where, ": unknown key '", key.substr(0, 40),
+                       "' (the format's keys here: ", absl::StrJoin(known, ", "), ")"));
+    }
+  }
+  return absl::OkStatus();
+}
+
 template <typename T>
 absl::StatusOr<T> YamlGet(const YAML::Node& node, const std::string& key, const std::string& path) {
   try {
@@ -70,6 +88,10 @@ absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(const std::strin
   if (!board.ok()) return board.status();
   v1::CalibrateIntrinsicsRequest req;
   try {
+    if (absl::Status st = OnlyKnownKeys(*board, {"inner_corners", "square_size_m"}, board_path);
+        !st.ok()) {
+      return st;
+    }
     const YAML::Node corners = (*board)["inner_corners"];
     if (!corners || !corners.IsSequence() || corners.size() != 2) {
       return absl::InvalidArgumentError(
@@ -253,16 +275,29 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
   if (absl::Status st = CheckId(*site_id, site_path + ": site_id"); !st.ok()) return st;
   b.site.set_site_id(*site_id);
   try {
+    if (absl::Status st = OnlyKnownKeys(
+            *site, {"format", "site_id", "name", "origin", "cameras", "lidars"}, site_path);
+        !st.ok()) {
+      return st;
+    }
     if ((*site)["name"]) b.site.set_name((*site)["name"].as<std::string>());
     if (const YAML::Node o = (*site)["origin"]) {
       // {lat, lon, h}: degrees, and the ellipsoidal height in metres, all three.
       const std::string where = site_path + ": origin";
       if (!o.IsMap()) return absl::InvalidArgumentError(where + ": must be {lat: , lon: , h: }");
+      if (absl::Status st = OnlyKnownKeys(o, {"lat", "lon", "h"}, where); !st.ok()) return st;
       absl::StatusOr<double> lat = YamlGet<double>(o, "lat", where);
       absl::StatusOr<double> lon = YamlGet<double>(o, "lon", where);
       absl::StatusOr<double> h = YamlGet<double>(o, "h", where);
       for (const absl::StatusOr<double>* v : {&lat, &lon, &h}) {
         if (!v->ok()) return v->status();
+      }
+      // Here, not later against the control points that would be blamed for it.
+      if (!(std::abs(*lat) <= 90) || !(std::abs(*lon) <= 180) || !std::isfinite(*h)) {
+        return absl::InvalidArgumentError(absl::StrFormat(
+            "%s: {lat: %g, lon: %g, h: %g}: lat must be in [-90, 90], lon in [-180, 180] "
+            "(degrees) and h finite (metres)",
+            where, *lat, *lon, *h));
       }
       b.site.mutable_origin()->set_lat_deg(*lat);
       b.site.mutable_origin()->set_lon_deg(*lon);
@@ -274,6 +309,11 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     }
     for (size_t i = 0; i < lidars.size(); ++i) {
       const std::string where = absl::StrCat(site_path, ": lidars[", i, "].id");
+      if (absl::Status st =
+              OnlyKnownKeys(lidars[i], {"id"}, absl::StrCat(site_path, ": lidars[", i, "]"));
+          !st.ok()) {
+        return st;
+      }
       if (!lidars[i]["id"]) return absl::InvalidArgumentError(where + ": missing");
       const std::string id = lidars[i]["id"].as<std::string>();
       if (absl::Status st = CheckId(id, where); !st.ok()) return st;
@@ -285,6 +325,7 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     }
     for (size_t i = 0; i < cameras.size(); ++i) {
       const std::string where = absl::StrCat(site_path, ": cameras[", i, "]");
+      if (absl::Status st = OnlyKnownKeys(cameras[i], {"id", "lidar"}, where); !st.ok()) return st;
       if (!cameras[i]["id"]) return absl::InvalidArgumentError(where + ".id: missing");
       if (!cameras[i]["lidar"]) return absl::InvalidArgumentError(where + ".lidar: missing");
       const std::string id = cameras[i]["id"].as<std::string>();
@@ -452,6 +493,15 @@ absl::Status CheckBundleForCalibration(const Bundle& b) {
   // Then what each step's RPC checks before it computes, in calibrate's order of calls. PutSite
   // comes first: what it refuses publishes nothing.
   for (const BundleCamera& cam : b.cameras) {
+    if (cam.checkerboard && cam.checkerboard->has_corners()) {
+      const v1::CheckerboardSpec& board = cam.checkerboard->board();
+      if (absl::StatusOr<std::vector<CornerView>> views = server::CornerViewsFromProto(
+              cam.checkerboard->corners(), board.inner_corners_cols(), board.inner_corners_rows());
+          !views.ok()) {
+        return Refused(absl::StrCat("cameras/", cam.id, "/checkerboard/corners.yaml"),
+                       "CalibrateIntrinsics", views.status());
+      }
+    }
     if (!cam.intrinsics) continue;
     if (absl::Status s = CheckIntrinsics(cam); !s.ok()) {
       return Refused(absl::StrCat("cameras/", cam.id, "/intrinsics.yaml"), "PutIntrinsics", s);

@@ -114,7 +114,13 @@ TEST_F(BundleTest, ErrorsNameTheFile) {
            {"origin: {lat: 31.2840, lon: 121.2110}", "site.yaml: origin: missing key 'h'"},
            {"origin: {lat: 31.2840, h: 4.5}", "site.yaml: origin: missing key 'lon'"},
            {"origin: [31.2840, 121.2110, 4.5]", "site.yaml: origin: must be {lat: , lon: , h: }"},
-           {"origin: {lat: north, lon: 121.2110, h: 4.5}", "site.yaml: origin: key 'lat': "}}) {
+           {"origin: {lat: north, lon: 121.2110, h: 4.5}", "site.yaml: origin: key 'lat': "},
+           // A misspelt key would silently take the default (the centroid as the origin).
+           {"orign: {lat: 31.2840, lon: 121.2110, h: 4.5}",
+            "site.yaml: unknown key 'orign' (the format's keys here: format, site_id, name, "
+            "origin, cameras, lidars)"},
+           {"origin: {lat: 31.2840, lon: 121.2110, h: 4.5, alt: 4.5}",
+            "site.yaml: origin: unknown key 'alt'"}}) {
     std::string edited = site;
     edited.replace(edited.find(with_h), with_h.size(), origin);
     Write(site_yaml, edited);
@@ -200,6 +206,30 @@ TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
         "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\n"
         "COUNT 1 1 1 1\nWIDTH 0\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 0\nDATA ascii\n");
   expect_error("lidars/lidar-1/road.pcd: FitRoad: points_xyzi: empty (no points to fit)");
+  Write(dir_ / "lidars/lidar-1/road.pcd",
+        "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\n"
+        "COUNT 1 1 1 1\nWIDTH 3\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3\nDATA ascii\n"
+        "1 2 -5 10\n3 4 -5 11\n5 6 -5 12\n");
+  EXPECT_TRUE(check().ok()) << check();
+
+  // Corners that do not fit their board, or lie outside their image, are found before anything is
+  // published (the server's CalibrateIntrinsics would refuse them after PutSite).
+  fs::remove(dir_ / "cameras/cam-north/intrinsics.yaml");
+  Write(dir_ / "cameras/cam-north/checkerboard/board.yaml",
+        "{inner_corners: [3, 2], square_size_m: 0.05}\n");
+  auto corners = [&](const std::string& points) {
+    Write(dir_ / "cameras/cam-north/checkerboard/corners.yaml",
+          "%YAML:1.0\n---\nimage_width: 1920\nimage_height: 1080\nimage_points: !!opencv-matrix\n"
+          "   rows: 1\n   cols: " +
+              std::to_string(std::count(points.begin(), points.end(), ',') / 2 + 1) +
+              "\n   dt: \"2f\"\n   data: [ " + points + " ]\n");
+  };
+  corners("100, 100, 200, 100, 300, 100, 100, 200, 200, 200");  // 5 corners, the board has 6
+  expect_error(
+      "cameras/cam-north/checkerboard/corners.yaml: CalibrateIntrinsics: "
+      "corners.views[0].corners_uv_px: 10 values, the board needs 12");
+  corners("100, 100, 200, 100, 300, 100, 100, 200, 200, 200, 2000, 200");
+  expect_error("corner 5 at (2000, 200) px lies outside the 1920x1080 image");
 }
 
 // Excel's CSV starts with a byte-order mark; it must not glue itself to the first column's name.

@@ -2,6 +2,7 @@
 
 #include <GeographicLib/Geocentric.hpp>
 #include <GeographicLib/Math.hpp>
+#include <algorithm>
 #include <cmath>
 #include <exception>
 #include <limits>
@@ -114,6 +115,16 @@ GeodeticPoint EnuConverter::ToWgs84(const Eigen::Vector3d& p_enu_m) const {
   } catch (const std::exception&) {
     return NanPoint();
   }
+}
+
+bool HiddenByTheEarth(const Eigen::Vector3d& from_enu_m, const Eigen::Vector3d& to_enu_m) {
+  constexpr double kRadiusM = 6371000, kMarginM = 1000;
+  const Eigen::Vector3d centre(0, 0, -kRadiusM);
+  const Eigen::Vector3d d = to_enu_m - from_enu_m;
+  const double length2 = d.squaredNorm();
+  const double t =
+      length2 > 0 ? std::clamp(-(from_enu_m - centre).dot(d) / length2, 0.0, 1.0) : 0.0;
+  return (from_enu_m + t * d - centre).norm() < kRadiusM - kMarginM;
 }
 
 }  // namespace roadcalib

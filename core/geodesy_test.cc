@@ -288,5 +288,22 @@ TEST(EnuConverterTest, ConcurrentUseOfACopyIsSafe) {
   for (int m : mismatches) EXPECT_EQ(m, 0);
 }
 
+// The Earth hides what lies beyond the horizon: a track at latitude and longitude 0, 0 seen from
+// Munich, the antipode, a point 400 km off at ground level. What a roadside camera sees (the road
+// 100 m off, a bridge 30 m up, a valley 200 m below 5 km off) it does not.
+TEST(HiddenByTheEarthTest, BeyondTheHorizonOnly) {
+  const absl::StatusOr<EnuConverter> enu =
+      EnuConverter::Create({48.137, 11.575, 520}, EnuModel::kEllipsoid);
+  ASSERT_TRUE(enu.ok());
+  const Eigen::Vector3d camera(0, 0, 8);
+  EXPECT_TRUE(HiddenByTheEarth(camera, enu->ToEnu({0, 0, 0})));
+  EXPECT_TRUE(HiddenByTheEarth(camera, enu->ToEnu({-48.137, -168.425, 0})));
+  EXPECT_TRUE(HiddenByTheEarth(camera, enu->ToEnu({48.137, 16.975, 520})));  // 400 km east
+  EXPECT_FALSE(HiddenByTheEarth(camera, Eigen::Vector3d(100, 20, 0)));
+  EXPECT_FALSE(HiddenByTheEarth(camera, Eigen::Vector3d(-60, 40, 30)));
+  EXPECT_FALSE(HiddenByTheEarth(camera, Eigen::Vector3d(5000, 0, -200)));
+  EXPECT_FALSE(HiddenByTheEarth(camera, camera));
+}
+
 }  // namespace
 }  // namespace roadcalib

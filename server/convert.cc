@@ -498,6 +498,45 @@ absl::StatusOr<std::vector<ConeObservation>> ConesFromProto(
   return cones;
 }
 
+absl::StatusOr<std::vector<CornerView>> CornerViewsFromProto(const v1::CornerSet& corners, int cols,
+                                                             int rows) {
+  std::vector<CornerView> views;
+  const int expected = 2 * cols * rows;
+  const uint32_t width = corners.image_width_px(), height = corners.image_height_px();
+  // The limits of ValidateIntrinsics, for the intrinsics this call produces.
+  if (absl::Status s = ValidateImageSize(width, height, "corners.image_width_px/image_height_px");
+      !s.ok()) {
+    return s;
+  }
+  for (int i = 0; i < corners.views_size(); ++i) {
+    const v1::CornerView& v = corners.views(i);
+    if (v.corners_uv_px_size() != expected) {
+      return absl::InvalidArgumentError(absl::StrCat("corners.views[", i,
+                                                     "].corners_uv_px: ", v.corners_uv_px_size(),
+                                                     " values, the board needs ", expected));
+    }
+    CornerView cv;
+    cv.name = v.name().empty() ? absl::StrCat("view", i) : v.name();
+    for (int k = 0; k < expected; k += 2) {
+      if (!std::isfinite(v.corners_uv_px(k)) || !std::isfinite(v.corners_uv_px(k + 1))) {
+        const int bad = std::isfinite(v.corners_uv_px(k)) ? k + 1 : k;
+        return absl::InvalidArgumentError(
+            absl::StrCat("corners.views[", i, "].corners_uv_px[", bad, "]: not finite"));
+      }
+      // Pixel centres are at integers, so the image covers [-0.5, w - 0.5] x [-0.5, h - 0.5].
+      const float u_px = v.corners_uv_px(k), v_px = v.corners_uv_px(k + 1);
+      if (u_px < -0.5f || u_px > width - 0.5f || v_px < -0.5f || v_px > height - 0.5f) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "corners.views[", i, "].corners_uv_px[", k, "], [", k + 1, "]: corner ", k / 2, " at (",
+            u_px, ", ", v_px, ") px lies outside the ", width, "x", height, " image"));
+      }
+      cv.corners_px.emplace_back(v.corners_uv_px(k), v.corners_uv_px(k + 1));
+    }
+    views.push_back(std::move(cv));
+  }
+  return views;
+}
+
 absl::Status CheckPrincipalPoint(const CameraIntrinsics& in) {
   if (PrincipalPointPlausible(in)) return absl::OkStatus();
   return absl::InvalidArgumentError(absl::StrFormat(

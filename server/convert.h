@@ -9,6 +9,7 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
 #include "core/georeference.h"
+#include "core/intrinsics.h"
 #include "core/mapper.h"
 #include "core/road.h"
 #include "core/types.h"
@@ -44,6 +45,11 @@ absl::StatusOr<std::vector<ControlPoint>> ControlPointsFromProto(
     const google::protobuf::RepeatedPtrField<v1::ControlPoint>& in);
 absl::StatusOr<std::vector<ConeObservation>> ConesFromProto(
     const google::protobuf::RepeatedPtrField<v1::Correspondence>& in);
+// CalibrateIntrinsics' checks of detected corners against their board (cols x rows inner
+// corners): the image size within ValidateIntrinsics' limits, each view's number of values, each
+// corner finite and within the image. The views, named "view<i>" where unnamed.
+absl::StatusOr<std::vector<CornerView>> CornerViewsFromProto(const v1::CornerSet& corners, int cols,
+                                                             int rows);
 // PutIntrinsics' rule for input intrinsics: a principal point at most half an image outside it.
 absl::Status CheckPrincipalPoint(const CameraIntrinsics& in);
 // core names a request's inputs by its own types (cones[3].pixel_px, points: ...); a caller of the

@@ -33,8 +33,6 @@
 namespace roadcalib::server {
 namespace {
 
-constexpr char kServerVersion[] = "roadcalib 0.1.0";
-
 // The caller of the RPC running on this thread (set around Do*), for per-site filtering.
 thread_local const Principal* current_principal = nullptr;
 // The call running on this thread, so that long steps can poll for its cancellation.
@@ -684,42 +682,12 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
     }
     result = CalibrateFromImages(board, images, opts);
   } else if (req.has_corners()) {
-    std::vector<CornerView> views;
-    const int expected = 2 * board.inner_corners_cols * board.inner_corners_rows;
+    absl::StatusOr<std::vector<CornerView>> views =
+        CornerViewsFromProto(req.corners(), board.inner_corners_cols, board.inner_corners_rows);
+    if (!views.ok()) return views.status();
     const uint32_t width = req.corners().image_width_px(), height = req.corners().image_height_px();
-    // The limits of ValidateIntrinsics, for the intrinsics this call produces.
-    if (absl::Status s = ValidateImageSize(width, height, "corners.image_width_px/image_height_px");
-        !s.ok()) {
-      return s;
-    }
-    for (int i = 0; i < req.corners().views_size(); ++i) {
-      const v1::CornerView& v = req.corners().views(i);
-      if (v.corners_uv_px_size() != expected) {
-        return absl::InvalidArgumentError(absl::StrCat("corners.views[", i,
-                                                       "].corners_uv_px: ", v.corners_uv_px_size(),
-                                                       " values, the board needs ", expected));
-      }
-      CornerView cv;
-      cv.name = v.name().empty() ? absl::StrCat("view", i) : v.name();
-      for (int k = 0; k < expected; k += 2) {
-        if (!std::isfinite(v.corners_uv_px(k)) || !std::isfinite(v.corners_uv_px(k + 1))) {
-          const int bad = std::isfinite(v.corners_uv_px(k)) ? k + 1 : k;
-          return absl::InvalidArgumentError(
-              absl::StrCat("corners.views[", i, "].corners_uv_px[", bad, "]: not finite"));
-        }
-        // Pixel centres are at integers, so the image covers [-0.5, w - 0.5] x [-0.5, h - 0.5].
-        const float u_px = v.corners_uv_px(k), v_px = v.corners_uv_px(k + 1);
-        if (u_px < -0.5f || u_px > width - 0.5f || v_px < -0.5f || v_px > height - 0.5f) {
-          return absl::InvalidArgumentError(absl::StrCat(
-              "corners.views[", i, "].corners_uv_px[", k, "], [", k + 1, "]: corner ", k / 2,
-              " at (", u_px, ", ", v_px, ") px lies outside the ", width, "x", height, " image"));
-        }
-        cv.corners_px.emplace_back(v.corners_uv_px(k), v.corners_uv_px(k + 1));
-      }
-      views.push_back(std::move(cv));
-    }
-    result =
-        CalibrateFromCorners(board, static_cast<int>(width), static_cast<int>(height), views, opts);
+    result = CalibrateFromCorners(board, static_cast<int>(width), static_cast<int>(height), *views,
+                                  opts);
   } else {
     return absl::InvalidArgumentError("views: give either images or corners");
   }
@@ -1461,14 +1429,20 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
   resp->set_georeference_version(r->georeference_version);
   resp->set_mapper_stale(r->mapper_stale);
   resp->mutable_projections()->Reserve(req.points_size());
+  const Eigen::Vector3d viewpoint_enu = r->entry->georeference->ToEnu(Eigen::Vector3d::Zero());
   int polled = 0;
   for (const v1::GeodeticPoint& p : req.points()) {
     if (CancelledAtPoll(&polled))
       return AbandonedStatus(*current_ctx, "WGS84ToPixel", draining_.load());
     const Eigen::Vector3d p_lidar =
         r->entry->georeference->ToLidar({p.lat_deg(), p.lon_deg(), p.alt_m()});
-    const PointProjection proj = r->entry->locator->Project(p_lidar);
     v1::Projection* out = resp->add_projections();
+    // Seen from the LiDAR (metres from the camera, well within the test's kilometre).
+    if (HiddenByTheEarth(viewpoint_enu, r->entry->georeference->ToEnu(p_lidar))) {
+      out->set_status(v1::PROJECTION_STATUS_BEYOND_HORIZON);
+      continue;
+    }
+    const PointProjection proj = r->entry->locator->Project(p_lidar);
     out->set_depth_m(proj.depth_m);
     switch (proj.status) {
       case ProjectStatus::kOk:

@@ -30,6 +30,9 @@
 
 namespace roadcalib::server {
 
+// This server's release, recorded in every artifact it publishes and printed by --version.
+inline constexpr char kServerVersion[] = "roadcalib 0.1.0";
+
 struct ServiceOptions {
   int worker_threads = 2;                    // for the heavy calibration steps
   size_t locator_cache_entries = 64;         // mappers kept ready to locate

@@ -1137,6 +1137,9 @@ TEST_F(EndToEndTest, BatchCalibratesResumesAndReportsFailures) {
   std::string json = read_report();
   EXPECT_NE(json.find("\"calibrated\":2,\"skipped\":0,\"failed\":1"), std::string::npos) << json;
   EXPECT_NE(json.find("cones.csv"), std::string::npos) << json;  // the reason names the file
+  // ...its code, and the site, whose site.yaml reads though its cones do not.
+  EXPECT_NE(json.find("\"site_id\":\"batch-32\",\"status\":\"failed\""), std::string::npos) << json;
+  EXPECT_NE(json.find("\"reason\":\"NOT_FOUND: "), std::string::npos) << json;
   EXPECT_NE(first.out.find("batch-31"), std::string::npos) << first.out;
   EXPECT_NE(first.err.find("3/3 sites, 1 failed"), std::string::npos) << first.err;
 

@@ -230,6 +230,9 @@ def test_error_codes(live):
                 locate("py-site", "cam-1", uv.tolist(), batch_size=100)
             assert e.value.code == "INVALID_ARGUMENT"
             assert e.value.message.startswith("pixels[230].v_px"), e.value.message
+        # A track at lat/lon 0, 0 (uninitialised) is hidden by the Earth, not put in the image.
+        ((status, u, v),) = client.wgs84_to_pixel("py-site", "cam-1", [(0.0, 0.0, 0.0)])
+        assert (status, u, v) == ("beyond_horizon", None, None)
         points = [(48.0, 11.0, 500.0)] * 150
         points[101] = (95.0, 11.0, 500.0)
         for project in (client.wgs84_to_pixel, client.wgs84_to_pixel_array):

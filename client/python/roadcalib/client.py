@@ -567,7 +567,8 @@ class Client:
         """Projects (lat_deg, lon_deg, alt_m) points into the camera's raw image.
 
         One (status, u_px, v_px) per point, in order; u and v are None unless status is "ok"
-        ("behind_camera", "past_distortion_radius", "outside_image" otherwise). Sent in batches
+        ("behind_camera", "past_distortion_radius", "outside_image", "beyond_horizon" otherwise:
+        the Earth hides the point, e.g. a track at lat/lon 0, 0). Sent in batches
         of ``batch_size`` points (no RPC for none), with ``versions``, ``mapper_stale`` and the
         ``VersionMismatchError`` rule of pixel_to_wgs84.
         """
@@ -576,6 +577,7 @@ class Client:
             pb.PROJECTION_STATUS_BEHIND_CAMERA: "behind_camera",
             pb.PROJECTION_STATUS_PAST_DISTORTION_RADIUS: "past_distortion_radius",
             pb.PROJECTION_STATUS_OUTSIDE_IMAGE: "outside_image",
+            pb.PROJECTION_STATUS_BEYOND_HORIZON: "beyond_horizon",
         }
         batches = _Batches(self, "wgs84_to_pixel", len(points), batch_size)
         out = Projections()
