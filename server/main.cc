@@ -26,6 +26,11 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/synchronization/mutex.h"
+#include "core/extrinsics.h"
+#include "core/georeference.h"
+#include "core/intrinsics.h"
+#include "core/mapper.h"
+#include "core/road.h"
 #include "server/log.h"
 #include "server/registry.h"
 #include "server/service.h"
@@ -208,6 +213,16 @@ int main(int argc, char** argv) {
   absl::FlagsUsageConfig usage;
   usage.contains_help_flags = IsServerFlagFile;
   usage.contains_helpshort_flags = usage.contains_help_flags;
+  // What an operator needs to know of a binary: its release, the registry format it reads and
+  // the version of each step's algorithm (an artifact of an older one is reported outdated).
+  usage.version_string = [] {
+    return absl::StrCat(
+        "roadcalib-server (", roadcalib::server::kServerVersion, ")\nregistry format ",
+        roadcalib::server::kRegistryFormat, "\nalgorithms: CalibrateIntrinsics/",
+        roadcalib::kIntrinsicsAlgorithm, " SolveExtrinsics/", roadcalib::kExtrinsicsAlgorithm,
+        " Georeference/", roadcalib::kGeoreferenceAlgorithm, " FitRoad/",
+        roadcalib::kRoadFitAlgorithm, " TrainMapper/", roadcalib::kMapperAlgorithm, "\n");
+  };
   absl::SetFlagsUsageConfig(usage);
   absl::SetProgramUsageMessage(
       "roadcalib-server --listen HOST:PORT --registry DIR [flags]\n"
@@ -357,8 +372,13 @@ int main(int argc, char** argv) {
     std::ofstream(tmp) << port << "\n";
     std::rename(tmp.c_str(), pf.c_str());
   }
-  LogEvent("info", absl::StrCat("serving on ", absl::GetFlag(FLAGS_listen), " (port ", port,
-                                "), registry ", registry_dir));
+  LogEvent("info",
+           absl::StrCat("serving on ", absl::GetFlag(FLAGS_listen), " (port ", port, "), registry ",
+                        registry_dir, ", ", roadcalib::server::kServerVersion, ", TLS ",
+                        cert_file.empty()        ? "off"
+                        : client_ca_file.empty() ? "on"
+                                                 : "on with client certificates (mTLS)",
+                        ", tokens ", options.tokens != nullptr ? "required" : "off"));
 
   char c;
   while (::read(g_signal_pipe[0], &c, 1) < 0 && errno == EINTR) {

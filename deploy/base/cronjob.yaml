@@ -49,6 +49,18 @@ spec:
                 - "2"
                 - --report
                 - /tmp/batch-report.json
+              env:
+                # With the server's --tokens_file: a token of the calibrate and query scopes
+                # (`kubectl create secret generic roadcalib-batch-token --from-file=token`). Absent
+                # (optional), the job calls without one, as a server without tokens expects. For
+                # TLS, set ROADCALIB_TLS_CA_FILE to a mounted CA and --server to a name its
+                # certificate carries.
+                - name: ROADCALIB_TOKEN
+                  valueFrom:
+                    secretKeyRef:
+                      name: roadcalib-batch-token
+                      key: token
+                      optional: true
               resources:
                 requests:
                   cpu: 100m

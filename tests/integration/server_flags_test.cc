@@ -185,6 +185,19 @@ TEST_F(ServerFlagsTest, EnvironmentIsParsedAndTheCommandLineOverridesIt) {
   }
 }
 
+// --version says what an operator needs of a binary: its release, the registry format and each
+// step's algorithm version (an artifact of an older one is reported outdated).
+TEST_F(ServerFlagsTest, VersionNamesTheReleaseFormatAndAlgorithms) {
+  const CommandResult r = RunCommand({BinDir() + "/roadcalib-server", "--version"});
+  EXPECT_EQ(r.exit_code, 0) << r.err;
+  EXPECT_NE(r.out.find("roadcalib-server (roadcalib "), std::string::npos) << r.out;
+  for (const char* part : {"registry format 1", "algorithms: CalibrateIntrinsics/",
+                           " SolveExtrinsics/", " Georeference/", " FitRoad/", " TrainMapper/"}) {
+    EXPECT_NE(r.out.find(part), std::string::npos) << part << " in " << r.out;
+  }
+  EXPECT_EQ(r.out.find("Debug build"), std::string::npos) << r.out;
+}
+
 // Values of the right type but no meaning stop the server at once, rather than at its first
 // SIGTERM (a negative or infinite drain) or its first call (an empty cache).
 TEST_F(ServerFlagsTest, OutOfRangeValuesStopTheServer) {
