@@ -261,6 +261,9 @@ absl::StatusOr<std::string> ReadBundleSiteId(const std::string& dir) {
 absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
   Bundle b;
   b.dir = dir;
+  if (std::error_code ec; !fs::is_directory(dir, ec)) {
+    return absl::NotFoundError(absl::StrCat(dir, ": no such bundle directory"));
+  }
   const std::string site_path = dir + "/site.yaml";
   absl::StatusOr<YAML::Node> site = LoadYaml(site_path);
   if (!site.ok()) return site.status();

@@ -249,6 +249,11 @@ TEST(CsvTest, ParsesAsTheSpecSays) {
   EXPECT_DOUBLE_EQ(*t->Num(0, "v"), 200);
   EXPECT_DOUBLE_EQ(*t->Num(1, "u"), -3);
   EXPECT_FALSE(CsvTable::Parse("a,b\n1,2,3\n", "x.csv").ok());
+  // A trailing comma on every row (a spreadsheet's export) is an unnamed extra column: ignored.
+  auto trailing = CsvTable::Parse("id,u,v,\na,1,2,\nb,3,4,\n", "q.csv");
+  ASSERT_TRUE(trailing.ok()) << trailing.status();
+  EXPECT_EQ(trailing->rows(), 2u);
+  EXPECT_DOUBLE_EQ(*trailing->Num(1, "v"), 4);
   EXPECT_FALSE(CsvTable::Parse("", "x.csv").ok());
 }
 

@@ -75,10 +75,9 @@ absl::StatusOr<CsvReader> CsvReader::FromStream(std::unique_ptr<std::istream> in
     const std::vector<std::string> fields = SplitLine(line);
     for (size_t i = 0; i < fields.size(); ++i) {
       const std::string col = absl::AsciiStrToLower(fields[i]);
-      if (col.empty()) {
-        return absl::InvalidArgumentError(
-            absl::StrCat(name, ":", r.line_no_, ": empty column name in the header"));
-      }
+      // An unnamed column (a spreadsheet's trailing comma on every row) is an extra column, which
+      // the format ignores: it is never looked up, so it is not indexed.
+      if (col.empty()) continue;
       if (!r.index_->emplace(col, i).second) {
         return absl::InvalidArgumentError(
             absl::StrCat(name, ":", r.line_no_, ": duplicate column '", col, "'"));

@@ -1244,7 +1244,7 @@ absl::StatusOr<CameraCalibration> ImportTum(const std::vector<std::string>& path
           absl::StrCat(path, ": ",
                        lidar.empty() ? std::string("projections from several LiDARs")
                                      : absl::StrCat("no projection_from_", lidar),
-                       "; set ImportOptions::lidar_name to one of ",
+                       "; name the LiDAR (roadcalib import/convert --lidar_name) as one of ",
                        choices.empty() ? std::string("(none)") : Quoted(choices)));
     }
     out.camera_name = options.camera_name.empty() ? camera_stem : options.camera_name;

@@ -3,6 +3,7 @@
 #include <cmath>
 #include <cstring>
 #include <map>
+#include <tuple>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -447,11 +448,15 @@ absl::StatusOr<std::vector<ControlPoint>> ControlPointsFromProto(
     if (!FiniteVector(c.point_lidar())) {
       return absl::InvalidArgumentError(absl::StrCat(field, ".point_lidar: not finite"));
     }
-    if (!std::isfinite(c.wgs84().lat_deg()) || std::abs(c.wgs84().lat_deg()) > 90) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lat_deg: not in [-90, 90]"));
-    }
-    if (!std::isfinite(c.wgs84().lon_deg()) || std::abs(c.wgs84().lon_deg()) > 180) {
-      return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.lon_deg: not in [-180, 180]"));
+    for (const auto& [value, name, limit] : {std::tuple{c.wgs84().lat_deg(), "lat_deg", 90.0},
+                                             std::tuple{c.wgs84().lon_deg(), "lon_deg", 180.0}}) {
+      if (!std::isfinite(value)) {
+        return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.", name, ": not finite"));
+      }
+      if (std::abs(value) > limit) {
+        return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.", name, ": ", value,
+                                                       " not in [-", limit, ", ", limit, "]"));
+      }
     }
     if (!std::isfinite(c.wgs84().alt_m())) {
       return absl::InvalidArgumentError(absl::StrCat(field, ".wgs84.alt_m: not finite"));

@@ -405,12 +405,14 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
 
   absl::StatusOr<uint64_t> latest = LatestVersion(site_id, kind, sensor_id);
   if (!latest.ok()) return latest.status();
-  auto changed_meanwhile = [&] {
-    return absl::AbortedError(absl::StrCat(ArtifactKindName(kind), " of site '", site_id,
-                                           "' changed since version ", *expected_latest,
-                                           ": read it again and retry"));
+  // `now`: a version another writer published after expected_latest (the latest, or the one it
+  // took under this writer's feet).
+  auto changed_meanwhile = [&](uint64_t now) {
+    return absl::AbortedError(absl::StrCat(
+        ArtifactKindName(kind), " of site '", site_id, "' changed since version ", *expected_latest,
+        " (another writer published version ", now, "): read it again and retry"));
   };
-  if (expected_latest && *latest != *expected_latest) return changed_meanwhile();
+  if (expected_latest && *latest != *expected_latest) return changed_meanwhile(*latest);
 
   thread_local std::mt19937_64 rng(std::random_device{}());
   const std::string tmp = absl::StrFormat("%s/.tmp-%d-%016x", dir, ::getpid(), rng());
@@ -458,7 +460,7 @@ absl::StatusOr<v1::ArtifactMetadata> Registry::Publish(const std::string& site_i
       errno = link_errno;
       return ErrnoStatus("cannot publish", final_path);
     }
-    if (expected_latest) return changed_meanwhile();
+    if (expected_latest) return changed_meanwhile(version);
   }
   return absl::AbortedError(absl::StrCat("could not allocate a version in ", dir));
 }

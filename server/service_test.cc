@@ -584,7 +584,9 @@ TEST_F(ServiceTest, PutSiteWithAnExpectedVersionIsACompareAndSwap) {
   EXPECT_EQ(resp.metadata().ref().version(), 1u);
   absl::Status s = service_->DoPutSite(req, &resp);
   EXPECT_TRUE(absl::IsAborted(s)) << s;
-  EXPECT_NE(s.message().find("changed since version 0"), std::string::npos) << s;
+  EXPECT_NE(s.message().find("changed since version 0 (another writer published version 1)"),
+            std::string::npos)
+      << s;
   (*req.mutable_site()->mutable_labels())["owner"] = "a";
   req.set_expected_version(1);
   ASSERT_TRUE(service_->DoPutSite(req, &resp).ok());
@@ -952,7 +954,11 @@ TEST_F(ServiceTest, BadRequestTable) {
        "correspondences[7].id: 'c2' repeats correspondences[2]"},
       {"Georeference NaN latitude",
        geo(6, [nan](auto* r) { r->mutable_control_points(1)->mutable_wgs84()->set_lat_deg(nan); }),
-       absl::StatusCode::kInvalidArgument, "[1]"},
+       absl::StatusCode::kInvalidArgument, "control_points[1].wgs84.lat_deg: not finite"},
+      {"Georeference latitude out of range",
+       geo(6, [](auto* r) { r->mutable_control_points(1)->mutable_wgs84()->set_lat_deg(148.2); }),
+       absl::StatusCode::kInvalidArgument,
+       "control_points[1].wgs84.lat_deg: 148.2 not in [-90, 90]"},
       {"FitRoad empty cloud", fit(""), absl::StatusCode::kInvalidArgument, "points"},
       {"FitRoad ragged bytes", fit(std::string(17, 'x')), absl::StatusCode::kInvalidArgument, "16"},
       {"FitRoad all NaN", fit(nan_cloud()), absl::StatusCode::kInvalidArgument, ""},
