@@ -13,8 +13,10 @@
 // (at its centre and its edges' midpoints; neighbouring corners' sigmas within 10%). What
 // neither level passes -- a sub-cell that a status border (road edge, horizon) or a kerb's step
 // crosses -- falls back to the exact locator; the rest answers from the table in O(1). Between
-// checked points a jump inside a cell can show up to about twice what the checked points beside it
-// show.
+// checked points a jump inside a cell goes unseen: positions off by up to about twice what the
+// checked points beside them show, and a bound that a kerb's step term switches on or off between
+// them (2026-12-24, an acceptance test over 124k sub-pixel positions: 16 whose 95% bound differs
+// from the ray cast's by more than 20%, the largest 0.66 against 4.03 m).
 //
 // Bytes (little-endian, 8-byte aligned): a 64-byte header ("RCPT", format 2, width, height,
 // stride, nodes_x, nodes_y, fine_blocks), nodes_x * nodes_y nodes of 40 bytes (x, y, z, cov xx xy

@@ -230,6 +230,11 @@ def test_error_codes(live):
                 locate("py-site", "cam-1", uv.tolist(), batch_size=100)
             assert e.value.code == "INVALID_ARGUMENT"
             assert e.value.message.startswith("pixels[230].v_px"), e.value.message
+        # Any iterable will do, a generator included.
+        gen = client.pixel_to_wgs84("py-site", "cam-1", ((960.0, 900.0 + k) for k in range(3)))
+        assert len(gen) == 3
+        arr = client.pixel_to_wgs84_array("py-site", "cam-1", ((960.0, 900.0) for _ in range(2)))
+        assert len(arr["status"]) == 2
         # A track at lat/lon 0, 0 (uninitialised) is hidden by the Earth, not put in the image.
         ((status, u, v),) = client.wgs84_to_pixel("py-site", "cam-1", [(0.0, 0.0, 0.0)])
         assert (status, u, v) == ("beyond_horizon", None, None)

@@ -148,6 +148,12 @@ class ArrayResult(_Answered, dict):
     attributes (not keys: every key is an array of length N)."""
 
 
+def _as_sequence(items):
+    """A list of what an iterator or generator yields; a sequence or array as it is (the calls
+    take its length and slice it into batches)."""
+    return items if hasattr(items, "__len__") and hasattr(items, "__getitem__") else list(items)
+
+
 # The item a locate call's INVALID_ARGUMENT names first: "pixels[7].u_px: not finite".
 _ITEM_INDEX = re.compile(r"\b(pixels|points)\[(\d+)\]")
 
@@ -544,6 +550,7 @@ class Client:
         answering mapper was built from (intrinsics, extrinsics, road model) now has a newer
         version with other content.
         """
+        pixels = _as_sequence(pixels)
         batches = _Batches(self, "pixel_to_wgs84", len(pixels), batch_size)
         out = Locations()
         for start, stop in batches.ranges:
@@ -579,6 +586,7 @@ class Client:
             pb.PROJECTION_STATUS_OUTSIDE_IMAGE: "outside_image",
             pb.PROJECTION_STATUS_BEYOND_HORIZON: "beyond_horizon",
         }
+        points = _as_sequence(points)
         batches = _Batches(self, "wgs84_to_pixel", len(points), batch_size)
         out = Projections()
         for start, stop in batches.ranges:
@@ -613,7 +621,7 @@ class Client:
         """
         if np is None:
             raise ImportError("pixel_to_wgs84_array needs numpy")
-        uv = np.asarray(uv_px, dtype=np.float64)
+        uv = np.asarray(_as_sequence(uv_px), dtype=np.float64)
         if uv.ndim != 2 or uv.shape[1] != 2:
             raise ValueError(f"uv_px: expected shape (N, 2), got {uv.shape}")
         n = uv.shape[0]
@@ -671,7 +679,7 @@ class Client:
         """
         if np is None:
             raise ImportError("wgs84_to_pixel_array needs numpy")
-        pts = np.asarray(lat_lon_alt, dtype=np.float64)
+        pts = np.asarray(_as_sequence(lat_lon_alt), dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"lat_lon_alt: expected shape (N, 3), got {pts.shape}")
         n = pts.shape[0]
