@@ -18,6 +18,7 @@
 #include <set>
 
 #include "absl/strings/ascii.h"
+#include "absl/strings/cord.h"
 #include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
@@ -265,8 +266,18 @@ std::string VersionOf(const v1::ArtifactMetadata& m) {
 
 // The step's answer after its name. The status keeps the step's code, which the error line names
 // once ("roadcalib calibrate: INVALID_ARGUMENT: Georeference: control_points[1].id: ...").
-std::string Prefixed(const absl::Status& s, absl::string_view step) {
-  return absl::StrCat(step, ": ", s.message());
+// `s` with another message, its code and payloads kept: the server's ErrorKind, which batch
+// decides by (a busy server, a failed registry volume), rides in a payload.
+absl::Status WithMessage(const absl::Status& s, absl::string_view message) {
+  absl::Status out(s.code(), message);
+  s.ForEachPayload(
+      [&out](absl::string_view url, const absl::Cord& payload) { out.SetPayload(url, payload); });
+  return out;
+}
+
+// A failed step's status, its message led by the step's name.
+absl::Status Prefixed(const absl::Status& s, absl::string_view step) {
+  return WithMessage(s, absl::StrCat(step, ": ", s.message()));
 }
 
 }  // namespace
@@ -300,7 +311,7 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
   *put.mutable_site() = b.site;
   put.set_keep_labels_and_mode(true);  // the bundle carries neither
   absl::StatusOr<v1::PutSiteResponse> ps = client.PutSite(put);
-  if (!ps.ok()) return absl::Status(ps.status().code(), Prefixed(ps.status(), "PutSite"));
+  if (!ps.ok()) return Prefixed(ps.status(), "PutSite");
   published->push_back(ps->metadata().ref());
   out << absl::StrFormat("site %s: %d camera(s), %d lidar(s), configuration %s\n", site,
                          b.site.cameras_size(), b.site.lidars_size(), VersionOf(ps->metadata()));
@@ -312,7 +323,7 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
       req.set_camera_id(cam.id);
       *req.mutable_intrinsics() = *cam.intrinsics;
       absl::StatusOr<v1::PutIntrinsicsResponse> r = client.PutIntrinsics(req);
-      if (!r.ok()) return absl::Status(r.status().code(), Prefixed(r.status(), "PutIntrinsics"));
+      if (!r.ok()) return Prefixed(r.status(), "PutIntrinsics");
       published->push_back(r->metadata().ref());
       out << absl::StrFormat(
           "[intrinsics] %s: from intrinsics.yaml, %ux%u px, fx %.2f fy %.2f (%s)\n", cam.id,
@@ -324,7 +335,7 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
       req.set_camera_id(cam.id);
       absl::StatusOr<v1::CalibrateIntrinsicsResponse> r = client.CalibrateIntrinsics(req);
       if (!r.ok()) {
-        return absl::Status(r.status().code(), Prefixed(r.status(), "CalibrateIntrinsics"));
+        return Prefixed(r.status(), "CalibrateIntrinsics");
       }
       published->push_back(r->metadata().ref());
       out << absl::StrFormat(
@@ -347,7 +358,7 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     greq.set_mode(opt.mode);
     for (const v1::ControlPoint& cp : lidar.control_points) *greq.add_control_points() = cp;
     absl::StatusOr<v1::GeoreferenceResponse> g = client.Georeference(greq);
-    if (!g.ok()) return absl::Status(g.status().code(), Prefixed(g.status(), "Georeference"));
+    if (!g.ok()) return Prefixed(g.status(), "Georeference");
     published->push_back(g->metadata().ref());
     out << absl::StrFormat(
         "[georeference] %s: %d control points, %s/%s, RMS horizontal %.4f m, vertical %.4f m, "
@@ -369,7 +380,7 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     freq.mutable_options()->set_disable_minor_levels(opt.disable_minor_levels);
     freq.set_points_xyzi(*std::move(packed));
     absl::StatusOr<v1::FitRoadResponse> f = client.FitRoad(freq);
-    if (!f.ok()) return absl::Status(f.status().code(), Prefixed(f.status(), "FitRoad"));
+    if (!f.ok()) return Prefixed(f.status(), "FitRoad");
     published->push_back(f->metadata().ref());
     out << absl::StrFormat(
         "[road] %s: %u points in, %u road points, %d regions, RMS residual %.4f m, observed "
@@ -387,7 +398,7 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     if (opt.pnp != v1::PNP_METHOD_UNSPECIFIED) ereq.mutable_options()->set_method(opt.pnp);
     for (const v1::Correspondence& c : cam.cones) *ereq.add_correspondences() = c;
     absl::StatusOr<v1::SolveExtrinsicsResponse> e = client.SolveExtrinsics(ereq);
-    if (!e.ok()) return absl::Status(e.status().code(), Prefixed(e.status(), "SolveExtrinsics"));
+    if (!e.ok()) return Prefixed(e.status(), "SolveExtrinsics");
     published->push_back(e->metadata().ref());
     std::vector<std::string> outliers;
     for (const v1::PointResidual& r : e->residuals()) {
@@ -411,7 +422,7 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     mreq.set_method(opt.mapper);
     mreq.set_mode(opt.mode);
     absl::StatusOr<v1::TrainMapperResponse> m = client.TrainMapper(mreq);
-    if (!m.ok()) return absl::Status(m.status().code(), Prefixed(m.status(), "TrainMapper"));
+    if (!m.ok()) return Prefixed(m.status(), "TrainMapper");
     published->push_back(m->metadata().ref());
     out << absl::StrFormat("[mapper] %s: %s", cam.id, v1::MapperMethod_Name(m->method()));
     if (m->method() != v1::MAPPER_METHOD_RAYCAST) {
@@ -427,8 +438,7 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     if (!cam.queries.empty()) {
       absl::StatusOr<std::vector<LocatedRow>> rows =
           LocatePixels(client, site, cam.id, cam.queries);
-      if (!rows.ok())
-        return absl::Status(rows.status().code(), Prefixed(rows.status(), "PixelToWGS84"));
+      if (!rows.ok()) return Prefixed(rows.status(), "PixelToWGS84");
       std::map<std::string, int> counts;
       for (const LocatedRow& r : *rows) ++counts[LocationStatusName(r.location.status())];
       std::vector<std::string> parts;
@@ -571,16 +581,16 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
   // What the server would refuse half way, refused before the first call: it must not leave the
   // site with new intrinsics and stale extrinsics. Each scan is read again for its FitRoad.
   if (absl::Status s = CheckBundleForCalibration(b); !s.ok()) {
-    return absl::Status(s.code(), absl::StrCat(s.message(), " (nothing was published)"));
+    return WithMessage(s, absl::StrCat(s.message(), " (nothing was published)"));
   }
   // What only a step's computation can refuse (no road found, no pose explains the cones), or a
   // failed call, leaves the site as it was before the run: the earlier versions are restored.
   std::vector<v1::ArtifactRef> published;
   absl::Status s = RunChain(client, b, opt, out, &published);
   if (s.ok() || published.empty()) return s;
-  return absl::Status(s.code(),
-                      absl::StrCat(s.message(), " (",
-                                   RestoreEarlier(client, b.site.site_id(), published, out), ")"));
+  return WithMessage(
+      s, absl::StrCat(s.message(), " (", RestoreEarlier(client, b.site.site_id(), published, out),
+                      ")"));
 }
 
 absl::Status LocatePixelsInBatches(Client& client, const std::string& site_id,

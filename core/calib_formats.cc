@@ -583,13 +583,14 @@ absl::Status ExportOpenCv(const CameraCalibration& c, const std::string& path) {
       for (int col = 0; col < 3; ++col) k.at<double>(r, col) = c.intrinsics.K(r, col);
     }
     fs << "camera_matrix" << k;
-    if (!c.intrinsics.distortion.empty()) {
-      cv::Mat d(1, static_cast<int>(c.intrinsics.distortion.size()), CV_64F);
-      for (size_t i = 0; i < c.intrinsics.distortion.size(); ++i) {
-        d.at<double>(0, static_cast<int>(i)) = c.intrinsics.distortion[i];
-      }
-      fs << "distortion_coefficients" << d;
+    // Always written, four zeros for none: the bundle format (and so ReadOpenCvIntrinsics)
+    // requires it.
+    cv::Mat d = cv::Mat::zeros(
+        1, std::max<int>(4, static_cast<int>(c.intrinsics.distortion.size())), CV_64F);
+    for (size_t i = 0; i < c.intrinsics.distortion.size(); ++i) {
+      d.at<double>(0, static_cast<int>(i)) = c.intrinsics.distortion[i];
     }
+    fs << "distortion_coefficients" << d;
     fs << "camera_name" << c.camera_name;
     if (!c.lidar_name.empty()) fs << "lidar_name" << c.lidar_name;
     if (c.has_extrinsics) {

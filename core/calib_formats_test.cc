@@ -214,6 +214,19 @@ TEST(CalibFormatsTest, OpenCvYamlRoundTripsWith5And8Coefficients) {
   }
 }
 
+// A calibration without distortion (KITTI's, TUMTraf's) is written with four zeros, which the
+// format requires and the bundle reader insists on: it reads back as a lens without distortion.
+TEST(CalibFormatsTest, OpenCvYamlOfNoDistortionReadsBack) {
+  CameraCalibration in = MakeCalibration(5);
+  in.intrinsics.distortion.clear();
+  std::vector<std::string> paths;
+  absl::StatusOr<CameraCalibration> out =
+      RoundTrip(CalibFormat::kOpenCvYaml, in, "opencv0", {"cam_south.yaml"}, &paths);
+  ASSERT_TRUE(out.ok()) << out.status();
+  EXPECT_EQ(out->intrinsics.distortion, std::vector<double>(4, 0.0));
+  EXPECT_LE(MaxAbsDiff(out->intrinsics.K, in.intrinsics.K), 1e-9);
+}
+
 TEST(CalibFormatsTest, RosCameraInfoRoundTripsWith5And8Coefficients) {
   for (int n : {5, 8}) {
     const CameraCalibration in = MakeCalibration(n);

@@ -366,10 +366,17 @@ TEST(ExtrinsicsTest, SystematicFaultsAreInvalid) {
   for (ConeObservation& c : half) c.pixel_px *= 0.5;
   const absl::Status s = SolveExtrinsics(Intrinsics(), half, RobustOptions()).status();
   EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
-  EXPECT_TRUE(
-      absl::StrContains(s.message(), "cones agree with any one pose (at least half must)") ||
-      absl::StrContains(s.message(), "no pose explains"))
-      << s;
+  EXPECT_TRUE(absl::StrContains(s.message(), "no pose explains")) << s;
+  // 14 of 24 rows carry another cone's pixel (a cycle): the 10 right ones agree on the true pose,
+  // a minority, which is refused rather than published with 14 "outliers".
+  std::vector<ConeObservation> shuffled = scene.cones;
+  for (size_t i = 0; i < 14; ++i) shuffled[i].pixel_px = scene.cones[(i + 1) % 14].pixel_px;
+  const absl::Status few = SolveExtrinsics(Intrinsics(), shuffled, RobustOptions()).status();
+  EXPECT_EQ(few.code(), absl::StatusCode::kInvalidArgument) << few;
+  EXPECT_TRUE(absl::StrContains(few.message(),
+                                "of the 24 cones agree with any one pose (at least "
+                                "half must)"))
+      << few;
   std::vector<ConeObservation> mm = scene.cones;
   for (ConeObservation& c : mm) c.p_lidar_m *= 1000;
   const absl::Status m = SolveExtrinsics(Intrinsics(), mm, RobustOptions()).status();

@@ -117,14 +117,16 @@ GeodeticPoint EnuConverter::ToWgs84(const Eigen::Vector3d& p_enu_m) const {
   }
 }
 
-bool HiddenByTheEarth(const Eigen::Vector3d& from_enu_m, const Eigen::Vector3d& to_enu_m) {
-  constexpr double kRadiusM = 6371000, kMarginM = 1000;
-  const Eigen::Vector3d centre(0, 0, -kRadiusM);
-  const Eigen::Vector3d d = to_enu_m - from_enu_m;
+bool HiddenByTheEarth(const GeodeticPoint& from, const GeodeticPoint& to) {
+  constexpr double kMarginM = 1000;
+  const GeographicLib::Geocentric& earth = GeographicLib::Geocentric::WGS84();
+  Eigen::Vector3d a, b;
+  earth.Forward(from.lat_deg, from.lon_deg, from.alt_m, a.x(), a.y(), a.z());
+  earth.Forward(to.lat_deg, to.lon_deg, to.alt_m, b.x(), b.y(), b.z());
+  const Eigen::Vector3d d = b - a;
   const double length2 = d.squaredNorm();
-  const double t =
-      length2 > 0 ? std::clamp(-(from_enu_m - centre).dot(d) / length2, 0.0, 1.0) : 0.0;
-  return (from_enu_m + t * d - centre).norm() < kRadiusM - kMarginM;
+  const double t = length2 > 0 ? std::clamp(-a.dot(d) / length2, 0.0, 1.0) : 0.0;
+  return (a + t * d).norm() < std::min(a.norm(), b.norm()) - kMarginM;
 }
 
 }  // namespace roadcalib

@@ -35,12 +35,13 @@ class EnuConverter {
   Eigen::Vector3d origin_ecef_m_ = Eigen::Vector3d::Zero();
 };
 
-// Whether the Earth hides `to_enu_m` from `from_enu_m` (ENU metres of one origin): the straight
-// line between them passes more than 1 km below a sphere of 6371 km tangent at the origin. The
-// kilometre covers a site's own relief and the sphere's departure from the ellipsoid within tens
-// of kilometres; what it catches is a point beyond the horizon, another region or continent (a
+// Whether the Earth hides `to` from `from` (WGS84): the straight line between them passes more
+// than 1 km deeper into the Earth than the lower of the two (distances from the Earth's centre).
+// A line of sight between points tens of kilometres apart sags by metres, and the kilometre
+// covers relief; what it catches is a point beyond the horizon, another region or continent (a
 // track at latitude and longitude 0, 0), which a camera's projection would otherwise place in the
-// image as if seen through the ground.
-bool HiddenByTheEarth(const Eigen::Vector3d& from_enu_m, const Eigen::Vector3d& to_enu_m);
+// image as if seen through the ground. Heights play no part nearby: a track given at height 0
+// beside a site 1500 m up is not hidden.
+bool HiddenByTheEarth(const GeodeticPoint& from, const GeodeticPoint& to);
 
 }  // namespace roadcalib

@@ -290,19 +290,18 @@ TEST(EnuConverterTest, ConcurrentUseOfACopyIsSafe) {
 
 // The Earth hides what lies beyond the horizon: a track at latitude and longitude 0, 0 seen from
 // Munich, the antipode, a point 400 km off at ground level. What a roadside camera sees (the road
-// 100 m off, a bridge 30 m up, a valley 200 m below 5 km off) it does not.
+// 100 m off, a bridge 30 m up, a valley 1.1 km lower 20 km off) it does not, nor a track given at
+// height 0 beside a site 1500 m up.
 TEST(HiddenByTheEarthTest, BeyondTheHorizonOnly) {
-  const absl::StatusOr<EnuConverter> enu =
-      EnuConverter::Create({48.137, 11.575, 520}, EnuModel::kEllipsoid);
-  ASSERT_TRUE(enu.ok());
-  const Eigen::Vector3d camera(0, 0, 8);
-  EXPECT_TRUE(HiddenByTheEarth(camera, enu->ToEnu({0, 0, 0})));
-  EXPECT_TRUE(HiddenByTheEarth(camera, enu->ToEnu({-48.137, -168.425, 0})));
-  EXPECT_TRUE(HiddenByTheEarth(camera, enu->ToEnu({48.137, 16.975, 520})));  // 400 km east
-  EXPECT_FALSE(HiddenByTheEarth(camera, Eigen::Vector3d(100, 20, 0)));
-  EXPECT_FALSE(HiddenByTheEarth(camera, Eigen::Vector3d(-60, 40, 30)));
-  EXPECT_FALSE(HiddenByTheEarth(camera, Eigen::Vector3d(5000, 0, -200)));
+  const GeodeticPoint camera{48.137, 11.575, 528};
+  EXPECT_TRUE(HiddenByTheEarth(camera, {0, 0, 0}));
+  EXPECT_TRUE(HiddenByTheEarth(camera, {-48.137, -168.425, 0}));
+  EXPECT_TRUE(HiddenByTheEarth(camera, {48.137, 16.975, 520}));     // 400 km east
+  EXPECT_FALSE(HiddenByTheEarth(camera, {48.1379, 11.5758, 520}));  // ~100 m
+  EXPECT_FALSE(HiddenByTheEarth(camera, {48.1375, 11.5745, 550}));
+  EXPECT_FALSE(HiddenByTheEarth(camera, {48.137, 11.844, -580}));  // 20 km east, 1.1 km lower
   EXPECT_FALSE(HiddenByTheEarth(camera, camera));
+  EXPECT_FALSE(HiddenByTheEarth({46.8, 10.5, 1500}, {46.8005, 10.5005, 0}));
 }
 
 }  // namespace

@@ -367,17 +367,24 @@ namespace {
 // kilometres off with a small bound.
 absl::Status CheckPlausible(const GeoreferenceResult& result, const std::vector<double>& sigma_h,
                             const GeoreferenceOptions& options) {
+  // The point furthest beyond what its survey allows: a least-squares fit spreads one bad
+  // point's error over the others, the bad one keeps the most.
+  size_t worst = 0;
+  double worst_ratio = 0;
   for (size_t i = 0; i < result.residuals.size(); ++i) {
-    const ControlResidual& r = result.residuals[i];
-    const double allowed_m = std::max(options.max_residual_m, 5 * sigma_h[i]);
-    if (r.horizontal_m > allowed_m) {
-      return absl::InvalidArgumentError(absl::StrFormat(
-          "points[%d] (id '%s'): %.3g m off the fitted georeference horizontally, more than its "
-          "survey allows (%.3g m: max(%.3g m, 5 sigma_h)); the fit's RMS is %.3g m. A "
-          "mislabelled or mis-surveyed point (remove it, or give it the sigma_h it has), lat and "
-          "lon swapped, or coordinates in other units?",
-          i, r.id, r.horizontal_m, allowed_m, options.max_residual_m, result.rms_horizontal_m));
-    }
+    const double ratio =
+        result.residuals[i].horizontal_m / std::max(options.max_residual_m, 5 * sigma_h[i]);
+    if (ratio > worst_ratio) worst = i, worst_ratio = ratio;
+  }
+  if (worst_ratio > 1) {
+    const ControlResidual& r = result.residuals[worst];
+    return absl::InvalidArgumentError(absl::StrFormat(
+        "points[%d] (id '%s'): %.3g m off the fitted georeference horizontally, the furthest "
+        "beyond what its survey allows (%.3g m: max(%.3g m, 5 sigma_h)); the fit's RMS is %.3g m. "
+        "A mislabelled or mis-surveyed point (remove it, or give it the sigma_h it has), lat and "
+        "lon swapped, or coordinates in other units?",
+        worst, r.id, r.horizontal_m, std::max(options.max_residual_m, 5 * sigma_h[worst]),
+        options.max_residual_m, result.rms_horizontal_m));
   }
   const Eigen::JacobiSVD<Eigen::Matrix3d> svd(result.T_enu_lidar.leftCols<3>());
   const Eigen::Vector3d scale = svd.singularValues();

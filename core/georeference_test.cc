@@ -502,12 +502,17 @@ TEST(GeoreferenceTest, RefusesAFitNoSurveyExplains) {
   expect_refused(swapped, std::nullopt, {}, "m off the fitted georeference horizontally");
   std::vector<ControlPoint> mm = good;
   for (ControlPoint& c : mm) c.p_lidar_m *= 1000;
-  expect_refused(mm, kSite, {}, "more than its survey allows");
+  expect_refused(mm, kSite, {}, "the furthest beyond what its survey allows");
   expect_refused(mm, kSite, affine, "the fitted map scales LiDAR coordinates by 0.001");
   std::vector<ControlPoint> mislabelled = good;
   std::swap(mislabelled[1].id, mislabelled[4].id);
   std::swap(mislabelled[1].p_lidar_m, mislabelled[4].p_lidar_m);
   expect_refused(mislabelled, kSite, {}, "A mislabelled or mis-surveyed point");
+  // One point 4 m off: the fit spreads its error over the others, and that point is the one named.
+  std::vector<ControlPoint> one_off = good;
+  const Eigen::Vector3d off = Apply(kTruth, one_off[3].p_lidar_m) + Eigen::Vector3d(0, 4, 0);
+  SetSurveyedEnu(off, &one_off[3]);
+  expect_refused(one_off, kSite, {}, absl::StrCat("points[3] (id '", one_off[3].id, "')"));
   // The same fault, with the survey saying those two points are known to 100 m only: kept.
   mislabelled[1].sigma_h_m = mislabelled[4].sigma_h_m = 100;
   EXPECT_TRUE(Georeference(mislabelled, kSite, {}).ok())

@@ -140,10 +140,21 @@ size_t EditDistance(absl::string_view a, absl::string_view b) {
   return row[b.size()];
 }
 
+// The CLI's own variables, set beside the server's in its container for the exec health probe
+// (deploy/base/deployment.yaml), and the variables Kubernetes injects for a Service named
+// `roadcalib` (ROADCALIB_PORT, ROADCALIB_SERVICE_HOST, ...): never a mistyped server variable.
+bool IsKnownOtherVariable(absl::string_view var) {
+  for (const char* client : {"ROADCALIB_SERVER", "ROADCALIB_TOKEN", "ROADCALIB_TLS_CA_FILE",
+                             "ROADCALIB_TLS_CLIENT_CERT_FILE", "ROADCALIB_TLS_CLIENT_KEY_FILE"}) {
+    if (var == client) return true;
+  }
+  return absl::StartsWith(var, "ROADCALIB_SERVICE_") || absl::StartsWith(var, "ROADCALIB_PORT");
+}
+
 // A ROADCALIB_* variable that is no flag's would be ignored, and a mistyped one can turn a
 // setting off unseen (ROADCALIB_TOKEN_FILE: a server without authentication). One within 3 edits
-// of a flag's variable stops the server, naming that one; others (a client's ROADCALIB_TOKEN in
-// a shared environment) are logged.
+// of a flag's variable stops the server, naming that one; others are logged, and the client's
+// and Kubernetes' own (IsKnownOtherVariable) pass.
 absl::Status CheckUnknownVariables() {
   std::vector<std::string> known;
   for (const auto& [name, flag] : absl::GetAllFlags()) {
@@ -154,7 +165,7 @@ absl::Status CheckUnknownVariables() {
   for (char** e = environ; *e != nullptr; ++e) {
     const absl::string_view entry(*e);
     const absl::string_view var = entry.substr(0, entry.find('='));
-    if (!absl::StartsWith(var, "ROADCALIB_") ||
+    if (!absl::StartsWith(var, "ROADCALIB_") || IsKnownOtherVariable(var) ||
         std::find(known.begin(), known.end(), var) != known.end()) {
       continue;
     }
@@ -343,18 +354,28 @@ int main(int argc, char** argv) {
   // NOT_FOUND.
   health->SetServingStatus(roadcalib::v1::CalibrationService::service_full_name(), true);
   health->SetServingStatus(true);
-  // Readiness follows the registry: a volume unmounted under the server (its FORMAT gone) makes it
-  // NOT_SERVING, as every call is UNAVAILABLE meanwhile, until the volume is back.
+  // Readiness follows the registry: while the volume is gone (its FORMAT: unmounted under the
+  // server, the directory moved) the service's own name, which the readiness probe asks, is
+  // NOT_SERVING, as every call is UNAVAILABLE meanwhile. "" (the liveness probe's: the process)
+  // stays SERVING: restarted, a replica would find no registry, or with --create_registry make an
+  // empty one on the bare mount point.
+  const std::string service_name = roadcalib::v1::CalibrationService::service_full_name();
   absl::Mutex health_mu;
   bool draining = false;  // guarded by health_mu: once set, nothing makes the server SERVING
   std::thread registry_watch([&] {
     bool serving = true;
-    absl::MutexLock lock(&health_mu);
-    while (!health_mu.AwaitWithTimeout(absl::Condition(&draining), absl::Seconds(1))) {
+    for (;;) {
+      {
+        absl::MutexLock lock(&health_mu);
+        if (health_mu.AwaitWithTimeout(absl::Condition(&draining), absl::Seconds(1))) return;
+      }
+      // Outside the lock: a stat() hung on a network mount must not hold up the drain.
       const absl::Status root = (*registry)->CheckRoot();
+      absl::MutexLock lock(&health_mu);
+      if (draining) return;
       if (root.ok() == serving) continue;
       serving = root.ok();
-      health->SetServingStatus(serving);
+      health->SetServingStatus(service_name, serving);
       LogEvent(serving ? "info" : "error",
                serving ? std::string("registry back: serving again")
                        : absl::StrCat(root.message(), ": NOT_SERVING until it is back"));
@@ -388,13 +409,14 @@ int main(int argc, char** argv) {
                                 drain, " s)"));
   // NOT_SERVING for health calls already in flight; Shutdown() below closes the listener, so new
   // calls and probes fail to connect from here on (readiness drops) while running calls finish.
-  service.BeginDrain();
+  const auto deadline = std::chrono::system_clock::now() +
+                        std::chrono::milliseconds(static_cast<int64_t>(drain * 1000));
+  service.BeginDrain(deadline);
   {
     absl::MutexLock lock(&health_mu);
     draining = true;
     health->SetServingStatus(false);
   }
-  registry_watch.join();
   // Shutdown() waits for running steps even past the deadline (a callback holds the server until
   // it finishes); a watchdog ends the process a little after the deadline, and a second signal
   // ends it at once. Both are safe: publishing is atomic, so nothing half-written is ever visible.
@@ -413,10 +435,9 @@ int main(int argc, char** argv) {
     LogEvent("warn", "second signal: exiting without waiting for running steps");
     std::_Exit(3);
   }).detach();
-  const auto deadline = std::chrono::system_clock::now() +
-                        std::chrono::milliseconds(static_cast<int64_t>(drain * 1000));
   server->Shutdown(deadline);
   server->Wait();
+  registry_watch.join();  // after the watchdog started: it ends a watch hung in a stat()
   LogEvent("info", "stopped");
   return 0;
 }

@@ -54,7 +54,9 @@ absl::Status ErrnoStatus(absl::string_view what, const std::string& path) {
   } else {
     s = absl::InternalError(msg);
   }
-  s.SetPayload(kStorageErrorPayload, absl::Cord(std::strerror(err)));
+  // A missing file or directory is the callers' to explain (a site deleted meanwhile): only the
+  // others are the storage's own failures.
+  if (err != ENOENT) s.SetPayload(kStorageErrorPayload, absl::Cord(std::strerror(err)));
   return s;
 }
 

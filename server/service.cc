@@ -47,17 +47,18 @@ std::function<bool()> CancelCheck() {
 // What the client of a cancelled call was told: DEADLINE_EXCEEDED once its deadline passed,
 // CANCELLED otherwise (it hung up, or the server is draining). gRPC does not say which; the
 // deadline it reports is converted from another clock and can read a few milliseconds late, so
-// a cancellation within 100 ms of it counts as the deadline's. `draining`: this server began its
-// drain (BeginDrain), which cancels the calls still running at its end.
-absl::Status AbandonedStatus(const grpc::CallbackServerContext& ctx, const char* rpc, bool draining,
-                             const char* before = "the answer was ready") {
+// a cancellation within 100 ms of it counts as the deadline's. `cut_by_drain`: the server's drain
+// reached its end, when it cancels the calls still running (CutByDrain).
+absl::Status AbandonedStatus(const grpc::CallbackServerContext& ctx, const char* rpc,
+                             bool cut_by_drain, const char* before = "the answer was ready") {
   if (ctx.deadline() <= std::chrono::system_clock::now() + std::chrono::milliseconds(100)) {
     return absl::DeadlineExceededError(
         absl::StrCat(rpc, ": the client's deadline passed before ", before));
   }
-  return absl::CancelledError(absl::StrCat(
-      rpc, ": cancelled before ", before,
-      draining ? " (the server is draining: a SIGTERM, a rolling update)" : " (by the client)"));
+  return absl::CancelledError(
+      absl::StrCat(rpc, ": cancelled before ", before,
+                   cut_by_drain ? " (by the end of the server's drain: a SIGTERM, a rolling update)"
+                                : " (by the client)"));
 }
 
 // The trailing metadata that carries a failed call's v1::ErrorKind (calibration.proto).
@@ -289,6 +290,16 @@ absl::Status OptionsError(const absl::Status& s) {
 
 }  // namespace
 
+bool CalibrationService::CutByDrain() const {
+  const int64_t cancel_at_ns = drain_cancel_at_ns_.load();
+  if (cancel_at_ns == 0) return false;
+  // gRPC cancels at the drain's deadline, read from another clock: 100 ms early counts.
+  const int64_t now_ns = std::chrono::duration_cast<std::chrono::nanoseconds>(
+                             std::chrono::system_clock::now().time_since_epoch())
+                             .count();
+  return now_ns >= cancel_at_ns - 100'000'000;
+}
+
 absl::Status ValidateServiceOptions(const ServiceOptions& o) {
   if (o.worker_threads < 1 || o.worker_threads > 256) {
     return absl::InvalidArgumentError("worker_threads: must be in 1..256");
@@ -398,7 +409,7 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
   auto body = [=, this, fn = std::move(fn)]() {
     absl::Status status;
     if (ctx->IsCancelled()) {
-      status = AbandonedStatus(*ctx, rpc, draining_.load(), "it started");
+      status = AbandonedStatus(*ctx, rpc, CutByDrain(), "it started");
     } else {
       // Nothing may escape a callback or worker thread: it would take the whole replica down.
       current_principal = principal;
@@ -418,11 +429,11 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       // not the OK of an answer no one received.
       if (status.ok() && ctx->IsCancelled()) {
         status = AbandonedStatus(
-            *ctx, rpc, draining_.load(),
+            *ctx, rpc, CutByDrain(),
             "it was answered (its work is done: what it published stays published)");
       } else if (absl::IsCancelled(status) && ctx->IsCancelled()) {
         // A step that stopped for the cancellation: the log says why (core/ cannot tell).
-        status = AbandonedStatus(*ctx, rpc, draining_.load(), "it finished");
+        status = AbandonedStatus(*ctx, rpc, CutByDrain(), "it finished");
       }
     }
     const bool locate =
@@ -1429,16 +1440,16 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
   resp->set_georeference_version(r->georeference_version);
   resp->set_mapper_stale(r->mapper_stale);
   resp->mutable_projections()->Reserve(req.points_size());
-  const Eigen::Vector3d viewpoint_enu = r->entry->georeference->ToEnu(Eigen::Vector3d::Zero());
+  // Seen from the LiDAR: metres from the camera, well within the test's kilometre.
+  const GeodeticPoint viewpoint = r->entry->georeference->ToWgs84(Eigen::Vector3d::Zero());
   int polled = 0;
   for (const v1::GeodeticPoint& p : req.points()) {
     if (CancelledAtPoll(&polled))
-      return AbandonedStatus(*current_ctx, "WGS84ToPixel", draining_.load());
+      return AbandonedStatus(*current_ctx, "WGS84ToPixel", CutByDrain());
     const Eigen::Vector3d p_lidar =
         r->entry->georeference->ToLidar({p.lat_deg(), p.lon_deg(), p.alt_m()});
     v1::Projection* out = resp->add_projections();
-    // Seen from the LiDAR (metres from the camera, well within the test's kilometre).
-    if (HiddenByTheEarth(viewpoint_enu, r->entry->georeference->ToEnu(p_lidar))) {
+    if (HiddenByTheEarth(viewpoint, {p.lat_deg(), p.lon_deg(), p.alt_m()})) {
       out->set_status(v1::PROJECTION_STATUS_BEYOND_HORIZON);
       continue;
     }
@@ -1491,7 +1502,7 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
   int polled = 0;
   for (const v1::Pixel& px : req.pixels()) {
     if (CancelledAtPoll(&polled))
-      return AbandonedStatus(*current_ctx, "PixelToWGS84", draining_.load());
+      return AbandonedStatus(*current_ctx, "PixelToWGS84", CutByDrain());
     const PixelLocation loc = (*entry)->locator->Locate({px.u_px(), px.v_px()});
     v1::Location* out = resp->add_locations();
     out->set_status(ToProto(loc.status));

@@ -79,9 +79,12 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   CalibrationService(Registry* registry, ServiceOptions options);
   ~CalibrationService() override;
 
-  // The server began to drain (SIGTERM): calls cancelled from here on are logged as the drain's,
-  // not their clients'.
-  void BeginDrain() { draining_.store(true); }
+  // The server began to drain (SIGTERM), and cancels what still runs at `cancel_at`: calls
+  // cancelled from then on are logged as the drain's, those before as their clients'.
+  void BeginDrain(std::chrono::system_clock::time_point cancel_at) {
+    drain_cancel_at_ns_.store(
+        std::chrono::duration_cast<std::chrono::nanoseconds>(cancel_at.time_since_epoch()).count());
+  }
 
   // Transport-free implementations, also used directly by tests.
   absl::Status DoPutSite(const v1::PutSiteRequest& req, v1::PutSiteResponse* resp);
@@ -224,7 +227,9 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   // Parsed site configurations by site, with the version they came from (LoadSite re-reads when
   // the registry's latest version differs).
   std::atomic<uint64_t> ok_locates_{0};
-  std::atomic<bool> draining_{false};
+  // The drain's cancellation time (ns since the epoch, system clock); 0: not draining.
+  std::atomic<int64_t> drain_cancel_at_ns_{0};
+  bool CutByDrain() const;
   mutable std::mutex site_cache_mu_;
   // site id -> ("<version>:<content digest>", configuration)
   mutable std::unordered_map<std::string, std::pair<std::string, v1::SiteConfig>> site_cache_;

@@ -78,8 +78,11 @@ spec:
             periodSeconds: 2
             failureThreshold: 30
           readinessProbe:
+            # The service's own name: NOT_SERVING while the registry's volume is gone, when ""
+            # (liveness) stays SERVING so that the replica is not restarted onto a bare mount.
             grpc:
               port: 50051
+              service: roadcalib.v1.CalibrationService
             periodSeconds: 5
             timeoutSeconds: 3
             failureThreshold: 2

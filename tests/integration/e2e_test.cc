@@ -1829,6 +1829,49 @@ TEST_F(EndToEndTest, VersionsAndRestoreFromTheCli) {
       << typo.err;
 }
 
+// A step refused by a busy server reaches the caller of the whole chain marked as such
+// (ERROR_KIND_SERVER_BUSY), through calibrate's own wording of the failure: batch waits for a busy
+// server and reruns after a restart by that mark alone.
+TEST_F(EndToEndTest, ABusyServersRefusalKeepsItsKindThroughTheChain) {
+  ServerProcess replica;
+  ASSERT_TRUE(replica.Start(*dir_ + "/registry", {"--worker_threads=1", "--max_queued_steps=1"}))
+      << replica.log();
+  client::ClientOptions o;
+  o.target = replica.address();
+  auto c = client::Client::Connect(o);
+  ASSERT_TRUE(c.ok()) << c.status();
+  ASSERT_TRUE((*c)->WaitForReady(10).ok());
+  auto bundle = client::ReadBundle(*dir_ + "/bundle");
+  ASSERT_TRUE(bundle.ok()) << bundle.status();
+  auto cloud = client::ReadLidarCloud(bundle->lidars[0]);
+  ASSERT_TRUE(cloud.ok()) << cloud.status();
+  v1::PutSiteRequest put;
+  *put.mutable_site() = bundle->site;
+  put.mutable_site()->set_site_id("busy-hold");
+  ASSERT_TRUE((*c)->PutSite(put).ok());
+  // Two fits of ~3M points (seconds each): one runs on the one worker, one waits in the queue.
+  v1::FitRoadRequest fit;
+  fit.set_site_id("busy-hold");
+  fit.set_lidar_id(bundle->lidars[0].id);
+  std::string big;
+  while (big.size() < 16u * 3000000) big += *cloud;
+  fit.set_points_xyzi(big);
+  std::vector<std::thread> holds;
+  for (int k = 0; k < 2; ++k) holds.emplace_back([&] { (void)(*c)->FitRoad(fit); });
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  const std::string copy = *dir_ + "/busy-bundle";
+  CopyBundleAs(*dir_ + "/bundle", copy, "e2e-site", "busy-site");
+  auto busy_bundle = client::ReadBundle(copy);
+  ASSERT_TRUE(busy_bundle.ok()) << busy_bundle.status();
+  std::ostringstream log;
+  const absl::Status s = client::CalibrateBundle(**c, *busy_bundle, {}, log);
+  for (std::thread& t : holds) t.join();
+  EXPECT_TRUE(absl::IsUnavailable(s)) << s;
+  EXPECT_NE(s.message().find("FitRoad: server busy"), std::string::npos) << s;
+  EXPECT_EQ(client::ErrorKindOf(s), v1::ERROR_KIND_SERVER_BUSY) << s;
+  EXPECT_EQ(replica.Stop(), 0);
+}
+
 // A registry volume that fails under a server that is up reaches the client as such
 // (ERROR_KIND_REGISTRY_STORAGE), which the caller's own errors are not.
 TEST_F(EndToEndTest, ARegistryStorageErrorIsMarkedAsTheServers) {
@@ -1894,20 +1937,26 @@ TEST_F(EndToEndTest, ARegistryThatGoesAwayIsUnavailableNotEmpty) {
   put.mutable_site()->set_site_id("written-nowhere");
   EXPECT_TRUE(absl::IsUnavailable((*c)->PutSite(put).status()));
   EXPECT_FALSE(fs::exists(registry));  // not created again, not written beside it
+  // Readiness (the service's name) drops; liveness ("", the process) stays, so that an
+  // orchestrator does not restart the replica onto the bare mount point.
+  const std::string service = v1::CalibrationService::service_full_name();
   bool not_serving = false;
   for (int i = 0; i < 50 && !not_serving; ++i) {
     std::this_thread::sleep_for(std::chrono::milliseconds(100));
-    auto h = (*c)->Healthy();
+    auto h = (*c)->Healthy(service);
     not_serving = h.ok() && !*h;
   }
   EXPECT_TRUE(not_serving);
+  auto alive = (*c)->Healthy();
+  ASSERT_TRUE(alive.ok()) << alive.status();
+  EXPECT_TRUE(*alive);
 
   fs::rename(moved, registry);
   EXPECT_TRUE((*c)->GetSite(get).ok());
   bool serving = false;
   for (int i = 0; i < 50 && !serving; ++i) {
     std::this_thread::sleep_for(std::chrono::milliseconds(100));
-    auto h = (*c)->Healthy();
+    auto h = (*c)->Healthy(service);
     serving = h.ok() && *h;
   }
   EXPECT_TRUE(serving);
@@ -2324,7 +2373,7 @@ TEST_F(EndToEndTest, DrainsInFlightCallsOnSigterm) {
     EXPECT_FALSE(cut.ok());
     const std::string line =
         AwaitLogLine([&] { return replica.log(); }, {"\"rpc\":\"TrainMapper\""});
-    EXPECT_NE(line.find("the server is draining"), std::string::npos) << replica.log();
+    EXPECT_NE(line.find("by the end of the server's drain"), std::string::npos) << replica.log();
   }
   auto c = Connect();
   absl::StatusOr<v1::TrainMapperResponse> result;

@@ -164,14 +164,25 @@ TEST_F(ServerFlagsTest, EnvironmentIsParsedAndTheCommandLineOverridesIt) {
         << server.log();
   }
   {
-    ScopedEnv env;  // one that is near no flag's (a client's, in a shared environment): logged
-    env.Set("ROADCALIB_TOKEN", "a-client-token-of-some-length");
+    // The CLI's variables (set beside the server's for an exec health probe over TLS, each within
+    // 3 edits of a server variable) and Kubernetes' for a Service named roadcalib pass; one near
+    // no flag's is logged as ignored.
+    ScopedEnv env;
+    for (const char* var :
+         {"ROADCALIB_TOKEN", "ROADCALIB_SERVER", "ROADCALIB_TLS_CA_FILE",
+          "ROADCALIB_TLS_CLIENT_CERT_FILE", "ROADCALIB_TLS_CLIENT_KEY_FILE", "ROADCALIB_PORT",
+          "ROADCALIB_PORT_50051_TCP_ADDR", "ROADCALIB_SERVICE_HOST"}) {
+      env.Set(var, "x");
+    }
+    env.Set("ROADCALIB_FAVOURITE_COLOUR", "blue");
     ServerProcess server;
     ASSERT_TRUE(server.Start(dir_ + "/another-registry")) << server.log();
     EXPECT_EQ(server.Stop(), 0);
-    EXPECT_NE(server.log().find("ROADCALIB_TOKEN is not a variable of roadcalib-server (ignored"),
+    EXPECT_NE(server.log().find("ROADCALIB_FAVOURITE_COLOUR is not a variable of roadcalib-server "
+                                "(ignored"),
               std::string::npos)
         << server.log();
+    EXPECT_EQ(server.log().find("ROADCALIB_TLS_CA_FILE is not"), std::string::npos) << server.log();
   }
   {
     ScopedEnv env;  // the variable applies when the flag is not given...
