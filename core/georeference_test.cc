@@ -435,17 +435,25 @@ TEST(GeoreferenceTest, Affine12OnCoplanarPointsFitsInTheirPlane) {
   EXPECT_TRUE(rigid.note.empty());
 }
 
+// Georeference's refusal of `cps`: INVALID_ARGUMENT with `message` in it.
+absl::Status ExpectRefused(const std::vector<ControlPoint>& cps,
+                           const std::optional<GeodeticPoint>& origin,
+                           const GeoreferenceOptions& options, const std::string& message) {
+  absl::StatusOr<GeoreferenceResult> r = Georeference(cps, origin, options);
+  EXPECT_FALSE(r.ok()) << message;
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_TRUE(absl::StrContains(r.status().message(), message)) << r.status();
+  return r.status();
+}
+
 TEST(GeoreferenceTest, RejectsBadInputs) {
   const std::vector<ControlPoint> good = MakeControlPoints(kTruth, RoadsideLayout(), 0, 1);
   auto expect_invalid = [](const std::vector<ControlPoint>& cps,
                            const std::optional<GeodeticPoint>& origin,
                            const GeoreferenceOptions& options, const std::string& message) {
-    absl::StatusOr<GeoreferenceResult> r = Georeference(cps, origin, options);
-    ASSERT_FALSE(r.ok()) << message;
-    EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
-    EXPECT_TRUE(absl::StrContains(r.status().message(), message)) << r.status();
+    const absl::Status s = ExpectRefused(cps, origin, options, message);
     // A client's check before it publishes anything says the same.
-    EXPECT_EQ(ValidateGeoreferenceInputs(cps, origin, options), r.status());
+    EXPECT_EQ(ValidateGeoreferenceInputs(cps, origin, options), s);
   };
   EXPECT_TRUE(ValidateGeoreferenceInputs(good, kSite, {}).ok());
   expect_invalid({good.begin(), good.begin() + 3}, kSite, {}, "points: 3 control points");
@@ -489,30 +497,22 @@ TEST(GeoreferenceTest, RefusesAFitNoSurveyExplains) {
   const std::vector<ControlPoint> good = MakeControlPoints(kTruth, RoadsideLayout(), 0.01, 1);
   GeoreferenceOptions affine;
   affine.method = GeoreferenceMethod::kAffine12;
-  auto expect_refused = [](const std::vector<ControlPoint>& cps,
-                           const std::optional<GeodeticPoint>& origin,
-                           const GeoreferenceOptions& options, const std::string& message) {
-    absl::StatusOr<GeoreferenceResult> r = Georeference(cps, origin, options);
-    ASSERT_FALSE(r.ok()) << message;
-    EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
-    EXPECT_TRUE(absl::StrContains(r.status().message(), message)) << r.status();
-  };
   std::vector<ControlPoint> swapped = good;
   for (ControlPoint& c : swapped) std::swap(c.wgs84.lat_deg, c.wgs84.lon_deg);
-  expect_refused(swapped, std::nullopt, {}, "m off the fitted georeference horizontally");
+  ExpectRefused(swapped, std::nullopt, {}, "m off the fitted georeference horizontally");
   std::vector<ControlPoint> mm = good;
   for (ControlPoint& c : mm) c.p_lidar_m *= 1000;
-  expect_refused(mm, kSite, {}, "the furthest beyond what its survey allows");
-  expect_refused(mm, kSite, affine, "the fitted map scales LiDAR coordinates by 0.001");
+  ExpectRefused(mm, kSite, {}, "the furthest beyond what its survey allows");
+  ExpectRefused(mm, kSite, affine, "the fitted map scales LiDAR coordinates by 0.001");
   std::vector<ControlPoint> mislabelled = good;
   std::swap(mislabelled[1].id, mislabelled[4].id);
   std::swap(mislabelled[1].p_lidar_m, mislabelled[4].p_lidar_m);
-  expect_refused(mislabelled, kSite, {}, "A mislabelled or mis-surveyed point");
+  ExpectRefused(mislabelled, kSite, {}, "A mislabelled or mis-surveyed point");
   // One point 4 m off: the fit spreads its error over the others, and that point is the one named.
   std::vector<ControlPoint> one_off = good;
   const Eigen::Vector3d off = Apply(kTruth, one_off[3].p_lidar_m) + Eigen::Vector3d(0, 4, 0);
   SetSurveyedEnu(off, &one_off[3]);
-  expect_refused(one_off, kSite, {}, absl::StrCat("points[3] (id '", one_off[3].id, "')"));
+  ExpectRefused(one_off, kSite, {}, absl::StrCat("points[3] (id '", one_off[3].id, "')"));
   // The same fault, with the survey saying those two points are known to 100 m only: kept.
   mislabelled[1].sigma_h_m = mislabelled[4].sigma_h_m = 100;
   EXPECT_TRUE(Georeference(mislabelled, kSite, {}).ok())
