@@ -18,7 +18,6 @@
 #include <set>
 
 #include "absl/strings/ascii.h"
-#include "absl/strings/cord.h"
 #include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
@@ -266,18 +265,10 @@ std::string VersionOf(const v1::ArtifactMetadata& m) {
 
 // The step's answer after its name. The status keeps the step's code, which the error line names
 // once ("roadcalib calibrate: INVALID_ARGUMENT: Georeference: control_points[1].id: ...").
-// `s` with another message, its code and payloads kept: the server's ErrorKind, which batch
-// decides by (a busy server, a failed registry volume), rides in a payload.
-absl::Status WithMessage(const absl::Status& s, absl::string_view message) {
-  absl::Status out(s.code(), message);
-  s.ForEachPayload(
-      [&out](absl::string_view url, const absl::Cord& payload) { out.SetPayload(url, payload); });
-  return out;
-}
-
-// A failed step's status, its message led by the step's name.
+// A failed step's status, its message led by the step's name; its payloads kept (the server's
+// ErrorKind, which batch decides by, rides in one).
 absl::Status Prefixed(const absl::Status& s, absl::string_view step) {
-  return WithMessage(s, absl::StrCat(step, ": ", s.message()));
+  return server::WithMessage(s, absl::StrCat(step, ": ", s.message()));
 }
 
 }  // namespace
@@ -581,14 +572,14 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
   // What the server would refuse half way, refused before the first call: it must not leave the
   // site with new intrinsics and stale extrinsics. Each scan is read again for its FitRoad.
   if (absl::Status s = CheckBundleForCalibration(b); !s.ok()) {
-    return WithMessage(s, absl::StrCat(s.message(), " (nothing was published)"));
+    return server::WithMessage(s, absl::StrCat(s.message(), " (nothing was published)"));
   }
   // What only a step's computation can refuse (no road found, no pose explains the cones), or a
   // failed call, leaves the site as it was before the run: the earlier versions are restored.
   std::vector<v1::ArtifactRef> published;
   absl::Status s = RunChain(client, b, opt, out, &published);
   if (s.ok() || published.empty()) return s;
-  return WithMessage(
+  return server::WithMessage(
       s, absl::StrCat(s.message(), " (", RestoreEarlier(client, b.site.site_id(), published, out),
                       ")"));
 }

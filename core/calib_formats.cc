@@ -569,28 +569,15 @@ absl::StatusOr<CameraCalibration> ImportOpenCv(const std::string& path,
 }
 
 absl::Status ExportOpenCv(const CameraCalibration& c, const std::string& path) {
-  // One cv::FileStorage for all keys: calib_io's writer cannot be extended in place (APPEND
-  // starts a second YAML document, which most YAML readers refuse).
+  // One cv::FileStorage for all keys, calib_io's intrinsics keys and then this format's: its
+  // file cannot be extended in place (APPEND starts a second YAML document, which most YAML
+  // readers refuse).
   // Written to memory, then to the file with WriteText: FileStorage's release() reports no error.
   std::string text;
   try {
     cv::FileStorage fs(".yaml", cv::FileStorage::WRITE | cv::FileStorage::MEMORY);
     if (!fs.isOpened()) return absl::InternalError(absl::StrCat(path, ": cannot write"));
-    fs << "image_width" << c.intrinsics.image_width_px << "image_height"
-       << c.intrinsics.image_height_px;
-    cv::Mat k(3, 3, CV_64F);
-    for (int r = 0; r < 3; ++r) {
-      for (int col = 0; col < 3; ++col) k.at<double>(r, col) = c.intrinsics.K(r, col);
-    }
-    fs << "camera_matrix" << k;
-    // Always written, four zeros for none: the bundle format (and so ReadOpenCvIntrinsics)
-    // requires it.
-    cv::Mat d = cv::Mat::zeros(
-        1, std::max<int>(4, static_cast<int>(c.intrinsics.distortion.size())), CV_64F);
-    for (size_t i = 0; i < c.intrinsics.distortion.size(); ++i) {
-      d.at<double>(0, static_cast<int>(i)) = c.intrinsics.distortion[i];
-    }
-    fs << "distortion_coefficients" << d;
+    WriteOpenCvIntrinsicsKeys(fs, c.intrinsics);
     fs << "camera_name" << c.camera_name;
     if (!c.lidar_name.empty()) fs << "lidar_name" << c.lidar_name;
     if (c.has_extrinsics) {

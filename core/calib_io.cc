@@ -80,19 +80,25 @@ absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path) {
   }
 }
 
+void WriteOpenCvIntrinsicsKeys(cv::FileStorage& fs, const CameraIntrinsics& in) {
+  fs << "image_width" << in.image_width_px << "image_height" << in.image_height_px;
+  cv::Mat K(3, 3, CV_64F);
+  for (int r = 0; r < 3; ++r) {
+    for (int c = 0; c < 3; ++c) K.at<double>(r, c) = in.K(r, c);
+  }
+  // No distortion is written as four zeros: the format needs 1x4 at least.
+  cv::Mat D = cv::Mat::zeros(1, std::max<int>(4, static_cast<int>(in.distortion.size())), CV_64F);
+  for (size_t i = 0; i < in.distortion.size(); ++i) {
+    D.at<double>(0, static_cast<int>(i)) = in.distortion[i];
+  }
+  fs << "camera_matrix" << K << "distortion_coefficients" << D;
+}
+
 absl::Status WriteOpenCvIntrinsics(const std::string& path, const CameraIntrinsics& in) {
   try {
     cv::FileStorage fs(path, cv::FileStorage::WRITE);
     if (!fs.isOpened()) return absl::InternalError(absl::StrCat(path, ": cannot write"));
-    fs << "image_width" << in.image_width_px << "image_height" << in.image_height_px;
-    cv::Mat K(3, 3, CV_64F);
-    for (int r = 0; r < 3; ++r) {
-      for (int c = 0; c < 3; ++c) K.at<double>(r, c) = in.K(r, c);
-    }
-    // No distortion is written as four zeros: the format needs 1x4 at least.
-    cv::Mat D = cv::Mat::zeros(1, std::max<int>(4, static_cast<int>(in.distortion.size())), CV_64F);
-    for (size_t i = 0; i < in.distortion.size(); ++i) D.at<double>(0, static_cast<int>(i)) = in.distortion[i];
-    fs << "camera_matrix" << K << "distortion_coefficients" << D;
+    WriteOpenCvIntrinsicsKeys(fs, in);
     return absl::OkStatus();
   } catch (const cv::Exception& e) {
     return absl::InternalError(absl::StrCat(path, ": ", e.what()));

@@ -12,10 +12,18 @@
 #include "core/intrinsics.h"
 #include "core/types.h"
 
+namespace cv {
+class FileStorage;
+}  // namespace cv
+
 namespace roadcalib {
 
 absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path);
 absl::Status WriteOpenCvIntrinsics(const std::string& path, const CameraIntrinsics& intrinsics);
+// The keys of that file (image_width, image_height, camera_matrix, distortion_coefficients: four
+// zeros for none), into an open FileStorage that may carry more (an export's extrinsics). Throws
+// what OpenCV throws; the caller catches it.
+void WriteOpenCvIntrinsicsKeys(cv::FileStorage& fs, const CameraIntrinsics& intrinsics);
 
 struct CornerFile {
   int image_width_px = 0;

@@ -88,14 +88,8 @@ Eigen::Vector3d EnuConverter::ToEnu(const GeodeticPoint& p) const {
     return {kSphereRadiusM * std::cos(origin_.lat_deg * kDegToRad) * dlon_deg * kDegToRad,
             kSphereRadiusM * dlat_deg * kDegToRad, p.alt_m - origin_.alt_m};
   }
-  try {
-    double x = 0, y = 0, z = 0;
-    GeographicLib::Geocentric::WGS84().Forward(p.lat_deg, p.lon_deg, p.alt_m, x, y, z);
-    return R_enu_ecef_ * (Eigen::Vector3d(x, y, z) - origin_ecef_m_);
-  } catch (const std::exception&) {
-    // No exception may leave core/; a NaN result is what the caller gets for unusable input.
-    return Eigen::Vector3d::Constant(std::numeric_limits<double>::quiet_NaN());
-  }
+  // ToEcef gives NaN for what GeographicLib refuses: the caller gets NaN for unusable input.
+  return R_enu_ecef_ * (ToEcef(p) - origin_ecef_m_);
 }
 
 GeodeticPoint EnuConverter::ToWgs84(const Eigen::Vector3d& p_enu_m) const {
@@ -117,12 +111,25 @@ GeodeticPoint EnuConverter::ToWgs84(const Eigen::Vector3d& p_enu_m) const {
   }
 }
 
+Eigen::Vector3d ToEcef(const GeodeticPoint& p) {
+  try {
+    Eigen::Vector3d ecef;
+    GeographicLib::Geocentric::WGS84().Forward(p.lat_deg, p.lon_deg, p.alt_m, ecef.x(), ecef.y(),
+                                               ecef.z());
+    return ecef;
+  } catch (const std::exception&) {
+    // No exception may leave core/; NaN is what the caller gets for unusable input.
+    return Eigen::Vector3d::Constant(std::numeric_limits<double>::quiet_NaN());
+  }
+}
+
 bool HiddenByTheEarth(const GeodeticPoint& from, const GeodeticPoint& to) {
+  return HiddenByTheEarthFromEcef(ToEcef(from), to);
+}
+
+bool HiddenByTheEarthFromEcef(const Eigen::Vector3d& a, const GeodeticPoint& to) {
   constexpr double kMarginM = 1000;
-  const GeographicLib::Geocentric& earth = GeographicLib::Geocentric::WGS84();
-  Eigen::Vector3d a, b;
-  earth.Forward(from.lat_deg, from.lon_deg, from.alt_m, a.x(), a.y(), a.z());
-  earth.Forward(to.lat_deg, to.lon_deg, to.alt_m, b.x(), b.y(), b.z());
+  const Eigen::Vector3d b = ToEcef(to);
   const Eigen::Vector3d d = b - a;
   const double length2 = d.squaredNorm();
   const double t = length2 > 0 ? std::clamp(-a.dot(d) / length2, 0.0, 1.0) : 0.0;

@@ -43,5 +43,8 @@ class EnuConverter {
 // image as if seen through the ground. Heights play no part nearby: a track given at height 0
 // beside a site 1500 m up is not hidden.
 bool HiddenByTheEarth(const GeodeticPoint& from, const GeodeticPoint& to);
+// The same from a viewpoint already in ECEF (metres, ToEcef), for many points seen from one.
+bool HiddenByTheEarthFromEcef(const Eigen::Vector3d& from_ecef_m, const GeodeticPoint& to);
+Eigen::Vector3d ToEcef(const GeodeticPoint& p);  // WGS84 -> earth-centred, earth-fixed metres
 
 }  // namespace roadcalib

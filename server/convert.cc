@@ -5,6 +5,7 @@
 #include <map>
 #include <tuple>
 
+#include "absl/strings/cord.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_replace.h"
@@ -547,6 +548,13 @@ absl::Status CheckPrincipalPoint(const CameraIntrinsics& in) {
   return absl::InvalidArgumentError(absl::StrFormat(
       "intrinsics.cx_px/cy_px: (%g, %g) px lies more than half an image outside the %dx%d image",
       in.K(0, 2), in.K(1, 2), in.image_width_px, in.image_height_px));
+}
+
+absl::Status WithMessage(const absl::Status& status, absl::string_view message) {
+  absl::Status out(status.code(), message);
+  status.ForEachPayload(
+      [&out](absl::string_view url, const absl::Cord& payload) { out.SetPayload(url, payload); });
+  return out;
 }
 
 absl::Status InRequestTerms(

@@ -52,6 +52,9 @@ absl::StatusOr<std::vector<CornerView>> CornerViewsFromProto(const v1::CornerSet
                                                              int rows);
 // PutIntrinsics' rule for input intrinsics: a principal point at most half an image outside it.
 absl::Status CheckPrincipalPoint(const CameraIntrinsics& in);
+// `status` with another message, its code and payloads kept (a registry storage error stays one,
+// and a client's ErrorKind rides through a caller's wording of the failure).
+absl::Status WithMessage(const absl::Status& status, absl::string_view message);
 // core names a request's inputs by its own types (cones[3].pixel_px, points: ...); a caller of the
 // API knows the proto's fields (correspondences[3].u_px/v_px, control_points: ...). Renames the
 // field path that leads an error message (up to its first ':'), the rest untouched.

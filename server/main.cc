@@ -106,6 +106,11 @@ void OnSignal(int sig) {
 
 bool IsServerFlagFile(absl::string_view file) { return absl::EndsWith(file, "server/main.cc"); }
 
+// The environment variable of a flag of this file: ROADCALIB_<FLAG>.
+std::string EnvVarOf(absl::string_view flag_name) {
+  return absl::StrCat("ROADCALIB_", absl::AsciiStrToUpper(flag_name));
+}
+
 // Every flag of this file takes ROADCALIB_<FLAG> from the environment. The flags are walked from
 // abseil's registry rather than listed, so that a new flag cannot lack its variable. Applied
 // before the command line is parsed, which then overrides them. INVALID_ARGUMENT naming the
@@ -113,7 +118,7 @@ bool IsServerFlagFile(absl::string_view file) { return absl::EndsWith(file, "ser
 absl::Status ApplyEnvironment() {
   for (const auto& [name, flag] : absl::GetAllFlags()) {
     if (!IsServerFlagFile(flag->Filename())) continue;
-    const std::string var = absl::StrCat("ROADCALIB_", absl::AsciiStrToUpper(name));
+    const std::string var = EnvVarOf(name);
     const char* value = std::getenv(var.c_str());
     if (value == nullptr) continue;
     std::string error;
@@ -159,7 +164,7 @@ absl::Status CheckUnknownVariables() {
   std::vector<std::string> known;
   for (const auto& [name, flag] : absl::GetAllFlags()) {
     if (IsServerFlagFile(flag->Filename())) {
-      known.push_back(absl::StrCat("ROADCALIB_", absl::AsciiStrToUpper(name)));
+      known.push_back(EnvVarOf(name));
     }
   }
   for (char** e = environ; *e != nullptr; ++e) {

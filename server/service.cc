@@ -77,14 +77,6 @@ grpc::Status FinishStatus(const absl::Status& status, v1::ErrorKind kind,
   return grpc::Status(static_cast<grpc::StatusCode>(status.code()), std::string(status.message()));
 }
 
-// `status` with another message and the same code and payloads (a storage error stays one).
-absl::Status WithMessage(const absl::Status& status, absl::string_view message) {
-  absl::Status out(status.code(), message);
-  status.ForEachPayload(
-      [&out](absl::string_view url, const absl::Cord& payload) { out.SetPayload(url, payload); });
-  return out;
-}
-
 // Long loops over a request's items poll this every kCancelPollItems items: an answer nobody
 // waits for any more is not worth the rest of the work.
 constexpr int kCancelPollItems = 4096;
@@ -1441,7 +1433,8 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
   resp->set_mapper_stale(r->mapper_stale);
   resp->mutable_projections()->Reserve(req.points_size());
   // Seen from the LiDAR: metres from the camera, well within the test's kilometre.
-  const GeodeticPoint viewpoint = r->entry->georeference->ToWgs84(Eigen::Vector3d::Zero());
+  const Eigen::Vector3d viewpoint_ecef =
+      ToEcef(r->entry->georeference->ToWgs84(Eigen::Vector3d::Zero()));
   int polled = 0;
   for (const v1::GeodeticPoint& p : req.points()) {
     if (CancelledAtPoll(&polled))
@@ -1449,7 +1442,7 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
     const Eigen::Vector3d p_lidar =
         r->entry->georeference->ToLidar({p.lat_deg(), p.lon_deg(), p.alt_m()});
     v1::Projection* out = resp->add_projections();
-    if (HiddenByTheEarth(viewpoint, {p.lat_deg(), p.lon_deg(), p.alt_m()})) {
+    if (HiddenByTheEarthFromEcef(viewpoint_ecef, {p.lat_deg(), p.lon_deg(), p.alt_m()})) {
       out->set_status(v1::PROJECTION_STATUS_BEYOND_HORIZON);
       continue;
     }
