@@ -158,29 +158,26 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
   EXPECT_EQ(PutSite(**wrong_ca, "site-a"), absl::StatusCode::kUnavailable);
 
   // The CLI takes the same credentials.
-  CommandResult cli = RunCommand({BinDir() + "/roadcalib", "sites", "--server",
-                                  "localhost:" + std::to_string(server.port()), "--tls_ca",
-                                  d + "/ca.pem", "--token", "reader-0123456789abcdef"});
+  auto sites_with_token = [&](const std::string& token) {
+    return RunCommand({BinDir() + "/roadcalib", "sites", "--server",
+                       "localhost:" + std::to_string(server.port()), "--tls_ca", d + "/ca.pem",
+                       "--token", token});
+  };
+  CommandResult cli = sites_with_token("reader-0123456789abcdef");
   EXPECT_EQ(cli.exit_code, 0) << cli.err;
   EXPECT_NE(cli.out.find("site-b"), std::string::npos) << cli.out;
   // Refused, it prints the error alone: no table header on stdout.
-  CommandResult refused = RunCommand({BinDir() + "/roadcalib", "sites", "--server",
-                                      "localhost:" + std::to_string(server.port()), "--tls_ca",
-                                      d + "/ca.pem", "--token", "wrong-0123456789abcdef"});
+  CommandResult refused = sites_with_token("wrong-0123456789abcdef");
   EXPECT_NE(refused.exit_code, 0);
   EXPECT_EQ(refused.out, "");
   EXPECT_NE(refused.err.find("unknown token"), std::string::npos) << refused.err;
   // A token read from a file written on Windows ends in "\r": trimmed, as the server trims its
   // own file (gRPC would abort the process on it in a header). One with a control character
   // inside is refused before any call.
-  CommandResult crlf = RunCommand({BinDir() + "/roadcalib", "sites", "--server",
-                                   "localhost:" + std::to_string(server.port()), "--tls_ca",
-                                   d + "/ca.pem", "--token", "reader-0123456789abcdef\r\n"});
+  CommandResult crlf = sites_with_token("reader-0123456789abcdef\r\n");
   EXPECT_EQ(crlf.exit_code, 0) << crlf.err;
   EXPECT_NE(crlf.out.find("site-b"), std::string::npos) << crlf.out;
-  CommandResult inner = RunCommand({BinDir() + "/roadcalib", "sites", "--server",
-                                    "localhost:" + std::to_string(server.port()), "--tls_ca",
-                                    d + "/ca.pem", "--token", "reader-0123\r456789abcdef"});
+  CommandResult inner = sites_with_token("reader-0123\r456789abcdef");
   EXPECT_EQ(inner.exit_code, 1) << inner.err;
   EXPECT_NE(inner.err.find("token: character 12 is 0x0d, not a printable ASCII character"),
             std::string::npos)
