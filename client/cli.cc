@@ -99,6 +99,18 @@ const Command kCommands[] = {
      "  history moves to the registry's trash/ directory, whose entry is printed. --confirm\n"
      "  repeats the site id.\n",
      {"server", "site", "confirm"}},
+    {"prune",
+     "roadcalib prune --server ADDR [--keep_versions N [--site ID]] [--trash_min_age_days D]\n"
+     "                [--dry_run true]\n"
+     "  Retention (PruneSite, PurgeTrash; needs a token with the admin scope).\n"
+     "  --keep_versions N: removes the old versions of every site's artifacts (or --site's):\n"
+     "    each keeps its newest N intact versions, every version a kept one was derived from,\n"
+     "    and the pixel tables kept mappers name; the current version always stays.\n"
+     "  --trash_min_age_days D: removes deleted sites from the registry's trash once deleted D\n"
+     "    days ago or more (of the sites the token is given).\n"
+     "  --dry_run true lists what would go and removes nothing. Exit 1 when any site failed\n"
+     "  (the others are pruned).\n",
+     {"server", "keep_versions", "site", "dry_run", "trash_min_age_days"}},
     {"versions",
      "roadcalib versions --server ADDR --site ID --kind KIND [--sensor ID]\n"
      "  Lists the versions of one artifact, newest first (ListVersions): when each was made, by\n"
@@ -173,8 +185,8 @@ const Command kCommands[] = {
 constexpr char kTopUsage[] =
     "roadcalib: client of the roadcalib calibration service\n"
     "usage: roadcalib COMMAND [--flag value ...]; roadcalib COMMAND --help\n"
-    "commands: calibrate, batch, locate, sites, show, delete, report, import, export, convert,\n"
-    "health, compare\n"
+    "commands: calibrate, batch, locate, sites, show, versions, restore, delete, prune, report,\n"
+    "import, export, convert, health, compare\n"
     "--server defaults to $ROADCALIB_SERVER, else 127.0.0.1:50051. Commands that talk to a\n"
     "server also take --tls_ca FILE (TLS), --tls_cert FILE --tls_key FILE (mTLS, with --tls_ca)\n"
     "and --token T (or $ROADCALIB_TLS_CA_FILE, $ROADCALIB_TLS_CLIENT_CERT_FILE,\n"
@@ -1479,6 +1491,110 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     out << "deleted site " << *site << ": its history is in the registry's trash/"
         << r->trash_name() << "\n";
     return 0;
+  }
+
+  if (name == "prune") {
+    std::optional<uint32_t> keep_versions;
+    if (auto it = flags->find("keep_versions"); it != flags->end()) {
+      uint32_t n = 0;
+      if (!absl::SimpleAtoi(it->second, &n) || n < 1) {
+        return fail(
+            absl::InvalidArgumentError(absl::StrCat(
+                "--keep_versions: '", it->second,
+                "' is not a count >= 1 (each artifact keeps at least its current version)")),
+            2);
+      }
+      keep_versions = n;
+    }
+    bool dry_run = false;
+    if (auto it = flags->find("dry_run");
+        it != flags->end() && !absl::SimpleAtob(it->second, &dry_run)) {
+      return fail(absl::InvalidArgumentError("--dry_run: true or false"), 2);
+    }
+    std::optional<double> trash_days;
+    if (auto it = flags->find("trash_min_age_days"); it != flags->end()) {
+      double d = 0;
+      if (!absl::SimpleAtod(it->second, &d) || !(d > 0 && d <= 36500)) {
+        return fail(
+            absl::InvalidArgumentError(absl::StrCat("--trash_min_age_days: '", it->second,
+                                                    "' is not a number of days in (0, 36500]")),
+            2);
+      }
+      trash_days = d;
+    }
+    if (!keep_versions && !trash_days) {
+      return fail(absl::InvalidArgumentError("say what to prune: --keep_versions N (old versions), "
+                                             "--trash_min_age_days D (deleted sites), or both"),
+                  2);
+    }
+    if (!keep_versions && flags->count("site")) {
+      return fail(absl::InvalidArgumentError("--site: only with --keep_versions (the trash is "
+                                             "purged for every site the token is given)"),
+                  2);
+    }
+    auto mb = [](uint64_t bytes) { return absl::StrFormat("%.1f MB", bytes / 1e6); };
+    const char* verb = dry_run ? "would remove" : "removed";
+    int failed = 0;
+    if (keep_versions) {
+      std::vector<std::string> sites;
+      if (auto it = flags->find("site"); it != flags->end()) {
+        sites.push_back(it->second);
+      } else {
+        v1::ListSitesRequest ls;
+        ls.set_page_size(1000);
+        do {
+          absl::StatusOr<v1::ListSitesResponse> r = (*client)->ListSites(ls);
+          if (!r.ok()) return fail(r.status());
+          for (const v1::SiteSummary& s : r->sites()) sites.push_back(s.site_id());
+          ls.set_page_token(r->next_page_token());
+        } while (!ls.page_token().empty());
+      }
+      out << absl::StrFormat("%-32s %9s %6s %7s %10s\n", "site", "versions", "kept", "tables",
+                             "freed");
+      uint64_t versions = 0, tables = 0, freed = 0;
+      for (const std::string& site : sites) {
+        v1::PruneSiteRequest req;
+        req.set_site_id(site);
+        req.set_keep_versions(*keep_versions);
+        req.set_dry_run(dry_run);
+        absl::StatusOr<v1::PruneSiteResponse> r = (*client)->PruneSite(req);
+        if (!r.ok()) {
+          ++failed;
+          err << error_line(
+              server::WithMessage(r.status(), absl::StrCat(site, ": ", r.status().message())));
+          continue;
+        }
+        out << absl::StrFormat("%-32s %9d %6d %7d %10s\n", site, r->removed_versions_size(),
+                               r->kept_versions(), r->removed_blob_sha256_size(),
+                               mb(r->freed_bytes()));
+        if (!r->blobs_kept_reason().empty()) {
+          out << "  " << site << ": " << r->blobs_kept_reason() << "\n";
+        }
+        versions += r->removed_versions_size();
+        tables += r->removed_blob_sha256_size();
+        freed += r->freed_bytes();
+      }
+      out << absl::StrFormat("%s %d versions and %d pixel tables of %d sites: %s\n", verb, versions,
+                             tables, sites.size() - failed, mb(freed));
+    }
+    if (trash_days) {
+      v1::PurgeTrashRequest req;
+      req.set_min_age_days(*trash_days);
+      req.set_dry_run(dry_run);
+      absl::StatusOr<v1::PurgeTrashResponse> r = (*client)->PurgeTrash(req);
+      if (!r.ok()) {
+        err << error_line(
+            server::WithMessage(r.status(), absl::StrCat("trash: ", r.status().message())));
+        return 1;
+      }
+      for (const v1::TrashEntry& e : r->removed()) {
+        out << absl::StrFormat("trash: %s %s (%s)\n", verb, e.trash_name(), mb(e.bytes()));
+      }
+      out << absl::StrFormat(
+          "trash: %s %d deleted sites, %s; kept %d deleted less than %g days ago\n", verb,
+          r->removed_size(), mb(r->freed_bytes()), r->kept_size(), *trash_days);
+    }
+    return failed == 0 ? 0 : 1;
   }
 
   if (name == "versions" || name == "restore") {

@@ -202,6 +202,8 @@ RC_CLIENT_READ(ListSites, read_deadline_s)
 RC_CLIENT_READ(ListVersions, read_deadline_s)
 RC_CLIENT_CALL(RestoreVersion, read_deadline_s)
 RC_CLIENT_CALL(DeleteSite, read_deadline_s)
+RC_CLIENT_CALL(PruneSite, calibrate_deadline_s)
+RC_CLIENT_CALL(PurgeTrash, calibrate_deadline_s)
 #undef RC_CLIENT_READ
 #undef RC_CLIENT_CALL
 #undef RC_CLIENT_CALL_RETRY

@@ -19,7 +19,8 @@ struct ClientOptions {
   std::string target = "127.0.0.1:50051";  // host:port
   double read_deadline_s = 30;             // GetSite, ListSites, ListVersions, PutSite, ...
   double locate_deadline_s = 30;           // PixelToWGS84
-  double calibrate_deadline_s = 900;       // CalibrateIntrinsics, SolveExtrinsics, FitRoad, ...
+  double calibrate_deadline_s = 900;       // CalibrateIntrinsics, SolveExtrinsics, FitRoad, ...,
+                                           // PruneSite, PurgeTrash
   int max_message_mb = 1024;
   // Reads (PixelToWGS84, WGS84ToPixel, GetSite, GetCalibration, ListSites, ListVersions) that
   // meet UNAVAILABLE or the server's CANCELLED (a server restarting, a replica draining) are sent
@@ -71,6 +72,8 @@ class Client {
   absl::StatusOr<v1::ListVersionsResponse> ListVersions(const v1::ListVersionsRequest& req);
   absl::StatusOr<v1::RestoreVersionResponse> RestoreVersion(const v1::RestoreVersionRequest& req);
   absl::StatusOr<v1::DeleteSiteResponse> DeleteSite(const v1::DeleteSiteRequest& req);
+  absl::StatusOr<v1::PruneSiteResponse> PruneSite(const v1::PruneSiteRequest& req);
+  absl::StatusOr<v1::PurgeTrashResponse> PurgeTrash(const v1::PurgeTrashRequest& req);
 
   // grpc.health.v1 Check of `service` ("" = the whole server): true when SERVING.
   absl::StatusOr<bool> Healthy(const std::string& service = "");

@@ -33,7 +33,7 @@ absl::string_view RequiredScope(absl::string_view rpc) {
        {"PixelToWGS84", "WGS84ToPixel", "GetSite", "GetCalibration", "ListSites", "ListVersions"}) {
     if (rpc == r) return "query";
   }
-  if (rpc == "DeleteSite") return "admin";
+  if (rpc == "DeleteSite" || rpc == "PruneSite" || rpc == "PurgeTrash") return "admin";
   return "";
 }
 

@@ -36,10 +36,14 @@ TEST(AuthTest, ScopesSitesAndErrors) {
             absl::StatusCode::kUnauthenticated);
   EXPECT_EQ((*t)->Authorize("Bearer admin-0123456789abcdef", "Unknown", "a").status().code(),
             absl::StatusCode::kPermissionDenied);
-  // Deleting a site takes its own scope: calibrate and query together do not give it.
-  auto denied = (*t)->Authorize("Bearer admin-0123456789abcdef", "DeleteSite", "a");
-  EXPECT_EQ(denied.status().code(), absl::StatusCode::kPermissionDenied);
-  EXPECT_NE(denied.status().message().find("'admin' scope"), std::string::npos) << denied.status();
+  // Deleting a site, and removing history, take their own scope: calibrate and query together do
+  // not give it.
+  for (const char* rpc : {"DeleteSite", "PruneSite", "PurgeTrash"}) {
+    auto denied = (*t)->Authorize("Bearer admin-0123456789abcdef", rpc, "a");
+    EXPECT_EQ(denied.status().code(), absl::StatusCode::kPermissionDenied) << rpc;
+    EXPECT_NE(denied.status().message().find("'admin' scope"), std::string::npos)
+        << denied.status();
+  }
   auto ops = TokenTable::Parse("ops-0123456789abcdefgh admin a-1\n");
   ASSERT_TRUE(ops.ok()) << ops.status();
   EXPECT_TRUE((*ops)->Authorize("Bearer ops-0123456789abcdefgh", "DeleteSite", "a-1").ok());

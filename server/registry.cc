@@ -15,16 +15,22 @@
 #include <cerrno>
 #include <cstring>
 #include <filesystem>
+#include <map>
 #include <mutex>
+#include <optional>
 #include <random>
+#include <set>
+#include <tuple>
 
 #include "absl/cleanup/cleanup.h"
 #include "absl/strings/ascii.h"
 #include "absl/strings/cord.h"
 #include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
+#include "absl/time/civil_time.h"
 #include "absl/time/clock.h"
 #include "absl/time/time.h"
 #include "google/protobuf/io/coded_stream.h"
@@ -662,6 +668,17 @@ absl::StatusOr<std::string> Registry::DeleteSite(const std::string& site_id) {
   return name;
 }
 
+absl::Status Registry::PruneOptions::Validate() const {
+  if (keep_versions < 1) {
+    return absl::InvalidArgumentError(
+        "keep_versions: must be >= 1 (each artifact keeps at least its current version)");
+  }
+  if (min_blob_age < absl::ZeroDuration()) {
+    return absl::InvalidArgumentError("min_blob_age: must not be negative");
+  }
+  return absl::OkStatus();
+}
+
 namespace {
 
 bool IsSha256Hex(const std::string& s) {
@@ -669,6 +686,282 @@ bool IsSha256Hex(const std::string& s) {
            return (c >= '0' && c <= '9') || (c >= 'a' && c <= 'f');
          });
 }
+
+constexpr v1::ArtifactKind kAllKinds[] = {
+    v1::ARTIFACT_KIND_SITE,         v1::ARTIFACT_KIND_INTRINSICS, v1::ARTIFACT_KIND_EXTRINSICS,
+    v1::ARTIFACT_KIND_GEOREFERENCE, v1::ARTIFACT_KIND_ROAD_MODEL, v1::ARTIFACT_KIND_MAPPER};
+
+// Bytes of the regular files under `path` (symbolic links not followed).
+uint64_t TreeBytes(const std::string& path) {
+  uint64_t bytes = 0;
+  std::error_code ec;
+  for (auto it = std::filesystem::recursive_directory_iterator(path, ec);
+       !ec && it != std::filesystem::recursive_directory_iterator(); it.increment(ec)) {
+    std::error_code size_ec;
+    if (it->is_regular_file(size_ec)) {
+      const uintmax_t n = it->file_size(size_ec);
+      if (!size_ec) bytes += n;
+    }
+  }
+  return bytes;
+}
+
+// DeleteSite's time, "%Y%m%dT%H%M%E6SZ" (absl::ParseTime's %Y would take all eight digits).
+std::optional<absl::Time> ParseTrashTime(absl::string_view t) {
+  if (t.size() < 16 || t[8] != 'T' || t.back() != 'Z') return std::nullopt;
+  auto number = [&](size_t at, size_t n, int* out) {
+    return absl::SimpleAtoi(t.substr(at, n), out) &&
+           std::all_of(t.begin() + at, t.begin() + at + n, absl::ascii_isdigit);
+  };
+  int y, mo, d, h, mi, sec;
+  if (!number(0, 4, &y) || !number(4, 2, &mo) || !number(6, 2, &d) || !number(9, 2, &h) ||
+      !number(11, 2, &mi) || !number(13, 2, &sec)) {
+    return std::nullopt;
+  }
+  const absl::CivilSecond civil(y, mo, d, h, mi, sec);
+  if (civil.year() != y || civil.month() != mo || civil.day() != d || civil.hour() != h ||
+      civil.minute() != mi || civil.second() != sec) {
+    return std::nullopt;  // not a date (month 13, second 61)
+  }
+  absl::Time time = absl::FromCivil(civil, absl::UTCTimeZone());
+  absl::string_view fraction = t.substr(15, t.size() - 16);
+  if (!fraction.empty()) {
+    if (fraction[0] != '.' || fraction.size() < 2 || fraction.size() > 10 ||
+        !std::all_of(fraction.begin() + 1, fraction.end(), absl::ascii_isdigit)) {
+      return std::nullopt;
+    }
+    int64_t nanos = 0;
+    for (size_t i = 1; i < 10; ++i)
+      nanos = nanos * 10 + (i < fraction.size() ? fraction[i] - '0' : 0);
+    time += absl::Nanoseconds(nanos);
+  }
+  return time;
+}
+
+absl::Status FilesystemStatus(absl::string_view what, const std::string& path,
+                              const std::error_code& ec) {
+  errno = ec.value();
+  return ErrnoStatus(what, path);
+}
+
+}  // namespace
+
+absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& site_id,
+                                                          const PruneOptions& options) {
+  if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
+  if (absl::Status s = options.Validate(); !s.ok()) return s;
+  if (absl::Status s = CheckRoot(); !s.ok()) return s;
+  if (absl::Status s = RequireSiteDirectory(site_id); !s.ok()) return s;
+  using Key = std::tuple<int, std::string, uint64_t>;  // kind, sensor, version
+  auto path_of = [&](const Key& k) {
+    return SensorDir(site_id, static_cast<v1::ArtifactKind>(std::get<0>(k)), std::get<1>(k)) + "/" +
+           VersionFileName(std::get<2>(k));
+  };
+  std::set<Key> kept, candidates;
+  std::set<std::string> tables;  // blobs a kept mapper version names
+  std::string tables_unknown;    // why not every kept mapper version's table is known
+  std::vector<Key> pins;         // versions kept versions were derived from, to follow
+  // Reads a version that stays, queueing what it was derived from and noting its table.
+  enum class Found { kIntact, kDamaged, kGone };
+  auto follow = [&](const Key& k) -> absl::StatusOr<Found> {
+    const auto kind = static_cast<v1::ArtifactKind>(std::get<0>(k));
+    absl::StatusOr<v1::StoredArtifact> art = Read(site_id, kind, std::get<1>(k), std::get<2>(k));
+    if (!art.ok()) {
+      if (absl::IsNotFound(art.status())) return Found::kGone;  // pruned before, or never there
+      if (!absl::IsDataLoss(art.status())) return art.status();
+      if (kind == v1::ARTIFACT_KIND_MAPPER && tables_unknown.empty()) {
+        tables_unknown =
+            absl::StrCat("no blob was removed: a kept mapper version cannot be read (",
+                         art.status().message(), "), so the table it names is unknown");
+      }
+      return Found::kDamaged;
+    }
+    for (const v1::ArtifactRef& ref : art->metadata().derived_from()) {
+      if (!ArtifactKindName(ref.kind()).empty() && ref.version() > 0) {
+        pins.emplace_back(ref.kind(), ref.sensor_id(), ref.version());
+      }
+    }
+    if (art->has_mapper() && !art->mapper().pixel_table_sha256().empty()) {
+      tables.insert(art->mapper().pixel_table_sha256());
+    }
+    return Found::kIntact;
+  };
+  for (v1::ArtifactKind kind : kAllKinds) {
+    absl::StatusOr<std::vector<std::string>> sensors = ListSensors(site_id, kind);
+    if (!sensors.ok()) return sensors.status();
+    for (const std::string& dir_name : *sensors) {
+      const std::string sensor = dir_name == kSiteSensor ? "" : dir_name;
+      absl::StatusOr<std::vector<uint64_t>> versions = ListVersions(site_id, kind, sensor);
+      if (!versions.ok()) return versions.status();
+      uint32_t intact = 0;
+      for (auto v = versions->rbegin(); v != versions->rend(); ++v) {
+        const Key k(kind, sensor, *v);
+        if (intact >= options.keep_versions) {
+          candidates.insert(k);
+          continue;
+        }
+        kept.insert(k);
+        absl::StatusOr<Found> found = follow(k);
+        if (!found.ok()) return found.status();
+        // A damaged version stays but does not count: the next older one stays too.
+        if (*found == Found::kIntact) ++intact;
+      }
+    }
+  }
+  while (!pins.empty()) {
+    const Key k = pins.back();
+    pins.pop_back();
+    if (!kept.insert(k).second) continue;
+    candidates.erase(k);
+    if (absl::StatusOr<Found> found = follow(k); !found.ok()) return found.status();
+  }
+  PruneReport report;
+  report.kept_versions = kept.size();
+  std::set<std::string> touched_dirs;
+  for (const Key& k : candidates) {
+    const std::string path = path_of(k);
+    struct stat st;
+    if (::lstat(path.c_str(), &st) != 0) continue;  // another pruner took it
+    if (!options.dry_run) {
+      if (::unlink(path.c_str()) != 0) {
+        if (errno == ENOENT) continue;
+        return ErrnoStatus("cannot remove", path);
+      }
+      touched_dirs.insert(path.substr(0, path.rfind('/')));
+    }
+    v1::ArtifactRef ref;
+    ref.set_kind(static_cast<v1::ArtifactKind>(std::get<0>(k)));
+    ref.set_sensor_id(std::get<1>(k));
+    ref.set_version(std::get<2>(k));
+    report.removed_versions.push_back(std::move(ref));
+    report.freed_bytes += static_cast<uint64_t>(st.st_size);
+  }
+  for (const std::string& dir : touched_dirs) (void)FsyncPath(dir, true);
+
+  // Blobs. A mapper published since the scan above names its table too: listed again here.
+  absl::StatusOr<std::vector<std::string>> mappers = ListSensors(site_id, v1::ARTIFACT_KIND_MAPPER);
+  if (!mappers.ok()) return mappers.status();
+  for (const std::string& camera : *mappers) {
+    absl::StatusOr<std::vector<uint64_t>> versions =
+        ListVersions(site_id, v1::ARTIFACT_KIND_MAPPER, camera);
+    if (!versions.ok()) return versions.status();
+    for (uint64_t v : *versions) {
+      const Key k(v1::ARTIFACT_KIND_MAPPER, camera, v);
+      if (kept.count(k) || candidates.count(k)) continue;
+      if (absl::StatusOr<Found> found = follow(k); !found.ok()) return found.status();
+    }
+  }
+  if (!tables_unknown.empty()) {
+    report.blobs_kept_reason = tables_unknown;
+    return report;
+  }
+  const std::string blob_dir = SiteDir(site_id) + "/blobs";
+  absl::StatusOr<std::vector<std::string>> blobs = ListDir(blob_dir);
+  if (!blobs.ok()) return blobs.status();
+  const absl::Time young = absl::Now() - options.min_blob_age;
+  bool removed_blob = false;
+  for (const std::string& name : *blobs) {
+    if (!absl::EndsWith(name, ".bin")) continue;
+    const std::string sha = name.substr(0, name.size() - 4);
+    if (!IsSha256Hex(sha) || tables.count(sha)) continue;
+    const std::string path = blob_dir + "/" + name;
+    struct stat st;
+    if (::lstat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) continue;
+    if (absl::FromUnixNanos(MtimeNs(st)) > young) continue;
+    if (!options.dry_run) {
+      if (::unlink(path.c_str()) != 0) {
+        if (errno == ENOENT) continue;
+        return ErrnoStatus("cannot remove", path);
+      }
+      removed_blob = true;
+    }
+    report.removed_blobs.push_back(sha);
+    report.freed_bytes += static_cast<uint64_t>(st.st_size);
+  }
+  if (removed_blob) (void)FsyncPath(blob_dir, true);
+  return report;
+}
+
+void Registry::TouchBlob(const std::string& site_id, const std::string& sha256_hex) const {
+  if (!ValidateId(site_id, "site_id").ok() || !IsSha256Hex(sha256_hex)) return;
+  const std::string path = SiteDir(site_id) + "/blobs/" + sha256_hex + ".bin";
+  (void)::utimensat(AT_FDCWD, path.c_str(), nullptr, 0);
+}
+
+absl::StatusOr<Registry::PurgeReport> Registry::PurgeTrash(
+    absl::Time deleted_before, const std::function<bool(const std::string&)>& may_purge,
+    bool dry_run) {
+  if (absl::Status s = CheckRoot(); !s.ok()) return s;
+  const std::string dir = root_ + "/trash";
+  constexpr absl::string_view kPurging = ".purging-";
+  PurgeReport report;
+  std::vector<std::string> names;
+  {
+    std::error_code ec;
+    std::filesystem::directory_iterator it(dir, ec);
+    if (ec) {
+      if (ec == std::errc::no_such_file_or_directory) return report;
+      return FilesystemStatus("cannot list", dir, ec);
+    }
+    for (; !ec && it != std::filesystem::directory_iterator(); it.increment(ec)) {
+      names.push_back(it->path().filename().string());
+    }
+    if (ec) return FilesystemStatus("cannot list", dir, ec);
+  }
+  std::sort(names.begin(), names.end());
+  bool changed = false;
+  for (const std::string& name : names) {
+    const bool unfinished = absl::StartsWith(name, kPurging);
+    const std::string entry_name = unfinished ? name.substr(kPurging.size()) : name;
+    // DeleteSite's name: <site_id>.<%Y%m%dT%H%M%E6SZ>.<8 hex>; the time holds a '.' itself.
+    const size_t first = entry_name.find('.'), last = entry_name.rfind('.');
+    if (first == std::string::npos || last <= first) continue;
+    TrashEntry e;
+    e.name = entry_name;
+    e.site_id = entry_name.substr(0, first);
+    const std::string random = entry_name.substr(last + 1);
+    const std::optional<absl::Time> deleted_at =
+        ParseTrashTime(entry_name.substr(first + 1, last - first - 1));
+    if (!ValidateId(e.site_id, "site").ok() || random.size() != 8 ||
+        !std::all_of(random.begin(), random.end(), absl::ascii_isxdigit) || !deleted_at) {
+      continue;
+    }
+    e.deleted_at = *deleted_at;
+    if (!may_purge(e.site_id)) continue;
+    const std::string path = dir + "/" + name;
+    e.bytes = TreeBytes(path);
+    // An unfinished purge is finished whatever its age: its entry was already due.
+    if (!unfinished && e.deleted_at >= deleted_before) {
+      report.kept.push_back(std::move(e));
+      continue;
+    }
+    if (!dry_run) {
+      std::string claimed = path;
+      if (!unfinished) {
+        // The claim: of two replicas purging at once, one renames the entry and the other sees
+        // it gone.
+        claimed = absl::StrCat(dir, "/", kPurging, name);
+        if (::rename(path.c_str(), claimed.c_str()) != 0) {
+          if (errno == ENOENT) continue;
+          return ErrnoStatus("cannot claim for purging", path);
+        }
+        changed = true;
+      }
+      std::error_code ec;
+      std::filesystem::remove_all(claimed, ec);
+      if (ec && ec != std::errc::no_such_file_or_directory) {
+        return FilesystemStatus("cannot remove", claimed, ec);
+      }
+      changed = true;
+    }
+    report.freed_bytes += e.bytes;
+    report.removed.push_back(std::move(e));
+  }
+  if (changed) (void)FsyncPath(dir, true);
+  return report;
+}
+
+namespace {
 
 // SIGBUS guard for mapped blobs (see MappedBlob). The handler reads only these atomics and
 // calls mmap, which is a plain system call: no locks, no allocation.
@@ -790,7 +1083,12 @@ absl::StatusOr<std::string> Registry::PutBlob(const std::string& site_id, absl::
       at += n > 0 ? static_cast<size_t>(n) : 0;
     }
     ::close(fd);
-    if (same) return sha;
+    if (same) {
+      // Renews its age: PruneSite keeps a young blob that no version names yet (this writer's
+      // version, about to be published).
+      (void)::utimensat(AT_FDCWD, final_path.c_str(), nullptr, 0);
+      return sha;
+    }
   }
   // Absent or damaged: rename() a synced temp file over the name. Never rewritten in place, since
   // readers may have the old file mapped; they keep its inode. Replacing a good copy that another

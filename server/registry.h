@@ -6,6 +6,7 @@
 //   sites/<site_id>/<kind>/<sensor>/v<20 digits>.rca   one immutable version
 //   sites/<site_id>/blobs/<sha256 hex>.bin             a large immutable table (content-addressed)
 //   trash/<site_id>.<UTC time>.<random>/               a deleted site, as it was
+// (PruneSite and PurgeTrash below are the retention: what they remove, and what they never do.)
 // (<sensor> is "_" for the site configuration.) A version file is an envelope:
 //   "RCAL" | u32 format | u64 payload length | 32-byte SHA-256 of the payload | payload
 // with the payload a serialized roadcalib.v1.StoredArtifact. Both are little-endian.
@@ -22,6 +23,7 @@
 // After linking a version, Publish also sets the site directory's modification time, so one stat()
 // of that directory (StampSite) tells a reader whether anything in the site was published since.
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <mutex>
 #include <optional>
@@ -32,6 +34,7 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
+#include "absl/time/time.h"
 #include "roadcalib/v1/storage.pb.h"
 
 namespace roadcalib::server {
@@ -99,6 +102,59 @@ class Registry {
   // site was deleted fails rather than writing the site back; one racing the rename itself may
   // still leave a directory without a configuration, which lists (with an error) but never serves.
   absl::StatusOr<std::string> DeleteSite(const std::string& site_id);
+
+  // Retention. Versions are immutable and every recalibration adds one of each artifact (a mapper
+  // and its pixel table are megabytes), so a registry that keeps everything grows without bound.
+  // PruneSite removes a site's old versions and the blobs no kept version names:
+  //  - each artifact keeps its newest `keep_versions` readable versions, and every damaged
+  //    version newer than the oldest of those (pruning never takes the last intact version an
+  //    operator could restore);
+  //  - every version a kept version was derived from (ArtifactMetadata.derived_from, followed
+  //    through), so a kept artifact's provenance stays readable;
+  //  - every blob a kept mapper version names, and every blob younger than `min_blob_age` (a
+  //    TrainMapper writes its table before it publishes the version that names it; PutBlob of
+  //    bytes already stored, and TouchBlob, renew that age). No blob is removed while a kept
+  //    mapper version cannot be read (its table is unknown): `blobs_kept_reason` says why.
+  // The current version of an artifact is never removed. Readers holding a removed version or
+  // blob open or mapped keep it. With dry_run nothing is removed and the report says what would.
+  struct PruneOptions {
+    uint32_t keep_versions = 10;
+    absl::Duration min_blob_age = absl::Hours(1);
+    bool dry_run = false;
+    absl::Status Validate() const;
+  };
+  struct PruneReport {
+    std::vector<v1::ArtifactRef> removed_versions;  // in kind, sensor, version order
+    uint64_t kept_versions = 0;
+    std::vector<std::string> removed_blobs;  // SHA-256 hex
+    uint64_t freed_bytes = 0;
+    std::string blobs_kept_reason;
+  };
+  absl::StatusOr<PruneReport> PruneSite(const std::string& site_id, const PruneOptions& options);
+
+  // Renews a blob's age for PruneSite (a step about to publish a version that names a blob it did
+  // not write). Best effort: a blob that is gone is not an error here.
+  void TouchBlob(const std::string& site_id, const std::string& sha256_hex) const;
+
+  // Deleted sites in trash/ (DeleteSite's entries: <site_id>.<UTC time>.<random>). PurgeTrash
+  // removes those deleted before `deleted_before` whose site `may_purge` allows; an entry that
+  // is not DeleteSite's (a directory an operator put there) is never touched. Each entry is first
+  // renamed to .purging-<name> (so two replicas never purge the same one) and then removed with
+  // everything in it; a purge cut short leaves a .purging- directory that the next one finishes.
+  struct TrashEntry {
+    std::string name;
+    std::string site_id;
+    absl::Time deleted_at;
+    uint64_t bytes = 0;
+  };
+  struct PurgeReport {
+    std::vector<TrashEntry> removed;
+    std::vector<TrashEntry> kept;  // deleted too recently
+    uint64_t freed_bytes = 0;
+  };
+  absl::StatusOr<PurgeReport> PurgeTrash(absl::Time deleted_before,
+                                         const std::function<bool(const std::string&)>& may_purge,
+                                         bool dry_run);
 
   // UNAVAILABLE (a storage error) once the root no longer holds a registry: its FORMAT file is
   // gone (the volume unmounted under the server, the directory moved). The writes check it before

@@ -17,6 +17,9 @@
 #include <set>
 #include <thread>
 
+#include "absl/strings/match.h"
+#include "absl/time/civil_time.h"
+#include "absl/time/clock.h"
 #include "gtest/gtest.h"
 
 namespace roadcalib::server {
@@ -542,6 +545,231 @@ TEST_F(RegistryTest, SurvivesWritersKilledMidPublish) {
   EXPECT_GE(seen, static_cast<uint64_t>(kKills));  // each writer published before its kill
   std::printf("%d kills, %llu versions published, all complete\n", kKills,
               static_cast<unsigned long long>(seen));
+}
+
+// Flips a byte near the end of a file (the payload: its checksum no longer matches).
+void FlipByteNearTheEnd(const std::string& path) {
+  std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
+  f.seekg(static_cast<std::streamoff>(fs::file_size(path) - 2));
+  char c;
+  f.read(&c, 1);
+  f.seekp(static_cast<std::streamoff>(fs::file_size(path) - 2));
+  c ^= 0x20;
+  f.write(&c, 1);
+}
+
+void SetAge(const std::string& path, std::chrono::seconds age) {
+  const timespec when{::time(nullptr) - age.count(), 0};
+  const timespec times[2] = {when, when};
+  ASSERT_EQ(::utimensat(AT_FDCWD, path.c_str(), times, 0), 0) << path;
+}
+
+std::string VersionPath(const std::string& root, const std::string& kind, const std::string& sensor,
+                        int version) {
+  char name[32];
+  std::snprintf(name, sizeof(name), "v%020d.rca", version);
+  return root + "/sites/site-1/" + kind + "/" + sensor + "/" + name;
+}
+
+v1::ArtifactRef Ref(v1::ArtifactKind kind, const std::string& sensor, uint64_t version) {
+  v1::ArtifactRef r;
+  r.set_kind(kind);
+  r.set_sensor_id(sensor);
+  r.set_version(version);
+  return r;
+}
+
+// Five site configurations, four intrinsics, three road models and four mappers, each mapper
+// naming its own pixel table; the current mapper (v4) was trained on intrinsics v2 and road v1.
+TEST_F(RegistryTest, PruneKeepsTheNewestVersionsWhatTheyCameFromAndTheirTables) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok());
+  for (int i = 1; i <= 5; ++i) {
+    ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s")).ok());
+  }
+  for (int i = 1; i <= 4; ++i) {
+    v1::StoredArtifact a;
+    a.mutable_intrinsics()->set_image_width_px(1000 + i);
+    ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_INTRINSICS, "cam-1", a).ok());
+  }
+  for (int i = 1; i <= 3; ++i) {
+    v1::StoredArtifact a;
+    a.mutable_road_model()->set_cell_size_m(0.1 * i);
+    ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_ROAD_MODEL, "lidar-1", a).ok());
+  }
+  std::vector<std::string> tables;
+  for (int i = 1; i <= 4; ++i) {
+    auto sha = (*reg)->PutBlob("site-1", std::string(1000 * i, static_cast<char>('a' + i)));
+    ASSERT_TRUE(sha.ok()) << sha.status();
+    tables.push_back(*sha);
+    v1::StoredArtifact a;
+    a.mutable_mapper()->set_pixel_table_sha256(*sha);
+    if (i == 4) {
+      *a.mutable_metadata()->add_derived_from() = Ref(v1::ARTIFACT_KIND_INTRINSICS, "cam-1", 2);
+      *a.mutable_metadata()->add_derived_from() = Ref(v1::ARTIFACT_KIND_ROAD_MODEL, "lidar-1", 1);
+    }
+    ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_MAPPER, "cam-1", a).ok());
+  }
+  // A table no version names yet (a TrainMapper between PutBlob and Publish), and old ones.
+  auto pending = (*reg)->PutBlob("site-1", "pending table");
+  ASSERT_TRUE(pending.ok());
+  const std::string blobs = root_ + "/sites/site-1/blobs/";
+  for (const std::string& t : tables) SetAge(blobs + t + ".bin", std::chrono::hours(2));
+
+  Registry::PruneOptions options;
+  options.keep_versions = 2;
+  options.dry_run = true;
+  auto dry = (*reg)->PruneSite("site-1", options);
+  ASSERT_TRUE(dry.ok()) << dry.status();
+  const std::vector<v1::ArtifactRef> expected = {
+      Ref(v1::ARTIFACT_KIND_SITE, "", 1),        Ref(v1::ARTIFACT_KIND_SITE, "", 2),
+      Ref(v1::ARTIFACT_KIND_SITE, "", 3),        Ref(v1::ARTIFACT_KIND_INTRINSICS, "cam-1", 1),
+      Ref(v1::ARTIFACT_KIND_MAPPER, "cam-1", 1), Ref(v1::ARTIFACT_KIND_MAPPER, "cam-1", 2)};
+  auto names = [](const std::vector<v1::ArtifactRef>& refs) {
+    std::vector<std::string> out;
+    for (const v1::ArtifactRef& r : refs) {
+      out.push_back(std::string(ArtifactKindName(r.kind())) + "/" + r.sensor_id() + "/v" +
+                    std::to_string(r.version()));
+    }
+    return out;
+  };
+  EXPECT_EQ(names(dry->removed_versions), names(expected));
+  EXPECT_EQ(dry->kept_versions, 2u + 3u + 3u + 2u);  // intrinsics v2 and road v1 are pinned
+  EXPECT_EQ(std::set<std::string>(dry->removed_blobs.begin(), dry->removed_blobs.end()),
+            (std::set<std::string>{tables[0], tables[1]}));
+  EXPECT_GT(dry->freed_bytes, 3000u);
+  EXPECT_TRUE(dry->blobs_kept_reason.empty());
+  // A dry run removes nothing.
+  EXPECT_TRUE(fs::exists(VersionPath(root_, "site", "_", 1)));
+  EXPECT_TRUE(fs::exists(blobs + tables[0] + ".bin"));
+
+  options.dry_run = false;
+  auto pruned = (*reg)->PruneSite("site-1", options);
+  ASSERT_TRUE(pruned.ok()) << pruned.status();
+  EXPECT_EQ(names(pruned->removed_versions), names(expected));
+  EXPECT_EQ(pruned->freed_bytes, dry->freed_bytes);
+  EXPECT_TRUE(absl::IsNotFound((*reg)->Read("site-1", v1::ARTIFACT_KIND_SITE, "", 3).status()));
+  EXPECT_TRUE((*reg)->Read("site-1", v1::ARTIFACT_KIND_INTRINSICS, "cam-1", 2).ok());
+  EXPECT_TRUE((*reg)->Read("site-1", v1::ARTIFACT_KIND_ROAD_MODEL, "lidar-1", 1).ok());
+  EXPECT_FALSE(fs::exists(blobs + tables[0] + ".bin"));
+  EXPECT_FALSE(fs::exists(blobs + tables[1] + ".bin"));
+  for (const std::string& t : {tables[2], tables[3], *pending}) {
+    EXPECT_TRUE((*reg)->MapBlob("site-1", t).ok()) << t;
+  }
+  // The current versions stay current, and numbers go on growing.
+  auto latest = (*reg)->LatestVersion("site-1", v1::ARTIFACT_KIND_SITE, "");
+  ASSERT_TRUE(latest.ok());
+  EXPECT_EQ(*latest, 5u);
+  auto next = (*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s"));
+  ASSERT_TRUE(next.ok());
+  EXPECT_EQ(next->ref().version(), 6u);
+  // Pruning again removes only what the new version pushed out.
+  auto again = (*reg)->PruneSite("site-1", options);
+  ASSERT_TRUE(again.ok());
+  EXPECT_EQ(names(again->removed_versions), names({Ref(v1::ARTIFACT_KIND_SITE, "", 4)}));
+  EXPECT_TRUE(again->removed_blobs.empty());
+
+  // Once the pending table is an hour old and still named by nothing, it goes; putting the same
+  // bytes again (the step that wrote it, retried) renews it.
+  SetAge(blobs + *pending + ".bin", std::chrono::hours(2));
+  ASSERT_TRUE((*reg)->PutBlob("site-1", "pending table").ok());
+  again = (*reg)->PruneSite("site-1", options);
+  ASSERT_TRUE(again.ok());
+  EXPECT_TRUE(again->removed_blobs.empty());
+  SetAge(blobs + *pending + ".bin", std::chrono::hours(2));
+  again = (*reg)->PruneSite("site-1", options);
+  ASSERT_TRUE(again.ok());
+  EXPECT_EQ(again->removed_blobs, std::vector<std::string>{*pending});
+
+  options.keep_versions = 0;
+  EXPECT_EQ((*reg)->PruneSite("site-1", options).status().code(),
+            absl::StatusCode::kInvalidArgument);
+  options.keep_versions = 1;
+  EXPECT_TRUE(absl::IsNotFound((*reg)->PruneSite("no-site", options).status()));
+}
+
+// Damaged versions stay and do not count, so the newest intact one stays too; while a kept
+// mapper version cannot be read no table is removed (the one it names is unknown).
+TEST_F(RegistryTest, PruneNeverTakesTheLastIntactVersion) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok());
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s")).ok());
+  std::vector<std::string> tables;
+  for (int i = 1; i <= 4; ++i) {
+    auto sha = (*reg)->PutBlob("site-1", std::string(100, static_cast<char>('a' + i)));
+    ASSERT_TRUE(sha.ok());
+    tables.push_back(*sha);
+    v1::StoredArtifact a;
+    a.mutable_mapper()->set_pixel_table_sha256(*sha);
+    ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_MAPPER, "cam-1", a).ok());
+    SetAge(root_ + "/sites/site-1/blobs/" + *sha + ".bin", std::chrono::hours(2));
+  }
+  FlipByteNearTheEnd(VersionPath(root_, "mapper", "cam-1", 4));
+  FlipByteNearTheEnd(VersionPath(root_, "mapper", "cam-1", 3));
+  Registry::PruneOptions options;
+  options.keep_versions = 1;
+  auto pruned = (*reg)->PruneSite("site-1", options);
+  ASSERT_TRUE(pruned.ok()) << pruned.status();
+  ASSERT_EQ(pruned->removed_versions.size(), 1u);
+  EXPECT_EQ(pruned->removed_versions[0].version(), 1u);
+  EXPECT_TRUE((*reg)->Read("site-1", v1::ARTIFACT_KIND_MAPPER, "cam-1", 2).ok());
+  EXPECT_TRUE(pruned->removed_blobs.empty());
+  EXPECT_NE(pruned->blobs_kept_reason.find("v00000000000000000004.rca"), std::string::npos)
+      << pruned->blobs_kept_reason;
+  for (const std::string& t : tables) {
+    EXPECT_TRUE(fs::exists(root_ + "/sites/site-1/blobs/" + t + ".bin"));
+  }
+}
+
+TEST_F(RegistryTest, PurgeTrashRemovesOnlyOldEntriesOfTheSitesItMay) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok());
+  for (const char* site : {"site-1", "site-2"}) {
+    v1::StoredArtifact a;
+    a.mutable_site()->set_site_id(site);
+    ASSERT_TRUE((*reg)->Publish(site, v1::ARTIFACT_KIND_SITE, "", a).ok());
+    ASSERT_TRUE((*reg)->DeleteSite(site).ok());
+  }
+  // An old entry, an unfinished purge of another, and what is not DeleteSite's.
+  const std::string trash = root_ + "/trash/";
+  for (const std::string& d : {std::string("site-3.20200101T000000.000000Z.0123abcd"),
+                               std::string(".purging-site-4.20200102T000000.5Z.89abcdef"),
+                               std::string("notes"), std::string("site-5.yesterday.0123abcd")}) {
+    fs::create_directories(trash + d + "/site");
+    std::ofstream(trash + d + "/site/file") << std::string(500, 'x');
+  }
+  auto all = [](const std::string&) { return true; };
+  auto dry = (*reg)->PurgeTrash(absl::Now() - absl::Hours(1), all, true);
+  ASSERT_TRUE(dry.ok()) << dry.status();
+  ASSERT_EQ(dry->removed.size(), 2u);
+  EXPECT_EQ(dry->removed[0].site_id, "site-4");
+  EXPECT_EQ(dry->removed[1].name, "site-3.20200101T000000.000000Z.0123abcd");
+  EXPECT_EQ(dry->removed[1].deleted_at,
+            absl::FromCivil(absl::CivilSecond(2020, 1, 1, 0, 0, 0), absl::UTCTimeZone()));
+  EXPECT_EQ(dry->freed_bytes, 1000u);
+  EXPECT_EQ(dry->kept.size(), 2u);  // site-1 and site-2, deleted just now
+  EXPECT_TRUE(fs::exists(trash + "site-3.20200101T000000.000000Z.0123abcd"));
+
+  auto purged = (*reg)->PurgeTrash(absl::Now() - absl::Hours(1), all, false);
+  ASSERT_TRUE(purged.ok()) << purged.status();
+  EXPECT_EQ(purged->removed.size(), 2u);
+  EXPECT_FALSE(fs::exists(trash + "site-3.20200101T000000.000000Z.0123abcd"));
+  EXPECT_FALSE(fs::exists(trash + ".purging-site-4.20200102T000000.5Z.89abcdef"));
+  EXPECT_TRUE(fs::exists(trash + "notes/site/file"));
+  EXPECT_TRUE(fs::exists(trash + "site-5.yesterday.0123abcd"));
+
+  // Only the sites it may: site-2's entry stays, unlisted.
+  auto only_1 = (*reg)->PurgeTrash(
+      absl::Now() + absl::Seconds(1), [](const std::string& s) { return s == "site-1"; }, false);
+  ASSERT_TRUE(only_1.ok()) << only_1.status();
+  ASSERT_EQ(only_1->removed.size(), 1u);
+  EXPECT_EQ(only_1->removed[0].site_id, "site-1");
+  EXPECT_TRUE(only_1->kept.empty());
+  EXPECT_FALSE(fs::exists(trash + only_1->removed[0].name));
+  size_t left = 0;
+  for (const auto& e : fs::directory_iterator(trash))
+    left += absl::StartsWith(e.path().filename().string(), "site-2.");
+  EXPECT_EQ(left, 1u);
 }
 
 TEST_F(RegistryTest, ListSitesPagesInOrder) {

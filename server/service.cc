@@ -501,6 +501,9 @@ RC_RPC(ListSites, Lane::kInline, "")
 RC_RPC(ListVersions, Lane::kInline, req->site_id())
 RC_RPC(RestoreVersion, Lane::kInline, req->site_id())
 RC_RPC(DeleteSite, Lane::kInline, req->site_id())
+// Both read or remove many files (a site's whole history): off the callback threads.
+RC_RPC(PruneSite, Lane::kCalibration, req->site_id())
+RC_RPC(PurgeTrash, Lane::kCalibration, "")
 #undef RC_RPC
 
 absl::Status CalibrationService::RequireSiteExists(const std::string& site_id) const {
@@ -1882,6 +1885,8 @@ absl::Status CalibrationService::DoRestoreVersion(const v1::RestoreVersionReques
                                       "' cannot be restored: its pixel table: ",
                                       table.status().message(), " (run TrainMapper instead)"));
     }
+    // A blob that only this old version named may be an hour from PruneSite's removal.
+    registry_->TouchBlob(req.site_id(), old->mapper().pixel_table_sha256());
   }
   v1::StoredArtifact copy = *old;
   copy.mutable_metadata()->set_restored_from_version(req.version());
@@ -1912,6 +1917,52 @@ absl::Status CalibrationService::DoDeleteSite(const v1::DeleteSiteRequest& req,
   DropCachedLocatorsLocked(req.site_id() + "/");
   std::erase_if(resolved_,
                 [&](const auto& kv) { return absl::StartsWith(kv.first, req.site_id() + "/"); });
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoPruneSite(const v1::PruneSiteRequest& req,
+                                             v1::PruneSiteResponse* resp) {
+  // Not LoadSite: a site whose latest configuration is damaged still prunes its other history.
+  if (absl::Status s = RequireSiteExists(req.site_id()); !s.ok()) return s;
+  Registry::PruneOptions options;
+  options.keep_versions = req.keep_versions();
+  options.dry_run = req.dry_run();
+  if (absl::Status s = options.Validate(); !s.ok()) return s;
+  absl::StatusOr<Registry::PruneReport> report = registry_->PruneSite(req.site_id(), options);
+  if (!report.ok()) return report.status();
+  for (v1::ArtifactRef& ref : report->removed_versions) {
+    *resp->add_removed_versions() = std::move(ref);
+  }
+  resp->set_kept_versions(report->kept_versions);
+  for (const std::string& sha : report->removed_blobs) resp->add_removed_blob_sha256(sha);
+  resp->set_freed_bytes(report->freed_bytes);
+  resp->set_blobs_kept_reason(report->blobs_kept_reason);
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoPurgeTrash(const v1::PurgeTrashRequest& req,
+                                              v1::PurgeTrashResponse* resp) {
+  const double days = req.min_age_days();
+  if (!std::isfinite(days) || !(days > 0) || days > 36500) {
+    return absl::InvalidArgumentError(
+        "min_age_days: must be > 0 and at most 36500 (the trash is DeleteSite's undo: say how "
+        "old an entry must be to go)");
+  }
+  const Principal* who = current_principal;
+  absl::StatusOr<Registry::PurgeReport> report = registry_->PurgeTrash(
+      absl::Now() - absl::Seconds(days * 86400),
+      [who](const std::string& site_id) { return who == nullptr || who->MaySee(site_id); },
+      req.dry_run());
+  if (!report.ok()) return report.status();
+  auto put = [](const Registry::TrashEntry& e, v1::TrashEntry* out) {
+    out->set_trash_name(e.name);
+    out->set_site_id(e.site_id);
+    out->mutable_deleted_at()->set_seconds(absl::ToUnixSeconds(e.deleted_at));
+    out->set_bytes(e.bytes);
+  };
+  for (const Registry::TrashEntry& e : report->removed) put(e, resp->add_removed());
+  for (const Registry::TrashEntry& e : report->kept) put(e, resp->add_kept());
+  resp->set_freed_bytes(report->freed_bytes);
   return absl::OkStatus();
 }
 

@@ -109,6 +109,8 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   absl::Status DoRestoreVersion(const v1::RestoreVersionRequest& req,
                                 v1::RestoreVersionResponse* resp);
   absl::Status DoDeleteSite(const v1::DeleteSiteRequest& req, v1::DeleteSiteResponse* resp);
+  absl::Status DoPruneSite(const v1::PruneSiteRequest& req, v1::PruneSiteResponse* resp);
+  absl::Status DoPurgeTrash(const v1::PurgeTrashRequest& req, v1::PurgeTrashResponse* resp);
 
   // gRPC entry points.
   grpc::ServerUnaryReactor* PutSite(grpc::CallbackServerContext* ctx, const v1::PutSiteRequest* req,
@@ -156,6 +158,12 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   grpc::ServerUnaryReactor* DeleteSite(grpc::CallbackServerContext* ctx,
                                        const v1::DeleteSiteRequest* req,
                                        v1::DeleteSiteResponse* resp) override;
+  grpc::ServerUnaryReactor* PruneSite(grpc::CallbackServerContext* ctx,
+                                      const v1::PruneSiteRequest* req,
+                                      v1::PruneSiteResponse* resp) override;
+  grpc::ServerUnaryReactor* PurgeTrash(grpc::CallbackServerContext* ctx,
+                                       const v1::PurgeTrashRequest* req,
+                                       v1::PurgeTrashResponse* resp) override;
 
  private:
   struct LocatorEntry {

@@ -462,6 +462,69 @@ TEST_F(ServiceTest, ArtifactsOfAnOlderAlgorithmAreOutdated) {
   EXPECT_FALSE(outdated("", &reason)) << reason;
 }
 
+// Retention through the service: what it refuses, and that the current versions serve after.
+TEST_F(ServiceTest, PruneSiteKeepsTheCurrentVersionsAndPurgeTrashTheRecentlyDeleted) {
+  PutSite("s1");
+  PutSite("s1");
+  PutSite("s1");
+  v1::PruneSiteRequest prune;
+  prune.set_site_id("s1");
+  v1::PruneSiteResponse presp;
+  absl::Status s = service_->DoPruneSite(prune, &presp);
+  EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
+  EXPECT_NE(s.message().find("keep_versions"), std::string::npos) << s;
+  prune.set_keep_versions(2);
+  prune.set_dry_run(true);
+  ASSERT_TRUE(service_->DoPruneSite(prune, &presp).ok());
+  ASSERT_EQ(presp.removed_versions_size(), 1);
+  EXPECT_EQ(presp.removed_versions(0).kind(), v1::ARTIFACT_KIND_SITE);
+  EXPECT_EQ(presp.removed_versions(0).version(), 1u);
+  prune.set_dry_run(false);
+  presp.Clear();
+  ASSERT_TRUE(service_->DoPruneSite(prune, &presp).ok());
+  EXPECT_EQ(presp.kept_versions(), 2u);
+  EXPECT_GT(presp.freed_bytes(), 0u);
+  v1::ListVersionsRequest lv;
+  lv.set_site_id("s1");
+  lv.set_kind(v1::ARTIFACT_KIND_SITE);
+  v1::ListVersionsResponse lvr;
+  ASSERT_TRUE(service_->DoListVersions(lv, &lvr).ok());
+  ASSERT_EQ(lvr.versions_size(), 2);
+  EXPECT_EQ(lvr.versions(0).ref().version(), 3u);
+  v1::GetSiteRequest get;
+  get.set_site_id("s1");
+  v1::GetSiteResponse site;
+  ASSERT_TRUE(service_->DoGetSite(get, &site).ok());
+  prune.set_site_id("no-such-site");
+  EXPECT_TRUE(absl::IsNotFound(service_->DoPruneSite(prune, &presp)));
+
+  v1::PurgeTrashRequest purge;
+  v1::PurgeTrashResponse tresp;
+  for (double days : {0.0, -1.0, std::nan(""), 1e9}) {
+    purge.set_min_age_days(days);
+    s = service_->DoPurgeTrash(purge, &tresp);
+    EXPECT_TRUE(absl::IsInvalidArgument(s)) << days << ": " << s;
+  }
+  v1::DeleteSiteRequest del;
+  del.set_site_id("s1");
+  del.set_confirm_site_id("s1");
+  v1::DeleteSiteResponse dresp;
+  ASSERT_TRUE(service_->DoDeleteSite(del, &dresp).ok());
+  purge.set_min_age_days(1);
+  ASSERT_TRUE(service_->DoPurgeTrash(purge, &tresp).ok());
+  EXPECT_EQ(tresp.removed_size(), 0);
+  ASSERT_EQ(tresp.kept_size(), 1);
+  EXPECT_EQ(tresp.kept(0).trash_name(), dresp.trash_name());
+  EXPECT_EQ(tresp.kept(0).site_id(), "s1");
+  EXPECT_GT(tresp.kept(0).bytes(), 0u);
+  purge.set_min_age_days(1e-9);
+  tresp.Clear();
+  ASSERT_TRUE(service_->DoPurgeTrash(purge, &tresp).ok());
+  ASSERT_EQ(tresp.removed_size(), 1);
+  EXPECT_EQ(tresp.freed_bytes(), tresp.removed(0).bytes());
+  EXPECT_FALSE(fs::exists(fs::path(root_) / "trash" / dresp.trash_name()));
+}
+
 // A deleted site's history goes to the trash whole; the id then names nothing, and a new site of
 // that id is served its own configuration, not the cached one of the same version number.
 TEST_F(ServiceTest, DeleteSiteMovesItsHistoryToTheTrash) {

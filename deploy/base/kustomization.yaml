@@ -12,6 +12,7 @@ resources:
   - pdb.yaml
   - networkpolicy.yaml
   - cronjob.yaml
+  - cronjob-prune.yaml
 
 # PLACEHOLDERS, not secrets: nothing real is committed. Provide the real ones per environment,
 # either out of band (`kubectl create secret tls roadcalib-tls --cert=... --key=...` and

@@ -307,17 +307,22 @@ def check_manifests(name, path):
             images.add(ct.get("image"))
             c.check(image_ok(ct.get("image")), f"{cw}: image {ct.get('image')} has a tag, not latest")
             cmd = (ct.get("command") or []) + (ct.get("args") or [])
-            c.check(cmd[:2] == ["roadcalib", "batch"], f"{cw}: runs roadcalib batch")
+            c.check(cmd[:2] in (["roadcalib", "batch"], ["roadcalib", "prune"]),
+                    f"{cw}: runs roadcalib batch or prune")
             server = cmd[cmd.index("--server") + 1] if "--server" in cmd[:-1] else ""
             host, _, port = server.rpartition(":")
             c.check(host in services and port.isdigit() and any(
                 p.get("port") == int(port) for p in get(services[host], "spec", "ports") or []),
                 f"{cw}: --server {server} is a rendered Service and port")
-            c.check("--bundles" in cmd[:-1], f"{cw}: --bundles given")
+            if cmd[1:2] == ["batch"]:
+                c.check("--bundles" in cmd[:-1], f"{cw}: --bundles given")
+            else:
+                c.check("--keep_versions" in cmd[:-1] or "--trash_min_age_days" in cmd[:-1],
+                        f"{cw}: says what to prune")
             check_resources(c, ct, cw)
             check_pod_security(c, pspec, ct, cw)
             check_volumes(c, pspec, ct, cw, pvcs, secrets)
-    c.check(len(images) == 1, f"one image for the server and the batch job: {sorted(map(str, images))}")
+    c.check(len(images) == 1, f"one image for the server and the jobs: {sorted(map(str, images))}")
     return c
 
 

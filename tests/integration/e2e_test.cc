@@ -16,6 +16,7 @@
 #include <sstream>
 #include <thread>
 
+#include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -1072,6 +1073,121 @@ TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothin
   v1::GetSiteRequest get;
   get.set_site_id("e2e-refuse-cb");
   EXPECT_TRUE(absl::IsNotFound(c->GetSite(get).status()));
+}
+
+// Retention through the CLI. A camera recalibrated on new intrinsics leaves its first versions
+// and pixel table behind: `roadcalib prune` lists them in a dry run (removing nothing), then
+// removes them, and the site locates from its current mapper as before. A deleted site then goes
+// from the trash once old enough.
+TEST_F(EndToEndTest, PruneRemovesWhatNothingCurrentNeedsAndTheTrashEmpties) {
+  auto c = Connect();
+  const std::string site = "e2e-refuse";
+  v1::PixelToWGS84Request loc;
+  loc.set_site_id(site);
+  loc.set_camera_id("cam-1");
+  for (double u : {800.0, 960.0, 1120.0}) {
+    auto* p = loc.add_pixels();
+    p->set_u_px(u);
+    p->set_v_px(900);
+  }
+  ASSERT_TRUE(c->PixelToWGS84(loc).ok())
+      << "(CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothing made the site)";
+  v1::GetCalibrationRequest gc;
+  gc.set_site_id(site);
+  gc.set_camera_id("cam-1");
+  auto cal = c->GetCalibration(gc);
+  ASSERT_TRUE(cal.ok()) << cal.status();
+  v1::PutIntrinsicsRequest put;
+  put.set_site_id(site);
+  put.set_camera_id("cam-1");
+  *put.mutable_intrinsics() = cal->intrinsics();
+  put.mutable_intrinsics()->set_fx_px(cal->intrinsics().fx_px() + 0.5);
+  ASSERT_TRUE(c->PutIntrinsics(put).ok());
+  v1::SolveExtrinsicsRequest solve;
+  solve.set_site_id(site);
+  solve.set_camera_id("cam-1");
+  for (const v1::Correspondence& cone : cal->correspondences()) *solve.add_correspondences() = cone;
+  ASSERT_TRUE(c->SolveExtrinsics(solve).ok());
+  v1::TrainMapperRequest train;
+  train.set_site_id(site);
+  train.set_camera_id("cam-1");
+  auto trained = c->TrainMapper(train);
+  ASSERT_TRUE(trained.ok()) << trained.status();
+  const fs::path root = fs::path(*dir_) / "registry/sites" / site;
+  auto tables = [&] {
+    std::set<std::string> out;
+    for (const auto& e : fs::directory_iterator(root / "blobs")) {
+      out.insert(e.path().filename().string());
+    }
+    return out;
+  };
+  // Both tables older than the hour PruneSite leaves a table no version names yet.
+  for (const std::string& t : tables()) {
+    fs::last_write_time(root / "blobs" / t,
+                        fs::file_time_type::clock::now() - std::chrono::hours(2));
+  }
+  ASSERT_EQ(tables().size(), 2u);
+  const fs::path old_mapper = root / "mapper/cam-1/v00000000000000000001.rca";
+  ASSERT_TRUE(fs::exists(old_mapper));
+  auto prune = [&](const std::vector<std::string>& flags) {
+    std::vector<std::string> argv = {BinDir() + "/roadcalib", "prune", "--server",
+                                     server_->address()};
+    argv.insert(argv.end(), flags.begin(), flags.end());
+    return RunCommand(argv);
+  };
+  CommandResult dry = prune({"--site", site, "--keep_versions", "1", "--dry_run", "true"});
+  ASSERT_EQ(dry.exit_code, 0) << dry.err;
+  EXPECT_NE(dry.out.find("would remove 3 versions and 1 pixel tables of 1 sites"),
+            std::string::npos)
+      << dry.out;
+  EXPECT_TRUE(fs::exists(old_mapper));
+  EXPECT_EQ(tables().size(), 2u);
+
+  CommandResult pruned = prune({"--site", site, "--keep_versions", "1"});
+  ASSERT_EQ(pruned.exit_code, 0) << pruned.err;
+  EXPECT_NE(pruned.out.find("removed 3 versions and 1 pixel tables of 1 sites"), std::string::npos)
+      << pruned.out;  // intrinsics, extrinsics and mapper v1
+  EXPECT_FALSE(fs::exists(old_mapper));
+  EXPECT_EQ(tables().size(), 1u);
+  auto after = c->PixelToWGS84(loc);
+  ASSERT_TRUE(after.ok()) << after.status();
+  EXPECT_EQ(after->mapper_version(), 2u);
+  for (const v1::Location& l : after->locations()) {
+    EXPECT_EQ(l.status(), v1::LOCATION_STATUS_OK);
+  }
+  v1::GetSiteRequest get;
+  get.set_site_id(site);
+  get.set_verify_pixel_tables(true);
+  auto shown = c->GetSite(get);
+  ASSERT_TRUE(shown.ok()) << shown.status();
+  EXPECT_EQ(shown->damaged_artifacts_size(), 0);
+  CommandResult again = prune({"--site", site, "--keep_versions", "1"});
+  EXPECT_NE(again.out.find("removed 0 versions and 0 pixel tables of 1 sites"), std::string::npos)
+      << again.out;
+  for (const std::vector<std::string>& bad :
+       {std::vector<std::string>{"--keep_versions", "0"}, std::vector<std::string>{},
+        std::vector<std::string>{"--trash_min_age_days", "0"},
+        std::vector<std::string>{"--site", site, "--trash_min_age_days", "1"}}) {
+    CommandResult r = prune(bad);
+    EXPECT_EQ(r.exit_code, 2) << absl::StrJoin(bad, " ") << ": " << r.err;
+  }
+
+  CommandResult del = RunCommand({BinDir() + "/roadcalib", "delete", "--server", server_->address(),
+                                  "--site", site, "--confirm", site});
+  ASSERT_EQ(del.exit_code, 0) << del.err;
+  const size_t at = del.out.find("trash/");
+  ASSERT_NE(at, std::string::npos) << del.out;
+  const std::string entry = std::string(absl::StripTrailingAsciiWhitespace(del.out.substr(at + 6)));
+  const fs::path trashed = fs::path(*dir_) / "registry/trash" / entry;
+  ASSERT_TRUE(fs::exists(trashed)) << trashed;
+  CommandResult young = prune({"--trash_min_age_days", "1"});
+  ASSERT_EQ(young.exit_code, 0) << young.err;
+  EXPECT_NE(young.out.find("trash: removed 0 deleted sites"), std::string::npos) << young.out;
+  EXPECT_TRUE(fs::exists(trashed));
+  CommandResult purged = prune({"--trash_min_age_days", "0.00000001"});
+  ASSERT_EQ(purged.exit_code, 0) << purged.err;
+  EXPECT_NE(purged.out.find("trash: removed " + entry), std::string::npos) << purged.out;
+  EXPECT_FALSE(fs::exists(trashed));
 }
 
 // A bundle only a step's computation can refuse (cones whose pixels belong to other cones: no pose

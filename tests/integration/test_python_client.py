@@ -701,6 +701,7 @@ def test_tls_and_token(tmp_path):
             "-extfile", str(tmp_path / "san.ext"), "-out", str(tmp_path / "server.pem"))
     (tmp_path / "tokens").write_text(
         "py-admin-0123456789abcdef calibrate,query\npy-ops-0123456789abcdef admin\n"
+        "py-ops-other-0123456789abcdef admin other-site\n"
     )
     server, port = start_server(
         tmp_path,
@@ -748,12 +749,28 @@ def test_tls_and_token(tmp_path):
             with pytest.raises(roadcalib.RpcError) as e:
                 ops.delete_site("py-tls", "py-tl")
             assert e.value.code == "INVALID_ARGUMENT" and "confirm_site_id" in e.value.message
+            # Retention: the three configurations above leave one; the deleted site then goes
+            # from the trash.
+            with pytest.raises(ValueError, match="keep_versions"):
+                ops.prune_site("py-tls", 0)
+            pruned = ops.prune_site("py-tls", keep_versions=1)
+            assert [r.version for r in pruned.removed_versions] == [1, 2]
+            assert pruned.kept_versions == 1 and pruned.freed_bytes > 0
             trash = ops.delete_site("py-tls", "py-tls")
             assert trash.startswith("py-tls.")
             assert (tmp_path / "registry" / "trash" / trash / "site").is_dir()
             with pytest.raises(roadcalib.RpcError) as e:
                 ops.delete_site("py-tls", "py-tls")
             assert e.value.code == "NOT_FOUND"
+            assert [e.trash_name for e in ops.purge_trash(1, dry_run=True).kept] == [trash]
+        # An admin of other sites neither sees nor purges this site's trash.
+        with roadcalib.Client(address, tls_ca_file=ca, token="py-ops-other-0123456789abcdef") as o:
+            assert not o.purge_trash(min_age_days=1e-9).removed
+            assert (tmp_path / "registry" / "trash" / trash).is_dir()
+        with roadcalib.Client(address, tls_ca_file=ca, token="py-ops-0123456789abcdef") as ops:
+            purged = ops.purge_trash(min_age_days=1e-9)
+            assert [e.trash_name for e in purged.removed] == [trash]
+            assert not (tmp_path / "registry" / "trash" / trash).exists()
         # A client certificate without a CA would leave the channel plaintext: refused.
         with pytest.raises(ValueError, match="needs tls_ca_file"):
             roadcalib.Client(address, tls_cert_file=str(tmp_path / "server.pem"),

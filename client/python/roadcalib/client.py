@@ -473,6 +473,32 @@ class Client:
             ),
         ).metadata
 
+    def prune_site(
+        self, site_id: str, keep_versions: int, dry_run: bool = False
+    ) -> pb.PruneSiteResponse:
+        """Retention (needs the ``admin`` scope): removes a site's old versions. Each artifact
+        keeps its newest ``keep_versions`` (>= 1) intact versions, every version a kept one was
+        derived from, and the pixel tables kept mappers name. ``dry_run``: report what would go,
+        remove nothing."""
+        if isinstance(keep_versions, bool) or not isinstance(keep_versions, int) or keep_versions < 1:
+            raise ValueError(f"keep_versions: {keep_versions!r} is not an integer >= 1")
+        return self._call(
+            self.stub.PruneSite,
+            pb.PruneSiteRequest(site_id=site_id, keep_versions=keep_versions, dry_run=dry_run),
+            self.calibrate_deadline_s,
+        )
+
+    def purge_trash(self, min_age_days: float, dry_run: bool = False) -> pb.PurgeTrashResponse:
+        """Removes deleted sites from the registry's trash once deleted ``min_age_days`` (> 0)
+        ago or more, of the sites this client's token is given (needs the ``admin`` scope)."""
+        if not (isinstance(min_age_days, (int, float)) and 0 < min_age_days <= 36500):
+            raise ValueError(f"min_age_days: {min_age_days!r} is not a number of days in (0, 36500]")
+        return self._call(
+            self.stub.PurgeTrash,
+            pb.PurgeTrashRequest(min_age_days=float(min_age_days), dry_run=dry_run),
+            self.calibrate_deadline_s,
+        )
+
     # --- calibration steps (requests are the proto messages) ---------------------------------
     def put_site(
         self,
