@@ -18,6 +18,7 @@
 #include <set>
 
 #include "absl/strings/ascii.h"
+#include "absl/strings/cord.h"
 #include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
@@ -584,7 +585,10 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
   // What the server would refuse half way, refused before the first call: it must not leave the
   // site with new intrinsics and stale extrinsics. Each scan is read again for its FitRoad.
   if (absl::Status s = CheckBundleForCalibration(b); !s.ok()) {
-    return server::WithMessage(s, absl::StrCat(s.message(), " (nothing was published)"));
+    absl::Status refused =
+        server::WithMessage(s, absl::StrCat(s.message(), " (nothing was published)"));
+    refused.SetPayload(kBundleRefusedPayload, absl::Cord("bundle"));
+    return refused;
   }
   // What only a step's computation can refuse (no road found, no pose explains the cones), or a
   // failed call, leaves the site as it was before the run: the earlier versions are restored.
@@ -1287,7 +1291,9 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (!bundle.ok()) return fail(bundle.status(), 2);
     absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
     if (!client.ok()) return fail(client.status());
-    if (absl::Status s = CalibrateBundle(**client, *bundle, opt, out); !s.ok()) return fail(s);
+    if (absl::Status s = CalibrateBundle(**client, *bundle, opt, out); !s.ok()) {
+      return fail(s, s.GetPayload(kBundleRefusedPayload).has_value() ? 2 : 1);
+    }
     return 0;
   }
 

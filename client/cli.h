@@ -25,6 +25,11 @@ struct CalibrateOptions {
   bool disable_minor_levels = false;        // FitRoad: no minor levels (comparisons)
 };
 
+// A refusal of the bundle itself, before any call that publishes (CheckBundleForCalibration: a
+// scan that does not read, cones the server would refuse): CalibrateBundle's error then carries
+// this payload, and `roadcalib calibrate` exits 2 as for any input that does not read.
+inline constexpr char kBundleRefusedPayload[] = "type.roadcalib.dev/bundle-refused";
+
 // Runs the whole chain for every sensor of the bundle, printing each step's figures to `out`.
 absl::Status CalibrateBundle(Client& client, const Bundle& bundle, const CalibrateOptions& options,
                              std::ostream& out);

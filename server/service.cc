@@ -66,15 +66,23 @@ constexpr char kErrorKindMetadata[] = "roadcalib-error-kind";
 
 // The gRPC status of `status`, with its kind in the trailing metadata where the code alone does
 // not tell a client whether to send the call again.
+// What a client is told of a registry file: its path under the registry, not where the registry
+// lies on the server's disks (the server's log keeps that).
+std::string WithoutRegistryRoot(absl::string_view message, const std::string& root) {
+  if (root.empty() || root == "/") return std::string(message);
+  return absl::StrReplaceAll(message, {{root + "/", "<registry>/"}});
+}
+
 grpc::Status FinishStatus(const absl::Status& status, v1::ErrorKind kind,
-                          grpc::CallbackServerContext* ctx) {
+                          grpc::CallbackServerContext* ctx, const std::string& registry_root) {
   if (kind == v1::ERROR_KIND_UNSPECIFIED && status.GetPayload(kStorageErrorPayload).has_value()) {
     kind = v1::ERROR_KIND_REGISTRY_STORAGE;
   }
   if (kind != v1::ERROR_KIND_UNSPECIFIED) {
     ctx->AddTrailingMetadata(kErrorKindMetadata, v1::ErrorKind_Name(kind));
   }
-  return grpc::Status(static_cast<grpc::StatusCode>(status.code()), std::string(status.message()));
+  return grpc::Status(static_cast<grpc::StatusCode>(status.code()),
+                      WithoutRegistryRoot(status.message(), registry_root));
 }
 
 // Long loops over a request's items poll this every kCancelPollItems items: an answer nobody
@@ -446,7 +454,7 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       e.sampled_one_in = status.ok() && locate ? one_in : 1;
       LogRpc(e);
     }
-    reactor->Finish(FinishStatus(status, v1::ERROR_KIND_UNSPECIFIED, ctx));
+    reactor->Finish(FinishStatus(status, v1::ERROR_KIND_UNSPECIFIED, ctx, registry_->root()));
   };
   if (lane != Lane::kInline) {
     const bool calibration = lane == Lane::kCalibration;
@@ -470,7 +478,7 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       e.code = static_cast<int>(busy.code());
       e.message = std::string(busy.message());
       LogRpc(e);
-      reactor->Finish(FinishStatus(busy, v1::ERROR_KIND_SERVER_BUSY, ctx));
+      reactor->Finish(FinishStatus(busy, v1::ERROR_KIND_SERVER_BUSY, ctx, registry_->root()));
     }
   } else {
     body();
@@ -1576,7 +1584,7 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
         d->mutable_ref()->set_kind(kind);
         d->mutable_ref()->set_sensor_id(sensor);
         d->mutable_ref()->set_version(versions->back());
-        d->set_error(std::string(art.status().message()));
+        d->set_error(WithoutRegistryRoot(art.status().message(), registry_->root()));
         continue;
       }
       if (!art.ok()) return art.status();
@@ -1641,7 +1649,8 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
         if (!table.ok()) {
           v1::DamagedVersion* d = resp->add_damaged_artifacts();
           *d->mutable_ref() = art->metadata().ref();
-          d->set_error(absl::StrCat("pixel table: ", table.status().message()));
+          d->set_error(absl::StrCat(
+              "pixel table: ", WithoutRegistryRoot(table.status().message(), registry_->root())));
           rerun_mends = true;  // TrainMapper writes the table again
           reasons.push_back(
               absl::StrCat("its pixel table cannot be used (", table.status().message(), ")"));
@@ -1793,7 +1802,7 @@ absl::Status CalibrationService::DoListSites(const v1::ListSitesRequest& req,
       *s->mutable_labels() = site->labels();
     } else {
       s->set_error(absl::StrCat(absl::StatusCodeToString(site.status().code()), ": ",
-                                site.status().message()));
+                                WithoutRegistryRoot(site.status().message(), registry_->root())));
     }
   }
   if (more && !ids->empty()) resp->set_next_page_token(ids->back());
@@ -1850,7 +1859,7 @@ absl::Status CalibrationService::DoListVersions(const v1::ListVersionsRequest& r
       d->mutable_ref()->set_kind(req.kind());
       d->mutable_ref()->set_sensor_id(sensor);
       d->mutable_ref()->set_version(*it);
-      d->set_error(std::string(art.status().message()));
+      d->set_error(WithoutRegistryRoot(art.status().message(), registry_->root()));
     } else if (!art.ok()) {
       return art.status();
     } else {

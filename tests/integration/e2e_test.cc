@@ -894,9 +894,22 @@ TEST_F(EndToEndTest, CliNamesTheMissingFile) {
   const absl::StatusOr<v1::GetSiteResponse> before = c->GetSite(get);
   CommandResult few = RunCommand(
       {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", copy});
-  EXPECT_NE(few.exit_code, 0) << few.err;
+  EXPECT_EQ(few.exit_code, 2) << few.err;  // the bundle's fault, as one that does not read
   EXPECT_NE(few.err.find("cones.csv: 3 row(s); the format needs at least 6"), std::string::npos)
       << few.err;
+  // A scan cut short (a copy interrupted): found before anything is published, exit 2 too.
+  fs::remove_all(copy);
+  fs::copy(*dir_ + "/bundle", copy, fs::copy_options::recursive);
+  for (const auto& e : fs::directory_iterator(copy + "/lidars/lidar-1")) {
+    if (e.path().filename().string().rfind("road.", 0) == 0) {
+      fs::resize_file(e.path(), fs::file_size(e.path()) / 2);
+    }
+  }
+  CommandResult cut = RunCommand(
+      {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", copy});
+  EXPECT_EQ(cut.exit_code, 2) << cut.err;
+  EXPECT_NE(cut.err.find("road."), std::string::npos) << cut.err;
+  EXPECT_NE(cut.err.find("(nothing was published)"), std::string::npos) << cut.err;
   const absl::StatusOr<v1::GetSiteResponse> after = c->GetSite(get);
   ASSERT_EQ(before.ok(), after.ok()) << after.status();
   if (before.ok()) {
@@ -1044,7 +1057,7 @@ TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothin
     EXPECT_NE(answer.find(k.field), std::string::npos) << answer;
     CommandResult r = RunCommand(
         {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", dir});
-    EXPECT_NE(r.exit_code, 0);
+    EXPECT_EQ(r.exit_code, 2);
     EXPECT_NE(r.err.find(answer), std::string::npos) << r.err << "\nthe server: " << answer;
     EXPECT_NE(r.err.find("(nothing was published)"), std::string::npos) << r.err;
     EXPECT_EQ(current(site), before);
@@ -1067,7 +1080,7 @@ TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothin
   EXPECT_NE(answer.find("correspondences[0].u_px/v_px"), std::string::npos) << answer;
   CommandResult r = RunCommand(
       {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", cb});
-  EXPECT_NE(r.exit_code, 0);
+  EXPECT_EQ(r.exit_code, 2);
   EXPECT_NE(r.err.find(answer), std::string::npos) << r.err << "\nthe server: " << answer;
   EXPECT_EQ(registry_files("e2e-refuse-cb"), "");
   v1::GetSiteRequest get;
@@ -2046,8 +2059,10 @@ TEST_F(EndToEndTest, ARegistryThatGoesAwayIsUnavailableNotEmpty) {
   auto gone = (*c)->GetSite(get);
   EXPECT_TRUE(absl::IsUnavailable(gone.status())) << gone.status();
   EXPECT_EQ(client::ErrorKindOf(gone.status()), v1::ERROR_KIND_REGISTRY_STORAGE);
-  EXPECT_NE(gone.status().message().find(registry + "/FORMAT is gone"), std::string::npos)
+  // Named under the registry: a client is not told where the server keeps it on its disks.
+  EXPECT_NE(gone.status().message().find("<registry>/FORMAT is gone"), std::string::npos)
       << gone.status();
+  EXPECT_EQ(gone.status().message().find(registry), std::string::npos) << gone.status();
   auto listed = (*c)->ListSites(v1::ListSitesRequest());
   EXPECT_TRUE(absl::IsUnavailable(listed.status())) << listed.status();
   put.mutable_site()->set_site_id("written-nowhere");
