@@ -501,7 +501,7 @@ RC_RPC(PutExtrinsics, Lane::kInline, req->site_id())
 RC_RPC(Georeference, Lane::kInline, req->site_id())
 RC_RPC(FitRoad, Lane::kCalibration, req->site_id())
 RC_RPC(TrainMapper, Lane::kCalibration, req->site_id())
-RC_RPC(PixelToWGS84, LocateLane(req->pixels_size()), req->site_id())
+RC_RPC(PixelToWGS84, LocateLane(PixelCount(*req)), req->site_id())
 RC_RPC(WGS84ToPixel, LocateLane(req->points_size()), req->site_id())
 RC_RPC(GetSite, Lane::kInline, req->site_id())
 RC_RPC(GetCalibration, Lane::kInline, req->site_id())
@@ -1483,17 +1483,33 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
 
 absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& req,
                                                 v1::PixelToWGS84Response* resp) {
-  if (static_cast<size_t>(req.pixels_size()) > options_.max_pixels_per_request) {
+  const bool packed = req.u_px_size() > 0 || req.v_px_size() > 0;
+  if (packed && req.pixels_size() > 0) {
+    return absl::InvalidArgumentError(
+        "pixels, u_px/v_px: give the pixels one way, as messages or as two arrays, not both");
+  }
+  if (req.u_px_size() != req.v_px_size()) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "u_px, v_px: ", req.u_px_size(), " and ", req.v_px_size(), " values: one of each a pixel"));
+  }
+  const int n = PixelCount(req);
+  if (static_cast<size_t>(n) > options_.max_pixels_per_request) {
     return absl::ResourceExhaustedError(
-        absl::StrCat("pixels: ", req.pixels_size(), " pixels exceed the limit of ",
+        absl::StrCat(packed ? "u_px: " : "pixels: ", n, " pixels exceed the limit of ",
                      options_.max_pixels_per_request, " per request (max_pixels_per_request)"));
   }
-  for (int i = 0; i < req.pixels_size(); ++i) {
-    if (!std::isfinite(req.pixels(i).u_px())) {
-      return absl::InvalidArgumentError(absl::StrCat("pixels[", i, "].u_px: not finite"));
-    }
-    if (!std::isfinite(req.pixels(i).v_px())) {
-      return absl::InvalidArgumentError(absl::StrCat("pixels[", i, "].v_px: not finite"));
+  auto pixel = [&](int i) {
+    return packed ? Eigen::Vector2d(req.u_px(i), req.v_px(i))
+                  : Eigen::Vector2d(req.pixels(i).u_px(), req.pixels(i).v_px());
+  };
+  for (int i = 0; i < n; ++i) {
+    const Eigen::Vector2d px = pixel(i);
+    for (int axis = 0; axis < 2; ++axis) {
+      if (!std::isfinite(px[axis])) {
+        return absl::InvalidArgumentError(
+            packed ? absl::StrCat(axis == 0 ? "u_px[" : "v_px[", i, "]: not finite")
+                   : absl::StrCat("pixels[", i, "].", axis == 0 ? "u_px" : "v_px", ": not finite"));
+      }
     }
   }
   absl::StatusOr<Resolved> resolved = ResolveLocator(req.site_id(), req.camera_id());
@@ -1502,16 +1518,70 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
   resp->set_mapper_version(resolved->mapper_version);
   resp->set_georeference_version(resolved->georeference_version);
   resp->set_mapper_stale(resolved->mapper_stale);
-  resp->mutable_locations()->Reserve(req.pixels_size());
+  v1::LocationColumns* columns = req.columns() ? resp->mutable_columns() : nullptr;
+  const bool covariance = req.include_horizontal_covariance();
+  if (columns != nullptr) {
+    columns->mutable_status()->reserve(n);
+    columns->mutable_extrapolated()->reserve(n);
+    for (auto* c :
+         {columns->mutable_lat_deg(), columns->mutable_lon_deg(), columns->mutable_alt_m(),
+          columns->mutable_x_lidar_m(), columns->mutable_y_lidar_m(), columns->mutable_z_lidar_m(),
+          columns->mutable_range_m(), columns->mutable_horizontal_error_95_m()}) {
+      c->Reserve(n);
+    }
+    if (covariance) {
+      for (auto* c : {columns->mutable_cov_east_east_m2(), columns->mutable_cov_east_north_m2(),
+                      columns->mutable_cov_north_north_m2()}) {
+        c->Reserve(n);
+      }
+    }
+  } else {
+    resp->mutable_locations()->Reserve(n);
+  }
+  constexpr double kNan = std::numeric_limits<double>::quiet_NaN();
   int polled = 0;
-  for (const v1::Pixel& px : req.pixels()) {
+  for (int i = 0; i < n; ++i) {
     if (CancelledAtPoll(&polled))
       return AbandonedStatus(*current_ctx, "PixelToWGS84", CutByDrain());
-    const PixelLocation loc = (*entry)->locator->Locate({px.u_px(), px.v_px()});
+    const PixelLocation loc = (*entry)->locator->Locate(pixel(i));
+    const bool ok = loc.status == LocateStatus::kOk;
+    GeodeticPoint g{kNan, kNan, kNan};
+    double bound_m = 0;  // 0: not estimated (a learned mapper)
+    bool estimated = false;
+    Eigen::Matrix2d h = Eigen::Matrix2d::Constant(kNan);
+    if (ok) {
+      g = (*entry)->georeference->ToWgs84(loc.p_lidar_m);
+      estimated = !loc.covariance_lidar_m2.isZero(0);
+      if (estimated) {
+        // The bound is the 95% radius of this covariance (LidarGeoreference::HorizontalBound95M),
+        // taken from it here so that it is computed once.
+        h = (*entry)->georeference->HorizontalCovarianceEnuM2(loc.covariance_lidar_m2);
+        bound_m = RadialError95(h);
+      }
+    }
+    // Where Location.horizontal_covariance_enu is set.
+    const bool has_covariance = estimated && covariance && std::isfinite(bound_m);
+    if (columns != nullptr) {
+      columns->mutable_status()->push_back(static_cast<char>(ToProto(loc.status)));
+      columns->mutable_extrapolated()->push_back(ok && loc.extrapolated ? 1 : 0);
+      columns->add_lat_deg(g.lat_deg);
+      columns->add_lon_deg(g.lon_deg);
+      columns->add_alt_m(g.alt_m);
+      columns->add_x_lidar_m(ok ? loc.p_lidar_m.x() : kNan);
+      columns->add_y_lidar_m(ok ? loc.p_lidar_m.y() : kNan);
+      columns->add_z_lidar_m(ok ? loc.p_lidar_m.z() : kNan);
+      columns->add_range_m(ok ? loc.range_m : kNan);
+      columns->add_horizontal_error_95_m(ok ? bound_m : kNan);
+      if (covariance) {
+        columns->add_cov_east_east_m2(has_covariance ? h(0, 0) : kNan);
+        columns->add_cov_east_north_m2(has_covariance ? h(0, 1) : kNan);
+        columns->add_cov_north_north_m2(has_covariance ? h(1, 1) : kNan);
+      }
+      continue;
+    }
     v1::Location* out = resp->add_locations();
     out->set_status(ToProto(loc.status));
-    if (loc.status != LocateStatus::kOk) continue;
-    const GeodeticPoint g = (*entry)->georeference->ToWgs84(loc.p_lidar_m);
+    if (!ok) continue;
     out->mutable_wgs84()->set_lat_deg(g.lat_deg);
     out->mutable_wgs84()->set_lon_deg(g.lon_deg);
     out->mutable_wgs84()->set_alt_m(g.alt_m);
@@ -1520,19 +1590,12 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
     out->mutable_point_lidar()->set_z_m(loc.p_lidar_m.z());
     out->set_range_m(loc.range_m);
     out->set_extrapolated(loc.extrapolated);
-    if (!loc.covariance_lidar_m2.isZero(0)) {
-      // The bound is the 95% radius of this covariance (LidarGeoreference::HorizontalBound95M),
-      // taken from it here so that it is computed once.
-      const Eigen::Matrix2d h =
-          (*entry)->georeference->HorizontalCovarianceEnuM2(loc.covariance_lidar_m2);
-      const double bound_m = RadialError95(h);
-      out->set_horizontal_error_95_m(bound_m);
-      if (req.include_horizontal_covariance() && std::isfinite(bound_m)) {
-        v1::HorizontalCovariance* cov = out->mutable_horizontal_covariance_enu();
-        cov->set_east_east_m2(h(0, 0));
-        cov->set_east_north_m2(h(0, 1));
-        cov->set_north_north_m2(h(1, 1));
-      }
+    if (estimated) out->set_horizontal_error_95_m(bound_m);
+    if (has_covariance) {
+      v1::HorizontalCovariance* cov = out->mutable_horizontal_covariance_enu();
+      cov->set_east_east_m2(h(0, 0));
+      cov->set_east_north_m2(h(0, 1));
+      cov->set_north_north_m2(h(1, 1));
     }
   }
   if ((*entry)->table != nullptr && (*entry)->table->damaged()) {

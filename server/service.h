@@ -8,6 +8,7 @@
 // Heavy steps (intrinsics, extrinsics, road fit, mapper training) run on a worker pool so that
 // gRPC's callback threads stay free for locate and read calls. core/ errors (absl::Status) map to
 // gRPC codes one to one.
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
@@ -184,6 +185,10 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
     return n > options_.inline_locate_pixels && n <= options_.max_pixels_per_request
                ? Lane::kLargeLocate
                : Lane::kInline;
+  }
+  // A PixelToWGS84 request's pixels, in either of its forms (messages, or the u_px/v_px arrays).
+  static int PixelCount(const v1::PixelToWGS84Request& req) {
+    return std::max({req.pixels_size(), req.u_px_size(), req.v_px_size()});
   }
   // Runs `fn` in its lane, finishes the call, logs one line.
   grpc::ServerUnaryReactor* Run(grpc::CallbackServerContext* ctx, const char* rpc,

@@ -1044,6 +1044,41 @@ TEST_F(ServiceTest, BadRequestTable) {
          return service_->DoPixelToWGS84(req, &resp);
        },
        absl::StatusCode::kInvalidArgument, "pixels[0].u_px"},
+      {"PixelToWGS84 u_px/v_px NaN",
+       [this, nan] {
+         v1::PixelToWGS84Request req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.add_u_px(1);
+         req.add_v_px(2);
+         req.add_u_px(3);
+         req.add_v_px(nan);
+         v1::PixelToWGS84Response resp;
+         return service_->DoPixelToWGS84(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "v_px[1]: not finite"},
+      {"PixelToWGS84 u_px and v_px of two lengths",
+       [this] {
+         v1::PixelToWGS84Request req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.add_u_px(1);
+         v1::PixelToWGS84Response resp;
+         return service_->DoPixelToWGS84(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "u_px, v_px: 1 and 0 values"},
+      {"PixelToWGS84 pixels both ways",
+       [this] {
+         v1::PixelToWGS84Request req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.add_u_px(1);
+         req.add_v_px(1);
+         req.add_pixels();
+         v1::PixelToWGS84Response resp;
+         return service_->DoPixelToWGS84(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "not both"},
       {"PixelToWGS84 before TrainMapper",
        [this] {
          v1::PixelToWGS84Request req;
@@ -1184,6 +1219,14 @@ TEST_F(ServiceTest, LimitsNameThemselves) {
   px.set_camera_id("cam-1");
   for (int i = 0; i < 3; ++i) px.add_pixels();
   v1::PixelToWGS84Response pr;
+  v1::PixelToWGS84Request packed;  // the same limit for pixels sent as two arrays
+  packed.set_site_id("s1");
+  packed.set_camera_id("cam-1");
+  for (int i = 0; i < 3; ++i) {
+    packed.add_u_px(i);
+    packed.add_v_px(i);
+  }
+  v1::PixelToWGS84Response packed_resp;
   v1::FitRoadRequest fit;
   fit.set_site_id("s1");
   fit.set_lidar_id("lidar-1");
@@ -1207,6 +1250,7 @@ TEST_F(ServiceTest, LimitsNameThemselves) {
   v1::GeoreferenceResponse gr;
   const std::pair<absl::Status, const char*> cases[] = {
       {limited.DoPixelToWGS84(px, &pr), "max_pixels_per_request"},
+      {limited.DoPixelToWGS84(packed, &packed_resp), "max_pixels_per_request"},
       {limited.DoFitRoad(fit, &fr), "max_points_per_request"},
       {limited.DoCalibrateIntrinsics(ci, &cr), "max_images_per_request"},
       {limited.DoSolveExtrinsics(se, &sr), "max_correspondences_per_request"},

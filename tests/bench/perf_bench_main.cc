@@ -323,17 +323,25 @@ int OverGrpc(const Site& site, const std::string& work) {
     grpc::health::v1::HealthCheckResponse resp;
     return stub->Check(&ctx, req, &resp).ok();
   };
-  auto locate_n = [&](size_t n, bool with_covariance = false) {
-    return [&, n, with_covariance](const std::shared_ptr<grpc::Channel>& ch) {
+  // kColumns: the pixels as the u_px/v_px arrays and the answers as the response's columns.
+  enum class Form { kMessages, kWithCovariance, kColumns };
+  auto locate_n = [&](size_t n, Form form = Form::kMessages) {
+    return [&, n, form](const std::shared_ptr<grpc::Channel>& ch) {
       thread_local std::unique_ptr<v1::CalibrationService::Stub> stub;
       thread_local grpc::Channel* bound = nullptr;
       if (bound != ch.get()) stub = v1::CalibrationService::NewStub(ch), bound = ch.get();
       v1::PixelToWGS84Request req;
       req.set_site_id(site_id);
       req.set_camera_id(cam);
-      req.set_include_horizontal_covariance(with_covariance);
+      req.set_include_horizontal_covariance(form == Form::kWithCovariance);
+      req.set_columns(form == Form::kColumns);
       for (size_t k = 0; k < n; ++k) {
         const Eigen::Vector2d& p = site.road_pixels[next++ % site.road_pixels.size()];
+        if (form == Form::kColumns) {
+          req.add_u_px(p.x());
+          req.add_v_px(p.y());
+          continue;
+        }
         v1::Pixel* px = req.add_pixels();
         px->set_u_px(p.x());
         px->set_v_px(p.y());
@@ -342,6 +350,10 @@ int OverGrpc(const Site& site, const std::string& work) {
       ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(30));
       v1::PixelToWGS84Response resp;
       const grpc::Status s = stub->PixelToWGS84(&ctx, req, &resp);
+      if (form == Form::kColumns) {
+        return s.ok() && resp.columns().status().size() == n &&
+               resp.columns().status()[0] == v1::LOCATION_STATUS_OK;
+      }
       return s.ok() && resp.locations_size() == static_cast<int>(n) &&
              resp.locations(0).status() == v1::LOCATION_STATUS_OK;
     };
@@ -361,24 +373,29 @@ int OverGrpc(const Site& site, const std::string& work) {
                          h.qps, l.qps, 100 * l.qps / h.qps, h.p50_ms, h.p99_ms, l.p50_ms, l.p99_ms,
                          h.errors + l.errors));
   }
-  // With the horizontal covariance asked for, against the same calls without it: each measured
-  // twice, alternating, the better kept (the first large calls also warm the allocators).
+  // With the horizontal covariance asked for, and as columns, against the same calls as
+  // messages: each measured twice, alternating, the better kept (the first large calls also warm
+  // the allocators).
   Line("\nBatched PixelToWGS84, one client:\n");
-  Line("| pixels per call | calls/s | pixels/s | p50 ms | with include_horizontal_covariance: "
-       "pixels/s | ratio | errors |");
-  Line("|---|---|---|---|---|---|---|");
+  Line(
+      "| pixels per call | calls/s | pixels/s | p50 ms | with include_horizontal_covariance: "
+      "pixels/s | ratio | as columns (u_px/v_px, columns): pixels/s | ratio | errors |");
+  Line("|---|---|---|---|---|---|---|---|---|");
   for (size_t n : {size_t{1000}, size_t{100000}}) {
-    Load l, c;
+    Load l, c, k;
     int64_t errors = 0;
     for (int round = 0; round < 2; ++round) {
       const Load a = RunLoad(1, seconds, chans, locate_n(n));
-      const Load b = RunLoad(1, seconds, chans, locate_n(n, true));
+      const Load b = RunLoad(1, seconds, chans, locate_n(n, Form::kWithCovariance));
+      const Load d = RunLoad(1, seconds, chans, locate_n(n, Form::kColumns));
       if (a.qps > l.qps) l = a;
       if (b.qps > c.qps) c = b;
-      errors += a.errors + b.errors;
+      if (d.qps > k.qps) k = d;
+      errors += a.errors + b.errors + d.errors;
     }
-    Line(absl::StrFormat("| %zu | %.1f | %.3g | %.2f | %.3g | %.0f%% | %d |", n, l.qps, l.qps * n,
-                         l.p50_ms, c.qps * n, 100 * c.qps / l.qps, errors));
+    Line(absl::StrFormat("| %zu | %.1f | %.3g | %.2f | %.3g | %.0f%% | %.3g | %.0f%% | %d |", n,
+                         l.qps, l.qps * n, l.p50_ms, c.qps * n, 100 * c.qps / l.qps, k.qps * n,
+                         100 * k.qps / l.qps, errors));
   }
   Line("");
   server.Stop();

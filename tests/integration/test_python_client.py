@@ -160,8 +160,17 @@ def test_a_bound_not_estimated_is_none_not_zero():
         loc.status = pb.LOCATION_STATUS_OK
         loc.wgs84.lat_deg, loc.wgs84.lon_deg = 48.1, 11.6
         loc.horizontal_error_95_m = bound
+    columns = pb.PixelToWGS84Response()
+    col = columns.columns
+    col.status = bytes([pb.LOCATION_STATUS_OK] * 3)
+    col.extrapolated = bytes(3)
+    for field in (col.lat_deg, col.lon_deg, col.alt_m, col.x_lidar_m, col.y_lidar_m,
+                  col.z_lidar_m, col.range_m):
+        field.extend([1.0] * 3)
+    col.horizontal_error_95_m.extend([0.0, 0.42, math.inf])
     with roadcalib.Client("127.0.0.1:1") as client:
         client.pixel_to_wgs84_raw = lambda *args, **kwargs: resp
+        client.pixel_to_wgs84_columns_raw = lambda *args, **kwargs: columns
         locs = client.pixel_to_wgs84("s", "c", [(1.0, 2.0)] * 3)
         arrays = client.pixel_to_wgs84_array("s", "c", [[1.0, 2.0]] * 3)
     assert [l.horizontal_error_95_m for l in locs] == [None, 0.42, math.inf]
@@ -189,13 +198,20 @@ def test_numpy_arrays_in_and_out(live):
         assert np.array_equal(plain["lat_deg"], got["lat_deg"], equal_nan=True)
         ok = got["status"] == pb.LOCATION_STATUS_OK
         # The same answers as the per-pixel API, NaN where not located.
+        # (The array API's answers come as the response's columns, the per-pixel API's as
+        # Location messages: two encodings of the server's answers, compared field by field.)
         for i, loc in enumerate(scalar):
             assert (loc.status == "ok") == bool(ok[i])
             if loc.status == "ok":
                 assert got["lat_deg"][i] == loc.lat_deg and got["lon_deg"][i] == loc.lon_deg
+                assert got["alt_m"][i] == loc.alt_m and got["range_m"][i] == loc.range_m
+                assert tuple(got["xyz_lidar_m"][i]) == (loc.x_lidar_m, loc.y_lidar_m, loc.z_lidar_m)
+                assert bool(got["extrapolated"][i]) == loc.extrapolated
                 assert got["horizontal_error_95_m"][i] == loc.horizontal_error_95_m
                 cov = np.array(loc.horizontal_covariance_enu_m2)
                 assert (got["horizontal_covariance_enu_m2"][i] == cov).all()
+        assert got["extrapolated"].any() and not got["extrapolated"][~ok].any()
+        assert np.isnan(got["range_m"][~ok]).all() and np.isnan(got["xyz_lidar_m"][~ok]).all()
         assert np.isnan(got["lat_deg"][~ok]).all()
         assert got["xyz_lidar_m"].shape == (len(truth), 3)
         assert got["horizontal_covariance_enu_m2"].shape == (len(truth), 2, 2)
@@ -225,11 +241,13 @@ def test_error_codes(live):
 
         uv = np.full((250, 2), [960.0, 900.0])
         uv[230, 1] = float("inf")
-        for locate in (client.pixel_to_wgs84, client.pixel_to_wgs84_array):
+        # (The array API sends the pixels as two arrays, which the server names.)
+        for locate, name in ((client.pixel_to_wgs84, "pixels[230].v_px"),
+                             (client.pixel_to_wgs84_array, "v_px[230]")):
             with pytest.raises(roadcalib.RpcError) as e:
                 locate("py-site", "cam-1", uv.tolist(), batch_size=100)
             assert e.value.code == "INVALID_ARGUMENT"
-            assert e.value.message.startswith("pixels[230].v_px"), e.value.message
+            assert e.value.message.startswith(name), e.value.message
         # Any iterable will do, a generator included.
         gen = client.pixel_to_wgs84("py-site", "cam-1", ((960.0, 900.0 + k) for k in range(3)))
         assert len(gen) == 3
@@ -424,7 +442,8 @@ def test_large_calls_are_split_under_the_server_limit(live, tmp_path):
             for name in ("PixelToWGS84", "WGS84ToPixel"):
                 method = getattr(stub, name)
                 setattr(stub, name, lambda req, _m=method, _n=name, **kw: (
-                    calls.append((_n, len(req.pixels) if _n == "PixelToWGS84" else len(req.points)))
+                    calls.append((_n, len(req.pixels) + len(req.u_px) if _n == "PixelToWGS84"
+                               else len(req.points)))
                     or _m(req, **kw)))
             split = client.wgs84_to_pixel_array("py-site", "cam-1", lla, batch_size=250)
             assert calls == [("WGS84ToPixel", 250), ("WGS84ToPixel", len(lla) - 250)]
@@ -507,7 +526,7 @@ def test_a_recalibration_between_batches_is_not_mixed(live):
             return sent
 
         cases = [
-            ("pixel_to_wgs84_raw",
+            ("pixel_to_wgs84_columns_raw",
              lambda: client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=100)),
             ("pixel_to_wgs84_raw",
              lambda: client.pixel_to_wgs84("py-site", "cam-1", uv.tolist(), batch_size=100)),
@@ -535,7 +554,7 @@ def test_a_recalibration_between_batches_is_not_mixed(live):
             # Called again, one georeference answers it all.
             again = call()
             assert again.versions == err.other and again.mapper_stale is False
-            if name == "pixel_to_wgs84_raw" and isinstance(again, dict):
+            if name == "pixel_to_wgs84_columns_raw":
                 moved = [
                     horizontal_error_m(a, b, c, d)
                     for a, b, c, d in zip(before["lat_deg"][ok], before["lon_deg"][ok],
@@ -557,6 +576,18 @@ def test_versions_with_every_result_and_no_mixing(monkeypatch):
             resp.locations.add(status=pb.LOCATION_STATUS_OFF_ROAD)
         return resp
 
+    def column_response(n, mapper, geo, stale=False):
+        resp = pb.PixelToWGS84Response(
+            mapper_version=mapper, georeference_version=geo, mapper_stale=stale
+        )
+        resp.columns.status = bytes([pb.LOCATION_STATUS_OFF_ROAD] * n)
+        resp.columns.extrapolated = bytes(n)
+        for field in (resp.columns.lat_deg, resp.columns.lon_deg, resp.columns.alt_m,
+                      resp.columns.x_lidar_m, resp.columns.y_lidar_m, resp.columns.z_lidar_m,
+                      resp.columns.range_m, resp.columns.horizontal_error_95_m):
+            field.extend([math.nan] * n)
+        return resp
+
     def point_response(n, mapper, geo, stale=False):
         resp = pb.WGS84ToPixelResponse(
             mapper_version=mapper, georeference_version=geo, mapper_stale=stale
@@ -569,7 +600,7 @@ def test_versions_with_every_result_and_no_mixing(monkeypatch):
         for raw, make, call in (
             ("pixel_to_wgs84_raw", pixel_response,
              lambda b: client.pixel_to_wgs84("s", "c", [(1.0, 2.0)] * 5, batch_size=b)),
-            ("pixel_to_wgs84_raw", pixel_response,
+            ("pixel_to_wgs84_columns_raw", column_response,
              lambda b: client.pixel_to_wgs84_array("s", "c", np.ones((5, 2)), batch_size=b)),
             ("wgs84_to_pixel_raw", point_response,
              lambda b: client.wgs84_to_pixel("s", "c", [(48.0, 11.0, 500.0)] * 5, batch_size=b)),

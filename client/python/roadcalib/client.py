@@ -155,7 +155,7 @@ def _as_sequence(items):
 
 
 # The item a locate call's INVALID_ARGUMENT names first: "pixels[7].u_px: not finite".
-_ITEM_INDEX = re.compile(r"\b(pixels|points)\[(\d+)\]")
+_ITEM_INDEX = re.compile(r"\b(pixels|points|u_px|v_px)\[(\d+)\]")
 
 
 class _Batches:
@@ -543,6 +543,26 @@ class Client:
             req.pixels.add(u_px=float(u), v_px=float(v))
         return self._call(self.stub.PixelToWGS84, req, read=True)
 
+    def pixel_to_wgs84_columns_raw(
+        self,
+        site_id: str,
+        camera_id: str,
+        u_px: Iterable[float],
+        v_px: Iterable[float],
+        include_covariance: bool = False,
+    ) -> pb.PixelToWGS84Response:
+        """One PixelToWGS84 RPC, not split, with the pixels as two arrays (numpy arrays or
+        sequences of floats) and the answers in the response's ``columns``."""
+        req = pb.PixelToWGS84Request(
+            site_id=site_id,
+            camera_id=camera_id,
+            include_horizontal_covariance=include_covariance,
+            columns=True,
+        )
+        req.u_px.extend(u_px)
+        req.v_px.extend(v_px)
+        return self._call(self.stub.PixelToWGS84, req, read=True)
+
     def wgs84_to_pixel_raw(
         self,
         site_id: str,
@@ -641,7 +661,10 @@ class Client:
         ``extrapolated`` (bool), ``horizontal_error_95_m`` (NaN where not estimated: learned
         mappers) and ``horizontal_covariance_enu_m2`` (N, 2, 2; east, north; NaN where not
         estimated or not asked for with ``include_covariance``). Positions are NaN where the
-        status is not ok. A non-finite pixel is an ``RpcError`` INVALID_ARGUMENT naming it.
+        status is not ok. A non-finite pixel is an ``RpcError`` INVALID_ARGUMENT naming it
+        (``u_px[i]`` or ``v_px[i]``, i its row in ``uv_px``). The pixels and the answers travel
+        as packed arrays (the request's ``u_px``/``v_px``, the response's ``columns``), which
+        convert to numpy several times faster than per-pixel messages.
         Sent in batches of ``batch_size`` pixels; the dict's ``versions`` and ``mapper_stale``
         attributes and the ``VersionMismatchError`` rule are pixel_to_wgs84's.
         """
@@ -664,29 +687,41 @@ class Client:
         )
         batches = _Batches(self, "pixel_to_wgs84_array", n, batch_size)
         for start, stop in batches.ranges:
-            chunk = uv[start:stop]
+            # The pixels and the answers as packed arrays (the request's u_px/v_px and columns):
+            # converted in C, not an element at a time.
             resp = batches.send(
                 start,
-                lambda: self.pixel_to_wgs84_raw(
-                    site_id, camera_id, chunk.tolist(), include_covariance
+                lambda: self.pixel_to_wgs84_columns_raw(
+                    site_id, camera_id, uv[start:stop, 0], uv[start:stop, 1], include_covariance
                 ),
             )
             batches.answered((start, stop), resp)
-            for k, loc in enumerate(resp.locations):
-                i = start + k
-                out["status"][i] = loc.status
-                if loc.status != pb.LOCATION_STATUS_OK:
-                    continue
-                out["lat_deg"][i] = loc.wgs84.lat_deg
-                out["lon_deg"][i] = loc.wgs84.lon_deg
-                out["alt_m"][i] = loc.wgs84.alt_m
-                out["xyz_lidar_m"][i] = (loc.point_lidar.x_m, loc.point_lidar.y_m, loc.point_lidar.z_m)
-                out["range_m"][i] = loc.range_m
-                out["extrapolated"][i] = loc.extrapolated
-                out["horizontal_error_95_m"][i] = _bound(loc.horizontal_error_95_m, np.nan)
-                if loc.HasField("horizontal_covariance_enu"):
-                    cov = _covariance(loc.horizontal_covariance_enu)
-                    out["horizontal_covariance_enu_m2"][i] = cov
+            col = resp.columns
+            if len(col.status) != stop - start:
+                raise RpcError(
+                    "INTERNAL",
+                    f"PixelToWGS84 answered {len(col.status)} of {stop - start} pixels in columns "
+                    "(a server that predates them?)",
+                    self.last_request_id,
+                )
+            out["status"][start:stop] = np.frombuffer(col.status, dtype=np.uint8)
+            out["extrapolated"][start:stop] = np.frombuffer(col.extrapolated, dtype=np.uint8) != 0
+            for key, field in (("lat_deg", col.lat_deg), ("lon_deg", col.lon_deg),
+                               ("alt_m", col.alt_m), ("range_m", col.range_m)):
+                out[key][start:stop] = np.array(field, dtype=np.float64)
+            for axis, field in enumerate((col.x_lidar_m, col.y_lidar_m, col.z_lidar_m)):
+                out["xyz_lidar_m"][start:stop, axis] = np.array(field, dtype=np.float64)
+            bound = np.array(col.horizontal_error_95_m, dtype=np.float64)
+            bound[bound == 0] = np.nan  # not estimated (a learned mapper)
+            out["horizontal_error_95_m"][start:stop] = bound
+            if include_covariance:
+                ee, en, nn = (np.array(f, dtype=np.float64) for f in
+                              (col.cov_east_east_m2, col.cov_east_north_m2, col.cov_north_north_m2))
+                cov = out["horizontal_covariance_enu_m2"]
+                cov[start:stop, 0, 0] = ee
+                cov[start:stop, 0, 1] = en
+                cov[start:stop, 1, 0] = en
+                cov[start:stop, 1, 1] = nn
         return batches.result(out)
 
     def wgs84_to_pixel_array(
