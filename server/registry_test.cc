@@ -45,6 +45,17 @@ long ResidentKb(const void* p) {
   return -1;
 }
 
+// Flips a byte near the end of a file (the payload: its checksum no longer matches).
+void FlipByteNearTheEnd(const std::string& path) {
+  std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
+  f.seekg(static_cast<std::streamoff>(fs::file_size(path) - 2));
+  char c;
+  f.read(&c, 1);
+  f.seekp(static_cast<std::streamoff>(fs::file_size(path) - 2));
+  c ^= 0x20;
+  f.write(&c, 1);
+}
+
 class RegistryTest : public ::testing::Test {
  protected:
   void SetUp() override {
@@ -240,15 +251,7 @@ TEST_F(RegistryTest, DetectsCorruptionAndNamesTheArtifact) {
   ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("ok")).ok());
   const std::string path = root_ + "/sites/site-1/site/_/v00000000000000000001.rca";
   ASSERT_TRUE(fs::exists(path));
-  {
-    std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
-    f.seekp(static_cast<std::streamoff>(fs::file_size(path) - 2));
-    char c;
-    f.read(&c, 1);
-    f.seekp(static_cast<std::streamoff>(fs::file_size(path) - 2));
-    c ^= 0x20;
-    f.write(&c, 1);
-  }
+  FlipByteNearTheEnd(path);
   auto r = (*reg)->Read("site-1", v1::ARTIFACT_KIND_SITE, "", 1);
   ASSERT_TRUE(absl::IsDataLoss(r.status())) << r.status();
   EXPECT_NE(r.status().message().find("sites/site-1/site/_/v00000000000000000001.rca"),
@@ -545,17 +548,6 @@ TEST_F(RegistryTest, SurvivesWritersKilledMidPublish) {
   EXPECT_GE(seen, static_cast<uint64_t>(kKills));  // each writer published before its kill
   std::printf("%d kills, %llu versions published, all complete\n", kKills,
               static_cast<unsigned long long>(seen));
-}
-
-// Flips a byte near the end of a file (the payload: its checksum no longer matches).
-void FlipByteNearTheEnd(const std::string& path) {
-  std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
-  f.seekg(static_cast<std::streamoff>(fs::file_size(path) - 2));
-  char c;
-  f.read(&c, 1);
-  f.seekp(static_cast<std::streamoff>(fs::file_size(path) - 2));
-  c ^= 0x20;
-  f.write(&c, 1);
 }
 
 void SetAge(const std::string& path, std::chrono::seconds age) {
