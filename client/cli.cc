@@ -1573,6 +1573,16 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
         out << absl::StrFormat("%-32s %9d %6d %7d %10s\n", site, r->removed_versions_size(),
                                r->kept_versions(), r->removed_blob_sha256_size(),
                                mb(r->freed_bytes()));
+        if (dry_run) {
+          for (const v1::ArtifactRef& ref : r->removed_versions()) {
+            out << absl::StrFormat("  would remove %s%s v%d\n", KindName(ref.kind()),
+                                   ref.sensor_id().empty() ? "" : " of " + ref.sensor_id(),
+                                   ref.version());
+          }
+          for (const std::string& sha : r->removed_blob_sha256()) {
+            out << "  would remove pixel table " << sha << "\n";
+          }
+        }
         if (!r->blobs_kept_reason().empty()) {
           out << "  " << site << ": " << r->blobs_kept_reason() << "\n";
         }

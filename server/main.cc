@@ -369,13 +369,20 @@ int main(int argc, char** argv) {
   bool draining = false;  // guarded by health_mu: once set, nothing makes the server SERVING
   std::thread registry_watch([&] {
     bool serving = true;
-    for (;;) {
+    for (int tick = 1;; ++tick) {
       {
         absl::MutexLock lock(&health_mu);
         if (health_mu.AwaitWithTimeout(absl::Condition(&draining), absl::Seconds(1))) return;
       }
       // Outside the lock: a stat() hung on a network mount must not hold up the drain.
       const absl::Status root = (*registry)->CheckRoot();
+      // Once a minute: a pixel table a prune removed frees its space once no cache maps it.
+      if (tick % 60 == 0 && root.ok()) {
+        if (const int dropped = service.DropLocatorsOfRemovedTables(); dropped > 0) {
+          LogEvent("info", absl::StrCat("dropped ", dropped,
+                                        " cached locator(s) whose pixel table was removed"));
+        }
+      }
       absl::MutexLock lock(&health_mu);
       if (draining) return;
       if (root.ok() == serving) continue;

@@ -181,8 +181,10 @@ absl::StatusOr<std::string> ReadFile(const std::string& path) {
   return data;
 }
 
-// Directory entries (names only), NOT_FOUND-free: a missing directory is empty.
-absl::StatusOr<std::vector<std::string>> ListDir(const std::string& path) {
+// Directory entries (names only), NOT_FOUND-free: a missing directory is empty. With
+// regular_files_only, only regular files (not a directory or link an operator named like one).
+absl::StatusOr<std::vector<std::string>> ListDir(const std::string& path,
+                                                 bool regular_files_only = false) {
   std::vector<std::string> names;
   DIR* dir = ::opendir(path.c_str());
   if (dir == nullptr) {
@@ -191,6 +193,13 @@ absl::StatusOr<std::vector<std::string>> ListDir(const std::string& path) {
   }
   while (dirent* e = ::readdir(dir)) {
     if (e->d_name[0] == '.') continue;
+    if (regular_files_only && e->d_type != DT_REG) {
+      struct stat st;
+      if (e->d_type != DT_UNKNOWN || ::lstat((path + "/" + e->d_name).c_str(), &st) != 0 ||
+          !S_ISREG(st.st_mode)) {
+        continue;
+      }
+    }
     names.emplace_back(e->d_name);
   }
   ::closedir(dir);
@@ -502,7 +511,9 @@ absl::StatusOr<v1::StoredArtifact> Registry::Read(const std::string& site_id, v1
 absl::StatusOr<std::vector<uint64_t>> Registry::ListVersions(const std::string& site_id,
                                                              v1::ArtifactKind kind,
                                                              const std::string& sensor_id) const {
-  absl::StatusOr<std::vector<std::string>> names = ListDir(SensorDir(site_id, kind, sensor_id));
+  // A directory named like a version is not one (and would otherwise be "the latest").
+  absl::StatusOr<std::vector<std::string>> names =
+      ListDir(SensorDir(site_id, kind, sensor_id), /*regular_files_only=*/true);
   if (!names.ok()) return names.status();
   std::vector<uint64_t> versions;
   for (const std::string& name : *names) {
@@ -706,7 +717,8 @@ uint64_t TreeBytes(const std::string& path) {
   return bytes;
 }
 
-// DeleteSite's time, "%Y%m%dT%H%M%E6SZ" (absl::ParseTime's %Y would take all eight digits).
+// DeleteSite's time, "%Y%m%dT%H%M%E6SZ" (absl::ParseTime's %Y would take all eight digits); any
+// other form is not DeleteSite's.
 std::optional<absl::Time> ParseTrashTime(absl::string_view t) {
   if (t.size() < 16 || t[8] != 'T' || t.back() != 'Z') return std::nullopt;
   auto number = [&](size_t at, size_t n, int* out) {
@@ -724,18 +736,15 @@ std::optional<absl::Time> ParseTrashTime(absl::string_view t) {
     return std::nullopt;  // not a date (month 13, second 61)
   }
   absl::Time time = absl::FromCivil(civil, absl::UTCTimeZone());
-  absl::string_view fraction = t.substr(15, t.size() - 16);
-  if (!fraction.empty()) {
-    if (fraction[0] != '.' || fraction.size() < 2 || fraction.size() > 10 ||
-        !std::all_of(fraction.begin() + 1, fraction.end(), absl::ascii_isdigit)) {
-      return std::nullopt;
-    }
-    int64_t nanos = 0;
-    for (size_t i = 1; i < 10; ++i)
-      nanos = nanos * 10 + (i < fraction.size() ? fraction[i] - '0' : 0);
-    time += absl::Nanoseconds(nanos);
+  // Microseconds, as DeleteSite writes them.
+  const absl::string_view fraction = t.substr(15, t.size() - 16);
+  if (fraction.size() != 7 || fraction[0] != '.' ||
+      !std::all_of(fraction.begin() + 1, fraction.end(), absl::ascii_isdigit)) {
+    return std::nullopt;
   }
-  return time;
+  int64_t micros = 0;
+  for (size_t i = 1; i < fraction.size(); ++i) micros = micros * 10 + (fraction[i] - '0');
+  return time + absl::Microseconds(micros);
 }
 
 absl::Status FilesystemStatus(absl::string_view what, const std::string& path,
@@ -752,22 +761,42 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
   if (absl::Status s = options.Validate(); !s.ok()) return s;
   if (absl::Status s = CheckRoot(); !s.ok()) return s;
   if (absl::Status s = RequireSiteDirectory(site_id); !s.ok()) return s;
+  // The site's directory as it was when the prune began: one deleted (and perhaps created again
+  // under the same id) meanwhile is not this prune's to remove from.
+  struct stat site_st;
+  if (::stat(SiteDir(site_id).c_str(), &site_st) != 0)
+    return ErrnoStatus("cannot stat", SiteDir(site_id));
+  auto same_site = [&]() -> absl::Status {
+    struct stat now;
+    if (::stat(SiteDir(site_id).c_str(), &now) == 0 && now.st_ino == site_st.st_ino &&
+        now.st_dev == site_st.st_dev) {
+      return absl::OkStatus();
+    }
+    return absl::AbortedError(
+        absl::StrCat("site '", site_id,
+                     "' was deleted or replaced while it was pruned: nothing more was removed"));
+  };
   using Key = std::tuple<int, std::string, uint64_t>;  // kind, sensor, version
   auto path_of = [&](const Key& k) {
     return SensorDir(site_id, static_cast<v1::ArtifactKind>(std::get<0>(k)), std::get<1>(k)) + "/" +
            VersionFileName(std::get<2>(k));
   };
-  std::set<Key> kept, candidates;
+  std::set<Key> kept, candidates, gone;
   std::set<std::string> tables;  // blobs a kept mapper version names
   std::string tables_unknown;    // why not every kept mapper version's table is known
   std::vector<Key> pins;         // versions kept versions were derived from, to follow
-  // Reads a version that stays, queueing what it was derived from and noting its table.
+  std::map<std::string, bool> table_intact;  // by SHA-256, each read once
+  // Reads a version that stays, queueing what it was derived from and noting its table. A mapper
+  // whose table is missing or damaged cannot locate, so it counts as damaged too.
   enum class Found { kIntact, kDamaged, kGone };
   auto follow = [&](const Key& k) -> absl::StatusOr<Found> {
     const auto kind = static_cast<v1::ArtifactKind>(std::get<0>(k));
     absl::StatusOr<v1::StoredArtifact> art = Read(site_id, kind, std::get<1>(k), std::get<2>(k));
     if (!art.ok()) {
-      if (absl::IsNotFound(art.status())) return Found::kGone;  // pruned before, or never there
+      if (absl::IsNotFound(art.status())) {  // pruned before, or never there
+        gone.insert(k);
+        return Found::kGone;
+      }
       if (!absl::IsDataLoss(art.status())) return art.status();
       if (kind == v1::ARTIFACT_KIND_MAPPER && tables_unknown.empty()) {
         tables_unknown =
@@ -781,48 +810,72 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
         pins.emplace_back(ref.kind(), ref.sensor_id(), ref.version());
       }
     }
-    if (art->has_mapper() && !art->mapper().pixel_table_sha256().empty()) {
-      tables.insert(art->mapper().pixel_table_sha256());
+    if (!art->has_mapper() || art->mapper().pixel_table_sha256().empty()) return Found::kIntact;
+    const std::string& sha = art->mapper().pixel_table_sha256();
+    tables.insert(sha);
+    auto [it, first] = table_intact.emplace(sha, false);
+    if (first) {
+      absl::StatusOr<std::shared_ptr<const MappedBlob>> blob = MapBlob(site_id, sha);
+      if (!blob.ok() && !absl::IsDataLoss(blob.status())) return blob.status();
+      it->second = blob.ok();
     }
-    return Found::kIntact;
+    return it->second ? Found::kIntact : Found::kDamaged;
   };
-  for (v1::ArtifactKind kind : kAllKinds) {
-    absl::StatusOr<std::vector<std::string>> sensors = ListSensors(site_id, kind);
-    if (!sensors.ok()) return sensors.status();
-    for (const std::string& dir_name : *sensors) {
-      const std::string sensor = dir_name == kSiteSensor ? "" : dir_name;
-      absl::StatusOr<std::vector<uint64_t>> versions = ListVersions(site_id, kind, sensor);
-      if (!versions.ok()) return versions.status();
-      uint32_t intact = 0;
-      for (auto v = versions->rbegin(); v != versions->rend(); ++v) {
-        const Key k(kind, sensor, *v);
-        if (intact >= options.keep_versions) {
-          candidates.insert(k);
-          continue;
+  auto follow_pins = [&]() -> absl::Status {
+    while (!pins.empty()) {
+      const Key k = pins.back();
+      pins.pop_back();
+      if (!kept.insert(k).second) continue;
+      candidates.erase(k);
+      if (absl::StatusOr<Found> found = follow(k); !found.ok()) return found.status();
+    }
+    return absl::OkStatus();
+  };
+  // Lists every version of the site, newest first per artifact. The first pass sorts them into
+  // kept and candidates; the second keeps what was published since the first.
+  auto scan = [&](bool first_pass) -> absl::Status {
+    for (v1::ArtifactKind kind : kAllKinds) {
+      absl::StatusOr<std::vector<std::string>> sensors = ListSensors(site_id, kind);
+      if (!sensors.ok()) return sensors.status();
+      for (const std::string& dir_name : *sensors) {
+        const std::string sensor = dir_name == kSiteSensor ? "" : dir_name;
+        absl::StatusOr<std::vector<uint64_t>> versions = ListVersions(site_id, kind, sensor);
+        if (!versions.ok()) return versions.status();
+        uint32_t intact = 0;
+        for (auto v = versions->rbegin(); v != versions->rend(); ++v) {
+          const Key k(kind, sensor, *v);
+          if (!first_pass) {
+            // Published since the first pass: it stays, and so does what it came from.
+            if (kept.count(k) || candidates.count(k)) continue;
+          } else if (intact >= options.keep_versions) {
+            candidates.insert(k);
+            continue;
+          }
+          kept.insert(k);
+          absl::StatusOr<Found> found = follow(k);
+          if (!found.ok()) return found.status();
+          // A damaged version stays but does not count: the next older one stays too.
+          if (*found == Found::kIntact) ++intact;
         }
-        kept.insert(k);
-        absl::StatusOr<Found> found = follow(k);
-        if (!found.ok()) return found.status();
-        // A damaged version stays but does not count: the next older one stays too.
-        if (*found == Found::kIntact) ++intact;
       }
     }
-  }
-  while (!pins.empty()) {
-    const Key k = pins.back();
-    pins.pop_back();
-    if (!kept.insert(k).second) continue;
-    candidates.erase(k);
-    if (absl::StatusOr<Found> found = follow(k); !found.ok()) return found.status();
-  }
+    return follow_pins();
+  };
+  if (absl::Status s = scan(true); !s.ok()) return s;
+  // Again, just before removing: a step that published meanwhile names its inputs and its table.
+  if (absl::Status s = scan(false); !s.ok()) return s;
+  if (absl::Status s = same_site(); !s.ok()) return s;
+
   PruneReport report;
-  report.kept_versions = kept.size();
+  for (const Key& k : kept) report.kept_versions += gone.count(k) ? 0 : 1;
   std::set<std::string> touched_dirs;
   for (const Key& k : candidates) {
     const std::string path = path_of(k);
     struct stat st;
-    if (::lstat(path.c_str(), &st) != 0) continue;  // another pruner took it
+    // Gone (another pruner took it), or not a version file at all: left alone.
+    if (::lstat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) continue;
     if (!options.dry_run) {
+      if (absl::Status s = same_site(); !s.ok()) return s;
       if (::unlink(path.c_str()) != 0) {
         if (errno == ENOENT) continue;
         return ErrnoStatus("cannot remove", path);
@@ -838,27 +891,16 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
   }
   for (const std::string& dir : touched_dirs) (void)FsyncPath(dir, true);
 
-  // Blobs. A mapper published since the scan above names its table too: listed again here.
-  absl::StatusOr<std::vector<std::string>> mappers = ListSensors(site_id, v1::ARTIFACT_KIND_MAPPER);
-  if (!mappers.ok()) return mappers.status();
-  for (const std::string& camera : *mappers) {
-    absl::StatusOr<std::vector<uint64_t>> versions =
-        ListVersions(site_id, v1::ARTIFACT_KIND_MAPPER, camera);
-    if (!versions.ok()) return versions.status();
-    for (uint64_t v : *versions) {
-      const Key k(v1::ARTIFACT_KIND_MAPPER, camera, v);
-      if (kept.count(k) || candidates.count(k)) continue;
-      if (absl::StatusOr<Found> found = follow(k); !found.ok()) return found.status();
-    }
-  }
   if (!tables_unknown.empty()) {
     report.blobs_kept_reason = tables_unknown;
     return report;
   }
+  // A blob is removed only when no version named it at the second pass and it has not been put
+  // or touched for min_blob_age: a step that publishes after that pass renewed its table's age
+  // before it read it (PutBlob, TouchBlob), and puts it back if it went meanwhile (EnsureBlob).
   const std::string blob_dir = SiteDir(site_id) + "/blobs";
-  absl::StatusOr<std::vector<std::string>> blobs = ListDir(blob_dir);
+  absl::StatusOr<std::vector<std::string>> blobs = ListDir(blob_dir, /*regular_files_only=*/true);
   if (!blobs.ok()) return blobs.status();
-  const absl::Time young = absl::Now() - options.min_blob_age;
   bool removed_blob = false;
   for (const std::string& name : *blobs) {
     if (!absl::EndsWith(name, ".bin")) continue;
@@ -867,8 +909,9 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
     const std::string path = blob_dir + "/" + name;
     struct stat st;
     if (::lstat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) continue;
-    if (absl::FromUnixNanos(MtimeNs(st)) > young) continue;
+    if (absl::FromUnixNanos(MtimeNs(st)) > absl::Now() - options.min_blob_age) continue;
     if (!options.dry_run) {
+      if (absl::Status s = same_site(); !s.ok()) return s;
       if (::unlink(path.c_str()) != 0) {
         if (errno == ENOENT) continue;
         return ErrnoStatus("cannot remove", path);
@@ -880,6 +923,19 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
   }
   if (removed_blob) (void)FsyncPath(blob_dir, true);
   return report;
+}
+
+absl::Status Registry::EnsureBlob(const std::string& site_id, const std::string& sha256_hex,
+                                  absl::string_view bytes) {
+  if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
+  if (!IsSha256Hex(sha256_hex)) return absl::InvalidArgumentError("blob: not a SHA-256");
+  struct stat st;
+  const std::string path = SiteDir(site_id) + "/blobs/" + sha256_hex + ".bin";
+  if (::stat(path.c_str(), &st) == 0) return absl::OkStatus();
+  absl::StatusOr<std::string> put = PutBlob(site_id, bytes);
+  if (!put.ok()) return put.status();
+  if (*put != sha256_hex) return absl::InvalidArgumentError("blob: the bytes are another blob's");
+  return absl::OkStatus();
 }
 
 void Registry::TouchBlob(const std::string& site_id, const std::string& sha256_hex) const {
@@ -922,15 +978,21 @@ absl::StatusOr<Registry::PurgeReport> Registry::PurgeTrash(
     const std::string random = entry_name.substr(last + 1);
     const std::optional<absl::Time> deleted_at =
         ParseTrashTime(entry_name.substr(first + 1, last - first - 1));
+    auto lower_hex = [](char c) { return absl::ascii_isdigit(c) || (c >= 'a' && c <= 'f'); };
     if (!ValidateId(e.site_id, "site").ok() || random.size() != 8 ||
-        !std::all_of(random.begin(), random.end(), absl::ascii_isxdigit) || !deleted_at) {
+        !std::all_of(random.begin(), random.end(), lower_hex) || !deleted_at) {
       continue;
     }
     e.deleted_at = *deleted_at;
     if (!may_purge(e.site_id)) continue;
     const std::string path = dir + "/" + name;
+    // Only DeleteSite's directories: not a file or a link an operator named like one.
+    struct stat st;
+    if (::lstat(path.c_str(), &st) != 0 || !S_ISDIR(st.st_mode)) continue;
+    // Another replica's purge in progress is its own; one that has not moved for an hour was cut
+    // short (its replica stopped), and is finished here. Its entry was due already.
+    if (unfinished && absl::FromUnixNanos(MtimeNs(st)) > absl::Now() - absl::Hours(1)) continue;
     e.bytes = TreeBytes(path);
-    // An unfinished purge is finished whatever its age: its entry was already due.
     if (!unfinished && e.deleted_at >= deleted_before) {
       report.kept.push_back(std::move(e));
       continue;
@@ -1072,6 +1134,9 @@ absl::StatusOr<std::string> Registry::PutBlob(const std::string& site_id, absl::
   // Compared byte for byte in chunks: no copy of a table that may be 100 MB, and a read error
   // (a bad sector) is a damaged copy to replace, where a mapping would raise SIGBUS.
   if (const int fd = ::open(final_path.c_str(), O_RDONLY | O_CLOEXEC); fd >= 0) {
+    // Its age renewed first, before the comparison's read of it: PruneSite keeps a young blob
+    // that no version names yet (this writer's version, about to be published).
+    (void)::futimens(fd, nullptr);
     struct stat st;
     bool same = ::fstat(fd, &st) == 0 && static_cast<size_t>(st.st_size) == bytes.size();
     std::vector<char> chunk(1 << 20);
@@ -1083,12 +1148,7 @@ absl::StatusOr<std::string> Registry::PutBlob(const std::string& site_id, absl::
       at += n > 0 ? static_cast<size_t>(n) : 0;
     }
     ::close(fd);
-    if (same) {
-      // Renews its age: PruneSite keeps a young blob that no version names yet (this writer's
-      // version, about to be published).
-      (void)::utimensat(AT_FDCWD, final_path.c_str(), nullptr, 0);
-      return sha;
-    }
+    if (same) return sha;
   }
   // Absent or damaged: rename() a synced temp file over the name. Never rewritten in place, since
   // readers may have the old file mapped; they keep its inode. Replacing a good copy that another

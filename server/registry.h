@@ -115,8 +115,15 @@ class Registry {
   //    TrainMapper writes its table before it publishes the version that names it; PutBlob of
   //    bytes already stored, and TouchBlob, renew that age). No blob is removed while a kept
   //    mapper version cannot be read (its table is unknown): `blobs_kept_reason` says why.
-  // The current version of an artifact is never removed. Readers holding a removed version or
-  // blob open or mapped keep it. With dry_run nothing is removed and the report says what would.
+  //  A mapper version whose table is missing or damaged cannot locate: it counts as damaged.
+  //  The site is listed twice, the second time just before anything is removed, so a version
+  //  published meanwhile stays with what it came from; a step whose inputs were superseded while
+  //  it ran and that publishes after that may still name a removed input version (it is stale
+  //  from the start, as GetSite says, and serves: a mapper holds what it was built from).
+  // The current version of an artifact is never removed, nor anything that is not a regular
+  // file. A site deleted or replaced (DeleteSite, then PutSite of the id) during the prune stops
+  // it: ABORTED, nothing more removed. Readers holding a removed version or blob open or mapped
+  // keep it. With dry_run nothing is removed and the report says what would be.
   struct PruneOptions {
     uint32_t keep_versions = 10;
     absl::Duration min_blob_age = absl::Hours(1);
@@ -125,7 +132,7 @@ class Registry {
   };
   struct PruneReport {
     std::vector<v1::ArtifactRef> removed_versions;  // in kind, sensor, version order
-    uint64_t kept_versions = 0;
+    uint64_t kept_versions = 0;                     // version files that stay
     std::vector<std::string> removed_blobs;  // SHA-256 hex
     uint64_t freed_bytes = 0;
     std::string blobs_kept_reason;
@@ -135,12 +142,17 @@ class Registry {
   // Renews a blob's age for PruneSite (a step about to publish a version that names a blob it did
   // not write). Best effort: a blob that is gone is not an error here.
   void TouchBlob(const std::string& site_id, const std::string& sha256_hex) const;
+  // After publishing a version that names a blob: puts `bytes` (the blob's) back if a prune
+  // removed the file between the writer's PutBlob or TouchBlob and its publish.
+  absl::Status EnsureBlob(const std::string& site_id, const std::string& sha256_hex,
+                          absl::string_view bytes);
 
   // Deleted sites in trash/ (DeleteSite's entries: <site_id>.<UTC time>.<random>). PurgeTrash
   // removes those deleted before `deleted_before` whose site `may_purge` allows; an entry that
-  // is not DeleteSite's (a directory an operator put there) is never touched. Each entry is first
-  // renamed to .purging-<name> (so two replicas never purge the same one) and then removed with
-  // everything in it; a purge cut short leaves a .purging- directory that the next one finishes.
+  // is not DeleteSite's (a file, a link, or a directory named otherwise) is never touched. Each
+  // entry is first renamed to .purging-<name> (so two replicas never purge the same one) and then
+  // removed with everything in it; a purge cut short leaves a .purging- directory that a purge an
+  // hour later finishes (not sooner: it may be another replica's, still running).
   struct TrashEntry {
     std::string name;
     std::string site_id;

@@ -673,6 +673,14 @@ TEST_F(RegistryTest, PruneKeepsTheNewestVersionsWhatTheyCameFromAndTheirTables) 
   ASSERT_TRUE(again.ok());
   EXPECT_EQ(again->removed_blobs, std::vector<std::string>{*pending});
 
+  // A writer whose table a prune took between its PutBlob and its publish puts it back.
+  const std::string removed = blobs + tables[0] + ".bin";
+  ASSERT_FALSE(fs::exists(removed));
+  ASSERT_TRUE(
+      (*reg)->EnsureBlob("site-1", tables[0], std::string(1000, static_cast<char>('a' + 1))).ok());
+  EXPECT_TRUE((*reg)->MapBlob("site-1", tables[0]).ok());
+  EXPECT_FALSE((*reg)->EnsureBlob("site-1", tables[1], "other bytes").ok());
+
   options.keep_versions = 0;
   EXPECT_EQ((*reg)->PruneSite("site-1", options).status().code(),
             absl::StatusCode::kInvalidArgument);
@@ -711,6 +719,48 @@ TEST_F(RegistryTest, PruneNeverTakesTheLastIntactVersion) {
   for (const std::string& t : tables) {
     EXPECT_TRUE(fs::exists(root_ + "/sites/site-1/blobs/" + t + ".bin"));
   }
+
+  // A mapper whose table is gone or damaged cannot locate: it does not count, so the version
+  // before it (and its table) stays. Nor is a directory named like a version one.
+  std::vector<std::string> cam2;
+  for (int i = 1; i <= 3; ++i) {
+    auto sha = (*reg)->PutBlob("site-1", std::string(200, static_cast<char>('k' + i)));
+    ASSERT_TRUE(sha.ok());
+    cam2.push_back(*sha);
+    v1::StoredArtifact a;
+    a.mutable_mapper()->set_pixel_table_sha256(*sha);
+    ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_MAPPER, "cam-2", a).ok());
+    SetAge(root_ + "/sites/site-1/blobs/" + *sha + ".bin", std::chrono::hours(2));
+  }
+  fs::remove(root_ + "/sites/site-1/blobs/" + cam2[2] + ".bin");
+  FlipByteNearTheEnd(VersionPath(root_, "mapper", "cam-1", 4));  // mend cam-1's latest
+  FlipByteNearTheEnd(VersionPath(root_, "mapper", "cam-1", 3));
+  fs::create_directories(VersionPath(root_, "mapper", "cam-2", 9));
+  auto listed = (*reg)->ListVersions("site-1", v1::ARTIFACT_KIND_MAPPER, "cam-2");
+  ASSERT_TRUE(listed.ok());
+  EXPECT_EQ(*listed, (std::vector<uint64_t>{1, 2, 3}));
+  options.dry_run = true;
+  auto planned = (*reg)->PruneSite("site-1", options);
+  ASSERT_TRUE(planned.ok()) << planned.status();
+  options.dry_run = false;
+  pruned = (*reg)->PruneSite("site-1", options);
+  ASSERT_TRUE(pruned.ok()) << pruned.status();
+  auto refs = [](const Registry::PruneReport& r) {
+    std::vector<std::string> out;
+    for (const v1::ArtifactRef& ref : r.removed_versions) {
+      out.push_back(ref.sensor_id() + "/v" + std::to_string(ref.version()));
+    }
+    return out;
+  };
+  // cam-1 keeps v4 alone; cam-2 keeps v3 (no table) and v2; v1 goes with its table.
+  EXPECT_EQ(refs(*pruned), (std::vector<std::string>{"cam-1/v2", "cam-1/v3", "cam-2/v1"}));
+  EXPECT_EQ(refs(*planned), refs(*pruned));
+  EXPECT_EQ(std::set<std::string>(pruned->removed_blobs.begin(), pruned->removed_blobs.end()),
+            (std::set<std::string>{tables[0], tables[1], tables[2], cam2[0]}));
+  EXPECT_EQ(pruned->removed_blobs.size(), planned->removed_blobs.size());
+  EXPECT_TRUE((*reg)->MapBlob("site-1", cam2[1]).ok());
+  EXPECT_TRUE(fs::is_directory(VersionPath(root_, "mapper", "cam-2", 9)));  // not the registry's
+  EXPECT_EQ(pruned->kept_versions, 1u + 1u + 2u);  // site, cam-1 v4, cam-2 v2 and v3
 }
 
 TEST_F(RegistryTest, PurgeTrashRemovesOnlyOldEntriesOfTheSitesItMay) {
@@ -724,12 +774,23 @@ TEST_F(RegistryTest, PurgeTrashRemovesOnlyOldEntriesOfTheSitesItMay) {
   }
   // An old entry, an unfinished purge of another, and what is not DeleteSite's.
   const std::string trash = root_ + "/trash/";
-  for (const std::string& d : {std::string("site-3.20200101T000000.000000Z.0123abcd"),
-                               std::string(".purging-site-4.20200102T000000.5Z.89abcdef"),
-                               std::string("notes"), std::string("site-5.yesterday.0123abcd")}) {
+  for (const std::string& d :
+       {std::string("site-3.20200101T000000.000000Z.0123abcd"),
+        std::string(".purging-site-4.20200102T000000.500000Z.89abcdef"),
+        std::string(".purging-site-6.20200102T000000.500000Z.89abcdef"), std::string("notes"),
+        std::string("site-5.yesterday.0123abcd"), std::string("site-7.20200101T000000Z.0123abcd"),
+        std::string("site-8.20200101T000000.000000Z.0123ABCD")}) {
     fs::create_directories(trash + d + "/site");
     std::ofstream(trash + d + "/site/file") << std::string(500, 'x');
   }
+  // site-4's purge was cut short an hour ago; site-6's is another replica's, running now.
+  SetAge(trash + ".purging-site-4.20200102T000000.500000Z.89abcdef", std::chrono::hours(2));
+  // Named like DeleteSite's entries, but a file and a link.
+  std::ofstream(trash + "site-9.20200101T000000.000000Z.0123abcd") << "a note";
+  fs::create_directories(root_ + "/elsewhere");
+  std::ofstream(root_ + "/elsewhere/keep") << "x";
+  fs::create_directory_symlink(root_ + "/elsewhere",
+                               trash + "site-9.20200102T000000.000000Z.0123abcd");
   auto all = [](const std::string&) { return true; };
   auto dry = (*reg)->PurgeTrash(absl::Now() - absl::Hours(1), all, true);
   ASSERT_TRUE(dry.ok()) << dry.status();
@@ -746,9 +807,15 @@ TEST_F(RegistryTest, PurgeTrashRemovesOnlyOldEntriesOfTheSitesItMay) {
   ASSERT_TRUE(purged.ok()) << purged.status();
   EXPECT_EQ(purged->removed.size(), 2u);
   EXPECT_FALSE(fs::exists(trash + "site-3.20200101T000000.000000Z.0123abcd"));
-  EXPECT_FALSE(fs::exists(trash + ".purging-site-4.20200102T000000.5Z.89abcdef"));
-  EXPECT_TRUE(fs::exists(trash + "notes/site/file"));
-  EXPECT_TRUE(fs::exists(trash + "site-5.yesterday.0123abcd"));
+  EXPECT_FALSE(fs::exists(trash + ".purging-site-4.20200102T000000.500000Z.89abcdef"));
+  for (const char* untouched :
+       {".purging-site-6.20200102T000000.500000Z.89abcdef", "notes/site/file",
+        "site-5.yesterday.0123abcd", "site-7.20200101T000000Z.0123abcd",
+        "site-8.20200101T000000.000000Z.0123ABCD", "site-9.20200101T000000.000000Z.0123abcd",
+        "site-9.20200102T000000.000000Z.0123abcd"}) {
+    EXPECT_TRUE(fs::exists(trash + untouched)) << untouched;
+  }
+  EXPECT_TRUE(fs::exists(root_ + "/elsewhere/keep"));
 
   // Only the sites it may: site-2's entry stays, unlisted.
   auto only_1 = (*reg)->PurgeTrash(

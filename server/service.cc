@@ -2,6 +2,7 @@
 
 #include <google/protobuf/util/json_util.h>
 #include <malloc.h>
+#include <sys/stat.h>
 
 #include <chrono>
 #include <cmath>
@@ -1161,6 +1162,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   v1::StoredMapper* stored = art.mutable_mapper();
   *stored = ToProto(*model);  // with the road's residual map: it marks the cells with returns
   stored->set_lidar_id(lidar_id);
+  std::string table_bytes, table_sha;  // the pixel table's, kept until its mapper is published
   if (model->method == MapperMethod::kRayCast && !o.no_pixel_table()) {
     // The table goes into the registry before the mapper that names it.
     PixelTableOptions table_opts;
@@ -1174,9 +1176,11 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
     absl::StatusOr<std::string> table = BuildPixelTable(
         **exact, intr->image_width_px, intr->image_height_px, table_opts, &table_report);
     if (!table.ok()) return table.status();
-    absl::StatusOr<std::string> sha = registry_->PutBlob(req.site_id(), *table);
+    table_bytes = *std::move(table);
+    absl::StatusOr<std::string> sha = registry_->PutBlob(req.site_id(), table_bytes);
     if (!sha.ok()) return sha.status();
     stored->set_pixel_table_sha256(*sha);
+    table_sha = *sha;
     stored->set_uncertainty_model(kUncertaintyModel);
     v1::TrainMapperResponse* r = stored->mutable_report();
     r->set_pixel_table_bytes(static_cast<uint64_t>(table_report.bytes));
@@ -1216,6 +1220,12 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   absl::StatusOr<v1::ArtifactMetadata> meta =
       registry_->Publish(req.site_id(), v1::ARTIFACT_KIND_MAPPER, req.camera_id(), std::move(art));
   if (!meta.ok()) return meta.status();
+  if (!table_bytes.empty()) {
+    // A prune between the PutBlob above and the publish may have taken the table.
+    if (absl::Status s = registry_->EnsureBlob(req.site_id(), table_sha, table_bytes); !s.ok()) {
+      return s;
+    }
+  }
   *resp->mutable_metadata() = *meta;
   return absl::OkStatus();
 }
@@ -1287,6 +1297,32 @@ absl::StatusOr<std::shared_ptr<CalibrationService::LocatorEntry>> CalibrationSer
   }
   entry->georeference = std::make_unique<LidarGeoreference>(*lg);
   return entry;
+}
+
+int CalibrationService::DropLocatorsOfRemovedTables() {
+  std::vector<std::pair<std::string, std::string>> tables;  // cache key, table path
+  {
+    std::lock_guard<std::mutex> lock(cache_mu_);
+    for (const auto& [key, value] : cache_) {
+      if (value.first->table != nullptr) tables.emplace_back(key, value.first->table->path);
+    }
+  }
+  std::vector<std::string> gone;
+  for (const auto& [key, path] : tables) {
+    struct stat st;
+    if (::stat(path.c_str(), &st) != 0 && errno == ENOENT) gone.push_back(key);
+  }
+  if (gone.empty()) return 0;
+  std::lock_guard<std::mutex> lock(cache_mu_);
+  int dropped = 0;
+  for (const std::string& key : gone) {
+    if (auto it = cache_.find(key); it != cache_.end()) {
+      cache_lru_.erase(it->second.second);
+      cache_.erase(it);
+      ++dropped;
+    }
+  }
+  return dropped;
 }
 
 void CalibrationService::DropCachedLocatorsLocked(const std::string& key_prefix) {
@@ -1948,7 +1984,11 @@ absl::Status CalibrationService::DoRestoreVersion(const v1::RestoreVersionReques
   if (!old.ok()) return old.status();
   // A mapper answers from its pixel table: restoring one whose table is gone or damaged would
   // publish a camera that cannot locate.
+  std::shared_ptr<const Registry::MappedBlob> table_kept;
   if (old->has_mapper() && !old->mapper().pixel_table_sha256().empty()) {
+    // A blob that only this old version named may be due for PruneSite's removal: its age is
+    // renewed before it is read (and put back below if a prune took it all the same).
+    registry_->TouchBlob(req.site_id(), old->mapper().pixel_table_sha256());
     absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> table =
         registry_->MapBlob(req.site_id(), old->mapper().pixel_table_sha256());
     if (!table.ok()) {
@@ -1957,14 +1997,21 @@ absl::Status CalibrationService::DoRestoreVersion(const v1::RestoreVersionReques
                                       "' cannot be restored: its pixel table: ",
                                       table.status().message(), " (run TrainMapper instead)"));
     }
-    // A blob that only this old version named may be an hour from PruneSite's removal.
-    registry_->TouchBlob(req.site_id(), old->mapper().pixel_table_sha256());
+    table_kept = *std::move(table);
   }
   v1::StoredArtifact copy = *old;
   copy.mutable_metadata()->set_restored_from_version(req.version());
   absl::StatusOr<v1::ArtifactMetadata> meta =
       registry_->Publish(req.site_id(), req.kind(), sensor, std::move(copy));
   if (!meta.ok()) return meta.status();
+  if (table_kept != nullptr) {
+    if (absl::Status s = registry_->EnsureBlob(
+            req.site_id(), old->mapper().pixel_table_sha256(),
+            absl::string_view(reinterpret_cast<const char*>(table_kept->data), table_kept->size));
+        !s.ok()) {
+      return s;
+    }
+  }
   *resp->mutable_metadata() = *meta;
   return absl::OkStatus();
 }
@@ -2002,6 +2049,7 @@ absl::Status CalibrationService::DoPruneSite(const v1::PruneSiteRequest& req,
   if (absl::Status s = options.Validate(); !s.ok()) return s;
   absl::StatusOr<Registry::PruneReport> report = registry_->PruneSite(req.site_id(), options);
   if (!report.ok()) return report.status();
+  if (!report->removed_blobs.empty()) DropLocatorsOfRemovedTables();
   for (v1::ArtifactRef& ref : report->removed_versions) {
     *resp->add_removed_versions() = std::move(ref);
   }

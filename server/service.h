@@ -111,6 +111,10 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
                                 v1::RestoreVersionResponse* resp);
   absl::Status DoDeleteSite(const v1::DeleteSiteRequest& req, v1::DeleteSiteResponse* resp);
   absl::Status DoPruneSite(const v1::PruneSiteRequest& req, v1::PruneSiteResponse* resp);
+  // Lets go of the cached locators whose pixel table's file is gone (a prune on any replica
+  // removed it): their mapping would keep its disk space allocated until the cache evicts them.
+  // Returns how many. The server calls it once a minute; it stats outside the cache's lock.
+  int DropLocatorsOfRemovedTables();
   absl::Status DoPurgeTrash(const v1::PurgeTrashRequest& req, v1::PurgeTrashResponse* resp);
 
   // gRPC entry points.
