@@ -65,8 +65,6 @@ absl::Status AbandonedStatus(const grpc::CallbackServerContext& ctx, const char*
 // The trailing metadata that carries a failed call's v1::ErrorKind (calibration.proto).
 constexpr char kErrorKindMetadata[] = "roadcalib-error-kind";
 
-// The gRPC status of `status`, with its kind in the trailing metadata where the code alone does
-// not tell a client whether to send the call again.
 // What a client is told of a registry file: its path under the registry, not where the registry
 // lies on the server's disks (the server's log keeps that).
 std::string WithoutRegistryRoot(absl::string_view message, const std::string& root) {
@@ -74,6 +72,8 @@ std::string WithoutRegistryRoot(absl::string_view message, const std::string& ro
   return absl::StrReplaceAll(message, {{root + "/", "<registry>/"}});
 }
 
+// The gRPC status of `status`, with its kind in the trailing metadata where the code alone does
+// not tell a client whether to send the call again, and without the registry's root.
 grpc::Status FinishStatus(const absl::Status& status, v1::ErrorKind kind,
                           grpc::CallbackServerContext* ctx, const std::string& registry_root) {
   if (kind == v1::ERROR_KIND_UNSPECIFIED && status.GetPayload(kStorageErrorPayload).has_value()) {
