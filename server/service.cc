@@ -2050,6 +2050,14 @@ absl::Status CalibrationService::DoPruneSite(const v1::PruneSiteRequest& req,
   absl::StatusOr<Registry::PruneReport> report = registry_->PruneSite(req.site_id(), options);
   if (!report.ok()) return report.status();
   if (!report->removed_blobs.empty()) DropLocatorsOfRemovedTables();
+  // An audit line of what went, and at whose request (the RPC's line has no counts).
+  if (!req.dry_run() && (!report->removed_versions.empty() || !report->removed_blobs.empty())) {
+    LogEvent("info", absl::StrCat("PruneSite '", req.site_id(), "' (keep ", req.keep_versions(),
+                                  ") by ", current_principal ? current_principal->name : "-",
+                                  ": removed ", report->removed_versions.size(), " versions and ",
+                                  report->removed_blobs.size(), " pixel tables, ",
+                                  report->freed_bytes, " bytes"));
+  }
   for (v1::ArtifactRef& ref : report->removed_versions) {
     *resp->add_removed_versions() = std::move(ref);
   }
@@ -2080,7 +2088,13 @@ absl::Status CalibrationService::DoPurgeTrash(const v1::PurgeTrashRequest& req,
     out->mutable_deleted_at()->set_seconds(absl::ToUnixSeconds(e.deleted_at));
     out->set_bytes(e.bytes);
   };
-  for (const Registry::TrashEntry& e : report->removed) put(e, resp->add_removed());
+  for (const Registry::TrashEntry& e : report->removed) {
+    put(e, resp->add_removed());
+    if (!req.dry_run()) {
+      LogEvent("info", absl::StrCat("PurgeTrash by ", who ? who->name : "-", ": removed trash/",
+                                    e.name, " (", e.bytes, " bytes)"));
+    }
+  }
   for (const Registry::TrashEntry& e : report->kept) put(e, resp->add_kept());
   resp->set_freed_bytes(report->freed_bytes);
   return absl::OkStatus();

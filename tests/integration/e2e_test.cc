@@ -1201,6 +1201,11 @@ TEST_F(EndToEndTest, PruneRemovesWhatNothingCurrentNeedsAndTheTrashEmpties) {
   ASSERT_EQ(purged.exit_code, 0) << purged.err;
   EXPECT_NE(purged.out.find("trash: removed " + entry), std::string::npos) << purged.out;
   EXPECT_FALSE(fs::exists(trashed));
+  // The server's log keeps what each removed, and at whose request (no tokens here: "-").
+  const std::string log = server_->log();
+  EXPECT_NE(log.find("PruneSite 'e2e-refuse' (keep 1) by -: removed 3 versions and 1 pixel tables"),
+            std::string::npos);
+  EXPECT_NE(log.find("PurgeTrash by -: removed trash/" + entry), std::string::npos);
 }
 
 // A bundle only a step's computation can refuse (cones whose pixels belong to other cones: no pose
