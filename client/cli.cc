@@ -100,6 +100,17 @@ const Command kCommands[] = {
      "  history moves to the registry's trash/ directory, whose entry is printed. --confirm\n"
      "  repeats the site id.\n",
      {"server", "site", "confirm"}},
+    {"trash",
+     "roadcalib trash --server ADDR\n"
+     "  Lists the deleted sites in the registry's trash, newest first (ListTrash; needs a token\n"
+     "  with the admin scope): the entry, its site, when it was deleted, its size.\n",
+     {"server"}},
+    {"undelete",
+     "roadcalib undelete --server ADDR --trash_name NAME\n"
+     "  Puts a deleted site back (UndeleteSite; the admin scope): trash/NAME serves again under\n"
+     "  its site id with its whole history. Refused (ALREADY_EXISTS) when a site of that id was\n"
+     "  created since.\n",
+     {"server", "trash_name"}},
     {"prune",
      "roadcalib prune --server ADDR [--keep_versions N [--site ID]] [--trash_min_age_days D]\n"
      "                [--dry_run true]\n"
@@ -186,8 +197,8 @@ const Command kCommands[] = {
 constexpr char kTopUsage[] =
     "roadcalib: client of the roadcalib calibration service\n"
     "usage: roadcalib COMMAND [--flag value ...]; roadcalib COMMAND --help\n"
-    "commands: calibrate, batch, locate, sites, show, versions, restore, delete, prune, report,\n"
-    "import, export, convert, health, compare\n"
+    "commands: calibrate, batch, locate, sites, show, versions, restore, delete, trash, undelete,\n"
+    "prune, report, import, export, convert, health, compare\n"
     "--server defaults to $ROADCALIB_SERVER, else 127.0.0.1:50051. Commands that talk to a\n"
     "server also take --tls_ca FILE (TLS), --tls_cert FILE --tls_key FILE (mTLS, with --tls_ca)\n"
     "and --token T (or $ROADCALIB_TLS_CA_FILE, $ROADCALIB_TLS_CLIENT_CERT_FILE,\n"
@@ -1496,6 +1507,32 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (!r.ok()) return fail(r.status());
     out << "deleted site " << *site << ": its history is in the registry's trash/"
         << r->trash_name() << "\n";
+    return 0;
+  }
+
+  if (name == "trash") {
+    absl::StatusOr<v1::ListTrashResponse> r = (*client)->ListTrash(v1::ListTrashRequest());
+    if (!r.ok()) return fail(r.status());
+    out << absl::StrFormat("%-64s %-24s %-20s %10s\n", "trash entry", "site", "deleted (UTC)",
+                           "size");
+    for (const v1::TrashEntry& e : r->entries()) {
+      out << absl::StrFormat(
+          "%-64s %-24s %-20s %7.1f MB\n", e.trash_name(), e.site_id(),
+          absl::FormatTime("%Y-%m-%d %H:%M:%S", absl::FromUnixSeconds(e.deleted_at().seconds()),
+                           absl::UTCTimeZone()),
+          e.bytes() / 1e6);
+    }
+    return 0;
+  }
+
+  if (name == "undelete") {
+    absl::StatusOr<std::string> trash_name = Need(*flags, "trash_name");
+    if (!trash_name.ok()) return fail(trash_name.status(), 2);
+    v1::UndeleteSiteRequest req;
+    req.set_trash_name(*trash_name);
+    absl::StatusOr<v1::UndeleteSiteResponse> r = (*client)->UndeleteSite(req);
+    if (!r.ok()) return fail(r.status());
+    out << "site " << r->site_id() << " is back from trash/" << *trash_name << "\n";
     return 0;
   }
 

@@ -204,6 +204,8 @@ RC_CLIENT_CALL(RestoreVersion, read_deadline_s)
 RC_CLIENT_CALL(DeleteSite, read_deadline_s)
 RC_CLIENT_CALL(PruneSite, calibrate_deadline_s)
 RC_CLIENT_CALL(PurgeTrash, calibrate_deadline_s)
+RC_CLIENT_CALL(ListTrash, read_deadline_s)
+RC_CLIENT_CALL(UndeleteSite, read_deadline_s)
 #undef RC_CLIENT_READ
 #undef RC_CLIENT_CALL
 #undef RC_CLIENT_CALL_RETRY

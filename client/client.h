@@ -74,6 +74,8 @@ class Client {
   absl::StatusOr<v1::DeleteSiteResponse> DeleteSite(const v1::DeleteSiteRequest& req);
   absl::StatusOr<v1::PruneSiteResponse> PruneSite(const v1::PruneSiteRequest& req);
   absl::StatusOr<v1::PurgeTrashResponse> PurgeTrash(const v1::PurgeTrashRequest& req);
+  absl::StatusOr<v1::ListTrashResponse> ListTrash(const v1::ListTrashRequest& req);
+  absl::StatusOr<v1::UndeleteSiteResponse> UndeleteSite(const v1::UndeleteSiteRequest& req);
 
   // grpc.health.v1 Check of `service` ("" = the whole server): true when SERVING.
   absl::StatusOr<bool> Healthy(const std::string& service = "");

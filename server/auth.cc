@@ -33,7 +33,10 @@ absl::string_view RequiredScope(absl::string_view rpc) {
        {"PixelToWGS84", "WGS84ToPixel", "GetSite", "GetCalibration", "ListSites", "ListVersions"}) {
     if (rpc == r) return "query";
   }
-  if (rpc == "DeleteSite" || rpc == "PruneSite" || rpc == "PurgeTrash") return "admin";
+  for (absl::string_view r :
+       {"DeleteSite", "PruneSite", "PurgeTrash", "ListTrash", "UndeleteSite"}) {
+    if (rpc == r) return "admin";
+  }
   return "";
 }
 

@@ -4,11 +4,11 @@
 // A tokens file holds one token a line: `<token> <scopes> [<sites>]`, blank lines and # comments
 // ignored. <scopes> is a comma list of `calibrate` (the steps that write: PutSite, the calibration
 // RPCs, PutExtrinsics, RestoreVersion) and `query` (PixelToWGS84, WGS84ToPixel, GetSite,
-// GetCalibration, ListSites, ListVersions) and `admin` (DeleteSite, PruneSite, PurgeTrash); no
-// scope implies another. <sites> is a comma list of site ids the token may touch, or `*` (the
-// default) for all. Clients send `authorization: Bearer <token>`. No or an unknown token:
-// UNAUTHENTICATED; a token without the RPC's scope, or naming a site it is not given:
-// PERMISSION_DENIED. Tokens are compared by their SHA-256 in constant time.
+// GetCalibration, ListSites, ListVersions) and `admin` (DeleteSite, UndeleteSite, ListTrash,
+// PruneSite, PurgeTrash); no scope implies another. <sites> is a comma list of site ids the token
+// may touch, or `*` (the default) for all. Clients send `authorization: Bearer <token>`. No or an
+// unknown token: UNAUTHENTICATED; a token without the RPC's scope, or naming a site it is not
+// given: PERMISSION_DENIED. Tokens are compared by their SHA-256 in constant time.
 #include <memory>
 #include <optional>
 #include <set>
@@ -25,7 +25,7 @@ struct Principal {
   std::string name;  // "token#<line>" for the log, never the secret
   bool calibrate = false;
   bool query = false;
-  bool admin = false;  // DeleteSite, PruneSite, PurgeTrash
+  bool admin = false;  // DeleteSite, UndeleteSite, ListTrash, PruneSite, PurgeTrash
   bool all_sites = true;
   std::set<std::string> sites;
   bool MaySee(const std::string& site_id) const { return all_sites || sites.count(site_id) > 0; }

@@ -747,6 +747,26 @@ std::optional<absl::Time> ParseTrashTime(absl::string_view t) {
   return time + absl::Microseconds(micros);
 }
 
+// DeleteSite's entry name, <site_id>.<%Y%m%dT%H%M%E6SZ>.<8 lower-case hex> (the time holds a '.'
+// itself), or nullopt for any other name.
+std::optional<Registry::TrashEntry> ParseTrashName(const std::string& name) {
+  const size_t first = name.find('.'), last = name.rfind('.');
+  if (first == std::string::npos || last <= first) return std::nullopt;
+  Registry::TrashEntry e;
+  e.name = name;
+  e.site_id = name.substr(0, first);
+  const std::string random = name.substr(last + 1);
+  const std::optional<absl::Time> deleted_at =
+      ParseTrashTime(absl::string_view(name).substr(first + 1, last - first - 1));
+  auto lower_hex = [](char c) { return absl::ascii_isdigit(c) || (c >= 'a' && c <= 'f'); };
+  if (!ValidateId(e.site_id, "site").ok() || random.size() != 8 ||
+      !std::all_of(random.begin(), random.end(), lower_hex) || !deleted_at) {
+    return std::nullopt;
+  }
+  e.deleted_at = *deleted_at;
+  return e;
+}
+
 absl::Status FilesystemStatus(absl::string_view what, const std::string& path,
                               const std::error_code& ec) {
   errno = ec.value();
@@ -968,23 +988,10 @@ absl::StatusOr<Registry::PurgeReport> Registry::PurgeTrash(
   bool changed = false;
   for (const std::string& name : names) {
     const bool unfinished = absl::StartsWith(name, kPurging);
-    const std::string entry_name = unfinished ? name.substr(kPurging.size()) : name;
-    // DeleteSite's name: <site_id>.<%Y%m%dT%H%M%E6SZ>.<8 hex>; the time holds a '.' itself.
-    const size_t first = entry_name.find('.'), last = entry_name.rfind('.');
-    if (first == std::string::npos || last <= first) continue;
-    TrashEntry e;
-    e.name = entry_name;
-    e.site_id = entry_name.substr(0, first);
-    const std::string random = entry_name.substr(last + 1);
-    const std::optional<absl::Time> deleted_at =
-        ParseTrashTime(entry_name.substr(first + 1, last - first - 1));
-    auto lower_hex = [](char c) { return absl::ascii_isdigit(c) || (c >= 'a' && c <= 'f'); };
-    if (!ValidateId(e.site_id, "site").ok() || random.size() != 8 ||
-        !std::all_of(random.begin(), random.end(), lower_hex) || !deleted_at) {
-      continue;
-    }
-    e.deleted_at = *deleted_at;
-    if (!may_purge(e.site_id)) continue;
+    std::optional<TrashEntry> parsed =
+        ParseTrashName(unfinished ? name.substr(kPurging.size()) : name);
+    if (!parsed || !may_purge(parsed->site_id)) continue;
+    TrashEntry e = *std::move(parsed);
     const std::string path = dir + "/" + name;
     // Only DeleteSite's directories: not a file or a link an operator named like one.
     struct stat st;
@@ -1021,6 +1028,74 @@ absl::StatusOr<Registry::PurgeReport> Registry::PurgeTrash(
   }
   if (changed) (void)FsyncPath(dir, true);
   return report;
+}
+
+absl::StatusOr<std::vector<Registry::TrashEntry>> Registry::ListTrash(
+    const std::function<bool(const std::string&)>& may_see) const {
+  if (absl::Status s = CheckRoot(); !s.ok()) return s;
+  const std::string dir = root_ + "/trash";
+  absl::StatusOr<std::vector<std::string>> names = ListDir(dir);  // not the .purging- ones
+  if (!names.ok()) return names.status();
+  std::vector<TrashEntry> out;
+  for (const std::string& name : *names) {
+    std::optional<TrashEntry> e = ParseTrashName(name);
+    struct stat st;
+    if (!e || !may_see(e->site_id) || ::lstat((dir + "/" + name).c_str(), &st) != 0 ||
+        !S_ISDIR(st.st_mode)) {
+      continue;
+    }
+    e->bytes = TreeBytes(dir + "/" + name);
+    out.push_back(*std::move(e));
+  }
+  std::sort(out.begin(), out.end(),
+            [](const TrashEntry& a, const TrashEntry& b) { return a.deleted_at > b.deleted_at; });
+  return out;
+}
+
+absl::StatusOr<std::string> Registry::UndeleteSite(const std::string& trash_name) {
+  std::optional<TrashEntry> e = ParseTrashName(trash_name);
+  if (!e) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "trash_name: '", trash_name.substr(0, 100),
+        "' is not a deleted site's name (<site_id>.<UTC time>.<random>, as DeleteSite and "
+        "ListTrash give it)"));
+  }
+  if (absl::Status s = CheckRoot(); !s.ok()) return s;
+  const std::string from = root_ + "/trash/" + trash_name;
+  struct stat st;
+  if (::lstat(from.c_str(), &st) != 0 || !S_ISDIR(st.st_mode)) {
+    return absl::NotFoundError(absl::StrCat("no deleted site trash/", trash_name,
+                                            " (purged, undeleted already, or never there)"));
+  }
+  // Its history says which site it was: a directory renamed by hand is not put back as another.
+  absl::StatusOr<std::vector<std::string>> configs = ListDir(from + "/site/_", true);
+  if (!configs.ok()) return configs.status();
+  if (configs->empty()) {
+    return absl::FailedPreconditionError(
+        absl::StrCat("trash/", trash_name, " holds no site configuration: not a whole site"));
+  }
+  if (absl::Status s = MkdirP(root_ + "/sites"); !s.ok()) return s;
+  const std::string to = SiteDir(e->site_id);
+  // RENAME_NOREPLACE: a site created under the id since (by any replica) is never replaced,
+  // not even an empty directory of it.
+  if (::renameat2(AT_FDCWD, from.c_str(), AT_FDCWD, to.c_str(), RENAME_NOREPLACE) != 0) {
+    if (errno == EEXIST || errno == ENOTEMPTY) {
+      return absl::AlreadyExistsError(
+          absl::StrCat("site '", e->site_id,
+                       "' exists: a site was created under the id since it was deleted "
+                       "(delete or rename that one first)"));
+    }
+    if (errno == ENOENT) {
+      return absl::NotFoundError(
+          absl::StrCat("no deleted site trash/", trash_name, " (purged or undeleted meanwhile)"));
+    }
+    return ErrnoStatus("cannot move back", from);
+  }
+  // Readers' caches see a new directory (its stamp and refs go by the file identities).
+  (void)::utimensat(AT_FDCWD, to.c_str(), nullptr, 0);
+  (void)FsyncPath(root_ + "/trash", true);
+  (void)FsyncPath(root_ + "/sites", true);
+  return e->site_id;
 }
 
 namespace {

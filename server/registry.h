@@ -167,6 +167,14 @@ class Registry {
   absl::StatusOr<PurgeReport> PurgeTrash(absl::Time deleted_before,
                                          const std::function<bool(const std::string&)>& may_purge,
                                          bool dry_run);
+  // DeleteSite's entries whose site `may_see` allows, newest first, with their sizes.
+  absl::StatusOr<std::vector<TrashEntry>> ListTrash(
+      const std::function<bool(const std::string&)>& may_see) const;
+  // DeleteSite's undo: moves trash/<trash_name> back to sites/<its site id> in one rename and
+  // returns the id. INVALID_ARGUMENT for a name that is not DeleteSite's, NOT_FOUND for one not
+  // in the trash, FAILED_PRECONDITION for an entry without a site configuration, ALREADY_EXISTS
+  // when a site of that id was created since (never replaced).
+  absl::StatusOr<std::string> UndeleteSite(const std::string& trash_name);
 
   // UNAVAILABLE (a storage error) once the root no longer holds a registry: its FORMAT file is
   // gone (the volume unmounted under the server, the directory moved). The writes check it before

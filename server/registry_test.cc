@@ -831,6 +831,48 @@ TEST_F(RegistryTest, PurgeTrashRemovesOnlyOldEntriesOfTheSitesItMay) {
   EXPECT_EQ(left, 1u);
 }
 
+// DeleteSite's undo: back under its id with its history; never over a site created since.
+TEST_F(RegistryTest, UndeleteSitePutsADeletedSiteBackButNeverOverAnother) {
+  auto reg = Registry::Open(root_, true);
+  ASSERT_TRUE(reg.ok());
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("first")).ok());
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("second")).ok());
+  auto first = (*reg)->DeleteSite("site-1");
+  ASSERT_TRUE(first.ok());
+  ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("other")).ok());
+  auto taken = (*reg)->UndeleteSite(*first);
+  EXPECT_EQ(taken.status().code(), absl::StatusCode::kAlreadyExists) << taken.status();
+  auto other = (*reg)->DeleteSite("site-1");
+  ASSERT_TRUE(other.ok());
+  auto all = [](const std::string&) { return true; };
+  auto listed = (*reg)->ListTrash(all);
+  ASSERT_TRUE(listed.ok()) << listed.status();
+  ASSERT_EQ(listed->size(), 2u);
+  EXPECT_EQ((*listed)[0].name, *other);  // newest first
+  EXPECT_EQ((*listed)[1].name, *first);
+  EXPECT_GT((*listed)[1].bytes, 0u);
+  EXPECT_TRUE((*reg)->ListTrash([](const std::string& s) { return s == "site-2"; })->empty());
+
+  auto back = (*reg)->UndeleteSite(*first);
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_EQ(*back, "site-1");
+  auto latest = (*reg)->ReadLatest("site-1", v1::ARTIFACT_KIND_SITE, "");
+  ASSERT_TRUE(latest.ok()) << latest.status();
+  EXPECT_EQ(latest->site().name(), "second");
+  EXPECT_EQ((*reg)->ListVersions("site-1", v1::ARTIFACT_KIND_SITE, "")->size(), 2u);
+  EXPECT_EQ((*reg)->ListTrash(all)->size(), 1u);
+
+  EXPECT_TRUE(absl::IsNotFound((*reg)->UndeleteSite(*first).status()));
+  for (const std::string& bad : {std::string("../sites/site-1"), std::string("site-1"),
+                                 std::string("notes"), std::string("")}) {
+    EXPECT_EQ((*reg)->UndeleteSite(bad).status().code(), absl::StatusCode::kInvalidArgument) << bad;
+  }
+  const std::string empty = "site-3.20200101T000000.000000Z.0123abcd";
+  fs::create_directories(root_ + "/trash/" + empty + "/intrinsics");
+  EXPECT_EQ((*reg)->UndeleteSite(empty).status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_FALSE(fs::exists(root_ + "/sites/site-3"));
+}
+
 TEST_F(RegistryTest, ListSitesPagesInOrder) {
   auto reg = Registry::Open(root_, true);
   ASSERT_TRUE(reg.ok());

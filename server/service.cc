@@ -72,6 +72,13 @@ std::string WithoutRegistryRoot(absl::string_view message, const std::string& ro
   return absl::StrReplaceAll(message, {{root + "/", "<registry>/"}});
 }
 
+void TrashEntryToProto(const Registry::TrashEntry& e, v1::TrashEntry* out) {
+  out->set_trash_name(e.name);
+  out->set_site_id(e.site_id);
+  out->mutable_deleted_at()->set_seconds(absl::ToUnixSeconds(e.deleted_at));
+  out->set_bytes(e.bytes);
+}
+
 // The gRPC status of `status`, with its kind in the trailing metadata where the code alone does
 // not tell a client whether to send the call again, and without the registry's root.
 grpc::Status FinishStatus(const absl::Status& status, v1::ErrorKind kind,
@@ -513,6 +520,9 @@ RC_RPC(DeleteSite, Lane::kInline, req->site_id())
 // Both read or remove many files (a site's whole history): off the callback threads.
 RC_RPC(PruneSite, Lane::kCalibration, req->site_id())
 RC_RPC(PurgeTrash, Lane::kCalibration, "")
+RC_RPC(ListTrash, Lane::kCalibration, "")
+// The site's id is known only from the trash name: the admin token's sites are checked there.
+RC_RPC(UndeleteSite, Lane::kInline, "")
 #undef RC_RPC
 
 absl::Status CalibrationService::RequireSiteExists(const std::string& site_id) const {
@@ -2082,12 +2092,7 @@ absl::Status CalibrationService::DoPurgeTrash(const v1::PurgeTrashRequest& req,
       [who](const std::string& site_id) { return who == nullptr || who->MaySee(site_id); },
       req.dry_run());
   if (!report.ok()) return report.status();
-  auto put = [](const Registry::TrashEntry& e, v1::TrashEntry* out) {
-    out->set_trash_name(e.name);
-    out->set_site_id(e.site_id);
-    out->mutable_deleted_at()->set_seconds(absl::ToUnixSeconds(e.deleted_at));
-    out->set_bytes(e.bytes);
-  };
+  auto put = TrashEntryToProto;
   for (const Registry::TrashEntry& e : report->removed) {
     put(e, resp->add_removed());
     if (!req.dry_run()) {
@@ -2097,6 +2102,36 @@ absl::Status CalibrationService::DoPurgeTrash(const v1::PurgeTrashRequest& req,
   }
   for (const Registry::TrashEntry& e : report->kept) put(e, resp->add_kept());
   resp->set_freed_bytes(report->freed_bytes);
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoListTrash(const v1::ListTrashRequest& req,
+                                             v1::ListTrashResponse* resp) {
+  (void)req;
+  const Principal* who = current_principal;
+  absl::StatusOr<std::vector<Registry::TrashEntry>> entries = registry_->ListTrash(
+      [who](const std::string& site_id) { return who == nullptr || who->MaySee(site_id); });
+  if (!entries.ok()) return entries.status();
+  for (const Registry::TrashEntry& e : *entries) TrashEntryToProto(e, resp->add_entries());
+  return absl::OkStatus();
+}
+
+absl::Status CalibrationService::DoUndeleteSite(const v1::UndeleteSiteRequest& req,
+                                                v1::UndeleteSiteResponse* resp) {
+  // The site the name says: a token given other sites may not bring it back.
+  const std::string& name = req.trash_name();
+  const std::string site_id = name.substr(0, name.find('.'));
+  if (const Principal* who = current_principal;
+      who != nullptr && ValidateId(site_id, "site_id").ok() && !who->MaySee(site_id)) {
+    return absl::PermissionDeniedError(
+        absl::StrCat(who->name, " is not allowed site '", site_id, "'"));
+  }
+  absl::StatusOr<std::string> undeleted = registry_->UndeleteSite(name);
+  if (!undeleted.ok()) return undeleted.status();
+  resp->set_site_id(*undeleted);
+  LogEvent("info",
+           absl::StrCat("UndeleteSite by ", current_principal ? current_principal->name : "-",
+                        ": trash/", name, " is site '", *undeleted, "' again"));
   return absl::OkStatus();
 }
 

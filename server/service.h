@@ -116,6 +116,8 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   // Returns how many. The server calls it once a minute; it stats outside the cache's lock.
   int DropLocatorsOfRemovedTables();
   absl::Status DoPurgeTrash(const v1::PurgeTrashRequest& req, v1::PurgeTrashResponse* resp);
+  absl::Status DoListTrash(const v1::ListTrashRequest& req, v1::ListTrashResponse* resp);
+  absl::Status DoUndeleteSite(const v1::UndeleteSiteRequest& req, v1::UndeleteSiteResponse* resp);
 
   // gRPC entry points.
   grpc::ServerUnaryReactor* PutSite(grpc::CallbackServerContext* ctx, const v1::PutSiteRequest* req,
@@ -169,6 +171,12 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   grpc::ServerUnaryReactor* PurgeTrash(grpc::CallbackServerContext* ctx,
                                        const v1::PurgeTrashRequest* req,
                                        v1::PurgeTrashResponse* resp) override;
+  grpc::ServerUnaryReactor* ListTrash(grpc::CallbackServerContext* ctx,
+                                      const v1::ListTrashRequest* req,
+                                      v1::ListTrashResponse* resp) override;
+  grpc::ServerUnaryReactor* UndeleteSite(grpc::CallbackServerContext* ctx,
+                                         const v1::UndeleteSiteRequest* req,
+                                         v1::UndeleteSiteResponse* resp) override;
 
  private:
   struct LocatorEntry {

@@ -1193,19 +1193,46 @@ TEST_F(EndToEndTest, PruneRemovesWhatNothingCurrentNeedsAndTheTrashEmpties) {
   const std::string entry = std::string(absl::StripTrailingAsciiWhitespace(del.out.substr(at + 6)));
   const fs::path trashed = fs::path(*dir_) / "registry/trash" / entry;
   ASSERT_TRUE(fs::exists(trashed)) << trashed;
+  // Listed, put back (locating as before), deleted again.
+  CommandResult listed =
+      RunCommand({BinDir() + "/roadcalib", "trash", "--server", server_->address()});
+  ASSERT_EQ(listed.exit_code, 0) << listed.err;
+  EXPECT_NE(listed.out.find(entry), std::string::npos) << listed.out;
+  CommandResult undeleted = RunCommand(
+      {BinDir() + "/roadcalib", "undelete", "--server", server_->address(), "--trash_name", entry});
+  ASSERT_EQ(undeleted.exit_code, 0) << undeleted.err;
+  EXPECT_EQ(undeleted.out, "site " + site + " is back from trash/" + entry + "\n");
+  auto back = c->PixelToWGS84(loc);
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_EQ(back->mapper_version(), 2u);
+  CommandResult again_gone = RunCommand(
+      {BinDir() + "/roadcalib", "undelete", "--server", server_->address(), "--trash_name", entry});
+  EXPECT_EQ(again_gone.exit_code, 1);
+  EXPECT_NE(again_gone.err.find("NOT_FOUND"), std::string::npos) << again_gone.err;
+  del = RunCommand({BinDir() + "/roadcalib", "delete", "--server", server_->address(), "--site",
+                    site, "--confirm", site});
+  ASSERT_EQ(del.exit_code, 0) << del.err;
+  const size_t at2 = del.out.find("trash/");
+  ASSERT_NE(at2, std::string::npos) << del.out;
+  const std::string entry2 =
+      std::string(absl::StripTrailingAsciiWhitespace(del.out.substr(at2 + 6)));
+  const fs::path trashed2 = fs::path(*dir_) / "registry/trash" / entry2;
+  ASSERT_TRUE(fs::exists(trashed2)) << trashed2;
   CommandResult young = prune({"--trash_min_age_days", "1"});
   ASSERT_EQ(young.exit_code, 0) << young.err;
   EXPECT_NE(young.out.find("trash: removed 0 deleted sites"), std::string::npos) << young.out;
-  EXPECT_TRUE(fs::exists(trashed));
+  EXPECT_TRUE(fs::exists(trashed2));
   CommandResult purged = prune({"--trash_min_age_days", "0.00000001"});
   ASSERT_EQ(purged.exit_code, 0) << purged.err;
-  EXPECT_NE(purged.out.find("trash: removed " + entry), std::string::npos) << purged.out;
-  EXPECT_FALSE(fs::exists(trashed));
+  EXPECT_NE(purged.out.find("trash: removed " + entry2), std::string::npos) << purged.out;
+  EXPECT_FALSE(fs::exists(trashed2));
   // The server's log keeps what each removed, and at whose request (no tokens here: "-").
   const std::string log = server_->log();
   EXPECT_NE(log.find("PruneSite 'e2e-refuse' (keep 1) by -: removed 3 versions and 1 pixel tables"),
             std::string::npos);
-  EXPECT_NE(log.find("PurgeTrash by -: removed trash/" + entry), std::string::npos);
+  EXPECT_NE(log.find("PurgeTrash by -: removed trash/" + entry2), std::string::npos);
+  EXPECT_NE(log.find("UndeleteSite by -: trash/" + entry + " is site '" + site + "' again"),
+            std::string::npos);
 }
 
 // A bundle only a step's computation can refuse (cones whose pixels belong to other cones: no pose

@@ -794,9 +794,20 @@ def test_tls_and_token(tmp_path):
                 ops.delete_site("py-tls", "py-tls")
             assert e.value.code == "NOT_FOUND"
             assert [e.trash_name for e in ops.purge_trash(1, dry_run=True).kept] == [trash]
+            # Listed, put back, deleted again.
+            assert [e.trash_name for e in ops.list_trash()] == [trash]
+            assert ops.undelete_site(trash) == "py-tls"
+            with pytest.raises(roadcalib.RpcError) as e:
+                ops.undelete_site(trash)
+            assert e.value.code == "NOT_FOUND"
+            trash = ops.delete_site("py-tls", "py-tls")
         # An admin of other sites neither sees nor purges this site's trash.
         with roadcalib.Client(address, tls_ca_file=ca, token="py-ops-other-0123456789abcdef") as o:
             assert not o.purge_trash(min_age_days=1e-9).removed
+            assert not o.list_trash()
+            with pytest.raises(roadcalib.RpcError) as e:
+                o.undelete_site(trash)
+            assert e.value.code == "PERMISSION_DENIED"
             assert (tmp_path / "registry" / "trash" / trash).is_dir()
         with roadcalib.Client(address, tls_ca_file=ca, token="py-ops-0123456789abcdef") as ops:
             purged = ops.purge_trash(min_age_days=1e-9)

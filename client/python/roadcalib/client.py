@@ -488,6 +488,17 @@ class Client:
             self.calibrate_deadline_s,
         )
 
+    def list_trash(self) -> List[pb.TrashEntry]:
+        """The deleted sites in the registry's trash, newest first (needs the ``admin`` scope)."""
+        return list(self._call(self.stub.ListTrash, pb.ListTrashRequest()).entries)
+
+    def undelete_site(self, trash_name: str) -> str:
+        """Puts a deleted site back under its id (needs the ``admin`` scope) and returns the id.
+        ``RpcError`` ALREADY_EXISTS when a site of that id was created since."""
+        return self._call(
+            self.stub.UndeleteSite, pb.UndeleteSiteRequest(trash_name=trash_name)
+        ).site_id
+
     def purge_trash(self, min_age_days: float, dry_run: bool = False) -> pb.PurgeTrashResponse:
         """Removes deleted sites from the registry's trash once deleted ``min_age_days`` (> 0)
         ago or more, of the sites this client's token is given (needs the ``admin`` scope)."""
