@@ -1592,8 +1592,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
           ls.set_page_token(r->next_page_token());
         } while (!ls.page_token().empty());
       }
-      out << absl::StrFormat("%-32s %9s %6s %7s %10s\n", "site", "versions", "kept", "tables",
-                             "freed");
+      bool header = false;  // after the first answer: a refused call prints the error alone
       uint64_t versions = 0, tables = 0, freed = 0;
       for (const std::string& site : sites) {
         v1::PruneSiteRequest req;
@@ -1606,6 +1605,11 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
           err << error_line(
               server::WithMessage(r.status(), absl::StrCat(site, ": ", r.status().message())));
           continue;
+        }
+        if (!header) {
+          out << absl::StrFormat("%-32s %9s %6s %7s %10s\n", "site", "versions", "kept", "tables",
+                                 "freed");
+          header = true;
         }
         out << absl::StrFormat("%-32s %9d %6d %7d %10s\n", site, r->removed_versions_size(),
                                r->kept_versions(), r->removed_blob_sha256_size(),

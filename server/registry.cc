@@ -702,12 +702,18 @@ constexpr v1::ArtifactKind kAllKinds[] = {
     v1::ARTIFACT_KIND_SITE,         v1::ARTIFACT_KIND_INTRINSICS, v1::ARTIFACT_KIND_EXTRINSICS,
     v1::ARTIFACT_KIND_GEOREFERENCE, v1::ARTIFACT_KIND_ROAD_MODEL, v1::ARTIFACT_KIND_MAPPER};
 
-// Bytes of the regular files under `path` (symbolic links not followed).
-uint64_t TreeBytes(const std::string& path) {
+// A deleted site's tree is site/<kind>/<sensor>/<version> deep; anything much deeper was put in
+// the trash by hand, and walking or removing it would cost memory with its depth.
+constexpr int kMaxTrashDepth = 8;
+
+// Bytes of the regular files under `path` (symbolic links not followed); nullopt when the tree
+// is deeper than kMaxTrashDepth.
+std::optional<uint64_t> TreeBytes(const std::string& path) {
   uint64_t bytes = 0;
   std::error_code ec;
   for (auto it = std::filesystem::recursive_directory_iterator(path, ec);
        !ec && it != std::filesystem::recursive_directory_iterator(); it.increment(ec)) {
+    if (it.depth() > kMaxTrashDepth) return std::nullopt;
     std::error_code size_ec;
     if (it->is_regular_file(size_ec)) {
       const uintmax_t n = it->file_size(size_ec);
@@ -999,7 +1005,9 @@ absl::StatusOr<Registry::PurgeReport> Registry::PurgeTrash(
     // Another replica's purge in progress is its own; one that has not moved for an hour was cut
     // short (its replica stopped), and is finished here. Its entry was due already.
     if (unfinished && absl::FromUnixNanos(MtimeNs(st)) > absl::Now() - absl::Hours(1)) continue;
-    e.bytes = TreeBytes(path);
+    const std::optional<uint64_t> bytes = TreeBytes(path);
+    if (!bytes) continue;  // not DeleteSite's
+    e.bytes = *bytes;
     if (!unfinished && e.deleted_at >= deleted_before) {
       report.kept.push_back(std::move(e));
       continue;
@@ -1044,7 +1052,9 @@ absl::StatusOr<std::vector<Registry::TrashEntry>> Registry::ListTrash(
         !S_ISDIR(st.st_mode)) {
       continue;
     }
-    e->bytes = TreeBytes(dir + "/" + name);
+    const std::optional<uint64_t> bytes = TreeBytes(dir + "/" + name);
+    if (!bytes) continue;  // not DeleteSite's
+    e->bytes = *bytes;
     out.push_back(*std::move(e));
   }
   std::sort(out.begin(), out.end(),

@@ -117,9 +117,10 @@ class Registry {
   //    mapper version cannot be read (its table is unknown): `blobs_kept_reason` says why.
   //  A mapper version whose table is missing or damaged cannot locate: it counts as damaged.
   //  The site is listed twice, the second time just before anything is removed, so a version
-  //  published meanwhile stays with what it came from; a step whose inputs were superseded while
-  //  it ran and that publishes after that may still name a removed input version (it is stale
-  //  from the start, as GetSite says, and serves: a mapper holds what it was built from).
+  //  published meanwhile stays with what it came from. One published after that (a TrainMapper
+  //  or a RestoreVersion finishing during the removal) may still name an input version the prune
+  //  removed. Only an input that is not current can be removed, so such an artifact is stale (as
+  //  GetSite says) and serves as before: a mapper holds what it was built from.
   // The current version of an artifact is never removed, nor anything that is not a regular
   // file. A site deleted or replaced (DeleteSite, then PutSite of the id) during the prune stops
   // it: ABORTED, nothing more removed. Readers holding a removed version or blob open or mapped
@@ -149,7 +150,8 @@ class Registry {
 
   // Deleted sites in trash/ (DeleteSite's entries: <site_id>.<UTC time>.<random>). PurgeTrash
   // removes those deleted before `deleted_before` whose site `may_purge` allows; an entry that
-  // is not DeleteSite's (a file, a link, or a directory named otherwise) is never touched. Each
+  // is not DeleteSite's (a file, a link, a directory named otherwise or nested deeper than a
+  // site's history) is never touched. Each
   // entry is first renamed to .purging-<name> (so two replicas never purge the same one) and then
   // removed with everything in it; a purge cut short leaves a .purging- directory that a purge an
   // hour later finishes (not sooner: it may be another replica's, still running).

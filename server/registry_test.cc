@@ -783,6 +783,9 @@ TEST_F(RegistryTest, PurgeTrashRemovesOnlyOldEntriesOfTheSitesItMay) {
     fs::create_directories(trash + d + "/site");
     std::ofstream(trash + d + "/site/file") << std::string(500, 'x');
   }
+  // Nested deeper than a site's history: put there by hand, not DeleteSite's.
+  const std::string deep = "site-10.20200101T000000.000000Z.0123abcd";
+  fs::create_directories(trash + deep + "/a/b/c/d/e/f/g/h/i/j/k");
   // site-4's purge was cut short an hour ago; site-6's is another replica's, running now.
   SetAge(trash + ".purging-site-4.20200102T000000.500000Z.89abcdef", std::chrono::hours(2));
   // Named like DeleteSite's entries, but a file and a link.
@@ -812,9 +815,11 @@ TEST_F(RegistryTest, PurgeTrashRemovesOnlyOldEntriesOfTheSitesItMay) {
        {".purging-site-6.20200102T000000.500000Z.89abcdef", "notes/site/file",
         "site-5.yesterday.0123abcd", "site-7.20200101T000000Z.0123abcd",
         "site-8.20200101T000000.000000Z.0123ABCD", "site-9.20200101T000000.000000Z.0123abcd",
-        "site-9.20200102T000000.000000Z.0123abcd"}) {
+        "site-9.20200102T000000.000000Z.0123abcd",
+        "site-10.20200101T000000.000000Z.0123abcd/a/b/c/d/e/f/g/h/i/j/k"}) {
     EXPECT_TRUE(fs::exists(trash + untouched)) << untouched;
   }
+  EXPECT_TRUE((*reg)->ListTrash(all)->size() == 2u);  // site-1 and site-2, not the deep one
   EXPECT_TRUE(fs::exists(root_ + "/elsewhere/keep"));
 
   // Only the sites it may: site-2's entry stays, unlisted.

@@ -2051,12 +2051,12 @@ absl::Status CalibrationService::DoDeleteSite(const v1::DeleteSiteRequest& req,
 
 absl::Status CalibrationService::DoPruneSite(const v1::PruneSiteRequest& req,
                                              v1::PruneSiteResponse* resp) {
-  // Not LoadSite: a site whose latest configuration is damaged still prunes its other history.
-  if (absl::Status s = RequireSiteExists(req.site_id()); !s.ok()) return s;
   Registry::PruneOptions options;
   options.keep_versions = req.keep_versions();
   options.dry_run = req.dry_run();
   if (absl::Status s = options.Validate(); !s.ok()) return s;
+  // Not LoadSite: a site whose latest configuration is damaged still prunes its other history.
+  if (absl::Status s = RequireSiteExists(req.site_id()); !s.ok()) return s;
   absl::StatusOr<Registry::PruneReport> report = registry_->PruneSite(req.site_id(), options);
   if (!report.ok()) return report.status();
   if (!report->removed_blobs.empty()) DropLocatorsOfRemovedTables();
