@@ -1587,13 +1587,19 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
         ls.set_page_size(1000);
         do {
           absl::StatusOr<v1::ListSitesResponse> r = (*client)->ListSites(ls);
-          if (!r.ok()) return fail(r.status());
+          if (!r.ok()) {
+            // The trash below is purged all the same.
+            err << error_line(server::WithMessage(
+                r.status(), absl::StrCat("listing the sites: ", r.status().message())));
+            ++failed;
+            break;
+          }
           for (const v1::SiteSummary& s : r->sites()) sites.push_back(s.site_id());
           ls.set_page_token(r->next_page_token());
         } while (!ls.page_token().empty());
       }
       bool header = false;  // after the first answer: a refused call prints the error alone
-      uint64_t versions = 0, tables = 0, freed = 0;
+      uint64_t versions = 0, tables = 0, freed = 0, pruned = 0;
       for (const std::string& site : sites) {
         v1::PruneSiteRequest req;
         req.set_site_id(site);
@@ -1630,9 +1636,10 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
         versions += r->removed_versions_size();
         tables += r->removed_blob_sha256_size();
         freed += r->freed_bytes();
+        ++pruned;
       }
       out << absl::StrFormat("%s %d versions and %d pixel tables of %d sites: %s\n", verb, versions,
-                             tables, sites.size() - failed, mb(freed));
+                             tables, pruned, mb(freed));
     }
     if (trash_days) {
       v1::PurgeTrashRequest req;
@@ -1646,6 +1653,10 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       }
       for (const v1::TrashEntry& e : r->removed()) {
         out << absl::StrFormat("trash: %s %s (%s)\n", verb, e.trash_name(), mb(e.bytes()));
+      }
+      for (const std::string& e : r->errors()) {
+        err << error_line(absl::InternalError(absl::StrCat("trash: ", e)));
+        ++failed;
       }
       out << absl::StrFormat(
           "trash: %s %d deleted sites, %s; kept %d deleted less than %g days ago\n", verb,

@@ -127,8 +127,10 @@ absl::StatusOr<const Principal*> TokenTable::Authorize(
   if (scope.empty()) {
     return absl::PermissionDeniedError(absl::StrCat(rpc, ": not an authorised method"));
   }
-  if ((scope == "calibrate" && !who->calibrate) || (scope == "query" && !who->query) ||
-      (scope == "admin" && !who->admin)) {
+  // ListSites is also an admin's: retention walks every site it is given (roadcalib prune).
+  const bool admin_lists = rpc == "ListSites" && who->admin;
+  if ((scope == "calibrate" && !who->calibrate) ||
+      (scope == "query" && !who->query && !admin_lists) || (scope == "admin" && !who->admin)) {
     return absl::PermissionDeniedError(
         absl::StrCat(rpc, " needs the '", scope, "' scope, which ", who->name, " lacks"));
   }

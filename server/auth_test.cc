@@ -38,7 +38,7 @@ TEST(AuthTest, ScopesSitesAndErrors) {
             absl::StatusCode::kPermissionDenied);
   // Deleting a site, and removing history, take their own scope: calibrate and query together do
   // not give it.
-  for (const char* rpc : {"DeleteSite", "PruneSite", "PurgeTrash"}) {
+  for (const char* rpc : {"DeleteSite", "UndeleteSite", "ListTrash", "PruneSite", "PurgeTrash"}) {
     auto denied = (*t)->Authorize("Bearer admin-0123456789abcdef", rpc, "a");
     EXPECT_EQ(denied.status().code(), absl::StatusCode::kPermissionDenied) << rpc;
     EXPECT_NE(denied.status().message().find("'admin' scope"), std::string::npos)
@@ -51,6 +51,11 @@ TEST(AuthTest, ScopesSitesAndErrors) {
             absl::StatusCode::kPermissionDenied);
   EXPECT_EQ((*ops)->Authorize("Bearer ops-0123456789abcdefgh", "GetSite", "a-1").status().code(),
             absl::StatusCode::kPermissionDenied);
+  // An admin lists the sites it is given (retention walks them), and reads nothing else.
+  EXPECT_TRUE((*ops)->Authorize("Bearer ops-0123456789abcdefgh", "ListSites", "").ok());
+  EXPECT_EQ(
+      (*ops)->Authorize("Bearer ops-0123456789abcdefgh", "ListVersions", "a-1").status().code(),
+      absl::StatusCode::kPermissionDenied);
 
   for (const char* bad :
        {"", "# only a comment\n", "short query\n", "token-0123456789abcdef write\n",

@@ -898,8 +898,14 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
   for (const Key& k : candidates) {
     const std::string path = path_of(k);
     struct stat st;
-    // Gone (another pruner took it), or not a version file at all: left alone.
-    if (::lstat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) continue;
+    // Gone (another pruner took it), not a version file at all, or in a directory that is a
+    // link to somewhere outside the registry: left alone.
+    struct stat dir_st;
+    const std::string parent = path.substr(0, path.rfind('/'));
+    if (::lstat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode) ||
+        ::lstat(parent.c_str(), &dir_st) != 0 || !S_ISDIR(dir_st.st_mode)) {
+      continue;
+    }
     if (!options.dry_run) {
       if (absl::Status s = same_site(); !s.ok()) return s;
       if (::unlink(path.c_str()) != 0) {
@@ -925,6 +931,10 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
   // or touched for min_blob_age: a step that publishes after that pass renewed its table's age
   // before it read it (PutBlob, TouchBlob), and puts it back if it went meanwhile (EnsureBlob).
   const std::string blob_dir = SiteDir(site_id) + "/blobs";
+  struct stat blob_dir_st;
+  if (::lstat(blob_dir.c_str(), &blob_dir_st) != 0 || !S_ISDIR(blob_dir_st.st_mode)) {
+    return report;  // none, or a link an operator made: not the registry's to prune
+  }
   absl::StatusOr<std::vector<std::string>> blobs = ListDir(blob_dir, /*regular_files_only=*/true);
   if (!blobs.ok()) return blobs.status();
   bool removed_blob = false;
@@ -956,17 +966,18 @@ absl::Status Registry::EnsureBlob(const std::string& site_id, const std::string&
   if (absl::Status s = ValidateId(site_id, "site_id"); !s.ok()) return s;
   if (!IsSha256Hex(sha256_hex)) return absl::InvalidArgumentError("blob: not a SHA-256");
   struct stat st;
-  const std::string path = SiteDir(site_id) + "/blobs/" + sha256_hex + ".bin";
+  const std::string path = BlobPath(site_id, sha256_hex);
   if (::stat(path.c_str(), &st) == 0) return absl::OkStatus();
+  if (Hex(Sha256(bytes)) != sha256_hex) {
+    return absl::InternalError("blob: the bytes to put back are another blob's");
+  }
   absl::StatusOr<std::string> put = PutBlob(site_id, bytes);
-  if (!put.ok()) return put.status();
-  if (*put != sha256_hex) return absl::InvalidArgumentError("blob: the bytes are another blob's");
-  return absl::OkStatus();
+  return put.ok() ? absl::OkStatus() : put.status();
 }
 
 void Registry::TouchBlob(const std::string& site_id, const std::string& sha256_hex) const {
   if (!ValidateId(site_id, "site_id").ok() || !IsSha256Hex(sha256_hex)) return;
-  const std::string path = SiteDir(site_id) + "/blobs/" + sha256_hex + ".bin";
+  const std::string path = BlobPath(site_id, sha256_hex);
   (void)::utimensat(AT_FDCWD, path.c_str(), nullptr, 0);
 }
 
@@ -1020,14 +1031,23 @@ absl::StatusOr<Registry::PurgeReport> Registry::PurgeTrash(
         claimed = absl::StrCat(dir, "/", kPurging, name);
         if (::rename(path.c_str(), claimed.c_str()) != 0) {
           if (errno == ENOENT) continue;
-          return ErrnoStatus("cannot claim for purging", path);
+          report.errors.push_back(
+              std::string(ErrnoStatus("cannot claim for purging", path).message()));
+          continue;
         }
+        // The claim's time: a rename keeps the directory's own (the site's last publish), and
+        // another replica takes a .purging- entry an hour old for one cut short.
+        (void)::utimensat(AT_FDCWD, claimed.c_str(), nullptr, 0);
         changed = true;
       }
       std::error_code ec;
       std::filesystem::remove_all(claimed, ec);
       if (ec && ec != std::errc::no_such_file_or_directory) {
-        return FilesystemStatus("cannot remove", claimed, ec);
+        // The others are still purged; this one stays for an operator, named in the report.
+        report.errors.push_back(
+            std::string(FilesystemStatus("cannot remove", claimed, ec).message()));
+        changed = true;
+        continue;
       }
       changed = true;
     }
@@ -1080,15 +1100,36 @@ absl::StatusOr<std::string> Registry::UndeleteSite(const std::string& trash_name
   // Its history says which site it was: a directory renamed by hand is not put back as another.
   absl::StatusOr<std::vector<std::string>> configs = ListDir(from + "/site/_", true);
   if (!configs.ok()) return configs.status();
-  if (configs->empty()) {
+  std::optional<uint64_t> newest;
+  for (const std::string& name : *configs) {
+    if (std::optional<uint64_t> v = ParseVersionFileName(name); v && (!newest || *v > *newest)) {
+      newest = v;
+    }
+  }
+  if (!newest) {
     return absl::FailedPreconditionError(
         absl::StrCat("trash/", trash_name, " holds no site configuration: not a whole site"));
+  }
+  const std::string config = absl::StrCat(from, "/site/_/", VersionFileName(*newest));
+  absl::StatusOr<std::string> bytes = ReadFile(config);
+  if (!bytes.ok()) return bytes.status();
+  absl::StatusOr<v1::StoredArtifact> art =
+      Decode(*bytes, absl::StrCat("trash/", trash_name, "/site/_/", VersionFileName(*newest)));
+  if (!art.ok()) return art.status();
+  if (art->metadata().site_id() != e->site_id) {
+    return absl::FailedPreconditionError(
+        absl::StrCat("trash/", trash_name, " holds site '", art->metadata().site_id().substr(0, 64),
+                     "', not '", e->site_id, "' (renamed by hand?): move it back by hand"));
   }
   if (absl::Status s = MkdirP(root_ + "/sites"); !s.ok()) return s;
   const std::string to = SiteDir(e->site_id);
   // RENAME_NOREPLACE: a site created under the id since (by any replica) is never replaced,
   // not even an empty directory of it.
-  if (::renameat2(AT_FDCWD, from.c_str(), AT_FDCWD, to.c_str(), RENAME_NOREPLACE) != 0) {
+  int rc = ::renameat2(AT_FDCWD, from.c_str(), AT_FDCWD, to.c_str(), RENAME_NOREPLACE);
+  // NFS and CephFS take no rename flags. A plain rename() replaces only an empty directory, and
+  // a site's never is (site/_ holds its configuration): ENOTEMPTY / EEXIST all the same.
+  if (rc != 0 && errno == EINVAL) rc = ::rename(from.c_str(), to.c_str());
+  if (rc != 0) {
     if (errno == EEXIST || errno == ENOTEMPTY) {
       return absl::AlreadyExistsError(
           absl::StrCat("site '", e->site_id,
@@ -1256,7 +1297,7 @@ absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> Registry::MapBlob(
   if (!IsSha256Hex(sha256_hex)) {
     return absl::DataLossError(absl::StrCat("blob reference '", sha256_hex, "' is not a SHA-256"));
   }
-  const std::string path = SiteDir(site_id) + "/blobs/" + sha256_hex + ".bin";
+  const std::string path = BlobPath(site_id, sha256_hex);
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
   if (fd < 0) {
     if (errno == ENOENT) return absl::DataLossError(absl::StrCat("missing blob ", path));

@@ -165,6 +165,7 @@ class Registry {
     std::vector<TrashEntry> removed;
     std::vector<TrashEntry> kept;  // deleted too recently
     uint64_t freed_bytes = 0;
+    std::vector<std::string> errors;  // entries that could not be removed (the others were)
   };
   absl::StatusOr<PurgeReport> PurgeTrash(absl::Time deleted_before,
                                          const std::function<bool(const std::string&)>& may_purge,
@@ -174,7 +175,8 @@ class Registry {
       const std::function<bool(const std::string&)>& may_see) const;
   // DeleteSite's undo: moves trash/<trash_name> back to sites/<its site id> in one rename and
   // returns the id. INVALID_ARGUMENT for a name that is not DeleteSite's, NOT_FOUND for one not
-  // in the trash, FAILED_PRECONDITION for an entry without a site configuration, ALREADY_EXISTS
+  // in the trash, FAILED_PRECONDITION for an entry without a site configuration or whose
+  // configuration names another site (renamed by hand), ALREADY_EXISTS
   // when a site of that id was created since (never replaced).
   absl::StatusOr<std::string> UndeleteSite(const std::string& trash_name);
 
@@ -258,6 +260,9 @@ class Registry {
   mutable std::mutex refs_mu_;
   mutable std::unordered_map<std::string, v1::ArtifactRef> refs_;  // by version file path
   std::string SiteDir(const std::string& site_id) const { return root_ + "/sites/" + site_id; }
+  std::string BlobPath(const std::string& site_id, const std::string& sha256_hex) const {
+    return SiteDir(site_id) + "/blobs/" + sha256_hex + ".bin";
+  }
   std::string SensorDir(const std::string& site_id, v1::ArtifactKind kind,
                         const std::string& sensor_id) const;
 

@@ -872,6 +872,16 @@ TEST_F(RegistryTest, UndeleteSitePutsADeletedSiteBackButNeverOverAnother) {
                                  std::string("notes"), std::string("")}) {
     EXPECT_EQ((*reg)->UndeleteSite(bad).status().code(), absl::StatusCode::kInvalidArgument) << bad;
   }
+  // A site renamed by hand in the trash is not put back as another.
+  auto renamed = (*reg)->DeleteSite("site-1");
+  ASSERT_TRUE(renamed.ok());
+  const std::string as_other = "site-4" + renamed->substr(renamed->find('.'));
+  fs::rename(root_ + "/trash/" + *renamed, root_ + "/trash/" + as_other);
+  auto wrong = (*reg)->UndeleteSite(as_other);
+  EXPECT_EQ(wrong.status().code(), absl::StatusCode::kFailedPrecondition) << wrong.status();
+  EXPECT_NE(wrong.status().message().find("holds site 'site-1'"), std::string::npos)
+      << wrong.status();
+  EXPECT_FALSE(fs::exists(root_ + "/sites/site-4"));
   const std::string empty = "site-3.20200101T000000.000000Z.0123abcd";
   fs::create_directories(root_ + "/trash/" + empty + "/intrinsics");
   EXPECT_EQ((*reg)->UndeleteSite(empty).status().code(), absl::StatusCode::kFailedPrecondition);

@@ -75,7 +75,9 @@ std::string WithoutRegistryRoot(absl::string_view message, const std::string& ro
 void TrashEntryToProto(const Registry::TrashEntry& e, v1::TrashEntry* out) {
   out->set_trash_name(e.name);
   out->set_site_id(e.site_id);
-  out->mutable_deleted_at()->set_seconds(absl::ToUnixSeconds(e.deleted_at));
+  const int64_t micros = absl::ToUnixMicros(e.deleted_at);
+  out->mutable_deleted_at()->set_seconds(micros / 1000000);
+  out->mutable_deleted_at()->set_nanos(static_cast<int32_t>(micros % 1000000) * 1000);
   out->set_bytes(e.bytes);
 }
 
@@ -1233,7 +1235,10 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   if (!table_bytes.empty()) {
     // A prune between the PutBlob above and the publish may have taken the table.
     if (absl::Status s = registry_->EnsureBlob(req.site_id(), table_sha, table_bytes); !s.ok()) {
-      return s;
+      return WithMessage(s, absl::StrCat("mapper version ", meta->ref().version(),
+                                         " was published, but its pixel table, removed by a prune "
+                                         "meanwhile, could not be written again: ",
+                                         s.message(), " (run TrainMapper again)"));
     }
   }
   *resp->mutable_metadata() = *meta;
@@ -1762,7 +1767,8 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
               "pixel table: ", WithoutRegistryRoot(table.status().message(), registry_->root())));
           rerun_mends = true;  // TrainMapper writes the table again
           reasons.push_back(
-              absl::StrCat("its pixel table cannot be used (", table.status().message(), ")"));
+              absl::StrCat("its pixel table cannot be used (",
+                           WithoutRegistryRoot(table.status().message(), registry_->root()), ")"));
         }
       }
       // `roadcalib batch` reruns a site only when something is stale.
@@ -2019,7 +2025,11 @@ absl::Status CalibrationService::DoRestoreVersion(const v1::RestoreVersionReques
             req.site_id(), old->mapper().pixel_table_sha256(),
             absl::string_view(reinterpret_cast<const char*>(table_kept->data), table_kept->size));
         !s.ok()) {
-      return s;
+      return WithMessage(s, absl::StrCat("mapper version ", req.version(), " was restored as ",
+                                         meta->ref().version(),
+                                         ", but its pixel table, removed by a prune meanwhile, "
+                                         "could not be written again: ",
+                                         s.message(), " (run TrainMapper)"));
     }
   }
   *resp->mutable_metadata() = *meta;
@@ -2059,7 +2069,7 @@ absl::Status CalibrationService::DoPruneSite(const v1::PruneSiteRequest& req,
   if (absl::Status s = RequireSiteExists(req.site_id()); !s.ok()) return s;
   absl::StatusOr<Registry::PruneReport> report = registry_->PruneSite(req.site_id(), options);
   if (!report.ok()) return report.status();
-  if (!report->removed_blobs.empty()) DropLocatorsOfRemovedTables();
+  if (!req.dry_run() && !report->removed_blobs.empty()) DropLocatorsOfRemovedTables();
   // An audit line of what went, and at whose request (the RPC's line has no counts).
   if (!req.dry_run() && (!report->removed_versions.empty() || !report->removed_blobs.empty())) {
     LogEvent("info", absl::StrCat("PruneSite '", req.site_id(), "' (keep ", req.keep_versions(),
@@ -2092,15 +2102,17 @@ absl::Status CalibrationService::DoPurgeTrash(const v1::PurgeTrashRequest& req,
       [who](const std::string& site_id) { return who == nullptr || who->MaySee(site_id); },
       req.dry_run());
   if (!report.ok()) return report.status();
-  auto put = TrashEntryToProto;
   for (const Registry::TrashEntry& e : report->removed) {
-    put(e, resp->add_removed());
+    TrashEntryToProto(e, resp->add_removed());
     if (!req.dry_run()) {
       LogEvent("info", absl::StrCat("PurgeTrash by ", who ? who->name : "-", ": removed trash/",
                                     e.name, " (", e.bytes, " bytes)"));
     }
   }
-  for (const Registry::TrashEntry& e : report->kept) put(e, resp->add_kept());
+  for (const Registry::TrashEntry& e : report->kept) TrashEntryToProto(e, resp->add_kept());
+  for (const std::string& error : report->errors) {
+    resp->add_errors(WithoutRegistryRoot(error, registry_->root()));
+  }
   resp->set_freed_bytes(report->freed_bytes);
   return absl::OkStatus();
 }

@@ -867,6 +867,83 @@ TEST_F(EndToEndTest, ImportsAndExportsRealCalibrations) {
   EXPECT_NE(stale.err.find("do not pair"), std::string::npos) << stale.err;
 }
 
+// The columns form (the pixels as u_px/v_px, the answers as LocationColumns) answers what the
+// messages do, field by field, NaN where a pixel is not located.
+TEST_F(EndToEndTest, ColumnsAnswerWhatTheMessagesDo) {
+  auto c = Connect();
+  auto queries = client::ReadQueries(*dir_ + "/bundle/queries/cam-1.csv");
+  ASSERT_TRUE(queries.ok()) << queries.status();
+  v1::PixelToWGS84Request messages, columns;
+  for (v1::PixelToWGS84Request* r : {&messages, &columns}) {
+    r->set_site_id("e2e-site");
+    r->set_camera_id("cam-1");
+    r->set_include_horizontal_covariance(true);
+  }
+  columns.set_columns(true);
+  for (const client::QueryPixel& q : *queries) {
+    v1::Pixel* p = messages.add_pixels();
+    p->set_u_px(q.u_px);
+    p->set_v_px(q.v_px);
+    columns.add_u_px(q.u_px);
+    columns.add_v_px(q.v_px);
+  }
+  messages.add_pixels()->set_u_px(-50);  // outside the image
+  columns.add_u_px(-50);
+  columns.add_v_px(0);
+  auto m = c->PixelToWGS84(messages);
+  auto k = c->PixelToWGS84(columns);
+  ASSERT_TRUE(m.ok()) << m.status()
+                      << " (CalibratesTheBundleAndLocatesAgainstGroundTruth made the site)";
+  ASSERT_TRUE(k.ok()) << k.status();
+  EXPECT_EQ(k->locations_size(), 0);
+  EXPECT_EQ(k->mapper_version(), m->mapper_version());
+  const v1::LocationColumns& col = k->columns();
+  const int n = m->locations_size();
+  ASSERT_EQ(static_cast<int>(col.status().size()), n);
+  ASSERT_EQ(static_cast<int>(col.extrapolated().size()), n);
+  for (int len : {col.lat_deg_size(), col.lon_deg_size(), col.alt_m_size(), col.x_lidar_m_size(),
+                  col.y_lidar_m_size(), col.z_lidar_m_size(), col.range_m_size(),
+                  col.horizontal_error_95_m_size(), col.cov_east_east_m2_size(),
+                  col.cov_east_north_m2_size(), col.cov_north_north_m2_size()}) {
+    ASSERT_EQ(len, n);
+  }
+  int ok = 0, with_covariance = 0;
+  for (int i = 0; i < n; ++i) {
+    const v1::Location& l = m->locations(i);
+    ASSERT_EQ(static_cast<int>(static_cast<uint8_t>(col.status()[i])), static_cast<int>(l.status()))
+        << i;
+    if (l.status() != v1::LOCATION_STATUS_OK) {
+      EXPECT_TRUE(std::isnan(col.lat_deg(i)) && std::isnan(col.range_m(i)) &&
+                  std::isnan(col.horizontal_error_95_m(i)) && std::isnan(col.cov_east_east_m2(i)))
+          << i;
+      EXPECT_EQ(col.extrapolated()[i], 0) << i;
+      continue;
+    }
+    ++ok;
+    EXPECT_EQ(col.lat_deg(i), l.wgs84().lat_deg()) << i;
+    EXPECT_EQ(col.lon_deg(i), l.wgs84().lon_deg()) << i;
+    EXPECT_EQ(col.alt_m(i), l.wgs84().alt_m()) << i;
+    EXPECT_EQ(col.x_lidar_m(i), l.point_lidar().x_m()) << i;
+    EXPECT_EQ(col.y_lidar_m(i), l.point_lidar().y_m()) << i;
+    EXPECT_EQ(col.z_lidar_m(i), l.point_lidar().z_m()) << i;
+    EXPECT_EQ(col.range_m(i), l.range_m()) << i;
+    EXPECT_EQ(col.extrapolated()[i] != 0, l.extrapolated()) << i;
+    EXPECT_EQ(col.horizontal_error_95_m(i), l.horizontal_error_95_m()) << i;
+    if (l.has_horizontal_covariance_enu()) {
+      ++with_covariance;
+      EXPECT_EQ(col.cov_east_east_m2(i), l.horizontal_covariance_enu().east_east_m2()) << i;
+      EXPECT_EQ(col.cov_east_north_m2(i), l.horizontal_covariance_enu().east_north_m2()) << i;
+      EXPECT_EQ(col.cov_north_north_m2(i), l.horizontal_covariance_enu().north_north_m2()) << i;
+    } else {
+      EXPECT_TRUE(std::isnan(col.cov_east_east_m2(i))) << i;
+    }
+  }
+  EXPECT_GT(ok, n / 2);
+  EXPECT_GT(with_covariance, ok / 2);
+  EXPECT_EQ(static_cast<int>(static_cast<uint8_t>(col.status()[n - 1])),
+            static_cast<int>(v1::LOCATION_STATUS_OUTSIDE_IMAGE));
+}
+
 TEST_F(EndToEndTest, CliNamesTheMissingFile) {
   const std::string copy = *dir_ + "/broken";
   fs::copy(*dir_ + "/bundle", copy, fs::copy_options::recursive);

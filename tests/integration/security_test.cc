@@ -55,7 +55,8 @@ class SecurityTest : public ::testing::Test {
     std::ofstream(d + "/tokens") << "# token scopes sites\n"
                                  << "admin-0123456789abcdef calibrate,query *\n"
                                  << "reader-0123456789abcdef query\n"
-                                 << "site-a-0123456789abcdef calibrate,query site-a\n";
+                                 << "site-a-0123456789abcdef calibrate,query site-a\n"
+                                 << "ops-0123456789abcdef admin\n";
   }
   static void TearDownTestSuite() {
     fs::remove_all(*dir_);
@@ -182,6 +183,14 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
   EXPECT_NE(inner.err.find("token: character 12 is 0x0d, not a printable ASCII character"),
             std::string::npos)
       << inner.err;
+  // Retention with an admin-only token, as the prune CronJob's: it walks the sites it is given.
+  CommandResult prune = RunCommand({BinDir() + "/roadcalib", "prune", "--server",
+                                    "localhost:" + std::to_string(server.port()), "--tls_ca",
+                                    d + "/ca.pem", "--token", "ops-0123456789abcdef",
+                                    "--keep_versions", "1", "--trash_min_age_days", "30"});
+  EXPECT_EQ(prune.exit_code, 0) << prune.err;
+  EXPECT_NE(prune.out.find("of 2 sites"), std::string::npos) << prune.out;
+  EXPECT_NE(prune.out.find("trash: removed 0 deleted sites"), std::string::npos) << prune.out;
   // A bad tokens file stops the server at start-up, naming the line.
   std::ofstream(d + "/bad-tokens") << "short calibrate\n";
   ServerProcess bad;

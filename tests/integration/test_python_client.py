@@ -178,6 +178,30 @@ def test_a_bound_not_estimated_is_none_not_zero():
     assert math.isnan(got[0]) and got[1] == 0.42 and got[2] == math.inf
 
 
+def test_the_array_call_falls_back_to_messages_for_an_older_server():
+    # A server that predates columns ignores u_px/v_px and answers no columns: the batch is sent
+    # again as Pixel messages and read from its Locations. No server: the responses are given.
+    import numpy as np
+
+    old_resp = pb.PixelToWGS84Response(mapper_version=3, georeference_version=7)
+    for k in range(2):
+        loc = old_resp.locations.add(status=pb.LOCATION_STATUS_OK, range_m=10.0 + k)
+        loc.wgs84.lat_deg, loc.wgs84.lon_deg, loc.wgs84.alt_m = 48.0, 11.0 + k, 500.0
+        loc.horizontal_error_95_m = 0.3
+    old_resp.locations.add(status=pb.LOCATION_STATUS_OFF_ROAD)
+    sent = []
+    with roadcalib.Client("127.0.0.1:1") as client:
+        client.pixel_to_wgs84_columns_raw = lambda *a, **k: (
+            sent.append("columns") or pb.PixelToWGS84Response(mapper_version=3, georeference_version=7))
+        client.pixel_to_wgs84_raw = lambda s, c, items, *a: sent.append(len(items)) or old_resp
+        got = client.pixel_to_wgs84_array("s", "c", np.ones((3, 2)))
+    assert sent == ["columns", 3]
+    assert list(got["status"]) == [pb.LOCATION_STATUS_OK] * 2 + [pb.LOCATION_STATUS_OFF_ROAD]
+    assert list(got["lon_deg"][:2]) == [11.0, 12.0] and np.isnan(got["lon_deg"][2])
+    assert list(got["range_m"][:2]) == [10.0, 11.0]
+    assert got.versions == roadcalib.Versions(3, 7)
+
+
 def test_numpy_arrays_in_and_out(live):
     import numpy as np
 

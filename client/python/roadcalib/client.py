@@ -15,6 +15,7 @@ two calibrations (the API cannot pin a version, so the call is not retried: call
 from __future__ import annotations
 
 import dataclasses
+import numbers
 import random
 import re
 import time
@@ -48,6 +49,24 @@ def _bound(radius_m: float, not_estimated):
 
 def _covariance(c: "pb.HorizontalCovariance") -> Tuple[Tuple[float, float], Tuple[float, float]]:
     return ((c.east_east_m2, c.east_north_m2), (c.east_north_m2, c.north_north_m2))
+
+
+def _fill_from_locations(out, start: int, resp: "pb.PixelToWGS84Response") -> None:
+    # pixel_to_wgs84_array's arrays from Location messages, from `start` on.
+    for k, loc in enumerate(resp.locations):
+        i = start + k
+        out["status"][i] = loc.status
+        if loc.status != pb.LOCATION_STATUS_OK:
+            continue
+        out["lat_deg"][i] = loc.wgs84.lat_deg
+        out["lon_deg"][i] = loc.wgs84.lon_deg
+        out["alt_m"][i] = loc.wgs84.alt_m
+        out["xyz_lidar_m"][i] = (loc.point_lidar.x_m, loc.point_lidar.y_m, loc.point_lidar.z_m)
+        out["range_m"][i] = loc.range_m
+        out["extrapolated"][i] = loc.extrapolated
+        out["horizontal_error_95_m"][i] = _bound(loc.horizontal_error_95_m, float("nan"))
+        if loc.HasField("horizontal_covariance_enu"):
+            out["horizontal_covariance_enu_m2"][i] = _covariance(loc.horizontal_covariance_enu)
 
 
 class RpcError(Exception):
@@ -480,17 +499,19 @@ class Client:
         keeps its newest ``keep_versions`` (>= 1) intact versions, every version a kept one was
         derived from, and the pixel tables kept mappers name. ``dry_run``: report what would go,
         remove nothing."""
-        if isinstance(keep_versions, bool) or not isinstance(keep_versions, int) or keep_versions < 1:
+        if isinstance(keep_versions, bool) or not isinstance(keep_versions, numbers.Integral) or (
+            keep_versions < 1
+        ):
             raise ValueError(f"keep_versions: {keep_versions!r} is not an integer >= 1")
         return self._call(
             self.stub.PruneSite,
-            pb.PruneSiteRequest(site_id=site_id, keep_versions=keep_versions, dry_run=dry_run),
+            pb.PruneSiteRequest(site_id=site_id, keep_versions=int(keep_versions), dry_run=dry_run),
             self.calibrate_deadline_s,
         )
 
     def list_trash(self) -> List[pb.TrashEntry]:
         """The deleted sites in the registry's trash, newest first (needs the ``admin`` scope)."""
-        return list(self._call(self.stub.ListTrash, pb.ListTrashRequest()).entries)
+        return list(self._call(self.stub.ListTrash, pb.ListTrashRequest(), read=True).entries)
 
     def undelete_site(self, trash_name: str) -> str:
         """Puts a deleted site back under its id (needs the ``admin`` scope) and returns the id.
@@ -502,7 +523,9 @@ class Client:
     def purge_trash(self, min_age_days: float, dry_run: bool = False) -> pb.PurgeTrashResponse:
         """Removes deleted sites from the registry's trash once deleted ``min_age_days`` (> 0)
         ago or more, of the sites this client's token is given (needs the ``admin`` scope)."""
-        if not (isinstance(min_age_days, (int, float)) and 0 < min_age_days <= 36500):
+        if isinstance(min_age_days, bool) or not (
+            isinstance(min_age_days, numbers.Real) and 0 < min_age_days <= 36500
+        ):
             raise ValueError(f"min_age_days: {min_age_days!r} is not a number of days in (0, 36500]")
         return self._call(
             self.stub.PurgeTrash,
@@ -706,13 +729,31 @@ class Client:
                     site_id, camera_id, uv[start:stop, 0], uv[start:stop, 1], include_covariance
                 ),
             )
+            if stop > start and not resp.HasField("columns"):
+                # A server that predates columns ignored the arrays and located nothing: this
+                # batch again as messages.
+                resp = batches.send(
+                    start,
+                    lambda: self.pixel_to_wgs84_raw(
+                        site_id, camera_id, uv[start:stop].tolist(), include_covariance
+                    ),
+                )
+                batches.answered((start, stop), resp)
+                _fill_from_locations(out, start, resp)
+                continue
             batches.answered((start, stop), resp)
             col = resp.columns
-            if len(col.status) != stop - start:
+            lengths = {len(col.status), len(col.extrapolated), len(col.lat_deg), len(col.lon_deg),
+                       len(col.alt_m), len(col.x_lidar_m), len(col.y_lidar_m), len(col.z_lidar_m),
+                       len(col.range_m), len(col.horizontal_error_95_m)}
+            if include_covariance:
+                lengths |= {len(col.cov_east_east_m2), len(col.cov_east_north_m2),
+                            len(col.cov_north_north_m2)}
+            if lengths != {stop - start}:
                 raise RpcError(
                     "INTERNAL",
-                    f"PixelToWGS84 answered {len(col.status)} of {stop - start} pixels in columns "
-                    "(a server that predates them?)",
+                    f"PixelToWGS84 answered {stop - start} pixels with columns of lengths "
+                    f"{sorted(lengths)}",
                     self.last_request_id,
                 )
             out["status"][start:stop] = np.frombuffer(col.status, dtype=np.uint8)
