@@ -907,10 +907,14 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
       continue;
     }
     if (!options.dry_run) {
-      if (absl::Status s = same_site(); !s.ok()) return s;
+      if (absl::Status s = same_site(); !s.ok()) {
+        report.stopped = s;
+        break;
+      }
       if (::unlink(path.c_str()) != 0) {
         if (errno == ENOENT) continue;
-        return ErrnoStatus("cannot remove", path);
+        report.stopped = ErrnoStatus("cannot remove", path);
+        break;
       }
       touched_dirs.insert(path.substr(0, path.rfind('/')));
     }
@@ -922,6 +926,7 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
     report.freed_bytes += static_cast<uint64_t>(st.st_size);
   }
   for (const std::string& dir : touched_dirs) (void)FsyncPath(dir, true);
+  if (!report.stopped.ok()) return report;
 
   if (!tables_unknown.empty()) {
     report.blobs_kept_reason = tables_unknown;
@@ -947,10 +952,14 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
     if (::lstat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) continue;
     if (absl::FromUnixNanos(MtimeNs(st)) > absl::Now() - options.min_blob_age) continue;
     if (!options.dry_run) {
-      if (absl::Status s = same_site(); !s.ok()) return s;
+      if (absl::Status s = same_site(); !s.ok()) {
+        report.stopped = s;
+        break;
+      }
       if (::unlink(path.c_str()) != 0) {
         if (errno == ENOENT) continue;
-        return ErrnoStatus("cannot remove", path);
+        report.stopped = ErrnoStatus("cannot remove", path);
+        break;
       }
       removed_blob = true;
     }

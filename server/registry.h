@@ -123,7 +123,8 @@ class Registry {
   //  GetSite says) and serves as before: a mapper holds what it was built from.
   // The current version of an artifact is never removed, nor anything that is not a regular
   // file. A site deleted or replaced (DeleteSite, then PutSite of the id) during the prune stops
-  // it: ABORTED, nothing more removed. Readers holding a removed version or blob open or mapped
+  // it: ABORTED before anything is removed, or, during the removal, in the report's `stopped`
+  // with what was removed until then. Readers holding a removed version or blob open or mapped
   // keep it. With dry_run nothing is removed and the report says what would be.
   struct PruneOptions {
     uint32_t keep_versions = 10;
@@ -137,6 +138,9 @@ class Registry {
     std::vector<std::string> removed_blobs;  // SHA-256 hex
     uint64_t freed_bytes = 0;
     std::string blobs_kept_reason;
+    // Not OK when the prune stopped part way (the site deleted or replaced meanwhile: ABORTED; a
+    // file that would not go): what the report lists was removed all the same.
+    absl::Status stopped;
   };
   absl::StatusOr<PruneReport> PruneSite(const std::string& site_id, const PruneOptions& options);
 

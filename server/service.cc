@@ -2069,6 +2069,7 @@ absl::Status CalibrationService::DoPruneSite(const v1::PruneSiteRequest& req,
   if (absl::Status s = RequireSiteExists(req.site_id()); !s.ok()) return s;
   absl::StatusOr<Registry::PruneReport> report = registry_->PruneSite(req.site_id(), options);
   if (!report.ok()) return report.status();
+  // A prune stopped part way still logs what it removed (below), then fails the call.
   if (!req.dry_run() && !report->removed_blobs.empty()) DropLocatorsOfRemovedTables();
   // An audit line of what went, and at whose request (the RPC's line has no counts).
   if (!req.dry_run() && (!report->removed_versions.empty() || !report->removed_blobs.empty())) {
@@ -2076,7 +2077,17 @@ absl::Status CalibrationService::DoPruneSite(const v1::PruneSiteRequest& req,
                                   ") by ", current_principal ? current_principal->name : "-",
                                   ": removed ", report->removed_versions.size(), " versions and ",
                                   report->removed_blobs.size(), " pixel tables, ",
-                                  report->freed_bytes, " bytes"));
+                                  report->freed_bytes, " bytes",
+                                  report->stopped.ok() ? std::string()
+                                                       : absl::StrCat(", then stopped: ",
+                                                                      report->stopped.message())));
+  }
+  if (!report->stopped.ok()) {
+    return WithMessage(
+        report->stopped,
+        absl::StrCat(report->stopped.message(), " (", report->removed_versions.size(),
+                     " versions and ", report->removed_blobs.size(),
+                     " pixel tables were removed before; prune again)"));
   }
   for (v1::ArtifactRef& ref : report->removed_versions) {
     *resp->add_removed_versions() = std::move(ref);
