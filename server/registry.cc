@@ -894,6 +894,20 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
 
   PruneReport report;
   for (const Key& k : kept) report.kept_versions += gone.count(k) ? 0 : 1;
+  // Removes one file (nothing with dry_run): kRemoved, kGone (another pruner took it first), or
+  // kStop with report.stopped set.
+  enum class Removal { kRemoved, kGone, kStop };
+  auto remove_file = [&](const std::string& path) {
+    if (options.dry_run) return Removal::kRemoved;
+    if (absl::Status s = same_site(); !s.ok()) {
+      report.stopped = s;
+      return Removal::kStop;
+    }
+    if (::unlink(path.c_str()) == 0) return Removal::kRemoved;
+    if (errno == ENOENT) return Removal::kGone;
+    report.stopped = ErrnoStatus("cannot remove", path);
+    return Removal::kStop;
+  };
   std::set<std::string> touched_dirs;
   for (const Key& k : candidates) {
     const std::string path = path_of(k);
@@ -906,18 +920,10 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
         ::lstat(parent.c_str(), &dir_st) != 0 || !S_ISDIR(dir_st.st_mode)) {
       continue;
     }
-    if (!options.dry_run) {
-      if (absl::Status s = same_site(); !s.ok()) {
-        report.stopped = s;
-        break;
-      }
-      if (::unlink(path.c_str()) != 0) {
-        if (errno == ENOENT) continue;
-        report.stopped = ErrnoStatus("cannot remove", path);
-        break;
-      }
-      touched_dirs.insert(path.substr(0, path.rfind('/')));
-    }
+    const Removal removal = remove_file(path);
+    if (removal == Removal::kStop) break;
+    if (removal == Removal::kGone) continue;
+    touched_dirs.insert(parent);
     v1::ArtifactRef ref;
     ref.set_kind(static_cast<v1::ArtifactKind>(std::get<0>(k)));
     ref.set_sensor_id(std::get<1>(k));
@@ -925,7 +931,9 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
     report.removed_versions.push_back(std::move(ref));
     report.freed_bytes += static_cast<uint64_t>(st.st_size);
   }
-  for (const std::string& dir : touched_dirs) (void)FsyncPath(dir, true);
+  if (!options.dry_run) {
+    for (const std::string& dir : touched_dirs) (void)FsyncPath(dir, true);
+  }
   if (!report.stopped.ok()) return report;
 
   if (!tables_unknown.empty()) {
@@ -951,18 +959,10 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
     struct stat st;
     if (::lstat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) continue;
     if (absl::FromUnixNanos(MtimeNs(st)) > absl::Now() - options.min_blob_age) continue;
-    if (!options.dry_run) {
-      if (absl::Status s = same_site(); !s.ok()) {
-        report.stopped = s;
-        break;
-      }
-      if (::unlink(path.c_str()) != 0) {
-        if (errno == ENOENT) continue;
-        report.stopped = ErrnoStatus("cannot remove", path);
-        break;
-      }
-      removed_blob = true;
-    }
+    const Removal removal = remove_file(path);
+    if (removal == Removal::kStop) break;
+    if (removal == Removal::kGone) continue;
+    removed_blob = !options.dry_run;
     report.removed_blobs.push_back(sha);
     report.freed_bytes += static_cast<uint64_t>(st.st_size);
   }
