@@ -30,6 +30,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
+#include "absl/strings/str_split.h"
 #include "absl/time/civil_time.h"
 #include "absl/time/clock.h"
 #include "absl/time/time.h"
@@ -787,11 +788,16 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
   if (absl::Status s = options.Validate(); !s.ok()) return s;
   if (absl::Status s = CheckRoot(); !s.ok()) return s;
   if (absl::Status s = RequireSiteDirectory(site_id); !s.ok()) return s;
-  // The site's directory as it was when the prune began: one deleted (and perhaps created again
-  // under the same id) meanwhile is not this prune's to remove from.
+  // The site's directory as it was when the prune began, held open: files are removed relative
+  // to it, so that a site deleted and created again under the same id meanwhile never loses a
+  // file to this prune (the check below stops it; a removal racing that check lands in the
+  // deleted site's directory, never in the new one).
+  const int site_fd =
+      ::open(SiteDir(site_id).c_str(), O_RDONLY | O_DIRECTORY | O_NOFOLLOW | O_CLOEXEC);
+  if (site_fd < 0) return ErrnoStatus("cannot open", SiteDir(site_id));
+  absl::Cleanup close_site = [site_fd] { ::close(site_fd); };
   struct stat site_st;
-  if (::stat(SiteDir(site_id).c_str(), &site_st) != 0)
-    return ErrnoStatus("cannot stat", SiteDir(site_id));
+  if (::fstat(site_fd, &site_st) != 0) return ErrnoStatus("cannot stat", SiteDir(site_id));
   auto same_site = [&]() -> absl::Status {
     struct stat now;
     if (::stat(SiteDir(site_id).c_str(), &now) == 0 && now.st_ino == site_st.st_ino &&
@@ -894,33 +900,51 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
 
   PruneReport report;
   for (const Key& k : kept) report.kept_versions += gone.count(k) ? 0 : 1;
-  // Removes one file (nothing with dry_run): kRemoved, kGone (another pruner took it first), or
-  // kStop with report.stopped set.
+  // Removes the regular file `name` in the site's directory `rel_dir` ("mapper/cam-1", "blobs"),
+  // walked from site_fd without following links (nothing with dry_run): kRemoved with its size,
+  // kGone (another pruner took it, or it is not a regular file in the registry's own directories:
+  // left alone), or kStop with report.stopped set.
   enum class Removal { kRemoved, kGone, kStop };
-  auto remove_file = [&](const std::string& path) {
+  auto remove_file = [&](const std::string& rel_dir, const std::string& name, uint64_t* size) {
+    int dir_fd = ::dup(site_fd);
+    if (dir_fd < 0) {
+      report.stopped = ErrnoStatus("cannot open", SiteDir(site_id));
+      return Removal::kStop;
+    }
+    for (absl::string_view part : absl::StrSplit(rel_dir, '/')) {
+      const int next = ::openat(dir_fd, std::string(part).c_str(),
+                                O_RDONLY | O_DIRECTORY | O_NOFOLLOW | O_CLOEXEC);
+      ::close(dir_fd);
+      if (next < 0) return Removal::kGone;  // gone, or a link an operator made
+      dir_fd = next;
+    }
+    absl::Cleanup close_dir = [dir_fd] { ::close(dir_fd); };
+    struct stat st;
+    if (::fstatat(dir_fd, name.c_str(), &st, AT_SYMLINK_NOFOLLOW) != 0 || !S_ISREG(st.st_mode)) {
+      return Removal::kGone;
+    }
+    *size = static_cast<uint64_t>(st.st_size);
     if (options.dry_run) return Removal::kRemoved;
     if (absl::Status s = same_site(); !s.ok()) {
       report.stopped = s;
       return Removal::kStop;
     }
-    if (::unlink(path.c_str()) == 0) return Removal::kRemoved;
+    if (::unlinkat(dir_fd, name.c_str(), 0) == 0) return Removal::kRemoved;
     if (errno == ENOENT) return Removal::kGone;
-    report.stopped = ErrnoStatus("cannot remove", path);
+    report.stopped =
+        ErrnoStatus("cannot remove", absl::StrCat(SiteDir(site_id), "/", rel_dir, "/", name));
     return Removal::kStop;
   };
   std::set<std::string> touched_dirs;
   for (const Key& k : candidates) {
     const std::string path = path_of(k);
-    struct stat st;
-    // Gone (another pruner took it), not a version file at all, or in a directory that is a
-    // link to somewhere outside the registry: left alone.
-    struct stat dir_st;
     const std::string parent = path.substr(0, path.rfind('/'));
-    if (::lstat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode) ||
-        ::lstat(parent.c_str(), &dir_st) != 0 || !S_ISDIR(dir_st.st_mode)) {
-      continue;
-    }
-    const Removal removal = remove_file(path);
+    const std::string& sensor = std::get<1>(k);
+    uint64_t size = 0;
+    const Removal removal =
+        remove_file(absl::StrCat(ArtifactKindName(static_cast<v1::ArtifactKind>(std::get<0>(k))),
+                                 "/", sensor.empty() ? kSiteSensor : sensor),
+                    VersionFileName(std::get<2>(k)), &size);
     if (removal == Removal::kStop) break;
     if (removal == Removal::kGone) continue;
     touched_dirs.insert(parent);
@@ -929,7 +953,7 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
     ref.set_sensor_id(std::get<1>(k));
     ref.set_version(std::get<2>(k));
     report.removed_versions.push_back(std::move(ref));
-    report.freed_bytes += static_cast<uint64_t>(st.st_size);
+    report.freed_bytes += size;
   }
   if (!options.dry_run) {
     for (const std::string& dir : touched_dirs) (void)FsyncPath(dir, true);
@@ -959,12 +983,13 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
     struct stat st;
     if (::lstat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) continue;
     if (absl::FromUnixNanos(MtimeNs(st)) > absl::Now() - options.min_blob_age) continue;
-    const Removal removal = remove_file(path);
+    uint64_t size = 0;
+    const Removal removal = remove_file("blobs", name, &size);
     if (removal == Removal::kStop) break;
     if (removal == Removal::kGone) continue;
     removed_blob = !options.dry_run;
     report.removed_blobs.push_back(sha);
-    report.freed_bytes += static_cast<uint64_t>(st.st_size);
+    report.freed_bytes += size;
   }
   if (removed_blob) (void)FsyncPath(blob_dir, true);
   return report;

@@ -761,6 +761,20 @@ TEST_F(RegistryTest, PruneNeverTakesTheLastIntactVersion) {
   EXPECT_TRUE((*reg)->MapBlob("site-1", cam2[1]).ok());
   EXPECT_TRUE(fs::is_directory(VersionPath(root_, "mapper", "cam-2", 9)));  // not the registry's
   EXPECT_EQ(pruned->kept_versions, 1u + 1u + 2u);  // site, cam-1 v4, cam-2 v2 and v3
+
+  // A sensor directory an operator replaced by a link to somewhere else: nothing in it goes.
+  for (int i = 0; i < 2; ++i) {
+    v1::StoredArtifact a;
+    a.mutable_intrinsics()->set_image_width_px(640 + i);
+    ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_INTRINSICS, "cam-9", a).ok());
+  }
+  const std::string cam9 = root_ + "/sites/site-1/intrinsics/cam-9";
+  fs::rename(cam9, root_ + "/elsewhere");
+  fs::create_directory_symlink(root_ + "/elsewhere", cam9);
+  pruned = (*reg)->PruneSite("site-1", options);
+  ASSERT_TRUE(pruned.ok()) << pruned.status();
+  EXPECT_TRUE(pruned->removed_versions.empty()) << refs(*pruned)[0];
+  EXPECT_TRUE(fs::exists(root_ + "/elsewhere/v00000000000000000001.rca"));
 }
 
 TEST_F(RegistryTest, PurgeTrashRemovesOnlyOldEntriesOfTheSitesItMay) {
