@@ -699,10 +699,6 @@ bool IsSha256Hex(const std::string& s) {
          });
 }
 
-constexpr v1::ArtifactKind kAllKinds[] = {
-    v1::ARTIFACT_KIND_SITE,         v1::ARTIFACT_KIND_INTRINSICS, v1::ARTIFACT_KIND_EXTRINSICS,
-    v1::ARTIFACT_KIND_GEOREFERENCE, v1::ARTIFACT_KIND_ROAD_MODEL, v1::ARTIFACT_KIND_MAPPER};
-
 // A deleted site's tree is site/<kind>/<sensor>/<version> deep; anything much deeper was put in
 // the trash by hand, and walking or removing it would cost memory with its depth.
 constexpr int kMaxTrashDepth = 8;
@@ -809,10 +805,6 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
                      "' was deleted or replaced while it was pruned: nothing more was removed"));
   };
   using Key = std::tuple<int, std::string, uint64_t>;  // kind, sensor, version
-  auto path_of = [&](const Key& k) {
-    return SensorDir(site_id, static_cast<v1::ArtifactKind>(std::get<0>(k)), std::get<1>(k)) + "/" +
-           VersionFileName(std::get<2>(k));
-  };
   std::set<Key> kept, candidates, gone;
   std::set<std::string> tables;  // blobs a kept mapper version names
   std::string tables_unknown;    // why not every kept mapper version's table is known
@@ -866,7 +858,7 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
   // Lists every version of the site, newest first per artifact. The first pass sorts them into
   // kept and candidates; the second keeps what was published since the first.
   auto scan = [&](bool first_pass) -> absl::Status {
-    for (v1::ArtifactKind kind : kAllKinds) {
+    for (v1::ArtifactKind kind : kArtifactKinds) {
       absl::StatusOr<std::vector<std::string>> sensors = ListSensors(site_id, kind);
       if (!sensors.ok()) return sensors.status();
       for (const std::string& dir_name : *sensors) {
@@ -937,20 +929,18 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
   };
   std::set<std::string> touched_dirs;
   for (const Key& k : candidates) {
-    const std::string path = path_of(k);
-    const std::string parent = path.substr(0, path.rfind('/'));
+    const auto kind = static_cast<v1::ArtifactKind>(std::get<0>(k));
     const std::string& sensor = std::get<1>(k);
     uint64_t size = 0;
-    const Removal removal =
-        remove_file(absl::StrCat(ArtifactKindName(static_cast<v1::ArtifactKind>(std::get<0>(k))),
-                                 "/", sensor.empty() ? kSiteSensor : sensor),
-                    VersionFileName(std::get<2>(k)), &size);
+    const Removal removal = remove_file(
+        absl::StrCat(ArtifactKindName(kind), "/", sensor.empty() ? kSiteSensor : sensor),
+        VersionFileName(std::get<2>(k)), &size);
     if (removal == Removal::kStop) break;
     if (removal == Removal::kGone) continue;
-    touched_dirs.insert(parent);
+    touched_dirs.insert(SensorDir(site_id, kind, sensor));
     v1::ArtifactRef ref;
-    ref.set_kind(static_cast<v1::ArtifactKind>(std::get<0>(k)));
-    ref.set_sensor_id(std::get<1>(k));
+    ref.set_kind(kind);
+    ref.set_sensor_id(sensor);
     ref.set_version(std::get<2>(k));
     report.removed_versions.push_back(std::move(ref));
     report.freed_bytes += size;
@@ -974,7 +964,6 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
   }
   absl::StatusOr<std::vector<std::string>> blobs = ListDir(blob_dir, /*regular_files_only=*/true);
   if (!blobs.ok()) return blobs.status();
-  bool removed_blob = false;
   for (const std::string& name : *blobs) {
     if (!absl::EndsWith(name, ".bin")) continue;
     const std::string sha = name.substr(0, name.size() - 4);
@@ -987,11 +976,10 @@ absl::StatusOr<Registry::PruneReport> Registry::PruneSite(const std::string& sit
     const Removal removal = remove_file("blobs", name, &size);
     if (removal == Removal::kStop) break;
     if (removal == Removal::kGone) continue;
-    removed_blob = !options.dry_run;
     report.removed_blobs.push_back(sha);
     report.freed_bytes += size;
   }
-  if (removed_blob) (void)FsyncPath(blob_dir, true);
+  if (!options.dry_run && !report.removed_blobs.empty()) (void)FsyncPath(blob_dir, true);
   return report;
 }
 

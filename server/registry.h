@@ -51,6 +51,10 @@ inline constexpr char kStorageErrorPayload[] = "type.roadcalib.dev/registry-stor
 absl::Status ValidateId(absl::string_view id, absl::string_view field);
 
 absl::string_view ArtifactKindName(v1::ArtifactKind kind);  // "intrinsics", "mapper", ...
+// Every kind a site holds, in the order GetSite lists them.
+inline constexpr v1::ArtifactKind kArtifactKinds[] = {
+    v1::ARTIFACT_KIND_SITE,         v1::ARTIFACT_KIND_INTRINSICS, v1::ARTIFACT_KIND_EXTRINSICS,
+    v1::ARTIFACT_KIND_GEOREFERENCE, v1::ARTIFACT_KIND_ROAD_MODEL, v1::ARTIFACT_KIND_MAPPER};
 
 // Hex SHA-256 of a message's deterministic serialization (the same bytes for the same content).
 std::string DeterministicSha256Hex(const google::protobuf::Message& message);

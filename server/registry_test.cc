@@ -694,16 +694,24 @@ TEST_F(RegistryTest, PruneNeverTakesTheLastIntactVersion) {
   auto reg = Registry::Open(root_, true);
   ASSERT_TRUE(reg.ok());
   ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_SITE, "", SiteArtifact("s")).ok());
-  std::vector<std::string> tables;
-  for (int i = 1; i <= 4; ++i) {
-    auto sha = (*reg)->PutBlob("site-1", std::string(100, static_cast<char>('a' + i)));
-    ASSERT_TRUE(sha.ok());
-    tables.push_back(*sha);
-    v1::StoredArtifact a;
-    a.mutable_mapper()->set_pixel_table_sha256(*sha);
-    ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_MAPPER, "cam-1", a).ok());
-    SetAge(root_ + "/sites/site-1/blobs/" + *sha + ".bin", std::chrono::hours(2));
-  }
+  // Mappers of `camera`, each naming a table of its own (`size` bytes of 'first' + i), aged past
+  // PruneSite's hour; their tables' SHA-256s in version order.
+  auto publish_mappers = [&](const std::string& camera, int count, size_t size, char first) {
+    std::vector<std::string> shas;
+    for (int i = 1; i <= count; ++i) {
+      auto sha = (*reg)->PutBlob("site-1", std::string(size, static_cast<char>(first + i)));
+      EXPECT_TRUE(sha.ok());
+      if (!sha.ok()) break;
+      shas.push_back(*sha);
+      v1::StoredArtifact a;
+      a.mutable_mapper()->set_pixel_table_sha256(*sha);
+      EXPECT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_MAPPER, camera, a).ok());
+      SetAge(root_ + "/sites/site-1/blobs/" + *sha + ".bin", std::chrono::hours(2));
+    }
+    return shas;
+  };
+  const std::vector<std::string> tables = publish_mappers("cam-1", 4, 100, 'a');
+  ASSERT_EQ(tables.size(), 4u);
   FlipByteNearTheEnd(VersionPath(root_, "mapper", "cam-1", 4));
   FlipByteNearTheEnd(VersionPath(root_, "mapper", "cam-1", 3));
   Registry::PruneOptions options;
@@ -722,16 +730,8 @@ TEST_F(RegistryTest, PruneNeverTakesTheLastIntactVersion) {
 
   // A mapper whose table is gone or damaged cannot locate: it does not count, so the version
   // before it (and its table) stays. Nor is a directory named like a version one.
-  std::vector<std::string> cam2;
-  for (int i = 1; i <= 3; ++i) {
-    auto sha = (*reg)->PutBlob("site-1", std::string(200, static_cast<char>('k' + i)));
-    ASSERT_TRUE(sha.ok());
-    cam2.push_back(*sha);
-    v1::StoredArtifact a;
-    a.mutable_mapper()->set_pixel_table_sha256(*sha);
-    ASSERT_TRUE((*reg)->Publish("site-1", v1::ARTIFACT_KIND_MAPPER, "cam-2", a).ok());
-    SetAge(root_ + "/sites/site-1/blobs/" + *sha + ".bin", std::chrono::hours(2));
-  }
+  const std::vector<std::string> cam2 = publish_mappers("cam-2", 3, 200, 'k');
+  ASSERT_EQ(cam2.size(), 3u);
   fs::remove(root_ + "/sites/site-1/blobs/" + cam2[2] + ".bin");
   FlipByteNearTheEnd(VersionPath(root_, "mapper", "cam-1", 4));  // mend cam-1's latest
   FlipByteNearTheEnd(VersionPath(root_, "mapper", "cam-1", 3));

@@ -72,6 +72,12 @@ std::string WithoutRegistryRoot(absl::string_view message, const std::string& ro
   return absl::StrReplaceAll(message, {{root + "/", "<registry>/"}});
 }
 
+// The calling token's name for audit lines ("-" without tokens), and whether it is given a site.
+std::string CallerName() { return current_principal ? current_principal->name : "-"; }
+bool CallerMaySee(const std::string& site_id) {
+  return current_principal == nullptr || current_principal->MaySee(site_id);
+}
+
 void TrashEntryToProto(const Registry::TrashEntry& e, v1::TrashEntry* out) {
   out->set_trash_name(e.name);
   out->set_site_id(e.site_id);
@@ -1676,10 +1682,7 @@ absl::Status CalibrationService::DoGetSite(const v1::GetSiteRequest& req,
   absl::StatusOr<v1::SiteConfig> site = LoadSite(req.site_id());
   if (!site.ok()) return site.status();
   *resp->mutable_site() = *site;
-  const v1::ArtifactKind kinds[] = {v1::ARTIFACT_KIND_SITE,       v1::ARTIFACT_KIND_INTRINSICS,
-                                    v1::ARTIFACT_KIND_EXTRINSICS, v1::ARTIFACT_KIND_GEOREFERENCE,
-                                    v1::ARTIFACT_KIND_ROAD_MODEL, v1::ARTIFACT_KIND_MAPPER};
-  for (v1::ArtifactKind kind : kinds) {
+  for (v1::ArtifactKind kind : kArtifactKinds) {
     absl::StatusOr<std::vector<std::string>> sensors =
         kind == v1::ARTIFACT_KIND_SITE ? std::vector<std::string>{""}
                                        : registry_->ListSensors(req.site_id(), kind);
@@ -2073,14 +2076,14 @@ absl::Status CalibrationService::DoPruneSite(const v1::PruneSiteRequest& req,
   if (!req.dry_run() && !report->removed_blobs.empty()) DropLocatorsOfRemovedTables();
   // An audit line of what went, and at whose request (the RPC's line has no counts).
   if (!req.dry_run() && (!report->removed_versions.empty() || !report->removed_blobs.empty())) {
-    LogEvent("info", absl::StrCat("PruneSite '", req.site_id(), "' (keep ", req.keep_versions(),
-                                  ") by ", current_principal ? current_principal->name : "-",
-                                  ": removed ", report->removed_versions.size(), " versions and ",
-                                  report->removed_blobs.size(), " pixel tables, ",
-                                  report->freed_bytes, " bytes",
-                                  report->stopped.ok() ? std::string()
-                                                       : absl::StrCat(", then stopped: ",
-                                                                      report->stopped.message())));
+    LogEvent(
+        "info",
+        absl::StrCat("PruneSite '", req.site_id(), "' (keep ", req.keep_versions(), ") by ",
+                     CallerName(), ": removed ", report->removed_versions.size(), " versions and ",
+                     report->removed_blobs.size(), " pixel tables, ", report->freed_bytes, " bytes",
+                     report->stopped.ok()
+                         ? std::string()
+                         : absl::StrCat(", then stopped: ", report->stopped.message())));
   }
   if (!report->stopped.ok()) {
     return WithMessage(
@@ -2107,17 +2110,14 @@ absl::Status CalibrationService::DoPurgeTrash(const v1::PurgeTrashRequest& req,
         "min_age_days: must be > 0 and at most 36500 (the trash is DeleteSite's undo: say how "
         "old an entry must be to go)");
   }
-  const Principal* who = current_principal;
-  absl::StatusOr<Registry::PurgeReport> report = registry_->PurgeTrash(
-      absl::Now() - absl::Seconds(days * 86400),
-      [who](const std::string& site_id) { return who == nullptr || who->MaySee(site_id); },
-      req.dry_run());
+  absl::StatusOr<Registry::PurgeReport> report =
+      registry_->PurgeTrash(absl::Now() - absl::Seconds(days * 86400), CallerMaySee, req.dry_run());
   if (!report.ok()) return report.status();
   for (const Registry::TrashEntry& e : report->removed) {
     TrashEntryToProto(e, resp->add_removed());
     if (!req.dry_run()) {
-      LogEvent("info", absl::StrCat("PurgeTrash by ", who ? who->name : "-", ": removed trash/",
-                                    e.name, " (", e.bytes, " bytes)"));
+      LogEvent("info", absl::StrCat("PurgeTrash by ", CallerName(), ": removed trash/", e.name,
+                                    " (", e.bytes, " bytes)"));
     }
   }
   for (const Registry::TrashEntry& e : report->kept) TrashEntryToProto(e, resp->add_kept());
@@ -2131,9 +2131,7 @@ absl::Status CalibrationService::DoPurgeTrash(const v1::PurgeTrashRequest& req,
 absl::Status CalibrationService::DoListTrash(const v1::ListTrashRequest& req,
                                              v1::ListTrashResponse* resp) {
   (void)req;
-  const Principal* who = current_principal;
-  absl::StatusOr<std::vector<Registry::TrashEntry>> entries = registry_->ListTrash(
-      [who](const std::string& site_id) { return who == nullptr || who->MaySee(site_id); });
+  absl::StatusOr<std::vector<Registry::TrashEntry>> entries = registry_->ListTrash(CallerMaySee);
   if (!entries.ok()) return entries.status();
   for (const Registry::TrashEntry& e : *entries) TrashEntryToProto(e, resp->add_entries());
   return absl::OkStatus();
@@ -2144,17 +2142,15 @@ absl::Status CalibrationService::DoUndeleteSite(const v1::UndeleteSiteRequest& r
   // The site the name says: a token given other sites may not bring it back.
   const std::string& name = req.trash_name();
   const std::string site_id = name.substr(0, name.find('.'));
-  if (const Principal* who = current_principal;
-      who != nullptr && ValidateId(site_id, "site_id").ok() && !who->MaySee(site_id)) {
+  if (ValidateId(site_id, "site_id").ok() && !CallerMaySee(site_id)) {
     return absl::PermissionDeniedError(
-        absl::StrCat(who->name, " is not allowed site '", site_id, "'"));
+        absl::StrCat(CallerName(), " is not allowed site '", site_id, "'"));
   }
   absl::StatusOr<std::string> undeleted = registry_->UndeleteSite(name);
   if (!undeleted.ok()) return undeleted.status();
   resp->set_site_id(*undeleted);
-  LogEvent("info",
-           absl::StrCat("UndeleteSite by ", current_principal ? current_principal->name : "-",
-                        ": trash/", name, " is site '", *undeleted, "' again"));
+  LogEvent("info", absl::StrCat("UndeleteSite by ", CallerName(), ": trash/", name, " is site '",
+                                *undeleted, "' again"));
   return absl::OkStatus();
 }
 
