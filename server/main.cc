@@ -55,7 +55,8 @@ ABSL_FLAG(int64_t, locator_cache_entries, 64,
           "more for larger images). A fusion deployment that locates on more cameras per replica "
           "needs more, or its calls rebuild a mapper each. Env: ROADCALIB_LOCATOR_CACHE_ENTRIES.");
 ABSL_FLAG(int64_t, max_queued_steps, 16,
-          "Calibration steps waiting for a worker; more are refused with UNAVAILABLE (each holds "
+          "Calibration steps (and PruneSite, PurgeTrash, ListTrash calls) waiting for a worker; "
+          "more are refused with UNAVAILABLE (each holds "
           "its request in memory). Env: ROADCALIB_MAX_QUEUED_STEPS.");
 ABSL_FLAG(int64_t, inline_locate_pixels, 20000,
           "PixelToWGS84/WGS84ToPixel calls of more pixels run on a pool of --worker_threads "

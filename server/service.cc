@@ -481,7 +481,8 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
       const absl::Status busy = absl::UnavailableError(
           calibration
               ? absl::StrCat("server busy: ", max_queued,
-                             " calibration steps already queued (max_queued_steps); retry later")
+                             " calibration or retention calls already queued (max_queued_steps); "
+                             "retry later")
               : absl::StrCat("server busy: ", max_queued, " calls of more than ",
                              options_.inline_locate_pixels,
                              " pixels already queued (max_queued_large_locates); retry later"));

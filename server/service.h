@@ -41,8 +41,8 @@ struct ServiceOptions {
   size_t max_points_per_request = 50000000;  // FitRoad scan points (16 bytes each)
   size_t max_images_per_request = 500;       // CalibrateIntrinsics views (images or corner sets)
   size_t max_correspondences_per_request = 100000;  // SolveExtrinsics cones, Georeference points
-  // Calibration steps waiting for a worker; more are refused with UNAVAILABLE, since each holds
-  // its (possibly huge) request in memory.
+  // Calibration steps (and the retention calls, which scan the registry) waiting for a worker;
+  // more are refused with UNAVAILABLE, since each holds its (possibly huge) request in memory.
   size_t max_queued_steps = 16;
   // PixelToWGS84 / WGS84ToPixel calls of more pixels than this run on their own pool of
   // worker_threads threads, not on gRPC's callback threads: a few 1M-pixel calls at once would
