@@ -11,9 +11,11 @@
 #include <map>
 #include <optional>
 #include <regex>
+#include <set>
 #include <sstream>
 
 #include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
@@ -49,6 +51,9 @@ absl::StatusOr<YAML::Node> LoadYaml(const std::string& path) {
   if (!IsFile(path)) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
   try {
     return YAML::LoadFile(path);
+  } catch (const YAML::ParserException& e) {
+    // A file that does not parse is damaged, as a PCD row that is not numbers (README's codes).
+    return absl::DataLossError(absl::StrCat(path, ": not valid YAML: ", e.what()));
   } catch (const YAML::Exception& e) {
     return absl::InvalidArgumentError(absl::StrCat(path, ": ", e.what()));
   }
@@ -107,6 +112,21 @@ absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(const std::strin
   req.mutable_board()->set_square_size_m(*square);
 
   const std::string corners_path = dir + "/corners.yaml";
+  std::vector<std::string> images;
+  std::error_code ec;
+  for (const auto& e : fs::directory_iterator(dir, ec)) {
+    const std::string ext = absl::AsciiStrToLower(e.path().extension().string());
+    if (e.is_regular_file() && (ext == ".png" || ext == ".jpg" || ext == ".jpeg")) {
+      images.push_back(e.path().string());
+    }
+  }
+  std::sort(images.begin(), images.end());
+  if (IsFile(corners_path) && !images.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        dir, ": both corners.yaml and ", images.size(),
+        " image(s); the format takes either the images or corners.yaml (remove the one that "
+        "should not be used)"));
+  }
   if (IsFile(corners_path)) {
     absl::StatusOr<CornerFile> cf = ReadCornersYaml(corners_path);
     if (!cf.ok()) return cf.status();
@@ -123,15 +143,6 @@ absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(const std::strin
     }
     return req;
   }
-  std::vector<std::string> images;
-  std::error_code ec;
-  for (const auto& e : fs::directory_iterator(dir, ec)) {
-    const std::string ext = absl::AsciiStrToLower(e.path().extension().string());
-    if (e.is_regular_file() && (ext == ".png" || ext == ".jpg" || ext == ".jpeg")) {
-      images.push_back(e.path().string());
-    }
-  }
-  std::sort(images.begin(), images.end());
   if (images.empty()) {
     return absl::NotFoundError(
         absl::StrCat(dir, ": neither corners.yaml nor *.png/*.jpg checkerboard images"));
@@ -320,6 +331,12 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
       if (!lidars[i]["id"]) return absl::InvalidArgumentError(where + ": missing");
       const std::string id = lidars[i]["id"].as<std::string>();
       if (absl::Status st = CheckId(id, where); !st.ok()) return st;
+      for (int j = 0; j < b.site.lidars_size(); ++j) {
+        if (b.site.lidars(j).id() == id) {
+          return absl::InvalidArgumentError(
+              absl::StrCat(where, ": '", id, "' repeats lidars[", j, "]"));
+        }
+      }
       b.site.add_lidars()->set_id(id);
     }
     const YAML::Node cameras = (*site)["cameras"];
@@ -334,6 +351,12 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
       const std::string id = cameras[i]["id"].as<std::string>();
       const std::string lidar = cameras[i]["lidar"].as<std::string>();
       if (absl::Status st = CheckId(id, where + ".id"); !st.ok()) return st;
+      for (int j = 0; j < b.site.cameras_size(); ++j) {
+        if (b.site.cameras(j).id() == id) {
+          return absl::InvalidArgumentError(
+              absl::StrCat(where, ".id: '", id, "' repeats cameras[", j, "]"));
+        }
+      }
       bool known = false;
       for (const v1::LidarConfig& l : b.site.lidars()) known |= l.id() == lidar;
       if (!known) {
@@ -352,6 +375,14 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     BundleLidar lidar;
     lidar.id = l.id();
     const std::string base = absl::StrCat(dir, "/lidars/", l.id());
+    if (IsFile(base + "/road.pcd") && IsFile(base + "/road.xyzi")) {
+      // As for intrinsics.yaml and checkerboard/: one would silently be fitted instead of the
+      // other.
+      return absl::InvalidArgumentError(absl::StrCat(
+          base,
+          ": both road.pcd and road.xyzi; the format takes one of them (remove the one that "
+          "should not be used)"));
+    }
     if (IsFile(base + "/road.pcd")) {
       lidar.cloud_path = base + "/road.pcd";
     } else if (IsFile(base + "/road.xyzi")) {
@@ -364,6 +395,28 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     if (!cps.ok()) return cps.status();
     lidar.control_points = std::move(*cps);
     b.lidars.push_back(std::move(lidar));
+  }
+  // The format's default origin is the centroid of the control points: of the site's, not of each
+  // LiDAR's (which the service would take per georeference), so that several LiDARs' T_enu_lidar
+  // share one ENU frame. Points that do not read are left for the bundle's check to name.
+  if (!b.site.has_origin() && b.lidars.size() > 1) {
+    std::vector<ControlPoint> all;  // each LiDAR's ids are its own: converted here, unchecked
+    bool readable = true;
+    for (const BundleLidar& l : b.lidars) {
+      for (const v1::ControlPoint& cp : l.control_points) {
+        ControlPoint p;
+        p.wgs84 = {cp.wgs84().lat_deg(), cp.wgs84().lon_deg(), cp.wgs84().alt_m()};
+        readable = readable && std::abs(p.wgs84.lat_deg) <= 90 &&
+                   std::abs(p.wgs84.lon_deg) <= 180 && std::isfinite(p.wgs84.alt_m);
+        all.push_back(p);
+      }
+    }
+    if (readable && !all.empty()) {
+      const GeodeticPoint o = MeanOrigin(all);
+      b.site.mutable_origin()->set_lat_deg(o.lat_deg);
+      b.site.mutable_origin()->set_lon_deg(o.lon_deg);
+      b.site.mutable_origin()->set_alt_m(o.alt_m);
+    }
   }
   for (const v1::CameraConfig& c : b.site.cameras()) {
     BundleCamera cam;
@@ -404,6 +457,27 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     }
     b.cameras.push_back(std::move(cam));
   }
+  std::set<std::string> listed;
+  for (const v1::CameraConfig& c : b.site.cameras()) {
+    listed.insert("cameras/" + c.id());
+    listed.insert(absl::StrCat("pairs/", c.id(), "__", c.lidar_id()));
+    listed.insert(absl::StrCat("queries/", c.id(), ".csv"));
+  }
+  for (const v1::LidarConfig& l : b.site.lidars()) listed.insert("lidars/" + l.id());
+  for (const char* sub : {"cameras", "lidars", "pairs", "queries"}) {
+    std::error_code ec;
+    for (const auto& e : fs::directory_iterator(fs::path(dir) / sub, ec)) {
+      const std::string name = e.path().filename().string();
+      const std::string rel = absl::StrCat(sub, "/", name);
+      if (absl::StartsWith(name, ".") || listed.count(rel) > 0) continue;
+      b.warnings.push_back(absl::StrCat(rel, ": not read, site.yaml lists no ",
+                                        std::string_view(sub) == "lidars" ? "such lidar"
+                                        : std::string_view(sub) == "pairs"
+                                            ? "such camera and lidar pair"
+                                            : "such camera"));
+    }
+  }
+  std::sort(b.warnings.begin(), b.warnings.end());
   return b;
 }
 

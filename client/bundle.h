@@ -41,6 +41,9 @@ struct Bundle {
   v1::SiteConfig site;
   std::vector<BundleCamera> cameras;
   std::vector<BundleLidar> lidars;
+  // What the bundle holds that site.yaml does not list (a camera's folder, a pair, a queries
+  // file): not read, and most often a typo in site.yaml; calibrate prints each as a warning.
+  std::vector<std::string> warnings;
 };
 
 absl::StatusOr<Bundle> ReadBundle(const std::string& dir);

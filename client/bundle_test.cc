@@ -233,6 +233,96 @@ TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
 }
 
 // Excel's CSV starts with a byte-order mark; it must not glue itself to the first column's name.
+// Where the format says "one of these two", a bundle holding both is refused rather than one
+// silently taking the other's place; a sensor folder site.yaml does not list is a warning; an id
+// listed twice is refused naming site.yaml.
+TEST_F(BundleTest, RefusesWhatIsAmbiguousAndWarnsOfWhatIsNotRead) {
+  Write(dir_ / "lidars/lidar-1/road.xyzi", std::string(16, '\0'));
+  auto b = ReadBundle(dir_.string());
+  ASSERT_FALSE(b.ok());
+  EXPECT_NE(b.status().message().find("both road.pcd and road.xyzi"), std::string::npos)
+      << b.status();
+  fs::remove(dir_ / "lidars/lidar-1/road.xyzi");
+
+  fs::remove(dir_ / "cameras/cam-north/intrinsics.yaml");
+  Write(dir_ / "cameras/cam-north/checkerboard/board.yaml",
+        "inner_corners: [9, 6]\nsquare_size_m: 0.025\n");
+  Write(dir_ / "cameras/cam-north/checkerboard/corners.yaml", "%YAML:1.0\n");
+  Write(dir_ / "cameras/cam-north/checkerboard/view01.png", "not read");
+  b = ReadBundle(dir_.string());
+  ASSERT_FALSE(b.ok());
+  EXPECT_NE(b.status().message().find("both corners.yaml and 1 image(s)"), std::string::npos)
+      << b.status();
+  fs::remove_all(dir_ / "cameras/cam-north/checkerboard");
+  // A byte order mark (Windows editors write one) is not a damaged file.
+  Write(dir_ / "cameras/cam-north/intrinsics.yaml",
+        "\xEF\xBB\xBF%YAML:1.0\n---\nimage_width: 1920\nimage_height: 1080\n"
+        "camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n"
+        "   data: [ 1000., 0., 960., 0., 1000., 540., 0., 0., 1. ]\n"
+        "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 4\n   dt: d\n"
+        "   data: [ 0., 0., 0., 0. ]\n");
+  Write(dir_ / "cameras/cam-nrth/intrinsics.yaml", "");
+  Write(dir_ / "queries/cam-nrth.csv", "id,u,v\n");
+  b = ReadBundle(dir_.string());
+  ASSERT_TRUE(b.ok()) << b.status();
+  EXPECT_EQ(b->cameras[0].intrinsics->distortion_size(), 4);
+  ASSERT_EQ(b->warnings.size(), 2u);
+  EXPECT_EQ(b->warnings[0], "cameras/cam-nrth: not read, site.yaml lists no such camera");
+  EXPECT_EQ(b->warnings[1], "queries/cam-nrth.csv: not read, site.yaml lists no such camera");
+
+  // A matrix whose rows and cols do not match its data is named.
+  Write(dir_ / "cameras/cam-north/intrinsics.yaml",
+        "%YAML:1.0\n---\nimage_width: 1920\nimage_height: 1080\n"
+        "camera_matrix: !!opencv-matrix\n   rows: 2\n   cols: 3\n   dt: d\n"
+        "   data: [ 1000., 0., 960., 0., 1000., 540., 0., 0., 1. ]\n"
+        "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 4\n   dt: d\n"
+        "   data: [ 0., 0., 0., 0. ]\n");
+  b = ReadBundle(dir_.string());
+  ASSERT_FALSE(b.ok());
+  EXPECT_NE(b.status().message().find("intrinsics.yaml: camera_matrix: not a valid"),
+            std::string::npos)
+      << b.status();
+
+  Write(dir_ / "site.yaml",
+        "format: 1\nsite_id: s\ncameras:\n  - {id: c, lidar: lidar-1}\n"
+        "  - {id: c, lidar: lidar-1}\nlidars:\n  - {id: lidar-1}\n");
+  b = ReadBundle(dir_.string());
+  ASSERT_FALSE(b.ok());
+  EXPECT_NE(b.status().message().find("site.yaml: cameras[1].id: 'c' repeats cameras[0]"),
+            std::string::npos)
+      << b.status();
+  // A site.yaml that does not parse is a damaged file (DATA_LOSS), as README's codes say.
+  Write(dir_ / "site.yaml", "format: 1\ncameras: [ {id: c, lidar: lidar-1\n");
+  EXPECT_TRUE(absl::IsDataLoss(ReadBundle(dir_.string()).status()))
+      << ReadBundle(dir_.string()).status();
+}
+
+// A site of several LiDARs and no origin in site.yaml takes the format's default, the centroid of
+// the control points, over all of them: one ENU frame for every LiDAR's T_enu_lidar.
+TEST_F(BundleTest, SeveralLidarsShareTheCentroidOfAllControlPoints) {
+  Write(dir_ / "site.yaml",
+        "format: 1\nsite_id: s\ncameras:\n  - {id: cam-north, lidar: lidar-1}\n"
+        "lidars:\n  - {id: lidar-1}\n  - {id: lidar-2}\n");
+  fs::create_directories(dir_ / "lidars/lidar-2");
+  fs::copy(dir_ / "lidars/lidar-1/road.pcd", dir_ / "lidars/lidar-2/road.pcd");
+  Write(dir_ / "lidars/lidar-2/control_points.csv",
+        "id,lat,lon,alt,x,y,z\ncp1,31.2851,121.2121,5.4,1,2,3\ncp2,31.2852,121.2122,5.4,4,5,6\n");
+  auto b = ReadBundle(dir_.string());
+  ASSERT_TRUE(b.ok()) << b.status();
+  ASSERT_TRUE(b->site.has_origin());
+  EXPECT_NEAR(b->site.origin().lat_deg(), (31.2841 + 31.2842 + 31.2851 + 31.2852) / 4, 1e-12);
+  EXPECT_NEAR(b->site.origin().lon_deg(), (121.2111 + 121.2112 + 121.2121 + 121.2122) / 4, 1e-9);
+  EXPECT_NEAR(b->site.origin().alt_m(), (4.4 + 4.4 + 5.4 + 5.4) / 4, 1e-12);
+  // One LiDAR: left to the service, which takes the same mean per georeference.
+  Write(dir_ / "site.yaml",
+        "format: 1\nsite_id: s\ncameras:\n  - {id: cam-north, lidar: lidar-1}\n"
+        "lidars:\n  - {id: lidar-1}\n");
+  b = ReadBundle(dir_.string());
+  ASSERT_TRUE(b.ok()) << b.status();
+  EXPECT_FALSE(b->site.has_origin());
+  EXPECT_EQ(b->warnings.size(), 1u);  // lidars/lidar-2
+}
+
 TEST(CsvTest, SkipsAByteOrderMark) {
   auto t = CsvTable::Parse("\xEF\xBB\xBFid,u,v\na,1,2\n", "q.csv");
   ASSERT_TRUE(t.ok()) << t.status();

@@ -506,10 +506,12 @@ absl::StatusOr<std::string> FsString(const cv::FileStorage& fs, const std::strin
 absl::StatusOr<CameraCalibration> ImportOpenCv(const std::string& path,
                                                const ImportOptions& options) {
   if (absl::Status s = CheckReadable(path); !s.ok()) return s;
+  absl::StatusOr<std::string> text = ReadFileStorageText(path);
+  if (!text.ok()) return text.status();
   CameraCalibration out;
   cv::Mat t_camera_lidar;
   try {
-    cv::FileStorage fs(path, cv::FileStorage::READ);
+    cv::FileStorage fs(*text, cv::FileStorage::READ | cv::FileStorage::MEMORY);
     if (!fs.isOpened()) return absl::DataLossError(absl::StrCat(path, ": not a readable YAML"));
     // Non-finite values are found here first so that the message names the file's key (calib_io
     // reports them as intrinsics.K).

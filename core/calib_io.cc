@@ -3,8 +3,11 @@
 #include <sys/stat.h>
 
 #include <algorithm>
+#include <fstream>
 #include <opencv2/core.hpp>
+#include <sstream>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "core/camera.h"
 
@@ -39,10 +42,22 @@ absl::Status ReadImageSize(const cv::FileStorage& fs, const std::string& path, i
 
 }  // namespace
 
-absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path) {
+absl::StatusOr<std::string> ReadFileStorageText(const std::string& path) {
   if (!Exists(path)) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  std::string text = ss.str();
+  if (absl::StartsWith(text, "\xEF\xBB\xBF")) text.erase(0, 3);
+  return text;
+}
+
+absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path) {
+  absl::StatusOr<std::string> text = ReadFileStorageText(path);
+  if (!text.ok()) return text.status();
   try {
-    cv::FileStorage fs(path, cv::FileStorage::READ);
+    cv::FileStorage fs(*text, cv::FileStorage::READ | cv::FileStorage::MEMORY);
     if (!fs.isOpened()) return absl::DataLossError(absl::StrCat(path, ": not a readable YAML"));
     CameraIntrinsics out;
     if (absl::Status st = ReadImageSize(fs, path, &out.image_width_px, &out.image_height_px);
@@ -50,8 +65,22 @@ absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path) {
       return st;
     }
     cv::Mat K, D;
-    FirstOf(fs, {"camera_matrix", "Camera_Matrix"}) >> K;
-    FirstOf(fs, {"distortion_coefficients", "Distortion_Coefficients"}) >> D;
+    // Each matrix read on its own, so that a malformed one is named (rows x cols not matching
+    // its data, say), not only the file.
+    auto read = [&](std::initializer_list<const char*> keys, cv::Mat* mat) -> absl::Status {
+      try {
+        FirstOf(fs, keys) >> *mat;
+      } catch (const cv::Exception& e) {
+        return absl::DataLossError(
+            absl::StrCat(path, ": ", *keys.begin(), ": not a valid !!opencv-matrix (", e.err, ")"));
+      }
+      return absl::OkStatus();
+    };
+    if (absl::Status st = read({"camera_matrix", "Camera_Matrix"}, &K); !st.ok()) return st;
+    if (absl::Status st = read({"distortion_coefficients", "Distortion_Coefficients"}, &D);
+        !st.ok()) {
+      return st;
+    }
     if (K.empty() || K.rows != 3 || K.cols != 3) {
       return absl::DataLossError(absl::StrCat(path, ": camera_matrix missing or not 3x3"));
     }
@@ -106,9 +135,10 @@ absl::Status WriteOpenCvIntrinsics(const std::string& path, const CameraIntrinsi
 }
 
 absl::StatusOr<CornerFile> ReadCornersYaml(const std::string& path) {
-  if (!Exists(path)) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  absl::StatusOr<std::string> text = ReadFileStorageText(path);
+  if (!text.ok()) return text.status();
   try {
-    cv::FileStorage fs(path, cv::FileStorage::READ);
+    cv::FileStorage fs(*text, cv::FileStorage::READ | cv::FileStorage::MEMORY);
     if (!fs.isOpened()) return absl::DataLossError(absl::StrCat(path, ": not a readable YAML"));
     CornerFile out;
     if (absl::Status st = ReadImageSize(fs, path, &out.image_width_px, &out.image_height_px);

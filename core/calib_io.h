@@ -18,6 +18,11 @@ class FileStorage;
 
 namespace roadcalib {
 
+// The text of an OpenCV FileStorage file (YAML, XML, JSON) without a leading UTF-8 byte order
+// mark, which editors on Windows write and FileStorage does not parse: for
+// cv::FileStorage(text, READ | MEMORY). NOT_FOUND / PERMISSION_DENIED when it cannot be read.
+absl::StatusOr<std::string> ReadFileStorageText(const std::string& path);
+
 absl::StatusOr<CameraIntrinsics> ReadOpenCvIntrinsics(const std::string& path);
 absl::Status WriteOpenCvIntrinsics(const std::string& path, const CameraIntrinsics& intrinsics);
 // The keys of that file (image_width, image_height, camera_matrix, distortion_coefficients: four

@@ -287,6 +287,8 @@ bool Coplanar(const std::vector<Eigen::Vector3d>& pts) {
   return Degenerate(s[2], s[0]);
 }
 
+}  // namespace
+
 GeodeticPoint MeanOrigin(const std::vector<ControlPoint>& points) {
   // Longitudes are averaged as offsets from the first point so that a site on the antimeridian
   // does not average to the other side of the Earth.
@@ -299,6 +301,41 @@ GeodeticPoint MeanOrigin(const std::vector<ControlPoint>& points) {
   }
   const double n = static_cast<double>(points.size());
   return {lat / n, std::remainder(lon_ref + dlon / n, 360.0), alt / n};
+}
+
+namespace {
+
+// A layout refused as collinear may be one point far from where it belongs: a single point's lat
+// and lon swapped puts it thousands of kilometres off, and next to it the others look like one
+// line. A rigid map keeps distances, so the point whose median distance to the others differs
+// most between the two frames is named, when it differs by more than any survey or LiDAR error
+// (100 m, and half the distance); otherwise `refusal` stands.
+absl::Status NameAFarPoint(const std::vector<Eigen::Vector3d>& p_lidar,
+                           const std::vector<Eigen::Vector3d>& q_enu,
+                           const std::vector<ControlPoint>& points, const absl::Status& refusal) {
+  const size_t n = p_lidar.size();
+  auto median_distance = [n](const std::vector<Eigen::Vector3d>& x, size_t i) {
+    std::vector<double> d;
+    for (size_t j = 0; j < n; ++j) {
+      if (j != i) d.push_back((x[i] - x[j]).norm());
+    }
+    std::nth_element(d.begin(), d.begin() + d.size() / 2, d.end());
+    return d[d.size() / 2];
+  };
+  size_t worst = 0;
+  double worst_gap = -1, worst_p = 0, worst_q = 0;
+  for (size_t i = 0; i < n; ++i) {
+    const double dp = median_distance(p_lidar, i), dq = median_distance(q_enu, i);
+    if (std::abs(dq - dp) > worst_gap) {
+      worst = i, worst_gap = std::abs(dq - dp), worst_p = dp, worst_q = dq;
+    }
+  }
+  if (!(worst_gap > 100 + 0.5 * std::min(worst_p, worst_q))) return refusal;
+  return absl::InvalidArgumentError(absl::StrFormat(
+      "points[%d] (id '%s'): %.4g m from the other surveyed points (median) but %.4g m from them "
+      "in the LiDAR frame, where a rigid map keeps distances: its lat and lon swapped, a "
+      "mislabelled point, or coordinates in other units?",
+      worst, points[worst].id, worst_q, worst_p));
 }
 
 // The LiDAR and surveyed (ENU) points of valid inputs, with the ENU frame they are in.
@@ -329,8 +366,10 @@ absl::StatusOr<CheckedInputs> CheckInputs(const std::vector<ControlPoint>& point
     in.sigma_h.push_back(cp.sigma_h_m);
     in.sigma_v.push_back(cp.sigma_v_m);
   }
-  if (absl::Status s = CheckGeometry(in.p_lidar, "LiDAR points"); !s.ok()) return s;
-  if (absl::Status s = CheckGeometry(in.q_enu, "surveyed points"); !s.ok()) return s;
+  for (absl::Status s :
+       {CheckGeometry(in.p_lidar, "LiDAR points"), CheckGeometry(in.q_enu, "surveyed points")}) {
+    if (!s.ok()) return NameAFarPoint(in.p_lidar, in.q_enu, points, s);
+  }
   return in;
 }
 

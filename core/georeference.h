@@ -81,6 +81,11 @@ absl::Status ValidateGeoreferenceInputs(const std::vector<ControlPoint>& points,
                                         const std::optional<GeodeticPoint>& origin,
                                         const GeoreferenceOptions& options);
 
+// The default origin: the mean of the points' WGS84 coordinates (longitudes as offsets from the
+// first point's, so that a site on the antimeridian stays there). `points` must not be empty; a
+// site of several LiDARs takes the mean of all their points, so that they share one ENU frame.
+GeodeticPoint MeanOrigin(const std::vector<ControlPoint>& points);
+
 // The radius (metres) that holds 95% of a zero-mean 2-D Gaussian error with covariance cov_m2
 // (m^2): from 1.960 sigma of its major axis for a line-like ellipse (a far ray's error lies along
 // the range) to 2.448 sigma for a circle, exact to ~1e-4 relative. Infinite for a non-finite
