@@ -15,6 +15,8 @@
 #include <sstream>
 #include <thread>
 
+#include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
@@ -74,12 +76,17 @@ std::string CalibrationFingerprint(const v1::GetSiteResponse& site) {
 // camera, nothing stale or damaged, and (unless keep_outdated) nothing the server's algorithms
 // would now compute differently. The pixel tables are read whole too: a damaged one is otherwise
 // seen only by the locate that maps it, and a skip would leave the camera broken.
-bool UpToDate(Client& client, const Bundle& b, const std::string& digest, bool keep_outdated,
-              double* reproj) {
+// A token that may not read the site (GetSite needs the 'query' scope) is an error: batch would
+// otherwise recalibrate and publish every run, then fail reading what it published.
+absl::StatusOr<bool> UpToDate(Client& client, const Bundle& b, const std::string& digest,
+                              bool keep_outdated, double* reproj) {
   v1::GetSiteRequest get;
   get.set_site_id(b.site.site_id());
   get.set_verify_pixel_tables(true);
   absl::StatusOr<v1::GetSiteResponse> site = client.GetSite(get);
+  if (absl::IsPermissionDenied(site.status()) || absl::IsUnauthenticated(site.status())) {
+    return site.status();
+  }
   if (!site.ok() || site->damaged_artifacts_size() > 0) return false;
   auto it = site->site().labels().find(kBatchDigestLabel);
   if (it == site->site().labels().end() || it->second != digest) return false;
@@ -143,9 +150,17 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
   out.site_id = bundle->site.site_id();
   absl::StatusOr<std::string> digest = BundleDigest(dir, options.calibrate);
   if (!digest.ok()) return done("failed", reason_of(digest.status()));
-  if (UpToDate(client, *bundle, *digest, options.keep_outdated, &out.mean_reprojection_error_px)) {
-    return done("skipped", "already calibrated from the same inputs");
+  absl::StatusOr<bool> up_to_date =
+      UpToDate(client, *bundle, *digest, options.keep_outdated, &out.mean_reprojection_error_px);
+  if (!up_to_date.ok()) {
+    return done(
+        "failed",
+        absl::StrCat("reading the site before calibrating it: ", reason_of(up_to_date.status()),
+                     " (batch reads each site to skip it when up to date and locates the "
+                     "bundle's queries: its token needs the 'calibrate' and 'query' "
+                     "scopes); nothing was published"));
   }
+  if (*up_to_date) return done("skipped", "already calibrated from the same inputs");
   // The chain republishes the configuration without the labels first (an empty value removes a
   // kept label), so an interrupted run is not mistaken for a finished one.
   (*bundle->site.mutable_labels())[kBatchDigestLabel] = "";
@@ -203,7 +218,7 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
     return done("failed", absl::StrCat("recording the inputs digest: ", reason_of(r.status())));
   }
   double reproj = -1;
-  UpToDate(client, *bundle, *digest, /*keep_outdated=*/true, &reproj);  // for its figure
+  (void)UpToDate(client, *bundle, *digest, /*keep_outdated=*/true, &reproj);  // for its figure
   out.mean_reprojection_error_px = reproj;
   return done("ok", "");
 }
@@ -217,8 +232,12 @@ absl::StatusOr<std::vector<std::string>> ListBundles(const std::string& bundles)
     if (fs::exists(fs::path(bundles) / "site.yaml")) {
       out.push_back(bundles);  // a single bundle
     } else {
+      // Every subdirectory but hidden ones: one without site.yaml (a misnamed site.yml, a
+      // bundle half copied) fails in the report rather than never being calibrated unseen.
       for (const fs::directory_entry& e : fs::directory_iterator(bundles, ec)) {
-        if (e.is_directory() && fs::exists(e.path() / "site.yaml")) out.push_back(e.path());
+        if (e.is_directory() && !absl::StartsWith(e.path().filename().string(), ".")) {
+          out.push_back(e.path());
+        }
       }
     }
   } else if (fs::is_regular_file(bundles, ec)) {
@@ -226,8 +245,16 @@ absl::StatusOr<std::vector<std::string>> ListBundles(const std::string& bundles)
     const fs::path base = fs::path(bundles).parent_path();
     std::string line;
     while (std::getline(f, line)) {
+      // A '#' at the start or after a blank starts a comment ("site-7  # the north corner").
+      for (size_t hash = line.find('#'); hash != std::string::npos;
+           hash = line.find('#', hash + 1)) {
+        if (hash == 0 || absl::ascii_isspace(static_cast<unsigned char>(line[hash - 1]))) {
+          line.resize(hash);
+          break;
+        }
+      }
       const std::string path(absl::StripAsciiWhitespace(line));
-      if (path.empty() || path[0] == '#') continue;
+      if (path.empty()) continue;
       const fs::path p = fs::path(path).is_absolute() ? fs::path(path) : base / path;
       out.push_back(p.lexically_normal());
     }
@@ -238,7 +265,7 @@ absl::StatusOr<std::vector<std::string>> ListBundles(const std::string& bundles)
   std::sort(out.begin(), out.end());
   if (out.empty()) {
     return absl::InvalidArgumentError(
-        absl::StrCat("--bundles: no bundle (a directory with site.yaml) in '", bundles, "'"));
+        absl::StrCat("--bundles: no bundle (a directory holding site.yaml) in '", bundles, "'"));
   }
   return out;
 }
@@ -361,20 +388,39 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
   const int n = std::min<int>(options.parallel, static_cast<int>(dirs->size()));
   for (int t = 0; t < n; ++t) threads.emplace_back(worker);
   for (std::thread& t : threads) t.join();
+  // No worker reached the server: every site failed, and says why in the report a cron job
+  // watches (which an error alone would leave unwritten).
   if (!connect_error.ok() && finished == 0) {
-    return absl::UnavailableError(
-        absl::StrCat("cannot reach ", options.server, ": ", connect_error.message()));
+    for (size_t i = 0; i < dirs->size(); ++i) {
+      results[i].bundle = (*dirs)[i];
+      results[i].site_id = site_ids[i];
+      results[i].status = "failed";
+      results[i].reason =
+          absl::StrCat("UNAVAILABLE: cannot reach ", options.server, ": ", connect_error.message());
+    }
   }
   return results;
 }
 
+namespace {
+
+// The bundle's own directory name ("sites/north-7/" -> "north-7"), or the path when it has none.
+std::string BundleName(const std::string& dir) {
+  fs::path p = fs::path(dir).lexically_normal();
+  if (p.filename().empty()) p = p.parent_path();
+  const std::string name = p.filename().string();
+  return name.empty() || name == "." || name == ".." ? dir : name;
+}
+
+}  // namespace
+
 std::string FormatBatchTable(const std::vector<BatchSite>& sites) {
-  std::string out = absl::StrFormat("%-24s %-8s %9s %10s  %s\n", "site", "status", "seconds",
-                                    "reproj_px", "reason");
+  std::string out = absl::StrFormat("%-24s %-24s %-8s %9s %10s  %s\n", "site", "bundle", "status",
+                                    "seconds", "reproj_px", "reason");
   int ok = 0, skipped = 0, failed = 0;
   for (const BatchSite& s : sites) {
-    out += absl::StrFormat("%-24s %-8s %9.1f %10s  %s\n", s.site_id.empty() ? s.bundle : s.site_id,
-                           s.status, s.seconds,
+    out += absl::StrFormat("%-24s %-24s %-8s %9.1f %10s  %s\n", s.site_id.empty() ? "-" : s.site_id,
+                           BundleName(s.bundle), s.status, s.seconds,
                            s.mean_reprojection_error_px >= 0
                                ? absl::StrFormat("%.2f", s.mean_reprojection_error_px)
                                : "-",

@@ -9,6 +9,7 @@
 #include <filesystem>
 #include <fstream>
 #include <set>
+#include <sstream>
 #include <string>
 
 #include "gtest/gtest.h"
@@ -71,6 +72,49 @@ TEST(BundleDigestTest, DefaultsKeepTheOldStreamAndEveryOptionCounts) {
   EXPECT_NE(*edited, *plain);
   fs::remove_all(dir);
   fs::remove(stream);
+}
+
+// A directory of bundles lists every subdirectory but hidden ones: one without site.yaml (a
+// misnamed site.yml) fails in the report instead of never being calibrated unseen. A list file's
+// comments may follow a path. No server: every site fails, with the reason, and a report exists.
+TEST(RunBatchTest, ListsWhatItCannotRunAndReportsAnUnreachableServer) {
+  char tmpl[] = "/tmp/rc_batch_list_XXXXXX";
+  const fs::path dir = mkdtemp(tmpl);
+  for (const char* sub : {"good", "typo", ".git"}) fs::create_directories(dir / sub);
+  std::ofstream(dir / "good/site.yaml") << "format: 1\nsite_id: good\n";
+  std::ofstream(dir / "typo/site.yml") << "format: 1\nsite_id: typo\n";
+  absl::StatusOr<std::vector<std::string>> listed = ListBundles(dir.string());
+  ASSERT_TRUE(listed.ok()) << listed.status();
+  EXPECT_EQ(*listed, (std::vector<std::string>{(dir / "good").string(), (dir / "typo").string()}));
+
+  std::ofstream(dir / "list.txt") << "# the north corner\n"
+                                  << "good   # calibrated weekly\n"
+                                  << "\n"
+                                  << "typo#1\n";
+  listed = ListBundles((dir / "list.txt").string());
+  ASSERT_TRUE(listed.ok()) << listed.status();
+  EXPECT_EQ(*listed,
+            (std::vector<std::string>{(dir / "good").string(), (dir / "typo#1").string()}));
+
+  BatchOptions o;
+  o.server = "127.0.0.1:1";
+  o.bundles = dir.string();
+  o.progress = false;
+  std::ostringstream progress;
+  absl::StatusOr<std::vector<BatchSite>> sites = RunBatch(o, progress);
+  ASSERT_TRUE(sites.ok()) << sites.status();
+  ASSERT_EQ(sites->size(), 2u);
+  for (const BatchSite& site : *sites) {
+    EXPECT_EQ(site.status, "failed");
+    EXPECT_NE(site.reason.find("UNAVAILABLE: cannot reach 127.0.0.1:1"), std::string::npos)
+        << site.reason;
+  }
+  EXPECT_EQ((*sites)[0].site_id, "good");
+  const std::string json = BatchReportJson(*sites);
+  EXPECT_NE(json.find("\"failed\":2"), std::string::npos) << json;
+  const std::string table = FormatBatchTable(*sites);
+  EXPECT_NE(table.find("typo"), std::string::npos) << table;
+  fs::remove_all(dir);
 }
 
 }  // namespace
