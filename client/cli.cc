@@ -79,14 +79,18 @@ const Command kCommands[] = {
      "                 [--batch_pixels N] [--deadline_s S]\n"
      "  Locates the pixels of FILE.csv (columns id,u,v) and writes\n"
      "  id,u,v,lat,lon,alt,x_lidar,y_lidar,z_lidar,status,range_m,extrapolated,\n"
-     "  horizontal_error_95_m,cov_ee_m2,cov_en_m2,cov_nn_m2 to --out (or stdout): the 95%\n"
+     "  horizontal_error_95_m,cov_ee_m2,cov_en_m2,cov_nn_m2 to --out (or stdout) (the names\n"
+     "  the site bundle format gives): u,v raw-image pixels; lat,lon WGS84 degrees; alt the\n"
+     "  ellipsoidal height, metres; x/y/z_lidar metres in the LiDAR frame; range_m from the\n"
+     "  LiDAR; the 95%\n"
      "  bound of the horizontal error (metres) and its covariance in ENU, m^2 (east-east,\n"
      "  east-north, north-north), empty where not estimated (learned mappers). Rows whose\n"
      "  status is not ok leave the position columns empty. The pixels are read, and rows\n"
      "  written, a batch at a time; a failed run (a malformed row: exit 2) leaves a file --out\n"
      "  as it was (stdout: the rows before it).\n"
      "  --batch_pixels N  pixels per PixelToWGS84 call (default 10000); halved while the server\n"
-     "                    refuses a call as too large (its --max_pixels_per_request)\n"
+     "                    refuses a call as too large (its --max_pixels_per_request or\n"
+     "                    --max_message_mb)\n"
      "  --deadline_s S    deadline of each of those calls, seconds (default 30; a smaller value\n"
      "                    keeps 30)\n",
      {"server", "site", "camera", "pixels", "out", "deadline_s", "batch_pixels"}},
@@ -145,10 +149,12 @@ const Command kCommands[] = {
      "  damaged.\n",
      {"server", "site"}},
     {"health",
-     "roadcalib health --server ADDR [--timeout_s S]\n"
+     "roadcalib health --server ADDR [--timeout_s S] [--service NAME]\n"
      "  grpc.health.v1 check of the server: prints SERVING / NOT_SERVING; exit 0 only when\n"
-     "  serving (for container and orchestrator health checks).\n",
-     {"server", "timeout_s"}},
+     "  serving (for container and orchestrator health checks). --service \"\" (the default)\n"
+     "  is liveness: the process answers. --service roadcalib.v1.CalibrationService is\n"
+     "  readiness: NOT_SERVING while the registry's volume is gone.\n",
+     {"server", "timeout_s", "service"}},
     {"report",
      "roadcalib report --server ADDR --site ID --out DIR [--camera ID] [--bundle DIR]\n"
      "                 [--image FILE] [--grid_px N]\n"
@@ -233,6 +239,25 @@ absl::StatusOr<Flags> ParseFlags(const Command& cmd, int argc, char** argv) {
   return flags;
 }
 
+// The flags the first line of a command's usage names outside brackets ("--site ID" in
+// "roadcalib show --server ADDR --site ID"; not "[--camera ID]").
+std::vector<std::string> RequiredFlags(const Command& cmd) {
+  absl::string_view line(cmd.usage);
+  line = line.substr(0, line.find('\n'));
+  std::vector<std::string> out;
+  int depth = 0;
+  for (size_t i = 0; i < line.size(); ++i) {
+    if (line[i] == '[') ++depth;
+    if (line[i] == ']') --depth;
+    if (depth == 0 && line.substr(i, 2) == "--" && (i == 0 || line[i - 1] == ' ')) {
+      size_t end = i + 2;
+      while (end < line.size() && line[end] != ' ' && line[end] != '[') ++end;
+      out.emplace_back(line.substr(i + 2, end - i - 2));
+    }
+  }
+  return out;
+}
+
 absl::StatusOr<std::string> Need(const Flags& f, const std::string& name) {
   auto it = f.find(name);
   if (it == f.end() || it->second.empty()) {
@@ -291,8 +316,29 @@ std::string VersionOf(const v1::ArtifactMetadata& m) {
 // once ("roadcalib calibrate: INVALID_ARGUMENT: Georeference: control_points[1].id: ...").
 // A failed step's status, its message led by the step's name; its payloads kept (the server's
 // ErrorKind, which batch decides by, rides in one).
-absl::Status Prefixed(const absl::Status& s, absl::string_view step) {
-  return server::WithMessage(s, absl::StrCat(step, ": ", s.message()));
+// A step's failure after the bundle file (or sensor) it came from, as the bundle's own check
+// words it ("pairs/cam-2__lidar-1/cones.csv: SolveExtrinsics: ..."): a site of several cameras
+// says which one. Where the server names a row by its index ("correspondences[5]"), the row's
+// id follows it.
+absl::Status PrefixedFrom(const absl::Status& s, absl::string_view where, absl::string_view step,
+                          absl::string_view field = "", const std::vector<std::string>& ids = {}) {
+  std::string message(s.message());
+  if (!field.empty()) {
+    const std::string key = absl::StrCat(field, "[");
+    if (size_t at = message.find(key); at != std::string::npos) {
+      const size_t digits = at + key.size();
+      const size_t close = message.find(']', digits);
+      size_t index = 0;
+      if (close != std::string::npos &&
+          absl::SimpleAtoi(message.substr(digits, close - digits), &index) && index < ids.size() &&
+          message.compare(close + 1, 5, " (id ") != 0) {
+        size_t end = close + 1;
+        while (end < message.size() && message[end] != ':' && message[end] != ' ') ++end;
+        message.insert(end, absl::StrCat(" (id '", ids[index], "')"));
+      }
+    }
+  }
+  return server::WithMessage(s, absl::StrCat(where, ": ", step, ": ", message));
 }
 
 }  // namespace
@@ -326,7 +372,7 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
   *put.mutable_site() = b.site;
   put.set_keep_labels_and_mode(true);  // the bundle carries neither
   absl::StatusOr<v1::PutSiteResponse> ps = client.PutSite(put);
-  if (!ps.ok()) return Prefixed(ps.status(), "PutSite");
+  if (!ps.ok()) return PrefixedFrom(ps.status(), "site.yaml", "PutSite");
   published->push_back(ps->metadata().ref());
   out << absl::StrFormat("site %s: %d camera(s), %d lidar(s), configuration %s\n", site,
                          b.site.cameras_size(), b.site.lidars_size(), VersionOf(ps->metadata()));
@@ -338,7 +384,10 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
       req.set_camera_id(cam.id);
       *req.mutable_intrinsics() = *cam.intrinsics;
       absl::StatusOr<v1::PutIntrinsicsResponse> r = client.PutIntrinsics(req);
-      if (!r.ok()) return Prefixed(r.status(), "PutIntrinsics");
+      if (!r.ok()) {
+        return PrefixedFrom(r.status(), absl::StrCat("cameras/", cam.id, "/intrinsics.yaml"),
+                            "PutIntrinsics");
+      }
       published->push_back(r->metadata().ref());
       out << absl::StrFormat(
           "[intrinsics] %s: from intrinsics.yaml, %ux%u px, fx %.2f fy %.2f (%s)\n", cam.id,
@@ -350,7 +399,8 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
       req.set_camera_id(cam.id);
       absl::StatusOr<v1::CalibrateIntrinsicsResponse> r = client.CalibrateIntrinsics(req);
       if (!r.ok()) {
-        return Prefixed(r.status(), "CalibrateIntrinsics");
+        return PrefixedFrom(r.status(), absl::StrCat("cameras/", cam.id, "/checkerboard"),
+                            "CalibrateIntrinsics");
       }
       published->push_back(r->metadata().ref());
       out << absl::StrFormat(
@@ -373,7 +423,12 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     greq.set_mode(opt.mode);
     for (const v1::ControlPoint& cp : lidar.control_points) *greq.add_control_points() = cp;
     absl::StatusOr<v1::GeoreferenceResponse> g = client.Georeference(greq);
-    if (!g.ok()) return Prefixed(g.status(), "Georeference");
+    if (!g.ok()) {
+      std::vector<std::string> ids;
+      for (const v1::ControlPoint& cp : lidar.control_points) ids.push_back(cp.id());
+      return PrefixedFrom(g.status(), absl::StrCat("lidars/", lidar.id, "/control_points.csv"),
+                          "Georeference", "control_points", ids);
+    }
     published->push_back(g->metadata().ref());
     out << absl::StrFormat(
         "[georeference] %s: %d control points, %s/%s, RMS horizontal %.4f m, vertical %.4f m, "
@@ -395,7 +450,12 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     freq.mutable_options()->set_disable_minor_levels(opt.disable_minor_levels);
     freq.set_points_xyzi(*std::move(packed));
     absl::StatusOr<v1::FitRoadResponse> f = client.FitRoad(freq);
-    if (!f.ok()) return Prefixed(f.status(), "FitRoad");
+    if (!f.ok()) {
+      return PrefixedFrom(f.status(),
+                          absl::StrCat("lidars/", lidar.id, "/",
+                                       std::filesystem::path(lidar.cloud_path).filename().string()),
+                          "FitRoad");
+    }
     published->push_back(f->metadata().ref());
     out << absl::StrFormat(
         "[road] %s: %u points in, %u road points, %d regions, RMS residual %.4f m, observed "
@@ -413,7 +473,13 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     if (opt.pnp != v1::PNP_METHOD_UNSPECIFIED) ereq.mutable_options()->set_method(opt.pnp);
     for (const v1::Correspondence& c : cam.cones) *ereq.add_correspondences() = c;
     absl::StatusOr<v1::SolveExtrinsicsResponse> e = client.SolveExtrinsics(ereq);
-    if (!e.ok()) return Prefixed(e.status(), "SolveExtrinsics");
+    if (!e.ok()) {
+      std::vector<std::string> ids;
+      for (const v1::Correspondence& c : cam.cones) ids.push_back(c.id());
+      return PrefixedFrom(e.status(),
+                          absl::StrCat("pairs/", cam.id, "__", cam.lidar_id, "/cones.csv"),
+                          "SolveExtrinsics", "correspondences", ids);
+    }
     published->push_back(e->metadata().ref());
     std::vector<std::string> outliers;
     for (const v1::PointResidual& r : e->residuals()) {
@@ -437,7 +503,9 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     mreq.set_method(opt.mapper);
     mreq.set_mode(opt.mode);
     absl::StatusOr<v1::TrainMapperResponse> m = client.TrainMapper(mreq);
-    if (!m.ok()) return Prefixed(m.status(), "TrainMapper");
+    if (!m.ok()) {
+      return PrefixedFrom(m.status(), absl::StrCat("camera ", cam.id), "TrainMapper");
+    }
     published->push_back(m->metadata().ref());
     out << absl::StrFormat("[mapper] %s: %s", cam.id, v1::MapperMethod_Name(m->method()));
     if (m->method() != v1::MAPPER_METHOD_RAYCAST) {
@@ -453,7 +521,10 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     if (!cam.queries.empty()) {
       absl::StatusOr<std::vector<LocatedRow>> rows =
           LocatePixels(client, site, cam.id, cam.queries);
-      if (!rows.ok()) return Prefixed(rows.status(), "PixelToWGS84");
+      if (!rows.ok()) {
+        return PrefixedFrom(rows.status(), absl::StrCat("queries/", cam.id, ".csv"),
+                            "PixelToWGS84");
+      }
       std::map<std::string, int> counts;
       for (const LocatedRow& r : *rows) ++counts[LocationStatusName(r.location.status())];
       std::vector<std::string> parts;
@@ -601,6 +672,7 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     refused.SetPayload(kBundleRefusedPayload, absl::Cord("bundle"));
     return refused;
   }
+  for (const std::string& w : b.warnings) out << "warning: " << w << "\n";
   // What only a step's computation can refuse (no road found, no pose explains the cones), or a
   // failed call, leaves the site as it was before the run: the earlier versions are restored.
   std::vector<v1::ArtifactRef> published;
@@ -1179,10 +1251,29 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       return 2;
     }
   }
+  // A flag's error (a message naming the flag, "--site is required") is a usage error: the
+  // command's usage follows it, as for an unknown flag.
   auto fail = [&](const absl::Status& s, int code = 1) {
     err << error_line(s);
+    if (code == 2 && absl::StartsWith(s.message(), "--")) err << cmd->usage;
     return code;
   };
+
+  // The flags the usage names outside [ ] (but --server, which ROADCALIB_SERVER may give) are
+  // checked here, before any connection is tried: a usage error is one at once.
+  for (const std::string& required : RequiredFlags(*cmd)) {
+    if (required == "server") continue;
+    if (absl::StatusOr<std::string> v = Need(*flags, required); !v.ok()) return fail(v.status(), 2);
+  }
+  if (name == "versions" || name == "restore") {
+    const std::string& kind = flags->at("kind");
+    if (kind != "site" && (!flags->count("sensor") || flags->at("sensor").empty())) {
+      return fail(absl::InvalidArgumentError(absl::StrCat(
+                      "--sensor is required for --kind ", kind,
+                      " (the camera's id, or for georeference and road_model the LiDAR's)")),
+                  2);
+    }
+  }
 
   if (name == "compare") {
     absl::StatusOr<std::string> a = Need(*flags, "answers");
@@ -1385,7 +1476,8 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     }
     absl::StatusOr<std::unique_ptr<Client>> c = Client::Connect(o);
     if (!c.ok()) return fail(c.status());
-    absl::StatusOr<bool> healthy = (*c)->Healthy();
+    absl::StatusOr<bool> healthy =
+        (*c)->Healthy(flags->count("service") ? flags->at("service") : std::string());
     if (!healthy.ok()) return fail(healthy.status());
     out << (*healthy ? "SERVING" : "NOT_SERVING") << "\n";
     return *healthy ? 0 : 1;

@@ -168,7 +168,17 @@ TEST(RunCliTest, ErrorsNameTheirStatusCode) {
   CliResult missing =
       RunRoadcalib({"locate", "--server", "127.0.0.1:1", "--camera", "c", "--pixels", "p"});
   EXPECT_EQ(missing.exit_code, 2);
-  EXPECT_EQ(missing.err, "roadcalib locate: INVALID_ARGUMENT: --site is required\n");
+  // A flag's error is a usage error: the command's usage follows, as for an unknown flag.
+  EXPECT_EQ(missing.err.rfind("roadcalib locate: INVALID_ARGUMENT: --site is required\n"
+                              "roadcalib locate --server",
+                              0),
+            0u)
+      << missing.err;
+  CliResult sensorless = RunRoadcalib(
+      {"restore", "--server", "127.0.0.1:1", "--site", "s", "--kind", "mapper", "--version", "1"});
+  EXPECT_EQ(sensorless.exit_code, 2);
+  EXPECT_NE(sensorless.err.find("--sensor is required for --kind mapper"), std::string::npos)
+      << sensorless.err;
   CliResult unknown = RunRoadcalib({"show", "--nosuch", "1"});
   EXPECT_EQ(unknown.exit_code, 2);
   EXPECT_EQ(

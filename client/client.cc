@@ -18,7 +18,8 @@ namespace roadcalib::client {
 namespace {
 
 // One call within deadline_s. A read (retry_s > 0) that meets UNAVAILABLE or CANCELLED (a server
-// restarting or busy, a replica draining, its connection not yet back) is sent again after about
+// restarting or busy, a replica draining, its connection not yet back; not the registry's own
+// storage error, ERROR_KIND_REGISTRY_STORAGE) is sent again after about
 // 50 ms, 100 ms, ... (at most 1 s apart, jittered) for up to retry_s, within the same deadline and
 // under the same request id.
 template <typename Req, typename Resp, typename Method>
@@ -39,19 +40,25 @@ absl::StatusOr<Resp> Call(v1::CalibrationService::Stub* stub, Method method, con
     const grpc::Status status = (stub->*method)(&ctx, req, &resp);
     if (status.ok()) return resp;
     const std::chrono::duration<double> waited = std::chrono::steady_clock::now() - start;
+    const auto& trailers = ctx.GetServerTrailingMetadata();
+    const auto kind = trailers.find(kErrorKindMetadata);
+    // The server is up and its registry's storage failed: the same call fails again until an
+    // operator mends the volume, so it is not sent again.
+    const bool storage =
+        kind != trailers.end() && absl::string_view(kind->second.data(), kind->second.size()) ==
+                                      v1::ErrorKind_Name(v1::ERROR_KIND_REGISTRY_STORAGE);
     // This client never cancels its calls: CANCELLED is the server's (a drain cut the call, or
     // gRPC refused it at the instant of the server's SIGTERM), as retryable as UNAVAILABLE.
     if ((status.error_code() != grpc::StatusCode::UNAVAILABLE &&
          status.error_code() != grpc::StatusCode::CANCELLED) ||
-        waited.count() + backoff.count() > retry_s ||
+        storage || waited.count() + backoff.count() > retry_s ||
         // An attempt needs time to answer; else the caller would get DEADLINE_EXCEEDED in place
         // of what the server said.
         std::chrono::system_clock::now() + backoff + std::chrono::milliseconds(50) >= deadline) {
       absl::Status out(static_cast<absl::StatusCode>(status.error_code()), status.error_message());
-      const auto& trailers = ctx.GetServerTrailingMetadata();
-      if (auto it = trailers.find(kErrorKindMetadata); it != trailers.end()) {
+      if (kind != trailers.end()) {
         out.SetPayload(kErrorKindPayload,
-                       absl::Cord(absl::string_view(it->second.data(), it->second.size())));
+                       absl::Cord(absl::string_view(kind->second.data(), kind->second.size())));
       }
       return out;
     }

@@ -24,7 +24,10 @@ services:
     volumes:
       - registry:/var/lib/roadcalib
     healthcheck:
-      test: ["CMD", "roadcalib", "health", "--server", "127.0.0.1:50051", "--timeout_s", "3"]
+      # Readiness (the service's own name): NOT_SERVING while the registry's volume is gone, so
+      # that the services depending on this one (service_healthy) wait for a usable server.
+      test: ["CMD", "roadcalib", "health", "--server", "127.0.0.1:50051", "--timeout_s", "3",
+             "--service", "roadcalib.v1.CalibrationService"]
       interval: 10s
       timeout: 5s
       retries: 3

@@ -72,6 +72,7 @@ spec:
           # CLI in the image instead, for each probe:
           #   exec:
           #     command: ["roadcalib", "health", "--server", "127.0.0.1:50051", "--timeout_s", "3"]
+          # adding "--service", "roadcalib.v1.CalibrationService" for the readiness probe.
           startupProbe:
             grpc:
               port: 50051
