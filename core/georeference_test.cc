@@ -524,6 +524,22 @@ TEST(GeoreferenceTest, RefusesAFitNoSurveyExplains) {
   EXPECT_FALSE(ValidateGeoreferenceOptions(lenient).ok());
 }
 
+// One point's lat and lon swapped puts it ~4000 km off, and beside it the others look like one
+// line: that point is named, not the layout. The whole survey swapped keeps its distances roughly
+// and is left to the fit's check (RefusesAFitNoSurveyExplains).
+TEST(GeoreferenceTest, NamesTheOnePointFarFromTheOthers) {
+  std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0.01, 1);
+  std::swap(cps[2].wgs84.lat_deg, cps[2].wgs84.lon_deg);
+  for (const std::optional<GeodeticPoint>& origin :
+       {std::optional<GeodeticPoint>(kSite), std::optional<GeodeticPoint>()}) {
+    const absl::Status s = ValidateGeoreferenceInputs(cps, origin, {});
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_TRUE(absl::StrContains(s.message(), absl::StrCat("points[2] (id '", cps[2].id, "')")))
+        << s;
+    EXPECT_TRUE(absl::StrContains(s.message(), "lat and lon swapped")) << s;
+  }
+}
+
 // A LiDAR layout that is fine with a survey along one line: the surveyed side is checked too.
 TEST(GeoreferenceTest, InputCheckSeesACollinearSurvey) {
   std::vector<ControlPoint> cps = MakeControlPoints(kTruth, RoadsideLayout(), 0, 1);

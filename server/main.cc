@@ -283,6 +283,7 @@ int main(int argc, char** argv) {
   roadcalib::server::ServiceOptions options;
   options.worker_threads = absl::GetFlag(FLAGS_worker_threads);
   options.log_one_in_ok_locates = absl::GetFlag(FLAGS_log_one_in_ok_locates);
+  options.max_response_bytes = static_cast<size_t>(max_mb) << 20;
   for (const auto& [flag, field] :
        {std::pair{&FLAGS_locator_cache_entries, &options.locator_cache_entries},
         std::pair{&FLAGS_max_queued_steps, &options.max_queued_steps},

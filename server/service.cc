@@ -637,12 +637,27 @@ absl::Status CalibrationService::DoPutSite(const v1::PutSiteRequest& req,
       if (!merged_version.ok()) return merged_version.status();
       if (!expected) expected = *merged_version;
       absl::StatusOr<v1::SiteConfig> current = LoadSite(site.site_id());
+      if (absl::IsDataLoss(current.status())) {
+        // A damaged current version is merged over from the newest intact one, or from nothing
+        // when every version is damaged: a fresh configuration is how the site heals, and a
+        // damaged only version would otherwise leave DeleteSite as the one way out.
+        current = absl::NotFoundError("no intact version");
+        absl::StatusOr<std::vector<uint64_t>> versions =
+            registry_->ListVersions(site.site_id(), v1::ARTIFACT_KIND_SITE, "");
+        if (!versions.ok()) return versions.status();
+        for (auto v = versions->rbegin(); v != versions->rend(); ++v) {
+          absl::StatusOr<v1::StoredArtifact> a =
+              registry_->Read(site.site_id(), v1::ARTIFACT_KIND_SITE, "", *v);
+          if (a.ok() && a->has_site()) {
+            current = a->site();
+            break;
+          }
+        }
+      }
       if (current.ok()) {
         merged.set_paper_mode(current->paper_mode());
         *merged.mutable_labels() = current->labels();
       } else if (!absl::IsNotFound(current.status())) {
-        // A damaged current version cannot be merged with: PutSite without keep_labels_and_mode
-        // replaces it.
         return current.status();
       } else {
         merged.mutable_labels()->clear();
@@ -1469,6 +1484,28 @@ absl::StatusOr<CalibrationService::Resolved> CalibrationService::ResolveLocator(
   return out;
 }
 
+namespace {
+
+// An answer of `items` pixels or points that may not fit in one message: its size is measured
+// only when a generous bound per item (128 bytes; a Location with covariance is ~112) could
+// reach the limit, so the check costs nothing at the default 1 GiB.
+template <typename Response>
+absl::Status CheckResponseSize(const Response& resp, size_t items, size_t max_bytes,
+                               absl::string_view what) {
+  if (max_bytes == 0 || items * 128 + 1024 < max_bytes) return absl::OkStatus();
+  const size_t bytes = resp.ByteSizeLong();
+  if (bytes <= max_bytes) return absl::OkStatus();
+  const size_t fit = std::max<size_t>(
+      1, static_cast<size_t>(static_cast<double>(items) * static_cast<double>(max_bytes) /
+                             static_cast<double>(bytes) * 0.9));
+  return absl::ResourceExhaustedError(absl::StrFormat(
+      "the answer to %d %s is %.1f MiB, over this server's largest message (--max_message_mb %d "
+      "MiB): split the call (about %d a call fit)",
+      items, what, bytes / 1048576.0, max_bytes >> 20, fit));
+}
+
+}  // namespace
+
 absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& req,
                                                 v1::WGS84ToPixelResponse* resp) {
   if (static_cast<size_t>(req.points_size()) > options_.max_pixels_per_request) {
@@ -1511,12 +1548,12 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
     const Eigen::Vector3d p_lidar =
         r->entry->georeference->ToLidar({p.lat_deg(), p.lon_deg(), p.alt_m()});
     v1::Projection* out = resp->add_projections();
+    const PointProjection proj = r->entry->locator->Project(p_lidar);
+    out->set_depth_m(proj.depth_m);  // for every status: negative behind the camera
     if (HiddenByTheEarthFromEcef(viewpoint_ecef, {p.lat_deg(), p.lon_deg(), p.alt_m()})) {
       out->set_status(v1::PROJECTION_STATUS_BEYOND_HORIZON);
       continue;
     }
-    const PointProjection proj = r->entry->locator->Project(p_lidar);
-    out->set_depth_m(proj.depth_m);
     switch (proj.status) {
       case ProjectStatus::kOk:
         out->set_status(v1::PROJECTION_STATUS_OK);
@@ -1535,6 +1572,12 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
       case ProjectStatus::kInvalidPoint:
         return absl::InternalError("a validated point did not project");
     }
+  }
+  if (absl::Status s = CheckResponseSize(*resp, static_cast<size_t>(req.points_size()),
+                                         options_.max_response_bytes, "points");
+      !s.ok()) {
+    resp->Clear();
+    return s;
   }
   return absl::OkStatus();
 }
@@ -1674,6 +1717,12 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
                      "': pixel table ", (*entry)->table->path,
                      " shrank while this server read it (truncated in place): restore the file "
                      "or run TrainMapper again"));
+  }
+  if (absl::Status s =
+          CheckResponseSize(*resp, static_cast<size_t>(n), options_.max_response_bytes, "pixels");
+      !s.ok()) {
+    resp->Clear();
+    return s;
   }
   return absl::OkStatus();
 }

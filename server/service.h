@@ -41,6 +41,10 @@ struct ServiceOptions {
   size_t max_points_per_request = 50000000;  // FitRoad scan points (16 bytes each)
   size_t max_images_per_request = 500;       // CalibrateIntrinsics views (images or corner sets)
   size_t max_correspondences_per_request = 100000;  // SolveExtrinsics cones, Georeference points
+  // The largest message gRPC sends (--max_message_mb): a PixelToWGS84 / WGS84ToPixel answer over
+  // it is refused with RESOURCE_EXHAUSTED naming the limit, rather than computed and then failed
+  // by gRPC with a message about "sent" bytes that the log would record as OK. 0: no check.
+  size_t max_response_bytes = 0;
   // Calibration steps (and the retention calls, which scan the registry) waiting for a worker;
   // more are refused with UNAVAILABLE, since each holds its (possibly huge) request in memory.
   size_t max_queued_steps = 16;

@@ -13,6 +13,7 @@
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "core/georeference.h"
 #include "gtest/gtest.h"
 #include "server/convert.h"
@@ -634,6 +635,44 @@ TEST_F(ServiceTest, ADamagedConfigurationCanBeSeenAndRestored) {
   ASSERT_TRUE(service_->DoListSites(ls, &lsr).ok());
   EXPECT_TRUE(lsr.sites(0).error().empty());
   EXPECT_EQ(lsr.sites(0).cameras(), 1u);
+}
+
+// A fresh bundle heals a site whose configuration is damaged: PutSite's keep_labels_and_mode
+// (what calibrate and batch send) merges from the newest intact version, or from nothing when
+// the only version is damaged, instead of refusing with DATA_LOSS.
+TEST_F(ServiceTest, AKeepingPutSiteHealsADamagedConfiguration) {
+  v1::PutSiteRequest req;
+  req.mutable_site()->set_site_id("s1");
+  req.mutable_site()->add_lidars()->set_id("lidar-1");
+  (*req.mutable_site()->mutable_labels())["owner"] = "north";
+  req.set_keep_labels_and_mode(true);
+  v1::PutSiteResponse resp;
+  ASSERT_TRUE(service_->DoPutSite(req, &resp).ok());
+  req.mutable_site()->clear_labels();
+  ASSERT_TRUE(service_->DoPutSite(req, &resp).ok());  // v2, the label kept
+  const auto damage = [&](int version) {
+    std::fstream f(absl::StrFormat("%s/sites/s1/site/_/v%020d.rca", root_, version),
+                   std::ios::in | std::ios::out | std::ios::binary);
+    ASSERT_TRUE(f.good());
+    f.seekp(30);
+    f.put('\x7f');
+  };
+  damage(2);
+  v1::GetSiteRequest get;
+  get.set_site_id("s1");
+  v1::GetSiteResponse site;
+  EXPECT_TRUE(absl::IsDataLoss(service_->DoGetSite(get, &site)));
+  ASSERT_TRUE(service_->DoPutSite(req, &resp).ok());  // v3, merged from v1
+  EXPECT_EQ(resp.metadata().ref().version(), 3u);
+  ASSERT_TRUE(service_->DoGetSite(get, &site).ok());
+  EXPECT_EQ(site.site().labels().at("owner"), "north");
+  // Every version damaged: merged from nothing.
+  damage(1);
+  damage(3);
+  ASSERT_TRUE(service_->DoPutSite(req, &resp).ok());
+  EXPECT_EQ(resp.metadata().ref().version(), 4u);
+  ASSERT_TRUE(service_->DoGetSite(get, &site).ok());
+  EXPECT_TRUE(site.site().labels().empty());
 }
 
 // A read-modify-write of the configuration does not undo another writer's change.

@@ -1340,7 +1340,10 @@ TEST_F(EndToEndTest, CalibrateRestoresTheEarlierCalibrationWhenALaterStepFails) 
   CommandResult r = RunCommand(
       {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", bad});
   EXPECT_NE(r.exit_code, 0);
-  EXPECT_NE(r.err.find("INVALID_ARGUMENT: SolveExtrinsics: no pose explains"), std::string::npos)
+  // The pair's file is named: a site of several cameras says which one.
+  EXPECT_NE(r.err.find("INVALID_ARGUMENT: pairs/cam-1__lidar-1/cones.csv: SolveExtrinsics: no pose "
+                       "explains"),
+            std::string::npos)
       << r.err;
   EXPECT_NE(r.err.find("(4 earlier version(s) made current again)"), std::string::npos) << r.err;
   EXPECT_NE(r.out.find("[restore] intrinsics cam-1: v1 current again (as v3)"), std::string::npos)
@@ -2190,6 +2193,22 @@ TEST_F(EndToEndTest, ARegistryThatGoesAwayIsUnavailableNotEmpty) {
   auto alive = (*c)->Healthy();
   ASSERT_TRUE(alive.ok()) << alive.status();
   EXPECT_TRUE(*alive);
+  // The CLI's health says the same for each name.
+  CommandResult ready = RunCommand(
+      {BinDir() + "/roadcalib", "health", "--server", replica.address(), "--service", service});
+  EXPECT_EQ(ready.exit_code, 1);
+  EXPECT_EQ(ready.out, "NOT_SERVING\n");
+  EXPECT_EQ(RunCommand({BinDir() + "/roadcalib", "health", "--server", replica.address()}).out,
+            "SERVING\n");
+  // A client that retries reads on UNAVAILABLE does not retry this one: the server is up and
+  // the same call fails until the volume is back.
+  client::ClientOptions retrying = o;
+  retrying.retry_unavailable_s = 5;
+  auto r = client::Client::Connect(retrying);
+  ASSERT_TRUE(r.ok()) << r.status();
+  const auto t0 = std::chrono::steady_clock::now();
+  EXPECT_TRUE(absl::IsUnavailable((*r)->GetSite(get).status()));
+  EXPECT_LT(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count(), 1.0);
 
   fs::rename(moved, registry);
   EXPECT_TRUE((*c)->GetSite(get).ok());
@@ -2203,6 +2222,45 @@ TEST_F(EndToEndTest, ARegistryThatGoesAwayIsUnavailableNotEmpty) {
   EXPECT_EQ(replica.Stop(), 0);
   EXPECT_NE(replica.log().find("NOT_SERVING until it is back"), std::string::npos);
   EXPECT_NE(replica.log().find("registry back: serving again"), std::string::npos);
+}
+
+// An answer larger than the server's largest message is refused before it is sent, naming the
+// limit and how many pixels a call fit (gRPC's own failure would say "Sent message larger than
+// max" and be logged as OK); the C++ client's batches halve until they fit.
+TEST_F(EndToEndTest, AnAnswerOverTheMessageLimitIsRefusedAndBatchesHalve) {
+  ServerProcess replica;
+  ASSERT_TRUE(replica.Start(*dir_ + "/registry", {"--max_message_mb=4"})) << replica.log();
+  client::ClientOptions o;
+  o.target = replica.address();
+  absl::StatusOr<std::unique_ptr<Client>> c = Client::Connect(o);
+  ASSERT_TRUE(c.ok()) << c.status();
+  v1::PixelToWGS84Request req;
+  req.set_site_id("e2e-site");
+  req.set_camera_id("cam-1");
+  req.set_columns(true);
+  req.set_include_horizontal_covariance(true);
+  std::vector<client::QueryPixel> pixels;
+  for (int i = 0; i < 60000; ++i) {
+    pixels.push_back({absl::StrCat("p", i), 200.0 + i % 1500, 700.0 + i / 1500});
+    req.add_u_px(pixels.back().u_px);
+    req.add_v_px(pixels.back().v_px);
+  }
+  absl::StatusOr<v1::PixelToWGS84Response> refused = (*c)->PixelToWGS84(req);
+  ASSERT_EQ(refused.status().code(), absl::StatusCode::kResourceExhausted) << refused.status();
+  EXPECT_NE(refused.status().message().find("over this server's largest message "
+                                            "(--max_message_mb 4 MiB): split the call"),
+            std::string::npos)
+      << refused.status();
+  EXPECT_NE(replica.log().find("\"rpc\":\"PixelToWGS84\""), std::string::npos);
+  EXPECT_NE(replica.log().find("RESOURCE_EXHAUSTED"), std::string::npos) << replica.log();
+  auto rows = client::LocatePixels(**c, "e2e-site", "cam-1", pixels,
+                                   /*include_covariance=*/true, 60000);
+  ASSERT_TRUE(rows.ok()) << rows.status();
+  ASSERT_EQ(rows->size(), pixels.size());
+  auto whole = client::LocatePixels(**c, "e2e-site", "cam-1", pixels,
+                                    /*include_covariance=*/true, 20000);
+  ASSERT_TRUE(whole.ok()) << whole.status();
+  EXPECT_EQ(client::FormatLocateCsv(*rows), client::FormatLocateCsv(*whole));
 }
 
 // locate's batches fit a server that takes fewer pixels a call than the default batch: 6,000 rows

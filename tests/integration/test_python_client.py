@@ -278,8 +278,10 @@ def test_error_codes(live):
         arr = client.pixel_to_wgs84_array("py-site", "cam-1", ((960.0, 900.0) for _ in range(2)))
         assert len(arr["status"]) == 2
         # A track at lat/lon 0, 0 (uninitialised) is hidden by the Earth, not put in the image.
-        ((status, u, v),) = client.wgs84_to_pixel("py-site", "cam-1", [(0.0, 0.0, 0.0)])
-        assert (status, u, v) == ("beyond_horizon", None, None)
+        (hidden,) = client.wgs84_to_pixel("py-site", "cam-1", [(0.0, 0.0, 0.0)])
+        assert hidden == ("beyond_horizon", None, None)
+        # Its depth is still the point's, not 0 ("at the camera"): thousands of km, either way.
+        assert abs(hidden.depth_m) > 1e6, hidden
         points = [(48.0, 11.0, 500.0)] * 150
         points[101] = (95.0, 11.0, 500.0)
         for project in (client.wgs84_to_pixel, client.wgs84_to_pixel_array):
@@ -475,6 +477,13 @@ def test_large_calls_are_split_under_the_server_limit(live, tmp_path):
             assert len(calls) == 2 + math.ceil(len(lla) / 100)
             again = client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=250)
             assert calls[-2:] == [("PixelToWGS84", 250), ("PixelToWGS84", len(uv) - 250)]
+            # The default batch sizes are over the limit: refused once, then halved until the
+            # batches fit, as the CLI's locate does.
+            del calls[:]
+            halved = client.pixel_to_wgs84_array("py-site", "cam-1", uv)
+            assert calls[0] == ("PixelToWGS84", len(uv))
+            assert all(n <= 250 for _, n in calls[1:]) and sum(n for _, n in calls[1:]) == len(uv)
+            halved_list = client.wgs84_to_pixel("py-site", "cam-1", lla.tolist())
     finally:
         server.send_signal(signal.SIGTERM)
         assert server.wait(timeout=30) == 0
@@ -484,7 +493,12 @@ def test_large_calls_are_split_under_the_server_limit(live, tmp_path):
     assert np.array_equal(split["depth_m"], whole["depth_m"])
     assert list(split_list) == list(whole_list)
     assert np.array_equal(again["lat_deg"], located["lat_deg"], equal_nan=True)
+    assert np.array_equal(halved["lat_deg"], located["lat_deg"], equal_nan=True)
+    assert list(halved_list) == list(whole_list)
     assert split.versions == split_list.versions == again.versions == located.versions
+    # Each projection unpacks as (status, u_px, v_px) and carries its depth along the axis.
+    assert [p.depth_m for p in whole_list] == list(whole["depth_m"])
+    assert all(p.status == "ok" and p.u_px == p[1] and p.depth_m > 0 for p in whole_list)
 
 
 def test_wgs84_to_pixel_array_splits_past_the_default_limit(live):

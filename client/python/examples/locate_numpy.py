@@ -28,7 +28,9 @@ def main() -> None:
         uv = np.stack([us.ravel(), vs.ravel()], axis=1)
         loc = client.pixel_to_wgs84_array(args.site, args.camera, uv)
         ok = loc["status"] == roadcalib.client.pb.LOCATION_STATUS_OK
-        # Every answer of one call comes from one calibration (else VersionMismatchError).
+        # Every answer of one call comes from one mapper version and one georeference version
+        # (else VersionMismatchError). A recalibration publishes step by step: until its
+        # TrainMapper, calls may pair the old mapper with the new georeference (versions says so).
         print(f"{ok.sum()} of {len(uv)} pixels located by {loc.versions}"
               + (" (mapper stale: retrain it)" if loc.mapper_stale else ""))
         if ok.any():

@@ -157,8 +157,26 @@ class Locations(_Answered, list):
     pixel; also ``mapper_version``, ``georeference_version``) and ``mapper_stale``."""
 
 
+class Projection(tuple):
+    """One wgs84_to_pixel answer: the tuple (status, u_px, v_px) (raw image, pixels; None unless
+    status is "ok"), which unpacks as three, with the fields by name and ``depth_m``: metres along
+    the camera's optical axis (camera-frame z) for every status, negative behind the camera."""
+
+    def __new__(cls, status: str, u_px: Optional[float], v_px: Optional[float], depth_m: float):
+        self = super().__new__(cls, (status, u_px, v_px))
+        self.depth_m = depth_m
+        return self
+
+    status = property(lambda self: self[0])
+    u_px = property(lambda self: self[1])
+    v_px = property(lambda self: self[2])
+
+    def __repr__(self) -> str:
+        return f"Projection({self[0]!r}, {self[1]!r}, {self[2]!r}, depth_m={self.depth_m!r})"
+
+
 class Projections(_Answered, list):
-    """wgs84_to_pixel's list of (status, u_px, v_px), with ``versions`` and ``mapper_stale`` as
+    """wgs84_to_pixel's list of Projection, with ``versions`` and ``mapper_stale`` as
     ``Locations``."""
 
 
@@ -177,6 +195,14 @@ def _as_sequence(items):
 _ITEM_INDEX = re.compile(r"\b(pixels|points|u_px|v_px)\[(\d+)\]")
 
 
+def _error_kind(e) -> Optional[str]:
+    """The call's ``roadcalib-error-kind`` trailing metadata, None when it has none."""
+    try:
+        return dict(e.trailing_metadata() or ()).get("roadcalib-error-kind")
+    except Exception:  # pragma: no cover - not a grpc.Call
+        return None
+
+
 class _Batches:
     """The version-consistency rule of one split call: every batch answered by one Versions."""
 
@@ -185,18 +211,37 @@ class _Batches:
             raise ValueError(f"batch_size: must be >= 1, got {batch_size}")
         self._client = client
         self._call = call
-        self.ranges = [(s, min(s + int(batch_size), n)) for s in range(0, n, int(batch_size))]
+        self._n = n
+        self._size = int(batch_size)
+        self._again = False
         self.versions: Optional[Versions] = None
         self.mapper_stale = False
         self._first: Tuple[Tuple[int, int], Optional[str]] = ((0, 0), None)
         client.last_mapper_stale = False
 
-    def send(self, start: int, call):
-        """call()'s response; an error that names an item of the batch (``pixels[7].u_px``)
-        names it by its index in the caller's sequence instead (``pixels[10007].u_px``)."""
+    def __iter__(self):
+        """(start, stop) of each batch in turn; a batch send() split is sent again, smaller."""
+        start = 0
+        while start < self._n:
+            stop = min(start + self._size, self._n)
+            self._again = False
+            yield start, stop
+            if not self._again:
+                start = stop
+
+    def send(self, start: int, stop: int, call):
+        """call()'s response, or None when the server refused the batch as too large
+        (RESOURCE_EXHAUSTED: more items than its --max_pixels_per_request, an answer over its
+        --max_message_mb): the batches are halved and this one is sent again, as the CLI does.
+        An error that names an item of the batch (``pixels[7].u_px``) names it by its index in
+        the caller's sequence instead (``pixels[10007].u_px``)."""
         try:
             return call()
         except RpcError as e:
+            if e.code == "RESOURCE_EXHAUSTED" and stop - start > 1:
+                self._size = max(1, (stop - start) // 2)
+                self._again = True
+                return None
             if start == 0:
                 raise
             shifted = _ITEM_INDEX.sub(lambda m: f"{m[1]}[{int(m[2]) + start}]", e.message, count=1)
@@ -292,7 +337,8 @@ class Client:
 
         ``retry_unavailable_s``: reads (get_site, get_calibration, list_sites, list_versions,
         pixel_to_wgs84, wgs84_to_pixel and their raw forms) that meet UNAVAILABLE (a server
-        restarting or busy, a replica draining) or the server's CANCELLED are sent again, about
+        restarting or busy, a replica draining; not the registry's own storage error,
+        ERROR_KIND_REGISTRY_STORAGE) or the server's CANCELLED are sent again, about
         50 ms, 100 ms, ... (at most 1 s, jittered) apart, for up to this long from the first
         send within their deadline; 0: never. Writes are sent once."""
         if not (0 <= retry_unavailable_s <= 3600):
@@ -390,6 +436,9 @@ class Client:
                         # The client never cancels its calls: CANCELLED is the server's (a
                         # drain cut the call, or gRPC refused it at the server's SIGTERM).
                         or e.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED)
+                        # The server is up and its registry's storage failed: the same call
+                        # fails again until an operator mends the volume.
+                        or _error_kind(e) == "ERROR_KIND_REGISTRY_STORAGE"
                         or now - start + backoff_s > self.retry_unavailable_s
                         # An attempt needs time to answer (else DEADLINE_EXCEEDED would replace
                         # what the server said).
@@ -620,7 +669,9 @@ class Client:
     ) -> Locations:
         """Locates raw pixels (u, v); one Location per pixel, in order.
 
-        Sent in batches of ``batch_size`` pixels. ``include_covariance`` also asks for each
+        Sent in batches of ``batch_size`` pixels, halved while the server refuses one as too
+        large (RESOURCE_EXHAUSTED: its --max_pixels_per_request or --max_message_mb; every
+        wrapper below does so). ``include_covariance`` also asks for each
         position's ``horizontal_covariance_enu_m2`` (else None; it adds a third to a response).
         The returned list's ``versions`` (``Versions``) names the mapper and georeference
         versions that answered every pixel; if the site was recalibrated between two batches,
@@ -633,13 +684,16 @@ class Client:
         pixels = _as_sequence(pixels)
         batches = _Batches(self, "pixel_to_wgs84", len(pixels), batch_size)
         out = Locations()
-        for start, stop in batches.ranges:
+        for start, stop in batches:
             resp = batches.send(
                 start,
+                stop,
                 lambda: self.pixel_to_wgs84_raw(
                     site_id, camera_id, pixels[start:stop], include_covariance
                 ),
             )
+            if resp is None:
+                continue
             batches.answered((start, stop), resp)
             out.extend(self._locations(resp))
         return batches.result(out)
@@ -653,9 +707,10 @@ class Client:
     ) -> Projections:
         """Projects (lat_deg, lon_deg, alt_m) points into the camera's raw image.
 
-        One (status, u_px, v_px) per point, in order; u and v are None unless status is "ok"
-        ("behind_camera", "past_distortion_radius", "outside_image", "beyond_horizon" otherwise:
-        the Earth hides the point, e.g. a track at lat/lon 0, 0). Sent in batches
+        One ``Projection`` per point, in order: (status, u_px, v_px), u and v None unless status
+        is "ok" ("behind_camera", "past_distortion_radius", "outside_image", "beyond_horizon"
+        otherwise: the line of sight passes more than 1 km inside the Earth, e.g. a track at
+        lat/lon 0, 0), and its ``depth_m`` (camera-frame z, metres). Sent in batches
         of ``batch_size`` points (no RPC for none), with ``versions``, ``mapper_stale`` and the
         ``VersionMismatchError`` rule of pixel_to_wgs84.
         """
@@ -669,14 +724,19 @@ class Client:
         points = _as_sequence(points)
         batches = _Batches(self, "wgs84_to_pixel", len(points), batch_size)
         out = Projections()
-        for start, stop in batches.ranges:
+        for start, stop in batches:
             resp = batches.send(
-                start, lambda: self.wgs84_to_pixel_raw(site_id, camera_id, points[start:stop])
+                start, stop, lambda: self.wgs84_to_pixel_raw(site_id, camera_id, points[start:stop])
             )
+            if resp is None:
+                continue
             batches.answered((start, stop), resp)
             for p in resp.projections:
                 status = names.get(p.status, "unknown")
-                out.append((status, p.u_px, p.v_px) if status == "ok" else (status, None, None))
+                ok = status == "ok"
+                out.append(
+                    Projection(status, p.u_px if ok else None, p.v_px if ok else None, p.depth_m)
+                )
         return batches.result(out)
 
     # --- numpy ----------------------------------------------------------------------------------
@@ -720,24 +780,30 @@ class Client:
             horizontal_covariance_enu_m2=np.full((n, 2, 2), np.nan),
         )
         batches = _Batches(self, "pixel_to_wgs84_array", n, batch_size)
-        for start, stop in batches.ranges:
+        for start, stop in batches:
             # The pixels and the answers as packed arrays (the request's u_px/v_px and columns):
             # converted in C, not an element at a time.
             resp = batches.send(
                 start,
+                stop,
                 lambda: self.pixel_to_wgs84_columns_raw(
                     site_id, camera_id, uv[start:stop, 0], uv[start:stop, 1], include_covariance
                 ),
             )
+            if resp is None:
+                continue
             if stop > start and not resp.HasField("columns"):
                 # A server that predates columns ignored the arrays and located nothing: this
                 # batch again as messages.
                 resp = batches.send(
                     start,
+                    stop,
                     lambda: self.pixel_to_wgs84_raw(
                         site_id, camera_id, uv[start:stop].tolist(), include_covariance
                     ),
                 )
+                if resp is None:
+                    continue
                 batches.answered((start, stop), resp)
                 _fill_from_locations(out, start, resp)
                 continue
@@ -800,11 +866,14 @@ class Client:
         uv = np.full((n, 2), np.nan)
         depth = np.full(n, np.nan)
         batches = _Batches(self, "wgs84_to_pixel_array", n, batch_size)
-        for start, stop in batches.ranges:
+        for start, stop in batches:
             resp = batches.send(
                 start,
+                stop,
                 lambda: self.wgs84_to_pixel_raw(site_id, camera_id, pts[start:stop].tolist()),
             )
+            if resp is None:
+                continue
             batches.answered((start, stop), resp)
             got = resp.projections
             if len(got) != stop - start:
