@@ -318,7 +318,7 @@ std::string VersionOf(const v1::ArtifactMetadata& m) {
 // once ("roadcalib calibrate: INVALID_ARGUMENT: Georeference: control_points[1].id: ...").
 // A failed step's status, its message led by the step's name; its payloads kept (the server's
 // ErrorKind, which batch decides by, rides in one).
-// A step's failure after the bundle file (or sensor) it came from, as the bundle's own check
+// A step's refusal after the bundle file (or sensor) it came from, as the bundle's own check
 // words it ("pairs/cam-2__lidar-1/cones.csv: SolveExtrinsics: ..."): a site of several cameras
 // says which one. Where the server names a row by its index ("correspondences[5]"), the row's
 // id follows it.
@@ -340,7 +340,11 @@ absl::Status PrefixedFrom(const absl::Status& s, absl::string_view where, absl::
       }
     }
   }
-  return server::WithMessage(s, absl::StrCat(where, ": ", step, ": ", message));
+  // A refusal of the inputs names where they came from; a busy or unreachable server (any other
+  // code) is not the file's fault, and keeps "Step: message".
+  const bool inputs = absl::IsInvalidArgument(s) || absl::IsFailedPrecondition(s);
+  return server::WithMessage(
+      s, absl::StrCat(inputs ? absl::StrCat(where, ": ") : "", step, ": ", message));
 }
 
 }  // namespace
@@ -1269,7 +1273,9 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
   }
   if (name == "versions" || name == "restore") {
     const std::string& kind = flags->at("kind");
-    if (kind != "site" && (!flags->count("sensor") || flags->at("sensor").empty())) {
+    const bool of_a_sensor = kind == "intrinsics" || kind == "extrinsics" || kind == "mapper" ||
+                             kind == "georeference" || kind == "road_model";
+    if (of_a_sensor && (!flags->count("sensor") || flags->at("sensor").empty())) {
       return fail(absl::InvalidArgumentError(absl::StrCat(
                       "--sensor is required for --kind ", kind,
                       " (the camera's id, or for georeference and road_model the LiDAR's)")),
@@ -1577,12 +1583,17 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       absl::StatusOr<v1::ListSitesResponse> r = (*client)->ListSites(req);
       if (!r.ok()) return fail(r.status());
       if (!header) {
-        out << absl::StrFormat("%-32s %7s %6s  %s\n", "site", "cameras", "lidars", "name");
+        out << absl::StrFormat("%-32s %7s %6s %7s  %s\n", "site", "cameras", "lidars", "mapped",
+                               "name");
         header = true;
       }
       for (const v1::SiteSummary& s : r->sites()) {
-        out << absl::StrFormat("%-32s %7u %6u  %s\n", s.site_id(), s.cameras(), s.lidars(),
-                               s.error().empty() ? s.name() : "unreadable: " + s.error());
+        // "mapped": cameras that can locate; fewer than cameras after a first calibration that
+        // stopped part way.
+        out << absl::StrFormat(
+            "%-32s %7u %6u %7s  %s\n", s.site_id(), s.cameras(), s.lidars(),
+            s.error().empty() ? absl::StrCat(s.cameras_with_mapper(), "/", s.cameras()) : "-",
+            s.error().empty() ? s.name() : "unreadable: " + s.error());
       }
       req.set_page_token(r->next_page_token());
     } while (!req.page_token().empty());

@@ -1968,6 +1968,12 @@ absl::Status CalibrationService::DoListSites(const v1::ListSitesRequest& req,
       s->set_cameras(static_cast<uint32_t>(site->cameras_size()));
       s->set_lidars(static_cast<uint32_t>(site->lidars_size()));
       *s->mutable_labels() = site->labels();
+      uint32_t mapped = 0;
+      for (const v1::CameraConfig& c : site->cameras()) {
+        absl::StatusOr<uint64_t> v = registry_->LatestVersion(id, v1::ARTIFACT_KIND_MAPPER, c.id());
+        mapped += v.ok() && *v > 0;
+      }
+      s->set_cameras_with_mapper(mapped);
     } else {
       s->set_error(absl::StrCat(absl::StatusCodeToString(site.status().code()), ": ",
                                 WithoutRegistryRoot(site.status().message(), registry_->root())));

@@ -755,6 +755,7 @@ TEST_F(ServiceTest, ListSitesPaginates) {
     for (const auto& s : resp.sites()) {
       seen.push_back(s.site_id());
       EXPECT_EQ(s.cameras(), 1u);
+      EXPECT_EQ(s.cameras_with_mapper(), 0u);  // configured, never calibrated
     }
     req.set_page_token(resp.next_page_token());
     ++pages;

@@ -485,6 +485,8 @@ TEST_F(EndToEndTest, CalibratesTheBundleAndLocatesAgainstGroundTruth) {
       RunCommand({BinDir() + "/roadcalib", "sites", "--server", server_->address()});
   ASSERT_EQ(sites.exit_code, 0) << sites.err;
   EXPECT_NE(sites.out.find("e2e-site"), std::string::npos);
+  // Its one camera can locate: "mapped 1/1".
+  EXPECT_TRUE(std::regex_search(sites.out, std::regex("e2e-site +1 +1 +1/1 "))) << sites.out;
 
   // A pixel table built by an older uncertainty rule is not used: republished with the old rule's
   // number, the mapper answers as the same mapper without a table does (the ray cast), while
