@@ -11,6 +11,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <random>
 #include <sstream>
 #include <thread>
@@ -25,6 +26,7 @@
 #include "core/json.h"
 #include "google/protobuf/io/coded_stream.h"
 #include "google/protobuf/io/zero_copy_stream_impl_lite.h"
+#include "google/protobuf/util/message_differencer.h"
 
 namespace roadcalib::client {
 namespace {
@@ -94,6 +96,13 @@ absl::StatusOr<bool> UpToDate(Client& client, const Bundle& b, const std::string
   if (fp == site->site().labels().end() || fp->second != CalibrationFingerprint(*site)) {
     return false;
   }
+  // The origin the bundle reader derives (the centroid of several LiDARs' control points) is in
+  // no file's bytes: a site calibrated before the reader set it still differs here.
+  if (site->site().has_origin() != b.site.has_origin() ||
+      (b.site.has_origin() && !google::protobuf::util::MessageDifferencer::Equals(
+                                  site->site().origin(), b.site.origin()))) {
+    return false;
+  }
   int mappers = 0;
   for (const v1::CurrentArtifact& a : site->artifacts()) {
     if (a.stale() || (a.outdated() && !keep_outdated)) return false;
@@ -148,6 +157,7 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
     return done("failed", reason_of(bundle.status()));
   }
   out.site_id = bundle->site.site_id();
+  out.warnings = bundle->warnings;
   absl::StatusOr<std::string> digest = BundleDigest(dir, options.calibrate);
   if (!digest.ok()) return done("failed", reason_of(digest.status()));
   absl::StatusOr<bool> up_to_date =
@@ -158,7 +168,7 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
         absl::StrCat("reading the site before calibrating it: ", reason_of(up_to_date.status()),
                      " (batch reads each site to skip it when up to date and locates the "
                      "bundle's queries: its token needs the 'calibrate' and 'query' "
-                     "scopes); nothing was published"));
+                     "scopes, for this site); nothing was published"));
   }
   if (*up_to_date) return done("skipped", "already calibrated from the same inputs");
   // The chain republishes the configuration without the labels first (an empty value removes a
@@ -225,20 +235,43 @@ BatchSite RunOne(Client& client, const std::string& dir, const BatchOptions& opt
 
 }  // namespace
 
-absl::StatusOr<std::vector<std::string>> ListBundles(const std::string& bundles) {
+namespace {
+
+// A directory that holds a bundle's parts (cameras/, lidars/, pairs/, or a site.* file such as a
+// misnamed site.yml), with or without its site.yaml.
+bool LooksLikeABundle(const fs::path& dir) {
+  std::error_code ec;
+  for (const char* sub : {"cameras", "lidars", "pairs"}) {
+    if (fs::is_directory(dir / sub, ec)) return true;
+  }
+  for (const fs::directory_entry& e : fs::directory_iterator(dir, ec)) {
+    if (absl::StartsWith(e.path().filename().string(), "site.")) return true;
+  }
+  return false;
+}
+
+}  // namespace
+
+absl::StatusOr<std::vector<std::string>> ListBundles(const std::string& bundles,
+                                                     std::vector<std::string>* not_bundles) {
   std::vector<std::string> out;
   std::error_code ec;
   if (fs::is_directory(bundles, ec)) {
     if (fs::exists(fs::path(bundles) / "site.yaml")) {
       out.push_back(bundles);  // a single bundle
     } else {
-      // Every subdirectory but hidden ones: one without site.yaml (a misnamed site.yml, a
-      // bundle half copied) fails in the report rather than never being calibrated unseen.
+      // A subdirectory that holds a bundle's parts without its site.yaml (a misnamed site.yml, a
+      // bundle half copied) is listed, and fails in the report rather than never being
+      // calibrated unseen; hidden ones and others (archive/, reports/) are not bundles.
       for (const fs::directory_entry& e : fs::directory_iterator(bundles, ec)) {
-        if (e.is_directory() && !absl::StartsWith(e.path().filename().string(), ".")) {
+        if (!e.is_directory() || absl::StartsWith(e.path().filename().string(), ".")) continue;
+        if (fs::exists(e.path() / "site.yaml") || LooksLikeABundle(e.path())) {
           out.push_back(e.path());
+        } else if (not_bundles != nullptr) {
+          not_bundles->push_back(e.path());
         }
       }
+      if (not_bundles != nullptr) std::sort(not_bundles->begin(), not_bundles->end());
     }
   } else if (fs::is_regular_file(bundles, ec)) {
     std::ifstream f(bundles);
@@ -318,8 +351,13 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
     return absl::InvalidArgumentError(
         absl::StrCat("--parallel: must be in [1, 64], got ", options.parallel));
   }
-  absl::StatusOr<std::vector<std::string>> dirs = ListBundles(options.bundles);
+  std::vector<std::string> not_bundles;
+  absl::StatusOr<std::vector<std::string>> dirs = ListBundles(options.bundles, &not_bundles);
   if (!dirs.ok()) return dirs.status();
+  for (const std::string& d : not_bundles) {
+    progress_out << "skipped " << d
+                 << ": not a bundle (no site.yaml, cameras/, lidars/ or pairs/)\n";
+  }
   // Bundles of one site: which would hold it depends on timing, and a later run would skip it
   // as up to date from either. None of them runs.
   std::vector<std::string> site_ids(dirs->size());  // empty where site.yaml does not read
@@ -396,7 +434,8 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
       results[i].site_id = site_ids[i];
       results[i].status = "failed";
       results[i].reason =
-          absl::StrCat("UNAVAILABLE: cannot reach ", options.server, ": ", connect_error.message());
+          absl::StrCat(absl::StatusCodeToString(connect_error.code()), ": cannot reach ",
+                       options.server, ": ", connect_error.message());
     }
   }
   return results;
@@ -404,12 +443,29 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
 
 namespace {
 
-// The bundle's own directory name ("sites/north-7/" -> "north-7"), or the path when it has none.
-std::string BundleName(const std::string& dir) {
+fs::path Normal(const std::string& dir) {
   fs::path p = fs::path(dir).lexically_normal();
-  if (p.filename().empty()) p = p.parent_path();
-  const std::string name = p.filename().string();
-  return name.empty() || name == "." || name == ".." ? dir : name;
+  return p.filename().empty() ? p.parent_path() : p;
+}
+
+// The directory every bundle lies under, so that the table names each by its path below it
+// ("north/site-1" and "south/site-1" from a list file, "site-31" from a directory of bundles).
+fs::path CommonParent(const std::vector<BatchSite>& sites) {
+  std::optional<fs::path> common;
+  for (const BatchSite& s : sites) {
+    const fs::path parent = Normal(s.bundle).parent_path();
+    if (!common) {
+      common = parent;
+      continue;
+    }
+    fs::path shared;
+    for (auto a = common->begin(), b = parent.begin();
+         a != common->end() && b != parent.end() && *a == *b; ++a, ++b) {
+      shared /= *a;
+    }
+    common = shared;
+  }
+  return common.value_or(fs::path());
 }
 
 }  // namespace
@@ -418,9 +474,12 @@ std::string FormatBatchTable(const std::vector<BatchSite>& sites) {
   std::string out = absl::StrFormat("%-24s %-24s %-8s %9s %10s  %s\n", "site", "bundle", "status",
                                     "seconds", "reproj_px", "reason");
   int ok = 0, skipped = 0, failed = 0;
+  const fs::path common = CommonParent(sites);
   for (const BatchSite& s : sites) {
+    const std::string bundle =
+        common.empty() ? s.bundle : Normal(s.bundle).lexically_relative(common).string();
     out += absl::StrFormat("%-24s %-24s %-8s %9.1f %10s  %s\n", s.site_id.empty() ? "-" : s.site_id,
-                           BundleName(s.bundle), s.status, s.seconds,
+                           bundle, s.status, s.seconds,
                            s.mean_reprojection_error_px >= 0
                                ? absl::StrFormat("%.2f", s.mean_reprojection_error_px)
                                : "-",
@@ -446,6 +505,13 @@ std::string BatchReportJson(const std::vector<BatchSite>& sites) {
     if (s.mean_reprojection_error_px >= 0) {
       absl::StrAppend(&out, ",\"mean_reprojection_error_px\":",
                       absl::StrFormat("%.4f", s.mean_reprojection_error_px));
+    }
+    if (!s.warnings.empty()) {
+      out += ",\"warnings\":[";
+      for (size_t w = 0; w < s.warnings.size(); ++w) {
+        absl::StrAppend(&out, w ? "," : "", "\"", JsonEscape(s.warnings[w]), "\"");
+      }
+      out += "]";
     }
     if (!s.reruns.empty()) {
       out += ",\"reruns\":[";

@@ -60,10 +60,14 @@ struct BatchSite {
   std::string reason;                      // why it failed, or why it was skipped
   double mean_reprojection_error_px = -1;  // of the first camera, when known
   std::vector<std::string> reruns;         // why the site's chain was run again, in order
+  std::vector<std::string> warnings;       // the bundle's (what it holds that is not read)
 };
 
-// Bundle directories named by `bundles` (sorted), INVALID_ARGUMENT when none.
-absl::StatusOr<std::vector<std::string>> ListBundles(const std::string& bundles);
+// Bundle directories named by `bundles` (sorted), INVALID_ARGUMENT when none: a list file's
+// paths, or a directory's subdirectories that hold site.yaml or a bundle's parts (cameras/,
+// lidars/, pairs/, a site.* file); the others, but hidden ones, go to `not_bundles`.
+absl::StatusOr<std::vector<std::string>> ListBundles(
+    const std::string& bundles, std::vector<std::string>* not_bundles = nullptr);
 
 // SHA-256 (hex) of the bundle's inputs and the options.
 absl::StatusOr<std::string> BundleDigest(const std::string& dir, const CalibrateOptions& options);

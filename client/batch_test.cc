@@ -80,12 +80,19 @@ TEST(BundleDigestTest, DefaultsKeepTheOldStreamAndEveryOptionCounts) {
 TEST(RunBatchTest, ListsWhatItCannotRunAndReportsAnUnreachableServer) {
   char tmpl[] = "/tmp/rc_batch_list_XXXXXX";
   const fs::path dir = mkdtemp(tmpl);
-  for (const char* sub : {"good", "typo", ".git"}) fs::create_directories(dir / sub);
+  for (const char* sub : {"good", "typo", ".git", "archive", "half/lidars"}) {
+    fs::create_directories(dir / sub);
+  }
   std::ofstream(dir / "good/site.yaml") << "format: 1\nsite_id: good\n";
   std::ofstream(dir / "typo/site.yml") << "format: 1\nsite_id: typo\n";
-  absl::StatusOr<std::vector<std::string>> listed = ListBundles(dir.string());
+  std::ofstream(dir / "archive/notes.txt") << "last year's bundles\n";
+  std::vector<std::string> not_bundles;
+  absl::StatusOr<std::vector<std::string>> listed = ListBundles(dir.string(), &not_bundles);
   ASSERT_TRUE(listed.ok()) << listed.status();
-  EXPECT_EQ(*listed, (std::vector<std::string>{(dir / "good").string(), (dir / "typo").string()}));
+  EXPECT_EQ(*listed, (std::vector<std::string>{(dir / "good").string(), (dir / "half").string(),
+                                               (dir / "typo").string()}));
+  EXPECT_EQ(not_bundles, std::vector<std::string>{(dir / "archive").string()});
+  fs::remove_all(dir / "half");
 
   std::ofstream(dir / "list.txt") << "# the north corner\n"
                                   << "good   # calibrated weekly\n"
@@ -114,6 +121,10 @@ TEST(RunBatchTest, ListsWhatItCannotRunAndReportsAnUnreachableServer) {
   EXPECT_NE(json.find("\"failed\":2"), std::string::npos) << json;
   const std::string table = FormatBatchTable(*sites);
   EXPECT_NE(table.find("typo"), std::string::npos) << table;
+  EXPECT_EQ(table.find(dir.string()), std::string::npos) << table;  // below the common parent
+  EXPECT_NE(progress.str().find("skipped " + (dir / "archive").string() + ": not a bundle"),
+            std::string::npos)
+      << progress.str();
   fs::remove_all(dir);
 }
 

@@ -87,7 +87,25 @@ absl::StatusOr<T> YamlGet(const YAML::Node& node, const std::string& key, const 
   }
 }
 
-absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(const std::string& dir) {
+// " (cameras/ holds: cam-north, cam-south)": for a NOT_FOUND of a folder site.yaml names, what
+// is there instead (most often a typo on one side).
+std::string Holding(const fs::path& parent) {
+  std::vector<std::string> names;
+  std::error_code ec;
+  for (const auto& e : fs::directory_iterator(parent, ec)) {
+    const std::string name = e.path().filename().string();
+    if (!absl::StartsWith(name, ".")) names.push_back(name);
+  }
+  if (names.empty()) return "";
+  std::sort(names.begin(), names.end());
+  if (names.size() > 8) names.resize(8), names.push_back("...");
+  return absl::StrCat(" (", parent.filename().string(), "/ holds: ", absl::StrJoin(names, ", "),
+                      ")");
+}
+
+// `warnings`: what the folder holds that is not read (images beside corners.yaml).
+absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(
+    const std::string& dir, const std::string& rel, std::vector<std::string>* warnings) {
   const std::string board_path = dir + "/board.yaml";
   absl::StatusOr<YAML::Node> board = LoadYaml(board_path);
   if (!board.ok()) return board.status();
@@ -122,10 +140,11 @@ absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(const std::strin
   }
   std::sort(images.begin(), images.end());
   if (IsFile(corners_path) && !images.empty()) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        dir, ": both corners.yaml and ", images.size(),
-        " image(s); the format takes either the images or corners.yaml (remove the one that "
-        "should not be used)"));
+    // OpenCV's calibration sample writes its corners beside the images it read: a common layout,
+    // so the corners are read (as before) and the images said not to be.
+    warnings->push_back(absl::StrCat(rel, ": both corners.yaml and ", images.size(),
+                                     " image(s); the format takes one of them: corners.yaml is "
+                                     "read, the images are not"));
   }
   if (IsFile(corners_path)) {
     absl::StatusOr<CornerFile> cf = ReadCornersYaml(corners_path);
@@ -376,19 +395,18 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     lidar.id = l.id();
     const std::string base = absl::StrCat(dir, "/lidars/", l.id());
     if (IsFile(base + "/road.pcd") && IsFile(base + "/road.xyzi")) {
-      // As for intrinsics.yaml and checkerboard/: one would silently be fitted instead of the
-      // other.
-      return absl::InvalidArgumentError(absl::StrCat(
-          base,
-          ": both road.pcd and road.xyzi; the format takes one of them (remove the one that "
-          "should not be used)"));
+      b.warnings.push_back(absl::StrCat("lidars/", l.id(),
+                                        ": both road.pcd and road.xyzi; the format takes one of "
+                                        "them: road.pcd is read, road.xyzi is not"));
     }
     if (IsFile(base + "/road.pcd")) {
       lidar.cloud_path = base + "/road.pcd";
     } else if (IsFile(base + "/road.xyzi")) {
       lidar.cloud_path = base + "/road.xyzi";
     } else {
-      return absl::NotFoundError(absl::StrCat(base, "/road.pcd: no such file (nor road.xyzi)"));
+      return absl::NotFoundError(
+          absl::StrCat(base, "/road.pcd: no such file (nor road.xyzi)",
+                       fs::is_directory(base) ? "" : Holding(fs::path(dir) / "lidars")));
     }
     absl::StatusOr<std::vector<v1::ControlPoint>> cps =
         ReadControlPoints(base + "/control_points.csv");
@@ -436,12 +454,14 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
       if (!intr.ok()) return intr.status();
       cam.intrinsics = server::ToProto(*intr);
     } else if (IsFile(base + "/checkerboard/board.yaml")) {
-      absl::StatusOr<v1::CalibrateIntrinsicsRequest> req = ReadCheckerboard(base + "/checkerboard");
+      absl::StatusOr<v1::CalibrateIntrinsicsRequest> req = ReadCheckerboard(
+          base + "/checkerboard", absl::StrCat("cameras/", c.id(), "/checkerboard"), &b.warnings);
       if (!req.ok()) return req.status();
       cam.checkerboard = std::move(*req);
     } else {
       return absl::NotFoundError(
-          absl::StrCat(intr_path, ": no such file (nor ", base, "/checkerboard/board.yaml)"));
+          absl::StrCat(intr_path, ": no such file (nor ", base, "/checkerboard/board.yaml)",
+                       fs::is_directory(base) ? "" : Holding(fs::path(dir) / "cameras")));
     }
     absl::StatusOr<std::vector<v1::Correspondence>> cones =
         ReadCones(absl::StrCat(dir, "/pairs/", c.id(), "__", c.lidar_id(), "/cones.csv"));

@@ -8,6 +8,7 @@
 #include <fstream>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
 #include "client/csv.h"
 #include "gtest/gtest.h"
 
@@ -232,27 +233,47 @@ TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
   expect_error("corner 5 at (2000, 200) px lies outside the 1920x1080 image");
 }
 
-// Excel's CSV starts with a byte-order mark; it must not glue itself to the first column's name.
-// Where the format says "one of these two", a bundle holding both is refused rather than one
-// silently taking the other's place; a sensor folder site.yaml does not list is a warning; an id
-// listed twice is refused naming site.yaml.
-TEST_F(BundleTest, RefusesWhatIsAmbiguousAndWarnsOfWhatIsNotRead) {
+// Where the format says "one of these two", a bundle holding both says which one is read (OpenCV's
+// sample writes corners beside its images: a common layout); a sensor folder site.yaml does not
+// list is a warning, and a listed one that is missing names what is there; an id listed twice is
+// refused naming site.yaml.
+TEST_F(BundleTest, SaysWhatIsAmbiguousOrNotRead) {
   Write(dir_ / "lidars/lidar-1/road.xyzi", std::string(16, '\0'));
   auto b = ReadBundle(dir_.string());
-  ASSERT_FALSE(b.ok());
-  EXPECT_NE(b.status().message().find("both road.pcd and road.xyzi"), std::string::npos)
-      << b.status();
+  ASSERT_TRUE(b.ok()) << b.status();
+  EXPECT_EQ(b->lidars[0].cloud_path, (dir_ / "lidars/lidar-1/road.pcd").string());
+  ASSERT_EQ(b->warnings.size(), 1u);
+  EXPECT_EQ(b->warnings[0],
+            "lidars/lidar-1: both road.pcd and road.xyzi; the format takes one of them: road.pcd "
+            "is read, road.xyzi is not");
   fs::remove(dir_ / "lidars/lidar-1/road.xyzi");
 
+  fs::rename(dir_ / "cameras/cam-north", dir_ / "cameras/cam-nort");
+  b = ReadBundle(dir_.string());
+  ASSERT_TRUE(absl::IsNotFound(b.status())) << b.status();
+  EXPECT_NE(b.status().message().find("(cameras/ holds: cam-nort)"), std::string::npos)
+      << b.status();
+  fs::rename(dir_ / "cameras/cam-nort", dir_ / "cameras/cam-north");
+
+  // corners.yaml beside the images it came from: the corners are read.
   fs::remove(dir_ / "cameras/cam-north/intrinsics.yaml");
   Write(dir_ / "cameras/cam-north/checkerboard/board.yaml",
-        "inner_corners: [9, 6]\nsquare_size_m: 0.025\n");
-  Write(dir_ / "cameras/cam-north/checkerboard/corners.yaml", "%YAML:1.0\n");
+        "inner_corners: [2, 2]\nsquare_size_m: 0.025\n");
+  Write(dir_ / "cameras/cam-north/checkerboard/corners.yaml",
+        "%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n"
+        "image_points: !!opencv-matrix\n   rows: 1\n   cols: 4\n   dt: \"2f\"\n"
+        "   data: [ 1., 2., 3., 4., 5., 6., 7., 8. ]\n");
   Write(dir_ / "cameras/cam-north/checkerboard/view01.png", "not read");
   b = ReadBundle(dir_.string());
-  ASSERT_FALSE(b.ok());
-  EXPECT_NE(b.status().message().find("both corners.yaml and 1 image(s)"), std::string::npos)
-      << b.status();
+  ASSERT_TRUE(b.ok()) << b.status();
+  ASSERT_TRUE(b->cameras[0].checkerboard.has_value());
+  EXPECT_TRUE(b->cameras[0].checkerboard->has_corners());
+  EXPECT_EQ(b->cameras[0].checkerboard->images().images_size(), 0);
+  ASSERT_EQ(b->warnings.size(), 1u);
+  EXPECT_EQ(
+      b->warnings[0],
+      "cameras/cam-north/checkerboard: both corners.yaml and 1 image(s); the format takes one "
+      "of them: corners.yaml is read, the images are not");
   fs::remove_all(dir_ / "cameras/cam-north/checkerboard");
   // A byte order mark (Windows editors write one) is not a damaged file.
   Write(dir_ / "cameras/cam-north/intrinsics.yaml",
@@ -266,7 +287,7 @@ TEST_F(BundleTest, RefusesWhatIsAmbiguousAndWarnsOfWhatIsNotRead) {
   b = ReadBundle(dir_.string());
   ASSERT_TRUE(b.ok()) << b.status();
   EXPECT_EQ(b->cameras[0].intrinsics->distortion_size(), 4);
-  ASSERT_EQ(b->warnings.size(), 2u);
+  ASSERT_EQ(b->warnings.size(), 2u) << absl::StrJoin(b->warnings, "\n");
   EXPECT_EQ(b->warnings[0], "cameras/cam-nrth: not read, site.yaml lists no such camera");
   EXPECT_EQ(b->warnings[1], "queries/cam-nrth.csv: not read, site.yaml lists no such camera");
 
@@ -323,6 +344,7 @@ TEST_F(BundleTest, SeveralLidarsShareTheCentroidOfAllControlPoints) {
   EXPECT_EQ(b->warnings.size(), 1u);  // lidars/lidar-2
 }
 
+// Excel's CSV starts with a byte-order mark; it must not glue itself to the first column's name.
 TEST(CsvTest, SkipsAByteOrderMark) {
   auto t = CsvTable::Parse("\xEF\xBB\xBFid,u,v\na,1,2\n", "q.csv");
   ASSERT_TRUE(t.ok()) << t.status();

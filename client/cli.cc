@@ -315,9 +315,9 @@ std::string VersionOf(const v1::ArtifactMetadata& m) {
 }
 
 // The step's answer after its name. The status keeps the step's code, which the error line names
-// once ("roadcalib calibrate: INVALID_ARGUMENT: Georeference: control_points[1].id: ...").
-// A failed step's status, its message led by the step's name; its payloads kept (the server's
-// ErrorKind, which batch decides by, rides in one).
+// once ("roadcalib calibrate: INVALID_ARGUMENT: lidars/lidar-1/control_points.csv: Georeference:
+// control_points[1].id (id 'gcp-2'): ..."), and its payloads (the server's ErrorKind, which
+// batch decides by, rides in one).
 // A step's refusal after the bundle file (or sensor) it came from, as the bundle's own check
 // words it ("pairs/cam-2__lidar-1/cones.csv: SolveExtrinsics: ..."): a site of several cameras
 // says which one. Where the server names a row by its index ("correspondences[5]"), the row's
@@ -670,6 +670,8 @@ std::string RestoreEarlier(Client& client, const std::string& site,
 
 absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOptions& opt,
                              std::ostream& out) {
+  // First, so that they are seen whatever follows.
+  for (const std::string& w : b.warnings) out << "warning: " << w << "\n";
   // What the server would refuse half way, refused before the first call: it must not leave the
   // site with new intrinsics and stale extrinsics. Each scan is read again for its FitRoad.
   if (absl::Status s = CheckBundleForCalibration(b); !s.ok()) {
@@ -678,7 +680,6 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
     refused.SetPayload(kBundleRefusedPayload, absl::Cord("bundle"));
     return refused;
   }
-  for (const std::string& w : b.warnings) out << "warning: " << w << "\n";
   // What only a step's computation can refuse (no road found, no pose explains the cones), or a
   // failed call, leaves the site as it was before the run: the earlier versions are restored.
   std::vector<v1::ArtifactRef> published;
@@ -1272,7 +1273,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (absl::StatusOr<std::string> v = Need(*flags, required); !v.ok()) return fail(v.status(), 2);
   }
   if (name == "versions" || name == "restore") {
-    const std::string& kind = flags->at("kind");
+    const std::string kind = absl::AsciiStrToLower(flags->at("kind"));
     const bool of_a_sensor = kind == "intrinsics" || kind == "extrinsics" || kind == "mapper" ||
                              kind == "georeference" || kind == "road_model";
     if (of_a_sensor && (!flags->count("sensor") || flags->at("sensor").empty())) {
@@ -1571,6 +1572,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
 
   if (name == "sites") {
     v1::ListSitesRequest req;
+    req.set_count_mappers(true);
     if (auto it = flags->find("page_size"); it != flags->end()) {
       uint32_t page_size = 0;
       if (!absl::SimpleAtoi(it->second, &page_size) || page_size < 1 || page_size > 1000) {
@@ -1590,10 +1592,12 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
       for (const v1::SiteSummary& s : r->sites()) {
         // "mapped": cameras that can locate; fewer than cameras after a first calibration that
         // stopped part way.
-        out << absl::StrFormat(
-            "%-32s %7u %6u %7s  %s\n", s.site_id(), s.cameras(), s.lidars(),
-            s.error().empty() ? absl::StrCat(s.cameras_with_mapper(), "/", s.cameras()) : "-",
-            s.error().empty() ? s.name() : "unreadable: " + s.error());
+        out << absl::StrFormat("%-32s %7u %6u %7s  %s\n", s.site_id(), s.cameras(), s.lidars(),
+                               !s.error().empty() ? "-"
+                               : s.has_cameras_with_mapper()
+                                   ? absl::StrCat(s.cameras_with_mapper(), "/", s.cameras())
+                                   : "?",
+                               s.error().empty() ? s.name() : "unreadable: " + s.error());
       }
       req.set_page_token(r->next_page_token());
     } while (!req.page_token().empty());

@@ -25,7 +25,9 @@ struct ClientOptions {
   // Reads (PixelToWGS84, WGS84ToPixel, GetSite, GetCalibration, ListSites, ListVersions) that
   // meet UNAVAILABLE or the server's CANCELLED (a server restarting, a replica draining) are sent
   // again for up to this long from the first send, within their deadline (a long read that a
-  // drain cuts later than that is not sent again); 0: never. Writes are sent once.
+  // drain cuts later than that is not sent again); 0: never. Not an UNAVAILABLE marked
+  // ERROR_KIND_REGISTRY_STORAGE (the server's registry volume failed: it fails again until
+  // mended). Writes are sent once.
   double retry_unavailable_s = 5;
   // Security (empty: off). tls_ca_file: PEM roots that sign the server's certificate (TLS);
   // tls_cert_file + tls_key_file: this client's certificate (mTLS, with tls_ca_file:

@@ -648,10 +648,11 @@ absl::Status CalibrationService::DoPutSite(const v1::PutSiteRequest& req,
         for (auto v = versions->rbegin(); v != versions->rend(); ++v) {
           absl::StatusOr<v1::StoredArtifact> a =
               registry_->Read(site.site_id(), v1::ARTIFACT_KIND_SITE, "", *v);
-          if (a.ok() && a->has_site()) {
-            current = a->site();
-            break;
-          }
+          // Past damaged versions only: a storage error must not drop the labels unseen.
+          if (absl::IsDataLoss(a.status()) || (a.ok() && !a->has_site())) continue;
+          if (!a.ok()) return a.status();
+          current = a->site();
+          break;
         }
       }
       if (current.ok()) {
@@ -1621,6 +1622,19 @@ absl::Status CalibrationService::DoPixelToWGS84(const v1::PixelToWGS84Request& r
   resp->set_mapper_stale(resolved->mapper_stale);
   v1::LocationColumns* columns = req.columns() ? resp->mutable_columns() : nullptr;
   const bool covariance = req.include_horizontal_covariance();
+  if (columns != nullptr && options_.max_response_bytes > 0) {
+    // Columns cost the same for every pixel, located or not (NaN): 8 or 11 doubles and 2 bytes.
+    // An answer that cannot fit is refused before the work; CheckResponseSize below is exact.
+    const size_t per_pixel = covariance ? 90 : 66;
+    const size_t at_least = static_cast<size_t>(n) * per_pixel;
+    if (at_least > options_.max_response_bytes) {
+      return absl::ResourceExhaustedError(absl::StrFormat(
+          "the answer to %d pixels is at least %.1f MiB, over this server's largest message "
+          "(--max_message_mb %d MiB): split the call (about %d a call fit)",
+          n, at_least / 1048576.0, options_.max_response_bytes >> 20,
+          options_.max_response_bytes / per_pixel * 9 / 10));
+    }
+  }
   if (columns != nullptr) {
     columns->mutable_status()->reserve(n);
     columns->mutable_extrapolated()->reserve(n);
@@ -1968,12 +1982,17 @@ absl::Status CalibrationService::DoListSites(const v1::ListSitesRequest& req,
       s->set_cameras(static_cast<uint32_t>(site->cameras_size()));
       s->set_lidars(static_cast<uint32_t>(site->lidars_size()));
       *s->mutable_labels() = site->labels();
-      uint32_t mapped = 0;
-      for (const v1::CameraConfig& c : site->cameras()) {
-        absl::StatusOr<uint64_t> v = registry_->LatestVersion(id, v1::ARTIFACT_KIND_MAPPER, c.id());
-        mapped += v.ok() && *v > 0;
+      if (req.count_mappers()) {
+        uint32_t mapped = 0;
+        bool read = true;
+        for (const v1::CameraConfig& c : site->cameras()) {
+          absl::StatusOr<uint64_t> v =
+              registry_->LatestVersion(id, v1::ARTIFACT_KIND_MAPPER, c.id());
+          read = read && v.ok();
+          mapped += v.ok() && *v > 0;
+        }
+        if (read) s->set_cameras_with_mapper(mapped);
       }
-      s->set_cameras_with_mapper(mapped);
     } else {
       s->set_error(absl::StrCat(absl::StatusCodeToString(site.status().code()), ": ",
                                 WithoutRegistryRoot(site.status().message(), registry_->root())));

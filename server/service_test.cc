@@ -755,13 +755,20 @@ TEST_F(ServiceTest, ListSitesPaginates) {
     for (const auto& s : resp.sites()) {
       seen.push_back(s.site_id());
       EXPECT_EQ(s.cameras(), 1u);
-      EXPECT_EQ(s.cameras_with_mapper(), 0u);  // configured, never calibrated
+      EXPECT_FALSE(s.has_cameras_with_mapper());  // not asked for
     }
     req.set_page_token(resp.next_page_token());
     ++pages;
   } while (!req.page_token().empty());
   EXPECT_EQ(pages, 3);
   ASSERT_EQ(seen.size(), 7u);
+  v1::ListSitesRequest counted;
+  counted.set_count_mappers(true);
+  v1::ListSitesResponse with_counts;
+  ASSERT_TRUE(service_->DoListSites(counted, &with_counts).ok());
+  ASSERT_FALSE(with_counts.sites().empty());
+  EXPECT_TRUE(with_counts.sites(0).has_cameras_with_mapper());
+  EXPECT_EQ(with_counts.sites(0).cameras_with_mapper(), 0u);  // configured, never calibrated
   EXPECT_TRUE(std::is_sorted(seen.begin(), seen.end()));
 }
 

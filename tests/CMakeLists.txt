@@ -3,7 +3,7 @@ roadcalib_add_test(e2e_test SOURCES integration/e2e_test.cc integration/server_p
   LIBS rc_cli rc_client rc_bundle rc_simulator rc_geodesy rc_georeference rc_registry TIMEOUT 600)
 add_dependencies(e2e_test roadcalib-server roadcalib roadcalib-sim)
 roadcalib_add_test(security_test SOURCES integration/security_test.cc integration/server_process.cc
-  LIBS rc_cli rc_client TIMEOUT 300)
+  LIBS rc_cli rc_client rc_simulator TIMEOUT 300)
 add_dependencies(security_test roadcalib-server roadcalib)
 roadcalib_add_test(crash_test SOURCES integration/crash_test.cc integration/server_process.cc
   LIBS rc_client rc_registry TIMEOUT 300)

@@ -8,6 +8,7 @@
 
 #include "client/cli.h"
 #include "client/client.h"
+#include "core/simulator.h"
 #include "gtest/gtest.h"
 #include "tests/integration/server_process.h"
 
@@ -194,31 +195,18 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
   EXPECT_NE(prune.out.find("trash: removed 0 deleted sites"), std::string::npos) << prune.out;
   // batch reads each site before it calibrates it: a token that may not read is refused there,
   // before anything is published, and says which scopes batch needs.
-  const std::string bundle = d + "/bundles/writer-site";
-  fs::create_directories(bundle + "/cameras/cam-1");
-  fs::create_directories(bundle + "/lidars/lidar-1");
-  fs::create_directories(bundle + "/pairs/cam-1__lidar-1");
-  std::ofstream(bundle + "/site.yaml")
-      << "format: 1\nsite_id: writer-site\ncameras:\n  - {id: cam-1, lidar: lidar-1}\n"
-         "lidars:\n  - {id: lidar-1}\n";
-  std::ofstream(bundle + "/cameras/cam-1/intrinsics.yaml")
-      << "%YAML:1.0\n---\nimage_width: 1920\nimage_height: 1080\n"
-         "camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n"
-         "   data: [ 1000., 0., 960., 0., 1000., 540., 0., 0., 1. ]\n"
-         "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 4\n   dt: d\n"
-         "   data: [ 0., 0., 0., 0. ]\n";
-  std::ofstream(bundle + "/lidars/lidar-1/road.pcd")
-      << "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\n"
-         "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA ascii\n1 2 -5\n";
-  std::ofstream(bundle + "/lidars/lidar-1/control_points.csv") << "id,x,y,z,lat,lon,alt\n";
-  std::ofstream(bundle + "/pairs/cam-1__lidar-1/cones.csv") << "id,x,y,z,u,v\n";
+  // A bundle that calibrates (the simulator's): without the check, batch would publish it.
+  SimulatorOptions sim;
+  sim.seed = 3;
+  sim.site_id = "writer-site";
+  ASSERT_TRUE(WriteSimulatedSite(sim, d + "/bundles/writer-site").ok());
   CommandResult batch = RunCommand(
       {BinDir() + "/roadcalib", "batch", "--server", "localhost:" + std::to_string(server.port()),
        "--tls_ca", d + "/ca.pem", "--token", "writer-0123456789abcdef", "--bundles", d + "/bundles",
        "--report", d + "/batch-report.json"});
   EXPECT_EQ(batch.exit_code, 1) << batch.err;
-  EXPECT_NE(batch.out.find("its token needs the 'calibrate' and 'query' scopes); nothing was "
-                           "published"),
+  EXPECT_NE(batch.out.find("its token needs the 'calibrate' and 'query' scopes, for this site); "
+                           "nothing was published"),
             std::string::npos)
       << batch.out;
   all = (*admin)->ListSites(v1::ListSitesRequest());

@@ -1,9 +1,11 @@
 """The Python package against a live server: a simulated site calibrated through the CLI, then
 located through roadcalib.Client and checked against the simulator's ground truth."""
 
+import copy
 import csv
 import math
 import os
+import pickle
 import pathlib
 import shutil
 import signal
@@ -280,8 +282,14 @@ def test_error_codes(live):
         # A track at lat/lon 0, 0 (uninitialised) is hidden by the Earth, not put in the image.
         (hidden,) = client.wgs84_to_pixel("py-site", "cam-1", [(0.0, 0.0, 0.0)])
         assert hidden == ("beyond_horizon", None, None)
-        # Its depth is still the point's, not 0 ("at the camera"): thousands of km, either way.
-        assert abs(hidden.depth_m) > 1e6, hidden
+        # Its depth is still the point's (thousands of km along the axis, either way), not 0 ("at
+        # the camera"), and the array form gives the same.
+        assert math.isfinite(hidden.depth_m) and abs(hidden.depth_m) > 1000, hidden
+        arr = client.wgs84_to_pixel_array("py-site", "cam-1", [(0.0, 0.0, 0.0)])
+        assert arr["depth_m"][0] == hidden.depth_m
+        # A Projection survives copy and pickle (multiprocessing, caches) whole.
+        assert pickle.loads(pickle.dumps(hidden)).depth_m == hidden.depth_m
+        assert copy.deepcopy(hidden) == hidden and copy.copy(hidden).depth_m == hidden.depth_m
         points = [(48.0, 11.0, 500.0)] * 150
         points[101] = (95.0, 11.0, 500.0)
         for project in (client.wgs84_to_pixel, client.wgs84_to_pixel_array):

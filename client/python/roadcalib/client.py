@@ -167,6 +167,9 @@ class Projection(tuple):
         self.depth_m = depth_m
         return self
 
+    def __getnewargs__(self):  # copy and pickle build it again through __new__
+        return (self[0], self[1], self[2], self.depth_m)
+
     status = property(lambda self: self[0])
     u_px = property(lambda self: self[1])
     v_px = property(lambda self: self[2])
