@@ -296,6 +296,7 @@ absl::StatusOr<std::vector<std::string>> ListBundles(const std::string& bundles,
         absl::StrCat("--bundles: '", bundles, "' is neither a directory nor a list file"));
   }
   std::sort(out.begin(), out.end());
+  out.erase(std::unique(out.begin(), out.end()), out.end());  // a list naming one twice
   if (out.empty()) {
     return absl::InvalidArgumentError(
         absl::StrCat("--bundles: no bundle (a directory holding site.yaml) in '", bundles, "'"));

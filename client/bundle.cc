@@ -16,6 +16,7 @@
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
@@ -484,17 +485,40 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     listed.insert(absl::StrCat("queries/", c.id(), ".csv"));
   }
   for (const v1::LidarConfig& l : b.site.lidars()) listed.insert("lidars/" + l.id());
+  // What the format does not read: each warning says why, most often a typo on one side. At the
+  // top only near-misses of the format's names (Queries/, site.yml): a bundle may carry anything
+  // else (a README, the simulator's ground_truth/).
+  std::error_code ec;
+  for (const auto& e : fs::directory_iterator(fs::path(dir), ec)) {
+    const std::string name = e.path().filename().string();
+    const std::string lower = absl::AsciiStrToLower(name);
+    const bool format_name = name == "site.yaml" || name == "cameras" || name == "lidars" ||
+                             name == "pairs" || name == "queries";
+    const bool near_miss = lower == "cameras" || lower == "lidars" || lower == "pairs" ||
+                           lower == "queries" || lower == "camera" || lower == "lidar" ||
+                           lower == "pair" || lower == "query" || absl::StartsWith(lower, "site.");
+    if (format_name || !near_miss) continue;
+    b.warnings.push_back(absl::StrCat(
+        name, ": not read, the format has site.yaml, cameras/, lidars/, pairs/ and queries/"));
+  }
   for (const char* sub : {"cameras", "lidars", "pairs", "queries"}) {
-    std::error_code ec;
+    const std::string_view kind(sub);
     for (const auto& e : fs::directory_iterator(fs::path(dir) / sub, ec)) {
       const std::string name = e.path().filename().string();
       const std::string rel = absl::StrCat(sub, "/", name);
       if (absl::StartsWith(name, ".") || listed.count(rel) > 0) continue;
-      b.warnings.push_back(absl::StrCat(rel, ": not read, site.yaml lists no ",
-                                        std::string_view(sub) == "lidars" ? "such lidar"
-                                        : std::string_view(sub) == "pairs"
-                                            ? "such camera and lidar pair"
-                                            : "such camera"));
+      std::string why;
+      if (kind == "queries" && !absl::EndsWith(name, ".csv")) {
+        why = "the format's queries are queries/<camera>.csv";
+      } else if (kind != "queries" && !e.is_directory()) {
+        why = absl::StrCat("the format has a folder a ", kind == "pairs" ? "pair" : "sensor",
+                           " here");
+      } else {
+        why = absl::StrCat("site.yaml lists no ", kind == "lidars"  ? "such lidar"
+                                                  : kind == "pairs" ? "such camera and lidar pair"
+                                                                    : "such camera");
+      }
+      b.warnings.push_back(absl::StrCat(rel, ": not read, ", why));
     }
   }
   std::sort(b.warnings.begin(), b.warnings.end());
@@ -505,6 +529,17 @@ namespace {
 
 // What a step's RPC would answer, as `roadcalib calibrate` reports a failed step, after the file
 // it comes from. The refusal is INVALID_ARGUMENT; a check of another code says its own.
+std::vector<std::string> IdsOf(const std::vector<v1::Correspondence>& rows) {
+  std::vector<std::string> ids;
+  for (const v1::Correspondence& r : rows) ids.push_back(r.id());
+  return ids;
+}
+std::vector<std::string> IdsOf(const std::vector<v1::ControlPoint>& rows) {
+  std::vector<std::string> ids;
+  for (const v1::ControlPoint& r : rows) ids.push_back(r.id());
+  return ids;
+}
+
 absl::Status Refused(const std::string& file, absl::string_view step, const absl::Status& s) {
   return absl::InvalidArgumentError(
       absl::StrCat(file, ": ", step, ": ",
@@ -606,7 +641,9 @@ absl::Status CheckBundleForCalibration(const Bundle& b) {
   }
   for (const BundleLidar& lidar : b.lidars) {
     if (absl::Status s = CheckControlPoints(lidar, b.site); !s.ok()) {
-      return Refused(absl::StrCat("lidars/", lidar.id, "/control_points.csv"), "Georeference", s);
+      return Refused(absl::StrCat("lidars/", lidar.id, "/control_points.csv"), "Georeference",
+                     server::WithMessage(s, WithRowIds(s.message(), "control_points",
+                                                       IdsOf(lidar.control_points))));
     }
     // Read and dropped: a site's scans together may not fit in memory.
     uint64_t points = 0;
@@ -621,11 +658,32 @@ absl::Status CheckBundleForCalibration(const Bundle& b) {
   }
   for (const BundleCamera& cam : b.cameras) {
     if (absl::Status s = CheckCones(cam); !s.ok()) {
-      return Refused(absl::StrCat("pairs/", cam.id, "__", cam.lidar_id, "/cones.csv"),
-                     "SolveExtrinsics", s);
+      return Refused(
+          absl::StrCat("pairs/", cam.id, "__", cam.lidar_id, "/cones.csv"), "SolveExtrinsics",
+          server::WithMessage(s, WithRowIds(s.message(), "correspondences", IdsOf(cam.cones))));
     }
   }
   return absl::OkStatus();
+}
+
+std::string WithRowIds(absl::string_view message, absl::string_view field,
+                       const std::vector<std::string>& ids) {
+  std::string out(message);
+  const std::string key = absl::StrCat(field, "[");
+  const size_t at = out.find(key);
+  if (at == std::string::npos) return out;
+  const size_t digits = at + key.size();
+  const size_t close = out.find(']', digits);
+  size_t index = 0;
+  if (close == std::string::npos || !absl::SimpleAtoi(out.substr(digits, close - digits), &index) ||
+      index >= ids.size() || ids[index].empty() || out.compare(close + 1, 5, " (id ") == 0 ||
+      absl::StrContains(out, absl::StrCat("'", ids[index], "'"))) {
+    return out;
+  }
+  size_t end = close + 1;
+  while (end < out.size() && out[end] != ':' && out[end] != ' ') ++end;
+  out.insert(end, absl::StrCat(" (id '", ids[index], "')"));
+  return out;
 }
 
 absl::StatusOr<std::string> ReadLidarCloud(const BundleLidar& lidar, uint64_t* points) {

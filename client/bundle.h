@@ -60,6 +60,12 @@ absl::StatusOr<std::string> ReadBundleSiteId(const std::string& dir);
 // than left with new intrinsics and stale extrinsics.
 absl::Status CheckBundleForCalibration(const Bundle& bundle);
 
+// `message` with the id of the row its first "field[i]" names after that field
+// ("correspondences[3].point_lidar (id 'c04'): not finite"): the server numbers a request's rows,
+// a bundle's user knows them by id. Unchanged when it names none, or names it already.
+std::string WithRowIds(absl::string_view message, absl::string_view field,
+                       const std::vector<std::string>& ids);
+
 // The LiDAR's scan as packed float32 x, y, z, intensity (the FitRoad wire format).
 absl::StatusOr<std::string> ReadLidarCloud(const BundleLidar& lidar, uint64_t* points = nullptr);
 

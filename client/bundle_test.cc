@@ -187,7 +187,8 @@ TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
         header + a + "0,0,-5\n" + b + "10,0.2,-5\n" + c + "20,0,-5\n" + d + "30,0.2,-5\n");
   expect_error("are (nearly) collinear");
   Write(dir_ / "lidars/lidar-1/control_points.csv", good + "d,31.2843,121.2111,nan,30,0,-5\n");
-  expect_error("Georeference: control_points[3].wgs84.alt_m: not finite");
+  // The row is named by its id too (the server numbers them).
+  expect_error("Georeference: control_points[3].wgs84.alt_m (id 'd'): not finite");
   Write(dir_ / "lidars/lidar-1/control_points.csv", good + "b,31.2843,121.2111,4,30,0,-5\n");
   expect_error("Georeference: control_points[3].id: 'b' repeats control_points[1]");
   Write(dir_ / "lidars/lidar-1/control_points.csv", good + d + "30,0,-5\n");
@@ -195,9 +196,9 @@ TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
   Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones + "c9,1,2,3,1919.6,500\n");
   expect_error(
       "pairs/cam-north__lidar-1/cones.csv: SolveExtrinsics: "
-      "correspondences[6].u_px/v_px: (1919.6, 500.0) is outside the 1920x1080 image");
+      "correspondences[6].u_px/v_px (id 'c9'): (1919.6, 500.0) is outside the 1920x1080 image");
   Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones + "c9,1,inf,3,100,500\n");
-  expect_error("SolveExtrinsics: correspondences[6].point_lidar: not finite");
+  expect_error("SolveExtrinsics: correspondences[6].point_lidar (id 'c9'): not finite");
   Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones + "c2,1,2,3,700,500\n");
   expect_error("SolveExtrinsics: correspondences[6].id: 'c2' repeats");
   Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", cones);
@@ -284,12 +285,21 @@ TEST_F(BundleTest, SaysWhatIsAmbiguousOrNotRead) {
         "   data: [ 0., 0., 0., 0. ]\n");
   Write(dir_ / "cameras/cam-nrth/intrinsics.yaml", "");
   Write(dir_ / "queries/cam-nrth.csv", "id,u,v\n");
+  Write(dir_ / "queries/cam-north.txt", "id,u,v\n");
+  Write(dir_ / "Queries/cam-north.csv", "id,u,v\n");
   b = ReadBundle(dir_.string());
   ASSERT_TRUE(b.ok()) << b.status();
   EXPECT_EQ(b->cameras[0].intrinsics->distortion_size(), 4);
-  ASSERT_EQ(b->warnings.size(), 2u) << absl::StrJoin(b->warnings, "\n");
-  EXPECT_EQ(b->warnings[0], "cameras/cam-nrth: not read, site.yaml lists no such camera");
-  EXPECT_EQ(b->warnings[1], "queries/cam-nrth.csv: not read, site.yaml lists no such camera");
+  EXPECT_EQ(b->warnings, (std::vector<std::string>{
+                             "Queries: not read, the format has site.yaml, cameras/, lidars/, "
+                             "pairs/ and queries/",
+                             "cameras/cam-nrth: not read, site.yaml lists no such camera",
+                             "queries/cam-north.txt: not read, the format's queries are "
+                             "queries/<camera>.csv",
+                             "queries/cam-nrth.csv: not read, site.yaml lists no such camera"}))
+      << absl::StrJoin(b->warnings, "\n");
+  fs::remove_all(dir_ / "Queries");
+  fs::remove(dir_ / "queries/cam-north.txt");
 
   // A matrix whose rows and cols do not match its data is named.
   Write(dir_ / "cameras/cam-north/intrinsics.yaml",

@@ -241,6 +241,48 @@ absl::StatusOr<Flags> ParseFlags(const Command& cmd, int argc, char** argv) {
   return flags;
 }
 
+struct PruneFlags {
+  std::optional<uint32_t> keep_versions;
+  bool dry_run = false;
+  std::optional<double> trash_days;
+};
+
+absl::StatusOr<PruneFlags> ParsePruneFlags(const Flags& flags) {
+  PruneFlags out;
+  if (auto it = flags.find("keep_versions"); it != flags.end()) {
+    uint32_t n = 0;
+    if (!absl::SimpleAtoi(it->second, &n) || n < 1) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("--keep_versions: '", it->second,
+                       "' is not a count >= 1 (each artifact keeps at least its current version)"));
+    }
+    out.keep_versions = n;
+  }
+  if (auto it = flags.find("dry_run");
+      it != flags.end() && !absl::SimpleAtob(it->second, &out.dry_run)) {
+    return absl::InvalidArgumentError("--dry_run: true or false");
+  }
+  if (auto it = flags.find("trash_min_age_days"); it != flags.end()) {
+    double d = 0;
+    if (!absl::SimpleAtod(it->second, &d) || !(d > 0 && d <= 36500)) {
+      return absl::InvalidArgumentError(absl::StrCat("--trash_min_age_days: '", it->second,
+                                                     "' is not a number of days in (0, 36500]"));
+    }
+    out.trash_days = d;
+  }
+  if (!out.keep_versions && !out.trash_days) {
+    return absl::InvalidArgumentError(
+        "--keep_versions N (old versions), --trash_min_age_days D (deleted sites), or both: say "
+        "what to prune");
+  }
+  if (!out.keep_versions && flags.count("site")) {
+    return absl::InvalidArgumentError(
+        "--site: only with --keep_versions (the trash is purged for every site the token is "
+        "given)");
+  }
+  return out;
+}
+
 // The flags the first line of a command's usage names outside brackets ("--site ID" in
 // "roadcalib show --server ADDR --site ID"; not "[--camera ID]").
 std::vector<std::string> RequiredFlags(const Command& cmd) {
@@ -324,22 +366,8 @@ std::string VersionOf(const v1::ArtifactMetadata& m) {
 // id follows it.
 absl::Status PrefixedFrom(const absl::Status& s, absl::string_view where, absl::string_view step,
                           absl::string_view field = "", const std::vector<std::string>& ids = {}) {
-  std::string message(s.message());
-  if (!field.empty()) {
-    const std::string key = absl::StrCat(field, "[");
-    if (size_t at = message.find(key); at != std::string::npos) {
-      const size_t digits = at + key.size();
-      const size_t close = message.find(']', digits);
-      size_t index = 0;
-      if (close != std::string::npos &&
-          absl::SimpleAtoi(message.substr(digits, close - digits), &index) && index < ids.size() &&
-          message.compare(close + 1, 5, " (id ") != 0) {
-        size_t end = close + 1;
-        while (end < message.size() && message[end] != ':' && message[end] != ' ') ++end;
-        message.insert(end, absl::StrCat(" (id '", ids[index], "')"));
-      }
-    }
-  }
+  const std::string message =
+      field.empty() ? std::string(s.message()) : WithRowIds(s.message(), field, ids);
   // A refusal of the inputs names where they came from; a busy or unreachable server (any other
   // code) is not the file's fault, and keeps "Step: message".
   const bool inputs = absl::IsInvalidArgument(s) || absl::IsFailedPrecondition(s);
@@ -679,6 +707,22 @@ absl::Status CalibrateBundle(Client& client, const Bundle& b, const CalibrateOpt
         server::WithMessage(s, absl::StrCat(s.message(), " (nothing was published)"));
     refused.SetPayload(kBundleRefusedPayload, absl::Cord("bundle"));
     return refused;
+  }
+  // The bundle's queries are located at the end, which takes the 'query' scope: a token without
+  // it would otherwise publish the whole chain and then fail (each run a new pixel table).
+  bool queries = false;
+  for (const BundleCamera& cam : b.cameras) queries = queries || !cam.queries.empty();
+  if (queries) {
+    v1::GetSiteRequest get;
+    get.set_site_id(b.site.site_id());
+    absl::StatusOr<v1::GetSiteResponse> site = client.GetSite(get);
+    if (absl::IsPermissionDenied(site.status()) || absl::IsUnauthenticated(site.status())) {
+      return server::WithMessage(
+          site.status(), absl::StrCat(site.status().message(),
+                                      " (the bundle's queries are located after the chain, which "
+                                      "needs the 'query' scope as well as 'calibrate'); nothing "
+                                      "was published"));
+    }
   }
   // What only a step's computation can refuse (no road found, no pose explains the cones), or a
   // failed call, leaves the site as it was before the run: the earlier versions are restored.
@@ -1272,10 +1316,37 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     if (required == "server") continue;
     if (absl::StatusOr<std::string> v = Need(*flags, required); !v.ok()) return fail(v.status(), 2);
   }
+  // What the flags alone decide, also before connecting.
+  if (name == "prune") {
+    if (absl::StatusOr<PruneFlags> pf = ParsePruneFlags(*flags); !pf.ok()) {
+      return fail(pf.status(), 2);
+    }
+  }
+  if (name == "delete" && flags->at("confirm") != flags->at("site")) {
+    return fail(absl::InvalidArgumentError(absl::StrCat(
+                    "--confirm: '", flags->at("confirm"), "' is not the --site '",
+                    flags->at("site"), "' (give the site's id again to confirm its deletion)")),
+                2);
+  }
+  if (name == "health" && flags->count("timeout_s")) {
+    double t = 0;
+    if (!absl::SimpleAtod(flags->at("timeout_s"), &t) || !(t > 0 && t <= 3600)) {
+      return fail(absl::InvalidArgumentError(absl::StrCat("--timeout_s: '", flags->at("timeout_s"),
+                                                          "' is not seconds in (0, 3600]")),
+                  2);
+    }
+  }
   if (name == "versions" || name == "restore") {
     const std::string kind = absl::AsciiStrToLower(flags->at("kind"));
     const bool of_a_sensor = kind == "intrinsics" || kind == "extrinsics" || kind == "mapper" ||
                              kind == "georeference" || kind == "road_model";
+    if (!of_a_sensor && kind != "site") {
+      return fail(absl::InvalidArgumentError(absl::StrCat(
+                      "--kind: '", flags->at("kind"),
+                      "' is not one of site, intrinsics, extrinsics, georeference, road_model, "
+                      "mapper")),
+                  2);
+    }
     if (of_a_sensor && (!flags->count("sensor") || flags->at("sensor").empty())) {
       return fail(absl::InvalidArgumentError(absl::StrCat(
                       "--sensor is required for --kind ", kind,
@@ -1646,44 +1717,11 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
   }
 
   if (name == "prune") {
-    std::optional<uint32_t> keep_versions;
-    if (auto it = flags->find("keep_versions"); it != flags->end()) {
-      uint32_t n = 0;
-      if (!absl::SimpleAtoi(it->second, &n) || n < 1) {
-        return fail(
-            absl::InvalidArgumentError(absl::StrCat(
-                "--keep_versions: '", it->second,
-                "' is not a count >= 1 (each artifact keeps at least its current version)")),
-            2);
-      }
-      keep_versions = n;
-    }
-    bool dry_run = false;
-    if (auto it = flags->find("dry_run");
-        it != flags->end() && !absl::SimpleAtob(it->second, &dry_run)) {
-      return fail(absl::InvalidArgumentError("--dry_run: true or false"), 2);
-    }
-    std::optional<double> trash_days;
-    if (auto it = flags->find("trash_min_age_days"); it != flags->end()) {
-      double d = 0;
-      if (!absl::SimpleAtod(it->second, &d) || !(d > 0 && d <= 36500)) {
-        return fail(
-            absl::InvalidArgumentError(absl::StrCat("--trash_min_age_days: '", it->second,
-                                                    "' is not a number of days in (0, 36500]")),
-            2);
-      }
-      trash_days = d;
-    }
-    if (!keep_versions && !trash_days) {
-      return fail(absl::InvalidArgumentError("say what to prune: --keep_versions N (old versions), "
-                                             "--trash_min_age_days D (deleted sites), or both"),
-                  2);
-    }
-    if (!keep_versions && flags->count("site")) {
-      return fail(absl::InvalidArgumentError("--site: only with --keep_versions (the trash is "
-                                             "purged for every site the token is given)"),
-                  2);
-    }
+    absl::StatusOr<PruneFlags> pf = ParsePruneFlags(*flags);
+    if (!pf.ok()) return fail(pf.status(), 2);  // checked before connecting: cannot fail here
+    const std::optional<uint32_t> keep_versions = pf->keep_versions;
+    const bool dry_run = pf->dry_run;
+    const std::optional<double> trash_days = pf->trash_days;
     auto mb = [](uint64_t bytes) { return absl::StrFormat("%.1f MB", bytes / 1e6); };
     const char* verb = dry_run ? "would remove" : "removed";
     int failed = 0;

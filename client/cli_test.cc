@@ -179,6 +179,22 @@ TEST(RunCliTest, ErrorsNameTheirStatusCode) {
   EXPECT_EQ(sensorless.exit_code, 2);
   EXPECT_NE(sensorless.err.find("--sensor is required for --kind mapper"), std::string::npos)
       << sensorless.err;
+  // What the flags alone decide is decided before connecting (no server listens on port 1).
+  for (const auto& [args, error] : std::vector<std::pair<std::vector<std::string>, std::string>>{
+           {{"delete", "--server", "127.0.0.1:1", "--site", "a", "--confirm", "b"},
+            "--confirm: 'b' is not the --site 'a'"},
+           {{"versions", "--server", "127.0.0.1:1", "--site", "a", "--kind", "lens"},
+            "--kind: 'lens' is not one of site"},
+           {{"prune", "--server", "127.0.0.1:1", "--keep_versions", "abc"},
+            "--keep_versions: 'abc' is not a count"},
+           {{"prune", "--server", "127.0.0.1:1"}, "say what to prune"},
+           {{"health", "--server", "127.0.0.1:1", "--timeout_s", "0"},
+            "--timeout_s: '0' is not seconds"}}) {
+    CliResult r = RunRoadcalib(args);
+    EXPECT_EQ(r.exit_code, 2) << args[0];
+    EXPECT_NE(r.err.find(error), std::string::npos) << r.err;
+    EXPECT_NE(r.err.find("roadcalib " + args[0] + " --server"), std::string::npos) << r.err;
+  }
   CliResult unknown = RunRoadcalib({"show", "--nosuch", "1"});
   EXPECT_EQ(unknown.exit_code, 2);
   EXPECT_EQ(

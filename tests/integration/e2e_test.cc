@@ -1124,6 +1124,15 @@ TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothin
        },
        "PutIntrinsics", "intrinsics.cx_px/cy_px"},
   };
+  // The CLI names a row the server numbers by its id as well ("correspondences[0].u_px/v_px (id
+  // 'c01')"): the server's answer with the bundle's ids is what it must say.
+  const auto with_ids = [](const std::string& answer, const client::Bundle& b) {
+    std::vector<std::string> cones, points;
+    for (const v1::Correspondence& k : b.cameras[0].cones) cones.push_back(k.id());
+    for (const v1::ControlPoint& p : b.lidars[0].control_points) points.push_back(p.id());
+    return client::WithRowIds(client::WithRowIds(answer, "correspondences", cones),
+                              "control_points", points);
+  };
   int n = 0;
   for (const Case& k : cases) {
     SCOPED_TRACE(k.name);
@@ -1132,7 +1141,8 @@ TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothin
     k.edit(dir);
     auto bad = client::ReadBundle(dir);
     ASSERT_TRUE(bad.ok()) << bad.status();
-    const std::string answer = ServerAnswer(*c, *bad, k.step, absl::StrCat("e2e-scratch-", n++));
+    const std::string answer =
+        with_ids(ServerAnswer(*c, *bad, k.step, absl::StrCat("e2e-scratch-", n++)), *bad);
     EXPECT_NE(answer.find(k.field), std::string::npos) << answer;
     CommandResult r = RunCommand(
         {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", dir});
@@ -1155,7 +1165,8 @@ TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothin
   auto bad = client::ReadBundle(cb);
   ASSERT_TRUE(bad.ok()) << bad.status();
   ASSERT_TRUE(bad->cameras[0].checkerboard.has_value());
-  const std::string answer = ServerAnswer(*c, *bad, "SolveExtrinsics", "e2e-scratch-cb");
+  const std::string answer =
+      with_ids(ServerAnswer(*c, *bad, "SolveExtrinsics", "e2e-scratch-cb"), *bad);
   EXPECT_NE(answer.find("correspondences[0].u_px/v_px"), std::string::npos) << answer;
   CommandResult r = RunCommand(
       {BinDir() + "/roadcalib", "calibrate", "--server", server_->address(), "--bundle", cb});
@@ -2545,8 +2556,9 @@ TEST_F(EndToEndTest, ASiteWrittenAgainIsServedAfreshAndDeleteSiteRetiresIt) {
 
   CommandResult wrong = RunCommand({BinDir() + "/roadcalib", "delete", "--server",
                                     server_->address(), "--site", "e2e-paper", "--confirm", "e2e"});
-  EXPECT_EQ(wrong.exit_code, 1);
-  EXPECT_NE(wrong.err.find("confirm_site_id"), std::string::npos) << wrong.err;
+  EXPECT_EQ(wrong.exit_code, 2);  // a usage error, found before any call
+  EXPECT_NE(wrong.err.find("--confirm: 'e2e' is not the --site 'e2e-paper'"), std::string::npos)
+      << wrong.err;
   CommandResult del = RunCommand({BinDir() + "/roadcalib", "delete", "--server", server_->address(),
                                   "--site", "e2e-paper", "--confirm", "e2e-paper"});
   ASSERT_EQ(del.exit_code, 0) << del.err;

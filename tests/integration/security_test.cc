@@ -209,6 +209,16 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
                            "nothing was published"),
             std::string::npos)
       << batch.out;
+  // calibrate of a bundle with queries (located after the chain) checks the same first.
+  CommandResult calibrate =
+      RunCommand({BinDir() + "/roadcalib", "calibrate", "--server",
+                  "localhost:" + std::to_string(server.port()), "--tls_ca", d + "/ca.pem",
+                  "--token", "writer-0123456789abcdef", "--bundle", d + "/bundles/writer-site"});
+  EXPECT_EQ(calibrate.exit_code, 1) << calibrate.err;
+  EXPECT_NE(calibrate.err.find("needs the 'query' scope as well as 'calibrate'); nothing was "
+                               "published"),
+            std::string::npos)
+      << calibrate.err;
   all = (*admin)->ListSites(v1::ListSitesRequest());
   ASSERT_TRUE(all.ok());
   EXPECT_EQ(all->sites_size(), 2);  // writer-site was not created
