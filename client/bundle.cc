@@ -527,19 +527,16 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
 
 namespace {
 
-// What a step's RPC would answer, as `roadcalib calibrate` reports a failed step, after the file
-// it comes from. The refusal is INVALID_ARGUMENT; a check of another code says its own.
-std::vector<std::string> IdsOf(const std::vector<v1::Correspondence>& rows) {
+// The rows' ids, for WithRowIds.
+template <typename Row>
+std::vector<std::string> IdsOf(const std::vector<Row>& rows) {
   std::vector<std::string> ids;
-  for (const v1::Correspondence& r : rows) ids.push_back(r.id());
-  return ids;
-}
-std::vector<std::string> IdsOf(const std::vector<v1::ControlPoint>& rows) {
-  std::vector<std::string> ids;
-  for (const v1::ControlPoint& r : rows) ids.push_back(r.id());
+  for (const Row& r : rows) ids.push_back(r.id());
   return ids;
 }
 
+// What a step's RPC would answer, as `roadcalib calibrate` reports a failed step, after the file
+// it comes from. The refusal is INVALID_ARGUMENT; a check of another code says its own.
 absl::Status Refused(const std::string& file, absl::string_view step, const absl::Status& s) {
   return absl::InvalidArgumentError(
       absl::StrCat(file, ": ", step, ": ",
