@@ -484,7 +484,10 @@ std::string FormatBatchTable(const std::vector<BatchSite>& sites) {
                            s.mean_reprojection_error_px >= 0
                                ? absl::StrFormat("%.2f", s.mean_reprojection_error_px)
                                : "-",
-                           s.reason);
+                           // The bundle's warnings in full are in the JSON report.
+                           !s.reason.empty() || s.warnings.empty()
+                               ? s.reason
+                               : absl::StrCat(s.warnings.size(), " warning(s): ", s.warnings[0]));
     ok += s.status == "ok";
     skipped += s.status == "skipped";
     failed += s.status == "failed";

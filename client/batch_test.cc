@@ -122,6 +122,21 @@ TEST(RunBatchTest, ListsWhatItCannotRunAndReportsAnUnreachableServer) {
   const std::string table = FormatBatchTable(*sites);
   EXPECT_NE(table.find("typo"), std::string::npos) << table;
   EXPECT_EQ(table.find(dir.string()), std::string::npos) << table;  // below the common parent
+  // A site that calibrated with warnings shows the first in the table, all in the report.
+  BatchSite warned;
+  warned.bundle = (dir / "good").string();
+  warned.site_id = "good";
+  warned.status = "ok";
+  warned.warnings = {"cameras/cam-9: not read, site.yaml lists no such camera", "Queries: x"};
+  EXPECT_NE(FormatBatchTable({warned}).find(
+                "2 warning(s): cameras/cam-9: not read, site.yaml lists no such camera"),
+            std::string::npos)
+      << FormatBatchTable({warned});
+  EXPECT_NE(BatchReportJson({warned}).find(
+                "\"warnings\":[\"cameras/cam-9: not read, site.yaml lists no such camera\","
+                "\"Queries: x\"]"),
+            std::string::npos)
+      << BatchReportJson({warned});
   EXPECT_NE(progress.str().find("skipped " + (dir / "archive").string() + ": not a bundle"),
             std::string::npos)
       << progress.str();

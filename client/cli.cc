@@ -59,9 +59,10 @@ const Command kCommands[] = {
      "roadcalib batch --server ADDR --bundles DIR|LIST [--parallel N] [--report FILE.json]\n"
      "                [--mapper METHOD] [--mode best|paper] [--deadline_s S]\n"
      "                [--keep_outdated true] [--restart_wait_s S]\n"
-     "  Recalibrates many sites: DIR holds one bundle per subdirectory (or is one bundle; hidden\n"
-     "  subdirectories are skipped, any other without site.yaml fails), LIST is a file of bundle\n"
-     "  paths (one a line, '#' starts a comment, relative to the file). The token needs the\n"
+     "  Recalibrates many sites: DIR holds one bundle per subdirectory (or is one bundle; one\n"
+     "  with a bundle's parts but no site.yaml fails, one with none of them (archive/) is\n"
+     "  skipped with a line, hidden ones unseen), LIST is a file of bundle paths (one a line,\n"
+     "  '#' starts a comment, relative to the file). The token needs the\n"
      "  'calibrate' and 'query' scopes (batch reads each site first). N sites run at\n"
      "  once (default 2). A site already calibrated from the same inputs (its configuration\n"
      "  records their digest) with nothing stale is skipped, so a rerun resumes. Prints progress\n"
@@ -1661,7 +1662,7 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
         header = true;
       }
       for (const v1::SiteSummary& s : r->sites()) {
-        // "mapped": cameras that can locate; fewer than cameras after a first calibration that
+        // "mapped": cameras with a mapper; fewer than cameras after a first calibration that
         // stopped part way.
         out << absl::StrFormat("%-32s %7u %6u %7s  %s\n", s.site_id(), s.cameras(), s.lidars(),
                                !s.error().empty() ? "-"
