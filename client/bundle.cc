@@ -527,14 +527,6 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
 
 namespace {
 
-// The rows' ids, for WithRowIds.
-template <typename Row>
-std::vector<std::string> IdsOf(const std::vector<Row>& rows) {
-  std::vector<std::string> ids;
-  for (const Row& r : rows) ids.push_back(r.id());
-  return ids;
-}
-
 // What a step's RPC would answer, as `roadcalib calibrate` reports a failed step, after the file
 // it comes from. The refusal is INVALID_ARGUMENT; a check of another code says its own.
 absl::Status Refused(const std::string& file, absl::string_view step, const absl::Status& s) {

@@ -65,6 +65,13 @@ absl::Status CheckBundleForCalibration(const Bundle& bundle);
 // a bundle's user knows them by id. Unchanged when it names none, or names it already.
 std::string WithRowIds(absl::string_view message, absl::string_view field,
                        const std::vector<std::string>& ids);
+// The rows' ids (cones, control points), in order, for WithRowIds.
+template <typename Row>
+std::vector<std::string> IdsOf(const std::vector<Row>& rows) {
+  std::vector<std::string> ids;
+  for (const Row& r : rows) ids.push_back(r.id());
+  return ids;
+}
 
 // The LiDAR's scan as packed float32 x, y, z, intensity (the FitRoad wire format).
 absl::StatusOr<std::string> ReadLidarCloud(const BundleLidar& lidar, uint64_t* points = nullptr);

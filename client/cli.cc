@@ -284,6 +284,20 @@ absl::StatusOr<PruneFlags> ParsePruneFlags(const Flags& flags) {
   return out;
 }
 
+// versions' and restore's --kind (site, intrinsics, ..., mapper; any case).
+absl::StatusOr<v1::ArtifactKind> KindFlag(const Flags& flags) {
+  const std::string& name = flags.at("kind");
+  v1::ArtifactKind kind = v1::ARTIFACT_KIND_UNSPECIFIED;
+  if (!v1::ArtifactKind_Parse("ARTIFACT_KIND_" + absl::AsciiStrToUpper(name), &kind) ||
+      kind == v1::ARTIFACT_KIND_UNSPECIFIED) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--kind: '", name,
+                     "' is not one of site, intrinsics, extrinsics, georeference, road_model, "
+                     "mapper"));
+  }
+  return kind;
+}
+
 // The flags the first line of a command's usage names outside brackets ("--site ID" in
 // "roadcalib show --server ADDR --site ID"; not "[--camera ID]").
 std::vector<std::string> RequiredFlags(const Command& cmd) {
@@ -459,10 +473,8 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     for (const v1::ControlPoint& cp : lidar.control_points) *greq.add_control_points() = cp;
     absl::StatusOr<v1::GeoreferenceResponse> g = client.Georeference(greq);
     if (!g.ok()) {
-      std::vector<std::string> ids;
-      for (const v1::ControlPoint& cp : lidar.control_points) ids.push_back(cp.id());
       return PrefixedFrom(g.status(), absl::StrCat("lidars/", lidar.id, "/control_points.csv"),
-                          "Georeference", "control_points", ids);
+                          "Georeference", "control_points", IdsOf(lidar.control_points));
     }
     published->push_back(g->metadata().ref());
     out << absl::StrFormat(
@@ -509,11 +521,9 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
     for (const v1::Correspondence& c : cam.cones) *ereq.add_correspondences() = c;
     absl::StatusOr<v1::SolveExtrinsicsResponse> e = client.SolveExtrinsics(ereq);
     if (!e.ok()) {
-      std::vector<std::string> ids;
-      for (const v1::Correspondence& c : cam.cones) ids.push_back(c.id());
       return PrefixedFrom(e.status(),
                           absl::StrCat("pairs/", cam.id, "__", cam.lidar_id, "/cones.csv"),
-                          "SolveExtrinsics", "correspondences", ids);
+                          "SolveExtrinsics", "correspondences", IdsOf(cam.cones));
     }
     published->push_back(e->metadata().ref());
     std::vector<std::string> outliers;
@@ -1338,19 +1348,12 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     }
   }
   if (name == "versions" || name == "restore") {
-    const std::string kind = absl::AsciiStrToLower(flags->at("kind"));
-    const bool of_a_sensor = kind == "intrinsics" || kind == "extrinsics" || kind == "mapper" ||
-                             kind == "georeference" || kind == "road_model";
-    if (!of_a_sensor && kind != "site") {
+    absl::StatusOr<v1::ArtifactKind> kind = KindFlag(*flags);
+    if (!kind.ok()) return fail(kind.status(), 2);
+    if (*kind != v1::ARTIFACT_KIND_SITE &&
+        (!flags->count("sensor") || flags->at("sensor").empty())) {
       return fail(absl::InvalidArgumentError(absl::StrCat(
-                      "--kind: '", flags->at("kind"),
-                      "' is not one of site, intrinsics, extrinsics, georeference, road_model, "
-                      "mapper")),
-                  2);
-    }
-    if (of_a_sensor && (!flags->count("sensor") || flags->at("sensor").empty())) {
-      return fail(absl::InvalidArgumentError(absl::StrCat(
-                      "--sensor is required for --kind ", kind,
+                      "--sensor is required for --kind ", absl::AsciiStrToLower(flags->at("kind")),
                       " (the camera's id, or for georeference and road_model the LiDAR's)")),
                   2);
     }
@@ -1818,15 +1821,9 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     absl::StatusOr<std::string> kind_name = Need(*flags, "kind");
     if (!site.ok()) return fail(site.status(), 2);
     if (!kind_name.ok()) return fail(kind_name.status(), 2);
-    v1::ArtifactKind kind = v1::ARTIFACT_KIND_UNSPECIFIED;
-    if (!v1::ArtifactKind_Parse("ARTIFACT_KIND_" + absl::AsciiStrToUpper(*kind_name), &kind) ||
-        kind == v1::ARTIFACT_KIND_UNSPECIFIED) {
-      return fail(absl::InvalidArgumentError(absl::StrCat(
-                      "--kind: '", *kind_name,
-                      "' is not one of site, intrinsics, extrinsics, georeference, road_model, "
-                      "mapper")),
-                  2);
-    }
+    absl::StatusOr<v1::ArtifactKind> parsed = KindFlag(*flags);  // checked before connecting
+    if (!parsed.ok()) return fail(parsed.status(), 2);
+    const v1::ArtifactKind kind = *parsed;
     const std::string sensor = flags->count("sensor") ? flags->at("sensor") : "";
     if (name == "restore") {
       absl::StatusOr<std::string> version = Need(*flags, "version");

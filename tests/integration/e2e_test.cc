@@ -1127,11 +1127,9 @@ TEST_F(EndToEndTest, CalibrateRefusesWhatALaterStepWouldRefuseAndPublishesNothin
   // The CLI names a row the server numbers by its id as well ("correspondences[0].u_px/v_px (id
   // 'c01')"): the server's answer with the bundle's ids is what it must say.
   const auto with_ids = [](const std::string& answer, const client::Bundle& b) {
-    std::vector<std::string> cones, points;
-    for (const v1::Correspondence& k : b.cameras[0].cones) cones.push_back(k.id());
-    for (const v1::ControlPoint& p : b.lidars[0].control_points) points.push_back(p.id());
-    return client::WithRowIds(client::WithRowIds(answer, "correspondences", cones),
-                              "control_points", points);
+    return client::WithRowIds(
+        client::WithRowIds(answer, "correspondences", client::IdsOf(b.cameras[0].cones)),
+        "control_points", client::IdsOf(b.lidars[0].control_points));
   };
   int n = 0;
   for (const Case& k : cases) {
