@@ -264,7 +264,13 @@ absl::StatusOr<std::vector<std::string>> ListBundles(const std::string& bundles,
       // bundle half copied) is listed, and fails in the report rather than never being
       // calibrated unseen; hidden ones and others (archive/, reports/) are not bundles.
       for (const fs::directory_entry& e : fs::directory_iterator(bundles, ec)) {
-        if (!e.is_directory() || absl::StartsWith(e.path().filename().string(), ".")) continue;
+        if (absl::StartsWith(e.path().filename().string(), ".")) continue;
+        std::error_code link_ec;
+        if (!e.is_directory(link_ec)) {
+          // A link whose target is gone fails in the report: it was meant to be a bundle.
+          if (e.is_symlink(link_ec) && !fs::exists(e.path(), link_ec)) out.push_back(e.path());
+          continue;
+        }
         if (fs::exists(e.path() / "site.yaml") || LooksLikeABundle(e.path())) {
           out.push_back(e.path());
         } else if (not_bundles != nullptr) {
@@ -434,9 +440,13 @@ absl::StatusOr<std::vector<BatchSite>> RunBatch(const BatchOptions& options,
       results[i].bundle = (*dirs)[i];
       results[i].site_id = site_ids[i];
       results[i].status = "failed";
-      results[i].reason =
-          absl::StrCat(absl::StatusCodeToString(connect_error.code()), ": cannot reach ",
-                       options.server, ": ", connect_error.message());
+      // A bundle whose own site.yaml does not read says so: that needs mending whatever the
+      // server does.
+      const absl::StatusOr<std::string> id = ReadBundleSiteId((*dirs)[i]);
+      const absl::Status& fault = id.ok() ? connect_error : id.status();
+      results[i].reason = absl::StrCat(
+          absl::StatusCodeToString(fault.code()), ": ",
+          id.ok() ? absl::StrCat("cannot reach ", options.server, ": ") : "", fault.message());
     }
   }
   return results;

@@ -65,7 +65,8 @@ struct BatchSite {
 
 // Bundle directories named by `bundles` (sorted), INVALID_ARGUMENT when none: a list file's
 // paths, or a directory's subdirectories that hold site.yaml or a bundle's parts (cameras/,
-// lidars/, pairs/, a site.* file); the others, but hidden ones, go to `not_bundles`.
+// lidars/, pairs/, a site.* file), and links whose target is gone (they fail in the report); the
+// others, but hidden ones, go to `not_bundles`.
 absl::StatusOr<std::vector<std::string>> ListBundles(
     const std::string& bundles, std::vector<std::string>* not_bundles = nullptr);
 

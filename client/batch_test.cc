@@ -12,6 +12,7 @@
 #include <sstream>
 #include <string>
 
+#include "absl/strings/str_cat.h"
 #include "gtest/gtest.h"
 
 namespace roadcalib::client {
@@ -103,6 +104,10 @@ TEST(RunBatchTest, ListsWhatItCannotRunAndReportsAnUnreachableServer) {
   EXPECT_EQ(*listed,
             (std::vector<std::string>{(dir / "good").string(), (dir / "typo#1").string()}));
 
+  // A link to a bundle that was moved away fails in the report, as does a site.yaml that is a
+  // directory; with no server, each says its own fault and the good bundle the server's.
+  fs::create_directory_symlink("/nonexistent/moved-away", dir / "gone");
+  fs::create_directories(dir / "dirsite/site.yaml");
   BatchOptions o;
   o.server = "127.0.0.1:1";
   o.bundles = dir.string();
@@ -110,18 +115,25 @@ TEST(RunBatchTest, ListsWhatItCannotRunAndReportsAnUnreachableServer) {
   std::ostringstream progress;
   absl::StatusOr<std::vector<BatchSite>> sites = RunBatch(o, progress);
   ASSERT_TRUE(sites.ok()) << sites.status();
-  ASSERT_EQ(sites->size(), 2u);
-  for (const BatchSite& site : *sites) {
-    EXPECT_EQ(site.status, "failed");
-    EXPECT_NE(site.reason.find("UNAVAILABLE: cannot reach 127.0.0.1:1"), std::string::npos)
-        << site.reason;
-  }
-  EXPECT_EQ((*sites)[0].site_id, "good");
+  ASSERT_EQ(sites->size(), 4u);
+  for (const BatchSite& site : *sites) EXPECT_EQ(site.status, "failed");
+  EXPECT_EQ((*sites)[0].reason, absl::StrCat("INVALID_ARGUMENT: ", (dir / "dirsite").string(),
+                                             "/site.yaml: is a directory, not a file"));
+  EXPECT_EQ((*sites)[1].reason,
+            absl::StrCat("NOT_FOUND: ", (dir / "gone").string(),
+                         ": a link to '/nonexistent/moved-away', which is not a directory"));
+  EXPECT_EQ((*sites)[2].site_id, "good");
+  EXPECT_NE((*sites)[2].reason.find("UNAVAILABLE: cannot reach 127.0.0.1:1"), std::string::npos)
+      << (*sites)[2].reason;
+  EXPECT_EQ((*sites)[3].reason,
+            absl::StrCat("NOT_FOUND: ", (dir / "typo").string(), "/site.yaml: no such file"));
   const std::string json = BatchReportJson(*sites);
-  EXPECT_NE(json.find("\"failed\":2"), std::string::npos) << json;
+  EXPECT_NE(json.find("\"failed\":4"), std::string::npos) << json;
   const std::string table = FormatBatchTable(*sites);
   EXPECT_NE(table.find("typo"), std::string::npos) << table;
-  EXPECT_EQ(table.find(dir.string()), std::string::npos) << table;  // below the common parent
+  // The bundle column names each below the common parent (the reasons may name whole paths).
+  EXPECT_EQ(table.find((dir / "good").string()), std::string::npos) << table;
+  EXPECT_NE(table.find(" good "), std::string::npos) << table;
   // A site that calibrated with warnings shows the first in the table, all in the report.
   BatchSite warned;
   warned.bundle = (dir / "good").string();

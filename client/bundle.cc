@@ -41,15 +41,16 @@ bool IsFile(const std::string& p) {
 }
 
 absl::StatusOr<std::string> Slurp(const std::string& path) {
+  if (absl::Status s = CheckReadableFile(path); !s.ok()) return s;
   std::ifstream in(path, std::ios::binary);
-  if (!in) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  if (!in) return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
   std::stringstream ss;
   ss << in.rdbuf();
   return ss.str();
 }
 
 absl::StatusOr<YAML::Node> LoadYaml(const std::string& path) {
-  if (!IsFile(path)) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  if (absl::Status s = CheckReadableFile(path); !s.ok()) return s;
   try {
     return YAML::LoadFile(path);
   } catch (const YAML::ParserException& e) {
@@ -282,7 +283,22 @@ absl::StatusOr<std::vector<QueryPixel>> ReadQueries(const std::string& path) {
   return out;
 }
 
+// NOT_FOUND unless `dir` is a directory (a link to one included), naming a dangling link's target.
+absl::Status CheckBundleDirectory(const std::string& dir) {
+  std::error_code ec;
+  if (fs::is_directory(dir, ec)) return absl::OkStatus();
+  if (fs::is_symlink(dir, ec)) {
+    return absl::NotFoundError(absl::StrCat(
+        dir, ": a link to '", fs::read_symlink(dir, ec).string(), "', which is not a directory"));
+  }
+  if (fs::exists(dir, ec)) {
+    return absl::InvalidArgumentError(absl::StrCat(dir, ": not a directory (a bundle is one)"));
+  }
+  return absl::NotFoundError(absl::StrCat(dir, ": no such bundle directory"));
+}
+
 absl::StatusOr<std::string> ReadBundleSiteId(const std::string& dir) {
+  if (absl::Status s = CheckBundleDirectory(dir); !s.ok()) return s;
   const std::string site_path = dir + "/site.yaml";
   absl::StatusOr<YAML::Node> site = LoadYaml(site_path);
   if (!site.ok()) return site.status();
@@ -292,9 +308,7 @@ absl::StatusOr<std::string> ReadBundleSiteId(const std::string& dir) {
 absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
   Bundle b;
   b.dir = dir;
-  if (std::error_code ec; !fs::is_directory(dir, ec)) {
-    return absl::NotFoundError(absl::StrCat(dir, ": no such bundle directory"));
-  }
+  if (absl::Status s = CheckBundleDirectory(dir); !s.ok()) return s;
   const std::string site_path = dir + "/site.yaml";
   absl::StatusOr<YAML::Node> site = LoadYaml(site_path);
   if (!site.ok()) return site.status();

@@ -1018,10 +1018,9 @@ std::string DescribeCalibration(const CameraCalibration& c) {
 absl::Status ImportToServer(Client& client, const std::string& site_id,
                             const std::string& camera_id, const std::string& lidar_id,
                             CalibFormat format, const std::vector<std::string>& paths,
-                            const ImportOptions& options, std::ostream& out) {
-  absl::StatusOr<CameraCalibration> cal = ImportCalibration(format, paths, options);
-  if (!cal.ok()) return cal.status();
-  out << DescribeCalibration(*cal) << "\n";
+                            const CameraCalibration& cal, const ImportOptions& options,
+                            std::ostream& out) {
+  out << DescribeCalibration(cal) << "\n";
   v1::GetSiteRequest gs;
   gs.set_site_id(site_id);
   absl::StatusOr<v1::GetSiteResponse> site = client.GetSite(gs);
@@ -1046,7 +1045,7 @@ absl::Status ImportToServer(Client& client, const std::string& site_id,
       return absl::NotFoundError(
           absl::StrCat("camera '", camera_id, "' is not in site '", site_id, "'"));
     }
-    if (cal->has_extrinsics && !lidar_id.empty() && lidar_id != cam->lidar_id()) {
+    if (cal.has_extrinsics && !lidar_id.empty() && lidar_id != cam->lidar_id()) {
       return absl::InvalidArgumentError(
           absl::StrCat("--lidar: camera '", camera_id, "' is paired with lidar '", cam->lidar_id(),
                        "' in site '", site_id, "', not '", lidar_id, "'"));
@@ -1068,7 +1067,7 @@ absl::Status ImportToServer(Client& client, const std::string& site_id,
   v1::PutIntrinsicsRequest pi;
   pi.set_site_id(site_id);
   pi.set_camera_id(camera_id);
-  *pi.mutable_intrinsics() = server::ToProto(cal->intrinsics);
+  *pi.mutable_intrinsics() = server::ToProto(cal.intrinsics);
   if (!options.image_bytes.empty()) {
     pi.mutable_reference_image()->set_name(options.image_name);
     pi.mutable_reference_image()->set_data(options.image_bytes);
@@ -1076,12 +1075,12 @@ absl::Status ImportToServer(Client& client, const std::string& site_id,
   absl::StatusOr<v1::PutIntrinsicsResponse> ir = client.PutIntrinsics(pi);
   if (!ir.ok()) return ir.status();
   out << "intrinsics: " << VersionOf(ir->metadata()) << "\n";
-  if (cal->has_extrinsics) {
+  if (cal.has_extrinsics) {
     v1::PutExtrinsicsRequest pe;
     pe.set_site_id(site_id);
     pe.set_camera_id(camera_id);
     pe.set_lidar_id(lidar_id);
-    *pe.mutable_t_camera_lidar() = server::ToProto(cal->T_camera_lidar);
+    *pe.mutable_t_camera_lidar() = server::ToProto(cal.T_camera_lidar);
     pe.set_source(source);
     absl::StatusOr<v1::PutExtrinsicsResponse> er = client.PutExtrinsics(pe);
     if (!er.ok()) {
@@ -1567,34 +1566,51 @@ int RunCli(int argc, char** argv, std::ostream& out, std::ostream& err) {
     return *healthy ? 0 : 1;
   }
 
-  absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
-  if (!client.ok()) return fail(client.status());
-
+  // import/export: the format, its options and (import) the files are read before connecting, so
+  // that a bad file or flag is reported without a server.
+  std::optional<CalibFormat> calib_format;
+  std::optional<CameraCalibration> imported;
+  ImportOptions import_options;
+  ExportOptions export_options;
   if (name == "import" || name == "export") {
-    absl::StatusOr<std::string> site = Need(*flags, "site");
-    absl::StatusOr<std::string> camera = Need(*flags, "camera");
-    absl::StatusOr<std::string> format = Need(*flags, "format");
-    absl::StatusOr<std::string> path = Need(*flags, name == "import" ? "in" : "out");
-    for (const auto* s : {&site, &camera, &format, &path}) {
-      if (!s->ok()) return fail(s->status(), 2);
+    absl::StatusOr<CalibFormat> fmt = CalibFormatFromName(flags->at("format"));
+    if (!fmt.ok()) {
+      return fail(absl::InvalidArgumentError(absl::StrCat("--format: ", fmt.status().message())),
+                  2);
     }
-    absl::StatusOr<CalibFormat> fmt = CalibFormatFromName(*format);
-    if (!fmt.ok()) return fail(fmt.status(), 2);
+    calib_format = *fmt;
     if (name == "import") {
       absl::StatusOr<ImportOptions> io = ImportOptionsFrom(*flags);
       if (!io.ok()) return fail(io.status(), 2);
-      const std::string lidar = flags->count("lidar") ? flags->at("lidar") : "";
-      if (absl::Status s =
-              ImportToServer(**client, *site, *camera, lidar, *fmt, SplitPaths(*path), *io, out);
-          !s.ok()) {
-        return fail(s);
-      }
-      return 0;
+      import_options = *std::move(io);
+      absl::StatusOr<CameraCalibration> cal =
+          ImportCalibration(*fmt, SplitPaths(flags->at("in")), import_options);
+      if (!cal.ok()) return fail(cal.status());
+      imported = *std::move(cal);
+    } else {
+      absl::StatusOr<ExportOptions> eo = ExportOptionsFrom(*flags);
+      if (!eo.ok()) return fail(eo.status(), 2);
+      export_options = *std::move(eo);
     }
-    absl::StatusOr<ExportOptions> eo = ExportOptionsFrom(*flags);
-    if (!eo.ok()) return fail(eo.status(), 2);
+  }
+
+  absl::StatusOr<std::unique_ptr<Client>> client = ConnectFrom(*flags);
+  if (!client.ok()) return fail(client.status());
+
+  if (name == "import") {
+    const std::string lidar = flags->count("lidar") ? flags->at("lidar") : "";
+    if (absl::Status s =
+            ImportToServer(**client, flags->at("site"), flags->at("camera"), lidar, *calib_format,
+                           SplitPaths(flags->at("in")), *imported, import_options, out);
+        !s.ok()) {
+      return fail(s);
+    }
+    return 0;
+  }
+  if (name == "export") {
     absl::StatusOr<std::vector<std::string>> files =
-        ExportFromServer(**client, *site, *camera, *fmt, *path, *eo);
+        ExportFromServer(**client, flags->at("site"), flags->at("camera"), *calib_format,
+                         flags->at("out"), export_options);
     if (!files.ok()) return fail(files.status());
     for (const std::string& f : *files) out << "wrote " << f << "\n";
     return 0;

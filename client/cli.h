@@ -106,13 +106,15 @@ struct SiteReportRequest {
 };
 absl::StatusOr<ReportSummary> ReportSite(Client& client, const SiteReportRequest& request);
 
-// `roadcalib import`: validates the file(s) (core/calib_formats.h), creates the site when it does
-// not exist (camera_id -> lidar_id, default lidar-1), then PutIntrinsics (with the image, when
-// given, so that the server checks its size too) and PutExtrinsics when the files hold them.
+// `roadcalib import`: `calibration` is what ImportCalibration (core/calib_formats.h) read from
+// `paths` in `format`. Creates the site when it does not exist (camera_id -> lidar_id, default
+// lidar-1), then PutIntrinsics (with the image, when given, so that the server checks its size
+// too) and PutExtrinsics when the files hold them.
 absl::Status ImportToServer(Client& client, const std::string& site_id,
                             const std::string& camera_id, const std::string& lidar_id,
                             CalibFormat format, const std::vector<std::string>& paths,
-                            const ImportOptions& options, std::ostream& out);
+                            const CameraCalibration& calibration, const ImportOptions& options,
+                            std::ostream& out);
 // `roadcalib export`: the camera's current calibration (GetCalibration) in `format`.
 absl::StatusOr<std::vector<std::string>> ExportFromServer(
     Client& client, const std::string& site_id, const std::string& camera_id, CalibFormat format,

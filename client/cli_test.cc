@@ -189,12 +189,24 @@ TEST(RunCliTest, ErrorsNameTheirStatusCode) {
             "--keep_versions: 'abc' is not a count"},
            {{"prune", "--server", "127.0.0.1:1"}, "say what to prune"},
            {{"health", "--server", "127.0.0.1:1", "--timeout_s", "0"},
-            "--timeout_s: '0' is not seconds"}}) {
+            "--timeout_s: '0' is not seconds"},
+           {{"import", "--server", "127.0.0.1:1", "--site", "a", "--camera", "c", "--format",
+             "matlab", "--in", "x.yaml"},
+            "--format: unknown calibration format \"matlab\""},
+           {{"export", "--server", "127.0.0.1:1", "--site", "a", "--camera", "c", "--format",
+             "matlab", "--out", "d"},
+            "--format: unknown calibration format \"matlab\""}}) {
     CliResult r = RunRoadcalib(args);
     EXPECT_EQ(r.exit_code, 2) << args[0];
     EXPECT_NE(r.err.find(error), std::string::npos) << r.err;
     EXPECT_NE(r.err.find("roadcalib " + args[0] + " --server"), std::string::npos) << r.err;
   }
+  // import reads its files before connecting too: the file's fault, not an unreachable server.
+  CliResult unread = RunRoadcalib({"import", "--server", "127.0.0.1:1", "--site", "a", "--camera",
+                                   "c", "--format", "opencv", "--in", "/nonexistent/c.yaml"});
+  EXPECT_EQ(unread.exit_code, 1);
+  EXPECT_NE(unread.err.find("roadcalib import: NOT_FOUND: "), std::string::npos) << unread.err;
+  EXPECT_NE(unread.err.find("/nonexistent/c.yaml"), std::string::npos) << unread.err;
   CliResult unknown = RunRoadcalib({"show", "--nosuch", "1"});
   EXPECT_EQ(unknown.exit_code, 2);
   EXPECT_EQ(

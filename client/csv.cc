@@ -10,6 +10,7 @@
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
 #include "absl/strings/strip.h"
+#include "core/calib_io.h"
 
 namespace roadcalib::client {
 namespace {
@@ -59,8 +60,10 @@ absl::StatusOr<double> Number(const std::string& s, const std::string& name, int
 }  // namespace
 
 absl::StatusOr<CsvReader> CsvReader::Open(const std::string& path) {
+  if (absl::Status s = CheckReadableFile(path); !s.ok()) return s;
   auto in = std::make_unique<std::ifstream>(path, std::ios::binary);
-  if (!*in) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  if (!*in)
+    return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
   return FromStream(std::move(in), path);
 }
 

@@ -43,39 +43,10 @@ std::string Num(double v) {
 
 std::string Stem(const std::string& path) { return std::filesystem::path(path).stem().string(); }
 
-absl::Status NotFound(const std::string& path) {
-  return absl::NotFoundError(absl::StrCat(path, ": no such file"));
-}
-
-// NOT_FOUND for a missing file, INVALID_ARGUMENT for a directory (and, from the callers that open
-// it, PERMISSION_DENIED for one that cannot be opened): the file's contents are not at fault
-// (DATA_LOSS is for those).
-absl::Status CheckIsFile(const std::string& path) {
-  std::error_code ec;
-  const std::filesystem::file_status st = std::filesystem::status(path, ec);
-  if (!std::filesystem::exists(st)) return NotFound(path);
-  if (std::filesystem::is_directory(st)) {
-    return absl::InvalidArgumentError(absl::StrCat(path, ": is a directory, not a file"));
-  }
-  return absl::OkStatus();
-}
-
-absl::Status CannotOpen(const std::string& path) {
-  return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
-}
-
-// For the readers that open the file themselves (yaml-cpp, cv::FileStorage): checks it first so
-// that their own failure can only mean bad contents.
-absl::Status CheckReadable(const std::string& path) {
-  if (absl::Status s = CheckIsFile(path); !s.ok()) return s;
-  if (!std::ifstream(path, std::ios::binary)) return CannotOpen(path);
-  return absl::OkStatus();
-}
-
 absl::StatusOr<std::string> ReadText(const std::string& path) {
-  if (absl::Status s = CheckIsFile(path); !s.ok()) return s;
+  if (absl::Status s = CheckReadableFile(path); !s.ok()) return s;
   std::ifstream in(path, std::ios::binary);
-  if (!in) return CannotOpen(path);
+  if (!in) return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
   std::ostringstream ss;
   ss << in.rdbuf();
   return ss.str();
@@ -288,7 +259,7 @@ std::string Quoted(const std::vector<std::string>& names) {
 // YAML / JSON (yaml-cpp parses JSON: it is YAML 1.2 flow style).
 
 absl::StatusOr<YAML::Node> LoadYamlMap(const std::string& path) {
-  if (absl::Status s = CheckReadable(path); !s.ok()) return s;
+  if (absl::Status s = CheckReadableFile(path); !s.ok()) return s;
   YAML::Node root;
   try {
     root = YAML::LoadFile(path);
@@ -505,7 +476,7 @@ absl::StatusOr<std::string> FsString(const cv::FileStorage& fs, const std::strin
 
 absl::StatusOr<CameraCalibration> ImportOpenCv(const std::string& path,
                                                const ImportOptions& options) {
-  if (absl::Status s = CheckReadable(path); !s.ok()) return s;
+  if (absl::Status s = CheckReadableFile(path); !s.ok()) return s;
   absl::StatusOr<std::string> text = ReadFileStorageText(path);
   if (!text.ok()) return text.status();
   CameraCalibration out;

@@ -1,8 +1,7 @@
 #include "core/calib_io.h"
 
-#include <sys/stat.h>
-
 #include <algorithm>
+#include <filesystem>
 #include <fstream>
 #include <opencv2/core.hpp>
 #include <sstream>
@@ -13,11 +12,6 @@
 
 namespace roadcalib {
 namespace {
-
-bool Exists(const std::string& path) {
-  struct stat st;
-  return ::stat(path.c_str(), &st) == 0;
-}
 
 cv::FileNode FirstOf(const cv::FileStorage& fs, std::initializer_list<const char*> keys) {
   for (const char* k : keys) {
@@ -42,8 +36,26 @@ absl::Status ReadImageSize(const cv::FileStorage& fs, const std::string& path, i
 
 }  // namespace
 
+absl::Status CheckReadableFile(const std::string& path) {
+  std::error_code ec;
+  const std::filesystem::file_status st = std::filesystem::status(path, ec);
+  if (!std::filesystem::exists(st)) {
+    return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  }
+  if (std::filesystem::is_directory(st)) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": is a directory, not a file"));
+  }
+  if (!std::filesystem::is_regular_file(st)) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": not a regular file"));
+  }
+  if (!std::ifstream(path, std::ios::binary)) {
+    return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
+  }
+  return absl::OkStatus();
+}
+
 absl::StatusOr<std::string> ReadFileStorageText(const std::string& path) {
-  if (!Exists(path)) return absl::NotFoundError(absl::StrCat(path, ": no such file"));
+  if (absl::Status s = CheckReadableFile(path); !s.ok()) return s;
   std::ifstream in(path, std::ios::binary);
   if (!in) return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
   std::ostringstream ss;

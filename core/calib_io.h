@@ -18,6 +18,12 @@ class FileStorage;
 
 namespace roadcalib {
 
+// OK when `path` is a regular file (or a link to one) that opens for reading; else NOT_FOUND
+// ("no such file"), INVALID_ARGUMENT ("is a directory, not a file"; another kind: "not a regular
+// file") or PERMISSION_DENIED, each naming the path. For readers that open files themselves, so
+// that their own failure can only mean bad contents (DATA_LOSS).
+absl::Status CheckReadableFile(const std::string& path);
+
 // The text of an OpenCV FileStorage file (YAML, XML, JSON) without a leading UTF-8 byte order
 // mark, which editors on Windows write and FileStorage does not parse: for
 // cv::FileStorage(text, READ | MEMORY). NOT_FOUND / PERMISSION_DENIED when it cannot be read.
