@@ -519,7 +519,7 @@ RC_RPC(Georeference, Lane::kInline, req->site_id())
 RC_RPC(FitRoad, Lane::kCalibration, req->site_id())
 RC_RPC(TrainMapper, Lane::kCalibration, req->site_id())
 RC_RPC(PixelToWGS84, LocateLane(PixelCount(*req)), req->site_id())
-RC_RPC(WGS84ToPixel, LocateLane(req->points_size()), req->site_id())
+RC_RPC(WGS84ToPixel, LocateLane(PointCount(*req)), req->site_id())
 RC_RPC(GetSite, Lane::kInline, req->site_id())
 RC_RPC(GetCalibration, Lane::kInline, req->site_id())
 RC_RPC(ListSites, Lane::kInline, "")
@@ -1509,73 +1509,125 @@ absl::Status CheckResponseSize(const Response& resp, size_t items, size_t max_by
 
 absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& req,
                                                 v1::WGS84ToPixelResponse* resp) {
-  if (static_cast<size_t>(req.points_size()) > options_.max_pixels_per_request) {
+  const bool packed = req.lat_deg_size() > 0 || req.lon_deg_size() > 0 || req.alt_m_size() > 0;
+  if (packed && req.points_size() > 0) {
+    return absl::InvalidArgumentError(
+        "points, lat_deg/lon_deg/alt_m: give the points one way, as messages or as three arrays, "
+        "not both");
+  }
+  if (req.lat_deg_size() != req.lon_deg_size() || req.lat_deg_size() != req.alt_m_size()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("lat_deg, lon_deg, alt_m: ", req.lat_deg_size(), ", ", req.lon_deg_size(),
+                     " and ", req.alt_m_size(), " values: one of each a point"));
+  }
+  const int n = PointCount(req);
+  if (static_cast<size_t>(n) > options_.max_pixels_per_request) {
     return absl::ResourceExhaustedError(
-        absl::StrCat("points: ", req.points_size(), " points exceed the limit of ",
+        absl::StrCat(packed ? "lat_deg: " : "points: ", n, " points exceed the limit of ",
                      options_.max_pixels_per_request, " per request (max_pixels_per_request)"));
   }
-  for (int i = 0; i < req.points_size(); ++i) {
-    const v1::GeodeticPoint& p = req.points(i);
+  auto point = [&](int i) {
+    return packed ? GeodeticPoint{req.lat_deg(i), req.lon_deg(i), req.alt_m(i)}
+                  : GeodeticPoint{req.points(i).lat_deg(), req.points(i).lon_deg(),
+                                  req.points(i).alt_m()};
+  };
+  // "points[3].lat_deg" or "lat_deg[3]".
+  auto field = [&](int i, const char* name) {
+    return packed ? absl::StrCat(name, "[", i, "]") : absl::StrCat("points[", i, "].", name);
+  };
+  for (int i = 0; i < n; ++i) {
+    const GeodeticPoint p = point(i);
     for (const auto& [value, name] :
-         {std::pair{p.lat_deg(), "lat_deg"}, std::pair{p.lon_deg(), "lon_deg"},
-          std::pair{p.alt_m(), "alt_m"}}) {
+         {std::pair{p.lat_deg, "lat_deg"}, std::pair{p.lon_deg, "lon_deg"},
+          std::pair{p.alt_m, "alt_m"}}) {
       if (!std::isfinite(value)) {
-        return absl::InvalidArgumentError(absl::StrCat("points[", i, "].", name, ": not finite"));
+        return absl::InvalidArgumentError(absl::StrCat(field(i, name), ": not finite"));
       }
     }
-    if (std::abs(p.lat_deg()) > 90) {
+    if (std::abs(p.lat_deg) > 90) {
       return absl::InvalidArgumentError(
-          absl::StrCat("points[", i, "].lat_deg: ", p.lat_deg(), " is outside [-90, 90]"));
+          absl::StrCat(field(i, "lat_deg"), ": ", p.lat_deg, " is outside [-90, 90]"));
     }
     // A track with latitude and longitude swapped, or in another unit, must not project.
-    if (std::abs(p.lon_deg()) > 180) {
+    if (std::abs(p.lon_deg) > 180) {
       return absl::InvalidArgumentError(
-          absl::StrCat("points[", i, "].lon_deg: ", p.lon_deg(), " is outside [-180, 180]"));
+          absl::StrCat(field(i, "lon_deg"), ": ", p.lon_deg, " is outside [-180, 180]"));
     }
+  }
+  v1::ProjectionColumns* columns = req.columns() ? resp->mutable_columns() : nullptr;
+  // Columns cost the same for every point: 3 doubles and a byte. An answer that cannot fit is
+  // refused before the work; CheckResponseSize below is exact.
+  constexpr size_t kColumnBytesPerPoint = 25;
+  if (columns != nullptr && options_.max_response_bytes > 0 &&
+      static_cast<size_t>(n) * kColumnBytesPerPoint > options_.max_response_bytes) {
+    return absl::ResourceExhaustedError(absl::StrFormat(
+        "the answer to %d points is at least %.1f MiB, over this server's largest message "
+        "(--max_message_mb %d MiB): split the call (about %d a call fit)",
+        n, n * kColumnBytesPerPoint / 1048576.0, options_.max_response_bytes >> 20,
+        options_.max_response_bytes / kColumnBytesPerPoint * 9 / 10));
   }
   absl::StatusOr<Resolved> r = ResolveLocator(req.site_id(), req.camera_id());
   if (!r.ok()) return r.status();
   resp->set_mapper_version(r->mapper_version);
   resp->set_georeference_version(r->georeference_version);
   resp->set_mapper_stale(r->mapper_stale);
-  resp->mutable_projections()->Reserve(req.points_size());
+  if (columns != nullptr) {
+    columns->mutable_status()->reserve(n);
+    for (auto* c : {columns->mutable_u_px(), columns->mutable_v_px(), columns->mutable_depth_m()}) {
+      c->Reserve(n);
+    }
+  } else {
+    resp->mutable_projections()->Reserve(n);
+  }
   // Seen from the LiDAR: metres from the camera, well within the test's kilometre.
   const Eigen::Vector3d viewpoint_ecef =
       ToEcef(r->entry->georeference->ToWgs84(Eigen::Vector3d::Zero()));
+  constexpr double kNan = std::numeric_limits<double>::quiet_NaN();
   int polled = 0;
-  for (const v1::GeodeticPoint& p : req.points()) {
+  for (int i = 0; i < n; ++i) {
     if (CancelledAtPoll(&polled))
       return AbandonedStatus(*current_ctx, "WGS84ToPixel", CutByDrain());
-    const Eigen::Vector3d p_lidar =
-        r->entry->georeference->ToLidar({p.lat_deg(), p.lon_deg(), p.alt_m()});
-    v1::Projection* out = resp->add_projections();
-    const PointProjection proj = r->entry->locator->Project(p_lidar);
-    out->set_depth_m(proj.depth_m);  // for every status: negative behind the camera
-    if (HiddenByTheEarthFromEcef(viewpoint_ecef, {p.lat_deg(), p.lon_deg(), p.alt_m()})) {
-      out->set_status(v1::PROJECTION_STATUS_BEYOND_HORIZON);
+    const GeodeticPoint p = point(i);
+    const PointProjection proj = r->entry->locator->Project(r->entry->georeference->ToLidar(p));
+    v1::ProjectionStatus status = v1::PROJECTION_STATUS_UNSPECIFIED;
+    if (HiddenByTheEarthFromEcef(viewpoint_ecef, p)) {
+      status = v1::PROJECTION_STATUS_BEYOND_HORIZON;
+    } else {
+      switch (proj.status) {
+        case ProjectStatus::kOk:
+          status = v1::PROJECTION_STATUS_OK;
+          break;
+        case ProjectStatus::kBehindCamera:
+          status = v1::PROJECTION_STATUS_BEHIND_CAMERA;
+          break;
+        case ProjectStatus::kPastDistortionRadius:
+          status = v1::PROJECTION_STATUS_PAST_DISTORTION_RADIUS;
+          break;
+        case ProjectStatus::kOutsideImage:
+          status = v1::PROJECTION_STATUS_OUTSIDE_IMAGE;
+          break;
+        case ProjectStatus::kInvalidPoint:
+          return absl::InternalError("a validated point did not project");
+      }
+    }
+    const bool ok = status == v1::PROJECTION_STATUS_OK;
+    if (columns != nullptr) {
+      columns->mutable_status()->push_back(static_cast<char>(status));
+      columns->add_u_px(ok ? proj.pixel_px.x() : kNan);
+      columns->add_v_px(ok ? proj.pixel_px.y() : kNan);
+      columns->add_depth_m(proj.depth_m);
       continue;
     }
-    switch (proj.status) {
-      case ProjectStatus::kOk:
-        out->set_status(v1::PROJECTION_STATUS_OK);
-        out->set_u_px(proj.pixel_px.x());
-        out->set_v_px(proj.pixel_px.y());
-        break;
-      case ProjectStatus::kBehindCamera:
-        out->set_status(v1::PROJECTION_STATUS_BEHIND_CAMERA);
-        break;
-      case ProjectStatus::kPastDistortionRadius:
-        out->set_status(v1::PROJECTION_STATUS_PAST_DISTORTION_RADIUS);
-        break;
-      case ProjectStatus::kOutsideImage:
-        out->set_status(v1::PROJECTION_STATUS_OUTSIDE_IMAGE);
-        break;
-      case ProjectStatus::kInvalidPoint:
-        return absl::InternalError("a validated point did not project");
+    v1::Projection* out = resp->add_projections();
+    out->set_status(status);
+    out->set_depth_m(proj.depth_m);  // for every status: negative behind the camera
+    if (ok) {
+      out->set_u_px(proj.pixel_px.x());
+      out->set_v_px(proj.pixel_px.y());
     }
   }
-  if (absl::Status s = CheckResponseSize(*resp, static_cast<size_t>(req.points_size()),
-                                         options_.max_response_bytes, "points");
+  if (absl::Status s =
+          CheckResponseSize(*resp, static_cast<size_t>(n), options_.max_response_bytes, "points");
       !s.ok()) {
     resp->Clear();
     return s;

@@ -206,6 +206,10 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   static int PixelCount(const v1::PixelToWGS84Request& req) {
     return std::max({req.pixels_size(), req.u_px_size(), req.v_px_size()});
   }
+  // A WGS84ToPixel request's points, in either of its forms (messages, or three arrays).
+  static int PointCount(const v1::WGS84ToPixelRequest& req) {
+    return std::max({req.points_size(), req.lat_deg_size(), req.lon_deg_size(), req.alt_m_size()});
+  }
   // Runs `fn` in its lane, finishes the call, logs one line.
   grpc::ServerUnaryReactor* Run(grpc::CallbackServerContext* ctx, const char* rpc,
                                 const std::string& site_id, Lane lane,

@@ -1157,6 +1157,56 @@ TEST_F(ServiceTest, BadRequestTable) {
          return service_->DoWGS84ToPixel(req, &resp);
        },
        absl::StatusCode::kInvalidArgument, "points[1].lon_deg: 411.6 is outside [-180, 180]"},
+      {"WGS84ToPixel lat_deg/lon_deg/alt_m NaN",
+       [this, nan] {
+         v1::WGS84ToPixelRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         for (double alt : {4.0, nan}) {
+           req.add_lat_deg(48.2);
+           req.add_lon_deg(11.6);
+           req.add_alt_m(alt);
+         }
+         v1::WGS84ToPixelResponse resp;
+         return service_->DoWGS84ToPixel(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "alt_m[1]: not finite"},
+      {"WGS84ToPixel lon_deg[0] outside",
+       [this] {
+         v1::WGS84ToPixelRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.add_lat_deg(48.2);
+         req.add_lon_deg(411.6);
+         req.add_alt_m(0);
+         v1::WGS84ToPixelResponse resp;
+         return service_->DoWGS84ToPixel(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "lon_deg[0]: 411.6 is outside [-180, 180]"},
+      {"WGS84ToPixel arrays of three lengths",
+       [this] {
+         v1::WGS84ToPixelRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.add_lat_deg(48.2);
+         req.add_lon_deg(11.6);
+         v1::WGS84ToPixelResponse resp;
+         return service_->DoWGS84ToPixel(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "lat_deg, lon_deg, alt_m: 1, 1 and 0 values"},
+      {"WGS84ToPixel points both ways",
+       [this] {
+         v1::WGS84ToPixelRequest req;
+         req.set_site_id("s1");
+         req.set_camera_id("cam-1");
+         req.add_lat_deg(48.2);
+         req.add_lon_deg(11.6);
+         req.add_alt_m(0);
+         req.add_points();
+         v1::WGS84ToPixelResponse resp;
+         return service_->DoWGS84ToPixel(req, &resp);
+       },
+       absl::StatusCode::kInvalidArgument, "not both"},
       {"PutExtrinsics not a rotation",
        put({1.0, 0.1, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0}),
        absl::StatusCode::kInvalidArgument, "T_camera_lidar"},
@@ -1274,6 +1324,17 @@ TEST_F(ServiceTest, LimitsNameThemselves) {
     packed.add_v_px(i);
   }
   v1::PixelToWGS84Response packed_resp;
+  v1::WGS84ToPixelRequest points;  // and for points, in either form
+  points.set_site_id("s1");
+  points.set_camera_id("cam-1");
+  v1::WGS84ToPixelRequest packed_points = points;
+  for (int i = 0; i < 3; ++i) {
+    points.add_points();
+    packed_points.add_lat_deg(0);
+    packed_points.add_lon_deg(0);
+    packed_points.add_alt_m(0);
+  }
+  v1::WGS84ToPixelResponse points_resp, packed_points_resp;
   v1::FitRoadRequest fit;
   fit.set_site_id("s1");
   fit.set_lidar_id("lidar-1");
@@ -1298,6 +1359,8 @@ TEST_F(ServiceTest, LimitsNameThemselves) {
   const std::pair<absl::Status, const char*> cases[] = {
       {limited.DoPixelToWGS84(px, &pr), "max_pixels_per_request"},
       {limited.DoPixelToWGS84(packed, &packed_resp), "max_pixels_per_request"},
+      {limited.DoWGS84ToPixel(points, &points_resp), "max_pixels_per_request"},
+      {limited.DoWGS84ToPixel(packed_points, &packed_points_resp), "max_pixels_per_request"},
       {limited.DoFitRoad(fit, &fr), "max_points_per_request"},
       {limited.DoCalibrateIntrinsics(ci, &cr), "max_images_per_request"},
       {limited.DoSolveExtrinsics(se, &sr), "max_correspondences_per_request"},

@@ -1,7 +1,8 @@
 """Python client throughput: pixel_to_wgs84_array (pixels and answers as packed arrays: the
 request's u_px/v_px, the response's columns) against pixel_to_wgs84 (a Pixel and a Location
 message a pixel, converted to Location objects), the same pixels against the same server in the
-same run, alternating, the better of two rounds each.
+same run, alternating, the better of two rounds each; then the same for projecting the located
+positions back (wgs84_to_pixel_array, three arrays and columns, against wgs84_to_pixel).
 
   PYTHONPATH=build/python /usr/bin/python3 tests/bench/python_locate_bench.py \\
       --server 127.0.0.1:50051 --site SITE --camera CAM [--pixels 200000]
@@ -41,10 +42,26 @@ def main():
             best["list"] = max(best["list"], a.pixels / (time.perf_counter() - t))
         ok = arrays["status"] == pb.LOCATION_STATUS_OK
         assert sum(l.status == "ok" for l in located) == int(ok.sum())
+        lla = np.stack([arrays["lat_deg"], arrays["lon_deg"], arrays["alt_m"]], axis=1)[ok]
+        back = {"array": 0.0, "list": 0.0}
+        for _ in range(2):
+            t = time.perf_counter()
+            projected = c.wgs84_to_pixel_array(a.site, a.camera, lla)
+            back["array"] = max(back["array"], len(lla) / (time.perf_counter() - t))
+            t = time.perf_counter()
+            each = c.wgs84_to_pixel(a.site, a.camera, lla.tolist())
+            back["list"] = max(back["list"], len(lla) / (time.perf_counter() - t))
+        assert sum(p.status == "ok" for p in each) == int(
+            (projected["status"] == pb.PROJECTION_STATUS_OK).sum())
     print("| pixels | pixel_to_wgs84_array px/s | pixel_to_wgs84 px/s | ratio | located |")
     print("|---|---|---|---|---|")
     print(f"| {a.pixels} | {best['array']:.3g} | {best['list']:.3g} | "
           f"{best['array'] / best['list']:.1f}x | {ok.mean():.0%} |")
+    print()
+    print("| points | wgs84_to_pixel_array pt/s | wgs84_to_pixel pt/s | ratio |")
+    print("|---|---|---|---|")
+    print(f"| {len(lla)} | {back['array']:.3g} | {back['list']:.3g} | "
+          f"{back['array'] / back['list']:.1f}x |")
 
 
 if __name__ == "__main__":

@@ -946,6 +946,87 @@ TEST_F(EndToEndTest, ColumnsAnswerWhatTheMessagesDo) {
             static_cast<int>(v1::LOCATION_STATUS_OUTSIDE_IMAGE));
 }
 
+// WGS84ToPixel's columns form (the points as three arrays, the answers as ProjectionColumns)
+// answers what its messages do, bit for bit; the located queries project back onto their pixels.
+TEST_F(EndToEndTest, ProjectionColumnsAnswerWhatTheMessagesDo) {
+  auto c = Connect();
+  auto queries = client::ReadQueries(*dir_ + "/bundle/queries/cam-1.csv");
+  ASSERT_TRUE(queries.ok()) << queries.status();
+  v1::PixelToWGS84Request locate;
+  locate.set_site_id("e2e-site");
+  locate.set_camera_id("cam-1");
+  for (const client::QueryPixel& q : *queries) {
+    locate.add_pixels()->set_u_px(q.u_px);
+    locate.mutable_pixels()->rbegin()->set_v_px(q.v_px);
+  }
+  auto located = c->PixelToWGS84(locate);
+  ASSERT_TRUE(located.ok()) << located.status()
+                            << " (CalibratesTheBundleAndLocatesAgainstGroundTruth made the site)";
+  v1::WGS84ToPixelRequest messages, columns;
+  for (v1::WGS84ToPixelRequest* r : {&messages, &columns}) {
+    r->set_site_id("e2e-site");
+    r->set_camera_id("cam-1");
+  }
+  columns.set_columns(true);
+  std::vector<int> pixel_of;  // the query each point came from, -1 for the others
+  auto add = [&](double lat, double lon, double alt, int query) {
+    v1::GeodeticPoint* p = messages.add_points();
+    p->set_lat_deg(lat);
+    p->set_lon_deg(lon);
+    p->set_alt_m(alt);
+    columns.add_lat_deg(lat);
+    columns.add_lon_deg(lon);
+    columns.add_alt_m(alt);
+    pixel_of.push_back(query);
+  };
+  for (int i = 0; i < located->locations_size(); ++i) {
+    const v1::Location& l = located->locations(i);
+    if (l.status() != v1::LOCATION_STATUS_OK) continue;
+    add(l.wgs84().lat_deg(), l.wgs84().lon_deg(), l.wgs84().alt_m(), i);
+    if (pixel_of.size() == 1) {
+      // Straight above that point, 10 km up: above the camera, out of its view.
+      add(l.wgs84().lat_deg(), l.wgs84().lon_deg(), l.wgs84().alt_m() + 10000, -1);
+    }
+  }
+  add(0, 0, 0, -1);  // beyond the horizon
+  auto m = c->WGS84ToPixel(messages);
+  auto k = c->WGS84ToPixel(columns);
+  ASSERT_TRUE(m.ok()) << m.status();
+  ASSERT_TRUE(k.ok()) << k.status();
+  EXPECT_EQ(k->projections_size(), 0);
+  EXPECT_EQ(k->mapper_version(), m->mapper_version());
+  EXPECT_EQ(k->georeference_version(), m->georeference_version());
+  const v1::ProjectionColumns& col = k->columns();
+  const int n = m->projections_size();
+  ASSERT_EQ(n, static_cast<int>(pixel_of.size()));
+  ASSERT_EQ(static_cast<int>(col.status().size()), n);
+  ASSERT_EQ(col.u_px_size(), n);
+  ASSERT_EQ(col.v_px_size(), n);
+  ASSERT_EQ(col.depth_m_size(), n);
+  int ok = 0;
+  for (int i = 0; i < n; ++i) {
+    const v1::Projection& p = m->projections(i);
+    ASSERT_EQ(static_cast<int>(static_cast<uint8_t>(col.status()[i])), static_cast<int>(p.status()))
+        << i;
+    EXPECT_EQ(col.depth_m(i), p.depth_m()) << i;
+    if (p.status() != v1::PROJECTION_STATUS_OK) {
+      EXPECT_TRUE(std::isnan(col.u_px(i)) && std::isnan(col.v_px(i))) << i;
+      continue;
+    }
+    EXPECT_EQ(col.u_px(i), p.u_px()) << i;
+    EXPECT_EQ(col.v_px(i), p.v_px()) << i;
+    if (pixel_of[i] >= 0) {
+      ++ok;
+      const v1::Pixel& q = locate.pixels(pixel_of[i]);
+      EXPECT_LT(std::hypot(p.u_px() - q.u_px(), p.v_px() - q.v_px()), 25) << i;
+    }
+  }
+  EXPECT_GT(ok, n / 2);
+  EXPECT_NE(static_cast<uint8_t>(col.status()[1]), v1::PROJECTION_STATUS_OK);  // 10 km up
+  EXPECT_EQ(static_cast<int>(static_cast<uint8_t>(col.status()[n - 1])),
+            static_cast<int>(v1::PROJECTION_STATUS_BEYOND_HORIZON));
+}
+
 TEST_F(EndToEndTest, CliNamesTheMissingFile) {
   const std::string copy = *dir_ + "/broken";
   fs::copy(*dir_ + "/bundle", copy, fs::copy_options::recursive);

@@ -204,6 +204,27 @@ def test_the_array_call_falls_back_to_messages_for_an_older_server():
     assert got.versions == roadcalib.Versions(3, 7)
 
 
+def test_the_projection_array_falls_back_to_messages_for_an_older_server():
+    # As for pixels: a server that predates WGS84ToPixel's columns answers none, and the batch is
+    # sent again as GeodeticPoint messages.
+    import numpy as np
+
+    old_resp = pb.WGS84ToPixelResponse(mapper_version=3, georeference_version=7)
+    old_resp.projections.add(status=pb.PROJECTION_STATUS_OK, u_px=10.5, v_px=20.25, depth_m=30.0)
+    old_resp.projections.add(status=pb.PROJECTION_STATUS_BEHIND_CAMERA, depth_m=-4.0)
+    sent = []
+    with roadcalib.Client("127.0.0.1:1") as client:
+        client.wgs84_to_pixel_columns_raw = lambda *a, **k: (
+            sent.append("columns") or pb.WGS84ToPixelResponse(mapper_version=3, georeference_version=7))
+        client.wgs84_to_pixel_raw = lambda s, c, items: sent.append(len(items)) or old_resp
+        got = client.wgs84_to_pixel_array("s", "c", np.ones((2, 3)))
+    assert sent == ["columns", 2]
+    assert list(got["status"]) == [pb.PROJECTION_STATUS_OK, pb.PROJECTION_STATUS_BEHIND_CAMERA]
+    assert list(got["uv_px"][0]) == [10.5, 20.25] and np.isnan(got["uv_px"][1]).all()
+    assert list(got["depth_m"]) == [30.0, -4.0]
+    assert got.versions == roadcalib.Versions(3, 7)
+
+
 def test_numpy_arrays_in_and_out(live):
     import numpy as np
 
@@ -247,6 +268,12 @@ def test_numpy_arrays_in_and_out(live):
         back = client.wgs84_to_pixel_array("py-site", "cam-1", lla)
         assert (back["status"] == pb.PROJECTION_STATUS_OK).all()
         assert np.abs(back["uv_px"] - uv[ok]).max() < 0.05
+        # The array API's answers (the response's columns) are the per-point API's (Projection
+        # messages), bit for bit.
+        each = client.wgs84_to_pixel("py-site", "cam-1", [tuple(p) for p in lla])
+        assert [p.u_px for p in each] == list(back["uv_px"][:, 0])
+        assert [p.v_px for p in each] == list(back["uv_px"][:, 1])
+        assert [p.depth_m for p in each] == list(back["depth_m"])
         with pytest.raises(ValueError):
             client.pixel_to_wgs84_array("py-site", "cam-1", np.zeros((3, 3)))
 
@@ -292,10 +319,12 @@ def test_error_codes(live):
         assert copy.deepcopy(hidden) == hidden and copy.copy(hidden).depth_m == hidden.depth_m
         points = [(48.0, 11.0, 500.0)] * 150
         points[101] = (95.0, 11.0, 500.0)
-        for project in (client.wgs84_to_pixel, client.wgs84_to_pixel_array):
+        # (The array API sends the points as three arrays, which the server names.)
+        for project, name in ((client.wgs84_to_pixel, "points[101].lat_deg"),
+                              (client.wgs84_to_pixel_array, "lat_deg[101]")):
             with pytest.raises(roadcalib.RpcError) as e:
                 project("py-site", "cam-1", points, batch_size=100)
-            assert e.value.message.startswith("points[101]."), e.value.message
+            assert e.value.message.startswith(name), e.value.message
         sites = [s.site_id for s in client.list_sites(page_size=1)]
         assert "py-site" in sites
         site = client.get_site("py-site")
@@ -477,7 +506,7 @@ def test_large_calls_are_split_under_the_server_limit(live, tmp_path):
                 method = getattr(stub, name)
                 setattr(stub, name, lambda req, _m=method, _n=name, **kw: (
                     calls.append((_n, len(req.pixels) + len(req.u_px) if _n == "PixelToWGS84"
-                               else len(req.points)))
+                               else len(req.points) + len(req.lat_deg)))
                     or _m(req, **kw)))
             split = client.wgs84_to_pixel_array("py-site", "cam-1", lla, batch_size=250)
             assert calls == [("WGS84ToPixel", 250), ("WGS84ToPixel", len(lla) - 250)]
@@ -576,7 +605,7 @@ def test_a_recalibration_between_batches_is_not_mixed(live):
              lambda: client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=100)),
             ("pixel_to_wgs84_raw",
              lambda: client.pixel_to_wgs84("py-site", "cam-1", uv.tolist(), batch_size=100)),
-            ("wgs84_to_pixel_raw",
+            ("wgs84_to_pixel_columns_raw",
              lambda: client.wgs84_to_pixel_array("py-site", "cam-1", lla, batch_size=100)),
             ("wgs84_to_pixel_raw",
              lambda: client.wgs84_to_pixel("py-site", "cam-1", lla.tolist(), batch_size=100)),
@@ -642,6 +671,16 @@ def test_versions_with_every_result_and_no_mixing(monkeypatch):
             resp.projections.add(status=pb.PROJECTION_STATUS_BEHIND_CAMERA, depth_m=-1.0)
         return resp
 
+    def projection_columns(n, mapper, geo, stale=False):
+        resp = pb.WGS84ToPixelResponse(
+            mapper_version=mapper, georeference_version=geo, mapper_stale=stale
+        )
+        resp.columns.status = bytes([pb.PROJECTION_STATUS_BEHIND_CAMERA] * n)
+        resp.columns.u_px.extend([math.nan] * n)
+        resp.columns.v_px.extend([math.nan] * n)
+        resp.columns.depth_m.extend([-1.0] * n)
+        return resp
+
     with roadcalib.Client("127.0.0.1:1") as client:
         for raw, make, call in (
             ("pixel_to_wgs84_raw", pixel_response,
@@ -650,7 +689,7 @@ def test_versions_with_every_result_and_no_mixing(monkeypatch):
              lambda b: client.pixel_to_wgs84_array("s", "c", np.ones((5, 2)), batch_size=b)),
             ("wgs84_to_pixel_raw", point_response,
              lambda b: client.wgs84_to_pixel("s", "c", [(48.0, 11.0, 500.0)] * 5, batch_size=b)),
-            ("wgs84_to_pixel_raw", point_response,
+            ("wgs84_to_pixel_columns_raw", projection_columns,
              lambda b: client.wgs84_to_pixel_array("s", "c", np.ones((5, 3)), batch_size=b)),
         ):
             # Same versions in every batch (one stale): the result names them.

@@ -195,7 +195,7 @@ def _as_sequence(items):
 
 
 # The item a locate call's INVALID_ARGUMENT names first: "pixels[7].u_px: not finite".
-_ITEM_INDEX = re.compile(r"\b(pixels|points|u_px|v_px)\[(\d+)\]")
+_ITEM_INDEX = re.compile(r"\b(pixels|points|u_px|v_px|lat_deg|lon_deg|alt_m)\[(\d+)\]")
 
 
 def _error_kind(e) -> Optional[str]:
@@ -662,6 +662,22 @@ class Client:
             req.points.add(lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt))
         return self._call(self.stub.WGS84ToPixel, req, read=True)
 
+    def wgs84_to_pixel_columns_raw(
+        self,
+        site_id: str,
+        camera_id: str,
+        lat_deg: Iterable[float],
+        lon_deg: Iterable[float],
+        alt_m: Iterable[float],
+    ) -> pb.WGS84ToPixelResponse:
+        """One WGS84ToPixel RPC, not split, with the points as three arrays (numpy arrays or
+        sequences of floats) and the answers in the response's ``columns``."""
+        req = pb.WGS84ToPixelRequest(site_id=site_id, camera_id=camera_id, columns=True)
+        req.lat_deg.extend(lat_deg)
+        req.lon_deg.extend(lon_deg)
+        req.alt_m.extend(alt_m)
+        return self._call(self.stub.WGS84ToPixel, req, read=True)
+
     def pixel_to_wgs84(
         self,
         site_id: str,
@@ -855,7 +871,10 @@ class Client:
         """Projects an (N, 3) array of (lat_deg, lon_deg, alt_m) into the camera's raw image.
 
         Returns ``status`` (int8 ProjectionStatus codes), ``uv_px`` (N, 2; NaN unless ok) and
-        ``depth_m`` (camera-frame z). Sent in batches of ``batch_size`` points; the dict's
+        ``depth_m`` (camera-frame z). A non-finite value or a latitude or longitude out of range
+        is an ``RpcError`` INVALID_ARGUMENT naming it (``lat_deg[i]``, i its row). The points
+        and the answers travel as packed arrays (the request's ``lat_deg``/``lon_deg``/``alt_m``,
+        the response's ``columns``). Sent in batches of ``batch_size`` points; the dict's
         ``versions`` and ``mapper_stale`` attributes and the ``VersionMismatchError`` rule are
         pixel_to_wgs84's.
         """
@@ -873,10 +892,38 @@ class Client:
             resp = batches.send(
                 start,
                 stop,
-                lambda: self.wgs84_to_pixel_raw(site_id, camera_id, pts[start:stop].tolist()),
+                lambda: self.wgs84_to_pixel_columns_raw(
+                    site_id, camera_id, pts[start:stop, 0], pts[start:stop, 1], pts[start:stop, 2]
+                ),
             )
             if resp is None:
                 continue
+            if stop > start and resp.HasField("columns"):
+                batches.answered((start, stop), resp)
+                col = resp.columns
+                lengths = {len(col.status), len(col.u_px), len(col.v_px), len(col.depth_m)}
+                if lengths != {stop - start}:
+                    raise RpcError(
+                        "INTERNAL",
+                        f"WGS84ToPixel answered {stop - start} points with columns of lengths "
+                        f"{sorted(lengths)}",
+                        self.last_request_id,
+                    )
+                status[start:stop] = np.frombuffer(col.status, dtype=np.uint8)
+                uv[start:stop, 0] = np.array(col.u_px, dtype=np.float64)
+                uv[start:stop, 1] = np.array(col.v_px, dtype=np.float64)
+                depth[start:stop] = np.array(col.depth_m, dtype=np.float64)
+                continue
+            if stop > start:
+                # A server that predates columns ignored the arrays and projected nothing: this
+                # batch again as messages.
+                resp = batches.send(
+                    start,
+                    stop,
+                    lambda: self.wgs84_to_pixel_raw(site_id, camera_id, pts[start:stop].tolist()),
+                )
+                if resp is None:
+                    continue
             batches.answered((start, stop), resp)
             got = resp.projections
             if len(got) != stop - start:
