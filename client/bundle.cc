@@ -178,6 +178,17 @@ absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(
   return req;
 }
 
+// A row's id: the format gives every row one, and a blank id would be replaced by the row's
+// index further on (which may repeat another row's real id).
+absl::StatusOr<std::string> RowId(absl::StatusOr<std::string> id, const std::string& file,
+                                  int line) {
+  if (id.ok() && id->empty()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(file, ":", line, ": column 'id' is empty (every row needs its own id)"));
+  }
+  return id;
+}
+
 absl::StatusOr<std::vector<v1::Correspondence>> ReadCones(const std::string& path) {
   absl::StatusOr<CsvTable> t = CsvTable::Read(path);
   if (!t.ok()) return t.status();
@@ -185,7 +196,7 @@ absl::StatusOr<std::vector<v1::Correspondence>> ReadCones(const std::string& pat
   std::vector<v1::Correspondence> out;
   for (size_t r = 0; r < t->rows(); ++r) {
     v1::Correspondence c;
-    absl::StatusOr<std::string> id = t->Str(r, "id");
+    absl::StatusOr<std::string> id = RowId(t->Str(r, "id"), t->name(), t->Line(r));
     if (!id.ok()) return id.status();
     c.set_id(*id);
     absl::StatusOr<std::vector<double>> nums = t->Nums(r, {"x", "y", "z", "u", "v"});
@@ -208,7 +219,7 @@ absl::StatusOr<std::vector<v1::ControlPoint>> ReadControlPoints(const std::strin
   std::vector<v1::ControlPoint> out;
   for (size_t r = 0; r < t->rows(); ++r) {
     v1::ControlPoint c;
-    absl::StatusOr<std::string> id = t->Str(r, "id");
+    absl::StatusOr<std::string> id = RowId(t->Str(r, "id"), t->name(), t->Line(r));
     if (!id.ok()) return id.status();
     c.set_id(*id);
     absl::StatusOr<std::vector<double>> nums = t->Nums(r, {"x", "y", "z", "lat", "lon", "alt"});

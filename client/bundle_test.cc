@@ -105,6 +105,14 @@ TEST_F(BundleTest, ErrorsNameTheFile) {
   ASSERT_FALSE(b.ok());
   EXPECT_NE(b.status().message().find("cones.csv:2"), std::string::npos) << b.status();
 
+  // A blank id is refused with its line: the solver would name the row by its index, which may
+  // be another row's id.
+  Write(dir_ / "pairs/cam-north__lidar-1/cones.csv", "id,x,y,z,u,v\nc1,1,2,3,4,5\n,1,2,3,4,5\n");
+  b = ReadBundle(dir_.string());
+  ASSERT_FALSE(b.ok());
+  EXPECT_NE(b.status().message().find("cones.csv:3: column 'id' is empty"), std::string::npos)
+      << b.status();
+
   // An origin without its height names the key, not yaml-cpp's "invalid node".
   const fs::path site_yaml = dir_ / "site.yaml";
   std::string site;
@@ -377,6 +385,27 @@ TEST(CsvTest, ParsesAsTheSpecSays) {
   EXPECT_EQ(trailing->rows(), 2u);
   EXPECT_DOUBLE_EQ(*trailing->Num(1, "v"), 4);
   EXPECT_FALSE(CsvTable::Parse("", "x.csv").ok());
+  // Quoted fields as spreadsheets write them (RFC 4180): commas and doubled quotes inside.
+  auto quoted =
+      CsvTable::Parse("id,u,v,note\n\"a\", 1,2,\"left kerb, near \"\"pole\"\"\"\n", "q.csv");
+  ASSERT_TRUE(quoted.ok()) << quoted.status();
+  EXPECT_EQ(*quoted->Str(0, "id"), "a");
+  EXPECT_DOUBLE_EQ(*quoted->Num(0, "v"), 2);
+  EXPECT_EQ(*quoted->Str(0, "note"), "left kerb, near \"pole\"");
+  auto open = CsvTable::Parse("id,u,v\n\"a,1,2\n", "q.csv");
+  ASSERT_FALSE(open.ok());
+  EXPECT_EQ(open.status().message(), "q.csv:2: a quoted field is not closed on its line");
+  // Encodings and line ends the format does not read are named, not misread as short rows.
+  auto utf16 = CsvTable::Parse(std::string("\xFF\xFEi\0d\0,\0u\0\n\0", 12), "q.csv");
+  ASSERT_FALSE(utf16.ok());
+  EXPECT_NE(utf16.status().message().find("q.csv: UTF-16 text"), std::string::npos)
+      << utf16.status();
+  auto cr = CsvTable::Parse("id,u,v\ra,1,2\r", "q.csv");
+  ASSERT_FALSE(cr.ok());
+  EXPECT_NE(cr.status().message().find("carriage return alone"), std::string::npos) << cr.status();
+  auto crlf = CsvTable::Parse("id,u,v\r\na,1,2\r\n", "q.csv");
+  ASSERT_TRUE(crlf.ok()) << crlf.status();
+  EXPECT_DOUBLE_EQ(*crlf->Num(0, "v"), 2);
 }
 
 // locate reads its queries a batch at a time: the batches hold what ReadQueries reads whole, in

@@ -1,10 +1,12 @@
 #include "client/csv.h"
 
+#include <algorithm>
 #include <fstream>
 #include <limits>
 #include <sstream>
 
 #include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
@@ -15,14 +17,39 @@
 namespace roadcalib::client {
 namespace {
 
-std::vector<std::string> SplitLine(absl::string_view line) {
-  std::vector<std::string> out;
-  for (absl::string_view f : absl::StrSplit(line, ',')) {
-    std::string s(absl::StripAsciiWhitespace(f));
-    if (s.size() >= 2 && s.front() == '"' && s.back() == '"') s = s.substr(1, s.size() - 2);
-    out.push_back(std::move(s));
+// Fields as RFC 4180 writes them on one line: a field in double quotes may hold commas, and ""
+// for a quote. False for a quote left open (a quoted field may not span lines here).
+bool SplitLine(absl::string_view line, std::vector<std::string>* out) {
+  out->clear();
+  size_t i = 0;
+  for (;;) {
+    while (i < line.size() && (line[i] == ' ' || line[i] == '\t')) ++i;
+    std::string field;
+    if (i < line.size() && line[i] == '"') {
+      bool closed = false;
+      for (++i; i < line.size(); ++i) {
+        if (line[i] != '"') {
+          field.push_back(line[i]);
+        } else if (i + 1 < line.size() && line[i + 1] == '"') {
+          field.push_back('"');
+          ++i;
+        } else {
+          closed = true;
+          ++i;
+          break;
+        }
+      }
+      if (!closed) return false;
+      while (i < line.size() && line[i] != ',') ++i;  // blanks after the closing quote
+    } else {
+      const size_t comma = std::min(line.find(',', i), line.size());
+      field = std::string(absl::StripAsciiWhitespace(line.substr(i, comma - i)));
+      i = comma;
+    }
+    out->push_back(std::move(field));
+    if (i >= line.size()) return true;
+    ++i;  // the comma
   }
-  return out;
 }
 
 absl::Status RequireColumns(const std::map<std::string, size_t>& index, const std::string& name,
@@ -75,7 +102,21 @@ absl::StatusOr<CsvReader> CsvReader::FromStream(std::unique_ptr<std::istream> in
   r.index_ = std::make_shared<std::map<std::string, size_t>>();
   // The header is the first line that is neither blank nor a comment.
   for (absl::string_view line; r.NextContentLine(&line);) {
-    const std::vector<std::string> fields = SplitLine(line);
+    if (absl::StartsWith(r.raw_, "\xFF\xFE") || absl::StartsWith(r.raw_, "\xFE\xFF")) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(name, ": UTF-16 text; the format reads UTF-8 (save the file as UTF-8)"));
+    }
+    if (absl::StrContains(line, '\r')) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          name,
+          ": lines end in a carriage return alone (an old Mac format); the format reads "
+          "LF or CRLF line ends"));
+    }
+    std::vector<std::string> fields;
+    if (!SplitLine(line, &fields)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(name, ":", r.line_no_, ": a quoted field is not closed on its line"));
+    }
     for (size_t i = 0; i < fields.size(); ++i) {
       const std::string col = absl::AsciiStrToLower(fields[i]);
       // An unnamed column (a spreadsheet's trailing comma on every row) is an extra column, which
@@ -107,7 +148,10 @@ bool CsvReader::NextContentLine(absl::string_view* line) {
 
 absl::StatusOr<bool> CsvReader::Next() {
   for (absl::string_view line; NextContentLine(&line);) {
-    fields_ = SplitLine(line);
+    if (!SplitLine(line, &fields_)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(name_, ":", line_no_, ": a quoted field is not closed on its line"));
+    }
     if (fields_.size() != columns_) {
       return absl::InvalidArgumentError(absl::StrCat(name_, ":", line_no_, ": ", fields_.size(),
                                                      " fields, the header has ", columns_));

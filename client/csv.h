@@ -1,6 +1,7 @@
 #pragma once
 // CSV as the site bundle defines it: a header row, columns in any order, extra columns ignored,
-// lines starting with '#' are comments, '.' is the decimal mark; a leading UTF-8 byte-order mark
+// lines starting with '#' are comments, '.' is the decimal mark, a field in double quotes may hold
+// commas (RFC 4180, on one line); a leading UTF-8 byte-order mark
 // (as spreadsheets write) is skipped. Errors name file, line, column.
 //
 // CsvTable holds a whole file; CsvReader reads one row at a time with the same rules and
@@ -62,7 +63,7 @@ class CsvTable {
 
   size_t rows() const { return rows_.size(); }
   bool Has(const std::string& column) const { return index_->count(column) > 0; }
-  // INVALID_ARGUMENT when the column is missing (naming the file) or empty.
+  // INVALID_ARGUMENT when the column is missing (naming the file); an empty cell is "".
   absl::StatusOr<std::string> Str(size_t row, const std::string& column) const;
   // INVALID_ARGUMENT when missing or not a number; NaN/Inf are returned as parsed (callers and
   // the server decide).
