@@ -370,6 +370,17 @@ absl::StatusOr<CheckedInputs> CheckInputs(const std::vector<ControlPoint>& point
        {CheckGeometry(in.p_lidar, "LiDAR points"), CheckGeometry(in.q_enu, "surveyed points")}) {
     if (!s.ok()) return NameAFarPoint(in.p_lidar, in.q_enu, points, s);
   }
+  // ENU is the tangent plane at its origin: 100 km away its "up" leans 0.9 degrees from the
+  // site's, and a site's origin that far is a typing error (lat and lon swapped, a sign).
+  constexpr double kMaxOriginDistanceM = 100e3;
+  double nearest_m = std::numeric_limits<double>::infinity();
+  for (const Eigen::Vector3d& q : in.q_enu) nearest_m = std::min(nearest_m, q.head<2>().norm());
+  if (nearest_m > kMaxOriginDistanceM) {
+    return absl::InvalidArgumentError(absl::StrFormat(
+        "origin (lat %.6f, lon %.6f): %.0f km from the nearest surveyed point; an ENU origin "
+        "belongs at the site (within %.0f km). Lat and lon swapped, or a sign lost?",
+        in.origin.lat_deg, in.origin.lon_deg, nearest_m / 1e3, kMaxOriginDistanceM / 1e3));
+  }
   return in;
 }
 

@@ -483,6 +483,11 @@ TEST(GeoreferenceTest, RejectsBadInputs) {
   expect_invalid(line, kSite, {}, "collinear");
 
   expect_invalid(good, GeodeticPoint{kNan, 11, 500}, {}, "origin.lat_deg: not finite");
+  // An origin with lat and lon swapped (site.yaml's), thousands of km from the site: its ENU
+  // frame would lean tens of degrees there.
+  expect_invalid(good, GeodeticPoint{kSite.lon_deg, kSite.lat_deg, kSite.alt_m}, {},
+                 "km from the nearest surveyed point; an ENU origin belongs at the site (within "
+                 "100 km). Lat and lon swapped");
   GeoreferenceOptions bad_options;
   bad_options.method = static_cast<GeoreferenceMethod>(9);
   expect_invalid(good, kSite, bad_options, "method:");
