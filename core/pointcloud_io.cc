@@ -40,6 +40,17 @@ bool Finite(const PointXYZI& p) {
          std::isfinite(p.intensity);
 }
 
+// A read point: kept when its position is finite (a non-finite intensity, which some drivers
+// write for a weak return, becomes 0 and is counted), else dropped and counted.
+bool Keep(PointXYZI* p, int64_t* intensity_zeroed) {
+  if (!std::isfinite(p->x) || !std::isfinite(p->y) || !std::isfinite(p->z)) return false;
+  if (!std::isfinite(p->intensity)) {
+    p->intensity = 0;
+    ++*intensity_zeroed;
+  }
+  return true;
+}
+
 // Distinguishes "missing" (NOT_FOUND) and "unreadable" (PERMISSION_DENIED, ...) from a file
 // that opens but does not parse, which PCL reports only as -1.
 absl::Status CheckReadable(const std::string& path) {
@@ -164,7 +175,7 @@ absl::StatusOr<PointCloud> ConvertCloud(const pcl::PCLPointCloud2& cloud, const 
   }
   PointCloud out;
   out.reserve(width * height);
-  int64_t dropped = 0;
+  int64_t dropped = 0, intensity_zeroed = 0;
   for (uint64_t row = 0; row < height; ++row) {
     for (uint64_t col = 0; col < width; ++col) {
       const uint8_t* point = cloud.data.data() + row * cloud.row_step + col * cloud.point_step;
@@ -173,7 +184,7 @@ absl::StatusOr<PointCloud> ConvertCloud(const pcl::PCLPointCloud2& cloud, const 
       p.y = xyz[1].Read(point);
       p.z = xyz[2].Read(point);
       p.intensity = intensity->has_value() ? (*intensity)->Read(point) : 0.0f;
-      if (Finite(p)) {
+      if (Keep(&p, &intensity_zeroed)) {
         out.push_back(p);
       } else {
         ++dropped;
@@ -183,6 +194,7 @@ absl::StatusOr<PointCloud> ConvertCloud(const pcl::PCLPointCloud2& cloud, const 
   if (stats != nullptr) {
     stats->points_read = static_cast<int64_t>(width * height);
     stats->non_finite_dropped = dropped;
+    stats->non_finite_intensity_zeroed = intensity_zeroed;
     stats->has_intensity = intensity->has_value();
   }
   return out;
@@ -420,14 +432,16 @@ absl::StatusOr<PointCloud> ReadXyzi(const std::string& path, ReadCloudStats* sta
   const size_t n = bytes.size() / kXyziBytes;
   PointCloud out;
   out.reserve(n);
+  int64_t intensity_zeroed = 0;
   for (size_t i = 0; i < n; ++i) {
     PointXYZI p;
     std::memcpy(&p, bytes.data() + i * kXyziBytes, kXyziBytes);
-    if (Finite(p)) out.push_back(p);
+    if (Keep(&p, &intensity_zeroed)) out.push_back(p);
   }
   if (stats != nullptr) {
     stats->points_read = static_cast<int64_t>(n);
     stats->non_finite_dropped = static_cast<int64_t>(n - out.size());
+    stats->non_finite_intensity_zeroed = intensity_zeroed;
     stats->has_intensity = true;
   }
   return out;

@@ -2,8 +2,8 @@
 // Reading and writing LiDAR scans: PCD 0.7 (ascii, binary, binary_compressed; fields x y z and
 // optional intensity) through PCL, and the raw little-endian float32 x,y,z,intensity `.xyzi`
 // format. Also the packed float32 x,y,z,intensity byte layout used on the wire.
-// Points are returned as stored (the sensor's frame, metres); non-finite points are dropped and
-// counted, never silently kept.
+// Points are returned as stored (the sensor's frame, metres); points with a non-finite position
+// are dropped and counted, never silently kept.
 #include <string>
 
 #include "absl/status/status.h"
@@ -14,7 +14,8 @@ namespace roadcalib {
 
 struct ReadCloudStats {
   int64_t points_read = 0;         // points in the file, including the dropped ones
-  int64_t non_finite_dropped = 0;  // points with a non-finite x, y, z or intensity
+  int64_t non_finite_dropped = 0;  // points with a non-finite x, y or z
+  int64_t non_finite_intensity_zeroed = 0;  // kept points whose intensity was not finite: now 0
   bool has_intensity = false;      // false: intensities are 0
 };
 
@@ -22,7 +23,8 @@ struct ReadCloudStats {
 // INVALID_ARGUMENT when it lacks x, y or z, or is binary_compressed with padding fields ('_':
 // PCL misreads those, and its own writer never makes them). PCD fields may have any PCD numeric
 // type (they are converted to float); an `intensity` field is optional and other fields are
-// ignored. A point is dropped (and counted) when x, y, z or intensity is not finite. PCL's ASCII
+// ignored. A point is dropped (and counted) when x, y or z is not finite; a non-finite intensity
+// alone is read as 0 (and counted). PCL's ASCII
 // parser reads an unparsable number as 0 rather than failing; that is not detected.
 absl::StatusOr<PointCloud> ReadPcd(const std::string& path, ReadCloudStats* stats = nullptr);
 absl::StatusOr<PointCloud> ReadXyzi(const std::string& path, ReadCloudStats* stats = nullptr);

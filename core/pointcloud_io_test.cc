@@ -344,15 +344,19 @@ TEST(XyziTest, UnpackRejectsBadSizesAndNonFinitePoints) {
 }
 
 TEST_F(PointCloudIoTest, ReadXyziDropsNonFiniteAndRejectsPartialPoints) {
-  const PointCloud in = {{1, 2, 3, 4}, {kNanF, 0, 0, 0}, {-5.5f, 6.25f, -7, 0}};
+  // A point whose intensity alone is NaN keeps its position (intensity 0, counted).
+  const PointCloud in = {{1, 2, 3, 4}, {kNanF, 0, 0, 0}, {-5.5f, 6.25f, -7, 0}, {8, 9, 10, kNanF}};
   Spit(Path("c.xyzi"), PackXyzi(in));
   ReadCloudStats stats;
   absl::StatusOr<PointCloud> cloud = ReadCloud(Path("c.xyzi"), &stats);
   ASSERT_TRUE(cloud.ok()) << cloud.status();
-  ASSERT_EQ(cloud->size(), 2u);
-  EXPECT_EQ(stats.points_read, 3);
+  ASSERT_EQ(cloud->size(), 3u);
+  EXPECT_EQ(stats.points_read, 4);
   EXPECT_EQ(stats.non_finite_dropped, 1);
+  EXPECT_EQ(stats.non_finite_intensity_zeroed, 1);
   EXPECT_EQ((*cloud)[1].y, 6.25f);
+  EXPECT_EQ((*cloud)[2].z, 10.0f);
+  EXPECT_EQ((*cloud)[2].intensity, 0.0f);
   Spit(Path("partial.xyzi"), PackXyzi(in).substr(0, 40));
   absl::StatusOr<PointCloud> partial = ReadXyzi(Path("partial.xyzi"));
   EXPECT_EQ(partial.status().code(), absl::StatusCode::kDataLoss);
