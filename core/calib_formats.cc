@@ -211,7 +211,7 @@ absl::Status CheckIntrinsics(const CameraIntrinsics& in, const std::string& wher
 // The image size the options impose (image_bytes, else image_width_px x image_height_px), or 0x0.
 absl::StatusOr<ImageSize> RequiredImageSize(const ImportOptions& options, std::string* name) {
   ImageSize size;
-  *name = "ImportOptions::image_width_px x image_height_px";
+  *name = "the given image size (--width x --height)";
   if (!options.image_bytes.empty()) {
     *name = options.image_name.empty() ? std::string("the image") : options.image_name;
     absl::StatusOr<ImageSize> decoded = DecodeImageSize(options.image_bytes, *name);
@@ -219,9 +219,9 @@ absl::StatusOr<ImageSize> RequiredImageSize(const ImportOptions& options, std::s
     size = *decoded;
     if (options.image_width_px > 0 &&
         (options.image_width_px != size.width_px || options.image_height_px != size.height_px)) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          "ImportOptions::image_width_px x image_height_px = ", options.image_width_px, "x",
-          options.image_height_px, " but ", *name, " is ", size.width_px, "x", size.height_px));
+      return absl::InvalidArgumentError(absl::StrCat("--width x --height ", options.image_width_px,
+                                                     "x", options.image_height_px, " but ", *name,
+                                                     " is ", size.width_px, "x", size.height_px));
     }
   } else if (options.image_width_px > 0) {
     size = ImageSize{options.image_width_px, options.image_height_px};
@@ -773,10 +773,10 @@ absl::StatusOr<CameraCalibration> ImportKitti(const std::string& path,
   absl::StatusOr<ImageSize> size = RequiredImageSize(options, &size_name);
   if (!size.ok()) return size.status();
   if (size->width_px == 0) {
-    return absl::InvalidArgumentError(
-        absl::StrCat(path,
-                     ": KITTI calib.txt carries no image size: set ImportOptions::image_bytes or "
-                     "image_width_px and image_height_px"));
+    return absl::InvalidArgumentError(absl::StrCat(
+        path,
+        ": KITTI calib.txt carries no image size: give the camera's image (--image) or "
+        "its size (--width and --height)"));
   }
   out.intrinsics.image_width_px = size->width_px;
   out.intrinsics.image_height_px = size->height_px;
@@ -1184,10 +1184,10 @@ absl::StatusOr<CameraCalibration> ImportTum(const std::vector<std::string>& path
       }
     }
     if (!into_camera.count(camera)) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          lidar_path, ": no projection_matrix_into_<camera> for camera \"",
-          camera.empty() ? camera_stem : camera, "\"; set ImportOptions::camera_name to one of ",
-          choices.empty() ? std::string("(none)") : Quoted(choices)));
+      return absl::InvalidArgumentError(
+          absl::StrCat(lidar_path, ": no projection_matrix_into_<camera> for camera \"",
+                       camera.empty() ? camera_stem : camera, "\"; give --camera_name, one of ",
+                       choices.empty() ? std::string("(none)") : Quoted(choices)));
     }
     lidar = options.lidar_name.empty() ? Stem(lidar_path) : options.lidar_name;
     second = into_camera[camera];
@@ -1226,9 +1226,8 @@ absl::StatusOr<CameraCalibration> ImportTum(const std::vector<std::string>& path
     if (options.tumtraf_camera == TumProjectionCamera::kFromProjection) {
       return absl::InvalidArgumentError(
           absl::StrCat(path,
-                       ": --tumtraf_camera projection (ImportOptions::tumtraf_camera = "
-                       "kFromProjection) needs a LiDAR -> camera projection; the file(s) hold "
-                       "none"));
+                       ": --tumtraf_camera projection needs a LiDAR -> camera projection; the "
+                       "file(s) hold none"));
     }
     return out;
   }
@@ -1263,8 +1262,7 @@ absl::StatusOr<CameraCalibration> ImportTum(const std::vector<std::string>& path
           rq->K(0, 0), ", fy ", rq->K(1, 1), ", cx ", rq->K(0, 2), ", cy ", rq->K(1, 2),
           " against ", out.intrinsics.K(0, 0), ", ", out.intrinsics.K(1, 1), ", ",
           out.intrinsics.K(0, 2), ", ", out.intrinsics.K(1, 2),
-          "; --tumtraf_camera projection (ImportOptions::tumtraf_camera = kFromProjection) "
-          "imports P's own pinhole camera"));
+          "; --tumtraf_camera projection imports P's own pinhole camera"));
     }
     t.linear() = NearestRotation(r);
     t.translation() = m.col(3) / s;
@@ -1372,9 +1370,9 @@ absl::Status ImportOptions::Validate() const {
                      max_projection_error_px));
   }
   if (image_width_px < 0 || image_height_px < 0 || (image_width_px > 0) != (image_height_px > 0)) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "ImportOptions::image_width_px x image_height_px: both positive or both 0, got ",
-        image_width_px, "x", image_height_px));
+    return absl::InvalidArgumentError(
+        absl::StrCat("--width and --height: both positive or both unset, got ", image_width_px, "x",
+                     image_height_px));
   }
   if (tumtraf_camera != TumProjectionCamera::kCameraFile &&
       tumtraf_camera != TumProjectionCamera::kFromProjection) {

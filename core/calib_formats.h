@@ -84,6 +84,8 @@ enum class TumProjectionCamera {
   kFromProjection,
 };
 
+// Its messages name the `roadcalib import`/`convert` flags that set each field (--image,
+// --width/--height, --camera_name, --tumtraf_camera), the tool most users meet them through.
 struct ImportOptions {
   // Encoded bytes of an image from this camera (PNG/JPEG); when set, the file's image size must
   // match it (and it gives the size to formats that carry none: KITTI).

@@ -467,7 +467,7 @@ TEST(CalibFormatsTest, RealTumS110ProjectionsWereNotMadeWithTheFilesCameraMatrix
   EXPECT_TRUE(Contains(s, "projection_from_s110_lidar_ouster_south")) << s;
   // What to set, for the CLI's users and for library callers.
   EXPECT_TRUE(Contains(s, "--tumtraf_camera projection")) << s;
-  EXPECT_TRUE(Contains(s, "ImportOptions::tumtraf_camera = kFromProjection")) << s;
+  EXPECT_TRUE(Contains(s, "--tumtraf_camera projection imports P's own pinhole camera")) << s;
   const double reported = FigureAfter(s, "||R^T R - I|| = ");
   const double expected =
       ScaledOrthonormality(TumMatrix(Tum(kSouth1), "intrinsic_camera_matrix"),
