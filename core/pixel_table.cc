@@ -64,11 +64,21 @@ size_t FineBlockBytes(int stride) {
 
 // fn(j) for every j in [0, n), rows split among up to `threads` threads (the exact locator is
 // thread-safe). Falls back to one thread if none can be started.
-void ForEachRow(int n, int threads, const std::function<void(int)>& fn) {
+// fn(j) for every j in [0, n), on `threads` threads; once `cancelled` (polled before each row)
+// says so, the rows not yet taken are skipped and false is returned.
+bool ForEachRow(int n, int threads, const std::function<bool()>& cancelled,
+                const std::function<void(int)>& fn) {
   threads = std::clamp(threads, 1, std::max(1, n));
   std::atomic<int> next{0};
+  std::atomic<bool> stop{false};
   auto work = [&] {
-    for (int j = next++; j < n; j = next++) fn(j);
+    for (int j = next++; j < n && !stop; j = next++) {
+      if (cancelled && cancelled()) {
+        stop = true;
+        break;
+      }
+      fn(j);
+    }
   };
   std::vector<std::thread> pool;
   try {
@@ -78,6 +88,7 @@ void ForEachRow(int n, int threads, const std::function<void(int)>& fn) {
   }
   work();
   for (std::thread& t : pool) t.join();
+  return !stop;
 }
 
 Node ToNode(const PixelLocation& loc) {
@@ -219,12 +230,15 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
       options.threads > 0
           ? options.threads
           : std::min(8, std::max(1, static_cast<int>(std::thread::hardware_concurrency())));
-  ForEachRow(ny, threads, [&](int j) {
-    for (int i = 0; i < nx; ++i) {
-      nodes[static_cast<size_t>(j) * nx + i] = ToNode(
-          exact.Locate(Eigen::Vector2d(static_cast<double>(i) * s, static_cast<double>(j) * s)));
-    }
-  });
+  const absl::Status cancelled = absl::CancelledError("TrainMapper: cancelled");
+  if (!ForEachRow(ny, threads, options.cancelled, [&](int j) {
+        for (int i = 0; i < nx; ++i) {
+          nodes[static_cast<size_t>(j) * nx + i] = ToNode(exact.Locate(
+              Eigen::Vector2d(static_cast<double>(i) * s, static_cast<double>(j) * s)));
+        }
+      })) {
+    return cancelled;
+  }
   // Checks: each horizontal edge's midpoint, each vertical edge's, each cell's centre.
   const double bound = options.max_interpolation_error_m;
   auto agrees = [&](const Node* a, const Node* b, const Node* c, const Node* d, double fx,
@@ -251,25 +265,29 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
   auto ok_node = [&](const Node* n) {
     return n->status == static_cast<uint8_t>(LocateStatus::kOk);
   };
-  ForEachRow(ny, threads, [&](int j) {
-    for (int i = 0; i + 1 < nx; ++i) {
-      const Node* a = nodes + static_cast<size_t>(j) * nx + i;
-      if (!ok_node(a) || !ok_node(a + 1) || a->hole != a[1].hole) continue;
-      const size_t k = static_cast<size_t>(j) * cells_x + i;
-      h_ok[k] = agrees(a, a + 1, a, a + 1, 0.5, 0, Eigen::Vector2d((i + 0.5) * s, j * s), &h_err[k],
-                       &h_sigma[k]);
-    }
-  });
-  ForEachRow(ny - 1, threads, [&](int j) {
-    for (int i = 0; i < nx; ++i) {
-      const Node* a = nodes + static_cast<size_t>(j) * nx + i;
-      const Node* b = a + nx;
-      if (!ok_node(a) || !ok_node(b) || a->hole != b->hole) continue;
-      const size_t k = static_cast<size_t>(j) * nx + i;
-      v_ok[k] =
-          agrees(a, a, b, b, 0, 0.5, Eigen::Vector2d(i * s, (j + 0.5) * s), &v_err[k], &v_sigma[k]);
-    }
-  });
+  if (!ForEachRow(ny, threads, options.cancelled, [&](int j) {
+        for (int i = 0; i + 1 < nx; ++i) {
+          const Node* a = nodes + static_cast<size_t>(j) * nx + i;
+          if (!ok_node(a) || !ok_node(a + 1) || a->hole != a[1].hole) continue;
+          const size_t k = static_cast<size_t>(j) * cells_x + i;
+          h_ok[k] = agrees(a, a + 1, a, a + 1, 0.5, 0, Eigen::Vector2d((i + 0.5) * s, j * s),
+                           &h_err[k], &h_sigma[k]);
+        }
+      })) {
+    return cancelled;
+  }
+  if (!ForEachRow(ny - 1, threads, options.cancelled, [&](int j) {
+        for (int i = 0; i < nx; ++i) {
+          const Node* a = nodes + static_cast<size_t>(j) * nx + i;
+          const Node* b = a + nx;
+          if (!ok_node(a) || !ok_node(b) || a->hole != b->hole) continue;
+          const size_t k = static_cast<size_t>(j) * nx + i;
+          v_ok[k] = agrees(a, a, b, b, 0, 0.5, Eigen::Vector2d(i * s, (j + 0.5) * s), &v_err[k],
+                           &v_sigma[k]);
+        }
+      })) {
+    return cancelled;
+  }
   auto node_sigma = [](const Node& n) {
     return std::sqrt(static_cast<double>(n.cov[0]) + n.cov[3] + n.cov[5]);
   };
@@ -410,23 +428,26 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
   std::vector<double> row_worst(cells_y, 0);
   std::vector<std::string> row_blocks(cells_y);
   std::vector<uint32_t> cell_flag(cells_x * cells_y, 0);
-  ForEachRow(static_cast<int>(cells_y), threads, [&](int row) {
-    const size_t j = static_cast<size_t>(row);
-    std::vector<double> sigma_scratch;
-    std::vector<Node> fine_scratch;
-    for (size_t i = 0; i < cells_x; ++i) {
-      double worst = 0;
-      if (coarse_cell(i, j, sigma_scratch, &worst)) {
-        cell_flag[j * cells_x + i] = 1;
-        ++row_interpolated[j];
-        row_worst[j] = std::max(row_worst[j], worst);
-      } else if (s > 1 && options.fine_blocks &&
-                 fine_block(i, j, fine_scratch, &row_blocks[j], &row_subcells[j], &row_worst[j])) {
-        // Numbered within the row for now; offset by the rows above below.
-        cell_flag[j * cells_x + i] = static_cast<uint32_t>(2 + row_fine[j]++);
-      }
-    }
-  });
+  if (!ForEachRow(static_cast<int>(cells_y), threads, options.cancelled, [&](int row) {
+        const size_t j = static_cast<size_t>(row);
+        std::vector<double> sigma_scratch;
+        std::vector<Node> fine_scratch;
+        for (size_t i = 0; i < cells_x; ++i) {
+          double worst = 0;
+          if (coarse_cell(i, j, sigma_scratch, &worst)) {
+            cell_flag[j * cells_x + i] = 1;
+            ++row_interpolated[j];
+            row_worst[j] = std::max(row_worst[j], worst);
+          } else if (s > 1 && options.fine_blocks &&
+                     fine_block(i, j, fine_scratch, &row_blocks[j], &row_subcells[j],
+                                &row_worst[j])) {
+            // Numbered within the row for now; offset by the rows above below.
+            cell_flag[j * cells_x + i] = static_cast<uint32_t>(2 + row_fine[j]++);
+          }
+        }
+      })) {
+    return cancelled;
+  }
   int64_t fine_blocks = 0, subcells = 0;
   for (size_t j = 0; j < cells_y; ++j) {
     for (size_t i = 0; i < cells_x; ++i) {

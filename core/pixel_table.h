@@ -27,6 +27,7 @@
 // loads. The table does not copy the bytes: the caller keeps them alive (e.g. an mmap of the
 // registry's blob).
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <string>
 
@@ -49,6 +50,9 @@ struct PixelTableOptions {
   bool fine_blocks = true;
   // Threads sampling the exact locator (it is thread-safe); 0: one per core, at most 8.
   int threads = 0;
+  // Polled before each row of nodes or cells (from the sampling threads): true stops the build
+  // with CANCELLED.
+  std::function<bool()> cancelled;
 };
 absl::Status ValidatePixelTableOptions(const PixelTableOptions& options);
 

@@ -4,6 +4,7 @@
 #include <unistd.h>
 #include <yaml-cpp/yaml.h>
 
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <cstdlib>
@@ -181,6 +182,14 @@ TEST(PixelTableTest, HoldsItsBoundOnAFittedRoadAtEveryWholePixel) {
   absl::StatusOr<std::string> one_thread = BuildPixelTable(**exact, w, h, options);
   ASSERT_TRUE(one_thread.ok()) << one_thread.status();
   EXPECT_TRUE(*bytes == *one_thread);
+  // A build whose caller gave up stops within a row, on any pass (here: after 100 rows).
+  std::atomic<int> polls{0};
+  options.threads = 0;
+  options.cancelled = [&polls] { return ++polls > 100; };
+  absl::StatusOr<std::string> given_up = BuildPixelTable(**exact, w, h, options);
+  EXPECT_EQ(given_up.status().code(), absl::StatusCode::kCancelled) << given_up.status();
+  EXPECT_LT(polls.load(), 120);
+  options.cancelled = nullptr;
   auto keep = std::make_shared<std::string>(std::move(*bytes));
   auto table = CreateTableLocator(keep, reinterpret_cast<const uint8_t*>(keep->data()),
                                   keep->size(), *PixelLocator::Create(*model), w, h);

@@ -45,6 +45,16 @@ std::function<bool()> CancelCheck() {
   return [ctx] { return ctx->IsCancelled(); };
 }
 
+// Before a step publishes: a call its client gave up on (deadline, hang-up, the end of a drain)
+// publishes nothing, since `roadcalib calibrate` has rolled back or will re-run it by then.
+absl::Status StillWanted(const char* rpc) {
+  if (current_ctx != nullptr && current_ctx->IsCancelled()) {
+    return absl::CancelledError(
+        absl::StrCat(rpc, ": cancelled before it published (nothing was published)"));
+  }
+  return absl::OkStatus();
+}
+
 // What the client of a cancelled call was told: DEADLINE_EXCEEDED once its deadline passed,
 // CANCELLED otherwise (it hung up, or the server is draining). gRPC does not say which; the
 // deadline it reports is converted from another clock and can read a few milliseconds late, so
@@ -762,6 +772,7 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
   (*m->mutable_metrics())["fy_std_px"] = result->fy_std_px;
   (*m->mutable_metrics())["views_used"] = static_cast<double>(result->used_views.size());
   (*m->mutable_metrics())["views_skipped"] = static_cast<double>(result->skipped_views.size());
+  if (absl::Status s = StillWanted("CalibrateIntrinsics"); !s.ok()) return s;
   absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
       req.site_id(), v1::ARTIFACT_KIND_INTRINSICS, req.camera_id(), std::move(art));
   if (!meta.ok()) return meta.status();
@@ -906,6 +917,7 @@ absl::Status CalibrationService::DoSolveExtrinsics(const v1::SolveExtrinsicsRequ
   (*m->mutable_metrics())["points"] = static_cast<double>(cones->size());
   (*m->mutable_metrics())["rotation_sigma_deg"] = r->rotation_sigma_deg;
   *m->add_derived_from() = intr_art->metadata().ref();
+  if (absl::Status s = StillWanted("SolveExtrinsics"); !s.ok()) return s;
   absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
       req.site_id(), v1::ARTIFACT_KIND_EXTRINSICS, req.camera_id(), std::move(art));
   if (!meta.ok()) return meta.status();
@@ -1017,6 +1029,7 @@ absl::Status CalibrationService::DoGeoreference(const v1::GeoreferenceRequest& r
   (*m->mutable_metrics())["rms_vertical_m"] = r->rms_vertical_m;
   (*m->mutable_metrics())["max_horizontal_m"] = r->max_horizontal_m;
   (*m->mutable_metrics())["control_points"] = static_cast<double>(points->size());
+  if (absl::Status s = StillWanted("Georeference"); !s.ok()) return s;
   absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
       req.site_id(), v1::ARTIFACT_KIND_GEOREFERENCE, req.lidar_id(), std::move(art));
   if (!meta.ok()) return meta.status();
@@ -1113,6 +1126,7 @@ absl::Status CalibrationService::DoFitRoad(const v1::FitRoadRequest& req,
   (*m->mutable_metrics())["regions"] = static_cast<double>(model->regions.size());
   (*m->mutable_metrics())["quadric_regions"] = quadrics;
   (*m->mutable_metrics())["coverage"] = model->coverage;
+  if (absl::Status s = StillWanted("FitRoad"); !s.ok()) return s;
   absl::StatusOr<v1::ArtifactMetadata> meta = registry_->Publish(
       req.site_id(), v1::ARTIFACT_KIND_ROAD_MODEL, req.lidar_id(), std::move(art));
   if (!meta.ok()) return meta.status();
@@ -1204,6 +1218,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
     if (o.pixel_table_stride_px() != 0)
       table_opts.stride_px = static_cast<int>(o.pixel_table_stride_px());
     table_opts.fine_blocks = !o.pixel_table_cells_only();
+    table_opts.cancelled = CancelCheck();
     if (absl::Status s = ValidatePixelTableOptions(table_opts); !s.ok()) return OptionsError(s);
     absl::StatusOr<std::unique_ptr<PixelLocator>> exact = PixelLocator::Create(*model);
     if (!exact.ok()) return exact.status();
@@ -1212,6 +1227,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
         **exact, intr->image_width_px, intr->image_height_px, table_opts, &table_report);
     if (!table.ok()) return table.status();
     table_bytes = *std::move(table);
+    if (absl::Status s = StillWanted("TrainMapper"); !s.ok()) return s;
     absl::StatusOr<std::string> sha = registry_->PutBlob(req.site_id(), table_bytes);
     if (!sha.ok()) return sha.status();
     stored->set_pixel_table_sha256(*sha);
@@ -1252,6 +1268,7 @@ absl::Status CalibrationService::DoTrainMapper(const v1::TrainMapperRequest& req
   *m->add_derived_from() = intr_art->metadata().ref();
   *m->add_derived_from() = ext_art->metadata().ref();
   *m->add_derived_from() = road_art->metadata().ref();
+  if (absl::Status s = StillWanted("TrainMapper"); !s.ok()) return s;
   absl::StatusOr<v1::ArtifactMetadata> meta =
       registry_->Publish(req.site_id(), v1::ARTIFACT_KIND_MAPPER, req.camera_id(), std::move(art));
   if (!meta.ok()) return meta.status();

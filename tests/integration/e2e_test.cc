@@ -1027,6 +1027,66 @@ TEST_F(EndToEndTest, ProjectionColumnsAnswerWhatTheMessagesDo) {
             static_cast<int>(v1::PROJECTION_STATUS_BEYOND_HORIZON));
 }
 
+// A TrainMapper whose client gave up (its deadline passed while the pixel table was being
+// built) stops, and publishes neither table nor mapper: `roadcalib calibrate` has rolled the site
+// back by then, and a late mapper would become current over the older inputs.
+TEST_F(EndToEndTest, ATrainMapperItsClientGaveUpOnPublishesNothing) {
+  client::ClientOptions o;
+  o.target = server_->address();
+  o.calibrate_deadline_s = 0.3;  // the table alone takes seconds
+  auto connected = Client::Connect(o);
+  ASSERT_TRUE(connected.ok());
+  std::unique_ptr<Client> c = std::move(*connected);
+  ASSERT_TRUE(c->WaitForReady(10).ok());
+  v1::ListVersionsRequest lv;
+  lv.set_site_id("e2e-site");
+  lv.set_kind(v1::ARTIFACT_KIND_MAPPER);
+  lv.set_sensor_id("cam-1");
+  auto before = c->ListVersions(lv);
+  ASSERT_TRUE(before.ok()) << before.status()
+                           << " (CalibratesTheBundleAndLocatesAgainstGroundTruth made the site)";
+  const size_t blobs_before = [] {
+    size_t n = 0;
+    for (const auto& e :
+         fs::recursive_directory_iterator(fs::path(*dir_) / "registry/sites/e2e-site")) {
+      n += e.is_regular_file() && e.path().parent_path().filename() == "blobs";
+    }
+    return n;
+  }();
+  const size_t log_before = server_->log().size();
+  v1::TrainMapperRequest train;
+  train.set_site_id("e2e-site");
+  train.set_camera_id("cam-1");
+  auto trained = c->TrainMapper(train);
+  ASSERT_EQ(trained.status().code(), absl::StatusCode::kDeadlineExceeded) << trained.status();
+  // The server's own line for the call says it stopped; wait for it (the table's rows poll).
+  std::string line;
+  for (int i = 0; i < 300 && line.empty(); ++i) {
+    const std::string log = server_->log().substr(log_before);
+    for (absl::string_view l : absl::StrSplit(log, '\n')) {
+      if (absl::StrContains(l, "\"rpc\":\"TrainMapper\"")) line = std::string(l);
+    }
+    if (line.empty()) std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  }
+  ASSERT_FALSE(line.empty()) << server_->log().substr(log_before);
+  EXPECT_TRUE(absl::StrContains(line, "\"code\":\"DEADLINE_EXCEEDED\"")) << line;
+  EXPECT_FALSE(absl::StrContains(line, "stays published")) << line;
+  EXPECT_LT(std::stod(std::string(line.substr(line.find("\"duration_ms\":") + 14))), 5000) << line;
+  client::ClientOptions patient;
+  patient.target = server_->address();
+  auto reader = Client::Connect(patient);
+  ASSERT_TRUE(reader.ok());
+  auto after = (*reader)->ListVersions(lv);
+  ASSERT_TRUE(after.ok()) << after.status();
+  EXPECT_EQ(after->versions_size(), before->versions_size());
+  size_t blobs_after = 0;
+  for (const auto& e :
+       fs::recursive_directory_iterator(fs::path(*dir_) / "registry/sites/e2e-site")) {
+    blobs_after += e.is_regular_file() && e.path().parent_path().filename() == "blobs";
+  }
+  EXPECT_EQ(blobs_after, blobs_before);
+}
+
 TEST_F(EndToEndTest, CliNamesTheMissingFile) {
   const std::string copy = *dir_ + "/broken";
   fs::copy(*dir_ + "/bundle", copy, fs::copy_options::recursive);
