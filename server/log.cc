@@ -51,7 +51,7 @@ void LogRpc(const RpcLogEntry& e) {
   std::string line = absl::StrFormat(
       "{\"ts\":\"%s\",\"level\":\"%s\",\"event\":\"rpc\",\"request_id\":\"%s\",\"rpc\":\"%s\","
       "\"site\":\"%s\",\"code\":\"%s\",\"duration_ms\":%.3f,\"peer\":\"%s\"",
-      Timestamp(), e.code == 0 ? "info" : "warn", JsonEscape(e.request_id), JsonEscape(e.rpc),
+      Timestamp(), e.code == 0 ? "info" : "warning", JsonEscape(e.request_id), JsonEscape(e.rpc),
       JsonEscape(e.site_id), StatusCodeName(e.code), e.duration_ms, JsonEscape(e.peer));
   if (!e.principal.empty()) {
     absl::StrAppend(&line, ",\"principal\":\"", JsonEscape(e.principal), "\"");

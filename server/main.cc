@@ -3,6 +3,7 @@
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <signal.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -10,6 +11,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstdlib>
+#include <cstring>
 #include <fstream>
 #include <sstream>
 #include <thread>
@@ -24,7 +26,9 @@
 #include "absl/status/status.h"
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "absl/synchronization/mutex.h"
 #include "core/extrinsics.h"
 #include "core/georeference.h"
@@ -219,6 +223,29 @@ std::string UnexpectedArgumentsMessage(int argc, char** argv, const std::vector<
 
 }  // namespace
 
+// --listen's HOST:PORT (a bracketed IPv6 host, or gRPC's unix:PATH): gRPC itself reads a port past
+// 65535 modulo 65536 and a missing one as 443, serving somewhere no client looks.
+absl::Status CheckListenAddress(const std::string& listen) {
+  if (absl::StartsWith(listen, "unix:") || absl::StartsWith(listen, "unix-abstract:")) {
+    return absl::OkStatus();
+  }
+  const size_t colon = listen.rfind(':');
+  const std::string host = colon == std::string::npos ? listen : listen.substr(0, colon);
+  const std::string port = colon == std::string::npos ? "" : listen.substr(colon + 1);
+  int value = -1;
+  if (port.empty() || !std::all_of(port.begin(), port.end(), absl::ascii_isdigit) ||
+      !absl::SimpleAtoi(port, &value) || value > 65535) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "--listen: '", listen, "' is not HOST:PORT with a port in 0..65535 (0: any free port)"));
+  }
+  if (host.empty() || (absl::StrContains(host, ':') && host.front() != '[')) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--listen: '", listen,
+                     "': the host is missing or an unbracketed IPv6 address ([::1]:PORT)"));
+  }
+  return absl::OkStatus();
+}
+
 int main(int argc, char** argv) {
   using roadcalib::server::LogEvent;
   // Debian's abseil checks every absl::Mutex acquisition (gRPC's locks included) for lock-order
@@ -259,6 +286,13 @@ int main(int argc, char** argv) {
     return 2;
   }
 
+  // A file-size limit (ulimit -f) would kill the process at the write that crosses it; ignored,
+  // the write fails with EFBIG and the call with RESOURCE_EXHAUSTED, as on a full disk.
+  ::signal(SIGXFSZ, SIG_IGN);
+  if (absl::Status s = CheckListenAddress(absl::GetFlag(FLAGS_listen)); !s.ok()) {
+    LogEvent("error", std::string(s.message()));
+    return 2;
+  }
   const std::string registry_dir = absl::GetFlag(FLAGS_registry);
   if (registry_dir.empty()) {
     LogEvent("error", "--registry (or ROADCALIB_REGISTRY) is required");
@@ -294,7 +328,14 @@ int main(int argc, char** argv) {
         std::pair{&FLAGS_max_images_per_request, &options.max_images_per_request},
         std::pair{&FLAGS_max_correspondences_per_request,
                   &options.max_correspondences_per_request}}) {
-    *field = static_cast<size_t>(std::max<int64_t>(0, absl::GetFlag(*flag)));
+    // Every count is at least 1 (a negative one would wrap), named by its flag.
+    const int64_t value = absl::GetFlag(*flag);
+    if (value < 1) {
+      LogEvent("error", absl::StrCat("--", absl::GetFlagReflectionHandle(*flag).Name(),
+                                     " must be >= 1, got ", value));
+      return 2;
+    }
+    *field = static_cast<size_t>(value);
   }
   if (const std::string tf = absl::GetFlag(FLAGS_tokens_file); !tf.empty()) {
     absl::StatusOr<std::shared_ptr<const roadcalib::server::TokenTable>> tokens =
@@ -403,9 +444,16 @@ int main(int argc, char** argv) {
   ::sigaction(SIGINT, &sa, nullptr);
 
   if (const std::string pf = absl::GetFlag(FLAGS_port_file); !pf.empty()) {
+    // A supervisor waits for this file: one that cannot be written is a failed start.
     const std::string tmp = pf + ".tmp";
-    std::ofstream(tmp) << port << "\n";
-    std::rename(tmp.c_str(), pf.c_str());
+    std::ofstream out(tmp);
+    out << port << "\n";
+    out.close();
+    if (!out || std::rename(tmp.c_str(), pf.c_str()) != 0) {
+      LogEvent("error", absl::StrCat("--port_file: cannot write ", pf, ": ", std::strerror(errno)));
+      server->Shutdown();
+      return 1;
+    }
   }
   LogEvent("info",
            absl::StrCat("serving on ", absl::GetFlag(FLAGS_listen), " (port ", port, "), registry ",
@@ -414,6 +462,27 @@ int main(int argc, char** argv) {
                         : client_ca_file.empty() ? "on"
                                                  : "on with client certificates (mTLS)",
                         ", tokens ", options.tokens != nullptr ? "required" : "off"));
+  // Setups that work but that an operator should hear of at start, not at the first write.
+  if (::access(registry_dir.c_str(), W_OK) != 0) {
+    LogEvent("warning", absl::StrCat("registry ", registry_dir,
+                                     " is not writable by this process (", std::strerror(errno),
+                                     "): reads and locates serve, every call that publishes "
+                                     "fails UNAVAILABLE"));
+  }
+  if (options.tokens != nullptr && cert_file.empty()) {
+    LogEvent("warning",
+             "tokens are required but TLS is off: they cross the network in plaintext (give "
+             "--tls_cert_file and --tls_key_file, or keep the listener on a private network)");
+  }
+  if (const std::string tf = absl::GetFlag(FLAGS_tokens_file); !tf.empty()) {
+    struct stat st;
+    // Group access is how a pod's fsGroup reads its secret (deploy/: 0440); others' is a leak.
+    if (::stat(tf.c_str(), &st) == 0 && (st.st_mode & S_IRWXO) != 0) {
+      LogEvent("warning", absl::StrFormat("--tokens_file %s is open to every user (mode %04o): "
+                                          "chmod o-rwx it",
+                                          tf, st.st_mode & 07777));
+    }
+  }
 
   char c;
   while (::read(g_signal_pipe[0], &c, 1) < 0 && errno == EINTR) {
@@ -438,7 +507,7 @@ int main(int argc, char** argv) {
     char c2;
     std::this_thread::sleep_for(
         std::chrono::milliseconds(static_cast<int64_t>(drain * 1000) + 2000));
-    LogEvent("warn", "drain deadline passed with steps still running: exiting");
+    LogEvent("warning", "drain deadline passed with steps still running: exiting");
     (void)c2;
     std::_Exit(3);
   }).detach();
@@ -446,7 +515,7 @@ int main(int argc, char** argv) {
     char c2;
     while (::read(g_signal_pipe[0], &c2, 1) < 0 && errno == EINTR) {
     }
-    LogEvent("warn", "second signal: exiting without waiting for running steps");
+    LogEvent("warning", "second signal: exiting without waiting for running steps");
     std::_Exit(3);
   }).detach();
   server->Shutdown(deadline);

@@ -54,7 +54,7 @@ absl::Status ErrnoStatus(absl::string_view what, const std::string& path) {
   absl::Status s;
   if (err == ENOENT) {
     s = absl::NotFoundError(msg);
-  } else if (err == ENOSPC || err == EDQUOT) {
+  } else if (err == ENOSPC || err == EDQUOT || err == EFBIG) {  // EFBIG: a file-size limit
     s = absl::ResourceExhaustedError(msg);
   } else if (err == EACCES || err == EPERM || err == EIO || err == ESTALE || err == EROFS) {
     s = absl::UnavailableError(msg);

@@ -2,6 +2,7 @@
 #include <cctype>
 #include <cstdlib>
 #include <filesystem>
+#include <fstream>
 #include <map>
 #include <sstream>
 #include <string>
@@ -217,12 +218,39 @@ TEST_F(ServerFlagsTest, OutOfRangeValuesStopTheServer) {
            {"--drain_seconds=-5", "--drain_seconds must be in 0..3600"},
            {"--drain_seconds=inf", "--drain_seconds must be in 0..3600"},
            {"--drain_seconds=nan", "--drain_seconds must be in 0..3600"},
-           {"--locator_cache_entries=0", "locator_cache_entries: must be >= 1"},
-           {"--max_queued_steps=0", "max_queued_steps: must be >= 1"}}) {
+           {"--locator_cache_entries=0", "--locator_cache_entries must be >= 1, got 0"},
+           {"--max_queued_steps=0", "--max_queued_steps must be >= 1, got 0"},
+           {"--inline_locate_pixels=-1", "--inline_locate_pixels must be >= 1, got -1"},
+           {"--max_images_per_request=0", "--max_images_per_request must be >= 1, got 0"},
+           // gRPC would bind 99999 modulo 65536, and 443 for no port at all.
+           {"--listen=127.0.0.1:99999", "--listen: '127.0.0.1:99999' is not HOST:PORT"},
+           {"--listen=127.0.0.1", "--listen: '127.0.0.1' is not HOST:PORT"},
+           {"--listen=::1:5000", "unbracketed IPv6"},
+           // A supervisor would wait for a port file that is never written.
+           {"--port_file=/nonexistent/dir/port",
+            "--port_file: cannot write /nonexistent/dir/port"}}) {
     ServerProcess server;
     EXPECT_FALSE(server.Start(registry, {flag})) << flag;
     EXPECT_NE(server.log().find(message), std::string::npos) << flag << ": " << server.log();
   }
+}
+
+// Setups that serve but that an operator should hear of at start: tokens over plaintext, a tokens
+// file every user may read, a registry this process cannot write.
+TEST_F(ServerFlagsTest, RiskySetupsAreNamedAtStart) {
+  const std::string tokens = dir_ + "/tokens";
+  std::ofstream(tokens) << "admin-0123456789abcdef calibrate,query *\n";
+  fs::permissions(tokens, fs::perms::owner_read | fs::perms::owner_write | fs::perms::others_read);
+  ServerProcess server;
+  ASSERT_TRUE(server.Start(dir_ + "/registry-risky", {"--tokens_file", tokens})) << server.log();
+  const std::string log = server.log();
+  EXPECT_NE(log.find("tokens are required but TLS is off"), std::string::npos) << log;
+  EXPECT_NE(log.find("is open to every user (mode 0604)"), std::string::npos) << log;
+  // Group access is a pod's fsGroup reading its secret: not a warning.
+  fs::permissions(tokens, fs::perms::owner_read | fs::perms::group_read);
+  ServerProcess group;
+  ASSERT_TRUE(group.Start(dir_ + "/registry-risky2", {"--tokens_file", tokens})) << group.log();
+  EXPECT_EQ(group.log().find("open to every user"), std::string::npos) << group.log();
 }
 
 }  // namespace
