@@ -2,6 +2,10 @@
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
+#include <openssl/bio.h>
+#include <openssl/evp.h>
+#include <openssl/pem.h>
+#include <openssl/x509.h>
 #include <signal.h>
 #include <sys/stat.h>
 #include <unistd.h>
@@ -246,6 +250,30 @@ absl::Status CheckListenAddress(const std::string& listen) {
   return absl::OkStatus();
 }
 
+// gRPC reports a certificate or key that is not PEM, or a key that is not the certificate's, only
+// as a failed bind ("cannot listen"): checked here first, with the reason.
+absl::Status CheckCertificateAndKey(const std::string& cert_pem, const std::string& key_pem) {
+  BIO* cert_bio = BIO_new_mem_buf(cert_pem.data(), static_cast<int>(cert_pem.size()));
+  X509* cert = cert_bio ? PEM_read_bio_X509(cert_bio, nullptr, nullptr, nullptr) : nullptr;
+  BIO* key_bio = BIO_new_mem_buf(key_pem.data(), static_cast<int>(key_pem.size()));
+  EVP_PKEY* key = key_bio ? PEM_read_bio_PrivateKey(key_bio, nullptr, nullptr, nullptr) : nullptr;
+  absl::Status s;
+  if (cert == nullptr) {
+    s = absl::InvalidArgumentError("--tls_cert_file: not a PEM certificate");
+  } else if (key == nullptr) {
+    s = absl::InvalidArgumentError(
+        "--tls_key_file: not a PEM private key (or one encrypted with a passphrase)");
+  } else if (X509_check_private_key(cert, key) != 1) {
+    s = absl::InvalidArgumentError(
+        "--tls_key_file: the key does not belong to --tls_cert_file's certificate");
+  }
+  EVP_PKEY_free(key);
+  X509_free(cert);
+  BIO_free(key_bio);
+  BIO_free(cert_bio);
+  return s;
+}
+
 int main(int argc, char** argv) {
   using roadcalib::server::LogEvent;
   // Debian's abseil checks every absl::Mutex acquisition (gRPC's locks included) for lock-order
@@ -371,6 +399,10 @@ int main(int argc, char** argv) {
     grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
     if (!read(cert_file, &pair.cert_chain) || !read(key_file, &pair.private_key)) {
       LogEvent("error", "--tls_cert_file and --tls_key_file: both must name readable PEM files");
+      return 2;
+    }
+    if (absl::Status s = CheckCertificateAndKey(pair.cert_chain, pair.private_key); !s.ok()) {
+      LogEvent("error", std::string(s.message()));
       return 2;
     }
     grpc::SslServerCredentialsOptions ssl(

@@ -1,6 +1,7 @@
 // TLS, mTLS and token scopes against the real server binary, with certificates generated here by
 // the openssl command (a CA, a server certificate for 127.0.0.1, a client certificate, and a
 // second CA nobody trusts).
+#include <array>
 #include <filesystem>
 #include <fstream>
 #include <string>
@@ -227,6 +228,24 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
   ServerProcess bad;
   EXPECT_FALSE(bad.Start(d + "/registry-bad", {"--tokens_file", d + "/bad-tokens"}));
   EXPECT_NE(bad.log().find("line 1"), std::string::npos) << bad.log();
+}
+
+// A key that is not the certificate's, or a file that is not PEM, stops the server naming the
+// file (gRPC alone fails the bind, which read as "address in use").
+TEST_F(SecurityTest, ABadCertificateOrKeyIsNamed) {
+  ASSERT_TRUE(ok_) << "certificate generation failed";
+  const std::string& d = *dir_;
+  for (const auto& [cert, key, message] : std::vector<std::array<std::string, 3>>{
+           {"server.pem", "client.key", "--tls_key_file: the key does not belong to"},
+           {"tokens", "server.key", "--tls_cert_file: not a PEM certificate"},
+           {"server.pem", "tokens", "--tls_key_file: not a PEM private key"}}) {
+    ServerProcess server;
+    EXPECT_FALSE(server.Start(d + "/registry-badtls", {"--tls_cert_file", d + "/" + cert,
+                                                       "--tls_key_file", d + "/" + key}));
+    EXPECT_NE(server.log().find(message), std::string::npos)
+        << cert << " " << key << ": " << server.log();
+    EXPECT_EQ(server.log().find("cannot listen"), std::string::npos) << server.log();
+  }
 }
 
 TEST_F(SecurityTest, MutualTlsNeedsAClientCertificateFromTheTrustedCa) {
