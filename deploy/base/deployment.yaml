@@ -64,8 +64,17 @@ spec:
               value: "20"
             - name: ROADCALIB_WORKER_THREADS
               value: "2"
+            # Memory: a calibration step holds about 2.2x its request while it runs or waits in
+            # the queue, and a cached camera 35 MB (1080p; 130 MB at 4K). The limit below must
+            # hold 0.2 GB + LOCATOR_CACHE_ENTRIES x 35 MB + (WORKER_THREADS + MAX_QUEUED_STEPS)
+            # x 2.2 x MAX_MESSAGE_MB: here 0.2 + 0.6 + 6 x 0.56 = 4.1 GB. Raise them together.
+            # 256 MB is a 16 M point scan (16 bytes a point).
             - name: ROADCALIB_MAX_MESSAGE_MB
-              value: "1024"
+              value: "256"
+            - name: ROADCALIB_MAX_QUEUED_STEPS
+              value: "4"
+            - name: ROADCALIB_LOCATOR_CACHE_ENTRIES
+              value: "16"
           # Probes through grpc.health.v1. On SIGTERM (after preStop) the listener closes at once,
           # so probes fail and readiness drops while the calls already running drain.
           # Native grpc probes need Kubernetes >= 1.24 (GA in 1.27). On an older cluster use the
@@ -99,8 +108,7 @@ spec:
             preStop:
               exec:
                 command: ["sleep", "5"]
-          # A point cloud travels in one message (16 bytes a point, up to ROADCALIB_MAX_MESSAGE_MB):
-          # the memory limit must hold a few of them.
+          # Sized with the flags above (see their comment).
           resources:
             requests:
               cpu: 500m
