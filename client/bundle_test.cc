@@ -400,9 +400,15 @@ TEST(CsvTest, ParsesAsTheSpecSays) {
   ASSERT_FALSE(utf16.ok());
   EXPECT_NE(utf16.status().message().find("q.csv: UTF-16 text"), std::string::npos)
       << utf16.status();
-  auto cr = CsvTable::Parse("id,u,v\ra,1,2\r", "q.csv");
-  ASSERT_FALSE(cr.ok());
-  EXPECT_NE(cr.status().message().find("carriage return alone"), std::string::npos) << cr.status();
+  for (const char* text : {"id,u,v\ra,1,2\r", "# made on a Mac\rid,u,v\ra,1,2\r"}) {
+    auto cr = CsvTable::Parse(text, "q.csv");
+    ASSERT_FALSE(cr.ok());
+    EXPECT_NE(cr.status().message().find("carriage return alone"), std::string::npos)
+        << cr.status();
+  }
+  auto after_quote = CsvTable::Parse("id,u,v\n\"c1\"x,1,2\n", "q.csv");
+  ASSERT_FALSE(after_quote.ok());
+  EXPECT_EQ(after_quote.status().message(), "q.csv:2: text after a quoted field's closing quote");
   auto crlf = CsvTable::Parse("id,u,v\r\na,1,2\r\n", "q.csv");
   ASSERT_TRUE(crlf.ok()) << crlf.status();
   EXPECT_DOUBLE_EQ(*crlf->Num(0, "v"), 2);

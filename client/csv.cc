@@ -18,8 +18,9 @@ namespace roadcalib::client {
 namespace {
 
 // Fields as RFC 4180 writes them on one line: a field in double quotes may hold commas, and ""
-// for a quote. False for a quote left open (a quoted field may not span lines here).
-bool SplitLine(absl::string_view line, std::vector<std::string>* out) {
+// for a quote. Null, or what is wrong: a quote left open (a quoted field may not span lines
+// here), or text between a closing quote and the next comma.
+const char* SplitLine(absl::string_view line, std::vector<std::string>* out) {
   out->clear();
   size_t i = 0;
   for (;;) {
@@ -39,15 +40,16 @@ bool SplitLine(absl::string_view line, std::vector<std::string>* out) {
           break;
         }
       }
-      if (!closed) return false;
-      while (i < line.size() && line[i] != ',') ++i;  // blanks after the closing quote
+      if (!closed) return "a quoted field is not closed on its line";
+      while (i < line.size() && (line[i] == ' ' || line[i] == '\t')) ++i;
+      if (i < line.size() && line[i] != ',') return "text after a quoted field's closing quote";
     } else {
       const size_t comma = std::min(line.find(',', i), line.size());
       field = std::string(absl::StripAsciiWhitespace(line.substr(i, comma - i)));
       i = comma;
     }
     out->push_back(std::move(field));
-    if (i >= line.size()) return true;
+    if (i >= line.size()) return nullptr;
     ++i;  // the comma
   }
 }
@@ -106,16 +108,15 @@ absl::StatusOr<CsvReader> CsvReader::FromStream(std::unique_ptr<std::istream> in
       return absl::InvalidArgumentError(
           absl::StrCat(name, ": UTF-16 text; the format reads UTF-8 (save the file as UTF-8)"));
     }
-    if (absl::StrContains(line, '\r')) {
+    if (r.cr_only_) {
       return absl::InvalidArgumentError(absl::StrCat(
           name,
           ": lines end in a carriage return alone (an old Mac format); the format reads "
           "LF or CRLF line ends"));
     }
     std::vector<std::string> fields;
-    if (!SplitLine(line, &fields)) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(name, ":", r.line_no_, ": a quoted field is not closed on its line"));
+    if (const char* bad = SplitLine(line, &fields)) {
+      return absl::InvalidArgumentError(absl::StrCat(name, ":", r.line_no_, ": ", bad));
     }
     for (size_t i = 0; i < fields.size(); ++i) {
       const std::string col = absl::AsciiStrToLower(fields[i]);
@@ -140,6 +141,11 @@ bool CsvReader::NextContentLine(absl::string_view* line) {
     *line = raw_;
     if (line_no_ == 1) absl::ConsumePrefix(line, "\xEF\xBB\xBF");  // else glued to column 1
     *line = absl::StripTrailingAsciiWhitespace(*line);
+    // Lines that end in CR alone read as one: said before a leading comment could hide the rest.
+    if (line_no_ == 1 && absl::StrContains(*line, '\r')) {
+      cr_only_ = true;
+      return true;
+    }
     const absl::string_view stripped = absl::StripLeadingAsciiWhitespace(*line);
     if (!stripped.empty() && stripped[0] != '#') return true;
   }
@@ -148,9 +154,8 @@ bool CsvReader::NextContentLine(absl::string_view* line) {
 
 absl::StatusOr<bool> CsvReader::Next() {
   for (absl::string_view line; NextContentLine(&line);) {
-    if (!SplitLine(line, &fields_)) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(name_, ":", line_no_, ": a quoted field is not closed on its line"));
+    if (const char* bad = SplitLine(line, &fields_)) {
+      return absl::InvalidArgumentError(absl::StrCat(name_, ":", line_no_, ": ", bad));
     }
     if (fields_.size() != columns_) {
       return absl::InvalidArgumentError(absl::StrCat(name_, ":", line_no_, ": ", fields_.size(),

@@ -51,6 +51,7 @@ class CsvReader {
   std::shared_ptr<std::map<std::string, size_t>> index_;  // lower-case column -> position
   size_t columns_ = 0;
   int line_no_ = 0;
+  bool cr_only_ = false;  // line 1 holds CRs: the file's lines end in CR alone
   std::string raw_;
   std::vector<std::string> fields_;
 };

@@ -45,9 +45,9 @@ absl::Status CheckReadableFile(const std::string& path) {
   if (std::filesystem::is_directory(st)) {
     return absl::InvalidArgumentError(absl::StrCat(path, ": is a directory, not a file"));
   }
-  if (!std::filesystem::is_regular_file(st)) {
-    return absl::InvalidArgumentError(absl::StrCat(path, ": not a regular file"));
-  }
+  // A pipe (--pixels /dev/stdin, a named pipe) is read once, by the caller: opening it here
+  // would wait for its writer.
+  if (!std::filesystem::is_regular_file(st)) return absl::OkStatus();
   if (!std::ifstream(path, std::ios::binary)) {
     return absl::PermissionDeniedError(absl::StrCat(path, ": cannot be opened for reading"));
   }

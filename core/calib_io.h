@@ -18,8 +18,8 @@ class FileStorage;
 
 namespace roadcalib {
 
-// OK when `path` is a regular file (or a link to one) that opens for reading; else NOT_FOUND
-// ("no such file"), INVALID_ARGUMENT ("is a directory, not a file"; another kind: "not a regular
+// OK when `path` is a regular file (or a link to one) that opens for reading, or a pipe or device
+// (not opened here); else NOT_FOUND ("no such file"), INVALID_ARGUMENT ("is a directory, not a
 // file") or PERMISSION_DENIED, each naming the path. For readers that open files themselves, so
 // that their own failure can only mean bad contents (DATA_LOSS).
 absl::Status CheckReadableFile(const std::string& path);

@@ -374,7 +374,8 @@ absl::StatusOr<CheckedInputs> CheckInputs(const std::vector<ControlPoint>& point
   // site's, and a site's origin that far is a typing error (lat and lon swapped, a sign).
   constexpr double kMaxOriginDistanceM = 100e3;
   double nearest_m = std::numeric_limits<double>::infinity();
-  for (const Eigen::Vector3d& q : in.q_enu) nearest_m = std::min(nearest_m, q.head<2>().norm());
+  // Straight-line: east and north alone shrink towards the antipode.
+  for (const Eigen::Vector3d& q : in.q_enu) nearest_m = std::min(nearest_m, q.norm());
   if (nearest_m > kMaxOriginDistanceM) {
     return absl::InvalidArgumentError(absl::StrFormat(
         "origin (lat %.6f, lon %.6f): %.0f km from the nearest surveyed point; an ENU origin "

@@ -63,7 +63,8 @@ struct GeoreferenceResult {
 // georeference_test's ItsResultIsPinnedToItsAlgorithmVersion fails when the result moves.
 inline constexpr int kGeoreferenceAlgorithm = 1;
 
-// >= 4 non-collinear points. Origin default: the mean of the control points' WGS84 coordinates.
+// >= 4 non-collinear points. Origin default: the mean of the control points' WGS84 coordinates;
+// a given origin more than 100 km from every point is INVALID_ARGUMENT (lat and lon swapped?).
 // INVALID_ARGUMENT too for a fit no survey explains: a point's horizontal residual beyond
 // max(options.max_residual_m, 5 sigma_h), or a map (kAffine12) that scales the LiDAR's metres by
 // less than 0.5 or more than 2 (other units).

@@ -63,9 +63,8 @@ size_t FineBlockBytes(int stride) {
 }
 
 // fn(j) for every j in [0, n), rows split among up to `threads` threads (the exact locator is
-// thread-safe). Falls back to one thread if none can be started.
-// fn(j) for every j in [0, n), on `threads` threads; once `cancelled` (polled before each row)
-// says so, the rows not yet taken are skipped and false is returned.
+// thread-safe; one thread if none can be started). Once `cancelled` (polled before each row, from
+// those threads) says so, the rows not yet taken are skipped and false is returned.
 bool ForEachRow(int n, int threads, const std::function<bool()>& cancelled,
                 const std::function<void(int)>& fn) {
   threads = std::clamp(threads, 1, std::max(1, n));
@@ -230,7 +229,7 @@ absl::StatusOr<std::string> BuildPixelTable(const PixelLocator& exact, int width
       options.threads > 0
           ? options.threads
           : std::min(8, std::max(1, static_cast<int>(std::thread::hardware_concurrency())));
-  const absl::Status cancelled = absl::CancelledError("TrainMapper: cancelled");
+  const absl::Status cancelled = absl::CancelledError("pixel table: cancelled");
   if (!ForEachRow(ny, threads, options.cancelled, [&](int j) {
         for (int i = 0; i < nx; ++i) {
           nodes[static_cast<size_t>(j) * nx + i] = ToNode(exact.Locate(

@@ -50,8 +50,8 @@ struct PixelTableOptions {
   bool fine_blocks = true;
   // Threads sampling the exact locator (it is thread-safe); 0: one per core, at most 8.
   int threads = 0;
-  // Polled before each row of nodes or cells (from the sampling threads): true stops the build
-  // with CANCELLED.
+  // Polled before each row of nodes or cells, from the sampling threads at once (so it must be
+  // thread-safe): true stops the build with CANCELLED.
   std::function<bool()> cancelled;
 };
 absl::Status ValidatePixelTableOptions(const PixelTableOptions& options);

@@ -182,13 +182,18 @@ TEST(PixelTableTest, HoldsItsBoundOnAFittedRoadAtEveryWholePixel) {
   absl::StatusOr<std::string> one_thread = BuildPixelTable(**exact, w, h, options);
   ASSERT_TRUE(one_thread.ok()) << one_thread.status();
   EXPECT_TRUE(*bytes == *one_thread);
-  // A build whose caller gave up stops within a row, on any pass (here: after 100 rows).
-  std::atomic<int> polls{0};
+  // A build whose caller gave up stops within a row, on any pass: the nodes' (after 100 rows), the
+  // edges' (after the nodes' rows and 100 more), the cells' (after all but 100 of the rows).
+  const int node_rows = (h - 1 + options.stride_px - 1) / options.stride_px + 1;
+  const int all_rows = 4 * node_rows - 2;
   options.threads = 0;
-  options.cancelled = [&polls] { return ++polls > 100; };
-  absl::StatusOr<std::string> given_up = BuildPixelTable(**exact, w, h, options);
-  EXPECT_EQ(given_up.status().code(), absl::StatusCode::kCancelled) << given_up.status();
-  EXPECT_LT(polls.load(), 120);
+  for (int after : {100, node_rows + 100, all_rows - 100}) {
+    std::atomic<int> polls{0};
+    options.cancelled = [&polls, after] { return ++polls > after; };
+    absl::StatusOr<std::string> given_up = BuildPixelTable(**exact, w, h, options);
+    EXPECT_EQ(given_up.status().code(), absl::StatusCode::kCancelled) << after;
+    EXPECT_LT(polls.load(), after + 20) << after;
+  }
   options.cancelled = nullptr;
   auto keep = std::make_shared<std::string>(std::move(*bytes));
   auto table = CreateTableLocator(keep, reinterpret_cast<const uint8_t*>(keep->data()),

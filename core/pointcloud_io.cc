@@ -35,11 +35,6 @@ namespace {
 static_assert(std::endian::native == std::endian::little, "roadcalib assumes a little-endian host");
 constexpr size_t kXyziBytes = 16;
 
-bool Finite(const PointXYZI& p) {
-  return std::isfinite(p.x) && std::isfinite(p.y) && std::isfinite(p.z) &&
-         std::isfinite(p.intensity);
-}
-
 // A read point: kept when its position is finite (a non-finite intensity, which some drivers
 // write for a weak return, becomes 0 and is counted), else dropped and counted.
 bool Keep(PointXYZI* p, int64_t* intensity_zeroed) {
@@ -465,7 +460,10 @@ absl::Status WritePcd(const std::string& path, const PointCloud& cloud, PcdEncod
   pc.resize(cloud.size());
   pc.width = static_cast<uint32_t>(cloud.size());
   pc.height = 1;
-  pc.is_dense = std::all_of(cloud.begin(), cloud.end(), Finite);
+  pc.is_dense = std::all_of(cloud.begin(), cloud.end(), [](const PointXYZI& p) {
+    return std::isfinite(p.x) && std::isfinite(p.y) && std::isfinite(p.z) &&
+           std::isfinite(p.intensity);
+  });
   for (size_t i = 0; i < cloud.size(); ++i) {
     pc[i].x = cloud[i].x;
     pc[i].y = cloud[i].y;
@@ -530,8 +528,9 @@ absl::StatusOr<PointCloud> UnpackXyzi(const std::string& bytes) {
   }
   PointCloud out(bytes.size() / kXyziBytes);
   if (!out.empty()) std::memcpy(out.data(), bytes.data(), bytes.size());
+  int64_t intensity_zeroed = 0;  // as the file readers do
   for (size_t i = 0; i < out.size(); ++i) {
-    if (!Finite(out[i])) {
+    if (!Keep(&out[i], &intensity_zeroed)) {
       return absl::InvalidArgumentError(absl::StrCat("bytes: point ", i, " is not finite (",
                                                      out[i].x, ", ", out[i].y, ", ", out[i].z,
                                                      ", intensity ", out[i].intensity, ")"));

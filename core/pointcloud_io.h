@@ -42,8 +42,8 @@ absl::Status WritePcd(const std::string& path, const PointCloud& cloud, PcdEncod
 
 // Packed little-endian float32 x,y,z,intensity, 16 bytes a point.
 std::string PackXyzi(const PointCloud& cloud);
-// INVALID_ARGUMENT when the size is not a multiple of 16 or a value (x, y, z or intensity) is not
-// finite (the message names the index of the first bad point).
+// INVALID_ARGUMENT when the size is not a multiple of 16 or a position (x, y or z) is not finite
+// (the message names the index of the first bad point); a non-finite intensity is read as 0.
 absl::StatusOr<PointCloud> UnpackXyzi(const std::string& bytes);
 
 }  // namespace roadcalib

@@ -339,8 +339,11 @@ TEST(XyziTest, UnpackRejectsBadSizesAndNonFinitePoints) {
   r = UnpackXyzi(PackXyzi({{1, 2, 3, 4}, {1, kNanF, 3, 4}, {kNanF, 0, 0, 0}}));
   EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_TRUE(absl::StrContains(r.status().message(), "point 1 ")) << r.status();
+  // A non-finite intensity alone keeps the point, at intensity 0, as the file readers do.
   r = UnpackXyzi(PackXyzi({{1, 2, 3, std::numeric_limits<float>::infinity()}}));
-  EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ((*r)[0].z, 3.0f);
+  EXPECT_EQ((*r)[0].intensity, 0.0f);
 }
 
 TEST_F(PointCloudIoTest, ReadXyziDropsNonFiniteAndRejectsPartialPoints) {

@@ -3,6 +3,7 @@
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <openssl/bio.h>
+#include <openssl/err.h>
 #include <openssl/evp.h>
 #include <openssl/pem.h>
 #include <openssl/x509.h>
@@ -256,7 +257,10 @@ absl::Status CheckCertificateAndKey(const std::string& cert_pem, const std::stri
   BIO* cert_bio = BIO_new_mem_buf(cert_pem.data(), static_cast<int>(cert_pem.size()));
   X509* cert = cert_bio ? PEM_read_bio_X509(cert_bio, nullptr, nullptr, nullptr) : nullptr;
   BIO* key_bio = BIO_new_mem_buf(key_pem.data(), static_cast<int>(key_pem.size()));
-  EVP_PKEY* key = key_bio ? PEM_read_bio_PrivateKey(key_bio, nullptr, nullptr, nullptr) : nullptr;
+  // No passphrase: OpenSSL's default would prompt on a terminal and hang the start.
+  pem_password_cb* no_passphrase = [](char*, int, int, void*) { return 0; };
+  EVP_PKEY* key =
+      key_bio ? PEM_read_bio_PrivateKey(key_bio, nullptr, no_passphrase, nullptr) : nullptr;
   absl::Status s;
   if (cert == nullptr) {
     s = absl::InvalidArgumentError("--tls_cert_file: not a PEM certificate");
@@ -271,6 +275,7 @@ absl::Status CheckCertificateAndKey(const std::string& cert_pem, const std::stri
   X509_free(cert);
   BIO_free(key_bio);
   BIO_free(cert_bio);
+  ERR_clear_error();  // gRPC reads its own errors from this thread's queue
   return s;
 }
 
@@ -356,11 +361,13 @@ int main(int argc, char** argv) {
         std::pair{&FLAGS_max_images_per_request, &options.max_images_per_request},
         std::pair{&FLAGS_max_correspondences_per_request,
                   &options.max_correspondences_per_request}}) {
-    // Every count is at least 1 (a negative one would wrap), named by its flag.
+    // Every count is at least 1 (a negative one would wrap), named by its flag; but
+    // --inline_locate_pixels 0 sends every locate to the pool.
     const int64_t value = absl::GetFlag(*flag);
-    if (value < 1) {
+    const int64_t least = flag == &FLAGS_inline_locate_pixels ? 0 : 1;
+    if (value < least) {
       LogEvent("error", absl::StrCat("--", absl::GetFlagReflectionHandle(*flag).Name(),
-                                     " must be >= 1, got ", value));
+                                     " must be >= ", least, ", got ", value));
       return 2;
     }
     *field = static_cast<size_t>(value);
@@ -428,6 +435,18 @@ int main(int argc, char** argv) {
                                    " (address in use by another process, or not local?)"));
     return 1;
   }
+  if (const std::string pf = absl::GetFlag(FLAGS_port_file); !pf.empty()) {
+    // A supervisor waits for this file: one that cannot be written is a failed start.
+    const std::string tmp = pf + ".tmp";
+    std::ofstream out(tmp);
+    out << port << "\n";
+    out.close();
+    if (!out || std::rename(tmp.c_str(), pf.c_str()) != 0) {
+      LogEvent("error", absl::StrCat("--port_file: cannot write ", pf, ": ", std::strerror(errno)));
+      server->Shutdown();
+      return 1;  // before any thread of main's is started
+    }
+  }
   if (::pipe(g_signal_pipe) != 0) return 1;
   grpc::HealthCheckServiceInterface* health = server->GetHealthCheckService();
   // The service by name too: a probe that names it (grpc_health_probe -service) must not get
@@ -475,18 +494,6 @@ int main(int argc, char** argv) {
   ::sigaction(SIGTERM, &sa, nullptr);
   ::sigaction(SIGINT, &sa, nullptr);
 
-  if (const std::string pf = absl::GetFlag(FLAGS_port_file); !pf.empty()) {
-    // A supervisor waits for this file: one that cannot be written is a failed start.
-    const std::string tmp = pf + ".tmp";
-    std::ofstream out(tmp);
-    out << port << "\n";
-    out.close();
-    if (!out || std::rename(tmp.c_str(), pf.c_str()) != 0) {
-      LogEvent("error", absl::StrCat("--port_file: cannot write ", pf, ": ", std::strerror(errno)));
-      server->Shutdown();
-      return 1;
-    }
-  }
   LogEvent("info",
            absl::StrCat("serving on ", absl::GetFlag(FLAGS_listen), " (port ", port, "), registry ",
                         registry_dir, ", ", roadcalib::server::kServerVersion, ", TLS ",

@@ -64,15 +64,19 @@ spec:
               value: "20"
             - name: ROADCALIB_WORKER_THREADS
               value: "2"
-            # Memory: a calibration step holds about 2.2x its request while it runs or waits in
-            # the queue, and a cached camera 35 MB (1080p; 130 MB at 4K). The limit below must
-            # hold 0.2 GB + LOCATOR_CACHE_ENTRIES x 35 MB + (WORKER_THREADS + MAX_QUEUED_STEPS)
-            # x 2.2 x MAX_MESSAGE_MB: here 0.2 + 0.6 + 6 x 0.56 = 4.1 GB. Raise them together.
-            # 256 MB is a 16 M point scan (16 bytes a point).
+            # Memory, in GiB: a calibration step holds about 2.2x its request while it runs or
+            # waits in the queue, a large locate call up to 0.15 GiB (1 M pixels, the answer
+            # included), a cached camera 0.035 GiB (RSS measured at 1080p; 0.13 at 4K). The limit
+            # below must hold 0.2 + LOCATOR_CACHE_ENTRIES x 0.035 + (WORKER_THREADS +
+            # MAX_QUEUED_STEPS) x 2.2 x MAX_MESSAGE_MB / 1024 + (WORKER_THREADS +
+            # MAX_QUEUED_LARGE_LOCATES) x 0.15 with a tenth to spare: here 0.2 + 0.56 + 4 x 0.55
+            # + 4 x 0.15 = 3.6 of 4 GiB. Raise them together. 256 MiB is a 16.7 M point scan.
             - name: ROADCALIB_MAX_MESSAGE_MB
               value: "256"
             - name: ROADCALIB_MAX_QUEUED_STEPS
-              value: "4"
+              value: "2"
+            - name: ROADCALIB_MAX_QUEUED_LARGE_LOCATES
+              value: "2"
             - name: ROADCALIB_LOCATOR_CACHE_ENTRIES
               value: "16"
           # Probes through grpc.health.v1. On SIGTERM (after preStop) the listener closes at once,

@@ -1057,6 +1057,8 @@ TEST_F(EndToEndTest, ATrainMapperItsClientGaveUpOnPublishesNothing) {
   v1::TrainMapperRequest train;
   train.set_site_id("e2e-site");
   train.set_camera_id("cam-1");
+  // A stride no other test uses: its table would be a new blob, not one already stored.
+  train.mutable_options()->set_pixel_table_stride_px(3);
   auto trained = c->TrainMapper(train);
   ASSERT_EQ(trained.status().code(), absl::StatusCode::kDeadlineExceeded) << trained.status();
   // The server's own line for the call says it stopped; wait for it (the table's rows poll).
@@ -1071,7 +1073,9 @@ TEST_F(EndToEndTest, ATrainMapperItsClientGaveUpOnPublishesNothing) {
   ASSERT_FALSE(line.empty()) << server_->log().substr(log_before);
   EXPECT_TRUE(absl::StrContains(line, "\"code\":\"DEADLINE_EXCEEDED\"")) << line;
   EXPECT_FALSE(absl::StrContains(line, "stays published")) << line;
-  EXPECT_LT(std::stod(std::string(line.substr(line.find("\"duration_ms\":") + 14))), 5000) << line;
+  const double duration_ms = LoggedDurationMs(line);
+  EXPECT_GE(duration_ms, 0) << line;
+  EXPECT_LT(duration_ms, 5000) << line;
   client::ClientOptions patient;
   patient.target = server_->address();
   auto reader = Client::Connect(patient);

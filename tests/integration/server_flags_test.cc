@@ -220,7 +220,7 @@ TEST_F(ServerFlagsTest, OutOfRangeValuesStopTheServer) {
            {"--drain_seconds=nan", "--drain_seconds must be in 0..3600"},
            {"--locator_cache_entries=0", "--locator_cache_entries must be >= 1, got 0"},
            {"--max_queued_steps=0", "--max_queued_steps must be >= 1, got 0"},
-           {"--inline_locate_pixels=-1", "--inline_locate_pixels must be >= 1, got -1"},
+           {"--inline_locate_pixels=-1", "--inline_locate_pixels must be >= 0, got -1"},
            {"--max_images_per_request=0", "--max_images_per_request must be >= 1, got 0"},
            // gRPC would bind 99999 modulo 65536, and 443 for no port at all.
            {"--listen=127.0.0.1:99999", "--listen: '127.0.0.1:99999' is not HOST:PORT"},

@@ -9,12 +9,14 @@ spec:
       containers:
         - name: server
           env:
-            # Within the 8Gi limit (base's formula): 0.2 + 64 x 0.035 + (4 + 4) x 2.2 x 0.256 =
-            # 6.9 GB.
+            # Within the 8Gi limit (base's formula): 0.2 + 48 x 0.035 + (4 + 4) x 2.2 x 256 /
+            # 1024 + (4 + 2) x 0.15 = 7.2 GiB.
             - name: ROADCALIB_WORKER_THREADS
               value: "4"
             - name: ROADCALIB_LOCATOR_CACHE_ENTRIES
-              value: "64"
+              value: "48"
+            - name: ROADCALIB_MAX_QUEUED_STEPS
+              value: "4"
           resources:
             requests:
               cpu: "1"
