@@ -462,6 +462,7 @@ absl::Status RunChain(Client& client, const Bundle& b, const CalibrateOptions& o
         out << "             skipped " << r->skipped_views(i) << ": " << r->skipped_reasons(i)
             << "\n";
       }
+      for (const std::string& w : r->warnings()) out << "             warning: " << w << "\n";
     }
   }
 

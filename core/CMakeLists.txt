@@ -65,7 +65,7 @@ target_link_libraries(roadcalib-sim PRIVATE rc_simulator absl::flags absl::flags
 
 roadcalib_add_test(json_test SOURCES json_test.cc LIBS rc_json)
 roadcalib_add_test(camera_test SOURCES camera_test.cc LIBS rc_camera ${OpenCV_LIBS})
-roadcalib_add_test(intrinsics_test SOURCES intrinsics_test.cc LIBS rc_intrinsics ${OpenCV_LIBS})
+roadcalib_add_test(intrinsics_test SOURCES intrinsics_test.cc LIBS rc_intrinsics rc_camera ${OpenCV_LIBS})
 roadcalib_add_test(extrinsics_test SOURCES extrinsics_test.cc LIBS rc_extrinsics rc_camera ${OpenCV_LIBS})
 roadcalib_add_test(geodesy_test SOURCES geodesy_test.cc LIBS rc_geodesy ${GeographicLib_LIBRARIES} yaml-cpp)
 roadcalib_add_test(georeference_test SOURCES georeference_test.cc LIBS rc_georeference ${GeographicLib_LIBRARIES} yaml-cpp)

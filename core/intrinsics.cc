@@ -9,6 +9,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/string_view.h"
 #include "core/camera.h"
@@ -324,6 +325,27 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
         fy, " px by ", result.fy_std_px, " px (1 sigma), more than ", kMaxFocalStdFraction * 100,
         "%: the views barely determine the focal length; add views with the board tilted by "
         "20-45 degrees about different axes"));
+  }
+  // A polynomial fitted to corners that stop short of the image's corners may turn back before
+  // them: those pixels then have no ray (undistort_failed at every locate). Said now.
+  if (absl::StatusOr<CameraModel> model = CameraModel::Create(result.intrinsics); model.ok()) {
+    // Every 8 px, or about 240 columns of a larger image: a few tens of thousands of pixels.
+    const int step_px = std::max(8, width / 240);
+    int64_t sampled = 0, folded = 0;
+    for (int v = 0; v < height; v += step_px) {
+      for (int u = 0; u < width; u += step_px) {
+        ++sampled;
+        folded += !model->Undistort(Eigen::Vector2d(u, v)).has_value();
+      }
+    }
+    result.undistortable_share = 1 - static_cast<double>(folded) / sampled;
+    if (folded > 0) {
+      result.warnings.push_back(absl::StrFormat(
+          "the fitted distortion folds back inside the image: %.1f%% of it (towards its corners) "
+          "does not undistort, and locating there answers undistort_failed; add views whose "
+          "board reaches the corners, or fit fewer terms (opencv_flags with CALIB_FIX_K3)",
+          100.0 * folded / sampled));
+    }
   }
   return result;
 }

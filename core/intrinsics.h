@@ -54,6 +54,12 @@ struct IntrinsicsResult {
   double fy_std_px = 0;
   std::vector<std::string> skipped_views;     // board not found, or wrong corner count
   std::vector<std::string> skipped_reasons;   // parallel to skipped_views
+  // Share of the image (sampled every 8 px, or on ~240 columns) whose pixels undistort: below 1
+  // when the fitted distortion folds back inside the image (its corners), where no position can
+  // be found.
+  double undistortable_share = 1;
+  // What the caller should hear though the fit stands (the fold above).
+  std::vector<std::string> warnings;
 };
 
 // The version of CalibrateFromCorners and CalibrateFromImages (Zhang's method, the corner

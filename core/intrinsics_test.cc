@@ -13,6 +13,7 @@
 #include <string>
 #include <vector>
 
+#include "core/camera.h"
 #include "core/result_digest.h"
 
 namespace roadcalib {
@@ -157,6 +158,33 @@ std::vector<CornerView> ProjectedViews(const CheckerboardSpec& board, const cv::
     views.push_back(view);
   }
   return views;
+}
+
+// The tutorial's corners fitted with the defaults (5 free coefficients, k3 -1.96): the
+// polynomial turns back before the image's corners, which then cannot undistort; the fit stands
+// with a warning saying how much. The published flags (k3 -0.36 there) undistort everywhere.
+TEST(IntrinsicsTest, SaysWhenTheDistortionFoldsBackInsideTheImage) {
+  const Tutorial t = LoadTutorial();
+  absl::StatusOr<IntrinsicsResult> fitted =
+      CalibrateFromCorners(t.board, t.width, t.height, t.views, IntrinsicsOptions());
+  ASSERT_TRUE(fitted.ok()) << fitted.status();
+  std::printf("default fit: %.1f%% of the image undistorts\n", 100 * fitted->undistortable_share);
+  EXPECT_LT(fitted->undistortable_share, 1);
+  EXPECT_GT(fitted->undistortable_share, 0.8);
+  ASSERT_EQ(fitted->warnings.size(), 1u);
+  EXPECT_NE(fitted->warnings[0].find("folds back inside the image"), std::string::npos);
+  absl::StatusOr<CameraModel> model = CameraModel::Create(fitted->intrinsics);
+  ASSERT_TRUE(model.ok());
+  EXPECT_FALSE(model->Undistort(Eigen::Vector2d(5, 470)).has_value());  // the tester's pixel
+  IntrinsicsOptions published;
+  published.num_distortion_coeffs = 5;
+  published.opencv_flags = 14;
+  published.fixed_aspect_ratio = 1.0;
+  absl::StatusOr<IntrinsicsResult> tutorial =
+      CalibrateFromCorners(t.board, t.width, t.height, t.views, published);
+  ASSERT_TRUE(tutorial.ok()) << tutorial.status();
+  EXPECT_EQ(tutorial->undistortable_share, 1) << tutorial->warnings.size();
+  EXPECT_TRUE(tutorial->warnings.empty());
 }
 
 TEST(IntrinsicsTest, ModelSizesSelectTheDistortionModel) {

@@ -1,4 +1,5 @@
 // roadcalib-server: the roadcalib.v1.CalibrationService over gRPC.
+#include <grpc/support/log.h>
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
@@ -251,6 +252,18 @@ absl::Status CheckListenAddress(const std::string& listen) {
   return absl::OkStatus();
 }
 
+// gRPC core's own lines (a TLS handshake a plaintext client failed, a bind error) as the log's
+// JSON lines, not its plain "E1225 ..." text among them. Its errors are the peers' or the
+// setup's, which the server survives: warnings.
+void LogFromGrpc(gpr_log_func_args* args) {
+  const char* file = args->file != nullptr ? std::strrchr(args->file, '/') : nullptr;
+  roadcalib::server::LogEvent(
+      args->severity == GPR_LOG_SEVERITY_ERROR ? "warning" : "info",
+      absl::StrCat("grpc: ", args->message != nullptr ? args->message : "", " (",
+                   file != nullptr ? file + 1 : (args->file ? args->file : "?"), ":", args->line,
+                   ")"));
+}
+
 // gRPC reports a certificate or key that is not PEM, or a key that is not the certificate's, only
 // as a failed bind ("cannot listen"): checked here first, with the reason.
 absl::Status CheckCertificateAndKey(const std::string& cert_pem, const std::string& key_pem) {
@@ -319,6 +332,7 @@ int main(int argc, char** argv) {
     return 2;
   }
 
+  gpr_set_log_function(LogFromGrpc);
   // A file-size limit (ulimit -f) would kill the process at the write that crosses it; ignored,
   // the write fails with EFBIG and the call with RESOURCE_EXHAUSTED, as on a full disk.
   ::signal(SIGXFSZ, SIG_IGN);

@@ -759,6 +759,7 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
   for (double e : result->per_view_rms_error_px) resp->add_per_view_rms_error_px(e);
   for (const std::string& v : result->skipped_views) resp->add_skipped_views(v);
   for (const std::string& v : result->skipped_reasons) resp->add_skipped_reasons(v);
+  for (const std::string& w : result->warnings) resp->add_warnings(w);
 
   v1::StoredArtifact art;
   *art.mutable_intrinsics() = resp->intrinsics();
@@ -768,6 +769,7 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
   m->set_server_version(kServerVersion);
   m->set_algorithm(AlgorithmOf(v1::ARTIFACT_KIND_INTRINSICS));
   (*m->mutable_metrics())["rms_reprojection_error_px"] = result->rms_reprojection_error_px;
+  (*m->mutable_metrics())["undistortable_share"] = result->undistortable_share;
   (*m->mutable_metrics())["fx_std_px"] = result->fx_std_px;
   (*m->mutable_metrics())["fy_std_px"] = result->fy_std_px;
   (*m->mutable_metrics())["views_used"] = static_cast<double>(result->used_views.size());

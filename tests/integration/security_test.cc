@@ -7,6 +7,8 @@
 #include <string>
 #include <vector>
 
+#include "absl/strings/match.h"
+#include "absl/strings/str_split.h"
 #include "client/cli.h"
 #include "client/client.h"
 #include "core/simulator.h"
@@ -160,6 +162,13 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
   rogue.read_deadline_s = 5;
   auto wrong_ca = client::Client::Connect(rogue);
   EXPECT_EQ(PutSite(**wrong_ca, "site-a"), absl::StatusCode::kUnavailable);
+  // gRPC core's own complaint about those handshakes is one of the log's JSON lines, as every
+  // other line is.
+  const std::string log = server.log();
+  EXPECT_NE(log.find("\"message\":\"grpc: "), std::string::npos) << log;
+  for (absl::string_view line : absl::StrSplit(log, '\n', absl::SkipEmpty())) {
+    EXPECT_TRUE(absl::StartsWith(line, "{\"ts\":")) << line;
+  }
 
   // The CLI takes the same credentials.
   auto sites_with_token = [&](const std::string& token) {
