@@ -414,8 +414,26 @@ absl::StatusOr<IntrinsicsResult> CalibrateFromCorners(const CheckerboardSpec& bo
   try {
     std::vector<size_t> index(views.size());
     for (size_t i = 0; i < index.size(); ++i) index[i] = i;
-    return Calibrate(board, image_width_px, image_height_px, views, index, "views", options,
-                     IntrinsicsResult{});
+    absl::StatusOr<IntrinsicsResult> result = Calibrate(
+        board, image_width_px, image_height_px, views, index, "views", options, IntrinsicsResult{});
+    // Corners given as a list fit only the board layout they were detected with: cols and rows
+    // swapped (as easily written as not) fail every check. Refused still, but named.
+    if (absl::IsInvalidArgument(result.status()) &&
+        board.inner_corners_cols != board.inner_corners_rows) {
+      CheckerboardSpec swapped = board;
+      std::swap(swapped.inner_corners_cols, swapped.inner_corners_rows);
+      absl::StatusOr<IntrinsicsResult> other =
+          Calibrate(swapped, image_width_px, image_height_px, views, index, "views", options, {});
+      if (other.ok()) {
+        return absl::InvalidArgumentError(absl::StrFormat(
+            "%s. With the board's inner corners the other way round (%d per row, %d per column), "
+            "the same corners fit at %.3f px RMS: are cols and rows swapped (a bundle's "
+            "board.yaml: inner_corners: [cols, rows])?",
+            result.status().message(), swapped.inner_corners_cols, swapped.inner_corners_rows,
+            other->rms_reprojection_error_px));
+      }
+    }
+    return result;
   } catch (const cv::Exception& e) {
     return absl::InternalError(absl::StrCat("OpenCV calibration failed: ", e.what()));
   }

@@ -187,6 +187,21 @@ TEST(IntrinsicsTest, SaysWhenTheDistortionFoldsBackInsideTheImage) {
   EXPECT_TRUE(tutorial->warnings.empty());
 }
 
+// The tutorial's corners with the board written the other way round ([6, 9] for its 9 x 6) are
+// refused, and the message says that the swapped layout fits.
+TEST(IntrinsicsTest, NamesABoardWithColsAndRowsSwapped) {
+  const Tutorial t = LoadTutorial();
+  CheckerboardSpec swapped = t.board;
+  std::swap(swapped.inner_corners_cols, swapped.inner_corners_rows);
+  absl::StatusOr<IntrinsicsResult> r =
+      CalibrateFromCorners(swapped, t.width, t.height, t.views, IntrinsicsOptions());
+  ASSERT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument) << r.status();
+  EXPECT_NE(r.status().message().find("(9 per row, 6 per column), the same corners fit at 0.26"),
+            std::string::npos)
+      << r.status();
+  EXPECT_NE(r.status().message().find("are cols and rows swapped"), std::string::npos);
+}
+
 TEST(IntrinsicsTest, ModelSizesSelectTheDistortionModel) {
   const CheckerboardSpec board{9, 6, 0.04};
   const cv::Mat k = (cv::Mat_<double>(3, 3) << 820, 0, 645, 0, 815, 362, 0, 0, 1);
