@@ -428,6 +428,22 @@ v1::LocationStatus ToProto(LocateStatus s) {
   return v1::LOCATION_STATUS_UNSPECIFIED;
 }
 
+v1::ProjectionStatus ToProto(ProjectStatus s) {
+  switch (s) {
+    case ProjectStatus::kOk:
+      return v1::PROJECTION_STATUS_OK;
+    case ProjectStatus::kBehindCamera:
+      return v1::PROJECTION_STATUS_BEHIND_CAMERA;
+    case ProjectStatus::kPastDistortionRadius:
+      return v1::PROJECTION_STATUS_PAST_DISTORTION_RADIUS;
+    case ProjectStatus::kOutsideImage:
+      return v1::PROJECTION_STATUS_OUTSIDE_IMAGE;
+    case ProjectStatus::kInvalidPoint:
+      break;
+  }
+  return v1::PROJECTION_STATUS_UNSPECIFIED;
+}
+
 namespace {
 bool FiniteVector(const v1::Vector3& v) {
   return std::isfinite(v.x_m()) && std::isfinite(v.y_m()) && std::isfinite(v.z_m());

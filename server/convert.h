@@ -64,5 +64,7 @@ absl::Status InRequestTerms(
 
 v1::MapperMethod ToProto(MapperMethod m);
 v1::LocationStatus ToProto(LocateStatus s);
+// kInvalidPoint (a non-finite point, which the service refuses first): UNSPECIFIED.
+v1::ProjectionStatus ToProto(ProjectStatus s);
 
 }  // namespace roadcalib::server

@@ -1608,27 +1608,12 @@ absl::Status CalibrationService::DoWGS84ToPixel(const v1::WGS84ToPixelRequest& r
       return AbandonedStatus(*current_ctx, "WGS84ToPixel", CutByDrain());
     const GeodeticPoint p = point(i);
     const PointProjection proj = r->entry->locator->Project(r->entry->georeference->ToLidar(p));
-    v1::ProjectionStatus status = v1::PROJECTION_STATUS_UNSPECIFIED;
-    if (HiddenByTheEarthFromEcef(viewpoint_ecef, p)) {
-      status = v1::PROJECTION_STATUS_BEYOND_HORIZON;
-    } else {
-      switch (proj.status) {
-        case ProjectStatus::kOk:
-          status = v1::PROJECTION_STATUS_OK;
-          break;
-        case ProjectStatus::kBehindCamera:
-          status = v1::PROJECTION_STATUS_BEHIND_CAMERA;
-          break;
-        case ProjectStatus::kPastDistortionRadius:
-          status = v1::PROJECTION_STATUS_PAST_DISTORTION_RADIUS;
-          break;
-        case ProjectStatus::kOutsideImage:
-          status = v1::PROJECTION_STATUS_OUTSIDE_IMAGE;
-          break;
-        case ProjectStatus::kInvalidPoint:
-          return absl::InternalError("a validated point did not project");
-      }
+    if (proj.status == ProjectStatus::kInvalidPoint) {
+      return absl::InternalError("a validated point did not project");
     }
+    const v1::ProjectionStatus status = HiddenByTheEarthFromEcef(viewpoint_ecef, p)
+                                            ? v1::PROJECTION_STATUS_BEYOND_HORIZON
+                                            : ToProto(proj.status);
     const bool ok = status == v1::PROJECTION_STATUS_OK;
     if (columns != nullptr) {
       columns->mutable_status()->push_back(static_cast<char>(status));

@@ -834,13 +834,7 @@ class Client:
             if include_covariance:
                 lengths |= {len(col.cov_east_east_m2), len(col.cov_east_north_m2),
                             len(col.cov_north_north_m2)}
-            if lengths != {stop - start}:
-                raise RpcError(
-                    "INTERNAL",
-                    f"PixelToWGS84 answered {stop - start} pixels with columns of lengths "
-                    f"{sorted(lengths)}",
-                    self.last_request_id,
-                )
+            self._require_column_lengths("PixelToWGS84", stop - start, "pixels", lengths)
             out["status"][start:stop] = np.frombuffer(col.status, dtype=np.uint8)
             out["extrapolated"][start:stop] = np.frombuffer(col.extrapolated, dtype=np.uint8) != 0
             for key, field in (("lat_deg", col.lat_deg), ("lon_deg", col.lon_deg),
@@ -902,13 +896,7 @@ class Client:
                 batches.answered((start, stop), resp)
                 col = resp.columns
                 lengths = {len(col.status), len(col.u_px), len(col.v_px), len(col.depth_m)}
-                if lengths != {stop - start}:
-                    raise RpcError(
-                        "INTERNAL",
-                        f"WGS84ToPixel answered {stop - start} points with columns of lengths "
-                        f"{sorted(lengths)}",
-                        self.last_request_id,
-                    )
+                self._require_column_lengths("WGS84ToPixel", stop - start, "points", lengths)
                 status[start:stop] = np.frombuffer(col.status, dtype=np.uint8)
                 uv[start:stop, 0] = np.array(col.u_px, dtype=np.float64)
                 uv[start:stop, 1] = np.array(col.v_px, dtype=np.float64)
@@ -937,6 +925,16 @@ class Client:
             depth[start:stop] = [p.depth_m for p in got]
         uv[status != pb.PROJECTION_STATUS_OK] = np.nan
         return batches.result(ArrayResult(status=status, uv_px=uv, depth_m=depth))
+
+    def _require_column_lengths(self, rpc: str, n: int, items: str, lengths: set) -> None:
+        """INTERNAL unless every column of a batch's answer holds its n items (a server's fault,
+        not the caller's)."""
+        if lengths != {n}:
+            raise RpcError(
+                "INTERNAL",
+                f"{rpc} answered {n} {items} with columns of lengths {sorted(lengths)}",
+                self.last_request_id,
+            )
 
     @staticmethod
     def _locations(resp: pb.PixelToWGS84Response) -> List[Location]:
