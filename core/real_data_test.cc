@@ -26,6 +26,7 @@
 #include <limits>
 #include <memory>
 #include <optional>
+#include <random>
 #include <string>
 #include <utility>
 #include <vector>
@@ -205,6 +206,33 @@ TEST(RealDataTest, FitRoadFindsTheStreet) {
   EXPECT_LT(m.rms_residual_m, 0.05);
   EXPECT_LT(tilt_deg, 3.0);
   EXPECT_GT(m.observed_area_m2, 500);
+}
+
+// The same scan written by another tool (its points in another order, an organized cloud's NaN
+// padding) fits the same surface: before the fit sorted its points, shuffling this scan moved
+// located points by up to 0.17 m and the road points from 23,503 to 23,884.
+TEST(RealDataTest, FitRoadDoesNotDependOnThePointsOrder) {
+  const RealScan& s = Scan();
+  ASSERT_FALSE(s.cloud.empty());
+  PointCloud order = s.cloud;
+  std::mt19937_64 rng(42);
+  std::shuffle(order.begin(), order.end(), rng);
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  PointCloud shuffled;
+  for (size_t i = 0; i < order.size(); ++i) {
+    if (i % 7 == 0) shuffled.push_back(PointXYZI{nan, nan, nan, 0});
+    shuffled.push_back(order[i]);
+  }
+  absl::StatusOr<RoadModel> other = FitRoad(shuffled, RoadFitOptions{});
+  ASSERT_TRUE(other.ok()) << other.status();
+  EXPECT_EQ(other->road_points, s.road.road_points);
+  EXPECT_TRUE(other->T_road_lidar.isApprox(s.road.T_road_lidar, 0));
+  EXPECT_EQ(other->cell_state, s.road.cell_state);
+  EXPECT_EQ(other->cell_region, s.road.cell_region);
+  ASSERT_EQ(other->regions.size(), s.road.regions.size());
+  for (size_t i = 0; i < s.road.regions.size(); ++i) {
+    EXPECT_EQ(other->regions[i].plane_abc_road, s.road.regions[i].plane_abc_road) << i;
+  }
 }
 
 // The intrinsics file states 1920 x 1080 while its image is 1920 x 1200: the data fact that the

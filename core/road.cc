@@ -1318,6 +1318,14 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   if (pts.size() > static_cast<size_t>(std::numeric_limits<int32_t>::max())) {
     return absl::InvalidArgumentError("scan_lidar: more than 2^31 points");
   }
+  // The fits below sample points by index, so the same scan in another order (another tool's
+  // writer, an organized cloud's NaN padding dropped) would fit another surface: a canonical order
+  // makes the result a function of the point set alone.
+  std::sort(pts.begin(), pts.end(), [](const Eigen::Vector3f& a, const Eigen::Vector3f& b) {
+    if (a.x() != b.x()) return a.x() < b.x();
+    if (a.y() != b.y()) return a.y() < b.y();
+    return a.z() < b.z();
+  });
   const int64_t n = static_cast<int64_t>(pts.size());
 
   if (options.cancelled && options.cancelled()) {

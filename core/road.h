@@ -200,8 +200,11 @@ struct RoadModel {
 // records the version that computed it; a server whose version is newer reports the artifact
 // `outdated`, and `roadcalib batch` computes it again.
 // road_test's ItsResultIsPinnedToItsAlgorithmVersion fails when the result moves.
-inline constexpr int kRoadFitAlgorithm = 1;
+inline constexpr int kRoadFitAlgorithm = 2;
 
+// The result is a function of the set of finite points and the options: the points' order and
+// non-finite points (an organized cloud's padding) do not change it (version 2 on; version 1 fitted
+// the points in the file's order).
 // INVALID_ARGUMENT "no road surface found: ..." for a scan in which no road is found.
 absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOptions& options);
 

@@ -615,6 +615,7 @@ void FitOneScan(const SimulatorOptions& sim, const std::string& tag, FitOfOneSca
 // surfaces {with, without}); fails unless the first has more than min_samples.
 struct WithAndWithout {
   int samples = 0;  // of the first fit
+  int counted[2] = {0, 0};  // samples each fit's figures are over
   double rms_m[2] = {0, 0};
   int over_5cm[2] = {0, 0};
 };
@@ -628,14 +629,17 @@ WithAndWithout Summarize(const std::vector<std::vector<double>>& errors, int min
     }
   }
   out.samples = rms[0].Count();
+  out.counted[0] = rms[0].Count();
+  out.counted[1] = rms[1].Count();
   out.rms_m[0] = rms[0].Value(min_samples);
   out.rms_m[1] = rms[1].Value(min_samples);
   return out;
 }
 
 // Summarize's figures over the samples where the two fits' surfaces differ by more than 5 mm
-// (within 100 m; at least 100 samples expected).
-WithAndWithout WhereTheFitsDiffer(const SimulatorOptions& sim, const FitsOfOneScan& fits) {
+// (within 100 m; at least min_samples samples expected).
+WithAndWithout WhereTheFitsDiffer(const SimulatorOptions& sim, const FitsOfOneScan& fits,
+                                  int min_samples = 100) {
   const std::vector<std::vector<double>> errors =
       CellHeightErrors(sim, fits.T_enu_lidar, *fits.on, 100,
                        [&](double x, double y, size_t) {
@@ -644,7 +648,7 @@ WithAndWithout WhereTheFitsDiffer(const SimulatorOptions& sim, const FitsOfOneSc
                          return a && b && std::abs(*a - *b) > 0.005;
                        },
                        {&*fits.with, &*fits.without});
-  return Summarize(errors, 100);
+  return Summarize(errors, min_samples);
 }
 
 bool Filled(const RoadModel& model, size_t k) {
@@ -653,44 +657,61 @@ bool Filled(const RoadModel& model, size_t k) {
 
 // A simulated corner (seed 2): the LiDAR's pole stands where two crowned roads meet, and its blind
 // disc (~15 m) holds both roads' kerbs, sidewalks and crown lines. Against the simulator's ground,
-// over the disc's filled cells, away from the kerbs' steps: 0.0473 against 0.0699 m.
+// over the disc's filled cells, away from the kerbs' steps. The fit's consensus samples are a draw,
+// and the fallback without chords is the luckier or unluckier for it, so three sampling seeds
+// are pooled: 0.0480 against 0.0613 m (each seed 0.70-0.84x, with the chords 0.047-0.049 m).
 TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
   SimulatorOptions sim;
   sim.seed = 2;
   sim.num_queries = 10;
-  RoadFitOptions planes_only;
-  planes_only.ring_interpolation = false;
-  FitsOfOneScan fits;
-  ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "corner", planes_only, &fits));
-  const auto& [T_enu_lidar, on, off, with, without] = fits;
-  // The chords choose other planes in the disc (outside it, the grazing brackets beyond the
-  // road's last rings and the kerb lines between far rings change cells' regions too:
-  // RingInterpolationFollowsTheReturnsBetweenFarRings).
-  int moved = 0;
-  for (int r = 0; r < on->grid_rows; ++r) {
-    for (int c = 0; c < on->grid_cols; ++c) {
-      const size_t k = static_cast<size_t>(r) * on->grid_cols + c;
-      const double x = on->grid_origin_xy_road_m.x() + (c + 0.5) * on->cell_size_m;
-      const double y = on->grid_origin_xy_road_m.y() + (r + 0.5) * on->cell_size_m;
-      if (std::hypot(x, y) <= 14 && !SamePlane(*on, *off, k)) ++moved;
+  RmsOf pooled_with, pooled_without;
+  for (uint64_t sampling_seed : {0, 1, 2}) {
+    RoadFitOptions base;
+    base.sampling_seed = sampling_seed;
+    RoadFitOptions planes_only = base;
+    planes_only.ring_interpolation = false;
+    FitsOfOneScan fits;
+    ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "corner", planes_only, &fits, base));
+    const auto& [T_enu_lidar, on, off, with, without] = fits;
+    // The chords choose other planes in the disc (outside it, the grazing brackets beyond the
+    // road's last rings and the kerb lines between far rings change cells' regions too:
+    // RingInterpolationFollowsTheReturnsBetweenFarRings).
+    int moved = 0;
+    for (int r = 0; r < on->grid_rows; ++r) {
+      for (int c = 0; c < on->grid_cols; ++c) {
+        const size_t k = static_cast<size_t>(r) * on->grid_cols + c;
+        const double x = on->grid_origin_xy_road_m.x() + (c + 0.5) * on->cell_size_m;
+        const double y = on->grid_origin_xy_road_m.y() + (r + 0.5) * on->cell_size_m;
+        if (std::hypot(x, y) <= 14 && !SamePlane(*on, *off, k)) ++moved;
+      }
     }
+    // Points within 14 m of the pole's foot on filled cells, against the true ground there.
+    const std::vector<std::vector<double>> errors = CellHeightErrors(
+        sim, T_enu_lidar, *on, 14,
+        [&](double x, double y, size_t k) { return Filled(*on, k) && std::hypot(x, y) <= 14; },
+        {&*with, &*without});
+    RmsOf rms_with, rms_without;
+    for (double e : errors[0]) {
+      rms_with.Add(e);
+      pooled_with.Add(e);
+    }
+    for (double e : errors[1]) {
+      rms_without.Add(e);
+      pooled_without.Add(e);
+    }
+    std::printf(
+        "simulated corner, sampling seed %d: %d cells within 14 m on another region with the "
+        "chords; blind disc height rms %.4f m with chords, %.4f m without\n",
+        static_cast<int>(sampling_seed), moved, rms_with.Value(1500), rms_without.Value(1500));
+    EXPECT_GT(moved, 4000);  // 4468-4693
+    EXPECT_LT(rms_with.Value(1500), 0.95 * rms_without.Value(1500));
   }
-  std::printf("simulated corner: %d cells within 14 m on another region with the chords\n", moved);
-  EXPECT_GT(moved, 4000);  // 4693 here
-  // Points within 14 m of the pole's foot on filled cells, against the true ground there.
-  const std::vector<std::vector<double>> errors = CellHeightErrors(
-      sim, T_enu_lidar, *on, 14,
-      [&](double x, double y, size_t k) { return Filled(*on, k) && std::hypot(x, y) <= 14; },
-      {&*with, &*without});
-  auto height_rms = [](const std::vector<double>& e) {
-    RmsOf rms;
-    for (double v : e) rms.Add(v);
-    return rms.Value(1500);
-  };
-  const double rms_with = height_rms(errors[0]), rms_without = height_rms(errors[1]);
-  std::printf("simulated corner, blind disc: height rms %.4f m with chords, %.4f m without\n",
-              rms_with, rms_without);
-  EXPECT_LT(rms_with, 0.8 * rms_without);
+  const double with_m = pooled_with.Value(4500), without_m = pooled_without.Value(4500);
+  std::printf(
+      "simulated corner, blind disc, 3 sampling seeds: height rms %.4f m with chords, "
+      "%.4f m without\n",
+      with_m, without_m);
+  EXPECT_LT(with_m, 0.85 * without_m);
 }
 
 // Beyond the road's last ring of a bearing, far rings metres apart on the grazing ground bracket
@@ -796,27 +817,50 @@ TEST(FitRoadTest, MinorLevelsKeepTheGutterAlongAFarKerb) {
 // mostly sidewalk, and drops the carriageway's returns along the kerb, so that a strip of lane
 // takes the sidewalk's level. With the minor levels in those tiles too, the dropped returns are a
 // level of their own. Measured where the two fits' surfaces differ by more than 5 mm, against the
-// simulator's ground, both fits of one scan (seed 4, non-repetitive). Over seeds 1-9 the samples
-// more than 5 cm off fall 1.6-5 fold (366 against 944 in all) and the rms falls on every seed;
-// on the spinning scans of the same seeds, where fewer tiles are that sparse, 212 against 427,
-// the rms lower on each of the eight seeds it moves (seeds 3 and 6: 20 against 13 and 86 against
-// 70 more than 5 cm off).
+// simulator's ground, both fits of one scan (seed 4, non-repetitive), pooled over three sampling
+// seeds, since which cells the feature moves is the consensus samples' draw (73-124 samples per
+// seed). Over seeds 1-9 (one sampling seed, before the fit's canonical point order) the samples
+// more than 5 cm off fell 1.6-5 fold (366 against 944 in all) and the rms fell on every seed; on
+// the spinning scans of the same seeds, where fewer tiles are that sparse, 212 against 427, the
+// rms lower on each of the eight seeds it moves (seeds 3 and 6: 20 against 13 and 86 against 70
+// more than 5 cm off).
 TEST(FitRoadTest, MinorLevelsInSparseTilesOfAScanWithoutRings) {
   SimulatorOptions sim;
   sim.seed = 4;
   sim.num_queries = 10;
   sim.lidar_pattern = LidarPattern::kNonRepetitive;
-  RoadFitOptions own_tiles_only;
-  own_tiles_only.minor_levels_in_neighbourhood_tiles = false;
-  FitsOfOneScan fits;
-  ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "sparse_minor_levels", own_tiles_only, &fits));
-  const WithAndWithout h = WhereTheFitsDiffer(sim, fits);
+  WithAndWithout pooled;
+  double ss[2] = {0, 0};  // pooled sums of squares: with, without
+  int n[2] = {0, 0};
+  for (uint64_t sampling_seed : {0, 1, 2}) {
+    RoadFitOptions base;
+    base.sampling_seed = sampling_seed;
+    RoadFitOptions own_tiles_only = base;
+    own_tiles_only.minor_levels_in_neighbourhood_tiles = false;
+    FitsOfOneScan fits;
+    ASSERT_NO_FATAL_FAILURE(FitBothWays(sim, "sparse_minor_levels", own_tiles_only, &fits, base));
+    const WithAndWithout h = WhereTheFitsDiffer(sim, fits, 50);
+    std::printf(
+        "seed 4 without rings, sampling seed %d, %d samples where the sparse tiles' minor levels "
+        "move the surface: height rms %.4f m with, %.4f m without; %d against %d more than 5 cm "
+        "off\n",
+        static_cast<int>(sampling_seed), h.samples, h.rms_m[0], h.rms_m[1], h.over_5cm[0],
+        h.over_5cm[1]);
+    pooled.samples += h.samples;
+    for (int q = 0; q < 2; ++q) {
+      ss[q] += h.rms_m[q] * h.rms_m[q] * h.counted[q];
+      n[q] += h.counted[q];
+      pooled.over_5cm[q] += h.over_5cm[q];
+    }
+  }
+  ASSERT_GT(pooled.samples, 200);
+  for (int q = 0; q < 2; ++q) pooled.rms_m[q] = std::sqrt(ss[q] / std::max(n[q], 1));
   std::printf(
-      "seed 4 without rings, %d samples where the sparse tiles' minor levels move the surface: "
-      "height rms %.4f m with, %.4f m without; %d against %d more than 5 cm off\n",
-      h.samples, h.rms_m[0], h.rms_m[1], h.over_5cm[0], h.over_5cm[1]);
-  EXPECT_LT(h.rms_m[0], 0.75 * h.rms_m[1]);       // 0.0359 against 0.0725 m
-  EXPECT_LT(h.over_5cm[0], 0.5 * h.over_5cm[1]);  // 28 against 112 of 406
+      "seed 4 without rings, 3 sampling seeds, %d samples: height rms %.4f m with, %.4f m "
+      "without; %d against %d more than 5 cm off\n",
+      pooled.samples, pooled.rms_m[0], pooled.rms_m[1], pooled.over_5cm[0], pooled.over_5cm[1]);
+  EXPECT_LT(pooled.rms_m[0], 0.75 * pooled.rms_m[1]);       // 0.0243 against 0.0757 m
+  EXPECT_LT(pooled.over_5cm[0], 0.5 * pooled.over_5cm[1]);  // 7 against 63 of 293
 }
 
 // Between far rings a kerb that runs along them leaves two rings on two levels with nothing to
@@ -1244,8 +1288,8 @@ TEST(FitRoadTest, ItsResultIsPinnedToItsAlgorithmVersion) {
   ASSERT_GT(heights, 1000);
   std::printf("FitRoad/%d on the 24-ring scan: %d heights, digest %s\n", kRoadFitAlgorithm, heights,
               digest.Hex().c_str());
-  EXPECT_EQ(kRoadFitAlgorithm, 1);
-  EXPECT_EQ(digest.Hex(), "ee887126d6470629")
+  EXPECT_EQ(kRoadFitAlgorithm, 2);
+  EXPECT_EQ(digest.Hex(), "5fe12905b8072612")
       << "FitRoad's result for the same scan and options changed: bump kRoadFitAlgorithm "
          "(core/road.h), so that road models of the old algorithm are reported outdated, and "
          "record the new version and digest here";
