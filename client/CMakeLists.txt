@@ -7,7 +7,8 @@ target_include_directories(rc_client PUBLIC ${PROJECT_SOURCE_DIR})
 
 add_library(rc_bundle bundle.cc csv.cc)
 target_link_libraries(rc_bundle PUBLIC rc_proto absl::status absl::statusor absl::strings
-  PRIVATE rc_calib_io rc_camera rc_extrinsics rc_georeference rc_pointcloud_io rc_convert
+  PRIVATE rc_calib_io rc_camera rc_extrinsics rc_georeference rc_intrinsics rc_pointcloud_io
+  rc_convert
   yaml-cpp)
 target_include_directories(rc_bundle PUBLIC ${PROJECT_SOURCE_DIR})
 

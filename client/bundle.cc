@@ -27,6 +27,7 @@
 #include "core/camera.h"
 #include "core/extrinsics.h"
 #include "core/georeference.h"
+#include "core/intrinsics.h"
 #include "core/pointcloud_io.h"
 #include "server/convert.h"
 
@@ -105,6 +106,63 @@ std::string Holding(const fs::path& parent) {
                       ")");
 }
 
+// board.yaml's optional model keys, beyond the format's two (this reader's extension, for lenses
+// that the default 5 free terms do not suit): `distortion_coeffs` (4, 5, 8, 12 or 14),
+// `opencv_flags` (OpenCV's cv::CALIB_* names, `[CALIB_FIX_K3, CALIB_ZERO_TANGENT_DIST]`, or their
+// OR as an integer, as OpenCV's calibration sample writes it) and `fixed_aspect_ratio` (with
+// CALIB_FIX_ASPECT_RATIO). Checked here, so that a bundle's mistake names its file and key.
+absl::Status ReadBoardOptions(const YAML::Node& board, const std::string& path,
+                              v1::IntrinsicsOptions* out) {
+  IntrinsicsOptions checked;
+  try {
+    if (const YAML::Node n = board["distortion_coeffs"]) {
+      checked.num_distortion_coeffs = n.as<int>();
+      out->set_num_distortion_coeffs(static_cast<uint32_t>(std::max(0, n.as<int>())));
+    }
+    if (const YAML::Node n = board["opencv_flags"]) {
+      // A name or an integer, alone or in a list.
+      std::vector<std::string> items;
+      if (n.IsSequence()) {
+        for (const YAML::Node& e : n) items.push_back(e.as<std::string>());
+      } else if (n.IsScalar()) {
+        items.push_back(n.as<std::string>());
+      } else {
+        return absl::InvalidArgumentError(
+            absl::StrCat(path, ": key 'opencv_flags': a list of cv::CALIB_* names or an integer"));
+      }
+      int flags = 0;
+      for (const std::string& item : items) {
+        int value = 0;
+        if (!absl::SimpleAtoi(item, &value)) {
+          absl::StatusOr<int> f = CalibFlagByName(item);
+          if (!f.ok()) {
+            return absl::InvalidArgumentError(
+                absl::StrCat(path, ": key 'opencv_flags': ", f.status().message()));
+          }
+          value = *f;
+        }
+        flags |= value;
+      }
+      checked.opencv_flags = flags;
+      out->set_opencv_flags(flags);
+    }
+    if (const YAML::Node n = board["fixed_aspect_ratio"]) {
+      checked.fixed_aspect_ratio = n.as<double>();
+      out->set_fixed_aspect_ratio(checked.fixed_aspect_ratio);
+    }
+  } catch (const YAML::Exception& e) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": ", e.what()));
+  }
+  if (absl::Status st = ValidateIntrinsicsOptions(checked); !st.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        path, ": ",
+        absl::StrReplaceAll(st.message(), {{"options.num_distortion_coeffs", "distortion_coeffs"},
+                                           {"num_distortion_coeffs", "distortion_coeffs"},
+                                           {"options.", ""}})));
+  }
+  return absl::OkStatus();
+}
+
 // `warnings`: what the folder holds that is not read (images beside corners.yaml).
 absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(
     const std::string& dir, const std::string& rel, std::vector<std::string>* warnings) {
@@ -113,7 +171,10 @@ absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(
   if (!board.ok()) return board.status();
   v1::CalibrateIntrinsicsRequest req;
   try {
-    if (absl::Status st = OnlyKnownKeys(*board, {"inner_corners", "square_size_m"}, board_path);
+    if (absl::Status st = OnlyKnownKeys(*board,
+                                        {"inner_corners", "square_size_m", "distortion_coeffs",
+                                         "opencv_flags", "fixed_aspect_ratio"},
+                                        board_path);
         !st.ok()) {
       return st;
     }
@@ -130,6 +191,9 @@ absl::StatusOr<v1::CalibrateIntrinsicsRequest> ReadCheckerboard(
   absl::StatusOr<double> square = YamlGet<double>(*board, "square_size_m", board_path);
   if (!square.ok()) return square.status();
   req.mutable_board()->set_square_size_m(*square);
+  if (absl::Status st = ReadBoardOptions(*board, board_path, req.mutable_options()); !st.ok()) {
+    return st;
+  }
 
   const std::string corners_path = dir + "/corners.yaml";
   std::vector<std::string> images;

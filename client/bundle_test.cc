@@ -242,6 +242,66 @@ TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
   expect_error("corner 5 at (2000, 200) px lies outside the 1920x1080 image");
 }
 
+// board.yaml may choose the distortion model beyond the format's two keys (a lens the default 5
+// free terms do not suit: the OpenCV tutorial's corners fold back unless its flags are given):
+// OpenCV's flag names or their OR, checked in the reader so that a mistake names the file.
+TEST_F(BundleTest, BoardYamlMayChooseTheDistortionModel) {
+  fs::remove(dir_ / "cameras/cam-north/intrinsics.yaml");
+  Write(dir_ / "cameras/cam-north/checkerboard/corners.yaml",
+        "%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n"
+        "image_points: !!opencv-matrix\n   rows: 1\n   cols: 4\n   dt: \"2f\"\n"
+        "   data: [ 1., 2., 3., 4., 5., 6., 7., 8. ]\n");
+  const fs::path board = dir_ / "cameras/cam-north/checkerboard/board.yaml";
+  auto options = [&](const std::string& extra) -> absl::StatusOr<v1::IntrinsicsOptions> {
+    Write(board, "inner_corners: [2, 2]\nsquare_size_m: 0.025\n" + extra);
+    absl::StatusOr<Bundle> b = ReadBundle(dir_.string());
+    if (!b.ok()) return b.status();
+    EXPECT_TRUE(b->cameras[0].checkerboard.has_value());
+    return b->cameras[0].checkerboard->options();
+  };
+  // Without the keys: the server's defaults (5 terms, no flags).
+  absl::StatusOr<v1::IntrinsicsOptions> o = options("");
+  ASSERT_TRUE(o.ok()) << o.status();
+  EXPECT_EQ(o->num_distortion_coeffs(), 0u);
+  EXPECT_EQ(o->opencv_flags(), 0);
+  // OpenCV's values: CALIB_FIX_ASPECT_RATIO 0x2, CALIB_FIX_PRINCIPAL_POINT 0x4,
+  // CALIB_ZERO_TANGENT_DIST 0x8, CALIB_FIX_K3 0x80.
+  o = options(
+      "distortion_coeffs: 8\nopencv_flags: [CALIB_FIX_ASPECT_RATIO, cv::CALIB_ZERO_TANGENT_DIST]\n"
+      "fixed_aspect_ratio: 1.5\n");
+  ASSERT_TRUE(o.ok()) << o.status();
+  EXPECT_EQ(o->num_distortion_coeffs(), 8u);
+  EXPECT_EQ(o->opencv_flags(), 0x2 | 0x8);
+  EXPECT_EQ(o->fixed_aspect_ratio(), 1.5);
+  o = options("opencv_flags: 14\n");  // the tutorial's flagValue
+  ASSERT_TRUE(o.ok()) << o.status();
+  EXPECT_EQ(o->opencv_flags(), 14);
+  o = options("opencv_flags: CALIB_FIX_K3\n");
+  ASSERT_TRUE(o.ok()) << o.status();
+  EXPECT_EQ(o->opencv_flags(), 0x80);
+
+  const std::string where = "cameras/cam-north/checkerboard/board.yaml: ";
+  for (const auto& [extra, error] : std::vector<std::pair<std::string, std::string>>{
+           {"opencv_flags: [CALIB_FIX_K7]\n",
+            "key 'opencv_flags': 'CALIB_FIX_K7' is not an OpenCV calibration flag (CALIB_"},
+           {"distortion_coeffs: 6\n", "distortion_coeffs: must be 4, 5, 8, 12 or 14, got 6"},
+           {"opencv_flags: [CALIB_RATIONAL_MODEL]\n",
+            "opencv_flags: the distortion model flags (rational, thin prism, tilted) follow from "
+            "distortion_coeffs = 5"},
+           {"opencv_flags: [CALIB_USE_INTRINSIC_GUESS]\n", "need an initial camera matrix"},
+           {"opencv_flags: 1073741824\n", "opencv_flags: bits 0x40000000 are no cv::CALIB_* flag"},
+           {"opencv_flags: {a: 1}\n", "key 'opencv_flags': a list of cv::CALIB_* names"},
+           {"fixed_aspect_ratio: -1\n", "fixed_aspect_ratio: must be positive, got -1"},
+           {"flags: 14\n", "flags"},
+       }) {
+    o = options(extra);
+    ASSERT_FALSE(o.ok()) << extra;
+    EXPECT_TRUE(absl::IsInvalidArgument(o.status())) << o.status();
+    EXPECT_NE(o.status().message().find(error), std::string::npos) << o.status();
+    EXPECT_NE(o.status().message().find(where), std::string::npos) << o.status();
+  }
+}
+
 // Where the format says "one of these two", a bundle holding both says which one is read (OpenCV's
 // sample writes corners beside its images: a common layout); a sensor folder site.yaml does not
 // list is a warning, and a listed one that is missing names what is there; an id listed twice is

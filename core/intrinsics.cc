@@ -8,6 +8,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
@@ -371,6 +372,46 @@ std::vector<cv::Point2f> DetectCorners(const cv::Mat& gray, const CheckerboardSp
 
 }  // namespace
 
+namespace {
+struct NamedFlag {
+  const char* name;
+  int value;
+};
+constexpr NamedFlag kCalibFlags[] = {
+    {"CALIB_USE_INTRINSIC_GUESS", cv::CALIB_USE_INTRINSIC_GUESS},
+    {"CALIB_FIX_ASPECT_RATIO", cv::CALIB_FIX_ASPECT_RATIO},
+    {"CALIB_FIX_PRINCIPAL_POINT", cv::CALIB_FIX_PRINCIPAL_POINT},
+    {"CALIB_ZERO_TANGENT_DIST", cv::CALIB_ZERO_TANGENT_DIST},
+    {"CALIB_FIX_FOCAL_LENGTH", cv::CALIB_FIX_FOCAL_LENGTH},
+    {"CALIB_FIX_K1", cv::CALIB_FIX_K1},
+    {"CALIB_FIX_K2", cv::CALIB_FIX_K2},
+    {"CALIB_FIX_K3", cv::CALIB_FIX_K3},
+    {"CALIB_FIX_K4", cv::CALIB_FIX_K4},
+    {"CALIB_FIX_K5", cv::CALIB_FIX_K5},
+    {"CALIB_FIX_K6", cv::CALIB_FIX_K6},
+    {"CALIB_RATIONAL_MODEL", cv::CALIB_RATIONAL_MODEL},
+    {"CALIB_THIN_PRISM_MODEL", cv::CALIB_THIN_PRISM_MODEL},
+    {"CALIB_FIX_S1_S2_S3_S4", cv::CALIB_FIX_S1_S2_S3_S4},
+    {"CALIB_TILTED_MODEL", cv::CALIB_TILTED_MODEL},
+    {"CALIB_FIX_TAUX_TAUY", cv::CALIB_FIX_TAUX_TAUY},
+    {"CALIB_USE_QR", cv::CALIB_USE_QR},
+    {"CALIB_FIX_TANGENT_DIST", cv::CALIB_FIX_TANGENT_DIST},
+    {"CALIB_FIX_INTRINSIC", cv::CALIB_FIX_INTRINSIC},
+    {"CALIB_USE_LU", cv::CALIB_USE_LU},
+};
+}  // namespace
+
+absl::StatusOr<int> CalibFlagByName(absl::string_view name) {
+  if (absl::StartsWith(name, "cv::")) name.remove_prefix(4);
+  std::vector<std::string> names;
+  for (const NamedFlag& f : kCalibFlags) {
+    if (name == f.name) return f.value;
+    names.push_back(f.name);
+  }
+  return absl::InvalidArgumentError(absl::StrCat("'", name, "' is not an OpenCV calibration flag (",
+                                                 absl::StrJoin(names, ", "), ")"));
+}
+
 absl::Status ValidateIntrinsicsOptions(const IntrinsicsOptions& options) {
   const int n = options.num_distortion_coeffs;
   if (n != 4 && n != 5 && n != 8 && n != 12 && n != 14) {
@@ -380,6 +421,13 @@ absl::Status ValidateIntrinsicsOptions(const IntrinsicsOptions& options) {
   if (options.opencv_flags < 0) {
     return absl::InvalidArgumentError(absl::StrCat(
         "options.opencv_flags: must be a set of cv::CALIB_* bits, got ", options.opencv_flags));
+  }
+  int known = 0;
+  for (const NamedFlag& f : kCalibFlags) known |= f.value;
+  if ((options.opencv_flags & ~known) != 0) {
+    return absl::InvalidArgumentError(
+        absl::StrFormat("options.opencv_flags: bits 0x%x are no cv::CALIB_* flag of this OpenCV",
+                        options.opencv_flags & ~known));
   }
   constexpr int kNeedGuess =
       cv::CALIB_USE_INTRINSIC_GUESS | cv::CALIB_FIX_FOCAL_LENGTH | cv::CALIB_FIX_INTRINSIC;

@@ -16,6 +16,7 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 #include "core/types.h"
 
 namespace roadcalib {
@@ -38,6 +39,10 @@ struct IntrinsicsOptions {
   int min_views = 3;
 };
 absl::Status ValidateIntrinsicsOptions(const IntrinsicsOptions& options);
+
+// The cv::CALIB_* flag of that name ("CALIB_FIX_K3"; "cv::CALIB_FIX_K3" too), for configuration
+// files that name flags rather than OR their values; INVALID_ARGUMENT listing the names known.
+absl::StatusOr<int> CalibFlagByName(absl::string_view name);
 
 struct CornerView {
   std::string name;
