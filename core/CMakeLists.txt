@@ -59,9 +59,14 @@ target_link_libraries(rc_simulator PUBLIC rc_types
   PRIVATE absl::str_format ${OpenCV_LIBS} ${GeographicLib_LIBRARIES})
 target_include_directories(rc_simulator PRIVATE ${GeographicLib_INCLUDE_DIRS})
 
+add_library(rc_command_line command_line.cc)
+target_link_libraries(rc_command_line PRIVATE absl::flags_parse absl::flags_usage
+  absl::flags_usage_internal)
+target_include_directories(rc_command_line PUBLIC ${PROJECT_SOURCE_DIR})
+
 add_executable(roadcalib-sim simulator_main.cc)
-target_link_libraries(roadcalib-sim PRIVATE rc_simulator absl::flags absl::flags_parse
-  absl::flags_usage absl::str_format)
+target_link_libraries(roadcalib-sim PRIVATE rc_simulator rc_command_line absl::flags
+  absl::flags_parse absl::flags_usage absl::str_format)
 
 roadcalib_add_test(json_test SOURCES json_test.cc LIBS rc_json)
 roadcalib_add_test(camera_test SOURCES camera_test.cc LIBS rc_camera ${OpenCV_LIBS})

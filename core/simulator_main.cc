@@ -9,12 +9,12 @@
 #include <string>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
 #include "absl/flags/usage_config.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_format.h"
+#include "core/command_line.h"
 #include "core/simulator.h"
 
 namespace {
@@ -89,7 +89,7 @@ int main(int argc, char** argv) {
       "Writes a simulated roadside site bundle (site.yaml, cameras/, lidars/, pairs/, queries/) "
       "and its ground truth (ground_truth/) into --out.\n"
       "Usage: roadcalib-sim --out DIR [--seed N] [--checkerboard_corners] [flags]");
-  absl::ParseCommandLine(argc, argv);
+  roadcalib::ParseCommandLine(argc, argv);
 
   const std::string out = absl::GetFlag(FLAGS_out);
   if (out.empty()) {

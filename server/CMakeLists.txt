@@ -22,7 +22,8 @@ target_link_libraries(rc_service PUBLIC rc_proto rc_registry rc_auth rc_convert 
   rc_mapper gRPC::grpc++ PRIVATE rc_json OpenSSL::Crypto)
 
 add_executable(roadcalib-server main.cc)
-target_link_libraries(roadcalib-server PRIVATE rc_service gRPC::grpc++_reflection OpenSSL::Crypto
+target_link_libraries(roadcalib-server PRIVATE rc_service rc_command_line
+  gRPC::grpc++_reflection OpenSSL::Crypto
   absl::flags absl::flags_parse absl::flags_reflection absl::flags_usage absl::synchronization)
 
 roadcalib_add_test(registry_test SOURCES registry_test.cc LIBS rc_registry)

@@ -25,7 +25,6 @@
 #include <vector>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
 #include "absl/flags/reflection.h"
 #include "absl/flags/usage.h"
 #include "absl/flags/usage_config.h"
@@ -36,6 +35,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/synchronization/mutex.h"
+#include "core/command_line.h"
 #include "core/extrinsics.h"
 #include "core/georeference.h"
 #include "core/intrinsics.h"
@@ -326,7 +326,7 @@ int main(int argc, char** argv) {
     LogEvent("error", std::string(s.message()));
     return 2;
   }
-  const std::vector<char*> positional = absl::ParseCommandLine(argc, argv);
+  const std::vector<char*> positional = roadcalib::ParseCommandLine(argc, argv);
   if (positional.size() > 1) {
     LogEvent("error", UnexpectedArgumentsMessage(argc, argv, positional));
     return 2;

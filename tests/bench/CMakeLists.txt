@@ -1,6 +1,7 @@
 # tests/bench/: benchmarks (not run by ctest).
 add_library(rc_bench_util bench_util.cc)
-target_link_libraries(rc_bench_util PUBLIC rc_bundle rc_types rc_simulator PRIVATE rc_convert)
+target_link_libraries(rc_bench_util PUBLIC rc_bundle rc_types rc_simulator rc_command_line
+  PRIVATE rc_convert)
 target_include_directories(rc_bench_util PUBLIC ${PROJECT_SOURCE_DIR})
 
 add_executable(accuracy_bench accuracy_bench_main.cc)

@@ -19,7 +19,6 @@
 #include <sstream>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
@@ -30,6 +29,7 @@
 #include "client/cli.h"
 #include "client/client.h"
 #include "client/csv.h"
+#include "core/command_line.h"
 #include "core/geodesy.h"
 #include "core/simulator.h"
 #include "server/registry.h"
@@ -397,7 +397,7 @@ std::vector<uint64_t> ParseSeeds(const std::string& s) {
 
 int main(int argc, char** argv) {
   absl::SetProgramUsageMessage("accuracy benchmark: the paper's Table 1 on simulated sites");
-  absl::ParseCommandLine(argc, argv);
+  roadcalib::ParseCommandLine(argc, argv);
   std::vector<Config> configs;
   for (absl::string_view name : absl::StrSplit(absl::GetFlag(FLAGS_configs), ',')) {
     if (name == "raycast") configs.push_back({"raycast", v1::MAPPER_METHOD_RAYCAST, v1::MODE_BEST});

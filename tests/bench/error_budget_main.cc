@@ -20,13 +20,13 @@
 #include <vector>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "client/bundle.h"
 #include "client/csv.h"
 #include "core/camera.h"
+#include "core/command_line.h"
 #include "core/extrinsics.h"
 #include "core/mapper.h"
 #include "core/pointcloud_io.h"
@@ -211,6 +211,6 @@ int Run() {
 }  // namespace roadcalib
 
 int main(int argc, char** argv) {
-  absl::ParseCommandLine(argc, argv);
+  roadcalib::ParseCommandLine(argc, argv);
   return roadcalib::Run();
 }

@@ -29,12 +29,12 @@
 #include <vector>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "client/bundle.h"
 #include "client/cli.h"
 #include "client/client.h"
+#include "core/command_line.h"
 #include "core/extrinsics.h"
 #include "core/forest.h"
 #include "core/intrinsics.h"
@@ -648,7 +648,7 @@ int Scale(const Site& site, const std::string& work) {
 }  // namespace roadcalib
 
 int main(int argc, char** argv) {
-  absl::ParseCommandLine(argc, argv);
+  roadcalib::ParseCommandLine(argc, argv);
   const std::string work = roadcalib::testing::MakeTempDir("rc_perf");
   absl::StatusOr<roadcalib::Site> site = roadcalib::MakeSite(work);
   if (!site.ok()) {

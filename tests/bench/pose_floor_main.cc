@@ -28,7 +28,6 @@
 #include <vector>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -36,6 +35,7 @@
 #include "client/bundle.h"
 #include "client/csv.h"
 #include "core/camera.h"
+#include "core/command_line.h"
 #include "core/extrinsics.h"
 #include "core/georeference.h"
 #include "core/simulator.h"
@@ -447,6 +447,6 @@ int Run() {
 }  // namespace roadcalib
 
 int main(int argc, char** argv) {
-  absl::ParseCommandLine(argc, argv);
+  roadcalib::ParseCommandLine(argc, argv);
   return roadcalib::Run();
 }

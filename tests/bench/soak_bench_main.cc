@@ -23,13 +23,13 @@
 #include <vector>
 
 #include "absl/flags/flag.h"
-#include "absl/flags/parse.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "client/bundle.h"
 #include "client/cli.h"
 #include "client/client.h"
 #include "client/csv.h"
+#include "core/command_line.h"
 #include "core/simulator.h"
 #include "tests/bench/bench_util.h"
 #include "tests/integration/server_process.h"
@@ -170,6 +170,6 @@ int Run() {
 }  // namespace roadcalib
 
 int main(int argc, char** argv) {
-  absl::ParseCommandLine(argc, argv);
+  roadcalib::ParseCommandLine(argc, argv);
   return roadcalib::Run();
 }

@@ -210,6 +210,24 @@ TEST_F(ServerFlagsTest, VersionNamesTheReleaseFormatAndAlgorithms) {
   EXPECT_EQ(r.out.find("Debug build"), std::string::npos) << r.out;
 }
 
+// --help is a question, not a failure: scripts and container probes read exit 1 as one (abseil's
+// own ParseCommandLine exits 1 after the usage). An unknown flag still fails.
+TEST_F(ServerFlagsTest, HelpExitsZeroAndAnUnknownFlagDoesNot) {
+  for (const char* binary : {"roadcalib-server", "roadcalib-sim"}) {
+    for (const char* flag : {"--help", "--helpfull"}) {
+      const CommandResult r = RunCommand({BinDir() + "/" + binary, flag});
+      EXPECT_EQ(r.exit_code, 0) << binary << " " << flag << ": " << r.err;
+      EXPECT_NE(r.out.find(binary), std::string::npos) << r.out;  // the usage line
+    }
+  }
+  const CommandResult help = RunCommand({BinDir() + "/roadcalib-server", "--help"});
+  EXPECT_NE(help.out.find("--listen HOST:PORT --registry DIR"), std::string::npos) << help.out;
+  EXPECT_NE(help.out.find("--max_queued_steps"), std::string::npos) << help.out;
+  const CommandResult unknown = RunCommand({BinDir() + "/roadcalib-server", "--no_such_flag"});
+  EXPECT_NE(unknown.exit_code, 0);
+  EXPECT_NE(unknown.err.find("no_such_flag"), std::string::npos) << unknown.err;
+}
+
 // Values of the right type but no meaning stop the server at once, rather than at its first
 // SIGTERM (a negative or infinite drain) or its first call (an empty cache).
 TEST_F(ServerFlagsTest, OutOfRangeValuesStopTheServer) {
