@@ -18,6 +18,10 @@
 namespace roadcalib {
 namespace {
 
+// The share of the image's width and of its height below which the views' corners, together,
+// are said to cover too little of it (both axes).
+constexpr double kMinCornerSpan = 0.5;
+
 absl::Status ValidateBoard(const CheckerboardSpec& board) {
   if (board.inner_corners_cols < 2 || board.inner_corners_rows < 2) {
     return absl::InvalidArgumentError(absl::StrCat("board: need at least 2x2 inner corners, got ",
@@ -347,6 +351,25 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
           "board reaches the corners, or fit fewer terms (opencv_flags with CALIB_FIX_K3)",
           100.0 * folded / sampled));
     }
+  }
+  // Corners that span a small part of the image leave the distortion there extrapolated; far
+  // smaller than the image, they most often come from smaller images than the size stated.
+  float min_u = std::numeric_limits<float>::max(), min_v = min_u, max_u = -min_u, max_v = -min_u;
+  for (const std::vector<cv::Point2f>& view : image_points) {
+    for (const cv::Point2f& p : view) {
+      min_u = std::min(min_u, p.x);
+      max_u = std::max(max_u, p.x);
+      min_v = std::min(min_v, p.y);
+      max_v = std::max(max_v, p.y);
+    }
+  }
+  const double span_u = (max_u - min_u) / width, span_v = (max_v - min_v) / height;
+  if (span_u < kMinCornerSpan && span_v < kMinCornerSpan) {
+    result.warnings.push_back(absl::StrFormat(
+        "the corners of all views span only columns %.0f-%.0f and rows %.0f-%.0f of the %dx%d "
+        "image (%.0f%% and %.0f%%): the distortion beyond them is extrapolated; if the views "
+        "were smaller images, the image size given is not theirs",
+        min_u, max_u, min_v, max_v, width, height, 100 * span_u, 100 * span_v));
   }
   return result;
 }

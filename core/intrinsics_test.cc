@@ -187,6 +187,23 @@ TEST(IntrinsicsTest, SaysWhenTheDistortionFoldsBackInsideTheImage) {
   EXPECT_TRUE(tutorial->warnings.empty());
 }
 
+// The tutorial's corners (640 x 480 images) stated as from 1920 x 1080 images: the fit goes through
+// and the warning says how little of the stated image the corners span (22% and 32%). At their
+// own size they span 67% and 73% of it and nothing is said (above).
+TEST(IntrinsicsTest, SaysWhenTheCornersSpanLittleOfTheImage) {
+  const Tutorial t = LoadTutorial();
+  IntrinsicsOptions published;
+  published.opencv_flags = 14;
+  absl::StatusOr<IntrinsicsResult> r =
+      CalibrateFromCorners(t.board, 1920, 1080, t.views, published);
+  ASSERT_TRUE(r.ok()) << r.status();  // with the principal point fixed at the stated centre
+  std::string said;
+  for (const std::string& w : r->warnings) said += w + "\n";
+  std::printf("1920x1080: %s", said.c_str());
+  EXPECT_NE(said.find("the corners of all views span only columns"), std::string::npos) << said;
+  EXPECT_NE(said.find("of the 1920x1080 image"), std::string::npos) << said;
+}
+
 // The tutorial's corners with the board written the other way round ([6, 9] for its 9 x 6) are
 // refused, and the message says that the swapped layout fits.
 TEST(IntrinsicsTest, NamesABoardWithColsAndRowsSwapped) {
