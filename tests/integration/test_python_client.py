@@ -140,6 +140,7 @@ def test_options_are_checked_before_any_call():
         ({"deadline_s": -1.0}, "deadline_s: must be in (0, 86400]"),
         ({"deadline_s": math.nan}, "deadline_s: must be in (0, 86400]"),
         ({"calibrate_deadline_s": 0.0}, "calibrate_deadline_s: must be in (0, 86400]"),
+        ({"deadline_s": None}, "deadline_s: must be in (0, 86400]"),
         ({"token": "abc\rdef-0123456789"}, "token: holds '\\r'"),
     ):
         with pytest.raises(ValueError) as e:
@@ -216,7 +217,7 @@ def test_the_projection_array_falls_back_to_messages_for_an_older_server():
     with roadcalib.Client("127.0.0.1:1") as client:
         client.wgs84_to_pixel_columns_raw = lambda *a, **k: (
             sent.append("columns") or pb.WGS84ToPixelResponse(mapper_version=3, georeference_version=7))
-        client.wgs84_to_pixel_raw = lambda s, c, items: sent.append(len(items)) or old_resp
+        client.wgs84_to_pixel_raw = lambda s, c, items, *a: sent.append(len(items)) or old_resp
         got = client.wgs84_to_pixel_array("s", "c", np.ones((2, 3)))
     assert sent == ["columns", 2]
     assert list(got["status"]) == [pb.PROJECTION_STATUS_OK, pb.PROJECTION_STATUS_BEHIND_CAMERA]
@@ -276,6 +277,50 @@ def test_numpy_arrays_in_and_out(live):
         assert [p.depth_m for p in each] == list(back["depth_m"])
         with pytest.raises(ValueError):
             client.pixel_to_wgs84_array("py-site", "cam-1", np.zeros((3, 3)))
+        # No pixels, as np.array([]) writes them: no call, nothing answered.
+        empty = client.pixel_to_wgs84_array("py-site", "cam-1", np.array([]))
+        assert empty["status"].shape == (0,) and empty.versions is None
+        # A float32 latitude is rounded to ~0.2-0.4 m at these latitudes, pixels at range: refused.
+        with pytest.raises(ValueError) as e:
+            client.wgs84_to_pixel_array("py-site", "cam-1", lla.astype(np.float32))
+        assert "float32 holds a latitude or longitude only to about" in str(e.value)
+        assert roadcalib.PROJECTION_STATUS_NAMES[int(back["status"][0])] == "ok"
+        # batch_size is a whole number of items.
+        with pytest.raises(ValueError) as e:
+            client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=1.5)
+        assert "batch_size: must be a whole number" in str(e.value)
+
+
+def test_timeout_s_bounds_the_whole_split_call(live):
+    import numpy as np
+
+    address, _ = live
+    uv = np.tile(np.array([[960.0, 900.0]]), (20000, 1))
+    with roadcalib.Client(address, deadline_s=30) as client:
+        start = time.monotonic()
+        with pytest.raises(roadcalib.RpcError) as e:
+            # 200 batches of 100 pixels take far longer than 20 ms; each alone is well within
+            # deadline_s: the limit is the call's.
+            client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=100, timeout_s=0.02)
+        elapsed = time.monotonic() - start
+        assert e.value.code == "DEADLINE_EXCEEDED", str(e.value)
+        assert elapsed < 2.0, elapsed
+        with pytest.raises(ValueError) as v:
+            client.pixel_to_wgs84("py-site", "cam-1", [(960.0, 900.0)], timeout_s=0)
+        assert "timeout_s: must be None or in (0, 86400]" in str(v.value)
+        # Enough time: the same answers as without a timeout.
+        a = client.pixel_to_wgs84_array("py-site", "cam-1", uv[:500], batch_size=100, timeout_s=60)
+        b = client.pixel_to_wgs84_array("py-site", "cam-1", uv[:500], batch_size=100)
+        assert np.array_equal(a["lat_deg"], b["lat_deg"], equal_nan=True)
+        assert a["status"][0] == pb.LOCATION_STATUS_OK
+        got = client.wgs84_to_pixel(
+            "py-site", "cam-1", [(a["lat_deg"][0], a["lon_deg"][0], a["alt_m"][0])], timeout_s=5
+        )
+        assert got[0].status == "ok"
+    # A call after close() is an RpcError, not gRPC's ValueError.
+    with pytest.raises(roadcalib.RpcError) as e:
+        client.pixel_to_wgs84("py-site", "cam-1", [(960.0, 900.0)])
+    assert e.value.code == "CANCELLED" and "closed" in e.value.message
 
 
 def test_error_codes(live):

@@ -5,6 +5,7 @@ The generated stubs live in ``roadcalib.v1`` (``calibration_pb2``, ``calibration
 """
 
 from roadcalib.client import (
+    PROJECTION_STATUS_NAMES,
     STATUS_NAMES,
     ArrayResult,
     Client,
@@ -22,6 +23,7 @@ __all__ = [
     "Client",
     "Location",
     "Locations",
+    "PROJECTION_STATUS_NAMES",
     "Projection",
     "Projections",
     "RpcError",

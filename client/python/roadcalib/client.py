@@ -2,8 +2,10 @@
 
 Every call carries a deadline and an ``x-request-id`` (the server logs it); gRPC errors surface as
 ``RpcError`` with the status code name, the server's message and that request id. Frames and units
-follow the proto: pixels of the raw image, WGS84 degrees with ellipsoidal heights in metres,
-LiDAR-frame metres.
+follow the proto: pixels of the raw image ((0, 0) the centre of its top-left pixel, so that a
+W x H image holds [-0.5, W - 0.5) x [-0.5, H - 0.5)); WGS84 degrees with heights in metres above
+the WGS84 ellipsoid, not above sea level (a GNSS receiver's "altitude" is often above the geoid,
+tens of metres apart: about 47 m in Munich); LiDAR-frame metres.
 
 The locate wrappers split a large call into batches (the server refuses more than
 ``--max_pixels_per_request``, default 1,000,000, pixels or points per RPC). Their results carry the
@@ -32,6 +34,7 @@ except ImportError:  # pragma: no cover
 from roadcalib.v1 import calibration_pb2 as pb
 from roadcalib.v1 import calibration_pb2_grpc as pb_grpc
 
+# LocationStatus codes (the int8 ``status`` of pixel_to_wgs84_array) -> names.
 STATUS_NAMES = {
     pb.LOCATION_STATUS_OK: "ok",
     pb.LOCATION_STATUS_INVALID_PIXEL: "invalid_pixel",
@@ -39,6 +42,15 @@ STATUS_NAMES = {
     pb.LOCATION_STATUS_UNDISTORT_FAILED: "undistort_failed",
     pb.LOCATION_STATUS_ABOVE_HORIZON: "above_horizon",
     pb.LOCATION_STATUS_OFF_ROAD: "off_road",
+}
+
+# ProjectionStatus codes (the int8 ``status`` of wgs84_to_pixel_array) -> names.
+PROJECTION_STATUS_NAMES = {
+    pb.PROJECTION_STATUS_OK: "ok",
+    pb.PROJECTION_STATUS_BEHIND_CAMERA: "behind_camera",
+    pb.PROJECTION_STATUS_PAST_DISTORTION_RADIUS: "past_distortion_radius",
+    pb.PROJECTION_STATUS_OUTSIDE_IMAGE: "outside_image",
+    pb.PROJECTION_STATUS_BEYOND_HORIZON: "beyond_horizon",
 }
 
 
@@ -75,7 +87,8 @@ class RpcError(Exception):
     line for it; None when no call was made, e.g. ``wait_ready``). str() names all three.
     ``error_kind`` is what the server said beyond the code, the name of an ``ErrorKind``
     (``ERROR_KIND_SERVER_BUSY``: send again after a back-off; ``ERROR_KIND_REGISTRY_STORAGE``: its
-    storage failed, the same call fails again until an operator mends it), or None."""
+    storage failed, the same call fails again until an operator mends it), or None. It is not a
+    ``grpc.RpcError``: ``code`` is a string, not a method."""
 
     def __init__(
         self,
@@ -206,12 +219,29 @@ def _error_kind(e) -> Optional[str]:
         return None
 
 
+def _seconds_ok(value) -> bool:
+    # Also refuses NaN (every call would fail DEADLINE_EXCEEDED), None and bools.
+    return (
+        isinstance(value, numbers.Real) and not isinstance(value, bool) and 0 < value <= 86400
+    )
+
+
 class _Batches:
     """The version-consistency rule of one split call: every batch answered by one Versions."""
 
-    def __init__(self, client: "Client", call: str, n: int, batch_size: int):
-        if int(batch_size) < 1:
-            raise ValueError(f"batch_size: must be >= 1, got {batch_size}")
+    def __init__(
+        self, client: "Client", call: str, n: int, batch_size: int, timeout_s: Optional[float]
+    ):
+        if (
+            isinstance(batch_size, bool)
+            or not isinstance(batch_size, numbers.Integral)
+            or batch_size < 1
+        ):
+            raise ValueError(f"batch_size: must be a whole number >= 1, got {batch_size!r}")
+        if timeout_s is not None and not _seconds_ok(timeout_s):
+            raise ValueError(f"timeout_s: must be None or in (0, 86400] seconds, not {timeout_s!r}")
+        self._timeout_s = timeout_s
+        self._end = None if timeout_s is None else time.monotonic() + timeout_s
         self._client = client
         self._call = call
         self._n = n
@@ -221,6 +251,21 @@ class _Batches:
         self.mapper_stale = False
         self._first: Tuple[Tuple[int, int], Optional[str]] = ((0, 0), None)
         client.last_mapper_stale = False
+
+    def deadline_s(self, start: int) -> Optional[float]:
+        """The deadline of the batch from ``start`` on: what is left of the call's timeout_s
+        (None: the client's deadline_s for each batch); DEADLINE_EXCEEDED once none is left."""
+        if self._end is None:
+            return None
+        left = self._end - time.monotonic()
+        if left <= 0:
+            raise RpcError(
+                "DEADLINE_EXCEEDED",
+                f"{self._call}: timeout_s {self._timeout_s} s passed with {start} of {self._n} "
+                "items answered",
+                self._client.last_request_id,
+            )
+        return min(left, self._client.deadline_s)
 
     def __iter__(self):
         """(start, stop) of each batch in turn; a batch send() split is sent again, smaller."""
@@ -297,7 +342,7 @@ class Location:
     status: str
     lat_deg: Optional[float] = None
     lon_deg: Optional[float] = None
-    alt_m: Optional[float] = None  # ellipsoidal height
+    alt_m: Optional[float] = None  # above the WGS84 ellipsoid, metres (not above sea level)
     x_lidar_m: Optional[float] = None
     y_lidar_m: Optional[float] = None
     z_lidar_m: Optional[float] = None
@@ -328,7 +373,13 @@ class Client:
         options: Optional[Sequence[Tuple[str, Any]]] = None,
         retry_unavailable_s: float = 5.0,
     ):
-        """``tls_ca_file``: PEM roots of the server's certificate (TLS); ``tls_cert_file`` and
+        """``deadline_s``: the deadline of each read RPC, seconds; a locate call split into
+        batches gives each batch this long (pass ``timeout_s`` to a locate call to bound the whole
+        call). ``calibrate_deadline_s``: that of calibration steps (``calibrate``, prune, purge).
+        ``max_message_mb``: the largest message the channel sends or receives (the server has its
+        own limit, --max_message_mb: a batch it refuses as too large is halved and sent again).
+
+        ``tls_ca_file``: PEM roots of the server's certificate (TLS); ``tls_cert_file`` and
         ``tls_key_file``: this client's certificate (mTLS; ValueError without ``tls_ca_file``);
         ``token``: sent as
         ``authorization: Bearer <token>`` on every call.
@@ -347,7 +398,7 @@ class Client:
         if not (0 <= retry_unavailable_s <= 3600):
             raise ValueError("retry_unavailable_s: must be in 0..3600")
         for name, value in (("deadline_s", deadline_s), ("calibrate_deadline_s", calibrate_deadline_s)):
-            if not (0 < value <= 86400):  # also NaN: every call would fail DEADLINE_EXCEEDED
+            if not _seconds_ok(value):
                 raise ValueError(f"{name}: must be in (0, 86400] seconds, not {value!r}")
         if ":" not in target:
             raise ValueError(f"target: {target!r} has no port (host:port, e.g. '{target}:50051')")
@@ -408,6 +459,7 @@ class Client:
         self.close()
 
     def wait_ready(self, timeout_s: float = 10.0) -> None:
+        """Waits until the channel is connected; ``RpcError`` UNAVAILABLE after ``timeout_s``."""
         try:
             grpc.channel_ready_future(self._channel).result(timeout=timeout_s)
         except grpc.FutureTimeoutError:
@@ -420,6 +472,8 @@ class Client:
         return md
 
     def _call(self, method, request, deadline_s: Optional[float] = None, read: bool = False):
+        if self._closed:  # gRPC's own ValueError would not be an RpcError
+            raise RpcError("CANCELLED", "the client was closed")
         metadata = self._metadata()
         request_id = metadata[0][1]
         self.last_request_id = request_id
@@ -617,9 +671,10 @@ class Client:
         camera_id: str,
         pixels: Iterable[Tuple[float, float]],
         include_covariance: bool = False,
+        timeout_s: Optional[float] = None,
     ) -> pb.PixelToWGS84Response:
         """One PixelToWGS84 RPC, not split: the response carries ``mapper_version`` and
-        ``georeference_version``."""
+        ``georeference_version``. ``timeout_s``: its deadline (None: ``deadline_s``)."""
         req = pb.PixelToWGS84Request(
             site_id=site_id,
             camera_id=camera_id,
@@ -627,7 +682,7 @@ class Client:
         )
         for u, v in pixels:
             req.pixels.add(u_px=float(u), v_px=float(v))
-        return self._call(self.stub.PixelToWGS84, req, read=True)
+        return self._call(self.stub.PixelToWGS84, req, timeout_s, read=True)
 
     def pixel_to_wgs84_columns_raw(
         self,
@@ -636,6 +691,7 @@ class Client:
         u_px: Iterable[float],
         v_px: Iterable[float],
         include_covariance: bool = False,
+        timeout_s: Optional[float] = None,
     ) -> pb.PixelToWGS84Response:
         """One PixelToWGS84 RPC, not split, with the pixels as two arrays (numpy arrays or
         sequences of floats) and the answers in the response's ``columns``."""
@@ -647,20 +703,21 @@ class Client:
         )
         req.u_px.extend(u_px)
         req.v_px.extend(v_px)
-        return self._call(self.stub.PixelToWGS84, req, read=True)
+        return self._call(self.stub.PixelToWGS84, req, timeout_s, read=True)
 
     def wgs84_to_pixel_raw(
         self,
         site_id: str,
         camera_id: str,
         points: Iterable[Tuple[float, float, float]],
+        timeout_s: Optional[float] = None,
     ) -> pb.WGS84ToPixelResponse:
         """One WGS84ToPixel RPC, not split: the response carries ``mapper_version`` and
-        ``georeference_version``."""
+        ``georeference_version``. ``timeout_s``: its deadline (None: ``deadline_s``)."""
         req = pb.WGS84ToPixelRequest(site_id=site_id, camera_id=camera_id)
         for lat, lon, alt in points:
             req.points.add(lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt))
-        return self._call(self.stub.WGS84ToPixel, req, read=True)
+        return self._call(self.stub.WGS84ToPixel, req, timeout_s, read=True)
 
     def wgs84_to_pixel_columns_raw(
         self,
@@ -669,6 +726,7 @@ class Client:
         lat_deg: Iterable[float],
         lon_deg: Iterable[float],
         alt_m: Iterable[float],
+        timeout_s: Optional[float] = None,
     ) -> pb.WGS84ToPixelResponse:
         """One WGS84ToPixel RPC, not split, with the points as three arrays (numpy arrays or
         sequences of floats) and the answers in the response's ``columns``."""
@@ -676,7 +734,7 @@ class Client:
         req.lat_deg.extend(lat_deg)
         req.lon_deg.extend(lon_deg)
         req.alt_m.extend(alt_m)
-        return self._call(self.stub.WGS84ToPixel, req, read=True)
+        return self._call(self.stub.WGS84ToPixel, req, timeout_s, read=True)
 
     def pixel_to_wgs84(
         self,
@@ -685,6 +743,7 @@ class Client:
         pixels: Sequence[Tuple[float, float]],
         batch_size: int = 10000,
         include_covariance: bool = False,
+        timeout_s: Optional[float] = None,
     ) -> Locations:
         """Locates raw pixels (u, v); one Location per pixel, in order.
 
@@ -698,17 +757,20 @@ class Client:
         returned: call again. No RPC is made for no pixels (``versions`` None).
         ``mapper_stale`` (on the list, and ``self.last_mapper_stale``) tells whether an input the
         answering mapper was built from (intrinsics, extrinsics, road model) now has a newer
-        version with other content.
+        version with other content. ``timeout_s`` bounds the whole call, every batch and retry
+        (``RpcError`` DEADLINE_EXCEEDED saying how many were answered); None: each batch has
+        the client's ``deadline_s``.
         """
         pixels = _as_sequence(pixels)
-        batches = _Batches(self, "pixel_to_wgs84", len(pixels), batch_size)
+        batches = _Batches(self, "pixel_to_wgs84", len(pixels), batch_size, timeout_s)
         out = Locations()
         for start, stop in batches:
             resp = batches.send(
                 start,
                 stop,
                 lambda: self.pixel_to_wgs84_raw(
-                    site_id, camera_id, pixels[start:stop], include_covariance
+                    site_id, camera_id, pixels[start:stop], include_covariance,
+                    batches.deadline_s(start),
                 ),
             )
             if resp is None:
@@ -723,6 +785,7 @@ class Client:
         camera_id: str,
         points: Sequence[Tuple[float, float, float]],
         batch_size: int = 10000,
+        timeout_s: Optional[float] = None,
     ) -> Projections:
         """Projects (lat_deg, lon_deg, alt_m) points into the camera's raw image.
 
@@ -730,22 +793,20 @@ class Client:
         is "ok" ("behind_camera", "past_distortion_radius", "outside_image", "beyond_horizon"
         otherwise: the line of sight passes more than 1 km inside the Earth, e.g. a track at
         lat/lon 0, 0), and its ``depth_m`` (camera-frame z, metres). Sent in batches
-        of ``batch_size`` points (no RPC for none), with ``versions``, ``mapper_stale`` and the
-        ``VersionMismatchError`` rule of pixel_to_wgs84.
+        of ``batch_size`` points (no RPC for none), with ``versions``, ``mapper_stale``,
+        ``timeout_s`` and the ``VersionMismatchError`` rule of pixel_to_wgs84.
         """
-        names = {
-            pb.PROJECTION_STATUS_OK: "ok",
-            pb.PROJECTION_STATUS_BEHIND_CAMERA: "behind_camera",
-            pb.PROJECTION_STATUS_PAST_DISTORTION_RADIUS: "past_distortion_radius",
-            pb.PROJECTION_STATUS_OUTSIDE_IMAGE: "outside_image",
-            pb.PROJECTION_STATUS_BEYOND_HORIZON: "beyond_horizon",
-        }
+        names = PROJECTION_STATUS_NAMES
         points = _as_sequence(points)
-        batches = _Batches(self, "wgs84_to_pixel", len(points), batch_size)
+        batches = _Batches(self, "wgs84_to_pixel", len(points), batch_size, timeout_s)
         out = Projections()
         for start, stop in batches:
             resp = batches.send(
-                start, stop, lambda: self.wgs84_to_pixel_raw(site_id, camera_id, points[start:stop])
+                start,
+                stop,
+                lambda: self.wgs84_to_pixel_raw(
+                    site_id, camera_id, points[start:stop], batches.deadline_s(start)
+                ),
             )
             if resp is None:
                 continue
@@ -766,6 +827,7 @@ class Client:
         uv_px: "np.ndarray",
         batch_size: int = 100000,
         include_covariance: bool = False,
+        timeout_s: Optional[float] = None,
     ) -> ArrayResult:
         """Locates an (N, 2) array of raw pixels (u, v).
 
@@ -779,11 +841,13 @@ class Client:
         as packed arrays (the request's ``u_px``/``v_px``, the response's ``columns``), which
         convert to numpy several times faster than per-pixel messages.
         Sent in batches of ``batch_size`` pixels; the dict's ``versions`` and ``mapper_stale``
-        attributes and the ``VersionMismatchError`` rule are pixel_to_wgs84's.
+        attributes, ``timeout_s`` and the ``VersionMismatchError`` rule are pixel_to_wgs84's.
         """
         if np is None:
             raise ImportError("pixel_to_wgs84_array needs numpy")
         uv = np.asarray(_as_sequence(uv_px), dtype=np.float64)
+        if uv.size == 0:
+            uv = uv.reshape(0, 2)  # np.array([]) is (0,): no pixels
         if uv.ndim != 2 or uv.shape[1] != 2:
             raise ValueError(f"uv_px: expected shape (N, 2), got {uv.shape}")
         n = uv.shape[0]
@@ -798,7 +862,7 @@ class Client:
             horizontal_error_95_m=np.full(n, np.nan),
             horizontal_covariance_enu_m2=np.full((n, 2, 2), np.nan),
         )
-        batches = _Batches(self, "pixel_to_wgs84_array", n, batch_size)
+        batches = _Batches(self, "pixel_to_wgs84_array", n, batch_size, timeout_s)
         for start, stop in batches:
             # The pixels and the answers as packed arrays (the request's u_px/v_px and columns):
             # converted in C, not an element at a time.
@@ -806,7 +870,8 @@ class Client:
                 start,
                 stop,
                 lambda: self.pixel_to_wgs84_columns_raw(
-                    site_id, camera_id, uv[start:stop, 0], uv[start:stop, 1], include_covariance
+                    site_id, camera_id, uv[start:stop, 0], uv[start:stop, 1], include_covariance,
+                    batches.deadline_s(start),
                 ),
             )
             if resp is None:
@@ -818,7 +883,8 @@ class Client:
                     start,
                     stop,
                     lambda: self.pixel_to_wgs84_raw(
-                        site_id, camera_id, uv[start:stop].tolist(), include_covariance
+                        site_id, camera_id, uv[start:stop].tolist(), include_covariance,
+                        batches.deadline_s(start),
                     ),
                 )
                 if resp is None:
@@ -861,33 +927,50 @@ class Client:
         camera_id: str,
         lat_lon_alt: "np.ndarray",
         batch_size: int = 100000,
+        timeout_s: Optional[float] = None,
     ) -> ArrayResult:
         """Projects an (N, 3) array of (lat_deg, lon_deg, alt_m) into the camera's raw image.
 
-        Returns ``status`` (int8 ProjectionStatus codes), ``uv_px`` (N, 2; NaN unless ok) and
-        ``depth_m`` (camera-frame z). A non-finite value or a latitude or longitude out of range
+        Returns ``status`` (int8 ProjectionStatus codes; ``PROJECTION_STATUS_NAMES`` maps them),
+        ``uv_px`` (N, 2; NaN unless ok) and ``depth_m`` (camera-frame z). Heights are above the
+        WGS84 ellipsoid. A float32 (or smaller) array is refused (ValueError): it holds a
+        latitude or longitude only to about 0.4 m, which moves far points by pixels. A non-finite value or a latitude or longitude out of range
         is an ``RpcError`` INVALID_ARGUMENT naming it (``lat_deg[i]``, i its row). The points
         and the answers travel as packed arrays (the request's ``lat_deg``/``lon_deg``/``alt_m``,
         the response's ``columns``). Sent in batches of ``batch_size`` points; the dict's
-        ``versions`` and ``mapper_stale`` attributes and the ``VersionMismatchError`` rule are
-        pixel_to_wgs84's.
+        ``versions`` and ``mapper_stale`` attributes, ``timeout_s`` and the
+        ``VersionMismatchError`` rule are pixel_to_wgs84's.
         """
         if np is None:
             raise ImportError("wgs84_to_pixel_array needs numpy")
+        dtype = getattr(lat_lon_alt, "dtype", None)
+        if dtype is not None and dtype.kind == "f" and dtype.itemsize < 8:
+            # Half the spacing of the largest |degree| given, in metres of latitude.
+            degrees = np.abs(np.asarray(lat_lon_alt, dtype=np.float64).reshape(-1)[:2])
+            largest = float(degrees.max()) if degrees.size else 90.0
+            rounded_m = np.spacing(np.asarray(largest, dtype)) / 2 * 111.2e3
+            raise ValueError(
+                f"lat_lon_alt: {dtype} holds a latitude or longitude only to about "
+                f"{rounded_m:.2g} m here; pass float64 from the source (a cast now cannot restore "
+                "what was rounded)"
+            )
         pts = np.asarray(_as_sequence(lat_lon_alt), dtype=np.float64)
+        if pts.size == 0:
+            pts = pts.reshape(0, 3)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"lat_lon_alt: expected shape (N, 3), got {pts.shape}")
         n = pts.shape[0]
         status = np.zeros(n, dtype=np.int8)
         uv = np.full((n, 2), np.nan)
         depth = np.full(n, np.nan)
-        batches = _Batches(self, "wgs84_to_pixel_array", n, batch_size)
+        batches = _Batches(self, "wgs84_to_pixel_array", n, batch_size, timeout_s)
         for start, stop in batches:
             resp = batches.send(
                 start,
                 stop,
                 lambda: self.wgs84_to_pixel_columns_raw(
-                    site_id, camera_id, pts[start:stop, 0], pts[start:stop, 1], pts[start:stop, 2]
+                    site_id, camera_id, pts[start:stop, 0], pts[start:stop, 1], pts[start:stop, 2],
+                    batches.deadline_s(start),
                 ),
             )
             if resp is None:
@@ -908,7 +991,9 @@ class Client:
                 resp = batches.send(
                     start,
                     stop,
-                    lambda: self.wgs84_to_pixel_raw(site_id, camera_id, pts[start:stop].tolist()),
+                    lambda: self.wgs84_to_pixel_raw(
+                        site_id, camera_id, pts[start:stop].tolist(), batches.deadline_s(start)
+                    ),
                 )
                 if resp is None:
                     continue
