@@ -12,6 +12,7 @@ import argparse
 import numpy as np
 
 import roadcalib
+import roadcalib.v1.calibration_pb2
 
 
 def main() -> None:
@@ -27,7 +28,7 @@ def main() -> None:
         us, vs = np.meshgrid(np.arange(0, 1920, args.step_px), np.arange(540, 1080, args.step_px))
         uv = np.stack([us.ravel(), vs.ravel()], axis=1)
         loc = client.pixel_to_wgs84_array(args.site, args.camera, uv)
-        ok = loc["status"] == roadcalib.client.pb.LOCATION_STATUS_OK
+        ok = loc["status"] == roadcalib.v1.calibration_pb2.LOCATION_STATUS_OK
         # Every answer of one call comes from one mapper version and one georeference version
         # (else VersionMismatchError). A recalibration publishes step by step: until its
         # TrainMapper, calls may pair the old mapper with the new georeference (versions says so).
