@@ -9,13 +9,13 @@ add_library(rc_json json.cc)
 target_link_libraries(rc_json PUBLIC rc_types PRIVATE absl::str_format)
 
 add_library(rc_image image.cc)
-target_link_libraries(rc_image PUBLIC rc_types PRIVATE ${OpenCV_LIBS})
+target_link_libraries(rc_image PUBLIC rc_types PRIVATE rc_camera ${OpenCV_LIBS})
 
 add_library(rc_camera camera.cc)
 target_link_libraries(rc_camera PUBLIC rc_types PRIVATE ${OpenCV_LIBS})
 
 add_library(rc_intrinsics intrinsics.cc)
-target_link_libraries(rc_intrinsics PUBLIC rc_types PRIVATE rc_camera ${OpenCV_LIBS})
+target_link_libraries(rc_intrinsics PUBLIC rc_types PRIVATE rc_camera rc_image ${OpenCV_LIBS})
 
 add_library(rc_calib_io calib_io.cc)
 target_link_libraries(rc_calib_io PUBLIC rc_types PRIVATE rc_camera ${OpenCV_LIBS})

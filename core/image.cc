@@ -1,13 +1,82 @@
 #include "core/image.h"
 
+#include <cstdint>
 #include <opencv2/imgcodecs.hpp>
 
 #include "absl/strings/str_cat.h"
+#include "core/camera.h"
 
 namespace roadcalib {
+namespace {
+
+uint32_t BigEndian(const std::string& b, size_t at, int bytes) {
+  uint32_t v = 0;
+  for (int i = 0; i < bytes; ++i) v = (v << 8) | static_cast<uint8_t>(b[at + i]);
+  return v;
+}
+
+absl::StatusOr<ImageSize> JpegFrameSize(const std::string& b, const std::string& name) {
+  // Segments after SOI: FF, marker, 2-byte length (including itself). The frame header (SOF0-15
+  // but DHT C4, JPG C8 and DAC CC) holds precision, height, width.
+  size_t at = 2;
+  while (at + 4 <= b.size()) {
+    if (static_cast<uint8_t>(b[at]) != 0xFF) break;
+    const uint8_t marker = static_cast<uint8_t>(b[at + 1]);
+    if (marker == 0xFF) {  // fill byte
+      ++at;
+      continue;
+    }
+    if (marker == 0xD9 || marker == 0xDA) break;  // end of image, start of scan: no frame before
+    const uint32_t length = BigEndian(b, at + 2, 2);
+    if (marker >= 0xC0 && marker <= 0xCF && marker != 0xC4 && marker != 0xC8 && marker != 0xCC) {
+      if (length < 7 || at + 2 + 7 > b.size()) break;
+      return ImageSize{static_cast<int>(BigEndian(b, at + 7, 2)),
+                       static_cast<int>(BigEndian(b, at + 5, 2))};
+    }
+    if (length < 2) break;
+    at += 2 + length;
+  }
+  return absl::InvalidArgumentError(
+      absl::StrCat(name, ": a JPEG without a frame header (SOF) before its data"));
+}
+
+}  // namespace
+
+absl::StatusOr<ImageSize> ImageHeaderSize(const std::string& bytes, const std::string& name) {
+  static constexpr char kPng[] = "\x89PNG\r\n\x1a\n";
+  ImageSize size;
+  if (bytes.size() >= 8 && bytes.compare(0, 8, kPng, 8) == 0) {
+    // The signature, then the IHDR chunk: length, "IHDR", width, height (big-endian).
+    if (bytes.size() < 24 || bytes.compare(12, 4, "IHDR") != 0) {
+      return absl::InvalidArgumentError(absl::StrCat(name, ": a PNG without its IHDR header"));
+    }
+    const uint32_t w = BigEndian(bytes, 16, 4), h = BigEndian(bytes, 20, 4);
+    if (absl::Status s = ValidateImageSize(w, h, absl::StrCat(name, " (PNG header)")); !s.ok()) {
+      return s;
+    }
+    size = ImageSize{static_cast<int>(w), static_cast<int>(h)};
+  } else if (bytes.size() >= 3 && static_cast<uint8_t>(bytes[0]) == 0xFF &&
+             static_cast<uint8_t>(bytes[1]) == 0xD8 && static_cast<uint8_t>(bytes[2]) == 0xFF) {
+    absl::StatusOr<ImageSize> jpeg = JpegFrameSize(bytes, name);
+    if (!jpeg.ok()) return jpeg.status();
+    if (absl::Status s = ValidateImageSize(jpeg->width_px, jpeg->height_px,
+                                           absl::StrCat(name, " (JPEG header)"));
+        !s.ok()) {
+      return s;
+    }
+    size = *jpeg;
+  } else {
+    return absl::InvalidArgumentError(
+        absl::StrCat(name, bytes.empty() ? ": empty image" : ": neither a PNG nor a JPEG"));
+  }
+  return size;
+}
 
 absl::StatusOr<ImageSize> DecodeImageSize(const std::string& bytes, const std::string& name) {
   if (bytes.empty()) return absl::InvalidArgumentError(absl::StrCat(name, ": empty image"));
+  if (absl::StatusOr<ImageSize> header = ImageHeaderSize(bytes, name); !header.ok()) {
+    return header.status();
+  }
   try {
     const cv::Mat buf(1, static_cast<int>(bytes.size()), CV_8UC1,
                       const_cast<char*>(bytes.data()));

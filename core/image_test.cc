@@ -25,5 +25,39 @@ TEST(ImageTest, RejectsWhatIsNotAnImage) {
   EXPECT_NE(s.status().message().find("x.png"), std::string::npos);
 }
 
+// A PNG or JPEG is sized from its header, and a size beyond the project's limit (2^27 px) is
+// refused before anything decodes it: a 140 KB all-zero 12000 x 12000 PNG took 117 s and 7.7 GB
+// to decode in an acceptance test.
+TEST(ImageTest, SizesFromTheHeaderAndRefusesABombBeforeDecoding) {
+  for (const char* ext : {".png", ".jpg"}) {
+    std::vector<uchar> buf;
+    ASSERT_TRUE(cv::imencode(ext, cv::Mat(480, 640, CV_8UC1, cv::Scalar(7)), buf));
+    const std::string bytes(buf.begin(), buf.end());
+    absl::StatusOr<ImageSize> s = ImageHeaderSize(bytes, "img");
+    ASSERT_TRUE(s.ok()) << ext << ": " << s.status();
+    EXPECT_EQ(s->width_px, 640);
+    EXPECT_EQ(s->height_px, 480);
+    // Cut short before the size: refused, named.
+    s = ImageHeaderSize(bytes.substr(0, 20), "cut");
+    EXPECT_TRUE(absl::IsInvalidArgument(s.status())) << ext;
+    EXPECT_NE(s.status().message().find("cut"), std::string::npos) << s.status();
+  }
+  // Only the signature and IHDR of a 12000 x 12000 PNG: nothing to decode, and yet refused.
+  std::string png("\x89PNG\r\n\x1a\n\0\0\0\x0dIHDR", 16);
+  for (uint32_t v : {12000u, 12000u}) {
+    for (int k = 3; k >= 0; --k) png.push_back(static_cast<char>((v >> (8 * k)) & 0xFF));
+  }
+  png += std::string("\x08\0\0\0\0", 5);
+  for (auto* f : {&ImageHeaderSize, &DecodeImageSize}) {
+    absl::StatusOr<ImageSize> s = f(png, "bomb.png");
+    ASSERT_TRUE(absl::IsInvalidArgument(s.status())) << s.status();
+    EXPECT_NE(s.status().message().find("bomb.png (PNG header)"), std::string::npos) << s.status();
+    EXPECT_NE(s.status().message().find("12000"), std::string::npos) << s.status();
+  }
+  absl::StatusOr<ImageSize> s = ImageHeaderSize("GIF89a......", "x.gif");
+  ASSERT_TRUE(absl::IsInvalidArgument(s.status()));
+  EXPECT_NE(s.status().message().find("neither a PNG nor a JPEG"), std::string::npos);
+}
+
 }  // namespace
 }  // namespace roadcalib

@@ -14,6 +14,7 @@
 #include "absl/strings/str_join.h"
 #include "absl/strings/string_view.h"
 #include "core/camera.h"
+#include "core/image.h"
 
 namespace roadcalib {
 namespace {
@@ -522,6 +523,12 @@ absl::StatusOr<IntrinsicsResult> CalibrateFromImages(const CheckerboardSpec& boa
     int width = 0, height = 0;
     for (size_t i = 0; i < images.size(); ++i) {
       const EncodedImage& image = images[i];
+      // The header's size first: a small file can state a size that decodes into gigabytes.
+      if (absl::StatusOr<ImageSize> header =
+              ImageHeaderSize(image.bytes, absl::StrCat("images[", i, "] (", image.name, ")"));
+          !header.ok()) {
+        return header.status();
+      }
       const std::vector<uchar> bytes(image.bytes.begin(), image.bytes.end());
       const cv::Mat gray = bytes.empty() ? cv::Mat() : cv::imdecode(bytes, cv::IMREAD_GRAYSCALE);
       if (gray.empty()) {
