@@ -132,6 +132,10 @@ constexpr int kGapLatticeCells = 2;
 constexpr double kRegularGapFactor = 1.5;
 // A user region's vertices lie within this of the LiDAR (x and y, metres).
 constexpr double kMaxUserVertexM = 10000;
+// User polygons: how many, how many vertices each and in all (ValidateRoadFitOptions).
+constexpr int kMaxUserRegions = 4096;
+constexpr int kMaxUserPolygonVertices = 1024;
+constexpr int kMaxUserVerticesTotal = 16384;
 // A plane holding at least this share of a cell's road returns may define it (see the votes).
 constexpr double kMixedCellShare = 0.25;
 // A cell between two rings may take the plane of a leaf up to this many tiles away (see the
@@ -1216,12 +1220,30 @@ absl::Status ValidateRoadFitOptions(const RoadFitOptions& o) {
     return absl::InvalidArgumentError(
         absl::StrCat("max_cell_slope: ", o.max_cell_slope, " (rise/run) accepts walls as ground"));
   }
+  // Every point and cell is tested against the polygons: bounded, so that a request cannot buy
+  // minutes of a worker (hand-drawn regions have tens of vertices).
+  if (o.user_regions_xy_lidar_m.size() > static_cast<size_t>(kMaxUserRegions)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("user_regions_xy_lidar_m: ", o.user_regions_xy_lidar_m.size(),
+                     " polygons, at most ", kMaxUserRegions));
+  }
+  size_t total_vertices = 0;
+  for (const auto& poly : o.user_regions_xy_lidar_m) total_vertices += poly.size();
+  if (total_vertices > static_cast<size_t>(kMaxUserVerticesTotal)) {
+    return absl::InvalidArgumentError(absl::StrCat("user_regions_xy_lidar_m: ", total_vertices,
+                                                   " vertices in all, at most ",
+                                                   kMaxUserVerticesTotal));
+  }
   for (size_t i = 0; i < o.user_regions_xy_lidar_m.size(); ++i) {
     const auto& poly = o.user_regions_xy_lidar_m[i];
     const std::string field = absl::StrCat("user_regions_xy_lidar_m[", i, "]");
     if (poly.size() < 3) {
       return absl::InvalidArgumentError(
           absl::StrCat(field, ": a polygon needs at least 3 vertices, got ", poly.size()));
+    }
+    if (poly.size() > static_cast<size_t>(kMaxUserPolygonVertices)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(field, ": ", poly.size(), " vertices, at most ", kMaxUserPolygonVertices));
     }
     for (const auto& v : poly) {
       if (!FiniteVec(v))
@@ -1533,6 +1555,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       bbox.push_back(b);
     }
     for (size_t i = 0; i < candidates.size(); ++i) {
+      if (i % 65536 == 0 && options.cancelled && options.cancelled()) {
+        return absl::CancelledError("FitRoad: cancelled");
+      }
       const Eigen::Vector3f q = r_lr * pts[candidates[i]] + t_lr;
       for (size_t k = 0; k < bbox.size(); ++k) {
         if (q.x() < bbox[k][0] || q.y() < bbox[k][1] || q.x() > bbox[k][2] || q.y() > bbox[k][3]) {

@@ -46,7 +46,8 @@ struct RoadFitOptions {
   // sensor.
   double hole_fill_m = 4.0;
   // Paper mode: regions given by hand, as polygons in the LiDAR frame's x, y (metres; a vertical
-  // prism along the LiDAR z). Empty: automatic partition.
+  // prism along the LiDAR z). Empty: automatic partition. At most 4096 polygons, 1024 vertices
+  // each and 16384 in all (every point and cell is tested against them).
   std::vector<std::vector<Eigen::Vector2d>> user_regions_xy_lidar_m;
   // Ground filter: half-width of the window of its morphological opening. An object narrower
   // than this (seen from at least one side) cannot pass as ground: 3 m covers cars, buses, trucks.

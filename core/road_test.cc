@@ -1354,6 +1354,25 @@ TEST(FitRoadTest, Errors) {
                                             {{0, 0}, {1e12, 0}, {0, 10}}};
             },
             "user_regions_xy_lidar_m[1]: vertex (1e+12, 0) m is farther than"},
+           // An acceptance test's 200k-vertex polygon held a worker for 3 minutes past its
+           // client's deadline.
+           {[](RoadFitOptions* o) {
+              std::vector<Eigen::Vector2d> circle;
+              for (int i = 0; i < 1025; ++i) {
+                circle.emplace_back(10 * std::cos(i * 2 * M_PI / 1025),
+                                    10 * std::sin(i * 2 * M_PI / 1025));
+              }
+              o->user_regions_xy_lidar_m = {circle};
+            },
+            "user_regions_xy_lidar_m[0]: 1025 vertices, at most 1024"},
+           {[](RoadFitOptions* o) {
+              o->user_regions_xy_lidar_m.assign(4097, {{0, 0}, {1, 0}, {0, 1}});
+            },
+            "user_regions_xy_lidar_m: 4097 polygons, at most 4096"},
+           {[](RoadFitOptions* o) {
+              o->user_regions_xy_lidar_m.assign(17, std::vector<Eigen::Vector2d>(1000, {1, 1}));
+            },
+            "user_regions_xy_lidar_m: 17000 vertices in all, at most 16384"},
        }) {
     RoadFitOptions o;
     c.set(&o);
