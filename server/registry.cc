@@ -162,9 +162,31 @@ absl::Status WriteFileSynced(const std::string& path, absl::string_view data) {
   return absl::OkStatus();
 }
 
+// A registry file opened for reading: a regular file, not followed through a symbolic link.
+// O_NONBLOCK so that a FIFO put in a file's place does not block the opening thread (a gRPC
+// thread: every call then waited); a regular file ignores it.
+absl::StatusOr<int> OpenRegularFile(const std::string& path) {
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC | O_NOFOLLOW | O_NONBLOCK);
+  if (fd < 0) {
+    if (errno == ELOOP) {
+      return absl::DataLossError(absl::StrCat(
+          path, ": is a symbolic link; the registry holds regular files only and follows none"));
+    }
+    return ErrnoStatus("cannot open", path);
+  }
+  struct stat st;
+  if (::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
+    ::close(fd);
+    return absl::DataLossError(absl::StrCat(
+        path, ": is not a regular file (a FIFO, a device or a directory in a file's place)"));
+  }
+  return fd;
+}
+
 absl::StatusOr<std::string> ReadFile(const std::string& path) {
-  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
-  if (fd < 0) return ErrnoStatus("cannot open", path);
+  absl::StatusOr<int> opened = OpenRegularFile(path);
+  if (!opened.ok()) return opened.status();
+  const int fd = *opened;
   std::string data;
   char buf[1 << 16];
   while (true) {
@@ -1320,11 +1342,14 @@ absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> Registry::MapBlob(
     return absl::DataLossError(absl::StrCat("blob reference '", sha256_hex, "' is not a SHA-256"));
   }
   const std::string path = BlobPath(site_id, sha256_hex);
-  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
-  if (fd < 0) {
-    if (errno == ENOENT) return absl::DataLossError(absl::StrCat("missing blob ", path));
-    return ErrnoStatus("cannot open", path);
+  absl::StatusOr<int> opened = OpenRegularFile(path);
+  if (!opened.ok()) {
+    if (absl::IsNotFound(opened.status())) {
+      return absl::DataLossError(absl::StrCat("missing blob ", path));
+    }
+    return opened.status();
   }
+  const int fd = *opened;
   struct stat st;
   if (::fstat(fd, &st) != 0 || st.st_size <= 0) {
     ::close(fd);

@@ -306,6 +306,22 @@ TEST_F(RegistryTest, BlobsAreContentAddressedMappedAndChecked) {
   EXPECT_NE(flipped.status().message().find(*sha), std::string::npos);
   fs::remove(path);
   EXPECT_TRUE(absl::IsDataLoss((*reg)->MapBlob("site-1", *sha).status()));
+  // A FIFO in the blob's place is refused at once (it blocked the opening gRPC thread, and with
+  // it every call), and so is a symbolic link, even to the right bytes.
+  ASSERT_EQ(::mkfifo(path.c_str(), 0644), 0);
+  auto fifo = (*reg)->MapBlob("site-1", *sha);
+  ASSERT_TRUE(absl::IsDataLoss(fifo.status())) << fifo.status();
+  EXPECT_NE(fifo.status().message().find("is not a regular file"), std::string::npos)
+      << fifo.status();
+  fs::remove(path);
+  const std::string outside = root_ + "-outside.bin";
+  std::ofstream(outside, std::ios::binary) << bytes;
+  fs::create_symlink(outside, path);
+  auto link = (*reg)->MapBlob("site-1", *sha);
+  ASSERT_TRUE(absl::IsDataLoss(link.status())) << link.status();
+  EXPECT_NE(link.status().message().find("is a symbolic link"), std::string::npos) << link.status();
+  fs::remove(path);
+  fs::remove(outside);
   EXPECT_TRUE(absl::IsDataLoss((*reg)->MapBlob("site-1", "../../etc/passwd").status()));
   EXPECT_EQ((*reg)->PutBlob("../x", bytes).status().code(), absl::StatusCode::kInvalidArgument);
 }
