@@ -23,6 +23,19 @@ void WriteLine(const std::string& line) {
   (void)unused;
 }
 
+// A field as logged: a request's own strings are bounded here, so that a caller cannot write
+// megabytes of log per call (an unauthenticated GetSite with a 5 MB site id did). Cut at a UTF-8
+// character's start, the length said.
+std::string Clip(absl::string_view s, size_t max_bytes) {
+  if (s.size() <= max_bytes) return std::string(s);
+  size_t cut = max_bytes;
+  while (cut > 0 && (static_cast<unsigned char>(s[cut]) & 0xC0) == 0x80) --cut;
+  return absl::StrCat(s.substr(0, cut), "...(", s.size(), " bytes)");
+}
+
+constexpr size_t kMaxLoggedIdBytes = 256;
+constexpr size_t kMaxLoggedMessageBytes = 4096;
+
 }  // namespace
 
 std::string StatusCodeName(int code) {
@@ -51,12 +64,17 @@ void LogRpc(const RpcLogEntry& e) {
   std::string line = absl::StrFormat(
       "{\"ts\":\"%s\",\"level\":\"%s\",\"event\":\"rpc\",\"request_id\":\"%s\",\"rpc\":\"%s\","
       "\"site\":\"%s\",\"code\":\"%s\",\"duration_ms\":%.3f,\"peer\":\"%s\"",
-      Timestamp(), e.code == 0 ? "info" : "warning", JsonEscape(e.request_id), JsonEscape(e.rpc),
-      JsonEscape(e.site_id), StatusCodeName(e.code), e.duration_ms, JsonEscape(e.peer));
+      Timestamp(), e.code == 0 ? "info" : "warning",
+      JsonEscape(Clip(e.request_id, kMaxLoggedIdBytes)), JsonEscape(e.rpc),
+      JsonEscape(Clip(e.site_id, kMaxLoggedIdBytes)), StatusCodeName(e.code), e.duration_ms,
+      JsonEscape(Clip(e.peer, kMaxLoggedIdBytes)));
   if (!e.principal.empty()) {
     absl::StrAppend(&line, ",\"principal\":\"", JsonEscape(e.principal), "\"");
   }
-  if (!e.message.empty()) absl::StrAppend(&line, ",\"message\":\"", JsonEscape(e.message), "\"");
+  if (!e.message.empty()) {
+    absl::StrAppend(&line, ",\"message\":\"", JsonEscape(Clip(e.message, kMaxLoggedMessageBytes)),
+                    "\"");
+  }
   if (e.sampled_one_in > 1) absl::StrAppend(&line, ",\"sampled_one_in\":", e.sampled_one_in);
   line += "}\n";
   WriteLine(line);

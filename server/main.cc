@@ -355,12 +355,6 @@ int main(int argc, char** argv) {
     LogEvent("error", "--max_message_mb must be in 4..2047");
     return 2;
   }
-  auto registry =
-      roadcalib::server::Registry::Open(registry_dir, absl::GetFlag(FLAGS_create_registry));
-  if (!registry.ok()) {
-    LogEvent("error", registry.status().ToString());
-    return 1;
-  }
   roadcalib::server::ServiceOptions options;
   options.worker_threads = absl::GetFlag(FLAGS_worker_threads);
   options.log_one_in_ok_locates = absl::GetFlag(FLAGS_log_one_in_ok_locates);
@@ -399,7 +393,6 @@ int main(int argc, char** argv) {
     LogEvent("error", s.ToString());
     return 2;
   }
-  roadcalib::server::CalibrationService service(registry->get(), options);
 
   grpc::EnableDefaultHealthCheckService(true);
   if (absl::GetFlag(FLAGS_reflection)) grpc::reflection::InitProtoReflectionServerBuilderPlugin();
@@ -436,6 +429,15 @@ int main(int argc, char** argv) {
     ssl.pem_key_cert_pairs.push_back(pair);
     creds = grpc::SslServerCredentials(ssl);
   }
+  // Opened (and created) once every flag, the tokens and the TLS files are known good: a start
+  // that fails on them leaves no registry behind.
+  auto registry =
+      roadcalib::server::Registry::Open(registry_dir, absl::GetFlag(FLAGS_create_registry));
+  if (!registry.ok()) {
+    LogEvent("error", registry.status().ToString());
+    return 1;
+  }
+  roadcalib::server::CalibrationService service(registry->get(), options);
   builder.AddListeningPort(absl::GetFlag(FLAGS_listen), creds, &port);
   // gRPC sets SO_REUSEPORT by default, which lets a second server bind a port already in use and
   // silently take part of its traffic (an old binary, another site's registry). Fail instead.

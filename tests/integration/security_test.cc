@@ -1,6 +1,7 @@
 // TLS, mTLS and token scopes against the real server binary, with certificates generated here by
 // the openssl command (a CA, a server certificate for 127.0.0.1, a client certificate, and a
 // second CA nobody trusts).
+#include <algorithm>
 #include <array>
 #include <filesystem>
 #include <fstream>
@@ -237,6 +238,29 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
   ServerProcess bad;
   EXPECT_FALSE(bad.Start(d + "/registry-bad", {"--tokens_file", d + "/bad-tokens"}));
   EXPECT_NE(bad.log().find("line 1"), std::string::npos) << bad.log();
+}
+
+// What an unauthenticated caller sends is bounded in the log (a 5 MB site id used to make a 5 MB
+// log line), and a start refused for its tokens file leaves no registry behind.
+TEST_F(SecurityTest, UnauthenticatedCallsCannotFloodTheLog) {
+  const std::string& d = *dir_;
+  ServerProcess server;
+  ASSERT_TRUE(server.Start(d + "/registry-flood", {"--tokens_file", d + "/tokens"}))
+      << server.log();
+  auto anonymous = Connect(server, "", /*tls=*/false);
+  ASSERT_TRUE(anonymous.ok());
+  ASSERT_TRUE((*anonymous)->WaitForReady(10).ok()) << server.log();
+  EXPECT_EQ(PutSite(**anonymous, std::string(1 << 20, 's')), absl::StatusCode::kUnauthenticated);
+  const std::string log = server.log();
+  size_t longest = 0;
+  for (absl::string_view line : absl::StrSplit(log, '\n')) longest = std::max(longest, line.size());
+  EXPECT_LT(longest, 8192u) << log.substr(0, 2000);
+  EXPECT_NE(log.find("...(1048576 bytes)"), std::string::npos) << log.substr(0, 2000);
+
+  std::ofstream(d + "/no-tokens") << "# nothing but a comment\n";
+  ServerProcess refused;
+  EXPECT_FALSE(refused.Start(d + "/registry-never", {"--tokens_file", d + "/no-tokens"}));
+  EXPECT_FALSE(fs::exists(d + "/registry-never/FORMAT")) << refused.log();
 }
 
 // A key that is not the certificate's, or a file that is not PEM, stops the server naming the
