@@ -2255,7 +2255,10 @@ TEST_F(EndToEndTest, ABusyServersRefusalKeepsItsKindThroughTheChain) {
   fit.set_points_xyzi(big);
   std::vector<std::thread> holds;
   for (int k = 0; k < 2; ++k) holds.emplace_back([&] { (void)(*c)->FitRoad(fit); });
-  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  // Both must be in before the chain's own fit: 48 MB each, which took more than 1.5 s to arrive
+  // on a loaded machine (the chain's fit got in first). Each runs ~8 s; the chain's fit comes
+  // after 4 s, while the first still runs and the second waits.
+  std::this_thread::sleep_for(std::chrono::milliseconds(4000));
   const std::string copy = *dir_ + "/busy-bundle";
   CopyBundleAs(*dir_ + "/bundle", copy, "e2e-site", "busy-site");
   auto busy_bundle = client::ReadBundle(copy);
