@@ -128,7 +128,7 @@ class TableLocator final : public PixelLocator {
   // `cells8` (format 1) or `cells32` (format 2) holds the cells' flags; `fine` the fine blocks.
   TableLocator(std::shared_ptr<const void> keepalive, const Header& h, const Node* nodes,
                const uint8_t* cells8, const uint32_t* cells32, const uint8_t* fine,
-               std::unique_ptr<PixelLocator> exact)
+               size_t fine_blocks, std::unique_ptr<PixelLocator> exact)
       : keepalive_(std::move(keepalive)),
         width_(h.width),
         height_(h.height),
@@ -139,6 +139,7 @@ class TableLocator final : public PixelLocator {
         cells8_(cells8),
         cells32_(cells32),
         fine_(fine),
+        fine_blocks_(fine_blocks),
         fine_bytes_(FineBlockBytes(stride_)),
         exact_(std::move(exact)) {}
 
@@ -157,7 +158,10 @@ class TableLocator final : public PixelLocator {
       const Node* row1 = row0 + nodes_x_;
       return Blend(row0, row0 + 1, row1, row1 + 1, fu - i, fv - j);
     }
-    if (flag == 0) return exact_->Locate(px);
+    // A flag naming no block was checked at load; the mapped bytes may change since (a file
+    // overwritten in place, not through the registry): the exact answer rather than a read
+    // outside the table.
+    if (flag == 0 || flag - 2 >= fine_blocks_) return exact_->Locate(px);
     // The cell's one-pixel sub-cells.
     const uint8_t* block = fine_ + (flag - 2) * fine_bytes_;
     const double x = px.x() - static_cast<double>(i) * stride_,
@@ -182,6 +186,7 @@ class TableLocator final : public PixelLocator {
   const uint8_t* cells8_;
   const uint32_t* cells32_;
   const uint8_t* fine_;
+  size_t fine_blocks_;
   size_t fine_bytes_;
   std::unique_ptr<PixelLocator> exact_;
 };
@@ -574,7 +579,7 @@ absl::StatusOr<std::unique_ptr<PixelLocator>> CreateTableLocator(
     return bad("a fine block no cell names");
   }
   return std::unique_ptr<PixelLocator>(
-      new TableLocator(std::move(keepalive), h, n, c8, c32, fine, std::move(exact)));
+      new TableLocator(std::move(keepalive), h, n, c8, c32, fine, fine_blocks, std::move(exact)));
 }
 
 }  // namespace roadcalib

@@ -400,6 +400,33 @@ TEST(PixelTableTest, RefusesDamagedOrMismatchedBytes) {
 
 // Tables stored before the fine blocks (format 1: one byte per cell) still load and answer as they
 // did: their interpolated cells from the table, the rest by the ray cast.
+// The table reads the bytes it was given, which the registry maps from a file: a file overwritten
+// in place after the load (not through the registry, which writes new files) must not make a
+// lookup read outside the table (an acceptance test's random bytes crashed the server). Cell flags
+// that name no fine block answer exactly.
+TEST(PixelTableTest, CellFlagsOverwrittenAfterTheLoadAnswerExactly) {
+  Built b = Build({});
+  ASSERT_GT(b.report.fine_blocks, 0);
+  const size_t nodes_bytes = 40 * static_cast<size_t>((1920 - 1 + 3) / 4 + 1) *
+                             static_cast<size_t>((1080 - 1 + 3) / 4 + 1);
+  const size_t cells = static_cast<size_t>((1920 - 1 + 3) / 4) * ((1080 - 1 + 3) / 4);
+  ASSERT_GT(b.bytes->size(), 64 + nodes_bytes + 4 * cells);
+  std::memset(b.bytes->data() + 64 + nodes_bytes, 0xFF, 4 * cells);
+  int compared = 0;
+  for (double v = 0; v < 1080; v += 7.3) {
+    for (double u = 0; u < 1920; u += 7.3) {
+      const PixelLocation t = b.table->Locate({u, v});
+      const PixelLocation e = b.exact->Locate({u, v});
+      ASSERT_EQ(t.status, e.status) << u << " " << v;
+      if (e.status == LocateStatus::kOk) {
+        ASSERT_EQ(t.p_lidar_m, e.p_lidar_m) << u << " " << v;
+        ++compared;
+      }
+    }
+  }
+  EXPECT_GT(compared, 1000);
+}
+
 TEST(PixelTableTest, LoadsFormatOneTables) {
   PixelTableOptions options;
   options.fine_blocks = false;
