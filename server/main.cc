@@ -108,6 +108,12 @@ namespace {
 std::atomic<int> g_signal{0};
 int g_signal_pipe[2] = {-1, -1};
 
+std::atomic<bool> g_hangup{false};
+
+// SIGHUP (a closed terminal, or an operator expecting a reload) must not end the server without a
+// drain or a log line, as its default did: it is logged, from the registry watch, and ignored.
+void OnHangup(int) { g_hangup.store(true); }
+
 void OnSignal(int sig) {
   g_signal.store(sig);
   char c = 1;
@@ -484,6 +490,11 @@ int main(int argc, char** argv) {
         absl::MutexLock lock(&health_mu);
         if (health_mu.AwaitWithTimeout(absl::Condition(&draining), absl::Seconds(1))) return;
       }
+      if (g_hangup.exchange(false)) {
+        LogEvent("warning",
+                 "SIGHUP ignored: flags and the tokens file are read at start only; restart the "
+                 "server (SIGTERM drains) to apply a change");
+      }
       // Outside the lock: a stat() hung on a network mount must not hold up the drain.
       const absl::Status root = (*registry)->CheckRoot();
       // Once a minute: a pixel table a prune removed frees its space once no cache maps it.
@@ -509,6 +520,10 @@ int main(int argc, char** argv) {
   sigemptyset(&sa.sa_mask);
   ::sigaction(SIGTERM, &sa, nullptr);
   ::sigaction(SIGINT, &sa, nullptr);
+  struct sigaction hup = {};
+  hup.sa_handler = OnHangup;
+  sigemptyset(&hup.sa_mask);
+  ::sigaction(SIGHUP, &hup, nullptr);
 
   LogEvent("info",
            absl::StrCat("serving on ", absl::GetFlag(FLAGS_listen), " (port ", port, "), registry ",

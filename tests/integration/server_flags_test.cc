@@ -1,11 +1,14 @@
 // The roadcalib-server binary's command line: what it refuses to start with.
 #include <cctype>
+#include <chrono>
+#include <csignal>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <map>
 #include <sstream>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include "gtest/gtest.h"
@@ -226,6 +229,21 @@ TEST_F(ServerFlagsTest, HelpExitsZeroAndAnUnknownFlagDoesNot) {
   const CommandResult unknown = RunCommand({BinDir() + "/roadcalib-server", "--no_such_flag"});
   EXPECT_NE(unknown.exit_code, 0);
   EXPECT_NE(unknown.err.find("no_such_flag"), std::string::npos) << unknown.err;
+}
+
+// SIGHUP (a closed terminal, an operator expecting a reload) used to end the server at once,
+// without a drain or a log line; it is now logged and ignored.
+TEST_F(ServerFlagsTest, HangupIsLoggedAndIgnored) {
+  ServerProcess server;
+  ASSERT_TRUE(server.Start(dir_ + "/registry")) << server.log();
+  ASSERT_EQ(::kill(server.pid(), SIGHUP), 0);
+  bool logged = false;
+  for (int i = 0; i < 50 && !logged; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(100));
+    logged = server.log().find("SIGHUP ignored") != std::string::npos;
+  }
+  EXPECT_TRUE(logged) << server.log();
+  EXPECT_EQ(server.Stop(), 0) << server.log();  // still running: SIGTERM drains it
 }
 
 // Values of the right type but no meaning stop the server at once, rather than at its first
