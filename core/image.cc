@@ -74,17 +74,18 @@ absl::StatusOr<ImageSize> ImageHeaderSize(const std::string& bytes, const std::s
 
 absl::StatusOr<ImageSize> DecodeImageSize(const std::string& bytes, const std::string& name) {
   if (bytes.empty()) return absl::InvalidArgumentError(absl::StrCat(name, ": empty image"));
-  if (absl::StatusOr<ImageSize> header = ImageHeaderSize(bytes, name); !header.ok()) {
-    return header.status();
-  }
+  absl::StatusOr<ImageSize> header = ImageHeaderSize(bytes, name);
+  if (!header.ok()) return header.status();
   try {
     const cv::Mat buf(1, static_cast<int>(bytes.size()), CV_8UC1,
                       const_cast<char*>(bytes.data()));
-    const cv::Mat img = cv::imdecode(buf, cv::IMREAD_UNCHANGED);
+    // Decoded to check that it is an image at all, at an eighth of its size in each axis: the
+    // size is the header's.
+    const cv::Mat img = cv::imdecode(buf, cv::IMREAD_REDUCED_GRAYSCALE_8);
     if (img.empty()) {
       return absl::InvalidArgumentError(absl::StrCat(name, ": not a decodable PNG/JPEG image"));
     }
-    return ImageSize{img.cols, img.rows};
+    return *header;
   } catch (const cv::Exception& e) {
     return absl::InvalidArgumentError(absl::StrCat(name, ": ", e.what()));
   }

@@ -368,8 +368,9 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
   if (span_u < kMinCornerSpan && span_v < kMinCornerSpan) {
     result.warnings.push_back(absl::StrFormat(
         "the corners of all views span only columns %.0f-%.0f and rows %.0f-%.0f of the %dx%d "
-        "image (%.0f%% and %.0f%%): the distortion beyond them is extrapolated; if the views "
-        "were smaller images, the image size given is not theirs",
+        "image (%.0f%% and %.0f%%): the distortion beyond them is extrapolated; add views near "
+        "the image's edges and corners (corners read from a file must state the size of the "
+        "images they were found in)",
         min_u, max_u, min_v, max_v, width, height, 100 * span_u, 100 * span_v));
   }
   return result;

@@ -398,8 +398,6 @@ TEST(PixelTableTest, RefusesDamagedOrMismatchedBytes) {
   EXPECT_FALSE(ValidatePixelTableOptions(o).ok());
 }
 
-// Tables stored before the fine blocks (format 1: one byte per cell) still load and answer as they
-// did: their interpolated cells from the table, the rest by the ray cast.
 // The table reads the bytes it was given, which the registry maps from a file: a file overwritten
 // in place after the load (not through the registry, which writes new files) must not make a
 // lookup read outside the table (an acceptance test's random bytes crashed the server). Cell flags
@@ -427,6 +425,8 @@ TEST(PixelTableTest, CellFlagsOverwrittenAfterTheLoadAnswerExactly) {
   EXPECT_GT(compared, 1000);
 }
 
+// Tables stored before the fine blocks (format 1: one byte per cell) still load and answer as they
+// did: their interpolated cells from the table, the rest by the ray cast.
 TEST(PixelTableTest, LoadsFormatOneTables) {
   PixelTableOptions options;
   options.fine_blocks = false;

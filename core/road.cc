@@ -1710,6 +1710,9 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       const int c0 = std::max(0, g.Col(bx0)), c1 = std::min(g.cols - 1, g.Col(bx1));
       const int r0 = std::max(0, g.Row(by0)), r1 = std::min(g.rows - 1, g.Row(by1));
       for (int r = r0; r <= r1; ++r) {
+        if (options.cancelled && options.cancelled()) {
+          return absl::CancelledError("FitRoad: cancelled");
+        }
         for (int c = c0; c <= c1; ++c) {
           const int64_t k2 = static_cast<int64_t>(r) * g.cols + c;
           if (!in_user_region[k2] && InPolygon(poly, g.CenterX(c), g.CenterY(r))) {

@@ -659,7 +659,7 @@ bool Filled(const RoadModel& model, size_t k) {
 // disc (~15 m) holds both roads' kerbs, sidewalks and crown lines. Against the simulator's ground,
 // over the disc's filled cells, away from the kerbs' steps. The fit's consensus samples are a draw,
 // and the fallback without chords is the luckier or unluckier for it, so three sampling seeds
-// are pooled: 0.0480 against 0.0613 m (each seed 0.70-0.84x, with the chords 0.047-0.049 m).
+// are pooled: 0.0481 against 0.0613 m (each seed 0.70-0.84x, with the chords 0.047-0.049 m).
 TEST(FitRoadTest, BlindDiscChordsOnASimulatedCorner) {
   SimulatorOptions sim;
   sim.seed = 2;
@@ -859,7 +859,7 @@ TEST(FitRoadTest, MinorLevelsInSparseTilesOfAScanWithoutRings) {
       "seed 4 without rings, 3 sampling seeds, %d samples: height rms %.4f m with, %.4f m "
       "without; %d against %d more than 5 cm off\n",
       pooled.samples, pooled.rms_m[0], pooled.rms_m[1], pooled.over_5cm[0], pooled.over_5cm[1]);
-  EXPECT_LT(pooled.rms_m[0], 0.75 * pooled.rms_m[1]);       // 0.0243 against 0.0757 m
+  EXPECT_LT(pooled.rms_m[0], 0.75 * pooled.rms_m[1]);       // 0.0243 against 0.0764 m
   EXPECT_LT(pooled.over_5cm[0], 0.5 * pooled.over_5cm[1]);  // 7 against 63 of 293
 }
 

@@ -29,7 +29,11 @@ void WriteLine(const std::string& line) {
 std::string Clip(absl::string_view s, size_t max_bytes) {
   if (s.size() <= max_bytes) return std::string(s);
   size_t cut = max_bytes;
-  while (cut > 0 && (static_cast<unsigned char>(s[cut]) & 0xC0) == 0x80) --cut;
+  // At most 3 bytes back: a UTF-8 character is at most 4 bytes (invalid input is cut anywhere).
+  for (int back = 0; back < 3 && cut > 0 && (static_cast<unsigned char>(s[cut]) & 0xC0) == 0x80;
+       ++back) {
+    --cut;
+  }
   return absl::StrCat(s.substr(0, cut), "...(", s.size(), " bytes)");
 }
 

@@ -342,6 +342,13 @@ int main(int argc, char** argv) {
   // A file-size limit (ulimit -f) would kill the process at the write that crosses it; ignored,
   // the write fails with EFBIG and the call with RESOURCE_EXHAUSTED, as on a full disk.
   ::signal(SIGXFSZ, SIG_IGN);
+  // Before anything says the server is up (the port file): a SIGHUP then must not end it.
+  // SA_RESTART: a registry open() or fsync() it interrupts is resumed, not failed with EINTR.
+  struct sigaction hup = {};
+  hup.sa_handler = OnHangup;
+  hup.sa_flags = SA_RESTART;
+  sigemptyset(&hup.sa_mask);
+  ::sigaction(SIGHUP, &hup, nullptr);
   if (absl::Status s = CheckListenAddress(absl::GetFlag(FLAGS_listen)); !s.ok()) {
     LogEvent("error", std::string(s.message()));
     return 2;
@@ -520,10 +527,6 @@ int main(int argc, char** argv) {
   sigemptyset(&sa.sa_mask);
   ::sigaction(SIGTERM, &sa, nullptr);
   ::sigaction(SIGINT, &sa, nullptr);
-  struct sigaction hup = {};
-  hup.sa_handler = OnHangup;
-  sigemptyset(&hup.sa_mask);
-  ::sigaction(SIGHUP, &hup, nullptr);
 
   LogEvent("info",
            absl::StrCat("serving on ", absl::GetFlag(FLAGS_listen), " (port ", port, "), registry ",

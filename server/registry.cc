@@ -175,11 +175,18 @@ absl::StatusOr<int> OpenRegularFile(const std::string& path) {
     return ErrnoStatus("cannot open", path);
   }
   struct stat st;
-  if (::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
+  if (::fstat(fd, &st) != 0) {
+    absl::Status s = ErrnoStatus("cannot stat", path);
+    ::close(fd);
+    return s;
+  }
+  if (!S_ISREG(st.st_mode)) {
     ::close(fd);
     return absl::DataLossError(absl::StrCat(
         path, ": is not a regular file (a FIFO, a device or a directory in a file's place)"));
   }
+  // Reads block as usual again (some network filesystems honour O_NONBLOCK on files).
+  if (const int flags = ::fcntl(fd, F_GETFL); flags >= 0) ::fcntl(fd, F_SETFL, flags & ~O_NONBLOCK);
   return fd;
 }
 

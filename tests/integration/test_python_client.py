@@ -295,15 +295,20 @@ def test_timeout_s_bounds_the_whole_split_call(live):
     import numpy as np
 
     address, _ = live
-    uv = np.tile(np.array([[960.0, 900.0]]), (20000, 1))
+    uv = np.tile(np.array([[960.0, 900.0]]), (100000, 1))
     with roadcalib.Client(address, deadline_s=30) as client:
+        client.wait_ready(10)  # the connection's own time is not the call's
+        client.pixel_to_wgs84_array("py-site", "cam-1", uv[:100], batch_size=100)
         start = time.monotonic()
         with pytest.raises(roadcalib.RpcError) as e:
-            # 200 batches of 100 pixels take far longer than 20 ms; each alone is well within
+            # 1000 batches of 100 pixels take far longer than 0.1 s; each alone is well within
             # deadline_s: the limit is the call's.
-            client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=100, timeout_s=0.02)
+            client.pixel_to_wgs84_array("py-site", "cam-1", uv, batch_size=100, timeout_s=0.1)
         elapsed = time.monotonic() - start
         assert e.value.code == "DEADLINE_EXCEEDED", str(e.value)
+        assert "of 100000 items answered" in e.value.message, str(e.value)
+        answered = int(e.value.message.split(" passed with ")[1].split(" of ")[0])
+        assert 0 <= answered < 100000 and answered % 100 == 0, str(e.value)
         assert elapsed < 2.0, elapsed
         with pytest.raises(ValueError) as v:
             client.pixel_to_wgs84("py-site", "cam-1", [(960.0, 900.0)], timeout_s=0)

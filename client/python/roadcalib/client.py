@@ -259,13 +259,16 @@ class _Batches:
             return None
         left = self._end - time.monotonic()
         if left <= 0:
-            raise RpcError(
-                "DEADLINE_EXCEEDED",
-                f"{self._call}: timeout_s {self._timeout_s} s passed with {start} of {self._n} "
-                "items answered",
-                self._client.last_request_id,
-            )
+            raise self._timed_out(start, None)  # no call made: no request id
         return min(left, self._client.deadline_s)
+
+    def _timed_out(self, start: int, request_id: Optional[str]) -> RpcError:
+        return RpcError(
+            "DEADLINE_EXCEEDED",
+            f"{self._call}: timeout_s {self._timeout_s} s passed with {start} of {self._n} "
+            "items answered",
+            request_id,
+        )
 
     def __iter__(self):
         """(start, stop) of each batch in turn; a batch send() split is sent again, smaller."""
@@ -286,6 +289,13 @@ class _Batches:
         try:
             return call()
         except RpcError as e:
+            # The call's own budget ran out during this batch: said as the call's, with the count.
+            if (
+                e.code == "DEADLINE_EXCEEDED"
+                and self._end is not None
+                and time.monotonic() >= self._end - 0.001
+            ):
+                raise self._timed_out(start, e.request_id) from None
             if e.code == "RESOURCE_EXHAUSTED" and stop - start > 1:
                 self._size = max(1, (stop - start) // 2)
                 self._again = True
@@ -846,7 +856,7 @@ class Client:
         if np is None:
             raise ImportError("pixel_to_wgs84_array needs numpy")
         uv = np.asarray(_as_sequence(uv_px), dtype=np.float64)
-        if uv.size == 0:
+        if uv.ndim == 1 and uv.size == 0:
             uv = uv.reshape(0, 2)  # np.array([]) is (0,): no pixels
         if uv.ndim != 2 or uv.shape[1] != 2:
             raise ValueError(f"uv_px: expected shape (N, 2), got {uv.shape}")
@@ -934,7 +944,7 @@ class Client:
         Returns ``status`` (int8 ProjectionStatus codes; ``PROJECTION_STATUS_NAMES`` maps them),
         ``uv_px`` (N, 2; NaN unless ok) and ``depth_m`` (camera-frame z). Heights are above the
         WGS84 ellipsoid. A float32 (or smaller) array is refused (ValueError): it holds a
-        latitude or longitude only to about 0.4 m, which moves far points by pixels. A non-finite value or a latitude or longitude out of range
+        latitude or longitude only to about 0.2-0.4 m, which moves far points by pixels. A non-finite value or a latitude or longitude out of range
         is an ``RpcError`` INVALID_ARGUMENT naming it (``lat_deg[i]``, i its row). The points
         and the answers travel as packed arrays (the request's ``lat_deg``/``lon_deg``/``alt_m``,
         the response's ``columns``). Sent in batches of ``batch_size`` points; the dict's
@@ -955,7 +965,7 @@ class Client:
                 "what was rounded)"
             )
         pts = np.asarray(_as_sequence(lat_lon_alt), dtype=np.float64)
-        if pts.size == 0:
+        if pts.ndim == 1 and pts.size == 0:
             pts = pts.reshape(0, 3)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"lat_lon_alt: expected shape (N, 3), got {pts.shape}")
