@@ -9,6 +9,8 @@
 
 namespace roadcalib {
 
+// abseil's internal parse API (flags_internal, as in Debian 12's abseil 20220623): the public one
+// exits on its own after the usage. A newer abseil's absl::ParseAbseilFlagsOnly does this publicly.
 std::vector<char*> ParseCommandLine(int argc, char* argv[]) {
   namespace fi = absl::flags_internal;
   std::vector<char*> positional = fi::ParseCommandLineImpl(
