@@ -81,7 +81,10 @@ absl::StatusOr<ImageSize> DecodeImageSize(const std::string& bytes, const std::s
                       const_cast<char*>(bytes.data()));
     // Decoded to check that it is an image at all, at an eighth of its size in each axis: the
     // size is the header's.
-    const cv::Mat img = cv::imdecode(buf, cv::IMREAD_REDUCED_GRAYSCALE_8);
+    // (A decoder without native scaling resizes to size / 8, which must not be empty.)
+    const bool reduce = header->width_px >= 64 && header->height_px >= 64;
+    const cv::Mat img =
+        cv::imdecode(buf, reduce ? cv::IMREAD_REDUCED_GRAYSCALE_8 : cv::IMREAD_GRAYSCALE);
     if (img.empty()) {
       return absl::InvalidArgumentError(absl::StrCat(name, ": not a decodable PNG/JPEG image"));
     }

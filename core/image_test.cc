@@ -18,6 +18,17 @@ TEST(ImageTest, ReportsTheEncodedSize) {
   }
 }
 
+TEST(ImageTest, ReportsTheSizeOfTinyImages) {
+  for (const char* ext : {".png", ".jpg"}) {
+    std::vector<uchar> buf;
+    ASSERT_TRUE(cv::imencode(ext, cv::Mat(3, 5, CV_8UC1, cv::Scalar(10)), buf));
+    absl::StatusOr<ImageSize> s = DecodeImageSize(std::string(buf.begin(), buf.end()), "tiny");
+    ASSERT_TRUE(s.ok()) << ext << ": " << s.status();
+    EXPECT_EQ(s->width_px, 5);
+    EXPECT_EQ(s->height_px, 3);
+  }
+}
+
 TEST(ImageTest, RejectsWhatIsNotAnImage) {
   EXPECT_TRUE(absl::IsInvalidArgument(DecodeImageSize("", "empty.png").status()));
   absl::StatusOr<ImageSize> s = DecodeImageSize("definitely not a png", "x.png");
