@@ -117,7 +117,8 @@ absl::Status ReadBoardOptions(const YAML::Node& board, const std::string& path,
   try {
     if (const YAML::Node n = board["distortion_coeffs"]) {
       checked.num_distortion_coeffs = n.as<int>();
-      out->set_num_distortion_coeffs(static_cast<uint32_t>(std::max(0, n.as<int>())));
+      out->set_num_distortion_coeffs(
+          static_cast<uint32_t>(std::max(0, checked.num_distortion_coeffs)));
     }
     if (const YAML::Node n = board["opencv_flags"]) {
       // A name or an integer, alone or in a list.

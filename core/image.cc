@@ -44,37 +44,37 @@ absl::StatusOr<ImageSize> JpegFrameSize(const std::string& b, const std::string&
 
 absl::StatusOr<ImageSize> ImageHeaderSize(const std::string& bytes, const std::string& name) {
   static constexpr char kPng[] = "\x89PNG\r\n\x1a\n";
-  ImageSize size;
+  int64_t width = 0, height = 0;  // 64-bit: a PNG states 32-bit unsigned sizes
+  const char* format = nullptr;
   if (bytes.size() >= 8 && bytes.compare(0, 8, kPng, 8) == 0) {
     // The signature, then the IHDR chunk: length, "IHDR", width, height (big-endian).
     if (bytes.size() < 24 || bytes.compare(12, 4, "IHDR") != 0) {
       return absl::InvalidArgumentError(absl::StrCat(name, ": a PNG without its IHDR header"));
     }
-    const uint32_t w = BigEndian(bytes, 16, 4), h = BigEndian(bytes, 20, 4);
-    if (absl::Status s = ValidateImageSize(w, h, absl::StrCat(name, " (PNG header)")); !s.ok()) {
-      return s;
-    }
-    size = ImageSize{static_cast<int>(w), static_cast<int>(h)};
+    width = BigEndian(bytes, 16, 4);
+    height = BigEndian(bytes, 20, 4);
+    format = "PNG";
   } else if (bytes.size() >= 3 && static_cast<uint8_t>(bytes[0]) == 0xFF &&
              static_cast<uint8_t>(bytes[1]) == 0xD8 && static_cast<uint8_t>(bytes[2]) == 0xFF) {
     absl::StatusOr<ImageSize> jpeg = JpegFrameSize(bytes, name);
     if (!jpeg.ok()) return jpeg.status();
-    if (absl::Status s = ValidateImageSize(jpeg->width_px, jpeg->height_px,
-                                           absl::StrCat(name, " (JPEG header)"));
-        !s.ok()) {
-      return s;
-    }
-    size = *jpeg;
+    width = jpeg->width_px;
+    height = jpeg->height_px;
+    format = "JPEG";
   } else {
     return absl::InvalidArgumentError(
         absl::StrCat(name, bytes.empty() ? ": empty image" : ": neither a PNG nor a JPEG"));
   }
-  return size;
+  if (absl::Status s =
+          ValidateImageSize(width, height, absl::StrCat(name, " (", format, " header)"));
+      !s.ok()) {
+    return s;
+  }
+  return ImageSize{static_cast<int>(width), static_cast<int>(height)};
 }
 
 absl::StatusOr<ImageSize> DecodeImageSize(const std::string& bytes, const std::string& name) {
-  if (bytes.empty()) return absl::InvalidArgumentError(absl::StrCat(name, ": empty image"));
-  absl::StatusOr<ImageSize> header = ImageHeaderSize(bytes, name);
+  absl::StatusOr<ImageSize> header = ImageHeaderSize(bytes, name);  // also refuses no bytes
   if (!header.ok()) return header.status();
   try {
     const cv::Mat buf(1, static_cast<int>(bytes.size()), CV_8UC1,

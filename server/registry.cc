@@ -164,8 +164,8 @@ absl::Status WriteFileSynced(const std::string& path, absl::string_view data) {
 
 // A registry file opened for reading: a regular file, not followed through a symbolic link.
 // O_NONBLOCK so that a FIFO put in a file's place does not block the opening thread (a gRPC
-// thread: every call then waited); a regular file ignores it.
-absl::StatusOr<int> OpenRegularFile(const std::string& path) {
+// thread: every call then waited); a regular file ignores it. `size`, when given, gets its size.
+absl::StatusOr<int> OpenRegularFile(const std::string& path, off_t* size = nullptr) {
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC | O_NOFOLLOW | O_NONBLOCK);
   if (fd < 0) {
     if (errno == ELOOP) {
@@ -187,6 +187,7 @@ absl::StatusOr<int> OpenRegularFile(const std::string& path) {
   }
   // Reads block as usual again (some network filesystems honour O_NONBLOCK on files).
   if (const int flags = ::fcntl(fd, F_GETFL); flags >= 0) ::fcntl(fd, F_SETFL, flags & ~O_NONBLOCK);
+  if (size != nullptr) *size = st.st_size;
   return fd;
 }
 
@@ -1349,7 +1350,8 @@ absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> Registry::MapBlob(
     return absl::DataLossError(absl::StrCat("blob reference '", sha256_hex, "' is not a SHA-256"));
   }
   const std::string path = BlobPath(site_id, sha256_hex);
-  absl::StatusOr<int> opened = OpenRegularFile(path);
+  off_t size = 0;
+  absl::StatusOr<int> opened = OpenRegularFile(path, &size);
   if (!opened.ok()) {
     if (absl::IsNotFound(opened.status())) {
       return absl::DataLossError(absl::StrCat("missing blob ", path));
@@ -1357,17 +1359,16 @@ absl::StatusOr<std::shared_ptr<const Registry::MappedBlob>> Registry::MapBlob(
     return opened.status();
   }
   const int fd = *opened;
-  struct stat st;
-  if (::fstat(fd, &st) != 0 || st.st_size <= 0) {
+  if (size <= 0) {
     ::close(fd);
     return absl::DataLossError(absl::StrCat("empty or unreadable blob ", path));
   }
-  void* addr = ::mmap(nullptr, static_cast<size_t>(st.st_size), PROT_READ, MAP_SHARED, fd, 0);
+  void* addr = ::mmap(nullptr, static_cast<size_t>(size), PROT_READ, MAP_SHARED, fd, 0);
   ::close(fd);
   if (addr == MAP_FAILED) return ErrnoStatus("cannot map", path);
   auto blob = std::make_shared<MappedBlob>();
   blob->data = static_cast<const uint8_t*>(addr);
-  blob->size = static_cast<size_t>(st.st_size);
+  blob->size = static_cast<size_t>(size);
   blob->path = path;
   blob->guard_slot = GuardMapping(addr, blob->size);
   const absl::string_view view(reinterpret_cast<const char*>(blob->data), blob->size);
