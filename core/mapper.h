@@ -127,9 +127,10 @@ absl::StatusOr<MapperModel> TrainMapper(const CameraIntrinsics& intrinsics,
 // and tables of an older rule are not used. 2: a kerb's reach grows with the distance to the
 // returns and kerb faces carry the step (2026-12-13); 3: a step's sigma is the whole step, not
 // half (2026-12-13, later); 4: a table interpolates a cell only where every whole pixel of it
-// agrees with the ray cast, not five points (2026-12-22); tables stored before the number existed
-// read as 0.
-inline constexpr uint32_t kUncertaintyModel = 4;
+// agrees with the ray cast, not five points (2026-12-22); 5: a height error moves the hit along
+// the more grazing of the patch's and its region's incidence (2026-12-25); tables stored before
+// the number existed read as 0.
+inline constexpr uint32_t kUncertaintyModel = 5;
 
 enum class LocateStatus {
   kOk,

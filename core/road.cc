@@ -2563,6 +2563,21 @@ double RegionHeight(const RoadRegion& region, double x, double y) {
   return z;
 }
 
+Eigen::Vector2d RegionSlopes(const RoadRegion& region, double x, double y) {
+  Eigen::Vector2d slopes = region.plane_abc_road.head<2>();
+  if (region.has_quadric) {
+    const Eigen::Vector2d& c = region.quadric_centre_xy_road_m;
+    const Eigen::Vector2d& h = region.quadric_half_extent_m;
+    const double dx = std::clamp(x - c.x(), -h.x(), h.x());
+    const double dy = std::clamp(y - c.y(), -h.y(), h.y());
+    const Eigen::Vector3d& q = region.quadric_xx_xy_yy;
+    // Beyond the extent the clamped offset does not move: no bend along that axis.
+    if (std::abs(x - c.x()) < h.x()) slopes.x() += 2 * q.x() * dx + q.y() * dy;
+    if (std::abs(y - c.y()) < h.y()) slopes.y() += q.y() * dx + 2 * q.z() * dy;
+  }
+  return slopes;
+}
+
 absl::Status ValidateRoadModel(const RoadModel& m) {
   if (!m.T_road_lidar.matrix().allFinite()) {
     return absl::InvalidArgumentError("T_road_lidar: not finite");
@@ -2996,7 +3011,18 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
         hit.normal_lidar = T_lidar_road_.linear() * Eigen::Vector3d(-zx, -zy, 1).normalized();
         // Raising the surface by h meets the ray at t + h / den (den < 0: nearer).
         if (!face && den < 0) {
-          hit.dp_dheight_lidar = T_lidar_road_.linear() * (d / den);
+          // How far a height error moves the hit depends on the ray's incidence on the true
+          // ground, which the patch's tangent plane only estimates: a blended seam or a ring's
+          // offset can tilt a patch by as much as a far ray's own slope, and the ray then meets
+          // it at twice the angle it meets the ground (site 2 q0395, 89 m: 0.12 against 0.07).
+          // The region's surface is the other estimate; the bound takes the more grazing one.
+          double den_used = den;
+          if (hit.region >= 0 && hit.region < static_cast<int32_t>(m.regions.size())) {
+            const Eigen::Vector2d region_slopes = RegionSlopes(m.regions[hit.region], p.x(), p.y());
+            const double den_region = d.z() - region_slopes.x() * d.x() - region_slopes.y() * d.y();
+            if (den_region < 0) den_used = std::max(den, den_region);
+          }
+          hit.dp_dheight_lidar = T_lidar_road_.linear() * (d / den_used);
           hit.dp_dlevel_lidar = hit.dp_dheight_lidar;
         } else if (face) {
           // Without the step the ray would go on to the level at the face's foot: that cell's

@@ -1546,6 +1546,63 @@ TEST(RoadSurfaceTest, ALevelDoubtIsTheStepAHitMayLieOnTheWrongSideOf) {
   EXPECT_NE(bad.message().find("cell_level_doubt_cm"), std::string::npos) << bad;
 }
 
+// A region's gradient, against central differences of its height (a second implementation),
+// inside a quadric's extent and beyond it, where the clamped bend stops growing.
+TEST(RoadSurfaceTest, RegionSlopesAreTheHeightsGradient) {
+  RoadRegion r;
+  r.plane_abc_road = Eigen::Vector3d(0.03, -0.02, 1.5);
+  r.has_quadric = true;
+  r.quadric_xx_xy_yy = Eigen::Vector3d(0.004, -0.003, 0.002);
+  r.quadric_centre_xy_road_m = Eigen::Vector2d(5, -3);
+  r.quadric_half_extent_m = Eigen::Vector2d(10, 6);
+  for (const Eigen::Vector2d& q :
+       {Eigen::Vector2d(5, -3), Eigen::Vector2d(12, 1), Eigen::Vector2d(-3, -8),
+        Eigen::Vector2d(20, 0), Eigen::Vector2d(8, 9), Eigen::Vector2d(-9, -12)}) {
+    const double h = 1e-4;
+    const Eigen::Vector2d numeric(
+        (RegionHeight(r, q.x() + h, q.y()) - RegionHeight(r, q.x() - h, q.y())) / (2 * h),
+        (RegionHeight(r, q.x(), q.y() + h) - RegionHeight(r, q.x(), q.y() - h)) / (2 * h));
+    EXPECT_LT((RegionSlopes(r, q.x(), q.y()) - numeric).norm(), 1e-8) << q.transpose();
+  }
+  r.has_quadric = false;
+  EXPECT_EQ(RegionSlopes(r, 100, -100), Eigen::Vector2d(0.03, -0.02));
+}
+
+// A height error moves a grazing ray's hit by h / den, with den the ray's incidence on the true
+// ground. Where the surface's patch tilts against its region's plane (a ring's offsets ramping
+// along x here), either may be the ground's: the hit's sensitivity takes the more grazing one.
+TEST(RoadSurfaceTest, AHeightErrorMovesTheHitAlongTheMoreGrazingIncidence) {
+  for (const int ramp_mm : {40, -40}) {
+    RoadModel m = StepModel();
+    m.cell_offset_mm.assign(m.cell_region.size(), 0);
+    for (int r = 0; r < m.grid_rows; ++r) {
+      for (int c = 20; c <= 30; ++c) m.cell_offset_mm[r * m.grid_cols + c] = ramp_mm * (c - 20);
+    }
+    absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
+    ASSERT_TRUE(s.ok()) << s.status();
+    const Eigen::Isometry3d T_lr = m.T_road_lidar.inverse();
+    // Column 25 (x in [2.5, 3)), row 5 (y in [-2.5, -2)): the ramp's corners rise linearly there.
+    const Eigen::Vector3d o(-10, -2.25, 3);
+    const double x = 2.75, y = -2.25;
+    const Eigen::Vector3d target(x, y, 0.02 * x - 0.01 * y + 0.001 * ramp_mm * 5);
+    const RayHit hit = s->Intersect(T_lr * o, T_lr.linear() * (target - o));
+    ASSERT_EQ(hit.status, RayHitStatus::kHit);
+    ASSERT_LT((m.T_road_lidar * hit.p_lidar_m - target).norm(), 0.3);  // on column 25
+    const Eigen::Vector3d d = (target - o).normalized();
+    const double den_patch = d.z() - (0.02 + 0.002 * ramp_mm) * d.x() + 0.01 * d.y();
+    const double den_region = d.z() - 0.02 * d.x() + 0.01 * d.y();
+    ASSERT_GT(std::abs(den_patch - den_region), 0.2 * std::abs(den_region));  // the test can tell
+    const double den = std::max(den_patch, den_region);  // both < 0: the nearer zero grazes more
+    EXPECT_EQ(den, ramp_mm > 0 ? den_region : den_patch);
+    // (The patch's corners are stored as float offsets from its plane: 1e-6, not 1e-9.)
+    EXPECT_LT((m.T_road_lidar.linear() * hit.dp_dheight_lidar - d / den).norm(), 1e-6)
+        << "ramp " << ramp_mm << " mm a cell";
+    // The normal stays the patch's: the pose's term slides the hit along the surface it meets.
+    const Eigen::Vector3d n = Eigen::Vector3d(-(0.02 + 0.002 * ramp_mm), 0.01, 1).normalized();
+    EXPECT_LT((m.T_road_lidar.linear() * hit.normal_lidar - n).norm(), 1e-6);
+  }
+}
+
 TEST(RoadSurfaceTest, ExactIntersectionOnKnownPlanes) {
   const RoadModel m = StepModel();
   absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
