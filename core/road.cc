@@ -1315,6 +1315,17 @@ void FitQuadrics(const std::vector<Eigen::Vector3f>& pts, const std::vector<int3
   }
 }
 
+namespace {
+
+// Polled between FitRoad's steps and in its long loops: a client that has gone, or is past its
+// deadline, stops the fit there.
+absl::Status PollCancelled(const RoadFitOptions& options) {
+  return options.cancelled && options.cancelled() ? absl::CancelledError("FitRoad: cancelled")
+                                                  : absl::OkStatus();
+}
+
+}  // namespace
+
 absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOptions& options) {
   if (absl::Status s = ValidateRoadFitOptions(options); !s.ok()) return s;
   const RoadFitOptions& opt = options;
@@ -1350,9 +1361,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   });
   const int64_t n = static_cast<int64_t>(pts.size());
 
-  if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled");
-  }
+  if (absl::Status cancelled = PollCancelled(options); !cancelled.ok()) return cancelled;
   // (b) Dominant ground plane -> road frame.
   const GroundPlaneResult ground =
       FindGroundPlane(pts, opt.max_ground_offset_m, opt.min_points_per_region);
@@ -1385,9 +1394,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     max_y = std::max<double>(max_y, p.y());
   }
 
-  if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled");
-  }
+  if (absl::Status cancelled = PollCancelled(options); !cancelled.ok()) return cancelled;
   // (c) Ground segmentation on the local-ground-height map.
   std::vector<int32_t> candidates;  // indices of points near the local ground
   {
@@ -1513,9 +1520,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
                                opt.min_points_per_region, ")"));
   }
 
-  if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled");
-  }
+  if (absl::Status cancelled = PollCancelled(options); !cancelled.ok()) return cancelled;
   // (d) Partition and per-region planes.
   std::vector<int32_t> point_region(n, -1);
   FitContext ctx;
@@ -1555,8 +1560,8 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       bbox.push_back(b);
     }
     for (size_t i = 0; i < candidates.size(); ++i) {
-      if (i % 65536 == 0 && options.cancelled && options.cancelled()) {
-        return absl::CancelledError("FitRoad: cancelled");
+      if (i % 65536 == 0) {
+        if (absl::Status cancelled = PollCancelled(options); !cancelled.ok()) return cancelled;
       }
       const Eigen::Vector3f q = r_lr * pts[candidates[i]] + t_lr;
       for (size_t k = 0; k < bbox.size(); ++k) {
@@ -1628,9 +1633,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   model.road_points = totals.road_points;
   model.rms_residual_m = std::sqrt(totals.sum_sq / static_cast<double>(totals.road_points));
 
-  if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled");
-  }
+  if (absl::Status cancelled = PollCancelled(options); !cancelled.ok()) return cancelled;
   // (e) The surface grid over the road footprint, padded by the hole-filling distance.
   double rmin_x = kInf, rmin_y = kInf, rmax_x = -kInf, rmax_y = -kInf;
   for (int64_t i = 0; i < n; ++i) {
@@ -1710,9 +1713,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
       const int c0 = std::max(0, g.Col(bx0)), c1 = std::min(g.cols - 1, g.Col(bx1));
       const int r0 = std::max(0, g.Row(by0)), r1 = std::min(g.rows - 1, g.Row(by1));
       for (int r = r0; r <= r1; ++r) {
-        if (options.cancelled && options.cancelled()) {
-          return absl::CancelledError("FitRoad: cancelled");
-        }
+        if (absl::Status cancelled = PollCancelled(options); !cancelled.ok()) return cancelled;
         for (int c = c0; c <= c1; ++c) {
           const int64_t k2 = static_cast<int64_t>(r) * g.cols + c;
           if (!in_user_region[k2] && InPolygon(poly, g.CenterX(c), g.CenterY(r))) {
@@ -1726,9 +1727,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
 
   // The surface's stages below take most of a large scan's time: polled between them too, so
   // that a client that gave up waits for one stage at most.
-  if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled");
-  }
+  if (absl::Status cancelled = PollCancelled(options); !cancelled.ok()) return cancelled;
   // The scan's sampling, about the LiDAR's nadir (the road frame's origin in x, y; the sensor
   // stands sensor_h above the dominant plane).
   const double sensor_h = model.T_road_lidar.translation().z();
@@ -2009,9 +2008,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     return std::abs(RegionHeight(model.regions[ri], pts[j].x(), pts[j].y()) - pts[j].z()) <= tol &&
            std::abs(RegionHeight(model.regions[rj], pts[i].x(), pts[i].y()) - pts[i].z()) <= tol;
   };
-  if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled");
-  }
+  if (absl::Status cancelled = PollCancelled(options); !cancelled.ok()) return cancelled;
   // By the outer bracket's index in road_bins (unique across bins).
   std::unordered_map<int64_t, std::optional<KerbLine>> kerb_lines;
   for (int r = 0; r < g.rows; ++r) {
@@ -2085,9 +2082,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
     }
     return gap <= 2 * (opt.hole_fill_m + (std::isfinite(typical) ? typical : 0));
   };
-  if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled");
-  }
+  if (absl::Status cancelled = PollCancelled(options); !cancelled.ok()) return cancelled;
   if (opt.ring_interpolation) {
     ring_bins = make_bins(true);
     ring_typical_gap = typical_gaps(ring_bins);
@@ -2183,9 +2178,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   // neighbourhood's planes, fitted across it, miss most (10-20 cm on simulated corners); so is a
   // crowned road. The surfaces are the fitted ones (quadrics included). Not in user mode, where a
   // cell keeps the polygon holding it.
-  if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled");
-  }
+  if (absl::Status cancelled = PollCancelled(options); !cancelled.ok()) return cancelled;
   struct BlindChord {
     int64_t cell = 0;
     double z = 0;
@@ -2269,9 +2262,7 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   }
   std::vector<uint8_t>().swap(blind);
 
-  if (options.cancelled && options.cancelled()) {
-    return absl::CancelledError("FitRoad: cancelled");
-  }
+  if (absl::Status cancelled = PollCancelled(options); !cancelled.ok()) return cancelled;
   // Regions. A cell with road returns takes its vote. Any other road cell takes a plane of its
   // leaf (user mode: its polygon); where the leaf has several (a kerb, a step), the one that
   // agrees best with the returns that bracket it along its bearing (interpolated at the cell), or
