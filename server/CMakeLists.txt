@@ -29,3 +29,4 @@ target_link_libraries(roadcalib-server PRIVATE rc_service rc_command_line
 roadcalib_add_test(registry_test SOURCES registry_test.cc LIBS rc_registry)
 roadcalib_add_test(auth_test SOURCES auth_test.cc LIBS rc_auth)
 roadcalib_add_test(service_test SOURCES service_test.cc LIBS rc_service ${OpenCV_LIBS})
+roadcalib_add_test(log_test SOURCES log_test.cc LIBS rc_server_log rc_json)

@@ -23,24 +23,28 @@ void WriteLine(const std::string& line) {
   (void)unused;
 }
 
-// A field as logged: a request's own strings are bounded here, so that a caller cannot write
-// megabytes of log per call (an unauthenticated GetSite with a 5 MB site id did). Cut at a UTF-8
-// character's start, the length said.
-std::string Clip(absl::string_view s, size_t max_bytes) {
-  if (s.size() <= max_bytes) return std::string(s);
-  size_t cut = max_bytes;
-  // At most 3 bytes back: a UTF-8 character is at most 4 bytes (invalid input is cut anywhere).
-  for (int back = 0; back < 3 && cut > 0 && (static_cast<unsigned char>(s[cut]) & 0xC0) == 0x80;
-       ++back) {
-    --cut;
-  }
-  return absl::StrCat(s.substr(0, cut), "...(", s.size(), " bytes)");
-}
-
 constexpr size_t kMaxLoggedIdBytes = 256;
 constexpr size_t kMaxLoggedMessageBytes = 4096;
 
 }  // namespace
+
+std::string LoggedField(absl::string_view s, size_t max_bytes) {
+  // The escape can grow a byte to six (\u0001), so the bound is on the escaped text: the longest
+  // prefix whose escape fits, cut at a UTF-8 character's start (JsonEscape passes bytes >= 0x80
+  // through one for one; at most 3 bytes back, so invalid input is cut anywhere).
+  size_t cut = 0, escaped = 0;
+  for (; cut < s.size(); ++cut) {
+    const size_t grows = JsonEscape(s.substr(cut, 1)).size();  // JsonEscape works byte by byte
+    if (escaped + grows > max_bytes) break;
+    escaped += grows;
+  }
+  if (cut == s.size()) return JsonEscape(s);
+  for (int back = 0; back < 3 && cut > 0 && (static_cast<unsigned char>(s[cut]) & 0xC0) == 0x80;
+       ++back) {
+    --cut;
+  }
+  return absl::StrCat(JsonEscape(s.substr(0, cut)), "...(", s.size(), " bytes)");
+}
 
 std::string StatusCodeName(int code) {
   static const char* kNames[] = {"OK",
@@ -68,16 +72,14 @@ void LogRpc(const RpcLogEntry& e) {
   std::string line = absl::StrFormat(
       "{\"ts\":\"%s\",\"level\":\"%s\",\"event\":\"rpc\",\"request_id\":\"%s\",\"rpc\":\"%s\","
       "\"site\":\"%s\",\"code\":\"%s\",\"duration_ms\":%.3f,\"peer\":\"%s\"",
-      Timestamp(), e.code == 0 ? "info" : "warning",
-      JsonEscape(Clip(e.request_id, kMaxLoggedIdBytes)), JsonEscape(e.rpc),
-      JsonEscape(Clip(e.site_id, kMaxLoggedIdBytes)), StatusCodeName(e.code), e.duration_ms,
-      JsonEscape(Clip(e.peer, kMaxLoggedIdBytes)));
+      Timestamp(), e.code == 0 ? "info" : "warning", LoggedField(e.request_id, kMaxLoggedIdBytes),
+      JsonEscape(e.rpc), LoggedField(e.site_id, kMaxLoggedIdBytes), StatusCodeName(e.code),
+      e.duration_ms, LoggedField(e.peer, kMaxLoggedIdBytes));
   if (!e.principal.empty()) {
     absl::StrAppend(&line, ",\"principal\":\"", JsonEscape(e.principal), "\"");
   }
   if (!e.message.empty()) {
-    absl::StrAppend(&line, ",\"message\":\"", JsonEscape(Clip(e.message, kMaxLoggedMessageBytes)),
-                    "\"");
+    absl::StrAppend(&line, ",\"message\":\"", LoggedField(e.message, kMaxLoggedMessageBytes), "\"");
   }
   if (e.sampled_one_in > 1) absl::StrAppend(&line, ",\"sampled_one_in\":", e.sampled_one_in);
   line += "}\n";
