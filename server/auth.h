@@ -9,7 +9,9 @@
 // is a comma list of site ids the token
 // may touch, or `*` (the default) for all. Clients send `authorization: Bearer <token>`. No or an
 // unknown token: UNAUTHENTICATED; a token without the RPC's scope, or naming a site it is not
-// given: PERMISSION_DENIED. Tokens are compared by their SHA-256 in constant time.
+// given: PERMISSION_DENIED. Tokens are compared by their SHA-256 in constant time. A table is
+// immutable; the server swaps in a new one when its file changes
+// (CalibrationService::ReplaceTokens).
 #include <memory>
 #include <optional>
 #include <set>
@@ -42,6 +44,7 @@ class TokenTable {
   absl::StatusOr<const Principal*> Authorize(const std::optional<absl::string_view>& authorization,
                                              absl::string_view rpc,
                                              const std::string& site_id) const;
+  size_t size() const { return entries_.size(); }  // tokens
 
  private:
   struct Entry {

@@ -19,6 +19,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <fstream>
+#include <optional>
 #include <sstream>
 #include <thread>
 #include <utility>
@@ -111,8 +112,25 @@ int g_signal_pipe[2] = {-1, -1};
 std::atomic<bool> g_hangup{false};
 
 // SIGHUP (a closed terminal, or an operator expecting a reload) must not end the server without a
-// drain or a log line, as its default did: it is logged, from the registry watch, and ignored.
+// drain or a log line, as its default did: the registry watch reloads the tokens file on it (and
+// logs that), and nothing else.
 void OnHangup(int) { g_hangup.store(true); }
+
+// The tokens file as stat(2) sees it through links (a Kubernetes Secret's update swaps a
+// symlink): a change to any of these is a new file to load. nullopt: it cannot be stat'ed.
+struct FileStamp {
+  dev_t dev;
+  ino_t ino;
+  off_t size;
+  int64_t mtime_ns;
+  bool operator==(const FileStamp&) const = default;
+};
+std::optional<FileStamp> StampOf(const std::string& path) {
+  struct stat st;
+  if (::stat(path.c_str(), &st) != 0) return std::nullopt;
+  return FileStamp{st.st_dev, st.st_ino, st.st_size,
+                   static_cast<int64_t>(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec};
+}
 
 void OnSignal(int sig) {
   g_signal.store(sig);
@@ -393,7 +411,11 @@ int main(int argc, char** argv) {
     }
     *field = static_cast<size_t>(value);
   }
-  if (const std::string tf = absl::GetFlag(FLAGS_tokens_file); !tf.empty()) {
+  const std::string tokens_file = absl::GetFlag(FLAGS_tokens_file);
+  // Taken before the load: a change while it reads is seen by the first watch tick.
+  std::optional<FileStamp> tokens_stamp = StampOf(tokens_file);
+  std::optional<FileStamp> tokens_pending = tokens_stamp;  // as seen by the watch's last tick
+  if (const std::string& tf = tokens_file; !tf.empty()) {
     absl::StatusOr<std::shared_ptr<const roadcalib::server::TokenTable>> tokens =
         roadcalib::server::TokenTable::Load(tf);
     if (!tokens.ok()) {
@@ -497,10 +519,34 @@ int main(int argc, char** argv) {
         absl::MutexLock lock(&health_mu);
         if (health_mu.AwaitWithTimeout(absl::Condition(&draining), absl::Seconds(1))) return;
       }
-      if (g_hangup.exchange(false)) {
+      const bool hangup = g_hangup.exchange(false);
+      if (!tokens_file.empty()) {
+        // A changed tokens file (or SIGHUP) is loaded again: tokens rotate without a restart.
+        // A change is loaded once it has held for a tick, so that an editor's write in place is
+        // not read half done. One that does not load leaves the previous tokens in force, and is
+        // reported once.
+        const std::optional<FileStamp> stamp = StampOf(tokens_file);
+        const bool settled = stamp != tokens_stamp && stamp == tokens_pending;
+        tokens_pending = stamp;
+        if (hangup || settled) {
+          tokens_stamp = stamp;
+          absl::StatusOr<std::shared_ptr<const roadcalib::server::TokenTable>> tokens =
+              roadcalib::server::TokenTable::Load(tokens_file);
+          absl::Status replaced = tokens.ok() ? service.ReplaceTokens(*tokens) : tokens.status();
+          if (replaced.ok()) {
+            LogEvent("info", absl::StrCat("tokens file ", tokens_file, " reloaded",
+                                          hangup ? " on SIGHUP" : "", ": ", (*tokens)->size(),
+                                          " token(s)"));
+          } else {
+            LogEvent("error", absl::StrCat("tokens file ", tokens_file,
+                                           " not reloaded, the previous tokens stay in force: ",
+                                           replaced.ToString()));
+          }
+        }
+      } else if (hangup) {
         LogEvent("warning",
-                 "SIGHUP ignored: flags and the tokens file are read at start only; restart the "
-                 "server (SIGTERM drains) to apply a change");
+                 "SIGHUP: there is no --tokens_file to reload, and flags are read at start only; "
+                 "restart the server (SIGTERM drains) to apply a change");
       }
       // Outside the lock: a stat() hung on a network mount must not hold up the drain.
       const absl::Status root = (*registry)->CheckRoot();

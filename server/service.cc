@@ -393,9 +393,23 @@ CalibrationService::CalibrationService(Registry* registry, ServiceOptions option
     : registry_(registry),
       options_(options),
       pool_(std::make_unique<WorkerPool>(options.worker_threads)),
-      locate_pool_(std::make_unique<WorkerPool>(options.worker_threads)) {}
+      locate_pool_(std::make_unique<WorkerPool>(options.worker_threads)),
+      tokens_(options.tokens) {}
 
 CalibrationService::~CalibrationService() = default;
+
+absl::Status CalibrationService::ReplaceTokens(std::shared_ptr<const TokenTable> tokens) {
+  if (tokens == nullptr) {
+    return absl::InvalidArgumentError("tokens: a reload cannot turn authentication off");
+  }
+  std::lock_guard<std::mutex> lock(tokens_mu_);
+  if (tokens_ == nullptr) {
+    return absl::FailedPreconditionError(
+        "tokens: the server started without --tokens_file; restart it to require tokens");
+  }
+  tokens_ = std::move(tokens);
+  return absl::OkStatus();
+}
 
 grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* ctx, const char* rpc,
                                                   const std::string& site_id, Lane lane,
@@ -411,12 +425,15 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
   ctx->AddInitialMetadata("x-request-id", request_id);
   const auto start = std::chrono::steady_clock::now();
   const Principal* principal = nullptr;
-  if (options_.tokens != nullptr) {
+  // The table this call was authorised by, kept alive until the call ends: `principal` points
+  // into it, and a reload (ReplaceTokens) may swap it meanwhile.
+  std::shared_ptr<const TokenTable> tokens = Tokens();
+  if (tokens != nullptr) {
     std::optional<absl::string_view> authorization;
     if (auto it = md.find("authorization"); it != md.end()) {
       authorization = absl::string_view(it->second.data(), it->second.size());
     }
-    absl::StatusOr<const Principal*> who = options_.tokens->Authorize(authorization, rpc, site_id);
+    absl::StatusOr<const Principal*> who = tokens->Authorize(authorization, rpc, site_id);
     if (!who.ok()) {
       RpcLogEntry e;
       e.request_id = request_id;
@@ -432,7 +449,8 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
     }
     principal = *who;
   }
-  auto body = [=, this, fn = std::move(fn)]() {
+  auto body = [=, this, tokens = std::move(tokens), fn = std::move(fn)]() {
+    (void)tokens;  // held, not read: the principal lives in it
     absl::Status status;
     if (ctx->IsCancelled()) {
       status = AbandonedStatus(*ctx, rpc, CutByDrain(), "it started");

@@ -115,6 +115,11 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
                                 v1::RestoreVersionResponse* resp);
   absl::Status DoDeleteSite(const v1::DeleteSiteRequest& req, v1::DeleteSiteResponse* resp);
   absl::Status DoPruneSite(const v1::PruneSiteRequest& req, v1::PruneSiteResponse* resp);
+  // Swaps the token table every call after this one is authorised by (a reloaded tokens file);
+  // calls already authorised finish under the table they started with. Null is refused: a reload
+  // cannot turn authentication off. A service started without tokens keeps none.
+  absl::Status ReplaceTokens(std::shared_ptr<const TokenTable> tokens);
+
   // Lets go of the cached locators whose pixel table's file is gone (a prune on any replica
   // removed it): their mapping would keep its disk space allocated until the cache evicts them.
   // Returns how many. The server calls it once a minute; it stats outside the cache's lock.
@@ -193,6 +198,11 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
     std::string mapper_lidar_id;
   };
 
+  std::shared_ptr<const TokenTable> Tokens() const {
+    std::lock_guard<std::mutex> lock(tokens_mu_);
+    return tokens_;
+  }
+
   // Where a call runs: on gRPC's callback thread, the calibration pool or the large-locate pool.
   enum class Lane { kInline, kCalibration, kLargeLocate };
   Lane LocateLane(int pixels) const {
@@ -256,6 +266,8 @@ class CalibrationService final : public v1::CalibrationService::CallbackService 
   ServiceOptions options_;
   std::unique_ptr<WorkerPool> pool_;
   std::unique_ptr<WorkerPool> locate_pool_;
+  mutable std::mutex tokens_mu_;
+  std::shared_ptr<const TokenTable> tokens_;  // guarded by tokens_mu_
 
   // Parsed site configurations by site, with the version they came from (LoadSite re-reads when
   // the registry's latest version differs).

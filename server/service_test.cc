@@ -70,6 +70,22 @@ class ServiceTest : public ::testing::Test {
   std::unique_ptr<CalibrationService> service_;
 };
 
+// A reload swaps one token table for another; it cannot turn authentication on or off.
+TEST_F(ServiceTest, ReplaceTokensSwapsATableForATable) {
+  EXPECT_EQ(service_->ReplaceTokens(nullptr).code(), absl::StatusCode::kInvalidArgument);
+  absl::StatusOr<std::shared_ptr<const TokenTable>> table =
+      TokenTable::Parse("reader-0123456789abcdef query\n");
+  ASSERT_TRUE(table.ok()) << table.status();
+  const absl::Status off = service_->ReplaceTokens(*table);  // started without tokens
+  EXPECT_EQ(off.code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_NE(off.message().find("--tokens_file"), std::string::npos) << off;
+  ServiceOptions with_tokens;
+  with_tokens.tokens = *table;
+  CalibrationService guarded(registry_.get(), with_tokens);
+  EXPECT_TRUE(guarded.ReplaceTokens(*table).ok());
+  EXPECT_EQ(guarded.ReplaceTokens(nullptr).code(), absl::StatusCode::kInvalidArgument);
+}
+
 TEST_F(ServiceTest, PutSiteValidates) {
   v1::PutSiteRequest req;
   v1::PutSiteResponse resp;

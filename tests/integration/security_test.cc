@@ -1,11 +1,15 @@
 // TLS, mTLS and token scopes against the real server binary, with certificates generated here by
 // the openssl command (a CA, a server certificate for 127.0.0.1, a client certificate, and a
 // second CA nobody trusts).
+#include <signal.h>
+
 #include <algorithm>
 #include <array>
+#include <chrono>
 #include <filesystem>
 #include <fstream>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include "absl/strings/match.h"
@@ -242,6 +246,64 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
 
 // What an unauthenticated caller sends is bounded in the log (a 5 MB site id used to make a 5 MB
 // log line), and a start refused for its tokens file leaves no registry behind.
+// Tokens rotate without a restart: the server loads its tokens file again when it changes (a
+// Kubernetes Secret's update swaps the file) or on SIGHUP. A file that does not load leaves the
+// previous tokens in force, and says so.
+TEST_F(SecurityTest, TokensRotateWithoutARestart) {
+  const std::string& d = *dir_;
+  const std::string file = d + "/rotating-tokens";
+  const auto write = [&](const std::string& text) {  // as a Secret's update does: a new file
+    std::ofstream(file + ".new") << text;
+    fs::rename(file + ".new", file);
+  };
+  write("old-0123456789abcdef calibrate,query\n");
+  ServerProcess server;
+  ASSERT_TRUE(server.Start(d + "/registry-rotate", {"--tokens_file", file})) << server.log();
+  const auto count = [&](const std::string& what) {
+    const std::string log = server.log();
+    int n = 0;
+    for (size_t at = log.find(what); at != std::string::npos; at = log.find(what, at + 1)) ++n;
+    return n;
+  };
+  const auto await = [&](const std::string& what, int n) {
+    for (int i = 0; i < 100 && count(what) < n; ++i) {
+      std::this_thread::sleep_for(std::chrono::milliseconds(100));
+    }
+    return count(what) >= n;
+  };
+  auto old_token = Connect(server, "old-0123456789abcdef", /*tls=*/false);
+  auto new_token = Connect(server, "new-0123456789abcdef", /*tls=*/false);
+  ASSERT_TRUE(old_token.ok() && new_token.ok());
+  ASSERT_TRUE((*old_token)->WaitForReady(10).ok()) << server.log();
+  EXPECT_EQ(PutSite(**old_token, "site-r"), absl::StatusCode::kOk);
+  EXPECT_EQ(PutSite(**new_token, "site-r"), absl::StatusCode::kUnauthenticated);
+
+  write("new-0123456789abcdef calibrate,query\n");
+  ASSERT_TRUE(await("reloaded: 1 token(s)", 1)) << server.log();
+  EXPECT_EQ(PutSite(**old_token, "site-r"), absl::StatusCode::kUnauthenticated);
+  EXPECT_EQ(PutSite(**new_token, "site-r"), absl::StatusCode::kOk);
+
+  // A mistake in the new file: the tokens in force stay, and the log names the line.
+  write("new-0123456789abcdef calibrate,qurey\n");
+  ASSERT_TRUE(await("not reloaded, the previous tokens stay in force", 1)) << server.log();
+  EXPECT_NE(server.log().find("unknown scope 'qurey'"), std::string::npos) << server.log();
+  EXPECT_EQ(PutSite(**new_token, "site-r"), absl::StatusCode::kOk);
+  // Reported once, not at every tick of the watch.
+  std::this_thread::sleep_for(std::chrono::milliseconds(2500));
+  EXPECT_EQ(count("not reloaded"), 1) << server.log();
+
+  // SIGHUP loads the file again even when it has not changed since.
+  write("new-0123456789abcdef calibrate,query\nold-0123456789abcdef query\n");
+  ASSERT_TRUE(await("reloaded: 2 token(s)", 1)) << server.log();
+  ASSERT_EQ(::kill(server.pid(), SIGHUP), 0);
+  ASSERT_TRUE(await("reloaded on SIGHUP: 2 token(s)", 1)) << server.log();
+  EXPECT_EQ(PutSite(**old_token, "site-r"), absl::StatusCode::kPermissionDenied);  // query only
+  v1::GetSiteRequest get;
+  get.set_site_id("site-r");
+  EXPECT_TRUE((*old_token)->GetSite(get).ok());
+  EXPECT_EQ(server.Stop(), 0) << server.log();
+}
+
 TEST_F(SecurityTest, UnauthenticatedCallsCannotFloodTheLog) {
   const std::string& d = *dir_;
   ServerProcess server;

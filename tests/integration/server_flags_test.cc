@@ -240,7 +240,7 @@ TEST_F(ServerFlagsTest, HangupIsLoggedAndIgnored) {
   bool logged = false;
   for (int i = 0; i < 50 && !logged; ++i) {
     std::this_thread::sleep_for(std::chrono::milliseconds(100));
-    logged = server.log().find("SIGHUP ignored") != std::string::npos;
+    logged = server.log().find("SIGHUP: there is no --tokens_file to reload") != std::string::npos;
   }
   EXPECT_TRUE(logged) << server.log();
   EXPECT_EQ(server.Stop(), 0) << server.log();  // still running: SIGTERM drains it
