@@ -98,8 +98,8 @@ ABSL_FLAG(std::string, tls_client_ca_file, "",
           "PEM roots of client certificates: require and verify one (mTLS). Env: "
           "ROADCALIB_TLS_CLIENT_CA_FILE.");
 ABSL_FLAG(std::string, tokens_file, "",
-          "Tokens with scopes and sites (server/auth.h): every RPC but health needs one. Env: "
-          "ROADCALIB_TOKENS_FILE.");
+          "Tokens with scopes and sites (server/auth.h): every RPC but health needs one. Loaded "
+          "again when the file changes, or on SIGHUP. Env: ROADCALIB_TOKENS_FILE.");
 ABSL_FLAG(std::string, port_file, "",
           "Write the bound port to this file once serving (for tests and supervisors). Env: "
           "ROADCALIB_PORT_FILE.");
