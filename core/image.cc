@@ -17,13 +17,23 @@ uint32_t BigEndian(const std::string& b, size_t at, int bytes) {
 
 absl::StatusOr<ImageSize> JpegFrameSize(const std::string& b, const std::string& name) {
   // Segments after SOI: FF, marker, 2-byte length (including itself). The frame header (SOF0-15
-  // but DHT C4, JPG C8 and DAC CC) holds precision, height, width.
+  // but DHT C4, JPG C8 and DAC CC) holds precision, height, width. Between segments the scan
+  // finds the next marker as libjpeg's next_marker() does, so that both read the same frame
+  // header: stray bytes before a marker are skipped (some cameras write them; libjpeg warns and
+  // decodes), as are fill bytes (FF FF ...) and stuffed zeros (FF 00).
   size_t at = 2;
   while (at + 4 <= b.size()) {
-    if (static_cast<uint8_t>(b[at]) != 0xFF) break;
+    if (static_cast<uint8_t>(b[at]) != 0xFF) {
+      ++at;
+      continue;
+    }
     const uint8_t marker = static_cast<uint8_t>(b[at + 1]);
     if (marker == 0xFF) {  // fill byte
       ++at;
+      continue;
+    }
+    if (marker == 0x00) {  // a stuffed zero: data, not a marker
+      at += 2;
       continue;
     }
     if (marker == 0xD9 || marker == 0xDA) break;  // end of image, start of scan: no frame before

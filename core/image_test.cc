@@ -70,5 +70,28 @@ TEST(ImageTest, SizesFromTheHeaderAndRefusesABombBeforeDecoding) {
   EXPECT_NE(s.status().message().find("neither a PNG nor a JPEG"), std::string::npos);
 }
 
+// Stray bytes between a JPEG's segments (some cameras write them) are skipped as libjpeg skips
+// them: the header's size is the size OpenCV decodes, where the scan used to refuse the image.
+TEST(ImageTest, SizesAJpegWithStrayBytesBetweenSegmentsAsLibjpegDoes) {
+  std::vector<uchar> buf;
+  ASSERT_TRUE(cv::imencode(".jpg", cv::Mat(480, 640, CV_8UC1, cv::Scalar(7)), buf));
+  std::string bytes(buf.begin(), buf.end());
+  // After SOI (2 bytes) comes the first segment (JFIF's APP0): stray bytes go after it, with a
+  // stuffed zero and fill bytes among them.
+  ASSERT_EQ(static_cast<uint8_t>(bytes[2]), 0xFF);
+  const size_t first_end =
+      4 + ((static_cast<uint8_t>(bytes[4]) << 8) | static_cast<uint8_t>(bytes[5]));
+  bytes.insert(first_end, std::string("\x12\x34\xFF\x00\x56\xFF\xFF", 7));
+  const cv::Mat decoded =
+      cv::imdecode(std::vector<uchar>(bytes.begin(), bytes.end()), cv::IMREAD_UNCHANGED);
+  ASSERT_FALSE(decoded.empty()) << "libjpeg no longer decodes it: the test's premise is gone";
+  for (auto* f : {&ImageHeaderSize, &DecodeImageSize}) {
+    absl::StatusOr<ImageSize> s = f(bytes, "stray.jpg");
+    ASSERT_TRUE(s.ok()) << s.status();
+    EXPECT_EQ(s->width_px, decoded.cols);
+    EXPECT_EQ(s->height_px, decoded.rows);
+  }
+}
+
 }  // namespace
 }  // namespace roadcalib
