@@ -292,6 +292,8 @@ TEST_F(BundleTest, BoardYamlMayChooseTheDistortionModel) {
            {"opencv_flags: 1073741824\n", "opencv_flags: bits 0x40000000 are no cv::CALIB_* flag"},
            {"opencv_flags: {a: 1}\n", "key 'opencv_flags': a list of cv::CALIB_* names"},
            {"fixed_aspect_ratio: -1\n", "fixed_aspect_ratio: must be positive, got -1"},
+           {"fixed_aspect_ratio: 1.5\n",
+            "fixed_aspect_ratio: 1.5 is kept only with CALIB_FIX_ASPECT_RATIO in opencv_flags"},
            {"flags: 14\n", "flags"},
        }) {
     o = options(extra);

@@ -473,6 +473,14 @@ absl::Status ValidateIntrinsicsOptions(const IntrinsicsOptions& options) {
     return absl::InvalidArgumentError(absl::StrCat(
         "options.fixed_aspect_ratio: must be positive, got ", options.fixed_aspect_ratio));
   }
+  // OpenCV reads the ratio only under CALIB_FIX_ASPECT_RATIO: one given without it would be
+  // ignored, and the calibration would not be the one asked for.
+  if (options.fixed_aspect_ratio != 1.0 && !(options.opencv_flags & cv::CALIB_FIX_ASPECT_RATIO)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "options.fixed_aspect_ratio: ", options.fixed_aspect_ratio,
+        " is kept only with CALIB_FIX_ASPECT_RATIO in opencv_flags: add the flag, or drop the "
+        "ratio"));
+  }
   if (options.min_views < 1) {
     return absl::InvalidArgumentError(
         absl::StrCat("options.min_views: must be at least 1, got ", options.min_views));

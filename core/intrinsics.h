@@ -33,7 +33,8 @@ struct IntrinsicsOptions {
   // Extra OpenCV calibration flags (cv::CALIB_*), OR-ed with those implied by the model size.
   // 14 = CALIB_FIX_ASPECT_RATIO | CALIB_FIX_PRINCIPAL_POINT | CALIB_ZERO_TANGENT_DIST.
   int opencv_flags = 0;
-  // With CALIB_FIX_ASPECT_RATIO: the fx/fy ratio to keep.
+  // With CALIB_FIX_ASPECT_RATIO: the fx/fy ratio to keep (another value than 1 without the flag
+  // is refused: OpenCV would ignore it).
   double fixed_aspect_ratio = 1.0;
   // Fewest views in distinct poses (views repeating a pose count once).
   int min_views = 3;

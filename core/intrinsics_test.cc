@@ -750,6 +750,12 @@ TEST(IntrinsicsTest, ValidateOptions) {
   o.fixed_aspect_ratio = 0;
   EXPECT_NE(ValidateIntrinsicsOptions(o).message().find("fixed_aspect_ratio"), std::string::npos);
   o = {};
+  o.fixed_aspect_ratio = 1.5;  // OpenCV would ignore it without the flag
+  EXPECT_NE(ValidateIntrinsicsOptions(o).message().find("only with CALIB_FIX_ASPECT_RATIO"),
+            std::string::npos);
+  o.opencv_flags = cv::CALIB_FIX_ASPECT_RATIO;
+  EXPECT_TRUE(ValidateIntrinsicsOptions(o).ok());
+  o = {};
   o.min_views = 0;
   EXPECT_NE(ValidateIntrinsicsOptions(o).message().find("min_views"), std::string::npos);
   o = {};
