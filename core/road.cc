@@ -3005,13 +3005,18 @@ RayHit RoadSurface::Intersect(const Eigen::Vector3d& origin_lidar_m,
           // How far a height error moves the hit depends on the ray's incidence on the true
           // ground, which the patch's tangent plane only estimates: a blended seam or a ring's
           // offset can tilt a patch by as much as a far ray's own slope, and the ray then meets
-          // it at twice the angle it meets the ground (site 2 q0395, 89 m: 0.12 against 0.07).
-          // The region's surface is the other estimate; the bound takes the more grazing one.
+          // it at 1.7 times the angle it meets the ground (site 2 q0395, 89 m: 0.12 against
+          // 0.07). The region's surface is the other estimate; the bound takes the more grazing
+          // one, but at most kMaxGrazing times the patch's: where the region's surface rises
+          // along the ray as fast as the ray descends (den_region -> 0, or >= 0: no estimate of
+          // where a descending ray meets the ground) the term would have no bound at all.
+          constexpr double kMaxGrazing = 4;
           double den_used = den;
           if (hit.region >= 0 && hit.region < static_cast<int32_t>(m.regions.size())) {
             const Eigen::Vector2d region_slopes = RegionSlopes(m.regions[hit.region], p.x(), p.y());
             const double den_region = d.z() - region_slopes.x() * d.x() - region_slopes.y() * d.y();
-            if (den_region < 0) den_used = std::max(den, den_region);
+            // All three < 0 but den_region: nearer zero is more grazing.
+            den_used = std::min(std::max(den, std::min(den_region, 0.0)), den / kMaxGrazing);
           }
           hit.dp_dheight_lidar = T_lidar_road_.linear() * (d / den_used);
           hit.dp_dlevel_lidar = hit.dp_dheight_lidar;

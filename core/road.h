@@ -151,7 +151,8 @@ struct RoadRegion {
 
 // Height of a region's surface (road frame z) at road-frame x, y: its plane, plus its quadric.
 double RegionHeight(const RoadRegion& region, double x_road_m, double y_road_m);
-// Its gradient there (dz/dx, dz/dy; metres per metre).
+// Its gradient there (dz/dx, dz/dy; metres per metre): beyond the quadric's extent along an axis
+// (at its edge too) the bend does not grow along that axis, as in RegionHeight.
 Eigen::Vector2d RegionSlopes(const RoadRegion& region, double x_road_m, double y_road_m);
 
 // kObserved: sampled by the scan at its own resolution (see above); kFilled: a hole whose surface
@@ -234,8 +235,9 @@ struct RayHit {
   int32_t region = -1;  // RoadModel::regions index of the plane hit
   // Unit normal of that plane (LiDAR frame, pointing up), and how far the hit moves (LiDAR frame,
   // metres) per metre the surface rises along the road frame's z: zero on a kerb's face. Taken on
-  // the more grazing of the patch's tangent plane and its region's surface (RegionSlopes): which
-  // of the two the true ground follows is not known, and the grazing one moves the hit more.
+  // the more grazing of the patch's tangent plane and its region's surface (RegionSlopes), at most
+  // 4 times the patch's: which of the two the true ground follows is not known, and the grazing
+  // one moves the hit more. dp_dlevel_lidar below follows it off a face.
   Eigen::Vector3d normal_lidar = Eigen::Vector3d::UnitZ();
   Eigen::Vector3d dp_dheight_lidar = Eigen::Vector3d::Zero();
   // How far the hit moves per metre the level under the ray changes (the ray meets the other side

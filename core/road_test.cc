@@ -1570,35 +1570,68 @@ TEST(RoadSurfaceTest, RegionSlopesAreTheHeightsGradient) {
 
 // A height error moves a grazing ray's hit by h / den, with den the ray's incidence on the true
 // ground. Where the surface's patch tilts against its region's plane (a ring's offsets ramping
-// along x here), either may be the ground's: the hit's sensitivity takes the more grazing one.
+// along x here), either may be the ground's: the hit's sensitivity takes the more grazing one, at
+// most 4 times the patch's (a region rising along the ray as fast as it descends, or faster, has
+// no bound of its own).
 TEST(RoadSurfaceTest, AHeightErrorMovesTheHitAlongTheMoreGrazingIncidence) {
-  for (const int ramp_mm : {40, -40}) {
+  enum class Takes { kRegion, kPatch, kCap, kCapRegionRises };
+  struct Case {
+    double plane_slope_x;  // the regions' planes along x
+    int ramp_mm;           // the ring offsets' ramp, a cell (0.5 m)
+    double origin_z_m;
+    Takes takes;
+  };
+  for (const Case& k :
+       {Case{0.02, 40, 3, Takes::kRegion}, Case{0.02, -40, 3, Takes::kPatch},
+        Case{-0.05, 40, 0.9, Takes::kCap}, Case{-0.08, 40, 0.9, Takes::kCapRegionRises}}) {
+    SCOPED_TRACE(::testing::Message() << "plane " << k.plane_slope_x << ", ramp " << k.ramp_mm);
     RoadModel m = StepModel();
+    for (RoadRegion& r : m.regions) r.plane_abc_road.x() = k.plane_slope_x;
     m.cell_offset_mm.assign(m.cell_region.size(), 0);
     for (int r = 0; r < m.grid_rows; ++r) {
-      for (int c = 20; c <= 30; ++c) m.cell_offset_mm[r * m.grid_cols + c] = ramp_mm * (c - 20);
+      for (int c = 20; c <= 30; ++c) m.cell_offset_mm[r * m.grid_cols + c] = k.ramp_mm * (c - 20);
     }
     absl::StatusOr<RoadSurface> s = RoadSurface::Create(m);
     ASSERT_TRUE(s.ok()) << s.status();
     const Eigen::Isometry3d T_lr = m.T_road_lidar.inverse();
     // Column 25 (x in [2.5, 3)), row 5 (y in [-2.5, -2)): the ramp's corners rise linearly there.
-    const Eigen::Vector3d o(-10, -2.25, 3);
+    const Eigen::Vector3d o(-10, -2.25, k.origin_z_m);
     const double x = 2.75, y = -2.25;
-    const Eigen::Vector3d target(x, y, 0.02 * x - 0.01 * y + 0.001 * ramp_mm * 5);
+    const Eigen::Vector3d target(x, y, k.plane_slope_x * x - 0.01 * y + 0.001 * k.ramp_mm * 5);
     const RayHit hit = s->Intersect(T_lr * o, T_lr.linear() * (target - o));
     ASSERT_EQ(hit.status, RayHitStatus::kHit);
-    ASSERT_LT((m.T_road_lidar * hit.p_lidar_m - target).norm(), 0.3);  // on column 25
+    ASSERT_LT((m.T_road_lidar * hit.p_lidar_m - target).norm(), 1e-6);
     const Eigen::Vector3d d = (target - o).normalized();
-    const double den_patch = d.z() - (0.02 + 0.002 * ramp_mm) * d.x() + 0.01 * d.y();
-    const double den_region = d.z() - 0.02 * d.x() + 0.01 * d.y();
-    ASSERT_GT(std::abs(den_patch - den_region), 0.2 * std::abs(den_region));  // the test can tell
-    const double den = std::max(den_patch, den_region);  // both < 0: the nearer zero grazes more
-    EXPECT_EQ(den, ramp_mm > 0 ? den_region : den_patch);
+    const double patch_slope_x = k.plane_slope_x + 0.002 * k.ramp_mm;
+    const double den_patch = d.z() - patch_slope_x * d.x() + 0.01 * d.y();
+    const double den_region = d.z() - k.plane_slope_x * d.x() + 0.01 * d.y();
+    ASSERT_LT(den_patch, 0);
+    double den = den_patch;  // both < 0 below: the nearer zero grazes more
+    switch (k.takes) {
+      case Takes::kRegion:
+        ASSERT_GT(den_region, 1.2 * den_patch);   // more grazing, so that the test can tell
+        ASSERT_LT(den_region, 0.25 * den_patch);  // within the cap
+        den = den_region;
+        break;
+      case Takes::kPatch:
+        ASSERT_GT(den_patch, 1.2 * den_region);
+        break;
+      case Takes::kCap:
+        ASSERT_LT(den_region, 0);
+        ASSERT_GT(den_region, 0.25 * den_patch);
+        den = 0.25 * den_patch;
+        break;
+      case Takes::kCapRegionRises:
+        ASSERT_GE(den_region, 0);
+        den = 0.25 * den_patch;
+        break;
+    }
     // (The patch's corners are stored as float offsets from its plane: 1e-6, not 1e-9.)
-    EXPECT_LT((m.T_road_lidar.linear() * hit.dp_dheight_lidar - d / den).norm(), 1e-6)
-        << "ramp " << ramp_mm << " mm a cell";
+    EXPECT_LT((m.T_road_lidar.linear() * hit.dp_dheight_lidar - d / den).norm(),
+              1e-6 * (1 + 1 / std::abs(den)));
+    EXPECT_EQ(hit.dp_dlevel_lidar, hit.dp_dheight_lidar);
     // The normal stays the patch's: the pose's term slides the hit along the surface it meets.
-    const Eigen::Vector3d n = Eigen::Vector3d(-(0.02 + 0.002 * ramp_mm), 0.01, 1).normalized();
+    const Eigen::Vector3d n = Eigen::Vector3d(-patch_slope_x, 0.01, 1).normalized();
     EXPECT_LT((m.T_road_lidar.linear() * hit.normal_lidar - n).norm(), 1e-6);
   }
 }

@@ -6,12 +6,11 @@
 // RPCs, PutExtrinsics, RestoreVersion) and `query` (PixelToWGS84, WGS84ToPixel, GetSite,
 // GetCalibration, ListSites, ListVersions) and `admin` (DeleteSite, UndeleteSite, ListTrash,
 // PruneSite, PurgeTrash, and ListSites, which retention walks); no scope implies another. <sites>
-// is a comma list of site ids the token
-// may touch, or `*` (the default) for all. Clients send `authorization: Bearer <token>`. No or an
-// unknown token: UNAUTHENTICATED; a token without the RPC's scope, or naming a site it is not
-// given: PERMISSION_DENIED. Tokens are compared by their SHA-256 in constant time. A table is
-// immutable; the server swaps in a new one when its file changes
-// (CalibrationService::ReplaceTokens).
+// is a comma list of site ids the token may touch, or `*` (the default) for all. Clients send
+// `authorization: Bearer <token>`. No or an unknown token: UNAUTHENTICATED; a token without the
+// RPC's scope, or naming a site it is not given: PERMISSION_DENIED. Tokens are compared by their
+// SHA-256 in constant time. A table is immutable; the server swaps in a new one when its file
+// changes (CalibrationService::ReplaceTokens).
 #include <memory>
 #include <optional>
 #include <set>

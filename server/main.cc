@@ -413,7 +413,7 @@ int main(int argc, char** argv) {
   }
   const std::string tokens_file = absl::GetFlag(FLAGS_tokens_file);
   // Taken before the load: a change while it reads is seen by the first watch tick.
-  std::optional<FileStamp> tokens_stamp = StampOf(tokens_file);
+  std::optional<FileStamp> tokens_stamp = tokens_file.empty() ? std::nullopt : StampOf(tokens_file);
   std::optional<FileStamp> tokens_pending = tokens_stamp;  // as seen by the watch's last tick
   if (const std::string& tf = tokens_file; !tf.empty()) {
     absl::StatusOr<std::shared_ptr<const roadcalib::server::TokenTable>> tokens =
@@ -473,6 +473,9 @@ int main(int argc, char** argv) {
     return 1;
   }
   roadcalib::server::CalibrationService service(registry->get(), options);
+  // The service holds the table now; this copy would keep a revoked one alive.
+  const bool tokens_required = options.tokens != nullptr;
+  options.tokens.reset();
   builder.AddListeningPort(absl::GetFlag(FLAGS_listen), creds, &port);
   // gRPC sets SO_REUSEPORT by default, which lets a second server bind a port already in use and
   // silently take part of its traffic (an old binary, another site's registry). Fail instead.
@@ -580,7 +583,7 @@ int main(int argc, char** argv) {
                         cert_file.empty()        ? "off"
                         : client_ca_file.empty() ? "on"
                                                  : "on with client certificates (mTLS)",
-                        ", tokens ", options.tokens != nullptr ? "required" : "off"));
+                        ", tokens ", tokens_required ? "required" : "off"));
   // Setups that work but that an operator should hear of at start, not at the first write.
   if (::access(registry_dir.c_str(), W_OK) != 0) {
     LogEvent("warning", absl::StrCat("registry ", registry_dir,
@@ -588,7 +591,7 @@ int main(int argc, char** argv) {
                                      "): reads and locates serve, every call that publishes "
                                      "fails UNAVAILABLE"));
   }
-  if (options.tokens != nullptr && cert_file.empty()) {
+  if (tokens_required && cert_file.empty()) {
     LogEvent("warning",
              "tokens are required but TLS is off: they cross the network in plaintext (give "
              "--tls_cert_file and --tls_key_file, or keep the listener on a private network)");

@@ -394,7 +394,7 @@ CalibrationService::CalibrationService(Registry* registry, ServiceOptions option
       options_(options),
       pool_(std::make_unique<WorkerPool>(options.worker_threads)),
       locate_pool_(std::make_unique<WorkerPool>(options.worker_threads)),
-      tokens_(options.tokens) {}
+      tokens_(std::move(options_.tokens)) {}  // options_ keeps none: a reload must revoke
 
 CalibrationService::~CalibrationService() = default;
 
@@ -449,8 +449,10 @@ grpc::ServerUnaryReactor* CalibrationService::Run(grpc::CallbackServerContext* c
     }
     principal = *who;
   }
-  auto body = [=, this, tokens = std::move(tokens), fn = std::move(fn)]() {
-    (void)tokens;  // held, not read: the principal lives in it
+  // The body holds the table too (a copy: the local keeps it for the busy refusal below, which
+  // names the principal after TryPost has taken its own copy of the body).
+  auto body = [=, this, held_tokens = tokens, fn = std::move(fn)]() {
+    (void)held_tokens;  // held, not read: the principal lives in it
     absl::Status status;
     if (ctx->IsCancelled()) {
       status = AbandonedStatus(*ctx, rpc, CutByDrain(), "it started");

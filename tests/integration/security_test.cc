@@ -244,8 +244,6 @@ TEST_F(SecurityTest, TlsWithTokenScopesAndSites) {
   EXPECT_NE(bad.log().find("line 1"), std::string::npos) << bad.log();
 }
 
-// What an unauthenticated caller sends is bounded in the log (a 5 MB site id used to make a 5 MB
-// log line), and a start refused for its tokens file leaves no registry behind.
 // Tokens rotate without a restart: the server loads its tokens file again when it changes (a
 // Kubernetes Secret's update swaps the file) or on SIGHUP. A file that does not load leaves the
 // previous tokens in force, and says so.
@@ -304,6 +302,8 @@ TEST_F(SecurityTest, TokensRotateWithoutARestart) {
   EXPECT_EQ(server.Stop(), 0) << server.log();
 }
 
+// What an unauthenticated caller sends is bounded in the log (a 5 MB site id used to make a 5 MB
+// log line), and a start refused for its tokens file leaves no registry behind.
 TEST_F(SecurityTest, UnauthenticatedCallsCannotFloodTheLog) {
   const std::string& d = *dir_;
   ServerProcess server;
