@@ -142,6 +142,9 @@ spec:
             - name: tls
               mountPath: /etc/roadcalib/tls
               readOnly: true
+            # Mounted as a directory, not with subPath: the kubelet then replaces the file when
+            # the Secret changes, and the server loads the new tokens within seconds of that (no
+            # restart). A subPath mount never sees an update.
             - name: tokens
               mountPath: /etc/roadcalib/tokens
               readOnly: true
