@@ -1,6 +1,7 @@
 // CalibrationService without the transport: validation, registry views, staleness, corruption.
 #include "server/service.h"
 
+#include <chrono>
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
@@ -22,6 +23,24 @@ namespace roadcalib::server {
 namespace {
 
 namespace fs = std::filesystem;
+
+// A byte of a stored file flipped in place, as damage found later would be. Flipped, not set:
+// a byte set to 0x7f was no damage where it was 0x7f already (1 in 256: these tests failed about
+// one run in 80). Later: its mtime moves on, because the registry knows a file it has read by
+// its inode and mtime, and a write within the mtime's tick (a few ms) of the file's own
+// publication would go unseen.
+void DamageInPlace(const std::string& path, std::streamoff offset) {
+  {
+    std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
+    ASSERT_TRUE(f.good()) << path;
+    f.seekg(offset);
+    char c = 0;
+    ASSERT_TRUE(f.read(&c, 1)) << path;
+    f.seekp(offset);
+    f.put(static_cast<char>(c ^ 0x20));
+  }
+  fs::last_write_time(path, fs::last_write_time(path) + std::chrono::seconds(1));
+}
 
 class ServiceTest : public ::testing::Test {
  protected:
@@ -615,12 +634,7 @@ TEST_F(ServiceTest, DeleteSiteMovesItsHistoryToTheTrash) {
 TEST_F(ServiceTest, ADamagedConfigurationCanBeSeenAndRestored) {
   PutSite("s1");
   PutSite("s1");
-  {
-    std::fstream f(root_ + "/sites/s1/site/_/v00000000000000000002.rca",
-                   std::ios::in | std::ios::out | std::ios::binary);
-    f.seekp(60);
-    f.put('\x7f');
-  }
+  DamageInPlace(root_ + "/sites/s1/site/_/v00000000000000000002.rca", 60);
   v1::ListSitesRequest ls;
   v1::ListSitesResponse lsr;
   ASSERT_TRUE(service_->DoListSites(ls, &lsr).ok());
@@ -667,11 +681,7 @@ TEST_F(ServiceTest, AKeepingPutSiteHealsADamagedConfiguration) {
   req.mutable_site()->clear_labels();
   ASSERT_TRUE(service_->DoPutSite(req, &resp).ok());  // v2, the label kept
   const auto damage = [&](int version) {
-    std::fstream f(absl::StrFormat("%s/sites/s1/site/_/v%020d.rca", root_, version),
-                   std::ios::in | std::ios::out | std::ios::binary);
-    ASSERT_TRUE(f.good());
-    f.seekp(30);
-    f.put('\x7f');
+    DamageInPlace(absl::StrFormat("%s/sites/s1/site/_/v%020d.rca", root_, version), 30);
   };
   damage(2);
   v1::GetSiteRequest get;
@@ -848,11 +858,7 @@ TEST_F(ServiceTest, VersionsRestoreAndCorruption) {
 
   // A flipped byte: DATA_LOSS naming the artifact; other artifacts keep serving.
   const std::string path = root_ + "/sites/s1/intrinsics/cam-1/v00000000000000000004.rca";
-  {
-    std::fstream f(path, std::ios::in | std::ios::out | std::ios::binary);
-    f.seekp(60);
-    f.put('\x7f');
-  }
+  DamageInPlace(path, 60);
   // GetSite shows the rest of the site, and the damaged version apart, naming the file.
   v1::GetSiteRequest get;
   get.set_site_id("s1");

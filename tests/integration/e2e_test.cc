@@ -2683,9 +2683,13 @@ TEST_F(EndToEndTest, ASiteWrittenAgainIsServedAfreshAndDeleteSiteRetiresIt) {
 
   // A damaged road model: the site still shows, the damage apart, and `show` exits 1.
   for (const auto& e : fs::directory_iterator(site_dir / "road_model/lidar-1")) {
+    // Flipped, not set: a byte set to 0x7f is no damage where it was 0x7f already.
     std::fstream f(e.path(), std::ios::in | std::ios::out | std::ios::binary);
+    f.seekg(60);
+    char c = 0;
+    ASSERT_TRUE(f.read(&c, 1));
     f.seekp(60);
-    f.put('\x7f');
+    f.put(static_cast<char>(c ^ 0x20));
   }
   v1::GetSiteRequest get;
   get.set_site_id("e2e-paper");
