@@ -2541,15 +2541,23 @@ absl::StatusOr<RoadModel> FitRoad(const PointCloud& scan_lidar, const RoadFitOpt
   return model;
 }
 
+namespace {
+
+// A quadric's offset from its centre, clamped to its extent: beyond it the bend does not grow.
+Eigen::Vector2d QuadricOffset(const RoadRegion& region, double x, double y) {
+  const Eigen::Vector2d& c = region.quadric_centre_xy_road_m;
+  const Eigen::Vector2d& h = region.quadric_half_extent_m;
+  return {std::clamp(x - c.x(), -h.x(), h.x()), std::clamp(y - c.y(), -h.y(), h.y())};
+}
+
+}  // namespace
+
 double RegionHeight(const RoadRegion& region, double x, double y) {
   double z = PlaneZ(region.plane_abc_road, x, y);
   if (region.has_quadric) {
-    const Eigen::Vector2d& c = region.quadric_centre_xy_road_m;
-    const Eigen::Vector2d& h = region.quadric_half_extent_m;
-    const double dx = std::clamp(x - c.x(), -h.x(), h.x());
-    const double dy = std::clamp(y - c.y(), -h.y(), h.y());
+    const Eigen::Vector2d o = QuadricOffset(region, x, y);
     const Eigen::Vector3d& q = region.quadric_xx_xy_yy;
-    z += q.x() * dx * dx + q.y() * dx * dy + q.z() * dy * dy;
+    z += q.x() * o.x() * o.x() + q.y() * o.x() * o.y() + q.z() * o.y() * o.y();
   }
   return z;
 }
@@ -2557,14 +2565,13 @@ double RegionHeight(const RoadRegion& region, double x, double y) {
 Eigen::Vector2d RegionSlopes(const RoadRegion& region, double x, double y) {
   Eigen::Vector2d slopes = region.plane_abc_road.head<2>();
   if (region.has_quadric) {
+    const Eigen::Vector2d o = QuadricOffset(region, x, y);
     const Eigen::Vector2d& c = region.quadric_centre_xy_road_m;
     const Eigen::Vector2d& h = region.quadric_half_extent_m;
-    const double dx = std::clamp(x - c.x(), -h.x(), h.x());
-    const double dy = std::clamp(y - c.y(), -h.y(), h.y());
     const Eigen::Vector3d& q = region.quadric_xx_xy_yy;
     // Beyond the extent the clamped offset does not move: no bend along that axis.
-    if (std::abs(x - c.x()) < h.x()) slopes.x() += 2 * q.x() * dx + q.y() * dy;
-    if (std::abs(y - c.y()) < h.y()) slopes.y() += q.y() * dx + 2 * q.z() * dy;
+    if (std::abs(x - c.x()) < h.x()) slopes.x() += 2 * q.x() * o.x() + q.y() * o.y();
+    if (std::abs(y - c.y()) < h.y()) slopes.y() += q.y() * o.x() + 2 * q.z() * o.y();
   }
   return slopes;
 }
