@@ -132,6 +132,18 @@ std::optional<FileStamp> StampOf(const std::string& path) {
                    static_cast<int64_t>(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec};
 }
 
+// At start and at each reload: group access is how a pod's fsGroup reads its secret (deploy/:
+// 0440); others' is a leak.
+void WarnIfOpenToEveryone(const std::string& tokens_file) {
+  struct stat st;
+  if (::stat(tokens_file.c_str(), &st) == 0 && (st.st_mode & S_IRWXO) != 0) {
+    roadcalib::server::LogEvent(
+        "warning", absl::StrFormat("--tokens_file %s is open to every user (mode %04o): "
+                                   "chmod o-rwx it",
+                                   tokens_file, st.st_mode & 07777));
+  }
+}
+
 void OnSignal(int sig) {
   g_signal.store(sig);
   char c = 1;
@@ -540,6 +552,7 @@ int main(int argc, char** argv) {
             LogEvent("info", absl::StrCat("tokens file ", tokens_file, " reloaded",
                                           hangup ? " on SIGHUP" : "", ": ", (*tokens)->size(),
                                           " token(s)"));
+            WarnIfOpenToEveryone(tokens_file);
           } else {
             LogEvent("error", absl::StrCat("tokens file ", tokens_file,
                                            " not reloaded, the previous tokens stay in force: ",
@@ -596,15 +609,7 @@ int main(int argc, char** argv) {
              "tokens are required but TLS is off: they cross the network in plaintext (give "
              "--tls_cert_file and --tls_key_file, or keep the listener on a private network)");
   }
-  if (const std::string tf = absl::GetFlag(FLAGS_tokens_file); !tf.empty()) {
-    struct stat st;
-    // Group access is how a pod's fsGroup reads its secret (deploy/: 0440); others' is a leak.
-    if (::stat(tf.c_str(), &st) == 0 && (st.st_mode & S_IRWXO) != 0) {
-      LogEvent("warning", absl::StrFormat("--tokens_file %s is open to every user (mode %04o): "
-                                          "chmod o-rwx it",
-                                          tf, st.st_mode & 07777));
-    }
-  }
+  if (!tokens_file.empty()) WarnIfOpenToEveryone(tokens_file);
 
   char c;
   while (::read(g_signal_pipe[0], &c, 1) < 0 && errno == EINTR) {

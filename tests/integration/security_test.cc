@@ -252,6 +252,7 @@ TEST_F(SecurityTest, TokensRotateWithoutARestart) {
   const std::string file = d + "/rotating-tokens";
   const auto write = [&](const std::string& text) {  // as a Secret's update does: a new file
     std::ofstream(file + ".new") << text;
+    fs::permissions(file + ".new", fs::perms(0644));  // readable by others: warned of
     fs::rename(file + ".new", file);
   };
   write("old-0123456789abcdef calibrate,query\n");
@@ -278,6 +279,7 @@ TEST_F(SecurityTest, TokensRotateWithoutARestart) {
 
   write("new-0123456789abcdef calibrate,query\n");
   ASSERT_TRUE(await("reloaded: 1 token(s)", 1)) << server.log();
+  EXPECT_GE(count("is open to every user (mode 0644)"), 2) << server.log();  // start, reload
   EXPECT_EQ(PutSite(**old_token, "site-r"), absl::StatusCode::kUnauthenticated);
   EXPECT_EQ(PutSite(**new_token, "site-r"), absl::StatusCode::kOk);
 
