@@ -32,6 +32,7 @@ std::string LoggedField(absl::string_view s, size_t max_bytes) {
   // The escape can grow a byte to six (\u0001), so the bound is on the escaped text: the longest
   // prefix whose escape fits, cut at a UTF-8 character's start (JsonEscape passes bytes >= 0x80
   // through one for one; at most 3 bytes back, so invalid input is cut anywhere).
+  if (s.size() * 6 <= max_bytes) return JsonEscape(s);  // fits escaped, whatever it holds
   size_t cut = 0, escaped = 0;
   for (; cut < s.size(); ++cut) {
     const size_t grows = JsonEscape(s.substr(cut, 1)).size();  // JsonEscape works byte by byte
