@@ -495,6 +495,20 @@ int main(int argc, char** argv) {
   builder.SetMaxReceiveMessageSize(max_mb * 1024 * 1024);
   builder.SetMaxSendMessageSize(max_mb * 1024 * 1024);
   builder.RegisterService(&service);
+  // From the moment calls can arrive (and well before the port file says the server is up), a
+  // SIGTERM drains: left at its default until later, one sent right after the port file appeared
+  // killed the process mid-call. A signal before the main loop waits stays in the pipe.
+  // SA_RESTART: a registry write it interrupts in another thread is resumed, not failed with EINTR.
+  if (::pipe(g_signal_pipe) != 0) {
+    LogEvent("error", absl::StrCat("cannot create the signal pipe: ", std::strerror(errno)));
+    return 1;
+  }
+  struct sigaction sa = {};
+  sa.sa_handler = OnSignal;
+  sa.sa_flags = SA_RESTART;
+  sigemptyset(&sa.sa_mask);
+  ::sigaction(SIGTERM, &sa, nullptr);
+  ::sigaction(SIGINT, &sa, nullptr);
   std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
   if (!server || port == 0) {
     LogEvent("error", absl::StrCat("cannot listen on ", absl::GetFlag(FLAGS_listen),
@@ -513,7 +527,6 @@ int main(int argc, char** argv) {
       return 1;  // before any thread of main's is started
     }
   }
-  if (::pipe(g_signal_pipe) != 0) return 1;
   grpc::HealthCheckServiceInterface* health = server->GetHealthCheckService();
   // The service by name too: a probe that names it (grpc_health_probe -service) must not get
   // NOT_FOUND.
@@ -583,12 +596,6 @@ int main(int argc, char** argv) {
                        : absl::StrCat(root.message(), ": NOT_SERVING until it is back"));
     }
   });
-
-  struct sigaction sa = {};
-  sa.sa_handler = OnSignal;
-  sigemptyset(&sa.sa_mask);
-  ::sigaction(SIGTERM, &sa, nullptr);
-  ::sigaction(SIGINT, &sa, nullptr);
 
   LogEvent("info",
            absl::StrCat("serving on ", absl::GetFlag(FLAGS_listen), " (port ", port, "), registry ",

@@ -1,10 +1,16 @@
 // The roadcalib-server binary's command line: what it refuses to start with.
+#include <poll.h>
+#include <sys/inotify.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
 #include <cctype>
 #include <chrono>
 #include <csignal>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
 #include <map>
 #include <sstream>
 #include <string>
@@ -244,6 +250,48 @@ TEST_F(ServerFlagsTest, HangupIsLoggedAndIgnored) {
   }
   EXPECT_TRUE(logged) << server.log();
   EXPECT_EQ(server.Stop(), 0) << server.log();  // still running: SIGTERM drains it
+}
+
+// A supervisor may stop the server the moment its port file appears (a rollout that is undone at
+// once). That SIGTERM drains, as any later one does: the handler is in place before the port file
+// is written. inotify sends it within microseconds of the rename: with the handler installed after
+// the file, the SIGTERM killed the server at its first or second start in each of 5 runs.
+TEST_F(ServerFlagsTest, ATermRightAfterThePortFileAppearsDrains) {
+  const std::string registry = dir_ + "/registry";
+  for (int i = 0; i < 10; ++i) {
+    const std::string run = dir_ + "/run" + std::to_string(i);
+    ASSERT_TRUE(fs::create_directory(run));
+    const int watch = ::inotify_init1(IN_CLOEXEC);
+    ASSERT_GE(watch, 0);
+    ASSERT_GE(::inotify_add_watch(watch, run.c_str(), IN_MOVED_TO), 0);
+    const pid_t pid = Spawn({BinDir() + "/roadcalib-server", "--listen", "127.0.0.1:0",
+                             "--registry", registry, "--port_file", run + "/port"},
+                            run + "/stdout", run + "/stderr");
+    ASSERT_GT(pid, 0);
+    alignas(inotify_event) char events[4096];
+    bool port_file = false;
+    while (!port_file) {
+      pollfd ready = {watch, POLLIN, 0};
+      ASSERT_EQ(::poll(&ready, 1, 30000), 1) << "no port file after 30 s";
+      const ssize_t n = ::read(watch, events, sizeof(events));
+      ASSERT_GT(n, 0);
+      for (ssize_t at = 0; at < n;) {
+        const auto* e = reinterpret_cast<const inotify_event*>(events + at);
+        port_file = port_file || (e->len > 0 && std::string(e->name) == "port");
+        at += sizeof(inotify_event) + e->len;
+      }
+    }
+    ASSERT_EQ(::kill(pid, SIGTERM), 0);
+    int st = 0;
+    ASSERT_EQ(::waitpid(pid, &st, 0), pid);
+    ::close(watch);
+    std::ifstream err(run + "/stderr");
+    const std::string log((std::istreambuf_iterator<char>(err)), std::istreambuf_iterator<char>());
+    ASSERT_TRUE(WIFEXITED(st)) << "start " << i << " ended by signal "
+                               << (WIFSIGNALED(st) ? WTERMSIG(st) : 0) << ": " << log;
+    EXPECT_EQ(WEXITSTATUS(st), 0) << log;
+    EXPECT_NE(log.find("draining in-flight calls"), std::string::npos) << log;
+  }
 }
 
 // Values of the right type but no meaning stop the server at once, rather than at its first

@@ -22,6 +22,8 @@ std::string Slurp(const std::string& path) {
   return ss.str();
 }
 
+}  // namespace
+
 pid_t Spawn(const std::vector<std::string>& argv, const std::string& out_path,
             const std::string& err_path) {
   pid_t pid = fork();
@@ -38,8 +40,6 @@ pid_t Spawn(const std::vector<std::string>& argv, const std::string& out_path,
   ::execv(args[0], args.data());
   _exit(127);
 }
-
-}  // namespace
 
 std::string BinDir() {
   const char* dir = std::getenv("ROADCALIB_BINARY_DIR");

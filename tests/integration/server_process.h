@@ -12,6 +12,10 @@ namespace roadcalib::testing {
 std::string BinDir();
 // A fresh temporary directory (removed by the caller).
 std::string MakeTempDir(const std::string& prefix);
+// Starts argv (argv[0] a path) with stdout and stderr to these files, stdin from /dev/null;
+// returns its pid (the caller waits for it).
+pid_t Spawn(const std::vector<std::string>& argv, const std::string& out_path,
+            const std::string& err_path);
 
 class ServerProcess {
  public:
