@@ -1,10 +1,13 @@
 #include "server/auth.h"
 
+#include <fcntl.h>
 #include <openssl/crypto.h>
 #include <openssl/sha.h>
+#include <sys/stat.h>
+#include <unistd.h>
 
-#include <fstream>
-#include <sstream>
+#include <cerrno>
+#include <cstring>
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
@@ -41,11 +44,29 @@ absl::string_view RequiredScope(absl::string_view rpc) {
 }
 
 absl::StatusOr<std::shared_ptr<const TokenTable>> TokenTable::Load(const std::string& path) {
-  std::ifstream f(path);
-  if (!f) return absl::NotFoundError(absl::StrCat("tokens file ", path, ": cannot read"));
-  std::stringstream ss;
-  ss << f.rdbuf();
-  absl::StatusOr<std::shared_ptr<const TokenTable>> t = Parse(ss.str());
+  // read(2) rather than a stream: a read error part way must fail the load, not parse the part
+  // read as a smaller table (which would revoke the tokens beyond it).
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) {
+    return absl::NotFoundError(
+        absl::StrCat("tokens file ", path, ": cannot read: ", std::strerror(errno)));
+  }
+  std::string text;
+  char buf[8192];
+  for (;;) {
+    const ssize_t n = ::read(fd, buf, sizeof(buf));
+    if (n == 0) break;
+    if (n < 0 && errno == EINTR) continue;
+    if (n < 0) {
+      const int err = errno;
+      ::close(fd);
+      return absl::UnavailableError(
+          absl::StrCat("tokens file ", path, ": read failed: ", std::strerror(err)));
+    }
+    text.append(buf, static_cast<size_t>(n));
+  }
+  ::close(fd);
+  absl::StatusOr<std::shared_ptr<const TokenTable>> t = Parse(text);
   if (!t.ok()) {
     return absl::InvalidArgumentError(
         absl::StrCat("tokens file ", path, ": ", t.status().message()));
@@ -139,6 +160,44 @@ absl::StatusOr<const Principal*> TokenTable::Authorize(
         absl::StrCat(who->name, " is not allowed site '", site_id, "'"));
   }
   return who;
+}
+
+std::optional<FileStamp> StampOf(const std::string& path) {
+  struct stat st;
+  if (::stat(path.c_str(), &st) != 0) return std::nullopt;
+  return FileStamp{st.st_dev, st.st_ino, st.st_size,
+                   static_cast<int64_t>(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec};
+}
+
+TokensFileWatch::TokensFileWatch(std::string path, std::optional<FileStamp> loaded, Replace replace,
+                                 Hooks hooks)
+    : path_(std::move(path)),
+      loaded_(loaded),
+      pending_(loaded),
+      replace_(std::move(replace)),
+      hooks_(std::move(hooks)) {}
+
+std::optional<TokensFileWatch::Report> TokensFileWatch::Tick(bool hangup) {
+  const std::optional<FileStamp> stamp = hooks_.stamp(path_);
+  const bool settled = stamp != loaded_ && stamp == pending_;
+  const bool retry = !failure_.empty() && stamp == loaded_;
+  pending_ = stamp;
+  if (!hangup && !settled && !retry) return std::nullopt;
+  loaded_ = stamp;
+  absl::StatusOr<std::shared_ptr<const TokenTable>> tokens = hooks_.load(path_);
+  const absl::Status replaced = tokens.ok() ? replace_(*tokens) : tokens.status();
+  if (replaced.ok()) {
+    failure_.clear();
+    return Report{true, absl::StrCat("tokens file ", path_, " reloaded", hangup ? " on SIGHUP" : "",
+                                     ": ", (*tokens)->size(), " token(s)")};
+  }
+  const bool is_new = !retry || hangup || replaced.ToString() != failure_;
+  failure_ = replaced.ToString();
+  if (!is_new) return std::nullopt;
+  return Report{false, absl::StrCat("tokens file ", path_,
+                                    " not reloaded, the previous tokens stay in force (tried "
+                                    "again each second): ",
+                                    failure_)};
 }
 
 }  // namespace roadcalib::server

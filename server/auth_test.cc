@@ -2,6 +2,9 @@
 
 #include <gtest/gtest.h>
 
+#include <filesystem>
+#include <fstream>
+
 #include "roadcalib/v1/calibration.pb.h"
 
 namespace roadcalib::server {
@@ -75,6 +78,132 @@ TEST(AuthTest, EveryMethodOfTheServiceHasAScope) {
   for (int i = 0; i < service->method_count(); ++i) {
     EXPECT_FALSE(RequiredScope(service->method(i)->name()).empty()) << service->method(i)->name();
   }
+}
+
+// Load reads the whole file or fails: a read error is UNAVAILABLE, not a smaller table.
+TEST(AuthTest, LoadTellsAFileItCannotReadFromOneThatDoesNotParse) {
+  const std::filesystem::path dir = std::filesystem::temp_directory_path() / "rc_auth_load";
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir / "a-directory");
+  std::ofstream(dir / "good") << "good-0123456789abcdef query\n";
+  std::ofstream(dir / "typo") << "typo-0123456789abcdef qurey\n";
+  const auto good = TokenTable::Load((dir / "good").string());
+  ASSERT_TRUE(good.ok()) << good.status();
+  EXPECT_EQ((*good)->size(), 1u);
+  EXPECT_EQ(TokenTable::Load((dir / "typo").string()).status().code(),
+            absl::StatusCode::kInvalidArgument);
+  const absl::Status dir_read = TokenTable::Load((dir / "a-directory").string()).status();
+  EXPECT_EQ(dir_read.code(), absl::StatusCode::kUnavailable) << dir_read;  // read(2): EISDIR
+  EXPECT_NE(dir_read.message().find("read failed"), std::string::npos) << dir_read;
+  std::filesystem::remove_all(dir);
+}
+
+// TokensFileWatch over a file system the test controls: the file's stamp, and what a load of it
+// gives.
+class TokensFileWatchTest : public ::testing::Test {
+ protected:
+  TokensFileWatchTest()
+      : watch_(
+            "/etc/tokens", FileStamp{1, 1, 10, 100},
+            [this](std::shared_ptr<const TokenTable> t) {
+              if (!refuse_.ok()) return refuse_;
+              in_force_ = std::move(t);
+              return absl::OkStatus();
+            },
+            TokensFileWatch::Hooks{
+                [this](const std::string&) { return stamp_; },
+                [this](const std::string&) -> absl::StatusOr<std::shared_ptr<const TokenTable>> {
+                  ++loads_;
+                  if (!read_.ok()) return read_;
+                  return TokenTable::Parse(text_);
+                }}) {}
+
+  // Ticks once; the report's message, "" for none.
+  std::string Tick(bool hangup = false) {
+    const std::optional<TokensFileWatch::Report> r = watch_.Tick(hangup);
+    if (!r.has_value()) return "";
+    EXPECT_FALSE(r->message.empty());
+    return (r->reloaded ? "info: " : "error: ") + r->message;
+  }
+  void Write(const std::string& text, int64_t mtime_ns) {
+    text_ = text;
+    stamp_ = FileStamp{1, 1, static_cast<off_t>(text.size()), mtime_ns};
+  }
+
+  std::optional<FileStamp> stamp_ = FileStamp{1, 1, 10, 100};  // as at the start's load
+  std::string text_;
+  absl::Status read_;
+  absl::Status refuse_;
+  int loads_ = 0;
+  std::shared_ptr<const TokenTable> in_force_;
+  TokensFileWatch watch_;
+};
+
+TEST_F(TokensFileWatchTest, AChangeIsLoadedOnceItHasHeldForATick) {
+  EXPECT_EQ(Tick(), "");  // unchanged since the start's load
+  EXPECT_EQ(loads_, 0);
+  Write("new-0123456789abcdef query\n", 200);
+  EXPECT_EQ(Tick(), "");  // an editor may still be writing
+  Write("new-0123456789abcdef query\nmore-0123456789abcdef query\n", 300);
+  EXPECT_EQ(Tick(), "");  // it was: wait again
+  EXPECT_EQ(loads_, 0);
+  EXPECT_EQ(Tick(), "info: tokens file /etc/tokens reloaded: 2 token(s)");
+  ASSERT_NE(in_force_, nullptr);
+  EXPECT_EQ(in_force_->size(), 2u);
+  EXPECT_EQ(Tick(), "");
+  EXPECT_EQ(loads_, 1);
+  // SIGHUP loads at once, changed or not.
+  EXPECT_EQ(Tick(/*hangup=*/true), "info: tokens file /etc/tokens reloaded on SIGHUP: 2 token(s)");
+  EXPECT_EQ(loads_, 2);
+  // A file that goes away is a change too: its load fails, and the tokens stay.
+  stamp_ = std::nullopt;
+  read_ = absl::NotFoundError("tokens file /etc/tokens: cannot read: No such file or directory");
+  EXPECT_EQ(Tick(), "");
+  EXPECT_NE(Tick().find("error: tokens file /etc/tokens not reloaded, the previous tokens stay in "
+                        "force (tried again each second): NOT_FOUND"),
+            std::string::npos);
+  EXPECT_EQ(in_force_->size(), 2u);
+}
+
+// A load that fails is tried at every tick, and reported when its reason is new: a read error that
+// passes (or a permission an operator mends, which leaves the stamp as it was) loads without a
+// further change of the file.
+TEST_F(TokensFileWatchTest, AFailedLoadIsTriedAgainEachTickAndReportedOnce) {
+  Write("new-0123456789abcdef query\n", 200);
+  read_ = absl::UnavailableError("tokens file /etc/tokens: read failed: Input/output error");
+  EXPECT_EQ(Tick(), "");
+  EXPECT_NE(Tick().find("read failed: Input/output error"), std::string::npos);
+  EXPECT_EQ(in_force_, nullptr);
+  EXPECT_EQ(Tick(), "");  // tried, same reason: not reported again
+  EXPECT_EQ(Tick(), "");
+  EXPECT_EQ(loads_, 3);
+  read_ = absl::OkStatus();
+  EXPECT_EQ(Tick(), "info: tokens file /etc/tokens reloaded: 1 token(s)");
+  EXPECT_EQ(Tick(), "");  // loaded: no more tries
+  EXPECT_EQ(loads_, 4);
+
+  // A typo is reported once; a new typo (another write) and a SIGHUP are reported again.
+  Write("new-0123456789abcdef qurey\n", 300);
+  EXPECT_EQ(Tick(), "");
+  EXPECT_NE(Tick().find("line 1: unknown scope 'qurey'"), std::string::npos);
+  EXPECT_EQ(Tick(), "");
+  EXPECT_NE(Tick(/*hangup=*/true).find("unknown scope 'qurey'"), std::string::npos);
+  Write("new-0123456789abcdef calibrate,qurey\n", 400);
+  EXPECT_EQ(Tick(), "");
+  EXPECT_NE(Tick().find("unknown scope 'qurey'"), std::string::npos);
+  EXPECT_EQ(in_force_->size(), 1u);
+  EXPECT_TRUE(in_force_->Authorize("Bearer new-0123456789abcdef", "GetSite", "s").ok());
+
+  // A table the service refuses is a failed load too.
+  Write("new-0123456789abcdef calibrate\n", 500);
+  refuse_ = absl::FailedPreconditionError("tokens: the server started without --tokens_file");
+  EXPECT_EQ(Tick(), "");
+  EXPECT_NE(Tick().find("FAILED_PRECONDITION"), std::string::npos);
+  EXPECT_EQ(Tick(), "");
+  refuse_ = absl::OkStatus();
+  EXPECT_EQ(Tick(), "info: tokens file /etc/tokens reloaded: 1 token(s)");
+  EXPECT_EQ(in_force_->Authorize("Bearer new-0123456789abcdef", "GetSite", "s").status().code(),
+            absl::StatusCode::kPermissionDenied);  // the new table: calibrate only
 }
 
 }  // namespace

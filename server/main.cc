@@ -42,6 +42,7 @@
 #include "core/intrinsics.h"
 #include "core/mapper.h"
 #include "core/road.h"
+#include "server/auth.h"
 #include "server/log.h"
 #include "server/registry.h"
 #include "server/service.h"
@@ -115,22 +116,6 @@ std::atomic<bool> g_hangup{false};
 // drain or a log line, as its default did: the registry watch reloads the tokens file on it (and
 // logs that), and nothing else.
 void OnHangup(int) { g_hangup.store(true); }
-
-// The tokens file as stat(2) sees it through links (a Kubernetes Secret's update swaps a
-// symlink): a change to any of these is a new file to load. nullopt: it cannot be stat'ed.
-struct FileStamp {
-  dev_t dev;
-  ino_t ino;
-  off_t size;
-  int64_t mtime_ns;
-  bool operator==(const FileStamp&) const = default;
-};
-std::optional<FileStamp> StampOf(const std::string& path) {
-  struct stat st;
-  if (::stat(path.c_str(), &st) != 0) return std::nullopt;
-  return FileStamp{st.st_dev, st.st_ino, st.st_size,
-                   static_cast<int64_t>(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec};
-}
 
 // At start and at each reload: group access is how a pod's fsGroup reads its secret (deploy/:
 // 0440); others' is a leak.
@@ -425,8 +410,8 @@ int main(int argc, char** argv) {
   }
   const std::string tokens_file = absl::GetFlag(FLAGS_tokens_file);
   // Taken before the load: a change while it reads is seen by the first watch tick.
-  std::optional<FileStamp> tokens_stamp = tokens_file.empty() ? std::nullopt : StampOf(tokens_file);
-  std::optional<FileStamp> tokens_pending = tokens_stamp;  // as seen by the watch's last tick
+  const std::optional<roadcalib::server::FileStamp> tokens_stamp =
+      tokens_file.empty() ? std::nullopt : roadcalib::server::StampOf(tokens_file);
   if (const std::string& tf = tokens_file; !tf.empty()) {
     absl::StatusOr<std::shared_ptr<const roadcalib::server::TokenTable>> tokens =
         roadcalib::server::TokenTable::Load(tf);
@@ -540,6 +525,11 @@ int main(int argc, char** argv) {
   const std::string service_name = roadcalib::v1::CalibrationService::service_full_name();
   absl::Mutex health_mu;
   bool draining = false;  // guarded by health_mu: once set, nothing makes the server SERVING
+  roadcalib::server::TokensFileWatch tokens_watch(
+      tokens_file, tokens_stamp,
+      [&service](std::shared_ptr<const roadcalib::server::TokenTable> t) {
+        return service.ReplaceTokens(std::move(t));
+      });
   std::thread registry_watch([&] {
     bool serving = true;
     for (int tick = 1;; ++tick) {
@@ -550,27 +540,10 @@ int main(int argc, char** argv) {
       const bool hangup = g_hangup.exchange(false);
       if (!tokens_file.empty()) {
         // A changed tokens file (or SIGHUP) is loaded again: tokens rotate without a restart.
-        // A change is loaded once it has held for a tick, so that an editor's write in place is
-        // not read half done. One that does not load leaves the previous tokens in force, and is
-        // reported once.
-        const std::optional<FileStamp> stamp = StampOf(tokens_file);
-        const bool settled = stamp != tokens_stamp && stamp == tokens_pending;
-        tokens_pending = stamp;
-        if (hangup || settled) {
-          tokens_stamp = stamp;
-          absl::StatusOr<std::shared_ptr<const roadcalib::server::TokenTable>> tokens =
-              roadcalib::server::TokenTable::Load(tokens_file);
-          absl::Status replaced = tokens.ok() ? service.ReplaceTokens(*tokens) : tokens.status();
-          if (replaced.ok()) {
-            LogEvent("info", absl::StrCat("tokens file ", tokens_file, " reloaded",
-                                          hangup ? " on SIGHUP" : "", ": ", (*tokens)->size(),
-                                          " token(s)"));
-            WarnIfOpenToEveryone(tokens_file);
-          } else {
-            LogEvent("error", absl::StrCat("tokens file ", tokens_file,
-                                           " not reloaded, the previous tokens stay in force: ",
-                                           replaced.ToString()));
-          }
+        if (std::optional<roadcalib::server::TokensFileWatch::Report> r =
+                tokens_watch.Tick(hangup)) {
+          LogEvent(r->reloaded ? "info" : "error", r->message);
+          if (r->reloaded) WarnIfOpenToEveryone(tokens_file);
         }
       } else if (hangup) {
         LogEvent("warning",
