@@ -44,28 +44,47 @@ absl::string_view RequiredScope(absl::string_view rpc) {
 }
 
 absl::StatusOr<std::shared_ptr<const TokenTable>> TokenTable::Load(const std::string& path) {
+  // O_NONBLOCK and a regular file only: the watch re-reads a failing file each second, and a
+  // FIFO or a device there would block it (and readiness with it) or read without end.
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC | O_NONBLOCK);
+  if (fd < 0) {
+    const int err = errno;
+    const std::string what =
+        absl::StrCat("tokens file ", path, ": cannot open: ", std::strerror(err));
+    if (err == ENOENT || err == ENOTDIR) return absl::NotFoundError(what);
+    if (err == EACCES || err == EPERM) return absl::PermissionDeniedError(what);
+    return absl::UnavailableError(what);
+  }
+  const std::unique_ptr<int, void (*)(int*)> closer(new int(fd), [](int* f) {
+    ::close(*f);
+    delete f;
+  });
+  struct stat st;
+  if (::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
+    return absl::InvalidArgumentError(absl::StrCat("tokens file ", path, ": not a regular file"));
+  }
+  if (st.st_size > kMaxTokensFileBytes) {
+    return absl::InvalidArgumentError(absl::StrCat("tokens file ", path, ": ", st.st_size,
+                                                   " bytes, more than ", kMaxTokensFileBytes));
+  }
   // read(2) rather than a stream: a read error part way must fail the load, not parse the part
   // read as a smaller table (which would revoke the tokens beyond it).
-  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
-  if (fd < 0) {
-    return absl::NotFoundError(
-        absl::StrCat("tokens file ", path, ": cannot read: ", std::strerror(errno)));
-  }
   std::string text;
   char buf[8192];
-  for (;;) {
+  while (text.size() <= static_cast<size_t>(kMaxTokensFileBytes)) {
     const ssize_t n = ::read(fd, buf, sizeof(buf));
     if (n == 0) break;
     if (n < 0 && errno == EINTR) continue;
     if (n < 0) {
-      const int err = errno;
-      ::close(fd);
       return absl::UnavailableError(
-          absl::StrCat("tokens file ", path, ": read failed: ", std::strerror(err)));
+          absl::StrCat("tokens file ", path, ": read failed: ", std::strerror(errno)));
     }
     text.append(buf, static_cast<size_t>(n));
   }
-  ::close(fd);
+  if (text.size() > static_cast<size_t>(kMaxTokensFileBytes)) {  // grew while read
+    return absl::InvalidArgumentError(
+        absl::StrCat("tokens file ", path, ": more than ", kMaxTokensFileBytes, " bytes"));
+  }
   absl::StatusOr<std::shared_ptr<const TokenTable>> t = Parse(text);
   if (!t.ok()) {
     return absl::InvalidArgumentError(
@@ -180,7 +199,9 @@ TokensFileWatch::TokensFileWatch(std::string path, std::optional<FileStamp> load
 std::optional<TokensFileWatch::Report> TokensFileWatch::Tick(bool hangup) {
   const std::optional<FileStamp> stamp = hooks_.stamp(path_);
   const bool settled = stamp != loaded_ && stamp == pending_;
-  const bool retry = !failure_.empty() && stamp == loaded_;
+  // A retry holds to the settle rule too: a stamp that moved and came back (an mtime restored
+  // in place, cp -p) waits a tick as any change does.
+  const bool retry = !failure_.empty() && stamp == loaded_ && stamp == pending_;
   pending_ = stamp;
   if (!hangup && !settled && !retry) return std::nullopt;
   loaded_ = stamp;
@@ -191,7 +212,7 @@ std::optional<TokensFileWatch::Report> TokensFileWatch::Tick(bool hangup) {
     return Report{true, absl::StrCat("tokens file ", path_, " reloaded", hangup ? " on SIGHUP" : "",
                                      ": ", (*tokens)->size(), " token(s)")};
   }
-  const bool is_new = !retry || hangup || replaced.ToString() != failure_;
+  const bool is_new = !retry || hangup || replaced.ToString() != failure_;  // than the last try's
   failure_ = replaced.ToString();
   if (!is_new) return std::nullopt;
   return Report{false, absl::StrCat("tokens file ", path_,

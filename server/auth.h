@@ -39,8 +39,11 @@ struct Principal {
 
 class TokenTable {
  public:
-  // NOT_FOUND when the file cannot be opened, UNAVAILABLE when a read fails, INVALID_ARGUMENT
-  // (naming the line) when it does not parse.
+  static constexpr off_t kMaxTokensFileBytes = 1 << 20;  // ~10^4 tokens
+
+  // NOT_FOUND when there is no such file, PERMISSION_DENIED when it may not be read, UNAVAILABLE
+  // when an open or a read fails otherwise, INVALID_ARGUMENT when it is not a regular file, is
+  // larger than kMaxTokensFileBytes or does not parse (naming the line where there is one).
   static absl::StatusOr<std::shared_ptr<const TokenTable>> Load(const std::string& path);
   static absl::StatusOr<std::shared_ptr<const TokenTable>> Parse(absl::string_view text);
 
@@ -86,7 +89,8 @@ struct TokensFileHooks {
 // - A loaded table goes to `replace` (CalibrationService::ReplaceTokens).
 // - A file that does not load, or a table `replace` refuses, leaves the tokens in force. It is
 //   tried again at every tick until it loads: a read error can pass, and a typo costs one small
-//   read a second. A retry reports only a reason that is new.
+//   read a second. A retry reports only a reason that differs from the last try's.
+// Not thread-safe: one thread (the server's watch) ticks it.
 class TokensFileWatch {
  public:
   using Replace = std::function<absl::Status(std::shared_ptr<const TokenTable>)>;

@@ -1,6 +1,8 @@
 #include "server/auth.h"
 
 #include <gtest/gtest.h>
+#include <sys/stat.h>
+#include <unistd.h>
 
 #include <filesystem>
 #include <fstream>
@@ -80,22 +82,32 @@ TEST(AuthTest, EveryMethodOfTheServiceHasAScope) {
   }
 }
 
-// Load reads the whole file or fails: a read error is UNAVAILABLE, not a smaller table.
+// Load reads the whole of a regular file or fails: a read error is UNAVAILABLE, not a smaller
+// table, and a FIFO is refused rather than waited on (the watch would stall).
 TEST(AuthTest, LoadTellsAFileItCannotReadFromOneThatDoesNotParse) {
-  const std::filesystem::path dir = std::filesystem::temp_directory_path() / "rc_auth_load";
-  std::filesystem::remove_all(dir);
+  std::string tmpl = (std::filesystem::temp_directory_path() / "rc_auth_load_XXXXXX").string();
+  ASSERT_NE(::mkdtemp(tmpl.data()), nullptr);
+  const std::filesystem::path dir = tmpl;
+  struct Remove {
+    std::filesystem::path dir;
+    ~Remove() { std::filesystem::remove_all(dir); }
+  } remove{dir};
   std::filesystem::create_directories(dir / "a-directory");
   std::ofstream(dir / "good") << "good-0123456789abcdef query\n";
   std::ofstream(dir / "typo") << "typo-0123456789abcdef qurey\n";
+  std::ofstream(dir / "huge") << std::string(TokenTable::kMaxTokensFileBytes + 1, '#');
+  ASSERT_EQ(::mkfifo((dir / "fifo").c_str(), 0600), 0);
   const auto good = TokenTable::Load((dir / "good").string());
   ASSERT_TRUE(good.ok()) << good.status();
   EXPECT_EQ((*good)->size(), 1u);
-  EXPECT_EQ(TokenTable::Load((dir / "typo").string()).status().code(),
-            absl::StatusCode::kInvalidArgument);
-  const absl::Status dir_read = TokenTable::Load((dir / "a-directory").string()).status();
-  EXPECT_EQ(dir_read.code(), absl::StatusCode::kUnavailable) << dir_read;  // read(2): EISDIR
-  EXPECT_NE(dir_read.message().find("read failed"), std::string::npos) << dir_read;
-  std::filesystem::remove_all(dir);
+  const auto code = [&](const char* name) {
+    return TokenTable::Load((dir / name).string()).status().code();
+  };
+  EXPECT_EQ(code("typo"), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(code("missing"), absl::StatusCode::kNotFound);
+  EXPECT_EQ(code("huge"), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(code("fifo"), absl::StatusCode::kInvalidArgument);  // returns: no writer is waited for
+  EXPECT_EQ(code("a-directory"), absl::StatusCode::kInvalidArgument);
 }
 
 // TokensFileWatch over a file system the test controls: the file's stamp, and what a load of it
@@ -168,6 +180,31 @@ TEST_F(TokensFileWatchTest, AChangeIsLoadedOnceItHasHeldForATick) {
 // A load that fails is tried at every tick, and reported when its reason is new: a read error that
 // passes (or a permission an operator mends, which leaves the stamp as it was) loads without a
 // further change of the file.
+// A file that goes away and comes back is loaded once it has held; a stamp that moved and came
+// back (an mtime restored in place) waits a tick too, on a retry as on a first try.
+TEST_F(TokensFileWatchTest, AFileThatComesBackIsLoadedOnceItHasHeld) {
+  const std::optional<FileStamp> start = stamp_;
+  text_ = "back-0123456789abcdef query\n";
+  stamp_ = std::nullopt;
+  EXPECT_EQ(Tick(), "");
+  stamp_ = start;  // back before the absence held: nothing to load
+  EXPECT_EQ(Tick(), "");
+  EXPECT_EQ(loads_, 0);
+
+  Write("back-0123456789abcdef query\n", 200);
+  read_ = absl::UnavailableError("read failed: Input/output error");
+  EXPECT_EQ(Tick(), "");
+  EXPECT_NE(Tick().find("Input/output error"), std::string::npos);
+  EXPECT_EQ(loads_, 1);
+  Write("back-0123456789abcdef query\n", 250);  // touched: not a retry, a change
+  read_ = absl::OkStatus();
+  EXPECT_EQ(Tick(), "");
+  Write("back-0123456789abcdef query\n", 200);  // and its mtime restored
+  EXPECT_EQ(Tick(), "");
+  EXPECT_EQ(loads_, 1);
+  EXPECT_EQ(Tick(), "info: tokens file /etc/tokens reloaded: 1 token(s)");
+}
+
 TEST_F(TokensFileWatchTest, AFailedLoadIsTriedAgainEachTickAndReportedOnce) {
   Write("new-0123456789abcdef query\n", 200);
   read_ = absl::UnavailableError("tokens file /etc/tokens: read failed: Input/output error");
@@ -177,10 +214,14 @@ TEST_F(TokensFileWatchTest, AFailedLoadIsTriedAgainEachTickAndReportedOnce) {
   EXPECT_EQ(Tick(), "");  // tried, same reason: not reported again
   EXPECT_EQ(Tick(), "");
   EXPECT_EQ(loads_, 3);
-  read_ = absl::OkStatus();
+  read_ = absl::PermissionDeniedError("tokens file /etc/tokens: cannot open: Permission denied");
+  EXPECT_NE(Tick().find("Permission denied"), std::string::npos);  // a new reason is
+  EXPECT_EQ(Tick(), "");
+  EXPECT_EQ(loads_, 5);
+  read_ = absl::OkStatus();  // the permission mended: the stamp is as it was
   EXPECT_EQ(Tick(), "info: tokens file /etc/tokens reloaded: 1 token(s)");
   EXPECT_EQ(Tick(), "");  // loaded: no more tries
-  EXPECT_EQ(loads_, 4);
+  EXPECT_EQ(loads_, 6);
 
   // A typo is reported once; a new typo (another write) and a SIGHUP are reported again.
   Write("new-0123456789abcdef qurey\n", 300);

@@ -1,4 +1,5 @@
 // roadcalib-server: the roadcalib.v1.CalibrationService over gRPC.
+#include <fcntl.h>
 #include <grpc/support/log.h>
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
@@ -14,6 +15,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <cerrno>
 #include <chrono>
 #include <cmath>
 #include <cstdlib>
@@ -130,10 +132,12 @@ void WarnIfOpenToEveryone(const std::string& tokens_file) {
 }
 
 void OnSignal(int sig) {
+  const int saved_errno = errno;  // the interrupted code may be about to read it
   g_signal.store(sig);
   char c = 1;
-  ssize_t unused = ::write(g_signal_pipe[1], &c, 1);
+  ssize_t unused = ::write(g_signal_pipe[1], &c, 1);  // non-blocking: never stalls the handler
   (void)unused;
+  errno = saved_errno;
 }
 
 bool IsServerFlagFile(absl::string_view file) { return absl::EndsWith(file, "server/main.cc"); }
@@ -480,11 +484,11 @@ int main(int argc, char** argv) {
   builder.SetMaxReceiveMessageSize(max_mb * 1024 * 1024);
   builder.SetMaxSendMessageSize(max_mb * 1024 * 1024);
   builder.RegisterService(&service);
-  // From the moment calls can arrive (and well before the port file says the server is up), a
-  // SIGTERM drains: left at its default until later, one sent right after the port file appeared
-  // killed the process mid-call. A signal before the main loop waits stays in the pipe.
-  // SA_RESTART: a registry write it interrupts in another thread is resumed, not failed with EINTR.
-  if (::pipe(g_signal_pipe) != 0) {
+  // From the moment calls can arrive, and so before the port file says the server is up, a
+  // SIGTERM drains. A signal before the main loop waits stays in the pipe. SA_RESTART, as for
+  // SIGHUP: a slow call it interrupts in another thread (open() on a network mount) is resumed.
+  if (::pipe2(g_signal_pipe, O_CLOEXEC) != 0 ||
+      ::fcntl(g_signal_pipe[1], F_SETFL, O_NONBLOCK) != 0) {
     LogEvent("error", absl::StrCat("cannot create the signal pipe: ", std::strerror(errno)));
     return 1;
   }

@@ -254,26 +254,46 @@ TEST_F(ServerFlagsTest, HangupIsLoggedAndIgnored) {
 
 // A supervisor may stop the server the moment its port file appears (a rollout that is undone at
 // once). That SIGTERM drains, as any later one does: the handler is in place before the port file
-// is written. inotify sends it within microseconds of the rename: with the handler installed after
-// the file, the SIGTERM killed the server at its first or second start in each of 5 runs.
+// is written. inotify sends it within microseconds of the rename, inside the window the old order
+// left (a few of these 10 starts died of it).
 TEST_F(ServerFlagsTest, ATermRightAfterThePortFileAppearsDrains) {
   const std::string registry = dir_ + "/registry";
+  // Whatever fails below, no server outlives the test (TearDown removes its registry).
+  struct Child {
+    pid_t pid = -1;
+    int watch = -1;
+    ~Child() {
+      if (pid > 0) {
+        ::kill(pid, SIGKILL);
+        ::waitpid(pid, nullptr, 0);
+      }
+      if (watch >= 0) ::close(watch);
+    }
+  };
+  auto slurp = [](const std::string& path) {
+    std::ifstream in(path);
+    return std::string((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  };
   for (int i = 0; i < 10; ++i) {
     const std::string run = dir_ + "/run" + std::to_string(i);
     ASSERT_TRUE(fs::create_directory(run));
-    const int watch = ::inotify_init1(IN_CLOEXEC);
-    ASSERT_GE(watch, 0);
-    ASSERT_GE(::inotify_add_watch(watch, run.c_str(), IN_MOVED_TO), 0);
-    const pid_t pid = Spawn({BinDir() + "/roadcalib-server", "--listen", "127.0.0.1:0",
-                             "--registry", registry, "--port_file", run + "/port"},
-                            run + "/stdout", run + "/stderr");
-    ASSERT_GT(pid, 0);
+    Child child;
+    child.watch = ::inotify_init1(IN_CLOEXEC);
+    ASSERT_GE(child.watch, 0);
+    ASSERT_GE(::inotify_add_watch(child.watch, run.c_str(), IN_MOVED_TO), 0);
+    child.pid = Spawn({BinDir() + "/roadcalib-server", "--listen", "127.0.0.1:0", "--registry",
+                       registry, "--port_file", run + "/port"},
+                      run + "/stdout", run + "/stderr");
+    ASSERT_GT(child.pid, 0);
     alignas(inotify_event) char events[4096];
     bool port_file = false;
-    while (!port_file) {
-      pollfd ready = {watch, POLLIN, 0};
-      ASSERT_EQ(::poll(&ready, 1, 30000), 1) << "no port file after 30 s";
-      const ssize_t n = ::read(watch, events, sizeof(events));
+    for (int waited_ms = 0; !port_file; waited_ms += 100) {
+      ASSERT_LT(waited_ms, 30000) << "no port file after 30 s: " << slurp(run + "/stderr");
+      ASSERT_EQ(::waitpid(child.pid, nullptr, WNOHANG), 0)
+          << "the server ended before its port file: " << slurp(run + "/stderr");
+      pollfd ready = {child.watch, POLLIN, 0};
+      if (::poll(&ready, 1, 100) != 1) continue;
+      const ssize_t n = ::read(child.watch, events, sizeof(events));
       ASSERT_GT(n, 0);
       for (ssize_t at = 0; at < n;) {
         const auto* e = reinterpret_cast<const inotify_event*>(events + at);
@@ -281,12 +301,11 @@ TEST_F(ServerFlagsTest, ATermRightAfterThePortFileAppearsDrains) {
         at += sizeof(inotify_event) + e->len;
       }
     }
-    ASSERT_EQ(::kill(pid, SIGTERM), 0);
+    ASSERT_EQ(::kill(child.pid, SIGTERM), 0);
     int st = 0;
-    ASSERT_EQ(::waitpid(pid, &st, 0), pid);
-    ::close(watch);
-    std::ifstream err(run + "/stderr");
-    const std::string log((std::istreambuf_iterator<char>(err)), std::istreambuf_iterator<char>());
+    ASSERT_EQ(::waitpid(child.pid, &st, 0), child.pid);  // the drain's watchdog bounds it
+    child.pid = -1;
+    const std::string log = slurp(run + "/stderr");
     ASSERT_TRUE(WIFEXITED(st)) << "start " << i << " ended by signal "
                                << (WIFSIGNALED(st) ? WTERMSIG(st) : 0) << ": " << log;
     EXPECT_EQ(WEXITSTATUS(st), 0) << log;

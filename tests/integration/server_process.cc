@@ -30,10 +30,14 @@ pid_t Spawn(const std::vector<std::string>& argv, const std::string& out_path,
   if (pid != 0) return pid;
   const int out = ::open(out_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
   const int err = ::open(err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  const int devnull = ::open("/dev/null", O_RDONLY);
+  if (out < 0 || err < 0 || devnull < 0) _exit(126);
   ::dup2(out, 1);
   ::dup2(err, 2);
-  const int devnull = ::open("/dev/null", O_RDONLY);
   ::dup2(devnull, 0);
+  for (int fd : {out, err, devnull}) {
+    if (fd > 2) ::close(fd);
+  }
   std::vector<char*> args;
   for (const std::string& a : argv) args.push_back(const_cast<char*>(a.c_str()));
   args.push_back(nullptr);
