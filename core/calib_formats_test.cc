@@ -44,9 +44,20 @@ const char kSouth2[] = "s110_camera_basler_south2_8mm";
 const char kLidarSouth[] = "s110_lidar_ouster_south";
 const char kLidarNorth[] = "s110_lidar_ouster_north";
 
-// A fresh, empty directory under the test's temporary directory.
+// A fresh, empty directory under this process's own temporary directory, which is removed at
+// exit (a fixed name would collide between two runs at once, and stay behind).
 std::string FreshDir(const std::string& name) {
-  const std::string dir = ::testing::TempDir() + "/rc_calib_formats_" + name;
+  static const std::string* base = [] {
+    std::string tmpl = ::testing::TempDir() + "/rc_calib_formats_XXXXXX";
+    auto* made = new std::string(::mkdtemp(tmpl.data()) != nullptr ? tmpl : "");
+    std::atexit([] {
+      std::error_code ignored;
+      if (!base->empty()) std::filesystem::remove_all(*base, ignored);
+    });
+    return made;
+  }();
+  EXPECT_FALSE(base->empty()) << "mkdtemp under " << ::testing::TempDir();
+  const std::string dir = *base + "/" + name;
   std::filesystem::remove_all(dir);
   std::filesystem::create_directories(dir);
   return dir;

@@ -57,6 +57,13 @@ std::string MakeTempDir(const std::string& prefix) {
 
 bool ServerProcess::Start(const std::string& registry_dir,
                           const std::vector<std::string>& extra_args, int port) {
+  // Started again (a restart on the same port): the previous run's process and files go first.
+  if (pid_ > 0) {
+    ::kill(pid_, SIGKILL);
+    waitpid(pid_, nullptr, 0);
+    pid_ = -1;
+  }
+  if (!dir_.empty()) std::filesystem::remove_all(dir_);
   dir_ = MakeTempDir("rc_server");
   const std::string port_file = dir_ + "/port";
   std::vector<std::string> argv = {BinDir() + "/roadcalib-server",

@@ -21,7 +21,8 @@ class ServerProcess {
  public:
   // Starts `roadcalib-server --listen 127.0.0.1:PORT --registry DIR --port_file ...` (PORT 0: a
   // free one) and waits until it has written its port. Returns false (with the log in error())
-  // when it does not start.
+  // when it does not start. Started again, it first ends the previous run (SIGKILL, if still
+  // running) and removes its log.
   bool Start(const std::string& registry_dir, const std::vector<std::string>& extra_args = {},
              int port = 0);
   // SIGTERM, then wait; returns the exit status (or -1).
