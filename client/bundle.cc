@@ -84,6 +84,10 @@ absl::StatusOr<T> YamlGet(const YAML::Node& node, const std::string& key, const 
   try {
     if (!node[key])
       return absl::InvalidArgumentError(absl::StrCat(path, ": missing key '", key, "'"));
+    // yaml-cpp reads a blank value (`site_id:`) or `~` as the string "null".
+    if (node[key].IsNull()) {
+      return absl::InvalidArgumentError(absl::StrCat(path, ": key '", key, "' has no value"));
+    }
     return node[key].as<T>();
   } catch (const YAML::Exception& e) {
     return absl::InvalidArgumentError(absl::StrCat(path, ": key '", key, "': ", e.what()));
@@ -404,7 +408,9 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
         !st.ok()) {
       return st;
     }
-    if ((*site)["name"]) b.site.set_name((*site)["name"].as<std::string>());
+    // Optional: blank (or ~) is no name, not the name "null".
+    if (const YAML::Node n = (*site)["name"]; n && !n.IsNull())
+      b.site.set_name(n.as<std::string>());
     if (const YAML::Node o = (*site)["origin"]) {
       // {lat, lon, h}: degrees, and the ellipsoidal height in metres, all three.
       const std::string where = site_path + ": origin";
@@ -438,8 +444,10 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
           !st.ok()) {
         return st;
       }
-      if (!lidars[i]["id"]) return absl::InvalidArgumentError(where + ": missing");
-      const std::string id = lidars[i]["id"].as<std::string>();
+      absl::StatusOr<std::string> lidar_id =
+          YamlGet<std::string>(lidars[i], "id", absl::StrCat(site_path, ": lidars[", i, "]"));
+      if (!lidar_id.ok()) return lidar_id.status();
+      const std::string id = *lidar_id;
       if (absl::Status st = CheckId(id, where); !st.ok()) return st;
       for (int j = 0; j < b.site.lidars_size(); ++j) {
         if (b.site.lidars(j).id() == id) {
@@ -456,10 +464,11 @@ absl::StatusOr<Bundle> ReadBundle(const std::string& dir) {
     for (size_t i = 0; i < cameras.size(); ++i) {
       const std::string where = absl::StrCat(site_path, ": cameras[", i, "]");
       if (absl::Status st = OnlyKnownKeys(cameras[i], {"id", "lidar"}, where); !st.ok()) return st;
-      if (!cameras[i]["id"]) return absl::InvalidArgumentError(where + ".id: missing");
-      if (!cameras[i]["lidar"]) return absl::InvalidArgumentError(where + ".lidar: missing");
-      const std::string id = cameras[i]["id"].as<std::string>();
-      const std::string lidar = cameras[i]["lidar"].as<std::string>();
+      absl::StatusOr<std::string> camera_id = YamlGet<std::string>(cameras[i], "id", where);
+      if (!camera_id.ok()) return camera_id.status();
+      absl::StatusOr<std::string> camera_lidar = YamlGet<std::string>(cameras[i], "lidar", where);
+      if (!camera_lidar.ok()) return camera_lidar.status();
+      const std::string id = *camera_id, lidar = *camera_lidar;
       if (absl::Status st = CheckId(id, where + ".id"); !st.ok()) return st;
       for (int j = 0; j < b.site.cameras_size(); ++j) {
         if (b.site.cameras(j).id() == id) {

@@ -4,6 +4,7 @@
 
 #include <unistd.h>
 
+#include <array>
 #include <filesystem>
 #include <fstream>
 
@@ -155,6 +156,43 @@ TEST_F(BundleTest, ErrorsNameTheFile) {
   b = ReadBundle(dir_.string());
   ASSERT_FALSE(b.ok());
   EXPECT_NE(b.status().message().find("site.yaml"), std::string::npos) << b.status();
+}
+
+// yaml-cpp reads a blank value, or ~, as the string "null": an id left blank must be refused, not
+// calibrated as a site (or a LiDAR) named "null"; a blank name is no name.
+TEST_F(BundleTest, ABlankValueIsNoValueNotTheStringNull) {
+  const fs::path site_yaml = dir_ / "site.yaml";
+  std::string site;
+  std::getline(std::ifstream(site_yaml), site, '\0');
+  const auto with = [&](const std::string& from, const std::string& to) {
+    std::string edited = site;
+    const size_t at = edited.find(from);
+    EXPECT_NE(at, std::string::npos) << from;
+    edited.replace(at, from.size(), to);
+    Write(site_yaml, edited);
+    return ReadBundle(dir_.string());
+  };
+  for (const auto& [from, to, error] : std::vector<std::array<std::string, 3>>{
+           {"site_id: jiading-0042", "site_id:", "site.yaml: key 'site_id' has no value"},
+           {"site_id: jiading-0042", "site_id: ~", "site.yaml: key 'site_id' has no value"},
+           {"{id: lidar-1}", "{id: }", "site.yaml: lidars[0]: key 'id' has no value"},
+           {"{id: cam-north, lidar: lidar-1}", "{id: cam-north, lidar: }",
+            "site.yaml: cameras[0]: key 'lidar' has no value"},
+           {"{id: cam-north, lidar: lidar-1}", "{id: ~, lidar: lidar-1}",
+            "site.yaml: cameras[0]: key 'id' has no value"}}) {
+    absl::StatusOr<Bundle> b = with(from, to);
+    ASSERT_FALSE(b.ok()) << to;
+    EXPECT_TRUE(absl::IsInvalidArgument(b.status())) << b.status();
+    EXPECT_NE(b.status().message().find(error), std::string::npos) << b.status();
+  }
+  for (const char* blank : {"name:", "name: ~"}) {
+    absl::StatusOr<Bundle> b = with("name: Boyuan Rd / Moyu Rd", blank);
+    ASSERT_TRUE(b.ok()) << blank << ": " << b.status();
+    EXPECT_EQ(b->site.name(), "") << blank;
+  }
+  absl::StatusOr<Bundle> quoted = with("name: Boyuan Rd / Moyu Rd", "name: \"null\"");
+  ASSERT_TRUE(quoted.ok()) << quoted.status();
+  EXPECT_EQ(quoted->site.name(), "null");  // quoted, it is the text
 }
 
 // The spec example is readable but too small to calibrate (2 cones, 2 control points): the check
