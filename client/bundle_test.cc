@@ -514,6 +514,42 @@ TEST(CsvTest, ParsesAsTheSpecSays) {
   EXPECT_DOUBLE_EQ(*crlf->Num(0, "v"), 2);
 }
 
+// Extra columns are ignored, whatever their names: repeated ones, and ones that differ from a
+// column of the format by case only (a survey's orthometric "Z" beside z). A column of the format
+// that two columns answer to is refused when it is read, naming both.
+TEST(CsvTest, ExtraColumnsAreIgnoredEvenWhenTheirNamesRepeat) {
+  auto t = CsvTable::Parse("id,x,y,z,Z,note,note,ID\np1,1,2,3,40.5,a,b,P-1\n", "cp.csv");
+  ASSERT_TRUE(t.ok()) << t.status();
+  EXPECT_TRUE(t->Require({"id", "x", "y", "z"}).ok());
+  EXPECT_DOUBLE_EQ(*t->Num(0, "z"), 3);
+  EXPECT_EQ(*t->Str(0, "id"), "p1");
+  EXPECT_DOUBLE_EQ(*t->Num(0, "Z"), 40.5);
+  EXPECT_TRUE(t->Has("note"));
+  auto note = t->Str(0, "note");
+  ASSERT_FALSE(note.ok());
+  EXPECT_EQ(note.status().message(),
+            "cp.csv:1: column 'note' is named twice: 'note' (6), 'note' (7); rename or remove one");
+
+  auto twice = CsvTable::Parse("id,u,v,u\na,1,2,3\n", "q.csv");
+  ASSERT_TRUE(twice.ok()) << twice.status();
+  const absl::Status u = twice->Require({"id", "u", "v"});
+  EXPECT_TRUE(absl::IsInvalidArgument(u)) << u;
+  EXPECT_NE(u.message().find("column 'u' is named twice: 'u' (2), 'u' (4)"), std::string::npos)
+      << u;
+  // Case alone: "U" answers to u when there is no u, and two such are as ambiguous.
+  auto upper = CsvTable::Parse("ID,U,V\na,1,2\n", "q.csv");
+  ASSERT_TRUE(upper.ok()) << upper.status();
+  EXPECT_DOUBLE_EQ(*upper->Num(0, "u"), 1);
+  auto folded = CsvTable::Parse("id,U,Id,v\na,1,b,2\n", "q.csv");
+  ASSERT_TRUE(folded.ok()) << folded.status();
+  EXPECT_EQ(*folded->Str(0, "id"), "a");  // the exact name wins
+  EXPECT_DOUBLE_EQ(*folded->Num(0, "u"), 1);
+  auto both = CsvTable::Parse("Id,ID,u,v\na,b,1,2\n", "q.csv");
+  ASSERT_TRUE(both.ok()) << both.status();
+  EXPECT_NE(both->Str(0, "id").status().message().find("'Id' (1), 'ID' (2)"), std::string::npos)
+      << both->Str(0, "id").status();
+}
+
 // locate reads its queries a batch at a time: the batches hold what ReadQueries reads whole, in
 // order, and a bad row is refused with its line when its batch is read, not before.
 TEST(QueryReaderTest, ReadsInBatchesWhatReadQueriesReadsWhole) {

@@ -845,7 +845,8 @@ void AppendLocateCsvRow(const QueryPixel& query, const v1::Location& l, std::str
     const std::to_chars_result r = std::to_chars(buf, buf + sizeof(buf), x);
     return std::string(buf, r.ptr);
   };
-  absl::StrAppend(out, query.id, ",", coord(query.u_px), ",", coord(query.v_px), ",");
+  // Quoted as the reader takes it, so that an id holding a comma keeps the row's columns.
+  absl::StrAppend(out, CsvField(query.id), ",", coord(query.u_px), ",", coord(query.v_px), ",");
   if (l.status() != v1::LOCATION_STATUS_OK) {
     absl::StrAppend(out, ",,,,,,", LocationStatusName(l.status()), ",,,,,,\n");
     return;

@@ -7,6 +7,7 @@
 #include <vector>
 
 #include "absl/strings/str_split.h"
+#include "client/csv.h"
 #include "gtest/gtest.h"
 
 namespace roadcalib::client {
@@ -228,6 +229,28 @@ TEST(RunCliTest, ErrorsNameTheirStatusCode) {
               0u)
         << deadline.err;
   }
+}
+
+// An id the reader took from a quoted field (a comma, a quote, a leading '#', blanks at an end)
+// is written back so that the answer reads back with its columns and its id as they were.
+TEST(FormatLocateCsvTest, IdsReadBackAsTheyWere) {
+  const std::vector<std::string> ids = {"a,b", "say \"hi\"", "#3", " padded ", "plain"};
+  std::vector<LocatedRow> rows(ids.size());
+  for (size_t i = 0; i < ids.size(); ++i) {
+    rows[i].query = {ids[i], 960.0, 900.0 + static_cast<double>(i)};
+    rows[i].location.set_status(v1::LOCATION_STATUS_OFF_ROAD);
+  }
+  absl::StatusOr<CsvTable> back = CsvTable::Parse(FormatLocateCsv(rows), "answers.csv");
+  ASSERT_TRUE(back.ok()) << back.status();
+  ASSERT_EQ(back->rows(), ids.size());
+  for (size_t i = 0; i < ids.size(); ++i) {
+    EXPECT_EQ(*back->Str(i, "id"), ids[i]);
+    EXPECT_DOUBLE_EQ(*back->Num(i, "v"), 900.0 + static_cast<double>(i));
+    EXPECT_EQ(*back->Str(i, "status"), "off_road");
+  }
+  EXPECT_EQ(CsvField("plain"), "plain");
+  EXPECT_EQ(CsvField("a,b"), "\"a,b\"");
+  EXPECT_EQ(CsvField("say \"hi\""), "\"say \"\"hi\"\"\"");
 }
 
 }  // namespace

@@ -54,25 +54,26 @@ const char* SplitLine(absl::string_view line, std::vector<std::string>* out) {
   }
 }
 
-absl::Status RequireColumns(const std::map<std::string, size_t>& index, const std::string& name,
+absl::Status RequireColumns(const CsvHeader& header, const std::string& name,
                             const std::vector<std::string>& columns) {
   std::vector<std::string> missing;
   for (const std::string& c : columns) {
-    if (index.count(c) == 0) missing.push_back(c);
+    if (!header.Has(c)) {
+      missing.push_back(c);
+    } else if (absl::StatusOr<size_t> at = header.Find(c); !at.ok()) {
+      return at.status();  // two columns answer to it
+    }
   }
   if (missing.empty()) return absl::OkStatus();
   return absl::InvalidArgumentError(
       absl::StrCat(name, ": missing column(s) ", absl::StrJoin(missing, ", ")));
 }
 
-absl::StatusOr<std::string> Cell(const std::map<std::string, size_t>& index,
-                                 const std::string& name, const std::vector<std::string>& row,
+absl::StatusOr<std::string> Cell(const CsvHeader& header, const std::vector<std::string>& row,
                                  const std::string& column) {
-  auto it = index.find(column);
-  if (it == index.end()) {
-    return absl::InvalidArgumentError(absl::StrCat(name, ": missing column '", column, "'"));
-  }
-  return row[it->second];
+  absl::StatusOr<size_t> at = header.Find(column);
+  if (!at.ok()) return at.status();
+  return row[*at];
 }
 
 absl::StatusOr<double> Number(const std::string& s, const std::string& name, int line,
@@ -88,6 +89,49 @@ absl::StatusOr<double> Number(const std::string& s, const std::string& name, int
 
 }  // namespace
 
+void CsvHeader::Add(const std::string& name, size_t position) {
+  if (names_.size() <= position) names_.resize(position + 1);
+  names_[position] = name;
+  exact_[name].push_back(position);
+  folded_[absl::AsciiStrToLower(name)].push_back(position);
+}
+
+bool CsvHeader::Has(const std::string& column) const {
+  return exact_.count(column) > 0 || folded_.count(absl::AsciiStrToLower(column)) > 0;
+}
+
+absl::StatusOr<size_t> CsvHeader::Find(const std::string& column) const {
+  const std::vector<size_t>* at = nullptr;
+  if (auto it = exact_.find(column); it != exact_.end()) {
+    at = &it->second;
+  } else if (auto f = folded_.find(absl::AsciiStrToLower(column)); f != folded_.end()) {
+    at = &f->second;
+  }
+  if (at == nullptr) {
+    return absl::InvalidArgumentError(absl::StrCat(file_, ": missing column '", column, "'"));
+  }
+  if (at->size() == 1) return at->front();
+  std::vector<std::string> which;
+  for (size_t p : *at) absl::StrAppend(&which.emplace_back(), "'", names_[p], "' (", p + 1, ")");
+  return absl::InvalidArgumentError(absl::StrCat(file_, ":", line_, ": column '", column,
+                                                 "' is named twice: ", absl::StrJoin(which, ", "),
+                                                 "; rename or remove one"));
+}
+
+std::string CsvField(absl::string_view field) {
+  const bool quote =
+      field.find_first_of(",\"\r\n") != absl::string_view::npos ||
+      (!field.empty() && (field.front() == '#' || absl::ascii_isspace(field.front()) ||
+                          absl::ascii_isspace(field.back())));
+  if (!quote) return std::string(field);
+  std::string out = "\"";
+  for (char c : field) {
+    if (c == '"') out += '"';
+    out += c;
+  }
+  return out + "\"";
+}
+
 absl::StatusOr<CsvReader> CsvReader::Open(const std::string& path) {
   if (absl::Status s = CheckReadableFile(path); !s.ok()) return s;
   auto in = std::make_unique<std::ifstream>(path, std::ios::binary);
@@ -101,7 +145,6 @@ absl::StatusOr<CsvReader> CsvReader::FromStream(std::unique_ptr<std::istream> in
   CsvReader r;
   r.in_ = std::move(in);
   r.name_ = name;
-  r.index_ = std::make_shared<std::map<std::string, size_t>>();
   // The header is the first line that is neither blank nor a comment.
   for (absl::string_view line; r.NextContentLine(&line);) {
     if (absl::StartsWith(r.raw_, "\xFF\xFE") || absl::StartsWith(r.raw_, "\xFE\xFF")) {
@@ -118,16 +161,13 @@ absl::StatusOr<CsvReader> CsvReader::FromStream(std::unique_ptr<std::istream> in
     if (const char* bad = SplitLine(line, &fields)) {
       return absl::InvalidArgumentError(absl::StrCat(name, ":", r.line_no_, ": ", bad));
     }
+    auto header = std::make_shared<CsvHeader>(name, r.line_no_);
     for (size_t i = 0; i < fields.size(); ++i) {
-      const std::string col = absl::AsciiStrToLower(fields[i]);
       // An unnamed column (a spreadsheet's trailing comma on every row) is an extra column, which
       // the format ignores: it is never looked up, so it is not indexed.
-      if (col.empty()) continue;
-      if (!r.index_->emplace(col, i).second) {
-        return absl::InvalidArgumentError(
-            absl::StrCat(name, ":", r.line_no_, ": duplicate column '", col, "'"));
-      }
+      if (!fields[i].empty()) header->Add(fields[i], i);
     }
+    r.header_ = std::move(header);
     r.columns_ = fields.size();
     return r;
   }
@@ -172,11 +212,11 @@ absl::StatusOr<bool> CsvReader::Next() {
 }
 
 absl::Status CsvReader::Require(const std::vector<std::string>& columns) const {
-  return RequireColumns(*index_, name_, columns);
+  return RequireColumns(*header_, name_, columns);
 }
 
 absl::StatusOr<std::string> CsvReader::Str(const std::string& column) const {
-  return Cell(*index_, name_, fields_, column);
+  return Cell(*header_, fields_, column);
 }
 
 absl::StatusOr<double> CsvReader::Num(const std::string& column) const {
@@ -189,7 +229,7 @@ absl::StatusOr<CsvTable> CsvTable::ReadAll(absl::StatusOr<CsvReader> reader) {
   if (!reader.ok()) return reader.status();
   CsvTable t;
   t.name_ = reader->name();
-  t.index_ = reader->index_;
+  t.header_ = reader->header_;
   for (;;) {
     absl::StatusOr<bool> more = reader->Next();
     if (!more.ok()) return more.status();
@@ -209,11 +249,11 @@ absl::StatusOr<CsvTable> CsvTable::Parse(const std::string& text, const std::str
 }
 
 absl::Status CsvTable::Require(const std::vector<std::string>& columns) const {
-  return RequireColumns(*index_, name_, columns);
+  return RequireColumns(*header_, name_, columns);
 }
 
 absl::StatusOr<std::string> CsvTable::Str(size_t row, const std::string& column) const {
-  return Cell(*index_, name_, rows_[row], column);
+  return Cell(*header_, rows_[row], column);
 }
 
 absl::StatusOr<double> CsvTable::Num(size_t row, const std::string& column) const {

@@ -17,6 +17,28 @@
 
 namespace roadcalib::client {
 
+// A header's columns. A lookup takes the column of exactly the name asked, else the one whose
+// name differs from it by case only ("X" for x). A name that two columns answer to is refused
+// when it is looked up, not when the header is read: extra columns are ignored, even repeated ones
+// (two "note" columns), and an extra one that differs by case from a column of the format (a
+// survey's "Z" beside z) does not hide it.
+class CsvHeader {
+ public:
+  CsvHeader(std::string file, int line) : file_(std::move(file)), line_(line) {}
+  void Add(const std::string& name, size_t position);
+  bool Has(const std::string& column) const;
+  // The column's position; INVALID_ARGUMENT (naming file, header line and the columns) when it is
+  // missing or when two columns answer to it.
+  absl::StatusOr<size_t> Find(const std::string& column) const;
+
+ private:
+  std::string file_;
+  int line_;
+  std::map<std::string, std::vector<size_t>> exact_;   // name -> positions
+  std::map<std::string, std::vector<size_t>> folded_;  // lower-case name -> positions
+  std::vector<std::string> names_;                     // by position, as written
+};
+
 class CsvReader {
  public:
   // NOT_FOUND for a missing file; INVALID_ARGUMENT (with file:line) for a malformed header or no
@@ -32,7 +54,7 @@ class CsvReader {
   const std::vector<std::string>& fields() const { return fields_; }
   int line() const { return line_no_; }  // its line number (1-based)
 
-  bool Has(const std::string& column) const { return index_->count(column) > 0; }
+  bool Has(const std::string& column) const { return header_->Has(column); }
   absl::Status Require(const std::vector<std::string>& columns) const;
   // The current row's cell: INVALID_ARGUMENT when the column is missing (naming the file), or
   // (Num) not a number; NaN/Inf are returned as parsed (callers and the server decide).
@@ -48,13 +70,18 @@ class CsvReader {
   bool NextContentLine(absl::string_view* line);
   std::unique_ptr<std::istream> in_;
   std::string name_;
-  std::shared_ptr<std::map<std::string, size_t>> index_;  // lower-case column -> position
+  std::shared_ptr<const CsvHeader> header_;
   size_t columns_ = 0;
   int line_no_ = 0;
   bool cr_only_ = false;  // line 1 holds CRs: the file's lines end in CR alone
   std::string raw_;
   std::vector<std::string> fields_;
 };
+
+// `field` as one CSV field that CsvReader reads back as it is: in double quotes (a quote doubled)
+// when it holds a comma, a quote or a line end, has leading or trailing blanks (trimmed unquoted),
+// or starts with '#' (which at a line's start would make the row a comment).
+std::string CsvField(absl::string_view field);
 
 class CsvTable {
  public:
@@ -63,7 +90,7 @@ class CsvTable {
   static absl::StatusOr<CsvTable> Parse(const std::string& text, const std::string& name);
 
   size_t rows() const { return rows_.size(); }
-  bool Has(const std::string& column) const { return index_->count(column) > 0; }
+  bool Has(const std::string& column) const { return header_->Has(column); }
   // INVALID_ARGUMENT when the column is missing (naming the file); an empty cell is "".
   absl::StatusOr<std::string> Str(size_t row, const std::string& column) const;
   // INVALID_ARGUMENT when missing or not a number; NaN/Inf are returned as parsed (callers and
@@ -80,7 +107,7 @@ class CsvTable {
  private:
   static absl::StatusOr<CsvTable> ReadAll(absl::StatusOr<CsvReader> reader);
   std::string name_;
-  std::shared_ptr<const std::map<std::string, size_t>> index_;
+  std::shared_ptr<const CsvHeader> header_;
   std::vector<std::vector<std::string>> rows_;
   std::vector<int> line_numbers_;
 };
