@@ -24,7 +24,7 @@ target_link_libraries(rc_cli PUBLIC rc_client rc_bundle rc_report rc_calib_forma
 add_executable(roadcalib main.cc)
 target_link_libraries(roadcalib PRIVATE rc_cli)
 
-roadcalib_add_test(bundle_test SOURCES bundle_test.cc LIBS rc_bundle)
+roadcalib_add_test(bundle_test SOURCES bundle_test.cc LIBS rc_bundle ${OpenCV_LIBS})
 roadcalib_add_test(report_test SOURCES report_test.cc LIBS rc_report rc_convert ${OpenCV_LIBS})
 roadcalib_add_test(batch_test SOURCES batch_test.cc LIBS rc_cli)
 roadcalib_add_test(cli_test SOURCES cli_test.cc LIBS rc_cli)

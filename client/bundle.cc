@@ -661,10 +661,9 @@ absl::Status CheckControlPoints(const BundleLidar& lidar, const v1::SiteConfig& 
 }
 
 // SolveExtrinsics' checks: the service's per cone, then core SolveExtrinsics' with the camera's
-// intrinsics, or for a checkerboard camera with corners.yaml its image size (what
-// CalibrateIntrinsics will give). A checkerboard of images alone has no size before the server
-// decodes them: only the service's checks apply.
-absl::Status CheckCones(const BundleCamera& cam) {
+// intrinsics, or for a checkerboard camera the size of its images (`images_size`, decoded here)
+// or of corners.yaml (what CalibrateIntrinsics will give).
+absl::Status CheckCones(const BundleCamera& cam, const std::optional<ImageSize>& images_size) {
   absl::StatusOr<std::vector<ConeObservation>> cones = server::ConesFromProto(
       google::protobuf::RepeatedPtrField<v1::Correspondence>(cam.cones.begin(), cam.cones.end()));
   if (!cones.ok()) return cones.status();
@@ -673,15 +672,20 @@ absl::Status CheckCones(const BundleCamera& cam) {
     absl::StatusOr<CameraIntrinsics> read = server::FromProto(*cam.intrinsics, "intrinsics");
     if (!read.ok()) return read.status();
     in = *read;
-  } else if (cam.checkerboard->has_corners()) {
-    const v1::CornerSet& corners = cam.checkerboard->corners();
-    if (absl::Status s = ValidateImageSize(corners.image_width_px(), corners.image_height_px(),
-                                           "corners.image_width_px/image_height_px");
-        !s.ok()) {
-      return s;
+  } else if (cam.checkerboard->has_corners() || images_size.has_value()) {
+    if (images_size.has_value()) {
+      in.image_width_px = images_size->width_px;
+      in.image_height_px = images_size->height_px;
+    } else {
+      const v1::CornerSet& corners = cam.checkerboard->corners();
+      if (absl::Status s = ValidateImageSize(corners.image_width_px(), corners.image_height_px(),
+                                             "corners.image_width_px/image_height_px");
+          !s.ok()) {
+        return s;
+      }
+      in.image_width_px = static_cast<int>(corners.image_width_px());
+      in.image_height_px = static_cast<int>(corners.image_height_px());
     }
-    in.image_width_px = static_cast<int>(corners.image_width_px());
-    in.image_height_px = static_cast<int>(corners.image_height_px());
     const double f = std::max(in.image_width_px, in.image_height_px);
     in.K << f, 0, (in.image_width_px - 1) / 2.0, 0, f, (in.image_height_px - 1) / 2.0, 0, 0, 1;
   } else {
@@ -712,7 +716,30 @@ absl::Status CheckBundleForCalibration(const Bundle& b) {
   }
   // Then what each step's RPC checks before it computes, in calibrate's order of calls. PutSite
   // comes first: what it refuses publishes nothing.
+  std::map<std::string, ImageSize> images_size;  // camera -> its checkerboard images' size
   for (const BundleCamera& cam : b.cameras) {
+    if (cam.checkerboard) {
+      const std::string dir = absl::StrCat("cameras/", cam.id, "/checkerboard");
+      const v1::CheckerboardSpec& spec = cam.checkerboard->board();
+      CheckerboardSpec board;
+      board.inner_corners_cols = static_cast<int>(spec.inner_corners_cols());
+      board.inner_corners_rows = static_cast<int>(spec.inner_corners_rows());
+      board.square_size_m = spec.square_size_m();
+      if (absl::Status s = ValidateCheckerboardSpec(board); !s.ok()) {
+        return Refused(dir + "/board.yaml", "CalibrateIntrinsics", s);
+      }
+      if (cam.checkerboard->has_images()) {
+        // Decoded here, one at a time: a truncated image, or one of another size, is refused
+        // before anything is published, and the size checks the cones.
+        std::vector<EncodedImage> images;
+        for (const v1::EncodedImage& im : cam.checkerboard->images().images()) {
+          images.push_back({im.name(), im.data()});
+        }
+        absl::StatusOr<ImageSize> size = CheckCheckerboardImages(images);
+        if (!size.ok()) return Refused(dir, "CalibrateIntrinsics", size.status());
+        images_size[cam.id] = *size;
+      }
+    }
     if (cam.checkerboard && cam.checkerboard->has_corners()) {
       const v1::CheckerboardSpec& board = cam.checkerboard->board();
       if (absl::StatusOr<std::vector<CornerView>> views = server::CornerViewsFromProto(
@@ -745,7 +772,10 @@ absl::Status CheckBundleForCalibration(const Bundle& b) {
     }
   }
   for (const BundleCamera& cam : b.cameras) {
-    if (absl::Status s = CheckCones(cam); !s.ok()) {
+    const auto size = images_size.find(cam.id);
+    if (absl::Status s = CheckCones(
+            cam, size == images_size.end() ? std::nullopt : std::optional<ImageSize>(size->second));
+        !s.ok()) {
       return Refused(
           absl::StrCat("pairs/", cam.id, "__", cam.lidar_id, "/cones.csv"), "SolveExtrinsics",
           server::WithMessage(s, WithRowIds(s.message(), "correspondences", IdsOf(cam.cones))));

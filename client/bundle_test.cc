@@ -12,6 +12,8 @@
 #include "absl/strings/str_join.h"
 #include "client/csv.h"
 #include "gtest/gtest.h"
+#include "opencv2/core.hpp"
+#include "opencv2/imgcodecs.hpp"
 
 namespace roadcalib::client {
 namespace {
@@ -278,6 +280,41 @@ TEST_F(BundleTest, CalibrationNeedsWhatTheFormatStates) {
       "corners.views[0].corners_uv_px: 10 values, the board needs 12");
   corners("100, 100, 200, 100, 300, 100, 100, 200, 200, 200, 2000, 200");
   expect_error("corner 5 at (2000, 200) px lies outside the 1920x1080 image");
+
+  // The board, and the images: decoded here, so that a truncated one, one of another size, or
+  // cones outside their size are refused before anything is published.
+  Write(dir_ / "cameras/cam-north/checkerboard/board.yaml",
+        "{inner_corners: [3, 2], square_size_m: 0}\n");
+  expect_error(
+      "cameras/cam-north/checkerboard/board.yaml: CalibrateIntrinsics: board.square_size_m: must "
+      "be positive and finite (metres), got 0");
+  Write(dir_ / "cameras/cam-north/checkerboard/board.yaml",
+        "{inner_corners: [0, 2], square_size_m: 0.05}\n");
+  expect_error("board.inner_corners_cols/rows: must be in 2..100, got 0x2");
+  Write(dir_ / "cameras/cam-north/checkerboard/board.yaml",
+        "{inner_corners: [3, 2], square_size_m: 0.05}\n");
+  fs::remove(dir_ / "cameras/cam-north/checkerboard/corners.yaml");
+  const auto png = [](int width, int height) {
+    std::vector<uchar> bytes;
+    EXPECT_TRUE(cv::imencode(".png", cv::Mat(height, width, CV_8UC1, cv::Scalar(128)), bytes));
+    return std::string(bytes.begin(), bytes.end());
+  };
+  const fs::path views = dir_ / "cameras/cam-north/checkerboard";
+  Write(views / "view00.png", png(1920, 1080));
+  Write(views / "view01.png", png(1920, 1081));
+  expect_error(
+      "cameras/cam-north/checkerboard: CalibrateIntrinsics: images[1] (view01.png): size "
+      "1920x1081 differs from the first image's 1920x1080");
+  Write(views / "view01.png", png(1920, 1080).substr(0, 200));
+  expect_error("images[1] (view01.png): cannot be decoded as PNG or JPEG");
+  Write(views / "view01.png", png(960, 540));
+  Write(views / "view00.png", png(960, 540));
+  expect_error(
+      "pairs/cam-north__lidar-1/cones.csv: SolveExtrinsics: correspondences[4].u_px/v_px (id "
+      "'c4'): (1000.0, 500.0) is outside the 960x540 image");
+  Write(views / "view00.png", png(1920, 1080));
+  Write(views / "view01.png", png(1920, 1080));
+  EXPECT_TRUE(check().ok()) << check();
 }
 
 // board.yaml may choose the distortion model beyond the format's two keys (a lens the default 5

@@ -23,19 +23,6 @@ namespace {
 // are said to cover too little of it (both axes).
 constexpr double kMinCornerSpan = 0.5;
 
-absl::Status ValidateBoard(const CheckerboardSpec& board) {
-  if (board.inner_corners_cols < 2 || board.inner_corners_rows < 2) {
-    return absl::InvalidArgumentError(absl::StrCat("board: need at least 2x2 inner corners, got ",
-                                                   board.inner_corners_cols, "x",
-                                                   board.inner_corners_rows));
-  }
-  if (!std::isfinite(board.square_size_m) || !(board.square_size_m > 0)) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("board.square_size_m: must be positive, got ", board.square_size_m));
-  }
-  return absl::OkStatus();
-}
-
 int ModelFlags(int num_distortion_coeffs) {
   switch (num_distortion_coeffs) {
     case 4:
@@ -140,7 +127,7 @@ absl::StatusOr<IntrinsicsResult> Calibrate(const CheckerboardSpec& board, int wi
                                            const IntrinsicsOptions& options,
                                            IntrinsicsResult result) {
   if (absl::Status s = ValidateIntrinsicsOptions(options); !s.ok()) return s;
-  if (absl::Status s = ValidateBoard(board); !s.ok()) return s;
+  if (absl::Status s = ValidateCheckerboardSpec(board); !s.ok()) return s;
   if (width <= 0 || height <= 0) {
     return absl::InvalidArgumentError(
         absl::StrCat("image size: must be positive, got ", width, "x", height));
@@ -520,11 +507,71 @@ absl::StatusOr<IntrinsicsResult> CalibrateFromCorners(const CheckerboardSpec& bo
   }
 }
 
+namespace {
+
+// images[i] decoded to grey, after its header's size (a small file can state a size that decodes
+// into gigabytes); the first image's size is kept in *width/*height, and another size refused.
+absl::StatusOr<cv::Mat> DecodeView(const std::vector<EncodedImage>& images, size_t i, int* width,
+                                   int* height) {
+  const EncodedImage& image = images[i];
+  if (absl::StatusOr<ImageSize> header =
+          ImageHeaderSize(image.bytes, absl::StrCat("images[", i, "] (", image.name, ")"));
+      !header.ok()) {
+    return header.status();
+  }
+  const std::vector<uchar> bytes(image.bytes.begin(), image.bytes.end());
+  cv::Mat gray = bytes.empty() ? cv::Mat() : cv::imdecode(bytes, cv::IMREAD_GRAYSCALE);
+  if (gray.empty()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("images[", i, "] (", image.name, "): cannot be decoded as PNG or JPEG"));
+  }
+  if (*width == 0) {
+    *width = gray.cols;
+    *height = gray.rows;
+  } else if (gray.cols != *width || gray.rows != *height) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("images[", i, "] (", image.name, "): size ", gray.cols, "x", gray.rows,
+                     " differs from the first image's ", *width, "x", *height));
+  }
+  return gray;
+}
+
+}  // namespace
+
+absl::Status ValidateCheckerboardSpec(const CheckerboardSpec& board) {
+  if (board.inner_corners_cols < 2 || board.inner_corners_rows < 2 ||
+      board.inner_corners_cols > kMaxInnerCorners || board.inner_corners_rows > kMaxInnerCorners) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("board.inner_corners_cols/rows: must be in 2..", kMaxInnerCorners, ", got ",
+                     board.inner_corners_cols, "x", board.inner_corners_rows));
+  }
+  if (!std::isfinite(board.square_size_m) || !(board.square_size_m > 0)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "board.square_size_m: must be positive and finite (metres), got ", board.square_size_m));
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<ImageSize> CheckCheckerboardImages(const std::vector<EncodedImage>& images) {
+  try {
+    int width = 0, height = 0;
+    for (size_t i = 0; i < images.size(); ++i) {
+      if (absl::StatusOr<cv::Mat> decoded = DecodeView(images, i, &width, &height); !decoded.ok()) {
+        return decoded.status();
+      }
+    }
+    if (width == 0) return absl::InvalidArgumentError("images: none given");
+    return ImageSize{width, height};
+  } catch (const cv::Exception& e) {
+    return absl::InternalError(absl::StrCat("OpenCV decoding failed: ", e.what()));
+  }
+}
+
 absl::StatusOr<IntrinsicsResult> CalibrateFromImages(const CheckerboardSpec& board,
                                                      const std::vector<EncodedImage>& images,
                                                      const IntrinsicsOptions& options) {
   if (absl::Status s = ValidateIntrinsicsOptions(options); !s.ok()) return s;
-  if (absl::Status s = ValidateBoard(board); !s.ok()) return s;
+  if (absl::Status s = ValidateCheckerboardSpec(board); !s.ok()) return s;
   try {
     IntrinsicsResult result;
     std::vector<CornerView> views;
@@ -532,26 +579,9 @@ absl::StatusOr<IntrinsicsResult> CalibrateFromImages(const CheckerboardSpec& boa
     int width = 0, height = 0;
     for (size_t i = 0; i < images.size(); ++i) {
       const EncodedImage& image = images[i];
-      // The header's size first: a small file can state a size that decodes into gigabytes.
-      if (absl::StatusOr<ImageSize> header =
-              ImageHeaderSize(image.bytes, absl::StrCat("images[", i, "] (", image.name, ")"));
-          !header.ok()) {
-        return header.status();
-      }
-      const std::vector<uchar> bytes(image.bytes.begin(), image.bytes.end());
-      const cv::Mat gray = bytes.empty() ? cv::Mat() : cv::imdecode(bytes, cv::IMREAD_GRAYSCALE);
-      if (gray.empty()) {
-        return absl::InvalidArgumentError(
-            absl::StrCat("images[", i, "] (", image.name, "): cannot be decoded as PNG or JPEG"));
-      }
-      if (width == 0) {
-        width = gray.cols;
-        height = gray.rows;
-      } else if (gray.cols != width || gray.rows != height) {
-        return absl::InvalidArgumentError(
-            absl::StrCat("images[", i, "] (", image.name, "): size ", gray.cols, "x", gray.rows,
-                         " differs from the first image's ", width, "x", height));
-      }
+      absl::StatusOr<cv::Mat> decoded = DecodeView(images, i, &width, &height);
+      if (!decoded.ok()) return decoded.status();
+      const cv::Mat& gray = *decoded;
       std::vector<cv::Point2f> corners = DetectCorners(gray, board);
       if (corners.empty()) {
         result.skipped_views.push_back(image.name);

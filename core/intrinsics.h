@@ -17,6 +17,7 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
+#include "core/image.h"
 #include "core/types.h"
 
 namespace roadcalib {
@@ -26,6 +27,9 @@ struct CheckerboardSpec {
   int inner_corners_rows = 0;  // inner corners per column
   double square_size_m = 0;
 };
+inline constexpr int kMaxInnerCorners = 100;  // per side
+// 2..kMaxInnerCorners inner corners per side, a square size positive and finite.
+absl::Status ValidateCheckerboardSpec(const CheckerboardSpec& board);
 
 struct IntrinsicsOptions {
   // Number of distortion coefficients to estimate: 4, 5, 8 (rational), 12 or 14.
@@ -84,5 +88,10 @@ absl::StatusOr<IntrinsicsResult> CalibrateFromCorners(const CheckerboardSpec& bo
 absl::StatusOr<IntrinsicsResult> CalibrateFromImages(const CheckerboardSpec& board,
                                                      const std::vector<EncodedImage>& images,
                                                      const IntrinsicsOptions& options);
+
+// CalibrateFromImages' checks of its images, in its words, without the corner search: each
+// image's header and decoding, one size for all. The size; INVALID_ARGUMENT for none given. For a
+// client to refuse a bundle before anything is published.
+absl::StatusOr<ImageSize> CheckCheckerboardImages(const std::vector<EncodedImage>& images);
 
 }  // namespace roadcalib

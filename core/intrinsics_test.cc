@@ -417,6 +417,27 @@ TEST(IntrinsicsTest, ImageErrors) {
     EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
     EXPECT_NE(s.message().find("a.png (chessboard"), std::string::npos) << s;
   }
+  // CheckCheckerboardImages, for a client's check before it publishes: the same refusals in the
+  // same words, and the images' size when there is none.
+  const std::string whole(a.begin(), a.end());
+  for (const std::vector<EncodedImage>& images : std::vector<std::vector<EncodedImage>>{
+           {first, {"b.png", std::string(b.begin(), b.end())}},
+           {first, {"cut.png", whole.substr(0, whole.size() / 2)}},
+           {first, {"junk.jpg", "not an image"}}}) {
+    const absl::Status calibrated = CalibrateFromImages(board, images, {}).status();
+    EXPECT_EQ(CheckCheckerboardImages(images).status(), calibrated) << images[1].name;
+  }
+  const absl::StatusOr<ImageSize> size = CheckCheckerboardImages({first, first});
+  ASSERT_TRUE(size.ok()) << size.status();
+  EXPECT_EQ(size->width_px, 640);
+  EXPECT_EQ(size->height_px, 480);
+  EXPECT_FALSE(CheckCheckerboardImages({}).ok());
+  EXPECT_EQ(ValidateCheckerboardSpec({9, 6, 0}).message(),
+            "board.square_size_m: must be positive and finite (metres), got 0");
+  EXPECT_EQ(CalibrateFromImages({9, 6, -1}, {first}, {}).status().message(),
+            "board.square_size_m: must be positive and finite (metres), got -1");
+  EXPECT_FALSE(ValidateCheckerboardSpec({101, 6, 0.03}).ok());
+  EXPECT_TRUE(ValidateCheckerboardSpec({100, 2, 0.03}).ok());
 }
 
 TEST(IntrinsicsTest, CornerViewErrors) {

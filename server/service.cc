@@ -736,13 +736,7 @@ absl::Status CalibrationService::DoCalibrateIntrinsics(const v1::CalibrateIntrin
   board.inner_corners_cols = static_cast<int>(req.board().inner_corners_cols());
   board.inner_corners_rows = static_cast<int>(req.board().inner_corners_rows());
   board.square_size_m = req.board().square_size_m();
-  if (board.inner_corners_cols < 2 || board.inner_corners_rows < 2 ||
-      board.inner_corners_cols > 100 || board.inner_corners_rows > 100) {
-    return absl::InvalidArgumentError("board.inner_corners_cols/rows: must be in 2..100");
-  }
-  if (!std::isfinite(board.square_size_m) || board.square_size_m <= 0) {
-    return absl::InvalidArgumentError("board.square_size_m: must be positive and finite");
-  }
+  if (absl::Status s = ValidateCheckerboardSpec(board); !s.ok()) return s;
   IntrinsicsOptions opts;
   if (req.options().num_distortion_coeffs() != 0) {
     opts.num_distortion_coeffs = static_cast<int>(req.options().num_distortion_coeffs());
