@@ -597,6 +597,31 @@ std::string ArtifactName(const v1::ArtifactRef& ref) {
 // recalibration between batches, a lost server) leaves no half-written answer and an earlier one
 // as it was; any other --out (/dev/stdout, a pipe, a symlink) is written in place, and stdout
 // keeps the rows written before a failure.
+// A local file the CLI cannot write, coded by its cause: the caller's path (INVALID_ARGUMENT), its
+// permissions (PERMISSION_DENIED), a full disk (RESOURCE_EXHAUSTED); INTERNAL is left for what
+// has no other name (an I/O error), as the server's codes are read.
+absl::Status LocalWriteError(const std::string& path, absl::string_view what, int err) {
+  const std::string message = absl::StrCat(path, ": ", what, ": ", std::strerror(err));
+  switch (err) {
+    case ENOENT:
+    case ENOTDIR:
+    case EISDIR:
+    case ENAMETOOLONG:
+    case ELOOP:
+      return absl::InvalidArgumentError(message);
+    case EACCES:
+    case EPERM:
+    case EROFS:
+      return absl::PermissionDeniedError(message);
+    case ENOSPC:
+    case EDQUOT:
+    case EFBIG:
+      return absl::ResourceExhaustedError(message);
+    default:
+      return absl::InternalError(message);
+  }
+}
+
 class LocateOutput {
  public:
   explicit LocateOutput(std::ostream* stdout_stream) : stdout_(stdout_stream) {}
@@ -615,10 +640,7 @@ class LocateOutput {
         type == std::filesystem::file_type::regular) {
       std::string tmp = path + ".XXXXXX";
       const int fd = ::mkstemp(tmp.data());
-      if (fd < 0) {
-        return absl::InternalError(
-            absl::StrCat(path, ": cannot write beside it: ", std::strerror(errno)));
-      }
+      if (fd < 0) return LocalWriteError(path, "cannot write beside it", errno);
       tmp_path_ = tmp;
       const mode_t mask = ::umask(0);
       ::umask(mask);
@@ -646,8 +668,7 @@ class LocateOutput {
     if (!closed) return CannotWrite();
     if (tmp_path_.empty()) return absl::OkStatus();
     if (std::rename(tmp_path_.c_str(), path_.c_str()) != 0) {
-      return absl::InternalError(
-          absl::StrCat(path_, ": cannot rename ", tmp_path_, " to it: ", std::strerror(errno)));
+      return LocalWriteError(path_, absl::StrCat("cannot rename ", tmp_path_, " to it"), errno);
     }
     tmp_path_.clear();
     return absl::OkStatus();
@@ -655,7 +676,7 @@ class LocateOutput {
 
  private:
   absl::Status CannotWrite() const {
-    return absl::InternalError(absl::StrCat(path_.empty() ? "stdout" : path_, ": cannot write"));
+    return LocalWriteError(path_.empty() ? "stdout" : path_, "cannot write", errno);
   }
 
   std::ostream* stdout_;
