@@ -63,12 +63,20 @@ absl::StatusOr<YAML::Node> LoadYaml(const std::string& path) {
 }
 
 // A key the format does not have is refused, not ignored: a misspelt one (`orign:`) would
-// otherwise silently take the default (the control points' centroid as the origin).
+// otherwise silently take the default (the control points' centroid as the origin). So is a key
+// given twice.
 absl::Status OnlyKnownKeys(const YAML::Node& map, std::initializer_list<const char*> known,
                            const std::string& where) {
   if (!map.IsMap()) return absl::OkStatus();
+  std::set<std::string> seen;
   for (const auto& entry : map) {
     const std::string key = entry.first.as<std::string>();
+    // yaml-cpp keeps both of a repeated key and answers a lookup with one: the other, perhaps
+    // the one meant (a second `cameras:` list), would be dropped unseen.
+    if (!seen.insert(key).second) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(where, ": key '", key.substr(0, 40), "' is given twice"));
+    }
     if (std::find_if(known.begin(), known.end(), [&](const char* k) { return key == k; }) ==
         known.end()) {
       return absl::InvalidArgumentError(
@@ -86,7 +94,8 @@ absl::StatusOr<T> YamlGet(const YAML::Node& node, const std::string& key, const 
       return absl::InvalidArgumentError(absl::StrCat(path, ": missing key '", key, "'"));
     // yaml-cpp reads a blank value (`site_id:`) or `~` as the string "null".
     if (node[key].IsNull()) {
-      return absl::InvalidArgumentError(absl::StrCat(path, ": key '", key, "' has no value"));
+      return absl::InvalidArgumentError(absl::StrCat(
+          path, ": key '", key, "' has no value (blank, ~ or null; for the text null, quote it)"));
     }
     return node[key].as<T>();
   } catch (const YAML::Exception& e) {
@@ -731,7 +740,7 @@ absl::Status CheckBundleForCalibration(const Bundle& b) {
       if (cam.checkerboard->has_images()) {
         // Decoded here, one at a time: a truncated image, or one of another size, is refused
         // before anything is published, and the size checks the cones.
-        std::vector<EncodedImage> images;
+        std::vector<EncodedImageRef> images;
         for (const v1::EncodedImage& im : cam.checkerboard->images().images()) {
           images.push_back({im.name(), im.data()});
         }

@@ -132,7 +132,11 @@ TEST_F(BundleTest, ErrorsNameTheFile) {
             "site.yaml: unknown key 'orign' (the format's keys here: format, site_id, name, "
             "origin, cameras, lidars)"},
            {"origin: {lat: 31.2840, lon: 121.2110, h: 4.5, alt: 4.5}",
-            "site.yaml: origin: unknown key 'alt'"}}) {
+            "site.yaml: origin: unknown key 'alt'"},
+           {"origin: {lat: 31.2840, lon: 121.2110, h: 4.5}\nlidars:\n  - {id: lidar-2}",
+            "site.yaml: key 'lidars' is given twice"},
+           {"origin: {lat: 31.2840, lon: 121.2110, h: 4.5, lat: 31.2841}",
+            "site.yaml: origin: key 'lat' is given twice"}}) {
     std::string edited = site;
     edited.replace(edited.find(with_h), with_h.size(), origin);
     Write(site_yaml, edited);
@@ -564,14 +568,17 @@ TEST(CsvTest, ExtraColumnsAreIgnoredEvenWhenTheirNamesRepeat) {
   EXPECT_TRUE(t->Has("note"));
   auto note = t->Str(0, "note");
   ASSERT_FALSE(note.ok());
-  EXPECT_EQ(note.status().message(),
-            "cp.csv:1: column 'note' is named twice: 'note' (6), 'note' (7); rename or remove one");
+  EXPECT_EQ(
+      note.status().message(),
+      "cp.csv:1: column 'note' is named more than once: 'note' (column 6), 'note' (column 7); "
+      "rename or remove all but one");
 
   auto twice = CsvTable::Parse("id,u,v,u\na,1,2,3\n", "q.csv");
   ASSERT_TRUE(twice.ok()) << twice.status();
   const absl::Status u = twice->Require({"id", "u", "v"});
   EXPECT_TRUE(absl::IsInvalidArgument(u)) << u;
-  EXPECT_NE(u.message().find("column 'u' is named twice: 'u' (2), 'u' (4)"), std::string::npos)
+  EXPECT_NE(u.message().find("column 'u' is named more than once: 'u' (column 2), 'u' (column 4)"),
+            std::string::npos)
       << u;
   // Case alone: "U" answers to u when there is no u, and two such are as ambiguous.
   auto upper = CsvTable::Parse("ID,U,V\na,1,2\n", "q.csv");
@@ -583,7 +590,8 @@ TEST(CsvTest, ExtraColumnsAreIgnoredEvenWhenTheirNamesRepeat) {
   EXPECT_DOUBLE_EQ(*folded->Num(0, "u"), 1);
   auto both = CsvTable::Parse("Id,ID,u,v\na,b,1,2\n", "q.csv");
   ASSERT_TRUE(both.ok()) << both.status();
-  EXPECT_NE(both->Str(0, "id").status().message().find("'Id' (1), 'ID' (2)"), std::string::npos)
+  EXPECT_NE(both->Str(0, "id").status().message().find("'Id' (column 1), 'ID' (column 2)"),
+            std::string::npos)
       << both->Str(0, "id").status();
 }
 

@@ -592,16 +592,13 @@ std::string ArtifactName(const v1::ArtifactRef& ref) {
   return absl::StrCat(KindName(ref.kind()), ref.sensor_id().empty() ? "" : " " + ref.sensor_id());
 }
 
-// Where locate writes its rows: stdout, or --out. An --out that is a regular file (or new) is
-// written to a temporary file beside it (mkstemp) renamed by Finish, so that a failed call (a
-// recalibration between batches, a lost server) leaves no half-written answer and an earlier one
-// as it was; any other --out (/dev/stdout, a pipe, a symlink) is written in place, and stdout
-// keeps the rows written before a failure.
 // A local file the CLI cannot write, coded by its cause: the caller's path (INVALID_ARGUMENT), its
 // permissions (PERMISSION_DENIED), a full disk (RESOURCE_EXHAUSTED); INTERNAL is left for what
-// has no other name (an I/O error), as the server's codes are read.
+// has no other name (an I/O error), as in the README's table of codes. `err` is 0 when the
+// failure set no errno (a stream).
 absl::Status LocalWriteError(const std::string& path, absl::string_view what, int err) {
-  const std::string message = absl::StrCat(path, ": ", what, ": ", std::strerror(err));
+  const std::string message = err == 0 ? absl::StrCat(path, ": ", what)
+                                       : absl::StrCat(path, ": ", what, ": ", std::strerror(err));
   switch (err) {
     case ENOENT:
     case ENOTDIR:
@@ -622,6 +619,11 @@ absl::Status LocalWriteError(const std::string& path, absl::string_view what, in
   }
 }
 
+// Where locate writes its rows: stdout, or --out. An --out that is a regular file (or new) is
+// written to a temporary file beside it (mkstemp) renamed by Finish, so that a failed call (a
+// recalibration between batches, a lost server) leaves no half-written answer and an earlier one
+// as it was; any other --out (/dev/stdout, a pipe, a symlink) is written in place, and stdout
+// keeps the rows written before a failure.
 class LocateOutput {
  public:
   explicit LocateOutput(std::ostream* stdout_stream) : stdout_(stdout_stream) {}
@@ -646,18 +648,23 @@ class LocateOutput {
       ::umask(mask);
       ::fchmod(fd, 0666 & ~mask);  // as a file the shell would create; mkstemp gives 0600
       file_ = ::fdopen(fd, "wb");
-      if (file_ == nullptr) ::close(fd);
+      if (file_ == nullptr) {
+        const int err = errno;  // before close(), which may set its own
+        ::close(fd);
+        return CannotWrite(err);
+      }
     } else {
       file_ = std::fopen(path.c_str(), "wb");
     }
-    return file_ != nullptr ? absl::OkStatus() : CannotWrite();
+    return file_ != nullptr ? absl::OkStatus() : CannotWrite(errno);
   }
 
   absl::Status Write(const std::string& text) {
+    errno = 0;  // a stream's failure need not set it: no stale cause in the message
     const bool ok = file_ == nullptr
                         ? static_cast<bool>(*stdout_ << text)
                         : std::fwrite(text.data(), 1, text.size(), file_) == text.size();
-    return ok ? absl::OkStatus() : CannotWrite();
+    return ok ? absl::OkStatus() : CannotWrite(errno);
   }
 
   // Closes the file and, for a temporary one, renames it onto --out.
@@ -665,7 +672,7 @@ class LocateOutput {
     if (file_ == nullptr) return absl::OkStatus();
     const bool closed = std::fclose(file_) == 0;
     file_ = nullptr;
-    if (!closed) return CannotWrite();
+    if (!closed) return CannotWrite(errno);
     if (tmp_path_.empty()) return absl::OkStatus();
     if (std::rename(tmp_path_.c_str(), path_.c_str()) != 0) {
       return LocalWriteError(path_, absl::StrCat("cannot rename ", tmp_path_, " to it"), errno);
@@ -675,8 +682,8 @@ class LocateOutput {
   }
 
  private:
-  absl::Status CannotWrite() const {
-    return LocalWriteError(path_.empty() ? "stdout" : path_, "cannot write", errno);
+  absl::Status CannotWrite(int err) const {
+    return LocalWriteError(path_.empty() ? "stdout" : path_, "cannot write", err);
   }
 
   std::ostream* stdout_;

@@ -112,10 +112,11 @@ absl::StatusOr<size_t> CsvHeader::Find(const std::string& column) const {
   }
   if (at->size() == 1) return at->front();
   std::vector<std::string> which;
-  for (size_t p : *at) absl::StrAppend(&which.emplace_back(), "'", names_[p], "' (", p + 1, ")");
-  return absl::InvalidArgumentError(absl::StrCat(file_, ":", line_, ": column '", column,
-                                                 "' is named twice: ", absl::StrJoin(which, ", "),
-                                                 "; rename or remove one"));
+  for (size_t p : *at)
+    absl::StrAppend(&which.emplace_back(), "'", names_[p], "' (column ", p + 1, ")");
+  return absl::InvalidArgumentError(absl::StrCat(
+      file_, ":", line_, ": column '", column,
+      "' is named more than once: ", absl::StrJoin(which, ", "), "; rename or remove all but one"));
 }
 
 std::string CsvField(absl::string_view field) {

@@ -10,6 +10,7 @@
 #include <map>
 #include <memory>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "absl/status/statusor.h"
@@ -18,8 +19,9 @@
 namespace roadcalib::client {
 
 // A header's columns. A lookup takes the column of exactly the name asked, else the one whose
-// name differs from it by case only ("X" for x). A name that two columns answer to is refused
-// when it is looked up, not when the header is read: extra columns are ignored, even repeated ones
+// name differs from it by case only ("X" for x). A name that two columns answer to equally (two
+// of exactly that name, or, with none, two that differ from it by case) is refused when it is
+// looked up, not when the header is read: extra columns are ignored, even repeated ones
 // (two "note" columns), and an extra one that differs by case from a column of the format (a
 // survey's "Z" beside z) does not hide it.
 class CsvHeader {
@@ -79,8 +81,9 @@ class CsvReader {
 };
 
 // `field` as one CSV field that CsvReader reads back as it is: in double quotes (a quote doubled)
-// when it holds a comma, a quote or a line end, has leading or trailing blanks (trimmed unquoted),
-// or starts with '#' (which at a line's start would make the row a comment).
+// when it holds a comma or a quote, has leading or trailing blanks (trimmed unquoted), or starts
+// with '#' (which at a line's start would make the row a comment). A line end is quoted too, but
+// the reader takes no field across lines (the ids it reads hold none).
 std::string CsvField(absl::string_view field);
 
 class CsvTable {

@@ -9,13 +9,13 @@
 namespace roadcalib {
 namespace {
 
-uint32_t BigEndian(const std::string& b, size_t at, int bytes) {
+uint32_t BigEndian(absl::string_view b, size_t at, int bytes) {
   uint32_t v = 0;
   for (int i = 0; i < bytes; ++i) v = (v << 8) | static_cast<uint8_t>(b[at + i]);
   return v;
 }
 
-absl::StatusOr<ImageSize> JpegFrameSize(const std::string& b, const std::string& name) {
+absl::StatusOr<ImageSize> JpegFrameSize(absl::string_view b, const std::string& name) {
   // Segments after SOI: FF, marker, 2-byte length (including itself). The frame header (SOF0-15
   // but DHT C4, JPG C8 and DAC CC) holds precision, height, width. Between segments the scan
   // finds the next marker as libjpeg's next_marker() does, so that both read the same frame
@@ -52,7 +52,7 @@ absl::StatusOr<ImageSize> JpegFrameSize(const std::string& b, const std::string&
 
 }  // namespace
 
-absl::StatusOr<ImageSize> ImageHeaderSize(const std::string& bytes, const std::string& name) {
+absl::StatusOr<ImageSize> ImageHeaderSize(absl::string_view bytes, const std::string& name) {
   static constexpr char kPng[] = "\x89PNG\r\n\x1a\n";
   int64_t width = 0, height = 0;  // 64-bit: a PNG states 32-bit unsigned sizes
   const char* format = nullptr;
@@ -83,7 +83,7 @@ absl::StatusOr<ImageSize> ImageHeaderSize(const std::string& bytes, const std::s
   return ImageSize{static_cast<int>(width), static_cast<int>(height)};
 }
 
-absl::StatusOr<ImageSize> DecodeImageSize(const std::string& bytes, const std::string& name) {
+absl::StatusOr<ImageSize> DecodeImageSize(absl::string_view bytes, const std::string& name) {
   absl::StatusOr<ImageSize> header = ImageHeaderSize(bytes, name);  // also refuses no bytes
   if (!header.ok()) return header.status();
   try {

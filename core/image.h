@@ -3,6 +3,7 @@
 #include <string>
 
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 
 namespace roadcalib {
 
@@ -15,10 +16,10 @@ struct ImageSize {
 // that an image is refused before it is decoded: a 140 KB PNG can state 144 MP of pixels and
 // decode into gigabytes. INVALID_ARGUMENT, with `name`, for bytes that are neither, a header cut
 // short, or a size beyond camera.h's kMaxImageSidePx / kMaxImagePixels.
-absl::StatusOr<ImageSize> ImageHeaderSize(const std::string& bytes, const std::string& name);
+absl::StatusOr<ImageSize> ImageHeaderSize(absl::string_view bytes, const std::string& name);
 
 // INVALID_ARGUMENT when the bytes do not decode as an image (ImageHeaderSize's checks first);
 // `name` is used in the message.
-absl::StatusOr<ImageSize> DecodeImageSize(const std::string& bytes, const std::string& name);
+absl::StatusOr<ImageSize> DecodeImageSize(absl::string_view bytes, const std::string& name);
 
 }  // namespace roadcalib

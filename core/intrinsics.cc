@@ -509,28 +509,28 @@ absl::StatusOr<IntrinsicsResult> CalibrateFromCorners(const CheckerboardSpec& bo
 
 namespace {
 
-// images[i] decoded to grey, after its header's size (a small file can state a size that decodes
-// into gigabytes); the first image's size is kept in *width/*height, and another size refused.
-absl::StatusOr<cv::Mat> DecodeView(const std::vector<EncodedImage>& images, size_t i, int* width,
-                                   int* height) {
-  const EncodedImage& image = images[i];
+// An image decoded to grey (images[i], named `name`), after its header's size (a small file can
+// state a size that decodes into gigabytes); the first image's size is kept in *width/*height,
+// and another size refused. The bytes are decoded where they lie, not copied.
+absl::StatusOr<cv::Mat> DecodeView(absl::string_view name, absl::string_view bytes, size_t i,
+                                   int* width, int* height) {
   if (absl::StatusOr<ImageSize> header =
-          ImageHeaderSize(image.bytes, absl::StrCat("images[", i, "] (", image.name, ")"));
+          ImageHeaderSize(bytes, absl::StrCat("images[", i, "] (", name, ")"));
       !header.ok()) {
-    return header.status();
+    return header.status();  // also an empty image
   }
-  const std::vector<uchar> bytes(image.bytes.begin(), image.bytes.end());
-  cv::Mat gray = bytes.empty() ? cv::Mat() : cv::imdecode(bytes, cv::IMREAD_GRAYSCALE);
+  const cv::Mat buf(1, static_cast<int>(bytes.size()), CV_8UC1, const_cast<char*>(bytes.data()));
+  cv::Mat gray = cv::imdecode(buf, cv::IMREAD_GRAYSCALE);
   if (gray.empty()) {
     return absl::InvalidArgumentError(
-        absl::StrCat("images[", i, "] (", image.name, "): cannot be decoded as PNG or JPEG"));
+        absl::StrCat("images[", i, "] (", name, "): cannot be decoded as PNG or JPEG"));
   }
   if (*width == 0) {
     *width = gray.cols;
     *height = gray.rows;
   } else if (gray.cols != *width || gray.rows != *height) {
     return absl::InvalidArgumentError(
-        absl::StrCat("images[", i, "] (", image.name, "): size ", gray.cols, "x", gray.rows,
+        absl::StrCat("images[", i, "] (", name, "): size ", gray.cols, "x", gray.rows,
                      " differs from the first image's ", *width, "x", *height));
   }
   return gray;
@@ -552,18 +552,20 @@ absl::Status ValidateCheckerboardSpec(const CheckerboardSpec& board) {
   return absl::OkStatus();
 }
 
-absl::StatusOr<ImageSize> CheckCheckerboardImages(const std::vector<EncodedImage>& images) {
+absl::StatusOr<ImageSize> CheckCheckerboardImages(const std::vector<EncodedImageRef>& images) {
   try {
     int width = 0, height = 0;
     for (size_t i = 0; i < images.size(); ++i) {
-      if (absl::StatusOr<cv::Mat> decoded = DecodeView(images, i, &width, &height); !decoded.ok()) {
+      if (absl::StatusOr<cv::Mat> decoded =
+              DecodeView(images[i].name, images[i].bytes, i, &width, &height);
+          !decoded.ok()) {
         return decoded.status();
       }
     }
     if (width == 0) return absl::InvalidArgumentError("images: none given");
     return ImageSize{width, height};
   } catch (const cv::Exception& e) {
-    return absl::InternalError(absl::StrCat("OpenCV decoding failed: ", e.what()));
+    return absl::InternalError(absl::StrCat("OpenCV calibration failed: ", e.what()));
   }
 }
 
@@ -579,7 +581,7 @@ absl::StatusOr<IntrinsicsResult> CalibrateFromImages(const CheckerboardSpec& boa
     int width = 0, height = 0;
     for (size_t i = 0; i < images.size(); ++i) {
       const EncodedImage& image = images[i];
-      absl::StatusOr<cv::Mat> decoded = DecodeView(images, i, &width, &height);
+      absl::StatusOr<cv::Mat> decoded = DecodeView(image.name, image.bytes, i, &width, &height);
       if (!decoded.ok()) return decoded.status();
       const cv::Mat& gray = *decoded;
       std::vector<cv::Point2f> corners = DetectCorners(gray, board);

@@ -91,7 +91,12 @@ absl::StatusOr<IntrinsicsResult> CalibrateFromImages(const CheckerboardSpec& boa
 
 // CalibrateFromImages' checks of its images, in its words, without the corner search: each
 // image's header and decoding, one size for all. The size; INVALID_ARGUMENT for none given. For a
-// client to refuse a bundle before anything is published.
-absl::StatusOr<ImageSize> CheckCheckerboardImages(const std::vector<EncodedImage>& images);
+// client to refuse a bundle before anything is published; the bytes are read where they lie
+// (a bundle's images can be gigabytes).
+struct EncodedImageRef {
+  absl::string_view name;
+  absl::string_view bytes;
+};
+absl::StatusOr<ImageSize> CheckCheckerboardImages(const std::vector<EncodedImageRef>& images);
 
 }  // namespace roadcalib

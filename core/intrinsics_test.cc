@@ -425,9 +425,12 @@ TEST(IntrinsicsTest, ImageErrors) {
            {first, {"cut.png", whole.substr(0, whole.size() / 2)}},
            {first, {"junk.jpg", "not an image"}}}) {
     const absl::Status calibrated = CalibrateFromImages(board, images, {}).status();
-    EXPECT_EQ(CheckCheckerboardImages(images).status(), calibrated) << images[1].name;
+    std::vector<EncodedImageRef> refs;
+    for (const EncodedImage& im : images) refs.push_back({im.name, im.bytes});
+    EXPECT_EQ(CheckCheckerboardImages(refs).status(), calibrated) << images[1].name;
   }
-  const absl::StatusOr<ImageSize> size = CheckCheckerboardImages({first, first});
+  const absl::StatusOr<ImageSize> size =
+      CheckCheckerboardImages({{first.name, first.bytes}, {first.name, first.bytes}});
   ASSERT_TRUE(size.ok()) << size.status();
   EXPECT_EQ(size->width_px, 640);
   EXPECT_EQ(size->height_px, 480);

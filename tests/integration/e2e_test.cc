@@ -2505,7 +2505,20 @@ TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
   EXPECT_EQ(dev.out, written);
   CommandResult full = to("/dev/full");
   EXPECT_EQ(full.exit_code, 1);
-  EXPECT_NE(full.err.find("/dev/full: cannot write"), std::string::npos) << full.err;
+  EXPECT_NE(full.err.find("RESOURCE_EXHAUSTED: /dev/full: cannot write: No space left on device"),
+            std::string::npos)
+      << full.err;
+  // A path the caller got wrong is its own error, not INTERNAL (the README's code of a defect).
+  for (const auto& [out, error] : std::vector<std::pair<std::string, std::string>>{
+           {*dir_ + "/no-such-dir/answers.csv",
+            "INVALID_ARGUMENT: " + *dir_ +
+                "/no-such-dir/answers.csv: cannot write beside it: No "
+                "such file or directory"},
+           {*dir_, "INVALID_ARGUMENT: " + *dir_ + ": cannot write: Is a directory"}}) {
+    CommandResult wrong = to(out);
+    EXPECT_EQ(wrong.exit_code, 1) << wrong.err;
+    EXPECT_NE(wrong.err.find(error), std::string::npos) << wrong.err;
+  }
   CommandResult empty = to("");
   EXPECT_EQ(empty.exit_code, 2);
   EXPECT_NE(empty.err.find("--out: an empty path"), std::string::npos) << empty.err;
