@@ -965,6 +965,11 @@ std::string FormatErrorTable(const ErrorTable& t) {
                                     "mean_m", "median_m", "p95_m", "max_m", "min_m", "std_m");
   for (const ErrorBand& b : t.bands) {
     if (b.total == 0) continue;
+    if (b.located == 0) {  // no error to state: "-", not a zero error a reader would trust
+      absl::StrAppendFormat(&out, "%-9s %4d/%-4d %8s %8s %8s %8s %8s %8s\n", b.label, b.located,
+                            b.total, "-", "-", "-", "-", "-", "-");
+      continue;
+    }
     absl::StrAppendFormat(&out, "%-9s %4d/%-4d %8.3f %8.3f %8.3f %8.3f %8.3f %8.3f\n", b.label,
                           b.located, b.total, b.mean_m, b.median_m, b.p95_m, b.max_m, b.min_m,
                           b.std_m);

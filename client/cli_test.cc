@@ -1,5 +1,6 @@
 #include "client/cli.h"
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <sstream>
@@ -251,6 +252,22 @@ TEST(FormatLocateCsvTest, IdsReadBackAsTheyWere) {
   EXPECT_EQ(CsvField("plain"), "plain");
   EXPECT_EQ(CsvField("a,b"), "\"a,b\"");
   EXPECT_EQ(CsvField("say \"hi\""), "\"say \"\"hi\"\"\"");
+}
+
+// compare's table: a band with pixels but none located states no error ("-"), not 0.000 m; a
+// band with no pixels is left out.
+TEST(FormatErrorTableTest, ABandWithNothingLocatedStatesNoError) {
+  ErrorTable t;
+  ErrorBand all{"all", 2, 70};
+  all.mean_m = 0.125;
+  t.bands = {all, ErrorBand{"0-20", 2, 2}, ErrorBand{"80+", 0, 68}, ErrorBand{"20-40", 0, 0}};
+  const std::vector<std::string> lines = absl::StrSplit(FormatErrorTable(t), '\n');
+  ASSERT_EQ(lines.size(), 5u) << FormatErrorTable(t);  // header, 3 bands, ""
+  EXPECT_NE(lines[1].find("0.125"), std::string::npos) << lines[1];
+  EXPECT_NE(lines[2].find("0.000"), std::string::npos) << lines[2];  // located: a real zero
+  EXPECT_EQ(lines[3].find("0.000"), std::string::npos) << lines[3];
+  EXPECT_NE(lines[3].find("0/68"), std::string::npos) << lines[3];
+  EXPECT_EQ(std::count(lines[3].begin(), lines[3].end(), '-'), 6) << lines[3];
 }
 
 }  // namespace

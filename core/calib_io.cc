@@ -1,6 +1,7 @@
 #include "core/calib_io.h"
 
 #include <algorithm>
+#include <cmath>
 #include <filesystem>
 #include <fstream>
 #include <opencv2/core.hpp>
@@ -29,8 +30,17 @@ absl::Status ReadImageSize(const cv::FileStorage& fs, const std::string& path, i
   if (w.empty() || h.empty()) {
     return absl::DataLossError(absl::StrCat(path, ": missing image_width or image_height"));
   }
-  *width_px = static_cast<int>(w);
-  *height_px = static_cast<int>(h);
+  // A whole number: FileNode's int conversion would round 1920.5, and read text as 0.
+  for (const cv::FileNode& n : {w, h}) {
+    const double v = n.isInt() || n.isReal() ? static_cast<double>(n) : std::nan("");
+    if (!(v == std::floor(v)) || std::abs(v) > 1e9) {
+      return absl::DataLossError(
+          absl::StrCat(path, ": ", n.name(), ": must be a whole number of pixels, got '",
+                       n.isString() ? static_cast<std::string>(n) : absl::StrCat(v), "'"));
+    }
+  }
+  *width_px = static_cast<int>(static_cast<double>(w));
+  *height_px = static_cast<int>(static_cast<double>(h));
   return absl::OkStatus();
 }
 

@@ -4,6 +4,9 @@
 
 #include <filesystem>
 #include <fstream>
+#include <string>
+#include <utility>
+#include <vector>
 
 #include "gtest/gtest.h"
 
@@ -64,6 +67,21 @@ TEST(CalibIoTest, ErrorsNameTheFile) {
   EXPECT_NE(r.status().message().find(path + ": distortion_coefficients missing"),
             std::string::npos)
       << r.status();
+  // An image size that is no whole number is refused, not rounded (or, as text, read as 0).
+  for (const auto& [width, shown] : std::vector<std::pair<std::string, std::string>>{
+           {"1920.5", "'1920.5'"}, {"wide", "'wide'"}}) {
+    std::ofstream(path) << "%YAML:1.0\n---\nimage_width: " << width << "\nimage_height: 1080\n"
+                        << "camera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n"
+                        << "  data: [500., 0., 960., 0., 500., 540., 0., 0., 1.]\n"
+                        << "distortion_coefficients: !!opencv-matrix\n  rows: 1\n  cols: 4\n"
+                        << "  dt: d\n  data: [0., 0., 0., 0.]\n";
+    r = ReadOpenCvIntrinsics(path);
+    EXPECT_TRUE(absl::IsDataLoss(r.status())) << r.status();
+    EXPECT_NE(
+        r.status().message().find("image_width: must be a whole number of pixels, got " + shown),
+        std::string::npos)
+        << r.status();
+  }
   // What the writer writes for a lens without distortion reads back.
   CameraIntrinsics pinhole;
   pinhole.image_width_px = 640;
