@@ -669,7 +669,12 @@ class LocateOutput {
 
   // Closes the file and, for a temporary one, renames it onto --out.
   absl::Status Finish() {
-    if (file_ == nullptr) return absl::OkStatus();
+    if (file_ == nullptr) {
+      // The last rows may still sit in the stream's buffer: a redirect to a full disk would fail
+      // at exit, unseen, with the exit code 0.
+      errno = 0;
+      return stdout_->flush() ? absl::OkStatus() : CannotWrite(errno);
+    }
     const bool closed = std::fclose(file_) == 0;
     file_ = nullptr;
     if (!closed) return CannotWrite(errno);

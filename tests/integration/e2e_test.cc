@@ -2,6 +2,7 @@
 // registry; a simulated site bundle (with ground truth) driven through the C++ client and the
 // roadcalib CLI; located positions checked against the simulator's truth.
 #include <sys/stat.h>
+#include <sys/wait.h>
 
 #include <algorithm>
 #include <atomic>
@@ -2518,6 +2519,22 @@ TEST_F(EndToEndTest, LocateBatchesFitTheServersLimit) {
     CommandResult wrong = to(out);
     EXPECT_EQ(wrong.exit_code, 1) << wrong.err;
     EXPECT_NE(wrong.err.find(error), std::string::npos) << wrong.err;
+  }
+  // A few rows to stdout redirected to a full disk: they sit in the stream's buffer until the end,
+  // whose flush must fail the call (it exited 0, the rows lost).
+  {
+    const std::string scratch = MakeTempDir("rc_e2e_full");  // not among the counted files
+    const std::string few = scratch + "/few-pixels.csv", err_path = scratch + "/few.err";
+    std::ofstream(few) << "id,u,v\na,960,900\nb,961,900\n";
+    std::vector<std::string> argv = locate_argv;
+    argv.back() = few;  // --pixels
+    const pid_t pid = Spawn(argv, "/dev/full", err_path);
+    int st = 0;
+    ASSERT_EQ(waitpid(pid, &st, 0), pid);
+    const std::string err = ReadWholeFile(err_path);
+    EXPECT_TRUE(WIFEXITED(st) && WEXITSTATUS(st) == 1) << st << ": " << err;
+    EXPECT_NE(err.find("stdout: cannot write"), std::string::npos) << err;
+    fs::remove_all(scratch);
   }
   CommandResult empty = to("");
   EXPECT_EQ(empty.exit_code, 2);
