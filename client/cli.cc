@@ -1256,8 +1256,31 @@ std::string FormatSite(const v1::GetSiteResponse& r) {
     absl::StrAppendFormat(&out, "  origin: lat %.9f lon %.9f h %.3f m\n", s.origin().lat_deg(),
                           s.origin().lon_deg(), s.origin().alt_m());
   }
+  // What a camera still lacks to locate pixels: a site part calibrated (a failed first
+  // calibration of its second camera) says so here, not only in `sites`' count.
+  std::set<std::pair<int, std::string>> current;  // (kind, sensor)
+  for (const v1::CurrentArtifact& a : r.artifacts()) {
+    current.insert({a.metadata().ref().kind(), a.metadata().ref().sensor_id()});
+  }
   for (const v1::CameraConfig& c : s.cameras()) {
-    absl::StrAppend(&out, "  camera ", c.id(), " -> lidar ", c.lidar_id(), "\n");
+    std::vector<std::string> missing;
+    for (const auto& [kind, sensor] : std::vector<std::pair<v1::ArtifactKind, std::string>>{
+             {v1::ARTIFACT_KIND_INTRINSICS, c.id()},
+             {v1::ARTIFACT_KIND_EXTRINSICS, c.id()},
+             {v1::ARTIFACT_KIND_MAPPER, c.id()},
+             {v1::ARTIFACT_KIND_GEOREFERENCE, c.lidar_id()}}) {
+      if (current.count({kind, sensor}) == 0) {
+        missing.push_back(kind == v1::ARTIFACT_KIND_GEOREFERENCE
+                              ? absl::StrCat("georeference of ", sensor)
+                              : KindName(kind));
+      }
+    }
+    absl::StrAppend(
+        &out, "  camera ", c.id(), " -> lidar ", c.lidar_id(),
+        missing.empty()
+            ? ""
+            : absl::StrCat(" (to locate it still needs: ", absl::StrJoin(missing, ", "), ")"),
+        "\n");
   }
   for (const v1::LidarConfig& l : s.lidars()) absl::StrAppend(&out, "  lidar ", l.id(), "\n");
   auto sensor = [](const v1::ArtifactRef& ref) {

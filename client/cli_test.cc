@@ -133,6 +133,40 @@ TEST(FormatSiteTest, ColumnsFitTheirLongestEntry) {
   EXPECT_EQ(damaged, 1);
 }
 
+// A camera that lacks what locating needs says what, beside its LiDAR; a ready one says nothing.
+TEST(FormatSiteTest, ACameraSaysWhatItStillNeedsToLocate) {
+  v1::GetSiteResponse site;
+  site.mutable_site()->set_site_id("s");
+  for (const char* cam : {"cam-1", "cam-2"}) {
+    v1::CameraConfig* c = site.mutable_site()->add_cameras();
+    c->set_id(cam);
+    c->set_lidar_id("lidar-1");
+  }
+  auto add = [&](v1::ArtifactKind kind, const std::string& sensor) {
+    v1::CurrentArtifact* a = site.add_artifacts();
+    a->mutable_metadata()->mutable_ref()->set_kind(kind);
+    a->mutable_metadata()->mutable_ref()->set_sensor_id(sensor);
+    a->mutable_metadata()->mutable_ref()->set_version(1);
+  };
+  for (v1::ArtifactKind kind :
+       {v1::ARTIFACT_KIND_INTRINSICS, v1::ARTIFACT_KIND_EXTRINSICS, v1::ARTIFACT_KIND_MAPPER}) {
+    add(kind, "cam-1");
+  }
+  add(v1::ARTIFACT_KIND_INTRINSICS, "cam-2");
+  std::string text = FormatSite(site);
+  EXPECT_NE(text.find("  camera cam-1 -> lidar lidar-1 (to locate it still needs: georeference of "
+                      "lidar-1)\n"),
+            std::string::npos)
+      << text;
+  EXPECT_NE(text.find("  camera cam-2 -> lidar lidar-1 (to locate it still needs: extrinsics, "
+                      "mapper, georeference of lidar-1)\n"),
+            std::string::npos)
+      << text;
+  add(v1::ARTIFACT_KIND_GEOREFERENCE, "lidar-1");
+  text = FormatSite(site);
+  EXPECT_NE(text.find("  camera cam-1 -> lidar lidar-1\n"), std::string::npos) << text;
+}
+
 // What mends a damaged artifact: a pixel table is written afresh by training again; restoring the
 // same mapper version would name the same damaged table.
 TEST(FormatSiteTest, ADamagedPixelTableSaysToTrainAgain) {
